@@ -1,0 +1,290 @@
+"""Features and constraints: functions of one k-order window, active on chosen steps.
+
+A :class:`Term` is the one small base class behind cost features ``φ_t``,
+equality constraints ``h_t = 0`` and inequality constraints ``g_t ≤ 0``. A
+subclass says its window order ``k``, its output size ``m`` and implements
+:meth:`Term.window` for a *single* window; batching over demos and steps and the
+Jacobians come from ``torch.func``, so ``window`` must be written in torch
+without in-place writes to its inputs or Python control flow on tensor values.
+"""
+
+from __future__ import annotations
+
+import inspect
+from collections.abc import Callable, Sequence
+from typing import Union
+
+import torch
+
+from ..errors import ConfigError, ShapeError
+from .windows import WindowJacobian, evaluate_windows
+
+Times = Union[str, int, Sequence[int], range, slice]
+
+
+def resolve_times(times: Times, horizon: int) -> torch.Tensor:
+    """Turn a time specification into sorted unique steps in ``1..T``.
+
+    Args:
+        times: ``"all"`` (1..T), ``"final"`` (T), an int (negative counts from
+            the end: -1 is T), a sequence of ints, a ``range`` or a ``slice``
+            over ``1..T``.
+        horizon: ``T``.
+
+    Returns:
+        Long tensor ``(R,)``.
+
+    Raises:
+        ConfigError: for an unknown string or a step outside ``1..T``.
+    """
+    if isinstance(times, str):
+        if times == "all":
+            return torch.arange(1, horizon + 1)
+        if times == "final":
+            return torch.tensor([horizon])
+        raise ConfigError(f"times must be 'all', 'final', an int or a list of ints, got {times!r}")
+    if isinstance(times, slice):
+        return torch.arange(1, horizon + 1)[times]
+    items = [times] if isinstance(times, int) else list(times)
+    steps = []
+    for s in items:
+        s = int(s)
+        s = horizon + 1 + s if s < 0 else s
+        if not 1 <= s <= horizon:
+            raise ConfigError(
+                f"time step {s} is outside 1..{horizon}; steps count from 1 (x_0 is fixed) "
+                f"and -1 means the final step T"
+            )
+        steps.append(s)
+    return torch.tensor(sorted(set(steps)), dtype=torch.long)
+
+
+class Term:
+    """Base class of features and constraints.
+
+    Args:
+        name: Unique name (used in reports and weight tables).
+        order: Window order ``k``: the term reads ``x_{t-k} … x_t``.
+        dim: Output size ``m`` (``None`` when it follows the state size; then
+            override :meth:`output_dim`).
+        times: Steps where the term is active (see :func:`resolve_times`).
+    """
+
+    def __init__(self, name: str, *, order: int, dim: int | None, times: Times = "all") -> None:
+        if order < 0:
+            raise ConfigError(f"{name}: window order must be ≥ 0, got {order}")
+        self.name = name
+        self.order = int(order)
+        self.dim = dim
+        self.times = times
+
+    def window(self, xw: torch.Tensor, y: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """Value of the term on one window.
+
+        Args:
+            xw: ``(k+1, n)`` states ``x_{t-k} … x_t``.
+            y: ``(p,)`` scene parameters.
+            t: scalar time step (float tensor), for time-dependent terms.
+
+        Returns:
+            ``(m,)``.
+        """
+        raise NotImplementedError
+
+    def output_dim(self, n: int) -> int:
+        """Output size ``m`` for state size ``n``."""
+        if self.dim is None:
+            raise NotImplementedError(f"{type(self).__name__} must set dim or override output_dim")
+        return self.dim
+
+    def steps(self, horizon: int) -> torch.Tensor:
+        """Active steps ``(R,)`` for horizon ``T``."""
+        return resolve_times(self.times, horizon)
+
+    def evaluate(
+        self, x: torch.Tensor, y: torch.Tensor, *, jacobian: bool = True
+    ) -> TermValue:
+        """Evaluate on a batch of trajectories.
+
+        Args:
+            x: ``(B, T+1, n)``.
+            y: ``(B, p)``.
+            jacobian: also compute the block-sparse Jacobian.
+
+        Returns:
+            A :class:`TermValue` with values ``(B, R, m)``.
+        """
+        steps = self.steps(x.shape[1] - 1)
+        values, jac = evaluate_windows(
+            self.window, x, y, steps, self.order, self.output_dim(x.shape[2]), jacobian=jacobian
+        )
+        return TermValue(self, steps, values, jac)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(name={self.name!r}, order={self.order}, times={self.times!r})"
+
+
+class TermValue:
+    """A term evaluated on a batch: ``values (B, R, m)``, ``steps (R,)``, Jacobian."""
+
+    __slots__ = ("term", "steps", "values", "jacobian")
+
+    def __init__(
+        self,
+        term: Term,
+        steps: torch.Tensor,
+        values: torch.Tensor,
+        jacobian: WindowJacobian | None,
+    ) -> None:
+        self.term = term
+        self.steps = steps
+        self.values = values
+        self.jacobian = jacobian
+
+
+def _as_index(indices: Sequence[int] | None) -> list[int] | None:
+    return None if indices is None else [int(i) for i in indices]
+
+
+class _Selecting(Term):
+    """A term on selected state coordinates (all of them when ``indices`` is None)."""
+
+    def __init__(self, name, *, order, indices, times) -> None:
+        self.indices = _as_index(indices)
+        super().__init__(name, order=order, dim=None if indices is None else len(indices), times=times)
+
+    def output_dim(self, n: int) -> int:
+        if self.indices is not None:
+            bad = [i for i in self.indices if not -n <= i < n]
+            if bad:
+                raise ShapeError(f"{self.name}: state indices {bad} out of range for n={n}")
+            return len(self.indices)
+        return n
+
+    def _select(self, v: torch.Tensor) -> torch.Tensor:
+        return v if self.indices is None else v[..., self.indices]
+
+
+class Velocity(_Selecting):
+    """Configuration-space velocity ``x_t - x_{t-1}`` (order 1)."""
+
+    def __init__(self, name: str = "velocity", indices=None, times: Times = "all") -> None:
+        super().__init__(name, order=1, indices=indices, times=times)
+
+    def window(self, xw, y, t):
+        return self._select(xw[1] - xw[0])
+
+
+class Acceleration(_Selecting):
+    """Configuration-space acceleration ``x_t - 2 x_{t-1} + x_{t-2}`` (order 2)."""
+
+    def __init__(self, name: str = "acceleration", indices=None, times: Times = "all") -> None:
+        super().__init__(name, order=2, indices=indices, times=times)
+
+    def window(self, xw, y, t):
+        return self._select(xw[2] - 2.0 * xw[1] + xw[0])
+
+
+class StateTarget(_Selecting):
+    """State coordinates relative to a target: ``x_t[indices] - target``.
+
+    Args:
+        name: term name.
+        indices: state coordinates (all when None).
+        target: a fixed target (list / tensor of the output size), or
+            ``(start, stop)``: the slice ``y[start:stop]`` of the scene.
+        times: active steps.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        indices: Sequence[int] | None = None,
+        target: Sequence[float] | torch.Tensor | tuple[int, int] = (0, 0),
+        times: Times = "final",
+    ) -> None:
+        super().__init__(name, order=0, indices=indices, times=times)
+        if isinstance(target, tuple) and len(target) == 2 and all(isinstance(v, int) for v in target):
+            self.y_slice: tuple[int, int] | None = target
+            self.target = None
+        else:
+            self.y_slice = None
+            self.target = torch.as_tensor(target, dtype=torch.float64)
+
+    def window(self, xw, y, t):
+        if self.y_slice is not None:
+            goal = y[self.y_slice[0] : self.y_slice[1]]
+        else:
+            goal = self.target.to(xw)
+        return self._select(xw[0]) - goal
+
+
+class FinalState(StateTarget):
+    """:class:`StateTarget` on the final step ``T`` only."""
+
+    def __init__(self, name: str = "final_state", indices=None, target=(0, 0)) -> None:
+        super().__init__(name, indices=indices, target=target, times="final")
+
+
+class Linear(Term):
+    """Affine function of the window: ``C vec(x̃_t) + c``.
+
+    Args:
+        name: term name.
+        C: ``(m, (k+1) n)`` matrix acting on the flattened window (oldest state first).
+        c: ``(m,)`` offset (zeros when None).
+        order: window order ``k``.
+        times: active steps.
+    """
+
+    def __init__(self, name: str, C, c=None, order: int = 0, times: Times = "all") -> None:
+        self.C = torch.as_tensor(C, dtype=torch.float64)
+        if self.C.ndim != 2:
+            raise ShapeError(f"{name}: C must be a matrix (m, (k+1)*n), got {tuple(self.C.shape)}")
+        m = self.C.shape[0]
+        self.c = torch.zeros(m, dtype=torch.float64) if c is None else torch.as_tensor(c, dtype=torch.float64)
+        if self.c.shape != (m,):
+            raise ShapeError(f"{name}: c must have shape ({m},), got {tuple(self.c.shape)}")
+        super().__init__(name, order=order, dim=m, times=times)
+
+    def output_dim(self, n: int) -> int:
+        if self.C.shape[1] != (self.order + 1) * n:
+            raise ShapeError(
+                f"{self.name}: C has {self.C.shape[1]} columns, expected (k+1)*n = "
+                f"{(self.order + 1) * n} for order {self.order} and n={n}"
+            )
+        return self.C.shape[0]
+
+    def window(self, xw, y, t):
+        return self.C.to(xw) @ xw.reshape(-1) + self.c.to(xw)
+
+
+class Function(Term):
+    """Any user function of a window written in torch.
+
+    Args:
+        name: term name.
+        fn: ``fn(xw, y)`` or ``fn(xw, y, t)`` with ``xw (k+1, n)``, ``y (p,)``,
+            ``t`` a scalar tensor; returns ``(dim,)``.
+        dim: output size.
+        order: window order ``k``.
+        times: active steps.
+    """
+
+    def __init__(
+        self, name: str, fn: Callable[..., torch.Tensor], dim: int, order: int = 0,
+        times: Times = "all",
+    ) -> None:
+        super().__init__(name, order=order, dim=dim, times=times)
+        self.fn = fn
+        try:
+            nparams = len(inspect.signature(fn).parameters)
+        except (TypeError, ValueError):
+            nparams = 3
+        if nparams not in (2, 3):
+            raise ConfigError(f"{name}: fn must take (xw, y) or (xw, y, t), it takes {nparams}")
+        self._with_time = nparams == 3
+
+    def window(self, xw, y, t):
+        out = self.fn(xw, y, t) if self._with_time else self.fn(xw, y)
+        return out.reshape(-1)

@@ -1,0 +1,179 @@
+"""k-order windows of a trajectory and their block-sparse Jacobians.
+
+A term active at time step ``t`` (1 ≤ t ≤ T) reads the window
+``x̃_t = (x_{t-k}, …, x_t)`` of ``k + 1`` consecutive states. Indices below 0
+are clamped to ``x_0`` (so a velocity at ``t = 1`` reads ``(x_0, x_1)`` and an
+acceleration at ``t = 1`` reads ``(x_0, x_0, x_1)``).
+
+The decision variables are ``x_{1:T}``; ``x_0`` is given and never differentiated.
+The Jacobian of a term stacked over its ``R`` active steps is stored per window,
+``values[b, r, i, j, :] = ∂φ_{r,i} / ∂x_{index[r, j]}`` of shape ``(B, R, m, k+1, n)``,
+never as a dense matrix of the whole trajectory. It is computed with
+``torch.func`` (``vmap`` over demos and windows of ``jacrev`` of one window).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+from torch.func import jacrev, vmap
+
+from ..errors import ShapeError
+
+WindowFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+def window_index(steps: torch.Tensor, order: int) -> torch.Tensor:
+    """State indices of the windows of the given steps.
+
+    Args:
+        steps: Active time steps, shape ``(R,)``, values in ``1..T``.
+        order: Window order ``k`` (``k + 1`` states per window).
+
+    Returns:
+        Long tensor ``(R, k+1)``; row ``r`` is ``(t-k, …, t)`` clamped at 0.
+    """
+    offsets = torch.arange(-order, 1, device=steps.device)
+    return (steps[:, None] + offsets[None, :]).clamp(min=0)
+
+
+@dataclass(frozen=True)
+class WindowJacobian:
+    """Block-sparse Jacobian of a term with respect to ``x_{1:T}``.
+
+    Attributes:
+        values: ``(B, R, m, k+1, n)`` per-window derivatives.
+        index: ``(R, k+1)`` state index (0..T) of each window slot; slots with
+            index 0 refer to the fixed ``x_0`` and are ignored.
+        horizon: ``T``.
+    """
+
+    values: torch.Tensor
+    index: torch.Tensor
+    horizon: int
+
+    @property
+    def batch(self) -> int:
+        return self.values.shape[0]
+
+    @property
+    def rows(self) -> int:
+        """Number of scalar rows ``R * m``."""
+        return self.values.shape[1] * self.values.shape[2]
+
+    @property
+    def n(self) -> int:
+        return self.values.shape[-1]
+
+    def rmatvec(self, v: torch.Tensor) -> torch.Tensor:
+        """``Jᵀ v``.
+
+        Args:
+            v: ``(B, R, m)``.
+
+        Returns:
+            ``(B, T, n)`` gradient with respect to ``x_{1:T}``.
+        """
+        contrib = torch.einsum("brm,brmkn->brkn", v, self.values)
+        b, r, k, n = contrib.shape
+        out = contrib.new_zeros(b, self.horizon + 1, n)
+        out = out.index_add(1, self.index.reshape(-1), contrib.reshape(b, r * k, n))
+        return out[:, 1:]
+
+    def matvec(self, u: torch.Tensor) -> torch.Tensor:
+        """``J u``.
+
+        Args:
+            u: ``(B, T, n)`` direction in ``x_{1:T}``.
+
+        Returns:
+            ``(B, R, m)``.
+        """
+        padded = torch.cat([u.new_zeros(u.shape[0], 1, u.shape[2]), u], dim=1)
+        gathered = padded[:, self.index]  # (B, R, k+1, n)
+        return torch.einsum("brmkn,brkn->brm", self.values, gathered)
+
+    def to_dense(self) -> torch.Tensor:
+        """Dense ``(B, R*m, T*n)`` matrix (for tests and small problems only)."""
+        b, r, m, _, n = self.values.shape
+        onehot = torch.nn.functional.one_hot(self.index, self.horizon + 1).to(self.values.dtype)
+        dense = torch.einsum("brmkn,rks->brmsn", self.values, onehot)
+        return dense[:, :, :, 1:, :].reshape(b, r * m, self.horizon * n)
+
+    def to_scipy(self, b: int) -> sp.csr_matrix:
+        """Sparse ``(R*m, T*n)`` matrix of demo ``b`` (duplicates summed)."""
+        _, r, m, k, n = self.values.shape
+        vals = self.values[b].detach().cpu().numpy()  # (R, m, K, n)
+        idx = self.index.cpu().numpy()
+        row = np.broadcast_to(
+            (np.arange(r)[:, None, None, None] * m + np.arange(m)[None, :, None, None]),
+            (r, m, k, n),
+        )
+        col = np.broadcast_to(
+            (idx[:, None, :, None] - 1) * n + np.arange(n)[None, None, None, :], (r, m, k, n)
+        )
+        keep = np.broadcast_to(idx[:, None, :, None] > 0, (r, m, k, n))
+        return sp.csr_matrix(
+            (vals[keep], (row[keep], col[keep])), shape=(r * m, self.horizon * n)
+        )
+
+
+def evaluate_windows(
+    fn: WindowFn,
+    x: torch.Tensor,
+    y: torch.Tensor,
+    steps: torch.Tensor,
+    order: int,
+    dim: int,
+    *,
+    jacobian: bool = True,
+) -> tuple[torch.Tensor, WindowJacobian | None]:
+    """Evaluate a window function on all active windows of a batch of trajectories.
+
+    Args:
+        fn: ``fn(xw (k+1, n), y (p,), t ()) -> (m,)`` for one window.
+        x: ``(B, T+1, n)`` trajectories.
+        y: ``(B, p)`` scene parameters.
+        steps: ``(R,)`` active steps in ``1..T``.
+        order: window order ``k``.
+        dim: output dimension ``m`` (checked).
+        jacobian: also return the :class:`WindowJacobian`.
+
+    Returns:
+        ``values (B, R, m)`` and the Jacobian (or ``None``).
+    """
+    if x.ndim != 3:
+        raise ShapeError(f"expected trajectories of shape (B, T+1, n), got {tuple(x.shape)}")
+    horizon = x.shape[1] - 1
+    index = window_index(steps.to(x.device), order)
+    windows = x[:, index]  # (B, R, k+1, n)
+    t = steps.to(device=x.device, dtype=x.dtype)
+    if windows.shape[1] == 0:
+        empty = x.new_zeros(x.shape[0], 0, dim)
+        jac = WindowJacobian(x.new_zeros(x.shape[0], 0, dim, order + 1, x.shape[2]), index, horizon)
+        return empty, (jac if jacobian else None)
+    if not jacobian:
+        values = vmap(vmap(fn, in_dims=(0, None, 0)), in_dims=(0, 0, None))(windows, y, t)
+        _check_dim(values, dim)
+        return values, None
+
+    def value_and_aux(xw: torch.Tensor, yy: torch.Tensor, tt: torch.Tensor):
+        out = fn(xw, yy, tt)
+        return out, out
+
+    jac_fn = jacrev(value_and_aux, argnums=0, has_aux=True)
+    jvals, values = vmap(vmap(jac_fn, in_dims=(0, None, 0)), in_dims=(0, 0, None))(windows, y, t)
+    _check_dim(values, dim)
+    return values, WindowJacobian(jvals, index, horizon)
+
+
+def _check_dim(values: torch.Tensor, dim: int) -> None:
+    if values.ndim != 3 or values.shape[2] != dim:
+        raise ShapeError(
+            f"a window function declared dim={dim} but returned shape "
+            f"{tuple(values.shape[2:])} per window; return a 1-D tensor of length {dim}"
+        )
