@@ -45,7 +45,9 @@ class SquaredFeatureCost(Cost):
         if isinstance(weights, Mapping) and "type" not in weights:
             unknown = sorted(set(weights) - set(names))
             if unknown:
-                raise ConfigError(f"weights given for unknown features {unknown}; features: {names}")
+                raise ConfigError(
+                    f"weights given for unknown features {unknown}; features: {names}"
+                )
             specs = {n: weights.get(n, default) for n in names}
         else:
             specs = {n: weights if weights is not None else default for n in names}
@@ -114,9 +116,7 @@ class SquaredFeatureCost(Cost):
 
     def slot_index(self) -> list[tuple[str, int]]:
         """``(feature name, step)`` of every slot, in slot order."""
-        return [
-            (f.name, int(t)) for f in self.features for t in self.maps[f.name].steps.tolist()
-        ]
+        return [(f.name, int(t)) for f in self.features for t in self.maps[f.name].steps.tolist()]
 
     def gradient_matrices(self, x: torch.Tensor, y: torch.Tensor) -> list[sp.csc_matrix]:
         """Per demo, ``G`` of shape ``(T n, E)`` with ``∇_x f = G w``.
@@ -125,8 +125,11 @@ class SquaredFeatureCost(Cost):
         touches only the ``k_i + 1`` states of its window.
         """
         b_count, horizon, n = x.shape[0], x.shape[1] - 1, x.shape[2]
-        rows, cols, vals = [[] for _ in range(b_count)], [[] for _ in range(b_count)], [
-            [] for _ in range(b_count)]
+        rows, cols, vals = (
+            [[] for _ in range(b_count)],
+            [[] for _ in range(b_count)],
+            [[] for _ in range(b_count)],
+        )
         offset = 0
         with torch.no_grad():
             for f in self.features:

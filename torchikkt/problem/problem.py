@@ -29,8 +29,11 @@ class ConstraintValues:
         parts += [v.values.clamp(min=0).flatten(1) for v in self.inequalities]
         parts = [p for p in parts if p.shape[1] > 0]
         if not parts:
-            b = (self.equalities + self.inequalities)[0].values.shape[0] if (
-                self.equalities or self.inequalities) else 0
+            b = (
+                (self.equalities + self.inequalities)[0].values.shape[0]
+                if (self.equalities or self.inequalities)
+                else 0
+            )
             return torch.zeros(b)
         return torch.cat(parts, dim=1).amax(dim=1)
 
@@ -118,7 +121,11 @@ class Problem:
         )
 
     def check_feasible(
-        self, x: torch.Tensor, y: torch.Tensor, tol: float = 1e-6, names: Sequence[str] | None = None
+        self,
+        x: torch.Tensor,
+        y: torch.Tensor,
+        tol: float = 1e-6,
+        names: Sequence[str] | None = None,
     ) -> None:
         """Raise :class:`ConstraintViolationError` when a demo violates a constraint.
 

@@ -12,14 +12,13 @@ from __future__ import annotations
 
 import inspect
 from collections.abc import Callable, Sequence
-from typing import Union
 
 import torch
 
 from ..errors import ConfigError, ShapeError
 from .windows import WindowJacobian, evaluate_windows
 
-Times = Union[str, int, Sequence[int], range, slice]
+Times = str | int | Sequence[int] | range | slice
 
 
 def resolve_times(times: Times, horizon: int) -> torch.Tensor:
@@ -101,9 +100,7 @@ class Term:
         """Active steps ``(R,)`` for horizon ``T``."""
         return resolve_times(self.times, horizon)
 
-    def evaluate(
-        self, x: torch.Tensor, y: torch.Tensor, *, jacobian: bool = True
-    ) -> TermValue:
+    def evaluate(self, x: torch.Tensor, y: torch.Tensor, *, jacobian: bool = True) -> TermValue:
         """Evaluate on a batch of trajectories.
 
         Args:
@@ -121,7 +118,9 @@ class Term:
         return TermValue(self, steps, values, jac)
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(name={self.name!r}, order={self.order}, times={self.times!r})"
+        return (
+            f"{type(self).__name__}(name={self.name!r}, order={self.order}, times={self.times!r})"
+        )
 
 
 class TermValue:
@@ -151,7 +150,9 @@ class _Selecting(Term):
 
     def __init__(self, name, *, order, indices, times) -> None:
         self.indices = _as_index(indices)
-        super().__init__(name, order=order, dim=None if indices is None else len(indices), times=times)
+        super().__init__(
+            name, order=order, dim=None if indices is None else len(indices), times=times
+        )
 
     def output_dim(self, n: int) -> int:
         if self.indices is not None:
@@ -204,7 +205,11 @@ class StateTarget(_Selecting):
         times: Times = "final",
     ) -> None:
         super().__init__(name, order=0, indices=indices, times=times)
-        if isinstance(target, tuple) and len(target) == 2 and all(isinstance(v, int) for v in target):
+        if (
+            isinstance(target, tuple)
+            and len(target) == 2
+            and all(isinstance(v, int) for v in target)
+        ):
             self.y_slice: tuple[int, int] | None = target
             self.target = None
         else:
@@ -242,7 +247,11 @@ class Linear(Term):
         if self.C.ndim != 2:
             raise ShapeError(f"{name}: C must be a matrix (m, (k+1)*n), got {tuple(self.C.shape)}")
         m = self.C.shape[0]
-        self.c = torch.zeros(m, dtype=torch.float64) if c is None else torch.as_tensor(c, dtype=torch.float64)
+        self.c = (
+            torch.zeros(m, dtype=torch.float64)
+            if c is None
+            else torch.as_tensor(c, dtype=torch.float64)
+        )
         if self.c.shape != (m,):
             raise ShapeError(f"{name}: c must have shape ({m},), got {tuple(self.c.shape)}")
         super().__init__(name, order=order, dim=m, times=times)
@@ -272,7 +281,11 @@ class Function(Term):
     """
 
     def __init__(
-        self, name: str, fn: Callable[..., torch.Tensor], dim: int, order: int = 0,
+        self,
+        name: str,
+        fn: Callable[..., torch.Tensor],
+        dim: int,
+        order: int = 0,
         times: Times = "all",
     ) -> None:
         super().__init__(name, order=order, dim=dim, times=times)

@@ -117,9 +117,7 @@ class WindowJacobian:
             (idx[:, None, :, None] - 1) * n + np.arange(n)[None, None, None, :], (r, m, k, n)
         )
         keep = np.broadcast_to(idx[:, None, :, None] > 0, (r, m, k, n))
-        return sp.csr_matrix(
-            (vals[keep], (row[keep], col[keep])), shape=(r * m, self.horizon * n)
-        )
+        return sp.csr_matrix((vals[keep], (row[keep], col[keep])), shape=(r * m, self.horizon * n))
 
 
 def evaluate_windows(

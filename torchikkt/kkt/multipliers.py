@@ -1,0 +1,152 @@
+"""Active constraints of demonstrations and their multipliers by least squares.
+
+For a demo with Lagrangian gradient ``∇f + J̃cᵀ λ`` the multipliers that
+minimize ``‖∇f + J̃cᵀ λ‖²`` are ``λ = -(J̃c J̃cᵀ)⁺ J̃c ∇f`` and the residual is
+the projection ``(I - J̃cᵀ (J̃c J̃cᵀ)⁺ J̃c) ∇f``. We never form ``J̃c J̃cᵀ``: an SVD
+``J̃cᵀ = V S Uᵀ`` with rank detection gives ``λ = -U S⁻¹ Vᵀ ∇f`` and the
+residual ``∇f - V Vᵀ ∇f``, stable when the active set is nearly dependent.
+
+Unconstrained least squares may give an active inequality a negative
+multiplier, which no optimum of the forward problem has. With
+``nonneg=True`` the multipliers of inequalities are bounded below by 0 (a small
+bounded least-squares problem per demo, scipy's ``lsq_linear``); inequalities
+whose multiplier hits 0 are then dropped from the projection. This matters when
+a demo touches an inequality without being pushed against it, or when noise
+puts a demo just inside the active tolerance.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.optimize import lsq_linear
+
+from ..problem.problem import Problem
+
+
+class RankDeficientWarning(UserWarning):
+    """The active constraints of a demo are linearly dependent."""
+
+
+@dataclass(frozen=True)
+class ActiveSet:
+    """Active constraint rows of one demo.
+
+    Attributes:
+        jacobian: ``(C, T n)`` dense Jacobian of the active rows (no grad).
+        labels: ``(term name, step, component)`` per row.
+        inequality: ``(C,)`` bool, True for inequality rows.
+    """
+
+    jacobian: torch.Tensor
+    labels: list[tuple[str, int, int]]
+    inequality: torch.Tensor
+
+    @property
+    def size(self) -> int:
+        return self.jacobian.shape[0]
+
+
+def active_sets(
+    problem: Problem, x: torch.Tensor, y: torch.Tensor, tol: float = 1e-6
+) -> list[ActiveSet]:
+    """Equalities plus inequalities with ``|g| ≤ tol``, per demo.
+
+    Args:
+        problem: the problem with the constraints.
+        x: ``(D, T+1, n)`` demos.
+        y: ``(D, p)`` scenes.
+        tol: activity tolerance of inequalities.
+    """
+    d_count, tn = x.shape[0], (x.shape[1] - 1) * x.shape[2]
+    with torch.no_grad():
+        cons = problem.evaluate_constraints(x.detach(), y.detach())
+    jacs, labels, ineq, masks = [], [], [], []
+    for kind, vals in ((False, cons.equalities), (True, cons.inequalities)):
+        for v in vals:
+            r, m = v.values.shape[1], v.values.shape[2]
+            if r * m == 0:
+                continue
+            jacs.append(v.jacobian.to_dense())  # (D, R*m, Tn)
+            flat = v.values.reshape(d_count, r * m)
+            masks.append(flat.abs() <= tol if kind else torch.ones_like(flat, dtype=torch.bool))
+            labels += [(v.term.name, int(v.steps[i // m]), i % m) for i in range(r * m)]
+            ineq += [kind] * (r * m)
+    if not jacs:
+        empty = x.new_zeros(0, tn)
+        return [ActiveSet(empty, [], torch.zeros(0, dtype=torch.bool)) for _ in range(d_count)]
+    jac = torch.cat(jacs, dim=1)
+    mask = torch.cat(masks, dim=1)
+    ineq_t = torch.tensor(ineq, dtype=torch.bool)
+    out = []
+    for d in range(d_count):
+        keep = mask[d].nonzero().flatten()
+        out.append(ActiveSet(jac[d, keep], [labels[i] for i in keep.tolist()], ineq_t[keep.cpu()]))
+    return out
+
+
+class Projector:
+    """Least-squares elimination of multipliers for one active set.
+
+    Args:
+        jacobian: ``(C, T n)`` active constraint Jacobian.
+        rtol: singular values below ``rtol * s_max`` count as zero.
+        context: text for the rank warning (which demo).
+    """
+
+    def __init__(self, jacobian: torch.Tensor, rtol: float = 1e-10, context: str = "") -> None:
+        self.size = jacobian.shape[0]
+        if self.size == 0:
+            self.basis = jacobian.new_zeros(jacobian.shape[1], 0)
+            self.rank = 0
+            return
+        # Jcᵀ = V S Uᵀ  (V: Tn×C, U: C×C)
+        v, s, uh = torch.linalg.svd(jacobian.T, full_matrices=False)
+        rank = int((s > rtol * s.max()).sum()) if s.numel() else 0
+        if rank < self.size:
+            warnings.warn(
+                f"{context}active constraints are rank-deficient ({rank} of {self.size} "
+                f"independent); their multipliers are the minimum-norm least-squares solution",
+                RankDeficientWarning,
+                stacklevel=3,
+            )
+        self.rank = rank
+        self.basis = v[:, :rank]  # (Tn, r)
+        self.s = s[:rank]
+        self.u = uh[:rank].T  # (C, r)
+
+    def residual(self, grad: torch.Tensor) -> torch.Tensor:
+        """``(I - P) grad`` for ``grad (T n,)`` (differentiable in ``grad``)."""
+        if self.rank == 0:
+            return grad
+        b = self.basis.to(grad)
+        return grad - b @ (b.T @ grad)
+
+    def multipliers(self, grad: torch.Tensor) -> torch.Tensor:
+        """``λ (C,)`` minimizing ``‖grad + Jcᵀ λ‖``."""
+        if self.rank == 0:
+            return grad.new_zeros(self.size)
+        coeff = (self.basis.to(grad).T @ grad) / self.s.to(grad)
+        return -(self.u.to(grad) @ coeff)
+
+
+def nonneg_multipliers(active: ActiveSet, grad: torch.Tensor) -> torch.Tensor:
+    """Multipliers with ``λ ≥ 0`` on inequality rows (bounded least squares, no grad).
+
+    Args:
+        active: the demo's active set.
+        grad: ``(T n,)`` cost gradient.
+
+    Returns:
+        ``(C,)`` multipliers.
+    """
+    if active.size == 0:
+        return grad.new_zeros(0)
+    a = active.jacobian.T.detach().cpu().numpy()
+    b = -grad.detach().cpu().numpy()
+    lb = np.where(active.inequality.numpy(), 0.0, -np.inf)
+    sol = lsq_linear(a, b, bounds=(lb, np.full_like(lb, np.inf)), method="bvls", tol=1e-14)
+    return torch.as_tensor(sol.x, dtype=grad.dtype, device=grad.device)

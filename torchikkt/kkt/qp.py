@@ -1,0 +1,347 @@
+"""The exact fit of linear weight maps: a sparse convex QP solved by PIQP.
+
+With ``w = A ρ`` and ``∇ₓf⁽ᵈ⁾ = G_d w`` the inverse KKT problem is
+
+.. math::
+
+    \\min_{\\rho, \\lambda}\\; \\sum_d \\| G_d A \\rho + \\tilde J_{c,d}^\\top \\lambda_d \\|^2
+    \\quad\\text{s.t.}\\quad A\\rho \\ge 0,\\; \\mathbf 1^\\top A \\rho = 1
+
+Minimizing over each free ``λ_d`` first gives the paper's ``ρᵀ Aᵀ Λ A ρ`` with the
+projected ``Λ``; keeping ``λ_d`` as variables keeps every matrix sparse
+(``G_d`` columns touch one window each; ``J̃c`` rows too) and lets ``λ ≥ 0``
+on active inequalities be plain bounds (``nonneg=True``). ``method="projected"``
+builds the dense ``Λ`` instead (a reference for small problems).
+
+Sparsity (Sec. 3.2): ``sparsity="l2"`` subtracts ``γ wᵀw`` from the loss;
+``sparsity="lp"`` replaces ``Σw = 1`` by ``Σ w^p = 1`` (solved as the scale-free
+ratio ``wᵀΛw / ‖w‖_p²``). Both are concave-convex and are solved by a sequence
+of convex QPs that linearize the concave part (DCA), each solved exactly.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+from qpsolvers import Problem as QPProblem
+from qpsolvers import solve_problem
+
+from ..costs.squared import SquaredFeatureCost
+from ..errors import ConfigError, DegenerateFeaturesError, QPSolveError
+from ..problem.problem import Problem
+from .multipliers import Projector, active_sets
+
+
+@dataclass
+class FitResult:
+    """Result of an inverse KKT fit.
+
+    Attributes:
+        weights: ``(E,)`` slot weights ``w`` (``Σ w = 1``).
+        rho: ``(Q,)`` map parameters (for nonlinear maps: their flat values).
+        feature_weights: feature name -> ``(R_i,)`` weights over its active steps.
+        steps: feature name -> ``(R_i,)`` active steps.
+        residuals: ``(D,)`` per-demo ``‖∇ₓL⁽ᵈ⁾‖²`` at the solution.
+        loss: ``Σ_d residuals``.
+        multipliers: per demo, ``λ`` of its active rows.
+        labels: per demo, ``(term, step, component)`` of each active row.
+        relevant_features: features with a weight above ``relevance * max w``.
+        status: solver status (``"optimal"`` when checks passed).
+        primal_residual, dual_residual, duality_gap: the QP solution's checks.
+        seconds: wall time of the fit.
+        method: ``"joint"``, ``"projected"`` or ``"lbfgs"``.
+    """
+
+    weights: torch.Tensor
+    rho: torch.Tensor
+    feature_weights: dict[str, torch.Tensor]
+    steps: dict[str, torch.Tensor]
+    residuals: torch.Tensor
+    loss: float
+    multipliers: list[torch.Tensor]
+    labels: list[list[tuple[str, int, int]]]
+    relevant_features: list[str]
+    status: str
+    primal_residual: float = float("nan")
+    dual_residual: float = float("nan")
+    duality_gap: float = float("nan")
+    seconds: float = 0.0
+    method: str = "joint"
+    extras: dict = field(default_factory=dict)
+
+    def table(self) -> str:
+        """A text table: feature, steps, total / max weight, relevant."""
+        lines = [f"{'feature':<24} {'steps':>6} {'sum w':>12} {'max w':>12}  relevant"]
+        for name, w in self.feature_weights.items():
+            lines.append(
+                f"{name:<24} {len(w):>6} {float(w.sum()):>12.6g} {float(w.max()):>12.6g}  "
+                f"{'yes' if name in self.relevant_features else 'no'}"
+            )
+        lines.append(
+            f"status {self.status}, loss {self.loss:.3e}, {self.seconds:.3f} s ({self.method})"
+        )
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary."""
+        return {
+            "status": self.status,
+            "method": self.method,
+            "loss": self.loss,
+            "seconds": self.seconds,
+            "residuals": self.residuals.tolist(),
+            "relevant_features": self.relevant_features,
+            "primal_residual": self.primal_residual,
+            "dual_residual": self.dual_residual,
+            "duality_gap": self.duality_gap,
+            "rho": self.rho.tolist(),
+            "feature_weights": {k: v.tolist() for k, v in self.feature_weights.items()},
+            "steps": {k: v.tolist() for k, v in self.steps.items()},
+        }
+
+
+def _finish(
+    cost: SquaredFeatureCost,
+    rho: np.ndarray,
+    residuals: torch.Tensor,
+    lams: list[torch.Tensor],
+    labels,
+    status: str,
+    relevance: float,
+    start: float,
+    method: str,
+    checks: tuple[float, float, float] = (float("nan"),) * 3,
+) -> FitResult:
+    cost.set_parameter_vector(torch.as_tensor(rho))
+    with torch.no_grad():
+        fw = {f.name: w.detach().clone() for f, w in zip(cost.features, cost.feature_weights())}
+    weights = torch.cat(list(fw.values()))
+    top = float(weights.max())
+    relevant = [k for k, v in fw.items() if float(v.max()) > relevance * top]
+    return FitResult(
+        weights=weights,
+        rho=torch.as_tensor(rho, dtype=torch.float64),
+        feature_weights=fw,
+        steps={f.name: cost.maps[f.name].steps.long() for f in cost.features},
+        residuals=residuals,
+        loss=float(residuals.sum()),
+        multipliers=lams,
+        labels=labels,
+        relevant_features=relevant,
+        status=status,
+        primal_residual=checks[0],
+        dual_residual=checks[1],
+        duality_gap=checks[2],
+        seconds=time.perf_counter() - start,
+        method=method,
+    )
+
+
+def fit_linear(
+    cost: SquaredFeatureCost,
+    problem: Problem,
+    x: torch.Tensor,
+    y: torch.Tensor | None = None,
+    *,
+    tol: float = 1e-6,
+    nonneg: bool = False,
+    method: str = "joint",
+    sparsity: str | None = None,
+    gamma: float = 0.0,
+    p: float = 3.0,
+    dca_iterations: int = 50,
+    relevance: float = 1e-6,
+    eps: float = 1e-10,
+) -> FitResult:
+    """Fit the linear weight maps of ``cost`` to demos exactly (the cost is updated in place).
+
+    Args:
+        cost: a :class:`SquaredFeatureCost` with linear maps only.
+        problem: the constraints (its features are not used: the cost's are).
+        x: ``(D, T+1, n)`` demos.
+        y: ``(D, p)`` scenes.
+        tol: activity tolerance of inequalities.
+        nonneg: bound the multipliers of active inequalities below by 0.
+        method: ``"joint"`` (sparse, λ as variables) or ``"projected"`` (dense Λ).
+        sparsity: ``None``, ``"l2"`` (subtract ``gamma wᵀw``) or ``"lp"``
+            (``Σ w^p = 1``, with ``gamma`` unused).
+        gamma: strength of the ``l2`` sparsity term.
+        p: exponent of the ``lp`` variant (``p > 1``).
+        dca_iterations: iterations of the sparsity variants.
+        relevance: threshold (relative to the largest weight) of relevant features.
+        eps: PIQP absolute / relative tolerance.
+
+    Returns:
+        :class:`FitResult`.
+
+    Raises:
+        QPSolveError: when PIQP fails or the solution does not pass its checks.
+        DegenerateFeaturesError: when all feature gradients vanish on all demos.
+        ConfigError: for a nonlinear map or a bad option.
+    """
+    start = time.perf_counter()
+    if not cost.linear:
+        raise ConfigError("fit_linear needs linear weight maps; use fit() for Gaussian maps")
+    if method not in ("joint", "projected"):
+        raise ConfigError(f"method must be 'joint' or 'projected', got {method!r}")
+    if sparsity not in (None, "l2", "lp"):
+        raise ConfigError(f"sparsity must be None, 'l2' or 'lp', got {sparsity!r}")
+    y = x.new_zeros(x.shape[0], 0) if y is None else y
+    x, y = x.to(torch.float64), y.to(torch.float64)
+    problem.check_inputs(x, y)
+    A = cost.weight_matrix().tocsc()
+    q_count = A.shape[1]
+    gs = cost.gradient_matrices(x, y)
+    if all(abs(g).max() == 0 for g in gs if g.nnz) or all(g.nnz == 0 for g in gs):
+        raise DegenerateFeaturesError(
+            "all feature gradients are zero on all demos: the demos are stationary for every "
+            "weight; check the features (e.g. targets equal to the demos everywhere)"
+        )
+    sets = active_sets(problem, x, y, tol) if problem.has_constraints else [None] * x.shape[0]
+    ga = [sp.csc_matrix(g @ A) for g in gs]
+    labels = [s.labels if s is not None else [] for s in sets]
+
+    if method == "projected":
+        projs = [
+            Projector(s.jacobian, context=f"demo {d}: ") if s is not None else None
+            for d, s in enumerate(sets)
+        ]
+        lam_mat = np.zeros((q_count, q_count))
+        for d, m in enumerate(ga):
+            dense = m.toarray()
+            if projs[d] is not None and projs[d].rank:
+                b = projs[d].basis.numpy()
+                dense = dense - b @ (b.T @ dense)
+            lam_mat += dense.T @ dense
+        P = 2.0 * lam_mat
+        n_var = q_count
+        lb = None
+    else:
+        blocks, sizes = [], [s.size if s is not None else 0 for s in sets]
+        n_var = q_count + sum(sizes)
+        offset = q_count
+        for d, m in enumerate(ga):
+            parts = [m]
+            if sizes[d]:
+                left = sp.csc_matrix((m.shape[0], offset - q_count))
+                jt = sp.csc_matrix(sets[d].jacobian.T.numpy())
+                right = sp.csc_matrix((m.shape[0], n_var - offset - sizes[d]))
+                parts += [left, jt, right]
+            else:
+                parts += [sp.csc_matrix((m.shape[0], n_var - q_count))]
+            blocks.append(sp.hstack(parts, format="csc"))
+            offset += sizes[d]
+        M = sp.vstack(blocks, format="csc")
+        P = 2.0 * (M.T @ M).tocsc()
+        lb = None
+        if nonneg:
+            lb = np.full(n_var, -np.inf)
+            k = q_count
+            for s in sets:
+                if s is not None and s.size:
+                    lb[k : k + s.size] = np.where(s.inequality.numpy(), 0.0, -np.inf)
+                    k += s.size
+    pad = sp.csc_matrix((A.shape[0], n_var - q_count))
+    G = sp.hstack([-A, pad], format="csc")
+    h = np.zeros(A.shape[0])
+    Aeq = sp.csc_matrix(
+        np.concatenate([np.asarray(A.sum(axis=0)).ravel(), np.zeros(n_var - q_count)])[None, :]
+    )
+    beq = np.ones(1)
+    dense = method == "projected"
+
+    def solve(q_lin: np.ndarray):
+        qp = QPProblem(
+            P if not dense else P,
+            q_lin,
+            G.toarray() if dense else G,
+            h,
+            Aeq.toarray() if dense else Aeq,
+            beq,
+            lb if lb is None or not np.isfinite(lb).any() else np.where(np.isfinite(lb), lb, -1e30),
+            None,
+        )
+        sol = solve_problem(
+            qp,
+            solver="piqp",
+            eps_abs=eps,
+            eps_rel=eps,
+            max_iter=500,
+            backend="dense" if dense else "sparse",
+        )
+        if not sol.found or sol.x is None:
+            raise QPSolveError(
+                f"PIQP did not solve the inverse KKT QP ({n_var} variables): "
+                f"{sol.extras.get('info', '') and sol.extras['info'].status}; check for "
+                f"features that are zero on every demo or contradictory constraints"
+            )
+        return sol
+
+    q_lin = np.zeros(n_var)
+    sol = solve(q_lin)
+    z = sol.x
+    if sparsity is not None:
+
+        def w_of(zz):
+            return A @ zz[:q_count]
+
+        for _ in range(dca_iterations):
+            w = np.maximum(w_of(z), 0.0)
+            if sparsity == "l2":
+                grad_r = 2.0 * gamma * w
+            else:
+                norm = np.sum(w**p) ** (1.0 / p)
+                ratio = float(z @ (P @ z)) / 2.0 / max(norm**2, 1e-300)
+                grad_r = ratio * 2.0 * norm ** (2.0 - p) * w ** (p - 1.0)
+            q_lin = np.concatenate([-(A.T @ grad_r), np.zeros(n_var - q_count)])
+            new = solve(q_lin)
+            moved = np.abs(new.x - z).max()
+            z, sol = new.x, new
+            if moved < 1e-12:
+                break
+    primal = float(sol.primal_residual())
+    dual = float(sol.dual_residual())
+    gap = float(sol.duality_gap())
+    scale = max(1.0, float(np.abs(P).max()))
+    if primal > 1e3 * eps or dual > 1e3 * eps * scale:
+        raise QPSolveError(
+            f"the inverse KKT QP solution fails its checks: primal residual {primal:.2e}, "
+            f"dual residual {dual:.2e} (tolerance {1e3 * eps:.1e}); the problem may be badly "
+            f"scaled: rescale the features"
+        )
+    rho = z[:q_count]
+    # Per-demo residual and multipliers from the least-squares elimination (or the QP's λ).
+    w = A @ rho
+    residuals, lams = [], []
+    k = q_count
+    for d, g in enumerate(gs):
+        grad = torch.as_tensor(g @ w)
+        s = sets[d]
+        if s is None or s.size == 0:
+            residuals.append(grad.pow(2).sum())
+            lams.append(torch.zeros(0, dtype=torch.float64))
+            continue
+        if method == "joint":
+            lam = torch.tensor(z[k : k + s.size])
+            k += s.size
+        else:
+            lam = Projector(s.jacobian).multipliers(grad)
+        r = grad + s.jacobian.T @ lam
+        residuals.append(r.pow(2).sum())
+        lams.append(lam)
+    return _finish(
+        cost,
+        rho,
+        torch.stack(residuals),
+        lams,
+        labels,
+        "optimal",
+        relevance,
+        start,
+        method,
+        (primal, dual, gap),
+    )
