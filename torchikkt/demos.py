@@ -36,7 +36,6 @@ import math
 import numbers
 import operator
 import os
-import secrets
 from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -46,7 +45,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from torchikkt.errors import DemoValidationError, NonFiniteError, SchemaError, ShapeError
+from .errors import DemoValidationError, NonFiniteError, SchemaError, ShapeError
+from .io import atomic_write
 
 __all__ = [
     "SCHEMA_NAME",
@@ -656,13 +656,6 @@ class DemoSet:
         Raises:
             FileNotFoundError: the directory of ``path`` does not exist.
         """
-        target = os.fspath(path)
-        directory = os.path.dirname(os.path.abspath(target))
-        if not os.path.isdir(directory):
-            raise FileNotFoundError(
-                f"cannot save DemoSet to {target!r}: directory {directory!r} does not exist. "
-                "Fix: create it first."
-            )
         arrays: dict[str, Any] = {
             "schema": np.array(SCHEMA_NAME),
             "version": np.array(SCHEMA_VERSION, dtype=np.int64),
@@ -674,22 +667,7 @@ class DemoSet:
             "y_field_sizes": np.array([s for _, s in self.y_fields], dtype=np.int64),
             "x_names": np.array(list(self.x_names or ()), dtype=np.str_),
         }
-        base = os.path.basename(target)
-        tmp = os.path.join(directory, f".{base}.{secrets.token_hex(6)}.tmp")
-        # 0o666 filtered by the umask: the same permissions a plain open() would give.
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0), 0o666)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, **arrays)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, target)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except FileNotFoundError:
-                pass
-            raise
+        atomic_write(path, lambda f: np.savez(f, **arrays))
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> DemoSet:

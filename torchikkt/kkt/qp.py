@@ -116,7 +116,7 @@ def _finish(
     method: str,
     checks: tuple[float, float, float] = (float("nan"),) * 3,
 ) -> FitResult:
-    cost.set_parameter_vector(torch.as_tensor(rho))
+    cost.set_parameter_vector(torch.tensor(rho))
     with torch.no_grad():
         fw = {f.name: w.detach().clone() for f, w in zip(cost.features, cost.feature_weights())}
     weights = torch.cat(list(fw.values()))
@@ -124,7 +124,7 @@ def _finish(
     relevant = [k for k, v in fw.items() if float(v.max()) > relevance * top]
     return FitResult(
         weights=weights,
-        rho=torch.as_tensor(rho, dtype=torch.float64),
+        rho=torch.tensor(rho, dtype=torch.float64),
         feature_weights=fw,
         steps={f.name: cost.maps[f.name].steps.long() for f in cost.features},
         residuals=residuals,

@@ -1,6 +1,7 @@
 """Problem definition: k-order windows, features and constraints."""
 
 from .problem import ConstraintValues, Problem
+from .registry import TERM_TYPES, build_term, register_term
 from .terms import (
     Acceleration,
     FinalState,
@@ -15,6 +16,7 @@ from .terms import (
 from .windows import WindowJacobian, evaluate_windows, window_index
 
 __all__ = [
+    "TERM_TYPES",
     "Acceleration",
     "ConstraintValues",
     "FinalState",
@@ -26,6 +28,8 @@ __all__ = [
     "TermValue",
     "Velocity",
     "WindowJacobian",
+    "build_term",
+    "register_term",
     "evaluate_windows",
     "resolve_times",
     "window_index",

@@ -1,0 +1,138 @@
+"""The ``torchikkt`` command line: fit, plan, make-demos, bench.
+
+Only this module prints and exits; library errors (:class:`IKKTError`) become a
+one-line message and exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .errors import IKKTError
+
+
+def _print_row(row: dict, keys: list[str]) -> None:
+    cells = []
+    for k in keys:
+        v = row.get(k)
+        s = "-" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
+        cells.append(f"{s:>{max(len(k), 12)}}")
+    print("  ".join(cells), flush=True)
+
+
+def _print_rows(rows: list[dict], keys: list[str]) -> None:
+    print("  ".join(f"{k:>{max(len(k), 12)}}" for k in keys))
+    for r in rows:
+        _print_row(r, keys)
+
+
+def _write_json(path: str | None, payload) -> None:
+    if path:
+        from .io import atomic_write_text
+
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_text(path, json.dumps(payload, indent=2) + "\n")
+        print(f"wrote {path}")
+
+
+def cmd_fit(args) -> None:
+    from .config import load_recipe
+    from .pipeline import run_fit
+
+    recipe = load_recipe(args.config)
+    run = run_fit(recipe, Path(args.output) if args.output else None)
+    print(run.result.table())
+    if "truth_rel_error" in run.report:
+        print(f"relative error to the hidden weights: {run.report['truth_rel_error']:.3e}")
+    for k, v in run.files.items():
+        print(f"{k:>7}: {v}")
+
+
+def cmd_make_demos(args) -> None:
+    from .config import load_recipe
+    from .pipeline import run_make_demos
+
+    recipe = load_recipe(args.config)
+    demos = run_make_demos(recipe, Path(args.output) if args.output else None)
+    print(f"planned {demos.D} demos (T={demos.T}, n={demos.n}, p={demos.p})")
+
+
+def cmd_plan(args) -> None:
+    from .config import load_recipe
+    from .pipeline import run_plan
+
+    recipe = load_recipe(args.config)
+    report = run_plan(
+        recipe,
+        Path(args.cost) if args.cost else None,
+        Path(args.output) if args.output else None,
+    )
+    _print_rows(report["scenes"], ["scene", "status", "objective", "violation"])
+    for k, v in report["files"].items():
+        print(f"{k:>12}: {v}")
+
+
+def cmd_bench(args) -> None:
+    if args.what == "fit":
+        from .kkt.bench import bench_fit
+
+        keys = ["params", "demos", "T", "n", "seconds", "cold_seconds", "peak_mb"]
+        print("exact fit (a fresh process per row; seconds = best of 3 after a cold run)")
+        _print_rows([], keys)
+        rows = bench_fit(progress=lambda r: _print_row(r, keys))
+    elif args.what == "plan":
+        from .plan.bench import bench_plan
+
+        rows = bench_plan()
+        _print_rows(
+            rows, ["problem", "T", "n", "ours_s", "scipy_s", "speedup", "objective_rel_diff"]
+        )
+    else:
+        from .robot.bench import bench_kinematics
+
+        rows = bench_kinematics()
+        _print_rows(rows, ["case", "seconds"])
+    _write_json(args.json, rows)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="torchikkt",
+        description="Inverse KKT: learn trajectory costs from demonstrations, plan with them.",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("fit", help="fit the cost weights of a recipe to its demos")
+    p.add_argument("--config", required=True, help="recipe YAML (recipes/NAME.yaml)")
+    p.add_argument("--output", help="output directory (default: the recipe's output)")
+    p.set_defaults(func=cmd_fit)
+    p = sub.add_parser("plan", help="plan the recipe's scenes with the fitted cost")
+    p.add_argument("--config", required=True)
+    p.add_argument("--cost", help="fitted cost.npz (default: OUTPUT/cost.npz)")
+    p.add_argument("--output")
+    p.set_defaults(func=cmd_plan)
+    p = sub.add_parser("make-demos", help="plan demos with the recipe's hidden 'truth' weights")
+    p.add_argument("--config", required=True)
+    p.add_argument("--output", help="demo file (default: the recipe's demos path)")
+    p.set_defaults(func=cmd_make_demos)
+    p = sub.add_parser("bench", help="benchmarks that print measured figures")
+    p.add_argument("what", choices=["fit", "plan", "kinematics"])
+    p.add_argument("--json", help="write the rows to this JSON file")
+    p.set_defaults(func=cmd_bench)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        args.func(args)
+    except (IKKTError, FileNotFoundError) as err:
+        print(f"torchikkt {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

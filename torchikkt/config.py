@@ -1,0 +1,156 @@
+"""Recipe files (YAML): a typed schema that rejects unknown keys.
+
+A recipe names the demos, the problem (features and constraints), the weight
+maps, the fit options and where results go. The same file drives
+``torchikkt fit``, ``torchikkt plan`` and ``torchikkt make-demos``::
+
+    name: reach2d
+    demos: data/reach2d/demos.npz
+    output: runs/reach2d
+    problem:
+      features:
+        - {type: acceleration}
+        - {type: final_state, name: goal, y_slice: [0, 2]}
+      equalities: []
+      inequalities: []
+    weights: {default: direct, goal: shared}
+    fit: {tol: 1.0e-6, nonneg: false}
+    truth: {acceleration: 1.0, goal: 100.0}     # optional hidden weights
+    scenes: {x0: [[0, 0]], y: [[1, 2]]}         # for plan / make-demos
+    plan: {}                                    # planner options
+
+Relative paths are taken from the current directory when they exist there,
+else from the recipe's directory.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from .errors import ConfigError
+
+
+def _from_dict(cls, data: Any, where: str):
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(f"{where}: unknown keys {unknown}; allowed keys: {sorted(names)}")
+    missing = [
+        f.name
+        for f in dataclasses.fields(cls)
+        if f.default is dataclasses.MISSING
+        and f.default_factory is dataclasses.MISSING
+        and f.name not in data
+    ]
+    if missing:
+        raise ConfigError(f"{where}: missing required keys {missing}")
+    return cls(**data)
+
+
+@dataclass(frozen=True)
+class ProblemSection:
+    """Terms of the problem as lists of term dicts (see :mod:`torchikkt.problem.registry`)."""
+
+    features: list = field(default_factory=list)
+    equalities: list = field(default_factory=list)
+    inequalities: list = field(default_factory=list)
+    horizon: int | None = None
+
+
+@dataclass(frozen=True)
+class FitSection:
+    """Options of the fit (see :func:`torchikkt.kkt.fit_linear` / :func:`fit_nonlinear`)."""
+
+    tol: float = 1e-6
+    feasibility_tol: float = 1e-6
+    nonneg: bool = False
+    method: str = "joint"
+    sparsity: str | None = None
+    gamma: float = 0.0
+    p: float = 3.0
+    restarts: int = 8
+    relevance: float = 1e-6
+
+
+@dataclass(frozen=True)
+class ScenesSection:
+    """Scenes to plan: start states ``x0 (B, n)`` and scene vectors ``y (B, p)``."""
+
+    x0: list
+    y: list = field(default_factory=list)
+    names: list | None = None
+    noise_std: float = 0.0
+    seed: int = 0
+    dt: float | None = None
+
+
+@dataclass(frozen=True)
+class Recipe:
+    """A whole recipe file."""
+
+    name: str
+    problem: ProblemSection
+    demos: str | None = None
+    output: str | None = None
+    weights: Any = "direct"
+    fit: FitSection = field(default_factory=FitSection)
+    truth: dict | None = None
+    scenes: ScenesSection | None = None
+    plan: dict = field(default_factory=dict)
+    horizon: int | None = None
+    state_dim: int | None = None
+    path: str | None = None
+
+    def resolve(self, rel: str) -> Path:
+        """A path of the recipe: from the current directory, else the recipe's."""
+        p = Path(rel)
+        if p.is_absolute() or p.exists() or self.path is None:
+            return p
+        alt = Path(self.path).parent / p
+        return alt if alt.exists() else p
+
+    @property
+    def output_dir(self) -> Path:
+        return Path(self.output) if self.output else Path("runs") / self.name
+
+
+def load_recipe(path: str | Path) -> Recipe:
+    """Read and check a recipe file.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ConfigError: bad YAML, unknown or missing keys.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no recipe file at {path}; recipes live in recipes/*.yaml")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML: {err}") from None
+    return recipe_from_dict(data, str(path))
+
+
+def recipe_from_dict(data: Any, path: str | None = None) -> Recipe:
+    """A :class:`Recipe` from a parsed mapping (unknown keys are errors)."""
+    where = path or "recipe"
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: a recipe is a mapping of sections")
+    data = dict(data)
+    data.setdefault("name", Path(path).stem if path else "recipe")
+    data["problem"] = _from_dict(ProblemSection, data.get("problem"), f"{where}: problem")
+    if "fit" in data:
+        data["fit"] = _from_dict(FitSection, data["fit"], f"{where}: fit")
+    if data.get("scenes") is not None:
+        data["scenes"] = _from_dict(ScenesSection, data["scenes"], f"{where}: scenes")
+    data["path"] = path
+    return _from_dict(Recipe, data, where)

@@ -1,0 +1,295 @@
+"""What the CLI runs: recipe → demos → problem → cost → fit / plan, with files written.
+
+Kept apart from :mod:`torchikkt.cli` so the same steps can be called from Python.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .config import Recipe
+from .costs.squared import SquaredFeatureCost
+from .demos import DemoSet
+from .errors import ConfigError, SchemaError
+from .io import atomic_write, atomic_write_text
+from .kkt import FitResult, fit
+from .plots import plot_trajectories, plot_weight_profiles
+from .problem import Problem, build_term
+
+WEIGHTS_SCHEMA = "torchikkt.cost"
+WEIGHTS_VERSION = 1
+
+
+def build_problem(recipe: Recipe, horizon: int, state_dim: int, scene_dim: int | None) -> Problem:
+    """The :class:`Problem` of a recipe for the given sizes."""
+    sec = recipe.problem
+    if sec.horizon is not None and sec.horizon != horizon:
+        raise ConfigError(
+            f"{recipe.name}: problem.horizon is {sec.horizon} but the demos have T={horizon}"
+        )
+
+    def terms(kind, specs):
+        return [build_term(s, f"{recipe.name}: problem.{kind}[{i}]") for i, s in enumerate(specs)]
+
+    return Problem(
+        horizon,
+        state_dim,
+        terms("features", sec.features),
+        terms("equalities", sec.equalities),
+        terms("inequalities", sec.inequalities),
+        scene_dim=scene_dim,
+    )
+
+
+def build_cost(recipe: Recipe, problem: Problem) -> SquaredFeatureCost:
+    """The squared-feature cost with the recipe's weight maps."""
+    spec = recipe.weights
+    if isinstance(spec, dict) and "type" not in spec:
+        spec = dict(spec)
+        default = spec.pop("default", "direct")
+        return SquaredFeatureCost(problem.features, problem.horizon, spec, default=default)
+    return SquaredFeatureCost(problem.features, problem.horizon, spec)
+
+
+def truth_weights(recipe: Recipe, problem: Problem) -> dict[str, torch.Tensor] | None:
+    """The recipe's hidden weights per feature and active step (not normalized)."""
+    if recipe.truth is None:
+        return None
+    names = [f.name for f in problem.features]
+    unknown = sorted(set(recipe.truth) - set(names))
+    if unknown:
+        raise ConfigError(f"{recipe.name}: truth names unknown features {unknown}; know {names}")
+    out = {}
+    for f in problem.features:
+        steps = f.steps(problem.horizon)
+        v = torch.as_tensor(recipe.truth.get(f.name, 0.0), dtype=torch.float64).reshape(-1)
+        if v.numel() == 1:
+            v = v.expand(len(steps)).clone()
+        if v.numel() != len(steps):
+            raise ConfigError(
+                f"{recipe.name}: truth for {f.name!r} has {v.numel()} values, the feature is "
+                f"active on {len(steps)} steps (give one value or one per step)"
+            )
+        out[f.name] = v
+    return out
+
+
+def truth_cost(recipe: Recipe, problem: Problem) -> SquaredFeatureCost:
+    """A cost with the recipe's hidden weights (direct maps), for making demos."""
+    truth = truth_weights(recipe, problem)
+    if truth is None:
+        raise ConfigError(f"{recipe.name}: making demos needs a 'truth' section of weights")
+    cost = SquaredFeatureCost(problem.features, problem.horizon, "direct")
+    cost.set_parameter_vector(torch.cat([truth[f.name] for f in problem.features]))
+    return cost
+
+
+def load_demos(recipe: Recipe) -> DemoSet:
+    if recipe.demos is None:
+        raise ConfigError(f"{recipe.name}: the recipe names no demos file ('demos: PATH')")
+    return DemoSet.load(recipe.resolve(recipe.demos)).to(torch.float64)
+
+
+@dataclass
+class FitRun:
+    """A finished ``torchikkt fit``: the result, its report and the files written."""
+
+    result: FitResult
+    report: dict
+    files: dict[str, Path]
+
+
+def run_fit(recipe: Recipe, output: Path | None = None) -> FitRun:
+    """Load demos, build problem and cost, fit, write ``cost.npz``, ``report.json`` and a PNG."""
+    demos = load_demos(recipe)
+    problem = build_problem(recipe, demos.T, demos.n, demos.p)
+    problem.check_feasible(demos.x, demos.y, tol=recipe.fit.feasibility_tol, names=demos.names)
+    cost = build_cost(recipe, problem)
+    opts = recipe.fit
+    kwargs = {"tol": opts.tol, "nonneg": opts.nonneg, "relevance": opts.relevance}
+    if cost.linear:
+        kwargs.update(method=opts.method, sparsity=opts.sparsity, gamma=opts.gamma, p=opts.p)
+    else:
+        kwargs.update(restarts=opts.restarts)
+    result = fit(cost, problem, demos.x, demos.y, **kwargs)
+    report = {
+        "recipe": recipe.name,
+        "demos": {"D": demos.D, "T": demos.T, "n": demos.n, "p": demos.p},
+        "params": int(result.rho.numel()),
+        **result.to_dict(),
+    }
+    truth = truth_weights(recipe, problem)
+    if truth is not None:
+        t = torch.cat([truth[f.name] for f in problem.features])
+        t = t / t.sum()
+        report["truth_rel_error"] = float((result.weights - t).norm() / t.norm())
+        truth = {k: v / float(torch.cat(list(truth.values())).sum()) for k, v in truth.items()}
+    out = output or recipe.output_dir
+    out.mkdir(parents=True, exist_ok=True)
+    files = {
+        "cost": out / "cost.npz",
+        "report": out / "report.json",
+        "plot": out / "weights.png",
+    }
+    save_cost(files["cost"], cost, recipe.name)
+    atomic_write_text(files["report"], json.dumps(report, indent=2) + "\n")
+    plot_weight_profiles(
+        result.feature_weights,
+        result.steps,
+        files["plot"],
+        truth=truth,
+        title=f"{recipe.name}: learned weights",
+    )
+    return FitRun(result, report, files)
+
+
+def save_cost(path: Path, cost: SquaredFeatureCost, recipe: str) -> None:
+    """Write the cost's parameters (state dict) as a versioned ``.npz``."""
+    arrays = {
+        "schema": np.array(WEIGHTS_SCHEMA),
+        "version": np.array(WEIGHTS_VERSION),
+        "recipe": np.array(recipe),
+    }
+    for k, v in cost.state_dict().items():
+        arrays["param/" + k] = v.detach().cpu().numpy()
+    for f, w in zip(cost.features, cost.feature_weights()):
+        arrays["weights/" + f.name] = w.detach().cpu().numpy()
+        arrays["steps/" + f.name] = cost.maps[f.name].steps.cpu().numpy()
+
+    def write(fh):
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)
+        fh.write(buf.getvalue())
+
+    atomic_write(path, write)
+
+
+def load_cost(path: Path, cost: SquaredFeatureCost) -> SquaredFeatureCost:
+    """Load parameters written by :func:`save_cost` into a cost built from the same recipe."""
+    if not Path(path).is_file():
+        raise FileNotFoundError(f"no fitted cost at {path}; run `torchikkt fit` first")
+    with np.load(path, allow_pickle=False) as data:
+        if "schema" not in data or str(data["schema"]) != WEIGHTS_SCHEMA:
+            raise SchemaError(f"{path}: not a torchikkt cost file (schema {WEIGHTS_SCHEMA!r})")
+        if int(data["version"]) > WEIGHTS_VERSION:
+            raise SchemaError(
+                f"{path}: cost file version {int(data['version'])} is newer than "
+                f"this torchikkt ({WEIGHTS_VERSION}); upgrade torchikkt"
+            )
+        state = {k[6:]: torch.as_tensor(data[k]) for k in data.files if k.startswith("param/")}
+    want = set(cost.state_dict())
+    if set(state) != want:
+        raise SchemaError(
+            f"{path}: its parameters {sorted(state)} do not match the recipe's cost "
+            f"{sorted(want)}; fit again with this recipe"
+        )
+    cost.load_state_dict(state)
+    return cost
+
+
+def scene_tensors(recipe: Recipe, n: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Start states ``(B, n)`` and scenes ``(B, p)`` from the recipe's ``scenes``."""
+    if recipe.scenes is None:
+        raise ConfigError(f"{recipe.name}: no 'scenes' section (x0 and y of the scenes to plan)")
+    x0 = torch.as_tensor(recipe.scenes.x0, dtype=torch.float64)
+    if x0.ndim != 2 or x0.shape[1] != n:
+        raise ConfigError(f"{recipe.name}: scenes.x0 must be a list of states of length {n}")
+    y = torch.as_tensor(recipe.scenes.y, dtype=torch.float64)
+    if y.numel() == 0:
+        y = torch.zeros(x0.shape[0], 0, dtype=torch.float64)
+    if y.ndim != 2 or y.shape[0] != x0.shape[0]:
+        raise ConfigError(f"{recipe.name}: scenes.y must have one row per scene ({x0.shape[0]})")
+    return x0, y
+
+
+def recipe_sizes(recipe: Recipe) -> tuple[int, int]:
+    """``(T, n)`` of a recipe that makes its own demos."""
+    if recipe.horizon is None or recipe.state_dim is None:
+        raise ConfigError(f"{recipe.name}: making demos needs 'horizon' and 'state_dim'")
+    return recipe.horizon, recipe.state_dim
+
+
+def run_make_demos(recipe: Recipe, output: Path | None = None) -> DemoSet:
+    """Plan the recipe's scenes with its hidden ``truth`` weights and save them as demos."""
+    from .plan import make_demos
+
+    horizon, n = recipe_sizes(recipe)
+    x0, y = scene_tensors(recipe, n)
+    problem = build_problem(recipe, horizon, n, y.shape[1])
+    cost = truth_cost(recipe, problem)
+    sc = recipe.scenes
+    demos = make_demos(
+        cost,
+        problem,
+        x0,
+        y,
+        noise_std=sc.noise_std,
+        seed=sc.seed,
+        dt=sc.dt,
+        names=tuple(sc.names) if sc.names else None,
+    )
+    path = output or recipe.resolve(recipe.demos or f"data/{recipe.name}/demos.npz")
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    demos.save(path)
+    return demos
+
+
+def run_plan(recipe: Recipe, cost_path: Path | None = None, output: Path | None = None) -> dict:
+    """Plan the recipe's scenes with the fitted cost; write trajectories, report, plot."""
+    from .plan import PlanOptions, plan
+
+    out = output or recipe.output_dir
+    demos = load_demos(recipe) if recipe.demos else None
+    horizon, n = (demos.T, demos.n) if demos is not None else recipe_sizes(recipe)
+    x0, y = scene_tensors(recipe, n)
+    problem = build_problem(recipe, horizon, n, y.shape[1])
+    cost = load_cost(cost_path or out / "cost.npz", build_cost(recipe, problem))
+    init = x0[:, None, :].expand(-1, horizon + 1, -1).clone()
+    res = plan(cost, problem, init, y, PlanOptions.from_dict(recipe.plan))
+    out.mkdir(parents=True, exist_ok=True)
+    files = {
+        "trajectories": out / "plan.npz",
+        "report": out / "plan.json",
+        "plot": out / "plan.png",
+    }
+    arrays = {"x": res.x.detach().numpy(), "y": y.numpy()}
+    arrays.update({f"lambda/{k}": v.detach().numpy() for k, v in res.multipliers.items()})
+    atomic_write(files["trajectories"], lambda f: np.savez(f, **arrays))
+    with torch.no_grad():
+        viol = (
+            problem.evaluate_constraints(res.x, y, jacobian=False).max_violation()
+            if (problem.has_constraints)
+            else torch.zeros(len(y))
+        )
+    report = {
+        "recipe": recipe.name,
+        "scenes": [
+            {
+                "scene": i,
+                "status": res.status[i],
+                "objective": float(res.objective[i]),
+                "violation": float(viol[i]),
+            }
+            for i in range(len(y))
+        ],
+        "iterations": int(res.iterations)
+        if not isinstance(res.iterations, list)
+        else res.iterations,
+    }
+    atomic_write_text(files["report"], json.dumps(report, indent=2) + "\n")
+    dims = (0, 1) if n >= 2 else None
+    plot_trajectories(
+        res.x,
+        files["plot"],
+        reference=demos.x if demos is not None else None,
+        dims=dims,
+        title=f"{recipe.name}: planned (demos grey)",
+    )
+    report["files"] = {k: str(v) for k, v in files.items()}
+    return report

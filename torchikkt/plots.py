@@ -1,0 +1,81 @@
+"""Figures people look at: weight profiles over time and planned trajectories (PNG)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import torch  # noqa: E402
+
+
+def plot_weight_profiles(
+    weights: Mapping[str, torch.Tensor],
+    steps: Mapping[str, torch.Tensor],
+    path: str | Path,
+    truth: Mapping[str, torch.Tensor] | None = None,
+    title: str = "learned weights",
+) -> Path:
+    """One line per feature: weight against time step (truth dashed when given)."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, w in weights.items():
+        s = steps[name].cpu().numpy()
+        w = w.detach().cpu().numpy()
+        if len(s) == 1:
+            line = ax.plot(s, w, "o", label=name)[0]
+        else:
+            line = ax.plot(s, w, "-", label=name)[0]
+        if truth is not None and name in truth:
+            ax.plot(s, truth[name].cpu().numpy(), "--", color=line.get_color(), alpha=0.6)
+    ax.set_xlabel("time step t")
+    ax.set_ylabel("weight w_t")
+    ax.set_yscale("symlog", linthresh=1e-4)
+    ax.set_title(title + (" (dashed: ground truth)" if truth else ""))
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_trajectories(
+    x: torch.Tensor,
+    path: str | Path,
+    reference: torch.Tensor | None = None,
+    dims: tuple[int, int] | None = None,
+    title: str = "trajectories",
+) -> Path:
+    """Planned trajectories ``(B, T+1, n)``: a 2-D path plot when ``dims`` is given,
+    else every coordinate against time. ``reference`` (e.g. demos) in grey."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    x = x.detach().cpu()
+    if dims is not None:
+        i, j = dims
+        if reference is not None:
+            for r in reference.detach().cpu():
+                ax.plot(r[:, i], r[:, j], color="0.7", lw=3)
+        for b, traj in enumerate(x):
+            ax.plot(traj[:, i], traj[:, j], "-o", ms=2, label=f"scene {b}")
+        ax.set_xlabel(f"x[{i}]")
+        ax.set_ylabel(f"x[{j}]")
+        ax.axis("equal")
+    else:
+        if reference is not None:
+            for r in reference.detach().cpu():
+                ax.plot(r, color="0.7", lw=3)
+        for traj in x:
+            ax.plot(traj)
+        ax.set_xlabel("time step t")
+        ax.set_ylabel("state")
+    ax.set_title(title)
+    if dims is not None and len(x) <= 10:
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
