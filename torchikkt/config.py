@@ -16,7 +16,8 @@ maps, the fit options and where results go. The same file drives
     weights: {default: direct, goal: shared}
     fit: {tol: 1.0e-6, nonneg: false}
     truth: {acceleration: 1.0, goal: 100.0}     # optional hidden weights
-    scenes: {x0: [[0, 0]], y: [[1, 2]]}         # for plan / make-demos
+    demo_scenes: {x0: [[0, 0]], y: [[1, 2]]}    # make-demos plans these with truth
+    scenes: {x0: [[0, 0]], y: [[1, 2]]}         # plan plans these with the fit
     plan: {}                                    # planner options
 
 Relative paths are taken from the current directory when they exist there,
@@ -105,6 +106,7 @@ class Recipe:
     fit: FitSection = field(default_factory=FitSection)
     truth: dict | None = None
     scenes: ScenesSection | None = None
+    demo_scenes: ScenesSection | None = None
     plan: dict = field(default_factory=dict)
     horizon: int | None = None
     state_dim: int | None = None
@@ -150,7 +152,8 @@ def recipe_from_dict(data: Any, path: str | None = None) -> Recipe:
     data["problem"] = _from_dict(ProblemSection, data.get("problem"), f"{where}: problem")
     if "fit" in data:
         data["fit"] = _from_dict(FitSection, data["fit"], f"{where}: fit")
-    if data.get("scenes") is not None:
-        data["scenes"] = _from_dict(ScenesSection, data["scenes"], f"{where}: scenes")
+    for key in ("scenes", "demo_scenes"):
+        if data.get(key) is not None:
+            data[key] = _from_dict(ScenesSection, data[key], f"{where}: {key}")
     data["path"] = path
     return _from_dict(Recipe, data, where)

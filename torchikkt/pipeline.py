@@ -193,18 +193,20 @@ def load_cost(path: Path, cost: SquaredFeatureCost) -> SquaredFeatureCost:
     return cost
 
 
-def scene_tensors(recipe: Recipe, n: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Start states ``(B, n)`` and scenes ``(B, p)`` from the recipe's ``scenes``."""
-    if recipe.scenes is None:
-        raise ConfigError(f"{recipe.name}: no 'scenes' section (x0 and y of the scenes to plan)")
-    x0 = torch.as_tensor(recipe.scenes.x0, dtype=torch.float64)
+def scene_tensors(recipe: Recipe, n: int, key: str = "scenes") -> tuple[torch.Tensor, torch.Tensor]:
+    """Start states ``(B, n)`` and scenes ``(B, p)`` from the recipe's ``scenes``
+    (or ``demo_scenes``)."""
+    sec = getattr(recipe, key)
+    if sec is None:
+        raise ConfigError(f"{recipe.name}: no '{key}' section (x0 and y of the scenes to plan)")
+    x0 = torch.as_tensor(sec.x0, dtype=torch.float64)
     if x0.ndim != 2 or x0.shape[1] != n:
-        raise ConfigError(f"{recipe.name}: scenes.x0 must be a list of states of length {n}")
-    y = torch.as_tensor(recipe.scenes.y, dtype=torch.float64)
+        raise ConfigError(f"{recipe.name}: {key}.x0 must be a list of states of length {n}")
+    y = torch.as_tensor(sec.y, dtype=torch.float64)
     if y.numel() == 0:
         y = torch.zeros(x0.shape[0], 0, dtype=torch.float64)
     if y.ndim != 2 or y.shape[0] != x0.shape[0]:
-        raise ConfigError(f"{recipe.name}: scenes.y must have one row per scene ({x0.shape[0]})")
+        raise ConfigError(f"{recipe.name}: {key}.y must have one row per scene ({x0.shape[0]})")
     return x0, y
 
 
@@ -220,10 +222,10 @@ def run_make_demos(recipe: Recipe, output: Path | None = None) -> DemoSet:
     from .plan import make_demos
 
     horizon, n = recipe_sizes(recipe)
-    x0, y = scene_tensors(recipe, n)
+    x0, y = scene_tensors(recipe, n, "demo_scenes")
     problem = build_problem(recipe, horizon, n, y.shape[1])
     cost = truth_cost(recipe, problem)
-    sc = recipe.scenes
+    sc = recipe.demo_scenes
     demos = make_demos(
         cost,
         problem,

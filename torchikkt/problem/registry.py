@@ -13,14 +13,14 @@ from .terms import Acceleration, FinalState, Linear, StateTarget, Term, Velocity
 
 
 def _state_target(cls):
-    def build(name=None, indices=None, target=None, y_slice=None, times=None):
+    def build(name=None, indices=None, target=None, y_slice=None, times=None, scale=1.0):
         if (target is None) == (y_slice is None):
             raise ConfigError(
                 f"{cls.__name__} {name!r}: give exactly one of 'target' (fixed values) or "
                 f"'y_slice' ([start, stop] of the scene vector y)"
             )
         tgt = tuple(int(v) for v in y_slice) if y_slice is not None else target
-        kwargs = {"indices": indices, "target": tgt}
+        kwargs = {"indices": indices, "target": tgt, "scale": scale}
         if name is not None:
             kwargs["name"] = name
         if times is not None:

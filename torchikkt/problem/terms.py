@@ -187,14 +187,15 @@ class Acceleration(_Selecting):
 
 
 class StateTarget(_Selecting):
-    """State coordinates relative to a target: ``x_t[indices] - target``.
+    """State coordinates relative to a target: ``scale * (x_t[indices] - target)``.
 
     Args:
         name: term name.
         indices: state coordinates (all when None).
-        target: a fixed target (list / tensor of the output size), or
-            ``(start, stop)``: the slice ``y[start:stop]`` of the scene.
+        target: a fixed target (a list or tensor of the output size), or a
+            tuple of two ints ``(start, stop)``: the slice ``y[start:stop]`` of the scene.
         times: active steps.
+        scale: a factor; ``-1`` turns ``x ≥ target`` into the inequality form ``g ≤ 0``.
     """
 
     def __init__(
@@ -203,8 +204,10 @@ class StateTarget(_Selecting):
         indices: Sequence[int] | None = None,
         target: Sequence[float] | torch.Tensor | tuple[int, int] = (0, 0),
         times: Times = "final",
+        scale: float = 1.0,
     ) -> None:
         super().__init__(name, order=0, indices=indices, times=times)
+        self.scale = float(scale)
         if (
             isinstance(target, tuple)
             and len(target) == 2
@@ -221,14 +224,28 @@ class StateTarget(_Selecting):
             goal = y[self.y_slice[0] : self.y_slice[1]]
         else:
             goal = self.target.to(xw)
-        return self._select(xw[0]) - goal
+        return self.scale * (self._select(xw[0]) - goal)
+
+    def output_dim(self, n: int) -> int:
+        m = super().output_dim(n)
+        size = (
+            self.y_slice[1] - self.y_slice[0] if self.y_slice is not None else self.target.numel()
+        )
+        if size != m:
+            raise ShapeError(
+                f"{self.name}: the target has {size} entries but the term selects {m} state "
+                f"coordinates; make them match (indices or target / y slice)"
+            )
+        return m
 
 
 class FinalState(StateTarget):
     """:class:`StateTarget` on the final step ``T`` only."""
 
-    def __init__(self, name: str = "final_state", indices=None, target=(0, 0)) -> None:
-        super().__init__(name, indices=indices, target=target, times="final")
+    def __init__(
+        self, name: str = "final_state", indices=None, target=(0, 0), scale: float = 1.0
+    ) -> None:
+        super().__init__(name, indices=indices, target=target, times="final", scale=scale)
 
 
 class Linear(Term):

@@ -1,0 +1,79 @@
+"""torchikkt: learn trajectory costs from demonstrations with Inverse KKT, then plan with them.
+
+The public API; everything else is internal. Shapes are batch first:
+trajectories ``(B, T+1, n)`` including the fixed ``x_0``, scenes ``(B, p)``.
+"""
+
+from .costs import (
+    Cost,
+    Direct,
+    Gaussian,
+    LinearMap,
+    RBFTime,
+    Shared,
+    SquaredFeatureCost,
+    WeightMap,
+)
+from .demos import DemoDataset, DemoSet, collate_demos
+from .errors import (
+    ConfigError,
+    ConstraintViolationError,
+    DegenerateFeaturesError,
+    DemoValidationError,
+    IKKTError,
+    NonFiniteError,
+    QPSolveError,
+    SchemaError,
+    ShapeError,
+)
+from .kkt import FitResult, KKTLoss, KKTOutput, fit, fit_linear, fit_nonlinear
+from .problem import (
+    Acceleration,
+    FinalState,
+    Function,
+    Linear,
+    Problem,
+    StateTarget,
+    Term,
+    Velocity,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Acceleration",
+    "ConfigError",
+    "ConstraintViolationError",
+    "Cost",
+    "DegenerateFeaturesError",
+    "DemoDataset",
+    "DemoSet",
+    "DemoValidationError",
+    "Direct",
+    "FinalState",
+    "FitResult",
+    "Function",
+    "Gaussian",
+    "IKKTError",
+    "KKTLoss",
+    "KKTOutput",
+    "Linear",
+    "LinearMap",
+    "NonFiniteError",
+    "Problem",
+    "QPSolveError",
+    "RBFTime",
+    "SchemaError",
+    "ShapeError",
+    "Shared",
+    "SquaredFeatureCost",
+    "StateTarget",
+    "Term",
+    "Velocity",
+    "WeightMap",
+    "__version__",
+    "collate_demos",
+    "fit",
+    "fit_linear",
+    "fit_nonlinear",
+]
