@@ -205,92 +205,75 @@ def fit_linear(
     ga = [sp.csc_matrix(g @ A) for g in gs]
     labels = [s.labels if s is not None else [] for s in sets]
 
+    if method == "projected" and nonneg:
+        raise ConfigError("nonneg=True needs method='joint' (multipliers are variables there)")
+    sizes = [s.size if s is not None else 0 for s in sets]
     if method == "projected":
-        projs = [
-            Projector(s.jacobian, context=f"demo {d}: ") if s is not None else None
-            for d, s in enumerate(sets)
-        ]
-        lam_mat = np.zeros((q_count, q_count))
+        blocks = []
         for d, m in enumerate(ga):
-            dense = m.toarray()
-            if projs[d] is not None and projs[d].rank:
-                b = projs[d].basis.numpy()
-                dense = dense - b @ (b.T @ dense)
-            lam_mat += dense.T @ dense
-        P = 2.0 * lam_mat
+            dense_m = m.toarray()
+            if sizes[d]:
+                b = Projector(sets[d].jacobian, context=f"demo {d}: ").basis.numpy()
+                dense_m = dense_m - b @ (b.T @ dense_m)
+            blocks.append(sp.csc_matrix(dense_m))
         n_var = q_count
-        lb = None
     else:
-        blocks, sizes = [], [s.size if s is not None else 0 for s in sets]
+        blocks = []
         n_var = q_count + sum(sizes)
         offset = q_count
         for d, m in enumerate(ga):
-            parts = [m]
+            parts = [m, sp.csc_matrix((m.shape[0], offset - q_count))]
             if sizes[d]:
-                left = sp.csc_matrix((m.shape[0], offset - q_count))
-                jt = sp.csc_matrix(sets[d].jacobian.T.numpy())
-                right = sp.csc_matrix((m.shape[0], n_var - offset - sizes[d]))
-                parts += [left, jt, right]
-            else:
-                parts += [sp.csc_matrix((m.shape[0], n_var - q_count))]
+                parts.append(sp.csc_matrix(sets[d].jacobian.T.numpy()))
+            parts.append(sp.csc_matrix((m.shape[0], n_var - offset - sizes[d])))
             blocks.append(sp.hstack(parts, format="csc"))
             offset += sizes[d]
-        M = sp.vstack(blocks, format="csc")
-        P = 2.0 * (M.T @ M).tocsc()
-        lb = None
-        if nonneg:
-            lb = np.full(n_var, -np.inf)
-            k = q_count
-            for s in sets:
-                if s is not None and s.size:
-                    lb[k : k + s.size] = np.where(s.inequality.numpy(), 0.0, -np.inf)
-                    k += s.size
+    M = sp.vstack(blocks, format="csc")
+    P = 2.0 * (M.T @ M).tocsc()
+    lb = None
+    if nonneg:
+        lb = np.full(n_var, -1e30)
+        k = q_count
+        for s in sets:
+            if s is not None and s.size:
+                lb[k : k + s.size] = np.where(s.inequality.numpy(), 0.0, -1e30)
+                k += s.size
+        if not (lb > -1e30).any():
+            lb = None
     pad = sp.csc_matrix((A.shape[0], n_var - q_count))
     G = sp.hstack([-A, pad], format="csc")
     h = np.zeros(A.shape[0])
-    Aeq = sp.csc_matrix(
-        np.concatenate([np.asarray(A.sum(axis=0)).ravel(), np.zeros(n_var - q_count)])[None, :]
-    )
+    ones_a = np.asarray(A.sum(axis=0)).ravel()
+    Aeq = sp.csc_matrix(np.concatenate([ones_a, np.zeros(n_var - q_count)])[None, :])
     beq = np.ones(1)
-    dense = method == "projected"
 
     def solve(q_lin: np.ndarray):
-        qp = QPProblem(
-            P if not dense else P,
-            q_lin,
-            G.toarray() if dense else G,
-            h,
-            Aeq.toarray() if dense else Aeq,
-            beq,
-            lb if lb is None or not np.isfinite(lb).any() else np.where(np.isfinite(lb), lb, -1e30),
-            None,
-        )
+        qp = QPProblem(P, q_lin, G, h, Aeq, beq, lb, None)
         sol = solve_problem(
             qp,
             solver="piqp",
             eps_abs=eps,
             eps_rel=eps,
+            eps_duality_gap_abs=eps,
+            eps_duality_gap_rel=eps,
+            check_duality_gap=True,
             max_iter=500,
-            backend="dense" if dense else "sparse",
+            backend="sparse",
         )
         if not sol.found or sol.x is None:
+            status = sol.extras["info"].status if sol.extras.get("info") is not None else "?"
             raise QPSolveError(
-                f"PIQP did not solve the inverse KKT QP ({n_var} variables): "
-                f"{sol.extras.get('info', '') and sol.extras['info'].status}; check for "
-                f"features that are zero on every demo or contradictory constraints"
+                f"PIQP did not solve the inverse KKT QP ({n_var} variables): {status}; check "
+                f"for features that are zero on every demo or contradictory constraints"
             )
-        return sol
+        z_pol = _polish(M, A, Aeq, q_lin, sol, lb, q_count)
+        return sol, (z_pol if z_pol is not None else sol.x), z_pol is not None
 
     q_lin = np.zeros(n_var)
-    sol = solve(q_lin)
-    z = sol.x
+    sol, z, polished = solve(q_lin)
     if sparsity is not None:
-
-        def w_of(zz):
-            return A @ zz[:q_count]
-
         for _ in range(dca_iterations):
-            w = np.maximum(w_of(z), 0.0)
+            w = np.maximum(A @ z[:q_count], 0.0)
             if sparsity == "l2":
                 grad_r = 2.0 * gamma * w
             else:
@@ -298,9 +281,9 @@ def fit_linear(
                 ratio = float(z @ (P @ z)) / 2.0 / max(norm**2, 1e-300)
                 grad_r = ratio * 2.0 * norm ** (2.0 - p) * w ** (p - 1.0)
             q_lin = np.concatenate([-(A.T @ grad_r), np.zeros(n_var - q_count)])
-            new = solve(q_lin)
-            moved = np.abs(new.x - z).max()
-            z, sol = new.x, new
+            sol, new, polished = solve(q_lin)
+            moved = np.abs(new - z).max()
+            z = new
             if moved < 1e-12:
                 break
     primal = float(sol.primal_residual())
@@ -339,9 +322,104 @@ def fit_linear(
         torch.stack(residuals),
         lams,
         labels,
-        "optimal",
+        "optimal (polished)" if polished else "optimal",
         relevance,
         start,
         method,
         (primal, dual, gap),
     )
+
+
+def _polish(M, A, Aeq, q_lin, sol, lb, q_count: int, iterations: int = 4):
+    r"""Refine an interior-point solution on its active set to machine precision.
+
+    The weights with ``w_i = 0`` (and multipliers at their bound) are read off
+    the PIQP solution by complementarity; the equality-constrained least
+    squares that remains is solved through the sparse augmented system
+
+    .. math::
+
+        \begin{bmatrix} -I & \sqrt2 M & 0 \\ \sqrt2 M^\top & \delta I & C^\top \\
+        0 & C & 0 \end{bmatrix}
+        \begin{bmatrix} p \\ z \\ \nu \end{bmatrix} =
+        \begin{bmatrix} 0 \\ -q + \delta z_k \\ e \end{bmatrix}
+
+    (no normal equations, so the conditioning is not squared) with a few
+    proximal iterations, which converge even when the solution is not unique.
+    Returns ``None`` when the refined point is not feasible or not better.
+    """
+    from scipy.sparse.linalg import splu
+
+    z0 = sol.x
+    n_var = len(z0)
+    w = A @ z0[:q_count]
+    dual = np.maximum(np.asarray(sol.z, dtype=float), 0.0)
+    w_scale = max(float(np.abs(w).max()), 1e-300)
+    d_scale = max(float(dual.max()) if dual.size else 0.0, 1e-300)
+    active_w = np.nonzero(np.maximum(w, 0.0) / w_scale < dual / d_scale)[0]
+    fixed = np.zeros(0, dtype=int)
+    if lb is not None:
+        bound = lb > -1e30
+        zb = -np.minimum(np.asarray(sol.z_box, dtype=float), 0.0)
+        lam = z0 - np.where(bound, lb, 0.0)
+        l_scale = max(float(np.abs(lam[bound]).max()) if bound.any() else 0.0, 1e-300)
+        b_scale = max(float(zb[bound].max()) if bound.any() else 0.0, 1e-300)
+        fixed = np.nonzero(bound & (np.maximum(lam, 0.0) / l_scale < zb / b_scale))[0]
+    C_parts = [Aeq]
+    e_parts = [np.ones(1)]
+    if len(active_w):
+        C_parts.append(sp.hstack([A[active_w], sp.csc_matrix((len(active_w), n_var - q_count))]))
+        e_parts.append(np.zeros(len(active_w)))
+    if len(fixed):
+        C_parts.append(
+            sp.csc_matrix(
+                (np.ones(len(fixed)), (np.arange(len(fixed)), fixed)), shape=(len(fixed), n_var)
+            )
+        )
+        e_parts.append(lb[fixed])
+    C = sp.vstack(C_parts, format="csc")
+    e = np.concatenate(e_parts)
+    if C.shape[0] > 1:
+        # Drop dependent rows (a shared weight is zero on all its steps at once, say).
+        from scipy.linalg import qr
+
+        _, r_fac, piv = qr(C.toarray().T, mode="economic", pivoting=True)
+        diag = np.abs(np.diag(r_fac))
+        keep = np.sort(piv[: int((diag > 1e-10 * diag.max()).sum())])
+        C, e = C[keep], e[keep]
+    m_rows = M.shape[0]
+    scale = max(float(abs(M).max()) ** 2, 1e-300)
+    delta = 1e-12 * scale
+    r2 = np.sqrt(2.0)
+    K = sp.bmat(
+        [
+            [-sp.identity(m_rows), r2 * M, None],
+            [r2 * M.T, delta * sp.identity(n_var), C.T],
+            [None, C, sp.csc_matrix((C.shape[0], C.shape[0]))],
+        ],
+        format="csc",
+    )
+    try:
+        lu = splu(K)
+    except RuntimeError:
+        return None
+    z = z0.copy()
+    for _ in range(iterations):
+        rhs = np.concatenate([np.zeros(m_rows), -q_lin + delta * z, e])
+        sol_k = lu.solve(rhs)
+        if not np.all(np.isfinite(sol_k)):
+            return None
+        z = sol_k[m_rows : m_rows + n_var]
+    w_new = A @ z[:q_count]
+    if w_new.min() < -1e-12 * max(float(np.abs(w_new).max()), 1.0):
+        return None
+    if lb is not None and np.any(z[lb > -1e30] < lb[lb > -1e30] - 1e-12):
+        return None
+
+    def objective(v):
+        mv = M @ v
+        return float(mv @ mv) + float(q_lin @ v)
+
+    if objective(z) > objective(z0) + 1e-14 * max(1.0, abs(objective(z0))):
+        return None
+    return z

@@ -72,13 +72,14 @@ class Problem:
         self.inequalities = list(inequalities)
         if not self.features:
             raise ConfigError("a problem needs at least one cost feature")
+        for t in self.terms:
+            if not isinstance(t, Term):
+                raise ConfigError(f"expected torchikkt Term objects, got {type(t).__name__}")
         names = [t.name for t in self.terms]
         dup = sorted({n for n in names if names.count(n) > 1})
         if dup:
             raise ConfigError(f"term names must be unique; repeated: {dup}")
         for t in self.terms:
-            if not isinstance(t, Term):
-                raise ConfigError(f"expected torchikkt Term objects, got {type(t).__name__}")
             t.output_dim(self.state_dim)
             t.steps(self.horizon)
 

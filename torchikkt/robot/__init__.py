@@ -1,0 +1,69 @@
+"""Robots, objects, task-space features and constraints, and feature design.
+
+A :class:`Robot` loads a URDF (yourdfpy + pytorch-kinematics) and gives
+torch.func-compatible forward kinematics; :class:`StateLayout` names the slices
+of the state (robot joints, then object DoFs); features and constraints are
+:class:`~torchikkt.problem.Term` subclasses; :func:`design_table` proposes which
+candidate features become equality constraints (Sec. 3.4 of the paper).
+"""
+
+from .constraints import (
+    FixedDoF,
+    JointLimits,
+    MovementDirection,
+    PointContact,
+    PointOnPlane,
+    Sphere,
+    SphereCollision,
+    link_spheres,
+)
+from .design import DesignRow, DesignTable, design_table
+from .features import AxisAlignment, Position, RelativeOrientation
+from .objects import (
+    FixedFrame,
+    Frame,
+    Hinge,
+    LinkFrame,
+    ObjectFrame,
+    ObjectModel,
+    PlanarBody,
+    SceneFrame,
+    SceneSlice,
+    Slide,
+    StateLayout,
+    frame_poses,
+)
+from .urdf import Robot, RobotModelError, shipped_models, shipped_urdf
+
+__all__ = [
+    "AxisAlignment",
+    "DesignRow",
+    "DesignTable",
+    "FixedDoF",
+    "FixedFrame",
+    "Frame",
+    "Hinge",
+    "JointLimits",
+    "LinkFrame",
+    "MovementDirection",
+    "ObjectFrame",
+    "ObjectModel",
+    "PlanarBody",
+    "PointContact",
+    "PointOnPlane",
+    "Position",
+    "RelativeOrientation",
+    "Robot",
+    "RobotModelError",
+    "SceneFrame",
+    "SceneSlice",
+    "Slide",
+    "Sphere",
+    "SphereCollision",
+    "StateLayout",
+    "design_table",
+    "frame_poses",
+    "link_spheres",
+    "shipped_models",
+    "shipped_urdf",
+]

@@ -1,0 +1,230 @@
+"""Task-space features (Sec. 3.4): positions and orientations of bodies.
+
+Every class is a :class:`~torchikkt.problem.Term` of window order 0 active on
+chosen ``times``, so it serves as a cost feature ``φ_t`` or, when the demos
+agree on it, as an equality constraint (see :mod:`torchikkt.robot.design`).
+Bodies are :class:`~torchikkt.robot.objects.Frame` objects: robot links,
+objects of the state, fixed frames or poses read from ``y``.
+
+Joint-space transition features are :class:`torchikkt.problem.Velocity` and
+:class:`torchikkt.problem.Acceleration`; final object states (box pose, door
+angle) are :class:`torchikkt.problem.StateTarget` on the object's slice.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from ..problem.terms import Term, Times
+from .objects import Frame, SceneSlice, frame_poses
+from .urdf import RobotModelError
+
+
+def _vec3(v, what: str) -> torch.Tensor:
+    t = torch.as_tensor(v, dtype=torch.float64)
+    if t.shape != (3,):
+        raise RobotModelError(f"{what} must have 3 entries, got shape {tuple(t.shape)}")
+    return t
+
+
+def _coords(coords: Sequence[int] | None, name: str) -> list[int] | None:
+    if coords is None:
+        return None
+    out = [int(c) for c in coords]
+    if not out or any(c not in (0, 1, 2) for c in out):
+        raise RobotModelError(f"{name}: coords must be a non-empty subset of 0, 1, 2; got {out}")
+    return out
+
+
+def _target(target, dim: int, name: str) -> torch.Tensor | SceneSlice | None:
+    """A fixed target tensor ``(dim,)``, a :class:`SceneSlice` of size ``dim`` or None."""
+    if target is None:
+        return None
+    if isinstance(target, SceneSlice):
+        if target.size != dim:
+            raise RobotModelError(f"{name}: the target slice of y must have {dim} entries")
+        return target
+    t = torch.as_tensor(target, dtype=torch.float64)
+    if t.shape != (dim,):
+        raise RobotModelError(
+            f"{name}: target must have shape ({dim},), got {tuple(t.shape)}; use "
+            f"SceneSlice(start, stop) to read it from y"
+        )
+    return t
+
+
+def _resolve(value, y: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    if isinstance(value, SceneSlice):
+        return value.take(y)
+    return value.to(like)
+
+
+def point_in_world(pose: torch.Tensor, point: torch.Tensor) -> torch.Tensor:
+    """``R p + o`` for a pose ``(4, 4)`` and a local point ``(3,)``."""
+    return pose[:3, :3] @ point + pose[:3, 3]
+
+
+def express_in(pose: torch.Tensor, p_world: torch.Tensor) -> torch.Tensor:
+    """Coordinates ``Rᵀ (p - o)`` of a world point in the frame ``pose (4, 4)``."""
+    return pose[:3, :3].transpose(-1, -2) @ (p_world - pose[:3, 3])
+
+
+class _FrameTerm(Term):
+    """A term reading the poses of some frames on one state (order 0)."""
+
+    def __init__(self, name, frames: Sequence[Frame | None], dim: int, times: Times):
+        super().__init__(name, order=0, dim=dim, times=times)
+        self.frames = [f for f in frames if f is not None]
+
+    def output_dim(self, n: int) -> int:
+        for f in self.frames:
+            f.check(n)
+        return super().output_dim(n)
+
+    def _poses(self, x, y) -> list[torch.Tensor]:
+        return frame_poses(self.frames, x, y)
+
+
+class Position(_FrameTerm):
+    """Position of a point on a body, in the world or a reference frame, minus a target.
+
+    .. math::
+
+        φ = R_{ref}^T (T_{body} p - o_{ref})[coords] - target
+
+    Args:
+        name: term name.
+        body: the :class:`Frame` of the body.
+        point: ``(3,)`` point in the body frame (its origin by default).
+        relative_to: reference :class:`Frame` (world when None), e.g. the box
+            for "fingertip relative to the box".
+        target: ``(len(coords),)`` fixed target in reference coordinates, a
+            :class:`SceneSlice` of ``y``, or None (no offset).
+        coords: which of x, y, z to keep (all by default).
+        times: active steps.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        body: Frame,
+        point: Sequence[float] = (0.0, 0.0, 0.0),
+        *,
+        relative_to: Frame | None = None,
+        target=None,
+        coords: Sequence[int] | None = None,
+        times: Times = "all",
+    ) -> None:
+        self.coords = _coords(coords, name)
+        dim = 3 if self.coords is None else len(self.coords)
+        super().__init__(name, [body, relative_to], dim, times)
+        self.body, self.relative_to = body, relative_to
+        self.point = _vec3(point, f"{name}: point")
+        self.target = _target(target, dim, name)
+
+    def window(self, xw, y, t):
+        x = xw[0]
+        poses = self._poses(x, y)
+        p = point_in_world(poses[0], self.point.to(x))
+        if self.relative_to is not None:
+            p = express_in(poses[1], p)
+        if self.coords is not None:
+            p = p[self.coords]
+        if self.target is not None:
+            p = p - _resolve(self.target, y, x)
+        return p
+
+
+class AxisAlignment(_FrameTerm):
+    """Alignment of a body axis with a direction.
+
+    With ``a`` the body axis and ``d`` the direction, both in the world:
+    ``mode="dot"`` gives ``a·d - 1`` (zero when aligned; one entry),
+    ``mode="cross"`` gives ``a × d`` (zero when parallel; three entries).
+
+    Args:
+        name: term name.
+        body: the :class:`Frame` of the body.
+        axis: ``(3,)`` axis in the body frame.
+        direction: ``(3,)`` unit direction, or a :class:`SceneSlice` of 3 entries of
+            ``y``; in the reference frame's coordinates when ``reference`` is given.
+        reference: a :class:`Frame` whose rotation maps ``direction`` to the world
+            (so "gripper x along the handle's y" is ``axis=(1,0,0)``,
+            ``direction=(0,1,0)``, ``reference=handle``).
+        mode: ``"dot"`` or ``"cross"``.
+        times: active steps.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        body: Frame,
+        axis: Sequence[float] = (0.0, 0.0, 1.0),
+        direction=(0.0, 0.0, 1.0),
+        *,
+        reference: Frame | None = None,
+        mode: str = "dot",
+        times: Times = "all",
+    ) -> None:
+        if mode not in ("dot", "cross"):
+            raise RobotModelError(f"{name}: mode must be 'dot' or 'cross', got {mode!r}")
+        super().__init__(name, [body, reference], 1 if mode == "dot" else 3, times)
+        self.body, self.reference, self.mode = body, reference, mode
+        self.axis = _vec3(axis, f"{name}: axis")
+        self.direction = _target(direction, 3, name)
+
+    def window(self, xw, y, t):
+        x = xw[0]
+        poses = self._poses(x, y)
+        a = poses[0][:3, :3] @ self.axis.to(x)
+        d = _resolve(self.direction, y, x)
+        if self.reference is not None:
+            d = poses[1][:3, :3] @ d
+        if self.mode == "dot":
+            return (a @ d - 1.0).reshape(1)
+        return torch.linalg.cross(a, d)
+
+
+class RelativeOrientation(_FrameTerm):
+    """Orientation of a body relative to a reference, compared to a goal rotation.
+
+    .. math::
+
+        φ = \\operatorname{vec}(R_{ref}^T R_{body} - R_{goal})
+
+    nine entries, smooth everywhere (unlike angle-axis errors).
+
+    Args:
+        name: term name.
+        body: the :class:`Frame` of the body.
+        reference: the reference :class:`Frame` (world when None), e.g. a
+            :class:`~torchikkt.robot.objects.SceneFrame` holding the target box pose.
+        goal: ``(3, 3)`` goal rotation (identity when None).
+        times: active steps.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        body: Frame,
+        reference: Frame | None = None,
+        *,
+        goal=None,
+        times: Times = "all",
+    ) -> None:
+        super().__init__(name, [body, reference], 9, times)
+        self.body, self.reference = body, reference
+        g = torch.eye(3, dtype=torch.float64) if goal is None else torch.as_tensor(goal).double()
+        if g.shape != (3, 3):
+            raise RobotModelError(f"{name}: goal must be a (3, 3) rotation, got {tuple(g.shape)}")
+        self.goal = g
+
+    def window(self, xw, y, t):
+        x = xw[0]
+        poses = self._poses(x, y)
+        rot = poses[0][:3, :3]
+        if self.reference is not None:
+            rot = poses[1][:3, :3].transpose(-1, -2) @ rot
+        return (rot - self.goal.to(x)).reshape(9)
