@@ -70,7 +70,10 @@ def cmd_plan(args) -> None:
         Path(args.cost) if args.cost else None,
         Path(args.output) if args.output else None,
     )
-    _print_rows(report["scenes"], ["scene", "status", "objective", "violation"])
+    _print_rows(
+        report["scenes"],
+        ["scene", "status", "iterations", "objective", "violation", "stationarity"],
+    )
     for k, v in report["files"].items():
         print(f"{k:>12}: {v}")
 

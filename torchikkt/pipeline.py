@@ -275,14 +275,13 @@ def run_plan(recipe: Recipe, cost_path: Path | None = None, output: Path | None 
             {
                 "scene": i,
                 "status": res.status[i],
+                "iterations": int(res.iterations[i]),
                 "objective": float(res.objective[i]),
                 "violation": float(viol[i]),
+                "stationarity": float(res.stationarity[i]),
             }
             for i in range(len(y))
         ],
-        "iterations": int(res.iterations)
-        if not isinstance(res.iterations, list)
-        else res.iterations,
     }
     atomic_write_text(files["report"], json.dumps(report, indent=2) + "\n")
     dims = (0, 1) if n >= 2 else None

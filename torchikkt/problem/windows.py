@@ -9,7 +9,9 @@ The decision variables are ``x_{1:T}``; ``x_0`` is given and never differentiate
 The Jacobian of a term stacked over its ``R`` active steps is stored per window,
 ``values[b, r, i, j, :] = ∂φ_{r,i} / ∂x_{index[r, j]}`` of shape ``(B, R, m, k+1, n)``,
 never as a dense matrix of the whole trajectory. It is computed with
-``torch.func`` (``vmap`` over demos and windows of ``jacrev`` of one window).
+``torch.func`` (``vmap`` over demos and windows of ``jacfwd`` of one window: windows
+have few inputs, and forward mode avoids the import of ``torch._dynamo`` that reverse
+mode triggers on first use, seconds on a cold start).
 """
 
 from __future__ import annotations
@@ -20,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 import torch
-from torch.func import jacrev, vmap
+from torch.func import jacfwd, vmap
 
 from ..errors import ShapeError
 
@@ -163,7 +165,7 @@ def evaluate_windows(
         out = fn(xw, yy, tt)
         return out, out
 
-    jac_fn = jacrev(value_and_aux, argnums=0, has_aux=True)
+    jac_fn = jacfwd(value_and_aux, argnums=0, has_aux=True)
     jvals, values = vmap(vmap(jac_fn, in_dims=(0, None, 0)), in_dims=(0, 0, None))(windows, y, t)
     _check_dim(values, dim)
     return values, WindowJacobian(jvals, index, horizon)
