@@ -1,0 +1,150 @@
+"""The command line and recipe pipeline on the shipped point2d data."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from torchikkt.cli import main
+from torchikkt.config import load_recipe, recipe_from_dict
+from torchikkt.demos import DemoSet
+from torchikkt.errors import ConfigError
+from torchikkt.pipeline import build_cost, build_problem, load_cost, run_fit, truth_weights
+
+ROOT = Path(__file__).resolve().parents[1]
+RECIPE = ROOT / "recipes" / "point2d.yaml"
+
+
+@pytest.fixture(scope="module")
+def fitted(tmp_path_factory):
+    out = tmp_path_factory.mktemp("point2d")
+    run = run_fit(load_recipe(RECIPE), out)
+    return run, out
+
+
+def test_fit_recovers_hidden_weights_of_shipped_demos(fitted):
+    run, out = fitted
+    assert run.report["truth_rel_error"] <= 1e-6
+    assert run.result.status.startswith("optimal")
+    assert "velocity" not in run.result.relevant_features  # hidden weight 0
+    assert {"acceleration", "goal", "via"} <= set(run.result.relevant_features)
+    report = json.loads((out / "report.json").read_text())
+    assert report["truth_rel_error"] == pytest.approx(run.report["truth_rel_error"])
+    assert (out / "weights.png").stat().st_size > 1000
+
+
+def test_saved_cost_round_trips(fitted):
+    run, out = fitted
+    recipe = load_recipe(RECIPE)
+    demos = DemoSet.load(ROOT / "data" / "point2d" / "demos.npz")
+    problem = build_problem(recipe, demos.T, demos.n, demos.p)
+    cost = load_cost(out / "cost.npz", build_cost(recipe, problem))
+    torch.testing.assert_close(cost.slot_weights().detach(), run.result.weights)
+
+
+def test_shipped_demos_are_what_make_demos_plans(tmp_path):
+    path = tmp_path / "demos.npz"
+    assert main(["make-demos", "--config", str(RECIPE), "--output", str(path)]) == 0
+    new = DemoSet.load(path)
+    old = DemoSet.load(ROOT / "data" / "point2d" / "demos.npz")
+    assert new.names == old.names
+    torch.testing.assert_close(new.x, old.x, atol=1e-9, rtol=0)
+
+
+def test_plan_command_writes_trajectories_and_report(fitted, tmp_path, capsys):
+    _, out = fitted
+    rc = main(
+        [
+            "plan",
+            "--config",
+            str(RECIPE),
+            "--cost",
+            str(out / "cost.npz"),
+            "--output",
+            str(tmp_path),
+        ]
+    )
+    assert rc == 0
+    report = json.loads((tmp_path / "plan.json").read_text())
+    assert [s["status"] for s in report["scenes"]] == ["converged"] * 4
+    assert max(s["violation"] for s in report["scenes"]) <= 1e-10
+    with np.load(tmp_path / "plan.npz") as data:
+        assert data["x"].shape == (4, 21, 2)
+        assert data["lambda/above_line"].min() >= 0.0
+    assert "converged" in capsys.readouterr().out
+
+
+def test_plan_with_learned_cost_matches_plan_with_truth(fitted):
+    """The learned weights are the hidden ones up to scale, so they plan the same motions."""
+    from torchikkt.pipeline import scene_tensors, truth_cost
+    from torchikkt.plan import plan
+
+    run, out = fitted
+    recipe = load_recipe(RECIPE)
+    problem = build_problem(recipe, 20, 2, 5)
+    x0, y = scene_tensors(recipe, 2)
+    learned = load_cost(out / "cost.npz", build_cost(recipe, problem))
+    a = plan(learned, problem, x0, y).x
+    b = plan(truth_cost(recipe, problem), problem, x0, y).x
+    torch.testing.assert_close(a, b, atol=1e-7, rtol=0)
+
+
+def test_unknown_recipe_key_is_an_error(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(RECIPE.read_text() + "\nfitt: {}\n")
+    assert main(["fit", "--config", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "unknown keys ['fitt']" in err
+
+
+@pytest.mark.parametrize(
+    "patch, match",
+    [
+        ({"fit": {"tol": 1e-6, "nonnegg": True}}, r"fit: unknown keys \['nonnegg'\]"),
+        ({"problem": {"features": [{"type": "accel"}]}}, "unknown term type 'accel'"),
+        ({"problem": {"features": [{"type": "velocity", "idx": [0]}]}}, r"unknown keys \['idx'\]"),
+        ({"weights": {"default": "rbff"}}, "unknown weight map 'rbff'"),
+        ({"truth": {"nope": 1.0}}, "unknown features"),
+    ],
+)
+def test_recipe_errors_name_the_problem(patch, match):
+    import yaml
+
+    data = yaml.safe_load(RECIPE.read_text())
+    data.update(patch)
+    with pytest.raises(ConfigError, match=match):
+        recipe = recipe_from_dict(data, str(RECIPE))
+        problem = build_problem(recipe, 20, 2, 5)
+        build_cost(recipe, problem)
+        truth_weights(recipe, problem)
+
+
+def test_demos_violating_contact_are_rejected(tmp_path, capsys):
+    demos = DemoSet.load(ROOT / "data" / "point2d" / "demos.npz")
+    x = demos.x.clone()
+    x[1, 13, 1] += 0.01
+    DemoSet(x=x, y=demos.y, names=demos.names).save(tmp_path / "demos.npz")
+    text = RECIPE.read_text().replace("data/point2d/demos.npz", str(tmp_path / "demos.npz"))
+    cfg = tmp_path / "r.yaml"
+    cfg.write_text(text)
+    assert main(["fit", "--config", str(cfg), "--output", str(tmp_path / "out")]) == 2
+    err = capsys.readouterr().err
+    assert "demo 1 (mid)" in err and "'contact'" in err and "step 13" in err
+    assert not (tmp_path / "out" / "cost.npz").exists()
+
+
+def test_missing_recipe_file(capsys):
+    assert main(["fit", "--config", "no/such.yaml"]) == 2
+    assert "no recipe file" in capsys.readouterr().err
+
+
+def test_bench_fit_rows_have_the_contract_keys(tmp_path):
+    from torchikkt.kkt.bench import bench_fit
+
+    rows = bench_fit([{"features": 3, "T": 10, "n": 3, "extra": 0}])
+    assert set(rows[0]) >= {"params", "demos", "T", "n", "seconds", "peak_mb"}
+    assert rows[0]["params"] == 30 and rows[0]["seconds"] > 0
