@@ -71,6 +71,7 @@ class FitResult:
     duality_gap: float = float("nan")
     seconds: float = 0.0
     method: str = "joint"
+    polished: bool = False
     extras: dict = field(default_factory=dict)
 
     def table(self) -> str:
@@ -82,7 +83,8 @@ class FitResult:
                 f"{'yes' if name in self.relevant_features else 'no'}"
             )
         lines.append(
-            f"status {self.status}, loss {self.loss:.3e}, {self.seconds:.3f} s ({self.method})"
+            f"status {self.status}{' (polished)' if self.polished else ''}, loss {self.loss:.3e}, "
+            f"{self.seconds:.3f} s ({self.method})"
         )
         return "\n".join(lines)
 
@@ -98,6 +100,7 @@ class FitResult:
             "primal_residual": self.primal_residual,
             "dual_residual": self.dual_residual,
             "duality_gap": self.duality_gap,
+            "polished": self.polished,
             "rho": self.rho.tolist(),
             "feature_weights": {k: v.tolist() for k, v in self.feature_weights.items()},
             "steps": {k: v.tolist() for k, v in self.steps.items()},
@@ -115,6 +118,7 @@ def _finish(
     start: float,
     method: str,
     checks: tuple[float, float, float] = (float("nan"),) * 3,
+    polished: bool = False,
 ) -> FitResult:
     cost.set_parameter_vector(torch.tensor(rho))
     with torch.no_grad():
@@ -138,6 +142,7 @@ def _finish(
         duality_gap=checks[2],
         seconds=time.perf_counter() - start,
         method=method,
+        polished=polished,
     )
 
 
@@ -322,19 +327,21 @@ def fit_linear(
         torch.stack(residuals),
         lams,
         labels,
-        "optimal (polished)" if polished else "optimal",
+        "optimal",
         relevance,
         start,
         method,
         (primal, dual, gap),
+        polished,
     )
 
 
 def _polish(M, A, Aeq, q_lin, sol, lb, q_count: int, iterations: int = 4):
     r"""Refine an interior-point solution on its active set to machine precision.
 
-    The weights with ``w_i = 0`` (and multipliers at their bound) are read off
-    the PIQP solution by complementarity; the equality-constrained least
+    Candidate sets of weights with ``w_i = 0`` (and multipliers at their bound)
+    are read off the PIQP solution (by complementarity, by size, and the empty
+    set); for each, the equality-constrained least
     squares that remains is solved through the sparse augmented system
 
     .. math::
@@ -346,25 +353,58 @@ def _polish(M, A, Aeq, q_lin, sol, lb, q_count: int, iterations: int = 4):
 
     (no normal equations, so the conditioning is not squared) with a few
     proximal iterations, which converge even when the solution is not unique.
-    Returns ``None`` when the refined point is not feasible or not better.
+    The best feasible refined point is returned, or ``None`` when none is
+    feasible and at least as good as PIQP's.
     """
-    from scipy.sparse.linalg import splu
-
     z0 = sol.x
-    n_var = len(z0)
     w = A @ z0[:q_count]
     dual = np.maximum(np.asarray(sol.z, dtype=float), 0.0)
     w_scale = max(float(np.abs(w).max()), 1e-300)
     d_scale = max(float(dual.max()) if dual.size else 0.0, 1e-300)
-    active_w = np.nonzero(np.maximum(w, 0.0) / w_scale < dual / d_scale)[0]
-    fixed = np.zeros(0, dtype=int)
+    candidates = [
+        # complementarity: the larger of (scaled) weight and dual decides
+        (np.maximum(w, 0.0) / w_scale < dual / d_scale, "comp"),
+        # small weights only
+        (w < 1e-7 * w_scale, "small"),
+        # nothing at its bound
+        (np.zeros(len(w), dtype=bool), "none"),
+    ]
+    fixed_sets = {
+        "comp": np.zeros(0, dtype=int),
+        "small": np.zeros(0, dtype=int),
+        "none": np.zeros(0, dtype=int),
+    }
     if lb is not None:
         bound = lb > -1e30
         zb = -np.minimum(np.asarray(sol.z_box, dtype=float), 0.0)
         lam = z0 - np.where(bound, lb, 0.0)
         l_scale = max(float(np.abs(lam[bound]).max()) if bound.any() else 0.0, 1e-300)
         b_scale = max(float(zb[bound].max()) if bound.any() else 0.0, 1e-300)
-        fixed = np.nonzero(bound & (np.maximum(lam, 0.0) / l_scale < zb / b_scale))[0]
+        fixed_sets["comp"] = np.nonzero(bound & (np.maximum(lam, 0.0) / l_scale < zb / b_scale))[0]
+        fixed_sets["small"] = np.nonzero(bound & (lam < 1e-7 * l_scale))[0]
+
+    def objective(v):
+        mv = M @ v
+        return float(mv @ mv) + float(q_lin @ v)
+
+    best, best_obj, seen = None, objective(z0) + 1e-14 * max(1.0, abs(objective(z0))), set()
+    for mask, kind in candidates:
+        active_w, fixed = np.nonzero(mask)[0], fixed_sets[kind]
+        key = (tuple(active_w), tuple(fixed))
+        if key in seen:
+            continue
+        seen.add(key)
+        z = _solve_on_active(M, A, Aeq, q_lin, z0, lb, q_count, active_w, fixed, iterations)
+        if z is not None and objective(z) <= best_obj:
+            best, best_obj = z, objective(z)
+    return best
+
+
+def _solve_on_active(M, A, Aeq, q_lin, z0, lb, q_count, active_w, fixed, iterations):
+    """The equality-constrained least squares of one active set (see :func:`_polish`)."""
+    from scipy.sparse.linalg import splu
+
+    n_var = len(z0)
     C_parts = [Aeq]
     e_parts = [np.ones(1)]
     if len(active_w):
@@ -416,10 +456,4 @@ def _polish(M, A, Aeq, q_lin, sol, lb, q_count: int, iterations: int = 4):
     if lb is not None and np.any(z[lb > -1e30] < lb[lb > -1e30] - 1e-12):
         return None
 
-    def objective(v):
-        mv = M @ v
-        return float(mv @ mv) + float(q_lin @ v)
-
-    if objective(z) > objective(z0) + 1e-14 * max(1.0, abs(objective(z0))):
-        return None
     return z

@@ -202,12 +202,16 @@ class StateTarget(_Selecting):
         self,
         name: str,
         indices: Sequence[int] | None = None,
-        target: Sequence[float] | torch.Tensor | tuple[int, int] = (0, 0),
+        target: Sequence[float] | torch.Tensor | tuple[int, int] | None = None,
         times: Times = "final",
         scale: float = 1.0,
     ) -> None:
         super().__init__(name, order=0, indices=indices, times=times)
         self.scale = float(scale)
+        if target is None:
+            raise ConfigError(
+                f"{name}: give a target: fixed values (a list) or a slice (start, stop) of y"
+            )
         if (
             isinstance(target, tuple)
             and len(target) == 2
@@ -243,7 +247,7 @@ class FinalState(StateTarget):
     """:class:`StateTarget` on the final step ``T`` only."""
 
     def __init__(
-        self, name: str = "final_state", indices=None, target=(0, 0), scale: float = 1.0
+        self, name: str = "final_state", indices=None, target=None, scale: float = 1.0
     ) -> None:
         super().__init__(name, indices=indices, target=target, times="final", scale=scale)
 
