@@ -336,7 +336,7 @@ def fit_linear(
     )
 
 
-def _polish(M, A, Aeq, q_lin, sol, lb, q_count: int, iterations: int = 4):
+def _polish(M, A, Aeq, q_lin, sol, lb, q_count: int, iterations: int = 6):
     r"""Refine an interior-point solution on its active set to machine precision.
 
     Candidate sets of weights with ``w_i = 0`` (and multipliers at their bound)
@@ -419,37 +419,35 @@ def _solve_on_active(M, A, Aeq, q_lin, z0, lb, q_count, active_w, fixed, iterati
         e_parts.append(lb[fixed])
     C = sp.vstack(C_parts, format="csc")
     e = np.concatenate(e_parts)
-    if C.shape[0] > 1:
-        # Drop dependent rows (a shared weight is zero on all its steps at once, say).
-        from scipy.linalg import qr
-
-        _, r_fac, piv = qr(C.toarray().T, mode="economic", pivoting=True)
-        diag = np.abs(np.diag(r_fac))
-        keep = np.sort(piv[: int((diag > 1e-10 * diag.max()).sum())])
-        C, e = C[keep], e[keep]
-    m_rows = M.shape[0]
+    # Dependent rows (a shared weight is zero on all its steps at once, say) are fine: the
+    # multiplier block is regularized by -eps I and the multipliers are iterated (proximal
+    # method of multipliers), which converges to the exact constrained solution.
+    m_rows, c_rows = M.shape[0], C.shape[0]
     scale = max(float(abs(M).max()) ** 2, 1e-300)
     delta = 1e-12 * scale
+    eps = 1e-12
     r2 = np.sqrt(2.0)
     K = sp.bmat(
         [
             [-sp.identity(m_rows), r2 * M, None],
             [r2 * M.T, delta * sp.identity(n_var), C.T],
-            [None, C, sp.csc_matrix((C.shape[0], C.shape[0]))],
+            [None, C, -eps * sp.identity(c_rows)],
         ],
         format="csc",
     )
     try:
-        lu = splu(K)
+        lu = splu(K, permc_spec="MMD_AT_PLUS_A")
     except RuntimeError:
         return None
-    z = z0.copy()
+    z, nu = z0.copy(), np.zeros(c_rows)
     for _ in range(iterations):
-        rhs = np.concatenate([np.zeros(m_rows), -q_lin + delta * z, e])
+        rhs = np.concatenate([np.zeros(m_rows), -q_lin + delta * z, e - eps * nu])
         sol_k = lu.solve(rhs)
         if not np.all(np.isfinite(sol_k)):
             return None
-        z = sol_k[m_rows : m_rows + n_var]
+        z, nu = sol_k[m_rows : m_rows + n_var], sol_k[m_rows + n_var :]
+    if np.abs(C @ z - e).max() > 1e-12:
+        return None
     w_new = A @ z[:q_count]
     if w_new.min() < -1e-12 * max(float(np.abs(w_new).max()), 1.0):
         return None
