@@ -39,6 +39,8 @@ fit:
 # y = [goal x, goal y, via x, via y, line height]
 demo_scenes:
   names: [low, mid, high]
+  dt: 0.1
+  y_fields: {goal: 2, via: 2, line: 1}
   x0: [[0.0, 1.0], [0.0, 1.5], [0.2, 2.0]]
   y:
     - [3.0, 1.0, 0.8, 1.6, 0.0]

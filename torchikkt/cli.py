@@ -101,6 +101,43 @@ def cmd_bench(args) -> None:
     _write_json(args.json, rows)
 
 
+EXPERIMENTS = {
+    "point2d": "point2d",
+    "time-profile": "time_profile",
+    "noise": "noise",
+    "box-slide": "box_slide",
+    "door": "door",
+    "drawer": "drawer",
+    "lasa": "lasa",
+}
+
+
+def cmd_reproduce(args) -> None:
+    import importlib
+
+    module = importlib.import_module(f"torchikkt.reproduce.{EXPERIMENTS[args.name]}")
+    out = args.output or f"runs/reproduce/{args.name}"
+    if args.name == "lasa":
+        module.main_lasa(args.shapes or None, args.json, out)
+    else:
+        module.run(json_path=args.json, out_dir=out, quick=args.quick)
+
+
+def cmd_data_inspect(args) -> None:
+    from .data import inspect_file
+
+    report = inspect_file(
+        args.file,
+        state_key=args.state_key,
+        y_key=args.y_key,
+        time_key=args.time_key,
+        filter_key=args.filter_key,
+    )
+    print(report.format())
+    if not report.ok:
+        raise SystemExit(2)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="torchikkt",
@@ -124,6 +161,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("what", choices=["fit", "plan", "kinematics"])
     p.add_argument("--json", help="write the rows to this JSON file")
     p.set_defaults(func=cmd_bench)
+    p = sub.add_parser("reproduce", help="reproduce an experiment of the paper (or LASA)")
+    p.add_argument("name", choices=sorted(EXPERIMENTS))
+    p.add_argument("--json", help="write the table rows to this JSON file")
+    p.add_argument("--output", help="directory of figures (default runs/reproduce/NAME)")
+    p.add_argument("--quick", action="store_true", help="a small fast version")
+    p.add_argument("--shapes", nargs="*", help="LASA shapes (lasa only)")
+    p.set_defaults(func=cmd_reproduce)
+    p = sub.add_parser("data", help="demonstration files")
+    dsub = p.add_subparsers(dest="data_command", required=True)
+    q = dsub.add_parser("inspect", help="print what a demo file holds and what is wrong")
+    q.add_argument("file")
+    q.add_argument("--state-key", help="HDF5: dataset(s) of the state under data/demo_N/")
+    q.add_argument("--y-key", help="HDF5: dataset of the scene parameters")
+    q.add_argument("--time-key", help="HDF5: dataset of the time stamps")
+    q.add_argument("--filter-key", help="HDF5: mask/<key> listing the demos to read")
+    q.set_defaults(func=cmd_data_inspect)
     return parser
 
 

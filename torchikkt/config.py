@@ -92,6 +92,7 @@ class ScenesSection:
     noise_std: float = 0.0
     seed: int = 0
     dt: float | None = None
+    y_fields: dict | None = None
 
 
 @dataclass(frozen=True)

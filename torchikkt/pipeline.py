@@ -235,6 +235,7 @@ def run_make_demos(recipe: Recipe, output: Path | None = None) -> DemoSet:
         seed=sc.seed,
         dt=sc.dt,
         names=tuple(sc.names) if sc.names else None,
+        y_fields=dict(sc.y_fields or {}),
     )
     path = output or recipe.resolve(recipe.demos or f"data/{recipe.name}/demos.npz")
     Path(path).parent.mkdir(parents=True, exist_ok=True)
