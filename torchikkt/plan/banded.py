@@ -1,0 +1,394 @@
+"""Block-banded symmetric matrices of trajectory problems, assembled from window Jacobians.
+
+Every term of a trajectory problem reads a window of ``k + 1`` consecutive states, so the
+Gauss-Newton normal matrix ``H = 2 Σ Jᵀ diag(w) J + μ J_cᵀ J_c`` over ``x_{1:T}`` is block
+banded: block ``(s, s')`` (``n × n``) vanishes unless ``|s - s'| ≤ k``. We store only its lower
+block band,
+
+.. code-block:: text
+
+    data[b, s - 1, d] = H_b[block s, block s - d]      (s = 1..T, d = 0..k, (B, T, k+1, n, n))
+
+(blocks with ``s - d < 1`` are zero padding), which is ``O(T k n²)`` memory, never the dense
+``(T n × T n)`` matrix. The scalar lower bandwidth is ``(k + 1) n - 1``.
+
+Linear systems are solved by a banded Cholesky factorization in ``O(T k² n³)``, with either
+LAPACK (:func:`scipy.linalg.cholesky_banded`, a loop over the batch) or a batched block
+Cholesky written in torch (a loop over time, runs on any device). On CPU the LAPACK path is
+10-100x faster for the batch sizes of planning (see ``bench_banded_solve`` in
+:mod:`torchikkt.plan.bench`; the torch loop only approaches it at ``B`` in the hundreds), so
+it is the default, also for tensors on a GPU (the band is copied to the host; the torch path
+has not been timed on a GPU). :meth:`BlockBandedMatrix.to_dense` and ``backend="dense"`` are
+reference paths for tests only.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+import torch
+
+from ..errors import ShapeError
+from ..problem.windows import WindowJacobian
+
+__all__ = ["BACKENDS", "BlockBandedMatrix", "scalar_bandwidth", "window_gram"]
+
+BACKENDS = ("auto", "scipy", "torch", "dense")
+"""Values of the ``backend`` argument of :meth:`BlockBandedMatrix.solve`."""
+
+
+def scalar_bandwidth(order: int, n: int) -> int:
+    """Scalar lower bandwidth ``(k + 1) n - 1`` of a block band of order ``k``."""
+    return (order + 1) * n - 1
+
+
+def window_gram(jac: WindowJacobian, diag: torch.Tensor) -> torch.Tensor:
+    """Per-window Gram blocks ``J_rᵀ diag(d_r) J_r``.
+
+    Args:
+        jac: window Jacobian with values ``(B, R, m, K, n)`` (``K = k + 1``).
+        diag: row weights ``(B, R, m)``, ``(B, R)`` (shared over ``m``) or ``(R,)``.
+
+    Returns:
+        ``(B, R, K, n, K, n)``: entry ``[b, r, a, p, c, q] = Σ_i J[b,r,i,a,p] d[b,r,i]
+        J[b,r,i,c,q]``.
+    """
+    vals = jac.values
+    b, r, m = vals.shape[:3]
+    if diag.ndim == 1:
+        diag = diag[None, :, None]
+    elif diag.ndim == 2:
+        diag = diag[:, :, None]
+    diag = diag.to(vals).expand(b, r, m)
+    return torch.einsum("brmap,brm,brmcq->brapcq", vals, diag, vals)
+
+
+@lru_cache(maxsize=64)
+def _lapack_map(horizon: int, order: int, n: int, device: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where the lower block band goes in LAPACK lower band storage ``ab[i - j, j]``.
+
+    Returns:
+        ``keep`` flat positions into ``data`` (``T (k+1) n n`` entries) and ``target`` flat
+        positions into ``ab`` of shape ``(L + 1, T n)``.
+    """
+    big_n = horizon * n
+    s = torch.arange(horizon)[:, None, None, None]
+    d = torch.arange(order + 1)[None, :, None, None]
+    p = torch.arange(n)[None, None, :, None]
+    q = torch.arange(n)[None, None, None, :]
+    row = s * n + p
+    col = (s - d) * n + q
+    offset = row - col
+    valid = (s - d >= 0) & (offset >= 0)
+    valid = valid.expand(horizon, order + 1, n, n).reshape(-1)
+    keep = torch.nonzero(valid).flatten()
+    target = (offset * big_n + col).expand(horizon, order + 1, n, n).reshape(-1)[keep]
+    return keep.to(device), target.to(device)
+
+
+class BlockBandedMatrix:
+    """A batch of symmetric block-banded matrices over ``x_{1:T}``.
+
+    Args:
+        data: ``(B, T, k+1, n, n)`` lower block band, ``data[b, s-1, d] = H_b[s, s-d]``
+            (1-based blocks; entries with ``s - d < 1`` must be zero).
+
+    Raises:
+        ShapeError: if ``data`` is not 5-D with square trailing blocks.
+    """
+
+    def __init__(self, data: torch.Tensor) -> None:
+        if data.ndim != 5 or data.shape[3] != data.shape[4]:
+            raise ShapeError(
+                f"block band data must have shape (B, T, k+1, n, n), got {tuple(data.shape)}"
+            )
+        self.data = data
+
+    # --- construction -----------------------------------------------------------------
+
+    @classmethod
+    def zeros(
+        cls,
+        batch: int,
+        horizon: int,
+        n: int,
+        order: int,
+        *,
+        dtype: torch.dtype = torch.float64,
+        device: torch.device | str | None = None,
+    ) -> BlockBandedMatrix:
+        """An all-zero batch of ``B`` matrices of ``T`` blocks of size ``n``, block order ``k``."""
+        return cls(torch.zeros(batch, horizon, order + 1, n, n, dtype=dtype, device=device))
+
+    @classmethod
+    def from_dense(cls, dense: torch.Tensor, n: int, order: int) -> BlockBandedMatrix:
+        """The lower block band of dense ``(B, T n, T n)`` matrices (entries outside are dropped).
+
+        For tests and small problems.
+        """
+        b, big_n, _ = dense.shape
+        horizon = big_n // n
+        blocks = dense.reshape(b, horizon, n, horizon, n).permute(0, 1, 3, 2, 4)
+        out = cls.zeros(b, horizon, n, order, dtype=dense.dtype, device=dense.device)
+        for d in range(min(order, horizon - 1) + 1):
+            s = torch.arange(d, horizon, device=dense.device)
+            out.data[:, s, d] = blocks[:, s, s - d]
+        return out
+
+    # --- properties ---------------------------------------------------------------------
+
+    @property
+    def batch(self) -> int:
+        """``B``."""
+        return self.data.shape[0]
+
+    @property
+    def horizon(self) -> int:
+        """``T`` (number of blocks)."""
+        return self.data.shape[1]
+
+    @property
+    def order(self) -> int:
+        """Block bandwidth ``k``."""
+        return self.data.shape[2] - 1
+
+    @property
+    def n(self) -> int:
+        """Block size ``n``."""
+        return self.data.shape[3]
+
+    @property
+    def bandwidth(self) -> int:
+        """Scalar lower bandwidth ``(k + 1) n - 1`` (capped at ``T n - 1``)."""
+        return min(scalar_bandwidth(self.order, self.n), self.horizon * self.n - 1)
+
+    def clone(self) -> BlockBandedMatrix:
+        """A copy."""
+        return BlockBandedMatrix(self.data.clone())
+
+    def select(self, scenes: torch.Tensor) -> BlockBandedMatrix:
+        """The matrices of the given scenes (an index or bool mask over ``B``)."""
+        return BlockBandedMatrix(self.data[scenes])
+
+    # --- accumulation -------------------------------------------------------------------
+
+    def add_window_blocks(self, blocks: torch.Tensor, index: torch.Tensor) -> BlockBandedMatrix:
+        """Add per-window symmetric blocks in place.
+
+        Args:
+            blocks: ``(B, R, K, n, K, n)``; ``blocks[b, r, a, :, c, :]`` is added to block
+                ``(index[r, a], index[r, c])``.
+            index: ``(R, K)`` state indices (0 = the fixed ``x_0``, ignored).
+
+        Returns:
+            ``self``.
+        """
+        b, r, k1, n = blocks.shape[:4]
+        if r == 0:
+            return self
+        if n != self.n:
+            raise ShapeError(f"window blocks have n={n}, the matrix has n={self.n}")
+        index = index.to(self.data.device)
+        ia = index[:, :, None].expand(r, k1, k1)
+        ic = index[:, None, :].expand(r, k1, k1)
+        dist = ia - ic
+        keep = (ic >= 1) & (dist >= 0)
+        if bool((dist[keep] > self.order).any()):
+            raise ShapeError(
+                f"a window spans {int(dist[keep].max())} blocks but the band has order "
+                f"{self.order}; build the matrix with order ≥ the largest window order"
+            )
+        pos = (ia - 1) * (self.order + 1) + dist  # (R, K, K)
+        sel = torch.nonzero(keep.reshape(-1)).flatten()
+        vals = blocks.permute(0, 1, 2, 4, 3, 5).reshape(b, r * k1 * k1, n, n)[:, sel]
+        flat = self.data.view(b, self.horizon * (self.order + 1), n, n)
+        flat.index_add_(1, pos.reshape(-1)[sel], vals.to(self.data.dtype))
+        return self
+
+    def add_gram(self, jac: WindowJacobian, diag: torch.Tensor) -> BlockBandedMatrix:
+        """Add ``Jᵀ diag(d) J`` in place (see :func:`window_gram` for ``diag``)."""
+        if jac.values.shape[1] == 0:
+            return self
+        return self.add_window_blocks(window_gram(jac, diag), jac.index)
+
+    def add_diagonal(self, value: torch.Tensor | float) -> BlockBandedMatrix:
+        """Add ``value · I`` in place; ``value`` is a float or ``(B,)`` per matrix."""
+        value = torch.as_tensor(value, dtype=self.data.dtype, device=self.data.device)
+        eye = torch.eye(self.n, dtype=self.data.dtype, device=self.data.device)
+        self.data[:, :, 0] += value.reshape(-1, 1, 1, 1) * eye
+        return self
+
+    # --- views --------------------------------------------------------------------------
+
+    def diagonal(self) -> torch.Tensor:
+        """Scalar diagonals ``(B, T n)``."""
+        return torch.diagonal(self.data[:, :, 0], dim1=-2, dim2=-1).reshape(self.batch, -1)
+
+    def to_lapack(self) -> torch.Tensor:
+        """LAPACK lower band storage ``ab[b, i - j, j] = H_b[i, j]``, ``(B, L + 1, T n)``."""
+        big_n = self.horizon * self.n
+        full = scalar_bandwidth(self.order, self.n)
+        keep, target = _lapack_map(self.horizon, self.order, self.n, str(self.data.device))
+        ab = self.data.new_zeros(self.batch, (full + 1) * big_n)
+        ab[:, target] = self.data.reshape(self.batch, -1)[:, keep]
+        return ab.reshape(self.batch, full + 1, big_n)[:, : self.bandwidth + 1]
+
+    def to_dense(self) -> torch.Tensor:
+        """Dense ``(B, T n, T n)`` matrices, for tests and small problems only."""
+        b, t, n = self.batch, self.horizon, self.n
+        out = self.data.new_zeros(b, t, t, n, n)
+        for d in range(min(self.order, t - 1) + 1):
+            s = torch.arange(d, t, device=self.data.device)
+            out[:, s, s - d] = self.data[:, s, d]
+            if d > 0:
+                out[:, s - d, s] = self.data[:, s, d].transpose(-1, -2)
+        return out.permute(0, 1, 3, 2, 4).reshape(b, t * n, t * n)
+
+    def to_scipy(self, b: int) -> sp.csr_matrix:
+        """Sparse ``(T n, T n)`` matrix of scene ``b`` (both triangles)."""
+        ab = self.to_lapack()[b].detach().cpu().numpy()
+        big_n = ab.shape[1]
+        lower = sp.diags(
+            [ab[d, : big_n - d] for d in range(ab.shape[0])],
+            [-d for d in range(ab.shape[0])],
+            shape=(big_n, big_n),
+            format="csr",
+        )
+        strict = sp.tril(lower, k=-1)
+        return (lower + strict.T).tocsr()
+
+    def matvec(self, v: torch.Tensor) -> torch.Tensor:
+        """``H v`` for ``v`` of shape ``(B, T, n)``; returns ``(B, T, n)``."""
+        out = torch.einsum("bspq,bsq->bsp", self.data[:, :, 0], v)
+        for d in range(1, min(self.order, self.horizon - 1) + 1):
+            blk = self.data[:, d:, d]  # H[s, s-d] for s = d..T-1 (0-based)
+            out[:, d:] += torch.einsum("bspq,bsq->bsp", blk, v[:, :-d])
+            out[:, :-d] += torch.einsum("bsqp,bsq->bsp", blk, v[:, d:])
+        return out
+
+    # --- solves -------------------------------------------------------------------------
+
+    def solve(self, rhs: torch.Tensor, backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
+        """Solve ``H z = rhs`` by Cholesky factorization, per matrix.
+
+        Args:
+            rhs: ``(B, T, n)``.
+            backend: ``"scipy"`` (LAPACK banded Cholesky, a loop over ``B``), ``"torch"``
+                (batched block Cholesky in torch, a loop over ``T``), ``"dense"`` (dense
+                Cholesky; tests only) or ``"auto"`` (scipy: on CPU it is 10-100x faster than
+                the torch loop for the batch sizes of planning, see ``bench_banded_solve``).
+
+        Returns:
+            ``z (B, T, n)`` and ``ok (B,)`` bool: ``False`` where the matrix is not
+            (numerically) positive definite; ``z`` is zero there.
+        """
+        if backend not in BACKENDS:
+            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+        if backend == "auto":
+            backend = "scipy"
+        if rhs.shape != (self.batch, self.horizon, self.n):
+            raise ShapeError(
+                f"rhs must have shape {(self.batch, self.horizon, self.n)}, got {tuple(rhs.shape)}"
+            )
+        if backend == "scipy":
+            return self._solve_scipy(rhs)
+        if backend == "torch":
+            return self._solve_torch(rhs)
+        return self._solve_dense(rhs)
+
+    def _solve_scipy(self, rhs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        ab = self.to_lapack().detach().cpu().numpy()
+        rr = rhs.detach().cpu().numpy().reshape(self.batch, -1)
+        out = np.zeros_like(rr)
+        ok = np.zeros(self.batch, dtype=bool)
+        for b in range(self.batch):
+            try:
+                cb = scipy.linalg.cholesky_banded(ab[b], lower=True, check_finite=False)
+            except np.linalg.LinAlgError:
+                continue
+            z = scipy.linalg.cho_solve_banded((cb, True), rr[b], check_finite=False)
+            if np.all(np.isfinite(z)):
+                out[b] = z
+                ok[b] = True
+        z = torch.as_tensor(out, dtype=rhs.dtype, device=rhs.device).reshape(rhs.shape)
+        return z, torch.as_tensor(ok, device=rhs.device)
+
+    def _solve_dense(self, rhs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        chol, info = torch.linalg.cholesky_ex(self.to_dense())
+        ok = info == 0
+        safe = torch.where(ok[:, None, None], chol, torch.eye(chol.shape[-1]).to(chol))
+        z = torch.cholesky_solve(rhs.reshape(self.batch, -1, 1), safe).reshape(rhs.shape)
+        z = torch.where(ok[:, None, None], z, torch.zeros_like(z))
+        return z, ok & torch.isfinite(z).flatten(1).all(1)
+
+    def cholesky_torch(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Batched block Cholesky factor ``H = L Lᵀ`` in the same block band layout.
+
+        Returns:
+            ``L (B, T, k+1, n, n)`` with ``L[:, s, d]`` the block ``(s, s - d)`` and
+            ``ok (B,)`` (``False`` where a pivot block is not positive definite; the factor
+            is then continued with an identity pivot and must not be used).
+        """
+        h, k, n = self.horizon, self.order, self.n
+        data = self.data
+        lfac = torch.zeros_like(data)
+        ok = torch.ones(self.batch, dtype=torch.bool, device=data.device)
+        eye = torch.eye(n, dtype=data.dtype, device=data.device)
+        for s in range(h):
+            kk = min(k, s)
+            # off-diagonal blocks L[s, j] for j = s-kk .. s-1 (d = s - j from kk down to 1)
+            for d in range(kk, 0, -1):
+                j = s - d
+                acc = data[:, s, d]
+                # Σ_{i = s-kk}^{j-1} L[s, i] L[j, i]ᵀ, i.e. e = s - i from kk down to d+1
+                if kk > d:
+                    e = torch.arange(d + 1, kk + 1, device=data.device)
+                    ls = lfac[:, s, e]  # (B, E, n, n) = L[s, s-e]
+                    lj = lfac[:, j, e - d]  # L[j, s-e] = L[j, j-(e-d)]
+                    acc = acc - torch.einsum("bepq,berq->bpr", ls, lj)
+                lfac[:, s, d] = torch.linalg.solve_triangular(
+                    lfac[:, j, 0], acc.transpose(-1, -2), upper=False
+                ).transpose(-1, -2)
+            diag = data[:, s, 0]
+            if kk > 0:
+                ls = lfac[:, s, 1 : kk + 1]
+                diag = diag - torch.einsum("bepq,berq->bpr", ls, ls)
+            chol, info = torch.linalg.cholesky_ex(diag)
+            bad = info != 0
+            if bool(bad.any()):
+                ok = ok & ~bad
+                chol = torch.where(bad[:, None, None], eye, chol)
+            lfac[:, s, 0] = chol
+        return lfac, ok
+
+    def _solve_torch(self, rhs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        lfac, ok = self.cholesky_torch()
+        h, k = self.horizon, self.order
+        z = torch.zeros_like(rhs)
+        for s in range(h):
+            acc = rhs[:, s]
+            kk = min(k, s)
+            if kk > 0:
+                acc = acc - torch.einsum(
+                    "bepq,beq->bp", lfac[:, s, 1 : kk + 1], z[:, s - kk : s].flip(1)
+                )
+            z[:, s] = torch.linalg.solve_triangular(lfac[:, s, 0], acc[..., None], upper=False)[
+                ..., 0
+            ]
+        out = torch.zeros_like(rhs)
+        for s in range(h - 1, -1, -1):
+            acc = z[:, s]
+            kk = min(k, h - 1 - s)
+            if kk > 0:
+                # Σ_{d=1..kk} L[s+d, s]ᵀ out[s+d], L[s+d, s] = lfac[:, s+d, d]
+                idx = torch.arange(1, kk + 1, device=rhs.device)
+                blocks = lfac[:, s + idx, idx]  # (B, kk, n, n)
+                acc = acc - torch.einsum("beqp,beq->bp", blocks, out[:, s + 1 : s + kk + 1])
+            out[:, s] = torch.linalg.solve_triangular(
+                lfac[:, s, 0].transpose(-1, -2), acc[..., None], upper=True
+            )[..., 0]
+        out = torch.where(ok[:, None, None], out, torch.zeros_like(out))
+        return out, ok & torch.isfinite(out).flatten(1).all(1)
