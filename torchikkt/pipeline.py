@@ -9,12 +9,14 @@ import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 import torch
 
 from .config import Recipe
 from .costs.squared import SquaredFeatureCost
+from .costs.weights import WeightMap
 from .demos import DemoSet
 from .errors import ConfigError, SchemaError
 from .io import atomic_write, atomic_write_text
@@ -112,7 +114,7 @@ def run_fit(recipe: Recipe, output: Path | None = None) -> FitRun:
     problem.check_feasible(demos.x, demos.y, tol=recipe.fit.feasibility_tol, names=demos.names)
     cost = build_cost(recipe, problem)
     opts = recipe.fit
-    kwargs = {"tol": opts.tol, "nonneg": opts.nonneg, "relevance": opts.relevance}
+    kwargs: dict[str, Any] = {"tol": opts.tol, "nonneg": opts.nonneg, "relevance": opts.relevance}
     if cost.linear:
         kwargs.update(method=opts.method, sparsity=opts.sparsity, gamma=opts.gamma, p=opts.p)
     else:
@@ -160,7 +162,7 @@ def save_cost(path: Path, cost: SquaredFeatureCost, recipe: str) -> None:
         arrays["param/" + k] = v.detach().cpu().numpy()
     for f, w in zip(cost.features, cost.feature_weights()):
         arrays["weights/" + f.name] = w.detach().cpu().numpy()
-        arrays["steps/" + f.name] = cost.maps[f.name].steps.cpu().numpy()
+        arrays["steps/" + f.name] = cast(WeightMap, cost.maps[f.name]).steps.cpu().numpy()
 
     def write(fh):
         buf = io.BytesIO()
@@ -226,6 +228,7 @@ def run_make_demos(recipe: Recipe, output: Path | None = None) -> DemoSet:
     problem = build_problem(recipe, horizon, n, y.shape[1])
     cost = truth_cost(recipe, problem)
     sc = recipe.demo_scenes
+    assert sc is not None  # scene_tensors raised otherwise
     demos = make_demos(
         cost,
         problem,
@@ -236,7 +239,9 @@ def run_make_demos(recipe: Recipe, output: Path | None = None) -> DemoSet:
         dt=sc.dt,
         names=tuple(sc.names) if sc.names else None,
         y_fields=dict(sc.y_fields or {}),
+        return_result=False,
     )
+    assert isinstance(demos, DemoSet)
     path = output or recipe.resolve(recipe.demos or f"data/{recipe.name}/demos.npz")
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     demos.save(path)
@@ -261,7 +266,7 @@ def run_plan(recipe: Recipe, cost_path: Path | None = None, output: Path | None 
         "report": out / "plan.json",
         "plot": out / "plan.png",
     }
-    arrays = {"x": res.x.detach().numpy(), "y": y.numpy()}
+    arrays: dict[str, Any] = {"x": res.x.detach().numpy(), "y": y.numpy()}
     arrays.update({f"lambda/{k}": v.detach().numpy() for k, v in res.multipliers.items()})
     atomic_write(files["trajectories"], lambda f: np.savez(f, **arrays))
     with torch.no_grad():
@@ -270,7 +275,7 @@ def run_plan(recipe: Recipe, cost_path: Path | None = None, output: Path | None 
             if (problem.has_constraints)
             else torch.zeros(len(y))
         )
-    report = {
+    report: dict[str, Any] = {
         "recipe": recipe.name,
         "scenes": [
             {
