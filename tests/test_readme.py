@@ -32,5 +32,6 @@ def test_python_api_examples_run(monkeypatch):
     via = result.feature_weights["via"]
     torch.testing.assert_close(via / via.sum(), torch.tensor([0.25, 0.5, 0.25], dtype=via.dtype))
     # The drop-in loop made progress on its own cost module.
-    assert float(scope["out"].loss) < 0.5 * float(scope["loss_fn"](scope["MyCost"](2)).loss)
+    initial = scope["loss_fn"](scope["MyCost"](2)).loss.detach()
+    assert float(scope["out"].loss.detach()) < 0.5 * float(initial)
     assert os.path.exists(ROOT / "data" / "point2d" / "demos.npz")
