@@ -8,14 +8,14 @@ from collections.abc import Callable
 from typing import IO
 
 
-def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], None]) -> None:
+def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], object]) -> None:
     """Write ``path`` through a temporary file in the same directory, then ``os.replace``.
 
     A failure (or interrupt) while ``write`` runs leaves any existing file untouched.
 
     Args:
         path: destination; used exactly as given.
-        write: called with a binary file object.
+        write: called with a binary file object; its return value is ignored.
 
     Raises:
         FileNotFoundError: the directory of ``path`` does not exist.

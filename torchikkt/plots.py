@@ -23,11 +23,11 @@ def plot_weight_profiles(
     fig, ax = plt.subplots(figsize=(7, 4))
     for name, w in weights.items():
         s = steps[name].cpu().numpy()
-        w = w.detach().cpu().numpy()
+        w_np = w.detach().cpu().numpy()
         if len(s) == 1:
-            line = ax.plot(s, w, "o", label=name)[0]
+            line = ax.plot(s, w_np, "o", label=name)[0]
         else:
-            line = ax.plot(s, w, "-", label=name)[0]
+            line = ax.plot(s, w_np, "-", label=name)[0]
         if truth is not None and name in truth:
             ax.plot(s, truth[name].cpu().numpy(), "--", color=line.get_color(), alpha=0.6)
     ax.set_xlabel("time step t")

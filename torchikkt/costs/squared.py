@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Mapping, Sequence
+from typing import cast
 
 import numpy as np
 import scipy.sparse as sp
@@ -59,18 +60,26 @@ class SquaredFeatureCost(Cost):
             maps[f.name] = m
         self.maps = nn.ModuleDict(maps)
 
+    def weight_map(self, name: str) -> WeightMap:
+        """The weight map of feature ``name`` (``self.maps[name]``, typed)."""
+        return cast(WeightMap, self.maps[name])
+
+    def weight_maps(self) -> list[WeightMap]:
+        """All weight maps, in the order of ``self.maps``."""
+        return [cast(WeightMap, m) for m in self.maps.values()]
+
     @property
     def linear(self) -> bool:
         """Whether all maps are linear (then the exact QP applies)."""
-        return all(m.linear for m in self.maps.values())
+        return all(m.linear for m in self.weight_maps())
 
     @property
     def num_slots(self) -> int:
-        return sum(len(m.steps) for m in self.maps.values())
+        return sum(len(m.steps) for m in self.weight_maps())
 
     def feature_weights(self) -> list[torch.Tensor]:
         """Weights ``(R_i,)`` per feature, in feature order."""
-        return [self.maps[f.name]() for f in self.features]
+        return [self.weight_map(f.name)() for f in self.features]
 
     def slot_weights(self) -> torch.Tensor:
         """All slot weights concatenated, ``(E,)``."""
@@ -80,6 +89,7 @@ class SquaredFeatureCost(Cost):
         out = []
         for f, w in zip(self.features, self.feature_weights()):
             tv = f.evaluate(x, y)
+            assert tv.jacobian is not None  # evaluate(jacobian=True) always returns one
             out.append(Residual(tv.values, tv.jacobian, w.to(x)))
         return out
 
@@ -96,18 +106,20 @@ class SquaredFeatureCost(Cost):
         """Block-diagonal ``A`` of shape ``(E, Q)`` (linear maps only)."""
         if not self.linear:
             raise ConfigError("weight_matrix needs linear weight maps (not Gaussian)")
-        return sp.block_diag([self.maps[f.name].matrix() for f in self.features], format="csr")
+        return sp.block_diag(
+            [self.weight_map(f.name).matrix() for f in self.features], format="csr"
+        )
 
     def parameter_vector(self) -> torch.Tensor:
         """Concatenated parameters ``ρ`` of the linear maps ``(Q,)``."""
-        return torch.cat([self.maps[f.name].rho.detach().reshape(-1) for f in self.features])
+        return torch.cat([self.weight_map(f.name).rho.detach().reshape(-1) for f in self.features])
 
     def set_parameter_vector(self, rho) -> None:
         """Set ``ρ`` (the layout of :meth:`weight_matrix`'s columns)."""
         rho = torch.as_tensor(rho, dtype=torch.float64).reshape(-1)
         k = 0
         for f in self.features:
-            m = self.maps[f.name]
+            m = self.weight_map(f.name)
             q = m.rho.numel()
             m.set_params(rho[k : k + q])
             k += q
@@ -116,7 +128,9 @@ class SquaredFeatureCost(Cost):
 
     def slot_index(self) -> list[tuple[str, int]]:
         """``(feature name, step)`` of every slot, in slot order."""
-        return [(f.name, int(t)) for f in self.features for t in self.maps[f.name].steps.tolist()]
+        return [
+            (f.name, int(t)) for f in self.features for t in self.weight_map(f.name).steps.tolist()
+        ]
 
     def gradient_matrices(self, x: torch.Tensor, y: torch.Tensor) -> list[sp.csc_matrix]:
         """Per demo, ``G`` of shape ``(T n, E)`` with ``∇_x f = G w``.
@@ -125,6 +139,9 @@ class SquaredFeatureCost(Cost):
         touches only the ``k_i + 1`` states of its window.
         """
         b_count, horizon, n = x.shape[0], x.shape[1] - 1, x.shape[2]
+        rows: list[list[np.ndarray]]
+        cols: list[list[np.ndarray]]
+        vals: list[list[np.ndarray]]
         rows, cols, vals = (
             [[] for _ in range(b_count)],
             [[] for _ in range(b_count)],
@@ -135,6 +152,7 @@ class SquaredFeatureCost(Cost):
             for f in self.features:
                 tv = f.evaluate(x, y)
                 jac = tv.jacobian
+                assert jac is not None  # evaluate(jacobian=True) always returns one
                 contrib = 2.0 * torch.einsum("brm,brmkn->brkn", tv.values, jac.values)
                 r, k = jac.index.shape
                 idx = jac.index.cpu().numpy()

@@ -32,6 +32,10 @@ class WeightMap(nn.Module):
     """Base class of weight maps. ``forward() -> (R,)`` weights of the bound steps."""
 
     linear: bool = True
+    #: The bound active steps ``(R,)`` (a non-persistent buffer).
+    steps: torch.Tensor
+    #: The parameters ``ρ`` of linear maps (created by :meth:`build`).
+    rho: nn.Parameter
 
     def __init__(self) -> None:
         super().__init__()
@@ -101,6 +105,8 @@ class LinearMap(WeightMap):
         init: initial ``ρ`` (ones when None).
     """
 
+    A_dense: torch.Tensor  # buffer: dense ``A`` (created by :meth:`build`)
+
     def __init__(self, A, init=None) -> None:
         super().__init__()
         self._A = sp.csr_matrix(A) if not isinstance(A, torch.Tensor) else sp.csr_matrix(A.numpy())
@@ -131,6 +137,10 @@ class RBFTime(WeightMap):
 
     Centers are spread evenly over the first..last active step.
     """
+
+    # Buffers created by :meth:`build`.
+    basis: torch.Tensor
+    centers: torch.Tensor
 
     def __init__(self, count: int, width: float, init: float = 1.0) -> None:
         super().__init__()

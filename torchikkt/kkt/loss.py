@@ -73,7 +73,8 @@ class KKTLoss(nn.Module):
             raise ValueError(f"reduction must be 'sum' or 'mean', got {reduction!r}")
         self.problem = problem
         self.tol, self.nonneg, self.reduction, self.rtol = tol, nonneg, reduction, rtol
-        self._x = self._y = None
+        self._x: torch.Tensor | None = None
+        self._y: torch.Tensor | None = None
         self._cache: tuple[list[ActiveSet], list[Projector]] | None = None
         if x is not None:
             y = x.new_zeros(x.shape[0], 0) if y is None else y
@@ -106,6 +107,8 @@ class KKTLoss(nn.Module):
         if x is None:
             if self._x is None:
                 raise ShapeError("KKTLoss has no demos: pass x (and y) here or to the constructor")
+            # __init__ sets _x, _y and _cache together.
+            assert self._y is not None and self._cache is not None
             x, y, (sets, projs) = self._x, self._y, self._cache
         else:
             y = x.new_zeros(x.shape[0], 0) if y is None else y

@@ -70,6 +70,7 @@ def active_sets(
             r, m = v.values.shape[1], v.values.shape[2]
             if r * m == 0:
                 continue
+            assert v.jacobian is not None  # evaluate_constraints(jacobian=True) gives one
             jacs.append(v.jacobian.to_dense())  # (D, R*m, Tn)
             flat = v.values.reshape(d_count, r * m)
             masks.append(flat.abs() <= tol if kind else torch.ones_like(flat, dtype=torch.bool))

@@ -23,7 +23,7 @@ def _normalized_loss(loss_fn: KKTLoss, cost: SquaredFeatureCost) -> torch.Tensor
 
 def _randomize(cost: SquaredFeatureCost, gen: torch.Generator) -> None:
     with torch.no_grad():
-        for m in cost.maps.values():
+        for m in cost.weight_maps():
             if isinstance(m, Gaussian):
                 lo, hi = float(m.steps.min()), float(m.steps.max())
                 m.mean.fill_(lo + (hi - lo) * float(torch.rand((), generator=gen)))
@@ -106,7 +106,7 @@ def fit_nonlinear(
     # Rescale so that Σ w = 1: Gaussian amplitudes and linear ρ scale together.
     with torch.no_grad():
         total = float(cost.slot_weights().sum())
-        for m in cost.maps.values():
+        for m in cost.weight_maps():
             if isinstance(m, Gaussian):
                 m.log_amplitude.sub_(math.log(total))
             else:
@@ -126,7 +126,7 @@ def _finish_nonlinear(cost, flat, out, relevance, start) -> FitResult:
         weights=weights,
         rho=flat,
         feature_weights=fw,
-        steps={f.name: cost.maps[f.name].steps.long() for f in cost.features},
+        steps={f.name: cost.weight_map(f.name).steps.long() for f in cost.features},
         residuals=out.residuals.detach(),
         loss=float(out.loss.detach()),
         multipliers=[m.detach() for m in out.multipliers],

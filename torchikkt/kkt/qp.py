@@ -33,7 +33,7 @@ from qpsolvers import solve_problem
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError, DegenerateFeaturesError, QPSolveError
 from ..problem.problem import Problem
-from .multipliers import Projector, active_sets
+from .multipliers import ActiveSet, Projector, active_sets
 
 
 @dataclass
@@ -130,7 +130,7 @@ def _finish(
         weights=weights,
         rho=torch.tensor(rho, dtype=torch.float64),
         feature_weights=fw,
-        steps={f.name: cost.maps[f.name].steps.long() for f in cost.features},
+        steps={f.name: cost.weight_map(f.name).steps.long() for f in cost.features},
         residuals=residuals,
         loss=float(residuals.sum()),
         multipliers=lams,
@@ -206,7 +206,9 @@ def fit_linear(
             "all feature gradients are zero on all demos: the demos are stationary for every "
             "weight; check the features (e.g. targets equal to the demos everywhere)"
         )
-    sets = active_sets(problem, x, y, tol) if problem.has_constraints else [None] * x.shape[0]
+    sets: list[ActiveSet | None] = (
+        list(active_sets(problem, x, y, tol)) if problem.has_constraints else [None] * x.shape[0]
+    )
     ga = [sp.csc_matrix(g @ A) for g in gs]
     labels = [s.labels if s is not None else [] for s in sets]
 
@@ -217,8 +219,9 @@ def fit_linear(
         blocks = []
         for d, m in enumerate(ga):
             dense_m = m.toarray()
-            if sizes[d]:
-                b = Projector(sets[d].jacobian, context=f"demo {d}: ").basis.numpy()
+            s = sets[d]
+            if s is not None and sizes[d]:
+                b = Projector(s.jacobian, context=f"demo {d}: ").basis.numpy()
                 dense_m = dense_m - b @ (b.T @ dense_m)
             blocks.append(sp.csc_matrix(dense_m))
         n_var = q_count
@@ -228,8 +231,9 @@ def fit_linear(
         offset = q_count
         for d, m in enumerate(ga):
             parts = [m, sp.csc_matrix((m.shape[0], offset - q_count))]
-            if sizes[d]:
-                parts.append(sp.csc_matrix(sets[d].jacobian.T.numpy()))
+            s = sets[d]
+            if s is not None and sizes[d]:
+                parts.append(sp.csc_matrix(s.jacobian.T.numpy()))
             parts.append(sp.csc_matrix((m.shape[0], n_var - offset - sizes[d])))
             blocks.append(sp.hstack(parts, format="csc"))
             offset += sizes[d]

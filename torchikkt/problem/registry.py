@@ -6,7 +6,7 @@ Other modules (robot features, say) add their term types with :func:`register_te
 from __future__ import annotations
 
 import inspect
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 from ..errors import ConfigError
 from .terms import Acceleration, FinalState, Linear, StateTarget, Term, Velocity
@@ -57,6 +57,7 @@ def build_term(spec: dict, where: str = "term") -> Term:
         raise ConfigError(f"{where}: unknown term type {kind!r}; known: {sorted(TERM_TYPES)}")
     factory = TERM_TYPES[kind]
     kwargs = {k: v for k, v in spec.items() if k != "type"}
+    params: Mapping[str, inspect.Parameter]
     try:
         params = inspect.signature(factory).parameters
     except (TypeError, ValueError):

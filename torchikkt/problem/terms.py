@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import inspect
 from collections.abc import Callable, Sequence
+from typing import cast
 
 import torch
 
@@ -217,7 +218,8 @@ class StateTarget(_Selecting):
             and len(target) == 2
             and all(isinstance(v, int) for v in target)
         ):
-            self.y_slice: tuple[int, int] | None = target
+            # Checked above: two ints (the isinstance checks in all() do not narrow).
+            self.y_slice: tuple[int, int] | None = cast(tuple[int, int], target)
             self.target = None
         else:
             self.y_slice = None
@@ -232,9 +234,11 @@ class StateTarget(_Selecting):
 
     def output_dim(self, n: int) -> int:
         m = super().output_dim(n)
-        size = (
-            self.y_slice[1] - self.y_slice[0] if self.y_slice is not None else self.target.numel()
-        )
+        if self.y_slice is not None:
+            size = self.y_slice[1] - self.y_slice[0]
+        else:
+            assert self.target is not None  # __init__ sets exactly one of y_slice / target
+            size = self.target.numel()
         if size != m:
             raise ShapeError(
                 f"{self.name}: the target has {size} entries but the term selects {m} state "
