@@ -154,8 +154,8 @@ def scipy_plan(
         options: passed to ``minimize`` (default: tight tolerances).
 
     Returns:
-        dict with ``x (T+1, n)`` tensor, ``objective``, ``seconds``, ``iterations``,
-        ``success``, ``message``.
+        dict with ``x (T+1, n)`` tensor, ``objective``, ``seconds`` (wall), ``cpu_seconds``,
+        ``iterations``, ``success``, ``message``.
     """
     horizon, n = problem.horizon, problem.state_dim
     x0 = torch.as_tensor(x0, dtype=torch.float64).reshape(1, n)
@@ -234,13 +234,14 @@ def scipy_plan(
             if method == "SLSQP"
             else {"maxiter": 5000, "gtol": 1e-12, "xtol": 1e-14}
         )
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         res = scipy.optimize.minimize(
             fun, z0, jac=True, method=method, constraints=constraints, options=options
         )
     seconds = time.perf_counter() - start
+    cpu_seconds = time.process_time() - cpu
     x = full(res.x)[0]
     with torch.no_grad():
         objective = float(cost(x[None], y)[0])
@@ -248,6 +249,7 @@ def scipy_plan(
         "x": x,
         "objective": objective,
         "seconds": seconds,
+        "cpu_seconds": cpu_seconds,
         "iterations": int(getattr(res, "nit", -1)),
         "success": bool(res.success),
         "message": str(res.message),
@@ -259,13 +261,16 @@ def scipy_plan(
 # ------------------------------------------------------------------------------------------
 
 
-def _best_time(fn, repeats: int) -> tuple[float, Any]:
-    best, out = math.inf, None
+def _best_time(fn, repeats: int) -> tuple[float, float, Any]:
+    """Fastest wall time of ``repeats`` calls, the CPU time of that call, and its result."""
+    best, best_cpu, out = math.inf, math.inf, None
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         out = fn()
-        best = min(best, time.perf_counter() - start)
-    return best, out
+        wall = time.perf_counter() - start
+        if wall < best:
+            best, best_cpu = wall, time.process_time() - cpu
+    return best, best_cpu, out
 
 
 def bench_plan(
@@ -274,6 +279,7 @@ def bench_plan(
     repeats: int = 3,
     scipy_max_vars: int = 400,
     options: PlanOptions | dict | None = None,
+    threads: int | None = 1,
 ) -> list[dict[str, Any]]:
     """Time :func:`plan` (and SLSQP where ``T n ≤ scipy_max_vars``) on :func:`arm_problem`.
 
@@ -283,46 +289,57 @@ def bench_plan(
         scipy_max_vars: largest ``T n`` solved with SLSQP (it is ``O((T n)^3)`` per
             iteration); larger sizes get ``scipy_s = None``.
         options: planner options.
+        threads: torch intra-op threads during the benchmark (restored afterwards; SLSQP is
+            single-threaded, and small-tensor work is fastest on one thread); ``None`` keeps
+            the current setting.
 
     Returns:
         One row per size: ``{"problem", "T", "n", "ours_s", "scipy_s", "speedup",
-        "objective_rel_diff", "ours_objective", "scipy_objective", "ours_iterations",
-        "scipy_iterations", "converged"}`` (scipy entries ``None`` where skipped).
+        "objective_rel_diff", "ours_cpu_s", "scipy_cpu_s", "ours_objective",
+        "scipy_objective", "ours_iterations", "scipy_iterations", "converged"}`` (times in
+        seconds, wall clock unless ``_cpu_``; scipy entries ``None`` where skipped).
     """
-    rows = []
-    for n, horizon in sizes:
-        cost, problem, x0, y = arm_problem(horizon, n)
-        plan(cost, problem, x0, y, options)  # warm-up (allocations, caches)
-        ours_s, result = _best_time(
-            lambda c=cost, p=problem, a=x0, s=y: plan(c, p, a, s, options), repeats
+    previous = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    try:
+        return [_bench_one(n, horizon, repeats, scipy_max_vars, options) for n, horizon in sizes]
+    finally:
+        torch.set_num_threads(previous)
+
+
+def _bench_one(n, horizon, repeats, scipy_max_vars, options) -> dict[str, Any]:
+    cost, problem, x0, y = arm_problem(horizon, n)
+    plan(cost, problem, x0, y, options)  # warm-up (allocations, caches)
+    ours_s, ours_cpu, result = _best_time(lambda: plan(cost, problem, x0, y, options), repeats)
+    ours_obj = float(result.objective[0])
+    row: dict[str, Any] = {
+        "problem": f"arm{n}_T{horizon}",
+        "T": horizon,
+        "n": n,
+        "ours_s": ours_s,
+        "scipy_s": None,
+        "speedup": None,
+        "objective_rel_diff": None,
+        "ours_cpu_s": ours_cpu,
+        "scipy_cpu_s": None,
+        "ours_objective": ours_obj,
+        "scipy_objective": None,
+        "ours_iterations": int(result.iterations[0]),
+        "scipy_iterations": None,
+        "converged": bool(result.converged[0]),
+    }
+    if horizon * n <= scipy_max_vars:
+        ref = scipy_plan(cost, problem, x0[0], y[0], method="SLSQP")
+        row.update(
+            scipy_s=ref["seconds"],
+            scipy_cpu_s=ref["cpu_seconds"],
+            speedup=ref["seconds"] / ours_s,
+            scipy_objective=ref["objective"],
+            objective_rel_diff=abs(ours_obj - ref["objective"]) / max(1.0, abs(ref["objective"])),
+            scipy_iterations=ref["iterations"],
         )
-        ours_obj = float(result.objective[0])
-        row: dict[str, Any] = {
-            "problem": f"arm{n}_T{horizon}",
-            "T": horizon,
-            "n": n,
-            "ours_s": ours_s,
-            "scipy_s": None,
-            "speedup": None,
-            "objective_rel_diff": None,
-            "ours_objective": ours_obj,
-            "scipy_objective": None,
-            "ours_iterations": int(result.iterations[0]),
-            "scipy_iterations": None,
-            "converged": bool(result.converged[0]),
-        }
-        if horizon * n <= scipy_max_vars:
-            ref = scipy_plan(cost, problem, x0[0], y[0], method="SLSQP")
-            row.update(
-                scipy_s=ref["seconds"],
-                speedup=ref["seconds"] / ours_s,
-                scipy_objective=ref["objective"],
-                objective_rel_diff=abs(ours_obj - ref["objective"])
-                / max(1.0, abs(ref["objective"])),
-                scipy_iterations=ref["iterations"],
-            )
-        rows.append(row)
-    return rows
+    return row
 
 
 def bench_banded_solve(
@@ -366,7 +383,9 @@ def bench_banded_solve(
         rhs = torch.randn(b, horizon, n, generator=gen, dtype=torch.float64).to(device)
         ref = None
         for backend in backends:
-            seconds, (z, _ok) = _best_time(lambda m=mat, r=rhs, be=backend: m.solve(r, be), repeats)
+            seconds, _, (z, _ok) = _best_time(
+                lambda m=mat, r=rhs, be=backend: m.solve(r, be), repeats
+            )
             diff = 0.0 if ref is None else float((z - ref).abs().max())
             ref = z if ref is None else ref
             rows.append(

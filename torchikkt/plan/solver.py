@@ -14,19 +14,23 @@ Toussaint 2017)
 
 with a Gauss-Newton inner loop (``H = 2 Jᵀ diag(w) J + μ J_cᵀ J_c`` over the equality rows and
 the inequality rows with ``λ_g + μ g > 0``, assembled and factorized in block-banded form, see
-:mod:`torchikkt.plan.banded`), Levenberg-Marquardt damping and an Armijo backtracking line
+:mod:`torchikkt.plan.banded`; by default plus the second derivatives of nonlinear terms, see
+``PlanOptions.second_order``), Levenberg-Marquardt damping and an Armijo backtracking line
 search. After each inner solve ``λ_h ← λ_h + μ h`` and ``λ_g ← max(0, λ_g + μ g)``; ``μ`` grows
 when the violation did not drop enough. Costs without :meth:`~torchikkt.costs.Cost.residuals`
 use autograd: the gradient and the exact Hessian from Hessian-vector products (dense for small
 problems, column-compressed to a band otherwise).
 
-Once the AL iterates have identified the active inequalities, a *KKT polish* runs Newton's
-method on the KKT conditions of the equality-constrained problem (equalities plus active
-inequalities) with a sparse LU factorization of the KKT matrix, which gives machine-precision
-``x`` and multipliers. The polish is accepted only if all KKT conditions hold: stationarity
-and violation within tolerance, ``λ_g ≥ 0`` on the active rows and ``g ≤ tol`` on the others
-(whose multipliers are then exactly 0); otherwise the active set is corrected and the polish
-repeated, or the AL iterations continue.
+After each outer iteration a *KKT polish* may run (once the violation is small or the active
+set stopped changing): Newton's method on the KKT conditions of the equalities plus a working
+set of inequality rows (those with ``λ_g > 0``). Each step solves the KKT system through the
+banded Cholesky factor of ``H + ρ A_Wᵀ A_W`` and the small dense Schur complement, keeping
+``λ_g ≥ 0`` by a bound-constrained dual QP, so rows that should leave the working set leave in
+one step (a sparse LU of the whole KKT matrix is the fallback for indefinite ``H`` or many
+rows); inactive rows that become violated join it (primal-dual active set). The polish is
+accepted only if all KKT conditions hold: stationarity and violation within tolerance,
+``λ_g ≥ 0`` on the working set and ``g ≤ tol`` elsewhere (whose multipliers are then exactly
+0). It gives machine-precision ``x`` and multipliers; otherwise the AL iterations continue.
 
 All scenes of a batch are solved together; each keeps its own ``μ``, damping and multipliers
 and is frozen once it has converged (or stalled).
@@ -95,7 +99,7 @@ class PlanOptions:
         tol_violation: ... and ``max(|h|, max(g, 0))`` is at most this.
         max_outer: most augmented-Lagrangian (multiplier update) iterations.
         max_inner: most Gauss-Newton steps per outer iteration.
-        max_iterations: most Gauss-Newton steps per scene in all.
+        max_iterations: most Gauss-Newton (and polish Newton) steps per scene in all.
         mu_init: initial penalty ``μ`` (with ``mu_relative``, in units of the ratio of the
             mean diagonal of the cost's Gauss-Newton matrix to the mean squared norm of the
             constraint gradients at the initial guess, which makes it scale-free).
@@ -123,9 +127,10 @@ class PlanOptions:
         polish_start: try the polish once the violation is at most this (or the active set
             did not change in an outer iteration).
         polish_iterations: most Newton steps per polish.
-        polish_active_tol: inequality rows with ``g > -polish_active_tol`` (or ``λ > 0``)
-            enter the polish as active.
-        polish_active_set_changes: most active-set corrections per polish.
+        polish_active_tol: inequality rows with ``λ > 0`` after the multiplier update, or
+            with ``g > -polish_active_tol``, start the polish in the working set.
+        polish_active_set_changes: most working-set corrections (rows joining because they
+            became violated, or leaving with a negative multiplier) per polish.
         second_order: add the second derivatives of nonlinear terms to the inner
             Gauss-Newton matrix: ``Σ (λ + μ c) ∇²c`` of nonlinear constraints and
             ``2 w φ ∇²φ`` of nonlinear features of a
@@ -171,7 +176,7 @@ class PlanOptions:
     polish: bool = True
     polish_start: float = 1e-2
     polish_iterations: int = 30
-    polish_active_tol: float = 1e-6
+    polish_active_tol: float = 0.0
     polish_active_set_changes: int = 20
     second_order: bool = True
     exact_polish_hessian: bool = True
