@@ -38,10 +38,29 @@ def _write_json(path: str | None, payload) -> None:
         print(f"wrote {path}")
 
 
+LIGHTNING_KEYS = {"model", "data", "trainer"}
+
+
+def _is_lightning_config(path: str) -> bool:
+    """Whether a YAML file is a LightningCLI config (top-level model / data / trainer)."""
+    import yaml
+
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError):
+        return False
+    return isinstance(data, dict) and bool(LIGHTNING_KEYS & set(data))
+
+
 def cmd_fit(args) -> None:
     from .config import load_recipe
     from .pipeline import run_fit
 
+    if args.extra:
+        raise SystemExit(
+            f"torchikkt fit: unknown arguments {args.extra} (Lightning flags such as "
+            f"--ckpt_path apply to Lightning configs only)"
+        )
     recipe = load_recipe(args.config)
     run = run_fit(recipe, Path(args.output) if args.output else None)
     print(run.result.table())
@@ -181,7 +200,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    # `torchikkt fit --config X.yaml ...` with a LightningCLI config trains through Lightning
+    # (kernel, neural and linear costs; checkpoints, --ckpt_path resume, DDP).
+    if argv[:1] == ["fit"] and "--config" in argv:
+        i = argv.index("--config") + 1
+        if i < len(argv) and _is_lightning_config(argv[i]):
+            from .train.cli import main as lightning_main
+
+            lightning_main(argv)
+            return 0
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    if extra and args.command != "fit":
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    args.extra = extra
     try:
         args.func(args)
     except (IKKTError, FileNotFoundError) as err:
