@@ -38,20 +38,6 @@ def _write_json(path: str | None, payload) -> None:
         print(f"wrote {path}")
 
 
-LIGHTNING_KEYS = {"model", "data", "trainer"}
-
-
-def _is_lightning_config(path: str) -> bool:
-    """Whether a YAML file is a LightningCLI config (top-level model / data / trainer)."""
-    import yaml
-
-    try:
-        data = yaml.safe_load(Path(path).read_text())
-    except (OSError, yaml.YAMLError):
-        return False
-    return isinstance(data, dict) and bool(LIGHTNING_KEYS & set(data))
-
-
 def cmd_fit(args) -> None:
     from .config import load_recipe
     from .pipeline import run_fit
@@ -203,13 +189,16 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     # `torchikkt fit --config X.yaml ...` with a LightningCLI config trains through Lightning
     # (kernel, neural and linear costs; checkpoints, --ckpt_path resume, DDP).
-    if argv[:1] == ["fit"] and "--config" in argv:
-        i = argv.index("--config") + 1
-        if i < len(argv) and _is_lightning_config(argv[i]):
-            from .train.cli import main as lightning_main
+    from .train.cli import wants_lightning  # imports no Lightning
 
+    if wants_lightning(argv):
+        from .train.cli import main as lightning_main
+
+        try:
             lightning_main(argv)
-            return 0
+        except SystemExit as exc:
+            return exc.code if isinstance(exc.code, int) else 0
+        return 0
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
     if extra and args.command != "fit":

@@ -1,6 +1,16 @@
 """Costs as ``nn.Module``s: squared features with weight maps (kernel and neural costs join)."""
 
 from .base import Cost, Residual
+from .kernel import (
+    KernelCost,
+    KernelFit,
+    WidthSearch,
+    cross_validate_width,
+    fit_kernel,
+    kernel_omega,
+    tangent_curvature,
+)
+from .neural import NeuralCost
 from .squared import SquaredFeatureCost
 from .weights import (
     WEIGHT_MAPS,
@@ -18,6 +28,14 @@ __all__ = [
     "Cost",
     "Direct",
     "Gaussian",
+    "KernelCost",
+    "KernelFit",
+    "NeuralCost",
+    "WidthSearch",
+    "cross_validate_width",
+    "fit_kernel",
+    "kernel_omega",
+    "tangent_curvature",
     "LinearMap",
     "RBFTime",
     "Residual",

@@ -1,0 +1,147 @@
+"""``torchikkt fit --config recipes/NAME.yaml`` for LightningCLI recipes.
+
+A LightningCLI recipe has the top-level keys ``model`` (``class_path`` one of
+:class:`~torchikkt.train.LinearCostModule`, :class:`~torchikkt.train.KernelCostModule`,
+:class:`~torchikkt.train.NeuralCostModule`, and its ``init_args``), ``data`` (the
+:class:`~torchikkt.train.DemoDataModule` arguments) and ``trainer`` (Lightning's
+``Trainer`` arguments); optionally ``seed_everything``, ``optimizer``, ``lr_scheduler``
+and ``ckpt_path``. The init signatures are the schema: unknown keys are errors. Any key can
+be overridden on the command line (``--trainer.max_epochs 5``); ``--ckpt_path FILE`` resumes
+a run.
+
+Defaults (overridable): a CSV logger under ``runs/``, a ``checkpoint`` section
+(Lightning's ``ModelCheckpoint``, ``save_last: true``), the progress bar, CPU, one device,
+logging every step, ``inference_mode: false`` (the validation loss differentiates the cost
+with respect to ``x``), seed 0.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+__all__ = ["SUBCOMMANDS", "is_lightning_config", "main", "wants_lightning"]
+
+SUBCOMMANDS = ("fit", "validate", "test", "predict")
+
+
+def is_lightning_config(path: str | Path) -> bool:
+    """Whether a YAML file is a LightningCLI recipe (a top-level ``model``, ``data`` or
+    ``trainer`` key) rather than a torchikkt exact-fit recipe. Imports no Lightning."""
+    import yaml
+
+    try:
+        data = yaml.safe_load(Path(path).read_text())
+    except (OSError, yaml.YAMLError):
+        return False
+    return isinstance(data, dict) and bool({"model", "data", "trainer"} & set(data))
+
+
+def _config_path(argv: list[str]) -> str | None:
+    for i, arg in enumerate(argv):
+        if arg in ("--config", "-c") and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith("--config="):
+            return arg.split("=", 1)[1]
+    return None
+
+
+def wants_lightning(argv: list[str]) -> bool:
+    """Whether ``torchikkt ARGV`` is ``fit --config X.yaml`` with a LightningCLI recipe
+    (then hand ``argv`` to :func:`main`). Imports no Lightning.
+
+    Args:
+        argv: the arguments after the program name, e.g. ``sys.argv[1:]``.
+    """
+    if not argv or argv[0] != "fit":
+        return False
+    path = _config_path(argv)
+    return path is not None and is_lightning_config(path)
+
+
+TRAINER_DEFAULTS = {
+    "accelerator": "cpu",
+    "devices": 1,
+    "log_every_n_steps": 1,
+    "enable_progress_bar": True,
+    "inference_mode": False,  # validation differentiates costs (KKT loss of autograd costs)
+    "logger": {
+        "class_path": "lightning.pytorch.loggers.CSVLogger",
+        "init_args": {"save_dir": "runs"},
+    },
+}
+
+
+def _cli_class():
+    from lightning.pytorch.callbacks import ModelCheckpoint
+    from lightning.pytorch.cli import LightningCLI
+
+    from ..errors import IKKTError
+
+    class IKKTLightningCLI(LightningCLI):
+        """LightningCLI with a configurable ``checkpoint`` section (``ModelCheckpoint``);
+        torchikkt errors raised while the classes are built (a bad term dict, say) come out
+        as themselves, not wrapped in jsonargparse's union message."""
+
+        def add_arguments_to_parser(self, parser) -> None:
+            parser.add_lightning_class_args(ModelCheckpoint, "checkpoint")
+            parser.set_defaults({"checkpoint.save_last": True})
+
+        def instantiate_classes(self) -> None:
+            try:
+                super().instantiate_classes()
+            except Exception as err:
+                cause = _ikkt_cause(err, IKKTError)
+                if cause is None:
+                    raise
+                raise cause from None
+
+    return IKKTLightningCLI
+
+
+def _ikkt_cause(err: BaseException, kind: type) -> BaseException | None:
+    seen = set()
+    while err is not None and id(err) not in seen:
+        if isinstance(err, kind):
+            return err
+        seen.add(id(err))
+        err = err.__cause__ or err.__context__
+    return None
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Run LightningCLI with the torchikkt modules.
+
+    Args:
+        argv: the arguments after the program name, e.g.
+            ``["fit", "--config", "recipes/neural_reach2d.yaml"]``; a missing subcommand
+            means ``fit``. ``None``: ``sys.argv[1:]``.
+
+    Raises:
+        SystemExit: 2 for a bad config (jsonargparse's message, or one line for a torchikkt
+            error such as a bad term dict or a missing demo file).
+    """
+    from ..errors import IKKTError
+    from .data import DemoDataModule
+    from .module import KKTModule
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    if not args or args[0] not in SUBCOMMANDS and args[0] not in ("-h", "--help"):
+        args = ["fit", *args]
+    try:
+        _cli_class()(
+            KKTModule,
+            DemoDataModule,
+            subclass_mode_model=True,
+            trainer_defaults=TRAINER_DEFAULTS,
+            seed_everything_default=0,
+            save_config_kwargs={"overwrite": True},
+            args=args,
+        )
+    except (IKKTError, FileNotFoundError) as err:
+        print(f"torchikkt {args[0]}: error: {err}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

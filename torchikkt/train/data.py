@@ -1,0 +1,107 @@
+"""The Lightning DataModule over a demonstration file (:class:`~torchikkt.demos.DemoSet`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import lightning.pytorch as pl
+import torch
+from torch.utils.data import DataLoader
+
+from ..demos import DemoDataset, DemoSet, collate_demos
+from ..errors import ConfigError
+
+__all__ = ["DemoDataModule"]
+
+
+class DemoDataModule(pl.LightningDataModule):
+    """Demos from a ``.npz`` file, split into training and held-out demos.
+
+    Nothing is read in ``__init__``; :meth:`setup` loads and splits the file (on every
+    process under DDP; Lightning's distributed sampler then gives each process its shard of
+    the training demos: make ``D_train`` a multiple of the number of processes, or the
+    sampler repeats demos to even the shards out).
+
+    Args:
+        demos: path of a demo file written by :meth:`DemoSet.save`.
+        val_demos: held-out demos: a count (the last ``k`` demos) or a list of indices.
+        batch_size: demos per training step (``None``: all training demos, one step per
+            epoch).
+        shuffle: shuffle the training demos every epoch.
+        num_workers: DataLoader workers (0: in the main process).
+        dtype: ``"float64"`` or ``"float32"``.
+
+    Attributes:
+        train_set, val_set: the :class:`DemoSet` splits (after :meth:`setup`; ``val_set``
+            is ``None`` without held-out demos).
+    """
+
+    def __init__(
+        self,
+        demos: str,
+        val_demos: int | list[int] = 0,
+        batch_size: int | None = None,
+        shuffle: bool = False,
+        num_workers: int = 0,
+        dtype: str = "float64",
+    ) -> None:
+        super().__init__()
+        if dtype not in ("float64", "float32"):
+            raise ConfigError(f"data.dtype must be 'float64' or 'float32', got {dtype!r}")
+        if batch_size is not None and batch_size < 1:
+            raise ConfigError(f"data.batch_size must be ≥ 1 or null, got {batch_size}")
+        self.save_hyperparameters()
+        self.path = demos
+        self.val_spec = val_demos
+        self.batch_size = batch_size
+        self.shuffle = shuffle
+        self.num_workers = num_workers
+        self.dtype = getattr(torch, dtype)
+        self.demos: DemoSet | None = None
+        self.train_set: DemoSet | None = None
+        self.val_set: DemoSet | None = None
+
+    def setup(self, stage: str | None = None) -> None:
+        """Load the demo file and split it (idempotent)."""
+        if self.demos is not None:
+            return
+        if not Path(self.path).is_file():
+            raise FileNotFoundError(
+                f"no demo file at {self.path}; write it first (e.g. "
+                f"`python -m torchikkt.train.datasets reach2d`)"
+            )
+        demos = DemoSet.load(self.path).to(self.dtype)
+        d_count = demos.D
+        if isinstance(self.val_spec, int):
+            if not 0 <= self.val_spec < d_count:
+                raise ConfigError(
+                    f"data.val_demos={self.val_spec} must leave at least one of the {d_count} "
+                    f"demos for training"
+                )
+            val = list(range(d_count - self.val_spec, d_count))
+        else:
+            val = sorted({int(i) % d_count for i in self.val_spec})
+        train = [i for i in range(d_count) if i not in set(val)]
+        if not train:
+            raise ConfigError("data.val_demos holds out every demo; keep some for training")
+        self.demos = demos
+        self.train_indices, self.val_indices = train, val
+        self.train_set = demos[train]
+        self.val_set = demos[val] if val else None
+
+    def _loader(self, demos: DemoSet, shuffle: bool, batch_size: int | None) -> DataLoader:
+        return DataLoader(
+            DemoDataset(demos),
+            batch_size=batch_size or demos.D,
+            shuffle=shuffle,
+            collate_fn=collate_demos,
+            num_workers=self.num_workers,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader(self.train_set, self.shuffle, self.batch_size)
+
+    def val_dataloader(self) -> DataLoader | list:
+        if self.val_set is None:
+            return []
+        return self._loader(self.val_set, False, None)

@@ -1,0 +1,819 @@
+"""LightningModules that learn a cost with the inverse KKT loss.
+
+:class:`KKTModule` holds the problem (constraints from term dicts), a cost built in
+:meth:`~KKTModule.setup` from the training demos of :class:`~torchikkt.train.DemoDataModule`
+(sizes ``T, n, p``; kernel centers; input standardization), and a :class:`~torchikkt.kkt.KKTLoss`.
+Each training step logs ``train/kkt_loss``, the mean over the batch's demos of
+``‖∇ₓL⁽ᵈ⁾‖²`` (a mean, so that DDP's gradient averaging over equal shards gives the
+gradient of the full-batch loss); ``val/kkt_loss`` likewise on the held-out demos.
+
+Three cost kinds:
+
+* :class:`LinearCostModule` — :class:`~torchikkt.costs.SquaredFeatureCost` with weight
+  maps; ``solve_exact: true`` runs the exact PIQP fit (:func:`~torchikkt.kkt.fit_linear`)
+  in ``on_fit_start`` and the steps only log; otherwise Adam on the scale-free loss
+  ``ℓ(w) / (Σw)²``.
+* :class:`KernelCostModule` — :class:`~torchikkt.costs.kernel.KernelCost` centered on the
+  training demos; width by leave-one-demo-out cross-validation and ``α`` by the exact QP
+  in ``on_fit_start``.
+* :class:`NeuralCostModule` — :class:`~torchikkt.costs.neural.NeuralCost` trained by Adam
+  on the KKT loss.
+
+At the end of ``fit`` (rank 0) the module plans the scenes of the held-out demos (the
+training demos when none are held out) from their start states, compares the plans with the
+demos, writes ``report.json`` and PNG plots into the logger's directory and prints a
+summary.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import lightning.pytorch as pl
+import torch
+
+from ..costs.base import Cost
+from ..costs.kernel import KernelCost, cross_validate_width, fit_kernel
+from ..costs.neural import NeuralCost
+from ..costs.squared import SquaredFeatureCost
+from ..demos import DemoSet
+from ..errors import ConfigError
+from ..kkt import KKTLoss, fit_linear
+from ..problem import Problem, build_term
+
+__all__ = [
+    "KKTModule",
+    "KernelCostModule",
+    "LinearCostModule",
+    "NeuralCostModule",
+    "ProblemSpec",
+    "demo_mean_guess",
+]
+
+
+@dataclass
+class ProblemSpec:
+    """Features and constraints as term dicts (``{type: ..., name: ..., ...}``, see
+    :func:`torchikkt.problem.build_term`).
+
+    Attributes:
+        features: cost features (the linear cost's ``φ``; the neural cost's fixed known terms;
+            unused by the kernel cost).
+        equalities: ``h = 0``.
+        inequalities: ``g ≤ 0``.
+    """
+
+    features: list[dict[str, Any]] = field(default_factory=list)
+    equalities: list[dict[str, Any]] = field(default_factory=list)
+    inequalities: list[dict[str, Any]] = field(default_factory=list)
+
+
+def _load_problem_file(path: str) -> ProblemSpec:
+    import yaml
+
+    p = Path(path)
+    if not p.is_file():
+        raise FileNotFoundError(f"no problem file at {path}")
+    data = yaml.safe_load(p.read_text()) or {}
+    sec = data.get("problem", data) if isinstance(data, dict) else None
+    if not isinstance(sec, dict):
+        raise ConfigError(f"{path}: expected a mapping with a 'problem' section")
+    allowed = {"features", "equalities", "inequalities", "horizon"}
+    unknown = sorted(set(sec) - allowed)
+    if unknown:
+        raise ConfigError(f"{path}: unknown problem keys {unknown}; allowed: {sorted(allowed)}")
+    return ProblemSpec(
+        list(sec.get("features", [])),
+        list(sec.get("equalities", [])),
+        list(sec.get("inequalities", [])),
+    )
+
+
+def demo_mean_guess(demos: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
+    """Initial trajectories for the planner: the mean demo moved to start at ``x0``.
+
+    The offset ``x0 - x̄_0`` fades out linearly over the horizon.
+
+    Args:
+        demos: ``(D, T+1, n)``.
+        x0: ``(B, n)``.
+
+    Returns:
+        ``(B, T+1, n)`` with ``[:, 0] = x0``.
+    """
+    mean = demos.mean(0)
+    t1 = demos.shape[1]
+    fade = torch.linspace(1.0, 0.0, t1, dtype=demos.dtype, device=demos.device)[None, :, None]
+    out = mean[None] + fade * (x0 - mean[0])[:, None, :]
+    out[:, 0] = x0
+    return out
+
+
+class KKTModule(pl.LightningModule):
+    """Base class: problem + cost + KKT loss. Subclasses implement :meth:`build_cost`.
+
+    Args:
+        problem: features and constraints as term dicts.
+        problem_file: instead of ``problem``, a YAML file with a ``problem`` section (a
+            torchikkt recipe, say).
+        tol: activity tolerance of inequalities.
+        nonneg: bound the multipliers of active inequalities below by 0.
+        lr: Adam learning rate (gradient-trained costs).
+        weight_decay: AdamW weight decay (0: plain Adam).
+        evaluate_plans: plan the held-out scenes at the end of ``fit``.
+        plan_options: options of :func:`torchikkt.plan.plan` for that.
+        plots: write PNG plots at the end of ``fit``.
+    """
+
+    trainable = True
+
+    def __init__(
+        self,
+        problem: ProblemSpec | None = None,
+        problem_file: str | None = None,
+        tol: float = 1e-6,
+        nonneg: bool = False,
+        lr: float = 1e-2,
+        weight_decay: float = 0.0,
+        evaluate_plans: bool = True,
+        plan_options: dict[str, Any] | None = None,
+        plots: bool = True,
+    ) -> None:
+        super().__init__()
+        self.save_hyperparameters()
+        if (problem is None) == (problem_file is None):
+            raise ConfigError("give exactly one of model.problem and model.problem_file")
+        spec = _load_problem_file(problem_file) if problem_file is not None else problem
+        if isinstance(spec, dict):
+            spec = ProblemSpec(**spec)
+        self.spec = spec
+        self.tol, self.nonneg = float(tol), bool(nonneg)
+        self.lr, self.weight_decay = float(lr), float(weight_decay)
+        self.evaluate_plans = bool(evaluate_plans)
+        self.plan_options = {"warn": False, "tol_stationarity": 1e-6, **(plan_options or {})}
+        self.plots = bool(plots)
+        # check the term dicts now (cheap; the sizes come with the data)
+        self._terms = self._build_terms()
+        self.cost: Cost | None = None
+        self.problem: Problem | None = None
+        self.train_demos: DemoSet | None = None
+        self.val_demos: DemoSet | None = None
+        self._loss_cache: dict[tuple, KKTLoss] = {}
+        self.info: dict[str, Any] = {}
+        self.register_buffer("fitted", torch.zeros((), dtype=torch.bool))
+
+    # --- problem and cost ----------------------------------------------------------------
+
+    def _build_terms(self):
+        def build(kind):
+            return [
+                build_term(dict(s), f"model.problem.{kind}[{i}]")
+                for i, s in enumerate(getattr(self.spec, kind))
+            ]
+
+        return build("features"), build("equalities"), build("inequalities")
+
+    def build_problem(self, demos: DemoSet) -> Problem:
+        """The :class:`Problem` for the demos' sizes (fresh term objects)."""
+        feats, eqs, ineqs = self._build_terms()
+        if not feats:
+            from ..problem import Velocity
+
+            feats = [Velocity("unused_feature")]  # a Problem needs one; costs bring theirs
+        return Problem(demos.T, demos.n, feats, eqs, ineqs, scene_dim=demos.p)
+
+    def build_cost(self, problem: Problem, demos: DemoSet) -> Cost:  # pragma: no cover
+        """The cost for the training demos (subclasses)."""
+        raise NotImplementedError
+
+    def setup_from(self, train: DemoSet, val: DemoSet | None = None) -> None:
+        """Build problem and cost from the training demos (``setup`` calls it)."""
+        if self.cost is not None:
+            return
+        train = train.to(torch.float64)
+        self.train_demos = train
+        self.val_demos = val.to(torch.float64) if val is not None else None
+        self.problem = self.build_problem(train)
+        self.problem.check_feasible(train.x, train.y, tol=max(self.tol, 1e-6), names=train.names)
+        self.cost = self.build_cost(self.problem, train)
+        self._initial_cost_state = {k: v.clone() for k, v in self.cost.state_dict().items()}
+
+    @classmethod
+    def load_trained(cls, checkpoint: str | Path, demos: str | None = None) -> KKTModule:
+        """A module with its learned cost from a checkpoint, ready to plan (no Trainer).
+
+        The cost is rebuilt from the run's training demos (the data module's saved
+        arguments, or the file ``demos``) and the checkpoint's state is loaded.
+
+        Args:
+            checkpoint: a ``.ckpt`` written by ``torchikkt fit``.
+            demos: the demo file, when it has moved since training.
+
+        Returns:
+            The module (``module.cost``, ``module.problem``); call :meth:`plan_scenes` or
+            :func:`torchikkt.plan.plan` with them.
+        """
+        from .data import DemoDataModule
+
+        ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        hparams = dict(ckpt.get("hyper_parameters", {}))
+        for key in ("_instantiator", "_class_path"):
+            hparams.pop(key, None)
+        module = cls(**hparams)
+        dm_args = dict(ckpt.get("datamodule_hyper_parameters", {}))
+        for key in ("_instantiator", "_class_path"):
+            dm_args.pop(key, None)
+        if demos is not None:
+            dm_args["demos"] = demos
+        if "demos" not in dm_args:
+            raise ConfigError(f"{checkpoint}: no demo file recorded; pass demos=PATH")
+        dm = DemoDataModule(**dm_args)
+        dm.setup("fit")
+        module.setup_from(dm.train_set, dm.val_set)
+        module.load_state_dict(ckpt["state_dict"])
+        return module
+
+    def setup(self, stage: str) -> None:
+        dm = self.trainer.datamodule if self.trainer is not None else None
+        if dm is None or not hasattr(dm, "train_set"):
+            raise ConfigError(
+                "the KKT modules need torchikkt.train.DemoDataModule as their data module"
+            )
+        dm.setup(stage)
+        self.setup_from(dm.train_set, dm.val_set)
+
+    # --- the loss ------------------------------------------------------------------------
+
+    def loss_fn(self, split: str, x: torch.Tensor, y: torch.Tensor, index) -> KKTLoss:
+        """A :class:`KKTLoss` with the active sets of this batch precomputed (cached)."""
+        key = (split, tuple(int(i) for i in index))
+        fn = self._loss_cache.get(key)
+        if fn is None:
+            if len(self._loss_cache) > 256:
+                self._loss_cache.clear()
+            fn = KKTLoss(
+                self.problem,
+                x.detach(),
+                y.detach(),
+                tol=self.tol,
+                nonneg=self.nonneg,
+                reduction="mean",
+            )
+            self._loss_cache[key] = fn
+        return fn
+
+    def scale(self) -> torch.Tensor | float:
+        """Divides the loss (1; the linear cost: ``(Σw)²``, making it scale free)."""
+        return 1.0
+
+    def kkt_loss(self, batch: dict, split: str) -> torch.Tensor:
+        x = batch["x"].to(torch.float64)
+        y = batch["y"].to(torch.float64)
+        out = self.loss_fn(split, x, y, batch["index"])(self.cost)
+        return out.loss / self.scale()
+
+    def training_step(self, batch: dict, batch_idx: int):
+        loss = self.kkt_loss(batch, "train")
+        self.log(
+            "train/kkt_loss",
+            loss,
+            on_step=True,
+            on_epoch=True,
+            prog_bar=True,
+            sync_dist=True,
+            batch_size=batch["x"].shape[0],
+        )
+        return loss if self.trainable else None
+
+    def validation_step(self, batch: dict, batch_idx: int) -> None:
+        with torch.enable_grad():
+            loss = self.kkt_loss(batch, "val").detach()
+        self.log(
+            "val/kkt_loss",
+            loss,
+            on_epoch=True,
+            prog_bar=True,
+            sync_dist=True,
+            batch_size=batch["x"].shape[0],
+        )
+
+    def configure_optimizers(self):
+        params = [p for p in self.parameters() if p.requires_grad]
+        if self.weight_decay > 0:
+            return torch.optim.AdamW(params, lr=self.lr, weight_decay=self.weight_decay)
+        return torch.optim.Adam(params, lr=self.lr)
+
+    # --- exact solves --------------------------------------------------------------------
+
+    def exact_fit(self) -> dict[str, Any] | None:
+        """Exact solve before training (subclasses); returns facts for the report."""
+        return None
+
+    def on_fit_start(self) -> None:
+        if bool(self.fitted):
+            self.info["exact"] = "restored from the checkpoint"
+            return
+        start = time.perf_counter()
+        facts = self.exact_fit()
+        if facts is not None:
+            facts["seconds"] = time.perf_counter() - start
+            self.info["exact"] = facts
+            self.fitted.fill_(True)
+
+    # --- evaluation at the end -----------------------------------------------------------
+
+    def full_kkt(self, demos: DemoSet, cost: Cost | None = None) -> torch.Tensor:
+        """Per-demo ``‖∇ₓL‖²`` (scale-free for the linear cost) of ``demos``, ``(D,)``."""
+        cost = self.cost if cost is None else cost
+        fn = KKTLoss(self.problem, demos.x, demos.y, tol=self.tol, nonneg=self.nonneg)
+        with torch.enable_grad():
+            res = fn(cost).residuals.detach()
+        if cost is not self.cost:
+            return res
+        with torch.no_grad():
+            return res / self.scale()
+
+    def initial_guess(self, x0: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """Planner start for new scenes (the mean training demo moved to ``x0``)."""
+        return demo_mean_guess(self.train_demos.x, x0)
+
+    def plan_scenes(self, demos: DemoSet, cost: Cost | None = None):
+        """Plan ``demos``' scenes from their starts; returns the :class:`PlanResult`."""
+        from ..plan import plan
+
+        cost = self.cost if cost is None else cost
+        init = self.initial_guess(demos.x[:, 0], demos.y)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            with torch.no_grad():
+                return plan(cost, self.problem, init, demos.y, self.plan_options)
+
+    def baseline_cost(self) -> Cost | None:
+        """The cost to compare plans with (the initial cost), or ``None``."""
+        return None
+
+    def report(self) -> dict[str, Any]:
+        """Losses, plan errors and facts of the fit (rank 0, end of ``fit``)."""
+        rep: dict[str, Any] = {"kind": type(self).__name__, **self.info}
+        train = self.full_kkt(self.train_demos)
+        rep["train_kkt_loss"] = float(train.mean())
+        if self.val_demos is not None:
+            rep["val_kkt_loss"] = float(self.full_kkt(self.val_demos).mean())
+        if self.evaluate_plans:
+            target = self.val_demos if self.val_demos is not None else self.train_demos
+            res = self.plan_scenes(target)
+            err = (res.x - target.x).pow(2).sum(-1).mean(1).sqrt()
+            rep["plan_on"] = "held-out demos" if self.val_demos is not None else "training demos"
+            rep["plan_rmse"] = err.tolist()
+            rep["plan_status"] = list(res.status)
+            self._plans = (res.x.detach(), target)
+            guess = self.initial_guess(target.x[:, 0], target.y)
+            rep["initial_guess_rmse"] = (guess - target.x).pow(2).sum(-1).mean(1).sqrt().tolist()
+            base = self.baseline_cost()
+            if base is not None:
+                rb = self.plan_scenes(target, base)
+                rep["baseline_plan_rmse"] = (rb.x - target.x).pow(2).sum(-1).mean(1).sqrt().tolist()
+        return rep
+
+    def write_plots(self, out: Path) -> dict[str, str]:
+        """PNG files of the learned cost (subclasses add theirs)."""
+        from .plots import plot_cost_landscape, plot_plans
+
+        files = {}
+        demos = self.train_demos
+        if demos.n >= 2:
+            files["cost"] = str(
+                plot_cost_landscape(self.cost, demos, out / "cost.png", title=type(self).__name__)
+            )
+        if getattr(self, "_plans", None) is not None:
+            x, target = self._plans
+            files["plans"] = str(plot_plans(x, target.x, demos.x, out / "plans.png"))
+        return files
+
+    def on_fit_end(self) -> None:
+        if self.trainer is None or self.cost is None:
+            return
+        log_dir = self.trainer.log_dir  # a collective under DDP: every rank asks
+        if not self.trainer.is_global_zero:
+            return
+        rep = self.report()
+        out = Path(log_dir or ".")
+        out.mkdir(parents=True, exist_ok=True)
+        if self.plots:
+            try:
+                rep["files"] = self.write_plots(out)
+            except Exception as err:  # plotting must not lose a finished training
+                rep["plot_error"] = f"{type(err).__name__}: {err}"
+        ckpt = getattr(self.trainer.checkpoint_callback, "last_model_path", "") or getattr(
+            self.trainer.checkpoint_callback, "best_model_path", ""
+        )
+        rep["checkpoint"] = ckpt
+        rep["global_step"] = int(self.trainer.global_step)
+        path = out / "report.json"
+        path.write_text(json.dumps(rep, indent=2, default=_jsonable) + "\n")
+        rep.setdefault("files", {})["report"] = str(path)
+        self.last_report = rep
+        print(format_report(rep), flush=True)
+
+
+def _jsonable(v):
+    if isinstance(v, torch.Tensor):
+        return v.tolist()
+    if isinstance(v, Path):
+        return str(v)
+    return str(v)
+
+
+def _fmt(values) -> str:
+    return "[" + ", ".join(f"{v:.3g}" for v in values) + "]"
+
+
+def format_report(rep: dict[str, Any]) -> str:
+    """The summary ``torchikkt fit`` prints."""
+    steps = rep.get("global_step", 0)
+    lines = [f"{rep['kind']}: {steps} training step{'' if steps == 1 else 's'}"]
+    ex = rep.get("exact")
+    if isinstance(ex, dict) and "table" in ex:
+        lines.append(ex["table"])
+    if isinstance(ex, dict) and "width_table" in ex:
+        lines.append(ex["width_table"])
+    if isinstance(ex, dict):
+        keep = {k: v for k, v in ex.items() if k not in ("table", "width_table", "cv")}
+        lines.append("exact fit: " + ", ".join(f"{k}={_short(v)}" for k, v in keep.items()))
+    elif ex:
+        lines.append(f"exact fit: {ex}")
+    if "truth_rel_error" in rep:
+        lines.append(f"relative error to the hidden weights {rep['truth_rel_error']:.3e}")
+    if "initial_train_kkt_loss" in rep:
+        lines.append(f"initial train KKT loss {rep['initial_train_kkt_loss']:.3e}")
+    lines.append(f"train KKT loss (mean per demo) {rep['train_kkt_loss']:.3e}")
+    if "val_kkt_loss" in rep:
+        lines.append(f"held-out KKT loss (mean per demo) {rep['val_kkt_loss']:.3e}")
+    if "plan_rmse" in rep:
+        lines.append(
+            f"plans of the {rep['plan_on']}: RMSE to the demos {_fmt(rep['plan_rmse'])} "
+            f"(status {', '.join(sorted(set(rep['plan_status'])))})"
+        )
+        lines.append(f"  initial guess (mean demo) RMSE {_fmt(rep['initial_guess_rmse'])}")
+        if "baseline_plan_rmse" in rep:
+            lines.append(f"  initial cost's plans RMSE {_fmt(rep['baseline_plan_rmse'])}")
+    if rep.get("checkpoint"):
+        lines.append(f"checkpoint: {rep['checkpoint']}")
+    for k, v in rep.get("files", {}).items():
+        lines.append(f"{k:>8}: {v}")
+    return "\n".join(lines)
+
+
+def _short(v):
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return v
+
+
+# ------------------------------------------------------------------------------------------
+# the three cost kinds
+# ------------------------------------------------------------------------------------------
+
+
+class LinearCostModule(KKTModule):
+    """Squared features with weight maps; exact QP (``solve_exact``) or Adam.
+
+    Args:
+        problem, problem_file, tol, nonneg, lr, weight_decay, evaluate_plans, plan_options,
+            plots: see :class:`KKTModule`.
+        weights: a weight map name / dict for every feature, or a mapping feature name ->
+            map with an optional ``default`` (the recipe ``weights`` section).
+        solve_exact: run :func:`~torchikkt.kkt.fit_linear` in ``on_fit_start``; the
+            training steps then only log the loss.
+        method, sparsity, gamma, p, relevance: options of :func:`fit_linear`.
+        truth: hidden weights per feature (one value or one per active step) to report the
+            relative error of the learned weights (``Σw = 1`` both).
+    """
+
+    def __init__(
+        self,
+        problem: ProblemSpec | None = None,
+        problem_file: str | None = None,
+        weights: str | dict[str, Any] = "direct",
+        solve_exact: bool = True,
+        method: str = "joint",
+        sparsity: str | None = None,
+        gamma: float = 0.0,
+        p: float = 3.0,
+        relevance: float = 1e-6,
+        truth: dict[str, float | list[float]] | None = None,
+        tol: float = 1e-6,
+        nonneg: bool = False,
+        lr: float = 1e-2,
+        weight_decay: float = 0.0,
+        evaluate_plans: bool = True,
+        plan_options: dict[str, Any] | None = None,
+        plots: bool = True,
+    ) -> None:
+        super().__init__(
+            problem,
+            problem_file,
+            tol,
+            nonneg,
+            lr,
+            weight_decay,
+            evaluate_plans,
+            plan_options,
+            plots,
+        )
+        self.weights_spec = weights
+        self.solve_exact = bool(solve_exact)
+        self.trainable = not self.solve_exact
+        self.fit_options = {
+            "method": method,
+            "sparsity": sparsity,
+            "gamma": gamma,
+            "p": p,
+            "relevance": relevance,
+        }
+        self.truth = truth
+        if not self._terms[0]:
+            raise ConfigError("LinearCostModule needs model.problem.features")
+
+    def build_cost(self, problem: Problem, demos: DemoSet) -> SquaredFeatureCost:
+        spec = self.weights_spec
+        if isinstance(spec, dict) and "type" not in spec:
+            spec = dict(spec)
+            default = spec.pop("default", "direct")
+            return SquaredFeatureCost(problem.features, problem.horizon, spec, default=default)
+        return SquaredFeatureCost(problem.features, problem.horizon, spec)
+
+    def scale(self):
+        return self.cost.slot_weights().sum().pow(2)
+
+    def exact_fit(self):
+        if not self.solve_exact:
+            return None
+        d = self.train_demos
+        res = fit_linear(
+            self.cost,
+            self.problem,
+            d.x,
+            d.y,
+            tol=self.tol,
+            nonneg=self.nonneg,
+            **self.fit_options,
+        )
+        self.fit_result = res
+        facts = {"status": res.status, "qp_loss": res.loss, "table": res.table()}
+        err = self.truth_error()
+        if err is not None:
+            facts["truth_rel_error"] = err
+        return facts
+
+    def truth_error(self) -> float | None:
+        """Relative error of the learned slot weights to ``truth`` (both ``Σw = 1``)."""
+        if self.truth is None:
+            return None
+        parts = []
+        for f in self.cost.features:
+            steps = len(f.steps(self.problem.horizon))
+            v = torch.as_tensor(self.truth.get(f.name, 0.0), dtype=torch.float64).reshape(-1)
+            parts.append(v.expand(steps) if v.numel() == 1 else v)
+        t = torch.cat(parts)
+        t = t / t.sum()
+        with torch.no_grad():
+            w = self.cost.slot_weights()
+            w = w / w.sum()
+        return float((w - t).norm() / t.norm())
+
+    def report(self):
+        rep = super().report()
+        err = self.truth_error()
+        if err is not None:
+            rep["truth_rel_error"] = err
+        with torch.no_grad():
+            rep["feature_weights"] = {
+                f.name: (w / self.cost.slot_weights().sum()).tolist()
+                for f, w in zip(self.cost.features, self.cost.feature_weights())
+            }
+        return rep
+
+    def write_plots(self, out: Path):
+        from ..plots import plot_weight_profiles
+
+        files = super().write_plots(out)
+        with torch.no_grad():
+            total = self.cost.slot_weights().sum()
+            fw = {
+                f.name: w / total for f, w in zip(self.cost.features, self.cost.feature_weights())
+            }
+        steps = {f.name: self.cost.maps[f.name].steps.long() for f in self.cost.features}
+        files["weights"] = str(
+            plot_weight_profiles(fw, steps, out / "weights.png", title="learned weights (Σw = 1)")
+        )
+        return files
+
+
+class KernelCostModule(KKTModule):
+    """Nonparametric RBF-kernel cost (paper Sec. 4) centered on the training demos.
+
+    Args:
+        problem, problem_file, tol, nonneg, evaluate_plans, plan_options, plots: see
+            :class:`KKTModule` (``problem.features`` are not used).
+        width: the kernel width (state units) when ``widths`` is empty.
+        widths: candidate widths for leave-one-demo-out cross-validation (empty: use
+            ``width``).
+        criterion: ``"trajectory"`` (held-out plan RMSE) or ``"kkt"`` (held-out relative
+            KKT residual), see :func:`~torchikkt.costs.kernel.cross_validate_width`.
+        order: window order of the kernel input.
+        scene_width: augment the kernel with the scene ``y`` at this width (``None``: no).
+        alpha_nonneg: solve with ``α ≥ 0`` (PIQP) instead of the closed form.
+        reg: relative ridge on ``Ω``.
+        orient: ``"curvature"`` or ``"none"`` (see :func:`~torchikkt.costs.kernel.fit_kernel`).
+    """
+
+    trainable = False
+
+    def __init__(
+        self,
+        problem: ProblemSpec | None = None,
+        problem_file: str | None = None,
+        width: float = 1.0,
+        widths: list[float] | None = None,
+        criterion: str = "trajectory",
+        order: int = 0,
+        scene_width: float | None = None,
+        alpha_nonneg: bool = False,
+        reg: float = 1e-10,
+        orient: str = "curvature",
+        tol: float = 1e-6,
+        nonneg: bool = False,
+        evaluate_plans: bool = True,
+        plan_options: dict[str, Any] | None = None,
+        plots: bool = True,
+    ) -> None:
+        super().__init__(
+            problem, problem_file, tol, nonneg, 0.0, 0.0, evaluate_plans, plan_options, plots
+        )
+        if criterion not in ("trajectory", "kkt"):
+            raise ConfigError(f"criterion must be 'trajectory' or 'kkt', got {criterion!r}")
+        self.width, self.widths = float(width), [float(w) for w in (widths or [])]
+        self.criterion, self.order = criterion, int(order)
+        self.scene_width = scene_width
+        self.alpha_nonneg, self.reg, self.orient = bool(alpha_nonneg), float(reg), orient
+
+    def build_cost(self, problem: Problem, demos: DemoSet) -> KernelCost:
+        return KernelCost(
+            demos.x, demos.y, self.width, order=self.order, scene_width=self.scene_width
+        )
+
+    def exact_fit(self):
+        d = self.train_demos
+        facts: dict[str, Any] = {}
+        if self.widths:
+            search = cross_validate_width(
+                self.problem,
+                d.x,
+                d.y,
+                self.widths,
+                criterion=self.criterion,
+                order=self.order,
+                scene_width=self.scene_width,
+                tol=self.tol,
+                alpha_nonneg=self.alpha_nonneg,
+                reg=self.reg,
+                orient=self.orient,
+                plan_options=self.plan_options,
+            )
+            self.cost.set_width(search.best)
+            facts["width_table"] = search.table()
+            facts["cv"] = search.to_dict()
+        res = fit_kernel(
+            self.cost,
+            self.problem,
+            tol=self.tol,
+            alpha_nonneg=self.alpha_nonneg,
+            reg=self.reg,
+            orient=self.orient,
+        )
+        self.fit_result = res
+        facts.update(
+            width=float(self.cost.width[0]),
+            method=res.method,
+            omega_loss=res.loss,
+            sign=res.sign,
+            centers=self.cost.num_centers,
+        )
+        return facts
+
+    def initial_guess(self, x0, y):
+        return self.cost.initial_guess(x0, y)
+
+    def write_plots(self, out: Path):
+        from .plots import plot_alpha
+
+        files = super().write_plots(out)
+        files["alpha"] = str(plot_alpha(self.cost.alpha.detach(), out / "alpha.png"))
+        return files
+
+
+class NeuralCostModule(KKTModule):
+    """An MLP squared-feature cost plus fixed known terms, trained by Adam on the KKT loss.
+
+    The problem's ``features`` are the fixed known terms (default: a unit acceleration
+    term when the list is empty), with weights ``fixed_weights``; they set the cost's scale
+    and keep the trivial zero cost out (see :mod:`torchikkt.costs.neural`).
+
+    Args:
+        problem, problem_file, tol, nonneg, lr, weight_decay, evaluate_plans, plan_options,
+            plots: see :class:`KKTModule`.
+        hidden, features, order, activation, structure, scene_inputs, init_scale, seed:
+            see :class:`~torchikkt.costs.neural.NeuralCost`.
+        fixed_weights: weights of the fixed terms (one value or one per term).
+        standardize: standardize the MLP inputs with the training demos' statistics.
+    """
+
+    def __init__(
+        self,
+        problem: ProblemSpec | None = None,
+        problem_file: str | None = None,
+        hidden: list[int] | None = None,
+        features: int = 4,
+        order: int = 1,
+        activation: str = "tanh",
+        structure: str = "mlp",
+        scene_inputs: bool = True,
+        init_scale: float = 0.1,
+        seed: int = 0,
+        fixed_weights: float | list[float] = 1.0,
+        standardize: bool = True,
+        tol: float = 1e-6,
+        nonneg: bool = False,
+        lr: float = 1e-2,
+        weight_decay: float = 0.0,
+        evaluate_plans: bool = True,
+        plan_options: dict[str, Any] | None = None,
+        plots: bool = True,
+    ) -> None:
+        super().__init__(
+            problem,
+            problem_file,
+            tol,
+            nonneg,
+            lr,
+            weight_decay,
+            evaluate_plans,
+            plan_options,
+            plots,
+        )
+        self.cost_options = {
+            "hidden": tuple(hidden) if hidden is not None else (64, 64),
+            "features": features,
+            "order": order,
+            "activation": activation,
+            "structure": structure,
+            "scene_inputs": scene_inputs,
+            "init_scale": init_scale,
+            "seed": seed,
+            "fixed_weights": fixed_weights,
+        }
+        self.standardize = bool(standardize)
+
+    def build_problem(self, demos: DemoSet) -> Problem:
+        feats, eqs, ineqs = self._build_terms()
+        if not feats:
+            from ..problem import Acceleration
+
+            feats = [Acceleration()]
+        return Problem(demos.T, demos.n, feats, eqs, ineqs, scene_dim=demos.p)
+
+    def build_cost(self, problem: Problem, demos: DemoSet) -> NeuralCost:
+        cost = NeuralCost(demos.T, demos.n, demos.p, fixed=problem.features, **self.cost_options)
+        if self.standardize:
+            cost.standardize(demos.x, demos.y)
+        return cost
+
+    def on_fit_start(self) -> None:
+        super().on_fit_start()
+        if "initial_train_kkt_loss" not in self.info and self.global_step == 0:
+            self.info["initial_train_kkt_loss"] = float(
+                self.full_kkt(self.train_demos, self._initial_cost()).mean()
+            )
+
+    def _initial_cost(self) -> NeuralCost:
+        cost = self.build_cost(self.problem, self.train_demos)
+        cost.load_state_dict(self._initial_cost_state)
+        return cost
+
+    def baseline_cost(self):
+        return self._initial_cost()
+
+    def write_plots(self, out: Path):
+        from .plots import plot_step_costs
+
+        files = super().write_plots(out)
+        with torch.no_grad():
+            sc = self.cost.step_costs(self.train_demos.x, self.train_demos.y)
+        files["step_costs"] = str(plot_step_costs(sc, self.cost.steps, out / "step_costs.png"))
+        return files
