@@ -1,0 +1,124 @@
+"""Quick versions of the paper-reproduction experiments (Sec. 6.1-6.3) run and meet thresholds."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+import torch
+
+from torchikkt.errors import ConfigError
+from torchikkt.reproduce import noise, point2d, time_profile
+from torchikkt.reproduce.common import format_table, write_rows
+
+
+@pytest.fixture(autouse=True)
+def _restore_threads():
+    threads = torch.get_num_threads()
+    yield
+    assert torch.get_num_threads() == threads, "an experiment left the thread count changed"
+
+
+def _load(path):
+    with open(path) as fh:
+        return json.load(fh)
+
+
+def test_point2d_quick(tmp_path):
+    out = tmp_path / "p2d"
+    rows = point2d.run(json_path=str(out / "rows.json"), out_dir=str(out), quick=True)
+    by = {(r["setting"], r["method"]): r for r in rows}
+    assert set(by) == {
+        (s, m) for s in point2d.SETTINGS for m in ("IKKT (feature)", "IKKT (kernel)", "CIOC")
+    }
+    for setting in point2d.SETTINGS:
+        ikkt, cioc = by[setting, "IKKT (feature)"], by[setting, "CIOC"]
+        kernel = by[setting, "IKKT (kernel)"]
+        # constraints hold to machine precision for both IKKT variants, not for CIOC
+        for r in (ikkt, kernel):
+            assert r["violation_train"] <= 1e-12 and r["violation_test"] <= 1e-12
+        assert cioc["violation_test"] > 1e3 * ikkt["violation_test"]
+        # IKKT generalizes better than CIOC (the paper's finding) and than the kernel
+        assert ikkt["error_test"] < cioc["error_test"]
+        assert ikkt["error_test"] < kernel["error_test"]
+    # with the teacher inside the feature span the references are reproduced exactly
+    exact = by["in-span", "IKKT (feature)"]
+    assert exact["error_train"] <= 1e-8 and exact["error_test"] <= 1e-8
+    assert exact["error_test"] < point2d.PAPER["IKKT (feature)"][1]
+    saved = _load(out / "rows.json")
+    assert len(saved) == len(rows)
+    for key in ("method", "error_train", "error_test", "violation_train", "violation_test"):
+        assert all(key in r for r in saved)
+    assert (out / "point2d_in-span.png").stat().st_size > 0
+    assert (out / "point2d_mismatch.png").stat().st_size > 0
+
+
+def test_time_profile_quick(tmp_path):
+    out = tmp_path / "tp"
+    rows = time_profile.run(json_path=str(out / "rows.json"), out_dir=str(out), quick=True)
+    by = {r["map"]: r for r in rows}
+    assert set(by) == {"direct", "rbf", "gaussian"}
+    assert [by[m]["params"] for m in ("direct", "rbf", "gaussian")] == [50, 30, 3]
+    direct = by["direct"]
+    assert direct["window_found"] and direct["window"] == [25, 30]
+    assert direct["profile_error"] <= 1e-6
+    for r in rows:
+        assert r["window_found"], r
+    assert 25.0 <= by["gaussian"]["mean"] <= 30.0
+    saved = _load(out / "rows.json")
+    for key in ("map", "params", "profile_error", "window_found"):
+        assert all(key in r for r in saved)
+    assert (out / "time_profile.png").stat().st_size > 0
+
+
+def test_noise_quick(tmp_path):
+    out = tmp_path / "nz"
+    rows = noise.run(json_path=str(out / "rows.json"), out_dir=str(out), quick=True)
+    by = {(r["variant"], r["sigma"]): r for r in rows}
+    assert by["ikkt", 0.0]["param_error"] <= 1e-6 and by["ikkt", 0.0]["success_rate"] == 1.0
+    assert by["gls", 0.0]["param_error"] <= 1e-6
+    # the paper's estimator degrades with noise; the Newton-step residual degrades much less
+    assert by["ikkt", 2e-5]["param_error"] > 0.3
+    assert by["gls", 2e-5]["param_error"] < 0.25 * by["ikkt", 2e-5]["param_error"]
+    assert by["gls", 2e-5]["trajectory_error"] < 0.01 * by["ikkt", 2e-5]["trajectory_error"]
+    assert by["gls", 2e-5]["success_rate"] == 1.0
+    saved = _load(out / "rows.json")
+    for key in ("variant", "sigma", "param_error", "success_rate"):
+        assert all(key in r for r in saved)
+    assert (out / "noise.png").stat().st_size > 0
+
+
+def test_fit_gls_recovers_exact_weights_and_rejects_constraints():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        setup = time_profile.make_setup()
+        cost = setup.cost("direct")
+        res = noise.fit_gls(cost, setup.problem, setup.x, setup.y)
+        assert noise.param_error(cost, setup.truth) <= 1e-6
+        assert math.isclose(float(res.weights.sum()), 1.0, rel_tol=1e-12)
+        x, y = point2d_demos()
+        with pytest.raises(ConfigError, match="unconstrained"):
+            noise.fit_gls(point2d_cost(), point2d.problem(), x, y)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def point2d_cost():
+    return point2d.SquaredFeatureCost(point2d.learner_features(), point2d.HORIZON, "shared")
+
+
+def point2d_demos():
+    x0, y = point2d.make_scenes(2)
+    return point2d.reference_motions(x0, y, "in-span"), y
+
+
+def test_common_table_and_json(tmp_path):
+    rows = [{"a": 1.23456789, "b": True, "c": None, "d": [1, 2.5]}, {"a": float("nan")}]
+    text = format_table(rows, ["a", "b", "c", "d"], title="t")
+    assert text.splitlines()[0] == "t"
+    assert "1.235" in text and "yes" in text and "nan" in text
+    path = write_rows(tmp_path / "x" / "rows.json", [{"v": torch.tensor([1.0]), "w": math.inf}])
+    assert _load(path) == [{"v": [1.0], "w": None}]
+    assert write_rows(None, rows) is None
