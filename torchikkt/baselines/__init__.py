@@ -2,12 +2,20 @@
 
 * :mod:`~torchikkt.baselines.cioc`: continuous inverse optimal control (Levine & Koltun 2012),
   the Laplace-approximated likelihood of the demos under a squared-feature cost.
+* :mod:`~torchikkt.baselines.blackbox`: black-box IOC, CMA-ES over the weights with the
+  forward planner inside (fitness: squared distance of plans to the demos; needs ``cma``).
+* :mod:`~torchikkt.baselines.dmp`: a discrete dynamic movement primitive.
 """
 
+from .blackbox import BlackBoxResult, fit_blackbox
 from .cioc import CIOCObjective, CIOCResult, fit_cioc
+from .dmp import DMP
 
 __all__ = [
+    "DMP",
+    "BlackBoxResult",
     "CIOCObjective",
     "CIOCResult",
+    "fit_blackbox",
     "fit_cioc",
 ]
