@@ -1,0 +1,813 @@
+"""Scenes and tasks of the robot experiments (paper Sec. 6.4-6.6): box sliding, door, drawer.
+
+Each builder returns a :class:`RobotTask`: the :class:`~torchikkt.problem.Problem` (candidate
+features, contact equalities, inequalities), the hidden ground-truth weights that the
+synthetic demonstrations are planned with, and the weight maps of the cost that inverse KKT
+learns. The paper recorded its box demos in simulation and its door and drawer demos on a
+real PR2 by kinesthetic teaching; here every demonstration is *planned* with hidden
+ground-truth weights (:func:`torchikkt.plan.make_demos`), so a learned cost can be checked
+against the cost that made the demos.
+
+Also here: what the three ``reproduce`` modules share beyond :mod:`.common` (feature design
+on the demos, contact violation, trajectory errors, one torch thread while running).
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+
+import torch
+
+from ..costs import LinearMap, SquaredFeatureCost
+from ..kkt import Projector, RankDeficientWarning, active_sets, fit_linear
+from ..plan import PlanOptions, PlanResult, make_demos, plan
+from ..problem import Linear, Problem, StateTarget, Term
+from ..problem.terms import Times
+from ..robot import (
+    AxisAlignment,
+    FixedDoF,
+    Frame,
+    Hinge,
+    JointLimits,
+    LinkFrame,
+    MovementDirection,
+    PlanarBody,
+    PointContact,
+    Position,
+    RelativeOrientation,
+    Robot,
+    RobotModelError,
+    SceneFrame,
+    SceneSlice,
+    Slide,
+    StateLayout,
+    design_table,
+    frame_poses,
+    shipped_urdf,
+)
+from ..robot.objects import homogeneous, rotation_about
+
+DT = torch.float64
+
+__all__ = [
+    "FEATURE_SCALE",
+    "PLAN_OPTIONS",
+    "AttachedHinge",
+    "AxisDots",
+    "Design",
+    "Learned",
+    "RobotTask",
+    "Scaled",
+    "arm_start_states",
+    "box_slide_task",
+    "box_start_states",
+    "contact_violation",
+    "design_cost",
+    "door_task",
+    "drawer_scenes",
+    "drawer_task",
+    "full_weights",
+    "weight_errors",
+    "learn_and_plan",
+    "one_thread",
+    "trajectory_error",
+]
+
+
+# ------------------------------------------------------------------------------ frames, terms
+class AttachedHinge(Frame):
+    """A body on a revolute joint mounted on another frame (a door handle on the door).
+
+    Pose: ``parent(x, y) · mount · Rot(axis, x[index])``.
+
+    Args:
+        name: frame name.
+        parent: the :class:`~torchikkt.robot.Frame` it is mounted on.
+        mount: ``(4, 4)`` pose of the joint in the parent frame.
+        index: state coordinate of the joint angle.
+        axis: ``(3,)`` joint axis in the mount frame.
+    """
+
+    def __init__(self, name: str, parent: Frame, mount, index: int, axis=(1.0, 0.0, 0.0)):
+        self.name, self.parent, self.index = name, parent, int(index)
+        self.mount = torch.as_tensor(mount, dtype=DT)
+        a = torch.as_tensor(axis, dtype=DT)
+        self.axis = a / a.norm()
+
+    def check(self, n: int) -> None:
+        self.parent.check(n)
+        if self.index >= n:
+            raise RobotModelError(
+                f"{self.name}: joint angle x[{self.index}] is out of range for n={n}"
+            )
+
+    def pose(self, x, y):
+        rot = rotation_about(self.axis, x[self.index])
+        local = homogeneous(rot, torch.zeros_like(rot[..., 0]))
+        return self.parent.pose(x, y) @ self.mount.to(x) @ local
+
+
+class AxisDots(Term):
+    """Dot products ``(R_body a_i) · (R_ref d_i)`` of body axes with reference axes.
+
+    Zero when each pair is perpendicular, with a full-rank Jacobian there, so it serves as
+    an orientation contact (equality) where :class:`~torchikkt.robot.AxisAlignment`'s
+    ``a·d - 1`` would have a vanishing gradient at the solution.
+
+    Args:
+        name: term name.
+        body: the :class:`~torchikkt.robot.Frame` of the body.
+        reference: the reference :class:`~torchikkt.robot.Frame`.
+        pairs: ``(body axis (3,), reference axis (3,))`` per output entry.
+        times: active steps.
+    """
+
+    def __init__(self, name: str, body: Frame, reference: Frame, pairs, *, times: Times = "all"):
+        super().__init__(name, order=0, dim=len(pairs), times=times)
+        self.frames = [body, reference]
+        self.a = torch.tensor([p[0] for p in pairs], dtype=DT)
+        self.d = torch.tensor([p[1] for p in pairs], dtype=DT)
+
+    def output_dim(self, n: int) -> int:
+        for f in self.frames:
+            f.check(n)
+        return super().output_dim(n)
+
+    def window(self, xw, y, t):
+        pb, pr = frame_poses(self.frames, xw[0], y)
+        a = self.a.to(xw) @ pb[:3, :3].transpose(0, 1)  # (k, 3) body axes in the world
+        d = self.d.to(xw) @ pr[:3, :3].transpose(0, 1)
+        return (a * d).sum(-1)
+
+
+class Scaled(Term):
+    """A term multiplied by a constant: ``s · φ`` (same name, window and steps).
+
+    The experiments scale every feature by :data:`FEATURE_SCALE`. A factor common to all
+    features multiplies the cost by ``s²`` and changes neither the normalized weights nor
+    any plan, but it keeps the inverse KKT QP well scaled (its solver tolerances are
+    absolute; with ``Σ w = 1`` spread over hundreds of weights the unscaled gradients are
+    ~1e-5 and the QP stops before it is exact).
+
+    Args:
+        term: the term to scale.
+        factor: ``s``.
+    """
+
+    def __init__(self, term: Term, factor: float) -> None:
+        super().__init__(term.name, order=term.order, dim=term.dim, times=term.times)
+        self.term, self.factor = term, float(factor)
+
+    def output_dim(self, n: int) -> int:
+        return self.term.output_dim(n)
+
+    def window(self, xw, y, t):
+        return self.factor * self.term.window(xw, y, t)
+
+
+FEATURE_SCALE = 100.0
+"""Common factor of all features (lengths in cm; see :class:`Scaled`)."""
+
+
+def _difference(name: str, n: int, order: int, indices=None, times: Times = "all") -> Linear:
+    """Scaled velocity (``order=1``) or acceleration (``order=2``) as a :class:`Linear` term."""
+    idx = list(range(n)) if indices is None else list(indices)
+    coef = {1: (-1.0, 1.0), 2: (1.0, -2.0, 1.0)}[order]
+    sel = torch.zeros(len(idx), n, dtype=DT)
+    sel[torch.arange(len(idx)), torch.tensor(idx)] = 1.0
+    C = FEATURE_SCALE * torch.cat([c * sel for c in coef], dim=1)
+    return Linear(name, C, order=order, times=times)
+
+
+def _target(name: str, indices, target, times: Times = "all") -> StateTarget:
+    """Scaled :class:`~torchikkt.problem.StateTarget`."""
+    return StateTarget(name, indices=indices, target=target, times=times, scale=FEATURE_SCALE)
+
+
+def _scaled(term: Term) -> Scaled:
+    return Scaled(term, FEATURE_SCALE)
+
+
+# ------------------------------------------------------------------------------ the task type
+@dataclass
+class RobotTask:
+    """A robot skill: problem, hidden weights, learned-cost maps, scenes.
+
+    Attributes:
+        name: task name.
+        problem: horizon, state size, candidate features and constraints.
+        layout: the :class:`~torchikkt.robot.StateLayout` of the state.
+        truth: feature name -> ``(R_i,)`` hidden ground-truth weights (zero where a
+            candidate feature is not part of the true cost).
+        weights: feature name -> ``"direct"`` (one weight per step) or ``"shared"`` (one
+            weight for all steps): the learned cost's weight maps (:func:`design_cost`
+            drops the steps the demos cannot inform).
+        contacts: names of the contact equalities (for :func:`contact_violation`).
+        steps: named time steps of the task (contact start, unlock, ...).
+        info: task constants for reporting (tolerances, geometry).
+    """
+
+    name: str
+    problem: Problem
+    layout: StateLayout
+    truth: dict[str, torch.Tensor]
+    weights: dict[str, str]
+    contacts: tuple[str, ...]
+    steps: dict[str, int] = field(default_factory=dict)
+    info: dict = field(default_factory=dict)
+
+    @property
+    def features(self) -> list[Term]:
+        return self.problem.features
+
+    def truth_cost(self) -> SquaredFeatureCost:
+        """The hidden cost the demos are planned with (direct weights per active step)."""
+        cost = SquaredFeatureCost(self.features, self.problem.horizon, "direct")
+        for f in self.features:
+            cost.maps[f.name].set_params(self.truth[f.name])
+        return cost
+
+    def truth_weights(self) -> torch.Tensor:
+        """All hidden slot weights normalized to ``Σ w = 1``, ``(E,)``."""
+        w = torch.cat([self.truth[f.name] for f in self.features])
+        return w / w.sum()
+
+    def demos(self, x0: torch.Tensor, y: torch.Tensor, names: Sequence[str] | None = None):
+        """Plan demonstrations with the hidden weights (raises if one does not converge)."""
+        return make_demos(
+            self.truth_cost(),
+            self.problem,
+            x0,
+            y,
+            names=names,
+            x_names=tuple(self.layout.coordinate_names),
+            options=PLAN_OPTIONS,
+        )
+
+    def plan(self, cost, x0: torch.Tensor, y: torch.Tensor) -> PlanResult:
+        """Plan scenes with ``cost`` from start states ``x0 (B, n)`` (no warning)."""
+        return plan(cost, self.problem, x0, y, PLAN_OPTIONS)
+
+
+PLAN_OPTIONS = PlanOptions(warn=False, mu_init=0.1, max_iterations=400)
+"""Planner options of all robot experiments: the defaults except a small initial penalty, at
+most 400 Gauss-Newton steps per scene, and no warning (the status is reported). With the
+default ``mu_init=1e3`` the first inner loops crawl along the constraints: on the door task
+80-290 steps per scene instead of 27-60 with ``mu_init=0.1`` (and ``mu_init=1`` stalls on
+one door scene); on the box task 0.1 is 2x faster than 1 or 10."""
+
+
+def _weights(
+    features: Sequence[Term], horizon: int, spec: Mapping[str, tuple[Sequence[int] | str, float]]
+) -> dict[str, torch.Tensor]:
+    """Hidden weights per feature from ``{name: (steps | "all", value)}`` (others zero)."""
+    out = {}
+    for f in features:
+        active = f.steps(horizon).tolist()
+        w = torch.zeros(len(active), dtype=DT)
+        if f.name in spec:
+            steps, value = spec[f.name]
+            chosen = active if steps == "all" else list(steps)
+            for s in chosen:
+                w[active.index(int(s))] = float(value)
+        out[f.name] = w
+    return out
+
+
+def _frame(rot: torch.Tensor | None = None, pos=(0.0, 0.0, 0.0)) -> torch.Tensor:
+    rot = torch.eye(3, dtype=DT) if rot is None else rot
+    return homogeneous(rot, torch.as_tensor(pos, dtype=DT))
+
+
+# ------------------------------------------------------------------------------ box sliding
+BOX_HALF = (0.05, 0.05, 0.03)
+"""Half extents of the box (m); its centre is ``BOX_HALF[2]`` above the table."""
+
+
+def box_slide_task(
+    horizon: int = 40, contact_step: int | None = None, extra_candidates: bool = True
+) -> RobotTask:
+    """The box-sliding skill of Sec. 6.4 with the shipped 10-DoF two-finger hand.
+
+    State ``x (13,)``: the hand's joints (base x, y, z, yaw, three joints per finger), then
+    the box's planar pose ``(x, y, θ)``. Scene ``y (3,)``: the target box pose.
+    Until the contact step the box stands still (:class:`~torchikkt.robot.FixedDoF`); from
+    then on both fingertips touch fixed points on the box's back face
+    (:class:`~torchikkt.robot.PointContact`, 5 independent rows: the fingertips share the
+    palm's height) and the box may move only forward within a friction-like cone
+    (:class:`~torchikkt.robot.MovementDirection`, an inequality).
+
+    The 13 candidate features carry one weight per time step each (``13 T`` parameters,
+    520 for ``T = 40``). The hidden cost uses 7 of them, the relevant features the paper
+    names: ``acc`` (transition), ``posBox``/``vecBox`` (box pose relative to the target at
+    the end), ``posFinger1/2`` (fingertips behind the box before contact), ``posHand`` and
+    ``vecHand`` (palm relative to the box while sliding). The other six (``vel``, palm and
+    fingertips relative to the target, palm height, finger posture) have weight 0.
+
+    Args:
+        horizon: ``T``.
+        contact_step: first step in contact (``3 T / 8`` by default).
+        extra_candidates: include the five zero-weight task-space candidates (palm and
+            fingertips relative to the target, palm height, finger posture); without them
+            8 features remain (faster, for tests).
+    """
+    hand = Robot(shipped_urdf("hand2f"))
+    ax, _, az = BOX_HALF
+    box = PlanarBody("box", height=az)
+    layout = StateLayout(hand, [box])
+    n, T = layout.dim, int(horizon)
+    tc = int(contact_step) if contact_step is not None else max(4, (3 * T) // 8)
+    bi = layout.indices("box")
+    f1, f2 = layout.frame("f1_tip"), layout.frame("f2_tip")
+    palm, bf = layout.frame("hand"), layout.frame("box")
+    target = SceneFrame(PlanarBody("target", height=az), SceneSlice(0, 3))
+    contact = list(range(tc, T + 1))
+    slide = list(range(tc + 1, T + 1))
+    tip = 0.035
+    equalities = [
+        PointContact("contact1", f1, bf, point_b=(-ax, tip, 0.0), times=contact),
+        PointContact("contact2", f2, bf, point_b=(-ax, -tip, 0.0), coords=(0, 1), times=contact),
+        FixedDoF("box_still", bi, times=list(range(1, tc + 1))),
+    ]
+    inequalities = [
+        MovementDirection("push", bi[:2], (1.0, 0.0, 0.0), frame=bf, lateral=0.5, times=slide)
+    ]
+    robot = layout.indices("robot")
+    fingers = robot[4:]
+    nominal = torch.tensor([0.2, -0.2, 0.0, -0.2, 0.2, 0.0], dtype=DT)
+    features: list[Term] = [
+        _difference("acc", n, 2),
+        _difference("vel", n, 1, robot),
+        _scaled(Position("posFinger1", f1, relative_to=bf, target=(-ax - 0.04, tip, 0.0))),
+        _scaled(Position("posFinger2", f2, relative_to=bf, target=(-ax - 0.04, -tip, 0.0))),
+        _scaled(Position("posHand", palm, relative_to=bf, target=(-0.2, 0.0, 0.0))),
+        _scaled(RelativeOrientation("vecHand", palm, bf)),
+        _scaled(Position("posBox", bf, relative_to=target)),
+        _scaled(RelativeOrientation("vecBox", bf, target)),
+        _scaled(Position("posHandTarget", palm, relative_to=target, target=(-0.2, 0.0, 0.0))),
+        _scaled(Position("posFinger1Target", f1, relative_to=target, target=(-ax, tip, 0.0))),
+        _scaled(Position("posFinger2Target", f2, relative_to=target, target=(-ax, -tip, 0.0))),
+        _scaled(Position("handHeight", palm, coords=(2,), target=(az,))),
+        _target("fingerPosture", fingers, nominal),
+    ]
+    if not extra_candidates:
+        features = features[:8]
+    problem = Problem(T, n, features, equalities, inequalities, scene_dim=3)
+    truth = _weights(
+        features,
+        T,
+        {
+            "acc": ("all", 1.0),
+            "posFinger1": ([tc - 3], 30.0),
+            "posFinger2": ([tc - 3], 30.0),
+            "posHand": (slide, 0.3),
+            "vecHand": (slide, 0.03),
+            "posBox": ([T], 300.0),
+            "vecBox": ([T], 30.0),
+        },
+    )
+    return RobotTask(
+        name="box-slide",
+        problem=problem,
+        layout=layout,
+        truth=truth,
+        weights={f.name: "direct" for f in features},
+        contacts=("contact1", "contact2"),
+        steps={"contact": tc, "pre_contact": tc - 3},
+        info={"box_half": BOX_HALF},
+    )
+
+
+BOX_HAND_START = (-0.32, 0.0, BOX_HALF[2], 0.0, 0.2, -0.2, 0.0, -0.2, 0.2, 0.0)
+"""Start of the hand's joints in every box scene (palm at the box's mid height)."""
+
+
+def box_start_states(box_poses: Sequence[Sequence[float]]) -> torch.Tensor:
+    """Start states ``(B, 13)``: the hand at :data:`BOX_HAND_START`, the box at each pose."""
+    hand = torch.tensor(BOX_HAND_START, dtype=DT)
+    poses = torch.as_tensor(box_poses, dtype=DT).reshape(-1, 3)
+    return torch.cat([hand.expand(poses.shape[0], -1), poses], dim=1)
+
+
+# ------------------------------------------------------------------------------ door
+DOOR_HINGE = (0.80, -0.35, 0.0)
+"""World position of the door's hinge axis (vertical)."""
+HANDLE_PIVOT = (-0.05, 0.38, 0.55)
+"""Handle pivot in the door frame: 5 cm in front of the panel, near the free edge."""
+GRASP = (0.0, -0.07, 0.0)
+"""Grasp point on the lever, in the handle frame (the lever points towards the hinge)."""
+TOOL = (0.0, 0.0, 0.10)
+"""Tool point of the gripper in the ``ee`` frame (10 cm beyond the flange)."""
+UNLOCK = 0.5
+"""Handle angle (rad) that unlocks the door."""
+ARM_HOME = (0.0, 0.1, 0.0, -1.9, 0.0, -0.3, 0.0)
+"""Arm configuration the door and drawer scenes start near (gripper forward, elbow bent)."""
+
+
+def door_task(horizon: int = 30, grasp_step: int | None = None, unlock_step: int | None = None):
+    """The door-opening skill of Sec. 6.5 with the shipped 7-DoF arm (iiwa7).
+
+    State ``x (9,)``: seven arm joints, the door angle (a :class:`~torchikkt.robot.Hinge`
+    about the vertical axis at :data:`DOOR_HINGE`; positive opens towards the robot), the
+    handle angle (a lever on the door, :class:`AttachedHinge`, turning about the door's
+    normal). Scene ``y (1,)``: the target door angle. Phases: approach; grasp at
+    ``grasp_step``; turn the handle down to :data:`UNLOCK` by ``unlock_step`` while the
+    door is locked (FixedDoF); pull the door open while the handle is held (FixedDoF). The
+    grasp holds from ``grasp_step`` to ``T``: the tool point on the lever's grasp point
+    (3 rows) and the gripper's y axis along the lever (2 rows of :class:`AxisDots`), so the
+    gripper may still roll about the lever. Joint limits are inequalities.
+
+    Candidate features (time-localized ones with one weight per step, the others shared):
+    ``acc``, ``vel``, ``posture``, ``preGraspPos``/``preGraspOri`` (gripper 8 cm in front of
+    the lever, aligned with it), ``handleTurn`` (handle at the unlock angle), ``eeOri``
+    (gripper x axis pointing down), ``doorTarget`` (door at the target angle),
+    ``eeHeight`` (tool at the handle's height).
+
+    Args:
+        horizon: ``T``.
+        grasp_step: first step of the grasp (``T / 3`` by default).
+        unlock_step: step at which the handle is unlocked (``grasp_step + T / 5``).
+    """
+    arm = Robot(shipped_urdf("iiwa7"))
+    door = Hinge("door", frame=_frame(None, DOOR_HINGE))
+    layout = StateLayout(arm, [door], extra=[("handle", 1)])
+    n, T = layout.dim, int(horizon)
+    t1 = int(grasp_step) if grasp_step is not None else max(3, T // 3)
+    t2 = int(unlock_step) if unlock_step is not None else t1 + max(2, T // 5)
+    di, hi, robot = layout.indices("door"), layout.indices("handle"), layout.indices("robot")
+    ee = LinkFrame(arm, "ee", robot)
+    handle = AttachedHinge("handle", layout.frame("door"), _frame(None, HANDLE_PIVOT), hi[0])
+    grasp = list(range(t1, T + 1))
+    lever = [((0.0, 1.0, 0.0), (1.0, 0.0, 0.0)), ((0.0, 1.0, 0.0), (0.0, 0.0, 1.0))]
+    equalities = [
+        PointContact("grasp", ee, handle, point_a=TOOL, point_b=GRASP, times=grasp),
+        AxisDots("graspAxis", ee, handle, lever, times=grasp),
+        FixedDoF("doorLocked", di, times=list(range(1, t2 + 1))),
+        FixedDoF("handleStill", hi, times=list(range(1, t1 + 1)) + list(range(t2 + 1, T + 1))),
+    ]
+    inequalities = [JointLimits("limits", arm, robot, margin=0.02)]
+    pre = (GRASP[0] - 0.08, GRASP[1], GRASP[2])
+    approach = lever + [((0.0, 0.0, 1.0), (0.0, 1.0, 0.0))]
+    features: list[Term] = [
+        _difference("acc", n, 2),
+        _difference("vel", n, 1),
+        _target("posture", robot, ARM_HOME),
+        _scaled(Position("preGraspPos", ee, point=TOOL, relative_to=handle, target=pre)),
+        _scaled(AxisDots("preGraspOri", ee, handle, approach)),
+        _target("handleTurn", hi, [UNLOCK]),
+        _scaled(AxisAlignment("eeOri", ee, (1.0, 0.0, 0.0), (0.0, 0.0, -1.0))),
+        _target("doorTarget", di, (0, 1)),
+        _scaled(Position("eeHeight", ee, point=TOOL, coords=(2,), target=(HANDLE_PIVOT[2],))),
+    ]
+    problem = Problem(T, n, features, equalities, inequalities, scene_dim=1)
+    opening = list(range(t2 + 1, T + 1))
+    truth = _weights(
+        features,
+        T,
+        {
+            "acc": ("all", 1.0),
+            "preGraspPos": ([t1 - 3], 20.0),
+            "preGraspOri": ([t1 - 3], 2.0),
+            "handleTurn": ([t2], 100.0),
+            "eeOri": (opening, 0.05),
+            "doorTarget": ([T], 100.0),
+        },
+    )
+    direct = ("preGraspPos", "preGraspOri", "handleTurn", "eeOri", "doorTarget", "eeHeight")
+    weights = {f.name: ("direct" if f.name in direct else "shared") for f in features}
+    return RobotTask(
+        name="door",
+        problem=problem,
+        layout=layout,
+        truth=truth,
+        weights=weights,
+        contacts=("grasp", "graspAxis"),
+        steps={"grasp": t1, "unlock": t2},
+        info={"unlock_angle": UNLOCK},
+    )
+
+
+def arm_start_states(arm_offsets: Sequence[Sequence[float]], extra: Sequence[float] = ()):
+    """Start states ``(B, 7 + len(extra))``: :data:`ARM_HOME` plus each offset, then ``extra``."""
+    off = torch.as_tensor(arm_offsets, dtype=DT).reshape(-1, 7)
+    arm = torch.tensor(ARM_HOME, dtype=DT) + off
+    tail = torch.tensor(list(extra), dtype=DT).expand(arm.shape[0], -1)
+    return torch.cat([arm, tail], dim=1)
+
+
+# ------------------------------------------------------------------------------ drawer
+DRAWER_X = 0.80
+"""x of the closed drawer fronts (m)."""
+DRAWER_HEIGHTS = (0.30, 0.45, 0.60, 0.75)
+"""Heights of the four drawers of the shelf (m)."""
+DRAWER_OPEN = 0.15
+"""How far every drawer is open at the start (m)."""
+
+
+def drawer_task(horizon: int = 30, contact_step: int | None = None) -> RobotTask:
+    """The drawer-closing skill of Sec. 6.6 with the shipped 7-DoF arm (iiwa7).
+
+    State ``x (8,)``: seven arm joints and the drawer opening (a
+    :class:`~torchikkt.robot.Slide` along ``-x`` whose closed front sits at ``y[0:3]``).
+    Scene ``y (3,)``: the drawer front's closed position, so one cost serves every drawer.
+    Two constraints: the drawer stands still until the contact step (FixedDoF), then the tool
+    point stays on the drawer front (PointContact). Nine candidate features (one weight per
+    step each): ``acc``, ``vel``, ``prePush`` (tool 6 cm in front of the drawer before
+    contact), ``pushDir`` (gripper axis along the push), ``closed`` (drawer opening 0),
+    ``posture``, ``eeHeight`` (tool at the drawer's height), ``drawerVel``, ``eeRetreat``
+    (tool 10 cm in front of the drawer).
+
+    Args:
+        horizon: ``T``.
+        contact_step: first step in contact (``T / 3`` by default).
+    """
+    arm = Robot(shipped_urdf("iiwa7"))
+    drawer = Slide("drawer", axis=(-1.0, 0.0, 0.0), base_offset=SceneSlice(0, 3))
+    layout = StateLayout(arm, [drawer])
+    n, T = layout.dim, int(horizon)
+    tc = int(contact_step) if contact_step is not None else max(3, T // 3)
+    di, robot = layout.indices("drawer"), layout.indices("robot")
+    ee, front = LinkFrame(arm, "ee", robot), layout.frame("drawer")
+    equalities = [
+        FixedDoF("drawerStill", di, times=list(range(1, tc + 1))),
+        PointContact("contact", ee, front, point_a=TOOL, times=list(range(tc, T + 1))),
+    ]
+    tool = {"point": TOOL, "relative_to": front}
+    features: list[Term] = [
+        _difference("acc", n, 2),
+        _difference("vel", n, 1),
+        _scaled(Position("prePush", ee, **tool, target=(-0.06, 0.0, 0.0))),
+        _scaled(AxisAlignment("pushDir", ee, (0.0, 0.0, 1.0), (1.0, 0.0, 0.0))),
+        _target("closed", di, [0.0]),
+        _target("posture", robot, ARM_HOME),
+        _scaled(Position("eeHeight", ee, **tool, coords=(2,), target=(0.0,))),
+        _difference("drawerVel", n, 1, di),
+        _scaled(Position("eeRetreat", ee, **tool, target=(-0.1, 0.0, 0.0))),
+    ]
+    problem = Problem(T, n, features, equalities, scene_dim=3)
+    truth = _weights(
+        features,
+        T,
+        {
+            "acc": ("all", 1.0),
+            "prePush": ([tc - 3], 20.0),
+            "pushDir": (list(range(tc - 3, T + 1)), 0.5),
+            "closed": ([T], 100.0),
+        },
+    )
+    return RobotTask(
+        name="drawer",
+        problem=problem,
+        layout=layout,
+        truth=truth,
+        weights={f.name: "direct" for f in features},
+        contacts=("contact",),
+        steps={"contact": tc},
+        info={"heights": DRAWER_HEIGHTS, "open": DRAWER_OPEN},
+    )
+
+
+def drawer_scenes(heights: Sequence[float], arm_offsets=None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Start states ``(B, 8)`` (drawer open by :data:`DRAWER_OPEN`) and scenes ``y (B, 3)``."""
+    offsets = torch.zeros(len(heights), 7) if arm_offsets is None else arm_offsets
+    x0 = arm_start_states(offsets, [DRAWER_OPEN])
+    y = torch.tensor([[DRAWER_X, 0.0, float(h)] for h in heights], dtype=DT)
+    return x0, y
+
+
+# ------------------------------------------------------------------------------ feature design
+@dataclass
+class Design:
+    """The learned cost's parametrization after feature design on the demos.
+
+    Attributes:
+        cost: the cost to learn, over the kept features and steps.
+        maps: feature name -> ``A (R_i, q_i)``, the selection of its kept weights.
+        kept: feature name -> kept steps.
+        equal: feature name -> steps where all demos agree (constraint candidates, Eq. 19).
+        inert: feature name -> steps whose gradient lies in the span of the equality
+            constraints on every demo (any weight there leaves the KKT residual unchanged).
+        candidates: number of candidate weights (one per feature and active step).
+        seconds: wall time of the design.
+    """
+
+    cost: SquaredFeatureCost
+    maps: dict[str, torch.Tensor]
+    kept: dict[str, list[int]]
+    equal: dict[str, list[int]]
+    inert: dict[str, list[int]]
+    candidates: int
+    seconds: float
+
+    def new_cost(self) -> SquaredFeatureCost:
+        """A fresh cost with the same parametrization (all parameters 1)."""
+        maps = {name: LinearMap(a.numpy()) for name, a in self.maps.items()}
+        return SquaredFeatureCost(self.cost.features, self.cost.horizon, maps)
+
+    @property
+    def parameters(self) -> int:
+        """Number of learned parameters ``ρ``."""
+        return int(self.cost.weight_matrix().shape[1])
+
+    def to_dict(self) -> dict:
+        return {
+            "candidates": self.candidates,
+            "parameters": self.parameters,
+            "kept": self.kept,
+            "equal": self.equal,
+            "inert": self.inert,
+            "seconds": self.seconds,
+        }
+
+
+def design_cost(task: RobotTask, x: torch.Tensor, y: torch.Tensor, tol: float = 1e-8) -> Design:
+    """Choose the learned cost's weights from the demos (Sec. 3.4).
+
+    Two kinds of candidate weights are dropped. (1) Steps where a candidate feature takes
+    the same value on every demo (:func:`~torchikkt.robot.design_table`, spread ≤ ``tol``):
+    the paper turns those into equality constraints. (2) *Inert* steps: the weight's gradient
+    column ``2 Jᵀφ`` lies in the span of the equality-constraint Jacobian on every demo
+    (e.g. a fingertip-to-box feature while the fingertip is held on the box, or the door
+    angle while the door is locked). Such a weight changes no KKT residual, so with
+    ``Σ w = 1`` the exact fit could put all the mass there and learn nothing; it has no
+    effect on any plan that satisfies the same constraints either.
+
+    Args:
+        task: the task (its candidate features and constraints).
+        x: ``(D, T+1, n)`` demos.
+        y: ``(D, p)`` scenes.
+        tol: spread below which demos count as equal.
+
+    Returns:
+        A :class:`Design`; ``design.cost`` maps ``ρ`` to the kept weights with
+        :class:`~torchikkt.costs.LinearMap` selections (dropped weights are 0).
+    """
+    start = time.perf_counter()
+    feats, horizon = task.features, task.problem.horizon
+    table = design_table(feats, x, y, tol=tol)
+    full = SquaredFeatureCost(feats, horizon, "direct")
+    columns = full.gradient_matrices(x, y)
+    sets = active_sets(task.problem, x, y)
+    inert = torch.ones(full.num_slots, dtype=torch.bool)
+    for g, active in zip(columns, sets):
+        dense = torch.as_tensor(g.toarray())
+        jac = active.jacobian[~active.inequality]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RankDeficientWarning)
+            basis = Projector(jac).basis.to(dense)
+        rest = dense - basis @ (basis.T @ dense)
+        norm = dense.norm(dim=0)
+        inert &= rest.norm(dim=0) <= 1e-8 * norm.clamp(min=1e-300)
+    kept, equal, dead, maps, used = {}, {}, {}, {}, []
+    offset = 0
+    for f, row in zip(feats, table.rows):
+        steps = f.steps(horizon).tolist()
+        flags = inert[offset : offset + len(steps)].tolist()
+        offset += len(steps)
+        equal[f.name] = [s for s in steps if s in row.equal_steps]
+        dead[f.name] = [s for s, b in zip(steps, flags) if b and s not in row.equal_steps]
+        keep = [i for i, s in enumerate(steps) if s not in equal[f.name] + dead[f.name]]
+        kept[f.name] = [steps[i] for i in keep]
+        if not keep:
+            continue
+        spec = (
+            task.weights.get(f.name, task.weights) if "type" not in task.weights else task.weights
+        )
+        shared = (spec if isinstance(spec, str) else spec.get("type")) == "shared"
+        if shared:
+            a = torch.zeros(len(steps), 1, dtype=DT)
+            a[keep, 0] = 1.0
+        else:
+            a = torch.zeros(len(steps), len(keep), dtype=DT)
+            a[keep, torch.arange(len(keep))] = 1.0
+        maps[f.name] = a
+        used.append(f)
+    cost = SquaredFeatureCost(used, horizon, {k: LinearMap(a.numpy()) for k, a in maps.items()})
+    seconds = time.perf_counter() - start
+    return Design(cost, maps, kept, equal, dead, full.num_slots, seconds)
+
+
+def full_weights(task: RobotTask, cost: SquaredFeatureCost) -> torch.Tensor:
+    """Slot weights of ``cost`` over all of the task's candidate slots, ``Σ w = 1``, ``(E,)``."""
+    with torch.no_grad():
+        got = {f.name: w for f, w in zip(cost.features, cost.feature_weights())}
+    parts = [got.get(f.name, torch.zeros_like(task.truth[f.name])) for f in task.features]
+    w = torch.cat(parts).to(DT)
+    return w / w.sum()
+
+
+def weight_errors(task: RobotTask, cost: SquaredFeatureCost) -> dict[str, float]:
+    """Relative errors of a learned cost's weights against the hidden ones (both ``Σ w = 1``).
+
+    ``slot``: over all weights (one per feature and step); ``feature``: over the weight sums
+    per feature, which ignores how a feature's weight is spread over steps the constraints
+    make equivalent (e.g. a held handle angle counts the same on every step it is held).
+    """
+    got, truth = full_weights(task, cost), task.truth_weights()
+    sizes = [len(task.truth[f.name]) for f in task.features]
+    got_f = torch.stack([v.sum() for v in got.split(sizes)])
+    truth_f = torch.stack([v.sum() for v in truth.split(sizes)])
+    return {
+        "slot": float((got - truth).norm() / truth.norm()),
+        "feature": float((got_f - truth_f).norm() / truth_f.norm()),
+    }
+
+
+# ------------------------------------------------------------------------------ evaluation
+def contact_violation(task: RobotTask, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Largest ``|h|`` of the task's contact equalities per scene, ``(B,)``."""
+    with torch.no_grad():
+        cons = task.problem.evaluate_constraints(x, y, jacobian=False)
+    parts = [v.values.abs().flatten(1) for v in cons.equalities if v.term.name in task.contacts]
+    return torch.cat(parts, dim=1).amax(dim=1)
+
+
+def trajectory_error(x: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+    """``Σ_t ‖x_t - x̂_t‖²`` per trajectory, ``(B,)`` (the black-box fitness per demo)."""
+    return (x - reference).pow(2).sum(dim=(1, 2))
+
+
+@contextmanager
+def one_thread() -> Iterator[None]:
+    """Run with one torch thread (the ops are tiny; two threads only add contention)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+@dataclass
+class Learned:
+    """Demos, feature design, exact fit and plans of new scenes for one task (door, drawer).
+
+    Attributes:
+        demos: the planned demonstrations (:class:`~torchikkt.demos.DemoSet`).
+        design: the :class:`Design` of the learned cost (``design.cost`` holds the fit).
+        fit: the :class:`~torchikkt.kkt.FitResult`.
+        plans: the learned cost's plans of the demo scenes (when replanned), then of the
+            new scenes.
+        replanned: the number of demo scenes at the start of :attr:`plans`.
+        seconds: wall time per step (``demos``, ``design``, ``fit``, ``plans``).
+    """
+
+    demos: object
+    design: Design
+    fit: object
+    plans: PlanResult
+    replanned: int
+    seconds: dict[str, float]
+
+    @property
+    def train(self) -> slice:
+        """Scenes of :attr:`plans` that are demo scenes."""
+        return slice(0, self.replanned)
+
+    @property
+    def test(self) -> slice:
+        """Scenes of :attr:`plans` that are new scenes."""
+        return slice(self.replanned, None)
+
+
+def learn_and_plan(
+    task: RobotTask,
+    x0: torch.Tensor,
+    y: torch.Tensor,
+    x_test: torch.Tensor,
+    y_test: torch.Tensor,
+    replan_demos: bool = True,
+) -> Learned:
+    """Plan demos with the hidden cost, design and fit the learned cost, plan new scenes.
+
+    The new scenes (and the demo scenes, when ``replan_demos``) are planned with the learned
+    cost in one batch, from their start states (the same initial guess the demos were
+    planned from).
+
+    Args:
+        task: the task.
+        x0: ``(D, n)`` start states of the demos.
+        y: ``(D, p)`` their scenes.
+        x_test: ``(B, n)`` start states of the new scenes.
+        y_test: ``(B, p)`` their scenes.
+        replan_demos: also plan the demo scenes with the learned cost.
+    """
+    seconds = {}
+    start = time.perf_counter()
+    demos = task.demos(x0, y, names=[f"demo{i}" for i in range(len(y))])
+    seconds["demos"] = time.perf_counter() - start
+    design = design_cost(task, demos.x, demos.y)
+    seconds["design"] = design.seconds
+    start = time.perf_counter()
+    fit = fit_linear(design.cost, task.problem, demos.x, demos.y, nonneg=True)
+    seconds["fit"] = time.perf_counter() - start
+    start = time.perf_counter()
+    if replan_demos:
+        x_test, y_test = torch.cat([x0, x_test]), torch.cat([y, y_test])
+    plans = task.plan(design.cost, x_test, y_test)
+    seconds["plans"] = time.perf_counter() - start
+    return Learned(demos, design, fit, plans, len(y) if replan_demos else 0, seconds)
