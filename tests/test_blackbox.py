@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import math
 import sys
 
@@ -16,6 +17,10 @@ from torchikkt.problem import Acceleration, FinalState, Problem, StateTarget
 
 DT = torch.float64
 T = 8
+needs_cma = pytest.mark.skipif(
+    importlib.util.find_spec("cma") is None,
+    reason="needs the optional 'cma' (torchikkt[baselines])",
+)
 
 
 @pytest.fixture(scope="module")
@@ -51,6 +56,7 @@ def _fitness(cost, point) -> float:
     return float((res.x - demos.x).pow(2).sum())
 
 
+@needs_cma
 def test_cma_improves_on_the_initial_weights(point):
     features, problem, demos = point
     start = SquaredFeatureCost(features, T, "shared")
@@ -73,6 +79,7 @@ def test_cma_improves_on_the_initial_weights(point):
     assert set(res.to_dict()) >= {"fitness", "evaluations", "iterations", "seconds", "stop_reason"}
 
 
+@needs_cma
 def test_budget_stops_after_at_least_one_evaluation(point):
     _, res = _fit(point, budget_seconds=1e-6)
     assert res.stop_reason == "budget_seconds"
@@ -80,6 +87,7 @@ def test_budget_stops_after_at_least_one_evaluation(point):
     assert math.isfinite(res.fitness)
 
 
+@needs_cma
 def test_same_seed_same_run(point):
     _, a = _fit(point, max_evaluations=12, popsize=4, seed=7)
     _, b = _fit(point, max_evaluations=12, popsize=4, seed=7)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 
 import pytest
@@ -31,6 +32,10 @@ def _load(path):
         return json.load(fh)
 
 
+@pytest.mark.skipif(
+    importlib.util.find_spec("cma") is None,
+    reason="needs the optional 'cma' (torchikkt[baselines])",
+)
 def test_box_slide_quick(tmp_path):
     rows = box_slide.run(json_path=str(tmp_path / "rows.json"), out_dir=str(tmp_path), quick=True)
     by = {r["method"]: r for r in rows}
@@ -79,6 +84,7 @@ def test_drawer_quick(tmp_path):
     for r in rows:
         assert r["success"], r
         assert r["final_drawer_error"] <= drawer.CLOSED_TOL
+        assert r["final_door_angle_error"] == r["final_drawer_error"]
         assert r["contact_violation"] <= 1e-6
     details = _load(tmp_path / "drawer-details.json")[0]
     assert len(details["features"]) == 9 and len(details["constraints"]) == 2

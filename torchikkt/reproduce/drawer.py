@@ -80,8 +80,9 @@ def run(
         quick: a small version for the test suite (``T = 15``).
 
     Returns:
-        One row per drawer (all four): ``scene``, ``success``, ``final_drawer_error``
-        (remaining opening, m), ``contact_violation`` (m), and ``height``, ``train``
+        One row per drawer (all four): ``scene``, ``success``, ``final_door_angle_error``
+        (the door table's key: here the remaining opening, m; also as
+        ``final_drawer_error``), ``contact_violation`` (m), and ``height``, ``train``
         (whether it was demonstrated), ``status``.
     """
     with one_thread():
@@ -107,6 +108,9 @@ def _run(json_path, out: Path, quick: bool) -> list[dict]:
             {
                 "scene": f"drawer {k + 1}",
                 "success": ok,
+                # The door experiment's key, so both tables share one JSON shape; for a
+                # drawer it is the final error of its DoF (remaining opening, m).
+                "final_door_angle_error": float(err[k]),
                 "final_drawer_error": float(err[k]),
                 "contact_violation": float(viol[k]),
                 "height": h,
