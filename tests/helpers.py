@@ -7,9 +7,11 @@ from solving the KKT linear system of the (quadratic) forward problem directly.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+import pytest
 import torch
 
 from torchikkt.costs import SquaredFeatureCost
@@ -326,6 +328,18 @@ def point_problem(kind: str, features: Sequence[Term] | None = None) -> Problem:
     return Problem(HORIZON, STATE_DIM, feats, eqs, ineqs, scene_dim=SCENE_DIM)
 
 
+def flipped_problem() -> Problem:
+    """The wall as ``y[3] - x_4[0] ≤ 0``: active at the demos, but pulling the wrong way
+    (its least-squares multiplier is negative)."""
+    return Problem(
+        HORIZON,
+        STATE_DIM,
+        point_features(),
+        point_equalities(),
+        [wall("floor", sign=-1.0), point_inequalities()[1]],
+    )
+
+
 def point_scenes(count: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     """Random start states ``(D, 2)`` and scenes ``(D, 4)`` (the wall is set later)."""
     gen = torch.Generator().manual_seed(seed)
@@ -416,3 +430,16 @@ def identifiability(cost: SquaredFeatureCost, problem: Problem, x, y, tol: float
         blocks.append(ga.reshape(horizon * n, q_count))
     cost.set_parameter_vector(saved)
     return torch.linalg.svdvals(torch.cat(blocks))
+
+
+@pytest.fixture
+def restore_threads():
+    """Fail a test whose experiment leaves torch's thread count changed."""
+    threads = torch.get_num_threads()
+    yield
+    assert torch.get_num_threads() == threads, "an experiment left the thread count changed"
+
+
+def load_json(path):
+    with open(path) as fh:
+        return json.load(fh)

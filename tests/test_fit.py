@@ -23,15 +23,13 @@ from helpers import (
     STATE_DIM,
     TOL,
     assert_close,
+    flipped_problem,
     identifiability,
     make_optimal_demos,
     point_demos,
-    point_equalities,
     point_features,
-    point_inequalities,
     rel_err,
     set_hidden_weights,
-    wall,
 )
 from qpsolvers import Solution
 from torch.func import functional_call
@@ -183,17 +181,6 @@ def test_noisy_demos_fit_matches_kkt_loss(method):
     assert_close(res.loss, out.loss.item(), rtol=1e-8, atol=0)
     assert_close(res.residuals, out.residuals.detach(), rtol=1e-8, atol=1e-14)
     assert bool((res.weights >= -1e-12).all())
-
-
-def flipped_problem() -> Problem:
-    """The wall as ``y[3] - x_4[0] ≤ 0``: active at the demos with a negative multiplier."""
-    return Problem(
-        HORIZON,
-        STATE_DIM,
-        point_features(),
-        point_equalities(),
-        [wall("floor", sign=-1.0), point_inequalities()[1]],
-    )
 
 
 def test_nonneg_changes_the_fit_when_the_multiplier_would_be_negative():

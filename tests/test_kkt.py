@@ -18,6 +18,7 @@ from helpers import (
     active_rows,
     affine_model,
     assert_close,
+    flipped_problem,
     make_optimal_demos,
     point_demos,
     point_equalities,
@@ -27,7 +28,6 @@ from helpers import (
     point_scenes,
     set_hidden_weights,
     trajectory,
-    wall,
 )
 from torch import nn
 from torch.func import functional_call
@@ -262,17 +262,6 @@ def test_rank_deficient_active_set_warns_and_keeps_the_residual():
 # --------------------------------------------------------------------------------------------
 # nonneg multipliers
 # --------------------------------------------------------------------------------------------
-
-
-def flipped_problem() -> Problem:
-    """The wall as ``y[3] - x_4[0] ≤ 0``: active at the demos, but pulling the wrong way."""
-    return Problem(
-        HORIZON,
-        STATE_DIM,
-        point_features(),
-        point_equalities(),
-        [wall("floor", sign=-1.0), point_inequalities()[1]],
-    )
 
 
 def test_nonneg_equals_plain_when_multipliers_are_already_nonneg():

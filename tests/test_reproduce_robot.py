@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import importlib.util
-import json
 
 import pytest
 import torch
+from helpers import load_json, restore_threads  # noqa: F401  (fixture)
 
 from torchikkt.reproduce import box_slide, door, drawer
 from torchikkt.reproduce.scenes import (
@@ -19,17 +19,7 @@ from torchikkt.reproduce.scenes import (
     drawer_task,
 )
 
-
-@pytest.fixture(autouse=True)
-def _restore_threads():
-    threads = torch.get_num_threads()
-    yield
-    assert torch.get_num_threads() == threads, "an experiment left the thread count changed"
-
-
-def _load(path):
-    with open(path) as fh:
-        return json.load(fh)
+pytestmark = pytest.mark.usefixtures("restore_threads")
 
 
 @pytest.mark.skipif(
@@ -50,11 +40,11 @@ def test_box_slide_quick(tmp_path):
     assert ikkt["test_contact_violation"] <= 1e-6
     assert bb["stop_reason"] == "budget_seconds" and bb["evaluations"] >= 1
     assert ikkt["seconds"] < bb["seconds"]
-    saved = _load(tmp_path / "rows.json")
+    saved = load_json(tmp_path / "rows.json")
     assert [r["method"] for r in saved] == ["inverse KKT", "black-box CMA-ES"]
     for key in ("method", "traj_error", "seconds", "outer_iterations"):
         assert all(key in r for r in saved)
-    details = _load(tmp_path / "box-slide-details.json")[0]
+    details = load_json(tmp_path / "box-slide-details.json")[0]
     assert details["design"]["parameters"] < details["design"]["candidates"]
     for name in ("box_paths.png", "box_weights.png", "box_fitness.png"):
         assert (tmp_path / name).stat().st_size > 0
@@ -67,10 +57,10 @@ def test_door_quick(tmp_path):
         assert r["success"], r
         assert r["final_door_angle_error"] <= door.ANGLE_TOL
         assert r["contact_violation"] <= 1e-6
-    saved = _load(tmp_path / "rows.json")
+    saved = load_json(tmp_path / "rows.json")
     for key in ("scene", "success", "final_door_angle_error", "contact_violation"):
         assert all(key in r for r in saved)
-    details = _load(tmp_path / "door-details.json")[0]
+    details = load_json(tmp_path / "door-details.json")[0]
     # while the door is locked its angle feature is inert (the FixedDoF rows span it)
     locked = list(range(1, details["steps"]["unlock"] + 1))
     assert details["design"]["inert"]["doorTarget"] == locked
@@ -86,7 +76,7 @@ def test_drawer_quick(tmp_path):
         assert r["final_drawer_error"] <= drawer.CLOSED_TOL
         assert r["final_door_angle_error"] == r["final_drawer_error"]
         assert r["contact_violation"] <= 1e-6
-    details = _load(tmp_path / "drawer-details.json")[0]
+    details = load_json(tmp_path / "drawer-details.json")[0]
     assert len(details["features"]) == 9 and len(details["constraints"]) == 2
     # on the demonstrated drawers the learned cost gives back the demos
     assert max(details["demo_scene_traj_error"]) < 1e-8

@@ -2,27 +2,17 @@
 
 from __future__ import annotations
 
-import json
 import math
 
 import pytest
 import torch
+from helpers import load_json, restore_threads  # noqa: F401  (fixture)
 
 from torchikkt.errors import ConfigError
 from torchikkt.reproduce import noise, point2d, time_profile
 from torchikkt.reproduce.common import format_table, write_rows
 
-
-@pytest.fixture(autouse=True)
-def _restore_threads():
-    threads = torch.get_num_threads()
-    yield
-    assert torch.get_num_threads() == threads, "an experiment left the thread count changed"
-
-
-def _load(path):
-    with open(path) as fh:
-        return json.load(fh)
+pytestmark = pytest.mark.usefixtures("restore_threads")
 
 
 def test_point2d_quick(tmp_path):
@@ -46,7 +36,7 @@ def test_point2d_quick(tmp_path):
     exact = by["in-span", "IKKT (feature)"]
     assert exact["error_train"] <= 1e-8 and exact["error_test"] <= 1e-8
     assert exact["error_test"] < point2d.PAPER["IKKT (feature)"][1]
-    saved = _load(out / "rows.json")
+    saved = load_json(out / "rows.json")
     assert len(saved) == len(rows)
     for key in ("method", "error_train", "error_test", "violation_train", "violation_test"):
         assert all(key in r for r in saved)
@@ -66,7 +56,7 @@ def test_time_profile_quick(tmp_path):
     for r in rows:
         assert r["window_found"], r
     assert 25.0 <= by["gaussian"]["mean"] <= 30.0
-    saved = _load(out / "rows.json")
+    saved = load_json(out / "rows.json")
     for key in ("map", "params", "profile_error", "window_found"):
         assert all(key in r for r in saved)
     assert (out / "time_profile.png").stat().st_size > 0
@@ -83,7 +73,7 @@ def test_noise_quick(tmp_path):
     assert by["gls", 2e-5]["param_error"] < 0.25 * by["ikkt", 2e-5]["param_error"]
     assert by["gls", 2e-5]["trajectory_error"] < 0.01 * by["ikkt", 2e-5]["trajectory_error"]
     assert by["gls", 2e-5]["success_rate"] == 1.0
-    saved = _load(out / "rows.json")
+    saved = load_json(out / "rows.json")
     for key in ("variant", "sigma", "param_error", "success_rate"):
         assert all(key in r for r in saved)
     assert (out / "noise.png").stat().st_size > 0
@@ -120,5 +110,5 @@ def test_common_table_and_json(tmp_path):
     assert text.splitlines()[0] == "t"
     assert "1.235" in text and "yes" in text and "nan" in text
     path = write_rows(tmp_path / "x" / "rows.json", [{"v": torch.tensor([1.0]), "w": math.inf}])
-    assert _load(path) == [{"v": [1.0], "w": None}]
+    assert load_json(path) == [{"v": [1.0], "w": None}]
     assert write_rows(None, rows) is None

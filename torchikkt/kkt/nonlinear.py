@@ -11,7 +11,7 @@ from ..costs.squared import SquaredFeatureCost
 from ..costs.weights import Gaussian
 from ..problem.problem import Problem
 from .loss import KKTLoss
-from .qp import FitResult, fit_linear
+from .qp import FitResult, _finish, fit_linear
 
 
 def _normalized_loss(loss_fn: KKTLoss, cost: SquaredFeatureCost) -> torch.Tensor:
@@ -113,28 +113,17 @@ def fit_nonlinear(
                 m.rho.div_(total)
         out = loss_fn(cost)
     flat = torch.cat([p.detach().reshape(-1) for p in cost.parameters()])
-    res = _finish_nonlinear(cost, flat, out, relevance, start)
-    return res
-
-
-def _finish_nonlinear(cost, flat, out, relevance, start) -> FitResult:
-    with torch.no_grad():
-        fw = {f.name: w.detach().clone() for f, w in zip(cost.features, cost.feature_weights())}
-    weights = torch.cat(list(fw.values()))
-    top = float(weights.max())
-    return FitResult(
-        weights=weights,
-        rho=flat,
-        feature_weights=fw,
-        steps={f.name: cost.weight_map(f.name).steps.long() for f in cost.features},
-        residuals=out.residuals.detach(),
-        loss=float(out.loss.detach()),
-        multipliers=[m.detach() for m in out.multipliers],
-        labels=out.labels,
-        relevant_features=[k for k, v in fw.items() if float(v.max()) > relevance * top],
-        status="optimal",
-        seconds=time.perf_counter() - start,
-        method="lbfgs",
+    return _finish(
+        cost,
+        flat,
+        out.residuals.detach(),
+        [m.detach() for m in out.multipliers],
+        out.labels,
+        "optimal",
+        relevance,
+        start,
+        "lbfgs",
+        set_params=False,
     )
 
 

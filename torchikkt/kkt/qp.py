@@ -109,7 +109,7 @@ class FitResult:
 
 def _finish(
     cost: SquaredFeatureCost,
-    rho: np.ndarray,
+    rho: np.ndarray | torch.Tensor,
     residuals: torch.Tensor,
     lams: list[torch.Tensor],
     labels,
@@ -119,8 +119,12 @@ def _finish(
     method: str,
     checks: tuple[float, float, float] = (float("nan"),) * 3,
     polished: bool = False,
+    set_params: bool = True,
 ) -> FitResult:
-    cost.set_parameter_vector(torch.tensor(rho))
+    """The :class:`FitResult` of a solution (written into ``cost`` when ``set_params``)."""
+    rho = torch.as_tensor(rho, dtype=torch.float64).detach().clone()
+    if set_params:
+        cost.set_parameter_vector(rho)
     with torch.no_grad():
         fw = {f.name: w.detach().clone() for f, w in zip(cost.features, cost.feature_weights())}
     weights = torch.cat(list(fw.values()))
@@ -128,7 +132,7 @@ def _finish(
     relevant = [k for k, v in fw.items() if float(v.max()) > relevance * top]
     return FitResult(
         weights=weights,
-        rho=torch.tensor(rho, dtype=torch.float64),
+        rho=rho,
         feature_weights=fw,
         steps={f.name: cost.weight_map(f.name).steps.long() for f in cost.features},
         residuals=residuals,
