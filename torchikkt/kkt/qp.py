@@ -242,6 +242,13 @@ def fit_linear(
             blocks.append(sp.hstack(parts, format="csc"))
             offset += sizes[d]
     M = sp.vstack(blocks, format="csc")
+    # Column equilibration: solve for z_s = z * col, so every variable's curvature is O(1).
+    # Gradient magnitudes differ by orders between features (and from the multipliers'
+    # columns), and PIQP's tolerances are absolute: unscaled, the weights of weakly curved
+    # features are found only to the tolerance's square root. w = A ρ = A_s ρ_s is unchanged.
+    col = _column_scale(M)
+    M = (M @ sp.diags(1.0 / col)).tocsc()
+    A_s = (A @ sp.diags(1.0 / col[:q_count])).tocsc()
     P = 2.0 * (M.T @ M).tocsc()
     lb = None
     if nonneg:
@@ -253,10 +260,12 @@ def fit_linear(
                 k += s.size
         if not (lb > -1e30).any():
             lb = None
+        else:
+            lb = np.where(lb > -1e30, lb * col, lb)
     pad = sp.csc_matrix((A.shape[0], n_var - q_count))
-    G = sp.hstack([-A, pad], format="csc")
+    G = sp.hstack([-A_s, pad], format="csc")
     h = np.zeros(A.shape[0])
-    ones_a = np.asarray(A.sum(axis=0)).ravel()
+    ones_a = np.asarray(A_s.sum(axis=0)).ravel()
     Aeq = sp.csc_matrix(np.concatenate([ones_a, np.zeros(n_var - q_count)])[None, :])
     beq = np.ones(1)
 
@@ -279,21 +288,21 @@ def fit_linear(
                 f"PIQP did not solve the inverse KKT QP ({n_var} variables): {status}; check "
                 f"for features that are zero on every demo or contradictory constraints"
             )
-        z_pol = _polish(M, A, Aeq, q_lin, sol, lb, q_count)
+        z_pol = _polish(M, A_s, Aeq, q_lin, sol, lb, q_count)
         return sol, (z_pol if z_pol is not None else sol.x), z_pol is not None
 
     q_lin = np.zeros(n_var)
     sol, z, polished = solve(q_lin)
     if sparsity is not None:
         for _ in range(dca_iterations):
-            w = np.maximum(A @ z[:q_count], 0.0)
+            w = np.maximum(A_s @ z[:q_count], 0.0)
             if sparsity == "l2":
                 grad_r = 2.0 * gamma * w
             else:
                 norm = np.sum(w**p) ** (1.0 / p)
                 ratio = float(z @ (P @ z)) / 2.0 / max(norm**2, 1e-300)
                 grad_r = ratio * 2.0 * norm ** (2.0 - p) * w ** (p - 1.0)
-            q_lin = np.concatenate([-(A.T @ grad_r), np.zeros(n_var - q_count)])
+            q_lin = np.concatenate([-(A_s.T @ grad_r), np.zeros(n_var - q_count)])
             sol, new, polished = solve(q_lin)
             moved = np.abs(new - z).max()
             z = new
@@ -309,6 +318,7 @@ def fit_linear(
             f"dual residual {dual:.2e} (tolerance {1e3 * eps:.1e}); the problem may be badly "
             f"scaled: rescale the features"
         )
+    z = z / col
     rho = z[:q_count]
     # Per-demo residual and multipliers from the least-squares elimination (or the QP's λ).
     w = A @ rho
@@ -342,6 +352,13 @@ def fit_linear(
         (primal, dual, gap),
         polished,
     )
+
+
+def _column_scale(M: sp.csc_matrix) -> np.ndarray:
+    """Euclidean column norms of ``M`` (1 for columns that vanish or are negligibly small)."""
+    col = np.sqrt(np.asarray(M.multiply(M).sum(axis=0), dtype=float).ravel())
+    top = float(col.max()) if col.size else 0.0
+    return np.where(col > 1e-12 * top, col, 1.0) if top > 0 else np.ones_like(col)
 
 
 def _polish(M, A, Aeq, q_lin, sol, lb, q_count: int, iterations: int = 6):
@@ -402,14 +419,41 @@ def _polish(M, A, Aeq, q_lin, sol, lb, q_count: int, iterations: int = 6):
         if key in seen:
             continue
         seen.add(key)
-        z = _solve_on_active(M, A, Aeq, q_lin, z0, lb, q_count, active_w, fixed, iterations)
-        if z is not None and objective(z) <= best_obj:
-            best, best_obj = z, objective(z)
+        # A primal active-set step: weights (multipliers) that the refined point pushes below
+        # their bound join the active set and the system is solved again. Without it a
+        # non-unique optimum is often left a hair (1e-11) outside the feasible set.
+        for _ in range(4):
+            solved = _solve_on_active(M, A, Aeq, q_lin, z0, lb, q_count, active_w, fixed, iterations)
+            if solved is None:
+                break
+            z, nu = solved
+            w_new = A @ z[:q_count]
+            low_w = np.nonzero(w_new < -1e-12 * max(float(np.abs(w_new).max()), 1.0))[0]
+            low_b = (
+                np.nonzero((lb > -1e30) & (z < lb - 1e-12))[0]
+                if lb is not None
+                else np.zeros(0, dtype=int)
+            )
+            if not len(low_w) and not len(low_b):
+                if objective(z) <= best_obj:
+                    best, best_obj = z, objective(z)
+                    # KKT certificate: ∇f = -Cᵀν, so the bounds' multipliers are -ν[1:]; all
+                    # of them >= 0 make this feasible point the QP's optimum: stop here.
+                    if nu.size <= 1 or nu[1:].max() <= 1e-9 * max(1.0, float(np.abs(nu).max())):
+                        return best
+                break
+            active_w = np.union1d(active_w, low_w)
+            fixed = np.union1d(fixed, low_b)
     return best
 
 
 def _solve_on_active(M, A, Aeq, q_lin, z0, lb, q_count, active_w, fixed, iterations):
-    """The equality-constrained least squares of one active set (see :func:`_polish`)."""
+    """The equality-constrained least squares of one active set (see :func:`_polish`).
+
+    Returns:
+        ``(z, ν)``, the refined point and the multipliers of the rows ``[Σw = 1, w_i = 0 for
+        active_w, z_j = lb_j for fixed]``, or ``None`` when the system cannot be solved.
+    """
     from scipy.sparse.linalg import splu
 
     n_var = len(z0)
@@ -444,7 +488,7 @@ def _solve_on_active(M, A, Aeq, q_lin, z0, lb, q_count, active_w, fixed, iterati
         format="csc",
     )
     try:
-        lu = splu(K, permc_spec="MMD_AT_PLUS_A")
+        lu = splu(K, permc_spec="COLAMD")
     except RuntimeError:
         return None
     z, nu = z0.copy(), np.zeros(c_rows)
@@ -456,10 +500,4 @@ def _solve_on_active(M, A, Aeq, q_lin, z0, lb, q_count, active_w, fixed, iterati
         z, nu = sol_k[m_rows : m_rows + n_var], sol_k[m_rows + n_var :]
     if np.abs(C @ z - e).max() > 1e-12:
         return None
-    w_new = A @ z[:q_count]
-    if w_new.min() < -1e-12 * max(float(np.abs(w_new).max()), 1.0):
-        return None
-    if lb is not None and np.any(z[lb > -1e30] < lb[lb > -1e30] - 1e-12):
-        return None
-
-    return z
+    return z, nu
