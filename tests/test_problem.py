@@ -221,6 +221,22 @@ def test_empty_times_give_empty_values_and_jacobian():
     assert tv.jacobian.rmatvec(tv.values).abs().sum() == 0
 
 
+@pytest.mark.parametrize("jacobian", [True, False])
+def test_empty_batch_gives_empty_values_for_every_term_kind(jacobian):
+    # The planner evaluates subsets of its scenes; a subset may be empty. A user Function
+    # (traced by vmap) used to fail there with a reshape error.
+    x, y = batch()
+    fn = Function("user", lambda xw, y: (xw[0] ** 2).sum().reshape(1), dim=1, times=[2, 3])
+    for term in (fn, Velocity(), StateTarget("s", target=(0, N), times="all")):
+        tv = term.evaluate(x[:0], y[:0], jacobian=jacobian)
+        r = len(term.steps(T))
+        assert tv.values.shape == (0, r, term.output_dim(N))
+        if jacobian:
+            assert tv.jacobian.values.shape == (0, r, term.output_dim(N), term.order + 1, N)
+        else:
+            assert tv.jacobian is None
+
+
 # --------------------------------------------------------------------------------------------
 # times
 # --------------------------------------------------------------------------------------------

@@ -152,9 +152,10 @@ def evaluate_windows(
     index = window_index(steps.to(x.device), order)
     windows = x[:, index]  # (B, R, k+1, n)
     t = steps.to(device=x.device, dtype=x.dtype)
-    if windows.shape[1] == 0:
-        empty = x.new_zeros(x.shape[0], 0, dim)
-        jac = WindowJacobian(x.new_zeros(x.shape[0], 0, dim, order + 1, x.shape[2]), index, horizon)
+    if windows.shape[1] == 0 or x.shape[0] == 0:  # no active step, or an empty batch
+        b, r = x.shape[0], windows.shape[1]
+        empty = x.new_zeros(b, r, dim)
+        jac = WindowJacobian(x.new_zeros(b, r, dim, order + 1, x.shape[2]), index, horizon)
         return empty, (jac if jacobian else None)
     if not jacobian:
         values = vmap(vmap(fn, in_dims=(0, None, 0)), in_dims=(0, 0, None))(windows, y, t)
