@@ -37,7 +37,7 @@ from torch.func import functional_call
 from torchikkt.costs import Gaussian, LinearMap, RBFTime, Shared, SquaredFeatureCost
 from torchikkt.errors import ConfigError, DegenerateFeaturesError, QPSolveError
 from torchikkt.kkt import KKTLoss, fit, fit_linear, fit_nonlinear
-from torchikkt.problem import Acceleration, Problem, StateTarget, Velocity
+from torchikkt.problem import Acceleration, Linear, Problem, StateTarget, Velocity
 
 qp_module = importlib.import_module("torchikkt.kkt.qp")
 
@@ -153,6 +153,48 @@ def test_default_solver_tolerance_recovers_weights(map_name, kind):
     for method in ("joint", "projected"):
         res = fit_linear(new_cost(map_name), problem, demos.x, demos.y, method=method)
         assert rel_err(res.weights, w_true) <= TOL[F64].weights, method
+
+
+def scaled_point_features(scales: dict[str, float]) -> list:
+    """The point features with some of them multiplied by a factor (same weights' meaning)."""
+    out = []
+    for f in point_features():
+        k = scales.get(f.name, 1.0)
+        if isinstance(f, StateTarget):
+            f.scale *= k
+        elif k != 1.0:
+            f = Linear(f.name, C=(k * f.C).tolist(), order=f.order, times=f.times)
+        out.append(f)
+    return out
+
+
+@pytest.mark.parametrize("kind", ["free", "eq", "ineq"])
+@pytest.mark.parametrize(
+    "scales, tol",
+    [
+        ({"goal": 300.0, "via": 1e-2}, TOL[F64].weights),
+        # gradients of "lin" are 1e-6 of the rest, so the demos pin its weights only to a
+        # condition number of ~3e6 (without the equilibration the error was ~5e-3 here)
+        ({"lin": 1e-3, "goal": 1e-2}, 1e-4),
+    ],
+)
+def test_badly_scaled_features_are_recovered_at_the_default_tolerance(kind, scales, tol):
+    # Gradient magnitudes differing by up to 1e9 between features: the QP is
+    # column-equilibrated before PIQP (absolute tolerances), then polished on its active set.
+    cost = SquaredFeatureCost(scaled_point_features(scales), HORIZON)
+    set_hidden_weights(cost, seed=3)
+    w_true = cost.slot_weights().detach().clone()
+    problem, demos = point_demos(kind, cost)
+    res = fit_linear(
+        SquaredFeatureCost(scaled_point_features(scales), HORIZON),
+        problem,
+        demos.x,
+        demos.y,
+        nonneg=kind == "ineq",
+    )
+    assert res.status == "optimal" and res.polished
+    assert rel_err(res.weights, w_true) <= tol
+    assert res.loss <= 1e-20
 
 
 @pytest.mark.parametrize("kind", ["free", "eq", "ineq"])
