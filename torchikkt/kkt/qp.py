@@ -423,7 +423,9 @@ def _polish(M, A, Aeq, q_lin, sol, lb, q_count: int, iterations: int = 6):
         # their bound join the active set and the system is solved again. Without it a
         # non-unique optimum is often left a hair (1e-11) outside the feasible set.
         for _ in range(4):
-            solved = _solve_on_active(M, A, Aeq, q_lin, z0, lb, q_count, active_w, fixed, iterations)
+            solved = _solve_on_active(
+                M, A, Aeq, q_lin, z0, lb, q_count, active_w, fixed, iterations
+            )
             if solved is None:
                 break
             z, nu = solved

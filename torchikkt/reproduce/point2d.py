@@ -395,6 +395,14 @@ def _run(json_path, out_dir, quick) -> list[dict]:
         "demos, so CIOC needs a prior).",
         flush=True,
     )
+    for row in rows:
+        if row["method"] == "IKKT (feature)":
+            paper = PAPER["IKKT (feature)"][1]
+            verdict = "below" if row["error_test"] < paper else "ABOVE"
+            print(
+                f"IKKT (feature), {row['setting']} teacher: test error {row['error_test']:.3g} "
+                f"is {verdict} the paper's {paper} (violation {row['violation_test']:.1e})"
+            )
     write_rows(json_path, rows)
     return rows
 
