@@ -39,6 +39,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import TypedDict
 
 import numpy as np
 import torch
@@ -125,6 +126,7 @@ class CIOCObjective:
             for f in cost.features:
                 tv = f.evaluate(x, y)
                 jac = tv.jacobian
+                assert jac is not None  # evaluate(jacobian=True) always returns one
                 # gradient columns 2 J_rᵀ φ_r, one per active step r: (D, T n, R)
                 contrib = 2.0 * torch.einsum("brm,brmkn->brkn", tv.values, jac.values)
                 r, k = jac.index.shape
@@ -215,7 +217,7 @@ class _Params:
         self.cost = cost
         self.entries: list[tuple[str, WeightMap, list[str], list[torch.Size], bool]] = []
         for f in cost.features:
-            m = cost.maps[f.name]
+            m = cost.weight_map(f.name)
             names = [k for k, _ in m.named_parameters()]
             shapes = [p.shape for _, p in m.named_parameters()]
             self.entries.append((f.name, m, names, shapes, bool(m.linear)))
@@ -346,6 +348,13 @@ class CIOCResult:
         }
 
 
+class _Best(TypedDict):
+    """The best finite point seen by :func:`fit_cioc`'s optimizer."""
+
+    value: float
+    theta: torch.Tensor
+
+
 def fit_cioc(
     cost: SquaredFeatureCost,
     x: torch.Tensor,
@@ -410,7 +419,7 @@ def fit_cioc(
                 if scaled is not None:
                     theta0 = scaled
 
-    best = {"value": math.inf, "theta": theta0.clone()}
+    best: _Best = {"value": math.inf, "theta": theta0.clone()}
     iterations, hit_max = 0, False
     for _ in range(4):  # restart from the best point after a step left the finite region
         theta = best["theta"].clone().requires_grad_(True)
@@ -467,7 +476,7 @@ def fit_cioc(
         weights=weights,
         scale=scale,
         feature_weights=fw,
-        steps={f.name: cost.maps[f.name].steps.long() for f in cost.features},
+        steps={f.name: cost.weight_map(f.name).steps.long() for f in cost.features},
         objective=final_val,
         per_demo=per_demo,
         gradient_norms=gnorm,

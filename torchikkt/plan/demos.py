@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from typing import Any
+from typing import Any, cast
 
 import torch
 
@@ -82,7 +82,7 @@ def make_demos(
     y_out = None if y is None else torch.as_tensor(y).to(x)
     demos = DemoSet(
         x=x,
-        y=y_out,
+        y=cast(torch.Tensor, y_out),  # DemoSet takes None for no scene parameters
         dt=dt,
         names=None if names is None else tuple(names),
         y_fields=tuple(y_fields.items()) if isinstance(y_fields, Mapping) else tuple(y_fields),

@@ -334,6 +334,12 @@ class _Eval:
     hess_f: BlockBandedMatrix | None = None
 
 
+def _jac(tv: TermValue) -> WindowJacobian:
+    """``tv.jacobian`` of an evaluation with derivatives (which always has one)."""
+    assert tv.jacobian is not None
+    return tv.jacobian
+
+
 def _is_linear_term(term: Term) -> bool:
     return type(term).window in _LINEAR_WINDOWS
 
@@ -368,6 +374,7 @@ class _TermCache:
             tv = term.evaluate(zero, y)
             self.steps = tv.steps
             self.offset = tv.values  # value at x = 0, (B_all, R, m)
+            assert tv.jacobian is not None  # evaluate(jacobian=True) always returns one
             self.jac = tv.jacobian.values[:1].clone()  # (1, R, m, K, n), constant
             self.index = tv.jacobian.index
             self.horizon = tv.jacobian.horizon
@@ -420,11 +427,13 @@ class _Model:
                 and type(cost).forward is SquaredFeatureCost.forward
             )
             if self.squared:
+                assert isinstance(cost, SquaredFeatureCost)  # checked just above
                 self.features = [_TermCache(t, x, y) for t in cost.features]
                 self.weights = [w.detach().to(x) for w in cost.feature_weights()]
         self.residual = blocks is not None
         orders = [t.order for t in problem.equalities + problem.inequalities]
         if self.residual:
+            assert blocks is not None  # self.residual says so
             orders += [blk.jacobian.values.shape[3] - 1 for blk in blocks]
             self.cost_order = max(orders) if orders else 0
         else:
@@ -446,9 +455,10 @@ class _Model:
     def penalty_scale(self, x: torch.Tensor) -> torch.Tensor:
         """Mean cost curvature over mean squared constraint-gradient norm, per scene ``(B,)``."""
         ev = self.evaluate(x, self.all_scenes(), derivatives=True)
+        assert ev.hess_f is not None  # derivatives=True
         s_f = ev.hess_f.diagonal().abs().mean(1)
         rows = [
-            v.jacobian.values.pow(2).sum((3, 4)).flatten(1)
+            _jac(v).values.pow(2).sum((3, 4)).flatten(1)
             for v in ev.eq + ev.ineq
             if v.values.shape[1] > 0
         ]
@@ -602,10 +612,11 @@ def _al_multipliers(ev: _Eval, lam_h, lam_g, mu):
 
 
 def _lagrangian_gradient(ev: _Eval, nu_h, nu_g) -> torch.Tensor:
+    assert ev.grad_f is not None  # an evaluation with derivatives
     grad = ev.grad_f.clone()
     for v, nu in zip(ev.eq + ev.ineq, list(nu_h) + list(nu_g)):
         if v.values.shape[1] > 0:
-            grad = grad + v.jacobian.rmatvec(nu)
+            grad = grad + _jac(v).rmatvec(nu)
     return grad
 
 
@@ -870,12 +881,13 @@ class _Planner:
             ev = _sub_eval(ev, keep)
             lh, lg, m_c = _select(lh, keep), _select(lg, keep), m_c[keep]
             nu_h, nu_g = _select(nu_h, keep), _select(nu_g, keep)
+            assert ev.hess_f is not None  # an evaluation with derivatives
             hess = ev.hess_f.clone()
             mrow = m_c[:, None, None]
             for v in ev.eq:
-                hess.add_gram(v.jacobian, mrow.expand_as(v.values))
+                hess.add_gram(_jac(v), mrow.expand_as(v.values))
             for v, nu in zip(ev.ineq, nu_g):
-                hess.add_gram(v.jacobian, mrow * (nu > 0).to(nu))
+                hess.add_gram(_jac(v), mrow * (nu > 0).to(nu))
             if opts.second_order:
                 xc = x[cur]
                 for v, nu in zip(ev.eq + ev.ineq, nu_h + nu_g):
@@ -961,6 +973,9 @@ class _Planner:
         new = self.model.evaluate(
             x[changed], scenes[changed], derivatives=True, curvature=self.opts.second_order
         )
+        # both evaluations have derivatives
+        assert ev_all.grad_f is not None and new.grad_f is not None
+        assert ev_all.hess_f is not None and new.hess_f is not None
         f = ev_all.f.clone()
         f[changed] = new.f
         grad = ev_all.grad_f.clone()
@@ -971,11 +986,9 @@ class _Planner:
         def merge(old: TermValue, upd: TermValue) -> TermValue:
             vals = old.values.clone()
             vals[changed] = upd.values
-            jv = old.jacobian.values.clone()
-            jv[changed] = upd.jacobian.values
-            return TermValue(
-                old.term, old.steps, vals, dataclasses.replace(old.jacobian, values=jv)
-            )
+            jv = _jac(old).values.clone()
+            jv[changed] = _jac(upd).values
+            return TermValue(old.term, old.steps, vals, dataclasses.replace(_jac(old), values=jv))
 
         return _Eval(
             f,
@@ -1184,7 +1197,10 @@ class _Planner:
                 rhs_c.append(v.values[bi].reshape(-1).detach().cpu().numpy()[mask])
                 nus.append(nu[bi].reshape(-1).detach().cpu().numpy()[mask])
                 bounded.append(np.ones(rhs_c[-1].shape[0], dtype=bool))
-        cat = (lambda xs: np.concatenate(xs).astype(np.float64)) if rhs_c else None
+
+        def cat(xs: list[np.ndarray]) -> np.ndarray:
+            return np.concatenate(xs).astype(np.float64)
+
         c = cat(rhs_c) if rhs_c else np.zeros(0)
         nu_old = cat(nus) if nus else np.zeros(0)
         bnd = np.concatenate(bounded) if bounded else np.zeros(0, dtype=bool)
@@ -1446,6 +1462,6 @@ def kkt_residuals(
         cons = problem.evaluate_constraints(x, y)
         for v in cons.equalities + cons.inequalities:
             if v.values.shape[1] > 0:
-                grad = grad + v.jacobian.rmatvec(multipliers[v.term.name].to(v.values))
+                grad = grad + _jac(v).rmatvec(multipliers[v.term.name].to(v.values))
         viol = cons.max_violation().to(x)
     return grad.abs().flatten(1).amax(1), viol

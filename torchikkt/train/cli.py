@@ -99,7 +99,7 @@ def _cli_class():
     return IKKTLightningCLI
 
 
-def _ikkt_cause(err: BaseException, kind: type) -> BaseException | None:
+def _ikkt_cause(err: BaseException | None, kind: type) -> BaseException | None:
     seen = set()
     while err is not None and id(err) not in seen:
         if isinstance(err, kind):

@@ -99,6 +99,7 @@ class DemoDataModule(pl.LightningDataModule):
         )
 
     def train_dataloader(self) -> DataLoader:
+        assert self.train_set is not None  # set by setup()
         return self._loader(self.train_set, self.shuffle, self.batch_size)
 
     def val_dataloader(self) -> DataLoader | list:

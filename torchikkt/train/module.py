@@ -32,7 +32,7 @@ import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import lightning.pytorch as pl
 import torch
@@ -131,6 +131,8 @@ class KKTModule(pl.LightningModule):
     """
 
     trainable = True
+    #: Whether the exact fit ran (a buffer, so that checkpoints remember it).
+    fitted: torch.Tensor
 
     def __init__(
         self,
@@ -234,12 +236,14 @@ class KKTModule(pl.LightningModule):
             raise ConfigError(f"{checkpoint}: no demo file recorded; pass demos=PATH")
         dm = DemoDataModule(**dm_args)
         dm.setup("fit")
+        assert dm.train_set is not None  # set by setup()
         module.setup_from(dm.train_set, dm.val_set)
         module.load_state_dict(ckpt["state_dict"])
         return module
 
     def setup(self, stage: str) -> None:
-        dm = self.trainer.datamodule if self.trainer is not None else None
+        # Trainer.datamodule is set by lightning's data connector; its class does not declare it
+        dm = self.trainer.datamodule if self.trainer is not None else None  # type: ignore[attr-defined]
         if dm is None or not hasattr(dm, "train_set"):
             raise ConfigError(
                 "the KKT modules need torchikkt.train.DemoDataModule as their data module"
@@ -256,6 +260,7 @@ class KKTModule(pl.LightningModule):
         if fn is None:
             if len(self._loss_cache) > 256:
                 self._loss_cache.clear()
+            assert self.problem is not None  # built by setup_from()
             fn = KKTLoss(
                 self.problem,
                 x.detach(),
@@ -330,6 +335,7 @@ class KKTModule(pl.LightningModule):
     def full_kkt(self, demos: DemoSet, cost: Cost | None = None) -> torch.Tensor:
         """Per-demo ``‖∇ₓL‖²`` (scale-free for the linear cost) of ``demos``, ``(D,)``."""
         cost = self.cost if cost is None else cost
+        assert self.problem is not None  # built by setup_from()
         fn = KKTLoss(self.problem, demos.x, demos.y, tol=self.tol, nonneg=self.nonneg)
         with torch.enable_grad():
             res = fn(cost).residuals.detach()
@@ -340,6 +346,7 @@ class KKTModule(pl.LightningModule):
 
     def initial_guess(self, x0: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """Planner start for new scenes (the mean training demo moved to ``x0``)."""
+        assert self.train_demos is not None  # set by setup_from()
         return demo_mean_guess(self.train_demos.x, x0)
 
     def plan_scenes(self, demos: DemoSet, cost: Cost | None = None):
@@ -347,6 +354,7 @@ class KKTModule(pl.LightningModule):
         from ..plan import plan
 
         cost = self.cost if cost is None else cost
+        assert cost is not None and self.problem is not None  # built by setup_from()
         init = self.initial_guess(demos.x[:, 0], demos.y)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -360,6 +368,7 @@ class KKTModule(pl.LightningModule):
     def report(self) -> dict[str, Any]:
         """Losses, plan errors and facts of the fit (rank 0, end of ``fit``)."""
         rep: dict[str, Any] = {"kind": type(self).__name__, **self.info}
+        assert self.train_demos is not None  # set by setup_from()
         train = self.full_kkt(self.train_demos)
         rep["train_kkt_loss"] = float(train.mean())
         if self.val_demos is not None:
@@ -386,6 +395,7 @@ class KKTModule(pl.LightningModule):
 
         files = {}
         demos = self.train_demos
+        assert demos is not None and self.cost is not None  # built by setup_from()
         if demos.n >= 2:
             files["cost"] = str(
                 plot_cost_landscape(self.cost, demos, out / "cost.png", title=type(self).__name__)
@@ -549,6 +559,7 @@ class LinearCostModule(KKTModule):
         return SquaredFeatureCost(problem.features, problem.horizon, spec)
 
     def scale(self):
+        assert isinstance(self.cost, SquaredFeatureCost)  # built by build_cost()
         return self.cost.slot_weights().sum().pow(2)
 
     def exact_fit(self):
@@ -575,6 +586,8 @@ class LinearCostModule(KKTModule):
         """Relative error of the learned slot weights to ``truth`` (both ``Σw = 1``)."""
         if self.truth is None:
             return None
+        assert isinstance(self.cost, SquaredFeatureCost)  # built by build_cost()
+        assert self.problem is not None
         parts = []
         for f in self.cost.features:
             steps = len(f.steps(self.problem.horizon))
@@ -592,6 +605,7 @@ class LinearCostModule(KKTModule):
         err = self.truth_error()
         if err is not None:
             rep["truth_rel_error"] = err
+        assert isinstance(self.cost, SquaredFeatureCost)  # built by build_cost()
         with torch.no_grad():
             rep["feature_weights"] = {
                 f.name: (w / self.cost.slot_weights().sum()).tolist()
@@ -603,12 +617,13 @@ class LinearCostModule(KKTModule):
         from ..plots import plot_weight_profiles
 
         files = super().write_plots(out)
+        assert isinstance(self.cost, SquaredFeatureCost)  # built by build_cost()
         with torch.no_grad():
             total = self.cost.slot_weights().sum()
             fw = {
                 f.name: w / total for f, w in zip(self.cost.features, self.cost.feature_weights())
             }
-        steps = {f.name: self.cost.maps[f.name].steps.long() for f in self.cost.features}
+        steps = {f.name: self.cost.weight_map(f.name).steps.long() for f in self.cost.features}
         files["weights"] = str(
             plot_weight_profiles(fw, steps, out / "weights.png", title="learned weights (Σw = 1)")
         )
@@ -668,8 +683,10 @@ class KernelCostModule(KKTModule):
             demos.x, demos.y, self.width, order=self.order, scene_width=self.scene_width
         )
 
-    def exact_fit(self):
+    def exact_fit(self) -> dict[str, Any]:
         d = self.train_demos
+        assert d is not None and self.problem is not None  # set by setup_from()
+        assert isinstance(self.cost, KernelCost)  # built by build_cost()
         facts: dict[str, Any] = {}
         if self.widths:
             search = cross_validate_width(
@@ -698,8 +715,9 @@ class KernelCostModule(KKTModule):
             orient=self.orient,
         )
         self.fit_result = res
+        width = cast(torch.Tensor, self.cost.width)  # a buffer of KernelCost
         facts.update(
-            width=float(self.cost.width[0]),
+            width=float(width[0]),
             method=res.method,
             omega_loss=res.loss,
             sign=res.sign,
@@ -714,6 +732,7 @@ class KernelCostModule(KKTModule):
         from .plots import plot_alpha
 
         files = super().write_plots(out)
+        assert isinstance(self.cost, KernelCost)  # built by build_cost()
         files["alpha"] = str(plot_alpha(self.cost.alpha.detach(), out / "alpha.png"))
         return files
 
@@ -767,7 +786,7 @@ class NeuralCostModule(KKTModule):
             plan_options,
             plots,
         )
-        self.cost_options = {
+        self.cost_options: dict[str, Any] = {
             "hidden": tuple(hidden) if hidden is not None else (64, 64),
             "features": features,
             "order": order,
@@ -797,11 +816,13 @@ class NeuralCostModule(KKTModule):
     def on_fit_start(self) -> None:
         super().on_fit_start()
         if "initial_train_kkt_loss" not in self.info and self.global_step == 0:
+            assert self.train_demos is not None  # set by setup_from()
             self.info["initial_train_kkt_loss"] = float(
                 self.full_kkt(self.train_demos, self._initial_cost()).mean()
             )
 
     def _initial_cost(self) -> NeuralCost:
+        assert self.problem is not None and self.train_demos is not None  # set by setup_from()
         cost = self.build_cost(self.problem, self.train_demos)
         cost.load_state_dict(self._initial_cost_state)
         return cost
@@ -813,7 +834,9 @@ class NeuralCostModule(KKTModule):
         from .plots import plot_step_costs
 
         files = super().write_plots(out)
+        assert isinstance(self.cost, NeuralCost) and self.train_demos is not None
         with torch.no_grad():
             sc = self.cost.step_costs(self.train_demos.x, self.train_demos.y)
-        files["step_costs"] = str(plot_step_costs(sc, self.cost.steps, out / "step_costs.png"))
+        steps = cast(torch.Tensor, self.cost.steps)  # a buffer of NeuralCost
+        files["step_costs"] = str(plot_step_costs(sc, steps, out / "step_costs.png"))
         return files
