@@ -490,7 +490,7 @@ def _solve_on_active(M, A, Aeq, q_lin, z0, lb, q_count, active_w, fixed, iterati
         format="csc",
     )
     try:
-        lu = splu(K, permc_spec="COLAMD")
+        lu = splu(K, permc_spec="MMD_AT_PLUS_A")
     except RuntimeError:
         return None
     z, nu = z0.copy(), np.zeros(c_rows)
