@@ -40,6 +40,7 @@ from torchikkt.kkt import KKTLoss, fit, fit_linear, fit_nonlinear
 from torchikkt.problem import Acceleration, Linear, Problem, StateTarget, Velocity
 
 qp_module = importlib.import_module("torchikkt.kkt.qp")
+nonlinear_module = importlib.import_module("torchikkt.kkt.nonlinear")
 
 # A tight solver tolerance, so that the 1e-6 bound on the weights measures the method and
 # not PIQP's stopping rule (see test_default_solver_tolerance_recovers_weights).
@@ -456,6 +457,28 @@ def test_fit_nonlinear_recovers_a_gaussian_profile():
     assert rel_err(res.weights, w_true) <= 1e-4
     assert_close(res.weights.sum(), 1.0)
     assert res.loss <= 1e-12
+
+
+@pytest.mark.parametrize("kind", ["free", "eq", "ineq"])
+def test_slot_residuals_equal_the_kkt_loss(kind):
+    # fit_nonlinear evaluates the features once and the loss as a linear map of w; it must be
+    # the KKT loss itself, at the optimum (exact demos) and away from it.
+    _, _, problem, demos = hidden("shared", kind)
+    noisy_x = noisy(demos.x, 1e-3)
+    cost = SquaredFeatureCost(point_features(), HORIZON, weights={"acc": "gaussian"})
+    for x in (demos.x, noisy_x):
+        fast = nonlinear_module._SlotResiduals(cost, problem, x, demos.y, 1e-6)
+        reference = KKTLoss(problem, x, demos.y)
+        for seed in range(3):
+            nonlinear_module._randomize(cost, torch.Generator().manual_seed(seed))
+            w = cost.slot_weights()
+            want = reference(cost).loss
+            got = fast.loss(w)
+            assert_close(got, want, rtol=1e-10, atol=1e-24)
+            # and its gradient in the map parameters
+            (g_fast,) = torch.autograd.grad(got, cost.maps["acc"].mean)
+            (g_ref,) = torch.autograd.grad(reference(cost).loss, cost.maps["acc"].mean)
+            assert_close(g_fast, g_ref, rtol=1e-8, atol=1e-20)
 
 
 # --------------------------------------------------------------------------------------------

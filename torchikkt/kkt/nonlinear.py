@@ -5,20 +5,64 @@ from __future__ import annotations
 import math
 import time
 
+import numpy as np
 import torch
 
 from ..costs.squared import SquaredFeatureCost
 from ..costs.weights import Gaussian
 from ..problem.problem import Problem
 from .loss import KKTLoss
+from .multipliers import Projector, active_sets
 from .qp import FitResult, _finish, fit_linear
 
 
-def _normalized_loss(loss_fn: KKTLoss, cost: SquaredFeatureCost) -> torch.Tensor:
+class _SlotResiduals:
+    """The Lagrangian gradients of the demos as a linear map of the slot weights.
+
+    ``∇ₓf⁽ᵈ⁾ = G_d w`` with ``G_d`` fixed by the demos (features are evaluated once), and the
+    least-squares multipliers remove the component in the span of the active constraints:
+    ``r_d = G_d w - B_d (B_dᵀ G_d) w`` with ``B_d`` an orthonormal basis of that span. The
+    residual is formed as a vector (never as ``‖G w‖² - ‖Bᵀ G w‖²``, which would cancel to
+    noise at an exact fit). Only for free multipliers (``nonneg=False``).
+    """
+
+    def __init__(self, cost: SquaredFeatureCost, problem: Problem, x, y, tol: float) -> None:
+        gs = cost.gradient_matrices(x, y)
+        sets = active_sets(problem, x, y, tol) if problem.has_constraints else [None] * len(gs)
+        self.g: list[torch.Tensor] = []
+        self.basis: list[torch.Tensor | None] = []
+        self.coupling: list[torch.Tensor | None] = []
+        for d, (g, s) in enumerate(zip(gs, sets)):
+            coo = g.tocoo()
+            idx = torch.as_tensor(np.vstack([coo.row, coo.col]), dtype=torch.long)
+            gt = torch.sparse_coo_tensor(
+                idx, torch.as_tensor(coo.data), g.shape, check_invariants=True
+            ).coalesce()
+            self.g.append(gt)
+            if s is not None and s.size:
+                b = Projector(s.jacobian, context=f"demo {d}: ").basis.to(torch.float64)
+                self.basis.append(b)
+                self.coupling.append(torch.as_tensor((g.T @ b.numpy()).T))  # (r, E)
+            else:
+                self.basis.append(None)
+                self.coupling.append(None)
+
+    def loss(self, w: torch.Tensor) -> torch.Tensor:
+        """``Σ_d ‖r_d(w)‖²`` (differentiable in ``w``)."""
+        total = w.new_zeros(())
+        for g, b, c in zip(self.g, self.basis, self.coupling):
+            r = torch.sparse.mm(g, w[:, None])[:, 0]
+            if b is not None and c is not None:
+                r = r - b @ (c @ w)
+            total = total + r.pow(2).sum()
+        return total
+
+
+def _normalized_loss(loss_fn, cost: SquaredFeatureCost) -> torch.Tensor:
     """KKT loss of the weights scaled to ``Σ w = 1`` (the loss is quadratic in ``w``)."""
-    out = loss_fn(cost)
-    total = cost.slot_weights().sum()
-    return out.loss / total.pow(2)
+    w = cost.slot_weights()
+    value = loss_fn.loss(w) if isinstance(loss_fn, _SlotResiduals) else loss_fn(cost).loss
+    return value / w.sum().pow(2)
 
 
 def _randomize(cost: SquaredFeatureCost, gen: torch.Generator) -> None:
@@ -67,7 +111,13 @@ def fit_nonlinear(
     """
     start = time.perf_counter()
     y = x.new_zeros(x.shape[0], 0) if y is None else y
-    loss_fn = KKTLoss(problem, x.to(torch.float64), y.to(torch.float64), tol=tol, nonneg=nonneg)
+    x, y = x.to(torch.float64), y.to(torch.float64)
+    loss_fn = KKTLoss(problem, x, y, tol=tol, nonneg=nonneg)
+    # With free multipliers the residual is linear in the slot weights: evaluate the
+    # features once instead of on every L-BFGS evaluation. λ ≥ 0 needs the KKT loss itself.
+    objective: KKTLoss | _SlotResiduals = (
+        loss_fn if nonneg else _SlotResiduals(cost, problem, x, y, tol)
+    )
     gen = torch.Generator().manual_seed(seed)
     best_state, best = None, math.inf
     for k in range(restarts):
@@ -85,7 +135,7 @@ def fit_nonlinear(
 
         def closure(opt=opt):
             opt.zero_grad()
-            val = _normalized_loss(loss_fn, cost)
+            val = _normalized_loss(objective, cost)
             val.backward()
             return val
 
@@ -94,7 +144,7 @@ def fit_nonlinear(
         except RuntimeError:
             continue
         with torch.no_grad():
-            val = float(_normalized_loss(loss_fn, cost))
+            val = float(_normalized_loss(objective, cost))
         if math.isfinite(val) and val < best:
             best = val
             best_state = {k2: v.detach().clone() for k2, v in cost.state_dict().items()}
