@@ -1,4 +1,4 @@
-"""Tests of the nonparametric (RBF-kernel) inverse KKT cost, torchikkt.costs.kernel.
+"""Tests of the nonparametric (RBF-kernel) cost, torchikkt.costs.kernel, and its fit, kkt.kernel.
 
 References are computed independently of the module's analytic formulas: the gradient
 matrices ``G_e`` (``∇ₓf = G_e α``) by ``torch.func`` (``jacrev`` over ``α`` of ``grad`` over
@@ -18,15 +18,10 @@ from helpers import F64, active_rows, point_demos, point_features, rel_err, set_
 from torch.func import functional_call, grad, jacrev
 
 from torchikkt.costs import SquaredFeatureCost
-from torchikkt.costs.kernel import (
-    KernelCost,
-    cross_validate_width,
-    fit_kernel,
-    tangent_curvature,
-)
+from torchikkt.costs.kernel import KernelCost
 from torchikkt.demos import DemoSet
 from torchikkt.errors import ConfigError, DegenerateFeaturesError, ShapeError
-from torchikkt.kkt import KKTLoss
+from torchikkt.kkt import KKTLoss, cross_validate_width, fit_kernel, tangent_curvature
 from torchikkt.plan import plan
 from torchikkt.train.datasets import reach2d_problem
 from torchikkt.train.module import demo_mean_guess

@@ -9,6 +9,7 @@ import torch
 from helpers import load_json, restore_threads  # noqa: F401  (fixture)
 
 from torchikkt.errors import ConfigError
+from torchikkt.kkt import fit_gls
 from torchikkt.reproduce import noise, point2d, time_profile
 from torchikkt.reproduce.common import format_table, write_rows
 
@@ -85,12 +86,12 @@ def test_fit_gls_recovers_exact_weights_and_rejects_constraints():
     try:
         setup = time_profile.make_setup()
         cost = setup.cost("direct")
-        res = noise.fit_gls(cost, setup.problem, setup.x, setup.y)
+        res = fit_gls(cost, setup.problem, setup.x, setup.y)
         assert noise.param_error(cost, setup.truth) <= 1e-6
         assert math.isclose(float(res.weights.sum()), 1.0, rel_tol=1e-12)
         x, y = point2d_demos()
         with pytest.raises(ConfigError, match="unconstrained"):
-            noise.fit_gls(point2d_cost(), point2d.problem(), x, y)
+            fit_gls(point2d_cost(), point2d.problem(), x, y)
     finally:
         torch.set_num_threads(threads)
 

@@ -22,7 +22,8 @@ minimized over the weights ``w`` (kept positive: linear map parameters are optim
 the Gauss-Newton part plus the exact second-order terms (``hessian="exact"``, computed with
 ``torch.func`` per window; zero for linear features) or the Gauss-Newton part only
 (``hessian="gauss_newton"``). Both ``g`` and ``H`` are linear in ``w``, so they are assembled
-once per demo (gradient columns and per-window Hessian blocks) and every evaluation of
+once per demo (gradient columns and per-window Hessian blocks, by
+:class:`~torchikkt.costs.DemoDerivatives`) and every evaluation of
 ``\\mathcal L`` is a weighted sum and one Cholesky factorization per demo. ``H`` is block
 banded (bandwidth = the largest window order); it is factorized densely, which is cheap for
 the problem sizes of the paper (``T n`` of a few hundred).
@@ -43,41 +44,20 @@ from typing import TypedDict
 
 import numpy as np
 import torch
-from torch.func import functional_call, hessian, vmap
+from torch.func import functional_call
 
+from ..costs.curvature import DemoDerivatives, check_hessian_mode
 from ..costs.squared import SquaredFeatureCost
 from ..costs.weights import Gaussian, WeightMap
-from ..errors import ConfigError, ShapeError
-from ..problem.terms import Acceleration, Linear, StateTarget, Term, Velocity
-from ..problem.windows import window_index
+from ..errors import ConfigError
 
 __all__ = ["CIOCObjective", "CIOCResult", "fit_cioc"]
 
 _LOG_BOUND = 250.0  # |log ρ| bound of the positive parametrization (keeps exp finite)
 _REJECT = 1e300  # objective value of trial points where some H is not positive definite
-_LINEAR_WINDOWS = {Linear.window, StateTarget.window, Velocity.window, Acceleration.window}
 
 
-def _is_linear(term: Term) -> bool:
-    return type(term).window in _LINEAR_WINDOWS
-
-
-def _second_order(term: Term, x: torch.Tensor, y: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
-    """``Σ_i φ_i ∇²φ_i`` per window, ``(B, R, K, n, K, n)``."""
-    steps = term.steps(x.shape[1] - 1)
-    index = window_index(steps, term.order)
-    windows = x[:, index]
-    t = steps.to(x.dtype)
-
-    def weighted(xw, yy, tt, ww):
-        return (term.window(xw, yy, tt).reshape(-1) * ww).sum()
-
-    return vmap(vmap(hessian(weighted), in_dims=(0, None, 0, 0)), in_dims=(0, 0, None, 0))(
-        windows, y, t, phi
-    )
-
-
-class CIOCObjective:
+class CIOCObjective(DemoDerivatives):
     """The CIOC negative log-likelihood of fixed demos as a function of the slot weights.
 
     Args:
@@ -90,7 +70,9 @@ class CIOCObjective:
 
     Call ``objective(w)`` with slot weights ``w (E,)`` (the layout of
     :meth:`~torchikkt.costs.SquaredFeatureCost.slot_weights`); the value is differentiable
-    in ``w``. It is ``+inf`` where some ``H_d`` is not positive definite.
+    in ``w``. It is ``+inf`` where some ``H_d`` is not positive definite. The gradients
+    ``g_d`` and Hessians ``H_d`` (:attr:`gradient_columns`, :meth:`gradients`,
+    :meth:`hessians`) come from :class:`~torchikkt.costs.DemoDerivatives`.
     """
 
     def __init__(
@@ -102,72 +84,11 @@ class CIOCObjective:
         hessian: str = "exact",
         weight_decay: float = 0.0,
     ) -> None:
-        if hessian not in ("exact", "gauss_newton"):
-            raise ConfigError(f"hessian must be 'exact' or 'gauss_newton', got {hessian!r}")
+        check_hessian_mode(hessian)
         if weight_decay < 0:
             raise ConfigError(f"weight_decay must be ≥ 0, got {weight_decay}")
-        if x.ndim != 3:
-            raise ShapeError(f"expected demos of shape (D, T+1, n), got {tuple(x.shape)}")
-        if x.shape[1] - 1 != cost.horizon:
-            raise ShapeError(
-                f"the cost has horizon T={cost.horizon} but the demos have {x.shape[1]} states"
-            )
-        x = x.detach().to(torch.float64)
-        y = x.new_zeros(x.shape[0], 0) if y is None else y.detach().to(torch.float64)
-        if y.ndim != 2 or y.shape[0] != x.shape[0]:
-            raise ShapeError(f"expected scenes of shape ({x.shape[0]}, p), got {tuple(y.shape)}")
+        super().__init__(cost, x, y, hessian=hessian)
         self.weight_decay = float(weight_decay)
-        self.hessian_mode = hessian
-        d_count, t1, n = x.shape
-        self.size = (t1 - 1) * n
-        full = t1 * n
-        grads, blocks = [], []
-        with torch.no_grad():
-            for f in cost.features:
-                tv = f.evaluate(x, y)
-                jac = tv.jacobian
-                assert jac is not None  # evaluate(jacobian=True) always returns one
-                # gradient columns 2 J_rᵀ φ_r, one per active step r: (D, T n, R)
-                contrib = 2.0 * torch.einsum("brm,brmkn->brkn", tv.values, jac.values)
-                r, k = jac.index.shape
-                col = _scatter_columns(contrib, jac.index, t1)  # (D, R, T+1, n)
-                grads.append(col[:, :, 1:].reshape(d_count, r, self.size).transpose(1, 2))
-                # Hessian blocks 2 (J_rᵀ J_r + Σ φ ∇²φ) per window: (D, R, K, n, K, n)
-                blk = 2.0 * torch.einsum("brmap,brmcq->brapcq", jac.values, jac.values)
-                if hessian == "exact" and not _is_linear(f) and r > 0:
-                    blk = blk + 2.0 * _second_order(f, x, y, tv.values)
-                idx = jac.index
-                rows = idx[:, :, None] * n + torch.arange(n)[None, None, :]  # (R, K, n)
-                lin = rows[:, :, :, None, None] * full + rows[:, None, None, :, :]
-                blocks.append((blk.reshape(d_count, r, -1), lin.reshape(r, -1)))
-        self._grad = torch.cat(grads, dim=2)  # (D, T n, E)
-        self._blocks = blocks
-        self._full = full
-        self._n = n
-        self.demos = d_count
-        self.num_slots = self._grad.shape[2]
-        self._splits = [b[0].shape[1] for b in blocks]
-
-    @property
-    def gradient_columns(self) -> torch.Tensor:
-        """``(D, T n, E)``: column ``e`` of demo ``d`` is ``∂g_d / ∂w_e = 2 J_eᵀ φ_e``."""
-        return self._grad
-
-    def gradients(self, w: torch.Tensor) -> torch.Tensor:
-        """``g_d = ∇ₓf(x̂_d; w)``, ``(D, T n)``."""
-        return torch.einsum("dae,e->da", self._grad, w.to(self._grad))
-
-    def hessians(self, w: torch.Tensor) -> torch.Tensor:
-        """``H_d = ∇²ₓf(x̂_d; w)`` (dense, ``(D, T n, T n)``)."""
-        w = w.to(self._grad)
-        flat = w.new_zeros(self.demos, self._full * self._full)
-        for (blk, lin), wi in zip(self._blocks, torch.split(w, self._splits)):
-            if wi.numel() == 0:
-                continue
-            vals = blk.reshape(self.demos, wi.numel(), -1) * wi[None, :, None]
-            flat = flat.index_add(1, lin.reshape(-1), vals.reshape(self.demos, -1))
-        h = flat.reshape(self.demos, self._full, self._full)[:, self._n :, self._n :]
-        return 0.5 * (h + h.transpose(1, 2))
 
     def per_demo(self, w: torch.Tensor) -> torch.Tensor:
         """``½ gᵀH⁻¹g - ½ log|H|`` per demo, ``(D,)`` (``+inf`` where ``H`` is not PD)."""
@@ -191,14 +112,6 @@ class CIOCObjective:
         if self.weight_decay:
             value = value + self.weight_decay * w.sum()
         return value
-
-
-def _scatter_columns(contrib: torch.Tensor, index: torch.Tensor, t1: int) -> torch.Tensor:
-    """Scatter window gradients ``(B, R, K, n)`` into per-step columns ``(B, R, T+1, n)``."""
-    b, r, k, n = contrib.shape
-    out = contrib.new_zeros(b, r, t1, n)
-    onehot = torch.nn.functional.one_hot(index, t1).to(contrib)  # (R, K, T+1)
-    return out + torch.einsum("brkn,rks->brsn", contrib, onehot)
 
 
 # ------------------------------------------------------------------------------------------

@@ -1,15 +1,8 @@
 """Costs as ``nn.Module``s: squared features with weight maps (kernel and neural costs join)."""
 
 from .base import Cost, Residual
-from .kernel import (
-    KernelCost,
-    KernelFit,
-    WidthSearch,
-    cross_validate_width,
-    fit_kernel,
-    kernel_omega,
-    tangent_curvature,
-)
+from .curvature import DemoDerivatives
+from .kernel import KernelCost
 from .neural import NeuralCost
 from .squared import SquaredFeatureCost
 from .weights import (
@@ -26,16 +19,11 @@ from .weights import (
 __all__ = [
     "WEIGHT_MAPS",
     "Cost",
+    "DemoDerivatives",
     "Direct",
     "Gaussian",
     "KernelCost",
-    "KernelFit",
     "NeuralCost",
-    "WidthSearch",
-    "cross_validate_width",
-    "fit_kernel",
-    "kernel_omega",
-    "tangent_curvature",
     "LinearMap",
     "RBFTime",
     "Residual",

@@ -1,5 +1,20 @@
-"""The inverse KKT side: active sets and multipliers, the KKT loss, the exact and nonlinear fits."""
+"""The inverse KKT side: active sets and multipliers, the KKT loss, the exact and nonlinear fits.
 
+Besides the fits of squared-feature costs (:mod:`~torchikkt.kkt.qp`,
+:mod:`~torchikkt.kkt.nonlinear`): the exact fit and width cross-validation of the kernel cost
+(:mod:`~torchikkt.kkt.kernel`) and the trajectory-space (GLS) estimator for noisy demos
+(:mod:`~torchikkt.kkt.gls`).
+"""
+
+from .gls import GLSResult, fit_gls, gls_objective
+from .kernel import (
+    KernelFit,
+    WidthSearch,
+    cross_validate_width,
+    fit_kernel,
+    kernel_omega,
+    tangent_curvature,
+)
 from .loss import KKTLoss, KKTOutput
 from .multipliers import ActiveSet, Projector, RankDeficientWarning, active_sets
 from .nonlinear import fit, fit_nonlinear
@@ -8,12 +23,21 @@ from .qp import FitResult, fit_linear
 __all__ = [
     "ActiveSet",
     "FitResult",
+    "GLSResult",
     "KKTLoss",
     "KKTOutput",
+    "KernelFit",
     "Projector",
     "RankDeficientWarning",
+    "WidthSearch",
     "active_sets",
+    "cross_validate_width",
     "fit",
+    "fit_gls",
+    "fit_kernel",
     "fit_linear",
     "fit_nonlinear",
+    "gls_objective",
+    "kernel_omega",
+    "tangent_curvature",
 ]

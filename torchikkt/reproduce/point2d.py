@@ -241,7 +241,8 @@ def fit_kernel_cost(
     Returns:
         ``(cost, width)``.
     """
-    from ..costs.kernel import KernelCost, cross_validate_width, fit_kernel
+    from ..costs.kernel import KernelCost
+    from ..kkt.kernel import cross_validate_width, fit_kernel
 
     prob = problem()
     search = cross_validate_width(

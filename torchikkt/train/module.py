@@ -14,8 +14,9 @@ Three cost kinds:
   in ``on_fit_start`` and the steps only log; otherwise Adam on the scale-free loss
   ``ℓ(w) / (Σw)²``.
 * :class:`KernelCostModule` — :class:`~torchikkt.costs.kernel.KernelCost` centered on the
-  training demos; width by leave-one-demo-out cross-validation and ``α`` by the exact QP
-  in ``on_fit_start``.
+  training demos; width by leave-one-demo-out cross-validation
+  (:func:`~torchikkt.kkt.cross_validate_width`) and ``α`` by the exact QP
+  (:func:`~torchikkt.kkt.fit_kernel`) in ``on_fit_start``.
 * :class:`NeuralCostModule` — :class:`~torchikkt.costs.neural.NeuralCost` trained by Adam
   on the KKT loss.
 
@@ -38,12 +39,12 @@ import lightning.pytorch as pl
 import torch
 
 from ..costs.base import Cost
-from ..costs.kernel import KernelCost, cross_validate_width, fit_kernel
+from ..costs.kernel import KernelCost
 from ..costs.neural import NeuralCost
 from ..costs.squared import SquaredFeatureCost
 from ..demos import DemoSet
 from ..errors import ConfigError
-from ..kkt import KKTLoss, fit_linear
+from ..kkt import KKTLoss, cross_validate_width, fit_kernel, fit_linear
 from ..problem import Problem, build_term
 
 __all__ = [
@@ -640,12 +641,12 @@ class KernelCostModule(KKTModule):
         widths: candidate widths for leave-one-demo-out cross-validation (empty: use
             ``width``).
         criterion: ``"trajectory"`` (held-out plan RMSE) or ``"kkt"`` (held-out relative
-            KKT residual), see :func:`~torchikkt.costs.kernel.cross_validate_width`.
+            KKT residual), see :func:`~torchikkt.kkt.cross_validate_width`.
         order: window order of the kernel input.
         scene_width: augment the kernel with the scene ``y`` at this width (``None``: no).
         alpha_nonneg: solve with ``α ≥ 0`` (PIQP) instead of the closed form.
         reg: relative ridge on ``Ω``.
-        orient: ``"curvature"`` or ``"none"`` (see :func:`~torchikkt.costs.kernel.fit_kernel`).
+        orient: ``"curvature"`` or ``"none"`` (see :func:`~torchikkt.kkt.fit_kernel`).
     """
 
     trainable = False
