@@ -132,11 +132,20 @@ class SquaredFeatureCost(Cost):
             (f.name, int(t)) for f in self.features for t in self.weight_map(f.name).steps.tolist()
         ]
 
-    def gradient_matrices(self, x: torch.Tensor, y: torch.Tensor) -> list[sp.csc_matrix]:
+    def gradient_matrices(
+        self, x: torch.Tensor, y: torch.Tensor, jacobians: list | None = None
+    ) -> list[sp.csc_matrix]:
         """Per demo, ``G`` of shape ``(T n, E)`` with ``∇_x f = G w``.
 
         Column ``e`` (feature ``i``, step ``t``) is ``2 J_{i,t}ᵀ φ_{i,t}``, which
         touches only the ``k_i + 1`` states of its window.
+
+        Args:
+            x: ``(B, T+1, n)`` trajectories.
+            y: ``(B, p)`` scenes.
+            jacobians: when a list is given, each feature's
+                :class:`~torchikkt.problem.windows.WindowJacobian` is appended to it (for
+                curvature checks without evaluating the features again).
         """
         b_count, horizon, n = x.shape[0], x.shape[1] - 1, x.shape[2]
         rows: list[list[np.ndarray]]
@@ -153,6 +162,8 @@ class SquaredFeatureCost(Cost):
                 tv = f.evaluate(x, y)
                 jac = tv.jacobian
                 assert jac is not None  # evaluate(jacobian=True) always returns one
+                if jacobians is not None:
+                    jacobians.append(jac)
                 contrib = 2.0 * torch.einsum("brm,brmkn->brkn", tv.values, jac.values)
                 r, k = jac.index.shape
                 idx = jac.index.cpu().numpy()

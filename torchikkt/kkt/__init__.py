@@ -3,7 +3,8 @@
 Besides the fits of squared-feature costs (:mod:`~torchikkt.kkt.qp`,
 :mod:`~torchikkt.kkt.nonlinear`): the exact fit and width cross-validation of the kernel cost
 (:mod:`~torchikkt.kkt.kernel`) and the trajectory-space (GLS) estimator for noisy demos
-(:mod:`~torchikkt.kkt.gls`).
+(:mod:`~torchikkt.kkt.gls`); and the check that demos are isolated minima of a learned cost
+(:mod:`~torchikkt.kkt.minima`).
 """
 
 from .gls import GLSResult, fit_gls, gls_objective
@@ -16,6 +17,7 @@ from .kernel import (
     tangent_curvature,
 )
 from .loss import KKTLoss, KKTOutput
+from .minima import FlatCostWarning, check_isolated_minima
 from .multipliers import ActiveSet, Projector, RankDeficientWarning, active_sets
 from .nonlinear import fit, fit_nonlinear
 from .qp import FitResult, fit_linear
@@ -23,6 +25,7 @@ from .qp import FitResult, fit_linear
 __all__ = [
     "ActiveSet",
     "FitResult",
+    "FlatCostWarning",
     "GLSResult",
     "KKTLoss",
     "KKTOutput",
@@ -31,6 +34,7 @@ __all__ = [
     "RankDeficientWarning",
     "WidthSearch",
     "active_sets",
+    "check_isolated_minima",
     "cross_validate_width",
     "fit",
     "fit_gls",

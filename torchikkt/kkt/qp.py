@@ -33,6 +33,7 @@ from qpsolvers import solve_problem
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError, DegenerateFeaturesError, QPSolveError
 from ..problem.problem import Problem
+from .minima import check_isolated_minima, gauss_newton_hessians
 from .multipliers import ActiveSet, Projector, active_sets
 
 
@@ -54,6 +55,12 @@ class FitResult:
         primal_residual, dual_residual, duality_gap: the QP solution's checks.
         seconds: wall time of the fit.
         method: ``"joint"``, ``"projected"`` or ``"lbfgs"``.
+        polished: the active-set polish refined PIQP's solution.
+        curvature: per demo, the learned cost's smallest relative Gauss-Newton curvature on
+            the tangent space of the active constraints (:mod:`torchikkt.kkt.minima`); about
+            0 where a demo is stationary but not an isolated minimum (then a
+            :class:`~torchikkt.kkt.minima.FlatCostWarning` was issued). Empty when not
+            checked.
     """
 
     weights: torch.Tensor
@@ -72,6 +79,7 @@ class FitResult:
     seconds: float = 0.0
     method: str = "joint"
     polished: bool = False
+    curvature: list[float] = field(default_factory=list)
     extras: dict = field(default_factory=dict)
 
     def table(self) -> str:
@@ -101,6 +109,7 @@ class FitResult:
             "dual_residual": self.dual_residual,
             "duality_gap": self.duality_gap,
             "polished": self.polished,
+            "curvature": list(self.curvature),
             "rho": self.rho.tolist(),
             "feature_weights": {k: v.tolist() for k, v in self.feature_weights.items()},
             "steps": {k: v.tolist() for k, v in self.steps.items()},
@@ -120,6 +129,7 @@ def _finish(
     checks: tuple[float, float, float] = (float("nan"),) * 3,
     polished: bool = False,
     set_params: bool = True,
+    curvature: list[float] | None = None,
 ) -> FitResult:
     """The :class:`FitResult` of a solution (written into ``cost`` when ``set_params``)."""
     rho = torch.as_tensor(rho, dtype=torch.float64).detach().clone()
@@ -147,6 +157,7 @@ def _finish(
         seconds=time.perf_counter() - start,
         method=method,
         polished=polished,
+        curvature=list(curvature or []),
     )
 
 
@@ -165,6 +176,7 @@ def fit_linear(
     dca_iterations: int = 50,
     relevance: float = 1e-6,
     eps: float = 1e-10,
+    check_minima: bool = True,
 ) -> FitResult:
     """Fit the linear weight maps of ``cost`` to demos exactly (the cost is updated in place).
 
@@ -183,6 +195,9 @@ def fit_linear(
         dca_iterations: iterations of the sparsity variants.
         relevance: threshold (relative to the largest weight) of relevant features.
         eps: PIQP absolute / relative tolerance.
+        check_minima: check that every demo is an isolated minimum of the learned cost
+            (:mod:`torchikkt.kkt.minima`; fills ``FitResult.curvature`` and warns with
+            :class:`~torchikkt.kkt.minima.FlatCostWarning` where it is not).
 
     Returns:
         :class:`FitResult`.
@@ -204,7 +219,8 @@ def fit_linear(
     problem.check_inputs(x, y)
     A = cost.weight_matrix().tocsc()
     q_count = A.shape[1]
-    gs = cost.gradient_matrices(x, y)
+    jacobians: list = []
+    gs = cost.gradient_matrices(x, y, jacobians=jacobians)
     if all(abs(g).max() == 0 for g in gs if g.nnz) or all(g.nnz == 0 for g in gs):
         raise DegenerateFeaturesError(
             "all feature gradients are zero on all demos: the demos are stationary for every "
@@ -339,6 +355,13 @@ def fit_linear(
         r = grad + s.jacobian.T @ lam
         residuals.append(r.pow(2).sum())
         lams.append(lam)
+    curvature: list[float] = []
+    if check_minima:
+        sizes_e = [j.index.shape[0] for j in jacobians]
+        w_t = torch.as_tensor(np.asarray(w, dtype=float))
+        hessians = gauss_newton_hessians(jacobians, list(torch.split(w_t, sizes_e)))
+        cons = [s.jacobian.numpy() if s is not None and s.size else None for s in sets]
+        curvature = check_isolated_minima(hessians, cons)
     return _finish(
         cost,
         rho,
@@ -351,6 +374,7 @@ def fit_linear(
         method,
         (primal, dual, gap),
         polished,
+        curvature=curvature,
     )
 
 

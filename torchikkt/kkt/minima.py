@@ -1,0 +1,162 @@
+"""Are the demos isolated minima of the learned cost? (a check after a fit)
+
+A zero KKT residual makes every demo *stationary*; it does not make it a strict
+minimum. When the learned weights leave some direction that the active
+constraints do not fix without curvature (typical: all transition weights at
+zero, so each step is pulled to a target on its own and a step with no target
+weight is free), the planner's solution is not unique and plans drift from the
+demos although the fit looks perfect.
+
+The check: per demo, the Gauss-Newton Hessian of the learned cost
+``H = 2 Σ_e w_e J_eᵀ J_e`` (positive semidefinite, the planner's curvature) on the
+tangent space of the active constraints ``J_c``. Its smallest eigenvalue
+vanishes exactly when ``H + s J_cᵀ J_c`` (``s > 0``) is singular, which keeps the
+test sparse: inverse iteration with one sparse factorization of the block-banded
+matrix.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from ..problem.windows import WindowJacobian
+
+FLAT_RTOL = 1e-10
+"""Relative curvature below which a demo counts as not an isolated minimum."""
+
+
+class FlatCostWarning(UserWarning):
+    """A demo is stationary for the learned cost but not an isolated minimum."""
+
+
+def gauss_newton_hessians(
+    jacobians: list[WindowJacobian], weights: list[torch.Tensor]
+) -> list[sp.csc_matrix]:
+    """Per demo, ``2 Σ_e w_e J_eᵀ J_e`` as a sparse ``(T n, T n)`` matrix (``x_0`` fixed).
+
+    Args:
+        jacobians: per feature, its :class:`WindowJacobian` on the demos ``(B, R, m, K, n)``.
+        weights: per feature, its slot weights ``(R,)``.
+    """
+    if not jacobians:
+        return []
+    b_count = jacobians[0].values.shape[0]
+    horizon = jacobians[0].horizon
+    n = jacobians[0].values.shape[4]
+    size = horizon * n
+    rows: list[list[np.ndarray]] = [[] for _ in range(b_count)]
+    cols: list[list[np.ndarray]] = [[] for _ in range(b_count)]
+    vals: list[list[np.ndarray]] = [[] for _ in range(b_count)]
+    for jac, w in zip(jacobians, weights):
+        r, k = jac.index.shape
+        if r == 0:
+            continue
+        j = jac.values.detach().to(torch.float64)
+        blk = 2.0 * torch.einsum("r,brmap,brmcq->brapcq", w.detach().to(j), j, j)
+        idx = jac.index.cpu().numpy()
+        var = (idx[:, :, None] - 1) * n + np.arange(n)[None, None, :]  # (R, K, n)
+        keep = np.broadcast_to(idx[:, :, None] > 0, var.shape)
+        ri = np.broadcast_to(var[:, :, :, None, None], (r, k, n, k, n))
+        ci = np.broadcast_to(var[:, None, None, :, :], (r, k, n, k, n))
+        mask = keep[:, :, :, None, None] & keep[:, None, None, :, :]
+        b_np = blk.cpu().numpy()
+        for b in range(b_count):
+            nz = mask & (b_np[b] != 0.0)  # selecting features have mostly-zero blocks
+            rows[b].append(ri[nz])
+            cols[b].append(ci[nz])
+            vals[b].append(b_np[b][nz])
+    return [
+        sp.csc_matrix(
+            (np.concatenate(vals[b]), (np.concatenate(rows[b]), np.concatenate(cols[b]))),
+            shape=(size, size),
+        )
+        for b in range(b_count)
+    ]
+
+
+def tangent_curvature_ratio(hessian: sp.spmatrix, constraints: np.ndarray | None) -> float:
+    """Smallest over largest eigenvalue of ``H + s J_cᵀ J_c`` (``0``: a flat direction).
+
+    ``s`` matches the constraint block's scale to the Hessian's, so the ratio measures the
+    curvature left on the tangent space of the constraints relative to the cost's largest.
+
+    Args:
+        hessian: ``(N, N)`` positive semidefinite Gauss-Newton Hessian.
+        constraints: ``(C, N)`` Jacobian of the active constraints (or ``None``).
+    """
+    h = sp.csc_matrix(hessian)
+    h = 0.5 * (h + h.T)
+    top = float(abs(h).sum(axis=1).max()) if h.nnz else 0.0  # Gershgorin bound of λ_max
+    if top <= 0.0:
+        return 0.0
+    if constraints is not None and constraints.size:
+        jc = sp.csc_matrix(constraints)
+        gram = (jc.T @ jc).tocsc()
+        g_top = float(abs(gram).sum(axis=1).max())
+        if g_top > 0:
+            h = (h + (top / g_top) * gram).tocsc()
+    return _smallest_eigenvalue(h, top) / top
+
+
+def _smallest_eigenvalue(h: sp.csc_matrix, top: float, iterations: int = 12) -> float:
+    """An upper estimate of ``λ_min(H)`` of a PSD sparse ``H`` by inverse iteration.
+
+    ``H + σI`` with a tiny ``σ`` is factored once (sparse LU; block-banded matrices factor in
+    linear time), then a fixed random vector is iterated; the Rayleigh quotient bounds
+    ``λ_min`` from above, so a small value is never a false alarm, and tiny eigenvalues
+    dominate the iteration within a few steps.
+    """
+    from scipy.sparse.linalg import splu
+
+    size = h.shape[0]
+    shift = 1e-13 * top
+    try:
+        lu = splu((h + shift * sp.identity(size, format="csc")).tocsc(), permc_spec="MMD_AT_PLUS_A")
+    except RuntimeError:  # exactly singular to working precision
+        return 0.0
+    v = np.random.default_rng(0).standard_normal(size)
+    v /= np.linalg.norm(v)
+    for _ in range(iterations):
+        u = lu.solve(v)
+        norm = float(np.linalg.norm(u))
+        if not np.isfinite(norm) or norm == 0.0:
+            return 0.0
+        v = u / norm
+    return max(float(v @ (h @ v)), 0.0)
+
+
+def check_isolated_minima(
+    hessians: list[sp.spmatrix],
+    constraints: list[np.ndarray | None],
+    *,
+    rtol: float = FLAT_RTOL,
+    warn: bool = True,
+) -> list[float]:
+    """The curvature ratio of every demo; warn (:class:`FlatCostWarning`) about flat ones.
+
+    Args:
+        hessians: per demo, the Gauss-Newton Hessian of the learned cost.
+        constraints: per demo, the active constraints' Jacobian (or ``None``).
+        rtol: ratios at or below this are flat.
+        warn: emit the warning.
+
+    Returns:
+        Per demo, :func:`tangent_curvature_ratio`.
+    """
+    ratios = [tangent_curvature_ratio(h, c) for h, c in zip(hessians, constraints)]
+    flat = [d for d, r in enumerate(ratios) if r <= rtol]
+    if warn and flat:
+        warnings.warn(
+            f"demo(s) {flat} are stationary for the learned cost but not isolated minima: its "
+            f"curvature vanishes along a direction the active constraints leave free "
+            f"(relative curvature {min(ratios[d] for d in flat):.1e}), so plans with it may "
+            f"drift from the demos; give a transition feature (velocity / acceleration) a "
+            f"positive weight, or add demos or features",
+            FlatCostWarning,
+            stacklevel=3,
+        )
+    return ratios
