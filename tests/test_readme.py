@@ -31,6 +31,15 @@ def test_python_api_examples_run(monkeypatch):
     assert result.relevant_features == ["acceleration", "goal", "via"]
     via = result.feature_weights["via"]
     torch.testing.assert_close(via / via.sum(), torch.tensor([0.25, 0.5, 0.25], dtype=via.dtype))
+    # Planning: new goals converge with non-negative inequality multipliers, and the demo
+    # scenes give the demos back (they were planned with the weights the fit recovered).
+    plans, again, demos = scope["plans"], scope["again"], scope["demos"]
+    assert plans.all_converged and again.all_converged
+    assert float(scope["lam_above"].min()) >= 0.0
+    assert scope["contact_forces"].shape[:2] == (demos.x.shape[0], 3)
+    assert float(plans.violation.max()) <= 1e-10 and float(plans.stationarity.max()) <= 1e-9
+    assert float((plans.x - demos.x).abs().max()) > 0.1  # the new goals moved the plans
+    torch.testing.assert_close(again.x, demos.x, rtol=0, atol=1e-7)
     # The drop-in loop made progress on its own cost module.
     initial = scope["loss_fn"](scope["MyCost"](2)).loss.detach()
     assert float(scope["out"].loss.detach()) < 0.5 * float(initial)

@@ -26,7 +26,24 @@ from .errors import (
     SchemaError,
     ShapeError,
 )
-from .kkt import FitResult, KKTLoss, KKTOutput, fit, fit_linear, fit_nonlinear
+from .kkt import (
+    FitResult,
+    FlatCostWarning,
+    KKTLoss,
+    KKTOutput,
+    RankDeficientWarning,
+    fit,
+    fit_linear,
+    fit_nonlinear,
+)
+from .plan import (
+    PlanNotConvergedError,
+    PlanNotConvergedWarning,
+    PlanOptions,
+    PlanResult,
+    make_demos,
+    plan,
+)
 from .problem import (
     Acceleration,
     FinalState,
@@ -52,6 +69,7 @@ __all__ = [
     "Direct",
     "FinalState",
     "FitResult",
+    "FlatCostWarning",
     "Function",
     "Gaussian",
     "IKKTError",
@@ -60,9 +78,14 @@ __all__ = [
     "Linear",
     "LinearMap",
     "NonFiniteError",
+    "PlanNotConvergedError",
+    "PlanNotConvergedWarning",
+    "PlanOptions",
+    "PlanResult",
     "Problem",
     "QPSolveError",
     "RBFTime",
+    "RankDeficientWarning",
     "SchemaError",
     "ShapeError",
     "Shared",
@@ -76,4 +99,6 @@ __all__ = [
     "fit",
     "fit_linear",
     "fit_nonlinear",
+    "make_demos",
+    "plan",
 ]
