@@ -20,13 +20,9 @@ from helpers import (
 )
 
 from torchikkt.costs import SquaredFeatureCost
+from torchikkt.costs.curvature import gauss_newton_hessians
 from torchikkt.kkt import fit_linear
-from torchikkt.kkt.minima import (
-    FlatCostWarning,
-    check_isolated_minima,
-    gauss_newton_hessians,
-    tangent_curvature_ratio,
-)
+from torchikkt.kkt.minima import FlatCostWarning, check_isolated_minima, tangent_curvature_ratio
 from torchikkt.problem import Problem, StateTarget
 
 

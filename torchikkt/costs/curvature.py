@@ -17,6 +17,9 @@ per-window Hessian blocks, so that ``g(w)`` is one matrix-vector product and ``H
 weighted scatter of the blocks into a dense ``(T n, T n)`` matrix (block banded with the
 bandwidth of the largest window order; dense is cheap for ``T n`` of a few hundred).
 
+For large problems :func:`gauss_newton_hessians` assembles the Gauss-Newton part as sparse
+matrices from the feature Jacobians a fit has already computed (one weight vector).
+
 Estimators that need these derivatives for many weight vectors build on it: the CIOC
 likelihood of the baselines (``CIOCObjective``) and the Newton-step (GLS) residual of the
 inverse KKT side (``fit_gls`` in the ``kkt`` package).
@@ -24,16 +27,18 @@ inverse KKT side (``fit_gls`` in the ``kkt`` package).
 
 from __future__ import annotations
 
+import numpy as np
+import scipy.sparse as sp
 import torch
 from torch.func import hessian as func_hessian
 from torch.func import vmap
 
 from ..errors import ConfigError, ShapeError
 from ..problem.terms import Acceleration, Linear, StateTarget, Term, Velocity
-from ..problem.windows import window_index
+from ..problem.windows import WindowJacobian, window_index
 from .squared import SquaredFeatureCost
 
-__all__ = ["HESSIAN_MODES", "DemoDerivatives", "check_hessian_mode"]
+__all__ = ["HESSIAN_MODES", "DemoDerivatives", "check_hessian_mode", "gauss_newton_hessians"]
 
 HESSIAN_MODES = ("exact", "gauss_newton")
 """The accepted ``hessian`` arguments of :class:`DemoDerivatives`."""
@@ -171,3 +176,48 @@ class DemoDerivatives:
             flat = flat.index_add(1, lin.reshape(-1), vals.reshape(self.demos, -1))
         h = flat.reshape(self.demos, self._full, self._full)[:, self._n :, self._n :]
         return 0.5 * (h + h.transpose(1, 2))
+
+
+def gauss_newton_hessians(
+    jacobians: list[WindowJacobian], weights: list[torch.Tensor]
+) -> list[sp.csc_matrix]:
+    """Per demo, ``2 Σ_e w_e J_eᵀ J_e`` as a sparse ``(T n, T n)`` matrix (``x_0`` fixed).
+
+    Args:
+        jacobians: per feature, its :class:`WindowJacobian` on the demos ``(B, R, m, K, n)``.
+        weights: per feature, its slot weights ``(R,)``.
+    """
+    if not jacobians:
+        return []
+    b_count = jacobians[0].values.shape[0]
+    horizon = jacobians[0].horizon
+    n = jacobians[0].values.shape[4]
+    size = horizon * n
+    rows: list[list[np.ndarray]] = [[] for _ in range(b_count)]
+    cols: list[list[np.ndarray]] = [[] for _ in range(b_count)]
+    vals: list[list[np.ndarray]] = [[] for _ in range(b_count)]
+    for jac, w in zip(jacobians, weights):
+        r, k = jac.index.shape
+        if r == 0:
+            continue
+        j = jac.values.detach().to(torch.float64)
+        blk = 2.0 * torch.einsum("r,brmap,brmcq->brapcq", w.detach().to(j), j, j)
+        idx = jac.index.cpu().numpy()
+        var = (idx[:, :, None] - 1) * n + np.arange(n)[None, None, :]  # (R, K, n)
+        keep = np.broadcast_to(idx[:, :, None] > 0, var.shape)
+        ri = np.broadcast_to(var[:, :, :, None, None], (r, k, n, k, n))
+        ci = np.broadcast_to(var[:, None, None, :, :], (r, k, n, k, n))
+        mask = keep[:, :, :, None, None] & keep[:, None, None, :, :]
+        b_np = blk.cpu().numpy()
+        for b in range(b_count):
+            nz = mask & (b_np[b] != 0.0)  # selecting features have mostly-zero blocks
+            rows[b].append(ri[nz])
+            cols[b].append(ci[nz])
+            vals[b].append(b_np[b][nz])
+    return [
+        sp.csc_matrix(
+            (np.concatenate(vals[b]), (np.concatenate(rows[b]), np.concatenate(cols[b]))),
+            shape=(size, size),
+        )
+        for b in range(b_count)
+    ]

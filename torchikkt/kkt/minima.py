@@ -21,61 +21,23 @@ import warnings
 
 import numpy as np
 import scipy.sparse as sp
-import torch
 
-from ..problem.windows import WindowJacobian
+from ..costs.curvature import gauss_newton_hessians
 
 FLAT_RTOL = 1e-10
 """Relative curvature below which a demo counts as not an isolated minimum."""
 
 
+__all__ = [
+    "FLAT_RTOL",
+    "FlatCostWarning",
+    "check_isolated_minima",
+    "tangent_curvature_ratio",
+]
+
+
 class FlatCostWarning(UserWarning):
     """A demo is stationary for the learned cost but not an isolated minimum."""
-
-
-def gauss_newton_hessians(
-    jacobians: list[WindowJacobian], weights: list[torch.Tensor]
-) -> list[sp.csc_matrix]:
-    """Per demo, ``2 Σ_e w_e J_eᵀ J_e`` as a sparse ``(T n, T n)`` matrix (``x_0`` fixed).
-
-    Args:
-        jacobians: per feature, its :class:`WindowJacobian` on the demos ``(B, R, m, K, n)``.
-        weights: per feature, its slot weights ``(R,)``.
-    """
-    if not jacobians:
-        return []
-    b_count = jacobians[0].values.shape[0]
-    horizon = jacobians[0].horizon
-    n = jacobians[0].values.shape[4]
-    size = horizon * n
-    rows: list[list[np.ndarray]] = [[] for _ in range(b_count)]
-    cols: list[list[np.ndarray]] = [[] for _ in range(b_count)]
-    vals: list[list[np.ndarray]] = [[] for _ in range(b_count)]
-    for jac, w in zip(jacobians, weights):
-        r, k = jac.index.shape
-        if r == 0:
-            continue
-        j = jac.values.detach().to(torch.float64)
-        blk = 2.0 * torch.einsum("r,brmap,brmcq->brapcq", w.detach().to(j), j, j)
-        idx = jac.index.cpu().numpy()
-        var = (idx[:, :, None] - 1) * n + np.arange(n)[None, None, :]  # (R, K, n)
-        keep = np.broadcast_to(idx[:, :, None] > 0, var.shape)
-        ri = np.broadcast_to(var[:, :, :, None, None], (r, k, n, k, n))
-        ci = np.broadcast_to(var[:, None, None, :, :], (r, k, n, k, n))
-        mask = keep[:, :, :, None, None] & keep[:, None, None, :, :]
-        b_np = blk.cpu().numpy()
-        for b in range(b_count):
-            nz = mask & (b_np[b] != 0.0)  # selecting features have mostly-zero blocks
-            rows[b].append(ri[nz])
-            cols[b].append(ci[nz])
-            vals[b].append(b_np[b][nz])
-    return [
-        sp.csc_matrix(
-            (np.concatenate(vals[b]), (np.concatenate(rows[b]), np.concatenate(cols[b]))),
-            shape=(size, size),
-        )
-        for b in range(b_count)
-    ]
 
 
 def tangent_curvature_ratio(hessian: sp.spmatrix, constraints: np.ndarray | None) -> float:
