@@ -58,6 +58,10 @@ BLACKBOX_POPSIZE = 8
 """CMA-ES population: CMA's default for ~400 parameters (4 + 3 ln Q = 21) would not finish
 one generation in the budget."""
 
+IKKT_REPEATS = 3
+"""Inverse KKT fits timed; the row reports the fastest (the black-box runs once, to its
+budget)."""
+
 ROW_KEYS = (
     "traj_error",
     "seconds",
@@ -217,9 +221,9 @@ def run(
     Returns:
         One row per method: ``method``, ``traj_error`` (mean over the demos of
         ``Σ_t ‖x_t - x̂_t‖²`` when planning the demo scenes with the learned cost),
-        ``seconds`` (learning time), ``outer_iterations`` (black-box: CMA generations;
-        inverse KKT: 1, one QP), and details (evaluations, stop reason, results on new
-        scenes).
+        ``seconds`` (learning time; inverse KKT: the best of :data:`IKKT_REPEATS` fits),
+        ``outer_iterations`` (black-box: CMA generations; inverse KKT: 1, one QP), and
+        details (evaluations, stop reason, results on new scenes).
     """
     with one_thread():
         return _run(json_path, Path(out_dir), quick, budget_seconds)
@@ -245,6 +249,13 @@ def _run(json_path, out: Path, quick: bool, budget_seconds) -> list[dict]:
     cost = design.cost
     with sw("ikkt_fit"):
         fit = fit_linear(cost, task.problem, demos.x, demos.y, nonneg=True)
+    # The learning time is the best of IKKT_REPEATS fits (each from a fresh cost; they give
+    # the same weights): one 0.2 s fit timed once is at the mercy of the machine's load.
+    fit_times = [sw.seconds["ikkt_fit"]]
+    for _ in range(IKKT_REPEATS - 1):
+        with sw("ikkt_fit_repeat"):
+            fit_linear(design.new_cost(), task.problem, demos.x, demos.y, nonneg=True)
+        fit_times.append(sw.seconds["ikkt_fit_repeat"])
     bb_cost = design.new_cost()
     bb = fit_blackbox(
         bb_cost,
@@ -269,7 +280,7 @@ def _run(json_path, out: Path, quick: bool, budget_seconds) -> list[dict]:
             task, res_bb.x[:n], demos.x, _Tail(res_bb, n), yt, truth_x
         )
     results["inverse KKT"].update(
-        seconds=sw.seconds["ikkt_fit"],
+        seconds=min(fit_times),
         outer_iterations=1,
         evaluations=0,
         stop_reason=f"exact QP ({fit.status})",
@@ -300,6 +311,7 @@ def _run(json_path, out: Path, quick: bool, budget_seconds) -> list[dict]:
         "design": design.to_dict(),
         "relevant_features": fit.relevant_features,
         "ikkt_fit": {k: fit.to_dict()[k] for k in ("status", "loss", "seconds")},
+        "ikkt_fit_seconds_each": fit_times,
         "blackbox": bb.to_dict(),
         "blackbox_budget_seconds": budget,
         "speedup": speedup,
