@@ -348,6 +348,8 @@ def test_relevant_features_excludes_a_zero_weight_feature():
     # a zero weight sits on the bound w ≥ 0 with a zero bound multiplier (no strict
     # complementarity): the weights must still come back exactly
     assert rel_err(res.weights, w_true) <= TOL[F64].weights
+    # and no weight is reported below its bound, not even by round-off
+    assert bool((res.weights >= 0).all())
     # the threshold is relative to the largest weight
     top = max(res.feature_weights, key=lambda k: res.feature_weights[k].max().item())
     strict = fit_linear(new_cost("shared"), problem, demos.x, demos.y, relevance=0.999)

@@ -335,7 +335,11 @@ def fit_linear(
             f"scaled: rescale the features"
         )
     z = z / col
-    rho = z[:q_count]
+    rho = z[:q_count].copy()
+    if A.nnz == 0 or A.data.min() >= 0:
+        # Weights the polish pinned at their bound come out as ±1e-31: with a non-negative
+        # A, round-off below the bound is snapped to it so that every reported w is ≥ 0.
+        rho[(rho < 0) & (rho >= -1e-12 * max(float(np.abs(rho).max()), 1e-300))] = 0.0
     # Per-demo residual and multipliers from the least-squares elimination (or the QP's λ).
     w = A @ rho
     residuals, lams = [], []
