@@ -22,8 +22,6 @@ import warnings
 import numpy as np
 import scipy.sparse as sp
 
-from ..costs.curvature import gauss_newton_hessians
-
 FLAT_RTOL = 1e-10
 """Relative curvature below which a demo counts as not an isolated minimum."""
 

@@ -30,10 +30,11 @@ import torch
 from qpsolvers import Problem as QPProblem
 from qpsolvers import solve_problem
 
+from ..costs.curvature import gauss_newton_hessians
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError, DegenerateFeaturesError, QPSolveError
 from ..problem.problem import Problem
-from .minima import check_isolated_minima, gauss_newton_hessians
+from .minima import check_isolated_minima
 from .multipliers import ActiveSet, Projector, active_sets
 
 
