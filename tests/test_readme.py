@@ -44,3 +44,11 @@ def test_python_api_examples_run(monkeypatch):
     initial = scope["loss_fn"](scope["MyCost"](2)).loss.detach()
     assert float(scope["out"].loss.detach()) < 0.5 * float(initial)
     assert os.path.exists(ROOT / "data" / "point2d" / "demos.npz")
+
+
+def test_readme_links_to_files_that_exist():
+    text = (ROOT / "README.md").read_text()
+    links = re.findall(r"\]\(((?:data|recipes|tests|torchikkt)/[^)\s]+)\)", text)
+    assert len(links) >= 7
+    missing = [link for link in links if not (ROOT / link).exists()]
+    assert not missing, missing
