@@ -36,13 +36,15 @@ from .kkt import (
     fit_linear,
     fit_nonlinear,
 )
+
+# The planner is ``torchikkt.plan.plan``: exporting the function here would shadow the
+# ``torchikkt.plan`` subpackage (``import torchikkt.plan.solver`` would then fail).
 from .plan import (
     PlanNotConvergedError,
     PlanNotConvergedWarning,
     PlanOptions,
     PlanResult,
     make_demos,
-    plan,
 )
 from .problem import (
     Acceleration,
@@ -100,5 +102,4 @@ __all__ = [
     "fit_linear",
     "fit_nonlinear",
     "make_demos",
-    "plan",
 ]
