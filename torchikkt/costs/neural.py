@@ -69,6 +69,11 @@ class NeuralCost(Cost):
             :meth:`standardize`).
     """
 
+    steps: torch.Tensor
+    fixed_weights: torch.Tensor
+    input_shift: torch.Tensor
+    input_scale: torch.Tensor
+
     def __init__(
         self,
         horizon: int,
@@ -135,8 +140,10 @@ class NeuralCost(Cost):
                     bound = 1.0 / mod.in_features**0.5
                     mod.weight.copy_(_uniform(mod.weight.shape, bound, gen, dtype))
                     mod.bias.copy_(_uniform(mod.bias.shape, bound, gen, dtype))
-            self.mlp[-1].weight.mul_(init_scale)
-            self.mlp[-1].bias.mul_(init_scale)
+            last = self.mlp[-1]
+            assert isinstance(last, nn.Linear)
+            last.weight.mul_(init_scale)
+            last.bias.mul_(init_scale)
         self.register_buffer("input_shift", torch.zeros(in_dim, dtype=dtype))
         self.register_buffer("input_scale", torch.ones(in_dim, dtype=dtype))
 
@@ -196,7 +203,7 @@ class NeuralCost(Cost):
 
     def learned_features(
         self, x: torch.Tensor, y: torch.Tensor | None = None, *, jacobian: bool = True
-    ):
+    ) -> tuple[torch.Tensor, WindowJacobian | None]:
         """``φ_θ`` on every active window: values ``(B, R, m)`` and their Jacobian."""
         y = self._scenes(x, y)
         if x.shape[0] == 0:  # vmap cannot map over an empty batch
@@ -214,10 +221,12 @@ class NeuralCost(Cost):
     def residuals(self, x: torch.Tensor, y: torch.Tensor | None = None) -> list[Residual]:
         """Gauss-Newton blocks: the learned features (weight 1) and the fixed terms."""
         values, jac = self.learned_features(x, y)
+        assert jac is not None  # jacobian=True
         y = self._scenes(x, y)
         out = [Residual(values, jac, values.new_ones(values.shape[1]))]
         for term, w in zip(self.fixed, self.fixed_weights):
             tv = term.evaluate(x, y)
+            assert tv.jacobian is not None  # evaluate(jacobian=True) always returns one
             out.append(Residual(tv.values, tv.jacobian, w.to(x).expand(tv.values.shape[1])))
         return out
 

@@ -15,6 +15,7 @@ angle tracked by AR markers; here both are planned with hidden ground-truth weig
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -112,7 +113,7 @@ def _run(json_path, out: Path, quick: bool) -> list[dict]:
     viol = contact_violation(task, x, yt)
     converged = learned.plans.converged[learned.test]
     status = learned.plans.status[learned.test]
-    rows = []
+    rows: list[dict[str, Any]] = []
     for k, (name, _, angle) in enumerate(tests):
         ok = bool(converged[k]) and float(viol[k]) <= CONTACT_TOL
         ok = ok and float(door_err[k]) <= ANGLE_TOL and float(handle_err[k]) <= ANGLE_TOL

@@ -14,6 +14,7 @@ weights (:func:`torchikkt.reproduce.scenes.drawer_task`), on a simulated arm and
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -52,7 +53,9 @@ def _figure(out: Path, task: RobotTask, learned, names) -> str:
     fig, axes = new_figure(1, 2, figsize=(11, 4))
     for name, x in zip(names, learned.plans.x[learned.test]):
         line = axes[0].plot(t, x[:, di], label=name)[0]
-        pose = task.layout.robot.link_pose(x[:, arm], "ee")
+        robot = task.layout.robot
+        assert robot is not None  # the drawer task's layout has the arm
+        pose = robot.link_pose(x[:, arm], "ee")
         tool = pose[:, :3, :3] @ tool_point + pose[:, :3, 3]
         axes[1].plot(tool[:, 0], tool[:, 2], color=line.get_color())
     for demo in learned.demos.x:
@@ -101,7 +104,7 @@ def _run(json_path, out: Path, quick: bool) -> list[dict]:
     viol = contact_violation(task, x, yt)
     converged = learned.plans.converged[learned.test]
     status = learned.plans.status[learned.test]
-    rows = []
+    rows: list[dict[str, Any]] = []
     for k, h in enumerate(DRAWER_HEIGHTS):
         ok = bool(converged[k]) and float(viol[k]) <= CONTACT_TOL and float(err[k]) <= CLOSED_TOL
         rows.append(

@@ -305,7 +305,7 @@ def _run(json_path, out_dir, quick) -> list[dict]:
     for setting in SETTINGS:
         ref = reference_motions(x0, y, setting)
         xt, yt = ref[train], y[train]
-        planned = {}
+        planned: dict[str, torch.Tensor] = {}
 
         def record(
             name, cost, prob, init_fn, fit_seconds, hyper, ref=ref, planned=planned, setting=setting

@@ -19,11 +19,13 @@ import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
+from typing import Any, cast
 
 import torch
 
 from ..costs import LinearMap, SquaredFeatureCost
-from ..kkt import Projector, RankDeficientWarning, active_sets, fit_linear
+from ..demos import DemoSet
+from ..kkt import FitResult, Projector, RankDeficientWarning, active_sets, fit_linear
 from ..plan import PlanOptions, PlanResult, make_demos, plan
 from ..problem import Linear, Problem, StateTarget, Term
 from ..problem.terms import Times
@@ -228,7 +230,7 @@ class RobotTask:
         """The hidden cost the demos are planned with (direct weights per active step)."""
         cost = SquaredFeatureCost(self.features, self.problem.horizon, "direct")
         for f in self.features:
-            cost.maps[f.name].set_params(self.truth[f.name])
+            cost.weight_map(f.name).set_params(self.truth[f.name])
         return cost
 
     def truth_weights(self) -> torch.Tensor:
@@ -271,7 +273,7 @@ def _weights(
         w = torch.zeros(len(active), dtype=DT)
         if f.name in spec:
             steps, value = spec[f.name]
-            chosen = active if steps == "all" else list(steps)
+            chosen = active if steps == "all" else list(cast(Sequence[int], steps))
             for s in chosen:
                 w[active.index(int(s))] = float(value)
         out[f.name] = w
@@ -491,7 +493,9 @@ def door_task(horizon: int = 30, grasp_step: int | None = None, unlock_step: int
     )
 
 
-def arm_start_states(arm_offsets: Sequence[Sequence[float]], extra: Sequence[float] = ()):
+def arm_start_states(
+    arm_offsets: torch.Tensor | Sequence[Sequence[float]], extra: Sequence[float] = ()
+) -> torch.Tensor:
     """Start states ``(B, 7 + len(extra))``: :data:`ARM_HOME` plus each offset, then ``extra``."""
     off = torch.as_tensor(arm_offsets, dtype=DT).reshape(-1, 7)
     arm = torch.tensor(ARM_HOME, dtype=DT) + off
@@ -536,7 +540,7 @@ def drawer_task(horizon: int = 30, contact_step: int | None = None) -> RobotTask
         FixedDoF("drawerStill", di, times=list(range(1, tc + 1))),
         PointContact("contact", ee, front, point_a=TOOL, times=list(range(tc, T + 1))),
     ]
-    tool = {"point": TOOL, "relative_to": front}
+    tool: dict[str, Any] = {"point": TOOL, "relative_to": front}
     features: list[Term] = [
         _difference("acc", n, 2),
         _difference("vel", n, 1),
@@ -756,9 +760,9 @@ class Learned:
         seconds: wall time per step (``demos``, ``design``, ``fit``, ``plans``).
     """
 
-    demos: object
+    demos: DemoSet
     design: Design
-    fit: object
+    fit: FitResult
     plans: PlanResult
     replanned: int
     seconds: dict[str, float]
