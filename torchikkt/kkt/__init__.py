@@ -8,6 +8,7 @@ Besides the fits of squared-feature costs (:mod:`~torchikkt.kkt.qp`,
 """
 
 from .gls import GLSResult, fit_gls, gls_objective
+from .identifiability import Identifiability, identifiability
 from .kernel import (
     KernelFit,
     WidthSearch,
@@ -27,6 +28,7 @@ __all__ = [
     "FitResult",
     "FlatCostWarning",
     "GLSResult",
+    "Identifiability",
     "KKTLoss",
     "KKTOutput",
     "KernelFit",
@@ -42,6 +44,7 @@ __all__ = [
     "fit_linear",
     "fit_nonlinear",
     "gls_objective",
+    "identifiability",
     "kernel_omega",
     "tangent_curvature",
 ]

@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 
 from ..baselines.blackbox import fit_blackbox
-from ..kkt import fit_linear
+from ..kkt import fit_linear, identifiability
 from ..plan import PlanOptions
 from .common import Stopwatch, ensure_dir, new_figure, print_table, save_figure, write_rows
 from .scenes import (
@@ -256,6 +256,7 @@ def _run(json_path, out: Path, quick: bool, budget_seconds) -> list[dict]:
         with sw("ikkt_fit_repeat"):
             fit_linear(design.new_cost(), task.problem, demos.x, demos.y, nonneg=True)
         fit_times.append(sw.seconds["ikkt_fit_repeat"])
+    ident = identifiability(design.new_cost(), task.problem, demos.x, demos.y)
     bb_cost = design.new_cost()
     bb = fit_blackbox(
         bb_cost,
@@ -309,6 +310,7 @@ def _run(json_path, out: Path, quick: bool, budget_seconds) -> list[dict]:
         "demos": n,
         "test_scenes": n_test,
         "design": design.to_dict(),
+        "identifiability": ident.to_dict(),
         "relevant_features": fit.relevant_features,
         "ikkt_fit": {k: fit.to_dict()[k] for k in ("status", "loss", "seconds")},
         "ikkt_fit_seconds_each": fit_times,
@@ -336,6 +338,12 @@ def _run(json_path, out: Path, quick: bool, budget_seconds) -> list[dict]:
         "0.00021 in 49.29 s, black-box 0.00542 in 7116.74 s (~4900 outer iterations)."
     )
     print(f"relevant features: {', '.join(fit.relevant_features)}")
+    free = ", ".join(f"{k} ({v} slots)" for k, v in ident.free_features.items()) or "none"
+    print(
+        f"identifiability: the demos leave {ident.nullity} weight direction(s) free, moving "
+        f"{free}; along them every weighting makes the demos exact KKT points, so the demos "
+        "do not determine the fitted weights there"
+    )
     print(NOTE)
     print(f"wrote {path}", flush=True)
     return rows

@@ -1,0 +1,67 @@
+"""Tests of torchikkt.kkt.identifiability: which weights do the demos determine?"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from helpers import F64, HORIZON, STATE_DIM, point_demos, point_features, set_hidden_weights
+from helpers import identifiability as autograd_singular_values
+
+from torchikkt.costs import SquaredFeatureCost
+from torchikkt.kkt import fit_linear, identifiability
+from torchikkt.problem import Problem, StateTarget, Velocity
+
+
+def test_a_well_posed_design_is_identifiable():
+    cost = SquaredFeatureCost(point_features(), HORIZON)
+    set_hidden_weights(cost, seed=4)
+    problem, demos = point_demos("ineq", cost)
+    ident = identifiability(
+        SquaredFeatureCost(point_features(), HORIZON), problem, demos.x, demos.y
+    )
+    assert ident.identifiable and ident.nullity == 0 and ident.free_slots == []
+    assert ident.singular_values.shape == (cost.num_slots,)
+    assert ident.to_dict()["identifiable"] is True
+
+
+def test_a_duplicated_feature_is_one_free_direction_per_slot():
+    # "vel" and its copy "vel2" (shared weights): only their sum is determined.
+    feats = point_features() + [Velocity("vel2")]
+    maps = {"vel": "shared", "vel2": "shared"}
+    cost = SquaredFeatureCost(feats, HORIZON, maps)
+    set_hidden_weights(cost, seed=1)
+    problem, demos = point_demos("eq", cost)
+    ident = identifiability(SquaredFeatureCost(feats, HORIZON, maps), problem, demos.x, demos.y)
+    assert ident.nullity == 1
+    assert sorted(ident.free_features) == ["vel", "vel2"]
+    # independent reference (autograd gradients, no Σ w row): the true ρ and the free
+    # direction are both null, so two singular values vanish and the third does not
+    ref = autograd_singular_values(cost, problem, demos.x, demos.y)
+    assert ref[-2] <= 1e-10 * ref[0] and ref[-3] >= 1e-6 * ref[0]
+    # the free direction trades one for the other and keeps Σ w
+    d = ident.directions[:, 0]
+    labels = cost.slot_index()
+    i, j = labels.index(("vel", 1)), labels.index(("vel2", 1))
+    assert abs(d[i] + d[j]) <= 1e-10 * abs(d[i]) and abs(d.sum()) <= 1e-10 * abs(d).max()
+    # and fits along it are exact: the loss cannot tell them apart
+    fit = fit_linear(SquaredFeatureCost(feats, HORIZON, maps), problem, demos.x, demos.y)
+    assert fit.loss <= 1e-20
+
+
+def test_closed_form_null_space_of_per_step_targets():
+    # Two targets at steps 1-3 and demos at 0.3 a + 0.7 b: each step fixes w_a,t / w_b,t, the
+    # scale of each step is free up to Σ w = 1: 3 steps - 1 = 2 free directions, 6 free slots.
+    feats = [
+        StateTarget("a", target=(0, 2), times=[1, 2, 3]),
+        StateTarget("b", target=(2, 4), times=[1, 2, 3]),
+    ]
+    problem = Problem(HORIZON, STATE_DIM, feats, scene_dim=4)
+    gen = torch.Generator().manual_seed(0)
+    y = torch.rand(3, 4, generator=gen, dtype=F64)
+    x = torch.rand(3, HORIZON + 1, STATE_DIM, generator=gen, dtype=F64)
+    x[:, 1:4] = (0.3 * y[:, :2] + 0.7 * y[:, 2:])[:, None]
+    ident = identifiability(SquaredFeatureCost(feats, HORIZON), problem, x, y)
+    assert ident.nullity == 2 and ident.free_features == {"a": 3, "b": 3}
+    # every free direction keeps the per-step ratio 3 : 7 of the weights
+    d = ident.directions.reshape(2, 3, 2)  # (feature, step, direction)
+    np.testing.assert_allclose(d[0] * 0.7, d[1] * 0.3, atol=1e-12)
