@@ -58,6 +58,11 @@ BLACKBOX_POPSIZE = 8
 """CMA-ES population: CMA's default for ~400 parameters (4 + 3 ln Q = 21) would not finish
 one generation in the budget."""
 
+BLACKBOX_BUDGET = 300.0
+"""The black-box's wall-time budget (s): the whole run stays near 6 minutes on 2 cores. The
+black-box never reaches inverse KKT's error within it (the paper's took 7117 s to 5e-3),
+so the reported speed-up, budget over fit time, is a lower bound."""
+
 IKKT_REPEATS = 3
 """Inverse KKT fits timed; the row reports the fastest (the black-box runs once, to its
 budget)."""
@@ -216,7 +221,8 @@ def run(
         quick: a small version for the test suite: ``T = 16``, the 8 candidate features
             without the zero-weight extras, 2 new scenes (inverse KKT only, no reference
             plans), 6 s of black-box budget.
-        budget_seconds: black-box wall-time budget (default 240 s, quick 6 s).
+        budget_seconds: black-box wall-time budget (default :data:`BLACKBOX_BUDGET`, quick
+            6 s).
 
     Returns:
         One row per method: ``method``, ``traj_error`` (mean over the demos of
@@ -231,7 +237,7 @@ def run(
 
 def _run(json_path, out: Path, quick: bool, budget_seconds) -> list[dict]:
     horizon = 16 if quick else 40
-    budget = budget_seconds if budget_seconds is not None else (6.0 if quick else 240.0)
+    budget = budget_seconds if budget_seconds is not None else (6.0 if quick else BLACKBOX_BUDGET)
     n_test = 2 if quick else len(TEST_STARTS)
     task = box_slide_task(horizon, extra_candidates=not quick)
     x0, y = box_start_states(TRAIN_STARTS), torch.tensor(TRAIN_TARGETS, dtype=DT)
