@@ -36,6 +36,7 @@ truth:
 fit:
   tol: 1.0e-7
   nonneg: true
+  identifiability: true       # report the weight directions the demos leave free
 # y = [goal x, goal y, via x, via y, line height]
 demo_scenes:
   names: [low, mid, high]

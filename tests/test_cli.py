@@ -93,6 +93,32 @@ def test_plan_with_learned_cost_matches_plan_with_truth(fitted):
     torch.testing.assert_close(a, b, atol=1e-7, rtol=0)
 
 
+def test_fit_reports_identifiability(fitted, tmp_path, capsys):
+    # the shipped recipe asks for it, and every weight is determined
+    run, _ = fitted
+    assert run.report["identifiability"]["identifiable"] is True
+    # a copy of the goal feature (shared weights) leaves one direction free
+    text = RECIPE.read_text().replace(
+        "    - {type: final_state, name: goal, y_slice: [0, 2]}\n",
+        "    - {type: final_state, name: goal, y_slice: [0, 2]}\n"
+        "    - {type: final_state, name: goal2, y_slice: [0, 2]}\n",
+    )
+    text = text.replace("data/point2d/demos.npz", str(ROOT / "data" / "point2d" / "demos.npz"))
+    assert "goal2" in text
+    import yaml
+
+    data = yaml.safe_load(text)
+    data.pop("truth", None)  # the truth names the recipe's own features only
+    cfg = tmp_path / "dup.yaml"
+    cfg.write_text(yaml.safe_dump(data))
+    assert main(["fit", "--config", str(cfg), "--output", str(tmp_path / "out")]) == 0
+    out = capsys.readouterr().out
+    assert "1 weight direction(s) left free" in out and "goal2 (1)" in out
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["identifiability"]["nullity"] == 1
+    assert report["identifiability"]["free_features"] == {"goal": 1, "goal2": 1}
+
+
 def test_unknown_recipe_key_is_an_error(tmp_path, capsys):
     bad = tmp_path / "bad.yaml"
     bad.write_text(RECIPE.read_text() + "\nfitt: {}\n")

@@ -52,6 +52,15 @@ def cmd_fit(args) -> None:
     print(run.result.table())
     if "truth_rel_error" in run.report:
         print(f"relative error to the hidden weights: {run.report['truth_rel_error']:.3e}")
+    if "identifiability" in run.report:
+        ident = run.report["identifiability"]
+        free = ", ".join(f"{k} ({v})" for k, v in ident["free_features"].items())
+        print(
+            "identifiability: every weight is determined by the demos"
+            if ident["identifiable"]
+            else f"identifiability: {ident['nullity']} weight direction(s) left free by the "
+            f"demos, moving the slots of {free}"
+        )
     for k, v in run.files.items():
         print(f"{k:>7}: {v}")
 

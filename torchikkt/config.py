@@ -80,6 +80,8 @@ class FitSection:
     p: float = 3.0
     restarts: int = 8
     relevance: float = 1e-6
+    check_minima: bool = True
+    identifiability: bool = False
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,7 @@ from .costs.weights import WeightMap
 from .demos import DemoSet
 from .errors import ConfigError, SchemaError
 from .io import atomic_write, atomic_write_text
-from .kkt import FitResult, fit
+from .kkt import FitResult, fit, identifiability
 from .plots import plot_trajectories, plot_weight_profiles
 from .problem import Problem, build_term
 
@@ -117,6 +117,7 @@ def run_fit(recipe: Recipe, output: Path | None = None) -> FitRun:
     kwargs: dict[str, Any] = {"tol": opts.tol, "nonneg": opts.nonneg, "relevance": opts.relevance}
     if cost.linear:
         kwargs.update(method=opts.method, sparsity=opts.sparsity, gamma=opts.gamma, p=opts.p)
+        kwargs.update(check_minima=opts.check_minima)
     else:
         kwargs.update(restarts=opts.restarts)
     result = fit(cost, problem, demos.x, demos.y, **kwargs)
@@ -126,6 +127,15 @@ def run_fit(recipe: Recipe, output: Path | None = None) -> FitRun:
         "params": int(result.rho.numel()),
         **result.to_dict(),
     }
+    if opts.identifiability:
+        if not cost.linear:
+            raise ConfigError(
+                f"{recipe.name}: fit.identifiability needs linear weight maps (the check is "
+                f"about the weights of w = A ρ); remove it or use a linear map"
+            )
+        report["identifiability"] = identifiability(
+            build_cost(recipe, problem), problem, demos.x, demos.y, tol=opts.tol
+        ).to_dict()
     truth = truth_weights(recipe, problem)
     if truth is not None:
         t = torch.cat([truth[f.name] for f in problem.features])
