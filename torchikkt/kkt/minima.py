@@ -8,8 +8,9 @@ weight is free), the planner's solution is not unique and plans drift from the
 demos although the fit looks perfect.
 
 The check: per demo, the Gauss-Newton Hessian of the learned cost
-``H = 2 Σ_e w_e J_eᵀ J_e`` (positive semidefinite, the planner's curvature) on the
-tangent space of the active constraints ``J_c``. Its smallest eigenvalue
+``H = 2 Σ_e w_e J_eᵀ J_e`` (positive semidefinite; the planner's curvature without the
+second-order terms, which vanish at an exact fit of affine features) on the tangent space
+of the active constraints ``J_c``. Its smallest eigenvalue
 vanishes exactly when ``H + s J_cᵀ J_c`` (``s > 0``) is singular, which keeps the
 test sparse: inverse iteration with one sparse factorization of the block-banded
 matrix.
@@ -39,10 +40,11 @@ class FlatCostWarning(UserWarning):
 
 
 def tangent_curvature_ratio(hessian: sp.spmatrix, constraints: np.ndarray | None) -> float:
-    """Smallest over largest eigenvalue of ``H + s J_cᵀ J_c`` (``0``: a flat direction).
+    """Smallest eigenvalue of ``H + s J_cᵀ J_c`` over a bound of ``H``'s largest (``0``: flat).
 
     ``s`` matches the constraint block's scale to the Hessian's, so the ratio measures the
-    curvature left on the tangent space of the constraints relative to the cost's largest.
+    curvature left on the tangent space of the constraints relative to the cost's largest
+    (bounded by the largest absolute row sum, so the ratio is a slight underestimate).
 
     Args:
         hessian: ``(N, N)`` positive semidefinite Gauss-Newton Hessian.
