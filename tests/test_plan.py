@@ -526,3 +526,34 @@ def test_bench_banded_solve_backends_agree():
     rows = bench_banded_solve(sizes=((2, 20, 3),), repeats=1)
     assert [r["backend"] for r in rows] == ["scipy", "torch"]
     assert rows[1]["max_abs_diff"] <= 1e-9
+
+
+def test_exact_hessian_skips_zero_weights_without_changing_it():
+    # A zero-weight nonlinear feature placed before a weighted one, and a direct map with a
+    # zero step: the planner skips them, and its exact Hessian must still be the cost's.
+    import torchikkt.plan.solver as solver
+
+    _, problem, x0, y = convex_problem()
+    features = [
+        Function("unused", lambda xw, y: torch.sin(xw[0]) * xw[0, :1], dim=2, times="all"),
+        Acceleration(),
+        StateTarget("goal", target=(0, 2), times="final"),
+        Function("quartic", lambda xw, y: xw[0] ** 2, dim=2, times=[2, 5, 8]),
+    ]
+    cost = SquaredFeatureCost(features, 8, weights={"acceleration": "shared", "goal": "shared"})
+    rho = cost.parameter_vector().clone()
+    rho[:8] = 0.0  # "unused": every step
+    rho[-3:] = torch.tensor([0.5, 0.0, 0.7], dtype=DT)  # "quartic": step 5 off
+    cost.set_parameter_vector(rho)
+    x = torch.cat([x0[:, None], 0.3 * torch.randn(3, 8, 2, dtype=DT)], dim=1)
+    model = solver._Model(cost, problem, solver.PlanOptions(), x, y)
+    assert [t.name for t in model.feature_terms] == ["acceleration", "goal", "quartic"]
+    ev = model.evaluate(x, model.all_scenes(), derivatives=True, curvature=True)
+    for b in range(3):
+
+        def f(z, b=b):
+            full = torch.cat([x[b : b + 1, :1], z.reshape(1, 8, 2)], dim=1)
+            return cost(full, y[b : b + 1]).sum()
+
+        want = torch.autograd.functional.hessian(f, x[b, 1:].reshape(-1))
+        torch.testing.assert_close(ev.hess_f.to_dense()[b], want, rtol=1e-10, atol=1e-10)

@@ -345,10 +345,20 @@ def _is_linear_term(term: Term) -> bool:
 
 
 def _window_hessian(
-    term: Term, x: torch.Tensor, y: torch.Tensor, weights: torch.Tensor
+    term: Term,
+    x: torch.Tensor,
+    y: torch.Tensor,
+    weights: torch.Tensor,
+    keep: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """``Σ_i ω_{r,i} ∇² term_i`` per window: ``(B, R, K, n, K, n)`` and the index ``(R, K)``."""
+    """``Σ_i ω_{r,i} ∇² term_i`` per window: ``(B, R, K, n, K, n)`` and the index ``(R, K)``.
+
+    ``keep (R,)`` (bool) restricts it to some of the term's steps (``weights`` are given for
+    all of them); the returned blocks and index are those of the kept steps.
+    """
     steps = term.steps(x.shape[1] - 1).to(x.device)
+    if keep is not None:
+        steps, weights = steps[keep], weights[:, keep]
     index = window_index(steps, term.order)
     windows = x[:, index]
     t = steps.to(x.dtype)
@@ -360,6 +370,12 @@ def _window_hessian(
         windows, y, t, weights
     )
     return hess, index
+
+
+_CURVATURE_RTOL = 1e-12
+"""Windows whose weight is below this fraction of the cost's largest weight skip their
+second-order Hessian terms (``Σ w φ ∇²φ``; a Hessian approximation of relative size below
+1e-12, while the objective and its gradient stay exact, so the solution does not move)."""
 
 
 class _TermCache:
@@ -428,8 +444,18 @@ class _Model:
             )
             if self.squared:
                 assert isinstance(cost, SquaredFeatureCost)  # checked just above
-                self.features = [_TermCache(t, x, y) for t in cost.features]
-                self.weights = [w.detach().to(x) for w in cost.feature_weights()]
+                # Features whose weights are all zero add nothing to f, ∇f or ∇²f: skip them
+                # (learned costs keep many candidate features at exactly zero weight).
+                pairs = [
+                    (t, w.detach().to(x))
+                    for t, w in zip(cost.features, cost.feature_weights())
+                    if bool((w != 0).any())
+                ]
+                self.feature_terms = [t for t, _ in pairs]
+                self.features = [_TermCache(t, x, y) for t, _ in pairs]
+                self.weights = [w for _, w in pairs]
+                top = max((float(w.abs().max()) for w in self.weights), default=0.0)
+                self.curvature_floor = _CURVATURE_RTOL * top
         self.residual = blocks is not None
         orders = [t.order for t in problem.equalities + problem.inequalities]
         if self.residual:
@@ -522,10 +548,15 @@ class _Model:
                 grad = grad + blk.jacobian.rmatvec(2.0 * w[..., None] * blk.values)
                 hess.add_gram(blk.jacobian, 2.0 * w)
                 if curvature and self.curvature_features:
-                    term = self.cost.features[i]
-                    if not _is_linear_term(term):
+                    term = self.feature_terms[i]
+                    keep = (w.abs() > self.curvature_floor).any(0)  # (R,)
+                    if not _is_linear_term(term) and bool(keep.any()):
                         h, index = _window_hessian(
-                            term, x, self.y[scenes], 2.0 * w[..., None] * blk.values
+                            term,
+                            x,
+                            self.y[scenes],
+                            2.0 * w[..., None] * blk.values,
+                            None if bool(keep.all()) else keep,
                         )
                         hess.add_window_blocks(h, index)
         return f, grad, hess
