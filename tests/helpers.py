@@ -389,6 +389,26 @@ def point_demos(
     return problem, make_optimal_demos(problem, cost, x0, y, force_active=[("wall", 4, 0)])
 
 
+def two_target_demos():
+    """Two point targets ``a = y[0:2]``, ``b = y[2:4]`` at steps 1-3 and nothing else; 3 demos
+    sit at ``0.3 a + 0.7 b`` on those steps (exact KKT points of ``w_a : w_b = 3 : 7`` per
+    step) and anywhere later (no feature there).
+
+    Returns:
+        ``(features, problem, x, y)``.
+    """
+    feats = [
+        StateTarget("a", target=(0, 2), times=[1, 2, 3]),
+        StateTarget("b", target=(2, 4), times=[1, 2, 3]),
+    ]
+    problem = Problem(HORIZON, STATE_DIM, feats, scene_dim=4)
+    gen = torch.Generator().manual_seed(0)
+    y = torch.rand(3, 4, generator=gen, dtype=F64)
+    x = torch.rand(3, HORIZON + 1, STATE_DIM, generator=gen, dtype=F64)
+    x[:, 1:4] = (0.3 * y[:, :2] + 0.7 * y[:, 2:])[:, None]
+    return feats, problem, x, y
+
+
 def active_rows(problem: Problem, x0: torch.Tensor, y: torch.Tensor, z: torch.Tensor, tol: float):
     """Independent active set of one demo: equalities and inequalities with ``|g| ≤ tol``.
 

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import numpy as np
-import torch
-from helpers import F64, HORIZON, STATE_DIM, point_demos, point_features, set_hidden_weights
+from helpers import HORIZON, point_demos, point_features, set_hidden_weights, two_target_demos
 from helpers import identifiability as autograd_singular_values
 
 from torchikkt.costs import SquaredFeatureCost
 from torchikkt.kkt import fit_linear, identifiability
-from torchikkt.problem import Problem, StateTarget, Velocity
+from torchikkt.problem import Velocity
 
 
 def test_a_well_posed_design_is_identifiable():
@@ -51,15 +50,7 @@ def test_a_duplicated_feature_is_one_free_direction_per_slot():
 def test_closed_form_null_space_of_per_step_targets():
     # Two targets at steps 1-3 and demos at 0.3 a + 0.7 b: each step fixes w_a,t / w_b,t, the
     # scale of each step is free up to Σ w = 1: 3 steps - 1 = 2 free directions, 6 free slots.
-    feats = [
-        StateTarget("a", target=(0, 2), times=[1, 2, 3]),
-        StateTarget("b", target=(2, 4), times=[1, 2, 3]),
-    ]
-    problem = Problem(HORIZON, STATE_DIM, feats, scene_dim=4)
-    gen = torch.Generator().manual_seed(0)
-    y = torch.rand(3, 4, generator=gen, dtype=F64)
-    x = torch.rand(3, HORIZON + 1, STATE_DIM, generator=gen, dtype=F64)
-    x[:, 1:4] = (0.3 * y[:, :2] + 0.7 * y[:, 2:])[:, None]
+    feats, problem, x, y = two_target_demos()
     ident = identifiability(SquaredFeatureCost(feats, HORIZON), problem, x, y)
     assert ident.nullity == 2 and ident.free_features == {"a": 3, "b": 3}
     # every free direction keeps the per-step ratio 3 : 7 of the weights

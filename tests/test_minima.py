@@ -9,21 +9,19 @@ import pytest
 import scipy.sparse as sp
 import torch
 from helpers import (
-    F64,
     HORIZON,
-    STATE_DIM,
     assert_close,
     point_demos,
     point_features,
     quadratic_model,
     set_hidden_weights,
+    two_target_demos,
 )
 
 from torchikkt.costs import SquaredFeatureCost
 from torchikkt.costs.curvature import gauss_newton_hessians
 from torchikkt.kkt import fit_linear
 from torchikkt.kkt.minima import FlatCostWarning, check_isolated_minima, tangent_curvature_ratio
-from torchikkt.problem import Problem, StateTarget
 
 
 def test_gauss_newton_hessians_equal_the_exact_hessian_of_affine_features():
@@ -85,15 +83,7 @@ def test_exact_fit_of_a_well_posed_skill_reports_positive_curvature():
 def test_a_cost_without_transition_weight_is_flagged_flat():
     # Two targets at steps 1-3 and nothing else: the demos sit at 0.3 a + 0.7 b there, which
     # the weights 0.3 / 0.7 explain exactly, but x_4 … x_6 have no curvature at all.
-    feats = [
-        StateTarget("a", target=(0, 2), times=[1, 2, 3]),
-        StateTarget("b", target=(2, 4), times=[1, 2, 3]),
-    ]
-    problem = Problem(HORIZON, STATE_DIM, feats, scene_dim=4)
-    gen = torch.Generator().manual_seed(0)
-    y = torch.rand(3, 4, generator=gen, dtype=F64)
-    x = torch.rand(3, HORIZON + 1, STATE_DIM, generator=gen, dtype=F64)
-    x[:, 1:4] = (0.3 * y[:, :2] + 0.7 * y[:, 2:])[:, None]
+    feats, problem, x, y = two_target_demos()
     with pytest.warns(FlatCostWarning, match="not isolated minima"):
         res = fit_linear(SquaredFeatureCost(feats, HORIZON), problem, x, y)
     assert res.loss <= 1e-25 and max(res.curvature) <= 1e-10
