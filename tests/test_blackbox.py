@@ -88,6 +88,15 @@ def test_budget_stops_after_at_least_one_evaluation(point):
 
 
 @needs_cma
+def test_progress_reports_every_evaluation(point):
+    seen: list[dict] = []
+    _, res = _fit(point, max_evaluations=6, popsize=3, progress=seen.append)
+    assert [e["evaluation"] for e in seen] == list(range(1, res.evaluations + 1))
+    assert seen == res.trace and seen[-1]["best"] == res.fitness
+    assert all(a["seconds"] <= b["seconds"] for a, b in zip(seen, seen[1:]))
+
+
+@needs_cma
 def test_same_seed_same_run(point):
     _, a = _fit(point, max_evaluations=12, popsize=4, seed=7)
     _, b = _fit(point, max_evaluations=12, popsize=4, seed=7)

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -121,6 +121,7 @@ def fit_blackbox(
     popsize: int | None = None,
     initial: torch.Tensor | None = None,
     plan_options: PlanOptions | Mapping[str, Any] | None = None,
+    progress: Callable[[dict[str, float]], None] | None = None,
 ) -> BlackBoxResult:
     """Fit a cost's weights by CMA-ES with the forward planner in the loop.
 
@@ -145,6 +146,8 @@ def fit_blackbox(
         popsize: CMA population size (``None``: CMA's default ``4 + 3 ln Q``).
         initial: initial ``ρ (Q,)``, positive (``None``: all ones, i.e. equal weights).
         plan_options: options of the inner planner (``None``: defaults without warnings).
+        progress: called after every evaluation with its trace entry (``evaluation``,
+            ``seconds``, ``fitness``, ``best``; a run can take minutes).
 
     Returns:
         A :class:`BlackBoxResult`.
@@ -228,6 +231,8 @@ def fit_blackbox(
                     "best": best_f,
                 }
             )
+            if progress is not None:
+                progress(trace[-1])
         if stop:
             break
         finite = [v for v in values if math.isfinite(v)]

@@ -207,6 +207,11 @@ def _figures(out: Path, task, demos_x, truth_x, results, y, n_train, fit, bb) ->
     return [str(f) for f in files]
 
 
+def _say(text: str) -> None:
+    """A progress line (flushed: the run takes minutes)."""
+    print(text, flush=True)
+
+
 def run(
     json_path: str | None = None,
     out_dir: str = "runs/reproduce/box-slide",
@@ -247,6 +252,7 @@ def _run(json_path, out: Path, quick: bool, budget_seconds) -> list[dict]:
     sw = Stopwatch()
     with sw("demos"):
         demos = task.demos(x0, y, names=[f"demo{i}" for i in range(n)])
+    _say(f"planned {n} demos with the hidden weights ({sw.seconds['demos']:.1f} s)")
     truth_x = None
     if not quick:  # the hidden cost's plans of the new scenes (a reference, full run only)
         with sw("truth_test_plans"):
@@ -262,6 +268,10 @@ def _run(json_path, out: Path, quick: bool, budget_seconds) -> list[dict]:
         with sw("ikkt_fit_repeat"):
             fit_linear(design.new_cost(), task.problem, demos.x, demos.y, nonneg=True)
         fit_times.append(sw.seconds["ikkt_fit_repeat"])
+    _say(
+        f"inverse KKT: {design.parameters} weights by one exact QP in {min(fit_times):.3f} s "
+        f"(best of {IKKT_REPEATS}); the black-box now runs for up to {budget:g} s"
+    )
     ident = identifiability(design.new_cost(), task.problem, demos.x, demos.y)
     bb_cost = design.new_cost()
     bb = fit_blackbox(
@@ -273,6 +283,10 @@ def _run(json_path, out: Path, quick: bool, budget_seconds) -> list[dict]:
         seed=0,
         popsize=BLACKBOX_POPSIZE,
         plan_options=BLACKBOX_OPTIONS,
+        progress=lambda e: _say(
+            f"  black-box evaluation {int(e['evaluation'])}: {e['seconds']:.0f} s of "
+            f"{budget:g} s, best fitness (summed over the demos) {e['best']:.4g}"
+        ),
     )
     both_x0, both_y = torch.cat([x0, xt]), torch.cat([y, yt])
     with sw("ikkt_plans"):  # demo scenes and new scenes in one batch, the demos' planner

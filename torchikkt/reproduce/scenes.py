@@ -804,6 +804,7 @@ def learn_and_plan(
     start = time.perf_counter()
     demos = task.demos(x0, y, names=[f"demo{i}" for i in range(len(y))])
     seconds["demos"] = time.perf_counter() - start
+    print(f"planned {len(y)} demos with the hidden weights ({seconds['demos']:.1f} s)", flush=True)
     design = design_cost(task, demos.x, demos.y)
     seconds["design"] = design.seconds
     start = time.perf_counter()
@@ -812,6 +813,11 @@ def learn_and_plan(
     start = time.perf_counter()
     if replan_demos:
         x_test, y_test = torch.cat([x0, x_test]), torch.cat([y, y_test])
+    print(
+        f"fitted {design.parameters} weights in {seconds['fit']:.2f} s; planning "
+        f"{len(y_test)} scenes with the learned cost",
+        flush=True,
+    )
     plans = task.plan(design.cost, x_test, y_test)
     seconds["plans"] = time.perf_counter() - start
     return Learned(demos, design, fit, plans, len(y) if replan_demos else 0, seconds)
