@@ -102,7 +102,10 @@ class PlanOptions:
         max_iterations: most Gauss-Newton (and polish Newton) steps per scene in all.
         mu_init: initial penalty ``μ`` (with ``mu_relative``, in units of the ratio of the
             mean diagonal of the cost's Gauss-Newton matrix to the mean squared norm of the
-            constraint gradients at the initial guess, which makes it scale-free).
+            constraint gradients at the initial guess, which makes it scale-free). The
+            default 10 is within 1.7x of the best value on smooth problems (``bench plan``:
+            1e3 is best there) and on contact-rich robot tasks (0.1-10 are best; 1e3 takes
+            4.6x longer on the door task).
         mu_relative: scale ``mu_init`` as described there.
         mu_factor: factor by which ``μ`` grows.
         mu_max: largest ``μ`` (relative like ``mu_init``).
@@ -157,7 +160,7 @@ class PlanOptions:
     max_outer: int = 60
     max_inner: int = 50
     max_iterations: int = 1000
-    mu_init: float = 1e3
+    mu_init: float = 10.0
     mu_relative: bool = True
     mu_factor: float = 10.0
     mu_max: float = 1e9

@@ -256,11 +256,12 @@ class RobotTask:
 
 
 PLAN_OPTIONS = PlanOptions(warn=False, mu_init=0.1, max_iterations=400)
-"""Planner options of all robot experiments: the defaults except a small initial penalty, at
-most 400 Gauss-Newton steps per scene, and no warning (the status is reported). With the
-default ``mu_init=1e3`` the first inner loops crawl along the constraints: on the door task
-80-290 steps per scene instead of 27-60 with ``mu_init=0.1`` (and ``mu_init=1`` stalls on
-one door scene); on the box task 0.1 is 2x faster than 1 or 10."""
+"""Planner options of all robot experiments: a small initial penalty, at most 400
+Gauss-Newton steps per scene, and no warning (the status is reported). ``mu_init=0.1`` was
+chosen on these tasks before the library's default became 10, and the measured runs keep
+it: with ``mu_init=1e3`` the first inner loops crawl along the constraints (door: 80-290
+steps per scene instead of 27-60; ``mu_init=1`` stalls on one door scene); 0.1 and 10 are
+within 10-50% of each other on the door, box and drawer tasks."""
 
 
 def _weights(
