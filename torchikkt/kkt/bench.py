@@ -69,11 +69,9 @@ def build_case(features: int, T: int, n: int, extra: int, demos: int = 3, seed: 
 
 
 def _run_case(case: dict, queue) -> None:
-    import torch
 
     from .qp import fit_linear
 
-    torch.set_num_threads(torch.get_num_threads())
     problem, cost, x, y = build_case(**case)
     before = _rss_mb()
     t0 = time.perf_counter()

@@ -249,16 +249,7 @@ class BlockBandedMatrix:
 
     def to_scipy(self, b: int) -> sp.csr_matrix:
         """Sparse ``(T n, T n)`` matrix of scene ``b`` (both triangles)."""
-        ab = self.to_lapack()[b].detach().cpu().numpy()
-        big_n = ab.shape[1]
-        lower = sp.diags(
-            [ab[d, : big_n - d] for d in range(ab.shape[0])],
-            [-d for d in range(ab.shape[0])],
-            shape=(big_n, big_n),
-            format="csr",
-        )
-        strict = sp.tril(lower, k=-1)
-        return (lower + strict.T).tocsr()
+        return lapack_band_to_scipy(self.to_lapack()[b].detach().cpu().numpy())
 
     def matvec(self, v: torch.Tensor) -> torch.Tensor:
         """``H v`` for ``v`` of shape ``(B, T, n)``; returns ``(B, T, n)``."""
@@ -392,3 +383,15 @@ class BlockBandedMatrix:
             )[..., 0]
         out = torch.where(ok[:, None, None], out, torch.zeros_like(out))
         return out, ok & torch.isfinite(out).flatten(1).all(1)
+
+
+def lapack_band_to_scipy(ab: np.ndarray) -> sp.csr_matrix:
+    """The symmetric matrix of LAPACK lower band storage ``ab (bandwidth+1, N)`` as scipy CSR."""
+    big_n = ab.shape[1]
+    lower = sp.diags(
+        [ab[d, : big_n - d] for d in range(ab.shape[0])],
+        [-d for d in range(ab.shape[0])],
+        shape=(big_n, big_n),
+        format="csr",
+    )
+    return (lower + sp.tril(lower, k=-1).T).tocsr()

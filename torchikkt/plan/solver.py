@@ -59,7 +59,7 @@ from ..errors import ConfigError, IKKTError, ShapeError
 from ..problem.problem import Problem
 from ..problem.terms import Acceleration, Linear, StateTarget, Term, TermValue, Velocity
 from ..problem.windows import WindowJacobian, window_index
-from .banded import BACKENDS, BlockBandedMatrix
+from .banded import BACKENDS, BlockBandedMatrix, lapack_band_to_scipy
 
 __all__ = [
     "PlanNotConvergedError",
@@ -701,17 +701,6 @@ def _sparse_rows(jac: WindowJacobian, b: int, mask: np.ndarray | None) -> sp.csr
     return rows if mask is None else rows[np.nonzero(mask)[0]]
 
 
-def _band_to_scipy(ab: np.ndarray) -> sp.csr_matrix:
-    big_n = ab.shape[1]
-    lower = sp.diags(
-        [ab[d, : big_n - d] for d in range(ab.shape[0])],
-        [-d for d in range(ab.shape[0])],
-        shape=(big_n, big_n),
-        format="csr",
-    )
-    return (lower + sp.tril(lower, k=-1).T).tocsr()
-
-
 def _dual_qp(schur: np.ndarray, r: np.ndarray, nu_old: np.ndarray, bounded: np.ndarray):
     """``min ½ νᵀ(S + εI)ν - (r + ε ν_old)ᵀν`` s.t. ``ν ≥ 0`` on ``bounded`` rows.
 
@@ -817,7 +806,7 @@ def _sparse_kkt_solve(ab, blocks, b, grad_l, c, nu_old):
     Returns:
         ``(dx, ν_new)`` or ``None``.
     """
-    hmat = _band_to_scipy(ab.astype(np.float64, copy=False))
+    hmat = lapack_band_to_scipy(ab.astype(np.float64, copy=False))
     n_x, m = hmat.shape[0], c.shape[0]
     amat = (
         sp.vstack([_sparse_rows(jac, b, mask) for jac, mask in blocks], format="csr")

@@ -25,7 +25,15 @@ import torch
 from ..baselines.blackbox import fit_blackbox
 from ..kkt import fit_linear, identifiability
 from ..plan import PlanOptions
-from .common import Stopwatch, ensure_dir, new_figure, print_table, save_figure, write_rows
+from .common import (
+    Stopwatch,
+    ensure_dir,
+    new_figure,
+    one_thread,
+    print_table,
+    save_figure,
+    write_rows,
+)
 from .scenes import (
     PLAN_OPTIONS,
     RobotTask,
@@ -33,7 +41,6 @@ from .scenes import (
     box_start_states,
     contact_violation,
     design_cost,
-    one_thread,
     trajectory_error,
     weight_errors,
 )

@@ -12,9 +12,12 @@ import json
 import math
 import os
 import time
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
+
+import torch
 
 __all__ = [
     "Stopwatch",
@@ -23,6 +26,7 @@ __all__ = [
     "format_value",
     "jsonable",
     "new_figure",
+    "one_thread",
     "print_table",
     "save_figure",
     "write_rows",
@@ -209,3 +213,15 @@ class Stopwatch:
     def total(self) -> float:
         """Seconds since the stopwatch was created."""
         return time.perf_counter() - self.created
+
+
+@contextmanager
+def one_thread() -> Iterator[None]:
+    """Run with one torch thread (the experiments' ops are tiny; more threads only add
+    contention), restoring the previous count afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)

@@ -19,14 +19,13 @@ from typing import Any
 
 import torch
 
-from .common import ensure_dir, new_figure, print_table, save_figure, write_rows
+from .common import ensure_dir, new_figure, one_thread, print_table, save_figure, write_rows
 from .scenes import (
     RobotTask,
     arm_start_states,
     contact_violation,
     door_task,
     learn_and_plan,
-    one_thread,
     weight_errors,
 )
 

@@ -18,7 +18,7 @@ from typing import Any
 
 import torch
 
-from .common import ensure_dir, new_figure, print_table, save_figure, write_rows
+from .common import ensure_dir, new_figure, one_thread, print_table, save_figure, write_rows
 from .scenes import (
     DRAWER_HEIGHTS,
     TOOL,
@@ -27,7 +27,6 @@ from .scenes import (
     drawer_scenes,
     drawer_task,
     learn_and_plan,
-    one_thread,
     weight_errors,
 )
 

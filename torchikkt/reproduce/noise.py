@@ -39,7 +39,7 @@ import torch
 from ..costs import SquaredFeatureCost
 from ..kkt import fit_gls, fit_linear
 from ..plan import plan
-from .common import new_figure, print_table, save_figure, write_rows
+from .common import new_figure, one_thread, print_table, save_figure, write_rows
 from .time_profile import WINDOW, DemoSetup, ee_distance, make_setup
 
 __all__ = ["SIGMAS", "run"]
@@ -98,12 +98,8 @@ def run(
         seeds), ``param_error_max``, ``success_rate``, ``trajectory_error`` (median, rad),
         ``seeds`` and ``seconds``.
     """
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with one_thread():
         return _run(json_path, out_dir, quick)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _run(json_path, out_dir, quick) -> list[dict]:

@@ -38,7 +38,7 @@ from ..costs import SquaredFeatureCost
 from ..kkt import fit_linear
 from ..plan import plan
 from ..problem import Acceleration, Linear, Problem, StateTarget, Term, Velocity
-from .common import new_figure, print_table, save_figure, write_rows
+from .common import new_figure, one_thread, print_table, save_figure, write_rows
 
 __all__ = [
     "CONTACT_STEPS",
@@ -289,12 +289,8 @@ def run(
         ``hyper`` (the kernel width or CIOC's prior ``γ``, :data:`CIOC_WEIGHT_DECAY`) and
         the paper's values.
     """
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with one_thread():
         return _run(json_path, out_dir, quick)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _run(json_path, out_dir, quick) -> list[dict]:

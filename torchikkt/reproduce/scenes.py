@@ -16,8 +16,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from collections.abc import Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, cast
 
@@ -75,7 +74,6 @@ __all__ = [
     "full_weights",
     "weight_errors",
     "learn_and_plan",
-    "one_thread",
     "trajectory_error",
 ]
 
@@ -734,17 +732,6 @@ def contact_violation(task: RobotTask, x: torch.Tensor, y: torch.Tensor) -> torc
 def trajectory_error(x: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
     """``Σ_t ‖x_t - x̂_t‖²`` per trajectory, ``(B,)`` (the black-box fitness per demo)."""
     return (x - reference).pow(2).sum(dim=(1, 2))
-
-
-@contextmanager
-def one_thread() -> Iterator[None]:
-    """Run with one torch thread (the ops are tiny; two threads only add contention)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 @dataclass

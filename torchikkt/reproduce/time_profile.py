@@ -38,7 +38,7 @@ from ..costs import SquaredFeatureCost
 from ..kkt import fit_linear, fit_nonlinear
 from ..plan import plan
 from ..problem import Acceleration, FinalState, Problem
-from .common import new_figure, print_table, save_figure, write_rows
+from .common import new_figure, one_thread, print_table, save_figure, write_rows
 
 __all__ = [
     "HORIZON",
@@ -235,9 +235,7 @@ def run(
         ``profile_error``, ``window_found``, plus ``window``, ``peak``, ``mass_in_window``,
         ``loss`` (KKT loss), ``seconds`` and, for the Gaussian map, its ``mean`` and ``std``.
     """
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with one_thread():
         setup = make_setup()
         rows, profiles = [], {}
         for name in MAPS:
@@ -284,8 +282,6 @@ def run(
         write_rows(json_path, rows)
         _figure(profiles, f"{out_dir}/time_profile.png")
         return rows
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _figure(profiles: dict, path: str) -> None:
