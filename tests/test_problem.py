@@ -300,7 +300,6 @@ def small_problem(**kw):
     [
         (dict(features=[Velocity("a"), Acceleration("a")]), ConfigError, "repeated"),
         (dict(equalities=[Linear("velocity", [[1.0, 0, 0]])]), ConfigError, "repeated"),
-        (dict(features=[]), ConfigError, "at least one"),
         (dict(horizon=0), ConfigError, "horizon"),
         (dict(features=[Linear("l", [[1.0, 0.0]])]), ShapeError, "columns"),
         (dict(equalities=[Linear("l", [[1.0] * 5], order=1)]), ShapeError, "columns"),

@@ -259,7 +259,8 @@ class KernelCost(Cost):
         wgt = self._scene_factor(torch.as_tensor(y).to(x0)) + 1e-300
         wgt = wgt / wgt.sum(1, keepdim=True)
         mean = torch.einsum("bd,dtn->btn", wgt, self.center_trajectories)
-        fade = torch.linspace(1.0, 0.0, self.horizon + 1, dtype=x0.dtype)[None, :, None]
+        fade = torch.linspace(1.0, 0.0, self.horizon + 1, dtype=x0.dtype, device=x0.device)
+        fade = fade[None, :, None]
         out = mean + fade * (x0 - mean[:, 0])[:, None, :]
         out[:, 0] = x0
         return out

@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from ..errors import ConfigError
+from ..problem.problem import Problem
 from ..problem.terms import Term
 from .base import Cost, Residual
 from .weights import Direct, WeightMap, make_weight_map
@@ -41,6 +42,11 @@ class SquaredFeatureCost(Cost):
     ) -> None:
         super().__init__()
         self.features = list(features)
+        if not self.features:
+            raise ConfigError(
+                "a squared-feature cost needs at least one feature; for a cost of your own on "
+                "a problem without features, pass that module to KKTLoss / plan directly"
+            )
         self.horizon = int(horizon)
         names = [f.name for f in self.features]
         if isinstance(weights, Mapping) and "type" not in weights:
@@ -59,6 +65,26 @@ class SquaredFeatureCost(Cost):
             m.build(f.steps(self.horizon))
             maps[f.name] = m
         self.maps = nn.ModuleDict(maps)
+
+    @classmethod
+    def from_problem(
+        cls,
+        problem: Problem,
+        weights: WeightMap | str | dict | Mapping[str, WeightMap | str | dict] | None = None,
+        default: WeightMap | str | dict | None = None,
+    ) -> SquaredFeatureCost:
+        """The cost over ``problem.features`` and ``problem.horizon`` (the features are given
+        once, to the problem).
+
+        Args:
+            problem: the :class:`~torchikkt.problem.Problem` whose features are weighted.
+            weights: as in the constructor.
+            default: as in the constructor.
+
+        Raises:
+            ConfigError: the problem has no features, or ``weights`` names unknown ones.
+        """
+        return cls(problem.features, problem.horizon, weights, default=default)
 
     def weight_map(self, name: str) -> WeightMap:
         """The weight map of feature ``name`` (``self.maps[name]``, typed)."""

@@ -38,7 +38,7 @@ class ActiveSet:
     Attributes:
         jacobian: ``(C, T n)`` dense Jacobian of the active rows (no grad).
         labels: ``(term name, step, component)`` per row.
-        inequality: ``(C,)`` bool, True for inequality rows.
+        inequality: ``(C,)`` bool, True for inequality rows (on the Jacobian's device).
     """
 
     jacobian: torch.Tensor
@@ -78,14 +78,16 @@ def active_sets(
             ineq += [kind] * (r * m)
     if not jacs:
         empty = x.new_zeros(0, tn)
-        return [ActiveSet(empty, [], torch.zeros(0, dtype=torch.bool)) for _ in range(d_count)]
+        none = torch.zeros(0, dtype=torch.bool, device=x.device)
+        return [ActiveSet(empty, [], none) for _ in range(d_count)]
     jac = torch.cat(jacs, dim=1)
     mask = torch.cat(masks, dim=1)
-    ineq_t = torch.tensor(ineq, dtype=torch.bool)
+    # the row kinds live with the Jacobian (the KKT loss combines them with device tensors)
+    ineq_t = torch.tensor(ineq, dtype=torch.bool, device=mask.device)
     out = []
     for d in range(d_count):
         keep = mask[d].nonzero().flatten()
-        out.append(ActiveSet(jac[d, keep], [labels[i] for i in keep.tolist()], ineq_t[keep.cpu()]))
+        out.append(ActiveSet(jac[d, keep], [labels[i] for i in keep.tolist()], ineq_t[keep]))
     return out
 
 
@@ -148,6 +150,6 @@ def nonneg_multipliers(active: ActiveSet, grad: torch.Tensor) -> torch.Tensor:
         return grad.new_zeros(0)
     a = active.jacobian.T.detach().cpu().numpy()
     b = -grad.detach().cpu().numpy()
-    lb = np.where(active.inequality.numpy(), 0.0, -np.inf)
+    lb = np.where(active.inequality.cpu().numpy(), 0.0, -np.inf)
     sol = lsq_linear(a, b, bounds=(lb, np.full_like(lb, np.inf)), method="bvls", tol=1e-14)
     return torch.as_tensor(sol.x, dtype=grad.dtype, device=grad.device)

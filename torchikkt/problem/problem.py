@@ -44,13 +44,14 @@ class Problem:
     Args:
         horizon: ``T`` (trajectories have ``T + 1`` states).
         state_dim: ``n``.
-        features: cost features ``φ`` (:class:`Term`).
+        features: cost features ``φ`` (:class:`Term`); may be empty when the cost is a module
+            of your own (the KKT loss and the planner read only the constraints).
         equalities: constraints ``h = 0``.
         inequalities: constraints ``g ≤ 0``.
         scene_dim: ``p``, the size of ``y`` (checked when given).
 
     Raises:
-        ConfigError: duplicate names, no features, a term that does not fit ``n``.
+        ConfigError: duplicate names, a term that does not fit ``n``.
     """
 
     def __init__(
@@ -70,8 +71,6 @@ class Problem:
         self.features = list(features)
         self.equalities = list(equalities)
         self.inequalities = list(inequalities)
-        if not self.features:
-            raise ConfigError("a problem needs at least one cost feature")
         for t in self.terms:
             if not isinstance(t, Term):
                 raise ConfigError(f"expected torchikkt Term objects, got {type(t).__name__}")
