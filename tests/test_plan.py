@@ -24,6 +24,7 @@ from torchikkt.plan import (
     plan,
     scipy_plan,
 )
+from torchikkt.plan.backends import ScipyBackend
 from torchikkt.problem import Acceleration, Function, Linear, Problem, StateTarget, Velocity
 
 DT = torch.float64
@@ -451,12 +452,10 @@ def test_torch_backend_gives_same_plan(convex_result):
     assert torch.allclose(other.x, result.x, atol=1e-8)
 
 
-def test_sparse_kkt_fallback_gives_same_plan(convex_result, monkeypatch):
-    import torchikkt.plan.solver as solver
-
+def test_sparse_kkt_fallback_gives_same_plan(convex_result):
     cost, problem, x0, y, result = convex_result
-    monkeypatch.setattr(solver, "_SCHUR_MAX_ROWS", 0)  # force the sparse LU polish
-    other = plan(cost, problem, x0, y)
+    # no row may use the Schur complement: the sparse LU polish
+    other = plan(cost, problem, x0, y, backend=ScipyBackend(schur_max_rows=0))
     assert other.converged.all()
     assert torch.allclose(other.x, result.x, atol=1e-8)
     for name, lam in result.multipliers.items():

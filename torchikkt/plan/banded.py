@@ -25,19 +25,19 @@ reference paths for tests only.
 from __future__ import annotations
 
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import numpy as np
-import scipy.linalg
 import scipy.sparse as sp
 import torch
 
 from ..errors import ShapeError
 from ..problem.windows import WindowJacobian
 
-__all__ = ["BACKENDS", "BlockBandedMatrix", "scalar_bandwidth", "window_gram"]
+if TYPE_CHECKING:
+    from .backends.base import LinearSolver
 
-BACKENDS = ("auto", "scipy", "torch", "dense")
-"""Values of the ``backend`` argument of :meth:`BlockBandedMatrix.solve`."""
+__all__ = ["BlockBandedMatrix", "scalar_bandwidth", "window_gram"]
 
 
 def scalar_bandwidth(order: int, n: int) -> int:
@@ -262,127 +262,45 @@ class BlockBandedMatrix:
 
     # --- solves -------------------------------------------------------------------------
 
-    def solve(self, rhs: torch.Tensor, backend: str = "auto") -> tuple[torch.Tensor, torch.Tensor]:
+    def solve(
+        self, rhs: torch.Tensor, backend: str | LinearSolver = "auto"
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Solve ``H z = rhs`` by Cholesky factorization, per matrix.
 
         Args:
             rhs: ``(B, T, n)``.
-            backend: ``"scipy"`` (LAPACK banded Cholesky, a loop over ``B``), ``"torch"``
-                (batched block Cholesky in torch, a loop over ``T``), ``"dense"`` (dense
-                Cholesky; tests only) or ``"auto"`` (scipy: on CPU it is 10-100x faster than
-                the torch loop for the batch sizes of planning, see ``bench_banded_solve``).
+            backend: a registered backend name (see :mod:`torchikkt.plan.backends`):
+                ``"scipy"`` (LAPACK banded Cholesky, a loop over ``B``), ``"torch"`` (batched
+                block Cholesky in torch, a loop over ``T``), ``"dense"`` (dense Cholesky; tests
+                only) or ``"auto"`` (scipy: on CPU it is 10-100x faster than the torch loop
+                for the batch sizes of single plans, see ``bench_banded_solve``), or a
+                :class:`~torchikkt.plan.backends.LinearSolver` instance.
 
         Returns:
             ``z (B, T, n)`` and ``ok (B,)`` bool: ``False`` where the matrix is not
             (numerically) positive definite; ``z`` is zero there.
+
+        Raises:
+            ConfigError: for an unknown backend name.
+            ShapeError: for a right-hand side of the wrong shape.
         """
-        if backend not in BACKENDS:
-            raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
-        if backend == "auto":
-            backend = "scipy"
+        from .backends import get_backend  # the backends build on this module
+
+        solver = get_backend(backend)
         if rhs.shape != (self.batch, self.horizon, self.n):
             raise ShapeError(
                 f"rhs must have shape {(self.batch, self.horizon, self.n)}, got {tuple(rhs.shape)}"
             )
-        if backend == "scipy":
-            return self._solve_scipy(rhs)
-        if backend == "torch":
-            return self._solve_torch(rhs)
-        return self._solve_dense(rhs)
-
-    def _solve_scipy(self, rhs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        ab = self.to_lapack().detach().cpu().numpy()
-        rr = rhs.detach().cpu().numpy().reshape(self.batch, -1)
-        out = np.zeros_like(rr)
-        ok = np.zeros(self.batch, dtype=bool)
-        for b in range(self.batch):
-            try:
-                cb = scipy.linalg.cholesky_banded(ab[b], lower=True, check_finite=False)
-            except np.linalg.LinAlgError:
-                continue
-            z = scipy.linalg.cho_solve_banded((cb, True), rr[b], check_finite=False)
-            if np.all(np.isfinite(z)):
-                out[b] = z
-                ok[b] = True
-        z = torch.as_tensor(out, dtype=rhs.dtype, device=rhs.device).reshape(rhs.shape)
-        return z, torch.as_tensor(ok, device=rhs.device)
-
-    def _solve_dense(self, rhs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        chol, info = torch.linalg.cholesky_ex(self.to_dense())
-        ok = info == 0
-        safe = torch.where(ok[:, None, None], chol, torch.eye(chol.shape[-1]).to(chol))
-        z = torch.cholesky_solve(rhs.reshape(self.batch, -1, 1), safe).reshape(rhs.shape)
-        z = torch.where(ok[:, None, None], z, torch.zeros_like(z))
-        return z, ok & torch.isfinite(z).flatten(1).all(1)
+        return solver.solve(self, rhs)
 
     def cholesky_torch(self) -> tuple[torch.Tensor, torch.Tensor]:
         """Batched block Cholesky factor ``H = L Lᵀ`` in the same block band layout.
 
-        Returns:
-            ``L (B, T, k+1, n, n)`` with ``L[:, s, d]`` the block ``(s, s - d)`` and
-            ``ok (B,)`` (``False`` where a pivot block is not positive definite; the factor
-            is then continued with an identity pivot and must not be used).
+        See :func:`torchikkt.plan.backends.torch_banded.block_cholesky`.
         """
-        h, k, n = self.horizon, self.order, self.n
-        data = self.data
-        lfac = torch.zeros_like(data)
-        ok = torch.ones(self.batch, dtype=torch.bool, device=data.device)
-        eye = torch.eye(n, dtype=data.dtype, device=data.device)
-        for s in range(h):
-            kk = min(k, s)
-            # off-diagonal blocks L[s, j] for j = s-kk .. s-1 (d = s - j from kk down to 1)
-            for d in range(kk, 0, -1):
-                j = s - d
-                acc = data[:, s, d]
-                # Σ_{i = s-kk}^{j-1} L[s, i] L[j, i]ᵀ, i.e. e = s - i from kk down to d+1
-                if kk > d:
-                    e = torch.arange(d + 1, kk + 1, device=data.device)
-                    ls = lfac[:, s, e]  # (B, E, n, n) = L[s, s-e]
-                    lj = lfac[:, j, e - d]  # L[j, s-e] = L[j, j-(e-d)]
-                    acc = acc - torch.einsum("bepq,berq->bpr", ls, lj)
-                lfac[:, s, d] = torch.linalg.solve_triangular(
-                    lfac[:, j, 0], acc.transpose(-1, -2), upper=False
-                ).transpose(-1, -2)
-            diag = data[:, s, 0]
-            if kk > 0:
-                ls = lfac[:, s, 1 : kk + 1]
-                diag = diag - torch.einsum("bepq,berq->bpr", ls, ls)
-            chol, info = torch.linalg.cholesky_ex(diag)
-            bad = info != 0
-            if bool(bad.any()):
-                ok = ok & ~bad
-                chol = torch.where(bad[:, None, None], eye, chol)
-            lfac[:, s, 0] = chol
-        return lfac, ok
+        from .backends.torch_banded import block_cholesky
 
-    def _solve_torch(self, rhs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        lfac, ok = self.cholesky_torch()
-        h, k = self.horizon, self.order
-        z = torch.zeros_like(rhs)
-        for s in range(h):
-            acc = rhs[:, s]
-            kk = min(k, s)
-            if kk > 0:
-                acc = acc - torch.einsum(
-                    "bepq,beq->bp", lfac[:, s, 1 : kk + 1], z[:, s - kk : s].flip(1)
-                )
-            z[:, s] = torch.linalg.solve_triangular(lfac[:, s, 0], acc[..., None], upper=False)[
-                ..., 0
-            ]
-        out = torch.zeros_like(rhs)
-        for s in range(h - 1, -1, -1):
-            acc = z[:, s]
-            kk = min(k, h - 1 - s)
-            if kk > 0:
-                # Σ_{d=1..kk} L[s+d, s]ᵀ out[s+d], L[s+d, s] = lfac[:, s+d, d]
-                idx = torch.arange(1, kk + 1, device=rhs.device)
-                blocks = lfac[:, s + idx, idx]  # (B, kk, n, n)
-                acc = acc - torch.einsum("beqp,beq->bp", blocks, out[:, s + 1 : s + kk + 1])
-            out[:, s] = torch.linalg.solve_triangular(
-                lfac[:, s, 0].transpose(-1, -2), acc[..., None], upper=True
-            )[..., 0]
-        out = torch.where(ok[:, None, None], out, torch.zeros_like(out))
-        return out, ok & torch.isfinite(out).flatten(1).all(1)
+        return block_cholesky(self)
 
 
 def lapack_band_to_scipy(ab: np.ndarray) -> sp.csr_matrix:

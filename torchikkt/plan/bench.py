@@ -27,7 +27,8 @@ from ..costs.squared import SquaredFeatureCost
 from ..problem.problem import Problem
 from ..problem.terms import Acceleration, Linear, StateTarget, Term, Velocity
 from .banded import BlockBandedMatrix
-from .solver import PlanOptions, _is_linear_term, plan
+from .model import _is_linear_term
+from .solver import PlanOptions, plan
 
 __all__ = [
     "DEFAULT_SIZES",

@@ -1,0 +1,333 @@
+"""The augmented Lagrangian: its merit, multiplier updates, inner and outer loops.
+
+See :mod:`torchikkt.plan.solver` for the method. :class:`ALSolver` runs the outer loop
+(multiplier and penalty updates, stall detection, the KKT polish of
+:mod:`torchikkt.plan.polish`) around a damped Gauss-Newton / Newton inner loop with an Armijo
+line search; every scene keeps its own ``μ``, damping and multipliers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import torch
+
+from ..problem.terms import TermValue
+from .backends import LinearSolver
+from .model import (
+    _al_merit,
+    _al_multipliers,
+    _Eval,
+    _is_linear_term,
+    _jac,
+    _lagrangian_gradient,
+    _Model,
+    _select,
+    _sub_eval,
+    _violation,
+    _window_hessian,
+)
+from .options import PlanOptions
+from .polish import polish
+
+
+class _State:
+    """Per-scene state of the AL iterations (all tensors over the batch ``B``)."""
+
+    def __init__(self, x, lam_h, lam_g, opts: PlanOptions):
+        b = x.shape[0]
+        like = x.new_zeros(b)
+        self.x = x
+        self.lam_h = lam_h
+        self.lam_g = lam_g
+        self.mu = like + opts.mu_init
+        self.mu_max = like + opts.mu_max
+        self.damping = like + opts.damping_init
+        self.omega = like + max(opts.inner_tol_init, opts.tol_stationarity)
+        self.iterations = torch.zeros(b, dtype=torch.long, device=x.device)
+        self.done = torch.zeros(b, dtype=torch.bool, device=x.device)
+        self.stalled = torch.zeros(b, dtype=torch.bool, device=x.device)
+        self.stall_count = torch.zeros(b, dtype=torch.long, device=x.device)
+        self.inner_stuck = torch.zeros(b, dtype=torch.bool, device=x.device)
+        self.prev_violation = like + math.inf
+        self.prev_stationarity = like + math.inf
+        self.prev_active: list[torch.Tensor] | None = None
+        self.objective = like.clone()
+        self.violation = like + math.inf
+        self.stationarity = like + math.inf
+
+
+class ALSolver:
+    """The augmented-Lagrangian iterations of one planning call.
+
+    Args:
+        model: the evaluation model of the call's scenes.
+        y: ``(B, p)`` the scenes.
+        opts: the options.
+        backend: the linear-algebra backend.
+    """
+
+    def __init__(
+        self, model: _Model, y: torch.Tensor, opts: PlanOptions, backend: LinearSolver
+    ) -> None:
+        self.model = model
+        self.y = y
+        self.opts = opts
+        self.backend = backend
+
+    # --- inner loop -------------------------------------------------------------------
+
+    def inner(self, st: _State, scenes: torch.Tensor) -> None:
+        """Minimize the AL function for the given scenes (indices), in place on ``st``."""
+        opts, model = self.opts, self.model
+        x = st.x[scenes]
+        lam_h, lam_g = _select(st.lam_h, scenes), _select(st.lam_g, scenes)
+        mu, damping, omega = st.mu[scenes], st.damping[scenes].clone(), st.omega[scenes]
+        iters = st.iterations[scenes].clone()
+        b = x.shape[0]
+        running = torch.ones(b, dtype=torch.bool, device=x.device)
+        stuck = torch.zeros(b, dtype=torch.bool, device=x.device)
+        ev_all = model.evaluate(x, scenes, derivatives=True, curvature=opts.second_order)
+        merit = _al_merit(ev_all, lam_h, lam_g, mu)
+        g0 = torch.zeros_like(merit)
+        first = True
+        for _ in range(opts.max_inner):
+            cur = torch.nonzero(running).flatten()
+            if cur.numel() == 0:
+                break
+            ev = _sub_eval(ev_all, cur) if cur.numel() < b else ev_all
+            lh, lg, m_c = _select(lam_h, cur), _select(lam_g, cur), mu[cur]
+            nu_h, nu_g = _al_multipliers(ev, lh, lg, m_c)
+            grad = _lagrangian_gradient(ev, nu_h, nu_g)
+            gnorm = grad.abs().flatten(1).amax(1)
+            budget = iters[cur] < opts.max_iterations
+            if first:
+                g0[cur] = gnorm
+                first = False
+            target = torch.maximum(omega[cur], opts.inner_rtol * g0[cur])
+            go = (gnorm > target) & budget
+            running[cur[~go]] = False
+            if not bool(go.any()):
+                break
+            keep = torch.nonzero(go).flatten()
+            cur, grad = cur[keep], grad[keep]
+            ev = _sub_eval(ev, keep)
+            lh, lg, m_c = _select(lh, keep), _select(lg, keep), m_c[keep]
+            nu_h, nu_g = _select(nu_h, keep), _select(nu_g, keep)
+            assert ev.hess_f is not None  # an evaluation with derivatives
+            hess = ev.hess_f.clone()
+            mrow = m_c[:, None, None]
+            for v in ev.eq:
+                hess.add_gram(_jac(v), mrow.expand_as(v.values))
+            for v, nu in zip(ev.ineq, nu_g):
+                hess.add_gram(_jac(v), mrow * (nu > 0).to(nu))
+            if opts.second_order:
+                xc = x[cur]
+                for v, nu in zip(ev.eq + ev.ineq, nu_h + nu_g):
+                    if v.values.shape[1] > 0 and not _is_linear_term(v.term):
+                        h, index = _window_hessian(v.term, xc, self.y[scenes[cur]], nu)
+                        hess.add_window_blocks(h, index)
+            scale = hess.diagonal().abs().mean(1).clamp(min=1e-300)
+            step = torch.zeros_like(grad)
+            solved = torch.zeros(cur.numel(), dtype=torch.bool, device=x.device)
+            for _attempt in range(30):
+                pending = torch.nonzero(~solved).flatten()
+                if pending.numel() == 0:
+                    break
+                trial = hess.select(pending).clone()
+                trial.add_diagonal(damping[cur[pending]] * scale[pending])
+                z, ok = self.backend.solve(trial, -grad[pending])
+                step[pending[ok]] = z[ok]
+                solved[pending[ok]] = True
+                bad = pending[~ok]
+                damping[cur[bad]] *= opts.damping_increase
+                too_big = damping[cur] > opts.damping_max
+                if bool((too_big & ~solved).any()):
+                    break
+            # line search on the AL merit
+            dd = (grad * step).flatten(1).sum(1)
+            m0 = merit[cur]
+            tiny = (-dd <= 1e-15 * (1.0 + m0.abs())) & solved
+            alpha = torch.ones_like(m0)
+            accepted = torch.zeros_like(solved)
+            new_merit = m0.clone()
+            search = solved & (dd < 0) & ~tiny
+            for _ls in range(opts.max_backtracks):
+                idx = torch.nonzero(search & ~accepted).flatten()
+                if idx.numel() == 0:
+                    break
+                xt = x[cur[idx]].clone()
+                xt[:, 1:] += alpha[idx, None, None] * step[idx]
+                evt = model.evaluate(xt, scenes[cur[idx]], derivatives=False)
+                mt = _al_merit(evt, _select(lh, idx), _select(lg, idx), m_c[idx])
+                slack = 1e-13 * (1.0 + m0[idx].abs())
+                good = torch.isfinite(mt) & (
+                    mt <= m0[idx] + opts.armijo * alpha[idx] * dd[idx] + slack
+                )
+                accepted[idx[good]] = True
+                new_merit[idx[good]] = mt[good]
+                alpha[idx[~good]] *= opts.backtrack
+            # apply
+            acc = torch.nonzero(accepted).flatten()
+            if acc.numel() > 0:
+                xa = x[cur[acc]].clone()
+                xa[:, 1:] += alpha[acc, None, None] * step[acc]
+                x[cur[acc]] = xa
+                merit[cur[acc]] = new_merit[acc]
+                full = alpha[acc] == 1.0
+                dmp = damping[cur[acc]]
+                short = alpha[acc] < 0.1
+                damping[cur[acc]] = torch.where(
+                    full,
+                    (dmp * opts.damping_decrease).clamp(min=opts.damping_min),
+                    torch.where(short, dmp * opts.damping_increase, dmp),
+                )
+            failed = torch.nonzero(~accepted & ~tiny).flatten()
+            damping[cur[failed]] *= opts.damping_increase
+            iters[cur] += 1
+            # scenes that cannot progress any more stop their inner loop
+            done_now = tiny | (damping[cur] > opts.damping_max)
+            stuck[cur[done_now]] = True
+            running[cur[done_now]] = False
+            damping.clamp_(max=opts.damping_max)
+            if acc.numel() > 0:
+                # re-evaluate only where x changed; other scenes keep their evaluation
+                ev_all = self._refresh(ev_all, x, scenes, cur[acc])
+        st.x[scenes] = x
+        st.damping[scenes] = damping
+        st.iterations[scenes] = iters
+        st.inner_stuck[scenes] = stuck
+
+    def _refresh(self, ev_all: _Eval, x, scenes, changed) -> _Eval:
+        if changed.numel() == x.shape[0]:
+            return self.model.evaluate(
+                x, scenes, derivatives=True, curvature=self.opts.second_order
+            )
+        new = self.model.evaluate(
+            x[changed], scenes[changed], derivatives=True, curvature=self.opts.second_order
+        )
+        # both evaluations have derivatives
+        assert ev_all.grad_f is not None and new.grad_f is not None
+        assert ev_all.hess_f is not None and new.hess_f is not None
+        f = ev_all.f.clone()
+        f[changed] = new.f
+        grad = ev_all.grad_f.clone()
+        grad[changed] = new.grad_f
+        hess = ev_all.hess_f.clone()
+        hess.data[changed] = new.hess_f.data
+
+        def merge(old: TermValue, upd: TermValue) -> TermValue:
+            vals = old.values.clone()
+            vals[changed] = upd.values
+            jv = _jac(old).values.clone()
+            jv[changed] = _jac(upd).values
+            return TermValue(old.term, old.steps, vals, dataclasses.replace(_jac(old), values=jv))
+
+        return _Eval(
+            f,
+            [merge(o, u) for o, u in zip(ev_all.eq, new.eq)],
+            [merge(o, u) for o, u in zip(ev_all.ineq, new.ineq)],
+            grad,
+            hess,
+        )
+
+    # --- outer loop -------------------------------------------------------------------
+
+    def run(self, st: _State) -> list[dict[str, Any]]:
+        opts, model = self.opts, self.model
+        history: list[dict[str, Any]] = []
+        for outer in range(opts.max_outer):
+            scenes = torch.nonzero(~st.done).flatten()
+            if scenes.numel() == 0:
+                break
+            self.inner(st, scenes)
+            x = st.x[scenes]
+            ev = model.evaluate(x, scenes, derivatives=True)
+            lh, lg, mu = _select(st.lam_h, scenes), _select(st.lam_g, scenes), st.mu[scenes]
+            new_h, new_g = _al_multipliers(ev, lh, lg, mu)
+            viol = _violation(ev)
+            stat = _lagrangian_gradient(ev, new_h, new_g).abs().flatten(1).amax(1)
+            for tgt, src in zip(st.lam_h + st.lam_g, new_h + new_g):
+                tgt[scenes] = src
+            st.objective[scenes] = ev.f
+            st.violation[scenes] = viol
+            st.stationarity[scenes] = stat
+            conv = (viol <= opts.tol_violation) & (stat <= opts.tol_stationarity)
+            polished = torch.zeros_like(conv)
+            active_now = [(g > 0) for g in new_g]
+            if opts.polish and not bool(conv.all()):
+                same = torch.ones_like(conv)
+                if st.prev_active is not None:
+                    for a_now, a_prev in zip(active_now, st.prev_active):
+                        same &= (a_now == a_prev[scenes]).flatten(1).all(1)
+                else:
+                    same &= False
+                tryit = ~conv & ((viol <= opts.polish_start) | same)
+                idx = torch.nonzero(tryit).flatten()
+                if idx.numel() > 0:
+                    act = [
+                        (g[idx] > 0) | (v.values[idx] > -opts.polish_active_tol)
+                        for g, v in zip(new_g, ev.ineq)
+                    ]
+                    res = polish(
+                        model,
+                        opts,
+                        self.backend,
+                        x[idx],
+                        scenes[idx],
+                        _select(new_h, idx),
+                        _select(new_g, idx),
+                        act,
+                    )
+                    pok, px, ph, pg, pstat, pviol, psteps = res
+                    tgt = scenes[idx]
+                    st.iterations[tgt] += psteps
+                    good = torch.nonzero(pok).flatten()
+                    tg = tgt[good]
+                    st.x[tg] = px[good]
+                    for dst, src in zip(st.lam_h + st.lam_g, ph + pg):
+                        dst[tg] = src[good]
+                    st.stationarity[tg] = pstat[good]
+                    st.violation[tg] = pviol[good]
+                    if tg.numel() > 0:
+                        st.objective[tg] = model.objective(px[good], tg)
+                    polished[idx[good]] = True
+                    conv = conv | polished
+            # bookkeeping, penalty update, stall detection
+            st.done[scenes[conv]] = True
+            if st.prev_active is None:
+                st.prev_active = [a.clone() for a in active_now]
+            for dst, a in zip(st.prev_active, active_now):
+                dst[scenes] = a
+            prev_v, prev_s = st.prev_violation[scenes], st.prev_stationarity[scenes]
+            grow = (viol > opts.violation_decrease * prev_v) & (viol > opts.tol_violation)
+            st.mu[scenes] = torch.where(
+                grow, torch.minimum(mu * opts.mu_factor, st.mu_max[scenes]), mu
+            )
+            no_progress = (viol >= 0.99 * prev_v) & (stat >= 0.99 * prev_s)
+            limited = (mu >= st.mu_max[scenes]) | st.inner_stuck[scenes]
+            count = torch.where(no_progress & limited, st.stall_count[scenes] + 1, 0)
+            st.stall_count[scenes] = count
+            stall = (count >= opts.stall_outer) & ~conv
+            st.stalled[scenes[stall]] = True
+            st.done[scenes[stall]] = True
+            st.prev_violation[scenes] = torch.minimum(viol, prev_v)
+            st.prev_stationarity[scenes] = torch.minimum(stat, prev_s)
+            st.omega[scenes] = (st.omega[scenes] * opts.inner_tol_factor).clamp(
+                min=opts.tol_stationarity
+            )
+            out_budget = st.iterations[scenes] >= opts.max_iterations
+            st.done[scenes[out_budget & ~conv]] = True
+            history.append(
+                {
+                    "outer": outer,
+                    "objective": st.objective.tolist(),
+                    "violation": st.violation.tolist(),
+                    "stationarity": st.stationarity.tolist(),
+                    "mu": st.mu.tolist(),
+                    "polished": scenes[polished].tolist(),
+                }
+            )
+        return history

@@ -1,0 +1,176 @@
+"""The interface of the planner's linear-algebra backends, and their registry.
+
+A backend solves the two kinds of linear systems of :func:`~torchikkt.plan.plan`:
+
+* :meth:`LinearSolver.solve`: batched symmetric positive definite block-banded systems
+  ``H z = r`` (the damped Gauss-Newton / Newton steps of the augmented-Lagrangian inner loop),
+* :meth:`LinearSolver.kkt_step`: the equality-constrained KKT systems of the polish,
+  ``[H Aᵀ; A 0] (dx, ν) = -(∇f, c)``, with ``ν ≥ 0`` kept on inequality rows.
+
+A new backend (a GPU or a sparse one) is one subclass in one file, registered with
+:func:`register_backend`; :func:`get_backend` turns a name (``PlanOptions.backend``) or an
+instance into a backend, so a test passes an instance instead of patching module constants.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import ClassVar
+
+import torch
+
+from ...errors import ConfigError
+from ...problem.windows import WindowJacobian
+from ..banded import BlockBandedMatrix
+
+__all__ = [
+    "KKTStep",
+    "KKTSystem",
+    "LinearSolver",
+    "backend_names",
+    "get_backend",
+    "register_backend",
+]
+
+
+@dataclass
+class KKTSystem:
+    """The KKT systems of one polish step over a batch of ``B`` scenes.
+
+    ``hessian``, ``grad_f`` and ``grad_l`` carry ``ρ A_Wᵀ A_W`` and ``ρ A_Wᵀ c_W`` of the
+    working set ``W`` (the equality rows and the active inequality rows): the same KKT solution,
+    better conditioned where only the constraints pin the trajectory.
+
+    Attributes:
+        hessian: ``H + ρ A_Wᵀ A_W``, ``B`` matrices.
+        grad_f: ``(B, T, n)`` cost gradient (plus the shift).
+        grad_l: ``(B, T, n)`` Lagrangian gradient at ``(nu_h, nu_g)`` (plus the shift).
+        eq_jac: per equality term, its Jacobian (values ``(B, R, m, K, n)``).
+        eq_values: per equality term, ``h`` of shape ``(B, R, m)``.
+        nu_h: per equality term, the current multipliers ``(B, R, m)``.
+        ineq_jac: per inequality term, its Jacobian.
+        ineq_values: per inequality term, ``g`` of shape ``(B, R, m)``.
+        nu_g: per inequality term, the current multipliers (0 off the working set).
+        active: per inequality term, ``(B, R, m)`` bool: the working set.
+        rho: ``(B,)`` the ``ρ`` of the shift.
+    """
+
+    hessian: BlockBandedMatrix
+    grad_f: torch.Tensor
+    grad_l: torch.Tensor
+    eq_jac: list[WindowJacobian]
+    eq_values: list[torch.Tensor]
+    nu_h: list[torch.Tensor]
+    ineq_jac: list[WindowJacobian]
+    ineq_values: list[torch.Tensor]
+    nu_g: list[torch.Tensor]
+    active: list[torch.Tensor]
+    rho: torch.Tensor
+
+    @property
+    def batch(self) -> int:
+        """``B``."""
+        return self.grad_f.shape[0]
+
+
+@dataclass
+class KKTStep:
+    """The solution of a :class:`KKTSystem`.
+
+    Attributes:
+        dx: ``(B, T, n)`` Newton steps of ``x_{1:T}`` (zero where not ``ok``).
+        nu_h: per equality term, the new multipliers ``(B, R, m)``.
+        nu_g: per inequality term, the new multipliers, ``≥ 0``, exactly 0 off the working
+            set and on rows the step released from it.
+        ok: ``(B,)`` bool, ``False`` where the system could not be solved.
+    """
+
+    dx: torch.Tensor
+    nu_h: list[torch.Tensor]
+    nu_g: list[torch.Tensor]
+    ok: torch.Tensor
+
+
+class LinearSolver:
+    """Base class of the planner's linear-algebra backends.
+
+    Subclasses implement :meth:`solve`; :meth:`kkt_step` defaults to a per-scene host
+    implementation (banded Cholesky with a dense Schur complement, sparse LU as fallback; see
+    :mod:`torchikkt.plan.backends.kkt_host`) that every backend may override.
+
+    Attributes:
+        name: the registry name.
+        schur_max_rows: most working-set rows for which the default :meth:`kkt_step` uses the
+            dense Schur complement (beyond it, and where that fails, a sparse LU of the whole
+            KKT matrix).
+    """
+
+    name: ClassVar[str] = ""
+
+    def __init__(self, *, schur_max_rows: int = 400) -> None:
+        self.schur_max_rows = int(schur_max_rows)
+
+    def solve(
+        self, matrix: BlockBandedMatrix, rhs: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Solve ``H z = rhs`` per matrix by a Cholesky factorization.
+
+        Args:
+            matrix: ``B`` symmetric block-banded matrices.
+            rhs: ``(B, T, n)``.
+
+        Returns:
+            ``z (B, T, n)`` and ``ok (B,)`` bool: ``False`` where the matrix is not
+            (numerically) positive definite; ``z`` is zero there.
+        """
+        raise NotImplementedError
+
+    def kkt_step(self, system: KKTSystem) -> KKTStep:
+        """Solve the polish's KKT systems ``H dx + Aᵀ ν = -∇f``, ``A dx = -c``.
+
+        ``A`` stacks the equality rows and the active inequality rows; ``ν ≥ 0`` is kept on
+        the inequality rows (rows whose multiplier would turn negative are released from the
+        working set with ``ν = 0``).
+        """
+        from .kkt_host import host_kkt_step  # the default; imported lazily (numpy/scipy)
+
+        return host_kkt_step(system, self.schur_max_rows)
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}()"
+
+
+_REGISTRY: dict[str, Callable[[], LinearSolver]] = {}
+_ALIASES = {"auto": "scipy"}
+"""``"auto"`` is LAPACK's banded Cholesky: on CPU 10-100x faster than the torch loop for the
+batch sizes of single plans (see ``bench_banded_solve``)."""
+
+
+def register_backend(name: str, factory: Callable[[], LinearSolver]) -> None:
+    """Register a backend under ``name`` (a :class:`LinearSolver` subclass or a factory)."""
+    if not name or name in _ALIASES:
+        raise ConfigError(f"cannot register a planner backend named {name!r}")
+    _REGISTRY[name] = factory
+
+
+def backend_names() -> tuple[str, ...]:
+    """The accepted values of ``PlanOptions.backend``: ``"auto"`` and the registered names."""
+    return ("auto", *_REGISTRY)
+
+
+def get_backend(spec: str | LinearSolver) -> LinearSolver:
+    """A backend from a registered name (or ``"auto"``), or ``spec`` itself if an instance.
+
+    Raises:
+        ConfigError: for an unknown name (the message lists the known ones).
+    """
+    if isinstance(spec, LinearSolver):
+        return spec
+    name = _ALIASES.get(spec, spec) if isinstance(spec, str) else spec
+    if not isinstance(name, str) or name not in _REGISTRY:
+        raise ConfigError(
+            f"unknown planner backend {spec!r}; known backends: {list(backend_names())} "
+            "(or pass a LinearSolver instance)"
+        )
+    return _REGISTRY[name]()

@@ -1,0 +1,265 @@
+"""Options and result of the planner, and its not-converged warning and error."""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+
+from ..errors import ConfigError, IKKTError
+from .backends import backend_names
+
+__all__ = [
+    "STATUSES",
+    "PlanNotConvergedError",
+    "PlanNotConvergedWarning",
+    "PlanOptions",
+    "PlanResult",
+]
+
+STATUSES = ("converged", "max_iterations", "stalled")
+"""Possible values of :attr:`PlanResult.status` entries."""
+
+
+class PlanNotConvergedWarning(UserWarning):
+    """:func:`plan` stopped before reaching its tolerances on some scene."""
+
+
+class PlanNotConvergedError(IKKTError, RuntimeError):
+    """Planning did not converge where a converged plan was required."""
+
+
+@dataclass(frozen=True)
+class PlanOptions:
+    """Options of :func:`plan`.
+
+    Attributes:
+        tol_stationarity: stop when ``‖∇ₓ L(x, λ)‖∞`` is at most this ...
+        tol_violation: ... and ``max(|h|, max(g, 0))`` is at most this.
+        max_outer: most augmented-Lagrangian (multiplier update) iterations.
+        max_inner: most Gauss-Newton steps per outer iteration.
+        max_iterations: most Gauss-Newton (and polish Newton) steps per scene in all.
+        mu_init: initial penalty ``μ`` (with ``mu_relative``, in units of the ratio of the
+            mean diagonal of the cost's Gauss-Newton matrix to the mean squared norm of the
+            constraint gradients at the initial guess, which makes it scale-free). The
+            default 10 is within 1.7x of the best value on smooth problems (``bench plan``:
+            1e3 is best there) and on contact-rich robot tasks (0.1-10 are best; 1e3 takes
+            4.6x longer on the door task).
+        mu_relative: scale ``mu_init`` as described there.
+        mu_factor: factor by which ``μ`` grows.
+        mu_max: largest ``μ`` (relative like ``mu_init``).
+        violation_decrease: ``μ`` grows unless the violation dropped below this fraction of
+            its previous value.
+        inner_tol_init: initial inner tolerance on ``‖∇ L_A‖∞`` (tightened by
+            ``inner_tol_factor`` per outer iteration, down to ``tol_stationarity``).
+        inner_tol_factor: see ``inner_tol_init``.
+        inner_rtol: the inner loop also stops once ``‖∇ L_A‖∞`` dropped by this factor from
+            its value at the start of the outer iteration.
+        damping_init: initial Levenberg-Marquardt damping, relative to the mean diagonal of
+            the Gauss-Newton matrix.
+        damping_min: smallest relative damping.
+        damping_max: largest relative damping (beyond it the inner loop of a scene stops).
+        damping_increase: factor on a failed step (indefinite matrix, failed line search or
+            a step size below 0.1).
+        damping_decrease: factor on a full step.
+        armijo: sufficient-decrease constant of the backtracking line search.
+        backtrack: step-size factor of the line search.
+        max_backtracks: most step halvings per line search.
+        polish: run the KKT polish (needed for machine-precision multipliers).
+        polish_start: try the polish once the violation is at most this (or the active set
+            did not change in an outer iteration).
+        polish_iterations: most Newton steps per polish.
+        polish_active_tol: inequality rows with ``λ > 0`` after the multiplier update, or
+            with ``g > -polish_active_tol``, start the polish in the working set.
+        polish_active_set_changes: most working-set corrections (rows joining because they
+            became violated, or leaving with a negative multiplier) per polish.
+        second_order: add the second derivatives of nonlinear terms to the inner
+            Gauss-Newton matrix: ``Σ (λ + μ c) ∇²c`` of nonlinear constraints and
+            ``2 w φ ∇²φ`` of nonlinear features of a
+            :class:`~torchikkt.costs.SquaredFeatureCost` (Newton on the AL function, with
+            Levenberg-Marquardt damping where that is indefinite). Affine terms have none, so
+            for them this is plain Gauss-Newton; off: pure Gauss-Newton everywhere, which
+            converges slowly on large-residual or strongly curved problems.
+        exact_polish_hessian: use second derivatives of nonlinear features (of a
+            :class:`~torchikkt.costs.SquaredFeatureCost`) and constraints in the polish.
+        general_hessian: for costs without residuals: ``"dense"`` (exact Hessian from
+            ``T n`` Hessian-vector products), ``"banded"`` (exact if the cost couples states
+            at most ``cost_order`` steps apart; ``(2 k + 1) n`` products) or ``"auto"``
+            (dense up to ``T n = 1500``).
+        cost_order: block bandwidth of a general cost's Hessian for ``"banded"`` (``None``:
+            the largest window order of the problem).
+        backend: banded solver (``"auto"``, ``"scipy"``, ``"torch"`` or ``"dense"``).
+        stall_outer: a scene is "stalled" after this many outer iterations without progress
+            at the largest ``μ`` or largest damping.
+        warn: emit :class:`PlanNotConvergedWarning` when a scene did not converge.
+    """
+
+    tol_stationarity: float = 1e-9
+    tol_violation: float = 1e-10
+    max_outer: int = 60
+    max_inner: int = 50
+    max_iterations: int = 1000
+    mu_init: float = 10.0
+    mu_relative: bool = True
+    mu_factor: float = 10.0
+    mu_max: float = 1e9
+    violation_decrease: float = 0.25
+    inner_tol_init: float = 1e-3
+    inner_tol_factor: float = 0.1
+    inner_rtol: float = 1e-3
+    damping_init: float = 1e-9
+    damping_min: float = 1e-12
+    damping_max: float = 1e8
+    damping_increase: float = 10.0
+    damping_decrease: float = 0.3
+    armijo: float = 1e-4
+    backtrack: float = 0.5
+    max_backtracks: int = 30
+    polish: bool = True
+    polish_start: float = 1e-2
+    polish_iterations: int = 30
+    polish_active_tol: float = 0.0
+    polish_active_set_changes: int = 20
+    second_order: bool = True
+    exact_polish_hessian: bool = True
+    general_hessian: str = "auto"
+    cost_order: int | None = None
+    backend: str = "auto"
+    stall_outer: int = 6
+    warn: bool = True
+
+    def __post_init__(self) -> None:
+        positive = (
+            "tol_stationarity",
+            "tol_violation",
+            "mu_init",
+            "mu_max",
+            "damping_init",
+            "damping_min",
+            "damping_max",
+            "inner_tol_init",
+            "polish_start",
+        )
+        for name in positive:
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0):
+                raise ConfigError(f"plan option {name} must be a positive number, got {v!r}")
+        counts = (
+            "max_outer",
+            "max_inner",
+            "max_iterations",
+            "max_backtracks",
+            "stall_outer",
+        )
+        for name in counts:
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
+                raise ConfigError(f"plan option {name} must be an int ≥ 1, got {v!r}")
+        for name in ("polish_iterations", "polish_active_set_changes"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= 0):
+                raise ConfigError(f"plan option {name} must be an int ≥ 0, got {v!r}")
+        for name, lo, hi in (
+            ("violation_decrease", 0.0, 1.0),
+            ("inner_tol_factor", 0.0, 1.0),
+            ("inner_rtol", 0.0, 1.0),
+            ("armijo", 0.0, 0.5),
+            ("backtrack", 0.0, 1.0),
+            ("damping_decrease", 0.0, 1.0),
+        ):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and lo < v < hi):
+                raise ConfigError(f"plan option {name} must lie in ({lo}, {hi}), got {v!r}")
+        if not (self.mu_factor > 1 and self.damping_increase > 1):
+            raise ConfigError("plan options mu_factor and damping_increase must be > 1")
+        if self.polish_active_tol < 0:
+            raise ConfigError("plan option polish_active_tol must be ≥ 0")
+        if self.general_hessian not in ("auto", "dense", "banded"):
+            raise ConfigError(
+                f"plan option general_hessian must be 'auto', 'dense' or 'banded', got "
+                f"{self.general_hessian!r}"
+            )
+        if self.cost_order is not None and not (
+            isinstance(self.cost_order, int) and self.cost_order >= 0
+        ):
+            raise ConfigError(
+                f"plan option cost_order must be an int ≥ 0 or None, got {self.cost_order!r}"
+            )
+        if self.backend not in backend_names():
+            raise ConfigError(
+                f"plan option backend must be one of {backend_names()}, got {self.backend!r}"
+            )
+
+    @classmethod
+    def from_dict(cls, options: Mapping[str, Any] | None) -> PlanOptions:
+        """Options from a mapping (e.g. a config file section).
+
+        Raises:
+            ConfigError: for unknown keys (the message lists the known ones) or bad values.
+        """
+        if options is None:
+            return cls()
+        if not isinstance(options, Mapping):
+            raise ConfigError(f"plan options must be a mapping, got {type(options).__name__}")
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise ConfigError(f"unknown plan options {unknown}; known options: {sorted(known)}")
+        values = dict(options)
+        for f in dataclasses.fields(cls):
+            if (
+                f.name in values
+                and isinstance(f.default, float)
+                and isinstance(values[f.name], int)
+                and not isinstance(values[f.name], bool)
+            ):
+                values[f.name] = float(values[f.name])
+        return cls(**values)
+
+    @classmethod
+    def coerce(cls, options: PlanOptions | Mapping[str, Any] | None) -> PlanOptions:
+        """``options`` itself, :meth:`from_dict` of a mapping, or the defaults for ``None``."""
+        return options if isinstance(options, PlanOptions) else cls.from_dict(options)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The options as a plain dict (``from_dict`` reads it back)."""
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class PlanResult:
+    """The result of :func:`plan` for a batch of ``B`` scenes.
+
+    Attributes:
+        x: ``(B, T+1, n)`` planned trajectories (``x[:, 0]`` is the given start).
+        multipliers: constraint name -> ``(B, R, m)`` Lagrange multipliers: ``λ_h`` for
+            equalities, ``λ_g ≥ 0`` for inequalities (exactly 0 on inactive rows), such that
+            ``∇f + J_hᵀ λ_h + J_gᵀ λ_g ≈ 0``.
+        status: one of :data:`STATUSES` per scene.
+        converged: ``(B,)`` bool, ``status == "converged"``.
+        iterations: ``(B,)`` Gauss-Newton (and polish Newton) steps taken per scene.
+        history: one dict per outer iteration with lists over scenes of ``objective``,
+            ``violation``, ``stationarity`` and ``mu`` (and the ``outer`` index, and
+            ``polished``: the scenes whose KKT polish succeeded in it).
+        objective: ``(B,)`` cost ``f(x, y)``.
+        stationarity: ``(B,)`` ``‖∇ₓ L‖∞`` at ``(x, multipliers)``.
+        violation: ``(B,)`` ``max(|h|, max(g, 0))``.
+    """
+
+    x: torch.Tensor
+    multipliers: dict[str, torch.Tensor]
+    status: tuple[str, ...]
+    converged: torch.Tensor
+    iterations: torch.Tensor
+    history: list[dict[str, Any]] = field(repr=False)
+    objective: torch.Tensor
+    stationarity: torch.Tensor
+    violation: torch.Tensor
+
+    @property
+    def all_converged(self) -> bool:
+        """Whether every scene converged."""
+        return bool(self.converged.all())

@@ -1,0 +1,218 @@
+"""The KKT polish: Newton's method on the KKT conditions with a primal-dual active set.
+
+After an outer iteration of the augmented Lagrangian, Newton's method on the KKT conditions of
+the equalities plus a working set of inequality rows (those with ``λ_g > 0``) gives
+machine-precision ``x`` and multipliers. Each step solves the KKT system through the backend's
+:meth:`~torchikkt.plan.backends.LinearSolver.kkt_step` (by default the banded Cholesky factor of
+``H + ρ A_Wᵀ A_W`` and the small dense Schur complement, keeping ``λ_g ≥ 0`` by a
+bound-constrained dual QP, so rows that should leave the working set leave in one step);
+inactive rows that become violated join it. The polish is accepted only if all KKT conditions
+hold.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+
+from ..problem.windows import WindowJacobian
+from .backends import KKTSystem, LinearSolver
+from .model import (
+    _bmax,
+    _is_linear_term,
+    _jac,
+    _lagrangian_gradient,
+    _Model,
+    _violation,
+    _window_hessian,
+)
+from .options import PlanOptions
+
+__all__ = ["polish"]
+
+
+def _sub_jac(jac: WindowJacobian, idx: torch.Tensor) -> WindowJacobian:
+    return dataclasses.replace(jac, values=jac.values[idx])
+
+
+def polish(
+    model: _Model,
+    opts: PlanOptions,
+    backend: LinearSolver,
+    x: torch.Tensor,
+    scenes: torch.Tensor,
+    lam_h: list[torch.Tensor],
+    lam_g: list[torch.Tensor],
+    active_g: list[torch.Tensor],
+):
+    """Newton's method on the KKT conditions with primal-dual active-set corrections.
+
+    Starting from the AL iterate, each step solves the KKT system of the equalities and
+    the active inequality rows (treated as equalities). Once a scene satisfies them, rows
+    of the active set with a negative multiplier are dropped and inactive rows with
+    ``g > 0`` are added (the primal-dual active-set rule) and Newton continues. A scene
+    succeeds when all KKT conditions hold; the best such iterate is returned (Newton keeps
+    iterating while it still gains a factor ten, for machine-precision multipliers).
+
+    Returns:
+        ``ok (B,)``, ``x``, ``λ_h``, ``λ_g`` (inactive rows exactly 0), stationarity
+        ``(B,)``, violation ``(B,)`` and the Newton steps taken ``(B,)``.
+
+    Args:
+        model: the evaluation model.
+        opts: the options.
+        backend: solves the KKT systems (:meth:`LinearSolver.kkt_step`).
+        x: ``(B, T+1, n)`` the AL iterates of the scenes.
+        scenes: ``(B,)`` their indices into ``model``'s scenes.
+        lam_h: per equality term, the AL multiplier estimates ``(B, R, m)``.
+        lam_g: per inequality term, the same.
+        active_g: per inequality term, ``(B, R, m)`` bool: the initial working set.
+    """
+    b = x.shape[0]
+    dev = x.device
+    tol_s, tol_v = opts.tol_stationarity, opts.tol_violation
+    xp = x.clone()
+    active = [a.clone() for a in active_g]
+    nu_h = [v.clone() for v in lam_h]
+    nu_g = [torch.where(a, v, torch.zeros_like(v)) for v, a in zip(lam_g, active)]
+    failed = torch.zeros(b, dtype=torch.bool, device=dev)
+    finished = torch.zeros_like(failed)
+    changes = torch.zeros(b, dtype=torch.long, device=dev)
+    nsteps = torch.zeros(b, dtype=torch.long, device=dev)
+    best_res = x.new_full((b,), math.inf)
+    best_x = xp.clone()
+    best_h = [v.clone() for v in nu_h]
+    best_g = [v.clone() for v in nu_g]
+    first_res = None
+    prev_res = x.new_full((b,), math.inf)
+    for it in range(opts.polish_iterations + 1):
+        ev = model.evaluate(xp, scenes, derivatives=True, curvature=opts.exact_polish_hessian)
+        grad_l = _lagrangian_gradient(ev, nu_h, nu_g)
+        stat = grad_l.abs().flatten(1).amax(1)
+        c_act = _bmax(
+            [v.values.abs() for v in ev.eq]
+            + [
+                torch.where(a, v.values.abs(), torch.zeros_like(v.values))
+                for v, a in zip(ev.ineq, active)
+            ],
+            b,
+            ev.f,
+        )
+        res = torch.maximum(stat / tol_s, c_act / tol_v)  # in units of the tolerances
+        if first_res is None:
+            first_res = res.clone()
+        failed |= (~torch.isfinite(res) | (res > 1e8 * (1.0 + first_res))) & ~finished
+        solved_a = (stat <= 0.5 * tol_s) & (c_act <= 0.5 * tol_v) & ~failed & ~finished
+        # primal-dual active-set check where the equality-constrained problem is solved
+        wrong = torch.zeros_like(solved_a)
+        drops, adds = [], []
+        for nu, a, v in zip(nu_g, active, ev.ineq):
+            if nu.shape[1] == 0:
+                drops.append(a)
+                adds.append(a)
+                continue
+            big = nu.abs().flatten(1).amax(1)[:, None, None]
+            neg_tol = torch.clamp(1e-10 * (1 + big), min=1e-2 * tol_s)
+            drop = a & (nu < -neg_tol) & solved_a[:, None, None]
+            add = ~a & (v.values > 0.5 * tol_v) & solved_a[:, None, None]
+            drops.append(drop)
+            adds.append(add)
+            wrong |= (drop | add).flatten(1).any(1)
+        good = solved_a & ~wrong
+        better = good & (res < best_res)
+        bi_ = torch.nonzero(better).flatten()
+        if bi_.numel() > 0:
+            best_res[bi_] = res[bi_]
+            best_x[bi_] = xp[bi_]
+            for dst, src in zip(best_h + best_g, nu_h + nu_g):
+                dst[bi_] = src[bi_]
+        finished |= good & ((res <= 1e-3) | (res > 0.1 * prev_res))
+        finished |= ~good & torch.isfinite(best_res) & ~failed  # got worse again
+        if bool(wrong.any()):
+            changes += wrong.long()
+            failed |= changes > opts.polish_active_set_changes
+            for j, (drop, add) in enumerate(zip(drops, adds)):
+                active[j] = (active[j] & ~drop) | add
+                nu_g[j] = torch.where(active[j], nu_g[j], torch.zeros_like(nu_g[j]))
+            grad_l = _lagrangian_gradient(ev, nu_h, nu_g)
+            prev_res = torch.where(wrong, math.inf, prev_res)
+        prev_res = torch.where(finished | failed | wrong, prev_res, res)
+        todo = torch.nonzero(~finished & ~failed).flatten()
+        if todo.numel() == 0 or it == opts.polish_iterations:
+            break
+        assert ev.hess_f is not None and ev.grad_f is not None  # derivatives=True
+        hess = ev.hess_f.clone()
+        if opts.exact_polish_hessian:
+            for v, nu in zip(ev.eq + ev.ineq, nu_h + nu_g):
+                if v.values.shape[1] > 0 and not _is_linear_term(v.term):
+                    h, index = _window_hessian(v.term, xp, model.y[scenes], nu)
+                    hess.add_window_blocks(h, index)
+        # H + ρ A_Wᵀ A_W and ∇ + ρ A_Wᵀ c_W: the same KKT solution (A_W dx = -c_W), but
+        # well conditioned where only the constraints pin the trajectory
+        rows_sq = [_jac(v).values.pow(2).sum((3, 4)) for v in ev.eq] + [
+            _jac(v).values.pow(2).sum((3, 4)) * a for v, a in zip(ev.ineq, active)
+        ]
+        counts = sum(
+            [torch.ones_like(r).flatten(1).sum(1) for r in rows_sq[: len(ev.eq)]]
+            + [a.flatten(1).sum(1).to(xp) for a in active],
+            xp.new_zeros(b),
+        )
+        total = sum([r.flatten(1).sum(1) for r in rows_sq], xp.new_zeros(b))
+        rho = hess.diagonal().abs().mean(1) * counts.clamp(min=1) / total.clamp(min=1e-300)
+        rho3 = rho[:, None, None]
+        grad_f = ev.grad_f.clone()
+        grad_aug = grad_l.clone()
+        for v in ev.eq:
+            if v.values.shape[1] > 0:
+                hess.add_gram(_jac(v), rho3.expand_as(v.values))
+                shift = _jac(v).rmatvec(rho3 * v.values)
+                grad_f += shift
+                grad_aug += shift
+        for v, a in zip(ev.ineq, active):
+            if v.values.shape[1] > 0:
+                w = rho3 * a.to(v.values)
+                hess.add_gram(_jac(v), w)
+                shift = _jac(v).rmatvec(w * v.values)
+                grad_f += shift
+                grad_aug += shift
+
+        system = KKTSystem(
+            hessian=hess.select(todo),
+            grad_f=grad_f[todo],
+            grad_l=grad_aug[todo],
+            eq_jac=[_sub_jac(_jac(v), todo) for v in ev.eq],
+            eq_values=[v.values[todo] for v in ev.eq],
+            nu_h=[nu[todo] for nu in nu_h],
+            ineq_jac=[_sub_jac(_jac(v), todo) for v in ev.ineq],
+            ineq_values=[v.values[todo] for v in ev.ineq],
+            nu_g=[nu[todo] for nu in nu_g],
+            active=[a[todo] for a in active],
+            rho=rho[todo],
+        )
+        step = backend.kkt_step(system)
+        failed[todo[~step.ok]] = True
+        good_t = torch.nonzero(step.ok).flatten()
+        done_t = todo[good_t]
+        if done_t.numel() > 0:
+            xp[done_t, 1:] += step.dx[good_t]
+            for v, nu, new in zip(ev.eq, nu_h, step.nu_h):
+                if v.values.shape[1] > 0:
+                    nu[done_t] = new[good_t]
+            for v, nu, a, new in zip(ev.ineq, nu_g, active, step.nu_g):
+                if v.values.shape[1] > 0:
+                    nu[done_t] = new[good_t]
+                    # rows the dual step released (ν = 0 exactly) leave the active set
+                    a[done_t] &= new[good_t] != 0
+            nsteps[done_t] += 1
+    ok = torch.isfinite(best_res)
+    stat_out = x.new_full((b,), math.inf)
+    viol_out = x.new_full((b,), math.inf)
+    final_g = [nu.clamp(min=0) for nu in best_g]
+    if bool(ok.any()):
+        ev = model.evaluate(best_x, scenes, derivatives=True)
+        stat_out = _lagrangian_gradient(ev, best_h, final_g).abs().flatten(1).amax(1)
+        viol_out = _violation(ev)
+        ok &= (stat_out <= tol_s) & (viol_out <= tol_v)
+    return ok, best_x, best_h, final_g, stat_out, viol_out, nsteps
