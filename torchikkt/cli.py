@@ -101,12 +101,14 @@ def cmd_bench(args) -> None:
         _print_rows([], keys)
         rows = bench_fit(progress=lambda r: _print_row(r, keys))
     elif args.what == "plan":
-        from .plan.bench import bench_plan
+        from .plan.bench_ipopt import BENCH_KEYS, bench_plan_ipopt
+        from .plan.ipopt import require_casadi
 
-        rows = bench_plan()
-        _print_rows(
-            rows, ["problem", "T", "n", "ours_s", "scipy_s", "speedup", "objective_rel_diff"]
-        )
+        require_casadi()  # fail before printing a header
+        keys = [*BENCH_KEYS, "ipopt_build_s"]
+        print("planner vs CasADi + IPOPT (seconds per scene; ratio = IPOPT / ours)")
+        _print_rows([], keys)
+        rows = bench_plan_ipopt(progress=lambda r: _print_row(r, keys))
     else:
         from .robot.bench import bench_kinematics
 

@@ -40,3 +40,7 @@ class ConfigError(IKKTError, ValueError):
 
 class SchemaError(IKKTError, ValueError):
     """A saved file does not follow the documented schema."""
+
+
+class MissingDependencyError(IKKTError, ImportError):
+    """An optional dependency is not installed (the message names the pip extra)."""

@@ -149,6 +149,28 @@ class _Plan:
     width: int  # P
 
 
+@dataclass(frozen=True)
+class ChainFactor:
+    """One factor of a link's FK product (see :meth:`Robot.path_factors`).
+
+    Attributes:
+        joint: index in ``q`` of the joint that drives it (None: constant, or a mimic of a
+            non-actuated joint).
+        mult: ``θ = mult · q[joint] + offset`` (1 and 0 except for mimic joints).
+        offset: see ``mult``.
+        static: ``(4, 4)`` constant part (with ``1 - cos θ`` folded in).
+        basis: ``(3, 4, 4)`` coefficients of ``sin θ``, ``cos θ`` and ``θ``.
+        kind: ``"revolute"``, ``"prismatic"`` or ``"fixed"``.
+    """
+
+    joint: int | None
+    mult: float
+    offset: float
+    static: np.ndarray
+    basis: np.ndarray
+    kind: str
+
+
 def _skew(a: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
 
@@ -413,31 +435,65 @@ class Robot:
         basis[2] = prefix @ p4
         return src, mult, offset, prefix, basis
 
+    def _path(self, link: str) -> list[tuple]:
+        """Factors ``(src, mult, offset, static, basis)`` of a link's path, root first."""
+        chain: list[_Joint] = []
+        cur = self.check_link(link)
+        while cur in self._parent_joint:
+            j = self._parent_joint[cur]
+            chain.append(j)
+            cur = j.parent
+        chain.reverse()
+        prefix = np.eye(4)
+        factors = []
+        for j in chain:
+            prefix = prefix @ j.origin
+            if j.kind != "fixed":
+                factors.append(self._factor(prefix, j))
+                prefix = np.eye(4)
+        if not np.array_equal(prefix, np.eye(4)) or not factors:
+            factors.append(self._factor(prefix, None))  # constant tail
+        return factors
+
+    def path_factors(self, link: str) -> list[ChainFactor]:
+        """The product that gives a link's pose, one factor per moving joint (root first).
+
+        ``link_pose(q) = Π_k (static_k + sin θ_k B_k0 + cos θ_k B_k1 + θ_k B_k2)`` with
+        ``θ_k = mult_k q[joint_k] + offset_k``; a last factor with ``joint = None`` is the
+        constant tail (fixed joints below the last moving one). This is the chain data
+        :meth:`link_poses` evaluates, exposed for analytic derivatives and for building
+        the same kinematics in other tools (the CasADi reference of ``bench plan``).
+
+        Args:
+            link: link name.
+
+        Returns:
+            The factors, root first.
+
+        Raises:
+            RobotModelError: unknown link.
+        """
+        out = []
+        for src, mult, offset, static, basis in self._path(link):
+            moving = bool(np.any(basis != 0))
+            kind = "fixed" if not moving else ("prismatic" if np.any(basis[2]) else "revolute")
+            out.append(
+                ChainFactor(
+                    int(src) if moving and mult != 0.0 else None,
+                    float(mult) if moving else 0.0,
+                    float(offset),
+                    static.copy(),
+                    basis.copy(),
+                    kind,
+                )
+            )
+        return out
+
     def _plan(self, links: tuple[str, ...]) -> _Plan:
         plan = self._plans.get(links)
         if plan is not None:
             return plan
-        for link in links:
-            self.check_link(link)
-        paths = []
-        for link in links:
-            chain: list[_Joint] = []
-            cur = link
-            while cur in self._parent_joint:
-                j = self._parent_joint[cur]
-                chain.append(j)
-                cur = j.parent
-            chain.reverse()
-            prefix = np.eye(4)
-            factors = []
-            for j in chain:
-                prefix = prefix @ j.origin
-                if j.kind != "fixed":
-                    factors.append(self._factor(prefix, j))
-                    prefix = np.eye(4)
-            if not np.array_equal(prefix, np.eye(4)) or not factors:
-                factors.append(self._factor(prefix, None))  # constant tail
-            paths.append(factors)
+        paths = [self._path(link) for link in links]
         width = 1
         while width < max(len(f) for f in paths):
             width *= 2

@@ -1,0 +1,233 @@
+"""``torchikkt bench plan``: the planner against CasADi + IPOPT on the same problems.
+
+:func:`bench_plan_ipopt` solves each problem with :func:`~torchikkt.plan.plan` and with
+:class:`~torchikkt.plan.ipopt.IpoptReference` (the same objective and constraints built
+symbolically in CasADi; exact Hessian, MUMPS, tol 1e-10, one thread), from the same start
+(the start state repeated over the horizon). Problems:
+
+- ``arm7`` at ``T = 50, 200, 1000``: :func:`~torchikkt.plan.arm_problem` (joint space,
+  acceleration cost, goal, via point and rest equalities, joint limits partly active);
+- ``arm7`` at ``T = 50`` with ``B = 64`` scenes: ours batched in one call; IPOPT one solver
+  built once, the scenes solved one after another (its build time is ``ipopt_build_s``);
+- ``iiwa7_reach_plane`` (:func:`iiwa_task`): the shipped iiwa7 with forward kinematics,
+  ``T = 30``, 8 scenes (ours batched).
+
+Timing: the fastest of ``repeats`` runs after one warm-up run, for both solvers.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+
+from ..costs.squared import SquaredFeatureCost
+from ..problem.problem import Problem
+from ..problem.terms import Acceleration, Term
+from ..robot.constraints import JointLimits, PointOnPlane
+from ..robot.features import Position
+from ..robot.objects import SceneFrame, SceneSlice, Slide, StateLayout
+from ..robot.urdf import Robot, shipped_urdf
+from .bench import arm_problem, scipy_plan
+from .ipopt import IpoptReference, require_casadi
+from .solver import PlanOptions, plan
+
+__all__ = ["BENCH_KEYS", "PROBLEMS", "bench_plan_ipopt", "iiwa_task"]
+
+BENCH_KEYS = (
+    "problem",
+    "T",
+    "B",
+    "ours_s",
+    "ipopt_s",
+    "ratio",
+    "objective_rel_diff",
+    "ours_steps",
+    "ipopt_iterations",
+)
+"""The keys every row of :func:`bench_plan_ipopt` has (a contract; rows add more)."""
+
+PROBLEMS: tuple[tuple[str, int, int], ...] = (
+    ("arm7", 50, 1),
+    ("arm7", 200, 1),
+    ("arm7", 1000, 1),
+    ("arm7", 50, 64),
+    ("iiwa7_reach_plane", 30, 8),
+)
+"""Default ``(problem, T, B)`` rows of :func:`bench_plan_ipopt`."""
+
+_IIWA_START = (0.0, 0.5, 0.0, -1.6, 0.0, 0.9, 0.0)
+_TOOL = (0.0, 0.0, 0.1)
+
+
+def iiwa_task(
+    horizon: int = 30, batch: int = 8, *, seed: int = 0
+) -> tuple[SquaredFeatureCost, Problem, torch.Tensor, torch.Tensor]:
+    """A task-space reach with a plane contact on the shipped iiwa7 (forward kinematics).
+
+    Cost: squared joint accelerations (weight 1) and the tool point (0.1 m along the flange
+    z axis) relative to a target ``y[:3]`` on the last 5 steps (weight 100). Equality: the
+    tool point lies on the horizontal plane ``z = y[3]`` on 3 middle steps. Inequalities: the
+    URDF joint limits at every step.
+
+    Args:
+        horizon: ``T`` (≥ 10).
+        batch: number of scenes (targets and plane heights drawn around nominal ones).
+        seed: seed of the scene draws.
+
+    Returns:
+        ``cost, problem, x0 (B, 7), y (B, 4)``.
+    """
+    robot = Robot(shipped_urdf("iiwa7"))
+    layout = StateLayout(robot)
+    ee = layout.frame("ee")
+    plane = SceneFrame(Slide("table", axis=(0.0, 0.0, 1.0)), SceneSlice(3, 4))
+    mid = horizon // 2
+    features: list[Term] = [
+        Acceleration("acc"),
+        Position(
+            "reach",
+            ee,
+            point=_TOOL,
+            target=SceneSlice(0, 3),
+            times=range(horizon - 4, horizon + 1),
+        ),
+    ]
+    equalities: list[Term] = [
+        PointOnPlane("contact", ee, plane, point=_TOOL, times=[mid - 1, mid, mid + 1])
+    ]
+    inequalities: list[Term] = [JointLimits("limits", robot)]
+    problem = Problem(horizon, layout.dim, features, equalities, inequalities, scene_dim=4)
+    cost = SquaredFeatureCost(features, horizon, weights={"reach": {"type": "shared", "init": 1e2}})
+    gen = torch.Generator().manual_seed(seed)
+    u = torch.rand(batch, 4, generator=gen, dtype=torch.float64)
+    y = torch.stack(
+        (0.45 + 0.15 * u[:, 0], -0.35 + 0.7 * u[:, 1], 0.3 + 0.15 * u[:, 2], 0.15 + 0.1 * u[:, 3]),
+        dim=1,
+    )
+    x0 = torch.tensor(_IIWA_START, dtype=torch.float64).repeat(batch, 1)
+    x0 = x0 + 0.1 * torch.randn(batch, 7, generator=gen, dtype=torch.float64)
+    return cost, problem, x0, y
+
+
+def _make(name: str, horizon: int, batch: int):
+    if name == "arm7":
+        return arm_problem(horizon, 7, batch=batch)
+    if name == "iiwa7_reach_plane":
+        return iiwa_task(horizon, batch)
+    raise ValueError(f"unknown bench problem {name!r}; known: arm7, iiwa7_reach_plane")
+
+
+def _best(fn: Callable[[], Any], repeats: int) -> tuple[float, Any]:
+    best, out = math.inf, None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        got = fn()
+        wall = time.perf_counter() - start
+        if wall < best:
+            best, out = wall, got
+    return best, out
+
+
+def _row(name, horizon, batch, repeats, options, slsqp_max_vars) -> dict[str, Any]:
+    cost, problem, x0, y = _make(name, horizon, batch)
+    n = problem.state_dim
+    opts = PlanOptions.coerce(options)
+    plan(cost, problem, x0, y, opts)  # warm-up: lazy imports, caches
+    ours_s, result = _best(lambda: plan(cost, problem, x0, y, opts), repeats)
+    ref = IpoptReference(cost, problem, scene_dim=y.shape[1])
+    ref.solve(x0[0], y[0])  # warm-up: plugin load
+
+    def ipopt_all():
+        return [ref.solve(x0[b], y[b]) for b in range(batch)]
+
+    ipopt_s, sols = _best(ipopt_all, repeats)
+    with torch.no_grad():
+        x_ipopt = torch.stack([s["x"] for s in sols])
+        f_ipopt = cost(x_ipopt, y).detach()
+        f_ours = cost(result.x, y).detach()
+        viol_ipopt = problem.evaluate_constraints(x_ipopt, y, jacobian=False).max_violation()
+    rel = (f_ours - f_ipopt) / f_ipopt.abs().clamp(min=1e-12)
+    row: dict[str, Any] = {
+        "problem": name,
+        "T": horizon,
+        "B": batch,
+        "ours_s": ours_s / batch,
+        "ipopt_s": ipopt_s / batch,
+        "ratio": ipopt_s / ours_s,
+        "objective_rel_diff": float(rel.max()),
+        "ours_steps": int(result.iterations.sum()),
+        "ipopt_iterations": sum(s["iterations"] for s in sols),
+        "n": n,
+        "ours_total_s": ours_s,
+        "ipopt_total_s": ipopt_s,
+        "ipopt_build_s": ref.build_seconds,
+        "ours_converged": int(result.converged.sum()),
+        "ipopt_succeeded": sum(int(s["success"]) for s in sols),
+        "ours_violation": float(result.violation.max()),
+        "ipopt_violation": float(viol_ipopt.max()),
+        "ours_objective": float(f_ours.sum()),
+        "ipopt_objective": float(f_ipopt.sum()),
+        "slsqp_s": None,
+    }
+    if batch == 1 and horizon * n <= slsqp_max_vars:
+        row["slsqp_s"] = scipy_plan(cost, problem, x0[0], y[0], method="SLSQP")["seconds"]
+    return row
+
+
+def bench_plan_ipopt(
+    problems: Sequence[tuple[str, int, int]] = PROBLEMS,
+    *,
+    repeats: int = 3,
+    options: PlanOptions | dict | None = None,
+    threads: int | None = 1,
+    slsqp_max_vars: int = 0,
+    progress: Callable[[dict[str, Any]], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Time :func:`plan` against CasADi + IPOPT on the same problems and starts.
+
+    Args:
+        problems: ``(name, T, B)`` rows; names ``"arm7"`` (:func:`arm_problem`) and
+            ``"iiwa7_reach_plane"`` (:func:`iiwa_task`).
+        repeats: timed runs of each solver (the fastest counts) after one warm-up.
+        options: planner options.
+        threads: torch intra-op threads during the run (restored afterwards); IPOPT and
+            MUMPS run on one thread.
+        slsqp_max_vars: single-scene rows with ``T n`` up to this also time SLSQP
+            (``slsqp_s``; None elsewhere; 0, the default, skips SLSQP: it takes seconds to
+            minutes at T = 50).
+        progress: called with each row as soon as it is measured.
+
+    Returns:
+        One row per problem with the keys of :data:`BENCH_KEYS`: ``ours_s`` and ``ipopt_s``
+        are seconds per scene (total over the scenes divided by ``B``), ``ratio`` = IPOPT
+        seconds / ours, ``objective_rel_diff`` the worst scene's ``(f_ours - f_ipopt) /
+        |f_ipopt|`` (negative: ours lower; both objectives are our cost evaluated at each
+        solution), ``ours_steps`` the Gauss-Newton and polish steps summed over scenes,
+        ``ipopt_iterations`` IPOPT's iterations summed over scenes. Further keys:
+        ``ours_total_s``, ``ipopt_total_s``, ``ipopt_build_s`` (building the CasADi
+        expressions and the solver, once per row, not in ``ipopt_s``), ``ours_converged``,
+        ``ipopt_succeeded`` (scene counts), ``ours_violation``, ``ipopt_violation`` (worst
+        scene; IPOPT relaxes bounds by 1e-8 by default), ``ours_objective``,
+        ``ipopt_objective`` (sums over scenes), ``slsqp_s``, ``n``.
+
+    Raises:
+        MissingDependencyError: CasADi is not installed (``pip install 'torchikkt[bench]'``).
+    """
+    require_casadi()
+    previous = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    rows = []
+    try:
+        for name, horizon, batch in problems:
+            row = _row(name, horizon, batch, repeats, options, slsqp_max_vars)
+            rows.append(row)
+            if progress is not None:
+                progress(row)
+    finally:
+        torch.set_num_threads(previous)
+    return rows
