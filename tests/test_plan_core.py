@@ -7,6 +7,7 @@ import pytest
 import torch
 from test_plan import convex_problem
 
+from torchikkt.costs import SquaredFeatureCost
 from torchikkt.errors import ConfigError
 from torchikkt.plan import PlanOptions, arm_problem, plan
 from torchikkt.plan.backends import (
@@ -18,6 +19,16 @@ from torchikkt.plan.backends import (
     register_backend,
 )
 from torchikkt.plan.backends.base import _REGISTRY
+from torchikkt.problem import (
+    Acceleration,
+    FinalState,
+    Function,
+    Linear,
+    Problem,
+    StateTarget,
+    Velocity,
+)
+from torchikkt.robot.constraints import FixedDoF
 
 
 class CountingBackend(ScipyBackend):
@@ -90,3 +101,108 @@ def test_torch_backend_plan_agrees_on_the_arm():
     got = plan(cost, problem, x0, y, backend=TorchBackend())
     assert got.all_converged
     torch.testing.assert_close(got.x, ref.x, atol=1e-9, rtol=0)
+
+
+# ------------------------------------------------------------------------------------------
+# the affine capability and window_hessian
+# ------------------------------------------------------------------------------------------
+
+
+class CountedLinear(Linear):
+    """A Linear term counting the (traced) calls of its window function."""
+
+    affine = True
+
+    def __init__(self, *args, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.calls = 0
+
+    def window(self, xw, y, t):
+        self.calls += 1
+        return super().window(xw, y, t)
+
+
+class CountedOpaque(CountedLinear):
+    """The same function, not declared affine."""
+
+    affine = False
+
+
+def _counted_problem(cls):
+    horizon, n = 10, 2
+    speed = cls("speed", C=[[-1.0, 0.0, 1.0, 0.0], [0.0, -1.0, 0.0, 1.0]], order=1)
+    plane = cls("plane", C=[[-0.5, 1.0]], times=[5])
+    features = [speed, StateTarget("goal", target=(0, 2), times="final")]
+    problem = Problem(horizon, n, features, [plane], [], scene_dim=2)
+    cost = SquaredFeatureCost(features, horizon, weights={"goal": {"type": "shared", "init": 30}})
+    x0 = torch.zeros(2, n, dtype=torch.float64)
+    y = torch.tensor([[1.0, 0.5], [0.8, 1.2]], dtype=torch.float64)
+    return cost, problem, x0, y, speed, plane
+
+
+def test_affine_terms_are_not_differentiated_per_iteration():
+    cost, problem, x0, y, speed, plane = _counted_problem(CountedLinear)
+    got = plan(cost, problem, x0, y)
+    affine_calls = speed.calls + plane.calls
+    cost2, problem2, _, _, speed2, plane2 = _counted_problem(CountedOpaque)
+    ref = plan(cost2, problem2, x0, y)
+    opaque_calls = speed2.calls + plane2.calls
+    assert got.all_converged and ref.all_converged
+    torch.testing.assert_close(got.x, ref.x, atol=1e-10, rtol=0)
+    # affine: one evaluation per term when the planner is built, none in the iterations
+    assert affine_calls <= 2 * 2
+    assert opaque_calls > 5 * affine_calls
+
+
+def test_affine_flag_is_not_inherited_by_an_overriding_window():
+    class Squared(Velocity):
+        def window(self, xw, y, t):
+            return (xw[1] - xw[0]) ** 2
+
+    class StillAffine(Velocity):
+        affine = True
+
+        def window(self, xw, y, t):
+            return 2.0 * (xw[1] - xw[0])
+
+    assert Velocity().affine and Acceleration().affine and FinalState(target=[0.0]).affine
+    assert not Squared().affine and StillAffine().affine
+    assert not Function("f", lambda xw, y: xw[0], dim=2).affine
+    assert FixedDoF("held", indices=[0]).affine
+
+
+def test_window_hessian_default_matches_autograd():
+    def fn(xw, y, t):
+        return torch.stack([xw[1, 0] ** 3 * y[0], t * xw[0, 1] * xw[1, 0]])
+
+    term = Function("f", fn, dim=2, order=1)
+    gen = torch.Generator().manual_seed(0)
+    xw = torch.randn(4, 2, 2, generator=gen, dtype=torch.float64)
+    y = torch.randn(4, 1, generator=gen, dtype=torch.float64)
+    t = torch.arange(1.0, 5.0, dtype=torch.float64)
+    w = torch.randn(4, 2, generator=gen, dtype=torch.float64)
+    got = term.window_hessian(xw, y, t, w)
+    assert got.shape == (4, 4, 4)
+    for j in range(4):
+
+        def scalar(z, j=j):
+            return (term.window(z.reshape(2, 2), y[j], t[j]) * w[j]).sum()
+
+        want = torch.autograd.functional.hessian(scalar, xw[j].reshape(-1))
+        torch.testing.assert_close(got[j], want, rtol=1e-12, atol=1e-12)
+
+
+def test_planner_uses_a_term_window_hessian_override():
+    calls = []
+
+    class Bowl(Function):
+        def window_hessian(self, xw, y, t, weights):
+            calls.append(xw.shape[0])
+            return super().window_hessian(xw, y, t, weights)
+
+    features = [Acceleration(), Bowl("bowl", lambda xw, y: xw[0] ** 2, dim=2)]
+    problem = Problem(6, 2, features, [], [], scene_dim=0)
+    cost = SquaredFeatureCost(features, 6)
+    x0 = torch.ones(1, 2, dtype=torch.float64)
+    result = plan(cost, problem, x0)
+    assert result.all_converged and calls and all(c == 6 for c in calls)

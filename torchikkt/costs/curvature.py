@@ -30,11 +30,9 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 import torch
-from torch.func import hessian as func_hessian
-from torch.func import vmap
 
 from ..errors import ConfigError, ShapeError
-from ..problem.terms import Acceleration, Linear, StateTarget, Term, Velocity
+from ..problem.terms import Term
 from ..problem.windows import WindowJacobian, window_index
 from .squared import SquaredFeatureCost
 
@@ -43,29 +41,17 @@ __all__ = ["HESSIAN_MODES", "DemoDerivatives", "check_hessian_mode", "gauss_newt
 HESSIAN_MODES = ("exact", "gauss_newton")
 """The accepted ``hessian`` arguments of :class:`DemoDerivatives`."""
 
-_LINEAR_WINDOWS = {Linear.window, StateTarget.window, Velocity.window, Acceleration.window}
-
-
-def _is_linear(term: Term) -> bool:
-    """Whether the features of ``term`` are affine in the window (no second-order term)."""
-    return type(term).window in _LINEAR_WINDOWS
-
 
 def _second_order(term: Term, x: torch.Tensor, y: torch.Tensor, phi: torch.Tensor) -> torch.Tensor:
-    """``Σ_i φ_i ∇²φ_i`` per window, ``(B, R, K, n, K, n)``."""
+    """``Σ_i φ_i ∇²φ_i`` per window, ``(B, R, K, n, K, n)`` (:meth:`Term.window_hessian`)."""
     steps = term.steps(x.shape[1] - 1)
     index = window_index(steps, term.order)
-    windows = x[:, index]
-    t = steps.to(x.dtype)
-
-    def weighted(
-        xw: torch.Tensor, yy: torch.Tensor, tt: torch.Tensor, ww: torch.Tensor
-    ) -> torch.Tensor:
-        return (term.window(xw, yy, tt).reshape(-1) * ww).sum()
-
-    per_window = vmap(func_hessian(weighted), in_dims=(0, None, 0, 0))
-    out: torch.Tensor = vmap(per_window, in_dims=(0, 0, None, 0))(windows, y, t, phi)
-    return out
+    b, r, k1, n = x.shape[0], index.shape[0], index.shape[1], x.shape[2]
+    windows = x[:, index].reshape(b * r, k1, n)
+    t = steps.to(x.dtype)[None, :].expand(b, r).reshape(-1)
+    yy = y[:, None, :].expand(b, r, y.shape[1]).reshape(b * r, -1)
+    flat = term.window_hessian(windows, yy, t, phi.reshape(b * r, -1))
+    return flat.reshape(b, r, k1, n, k1, n)
 
 
 def _scatter_columns(contrib: torch.Tensor, index: torch.Tensor, t1: int) -> torch.Tensor:
@@ -142,7 +128,7 @@ class DemoDerivatives:
                 grads.append(col[:, :, 1:].reshape(d_count, r, self.size).transpose(1, 2))
                 # Hessian blocks 2 (J_rᵀ J_r + Σ φ ∇²φ) per window: (D, R, K, n, K, n)
                 blk = 2.0 * torch.einsum("brmap,brmcq->brapcq", jac.values, jac.values)
-                if hessian == "exact" and not _is_linear(f) and r > 0:
+                if hessian == "exact" and not f.affine and r > 0:
                     blk = blk + 2.0 * _second_order(f, x, y, tv.values)
                 idx = jac.index
                 rows = idx[:, :, None] * n + torch.arange(n)[None, None, :]  # (R, K, n)

@@ -27,7 +27,6 @@ from ..costs.squared import SquaredFeatureCost
 from ..problem.problem import Problem
 from ..problem.terms import Acceleration, Linear, StateTarget, Term, Velocity
 from .banded import BlockBandedMatrix
-from .model import _is_linear_term
 from .solver import PlanOptions, plan
 
 __all__ = [
@@ -164,8 +163,7 @@ def scipy_plan(
     y = y.to(torch.float64)
     if callbacks == "auto":
         affine = isinstance(cost, SquaredFeatureCost) and all(
-            _is_linear_term(t)
-            for t in list(cost.features) + problem.equalities + problem.inequalities
+            t.affine for t in list(cost.features) + problem.equalities + problem.inequalities
         )
         callbacks = "quadratic" if affine else "torch"
     z0 = (

@@ -13,18 +13,15 @@ import dataclasses
 from dataclasses import dataclass
 
 import torch
-from torch.func import hessian, vmap
 
 from ..costs.base import Cost, Residual
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ShapeError
 from ..problem.problem import Problem
-from ..problem.terms import Acceleration, Linear, StateTarget, Term, TermValue, Velocity
+from ..problem.terms import Term, TermValue
 from ..problem.windows import WindowJacobian, window_index
 from .banded import BlockBandedMatrix
 from .options import PlanOptions
-
-_LINEAR_WINDOWS = {Linear.window, StateTarget.window, Velocity.window, Acceleration.window}
 
 
 @dataclass
@@ -43,7 +40,8 @@ def _jac(tv: TermValue) -> WindowJacobian:
 
 
 def _is_linear_term(term: Term) -> bool:
-    return type(term).window in _LINEAR_WINDOWS
+    """Whether ``term`` declares itself affine (:attr:`~torchikkt.problem.Term.affine`)."""
+    return bool(term.affine)
 
 
 def _window_hessian(
@@ -62,15 +60,12 @@ def _window_hessian(
     if keep is not None:
         steps, weights = steps[keep], weights[:, keep]
     index = window_index(steps, term.order)
-    windows = x[:, index]
-    t = steps.to(x.dtype)
-
-    def scalar(xw, yy, tt, ww):
-        return (term.window(xw, yy, tt).reshape(-1) * ww).sum()
-
-    hess = vmap(vmap(hessian(scalar), in_dims=(0, None, 0, 0)), in_dims=(0, 0, None, 0))(
-        windows, y, t, weights
-    )
+    b, r, k1, n = x.shape[0], index.shape[0], index.shape[1], x.shape[2]
+    windows = x[:, index].reshape(b * r, k1, n)
+    t = steps.to(x.dtype)[None, :].expand(b, r).reshape(-1)
+    yy = y[:, None, :].expand(b, r, y.shape[1]).reshape(b * r, -1)
+    flat = term.window_hessian(windows, yy, t, weights.reshape(b * r, -1))
+    hess = flat.reshape(b, r, k1, n, k1, n)
     return hess, index
 
 

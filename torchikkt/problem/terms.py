@@ -15,6 +15,7 @@ from collections.abc import Callable, Sequence
 from typing import cast
 
 import torch
+from torch.func import hessian, vmap
 
 from ..errors import ConfigError, ShapeError
 from .windows import WindowJacobian, evaluate_windows
@@ -68,7 +69,21 @@ class Term:
         dim: Output size ``m`` (``None`` when it follows the state size; then
             override :meth:`output_dim`).
         times: Steps where the term is active (see :func:`resolve_times`).
+
+    Attributes:
+        affine: whether :meth:`window` is affine in the window ``xw`` for fixed ``(y, t)``
+            (a capability, default ``False``). Solvers then compute its Jacobian once and skip
+            its second derivatives. A subclass that overrides :meth:`window` without setting
+            ``affine`` in its own body gets ``False`` again (so a nonlinear window never
+            inherits the flag of an affine parent).
     """
+
+    affine: bool = False
+
+    def __init_subclass__(cls, **kwargs) -> None:
+        super().__init_subclass__(**kwargs)
+        if "window" in cls.__dict__ and "affine" not in cls.__dict__:
+            cls.affine = False
 
     def __init__(self, name: str, *, order: int, dim: int | None, times: Times = "all") -> None:
         if order < 0:
@@ -117,6 +132,38 @@ class Term:
             self.window, x, y, steps, self.order, self.output_dim(x.shape[2]), jacobian=jacobian
         )
         return TermValue(self, steps, values, jac)
+
+    def window_hessian(
+        self, xw: torch.Tensor, y: torch.Tensor, t: torch.Tensor, weights: torch.Tensor
+    ) -> torch.Tensor:
+        """Weighted sum of the second derivatives of the term per window.
+
+        .. math::
+
+            H_j = \\sum_i w_{j,i} \\nabla^2_{\\tilde x} \\phi_i(\\tilde x_j, y_j, t_j)
+
+        The default differentiates :meth:`window` twice with ``torch.func``; a subclass with
+        known structure (e.g. analytic kinematics) may override it.
+
+        Args:
+            xw: ``(N, k+1, n)`` windows.
+            y: ``(N, p)`` the scene of each window.
+            t: ``(N,)`` the time step of each window (float).
+            weights: ``(N, m)`` weights ``w``.
+
+        Returns:
+            ``(N, (k+1) n, (k+1) n)``.
+        """
+        n_win, k1, n = xw.shape
+        if n_win == 0:
+            return xw.new_zeros(0, k1 * n, k1 * n)
+        window = self.window
+
+        def scalar(z: torch.Tensor, yy: torch.Tensor, tt: torch.Tensor, ww: torch.Tensor):
+            return (window(z.reshape(k1, n), yy, tt).reshape(-1) * ww).sum()
+
+        out: torch.Tensor = vmap(hessian(scalar))(xw.reshape(n_win, k1 * n), y, t, weights)
+        return out
 
     def __repr__(self) -> str:
         return (
@@ -170,6 +217,8 @@ class _Selecting(Term):
 class Velocity(_Selecting):
     """Configuration-space velocity ``x_t - x_{t-1}`` (order 1)."""
 
+    affine = True
+
     def __init__(self, name: str = "velocity", indices=None, times: Times = "all") -> None:
         super().__init__(name, order=1, indices=indices, times=times)
 
@@ -179,6 +228,8 @@ class Velocity(_Selecting):
 
 class Acceleration(_Selecting):
     """Configuration-space acceleration ``x_t - 2 x_{t-1} + x_{t-2}`` (order 2)."""
+
+    affine = True
 
     def __init__(self, name: str = "acceleration", indices=None, times: Times = "all") -> None:
         super().__init__(name, order=2, indices=indices, times=times)
@@ -198,6 +249,8 @@ class StateTarget(_Selecting):
         times: active steps.
         scale: a factor; ``-1`` turns ``x ≥ target`` into the inequality form ``g ≤ 0``.
     """
+
+    affine = True
 
     def __init__(
         self,
@@ -266,6 +319,8 @@ class Linear(Term):
         order: window order ``k``.
         times: active steps.
     """
+
+    affine = True
 
     def __init__(self, name: str, C, c=None, order: int = 0, times: Times = "all") -> None:
         self.C = torch.as_tensor(C, dtype=torch.float64)

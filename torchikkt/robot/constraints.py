@@ -206,6 +206,8 @@ class JointLimits(Term):
         times: active steps.
     """
 
+    affine = True
+
     def __init__(
         self,
         name: str,
