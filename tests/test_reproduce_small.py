@@ -8,7 +8,6 @@ import pytest
 import torch
 from helpers import load_json, restore_threads  # noqa: F401  (fixture)
 
-from torchikkt.errors import ConfigError
 from torchikkt.kkt import fit_gls
 from torchikkt.reproduce import noise, point2d, time_profile
 from torchikkt.reproduce.common import format_table, write_rows
@@ -80,7 +79,7 @@ def test_noise_quick(tmp_path):
     assert (out / "noise.png").stat().st_size > 0
 
 
-def test_fit_gls_recovers_exact_weights_and_rejects_constraints():
+def test_fit_gls_recovers_exact_weights():
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
@@ -89,20 +88,9 @@ def test_fit_gls_recovers_exact_weights_and_rejects_constraints():
         res = fit_gls(cost, setup.problem, setup.x, setup.y)
         assert noise.param_error(cost, setup.truth) <= 1e-6
         assert math.isclose(float(res.weights.sum()), 1.0, rel_tol=1e-12)
-        x, y = point2d_demos()
-        with pytest.raises(ConfigError, match="unconstrained"):
-            fit_gls(point2d_cost(), point2d.problem(), x, y)
+        assert math.isnan(res.constraint_noise_scale)  # no constraints
     finally:
         torch.set_num_threads(threads)
-
-
-def point2d_cost():
-    return point2d.SquaredFeatureCost(point2d.learner_features(), point2d.HORIZON, "shared")
-
-
-def point2d_demos():
-    x0, y = point2d.make_scenes(2)
-    return point2d.reference_motions(x0, y, "in-span"), y
 
 
 def test_common_table_and_json(tmp_path):

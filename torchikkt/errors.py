@@ -34,6 +34,10 @@ class QPSolveError(IKKTError, RuntimeError):
     """The quadratic program of the exact fit failed or is infeasible."""
 
 
+class FitError(IKKTError, RuntimeError):
+    """An iterative fit found no usable starting point or solution (e.g. no converged plan)."""
+
+
 class ConfigError(IKKTError, ValueError):
     """A configuration file has unknown keys or bad values."""
 

@@ -151,6 +151,30 @@ class DemoDerivatives:
         """``g_d = ∇ₓf(x̂_d; w)``, ``(D, T n)``."""
         return torch.einsum("dae,e->da", self._grad, w.to(self._grad))
 
+    def hessian_columns(self, v: torch.Tensor) -> torch.Tensor:
+        """``(D, T n, E)``: column ``e`` of demo ``d`` is ``∂H_d/∂w_e · v_d`` (the Hessian of
+        slot ``e`` applied to ``v_d``), so that ``H_d(w) v_d`` is this matrix times ``w``.
+
+        Args:
+            v: ``(D, T n)`` one vector per demo.
+        """
+        v = v.to(self._grad)
+        vfull = torch.cat([v.new_zeros(self.demos, self._n), v], dim=1)
+        cols = []
+        for blk, lin in self._blocks:
+            r = lin.shape[0]
+            if r == 0:
+                continue
+            rows, src = lin // self._full, lin % self._full  # (R, K²n²)
+            prod = blk.reshape(self.demos, r, -1) * vfull[:, src]
+            out = prod.new_zeros(self.demos, r, self._full)
+            out = out.scatter_add(2, rows.expand(self.demos, r, -1), prod)
+            # the blocks are symmetric, so H v = ½ (H + Hᵀ) v as in :meth:`hessians`
+            cols.append(out[:, :, self._n :])
+        if not cols:
+            return self._grad.new_zeros(self.demos, self.size, 0)
+        return torch.cat(cols, dim=1).transpose(1, 2)
+
     def hessians(self, w: torch.Tensor) -> torch.Tensor:
         """``H_d = ∇²ₓf(x̂_d; w)`` (dense, ``(D, T n, T n)``)."""
         w = w.to(self._grad)

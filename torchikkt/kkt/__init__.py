@@ -2,12 +2,14 @@
 
 Besides the fits of squared-feature costs (:mod:`~torchikkt.kkt.qp`,
 :mod:`~torchikkt.kkt.nonlinear`): the exact fit and width cross-validation of the kernel cost
-(:mod:`~torchikkt.kkt.kernel`) and the trajectory-space (GLS) estimator for noisy demos
-(:mod:`~torchikkt.kkt.gls`); and the check that demos are isolated minima of a learned cost
-(:mod:`~torchikkt.kkt.minima`).
+(:mod:`~torchikkt.kkt.kernel`), the trajectory-space (GLS) estimator for noisy demos, with or
+without constraints (:mod:`~torchikkt.kkt.gls`), and the fit that corrects noisy demos to exact
+KKT points of the learned cost (:mod:`~torchikkt.kkt.corrected`); and the check that demos are
+isolated minima of a learned cost (:mod:`~torchikkt.kkt.minima`).
 """
 
-from .gls import GLSResult, fit_gls, gls_objective
+from .corrected import CorrectedFit, fit_corrected
+from .gls import ConstraintCurvature, GLSResult, fit_gls, gls_objective
 from .identifiability import Identifiability, identifiability
 from .kernel import (
     KernelFit,
@@ -25,6 +27,8 @@ from .qp import FitResult, fit_linear
 
 __all__ = [
     "ActiveSet",
+    "ConstraintCurvature",
+    "CorrectedFit",
     "FitResult",
     "FlatCostWarning",
     "GLSResult",
@@ -39,6 +43,7 @@ __all__ = [
     "check_isolated_minima",
     "cross_validate_width",
     "fit",
+    "fit_corrected",
     "fit_gls",
     "fit_kernel",
     "fit_linear",

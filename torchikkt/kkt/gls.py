@@ -7,17 +7,41 @@ gradient is a 4th difference of the noisy trajectory), which the fit therefore s
 errors-in-variables bias). The Newton-step residual ``H⁻¹∇f(x̂) ≈ H⁻¹∇f(x) + ε`` carries noise
 that does not depend on ``w`` to first order: it is generalized least squares with the
 residual's covariance ``σ² H Hᵀ``, and the linearization of the trajectory misfit
-``‖x*(w) - x̂‖²``. :func:`fit_gls` minimizes
+``‖x*(w) - x̂‖²``.
+
+**With constraints** the residual is the tangential part of the Newton step of the KKT
+system. Let ``J = U S Vᵀ`` be the Jacobian of the demo's active constraints (values ``c``),
+``Z`` an orthonormal basis of its null space (the tangent space) and
+``W(w) = ∇²f + Σ_j λ_j(w) ∇²c_j`` the Hessian of the Lagrangian with the least-squares
+multipliers ``λ(w) = -U S⁻¹ Vᵀ ∇f``. The Newton step ``(Δx, Δλ)`` of
+``∇f + Jᵀλ = 0, c = 0`` splits into the normal part ``Δx_n = -V S⁻¹ Uᵀ c`` (fixed by the
+data: it does not depend on ``w``) and the tangential part
 
 .. math::
 
-    J(ρ) = \\sum_d \\big\\| H_d(Aρ)^{-1}\\, ∇_x f(\\hat x_d; Aρ) \\big\\|^2
+    Δx_t = -Z\\,(Z^\\top W Z)^{-1} Z^\\top \\big(∇f(\\hat x; w) + W Δx_n\\big).
+
+At a noisy demo ``x̂ = x + ε`` of the true weights, ``Δx_n ≈ -V Vᵀ ε`` and
+``Zᵀ(∇f + W Δx_n) ≈ ZᵀWZ Zᵀε`` to first order (``Zᵀ∇f(x̂)`` picks up ``ZᵀWε``, the
+constraint curvature included, because ``∇f(x) = -J(x)ᵀλ``), so ``Δx_t ≈ -Z Zᵀ ε``: white
+noise of covariance ``σ² I`` on the tangent space, whatever ``w``. :func:`fit_gls` minimizes
+
+.. math::
+
+    J(ρ) = \\sum_d \\big\\| (Z_d^\\top W_d Z_d)^{-1} Z_d^\\top \\big(G_d + [H_e Δx_{n,d}]_e
+        + [∇^2 c_j Δx_{n,d}]_j L_d\\big) A ρ \\big\\|^2
 
 over ``ρ ≥ 0`` for a :class:`~torchikkt.costs.SquaredFeatureCost` with linear weight maps
-``w = Aρ``, with ``H_d`` the exact (or Gauss-Newton) Hessian of ``f`` at demo ``d`` from
-:class:`~torchikkt.costs.DemoDerivatives`: ``H_d`` is frozen at the current estimate, the
-resulting linear problem is solved exactly by bounded least squares, and the estimate is
-iterated to its fixed point. Unconstrained problems only. :mod:`torchikkt.reproduce.noise`
+``w = Aρ``: ``G_d`` are the gradient columns (``∇f = G w``), ``H_e`` the Hessian of slot
+``e`` and ``L_d = -U S⁻¹ Vᵀ G_d`` the multipliers' map (``λ = L w``), so the bracket is linear
+in ``w``; ``W_d`` is frozen at the current estimate, the linear problem is solved exactly
+by bounded least squares and the estimate is iterated to its fixed point. Without
+constraints ``Z = I`` and ``Δx_n = 0``: the unconstrained estimator ``‖H⁻¹∇f‖²``.
+
+No noise scale enters the estimate (the weights are scale free and the residual's
+covariance is isotropic); it is estimated from the data and reported:
+``noise_scale = (J / dof)^½`` from the residual and, where there are active constraints,
+``constraint_noise_scale``, the RMS of ``S⁻¹Uᵀc = Vᵀε``. :mod:`torchikkt.reproduce.noise`
 (paper Sec. 6.3) compares it with the plain inverse KKT fit.
 """
 
@@ -30,11 +54,15 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 from scipy.optimize import lsq_linear
+from torch.func import hessian as func_hessian
+from torch.func import vmap
 
-from ..costs.curvature import DemoDerivatives
+from ..costs.curvature import DemoDerivatives, _is_linear
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError
 from ..problem.problem import Problem
+from ..problem.windows import window_index
+from .multipliers import ActiveSet, active_sets
 from .qp import fit_linear
 
 __all__ = ["GLSResult", "fit_gls", "gls_objective"]
@@ -47,11 +75,17 @@ class GLSResult:
     Attributes:
         weights: ``(E,)`` slot weights with ``Σ w = 1`` (written into the cost).
         rho: ``(Q,)`` map parameters.
-        objective: ``Σ_d ‖H_d⁻¹ ∇f_d‖²`` at the solution (scale free).
+        objective: ``J(ρ) = Σ_d ‖(ZᵀWZ)⁻¹Zᵀ(…)w‖²`` at the solution (scale free).
         iterations: reweighting steps of the winning start.
         start: ``"ikkt"`` or ``"uniform"``, the start whose fixed point won, or
             ``"ikkt-only"`` when the plain inverse KKT fit had the lowest ``J``.
         seconds: wall time.
+        noise_scale: ``(J / dof)^½`` with ``dof`` the tangent dimensions of all demos less
+            ``Q - 1``: the noise standard deviation the fit's residual implies (it is the
+            tangential Newton step, ``≈ -Zᵀε``).
+        constraint_noise_scale: the RMS of the normal noise components ``S⁻¹Uᵀc = Vᵀε`` read
+            from the active constraints' values at the demos (``nan`` without any).
+        tangent_dim: ``Σ_d (T n - rank J_d)``, the residual's size.
     """
 
     weights: torch.Tensor
@@ -60,10 +94,15 @@ class GLSResult:
     iterations: int
     start: str
     seconds: float
+    noise_scale: float = math.nan
+    constraint_noise_scale: float = math.nan
+    tangent_dim: int = 0
 
 
 def gls_objective(objective: DemoDerivatives, A: torch.Tensor, rho: torch.Tensor) -> float:
     """``Σ_d ‖H_d(w)⁻¹ ∇ₓf(x̂_d; w)‖²`` for ``w = A ρ`` (``inf`` where ``H_d`` is singular).
+
+    The unconstrained objective; :attr:`GLSResult.objective` reports the constrained one.
 
     Args:
         objective: the :class:`~torchikkt.costs.DemoDerivatives` of the cost at the demos
@@ -108,6 +147,197 @@ def _nonneg_homogeneous_lsq(m: np.ndarray, pivot: int) -> np.ndarray:
     return rho
 
 
+class ConstraintCurvature:
+    """Second derivatives of the nonlinear constraint rows at fixed demos.
+
+    Per nonlinear constraint term (affine ones have none) the per-window Hessians
+    ``∇²c_{r,i}`` of every active step ``r`` and component ``i`` are computed once with
+    ``torch.func``; :meth:`weighted` assembles ``Σ_j λ_j ∇²c_j`` and :meth:`apply` the
+    columns ``∇²c_j v`` for the active rows of one demo.
+
+    Args:
+        problem: the problem (its equalities and inequalities).
+        x: ``(D, T+1, n)`` demos.
+        y: ``(D, p)`` scenes.
+    """
+
+    def __init__(self, problem: Problem, x: torch.Tensor, y: torch.Tensor) -> None:
+        d_count, t1, n = x.shape
+        self._n, self._full = n, t1 * n
+        self._terms: dict[str, tuple[dict[int, int], torch.Tensor, torch.Tensor]] = {}
+        x, y = x.detach().to(torch.float64), y.detach().to(torch.float64)
+        for term in problem.equalities + problem.inequalities:
+            if _is_linear(term):
+                continue
+            steps = term.steps(t1 - 1)
+            if steps.numel() == 0:
+                continue
+            index = window_index(steps, term.order)  # (R, K)
+            pos = (index[:, :, None] * n + torch.arange(n)).reshape(index.shape[0], -1)
+
+            def fn(xw, yy, tt, term=term):
+                return term.window(xw, yy, tt).reshape(-1)
+
+            per_window = vmap(func_hessian(fn), in_dims=(0, None, 0))
+            with torch.no_grad():
+                hess = vmap(per_window, in_dims=(0, 0, None))(x[:, index], y, steps.to(x))
+            r, m = index.shape[0], hess.shape[2]
+            kn = pos.shape[1]
+            where = {int(s): k for k, s in enumerate(steps.tolist())}
+            self._terms[term.name] = (where, pos, hess.reshape(d_count, r, m, kn, kn))
+
+    def _rows(self, labels: list[tuple[str, int, int]]):
+        """Per nonlinear term: (its rows among ``labels``, window rows, components)."""
+        groups: dict[str, tuple[list[int], list[int], list[int]]] = {}
+        for j, (name, step, comp) in enumerate(labels):
+            if name in self._terms:
+                g = groups.setdefault(name, ([], [], []))
+                g[0].append(j)
+                g[1].append(self._terms[name][0][step])
+                g[2].append(comp)
+        return groups
+
+    def weighted(
+        self, d: int, labels: list[tuple[str, int, int]], lam: torch.Tensor
+    ) -> torch.Tensor:
+        """``Σ_j λ_j ∇²c_j`` over the active rows ``labels`` of demo ``d``, ``(T n, T n)``."""
+        out = lam.new_zeros(self._full, self._full)
+        for name, (js, rs, cs) in self._rows(labels).items():
+            _, pos, hess = self._terms[name]
+            blocks = hess[d, rs, cs] * lam[js][:, None, None]  # (J, Kn, Kn)
+            p = pos[rs]  # (J, Kn)
+            kn = p.shape[1]
+            out.index_put_(
+                (p[:, :, None].expand(-1, -1, kn), p[:, None, :].expand(-1, kn, -1)),
+                blocks,
+                accumulate=True,
+            )
+        return out[self._n :, self._n :]
+
+    def apply(self, d: int, labels: list[tuple[str, int, int]], v: torch.Tensor) -> torch.Tensor:
+        """``[∇²c_j v]_j``, ``(T n, C)``, for the active rows ``labels`` of demo ``d``."""
+        vfull = torch.cat([v.new_zeros(self._n), v])
+        out = v.new_zeros(len(labels), self._full)
+        for name, (js, rs, cs) in self._rows(labels).items():
+            _, pos, hess = self._terms[name]
+            p = pos[rs]
+            prod = torch.einsum("jpq,jq->jp", hess[d, rs, cs], vfull[p])
+            out[js] = out[js].scatter_add(1, p, prod)
+        return out[:, self._n :].T
+
+
+@dataclass
+class _DemoSystem:
+    """The constrained residual's pieces of one demo (see the module docstring).
+
+    ``zb = Zᵀ(G + [H_e Δx_n] + [∇²c_j Δx_n] L) A``; ``lam_a = L A`` maps ``ρ`` to ``λ``.
+    """
+
+    z: torch.Tensor | None  # (T n, T n - r) tangent basis; None: unconstrained
+    zb: torch.Tensor  # (T n - r, Q)
+    lam_a: torch.Tensor  # (C, Q)
+    labels: list[tuple[str, int, int]]
+
+
+def _constraint_values(problem: Problem, x, y, sets: list[ActiveSet]) -> list[torch.Tensor]:
+    """The values of each demo's active rows, in the order of its labels."""
+    with torch.no_grad():
+        cons = problem.evaluate_constraints(x, y, jacobian=False)
+    table: dict[str, tuple[dict[int, int], torch.Tensor]] = {}
+    for v in cons.equalities + cons.inequalities:
+        table[v.term.name] = ({int(s): k for k, s in enumerate(v.steps.tolist())}, v.values)
+    out = []
+    for d, s in enumerate(sets):
+        vals = [table[name][1][d, table[name][0][step], comp] for name, step, comp in s.labels]
+        out.append(torch.stack(vals) if vals else x.new_zeros(0))
+    return out
+
+
+def _systems(
+    objective: DemoDerivatives,
+    problem: Problem,
+    x: torch.Tensor,
+    y: torch.Tensor,
+    A: torch.Tensor,
+    tol: float,
+) -> tuple[list[_DemoSystem], ConstraintCurvature | None, float, int]:
+    """Per demo :class:`_DemoSystem`, the constraint curvature, the normal-noise RMS and the
+    total tangent dimension."""
+    ga = torch.einsum("dae,eq->daq", objective.gradient_columns, A)
+    if not problem.has_constraints:
+        systems = [_DemoSystem(None, ga[d], ga.new_zeros(0, A.shape[1]), []) for d in range(len(x))]
+        return systems, None, math.nan, objective.size * len(x)
+    sets = active_sets(problem, x, y, tol)
+    values = _constraint_values(problem, x, y, sets)
+    curvature = ConstraintCurvature(problem, x, y)
+    size = objective.size
+    dx_n = x.new_zeros(len(x), size)
+    bases: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None] = []
+    normal_sq, normal_dim = 0.0, 0
+    for d, s in enumerate(sets):
+        if s.size == 0:
+            bases.append(None)
+            continue
+        v_full, sv, uh = torch.linalg.svd(s.jacobian.T, full_matrices=True)
+        rank = int((sv > 1e-10 * sv.max()).sum()) if sv.numel() else 0
+        v, u, sv = v_full[:, :rank], uh[:rank].T, sv[:rank]
+        coeff = (u.T @ values[d]) / sv  # = Vᵀε to first order
+        dx_n[d] = -(v @ coeff)
+        normal_sq += float(coeff.pow(2).sum())
+        normal_dim += rank
+        bases.append((v_full[:, rank:], v, u, sv))
+    hcols = objective.hessian_columns(dx_n)  # (D, T n, E)
+    systems = []
+    tangent = 0
+    for d, s in enumerate(sets):
+        g = objective.gradient_columns[d]
+        if bases[d] is None:  # no active row
+            systems.append(_DemoSystem(None, ga[d], ga.new_zeros(0, A.shape[1]), []))
+            tangent += size
+            continue
+        basis = bases[d]
+        assert basis is not None
+        z, v, u, sv = basis
+        lam = -(u @ ((v.T @ g) / sv[:, None]))  # (C, E): λ = L w
+        b = g + hcols[d] + curvature.apply(d, s.labels, dx_n[d]) @ lam
+        systems.append(_DemoSystem(z, z.T @ (b @ A), lam @ A, list(s.labels)))
+        tangent += z.shape[1]
+    rms = math.sqrt(normal_sq / normal_dim) if normal_dim else math.nan
+    return systems, curvature, rms, tangent
+
+
+def _residual_matrices(
+    objective: DemoDerivatives,
+    systems: list[_DemoSystem],
+    curvature: ConstraintCurvature | None,
+    A: torch.Tensor,
+    rho: torch.Tensor,
+) -> list[torch.Tensor]:
+    """Per demo ``(ZᵀW(ρ)Z)⁻¹ Zᵀ B A``, ``(T n - r, Q)`` (raises ``RuntimeError`` when
+    ``ZᵀWZ`` is singular)."""
+    h = objective.hessians(A @ rho)
+    out = []
+    for d, sysd in enumerate(systems):
+        w = h[d]
+        if sysd.z is None:
+            out.append(torch.linalg.solve(w, sysd.zb))
+            continue
+        if curvature is not None and sysd.labels:
+            w = w + curvature.weighted(d, sysd.labels, sysd.lam_a @ rho)
+        reduced = sysd.z.T @ w @ sysd.z
+        out.append(torch.linalg.solve(0.5 * (reduced + reduced.T), sysd.zb))
+    return out
+
+
+def _objective(objective, systems, curvature, A, rho) -> float:
+    try:
+        mats = _residual_matrices(objective, systems, curvature, A, rho)
+    except RuntimeError:
+        return math.inf
+    val = float(sum(float((m @ rho).pow(2).sum()) for m in mats))
+    return val if math.isfinite(val) else math.inf
+
+
 def fit_gls(
     cost: SquaredFeatureCost,
     problem: Problem,
@@ -117,71 +347,79 @@ def fit_gls(
     iterations: int = 30,
     hessian: str = "exact",
     tol: float = 1e-10,
+    active_tol: float = 1e-6,
 ) -> GLSResult:
     """Inverse KKT with the KKT residual measured as a Newton step (feasible GLS); in place.
 
-    The residual ``r_d = ∇ₓf(x̂_d; w)`` of a noisy demo has covariance ``σ² H_d H_dᵀ`` to first
-    order, so the generalized least-squares loss is ``Σ_d ‖H_d⁻¹ ∇ₓf(x̂_d; w)‖²``. With ``H_d``
-    evaluated at the current estimate it is the inverse KKT QP of the transformed gradient
-    matrices ``H_d⁻¹ G_d A`` over ``ρ ≥ 0`` (the same as ``w ≥ 0`` for direct and shared
-    maps), solved exactly by bounded least squares with the scale fixed by the largest
-    parameter (then ``Σ w = 1``); the estimate is iterated to its fixed point (feasible GLS).
-    Two starts are iterated, the exact inverse KKT fit and uniform parameters; of the two
-    fixed points and the inverse KKT fit itself the one with the lowest
-    ``J(ρ) = Σ_d ‖H_d(Aρ)⁻¹ G_d A ρ‖²`` wins. For unconstrained problems only.
+    Unconstrained, the residual ``r_d = ∇ₓf(x̂_d; w)`` of a noisy demo has covariance
+    ``σ² H_d H_dᵀ`` to first order, so the generalized least-squares loss is
+    ``Σ_d ‖H_d⁻¹ ∇ₓf(x̂_d; w)‖²``. With constraints the residual is the tangential part of
+    the KKT Newton step (the module docstring derives it): the projected Lagrangian Hessian
+    ``ZᵀWZ`` replaces ``H`` and the gradient is corrected by the curvature along the normal
+    step that puts the demo back on its active constraints. With ``W`` evaluated at the
+    current estimate it is a least-squares problem in ``ρ ≥ 0`` (the same as ``w ≥ 0`` for
+    direct and shared maps), solved exactly by bounded least squares with the scale fixed by
+    the largest parameter (then ``Σ w = 1``); the estimate is iterated to its fixed point
+    (feasible GLS). Two starts are iterated, the exact inverse KKT fit and uniform
+    parameters; of the two fixed points and the inverse KKT fit itself the one with the
+    lowest ``J(ρ)`` wins.
 
     Args:
         cost: a :class:`~torchikkt.costs.SquaredFeatureCost` with linear maps (in place).
-        problem: the problem (must have no constraints).
+        problem: the problem: all equalities and the inequalities with ``|g| ≤ active_tol``
+            at a demo are its active constraints.
         x: ``(D, T+1, n)`` demos.
         y: ``(D, p)`` scenes.
         iterations: most reweighting steps per start.
-        hessian: ``"exact"`` or ``"gauss_newton"`` Hessians ``H_d``.
+        hessian: ``"exact"`` or ``"gauss_newton"`` Hessians of the cost.
         tol: stop when no parameter moves by more than ``tol`` times the largest one.
+        active_tol: activity tolerance of inequalities (for noisy demos a few times the
+            noise's effect on ``g``; equalities are always active).
 
     Returns:
         :class:`GLSResult`.
 
     Raises:
-        ConfigError: for a problem with constraints or a nonlinear map.
+        ConfigError: for a nonlinear map or a map with negative entries.
     """
     start_time = time.perf_counter()
-    if problem.has_constraints:
-        raise ConfigError(
-            "fit_gls handles unconstrained problems only (the constrained version needs the "
-            "projected Newton step of the KKT system)"
-        )
     if not cost.linear:
         raise ConfigError("fit_gls needs linear weight maps")
     if not np.all(cost.weight_matrix().toarray() >= 0):
         raise ConfigError("fit_gls needs weight maps with non-negative matrices A")
+    y = x.new_zeros(x.shape[0], 0) if y is None else y
+    x, y = x.detach().to(torch.float64), y.detach().to(torch.float64)
+    problem.check_inputs(x, y)
     objective = DemoDerivatives(cost, x, y, hessian=hessian)
     A_np = cost.weight_matrix().toarray()
     A = torch.as_tensor(A_np)
-    ga = torch.einsum("dae,eq->daq", objective.gradient_columns, A)
+    systems, curvature, normal_rms, tangent = _systems(objective, problem, x, y, A, active_tol)
+
+    def value(rho: np.ndarray) -> float:
+        return _objective(objective, systems, curvature, A, torch.as_tensor(rho))
 
     def fixed_point(rho: np.ndarray) -> tuple[np.ndarray, float, int]:
         rho = np.array(rho / max(float((A_np @ rho).sum()), 1e-300))  # a writable copy
         done = 0
         for _ in range(iterations):
-            h = objective.hessians(A @ torch.as_tensor(rho))
             try:
-                m = torch.linalg.solve(h, ga)  # (D, T n, Q)
+                mats = _residual_matrices(objective, systems, curvature, A, torch.as_tensor(rho))
             except RuntimeError:
                 break
-            new = _nonneg_homogeneous_lsq(m.reshape(-1, m.shape[2]).numpy(), int(rho.argmax()))
+            m = torch.cat(mats, dim=0).numpy()
+            new = _nonneg_homogeneous_lsq(m, int(rho.argmax()))
             new = new / max(float((A_np @ new).sum()), 1e-300)
             moved = float(np.abs(new - rho).max()) / max(float(np.abs(new).max()), 1e-300)
             rho, done = new, done + 1
             if moved <= tol:
                 break
-        return rho, gls_objective(objective, A, torch.as_tensor(rho)), done
+        return rho, value(rho), done
 
-    fit_linear(cost, problem, x, y)
+    fit_linear(cost, problem, x, y, tol=active_tol, check_minima=False)
     ikkt = np.maximum(cost.parameter_vector().numpy(), 0.0)
     # the inverse KKT fit itself is the fallback when both fixed points are degenerate
     rho_k = ikkt / max(float((A_np @ ikkt).sum()), 1e-300)
-    best = (rho_k, gls_objective(objective, A, torch.as_tensor(rho_k)), 0, "ikkt-only")
+    best = (rho_k, value(rho_k), 0, "ikkt-only")
     for name, rho0 in (("ikkt", ikkt), ("uniform", np.ones_like(ikkt))):
         rho, j_val, its = fixed_point(rho0)
         if j_val < best[1] or not math.isfinite(best[1]):
@@ -190,6 +428,7 @@ def fit_gls(
     cost.set_parameter_vector(torch.as_tensor(rho))
     with torch.no_grad():
         weights = cost.slot_weights().detach().clone()
+    dof = max(tangent - (len(rho) - 1), 1)
     return GLSResult(
         weights=weights,
         rho=torch.as_tensor(rho),
@@ -197,4 +436,7 @@ def fit_gls(
         iterations=its,
         start=name,
         seconds=time.perf_counter() - start_time,
+        noise_scale=math.sqrt(j_val / dof) if math.isfinite(j_val) else math.nan,
+        constraint_noise_scale=normal_rms,
+        tangent_dim=tangent,
     )

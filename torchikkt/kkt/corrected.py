@@ -1,0 +1,339 @@
+"""Inverse KKT on noisy demos by correcting them to exact KKT points (trajectory misfit).
+
+A noisy demo ``x̂_d = x_d + ε_d`` of an optimal motion ``x_d = x*(w; y_d)`` (the planner's
+solution, warm-started near the demo) is fit by the weights whose optimal motions are
+closest to the demos,
+
+.. math::
+
+    \\min_{ρ ≥ 0}\\; M(ρ) = \\sum_d \\| x^*(Aρ; y_d) - \\hat x_d \\|^2 ,
+
+the maximum-likelihood estimate under i.i.d. Gaussian noise: each corrected trajectory
+``x*(w; y_d)`` is an exact KKT point of the learned cost (its constraints hold exactly), and
+there are no per-demo nuisance parameters (the corrected trajectory is a function of ``w``),
+so the estimate is consistent and its first-order noise is unbiased. The Newton-step
+estimator :func:`~torchikkt.kkt.fit_gls` is this misfit linearized at the demos; here it is
+minimized by Gauss-Newton on ``ρ`` at the corrected trajectories themselves, so that its
+error stays first order in ``σ`` where the linearization at the noisy demos breaks down.
+
+Each Gauss-Newton step alternates a warm-started plan (the corrected trajectories and
+their multipliers under the current weights) with a bounded least-squares step on ``ρ``.
+The sensitivity of an exact KKT point follows from differentiating
+``G(x*) w + J(x*)ᵀ λ = 0``, ``c(x*) = 0`` (active rows): with ``Z`` the tangent basis of the
+active constraints and ``W = ∇²f + Σ λ_j ∇²c_j`` the Lagrangian Hessian,
+
+.. math::
+
+    \\frac{∂x^*}{∂ρ} = -Z (Z^\\top W Z)^{-1} Z^\\top G A ,
+
+which annihilates ``ρ`` itself (the plan does not depend on the scale of ``w``); the scale
+is fixed by the largest parameter and ``Σ w = 1`` is restored after each step. A
+Levenberg-Marquardt damping keeps every accepted step a decrease of ``M``.
+
+No noise scale is tuned: the estimate does not depend on ``σ``, which is estimated from the
+final misfit as ``σ̂ = (M / (Σ_d T n - Q + 1))^½`` and reported.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+import warnings
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from scipy.optimize import lsq_linear
+
+from ..costs.curvature import DemoDerivatives
+from ..costs.squared import SquaredFeatureCost
+from ..errors import ConfigError, FitError, ShapeError
+from ..plan import PlanOptions, plan
+from ..problem.problem import Problem
+from .gls import ConstraintCurvature, fit_gls
+from .multipliers import active_sets
+
+__all__ = ["CorrectedFit", "fit_corrected"]
+
+
+@dataclass
+class CorrectedFit:
+    """Result of :func:`fit_corrected`.
+
+    Attributes:
+        weights: ``(E,)`` slot weights with ``Σ w = 1`` (written into the cost).
+        rho: ``(Q,)`` map parameters.
+        x: ``(D, T+1, n)`` the corrected demos: the learned cost's plans, exact KKT points.
+        misfit: ``M = Σ_d ‖x*_d - x̂_d‖²`` at the solution.
+        noise_scale: ``σ̂ = (M / dof)^½`` with ``dof = D T n - Q + 1``.
+        start: which start won (``"gls"``, ``"ikkt"`` or ``"uniform"``).
+        iterations: Gauss-Newton steps taken (accepted or not).
+        converged: whether the relative decrease of ``M`` fell below the tolerance.
+        history: ``M`` after each accepted step (the first entry: the start's).
+        seconds: wall time.
+    """
+
+    weights: torch.Tensor
+    rho: torch.Tensor
+    x: torch.Tensor
+    misfit: float
+    noise_scale: float
+    start: str
+    iterations: int
+    converged: bool
+    history: list[float] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def _misfit(xs: torch.Tensor, x: torch.Tensor) -> float:
+    val = float((xs[:, 1:] - x[:, 1:]).pow(2).sum())
+    return val if math.isfinite(val) else math.inf
+
+
+def _sensitivity(
+    cost: SquaredFeatureCost,
+    problem: Problem,
+    xs: torch.Tensor,
+    y: torch.Tensor,
+    A: torch.Tensor,
+    rho: torch.Tensor,
+    active_tol: float,
+) -> tuple[torch.Tensor, float]:
+    """``∂x*/∂ρ`` at exact KKT points ``xs`` of ``w = Aρ``, stacked over demos, ``(D T n, Q)``,
+    and the smallest relative curvature ``min eig / max eig`` of the reduced Hessians
+    ``ZᵀWZ`` (about 0 where the cost is flat, so that ``x*`` is not locally unique)."""
+    obj = DemoDerivatives(cost, xs, y)
+    w = A @ rho
+    h = obj.hessians(w)
+    ga = torch.einsum("dae,eq->daq", obj.gradient_columns, A)
+    g = obj.gradients(w)
+    blocks = []
+    flat = math.inf
+    if problem.has_constraints:
+        sets = active_sets(problem, xs, y, active_tol)
+        curvature = ConstraintCurvature(problem, xs, y)
+    for d in range(xs.shape[0]):
+        wd = h[d]
+        z = None
+        if problem.has_constraints and sets[d].size:
+            s = sets[d]
+            v_full, sv, uh = torch.linalg.svd(s.jacobian.T, full_matrices=True)
+            rank = int((sv > 1e-10 * sv.max()).sum())
+            v, u, z = v_full[:, :rank], uh[:rank].T, v_full[:, rank:]
+            lam = -(u @ ((v.T @ g[d]) / sv[:rank]))
+            wd = z.T @ (wd + curvature.weighted(d, s.labels, lam)) @ z
+        wd = 0.5 * (wd + wd.T)
+        eig = torch.linalg.eigvalsh(wd)
+        flat = min(flat, float(eig[0]) / max(float(eig[-1]), 1e-300))
+        if z is None:
+            blocks.append(-_solve_psd(wd, ga[d]))
+        else:
+            blocks.append(-(z @ _solve_psd(wd, z.T @ ga[d])))
+    return torch.cat(blocks, dim=0), flat
+
+
+def _solve_psd(m: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:
+    """``m⁻¹ rhs`` for a symmetric ``m``, with a relative ``1e-10`` ridge.
+
+    A cost that is flat along some direction (a start with all transition weights at zero)
+    has a singular ``ZᵀWZ``; the ridge gives the minimum-norm response there, so the
+    Gauss-Newton step can still move those weights off zero.
+    """
+    m = 0.5 * (m + m.T)
+    ridge = 1e-10 * max(float(m.diagonal().abs().max()), 1e-300)
+    return torch.linalg.solve(m + ridge * torch.eye(m.shape[0], dtype=m.dtype), rhs)
+
+
+def _damped_step(
+    s: np.ndarray, r: np.ndarray, rho: np.ndarray, pivot: int, mu: float
+) -> np.ndarray:
+    """``min ‖r + S ρ'‖² + μ ‖D(ρ' - ρ)‖²`` over ``ρ' ≥ 0`` with ``ρ'_pivot = ρ_pivot``.
+
+    ``D`` is the column norms of ``S`` (Marquardt's scaling), so ``μ`` is relative.
+    """
+    q = s.shape[1]
+    free = [i for i in range(q) if i != pivot]
+    cols = s[:, free]
+    norms = np.linalg.norm(cols, axis=0)
+    norms[norms == 0] = max(float(norms.max()) if norms.size else 1.0, 1e-300)
+    rhs = -(r + s[:, pivot] * rho[pivot])
+    mat = np.vstack([cols / norms, math.sqrt(mu) * np.eye(len(free))])
+    rhs = np.concatenate([rhs, math.sqrt(mu) * rho[free] * norms])
+    sol = lsq_linear(mat, rhs, bounds=(0.0, np.inf), method="bvls", tol=1e-14, lsmr_tol=None)
+    new = rho.copy()
+    new[free] = sol.x / norms
+    return new
+
+
+def fit_corrected(
+    cost: SquaredFeatureCost,
+    problem: Problem,
+    x: torch.Tensor,
+    y: torch.Tensor | None = None,
+    *,
+    options: PlanOptions | Mapping[str, Any] | None = None,
+    iterations: int = 15,
+    tol: float = 1e-3,
+    active_tol: float = 1e-6,
+    starts: tuple[str, ...] = ("gls", "ikkt"),
+    flat_tol: float = 1e-9,
+    progress: Callable[[str], None] | None = None,
+) -> CorrectedFit:
+    """Fit weights whose optimal motions are closest to noisy demos (in place).
+
+    Minimizes ``Σ_d ‖x*(Aρ; y_d) - x̂_d‖²`` over ``ρ ≥ 0`` by damped Gauss-Newton (the module
+    docstring has the derivation): every step plans the demos' scenes warm-started at the
+    last corrected trajectories and solves one bounded least-squares problem.
+
+    Args:
+        cost: a :class:`~torchikkt.costs.SquaredFeatureCost` with linear, non-negative maps.
+        problem: the constraints the corrected trajectories satisfy exactly.
+        x: ``(D, T+1, n)`` noisy demos (``x[:, 0]`` is the start of each plan).
+        y: ``(D, p)`` scenes.
+        options: planner options (:class:`~torchikkt.plan.PlanOptions` or a mapping).
+        iterations: most Gauss-Newton steps.
+        tol: stop when a step lowers the misfit by less than ``tol`` relative (the misfit's
+            own noise is about ``(2 / dof)^½`` relative, far above the default).
+        active_tol: activity tolerance of inequalities at the (exact) corrected trajectories.
+        starts: candidate starting weights, each planned once; the lowest misfit wins:
+            ``"gls"`` (:func:`~torchikkt.kkt.fit_gls`), ``"ikkt"`` (the exact fit of the
+            noisy demos) and ``"uniform"`` (all parameters equal; also tried when no other
+            start gives a plan that converges).
+        flat_tol: a start whose reduced Hessian ``ZᵀWZ`` has a relative curvature
+            (smallest over largest eigenvalue) at or below this is skipped.
+        progress: called with a line per step (``None``: silent).
+
+    Returns:
+        :class:`CorrectedFit`.
+
+    Raises:
+        ConfigError: for a nonlinear or negative map, or an unknown start.
+        FitError: when no start gives a converged plan on which the cost is curved.
+        ShapeError: for demos that do not fit the problem.
+    """
+    t0 = time.perf_counter()
+    if not cost.linear:
+        raise ConfigError("fit_corrected needs linear weight maps")
+    A_np = cost.weight_matrix().toarray()
+    if not np.all(A_np >= 0):
+        raise ConfigError("fit_corrected needs weight maps with non-negative matrices A")
+    unknown = [s for s in starts if s not in ("gls", "ikkt", "uniform")]
+    if unknown or not starts:
+        raise ConfigError(
+            f"starts must be a non-empty subset of ('gls', 'ikkt', 'uniform'), got {starts!r}"
+        )
+    y = x.new_zeros(x.shape[0], 0) if y is None else y
+    x, y = x.detach().to(torch.float64), y.detach().to(torch.float64)
+    problem.check_inputs(x, y)
+    if x.shape[1] - 1 != cost.horizon:
+        raise ShapeError(f"the cost has horizon {cost.horizon}, the demos {x.shape[1] - 1}")
+    opts = dataclasses.replace(PlanOptions.coerce(options), warn=False)
+    A = torch.as_tensor(A_np)
+    say = progress or (lambda _line: None)
+
+    def normalized(rho: np.ndarray) -> np.ndarray:
+        return np.maximum(rho, 0.0) / max(float((A_np @ np.maximum(rho, 0.0)).sum()), 1e-300)
+
+    def solve(rho: np.ndarray, init: torch.Tensor, lam=None):
+        cost.set_parameter_vector(torch.as_tensor(rho))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            res = plan(cost, problem, init, y, opts, multipliers=lam)
+        return res, (_misfit(res.x, x) if res.all_converged else math.inf)
+
+    candidates: dict[str, np.ndarray] = {}
+    for name in starts:
+        if name == "gls":
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                fit_gls(cost, problem, x, y, active_tol=active_tol)
+            candidates[name] = normalized(cost.parameter_vector().numpy())
+        elif name == "ikkt":
+            from .qp import fit_linear
+
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                fit_linear(cost, problem, x, y, tol=active_tol, check_minima=False)
+            candidates[name] = normalized(cost.parameter_vector().numpy())
+        else:
+            candidates[name] = normalized(np.ones(A_np.shape[1]))
+    tried = []
+    for name, rho in candidates.items():
+        res, m = solve(rho, x)
+        say(f"start {name}: misfit {m:.4g}")
+        tried.append((m, name, rho, res))
+    if "uniform" not in candidates:
+        # the fallback start: all parameters equal (never flat where the features are not)
+        tried.append((math.nan, "uniform", normalized(np.ones(A_np.shape[1])), None))
+    # the lowest misfit among the starts whose cost is not flat at its plan: a flat cost
+    # (all transition weights at zero, say) has no unique x*, and its sensitivities are
+    # meaningless, so Gauss-Newton cannot leave it
+    tried.sort(key=lambda c: (math.isnan(c[0]), c[0]))
+    sens = None
+    for m, start, rho, res in tried:
+        if res is None:
+            res, m = solve(rho, x)
+            say(f"start {start}: misfit {m:.4g}")
+        if not math.isfinite(m):
+            continue
+        sens, flat = _sensitivity(cost, problem, res.x, y, A, torch.as_tensor(rho), active_tol)
+        if flat > flat_tol:
+            break
+        say(f"start {start}: the cost is flat at its plan (curvature {flat:.1e}); skipped")
+        sens = None
+    if sens is None:
+        raise FitError(
+            "fit_corrected: no start gives a converged plan on which the cost is curved; check "
+            "the planner options (PlanResult.status) and that the features make the demos "
+            "isolated minima"
+        )
+    misfit = m
+    history = [misfit]
+    mu, its, converged = 1e-3, 0, False
+    for its in range(1, iterations + 1):
+        if sens is None:
+            try:
+                sens, _ = _sensitivity(cost, problem, res.x, y, A, torch.as_tensor(rho), active_tol)
+            except RuntimeError:
+                break
+        r = (res.x[:, 1:] - x[:, 1:]).reshape(-1).numpy()
+        s = sens.numpy()
+        pivot = int(rho.argmax())
+        accepted = False
+        for _ in range(6):
+            trial = normalized(_damped_step(s, r, rho, pivot, mu))
+            trial_res, m = solve(trial, res.x, res.multipliers)
+            if m < misfit:
+                accepted = True
+                break
+            mu *= 10.0
+        if not accepted:
+            converged = True  # no damped step decreases M: a (local) minimum to the step size
+            break
+        decrease = (misfit - m) / max(misfit, 1e-300)
+        rho, res, misfit, sens = trial, trial_res, m, None
+        mu = max(mu / 10.0, 1e-8)
+        history.append(misfit)
+        say(f"step {its}: misfit {misfit:.6g} (decrease {decrease:.2e}, damping {mu:.0e})")
+        if decrease < tol:
+            converged = True
+            break
+    cost.set_parameter_vector(torch.as_tensor(rho))
+    with torch.no_grad():
+        weights = cost.slot_weights().detach().clone()
+    dof = max(x.shape[0] * (x.shape[1] - 1) * x.shape[2] - (len(rho) - 1), 1)
+    return CorrectedFit(
+        weights=weights,
+        rho=torch.as_tensor(rho),
+        x=res.x.detach().clone(),
+        misfit=misfit,
+        noise_scale=math.sqrt(misfit / dof) if math.isfinite(misfit) else math.nan,
+        start=start,
+        iterations=its,
+        converged=converged,
+        history=history,
+        seconds=time.perf_counter() - t0,
+    )
