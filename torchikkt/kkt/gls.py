@@ -57,7 +57,7 @@ from scipy.optimize import lsq_linear
 from torch.func import hessian as func_hessian
 from torch.func import vmap
 
-from ..costs.curvature import DemoDerivatives, _is_linear
+from ..costs.curvature import DemoDerivatives
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError
 from ..problem.problem import Problem
@@ -167,7 +167,7 @@ class ConstraintCurvature:
         self._terms: dict[str, tuple[dict[int, int], torch.Tensor, torch.Tensor]] = {}
         x, y = x.detach().to(torch.float64), y.detach().to(torch.float64)
         for term in problem.equalities + problem.inequalities:
-            if _is_linear(term):
+            if term.affine:
                 continue
             steps = term.steps(t1 - 1)
             if steps.numel() == 0:
