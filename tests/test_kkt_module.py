@@ -180,8 +180,15 @@ def test_reductions():
 def test_output_is_a_mapping_with_a_loss_key():
     _, _, _, fn = _setup()
     out = fn(squared_cost())
-    assert list(out) == ["loss", "residuals", "stationarity", "multipliers", "labels"]
-    assert out["loss"] is out.loss and len(out) == 5 and dict(out)["residuals"] is out.residuals
+    assert list(out) == [
+        "loss",
+        "residuals",
+        "stationarity",
+        "multipliers",
+        "labels",
+        "feasibility",
+    ]
+    assert out["loss"] is out.loss and len(out) == 6 and dict(out)["residuals"] is out.residuals
     with pytest.raises(KeyError):
         out["nothing"]
 

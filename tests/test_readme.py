@@ -44,6 +44,10 @@ def test_python_api_examples_run(monkeypatch):
     initial = scope["loss_fn"](scope["MyCost"](2)).loss.detach()
     assert float(scope["out"].loss.detach()) < 0.5 * float(initial)
     assert os.path.exists(ROOT / "data" / "point2d" / "demos.npz")
+    # The joint fit of weights and pendulum parameters recovers both.
+    joint = scope["joint"]
+    torch.testing.assert_close(joint.theta, torch.tensor([1.5, 2.0, 0.3]).to(joint.theta))
+    assert joint.identifiability.identifiable and joint.objective <= 1e-20
 
 
 def test_readme_links_to_files_that_exist():

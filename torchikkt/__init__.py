@@ -48,6 +48,7 @@ from .plan import (
 )
 from .problem import (
     Acceleration,
+    DiscreteDynamics,
     FinalState,
     Function,
     Linear,
@@ -69,6 +70,7 @@ __all__ = [
     "DemoSet",
     "DemoValidationError",
     "Direct",
+    "DiscreteDynamics",
     "FinalState",
     "FitResult",
     "FlatCostWarning",

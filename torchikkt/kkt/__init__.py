@@ -11,6 +11,14 @@ isolated minima of a learned cost (:mod:`~torchikkt.kkt.minima`).
 from .corrected import CorrectedFit, fit_corrected
 from .gls import ConstraintCurvature, GLSResult, fit_gls, gls_objective
 from .identifiability import Identifiability, identifiability
+from .joint import (
+    JointFitResult,
+    ParameterIdentifiability,
+    UnidentifiableParametersError,
+    UnidentifiableParametersWarning,
+    fit_joint,
+    reduced_residual,
+)
 from .kernel import (
     KernelFit,
     WidthSearch,
@@ -33,11 +41,15 @@ __all__ = [
     "FlatCostWarning",
     "GLSResult",
     "Identifiability",
+    "JointFitResult",
     "KKTLoss",
     "KKTOutput",
     "KernelFit",
+    "ParameterIdentifiability",
     "Projector",
     "RankDeficientWarning",
+    "UnidentifiableParametersError",
+    "UnidentifiableParametersWarning",
     "WidthSearch",
     "active_sets",
     "check_isolated_minima",
@@ -45,11 +57,13 @@ __all__ = [
     "fit",
     "fit_corrected",
     "fit_gls",
+    "fit_joint",
     "fit_kernel",
     "fit_linear",
     "fit_nonlinear",
     "gls_objective",
     "identifiability",
     "kernel_omega",
+    "reduced_residual",
     "tangent_curvature",
 ]

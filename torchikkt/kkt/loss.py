@@ -30,7 +30,13 @@ from torch import nn
 
 from ..errors import ConfigError, ShapeError
 from ..problem.problem import Problem
-from .multipliers import ActiveSet, Projector, active_sets, nonneg_multipliers
+from .multipliers import (
+    ActiveSet,
+    Projector,
+    active_sets,
+    live_active_sets,
+    nonneg_multipliers,
+)
 
 REDUCTIONS = ("sum", "mean", "none")
 """The accepted ``reduction`` arguments of :class:`KKTLoss`."""
@@ -51,6 +57,9 @@ class KKTOutput(Mapping):
         multipliers: per demo, ``λ (C_d,)`` of the active rows, for the cost as given (no
             normalization of its scale).
         labels: per demo, ``(term, step, component)`` of each active row.
+        feasibility: ``(D,)`` per-demo ``‖h‖² + ‖max(g, 0)‖²`` at the demos when the
+            constraints have learnable parameters (then ``feasibility_weight`` times it is in
+            the loss); zeros otherwise.
     """
 
     loss: torch.Tensor
@@ -58,6 +67,7 @@ class KKTOutput(Mapping):
     stationarity: torch.Tensor
     multipliers: list[torch.Tensor]
     labels: list[list[tuple[str, int, int]]]
+    feasibility: torch.Tensor | None = None
 
     def __getitem__(self, key: str) -> Any:
         if key not in _OUTPUT_KEYS:
@@ -78,6 +88,7 @@ class KKTOutput(Mapping):
             self.stationarity.detach(),
             [m.detach() for m in self.multipliers],
             self.labels,
+            None if self.feasibility is None else self.feasibility.detach(),
         )
 
 
@@ -89,7 +100,13 @@ class KKTLoss(nn.Module):
 
     The multipliers of the active constraints are eliminated by least squares
     (see :mod:`torchikkt.kkt.multipliers`); the loss is differentiable with
-    respect to the cost's parameters.
+    respect to the cost's parameters, and to the constraints' learnable parameters
+    (:meth:`~torchikkt.problem.Term.learnable_parameters`, e.g. a
+    :class:`~torchikkt.problem.DiscreteDynamics` model's ``theta``). With such parameters
+    the active sets are recomputed at every call, and the loss adds the demos' primal
+    feasibility ``feasibility_weight · Σ_d (‖h‖² + ‖max(g, 0)‖²)``: stationarity alone
+    would reward parameters that let the constraints absorb the cost gradient however
+    badly the demos then violate them.
 
     .. math::
 
@@ -107,6 +124,8 @@ class KKTLoss(nn.Module):
         reduction: ``"sum"`` (the paper's loss), ``"mean"`` over demos, or ``"none"``
             (the ``(D,)`` per-demo residuals).
         rtol: relative singular-value cutoff for rank detection.
+        feasibility_weight: weight of the feasibility term (only with learnable constraint
+            parameters).
 
     Raises:
         ConfigError: an unknown ``reduction``.
@@ -131,8 +150,10 @@ class KKTLoss(nn.Module):
         nonneg: bool = False,
         reduction: str = "sum",
         rtol: float = 1e-10,
+        feasibility_weight: float = 1.0,
     ) -> None:
         super().__init__()
+        self.feasibility_weight = float(feasibility_weight)
         if reduction not in REDUCTIONS:
             raise ConfigError(f"reduction must be one of {list(REDUCTIONS)}, got {reduction!r}")
         self.problem = problem
@@ -244,6 +265,11 @@ class KKTLoss(nn.Module):
             y = x.new_zeros(x.shape[0], 0) if y is None else y
             self.problem.check_inputs(x, y)
             sets, projs = self._prepare(x, y)
+        live, feas = None, x.new_zeros(x.shape[0])
+        if self.problem.constraint_parameters():
+            # learnable constraints: active sets and projections at the current parameters
+            sets, live, feas = live_active_sets(self.problem, x, y, self.tol)
+            projs = [Projector(a.jacobian, self.rtol, f"demo {d}: ") for d, a in enumerate(sets)]
         grad = _cost_gradient(cost, x, y)  # (D, T, n), differentiable in θ
         d_count, shape = grad.shape[0], grad.shape[1:]
         res, lams, stat = [], [], []
@@ -254,23 +280,24 @@ class KKTLoss(nn.Module):
                 lam0 = nonneg_multipliers(sets[d], g)
                 keep = ~sets[d].inequality.to(lam0.device) | (lam0 > 0)
                 proj_d = Projector(sets[d].jacobian[keep], self.rtol, f"demo {d}: ")
-                r = proj_d.residual(g)
+                r, lam_k = proj_d.project(g, None if live is None else live[d][keep])
                 lam = g.new_zeros(sets[d].size)
-                lam = lam.index_put((keep.nonzero().flatten(),), proj_d.multipliers(g))
+                lam = lam.index_put((keep.nonzero().flatten(),), lam_k)
             else:
-                r = proj.residual(g)
-                lam = proj.multipliers(g)
+                r, lam = proj.project(g, None if live is None else live[d])
             res.append(r.pow(2).sum())
             stat.append(r.reshape(shape))
             lams.append(lam)
         residuals = torch.stack(res)
+        total = residuals + self.feasibility_weight * feas if live is not None else residuals
         if self.reduction == "sum":
-            loss = residuals.sum()
+            loss = total.sum()
         elif self.reduction == "mean":
-            loss = residuals.mean()
+            loss = total.mean()
         else:
-            loss = residuals
-        return KKTOutput(loss, residuals, torch.stack(stat), lams, [s.labels for s in sets])
+            loss = total
+        labels = [s.labels for s in sets]
+        return KKTOutput(loss, residuals, torch.stack(stat), lams, labels, feas)
 
 
 def _cost_gradient(cost, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:

@@ -128,6 +128,28 @@ class Projector:
         b = self.basis.to(grad)
         return grad - b @ (b.T @ grad)
 
+    def project(
+        self, grad: torch.Tensor, jacobian: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``((I - P) grad, λ)``; differentiable in ``jacobian`` too when it is given.
+
+        With learnable constraint parameters the active Jacobian ``J (C, T n)`` carries an
+        autograd graph (this projector holds its detached SVD). With ``λ₀`` the optimal
+        multipliers (held constant) and ``r₀ = grad + Jᵀλ₀``, one Newton step
+        ``λ = λ₀ − (J Jᵀ)⁺ J r₀`` leaves the values unchanged (``J r₀ = 0``) and makes the
+        first derivatives of ``λ`` and ``r = grad + Jᵀλ`` exact in ``J`` and ``grad``: the
+        term with the derivative of ``(J Jᵀ)⁺`` multiplies ``J r₀ = 0``. In ``grad`` alone
+        ``r`` stays the linear ``(I − P) grad``, so higher derivatives in the cost are exact.
+        """
+        if jacobian is None or self.rank == 0:
+            return self.residual(grad), self.multipliers(grad)
+        lam0 = self.multipliers(grad.detach())
+        jac = jacobian.to(grad)
+        r0 = grad + jac.T @ lam0
+        u, s = self.u.to(grad), self.s.to(grad)
+        lam = lam0 - u @ ((u.T @ (jac @ r0)) / s**2)
+        return grad + jac.T @ lam, lam
+
     def multipliers(self, grad: torch.Tensor) -> torch.Tensor:
         """``λ (C,)`` minimizing ``‖grad + Jcᵀ λ‖``."""
         if self.rank == 0:
@@ -153,3 +175,54 @@ def nonneg_multipliers(active: ActiveSet, grad: torch.Tensor) -> torch.Tensor:
     lb = np.where(active.inequality.cpu().numpy(), 0.0, -np.inf)
     sol = lsq_linear(a, b, bounds=(lb, np.full_like(lb, np.inf)), method="bvls", tol=1e-14)
     return torch.as_tensor(sol.x, dtype=grad.dtype, device=grad.device)
+
+
+def live_active_sets(
+    problem: Problem, x: torch.Tensor, y: torch.Tensor, tol: float = 1e-6
+) -> tuple[list[ActiveSet], list[torch.Tensor], torch.Tensor]:
+    """Active sets whose Jacobians keep the graph to learnable constraint parameters.
+
+    Args:
+        problem: the problem (some constraints with learnable tensors).
+        x: ``(D, T+1, n)`` demos.
+        y: ``(D, p)`` scenes.
+        tol: activity tolerance of inequalities.
+
+    Returns:
+        The :func:`active_sets` (detached), per demo the active Jacobian ``(C_d, T n)`` with
+        its graph, and the feasibility residuals ``(D,)`` ``‖h‖² + ‖max(g, 0)‖²`` at the demos
+        (differentiable in the parameters).
+    """
+    d_count, tn = x.shape[0], (x.shape[1] - 1) * x.shape[2]
+    with torch.enable_grad():
+        cons = problem.evaluate_constraints(x.detach(), y.detach())
+    jacs, labels, ineq, masks, feas = [], [], [], [], []
+    for kind, vals in ((False, cons.equalities), (True, cons.inequalities)):
+        for v in vals:
+            r, m = v.values.shape[1], v.values.shape[2]
+            if r * m == 0:
+                continue
+            assert v.jacobian is not None
+            jacs.append(v.jacobian.to_dense())
+            flat = v.values.reshape(d_count, r * m)
+            feas.append((flat.clamp(min=0) if kind else flat).pow(2).sum(dim=1))
+            masks.append(
+                flat.detach().abs() <= tol if kind else torch.ones_like(flat, dtype=torch.bool)
+            )
+            labels += [(v.term.name, int(v.steps[i // m]), i % m) for i in range(r * m)]
+            ineq += [kind] * (r * m)
+    if not jacs:
+        sets = active_sets(problem, x, y, tol)
+        return sets, [s.jacobian for s in sets], x.new_zeros(d_count)
+    jac = torch.cat(jacs, dim=1)
+    mask = torch.cat(masks, dim=1)
+    ineq_t = torch.tensor(ineq, dtype=torch.bool, device=mask.device)
+    sets, live = [], []
+    for d in range(d_count):
+        keep = mask[d].nonzero().flatten()
+        live.append(jac[d, keep])
+        sets.append(
+            ActiveSet(jac[d, keep].detach(), [labels[i] for i in keep.tolist()], ineq_t[keep])
+        )
+    assert live[0].shape[1] == tn
+    return sets, live, torch.stack(feas).sum(dim=0)

@@ -1,5 +1,6 @@
 """Problem definition: k-order windows, features and constraints."""
 
+from .dynamics import DiscreteDynamics
 from .problem import ConstraintValues, Problem
 from .registry import TERM_TYPES, build_term, register_term
 from .terms import (
@@ -19,6 +20,7 @@ __all__ = [
     "TERM_TYPES",
     "Acceleration",
     "ConstraintValues",
+    "DiscreteDynamics",
     "FinalState",
     "Function",
     "Linear",

@@ -90,6 +90,20 @@ class Problem:
     def has_constraints(self) -> bool:
         return bool(self.equalities or self.inequalities)
 
+    def constraint_parameters(self) -> list[torch.Tensor]:
+        """The learnable tensors of the constraints (each once, in term order).
+
+        See :meth:`Term.learnable_parameters`; empty when every constraint is fixed.
+        """
+        seen: set[int] = set()
+        out = []
+        for term in self.equalities + self.inequalities:
+            for prm in term.learnable_parameters():
+                if id(prm) not in seen:
+                    seen.add(id(prm))
+                    out.append(prm)
+        return out
+
     def check_inputs(self, x: torch.Tensor, y: torch.Tensor) -> None:
         """Raise :class:`ShapeError` unless ``x (B, T+1, n)`` and ``y (B, p)`` fit."""
         want = (self.horizon + 1, self.state_dim)

@@ -116,6 +116,18 @@ class Term:
         """Active steps ``(R,)`` for horizon ``T``."""
         return resolve_times(self.times, horizon)
 
+    def learnable_parameters(self) -> list[torch.Tensor]:
+        """The tensors of this term that require grad (learnable constraint parameters).
+
+        A term that is also an ``nn.Module`` returns its parameters that require grad; a
+        :class:`Function` those of its function (a module, a module's bound method, or the
+        ``params`` it was given). The KKT loss then differentiates with respect to them and
+        :func:`torchikkt.kkt.fit_joint` fits them. Default: none.
+        """
+        if isinstance(self, torch.nn.Module):
+            return [p for p in torch.nn.Module.parameters(self) if p.requires_grad]
+        return []
+
     def evaluate(self, x: torch.Tensor, y: torch.Tensor, *, jacobian: bool = True) -> TermValue:
         """Evaluate on a batch of trajectories.
 
@@ -354,10 +366,13 @@ class Function(Term):
     Args:
         name: term name.
         fn: ``fn(xw, y)`` or ``fn(xw, y, t)`` with ``xw (k+1, n)``, ``y (p,)``,
-            ``t`` a scalar tensor; returns ``(dim,)``.
+            ``t`` a scalar tensor; returns ``(dim,)``. It may hold learnable tensors: an
+            ``nn.Module`` (or a bound method of one) contributes its parameters.
         dim: output size.
         order: window order ``k``.
         times: active steps.
+        params: further tensors ``fn`` reads (a closure's ``nn.Parameter`` s, say); those
+            that require grad are this term's :meth:`~Term.learnable_parameters`.
     """
 
     def __init__(
@@ -367,9 +382,14 @@ class Function(Term):
         dim: int,
         order: int = 0,
         times: Times = "all",
+        params: Sequence[torch.Tensor] = (),
     ) -> None:
         super().__init__(name, order=order, dim=dim, times=times)
         self.fn = fn
+        self.params = list(params)
+        for i, prm in enumerate(self.params):
+            if not isinstance(prm, torch.Tensor):
+                raise ConfigError(f"{name}: params[{i}] must be a tensor, got {type(prm).__name__}")
         try:
             nparams = len(inspect.signature(fn).parameters)
         except (TypeError, ValueError):
@@ -381,3 +401,21 @@ class Function(Term):
     def window(self, xw, y, t):
         out = self.fn(xw, y, t) if self._with_time else self.fn(xw, y)
         return out.reshape(-1)
+
+    def learnable_parameters(self) -> list[torch.Tensor]:
+        owner = (
+            self.fn if isinstance(self.fn, torch.nn.Module) else getattr(self.fn, "__self__", None)
+        )
+        found = list(owner.parameters()) if isinstance(owner, torch.nn.Module) else []
+        return _unique([p for p in found + self.params if p.requires_grad])
+
+
+def _unique(tensors: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+    """Tensors without repeats (by identity), in order."""
+    seen: set[int] = set()
+    out = []
+    for t in tensors:
+        if id(t) not in seen:
+            seen.add(id(t))
+            out.append(t)
+    return out
