@@ -447,7 +447,9 @@ def _svd_projector(jd: np.ndarray, rtol: float):
     """``(V, s, U)`` of ``J_dᵀ = V S Uᵀ`` truncated at ``rtol``: the multiplier elimination."""
     if jd.shape[0] == 0:
         return np.zeros((jd.shape[1], 0)), np.zeros(0), np.zeros((0, 0))
-    v, s, uh = np.linalg.svd(jd.T, full_matrices=False)
+    # torch's LAPACK follows torch's thread setting (numpy's BLAS pool may oversubscribe)
+    vt, st, uht = torch.linalg.svd(torch.from_numpy(jd.T), full_matrices=False)
+    v, s, uh = vt.numpy(), st.numpy(), uht.numpy()
     rank = int((s > rtol * s.max()).sum()) if s.size else 0
     return v[:, :rank], s[:rank], uh[:rank].T
 
@@ -700,8 +702,13 @@ def _levenberg_marquardt(model: _Model, theta0: np.ndarray, max_iterations, xtol
         if mu is None:
             mu = 1e-6 * float(s.max()) ** 2 if s.size else 1.0
         accepted = False
-        for _ in range(30):
-            step = -(vt.T @ (s / (s**2 + mu) * ur)) * scale
+        for _ in range(12):
+            coef = s / (s**2 + mu) * ur
+            # decrease predicted by the Gauss-Newton model: ‖r‖² − ‖r + J δ‖²
+            predicted = float(2.0 * (s * coef) @ ur - ((s * coef) ** 2).sum())
+            if predicted <= 1e-13 * f:
+                break  # a stationary point: no step can gain more than round-off
+            step = -(vt.T @ coef) * scale
             trial = theta + step
             ev_t = model.evaluate(trial, True)
             f_t = float(ev_t["r"] @ ev_t["r"])
