@@ -8,8 +8,8 @@ import torch
 from test_plan import convex_problem
 
 from torchikkt.costs import SquaredFeatureCost
-from torchikkt.errors import ConfigError
-from torchikkt.plan import PlanOptions, arm_problem, plan
+from torchikkt.errors import ConfigError, ShapeError
+from torchikkt.plan import Planner, PlanOptions, arm_problem, plan
 from torchikkt.plan.backends import (
     LinearSolver,
     ScipyBackend,
@@ -206,3 +206,59 @@ def test_planner_uses_a_term_window_hessian_override():
     x0 = torch.ones(1, 2, dtype=torch.float64)
     result = plan(cost, problem, x0)
     assert result.all_converged and calls and all(c == 6 for c in calls)
+
+
+# ------------------------------------------------------------------------------------------
+# the Planner object and batching
+# ------------------------------------------------------------------------------------------
+
+
+def test_planner_reused_equals_plan(convex):
+    cost, problem, x0, y, ref = convex
+    planner = Planner(cost, problem)
+    for _ in range(2):  # the second solve reuses the prepared structure
+        got = planner.solve(x0, y)
+        assert torch.equal(got.x, ref.x) and torch.equal(got.iterations, ref.iterations)
+        for name, lam in ref.multipliers.items():
+            assert torch.equal(got.multipliers[name], lam), name
+    assert len(planner._prepared) == 1
+    # other scenes through the same planner: the same as a fresh plan of them
+    y2 = y + 0.1
+    torch.testing.assert_close(planner.solve(x0, y2).x, plan(cost, problem, x0, y2).x)
+
+
+def test_planner_sees_changed_weights():
+    cost, problem, x0, y = convex_problem()
+    planner = Planner(cost, problem)
+    before = planner.solve(x0, y)
+    rho = cost.parameter_vector().clone()
+    cost.set_parameter_vector(rho * (1.0 + torch.arange(rho.numel()) % 3))  # not a scaling
+    after = planner.solve(x0, y)
+    torch.testing.assert_close(after.x, plan(cost, problem, x0, y).x)
+    assert not torch.allclose(after.x, before.x)
+
+
+def test_planner_init_is_a_warm_start(convex):
+    cost, problem, x0, y, ref = convex
+    planner = Planner(cost, problem)
+    init = ref.x.clone()
+    init[:, 0] += 5.0  # x_0 of init is replaced by the start states
+    got = planner.solve(x0, y, init=init)
+    assert got.all_converged and int(got.iterations.max()) <= int(ref.iterations.min())
+    torch.testing.assert_close(got.x, ref.x, atol=1e-9, rtol=0)
+    with pytest.raises(ShapeError, match="init"):
+        planner.solve(x0, y, init=ref.x[:2])
+
+
+@pytest.mark.parametrize("backend", ["scipy", "torch"])
+def test_batched_equals_one_at_a_time(backend):
+    cost, problem, x0, y = arm_problem(12, 7, batch=3, seed=3)
+    planner = Planner(cost, problem, {"backend": backend})
+    together = planner.solve(x0, y)
+    assert together.all_converged
+    for i in range(3):
+        alone = planner.solve(x0[i : i + 1], y[i : i + 1])
+        torch.testing.assert_close(alone.x[0], together.x[i], atol=1e-10, rtol=0)
+        assert int(alone.iterations[0]) == int(together.iterations[i])
+        for name, lam in together.multipliers.items():
+            torch.testing.assert_close(alone.multipliers[name][0], lam[i], atol=1e-8, rtol=0)

@@ -40,6 +40,7 @@ from .kkt import (
 # The planner is ``torchikkt.plan.plan``: exporting the function here would shadow the
 # ``torchikkt.plan`` subpackage (``import torchikkt.plan.solver`` would then fail).
 from .plan import (
+    Planner,
     PlanNotConvergedError,
     PlanNotConvergedWarning,
     PlanOptions,
@@ -85,6 +86,7 @@ __all__ = [
     "PlanNotConvergedError",
     "PlanNotConvergedWarning",
     "PlanOptions",
+    "Planner",
     "PlanResult",
     "Problem",
     "QPSolveError",

@@ -19,6 +19,7 @@ from .bench import arm_problem, bench_banded_solve, bench_plan, scipy_plan
 from .demos import make_demos
 from .solver import (
     STATUSES,
+    Planner,
     PlanNotConvergedError,
     PlanNotConvergedWarning,
     PlanOptions,
@@ -34,6 +35,7 @@ __all__ = [
     "PlanNotConvergedError",
     "PlanNotConvergedWarning",
     "PlanOptions",
+    "Planner",
     "PlanResult",
     "arm_problem",
     "backend_names",

@@ -119,8 +119,12 @@ class ALSolver:
             assert ev.hess_f is not None  # an evaluation with derivatives
             hess = ev.hess_f.clone()
             mrow = m_c[:, None, None]
-            for v in ev.eq:
-                hess.add_gram(_jac(v), mrow.expand_as(v.values))
+            prep = model.prepared
+            if prep.eq_gram is not None:  # μ Σ J_hᵀ J_h of the affine equalities, constant
+                hess.data += m_c[:, None, None, None, None] * prep.eq_gram.data
+            for i, v in enumerate(ev.eq):
+                if i not in prep.const_eq:
+                    hess.add_gram(_jac(v), mrow.expand_as(v.values))
             for v, nu in zip(ev.ineq, nu_g):
                 hess.add_gram(_jac(v), mrow * (nu > 0).to(nu))
             if opts.second_order:
@@ -221,6 +225,8 @@ class ALSolver:
         def merge(old: TermValue, upd: TermValue) -> TermValue:
             vals = old.values.clone()
             vals[changed] = upd.values
+            if _is_linear_term(old.term):  # the same constant Jacobian
+                return TermValue(old.term, old.steps, vals, old.jacobian)
             jv = _jac(old).values.clone()
             jv[changed] = _jac(upd).values
             return TermValue(old.term, old.steps, vals, dataclasses.replace(_jac(old), values=jv))

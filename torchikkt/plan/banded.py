@@ -63,6 +63,9 @@ def window_gram(jac: WindowJacobian, diag: torch.Tensor) -> torch.Tensor:
     elif diag.ndim == 2:
         diag = diag[:, :, None]
     diag = diag.to(vals).expand(b, r, m)
+    if b > 1 and vals.stride(0) == 0:  # one Jacobian shared by the batch (affine terms)
+        shared = vals[0]
+        return torch.einsum("rmap,brm,rmcq->brapcq", shared, diag, shared)
     return torch.einsum("brmap,brm,brmcq->brapcq", vals, diag, vals)
 
 

@@ -75,22 +75,40 @@ second-order Hessian terms (``Σ w φ ∇²φ``; a Hessian approximation of rela
 1e-12, while the objective and its gradient stay exact, so the solution does not move)."""
 
 
+class _AffineJacobian:
+    """The constant Jacobian of an affine term (:attr:`~torchikkt.problem.Term.affine`).
+
+    An affine term is ``A(t) x̃ + b(y, t)``: its Jacobian does not depend on the scene, so it
+    is computed once per planner; the offset ``b`` is evaluated per call.
+    """
+
+    def __init__(self, term: Term, zero: torch.Tensor, y1: torch.Tensor) -> None:
+        tv = term.evaluate(zero, y1)
+        assert tv.jacobian is not None  # evaluate(jacobian=True) always returns one
+        self.steps = tv.steps
+        self.jac = tv.jacobian.values[:1].clone()  # (1, R, m, K, n)
+        self.index = tv.jacobian.index
+        self.horizon = tv.jacobian.horizon
+
+
 class _TermCache:
     """Evaluates one term; affine terms reuse their constant Jacobian and per-scene offset."""
 
-    def __init__(self, term: Term, x: torch.Tensor, y: torch.Tensor) -> None:
+    def __init__(
+        self, term: Term, x: torch.Tensor, y: torch.Tensor, affine: _AffineJacobian | None = None
+    ) -> None:
         self.term = term
         self.linear = _is_linear_term(term)
         self.y = y
         if self.linear:
-            zero = torch.zeros_like(x)
-            tv = term.evaluate(zero, y)
-            self.steps = tv.steps
-            self.offset = tv.values  # value at x = 0, (B_all, R, m)
-            assert tv.jacobian is not None  # evaluate(jacobian=True) always returns one
-            self.jac = tv.jacobian.values[:1].clone()  # (1, R, m, K, n), constant
-            self.index = tv.jacobian.index
-            self.horizon = tv.jacobian.horizon
+            if affine is None:
+                affine = _AffineJacobian(term, torch.zeros_like(x[:1]), y[:1])
+            self.steps = affine.steps
+            self.jac = affine.jac
+            self.index = affine.index
+            self.horizon = affine.horizon
+            # the value at x = 0, (B_all, R, m)
+            self.offset = term.evaluate(torch.zeros_like(x), y, jacobian=False).values.to(x)
 
     def evaluate(self, x: torch.Tensor, scenes: torch.Tensor, jacobian: bool) -> TermValue:
         if not self.linear:
@@ -113,51 +131,74 @@ class _TermCache:
         return TermValue(self.term, self.steps, values, jac)
 
 
-class _Model:
-    """Cost and constraints of one planning call over a batch of scenes ``y``.
+def _is_squared(cost: Cost) -> bool:
+    """Squared-feature costs whose residuals the planner evaluates itself (the fast path)."""
+    return (
+        isinstance(cost, SquaredFeatureCost)
+        and type(cost).residuals is SquaredFeatureCost.residuals
+        and type(cost).forward is SquaredFeatureCost.forward
+    )
 
-    All evaluations take the indices ``scenes`` of the scenes that ``x`` belongs to.
+
+class _Prepared:
+    """What the planner prepares once per (cost, problem, options, dtype, device).
+
+    The band order, the feature weights of a squared-feature cost (zero ones skipped), the
+    constant Jacobians of affine terms, the constant Gauss-Newton matrix of the affine weighted
+    features and the constant Gram matrix ``Σ J_hᵀ J_h`` of the affine equality constraints.
+
+    Args:
+        cost: the cost.
+        problem: the constraints.
+        opts: the options.
+        x1: ``(1, T+1, n)`` a trajectory (dtype and device of the plans; for a general cost
+            with residuals, its residual orders).
+        y1: ``(1, p)`` a scene.
     """
 
     def __init__(
-        self, cost: Cost, problem: Problem, opts: PlanOptions, x: torch.Tensor, y: torch.Tensor
+        self, cost: Cost, problem: Problem, opts: PlanOptions, x1: torch.Tensor, y1: torch.Tensor
     ) -> None:
         self.cost = cost
         self.problem = problem
         self.opts = opts
-        self.y = y
-        self.horizon = x.shape[1] - 1
-        self.n = x.shape[2]
-        self.backend = opts.backend
+        self.dtype, self.device = x1.dtype, x1.device
+        self.horizon = x1.shape[1] - 1
+        self.n = x1.shape[2]
+        zero = torch.zeros_like(x1)
+        self.squared = _is_squared(cost)
+        orders = [t.order for t in problem.equalities + problem.inequalities]
         with torch.no_grad():
-            blocks = cost.residuals(x[:1], y[:1])
-            self.eq = [_TermCache(t, x, y) for t in problem.equalities]
-            self.ineq = [_TermCache(t, x, y) for t in problem.inequalities]
-            # squared-feature costs whose residuals we can evaluate ourselves (fast path)
-            self.squared = (
-                isinstance(cost, SquaredFeatureCost)
-                and type(cost).residuals is SquaredFeatureCost.residuals
-                and type(cost).forward is SquaredFeatureCost.forward
-            )
+            self.affine: dict[int, _AffineJacobian] = {
+                id(t): _AffineJacobian(t, zero, y1)
+                for t in problem.equalities + problem.inequalities
+                if _is_linear_term(t)
+            }
             if self.squared:
-                assert isinstance(cost, SquaredFeatureCost)  # checked just above
+                assert isinstance(cost, SquaredFeatureCost)  # _is_squared says so
+                self.residual = True
+                orders += [t.order for t in cost.features]
+                self.snapshot = [w.detach().clone() for w in cost.feature_weights()]
                 # Features whose weights are all zero add nothing to f, ∇f or ∇²f: skip them
                 # (learned costs keep many candidate features at exactly zero weight).
                 pairs = [
-                    (t, w.detach().to(x))
-                    for t, w in zip(cost.features, cost.feature_weights())
+                    (t, w.to(x1))
+                    for t, w in zip(cost.features, self.snapshot)
                     if bool((w != 0).any())
                 ]
                 self.feature_terms = [t for t, _ in pairs]
-                self.features = [_TermCache(t, x, y) for t, _ in pairs]
                 self.weights = [w for _, w in pairs]
                 top = max((float(w.abs().max()) for w in self.weights), default=0.0)
                 self.curvature_floor = _CURVATURE_RTOL * top
-        self.residual = blocks is not None
-        orders = [t.order for t in problem.equalities + problem.inequalities]
+                for t in self.feature_terms:
+                    if _is_linear_term(t):
+                        self.affine[id(t)] = _AffineJacobian(t, zero, y1)
+            else:
+                blocks = cost.residuals(x1, y1)
+                self.residual = blocks is not None
+                if blocks is not None:
+                    orders += [blk.jacobian.values.shape[3] - 1 for blk in blocks]
         if self.residual:
-            assert blocks is not None  # self.residual says so
-            orders += [blk.jacobian.values.shape[3] - 1 for blk in blocks]
             self.cost_order = max(orders) if orders else 0
         else:
             mode = opts.general_hessian
@@ -170,6 +211,94 @@ class _Model:
                 self.cost_order = base if opts.cost_order is None else opts.cost_order
             orders.append(self.cost_order)
         self.order = min(max(orders), self.horizon - 1)
+        with torch.no_grad():
+            self._constant_matrices()
+
+    def _zeros(self) -> BlockBandedMatrix:
+        return BlockBandedMatrix.zeros(
+            1, self.horizon, self.n, self.order, dtype=self.dtype, device=self.device
+        )
+
+    def _constant_matrices(self) -> None:
+        # 2 Σ Jᵀ diag(w) J of the affine features with scene-independent weights
+        self.const_features: set[int] = set()
+        self.const_hess: BlockBandedMatrix | None = None
+        if self.squared:
+            for i, (t, w) in enumerate(zip(self.feature_terms, self.weights)):
+                aff = self.affine.get(id(t))
+                if aff is None or w.ndim != 1 or aff.jac.shape[1] == 0:
+                    continue
+                if self.const_hess is None:
+                    self.const_hess = self._zeros()
+                jac = WindowJacobian(aff.jac, aff.index, aff.horizon)
+                self.const_hess.add_gram(jac, 2.0 * w[None])
+                self.const_features.add(i)
+        # Σ J_hᵀ J_h of the affine equalities (the penalty μ multiplies it)
+        self.eq_gram: BlockBandedMatrix | None = None
+        self.const_eq: set[int] = set()
+        for i, t in enumerate(self.problem.equalities):
+            aff = self.affine.get(id(t))
+            if aff is None or aff.jac.shape[1] == 0:
+                continue
+            if self.eq_gram is None:
+                self.eq_gram = self._zeros()
+            self.eq_gram.add_gram(
+                WindowJacobian(aff.jac, aff.index, aff.horizon),
+                aff.jac.new_ones(aff.jac.shape[:3]),
+            )
+            self.const_eq.add(i)
+
+    def matches(self, x: torch.Tensor) -> bool:
+        """Whether this preparation still fits trajectories like ``x`` and the cost's weights."""
+        if x.dtype != self.dtype or x.device != self.device:
+            return False
+        if self.squared:
+            assert isinstance(self.cost, SquaredFeatureCost)  # _is_squared says so
+            now = self.cost.feature_weights()
+            return len(now) == len(self.snapshot) and all(
+                torch.equal(a.detach(), b) for a, b in zip(now, self.snapshot)
+            )
+        return True
+
+
+class _Model:
+    """Cost and constraints of one planning call over a batch of scenes ``y``.
+
+    All evaluations take the indices ``scenes`` of the scenes that ``x`` belongs to.
+    ``prepared`` holds what does not depend on the scenes (built here when not given).
+    """
+
+    def __init__(
+        self,
+        cost: Cost,
+        problem: Problem,
+        opts: PlanOptions,
+        x: torch.Tensor,
+        y: torch.Tensor,
+        prepared: _Prepared | None = None,
+    ) -> None:
+        if prepared is None:
+            prepared = _Prepared(cost, problem, opts, x[:1], y[:1])
+        self.prepared = prepared
+        self.cost = cost
+        self.problem = problem
+        self.opts = opts
+        self.y = y
+        self.horizon = prepared.horizon
+        self.n = prepared.n
+        self.squared = prepared.squared
+        self.residual = prepared.residual
+        self.cost_order = prepared.cost_order
+        self.order = prepared.order
+        aff = prepared.affine
+        with torch.no_grad():
+            self.eq = [_TermCache(t, x, y, aff.get(id(t))) for t in problem.equalities]
+            self.ineq = [_TermCache(t, x, y, aff.get(id(t))) for t in problem.inequalities]
+            if self.squared:
+                self.feature_terms = prepared.feature_terms
+                self.weights = prepared.weights
+                self.curvature_floor = prepared.curvature_floor
+                self.features = [_TermCache(t, x, y, aff.get(id(t))) for t in self.feature_terms]
         self.curvature_features = self.squared
 
     def all_scenes(self) -> torch.Tensor:
@@ -237,13 +366,19 @@ class _Model:
             b = x.shape[0]
             f = x.new_zeros(b)
             grad = x.new_zeros(b, self.horizon, self.n)
-            hess = self._zeros_band(x)
+            const = self.prepared.const_hess if self.squared else None
+            if const is None:
+                hess = self._zeros_band(x)
+            else:
+                hess = BlockBandedMatrix(const.data.expand(b, *const.data.shape[1:]).clone())
+            skip = self.prepared.const_features if self.squared else set()
             for i, blk in enumerate(blocks):
                 w = blk.weights.to(x)
                 w = w.expand(b, -1) if w.ndim == 1 else w
                 f = f + (blk.values.pow(2).sum(-1) * w).sum(-1)
                 grad = grad + blk.jacobian.rmatvec(2.0 * w[..., None] * blk.values)
-                hess.add_gram(blk.jacobian, 2.0 * w)
+                if i not in skip:  # affine features are in the constant matrix already
+                    hess.add_gram(blk.jacobian, 2.0 * w)
                 if curvature and self.curvature_features:
                     term = self.feature_terms[i]
                     keep = (w.abs() > self.curvature_floor).any(0)  # (R,)

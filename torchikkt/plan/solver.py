@@ -47,9 +47,10 @@ import torch
 from ..costs.base import Cost
 from ..errors import ConfigError, ShapeError
 from ..problem.problem import Problem
+from ..problem.terms import Term
 from .augmented import ALSolver, _State
 from .backends import LinearSolver, get_backend
-from .model import _jac, _Model
+from .model import _jac, _Model, _Prepared
 from .options import (
     STATUSES,
     PlanNotConvergedError,
@@ -60,6 +61,7 @@ from .options import (
 
 __all__ = [
     "PlanNotConvergedError",
+    "Planner",
     "PlanNotConvergedWarning",
     "PlanOptions",
     "PlanResult",
@@ -98,6 +100,163 @@ def _initial_trajectory(problem: Problem, x0: torch.Tensor) -> torch.Tensor:
     )
 
 
+class Planner:
+    """A planner built once for a (cost, problem, options) and solved for many scenes.
+
+    Like a CasADi solver object: everything that does not depend on the scenes is prepared on
+    the first :meth:`solve` for a dtype and device and reused afterwards (the band structure,
+    the feature weights, the constant Jacobians of affine terms and the constant parts of the
+    Gauss-Newton matrix). :func:`plan` is the one-call form,
+    ``Planner(cost, problem, options).solve(x0, y)``.
+
+    The cost's weights are read when a solve prepares; a later solve checks them and prepares
+    again if they changed (e.g. after a fit step), so the planner never plans with stale
+    weights.
+
+    Args:
+        cost: the cost ``f(x, y)``; squared-feature costs (with
+            :meth:`~torchikkt.costs.Cost.residuals`) use Gauss-Newton, others autograd.
+        problem: horizon, state size and constraints (its features are not used; the cost
+            carries its own).
+        options: :class:`PlanOptions` or a mapping for :meth:`PlanOptions.from_dict`.
+        backend: the linear-algebra backend, a registered name or a
+            :class:`~torchikkt.plan.backends.LinearSolver` instance (``None``:
+            ``options.backend``).
+
+    Raises:
+        ConfigError: for bad options or an unknown backend.
+    """
+
+    def __init__(
+        self,
+        cost: Cost,
+        problem: Problem,
+        options: PlanOptions | Mapping[str, Any] | None = None,
+        *,
+        backend: str | LinearSolver | None = None,
+    ) -> None:
+        self.cost = cost
+        self.problem = problem
+        self.options = PlanOptions.coerce(options)
+        self.backend = get_backend(self.options.backend if backend is None else backend)
+        self._prepared: dict[tuple[torch.dtype, str], _Prepared] = {}
+
+    def _prepare(self, x: torch.Tensor, y: torch.Tensor) -> _Prepared:
+        key = (x.dtype, str(x.device))
+        prep = self._prepared.get(key)
+        if prep is None or not prep.matches(x):
+            prep = _Prepared(self.cost, self.problem, self.options, x[:1], y[:1])
+            self._prepared[key] = prep
+        return prep
+
+    def solve(
+        self,
+        x0: torch.Tensor,
+        y: torch.Tensor | None = None,
+        *,
+        init: torch.Tensor | None = None,
+        multipliers: Mapping[str, torch.Tensor] | None = None,
+    ) -> PlanResult:
+        """Plan optimal trajectories for a batch of scenes.
+
+        Args:
+            x0: start states ``(B, n)`` or initial trajectories ``(B, T+1, n)`` (a warm
+                start; ``x0[:, 0]`` is the fixed start).
+            y: scenes ``(B, p)`` (``None``: ``p = 0``).
+            init: initial trajectories ``(B, T+1, n)`` for start states ``x0 (B, n)`` (their
+                ``x_0`` is replaced by ``x0``); default: ``x0`` repeated.
+            multipliers: optional warm start of the multipliers, name -> ``(B, R, m)``.
+
+        Returns:
+            A :class:`PlanResult`; ``dtype`` and device follow ``x0``.
+
+        Warns:
+            PlanNotConvergedWarning: when some scene did not converge (unless ``warn=False``).
+
+        Raises:
+            ShapeError: for inputs that do not fit the problem.
+            ConfigError: for multipliers of unknown constraints.
+        """
+        problem, opts = self.problem, self.options
+        x = _initial_trajectory(problem, x0)
+        if init is not None:
+            if torch.as_tensor(x0).ndim != 2:
+                raise ShapeError("give init only with start states x0 of shape (B, n)")
+            guess = _initial_trajectory(problem, torch.as_tensor(init).to(x))
+            if guess.shape != x.shape:
+                raise ShapeError(
+                    f"init must have shape {tuple(x.shape)} (one trajectory per start state), "
+                    f"got {tuple(guess.shape)}"
+                )
+            guess[:, 0] = x[:, 0]
+            x = guess
+        b = x.shape[0]
+        if y is None:
+            y = x.new_zeros(b, 0)
+        y = torch.as_tensor(y).to(device=x.device, dtype=x.dtype).detach()
+        problem.check_inputs(x, y)
+        model = _Model(self.cost, problem, opts, x, y, self._prepare(x, y))
+        horizon, n = problem.horizon, problem.state_dim
+
+        def zeros(term: Term) -> torch.Tensor:
+            return x.new_zeros(b, term.steps(horizon).numel(), term.output_dim(n))
+
+        lam_h = [zeros(t) for t in problem.equalities]
+        lam_g = [zeros(t) for t in problem.inequalities]
+        if multipliers is not None:
+            terms = problem.equalities + problem.inequalities
+            unknown = sorted(set(multipliers) - {t.name for t in terms})
+            if unknown:
+                raise ConfigError(f"multipliers given for unknown constraints {unknown}")
+            for lst, group in ((lam_h, problem.equalities), (lam_g, problem.inequalities)):
+                for i, term in enumerate(group):
+                    if term.name in multipliers:
+                        lam = torch.as_tensor(multipliers[term.name]).to(x)
+                        if lam.shape != lst[i].shape:
+                            raise ShapeError(
+                                f"multipliers[{term.name!r}] must have shape "
+                                f"{tuple(lst[i].shape)}, got {tuple(lam.shape)}"
+                            )
+                        lst[i] = lam.clone() if lst is lam_h else lam.clamp(min=0)
+        st = _State(x, lam_h, lam_g, opts)
+        if opts.mu_relative and problem.has_constraints:
+            scale = model.penalty_scale(x)
+            st.mu = st.mu * scale
+            st.mu_max = st.mu_max * scale
+        history = ALSolver(model, y, opts, self.backend).run(st)
+
+        converged = (st.violation <= opts.tol_violation) & (
+            st.stationarity <= opts.tol_stationarity
+        )
+        status = tuple(
+            "converged" if c else ("stalled" if s else "max_iterations")
+            for c, s in zip(converged.tolist(), st.stalled.tolist())
+        )
+        names = [t.name for t in problem.equalities + problem.inequalities]
+        result = PlanResult(
+            x=st.x,
+            multipliers=dict(zip(names, st.lam_h + st.lam_g)),
+            status=status,
+            converged=converged,
+            iterations=st.iterations,
+            history=history,
+            objective=model.objective(st.x, model.all_scenes()),
+            stationarity=st.stationarity,
+            violation=st.violation,
+        )
+        if opts.warn and not bool(converged.all()):
+            bad = [i for i, c in enumerate(converged.tolist()) if not c]
+            warnings.warn(
+                f"plan did not converge for {len(bad)} of {b} scenes (first: scene {bad[0]}, "
+                f"status {status[bad[0]]!r}, stationarity {float(st.stationarity[bad[0]]):.3g}, "
+                f"violation {float(st.violation[bad[0]]):.3g}); raise max_outer / max_iterations, "
+                "loosen the tolerances or check that the constraints are feasible",
+                PlanNotConvergedWarning,
+                stacklevel=2,
+            )
+        return result
+
+
 def plan(
     cost: Cost,
     problem: Problem,
@@ -108,7 +267,7 @@ def plan(
     multipliers: Mapping[str, torch.Tensor] | None = None,
     backend: str | LinearSolver | None = None,
 ) -> PlanResult:
-    """Plan optimal trajectories for a batch of scenes.
+    """Plan optimal trajectories for a batch of scenes (one call of a :class:`Planner`).
 
     Args:
         cost: the cost ``f(x, y)``; squared-feature costs (with
@@ -134,70 +293,8 @@ def plan(
         ShapeError: for inputs that do not fit the problem.
         ConfigError: for bad options.
     """
-    opts = PlanOptions.coerce(options)
-    x = _initial_trajectory(problem, x0)
-    b = x.shape[0]
-    if y is None:
-        y = x.new_zeros(b, 0)
-    y = torch.as_tensor(y).to(device=x.device, dtype=x.dtype).detach()
-    problem.check_inputs(x, y)
-    model = _Model(cost, problem, opts, x, y)
-    with torch.no_grad():
-        cons = problem.evaluate_constraints(x, y, jacobian=False)
-    lam_h = [torch.zeros_like(v.values, dtype=x.dtype) for v in cons.equalities]
-    lam_g = [torch.zeros_like(v.values, dtype=x.dtype) for v in cons.inequalities]
-    if multipliers is not None:
-        known = {v.term.name: v for v in cons.equalities + cons.inequalities}
-        unknown = sorted(set(multipliers) - set(known))
-        if unknown:
-            raise ConfigError(f"multipliers given for unknown constraints {unknown}")
-        for lst, vals in ((lam_h, cons.equalities), (lam_g, cons.inequalities)):
-            for i, v in enumerate(vals):
-                if v.term.name in multipliers:
-                    lam = torch.as_tensor(multipliers[v.term.name]).to(x)
-                    if lam.shape != v.values.shape:
-                        raise ShapeError(
-                            f"multipliers[{v.term.name!r}] must have shape "
-                            f"{tuple(v.values.shape)}, got {tuple(lam.shape)}"
-                        )
-                    lst[i] = lam.clone() if lst is lam_h else lam.clamp(min=0)
-    st = _State(x, lam_h, lam_g, opts)
-    if opts.mu_relative and problem.has_constraints:
-        scale = model.penalty_scale(x)
-        st.mu = st.mu * scale
-        st.mu_max = st.mu_max * scale
-    history = ALSolver(
-        model, y, opts, get_backend(opts.backend if backend is None else backend)
-    ).run(st)
-
-    converged = (st.violation <= opts.tol_violation) & (st.stationarity <= opts.tol_stationarity)
-    status = tuple(
-        "converged" if c else ("stalled" if s else "max_iterations")
-        for c, s in zip(converged.tolist(), st.stalled.tolist())
-    )
-    names = [t.name for t in problem.equalities + problem.inequalities]
-    result = PlanResult(
-        x=st.x,
-        multipliers=dict(zip(names, st.lam_h + st.lam_g)),
-        status=status,
-        converged=converged,
-        iterations=st.iterations,
-        history=history,
-        objective=model.objective(st.x, model.all_scenes()),
-        stationarity=st.stationarity,
-        violation=st.violation,
-    )
-    if opts.warn and not bool(converged.all()):
-        bad = [i for i, c in enumerate(converged.tolist()) if not c]
-        warnings.warn(
-            f"plan did not converge for {len(bad)} of {b} scenes (first: scene {bad[0]}, "
-            f"status {status[bad[0]]!r}, stationarity {float(st.stationarity[bad[0]]):.3g}, "
-            f"violation {float(st.violation[bad[0]]):.3g}); raise max_outer / max_iterations, "
-            "loosen the tolerances or check that the constraints are feasible",
-            PlanNotConvergedWarning,
-            stacklevel=2,
-        )
-    return result
+    planner = Planner(cost, problem, options, backend=backend)
+    return planner.solve(x0, y, multipliers=multipliers)
 
 
 def kkt_residuals(

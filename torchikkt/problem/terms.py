@@ -71,9 +71,10 @@ class Term:
         times: Steps where the term is active (see :func:`resolve_times`).
 
     Attributes:
-        affine: whether :meth:`window` is affine in the window ``xw`` for fixed ``(y, t)``
-            (a capability, default ``False``). Solvers then compute its Jacobian once and skip
-            its second derivatives. A subclass that overrides :meth:`window` without setting
+        affine: whether :meth:`window` is ``A(t) vec(xw) + b(y, t)``: affine in the window
+            with a Jacobian that does not depend on the scene (a capability, default
+            ``False``). Solvers then compute its Jacobian once and skip its second
+            derivatives. A subclass that overrides :meth:`window` without setting
             ``affine`` in its own body gets ``False`` again (so a nonlinear window never
             inherits the flag of an affine parent).
     """

@@ -80,7 +80,13 @@ class WindowJacobian:
         Returns:
             ``(B, T, n)`` gradient with respect to ``x_{1:T}``.
         """
-        contrib = torch.einsum("brm,brmkn->brkn", v, self.values)
+        vals = self.values
+        if vals.shape[0] > 1 and vals.stride(0) == 0:
+            # one Jacobian shared by the batch (an expanded constant, e.g. an affine term):
+            # contract with it once instead of over B copies
+            contrib = torch.einsum("brm,rmkn->brkn", v, vals[0])
+        else:
+            contrib = torch.einsum("brm,brmkn->brkn", v, vals)
         b, r, k, n = contrib.shape
         out = contrib.new_zeros(b, self.horizon + 1, n)
         out = out.index_add(1, self.index.reshape(-1), contrib.reshape(b, r * k, n))
@@ -97,7 +103,10 @@ class WindowJacobian:
         """
         padded = torch.cat([u.new_zeros(u.shape[0], 1, u.shape[2]), u], dim=1)
         gathered = padded[:, self.index]  # (B, R, k+1, n)
-        return torch.einsum("brmkn,brkn->brm", self.values, gathered)
+        vals = self.values
+        if vals.shape[0] > 1 and vals.stride(0) == 0:  # shared by the batch, see rmatvec
+            return torch.einsum("rmkn,brkn->brm", vals[0], gathered)
+        return torch.einsum("brmkn,brkn->brm", vals, gathered)
 
     def to_dense(self) -> torch.Tensor:
         """Dense ``(B, R*m, T*n)`` matrix (for tests and small problems only)."""
