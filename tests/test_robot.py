@@ -449,8 +449,14 @@ def test_bench_kinematics_rows():
         "position_feature_jacobian",
         "orientation_feature_jacobian",
         "all",
+        "fk_all_links",
+        "fk_all_links_pytorch_kinematics",
     ]
     assert all(isinstance(r["seconds"], float) and r["seconds"] > 0 for r in rows)
+    # our FK is exact against yourdfpy; pytorch-kinematics parses URDF origins in float32
+    errors = {r["case"]: r["max_error_vs_yourdfpy"] for r in rows[4:]}
+    assert errors["fk_all_links"] < 1e-14
+    assert 1e-10 < errors["fk_all_links_pytorch_kinematics"] < 1e-6
 
 
 def test_resolve_filename(tmp_path):

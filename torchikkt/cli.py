@@ -113,7 +113,7 @@ def cmd_bench(args) -> None:
         from .robot.bench import bench_kinematics
 
         rows = bench_kinematics()
-        _print_rows(rows, ["case", "seconds"])
+        _print_rows(rows, ["case", "seconds", "max_error_vs_yourdfpy"])
     _write_json(args.json, rows)
 
 
@@ -154,6 +154,30 @@ def cmd_data_inspect(args) -> None:
         raise SystemExit(2)
 
 
+def cmd_recipes_list(args) -> None:
+    from .resources import recipe_dir, shipped_recipes
+
+    recipes = shipped_recipes()
+    width = max((len(r.name) for r in recipes), default=4)
+    print(f"shipped recipes ({recipe_dir()}):")
+    for r in recipes:
+        print(f"  {r.name:<{width}}  {r.kind:<9}  {r.summary}")
+    print("copy one with: torchikkt recipes copy NAME [DEST]")
+
+
+def cmd_recipes_copy(args) -> None:
+    from .resources import copy_recipe, find_recipe
+
+    written = copy_recipe(args.name, args.dest, overwrite=args.force)
+    for path in written:
+        print(f"wrote {path}")
+    recipe = find_recipe(args.name)
+    where = f"cd {args.dest} && " if args.dest not in (".", "") else ""
+    print(f"run it with: {where}torchikkt fit --config {written[0].name}")
+    if recipe.kind == "exact":
+        print(f"then plan:   {where}torchikkt plan --config {written[0].name}")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="torchikkt",
@@ -184,6 +208,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="a small fast version")
     p.add_argument("--shapes", nargs="*", help="LASA shapes (lasa only)")
     p.set_defaults(func=cmd_reproduce)
+    p = sub.add_parser("recipes", help="the recipes that ship with torchikkt")
+    rsub = p.add_subparsers(dest="recipes_command", required=True)
+    q = rsub.add_parser("list", help="list the shipped recipes (name, kind, what it shows)")
+    q.set_defaults(func=cmd_recipes_list)
+    q = rsub.add_parser(
+        "copy", help="copy a shipped recipe and the demo data it reads into a folder"
+    )
+    q.add_argument("name", help="a shipped recipe (see `torchikkt recipes list`)")
+    q.add_argument(
+        "dest",
+        nargs="?",
+        default=".",
+        help="target folder (default: the current one); the recipe goes to DEST/NAME.yaml, "
+        "its data to DEST/data/...",
+    )
+    q.add_argument("--force", action="store_true", help="overwrite files that exist")
+    q.set_defaults(func=cmd_recipes_copy)
     p = sub.add_parser("data", help="demonstration files")
     dsub = p.add_subparsers(dest="data_command", required=True)
     q = dsub.add_parser("inspect", help="print what a demo file holds and what is wrong")

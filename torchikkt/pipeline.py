@@ -93,9 +93,24 @@ def truth_cost(recipe: Recipe, problem: Problem) -> SquaredFeatureCost:
 
 
 def load_demos(recipe: Recipe) -> DemoSet:
+    """The recipe's demos in float64.
+
+    Raises:
+        ConfigError: the recipe names no demos file.
+        FileNotFoundError: there is no file at the path; the message says how to make one.
+    """
     if recipe.demos is None:
         raise ConfigError(f"{recipe.name}: the recipe names no demos file ('demos: PATH')")
-    return DemoSet.load(recipe.resolve(recipe.demos)).to(torch.float64)
+    path = recipe.resolve(recipe.demos)
+    if not Path(path).is_file():
+        config = recipe.path or f"{recipe.name}.yaml"
+        raise FileNotFoundError(
+            f"{recipe.name}: no demos at {path} (looked in the current directory and the "
+            f"recipe's); make them with `torchikkt make-demos --config {config}` (needs the "
+            f"recipe's 'truth' and 'demo_scenes'), or for a shipped recipe get its demos with "
+            f"`torchikkt recipes copy {recipe.name}`"
+        )
+    return DemoSet.load(path).to(torch.float64)
 
 
 @dataclass

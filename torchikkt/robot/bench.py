@@ -5,6 +5,10 @@
 the Jacobian of a position feature, of an orientation (axis-alignment) feature,
 and all three together. Each case reports the median of ``repeats`` runs after
 ``warmup`` runs.
+
+Two more rows compare batched FK of every link outside ``vmap`` — the one place where
+pytorch-kinematics could serve — between our FK and pytorch-kinematics' chain, with each
+one's largest error against yourdfpy (an independent float64 evaluation of the URDF).
 """
 
 from __future__ import annotations
@@ -56,8 +60,10 @@ def bench_kinematics(
 
     Returns:
         Rows ``{"case": str, "seconds": float}`` for ``"fk"``,
-        ``"position_feature_jacobian"``, ``"orientation_feature_jacobian"`` and
-        ``"all"`` (the three in one go).
+        ``"position_feature_jacobian"``, ``"orientation_feature_jacobian"``, ``"all"`` (the
+        three in one go), then ``"fk_all_links"`` and ``"fk_all_links_pytorch_kinematics"``
+        (every link for all ``B (T+1)`` configurations), which also carry
+        ``"max_error_vs_yourdfpy"``.
     """
     before = torch.get_num_threads()
     if threads is not None:
@@ -98,4 +104,35 @@ def _run(demos, horizon, repeats, warmup, device, seed) -> list[dict]:
         ("orientation_feature_jacobian", ori),
         ("all", everything),
     ]
-    return [{"case": name, "seconds": _median_seconds(fn, repeats, warmup)} for name, fn in cases]
+    rows = [{"case": name, "seconds": _median_seconds(fn, repeats, warmup)} for name, fn in cases]
+    return rows + _fk_comparison(robot, x.reshape(-1, robot.n_joints), repeats, warmup)
+
+
+def _fk_comparison(robot: Robot, q: torch.Tensor, repeats: int, warmup: int) -> list[dict]:
+    """All-link FK of ``q (N, n)``: ours and pytorch-kinematics', timed and checked against
+    yourdfpy on the first 20 configurations."""
+    import numpy as np
+
+    chain = robot.chain
+    order = [robot.joint_names.index(n) for n in chain.get_joint_parameter_names()]
+
+    def ours():
+        return robot.fk(q)
+
+    def theirs():
+        poses = chain.forward_kinematics(q[:, order])
+        return {k: v.get_matrix() for k, v in poses.items()}
+
+    ref = robot.urdf  # the yourdfpy model the robot was parsed with
+    rows = []
+    for name, fn in (("fk_all_links", ours), ("fk_all_links_pytorch_kinematics", theirs)):
+        poses = fn()
+        err = 0.0
+        for b in range(min(20, q.shape[0])):
+            ref.update_cfg(dict(zip(robot.joint_names, q[b].detach().cpu().numpy())))
+            for link, pose in poses.items():
+                want = ref.get_transform(link, ref.base_link)
+                err = max(err, float(np.abs(pose[b].detach().cpu().numpy() - want).max()))
+        seconds = _median_seconds(fn, repeats, warmup)
+        rows.append({"case": name, "seconds": seconds, "max_error_vs_yourdfpy": err})
+    return rows
