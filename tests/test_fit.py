@@ -134,14 +134,25 @@ def test_recovers_hidden_weights(map_name, scenario):
     assert res.steps["goal"].tolist() == [HORIZON] and res.steps["acc"].tolist() == [2, 3, 4, 5, 6]
     assert res.relevant_features == [f.name for f in cost.features]
     # the fit's multipliers are the true ones of the forward problem
-    for d, lam in enumerate(res.multipliers):
+    for d, lam in enumerate(res.active_multipliers):
         assert len(lam) == len(res.labels[d]) == len(demos.multipliers[d])
         expected = [demos.multipliers[d][lab] for lab in res.labels[d]]
         assert_close(lam, torch.tensor(expected, dtype=F64), rtol=1e-5, atol=1e-7)
+    # the planner's layout holds the same numbers: name -> (D, R, m), 0 where inactive
+    assert set(res.multipliers) == {t.name for t in problem.equalities + problem.inequalities}
+    for t in problem.equalities + problem.inequalities:
+        steps = t.steps(HORIZON).tolist()
+        assert res.multipliers[t.name].shape == (demos.x.shape[0], len(steps), t.output_dim(2))
+    for d, (labels, lam) in enumerate(zip(res.labels, res.active_multipliers)):
+        for (name, step, comp), value in zip(labels, lam):
+            r = problem.terms[[t.name for t in problem.terms].index(name)].steps(HORIZON)
+            assert res.multipliers[name][d, r.tolist().index(step), comp] == value
+    placed = sum(int((v != 0).sum()) for v in res.multipliers.values())
+    assert placed == sum(int((lam != 0).sum()) for lam in res.active_multipliers)
     if kind == "ineq":
         assert all(
             lab[-1] == ("wall", 4, 0) and lam[-1] > 0
-            for lab, lam in zip(res.labels, res.multipliers)
+            for lab, lam in zip(res.labels, res.active_multipliers)
         )
 
 
@@ -208,8 +219,10 @@ def test_joint_and_projected_agree(map_name, kind):
     assert rel_err(proj.weights, joint.weights) <= TOL[F64].weights
     assert rel_err(proj.weights, w_true) <= TOL[F64].weights
     assert proj.loss <= TOL[F64].loss
-    for a, b in zip(joint.multipliers, proj.multipliers):
+    for a, b in zip(joint.active_multipliers, proj.active_multipliers):
         assert_close(a, b, rtol=1e-5, atol=1e-7)
+    for name, lam in joint.multipliers.items():
+        assert_close(lam, proj.multipliers[name], rtol=1e-5, atol=1e-7)
 
 
 @pytest.mark.parametrize("method", ["joint", "projected"])
@@ -231,10 +244,10 @@ def test_nonneg_changes_the_fit_when_the_multiplier_would_be_negative():
     problem = flipped_problem()
     plain = fit_linear(new_cost("shared"), problem, demos.x, demos.y, eps=EPS)
     assert rel_err(plain.weights, w_true) <= TOL[F64].weights
-    assert all(lam[-1] < -1e-3 for lam in plain.multipliers)
+    assert all(lam[-1] < -1e-3 for lam in plain.active_multipliers)
     cost = new_cost("shared")
     res = fit_linear(cost, problem, demos.x, demos.y, nonneg=True, eps=EPS)
-    assert all(lam[-1] >= -1e-10 for lam in res.multipliers)
+    assert all(lam[-1] >= -1e-10 for lam in res.active_multipliers)
     assert res.loss > 1e-6 and rel_err(res.weights, w_true) > 1e-2
     out = KKTLoss(problem, demos.x, demos.y, nonneg=True)(cost)
     assert_close(res.loss, out.loss.item(), rtol=1e-6, atol=0)

@@ -81,7 +81,7 @@ def test_hidden_weights_are_recovered(reach):
     assert rel <= 1e-6, f"relative weight error {rel:.3g}: {got.tolist()} vs {truth.tolist()}"
     assert set(result.relevant_features) == set(HIDDEN)
     # the contact is really used: its multipliers are non-zero on the demos
-    assert all(float(lam.abs().max()) > 0 for lam in result.multipliers)
+    assert all(float(lam.abs().max()) > 0 for lam in result.active_multipliers)
 
 
 def test_design_flags_the_contact_as_equality(reach):

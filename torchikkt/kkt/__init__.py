@@ -29,7 +29,13 @@ from .kernel import (
 )
 from .loss import KKTLoss, KKTOutput
 from .minima import FlatCostWarning, check_isolated_minima
-from .multipliers import ActiveSet, Projector, RankDeficientWarning, active_sets
+from .multipliers import (
+    ActiveSet,
+    Projector,
+    RankDeficientWarning,
+    active_sets,
+    multipliers_by_constraint,
+)
 from .nonlinear import fit, fit_nonlinear
 from .qp import FitResult, fit_linear
 
@@ -65,5 +71,6 @@ __all__ = [
     "identifiability",
     "kernel_omega",
     "reduced_residual",
+    "multipliers_by_constraint",
     "tangent_curvature",
 ]

@@ -226,3 +226,48 @@ def live_active_sets(
         )
     assert live[0].shape[1] == tn
     return sets, live, torch.stack(feas).sum(dim=0)
+
+
+def multipliers_by_constraint(
+    problem: Problem,
+    labels: list[list[tuple[str, int, int]]],
+    active: list[torch.Tensor],
+) -> dict[str, torch.Tensor]:
+    """Per-row multipliers of the active sets in the planner's layout.
+
+    Args:
+        problem: the problem whose constraints the rows belong to.
+        labels: per demo, ``(term, step, component)`` of each active row.
+        active: per demo, ``λ (C_d,)`` of those rows.
+
+    Returns:
+        Constraint name -> ``(D, R, m)`` over the constraint's active steps (as
+        :attr:`~torchikkt.plan.PlanResult.multipliers`): ``λ_h`` for equalities, ``λ_g`` for
+        inequalities, exactly 0 on rows that were not active. Differentiable in ``active``.
+    """
+    d_count = len(active)
+    like = active[0] if active else torch.zeros(0, dtype=torch.float64)
+    slots: dict[str, tuple[dict[int, int], int]] = {}
+    for term in problem.equalities + problem.inequalities:
+        steps = term.steps(problem.horizon).tolist()
+        slots[term.name] = ({int(s): r for r, s in enumerate(steps)}, len(steps))
+    out: dict[str, torch.Tensor] = {}
+    for term in problem.equalities + problem.inequalities:
+        count = slots[term.name][1]
+        out[term.name] = like.new_zeros(d_count, count, term.output_dim(problem.state_dim))
+    for d, (rows, lam) in enumerate(zip(labels, active)):
+        per: dict[str, tuple[list[int], list[int], list[int]]] = {}
+        for i, (name, step, comp) in enumerate(rows):
+            at, r, c = per.setdefault(name, ([], [], []))
+            at.append(i)
+            r.append(slots[name][0][step])
+            c.append(comp)
+        for name, (at, r, c) in per.items():
+            dev = lam.device
+            where = (
+                torch.full((len(at),), d, device=dev),
+                torch.tensor(r, device=dev),
+                torch.tensor(c, device=dev),
+            )
+            out[name] = out[name].index_put(where, lam[torch.tensor(at, device=dev)])
+    return out

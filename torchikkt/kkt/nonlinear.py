@@ -10,6 +10,7 @@ import torch
 
 from ..costs.squared import SquaredFeatureCost
 from ..costs.weights import Gaussian
+from ..errors import ConfigError
 from ..problem.problem import Problem
 from .loss import KKTLoss
 from .multipliers import Projector, active_sets
@@ -165,6 +166,7 @@ def fit_nonlinear(
     flat = torch.cat([p.detach().reshape(-1) for p in cost.parameters()])
     return _finish(
         cost,
+        problem,
         flat,
         out.residuals.detach(),
         [m.detach() for m in out.multipliers],
@@ -182,16 +184,81 @@ def fit(
     problem: Problem,
     x: torch.Tensor,
     y: torch.Tensor | None = None,
-    **options,
+    *,
+    tol: float = 1e-6,
+    nonneg: bool = False,
+    relevance: float = 1e-6,
+    method: str | None = None,
+    sparsity: str | None = None,
+    gamma: float | None = None,
+    p: float | None = None,
+    dca_iterations: int | None = None,
+    eps: float | None = None,
+    check_minima: bool | None = None,
+    restarts: int | None = None,
+    max_iter: int | None = None,
+    seed: int | None = None,
 ) -> FitResult:
-    """Fit the weights of a squared-feature cost to demos.
+    """Fit the weights of a squared-feature cost to demos (the cost is updated in place).
 
-    Linear maps go to the exact QP (:func:`fit_linear`), costs with a nonlinear
-    map to :func:`fit_nonlinear`. Options are passed on.
+    Linear maps go to the exact QP (:func:`~torchikkt.kkt.fit_linear`), costs with a
+    nonlinear map to :func:`fit_nonlinear` (L-BFGS with restarts). The result's weights are
+    normalized to ``Σ w = 1`` and its multipliers belong to those weights.
+
+    Args:
+        cost: the cost whose weight maps are fit.
+        problem: the constraints (its features are not used: the cost's are).
+        x: ``(D, T+1, n)`` demos.
+        y: ``(D, p)`` scenes (``None``: ``p = 0``).
+        tol: activity tolerance ``|g| ≤ tol`` of inequalities.
+        nonneg: bound the multipliers of active inequalities below by 0.
+        relevance: threshold (relative to the largest weight) of relevant features.
+        method: linear maps only: ``"joint"`` (default) or ``"projected"``.
+        sparsity: linear maps only: ``None``, ``"l2"`` or ``"lp"``.
+        gamma: linear maps only: strength of the ``l2`` sparsity term (default 0).
+        p: linear maps only: exponent of the ``lp`` variant (default 3).
+        dca_iterations: linear maps only: iterations of the sparsity variants (default 50).
+        eps: linear maps only: PIQP tolerance (default 1e-10).
+        check_minima: linear maps only: check that the demos are isolated minima (default
+            True).
+        restarts: nonlinear maps only: random initializations (default 8).
+        max_iter: nonlinear maps only: L-BFGS iterations per restart (default 200).
+        seed: nonlinear maps only: seed of the restarts (default 0).
+
+    Returns:
+        :class:`~torchikkt.kkt.FitResult`.
+
+    Raises:
+        ConfigError: an option of the other kind of fit (it names the fit it belongs to).
+        QPSolveError, DegenerateFeaturesError: as :func:`~torchikkt.kkt.fit_linear`.
     """
+    linear = {
+        "method": method,
+        "sparsity": sparsity,
+        "gamma": gamma,
+        "p": p,
+        "dca_iterations": dca_iterations,
+        "eps": eps,
+        "check_minima": check_minima,
+    }
+    nonlinear = {"restarts": restarts, "max_iter": max_iter, "seed": seed}
+    chosen, other = (linear, nonlinear) if cost.linear else (nonlinear, linear)
+    wrong = sorted(k for k, v in other.items() if v is not None)
+    if wrong:
+        why = (
+            "the nonlinear (L-BFGS) fit only; this cost's weight maps are all linear (exact QP)"
+            if cost.linear
+            else "the linear (exact QP) fit only; this cost has a nonlinear weight map (L-BFGS)"
+        )
+        raise ConfigError(f"fit options {wrong} apply to {why}")
+    options = {k: v for k, v in chosen.items() if v is not None}
     if cost.linear:
-        return fit_linear(cost, problem, x, y, **options)
-    return fit_nonlinear(cost, problem, x, y, **options)
+        return fit_linear(
+            cost, problem, x, y, tol=tol, nonneg=nonneg, relevance=relevance, **options
+        )
+    return fit_nonlinear(
+        cost, problem, x, y, tol=tol, nonneg=nonneg, relevance=relevance, **options
+    )
 
 
 __all__ = ["fit", "fit_nonlinear"]

@@ -35,7 +35,7 @@ from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError, DegenerateFeaturesError, QPSolveError
 from ..problem.problem import Problem
 from .minima import check_isolated_minima
-from .multipliers import ActiveSet, Projector, active_sets
+from .multipliers import ActiveSet, Projector, active_sets, multipliers_by_constraint
 
 
 @dataclass
@@ -49,7 +49,14 @@ class FitResult:
         steps: feature name -> ``(R_i,)`` active steps.
         residuals: ``(D,)`` per-demo ``‖∇ₓL⁽ᵈ⁾‖²`` at the solution.
         loss: ``Σ_d residuals``.
-        multipliers: per demo, ``λ`` of its active rows.
+        multipliers: constraint name -> ``(D, R, m)`` Lagrange multipliers over the
+            constraint's active steps, the layout of
+            :attr:`~torchikkt.plan.PlanResult.multipliers` (``λ_h``; ``λ_g ≥ 0`` with
+            ``nonneg``, exactly 0 on inactive rows). They belong to the returned weights,
+            normalized to ``Σ w = 1``: planning the demo scenes with the fitted cost gives
+            these multipliers back (demos made with weights ``c·w`` have ``c`` times them).
+        active_multipliers: per demo, ``λ (C_d,)`` of its active rows only, in the order
+            of ``labels`` (the same numbers).
         labels: per demo, ``(term, step, component)`` of each active row.
         relevant_features: features with a weight above ``relevance * max w``.
         status: solver status (``"optimal"`` when checks passed).
@@ -70,7 +77,8 @@ class FitResult:
     steps: dict[str, torch.Tensor]
     residuals: torch.Tensor
     loss: float
-    multipliers: list[torch.Tensor]
+    multipliers: dict[str, torch.Tensor]
+    active_multipliers: list[torch.Tensor]
     labels: list[list[tuple[str, int, int]]]
     relevant_features: list[str]
     status: str
@@ -119,6 +127,7 @@ class FitResult:
 
 def _finish(
     cost: SquaredFeatureCost,
+    problem: Problem,
     rho: np.ndarray | torch.Tensor,
     residuals: torch.Tensor,
     lams: list[torch.Tensor],
@@ -148,7 +157,8 @@ def _finish(
         steps={f.name: cost.weight_map(f.name).steps.long() for f in cost.features},
         residuals=residuals,
         loss=float(residuals.sum()),
-        multipliers=lams,
+        multipliers=multipliers_by_constraint(problem, labels, lams),
+        active_multipliers=lams,
         labels=labels,
         relevant_features=relevant,
         status=status,
@@ -369,6 +379,7 @@ def fit_linear(
         curvature = check_isolated_minima(hessians, cons)
     return _finish(
         cost,
+        problem,
         rho,
         torch.stack(residuals),
         lams,
