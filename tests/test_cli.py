@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 from pathlib import Path
 
@@ -9,11 +10,13 @@ import numpy as np
 import pytest
 import torch
 
-from torchikkt.cli import main
+import torchikkt
+from torchikkt.cli import build_parser, main
 from torchikkt.config import load_recipe, recipe_from_dict
 from torchikkt.demos import DemoSet
-from torchikkt.errors import ConfigError
+from torchikkt.errors import ConfigError, SchemaError
 from torchikkt.pipeline import build_cost, build_problem, load_cost, run_fit, truth_weights
+from torchikkt.report import REPORT_KEYS, REPORT_VERSION, new_report, read_report
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ROOT / "recipes" / "point2d.yaml"
@@ -32,9 +35,29 @@ def test_fit_recovers_hidden_weights_of_shipped_demos(fitted):
     assert run.result.status.startswith("optimal")
     assert "velocity" not in run.result.relevant_features  # hidden weight 0
     assert {"acceleration", "goal", "via"} <= set(run.result.relevant_features)
-    report = json.loads((out / "report.json").read_text())
+    report = read_report(out / "report.json")
     assert report["truth_rel_error"] == pytest.approx(run.report["truth_rel_error"])
     assert (out / "weights.png").stat().st_size > 1000
+    # the one report layout: every key, in order, with the schema version
+    assert tuple(report) == REPORT_KEYS and report["schema_version"] == REPORT_VERSION
+    assert report["front_end"] == "exact" and report["cost"] == "SquaredFeatureCost"
+    assert report["demos"] == {"D": 3, "T": 20, "n": 2, "p": 5}
+    assert report["fit"]["status"] == run.result.status and report["training"] is None
+    assert report["kkt_loss"]["train"] == pytest.approx(run.result.loss / 3)
+    assert set(report["files"]) == {"cost", "report", "plot"}
+    assert sum(sum(w) for w in report["feature_weights"].values()) == pytest.approx(1.0)
+
+
+def test_report_readers_check_the_schema(tmp_path):
+    bad = tmp_path / "r.json"
+    bad.write_text(json.dumps({"schema": "other"}))
+    with pytest.raises(SchemaError, match="not a torchikkt report"):
+        read_report(bad)
+    bad.write_text(json.dumps(new_report("exact", "x", "C", {}, params=1) | {"schema_version": 99}))
+    with pytest.raises(SchemaError, match="newer"):
+        read_report(bad)
+    with pytest.raises(SchemaError, match="not in the schema"):
+        new_report("exact", "x", "C", {}, extra=1)
 
 
 def test_saved_cost_round_trips(fitted):
@@ -174,3 +197,30 @@ def test_bench_fit_rows_have_the_contract_keys(tmp_path):
     rows = bench_fit([{"features": 3, "T": 10, "n": 3, "extra": 0}])
     assert set(rows[0]) >= {"params", "demos", "T", "n", "seconds", "peak_mb"}
     assert rows[0]["params"] == 30 and rows[0]["seconds"] > 0
+
+
+def _flags(parser, where="torchikkt"):
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _flags(sub, f"{where} {name}")
+        else:
+            yield where, action
+
+
+def test_every_argument_has_help_text():
+    missing = [
+        f"{where} {'/'.join(a.option_strings) or a.dest}"
+        for where, a in _flags(build_parser())
+        if not a.help
+    ]
+    assert not missing, missing
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as stop:
+        main(["--version"])
+    assert stop.value.code == 0
+    assert capsys.readouterr().out == f"torchikkt {torchikkt.__version__}\n"
+    pyproject = (Path(__file__).resolve().parents[1] / "pyproject.toml").read_text()
+    assert f'version = "{torchikkt.__version__}"' in pyproject

@@ -44,9 +44,15 @@ def test_point2d_quick(tmp_path):
     assert (out / "point2d_mismatch.png").stat().st_size > 0
 
 
-def test_time_profile_quick(tmp_path):
+def test_time_profile_quick(tmp_path, capsys):
     out = tmp_path / "tp"
     rows = time_profile.run(json_path=str(out / "rows.json"), out_dir=str(out), quick=True)
+    # progress as it goes: the stages are printed before the table
+    text = capsys.readouterr().out
+    marks = ["planning the 3 ground-truth demos", "demos planned in", "fitting the direct map"]
+    marks += ["direct: profile error", "fitting the gaussian map", "Sec. 6.2 (Fig. 6)"]
+    where = [text.find(m) for m in marks]
+    assert -1 not in where and where == sorted(where), text
     by = {r["map"]: r for r in rows}
     assert set(by) == {"direct", "rbf", "gaussian"}
     assert [by[m]["params"] for m in ("direct", "rbf", "gaussian")] == [50, 30, 3]

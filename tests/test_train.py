@@ -25,8 +25,9 @@ import torchikkt as ik
 from torchikkt.demos import DemoSet
 from torchikkt.kkt import fit_linear
 from torchikkt.plan import plan
+from torchikkt.report import REPORT_KEYS, read_report
 from torchikkt.train import LinearCostModule, NeuralCostModule
-from torchikkt.train.cli import is_lightning_config, main, wants_lightning
+from torchikkt.train.cli import is_lightning_config, main, output_overrides, wants_lightning
 
 ROOT = Path(__file__).resolve().parents[1]
 REACH = ROOT / "data" / "reach2d" / "demos.npz"
@@ -205,9 +206,9 @@ def test_resume_from_checkpoint_continues_the_same_run(tmp_path, capsys):
         torch.testing.assert_close(end_resumed["state_dict"][k], v, rtol=1e-12, atol=0.0)
     # the first run wrote its report and plots; the printed summary names them
     out = capsys.readouterr().out
-    assert "NeuralCostModule: 8 training steps" in out
+    assert "resume (NeuralCost): 8 training steps" in out
     rep = json.loads((runs / "version_0" / "report.json").read_text())
-    assert rep["global_step"] == 8 and len(rep["plan_rmse"]) == 4
+    assert rep["training"]["global_step"] == 8 and len(rep["plans"]["rmse"]) == 4
     for name in ("cost.png", "plans.png", "step_costs.png", "metrics.csv", "config.yaml"):
         assert (runs / "version_0" / name).is_file(), name
     # a checkpoint loads without a Trainer and plans
@@ -357,9 +358,9 @@ def test_kernel_module_cross_validates_and_beats_the_mean_demo(tmp_path, capsys)
     main(["fit", "--config", str(cfg)])
     run = tmp_path / "runs" / "kernel" / "version_0"
     rep = json.loads((run / "report.json").read_text())
-    assert rep["exact"]["width"] == 8.0 and rep["exact"]["cv"]["best"] == 8.0
-    assert rep["exact"]["sign"] in (1.0, -1.0)
-    assert max(rep["plan_rmse"]) < min(rep["initial_guess_rmse"])
+    assert rep["fit"]["width"] == 8.0 and rep["fit"]["cv"]["best"] == 8.0
+    assert rep["fit"]["sign"] in (1.0, -1.0)
+    assert max(rep["plans"]["rmse"]) < min(rep["plans"]["initial_guess_rmse"])
     for name in ("cost.png", "alpha.png", "plans.png"):
         assert (run / name).is_file()
     assert "held-out" in capsys.readouterr().out
@@ -391,11 +392,19 @@ def test_linear_module_runs_the_exact_fit(tmp_path):
     cfg = write_config(
         tmp_path / "linear.yaml", model, {"val_demos": 2}, {"max_epochs": 2}, "linear"
     )
-    main(["fit", "--config", str(cfg)])
-    run = tmp_path / "runs" / "linear" / "version_0"
-    rep = json.loads((run / "report.json").read_text())
+    # --output DIR: the run folder itself, as for exact-fit recipes
+    main(["fit", "--config", str(cfg), "--output", str(tmp_path / "linear_run")])
+    run = tmp_path / "linear_run"
+    assert not (tmp_path / "runs").exists()
+    assert {"metrics.csv", "config.yaml", "report.json"} <= {p.name for p in run.iterdir()}
+    rep = read_report(run / "report.json")
+    assert tuple(rep) == REPORT_KEYS and rep["front_end"] == "lightning"
+    assert rep["recipe"] == "linear_run" and rep["cost"] == "SquaredFeatureCost"
+    assert rep["files"]["report"] == str(run / "report.json")
+    assert rep["training"]["global_step"] == 2 and rep["plans"] is None
+    assert rep["kkt_loss"]["val"] is not None and rep["demos"]["D"] == 10
     assert rep["truth_rel_error"] < 1e-8
-    assert rep["train_kkt_loss"] < 1e-20
+    assert rep["kkt_loss"]["train"] < 1e-20
     module = LinearCostModule.load_trained(run / "checkpoints" / "last.ckpt")
     demos = DemoSet.load(REACH)[list(range(10))]
     ref = module.build_cost(module.problem, demos)
@@ -405,3 +414,14 @@ def test_linear_module_runs_the_exact_fit(tmp_path):
     )
     # the exact fit ran once: the second epoch did not change the weights
     assert bool(module.fitted)
+
+
+def test_output_flag_becomes_logger_overrides():
+    base = "--trainer.logger.init_args."
+    args = ["fit", "--config", "x.yaml", "--output", "d", "--trainer.max_epochs", "3"]
+    assert output_overrides(args) == [
+        "fit", "--config", "x.yaml", "--trainer.max_epochs", "3",
+        f"{base}save_dir", "d", f"{base}name", "", f"{base}version", "",
+    ]  # fmt: skip
+    assert output_overrides(["fit", "--output=e"])[-5] == "e"
+    assert output_overrides(["fit", "--config", "x.yaml"]) == ["fit", "--config", "x.yaml"]

@@ -50,9 +50,9 @@ def cmd_fit(args) -> None:
     recipe = load_recipe(args.config)
     run = run_fit(recipe, Path(args.output) if args.output else None)
     print(run.result.table())
-    if "truth_rel_error" in run.report:
+    if run.report["truth_rel_error"] is not None:
         print(f"relative error to the hidden weights: {run.report['truth_rel_error']:.3e}")
-    if "identifiability" in run.report:
+    if run.report["identifiability"] is not None:
         ident = run.report["identifiability"]
         free = ", ".join(f"{k} ({v})" for k, v in ident["free_features"].items())
         print(
@@ -178,35 +178,69 @@ def cmd_recipes_copy(args) -> None:
         print(f"then plan:   {where}torchikkt plan --config {written[0].name}")
 
 
+def _version() -> str:
+    from . import __version__
+
+    return __version__
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="torchikkt",
         description="Inverse KKT: learn trajectory costs from demonstrations, plan with them.",
     )
+    parser.add_argument("--version", action="version", version=f"torchikkt {_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("fit", help="fit the cost weights of a recipe to its demos")
+    p = sub.add_parser(
+        "fit",
+        help="fit the cost weights of a recipe to its demos",
+        description="Fit a recipe's cost to its demos. An exact-fit recipe writes cost.npz, "
+        "report.json and weights.png; a LightningCLI recipe (top-level model/data/trainer) "
+        "trains, and takes any Lightning flag (--trainer.max_epochs 5, --ckpt_path FILE).",
+    )
     p.add_argument("--config", required=True, help="recipe YAML (recipes/NAME.yaml)")
-    p.add_argument("--output", help="output directory (default: the recipe's output)")
+    p.add_argument(
+        "--output",
+        help="output directory (default: the recipe's output, runs/NAME; for a Lightning "
+        "recipe the run folder itself instead of runs/NAME/version_k)",
+    )
     p.set_defaults(func=cmd_fit)
     p = sub.add_parser("plan", help="plan the recipe's scenes with the fitted cost")
-    p.add_argument("--config", required=True)
+    p.add_argument("--config", required=True, help="exact-fit recipe YAML with a scenes section")
     p.add_argument("--cost", help="fitted cost.npz (default: OUTPUT/cost.npz)")
-    p.add_argument("--output")
+    p.add_argument(
+        "--output",
+        help="directory of plan.npz, plan.json, plan.png and of the default cost.npz "
+        "(default: the recipe's output, runs/NAME)",
+    )
     p.set_defaults(func=cmd_plan)
     p = sub.add_parser("make-demos", help="plan demos with the recipe's hidden 'truth' weights")
-    p.add_argument("--config", required=True)
+    p.add_argument(
+        "--config", required=True, help="recipe YAML with truth, demo_scenes, horizon, state_dim"
+    )
     p.add_argument("--output", help="demo file (default: the recipe's demos path)")
     p.set_defaults(func=cmd_make_demos)
     p = sub.add_parser("bench", help="benchmarks that print measured figures")
-    p.add_argument("what", choices=["fit", "plan", "kinematics"])
+    p.add_argument(
+        "what",
+        choices=["fit", "plan", "kinematics"],
+        help="fit: exact-fit time and memory; plan: planner vs scipy SLSQP and a T series; "
+        "kinematics: FK and feature Jacobians of the shipped arm",
+    )
     p.add_argument("--json", help="write the rows to this JSON file")
     p.set_defaults(func=cmd_bench)
     p = sub.add_parser("reproduce", help="reproduce an experiment of the paper (or LASA)")
-    p.add_argument("name", choices=sorted(EXPERIMENTS))
+    p.add_argument("name", choices=sorted(EXPERIMENTS), help="the experiment to run")
     p.add_argument("--json", help="write the table rows to this JSON file")
     p.add_argument("--output", help="directory of figures (default runs/reproduce/NAME)")
     p.add_argument("--quick", action="store_true", help="a small fast version")
-    p.add_argument("--shapes", nargs="*", help="LASA shapes (lasa only)")
+    p.add_argument(
+        "--shapes",
+        nargs="*",
+        metavar="SHAPE",
+        help="lasa only: LASA shapes to run, e.g. Angle Sine (default: 8 shapes; all 30 names "
+        "are torchikkt.data.LASA_SHAPES)",
+    )
     p.set_defaults(func=cmd_reproduce)
     p = sub.add_parser("recipes", help="the recipes that ship with torchikkt")
     rsub = p.add_subparsers(dest="recipes_command", required=True)
@@ -228,7 +262,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("data", help="demonstration files")
     dsub = p.add_subparsers(dest="data_command", required=True)
     q = dsub.add_parser("inspect", help="print what a demo file holds and what is wrong")
-    q.add_argument("file")
+    q.add_argument("file", help="demo file: .npz, .csv (or a folder of them), .h5/.hdf5")
     q.add_argument("--state-key", help="HDF5: dataset(s) of the state under data/demo_N/")
     q.add_argument("--y-key", help="HDF5: dataset of the scene parameters")
     q.add_argument("--time-key", help="HDF5: dataset of the time stamps")

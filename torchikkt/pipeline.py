@@ -23,6 +23,7 @@ from .io import atomic_write, atomic_write_text
 from .kkt import FitResult, fit, identifiability
 from .plots import plot_trajectories, plot_weight_profiles
 from .problem import Problem, build_term
+from .report import new_report
 
 WEIGHTS_SCHEMA = "torchikkt.cost"
 WEIGHTS_VERSION = 1
@@ -136,12 +137,16 @@ def run_fit(recipe: Recipe, output: Path | None = None) -> FitRun:
     else:
         kwargs.update(restarts=opts.restarts)
     result = fit(cost, problem, demos.x, demos.y, **kwargs)
-    report = {
-        "recipe": recipe.name,
-        "demos": {"D": demos.D, "T": demos.T, "n": demos.n, "p": demos.p},
-        "params": int(result.rho.numel()),
-        **result.to_dict(),
-    }
+    report = new_report(
+        "exact",
+        recipe.name,
+        type(cost).__name__,
+        {"D": demos.D, "T": demos.T, "n": demos.n, "p": demos.p},
+        params=int(result.rho.numel()),
+        fit=result.to_dict(),
+        feature_weights={k: v.tolist() for k, v in result.feature_weights.items()},
+    )
+    report["kkt_loss"]["train"] = float(result.residuals.mean())
     if opts.identifiability:
         if not cost.linear:
             raise ConfigError(
@@ -165,6 +170,7 @@ def run_fit(recipe: Recipe, output: Path | None = None) -> FitRun:
         "plot": out / "weights.png",
     }
     save_cost(files["cost"], cost, recipe.name)
+    report["files"] = {k: str(v) for k, v in files.items()}
     atomic_write_text(files["report"], json.dumps(report, indent=2) + "\n")
     plot_weight_profiles(
         result.feature_weights,

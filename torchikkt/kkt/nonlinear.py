@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import Any
 
 import numpy as np
 import torch
@@ -232,7 +233,7 @@ def fit(
         ConfigError: an option of the other kind of fit (it names the fit it belongs to).
         QPSolveError, DegenerateFeaturesError: as :func:`~torchikkt.kkt.fit_linear`.
     """
-    linear = {
+    linear: dict[str, Any] = {
         "method": method,
         "sparsity": sparsity,
         "gamma": gamma,
@@ -241,7 +242,7 @@ def fit(
         "eps": eps,
         "check_minima": check_minima,
     }
-    nonlinear = {"restarts": restarts, "max_iter": max_iter, "seed": seed}
+    nonlinear: dict[str, Any] = {"restarts": restarts, "max_iter": max_iter, "seed": seed}
     chosen, other = (linear, nonlinear) if cost.linear else (nonlinear, linear)
     wrong = sorted(k for k, v in other.items() if v is not None)
     if wrong:

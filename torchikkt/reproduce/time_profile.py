@@ -236,10 +236,13 @@ def run(
         ``loss`` (KKT loss), ``seconds`` and, for the Gaussian map, its ``mean`` and ``std``.
     """
     with one_thread():
+        print("time-profile: planning the 3 ground-truth demos (iiwa7, T=50) ...", flush=True)
         setup = make_setup()
+        print(f"  demos planned in {setup.plan_seconds:.1f} s", flush=True)
         rows, profiles = [], {}
         for name in MAPS:
             t0 = time.perf_counter()
+            print(f"  fitting the {name} map ...", flush=True)
             cost, res, prof = fit_map(setup, name, restarts=2 if quick else 8)
             metrics = profile_metrics(prof)
             row = {
@@ -255,6 +258,11 @@ def run(
                 row["std"] = float(m.log_std.detach().exp())
             rows.append(row)
             profiles[name] = prof
+            print(
+                f"  {name}: profile error {row['profile_error']:.3g}, window found "
+                f"{row['window_found']} ({row['seconds']:.2f} s)",
+                flush=True,
+            )
         dist = ee_distance(setup, setup.x)[:, WINDOW[0] : WINDOW[1] + 1]
         print_table(
             rows,

@@ -7,7 +7,7 @@ A LightningCLI recipe has the top-level keys ``model`` (``class_path`` one of
 ``Trainer`` arguments); optionally ``seed_everything``, ``optimizer``, ``lr_scheduler``
 and ``ckpt_path``. The init signatures are the schema: unknown keys are errors. Any key can
 be overridden on the command line (``--trainer.max_epochs 5``); ``--ckpt_path FILE`` resumes
-a run.
+a run; ``--output DIR`` makes ``DIR`` the run folder (instead of ``runs/NAME/version_k``).
 
 Defaults (overridable): a CSV logger under ``runs/``, a ``checkpoint`` section
 (Lightning's ``ModelCheckpoint``, ``save_last: true``), the progress bar, CPU, one device,
@@ -20,7 +20,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-__all__ = ["SUBCOMMANDS", "is_lightning_config", "main", "wants_lightning"]
+__all__ = ["SUBCOMMANDS", "is_lightning_config", "main", "output_overrides", "wants_lightning"]
 
 SUBCOMMANDS = ("fit", "validate", "test", "predict")
 
@@ -109,6 +109,35 @@ def _ikkt_cause(err: BaseException | None, kind: type) -> BaseException | None:
     return None
 
 
+def output_overrides(argv: list[str]) -> list[str]:
+    """``argv`` with ``--output DIR`` (or ``--output=DIR``) turned into the logger overrides
+    that make ``DIR`` the run folder itself (``save_dir DIR``, empty ``name`` and
+    ``version``): metrics, checkpoints, config, report and plots go to ``DIR`` as the files
+    of an exact-fit recipe do. The overrides come last, after ``--config``.
+
+    Args:
+        argv: LightningCLI arguments, e.g. ``["fit", "--config", "X.yaml", "--output", "d"]``.
+    """
+    out: list[str] = []
+    target = None
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg == "--output" and i + 1 < len(argv):
+            target = argv[i + 1]
+            i += 2
+            continue
+        if arg.startswith("--output="):
+            target = arg.split("=", 1)[1]
+        else:
+            out.append(arg)
+        i += 1
+    if target is None:
+        return out
+    base = "--trainer.logger.init_args."
+    return [*out, f"{base}save_dir", target, f"{base}name", "", f"{base}version", ""]
+
+
 def main(argv: list[str] | None = None) -> None:
     """Run LightningCLI with the torchikkt modules.
 
@@ -128,6 +157,7 @@ def main(argv: list[str] | None = None) -> None:
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] not in SUBCOMMANDS and args[0] not in ("-h", "--help"):
         args = ["fit", *args]
+    args = output_overrides(args)
     try:
         _cli_class()(
             KKTModule,

@@ -46,6 +46,7 @@ from ..demos import DemoSet
 from ..errors import ConfigError
 from ..kkt import KKTLoss, cross_validate_width, fit_kernel, fit_linear
 from ..problem import Problem, build_term
+from ..report import new_report
 
 __all__ = [
     "KKTModule",
@@ -367,27 +368,42 @@ class KKTModule(pl.LightningModule):
         return None
 
     def report(self) -> dict[str, Any]:
-        """Losses, plan errors and facts of the fit (rank 0, end of ``fit``)."""
-        rep: dict[str, Any] = {"kind": type(self).__name__, **self.info}
-        assert self.train_demos is not None  # set by setup_from()
-        train = self.full_kkt(self.train_demos)
-        rep["train_kkt_loss"] = float(train.mean())
+        """The run's ``report.json`` (:mod:`torchikkt.report` layout): losses, plan errors
+        and facts of the fit (rank 0, end of ``fit``)."""
+        assert self.train_demos is not None and self.cost is not None  # set by setup_from()
+        demos = self.train_demos
+        logger = getattr(self.trainer, "logger", None) if self._trainer is not None else None
+        exact = self.info.get("exact")
+        rep = new_report(
+            "lightning",
+            # the logger's run name; with --output (empty name) the run folder's
+            str(
+                getattr(logger, "name", "")
+                or Path(getattr(logger, "log_dir", "") or type(self).__name__).name
+            ),
+            type(self.cost).__name__,
+            {"D": demos.D, "T": demos.T, "n": demos.n, "p": demos.p},
+            params=sum(p.numel() for p in self.cost.parameters() if p.requires_grad),
+            fit=exact if isinstance(exact, dict) else ({"note": exact} if exact else None),
+        )
+        rep["kkt_loss"]["train"] = float(self.full_kkt(demos).mean())
         if self.val_demos is not None:
-            rep["val_kkt_loss"] = float(self.full_kkt(self.val_demos).mean())
+            rep["kkt_loss"]["val"] = float(self.full_kkt(self.val_demos).mean())
+        rep["kkt_loss"]["initial_train"] = self.info.get("initial_train_kkt_loss")
         if self.evaluate_plans:
             target = self.val_demos if self.val_demos is not None else self.train_demos
             res = self.plan_scenes(target)
-            err = (res.x - target.x).pow(2).sum(-1).mean(1).sqrt()
-            rep["plan_on"] = "held-out demos" if self.val_demos is not None else "training demos"
-            rep["plan_rmse"] = err.tolist()
-            rep["plan_status"] = list(res.status)
             self._plans = (res.x.detach(), target)
             guess = self.initial_guess(target.x[:, 0], target.y)
-            rep["initial_guess_rmse"] = (guess - target.x).pow(2).sum(-1).mean(1).sqrt().tolist()
             base = self.baseline_cost()
-            if base is not None:
-                rb = self.plan_scenes(target, base)
-                rep["baseline_plan_rmse"] = (rb.x - target.x).pow(2).sum(-1).mean(1).sqrt().tolist()
+            rb = self.plan_scenes(target, base) if base is not None else None
+            rep["plans"] = {
+                "on": "held-out demos" if self.val_demos is not None else "training demos",
+                "rmse": _rmse(res.x, target.x),
+                "status": list(res.status),
+                "initial_guess_rmse": _rmse(guess, target.x),
+                "baseline_rmse": None if rb is None else _rmse(rb.x, target.x),
+            }
         return rep
 
     def write_plots(self, out: Path) -> dict[str, str]:
@@ -415,19 +431,23 @@ class KKTModule(pl.LightningModule):
         rep = self.report()
         out = Path(log_dir or ".")
         out.mkdir(parents=True, exist_ok=True)
+        plot_error = None
         if self.plots:
             try:
                 rep["files"] = self.write_plots(out)
             except Exception as err:  # plotting must not lose a finished training
-                rep["plot_error"] = f"{type(err).__name__}: {err}"
+                plot_error = f"{type(err).__name__}: {err}"
         ckpt = getattr(self.trainer.checkpoint_callback, "last_model_path", "") or getattr(
             self.trainer.checkpoint_callback, "best_model_path", ""
         )
-        rep["checkpoint"] = ckpt
-        rep["global_step"] = int(self.trainer.global_step)
+        rep["training"] = {
+            "global_step": int(self.trainer.global_step),
+            "checkpoint": ckpt or None,
+            "plot_error": plot_error,
+        }
         path = out / "report.json"
+        rep["files"]["report"] = str(path)
         path.write_text(json.dumps(rep, indent=2, default=_jsonable) + "\n")
-        rep.setdefault("files", {})["report"] = str(path)
         self.last_report = rep
         print(format_report(rep), flush=True)
 
@@ -444,11 +464,17 @@ def _fmt(values) -> str:
     return "[" + ", ".join(f"{v:.3g}" for v in values) + "]"
 
 
+def _rmse(x: torch.Tensor, ref: torch.Tensor) -> list[float]:
+    """Per-trajectory RMSE over steps of the state distance, ``(B,)`` as a list."""
+    return (x - ref).pow(2).sum(-1).mean(1).sqrt().tolist()
+
+
 def format_report(rep: dict[str, Any]) -> str:
-    """The summary ``torchikkt fit`` prints."""
-    steps = rep.get("global_step", 0)
-    lines = [f"{rep['kind']}: {steps} training step{'' if steps == 1 else 's'}"]
-    ex = rep.get("exact")
+    """The summary ``torchikkt fit`` prints for a Lightning run."""
+    training = rep.get("training") or {}
+    steps = training.get("global_step", 0)
+    lines = [f"{rep['recipe']} ({rep['cost']}): {steps} training step{'' if steps == 1 else 's'}"]
+    ex = rep.get("fit")
     if isinstance(ex, dict) and "table" in ex:
         lines.append(ex["table"])
     if isinstance(ex, dict) and "width_table" in ex:
@@ -456,25 +482,27 @@ def format_report(rep: dict[str, Any]) -> str:
     if isinstance(ex, dict):
         keep = {k: v for k, v in ex.items() if k not in ("table", "width_table", "cv")}
         lines.append("exact fit: " + ", ".join(f"{k}={_short(v)}" for k, v in keep.items()))
-    elif ex:
-        lines.append(f"exact fit: {ex}")
-    if "truth_rel_error" in rep:
+    if rep.get("truth_rel_error") is not None:
         lines.append(f"relative error to the hidden weights {rep['truth_rel_error']:.3e}")
-    if "initial_train_kkt_loss" in rep:
-        lines.append(f"initial train KKT loss {rep['initial_train_kkt_loss']:.3e}")
-    lines.append(f"train KKT loss (mean per demo) {rep['train_kkt_loss']:.3e}")
-    if "val_kkt_loss" in rep:
-        lines.append(f"held-out KKT loss (mean per demo) {rep['val_kkt_loss']:.3e}")
-    if "plan_rmse" in rep:
+    loss = rep["kkt_loss"]
+    if loss.get("initial_train") is not None:
+        lines.append(f"initial train KKT loss {loss['initial_train']:.3e}")
+    lines.append(f"train KKT loss (mean per demo) {loss['train']:.3e}")
+    if loss.get("val") is not None:
+        lines.append(f"held-out KKT loss (mean per demo) {loss['val']:.3e}")
+    plans = rep.get("plans")
+    if plans:
         lines.append(
-            f"plans of the {rep['plan_on']}: RMSE to the demos {_fmt(rep['plan_rmse'])} "
-            f"(status {', '.join(sorted(set(rep['plan_status'])))})"
+            f"plans of the {plans['on']}: RMSE to the demos {_fmt(plans['rmse'])} "
+            f"(status {', '.join(sorted(set(plans['status'])))})"
         )
-        lines.append(f"  initial guess (mean demo) RMSE {_fmt(rep['initial_guess_rmse'])}")
-        if "baseline_plan_rmse" in rep:
-            lines.append(f"  initial cost's plans RMSE {_fmt(rep['baseline_plan_rmse'])}")
-    if rep.get("checkpoint"):
-        lines.append(f"checkpoint: {rep['checkpoint']}")
+        lines.append(f"  initial guess (mean demo) RMSE {_fmt(plans['initial_guess_rmse'])}")
+        if plans.get("baseline_rmse") is not None:
+            lines.append(f"  initial cost's plans RMSE {_fmt(plans['baseline_rmse'])}")
+    if training.get("checkpoint"):
+        lines.append(f"checkpoint: {training['checkpoint']}")
+    if training.get("plot_error"):
+        lines.append(f"plots failed: {training['plot_error']}")
     for k, v in rep.get("files", {}).items():
         lines.append(f"{k:>8}: {v}")
     return "\n".join(lines)
