@@ -160,3 +160,159 @@ def recipe_from_dict(data: Any, path: str | None = None) -> Recipe:
             data[key] = _from_dict(ScenesSection, data[key], f"{where}: {key}")
     data["path"] = path
     return _from_dict(Recipe, data, where)
+
+
+# ------------------------------------------------------------------------------------------
+# The spec layer both front ends share: the exact-fit pipeline (torchikkt.pipeline) and the
+# Lightning modules (torchikkt.train) build problems, weight maps, fit options and the error
+# to hidden weights from these sections through the functions below, so a section means the
+# same in a torchikkt recipe and in a LightningCLI recipe's model.init_args.
+# ------------------------------------------------------------------------------------------
+
+
+def load_problem_section(path: str | Path) -> ProblemSection:
+    """The ``problem`` section of a YAML file (a torchikkt recipe, or a file holding just the
+    section), checked like a recipe's.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ConfigError: bad YAML, no mapping, unknown keys.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no problem file at {path}")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML: {err}") from None
+    sec = data.get("problem", data) if isinstance(data, dict) else None
+    if not isinstance(sec, dict):
+        raise ConfigError(f"{path}: expected a mapping with a 'problem' section")
+    return _from_dict(ProblemSection, sec, f"{path}: problem")
+
+
+def build_problem(
+    section: ProblemSection,
+    horizon: int,
+    state_dim: int,
+    scene_dim: int | None,
+    where: str = "problem",
+):
+    """The :class:`~torchikkt.problem.Problem` of a problem section for the given sizes (fresh
+    term objects; the section may have no features when the cost is not a squared-feature
+    cost).
+
+    Args:
+        section: the term dicts.
+        horizon: ``T`` of the demos (checked against ``section.horizon`` when that is set).
+        state_dim: ``n``.
+        scene_dim: ``p`` (checked by the problem when not ``None``).
+        where: the section's place in the file, for error messages.
+
+    Raises:
+        ConfigError: a bad term dict, or a horizon that disagrees with the demos.
+    """
+    from .problem import Problem, build_term
+
+    if section.horizon is not None and section.horizon != horizon:
+        raise ConfigError(f"{where}.horizon is {section.horizon} but the demos have T={horizon}")
+
+    def terms(kind: str) -> list:
+        specs = getattr(section, kind)
+        return [build_term(dict(s), f"{where}.{kind}[{i}]") for i, s in enumerate(specs)]
+
+    return Problem(
+        horizon,
+        state_dim,
+        terms("features"),
+        terms("equalities"),
+        terms("inequalities"),
+        scene_dim=scene_dim,
+    )
+
+
+def build_weighted_cost(weights: Any, problem):
+    """The :class:`~torchikkt.costs.SquaredFeatureCost` over the problem's features with the
+    weight spec of a recipe: a map name or dict for every feature, or a mapping feature name
+    -> map with an optional ``default`` (``"direct"`` when missing)."""
+    from .costs.squared import SquaredFeatureCost
+
+    if isinstance(weights, dict) and "type" not in weights:
+        spec = dict(weights)
+        default = spec.pop("default", "direct")
+        return SquaredFeatureCost.from_problem(problem, spec, default=default)
+    return SquaredFeatureCost.from_problem(problem, weights)
+
+
+def fit_options(section: FitSection, linear: bool) -> dict[str, Any]:
+    """The keywords of :func:`torchikkt.kkt.fit` that a fit section gives, for a cost with
+    linear maps only (the exact QP) or with a nonlinear map (L-BFGS).
+
+    ``identifiability`` and ``feasibility_tol`` are not fit keywords (the front ends act on
+    them).
+    """
+    out: dict[str, Any] = {
+        "tol": section.tol,
+        "nonneg": section.nonneg,
+        "relevance": section.relevance,
+    }
+    if linear:
+        out.update(
+            method=section.method,
+            sparsity=section.sparsity,
+            gamma=section.gamma,
+            p=section.p,
+            check_minima=section.check_minima,
+        )
+    else:
+        out.update(restarts=section.restarts)
+    return out
+
+
+def truth_weights(truth: dict | None, problem, where: str = "truth"):
+    """Hidden weights per feature and active step (not normalized), or ``None``.
+
+    Args:
+        truth: feature name -> one value (every active step) or one per active step;
+            features not named get 0.
+        problem: the problem whose features they weight.
+        where: the section's name, for error messages.
+
+    Raises:
+        ConfigError: an unknown feature, or a wrong number of values.
+    """
+    import torch
+
+    if truth is None:
+        return None
+    names = [f.name for f in problem.features]
+    unknown = sorted(set(truth) - set(names))
+    if unknown:
+        raise ConfigError(f"{where} names unknown features {unknown}; know {names}")
+    out = {}
+    for f in problem.features:
+        steps = f.steps(problem.horizon)
+        v = torch.as_tensor(truth.get(f.name, 0.0), dtype=torch.float64).reshape(-1)
+        if v.numel() == 1:
+            v = v.expand(len(steps)).clone()
+        if v.numel() != len(steps):
+            raise ConfigError(
+                f"{where} for {f.name!r} has {v.numel()} values, the feature is active on "
+                f"{len(steps)} steps (give one value or one per step)"
+            )
+        out[f.name] = v
+    return out
+
+
+def truth_rel_error(weights, truth: dict | None, problem, where: str = "truth") -> float | None:
+    """``‖w − w_true‖ / ‖w_true‖`` of slot weights ``w (E,)`` against the hidden ``truth``
+    (both normalized to ``Σ w = 1``), or ``None`` without a truth section."""
+    true = truth_weights(truth, problem, where)
+    if true is None:
+        return None
+    import torch
+
+    t = torch.cat([true[f.name] for f in problem.features])
+    t = t / t.sum()
+    w = weights.detach().to(t) / weights.detach().to(t).sum()
+    return float((w - t).norm() / t.norm())

@@ -14,6 +14,7 @@ from typing import Any, cast
 import numpy as np
 import torch
 
+from . import config
 from .config import Recipe
 from .costs.squared import SquaredFeatureCost
 from .costs.weights import WeightMap
@@ -22,7 +23,7 @@ from .errors import ConfigError, SchemaError
 from .io import atomic_write, atomic_write_text
 from .kkt import FitResult, fit, identifiability
 from .plots import plot_trajectories, plot_weight_profiles
-from .problem import Problem, build_term
+from .problem import Problem
 from .report import new_report
 
 WEIGHTS_SCHEMA = "torchikkt.cost"
@@ -30,57 +31,21 @@ WEIGHTS_VERSION = 1
 
 
 def build_problem(recipe: Recipe, horizon: int, state_dim: int, scene_dim: int | None) -> Problem:
-    """The :class:`Problem` of a recipe for the given sizes."""
-    sec = recipe.problem
-    if sec.horizon is not None and sec.horizon != horizon:
-        raise ConfigError(
-            f"{recipe.name}: problem.horizon is {sec.horizon} but the demos have T={horizon}"
-        )
-
-    def terms(kind, specs):
-        return [build_term(s, f"{recipe.name}: problem.{kind}[{i}]") for i, s in enumerate(specs)]
-
-    return Problem(
-        horizon,
-        state_dim,
-        terms("features", sec.features),
-        terms("equalities", sec.equalities),
-        terms("inequalities", sec.inequalities),
-        scene_dim=scene_dim,
+    """The :class:`Problem` of a recipe for the given sizes (see
+    :func:`torchikkt.config.build_problem`)."""
+    return config.build_problem(
+        recipe.problem, horizon, state_dim, scene_dim, f"{recipe.name}: problem"
     )
 
 
 def build_cost(recipe: Recipe, problem: Problem) -> SquaredFeatureCost:
     """The squared-feature cost with the recipe's weight maps."""
-    spec = recipe.weights
-    if isinstance(spec, dict) and "type" not in spec:
-        spec = dict(spec)
-        default = spec.pop("default", "direct")
-        return SquaredFeatureCost(problem.features, problem.horizon, spec, default=default)
-    return SquaredFeatureCost(problem.features, problem.horizon, spec)
+    return config.build_weighted_cost(recipe.weights, problem)
 
 
 def truth_weights(recipe: Recipe, problem: Problem) -> dict[str, torch.Tensor] | None:
     """The recipe's hidden weights per feature and active step (not normalized)."""
-    if recipe.truth is None:
-        return None
-    names = [f.name for f in problem.features]
-    unknown = sorted(set(recipe.truth) - set(names))
-    if unknown:
-        raise ConfigError(f"{recipe.name}: truth names unknown features {unknown}; know {names}")
-    out = {}
-    for f in problem.features:
-        steps = f.steps(problem.horizon)
-        v = torch.as_tensor(recipe.truth.get(f.name, 0.0), dtype=torch.float64).reshape(-1)
-        if v.numel() == 1:
-            v = v.expand(len(steps)).clone()
-        if v.numel() != len(steps):
-            raise ConfigError(
-                f"{recipe.name}: truth for {f.name!r} has {v.numel()} values, the feature is "
-                f"active on {len(steps)} steps (give one value or one per step)"
-            )
-        out[f.name] = v
-    return out
+    return config.truth_weights(recipe.truth, problem, f"{recipe.name}: truth")
 
 
 def truth_cost(recipe: Recipe, problem: Problem) -> SquaredFeatureCost:
@@ -130,13 +95,7 @@ def run_fit(recipe: Recipe, output: Path | None = None) -> FitRun:
     problem.check_feasible(demos.x, demos.y, tol=recipe.fit.feasibility_tol, names=demos.names)
     cost = build_cost(recipe, problem)
     opts = recipe.fit
-    kwargs: dict[str, Any] = {"tol": opts.tol, "nonneg": opts.nonneg, "relevance": opts.relevance}
-    if cost.linear:
-        kwargs.update(method=opts.method, sparsity=opts.sparsity, gamma=opts.gamma, p=opts.p)
-        kwargs.update(check_minima=opts.check_minima)
-    else:
-        kwargs.update(restarts=opts.restarts)
-    result = fit(cost, problem, demos.x, demos.y, **kwargs)
+    result = fit(cost, problem, demos.x, demos.y, **config.fit_options(opts, cost.linear))
     report = new_report(
         "exact",
         recipe.name,
@@ -156,11 +115,11 @@ def run_fit(recipe: Recipe, output: Path | None = None) -> FitRun:
         report["identifiability"] = identifiability(
             build_cost(recipe, problem), problem, demos.x, demos.y, tol=opts.tol
         ).to_dict()
+    report["truth_rel_error"] = config.truth_rel_error(
+        result.weights, recipe.truth, problem, f"{recipe.name}: truth"
+    )
     truth = truth_weights(recipe, problem)
     if truth is not None:
-        t = torch.cat([truth[f.name] for f in problem.features])
-        t = t / t.sum()
-        report["truth_rel_error"] = float((result.weights - t).norm() / t.norm())
         truth = {k: v / float(torch.cat(list(truth.values())).sum()) for k, v in truth.items()}
     out = output or recipe.output_dir
     out.mkdir(parents=True, exist_ok=True)

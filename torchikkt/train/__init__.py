@@ -12,6 +12,7 @@ from typing import Any
 
 _EXPORTS = {
     "DemoDataModule": ".data",
+    "EvaluationCallback": ".module",
     "KKTModule": ".module",
     "KernelCostModule": ".module",
     "LinearCostModule": ".module",

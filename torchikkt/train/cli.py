@@ -11,8 +11,9 @@ a run; ``--output DIR`` makes ``DIR`` the run folder (instead of ``runs/NAME/ver
 
 Defaults (overridable): a CSV logger under ``runs/``, a ``checkpoint`` section
 (Lightning's ``ModelCheckpoint``, ``save_last: true``), the progress bar, CPU, one device,
-logging every step, ``inference_mode: false`` (the validation loss differentiates the cost
-with respect to ``x``), seed 0.
+logging every step, the :class:`~torchikkt.train.EvaluationCallback` (report.json, plots
+and the printed summary at the end of ``fit``), ``inference_mode: false`` (the validation
+loss differentiates the cost with respect to ``x``), seed 0.
 """
 
 from __future__ import annotations
@@ -152,7 +153,7 @@ def main(argv: list[str] | None = None) -> None:
     """
     from ..errors import IKKTError
     from .data import DemoDataModule
-    from .module import KKTModule
+    from .module import EvaluationCallback, KKTModule
 
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] not in SUBCOMMANDS and args[0] not in ("-h", "--help"):
@@ -163,7 +164,8 @@ def main(argv: list[str] | None = None) -> None:
             KKTModule,
             DemoDataModule,
             subclass_mode_model=True,
-            trainer_defaults=TRAINER_DEFAULTS,
+            # the evaluation at the end of training is a callback (report.json, plots)
+            trainer_defaults={**TRAINER_DEFAULTS, "callbacks": [EvaluationCallback()]},
             seed_everything_default=0,
             save_config_kwargs={"overwrite": True},
             args=args,

@@ -31,13 +31,23 @@ from __future__ import annotations
 import json
 import time
 import warnings
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, cast
 
 import lightning.pytorch as pl
 import torch
 
+from ..config import (
+    FitSection,
+    ProblemSection,
+    _from_dict,
+    build_problem,
+    build_weighted_cost,
+    fit_options,
+    load_problem_section,
+    truth_rel_error,
+    truth_weights,
+)
 from ..costs.base import Cost
 from ..costs.kernel import KernelCost
 from ..costs.neural import NeuralCost
@@ -49,6 +59,7 @@ from ..problem import Problem, build_term
 from ..report import new_report
 
 __all__ = [
+    "EvaluationCallback",
     "KKTModule",
     "KernelCostModule",
     "LinearCostModule",
@@ -58,42 +69,10 @@ __all__ = [
 ]
 
 
-@dataclass
-class ProblemSpec:
-    """Features and constraints as term dicts (``{type: ..., name: ..., ...}``, see
-    :func:`torchikkt.problem.build_term`).
-
-    Attributes:
-        features: cost features (the linear cost's ``φ``; the neural cost's fixed known terms;
-            unused by the kernel cost).
-        equalities: ``h = 0``.
-        inequalities: ``g ≤ 0``.
-    """
-
-    features: list[dict[str, Any]] = field(default_factory=list)
-    equalities: list[dict[str, Any]] = field(default_factory=list)
-    inequalities: list[dict[str, Any]] = field(default_factory=list)
-
-
-def _load_problem_file(path: str) -> ProblemSpec:
-    import yaml
-
-    p = Path(path)
-    if not p.is_file():
-        raise FileNotFoundError(f"no problem file at {path}")
-    data = yaml.safe_load(p.read_text()) or {}
-    sec = data.get("problem", data) if isinstance(data, dict) else None
-    if not isinstance(sec, dict):
-        raise ConfigError(f"{path}: expected a mapping with a 'problem' section")
-    allowed = {"features", "equalities", "inequalities", "horizon"}
-    unknown = sorted(set(sec) - allowed)
-    if unknown:
-        raise ConfigError(f"{path}: unknown problem keys {unknown}; allowed: {sorted(allowed)}")
-    return ProblemSpec(
-        list(sec.get("features", [])),
-        list(sec.get("equalities", [])),
-        list(sec.get("inequalities", [])),
-    )
+ProblemSpec = ProblemSection
+"""The model's ``problem`` argument: :class:`torchikkt.config.ProblemSection`, the same
+section (features, equalities, inequalities as term dicts, optional horizon) as a torchikkt
+recipe's ``problem``."""
 
 
 def demo_mean_guess(demos: torch.Tensor, x0: torch.Tensor) -> torch.Tensor:
@@ -133,6 +112,8 @@ class KKTModule(pl.LightningModule):
     """
 
     trainable = True
+    #: The last report written by :class:`EvaluationCallback` (``None`` before).
+    last_report: dict[str, Any] | None = None
     #: Whether the exact fit ran (a buffer, so that checkpoints remember it).
     fitted: torch.Tensor
 
@@ -152,10 +133,11 @@ class KKTModule(pl.LightningModule):
         self.save_hyperparameters()
         if (problem is None) == (problem_file is None):
             raise ConfigError("give exactly one of model.problem and model.problem_file")
-        spec = _load_problem_file(problem_file) if problem_file is not None else problem
+        spec = load_problem_section(problem_file) if problem_file is not None else problem
         if isinstance(spec, dict):
-            spec = ProblemSpec(**spec)
-        self.spec = spec
+            spec = _from_dict(ProblemSection, spec, "model.problem")
+        assert spec is not None  # one of problem / problem_file was given
+        self.spec: ProblemSection = spec
         self.tol, self.nonneg = float(tol), bool(nonneg)
         self.lr, self.weight_decay = float(lr), float(weight_decay)
         self.evaluate_plans = bool(evaluate_plans)
@@ -183,13 +165,10 @@ class KKTModule(pl.LightningModule):
         return build("features"), build("equalities"), build("inequalities")
 
     def build_problem(self, demos: DemoSet) -> Problem:
-        """The :class:`Problem` for the demos' sizes (fresh term objects)."""
-        feats, eqs, ineqs = self._build_terms()
-        if not feats:
-            from ..problem import Velocity
-
-            feats = [Velocity("unused_feature")]  # a Problem needs one; costs bring theirs
-        return Problem(demos.T, demos.n, feats, eqs, ineqs, scene_dim=demos.p)
+        """The :class:`Problem` for the demos' sizes (fresh term objects), built from the
+        problem section as the exact-fit recipes build theirs
+        (:func:`torchikkt.config.build_problem`); it may have no features."""
+        return build_problem(self.spec, demos.T, demos.n, demos.p, "model.problem")
 
     def build_cost(self, problem: Problem, demos: DemoSet) -> Cost:  # pragma: no cover
         """The cost for the training demos (subclasses)."""
@@ -423,33 +402,11 @@ class KKTModule(pl.LightningModule):
         return files
 
     def on_fit_end(self) -> None:
-        if self.trainer is None or self.cost is None:
+        callbacks = getattr(self.trainer, "callbacks", None) or []
+        if self.trainer is None or any(isinstance(cb, EvaluationCallback) for cb in callbacks):
             return
-        log_dir = self.trainer.log_dir  # a collective under DDP: every rank asks
-        if not self.trainer.is_global_zero:
-            return
-        rep = self.report()
-        out = Path(log_dir or ".")
-        out.mkdir(parents=True, exist_ok=True)
-        plot_error = None
-        if self.plots:
-            try:
-                rep["files"] = self.write_plots(out)
-            except Exception as err:  # plotting must not lose a finished training
-                plot_error = f"{type(err).__name__}: {err}"
-        ckpt = getattr(self.trainer.checkpoint_callback, "last_model_path", "") or getattr(
-            self.trainer.checkpoint_callback, "best_model_path", ""
-        )
-        rep["training"] = {
-            "global_step": int(self.trainer.global_step),
-            "checkpoint": ckpt or None,
-            "plot_error": plot_error,
-        }
-        path = out / "report.json"
-        rep["files"]["report"] = str(path)
-        path.write_text(json.dumps(rep, indent=2, default=_jsonable) + "\n")
-        self.last_report = rep
-        print(format_report(rep), flush=True)
+        # a Trainer built without the callback (Python use): evaluate all the same
+        EvaluationCallback().on_fit_end(self.trainer, self)
 
 
 def _jsonable(v):
@@ -514,6 +471,55 @@ def _short(v):
     return v
 
 
+class EvaluationCallback(pl.Callback):
+    """Evaluation at the end of training, as a Lightning callback: on rank 0 it writes the
+    run's ``report.json`` (:mod:`torchikkt.report` layout: the module's :meth:`~KKTModule.report`
+    plus the training facts), the module's PNG plots (when its ``plots`` is true) into the
+    logger's directory, and prints the summary.
+
+    ``torchikkt fit`` adds it to every Lightning run; a :class:`KKTModule` trained by a
+    ``Trainer`` without it evaluates itself the same way in its ``on_fit_end``.
+
+    Args:
+        echo: print the summary (:func:`format_report`).
+    """
+
+    def __init__(self, echo: bool = True) -> None:
+        super().__init__()
+        self.echo = bool(echo)
+
+    def on_fit_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
+        if not isinstance(pl_module, KKTModule) or pl_module.cost is None:
+            return
+        log_dir = trainer.log_dir  # a collective under DDP: every rank asks
+        if not trainer.is_global_zero:
+            return
+        rep = pl_module.report()
+        out = Path(log_dir or ".")
+        out.mkdir(parents=True, exist_ok=True)
+        plot_error = None
+        if pl_module.plots:
+            try:
+                rep["files"] = pl_module.write_plots(out)
+            except Exception as err:  # plotting must not lose a finished training
+                plot_error = f"{type(err).__name__}: {err}"
+        checkpoint = trainer.checkpoint_callback
+        ckpt = getattr(checkpoint, "last_model_path", "") or getattr(
+            checkpoint, "best_model_path", ""
+        )
+        rep["training"] = {
+            "global_step": int(trainer.global_step),
+            "checkpoint": ckpt or None,
+            "plot_error": plot_error,
+        }
+        path = out / "report.json"
+        rep["files"]["report"] = str(path)
+        path.write_text(json.dumps(rep, indent=2, default=_jsonable) + "\n")
+        pl_module.last_report = rep
+        if self.echo:
+            print(format_report(rep), flush=True)
+
+
 # ------------------------------------------------------------------------------------------
 # the three cost kinds
 # ------------------------------------------------------------------------------------------
@@ -568,24 +574,19 @@ class LinearCostModule(KKTModule):
         self.weights_spec = weights
         self.solve_exact = bool(solve_exact)
         self.trainable = not self.solve_exact
-        self.fit_options = {
-            "method": method,
-            "sparsity": sparsity,
-            "gamma": gamma,
-            "p": p,
-            "relevance": relevance,
-        }
+        # the recipe's fit section, read as the exact-fit front end reads it
+        self.fit_section = FitSection(
+            tol=tol, nonneg=nonneg, method=method, sparsity=sparsity, gamma=gamma, p=p,
+            relevance=relevance,
+        )  # fmt: skip
         self.truth = truth
         if not self._terms[0]:
             raise ConfigError("LinearCostModule needs model.problem.features")
 
     def build_cost(self, problem: Problem, demos: DemoSet) -> SquaredFeatureCost:
-        spec = self.weights_spec
-        if isinstance(spec, dict) and "type" not in spec:
-            spec = dict(spec)
-            default = spec.pop("default", "direct")
-            return SquaredFeatureCost(problem.features, problem.horizon, spec, default=default)
-        return SquaredFeatureCost(problem.features, problem.horizon, spec)
+        cost = build_weighted_cost(self.weights_spec, problem)
+        truth_weights(self.truth, problem, "model.truth")  # checked before any training
+        return cost
 
     def scale(self):
         assert isinstance(self.cost, SquaredFeatureCost)  # built by build_cost()
@@ -595,15 +596,7 @@ class LinearCostModule(KKTModule):
         if not self.solve_exact:
             return None
         d = self.train_demos
-        res = fit_linear(
-            self.cost,
-            self.problem,
-            d.x,
-            d.y,
-            tol=self.tol,
-            nonneg=self.nonneg,
-            **self.fit_options,
-        )
+        res = fit_linear(self.cost, self.problem, d.x, d.y, **fit_options(self.fit_section, True))
         self.fit_result = res
         facts = {"status": res.status, "qp_loss": res.loss, "table": res.table()}
         err = self.truth_error()
@@ -612,22 +605,13 @@ class LinearCostModule(KKTModule):
         return facts
 
     def truth_error(self) -> float | None:
-        """Relative error of the learned slot weights to ``truth`` (both ``Σw = 1``)."""
-        if self.truth is None:
-            return None
-        assert isinstance(self.cost, SquaredFeatureCost)  # built by build_cost()
-        assert self.problem is not None
-        parts = []
-        for f in self.cost.features:
-            steps = len(f.steps(self.problem.horizon))
-            v = torch.as_tensor(self.truth.get(f.name, 0.0), dtype=torch.float64).reshape(-1)
-            parts.append(v.expand(steps) if v.numel() == 1 else v)
-        t = torch.cat(parts)
-        t = t / t.sum()
+        """Relative error of the learned slot weights to ``truth`` (both ``Σw = 1``), as
+        :func:`torchikkt.config.truth_rel_error` computes it for exact-fit recipes."""
+        assert isinstance(self.cost, SquaredFeatureCost) and self.problem is not None
         with torch.no_grad():
-            w = self.cost.slot_weights()
-            w = w / w.sum()
-        return float((w - t).norm() / t.norm())
+            return truth_rel_error(
+                self.cost.slot_weights(), self.truth, self.problem, "model.truth"
+            )
 
     def report(self):
         rep = super().report()
