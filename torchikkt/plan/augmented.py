@@ -112,8 +112,9 @@ class ALSolver:
             if not bool(go.any()):
                 break
             keep = torch.nonzero(go).flatten()
-            cur, grad = cur[keep], grad[keep]
-            ev = _sub_eval(ev, keep)
+            if keep.numel() < go.numel():
+                cur, grad = cur[keep], grad[keep]
+                ev = _sub_eval(ev, keep)
             lh, lg, m_c = _select(lh, keep), _select(lg, keep), m_c[keep]
             nu_h, nu_g = _select(nu_h, keep), _select(nu_g, keep)
             assert ev.hess_f is not None  # an evaluation with derivatives
@@ -140,7 +141,7 @@ class ALSolver:
                 pending = torch.nonzero(~solved).flatten()
                 if pending.numel() == 0:
                     break
-                trial = hess.select(pending).clone()
+                trial = hess.select(pending)  # advanced indexing: already a copy
                 trial.add_diagonal(damping[cur[pending]] * scale[pending])
                 z, ok = self.backend.solve(trial, -grad[pending])
                 step[pending[ok]] = z[ok]

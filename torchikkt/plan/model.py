@@ -86,7 +86,7 @@ class _AffineJacobian:
         tv = term.evaluate(zero, y1)
         assert tv.jacobian is not None  # evaluate(jacobian=True) always returns one
         self.steps = tv.steps
-        self.jac = tv.jacobian.values[:1].clone()  # (1, R, m, K, n)
+        self.jac = tv.jacobian.values[:1].to(zero).clone()  # (1, R, m, K, n)
         self.index = tv.jacobian.index
         self.horizon = tv.jacobian.horizon
 
@@ -113,8 +113,9 @@ class _TermCache:
     def evaluate(self, x: torch.Tensor, scenes: torch.Tensor, jacobian: bool) -> TermValue:
         if not self.linear:
             tv = self.term.evaluate(x, self.y[scenes], jacobian=jacobian)
-            if tv.values.dtype != x.dtype:  # a user function promoted the dtype
-                jac = tv.jacobian
+            jac = tv.jacobian
+            if tv.values.dtype != x.dtype or (jac is not None and jac.values.dtype != x.dtype):
+                # a user function (or an analytic Jacobian) promoted the dtype
                 if jac is not None:
                     jac = dataclasses.replace(jac, values=jac.values.to(x.dtype))
                 tv = TermValue(tv.term, tv.steps, tv.values.to(x.dtype), jac)
@@ -198,6 +199,10 @@ class _Prepared:
                 self.residual = blocks is not None
                 if blocks is not None:
                     orders += [blk.jacobian.values.shape[3] - 1 for blk in blocks]
+        # learnable parameters of the affine terms (their Jacobians are cached)
+        self.term_params = [
+            prm.detach().clone() for t in self._affine_terms() for prm in t.learnable_parameters()
+        ]
         if self.residual:
             self.cost_order = max(orders) if orders else 0
         else:
@@ -248,9 +253,21 @@ class _Prepared:
             )
             self.const_eq.add(i)
 
+    def _affine_terms(self) -> list[Term]:
+        terms = self.problem.equalities + self.problem.inequalities
+        if self.squared:
+            terms = terms + self.feature_terms
+        return [t for t in terms if id(t) in self.affine]
+
     def matches(self, x: torch.Tensor) -> bool:
-        """Whether this preparation still fits trajectories like ``x`` and the cost's weights."""
+        """Whether this preparation still fits trajectories like ``x``, the cost's weights and
+        the learnable parameters of the affine terms."""
         if x.dtype != self.dtype or x.device != self.device:
+            return False
+        now = [prm.detach() for t in self._affine_terms() for prm in t.learnable_parameters()]
+        if len(now) != len(self.term_params) or not all(
+            torch.equal(a, b) for a, b in zip(now, self.term_params)
+        ):
             return False
         if self.squared:
             assert isinstance(self.cost, SquaredFeatureCost)  # _is_squared says so
@@ -489,7 +506,12 @@ def _sub_eval(ev: _Eval, idx) -> _Eval:
     def sub_tv(tv: TermValue) -> TermValue:
         jac = tv.jacobian
         if jac is not None:
-            jac = dataclasses.replace(jac, values=jac.values[idx])
+            vals = jac.values
+            if vals.shape[0] > 0 and vals.stride(0) == 0:  # a shared constant: stay shared
+                sel = vals[:1].expand(len(idx), *vals.shape[1:])
+            else:
+                sel = vals[idx]
+            jac = dataclasses.replace(jac, values=sel)
         return TermValue(tv.term, tv.steps, tv.values[idx], jac)
 
     return _Eval(
