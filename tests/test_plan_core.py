@@ -3,13 +3,15 @@ the affine-term capability and float32 convergence."""
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
 import torch
 from test_plan import convex_problem
 
 from torchikkt.costs import SquaredFeatureCost
 from torchikkt.errors import ConfigError, ShapeError
-from torchikkt.plan import Planner, PlanOptions, arm_problem, plan
+from torchikkt.plan import Planner, PlanNotConvergedWarning, PlanOptions, arm_problem, plan
 from torchikkt.plan.backends import (
     LinearSolver,
     ScipyBackend,
@@ -19,6 +21,8 @@ from torchikkt.plan.backends import (
     register_backend,
 )
 from torchikkt.plan.backends.base import _REGISTRY
+from torchikkt.plan.backends.kkt_host import host_kkt_step
+from torchikkt.plan.backends.torch_banded import batched_kkt_step
 from torchikkt.problem import (
     Acceleration,
     FinalState,
@@ -262,3 +266,60 @@ def test_batched_equals_one_at_a_time(backend):
         assert int(alone.iterations[0]) == int(together.iterations[i])
         for name, lam in together.multipliers.items():
             torch.testing.assert_close(alone.multipliers[name][0], lam[i], atol=1e-8, rtol=0)
+
+
+# ------------------------------------------------------------------------------------------
+# float32
+# ------------------------------------------------------------------------------------------
+
+
+def test_float32_plans_converge_with_default_options(convex):
+    cost, problem, x0, y, ref = convex
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", PlanNotConvergedWarning)
+        got = plan(cost, problem, x0.float(), y.float())
+    assert got.x.dtype == torch.float32 and got.all_converged
+    assert int(got.iterations.max()) <= 2 * int(ref.iterations.max())
+    tol_s, tol_v = got.tolerances
+    eps = torch.finfo(torch.float32).eps
+    assert 1e-9 < tol_s <= 1e4 * eps * 100 and 1e-10 < tol_v <= 1e3 * eps
+    assert float(got.stationarity.max()) <= tol_s and float(got.violation.max()) <= tol_v
+    torch.testing.assert_close(got.x.double(), ref.x, atol=1e-5, rtol=0)
+    for name, lam in ref.multipliers.items():
+        torch.testing.assert_close(got.multipliers[name].double(), lam, atol=1e-3, rtol=1e-3)
+    assert ref.tolerances == (1e-9, 1e-10)  # float64 keeps the options' tolerances
+
+
+# ------------------------------------------------------------------------------------------
+# the batched KKT step of the torch backend
+# ------------------------------------------------------------------------------------------
+
+
+class RecordingBackend(ScipyBackend):
+    """Keeps every KKT system of the polish."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.systems = []
+
+    def kkt_step(self, system):
+        self.systems.append(system)
+        return super().kkt_step(system)
+
+
+def test_batched_kkt_step_equals_the_host_step(convex):
+    cost, problem, x0, y, _ = convex
+    recorder = RecordingBackend()
+    plan(cost, problem, x0, y, backend=recorder)
+    assert recorder.systems
+    fallbacks = 0
+    for system in recorder.systems:
+        host = host_kkt_step(system)
+        batched = batched_kkt_step(system)
+        assert torch.equal(batched.ok, host.ok)
+        torch.testing.assert_close(batched.dx, host.dx, atol=1e-10, rtol=0)
+        for a, b in zip(batched.nu_h + batched.nu_g, host.nu_h + host.nu_g):
+            torch.testing.assert_close(a, b, atol=1e-8, rtol=0)
+        # released rows (ν = 0 on the working set) go through the host's dual QP
+        fallbacks += sum(int((a & (nu == 0)).sum()) for a, nu in zip(system.active, host.nu_g))
+    assert fallbacks > 0  # the convex problem exercises the fallback too

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -38,7 +39,11 @@ class PlanOptions:
 
     Attributes:
         tol_stationarity: stop when ``‖∇ₓ L(x, λ)‖∞`` is at most this ...
-        tol_violation: ... and ``max(|h|, max(g, 0))`` is at most this.
+        tol_violation: ... and ``max(|h|, max(g, 0))`` is at most this. For float32 (and
+            lower) plans both are raised to what the dtype can reach, ``1e2 ε G`` and
+            ``1e2 ε X`` (``ε`` its machine epsilon, ``G`` the cost's gradient scale, ``X`` the
+            size of states and scenes; see ``PlanResult.tolerances``); float64 plans use them
+            as given.
         max_outer: most augmented-Lagrangian (multiplier update) iterations.
         max_inner: most Gauss-Newton steps per outer iteration.
         max_iterations: most Gauss-Newton (and polish Newton) steps per scene in all.
@@ -247,6 +252,8 @@ class PlanResult:
         objective: ``(B,)`` cost ``f(x, y)``.
         stationarity: ``(B,)`` ``‖∇ₓ L‖∞`` at ``(x, multipliers)``.
         violation: ``(B,)`` ``max(|h|, max(g, 0))``.
+        tolerances: ``(tol_stationarity, tol_violation)`` the plan was held to: those of the
+            options, raised for low-precision dtypes (float32) to what they can reach.
     """
 
     x: torch.Tensor
@@ -258,6 +265,7 @@ class PlanResult:
     objective: torch.Tensor
     stationarity: torch.Tensor
     violation: torch.Tensor
+    tolerances: tuple[float, float] = (math.nan, math.nan)
 
     @property
     def all_converged(self) -> bool:

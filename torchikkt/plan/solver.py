@@ -38,6 +38,7 @@ and is frozen once it has converged (or stalled).
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from collections.abc import Mapping
 from typing import Any
@@ -218,6 +219,7 @@ class Planner:
                                 f"{tuple(lst[i].shape)}, got {tuple(lam.shape)}"
                             )
                         lst[i] = lam.clone() if lst is lam_h else lam.clamp(min=0)
+        opts = _precision_options(opts, model, x, y)
         st = _State(x, lam_h, lam_g, opts)
         if opts.mu_relative and problem.has_constraints:
             scale = model.penalty_scale(x)
@@ -243,6 +245,7 @@ class Planner:
             objective=model.objective(st.x, model.all_scenes()),
             stationarity=st.stationarity,
             violation=st.violation,
+            tolerances=(opts.tol_stationarity, opts.tol_violation),
         )
         if opts.warn and not bool(converged.all()):
             bad = [i for i, c in enumerate(converged.tolist()) if not c]
@@ -255,6 +258,40 @@ class Planner:
                 stacklevel=2,
             )
         return result
+
+
+_STATIONARITY_FLOOR = 1e2
+_VIOLATION_FLOOR = 1e2
+"""Low-precision plans stop at tolerances of at least ``1e2 ε G`` (stationarity) and
+``1e2 ε X`` (violation), with ``ε`` the dtype's machine epsilon, ``G`` the cost's gradient
+scale and ``X`` the size of the states and scenes: float32 rounds the gradient of a cost of
+gradient scale ``G`` at about ``ε G`` per term summed, so tighter tolerances are noise
+(measured: float32 stationarity settles at 50-300 ``ε G`` on the arm and convex problems)."""
+
+
+def _precision_options(
+    opts: PlanOptions, model: _Model, x: torch.Tensor, y: torch.Tensor
+) -> PlanOptions:
+    """``opts`` with the tolerances raised to what the dtype of ``x`` can reach.
+
+    float64 plans keep the options as given; for lower precision the tolerances are at least
+    :data:`_STATIONARITY_FLOOR` ``ε G`` and :data:`_VIOLATION_FLOOR` ``ε X`` (see there), with
+    ``G = max(1, ‖∇f‖∞, mean |diag ∇²f| · X)`` at the initial trajectories of the batch and
+    ``X = max(1, ‖x‖∞, ‖y‖∞)``.
+    """
+    eps = torch.finfo(x.dtype).eps
+    if eps <= torch.finfo(torch.float64).eps:
+        return opts
+    ev = model.evaluate(x, model.all_scenes(), derivatives=True)
+    assert ev.grad_f is not None and ev.hess_f is not None  # derivatives=True
+    size = max(1.0, float(x.abs().max()), float(y.abs().max()) if y.numel() else 0.0)
+    curvature = float(ev.hess_f.diagonal().abs().mean()) * size
+    grad = max(1.0, float(ev.grad_f.abs().max()), curvature)
+    return dataclasses.replace(
+        opts,
+        tol_stationarity=max(opts.tol_stationarity, _STATIONARITY_FLOOR * eps * grad),
+        tol_violation=max(opts.tol_violation, _VIOLATION_FLOOR * eps * size),
+    )
 
 
 def plan(
