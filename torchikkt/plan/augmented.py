@@ -79,8 +79,12 @@ class ALSolver:
 
     # --- inner loop -------------------------------------------------------------------
 
-    def inner(self, st: _State, scenes: torch.Tensor) -> None:
-        """Minimize the AL function for the given scenes (indices), in place on ``st``."""
+    def inner(self, st: _State, scenes: torch.Tensor) -> _Eval:
+        """Minimize the AL function for the given scenes (indices), in place on ``st``.
+
+        Returns:
+            The evaluation (with derivatives) at the final iterates of ``scenes``.
+        """
         opts, model = self.opts, self.model
         x = st.x[scenes]
         lam_h, lam_g = _select(st.lam_h, scenes), _select(st.lam_g, scenes)
@@ -204,6 +208,7 @@ class ALSolver:
         st.damping[scenes] = damping
         st.iterations[scenes] = iters
         st.inner_stuck[scenes] = stuck
+        return ev_all
 
     def _refresh(self, ev_all: _Eval, x, scenes, changed) -> _Eval:
         if changed.numel() == x.shape[0]:
@@ -249,9 +254,9 @@ class ALSolver:
             scenes = torch.nonzero(~st.done).flatten()
             if scenes.numel() == 0:
                 break
-            self.inner(st, scenes)
+            # the inner loop's evaluation is at the final iterates already
+            ev = self.inner(st, scenes)
             x = st.x[scenes]
-            ev = model.evaluate(x, scenes, derivatives=True)
             lh, lg, mu = _select(st.lam_h, scenes), _select(st.lam_g, scenes), st.mu[scenes]
             new_h, new_g = _al_multipliers(ev, lh, lg, mu)
             viol = _violation(ev)
