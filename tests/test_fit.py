@@ -334,8 +334,9 @@ def test_demo_order_invariance(method):
     _, _, problem, demos = hidden("direct", "ineq")
     x = noisy(demos.x, 1e-3)  # a non-trivial optimum, so the check is not just w_true twice
     perm = torch.tensor([3, 1, 0, 2])
-    a = fit_linear(new_cost("direct"), problem, x, demos.y, method=method, eps=EPS)
-    b = fit_linear(new_cost("direct"), problem, x[perm], demos.y[perm], method=method, eps=EPS)
+    kw = dict(method=method, eps=EPS, check_feasibility=False)  # noisy demos on purpose
+    a = fit_linear(new_cost("direct"), problem, x, demos.y, **kw)
+    b = fit_linear(new_cost("direct"), problem, x[perm], demos.y[perm], **kw)
     assert rel_err(b.weights, a.weights) <= TOL[F64].weights
     assert_close(b.loss, a.loss, rtol=1e-6, atol=1e-14)
     assert_close(b.residuals, a.residuals[perm], rtol=1e-5, atol=1e-12)

@@ -1,17 +1,20 @@
 """The ``torchikkt`` command line: fit, plan, make-demos, bench.
 
-Only this module prints and exits; library errors (:class:`IKKTError`) become a
-one-line message and exit status 2.
+Only this module prints and exits. Library errors (:class:`IKKTError`) and OS errors on the
+user's paths become one line on stderr, ``torchikkt CMD: error: ...``, and exit status 2
+(argparse's own usage errors are 2 too); Ctrl-C is 130. Set ``TORCHIKKT_TRACEBACK=1`` to
+see the traceback instead. Other exceptions are bugs and keep their traceback (status 1).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
-from .errors import IKKTError
+from .errors import ConfigError, IKKTError, one_line_error
 
 
 def _print_row(row: dict, keys: list[str]) -> None:
@@ -29,6 +32,14 @@ def _print_rows(rows: list[dict], keys: list[str]) -> None:
         _print_row(r, keys)
 
 
+def _check_json(path: str | None) -> None:
+    """Check a ``--json`` destination before the work (a bench or reproduction can be long)."""
+    if path:
+        from .io import check_output_file
+
+        check_output_file(path)
+
+
 def _write_json(path: str | None, payload) -> None:
     if path:
         from .io import atomic_write_text
@@ -43,9 +54,15 @@ def cmd_fit(args) -> None:
     from .pipeline import run_fit
 
     if args.extra:
-        raise SystemExit(
-            f"torchikkt fit: unknown arguments {args.extra} (Lightning flags such as "
-            f"--ckpt_path apply to Lightning configs only)"
+        ckpt = any(a.startswith("--ckpt_path") for a in args.extra)
+        raise ConfigError(
+            f"unknown arguments {args.extra}: "
+            + (
+                f"--ckpt_path resumes Lightning recipes (with model/data/trainer sections); "
+                f"{args.config} is an exact-fit recipe, which has no checkpoints: drop it"
+                if ckpt
+                else "Lightning flags apply to Lightning recipes only; see torchikkt fit -h"
+            )
         )
     recipe = load_recipe(args.config)
     run = run_fit(recipe, Path(args.output) if args.output else None)
@@ -70,7 +87,7 @@ def cmd_make_demos(args) -> None:
     from .pipeline import run_make_demos
 
     recipe = load_recipe(args.config)
-    demos = run_make_demos(recipe, Path(args.output) if args.output else None)
+    demos = run_make_demos(recipe, Path(args.output) if args.output else None, force=args.force)
     print(f"planned {demos.D} demos (T={demos.T}, n={demos.n}, p={demos.p})")
 
 
@@ -93,6 +110,7 @@ def cmd_plan(args) -> None:
 
 
 def cmd_bench(args) -> None:
+    _check_json(args.json)
     if args.what == "fit":
         from .kkt.bench import bench_fit
 
@@ -131,8 +149,12 @@ EXPERIMENTS = {
 def cmd_reproduce(args) -> None:
     import importlib
 
-    module = importlib.import_module(f"torchikkt.reproduce.{EXPERIMENTS[args.name]}")
+    from .io import check_output_dir
+
+    _check_json(args.json)
     out = args.output or f"runs/reproduce/{args.name}"
+    check_output_dir(out)
+    module = importlib.import_module(f"torchikkt.reproduce.{EXPERIMENTS[args.name]}")
     if args.name == "lasa":
         module.main_lasa(args.shapes or None, args.json, out)
     else:
@@ -219,6 +241,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--config", required=True, help="recipe YAML with truth, demo_scenes, horizon, state_dim"
     )
     p.add_argument("--output", help="demo file (default: the recipe's demos path)")
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace an existing demo file that make-demos did not make (or that was edited)",
+    )
     p.set_defaults(func=cmd_make_demos)
     p = sub.add_parser("bench", help="benchmarks that print measured figures")
     p.add_argument(
@@ -283,7 +310,13 @@ def main(argv: list[str] | None = None) -> int:
         try:
             lightning_main(argv)
         except SystemExit as exc:
-            return exc.code if isinstance(exc.code, int) else 0
+            if exc.code is None or isinstance(exc.code, int):
+                return exc.code or 0
+            print(exc.code, file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:
+            print("torchikkt fit: interrupted", file=sys.stderr)
+            return 130
         return 0
     parser = build_parser()
     args, extra = parser.parse_known_args(argv)
@@ -292,9 +325,14 @@ def main(argv: list[str] | None = None) -> int:
     args.extra = extra
     try:
         args.func(args)
-    except (IKKTError, FileNotFoundError) as err:
-        print(f"torchikkt {args.command}: error: {err}", file=sys.stderr)
+    except (IKKTError, OSError) as err:
+        if os.environ.get("TORCHIKKT_TRACEBACK"):
+            raise
+        print(one_line_error(f"torchikkt {args.command}", err), file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"torchikkt {args.command}: interrupted", file=sys.stderr)
+        return 130
     return 0
 
 

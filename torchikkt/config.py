@@ -27,22 +27,28 @@ else from the recipe's directory.
 from __future__ import annotations
 
 import dataclasses
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import yaml
 
-from .errors import ConfigError
+from ._checks import check_value
+from .errors import ConfigError, InputFileError
 
 
-def _from_dict(cls, data: Any, where: str):
+def _from_dict(cls, data: Any, where: str, top: bool = False):
+    """A ``cls`` from a mapping: unknown keys, missing keys, wrong types and out-of-range
+    values are :class:`ConfigError` naming the key, the expected type and what came."""
     if data is None:
         data = {}
     if not isinstance(data, dict):
-        raise ConfigError(f"{where}: expected a mapping, got {type(data).__name__}")
+        raise ConfigError(
+            f"{where}: expected a mapping (key: value lines), got {type(data).__name__}"
+        )
     names = {f.name for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - names)
+    unknown = sorted(set(data) - names, key=str)
     if unknown:
         raise ConfigError(f"{where}: unknown keys {unknown}; allowed keys: {sorted(names)}")
     missing = [
@@ -54,25 +60,85 @@ def _from_dict(cls, data: Any, where: str):
     ]
     if missing:
         raise ConfigError(f"{where}: missing required keys {missing}")
-    return cls(**data)
+    hints = typing.get_type_hints(cls)
+    values = {}
+    for key, value in data.items():
+        hint = hints[key]
+        sub = _section_class(hint)
+        key_where = f"{where}: {key}" if top else f"{where}.{key}"
+        if sub is not None and isinstance(value, sub):
+            values[key] = value
+        elif sub is not None and value is not None:
+            values[key] = _from_dict(sub, value, key_where)
+        else:
+            values[key] = check_value(value, hint, key_where)
+    for key, (ok, expected) in getattr(cls, "_RANGES", {}).items():
+        if key in values and values[key] is not None and not ok(values[key]):
+            kw = f"{where}: {key}" if top else f"{where}.{key}"
+            raise ConfigError(f"{kw}: expected {expected}, got {values[key]!r}")
+    return cls(**values)
+
+
+def _section_class(hint: Any) -> type | None:
+    """The dataclass inside ``X`` or ``X | None``, else None."""
+    for a in (hint, *typing.get_args(hint)):
+        if dataclasses.is_dataclass(a) and isinstance(a, type):
+            return a
+    return None
+
+
+def _positive(v) -> bool:
+    return v > 0
+
+
+def _nonneg(v) -> bool:
+    return v >= 0
 
 
 @dataclass(frozen=True)
 class ProblemSection:
-    """Terms of the problem as lists of term dicts (see :mod:`torchikkt.problem.registry`)."""
+    """Terms of the problem as lists of term dicts (see :mod:`torchikkt.problem.registry`).
 
-    features: list = field(default_factory=list)
-    equalities: list = field(default_factory=list)
-    inequalities: list = field(default_factory=list)
+    Shared by the exact-fit recipes and the Lightning recipes (``model.problem``).
+    """
+
+    features: list[dict[str, Any]] = field(default_factory=list)
+    equalities: list[dict[str, Any]] = field(default_factory=list)
+    inequalities: list[dict[str, Any]] = field(default_factory=list)
     horizon: int | None = None
+
+    _RANGES: ClassVar[dict] = {"horizon": (_positive, "an integer ≥ 1")}
+
+
+def problem_section(data: Any, where: str = "problem") -> ProblemSection:
+    """A checked :class:`ProblemSection` from a mapping (unknown keys and wrong types are
+    :class:`ConfigError`; every term must be a mapping with a ``type``)."""
+    sec = _from_dict(ProblemSection, data, where)
+    for kind in ("features", "equalities", "inequalities"):
+        for i, spec in enumerate(getattr(sec, kind)):
+            if "type" not in spec:
+                raise ConfigError(
+                    f"{where}.{kind}[{i}]: a term needs a 'type' key (e.g. "
+                    f"{{type: acceleration}}), got {spec!r}"
+                )
+    return sec
+
+
+_METHODS = ("joint", "projected")
+_SPARSITY = (None, "l2", "lp")
 
 
 @dataclass(frozen=True)
 class FitSection:
-    """Options of the fit (see :func:`torchikkt.kkt.fit_linear` / :func:`fit_nonlinear`)."""
+    """Options of the fit (see :func:`torchikkt.kkt.fit_linear` / :func:`fit_nonlinear`).
+
+    ``check_feasibility: false`` is the explicit opt-out of the check that the demos satisfy
+    the constraints within ``feasibility_tol`` (for noisy demos fitted on purpose).
+    """
 
     tol: float = 1e-6
     feasibility_tol: float = 1e-6
+    check_feasibility: bool = True
     nonneg: bool = False
     method: str = "joint"
     sparsity: str | None = None
@@ -83,18 +149,34 @@ class FitSection:
     check_minima: bool = True
     identifiability: bool = False
 
+    _RANGES: ClassVar[dict] = {
+        "tol": (_positive, "a number > 0"),
+        "feasibility_tol": (_positive, "a number > 0"),
+        "method": (lambda v: v in _METHODS, f"one of {list(_METHODS)}"),
+        "sparsity": (lambda v: v in _SPARSITY, "null, 'l2' or 'lp'"),
+        "gamma": (_nonneg, "a number ≥ 0"),
+        "p": (lambda v: v > 1, "a number > 1"),
+        "restarts": (_positive, "an integer ≥ 1"),
+        "relevance": (_nonneg, "a number ≥ 0"),
+    }
+
 
 @dataclass(frozen=True)
 class ScenesSection:
     """Scenes to plan: start states ``x0 (B, n)`` and scene vectors ``y (B, p)``."""
 
-    x0: list
-    y: list = field(default_factory=list)
-    names: list | None = None
+    x0: list[list[float]]
+    y: list[list[float]] = field(default_factory=list)
+    names: list[str] | None = None
     noise_std: float = 0.0
     seed: int = 0
     dt: float | None = None
-    y_fields: dict | None = None
+    y_fields: dict[str, int] | None = None
+
+    _RANGES: ClassVar[dict] = {
+        "noise_std": (_nonneg, "a number ≥ 0 (the standard deviation of the demo noise)"),
+        "dt": (_positive, "a number > 0 (seconds per step)"),
+    }
 
 
 @dataclass(frozen=True)
@@ -105,15 +187,21 @@ class Recipe:
     problem: ProblemSection
     demos: str | None = None
     output: str | None = None
-    weights: Any = "direct"
+    weights: str | dict[str, Any] = "direct"
     fit: FitSection = field(default_factory=FitSection)
-    truth: dict | None = None
+    truth: dict[str, float | list[float]] | None = None
     scenes: ScenesSection | None = None
     demo_scenes: ScenesSection | None = None
-    plan: dict = field(default_factory=dict)
+    plan: dict[str, Any] = field(default_factory=dict)
     horizon: int | None = None
     state_dim: int | None = None
     path: str | None = None
+
+    _RANGES: ClassVar[dict] = {
+        "horizon": (_positive, "an integer ≥ 1"),
+        "state_dim": (_positive, "an integer ≥ 1"),
+        "name": (lambda v: bool(v), "a non-empty string"),
+    }
 
     def resolve(self, rel: str) -> Path:
         """A path of the recipe: from the current directory, else the recipe's."""
@@ -137,9 +225,12 @@ def load_recipe(path: str | Path) -> Recipe:
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no recipe file at {path}; recipes live in recipes/*.yaml")
+        what = "a directory, not a recipe file" if path.is_dir() else "no recipe file"
+        raise InputFileError(f"{path}: {what}; recipes live in recipes/*.yaml")
     try:
         data = yaml.safe_load(path.read_text())
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text (YAML) file; give a recipe .yaml") from None
     except yaml.YAMLError as err:
         raise ConfigError(f"{path}: not valid YAML: {err}") from None
     return recipe_from_dict(data, str(path))
@@ -152,14 +243,11 @@ def recipe_from_dict(data: Any, path: str | None = None) -> Recipe:
         raise ConfigError(f"{where}: a recipe is a mapping of sections")
     data = dict(data)
     data.setdefault("name", Path(path).stem if path else "recipe")
-    data["problem"] = _from_dict(ProblemSection, data.get("problem"), f"{where}: problem")
-    if "fit" in data:
-        data["fit"] = _from_dict(FitSection, data["fit"], f"{where}: fit")
-    for key in ("scenes", "demo_scenes"):
-        if data.get(key) is not None:
-            data[key] = _from_dict(ScenesSection, data[key], f"{where}: {key}")
+    if "problem" not in data:
+        raise ConfigError(f"{where}: missing required keys ['problem'] (the features)")
+    data["problem"] = problem_section(data["problem"], f"{where}: problem")
     data["path"] = path
-    return _from_dict(Recipe, data, where)
+    return _from_dict(Recipe, data, where, top=True)
 
 
 # ------------------------------------------------------------------------------------------
@@ -175,20 +263,21 @@ def load_problem_section(path: str | Path) -> ProblemSection:
     section), checked like a recipe's.
 
     Raises:
-        FileNotFoundError: no such file.
-        ConfigError: bad YAML, no mapping, unknown keys.
+        InputFileError: no such file (a ``FileNotFoundError``).
+        ConfigError: bad YAML, no mapping, unknown keys, wrong types.
     """
     path = Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"no problem file at {path}")
+        what = "is a folder" if path.is_dir() else "does not exist"
+        raise InputFileError(f"problem file {path} {what}; give a YAML file")
     try:
         data = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as err:
+    except (UnicodeDecodeError, yaml.YAMLError) as err:
         raise ConfigError(f"{path}: not valid YAML: {err}") from None
     sec = data.get("problem", data) if isinstance(data, dict) else None
     if not isinstance(sec, dict):
         raise ConfigError(f"{path}: expected a mapping with a 'problem' section")
-    return _from_dict(ProblemSection, sec, f"{path}: problem")
+    return problem_section(sec, f"{path}: problem")
 
 
 def build_problem(

@@ -45,7 +45,13 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from .errors import DemoValidationError, NonFiniteError, SchemaError, ShapeError
+from .errors import (
+    DemoValidationError,
+    InputFileError,
+    NonFiniteError,
+    SchemaError,
+    ShapeError,
+)
 from .io import atomic_write
 
 __all__ = [
@@ -680,7 +686,7 @@ class DemoSet:
             The :class:`DemoSet`, on the CPU, with the dtype it was saved with.
 
         Raises:
-            FileNotFoundError: ``path`` does not exist.
+            InputFileError: ``path`` does not exist or is a folder (a ``FileNotFoundError``).
             SchemaError: the file is not an npz archive, lacks a key, has a wrong ``schema``
                 string, an unsupported ``version``, or a key of the wrong kind.
             ShapeError, NonFiniteError, DemoValidationError: the stored data fail validation
@@ -688,7 +694,11 @@ class DemoSet:
         """
         source = os.fspath(path)
         if not os.path.exists(source):
-            raise FileNotFoundError(f"no DemoSet file at {source!r}.")
+            raise InputFileError(f"no DemoSet file at {source!r}.")
+        if os.path.isdir(source):
+            raise InputFileError(
+                f"{source!r} is a folder, not a DemoSet file; give the .npz file inside it"
+            )
         try:
             data = np.load(source, allow_pickle=False)
         except (ValueError, OSError, EOFError) as exc:

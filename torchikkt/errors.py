@@ -46,5 +46,32 @@ class SchemaError(IKKTError, ValueError):
     """A saved file does not follow the documented schema."""
 
 
+class PlanNotConvergedError(IKKTError, RuntimeError):
+    """Planning did not converge where a converged plan was required."""
+
+
+class RobotModelError(IKKTError, ValueError):
+    """A robot model cannot be loaded or is used with a wrong link, joint or joint vector."""
+
+
 class MissingDependencyError(IKKTError, ImportError):
-    """An optional dependency is not installed (the message names the pip extra)."""
+    """An optional dependency (an extra of the package) is not installed; the message says
+    which ``pip install`` brings it."""
+
+
+class OutputPathError(IKKTError, OSError):
+    """An output path cannot be written (its folder is a file, it is not writable, another
+    run holds it, or it would overwrite a file torchikkt did not make)."""
+
+
+class InputFileError(IKKTError, FileNotFoundError):
+    """An input file (recipe, demos, cost, checkpoint) is missing or is a folder."""
+
+
+def one_line_error(prog: str, err: BaseException) -> str:
+    """``PROG: error: MESSAGE`` on one line (OS errors name the path and the reason)."""
+    if isinstance(err, OSError) and not isinstance(err, IKKTError) and err.strerror:
+        text = f"{err.strerror}: {err.filename!r}" if err.filename else err.strerror
+    else:
+        text = str(err) or type(err).__name__
+    return f"{prog}: error: {' '.join(text.split())}"

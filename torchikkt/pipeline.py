@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import io
 import json
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, cast
@@ -15,12 +16,21 @@ import numpy as np
 import torch
 
 from . import config
+from ._checks import check_value
 from .config import Recipe
 from .costs.squared import SquaredFeatureCost
 from .costs.weights import WeightMap
 from .demos import DemoSet
-from .errors import ConfigError, SchemaError
-from .io import atomic_write, atomic_write_text
+from .errors import ConfigError, InputFileError, SchemaError
+from .io import (
+    atomic_write,
+    atomic_write_text,
+    check_output_dir,
+    check_output_file,
+    check_overwrite,
+    mark_made,
+    output_lock,
+)
 from .kkt import FitResult, fit, identifiability
 from .plots import plot_trajectories, plot_weight_profiles
 from .problem import Problem
@@ -69,12 +79,13 @@ def load_demos(recipe: Recipe) -> DemoSet:
         raise ConfigError(f"{recipe.name}: the recipe names no demos file ('demos: PATH')")
     path = recipe.resolve(recipe.demos)
     if not Path(path).is_file():
-        config = recipe.path or f"{recipe.name}.yaml"
-        raise FileNotFoundError(
-            f"{recipe.name}: no demos at {path} (looked in the current directory and the "
-            f"recipe's); make them with `torchikkt make-demos --config {config}` (needs the "
-            f"recipe's 'truth' and 'demo_scenes'), or for a shipped recipe get its demos with "
-            f"`torchikkt recipes copy {recipe.name}`"
+        config_path = recipe.path or f"{recipe.name}.yaml"
+        what = "is a folder, not a demo file" if Path(path).is_dir() else "does not exist"
+        raise InputFileError(
+            f"{recipe.name}: the demo file {path} {what} (looked in the current directory and "
+            f"the recipe's); make it with `torchikkt make-demos --config {config_path}` (needs "
+            f"the recipe's 'truth' and 'demo_scenes'), or for a shipped recipe get its demos "
+            f"with `torchikkt recipes copy {recipe.name}`"
         )
     return DemoSet.load(path).to(torch.float64)
 
@@ -89,13 +100,34 @@ class FitRun:
 
 
 def run_fit(recipe: Recipe, output: Path | None = None) -> FitRun:
-    """Load demos, build problem and cost, fit, write ``cost.npz``, ``report.json`` and a PNG."""
+    """Load demos, build problem and cost, fit, write ``cost.npz``, ``report.json`` and a PNG.
+
+    The output folder is checked and locked (``.torchikkt.lock``) before the work starts, so
+    a bad path fails at once and two runs into one folder cannot mix their files.
+
+    Raises:
+        OutputPathError: the output folder cannot be written or another run holds it.
+    """
+    out = check_output_dir(output or recipe.output_dir)
+    with output_lock(out):
+        return _run_fit(recipe, out)
+
+
+def _run_fit(recipe: Recipe, out: Path) -> FitRun:
     demos = load_demos(recipe)
     problem = build_problem(recipe, demos.T, demos.n, demos.p)
-    problem.check_feasible(demos.x, demos.y, tol=recipe.fit.feasibility_tol, names=demos.names)
-    cost = build_cost(recipe, problem)
     opts = recipe.fit
-    result = fit(cost, problem, demos.x, demos.y, **config.fit_options(opts, cost.linear))
+    problem.check_demos(
+        demos.x,
+        demos.y,
+        check_feasibility=opts.check_feasibility,
+        feasibility_tol=opts.feasibility_tol,
+        names=demos.names,
+    )
+    cost = build_cost(recipe, problem)
+    kwargs = config.fit_options(opts, cost.linear)
+    kwargs.update(check_feasibility=False)  # checked above, with the demo names
+    result = fit(cost, problem, demos.x, demos.y, **kwargs)
     report = new_report(
         "exact",
         recipe.name,
@@ -121,8 +153,6 @@ def run_fit(recipe: Recipe, output: Path | None = None) -> FitRun:
     truth = truth_weights(recipe, problem)
     if truth is not None:
         truth = {k: v / float(torch.cat(list(truth.values())).sum()) for k, v in truth.items()}
-    out = output or recipe.output_dir
-    out.mkdir(parents=True, exist_ok=True)
     files = {
         "cost": out / "cost.npz",
         "report": out / "report.json",
@@ -163,43 +193,131 @@ def save_cost(path: Path, cost: SquaredFeatureCost, recipe: str) -> None:
 
 
 def load_cost(path: Path, cost: SquaredFeatureCost) -> SquaredFeatureCost:
-    """Load parameters written by :func:`save_cost` into a cost built from the same recipe."""
-    if not Path(path).is_file():
-        raise FileNotFoundError(f"no fitted cost at {path}; run `torchikkt fit` first")
-    with np.load(path, allow_pickle=False) as data:
-        if "schema" not in data or str(data["schema"]) != WEIGHTS_SCHEMA:
-            raise SchemaError(f"{path}: not a torchikkt cost file (schema {WEIGHTS_SCHEMA!r})")
-        if int(data["version"]) > WEIGHTS_VERSION:
-            raise SchemaError(
-                f"{path}: cost file version {int(data['version'])} is newer than "
-                f"this torchikkt ({WEIGHTS_VERSION}); upgrade torchikkt"
-            )
-        state = {k[6:]: torch.as_tensor(data[k]) for k in data.files if k.startswith("param/")}
-    want = set(cost.state_dict())
-    if set(state) != want:
+    """Load parameters written by :func:`save_cost` into a cost built from the same recipe.
+
+    Raises:
+        InputFileError: no file at ``path`` (or a folder).
+        SchemaError: not a cost file (truncated, text, pickled, another schema or version),
+            or parameters that do not match the recipe's cost (names, shapes, active steps),
+            or that are not finite, or negative weights.
+    """
+    import zipfile
+
+    p = Path(path)
+    if not p.is_file():
+        what = "is a folder" if p.is_dir() else "does not exist"
+        raise InputFileError(f"{p}: {what}; run `torchikkt fit` first, or pass --cost FILE")
+    try:
+        data = np.load(p, allow_pickle=False)
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
         raise SchemaError(
-            f"{path}: its parameters {sorted(state)} do not match the recipe's cost "
-            f"{sorted(want)}; fit again with this recipe"
+            f"{p}: not a readable torchikkt cost file ({type(err).__name__}: {err}); it is "
+            f"truncated or of another kind: fit again to rewrite it (`torchikkt fit`)"
+        ) from None
+    if not isinstance(data, np.lib.npyio.NpzFile):
+        raise SchemaError(f"{p}: holds a single array, not a torchikkt cost file (.npz)")
+    try:
+        with data:
+            if "schema" not in data.files or str(data["schema"]) != WEIGHTS_SCHEMA:
+                raise SchemaError(f"{p}: not a torchikkt cost file (schema {WEIGHTS_SCHEMA!r})")
+            if int(data["version"]) > WEIGHTS_VERSION:
+                raise SchemaError(
+                    f"{p}: cost file version {int(data['version'])} is newer than "
+                    f"this torchikkt ({WEIGHTS_VERSION}); upgrade torchikkt"
+                )
+            made_for = str(data["recipe"]) if "recipe" in data.files else "?"
+            state = {k[6:]: torch.as_tensor(data[k]) for k in data.files if k.startswith("param/")}
+            steps = {k[6:]: data[k] for k in data.files if k.startswith("steps/")}
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile, KeyError) as err:
+        raise SchemaError(
+            f"{p}: a damaged cost file ({type(err).__name__}: {err}); fit again to rewrite it"
+        ) from None
+    want = cost.state_dict()
+    if set(state) != set(want):
+        raise SchemaError(
+            f"{p}: its parameters {sorted(state)} (fitted for recipe {made_for!r}) do not match "
+            f"the recipe's cost {sorted(want)}; fit again with this recipe"
         )
+    for k, v in state.items():
+        if tuple(v.shape) != tuple(want[k].shape):
+            raise SchemaError(
+                f"{p}: parameter {k!r} has shape {tuple(v.shape)}, the recipe's cost needs "
+                f"{tuple(want[k].shape)} (fitted for recipe {made_for!r} with another horizon "
+                f"or other active steps?); fit again with this recipe"
+            )
+        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            raise SchemaError(f"{p}: parameter {k!r} holds NaN/inf; the file is damaged: fit again")
+    for f in cost.features:
+        have = steps.get(f.name)
+        need = cast(WeightMap, cost.maps[f.name]).steps.cpu().numpy()
+        if have is not None and (have.shape != need.shape or not np.array_equal(have, need)):
+            raise SchemaError(
+                f"{p}: feature {f.name!r} was fitted on steps {have.tolist()}, the recipe's "
+                f"problem has it on steps {need.tolist()} (another horizon or times); fit "
+                f"again with this recipe"
+            )
     cost.load_state_dict(state)
+    with torch.no_grad():
+        for f, w in zip(cost.features, cost.feature_weights()):
+            if bool((w < 0).any()):
+                raise SchemaError(
+                    f"{p}: feature {f.name!r} has negative weights (min {float(w.min()):.3g}); "
+                    f"a squared-feature cost with a negative weight is unbounded below, so "
+                    f"planning would diverge; the fit gives weights >= 0: fit again"
+                )
     return cost
 
 
 def scene_tensors(recipe: Recipe, n: int, key: str = "scenes") -> tuple[torch.Tensor, torch.Tensor]:
     """Start states ``(B, n)`` and scenes ``(B, p)`` from the recipe's ``scenes``
-    (or ``demo_scenes``)."""
+    (or ``demo_scenes``).
+
+    Raises:
+        ConfigError: no such section, ragged rows, rows of the wrong length, or NaN / inf.
+    """
     sec = getattr(recipe, key)
     if sec is None:
         raise ConfigError(f"{recipe.name}: no '{key}' section (x0 and y of the scenes to plan)")
-    x0 = torch.as_tensor(sec.x0, dtype=torch.float64)
-    if x0.ndim != 2 or x0.shape[1] != n:
-        raise ConfigError(f"{recipe.name}: {key}.x0 must be a list of states of length {n}")
-    y = torch.as_tensor(sec.y, dtype=torch.float64)
+
+    def table(rows, what, width):
+        lengths = sorted({len(r) for r in rows})
+        if len(lengths) > 1:
+            raise ConfigError(
+                f"{recipe.name}: {key}.{what} has rows of different lengths {lengths}; every "
+                f"row needs {width if width is not None else 'the same number of'} entries"
+            )
+        out = torch.tensor(rows, dtype=torch.float64) if rows else torch.zeros(0, 0)
+        if not bool(torch.isfinite(out).all()):
+            raise ConfigError(f"{recipe.name}: {key}.{what} holds NaN/inf; give finite numbers")
+        return out
+
+    x0 = table(sec.x0, "x0", n)
+    if x0.ndim != 2 or x0.shape[0] == 0 or x0.shape[1] != n:
+        raise ConfigError(
+            f"{recipe.name}: {key}.x0 must be a list of start states of length n={n}, got "
+            f"rows of length {x0.shape[1] if x0.ndim == 2 else '?'}"
+        )
+    y = table(sec.y, "y", None)
     if y.numel() == 0:
         y = torch.zeros(x0.shape[0], 0, dtype=torch.float64)
     if y.ndim != 2 or y.shape[0] != x0.shape[0]:
-        raise ConfigError(f"{recipe.name}: {key}.y must have one row per scene ({x0.shape[0]})")
+        raise ConfigError(
+            f"{recipe.name}: {key}.y must have one row per scene ({x0.shape[0]} rows, like "
+            f"x0), got {y.shape[0]}"
+        )
+    if sec.names is not None and len(sec.names) != x0.shape[0]:
+        raise ConfigError(
+            f"{recipe.name}: {key}.names has {len(sec.names)} names for {x0.shape[0]} scenes"
+        )
     return x0, y
+
+
+def _check_scene_width(recipe: Recipe, y: torch.Tensor, p: int, key: str) -> None:
+    if y.shape[1] != p:
+        raise ConfigError(
+            f"{recipe.name}: {key}.y rows have {y.shape[1]} entries but the demos' scene "
+            f"vectors have p={p}; give rows of {p} entries"
+        )
 
 
 def recipe_sizes(recipe: Recipe) -> tuple[int, int]:
@@ -209,10 +327,21 @@ def recipe_sizes(recipe: Recipe) -> tuple[int, int]:
     return recipe.horizon, recipe.state_dim
 
 
-def run_make_demos(recipe: Recipe, output: Path | None = None) -> DemoSet:
-    """Plan the recipe's scenes with its hidden ``truth`` weights and save them as demos."""
+def run_make_demos(recipe: Recipe, output: Path | None = None, force: bool = False) -> DemoSet:
+    """Plan the recipe's scenes with its hidden ``truth`` weights and save them as demos.
+
+    An existing file is replaced only when ``make-demos`` made it and it is unchanged since
+    (a hidden ``.NAME.torchikkt.json`` records its SHA-256), or with ``force``.
+
+    Raises:
+        OutputPathError: the destination cannot be written, or holds a file torchikkt did
+            not make and ``force`` is False.
+    """
     from .plan import make_demos
 
+    path = Path(output or recipe.resolve(recipe.demos or f"data/{recipe.name}/demos.npz"))
+    check_output_file(path)
+    check_overwrite(path, force)
     horizon, n = recipe_sizes(recipe)
     x0, y = scene_tensors(recipe, n, "demo_scenes")
     problem = build_problem(recipe, horizon, n, y.shape[1])
@@ -232,25 +361,52 @@ def run_make_demos(recipe: Recipe, output: Path | None = None) -> DemoSet:
         return_result=False,
     )
     assert isinstance(demos, DemoSet)
-    path = output or recipe.resolve(recipe.demos or f"data/{recipe.name}/demos.npz")
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    path.parent.mkdir(parents=True, exist_ok=True)
     demos.save(path)
+    mark_made(path, f"torchikkt make-demos (recipe {recipe.name})")
     return demos
 
 
-def run_plan(recipe: Recipe, cost_path: Path | None = None, output: Path | None = None) -> dict:
-    """Plan the recipe's scenes with the fitted cost; write trajectories, report, plot."""
-    from .plan import PlanOptions, plan
+def plan_options(recipe: Recipe):
+    """The recipe's ``plan`` section as :class:`~torchikkt.plan.PlanOptions`, each value
+    checked against the option's type first (a string tolerance names the key)."""
+    import dataclasses as dc
 
-    out = output or recipe.output_dir
+    from .plan import PlanOptions
+
+    hints = typing.get_type_hints(PlanOptions)
+    known = {f.name for f in dc.fields(PlanOptions)}
+    values = {
+        k: check_value(v, hints[k], f"{recipe.name}: plan.{k}") if k in known else v
+        for k, v in recipe.plan.items()
+    }
+    return PlanOptions.from_dict(values)
+
+
+def run_plan(recipe: Recipe, cost_path: Path | None = None, output: Path | None = None) -> dict:
+    """Plan the recipe's scenes with the fitted cost; write trajectories, report, plot.
+
+    Raises:
+        OutputPathError: the output folder cannot be written or another run holds it.
+    """
+    out = check_output_dir(output or recipe.output_dir)
+    opts = plan_options(recipe)
+    with output_lock(out):
+        return _run_plan(recipe, cost_path, out, opts)
+
+
+def _run_plan(recipe: Recipe, cost_path: Path | None, out: Path, opts) -> dict:
+    from .plan import plan
+
     demos = load_demos(recipe) if recipe.demos else None
     horizon, n = (demos.T, demos.n) if demos is not None else recipe_sizes(recipe)
     x0, y = scene_tensors(recipe, n)
+    if demos is not None:
+        _check_scene_width(recipe, y, demos.p, "scenes")
     problem = build_problem(recipe, horizon, n, y.shape[1])
     cost = load_cost(cost_path or out / "cost.npz", build_cost(recipe, problem))
     init = x0[:, None, :].expand(-1, horizon + 1, -1).clone()
-    res = plan(cost, problem, init, y, PlanOptions.from_dict(recipe.plan))
-    out.mkdir(parents=True, exist_ok=True)
+    res = plan(cost, problem, init, y, opts)
     files = {
         "trajectories": out / "plan.npz",
         "report": out / "plan.json",

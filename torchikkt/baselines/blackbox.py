@@ -30,15 +30,11 @@ import numpy as np
 import torch
 
 from ..costs.squared import SquaredFeatureCost
-from ..errors import ConfigError, IKKTError, ShapeError
+from ..errors import ConfigError, IKKTError, MissingDependencyError, ShapeError
 from ..plan import PlanOptions, plan
 from ..problem.problem import Problem
 
 __all__ = ["BlackBoxResult", "MissingDependencyError", "fit_blackbox"]
-
-
-class MissingDependencyError(IKKTError, ImportError):
-    """An optional dependency is not installed (the message says how to install it)."""
 
 
 def _import_cma():

@@ -36,6 +36,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
+from .._checks import as_int, require_finite
 from ..errors import ConfigError, ShapeError
 from ..problem.windows import WindowJacobian, window_index
 from .base import Cost
@@ -95,8 +96,15 @@ class KernelCost(Cost):
         centers = torch.as_tensor(centers).detach()
         if centers.ndim != 3 or centers.shape[1] < 2:
             raise ShapeError(f"centers must have shape (D, T+1, n), got {tuple(centers.shape)}")
+        order = as_int(order, "KernelCost order")
         if order < 0:
             raise ConfigError(f"order must be ≥ 0, got {order}")
+        require_finite(
+            centers,
+            "KernelCost centers (D, T+1, n)",
+            "kernel centres are demo windows and must be finite; repair or drop that demo",
+            axes=("demo", "step", "coordinate"),
+        )
         d_count, t1, n = centers.shape
         self.horizon, self.state_dim, self.order = t1 - 1, n, int(order)
         dtype = centers.dtype if centers.is_floating_point() else torch.float64
@@ -106,6 +114,7 @@ class KernelCost(Cost):
         scenes = torch.as_tensor(scenes).detach().to(centers)
         if scenes.ndim != 2 or scenes.shape[0] != d_count:
             raise ShapeError(f"scenes must have shape ({d_count}, p), got {tuple(scenes.shape)}")
+        require_finite(scenes, "KernelCost scenes (D, p)", axes=("demo", "entry"))
         self.use_scene = scene_width is not None
         if self.use_scene and scenes.shape[1] == 0:
             raise ConfigError("scene_width is given but the centers have no scenes (p = 0)")

@@ -11,6 +11,7 @@ import scipy.sparse as sp
 import torch
 from torch import nn
 
+from .._checks import as_int
 from ..errors import ConfigError
 from ..problem.problem import Problem
 from ..problem.terms import Term
@@ -47,8 +48,14 @@ class SquaredFeatureCost(Cost):
                 "a squared-feature cost needs at least one feature; for a cost of your own on "
                 "a problem without features, pass that module to KKTLoss / plan directly"
             )
-        self.horizon = int(horizon)
+        self.horizon = as_int(horizon, "SquaredFeatureCost horizon", minimum=1)
         names = [f.name for f in self.features]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ConfigError(
+                f"feature names must be unique (each has its own weight map), repeated: {dup}; "
+                f"give the features distinct name=... values"
+            )
         if isinstance(weights, Mapping) and "type" not in weights:
             unknown = sorted(set(weights) - set(names))
             if unknown:

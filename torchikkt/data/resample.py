@@ -43,7 +43,13 @@ import numpy as np
 import torch
 
 from ..demos import DemoSet
-from ..errors import ConfigError, DemoValidationError, IKKTError, NonFiniteError
+from ..errors import (
+    ConfigError,
+    DemoValidationError,
+    IKKTError,
+    MissingDependencyError,
+    NonFiniteError,
+)
 
 __all__ = [
     "RESAMPLE_MODES",
@@ -61,10 +67,6 @@ RESAMPLE_MODES = ("normalized", "time")
 """The values of the ``resample`` option."""
 
 _UNIFORM_RTOL = 1e-6
-
-
-class MissingDependencyError(IKKTError, ImportError):
-    """An optional dependency (an extra of the package) is not installed."""
 
 
 def natural_key(text: str) -> list:

@@ -415,7 +415,8 @@ def fit_gls(
                 break
         return rho, value(rho), done
 
-    fit_linear(cost, problem, x, y, tol=active_tol, check_minima=False)
+    # noisy demos are the input: no feasibility check
+    fit_linear(cost, problem, x, y, tol=active_tol, check_minima=False, check_feasibility=False)
     ikkt = np.maximum(cost.parameter_vector().numpy(), 0.0)
     # the inverse KKT fit itself is the fallback when both fixed points are degenerate
     rho_k = ikkt / max(float((A_np @ ikkt).sum()), 1e-300)

@@ -130,6 +130,7 @@ class KKTLoss(nn.Module):
     Raises:
         ConfigError: an unknown ``reduction``.
         ShapeError: demos or scenes that do not fit the problem.
+        NonFiniteError: NaN / inf in the demos (a NaN loss would train nothing).
 
     Call ``loss(cost)`` with the held demos, or ``loss(cost, x, y)`` for a new batch.
     ``cost`` is any module or callable ``cost(x, y) -> (B,)``; one with a ``gradient(x, y,
@@ -171,6 +172,7 @@ class KKTLoss(nn.Module):
         their active sets are computed on the next call)."""
         y = x.new_zeros(x.shape[0], 0) if y is None else y
         self.problem.check_inputs(x, y)
+        self.problem.check_finite(x, y)
         self.x, self.y = x.detach(), y.detach()
         self._cache = None
 
@@ -264,6 +266,7 @@ class KKTLoss(nn.Module):
         else:
             y = x.new_zeros(x.shape[0], 0) if y is None else y
             self.problem.check_inputs(x, y)
+            self.problem.check_finite(x, y)
             sets, projs = self._prepare(x, y)
         live, feas = None, x.new_zeros(x.shape[0])
         if self.problem.constraint_parameters():

@@ -92,6 +92,8 @@ def fit_nonlinear(
     max_iter: int = 200,
     seed: int = 0,
     relevance: float = 1e-6,
+    check_feasibility: bool = True,
+    feasibility_tol: float = 1e-6,
 ) -> FitResult:
     """Minimize the normalized KKT loss over all map parameters with L-BFGS and restarts.
 
@@ -110,10 +112,19 @@ def fit_nonlinear(
         max_iter: L-BFGS iterations per restart.
         seed: seed of the restarts.
         relevance: threshold of relevant features.
+        check_feasibility: check that the demos satisfy the constraints first (False: the
+            explicit opt-out); see :func:`~torchikkt.kkt.fit_linear`.
+        feasibility_tol: largest accepted constraint violation of the demos.
+
+    Raises:
+        NonFiniteError: NaN / inf in the demos.
+        ConstraintViolationError: a demo violates a constraint (see ``check_feasibility``).
+        QPSolveError: every restart failed.
     """
     start = time.perf_counter()
     y = x.new_zeros(x.shape[0], 0) if y is None else y
     x, y = x.to(torch.float64), y.to(torch.float64)
+    problem.check_demos(x, y, check_feasibility=check_feasibility, feasibility_tol=feasibility_tol)
     loss_fn = KKTLoss(problem, x, y, tol=tol, nonneg=nonneg)
     # With free multipliers the residual is linear in the slot weights: evaluate the
     # features once instead of on every L-BFGS evaluation. λ ≥ 0 needs the KKT loss itself.

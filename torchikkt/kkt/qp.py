@@ -188,6 +188,8 @@ def fit_linear(
     relevance: float = 1e-6,
     eps: float = 1e-10,
     check_minima: bool = True,
+    check_feasibility: bool = True,
+    feasibility_tol: float = 1e-6,
 ) -> FitResult:
     """Fit the linear weight maps of ``cost`` to demos exactly (the cost is updated in place).
 
@@ -209,12 +211,18 @@ def fit_linear(
         check_minima: check that every demo is an isolated minimum of the learned cost
             (:mod:`torchikkt.kkt.minima`; fills ``FitResult.curvature`` and warns with
             :class:`~torchikkt.kkt.minima.FlatCostWarning` where it is not).
+        check_feasibility: check first that every demo satisfies the constraints within
+            ``feasibility_tol`` (a KKT fit of infeasible demos is meaningless); False is the
+            explicit opt-out, e.g. for noisy demos fitted on purpose.
+        feasibility_tol: largest accepted ``|h|`` and ``max(g, 0)`` on the demos.
 
     Returns:
         :class:`FitResult`.
 
     Raises:
         QPSolveError: when PIQP fails or the solution does not pass its checks.
+        NonFiniteError: NaN / inf in the demos.
+        ConstraintViolationError: a demo violates a constraint (see ``check_feasibility``).
         DegenerateFeaturesError: when all feature gradients vanish on all demos.
         ConfigError: for a nonlinear map or a bad option.
     """
@@ -227,7 +235,7 @@ def fit_linear(
         raise ConfigError(f"sparsity must be None, 'l2' or 'lp', got {sparsity!r}")
     y = x.new_zeros(x.shape[0], 0) if y is None else y
     x, y = x.to(torch.float64), y.to(torch.float64)
-    problem.check_inputs(x, y)
+    problem.check_demos(x, y, check_feasibility=check_feasibility, feasibility_tol=feasibility_tol)
     A = cost.weight_matrix().tocsc()
     q_count = A.shape[1]
     jacobians: list = []

@@ -10,7 +10,7 @@ from typing import Any
 
 import torch
 
-from ..errors import ConfigError, IKKTError
+from ..errors import ConfigError, PlanNotConvergedError  # re-exported here (old place)
 from .backends import backend_names
 
 __all__ = [
@@ -27,10 +27,6 @@ STATUSES = ("converged", "max_iterations", "stalled")
 
 class PlanNotConvergedWarning(UserWarning):
     """:func:`plan` stopped before reaching its tolerances on some scene."""
-
-
-class PlanNotConvergedError(IKKTError, RuntimeError):
-    """Planning did not converge where a converged plan was required."""
 
 
 @dataclass(frozen=True)

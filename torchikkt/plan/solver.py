@@ -45,6 +45,7 @@ from typing import Any
 
 import torch
 
+from .._checks import require_finite
 from ..costs.base import Cost
 from ..errors import ConfigError, ShapeError
 from ..problem.problem import Problem
@@ -99,6 +100,18 @@ def _initial_trajectory(problem: Problem, x0: torch.Tensor) -> torch.Tensor:
     raise ShapeError(
         f"x0 must be start states (B, n) or initial trajectories (B, T+1, n), got {tuple(x0.shape)}"
     )
+
+
+def _check_cost_finite(cost) -> None:
+    """NaN / inf parameters would give NaN plans after a full run: refuse them up front."""
+    if not isinstance(cost, torch.nn.Module):
+        return
+    for name, t in list(cost.named_parameters()) + list(cost.named_buffers()):
+        require_finite(
+            t,
+            f"cost parameter {name!r}",
+            "the cost's parameters must be finite to plan; refit or reload the cost",
+        )
 
 
 class Planner:
@@ -175,7 +188,9 @@ class Planner:
             PlanNotConvergedWarning: when some scene did not converge (unless ``warn=False``).
 
         Raises:
-            ShapeError: for inputs that do not fit the problem.
+            ShapeError: for inputs that do not fit the problem (or a cost built for another
+                horizon).
+            NonFiniteError: NaN / inf in ``x0``, ``y`` or the cost's parameters.
             ConfigError: for multipliers of unknown constraints.
         """
         problem, opts = self.problem, self.options
@@ -196,6 +211,9 @@ class Planner:
             y = x.new_zeros(b, 0)
         y = torch.as_tensor(y).to(device=x.device, dtype=x.dtype).detach()
         problem.check_inputs(x, y)
+        problem.check_finite(x, y, what="plan start x0 / scenes")
+        _check_cost_finite(self.cost)
+        problem.check_cost(self.cost)
         model = _Model(self.cost, problem, opts, x, y, self._prepare(x, y))
         horizon, n = problem.horizon, problem.state_dim
 

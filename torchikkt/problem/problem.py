@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .._checks import as_int, require_finite
 from ..errors import ConfigError, ConstraintViolationError, ShapeError
 from .terms import Term, TermValue
 
@@ -63,11 +64,9 @@ class Problem:
         inequalities: Sequence[Term] = (),
         scene_dim: int | None = None,
     ) -> None:
-        if horizon < 1:
-            raise ConfigError(f"horizon T must be ≥ 1, got {horizon}")
-        self.horizon = int(horizon)
-        self.state_dim = int(state_dim)
-        self.scene_dim = scene_dim
+        self.horizon = as_int(horizon, "Problem horizon T", minimum=1)
+        self.state_dim = as_int(state_dim, "Problem state_dim n", minimum=1)
+        self.scene_dim = None if scene_dim is None else as_int(scene_dim, "Problem scene_dim p")
         self.features = list(features)
         self.equalities = list(equalities)
         self.inequalities = list(inequalities)
@@ -81,6 +80,19 @@ class Problem:
         for t in self.terms:
             t.output_dim(self.state_dim)
             t.steps(self.horizon)
+        if self.scene_dim is not None:
+            self.check_scene_slices(self.scene_dim)
+
+    def check_scene_slices(self, p: int) -> None:
+        """Raise :class:`ShapeError` when a term reads entries of ``y`` beyond ``p``."""
+        for t in self.terms:
+            for start, stop in t.scene_slices():
+                if stop > p or start < 0:
+                    raise ShapeError(
+                        f"term {t.name!r} reads y[{start}:{stop}] but the scenes have p={p} "
+                        f"entries (y[0:{p}]); fix the term's y_slice or give scene vectors "
+                        f"with at least {stop} entries"
+                    )
 
     @property
     def terms(self) -> list[Term]:
@@ -116,6 +128,8 @@ class Problem:
             raise ShapeError(f"expected scenes y of shape ({x.shape[0]}, p), got {tuple(y.shape)}")
         if self.scene_dim is not None and y.shape[1] != self.scene_dim:
             raise ShapeError(f"expected scenes with p={self.scene_dim} entries, got {y.shape[1]}")
+        if self.scene_dim is None:
+            self.check_scene_slices(y.shape[1])
 
     def evaluate_features(
         self, x: torch.Tensor, y: torch.Tensor, *, jacobian: bool = True
@@ -134,6 +148,51 @@ class Problem:
             [g.evaluate(x, y, jacobian=jacobian) for g in self.inequalities],
         )
 
+    def check_finite(self, x: torch.Tensor, y: torch.Tensor, what: str = "demos") -> None:
+        """Raise :class:`NonFiniteError` when ``x (B, T+1, n)`` or ``y (B, p)`` hold NaN/inf.
+
+        The message names the trajectory, the step and the coordinate of the first one.
+        """
+        require_finite(
+            x,
+            f"{what} x (B, T+1, n)",
+            "NaN/inf states would make every fit, loss and plan NaN; repair or drop "
+            "that trajectory (DemoSet.load and `torchikkt data inspect` check files)",
+            axes=("trajectory", "step", "coordinate"),
+        )
+        require_finite(
+            y,
+            f"{what} y (B, p)",
+            "repair or drop the scene vector",
+            axes=("trajectory", "entry"),
+        )
+
+    def check_demos(
+        self,
+        x: torch.Tensor,
+        y: torch.Tensor,
+        *,
+        check_feasibility: bool = True,
+        feasibility_tol: float = 1e-6,
+        names: Sequence[str] | None = None,
+    ) -> None:
+        """The checks of a fit's demos: shapes, at least one demo, finite values and (unless
+        ``check_feasibility`` is False) the constraints within ``feasibility_tol``.
+
+        Raises:
+            ShapeError: wrong shapes or no demo.
+            NonFiniteError: NaN / inf in ``x`` or ``y``.
+            ConstraintViolationError: a demo violates a constraint (the worst one is named).
+        """
+        self.check_inputs(x, y)
+        if x.shape[0] == 0:
+            raise ShapeError(
+                "no demonstrations (x has D=0 trajectories); a fit needs at least one demo"
+            )
+        self.check_finite(x, y)
+        if check_feasibility and self.has_constraints:
+            self.check_feasible(x, y, tol=feasibility_tol, names=names)
+
     def check_feasible(
         self,
         x: torch.Tensor,
@@ -143,21 +202,28 @@ class Problem:
     ) -> None:
         """Raise :class:`ConstraintViolationError` when a demo violates a constraint.
 
-        The message names the demo, the constraint, the step and the amount.
+        The message names the worst violation: the demo, the constraint, the step and
+        the amount.
         """
         cons = self.evaluate_constraints(x, y, jacobian=False)
+        worst = None  # (amount, kind, term value, demo, slot)
         for kind, vals in (("equality", cons.equalities), ("inequality", cons.inequalities)):
             for v in vals:
                 amount = v.values.abs() if kind == "equality" else v.values.clamp(min=0)
                 if amount.numel() == 0:
                     continue
                 per = amount.amax(dim=2)  # (B, R)
-                worst = per.max()
-                if worst > tol:
+                top = float(per.max())
+                if top > tol and (worst is None or top > worst[0]):
                     b, r = divmod(int(per.argmax()), per.shape[1])
-                    who = f"demo {b}" + (f" ({names[b]})" if names else "")
-                    raise ConstraintViolationError(
-                        f"{who} violates {kind} constraint {v.term.name!r} at step "
-                        f"{int(v.steps[r])} by {float(worst):.3g} (tolerance {tol:g}); demos must "
-                        f"satisfy the constraints: fix the demo or the constraint, or raise tol"
-                    )
+                    worst = (top, kind, v, b, r)
+        if worst is not None:
+            top, kind, v, b, r = worst
+            who = f"demo {b}" + (f" ({names[b]})" if names else "")
+            raise ConstraintViolationError(
+                f"{who} violates {kind} constraint {v.term.name!r} at step "
+                f"{int(v.steps[r])} by {top:.3g} (the worst violation; tolerance {tol:g}); "
+                f"demos must satisfy the constraints: fix the demo or the constraint, raise "
+                f"the tolerance (feasibility_tol), or pass check_feasibility=False to fit "
+                f"(fit.check_feasibility: false in a recipe) to fit anyway"
+            )

@@ -8,6 +8,7 @@ from __future__ import annotations
 import inspect
 from collections.abc import Callable, Mapping
 
+from .._checks import as_int
 from ..errors import ConfigError
 from .terms import Acceleration, FinalState, Linear, StateTarget, Term, Velocity
 
@@ -19,7 +20,7 @@ def _state_target(cls):
                 f"{cls.__name__} {name!r}: give exactly one of 'target' (fixed values) or "
                 f"'y_slice' ([start, stop] of the scene vector y)"
             )
-        tgt = tuple(int(v) for v in y_slice) if y_slice is not None else target
+        tgt = _y_slice(y_slice, f"{cls.__name__} {name!r}") if y_slice is not None else target
         kwargs = {"indices": indices, "target": tgt, "scale": scale}
         if name is not None:
             kwargs["name"] = name
@@ -32,6 +33,17 @@ def _state_target(cls):
         return cls(**kwargs)
 
     return build
+
+
+def _y_slice(value, where: str) -> tuple[int, int]:
+    if not isinstance(value, (list, tuple)) or len(value) != 2:
+        raise ConfigError(f"{where}: y_slice must be [start, stop] (two integers), got {value!r}")
+    start, stop = (as_int(v, f"{where}: y_slice") for v in value)
+    if not 0 <= start < stop:
+        raise ConfigError(
+            f"{where}: y_slice [{start}, {stop}] is empty or negative; give 0 <= start < stop"
+        )
+    return start, stop
 
 
 TERM_TYPES: dict[str, Callable[..., Term]] = {

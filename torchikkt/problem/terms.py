@@ -17,6 +17,7 @@ from typing import cast
 import torch
 from torch.func import hessian, vmap
 
+from .._checks import as_int
 from ..errors import ConfigError, ShapeError
 from .windows import WindowJacobian, evaluate_windows
 
@@ -46,15 +47,19 @@ def resolve_times(times: Times, horizon: int) -> torch.Tensor:
         raise ConfigError(f"times must be 'all', 'final', an int or a list of ints, got {times!r}")
     if isinstance(times, slice):
         return torch.arange(1, horizon + 1)[times]
-    items = [times] if isinstance(times, int) else list(times)
+    if hasattr(times, "tolist"):  # numpy / torch arrays and scalars
+        times = times.tolist()
+    items = list(times) if isinstance(times, (Sequence, range)) else [times]
     steps = []
-    for s in items:
-        s = int(s)
+    for given in items:
+        s = as_int(given, "times (a time step)")
         s = horizon + 1 + s if s < 0 else s
         if not 1 <= s <= horizon:
             raise ConfigError(
-                f"time step {s} is outside 1..{horizon}; steps count from 1 (x_0 is fixed) "
-                f"and -1 means the final step T"
+                f"time step {given} is outside 1..{horizon}"
+                + (f" (it counts from the end: {given} is step {s})" if s != given else "")
+                + f"; steps count from 1 (x_0 is fixed), -1 is the final step T and "
+                f"-{horizon} the first; give a step in 1..{horizon} or -{horizon}..-1"
             )
         steps.append(s)
     return torch.tensor(sorted(set(steps)), dtype=torch.long)
@@ -87,10 +92,13 @@ class Term:
             cls.affine = False
 
     def __init__(self, name: str, *, order: int, dim: int | None, times: Times = "all") -> None:
+        if not isinstance(name, str) or not name:
+            raise ConfigError(f"a term name must be a non-empty string, got {name!r}")
+        order = as_int(order, f"{name}: window order")
         if order < 0:
             raise ConfigError(f"{name}: window order must be ≥ 0, got {order}")
         self.name = name
-        self.order = int(order)
+        self.order = order
         self.dim = dim
         self.times = times
 
@@ -129,6 +137,23 @@ class Term:
             return [p for p in torch.nn.Module.parameters(self) if p.requires_grad]
         return []
 
+    def scene_slices(self) -> list[tuple[int, int]]:
+        """The ``(start, stop)`` slices of the scene vector ``y`` the term reads.
+
+        :class:`Problem` checks them against ``p``, so a slice beyond ``y`` is an error
+        instead of a silently broadcast column. The default finds a ``y_slice`` tuple and
+        attributes with integer ``start`` / ``stop`` that are scene slices (such as
+        :class:`~torchikkt.robot.SceneSlice`); override it when a term reads ``y`` otherwise.
+        """
+        out = []
+        ys = getattr(self, "y_slice", None)
+        if isinstance(ys, tuple) and len(ys) == 2:
+            out.append((int(ys[0]), int(ys[1])))
+        for value in vars(self).values():
+            if type(value).__name__ == "SceneSlice":
+                out.append((int(value.start), int(value.stop)))
+        return out
+
     def evaluate(self, x: torch.Tensor, y: torch.Tensor, *, jacobian: bool = True) -> TermValue:
         """Evaluate on a batch of trajectories.
 
@@ -141,9 +166,14 @@ class Term:
             A :class:`TermValue` with values ``(B, R, m)``.
         """
         steps = self.steps(x.shape[1] - 1)
-        values, jac = evaluate_windows(
-            self.window, x, y, steps, self.order, self.output_dim(x.shape[2]), jacobian=jacobian
-        )
+        try:
+            values, jac = evaluate_windows(
+                self.window, x, y, steps, self.order, self.output_dim(x.shape[2]), jacobian=jacobian
+            )
+        except ShapeError as err:
+            if f"{self.name!r}" in str(err):
+                raise
+            raise ShapeError(f"term {self.name!r} ({type(self).__name__}): {err}") from None
         return TermValue(self, steps, values, jac)
 
     def window_hessian(

@@ -79,7 +79,7 @@ def _fit(setup: DemoSetup, variant: str, xn: torch.Tensor) -> SquaredFeatureCost
     if variant == "gls":
         fit_gls(cost, setup.problem, xn, setup.y)
     else:
-        fit_linear(cost, setup.problem, xn, setup.y)
+        fit_linear(cost, setup.problem, xn, setup.y, check_feasibility=False)  # noisy on purpose
     return cost
 
 

@@ -39,13 +39,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..errors import IKKTError
+from ..errors import RobotModelError
 
 _MODELS = Path(__file__).resolve().parent / "models"
-
-
-class RobotModelError(IKKTError, ValueError):
-    """A robot model cannot be loaded or is used with a wrong link, joint or joint vector."""
 
 
 def shipped_urdf(name: str) -> Path:
@@ -175,6 +171,70 @@ def _skew(a: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
 
 
+def _check_tree(root: ET.Element, where: str) -> None:
+    """Check that the URDF's joints form one tree over its links.
+
+    Raises:
+        RobotModelError: a joint names a missing link, a link has two parents, the
+            links do not have exactly one root, a cycle (attached or detached), or a
+            joint limit with ``lower > upper``.
+    """
+    links = [str(el.get("name")) for el in root.findall("link")]
+    known = set(links)
+    parent: dict[str, str] = {}
+    for j in root.findall("joint"):
+        name = j.get("name")
+        ends = {}
+        for tag in ("parent", "child"):
+            el = j.find(tag)
+            link = None if el is None else el.get("link")
+            if link is None:
+                raise RobotModelError(
+                    f"{where}: joint {name!r} has no <{tag} link=...>; every joint needs a "
+                    f"parent and a child link"
+                )
+            if link not in known:
+                raise RobotModelError(
+                    f"{where}: joint {name!r} names {tag} link {link!r}, which is not a "
+                    f"<link> of the file (links: {', '.join(str(n) for n in links)}); add the "
+                    f"link or fix the joint"
+                )
+            ends[tag] = link
+        if ends["child"] in parent:
+            raise RobotModelError(
+                f"{where}: link {ends['child']!r} has two parent joints; a URDF is a tree"
+            )
+        parent[ends["child"]] = ends["parent"]
+        lim = j.find("limit")
+        if lim is not None and j.get("type") != "continuous":
+            try:
+                lo, hi = float(lim.get("lower", "0")), float(lim.get("upper", "0"))
+            except ValueError as e:
+                raise RobotModelError(f"{where}: joint {name!r}: bad limit ({e})") from e
+            if lo > hi:
+                raise RobotModelError(
+                    f"{where}: joint {name!r} has limit lower={lo:g} > upper={hi:g}; swap them"
+                )
+    for start in links:  # walk up from every link: a revisit is a cycle
+        seen = [start]
+        link = start
+        while link in parent:
+            link = parent[link]
+            if link in seen:
+                cycle = seen[seen.index(link) :] + [link]
+                raise RobotModelError(
+                    f"{where}: the joints form a cycle {' -> '.join(reversed(cycle))}; a URDF "
+                    f"is a tree: remove one joint of the cycle"
+                )
+            seen.append(link)
+    roots = [n for n in links if n not in parent]
+    if len(roots) != 1:
+        raise RobotModelError(
+            f"{where}: a URDF needs exactly one root link (a link no joint has as child), "
+            f"found {roots or 'none'}; connect the extra roots with joints"
+        )
+
+
 class Robot:
     """A kinematic tree loaded from a URDF.
 
@@ -189,7 +249,8 @@ class Robot:
             mesh that cannot be loaded never fails the model).
 
     Raises:
-        RobotModelError: missing file, malformed URDF, several root links, or an
+        RobotModelError: missing file, malformed URDF, not a tree (several root links,
+            a cycle, a joint to a missing link), a joint limit with lower > upper, or an
             unsupported joint type (floating, planar).
 
     Example:
@@ -259,6 +320,7 @@ class Robot:
                 f"{where} is not a URDF: expected a <robot> element with at least one <link>, "
                 f"got <{root.tag}>"
             )
+        _check_tree(root, where)  # before yourdfpy, which fails obscurely or hangs otherwise
         kwargs = dict(build_scene_graph=True, filename_handler=handler, mesh_dir=str(base_dir))
         try:
             try:

@@ -97,7 +97,95 @@ def _cli_class():
                     raise
                 raise cause from None
 
+        def _run_subcommand(self, subcommand: str) -> None:
+            # A run that fails before it wrote anything of its own leaves no version_N folder.
+            log_dir = _log_dir(self.trainer)
+            existed = log_dir is not None and log_dir.exists()
+            try:
+                super()._run_subcommand(subcommand)
+            except BaseException:
+                if log_dir is not None and not existed:
+                    _remove_if_empty_run(log_dir)
+                raise
+
     return IKKTLightningCLI
+
+
+def _log_dir(trainer) -> Path | None:
+    logger = getattr(trainer, "logger", None)
+    try:
+        d = getattr(logger, "log_dir", None) if logger is not None else None
+    except Exception:  # a logger that cannot tell yet
+        return None
+    return Path(d) if d else None
+
+
+# What Lightning / LightningCLI write into a run folder before any training happened.
+_BOOKKEEPING = {"config.yaml", "hparams.yaml", "metrics.csv"}
+
+
+def _remove_if_empty_run(log_dir: Path) -> None:
+    """Remove ``log_dir`` when it holds only bookkeeping files (no checkpoint, no metrics)."""
+    import shutil
+
+    if not log_dir.is_dir():
+        return
+    for f in log_dir.rglob("*"):
+        if f.is_file() and (f.name not in _BOOKKEEPING or f.name == "metrics.csv" and _has_rows(f)):
+            return
+    shutil.rmtree(log_dir, ignore_errors=True)
+
+
+def _has_rows(path: Path) -> bool:
+    try:
+        return len(path.read_text().splitlines()) > 1
+    except OSError:
+        return True
+
+
+def _ckpt_path(args: list[str]) -> str | None:
+    for i, arg in enumerate(args):
+        if arg == "--ckpt_path" and i + 1 < len(args):
+            return args[i + 1]
+        if arg.startswith("--ckpt_path="):
+            return arg.split("=", 1)[1]
+    return None
+
+
+def check_checkpoint(path: str) -> None:
+    """Check that ``--ckpt_path`` names a readable Lightning checkpoint before training.
+
+    A checkpoint (``torch.save``) is a zip archive; a truncated or text file fails here with
+    one line instead of a traceback from deep inside ``torch.load`` after the set-up.
+    ``"last"``, ``"best"`` and ``"hpc"`` are Lightning's own names and pass through.
+
+    Raises:
+        InputFileError: no such file (or a folder).
+        SchemaError: not a zip archive, or a damaged one.
+    """
+    import zipfile
+
+    from ..errors import InputFileError, SchemaError
+
+    if path in ("last", "best", "hpc", "registry"):
+        return
+    p = Path(path)
+    if not p.is_file():
+        what = "is a folder" if p.is_dir() else "does not exist"
+        raise InputFileError(
+            f"--ckpt_path {path}: {what}; give a .ckpt file written by a Lightning run "
+            f"(runs/NAME/version_N/checkpoints/last.ckpt)"
+        )
+    try:
+        with zipfile.ZipFile(p) as z:
+            bad = z.testzip()
+    except (zipfile.BadZipFile, OSError, EOFError) as err:
+        raise SchemaError(
+            f"--ckpt_path {path}: not a Lightning checkpoint ({err}); it is truncated or of "
+            f"another kind: give a .ckpt file written by a Lightning run"
+        ) from None
+    if bad is not None:
+        raise SchemaError(f"--ckpt_path {path}: a damaged checkpoint (member {bad!r})")
 
 
 def _ikkt_cause(err: BaseException | None, kind: type) -> BaseException | None:
@@ -160,6 +248,9 @@ def main(argv: list[str] | None = None) -> None:
         args = ["fit", *args]
     args = output_overrides(args)
     try:
+        ckpt = _ckpt_path(args)
+        if ckpt is not None:
+            check_checkpoint(ckpt)
         _cli_class()(
             KKTModule,
             DemoDataModule,
@@ -170,8 +261,14 @@ def main(argv: list[str] | None = None) -> None:
             save_config_kwargs={"overwrite": True},
             args=args,
         )
-    except (IKKTError, FileNotFoundError) as err:
-        print(f"torchikkt {args[0]}: error: {err}", file=sys.stderr)
+    except (IKKTError, OSError) as err:
+        import os
+
+        if os.environ.get("TORCHIKKT_TRACEBACK"):
+            raise
+        from ..errors import one_line_error
+
+        print(one_line_error(f"torchikkt {args[0]}", err), file=sys.stderr)
         raise SystemExit(2) from None
 
 

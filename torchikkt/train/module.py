@@ -28,7 +28,9 @@ summary.
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 import time
 import warnings
 from pathlib import Path
@@ -40,11 +42,11 @@ import torch
 from ..config import (
     FitSection,
     ProblemSection,
-    _from_dict,
     build_problem,
     build_weighted_cost,
     fit_options,
     load_problem_section,
+    problem_section,
     truth_rel_error,
     truth_weights,
 )
@@ -134,10 +136,18 @@ class KKTModule(pl.LightningModule):
         if (problem is None) == (problem_file is None):
             raise ConfigError("give exactly one of model.problem and model.problem_file")
         spec = load_problem_section(problem_file) if problem_file is not None else problem
-        if isinstance(spec, dict):
-            spec = _from_dict(ProblemSection, spec, "model.problem")
         assert spec is not None  # one of problem / problem_file was given
-        self.spec: ProblemSection = spec
+        raw = dataclasses.asdict(spec) if isinstance(spec, ProblemSection) else spec
+        self.spec: ProblemSection = problem_section(raw, "model.problem")  # recipes' schema
+        for key, value, ok, expected in (
+            ("tol", tol, tol > 0, "> 0"),
+            ("lr", lr, lr > 0, "> 0 (the Adam step size)"),
+            ("weight_decay", weight_decay, weight_decay >= 0, ">= 0"),
+        ):
+            if not ok or not math.isfinite(value):
+                raise ConfigError(
+                    f"model.init_args.{key}: expected a number {expected}, got {value}"
+                )
         self.tol, self.nonneg = float(tol), bool(nonneg)
         self.lr, self.weight_decay = float(lr), float(weight_decay)
         self.evaluate_plans = bool(evaluate_plans)
@@ -182,7 +192,9 @@ class KKTModule(pl.LightningModule):
         self.train_demos = train
         self.val_demos = val.to(torch.float64) if val is not None else None
         self.problem = self.build_problem(train)
-        self.problem.check_feasible(train.x, train.y, tol=max(self.tol, 1e-6), names=train.names)
+        self.problem.check_demos(
+            train.x, train.y, feasibility_tol=max(self.tol, 1e-6), names=train.names
+        )
         self.cost = self.build_cost(self.problem, train)
         self._initial_cost_state = {k: v.clone() for k, v in self.cost.state_dict().items()}
 
@@ -682,7 +694,16 @@ class KernelCostModule(KKTModule):
         plots: bool = True,
     ) -> None:
         super().__init__(
-            problem, problem_file, tol, nonneg, 0.0, 0.0, evaluate_plans, plan_options, plots
+            # lr is unused (the kernel fit is exact); the default passes the lr > 0 check
+            problem,
+            problem_file,
+            tol,
+            nonneg,
+            1e-2,
+            0.0,
+            evaluate_plans,
+            plan_options,
+            plots,
         )
         if criterion not in ("trajectory", "kkt"):
             raise ConfigError(f"criterion must be 'trajectory' or 'kkt', got {criterion!r}")
