@@ -30,7 +30,7 @@ from .errors import OutputPathError
 # Temporary files being written now; the SIGTERM handler removes them.
 _ACTIVE: set[str] = set()
 # Name of a temporary sibling: .NAME.PID.HEX.tmp (older versions wrote .NAME.HEX.tmp).
-_TMP = re.compile(r"^\.(?P<name>.+)\.(?:(?P<pid>\d+)\.)?[0-9a-f]{12}\.tmp$")
+_TMP = re.compile(r"^\.(?P<name>.+?)\.(?:(?P<pid>\d+)\.)?[0-9a-f]{12}\.tmp$")
 # A temporary file without a pid older than this is taken to be stale.
 _STALE_SECONDS = 3600.0
 
@@ -231,12 +231,14 @@ LOCK_NAME = ".torchikkt.lock"
 def output_lock(directory: str | os.PathLike[str]) -> Iterator[Path]:
     """Hold ``DIRECTORY/.torchikkt.lock`` while a run writes into ``directory``.
 
-    A lock left by a process that no longer runs is taken over.
+    A lock left by a process that no longer runs is taken over. A folder created here is
+    removed again when the run wrote nothing into it.
 
     Raises:
         OutputPathError: another live process holds the folder.
     """
     d = check_output_dir(directory)
+    created = not d.exists()
     d.mkdir(parents=True, exist_ok=True)
     lock = d / LOCK_NAME
     info = json.dumps({"pid": os.getpid(), "started": time.time()})
@@ -267,6 +269,9 @@ def output_lock(directory: str | os.PathLike[str]) -> Iterator[Path]:
     finally:
         with contextlib.suppress(FileNotFoundError):
             lock.unlink()
+        if created:  # a failed run leaves no empty folder behind
+            with contextlib.suppress(OSError):
+                d.rmdir()  # only succeeds when empty
 
 
 # ------------------------------------------------------------------------------------------

@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import math
 import time
-import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, cast
@@ -458,8 +457,6 @@ def cross_validate_width(
 def _plan_error(cost: KernelCost, problem: Problem, x, y, options) -> float:
     opts = {"warn": False, **dict(options or {})}
     init = cost.initial_guess(x[:, 0], y)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        res = plan(cost, problem, init, y, opts)
+    res = plan(cost, problem, init, y, opts)  # warn=False: a failed width just scores badly
     err = (res.x - x).pow(2).sum(-1).mean().sqrt()
     return float(err) if torch.isfinite(err) else math.inf

@@ -24,6 +24,7 @@ import scipy.optimize
 import torch
 
 from ..costs.squared import SquaredFeatureCost
+from ..errors import ConfigError
 from ..problem.problem import Problem
 from ..problem.terms import Acceleration, Linear, StateTarget, Term, Velocity
 from .banded import BlockBandedMatrix
@@ -61,7 +62,7 @@ def arm_problem(
         ``cost, problem, x0 (B, n), y (B, n + 3)``.
     """
     if n < 3:
-        raise ValueError("arm_problem needs n ≥ 3")
+        raise ConfigError(f"arm_problem needs n ≥ 3, got n={n}")
     gen = torch.Generator().manual_seed(seed)
     features: list[Term] = [
         Acceleration(),
@@ -226,7 +227,7 @@ def scipy_plan(
                 }
             )
     else:
-        raise ValueError(f"callbacks must be 'auto', 'quadratic' or 'torch', got {callbacks!r}")
+        raise ConfigError(f"callbacks must be 'auto', 'quadratic' or 'torch', got {callbacks!r}")
     if options is None:
         options = (
             {"maxiter": 3000, "ftol": 1e-12}
@@ -234,8 +235,9 @@ def scipy_plan(
             else {"maxiter": 5000, "gtol": 1e-12, "xtol": 1e-14}
         )
     start, cpu = time.perf_counter(), time.process_time()
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
+    with warnings.catch_warnings():  # scipy's own chatter about its iterations only
+        warnings.filterwarnings("ignore", category=scipy.optimize.OptimizeWarning)
+        warnings.filterwarnings("ignore", category=RuntimeWarning, module=r"scipy\.")
         res = scipy.optimize.minimize(
             fun, z0, jac=True, method=method, constraints=constraints, options=options
         )

@@ -9,6 +9,7 @@ import torch
 
 from ..costs.base import Cost
 from ..demos import DemoSet
+from ..errors import ConfigError
 from ..problem.problem import Problem
 from .solver import PlanNotConvergedError, PlanOptions, PlanResult, plan
 
@@ -55,10 +56,13 @@ def make_demos(
 
     Raises:
         PlanNotConvergedError: a scene did not converge and ``allow_unconverged`` is False.
-        ValueError: for a negative ``noise_std``.
+        ConfigError: for a negative ``noise_std`` (a ``ValueError``).
     """
-    if noise_std < 0:
-        raise ValueError(f"noise_std must be ≥ 0, got {noise_std}")
+    if not noise_std >= 0:  # also rejects NaN
+        raise ConfigError(
+            f"noise_std must be a number ≥ 0 (the standard deviation of the demo noise), got "
+            f"{noise_std}"
+        )
     opts = PlanOptions.coerce(options)
     if not allow_unconverged:
         # the error below replaces the warning

@@ -65,7 +65,7 @@ def build_term(spec: dict, where: str = "term") -> Term:
     if not isinstance(spec, dict) or "type" not in spec:
         raise ConfigError(f"{where}: expected a mapping with a 'type' key, got {spec!r}")
     kind = spec["type"]
-    if kind not in TERM_TYPES:
+    if not isinstance(kind, str) or kind not in TERM_TYPES:
         raise ConfigError(f"{where}: unknown term type {kind!r}; known: {sorted(TERM_TYPES)}")
     factory = TERM_TYPES[kind]
     kwargs = {k: v for k, v in spec.items() if k != "type"}

@@ -249,7 +249,10 @@ class _Selecting(Term):
         if self.indices is not None:
             bad = [i for i in self.indices if not -n <= i < n]
             if bad:
-                raise ShapeError(f"{self.name}: state indices {bad} out of range for n={n}")
+                raise ShapeError(
+                    f"term {self.name!r}: state indices {bad} out of range for n={n}; give "
+                    f"indices in 0..{n - 1} (or -{n}..-1)"
+                )
             return len(self.indices)
         return n
 
@@ -337,7 +340,7 @@ class StateTarget(_Selecting):
             size = self.target.numel()
         if size != m:
             raise ShapeError(
-                f"{self.name}: the target has {size} entries but the term selects {m} state "
+                f"term {self.name!r}: the target has {size} entries but the term selects {m} state "
                 f"coordinates; make them match (indices or target / y slice)"
             )
         return m
@@ -382,7 +385,7 @@ class Linear(Term):
     def output_dim(self, n: int) -> int:
         if self.C.shape[1] != (self.order + 1) * n:
             raise ShapeError(
-                f"{self.name}: C has {self.C.shape[1]} columns, expected (k+1)*n = "
+                f"term {self.name!r}: C has {self.C.shape[1]} columns, expected (k+1)*n = "
                 f"{(self.order + 1) * n} for order {self.order} and n={n}"
             )
         return self.C.shape[0]

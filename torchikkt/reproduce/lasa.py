@@ -42,7 +42,6 @@ from __future__ import annotations
 
 import io
 import time
-import warnings
 from collections.abc import Sequence
 from contextlib import redirect_stdout
 from pathlib import Path
@@ -209,8 +208,7 @@ def plan_lasa(
     goal = torch.as_tensor(goal, dtype=torch.float64)
     y = torch.cat([start, goal], dim=1)
     options = PlanOptions(exact_polish_hessian=False, warn=False)
-    with warnings.catch_warnings(), redirect_stdout(io.StringIO()):
-        warnings.simplefilter("ignore")
+    with redirect_stdout(io.StringIO()):
         result = plan(cost, problem, start, y, options)
     return result.x.detach()
 

@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import math
 import time
-import warnings
 
 import numpy as np
 import torch
@@ -64,9 +63,7 @@ def param_error(cost: SquaredFeatureCost, truth: SquaredFeatureCost) -> float:
 
 
 def _evaluate(setup: DemoSetup, cost: SquaredFeatureCost, init: torch.Tensor):
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        res = plan(cost, setup.problem, init, setup.y, _PLAN)
+    res = plan(cost, setup.problem, init, setup.y, _PLAN)  # warn=False: failures are counted
     dist = ee_distance(setup, res.x)[:, WINDOW[0] : WINDOW[1] + 1].min(dim=1).values
     ok = (dist <= SUCCESS_RADIUS) & torch.isfinite(dist)
     diff = (res.x - setup.x)[:, 1:]

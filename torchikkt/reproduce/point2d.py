@@ -30,11 +30,11 @@ split's scenes and the two steps).
 from __future__ import annotations
 
 import time
-import warnings
 
 import torch
 
 from ..costs import SquaredFeatureCost
+from ..errors import ConfigError, PlanNotConvergedError
 from ..kkt import fit_linear
 from ..plan import plan
 from ..problem import Acceleration, Linear, Problem, StateTarget, Term, Velocity
@@ -167,7 +167,7 @@ def teacher(setting: str = "mismatch") -> SquaredFeatureCost:
         The teacher cost.
     """
     if setting not in SETTINGS:
-        raise ValueError(f"setting must be one of {SETTINGS}, got {setting!r}")
+        raise ConfigError(f"setting must be one of {SETTINGS}, got {setting!r}")
     step2 = _Approach() if setting == "mismatch" else StateTarget("t_top", target=_TOP, times=[2])
     feats = [
         Acceleration("t_acceleration"),
@@ -191,7 +191,7 @@ def reference_motions(x0: torch.Tensor, y: torch.Tensor, setting: str = "mismatc
     """Plan the reference motions with the hidden :func:`teacher` under the contact constraints."""
     res = plan(teacher(setting), problem(), x0, y, _PLAN)
     if not res.all_converged:
-        raise RuntimeError(f"the reference motions did not converge: {res.status}")
+        raise PlanNotConvergedError(f"the reference motions did not converge: {res.status}")
     return res.x
 
 
@@ -215,9 +215,7 @@ def evaluate(x: torch.Tensor, ref: torch.Tensor, y: torch.Tensor) -> tuple[float
 
 
 def _plan_quiet(cost, prob, init, y) -> torch.Tensor:
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return plan(cost, prob, init, y, _PLAN).x
+    return plan(cost, prob, init, y, _PLAN).x  # _PLAN has warn=False
 
 
 def fit_feature_cost(x: torch.Tensor, y: torch.Tensor) -> SquaredFeatureCost:

@@ -30,11 +30,11 @@ of its peak; ``window_found`` means the peak lies in 25-30 and ``mass_in_window 
 from __future__ import annotations
 
 import time
-import warnings
 
 import torch
 
 from ..costs import SquaredFeatureCost
+from ..errors import PlanNotConvergedError
 from ..kkt import fit_linear, fit_nonlinear
 from ..plan import plan
 from ..problem import Acceleration, FinalState, Problem
@@ -116,7 +116,7 @@ class DemoSetup:
         res = plan(self.truth, self.problem, self.x0, self.y, _PLAN)
         self.plan_seconds = time.perf_counter() - t0
         if not res.all_converged:
-            raise RuntimeError(f"the ground-truth demos did not converge: {res.status}")
+            raise PlanNotConvergedError(f"the ground-truth demos did not converge: {res.status}")
         self.x = res.x
 
     def cost(self, target_map="direct") -> SquaredFeatureCost:
@@ -211,9 +211,7 @@ def fit_map(setup: DemoSetup, name: str, x=None, *, restarts: int = 8, seed: int
     if cost.linear:
         res = fit_linear(cost, setup.problem, x, setup.y)
     else:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            res = fit_nonlinear(cost, setup.problem, x, setup.y, restarts=restarts, seed=seed)
+        res = fit_nonlinear(cost, setup.problem, x, setup.y, restarts=restarts, seed=seed)
     prof = res.feature_weights["target"] / res.feature_weights["acceleration"][0]
     return cost, res, prof
 

@@ -33,7 +33,7 @@ def is_lightning_config(path: str | Path) -> bool:
 
     try:
         data = yaml.safe_load(Path(path).read_text())
-    except (OSError, yaml.YAMLError):
+    except (OSError, UnicodeDecodeError, yaml.YAMLError):
         return False
     return isinstance(data, dict) and bool({"model", "data", "trainer"} & set(data))
 

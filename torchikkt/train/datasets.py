@@ -12,7 +12,6 @@ planner's tolerance ``1e-9``), so the generation is deterministic for a seed.
 from __future__ import annotations
 
 import argparse
-import warnings
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +19,7 @@ import torch
 
 from ..costs.squared import SquaredFeatureCost
 from ..demos import DemoSet
+from ..errors import PlanNotConvergedError
 from ..problem import Problem, build_term
 
 __all__ = ["REACH2D", "make_reach2d", "reach2d_problem"]
@@ -102,18 +102,16 @@ def make_reach2d(count: int = 12, seed: int = 0, path: str | Path | None = None)
         The :class:`DemoSet` (``x (D, 21, 2)``, ``y (D, 2)``, field ``goal``).
 
     Raises:
-        RuntimeError: when the planner did not converge on some scene.
+        PlanNotConvergedError: when the planner did not converge on some scene.
     """
     from ..plan import plan
 
     problem = reach2d_problem()
     cost = _truth_cost(problem)
     x0, y = reach2d_scenes(count, seed)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        res = plan(cost, problem, x0, y)
+    res = plan(cost, problem, x0, y, {"warn": False})  # non-convergence raises below
     if not res.all_converged:
-        raise RuntimeError(f"planning the reach2d demos did not converge: {res.status}")
+        raise PlanNotConvergedError(f"planning the reach2d demos did not converge: {res.status}")
     demos = DemoSet(
         res.x.detach(),
         y,

@@ -32,7 +32,6 @@ import dataclasses
 import json
 import math
 import time
-import warnings
 from pathlib import Path
 from typing import Any, cast
 
@@ -349,10 +348,9 @@ class KKTModule(pl.LightningModule):
         cost = self.cost if cost is None else cost
         assert cost is not None and self.problem is not None  # built by setup_from()
         init = self.initial_guess(demos.x[:, 0], demos.y)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            with torch.no_grad():
-                return plan(cost, self.problem, init, demos.y, self.plan_options)
+        # plan_options has warn: False unless the recipe asks for the warnings
+        with torch.no_grad():
+            return plan(cost, self.problem, init, demos.y, self.plan_options)
 
     def baseline_cost(self) -> Cost | None:
         """The cost to compare plans with (the initial cost), or ``None``."""
