@@ -258,7 +258,7 @@ api("function-wrong-dim", E.ShapeError, "'f'", "dim=3")(
 api("linear-wrong-columns", E.ShapeError, "'lin'", "columns")(
     lambda c: Problem(5, 2, [Linear("lin", C=[[1.0, 0.0, 0.0]])])
 )
-api("no-features", E.ConfigError, "at least one cost feature")(lambda c: Problem(5, 2, []))
+api("cost-no-features", E.ConfigError, "at least one feature")(lambda c: SquaredFeatureCost([], 5))
 
 # term dicts (recipes and Lightning share build_term)
 api("term-unknown-type", E.ConfigError, "problem.features[0]", "'jerk'", "known")(
@@ -1173,3 +1173,24 @@ def test_fuzzed_demo_arrays_fit_or_raise_torchikkt_errors(x, y):
     except E.IKKTError:
         return
     assert torch.isfinite(xt).all()
+
+
+def test_cost_for_another_horizon_is_named():
+    problem = small_problem()
+    other = SquaredFeatureCost(problem.features, 9, "shared")
+    with pytest.raises(E.ShapeError, match="horizon T=9 but the problem has T=5"):
+        fit(other, problem, *feasible_demos())
+    with pytest.raises(E.ShapeError, match="horizon T=9"):
+        plan(other, problem, *_starts())
+
+
+def test_pure_noise_demos_warn_that_the_fit_is_poor():
+    from torchikkt.kkt import PoorFitWarning
+
+    problem = Problem(5, 2, [Acceleration(), Velocity(), FinalState("goal", target=(0, 2))])
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(4, 6, 2, generator=gen, dtype=F64)
+    y = torch.randn(4, 2, generator=gen, dtype=F64)
+    cost = SquaredFeatureCost(problem.features, 5, "shared")
+    with pytest.warns(PoorFitWarning, match="far from stationary"):
+        fit_linear(cost, problem, x, y, check_minima=False)

@@ -171,6 +171,22 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
 # ------------------------------------------------------------------------------------------
 
 
+def _can_create_in(folder: Path) -> bool:
+    """Whether a file can be created in ``folder`` (tried: ``os.access`` says yes for root
+    on read-only or virtual file systems such as /proc)."""
+    if not os.access(folder, os.W_OK | os.X_OK):
+        return False
+    probe = folder / f".torchikkt-probe-{os.getpid()}-{secrets.token_hex(4)}"
+    try:
+        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except OSError:
+        return False
+    os.close(fd)
+    with contextlib.suppress(OSError):
+        os.unlink(probe)
+    return True
+
+
 def _check_creatable(path: Path, what: str) -> None:
     """``path`` does not exist: its nearest existing ancestor must be a writable folder."""
     for parent in path.parents:
@@ -180,7 +196,7 @@ def _check_creatable(path: Path, what: str) -> None:
                     f"cannot create {what} {str(path)!r}: {str(parent)!r} is a file, not a "
                     f"folder; choose another path"
                 )
-            if not os.access(parent, os.W_OK | os.X_OK):
+            if not _can_create_in(parent):
                 raise OutputPathError(
                     f"cannot create {what} {str(path)!r}: folder {str(parent)!r} is not "
                     f"writable; choose another path or fix its permissions"
@@ -200,8 +216,10 @@ def check_output_dir(path: str | os.PathLike[str]) -> Path:
             raise OutputPathError(
                 f"output folder {str(p)!r} is a file; give a folder (--output DIR)"
             )
-        if not os.access(p, os.W_OK | os.X_OK):
-            raise OutputPathError(f"output folder {str(p)!r} is not writable")
+        if not _can_create_in(p):
+            raise OutputPathError(
+                f"output folder {str(p)!r} is not writable; choose another --output"
+            )
         return p
     _check_creatable(p, "output folder")
     return p
@@ -217,7 +235,7 @@ def check_output_file(path: str | os.PathLike[str]) -> Path:
     if p.is_dir():
         raise OutputPathError(f"output {str(p)!r} is a folder; give a file path")
     if p.exists():
-        if not os.access(p.parent, os.W_OK | os.X_OK):
+        if not _can_create_in(p.parent.resolve()):
             raise OutputPathError(f"cannot replace {str(p)!r}: its folder is not writable")
         return p
     _check_creatable(p, "file")

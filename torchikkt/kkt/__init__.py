@@ -37,7 +37,7 @@ from .multipliers import (
     multipliers_by_constraint,
 )
 from .nonlinear import fit, fit_nonlinear
-from .qp import FitResult, fit_linear
+from .qp import FitResult, PoorFitWarning, fit_linear
 
 __all__ = [
     "ActiveSet",
@@ -52,6 +52,7 @@ __all__ = [
     "KKTOutput",
     "KernelFit",
     "ParameterIdentifiability",
+    "PoorFitWarning",
     "Projector",
     "RankDeficientWarning",
     "UnidentifiableParametersError",

@@ -124,6 +124,7 @@ def fit_nonlinear(
     start = time.perf_counter()
     y = x.new_zeros(x.shape[0], 0) if y is None else y
     x, y = x.to(torch.float64), y.to(torch.float64)
+    problem.check_cost(cost)
     problem.check_demos(x, y, check_feasibility=check_feasibility, feasibility_tol=feasibility_tol)
     loss_fn = KKTLoss(problem, x, y, tol=tol, nonneg=nonneg)
     # With free multipliers the residual is linear in the slot weights: evaluate the

@@ -21,6 +21,7 @@ of convex QPs that linearize the concave part (DCA), each solved exactly.
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -235,6 +236,7 @@ def fit_linear(
         raise ConfigError(f"sparsity must be None, 'l2' or 'lp', got {sparsity!r}")
     y = x.new_zeros(x.shape[0], 0) if y is None else y
     x, y = x.to(torch.float64), y.to(torch.float64)
+    problem.check_cost(cost)
     problem.check_demos(x, y, check_feasibility=check_feasibility, feasibility_tol=feasibility_tol)
     A = cost.weight_matrix().tocsc()
     q_count = A.shape[1]
@@ -378,6 +380,7 @@ def fit_linear(
         r = grad + s.jacobian.T @ lam
         residuals.append(r.pow(2).sum())
         lams.append(lam)
+    _warn_if_poor(gs, w, residuals)
     curvature: list[float] = []
     if check_minima:
         sizes_e = [j.index.shape[0] for j in jacobians]
@@ -400,6 +403,41 @@ def fit_linear(
         polished,
         curvature=curvature,
     )
+
+
+POOR_FIT_RATIO = 0.1
+"""Above this cancellation ratio (see :class:`PoorFitWarning`) the fit warns."""
+
+
+class PoorFitWarning(UserWarning):
+    """The QP is solved ("optimal"), but no weights of these features make the demos
+    (near-)stationary: the weighted feature gradients do not cancel on the demos.
+
+    The ratio is ``‖Σ_i w_i g_i + J̃ᵀλ‖ / Σ_i w_i ‖g_i‖`` over all demos (0 for exact
+    demos, about 0.5 for pure noise). Typical causes: noisy demos (try
+    :func:`~torchikkt.kkt.fit_gls`), a missing feature, or wrong constraints.
+    """
+
+
+def _warn_if_poor(gs, w: np.ndarray, residuals: list[torch.Tensor]) -> None:
+    import warnings
+
+    bound = 0.0
+    for g in gs:
+        norms = np.sqrt(np.asarray(g.multiply(g).sum(axis=0), dtype=float).ravel())
+        bound += float(np.abs(w) @ norms) ** 2
+    if bound <= 0.0:
+        return
+    ratio = math.sqrt(float(sum(float(r) for r in residuals)) / bound)
+    if ratio > POOR_FIT_RATIO:
+        warnings.warn(
+            f"the fit is optimal for its QP, but the demos are far from stationary for any "
+            f"weights of these features: the KKT residual is {ratio:.0%} of the weighted "
+            f"feature gradients (exact demos give ~0%, pure noise ~50%); check for noisy demos "
+            f"(fit_gls), a missing feature or wrong constraints",
+            PoorFitWarning,
+            stacklevel=3,
+        )
 
 
 def _column_scale(M: sp.csc_matrix) -> np.ndarray:

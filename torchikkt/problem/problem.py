@@ -167,6 +167,20 @@ class Problem:
             axes=("trajectory", "entry"),
         )
 
+    def check_cost(self, cost) -> None:
+        """Raise :class:`ShapeError` when ``cost`` was built for another horizon or state
+        size (costs with a ``horizon`` / ``state_dim`` attribute; others are not checked)."""
+        for attr, mine, what in (
+            ("horizon", self.horizon, "T"),
+            ("state_dim", self.state_dim, "n"),
+        ):
+            theirs = getattr(cost, attr, None)
+            if isinstance(theirs, int) and theirs != mine:
+                raise ShapeError(
+                    f"the cost ({type(cost).__name__}) was built for {attr} {what}={theirs} but "
+                    f"the problem has {what}={mine}; build both for the same {attr}"
+                )
+
     def check_demos(
         self,
         x: torch.Tensor,
