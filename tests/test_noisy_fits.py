@@ -72,7 +72,7 @@ def test_constrained_gls_beats_ikkt_and_estimates_the_noise(contact):
     for seed in range(3):
         xn = _noisy(x, sigma, seed)
         c1 = _cost(teacher)
-        fit_linear(c1, problem, xn, y, check_minima=False)
+        fit_linear(c1, problem, xn, y, check_minima=False, check_feasibility=False)  # noisy
         c2 = _cost(teacher)
         res = fit_gls(c2, problem, xn, y)
         ikkt.append(_error(c1, truth))
@@ -99,7 +99,7 @@ def test_corrected_fit_beats_ikkt_on_noisy_demos(contact):
     for seed in range(3):
         xn = _noisy(x, sigma, seed)
         c1 = _cost(teacher)
-        fit_linear(c1, problem, xn, y, check_minima=False)
+        fit_linear(c1, problem, xn, y, check_minima=False, check_feasibility=False)  # noisy
         c2 = _cost(teacher)
         res = fit_corrected(c2, problem, xn, y, options=point2d._PLAN)
         ikkt.append(_error(c1, truth))

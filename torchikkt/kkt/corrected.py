@@ -51,10 +51,12 @@ from scipy.optimize import lsq_linear
 from ..costs.curvature import DemoDerivatives
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError, FitError, ShapeError
-from ..plan import PlanOptions, plan
+from ..plan import PlanNotConvergedWarning, PlanOptions, plan
 from ..problem.problem import Problem
 from .gls import ConstraintCurvature, fit_gls
-from .multipliers import active_sets
+from .minima import FlatCostWarning
+from .multipliers import RankDeficientWarning, active_sets
+from .qp import PoorFitWarning
 
 __all__ = ["CorrectedFit", "fit_corrected"]
 
@@ -86,6 +88,10 @@ class CorrectedFit:
     converged: bool
     history: list[float] = field(default_factory=list)
     seconds: float = 0.0
+
+
+# Warnings about a starting candidate's own fit, not about the result fit_corrected returns.
+_CANDIDATE_WARNINGS = (FlatCostWarning, RankDeficientWarning, PoorFitWarning)
 
 
 def _misfit(xs: torch.Tensor, x: torch.Tensor) -> float:
@@ -239,24 +245,29 @@ def fit_corrected(
 
     def solve(rho: np.ndarray, init: torch.Tensor, lam=None):
         cost.set_parameter_vector(torch.as_tensor(rho))
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
+        with warnings.catch_warnings():  # a candidate that fails to plan scores inf
+            warnings.simplefilter("ignore", PlanNotConvergedWarning)
             res = plan(cost, problem, init, y, opts, multipliers=lam)
         return res, (_misfit(res.x, x) if res.all_converged else math.inf)
 
     candidates: dict[str, np.ndarray] = {}
     for name in starts:
         if name == "gls":
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
+            with warnings.catch_warnings():  # about a starting candidate, not the result
+                for kind in _CANDIDATE_WARNINGS:
+                    warnings.simplefilter("ignore", kind)
                 fit_gls(cost, problem, x, y, active_tol=active_tol)
             candidates[name] = normalized(cost.parameter_vector().numpy())
         elif name == "ikkt":
             from .qp import fit_linear
 
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                fit_linear(cost, problem, x, y, tol=active_tol, check_minima=False)
+            with warnings.catch_warnings():  # about a starting candidate, not the result
+                for kind in _CANDIDATE_WARNINGS:
+                    warnings.simplefilter("ignore", kind)
+                # the demos are noisy here by design: no feasibility check
+                fit_linear(
+                    cost, problem, x, y, tol=active_tol, check_minima=False, check_feasibility=False
+                )
             candidates[name] = normalized(cost.parameter_vector().numpy())
         else:
             candidates[name] = normalized(np.ones(A_np.shape[1]))
