@@ -5,6 +5,8 @@ Messages say what was expected, what came, and how to fix it.
 
 from __future__ import annotations
 
+from typing import Any
+
 
 class IKKTError(Exception):
     """Base class of every error raised by torchikkt."""
@@ -66,6 +68,19 @@ class OutputPathError(IKKTError, OSError):
 
 class InputFileError(IKKTError, FileNotFoundError):
     """An input file (recipe, demos, cost, checkpoint) is missing or is a folder."""
+
+
+class UnidentifiableParametersError(IKKTError, ValueError):
+    """The demos do not determine some combination of the constraint parameters
+    (:func:`torchikkt.kkt.fit_joint`).
+
+    Attributes:
+        result: the ``JointFitResult`` (one point of the solution set).
+    """
+
+    def __init__(self, message: str, result: Any = None) -> None:
+        super().__init__(message)
+        self.result = result
 
 
 def one_line_error(prog: str, err: BaseException) -> str:

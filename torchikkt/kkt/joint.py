@@ -55,7 +55,7 @@ import scipy.sparse as sp
 import torch
 
 from ..costs.squared import SquaredFeatureCost
-from ..errors import ConfigError, IKKTError
+from ..errors import ConfigError, UnidentifiableParametersError
 from ..problem.problem import Problem
 from .identifiability import Identifiability, identifiability
 from .qp import FitResult, fit_linear
@@ -68,18 +68,6 @@ __all__ = [
     "fit_joint",
     "reduced_residual",
 ]
-
-
-class UnidentifiableParametersError(IKKTError, ValueError):
-    """The demos do not determine some combination of the constraint parameters.
-
-    Attributes:
-        result: the :class:`JointFitResult` (one point of the solution set).
-    """
-
-    def __init__(self, message: str, result: JointFitResult) -> None:
-        super().__init__(message)
-        self.result = result
 
 
 class UnidentifiableParametersWarning(UserWarning):

@@ -25,6 +25,7 @@ from typing import Any
 import torch
 
 from ..costs.squared import SquaredFeatureCost
+from ..errors import ConfigError
 from ..problem.problem import Problem
 from ..problem.terms import Acceleration, Term
 from ..robot.constraints import JointLimits, PointOnPlane
@@ -118,7 +119,7 @@ def _make(name: str, horizon: int, batch: int):
         return arm_problem(horizon, 7, batch=batch)
     if name == "iiwa7_reach_plane":
         return iiwa_task(horizon, batch)
-    raise ValueError(f"unknown bench problem {name!r}; known: arm7, iiwa7_reach_plane")
+    raise ConfigError(f"unknown bench problem {name!r}; known: arm7, iiwa7_reach_plane")
 
 
 def _best(fn: Callable[[], Any], repeats: int) -> tuple[float, Any]:
