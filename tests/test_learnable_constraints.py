@@ -221,7 +221,7 @@ def test_reduced_residual_jacobian_matches_fd_and_exact_fit(demos):
     dyn, problem, cost = pendulum_problem(params=(1.2, 2.5, 0.2))
     ev = reduced_residual(cost, problem, x, jacobian=True, feasibility_weight=2.0)
     # the stationarity rows are the exact fit's residuals at these parameters
-    fit = fit_linear(cost, problem, x, check_minima=False)
+    fit = fit_linear(cost, problem, x, check_minima=False, check_feasibility=False)
     tn = problem.horizon * 3
     stat = ev["r"][: 3 * tn].reshape(3, tn)
     np.testing.assert_allclose((stat**2).sum(axis=1), fit.residuals.numpy(), rtol=1e-8, atol=1e-20)
@@ -244,7 +244,7 @@ def _brute_force(problem, cost, dyn, x, theta0, beta=1.0):
     def residual(theta):
         with torch.no_grad():
             dyn.theta.copy_(torch.as_tensor(theta))
-        fit = fit_linear(cost, problem, x, check_minima=False)
+        fit = fit_linear(cost, problem, x, check_minima=False, check_feasibility=False)
         stat = np.sqrt(fit.residuals.numpy())  # per demo ‖P^⊥ G w‖
         h = dyn.evaluate(x, x.new_zeros(x.shape[0], 0), jacobian=False).values.detach()
         return np.concatenate([stat, np.sqrt(beta) * h.reshape(-1).numpy()])

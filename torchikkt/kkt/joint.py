@@ -380,8 +380,15 @@ class _Model:
             if attempt:
                 break
             # the active set changed: the exact QP finds the new one
+            # the demos violate the constraints at a θ away from the truth: by design
             fit = fit_linear(
-                self.cost, self.problem, self.x, self.y, tol=self.tol, check_minima=False
+                self.cost,
+                self.problem,
+                self.x,
+                self.y,
+                tol=self.tol,
+                check_minima=False,
+                check_feasibility=False,
             )
             self.cost.set_parameter_vector(torch.as_tensor(fit.rho))
             w_fit = self.A @ fit.rho.numpy()
@@ -815,7 +822,9 @@ def fit_joint(
     ev = model.evaluate(theta, True)  # sets θ in the terms, and the kept start's weights
     ident = parameter_identifiability(ev["jacobian"], theta, names, rank_rtol)
     # the exact weights at θ, as the exact fit reports them
-    weights = fit_linear(cost, problem, model.x, model.y, tol=tol, check_minima=False)
+    weights = fit_linear(
+        cost, problem, model.x, model.y, tol=tol, check_minima=False, check_feasibility=False
+    )  # the fitted θ leaves a residual violation, weighed in the objective
     w_ident = identifiability(cost, problem, model.x, model.y, tol=tol) if check_weights else None
     result = JointFitResult(
         theta=torch.as_tensor(theta),
