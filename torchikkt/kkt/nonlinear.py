@@ -201,6 +201,8 @@ def fit(
     tol: float = 1e-6,
     nonneg: bool = False,
     relevance: float = 1e-6,
+    check_feasibility: bool = True,
+    feasibility_tol: float = 1e-6,
     method: str | None = None,
     sparsity: str | None = None,
     gamma: float | None = None,
@@ -226,6 +228,10 @@ def fit(
         tol: activity tolerance ``|g| ≤ tol`` of inequalities.
         nonneg: bound the multipliers of active inequalities below by 0.
         relevance: threshold (relative to the largest weight) of relevant features.
+        check_feasibility: first check that every demo satisfies the constraints within
+            ``feasibility_tol`` (raises :class:`~torchikkt.errors.ConstraintViolationError`
+            with the worst violation); False is the explicit opt-out for noisy demos.
+        feasibility_tol: largest accepted ``|h|`` and ``max(g, 0)`` on the demos.
         method: linear maps only: ``"joint"`` (default) or ``"projected"``.
         sparsity: linear maps only: ``None``, ``"l2"`` or ``"lp"``.
         gamma: linear maps only: strength of the ``l2`` sparsity term (default 0).
@@ -244,6 +250,7 @@ def fit(
     Raises:
         ConfigError: an option of the other kind of fit (it names the fit it belongs to).
         QPSolveError, DegenerateFeaturesError: as :func:`~torchikkt.kkt.fit_linear`.
+        NonFiniteError, ConstraintViolationError: NaN / inf or infeasible demos.
     """
     linear: dict[str, Any] = {
         "method": method,
@@ -265,6 +272,7 @@ def fit(
         )
         raise ConfigError(f"fit options {wrong} apply to {why}")
     options = {k: v for k, v in chosen.items() if v is not None}
+    options.update(check_feasibility=check_feasibility, feasibility_tol=feasibility_tol)
     if cost.linear:
         return fit_linear(
             cost, problem, x, y, tol=tol, nonneg=nonneg, relevance=relevance, **options
