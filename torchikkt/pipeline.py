@@ -80,10 +80,9 @@ def load_demos(recipe: Recipe) -> DemoSet:
     path = recipe.resolve(recipe.demos)
     if not Path(path).is_file():
         config_path = recipe.path or f"{recipe.name}.yaml"
-        what = "is a folder, not a demo file" if Path(path).is_dir() else "does not exist"
+        what = f"{path} is a folder, not demos" if Path(path).is_dir() else f"no demos at {path}"
         raise InputFileError(
-            f"{recipe.name}: the demo file {path} {what} (looked in the current directory and "
-            f"the recipe's); make it with `torchikkt make-demos --config {config_path}` (needs "
+            f"{recipe.name}: {what} (looked in the current directory and the recipe's); make it with `torchikkt make-demos --config {config_path}` (needs "
             f"the recipe's 'truth' and 'demo_scenes'), or for a shipped recipe get its demos "
             f"with `torchikkt recipes copy {recipe.name}`"
         )
