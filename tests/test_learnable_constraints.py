@@ -362,3 +362,38 @@ def test_fit_joint_errors(demos):
     with pytest.raises(ConfigError, match="unidentifiable"):
         fit_joint(cost, problem, x, unidentifiable="maybe")
     assert math.isfinite(reduced_residual(cost, problem, x)["stationarity"])
+
+
+def test_recipe_term_type_discrete_dynamics():
+    from torchikkt.problem import build_term
+
+    spec = {
+        "type": "discrete_dynamics",
+        "f": "tests.test_learnable_constraints:pendulum",
+        "state_dim": 2,
+        "control_dim": 1,
+        "dt": 0.1,
+        "params": list(TRUE),
+        "param_names": ["b", "k", "c"],
+        "learn": True,
+    }
+    term = build_term(spec)
+    assert isinstance(term, ik.DiscreteDynamics) and term.theta.requires_grad
+    assert term.parameter_dict() == {"b": 1.5, "k": 2.0, "c": 0.3}
+    fixed = build_term({**spec, "learn": False, "name": "known"})
+    assert fixed.learnable_parameters() == [] and fixed.name == "known"
+    x = fixed.rollout(torch.zeros(1, 2, dtype=F64), torch.ones(1, 4, 1, dtype=F64))
+    ref = pendulum_problem()[0].rollout(
+        torch.zeros(1, 2, dtype=F64), torch.ones(1, 4, 1, dtype=F64)
+    )
+    torch.testing.assert_close(x, ref)
+    with pytest.raises(ConfigError, match="package.module:function"):
+        build_term({**spec, "f": "pendulum"})
+    with pytest.raises(ConfigError, match="cannot import module"):
+        build_term({**spec, "f": "no_such_module_xyz:f"})
+    with pytest.raises(ConfigError, match="has no function 'nope'"):
+        build_term({**spec, "f": "tests.test_learnable_constraints:nope"})
+    with pytest.raises(ConfigError, match="exactly one of 'f'"):
+        build_term({**spec, "step": "tests.test_learnable_constraints:pendulum"})
+    with pytest.raises(ConfigError, match="unknown keys"):
+        build_term({**spec, "gain": 2})

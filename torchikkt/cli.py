@@ -61,6 +61,17 @@ def cmd_fit(args) -> None:
             else f"identifiability: {ident['nullity']} weight direction(s) left free by the "
             f"demos, moving the slots of {free}"
         )
+    if "constraint_parameters" in run.report:
+        learned = run.report["constraint_parameters"]
+        theta = ", ".join(f"{k} = {v:.10g}" for k, v in learned["theta"].items())
+        print(f"constraint parameters (fitted with the weights): {theta}")
+        ident = learned["identifiability"]
+        if not ident["identifiable"]:
+            monomials = ident["determined_monomials"]
+            print(
+                f"  {ident['nullity']} combination(s) not determined by the demos"
+                + (f"; determined: {', '.join(monomials)}" if monomials else "")
+            )
     for k, v in run.files.items():
         print(f"{k:>7}: {v}")
 
@@ -125,6 +136,7 @@ EXPERIMENTS = {
     "door": "door",
     "drawer": "drawer",
     "lasa": "lasa",
+    "pdp-arm": "pdp_arm",
 }
 
 

@@ -21,7 +21,7 @@ from .costs.weights import WeightMap
 from .demos import DemoSet
 from .errors import ConfigError, SchemaError
 from .io import atomic_write, atomic_write_text
-from .kkt import FitResult, fit, identifiability
+from .kkt import FitResult, fit, fit_joint, identifiability
 from .plots import plot_trajectories, plot_weight_profiles
 from .problem import Problem
 from .report import new_report
@@ -92,10 +92,18 @@ def run_fit(recipe: Recipe, output: Path | None = None) -> FitRun:
     """Load demos, build problem and cost, fit, write ``cost.npz``, ``report.json`` and a PNG."""
     demos = load_demos(recipe)
     problem = build_problem(recipe, demos.T, demos.n, demos.p)
-    problem.check_feasible(demos.x, demos.y, tol=recipe.fit.feasibility_tol, names=demos.names)
+    learnable = bool(problem.constraint_parameters())
+    if not learnable:  # learned constraints hold at the demos only once they are fitted
+        problem.check_feasible(demos.x, demos.y, tol=recipe.fit.feasibility_tol, names=demos.names)
     cost = build_cost(recipe, problem)
     opts = recipe.fit
-    result = fit(cost, problem, demos.x, demos.y, **config.fit_options(opts, cost.linear))
+    joint = None
+    if learnable:
+        # constraint parameters with learn: true: weights and parameters together
+        joint = fit_joint(cost, problem, demos.x, demos.y, tol=opts.tol, unidentifiable="warn")
+        result = joint.weights
+    else:
+        result = fit(cost, problem, demos.x, demos.y, **config.fit_options(opts, cost.linear))
     report = new_report(
         "exact",
         recipe.name,
@@ -106,6 +114,10 @@ def run_fit(recipe: Recipe, output: Path | None = None) -> FitRun:
         feature_weights={k: v.tolist() for k, v in result.feature_weights.items()},
     )
     report["kkt_loss"]["train"] = float(result.residuals.mean())
+    if joint is not None:
+        report["constraint_parameters"] = {
+            k: v for k, v in joint.to_dict().items() if k != "weights"
+        }
     if opts.identifiability:
         if not cost.linear:
             raise ConfigError(
@@ -128,7 +140,7 @@ def run_fit(recipe: Recipe, output: Path | None = None) -> FitRun:
         "report": out / "report.json",
         "plot": out / "weights.png",
     }
-    save_cost(files["cost"], cost, recipe.name)
+    save_cost(files["cost"], cost, recipe.name, problem)
     report["files"] = {k: str(v) for k, v in files.items()}
     atomic_write_text(files["report"], json.dumps(report, indent=2) + "\n")
     plot_weight_profiles(
@@ -141,13 +153,19 @@ def run_fit(recipe: Recipe, output: Path | None = None) -> FitRun:
     return FitRun(result, report, files)
 
 
-def save_cost(path: Path, cost: SquaredFeatureCost, recipe: str) -> None:
-    """Write the cost's parameters (state dict) as a versioned ``.npz``."""
+def save_cost(
+    path: Path, cost: SquaredFeatureCost, recipe: str, problem: Problem | None = None
+) -> None:
+    """Write the cost's parameters (state dict) as a versioned ``.npz``; with ``problem``,
+    also its learned constraint parameters (``constraint/<i>``, in
+    :meth:`~torchikkt.problem.Problem.constraint_parameters` order)."""
     arrays = {
         "schema": np.array(WEIGHTS_SCHEMA),
         "version": np.array(WEIGHTS_VERSION),
         "recipe": np.array(recipe),
     }
+    for i, prm in enumerate(problem.constraint_parameters() if problem is not None else []):
+        arrays[f"constraint/{i}"] = prm.detach().cpu().numpy()
     for k, v in cost.state_dict().items():
         arrays["param/" + k] = v.detach().cpu().numpy()
     for f, w in zip(cost.features, cost.feature_weights()):
@@ -162,8 +180,11 @@ def save_cost(path: Path, cost: SquaredFeatureCost, recipe: str) -> None:
     atomic_write(path, write)
 
 
-def load_cost(path: Path, cost: SquaredFeatureCost) -> SquaredFeatureCost:
-    """Load parameters written by :func:`save_cost` into a cost built from the same recipe."""
+def load_cost(
+    path: Path, cost: SquaredFeatureCost, problem: Problem | None = None
+) -> SquaredFeatureCost:
+    """Load parameters written by :func:`save_cost` into a cost built from the same recipe
+    (and, with ``problem``, the learned constraint parameters into its terms)."""
     if not Path(path).is_file():
         raise FileNotFoundError(f"no fitted cost at {path}; run `torchikkt fit` first")
     with np.load(path, allow_pickle=False) as data:
@@ -175,6 +196,19 @@ def load_cost(path: Path, cost: SquaredFeatureCost) -> SquaredFeatureCost:
                 f"this torchikkt ({WEIGHTS_VERSION}); upgrade torchikkt"
             )
         state = {k[6:]: torch.as_tensor(data[k]) for k in data.files if k.startswith("param/")}
+        learned = [
+            torch.as_tensor(data[k]) for k in sorted(data.files) if k.startswith("constraint/")
+        ]
+    if problem is not None and learned:
+        params = problem.constraint_parameters()
+        if [tuple(p.shape) for p in params] != [tuple(v.shape) for v in learned]:
+            raise SchemaError(
+                f"{path}: its learned constraint parameters do not match the recipe's "
+                f"constraints; fit again with this recipe"
+            )
+        with torch.no_grad():
+            for prm, value in zip(params, learned):
+                prm.copy_(value.to(prm))
     want = set(cost.state_dict())
     if set(state) != want:
         raise SchemaError(
@@ -247,7 +281,7 @@ def run_plan(recipe: Recipe, cost_path: Path | None = None, output: Path | None 
     horizon, n = (demos.T, demos.n) if demos is not None else recipe_sizes(recipe)
     x0, y = scene_tensors(recipe, n)
     problem = build_problem(recipe, horizon, n, y.shape[1])
-    cost = load_cost(cost_path or out / "cost.npz", build_cost(recipe, problem))
+    cost = load_cost(cost_path or out / "cost.npz", build_cost(recipe, problem), problem)
     init = x0[:, None, :].expand(-1, horizon + 1, -1).clone()
     res = plan(cost, problem, init, y, PlanOptions.from_dict(recipe.plan))
     out.mkdir(parents=True, exist_ok=True)

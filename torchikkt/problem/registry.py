@@ -5,10 +5,12 @@ Other modules (robot features, say) add their term types with :func:`register_te
 
 from __future__ import annotations
 
+import importlib
 import inspect
 from collections.abc import Callable, Mapping
 
 from ..errors import ConfigError
+from .dynamics import DiscreteDynamics
 from .terms import Acceleration, FinalState, Linear, StateTarget, Term, Velocity
 
 
@@ -34,12 +36,70 @@ def _state_target(cls):
     return build
 
 
+def resolve_callable(path: str, where: str) -> Callable:
+    """The function named ``"package.module:attribute"`` (a recipe's reference to user code).
+
+    Raises:
+        ConfigError: a malformed path, a module that does not import, a missing attribute.
+    """
+    if not isinstance(path, str) or path.count(":") != 1:
+        raise ConfigError(
+            f"{where}: expected a function as 'package.module:function', got {path!r}"
+        )
+    module_name, attr = path.split(":")
+    try:
+        module = importlib.import_module(module_name)
+    except ImportError as err:
+        raise ConfigError(f"{where}: cannot import module {module_name!r}: {err}") from None
+    fn = getattr(module, attr, None)
+    if not callable(fn):
+        raise ConfigError(f"{where}: {module_name!r} has no function {attr!r}")
+    return fn
+
+
+def _discrete_dynamics(
+    state_dim: int,
+    control_dim: int,
+    f: str | None = None,
+    step: str | None = None,
+    dt: float | None = None,
+    params: list[float] | None = None,
+    param_names: list[str] | None = None,
+    learn: bool = False,
+    name: str = "dynamics",
+    times="all",
+) -> Term:
+    """``{"type": "discrete_dynamics", ...}``: :class:`DiscreteDynamics` with ``f`` or ``step``
+    given as ``"package.module:function"``; its parameters are fixed unless ``learn: true``
+    (then ``torchikkt fit`` fits them with the weights)."""
+    where = f"discrete_dynamics {name!r}"
+    if (f is None) == (step is None):
+        raise ConfigError(
+            f"{where}: give exactly one of 'f' (continuous dynamics, explicit Euler with 'dt') "
+            f"or 'step' (a discrete step function), each as 'package.module:function'"
+        )
+    fn = resolve_callable(f if f is not None else step, where)  # type: ignore[arg-type]
+    return DiscreteDynamics(
+        fn if f is not None else None,
+        step=fn if step is not None else None,
+        state_dim=state_dim,
+        control_dim=control_dim,
+        dt=dt,
+        params=params,
+        param_names=param_names,
+        learn=bool(learn),
+        name=name,
+        times=times,
+    )
+
+
 TERM_TYPES: dict[str, Callable[..., Term]] = {
     "velocity": Velocity,
     "acceleration": Acceleration,
     "state_target": _state_target(StateTarget),
     "final_state": _state_target(FinalState),
     "linear": Linear,
+    "discrete_dynamics": _discrete_dynamics,
 }
 
 
