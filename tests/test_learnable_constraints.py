@@ -397,3 +397,24 @@ def test_recipe_term_type_discrete_dynamics():
         build_term({**spec, "step": "tests.test_learnable_constraints:pendulum"})
     with pytest.raises(ConfigError, match="unknown keys"):
         build_term({**spec, "gain": 2})
+
+
+def test_fit_joint_with_a_weight_at_its_bound_matches_brute_force(demos):
+    """Noisy demos and an extra feature the demos do not use: its least-squares weight goes
+    negative, the inner QP holds it at 0 (its active set), and the joint fit still equals
+    least squares over θ with the exact QP inside."""
+    x, _ = demos
+    noisy = x.clone()
+    gen = torch.Generator().manual_seed(4)
+    noisy[:, 1:] += 3e-3 * torch.randn(noisy[:, 1:].shape, generator=gen, dtype=F64)
+    start = np.array(TRUE) * np.array([1.3, 0.7, 1.3])
+    dyn, problem0, _ = pendulum_problem(params=start)
+    extra = ik.StateTarget("far", indices=[0], target=[0.5], times="all")
+    feats = [*problem0.features, extra]
+    problem = ik.Problem(problem0.horizon, 3, feats, equalities=[dyn])
+    cost = ik.SquaredFeatureCost(feats, problem.horizon, {f.name: "shared" for f in feats})
+    joint = fit_joint(cost, problem, noisy)
+    assert float(joint.weights.feature_weights["far"].max()) == 0.0
+    ref_theta, ref_obj = _brute_force(problem, cost, dyn, noisy, start)
+    assert joint.objective <= ref_obj * (1 + 1e-9)
+    np.testing.assert_allclose(joint.theta.numpy(), ref_theta, rtol=1e-6)
