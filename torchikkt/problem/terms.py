@@ -107,6 +107,27 @@ class Term:
         """
         raise NotImplementedError
 
+    def value_and_jacobian(
+        self, xw: torch.Tensor, y: torch.Tensor, t: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Analytic value and Jacobian on ``N`` windows at once, or None (the default).
+
+        A capability: a term that knows its derivatives (the robot terms: geometric
+        Jacobians from the kinematic chain) returns them here, and
+        :func:`~torchikkt.problem.windows.evaluate_windows` uses them instead of
+        ``torch.func`` over :meth:`window`. Returning None (also for a configuration the
+        term has no analytic form for) selects ``torch.func``.
+
+        Args:
+            xw: ``(N, k+1, n)`` windows.
+            y: ``(N, p)`` their scenes.
+            t: ``(N,)`` their time steps (float).
+
+        Returns:
+            ``values (N, m)`` and ``jacobian (N, m, k+1, n)``, or None.
+        """
+        return None
+
     def output_dim(self, n: int) -> int:
         """Output size ``m`` for state size ``n``."""
         if self.dim is None:
@@ -142,7 +163,14 @@ class Term:
         """
         steps = self.steps(x.shape[1] - 1)
         values, jac = evaluate_windows(
-            self.window, x, y, steps, self.order, self.output_dim(x.shape[2]), jacobian=jacobian
+            self.window,
+            x,
+            y,
+            steps,
+            self.order,
+            self.output_dim(x.shape[2]),
+            jacobian=jacobian,
+            analytic=self.value_and_jacobian,
         )
         return TermValue(self, steps, values, jac)
 

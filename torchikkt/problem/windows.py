@@ -27,6 +27,9 @@ from torch.func import jacfwd, vmap
 from ..errors import ShapeError
 
 WindowFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+AnalyticFn = Callable[
+    [torch.Tensor, torch.Tensor, torch.Tensor], "tuple[torch.Tensor, torch.Tensor] | None"
+]
 
 
 def window_index(steps: torch.Tensor, order: int) -> torch.Tensor:
@@ -140,6 +143,7 @@ def evaluate_windows(
     dim: int,
     *,
     jacobian: bool = True,
+    analytic: AnalyticFn | None = None,
 ) -> tuple[torch.Tensor, WindowJacobian | None]:
     """Evaluate a window function on all active windows of a batch of trajectories.
 
@@ -151,6 +155,10 @@ def evaluate_windows(
         order: window order ``k``.
         dim: output dimension ``m`` (checked).
         jacobian: also return the :class:`WindowJacobian`.
+        analytic: optional ``analytic(xw (N, k+1, n), y (N, p), t (N,))`` returning
+            ``values (N, m)`` and ``jacobian (N, m, k+1, n)`` for all ``N = B R`` windows
+            at once, or None; when it answers it replaces ``torch.func`` (see
+            :meth:`~torchikkt.problem.Term.value_and_jacobian`).
 
     Returns:
         ``values (B, R, m)`` and the Jacobian (or ``None``).
@@ -166,6 +174,20 @@ def evaluate_windows(
         empty = x.new_zeros(b, r, dim)
         jac = WindowJacobian(x.new_zeros(b, r, dim, order + 1, x.shape[2]), index, horizon)
         return empty, (jac if jacobian else None)
+    if analytic is not None:
+        b, r, k1, n = windows.shape
+        got = analytic(
+            windows.reshape(b * r, k1, n),
+            y[:, None, :].expand(b, r, y.shape[1]).reshape(b * r, y.shape[1]),
+            t.repeat(b),
+        )
+        if got is not None:
+            values = got[0].reshape(b, r, -1)
+            _check_dim(values, dim)
+            if not jacobian:
+                return values, None
+            jvals = got[1].reshape(b, r, dim, k1, n)
+            return values, WindowJacobian(jvals, index, horizon)
     if not jacobian:
         values = vmap(vmap(fn, in_dims=(0, None, 0)), in_dims=(0, 0, None))(windows, y, t)
         _check_dim(values, dim)

@@ -14,7 +14,8 @@ import numpy as np
 import torch
 
 from ..problem.terms import Term, Times, Velocity
-from .features import _coords, _FrameTerm, _vec3, express_in, point_in_world
+from .derivatives import Unsupported, frame_kinematics, torchfunc_window_hessian
+from .features import _coords, _FrameTerm, _spread, _vec3, express_in, point_in_world
 from .objects import Frame, LinkFrame, frame_poses
 from .urdf import Robot, RobotModelError
 
@@ -55,6 +56,28 @@ class PointContact(_FrameTerm):
         pa, pb = self._poses(x, y)
         d = point_in_world(pa, self.point_a.to(x)) - point_in_world(pb, self.point_b.to(x))
         return d if self.coords is None else d[self.coords]
+
+    def _points(self, kins):
+        ka, kb = kins
+        return ka.point(self.point_a), kb.point(self.point_b)
+
+    def value_and_jacobian(self, xw, y, t):
+        kins = self._kin(xw, y)
+        if kins is None:
+            return None
+        pa, pb = self._points(kins)
+        d, jac = pa - pb, kins[0].point_jac(pa) - kins[1].point_jac(pb)
+        if self.coords is not None:
+            d, jac = d[:, self.coords], jac[:, self.coords]
+        return d, jac[:, :, None, :]
+
+    def window_hessian(self, xw, y, t, weights):
+        kins = self._kin(xw, y)
+        if kins is None:
+            return self._fallback_hessian(xw, y, t, weights)
+        (ka, kb), (pa, pb) = kins, self._points(kins)
+        g = _spread(weights, self.coords)
+        return ka.hess(ka.dpoint(pa), g) - kb.hess(kb.dpoint(pb), g)
 
 
 class PointOnPlane(_FrameTerm):
@@ -106,6 +129,28 @@ class PointOnPlane(_FrameTerm):
         p = express_in(tp, point_in_world(tb, self.point.to(x)))
         dist = self.normal.to(x) @ (p - self.plane_point.to(x)) - self.offset
         return (self.sign * dist).reshape(1)
+
+    def value_and_jacobian(self, xw, y, t):
+        kins = self._kin(xw, y)
+        if kins is None:
+            return None
+        kb, kp = kins
+        p = kb.point(self.point)
+        nw = kp.rot @ self.normal.to(p)  # world normal
+        # h = s (n_w · (p - o_plane) - n · c - offset); a moving plane frame sees p move
+        # by -(v + ω × p), as in Position(relative_to=...)
+        val = (nw * (p - kp.origin)).sum(1) - self.normal.to(p) @ self.plane_point.to(p)
+        val = self.sign * (val - self.offset)
+        jac = self.sign * (nw[:, None, :] @ (kb.point_jac(p) - kp.point_jac(p)))
+        return val[:, None], jac[:, :, None, :]
+
+    def window_hessian(self, xw, y, t, weights):
+        kins = self._kin(xw, y)
+        if kins is None or kins[1].moving:
+            return self._fallback_hessian(xw, y, t, weights)
+        kb, kp = kins
+        g = self.sign * weights[:, :1] * (kp.rot @ self.normal.to(kp.rot))
+        return kb.hess(kb.dpoint(kb.point(self.point)), g)
 
 
 class FixedDoF(Velocity):
@@ -241,9 +286,24 @@ class JointLimits(Term):
             raise RobotModelError(f"{self.name}: indices {self.indices} out of range for n={n}")
         return super().output_dim(n)
 
+    affine = True  # the Term.affine capability: limits are affine in the window
+
     def window(self, xw, y, t):
         q = xw[0][self.indices]
         return torch.cat((q - self.upper.to(q), self.lower.to(q) - q))
+
+    def value_and_jacobian(self, xw, y, t):
+        q = xw[:, 0, self.indices]
+        val = torch.cat((q - self.upper.to(q), self.lower.to(q) - q), dim=1)
+        m, n = len(self.indices), xw.shape[2]
+        sel = xw.new_zeros(m, n)
+        sel[torch.arange(m), self.indices] = 1.0
+        jac = torch.cat((sel, -sel)).expand(xw.shape[0], 2 * m, n)
+        return val, jac[:, :, None, :]
+
+    def window_hessian(self, xw, y, t, weights):
+        size = xw.shape[1] * xw.shape[2]
+        return xw.new_zeros(xw.shape[0], size, size)
 
 
 @dataclass
@@ -338,6 +398,82 @@ class SphereCollision(Term):
         diff = c[:k, None, :] - c[None, k:, :]
         dist = torch.sqrt((diff * diff).sum(-1) + self.eps**2)
         return (r[:k, None] + r[None, k:] + self.margin - dist).reshape(-1)
+
+    def _batched(self, xw, y):
+        """Centres ``(N, S, 3)``, their Jacobians ``(N, S, 3, n)``, radii ``(N, S)``, kins."""
+        x = xw[:, 0]
+        kins = iter(frame_kinematics(self._frames, x, y))
+        local, rad = self._local.to(x), self._radii.to(x)
+        centers, jacs, radii, attached = [], [], [], []
+        zero = x.new_zeros(x.shape[0], 3, x.shape[1])
+        for i, s in enumerate(self.spheres + self.obstacles):
+            if s.scene is not None:
+                centers.append(y[:, s.scene : s.scene + 3])
+                radii.append(y[:, s.scene + 3])
+                jacs.append(zero)
+                attached.append(None)
+            elif s.frame is not None:
+                kin = next(kins)
+                c = kin.point(local[i])
+                centers.append(c)
+                radii.append(rad[i].expand(x.shape[0]))
+                jacs.append(kin.point_jac(c))
+                attached.append(kin)
+            else:
+                centers.append(local[i].expand(x.shape[0], 3))
+                radii.append(rad[i].expand(x.shape[0]))
+                jacs.append(zero)
+                attached.append(None)
+        return (
+            torch.stack(centers, 1),
+            torch.stack(jacs, 1),
+            torch.stack(radii, 1),
+            attached,
+        )
+
+    def _pairs(self, c, jc):
+        k = len(self.spheres)
+        diff = c[:, :k, None, :] - c[:, None, k:, :]  # (N, k, o, 3)
+        dist = torch.sqrt((diff * diff).sum(-1) + self.eps**2)  # (N, k, o)
+        dj = jc[:, :k, None] - jc[:, None, k:]  # (N, k, o, 3, n)
+        return diff, dist, dj
+
+    def value_and_jacobian(self, xw, y, t):
+        try:
+            c, jc, r, _ = self._batched(xw, y)
+        except Unsupported:
+            return None
+        k, n = len(self.spheres), xw.shape[0]
+        diff, dist, dj = self._pairs(c, jc)
+        val = r[:, :k, None] + r[:, None, k:] + self.margin - dist
+        jac = -torch.einsum("nkoc,nkocx->nkox", diff / dist[..., None], dj)
+        return val.reshape(n, -1), jac.reshape(n, -1, 1, xw.shape[2])
+
+    def window_hessian(self, xw, y, t, weights):
+        try:
+            c, jc, r, attached = self._batched(xw, y)
+        except Unsupported:
+            base = getattr(super(), "window_hessian", None)
+            if base is not None:
+                return base(xw, y, t, weights)
+            return torchfunc_window_hessian(self, xw, y, t, weights)
+        k = len(self.spheres)
+        diff, dist, dj = self._pairs(c, jc)
+        w = weights.reshape(dist.shape)
+        unit = diff / dist[..., None]
+        # ∇²(-d) with d = sqrt(|δ|² + ε²): -(Dᵀ (I - u uᵀ) D / d + Σ_k u_k ∇²δ_k)
+        proj = torch.einsum("nkocx,nkocz->nkoxz", dj, dj)
+        along = torch.einsum("nkoc,nkocx->nkox", unit, dj)
+        proj = proj - along[..., :, None] * along[..., None, :]
+        h = -torch.einsum("nko,nkoxz->nxz", w / dist, proj)
+        # Σ_k u_k ∇²δ_k: δ = c_i - c_j, so sphere i gets +w u and obstacle j gets -w u
+        g = torch.cat(
+            ((w[..., None] * unit).sum(2), -(w[..., None] * unit).sum(1)), dim=1
+        )  # (N, S, 3)
+        for s, kin in enumerate(attached):
+            if kin is not None:
+                h = h - kin.hess(kin.dpoint(c[:, s]), g[:, s])
+        return h
 
 
 def link_spheres(

@@ -18,6 +18,7 @@ from collections.abc import Sequence
 import torch
 
 from ..problem.terms import Term, Times
+from .derivatives import FrameKin, Unsupported, cross, frame_kinematics, torchfunc_window_hessian
 from .objects import Frame, SceneSlice, frame_poses
 from .urdf import RobotModelError
 
@@ -86,6 +87,28 @@ class _FrameTerm(Term):
     def _poses(self, x, y) -> list[torch.Tensor]:
         return frame_poses(self.frames, x, y)
 
+    def _kin(self, xw: torch.Tensor, y: torch.Tensor) -> list[FrameKin] | None:
+        """Analytic pose derivatives of ``self.frames`` on ``N`` windows (None: unsupported)."""
+        try:
+            return frame_kinematics(self.frames, xw[:, 0], y)  # type: ignore[return-value]
+        except Unsupported:
+            return None
+
+    def _fallback_hessian(self, xw, y, t, weights) -> torch.Tensor:
+        """The generic window Hessian (the base class's when it has one, else torch.func)."""
+        base = getattr(super(), "window_hessian", None)
+        if base is not None:
+            return base(xw, y, t, weights)
+        return torchfunc_window_hessian(self, xw, y, t, weights)
+
+
+def _spread(weights: torch.Tensor, coords: list[int] | None) -> torch.Tensor:
+    """Weights ``(N, m)`` on selected coordinates → ``(N, 3)``."""
+    if coords is None:
+        return weights
+    g = weights.new_zeros(weights.shape[0], 3)
+    return g.index_add(1, torch.tensor(coords, device=weights.device), weights)
+
 
 class Position(_FrameTerm):
     """Position of a point on a body, in the world or a reference frame, minus a target.
@@ -135,6 +158,35 @@ class Position(_FrameTerm):
         if self.target is not None:
             p = p - _resolve(self.target, y, x)
         return p
+
+    def value_and_jacobian(self, xw, y, t):
+        kins = self._kin(xw, y)
+        if kins is None:
+            return None
+        kb = kins[0]
+        p = kb.point(self.point)
+        jac = kb.point_jac(p)  # (N, 3, n)
+        if self.relative_to is not None:
+            # d(R_rᵀ (p - o_r)) = R_rᵀ (dp - (v_r + ω_r × p)): p seen from a moving frame
+            kr = kins[1]
+            rt = kr.rot.transpose(1, 2)
+            jac = rt @ (jac - kr.point_jac(p))
+            p = (rt @ (p - kr.origin)[..., None])[..., 0]
+        if self.coords is not None:
+            p, jac = p[:, self.coords], jac[:, self.coords]
+        if self.target is not None:
+            p = p - _resolve(self.target, y, p)
+        return p, jac[:, :, None, :]
+
+    def window_hessian(self, xw, y, t, weights):
+        kins = self._kin(xw, y)
+        if kins is None or (self.relative_to is not None and kins[1].moving):
+            return self._fallback_hessian(xw, y, t, weights)
+        kb = kins[0]
+        g = _spread(weights, self.coords)
+        if self.relative_to is not None:  # Σ w · R_rᵀ p = (R_r w) · p
+            g = (kins[1].rot @ g[..., None])[..., 0]
+        return kb.hess(kb.dpoint(kb.point(self.point)), g)
 
 
 class AxisAlignment(_FrameTerm):
@@ -186,6 +238,47 @@ class AxisAlignment(_FrameTerm):
             return (a @ d - 1.0).reshape(1)
         return torch.linalg.cross(a, d)
 
+    def _parts(self, kins, y):
+        kb = kins[0]
+        a = kb.rot @ self.axis.to(kb.rot)
+        da = kb.to_x(kb.dvec(a))
+        d = _resolve(self.direction, y, a).expand_as(a)
+        if self.reference is not None:
+            kr = kins[1]
+            d = (kr.rot @ d[..., None])[..., 0]
+            dd = kr.to_x(kr.dvec(d))
+        else:
+            dd = torch.zeros_like(da)
+        return a, da, d, dd
+
+    def value_and_jacobian(self, xw, y, t):
+        kins = self._kin(xw, y)
+        if kins is None:
+            return None
+        a, da, d, dd = self._parts(kins, y)
+        if self.mode == "dot":
+            val = (a * d).sum(1, keepdim=True) - 1.0
+            jac = (d[:, :, None] * da).sum(1, keepdim=True) + (a[:, :, None] * dd).sum(
+                1, keepdim=True
+            )
+        else:
+            val = torch.linalg.cross(a, d, dim=1)
+            jac = cross(da, d[:, :, None]) + cross(a[:, :, None], dd)
+        return val, jac[:, :, None, :]
+
+    def window_hessian(self, xw, y, t, weights):
+        kins = self._kin(xw, y)
+        if kins is None or (self.reference is not None and kins[1].moving):
+            return self._fallback_hessian(xw, y, t, weights)
+        kb = kins[0]
+        a = kb.rot @ self.axis.to(kb.rot)
+        d = _resolve(self.direction, y, a).expand_as(a)
+        if self.reference is not None:
+            d = (kins[1].rot @ d[..., None])[..., 0]
+        # dot: Σ w (a·d) = a · (w d); cross: w · (a × d) = a · (d × w)
+        g = weights[:, :1] * d if self.mode == "dot" else torch.linalg.cross(d, weights, dim=1)
+        return kb.hess(kb.dvec(a), g)
+
 
 class RelativeOrientation(_FrameTerm):
     """Orientation of a body relative to a reference, compared to a goal rotation.
@@ -228,3 +321,34 @@ class RelativeOrientation(_FrameTerm):
         if self.reference is not None:
             rot = poses[1][:3, :3].transpose(-1, -2) @ rot
         return (rot - self.goal.to(x)).reshape(9)
+
+    def value_and_jacobian(self, xw, y, t):
+        kins = self._kin(xw, y)
+        if kins is None:
+            return None
+        kb = kins[0]
+        omega = kb.to_x(kb.w)  # (N, 3, n): ∂R_b/∂x_i = [ω_i]× R_b
+        ref = None
+        if self.reference is not None:
+            kr = kins[1]
+            ref = kr.rot
+            omega = omega - kr.to_x(kr.w)  # ∂(R_rᵀ R_b) = R_rᵀ [ω_b - ω_r]× R_b
+        # [row, col, i] = (ω_i × R_b[:, col])_row
+        drot = cross(omega[:, :, None, :], kb.rot[:, :, :, None])
+        rot = kb.rot
+        if ref is not None:
+            drot = torch.einsum("nji,njcx->nicx", ref, drot)
+            rot = ref.transpose(1, 2) @ rot
+        n = drot.shape[0]
+        val = (rot - self.goal.to(rot)).reshape(n, 9)
+        return val, drot.reshape(n, 9, 1, -1)
+
+    def window_hessian(self, xw, y, t, weights):
+        kins = self._kin(xw, y)
+        if kins is None or (self.reference is not None and kins[1].moving):
+            return self._fallback_hessian(xw, y, t, weights)
+        kb = kins[0]
+        w = weights.reshape(-1, 3, 3)  # [row, col]
+        # Σ_{i,c} w_ic (R_rᵀ R_b)_ic = Σ_c (R_r w[:, c]) · R_b[:, c]: column c is attached
+        g = w if self.reference is None else kins[1].rot @ w
+        return sum(kb.hess(kb.dvec(kb.rot[:, :, c]), g[:, :, c]) for c in range(3))

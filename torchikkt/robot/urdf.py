@@ -161,6 +161,7 @@ class ChainFactor:
         static: ``(4, 4)`` constant part (with ``1 - cos θ`` folded in).
         basis: ``(3, 4, 4)`` coefficients of ``sin θ``, ``cos θ`` and ``θ``.
         kind: ``"revolute"``, ``"prismatic"`` or ``"fixed"``.
+        axis: ``(3,)`` unit joint axis in the joint's frame (zeros for ``"fixed"``).
     """
 
     joint: int | None
@@ -169,6 +170,7 @@ class ChainFactor:
     static: np.ndarray
     basis: np.ndarray
     kind: str
+    axis: np.ndarray
 
 
 def _skew(a: np.ndarray) -> np.ndarray:
@@ -436,7 +438,7 @@ class Robot:
         return src, mult, offset, prefix, basis
 
     def _path(self, link: str) -> list[tuple]:
-        """Factors ``(src, mult, offset, static, basis)`` of a link's path, root first."""
+        """Factors ``(src, mult, offset, static, basis, axis)`` of a link's path, root first."""
         chain: list[_Joint] = []
         cur = self.check_link(link)
         while cur in self._parent_joint:
@@ -449,10 +451,10 @@ class Robot:
         for j in chain:
             prefix = prefix @ j.origin
             if j.kind != "fixed":
-                factors.append(self._factor(prefix, j))
+                factors.append((*self._factor(prefix, j), j.axis))
                 prefix = np.eye(4)
         if not np.array_equal(prefix, np.eye(4)) or not factors:
-            factors.append(self._factor(prefix, None))  # constant tail
+            factors.append((*self._factor(prefix, None), np.zeros(3)))  # constant tail
         return factors
 
     def path_factors(self, link: str) -> list[ChainFactor]:
@@ -474,7 +476,7 @@ class Robot:
             RobotModelError: unknown link.
         """
         out = []
-        for src, mult, offset, static, basis in self._path(link):
+        for src, mult, offset, static, basis, axis in self._path(link):
             moving = bool(np.any(basis != 0))
             kind = "fixed" if not moving else ("prismatic" if np.any(basis[2]) else "revolute")
             out.append(
@@ -485,6 +487,7 @@ class Robot:
                     static.copy(),
                     basis.copy(),
                     kind,
+                    np.array(axis, dtype=float),
                 )
             )
         return out
@@ -493,7 +496,7 @@ class Robot:
         plan = self._plans.get(links)
         if plan is not None:
             return plan
-        paths = [self._path(link) for link in links]
+        paths = [[f[:5] for f in self._path(link)] for link in links]
         width = 1
         while width < max(len(f) for f in paths):
             width *= 2

@@ -1,0 +1,206 @@
+"""Analytic FK derivatives of the robot terms against torch.func and finite differences."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from torch.func import hessian, jacfwd, vmap
+
+from torchikkt.problem import Problem
+from torchikkt.problem.windows import window_index
+from torchikkt.robot import (
+    AxisAlignment,
+    FixedFrame,
+    Hinge,
+    JointLimits,
+    ObjectFrame,
+    PlanarBody,
+    PointContact,
+    PointOnPlane,
+    Position,
+    RelativeOrientation,
+    Robot,
+    SceneFrame,
+    SceneSlice,
+    Slide,
+    Sphere,
+    SphereCollision,
+    StateLayout,
+    shipped_urdf,
+)
+from torchikkt.robot.derivatives import link_kinematics
+
+DT = torch.float64
+
+# rotated origins, an oblique axis, a prismatic joint, a continuous joint, a branch and a
+# mimic joint: what the iiwa (axes along z/y, pure translations) does not exercise
+TOY_URDF = """<robot name="toy">
+  <link name="base"/><link name="l1"/><link name="l2"/><link name="l3"/><link name="tip"/>
+  <link name="l4"/><link name="l5"/>
+  <joint name="j1" type="revolute"><parent link="base"/><child link="l1"/>
+    <origin xyz="0.1 0 0.2" rpy="0.3 -0.2 0.5"/><axis xyz="0 1 1"/>
+    <limit lower="-2" upper="2" effort="1" velocity="1"/></joint>
+  <joint name="j2" type="prismatic"><parent link="l1"/><child link="l2"/>
+    <origin xyz="0 0.3 0.1" rpy="-0.4 0.1 0.2"/><axis xyz="1 0 0.5"/>
+    <limit lower="-0.5" upper="0.5" effort="1" velocity="1"/></joint>
+  <joint name="j3" type="continuous"><parent link="l2"/><child link="l3"/>
+    <origin xyz="0.2 0 0" rpy="0 0.7 0"/><axis xyz="0 0 1"/></joint>
+  <joint name="jt" type="fixed"><parent link="l3"/><child link="tip"/>
+    <origin xyz="0 0.1 0.15" rpy="0.2 0 -0.3"/></joint>
+  <joint name="j4" type="revolute"><parent link="l1"/><child link="l4"/>
+    <origin xyz="0 0 0.25" rpy="0 0 0.4"/><axis xyz="1 0 0"/>
+    <limit lower="-2" upper="2" effort="1" velocity="1"/></joint>
+  <joint name="j5" type="revolute"><parent link="l4"/><child link="l5"/>
+    <origin xyz="0.1 0.1 0" rpy="0.5 0 0"/><axis xyz="0 1 0"/>
+    <limit lower="-2" upper="2" effort="1" velocity="1"/>
+    <mimic joint="j1" multiplier="0.5" offset="0.2"/></joint>
+</robot>"""
+
+
+def _terms():
+    arm = Robot(shipped_urdf("iiwa7"))
+    toy = Robot.from_string(TOY_URDF)
+    box = PlanarBody(
+        "box", height=0.05, frame=Hinge("r", axis=(1, 1, 0)).pose(torch.tensor([0.4], dtype=DT))
+    )
+    box.base_offset = SceneSlice(4, 7)
+    door = Hinge("door", axis=(0.0, 1.0, 1.0), base_offset=SceneSlice(1, 4))
+    drawer = Slide("drawer", axis=(1.0, 0.0, 1.0), offset=0.1)
+    # state: iiwa (0..6), toy (7..10), box (11..13), door (14), drawer (15)
+    layout = StateLayout(arm, [box, door, drawer], extra=[("toy", 4)])
+    toy_idx = layout.indices("toy")
+    from torchikkt.robot import LinkFrame
+
+    ee, l4 = layout.frame("ee"), layout.frame("link_4")
+    tip, t5, t4 = (LinkFrame(toy, name, toy_idx) for name in ("tip", "l5", "l4"))
+    boxf, doorf = layout.frame("box"), layout.frame("door")
+    drawerf = ObjectFrame(drawer, layout.slice("drawer").start)
+    scene = SceneFrame(PlanarBody("goal", height=0.1), SceneSlice(0, 3))
+    table = SceneFrame(Slide("table", axis=(0.0, 0.0, 1.0)), SceneSlice(3, 4))
+    fixed = FixedFrame(Hinge("f", axis=(0, 1, 0)).pose(torch.tensor([0.3], dtype=DT)))
+    terms = [
+        Position("pos", ee, point=(0.0, 0.0, 0.1), target=SceneSlice(0, 3)),
+        Position("pos_toy", tip, point=(0.1, -0.2, 0.05), coords=(0, 2)),
+        Position("pos_mimic", t5, point=(0.1, 0.0, 0.2)),
+        Position("pos_rel_box", ee, relative_to=boxf, target=(0.1, 0.2, 0.3)),
+        Position("pos_rel_link", tip, relative_to=t4, coords=(1,)),
+        Position("pos_rel_fixed", l4, point=(0.0, 0.1, 0.0), relative_to=fixed),
+        Position("pos_door", doorf, point=(0.3, 0.1, 0.0)),
+        Position("pos_drawer", drawerf, point=(0.0, 0.2, 0.1), relative_to=scene),
+        AxisAlignment("dot", ee, direction=SceneSlice(4, 7)),
+        AxisAlignment("dot_ref", tip, (0.0, 1.0, 0.0), reference=doorf),
+        AxisAlignment("cross", ee, (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), mode="cross"),
+        AxisAlignment("cross_fixed", t5, (1.0, 0.0, 0.0), reference=fixed, mode="cross"),
+        RelativeOrientation("rot", ee, goal=torch.eye(3, dtype=DT)[[1, 2, 0]]),
+        RelativeOrientation("rot_scene", tip, scene),
+        RelativeOrientation("rot_box", ee, boxf),
+        PointContact("contact", ee, boxf, (0.0, 0.0, 0.1), (0.1, 0.0, 0.0), coords=(0, 1)),
+        PointContact("contact_links", tip, t5, (0.0, 0.1, 0.0), (0.1, 0.0, 0.0)),
+        PointOnPlane("plane", ee, table, point=(0.0, 0.0, 0.1), normal=(0.0, 1.0, 1.0)),
+        PointOnPlane("plane_box", tip, boxf, normal=(1.0, 0.0, 0.2), offset=0.01, sign=-1.0),
+        JointLimits("limits", arm, margin=0.05),
+        SphereCollision(
+            "spheres",
+            [Sphere(ee, (0.0, 0.0, 0.05), 0.05), Sphere(tip, radius=0.08)],
+            [Sphere(None, (0.5, 0.0, 0.3), 0.1), Sphere(scene=3), Sphere(boxf, radius=0.1)],
+            margin=0.01,
+        ),
+    ]
+    return layout.dim + 0, terms
+
+
+N_STATE, TERMS = _terms()
+IDS = [t.name for t in TERMS]
+
+
+def _windows(seed=0, count=5):
+    gen = torch.Generator().manual_seed(seed)
+    xw = 0.7 * torch.randn(count, 1, N_STATE, generator=gen, dtype=DT)
+    y = torch.rand(count, 7, generator=gen, dtype=DT) + 0.2
+    t = torch.arange(1, count + 1, dtype=DT)
+    return xw, y, t
+
+
+def _torchfunc(term, xw, y, t):
+    jac = vmap(jacfwd(term.window))(xw, y, t)
+    vals = vmap(term.window)(xw, y, t)
+    return vals, jac
+
+
+@pytest.mark.parametrize("term", TERMS, ids=IDS)
+def test_value_and_jacobian_match_torch_func(term):
+    xw, y, t = _windows()
+    term.output_dim(N_STATE)
+    got = term.value_and_jacobian(xw, y, t)
+    assert got is not None, f"{term.name} has no analytic derivatives"
+    vals, jac = got
+    want_v, want_j = _torchfunc(term, xw, y, t)
+    assert jac.shape == (xw.shape[0], term.output_dim(N_STATE), 1, N_STATE)
+    torch.testing.assert_close(vals, want_v, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(jac, want_j, rtol=1e-10, atol=1e-11)
+
+
+@pytest.mark.parametrize("term", TERMS, ids=IDS)
+def test_jacobian_matches_finite_differences(term):
+    xw, y, t = _windows(seed=1, count=2)
+    _, jac = term.value_and_jacobian(xw, y, t)
+    eps = 1e-6
+    for i in range(N_STATE):
+        step = torch.zeros_like(xw)
+        step[:, 0, i] = eps
+        plus = term.value_and_jacobian(xw + step, y, t)[0]
+        minus = term.value_and_jacobian(xw - step, y, t)[0]
+        torch.testing.assert_close(
+            (plus - minus) / (2 * eps), jac[:, :, 0, i], rtol=1e-6, atol=1e-7
+        )
+
+
+@pytest.mark.parametrize("term", TERMS, ids=IDS)
+def test_window_hessian_matches_torch_func(term):
+    xw, y, t = _windows(seed=2, count=4)
+    m = term.output_dim(N_STATE)
+    gen = torch.Generator().manual_seed(3)
+    weights = torch.randn(xw.shape[0], m, generator=gen, dtype=DT)
+
+    def scalar(a, yy, tt, ww):
+        return (term.window(a, yy, tt).reshape(-1) * ww).sum()
+
+    want = vmap(hessian(scalar))(xw, y, t, weights).reshape(xw.shape[0], N_STATE, N_STATE)
+    got = term.window_hessian(xw, y, t, weights)
+    torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
+
+
+def test_link_kinematics_matches_fk_and_shares_one_pass():
+    toy = Robot.from_string(TOY_URDF)
+    q = torch.randn(6, toy.n_joints, dtype=DT)
+    links = ["tip", "l5", "l4", "base"]
+    poses, w, v, emap = link_kinematics(toy, q, links)
+    torch.testing.assert_close(poses, toy.link_poses(q, links), rtol=1e-13, atol=1e-13)
+    # the mimic joint j5 reads q[j1] with multiplier 0.5: two slots of l5's path use q[0]
+    assert float(emap[1, :, 0].sum()) == pytest.approx(1.5)
+    assert w.shape[:3] == (6, 4, 3) and v.shape == w.shape
+
+
+def test_problem_evaluation_uses_the_analytic_path(monkeypatch):
+    """Term.evaluate goes through value_and_jacobian and agrees with the torch.func path."""
+    term = TERMS[0]
+    problem = Problem(4, N_STATE, [term], scene_dim=7)
+    gen = torch.Generator().manual_seed(4)
+    x = 0.5 * torch.randn(2, 5, N_STATE, generator=gen, dtype=DT)
+    y = torch.rand(2, 7, generator=gen, dtype=DT)
+    calls = []
+    original = type(term).value_and_jacobian
+
+    def spy(self, xw, yy, tt):
+        calls.append(xw.shape)
+        return original(self, xw, yy, tt)
+
+    monkeypatch.setattr(type(term), "value_and_jacobian", spy)
+    (tv,) = problem.evaluate_features(x, y)
+    assert calls == [(2 * 4, 1, N_STATE)]  # all B × R windows in one call
+    monkeypatch.setattr(type(term), "value_and_jacobian", lambda self, xw, yy, tt: None)
+    (ref,) = problem.evaluate_features(x, y)
+    torch.testing.assert_close(tv.values, ref.values, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(tv.jacobian.values, ref.jacobian.values, rtol=1e-10, atol=1e-11)
+    index = window_index(torch.arange(1, 5), 0)
+    assert torch.equal(tv.jacobian.index, index)
