@@ -204,3 +204,16 @@ def test_problem_evaluation_uses_the_analytic_path(monkeypatch):
     torch.testing.assert_close(tv.jacobian.values, ref.jacobian.values, rtol=1e-10, atol=1e-11)
     index = window_index(torch.arange(1, 5), 0)
     assert torch.equal(tv.jacobian.index, index)
+
+
+def test_bench_fk_terms_rows():
+    from torchikkt.robot.bench import bench_fk_terms
+
+    rows = bench_fk_terms(scenes=1, horizon=2, repeats=1, warmup=0)
+    assert rows[0]["term"] == "fk"
+    body = rows[1:]
+    assert {r["what"] for r in body} == {"value_jacobian", "window_hessian"}
+    assert {"position", "point_on_plane", "sphere_collision"} <= {r["term"] for r in body}
+    for r in body:
+        assert r["N"] == 2 and r["analytic_s"] > 0 and r["torch_func_s"] > 0
+        assert r["max_abs_diff"] < 1e-10  # the analytic and torch.func results agree

@@ -120,6 +120,15 @@ def cmd_bench(args) -> None:
         print("planner vs CasADi + IPOPT (seconds per scene; ratio = IPOPT / ours)")
         _print_rows([], keys)
         rows = bench_plan_ipopt(progress=lambda r: _print_row(r, keys))
+    elif args.what == "fk":
+        from .robot.bench import bench_fk_terms
+
+        keys = ["term", "what", "N", "torch_func_s", "analytic_s", "speedup", "max_abs_diff"]
+        if args.compile:
+            keys += ["compiled_s", "compile_warmup_s"]
+        print("robot terms on the iiwa7, 8 scenes x T = 30 windows: analytic vs torch.func")
+        _print_rows([], keys)
+        rows = bench_fk_terms(compile=args.compile, progress=lambda r: _print_row(r, keys))
     else:
         from .robot.bench import bench_kinematics
 
@@ -235,11 +244,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmarks that print measured figures")
     p.add_argument(
         "what",
-        choices=["fit", "plan", "kinematics"],
-        help="fit: exact-fit time and memory; plan: planner vs scipy SLSQP and a T series; "
-        "kinematics: FK and feature Jacobians of the shipped arm",
+        choices=["fit", "plan", "kinematics", "fk"],
+        help="fit: exact-fit time and memory; plan: planner vs CasADi + IPOPT; "
+        "kinematics: FK and feature Jacobians of the shipped arm; fk: robot terms, analytic "
+        "derivatives vs torch.func",
     )
     p.add_argument("--json", help="write the rows to this JSON file")
+    p.add_argument(
+        "--compile", action="store_true", help="fk: also time torch.compile of the analytic terms"
+    )
     p.set_defaults(func=cmd_bench)
     p = sub.add_parser("reproduce", help="reproduce an experiment of the paper (or LASA)")
     p.add_argument("name", choices=sorted(EXPERIMENTS), help="the experiment to run")

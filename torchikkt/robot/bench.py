@@ -19,8 +19,12 @@ from collections.abc import Callable
 
 import torch
 
-from .features import AxisAlignment, Position
-from .objects import SceneSlice, StateLayout
+from ..problem.terms import Term
+from ..problem.windows import evaluate_windows
+from .constraints import JointLimits, PointContact, PointOnPlane, SphereCollision, link_spheres
+from .constraints import Sphere as _Sphere
+from .features import AxisAlignment, Position, RelativeOrientation
+from .objects import SceneFrame, SceneSlice, Slide, StateLayout
 from .urdf import Robot, shipped_urdf
 
 
@@ -135,4 +139,150 @@ def _fk_comparison(robot: Robot, q: torch.Tensor, repeats: int, warmup: int) -> 
                 err = max(err, float(np.abs(pose[b].detach().cpu().numpy() - want).max()))
         seconds = _median_seconds(fn, repeats, warmup)
         rows.append({"case": name, "seconds": seconds, "max_error_vs_yourdfpy": err})
+    return rows
+
+
+def _fk_terms(robot: Robot) -> list[Term]:
+    layout = StateLayout(robot)
+    ee, l4 = layout.frame("ee"), layout.frame("link_4")
+    plane = SceneFrame(Slide("table", axis=(0.0, 0.0, 1.0)), SceneSlice(3, 4))
+    tool = (0.0, 0.0, 0.1)
+    spheres = link_spheres(robot, ["link_5", "link_6", "link_7"], per_cylinder=2)
+    return [
+        Position("position", ee, point=tool, target=SceneSlice(0, 3)),
+        PointOnPlane("point_on_plane", ee, plane, point=tool),
+        AxisAlignment("axis_alignment", ee, (0.0, 0.0, 1.0), (0.0, 0.0, -1.0), mode="cross"),
+        RelativeOrientation("relative_orientation", ee),
+        PointContact("point_contact", ee, l4, tool),
+        SphereCollision("sphere_collision", spheres, [_Sphere(None, (0.5, 0.0, 0.3), 0.1)]),
+        JointLimits("joint_limits", robot),
+    ]
+
+
+def bench_fk_terms(
+    scenes: int = 8,
+    horizon: int = 30,
+    repeats: int = 20,
+    warmup: int = 3,
+    *,
+    compile: bool = False,
+    threads: int | None = 1,
+    seed: int = 0,
+    progress=None,
+) -> list[dict]:
+    """Per-term timing of robot terms: analytic derivatives against ``torch.func``.
+
+    On the shipped iiwa7, every term is evaluated on ``N = scenes × horizon`` windows
+    (random joint vectors within the URDF limits), as the planner does once per
+    iteration: value + Jacobian (``Term.evaluate``: analytic through
+    :meth:`~torchikkt.problem.Term.value_and_jacobian`, or ``torch.func`` ``vmap(jacfwd)``
+    of the window) and the weighted window Hessian (the term's
+    :meth:`~torchikkt.problem.Term.window_hessian` override, or the base class's
+    ``torch.func`` ``vmap(hessian)``).
+
+    Args:
+        scenes: ``B``.
+        horizon: ``T`` (every term is active on all ``T`` steps here).
+        repeats: timed runs (median reported) after ``warmup`` runs.
+        compile: also time ``torch.compile`` of the analytic value + Jacobian (one compile
+            per term; its first call is reported as ``compile_warmup_s``).
+        threads: torch intra-op threads during the run (restored afterwards).
+        seed: seed of the random states.
+        progress: called with each row once measured.
+
+    Returns:
+        Rows ``{"term", "what", "N", "torch_func_s", "analytic_s", "speedup",
+        "max_abs_diff"}`` (``what``: ``"value_jacobian"`` or ``"window_hessian"``; seconds
+        per evaluation of all ``N`` windows; ``max_abs_diff`` between the two results),
+        with ``"compiled_s"``, ``"compile_warmup_s"`` on value_jacobian rows when
+        ``compile`` is set, and a first row ``"fk"`` (the end-effector pose alone).
+    """
+    before = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(int(threads))
+    try:
+        return _run_terms(scenes, horizon, repeats, warmup, compile, seed, progress)
+    finally:
+        torch.set_num_threads(before)
+
+
+def _run_terms(scenes, horizon, repeats, warmup, compile, seed, progress) -> list[dict]:
+    robot = Robot(shipped_urdf("iiwa7"))
+    gen = torch.Generator().manual_seed(seed)
+    lower, upper = robot.joint_limits()
+    u = torch.rand(scenes, horizon + 1, robot.n_joints, generator=gen, dtype=torch.float64)
+    x = lower + u * (upper - lower)
+    y = torch.rand(scenes, 4, generator=gen, dtype=torch.float64)
+    n_win = scenes * horizon
+    rows: list[dict] = []
+
+    def emit(row):
+        rows.append(row)
+        if progress is not None:
+            progress(row)
+
+    fk_s = _median_seconds(lambda: robot.link_poses(x[:, 1:], ["ee"]), repeats, warmup)
+    emit({"term": "fk", "what": "pose", "N": n_win, "torch_func_s": None, "analytic_s": fk_s})
+    steps = torch.arange(1, horizon + 1)
+    xw = x[:, 1:].reshape(n_win, 1, robot.n_joints)
+    yw = y[:, None].expand(scenes, horizon, 4).reshape(n_win, 4)
+    tw = steps.to(torch.float64).repeat(scenes)
+    for term in _fk_terms(robot):
+        m = term.output_dim(robot.n_joints)
+
+        def analytic(term=term, m=m):
+            return evaluate_windows(
+                term.window, x, y, steps, 0, m, analytic=term.value_and_jacobian
+            )
+
+        def generic(term=term, m=m):
+            return evaluate_windows(term.window, x, y, steps, 0, m)
+
+        a_s = _median_seconds(analytic, repeats, warmup)
+        g_s = _median_seconds(generic, max(3, repeats // 4), 1)
+        (va, ja), (vg, jg) = analytic(), generic()
+        assert ja is not None and jg is not None
+        diff = max(float((va - vg).abs().max()), float((ja.values - jg.values).abs().max()))
+        row = {
+            "term": term.name,
+            "what": "value_jacobian",
+            "N": n_win,
+            "torch_func_s": g_s,
+            "analytic_s": a_s,
+            "speedup": g_s / a_s,
+            "max_abs_diff": diff,
+        }
+        if compile:
+            fn = torch.compile(term.value_and_jacobian, dynamic=False)
+            start = time.perf_counter()
+            fn(xw, yw, tw)
+            row["compile_warmup_s"] = time.perf_counter() - start
+
+            def compiled(fn=fn):
+                return fn(xw, yw, tw)
+
+            row["compiled_s"] = _median_seconds(compiled, repeats, warmup)
+        emit(row)
+        weights = torch.randn(n_win, m, generator=gen, dtype=torch.float64)
+
+        def hess_analytic(term=term, weights=weights):
+            return term.window_hessian(xw, yw, tw, weights)
+
+        def hess_generic(term=term, weights=weights):
+            return Term.window_hessian(term, xw, yw, tw, weights)
+
+        h_a = _median_seconds(hess_analytic, repeats, warmup)
+        h_g = _median_seconds(hess_generic, max(3, repeats // 4), 1)
+        diff = float((hess_analytic() - hess_generic()).abs().max())
+        emit(
+            {
+                "term": term.name,
+                "what": "window_hessian",
+                "N": n_win,
+                "torch_func_s": h_g,
+                "analytic_s": h_a,
+                "speedup": h_g / h_a,
+                "max_abs_diff": diff,
+            }
+        )
     return rows

@@ -14,7 +14,7 @@ import numpy as np
 import torch
 
 from ..problem.terms import Term, Times, Velocity
-from .derivatives import Unsupported, frame_kinematics, torchfunc_window_hessian
+from .derivatives import Unsupported, frame_kinematics
 from .features import _coords, _FrameTerm, _spread, _vec3, express_in, point_in_world
 from .objects import Frame, LinkFrame, frame_poses
 from .urdf import Robot, RobotModelError
@@ -286,8 +286,6 @@ class JointLimits(Term):
             raise RobotModelError(f"{self.name}: indices {self.indices} out of range for n={n}")
         return super().output_dim(n)
 
-    affine = True  # the Term.affine capability: limits are affine in the window
-
     def window(self, xw, y, t):
         q = xw[0][self.indices]
         return torch.cat((q - self.upper.to(q), self.lower.to(q) - q))
@@ -453,11 +451,7 @@ class SphereCollision(Term):
         try:
             c, jc, r, attached = self._batched(xw, y)
         except Unsupported:
-            base = getattr(super(), "window_hessian", None)
-            if base is not None:
-                return base(xw, y, t, weights)
-            return torchfunc_window_hessian(self, xw, y, t, weights)
-        k = len(self.spheres)
+            return super().window_hessian(xw, y, t, weights)
         diff, dist, dj = self._pairs(c, jc)
         w = weights.reshape(dist.shape)
         unit = diff / dist[..., None]

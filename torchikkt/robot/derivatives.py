@@ -41,7 +41,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from torch.func import hessian, vmap
 
 from .objects import (
     FixedFrame,
@@ -49,6 +48,7 @@ from .objects import (
     Hinge,
     LinkFrame,
     ObjectFrame,
+    ObjectModel,
     PlanarBody,
     SceneFrame,
     Slide,
@@ -236,11 +236,20 @@ def _const(pose: torch.Tensor, n: int) -> FrameKin:
     return FrameKin(pose[:, :3, :3], pose[:, :3, 3], empty, empty, pose.new_zeros(0, n))
 
 
+def _object_pose(obj: ObjectModel, dofs: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """World pose ``(N, 4, 4)`` of an object on ``N`` windows (``ObjectModel.local`` is batched)."""
+    base = obj.frame.to(dofs).expand(dofs.shape[0], 4, 4)
+    if obj.base_offset is not None:
+        shift = torch.cat((obj.base_offset.take(y), torch.zeros_like(y[:, :1])), dim=1)
+        base = base + torch.cat((base.new_zeros(dofs.shape[0], 4, 3), shift[:, :, None]), dim=2)
+    return base @ obj.local(dofs)
+
+
 def _object_kin(frame: ObjectFrame, x: torch.Tensor, y: torch.Tensor) -> FrameKin:
     obj, n = frame.obj, x.shape[1]
     if type(obj) not in (PlanarBody, Hinge, Slide):
         raise Unsupported(type(obj).__name__)
-    pose = vmap(frame.pose)(x, y)  # (N, 4, 4)
+    pose = _object_pose(obj, x[:, frame.start : frame.start + obj.dof], y)  # (N, 4, 4)
     rot_base = obj.frame[:3, :3].to(x)  # base_offset only shifts the base
     o = pose[:, :3, 3]
     idx = list(range(frame.start, frame.start + obj.dof))
@@ -258,6 +267,7 @@ def _object_kin(frame: ObjectFrame, x: torch.Tensor, y: torch.Tensor) -> FrameKi
         z = (rot_base @ obj.axis.to(x)).expand_as(o)
         w, v = z[:, :, None], torch.cross(o, z, dim=1)[:, :, None]
     else:  # Slide: base · Trans(axis (d + offset))
+        assert isinstance(obj, Slide)
         z = (rot_base @ obj.axis.to(x)).expand_as(o)
         w, v = zero[:, :, None], z[:, :, None]
     return FrameKin(pose[:, :3, :3], o, w, v, emap)
@@ -291,7 +301,7 @@ def frame_kinematics(
         elif isinstance(f, FixedFrame):
             out[i] = _const(f.matrix.to(x).expand(x.shape[0], 4, 4), n)
         elif isinstance(f, SceneFrame):
-            out[i] = _const(vmap(f.pose)(x, y), n)
+            out[i] = _const(_object_pose(f.obj, f.dofs.take(y), y), n)
         elif isinstance(f, ObjectFrame):
             out[i] = _object_kin(f, x, y)
         else:
@@ -321,27 +331,3 @@ def skew(u: torch.Tensor) -> torch.Tensor:
         ),
         dim=1,
     )
-
-
-def torchfunc_window_hessian(
-    term, xw: torch.Tensor, y: torch.Tensor, t: torch.Tensor, weights: torch.Tensor
-) -> torch.Tensor:
-    """``Σ_i w_i ∇² term_i`` per window by ``torch.func`` (the fallback).
-
-    Args:
-        term: the term.
-        xw: ``(N, k+1, n)`` windows.
-        y: ``(N, p)``.
-        t: ``(N,)``.
-        weights: ``(N, m)``.
-
-    Returns:
-        ``(N, (k+1) n, (k+1) n)``.
-    """
-
-    def scalar(a, yy, tt, ww):
-        return (term.window(a, yy, tt).reshape(-1) * ww).sum()
-
-    h = vmap(hessian(scalar))(xw, y, t, weights)  # (N, K, n, K, n)
-    size = xw.shape[1] * xw.shape[2]
-    return h.reshape(xw.shape[0], size, size)

@@ -18,7 +18,7 @@ from collections.abc import Sequence
 import torch
 
 from ..problem.terms import Term, Times
-from .derivatives import FrameKin, Unsupported, cross, frame_kinematics, torchfunc_window_hessian
+from .derivatives import FrameKin, Unsupported, cross, frame_kinematics
 from .objects import Frame, SceneSlice, frame_poses
 from .urdf import RobotModelError
 
@@ -89,17 +89,16 @@ class _FrameTerm(Term):
 
     def _kin(self, xw: torch.Tensor, y: torch.Tensor) -> list[FrameKin] | None:
         """Analytic pose derivatives of ``self.frames`` on ``N`` windows (None: unsupported)."""
+        if xw.shape[0] == 0:
+            return None
         try:
             return frame_kinematics(self.frames, xw[:, 0], y)  # type: ignore[return-value]
         except Unsupported:
             return None
 
     def _fallback_hessian(self, xw, y, t, weights) -> torch.Tensor:
-        """The generic window Hessian (the base class's when it has one, else torch.func)."""
-        base = getattr(super(), "window_hessian", None)
-        if base is not None:
-            return base(xw, y, t, weights)
-        return torchfunc_window_hessian(self, xw, y, t, weights)
+        """The generic ``torch.func`` window Hessian (frames without an analytic form)."""
+        return super().window_hessian(xw, y, t, weights)
 
 
 def _spread(weights: torch.Tensor, coords: list[int] | None) -> torch.Tensor:
