@@ -1,6 +1,7 @@
 """``torchikkt bench plan``: the planner against CasADi + IPOPT on the same problems.
 
-:func:`bench_plan_ipopt` solves each problem with :func:`~torchikkt.plan.plan` and with
+:func:`bench_plan_ipopt` solves each problem with a :class:`~torchikkt.plan.Planner` (built
+once, solved after a warm-up solve that prepares it) and with
 :class:`~torchikkt.plan.ipopt.IpoptReference` (the same objective and constraints built
 symbolically in CasADi; exact Hessian, MUMPS, tol 1e-10, one thread), from the same start
 (the start state repeated over the horizon). Problems:
@@ -33,7 +34,7 @@ from ..robot.objects import SceneFrame, SceneSlice, Slide, StateLayout
 from ..robot.urdf import Robot, shipped_urdf
 from .bench import arm_problem, scipy_plan
 from .ipopt import IpoptReference, require_casadi
-from .solver import PlanOptions, plan
+from .solver import Planner, PlanOptions
 
 __all__ = ["BENCH_KEYS", "PROBLEMS", "bench_plan_ipopt", "iiwa_task"]
 
@@ -136,8 +137,9 @@ def _row(name, horizon, batch, repeats, options, slsqp_max_vars) -> dict[str, An
     cost, problem, x0, y = _make(name, horizon, batch)
     n = problem.state_dim
     opts = PlanOptions.coerce(options)
-    plan(cost, problem, x0, y, opts)  # warm-up: lazy imports, caches
-    ours_s, result = _best(lambda: plan(cost, problem, x0, y, opts), repeats)
+    planner = Planner(cost, problem, opts)  # built once, like the IPOPT solver
+    planner.solve(x0, y)  # warm-up: lazy imports, the scene-independent preparation
+    ours_s, result = _best(lambda: planner.solve(x0, y), repeats)
     ref = IpoptReference(cost, problem, scene_dim=y.shape[1])
     ref.solve(x0[0], y[0])  # warm-up: plugin load
 
@@ -187,7 +189,7 @@ def bench_plan_ipopt(
     slsqp_max_vars: int = 0,
     progress: Callable[[dict[str, Any]], None] | None = None,
 ) -> list[dict[str, Any]]:
-    """Time :func:`plan` against CasADi + IPOPT on the same problems and starts.
+    """Time :class:`~torchikkt.plan.Planner` against CasADi + IPOPT on the same problems.
 
     Args:
         problems: ``(name, T, B)`` rows; names ``"arm7"`` (:func:`arm_problem`) and
