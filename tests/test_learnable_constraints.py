@@ -362,3 +362,59 @@ def test_fit_joint_errors(demos):
     with pytest.raises(ConfigError, match="unidentifiable"):
         fit_joint(cost, problem, x, unidentifiable="maybe")
     assert math.isfinite(reduced_residual(cost, problem, x)["stationarity"])
+
+
+def test_recipe_term_type_discrete_dynamics():
+    from torchikkt.problem import build_term
+
+    spec = {
+        "type": "discrete_dynamics",
+        "f": "tests.test_learnable_constraints:pendulum",
+        "state_dim": 2,
+        "control_dim": 1,
+        "dt": 0.1,
+        "params": list(TRUE),
+        "param_names": ["b", "k", "c"],
+        "learn": True,
+    }
+    term = build_term(spec)
+    assert isinstance(term, ik.DiscreteDynamics) and term.theta.requires_grad
+    assert term.parameter_dict() == {"b": 1.5, "k": 2.0, "c": 0.3}
+    fixed = build_term({**spec, "learn": False, "name": "known"})
+    assert fixed.learnable_parameters() == [] and fixed.name == "known"
+    x = fixed.rollout(torch.zeros(1, 2, dtype=F64), torch.ones(1, 4, 1, dtype=F64))
+    ref = pendulum_problem()[0].rollout(
+        torch.zeros(1, 2, dtype=F64), torch.ones(1, 4, 1, dtype=F64)
+    )
+    torch.testing.assert_close(x, ref)
+    with pytest.raises(ConfigError, match="package.module:function"):
+        build_term({**spec, "f": "pendulum"})
+    with pytest.raises(ConfigError, match="cannot import module"):
+        build_term({**spec, "f": "no_such_module_xyz:f"})
+    with pytest.raises(ConfigError, match="has no function 'nope'"):
+        build_term({**spec, "f": "tests.test_learnable_constraints:nope"})
+    with pytest.raises(ConfigError, match="exactly one of 'f'"):
+        build_term({**spec, "step": "tests.test_learnable_constraints:pendulum"})
+    with pytest.raises(ConfigError, match="unknown keys"):
+        build_term({**spec, "gain": 2})
+
+
+def test_fit_joint_with_a_weight_at_its_bound_matches_brute_force(demos):
+    """Noisy demos and an extra feature the demos do not use: its least-squares weight goes
+    negative, the inner QP holds it at 0 (its active set), and the joint fit still equals
+    least squares over θ with the exact QP inside."""
+    x, _ = demos
+    noisy = x.clone()
+    gen = torch.Generator().manual_seed(4)
+    noisy[:, 1:] += 3e-3 * torch.randn(noisy[:, 1:].shape, generator=gen, dtype=F64)
+    start = np.array(TRUE) * np.array([1.3, 0.7, 1.3])
+    dyn, problem0, _ = pendulum_problem(params=start)
+    extra = ik.StateTarget("far", indices=[0], target=[0.5], times="all")
+    feats = [*problem0.features, extra]
+    problem = ik.Problem(problem0.horizon, 3, feats, equalities=[dyn])
+    cost = ik.SquaredFeatureCost(feats, problem.horizon, {f.name: "shared" for f in feats})
+    joint = fit_joint(cost, problem, noisy)
+    assert float(joint.weights.feature_weights["far"].max()) == 0.0
+    ref_theta, ref_obj = _brute_force(problem, cost, dyn, noisy, start)
+    assert joint.objective <= ref_obj * (1 + 1e-9)
+    np.testing.assert_allclose(joint.theta.numpy(), ref_theta, rtol=1e-6)

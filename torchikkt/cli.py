@@ -78,6 +78,17 @@ def cmd_fit(args) -> None:
             else f"identifiability: {ident['nullity']} weight direction(s) left free by the "
             f"demos, moving the slots of {free}"
         )
+    if "constraint_parameters" in run.report:
+        learned = run.report["constraint_parameters"]
+        theta = ", ".join(f"{k} = {v:.10g}" for k, v in learned["theta"].items())
+        print(f"constraint parameters (fitted with the weights): {theta}")
+        ident = learned["identifiability"]
+        if not ident["identifiable"]:
+            monomials = ident["determined_monomials"]
+            print(
+                f"  {ident['nullity']} combination(s) not determined by the demos"
+                + (f"; determined: {', '.join(monomials)}" if monomials else "")
+            )
     for k, v in run.files.items():
         print(f"{k:>7}: {v}")
 
@@ -127,6 +138,15 @@ def cmd_bench(args) -> None:
         print("planner vs CasADi + IPOPT (seconds per scene; ratio = IPOPT / ours)")
         _print_rows([], keys)
         rows = bench_plan_ipopt(progress=lambda r: _print_row(r, keys))
+    elif args.what == "fk":
+        from .robot.bench import bench_fk_terms
+
+        keys = ["term", "what", "N", "torch_func_s", "analytic_s", "speedup", "max_abs_diff"]
+        if args.compile:
+            keys += ["compiled_s", "compile_warmup_s"]
+        print("robot terms on the iiwa7, 8 scenes x T = 30 windows: analytic vs torch.func")
+        _print_rows([], keys)
+        rows = bench_fk_terms(compile=args.compile, progress=lambda r: _print_row(r, keys))
     else:
         from .robot.bench import bench_kinematics
 
@@ -143,6 +163,7 @@ EXPERIMENTS = {
     "door": "door",
     "drawer": "drawer",
     "lasa": "lasa",
+    "pdp-arm": "pdp_arm",
 }
 
 
@@ -250,11 +271,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmarks that print measured figures")
     p.add_argument(
         "what",
-        choices=["fit", "plan", "kinematics"],
-        help="fit: exact-fit time and memory; plan: planner vs scipy SLSQP and a T series; "
-        "kinematics: FK and feature Jacobians of the shipped arm",
+        choices=["fit", "plan", "kinematics", "fk"],
+        help="fit: exact-fit time and memory; plan: planner vs CasADi + IPOPT; "
+        "kinematics: FK and feature Jacobians of the shipped arm; fk: robot terms, analytic "
+        "derivatives vs torch.func",
     )
     p.add_argument("--json", help="write the rows to this JSON file")
+    p.add_argument(
+        "--compile", action="store_true", help="fk: also time torch.compile of the analytic terms"
+    )
     p.set_defaults(func=cmd_bench)
     p = sub.add_parser("reproduce", help="reproduce an experiment of the paper (or LASA)")
     p.add_argument("name", choices=sorted(EXPERIMENTS), help="the experiment to run")

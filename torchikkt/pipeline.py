@@ -31,7 +31,7 @@ from .io import (
     mark_made,
     output_lock,
 )
-from .kkt import FitResult, fit, identifiability
+from .kkt import FitResult, fit, fit_joint, identifiability
 from .plots import plot_trajectories, plot_weight_profiles
 from .problem import Problem
 from .report import new_report
@@ -82,9 +82,10 @@ def load_demos(recipe: Recipe) -> DemoSet:
         config_path = recipe.path or f"{recipe.name}.yaml"
         what = f"{path} is a folder, not demos" if Path(path).is_dir() else f"no demos at {path}"
         raise InputFileError(
-            f"{recipe.name}: {what} (looked in the current directory and the recipe's); make it with `torchikkt make-demos --config {config_path}` (needs "
-            f"the recipe's 'truth' and 'demo_scenes'), or for a shipped recipe get its demos "
-            f"with `torchikkt recipes copy {recipe.name}`"
+            f"{recipe.name}: {what} (looked in the current directory and the recipe's); make "
+            f"them with `torchikkt make-demos --config {config_path}` (needs the recipe's "
+            f"'truth' and 'demo_scenes'), or for a shipped recipe get its demos with "
+            f"`torchikkt recipes copy {recipe.name}`"
         )
     return DemoSet.load(path).to(torch.float64)
 
@@ -116,17 +117,25 @@ def _run_fit(recipe: Recipe, out: Path) -> FitRun:
     demos = load_demos(recipe)
     problem = build_problem(recipe, demos.T, demos.n, demos.p)
     opts = recipe.fit
+    learnable = bool(problem.constraint_parameters())
     problem.check_demos(
         demos.x,
         demos.y,
-        check_feasibility=opts.check_feasibility,
+        # learned constraints hold at the demos only once they are fitted
+        check_feasibility=opts.check_feasibility and not learnable,
         feasibility_tol=opts.feasibility_tol,
         names=demos.names,
     )
     cost = build_cost(recipe, problem)
-    kwargs = config.fit_options(opts, cost.linear)
-    kwargs.update(check_feasibility=False)  # checked above, with the demo names
-    result = fit(cost, problem, demos.x, demos.y, **kwargs)
+    joint = None
+    if learnable:
+        # constraint parameters with learn: true: weights and parameters together
+        joint = fit_joint(cost, problem, demos.x, demos.y, tol=opts.tol, unidentifiable="warn")
+        result = joint.weights
+    else:
+        kwargs = config.fit_options(opts, cost.linear)
+        kwargs.update(check_feasibility=False)  # checked above, with the demo names
+        result = fit(cost, problem, demos.x, demos.y, **kwargs)
     report = new_report(
         "exact",
         recipe.name,
@@ -137,6 +146,10 @@ def _run_fit(recipe: Recipe, out: Path) -> FitRun:
         feature_weights={k: v.tolist() for k, v in result.feature_weights.items()},
     )
     report["kkt_loss"]["train"] = float(result.residuals.mean())
+    if joint is not None:
+        report["constraint_parameters"] = {
+            k: v for k, v in joint.to_dict().items() if k != "weights"
+        }
     if opts.identifiability:
         if not cost.linear:
             raise ConfigError(
@@ -157,7 +170,7 @@ def _run_fit(recipe: Recipe, out: Path) -> FitRun:
         "report": out / "report.json",
         "plot": out / "weights.png",
     }
-    save_cost(files["cost"], cost, recipe.name)
+    save_cost(files["cost"], cost, recipe.name, problem)
     report["files"] = {k: str(v) for k, v in files.items()}
     atomic_write_text(files["report"], json.dumps(report, indent=2) + "\n")
     plot_weight_profiles(
@@ -170,13 +183,19 @@ def _run_fit(recipe: Recipe, out: Path) -> FitRun:
     return FitRun(result, report, files)
 
 
-def save_cost(path: Path, cost: SquaredFeatureCost, recipe: str) -> None:
-    """Write the cost's parameters (state dict) as a versioned ``.npz``."""
+def save_cost(
+    path: Path, cost: SquaredFeatureCost, recipe: str, problem: Problem | None = None
+) -> None:
+    """Write the cost's parameters (state dict) as a versioned ``.npz``; with ``problem``,
+    also its learned constraint parameters (``constraint/<i>``, in
+    :meth:`~torchikkt.problem.Problem.constraint_parameters` order)."""
     arrays = {
         "schema": np.array(WEIGHTS_SCHEMA),
         "version": np.array(WEIGHTS_VERSION),
         "recipe": np.array(recipe),
     }
+    for i, prm in enumerate(problem.constraint_parameters() if problem is not None else []):
+        arrays[f"constraint/{i}"] = prm.detach().cpu().numpy()
     for k, v in cost.state_dict().items():
         arrays["param/" + k] = v.detach().cpu().numpy()
     for f, w in zip(cost.features, cost.feature_weights()):
@@ -191,8 +210,11 @@ def save_cost(path: Path, cost: SquaredFeatureCost, recipe: str) -> None:
     atomic_write(path, write)
 
 
-def load_cost(path: Path, cost: SquaredFeatureCost) -> SquaredFeatureCost:
-    """Load parameters written by :func:`save_cost` into a cost built from the same recipe.
+def load_cost(
+    path: Path, cost: SquaredFeatureCost, problem: Problem | None = None
+) -> SquaredFeatureCost:
+    """Load parameters written by :func:`save_cost` into a cost built from the same recipe
+    (and, with ``problem``, the learned constraint parameters into its terms).
 
     Raises:
         InputFileError: no file at ``path`` (or a folder).
@@ -227,10 +249,23 @@ def load_cost(path: Path, cost: SquaredFeatureCost) -> SquaredFeatureCost:
             made_for = str(data["recipe"]) if "recipe" in data.files else "?"
             state = {k[6:]: torch.as_tensor(data[k]) for k in data.files if k.startswith("param/")}
             steps = {k[6:]: data[k] for k in data.files if k.startswith("steps/")}
+            learned = [
+                torch.as_tensor(data[k]) for k in sorted(data.files) if k.startswith("constraint/")
+            ]
     except (ValueError, OSError, EOFError, zipfile.BadZipFile, KeyError) as err:
         raise SchemaError(
             f"{p}: a damaged cost file ({type(err).__name__}: {err}); fit again to rewrite it"
         ) from None
+    if problem is not None and learned:
+        params = problem.constraint_parameters()
+        if [tuple(q.shape) for q in params] != [tuple(v.shape) for v in learned]:
+            raise SchemaError(
+                f"{p}: its learned constraint parameters do not match the recipe's "
+                f"constraints; fit again with this recipe"
+            )
+        with torch.no_grad():
+            for prm, value in zip(params, learned):
+                prm.copy_(value.to(prm))
     want = cost.state_dict()
     if set(state) != set(want):
         raise SchemaError(
@@ -403,7 +438,7 @@ def _run_plan(recipe: Recipe, cost_path: Path | None, out: Path, opts) -> dict:
     if demos is not None:
         _check_scene_width(recipe, y, demos.p, "scenes")
     problem = build_problem(recipe, horizon, n, y.shape[1])
-    cost = load_cost(cost_path or out / "cost.npz", build_cost(recipe, problem))
+    cost = load_cost(cost_path or out / "cost.npz", build_cost(recipe, problem), problem)
     init = x0[:, None, :].expand(-1, horizon + 1, -1).clone()
     res = plan(cost, problem, init, y, opts)
     files = {
