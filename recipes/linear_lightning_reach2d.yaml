@@ -9,7 +9,7 @@ model:
   init_args:
     problem:
       features:
-        - {type: acceleration}
+        - {type: acceleration, from_rest: true}
         - {type: velocity}
         - {type: state_target, name: via, target: [1.5, 1.0], times: [8, 9, 10, 11, 12]}
       equalities: [{type: final_state, name: goal, y_slice: [0, 2]}]

@@ -11,7 +11,7 @@ model:
   class_path: torchikkt.train.NeuralCostModule
   init_args:
     problem:
-      features: [{type: acceleration}]        # fixed known terms (weights: fixed_weights)
+      features: [{type: acceleration, from_rest: true}]  # fixed known terms (weights: fixed_weights)
       equalities: [{type: final_state, name: goal, y_slice: [0, 2]}]
       inequalities:
         - {type: state_target, name: floor, indices: [1], target: [-0.3], scale: -1.0, times: all}

@@ -10,7 +10,7 @@ horizon: 20
 state_dim: 2
 problem:
   features:
-    - {type: acceleration}
+    - {type: acceleration, from_rest: true}
     - {type: velocity}
     - {type: final_state, name: goal, y_slice: [0, 2]}
     - {type: state_target, name: via, y_slice: [2, 4], times: [6, 7, 8]}

@@ -9,7 +9,7 @@ maps, the fit options and where results go. The same file drives
     output: runs/reach2d
     problem:
       features:
-        - {type: acceleration}
+        - {type: acceleration, from_rest: true}
         - {type: final_state, name: goal, y_slice: [0, 2]}
       equalities: []
       inequalities: []
@@ -19,6 +19,10 @@ maps, the fit options and where results go. The same file drives
     demo_scenes: {x0: [[0, 0]], y: [[1, 2]]}    # make-demos plans these with truth
     scenes: {x0: [[0, 0]], y: [[1, 2]]}         # plan plans these with the fit
     plan: {}                                    # planner options
+    robot: {model: iiwa7, tip: ee}              # optional: a robot and objects in the state
+
+The ``robot:`` section and the robot term types (``position``, ``point_contact``,
+``joint_limits``, ...) are described in :mod:`torchikkt.robot.recipe`.
 
 Relative paths are taken from the current directory when they exist there,
 else from the recipe's directory.
@@ -111,6 +115,7 @@ class Recipe:
     scenes: ScenesSection | None = None
     demo_scenes: ScenesSection | None = None
     plan: dict = field(default_factory=dict)
+    robot: dict | None = None
     horizon: int | None = None
     state_dim: int | None = None
     path: str | None = None
@@ -197,6 +202,7 @@ def build_problem(
     state_dim: int,
     scene_dim: int | None,
     where: str = "problem",
+    context: Any = None,
 ):
     """The :class:`~torchikkt.problem.Problem` of a problem section for the given sizes (fresh
     term objects; the section may have no features when the cost is not a squared-feature
@@ -208,6 +214,9 @@ def build_problem(
         state_dim: ``n``.
         scene_dim: ``p`` (checked by the problem when not ``None``).
         where: the section's place in the file, for error messages.
+        context: a :class:`~torchikkt.robot.RobotScene` (the recipe's ``robot:`` section)
+            that robot term types read frames and state blocks from; a block name under
+            ``indices`` is replaced by its coordinates.
 
     Raises:
         ConfigError: a bad term dict, or a horizon that disagrees with the demos.
@@ -218,8 +227,12 @@ def build_problem(
         raise ConfigError(f"{where}.horizon is {section.horizon} but the demos have T={horizon}")
 
     def terms(kind: str) -> list:
-        specs = getattr(section, kind)
-        return [build_term(dict(s), f"{where}.{kind}[{i}]") for i, s in enumerate(specs)]
+        out = []
+        for i, s in enumerate(getattr(section, kind)):
+            at = f"{where}.{kind}[{i}]"
+            spec = context.expand(s, at) if context is not None else dict(s)
+            out.append(build_term(spec, at, context))
+        return out
 
     return Problem(
         horizon,

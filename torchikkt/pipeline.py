@@ -22,19 +22,54 @@ from .demos import DemoSet
 from .errors import ConfigError, SchemaError
 from .io import atomic_write, atomic_write_text
 from .kkt import FitResult, fit, fit_joint, identifiability
-from .plots import plot_trajectories, plot_weight_profiles
+from .plots import (
+    plot_ee_paths,
+    plot_joint_trajectories,
+    plot_trajectories,
+    plot_weight_profiles,
+)
 from .problem import Problem
 from .report import new_report
+from .robot import RobotScene, robot_scene  # importing torchikkt.robot registers its terms
 
 WEIGHTS_SCHEMA = "torchikkt.cost"
 WEIGHTS_VERSION = 1
 
 
-def build_problem(recipe: Recipe, horizon: int, state_dim: int, scene_dim: int | None) -> Problem:
+def robot_context(recipe: Recipe) -> RobotScene | None:
+    """The robot, state layout and named frames of the recipe's ``robot:`` section."""
+    if recipe.robot is None:
+        return None
+    base = Path(recipe.path).parent if recipe.path else None
+    return robot_scene(recipe.robot, base, f"{recipe.name}: robot")
+
+
+def build_problem(
+    recipe: Recipe,
+    horizon: int,
+    state_dim: int,
+    scene_dim: int | None,
+    context: RobotScene | None = None,
+) -> Problem:
     """The :class:`Problem` of a recipe for the given sizes (see
-    :func:`torchikkt.config.build_problem`)."""
+    :func:`torchikkt.config.build_problem`).
+
+    Args:
+        recipe: the recipe.
+        horizon, state_dim, scene_dim: ``T``, ``n``, ``p``.
+        context: the recipe's robot scene (built from ``recipe.robot`` when None).
+    """
+    if context is None:
+        context = robot_context(recipe)
+    if context is not None and context.state_dim != state_dim:
+        raise ConfigError(
+            f"{recipe.name}: the robot section gives a state of n={context.state_dim} "
+            f"({', '.join(context.layout.coordinate_names)}) but the demos have n={state_dim}; "
+            f"choose the joints with robot.tip / robot.joints (others held by robot.fixed) "
+            f"and list the objects of the state under robot.objects"
+        )
     return config.build_problem(
-        recipe.problem, horizon, state_dim, scene_dim, f"{recipe.name}: problem"
+        recipe.problem, horizon, state_dim, scene_dim, f"{recipe.name}: problem", context
     )
 
 
@@ -59,16 +94,19 @@ def truth_cost(recipe: Recipe, problem: Problem) -> SquaredFeatureCost:
 
 
 def load_demos(recipe: Recipe) -> DemoSet:
-    """The recipe's demos in float64.
+    """The recipe's demos in float64: an npz file, an HDF5 file, or CSV files (a directory
+    of them), read by :func:`torchikkt.data.load_demos`.
 
     Raises:
         ConfigError: the recipe names no demos file.
         FileNotFoundError: there is no file at the path; the message says how to make one.
     """
+    from .data import load_demos as read_demos
+
     if recipe.demos is None:
         raise ConfigError(f"{recipe.name}: the recipe names no demos file ('demos: PATH')")
     path = recipe.resolve(recipe.demos)
-    if not Path(path).is_file():
+    if not Path(path).exists():
         config = recipe.path or f"{recipe.name}.yaml"
         raise FileNotFoundError(
             f"{recipe.name}: no demos at {path} (looked in the current directory and the "
@@ -76,7 +114,7 @@ def load_demos(recipe: Recipe) -> DemoSet:
             f"recipe's 'truth' and 'demo_scenes'), or for a shipped recipe get its demos with "
             f"`torchikkt recipes copy {recipe.name}`"
         )
-    return DemoSet.load(path).to(torch.float64)
+    return read_demos(path).to(torch.float64)
 
 
 @dataclass
@@ -236,20 +274,30 @@ def scene_tensors(recipe: Recipe, n: int, key: str = "scenes") -> tuple[torch.Te
     return x0, y
 
 
-def recipe_sizes(recipe: Recipe) -> tuple[int, int]:
-    """``(T, n)`` of a recipe that makes its own demos."""
-    if recipe.horizon is None or recipe.state_dim is None:
+def recipe_sizes(recipe: Recipe, context: RobotScene | None = None) -> tuple[int, int]:
+    """``(T, n)`` of a recipe that makes its own demos (``n`` from the robot section when
+    there is one)."""
+    n = recipe.state_dim
+    if context is not None:
+        if n is not None and n != context.state_dim:
+            raise ConfigError(
+                f"{recipe.name}: state_dim is {n} but the robot section gives "
+                f"n={context.state_dim}; drop state_dim"
+            )
+        n = context.state_dim
+    if recipe.horizon is None or n is None:
         raise ConfigError(f"{recipe.name}: making demos needs 'horizon' and 'state_dim'")
-    return recipe.horizon, recipe.state_dim
+    return recipe.horizon, n
 
 
 def run_make_demos(recipe: Recipe, output: Path | None = None) -> DemoSet:
     """Plan the recipe's scenes with its hidden ``truth`` weights and save them as demos."""
-    from .plan import make_demos
+    from .plan import PlanOptions, make_demos
 
-    horizon, n = recipe_sizes(recipe)
+    context = robot_context(recipe)
+    horizon, n = recipe_sizes(recipe, context)
     x0, y = scene_tensors(recipe, n, "demo_scenes")
-    problem = build_problem(recipe, horizon, n, y.shape[1])
+    problem = build_problem(recipe, horizon, n, y.shape[1], context)
     cost = truth_cost(recipe, problem)
     sc = recipe.demo_scenes
     assert sc is not None  # scene_tensors raised otherwise
@@ -263,6 +311,8 @@ def run_make_demos(recipe: Recipe, output: Path | None = None) -> DemoSet:
         dt=sc.dt,
         names=tuple(sc.names) if sc.names else None,
         y_fields=dict(sc.y_fields or {}),
+        x_names=tuple(context.layout.coordinate_names) if context is not None else None,
+        options=PlanOptions.from_dict(recipe.plan),
         return_result=False,
     )
     assert isinstance(demos, DemoSet)
@@ -278,9 +328,10 @@ def run_plan(recipe: Recipe, cost_path: Path | None = None, output: Path | None 
 
     out = output or recipe.output_dir
     demos = load_demos(recipe) if recipe.demos else None
-    horizon, n = (demos.T, demos.n) if demos is not None else recipe_sizes(recipe)
+    context = robot_context(recipe)
+    horizon, n = (demos.T, demos.n) if demos is not None else recipe_sizes(recipe, context)
     x0, y = scene_tensors(recipe, n)
-    problem = build_problem(recipe, horizon, n, y.shape[1])
+    problem = build_problem(recipe, horizon, n, y.shape[1], context)
     cost = load_cost(cost_path or out / "cost.npz", build_cost(recipe, problem), problem)
     init = x0[:, None, :].expand(-1, horizon + 1, -1).clone()
     res = plan(cost, problem, init, y, PlanOptions.from_dict(recipe.plan))
@@ -322,5 +373,48 @@ def run_plan(recipe: Recipe, cost_path: Path | None = None, output: Path | None 
         dims=dims,
         title=f"{recipe.name}: planned (demos grey)",
     )
+    if context is not None:
+        files.update(robot_plots(context, res.x, y, demos, out, recipe.name))
     report["files"] = {k: str(v) for k, v in files.items()}
     return report
+
+
+def ee_paths(context: RobotScene, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """World positions ``(B, T+1, 3)`` of the robot section's end-effector point."""
+    assert context.ee is not None
+    frame, point = context.ee
+    with torch.no_grad():
+        flat_x = x.reshape(-1, x.shape[-1])
+        flat_y = y[:, None, :].expand(-1, x.shape[1], -1).reshape(-1, y.shape[-1])
+        poses = torch.stack([frame.pose(xi, yi) for xi, yi in zip(flat_x, flat_y)])
+        p = poses[:, :3, :3] @ point.to(x) + poses[:, :3, 3]
+    return p.reshape(x.shape[0], x.shape[1], 3)
+
+
+def robot_plots(
+    context: RobotScene,
+    x: torch.Tensor,
+    y: torch.Tensor,
+    demos: DemoSet | None,
+    out: Path,
+    name: str,
+) -> dict[str, Path]:
+    """``ee_paths.png`` (end-effector paths, demos grey) and ``joints.png`` (every state
+    coordinate against time) of planned robot trajectories ``x (B, T+1, n)``, ``y (B, p)``."""
+    files: dict[str, Path] = {}
+    if context.ee is not None:
+        ref = None if demos is None else ee_paths(context, demos.x, demos.y)
+        files["ee_paths"] = plot_ee_paths(
+            ee_paths(context, x, y),
+            out / "ee_paths.png",
+            reference=ref,
+            title=f"{name}: end-effector paths (demos grey)",
+        )
+    files["joints"] = plot_joint_trajectories(
+        x,
+        out / "joints.png",
+        names=context.layout.coordinate_names,
+        reference=None if demos is None else demos.x,
+        title=f"{name}: planned state trajectories (demos grey)",
+    )
+    return files

@@ -79,3 +79,70 @@ def plot_trajectories(
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def plot_ee_paths(
+    paths: torch.Tensor,
+    path: str | Path,
+    reference: torch.Tensor | None = None,
+    title: str = "end-effector paths",
+) -> Path:
+    """End-effector paths ``(B, T+1, 3)`` seen from above (x-y) and from the side (x-z);
+    ``reference`` paths (e.g. the demos') in grey. Starts are circles, ends crosses."""
+    fig, axes = plt.subplots(1, 2, figsize=(9, 4))
+    p = paths.detach().cpu()
+    for ax, (i, j) in zip(axes, ((0, 1), (0, 2))):
+        if reference is not None:
+            for r in reference.detach().cpu():
+                ax.plot(r[:, i], r[:, j], color="0.75", lw=3)
+        for b, traj in enumerate(p):
+            (line,) = ax.plot(traj[:, i], traj[:, j], "-", lw=1.2, label=f"scene {b}")
+            ax.plot(traj[0, i], traj[0, j], "o", color=line.get_color(), ms=4)
+            ax.plot(traj[-1, i], traj[-1, j], "x", color=line.get_color(), ms=6)
+        ax.set_xlabel("xyz"[i] + " (m)")
+        ax.set_ylabel("xyz"[j] + " (m)")
+        ax.axis("equal")
+    axes[0].set_title("from above")
+    axes[1].set_title("from the side")
+    if len(p) <= 10:
+        axes[1].legend(fontsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_joint_trajectories(
+    x: torch.Tensor,
+    path: str | Path,
+    names: list[str] | None = None,
+    reference: torch.Tensor | None = None,
+    title: str = "joint trajectories",
+) -> Path:
+    """Every state coordinate of ``x (B, T+1, n)`` against time, one panel per
+    coordinate (named by ``names``); ``reference`` trajectories in grey."""
+    x = x.detach().cpu()
+    n = x.shape[-1]
+    cols = min(n, 4)
+    rows = (n + cols - 1) // cols
+    fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, 2.2 * rows), squeeze=False)
+    for k in range(rows * cols):
+        ax = axes[k // cols][k % cols]
+        if k >= n:
+            ax.axis("off")
+            continue
+        if reference is not None:
+            for r in reference.detach().cpu():
+                ax.plot(r[:, k], color="0.75", lw=3)
+        for traj in x:
+            ax.plot(traj[:, k], lw=1.2)
+        ax.set_title(names[k] if names else f"x[{k}]", fontsize=8)
+        ax.tick_params(labelsize=7)
+    fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

@@ -48,8 +48,8 @@ class NeuralCost(Cost):
         features: number ``m`` of learned features per step.
         order: window order ``k`` of the MLP input.
         times: steps where the learned features are active (default all).
-        fixed: fixed known terms ``ψ_i`` (default: ``[Acceleration()]``; pass ``[]`` for
-            none, at the risk of the trivial zero cost).
+        fixed: fixed known terms ``ψ_i`` (default: ``[Acceleration(from_rest=True)]``;
+            pass ``[]`` for none, at the risk of the trivial zero cost).
         fixed_weights: their weights ``w_i`` (one value for all, or one per term).
         activation: ``"tanh"``, ``"softplus"``, ``"silu"`` or ``"gelu"`` (smooth: the KKT
             loss differentiates the MLP's Jacobian).
@@ -103,7 +103,7 @@ class NeuralCost(Cost):
         self.horizon, self.state_dim, self.scene_dim = int(horizon), int(state_dim), int(scene_dim)
         self.order, self.num_features = int(order), int(features)
         self.register_buffer("steps", resolve_times(times, self.horizon), persistent=False)
-        self.fixed = list([Acceleration()] if fixed is None else fixed)
+        self.fixed = list([Acceleration(from_rest=True)] if fixed is None else fixed)
         fw = torch.as_tensor(fixed_weights, dtype=torch.float64).reshape(-1)
         if fw.numel() == 1:
             fw = fw.expand(len(self.fixed)).clone()

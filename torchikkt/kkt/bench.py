@@ -48,7 +48,7 @@ def build_case(features: int, T: int, n: int, extra: int, demos: int = 3, seed: 
     x[:, lo : hi + 1, 0] = x[:, lo : lo + 1, 0]
     p = 3 * max(features - 2, 0) + extra
     y = torch.randn(demos, max(p, 1), generator=gen, dtype=torch.float64)
-    feats = [Acceleration(), Velocity()]
+    feats = [Acceleration(from_rest=True), Velocity()]
     for i in range(features - 2):
         idx = [(3 * i + j) % n for j in range(3)]
         feats.append(StateTarget(f"target{i}", indices=idx, target=(3 * i, 3 * i + 3), times="all"))

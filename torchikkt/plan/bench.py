@@ -64,7 +64,7 @@ def arm_problem(
         raise ValueError("arm_problem needs n ≥ 3")
     gen = torch.Generator().manual_seed(seed)
     features: list[Term] = [
-        Acceleration(),
+        Acceleration(from_rest=True),
         StateTarget("goal", target=(0, n), times="final"),
     ]
     equalities: list[Term] = [

@@ -1,6 +1,10 @@
 """Build terms from config dicts: ``{"type": "acceleration", "name": ..., ...}``.
 
-Other modules (robot features, say) add their term types with :func:`register_term`.
+Other modules add their term types with :func:`register_term`; the robot package
+registers its features and constraints (``position``, ``point_contact``, ``joint_limits``,
+...) when :mod:`torchikkt.robot` is imported. A factory with a ``context`` parameter gets the
+``context`` given to :func:`build_term` (for robot terms, the recipe's robot scene: frames
+and state blocks); this module never looks inside it.
 """
 
 from __future__ import annotations
@@ -104,12 +108,24 @@ TERM_TYPES: dict[str, Callable[..., Term]] = {
 
 
 def register_term(kind: str, factory: Callable[..., Term]) -> None:
-    """Make ``{"type": kind, ...}`` buildable from configs."""
+    """Make ``{"type": kind, ...}`` buildable from configs.
+
+    Args:
+        kind: the type name.
+        factory: builds the term from the spec's other keys; a parameter named ``context``
+            receives :func:`build_term`'s ``context`` instead of a spec key.
+    """
     TERM_TYPES[kind] = factory
 
 
-def build_term(spec: dict, where: str = "term") -> Term:
-    """A :class:`Term` from a config dict; unknown types and keys are :class:`ConfigError`."""
+def build_term(spec: dict, where: str = "term", context: object = None) -> Term:
+    """A :class:`Term` from a config dict; unknown types and keys are :class:`ConfigError`.
+
+    Args:
+        spec: ``{"type": kind, **options}``.
+        where: where the spec sits, for messages.
+        context: passed to factories that take a ``context`` parameter (robot terms).
+    """
     if not isinstance(spec, dict) or "type" not in spec:
         raise ConfigError(f"{where}: expected a mapping with a 'type' key, got {spec!r}")
     kind = spec["type"]
@@ -122,12 +138,19 @@ def build_term(spec: dict, where: str = "term") -> Term:
         params = inspect.signature(factory).parameters
     except (TypeError, ValueError):
         params = {}
+    takes_context = "context" in params
+    if takes_context and "context" in kwargs:
+        raise ConfigError(f"{where}: 'context' is not a key of term type {kind!r}")
     if params and not any(p.kind is p.VAR_KEYWORD for p in params.values()):
-        unknown = sorted(set(kwargs) - set(params))
+        allowed = set(params) - {"context"}
+        unknown = sorted(set(kwargs) - allowed)
         if unknown:
             raise ConfigError(
-                f"{where}: unknown keys {unknown} for term type {kind!r}; allowed: {sorted(params)}"
+                f"{where}: unknown keys {unknown} for term type {kind!r}; "
+                f"allowed: {sorted(allowed)}"
             )
+    if takes_context:
+        kwargs["context"] = context
     try:
         return factory(**kwargs)
     except TypeError as err:

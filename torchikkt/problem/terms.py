@@ -11,6 +11,7 @@ without in-place writes to its inputs or Python control flow on tensor values.
 from __future__ import annotations
 
 import inspect
+import warnings
 from collections.abc import Callable, Sequence
 from typing import cast
 
@@ -267,13 +268,70 @@ class Velocity(_Selecting):
         return self._select(xw[1] - xw[0])
 
 
+class StartFromRestWarning(UserWarning):
+    """An :class:`Acceleration` active at step 1 without ``from_rest`` said explicitly."""
+
+
 class Acceleration(_Selecting):
-    """Configuration-space acceleration ``x_t - 2 x_{t-1} + x_{t-2}`` (order 2)."""
+    """Configuration-space acceleration ``x_t - 2 x_{t-1} + x_{t-2}`` (order 2).
+
+    At ``t = 1`` the window is clamped to ``(x_0, x_0, x_1)`` (there is no ``x_{-1}``), so
+    the value there is ``x_1 - x_0``: a *start-from-rest* term that penalizes the first
+    velocity as if the motion started at rest. Whether the demos' cost had it changes the
+    weights a fit recovers: demos planned without it (an outside solver, recordings that
+    do not start at rest) and fitted with it gave weights 89% off (a Panda reach), so say
+    which one you mean:
+
+    - ``from_rest=False``: steps ``2..T`` only on ``times="all"``; an explicit ``times``
+      holding step 1 is an error.
+    - ``from_rest=True``: keep the clamped step 1 (what ``times="all"`` always did; the
+      shipped demos and recipes were made with it).
+    - ``None`` (default): like ``True``, with a :class:`StartFromRestWarning` when step 1
+      is active.
+
+    Args:
+        name: term name.
+        indices: state coordinates (all when None).
+        times: active steps.
+        from_rest: see above.
+    """
 
     affine = True
 
-    def __init__(self, name: str = "acceleration", indices=None, times: Times = "all") -> None:
+    def __init__(
+        self,
+        name: str = "acceleration",
+        indices=None,
+        times: Times = "all",
+        from_rest: bool | None = None,
+    ) -> None:
         super().__init__(name, order=2, indices=indices, times=times)
+        self.from_rest = None if from_rest is None else bool(from_rest)
+        self._warned = False
+
+    def steps(self, horizon: int) -> torch.Tensor:
+        steps = super().steps(horizon)
+        if not bool((steps == 1).any()):
+            return steps
+        if self.from_rest is False:
+            if self.times != "all":
+                raise ConfigError(
+                    f"{self.name}: times include step 1, whose window (x_0, x_0, x_1) is a "
+                    f"start-from-rest term; drop step 1 or pass from_rest=True"
+                )
+            return steps[steps != 1]
+        if self.from_rest is None and not self._warned:
+            self._warned = True
+            warnings.warn(
+                f"Acceleration {self.name!r} is active at step 1, whose clamped window "
+                f"(x_0, x_0, x_1) adds a start-from-rest term |x_1 - x_0|^2. If the demos "
+                f"did not come from a cost with that term, the fitted weights will be wrong: "
+                f"pass from_rest=False (steps 2..T; in a recipe `from_rest: false`), or "
+                f"from_rest=True to keep it and silence this warning",
+                StartFromRestWarning,
+                stacklevel=3,
+            )
+        return steps
 
     def window(self, xw, y, t):
         return self._select(xw[2] - 2.0 * xw[1] + xw[0])
@@ -448,3 +506,32 @@ def _unique(tensors: Sequence[torch.Tensor]) -> list[torch.Tensor]:
             seen.add(id(t))
             out.append(t)
     return out
+
+
+class Scaled(Term):
+    """A term multiplied by a constant: ``s · φ`` (same name, window and steps).
+
+    A factor common to all features multiplies the cost by ``s²`` and changes neither the
+    normalized weights nor any plan, but it keeps the inverse KKT QP well scaled (its
+    solver tolerances are absolute; with ``Σ w = 1`` spread over hundreds of weights the
+    unscaled gradients are ~1e-5 and the QP stops before it is exact). The robot
+    experiments scale every feature by 100 (lengths in cm); recipes write ``scale: 100``.
+
+    Args:
+        term: the term to scale.
+        factor: ``s``.
+    """
+
+    def __init__(self, term: Term, factor: float) -> None:
+        super().__init__(term.name, order=term.order, dim=term.dim, times=term.times)
+        self.term, self.factor = term, float(factor)
+        self.affine = term.affine
+
+    def output_dim(self, n: int) -> int:
+        return self.term.output_dim(n)
+
+    def window(self, xw, y, t):
+        return self.factor * self.term.window(xw, y, t)
+
+    def learnable_parameters(self) -> list[torch.Tensor]:
+        return self.term.learnable_parameters()

@@ -181,7 +181,7 @@ def fit_lasa_cost(train: DemoSet) -> tuple[SquaredFeatureCost, Problem, Any]:
     T, n = train.T, train.n
     reference = train.x.detach().to(torch.float64).mean(dim=0)
     features = [
-        Acceleration(),
+        Acceleration(from_rest=True),
         ShapeAttractor("from_start", reference, anchor=1.0),
         ShapeAttractor("to_goal", reference, anchor=0.0),
     ]

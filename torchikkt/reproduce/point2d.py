@@ -126,7 +126,7 @@ def learner_features() -> list:
     """Transition features and linear features around 4 scene points (both methods)."""
     return [
         Velocity("velocity"),
-        Acceleration("acceleration"),
+        Acceleration("acceleration", from_rest=True),
         StateTarget("near_start", target=_START, times="all"),
         StateTarget("near_goal", target=_GOAL, times="all"),
         StateTarget("near_top", target=_TOP, times="all"),
@@ -170,7 +170,7 @@ def teacher(setting: str = "mismatch") -> SquaredFeatureCost:
         raise ValueError(f"setting must be one of {SETTINGS}, got {setting!r}")
     step2 = _Approach() if setting == "mismatch" else StateTarget("t_top", target=_TOP, times=[2])
     feats = [
-        Acceleration("t_acceleration"),
+        Acceleration("t_acceleration", from_rest=True),
         Velocity("t_velocity"),
         StateTarget("t_goal", target=_GOAL, times="final"),
         step2,

@@ -26,12 +26,13 @@ from ..costs import LinearMap, SquaredFeatureCost
 from ..demos import DemoSet
 from ..kkt import FitResult, Projector, RankDeficientWarning, active_sets, fit_linear
 from ..plan import PlanOptions, PlanResult, make_demos, plan
-from ..problem import Linear, Problem, StateTarget, Term
+from ..problem import Linear, Problem, Scaled, StateTarget, Term
 from ..problem.terms import Times
 from ..robot import (
+    AttachedHinge,
     AxisAlignment,
+    AxisDots,
     FixedDoF,
-    Frame,
     Hinge,
     JointLimits,
     LinkFrame,
@@ -41,16 +42,14 @@ from ..robot import (
     Position,
     RelativeOrientation,
     Robot,
-    RobotModelError,
     SceneFrame,
     SceneSlice,
     Slide,
     StateLayout,
     design_table,
-    frame_poses,
     shipped_urdf,
 )
-from ..robot.objects import homogeneous, rotation_about
+from ..robot.objects import homogeneous
 
 DT = torch.float64
 
@@ -76,97 +75,6 @@ __all__ = [
     "learn_and_plan",
     "trajectory_error",
 ]
-
-
-# ------------------------------------------------------------------------------ frames, terms
-class AttachedHinge(Frame):
-    """A body on a revolute joint mounted on another frame (a door handle on the door).
-
-    Pose: ``parent(x, y) · mount · Rot(axis, x[index])``.
-
-    Args:
-        name: frame name.
-        parent: the :class:`~torchikkt.robot.Frame` it is mounted on.
-        mount: ``(4, 4)`` pose of the joint in the parent frame.
-        index: state coordinate of the joint angle.
-        axis: ``(3,)`` joint axis in the mount frame.
-    """
-
-    def __init__(self, name: str, parent: Frame, mount, index: int, axis=(1.0, 0.0, 0.0)):
-        self.name, self.parent, self.index = name, parent, int(index)
-        self.mount = torch.as_tensor(mount, dtype=DT)
-        a = torch.as_tensor(axis, dtype=DT)
-        self.axis = a / a.norm()
-
-    def check(self, n: int) -> None:
-        self.parent.check(n)
-        if self.index >= n:
-            raise RobotModelError(
-                f"{self.name}: joint angle x[{self.index}] is out of range for n={n}"
-            )
-
-    def pose(self, x, y):
-        rot = rotation_about(self.axis, x[self.index])
-        local = homogeneous(rot, torch.zeros_like(rot[..., 0]))
-        return self.parent.pose(x, y) @ self.mount.to(x) @ local
-
-
-class AxisDots(Term):
-    """Dot products ``(R_body a_i) · (R_ref d_i)`` of body axes with reference axes.
-
-    Zero when each pair is perpendicular, with a full-rank Jacobian there, so it serves as
-    an orientation contact (equality) where :class:`~torchikkt.robot.AxisAlignment`'s
-    ``a·d - 1`` would have a vanishing gradient at the solution.
-
-    Args:
-        name: term name.
-        body: the :class:`~torchikkt.robot.Frame` of the body.
-        reference: the reference :class:`~torchikkt.robot.Frame`.
-        pairs: ``(body axis (3,), reference axis (3,))`` per output entry.
-        times: active steps.
-    """
-
-    def __init__(self, name: str, body: Frame, reference: Frame, pairs, *, times: Times = "all"):
-        super().__init__(name, order=0, dim=len(pairs), times=times)
-        self.frames = [body, reference]
-        self.a = torch.tensor([p[0] for p in pairs], dtype=DT)
-        self.d = torch.tensor([p[1] for p in pairs], dtype=DT)
-
-    def output_dim(self, n: int) -> int:
-        for f in self.frames:
-            f.check(n)
-        return super().output_dim(n)
-
-    def window(self, xw, y, t):
-        pb, pr = frame_poses(self.frames, xw[0], y)
-        a = self.a.to(xw) @ pb[:3, :3].transpose(0, 1)  # (k, 3) body axes in the world
-        d = self.d.to(xw) @ pr[:3, :3].transpose(0, 1)
-        return (a * d).sum(-1)
-
-
-class Scaled(Term):
-    """A term multiplied by a constant: ``s · φ`` (same name, window and steps).
-
-    The experiments scale every feature by :data:`FEATURE_SCALE`. A factor common to all
-    features multiplies the cost by ``s²`` and changes neither the normalized weights nor
-    any plan, but it keeps the inverse KKT QP well scaled (its solver tolerances are
-    absolute; with ``Σ w = 1`` spread over hundreds of weights the unscaled gradients are
-    ~1e-5 and the QP stops before it is exact).
-
-    Args:
-        term: the term to scale.
-        factor: ``s``.
-    """
-
-    def __init__(self, term: Term, factor: float) -> None:
-        super().__init__(term.name, order=term.order, dim=term.dim, times=term.times)
-        self.term, self.factor = term, float(factor)
-
-    def output_dim(self, n: int) -> int:
-        return self.term.output_dim(n)
-
-    def window(self, xw, y, t):
-        return self.factor * self.term.window(xw, y, t)
 
 
 FEATURE_SCALE = 100.0

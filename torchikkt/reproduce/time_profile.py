@@ -139,7 +139,7 @@ def features(robot) -> list:
 
     ee = LinkFrame(robot, "ee")
     return [
-        Acceleration("acceleration"),
+        Acceleration("acceleration", from_rest=True),
         Position("target", ee, target=SceneSlice(0, 3), times="all"),
         FinalState("rest", target=(3, 10)),
     ]

@@ -18,8 +18,9 @@ from .constraints import (
     link_spheres,
 )
 from .design import DesignRow, DesignTable, design_table
-from .features import AxisAlignment, Position, RelativeOrientation
+from .features import AxisAlignment, AxisDots, Position, RelativeOrientation
 from .objects import (
+    AttachedHinge,
     FixedFrame,
     Frame,
     Hinge,
@@ -31,12 +32,16 @@ from .objects import (
     SceneSlice,
     Slide,
     StateLayout,
+    Translation,
     frame_poses,
 )
+from .recipe import RobotScene, robot_scene  # importing it registers the robot term types
 from .urdf import Robot, RobotModelError, shipped_models, shipped_urdf
 
 __all__ = [
+    "AttachedHinge",
     "AxisAlignment",
+    "AxisDots",
     "DesignRow",
     "DesignTable",
     "FixedDoF",
@@ -55,15 +60,18 @@ __all__ = [
     "RelativeOrientation",
     "Robot",
     "RobotModelError",
+    "RobotScene",
     "SceneFrame",
     "SceneSlice",
     "Slide",
     "Sphere",
     "SphereCollision",
     "StateLayout",
+    "Translation",
     "design_table",
     "frame_poses",
     "link_spheres",
+    "robot_scene",
     "shipped_models",
     "shipped_urdf",
 ]

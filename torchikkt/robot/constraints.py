@@ -16,7 +16,7 @@ import torch
 from ..problem.terms import Term, Times, Velocity
 from .derivatives import Unsupported, frame_kinematics
 from .features import _coords, _FrameTerm, _spread, _vec3, express_in, point_in_world
-from .objects import Frame, LinkFrame, frame_poses
+from .objects import Frame, LinkFrame, SceneSlice, frame_poses
 from .urdf import Robot, RobotModelError
 
 
@@ -90,6 +90,9 @@ class PointOnPlane(_FrameTerm):
     with ``n_w`` the plane normal in the world and ``c`` a point of the plane.
     As an equality it keeps the point on the plane (a face of the box); as an
     inequality ``g ≤ 0`` with ``sign=-1`` it keeps the point on the normal's side.
+    ``offset`` may be read from the scene: ``offset=SceneSlice(k, k + 1)`` puts the plane
+    at height ``y[k]`` along its normal (a table whose height changes from scene to scene),
+    with no :class:`~torchikkt.robot.SceneFrame` needed.
 
     Args:
         name: term name.
@@ -98,7 +101,8 @@ class PointOnPlane(_FrameTerm):
         point: ``(3,)`` point in ``body``'s frame.
         normal: ``(3,)`` plane normal in ``plane``'s frame (normalized here).
         plane_point: ``(3,)`` a point of the plane in ``plane``'s frame.
-        offset: distance subtracted (e.g. a fingertip radius).
+        offset: distance subtracted (e.g. a fingertip radius or a table height), or a
+            :class:`~torchikkt.robot.SceneSlice` of one entry of ``y``.
         sign: ``1`` or ``-1``.
         times: active steps.
     """
@@ -112,22 +116,26 @@ class PointOnPlane(_FrameTerm):
         normal: Sequence[float] = (0.0, 0.0, 1.0),
         plane_point: Sequence[float] = (0.0, 0.0, 0.0),
         *,
-        offset: float = 0.0,
+        offset: float | SceneSlice = 0.0,
         sign: float = 1.0,
         times: Times = "all",
     ) -> None:
         super().__init__(name, [body, plane], 1, times)
+        if isinstance(offset, SceneSlice) and offset.size != 1:
+            raise RobotModelError(f"{name}: offset read from y must be one entry, got {offset}")
         self.point = _vec3(point, f"{name}: point")
         n = _vec3(normal, f"{name}: normal")
         self.normal = n / n.norm()
         self.plane_point = _vec3(plane_point, f"{name}: plane_point")
-        self.offset, self.sign = float(offset), float(sign)
+        self.offset = offset if isinstance(offset, SceneSlice) else float(offset)
+        self.sign = float(sign)
 
     def window(self, xw, y, t):
         x = xw[0]
         tb, tp = self._poses(x, y)
         p = express_in(tp, point_in_world(tb, self.point.to(x)))
-        dist = self.normal.to(x) @ (p - self.plane_point.to(x)) - self.offset
+        off = self.offset.take(y)[0] if isinstance(self.offset, SceneSlice) else self.offset
+        dist = self.normal.to(x) @ (p - self.plane_point.to(x)) - off
         return (self.sign * dist).reshape(1)
 
     def value_and_jacobian(self, xw, y, t):
@@ -140,7 +148,8 @@ class PointOnPlane(_FrameTerm):
         # h = s (n_w · (p - o_plane) - n · c - offset); a moving plane frame sees p move
         # by -(v + ω × p), as in Position(relative_to=...)
         val = (nw * (p - kp.origin)).sum(1) - self.normal.to(p) @ self.plane_point.to(p)
-        val = self.sign * (val - self.offset)
+        off = self.offset.take(y)[..., 0] if isinstance(self.offset, SceneSlice) else self.offset
+        val = self.sign * (val - off)
         jac = self.sign * (nw[:, None, :] @ (kb.point_jac(p) - kp.point_jac(p)))
         return val[:, None], jac[:, :, None, :]
 
@@ -251,7 +260,7 @@ class JointLimits(Term):
         times: active steps.
     """
 
-    affine = True
+    affine = True  # g is affine in q: the planner may treat it as a linear inequality
 
     def __init__(
         self,

@@ -351,3 +351,36 @@ class RelativeOrientation(_FrameTerm):
         # Σ_{i,c} w_ic (R_rᵀ R_b)_ic = Σ_c (R_r w[:, c]) · R_b[:, c]: column c is attached
         g = w if self.reference is None else kins[1].rot @ w
         return sum(kb.hess(kb.dvec(kb.rot[:, :, c]), g[:, :, c]) for c in range(3))
+
+
+class AxisDots(Term):
+    """Dot products ``(R_body a_i) · (R_ref d_i)`` of body axes with reference axes.
+
+    Zero when each pair is perpendicular, with a full-rank Jacobian there, so it serves as
+    an orientation contact (equality) where :class:`~torchikkt.robot.AxisAlignment`'s
+    ``a·d - 1`` would have a vanishing gradient at the solution.
+
+    Args:
+        name: term name.
+        body: the :class:`~torchikkt.robot.Frame` of the body.
+        reference: the reference :class:`~torchikkt.robot.Frame`.
+        pairs: ``(body axis (3,), reference axis (3,))`` per output entry.
+        times: active steps.
+    """
+
+    def __init__(self, name: str, body: Frame, reference: Frame, pairs, *, times: Times = "all"):
+        super().__init__(name, order=0, dim=len(pairs), times=times)
+        self.frames = [body, reference]
+        self.a = torch.tensor([p[0] for p in pairs], dtype=torch.float64)
+        self.d = torch.tensor([p[1] for p in pairs], dtype=torch.float64)
+
+    def output_dim(self, n: int) -> int:
+        for f in self.frames:
+            f.check(n)
+        return super().output_dim(n)
+
+    def window(self, xw, y, t):
+        pb, pr = frame_poses(self.frames, xw[0], y)
+        a = self.a.to(xw) @ pb[:3, :3].transpose(0, 1)  # (k, 3) body axes in the world
+        d = self.d.to(xw) @ pr[:3, :3].transpose(0, 1)
+        return (a * d).sum(-1)

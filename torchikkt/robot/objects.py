@@ -231,6 +231,29 @@ class Slide(ObjectModel):
         return homogeneous(eye, pos)
 
 
+class Translation(ObjectModel):
+    """A body translating freely without rotating: DoFs ``(x, y, z)``.
+
+    Pose: ``base · Trans(x, y, z)``. In the state it is a free point (a ball); read from
+    ``y`` with :class:`SceneFrame` it is a target point (``SceneFrame(Translation("goal"),
+    SceneSlice(0, 3))``), which a :class:`~torchikkt.robot.Position` can be relative to.
+
+    Args:
+        name: object name.
+        frame: ``(4, 4)`` base frame (identity when None).
+        base_offset: see :class:`ObjectModel`.
+    """
+
+    dof_names = ("x", "y", "z")
+
+    def __init__(self, name: str, frame=None, base_offset=None):
+        super().__init__(name, 3, frame, base_offset)
+
+    def local(self, dofs):
+        eye = torch.eye(3, dtype=dofs.dtype, device=dofs.device).expand(*dofs.shape[:-1], 3, 3)
+        return homogeneous(eye, dofs)
+
+
 # ----------------------------------------------------------------------------- frames
 class Frame:
     """How to get a body's world pose from one state and scene.
@@ -276,7 +299,10 @@ class LinkFrame(Frame):
         idx = list(range(robot.n_joints)) if indices is None else [int(i) for i in indices]
         if len(idx) != robot.n_joints:
             raise RobotModelError(
-                f"{robot.name}: {len(idx)} state indices given for {robot.n_joints} joints"
+                f"{robot.name}: {len(idx)} state indices given for {robot.n_joints} joints "
+                f"({', '.join(robot.joint_names)}); to use only some joints, reduce the robot: "
+                f"robot.reduced(tip={link!r}) keeps the joints on the path to {link!r}, "
+                f"robot.reduced(joints=[...], fixed={{name: value}}) any subset"
             )
         self.indices = idx
         self._start = idx[0] if idx == list(range(idx[0], idx[0] + len(idx))) else None
@@ -291,7 +317,10 @@ class LinkFrame(Frame):
         if max(self.indices) >= n:
             raise RobotModelError(
                 f"link frame {self.link!r} reads x[{min(self.indices)}..{max(self.indices)}] "
-                f"but the state has n={n}"
+                f"({self.robot.n_joints} joints of {self.robot.name}) but the state has n={n}; "
+                f"if the state holds only some of the joints, reduce the robot: "
+                f"robot.reduced(tip={self.link!r}) or robot.reduced(joints=[...], "
+                f"fixed={{name: value}}) (in a recipe: robot.tip / robot.joints / robot.fixed)"
             )
 
     def pose(self, x, y):
@@ -335,6 +364,38 @@ class SceneFrame(Frame):
 
     def pose(self, x, y):
         return self.obj.pose(self.dofs.take(y), y)
+
+
+class AttachedHinge(Frame):
+    """A body on a revolute joint mounted on another frame (a door handle on the door).
+
+    Pose: ``parent(x, y) · mount · Rot(axis, x[index])``.
+
+    Args:
+        name: frame name.
+        parent: the :class:`~torchikkt.robot.Frame` it is mounted on.
+        mount: ``(4, 4)`` pose of the joint in the parent frame.
+        index: state coordinate of the joint angle.
+        axis: ``(3,)`` joint axis in the mount frame.
+    """
+
+    def __init__(self, name: str, parent: Frame, mount, index: int, axis=(1.0, 0.0, 0.0)):
+        self.name, self.parent, self.index = name, parent, int(index)
+        self.mount = torch.as_tensor(mount, dtype=torch.float64)
+        a = torch.as_tensor(axis, dtype=torch.float64)
+        self.axis = a / a.norm()
+
+    def check(self, n: int) -> None:
+        self.parent.check(n)
+        if self.index >= n:
+            raise RobotModelError(
+                f"{self.name}: joint angle x[{self.index}] is out of range for n={n}"
+            )
+
+    def pose(self, x, y):
+        rot = rotation_about(self.axis, x[self.index])
+        local = homogeneous(rot, torch.zeros_like(rot[..., 0]))
+        return self.parent.pose(x, y) @ self.mount.to(x) @ local
 
 
 class FixedFrame(Frame):

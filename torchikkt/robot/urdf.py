@@ -177,6 +177,17 @@ def _skew(a: np.ndarray) -> np.ndarray:
     return np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
 
 
+def _motion(joint: _Joint, q: float) -> np.ndarray:
+    """``(4, 4)`` motion of a revolute or prismatic joint at position ``q``."""
+    m = np.eye(4)
+    if joint.kind == "revolute":
+        k = _skew(joint.axis)
+        m[:3, :3] += np.sin(q) * k + (1.0 - np.cos(q)) * (k @ k)
+    else:
+        m[:3, 3] = q * joint.axis
+    return m
+
+
 class Robot:
     """A kinematic tree loaded from a URDF.
 
@@ -278,6 +289,7 @@ class Robot:
         self._build_tree(model, where)
         self._plans: dict[tuple[str, ...], _Plan] = {}
         self._tensors: dict[tuple, tuple] = {}
+        self.held: dict[str, float] = {}  # joints held fixed by reduced(): name -> value
 
     def _build_tree(self, model, where: str) -> None:
         links = [link.name for link in model.robot.links]
@@ -410,6 +422,115 @@ class Robot:
         import pytorch_kinematics as pk
 
         return pk.build_chain_from_urdf(self.urdf_text).to(dtype=torch.float64)
+
+    def chain_joints(self, tip: str) -> list[str]:
+        """Actuated joints on the path from the root to ``tip``, root first.
+
+        Raises:
+            RobotModelError: unknown link.
+        """
+        self.check_link(tip)
+        names: list[str] = []
+        cur = tip
+        while cur in self._parent_joint:
+            j = self._parent_joint[cur]
+            if j.name in self._joint_names:
+                names.append(j.name)
+            cur = j.parent
+        return names[::-1]
+
+    def reduced(
+        self,
+        joints: Sequence[str] | None = None,
+        *,
+        tip: str | None = None,
+        fixed: Mapping[str, float] | None = None,
+    ) -> Robot:
+        """The same robot with only some joints actuated; the others held at fixed values.
+
+        The reduced robot's joint vector ``q (n',)`` holds the chosen joints in the order
+        given (``joints``) or root to tip (``tip``). Every other actuated joint becomes a
+        fixed joint at its value in ``fixed`` (default 0, clamped into its URDF limits), and
+        mimic joints of a held joint are held too. So the Franka Panda URDF (7 arm joints
+        and 2 finger joints, one of them a mimic) becomes a 7-DoF arm with
+        ``reduced(tip="panda_link8")`` or ``reduced(joints=[...], fixed={"panda_finger_joint1":
+        0.04})``. Links, collision geometry and names stay those of the full model.
+
+        Args:
+            joints: names of the joints to keep actuated.
+            tip: keep the actuated joints on the path from the root to this link (with
+                ``joints`` too: every named joint must lie on that path).
+            fixed: values of held joints (joint name → position); naming a kept joint is an
+                error.
+
+        Returns:
+            A new :class:`Robot` (this one is unchanged).
+
+        Raises:
+            RobotModelError: unknown names, a joint named twice, a named joint off the
+                tip's path, a fixed value for a kept joint, or nothing chosen.
+        """
+        if joints is None and tip is None:
+            raise RobotModelError(
+                f"{self.name}: reduced() needs the joints to keep (joints=[...]) or a tip link "
+                f"(tip=...); actuated joints are {self._joint_names}"
+            )
+        path = self.chain_joints(tip) if tip is not None else None
+        if joints is None:
+            assert path is not None
+            keep = list(path)
+        else:
+            keep = [str(j) for j in joints]
+            for j in keep:
+                self.joint_index(j)
+            dup = sorted({j for j in keep if keep.count(j) > 1})
+            if dup:
+                raise RobotModelError(f"{self.name}: joints named more than once: {dup}")
+            if path is not None:
+                off = [j for j in keep if j not in path]
+                if off:
+                    raise RobotModelError(
+                        f"{self.name}: joints {off} are not on the path to {tip!r} ({path})"
+                    )
+        if not keep:
+            raise RobotModelError(f"{self.name}: no actuated joint on the path to {tip!r}")
+        values = {str(k): float(v) for k, v in (fixed or {}).items()}
+        for j in values:
+            self.joint_index(j)
+        clash = sorted(set(values) & set(keep))
+        if clash:
+            raise RobotModelError(
+                f"{self.name}: joints {clash} are kept actuated and cannot also be fixed"
+            )
+        held: dict[str, float] = {}
+        for name, (lo, hi, _) in zip(self._joint_names, self._limits):
+            if name not in keep:
+                held[name] = float(np.clip(values.get(name, 0.0), lo, hi))
+        new = type(self).__new__(type(self))
+        new.__dict__.update(
+            {k: v for k, v in self.__dict__.items() if k not in ("chain", "_plans", "_tensors")}
+        )
+        joints_map: dict[str, _Joint] = {}
+        for jn, j in self._joints.items():
+            value = None
+            if j.kind != "fixed" and jn in held:
+                value = held[jn]
+            elif j.kind != "fixed" and j.mimic is not None and j.mimic[0] in held:
+                value = j.mimic[1] * held[j.mimic[0]] + j.mimic[2]
+            elif j.kind != "fixed" and j.mimic is not None and j.mimic[0] not in self._joint_names:
+                value = j.mimic[2]  # a mimic of a non-actuated joint sits at its offset
+            if value is not None:
+                j = _Joint(
+                    jn, "fixed", j.parent, j.child, j.origin @ _motion(j, value), j.axis, None
+                )
+            joints_map[jn] = j
+        new._joints = joints_map
+        new._parent_joint = {j.child: j for j in joints_map.values()}
+        new._joint_names = keep
+        new._limits = [self._limits[self._joint_names.index(j)] for j in keep]
+        new._plans, new._tensors = {}, {}
+        new.held = dict(getattr(self, "held", {}), **held)
+        return new
 
     # --------------------------------------------------------------------- FK
     def _factor(self, prefix: np.ndarray, joint: _Joint | None) -> tuple:
@@ -608,5 +729,5 @@ class Robot:
     def __repr__(self) -> str:
         return (
             f"Robot(name={self.name!r}, n_joints={self.n_joints}, links={len(self._link_names)}, "
-            f"root={self.root_link!r})"
+            f"root={self.root_link!r}" + (f", held={sorted(self.held)})" if self.held else ")")
         )

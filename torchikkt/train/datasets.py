@@ -28,7 +28,7 @@ REACH2D: dict[str, Any] = {
     "horizon": 20,
     "state_dim": 2,
     "features": [
-        {"type": "acceleration"},
+        {"type": "acceleration", "from_rest": True},
         {
             "type": "state_target",
             "name": "via",

@@ -817,7 +817,7 @@ class NeuralCostModule(KKTModule):
         if not feats:
             from ..problem import Acceleration
 
-            feats = [Acceleration()]
+            feats = [Acceleration(from_rest=True)]
         return Problem(demos.T, demos.n, feats, eqs, ineqs, scene_dim=demos.p)
 
     def build_cost(self, problem: Problem, demos: DemoSet) -> NeuralCost:
