@@ -27,7 +27,7 @@ needs_cma = pytest.mark.skipif(
 def point():
     """A 2-D point: acceleration, goal from y, a via point; 2 demos with hidden weights."""
     features = [
-        Acceleration("acc"),
+        Acceleration("acc", from_rest=True),
         FinalState("goal", target=(0, 2)),
         StateTarget("via", target=[0.5, 1.5], times=[4]),
     ]

@@ -34,7 +34,7 @@ def _one_thread():
 
 def features():
     return [
-        Acceleration(),
+        Acceleration(from_rest=True),
         Velocity(),
         StateTarget("goal", target=(0, 2), times="final"),
         StateTarget("via", target=(2, 4), times=[3, 4, 5]),

@@ -439,7 +439,10 @@ G_T, G_MEAN, G_STD = 10, 5.3, 1.4
 
 
 def gaussian_setup():
-    feats = [Acceleration("acc"), StateTarget("target", target=(0, 2), times=range(3, 9))]
+    feats = [
+        Acceleration("acc", from_rest=True),
+        StateTarget("target", target=(0, 2), times=range(3, 9)),
+    ]
     problem = Problem(G_T, STATE_DIM, feats, scene_dim=2)
     true = SquaredFeatureCost(
         feats, G_T, weights={"acc": Shared(0.3), "target": Gaussian(1.0, G_MEAN, G_STD)}
@@ -502,7 +505,7 @@ def test_slot_residuals_equal_the_kkt_loss(kind):
 
 
 def test_all_zero_features_are_degenerate():
-    problem = Problem(HORIZON, STATE_DIM, [Velocity(), Acceleration()])
+    problem = Problem(HORIZON, STATE_DIM, [Velocity(), Acceleration(from_rest=True)])
     x = torch.ones(3, HORIZON + 1, STATE_DIM, dtype=F64) * torch.tensor([0.5, -1.0], dtype=F64)
     cost = SquaredFeatureCost(problem.features, HORIZON)
     with pytest.raises(DegenerateFeaturesError, match="zero"):

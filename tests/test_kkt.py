@@ -154,7 +154,9 @@ def test_constructor_demos_equal_call_demos_and_y_defaults():
     a, b = KKTLoss(problem, x, y)(cost), KKTLoss(problem)(cost, x, y)
     assert_close(a.loss, b.loss, rtol=0, atol=0)
     # a problem that reads no scene works without y
-    plain = Problem(HORIZON, STATE_DIM, [Velocity(), Acceleration()], point_equalities())
+    plain = Problem(
+        HORIZON, STATE_DIM, [Velocity(), Acceleration(from_rest=True)], point_equalities()
+    )
     vel = SquaredFeatureCost(plain.features, HORIZON)
     assert_close(
         KKTLoss(plain, x)(vel).loss, KKTLoss(plain)(vel, x, x.new_zeros(x.shape[0], 0)).loss

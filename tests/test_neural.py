@@ -26,7 +26,7 @@ PLAN = {"warn": False, "tol_stationarity": 1e-7}
 
 
 def goal_problem() -> Problem:
-    feats = [Acceleration(), FinalState("goal", target=(0, 2))]
+    feats = [Acceleration(from_rest=True), FinalState("goal", target=(0, 2))]
     pin = StateTarget("pin", indices=[1], target=(2, 3), times=[5])
     return Problem(T, 2, feats, [pin], scene_dim=3)
 
@@ -100,7 +100,7 @@ def test_zero_mlp_leaves_the_fixed_term_so_zero_is_not_a_solution(goal_demos):
     with torch.no_grad():
         cost.mlp[-1].weight.zero_()
         cost.mlp[-1].bias.zero_()
-    acc = SquaredFeatureCost([Acceleration()], T, "shared")
+    acc = SquaredFeatureCost([Acceleration(from_rest=True)], T, "shared")
     torch.testing.assert_close(cost(x, y).detach(), acc(x, y).detach(), rtol=1e-14, atol=1e-14)
     loss = KKTLoss(problem, x, y)
     assert float(loss(cost).loss) > 1e-3
@@ -173,7 +173,9 @@ def test_bad_options_are_errors():
     with pytest.raises(ConfigError):
         NeuralCost(T, 2, 0, structure="deep")
     with pytest.raises(ConfigError):
-        NeuralCost(T, 2, 0, fixed=[Acceleration(), Velocity()], fixed_weights=[1.0, 2.0, 3.0])
+        NeuralCost(
+            T, 2, 0, fixed=[Acceleration(from_rest=True), Velocity()], fixed_weights=[1.0, 2.0, 3.0]
+        )
     cost = NeuralCost(T, 2, 1, hidden=[4], features=1)
     with pytest.raises(ShapeError):
         cost(torch.zeros(1, T + 1, 2, dtype=F64), torch.zeros(1, 2, dtype=F64))

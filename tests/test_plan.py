@@ -39,7 +39,7 @@ def convex_problem():
     """n=2, T=8: convex cost and constraints, some inequality rows active, some not."""
     horizon, n = 8, 2
     features = [
-        Acceleration(),
+        Acceleration(from_rest=True),
         StateTarget("goal", target=(0, 2), times="final"),
         Linear("speed0", C=[[-1.0, 0.0, 1.0, 0.0]], order=1, times="all"),
         Function("quartic", lambda xw, y: xw[0] ** 2, dim=2, times=[2, 5, 8]),
@@ -73,7 +73,7 @@ def problem_3d():
     """n=3, T=6: equalities at two steps, a plane inequality, a velocity feature."""
     horizon, n = 6, 3
     features = [
-        Acceleration(),
+        Acceleration(from_rest=True),
         Velocity(indices=[2]),
         StateTarget("goal", target=(0, 3), times="final"),
     ]
@@ -89,7 +89,7 @@ def problem_3d():
 def obstacle_problem():
     """Nonconvex: keep out of a circle (active on some steps), a via point, goal."""
     horizon, n = 10, 2
-    features = [Acceleration(), StateTarget("goal", target=(0, 2), times="final")]
+    features = [Acceleration(from_rest=True), StateTarget("goal", target=(0, 2), times="final")]
     equalities = [StateTarget("via", indices=[1], target=[0.05], times=[5])]
     centre = torch.tensor([0.5, 0.0], dtype=DT)
     inequalities = [
@@ -353,7 +353,7 @@ def test_warm_start_from_solution_is_cheap(convex_result):
 def test_general_cost_module_plans_and_is_stationary():
     _, problem, x0, y = convex_problem()
     problem = Problem(
-        problem.horizon, 2, [Acceleration()], problem.equalities, problem.inequalities
+        problem.horizon, 2, [Acceleration(from_rest=True)], problem.equalities, problem.inequalities
     )
     ys = y[:2]
 
@@ -385,7 +385,7 @@ def test_general_cost_module_plans_and_is_stationary():
 
 def test_unconstrained_problem():
     horizon, n = 6, 2
-    features = [Acceleration(), StateTarget("goal", target=(0, 2), times="final")]
+    features = [Acceleration(from_rest=True), StateTarget("goal", target=(0, 2), times="final")]
     problem = Problem(horizon, n, features)
     cost = SquaredFeatureCost(features, horizon, weights={"goal": {"type": "shared", "init": 10.0}})
     y = torch.tensor([[1.0, -1.0]], dtype=DT)
@@ -417,7 +417,7 @@ def test_not_converged_warns_and_reports_status():
     assert not result.converged.any()
     # infeasible constraints: the AL stalls
     horizon, n = 5, 1
-    features = [Acceleration()]
+    features = [Acceleration(from_rest=True)]
     bad = Problem(
         horizon,
         n,
@@ -535,7 +535,7 @@ def test_exact_hessian_skips_zero_weights_without_changing_it():
     _, problem, x0, y = convex_problem()
     features = [
         Function("unused", lambda xw, y: torch.sin(xw[0]) * xw[0, :1], dim=2, times="all"),
-        Acceleration(),
+        Acceleration(from_rest=True),
         StateTarget("goal", target=(0, 2), times="final"),
         Function("quartic", lambda xw, y: xw[0] ** 2, dim=2, times=[2, 5, 8]),
     ]

@@ -46,8 +46,11 @@ def _fn2(xw, y):
 TERMS = [
     ("velocity", lambda: Velocity()),
     ("velocity_idx_list", lambda: Velocity("v", indices=[1], times=[1, 3])),
-    ("acceleration", lambda: Acceleration()),
-    ("acceleration_idx_neg", lambda: Acceleration("a", indices=[0, 2], times=[1, 2, -1])),
+    ("acceleration", lambda: Acceleration(from_rest=True)),
+    (
+        "acceleration_idx_neg",
+        lambda: Acceleration("a", indices=[0, 2], times=[1, 2, -1], from_rest=True),
+    ),
     ("state_target_scene", lambda: StateTarget("s", indices=[0, 1], target=(1, 3), times="all")),
     ("state_target_fixed", lambda: StateTarget("s", indices=[2], target=[0.5], times=-2)),
     ("state_target_scaled", lambda: StateTarget("s", [0], [0.2], times=[2, 4], scale=-2.0)),
@@ -134,7 +137,7 @@ def test_values_gradcheck_in_scene():
 
 def test_jacobian_never_depends_on_x0():
     x, y = batch()
-    term = Acceleration()
+    term = Acceleration(from_rest=True)
     shifted = x.clone()
     shifted[:, 0] += 3.0
     # The value of a linear term moves with x_0 but its Jacobian w.r.t. x_{1:T} does not,
@@ -158,7 +161,10 @@ def _clamped(x, s):
     "term, ref",
     [
         (Velocity(), lambda x, y, s: x[:, s] - x[:, s - 1]),
-        (Acceleration(), lambda x, y, s: x[:, s] - 2 * _clamped(x, s - 1) + _clamped(x, s - 2)),
+        (
+            Acceleration(from_rest=True),
+            lambda x, y, s: x[:, s] - 2 * _clamped(x, s - 1) + _clamped(x, s - 2),
+        ),
         (
             StateTarget("s", indices=[0, 2], target=(1, 3), times="all"),
             lambda x, y, s: x[:, s][:, [0, 2]] - y[:, 1:3],
@@ -202,7 +208,7 @@ def test_values_match_definition(term, ref):
 
 def test_acceleration_at_step_one_reads_x0_twice():
     x, y = batch()
-    tv = Acceleration(times=[1]).evaluate(x, y)
+    tv = Acceleration(times=[1], from_rest=True).evaluate(x, y)
     assert tv.jacobian.index.tolist() == [[0, 0, 1]]
     assert_close(tv.values[:, 0], x[:, 1] - x[:, 0])
 
@@ -286,7 +292,7 @@ def small_problem(**kw):
     args = dict(
         horizon=T,
         state_dim=N,
-        features=[Velocity(), Acceleration()],
+        features=[Velocity(), Acceleration(from_rest=True)],
         equalities=[Linear("pin", [[1.0, 0.0, 0.0]], [-0.5], times=[2, 3])],
         inequalities=[Function("wall", lambda xw, y: xw[0, 1:2] - y[0:1], dim=1, times=[4])],
         scene_dim=P,
@@ -298,7 +304,11 @@ def small_problem(**kw):
 @pytest.mark.parametrize(
     "kwargs, error, match",
     [
-        (dict(features=[Velocity("a"), Acceleration("a")]), ConfigError, "repeated"),
+        (
+            dict(features=[Velocity("a"), Acceleration("a", from_rest=True)]),
+            ConfigError,
+            "repeated",
+        ),
         (dict(equalities=[Linear("velocity", [[1.0, 0, 0]])]), ConfigError, "repeated"),
         (dict(horizon=0), ConfigError, "horizon"),
         (dict(features=[Linear("l", [[1.0, 0.0]])]), ShapeError, "columns"),

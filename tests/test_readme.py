@@ -56,3 +56,22 @@ def test_readme_links_to_files_that_exist():
     assert len(links) >= 7
     missing = [link for link in links if not (ROOT / link).exists()]
     assert not missing, missing
+
+
+def test_robots_example_runs_and_recovers_the_hidden_weights(monkeypatch):
+    blocks = _python_blocks("## Robots, objects and task-space features")
+    assert len(blocks) == 1
+    monkeypatch.chdir(ROOT)
+    scope: dict = {}
+    exec(compile(blocks[0], "README.md", "exec"), scope)  # noqa: S102
+    result, demos, y = scope["result"], scope["demos"], scope["y"]
+    per_step = torch.stack(
+        [result.feature_weights[k][0] for k in ("acceleration", "velocity", "hover")]
+    )
+    want = torch.tensor([1.0, 0.1, 20.0], dtype=per_step.dtype)
+    torch.testing.assert_close(per_step / per_step.sum(), want / want.sum(), rtol=0, atol=1e-9)
+    assert result.feature_weights["acceleration"].numel() == scope["T"] - 1  # from_rest=False
+    # the touch equality holds on the demos: the tool tip is at y[0:3] at T
+    pose = scope["arm"].link_pose(demos.x[:, -1], "ee")
+    tip = pose[:, :3, :3] @ torch.tensor(scope["tool"], dtype=pose.dtype) + pose[:, :3, 3]
+    torch.testing.assert_close(tip, y[:, :3], rtol=0, atol=1e-9)

@@ -45,7 +45,7 @@ def reach():
     # the table top is the plane z = y[3]: a frame lifted by y[3] along z
     table = SceneFrame(Slide("table", axis=(0.0, 0.0, 1.0)), SceneSlice(3, 4))
     features = [
-        Acceleration("acc"),
+        Acceleration("acc", from_rest=True),
         Position("goal", ee, point=TOOL, target=SceneSlice(0, 3), times="final"),
         AxisAlignment("down", ee, (0.0, 0.0, 1.0), (0.0, 0.0, -1.0)),
         Position("posture", layout.frame("link_4"), target=(0.0, 0.0, 0.75)),

@@ -142,7 +142,7 @@ def write_config(path: Path, model: dict, data: dict, trainer: dict, name: str) 
 
 def neural_model(**extra) -> dict:
     args = {
-        "problem": {"features": [{"type": "acceleration"}], "equalities": GOAL},
+        "problem": {"features": [{"type": "acceleration", "from_rest": True}], "equalities": GOAL},
         "hidden": [8, 8],
         "features": 2,
         "order": 0,
@@ -372,7 +372,7 @@ def test_linear_module_runs_the_exact_fit(tmp_path):
         "init_args": {
             "problem": {
                 "features": [
-                    {"type": "acceleration"},
+                    {"type": "acceleration", "from_rest": True},
                     {
                         "type": "state_target",
                         "name": "via",
