@@ -75,8 +75,10 @@ from .objects import (
 )
 from .urdf import Robot, RobotModelError, shipped_models, shipped_urdf
 
-ROBOT_KEYS = ("model", "urdf", "package", "tip", "joints", "fixed", "objects", "extra", "frames")
-ROBOT_KEYS += ("ee",)
+ROBOT_KEYS = (
+    *("model", "urdf", "package", "tip", "joints", "fixed"),
+    *("objects", "extra", "frames", "ee"),
+)
 
 PIP_NAMES = {
     "example_robot_data": "example-robot-data",
@@ -198,22 +200,22 @@ def _matrix(spec: Any, where: str) -> torch.Tensor:
         return _matrix(spec["matrix"], where)
     if "rpy" in spec and "rotation" in spec:
         raise ConfigError(f"{where}: give 'rpy' or 'rotation', not both")
-    m = np.eye(4)
+    mat = np.eye(4)
     if "rpy" in spec:
         r, p, yw = (float(v) for v in _floats(spec["rpy"], 3, f"{where}.rpy"))
         cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(yw), np.sin(yw)
         rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
         ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
         rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
-        m[:3, :3] = rz @ ry @ rx  # URDF convention: fixed axes x, then y, then z
+        mat[:3, :3] = rz @ ry @ rx  # URDF convention: fixed axes x, then y, then z
     if "rotation" in spec:
         rot = np.asarray(spec["rotation"], dtype=float)
         if rot.shape != (3, 3):
             raise ConfigError(f"{where}.rotation must be 3x3")
-        m[:3, :3] = rot
+        mat[:3, :3] = rot
     if "position" in spec:
-        m[:3, 3] = _floats(spec["position"], 3, f"{where}.position")
-    return torch.as_tensor(m, dtype=torch.float64)
+        mat[:3, 3] = _floats(spec["position"], 3, f"{where}.position")
+    return torch.as_tensor(mat, dtype=torch.float64)
 
 
 def _floats(v: Any, n: int, where: str) -> list[float]:

@@ -511,19 +511,19 @@ class Robot:
             {k: v for k, v in self.__dict__.items() if k not in ("chain", "_plans", "_tensors")}
         )
         joints_map: dict[str, _Joint] = {}
-        for jn, j in self._joints.items():
+        for jn, jt in self._joints.items():
             value = None
-            if j.kind != "fixed" and jn in held:
+            mimic = jt.mimic
+            if jt.kind != "fixed" and jn in held:
                 value = held[jn]
-            elif j.kind != "fixed" and j.mimic is not None and j.mimic[0] in held:
-                value = j.mimic[1] * held[j.mimic[0]] + j.mimic[2]
-            elif j.kind != "fixed" and j.mimic is not None and j.mimic[0] not in self._joint_names:
-                value = j.mimic[2]  # a mimic of a non-actuated joint sits at its offset
+            elif jt.kind != "fixed" and mimic is not None and mimic[0] in held:
+                value = mimic[1] * held[mimic[0]] + mimic[2]
+            elif jt.kind != "fixed" and mimic is not None and mimic[0] not in self._joint_names:
+                value = mimic[2]  # a mimic of a non-actuated joint sits at its offset
             if value is not None:
-                j = _Joint(
-                    jn, "fixed", j.parent, j.child, j.origin @ _motion(j, value), j.axis, None
-                )
-            joints_map[jn] = j
+                motion = jt.origin @ _motion(jt, value)
+                jt = _Joint(jn, "fixed", jt.parent, jt.child, motion, jt.axis, None)
+            joints_map[jn] = jt
         new._joints = joints_map
         new._parent_joint = {j.child: j for j in joints_map.values()}
         new._joint_names = keep
