@@ -137,27 +137,25 @@ def cmd_bench(args) -> None:
     _write_json(args.json, rows)
 
 
-EXPERIMENTS = {
-    "point2d": "point2d",
-    "time-profile": "time_profile",
-    "noise": "noise",
-    "box-slide": "box_slide",
-    "door": "door",
-    "drawer": "drawer",
-    "lasa": "lasa",
-    "pdp-arm": "pdp_arm",
-}
-
-
 def cmd_reproduce(args) -> None:
-    import importlib
+    # each reproduce module registers its experiment (torchikkt.reproduce.registry)
+    from .errors import ConfigError
+    from .reproduce.registry import experiments, get_experiment
 
-    module = importlib.import_module(f"torchikkt.reproduce.{EXPERIMENTS[args.name]}")
+    if args.name == "list":
+        for name, exp in experiments().items():
+            print(f"{name:<14} {exp.summary}")
+        return
+    exp = get_experiment(args.name)
+    options = {}
+    if args.shapes is not None:
+        if "shapes" not in exp.options:
+            raise ConfigError(
+                f"--shapes applies to experiments that take shapes (lasa), not {args.name!r}"
+            )
+        options["shapes"] = args.shapes
     out = args.output or f"runs/reproduce/{args.name}"
-    if args.name == "lasa":
-        module.main_lasa(args.shapes or None, args.json, out)
-    else:
-        module.run(json_path=args.json, out_dir=out, quick=args.quick)
+    exp.run(json_path=args.json, out_dir=out, quick=args.quick, **options)
 
 
 def cmd_data_inspect(args) -> None:
@@ -255,7 +253,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_bench)
     p = sub.add_parser("reproduce", help="reproduce an experiment of the paper (or LASA)")
-    p.add_argument("name", choices=sorted(EXPERIMENTS), help="the experiment to run")
+    p.add_argument(
+        "name",
+        help="the experiment: point2d, time-profile, noise, box-slide, door, drawer, lasa, "
+        "pdp-arm, or `list` to describe the registered ones",
+    )
     p.add_argument("--json", help="write the table rows to this JSON file")
     p.add_argument("--output", help="directory of figures (default runs/reproduce/NAME)")
     p.add_argument("--quick", action="store_true", help="a small fast version")

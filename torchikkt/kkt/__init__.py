@@ -9,6 +9,7 @@ isolated minima of a learned cost (:mod:`~torchikkt.kkt.minima`).
 """
 
 from .corrected import CorrectedFit, fit_corrected
+from .design import Design, design_cost, slot_weights, weight_errors
 from .gls import ConstraintCurvature, GLSResult, fit_gls, gls_objective
 from .identifiability import Identifiability, identifiability
 from .joint import (
@@ -43,6 +44,7 @@ __all__ = [
     "ActiveSet",
     "ConstraintCurvature",
     "CorrectedFit",
+    "Design",
     "FitResult",
     "FlatCostWarning",
     "GLSResult",
@@ -60,6 +62,7 @@ __all__ = [
     "active_sets",
     "check_isolated_minima",
     "cross_validate_width",
+    "design_cost",
     "fit",
     "fit_corrected",
     "fit_gls",
@@ -72,5 +75,7 @@ __all__ = [
     "kernel_omega",
     "reduced_residual",
     "multipliers_by_constraint",
+    "slot_weights",
     "tangent_curvature",
+    "weight_errors",
 ]

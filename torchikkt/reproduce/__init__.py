@@ -1,6 +1,7 @@
 """Reproductions of experiments: each module runs one benchmark and returns its table rows.
 
-Each has ``run(json_path=None, out_dir=..., quick=False) -> list[dict]``:
+Each has ``run(json_path=None, out_dir=..., quick=False) -> list[dict]``, registered for
+``torchikkt reproduce NAME`` with :func:`~torchikkt.reproduce.registry.register_experiment`:
 
 * :mod:`~torchikkt.reproduce.point2d`: Sec. 6.1, IKKT with features / kernel against CIOC.
 * :mod:`~torchikkt.reproduce.time_profile`: Sec. 6.2, direct / RBF / Gaussian weight maps.

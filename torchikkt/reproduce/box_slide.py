@@ -34,6 +34,7 @@ from .common import (
     save_figure,
     write_rows,
 )
+from .registry import register_experiment
 from .scenes import (
     PLAN_OPTIONS,
     RobotTask,
@@ -219,6 +220,9 @@ def _say(text: str) -> None:
     print(text, flush=True)
 
 
+@register_experiment(
+    "box-slide", "Sec. 6.4: a two-finger hand slides a box; IKKT against black-box CMA-ES"
+)
 def run(
     json_path: str | None = None,
     out_dir: str = "runs/reproduce/box-slide",

@@ -20,6 +20,7 @@ from typing import Any
 import torch
 
 from .common import ensure_dir, new_figure, one_thread, print_table, save_figure, write_rows
+from .registry import register_experiment
 from .scenes import (
     RobotTask,
     arm_start_states,
@@ -76,6 +77,7 @@ def _figure(out: Path, task: RobotTask, learned, names, y_test) -> str:
     return str(save_figure(fig, out / "door_angles.png"))
 
 
+@register_experiment("door", "Sec. 6.5: a 7-DoF arm unlocks and opens a door")
 def run(
     json_path: str | None = None, out_dir: str = "runs/reproduce/door", quick: bool = False
 ) -> list[dict]:

@@ -19,6 +19,7 @@ from typing import Any
 import torch
 
 from .common import ensure_dir, new_figure, one_thread, print_table, save_figure, write_rows
+from .registry import register_experiment
 from .scenes import (
     DRAWER_HEIGHTS,
     TOOL,
@@ -71,6 +72,7 @@ def _figure(out: Path, task: RobotTask, learned, names) -> str:
     return str(save_figure(fig, out / "drawer_paths.png"))
 
 
+@register_experiment("drawer", "Sec. 6.6: a 7-DoF arm closes drawers at four heights")
 def run(
     json_path: str | None = None, out_dir: str = "runs/reproduce/drawer", quick: bool = False
 ) -> list[dict]:

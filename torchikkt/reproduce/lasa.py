@@ -61,6 +61,7 @@ from ..kkt import fit
 from ..plan import PlanOptions, plan
 from ..problem import Acceleration, FinalState, Problem, Term
 from .common import format_table, new_figure, save_figure, write_rows
+from .registry import register_experiment
 
 __all__ = [
     "DEFAULT_SHAPES",
@@ -350,3 +351,21 @@ def run(json_path: str | None = None, out_dir: str = "runs/lasa", quick: bool = 
         write_rows(json_path, rows)
         return rows
     return main_lasa(None, json_path, out_dir)
+
+
+@register_experiment(
+    "lasa",
+    "LASA handwriting: Inverse KKT against a DMP baseline on held-out demos",
+    options=("shapes",),
+)
+def reproduce(
+    json_path: str | None = None,
+    out_dir: str = "runs/lasa",
+    quick: bool = False,
+    shapes: list[str] | None = None,
+) -> list:
+    """``torchikkt reproduce lasa [--shapes ...] [--quick]``: :func:`main_lasa` on the shapes
+    given (all by default), or the quick :func:`run` when ``--quick`` names none."""
+    if quick and not shapes:
+        return run(json_path, out_dir, quick=True)
+    return main_lasa(shapes or None, json_path, out_dir)

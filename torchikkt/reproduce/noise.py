@@ -40,6 +40,7 @@ from ..costs import SquaredFeatureCost
 from ..kkt import fit_gls, fit_linear
 from ..plan import plan
 from .common import new_figure, one_thread, print_table, save_figure, write_rows
+from .registry import register_experiment
 from .time_profile import WINDOW, DemoSetup, ee_distance, make_setup
 
 __all__ = ["SIGMAS", "run"]
@@ -83,6 +84,7 @@ def _fit(setup: DemoSetup, variant: str, xn: torch.Tensor) -> SquaredFeatureCost
     return cost
 
 
+@register_experiment("noise", "Sec. 6.3: noisy demos; IKKT against a GLS variant")
 def run(
     json_path: str | None = None, out_dir: str = "runs/reproduce/noise", quick: bool = False
 ) -> list[dict]:

@@ -50,6 +50,7 @@ from ..problem.dynamics import DiscreteDynamics
 from ..problem.problem import Problem
 from ..problem.terms import StateTarget
 from .common import ensure_dir, new_figure, one_thread, print_table, save_figure, write_rows
+from .registry import register_experiment
 
 DT = torch.float64
 NAME = "pdp-arm"
@@ -216,6 +217,7 @@ def _figure(out: Path, x: torch.Tensor, replans: torch.Tensor) -> str:
     return str(save_figure(fig, out / "pdp_arm.png"))
 
 
+@register_experiment(NAME, "PDP two-link arm: learn the cost and the dynamics together")
 def run(
     json_path: str | None = None, out_dir: str = "runs/reproduce/pdp-arm", quick: bool = False
 ) -> list[dict]:

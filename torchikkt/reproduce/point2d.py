@@ -39,6 +39,7 @@ from ..kkt import fit_linear
 from ..plan import plan
 from ..problem import Acceleration, Linear, Problem, StateTarget, Term, Velocity
 from .common import new_figure, one_thread, print_table, save_figure, write_rows
+from .registry import register_experiment
 
 __all__ = [
     "CONTACT_STEPS",
@@ -270,6 +271,9 @@ def fit_cioc_cost(
     return cost
 
 
+@register_experiment(
+    "point2d", "Sec. 6.1: 2-D point mass with a contact; IKKT (features, kernel) against CIOC"
+)
 def run(
     json_path: str | None = None, out_dir: str = "runs/reproduce/point2d", quick: bool = False
 ) -> list[dict]:

@@ -8,23 +8,28 @@ real PR2 by kinesthetic teaching; here every demonstration is *planned* with hid
 ground-truth weights (:func:`torchikkt.plan.make_demos`), so a learned cost can be checked
 against the cost that made the demos.
 
-Also here: what the three ``reproduce`` modules share beyond :mod:`.common` (feature design
-on the demos, contact violation, trajectory errors, one torch thread while running).
+Also here: what the three ``reproduce`` modules share beyond :mod:`.common` (task wrappers of
+the feature design in :mod:`torchikkt.kkt.design`, contact violation, trajectory errors). The
+library pieces these tasks use live in the library: :class:`~torchikkt.robot.AttachedHinge`,
+:class:`~torchikkt.robot.AxisDots`, :class:`~torchikkt.problem.Scaled`,
+:func:`torchikkt.kkt.design_cost`; they are re-exported here.
 """
 
 from __future__ import annotations
 
 import time
-import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, cast
 
 import torch
 
-from ..costs import LinearMap, SquaredFeatureCost
+from ..costs import SquaredFeatureCost
 from ..demos import DemoSet
-from ..kkt import FitResult, Projector, RankDeficientWarning, active_sets, fit_linear
+from ..kkt import FitResult, fit_linear
+from ..kkt.design import Design, slot_weights
+from ..kkt.design import design_cost as kkt_design_cost
+from ..kkt.design import weight_errors as kkt_weight_errors
 from ..plan import PlanOptions, PlanResult, make_demos, plan
 from ..problem import Linear, Problem, Scaled, StateTarget, Term
 from ..problem.terms import Times
@@ -46,7 +51,6 @@ from ..robot import (
     SceneSlice,
     Slide,
     StateLayout,
-    design_table,
     shipped_urdf,
 )
 from ..robot.objects import homogeneous
@@ -491,141 +495,19 @@ def drawer_scenes(heights: Sequence[float], arm_offsets=None) -> tuple[torch.Ten
 
 
 # ------------------------------------------------------------------------------ feature design
-@dataclass
-class Design:
-    """The learned cost's parametrization after feature design on the demos.
-
-    Attributes:
-        cost: the cost to learn, over the kept features and steps.
-        maps: feature name -> ``A (R_i, q_i)``, the selection of its kept weights.
-        kept: feature name -> kept steps.
-        equal: feature name -> steps where all demos agree (constraint candidates, Eq. 19).
-        inert: feature name -> steps whose gradient lies in the span of the equality
-            constraints on every demo (any weight there leaves the KKT residual unchanged).
-        candidates: number of candidate weights (one per feature and active step).
-        seconds: wall time of the design.
-    """
-
-    cost: SquaredFeatureCost
-    maps: dict[str, torch.Tensor]
-    kept: dict[str, list[int]]
-    equal: dict[str, list[int]]
-    inert: dict[str, list[int]]
-    candidates: int
-    seconds: float
-
-    def new_cost(self) -> SquaredFeatureCost:
-        """A fresh cost with the same parametrization (all parameters 1)."""
-        maps = {name: LinearMap(a.numpy()) for name, a in self.maps.items()}
-        return SquaredFeatureCost(self.cost.features, self.cost.horizon, maps)
-
-    @property
-    def parameters(self) -> int:
-        """Number of learned parameters ``ρ``."""
-        return int(self.cost.weight_matrix().shape[1])
-
-    def to_dict(self) -> dict:
-        return {
-            "candidates": self.candidates,
-            "parameters": self.parameters,
-            "kept": self.kept,
-            "equal": self.equal,
-            "inert": self.inert,
-            "seconds": self.seconds,
-        }
-
-
 def design_cost(task: RobotTask, x: torch.Tensor, y: torch.Tensor, tol: float = 1e-8) -> Design:
-    """Choose the learned cost's weights from the demos (Sec. 3.4).
-
-    Two kinds of candidate weights are dropped. (1) Steps where a candidate feature takes
-    the same value on every demo (:func:`~torchikkt.robot.design_table`, spread ≤ ``tol``):
-    the paper turns those into equality constraints. (2) *Inert* steps: the weight's gradient
-    column ``2 Jᵀφ`` lies in the span of the equality-constraint Jacobian on every demo
-    (e.g. a fingertip-to-box feature while the fingertip is held on the box, or the door
-    angle while the door is locked). Such a weight changes no KKT residual, so with
-    ``Σ w = 1`` the exact fit could put all the mass there and learn nothing; it has no
-    effect on any plan that satisfies the same constraints either.
-
-    Args:
-        task: the task (its candidate features and constraints).
-        x: ``(D, T+1, n)`` demos.
-        y: ``(D, p)`` scenes.
-        tol: spread below which demos count as equal.
-
-    Returns:
-        A :class:`Design`; ``design.cost`` maps ``ρ`` to the kept weights with
-        :class:`~torchikkt.costs.LinearMap` selections (dropped weights are 0).
-    """
-    start = time.perf_counter()
-    feats, horizon = task.features, task.problem.horizon
-    table = design_table(feats, x, y, tol=tol)
-    full = SquaredFeatureCost(feats, horizon, "direct")
-    columns = full.gradient_matrices(x, y)
-    sets = active_sets(task.problem, x, y)
-    inert = torch.ones(full.num_slots, dtype=torch.bool)
-    for g, active in zip(columns, sets):
-        dense = torch.as_tensor(g.toarray())
-        jac = active.jacobian[~active.inequality]
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RankDeficientWarning)
-            basis = Projector(jac).basis.to(dense)
-        rest = dense - basis @ (basis.T @ dense)
-        norm = dense.norm(dim=0)
-        inert &= rest.norm(dim=0) <= 1e-8 * norm.clamp(min=1e-300)
-    kept, equal, dead, maps, used = {}, {}, {}, {}, []
-    offset = 0
-    for f, row in zip(feats, table.rows):
-        steps = f.steps(horizon).tolist()
-        flags = inert[offset : offset + len(steps)].tolist()
-        offset += len(steps)
-        equal[f.name] = [s for s in steps if s in row.equal_steps]
-        dead[f.name] = [s for s, b in zip(steps, flags) if b and s not in row.equal_steps]
-        keep = [i for i, s in enumerate(steps) if s not in equal[f.name] + dead[f.name]]
-        kept[f.name] = [steps[i] for i in keep]
-        if not keep:
-            continue
-        spec = (
-            task.weights.get(f.name, task.weights) if "type" not in task.weights else task.weights
-        )
-        shared = (spec if isinstance(spec, str) else spec.get("type")) == "shared"
-        if shared:
-            a = torch.zeros(len(steps), 1, dtype=DT)
-            a[keep, 0] = 1.0
-        else:
-            a = torch.zeros(len(steps), len(keep), dtype=DT)
-            a[keep, torch.arange(len(keep))] = 1.0
-        maps[f.name] = a
-        used.append(f)
-    cost = SquaredFeatureCost(used, horizon, {k: LinearMap(a.numpy()) for k, a in maps.items()})
-    seconds = time.perf_counter() - start
-    return Design(cost, maps, kept, equal, dead, full.num_slots, seconds)
+    """:func:`torchikkt.kkt.design_cost` on a task's candidates with its weight maps."""
+    return kkt_design_cost(task.problem, x, y, task.weights, tol)
 
 
 def full_weights(task: RobotTask, cost: SquaredFeatureCost) -> torch.Tensor:
     """Slot weights of ``cost`` over all of the task's candidate slots, ``Σ w = 1``, ``(E,)``."""
-    with torch.no_grad():
-        got = {f.name: w for f, w in zip(cost.features, cost.feature_weights())}
-    parts = [got.get(f.name, torch.zeros_like(task.truth[f.name])) for f in task.features]
-    w = torch.cat(parts).to(DT)
-    return w / w.sum()
+    return slot_weights(task.features, task.problem.horizon, cost)
 
 
 def weight_errors(task: RobotTask, cost: SquaredFeatureCost) -> dict[str, float]:
-    """Relative errors of a learned cost's weights against the hidden ones (both ``Σ w = 1``).
-
-    ``slot``: over all weights (one per feature and step); ``feature``: over the weight sums
-    per feature, which ignores how a feature's weight is spread over steps the constraints
-    make equivalent (e.g. a held handle angle counts the same on every step it is held).
-    """
-    got, truth = full_weights(task, cost), task.truth_weights()
-    sizes = [len(task.truth[f.name]) for f in task.features]
-    got_f = torch.stack([v.sum() for v in got.split(sizes)])
-    truth_f = torch.stack([v.sum() for v in truth.split(sizes)])
-    return {
-        "slot": float((got - truth).norm() / truth.norm()),
-        "feature": float((got_f - truth_f).norm() / truth_f.norm()),
-    }
+    """:func:`torchikkt.kkt.weight_errors` of a learned cost against the task's hidden weights."""
+    return kkt_weight_errors(task.features, task.problem.horizon, task.truth, cost)
 
 
 # ------------------------------------------------------------------------------ evaluation

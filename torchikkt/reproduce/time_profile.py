@@ -39,6 +39,7 @@ from ..kkt import fit_linear, fit_nonlinear
 from ..plan import plan
 from ..problem import Acceleration, FinalState, Problem
 from .common import new_figure, one_thread, print_table, save_figure, write_rows
+from .registry import register_experiment
 
 __all__ = [
     "HORIZON",
@@ -218,6 +219,9 @@ def fit_map(setup: DemoSetup, name: str, x=None, *, restarts: int = 8, seed: int
     return cost, res, prof
 
 
+@register_experiment(
+    "time-profile", "Sec. 6.2: recover a time profile with direct / RBF / Gaussian weight maps"
+)
 def run(
     json_path: str | None = None,
     out_dir: str = "runs/reproduce/time-profile",
