@@ -65,7 +65,7 @@ def arm_problem(
         raise ConfigError(f"arm_problem needs n ≥ 3, got n={n}")
     gen = torch.Generator().manual_seed(seed)
     features: list[Term] = [
-        Acceleration(),
+        Acceleration(from_rest=True),
         StateTarget("goal", target=(0, n), times="final"),
     ]
     equalities: list[Term] = [

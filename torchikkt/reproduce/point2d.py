@@ -39,6 +39,7 @@ from ..kkt import fit_linear
 from ..plan import plan
 from ..problem import Acceleration, Linear, Problem, StateTarget, Term, Velocity
 from .common import new_figure, one_thread, print_table, save_figure, write_rows
+from .registry import register_experiment
 
 __all__ = [
     "CONTACT_STEPS",
@@ -126,7 +127,7 @@ def learner_features() -> list:
     """Transition features and linear features around 4 scene points (both methods)."""
     return [
         Velocity("velocity"),
-        Acceleration("acceleration"),
+        Acceleration("acceleration", from_rest=True),
         StateTarget("near_start", target=_START, times="all"),
         StateTarget("near_goal", target=_GOAL, times="all"),
         StateTarget("near_top", target=_TOP, times="all"),
@@ -170,7 +171,7 @@ def teacher(setting: str = "mismatch") -> SquaredFeatureCost:
         raise ConfigError(f"setting must be one of {SETTINGS}, got {setting!r}")
     step2 = _Approach() if setting == "mismatch" else StateTarget("t_top", target=_TOP, times=[2])
     feats = [
-        Acceleration("t_acceleration"),
+        Acceleration("t_acceleration", from_rest=True),
         Velocity("t_velocity"),
         StateTarget("t_goal", target=_GOAL, times="final"),
         step2,
@@ -268,6 +269,9 @@ def fit_cioc_cost(
     return cost
 
 
+@register_experiment(
+    "point2d", "Sec. 6.1: 2-D point mass with a contact; IKKT (features, kernel) against CIOC"
+)
 def run(
     json_path: str | None = None, out_dir: str = "runs/reproduce/point2d", quick: bool = False
 ) -> list[dict]:
