@@ -583,7 +583,7 @@ CLI: list[tuple[str, Callable[[Ctx], list[str]], tuple[str, ...]]] = [
     (
         "fit-demos-folder",
         lambda c: ["fit", "--config", c.recipe("dfold", set_key("demos", str(c.tmp)))],
-        ("is a folder",),
+        ("holds no .csv files",),  # a folder is read as a folder of CSV demos
     ),
     (
         "fit-demos-missing",

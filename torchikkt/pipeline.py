@@ -116,12 +116,11 @@ def load_demos(recipe: Recipe) -> DemoSet:
     if recipe.demos is None:
         raise ConfigError(f"{recipe.name}: the recipe names no demos file ('demos: PATH')")
     path = recipe.resolve(recipe.demos)
-    if not Path(path).is_file():
+    if not Path(path).exists():  # a folder is a folder of CSV files
         config_path = recipe.path or f"{recipe.name}.yaml"
-        what = f"{path} is a folder, not demos" if Path(path).is_dir() else f"no demos at {path}"
         raise InputFileError(
-            f"{recipe.name}: {what} (looked in the current directory and the recipe's); make "
-            f"them with `torchikkt make-demos --config {config_path}` (needs the recipe's "
+            f"{recipe.name}: no demos at {path} (looked in the current directory and the "
+            f"recipe's); make them with `torchikkt make-demos --config {config_path}` (needs the recipe's "
             f"'truth' and 'demo_scenes'), or for a shipped recipe get its demos with "
             f"`torchikkt recipes copy {recipe.name}`"
         )
