@@ -120,8 +120,8 @@ def load_demos(recipe: Recipe) -> DemoSet:
         config_path = recipe.path or f"{recipe.name}.yaml"
         raise InputFileError(
             f"{recipe.name}: no demos at {path} (looked in the current directory and the "
-            f"recipe's); make them with `torchikkt make-demos --config {config_path}` (needs the recipe's "
-            f"'truth' and 'demo_scenes'), or for a shipped recipe get its demos with "
+            f"recipe's); make them with `torchikkt make-demos --config {config_path}` (needs "
+            f"the recipe's 'truth' and 'demo_scenes'), or for a shipped recipe get its demos with "
             f"`torchikkt recipes copy {recipe.name}`"
         )
     return read_demos(path).to(torch.float64)
