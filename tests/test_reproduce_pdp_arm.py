@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from torchikkt.cli import main
 from torchikkt.reproduce import pdp_arm
+from torchikkt.reproduce.common import one_thread
 
 F64 = torch.float64
 
@@ -76,12 +78,22 @@ def test_reproduce_pdp_arm_quick(tmp_path, capsys):
 def test_shipped_recipe_learns_the_dynamics_and_plans_the_demos(tmp_path, capsys):
     import warnings
 
+    import yaml
+
     from torchikkt.demos import DemoSet
     from torchikkt.kkt import UnidentifiableParametersWarning
 
-    with warnings.catch_warnings():
+    # the shipped recipe, planning two of its four scenes (the fit is the same)
+    spec = yaml.safe_load(open("recipes/pdp_arm.yaml"))
+    spec["demos"] = str(Path("data/pdp_arm/demos.npz").resolve())
+    spec["scenes"] = {"x0": spec["scenes"]["x0"][:2], "y": [[], []]}
+    recipe = tmp_path / "pdp_arm.yaml"
+    recipe.write_text(yaml.safe_dump(spec))
+    # one torch thread: the per-demo SVDs are small (two threads on a loaded 2-core
+    # machine make each 10x slower)
+    with warnings.catch_warnings(), one_thread():
         warnings.simplefilter("ignore", UnidentifiableParametersWarning)
-        main(["fit", "--config", "recipes/pdp_arm.yaml", "--output", str(tmp_path)])
+        main(["fit", "--config", str(recipe), "--output", str(tmp_path)])
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["truth_rel_error"] <= 1e-8
     learned = report["constraint_parameters"]
@@ -90,7 +102,8 @@ def test_shipped_recipe_learns_the_dynamics_and_plans_the_demos(tmp_path, capsys
     assert learned["identifiability"]["nullity"] == 1
     assert "determined: l1^2·m1, l1·l2^-1, l1^2·m2" in capsys.readouterr().out
     # the plan restores the fitted parameters from cost.npz and gives the demos back
-    main(["plan", "--config", "recipes/pdp_arm.yaml", "--output", str(tmp_path)])
+    with one_thread():
+        main(["plan", "--config", str(recipe), "--output", str(tmp_path)])
     plans = np.load(tmp_path / "plan.npz")["x"]
-    demos = DemoSet.load("data/pdp_arm/demos.npz").x.numpy()
+    demos = DemoSet.load("data/pdp_arm/demos.npz").x.numpy()[:2]
     assert np.abs(plans - demos).max() <= 1e-8
