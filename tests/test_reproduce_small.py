@@ -8,6 +8,7 @@ import pytest
 import torch
 from helpers import load_json, restore_threads  # noqa: F401  (fixture)
 
+from torchikkt.errors import ConfigError
 from torchikkt.kkt import fit_gls
 from torchikkt.reproduce import noise, point2d, time_profile
 from torchikkt.reproduce.common import format_table, write_rows
@@ -20,7 +21,9 @@ def test_point2d_quick(tmp_path):
     rows = point2d.run(json_path=str(out / "rows.json"), out_dir=str(out), quick=True)
     by = {(r["setting"], r["method"]): r for r in rows}
     assert set(by) == {
-        (s, m) for s in point2d.SETTINGS for m in ("IKKT (feature)", "IKKT (kernel)", "CIOC")
+        (s, m)
+        for s in point2d.SETTINGS
+        for m in ("IKKT (feature)", "IKKT (rich features)", "IKKT (kernel)", "CIOC")
     }
     for setting in point2d.SETTINGS:
         ikkt, cioc = by[setting, "IKKT (feature)"], by[setting, "CIOC"]
@@ -36,6 +39,12 @@ def test_point2d_quick(tmp_path):
     exact = by["in-span", "IKKT (feature)"]
     assert exact["error_train"] <= 1e-8 and exact["error_test"] <= 1e-8
     assert exact["error_test"] < point2d.PAPER["IKKT (feature)"][1]
+    # model mismatch: the anchors' convex hull holds the teacher's attractor, so the rich
+    # features (spacing cross-validated on the training demos) get below the paper's 0.469
+    rich = by["mismatch", "IKKT (rich features)"]
+    assert rich["error_test"] < point2d.PAPER["IKKT (feature)"][1]
+    assert rich["error_test"] < 0.5 * by["mismatch", "IKKT (feature)"]["error_test"]
+    assert rich["violation_test"] <= 1e-12 and rich["hyper"] in point2d.RICH_SPACINGS
     saved = load_json(out / "rows.json")
     assert len(saved) == len(rows)
     for key in ("method", "error_train", "error_test", "violation_train", "violation_test"):
@@ -71,18 +80,30 @@ def test_time_profile_quick(tmp_path, capsys):
 def test_noise_quick(tmp_path):
     out = tmp_path / "nz"
     rows = noise.run(json_path=str(out / "rows.json"), out_dir=str(out), quick=True)
-    by = {(r["variant"], r["sigma"]): r for r in rows}
-    assert by["ikkt", 0.0]["param_error"] <= 1e-6 and by["ikkt", 0.0]["success_rate"] == 1.0
-    assert by["gls", 0.0]["param_error"] <= 1e-6
+    by = {(r["task"], r["variant"], r["sigma"]): r for r in rows}
+    tp = "time-profile"
+    assert by[tp, "ikkt", 0.0]["param_error"] <= 1e-6 and by[tp, "ikkt", 0.0]["success_rate"] == 1
+    assert by[tp, "gls", 0.0]["param_error"] <= 1e-6
     # the paper's estimator degrades with noise; the Newton-step residual degrades much less
-    assert by["ikkt", 2e-5]["param_error"] > 0.3
-    assert by["gls", 2e-5]["param_error"] < 0.25 * by["ikkt", 2e-5]["param_error"]
-    assert by["gls", 2e-5]["trajectory_error"] < 0.01 * by["ikkt", 2e-5]["trajectory_error"]
-    assert by["gls", 2e-5]["success_rate"] == 1.0
+    assert by[tp, "ikkt", 2e-5]["param_error"] > 0.3
+    assert by[tp, "gls", 2e-5]["param_error"] < 0.25 * by[tp, "ikkt", 2e-5]["param_error"]
+    assert by[tp, "gls", 2e-5]["trajectory_error"] < 0.01 * by[tp, "ikkt", 2e-5]["trajectory_error"]
+    assert by[tp, "gls", 2e-5]["success_rate"] == 1.0
+    # with the plane contact: both noise-robust fits beat IKKT by an order of magnitude, read
+    # the noise level off the data, and their plans keep the contact
+    ikkt, gls, cor = (by["contact-reach", v, 1e-5] for v in ("ikkt", "gls", "corrected"))
+    assert ikkt["param_error"] > 0.1
+    assert gls["param_error"] < 0.1 * ikkt["param_error"]
+    assert cor["param_error"] < 0.1 * ikkt["param_error"]
+    for r in (gls, cor):
+        assert 0.7e-5 < r["noise_scale"] < 1.4e-5
+        assert r["success_rate"] == 1.0 and r["violation"] <= noise.CONTACT_TOL
     saved = load_json(out / "rows.json")
-    for key in ("variant", "sigma", "param_error", "success_rate"):
+    for key in ("task", "variant", "sigma", "param_error", "success_rate", "noise_scale"):
         assert all(key in r for r in saved)
     assert (out / "noise.png").stat().st_size > 0
+    with pytest.raises(ConfigError, match="unknown noise task"):
+        noise.run(tasks=("door-slam",))
 
 
 def test_fit_gls_recovers_exact_weights():

@@ -4,12 +4,17 @@ The exact demos of Sec. 6.2 (:mod:`torchikkt.reproduce.time_profile`: 7-DoF arm,
 target weights on steps 25-30, direct map) get i.i.d. Gaussian noise of standard deviation
 ``σ`` (radians) on every joint of ``x_{1:T}`` (the start ``x_0`` stays exact). For each ``σ`` and
 seed the weights are re-estimated and the motions re-planned (from the noisy demos as the
-initial guess) with them. Two estimators:
+initial guess) with them. A second task, ``contact-reach`` (:class:`ReachTask`), holds the end
+effector on a plane during steps 20-35 (an equality constraint), which the paper does not
+have. Three estimators:
 
 * ``ikkt`` (the paper): the exact QP of the KKT loss ``Σ_d ‖∇ₓf(x̂_d; w)‖²``.
 * ``gls`` (ours, beyond the paper): the KKT residual measured in trajectory space,
   ``Σ_d ‖H_d^{-1} ∇ₓf(x̂_d; w)‖²`` with ``H_d`` the exact Hessian of ``f`` at the demo under the
-  estimated weights (feasible generalized least squares, :func:`~torchikkt.kkt.fit_gls`).
+  estimated weights (feasible generalized least squares, :func:`~torchikkt.kkt.fit_gls`); on
+  the constrained task the tangential Newton step of the KKT system.
+* ``corrected`` (ours): the trajectory misfit ``Σ_d ‖x*(w) - x̂_d‖²`` to exact KKT points of
+  the learned cost, by Gauss-Newton with warm-started plans (:func:`~torchikkt.kkt.fit_corrected`).
 
 Why the paper's estimator breaks: to first order ``∇f(x̂) = ∇f(x) + H ε``, so
 ``E‖∇f(x̂; w)‖² = ‖∇f(x; w)‖² + σ² tr(H(w)ᵀ H(w))``: the noise term grows with the weights
@@ -17,12 +22,15 @@ of high-curvature features (here the acceleration term, whose gradient is a 4th 
 of the noisy trajectory), so the fit shrinks them (an errors-in-variables bias). The
 Newton-step residual ``H⁻¹∇f(x̂) ≈ H⁻¹∇f(x) + ε`` carries noise that does not depend on ``w``
 to first order (generalized least squares with the residual's covariance ``σ² H Hᵀ``); it is
-the linearization of the trajectory misfit ``‖x*(w) - x̂‖²``.
+the linearization of the trajectory misfit ``‖x*(w) - x̂‖²``, which ``corrected`` minimizes
+itself, so that its error stays first order in ``σ`` where the linearization at the noisy
+demos breaks down.
 
 Metrics per ``σ`` (over seeds; the paper used 100 seeds, we use fewer and say so):
 ``param_error`` = median over seeds of ``‖ρ/ρ_acc - ρ^{GT}‖₁ / ‖ρ^{GT}‖₁`` (all 52 map parameters
 in units of the acceleration weight), ``success_rate`` = share of (seed, scene) plans whose
-end effector comes within 1 cm of the target on steps 25-30 (the paper's criterion), and
+end effector comes within 1 cm of the target on steps 25-30 (the paper's criterion; on
+contact-reach the plan must also converge and keep the contact within 1e-6 m), and
 ``trajectory_error`` = median RMS joint-space distance (rad) of the plans to the noise-free
 demos.
 """
@@ -37,21 +45,107 @@ import numpy as np
 import torch
 
 from ..costs import SquaredFeatureCost
-from ..kkt import fit_gls, fit_linear
+from ..errors import ConfigError
+from ..kkt import fit_corrected, fit_gls, fit_linear
 from ..plan import plan
 from .common import new_figure, one_thread, print_table, save_figure, write_rows
 from .registry import register_experiment
-from .time_profile import WINDOW, DemoSetup, ee_distance, make_setup
+from .time_profile import WINDOW, DemoSetup, make_setup
 
-__all__ = ["SIGMAS", "run"]
+__all__ = ["CONSTRAINED_SIGMAS", "SIGMAS", "TASKS", "VARIANTS", "ReachTask", "param_error", "run"]
 
 SIGMAS = (0.0, 1e-6, 3e-6, 1e-5, 2e-5, 5e-5, 1e-4, 3e-4, 1e-3)
-"""Noise levels (rad) of the full run."""
+"""Noise levels (rad) of the full run of the unconstrained task (IKKT and GLS)."""
+
+CONSTRAINED_SIGMAS = (1e-5, 1e-4, 1e-3)
+"""Noise levels (rad) of the constrained tasks and of the corrected fit on every task."""
+
+TASKS = ("time-profile", "contact-reach")
+"""The tasks of the full run: Sec. 6.2's reach and its constrained variant."""
+
+VARIANTS = ("ikkt", "gls", "corrected")
+"""The estimators: the paper's exact fit, the Newton-step GLS and the corrected demos."""
 
 SUCCESS_RADIUS = 0.01
 """The task succeeds when the end effector comes this close (m) to the target in 25-30."""
 
+CONTACT_STEPS = (20, 35)
+"""First and last step of the contact-reach task's plane contact."""
+
+CONTACT_TOL = 1e-6
+"""A contact-reach plan succeeds only if the end effector stays this close (m) to the plane."""
+
 _PLAN = {"warn": False, "max_iterations": 150}
+
+
+class ReachTask:
+    """A reach task of Sec. 6.2 with its demos: unconstrained or with a plane contact.
+
+    ``contact-reach``: the time-profile reach with the end effector held on a horizontal
+    plane (a :class:`~torchikkt.robot.PointOnPlane` equality) on steps
+    :data:`CONTACT_STEPS`; the plane passes through the targets (moved to the mean target
+    height), so the arm lowers its end effector onto the plane, slides to the target and
+    stays in contact while it returns towards the start pose. Same features and hidden
+    weights as time-profile.
+
+    Attributes:
+        name: ``"time-profile"`` or ``"contact-reach"``.
+        setup: the :class:`~torchikkt.reproduce.time_profile.DemoSetup` (robot, features).
+        problem: the problem (with the contact for ``contact-reach``).
+        y: ``(3, 10)`` scenes.
+        x: ``(3, 51, 7)`` exact demos planned with the hidden weights.
+        truth: the hidden cost.
+    """
+
+    def __init__(self, name: str, setup: DemoSetup | None = None) -> None:
+        from ..problem import Problem
+        from ..robot import FixedFrame, LinkFrame, PointOnPlane
+
+        if name not in ("time-profile", "contact-reach"):
+            raise ConfigError(f"unknown noise task {name!r}; known: {TASKS}")
+        self.name = name
+        self.setup = make_setup() if setup is None else setup
+        self.truth = self.setup.truth
+        if name == "time-profile":
+            self.problem, self.y, self.x = self.setup.problem, self.setup.y, self.setup.x
+            return
+        y = self.setup.y.clone()
+        height = float(y[:, 2].mean())
+        y[:, 2] = height
+        contact = PointOnPlane(
+            "table",
+            LinkFrame(self.setup.robot, "ee"),
+            FixedFrame(),
+            plane_point=(0.0, 0.0, height),
+            times=list(range(CONTACT_STEPS[0], CONTACT_STEPS[1] + 1)),
+        )
+        self.problem = Problem(
+            self.setup.problem.horizon, 7, self.setup.features, [contact], scene_dim=10
+        )
+        self.y = y
+        res = plan(self.truth, self.problem, self.setup.x0, y, _PLAN)
+        if not res.all_converged:
+            raise RuntimeError(f"the contact-reach demos did not converge: {res.status}")
+        self.x = res.x
+
+    def cost(self) -> SquaredFeatureCost:
+        return self.setup.cost("direct")
+
+    def success(self, x: torch.Tensor) -> tuple[list[bool], float]:
+        """Per plan: the end effector within :data:`SUCCESS_RADIUS` of the target on steps
+        25-30 (and on the plane within :data:`CONTACT_TOL`); the largest contact violation."""
+        p = self.setup.robot.link_pose(x, "ee")[..., :3, 3]
+        dist = (p - self.y[: x.shape[0], None, :3]).norm(dim=-1)
+        dist = dist[:, WINDOW[0] : WINDOW[1] + 1].min(dim=1).values
+        ok = (dist <= SUCCESS_RADIUS) & torch.isfinite(dist)
+        viol = 0.0
+        if self.problem.has_constraints:
+            with torch.no_grad():
+                cons = self.problem.evaluate_constraints(x, self.y[: x.shape[0]], jacobian=False)
+            per = cons.max_violation()
+            ok = ok & (per <= CONTACT_TOL)
+            viol = float(per.max())
+        return ok.tolist(), viol
 
 
 def param_error(cost: SquaredFeatureCost, truth: SquaredFeatureCost) -> float:
@@ -64,114 +158,161 @@ def param_error(cost: SquaredFeatureCost, truth: SquaredFeatureCost) -> float:
     return float((rho / rho[0] - gt).abs().sum() / gt.abs().sum())
 
 
-def _evaluate(setup: DemoSetup, cost: SquaredFeatureCost, init: torch.Tensor):
+def _evaluate(task: ReachTask, cost: SquaredFeatureCost, init: torch.Tensor):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        res = plan(cost, setup.problem, init, setup.y, _PLAN)
-    dist = ee_distance(setup, res.x)[:, WINDOW[0] : WINDOW[1] + 1].min(dim=1).values
-    ok = (dist <= SUCCESS_RADIUS) & torch.isfinite(dist)
-    diff = (res.x - setup.x)[:, 1:]
+        res = plan(cost, task.problem, init, task.y, _PLAN)
+    ok, viol = task.success(res.x)
+    ok = [bool(o) and bool(c) for o, c in zip(ok, res.converged.tolist())]
+    diff = (res.x - task.x)[:, 1:]
     rms = float(diff.pow(2).sum(-1).mean().sqrt())
-    return ok.tolist(), rms if math.isfinite(rms) else math.inf
+    return ok, (rms if math.isfinite(rms) else math.inf), viol
 
 
-def _fit(setup: DemoSetup, variant: str, xn: torch.Tensor) -> SquaredFeatureCost:
-    cost = setup.cost("direct")
-    if variant == "gls":
-        fit_gls(cost, setup.problem, xn, setup.y)
-    else:
-        fit_linear(cost, setup.problem, xn, setup.y)
-    return cost
+def _fit(task: ReachTask, variant: str, xn: torch.Tensor) -> tuple[SquaredFeatureCost, float]:
+    """Fit one estimator; returns the cost and its noise estimate (``nan`` for IKKT)."""
+    cost = task.cost()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        if variant == "gls":
+            res = fit_gls(cost, task.problem, xn, task.y)
+            return cost, res.noise_scale
+        if variant == "corrected":
+            cor = fit_corrected(cost, task.problem, xn, task.y, options=_PLAN)
+            return cost, cor.noise_scale
+        fit_linear(cost, task.problem, xn, task.y)
+    return cost, math.nan
 
 
-@register_experiment("noise", "Sec. 6.3: noisy demos; IKKT against a GLS variant")
+@register_experiment(
+    "noise", "Sec. 6.3: noisy demos, with and without a contact; IKKT, GLS, corrected demos"
+)
 def run(
-    json_path: str | None = None, out_dir: str = "runs/reproduce/noise", quick: bool = False
+    json_path: str | None = None,
+    out_dir: str = "runs/reproduce/noise",
+    quick: bool = False,
+    tasks: tuple[str, ...] | None = None,
 ) -> list[dict]:
-    """Run Sec. 6.3 for both estimators: print the table, write JSON rows and Fig. 7.
+    """Run Sec. 6.3 for the three estimators: print the table, write JSON rows and Fig. 7.
 
     Args:
         json_path: where to write the rows (``None``: nowhere).
         out_dir: folder of ``noise.png``.
-        quick: ``σ ∈ {0, 2e-5}`` and one seed (full: :data:`SIGMAS`, 8 seeds).
+        quick: time-profile at ``σ ∈ {0, 2e-5}`` (IKKT and GLS) and contact-reach at
+            ``σ = 1e-5`` (all three), one seed each. Full: time-profile at :data:`SIGMAS`
+            with 8 seeds (IKKT, GLS) and every task at :data:`CONSTRAINED_SIGMAS` with 3
+            seeds (all three estimators).
+        tasks: subset of :data:`TASKS` (default all).
 
     Returns:
-        One row per ``(variant, σ)``: ``variant``, ``sigma``, ``param_error`` (median over
-        seeds), ``param_error_max``, ``success_rate``, ``trajectory_error`` (median, rad),
-        ``seeds`` and ``seconds``.
+        One row per ``(task, variant, σ)``: ``task``, ``variant``, ``sigma``,
+        ``param_error`` (median over seeds), ``param_error_max``, ``success_rate``,
+        ``trajectory_error`` (median, rad), ``noise_scale`` (median of the estimator's own
+        estimate of σ, ``nan`` for IKKT), ``violation`` (largest constraint violation of the
+        plans), ``seeds`` and ``seconds``.
     """
+    tasks = TASKS if tasks is None else tuple(tasks)
+    unknown = [t for t in tasks if t not in TASKS]
+    if unknown:
+        raise ConfigError(f"unknown noise task(s) {unknown}; known: {list(TASKS)}")
     with one_thread():
-        return _run(json_path, out_dir, quick)
+        return _run(json_path, out_dir, quick, tasks)
 
 
-def _run(json_path, out_dir, quick) -> list[dict]:
+def _schedule(task: str, quick: bool) -> list[tuple[str, float, int]]:
+    """``(variant, σ, seeds)`` runs of one task."""
+    if quick:
+        if task == "time-profile":
+            return [(v, s, 1) for v in ("ikkt", "gls") for s in (0.0, 2e-5)]
+        return [(v, 1e-5, 1) for v in VARIANTS]
+    runs = []
+    for v in VARIANTS:
+        if task == "time-profile" and v != "corrected":
+            runs += [(v, s, 8 if s > 0 else 1) for s in SIGMAS]
+        else:
+            runs += [(v, s, 3) for s in CONSTRAINED_SIGMAS]
+    return runs
+
+
+def _run(json_path, out_dir, quick, tasks) -> list[dict]:
     setup = make_setup()
-    sigmas = (0.0, 2e-5) if quick else SIGMAS
-    seeds = 1 if quick else 8
-    base = [
-        torch.randn(
-            setup.x[:, 1:].shape, generator=torch.Generator().manual_seed(s), dtype=torch.float64
-        )
-        for s in range(seeds)
-    ]
     rows = []
-    for variant in ("ikkt", "gls"):
-        for sigma in sigmas:
+    for name in tasks:
+        task = ReachTask(name, setup)
+        print(f"task {name}: {len(task.x)} demos planned", flush=True)
+        base = [
+            torch.randn(
+                task.x[:, 1:].shape,
+                generator=torch.Generator().manual_seed(s),
+                dtype=torch.float64,
+            )
+            for s in range(8)
+        ]
+        for variant, sigma, seeds in _schedule(name, quick):
             t0 = time.perf_counter()
-            errs, oks, rms = [], [], []
-            for s in range(seeds if sigma > 0 else 1):
-                xn = setup.x.clone()
+            errs, oks, rms, scales, viols = [], [], [], [], []
+            for s in range(seeds):
+                xn = task.x.clone()
                 xn[:, 1:] = xn[:, 1:] + sigma * base[s]
                 try:
-                    cost = _fit(setup, variant, xn)
-                except Exception:  # a failed QP counts as a failed run
+                    cost, scale = _fit(task, variant, xn)
+                except Exception:  # a failed fit counts as a failed run
                     errs.append(math.inf)
-                    oks += [False] * setup.x.shape[0]
+                    oks += [False] * task.x.shape[0]
                     rms.append(math.inf)
                     continue
-                errs.append(param_error(cost, setup.truth))
-                ok, r = _evaluate(setup, cost, xn)
+                errs.append(param_error(cost, task.truth))
+                ok, r, viol = _evaluate(task, cost, xn)
                 oks += ok
                 rms.append(r)
+                scales.append(scale)
+                viols.append(viol)
             rows.append(
                 {
+                    "task": name,
                     "variant": variant,
                     "sigma": sigma,
                     "param_error": float(np.median(errs)),
                     "param_error_max": float(np.max(errs)),
                     "success_rate": sum(oks) / len(oks),
                     "trajectory_error": float(np.median(rms)),
+                    "noise_scale": float(np.median(scales)) if scales else math.nan,
+                    "violation": max(viols) if viols else math.nan,
                     "seeds": len(errs),
                     "seconds": time.perf_counter() - t0,
                 }
             )
             r = rows[-1]
             print(
-                f"  {variant} sigma={sigma:g}: param error {r['param_error']:.3g}, success "
-                f"{r['success_rate']:.2f} ({r['seconds']:.1f} s)",
+                f"  {name} {variant} sigma={sigma:g}: param error {r['param_error']:.3g}, "
+                f"success {r['success_rate']:.2f}, sigma estimate {r['noise_scale']:.3g} "
+                f"({r['seconds']:.1f} s)",
                 flush=True,
             )
     print_table(
         rows,
         [
+            "task",
             "variant",
             "sigma",
             "param_error",
             "param_error_max",
             "success_rate",
             "trajectory_error",
+            "noise_scale",
+            "violation",
             "seeds",
             "seconds",
         ],
         digits=3,
-        title="Sec. 6.3 (Fig. 7): noisy demos of Sec. 6.2, direct map",
+        title="Sec. 6.3 (Fig. 7): noisy demos of Sec. 6.2 (and with a plane contact), direct map",
     )
     print(
-        f"demos: the PLANNED exact demos of Sec. 6.2 plus Gaussian noise on x_1..x_T; "
-        f"{seeds} seed(s) per sigma (the paper: 100); param_error = median relative L1 error "
-        f"of the map parameters in units of the acceleration weight; success = end effector "
-        f"within {SUCCESS_RADIUS * 100:.0f} cm of the target on steps {WINDOW[0]}-{WINDOW[1]} "
-        f"after planning with the estimate; the paper reports failures above sigma = 2e-5.",
+        "demos: the PLANNED exact demos plus Gaussian noise on x_1..x_T; param_error = median "
+        "relative L1 error of the map parameters in units of the acceleration weight; success "
+        f"= end effector within {SUCCESS_RADIUS * 100:.0f} cm of the target on steps "
+        f"{WINDOW[0]}-{WINDOW[1]} after planning with the estimate (contact-reach: and on the "
+        f"plane within {CONTACT_TOL:g} m); the paper reports failures above sigma = 2e-5.",
         flush=True,
     )
     write_rows(json_path, rows)
@@ -180,39 +321,36 @@ def _run(json_path, out_dir, quick) -> list[dict]:
 
 
 def _figure(rows: list[dict], path: str) -> None:
-    fig, axes = new_figure(1, 2, figsize=(11, 4))
-    colors = {"ikkt": "C0", "gls": "C2"}
-    labels = {"ikkt": "IKKT (paper)", "gls": "IKKT, Newton-step residual (ours)"}
-    for variant in ("ikkt", "gls"):
-        sel = [r for r in rows if r["variant"] == variant and r["sigma"] > 0]
-        if not sel:
-            continue
-        s = [r["sigma"] for r in sel]
-        for ax, key in ((axes[0], "param_error"), (axes[1], "trajectory_error")):
-            vals = [r[key] if math.isfinite(r[key]) else np.nan for r in sel]
-            ax.plot(s, vals, "-", color=colors[variant], label=labels[variant])
-            for si, v, r in zip(s, vals, sel):
-                ok = r["success_rate"] >= 1.0
-                ax.plot(
-                    si,
-                    v,
-                    "o" if ok else "x",
-                    color="g" if ok else "r",
-                    ms=7,
-                    mfc="none" if ok else None,
-                )
-    for ax, lab in (
-        (axes[0], "parameter error (relative L1)"),
-        (axes[1], "trajectory error (RMS rad)"),
-    ):
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        ax.set_xlabel("noise sigma (rad)")
-        ax.set_ylabel(lab)
-        ax.grid(alpha=0.3, which="both")
-        ax.axvline(2e-5, color="k", ls=":", lw=1)
-    axes[0].legend(fontsize=8)
-    axes[0].set_title("o: all plans reach the target (1 cm), x: some fail")
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    fig, axes = new_figure(1, 2 * len(tasks), figsize=(5.5 * len(tasks), 3.6), squeeze=False)
+    colors = {"ikkt": "C0", "gls": "C2", "corrected": "C3"}
+    labels = {
+        "ikkt": "IKKT (paper)",
+        "gls": "Newton-step GLS",
+        "corrected": "corrected demos (misfit)",
+    }
+    for k, task in enumerate(tasks):
+        pair = (axes[0][2 * k], axes[0][2 * k + 1])
+        for variant in VARIANTS:
+            sel = [r for r in rows if r["task"] == task and r["variant"] == variant]
+            sel = [r for r in sel if r["sigma"] > 0]
+            if not sel:
+                continue
+            s = [r["sigma"] for r in sel]
+            for ax, key in zip(pair, ("param_error", "trajectory_error")):
+                vals = [r[key] if math.isfinite(r[key]) else np.nan for r in sel]
+                ax.plot(s, vals, "-", color=colors[variant], label=labels[variant])
+                for si, v, r in zip(s, vals, sel):
+                    ok = r["success_rate"] >= 0.9
+                    ax.plot(si, v, "o" if ok else "x", color=colors[variant], ms=6, mfc="none")
+        for ax, lab in zip(pair, ("parameter error (rel. L1)", "trajectory error (RMS rad)")):
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.set_xlabel("noise sigma (rad)")
+            ax.set_ylabel(lab)
+            ax.grid(alpha=0.3, which="both")
+            ax.set_title(f"{task} (o: success >= 90%, x: below)", fontsize=8)
+    axes[0][0].legend(fontsize=7)
     save_figure(fig, path)
 
 

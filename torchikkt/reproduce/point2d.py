@@ -3,11 +3,15 @@
 A point moves from a start to a goal in ``T = 5`` steps (``x_{0:5} ∈ R^{12}``). At steps 3 and
 4 it must touch a line (equality constraints ``n·(x_t - a) = 0``) and while in contact it moves
 1 unit down (``x_4[1] - x_3[1] = -1``). The scene ``y`` holds the start, the goal and the line.
-Three methods learn a cost from 4 training scenes and plan the 8 test scenes with it:
+Four methods learn a cost from 4 training scenes and plan the 8 test scenes with it:
 
 * **IKKT (feature)**: transition features (velocity and acceleration, one weight each) and
   linear features around 4 points of the scene (start, goal and the two ends of the contact
   segment; one weight per step), the contact as equality constraints; the exact QP fit.
+* **IKKT (rich features)** (beyond the paper): the same plus attractors around each scene
+  point, offset in the world frame and in the line's frame (:func:`rich_features`), whose
+  non-negative combinations express any attractor in the anchors' convex hull; the spacing is
+  chosen by leave-one-demo-out cross-validation on the training demos (:func:`fit_rich_cost`).
 * **IKKT (kernel)**: the nonparametric cost of Sec. 4 (:mod:`torchikkt.costs.kernel`), an RBF
   kernel per step on the state augmented with ``y``, width by leave-one-out cross-validation.
 * **CIOC** (:func:`torchikkt.baselines.fit_cioc`): the same features plus the contact as cost
@@ -45,6 +49,10 @@ __all__ = [
     "CONTACT_STEPS",
     "LineDistance",
     "HORIZON",
+    "RICH_SPACINGS",
+    "Anchor",
+    "fit_rich_cost",
+    "rich_features",
     "PAPER",
     "contact_terms",
     "evaluate",
@@ -136,6 +144,95 @@ def learner_features() -> list:
 
 
 _LEARNER_MAPS = {"velocity": "shared", "acceleration": "shared"}
+
+
+class Anchor(Term):
+    """An attractor ``x_t - (p + o)`` at a scene point ``p`` plus a fixed offset ``o``.
+
+    The offset is given in the world frame or in the line's frame (``o = a n + b u`` with the
+    line's unit normal ``n`` and its tangent ``u = (-n_y, n_x)``). Why offsets help: a
+    non-negative combination ``Σ_k w_k ‖x - p_k‖²`` equals ``W ‖x - p̄‖²`` plus a constant,
+    with ``p̄ = Σ_k w_k p_k / W``, so anchors around a scene point make every attractor in
+    their convex hull (in both frames at once) expressible.
+    """
+
+    def __init__(self, name: str, point: tuple[int, int], offset, frame: str = "world") -> None:
+        super().__init__(name, order=0, dim=2, times="all")
+        if frame not in ("world", "line"):
+            raise ValueError(f"frame must be 'world' or 'line', got {frame!r}")
+        self.point = point
+        self.offset = torch.as_tensor(offset, dtype=torch.float64)
+        self.frame = frame
+
+    def window(self, xw, y, t):
+        p = y[self.point[0] : self.point[1]]
+        off = self.offset.to(xw)
+        if self.frame == "line":
+            nrm = y[_NORMAL[0] : _NORMAL[1]]
+            tangent = torch.stack([-nrm[1], nrm[0]])
+            off = off[0] * nrm + off[1] * tangent
+        return xw[0] - (p + off)
+
+
+RICH_SPACINGS = (0.5, 1.0, 2.0)
+"""Candidate anchor spacings of :func:`rich_features`, chosen by leave-one-demo-out
+cross-validation on the training demos (:func:`fit_rich_cost`)."""
+
+
+def rich_features(spacing: float = 1.0) -> list:
+    """The learner features plus 8 anchors around each of the 4 scene points.
+
+    Around the start, the goal, the line's top and its bottom: the point itself and the point
+    moved by ``±spacing`` along the world axes and along the line's normal and tangent
+    (:class:`Anchor`), one weight per step each; velocity and acceleration shared. 36
+    attractors, 182 weights.
+    """
+    feats = learner_features()
+    points = {"start": _START, "goal": _GOAL, "top": _TOP, "bottom": _BOTTOM}
+    offsets = ((spacing, 0.0), (-spacing, 0.0), (0.0, spacing), (0.0, -spacing))
+    for name, point in points.items():
+        for frame in ("world", "line"):
+            for k, off in enumerate(offsets):
+                feats.append(Anchor(f"{name}_{frame}{k}", point, off, frame))
+    return feats
+
+
+def fit_rich_cost(
+    x: torch.Tensor, y: torch.Tensor, spacings=RICH_SPACINGS
+) -> tuple[SquaredFeatureCost, float, dict[float, float]]:
+    """IKKT with :func:`rich_features`, the spacing chosen on the training demos only.
+
+    Each spacing is scored by leave-one-demo-out: fit on the other training demos, plan the
+    held-out scene from its start, sum the paper's error over the held-out demos; the best
+    spacing is refit on all training demos.
+
+    Returns:
+        ``(cost, spacing, scores)``: the fitted cost, the chosen spacing and the
+        cross-validation error per spacing (``inf`` where a fold's fit failed).
+    """
+    scores = {}
+    for sp in spacings:
+        total = 0.0
+        for k in range(x.shape[0]):
+            keep = [i for i in range(x.shape[0]) if i != k]
+            cost = SquaredFeatureCost(rich_features(sp), HORIZON, _LEARNER_MAPS)
+            prob = problem(features=cost.features)
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    fit_linear(cost, prob, x[keep], y[keep], check_minima=False)
+            except Exception:  # a failed fold disqualifies the spacing
+                total = float("inf")
+                break
+            xs = _plan_quiet(cost, prob, x[[k], 0], y[[k]])
+            total += evaluate(xs, x[[k]], y[[k]])[0]
+        scores[sp] = total
+    best = min(scores, key=lambda k: scores[k])
+    cost = SquaredFeatureCost(rich_features(best), HORIZON, _LEARNER_MAPS)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fit_linear(cost, problem(features=cost.features), x, y, check_minima=False)
+    return cost, best, scores
 
 
 class _Approach(Term):
@@ -315,7 +412,7 @@ def _run(json_path, out_dir, quick) -> list[dict]:
             e_tr, v_tr = evaluate(xs[train], ref[train], y[train])
             e_te, v_te = evaluate(xs[test], ref[test], y[test])
             planned[name] = xs
-            paper = PAPER[name]
+            paper = PAPER.get(name, PAPER["IKKT (feature)"])
             rows.append(
                 {
                     "setting": setting,
@@ -336,6 +433,17 @@ def _run(json_path, out_dir, quick) -> list[dict]:
         t0 = time.perf_counter()
         cost_f = fit_feature_cost(xt, yt)
         record("IKKT (feature)", cost_f, problem(), lambda a, b: a, time.perf_counter() - t0, None)
+
+        t0 = time.perf_counter()
+        cost_r, spacing, _ = fit_rich_cost(xt, yt)
+        record(
+            "IKKT (rich features)",
+            cost_r,
+            problem(features=cost_r.features),
+            lambda a, b: a,
+            time.perf_counter() - t0,
+            spacing,
+        )
 
         t0 = time.perf_counter()
         cost_k, width = fit_kernel_cost(
@@ -392,16 +500,18 @@ def _run(json_path, out_dir, quick) -> list[dict]:
         "expressible by the learners' features, 'mismatch': its step-2 attractor is not. "
         "error = sum of |x - x_ref| over the split's scenes, steps and coordinates; "
         "violation = largest distance to the line at steps 3-4; hyper = kernel width "
-        "(leave-one-out) or CIOC's prior gamma (fixed; the contact features vanish on the "
-        "demos, so CIOC needs a prior).",
+        "(leave-one-out), the rich features' anchor spacing (leave-one-demo-out on the "
+        "training demos) or CIOC's prior gamma (fixed; the contact features vanish on the "
+        "demos, so CIOC needs a prior). IKKT (rich features) is beyond the paper; its paper "
+        "columns repeat IKKT (feature)'s.",
         flush=True,
     )
     for row in rows:
-        if row["method"] == "IKKT (feature)":
+        if row["method"] in ("IKKT (feature)", "IKKT (rich features)"):
             paper = PAPER["IKKT (feature)"][1]
             verdict = "below" if row["error_test"] < paper else "ABOVE"
             print(
-                f"IKKT (feature), {row['setting']} teacher: test error {row['error_test']:.3g} "
+                f"{row['method']}, {row['setting']} teacher: test error {row['error_test']:.3g} "
                 f"is {verdict} the paper's {paper} (violation {row['violation_test']:.1e})"
             )
     write_rows(json_path, rows)
@@ -410,7 +520,12 @@ def _run(json_path, out_dir, quick) -> list[dict]:
 
 def _figure(ref, planned, y, i_train, i_test, path, setting) -> None:
     fig, axes = new_figure(1, 2, figsize=(10, 4.2))
-    styles = {"IKKT (feature)": "C0-o", "IKKT (kernel)": "C1-s", "CIOC": "C3-^"}
+    styles = {
+        "IKKT (feature)": "C0-o",
+        "IKKT (rich features)": "C2-D",
+        "IKKT (kernel)": "C1-s",
+        "CIOC": "C3-^",
+    }
     for ax, i, label in ((axes[0], i_train, "training scene"), (axes[1], i_test, "test scene")):
         a, b = y[i, 4:6], y[i, 6:8]
         d = (b - a) / (b - a).norm()
