@@ -51,7 +51,7 @@ from scipy.optimize import lsq_linear
 from ..costs.curvature import DemoDerivatives
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError, FitError, ShapeError
-from ..plan import PlanOptions, plan
+from ..plan import PlanOptions, PlanResult, plan
 from ..problem.problem import Problem
 from .gls import ConstraintCurvature, fit_gls
 from .multipliers import active_sets
@@ -69,7 +69,8 @@ class CorrectedFit:
         x: ``(D, T+1, n)`` the corrected demos: the learned cost's plans, exact KKT points.
         misfit: ``M = Σ_d ‖x*_d - x̂_d‖²`` at the solution.
         noise_scale: ``σ̂ = (M / dof)^½`` with ``dof = D T n - Q + 1``.
-        start: which start won (``"gls"``, ``"ikkt"`` or ``"uniform"``).
+        start: which start won (``"gls"``, ``"ikkt"`` or ``"uniform"``; ``+uniform`` when
+            a flat start was curved by adding uniform weights).
         iterations: Gauss-Newton steps taken (accepted or not).
         converged: whether the relative decrease of ``M`` fell below the tolerance.
         history: ``M`` after each accepted step (the first entry: the start's).
@@ -180,6 +181,7 @@ def fit_corrected(
     active_tol: float = 1e-6,
     starts: tuple[str, ...] = ("gls", "ikkt"),
     flat_tol: float = 1e-9,
+    blend: float = 0.01,
     progress: Callable[[str], None] | None = None,
 ) -> CorrectedFit:
     """Fit weights whose optimal motions are closest to noisy demos (in place).
@@ -203,7 +205,9 @@ def fit_corrected(
             noisy demos) and ``"uniform"`` (all parameters equal; also tried when no other
             start gives a plan that converges).
         flat_tol: a start whose reduced Hessian ``ZᵀWZ`` has a relative curvature
-            (smallest over largest eigenvalue) at or below this is skipped.
+            (smallest over largest eigenvalue) at or below this is flat: it is replaced by
+            itself plus ``blend`` times the uniform weights (then skipped if still flat).
+        blend: the share of uniform weights added to a flat start.
         progress: called with a line per step (``None``: silent).
 
     Returns:
@@ -211,7 +215,7 @@ def fit_corrected(
 
     Raises:
         ConfigError: for a nonlinear or negative map, or an unknown start.
-        FitError: when no start gives a converged plan on which the cost is curved.
+        FitError: when no start gives a converged plan.
         ShapeError: for demos that do not fit the problem.
     """
     t0 = time.perf_counter()
@@ -273,22 +277,38 @@ def fit_corrected(
     # meaningless, so Gauss-Newton cannot leave it
     tried.sort(key=lambda c: (math.isnan(c[0]), c[0]))
     sens = None
-    for m, start, rho, res in tried:
-        if res is None:
-            res, m = solve(rho, x)
+    uniform = normalized(np.ones(A_np.shape[1]))
+    flat_best: tuple | None = None  # the lowest-misfit flat start, the last resort
+    while tried:
+        m, start, rho, res = tried.pop(0)
+        if not isinstance(res, PlanResult):
+            res, m = solve(rho, x if res is None else res)
             say(f"start {start}: misfit {m:.4g}")
         if not math.isfinite(m):
             continue
         sens, flat = _sensitivity(cost, problem, res.x, y, A, torch.as_tensor(rho), active_tol)
         if flat > flat_tol:
             break
-        say(f"start {start}: the cost is flat at its plan (curvature {flat:.1e}); skipped")
+        if flat_best is None or m < flat_best[0]:
+            flat_best = (m, start, rho, res, sens)
         sens = None
+        if start.endswith("+uniform"):
+            say(f"start {start}: the cost is flat at its plan (curvature {flat:.1e}); skipped")
+            continue
+        # a flat start (the noise drove the transition weights to zero) is kept but curved:
+        # a share of the uniform weights makes x* unique near the start's own plan (which
+        # warm-starts the new plan)
+        say(f"start {start}: the cost is flat at its plan (curvature {flat:.1e}); adding uniform")
+        tried.insert(0, (math.nan, start + "+uniform", normalized(rho + blend * uniform), res.x))
+    if sens is None and flat_best is not None:
+        # every start is flat: Gauss-Newton from the best of them (the ridge of _solve_psd
+        # keeps its steps finite; they are accepted only where they lower the misfit)
+        m, start, rho, res, sens = flat_best
+        say(f"every start is flat; continuing from {start} (misfit {m:.4g})")
     if sens is None:
         raise FitError(
-            "fit_corrected: no start gives a converged plan on which the cost is curved; check "
-            "the planner options (PlanResult.status) and that the features make the demos "
-            "isolated minima"
+            "fit_corrected: no start gives a converged plan; check the planner options "
+            "(PlanResult.status, max_iterations) and that the features make the demos minima"
         )
     misfit = m
     history = [misfit]
