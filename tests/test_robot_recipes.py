@@ -163,6 +163,28 @@ def test_robot_section_sources(tmp_path, gripper_arm, monkeypatch):
     monkeypatch.syspath_prepend(str(tmp_path / "site"))
     scene = robot_scene({"package": "fake_robot_models", "urdf": "arms/arm.urdf", "tip": "ee"})
     assert scene.state_dim == 7
+    # PyPI's example-robot-data installs no module: its URDFs are found in the distribution
+    import importlib.metadata
+
+    from torchikkt.robot import recipe as recipe_mod
+
+    share = tmp_path / "dist" / "cmeel.prefix/share/example-robot-data/robots"
+    (share / "arms").mkdir(parents=True)
+    (share / "arms" / "arm.urdf").write_text(urdf.read_text())
+
+    class _Dist:
+        def locate_file(self, rel):
+            return tmp_path / "dist" / rel
+
+    def fake_distribution(name):
+        if name != "example-robot-data":
+            raise importlib.metadata.PackageNotFoundError(name)
+        return _Dist()
+
+    monkeypatch.setattr(importlib.metadata, "distribution", fake_distribution)
+    scene = robot_scene({"package": "example_robot_data", "urdf": "arms/arm.urdf", "tip": "ee"})
+    assert scene.state_dim == 7
+    monkeypatch.setattr(recipe_mod, "_distribution_data_dir", lambda package, pip: None)
     with pytest.raises(RobotModelError, match="pip install example-robot-data"):
         robot_scene({"package": "example_robot_data", "urdf": "panda.urdf"})
     with pytest.raises(RobotModelError, match="not in package"):

@@ -36,6 +36,7 @@ name (``robot``, an object, an extra block).
 from __future__ import annotations
 
 import importlib
+import importlib.metadata
 import importlib.util
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -100,6 +101,25 @@ def _keys(spec: Mapping, allowed: Sequence[str], where: str) -> None:
         raise ConfigError(f"{where}: unknown keys {unknown}; allowed: {sorted(allowed)}")
 
 
+_DISTRIBUTION_DIRS: dict[str, str] = {
+    # module -> folder inside the pip distribution, for wheels that install data but no module
+    # (PyPI's example-robot-data is a cmeel wheel: its URDFs live under cmeel.prefix/share)
+    "example_robot_data": "cmeel.prefix/share/example-robot-data/robots",
+}
+
+
+def _distribution_data_dir(package: str, pip: str) -> Path | None:
+    """The model folder of an installed distribution that carries no importable module."""
+    if package not in _DISTRIBUTION_DIRS:
+        return None
+    try:
+        dist = importlib.metadata.distribution(pip)
+    except importlib.metadata.PackageNotFoundError:
+        return None
+    folder = Path(str(dist.locate_file(_DISTRIBUTION_DIRS[package])))
+    return folder if folder.is_dir() else None
+
+
 def package_dir(package: str) -> Path:
     """The folder where an installed Python package keeps its robot model files.
 
@@ -116,6 +136,9 @@ def package_dir(package: str) -> Path:
     except (ImportError, ValueError):
         spec = None
     if spec is None:
+        shared = _distribution_data_dir(package, pip)
+        if shared is not None:
+            return shared
         raise RobotModelError(
             f"robot.package {package!r} is not installed; install it with `pip install {pip}`, "
             f"or point robot.urdf at a URDF file"
