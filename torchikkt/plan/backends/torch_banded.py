@@ -96,28 +96,7 @@ def block_cholesky_solve(
         ``z (B, T, n)`` (zero where not ``ok``) and ``ok`` (also ``False`` where ``z`` is not
         finite).
     """
-    h, k = lfac.shape[1], lfac.shape[2] - 1
-    z = torch.zeros_like(rhs)
-    for s in range(h):
-        acc = rhs[:, s]
-        kk = min(k, s)
-        if kk > 0:
-            acc = acc - torch.einsum(
-                "bepq,beq->bp", lfac[:, s, 1 : kk + 1], z[:, s - kk : s].flip(1)
-            )
-        z[:, s] = torch.linalg.solve_triangular(lfac[:, s, 0], acc[..., None], upper=False)[..., 0]
-    out = torch.zeros_like(rhs)
-    for s in range(h - 1, -1, -1):
-        acc = z[:, s]
-        kk = min(k, h - 1 - s)
-        if kk > 0:
-            # Σ_{d=1..kk} L[s+d, s]ᵀ out[s+d], L[s+d, s] = lfac[:, s+d, d]
-            idx = torch.arange(1, kk + 1, device=rhs.device)
-            blocks = lfac[:, s + idx, idx]  # (B, kk, n, n)
-            acc = acc - torch.einsum("beqp,beq->bp", blocks, out[:, s + 1 : s + kk + 1])
-        out[:, s] = torch.linalg.solve_triangular(
-            lfac[:, s, 0].transpose(-1, -2), acc[..., None], upper=True
-        )[..., 0]
+    out = block_cholesky_solve_many(lfac, rhs[..., None])[..., 0]
     out = torch.where(ok[:, None, None], out, torch.zeros_like(out))
     return out, ok & torch.isfinite(out).flatten(1).all(1)
 
