@@ -45,13 +45,10 @@ import torch
 from .objects import (
     FixedFrame,
     Frame,
-    Hinge,
     LinkFrame,
     ObjectFrame,
     ObjectModel,
-    PlanarBody,
     SceneFrame,
-    Slide,
 )
 from .urdf import Robot
 
@@ -247,7 +244,8 @@ def _object_pose(obj: ObjectModel, dofs: torch.Tensor, y: torch.Tensor) -> torch
 
 def _object_kin(frame: ObjectFrame, x: torch.Tensor, y: torch.Tensor) -> FrameKin:
     obj, n = frame.obj, x.shape[1]
-    if type(obj) not in (PlanarBody, Hinge, Slide):
+    axes = obj.dof_axes()
+    if axes is None:
         raise Unsupported(type(obj).__name__)
     pose = _object_pose(obj, x[:, frame.start : frame.start + obj.dof], y)  # (N, 4, 4)
     rot_base = obj.frame[:3, :3].to(x)  # base_offset only shifts the base
@@ -255,21 +253,16 @@ def _object_kin(frame: ObjectFrame, x: torch.Tensor, y: torch.Tensor) -> FrameKi
     idx = list(range(frame.start, frame.start + obj.dof))
     emap = x.new_zeros(obj.dof, n)
     emap[torch.arange(obj.dof), idx] = 1.0
-    zero = torch.zeros_like(o)
-    if isinstance(obj, PlanarBody):  # base · Trans(x, y, h) · Rot_z(θ)
-        ez = rot_base[:, 2].expand_as(o)
-        w = torch.stack((zero, zero, ez), dim=2)
-        v = torch.stack(
-            (rot_base[:, 0].expand_as(o), rot_base[:, 1].expand_as(o), torch.cross(o, ez, dim=1)),
-            dim=2,
-        )
-    elif isinstance(obj, Hinge):  # base · Rot(axis, angle), the axis through the base origin
-        z = (rot_base @ obj.axis.to(x)).expand_as(o)
-        w, v = z[:, :, None], torch.cross(o, z, dim=1)[:, :, None]
-    else:  # Slide: base · Trans(axis (d + offset))
-        assert isinstance(obj, Slide)
-        z = (rot_base @ obj.axis.to(x)).expand_as(o)
-        w, v = zero[:, :, None], z[:, :, None]
+    ws, vs = [], []
+    for kind, axis in axes:
+        z = (rot_base @ axis.to(x)).expand_as(o)
+        if kind == "revolute":  # about an axis through the object's origin
+            ws.append(z)
+            vs.append(torch.cross(o, z, dim=1))
+        else:
+            ws.append(torch.zeros_like(o))
+            vs.append(z)
+    w, v = torch.stack(ws, dim=2), torch.stack(vs, dim=2)
     return FrameKin(pose[:, :3, :3], o, w, v, emap)
 
 

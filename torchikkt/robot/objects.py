@@ -125,6 +125,15 @@ class ObjectModel:
         """Pose ``(..., 4, 4)`` relative to the base frame."""
         raise NotImplementedError
 
+    def dof_axes(self) -> list[tuple[str, torch.Tensor]] | None:
+        """How each DoF moves the object, for analytic Jacobians (None: no such form).
+
+        Returns:
+            Per DoF ``("revolute" | "prismatic", axis (3,))``, the axis in the base frame's
+            coordinates; a revolute axis passes through the object's origin.
+        """
+        return None
+
     def pose(self, dofs: torch.Tensor, y: torch.Tensor | None = None) -> torch.Tensor:
         """World pose of the object.
 
@@ -165,6 +174,10 @@ class PlanarBody(ObjectModel):
         super().__init__(name, 3, frame, base_offset)
         self.height = float(height)
 
+    def dof_axes(self):
+        e = torch.eye(3, dtype=self.frame.dtype)
+        return [("prismatic", e[0]), ("prismatic", e[1]), ("revolute", e[2])]
+
     def local(self, dofs):
         c, s = torch.cos(dofs[..., 2]), torch.sin(dofs[..., 2])
         zero, one = torch.zeros_like(c), torch.ones_like(c)
@@ -199,6 +212,9 @@ class Hinge(ObjectModel):
         a = _vec(axis, 3, f"{name}: axis")
         self.axis = a / a.norm()
 
+    def dof_axes(self):
+        return [("revolute", self.axis)]
+
     def local(self, dofs):
         rot = rotation_about(self.axis, dofs[..., 0])
         return homogeneous(rot, torch.zeros_like(rot[..., 0]))
@@ -224,6 +240,9 @@ class Slide(ObjectModel):
         a = _vec(axis, 3, f"{name}: axis")
         self.axis = a / a.norm()
         self.offset = float(offset)
+
+    def dof_axes(self):
+        return [("prismatic", self.axis)]
 
     def local(self, dofs):
         pos = (dofs[..., :1] + self.offset) * self.axis.to(dofs)
