@@ -89,7 +89,7 @@ def iiwa_task(
     plane = SceneFrame(Slide("table", axis=(0.0, 0.0, 1.0)), SceneSlice(3, 4))
     mid = horizon // 2
     features: list[Term] = [
-        Acceleration("acc"),
+        Acceleration("acc", from_rest=True),
         Position(
             "reach",
             ee,
