@@ -159,44 +159,68 @@ def test_dmp_errors():
 # --------------------------------------------------------------------------------------------
 
 
-def test_shape_attractor_value():
-    from torchikkt.reproduce.lasa import ShapeAttractor
-
-    ref = torch.tensor([[1.0, 1.0], [2.0, 3.0], [0.0, 0.0]], dtype=torch.float64)
-    y = torch.tensor([5.0, 5.0, 1.0, -1.0], dtype=torch.float64)  # start, goal
-    xw = torch.tensor([[0.0, 0.0]], dtype=torch.float64)
-    t = torch.tensor(1.0, dtype=torch.float64)
-    start = ShapeAttractor("s", ref, anchor=1.0).window(xw, y, t)
-    goal = ShapeAttractor("g", ref, anchor=0.0).window(xw, y, t)
-    # r_1 = m_1 + (x_0 - m_0) = (6, 7);  r_1 = m_1 + (g - m_T) = (3, 2)
-    assert torch.equal(start, -torch.tensor([6.0, 7.0], dtype=torch.float64))
-    assert torch.equal(goal, -torch.tensor([3.0, 2.0], dtype=torch.float64))
-
-
 @needs_lasa
 def test_tiny_lasa_run(tmp_path):
-    from torchikkt.reproduce.lasa import run_lasa
+    from torchikkt.reproduce.lasa import METHODS, WIDTH_FACTORS, run_lasa
 
-    rows = run_lasa(["Sine"], T=30, train=3, seed=1, out_dir=tmp_path)
-    assert [r["method"] for r in rows] == ["ikkt", "dmp"]
+    rows = run_lasa(["Sine"], T=30, train=4, seeds=[1], out_dir=tmp_path)
+    assert [r["method"] for r in rows] == list(METHODS)
     for r in rows:
-        assert set(r) == {"shape", "method", "dtw", "sea", "rmse"} and r["shape"] == "Sine"
+        assert r["shape"] == "Sine" and r["seed"] == 1
         assert all(np.isfinite(r[k]) and r[k] > 0 for k in ("dtw", "sea", "rmse"))
         assert r["rmse"] < 10.0  # mm, the shape spans ~100 mm
+    assert rows[0]["width_factor"] in WIDTH_FACTORS
+    assert rows[0]["width_factor"] == rows[1]["width_factor"]  # ikkt and blend share it
     assert (tmp_path / "lasa_Sine.png").stat().st_size > 1000
 
 
 @needs_lasa
-def test_main_lasa_prints_and_writes_json(tmp_path, capsys, monkeypatch):
+def test_held_out_demos_cannot_change_the_protocol(monkeypatch):
+    """The protocol and the learned plans depend on the training demos only: moving the
+    held-out demos' interiors (starts and goals kept, so the plans' inputs are the same)
+    changes their scores and nothing else."""
+    import torchikkt.reproduce.lasa as lasa
+    from torchikkt.demos import DemoSet
+
+    tr, te = lasa.split_demos(4, seed=2)
+    real = lasa.load_lasa
+
+    def corrupted(shape, T):
+        demos = real(shape, T=T)
+        x = demos.x.clone()
+        gen = torch.Generator().manual_seed(0)
+        x[te, 1:-1] += 40.0 * torch.randn(len(te), x.shape[1] - 2, 2, generator=gen, dtype=x.dtype)
+        return DemoSet(x, demos.y, dt=demos.dt, names=demos.names, y_fields=demos.y_fields)
+
+    plain = lasa.run_lasa(["Angle"], T=30, seeds=[2], out_dir=None)
+    monkeypatch.setattr(lasa, "load_lasa", corrupted)
+    moved = lasa.run_lasa(["Angle"], T=30, seeds=[2], out_dir=None)
+    for a, b in zip(plain, moved):
+        assert a.get("width_factor") == b.get("width_factor") and a.get("width") == b.get("width")
+    assert plain[0]["dtw"] != moved[0]["dtw"]
+    # choose_protocol is given the training demos alone
+    demos = real("Angle", T=30)
+    one = lasa.choose_protocol(demos[tr])
+    assert one.selection.folds and len(one.selection.folds[0]) == len(tr)
+
+
+@needs_lasa
+def test_main_lasa_prints_and_writes_json(tmp_path, capsys):
     import torchikkt.reproduce.lasa as lasa
 
-    real = lasa.run_lasa
-    monkeypatch.setattr(
-        lasa, "run_lasa", lambda shapes, out_dir: real(shapes, T=20, out_dir=out_dir)
-    )
-    rows = lasa.main_lasa(["Worm"], str(tmp_path / "out.json"), str(tmp_path))
+    rows = lasa.main_lasa(["Worm"], str(tmp_path / "out.json"), str(tmp_path), seeds=[0, 1], T=20)
     text = capsys.readouterr().out
-    assert "Worm" in text and "mean" in text and "ikkt" in text and "dmp" in text
+    for word in ("Worm", "mean", "ikkt", "dmp", "mean-demo", "blend", "ikkt below mean-demo"):
+        assert word in text
     assert json.loads((tmp_path / "out.json").read_text()) == rows
+    assert sorted({r["seed"] for r in rows}) == [0, 1] and len(rows) == 8
+    summary = lasa.summary_rows(rows)
+    worm = [r for r in summary if r["shape"] == "Worm" and r["method"] == "ikkt"][0]
+    assert worm["seeds"] == 2
+    assert worm["dtw"] == pytest.approx(np.mean([r["dtw"] for r in rows if r["method"] == "ikkt"]))
     with pytest.raises(ConfigError, match="valid shapes"):
         lasa.run_lasa(["Nope"], out_dir=None)
+    with pytest.raises(ConfigError, match="distinct"):
+        lasa.run_lasa(["Worm"], seeds=[1, 1], out_dir=None)
+    with pytest.raises(ConfigError, match="at least 3"):
+        lasa.run_lasa(["Worm"], train=2, seeds=[0], out_dir=None)

@@ -25,7 +25,7 @@ def test_every_reproduce_module_registers_its_experiment():
         "pdp-arm",
     }
     assert known["door"].module == "torchikkt.reproduce.door"
-    assert known["lasa"].options == ("shapes",)
+    assert known["lasa"].options == ("shapes", "seeds")
     with pytest.raises(ConfigError, match="unknown experiment 'nope'; known: box-slide"):
         registry.get_experiment("nope")
 
@@ -48,6 +48,8 @@ def test_cli_runs_a_registered_experiment(monkeypatch, tmp_path, capsys):
     assert "fake           a test" in capsys.readouterr().out
     assert main(["reproduce", "door", "--shapes", "A"]) == 2
     assert "--shapes applies to experiments that take shapes" in capsys.readouterr().err
+    assert main(["reproduce", "fake", "--seeds", "0", "1"]) == 2
+    assert "--seeds applies to experiments with seeded splits" in capsys.readouterr().err
     with pytest.raises(ConfigError, match="registered twice"):
         registry.register_experiment("door", "again")(run)
 

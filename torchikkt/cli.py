@@ -175,6 +175,12 @@ def cmd_reproduce(args) -> None:
                 f"--shapes applies to experiments that take shapes (lasa), not {args.name!r}"
             )
         options["shapes"] = args.shapes
+    if args.seeds is not None:
+        if "seeds" not in exp.options:
+            raise ConfigError(
+                f"--seeds applies to experiments with seeded splits (lasa), not {args.name!r}"
+            )
+        options["seeds"] = args.seeds
     out = args.output or f"runs/reproduce/{args.name}"
     check_output_dir(out)
     exp.run(json_path=args.json, out_dir=out, quick=args.quick, **options)
@@ -292,8 +298,15 @@ def build_parser() -> argparse.ArgumentParser:
         "--shapes",
         nargs="*",
         metavar="SHAPE",
-        help="lasa only: LASA shapes to run, e.g. Angle Sine (default: 8 shapes; all 30 names "
-        "are torchikkt.data.LASA_SHAPES)",
+        help="lasa only: LASA shapes to run, e.g. Angle Sine, or `all` (default: all 30, "
+        "torchikkt.data.LASA_SHAPES)",
+    )
+    p.add_argument(
+        "--seeds",
+        nargs="*",
+        type=int,
+        metavar="SEED",
+        help="lasa only: seeds of the train/test splits (default: 0 1 2)",
     )
     p.set_defaults(func=cmd_reproduce)
     p = sub.add_parser("recipes", help="the recipes that ship with torchikkt")

@@ -5,17 +5,24 @@
 * :mod:`~torchikkt.baselines.blackbox`: black-box IOC, CMA-ES over the weights with the
   forward planner inside (fitness: squared distance of plans to the demos; needs ``cma``).
 * :mod:`~torchikkt.baselines.dmp`: a discrete dynamic movement primitive.
+* :mod:`~torchikkt.baselines.demo_blend`: the mean training demo (or a start-weighted blend of
+  the demos) moved to a new start and goal.
 """
 
 from .blackbox import BlackBoxResult, fit_blackbox
 from .cioc import CIOCObjective, CIOCResult, fit_cioc
+from .demo_blend import DemoBlend, MeanDemo, blend_weights, shift_demos
 from .dmp import DMP
 
 __all__ = [
     "DMP",
+    "DemoBlend",
+    "MeanDemo",
     "BlackBoxResult",
     "CIOCObjective",
     "CIOCResult",
+    "blend_weights",
+    "shift_demos",
     "fit_blackbox",
     "fit_cioc",
 ]

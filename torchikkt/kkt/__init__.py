@@ -5,7 +5,9 @@ Besides the fits of squared-feature costs (:mod:`~torchikkt.kkt.qp`,
 (:mod:`~torchikkt.kkt.kernel`), the trajectory-space (GLS) estimator for noisy demos, with or
 without constraints (:mod:`~torchikkt.kkt.gls`), and the fit that corrects noisy demos to exact
 KKT points of the learned cost (:mod:`~torchikkt.kkt.corrected`); and the check that demos are
-isolated minima of a learned cost (:mod:`~torchikkt.kkt.minima`).
+isolated minima of a learned cost (:mod:`~torchikkt.kkt.minima`); the closed-form fit and plan of
+a reference-tracking cost (:mod:`~torchikkt.kkt.tracking`) and leave-one-demo-out selection of
+a protocol on training demos (:mod:`~torchikkt.kkt.select`).
 """
 
 from .corrected import CorrectedFit, fit_corrected
@@ -39,6 +41,8 @@ from .multipliers import (
 )
 from .nonlinear import fit, fit_nonlinear
 from .qp import FitResult, PoorFitWarning, fit_linear
+from .select import Selection, leave_one_demo_out
+from .tracking import TrackingFit, acceleration_operator, fit_tracking, plan_tracking
 
 __all__ = [
     "ActiveSet",
@@ -57,9 +61,12 @@ __all__ = [
     "PoorFitWarning",
     "Projector",
     "RankDeficientWarning",
+    "Selection",
+    "TrackingFit",
     "UnidentifiableParametersError",
     "UnidentifiableParametersWarning",
     "WidthSearch",
+    "acceleration_operator",
     "active_sets",
     "check_isolated_minima",
     "cross_validate_width",
@@ -70,10 +77,13 @@ __all__ = [
     "fit_joint",
     "fit_kernel",
     "fit_linear",
+    "fit_tracking",
     "fit_nonlinear",
     "gls_objective",
     "identifiability",
     "kernel_omega",
+    "leave_one_demo_out",
+    "plan_tracking",
     "reduced_residual",
     "multipliers_by_constraint",
     "slot_weights",

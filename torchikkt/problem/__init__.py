@@ -2,6 +2,7 @@
 
 from .dynamics import DiscreteDynamics
 from .problem import ConstraintValues, Problem
+from .references import ReferenceTracking
 from .registry import TERM_TYPES, build_term, register_term
 from .terms import (
     Acceleration,
@@ -27,6 +28,7 @@ __all__ = [
     "Function",
     "Linear",
     "Problem",
+    "ReferenceTracking",
     "Scaled",
     "StartFromRestWarning",
     "StateTarget",

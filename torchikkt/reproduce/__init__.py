@@ -10,7 +10,8 @@ Each has ``run(json_path=None, out_dir=..., quick=False) -> list[dict]``, regist
 * :mod:`~torchikkt.reproduce.door`: Sec. 6.5, a 7-DoF arm unlocks and opens a door.
 * :mod:`~torchikkt.reproduce.drawer`: Sec. 6.6, a 7-DoF arm closes drawers at 4 heights.
 * :mod:`~torchikkt.reproduce.scenes`: the robot tasks these three share.
-* :mod:`~torchikkt.reproduce.lasa`: LASA handwriting, Inverse KKT against a DMP baseline.
+* :mod:`~torchikkt.reproduce.lasa`: LASA handwriting, a learned tracking cost against the mean
+  demo and a DMP.
 * :mod:`~torchikkt.reproduce.pdp_arm`: PDP's two-link arm, cost weights and dynamics learned
   together (variable projection), against PDP's reported figures.
 """

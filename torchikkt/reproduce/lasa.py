@@ -1,141 +1,99 @@
 """LASA handwriting: learn a trajectory cost from a few human demos, reproduce held-out ones.
 
-For each shape, ``train`` of the 7 demonstrations (a seeded random split) teach a cost; the
-others are held out. From each held-out demo's start point the learned cost is planned with
-(goal: the origin, where every LASA demo ends), and the plan is scored against that human
-demo with DTW distance, swept error area and RMSE (:mod:`torchikkt.data.metrics`). A DMP
-fit to the same training demos (:class:`~torchikkt.baselines.dmp.DMP`) is the baseline.
+For each shape and seed, ``train`` of the 7 demonstrations (a seeded random split) teach a
+cost; the others are held out. From each held-out demo's start point the learned cost is
+planned with (goal: the origin, where every LASA demo ends), and the plan is scored against
+that human demo with DTW distance, swept error area and RMSE (:mod:`torchikkt.data.metrics`).
 
-The cost (Inverse KKT, exact QP)
---------------------------------
-With ``m_t`` the mean training demo (in normalized time), start ``x_0`` and goal ``g`` (the
-scene ``y = (start, goal)`` of :func:`~torchikkt.data.load_lasa`), two *shape attractors*
-track the mean shape placed relative to the new start and goal:
+Methods (the ``method`` of a row)
+---------------------------------
+* ``ikkt``: the learned tracking cost (:mod:`torchikkt.kkt.tracking`): per-step weights
+  ``β_t`` of an attractor to a reference, against an acceleration term, with the goal as the
+  equality ``x_T = g``; exact Inverse KKT in closed form. The reference is a feature of the
+  scene, built in frames attached to the start and goal: the *start-weighted demo blend*
+  (:class:`~torchikkt.baselines.DemoBlend`), every training demo moved to the new start and
+  goal (linear blend of the start and goal offsets over normalized time) and averaged with
+  Gaussian-kernel weights on the distance of its start to the new start. During the fit each
+  demo's reference blends the *other* training demos (a demo is trivially a KKT point of a
+  cost that tracks itself).
+* ``blend``: that reference alone, without the cost (what the tracking weights add).
+* ``mean-demo``: :class:`~torchikkt.baselines.MeanDemo`, the mean training demo moved to the
+  new start and goal, ``m_t + (1 - t/T)(x_0 - m_0) + (t/T)(g - m_T)`` (the blend with
+  equal weights).
+* ``dmp``: a discrete DMP (:class:`~torchikkt.baselines.DMP`, 50 basis functions,
+  ``α_z = 25``, ``scaling="none"``) fit to the average training demo.
 
-* ``from_start``: ``φ_t = x_t - (m_t + x_0 - m_0)``, the mean shape moved to start at ``x_0``;
-* ``to_goal``: ``φ_t = x_t - (g + m_t - m_T)``, the mean shape moved to end at ``g``;
-
-both on steps ``1 .. T-1`` with a free weight per step (``Direct``), plus ``acceleration``
-``x_t - 2 x_{t-1} + x_{t-2}`` with one shared weight. The goal is the equality constraint
-``x_T = g`` (a final-state *feature* would have zero gradient on every demo, since they all end
-exactly at the goal, and would take all the weight under ``Σ w = 1``). Where the weights
-``a_t`` and ``c_t`` of the two attractors are not both zero they pull ``x_t`` to the mean shape
-shifted by ``a_t / (a_t + c_t)`` of the start offset: Inverse KKT learns from the demos where
-along the motion the start or the goal anchors the shape, and, against the acceleration
-weight, how closely to follow it (the exact fit gives sparse per-step profiles).
-The fit is :func:`torchikkt.kkt.fit` (the sparse PIQP QP); planning is
-:func:`torchikkt.plan.plan`.
-
-The baseline
-------------
-A discrete DMP (50 basis functions, ``α_z = 25``) fit by locally weighted regression to the
-average training demo and rolled out from each held-out start to the same goal. It uses
-``scaling="none"`` (forcing term not scaled by ``g - x_0``): with the 2013 spatial scaling a
-small start offset in one coordinate (common in LASA) divides the learned forcing term by a
-small number and the rollouts from other starts diverge.
+The protocol (chosen on training demos only)
+--------------------------------------------
+The kernel width ``h`` of the blend is chosen per shape and split by leave-one-demo-out on
+the *training* demos (:func:`torchikkt.kkt.leave_one_demo_out`): among ``h = f · d̃`` with
+``d̃`` the median distance between the training starts and ``f`` in :data:`WIDTH_FACTORS`
+(``None``: equal weights, i.e. the mean demo as reference), each candidate is fit on all
+training demos but one, planned from the left-out demo's start, and scored by DTW against
+it; the lowest mean DTW wins (ties: the earlier candidate). The held-out demos are not
+passed to the selection (:func:`choose_protocol` takes the training demos only).
 
 Metrics are in millimetres (SEA: mm²) at ``T + 1`` samples per trajectory; each row averages
-a method's scores over the held-out demos of a shape.
+a method's scores over the held-out demos of one shape and seed.
 """
 
 from __future__ import annotations
 
-import io
 import time
 from collections.abc import Sequence
-from contextlib import redirect_stdout
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
+from ..baselines.demo_blend import DemoBlend, MeanDemo
 from ..baselines.dmp import DMP
-from ..costs import SquaredFeatureCost
-from ..data.lasa import LASA_DEMOS, load_lasa
-from ..data.metrics import score
+from ..data.lasa import LASA_DEMOS, LASA_SHAPES, load_lasa
+from ..data.metrics import dtw_distance, score
 from ..demos import DemoSet
 from ..errors import ConfigError
-from ..kkt import fit
-from ..plan import PlanOptions, plan
-from ..problem import Acceleration, FinalState, Problem, Term
+from ..kkt.select import Selection, leave_one_demo_out
+from ..kkt.tracking import TrackingFit, fit_tracking
 from .common import format_table, new_figure, save_figure, write_rows
 from .registry import register_experiment
 
 __all__ = [
+    "DEFAULT_SEEDS",
     "DEFAULT_SHAPES",
+    "METHODS",
     "METRICS",
-    "ShapeAttractor",
+    "WIDTH_FACTORS",
+    "LasaProtocol",
+    "choose_protocol",
     "fit_lasa_cost",
+    "leave_one_out_references",
     "main_lasa",
     "plan_lasa",
     "run",
     "run_lasa",
     "split_demos",
+    "summary_rows",
 ]
 
-DEFAULT_SHAPES: tuple[str, ...] = (
-    "Angle",
-    "CShape",
-    "GShape",
-    "JShape",
-    "LShape",
-    "Sine",
-    "Snake",
-    "Worm",
-)
-"""The shapes :func:`run_lasa` runs by default (single-motion shapes of varied difficulty)."""
+DEFAULT_SHAPES: tuple[str, ...] = LASA_SHAPES
+"""The shapes :func:`run_lasa` runs by default: all 30."""
+
+DEFAULT_SEEDS: tuple[int, ...] = (0, 1, 2)
+"""The split seeds :func:`run_lasa` runs by default."""
+
+QUICK_SHAPES: tuple[str, ...] = ("Angle", "Sine")
+"""The shapes of ``--quick`` (one seed, ``T = 40``)."""
 
 METRICS = ("dtw", "sea", "rmse")
 """The metric keys of a row."""
 
-_START, _GOAL = (0, 2), (2, 4)  # slices of y = (start, goal) from load_lasa
+METHODS = ("ikkt", "blend", "mean-demo", "dmp")
+"""The methods of the rows, in table order."""
 
-
-class ShapeAttractor(Term):
-    """``φ_t = x_t - r_t(y)``: pull towards a reference shape placed by the scene (order 0).
-
-    ``r_t = m_t + b (x_0 - m_0) + (1 - b) (g - m_T)`` with the reference ``m (T+1, n)``,
-    ``x_0 = y[start]`` and ``g = y[goal]``: ``b = 1`` moves the shape to the start, ``b = 0``
-    to the goal.
-
-    Args:
-        name: Term name.
-        reference: ``(T+1, n)`` the reference shape ``m`` (e.g. the mean training demo).
-        anchor: ``b``, in ``[0, 1]``.
-        start: ``(lo, hi)`` slice of ``y`` holding the start.
-        goal: ``(lo, hi)`` slice of ``y`` holding the goal.
-        times: Active steps (default ``1 .. T-1``).
-    """
-
-    def __init__(
-        self,
-        name: str,
-        reference: torch.Tensor,
-        anchor: float,
-        start: tuple[int, int] = _START,
-        goal: tuple[int, int] = _GOAL,
-        times=None,
-    ) -> None:
-        ref = torch.as_tensor(reference, dtype=torch.float64)
-        if ref.ndim != 2 or ref.shape[0] < 3:
-            raise ConfigError(f"{name}: reference must have shape (T+1, n) with T >= 2")
-        horizon = ref.shape[0] - 1
-        super().__init__(
-            name, order=0, dim=ref.shape[1], times=range(1, horizon) if times is None else times
-        )
-        self.reference = ref
-        self.anchor = float(anchor)
-        self.start, self.goal = start, goal
-
-    def window(self, xw, y, t):
-        ref = self.reference.to(xw)
-        onehot = (torch.arange(ref.shape[0], device=xw.device, dtype=xw.dtype) == t).to(xw)
-        m_t = onehot @ ref
-        x0 = y[self.start[0] : self.start[1]]
-        g = y[self.goal[0] : self.goal[1]]
-        b = self.anchor
-        return xw[0] - (m_t + b * (x0 - ref[0]) + (1.0 - b) * (g - ref[-1]))
+WIDTH_FACTORS: tuple[float | None, ...] = (None, 4.0, 2.0, 1.0, 0.5, 0.25)
+"""Candidate kernel widths of the blend, as multiples of the median distance between the
+training starts (``None``: equal weights, the mean demo)."""
 
 
 def split_demos(
@@ -168,50 +126,98 @@ def split_demos(
     return tr, [i for i in range(total) if i not in tr]
 
 
-def fit_lasa_cost(train: DemoSet) -> tuple[SquaredFeatureCost, Problem, Any]:
-    """Build and fit the LASA cost (module docstring) on training demos.
+@dataclass(frozen=True)
+class LasaProtocol:
+    """The protocol of one shape and split, chosen on its training demos.
+
+    Attributes:
+        factor: the chosen entry of :data:`WIDTH_FACTORS`.
+        width: the kernel width in mm (``None``: equal weights).
+        selection: the leave-one-demo-out scores (mean DTW per candidate, in mm).
+    """
+
+    factor: float | None
+    width: float | None
+    selection: Selection
+
+
+def _goal(x: torch.Tensor) -> torch.Tensor:
+    return x[:, -1]
+
+
+def leave_one_out_references(x: torch.Tensor, width: float | None) -> torch.Tensor:
+    """Each demo's reference blended from the other demos (``D >= 2``).
 
     Args:
-        train: Demos of one shape from :func:`~torchikkt.data.load_lasa` (``y = (start,
-            goal)``), ``x`` of shape ``(D, T+1, 2)``, ``T >= 3``.
+        x: ``(D, T+1, n)`` training demos.
+        width: kernel width of the blend (``None``: equal weights).
 
     Returns:
-        ``(cost, problem, fit result)``; the cost holds the fitted weights.
+        ``(D, T+1, n)``: row ``d`` is the blend of the demos ``≠ d`` moved to demo ``d``'s
+        start and goal.
     """
-    T, n = train.T, train.n
-    reference = train.x.detach().to(torch.float64).mean(dim=0)
-    features = [
-        Acceleration(from_rest=True),
-        ShapeAttractor("from_start", reference, anchor=1.0),
-        ShapeAttractor("to_goal", reference, anchor=0.0),
-    ]
-    problem = Problem(T, n, features, equalities=[FinalState("goal", target=_GOAL)], scene_dim=4)
-    cost = SquaredFeatureCost(features, T, {"acceleration": "shared"}, default="direct")
-    result = fit(cost, problem, train.x.to(torch.float64), train.y.to(torch.float64))
-    return cost, problem, result
+    if x.shape[0] < 2:
+        raise ConfigError("a leave-one-out reference needs at least 2 demos")
+    rows = []
+    for d in range(x.shape[0]):
+        others = torch.cat([x[:d], x[d + 1 :]])
+        rows.append(DemoBlend(width).fit(others).rollout(x[d : d + 1, 0], x[d : d + 1, -1])[0])
+    return torch.stack(rows)
 
 
-def plan_lasa(
-    cost: SquaredFeatureCost, problem: Problem, start: torch.Tensor, goal: torch.Tensor
-) -> torch.Tensor:
-    """Plan with the fitted LASA cost from starts to goals.
+def fit_lasa_cost(x: torch.Tensor, width: float | None) -> TrackingFit:
+    """Fit the tracking cost (module docstring) on training demos ``x (D, T+1, n)``."""
+    return fit_tracking(x, leave_one_out_references(x, width))
+
+
+def plan_lasa(cost: TrackingFit, x: torch.Tensor, width: float | None, start, goal) -> torch.Tensor:
+    """Plan with a fitted cost from new starts ``(B, n)`` to goals ``(B, n)``.
+
+    The reference is the blend of all the training demos ``x`` for each start and goal.
+    """
+    reference = DemoBlend(width).fit(x).rollout(start, goal)
+    return cost.plan(reference, start, goal)
+
+
+def _width(x: torch.Tensor, factor: float | None) -> float | None:
+    if factor is None:
+        return None
+    starts = x[:, 0]
+    d = torch.pdist(starts)
+    median = float(d.median()) if d.numel() else 0.0
+    return factor * median if median > 0 else None
+
+
+def choose_protocol(train: DemoSet) -> LasaProtocol:
+    """Choose the kernel width by leave-one-demo-out on the training demos only.
 
     Args:
-        cost: The fitted cost.
-        problem: Its problem (goal constraint).
-        start: ``(B, 2)`` start points.
-        goal: ``(B, 2)`` goals.
+        train: the training demos of one shape (``D >= 3``).
 
     Returns:
-        ``(B, T+1, 2)`` planned trajectories.
+        The :class:`LasaProtocol`.
+
+    Raises:
+        ConfigError: fewer than 3 training demos (a fold's fit needs 2, for the
+            leave-one-out references).
     """
-    start = torch.as_tensor(start, dtype=torch.float64)
-    goal = torch.as_tensor(goal, dtype=torch.float64)
-    y = torch.cat([start, goal], dim=1)
-    options = PlanOptions(exact_polish_hessian=False, warn=False)
-    with redirect_stdout(io.StringIO()):
-        result = plan(cost, problem, start, y, options)
-    return result.x.detach()
+    x = train.x.to(torch.float64)
+    if x.shape[0] < 3:
+        raise ConfigError(
+            f"choosing the protocol needs at least 3 training demos, got {x.shape[0]}"
+        )
+    # candidate widths are fixed from all training starts before any fold is scored
+    candidates = [(f, _width(x, f)) for f in WIDTH_FACTORS]
+    candidates = [c for i, c in enumerate(candidates) if c[0] is None or c[1] is not None]
+
+    def fold_score(cand, fit_idx: list[int], k: int) -> float:
+        xf = x[fit_idx]
+        cost = fit_lasa_cost(xf, cand[1])
+        planned = plan_lasa(cost, xf, cand[1], x[k : k + 1, 0], x[k : k + 1, -1])
+        return dtw_distance(planned[0], x[k])
+
+    sel = leave_one_demo_out(candidates, x.shape[0], fold_score)
+    return LasaProtocol(factor=sel.best[0], width=sel.best[1], selection=sel)
 
 
 def _mean_scores(planned: torch.Tensor, demos: torch.Tensor) -> dict[str, float]:
@@ -219,121 +225,211 @@ def _mean_scores(planned: torch.Tensor, demos: torch.Tensor) -> dict[str, float]
     return {k: float(np.mean([s[k] for s in per])) for k in METRICS}
 
 
-def _figure(shape, demos, tr, te, ikkt, dmp, path) -> Path:
+_STYLE = {
+    "ikkt": ("tab:blue", "Inverse KKT (tracking cost)", 3),
+    "mean-demo": ("tab:green", "mean demo, moved", 2),
+    "dmp": ("tab:orange", "DMP", 2),
+}
+
+
+def _figure(shape, seed, demos, tr, te, plans, protocol, path) -> Path:
     fig, ax = new_figure(figsize=(4.8, 5.0))
     x = demos.x.numpy()
     for i in tr:
         ax.plot(x[i, :, 0], x[i, :, 1], color="0.75", lw=1.6, zorder=1)
     for i in te:
         ax.plot(x[i, :, 0], x[i, :, 1], color="0.45", lw=1.6, ls="--", zorder=1)
-    for k in range(len(te)):
-        ax.plot(
-            ikkt[k, :, 0],
-            ikkt[k, :, 1],
-            color="tab:blue",
-            lw=1.4,
-            zorder=3,
-            label="Inverse KKT" if k == 0 else None,
-        )
-        ax.plot(
-            dmp[k, :, 0],
-            dmp[k, :, 1],
-            color="tab:orange",
-            lw=1.4,
-            zorder=2,
-            label="DMP" if k == 0 else None,
-        )
+    for method, (color, label, z) in _STYLE.items():
+        p = plans[method].numpy()
+        for k in range(len(te)):
+            ax.plot(
+                p[k, :, 0],
+                p[k, :, 1],
+                color=color,
+                lw=1.3,
+                zorder=z,
+                label=label if k == 0 else None,
+            )
     ax.scatter(x[:, 0, 0], x[:, 0, 1], s=14, color="k", zorder=4, label="starts")
     ax.scatter([0.0], [0.0], s=70, marker="*", color="k", zorder=4, label="goal")
     ax.plot([], [], color="0.75", lw=1.6, label="train demos")
     ax.plot([], [], color="0.45", lw=1.6, ls="--", label="held-out demos")
-    ax.set_title(f"LASA {shape}")
+    width = "equal weights" if protocol.width is None else f"h = {protocol.width:.1f} mm"
+    ax.set_title(f"LASA {shape} (seed {seed}; {width})", fontsize=10)
     ax.set_xlabel("x (mm)")
     ax.set_ylabel("y (mm)")
     ax.set_aspect("equal", adjustable="datalim")
-    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=3, frameon=False)
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.16), ncol=2, frameon=False)
     return save_figure(fig, path)
+
+
+def _check_shapes(shapes) -> list[str]:
+    if shapes is None:
+        return list(DEFAULT_SHAPES)
+    shapes = list(shapes)
+    if shapes == ["all"]:
+        return list(LASA_SHAPES)
+    if not shapes:
+        raise ConfigError("give at least one LASA shape (or 'all')")
+    return shapes
+
+
+def _check_seeds(seeds) -> list[int]:
+    if seeds is None:
+        return list(DEFAULT_SEEDS)
+    out = []
+    for s in seeds:
+        if isinstance(s, bool) or not isinstance(s, (int, np.integer)) or s < 0:
+            raise ConfigError(f"seeds must be non-negative ints, got {s!r}")
+        out.append(int(s))
+    if not out or len(set(out)) != len(out):
+        raise ConfigError(f"seeds must be a non-empty list of distinct ints, got {seeds!r}")
+    return out
 
 
 def run_lasa(
     shapes: Sequence[str] | None = None,
     T: int = 100,
     train: int | Sequence[int] = 4,
-    seed: int = 0,
+    seeds: Sequence[int] | None = None,
     out_dir: str | Path | None = "runs/lasa",
+    figures: str = "first",
 ) -> list[dict]:
-    """Run the LASA benchmark (module docstring): Inverse KKT against a DMP, per shape.
+    """Run the LASA benchmark (module docstring) per shape and seed.
 
     Args:
-        shapes: LASA shape names (default :data:`DEFAULT_SHAPES`).
+        shapes: LASA shape names, or ``["all"]`` (default: all 30).
         T: Horizon: every demo is resampled to ``T + 1`` samples (``T >= 3``).
-        train: Number of training demos per shape (seeded random split), or their indices;
-            the other demos are held out.
-        seed: Seed of the split.
+        train: Number of training demos per shape (seeded random split, ``>= 3``), or their
+            indices; the other demos are held out.
+        seeds: Seeds of the splits (default :data:`DEFAULT_SEEDS`).
         out_dir: Folder for the figures ``lasa_<shape>.png`` (``None``: no figures).
+        figures: ``"first"`` (one figure per shape, for the first seed) or ``"all"``
+            (``lasa_<shape>_seed<k>.png`` for every seed).
 
     Returns:
-        Rows ``{"shape", "method", "dtw", "sea", "rmse"}``, two per shape (``method``
-        ``"ikkt"`` and ``"dmp"``), each the mean over the held-out demos.
+        Rows ``{"shape", "seed", "method", "dtw", "sea", "rmse"}``, one per shape, seed
+        and method (:data:`METHODS`), each the mean over the held-out demos; the ``ikkt``
+        and ``blend`` rows also hold the chosen ``width_factor`` and ``width`` (mm).
 
     Raises:
-        ConfigError: an unknown shape (the message lists the valid ones), a bad split or T.
+        ConfigError: an unknown shape (the message lists the valid ones), a bad split, seed
+            or T.
     """
-    shapes = list(DEFAULT_SHAPES if shapes is None else shapes)
+    shapes = _check_shapes(shapes)
+    seeds = _check_seeds(seeds)
     if isinstance(T, bool) or not isinstance(T, int) or T < 3:
         raise ConfigError(f"T must be an int >= 3, got {T!r}")
-    tr, te = split_demos(train, seed)
+    if figures not in ("first", "all"):
+        raise ConfigError(f"figures must be 'first' or 'all', got {figures!r}")
     rows: list[dict] = []
     for shape in shapes:
         demos = load_lasa(shape, T=T)
-        train_set, test_set = demos[tr], demos[te]
-        cost, problem, _ = fit_lasa_cost(train_set)
-        goal = test_set.y_field("goal")
-        ikkt = plan_lasa(cost, problem, test_set.x[:, 0], goal)
-        dmp = DMP(scaling="none").fit(train_set.x).rollout(test_set.x[:, 0], goal)
-        for method, planned in (("ikkt", ikkt), ("dmp", dmp)):
-            rows.append({"shape": shape, "method": method, **_mean_scores(planned, test_set.x)})
-        if out_dir is not None:
-            _figure(
-                shape, demos, tr, te, ikkt.numpy(), dmp.numpy(), Path(out_dir) / f"lasa_{shape}.png"
-            )
+        for si, seed in enumerate(seeds):
+            tr, te = split_demos(train, seed)
+            train_set, test_set = demos[tr], demos[te]
+            protocol = choose_protocol(train_set)
+            x = train_set.x
+            start, goal = test_set.x[:, 0], test_set.y_field("goal")
+            cost = fit_lasa_cost(x, protocol.width)
+            plans = {
+                "ikkt": plan_lasa(cost, x, protocol.width, start, goal),
+                "blend": DemoBlend(protocol.width).fit(x).rollout(start, goal),
+                "mean-demo": MeanDemo().fit(x).rollout(start, goal),
+                "dmp": DMP(scaling="none").fit(x).rollout(start, goal),
+            }
+            for method in METHODS:
+                row = {"shape": shape, "seed": seed, "method": method}
+                row.update(_mean_scores(plans[method], test_set.x))
+                if method in ("ikkt", "blend"):
+                    row["width_factor"] = protocol.factor
+                    row["width"] = protocol.width
+                rows.append(row)
+            if out_dir is not None and (figures == "all" or si == 0):
+                name = f"lasa_{shape}.png" if figures == "first" else f"lasa_{shape}_seed{seed}.png"
+                _figure(shape, seed, demos, tr, te, plans, protocol, Path(out_dir) / name)
     return rows
 
 
 def summary_rows(rows: Sequence[dict]) -> list[dict]:
-    """One ``shape="mean"`` row per method: the metrics averaged over the shapes."""
+    """Per shape and method the metrics averaged over the seeds, then one ``shape="mean"``
+    row per method averaged over the shapes (``seeds``: how many seeds each averages)."""
     out = []
-    for method in dict.fromkeys(r["method"] for r in rows):
-        mine = [r for r in rows if r["method"] == method]
+    shapes = list(dict.fromkeys(r["shape"] for r in rows))
+    methods = list(dict.fromkeys(r["method"] for r in rows))
+    for shape in shapes:
+        for method in methods:
+            mine = [r for r in rows if r["shape"] == shape and r["method"] == method]
+            out.append(
+                {
+                    "shape": shape,
+                    "method": method,
+                    "seeds": len(mine),
+                    **{k: float(np.mean([r[k] for r in mine])) for k in METRICS},
+                }
+            )
+    for method in methods:
+        mine = [r for r in out if r["method"] == method]
         out.append(
             {
                 "shape": "mean",
                 "method": method,
+                "seeds": mine[0]["seeds"],
                 **{k: float(np.mean([r[k] for r in mine])) for k in METRICS},
             }
         )
     return out
 
 
-def main_lasa(shapes: list[str] | None, json_path: str | None, out_dir: str) -> list[dict]:
-    """Run :func:`run_lasa`, print its table (plus a mean row per method) and write JSON.
+def target_lines(summary: Sequence[dict]) -> list[str]:
+    """How far the ``ikkt`` mean is below each baseline's (the issue's target: >= 10%)."""
+    mean = {r["method"]: r for r in summary if r["shape"] == "mean"}
+    if "ikkt" not in mean:
+        return []
+    lines = []
+    for base in ("mean-demo", "dmp", "blend"):
+        if base not in mean:
+            continue
+        parts = [f"{k} {100.0 * (1.0 - mean['ikkt'][k] / mean[base][k]):+.1f}%" for k in METRICS]
+        lines.append(f"ikkt below {base}: " + ", ".join(parts))
+    return lines
+
+
+def main_lasa(
+    shapes: Sequence[str] | None,
+    json_path: str | None,
+    out_dir: str,
+    seeds: Sequence[int] | None = None,
+    T: int = 100,
+) -> list[dict]:
+    """Run :func:`run_lasa`, print the per-shape table (means over the seeds) and write JSON.
 
     Args:
-        shapes: Shape names, or ``None`` for :data:`DEFAULT_SHAPES`.
-        json_path: Write the rows (without the mean rows) here as a JSON list, or ``None``.
+        shapes: Shape names, ``["all"]`` or ``None`` (all 30).
+        json_path: Write the rows of :func:`run_lasa` (per shape, seed and method) here as a
+            JSON list, or ``None``.
         out_dir: Folder of the figures.
+        seeds: Split seeds (``None``: :data:`DEFAULT_SEEDS`).
+        T: Horizon.
 
     Returns:
         The rows of :func:`run_lasa`.
     """
     start = time.perf_counter()
-    rows = run_lasa(shapes, out_dir=out_dir)
-    table = rows + summary_rows(rows)
+    rows = run_lasa(shapes, T=T, seeds=seeds, out_dir=out_dir)
+    seconds = time.perf_counter() - start
+    table = summary_rows(rows)
+    nseeds = len({r["seed"] for r in rows})
     title = (
-        f"LASA: Inverse KKT vs DMP on held-out demos (DTW / RMSE in mm, SEA in mm^2; "
-        f"{time.perf_counter() - start:.1f} s)"
+        f"LASA: held-out demos, means over {nseeds} split(s) (DTW / RMSE in mm, SEA in mm^2; "
+        f"{seconds:.1f} s)"
     )
     print(format_table(table, ["shape", "method", *METRICS], title=title), flush=True)
+    for line in target_lines(table):
+        print(line, flush=True)
+    factors = [r["width_factor"] for r in rows if r["method"] == "ikkt"]
+    counts = {str(f): factors.count(f) for f in WIDTH_FACTORS}
+    print(f"chosen width factors (leave-one-demo-out on training demos): {counts}", flush=True)
     print(f"figures: {Path(out_dir)}/lasa_<shape>.png", flush=True)
     written = write_rows(json_path, rows)
     if written is not None:
@@ -342,28 +438,30 @@ def main_lasa(shapes: list[str] | None, json_path: str | None, out_dir: str) -> 
 
 
 def run(json_path: str | None = None, out_dir: str = "runs/lasa", quick: bool = False) -> list:
-    """The uniform experiment entry point: :func:`main_lasa` (``quick``: 2 shapes, T = 40)."""
+    """The uniform experiment entry point: :func:`main_lasa` on all 30 shapes and
+    :data:`DEFAULT_SEEDS` (``quick``: :data:`QUICK_SHAPES`, seed 0, ``T = 40``)."""
     if quick:
-        rows = run_lasa(DEFAULT_SHAPES[:2], T=40, out_dir=out_dir)
-        print(format_table(rows, ["shape", "method", *METRICS]), flush=True)
-        write_rows(json_path, rows)
-        return rows
+        return main_lasa(QUICK_SHAPES, json_path, out_dir, seeds=(0,), T=40)
     return main_lasa(None, json_path, out_dir)
 
 
 @register_experiment(
     "lasa",
-    "LASA handwriting: Inverse KKT against a DMP baseline on held-out demos",
-    options=("shapes",),
+    "LASA handwriting: a learned tracking cost against the mean demo and a DMP, held-out demos",
+    options=("shapes", "seeds"),
 )
 def reproduce(
     json_path: str | None = None,
     out_dir: str = "runs/lasa",
     quick: bool = False,
     shapes: list[str] | None = None,
+    seeds: list[int] | None = None,
 ) -> list:
-    """``torchikkt reproduce lasa [--shapes ...] [--quick]``: :func:`main_lasa` on the shapes
-    given (all by default), or the quick :func:`run` when ``--quick`` names none."""
-    if quick and not shapes:
+    """``torchikkt reproduce lasa [--shapes ...|all] [--seeds ...] [--quick]``: :func:`main_lasa`
+    on the shapes and seeds given (all 30 and 0 1 2 by default); ``--quick`` alone runs
+    :data:`QUICK_SHAPES` with one seed at ``T = 40``."""
+    if quick and not shapes and not seeds:
         return run(json_path, out_dir, quick=True)
-    return main_lasa(shapes or None, json_path, out_dir)
+    return main_lasa(
+        shapes or None, json_path, out_dir, seeds=seeds or None, T=40 if quick else 100
+    )

@@ -1,0 +1,205 @@
+"""Demo-shifting baselines: the mean demo, or a start-weighted blend of demos, moved to a new
+start and goal.
+
+Every training demo ``x^i (T+1, n)`` is moved to a new start ``x_0`` and goal ``g`` by a linear
+blend of its start offset and its goal offset over normalized time ``s_t = t / T``:
+
+.. math::
+
+    \\tilde x^i_t(x_0, g) = x^i_t + (1 - s_t)\\,(x_0 - x^i_0) + s_t\\,(g - x^i_T),
+
+so ``\\tilde x^i_0 = x_0`` and ``\\tilde x^i_T = g`` exactly, and the offset to the demo fades
+linearly from the start offset to the goal offset.
+
+* :class:`MeanDemo` returns the mean of the moved demos, which is the mean training demo
+  ``m_t`` moved the same way: ``m_t + (1 - s_t)(x_0 - m_0) + s_t (g - m_T)``. It is the
+  trivial baseline a learned cost must beat: it knows the average shape and nothing about
+  how a motion from another start differs.
+* :class:`DemoBlend` weights the moved demos by how close their starts are to the new start,
+  a Nadaraya-Watson average with a Gaussian kernel of width ``h`` (state units):
+  ``κ_i ∝ exp(-‖x_0 - x^i_0‖² / (2 h²))``, ``Σ κ_i = 1``. ``h → ∞`` gives :class:`MeanDemo`,
+  ``h → 0`` the moved demo whose start is nearest.
+
+Both take tensors or array-likes; the trajectories they return are ``torch.float64`` (the
+computations are differentiable in the start and goal, so the blend can serve as the
+reference of a cost term: :class:`~torchikkt.problem.ReferenceTracking`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+
+from ..errors import ConfigError, NonFiniteError, ShapeError
+
+__all__ = ["DemoBlend", "MeanDemo", "blend_weights", "shift_demos"]
+
+DT = torch.float64
+
+
+def _tensor(value, name: str) -> torch.Tensor:
+    out = torch.as_tensor(value, dtype=DT) if not isinstance(value, torch.Tensor) else value
+    if not out.is_floating_point():
+        out = out.to(DT)
+    if not bool(torch.isfinite(out).all()):
+        raise NonFiniteError(f"{name} must be finite; it holds NaN or inf")
+    return out
+
+
+def _demos(demos) -> torch.Tensor:
+    x = _tensor(demos, "demos")
+    if x.ndim == 2:
+        x = x[None]
+    if x.ndim != 3 or x.shape[0] < 1 or x.shape[1] < 2 or x.shape[2] < 1:
+        raise ShapeError(
+            f"demos must have shape (T+1, n) or (D, T+1, n) with T >= 1, got {tuple(x.shape)}"
+        )
+    return x
+
+
+def _points(value, n: int, name: str, like: torch.Tensor) -> torch.Tensor:
+    p = _tensor(value, name).to(like)
+    if p.ndim == 1:
+        p = p[None]
+    if p.ndim != 2 or p.shape[1] != n:
+        raise ShapeError(
+            f"{name} must have shape (n,) or (B, n) with n = {n}, got {tuple(p.shape)}"
+        )
+    return p
+
+
+def shift_demos(demos: torch.Tensor, start: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """Move every demo to every new start and goal (module docstring).
+
+    Args:
+        demos: ``(D, T+1, n)`` demos.
+        start: ``(B, n)`` new starts.
+        goal: ``(B, n)`` new goals.
+
+    Returns:
+        ``(B, D, T+1, n)``: ``out[b, i]`` is demo ``i`` moved to ``start[b]`` and ``goal[b]``.
+    """
+    T = demos.shape[1] - 1
+    s = torch.linspace(0.0, 1.0, T + 1, dtype=demos.dtype, device=demos.device)[:, None]
+    d_start = start[:, None, :] - demos[None, :, 0, :]  # (B, D, n)
+    d_goal = goal[:, None, :] - demos[None, :, -1, :]
+    return demos[None] + (1.0 - s) * d_start[:, :, None, :] + s * d_goal[:, :, None, :]
+
+
+def blend_weights(starts: torch.Tensor, start: torch.Tensor, width: float | None) -> torch.Tensor:
+    """Gaussian-kernel weights of demos by the distance of their starts to new starts.
+
+    Args:
+        starts: ``(D, n)`` the demos' starts.
+        start: ``(B, n)`` new starts.
+        width: Kernel width ``h`` (state units), or ``None`` for equal weights (``h = ∞``).
+
+    Returns:
+        ``(B, D)`` weights, each row summing to 1.
+    """
+    B, D = start.shape[0], starts.shape[0]
+    if width is None:
+        return torch.full((B, D), 1.0 / D, dtype=start.dtype, device=start.device)
+    d2 = ((start[:, None, :] - starts[None, :, :]) ** 2).sum(dim=2)
+    # softmax subtracts the row maximum, so a tiny width never underflows to 0 / 0
+    return torch.softmax(-0.5 * d2 / width**2, dim=1)
+
+
+@dataclass
+class DemoBlend:
+    """The start-weighted blend of the training demos moved to a new start and goal.
+
+    Args:
+        width: Kernel width ``h`` in state units (``> 0``), or ``None`` for equal weights
+            (then this is :class:`MeanDemo`).
+
+    Attributes:
+        demos: ``(D, T+1, n)`` float64 training demos after :meth:`fit`.
+
+    Raises:
+        ConfigError: a width that is not a positive number.
+    """
+
+    width: float | None = None
+    demos: torch.Tensor | None = field(default=None, repr=False)
+
+    def __post_init__(self) -> None:
+        if self.width is not None:
+            w = self.width
+            if (
+                isinstance(w, bool)
+                or not isinstance(w, (int, float))
+                or not (math.isfinite(w) and w > 0)
+            ):
+                raise ConfigError(f"width must be a positive number or None, got {w!r}")
+            self.width = float(w)
+
+    def fit(self, demos) -> DemoBlend:
+        """Keep the training demos.
+
+        Args:
+            demos: ``(D, T+1, n)`` (or one ``(T+1, n)``) demos sampled at the same times.
+
+        Returns:
+            ``self``.
+
+        Raises:
+            ShapeError: a wrong shape. NonFiniteError: NaN or inf.
+        """
+        self.demos = _demos(demos).detach().to(DT).clone()
+        return self
+
+    def _fitted(self) -> torch.Tensor:
+        if self.demos is None:
+            raise ConfigError(f"{type(self).__name__}: call fit() before weights() or rollout()")
+        return self.demos
+
+    def weights(self, start) -> torch.Tensor:
+        """``(B, D)`` blend weights of the training demos for new starts ``(B, n)``."""
+        x = self._fitted()
+        start = _points(start, x.shape[2], "start", x)
+        return blend_weights(x[:, 0], start, self.width)
+
+    def rollout(self, start, goal=None) -> torch.Tensor:
+        """The blend moved to new starts and goals.
+
+        Args:
+            start: ``(n,)`` or ``(B, n)`` starts (differentiable).
+            goal: ``(n,)`` or ``(B, n)`` goals; ``None``: the mean of the demos' goals.
+
+        Returns:
+            ``(B, T+1, n)``; ``[:, 0]`` is ``start`` and ``[:, -1]`` is ``goal``.
+
+        Raises:
+            ConfigError: not fitted. ShapeError: a start or goal without ``n`` columns.
+        """
+        x = self._fitted()
+        n = x.shape[2]
+        start = _points(start, n, "start", x)
+        goal = x[:, -1].mean(dim=0) if goal is None else goal
+        goal = _points(goal, n, "goal", x)
+        if goal.shape[0] == 1 and start.shape[0] > 1:
+            goal = goal.expand(start.shape[0], n)
+        if goal.shape[0] != start.shape[0]:
+            raise ShapeError(
+                f"goal must have one row or as many rows as start ({start.shape[0]}), "
+                f"got {goal.shape[0]}"
+            )
+        kappa = blend_weights(x[:, 0], start, self.width)  # (B, D)
+        moved = shift_demos(x, start, goal)  # (B, D, T+1, n)
+        return torch.einsum("bd,bdtn->btn", kappa, moved)
+
+
+@dataclass
+class MeanDemo(DemoBlend):
+    """The mean training demo moved to a new start and goal (module docstring):
+    ``m_t + (1 - s_t)(x_0 - m_0) + s_t (g - m_T)`` with ``s_t = t / T``.
+
+    A :class:`DemoBlend` with equal weights; it takes no width.
+    """
+
+    def __post_init__(self) -> None:
+        if self.width is not None:
+            raise ConfigError("MeanDemo weighs all demos equally; it takes no width")
