@@ -12,7 +12,13 @@ from torchikkt.cli import main
 from torchikkt.costs import SquaredFeatureCost
 from torchikkt.errors import ConfigError, MissingDependencyError
 from torchikkt.plan import arm_problem, plan
-from torchikkt.plan.bench_ipopt import BENCH_KEYS, bench_plan_ipopt, iiwa_task
+from torchikkt.plan.bench_ipopt import (
+    BENCH_KEYS,
+    MINIMA_KEYS,
+    bench_plan_ipopt,
+    compare_minima,
+    iiwa_task,
+)
 from torchikkt.plan.ipopt import IpoptReference, require_casadi
 from torchikkt.problem import Function, Problem, Velocity
 from torchikkt.robot import (
@@ -157,6 +163,16 @@ def test_bench_rows_have_the_contract_keys():
     assert row["ipopt_build_s"] > 0 and row["ipopt_iterations"] > 0
 
 
+def test_fk_task_minimum_is_no_worse_than_ipopt():
+    """From the same start, our plan of the FK task ends no higher than IPOPT's (1e-6 rel)."""
+    (row,) = compare_minima([12], [0], batch=2)
+    assert set(MINIMA_KEYS) <= set(row)
+    assert row["ours_converged"] == 2 and row["ipopt_succeeded"] == 2
+    assert row["worse"] == 0 and row["worse"] + row["better"] + row["same"] == 2
+    assert row["worst_rel_diff"] <= 1e-6
+    assert len(row["rel_diff"]) == 2
+
+
 def test_missing_casadi_names_the_extra(monkeypatch, capsys):
     monkeypatch.setitem(sys.modules, "casadi", None)  # import casadi raises ImportError
     with pytest.raises(MissingDependencyError, match=r"pip install 'torchikkt\[bench\]'"):
@@ -164,3 +180,8 @@ def test_missing_casadi_names_the_extra(monkeypatch, capsys):
     assert main(["bench", "plan"]) == 2
     err = capsys.readouterr().err
     assert "torchikkt[bench]" in err and "Traceback" not in err
+
+
+def test_bench_plan_seeds_must_be_positive(capsys):
+    assert main(["bench", "plan", "--seeds", "0"]) == 2
+    assert "--seeds must be at least 1" in capsys.readouterr().err

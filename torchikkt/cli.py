@@ -129,6 +129,27 @@ def cmd_bench(args) -> None:
         print("exact fit (a fresh process per row; seconds = best of 3 after a cold run)")
         _print_rows([], keys)
         rows = bench_fit(progress=lambda r: _print_row(r, keys))
+    elif args.what == "plan" and args.seeds is not None:
+        from .errors import ConfigError
+        from .plan.bench_ipopt import MINIMA_KEYS, compare_minima
+        from .plan.ipopt import require_casadi
+
+        if args.seeds < 1:
+            raise ConfigError(f"--seeds must be at least 1, got {args.seeds}")
+        require_casadi()  # fail before printing a header
+        keys = list(MINIMA_KEYS)
+        print(
+            "local minima of the FK task, ours vs CasADi + IPOPT from the same start "
+            f"({args.seeds} seeds x 8 scenes per T; worse: ours higher by > 1e-6 relative)"
+        )
+        _print_rows([], keys)
+        rows = compare_minima(seeds=range(args.seeds), progress=lambda r: _print_row(r, keys))
+        total = {k: sum(r[k] for r in rows) for k in ("worse", "better", "same")}
+        compared = sum(total.values())
+        print(
+            f"scenes where ours is worse: {total['worse']} of {compared} compared "
+            f"(better: {total['better']}, same: {total['same']})"
+        )
     elif args.what == "plan":
         from .plan.bench_ipopt import BENCH_KEYS, bench_plan_ipopt
         from .plan.ipopt import require_casadi
@@ -283,6 +304,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="write the rows to this JSON file")
     p.add_argument(
         "--compile", action="store_true", help="fk: also time torch.compile of the analytic terms"
+    )
+    p.add_argument(
+        "--seeds",
+        type=int,
+        default=None,
+        help="plan: instead of the timing table, compare the local minima of ours and IPOPT "
+        "on the FK task (T = 30 and 50, this many seeds x 8 scenes) and count the scenes "
+        "where ours is worse",
     )
     p.set_defaults(func=cmd_bench)
     p = sub.add_parser("reproduce", help="reproduce an experiment of the paper (or LASA)")

@@ -37,7 +37,14 @@ from .bench import arm_problem, scipy_plan
 from .ipopt import IpoptReference, require_casadi
 from .solver import Planner, PlanOptions
 
-__all__ = ["BENCH_KEYS", "PROBLEMS", "bench_plan_ipopt", "iiwa_task"]
+__all__ = [
+    "BENCH_KEYS",
+    "MINIMA_KEYS",
+    "PROBLEMS",
+    "bench_plan_ipopt",
+    "compare_minima",
+    "iiwa_task",
+]
 
 BENCH_KEYS = (
     "problem",
@@ -231,6 +238,111 @@ def bench_plan_ipopt(
             rows.append(row)
             if progress is not None:
                 progress(row)
+    finally:
+        torch.set_num_threads(previous)
+    return rows
+
+
+MINIMA_KEYS = (
+    "problem",
+    "T",
+    "B",
+    "seed",
+    "worse",
+    "better",
+    "same",
+    "worst_rel_diff",
+    "ours_converged",
+    "ipopt_succeeded",
+)
+"""The keys every row of :func:`compare_minima` has."""
+
+
+def compare_minima(
+    horizons: Sequence[int] = (30, 50),
+    seeds: Sequence[int] = range(5),
+    *,
+    batch: int = 8,
+    rtol: float = 1e-6,
+    options: PlanOptions | dict | None = None,
+    threads: int | None = 1,
+    progress: Callable[[dict[str, Any]], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Which local minimum each solver ends in: ours against IPOPT, scene by scene.
+
+    Both start from the same start (the start state repeated); on a nonconvex problem they
+    may converge to different local minima. For each horizon and seed of
+    :func:`iiwa_task` (``batch`` scenes, ours batched, IPOPT one scene after another), a scene
+    counts as ``worse`` where ``(f_ours - f_ipopt) / |f_ipopt| > rtol``, ``better`` where it
+    is below ``-rtol`` and ``same`` otherwise (both objectives are our cost at each solution;
+    a scene where one solver did not converge is counted as not converged, not compared).
+
+    Args:
+        horizons: ``T`` values.
+        seeds: seeds of the scene draws.
+        batch: scenes per seed.
+        rtol: relative objective difference counted as a different minimum.
+        options: planner options.
+        threads: torch intra-op threads during the run (restored afterwards).
+        progress: called with each row as soon as it is measured.
+
+    Returns:
+        One row per ``(T, seed)`` with the keys of :data:`MINIMA_KEYS` (``worst_rel_diff``:
+        the largest ``(f_ours - f_ipopt) / |f_ipopt|`` over the compared scenes) and
+        ``ours_s``, ``ipopt_s`` (total wall seconds of one run each), ``ours_steps``,
+        ``ipopt_iterations`` (sums over scenes), ``rel_diff`` (per scene; None where not
+        compared).
+
+    Raises:
+        MissingDependencyError: CasADi is not installed (``pip install 'torchikkt[bench]'``).
+    """
+    require_casadi()
+    previous = torch.get_num_threads()
+    if threads is not None:
+        torch.set_num_threads(threads)
+    rows: list[dict[str, Any]] = []
+    try:
+        for horizon in horizons:
+            ref = None
+            for seed in seeds:
+                cost, problem, x0, y = iiwa_task(horizon, batch, seed=seed)
+                if ref is None:  # the same structure for every seed: one solver per T
+                    ref = IpoptReference(cost, problem, scene_dim=y.shape[1])
+                start = time.perf_counter()
+                result = Planner(cost, problem, options).solve(x0, y)
+                ours_s = time.perf_counter() - start
+                start = time.perf_counter()
+                sols = [ref.solve(x0[b], y[b]) for b in range(batch)]
+                ipopt_s = time.perf_counter() - start
+                with torch.no_grad():
+                    x_ipopt = torch.stack([s["x"] for s in sols])
+                    f_ipopt = cost(x_ipopt, y).detach()
+                    f_ours = cost(result.x, y).detach()
+                rel = ((f_ours - f_ipopt) / f_ipopt.abs().clamp(min=1e-12)).tolist()
+                both = [
+                    bool(c) and bool(s["success"]) for c, s in zip(result.converged.tolist(), sols)
+                ]
+                compared = [r for r, ok in zip(rel, both) if ok]
+                row: dict[str, Any] = {
+                    "problem": "iiwa7_reach_plane",
+                    "T": horizon,
+                    "B": batch,
+                    "seed": seed,
+                    "worse": sum(r > rtol for r in compared),
+                    "better": sum(r < -rtol for r in compared),
+                    "same": sum(abs(r) <= rtol for r in compared),
+                    "worst_rel_diff": max(compared) if compared else math.nan,
+                    "ours_converged": int(result.converged.sum()),
+                    "ipopt_succeeded": sum(int(s["success"]) for s in sols),
+                    "ours_s": ours_s,
+                    "ipopt_s": ipopt_s,
+                    "ours_steps": int(result.iterations.sum()),
+                    "ipopt_iterations": sum(s["iterations"] for s in sols),
+                    "rel_diff": [r if ok else None for r, ok in zip(rel, both)],
+                }
+                rows.append(row)
+                if progress is not None:
+                    progress(row)
     finally:
         torch.set_num_threads(previous)
     return rows
