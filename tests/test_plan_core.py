@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import warnings
 
+import numpy as np
 import pytest
 import torch
 from test_plan import convex_problem
@@ -323,3 +324,61 @@ def test_batched_kkt_step_equals_the_host_step(convex):
         # released rows (ν = 0 on the working set) go through the host's dual QP
         fallbacks += sum(int((a & (nu == 0)).sum()) for a, nu in zip(system.active, host.nu_g))
     assert fallbacks > 0  # the convex problem exercises the fallback too
+
+
+def _kkt_case(seed: int, shift: float):
+    """A banded ``H = H₀ - shift·AᵀA`` (``H₀`` positive definite), rows ``A`` and data."""
+    from torchikkt.plan.backends.kkt_host import _dense_rows
+    from torchikkt.plan.banded import BlockBandedMatrix
+    from torchikkt.problem.windows import WindowJacobian
+
+    gen = torch.Generator().manual_seed(seed)
+    horizon, n = 6, 2
+    jac = WindowJacobian(
+        torch.randn(1, 3, 1, 2, n, generator=gen, dtype=torch.float64),
+        torch.tensor([[1, 2], [3, 4], [5, 6]]),
+        horizon,
+    )
+    amat = torch.as_tensor(_dense_rows(jac, 0, None))
+    lower = torch.randn(horizon * n, horizon * n, generator=gen, dtype=torch.float64)
+    h0 = lower @ lower.T + horizon * n * torch.eye(horizon * n, dtype=torch.float64)
+    band = BlockBandedMatrix.from_dense(h0[None], n, 1).to_dense()[0]  # keep the band
+    h0 = band + horizon * n * torch.eye(horizon * n, dtype=torch.float64)  # diagonally dominant
+    hmat = h0 - shift * amat.T @ amat
+    grad = torch.randn(horizon * n, generator=gen, dtype=torch.float64).numpy()
+    c = torch.randn(3, generator=gen, dtype=torch.float64).numpy()
+    return jac, amat.numpy(), hmat, grad, c
+
+
+def test_indefinite_hessian_step_equals_the_sparse_lu():
+    """Where ``Ĥ`` stays indefinite the banded LU + Schur step is the sparse LU's step."""
+    from torchikkt.plan.backends.kkt_host import _indefinite_solve, _sparse_kkt_solve
+    from torchikkt.plan.banded import BlockBandedMatrix
+
+    jac, amat, hmat, grad, c = _kkt_case(0, 0.0)
+    hmat = hmat - 2.0 * float(torch.linalg.eigvalsh(hmat)[-1]) * torch.eye(12, dtype=torch.float64)
+    assert float(torch.linalg.eigvalsh(hmat)[0]) < 0
+    ab = BlockBandedMatrix.from_dense(hmat[None], 2, 1).to_lapack()[0].numpy()
+    dx, nu = _indefinite_solve(ab, grad.copy(), amat, c)
+    ref_dx, ref_nu = _sparse_kkt_solve(ab, [(jac, None)], 0, grad.copy(), c, np.zeros(3))
+    np.testing.assert_allclose(dx, ref_dx, atol=1e-10, rtol=0)
+    np.testing.assert_allclose(nu, ref_nu, atol=1e-10, rtol=0)
+    np.testing.assert_allclose(amat @ dx, -c, atol=1e-10)
+
+
+def test_larger_shift_keeps_the_banded_path_and_the_step():
+    """``H + ρAᵀA`` indefinite at ρ but not at 100ρ: the Cholesky path's step is the LU's."""
+    from torchikkt.plan.backends.kkt_host import _schur_solve, _sparse_kkt_solve
+    from torchikkt.plan.banded import BlockBandedMatrix
+
+    jac, amat, hmat, grad, c = _kkt_case(1, 50.0)
+    rho = 1.0
+    shifted = hmat + rho * torch.as_tensor(amat.T @ amat)
+    assert float(torch.linalg.eigvalsh(shifted)[0]) < 0  # the first factorization fails
+    ab = BlockBandedMatrix.from_dense(shifted[None], 2, 1).to_lapack()[0].numpy()
+    grad_aug = grad + rho * amat.T @ c
+    bounded = np.zeros(3, dtype=bool)
+    dx, nu = _schur_solve(ab, [(jac, None)], 0, grad_aug, c, np.zeros(3), bounded, rho)
+    ref_dx, ref_nu = _sparse_kkt_solve(ab, [(jac, None)], 0, grad_aug, c, np.zeros(3))
+    np.testing.assert_allclose(dx, ref_dx, atol=1e-9, rtol=0)
+    np.testing.assert_allclose(nu, ref_nu, atol=1e-8, rtol=0)

@@ -3,8 +3,11 @@
 Per scene, the step solves the KKT system of the equality rows and the working set of
 inequality rows through the banded Cholesky factor of ``Ĥ = H + ρ A_Wᵀ A_W`` and the small dense
 Schur complement ``A Ĥ⁻¹ Aᵀ``, keeping ``ν ≥ 0`` on inequality rows by a bound-constrained dual
-QP (rows it releases leave the working set by a rank-one downdate of the band). A sparse LU of
-the whole KKT matrix is the fallback for an indefinite ``H`` or many rows. This is the default
+QP (rows it releases leave the working set by a rank-one downdate of the band). Where ``Ĥ`` is
+not positive definite the shift ``ρ`` grows (the KKT solution does not depend on it); where it
+stays indefinite (the reduced Hessian is, far from a minimum) a banded LU of ``Ĥ`` and the
+Schur complement give the same step as an LU of the whole KKT matrix. A sparse LU of the whole
+KKT matrix is the fallback for many rows or a singular ``Ĥ``. This is the default
 :meth:`~torchikkt.plan.backends.LinearSolver.kkt_step` of every backend.
 """
 
@@ -91,6 +94,97 @@ def _band_add_rank_one(ab: np.ndarray, a: np.ndarray, scale: float) -> None:
     np.add.at(ab, (p - q, q), scale * a[p] * a[q])
 
 
+_RHO_BOOSTS = (1e2, 1e4)
+"""Factors by which the polish's shift ``ρ`` grows when ``H + ρ A_Wᵀ A_W`` is not positive
+definite. Where the reduced Hessian ``Zᵀ H Z`` is positive definite (near a strict local
+minimum) a large enough ``ρ`` makes ``Ĥ`` positive definite, and the KKT solution does not
+depend on ``ρ``: a larger shift keeps the cheap banded path instead of the sparse LU."""
+
+
+def _factor_shifted(ab, grad_f, aw, cw, rho):
+    """Banded Cholesky factor of ``ab`` (``Ĥ``), raising the shift ``ρ`` where it fails.
+
+    ``ab`` and ``grad_f`` are updated in place to the shift that was factorized
+    (``+ Δρ A_Wᵀ A_W`` and ``+ Δρ A_Wᵀ c_W``); the caller's later rank-one downdates of
+    released rows use the returned ``ρ``, so the step solves the same KKT system.
+
+    Returns:
+        ``(factor, ρ)`` with the shift now in ``ab``, or ``(None, ρ)`` if ``Ĥ`` is not
+        positive definite at any tried shift.
+    """
+    try:
+        return scipy.linalg.cholesky_banded(ab, lower=True, check_finite=False), rho
+    except np.linalg.LinAlgError:
+        pass
+    if aw.shape[0] == 0 or not rho > 0:
+        return None, rho
+    base = rho
+    for boost in _RHO_BOOSTS:
+        extra = boost * base - rho
+        for row, ci in zip(aw, cw):
+            _band_add_rank_one(ab, row, extra)
+            grad_f += extra * ci * row
+        rho = boost * base
+        try:
+            return scipy.linalg.cholesky_banded(ab, lower=True, check_finite=False), rho
+        except np.linalg.LinAlgError:
+            continue
+    return None, rho
+
+
+def _band_lu_solve(ab: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """``Ĥ⁻¹ rhs`` for a symmetric (possibly indefinite) band given in LAPACK lower storage.
+
+    A banded LU with partial pivoting (:func:`scipy.linalg.solve_banded`) of the full band,
+    which is built from the lower one (``ab[d, j] = Ĥ[j + d, j]``).
+    """
+    nb, big_n = ab.shape
+    low = nb - 1
+    full = np.zeros((2 * low + 1, big_n))
+    full[low:] = ab
+    for d in range(1, nb):
+        full[low - d, d:] = ab[d, : big_n - d]
+    return scipy.linalg.solve_banded((low, low), full, rhs, check_finite=False)
+
+
+def _indefinite_solve(ab, grad_f, amat, c):
+    """The KKT step where ``Ĥ`` is indefinite: ``Ĥ⁻¹`` by a banded LU, then the Schur complement.
+
+    ``Ĥ dx + Aᵀ ν = -∇f``, ``A dx = -c`` with ``u = Ĥ⁻¹ ∇f``, ``Y = Ĥ⁻¹ Aᵀ`` and
+    ``(A Y + εI) ν = c - A u`` (the ``-εI`` block of the sparse LU's KKT matrix, relative
+    ``1e-12``), ``dx = -(u + Y ν)``: the same step as the sparse LU of the whole KKT matrix
+    (no sign constraint on ``ν``), at the cost of one banded LU and a small dense solve.
+
+    Returns:
+        ``(dx, ν)`` or ``None`` (singular ``Ĥ`` or Schur complement, or a non-finite step).
+    """
+    m = c.shape[0]
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")
+            sol = _band_lu_solve(ab, np.concatenate([grad_f[:, None], amat.T], axis=1))
+    except (np.linalg.LinAlgError, ValueError, Warning):
+        return None
+    u, ymat = sol[:, 0], sol[:, 1:]
+    if m == 0:
+        dx = -u
+        nu = np.zeros(0)
+    else:
+        schur = amat @ ymat
+        schur = 0.5 * (schur + schur.T)
+        scale = max(float(np.abs(ab[0]).mean()), 1e-300)
+        row_sq = float((amat * amat).sum()) / m
+        eps = 1e-12 * row_sq / scale
+        try:
+            nu = scipy.linalg.solve(schur + eps * np.eye(m), c - amat @ u, check_finite=False)
+        except (np.linalg.LinAlgError, ValueError):
+            return None
+        dx = -(u + ymat @ nu)
+    if not (np.all(np.isfinite(dx)) and np.all(np.isfinite(nu))):
+        return None
+    return dx, nu
+
+
 def _schur_solve(ab, blocks, b, grad_f, c, nu_old, bounded, rho, rounds=10):
     """KKT step by the banded Cholesky of ``Ĥ`` and the dense Schur complement ``A Ĥ⁻¹ Aᵀ``.
 
@@ -115,10 +209,11 @@ def _schur_solve(ab, blocks, b, grad_f, c, nu_old, bounded, rho, rounds=10):
     work = np.ones(m, dtype=bool)
     nu_full = np.zeros(m)
     for _ in range(rounds):
-        try:
-            chol = scipy.linalg.cholesky_banded(ab, lower=True, check_finite=False)
-        except np.linalg.LinAlgError:
-            return None
+        chol, rho = _factor_shifted(ab, grad_f, amat[work], c[work], rho)
+        if chol is None:
+            if not work.all():
+                return None
+            return _indefinite_solve(ab, grad_f, amat, c)
         u = scipy.linalg.cho_solve_banded((chol, True), grad_f, check_finite=False)
         if not work.any():
             return -u, np.zeros(m)
@@ -177,7 +272,8 @@ def host_kkt_step(system: KKTSystem, schur_max_rows: int = 400) -> KKTStep:
 
     With a positive definite ``H`` and at most ``schur_max_rows`` working-set rows a scene uses
     the banded Cholesky factor and the dense Schur complement (keeping ``ν ≥ 0`` on inequality
-    rows); otherwise, or where that fails, a sparse LU factorization of the KKT matrix.
+    rows, raising ``ρ`` or, where ``Ĥ`` stays indefinite, by a banded LU); otherwise, or where
+    that fails, a sparse LU factorization of the KKT matrix.
 
     Args:
         system: the batch of KKT systems.
