@@ -12,12 +12,10 @@ hold.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import torch
 
-from ..problem.windows import WindowJacobian
 from .backends import KKTSystem, LinearSolver
 from .model import (
     _bmax,
@@ -25,6 +23,8 @@ from .model import (
     _jac,
     _lagrangian_gradient,
     _Model,
+    _select,
+    _sub_eval,
     _violation,
     _window_hessian,
 )
@@ -32,9 +32,13 @@ from .options import PlanOptions
 
 __all__ = ["polish"]
 
-
-def _sub_jac(jac: WindowJacobian, idx: torch.Tensor) -> WindowJacobian:
-    return dataclasses.replace(jac, values=jac.values[idx])
+_DIVERGED = 1e3
+"""A scene's polish fails once its KKT residual exceeds this multiple of its first one: plain
+Newton on the KKT conditions may raise the residual by a factor of ~100 on its way to a
+solution, but beyond 1e3 it has left the region where it converges (measured on the iiwa7
+FK task, 5 seeds x 8 scenes at T = 30 and 50: 1e8 took 3017 steps in all, 1e3 2657, 1e2
+more again: a scene that would have converged is given up) and the augmented Lagrangian
+continues instead."""
 
 
 def polish(
@@ -85,30 +89,39 @@ def polish(
     best_x = xp.clone()
     best_h = [v.clone() for v in nu_h]
     best_g = [v.clone() for v in nu_g]
-    first_res = None
+    first_res = x.new_full((b,), math.inf)
     prev_res = x.new_full((b,), math.inf)
     for it in range(opts.polish_iterations + 1):
-        ev = model.evaluate(xp, scenes, derivatives=True, curvature=opts.exact_polish_hessian)
-        grad_l = _lagrangian_gradient(ev, nu_h, nu_g)
+        # only the scenes still iterating are evaluated and stepped (``cur``: their indices)
+        cur = torch.nonzero(~finished & ~failed).flatten()
+        if cur.numel() == 0:
+            break
+        nc = cur.numel()
+        xs = xp[cur]
+        nh = [v[cur] for v in nu_h]
+        ng = [v[cur] for v in nu_g]
+        act = [a[cur] for a in active]
+        ev = model.evaluate(xs, scenes[cur], derivatives=True, curvature=opts.exact_polish_hessian)
+        grad_l = _lagrangian_gradient(ev, nh, ng)
         stat = grad_l.abs().flatten(1).amax(1)
         c_act = _bmax(
             [v.values.abs() for v in ev.eq]
             + [
                 torch.where(a, v.values.abs(), torch.zeros_like(v.values))
-                for v, a in zip(ev.ineq, active)
+                for v, a in zip(ev.ineq, act)
             ],
-            b,
+            nc,
             ev.f,
         )
         res = torch.maximum(stat / tol_s, c_act / tol_v)  # in units of the tolerances
-        if first_res is None:
-            first_res = res.clone()
-        failed |= (~torch.isfinite(res) | (res > 1e8 * (1.0 + first_res))) & ~finished
-        solved_a = (stat <= 0.5 * tol_s) & (c_act <= 0.5 * tol_v) & ~failed & ~finished
+        if it == 0:
+            first_res[cur] = res
+        fail_c = ~torch.isfinite(res) | (res > _DIVERGED * (1.0 + first_res[cur]))
+        solved_a = (stat <= 0.5 * tol_s) & (c_act <= 0.5 * tol_v) & ~fail_c
         # primal-dual active-set check where the equality-constrained problem is solved
         wrong = torch.zeros_like(solved_a)
         drops, adds = [], []
-        for nu, a, v in zip(nu_g, active, ev.ineq):
+        for nu, a, v in zip(ng, act, ev.ineq):
             if nu.shape[1] == 0:
                 drops.append(a)
                 adds.append(a)
@@ -121,45 +134,55 @@ def polish(
             adds.append(add)
             wrong |= (drop | add).flatten(1).any(1)
         good = solved_a & ~wrong
-        better = good & (res < best_res)
-        bi_ = torch.nonzero(better).flatten()
-        if bi_.numel() > 0:
-            best_res[bi_] = res[bi_]
-            best_x[bi_] = xp[bi_]
-            for dst, src in zip(best_h + best_g, nu_h + nu_g):
-                dst[bi_] = src[bi_]
-        finished |= good & ((res <= 1e-3) | (res > 0.1 * prev_res))
-        finished |= ~good & torch.isfinite(best_res) & ~failed  # got worse again
+        better = good & (res < best_res[cur])
+        if bool(better.any()):
+            bi_ = cur[better]
+            best_res[bi_] = res[better]
+            best_x[bi_] = xs[better]
+            for dst, src in zip(best_h + best_g, nh + ng):
+                dst[bi_] = src[better]
+        fin_c = good & ((res <= 1e-3) | (res > 0.1 * prev_res[cur]))
+        fin_c |= ~good & torch.isfinite(best_res[cur]) & ~fail_c  # got worse again
+        prev_c = prev_res[cur]
         if bool(wrong.any()):
-            changes += wrong.long()
-            failed |= changes > opts.polish_active_set_changes
+            changes[cur] += wrong.long()
+            fail_c |= changes[cur] > opts.polish_active_set_changes
             for j, (drop, add) in enumerate(zip(drops, adds)):
-                active[j] = (active[j] & ~drop) | add
-                nu_g[j] = torch.where(active[j], nu_g[j], torch.zeros_like(nu_g[j]))
-            grad_l = _lagrangian_gradient(ev, nu_h, nu_g)
-            prev_res = torch.where(wrong, math.inf, prev_res)
-        prev_res = torch.where(finished | failed | wrong, prev_res, res)
-        todo = torch.nonzero(~finished & ~failed).flatten()
+                act[j] = (act[j] & ~drop) | add
+                ng[j] = torch.where(act[j], ng[j], torch.zeros_like(ng[j]))
+                active[j][cur] = act[j]
+                nu_g[j][cur] = ng[j]
+            grad_l = _lagrangian_gradient(ev, nh, ng)
+            prev_c = torch.where(wrong, math.inf, prev_c)
+        prev_res[cur] = torch.where(fin_c | fail_c | wrong, prev_c, res)
+        finished[cur] |= fin_c
+        failed[cur] |= fail_c
+        todo = torch.nonzero(~fin_c & ~fail_c).flatten()  # into cur
         if todo.numel() == 0 or it == opts.polish_iterations:
             break
+        if todo.numel() < nc:
+            ev = _sub_eval(ev, todo)
+            xs, grad_l = xs[todo], grad_l[todo]
+            nh, ng, act = _select(nh, todo), _select(ng, todo), _select(act, todo)
+        nt = todo.numel()
         assert ev.hess_f is not None and ev.grad_f is not None  # derivatives=True
         hess = ev.hess_f.clone()
         if opts.exact_polish_hessian:
-            for v, nu in zip(ev.eq + ev.ineq, nu_h + nu_g):
+            for v, nu in zip(ev.eq + ev.ineq, nh + ng):
                 if v.values.shape[1] > 0 and not _is_linear_term(v.term):
-                    h, index = _window_hessian(v.term, xp, model.y[scenes], nu)
+                    h, index = _window_hessian(v.term, xs, model.y[scenes[cur[todo]]], nu)
                     hess.add_window_blocks(h, index)
         # H + ρ A_Wᵀ A_W and ∇ + ρ A_Wᵀ c_W: the same KKT solution (A_W dx = -c_W), but
         # well conditioned where only the constraints pin the trajectory
         rows_sq = [_jac(v).values.pow(2).sum((3, 4)) for v in ev.eq] + [
-            _jac(v).values.pow(2).sum((3, 4)) * a for v, a in zip(ev.ineq, active)
+            _jac(v).values.pow(2).sum((3, 4)) * a for v, a in zip(ev.ineq, act)
         ]
         counts = sum(
             [torch.ones_like(r).flatten(1).sum(1) for r in rows_sq[: len(ev.eq)]]
-            + [a.flatten(1).sum(1).to(xp) for a in active],
-            xp.new_zeros(b),
+            + [a.flatten(1).sum(1).to(xs) for a in act],
+            xs.new_zeros(nt),
         )
-        total = sum([r.flatten(1).sum(1) for r in rows_sq], xp.new_zeros(b))
+        total = sum([r.flatten(1).sum(1) for r in rows_sq], xs.new_zeros(nt))
         rho = hess.diagonal().abs().mean(1) * counts.clamp(min=1) / total.clamp(min=1e-300)
         rho3 = rho[:, None, None]
         grad_f = ev.grad_f.clone()
@@ -170,7 +193,7 @@ def polish(
                 shift = _jac(v).rmatvec(rho3 * v.values)
                 grad_f += shift
                 grad_aug += shift
-        for v, a in zip(ev.ineq, active):
+        for v, a in zip(ev.ineq, act):
             if v.values.shape[1] > 0:
                 w = rho3 * a.to(v.values)
                 hess.add_gram(_jac(v), w)
@@ -179,22 +202,22 @@ def polish(
                 grad_aug += shift
 
         system = KKTSystem(
-            hessian=hess.select(todo),
-            grad_f=grad_f[todo],
-            grad_l=grad_aug[todo],
-            eq_jac=[_sub_jac(_jac(v), todo) for v in ev.eq],
-            eq_values=[v.values[todo] for v in ev.eq],
-            nu_h=[nu[todo] for nu in nu_h],
-            ineq_jac=[_sub_jac(_jac(v), todo) for v in ev.ineq],
-            ineq_values=[v.values[todo] for v in ev.ineq],
-            nu_g=[nu[todo] for nu in nu_g],
-            active=[a[todo] for a in active],
-            rho=rho[todo],
+            hessian=hess,
+            grad_f=grad_f,
+            grad_l=grad_aug,
+            eq_jac=[_jac(v) for v in ev.eq],
+            eq_values=[v.values for v in ev.eq],
+            nu_h=nh,
+            ineq_jac=[_jac(v) for v in ev.ineq],
+            ineq_values=[v.values for v in ev.ineq],
+            nu_g=ng,
+            active=act,
+            rho=rho,
         )
         step = backend.kkt_step(system)
-        failed[todo[~step.ok]] = True
+        failed[cur[todo[~step.ok]]] = True
         good_t = torch.nonzero(step.ok).flatten()
-        done_t = todo[good_t]
+        done_t = cur[todo[good_t]]
         if done_t.numel() > 0:
             xp[done_t, 1:] += step.dx[good_t]
             for v, nu, new in zip(ev.eq, nu_h, step.nu_h):
