@@ -36,9 +36,9 @@ _DIVERGED = 1e3
 """A scene's polish fails once its KKT residual exceeds this multiple of its first one: plain
 Newton on the KKT conditions may raise the residual by a factor of ~100 on its way to a
 solution, but beyond 1e3 it has left the region where it converges (measured on the iiwa7
-FK task, 5 seeds x 8 scenes at T = 30 and 50: 1e8 took 3017 steps in all, 1e3 2657, 1e2
-more again: a scene that would have converged is given up) and the augmented Lagrangian
-continues instead."""
+FK task, 5 seeds x 8 scenes at T = 30 and 50: 1e8 took 3017 steps in all, 1e3 2657; on the
+bench's 8 scenes at T = 30, 1e2 took 191 steps against 1e3's 170: it gives up a scene that
+would have converged) and the augmented Lagrangian continues instead."""
 
 
 def polish(
