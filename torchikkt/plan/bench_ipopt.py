@@ -11,7 +11,8 @@ symbolically in CasADi; exact Hessian, MUMPS, tol 1e-10, one thread), from the s
 - ``arm7`` at ``T = 50`` with ``B = 64`` scenes: ours batched in one call; IPOPT one solver
   built once, the scenes solved one after another (its build time is ``ipopt_build_s``);
 - ``iiwa7_reach_plane`` (:func:`iiwa_task`): the shipped iiwa7 with forward kinematics,
-  ``T = 30``, 8 scenes (ours batched).
+  ``T = 30``, 8 scenes, and ``T = 20``, 4 scenes (ours batched; the second is the issue's
+  "4 scenes of a 7-DoF FK task at T = 20": its total time is ``ours_total_s``).
 
 Timing: the fastest of ``repeats`` runs after one warm-up run, for both solvers.
 """
@@ -65,6 +66,7 @@ PROBLEMS: tuple[tuple[str, int, int], ...] = (
     ("arm7", 1000, 1),
     ("arm7", 50, 64),
     ("iiwa7_reach_plane", 30, 8),
+    ("iiwa7_reach_plane", 20, 4),
 )
 """Default ``(problem, T, B)`` rows of :func:`bench_plan_ipopt`."""
 
