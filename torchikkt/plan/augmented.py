@@ -130,8 +130,13 @@ class ALSolver:
             for i, v in enumerate(ev.eq):
                 if i not in prep.const_eq:
                     hess.add_gram(_jac(v), mrow.expand_as(v.values))
-            for v, nu in zip(ev.ineq, nu_g):
-                hess.add_gram(_jac(v), mrow * (nu > 0).to(nu))
+            fused = prep.fused
+            if fused.ineq is not None:  # the stacked affine inequalities: one product
+                act = fused.flat(nu_g, fused.ineq_pos) > 0
+                hess.data.view(act.shape[0], -1).add_(fused.ineq.gram(m_c[:, None] * act.to(m_c)))
+            for i, (v, nu) in enumerate(zip(ev.ineq, nu_g)):
+                if i not in fused.ineq_pos:
+                    hess.add_gram(_jac(v), mrow * (nu > 0).to(nu))
             if opts.second_order:
                 xc = x[cur]
                 for v, nu in zip(ev.eq + ev.ineq, nu_h + nu_g):
@@ -243,6 +248,7 @@ class ALSolver:
             [merge(o, u) for o, u in zip(ev_all.ineq, new.ineq)],
             grad,
             hess,
+            ev_all.fused,
         )
 
     # --- outer loop -------------------------------------------------------------------

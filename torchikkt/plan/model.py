@@ -10,6 +10,7 @@ term (skipping zero weights); other costs by autograd.
 from __future__ import annotations
 
 import dataclasses
+import warnings
 from dataclasses import dataclass
 
 import torch
@@ -31,6 +32,7 @@ class _Eval:
     ineq: list[TermValue]
     grad_f: torch.Tensor | None = None  # (B, T, n)
     hess_f: BlockBandedMatrix | None = None
+    fused: _Fused | None = None  # the stacked affine constraints (same for every evaluation)
 
 
 def _jac(tv: TermValue) -> WindowJacobian:
@@ -89,6 +91,129 @@ class _AffineJacobian:
         self.jac = tv.jacobian.values[:1].to(zero).clone()  # (1, R, m, K, n)
         self.index = tv.jacobian.index
         self.horizon = tv.jacobian.horizon
+
+
+def _csr(rows: torch.Tensor, cols: torch.Tensor, vals: torch.Tensor, shape) -> torch.Tensor:
+    """A sparse CSR matrix from COO triplets (duplicates summed)."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # torch: "sparse CSR support is in beta"
+        coo = torch.sparse_coo_tensor(
+            torch.stack([rows, cols]), vals, shape, check_invariants=True
+        ).coalesce()
+        return coo.to_sparse_csr()
+
+
+class _AffineRows:
+    """Affine terms stacked row by row into constant sparse matrices.
+
+    The rows of the terms (``R m`` each, in order) form one matrix ``A`` over the flat
+    trajectory ``vec(x_{0:T})``, so that the values of all of them are one sparse product
+    ``A vec(x) + a(y)``, ``Aᵀ v`` (over ``x_{1:T}``) is another, and so is the weighted Gram
+    ``Σ_ρ d_ρ a_ρ a_ρᵀ`` of the rows, straight into the lower block band of order ``order``
+    (:class:`~torchikkt.plan.banded.BlockBandedMatrix` layout). This replaces a handful of
+    small tensor operations per term and evaluation by one product for all terms.
+
+    Args:
+        parts: the constant Jacobians of the terms (each with at least one active step).
+        horizon: ``T``.
+        n: state size.
+        order: block order of the band.
+    """
+
+    _CHUNK = 4096  # rows per chunk when building the Gram map (bounds the dense outer products)
+
+    def __init__(self, parts: list[_AffineJacobian], horizon: int, n: int, order: int) -> None:
+        like = parts[0].jac
+        dev, dt = like.device, like.dtype
+        self.horizon, self.n, self.order = horizon, n, order
+        self.slices: list[tuple[int, int, int]] = []  # (start, R, m) per term
+        rows_l, cols_l, vals_l = [], [], []
+        g_pos, g_row, g_val = [], [], []
+        start = 0
+        k1 = order + 1
+        for aff in parts:
+            jac = aff.jac[0]  # (R, m, K, n)
+            r, m, kw = jac.shape[:3]
+            index = aff.index.to(dev)  # (R, K)
+            row = (torch.arange(r * m, device=dev) + start).reshape(r, m)
+            col = index[:, None, :, None] * n + torch.arange(n, device=dev)  # (R, 1, K, n)
+            shape = (r, m, kw, n)
+            rr = row[:, :, None, None].expand(shape).reshape(-1)
+            cc = col.expand(shape).reshape(-1)
+            vv = jac.reshape(-1)
+            nz = vv != 0
+            rows_l.append(rr[nz])
+            cols_l.append(cc[nz])
+            vals_l.append(vv[nz])
+            # Gram map: entry (a, p) x (c, q) of row ρ goes to block (s_a, s_c), s_a ≥ s_c ≥ 1
+            flat = jac.reshape(r * m, kw * n)
+            state = index[:, None, :].expand(r, m, kw).reshape(r * m, kw)
+            state = state[:, :, None].expand(r * m, kw, n).reshape(r * m, kw * n)
+            p_idx = torch.arange(n, device=dev).repeat(kw)  # (K n,)
+            for lo in range(0, r * m, self._CHUNK):
+                hi = min(lo + self._CHUNK, r * m)
+                a = flat[lo:hi]
+                outer = a[:, :, None] * a[:, None, :]  # (C, K n, K n)
+                sa = state[lo:hi, :, None]
+                sc = state[lo:hi, None, :]
+                valid = (sc >= 1) & (sa >= sc) & (outer != 0)
+                if bool((valid & (sa - sc > order)).any()):
+                    raise ShapeError(
+                        f"an affine term spans more than the band order {order}; build the "
+                        "band with order ≥ the largest window order"
+                    )
+                pos = ((sa - 1) * k1 + (sa - sc)) * (n * n) + p_idx[:, None] * n + p_idx
+                rho = torch.arange(lo, hi, device=dev)[:, None, None] + start
+                g_pos.append(pos[valid])
+                g_row.append(rho.expand_as(outer)[valid])
+                g_val.append(outer[valid])
+            self.slices.append((start, r, m))
+            start += r * m
+        self.rows = start
+        rows_t, cols_t, vals_t = torch.cat(rows_l), torch.cat(cols_l), torch.cat(vals_l)
+        self.mat = _csr(rows_t, cols_t, vals_t, (start, (horizon + 1) * n))
+        inner = cols_t >= n  # the columns of x_{1:T}: Jᵀ v leaves x_0 out
+        self.mat_t = _csr(cols_t[inner] - n, rows_t[inner], vals_t[inner], (horizon * n, start))
+        self.band_size = horizon * k1 * n * n
+        self.gram_t = _csr(
+            torch.cat(g_pos), torch.cat(g_row), torch.cat(g_val).to(dt), (self.band_size, start)
+        )
+
+    def values(self, x: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
+        """``A vec(x) + a``: ``(B, rows)`` for ``x (B, T+1, n)`` and offsets ``(B, rows)``."""
+        return torch.sparse.mm(self.mat, x.reshape(x.shape[0], -1).T).T + offset
+
+    def rmatvec(self, v: torch.Tensor) -> torch.Tensor:
+        """``Aᵀ v`` over ``x_{1:T}``: ``(B, T, n)`` for ``v (B, rows)``."""
+        out = torch.sparse.mm(self.mat_t, v.T).T
+        return out.reshape(v.shape[0], self.horizon, self.n)
+
+    def gram(self, d: torch.Tensor) -> torch.Tensor:
+        """``Σ_ρ d_ρ a_ρ a_ρᵀ`` as flat lower block band data ``(B, T (k+1) n n)``."""
+        return torch.sparse.mm(self.gram_t, d.T).T
+
+    def split(self, flat: torch.Tensor) -> list[torch.Tensor]:
+        """The per-term ``(B, R, m)`` views of ``flat (B, rows)``."""
+        b = flat.shape[0]
+        return [flat[:, s : s + r * m].reshape(b, r, m) for s, r, m in self.slices]
+
+
+@dataclass
+class _Fused:
+    """The stacked affine equality and inequality terms of a problem.
+
+    ``eq_pos`` / ``ineq_pos``: the positions of the stacked terms in the problem's lists.
+    """
+
+    eq: _AffineRows | None
+    eq_pos: list[int]
+    ineq: _AffineRows | None
+    ineq_pos: list[int]
+
+    def flat(self, lists: list[torch.Tensor], pos: list[int]) -> torch.Tensor:
+        b = lists[pos[0]].shape[0]
+        parts = [lists[i].reshape(b, -1) for i in pos]
+        return parts[0] if len(parts) == 1 else torch.cat(parts, 1)
 
 
 class _TermCache:
@@ -218,6 +343,7 @@ class _Prepared:
         self.order = min(max(orders), self.horizon - 1)
         with torch.no_grad():
             self._constant_matrices()
+            self._fuse()
 
     def _zeros(self) -> BlockBandedMatrix:
         return BlockBandedMatrix.zeros(
@@ -252,6 +378,38 @@ class _Prepared:
                 aff.jac.new_ones(aff.jac.shape[:3]),
             )
             self.const_eq.add(i)
+
+    def _stack(self, terms: list[Term], pos: list[int]) -> _AffineRows | None:
+        if not pos:
+            return None
+        parts = [self.affine[id(terms[i])] for i in pos]
+        return _AffineRows(parts, self.horizon, self.n, self.order)
+
+    def _fuse(self) -> None:
+        """Stack the affine constraints, and the affine features with constant weights."""
+
+        def stacked(terms: list[Term]) -> list[int]:
+            return [
+                i
+                for i, t in enumerate(terms)
+                if id(t) in self.affine and self.affine[id(t)].jac.shape[1] > 0
+            ]
+
+        eqs, ineqs = self.problem.equalities, self.problem.inequalities
+        eq_pos, ineq_pos = stacked(eqs), stacked(ineqs)
+        self.fused = _Fused(
+            self._stack(eqs, eq_pos), eq_pos, self._stack(ineqs, ineq_pos), ineq_pos
+        )
+        # the affine features of the constant Gauss-Newton matrix: f = Σ_ρ w_ρ r_ρ², r = F x + φ
+        self.feature_pos: list[int] = sorted(self.const_features)
+        self.feature_rows: _AffineRows | None = None
+        self.feature_row_weights: torch.Tensor | None = None
+        if self.feature_pos:
+            self.feature_rows = self._stack(self.feature_terms, self.feature_pos)
+            m_of = [self.affine[id(self.feature_terms[i])].jac.shape[2] for i in self.feature_pos]
+            self.feature_row_weights = torch.cat(
+                [self.weights[i].repeat_interleave(m) for i, m in zip(self.feature_pos, m_of)]
+            )
 
     def _affine_terms(self) -> list[Term]:
         terms = self.problem.equalities + self.problem.inequalities
@@ -316,6 +474,19 @@ class _Model:
                 self.weights = prepared.weights
                 self.curvature_floor = prepared.curvature_floor
                 self.features = [_TermCache(t, x, y, aff.get(id(t))) for t in self.feature_terms]
+            fused = prepared.fused
+            b_all = y.shape[0]
+
+            def offsets(caches: list[_TermCache], pos: list[int]) -> torch.Tensor | None:
+                if not pos:
+                    return None
+                return torch.cat([caches[i].offset.reshape(b_all, -1) for i in pos], 1)
+
+            self.eq_offset = offsets(self.eq, fused.eq_pos)
+            self.ineq_offset = offsets(self.ineq, fused.ineq_pos)
+            self.feature_offset = (
+                offsets(self.features, prepared.feature_pos) if self.squared else None
+            )
         self.curvature_features = self.squared
 
     def all_scenes(self) -> torch.Tensor:
@@ -341,10 +512,12 @@ class _Model:
         """``f(x, y)`` of the given scenes ``(B,)``."""
         with torch.no_grad():
             if self.squared:
-                f = x.new_zeros(x.shape[0])
-                for fc, w in zip(self.features, self.weights):
-                    vals = fc.evaluate(x, scenes, jacobian=False).values
-                    f = f + (vals.pow(2).sum(-1) * w).sum(-1)
+                f = self._fused_features(x, scenes)[0]
+                skip = self.prepared.const_features
+                for i, (fc, w) in enumerate(zip(self.features, self.weights)):
+                    if i not in skip:
+                        vals = fc.evaluate(x, scenes, jacobian=False).values
+                        f = f + (vals.pow(2).sum(-1) * w).sum(-1)
                 return f
             return self.cost(x, self.y[scenes]).detach().to(x.dtype)
 
@@ -352,24 +525,62 @@ class _Model:
         self, x: torch.Tensor, scenes: torch.Tensor, *, derivatives: bool, curvature: bool = False
     ) -> _Eval:
         """Cost, constraints and (optionally) cost gradient, GN/exact Hessian and Jacobians."""
+        fused = self.prepared.fused
         with torch.no_grad():
-            eq = [c.evaluate(x, scenes, derivatives) for c in self.eq]
-            ineq = [c.evaluate(x, scenes, derivatives) for c in self.ineq]
+            eq = self._constraints(
+                x, scenes, derivatives, self.eq, fused.eq, fused.eq_pos, self.eq_offset
+            )
+            ineq = self._constraints(
+                x, scenes, derivatives, self.ineq, fused.ineq, fused.ineq_pos, self.ineq_offset
+            )
         if not derivatives:
-            return _Eval(self.objective(x, scenes), eq, ineq)
+            return _Eval(self.objective(x, scenes), eq, ineq, fused=fused)
         if self.residual:
             f, grad, hess = self._residual_parts(x, scenes, curvature)
         else:
             f, grad, hess = self._general_parts(x, self.y[scenes])
-        return _Eval(f, eq, ineq, grad, hess)
+        return _Eval(f, eq, ineq, grad, hess, fused)
 
-    def _residual_blocks(self, x, scenes):
+    @staticmethod
+    def _constraints(x, scenes, jacobian, caches, block, pos, offset) -> list[TermValue]:
+        """The terms' values: the stacked affine ones in one product, the others one by one."""
+        out: list[TermValue | None] = [None] * len(caches)
+        if block is not None:
+            b = x.shape[0]
+            views = block.split(block.values(x, offset[scenes]))
+            for i, values in zip(pos, views):
+                c = caches[i]
+                jac = None
+                if jacobian:
+                    jac = WindowJacobian(c.jac.expand(b, *c.jac.shape[1:]), c.index, c.horizon)
+                out[i] = TermValue(c.term, c.steps, values, jac)
+        return [c.evaluate(x, scenes, jacobian) if v is None else v for c, v in zip(caches, out)]
+
+    def _fused_features(
+        self, x: torch.Tensor, scenes: torch.Tensor, gradient: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``f`` (and ``∇f``) of the stacked affine features with constant weights."""
+        rows, w = self.prepared.feature_rows, self.prepared.feature_row_weights
+        if rows is None or w is None or self.feature_offset is None:
+            zero = x.new_zeros(x.shape[0])
+            return zero, (x.new_zeros(x.shape[0], self.horizon, self.n) if gradient else None)
+        r = rows.values(x, self.feature_offset[scenes])
+        wr = w * r
+        f = (wr * r).sum(1)
+        return f, (rows.rmatvec(2.0 * wr) if gradient else None)
+
+    def _residual_blocks(self, x, scenes) -> list[tuple[int, Residual]]:
+        """The residual blocks (with their feature index) not in the stacked affine features."""
         if not self.squared:
-            return self.cost.residuals(x, self.y[scenes])
+            given = self.cost.residuals(x, self.y[scenes])
+            assert given is not None  # self.residual: the cost has residuals
+            return list(enumerate(given))
         out = []
-        for fc, w in zip(self.features, self.weights):
-            tv = fc.evaluate(x, scenes, jacobian=True)
-            out.append(Residual(tv.values, tv.jacobian, w))
+        skip = self.prepared.const_features
+        for i, (fc, w) in enumerate(zip(self.features, self.weights)):
+            if i not in skip:
+                tv = fc.evaluate(x, scenes, jacobian=True)
+                out.append((i, Residual(tv.values, _jac(tv), w)))
         return out
 
     def _zeros_band(self, x: torch.Tensor) -> BlockBandedMatrix:
@@ -381,21 +592,24 @@ class _Model:
         with torch.no_grad():
             blocks = self._residual_blocks(x, scenes)
             b = x.shape[0]
-            f = x.new_zeros(b)
-            grad = x.new_zeros(b, self.horizon, self.n)
+            if self.squared:
+                f, grad_fused = self._fused_features(x, scenes, gradient=True)
+                assert grad_fused is not None  # gradient=True
+                grad = grad_fused
+            else:
+                f = x.new_zeros(b)
+                grad = x.new_zeros(b, self.horizon, self.n)
             const = self.prepared.const_hess if self.squared else None
             if const is None:
                 hess = self._zeros_band(x)
             else:
                 hess = BlockBandedMatrix(const.data.expand(b, *const.data.shape[1:]).clone())
-            skip = self.prepared.const_features if self.squared else set()
-            for i, blk in enumerate(blocks):
+            for i, blk in blocks:  # the stacked affine features are in the constant matrix
                 w = blk.weights.to(x)
                 w = w.expand(b, -1) if w.ndim == 1 else w
                 f = f + (blk.values.pow(2).sum(-1) * w).sum(-1)
                 grad = grad + blk.jacobian.rmatvec(2.0 * w[..., None] * blk.values)
-                if i not in skip:  # affine features are in the constant matrix already
-                    hess.add_gram(blk.jacobian, 2.0 * w)
+                hess.add_gram(blk.jacobian, 2.0 * w)
                 if curvature and self.curvature_features:
                     term = self.feature_terms[i]
                     keep = (w.abs() > self.curvature_floor).any(0)  # (R,)
@@ -490,12 +704,22 @@ def _al_multipliers(ev: _Eval, lam_h, lam_g, mu):
 
 
 def _lagrangian_gradient(ev: _Eval, nu_h, nu_g) -> torch.Tensor:
+    """``∇f + J_hᵀ ν_h + J_gᵀ ν_g`` (the stacked affine terms in one product each)."""
     assert ev.grad_f is not None  # an evaluation with derivatives
-    grad = ev.grad_f.clone()
-    for v, nu in zip(ev.eq + ev.ineq, list(nu_h) + list(nu_g)):
-        if v.values.shape[1] > 0:
+    grad = ev.grad_f
+    done: set[int] = set()
+    fused = ev.fused
+    if fused is not None:
+        if fused.eq is not None:
+            grad = grad + fused.eq.rmatvec(fused.flat(list(nu_h), fused.eq_pos))
+            done.update(fused.eq_pos)
+        if fused.ineq is not None:
+            grad = grad + fused.ineq.rmatvec(fused.flat(list(nu_g), fused.ineq_pos))
+            done.update(len(ev.eq) + i for i in fused.ineq_pos)
+    for j, (v, nu) in enumerate(zip(ev.eq + ev.ineq, list(nu_h) + list(nu_g))):
+        if j not in done and v.values.shape[1] > 0:
             grad = grad + _jac(v).rmatvec(nu)
-    return grad
+    return grad.clone() if grad is ev.grad_f else grad
 
 
 def _select(items, idx):
@@ -520,4 +744,5 @@ def _sub_eval(ev: _Eval, idx) -> _Eval:
         [sub_tv(v) for v in ev.ineq],
         None if ev.grad_f is None else ev.grad_f[idx],
         None if ev.hess_f is None else ev.hess_f.select(idx),
+        ev.fused,
     )

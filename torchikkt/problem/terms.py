@@ -265,6 +265,29 @@ def _as_index(indices: Sequence[int] | None) -> list[int] | None:
     return None if indices is None else [int(i) for i in indices]
 
 
+def _affine_windows(
+    term: Term, owner: type[Term], xw: torch.Tensor, values: torch.Tensor, coef: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """Values and constant Jacobian of an affine term on ``N`` windows (its analytic form).
+
+    ``None`` when ``term``'s class changed :meth:`Term.window` below ``owner`` (its window is
+    then no longer the one ``coef`` describes, and ``torch.func`` takes over).
+
+    Args:
+        term: the term.
+        owner: the class whose :meth:`~Term.window` ``values`` and ``coef`` describe.
+        xw: ``(N, k+1, n)`` windows.
+        values: ``(N, m)`` the term on them, computed batched by the caller.
+        coef: ``(m, k+1, n)`` the constant Jacobian.
+
+    Returns:
+        ``values (N, m)`` and ``jacobian (N, m, k+1, n)``.
+    """
+    if type(term).window is not owner.window:
+        return None
+    return values, coef.to(xw).expand(xw.shape[0], *coef.shape).clone()
+
+
 class _Selecting(Term):
     """A term on selected state coordinates (all of them when ``indices`` is None)."""
 
@@ -288,6 +311,21 @@ class _Selecting(Term):
     def _select(self, v: torch.Tensor) -> torch.Tensor:
         return v if self.indices is None else v[..., self.indices]
 
+    def _selection(self, n: int, like: torch.Tensor) -> torch.Tensor:
+        """``(m, n)`` the rows of the identity that :meth:`_select` picks."""
+        return self._select(torch.eye(n, dtype=like.dtype, device=like.device)).T.contiguous()
+
+    def _difference(self, xw: torch.Tensor, owner: type[Term], stencil: Sequence[float]):
+        """:func:`_affine_windows` of ``window`` = ``Σ_j stencil[j] · select(x̃_j)``.
+
+        ``stencil`` weighs the window's states oldest first; the values come from ``window``
+        itself, batched over the windows (``vmap`` is not needed for these tensor ops).
+        """
+        sel = self._selection(xw.shape[2], xw)
+        coef = torch.stack([c * sel for c in stencil], dim=1)  # (m, k+1, n)
+        values = owner.window(self, xw.transpose(0, 1), xw, xw)  # y, t: unused here
+        return _affine_windows(self, owner, xw, values, coef)
+
 
 class Velocity(_Selecting):
     """Configuration-space velocity ``x_t - x_{t-1}`` (order 1)."""
@@ -299,6 +337,9 @@ class Velocity(_Selecting):
 
     def window(self, xw, y, t):
         return self._select(xw[1] - xw[0])
+
+    def value_and_jacobian(self, xw, y, t):
+        return self._difference(xw, Velocity, (-1.0, 1.0))
 
 
 class StartFromRestWarning(UserWarning):
@@ -369,6 +410,9 @@ class Acceleration(_Selecting):
     def window(self, xw, y, t):
         return self._select(xw[2] - 2.0 * xw[1] + xw[0])
 
+    def value_and_jacobian(self, xw, y, t):
+        return self._difference(xw, Acceleration, (1.0, -2.0, 1.0))
+
 
 class StateTarget(_Selecting):
     """State coordinates relative to a target: ``scale * (x_t[indices] - target)``.
@@ -416,6 +460,16 @@ class StateTarget(_Selecting):
         else:
             goal = self.target.to(xw)
         return self.scale * (self._select(xw[0]) - goal)
+
+    def value_and_jacobian(self, xw, y, t):
+        if self.y_slice is not None:
+            goal = y[:, self.y_slice[0] : self.y_slice[1]]
+        else:
+            assert self.target is not None  # __init__ sets exactly one of y_slice / target
+            goal = self.target.to(xw).expand(xw.shape[0], -1)
+        coef = self.scale * self._selection(xw.shape[2], xw)[:, None, :]  # (m, 1, n)
+        values = self.scale * (self._select(xw[:, 0]) - goal)
+        return _affine_windows(self, StateTarget, xw, values, coef)
 
     def output_dim(self, n: int) -> int:
         m = super().output_dim(n)
@@ -478,6 +532,12 @@ class Linear(Term):
 
     def window(self, xw, y, t):
         return self.C.to(xw) @ xw.reshape(-1) + self.c.to(xw)
+
+    def value_and_jacobian(self, xw, y, t):
+        k1, n = xw.shape[1], xw.shape[2]
+        coef = self.C.to(xw)
+        values = xw.reshape(xw.shape[0], k1 * n) @ coef.T + self.c.to(xw)
+        return _affine_windows(self, Linear, xw, values, coef.reshape(-1, k1, n))
 
 
 class Function(Term):
@@ -565,6 +625,12 @@ class Scaled(Term):
 
     def window(self, xw, y, t):
         return self.factor * self.term.window(xw, y, t)
+
+    def value_and_jacobian(self, xw, y, t):
+        if type(self).window is not Scaled.window:
+            return None
+        got = self.term.value_and_jacobian(xw, y, t)
+        return None if got is None else (self.factor * got[0], self.factor * got[1])
 
     def learnable_parameters(self) -> list[torch.Tensor]:
         return self.term.learnable_parameters()
