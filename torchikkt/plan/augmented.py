@@ -59,6 +59,67 @@ class _State:
         self.stationarity = like + math.inf
 
 
+class _Subset:
+    """Some of the scenes of a batch: their indices, or all of them (then nothing is indexed).
+
+    Nested subsets (:meth:`sub`) keep the indices into the outermost batch.
+    """
+
+    __slots__ = ("all", "idx", "size")
+
+    def __init__(self, idx: torch.Tensor | None, size: int) -> None:
+        self.idx = idx
+        self.all = idx is None
+        self.size = size
+
+    @classmethod
+    def of(cls, mask: torch.Tensor) -> _Subset:
+        """The scenes where ``mask (B,)`` holds."""
+        if bool(mask.all()):
+            return cls(None, mask.numel())
+        idx = torch.nonzero(mask).flatten()
+        return cls(idx, idx.numel())
+
+    @property
+    def empty(self) -> bool:
+        return self.size == 0
+
+    def index_all(self) -> torch.Tensor:
+        assert self.idx is not None
+        return self.idx
+
+    def take(self, t: torch.Tensor) -> torch.Tensor:
+        """``t`` of these scenes (``t`` itself, not a copy, when they are all)."""
+        return t if self.idx is None else t[self.idx]
+
+    def take_all(self, items: list[torch.Tensor]) -> list[torch.Tensor]:
+        return items if self.idx is None else _select(items, self.idx)
+
+    def eval(self, ev: _Eval) -> _Eval:
+        return ev if self.idx is None else _sub_eval(ev, self.idx)
+
+    def index(self, mask: torch.Tensor) -> torch.Tensor:
+        """Outer indices of the scenes of this subset where ``mask`` (over the subset) holds."""
+        inner = torch.nonzero(mask).flatten()
+        return inner if self.idx is None else self.idx[inner]
+
+    def sub(self, keep: torch.Tensor) -> _Subset:
+        """The subset of these scenes at positions ``keep``."""
+        return _Subset(keep if self.idx is None else self.idx[keep], keep.numel())
+
+    def put(self, dst: torch.Tensor, src: torch.Tensor) -> None:
+        if self.idx is None:
+            dst.copy_(src)
+        else:
+            dst[self.idx] = src
+
+    def add(self, dst: torch.Tensor, value) -> None:
+        if self.idx is None:
+            dst += value
+        else:
+            dst[self.idx] += value
+
+
 class ALSolver:
     """The augmented-Lagrangian iterations of one planning call.
 
@@ -82,6 +143,9 @@ class ALSolver:
     def inner(self, st: _State, scenes: torch.Tensor) -> _Eval:
         """Minimize the AL function for the given scenes (indices), in place on ``st``.
 
+        Per-scene quantities are indexed only where some scenes stopped (:class:`_Subset`): in
+        the common case that all of them go on, a step is a few dozen tensor operations.
+
         Returns:
             The evaluation (with derivatives) at the final iterates of ``scenes``.
         """
@@ -95,36 +159,36 @@ class ALSolver:
         stuck = torch.zeros(b, dtype=torch.bool, device=x.device)
         ev_all = model.evaluate(x, scenes, derivatives=True, curvature=opts.second_order)
         merit = _al_merit(ev_all, lam_h, lam_g, mu)
-        g0 = torch.zeros_like(merit)
-        first = True
+        g0: torch.Tensor | None = None
+        # derivatives cost no more than values (every term affine, constant Hessian): the line
+        # search evaluates them at its trial points, and an accepted one needs no re-evaluation
+        cheap = model.affine
+        prep = model.prepared
         for _ in range(opts.max_inner):
-            cur = torch.nonzero(running).flatten()
-            if cur.numel() == 0:
+            cur = _Subset.of(running)
+            if cur.empty:
                 break
-            ev = _sub_eval(ev_all, cur) if cur.numel() < b else ev_all
-            lh, lg, m_c = _select(lam_h, cur), _select(lam_g, cur), mu[cur]
+            ev = cur.eval(ev_all)
+            lh, lg, m_c = cur.take_all(lam_h), cur.take_all(lam_g), cur.take(mu)
             nu_h, nu_g = _al_multipliers(ev, lh, lg, m_c)
             grad = _lagrangian_gradient(ev, nu_h, nu_g)
             gnorm = grad.abs().flatten(1).amax(1)
-            budget = iters[cur] < opts.max_iterations
-            if first:
-                g0[cur] = gnorm
-                first = False
-            target = torch.maximum(omega[cur], opts.inner_rtol * g0[cur])
-            go = (gnorm > target) & budget
-            running[cur[~go]] = False
-            if not bool(go.any()):
-                break
-            keep = torch.nonzero(go).flatten()
-            if keep.numel() < go.numel():
-                cur, grad = cur[keep], grad[keep]
-                ev = _sub_eval(ev, keep)
-            lh, lg, m_c = _select(lh, keep), _select(lg, keep), m_c[keep]
-            nu_h, nu_g = _select(nu_h, keep), _select(nu_g, keep)
+            if g0 is None:  # the first step: every scene runs
+                g0 = gnorm.clone()
+            target = torch.maximum(cur.take(omega), opts.inner_rtol * cur.take(g0))
+            go = (gnorm > target) & (cur.take(iters) < opts.max_iterations)
+            if not bool(go.all()):
+                running[cur.index(~go)] = False
+                if not bool(go.any()):
+                    break
+                keep = torch.nonzero(go).flatten()
+                cur = cur.sub(keep)
+                grad, ev = grad[keep], _sub_eval(ev, keep)
+                lh, lg, m_c = _select(lh, keep), _select(lg, keep), m_c[keep]
+                nu_h, nu_g = _select(nu_h, keep), _select(nu_g, keep)
             assert ev.hess_f is not None  # an evaluation with derivatives
             hess = ev.hess_f.clone()
             mrow = m_c[:, None, None]
-            prep = model.prepared
             if prep.eq_gram is not None:  # μ Σ J_hᵀ J_h of the affine equalities, constant
                 hess.data += m_c[:, None, None, None, None] * prep.eq_gram.data
             for i, v in enumerate(ev.eq):
@@ -138,82 +202,117 @@ class ALSolver:
                 if i not in fused.ineq_pos:
                     hess.add_gram(_jac(v), mrow * (nu > 0).to(nu))
             if opts.second_order:
-                xc = x[cur]
+                xc = cur.take(x)
                 for v, nu in zip(ev.eq + ev.ineq, nu_h + nu_g):
                     if v.values.shape[1] > 0 and not _is_linear_term(v.term):
-                        h, index = _window_hessian(v.term, xc, self.y[scenes[cur]], nu)
+                        h, index = _window_hessian(v.term, xc, self.y[cur.take(scenes)], nu)
                         hess.add_window_blocks(h, index)
-            scale = hess.diagonal().abs().mean(1).clamp(min=1e-300)
-            step = torch.zeros_like(grad)
-            solved = torch.zeros(cur.numel(), dtype=torch.bool, device=x.device)
-            for _attempt in range(30):
-                pending = torch.nonzero(~solved).flatten()
-                if pending.numel() == 0:
-                    break
-                trial = hess.select(pending)  # advanced indexing: already a copy
-                trial.add_diagonal(damping[cur[pending]] * scale[pending])
-                z, ok = self.backend.solve(trial, -grad[pending])
-                step[pending[ok]] = z[ok]
-                solved[pending[ok]] = True
-                bad = pending[~ok]
-                damping[cur[bad]] *= opts.damping_increase
-                too_big = damping[cur] > opts.damping_max
-                if bool((too_big & ~solved).any()):
-                    break
+            step, solved, dmp = self._damped_step(hess, grad, cur.take(damping).clone())
             # line search on the AL merit
             dd = (grad * step).flatten(1).sum(1)
-            m0 = merit[cur]
+            m0 = cur.take(merit)
             tiny = (-dd <= 1e-15 * (1.0 + m0.abs())) & solved
             alpha = torch.ones_like(m0)
             accepted = torch.zeros_like(solved)
             new_merit = m0.clone()
             search = solved & (dd < 0) & ~tiny
-            for _ls in range(opts.max_backtracks):
-                idx = torch.nonzero(search & ~accepted).flatten()
-                if idx.numel() == 0:
+            xs = cur.take(x)
+            trial_ev: _Eval | None = None  # an evaluation at the accepted points of all scenes
+            for ls_round in range(opts.max_backtracks):
+                ls = _Subset.of(search & ~accepted)
+                if ls.empty:
                     break
-                xt = x[cur[idx]].clone()
-                xt[:, 1:] += alpha[idx, None, None] * step[idx]
-                evt = model.evaluate(xt, scenes[cur[idx]], derivatives=False)
-                mt = _al_merit(evt, _select(lh, idx), _select(lg, idx), m_c[idx])
-                slack = 1e-13 * (1.0 + m0[idx].abs())
-                good = torch.isfinite(mt) & (
-                    mt <= m0[idx] + opts.armijo * alpha[idx] * dd[idx] + slack
+                xt = ls.take(xs).clone()
+                xt[:, 1:] += ls.take(alpha)[:, None, None] * ls.take(step)
+                evt = model.evaluate(
+                    xt,
+                    cur.take(scenes) if ls.all else cur.take(scenes)[ls.index_all()],
+                    derivatives=cheap,
+                    curvature=opts.second_order,
                 )
-                accepted[idx[good]] = True
-                new_merit[idx[good]] = mt[good]
-                alpha[idx[~good]] *= opts.backtrack
+                mt = _al_merit(evt, ls.take_all(lh), ls.take_all(lg), ls.take(m_c))
+                m0l, al = ls.take(m0), ls.take(alpha)
+                slack = 1e-13 * (1.0 + m0l.abs())
+                good = torch.isfinite(mt) & (mt <= m0l + opts.armijo * al * ls.take(dd) + slack)
+                if ls_round == 0 and ls.all and cur.all and cheap and bool(good.all()):
+                    trial_ev = evt
+                    accepted[:] = True
+                    new_merit = mt
+                    break
+                gi = ls.index(good)
+                accepted[gi] = True
+                new_merit[gi] = mt[good]
+                alpha[ls.index(~good)] *= opts.backtrack
             # apply
+            if trial_ev is not None:  # every scene took its full step
+                x[:, 1:] += step  # the same arithmetic as the trial point
+                merit = new_merit.clone()
+                dmp = (dmp * opts.damping_decrease).clamp(min=opts.damping_min)
+                cur.put(damping, dmp.clamp(max=opts.damping_max))
+                cur.add(iters, 1)
+                ev_all = trial_ev
+                continue
             acc = torch.nonzero(accepted).flatten()
             if acc.numel() > 0:
-                xa = x[cur[acc]].clone()
+                ca = cur.index(accepted)
+                xa = x[ca].clone()
                 xa[:, 1:] += alpha[acc, None, None] * step[acc]
-                x[cur[acc]] = xa
-                merit[cur[acc]] = new_merit[acc]
+                x[ca] = xa
+                merit[ca] = new_merit[acc]
                 full = alpha[acc] == 1.0
-                dmp = damping[cur[acc]]
                 short = alpha[acc] < 0.1
-                damping[cur[acc]] = torch.where(
+                da = dmp[acc]
+                dmp[acc] = torch.where(
                     full,
-                    (dmp * opts.damping_decrease).clamp(min=opts.damping_min),
-                    torch.where(short, dmp * opts.damping_increase, dmp),
+                    (da * opts.damping_decrease).clamp(min=opts.damping_min),
+                    torch.where(short, da * opts.damping_increase, da),
                 )
-            failed = torch.nonzero(~accepted & ~tiny).flatten()
-            damping[cur[failed]] *= opts.damping_increase
-            iters[cur] += 1
+            failed = ~accepted & ~tiny
+            dmp = torch.where(failed, dmp * opts.damping_increase, dmp)
+            cur.add(iters, 1)
             # scenes that cannot progress any more stop their inner loop
-            done_now = tiny | (damping[cur] > opts.damping_max)
-            stuck[cur[done_now]] = True
-            running[cur[done_now]] = False
-            damping.clamp_(max=opts.damping_max)
+            done_now = tiny | (dmp > opts.damping_max)
+            di = cur.index(done_now)
+            stuck[di] = True
+            running[di] = False
+            cur.put(damping, dmp.clamp(max=opts.damping_max))
             if acc.numel() > 0:
                 # re-evaluate only where x changed; other scenes keep their evaluation
-                ev_all = self._refresh(ev_all, x, scenes, cur[acc])
+                ev_all = self._refresh(ev_all, x, scenes, cur.index(accepted))
         st.x[scenes] = x
         st.damping[scenes] = damping
         st.iterations[scenes] = iters
         st.inner_stuck[scenes] = stuck
         return ev_all
+
+    def _damped_step(self, hess, grad, damping):
+        """Solve ``(H + δ s I) z = -∇`` per scene, raising ``δ`` where ``H + δ s I`` is not
+        positive definite (at most 30 tries, or until ``δ`` passes ``damping_max``).
+
+        Returns:
+            ``step``, ``solved (B,)`` and the (raised) dampings.
+        """
+        opts = self.opts
+        scale = hess.diagonal().abs().mean(1).clamp(min=1e-300)
+        trial = hess.clone()
+        trial.add_diagonal(damping * scale)
+        step, solved = self.backend.solve(trial, -grad)
+        if bool(solved.all()):
+            return step, solved, damping
+        step = torch.where(solved[:, None, None], step, torch.zeros_like(step))
+        for _attempt in range(29):
+            damping = torch.where(solved, damping, damping * opts.damping_increase)
+            if bool(((damping > opts.damping_max) & ~solved).any()):
+                break
+            pending = torch.nonzero(~solved).flatten()
+            trial = hess.select(pending)  # advanced indexing: already a copy
+            trial.add_diagonal(damping[pending] * scale[pending])
+            z, ok = self.backend.solve(trial, -grad[pending])
+            step[pending[ok]] = z[ok]
+            solved[pending[ok]] = True
+            if bool(solved.all()):
+                break
+        return step, solved, damping
 
     def _refresh(self, ev_all: _Eval, x, scenes, changed) -> _Eval:
         if changed.numel() == x.shape[0]:

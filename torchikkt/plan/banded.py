@@ -57,16 +57,23 @@ def window_gram(jac: WindowJacobian, diag: torch.Tensor) -> torch.Tensor:
         J[b,r,i,c,q]``.
     """
     vals = jac.values
-    b, r, m = vals.shape[:3]
+    b, r, m, k1, n = vals.shape
     if diag.ndim == 1:
         diag = diag[None, :, None]
     elif diag.ndim == 2:
         diag = diag[:, :, None]
     diag = diag.to(vals).expand(b, r, m)
     if b > 1 and vals.stride(0) == 0:  # one Jacobian shared by the batch (affine terms)
-        shared = vals[0]
-        return torch.einsum("rmap,brm,rmcq->brapcq", shared, diag, shared)
-    return torch.einsum("brmap,brm,brmcq->brapcq", vals, diag, vals)
+        rows = vals[0].reshape(r, m, k1 * n)  # broadcast over the batch below
+    else:
+        rows = vals.reshape(b, r, m, k1 * n)
+    # a batched (K n × m) @ (m × K n) product per window (much faster than a 3-operand einsum)
+    out = (diag[..., None] * rows).transpose(-1, -2) @ rows
+    return out.reshape(b, r, k1, n, k1, n)
+
+
+_SCATTER_PLANS: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
+_SCATTER_PLANS_MAX = 256
 
 
 @lru_cache(maxsize=64)
@@ -178,6 +185,40 @@ class BlockBandedMatrix:
 
     # --- accumulation -------------------------------------------------------------------
 
+    def _scatter_plan(self, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Where the window blocks of ``index`` go in the flat band: ``(sel, pos)``.
+
+        Cached by the index's contents (small integer tensors, and the same few per problem).
+        """
+        key = (
+            index.shape,
+            index.cpu().numpy().tobytes(),
+            self.horizon,
+            self.order,
+            str(self.data.device),
+        )
+        got = _SCATTER_PLANS.get(key)
+        if got is not None:
+            return got
+        index = index.to(self.data.device)
+        r, k1 = index.shape
+        ia = index[:, :, None].expand(r, k1, k1)
+        ic = index[:, None, :].expand(r, k1, k1)
+        dist = ia - ic
+        keep = (ic >= 1) & (dist >= 0)
+        if bool((dist[keep] > self.order).any()):
+            raise ShapeError(
+                f"a window spans {int(dist[keep].max())} blocks but the band has order "
+                f"{self.order}; build the matrix with order ≥ the largest window order"
+            )
+        pos = (ia - 1) * (self.order + 1) + dist  # (R, K, K)
+        sel = torch.nonzero(keep.reshape(-1)).flatten()
+        got = (sel, pos.reshape(-1)[sel])
+        if len(_SCATTER_PLANS) >= _SCATTER_PLANS_MAX:
+            _SCATTER_PLANS.pop(next(iter(_SCATTER_PLANS)))
+        _SCATTER_PLANS[key] = got
+        return got
+
     def add_window_blocks(self, blocks: torch.Tensor, index: torch.Tensor) -> BlockBandedMatrix:
         """Add per-window symmetric blocks in place.
 
@@ -194,21 +235,10 @@ class BlockBandedMatrix:
             return self
         if n != self.n:
             raise ShapeError(f"window blocks have n={n}, the matrix has n={self.n}")
-        index = index.to(self.data.device)
-        ia = index[:, :, None].expand(r, k1, k1)
-        ic = index[:, None, :].expand(r, k1, k1)
-        dist = ia - ic
-        keep = (ic >= 1) & (dist >= 0)
-        if bool((dist[keep] > self.order).any()):
-            raise ShapeError(
-                f"a window spans {int(dist[keep].max())} blocks but the band has order "
-                f"{self.order}; build the matrix with order ≥ the largest window order"
-            )
-        pos = (ia - 1) * (self.order + 1) + dist  # (R, K, K)
-        sel = torch.nonzero(keep.reshape(-1)).flatten()
+        sel, pos = self._scatter_plan(index)
         vals = blocks.permute(0, 1, 2, 4, 3, 5).reshape(b, r * k1 * k1, n, n)[:, sel]
         flat = self.data.view(b, self.horizon * (self.order + 1), n, n)
-        flat.index_add_(1, pos.reshape(-1)[sel], vals.to(self.data.dtype))
+        flat.index_add_(1, pos, vals.to(self.data.dtype))
         return self
 
     def add_gram(self, jac: WindowJacobian, diag: torch.Tensor) -> BlockBandedMatrix:

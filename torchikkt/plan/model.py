@@ -488,6 +488,12 @@ class _Model:
                 offsets(self.features, prepared.feature_pos) if self.squared else None
             )
         self.curvature_features = self.squared
+        # every term affine (a quadratic cost, affine constraints): derivatives are as cheap as
+        # values, the Hessian of the cost is constant
+        self.affine = self.squared and all(
+            _is_linear_term(t)
+            for t in list(self.feature_terms) + problem.equalities + problem.inequalities
+        )
 
     def all_scenes(self) -> torch.Tensor:
         return torch.arange(self.y.shape[0], device=self.y.device)

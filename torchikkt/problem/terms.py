@@ -632,5 +632,11 @@ class Scaled(Term):
         got = self.term.value_and_jacobian(xw, y, t)
         return None if got is None else (self.factor * got[0], self.factor * got[1])
 
+    def window_hessian(self, xw, y, t, weights):
+        if type(self).window is not Scaled.window:
+            return super().window_hessian(xw, y, t, weights)
+        # Σ w ∇²(s φ) = Σ (s w) ∇²φ: the wrapped term's own (possibly analytic) Hessian
+        return self.term.window_hessian(xw, y, t, self.factor * weights)
+
     def learnable_parameters(self) -> list[torch.Tensor]:
         return self.term.learnable_parameters()

@@ -13,7 +13,9 @@ __all__ = ["ScipyBackend"]
 
 
 class ScipyBackend(LinearSolver):
-    """Banded Cholesky by :func:`scipy.linalg.cholesky_banded`, a loop over the batch.
+    """Banded Cholesky by LAPACK's ``?pbsv`` (through :mod:`scipy.linalg.lapack`; the routine
+    behind :func:`scipy.linalg.cholesky_banded` and :func:`scipy.linalg.cho_solve_banded`), a
+    loop over the batch.
 
     On CPU 10-100x faster than the torch block loop for the batch sizes of single plans
     (``bench_banded_solve``); tensors on a GPU are copied to the host.
@@ -28,14 +30,14 @@ class ScipyBackend(LinearSolver):
         rr = rhs.detach().cpu().numpy().reshape(matrix.batch, -1)
         out = np.zeros_like(rr)
         ok = np.zeros(matrix.batch, dtype=bool)
+        # LAPACK's ?pbsv directly (factor and solve in one call; what cholesky_banded and
+        # cho_solve_banded do in two, without their Python-side checks: a tenth of a small
+        # solve's time)
+        (pbsv,) = scipy.linalg.get_lapack_funcs(("pbsv",), (ab,))
         for b in range(matrix.batch):
-            try:
-                cb = scipy.linalg.cholesky_banded(ab[b], lower=True, check_finite=False)
-            except np.linalg.LinAlgError:
-                continue
-            z = scipy.linalg.cho_solve_banded((cb, True), rr[b], check_finite=False)
-            if np.all(np.isfinite(z)):
-                out[b] = z
+            _, z, info = pbsv(ab[b], rr[b][:, None], lower=1)
+            if info == 0 and np.all(np.isfinite(z)):
+                out[b] = z[:, 0]
                 ok[b] = True
         z = torch.as_tensor(out, dtype=rhs.dtype, device=rhs.device).reshape(rhs.shape)
         return z, torch.as_tensor(ok, device=rhs.device)
