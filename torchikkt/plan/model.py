@@ -344,6 +344,7 @@ class _Prepared:
         with torch.no_grad():
             self._constant_matrices()
             self._fuse()
+        self.penalty_ratio: torch.Tensor | None = None  # see _Model.penalty_scale
 
     def _zeros(self) -> BlockBandedMatrix:
         return BlockBandedMatrix.zeros(
@@ -499,8 +500,20 @@ class _Model:
         return torch.arange(self.y.shape[0], device=self.y.device)
 
     def penalty_scale(self, x: torch.Tensor) -> torch.Tensor:
-        """Mean cost curvature over mean squared constraint-gradient norm, per scene ``(B,)``."""
-        ev = self.evaluate(x, self.all_scenes(), derivatives=True)
+        """Mean cost curvature over mean squared constraint-gradient norm, per scene ``(B,)``.
+
+        Where both are constants (every term affine, the cost's Gauss-Newton matrix the
+        prepared constant one) the ratio is computed once per preparation.
+        """
+        prep = self.prepared
+        if self.affine and len(prep.const_features) == len(self.feature_terms):
+            if prep.penalty_ratio is None:
+                prep.penalty_ratio = self._penalty_scale(x[:1])
+            return prep.penalty_ratio.expand(x.shape[0]).clone()
+        return self._penalty_scale(x)
+
+    def _penalty_scale(self, x: torch.Tensor) -> torch.Tensor:
+        ev = self.evaluate(x, torch.arange(x.shape[0], device=x.device), derivatives=True)
         assert ev.hess_f is not None  # derivatives=True
         s_f = ev.hess_f.diagonal().abs().mean(1)
         rows = [

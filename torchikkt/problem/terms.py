@@ -627,16 +627,14 @@ class Scaled(Term):
         return self.factor * self.term.window(xw, y, t)
 
     def value_and_jacobian(self, xw, y, t):
-        if type(self).window is not Scaled.window:
+        # affine wrapped terms only: s · (their analytic form). A nonlinear wrapped term keeps
+        # the torch.func path for the scaled window, whose Hessian is torch.func's too (mixing
+        # the robot terms' analytic values with torch.func Hessians of the same window trips
+        # a functorch level assertion in torch 2.13).
+        if type(self).window is not Scaled.window or not self.term.affine:
             return None
         got = self.term.value_and_jacobian(xw, y, t)
         return None if got is None else (self.factor * got[0], self.factor * got[1])
-
-    def window_hessian(self, xw, y, t, weights):
-        if type(self).window is not Scaled.window:
-            return super().window_hessian(xw, y, t, weights)
-        # Σ w ∇²(s φ) = Σ (s w) ∇²φ: the wrapped term's own (possibly analytic) Hessian
-        return self.term.window_hessian(xw, y, t, self.factor * weights)
 
     def learnable_parameters(self) -> list[torch.Tensor]:
         return self.term.learnable_parameters()
