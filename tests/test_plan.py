@@ -259,7 +259,14 @@ def test_plan_agrees_with_slsqp(convex_result):
     assert result.converged.all() and result.status == ("converged",) * 3
     for b in range(3):
         ref = scipy_plan(cost, problem, x0[b], y[b], method="SLSQP")
-        assert ref["success"], ref["message"]
+        # SLSQP's line search can stop at the optimum with "Positive directional derivative"
+        # (exit mode 8), depending on the BLAS's rounding (thread count): accept that exit
+        # where its point is feasible; the objective and trajectory checks below decide.
+        stalled = "Positive directional derivative" in ref["message"]
+        assert ref["success"] or stalled, ref["message"]
+        if stalled:
+            viol = problem.evaluate_constraints(ref["x"][None], y[b : b + 1], jacobian=False)
+            assert float(viol.max_violation().max()) <= 1e-8, ref["message"]
         ours = float(result.objective[b])
         assert abs(ours - ref["objective"]) <= 1e-6 * max(1.0, abs(ref["objective"]))
         assert torch.allclose(result.x[b], ref["x"], atol=1e-4)
