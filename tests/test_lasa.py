@@ -161,7 +161,7 @@ def test_dmp_errors():
 
 @needs_lasa
 def test_tiny_lasa_run(tmp_path):
-    from torchikkt.reproduce.lasa import METHODS, WIDTH_FACTORS, run_lasa
+    from torchikkt.reproduce.lasa import ALIGNMENTS, METHODS, WIDTH_FACTORS, run_lasa
 
     rows = run_lasa(["Sine"], T=30, train=4, seeds=[1], out_dir=tmp_path)
     assert [r["method"] for r in rows] == list(METHODS)
@@ -169,7 +169,7 @@ def test_tiny_lasa_run(tmp_path):
         assert r["shape"] == "Sine" and r["seed"] == 1
         assert all(np.isfinite(r[k]) and r[k] > 0 for k in ("dtw", "sea", "rmse"))
         assert r["rmse"] < 10.0  # mm, the shape spans ~100 mm
-    assert rows[0]["width_factor"] in WIDTH_FACTORS
+    assert rows[0]["width_factor"] in WIDTH_FACTORS and rows[0]["align"] in ALIGNMENTS
     assert rows[0]["width_factor"] == rows[1]["width_factor"]  # ikkt and blend share it
     assert (tmp_path / "lasa_Sine.png").stat().st_size > 1000
 
@@ -196,12 +196,14 @@ def test_held_out_demos_cannot_change_the_protocol(monkeypatch):
     monkeypatch.setattr(lasa, "load_lasa", corrupted)
     moved = lasa.run_lasa(["Angle"], T=30, seeds=[2], out_dir=None)
     for a, b in zip(plain, moved):
-        assert a.get("width_factor") == b.get("width_factor") and a.get("width") == b.get("width")
+        for key in ("align", "width_factor", "width"):
+            assert a.get(key) == b.get(key)
     assert plain[0]["dtw"] != moved[0]["dtw"]
     # choose_protocol is given the training demos alone
     demos = real("Angle", T=30)
     one = lasa.choose_protocol(demos[tr])
     assert one.selection.folds and len(one.selection.folds[0]) == len(tr)
+    assert len(one.selection.scores) == 10  # 5 widths x 2 alignments
 
 
 @needs_lasa

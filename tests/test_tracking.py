@@ -84,7 +84,46 @@ def test_demo_blend_gradient_in_the_start():
     assert torch.autograd.gradcheck(lambda s, g: blend.rollout(s, g), (start, goal))
 
 
+def test_arc_alignment_keeps_a_path_and_averages_along_it():
+    T = 40
+    t = torch.linspace(0, 1, T + 1, dtype=DT)
+    # a straight path at an uneven speed comes back exactly (linear in its path length)
+    p = t**2 * (3 - 2 * t)
+    line = (torch.tensor([-20.0, 5.0], dtype=DT) * (1 - p)[:, None])[None]
+    back = DemoBlend(None, align="arc").fit(line).rollout(line[:, 0], line[:, -1])
+    assert torch.allclose(back, line, atol=1e-12)
+    # two demos on one quarter circle at different speeds: the arc blend stays on it, the
+    # time blend cuts inside
+    slow, fast = t**2, 1 - (1 - t) ** 2
+
+    def circle(u):
+        quarter = torch.stack([-torch.cos(u * math.pi / 2), torch.sin(u * math.pi / 2)], 1)
+        return 10.0 * quarter + torch.tensor([0.0, -10.0], dtype=DT)
+
+    x = torch.stack([circle(slow), circle(fast)])
+    centre = torch.tensor([0.0, -10.0], dtype=DT)
+    ends = (x[:1, 0], x[:1, -1])
+    by_arc = DemoBlend(None, align="arc").fit(x).rollout(*ends)[0]
+    by_time = DemoBlend(None, align="time").fit(x).rollout(*ends)[0]
+    arc_err = ((by_arc - centre).norm(dim=1) - 10.0).abs().max()
+    time_err = ((by_time - centre).norm(dim=1) - 10.0).abs().max()
+    assert arc_err < 0.05 < 0.5 < time_err  # mm on a 10 mm radius
+    assert torch.equal(by_arc[0], ends[0][0]) and torch.equal(by_arc[-1], ends[1][0])
+
+
+def test_arc_blend_gradient_in_the_start():
+    x = _demos(D=3, T=6)
+    blend = DemoBlend(3.0, align="arc").fit(x)
+    start = torch.tensor([[-29.0, 1.0]], dtype=DT, requires_grad=True)
+    goal = torch.tensor([[0.5, -0.5]], dtype=DT, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda s, g: blend.rollout(s, g), (start, goal))
+
+
 def test_baseline_errors():
+    with pytest.raises(ConfigError, match="align"):
+        DemoBlend(align="space")
+    with pytest.raises(ConfigError, match="equal times"):
+        MeanDemo(align="arc")
     with pytest.raises(ConfigError, match="no width"):
         MeanDemo(width=2.0)
     with pytest.raises(ConfigError, match="positive"):

@@ -20,6 +20,14 @@ linearly from the start offset to the goal offset.
   ``κ_i ∝ exp(-‖x_0 - x^i_0‖² / (2 h²))``, ``Σ κ_i = 1``. ``h → ∞`` gives :class:`MeanDemo`,
   ``h → 0`` the moved demo whose start is nearest.
 
+:class:`DemoBlend` with ``align="arc"`` blends over arc length instead of time: each demo
+is resampled at equal fractions ``q_k = k / T`` of its path length (and moved to the new
+start and goal with ``(1 - q)`` and ``q`` in place of ``(1 - s_t)`` and ``s_t``), the moved
+demos are averaged with the same weights, and the blended path is re-timed by the blended
+timing profile (each demo's path fraction at step ``t``, averaged with the same weights).
+Demos drawn at different speeds then average point by point along their paths instead of
+at equal times, which cuts fewer corners.
+
 Both take tensors or array-likes; the trajectories they return are ``torch.float64`` (the
 computations are differentiable in the start and goal, so the blend can serve as the
 reference of a cost term: :class:`~torchikkt.problem.ReferenceTracking`).
@@ -34,7 +42,7 @@ import torch
 
 from ..errors import ConfigError, NonFiniteError, ShapeError
 
-__all__ = ["DemoBlend", "MeanDemo", "blend_weights", "shift_demos"]
+__all__ = ["DemoBlend", "MeanDemo", "arc_fractions", "blend_weights", "shift_demos"]
 
 DT = torch.float64
 
@@ -88,6 +96,40 @@ def shift_demos(demos: torch.Tensor, start: torch.Tensor, goal: torch.Tensor) ->
     return demos[None] + (1.0 - s) * d_start[:, :, None, :] + s * d_goal[:, :, None, :]
 
 
+def arc_fractions(demos: torch.Tensor) -> torch.Tensor:
+    """Fraction of its path length each demo has covered at each step.
+
+    Args:
+        demos: ``(D, T+1, n)``.
+
+    Returns:
+        ``(D, T+1)``, non-decreasing from 0 to 1 (a demo that does not move: ``t / T``).
+    """
+    seg = (demos[:, 1:] - demos[:, :-1]).norm(dim=2)
+    cum = torch.cat([seg.new_zeros(seg.shape[0], 1), seg.cumsum(dim=1)], dim=1)
+    total = cum[:, -1:]
+    T = demos.shape[1] - 1
+    even = torch.linspace(0.0, 1.0, T + 1, dtype=demos.dtype, device=demos.device)
+    return torch.where(total > 0, cum / torch.where(total > 0, total, 1.0), even)
+
+
+def _interp(grid: torch.Tensor, values: torch.Tensor, query: torch.Tensor) -> torch.Tensor:
+    """Piecewise-linear interpolation along dim -2 of ``values (..., K, n)`` given at the
+    increasing ``grid (K,)`` or per row ``grid (..., K)``, at ``query (..., L)``."""
+    K = values.shape[-2]
+    if grid.ndim == 1:
+        grid = grid.expand(*query.shape[:-1], K)
+    hi = torch.searchsorted(grid.contiguous(), query.contiguous()).clamp(1, K - 1)
+    lo = hi - 1
+    g_lo, g_hi = grid.gather(-1, lo), grid.gather(-1, hi)
+    span = g_hi - g_lo
+    frac = torch.where(span > 0, (query - g_lo) / torch.where(span > 0, span, 1.0), 0.0)
+    frac = frac.clamp(0.0, 1.0)[..., None]
+    idx = lambda i: i[..., None].expand(*i.shape, values.shape[-1])  # noqa: E731
+    v_lo, v_hi = values.gather(-2, idx(lo)), values.gather(-2, idx(hi))
+    return v_lo + frac * (v_hi - v_lo)
+
+
 def blend_weights(starts: torch.Tensor, start: torch.Tensor, width: float | None) -> torch.Tensor:
     """Gaussian-kernel weights of demos by the distance of their starts to new starts.
 
@@ -113,7 +155,10 @@ class DemoBlend:
 
     Args:
         width: Kernel width ``h`` in state units (``> 0``), or ``None`` for equal weights
-            (then this is :class:`MeanDemo`).
+            (then, with ``align="time"``, this is :class:`MeanDemo`).
+        align: ``"time"`` (blend the demos at equal normalized times) or ``"arc"`` (at
+            equal fractions of their path length, re-timed by the blended timing profile;
+            module docstring).
 
     Attributes:
         demos: ``(D, T+1, n)`` float64 training demos after :meth:`fit`.
@@ -123,9 +168,12 @@ class DemoBlend:
     """
 
     width: float | None = None
+    align: str = "time"
     demos: torch.Tensor | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
+        if self.align not in ("time", "arc"):
+            raise ConfigError(f"align must be 'time' or 'arc', got {self.align!r}")
         if self.width is not None:
             w = self.width
             if (
@@ -149,6 +197,13 @@ class DemoBlend:
             ShapeError: a wrong shape. NonFiniteError: NaN or inf.
         """
         self.demos = _demos(demos).detach().to(DT).clone()
+        if self.align == "arc":
+            x = self.demos
+            T = x.shape[1] - 1
+            self._profile = arc_fractions(x)  # (D, T+1)
+            q = torch.linspace(0.0, 1.0, T + 1, dtype=DT)
+            # each demo at equal path fractions q (a demo that does not move: its samples)
+            self._by_arc = _interp(self._profile, x, q.expand(x.shape[0], T + 1))
         return self
 
     def _fitted(self) -> torch.Tensor:
@@ -188,8 +243,16 @@ class DemoBlend:
                 f"got {goal.shape[0]}"
             )
         kappa = blend_weights(x[:, 0], start, self.width)  # (B, D)
-        moved = shift_demos(x, start, goal)  # (B, D, T+1, n)
-        return torch.einsum("bd,bdtn->btn", kappa, moved)
+        if self.align == "time":
+            moved = shift_demos(x, start, goal)  # (B, D, T+1, n)
+            return torch.einsum("bd,bdtn->btn", kappa, moved)
+        T = x.shape[1] - 1
+        q = torch.linspace(0.0, 1.0, T + 1, dtype=x.dtype)
+        path = torch.einsum("bd,bdtn->btn", kappa, shift_demos(self._by_arc, start, goal))
+        timing = kappa @ self._profile  # (B, T+1), from 0 to 1
+        out = _interp(q, path, timing)
+        # the ends are exact whatever the rounding of the interpolation
+        return torch.cat([start[:, None], out[:, 1:-1], goal[:, None]], dim=1)
 
 
 @dataclass
@@ -197,9 +260,12 @@ class MeanDemo(DemoBlend):
     """The mean training demo moved to a new start and goal (module docstring):
     ``m_t + (1 - s_t)(x_0 - m_0) + s_t (g - m_T)`` with ``s_t = t / T``.
 
-    A :class:`DemoBlend` with equal weights; it takes no width.
+    A :class:`DemoBlend` with equal weights over normalized time; it takes no width and no
+    alignment.
     """
 
     def __post_init__(self) -> None:
         if self.width is not None:
             raise ConfigError("MeanDemo weighs all demos equally; it takes no width")
+        if self.align != "time":
+            raise ConfigError("MeanDemo averages at equal times; use DemoBlend(align='arc')")

@@ -25,12 +25,14 @@ Methods (the ``method`` of a row)
 
 The protocol (chosen on training demos only)
 --------------------------------------------
-The kernel width ``h`` of the blend is chosen per shape and split by leave-one-demo-out on
-the *training* demos (:func:`torchikkt.kkt.leave_one_demo_out`): among ``h = f · d̃`` with
-``d̃`` the median distance between the training starts and ``f`` in :data:`WIDTH_FACTORS`
-(``None``: equal weights, i.e. the mean demo as reference), each candidate is fit on all
-training demos but one, planned from the left-out demo's start, and scored by DTW against
-it; the lowest mean DTW wins (ties: the earlier candidate). The held-out demos are not
+The kernel width ``h`` and the alignment of the blend are chosen per shape and split by
+leave-one-demo-out on the *training* demos (:func:`torchikkt.kkt.leave_one_demo_out`): among
+``h = f · d̃`` with ``d̃`` the median distance between the training starts and ``f`` in
+:data:`WIDTH_FACTORS` (``None``: equal weights), each with the demos blended at equal times or
+at equal path-length fractions (:data:`ALIGNMENTS`; time with equal weights is the mean demo
+as reference), each candidate is fit on all training demos but one, planned from the left-out
+demo's start, and scored by DTW against it; the lowest mean DTW wins (ties: the earlier
+candidate). The held-out demos are not
 passed to the selection (:func:`choose_protocol` takes the training demos only).
 
 Metrics are in millimetres (SEA: mm²) at ``T + 1`` samples per trajectory; each row averages
@@ -63,6 +65,7 @@ __all__ = [
     "DEFAULT_SHAPES",
     "METHODS",
     "METRICS",
+    "ALIGNMENTS",
     "WIDTH_FACTORS",
     "LasaProtocol",
     "choose_protocol",
@@ -91,9 +94,13 @@ METRICS = ("dtw", "sea", "rmse")
 METHODS = ("ikkt", "blend", "mean-demo", "dmp")
 """The methods of the rows, in table order."""
 
-WIDTH_FACTORS: tuple[float | None, ...] = (None, 4.0, 2.0, 1.0, 0.5, 0.25)
+WIDTH_FACTORS: tuple[float | None, ...] = (None, 2.0, 1.0, 0.5, 0.25)
 """Candidate kernel widths of the blend, as multiples of the median distance between the
 training starts (``None``: equal weights, the mean demo)."""
+
+ALIGNMENTS: tuple[str, ...] = ("time", "arc")
+"""Candidate alignments of the blend (:class:`~torchikkt.baselines.DemoBlend`): at equal
+normalized times, or at equal path-length fractions re-timed by the blended timing."""
 
 
 def split_demos(
@@ -131,26 +138,36 @@ class LasaProtocol:
     """The protocol of one shape and split, chosen on its training demos.
 
     Attributes:
+        align: the chosen entry of :data:`ALIGNMENTS`.
         factor: the chosen entry of :data:`WIDTH_FACTORS`.
         width: the kernel width in mm (``None``: equal weights).
-        selection: the leave-one-demo-out scores (mean DTW per candidate, in mm).
+        selection: the leave-one-demo-out scores (mean DTW per candidate, in mm); its
+            candidates are ``(align, factor, width)``.
     """
 
+    align: str
     factor: float | None
     width: float | None
     selection: Selection
+
+    def blend(self) -> DemoBlend:
+        """The (unfitted) blend of this protocol."""
+        return DemoBlend(self.width, align=self.align)
 
 
 def _goal(x: torch.Tensor) -> torch.Tensor:
     return x[:, -1]
 
 
-def leave_one_out_references(x: torch.Tensor, width: float | None) -> torch.Tensor:
+def leave_one_out_references(
+    x: torch.Tensor, width: float | None, align: str = "time"
+) -> torch.Tensor:
     """Each demo's reference blended from the other demos (``D >= 2``).
 
     Args:
         x: ``(D, T+1, n)`` training demos.
         width: kernel width of the blend (``None``: equal weights).
+        align: ``"time"`` or ``"arc"`` (:class:`~torchikkt.baselines.DemoBlend`).
 
     Returns:
         ``(D, T+1, n)``: row ``d`` is the blend of the demos ``≠ d`` moved to demo ``d``'s
@@ -161,21 +178,24 @@ def leave_one_out_references(x: torch.Tensor, width: float | None) -> torch.Tens
     rows = []
     for d in range(x.shape[0]):
         others = torch.cat([x[:d], x[d + 1 :]])
-        rows.append(DemoBlend(width).fit(others).rollout(x[d : d + 1, 0], x[d : d + 1, -1])[0])
+        blend = DemoBlend(width, align=align).fit(others)
+        rows.append(blend.rollout(x[d : d + 1, 0], x[d : d + 1, -1])[0])
     return torch.stack(rows)
 
 
-def fit_lasa_cost(x: torch.Tensor, width: float | None) -> TrackingFit:
+def fit_lasa_cost(x: torch.Tensor, width: float | None, align: str = "time") -> TrackingFit:
     """Fit the tracking cost (module docstring) on training demos ``x (D, T+1, n)``."""
-    return fit_tracking(x, leave_one_out_references(x, width))
+    return fit_tracking(x, leave_one_out_references(x, width, align))
 
 
-def plan_lasa(cost: TrackingFit, x: torch.Tensor, width: float | None, start, goal) -> torch.Tensor:
+def plan_lasa(
+    cost: TrackingFit, x: torch.Tensor, width: float | None, start, goal, align: str = "time"
+) -> torch.Tensor:
     """Plan with a fitted cost from new starts ``(B, n)`` to goals ``(B, n)``.
 
     The reference is the blend of all the training demos ``x`` for each start and goal.
     """
-    reference = DemoBlend(width).fit(x).rollout(start, goal)
+    reference = DemoBlend(width, align=align).fit(x).rollout(start, goal)
     return cost.plan(reference, start, goal)
 
 
@@ -207,17 +227,23 @@ def choose_protocol(train: DemoSet) -> LasaProtocol:
             f"choosing the protocol needs at least 3 training demos, got {x.shape[0]}"
         )
     # candidate widths are fixed from all training starts before any fold is scored
-    candidates = [(f, _width(x, f)) for f in WIDTH_FACTORS]
-    candidates = [c for i, c in enumerate(candidates) if c[0] is None or c[1] is not None]
+    candidates = [
+        (a, f, _width(x, f))
+        for f in WIDTH_FACTORS
+        for a in ALIGNMENTS
+        if f is None or _width(x, f) is not None
+    ]
 
     def fold_score(cand, fit_idx: list[int], k: int) -> float:
+        align, _, width = cand
         xf = x[fit_idx]
-        cost = fit_lasa_cost(xf, cand[1])
-        planned = plan_lasa(cost, xf, cand[1], x[k : k + 1, 0], x[k : k + 1, -1])
+        cost = fit_lasa_cost(xf, width, align)
+        planned = plan_lasa(cost, xf, width, x[k : k + 1, 0], x[k : k + 1, -1], align)
         return dtw_distance(planned[0], x[k])
 
     sel = leave_one_demo_out(candidates, x.shape[0], fold_score)
-    return LasaProtocol(factor=sel.best[0], width=sel.best[1], selection=sel)
+    align, factor, width = sel.best
+    return LasaProtocol(align=align, factor=factor, width=width, selection=sel)
 
 
 def _mean_scores(planned: torch.Tensor, demos: torch.Tensor) -> dict[str, float]:
@@ -255,6 +281,7 @@ def _figure(shape, seed, demos, tr, te, plans, protocol, path) -> Path:
     ax.plot([], [], color="0.75", lw=1.6, label="train demos")
     ax.plot([], [], color="0.45", lw=1.6, ls="--", label="held-out demos")
     width = "equal weights" if protocol.width is None else f"h = {protocol.width:.1f} mm"
+    width += f", {protocol.align}-aligned"
     ax.set_title(f"LASA {shape} (seed {seed}; {width})", fontsize=10)
     ax.set_xlabel("x (mm)")
     ax.set_ylabel("y (mm)")
@@ -310,7 +337,8 @@ def run_lasa(
     Returns:
         Rows ``{"shape", "seed", "method", "dtw", "sea", "rmse"}``, one per shape, seed
         and method (:data:`METHODS`), each the mean over the held-out demos; the ``ikkt``
-        and ``blend`` rows also hold the chosen ``width_factor`` and ``width`` (mm).
+        and ``blend`` rows also hold the chosen ``align``, ``width_factor`` and ``width``
+        (mm).
 
     Raises:
         ConfigError: an unknown shape (the message lists the valid ones), a bad split, seed
@@ -331,10 +359,10 @@ def run_lasa(
             protocol = choose_protocol(train_set)
             x = train_set.x
             start, goal = test_set.x[:, 0], test_set.y_field("goal")
-            cost = fit_lasa_cost(x, protocol.width)
+            cost = fit_lasa_cost(x, protocol.width, protocol.align)
             plans = {
-                "ikkt": plan_lasa(cost, x, protocol.width, start, goal),
-                "blend": DemoBlend(protocol.width).fit(x).rollout(start, goal),
+                "ikkt": plan_lasa(cost, x, protocol.width, start, goal, protocol.align),
+                "blend": protocol.blend().fit(x).rollout(start, goal),
                 "mean-demo": MeanDemo().fit(x).rollout(start, goal),
                 "dmp": DMP(scaling="none").fit(x).rollout(start, goal),
             }
@@ -342,6 +370,7 @@ def run_lasa(
                 row = {"shape": shape, "seed": seed, "method": method}
                 row.update(_mean_scores(plans[method], test_set.x))
                 if method in ("ikkt", "blend"):
+                    row["align"] = protocol.align
                     row["width_factor"] = protocol.factor
                     row["width"] = protocol.width
                 rows.append(row)
@@ -427,9 +456,9 @@ def main_lasa(
     print(format_table(table, ["shape", "method", *METRICS], title=title), flush=True)
     for line in target_lines(table):
         print(line, flush=True)
-    factors = [r["width_factor"] for r in rows if r["method"] == "ikkt"]
-    counts = {str(f): factors.count(f) for f in WIDTH_FACTORS}
-    print(f"chosen width factors (leave-one-demo-out on training demos): {counts}", flush=True)
+    chosen = [(r["align"], r["width_factor"]) for r in rows if r["method"] == "ikkt"]
+    counts = {f"{a}/{f}": chosen.count((a, f)) for f in WIDTH_FACTORS for a in ALIGNMENTS}
+    print(f"chosen align/width factor (leave-one-demo-out on training demos): {counts}", flush=True)
     print(f"figures: {Path(out_dir)}/lasa_<shape>.png", flush=True)
     written = write_rows(json_path, rows)
     if written is not None:
