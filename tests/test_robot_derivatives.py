@@ -217,3 +217,61 @@ def test_bench_fk_terms_rows():
     for r in body:
         assert r["N"] == 2 and r["analytic_s"] > 0 and r["torch_func_s"] > 0
         assert r["max_abs_diff"] < 1e-10  # the analytic and torch.func results agree
+
+
+# the frame terms with a batched value-only form (the rest answer None and fall back)
+VALUE_TERMS = [t for t in TERMS if not isinstance(t, (JointLimits, SphereCollision))]
+
+
+@pytest.mark.parametrize("term", VALUE_TERMS, ids=[t.name for t in VALUE_TERMS])
+def test_values_match_torch_func(term):
+    xw, y, t = _windows(seed=5)
+    got = term.values(xw, y, t)
+    assert got is not None, f"{term.name} has no batched values"
+    torch.testing.assert_close(got, vmap(term.window)(xw, y, t), rtol=1e-12, atol=1e-12)
+    # and evaluate(jacobian=False) takes them: equal to the values of the derivative path
+    x = 0.5 * torch.randn(2, 5, N_STATE, generator=torch.Generator().manual_seed(6), dtype=DT)
+    yy = torch.rand(2, 7, generator=torch.Generator().manual_seed(7), dtype=DT)
+    cheap = term.evaluate(x, yy, jacobian=False)
+    full = term.evaluate(x, yy)
+    assert cheap.jacobian is None
+    torch.testing.assert_close(cheap.values, full.values, rtol=1e-13, atol=1e-13)
+
+
+def test_kinematics_reused_only_inside_an_evaluation_scope(monkeypatch):
+    """Values + Jacobian then the Hessian on the same windows: one FK pass in a scope, with
+    gradients off; a new scope, changed windows or gradients on compute afresh."""
+    import torchikkt.robot.features as features
+    from torchikkt.problem.reuse import evaluation_scope
+
+    term = TERMS[0]
+    calls = []
+    original = features.frame_kinematics
+
+    def spy(*args, **kwargs):
+        calls.append(kwargs.get("twists", True))
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(features, "frame_kinematics", spy)
+    xw, y, t = _windows(seed=8)
+    w = torch.ones(xw.shape[0], 3, dtype=DT)
+    want = term.window_hessian(xw, y, t, w)
+    calls.clear()
+    with torch.no_grad(), evaluation_scope():
+        term.value_and_jacobian(xw, y, t)
+        got = term.window_hessian(xw, y, t, w)
+        term.values(xw, y, t)  # the poses of the stored pass serve the values too
+        assert calls == [True]
+        term.value_and_jacobian(xw + 1e-3, y, t)  # other windows: a new pass
+        term.values(xw + 1e-3, y + 0.5, t)  # another scene: a new pass, poses only
+        assert calls == [True, True, False]
+    torch.testing.assert_close(got, want, rtol=0, atol=0)
+    with torch.no_grad(), evaluation_scope():  # a new scope starts empty
+        term.value_and_jacobian(xw + 1e-3, y, t)
+    with evaluation_scope():  # gradients on: no reuse
+        term.value_and_jacobian(xw, y, t)
+        term.value_and_jacobian(xw, y, t)
+    with torch.no_grad():  # no scope: no reuse
+        term.value_and_jacobian(xw, y, t)
+        term.value_and_jacobian(xw, y, t)
+    assert calls == [True, True, False] + [True] * 5

@@ -50,6 +50,7 @@ from .._checks import require_finite
 from ..costs.base import Cost
 from ..errors import ConfigError, ShapeError
 from ..problem.problem import Problem
+from ..problem.reuse import evaluation_scope
 from ..problem.terms import Term
 from .augmented import ALSolver, _State
 from .backends import LinearSolver, get_backend
@@ -244,7 +245,8 @@ class Planner:
             scale = model.penalty_scale(x)
             st.mu = st.mu * scale
             st.mu_max = st.mu_max * scale
-        history = ALSolver(model, y, opts, self.backend).run(st)
+        with evaluation_scope():  # terms may reuse work on equal inputs (problem/reuse.py)
+            history = ALSolver(model, y, opts, self.backend).run(st)
 
         converged = (st.violation <= opts.tol_violation) & (
             st.stationarity <= opts.tol_stationarity

@@ -116,6 +116,21 @@ class Term:
         """
         raise NotImplementedError
 
+    def values(self, xw: torch.Tensor, y: torch.Tensor, t: torch.Tensor) -> torch.Tensor | None:
+        """Analytic values ``(N, m)`` on ``N`` windows at once, or None (the default).
+
+        A capability for value-only evaluations (``evaluate(..., jacobian=False)``, e.g. the
+        planner's line search): a term that can compute its values batched without its
+        derivatives returns them here. None falls back to :meth:`value_and_jacobian` (its
+        values) and then to ``torch.func`` over :meth:`window`.
+
+        Args:
+            xw: ``(N, k+1, n)`` windows.
+            y: ``(N, p)`` their scenes.
+            t: ``(N,)`` their time steps (float).
+        """
+        return None
+
     def value_and_jacobian(
         self, xw: torch.Tensor, y: torch.Tensor, t: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor] | None:
@@ -198,6 +213,7 @@ class Term:
                 self.output_dim(x.shape[2]),
                 jacobian=jacobian,
                 analytic=self.value_and_jacobian,
+                analytic_values=self.values,
             )
         except ShapeError as err:
             if f"{self.name!r}" in str(err):

@@ -27,6 +27,7 @@ from torch.func import jacfwd, vmap
 from ..errors import ShapeError
 
 WindowFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
+ValuesFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], "torch.Tensor | None"]
 AnalyticFn = Callable[
     [torch.Tensor, torch.Tensor, torch.Tensor], "tuple[torch.Tensor, torch.Tensor] | None"
 ]
@@ -144,6 +145,7 @@ def evaluate_windows(
     *,
     jacobian: bool = True,
     analytic: AnalyticFn | None = None,
+    analytic_values: ValuesFn | None = None,
 ) -> tuple[torch.Tensor, WindowJacobian | None]:
     """Evaluate a window function on all active windows of a batch of trajectories.
 
@@ -159,6 +161,9 @@ def evaluate_windows(
             ``values (N, m)`` and ``jacobian (N, m, k+1, n)`` for all ``N = B R`` windows
             at once, or None; when it answers it replaces ``torch.func`` (see
             :meth:`~torchikkt.problem.Term.value_and_jacobian`).
+        analytic_values: optional ``analytic_values(xw (N, k+1, n), y (N, p), t (N,))``
+            returning ``values (N, m)`` or None, tried first when ``jacobian`` is False (see
+            :meth:`~torchikkt.problem.Term.values`).
 
     Returns:
         ``values (B, R, m)`` and the Jacobian (or ``None``).
@@ -174,6 +179,17 @@ def evaluate_windows(
         empty = x.new_zeros(b, r, dim)
         jac = WindowJacobian(x.new_zeros(b, r, dim, order + 1, x.shape[2]), index, horizon)
         return empty, (jac if jacobian else None)
+    if not jacobian and analytic_values is not None:
+        b, r, k1, n = windows.shape
+        got_values = analytic_values(
+            windows.reshape(b * r, k1, n),
+            y[:, None, :].expand(b, r, y.shape[1]).reshape(b * r, y.shape[1]),
+            t.repeat(b),
+        )
+        if got_values is not None:
+            values = got_values.reshape(b, r, -1)
+            _check_dim(values, dim)
+            return values, None
     if analytic is not None:
         b, r, k1, n = windows.shape
         got = analytic(

@@ -57,6 +57,11 @@ class PointContact(_FrameTerm):
         d = point_in_world(pa, self.point_a.to(x)) - point_in_world(pb, self.point_b.to(x))
         return d if self.coords is None else d[self.coords]
 
+    def _value(self, kins, y):
+        pa, pb = self._points(kins)
+        d = pa - pb
+        return d if self.coords is None else d[:, self.coords]
+
     def _points(self, kins):
         ka, kb = kins
         return ka.point(self.point_a), kb.point(self.point_b)
@@ -137,6 +142,14 @@ class PointOnPlane(_FrameTerm):
         off = self.offset.take(y)[0] if isinstance(self.offset, SceneSlice) else self.offset
         dist = self.normal.to(x) @ (p - self.plane_point.to(x)) - off
         return (self.sign * dist).reshape(1)
+
+    def _value(self, kins, y):
+        kb, kp = kins
+        p = kb.point(self.point)
+        nw = kp.rot @ self.normal.to(p)
+        val = (nw * (p - kp.origin)).sum(1) - self.normal.to(p) @ self.plane_point.to(p)
+        off = self.offset.take(y)[..., 0] if isinstance(self.offset, SceneSlice) else self.offset
+        return (self.sign * (val - off))[:, None]
 
     def value_and_jacobian(self, xw, y, t):
         kins = self._kin(xw, y)

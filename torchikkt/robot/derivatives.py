@@ -187,6 +187,31 @@ def _link_plan(robot: Robot, links: tuple[str, ...], dtype, device) -> _LinkPlan
     return plan
 
 
+def _link_factors(plan: _LinkPlan, q: torch.Tensor) -> torch.Tensor:
+    """The chain's factor transforms ``(N, L, P, 4, 4)`` at joint vectors ``q (N, n_joints)``."""
+    theta = q[:, plan.src] * plan.mult + plan.offset  # (N, L, P)
+    sin, cos = torch.sin(theta), torch.cos(theta)
+    return (
+        plan.static
+        + sin[..., None, None] * plan.basis[:, :, 0]
+        + cos[..., None, None] * plan.basis[:, :, 1]
+        + theta[..., None, None] * plan.basis[:, :, 2]
+    )
+
+
+def link_poses(robot: Robot, q: torch.Tensor, links: Sequence[str]) -> torch.Tensor:
+    """World poses ``(N, L, 4, 4)`` of several links at joint vectors ``q (N, n_joints)``.
+
+    The pose part of :func:`link_kinematics` alone (no twists): for value-only evaluations.
+    """
+    plan = _link_plan(robot, tuple(links), q.dtype, q.device)
+    g = _link_factors(plan, q)
+    pose = g[:, :, 0]
+    for k in range(1, g.shape[2]):
+        pose = pose @ g[:, :, k]
+    return pose
+
+
 def link_kinematics(
     robot: Robot, q: torch.Tensor, links: Sequence[str]
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -202,14 +227,7 @@ def link_kinematics(
         ``emap (L, P, n_joints)`` (``P``: the longest path's factor count).
     """
     plan = _link_plan(robot, tuple(links), q.dtype, q.device)
-    theta = q[:, plan.src] * plan.mult + plan.offset  # (N, L, P)
-    sin, cos = torch.sin(theta), torch.cos(theta)
-    g = (
-        plan.static
-        + sin[..., None, None] * plan.basis[:, :, 0]
-        + cos[..., None, None] * plan.basis[:, :, 1]
-        + theta[..., None, None] * plan.basis[:, :, 2]
-    )  # (N, L, P, 4, 4)
+    g = _link_factors(plan, q)  # (N, L, P, 4, 4)
     prefix = [g[:, :, 0]]
     for k in range(1, g.shape[2]):
         prefix.append(prefix[-1] @ g[:, :, k])
@@ -267,7 +285,7 @@ def _object_kin(frame: ObjectFrame, x: torch.Tensor, y: torch.Tensor) -> FrameKi
 
 
 def frame_kinematics(
-    frames: Sequence[Frame | None], x: torch.Tensor, y: torch.Tensor
+    frames: Sequence[Frame | None], x: torch.Tensor, y: torch.Tensor, *, twists: bool = True
 ) -> list[FrameKin | None]:
     """:class:`FrameKin` of several frames on ``N`` windows (one FK pass per robot).
 
@@ -275,6 +293,8 @@ def frame_kinematics(
         frames: frames (None entries give None).
         x: ``(N, n)`` states.
         y: ``(N, p)`` scenes.
+        twists: also the slot twists; False gives poses only (``w``, ``v`` with no slots,
+            ``S = 0``, as for a constant frame: for values, not derivatives).
 
     Returns:
         One :class:`FrameKin` per frame.
@@ -295,6 +315,9 @@ def frame_kinematics(
             out[i] = _const(f.matrix.to(x).expand(x.shape[0], 4, 4), n)
         elif isinstance(f, SceneFrame):
             out[i] = _const(_object_pose(f.obj, f.dofs.take(y), y), n)
+        elif isinstance(f, ObjectFrame) and not twists:
+            pose = _object_pose(f.obj, x[:, f.start : f.start + f.obj.dof], y)
+            out[i] = _const(pose, n)
         elif isinstance(f, ObjectFrame):
             out[i] = _object_kin(f, x, y)
         else:
@@ -302,6 +325,11 @@ def frame_kinematics(
     for members in groups.values():
         first = members[0][1]
         links = tuple(dict.fromkeys(f.link for _, f in members))
+        if not twists:
+            only = link_poses(first.robot, first.joints(x), links)
+            for i, f in members:
+                out[i] = _const(only[:, links.index(f.link)], n)
+            continue
         poses, w, v, emap = link_kinematics(first.robot, first.joints(x), links)
         # joint columns → state columns
         to_state = x.new_zeros(first.robot.n_joints, n)

@@ -17,6 +17,7 @@ from collections.abc import Sequence
 
 import torch
 
+from ..problem.reuse import LastInputMemo
 from ..problem.terms import Term, Times
 from .derivatives import FrameKin, Unsupported, cross, frame_kinematics
 from .objects import Frame, SceneSlice, frame_poses
@@ -87,14 +88,38 @@ class _FrameTerm(Term):
     def _poses(self, x, y) -> list[torch.Tensor]:
         return frame_poses(self.frames, x, y)
 
-    def _kin(self, xw: torch.Tensor, y: torch.Tensor) -> list[FrameKin] | None:
-        """Analytic pose derivatives of ``self.frames`` on ``N`` windows (None: unsupported)."""
+    def _kin(
+        self, xw: torch.Tensor, y: torch.Tensor, *, twists: bool = True
+    ) -> list[FrameKin] | None:
+        """Analytic poses (and, with ``twists``, pose derivatives) of ``self.frames`` on ``N``
+        windows (None: unsupported)."""
         if xw.shape[0] == 0:
             return None
+        x = xw[:, 0]
+        # values + Jacobian, then the window Hessian, at one trajectory: one FK pass (inside a
+        # planner's evaluation scope, see torchikkt.problem.reuse)
+        memo = self.__dict__.get("_kin_memo")
+        if memo is None:
+            memo = self._kin_memo = LastInputMemo()
+        got = memo.get((x, y))
+        if got is not None and (got[0] or not twists):  # type: ignore[index]
+            return got[1]  # type: ignore[index]
         try:
-            return frame_kinematics(self.frames, xw[:, 0], y)  # type: ignore[return-value]
+            kins = frame_kinematics(self.frames, x, y, twists=twists)
         except Unsupported:
             return None
+        memo.put((x, y), (twists, kins))
+        return kins  # type: ignore[return-value]
+
+    def _value(self, kins: list[FrameKin], y: torch.Tensor) -> torch.Tensor | None:
+        """Values ``(N, m)`` from the frames' poses (None: no batched form)."""
+        return None
+
+    def values(self, xw, y, t):
+        if type(self)._value is _FrameTerm._value:
+            return None
+        kins = self._kin(xw, y, twists=False)
+        return None if kins is None else self._value(kins, y)
 
     def _fallback_hessian(self, xw, y, t, weights) -> torch.Tensor:
         """The generic ``torch.func`` window Hessian (frames without an analytic form)."""
@@ -156,6 +181,17 @@ class Position(_FrameTerm):
             p = p[self.coords]
         if self.target is not None:
             p = p - _resolve(self.target, y, x)
+        return p
+
+    def _value(self, kins, y):
+        p = kins[0].point(self.point)
+        if self.relative_to is not None:
+            kr = kins[1]
+            p = (kr.rot.transpose(1, 2) @ (p - kr.origin)[..., None])[..., 0]
+        if self.coords is not None:
+            p = p[:, self.coords]
+        if self.target is not None:
+            p = p - _resolve(self.target, y, p)
         return p
 
     def value_and_jacobian(self, xw, y, t):
@@ -236,6 +272,15 @@ class AxisAlignment(_FrameTerm):
         if self.mode == "dot":
             return (a @ d - 1.0).reshape(1)
         return torch.linalg.cross(a, d)
+
+    def _value(self, kins, y):
+        a = kins[0].rot @ self.axis.to(kins[0].rot)
+        d = _resolve(self.direction, y, a).expand_as(a)
+        if self.reference is not None:
+            d = (kins[1].rot @ d[..., None])[..., 0]
+        if self.mode == "dot":
+            return (a * d).sum(1, keepdim=True) - 1.0
+        return torch.linalg.cross(a, d, dim=1)
 
     def _parts(self, kins, y):
         kb = kins[0]
@@ -320,6 +365,12 @@ class RelativeOrientation(_FrameTerm):
         if self.reference is not None:
             rot = poses[1][:3, :3].transpose(-1, -2) @ rot
         return (rot - self.goal.to(x)).reshape(9)
+
+    def _value(self, kins, y):
+        rot = kins[0].rot
+        if self.reference is not None:
+            rot = kins[1].rot.transpose(1, 2) @ rot
+        return (rot - self.goal.to(rot)).reshape(rot.shape[0], 9)
 
     def value_and_jacobian(self, xw, y, t):
         kins = self._kin(xw, y)

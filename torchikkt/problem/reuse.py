@@ -1,0 +1,70 @@
+"""A scope inside which terms may reuse what they computed for identical inputs.
+
+A planner evaluates the same term several times on the same windows: its values and
+Jacobian, then its window Hessian, at one trajectory. Terms with an expensive shared
+part (the forward kinematics of robot terms) keep the last one they computed and reuse
+it for equal inputs, but only inside an :func:`evaluation_scope` and with gradients off:
+the scope promises that nothing the term reads besides its inputs (a robot's or an
+object's geometry) changes while it is open. Each scope opened anew starts empty.
+"""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+import torch
+
+_tokens = itertools.count(1)
+_current: list[int] = []
+
+
+@contextmanager
+def evaluation_scope() -> Iterator[int]:
+    """Open a reuse scope (nested scopes share the outermost one's token)."""
+    _current.append(_current[0] if _current else next(_tokens))
+    try:
+        yield _current[-1]
+    finally:
+        _current.pop()
+
+
+def scope_token() -> int | None:
+    """The open scope's token, or None where no scope is open or gradients are on."""
+    if not _current or torch.is_grad_enabled():
+        return None
+    return _current[-1]
+
+
+class LastInputMemo:
+    """The result for the last inputs seen inside the current scope.
+
+    ``get(key_tensors)`` returns the stored result when the scope is the same and every key
+    tensor equals (shape, dtype, device and values) the stored one; ``put`` stores a result
+    with copies of its key tensors.
+    """
+
+    def __init__(self) -> None:
+        self._token: int | None = None
+        self._keys: tuple[torch.Tensor, ...] = ()
+        self._value: object = None
+
+    def get(self, keys: tuple[torch.Tensor, ...]) -> object | None:
+        token = scope_token()
+        if token is None or token != self._token or len(keys) != len(self._keys):
+            return None
+        for a, b in zip(keys, self._keys):
+            if a.shape != b.shape or a.dtype != b.dtype or a.device != b.device:
+                return None
+            if not torch.equal(a, b):
+                return None
+        return self._value
+
+    def put(self, keys: tuple[torch.Tensor, ...], value: object) -> None:
+        token = scope_token()
+        if token is None:
+            return
+        self._token = token
+        self._keys = tuple(k.detach().clone() for k in keys)
+        self._value = value
