@@ -57,7 +57,7 @@ from ..demos import DemoSet
 from ..errors import ConfigError
 from ..kkt.select import Selection, leave_one_demo_out
 from ..kkt.tracking import TrackingFit, fit_tracking
-from .common import format_table, new_figure, save_figure, write_rows
+from .common import format_table, new_figure, one_thread, save_figure, write_rows
 from .registry import register_experiment
 
 __all__ = [
@@ -350,6 +350,13 @@ def run_lasa(
         raise ConfigError(f"T must be an int >= 3, got {T!r}")
     if figures not in ("first", "all"):
         raise ConfigError(f"figures must be 'first' or 'all', got {figures!r}")
+    # the ops are tiny (T = 100): more torch threads only add contention (40x slower when
+    # the cores are busy)
+    with one_thread():
+        return _run(shapes, T, train, seeds, out_dir, figures)
+
+
+def _run(shapes, T, train, seeds, out_dir, figures) -> list[dict]:
     rows: list[dict] = []
     for shape in shapes:
         demos = load_lasa(shape, T=T)
