@@ -50,6 +50,21 @@ def test_cli_runs_a_registered_experiment(monkeypatch, tmp_path, capsys):
     assert "--shapes applies to experiments that take shapes" in capsys.readouterr().err
     assert main(["reproduce", "fake", "--seeds", "0", "1"]) == 2
     assert "--seeds applies to experiments with seeded splits" in capsys.readouterr().err
+    seeded = []
+
+    def run_seeded(json_path=None, out_dir="x", quick=False, shapes=None, seeds=None):
+        seeded.append((shapes, seeds))
+        return []
+
+    monkeypatch.setitem(
+        registry.EXPERIMENTS,
+        "fake2",
+        registry.Experiment("fake2", "seeded", run_seeded, ("shapes", "seeds")),
+    )
+    assert (
+        main(["reproduce", "fake2", "--output", out, "--shapes", "all", "--seeds", "3", "5"]) == 0
+    )
+    assert seeded == [(["all"], [3, 5])]
     with pytest.raises(ConfigError, match="registered twice"):
         registry.register_experiment("door", "again")(run)
 
