@@ -359,18 +359,20 @@ class ALSolver:
             scenes = torch.nonzero(~st.done).flatten()
             if scenes.numel() == 0:
                 break
+            sub = _Subset(None if scenes.numel() == st.done.numel() else scenes, scenes.numel())
             # the inner loop's evaluation is at the final iterates already
             ev = self.inner(st, scenes)
-            x = st.x[scenes]
-            lh, lg, mu = _select(st.lam_h, scenes), _select(st.lam_g, scenes), st.mu[scenes]
+            x = sub.take(st.x)
+            lh, lg = sub.take_all(st.lam_h), sub.take_all(st.lam_g)
+            mu = sub.take(st.mu).clone()  # the penalty of this iteration (st.mu is updated)
             new_h, new_g = _al_multipliers(ev, lh, lg, mu)
             viol = _violation(ev)
             stat = _lagrangian_gradient(ev, new_h, new_g).abs().flatten(1).amax(1)
             for tgt, src in zip(st.lam_h + st.lam_g, new_h + new_g):
-                tgt[scenes] = src
-            st.objective[scenes] = ev.f
-            st.violation[scenes] = viol
-            st.stationarity[scenes] = stat
+                sub.put(tgt, src)
+            sub.put(st.objective, ev.f)
+            sub.put(st.violation, viol)
+            sub.put(st.stationarity, stat)
             conv = (viol <= opts.tol_violation) & (stat <= opts.tol_stationarity)
             polished = torch.zeros_like(conv)
             active_now = [(g > 0) for g in new_g]
@@ -378,7 +380,7 @@ class ALSolver:
                 same = torch.ones_like(conv)
                 if st.prev_active is not None:
                     for a_now, a_prev in zip(active_now, st.prev_active):
-                        same &= (a_now == a_prev[scenes]).flatten(1).all(1)
+                        same &= (a_now == sub.take(a_prev)).flatten(1).all(1)
                 else:
                     same &= False
                 tryit = ~conv & ((viol <= opts.polish_start) | same)
@@ -417,25 +419,25 @@ class ALSolver:
             if st.prev_active is None:
                 st.prev_active = [a.clone() for a in active_now]
             for dst, a in zip(st.prev_active, active_now):
-                dst[scenes] = a
-            prev_v, prev_s = st.prev_violation[scenes], st.prev_stationarity[scenes]
+                sub.put(dst, a)
+            prev_v, prev_s = sub.take(st.prev_violation), sub.take(st.prev_stationarity)
             grow = (viol > opts.violation_decrease * prev_v) & (viol > opts.tol_violation)
-            st.mu[scenes] = torch.where(
-                grow, torch.minimum(mu * opts.mu_factor, st.mu_max[scenes]), mu
-            )
+            mu_max = sub.take(st.mu_max)
+            sub.put(st.mu, torch.where(grow, torch.minimum(mu * opts.mu_factor, mu_max), mu))
             no_progress = (viol >= 0.99 * prev_v) & (stat >= 0.99 * prev_s)
-            limited = (mu >= st.mu_max[scenes]) | st.inner_stuck[scenes]
-            count = torch.where(no_progress & limited, st.stall_count[scenes] + 1, 0)
-            st.stall_count[scenes] = count
+            limited = (mu >= mu_max) | sub.take(st.inner_stuck)
+            count = torch.where(no_progress & limited, sub.take(st.stall_count) + 1, 0)
+            sub.put(st.stall_count, count)
             stall = (count >= opts.stall_outer) & ~conv
             st.stalled[scenes[stall]] = True
             st.done[scenes[stall]] = True
-            st.prev_violation[scenes] = torch.minimum(viol, prev_v)
-            st.prev_stationarity[scenes] = torch.minimum(stat, prev_s)
-            st.omega[scenes] = (st.omega[scenes] * opts.inner_tol_factor).clamp(
-                min=opts.tol_stationarity
+            sub.put(st.prev_violation, torch.minimum(viol, prev_v))
+            sub.put(st.prev_stationarity, torch.minimum(stat, prev_s))
+            sub.put(
+                st.omega,
+                (sub.take(st.omega) * opts.inner_tol_factor).clamp(min=opts.tol_stationarity),
             )
-            out_budget = st.iterations[scenes] >= opts.max_iterations
+            out_budget = sub.take(st.iterations) >= opts.max_iterations
             st.done[scenes[out_budget & ~conv]] = True
             history.append(
                 {

@@ -99,6 +99,18 @@ def _lapack_map(horizon: int, order: int, n: int, device: str) -> tuple[torch.Te
     return keep.to(device), target.to(device)
 
 
+@lru_cache(maxsize=64)
+def _lapack_gather(horizon: int, order: int, n: int, bandwidth: int, device: str) -> torch.Tensor:
+    """For each entry of LAPACK band storage ``(bandwidth + 1, T n)``, its flat position in
+    ``data`` (``T (k+1) n n`` entries), or ``T (k+1) n n`` (a zero appended) where empty."""
+    keep, target = _lapack_map(horizon, order, n, "cpu")
+    size = horizon * (order + 1) * n * n
+    full = scalar_bandwidth(order, n)
+    idx = torch.full(((full + 1) * horizon * n,), size, dtype=torch.long)
+    idx[target] = keep
+    return idx[: (bandwidth + 1) * horizon * n].to(device)
+
+
 class BlockBandedMatrix:
     """A batch of symmetric block-banded matrices over ``x_{1:T}``.
 
@@ -262,12 +274,12 @@ class BlockBandedMatrix:
 
     def to_lapack(self) -> torch.Tensor:
         """LAPACK lower band storage ``ab[b, i - j, j] = H_b[i, j]``, ``(B, L + 1, T n)``."""
-        big_n = self.horizon * self.n
-        full = scalar_bandwidth(self.order, self.n)
-        keep, target = _lapack_map(self.horizon, self.order, self.n, str(self.data.device))
-        ab = self.data.new_zeros(self.batch, (full + 1) * big_n)
-        ab[:, target] = self.data.reshape(self.batch, -1)[:, keep]
-        return ab.reshape(self.batch, full + 1, big_n)[:, : self.bandwidth + 1]
+        gather = _lapack_gather(
+            self.horizon, self.order, self.n, self.bandwidth, str(self.data.device)
+        )
+        flat = self.data.reshape(self.batch, -1)
+        padded = torch.cat([flat, flat.new_zeros(self.batch, 1)], 1)  # the last entry: 0
+        return padded.index_select(1, gather).reshape(self.batch, self.bandwidth + 1, -1)
 
     def to_dense(self) -> torch.Tensor:
         """Dense ``(B, T n, T n)`` matrices, for tests and small problems only."""
