@@ -13,7 +13,8 @@ block band,
 ``(T n × T n)`` matrix. The scalar lower bandwidth is ``(k + 1) n - 1``.
 
 Linear systems are solved by a banded Cholesky factorization in ``O(T k² n³)``, with either
-LAPACK (:func:`scipy.linalg.cholesky_banded`, a loop over the batch) or a batched block
+LAPACK (``?pbsv``, the routine behind :func:`scipy.linalg.cholesky_banded`, a loop over the
+batch) or a batched block
 Cholesky written in torch (a loop over time, runs on any device). On CPU the LAPACK path is
 10-100x faster for the batch sizes of planning (see ``bench_banded_solve`` in
 :mod:`torchikkt.plan.bench`; the torch loop only approaches it at ``B`` in the hundreds), so

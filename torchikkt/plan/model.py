@@ -3,8 +3,11 @@
 :class:`Model` evaluates, for trajectories ``x`` of some of the scenes ``y`` of a planning
 call, the cost ``f`` with its gradient and Gauss-Newton (or exact) Hessian in block-banded form,
 and the constraint values with their window Jacobians. Affine terms keep their constant
-Jacobian and per-scene offset (:class:`TermCache`); squared-feature costs are evaluated term by
-term (skipping zero weights); other costs by autograd.
+Jacobian and per-scene offset (:class:`_TermCache`) and are stacked into constant sparse
+matrices (:class:`_AffineRows`: the affine equalities, the affine inequalities and the affine
+features with constant weights, each evaluated by one sparse product); the other terms of a
+squared-feature cost are evaluated term by term (skipping zero weights); other costs by
+autograd.
 """
 
 from __future__ import annotations
