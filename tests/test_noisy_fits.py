@@ -159,3 +159,23 @@ def test_corrected_fit_rejects_bad_options(contact):
     gauss = SquaredFeatureCost(teacher.features, point2d.HORIZON, {"t_top": {"type": "gaussian"}})
     with pytest.raises(ConfigError, match="linear"):
         fit_corrected(gauss, problem, x, y)
+
+
+@pytest.mark.parametrize("rows", [200, 40, 10])
+def test_nonneg_lsq_matches_bvls_on_the_full_system(rows):
+    # the QR-compressed BVLS of fit_gls / fit_corrected against scipy's BVLS on the full
+    # (tall, ill-conditioned) system; with fewer rows than columns nothing is compressed
+    import numpy as np
+    from scipy.optimize import lsq_linear
+
+    from torchikkt.kkt.gls import nonneg_lsq
+
+    rng = np.random.default_rng(rows)
+    a = rng.standard_normal((rows, 20)) @ np.diag(np.logspace(0, -6, 20))
+    b = rng.standard_normal(rows)
+    ref = lsq_linear(a, b, bounds=(0.0, np.inf), method="bvls", tol=1e-14, lsmr_tol=None).x
+    got = nonneg_lsq(a, b).x
+    assert got.min() >= 0.0 and (got == 0).any()  # some bounds are active
+    obj = lambda v: float(np.sum((a @ v - b) ** 2))  # noqa: E731
+    assert obj(got) <= obj(ref) * (1 + 1e-10) + 1e-14
+    assert np.allclose(got, ref, atol=1e-6 * max(1.0, np.abs(ref).max()))

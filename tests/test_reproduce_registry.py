@@ -65,8 +65,15 @@ def test_cli_runs_a_registered_experiment(monkeypatch, tmp_path, capsys):
         main(["reproduce", "fake2", "--output", out, "--shapes", "all", "--seeds", "3", "5"]) == 0
     )
     assert seeded == [(["all"], [3, 5])]
+    assert known_options("noise") == ("tasks",)
+    assert main(["reproduce", "door", "--tasks", "box-slide"]) == 2
+    assert "--tasks applies to experiments that take tasks" in capsys.readouterr().err
     with pytest.raises(ConfigError, match="registered twice"):
         registry.register_experiment("door", "again")(run)
+
+
+def known_options(name: str) -> tuple[str, ...]:
+    return registry.experiments()[name].options
 
 
 def test_design_cost_drops_the_weights_the_demos_cannot_inform():

@@ -9,7 +9,7 @@ import torch
 from helpers import load_json, restore_threads  # noqa: F401  (fixture)
 
 from torchikkt.errors import ConfigError
-from torchikkt.kkt import fit_gls
+from torchikkt.kkt import fit_gls, fit_linear
 from torchikkt.reproduce import noise, point2d, time_profile
 from torchikkt.reproduce.common import format_table, write_rows
 
@@ -79,7 +79,12 @@ def test_time_profile_quick(tmp_path, capsys):
 
 def test_noise_quick(tmp_path):
     out = tmp_path / "nz"
-    rows = noise.run(json_path=str(out / "rows.json"), out_dir=str(out), quick=True)
+    rows = noise.run(
+        json_path=str(out / "rows.json"),
+        out_dir=str(out),
+        quick=True,
+        tasks=("time-profile", "contact-reach"),
+    )
     by = {(r["task"], r["variant"], r["sigma"]): r for r in rows}
     tp = "time-profile"
     assert by[tp, "ikkt", 0.0]["param_error"] <= 1e-6 and by[tp, "ikkt", 0.0]["success_rate"] == 1
@@ -104,6 +109,42 @@ def test_noise_quick(tmp_path):
     assert (out / "noise.png").stat().st_size > 0
     with pytest.raises(ConfigError, match="unknown noise task"):
         noise.run(tasks=("door-slam",))
+
+
+def test_noise_box_slide_task_exact_demos():
+    """The box-slide noise task's parametrization identifies the hidden weights on exact
+    demos (shared transition weights), and its success criterion accepts the demos."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        task = noise.BoxSlideTask()
+        cost = task.cost()
+        fit_linear(cost, task.problem, task.x, task.y, nonneg=True)
+        assert task.param_error(cost) <= 1e-6
+        ok, viol = task.success(task.x)
+        assert ok == [True] * 3 and viol <= 1e-9
+        # a cost without acceleration weight has no error in its units
+        cost.set_parameter_vector(cost.parameter_vector() * 0 + 1)
+        assert task.param_error(cost) > 1.0
+    finally:
+        torch.set_num_threads(threads)
+
+
+def test_noise_box_slide_quick(tmp_path):
+    """One seed of noisy box-slide demos: the corrected demos beat the paper's estimator on
+    the parameters, read σ off their misfit, and their plans slide the box to its targets."""
+    out = tmp_path / "nzb"
+    rows = noise.run(out_dir=str(out), quick=True, tasks=("box-slide",))
+    sigma = noise.BOX_QUICK_SIGMA
+    assert {(r["task"], r["sigma"], r["seeds"]) for r in rows} == {("box-slide", sigma, 1)}
+    by = {r["variant"]: r for r in rows}
+    assert set(by) == set(noise.VARIANTS)
+    ikkt, cor = by["ikkt"], by["corrected"]
+    assert ikkt["param_error"] > 1.0  # biased by the noise
+    assert cor["param_error"] < 0.2 * ikkt["param_error"], (cor, ikkt)
+    assert 0.7 * sigma < cor["noise_scale"] < 1.4 * sigma
+    assert cor["success_rate"] == 1.0 and cor["violation"] <= 1e-9
+    assert (out / "noise.png").stat().st_size > 0
 
 
 def test_fit_gls_recovers_exact_weights():

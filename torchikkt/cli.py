@@ -202,6 +202,12 @@ def cmd_reproduce(args) -> None:
                 f"--seeds applies to experiments with seeded splits (lasa), not {args.name!r}"
             )
         options["seeds"] = args.seeds
+    if args.tasks is not None:
+        if "tasks" not in exp.options:
+            raise ConfigError(
+                f"--tasks applies to experiments that take tasks (noise), not {args.name!r}"
+            )
+        options["tasks"] = tuple(args.tasks)
     out = args.output or f"runs/reproduce/{args.name}"
     check_output_dir(out)
     exp.run(json_path=args.json, out_dir=out, quick=args.quick, **options)
@@ -336,6 +342,12 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         metavar="SEED",
         help="lasa only: seeds of the train/test splits (default: 0 1 2)",
+    )
+    p.add_argument(
+        "--tasks",
+        nargs="*",
+        metavar="TASK",
+        help="noise only: tasks to run, of time-profile, contact-reach, box-slide (default all)",
     )
     p.set_defaults(func=cmd_reproduce)
     p = sub.add_parser("recipes", help="the recipes that ship with torchikkt")

@@ -46,14 +46,13 @@ from typing import Any
 
 import numpy as np
 import torch
-from scipy.optimize import lsq_linear
 
 from ..costs.curvature import DemoDerivatives
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError, FitError, ShapeError
 from ..plan import PlanNotConvergedWarning, PlanOptions, PlanResult, plan
 from ..problem.problem import Problem
-from .gls import ConstraintCurvature, fit_gls
+from .gls import ConstraintCurvature, fit_gls, nonneg_lsq
 from .minima import FlatCostWarning
 from .multipliers import RankDeficientWarning, active_sets
 from .qp import PoorFitWarning
@@ -169,7 +168,7 @@ def _damped_step(
     rhs = -(r + s[:, pivot] * rho[pivot])
     mat = np.vstack([cols / norms, math.sqrt(mu) * np.eye(len(free))])
     rhs = np.concatenate([rhs, math.sqrt(mu) * rho[free] * norms])
-    sol = lsq_linear(mat, rhs, bounds=(0.0, np.inf), method="bvls", tol=1e-14, lsmr_tol=None)
+    sol = nonneg_lsq(mat, rhs, tol=1e-14)
     new = rho.copy()
     new[free] = sol.x / norms
     return new
@@ -295,6 +294,12 @@ def fit_corrected(
         if not isinstance(res, PlanResult):
             res, m = solve(rho, x if res is None else res)
             say(f"start {start}: misfit {m:.4g}")
+            if tried and math.isfinite(m) and tried[0][0] < m:
+                # a start planned late (curved, or the fallback) competes with the planned
+                # ones on its misfit rather than replacing a better one
+                tried.append((m, start, rho, res))
+                tried.sort(key=lambda c: (math.isnan(c[0]), c[0]))
+                continue
         if not math.isfinite(m):
             continue
         sens, flat = _sensitivity(cost, problem, res.x, y, A, torch.as_tensor(rho), active_tol)

@@ -121,27 +121,38 @@ def gls_objective(objective: DemoDerivatives, A: torch.Tensor, rho: torch.Tensor
     return val if math.isfinite(val) else math.inf
 
 
+def nonneg_lsq(a: np.ndarray, b: np.ndarray, tol: float = 1e-14):
+    """``min ‖a x - b‖²`` over ``x ≥ 0`` by BVLS on the QR-compressed system.
+
+    With more rows than columns, ``a = Q R`` (reduced) turns the problem into
+    ``min ‖R x - Qᵀb‖²`` (the same minimizer; the objectives differ by a constant):
+    BVLS then does its many small least-squares solves on a ``q × q`` matrix instead of
+    ``N × q``. ``R`` has the singular values of ``a``, so nothing is squared (unlike the
+    normal equations ``aᵀa``).
+
+    Returns:
+        scipy's ``OptimizeResult`` (``x`` the minimizer).
+    """
+    if a.shape[0] > a.shape[1]:
+        q, r = np.linalg.qr(a, mode="reduced")
+        a, b = r, q.T @ b
+    return lsq_linear(a, b, bounds=(0.0, np.inf), method="bvls", tol=tol, lsmr_tol=None)
+
+
 def _nonneg_homogeneous_lsq(m: np.ndarray, pivot: int) -> np.ndarray:
     """``min ‖Mρ‖²`` over ``ρ ≥ 0`` with ``ρ_pivot = 1`` (bounded least squares, BVLS).
 
     The loss is homogeneous in ``ρ``, so fixing one positive parameter fixes the scale; the
-    pivot's column moves to the right-hand side. BVLS works on ``M`` itself (never ``MᵀM``,
-    which would square the condition number and lose the small singular values that identify
-    the solution).
+    pivot's column moves to the right-hand side. BVLS works on ``M``'s QR factor
+    (:func:`nonneg_lsq`; never on ``MᵀM``, which would square the condition number and lose
+    the small singular values that identify the solution).
     """
     q = m.shape[1]
     free = [i for i in range(q) if i != pivot]
     cols = m[:, free]
     norms = np.linalg.norm(cols, axis=0)
     norms[norms == 0] = 1.0
-    sol = lsq_linear(
-        cols / norms,
-        -m[:, pivot],
-        bounds=(0.0, np.inf),
-        method="bvls",
-        tol=1e-15,
-        lsmr_tol=None,
-    )
+    sol = nonneg_lsq(cols / norms, -m[:, pivot], tol=1e-15)
     rho = np.ones(q)
     rho[free] = sol.x / norms
     return rho

@@ -6,7 +6,11 @@ target weights on steps 25-30, direct map) get i.i.d. Gaussian noise of standard
 seed the weights are re-estimated and the motions re-planned (from the noisy demos as the
 initial guess) with them. A second task, ``contact-reach`` (:class:`ReachTask`), holds the end
 effector on a plane during steps 20-35 (an equality constraint), which the paper does not
-have. Three estimators:
+have. A third, ``box-slide`` (:class:`BoxSlideTask`), is the two-finger hand of Sec. 6.4
+(:func:`~torchikkt.reproduce.scenes.box_slide_task`): contact equalities, the box held still
+before contact and a one-sided push (an inequality); its noise is on all 13 coordinates
+(the hand's joints and the box's planar pose) of ``x_{1:T}``, so the noisy demos violate
+the contacts and the still box. Three estimators:
 
 * ``ikkt`` (the paper): the exact QP of the KKT loss ``Σ_d ‖∇ₓf(x̂_d; w)‖²``.
 * ``gls`` (ours, beyond the paper): the KKT residual measured in trajectory space,
@@ -30,9 +34,12 @@ Metrics per ``σ`` (over seeds; the paper used 100 seeds, we use fewer and say s
 ``param_error`` = median over seeds of ``‖ρ/ρ_acc - ρ^{GT}‖₁ / ‖ρ^{GT}‖₁`` (all 52 map parameters
 in units of the acceleration weight), ``success_rate`` = share of (seed, scene) plans whose
 end effector comes within 1 cm of the target on steps 25-30 (the paper's criterion; on
-contact-reach the plan must also converge and keep the contact within 1e-6 m), and
+contact-reach the plan must also converge and keep the contact within 1e-6 m; on box-slide
+the box must end within 1 cm and 0.05 rad of its target, the plan converge and the
+fingertips keep contact within 1e-6 m: :mod:`torchikkt.reproduce.box_slide`'s criterion), and
 ``trajectory_error`` = median RMS joint-space distance (rad) of the plans to the noise-free
-demos.
+demos. On box-slide the parameters are the slot weights over all candidate slots in units
+of the summed acceleration weight (its acceleration weight is one per step).
 """
 
 from __future__ import annotations
@@ -47,12 +54,25 @@ import torch
 from ..costs import SquaredFeatureCost
 from ..errors import ConfigError
 from ..kkt import PoorFitWarning, fit_corrected, fit_gls, fit_linear
-from ..plan import plan
+from ..kkt.design import design_cost, slot_weights
+from ..plan import PlanOptions, PlanResult, plan
+from . import box_slide
 from .common import new_figure, one_thread, print_table, save_figure, write_rows
 from .registry import register_experiment
+from .scenes import PLAN_OPTIONS, box_slide_task, box_start_states, contact_violation
 from .time_profile import WINDOW, DemoSetup, make_setup
 
-__all__ = ["CONSTRAINED_SIGMAS", "SIGMAS", "TASKS", "VARIANTS", "ReachTask", "param_error", "run"]
+__all__ = [
+    "BOX_HORIZON",
+    "CONSTRAINED_SIGMAS",
+    "SIGMAS",
+    "TASKS",
+    "VARIANTS",
+    "BoxSlideTask",
+    "ReachTask",
+    "param_error",
+    "run",
+]
 
 SIGMAS = (0.0, 1e-6, 3e-6, 1e-5, 2e-5, 5e-5, 1e-4, 3e-4, 1e-3)
 """Noise levels (rad) of the full run of the unconstrained task (IKKT and GLS)."""
@@ -60,8 +80,24 @@ SIGMAS = (0.0, 1e-6, 3e-6, 1e-5, 2e-5, 5e-5, 1e-4, 3e-4, 1e-3)
 CONSTRAINED_SIGMAS = (1e-5, 1e-4, 1e-3)
 """Noise levels (rad) of the constrained tasks and of the corrected fit on every task."""
 
-TASKS = ("time-profile", "contact-reach")
-"""The tasks of the full run: Sec. 6.2's reach and its constrained variant."""
+TASKS = ("time-profile", "contact-reach", "box-slide")
+"""The tasks of the full run: Sec. 6.2's reach, its constrained variant and Sec. 6.4's box."""
+
+BOX_HORIZON = 12
+"""``T`` of the box-slide noise task (the reproduction's 40 cut to 12: a corrected fit plans
+the demo scenes 5-20 times; at ``T = 20`` its starts were far from the demos and 6
+Gauss-Newton steps took 5 min)."""
+
+BOX_QUICK_SIGMA = 1e-4
+"""``σ`` of the box-slide task in the quick run (the test suite), one seed."""
+
+BOX_SEEDS = 2
+"""Seeds per ``σ`` of the box-slide task in the full run."""
+
+BOX_FIT_PLAN = PlanOptions.from_dict({**PLAN_OPTIONS.to_dict(), "max_iterations": 150})
+"""The corrected fit's planner on box-slide: the robot experiments' planner with at most 150
+Gauss-Newton steps per scene (a trial weight whose plan does not converge scores ``inf``;
+warm-started plans converge in 5-20)."""
 
 VARIANTS = ("ikkt", "gls", "corrected")
 """The estimators: the paper's exact fit, the Newton-step GLS and the corrected demos."""
@@ -128,8 +164,23 @@ class ReachTask:
             raise RuntimeError(f"the contact-reach demos did not converge: {res.status}")
         self.x = res.x
 
+    nonneg = False
+    """The exact fit is unconstrained in sign here (as in time-profile)."""
+
+    @property
+    def fit_options(self) -> dict:
+        return _PLAN
+
     def cost(self) -> SquaredFeatureCost:
         return self.setup.cost("direct")
+
+    def param_error(self, cost: SquaredFeatureCost) -> float:
+        """:func:`param_error` against the hidden cost."""
+        return param_error(cost, self.truth)
+
+    def plan(self, cost: SquaredFeatureCost, xn: torch.Tensor) -> PlanResult:
+        """Plan the demo scenes with ``cost`` from the noisy demos (the paper's protocol)."""
+        return plan(cost, self.problem, xn, self.y, _PLAN)  # warn=False: failures are counted
 
     def success(self, x: torch.Tensor) -> tuple[list[bool], float]:
         """Per plan: the end effector within :data:`SUCCESS_RADIUS` of the target on steps
@@ -148,6 +199,84 @@ class ReachTask:
         return ok.tolist(), viol
 
 
+class BoxSlideTask:
+    """The box slide of Sec. 6.4 with its demos, as a noise task.
+
+    The problem and the hidden weights are
+    :func:`~torchikkt.reproduce.scenes.box_slide_task`'s (``T =`` :data:`BOX_HORIZON`, the
+    8 candidate features without the five zero-weight extras); the 3 demos are planned from
+    :data:`torchikkt.reproduce.box_slide.TRAIN_STARTS` to its targets. The learned cost is
+    the feature design of the exact demos (:func:`~torchikkt.kkt.design_cost`: the
+    parametrization is fixed before any noise, as time-profile's features are) with one
+    weight per step for the task features and one shared weight for ``acc`` and ``vel``
+    (per-step transition weights leave a direction the demos do not determine: acceleration
+    against velocity, see ``torchikkt reproduce box-slide``).
+
+    Attributes:
+        name: ``"box-slide"``.
+        problem: the problem (contacts, still box, push cone).
+        y: ``(3, 3)`` target box poses.
+        x: ``(3, T+1, 13)`` exact demos.
+        x0: ``(3, 13)`` their start states.
+        robot_task: the :class:`~torchikkt.reproduce.scenes.RobotTask`.
+    """
+
+    nonneg = True
+    """The exact fit is non-negative (as in the box-slide reproduction)."""
+
+    def __init__(self, horizon: int = BOX_HORIZON) -> None:
+        self.name = "box-slide"
+        self.robot_task = box_slide_task(horizon, extra_candidates=False)
+        self.problem = self.robot_task.problem
+        self.x0 = box_start_states(box_slide.TRAIN_STARTS)
+        self.y = torch.tensor(box_slide.TRAIN_TARGETS, dtype=torch.float64)
+        self.x = self.robot_task.demos(self.x0, self.y).x
+        maps = {**self.robot_task.weights, "acc": "shared", "vel": "shared"}
+        self._design = design_cost(self.problem, self.x, self.y, maps)
+        self._box = self.robot_task.layout.slice("box")
+
+    @property
+    def fit_options(self) -> PlanOptions:
+        return BOX_FIT_PLAN
+
+    def cost(self) -> SquaredFeatureCost:
+        """A fresh learned cost (the design's parametrization, all parameters 1)."""
+        return self._design.new_cost()
+
+    def param_error(self, cost: SquaredFeatureCost) -> float:
+        """``‖w/Σw_acc - w^{GT}/Σw^{GT}_acc‖₁ / ‖w^{GT}/Σw^{GT}_acc‖₁`` over all candidate
+        slots (``inf`` if the acceleration weight is 0)."""
+        feats, horizon = self.robot_task.features, self.problem.horizon
+        n_acc = len(feats[0].steps(horizon))  # acc is the first candidate
+        w = slot_weights(feats, horizon, cost)
+        gt = self.robot_task.truth_weights()
+        gt = gt / gt[:n_acc].sum()
+        acc = float(w[:n_acc].sum())
+        if not acc > 0:
+            return math.inf
+        return float((w / acc - gt).abs().sum() / gt.abs().sum())
+
+    def plan(self, cost: SquaredFeatureCost, xn: torch.Tensor) -> PlanResult:
+        """Plan the demo scenes with ``cost`` from their start states (as the box-slide
+        reproduction plans; ``xn`` is not used as the initial guess)."""
+        return plan(cost, self.problem, self.x0, self.y, PLAN_OPTIONS)
+
+    def success(self, x: torch.Tensor) -> tuple[list[bool], float]:
+        """Per plan: the box ends within :data:`~torchikkt.reproduce.box_slide.POSITION_TOL`
+        and :data:`~torchikkt.reproduce.box_slide.ANGLE_TOL` of its target and the contacts
+        hold within :data:`~torchikkt.reproduce.box_slide.CONTACT_TOL`; the largest
+        constraint violation."""
+        box = x[:, -1, self._box]
+        pos = (box[:, :2] - self.y[:, :2]).norm(dim=1)
+        ang = (box[:, 2] - self.y[:, 2]).abs()
+        contact = contact_violation(self.robot_task, x, self.y)
+        ok = (pos <= box_slide.POSITION_TOL) & (ang <= box_slide.ANGLE_TOL)
+        ok = ok & (contact <= box_slide.CONTACT_TOL)
+        with torch.no_grad():
+            cons = self.problem.evaluate_constraints(x, self.y, jacobian=False)
+        return ok.tolist(), float(cons.max_violation().max())
+
+
 def param_error(cost: SquaredFeatureCost, truth: SquaredFeatureCost) -> float:
     """``‖ρ/ρ_acc - ρ^{GT}/ρ^{GT}_acc‖₁ / ‖ρ^{GT}/ρ^{GT}_acc‖₁`` (``inf`` if ``ρ_acc = 0``)."""
     rho = cost.parameter_vector()
@@ -158,8 +287,8 @@ def param_error(cost: SquaredFeatureCost, truth: SquaredFeatureCost) -> float:
     return float((rho / rho[0] - gt).abs().sum() / gt.abs().sum())
 
 
-def _evaluate(task: ReachTask, cost: SquaredFeatureCost, init: torch.Tensor):
-    res = plan(cost, task.problem, init, task.y, _PLAN)  # warn=False: failures are counted
+def _evaluate(task: ReachTask | BoxSlideTask, cost: SquaredFeatureCost, xn: torch.Tensor):
+    res = task.plan(cost, xn)
     ok, viol = task.success(res.x)
     ok = [bool(o) and bool(c) for o, c in zip(ok, res.converged.tolist())]
     diff = (res.x - task.x)[:, 1:]
@@ -167,7 +296,9 @@ def _evaluate(task: ReachTask, cost: SquaredFeatureCost, init: torch.Tensor):
     return ok, (rms if math.isfinite(rms) else math.inf), viol
 
 
-def _fit(task: ReachTask, variant: str, xn: torch.Tensor) -> tuple[SquaredFeatureCost, float]:
+def _fit(
+    task: ReachTask | BoxSlideTask, variant: str, xn: torch.Tensor
+) -> tuple[SquaredFeatureCost, float]:
     """Fit one estimator; returns the cost and its noise estimate (``nan`` for IKKT)."""
     cost = task.cost()
     with warnings.catch_warnings():  # noisy demos on purpose: the fit warns that they are
@@ -176,14 +307,25 @@ def _fit(task: ReachTask, variant: str, xn: torch.Tensor) -> tuple[SquaredFeatur
             res = fit_gls(cost, task.problem, xn, task.y)
             return cost, res.noise_scale
         if variant == "corrected":
-            cor = fit_corrected(cost, task.problem, xn, task.y, options=_PLAN)
+            cor = fit_corrected(
+                cost,
+                task.problem,
+                xn,
+                task.y,
+                options=task.fit_options,
+                progress=lambda line: print(f"    corrected: {line}", flush=True),
+            )
             return cost, cor.noise_scale
-        fit_linear(cost, task.problem, xn, task.y, check_feasibility=False)
+        # the demos are noisy on purpose: they violate the constraints
+        fit_linear(cost, task.problem, xn, task.y, nonneg=task.nonneg, check_feasibility=False)
     return cost, math.nan
 
 
 @register_experiment(
-    "noise", "Sec. 6.3: noisy demos, with and without a contact; IKKT, GLS, corrected demos"
+    "noise",
+    "Sec. 6.3: noisy demos, with and without contacts (a reach, the box slide); IKKT, GLS, "
+    "corrected demos",
+    options=("tasks",),
 )
 def run(
     json_path: str | None = None,
@@ -196,10 +338,11 @@ def run(
     Args:
         json_path: where to write the rows (``None``: nowhere).
         out_dir: folder of ``noise.png``.
-        quick: time-profile at ``σ ∈ {0, 2e-5}`` (IKKT and GLS) and contact-reach at
-            ``σ = 1e-5`` (all three), one seed each. Full: time-profile at :data:`SIGMAS`
-            with 8 seeds (IKKT, GLS) and every task at :data:`CONSTRAINED_SIGMAS` with 3
-            seeds (all three estimators).
+        quick: time-profile at ``σ ∈ {0, 2e-5}`` (IKKT and GLS), contact-reach at
+            ``σ = 1e-5`` and box-slide at ``σ =`` :data:`BOX_QUICK_SIGMA` (all three), one
+            seed each. Full: time-profile at :data:`SIGMAS` with 8 seeds
+            (IKKT, GLS) and every task at :data:`CONSTRAINED_SIGMAS` with 3 seeds
+            (box-slide: :data:`BOX_SEEDS`; all three estimators).
         tasks: subset of :data:`TASKS` (default all).
 
     Returns:
@@ -222,21 +365,27 @@ def _schedule(task: str, quick: bool) -> list[tuple[str, float, int]]:
     if quick:
         if task == "time-profile":
             return [(v, s, 1) for v in ("ikkt", "gls") for s in (0.0, 2e-5)]
-        return [(v, 1e-5, 1) for v in VARIANTS]
+        sigma = BOX_QUICK_SIGMA if task == "box-slide" else 1e-5
+        return [(v, sigma, 1) for v in VARIANTS]
     runs = []
     for v in VARIANTS:
         if task == "time-profile" and v != "corrected":
             runs += [(v, s, 8 if s > 0 else 1) for s in SIGMAS]
         else:
-            runs += [(v, s, 3) for s in CONSTRAINED_SIGMAS]
+            seeds = BOX_SEEDS if task == "box-slide" else 3
+            runs += [(v, s, seeds) for s in CONSTRAINED_SIGMAS]
     return runs
 
 
 def _run(json_path, out_dir, quick, tasks) -> list[dict]:
-    setup = make_setup()
+    setup = make_setup() if set(tasks) - {"box-slide"} else None
     rows = []
     for name in tasks:
-        task = ReachTask(name, setup)
+        task: ReachTask | BoxSlideTask
+        if name == "box-slide":
+            task = BoxSlideTask(BOX_HORIZON)
+        else:
+            task = ReachTask(name, setup)
         print(f"task {name}: {len(task.x)} demos planned", flush=True)
         base = [
             torch.randn(
@@ -259,7 +408,7 @@ def _run(json_path, out_dir, quick, tasks) -> list[dict]:
                     oks += [False] * task.x.shape[0]
                     rms.append(math.inf)
                     continue
-                errs.append(param_error(cost, task.truth))
+                errs.append(task.param_error(cost))
                 ok, r, viol = _evaluate(task, cost, xn)
                 oks += ok
                 rms.append(r)
@@ -303,14 +452,17 @@ def _run(json_path, out_dir, quick, tasks) -> list[dict]:
             "seconds",
         ],
         digits=3,
-        title="Sec. 6.3 (Fig. 7): noisy demos of Sec. 6.2 (and with a plane contact), direct map",
+        title="Sec. 6.3 (Fig. 7): noisy demos of Sec. 6.2 (with a plane contact) and Sec. 6.4",
     )
     print(
         "demos: the PLANNED exact demos plus Gaussian noise on x_1..x_T; param_error = median "
         "relative L1 error of the map parameters in units of the acceleration weight; success "
         f"= end effector within {SUCCESS_RADIUS * 100:.0f} cm of the target on steps "
         f"{WINDOW[0]}-{WINDOW[1]} after planning with the estimate (contact-reach: and on the "
-        f"plane within {CONTACT_TOL:g} m); the paper reports failures above sigma = 2e-5.",
+        f"plane within {CONTACT_TOL:g} m); box-slide: parameters = slot weights in units of "
+        f"the summed acceleration weight, success = box within {box_slide.POSITION_TOL:g} m "
+        f"and {box_slide.ANGLE_TOL:g} rad of its target with the contacts held; the paper "
+        "reports failures above sigma = 2e-5.",
         flush=True,
     )
     write_rows(json_path, rows)
