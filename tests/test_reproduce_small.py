@@ -123,7 +123,10 @@ def test_noise_box_slide_task_exact_demos():
         assert task.param_error(cost) <= 1e-6
         ok, viol = task.success(task.x)
         assert ok == [True] * 3 and viol <= 1e-9
-        # a cost without acceleration weight has no error in its units
+        # the linearized ML estimate's error is first order in σ and not small here
+        low, high = task.ml_param_error(1e-5), task.ml_param_error(1e-4)
+        assert math.isclose(high, 10 * low, rel_tol=1e-9) and 0.05 < low < 1.0
+        # uniform weights are far from the hidden ones
         cost.set_parameter_vector(cost.parameter_vector() * 0 + 1)
         assert task.param_error(cost) > 1.0
     finally:
@@ -144,6 +147,7 @@ def test_noise_box_slide_quick(tmp_path):
     assert cor["param_error"] < 0.2 * ikkt["param_error"], (cor, ikkt)
     assert 0.7 * sigma < cor["noise_scale"] < 1.4 * sigma
     assert cor["success_rate"] == 1.0 and cor["violation"] <= 1e-9
+    assert all(r["ml_param_error"] > 0 for r in rows)
     assert (out / "noise.png").stat().st_size > 0
 
 

@@ -10,7 +10,7 @@ a reference-tracking cost (:mod:`~torchikkt.kkt.tracking`) and leave-one-demo-ou
 a protocol on training demos (:mod:`~torchikkt.kkt.select`).
 """
 
-from .corrected import CorrectedFit, fit_corrected
+from .corrected import CorrectedFit, fit_corrected, plan_sensitivity
 from .design import Design, design_cost, slot_weights, weight_errors
 from .gls import ConstraintCurvature, GLSResult, fit_gls, gls_objective
 from .identifiability import Identifiability, identifiability
@@ -73,6 +73,7 @@ __all__ = [
     "design_cost",
     "fit",
     "fit_corrected",
+    "plan_sensitivity",
     "fit_gls",
     "fit_joint",
     "fit_kernel",

@@ -57,7 +57,7 @@ from .minima import FlatCostWarning
 from .multipliers import RankDeficientWarning, active_sets
 from .qp import PoorFitWarning
 
-__all__ = ["CorrectedFit", "fit_corrected"]
+__all__ = ["CorrectedFit", "fit_corrected", "plan_sensitivity"]
 
 
 @dataclass
@@ -139,6 +139,40 @@ def _sensitivity(
         else:
             blocks.append(-(z @ _solve_psd(wd, z.T @ ga[d])))
     return torch.cat(blocks, dim=0), flat
+
+
+def plan_sensitivity(
+    cost: SquaredFeatureCost,
+    problem: Problem,
+    x: torch.Tensor,
+    y: torch.Tensor | None = None,
+    *,
+    active_tol: float = 1e-6,
+) -> torch.Tensor:
+    """``∂x*/∂ρ`` of the cost's optimal motions ``x`` (exact KKT points under its current
+    parameters), stacked over demos: ``(D T n, Q)``.
+
+    The Gauss-Newton matrix of :func:`fit_corrected`'s misfit. At the true parameters and
+    exact demos it gives the noise's effect on the maximum-likelihood estimate to first
+    order: with ``σ`` i.i.d. noise on ``x_{1:T}`` and the scale fixed by parameter ``k``, the
+    other parameters have covariance ``σ² (S_{-k}ᵀ S_{-k})⁻¹`` (``S_{-k}``: ``S`` without
+    column ``k``), which says how well any unbiased estimator can recover them.
+
+    Args:
+        cost: a :class:`~torchikkt.costs.SquaredFeatureCost` with linear maps.
+        problem: the constraints ``x`` satisfies.
+        x: ``(D, T+1, n)`` exact KKT points of ``cost``.
+        y: ``(D, p)`` scenes.
+        active_tol: activity tolerance of inequalities.
+    """
+    if not cost.linear:
+        raise ConfigError("plan_sensitivity needs linear weight maps")
+    y = x.new_zeros(x.shape[0], 0) if y is None else y
+    x, y = x.detach().to(torch.float64), y.detach().to(torch.float64)
+    problem.check_inputs(x, y)
+    A = torch.as_tensor(cost.weight_matrix().toarray())
+    rho = cost.parameter_vector().detach().to(torch.float64)
+    return _sensitivity(cost, problem, x, y, A, rho, active_tol)[0]
 
 
 def _solve_psd(m: torch.Tensor, rhs: torch.Tensor) -> torch.Tensor:

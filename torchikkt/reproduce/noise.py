@@ -53,7 +53,7 @@ import torch
 
 from ..costs import SquaredFeatureCost
 from ..errors import ConfigError
-from ..kkt import PoorFitWarning, fit_corrected, fit_gls, fit_linear
+from ..kkt import PoorFitWarning, fit_corrected, fit_gls, fit_linear, plan_sensitivity
 from ..kkt.design import design_cost, slot_weights
 from ..plan import PlanOptions, PlanResult, plan
 from . import box_slide
@@ -63,7 +63,10 @@ from .scenes import PLAN_OPTIONS, box_slide_task, box_start_states, contact_viol
 from .time_profile import WINDOW, DemoSetup, make_setup
 
 __all__ = [
+    "BOX_FIT_PLAN",
     "BOX_HORIZON",
+    "BOX_QUICK_SIGMA",
+    "BOX_SEEDS",
     "CONSTRAINED_SIGMAS",
     "SIGMAS",
     "TASKS",
@@ -256,6 +259,31 @@ class BoxSlideTask:
             return math.inf
         return float((w / acc - gt).abs().sum() / gt.abs().sum())
 
+    def ml_param_error(self, sigma: float, samples: int = 400, seed: int = 0) -> float:
+        """The median :meth:`param_error` of the linearized maximum-likelihood estimate at
+        noise ``σ``: what the demos can tell about the weights at all.
+
+        At the hidden weights (the exact fit of the exact demos, which identify them) the
+        optimal motions' sensitivity ``S = ∂x*/∂ρ``
+        (:func:`~torchikkt.kkt.plan_sensitivity`) gives the estimate's first-order error
+        ``δρ ~ N(0, σ² (S_{-acc}ᵀ S_{-acc})⁻¹)`` with the acceleration weight fixed (the
+        units of the error); sampled ``samples`` times, without the sign bounds.
+        """
+        cost = self.cost()
+        if cost.features[0].name != "acc":
+            raise RuntimeError("the design's first parameter must be the shared acc weight")
+        fit_linear(cost, self.problem, self.x, self.y, nonneg=True)
+        sens = plan_sensitivity(cost, self.problem, self.x, self.y).numpy()
+        a = cost.weight_matrix().toarray()
+        rho = cost.parameter_vector().detach().numpy()
+        free = np.arange(len(rho)) != 0
+        _, sv, vt = np.linalg.svd(sens[:, free], full_matrices=False)
+        z = np.random.default_rng(seed).standard_normal((samples, len(sv)))
+        delta = np.zeros((samples, len(rho)))
+        delta[:, free] = sigma * (z / sv) @ vt
+        errs = np.abs(delta @ a.T).sum(axis=1) / np.abs(a @ rho).sum()
+        return float(np.median(errs))
+
     def plan(self, cost: SquaredFeatureCost, xn: torch.Tensor) -> PlanResult:
         """Plan the demo scenes with ``cost`` from their start states (as the box-slide
         reproduction plans; ``xn`` is not used as the initial guess)."""
@@ -350,7 +378,8 @@ def run(
         ``param_error`` (median over seeds), ``param_error_max``, ``success_rate``,
         ``trajectory_error`` (median, rad), ``noise_scale`` (median of the estimator's own
         estimate of σ, ``nan`` for IKKT), ``violation`` (largest constraint violation of the
-        plans), ``seeds`` and ``seconds``.
+        plans), ``seeds``, ``seconds`` and, on box-slide, ``ml_param_error``
+        (:meth:`BoxSlideTask.ml_param_error`; ``nan`` elsewhere).
     """
     tasks = TASKS if tasks is None else tuple(tasks)
     unknown = [t for t in tasks if t not in TASKS]
@@ -395,6 +424,15 @@ def _run(json_path, out_dir, quick, tasks) -> list[dict]:
             )
             for s in range(8)
         ]
+        bounds: dict[float, float] = {}
+        if isinstance(task, BoxSlideTask):
+            for sigma in sorted({s for _, s, _ in _schedule(name, quick)}):
+                bounds[sigma] = task.ml_param_error(sigma)
+                print(
+                    f"  {name} sigma={sigma:g}: the linearized maximum-likelihood estimate's "
+                    f"param error is {bounds[sigma]:.3g} (median; the demos' information)",
+                    flush=True,
+                )
         for variant, sigma, seeds in _schedule(name, quick):
             t0 = time.perf_counter()
             errs, oks, rms, scales, viols = [], [], [], [], []
@@ -427,6 +465,7 @@ def _run(json_path, out_dir, quick, tasks) -> list[dict]:
                     "violation": max(viols) if viols else math.nan,
                     "seeds": len(errs),
                     "seconds": time.perf_counter() - t0,
+                    "ml_param_error": bounds.get(sigma, math.nan),
                 }
             )
             r = rows[-1]
@@ -448,6 +487,7 @@ def _run(json_path, out_dir, quick, tasks) -> list[dict]:
             "trajectory_error",
             "noise_scale",
             "violation",
+            "ml_param_error",
             "seeds",
             "seconds",
         ],
