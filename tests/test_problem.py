@@ -504,3 +504,22 @@ def test_float32_problem_and_feasibility():
 def test_state_target_needs_a_target(make):
     with pytest.raises(ConfigError, match="give a target"):
         make()
+
+
+def test_term_steps_are_resolved_once_and_follow_edits():
+    from torchikkt.problem import Velocity
+
+    term = Velocity("v", times=[2, 4])
+    first = term.steps(6)
+    first[0] = 99  # callers get their own copy
+    assert term.steps(6).tolist() == [2, 4]
+    assert term.steps(6) is not term.steps(6)
+    term.times.append(5)  # a list edited in place is seen
+    assert term.steps(6).tolist() == [2, 4, 5]
+    term.times = range(1, 4)
+    assert term.steps(6).tolist() == [1, 2, 3]
+    term.times = "all"
+    assert term.steps(3).tolist() == [1, 2, 3] and term.steps(5).tolist() == [1, 2, 3, 4, 5]
+    term.times = [7]
+    with pytest.raises(ConfigError, match="outside"):
+        term.steps(5)

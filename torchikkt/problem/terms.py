@@ -159,8 +159,30 @@ class Term:
         return self.dim
 
     def steps(self, horizon: int) -> torch.Tensor:
-        """Active steps ``(R,)`` for horizon ``T``."""
-        return resolve_times(self.times, horizon)
+        """Active steps ``(R,)`` for horizon ``T``.
+
+        Resolved once per horizon and time specification (a planner asks on every
+        evaluation); a list of times is compared by its entries, so editing it in place
+        is seen.
+        """
+        times = self.times
+        key: object
+        if isinstance(times, (str, int, range)):
+            key = (horizon, times)
+        elif isinstance(times, (list, tuple)) and all(type(s) is int for s in times):
+            key = (horizon, type(times), tuple(times))
+        else:  # slices, arrays, tensors: resolve every time
+            return resolve_times(times, horizon)
+        attrs = getattr(self, "__dict__", None)
+        if attrs is None:  # a subclass with __slots__
+            return resolve_times(times, horizon)
+        cache = attrs.setdefault("_steps_cache", {})
+        got = cache.get(key)
+        if got is None:
+            got = cache[key] = resolve_times(times, horizon)
+            if len(cache) > 8:
+                cache.pop(next(iter(cache)))
+        return got.clone()
 
     def learnable_parameters(self) -> list[torch.Tensor]:
         """The tensors of this term that require grad (learnable constraint parameters).
