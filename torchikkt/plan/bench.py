@@ -23,6 +23,7 @@ import numpy as np
 import scipy.optimize
 import torch
 
+from .._threads import torch_threads
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError
 from ..problem.problem import Problem
@@ -300,13 +301,8 @@ def bench_plan(
         "scipy_objective", "ours_iterations", "scipy_iterations", "converged"}`` (times in
         seconds, wall clock unless ``_cpu_``; scipy entries ``None`` where skipped).
     """
-    previous = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(threads)
-    try:
+    with torch_threads(threads):
         return [_bench_one(n, horizon, repeats, scipy_max_vars, options) for n, horizon in sizes]
-    finally:
-        torch.set_num_threads(previous)
 
 
 def _bench_one(n, horizon, repeats, scipy_max_vars, options) -> dict[str, Any]:

@@ -26,6 +26,7 @@ from typing import Any
 
 import torch
 
+from .._threads import torch_threads
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError
 from ..problem.problem import Problem
@@ -230,18 +231,13 @@ def bench_plan_ipopt(
         MissingDependencyError: CasADi is not installed (``pip install 'torchikkt[bench]'``).
     """
     require_casadi()
-    previous = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(threads)
     rows = []
-    try:
+    with torch_threads(threads):
         for name, horizon, batch in problems:
             row = _row(name, horizon, batch, repeats, options, slsqp_max_vars)
             rows.append(row)
             if progress is not None:
                 progress(row)
-    finally:
-        torch.set_num_threads(previous)
     return rows
 
 
@@ -299,11 +295,8 @@ def compare_minima(
         MissingDependencyError: CasADi is not installed (``pip install 'torchikkt[bench]'``).
     """
     require_casadi()
-    previous = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(threads)
     rows: list[dict[str, Any]] = []
-    try:
+    with torch_threads(threads):
         for horizon in horizons:
             ref = None
             for seed in seeds:
@@ -345,6 +338,4 @@ def compare_minima(
                 rows.append(row)
                 if progress is not None:
                     progress(row)
-    finally:
-        torch.set_num_threads(previous)
     return rows

@@ -17,7 +17,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-import torch
+from .._threads import torch_threads
 
 __all__ = [
     "Stopwatch",
@@ -219,9 +219,5 @@ class Stopwatch:
 def one_thread() -> Iterator[None]:
     """Run with one torch thread (the experiments' ops are tiny; more threads only add
     contention), restoring the previous count afterwards."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with torch_threads(1):
         yield
-    finally:
-        torch.set_num_threads(before)

@@ -19,6 +19,7 @@ from collections.abc import Callable
 
 import torch
 
+from .._threads import torch_threads
 from ..problem.terms import Term
 from ..problem.windows import evaluate_windows
 from .constraints import JointLimits, PointContact, PointOnPlane, SphereCollision, link_spheres
@@ -69,13 +70,8 @@ def bench_kinematics(
         (every link for all ``B (T+1)`` configurations), which also carry
         ``"max_error_vs_yourdfpy"``.
     """
-    before = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(int(threads))
-    try:
+    with torch_threads(threads):
         return _run(demos, horizon, repeats, warmup, device, seed)
-    finally:
-        torch.set_num_threads(before)
 
 
 def _run(demos, horizon, repeats, warmup, device, seed) -> list[dict]:
@@ -197,13 +193,8 @@ def bench_fk_terms(
         with ``"compiled_s"``, ``"compile_warmup_s"`` on value_jacobian rows when
         ``compile`` is set, and a first row ``"fk"`` (the end-effector pose alone).
     """
-    before = torch.get_num_threads()
-    if threads is not None:
-        torch.set_num_threads(int(threads))
-    try:
+    with torch_threads(threads):
         return _run_terms(scenes, horizon, repeats, warmup, compile, seed, progress)
-    finally:
-        torch.set_num_threads(before)
 
 
 def _run_terms(scenes, horizon, repeats, warmup, compile, seed, progress) -> list[dict]:
