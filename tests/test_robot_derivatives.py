@@ -239,8 +239,8 @@ def test_values_match_torch_func(term):
 
 
 def test_kinematics_reused_only_inside_an_evaluation_scope(monkeypatch):
-    """Values + Jacobian then the Hessian on the same windows: one FK pass in a scope, with
-    gradients off; a new scope, changed windows or gradients on compute afresh."""
+    """Values + Jacobian then the Hessian on the same windows (or some of them): one FK pass
+    in a scope; a new scope, changed windows or inputs under autograd compute afresh."""
     import torchikkt.robot.features as features
     from torchikkt.problem.reuse import evaluation_scope
 
@@ -266,11 +266,24 @@ def test_kinematics_reused_only_inside_an_evaluation_scope(monkeypatch):
         term.values(xw + 1e-3, y + 0.5, t)  # another scene: a new pass, poses only
         assert calls == [True, True, False]
     torch.testing.assert_close(got, want, rtol=0, atol=0)
+    with torch.no_grad(), evaluation_scope():  # some of the stored windows: gathered
+        term.value_and_jacobian(xw, y, t)
+        rows = torch.tensor([3, 1])
+        sub = term.window_hessian(xw[rows], y[rows], t[rows], w[rows])
+        assert calls == [True, True, False, True]
+        torch.testing.assert_close(sub, want[rows], rtol=0, atol=0)
+        other = xw[rows].clone()
+        other[0, 0, 0] += 1e-3  # a row not among them: a new pass
+        term.value_and_jacobian(other, y[rows], t[rows])
+        assert calls == [True, True, False, True, True]
+    calls.clear()
+    calls.extend([True, True, False])
     with torch.no_grad(), evaluation_scope():  # a new scope starts empty
         term.value_and_jacobian(xw + 1e-3, y, t)
-    with evaluation_scope():  # gradients on: no reuse
-        term.value_and_jacobian(xw, y, t)
-        term.value_and_jacobian(xw, y, t)
+    tracked = xw.clone().requires_grad_(True)
+    with evaluation_scope():  # inputs under autograd: no reuse
+        term.value_and_jacobian(tracked, y, t)
+        term.value_and_jacobian(tracked, y, t)
     with torch.no_grad():  # no scope: no reuse
         term.value_and_jacobian(xw, y, t)
         term.value_and_jacobian(xw, y, t)

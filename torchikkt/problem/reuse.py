@@ -3,9 +3,10 @@
 A planner evaluates the same term several times on the same windows: its values and
 Jacobian, then its window Hessian, at one trajectory. Terms with an expensive shared
 part (the forward kinematics of robot terms) keep the last one they computed and reuse
-it for equal inputs, but only inside an :func:`evaluation_scope` and with gradients off:
-the scope promises that nothing the term reads besides its inputs (a robot's or an
-object's geometry) changes while it is open. Each scope opened anew starts empty.
+it for equal inputs, but only inside an :func:`evaluation_scope` and for inputs and
+results outside autograd (no tensor that requires grad): the scope promises that nothing
+the term reads besides its inputs (a robot's or an object's geometry) changes while it
+is open. Each scope opened anew starts empty.
 """
 
 from __future__ import annotations
@@ -31,18 +32,23 @@ def evaluation_scope() -> Iterator[int]:
 
 
 def scope_token() -> int | None:
-    """The open scope's token, or None where no scope is open or gradients are on."""
-    if not _current or torch.is_grad_enabled():
-        return None
-    return _current[-1]
+    """The open scope's token, or None where no scope is open."""
+    return _current[-1] if _current else None
+
+
+def _tracked(keys: tuple[torch.Tensor, ...]) -> bool:
+    return any(k.requires_grad for k in keys)
 
 
 class LastInputMemo:
     """The result for the last inputs seen inside the current scope.
 
+    Key tensors that require grad are never matched nor stored; a caller stores only results
+    that do not require grad (so a reused result carries no autograd graph).
     ``get(key_tensors)`` returns the stored result when the scope is the same and every key
-    tensor equals (shape, dtype, device and values) the stored one; ``put`` stores a result
-    with copies of its key tensors.
+    tensor equals (shape, dtype, device and values) the stored one; ``rows`` finds the rows
+    of 2-d key tensors among the stored rows; ``put`` stores a result with copies of its key
+    tensors.
     """
 
     def __init__(self) -> None:
@@ -54,6 +60,8 @@ class LastInputMemo:
         token = scope_token()
         if token is None or token != self._token or len(keys) != len(self._keys):
             return None
+        if _tracked(keys):
+            return None
         for a, b in zip(keys, self._keys):
             if a.shape != b.shape or a.dtype != b.dtype or a.device != b.device:
                 return None
@@ -61,9 +69,30 @@ class LastInputMemo:
                 return None
         return self._value
 
+    def rows(self, keys: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, object] | None:
+        """``(index (M,), value)`` where every row of the key tensors ``(M, …)`` equals row
+        ``index[i]`` of the stored ones (a subset of the stored windows, e.g. the scenes
+        still iterating), else None."""
+        token = scope_token()
+        if token is None or token != self._token or len(keys) != len(self._keys):
+            return None
+        if _tracked(keys):
+            return None
+        match: torch.Tensor | None = None
+        for a, b in zip(keys, self._keys):
+            if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1]:
+                return None
+            if a.dtype != b.dtype or a.device != b.device:
+                return None
+            eq = (a[:, None, :] == b[None, :, :]).all(-1)  # (M, N)
+            match = eq if match is None else match & eq
+        if match is None or match.shape[1] == 0 or not bool(match.any(1).all()):
+            return None
+        return match.to(torch.int8).argmax(1), self._value
+
     def put(self, keys: tuple[torch.Tensor, ...], value: object) -> None:
         token = scope_token()
-        if token is None:
+        if token is None or _tracked(keys):
             return
         self._token = token
         self._keys = tuple(k.detach().clone() for k in keys)

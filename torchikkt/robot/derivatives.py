@@ -81,6 +81,12 @@ class FrameKin:
     v: torch.Tensor
     emap: torch.Tensor
 
+    def take(self, index: torch.Tensor) -> FrameKin:
+        """The windows ``index (M,)`` of this one."""
+        return FrameKin(
+            self.rot[index], self.origin[index], self.w[index], self.v[index], self.emap
+        )
+
     @property
     def moving(self) -> bool:
         return self.w.shape[-1] > 0

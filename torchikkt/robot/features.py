@@ -96,19 +96,24 @@ class _FrameTerm(Term):
         if xw.shape[0] == 0:
             return None
         x = xw[:, 0]
-        # values + Jacobian, then the window Hessian, at one trajectory: one FK pass (inside a
-        # planner's evaluation scope, see torchikkt.problem.reuse)
+        # values + Jacobian, then the window Hessian, at one trajectory (or at some of its
+        # scenes): one FK pass inside a planner's evaluation scope (torchikkt.problem.reuse)
         memo = self.__dict__.get("_kin_memo")
         if memo is None:
             memo = self._kin_memo = LastInputMemo()
         got = memo.get((x, y))
         if got is not None and (got[0] or not twists):  # type: ignore[index]
             return got[1]  # type: ignore[index]
+        if got is None:  # the windows of some of the stored scenes (the ones still iterating)
+            sub = memo.rows((x, y))
+            if sub is not None and (sub[1][0] or not twists):  # type: ignore[index]
+                return [k.take(sub[0]) for k in sub[1][1]]  # type: ignore[index]
         try:
             kins = frame_kinematics(self.frames, x, y, twists=twists)
         except Unsupported:
             return None
-        memo.put((x, y), (twists, kins))
+        if not any(k.rot.requires_grad or k.w.requires_grad for k in kins):
+            memo.put((x, y), (twists, kins))
         return kins  # type: ignore[return-value]
 
     def _value(self, kins: list[FrameKin], y: torch.Tensor) -> torch.Tensor | None:
