@@ -112,7 +112,7 @@ class _FrameTerm(Term):
             kins = frame_kinematics(self.frames, x, y, twists=twists)
         except Unsupported:
             return None
-        if not any(k.rot.requires_grad or k.w.requires_grad for k in kins):
+        if not any(k.rot.requires_grad or k.w.requires_grad for k in kins if k is not None):
             memo.put((x, y), (twists, kins))
         return kins  # type: ignore[return-value]
 
