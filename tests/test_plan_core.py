@@ -156,7 +156,7 @@ def test_affine_terms_are_not_differentiated_per_iteration():
     torch.testing.assert_close(got.x, ref.x, atol=1e-10, rtol=0)
     # affine: one evaluation per term when the planner is built, none in the iterations
     assert affine_calls <= 2 * 2
-    assert opaque_calls > 5 * affine_calls
+    assert opaque_calls >= 5 * affine_calls  # the opaque terms: once per evaluation
 
 
 def test_affine_flag_is_not_inherited_by_an_overriding_window():
@@ -378,7 +378,7 @@ def test_larger_shift_keeps_the_banded_path_and_the_step():
     ab = BlockBandedMatrix.from_dense(shifted[None], 2, 1).to_lapack()[0].numpy()
     grad_aug = grad + rho * amat.T @ c
     bounded = np.zeros(3, dtype=bool)
-    dx, nu = _schur_solve(ab, [(jac, None)], 0, grad_aug, c, np.zeros(3), bounded, rho)
+    dx, nu = _schur_solve(ab, amat, grad_aug, c, np.zeros(3), bounded, rho)
     ref_dx, ref_nu = _sparse_kkt_solve(ab, [(jac, None)], 0, grad_aug, c, np.zeros(3))
     np.testing.assert_allclose(dx, ref_dx, atol=1e-9, rtol=0)
     np.testing.assert_allclose(nu, ref_nu, atol=1e-8, rtol=0)

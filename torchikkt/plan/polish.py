@@ -89,6 +89,10 @@ def polish(
     best_x = xp.clone()
     best_h = [v.clone() for v in nu_h]
     best_g = [v.clone() for v in nu_g]
+    # stationarity (at the multipliers returned: λ_g clamped at 0) and violation of the best
+    # iterates, taken from the evaluation of the step that found them (no evaluation at the end)
+    best_stat = x.new_full((b,), math.inf)
+    best_viol = x.new_full((b,), math.inf)
     first_res = x.new_full((b,), math.inf)
     prev_res = x.new_full((b,), math.inf)
     for it in range(opts.polish_iterations + 1):
@@ -141,6 +145,12 @@ def polish(
             best_x[bi_] = xs[better]
             for dst, src in zip(best_h + best_g, nh + ng):
                 dst[bi_] = src[better]
+            stat_r = stat
+            if any(bool((v < 0).any()) for v in ng):
+                clamped = [v.clamp(min=0) for v in ng]
+                stat_r = _lagrangian_gradient(ev, nh, clamped).abs().flatten(1).amax(1)
+            best_stat[bi_] = stat_r[better]
+            best_viol[bi_] = _violation(ev)[better]
         fin_c = good & ((res <= 1e-3) | (res > 0.1 * prev_res[cur]))
         fin_c |= ~good & torch.isfinite(best_res[cur]) & ~fail_c  # got worse again
         prev_c = prev_res[cur]
@@ -229,13 +239,6 @@ def polish(
                     # rows the dual step released (ν = 0 exactly) leave the active set
                     a[done_t] &= new[good_t] != 0
             nsteps[done_t] += 1
-    ok = torch.isfinite(best_res)
-    stat_out = x.new_full((b,), math.inf)
-    viol_out = x.new_full((b,), math.inf)
     final_g = [nu.clamp(min=0) for nu in best_g]
-    if bool(ok.any()):
-        ev = model.evaluate(best_x, scenes, derivatives=True)
-        stat_out = _lagrangian_gradient(ev, best_h, final_g).abs().flatten(1).amax(1)
-        viol_out = _violation(ev)
-        ok &= (stat_out <= tol_s) & (viol_out <= tol_v)
-    return ok, best_x, best_h, final_g, stat_out, viol_out, nsteps
+    ok = torch.isfinite(best_res) & (best_stat <= tol_s) & (best_viol <= tol_v)
+    return ok, best_x, best_h, final_g, best_stat, best_viol, nsteps

@@ -29,18 +29,41 @@ from .base import KKTStep, KKTSystem
 __all__ = ["host_kkt_step"]
 
 
+def _batched_rows(jac: WindowJacobian, mask: torch.Tensor | None) -> tuple[np.ndarray, np.ndarray]:
+    """Rows of a window Jacobian of all scenes at once, as one dense ``(P, T n)`` array.
+
+    Args:
+        jac: the Jacobian, values ``(B, R, m, K, n)``.
+        mask: ``(B, R m)`` bool, the rows to take per scene, or ``None`` for all rows.
+
+    Returns:
+        ``(rows, counts)``: the rows of scene 0, then those of scene 1, … (each scene's in row
+        order), and ``counts (B,)`` how many rows each scene has.
+    """
+    b, r, m, k, n = jac.values.shape
+    vals = jac.values.detach().reshape(b, r * m, k, n)
+    ridx = jac.index.repeat_interleave(m, dim=0)  # (R m, K)
+    if mask is None:
+        sel_b = torch.arange(b, device=vals.device).repeat_interleave(r * m)
+        sel_r = torch.arange(r * m, device=vals.device).repeat(b)
+        counts = np.full(b, r * m, dtype=np.int64)
+    else:
+        nz = torch.nonzero(mask)
+        sel_b, sel_r = nz[:, 0], nz[:, 1]
+        counts = mask.sum(1).cpu().numpy().astype(np.int64)
+    p = sel_b.shape[0]
+    out = vals.new_zeros(p, jac.horizon + 1, n)
+    if p:
+        rows = torch.arange(p, device=vals.device)[:, None].expand(p, k)
+        out.index_put_((rows, ridx[sel_r]), vals[sel_b, sel_r], accumulate=True)
+    return out[:, 1:].reshape(p, -1).cpu().numpy().astype(np.float64, copy=False), counts
+
+
 def _dense_rows(jac: WindowJacobian, b: int, mask: np.ndarray | None) -> np.ndarray:
     """Rows of a window Jacobian of scene ``b`` as a dense ``(rows, T n)`` array."""
-    vals = jac.values[b].detach().cpu().numpy()  # (R, m, K, n)
-    idx = jac.index.cpu().numpy()  # (R, K)
-    r, m, k, n = vals.shape
-    rows = vals.reshape(r * m, k, n)
-    ridx = np.repeat(idx, m, axis=0)
-    if mask is not None:
-        rows, ridx = rows[mask], ridx[mask]
-    out = np.zeros((rows.shape[0], jac.horizon + 1, n), dtype=np.float64)
-    np.add.at(out, (np.arange(rows.shape[0])[:, None], ridx), rows)
-    return out[:, 1:].reshape(rows.shape[0], -1)
+    full = torch.zeros(jac.batch, jac.rows, dtype=torch.bool)
+    full[b] = True if mask is None else torch.as_tensor(mask)
+    return _batched_rows(jac, full)[0]
 
 
 def _sparse_rows(jac: WindowJacobian, b: int, mask: np.ndarray | None) -> sp.csr_matrix:
@@ -59,14 +82,15 @@ def _dual_qp(schur: np.ndarray, r: np.ndarray, nu_old: np.ndarray, bounded: np.n
     eps = 1e-12 * max(float(np.trace(schur)) / m, 1e-300)
     mat = schur + eps * np.eye(m)
     q = r + eps * nu_old
-    try:
-        chol = scipy.linalg.cho_factor(mat, lower=False, check_finite=False)
-    except np.linalg.LinAlgError:
+    chol, info = _POTRF(mat, lower=0, clean=1)
+    if info != 0:
         return None
-    nu = scipy.linalg.cho_solve(chol, q, check_finite=False)
+    nu, info = _POTRS(chol, q, lower=0)
+    if info != 0:
+        return None
     if not bounded.any() or bool((nu[bounded] >= 0).all()):
         return nu
-    upper = np.triu(chol[0])
+    upper = chol
     b = scipy.linalg.solve_triangular(upper, q, trans="T", lower=False, check_finite=False)
     lb = np.where(bounded, 0.0, -np.inf)
     res = scipy.optimize.lsq_linear(upper, b, bounds=(lb, np.inf), method="bvls", tol=1e-15)
@@ -85,13 +109,44 @@ def _dual_qp(schur: np.ndarray, r: np.ndarray, nu_old: np.ndarray, bounded: np.n
     return nu
 
 
-def _band_add_rank_one(ab: np.ndarray, a: np.ndarray, scale: float) -> None:
-    """``ab += scale · a aᵀ`` in LAPACK lower band storage, in place (``a`` sparse in fact)."""
-    idx = np.nonzero(a)[0]
-    p, q = np.meshgrid(idx, idx, indexing="ij")
-    keep = p >= q
-    p, q = p[keep], q[keep]
-    np.add.at(ab, (p - q, q), scale * a[p] * a[q])
+def _band_add_gram(ab: np.ndarray, rows: np.ndarray, scale: float) -> None:
+    """``ab += scale · rowsᵀ rows`` in LAPACK lower band storage, in place.
+
+    Only the columns some row touches enter (the rows are sparse in fact: one window each), so
+    the product is ``|S| × |S|`` for the union ``S`` of their supports; pairs of columns farther
+    apart than the band are exactly zero there (no row, being one window, spans them).
+    """
+    if rows.shape[0] == 0:
+        return
+    cols = np.nonzero(np.any(rows != 0, axis=0))[0]
+    if cols.size == 0:
+        return
+    sub = rows[:, cols]
+    gram = scale * (sub.T @ sub)
+    p, q = np.meshgrid(cols, cols, indexing="ij")
+    keep = (p >= q) & (p - q < ab.shape[0])
+    ab[(p - q)[keep], q[keep]] += gram[keep]
+
+
+_PBTRF, _PBTRS, _GBSV, _POTRF, _POTRS = scipy.linalg.lapack.get_lapack_funcs(
+    ("pbtrf", "pbtrs", "gbsv", "potrf", "potrs"), dtype=np.float64
+)
+"""LAPACK routines called directly (the scipy wrappers' checks cost more than these small
+factorizations on the polish's systems)."""
+
+
+def _cholesky_banded(ab: np.ndarray) -> np.ndarray | None:
+    """Lower banded Cholesky factor of ``ab`` (LAPACK ``?pbtrf``), ``None`` if not definite."""
+    chol, info = _PBTRF(ab, lower=1)
+    return chol if info == 0 else None
+
+
+def _cho_solve_banded(chol: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """``Ĥ⁻¹ rhs`` from the lower banded Cholesky factor (LAPACK ``?pbtrs``)."""
+    sol, info = _PBTRS(chol, rhs, lower=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"pbtrs failed (info {info})")
+    return sol
 
 
 _RHO_BOOSTS = (1e2, 1e4)
@@ -112,39 +167,43 @@ def _factor_shifted(ab, grad_f, aw, cw, rho):
         ``(factor, ρ)`` with the shift now in ``ab``, or ``(None, ρ)`` if ``Ĥ`` is not
         positive definite at any tried shift.
     """
-    try:
-        return scipy.linalg.cholesky_banded(ab, lower=True, check_finite=False), rho
-    except np.linalg.LinAlgError:
-        pass
+    chol = _cholesky_banded(ab)
+    if chol is not None:
+        return chol, rho
     if aw.shape[0] == 0 or not rho > 0:
         return None, rho
     base = rho
     for boost in _RHO_BOOSTS:
         extra = boost * base - rho
-        for row, ci in zip(aw, cw):
-            _band_add_rank_one(ab, row, extra)
-            grad_f += extra * ci * row
+        _band_add_gram(ab, aw, extra)
+        grad_f += extra * (cw @ aw)
         rho = boost * base
-        try:
-            return scipy.linalg.cholesky_banded(ab, lower=True, check_finite=False), rho
-        except np.linalg.LinAlgError:
-            continue
+        chol = _cholesky_banded(ab)
+        if chol is not None:
+            return chol, rho
     return None, rho
 
 
 def _band_lu_solve(ab: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     """``Ĥ⁻¹ rhs`` for a symmetric (possibly indefinite) band given in LAPACK lower storage.
 
-    A banded LU with partial pivoting (:func:`scipy.linalg.solve_banded`) of the full band,
-    which is built from the lower one (``ab[d, j] = Ĥ[j + d, j]``).
+    A banded LU with partial pivoting (LAPACK ``?gbsv``) of the full band, which is built from
+    the lower one (``ab[d, j] = Ĥ[j + d, j]``) in ``?gbsv``'s storage (``low`` extra rows on top
+    for the fill-in of the pivoting).
+
+    Raises:
+        numpy.linalg.LinAlgError: ``Ĥ`` is singular.
     """
     nb, big_n = ab.shape
     low = nb - 1
-    full = np.zeros((2 * low + 1, big_n))
-    full[low:] = ab
+    full = np.zeros((3 * low + 1, big_n))
+    full[2 * low :] = ab
     for d in range(1, nb):
-        full[low - d, d:] = ab[d, : big_n - d]
-    return scipy.linalg.solve_banded((low, low), full, rhs, check_finite=False)
+        full[2 * low - d, d:] = ab[d, : big_n - d]
+    _, _, sol, info = _GBSV(low, low, full, rhs, overwrite_ab=1)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"gbsv failed (info {info})")
+    return sol
 
 
 def _indefinite_solve(ab, grad_f, amat, c):
@@ -185,14 +244,15 @@ def _indefinite_solve(ab, grad_f, amat, c):
     return dx, nu
 
 
-def _schur_solve(ab, blocks, b, grad_f, c, nu_old, bounded, rho, rounds=10):
+def _schur_solve(ab, amat, grad_f, c, nu_old, bounded, rho, rounds=10):
     """KKT step by the banded Cholesky of ``Ĥ`` and the dense Schur complement ``A Ĥ⁻¹ Aᵀ``.
 
     ``ab`` and ``grad_f`` carry ``ρ A_Wᵀ A_W`` and ``ρ A_Wᵀ c_W`` of the working set ``W``
     (which leaves the solution unchanged and conditions ``Ĥ``). Inequality rows keep
-    ``ν ≥ 0`` (a small dual QP); rows it releases are taken out of ``W`` (a rank-one
-    downdate of the band each) and the step is recomputed, so the returned step is the
-    exact equality-constrained step of the final working set.
+    ``ν ≥ 0`` (a small dual QP); rows it releases are taken out of ``W`` (one downdate of
+    the band by their Gram) and the step is recomputed, so the returned step is the exact
+    equality-constrained step of the final working set. ``amat`` is the dense ``(m, T n)``
+    matrix of the rows (equality rows first, then the working set's inequality rows).
 
     Returns:
         ``(dx, ν_new)`` (released rows have ``ν = 0``) or ``None`` (``Ĥ`` not positive
@@ -201,11 +261,6 @@ def _schur_solve(ab, blocks, b, grad_f, c, nu_old, bounded, rho, rounds=10):
     ab = ab.astype(np.float64, copy=True)
     grad_f = grad_f.copy()
     m = c.shape[0]
-    amat = (
-        np.concatenate([_dense_rows(jac, b, mask) for jac, mask in blocks])
-        if m
-        else np.zeros((0, ab.shape[1]))
-    )
     work = np.ones(m, dtype=bool)
     nu_full = np.zeros(m)
     for _ in range(rounds):
@@ -214,11 +269,11 @@ def _schur_solve(ab, blocks, b, grad_f, c, nu_old, bounded, rho, rounds=10):
             if not work.all():
                 return None
             return _indefinite_solve(ab, grad_f, amat, c)
-        u = scipy.linalg.cho_solve_banded((chol, True), grad_f, check_finite=False)
+        u = _cho_solve_banded(chol, grad_f)
         if not work.any():
             return -u, np.zeros(m)
         aw = amat[work]
-        y = scipy.linalg.cho_solve_banded((chol, True), aw.T, check_finite=False)
+        y = _cho_solve_banded(chol, np.ascontiguousarray(aw.T))
         schur = aw @ y
         schur = 0.5 * (schur + schur.T)
         nu = _dual_qp(schur, c[work] - aw @ u, nu_old[work], bounded[work])
@@ -232,10 +287,10 @@ def _schur_solve(ab, blocks, b, grad_f, c, nu_old, bounded, rho, rounds=10):
             if not (np.all(np.isfinite(dx)) and np.all(np.isfinite(nu_full))):
                 return None
             return dx, nu_full
-        for i in np.nonzero(work)[0][released]:
-            _band_add_rank_one(ab, amat[i], -rho)
-            grad_f -= rho * c[i] * amat[i]
-            work[i] = False
+        out = np.nonzero(work)[0][released]
+        _band_add_gram(ab, amat[out], -rho)
+        grad_f -= rho * (c[out] @ amat[out])
+        work[out] = False
     return None
 
 
@@ -273,7 +328,10 @@ def host_kkt_step(system: KKTSystem, schur_max_rows: int = 400) -> KKTStep:
     With a positive definite ``H`` and at most ``schur_max_rows`` working-set rows a scene uses
     the banded Cholesky factor and the dense Schur complement (keeping ``ν ≥ 0`` on inequality
     rows, raising ``ρ`` or, where ``Ĥ`` stays indefinite, by a banded LU); otherwise, or where
-    that fails, a sparse LU factorization of the KKT matrix.
+    that fails, a sparse LU factorization of the KKT matrix. Everything the scenes share is
+    prepared for all of them at once (the band, the gradients, the constraint values and
+    multipliers, and the dense working-set rows: one gather per term, not per scene), so the
+    per-scene loop holds only the factorizations and the small dense solves.
 
     Args:
         system: the batch of KKT systems.
@@ -284,85 +342,91 @@ def host_kkt_step(system: KKTSystem, schur_max_rows: int = 400) -> KKTStep:
     """
     b = system.batch
     ab_all = system.hessian.to_lapack().detach().cpu().numpy()
-    dx = torch.zeros_like(system.grad_f)
-    nu_h = [v.clone() for v in system.nu_h]
-    nu_g = [v.clone() for v in system.nu_g]
-    ok = torch.zeros(b, dtype=torch.bool, device=dx.device)
-    for bi in range(b):
-        sol = _kkt_solve_one(ab_all[bi], system, bi, schur_max_rows)
-        if sol is None:
-            continue
-        step, nu_new = sol
-        dx[bi] = step
-        k = 0
-        for vals, nu in zip(system.eq_values, nu_h):
-            if vals.shape[1] == 0:
-                continue
-            size = nu[bi].numel()
-            nu[bi] = nu_new[k : k + size].reshape(nu[bi].shape)
-            k += size
-        for vals, nu, a in zip(system.ineq_values, nu_g, system.active):
-            mask = a[bi]
-            cnt = int(mask.sum())
-            if vals.shape[1] == 0 or cnt == 0:
-                continue
-            nu[bi][mask] = nu_new[k : k + cnt]
-            k += cnt
-        ok[bi] = True
-    return KKTStep(dx, nu_h, nu_g, ok)
-
-
-def _kkt_solve_one(ab: np.ndarray, system: KKTSystem, bi: int, schur_max_rows: int):
-    """One Newton step on the KKT system of scene ``bi``.
-
-    Args:
-        ab: LAPACK lower band of ``Ĥ`` of this scene, ``(L+1, T n)``.
-        system: the batch.
-        bi: the scene.
-        schur_max_rows: see :func:`host_kkt_step`.
-
-    Returns:
-        ``(dx (T, n), ν_new (m_A,))`` (equality rows first, then the active rows of each
-        inequality term) or ``None`` when the system could not be solved.
-    """
-    grad_l, grad_f = system.grad_l, system.grad_f
-    shape = grad_l[bi].shape
-    blocks: list[tuple[WindowJacobian, np.ndarray | None]] = []
-    rhs_c: list[np.ndarray] = []
-    nus: list[np.ndarray] = []
-    bounded: list[np.ndarray] = []
+    grad_f_all = _host(system.grad_f.reshape(b, -1))
+    grad_l_all: np.ndarray | None = None  # only the sparse-LU fallback needs it
+    # per block of rows (equality terms, then inequality terms with their working set):
+    # (Jacobian, mask (B, R m) or None, values (B, R m), multipliers (B, R m), bounded)
+    blocks: list[tuple[WindowJacobian, np.ndarray | None, np.ndarray, np.ndarray, bool]] = []
+    rows: list[np.ndarray] = []  # per block, the dense rows of all scenes
+    starts: list[np.ndarray] = []  # per block, (B + 1,) where each scene's rows begin
     for jac, vals, nu in zip(system.eq_jac, system.eq_values, system.nu_h):
         if vals.shape[1] > 0:
-            blocks.append((jac, None))
-            rhs_c.append(vals[bi].reshape(-1).detach().cpu().numpy())
-            nus.append(nu[bi].reshape(-1).detach().cpu().numpy())
-            bounded.append(np.zeros(rhs_c[-1].shape[0], dtype=bool))
+            blocks.append((jac, None, _host(vals.reshape(b, -1)), _host(nu.reshape(b, -1)), False))
+            dense, counts = _batched_rows(jac, None)
+            rows.append(dense)
+            starts.append(np.concatenate([[0], np.cumsum(counts)]))
     for jac, vals, a, nu in zip(system.ineq_jac, system.ineq_values, system.active, system.nu_g):
-        mask = a[bi].reshape(-1).cpu().numpy()
-        if vals.shape[1] > 0 and mask.any():
-            blocks.append((jac, mask))
-            rhs_c.append(vals[bi].reshape(-1).detach().cpu().numpy()[mask])
-            nus.append(nu[bi].reshape(-1).detach().cpu().numpy()[mask])
-            bounded.append(np.ones(rhs_c[-1].shape[0], dtype=bool))
+        if vals.shape[1] > 0:
+            mask_t = a.reshape(b, -1)
+            if not bool(mask_t.any()):
+                continue
+            mask = mask_t.cpu().numpy()
+            blocks.append((jac, mask, _host(vals.reshape(b, -1)), _host(nu.reshape(b, -1)), True))
+            dense, counts = _batched_rows(jac, mask_t)
+            rows.append(dense)
+            starts.append(np.concatenate([[0], np.cumsum(counts)]))
+    n_x = grad_f_all.shape[1]
+    dx = np.zeros((b, n_x))
+    new_nu = [blk[3].copy() for blk in blocks]
+    ok = np.zeros(b, dtype=bool)
+    rho_all = system.rho.detach().cpu().numpy()
+    for bi in range(b):
+        amat_parts, cs, nus, bnds, scene_blocks = [], [], [], [], []
+        for (jac, sel, c_np, nu_np, bounded), dense, st in zip(blocks, rows, starts):
+            if sel is None:
+                cs.append(c_np[bi])
+                nus.append(nu_np[bi])
+            else:
+                if st[bi + 1] == st[bi]:
+                    continue
+                cs.append(c_np[bi][sel[bi]])
+                nus.append(nu_np[bi][sel[bi]])
+            amat_parts.append(dense[st[bi] : st[bi + 1]])
+            bnds.append(np.full(cs[-1].shape[0], bounded))
+            scene_blocks.append((jac, None if sel is None else sel[bi]))
+        c = np.concatenate(cs) if cs else np.zeros(0)
+        nu_old = np.concatenate(nus) if nus else np.zeros(0)
+        bnd = np.concatenate(bnds) if bnds else np.zeros(0, dtype=bool)
+        sol = None
+        if c.shape[0] <= schur_max_rows:
+            amat = np.concatenate(amat_parts) if amat_parts else np.zeros((0, n_x))
+            sol = _schur_solve(ab_all[bi], amat, grad_f_all[bi], c, nu_old, bnd, float(rho_all[bi]))
+        if sol is None:
+            if grad_l_all is None:
+                grad_l_all = _host(system.grad_l.reshape(b, -1))
+            sol = _sparse_kkt_solve(ab_all[bi], scene_blocks, bi, grad_l_all[bi], c, nu_old)
+        if sol is None:
+            continue
+        dx[bi], nu_scene = sol
+        k = 0
+        for (_, sel, _, _, _), out in zip(blocks, new_nu):
+            if sel is None:
+                size = out.shape[1]
+                out[bi] = nu_scene[k : k + size]
+            else:
+                size = int(sel[bi].sum())
+                out[bi][sel[bi]] = nu_scene[k : k + size]
+            k += size
+        ok[bi] = True
+    dev, dt = system.grad_l.device, system.grad_l.dtype
 
-    def cat(xs: list[np.ndarray]) -> np.ndarray:
-        return np.concatenate(xs).astype(np.float64)
+    def back(arr: np.ndarray, like: torch.Tensor) -> torch.Tensor:
+        return torch.as_tensor(arr, dtype=dt, device=dev).reshape(like.shape)
 
-    c = cat(rhs_c) if rhs_c else np.zeros(0)
-    nu_old = cat(nus) if nus else np.zeros(0)
-    bnd = np.concatenate(bounded) if bounded else np.zeros(0, dtype=bool)
-    sol = None
-    if c.shape[0] <= schur_max_rows:
-        gf = grad_f[bi].reshape(-1).detach().cpu().numpy().astype(np.float64)
-        sol = _schur_solve(ab, blocks, bi, gf, c, nu_old, bnd, float(system.rho[bi]))
-    if sol is None:
-        g = grad_l[bi].reshape(-1).detach().cpu().numpy().astype(np.float64)
-        sol = _sparse_kkt_solve(ab, blocks, bi, g, c, nu_old)
-    if sol is None:
-        return None
-    dx, nu = sol
-    dev, dt = grad_l.device, grad_l.dtype
-    return (
-        torch.as_tensor(dx, dtype=dt, device=dev).reshape(shape),
-        torch.as_tensor(nu, dtype=dt, device=dev),
+    nu_h = [v.clone() for v in system.nu_h]
+    nu_g = [v.clone() for v in system.nu_g]
+    it = iter(new_nu)
+    for vals, i in zip(system.eq_values, range(len(nu_h))):
+        if vals.shape[1] > 0:
+            nu_h[i] = back(next(it), nu_h[i])
+    for vals, a, i in zip(system.ineq_values, system.active, range(len(nu_g))):
+        if vals.shape[1] > 0 and bool(a.any()):
+            nu_g[i] = back(next(it), nu_g[i])
+    return KKTStep(
+        back(dx, system.grad_f), nu_h, nu_g, torch.as_tensor(ok, device=system.grad_f.device)
     )
+
+
+def _host(t: torch.Tensor) -> np.ndarray:
+    """A float64 numpy copy-or-view of a tensor (detached, on the host)."""
+    return t.detach().cpu().numpy().astype(np.float64, copy=False)
