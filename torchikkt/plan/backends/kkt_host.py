@@ -24,7 +24,7 @@ import torch
 
 from ...problem.windows import WindowJacobian
 from ..banded import lapack_band_to_scipy
-from .base import KKTStep, KKTSystem
+from .kkt_system import KKTStep, KKTSystem
 
 __all__ = ["host_kkt_step"]
 

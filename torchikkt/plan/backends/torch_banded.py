@@ -13,8 +13,9 @@ import dataclasses
 import torch
 
 from ..banded import BlockBandedMatrix
-from .base import KKTStep, KKTSystem, LinearSolver, register_backend
+from .base import LinearSolver, register_backend
 from .kkt_host import host_kkt_step
+from .kkt_system import KKTStep, KKTSystem
 
 __all__ = [
     "TorchBackend",
