@@ -100,3 +100,17 @@ def test_bad_inputs():
     with pytest.raises(ShapeError):
         rmse(np.zeros((0, 2)), np.zeros((2, 2)))
     assert np.isnan(score(np.zeros((2, 3)), np.ones((2, 3)))["sea"])
+
+
+def test_batched_dtw_matches_one_at_a_time():
+    """The batched sweep the LASA protocol scores with equals dtw_distance row by row."""
+    from torchikkt.data.metrics import _dtw_many
+
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(4, 17, 2)).cumsum(axis=1)
+    b = rng.normal(size=(11, 2)).cumsum(axis=0)
+    many = _dtw_many(a, b)
+    assert many.shape == (4,)
+    for k in range(4):
+        assert many[k] == pytest.approx(dtw_distance(a[k], b), rel=1e-12)
+    assert len(set(many.tolist())) == 4

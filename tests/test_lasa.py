@@ -196,14 +196,14 @@ def test_held_out_demos_cannot_change_the_protocol(monkeypatch):
     monkeypatch.setattr(lasa, "load_lasa", corrupted)
     moved = lasa.run_lasa(["Angle"], T=30, seeds=[2], out_dir=None)
     for a, b in zip(plain, moved):
-        for key in ("align", "width_factor", "width"):
+        for key in ("align", "width_factor", "width", "beta_scale"):
             assert a.get(key) == b.get(key)
     assert plain[0]["dtw"] != moved[0]["dtw"]
     # choose_protocol is given the training demos alone
     demos = real("Angle", T=30)
     one = lasa.choose_protocol(demos[tr])
     assert one.selection.folds and len(one.selection.folds[0]) == len(tr)
-    assert len(one.selection.scores) == 10  # 5 widths x 2 alignments
+    assert len(one.selection.scores) == 50  # 5 widths x 2 alignments x 5 weight scales
 
 
 @needs_lasa
@@ -226,3 +226,35 @@ def test_main_lasa_prints_and_writes_json(tmp_path, capsys):
         lasa.run_lasa(["Worm"], seeds=[1, 1], out_dir=None)
     with pytest.raises(ConfigError, match="at least 3"):
         lasa.run_lasa(["Worm"], train=2, seeds=[0], out_dir=None)
+
+
+@needs_lasa
+def test_weight_scale_moves_the_plan_from_the_cost_to_the_blend():
+    """``scale`` multiplies the fitted β at plan time: 1 is the fitted cost, a larger scale
+    pulls the plan toward the reference (not onto it: steps with β_t = 0 stay free),
+    ``None`` (∞) is the blend itself; a scale <= 0 is refused. The
+    protocol's chosen scale is the one with the lowest leave-one-out score."""
+    import torchikkt.reproduce.lasa as lasa
+    from torchikkt.baselines.demo_blend import DemoBlend
+
+    demos = load_lasa("Sine", T=30)
+    tr, te = lasa.split_demos(4, seed=0)
+    x = demos[tr].x
+    start, goal = demos[te].x[:, 0], demos[te].x[:, -1]
+    cost = lasa.fit_lasa_cost(x, None, "time")
+    assert cost.beta.max() > 0
+    ref = DemoBlend(None, align="time").fit(x).rollout(start, goal)
+    one = lasa.plan_lasa(cost, x, None, start, goal)
+    assert torch.allclose(one, cost.plan(ref, start, goal))
+    assert torch.equal(lasa.plan_lasa(cost, x, None, start, goal, scale=None), ref)
+    far = [
+        float((lasa.plan_lasa(cost, x, None, start, goal, scale=s) - ref).abs().max())
+        for s in (1.0, 8.0, 1e6)
+    ]
+    assert far[0] > far[1] > far[2] > 0 and far[2] < 0.5 * far[0]
+    with pytest.raises(ConfigError, match="scale"):
+        lasa.plan_lasa(cost, x, None, start, goal, scale=0.0)
+    protocol = lasa.choose_protocol(demos[tr])
+    assert protocol.scale in lasa.BETA_SCALES
+    sel = protocol.selection
+    assert sel.best[3] == protocol.scale and sel.scores[sel.index] == min(sel.scores)

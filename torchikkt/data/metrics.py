@@ -99,17 +99,22 @@ def dtw_distance(a: Any, b: Any) -> float:
         The DTW distance (state units).
     """
     a, b = _pair(a, b)
-    N, M = a.shape[0], b.shape[0]
-    cost = np.sqrt(((a[:, None, :] - b[None, :, :]) ** 2).sum(axis=2))  # (N, M)
-    acc = np.full((N + 1, M + 1), np.inf)
-    acc[0, 0] = 0.0
+    return float(_dtw_many(a[None], b)[0])
+
+
+def _dtw_many(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """:func:`dtw_distance` of each of ``a (K, N, n)`` against one ``b (M, n)``: ``(K,)``."""
+    K, N, M = a.shape[0], a.shape[1], b.shape[0]
+    cost = np.sqrt(((a[:, :, None, :] - b[None, None, :, :]) ** 2).sum(axis=3))  # (K, N, M)
+    acc = np.full((K, N + 1, M + 1), np.inf)
+    acc[:, 0, 0] = 0.0
     # Sweep anti-diagonals i + j = k (1-based indices of acc): each depends on the two before.
     for k in range(2, N + M + 1):
         i = np.arange(max(1, k - M), min(N, k - 1) + 1)
         j = k - i
-        prev = np.minimum(np.minimum(acc[i - 1, j], acc[i, j - 1]), acc[i - 1, j - 1])
-        acc[i, j] = cost[i - 1, j - 1] + prev
-    return float(acc[N, M])
+        prev = np.minimum(np.minimum(acc[:, i - 1, j], acc[:, i, j - 1]), acc[:, i - 1, j - 1])
+        acc[:, i, j] = cost[:, i - 1, j - 1] + prev
+    return acc[:, N, M]
 
 
 def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -15,7 +15,8 @@ Methods (the ``method`` of a row)
   goal (linear blend of the start and goal offsets over normalized time) and averaged with
   Gaussian-kernel weights on the distance of its start to the new start. During the fit each
   demo's reference blends the *other* training demos (a demo is trivially a KKT point of a
-  cost that tracks itself).
+  cost that tracks itself). The plan weights the attractor by ``s β_t``, with the factor
+  ``s`` of the protocol (``s = ∞``: the plan is the reference).
 * ``blend``: that reference alone, without the cost (what the tracking weights add).
 * ``mean-demo``: :class:`~torchikkt.baselines.MeanDemo`, the mean training demo moved to the
   new start and goal, ``m_t + (1 - t/T)(x_0 - m_0) + (t/T)(g - m_T)`` (the blend with
@@ -32,8 +33,11 @@ leave-one-demo-out on the *training* demos (:func:`torchikkt.kkt.leave_one_demo_
 at equal path-length fractions (:data:`ALIGNMENTS`; time with equal weights is the mean demo
 as reference), each candidate is fit on all training demos but one, planned from the left-out
 demo's start, and scored by DTW against it; the lowest mean DTW wins (ties: the earlier
-candidate). The held-out demos are not
-passed to the selection (:func:`choose_protocol` takes the training demos only).
+candidate). Each width/alignment candidate also comes with a factor ``s`` on the fitted
+weights at plan time (``s β_t``, ``s`` in :data:`BETA_SCALES`, ``∞``: the plan is the blend
+itself): the fit's leave-one-out references blend one demo fewer than the plan-time
+reference and sit farther from their demos, which biases ``β`` low. The held-out demos are
+not passed to the selection (:func:`choose_protocol` takes the training demos only).
 
 Metrics are in millimetres (SEA: mm²) at ``T + 1`` samples per trajectory; each row averages
 a method's scores over the held-out demos of one shape and seed.
@@ -52,11 +56,11 @@ import torch
 from ..baselines.demo_blend import DemoBlend, MeanDemo
 from ..baselines.dmp import DMP
 from ..data.lasa import LASA_DEMOS, LASA_SHAPES, load_lasa
-from ..data.metrics import dtw_distance, score
+from ..data.metrics import _dtw_many, score
 from ..demos import DemoSet
 from ..errors import ConfigError
 from ..kkt.select import Selection, leave_one_demo_out
-from ..kkt.tracking import TrackingFit, fit_tracking
+from ..kkt.tracking import TrackingFit, fit_tracking, plan_tracking
 from .common import format_table, new_figure, one_thread, save_figure, write_rows
 from .registry import register_experiment
 
@@ -66,6 +70,7 @@ __all__ = [
     "METHODS",
     "METRICS",
     "ALIGNMENTS",
+    "BETA_SCALES",
     "WIDTH_FACTORS",
     "LasaProtocol",
     "choose_protocol",
@@ -101,6 +106,13 @@ training starts (``None``: equal weights, the mean demo)."""
 ALIGNMENTS: tuple[str, ...] = ("time", "arc")
 """Candidate alignments of the blend (:class:`~torchikkt.baselines.DemoBlend`): at equal
 normalized times, or at equal path-length fractions re-timed by the blended timing."""
+
+BETA_SCALES: tuple[float | None, ...] = (1.0, 2.0, 4.0, 8.0, None)
+"""Candidate factors ``s`` on the fitted weights at plan time (``s β_t``; ``None``: ``s = ∞``,
+the plan is the reference itself). The fit's leave-one-out references blend one demo fewer
+than the plan-time reference and sit farther from their demos, which biases ``β`` low;
+the leave-one-demo-out protocol picks how much to trust the reference over the
+acceleration term."""
 
 
 def split_demos(
@@ -142,13 +154,15 @@ class LasaProtocol:
         factor: the chosen entry of :data:`WIDTH_FACTORS`.
         width: the kernel width in mm (``None``: equal weights).
         selection: the leave-one-demo-out scores (mean DTW per candidate, in mm); its
-            candidates are ``(align, factor, width)``.
+            candidates are ``(align, factor, width, scale)``.
+        scale: the chosen entry of :data:`BETA_SCALES` (``None``: ``∞``, plan the blend).
     """
 
     align: str
     factor: float | None
     width: float | None
     selection: Selection
+    scale: float | None = 1.0
 
     def blend(self) -> DemoBlend:
         """The (unfitted) blend of this protocol."""
@@ -189,14 +203,29 @@ def fit_lasa_cost(x: torch.Tensor, width: float | None, align: str = "time") -> 
 
 
 def plan_lasa(
-    cost: TrackingFit, x: torch.Tensor, width: float | None, start, goal, align: str = "time"
+    cost: TrackingFit,
+    x: torch.Tensor,
+    width: float | None,
+    start,
+    goal,
+    align: str = "time",
+    scale: float | None = 1.0,
 ) -> torch.Tensor:
     """Plan with a fitted cost from new starts ``(B, n)`` to goals ``(B, n)``.
 
-    The reference is the blend of all the training demos ``x`` for each start and goal.
+    The reference is the blend of all the training demos ``x`` for each start and goal; the
+    weights are ``scale · β`` (``scale=None``: ``∞``, the plan is the reference).
     """
     reference = DemoBlend(width, align=align).fit(x).rollout(start, goal)
-    return cost.plan(reference, start, goal)
+    return _plan_scaled(cost, reference, start, goal, scale)
+
+
+def _plan_scaled(cost: TrackingFit, reference, start, goal, scale: float | None):
+    if scale is None:
+        return reference
+    if not scale > 0:
+        raise ConfigError(f"the weight scale must be > 0 or None (infinite), got {scale!r}")
+    return plan_tracking(scale * cost.beta, reference, start, goal)
 
 
 def _width(x: torch.Tensor, factor: float | None) -> float | None:
@@ -209,7 +238,7 @@ def _width(x: torch.Tensor, factor: float | None) -> float | None:
 
 
 def choose_protocol(train: DemoSet) -> LasaProtocol:
-    """Choose the kernel width by leave-one-demo-out on the training demos only.
+    """Choose the width, alignment and weight scale by leave-one-demo-out on training demos.
 
     Args:
         train: the training demos of one shape (``D >= 3``).
@@ -228,22 +257,32 @@ def choose_protocol(train: DemoSet) -> LasaProtocol:
         )
     # candidate widths are fixed from all training starts before any fold is scored
     candidates = [
-        (a, f, _width(x, f))
+        (a, f, _width(x, f), s)
         for f in WIDTH_FACTORS
         for a in ALIGNMENTS
+        for s in BETA_SCALES
         if f is None or _width(x, f) is not None
     ]
+    # the fit and the reference of a fold do not depend on the scale: one fit and one
+    # batched DTW per (alignment, width, fold) score every scale
+    cache: dict[tuple, dict[float | None, float]] = {}
 
     def fold_score(cand, fit_idx: list[int], k: int) -> float:
-        align, _, width = cand
-        xf = x[fit_idx]
-        cost = fit_lasa_cost(xf, width, align)
-        planned = plan_lasa(cost, xf, width, x[k : k + 1, 0], x[k : k + 1, -1], align)
-        return dtw_distance(planned[0], x[k])
+        align, _, width, scale = cand
+        key = (align, width, k)
+        if key not in cache:
+            xf = x[fit_idx]
+            start, goal = x[k : k + 1, 0], x[k : k + 1, -1]
+            ref = DemoBlend(width, align=align).fit(xf).rollout(start, goal)
+            cost = fit_lasa_cost(xf, width, align)
+            plans = torch.cat([_plan_scaled(cost, ref, start, goal, s) for s in BETA_SCALES])
+            dtw = _dtw_many(plans.numpy(), x[k].numpy())
+            cache[key] = {s: float(v) for s, v in zip(BETA_SCALES, dtw)}
+        return cache[key][scale]
 
     sel = leave_one_demo_out(candidates, x.shape[0], fold_score)
-    align, factor, width = sel.best
-    return LasaProtocol(align=align, factor=factor, width=width, selection=sel)
+    align, factor, width, scale = sel.best
+    return LasaProtocol(align=align, factor=factor, width=width, selection=sel, scale=scale)
 
 
 def _mean_scores(planned: torch.Tensor, demos: torch.Tensor) -> dict[str, float]:
@@ -337,8 +376,8 @@ def run_lasa(
     Returns:
         Rows ``{"shape", "seed", "method", "dtw", "sea", "rmse"}``, one per shape, seed
         and method (:data:`METHODS`), each the mean over the held-out demos; the ``ikkt``
-        and ``blend`` rows also hold the chosen ``align``, ``width_factor`` and ``width``
-        (mm).
+        and ``blend`` rows also hold the chosen ``align``, ``width_factor``, ``width``
+        (mm) and ``beta_scale`` (the factor on ``β`` of the ``ikkt`` plan; ``None``: ``∞``).
 
     Raises:
         ConfigError: an unknown shape (the message lists the valid ones), a bad split, seed
@@ -368,7 +407,9 @@ def _run(shapes, T, train, seeds, out_dir, figures) -> list[dict]:
             start, goal = test_set.x[:, 0], test_set.y_field("goal")
             cost = fit_lasa_cost(x, protocol.width, protocol.align)
             plans = {
-                "ikkt": plan_lasa(cost, x, protocol.width, start, goal, protocol.align),
+                "ikkt": plan_lasa(
+                    cost, x, protocol.width, start, goal, protocol.align, protocol.scale
+                ),
                 "blend": protocol.blend().fit(x).rollout(start, goal),
                 "mean-demo": MeanDemo().fit(x).rollout(start, goal),
                 "dmp": DMP(scaling="none").fit(x).rollout(start, goal),
@@ -380,6 +421,7 @@ def _run(shapes, T, train, seeds, out_dir, figures) -> list[dict]:
                     row["align"] = protocol.align
                     row["width_factor"] = protocol.factor
                     row["width"] = protocol.width
+                    row["beta_scale"] = protocol.scale
                 rows.append(row)
             if out_dir is not None and (figures == "all" or si == 0):
                 name = f"lasa_{shape}.png" if figures == "first" else f"lasa_{shape}_seed{seed}.png"
@@ -466,6 +508,9 @@ def main_lasa(
     chosen = [(r["align"], r["width_factor"]) for r in rows if r["method"] == "ikkt"]
     counts = {f"{a}/{f}": chosen.count((a, f)) for f in WIDTH_FACTORS for a in ALIGNMENTS}
     print(f"chosen align/width factor (leave-one-demo-out on training demos): {counts}", flush=True)
+    scales = [r.get("beta_scale", 1.0) for r in rows if r["method"] == "ikkt"]
+    by_scale = {("inf" if s is None else f"{s:g}"): scales.count(s) for s in BETA_SCALES}
+    print(f"chosen weight scale s (s*beta; inf: the blend): {by_scale}", flush=True)
     print(f"figures: {Path(out_dir)}/lasa_<shape>.png", flush=True)
     written = write_rows(json_path, rows)
     if written is not None:
