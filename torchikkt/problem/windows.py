@@ -179,24 +179,21 @@ def evaluate_windows(
         empty = x.new_zeros(b, r, dim)
         jac = WindowJacobian(x.new_zeros(b, r, dim, order + 1, x.shape[2]), index, horizon)
         return empty, (jac if jacobian else None)
+    b, r, k1, n = windows.shape
+    # the analytic forms take all B R windows flat: (N, k+1, n), (N, p), (N,)
+    flat = (
+        windows.reshape(b * r, k1, n),
+        y[:, None, :].expand(b, r, y.shape[1]).reshape(b * r, y.shape[1]),
+        t.repeat(b),
+    )
     if not jacobian and analytic_values is not None:
-        b, r, k1, n = windows.shape
-        got_values = analytic_values(
-            windows.reshape(b * r, k1, n),
-            y[:, None, :].expand(b, r, y.shape[1]).reshape(b * r, y.shape[1]),
-            t.repeat(b),
-        )
+        got_values = analytic_values(*flat)
         if got_values is not None:
             values = got_values.reshape(b, r, -1)
             _check_dim(values, dim)
             return values, None
     if analytic is not None:
-        b, r, k1, n = windows.shape
-        got = analytic(
-            windows.reshape(b * r, k1, n),
-            y[:, None, :].expand(b, r, y.shape[1]).reshape(b * r, y.shape[1]),
-            t.repeat(b),
-        )
+        got = analytic(*flat)
         if got is not None:
             values = got[0].reshape(b, r, -1)
             _check_dim(values, dim)

@@ -59,8 +59,11 @@ class PointContact(_FrameTerm):
 
     def _value(self, kins, y):
         pa, pb = self._points(kins)
-        d = pa - pb
-        return d if self.coords is None else d[:, self.coords]
+        return self._pick(pa - pb)
+
+    def _pick(self, v: torch.Tensor) -> torch.Tensor:
+        """The chosen coordinates (rows) of ``v (N, 3, ...)``."""
+        return v if self.coords is None else v[:, self.coords]
 
     def _points(self, kins):
         ka, kb = kins
@@ -71,10 +74,8 @@ class PointContact(_FrameTerm):
         if kins is None:
             return None
         pa, pb = self._points(kins)
-        d, jac = pa - pb, kins[0].point_jac(pa) - kins[1].point_jac(pb)
-        if self.coords is not None:
-            d, jac = d[:, self.coords], jac[:, self.coords]
-        return d, jac[:, :, None, :]
+        jac = kins[0].point_jac(pa) - kins[1].point_jac(pb)
+        return self._pick(pa - pb), self._pick(jac)[:, :, None, :]
 
     def window_hessian(self, xw, y, t, weights):
         kins = self._kin(xw, y)
@@ -143,28 +144,27 @@ class PointOnPlane(_FrameTerm):
         dist = self.normal.to(x) @ (p - self.plane_point.to(x)) - off
         return (self.sign * dist).reshape(1)
 
-    def _value(self, kins, y):
+    def _parts(self, kins, y):
+        """``h (N, 1)``, the body point ``p (N, 3)`` and the world normal ``n_w (N, 3)``."""
         kb, kp = kins
         p = kb.point(self.point)
         nw = kp.rot @ self.normal.to(p)
+        # h = s (n_w · (p - o_plane) - n · c - offset)
         val = (nw * (p - kp.origin)).sum(1) - self.normal.to(p) @ self.plane_point.to(p)
         off = self.offset.take(y)[..., 0] if isinstance(self.offset, SceneSlice) else self.offset
-        return (self.sign * (val - off))[:, None]
+        return (self.sign * (val - off))[:, None], p, nw
+
+    def _value(self, kins, y):
+        return self._parts(kins, y)[0]
 
     def value_and_jacobian(self, xw, y, t):
         kins = self._kin(xw, y)
         if kins is None:
             return None
-        kb, kp = kins
-        p = kb.point(self.point)
-        nw = kp.rot @ self.normal.to(p)  # world normal
-        # h = s (n_w · (p - o_plane) - n · c - offset); a moving plane frame sees p move
-        # by -(v + ω × p), as in Position(relative_to=...)
-        val = (nw * (p - kp.origin)).sum(1) - self.normal.to(p) @ self.plane_point.to(p)
-        off = self.offset.take(y)[..., 0] if isinstance(self.offset, SceneSlice) else self.offset
-        val = self.sign * (val - off)
-        jac = self.sign * (nw[:, None, :] @ (kb.point_jac(p) - kp.point_jac(p)))
-        return val[:, None], jac[:, :, None, :]
+        val, p, nw = self._parts(kins, y)
+        # a moving plane frame sees p move by -(v + ω × p), as in Position(relative_to=...)
+        jac = self.sign * (nw[:, None, :] @ (kins[0].point_jac(p) - kins[1].point_jac(p)))
+        return val, jac[:, :, None, :]
 
     def window_hessian(self, xw, y, t, weights):
         kins = self._kin(xw, y)

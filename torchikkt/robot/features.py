@@ -189,7 +189,11 @@ class Position(_FrameTerm):
         return p
 
     def _value(self, kins, y):
-        p = kins[0].point(self.point)
+        return self._from_world(kins[0].point(self.point), kins, y)
+
+    def _from_world(self, p, kins, y):
+        """The value from the body point in the world ``p (N, 3)``: seen from
+        ``relative_to``, the chosen coordinates, minus the target."""
         if self.relative_to is not None:
             kr = kins[1]
             p = (kr.rot.transpose(1, 2) @ (p - kr.origin)[..., None])[..., 0]
@@ -209,14 +213,10 @@ class Position(_FrameTerm):
         if self.relative_to is not None:
             # d(R_rᵀ (p - o_r)) = R_rᵀ (dp - (v_r + ω_r × p)): p seen from a moving frame
             kr = kins[1]
-            rt = kr.rot.transpose(1, 2)
-            jac = rt @ (jac - kr.point_jac(p))
-            p = (rt @ (p - kr.origin)[..., None])[..., 0]
+            jac = kr.rot.transpose(1, 2) @ (jac - kr.point_jac(p))
         if self.coords is not None:
-            p, jac = p[:, self.coords], jac[:, self.coords]
-        if self.target is not None:
-            p = p - _resolve(self.target, y, p)
-        return p, jac[:, :, None, :]
+            jac = jac[:, self.coords]
+        return self._from_world(p, kins, y), jac[:, :, None, :]
 
     def window_hessian(self, xw, y, t, weights):
         kins = self._kin(xw, y)
@@ -278,23 +278,29 @@ class AxisAlignment(_FrameTerm):
             return (a @ d - 1.0).reshape(1)
         return torch.linalg.cross(a, d)
 
-    def _value(self, kins, y):
+    def _axes(self, kins, y):
+        """The body axis ``a`` and the direction ``d`` in the world, ``(N, 3)`` each."""
         a = kins[0].rot @ self.axis.to(kins[0].rot)
         d = _resolve(self.direction, y, a).expand_as(a)
         if self.reference is not None:
             d = (kins[1].rot @ d[..., None])[..., 0]
+        return a, d
+
+    def _of(self, a, d):
+        """The value from the two world vectors."""
         if self.mode == "dot":
             return (a * d).sum(1, keepdim=True) - 1.0
         return torch.linalg.cross(a, d, dim=1)
 
+    def _value(self, kins, y):
+        return self._of(*self._axes(kins, y))
+
     def _parts(self, kins, y):
+        a, d = self._axes(kins, y)
         kb = kins[0]
-        a = kb.rot @ self.axis.to(kb.rot)
         da = kb.to_x(kb.dvec(a))
-        d = _resolve(self.direction, y, a).expand_as(a)
         if self.reference is not None:
             kr = kins[1]
-            d = (kr.rot @ d[..., None])[..., 0]
             dd = kr.to_x(kr.dvec(d))
         else:
             dd = torch.zeros_like(da)
@@ -306,24 +312,19 @@ class AxisAlignment(_FrameTerm):
             return None
         a, da, d, dd = self._parts(kins, y)
         if self.mode == "dot":
-            val = (a * d).sum(1, keepdim=True) - 1.0
             jac = (d[:, :, None] * da).sum(1, keepdim=True) + (a[:, :, None] * dd).sum(
                 1, keepdim=True
             )
         else:
-            val = torch.linalg.cross(a, d, dim=1)
             jac = cross(da, d[:, :, None]) + cross(a[:, :, None], dd)
-        return val, jac[:, :, None, :]
+        return self._of(a, d), jac[:, :, None, :]
 
     def window_hessian(self, xw, y, t, weights):
         kins = self._kin(xw, y)
         if kins is None or (self.reference is not None and kins[1].moving):
             return self._fallback_hessian(xw, y, t, weights)
         kb = kins[0]
-        a = kb.rot @ self.axis.to(kb.rot)
-        d = _resolve(self.direction, y, a).expand_as(a)
-        if self.reference is not None:
-            d = (kins[1].rot @ d[..., None])[..., 0]
+        a, d = self._axes(kins, y)
         # dot: Σ w (a·d) = a · (w d); cross: w · (a × d) = a · (d × w)
         g = weights[:, :1] * d if self.mode == "dot" else torch.linalg.cross(d, weights, dim=1)
         return kb.hess(kb.dvec(a), g)
@@ -375,6 +376,10 @@ class RelativeOrientation(_FrameTerm):
         rot = kins[0].rot
         if self.reference is not None:
             rot = kins[1].rot.transpose(1, 2) @ rot
+        return self._of(rot)
+
+    def _of(self, rot):
+        """The value ``(N, 9)`` from the (relative) rotation ``(N, 3, 3)``."""
         return (rot - self.goal.to(rot)).reshape(rot.shape[0], 9)
 
     def value_and_jacobian(self, xw, y, t):
@@ -394,9 +399,7 @@ class RelativeOrientation(_FrameTerm):
         if ref is not None:
             drot = torch.einsum("nji,njcx->nicx", ref, drot)
             rot = ref.transpose(1, 2) @ rot
-        n = drot.shape[0]
-        val = (rot - self.goal.to(rot)).reshape(n, 9)
-        return val, drot.reshape(n, 9, 1, -1)
+        return self._of(rot), drot.reshape(drot.shape[0], 9, 1, -1)
 
     def window_hessian(self, xw, y, t, weights):
         kins = self._kin(xw, y)
