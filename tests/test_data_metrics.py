@@ -102,15 +102,29 @@ def test_bad_inputs():
     assert np.isnan(score(np.zeros((2, 3)), np.ones((2, 3)))["sea"])
 
 
-def test_batched_dtw_matches_one_at_a_time():
-    """The batched sweep the LASA protocol scores with equals dtw_distance row by row."""
-    from torchikkt.data.metrics import _dtw_many
+def _dtw_reference(a: np.ndarray, b: np.ndarray) -> float:
+    """Textbook DTW, cell by cell (independent of the library's anti-diagonal sweep)."""
+    acc = np.full((len(a) + 1, len(b) + 1), np.inf)
+    acc[0, 0] = 0.0
+    for i in range(1, len(a) + 1):
+        for j in range(1, len(b) + 1):
+            d = float(np.linalg.norm(a[i - 1] - b[j - 1]))
+            acc[i, j] = d + min(acc[i - 1, j], acc[i, j - 1], acc[i - 1, j - 1])
+    return float(acc[-1, -1])
+
+
+def test_batched_dtw_matches_a_cell_by_cell_reference():
+    """The batched sweep the LASA protocol scores with (and dtw_distance, which uses it)
+    equals the textbook recursion row by row."""
+    from torchikkt.data.metrics import dtw_distances
 
     rng = np.random.default_rng(3)
     a = rng.normal(size=(4, 17, 2)).cumsum(axis=1)
     b = rng.normal(size=(11, 2)).cumsum(axis=0)
-    many = _dtw_many(a, b)
+    many = dtw_distances(a, b)
     assert many.shape == (4,)
     for k in range(4):
-        assert many[k] == pytest.approx(dtw_distance(a[k], b), rel=1e-12)
+        want = _dtw_reference(a[k], b)
+        assert many[k] == pytest.approx(want, rel=1e-12)
+        assert dtw_distance(a[k], b) == pytest.approx(want, rel=1e-12)
     assert len(set(many.tolist())) == 4

@@ -19,6 +19,7 @@ from ..errors import NonFiniteError, ShapeError
 
 __all__ = [
     "dtw_distance",
+    "dtw_distances",
     "quadrilateral_areas",
     "resample_curve",
     "rmse",
@@ -99,11 +100,15 @@ def dtw_distance(a: Any, b: Any) -> float:
         The DTW distance (state units).
     """
     a, b = _pair(a, b)
-    return float(_dtw_many(a[None], b)[0])
+    return float(dtw_distances(a[None], b)[0])
 
 
-def _dtw_many(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """:func:`dtw_distance` of each of ``a (K, N, n)`` against one ``b (M, n)``: ``(K,)``."""
+def dtw_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """:func:`dtw_distance` of each of ``a (K, N, n)`` against one ``b (M, n)``: ``(K,)``.
+
+    One sweep for all ``K`` curves (e.g. the plans of several candidates scored against one
+    demo); the inputs are float arrays, not checked as :func:`dtw_distance`'s are.
+    """
     K, N, M = a.shape[0], a.shape[1], b.shape[0]
     cost = np.sqrt(((a[:, :, None, :] - b[None, None, :, :]) ** 2).sum(axis=3))  # (K, N, M)
     acc = np.full((K, N + 1, M + 1), np.inf)

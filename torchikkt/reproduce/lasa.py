@@ -56,7 +56,7 @@ import torch
 from ..baselines.demo_blend import DemoBlend, MeanDemo
 from ..baselines.dmp import DMP
 from ..data.lasa import LASA_DEMOS, LASA_SHAPES, load_lasa
-from ..data.metrics import _dtw_many, score
+from ..data.metrics import dtw_distances, score
 from ..demos import DemoSet
 from ..errors import ConfigError
 from ..kkt.select import Selection, leave_one_demo_out
@@ -276,7 +276,7 @@ def choose_protocol(train: DemoSet) -> LasaProtocol:
             ref = DemoBlend(width, align=align).fit(xf).rollout(start, goal)
             cost = fit_lasa_cost(xf, width, align)
             plans = torch.cat([_plan_scaled(cost, ref, start, goal, s) for s in BETA_SCALES])
-            dtw = _dtw_many(plans.numpy(), x[k].numpy())
+            dtw = dtw_distances(plans.numpy(), x[k].numpy())
             cache[key] = {s: float(v) for s, v in zip(BETA_SCALES, dtw)}
         return cache[key][scale]
 

@@ -425,9 +425,11 @@ def _run(json_path, out_dir, quick, tasks) -> list[dict]:
             for s in range(8)
         ]
         bounds: dict[float, float] = {}
-        if isinstance(task, BoxSlideTask):
+        # a task that can say what its demos determine offers ml_param_error
+        ml_param_error = getattr(task, "ml_param_error", None)
+        if ml_param_error is not None:
             for sigma in sorted({s for _, s, _ in _schedule(name, quick)}):
-                bounds[sigma] = task.ml_param_error(sigma)
+                bounds[sigma] = ml_param_error(sigma)
                 print(
                     f"  {name} sigma={sigma:g}: the linearized maximum-likelihood estimate's "
                     f"param error is {bounds[sigma]:.3g} (median; the demos' information)",
