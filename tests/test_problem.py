@@ -523,3 +523,21 @@ def test_term_steps_are_resolved_once_and_follow_edits():
     term.times = [7]
     with pytest.raises(ConfigError, match="outside"):
         term.steps(5)
+
+
+def test_window_data_is_cached_and_follows_edits():
+    cpu = torch.device("cpu")
+    term = Velocity("v", times=[2, 4])
+    steps, index, t = term.window_data(6, cpu, F64)
+    assert steps.tolist() == [2, 4] and t.dtype == F64 and t.tolist() == [2.0, 4.0]
+    assert torch.equal(index, window_index(steps, 1))
+    assert term.window_data(6, cpu, F64)[1] is index  # shared, not recomputed
+    assert term.window_data(6, cpu, F32)[2].dtype == F32
+    term.times.append(5)  # a list edited in place is seen
+    assert term.window_data(6, cpu, F64)[0].tolist() == [2, 4, 5]
+    term.order = 2  # so is the order
+    assert term.window_data(6, cpu, F64)[1].tolist() == [[0, 1, 2], [2, 3, 4], [3, 4, 5]]
+    # a subclass that overrides steps() is asked every time
+    acc = Acceleration("a", from_rest=False)
+    assert acc.window_data(4, cpu, F64)[0].tolist() == [2, 3, 4]
+    assert acc.window_data(4, cpu, F64)[1] is not acc.window_data(4, cpu, F64)[1]

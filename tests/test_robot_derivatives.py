@@ -288,3 +288,89 @@ def test_kinematics_reused_only_inside_an_evaluation_scope(monkeypatch):
         term.value_and_jacobian(xw, y, t)
         term.value_and_jacobian(xw, y, t)
     assert calls == [True, True, False] + [True] * 5
+
+
+# the state is the iiwa's joints alone: its slots are the state coordinates in order, so the
+# analytic forms skip the slot → state map (FrameKin.identity)
+_ARM = Robot(shipped_urdf("iiwa7"))
+_ARM_EE = StateLayout(_ARM).frame("ee")
+_TABLE = SceneFrame(Slide("table", axis=(0.0, 0.0, 1.0)), SceneSlice(3, 4))
+JOINT_TERMS = [
+    Position("j_pos", _ARM_EE, point=(0.0, 0.0, 0.1), target=SceneSlice(0, 3)),
+    PointOnPlane("j_plane", _ARM_EE, _TABLE, point=(0.0, 0.0, 0.1), normal=(0.0, 1.0, 1.0)),
+    AxisAlignment("j_cross", _ARM_EE, (1.0, 0.0, 0.0), (0.0, 1.0, 0.0), mode="cross"),
+    RelativeOrientation("j_rot", _ARM_EE),
+]
+
+
+@pytest.mark.parametrize("term", JOINT_TERMS, ids=[t.name for t in JOINT_TERMS])
+def test_joint_state_terms_match_torch_func(term):
+    from torchikkt.robot.derivatives import frame_kinematics
+
+    gen = torch.Generator().manual_seed(11)
+    xw = 0.7 * torch.randn(6, 1, 7, generator=gen, dtype=DT)
+    y = torch.rand(6, 4, generator=gen, dtype=DT) + 0.2
+    t = torch.arange(1, 7, dtype=DT)
+    assert frame_kinematics([_ARM_EE], xw[:, 0], y)[0].identity
+    vals, jac = term.value_and_jacobian(xw, y, t)
+    want_v, want_j = _torchfunc(term, xw, y, t)
+    torch.testing.assert_close(vals, want_v, rtol=1e-12, atol=1e-12)
+    torch.testing.assert_close(jac, want_j, rtol=1e-10, atol=1e-11)
+    w = torch.randn(6, term.output_dim(7), generator=gen, dtype=DT)
+
+    def scalar(a, yy, tt, ww):
+        return (term.window(a, yy, tt).reshape(-1) * ww).sum()
+
+    want_h = vmap(hessian(scalar))(xw, y, t, w).reshape(6, 7, 7)
+    got_h = term.window_hessian(xw, y, t, w)
+    torch.testing.assert_close(got_h, want_h, rtol=1e-10, atol=1e-10)
+
+
+def test_scene_frame_kinematics_reused_for_equal_scenes_in_a_scope():
+    """A pose read from y is computed once per scope for equal y (one object, which the
+    plane's world normal is keyed on); other scenes, no scope or autograd compute afresh."""
+    from torchikkt.problem.reuse import evaluation_scope
+    from torchikkt.robot.derivatives import frame_kinematics
+
+    gen = torch.Generator().manual_seed(12)
+    x = torch.randn(5, 7, generator=gen, dtype=DT)
+    y = torch.rand(5, 4, generator=gen, dtype=DT)
+    frames = [_ARM_EE, _TABLE]
+    with torch.no_grad(), evaluation_scope():
+        first = frame_kinematics(frames, x, y)[1]
+        again = frame_kinematics(frames, x + 1.0, y.clone())[1]
+        assert again is first
+        other = frame_kinematics(frames, x, y + 0.1)[1]
+        assert other is not first
+        torch.testing.assert_close(other.origin[:, 2], first.origin[:, 2] + 0.1)
+    with torch.no_grad():
+        assert frame_kinematics(frames, x, y)[1] is not frame_kinematics(frames, x, y)[1]
+    term = JOINT_TERMS[1]
+    xw = x[:, None]
+    want = term.value_and_jacobian(xw, y, torch.ones(5, dtype=DT))
+    with torch.no_grad(), evaluation_scope():
+        for shift in (0.0, 0.3, 0.0):  # the normal kept for the scene frame serves all three
+            got = term.value_and_jacobian(xw + shift, y, torch.ones(5, dtype=DT))
+            ref = _torchfunc(term, xw + shift, y, torch.ones(5, dtype=DT))
+            torch.testing.assert_close(got[0], ref[0], rtol=1e-12, atol=1e-12)
+            torch.testing.assert_close(got[1], ref[1], rtol=1e-10, atol=1e-11)
+    torch.testing.assert_close(got[1], want[1], rtol=0, atol=0)
+
+
+def test_link_kinematics_twists_match_the_pose_derivatives():
+    """w and v of every slot against torch.func derivatives of the toy robot's poses (an
+    oblique axis, a prismatic and a mimic joint)."""
+    toy = Robot.from_string(TOY_URDF)
+    q = torch.randn(3, toy.n_joints, generator=torch.Generator().manual_seed(13), dtype=DT)
+    links = ["tip", "l5"]
+    poses, w, v, emap = link_kinematics(toy, q, links)
+    for j, link in enumerate(links):
+        dpose = vmap(jacfwd(lambda qq, name=link: toy.link_pose(qq, name)))(q)  # (N,4,4,nq)
+        rot, org = poses[:, j, :3, :3], poses[:, j, :3, 3]
+        # ∂o/∂q = (v + ω × o) E and ∂R/∂q = [ω]× R E, E = emap[j] (S, nq)
+        do = v[:, j] + torch.linalg.cross(w[:, j], org[:, :, None].expand_as(w[:, j]), dim=1)
+        torch.testing.assert_close(do @ emap[j], dpose[:, :3, 3], rtol=1e-10, atol=1e-11)
+        om = w[:, j] @ emap[j]  # (N, 3, nq)
+        for i in range(toy.n_joints):
+            want = torch.linalg.cross(om[:, :, i, None].expand_as(rot), rot, dim=1)
+            torch.testing.assert_close(want, dpose[:, :3, :3, i], rtol=1e-10, atol=1e-11)

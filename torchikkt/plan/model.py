@@ -23,7 +23,7 @@ from ..costs.squared import SquaredFeatureCost
 from ..errors import ShapeError
 from ..problem.problem import Problem
 from ..problem.terms import Term, TermValue
-from ..problem.windows import WindowJacobian, window_index
+from ..problem.windows import WindowJacobian
 from .banded import BlockBandedMatrix
 from .options import PlanOptions
 
@@ -61,13 +61,12 @@ def _window_hessian(
     ``keep (R,)`` (bool) restricts it to some of the term's steps (``weights`` are given for
     all of them); the returned blocks and index are those of the kept steps.
     """
-    steps = term.steps(x.shape[1] - 1).to(x.device)
+    steps, index, tt = term.window_data(x.shape[1] - 1, x.device, x.dtype)
     if keep is not None:
-        steps, weights = steps[keep], weights[:, keep]
-    index = window_index(steps, term.order)
+        index, tt, weights = index[keep], tt[keep], weights[:, keep]
     b, r, k1, n = x.shape[0], index.shape[0], index.shape[1], x.shape[2]
     windows = x[:, index].reshape(b * r, k1, n)
-    t = steps.to(x.dtype)[None, :].expand(b, r).reshape(-1)
+    t = tt.repeat(b)
     yy = y[:, None, :].expand(b, r, y.shape[1]).reshape(b * r, -1)
     flat = term.window_hessian(windows, yy, t, weights.reshape(b * r, -1))
     hess = flat.reshape(b, r, k1, n, k1, n)

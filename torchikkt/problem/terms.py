@@ -20,7 +20,7 @@ from torch.func import hessian, vmap
 
 from .._checks import as_int
 from ..errors import ConfigError, ShapeError
-from .windows import WindowJacobian, evaluate_windows
+from .windows import WindowJacobian, evaluate_windows, window_index
 
 Times = str | int | Sequence[int] | range | slice
 
@@ -165,24 +165,50 @@ class Term:
         evaluation); a list of times is compared by its entries, so editing it in place
         is seen.
         """
-        times = self.times
-        key: object
-        if isinstance(times, (str, int, range)):
-            key = (horizon, times)
-        elif isinstance(times, (list, tuple)) and all(type(s) is int for s in times):
-            key = (horizon, type(times), tuple(times))
-        else:  # slices, arrays, tensors: resolve every time
-            return resolve_times(times, horizon)
-        attrs = getattr(self, "__dict__", None)
-        if attrs is None:  # a subclass with __slots__
-            return resolve_times(times, horizon)
-        cache = attrs.setdefault("_steps_cache", {})
+        key = self._times_key(horizon)
+        cache = None if key is None else self.__dict__.setdefault("_steps_cache", {})
+        if cache is None:
+            return resolve_times(self.times, horizon)
         got = cache.get(key)
         if got is None:
-            got = cache[key] = resolve_times(times, horizon)
+            got = cache[key] = resolve_times(self.times, horizon)
             if len(cache) > 8:
                 cache.pop(next(iter(cache)))
         return got.clone()
+
+    def _times_key(self, horizon: int) -> object | None:
+        """A hashable key of the resolved times (None: resolve them every time)."""
+        times = self.times
+        if getattr(self, "__dict__", None) is None:  # a subclass with __slots__
+            return None
+        if isinstance(times, (str, int, range)):
+            return (horizon, times)
+        if isinstance(times, (list, tuple)) and all(type(s) is int for s in times):
+            return (horizon, type(times), tuple(times))
+        return None  # slices, arrays, tensors
+
+    def window_data(
+        self, horizon: int, device: torch.device, dtype: torch.dtype
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The active steps ``(R,)``, their window index ``(R, k+1)`` and the steps as floats
+        ``(R,)`` (the ``t`` of :meth:`window`), on ``device``.
+
+        Cached per horizon, time specification, order, device and dtype where
+        :meth:`steps` is the base one (a subclass that overrides it is asked every time):
+        the tensors are shared, callers must not write into them.
+        """
+        key = self._times_key(horizon) if type(self).steps is Term.steps else None
+        cache = None if key is None else self.__dict__.setdefault("_window_cache", {})
+        full = (key, self.order, device, dtype)
+        got = None if cache is None else cache.get(full)
+        if got is None:
+            steps = self.steps(horizon).to(device)
+            got = (steps, window_index(steps, self.order), steps.to(dtype))
+            if cache is not None:
+                cache[full] = got
+                if len(cache) > 8:
+                    cache.pop(next(iter(cache)))
+        return got
 
     def learnable_parameters(self) -> list[torch.Tensor]:
         """The tensors of this term that require grad (learnable constraint parameters).
@@ -224,7 +250,7 @@ class Term:
         Returns:
             A :class:`TermValue` with values ``(B, R, m)``.
         """
-        steps = self.steps(x.shape[1] - 1)
+        steps, index, t = self.window_data(x.shape[1] - 1, x.device, x.dtype)
         try:
             values, jac = evaluate_windows(
                 self.window,
@@ -236,6 +262,8 @@ class Term:
                 jacobian=jacobian,
                 analytic=self.value_and_jacobian,
                 analytic_values=self.values,
+                index=index,
+                t=t,
             )
         except ShapeError as err:
             if f"{self.name!r}" in str(err):

@@ -146,6 +146,8 @@ def evaluate_windows(
     jacobian: bool = True,
     analytic: AnalyticFn | None = None,
     analytic_values: ValuesFn | None = None,
+    index: torch.Tensor | None = None,
+    t: torch.Tensor | None = None,
 ) -> tuple[torch.Tensor, WindowJacobian | None]:
     """Evaluate a window function on all active windows of a batch of trajectories.
 
@@ -164,6 +166,8 @@ def evaluate_windows(
         analytic_values: optional ``analytic_values(xw (N, k+1, n), y (N, p), t (N,))``
             returning ``values (N, m)`` or None, tried first when ``jacobian`` is False (see
             :meth:`~torchikkt.problem.Term.values`).
+        index: ``window_index(steps, order)`` on ``x``'s device, when the caller has it.
+        t: ``steps`` as floats of ``x``'s dtype on its device, when the caller has them.
 
     Returns:
         ``values (B, R, m)`` and the Jacobian (or ``None``).
@@ -171,9 +175,11 @@ def evaluate_windows(
     if x.ndim != 3:
         raise ShapeError(f"expected trajectories of shape (B, T+1, n), got {tuple(x.shape)}")
     horizon = x.shape[1] - 1
-    index = window_index(steps.to(x.device), order)
+    if index is None:
+        index = window_index(steps.to(x.device), order)
     windows = x[:, index]  # (B, R, k+1, n)
-    t = steps.to(device=x.device, dtype=x.dtype)
+    if t is None:
+        t = steps.to(device=x.device, dtype=x.dtype)
     if windows.shape[1] == 0 or x.shape[0] == 0:  # no active step, or an empty batch
         b, r = x.shape[0], windows.shape[1]
         empty = x.new_zeros(b, r, dim)

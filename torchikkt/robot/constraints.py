@@ -148,11 +148,22 @@ class PointOnPlane(_FrameTerm):
         """``h (N, 1)``, the body point ``p (N, 3)`` and the world normal ``n_w (N, 3)``."""
         kb, kp = kins
         p = kb.point(self.point)
-        nw = kp.rot @ self.normal.to(p)
+        nw = self._world_normal(kp)
         # h = s (n_w · (p - o_plane) - n · c - offset)
         val = (nw * (p - kp.origin)).sum(1) - self.normal.to(p) @ self.plane_point.to(p)
         off = self.offset.take(y)[..., 0] if isinstance(self.offset, SceneSlice) else self.offset
         return (self.sign * (val - off))[:, None], p, nw
+
+    def _world_normal(self, kp) -> torch.Tensor:
+        """``n_w (N, 3)``; kept for the last plane kinematics seen (a scene frame's is one
+        object for a whole planning call, see ``derivatives._scene_kin``)."""
+        last = self.__dict__.get("_normal_memo")
+        if last is not None and last[0] is kp:
+            return last[1]
+        nw = kp.rot @ self.normal.to(kp.rot)
+        if not nw.requires_grad:
+            self._normal_memo = (kp, nw)
+        return nw
 
     def _value(self, kins, y):
         return self._parts(kins, y)[0]
@@ -163,7 +174,10 @@ class PointOnPlane(_FrameTerm):
             return None
         val, p, nw = self._parts(kins, y)
         # a moving plane frame sees p move by -(v + ω × p), as in Position(relative_to=...)
-        jac = self.sign * (nw[:, None, :] @ (kins[0].point_jac(p) - kins[1].point_jac(p)))
+        dp = kins[0].point_jac(p)
+        if kins[1].moving:
+            dp = dp - kins[1].point_jac(p)
+        jac = self.sign * (nw[:, None, :] @ dp)
         return val, jac[:, :, None, :]
 
     def window_hessian(self, xw, y, t, weights):
@@ -171,7 +185,7 @@ class PointOnPlane(_FrameTerm):
         if kins is None or kins[1].moving:
             return self._fallback_hessian(xw, y, t, weights)
         kb, kp = kins
-        g = self.sign * weights[:, :1] * (kp.rot @ self.normal.to(kp.rot))
+        g = self.sign * weights[:, :1] * self._world_normal(kp)
         return kb.hess(kb.dpoint(kb.point(self.point)), g)
 
 

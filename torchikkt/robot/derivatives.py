@@ -37,11 +37,12 @@ from __future__ import annotations
 
 import weakref
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
+from ..problem.reuse import LastInputMemo
 from .objects import (
     FixedFrame,
     Frame,
@@ -73,6 +74,8 @@ class FrameKin:
         w: ``(N, 3, S)`` angular part of each slot's twist (``S = 0``: constant frame).
         v: ``(N, 3, S)`` linear part (velocity of the point at the world origin).
         emap: ``(S, n)`` slots → state coordinates (``∂θ_s/∂x_i``).
+        identity: ``emap`` is the identity (the slots are the state coordinates in order):
+            slot derivatives are state derivatives as they are.
     """
 
     rot: torch.Tensor
@@ -80,11 +83,17 @@ class FrameKin:
     w: torch.Tensor
     v: torch.Tensor
     emap: torch.Tensor
+    identity: bool = False
 
     def take(self, index: torch.Tensor) -> FrameKin:
         """The windows ``index (M,)`` of this one."""
         return FrameKin(
-            self.rot[index], self.origin[index], self.w[index], self.v[index], self.emap
+            self.rot[index],
+            self.origin[index],
+            self.w[index],
+            self.v[index],
+            self.emap,
+            self.identity,
         )
 
     @property
@@ -94,8 +103,9 @@ class FrameKin:
     def point(self, local: torch.Tensor) -> torch.Tensor:
         """World position ``(N, 3)`` of a local point ``(3,)`` or ``(N, 3)``."""
         local = local.to(self.rot)
-        if local.ndim == 1:
-            return self.rot @ local + self.origin
+        if local.ndim == 1:  # R p + o in one batched product (the same sums as R @ p + o)
+            column = local[:, None].expand(self.rot.shape[0], 3, 1)
+            return torch.baddbmm(self.origin[:, :, None], self.rot, column)[:, :, 0]
         return (self.rot @ local[..., None])[..., 0] + self.origin
 
     def dpoint(self, p: torch.Tensor) -> torch.Tensor:
@@ -108,7 +118,7 @@ class FrameKin:
 
     def to_x(self, d: torch.Tensor) -> torch.Tensor:
         """Slot derivatives ``(N, r, S)`` → state derivatives ``(N, r, n)``."""
-        return d @ self.emap
+        return d if self.identity else d @ self.emap
 
     def point_jac(self, p: torch.Tensor) -> torch.Tensor:
         """``∂p/∂x (N, 3, n)`` of an attached world point ``p``."""
@@ -125,7 +135,7 @@ class FrameKin:
         a = cross(g[:, :, None], self.w).transpose(1, 2) @ d  # (N, S, S)
         upper = torch.triu(a)
         h = upper + torch.triu(a, 1).transpose(1, 2)
-        return self.emap.T @ h @ self.emap
+        return h if self.identity else self.emap.T @ h @ self.emap
 
 
 # ------------------------------------------------------------------------------------------
@@ -135,15 +145,27 @@ class FrameKin:
 
 @dataclass(frozen=True)
 class _LinkPlan:
-    src: torch.Tensor  # (L, P) joint index of each slot (0 where none)
-    mult: torch.Tensor  # (L, P) ∂θ/∂q (0 for constant slots and padding)
-    offset: torch.Tensor  # (L, P)
-    static: torch.Tensor  # (L, P, 4, 4)
-    basis: torch.Tensor  # (L, P, 3, 4, 4)
-    axis: torch.Tensor  # (L, P, 3)
-    revolute: torch.Tensor  # (L, P) 1.0 / 0.0
-    prismatic: torch.Tensor  # (L, P)
-    emap: torch.Tensor  # (L, P, n_joints)
+    """The constant data of one FK pass over ``L`` links (paths padded to ``P`` factors).
+
+    Laid out factor-major (``(P, L, …)``) so that the prefix product is one ``bmm`` per depth
+    level on contiguous ``(L N, 4, 4)`` batches. Only the first ``S`` slots can move (a
+    path's constant tail and its padding come last); the twists are computed on those.
+    """
+
+    src: torch.Tensor  # (P L,) joint index of each slot (0 where none), factor-major
+    mult: torch.Tensor | None  # (P, L, 1) ∂θ/∂q; None: θ = q[src] (no mimic joints)
+    offset: torch.Tensor | None  # (P, L, 1)
+    static: torch.Tensor  # (P, L, 1, 4, 4)
+    sin: torch.Tensor  # (P, L, 1, 4, 4) the coefficient of sin θ
+    cos: torch.Tensor  # (P, L, 1, 4, 4) the coefficient of cos θ
+    lin: torch.Tensor | None  # (P, L, 1, 4, 4) the coefficient of θ; None: no prismatic slot
+    slots: int  # S
+    axis: torch.Tensor  # (S, L, 1, 1, 3) joint axes in the joint frames
+    unit_axes: bool  # every moving axis is ±e_c: R a is exact in any summation order
+    revolute: torch.Tensor | None  # (S, L, 1, 1) 1.0 / 0.0; None: every slot revolute
+    prismatic: torch.Tensor | None  # (S, L, 1, 1); None: no prismatic slot
+    emap: torch.Tensor  # (L, S, n_joints)
+    to_state: dict = field(default_factory=dict, compare=False)  # see _state_map
 
 
 _PLANS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -157,52 +179,96 @@ def _link_plan(robot: Robot, links: tuple[str, ...], dtype, device) -> _LinkPlan
         return got
     paths = [robot.path_factors(link) for link in links]
     width = max(len(p) for p in paths)
+    slots = max(sum(f.kind != "fixed" for f in p) for p in paths)  # the moving ones lead
     count, nq = len(links), robot.n_joints
-    src = np.zeros((count, width), dtype=np.int64)
-    mult, offset = np.zeros((count, width)), np.zeros((count, width))
-    static = np.tile(np.eye(4), (count, width, 1, 1))
-    basis = np.zeros((count, width, 3, 4, 4))
-    axis = np.zeros((count, width, 3))
-    rev, pri = np.zeros((count, width)), np.zeros((count, width))
+    src = np.zeros((width, count), dtype=np.int64)
+    mult, offset = np.zeros((width, count)), np.zeros((width, count))
+    static = np.tile(np.eye(4), (width, count, 1, 1))
+    basis = np.zeros((width, count, 3, 4, 4))
+    axis = np.zeros((width, count, 3))
+    rev, pri = np.zeros((width, count)), np.zeros((width, count))
     emap = np.zeros((count, width, nq))
     for i, path in enumerate(paths):
         for k, f in enumerate(path):
-            static[i, k], basis[i, k], axis[i, k] = f.static, f.basis, f.axis
-            offset[i, k] = f.offset
+            static[k, i], basis[k, i], axis[k, i] = f.static, f.basis, f.axis
+            offset[k, i] = f.offset
             if f.joint is not None:
-                src[i, k], mult[i, k] = f.joint, f.mult
+                src[k, i], mult[k, i] = f.joint, f.mult
                 emap[i, k, f.joint] = f.mult
-            rev[i, k] = f.kind == "revolute"
-            pri[i, k] = f.kind == "prismatic"
+            rev[k, i] = f.kind == "revolute"
+            pri[k, i] = f.kind == "prismatic"
+    moving = np.any(basis != 0, axis=(2, 3, 4))  # (P, L)
+    # the slots past S are constant for every link: their twists are zero
+    assert not moving[slots:].any() and not emap[:, slots:].any()
+    plain = bool(np.all(mult[moving] == 1.0) and np.all(offset[moving] == 0.0))
+    axes = np.abs(axis[:slots][moving[:slots]])
+    unit = bool(np.all(np.sort(axes, -1) == np.array([0.0, 0.0, 1.0])))
 
     def t(a):
-        return torch.as_tensor(a, dtype=dtype, device=device)
+        return torch.as_tensor(np.ascontiguousarray(a), dtype=dtype, device=device)
 
+    any_pri = bool(pri.any())
     plan = _LinkPlan(
-        torch.as_tensor(src, device=device),
-        t(mult),
-        t(offset),
-        t(static),
-        t(basis),
-        t(axis),
-        t(rev),
-        t(pri),
-        t(emap),
+        torch.as_tensor(src.reshape(-1), device=device),
+        None if plain else t(mult[..., None]),
+        None if plain else t(offset[..., None]),
+        t(static[:, :, None]),
+        t(basis[:, :, None, 0]),
+        t(basis[:, :, None, 1]),
+        t(basis[:, :, None, 2]) if any_pri else None,
+        slots,
+        t(axis[:slots, :, None, None]),
+        unit,
+        None if bool(rev[:slots].all()) else t(rev[:slots, :, None, None]),
+        t(pri[:slots, :, None, None]) if any_pri else None,
+        t(emap[:, :slots]),
     )
     cache[key] = plan
     return plan
 
 
 def _link_factors(plan: _LinkPlan, q: torch.Tensor) -> torch.Tensor:
-    """The chain's factor transforms ``(N, L, P, 4, 4)`` at joint vectors ``q (N, n_joints)``."""
-    theta = q[:, plan.src] * plan.mult + plan.offset  # (N, L, P)
-    sin, cos = torch.sin(theta), torch.cos(theta)
-    return (
-        plan.static
-        + sin[..., None, None] * plan.basis[:, :, 0]
-        + cos[..., None, None] * plan.basis[:, :, 1]
-        + theta[..., None, None] * plan.basis[:, :, 2]
-    )
+    """The chain's factor transforms ``(P, L N, 4, 4)`` at joint vectors ``q (N, n_joints)``."""
+    width, count = plan.static.shape[:2]
+    n = q.shape[0]
+    theta = q.T.index_select(0, plan.src).view(width, count, n)  # (P, L, N)
+    if plan.mult is not None:
+        assert plan.offset is not None
+        theta = theta * plan.mult + plan.offset
+    coef = theta[..., None, None]
+    g = plan.static + torch.sin(coef) * plan.sin + torch.cos(coef) * plan.cos
+    if plan.lin is not None:
+        g = g + coef * plan.lin
+    return g.view(width, count * n, 4, 4)
+
+
+def _chain(plan: _LinkPlan, q: torch.Tensor, twists: bool):
+    """The prefix products ``(P, L N, 4, 4)`` (or the last one only, without ``twists``)."""
+    factors = _link_factors(plan, q).unbind(0)
+    pose = factors[0]
+    prefix = [pose]
+    for g in factors[1:]:
+        pose = torch.bmm(pose, g)
+        prefix.append(pose)
+    return torch.stack(prefix[: plan.slots] + [pose]) if twists else pose
+
+
+def _link_pass(plan: _LinkPlan, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Poses ``(L, N, 4, 4)`` and the slot twists ``w, v (S, L, N, 3)`` of one FK pass."""
+    count, n, s = plan.static.shape[1], q.shape[0], plan.slots
+    pre = _chain(plan, q, True).view(s + 1, count, n, 4, 4)
+    rot = pre[:s, :, :, :3, :3]
+    # the joint axis is invariant under its own rotation, so R(after) a is the world axis
+    if plan.unit_axes:  # R a picks (±) one column: the product and sum are exact
+        z = (rot * plan.axis).sum(-1)
+    else:
+        z = (rot @ plan.axis.transpose(-1, -2))[..., 0]
+    o = pre[:s, :, :, :3, 3]
+    w = z if plan.revolute is None else z * plan.revolute
+    v = torch.linalg.cross(o, w, dim=-1)
+    if plan.prismatic is not None:
+        v = v + z * plan.prismatic
+    return pre[s], w, v
 
 
 def link_poses(robot: Robot, q: torch.Tensor, links: Sequence[str]) -> torch.Tensor:
@@ -211,11 +277,8 @@ def link_poses(robot: Robot, q: torch.Tensor, links: Sequence[str]) -> torch.Ten
     The pose part of :func:`link_kinematics` alone (no twists): for value-only evaluations.
     """
     plan = _link_plan(robot, tuple(links), q.dtype, q.device)
-    g = _link_factors(plan, q)
-    pose = g[:, :, 0]
-    for k in range(1, g.shape[2]):
-        pose = pose @ g[:, :, k]
-    return pose
+    pose = _chain(plan, q, False).view(len(links), q.shape[0], 4, 4)
+    return pose.transpose(0, 1)
 
 
 def link_kinematics(
@@ -229,21 +292,27 @@ def link_kinematics(
         links: link names.
 
     Returns:
-        ``poses (N, L, 4, 4)``, ``w (N, L, 3, P)``, ``v (N, L, 3, P)`` and
-        ``emap (L, P, n_joints)`` (``P``: the longest path's factor count).
+        ``poses (N, L, 4, 4)``, ``w (N, L, 3, S)``, ``v (N, L, 3, S)`` and
+        ``emap (L, S, n_joints)`` (``S``: the most moving joints on one of the paths).
     """
     plan = _link_plan(robot, tuple(links), q.dtype, q.device)
-    g = _link_factors(plan, q)  # (N, L, P, 4, 4)
-    prefix = [g[:, :, 0]]
-    for k in range(1, g.shape[2]):
-        prefix.append(prefix[-1] @ g[:, :, k])
-    pre = torch.stack(prefix, dim=2)  # (N, L, P, 4, 4): pose after each factor
-    # the joint axis is invariant under its own rotation, so R(after) a is the world axis
-    z = (pre[..., :3, :3] @ plan.axis[..., None])[..., 0]  # (N, L, P, 3)
-    o = pre[..., :3, 3]
-    w = z * plan.revolute[..., None]
-    v = torch.linalg.cross(o, w, dim=-1) + z * plan.prismatic[..., None]
-    return pre[:, :, -1], w.transpose(-1, -2), v.transpose(-1, -2), plan.emap
+    poses, w, v = _link_pass(plan, q)
+    return poses.transpose(0, 1), w.permute(2, 1, 3, 0), v.permute(2, 1, 3, 0), plan.emap
+
+
+def _state_map(plan: _LinkPlan, indices: tuple[int, ...], n: int, like: torch.Tensor):
+    """``emap`` of each link in state coordinates ``(L, S, n)`` and whether it is the identity
+    (the slots are the state coordinates in order), cached on the plan."""
+    key = (indices, n)
+    got = plan.to_state.get(key)
+    if got is None:
+        to_state = like.new_zeros(plan.emap.shape[2], n)
+        to_state[torch.arange(len(indices)), list(indices)] = 1.0
+        emap = plan.emap @ to_state
+        eye = torch.eye(n, dtype=emap.dtype, device=emap.device)
+        ident = [emap.shape[1] == n and bool(torch.equal(e, eye)) for e in emap]
+        got = plan.to_state[key] = (emap, ident)
+    return got
 
 
 # ------------------------------------------------------------------------------------------
@@ -290,6 +359,25 @@ def _object_kin(frame: ObjectFrame, x: torch.Tensor, y: torch.Tensor) -> FrameKi
     return FrameKin(pose[:, :3, :3], o, w, v, emap)
 
 
+def _scene_kin(frame: SceneFrame, y: torch.Tensor, n: int) -> FrameKin:
+    """The constant :class:`FrameKin` of a pose read from the scenes ``y (N, p)``.
+
+    It depends on ``y`` alone, which a planner keeps for a whole call: inside an evaluation
+    scope (:mod:`torchikkt.problem.reuse`) the last one is reused for equal ``y`` (the same
+    object, so terms may key what they derive from it on its identity).
+    """
+    memo = frame.__dict__.get("_kin_memo")
+    if memo is None:
+        memo = frame.__dict__["_kin_memo"] = LastInputMemo()
+    got = memo.get((y,))
+    if isinstance(got, FrameKin) and got.origin.shape[1] == 3 and got.emap.shape[1] == n:
+        return got
+    kin = _const(_object_pose(frame.obj, frame.dofs.take(y), y), n)
+    if not kin.rot.requires_grad:
+        memo.put((y,), kin)
+    return kin
+
+
 def frame_kinematics(
     frames: Sequence[Frame | None], x: torch.Tensor, y: torch.Tensor, *, twists: bool = True
 ) -> list[FrameKin | None]:
@@ -320,7 +408,7 @@ def frame_kinematics(
         elif isinstance(f, FixedFrame):
             out[i] = _const(f.matrix.to(x).expand(x.shape[0], 4, 4), n)
         elif isinstance(f, SceneFrame):
-            out[i] = _const(_object_pose(f.obj, f.dofs.take(y), y), n)
+            out[i] = _scene_kin(f, y, n)
         elif isinstance(f, ObjectFrame) and not twists:
             pose = _object_pose(f.obj, x[:, f.start : f.start + f.obj.dof], y)
             out[i] = _const(pose, n)
@@ -331,19 +419,26 @@ def frame_kinematics(
     for members in groups.values():
         first = members[0][1]
         links = tuple(dict.fromkeys(f.link for _, f in members))
+        q = first.joints(x)
+        plan = _link_plan(first.robot, links, q.dtype, q.device)
         if not twists:
-            only = link_poses(first.robot, first.joints(x), links)
+            only = _chain(plan, q, False).view(len(links), q.shape[0], 4, 4)
             for i, f in members:
-                out[i] = _const(only[:, links.index(f.link)], n)
+                out[i] = _const(only[links.index(f.link)], n)
             continue
-        poses, w, v, emap = link_kinematics(first.robot, first.joints(x), links)
-        # joint columns → state columns
-        to_state = x.new_zeros(first.robot.n_joints, n)
-        to_state[torch.arange(first.robot.n_joints), first.indices] = 1.0
+        poses, w, v = _link_pass(plan, q)
+        emap, ident = _state_map(plan, tuple(first.indices), n, x)
         for i, f in members:
             j = links.index(f.link)
-            pose = poses[:, j]
-            out[i] = FrameKin(pose[:, :3, :3], pose[:, :3, 3], w[:, j], v[:, j], emap[j] @ to_state)
+            pose = poses[j]
+            out[i] = FrameKin(
+                pose[:, :3, :3],
+                pose[:, :3, 3],
+                w[:, j].permute(1, 2, 0),
+                v[:, j].permute(1, 2, 0),
+                emap[j],
+                ident[j],
+            )
     return out
 
 
