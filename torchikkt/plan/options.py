@@ -93,6 +93,13 @@ class PlanOptions:
         cost_order: block bandwidth of a general cost's Hessian for ``"banded"`` (``None``:
             the largest window order of the problem).
         backend: banded solver (``"auto"``, ``"scipy"``, ``"torch"`` or ``"dense"``).
+        qp: ``"auto"``: where every term is affine (:attr:`~torchikkt.problem.Term.affine`)
+            and the cost is a :class:`~torchikkt.costs.SquaredFeatureCost` with
+            scene-independent weights (a convex QP), solve it by the active-set QP path of
+            :mod:`torchikkt.plan.qp` (one banded Cholesky factor per planner, one small dual QP
+            per active-set step) instead of the augmented Lagrangian, which stays the fallback
+            where that path fails; ``"off"``: always the augmented Lagrangian.
+        qp_iterations: most active-set steps per scene of the QP path before it falls back.
         stall_outer: a scene is "stalled" after this many outer iterations without progress
             at the largest ``μ`` or largest damping.
         warn: emit :class:`PlanNotConvergedWarning` when a scene did not converge.
@@ -129,6 +136,8 @@ class PlanOptions:
     general_hessian: str = "auto"
     cost_order: int | None = None
     backend: str = "auto"
+    qp: str = "auto"
+    qp_iterations: int = 30
     stall_outer: int = 6
     warn: bool = True
 
@@ -154,6 +163,7 @@ class PlanOptions:
             "max_iterations",
             "max_backtracks",
             "stall_outer",
+            "qp_iterations",
         )
         for name in counts:
             v = getattr(self, name)
@@ -189,6 +199,8 @@ class PlanOptions:
             raise ConfigError(
                 f"plan option cost_order must be an int ≥ 0 or None, got {self.cost_order!r}"
             )
+        if self.qp not in ("auto", "off"):
+            raise ConfigError(f"plan option qp must be 'auto' or 'off', got {self.qp!r}")
         if self.backend not in backend_names():
             raise ConfigError(
                 f"plan option backend must be one of {backend_names()}, got {self.backend!r}"
@@ -241,10 +253,14 @@ class PlanResult:
             ``∇f + J_hᵀ λ_h + J_gᵀ λ_g ≈ 0``.
         status: one of :data:`STATUSES` per scene.
         converged: ``(B,)`` bool, ``status == "converged"``.
-        iterations: ``(B,)`` Gauss-Newton (and polish Newton) steps taken per scene.
+        iterations: ``(B,)`` Gauss-Newton (and polish Newton) steps taken per scene (on the
+            QP path: its active-set steps, one KKT solve each).
         history: one dict per outer iteration with lists over scenes of ``objective``,
             ``violation``, ``stationarity`` and ``mu`` (and the ``outer`` index, and
-            ``polished``: the scenes whose KKT polish succeeded in it).
+            ``polished``: the scenes whose KKT polish succeeded in it). Plans of the QP path
+            (``PlanOptions.qp``) have one dict per active-set step instead, with ``mu`` 0,
+            ``polished`` the scenes that finished in it and ``active_set``: per scene the
+            inequality rows with a positive multiplier.
         objective: ``(B,)`` cost ``f(x, y)``.
         stationarity: ``(B,)`` ``‖∇ₓ L‖∞`` at ``(x, multipliers)``.
         violation: ``(B,)`` ``max(|h|, max(g, 0))``.

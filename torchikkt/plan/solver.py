@@ -62,6 +62,7 @@ from .options import (
     PlanOptions,
     PlanResult,
 )
+from .qp import QPStructure, qp_applies
 
 __all__ = [
     "PlanNotConvergedError",
@@ -156,6 +157,7 @@ class Planner:
         self.options = PlanOptions.coerce(options)
         self.backend = get_backend(self.options.backend if backend is None else backend)
         self._prepared: dict[tuple[torch.dtype, str], _Prepared] = {}
+        self._qp: dict[int, tuple[_Prepared, QPStructure | None]] = {}
 
     def _prepare(self, x: torch.Tensor, y: torch.Tensor) -> _Prepared:
         key = (x.dtype, str(x.device))
@@ -240,6 +242,23 @@ class Planner:
                             )
                         lst[i] = lam.clone() if lst is lam_h else lam.clamp(min=0)
         opts = _precision_options(opts, model, x, y)
+        names = [t.name for t in problem.equalities + problem.inequalities]
+        tolerances = (opts.tol_stationarity, opts.tol_violation)
+        qp = self._qp_structure(model) if opts.qp == "auto" else None
+        outcome = qp.solve(model, x, lam_g, opts) if qp is not None else None
+        if outcome is not None:  # a convex QP, solved by active-set steps (plan/qp.py)
+            return PlanResult(
+                x=outcome.x,
+                multipliers=dict(zip(names, outcome.lam_h + outcome.lam_g)),
+                status=("converged",) * b,
+                converged=torch.ones(b, dtype=torch.bool, device=x.device),
+                iterations=outcome.iterations,
+                history=outcome.history,
+                objective=outcome.objective,
+                stationarity=outcome.stationarity,
+                violation=outcome.violation,
+                tolerances=tolerances,
+            )
         st = _State(x, lam_h, lam_g, opts)
         if opts.mu_relative and problem.has_constraints:
             scale = model.penalty_scale(x)
@@ -255,7 +274,6 @@ class Planner:
             "converged" if c else ("stalled" if s else "max_iterations")
             for c, s in zip(converged.tolist(), st.stalled.tolist())
         )
-        names = [t.name for t in problem.equalities + problem.inequalities]
         result = PlanResult(
             x=st.x,
             multipliers=dict(zip(names, st.lam_h + st.lam_g)),
@@ -266,7 +284,7 @@ class Planner:
             objective=model.objective(st.x, model.all_scenes()),
             stationarity=st.stationarity,
             violation=st.violation,
-            tolerances=(opts.tol_stationarity, opts.tol_violation),
+            tolerances=tolerances,
         )
         if opts.warn and not bool(converged.all()):
             bad = [i for i, c in enumerate(converged.tolist()) if not c]
@@ -279,6 +297,20 @@ class Planner:
                 stacklevel=2,
             )
         return result
+
+    def _qp_structure(self, model: _Model) -> QPStructure | None:
+        """The QP path's prepared structure for ``model``'s preparation, ``None`` where the
+        problem is no convex QP with scene-independent matrices (built once per preparation)."""
+        prep = model.prepared
+        cached = self._qp.get(id(prep))
+        if cached is None or cached[0] is not prep:
+            structure = None
+            if qp_applies(model):
+                structure = QPStructure(model)
+                structure = structure if structure.ok else None
+            cached = (prep, structure)
+            self._qp = {id(prep): cached}
+        return cached[1]
 
 
 _STATIONARITY_FLOOR = 1e2

@@ -1,0 +1,473 @@
+"""The planner's convex-QP path: one KKT solve per working set instead of the augmented Lagrangian.
+
+Where every term of a planning problem is affine (:attr:`~torchikkt.problem.Term.affine`) and
+the cost is a :class:`~torchikkt.costs.SquaredFeatureCost` with scene-independent weights, the
+problem is the convex quadratic program
+
+.. math::
+
+    \\min_z \\tfrac12 zᵀ H z + q(y)ᵀ z \\quad\\text{s.t.}\\quad A z + a(y) = 0,\\;
+    G z + g(y) \\le 0
+
+over ``z = vec(x_{1:T})``, with ``H``, ``A`` and ``G`` the same for every scene. Then
+:class:`QPStructure` (built once per :class:`~torchikkt.plan.Planner` preparation) factorizes
+``Ĥ = H + ρ AᵀA`` once by a banded Cholesky (LAPACK ``?pbtrf``; the shift leaves the solution
+unchanged and conditions ``Ĥ`` where only the equalities pin the trajectory) and keeps
+``Y_E = Ĥ⁻¹Aᵀ``, ``A Y_E`` and, filled as rows are first used, the columns ``Ĥ⁻¹ g_r`` of the
+inequality rows (shared by all scenes and solves).
+
+Per scene it solves the QP by constraint generation: the working set ``K`` of inequality rows
+starts empty (or at the rows with positive warm-start multipliers); each step solves the QP
+restricted to the equalities and the rows of ``K`` exactly through its dual, the small
+bound-constrained QP ``min ½νᵀSν - rᵀν`` over ``ν_K ≥ 0`` with the Schur complement
+``S = C Ĥ⁻¹ Cᵀ`` (the polish's dual QP: a Cholesky solve, and bounded least squares where a
+multiplier would turn negative), then ``z = -Ĥ⁻¹(q̂ + Cᵀν)``; rows outside ``K`` with
+``g > ½ tol_violation`` join ``K``. Since ``K`` only grows this stops after finitely many steps,
+in practice 1 to 4. The result is accepted only if the planner's own KKT check passes
+(stationarity and violation within the tolerances, evaluated by the model in the plan's dtype);
+otherwise, and where ``Ĥ`` is not positive definite, the planner falls back to the augmented
+Lagrangian (:class:`~torchikkt.plan.augmented.ALSolver`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+import torch
+
+from .backends.kkt_host import _dual_qp
+from .model import _AffineRows, _Eval, _lagrangian_gradient, _Model, _violation
+from .options import PlanOptions
+
+__all__ = ["QPOutcome", "QPStructure", "qp_applies"]
+
+_PBTRF, _PBTRS = scipy.linalg.lapack.get_lapack_funcs(("pbtrf", "pbtrs"), dtype=np.float64)
+
+_CACHE_ENTRIES = 8_000_000
+"""Most numbers (``T n`` per inequality row) kept in the cache of the columns ``Ĥ⁻¹ g_r``
+(64 MB); beyond it new columns are computed per step and not kept."""
+
+_REFINEMENTS = 3
+"""Most consecutive steps that only refine the multipliers of an unchanged working set (the
+dual QP's proximal term ``ε‖ν - ν_old‖²/2`` biases a step by ``ε Δν``; a repeat removes it)."""
+
+
+def qp_applies(model: _Model) -> bool:
+    """Whether the planning problem of ``model`` is a QP with scene-independent matrices.
+
+    Every feature, equality and inequality affine, the cost a squared-feature cost whose
+    features all have scene-independent weights (so all of them are in the prepared constant
+    Gauss-Newton matrix, which is then the exact Hessian).
+    """
+    prep = model.prepared
+    return bool(
+        model.squared
+        and model.affine
+        and prep.const_hess is not None
+        and prep.feature_rows is not None
+        and len(prep.const_features) == len(prep.feature_terms)
+    )
+
+
+def _host_csr(rows: _AffineRows | None, n: int, n_z: int) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+    """``(M_z, M_0)``: the columns of ``x_{1:T}`` and of ``x_0`` of stacked rows, on the host."""
+    if rows is None:
+        return sp.csr_matrix((0, n_z)), sp.csr_matrix((0, n))
+    mat = rows.mat
+    full = sp.csr_matrix(
+        (
+            mat.values().detach().cpu().numpy().astype(np.float64),
+            mat.col_indices().cpu().numpy(),
+            mat.crow_indices().cpu().numpy(),
+        ),
+        shape=tuple(mat.shape),
+    )
+    return full[:, n:].tocsr(), full[:, :n].tocsr()
+
+
+def _host(t: torch.Tensor | None, b: int) -> np.ndarray:
+    if t is None:
+        return np.zeros((b, 0))
+    return t.detach().cpu().numpy().astype(np.float64, copy=False).reshape(b, -1)
+
+
+@dataclass
+class QPOutcome:
+    """The QP path's plans of a batch (all scenes solved and checked), or its reason to give up.
+
+    Attributes:
+        x: ``(B, T+1, n)`` the plans.
+        lam_h: per equality term, ``(B, R, m)`` multipliers.
+        lam_g: per inequality term, ``(B, R, m)`` multipliers, ``≥ 0``, exactly 0 off the
+            final working set.
+        iterations: ``(B,)`` active-set steps (KKT solves) per scene.
+        history: one dict per active-set step (see :class:`~torchikkt.plan.PlanResult`).
+        objective: ``(B,)``.
+        stationarity: ``(B,)``.
+        violation: ``(B,)``.
+    """
+
+    x: torch.Tensor
+    lam_h: list[torch.Tensor]
+    lam_g: list[torch.Tensor]
+    iterations: torch.Tensor
+    history: list[dict[str, Any]]
+    objective: torch.Tensor
+    stationarity: torch.Tensor
+    violation: torch.Tensor
+
+
+class QPStructure:
+    """What the QP path prepares once per planner preparation (scene-independent).
+
+    Args:
+        model: a model for which :func:`qp_applies` holds.
+
+    Attributes:
+        ok: whether ``Ĥ`` is positive definite (else the QP path is not used).
+    """
+
+    def __init__(self, model: _Model) -> None:
+        prep = model.prepared
+        horizon, n = prep.horizon, prep.n
+        self.n_z = n_z = horizon * n
+        self.n = n
+        fused = prep.fused
+        assert prep.const_hess is not None and prep.feature_row_weights is not None
+        self.a_z, self.a_0 = _host_csr(fused.eq, n, n_z)
+        self.g_z, self.g_0 = _host_csr(fused.ineq, n, n_z)
+        self.f_z, self.f_0 = _host_csr(prep.feature_rows, n, n_z)
+        self.w = prep.feature_row_weights.detach().cpu().numpy().astype(np.float64)
+        self.f_zt = self.f_z.T.tocsr()
+        self.a_zt = self.a_z.T.tocsr()
+        self.g_zt = self.g_z.T.tocsr()
+        self.g_zt_csc = self.g_z.T.tocsc()
+        self.m_e, self.m_i = self.a_z.shape[0], self.g_z.shape[0]
+        band = prep.const_hess.to_lapack()[0].detach().cpu().numpy().astype(np.float64)
+        self.h_csr = _band_to_csr(band)
+        # ρ: the mean Hessian diagonal over the mean squared equality row norm (the polish's)
+        self.rho = 0.0
+        if self.m_e > 0 and prep.eq_gram is not None:
+            row_sq = float(self.a_z.multiply(self.a_z).sum()) / self.m_e
+            diag = float(np.abs(band[0]).mean())
+            if row_sq > 0 and diag > 0:
+                self.rho = diag / row_sq
+            band = band + self.rho * prep.eq_gram.to_lapack()[0].detach().cpu().numpy()
+        chol, info = _PBTRF(band, lower=1)
+        self.ok = bool(info == 0 and np.all(np.isfinite(chol)))
+        self.chol = chol
+        if not self.ok:
+            return
+        if self.m_e > 0:
+            self.y_e = self._hsolve(self.a_z.T.toarray())  # (N, m_e)
+            s_ee = self.a_z @ self.y_e
+            self.s_ee = 0.5 * (s_ee + s_ee.T)
+        else:
+            self.y_e = np.zeros((n_z, 0))
+            self.s_ee = np.zeros((0, 0))
+        # per inequality row r: Ĥ⁻¹ g_r (filled as rows are first used)
+        self._y_cols: dict[int, np.ndarray] = {}
+        # per inequality row, the rows of the same term and component one step before / after
+        # (-1: none), for joining only the local maxima of a violated stretch of steps
+        prev = np.full(self.m_i, -1, dtype=np.int64)
+        nxt = np.full(self.m_i, -1, dtype=np.int64)
+        if fused.ineq is not None:
+            for start, r, m in fused.ineq.slices:
+                rows = start + np.arange(r * m).reshape(r, m)
+                prev[rows[1:]] = rows[:-1]
+                nxt[rows[:-1]] = rows[1:]
+        self.prev, self.next = prev, nxt
+
+    def _hsolve(self, rhs: np.ndarray) -> np.ndarray:
+        sol, info = _PBTRS(self.chol, rhs, lower=1)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"pbtrs failed (info {info})")
+        return sol
+
+    def _columns(self, rows: np.ndarray) -> np.ndarray:
+        """``Ĥ⁻¹ G_Kᵀ`` ``(N, |K|)`` for the inequality rows ``K`` (cached per row)."""
+        missing = [int(r) for r in rows if int(r) not in self._y_cols]
+        if missing:
+            sol = self._hsolve(self.g_zt_csc[:, missing].toarray())
+            keep = (len(self._y_cols) + len(missing)) * self.n_z <= _CACHE_ENTRIES
+            fresh = {r: sol[:, j] for j, r in enumerate(missing)}
+            if keep:
+                self._y_cols.update(fresh)
+            cols = []
+            for r in rows:
+                col = fresh.get(int(r))
+                cols.append(self._y_cols[int(r)] if col is None else col)
+            return np.stack(cols, 1)
+        if rows.size == 0:
+            return np.zeros((self.n_z, 0))
+        return np.stack([self._y_cols[int(r)] for r in rows], 1)
+
+    # --- solve ------------------------------------------------------------------------
+
+    def solve(
+        self,
+        model: _Model,
+        x: torch.Tensor,
+        lam_g: list[torch.Tensor],
+        opts: PlanOptions,
+    ) -> QPOutcome | None:
+        """Solve the QPs of all scenes of ``model``; ``None`` where some scene fails.
+
+        Args:
+            model: the evaluation model (its scenes are the batch).
+            x: ``(B, T+1, n)`` initial trajectories (only ``x_0`` is used: the QP's solution
+                does not depend on the initial guess).
+            lam_g: per inequality term, warm-start multipliers ``(B, R, m)``: rows with
+                ``λ > 0`` start in the working set.
+            opts: the options (tolerances, ``qp_iterations``, ``max_iterations``).
+        """
+        b = x.shape[0]
+        n, n_z = self.n, self.n_z
+        prep = model.prepared
+        fused = prep.fused
+        x0 = x[:, 0].detach().cpu().numpy().astype(np.float64).reshape(b, n)
+        # values at z = 0 (x_0 fixed): feature residuals, constraint values
+        r0 = (self.f_0 @ x0.T).T + _host(model.feature_offset, b)
+        c_e = (self.a_0 @ x0.T).T + _host(model.eq_offset, b) if self.m_e else np.zeros((b, 0))
+        c_i = (self.g_0 @ x0.T).T + _host(model.ineq_offset, b) if self.m_i else np.zeros((b, 0))
+        q = 2.0 * (self.f_zt @ (self.w * r0).T).T  # (B, N) ∇f at z = 0
+        f0 = (self.w * r0 * r0).sum(1)
+        q_hat = q + self.rho * (self.a_zt @ c_e.T).T if self.m_e else q
+        u = self._hsolve(np.ascontiguousarray(q_hat.T)).T  # (B, N)
+        au = (self.a_z @ u.T).T if self.m_e else np.zeros((b, 0))
+        gu = (self.g_z @ u.T).T if self.m_i else np.zeros((b, 0))
+        warm = np.zeros((b, self.m_i), dtype=bool)
+        if self.m_i and fused.ineq is not None:
+            flat = fused.flat(list(lam_g), fused.ineq_pos)
+            warm = flat.detach().cpu().numpy() > 0
+        tol_v = opts.tol_violation
+        limit = min(opts.qp_iterations, opts.max_iterations)
+        z_all = np.zeros((b, n_z))
+        nu_e_all = np.zeros((b, self.m_e))
+        nu_i_all = np.zeros((b, self.m_i))
+        steps = np.zeros(b, dtype=np.int64)
+        # per step: (scene, objective, violation, stationarity, working-set size)
+        trace: list[list[tuple[int, float, float, float, int]]] = []
+        for bi in range(b):
+            res = self._solve_scene(
+                u[bi],
+                q[bi],
+                float(f0[bi]),
+                c_e[bi],
+                c_i[bi],
+                au[bi],
+                gu[bi],
+                warm[bi],
+                tol_v,
+                limit,
+            )
+            if res is None:
+                return None
+            z, nu_e, nu_i, scene_trace = res
+            z_all[bi], nu_e_all[bi], nu_i_all[bi] = z, nu_e, nu_i
+            steps[bi] = len(scene_trace)
+            for k, (fv, v, sv, size) in enumerate(scene_trace):
+                while len(trace) <= k:
+                    trace.append([])
+                trace[k].append((bi, fv, v, sv, size))
+        dt, dev = x.dtype, x.device
+        xs = x.detach().clone()
+        xs[:, 1:] = torch.as_tensor(z_all, dtype=dt, device=dev).reshape(b, -1, n)
+
+        def per_term(flat: np.ndarray, rows: _AffineRows | None, pos: list[int], like):
+            out = [t.new_zeros(t.shape) for t in like]
+            if rows is not None and flat.shape[1]:
+                views = rows.split(torch.as_tensor(flat, dtype=dt, device=dev))
+                for i, v in zip(pos, views):
+                    out[i] = v.clone()
+            return out
+
+        zeros_h = [model.eq[i].offset[:1].expand(b, -1, -1) for i in range(len(model.eq))]
+        zeros_g = [model.ineq[i].offset[:1].expand(b, -1, -1) for i in range(len(model.ineq))]
+        lam_h_out = per_term(nu_e_all, fused.eq, fused.eq_pos, zeros_h)
+        lam_g_out = per_term(nu_i_all, fused.ineq, fused.ineq_pos, zeros_g)
+        # the planner's own KKT check, in the plan's dtype
+        scenes = model.all_scenes()
+        ev = model.evaluate(xs, scenes, derivatives=False)
+        f, grad = model._fused_features(xs, scenes, gradient=True)
+        full = _Eval(f, ev.eq, ev.ineq, grad_f=grad, fused=ev.fused)
+        stat = _lagrangian_gradient(full, lam_h_out, lam_g_out).abs().flatten(1).amax(1)
+        viol = _violation(ev)
+        ok = (stat <= opts.tol_stationarity) & (viol <= opts.tol_violation)
+        if not bool(ok.all()):
+            return None
+        objective = ev.f
+        # history: one entry per active-set step; a scene's values stay once it has finished
+        obj_l, viol_l, stat_l = [math.nan] * b, [math.inf] * b, [math.inf] * b
+        size_l = [0] * b
+        history: list[dict[str, Any]] = []
+        last = steps - 1
+        for k, entries in enumerate(trace):
+            finished = []
+            for bi, fv, v, sv, size in entries:
+                obj_l[bi], viol_l[bi], stat_l[bi], size_l[bi] = fv, v, sv, size
+                if k == last[bi]:  # the model's values of the accepted plan
+                    finished.append(bi)
+                    obj_l[bi] = float(objective[bi])
+                    viol_l[bi] = float(viol[bi])
+                    stat_l[bi] = float(stat[bi])
+            history.append(
+                {
+                    "outer": k,
+                    "objective": list(obj_l),
+                    "violation": list(viol_l),
+                    "stationarity": list(stat_l),
+                    "mu": [0.0] * b,
+                    "polished": finished,
+                    "active_set": list(size_l),
+                }
+            )
+        return QPOutcome(
+            x=xs,
+            lam_h=lam_h_out,
+            lam_g=lam_g_out,
+            iterations=torch.as_tensor(steps, device=dev),
+            history=history,
+            objective=objective,
+            stationarity=stat,
+            violation=viol,
+        )
+
+    def _solve_scene(
+        self,
+        u: np.ndarray,
+        q: np.ndarray,
+        f0: float,
+        c_e: np.ndarray,
+        c_i: np.ndarray,
+        au: np.ndarray,
+        gu: np.ndarray,
+        warm: np.ndarray,
+        tol_v: float,
+        limit: int,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[tuple[float, float, float, int]]] | None:
+        """Constraint generation for one scene; ``None`` if it does not settle in ``limit``.
+
+        Returns:
+            ``(z, ν_h, ν_g, trace)`` with one ``(objective, violation, stationarity, rows)``
+            per step (host values; ``rows``: working-set rows with ``ν > 0``).
+        """
+        m_e = self.m_e
+        work = np.nonzero(warm)[0]
+        nu_old = np.zeros(m_e + work.size)
+        add_tol = 0.5 * tol_v
+        trace: list[tuple[float, float, float, int]] = []
+        refinements = 0
+        while len(trace) < limit:
+            y_k = self._columns(work)
+            if work.size:
+                s_ek = self.a_z @ y_k if m_e else np.zeros((0, work.size))
+                g_k = self.g_z[work]
+                s_kk = g_k @ y_k
+                s_kk = 0.5 * (s_kk + s_kk.T)
+                schur = np.block([[self.s_ee, s_ek], [s_ek.T, s_kk]])
+            else:
+                schur = self.s_ee
+            r = np.concatenate([c_e - au, c_i[work] - gu[work]])
+            bounded = np.zeros(m_e + work.size, dtype=bool)
+            bounded[m_e:] = True
+            if r.size:
+                nu = _bounded_dual(schur, r, nu_old, bounded, 0.25 * tol_v)
+                if nu is None:  # the polish's dual QP (bounded least squares)
+                    nu = _dual_qp(schur, r, nu_old, bounded)
+                if nu is None or not np.all(np.isfinite(nu)):
+                    return None
+            else:
+                nu = np.zeros(0)
+            z = -u - self.y_e @ nu[:m_e] - y_k @ nu[m_e:]
+            g = self.g_z @ z + c_i if self.m_i else np.zeros(0)
+            h = self.a_z @ z + c_e if m_e else np.zeros(0)
+            viol = max(float(np.abs(h).max(initial=0.0)), float(g.max(initial=0.0)))
+            hz = self.h_csr @ z
+            grad_l = hz + q
+            if m_e:
+                grad_l += self.a_zt @ nu[:m_e]
+            if work.size:
+                grad_l += g_k.T @ nu[m_e:]
+            obj = f0 + float(q @ z) + 0.5 * float(z @ hz)
+            stat = float(np.abs(grad_l).max(initial=0.0))
+            trace.append((obj, viol, stat, int((nu[m_e:] > 0).sum())))
+            outside = np.ones(self.m_i, dtype=bool)
+            outside[work] = False
+            # violated rows join where their violation is largest among their step neighbours
+            # (a violated stretch of steps is usually held by one or two active rows)
+            pad = np.append(g, -np.inf)
+            peak = (g >= pad[self.prev]) & (g >= pad[self.next])
+            join = np.nonzero(outside & (g > add_tol) & peak)[0]
+            if join.size == 0:
+                join = np.nonzero(outside & (g > add_tol))[0]
+            if join.size:
+                work = np.concatenate([work, join])
+                order = np.argsort(work)
+                work = work[order]
+                nu_old = np.concatenate([nu, np.zeros(join.size)])
+                nu_old = np.concatenate([nu_old[:m_e], nu_old[m_e:][order]])
+                refinements = 0
+                continue
+            # the working set is complete: its rows (equalities, ν > 0) must hold as equalities
+            tight = np.concatenate([np.abs(h), np.where(nu[m_e:] > 0, np.abs(g[work]), 0.0)])
+            if float(tight.max(initial=0.0)) <= 0.5 * tol_v and float(g.max(initial=0.0)) <= tol_v:
+                nu_i = np.zeros(self.m_i)
+                nu_i[work] = nu[m_e:]
+                return z, nu[:m_e], nu_i, trace
+            refinements += 1
+            if refinements > _REFINEMENTS:
+                return None
+            nu_old = nu
+        return None
+
+
+def _bounded_dual(
+    schur: np.ndarray, r: np.ndarray, nu_old: np.ndarray, bounded: np.ndarray, tol: float
+) -> np.ndarray | None:
+    """``min ½νᵀ(S + εI)ν - (r + εν_old)ᵀν`` s.t. ``ν ≥ 0`` on ``bounded`` rows, by active sets.
+
+    The dual of the QP restricted to a working set (the proximal term, relative ``1e-12``,
+    makes dependent rows harmless, as in the polish's dual QP). Rows whose multiplier turns
+    negative are fixed at 0; a fixed row whose gradient ``(S ν - r)_j = -g_j`` is below
+    ``-tol`` (its constraint violated by more than ``tol``) is released again. ``None`` where
+    this does not settle (the caller then uses bounded least squares).
+    """
+    m = schur.shape[0]
+    eps = 1e-12 * max(float(np.trace(schur)) / m, 1e-300)
+    mat = schur + eps * np.eye(m)
+    q = r + eps * nu_old
+    fixed = np.zeros(m, dtype=bool)
+    for _ in range(2 * m + 4):
+        free = ~fixed
+        nu = np.zeros(m)
+        if free.any():
+            sub = mat[np.ix_(free, free)]
+            try:
+                chol = scipy.linalg.cho_factor(sub, lower=True, check_finite=False)
+            except np.linalg.LinAlgError:
+                return None
+            nu[free] = scipy.linalg.cho_solve(chol, q[free], check_finite=False)
+        neg = bounded & free & (nu < 0)
+        if neg.any():
+            fixed |= neg
+            continue
+        grad = mat @ nu - q
+        wrong = fixed & (grad < -tol)
+        if wrong.any():
+            fixed[np.argmin(np.where(wrong, grad, np.inf))] = False
+            continue
+        return nu if np.all(np.isfinite(nu)) else None
+    return None
+
+
+def _band_to_csr(ab: np.ndarray) -> sp.csr_matrix:
+    """The symmetric matrix of LAPACK lower band storage ``ab`` as CSR (both triangles)."""
+    from .banded import lapack_band_to_scipy
+
+    return lapack_band_to_scipy(ab).tocsr()
