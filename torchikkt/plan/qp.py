@@ -46,7 +46,9 @@ from .options import PlanOptions
 
 __all__ = ["QPOutcome", "QPStructure", "qp_applies"]
 
-_PBTRF, _PBTRS = scipy.linalg.lapack.get_lapack_funcs(("pbtrf", "pbtrs"), dtype=np.float64)
+_PBTRF, _PBTRS, _POTRF, _POTRS = scipy.linalg.lapack.get_lapack_funcs(
+    ("pbtrf", "pbtrs", "potrf", "potrs"), dtype=np.float64
+)
 
 _CACHE_ENTRIES = 8_000_000
 """Most numbers (``T n`` per inequality row) kept in the cache of the columns ``Ĥ⁻¹ g_r``
@@ -171,7 +173,7 @@ class QPStructure:
             self.y_e = np.zeros((n_z, 0))
             self.s_ee = np.zeros((0, 0))
         # per inequality row r: Ĥ⁻¹ g_r (filled as rows are first used)
-        self._y_cols: dict[int, np.ndarray] = {}
+        self._y_cols: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         # per inequality row, the rows of the same term and component one step before / after
         # (-1: none), for joining only the local maxima of a violated stretch of steps
         prev = np.full(self.m_i, -1, dtype=np.int64)
@@ -189,23 +191,27 @@ class QPStructure:
             raise np.linalg.LinAlgError(f"pbtrs failed (info {info})")
         return sol
 
-    def _columns(self, rows: np.ndarray) -> np.ndarray:
-        """``Ĥ⁻¹ G_Kᵀ`` ``(N, |K|)`` for the inequality rows ``K`` (cached per row)."""
-        missing = [int(r) for r in rows if int(r) not in self._y_cols]
-        if missing:
-            sol = self._hsolve(self.g_zt_csc[:, missing].toarray())
-            keep = (len(self._y_cols) + len(missing)) * self.n_z <= _CACHE_ENTRIES
-            fresh = {r: sol[:, j] for j, r in enumerate(missing)}
-            if keep:
-                self._y_cols.update(fresh)
-            cols = []
-            for r in rows:
-                col = fresh.get(int(r))
-                cols.append(self._y_cols[int(r)] if col is None else col)
-            return np.stack(cols, 1)
+    def _columns(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``Y_K = Ĥ⁻¹ G_Kᵀ``, ``A Y_K`` and ``G Y_K`` for the inequality rows ``K``.
+
+        Each row's three columns are computed once and cached (while the cache holds at most
+        :data:`_CACHE_ENTRIES` numbers; beyond it they are computed per call).
+        """
         if rows.size == 0:
-            return np.zeros((self.n_z, 0))
-        return np.stack([self._y_cols[int(r)] for r in rows], 1)
+            return np.zeros((self.n_z, 0)), np.zeros((self.m_e, 0)), np.zeros((self.m_i, 0))
+        cache = self._y_cols
+        missing = [int(r) for r in rows if int(r) not in cache]
+        fresh: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        if missing:
+            y = self._hsolve(self.g_zt_csc[:, missing].toarray())
+            ay = self.a_z @ y
+            gy = self.g_z @ y
+            fresh = {r: (y[:, j], ay[:, j], gy[:, j]) for j, r in enumerate(missing)}
+            size = self.n_z + self.m_e + self.m_i
+            if (len(cache) + len(missing)) * size <= _CACHE_ENTRIES:
+                cache.update(fresh)
+        cols = [fresh[int(r)] if int(r) in fresh else cache[int(r)] for r in rows]
+        return tuple(np.stack(part, 1) for part in zip(*cols))  # type: ignore[return-value]
 
     # --- solve ------------------------------------------------------------------------
 
@@ -364,11 +370,9 @@ class QPStructure:
         trace: list[tuple[float, float, float, int]] = []
         refinements = 0
         while len(trace) < limit:
-            y_k = self._columns(work)
+            y_k, s_ek, gy_k = self._columns(work)
             if work.size:
-                s_ek = self.a_z @ y_k if m_e else np.zeros((0, work.size))
-                g_k = self.g_z[work]
-                s_kk = g_k @ y_k
+                s_kk = gy_k[work]
                 s_kk = 0.5 * (s_kk + s_kk.T)
                 schur = np.block([[self.s_ee, s_ek], [s_ek.T, s_kk]])
             else:
@@ -393,7 +397,9 @@ class QPStructure:
             if m_e:
                 grad_l += self.a_zt @ nu[:m_e]
             if work.size:
-                grad_l += g_k.T @ nu[m_e:]
+                nu_full = np.zeros(self.m_i)
+                nu_full[work] = nu[m_e:]
+                grad_l += self.g_zt @ nu_full
             obj = f0 + float(q @ z) + 0.5 * float(z @ hz)
             stat = float(np.abs(grad_l).max(initial=0.0))
             trace.append((obj, viol, stat, int((nu[m_e:] > 0).sum())))
@@ -440,19 +446,22 @@ def _bounded_dual(
     """
     m = schur.shape[0]
     eps = 1e-12 * max(float(np.trace(schur)) / m, 1e-300)
-    mat = schur + eps * np.eye(m)
+    mat = schur.copy()
+    mat[np.diag_indices(m)] += eps
     q = r + eps * nu_old
     fixed = np.zeros(m, dtype=bool)
     for _ in range(2 * m + 4):
         free = ~fixed
         nu = np.zeros(m)
         if free.any():
-            sub = mat[np.ix_(free, free)]
-            try:
-                chol = scipy.linalg.cho_factor(sub, lower=True, check_finite=False)
-            except np.linalg.LinAlgError:
+            sub = mat if not fixed.any() else mat[np.ix_(free, free)]
+            chol, info = _POTRF(sub, lower=1, clean=1)
+            if info != 0:
                 return None
-            nu[free] = scipy.linalg.cho_solve(chol, q[free], check_finite=False)
+            sol, info = _POTRS(chol, q[free], lower=1)
+            if info != 0:
+                return None
+            nu[free] = sol
         neg = bounded & free & (nu < 0)
         if neg.any():
             fixed |= neg
