@@ -541,3 +541,34 @@ def test_window_data_is_cached_and_follows_edits():
     acc = Acceleration("a", from_rest=False)
     assert acc.window_data(4, cpu, F64)[0].tolist() == [2, 3, 4]
     assert acc.window_data(4, cpu, F64)[1] is not acc.window_data(4, cpu, F64)[1]
+
+
+def test_last_input_memo_keeps_keys_by_reference_and_sees_writes():
+    from torchikkt.problem.reuse import LastInputMemo, evaluation_scope
+
+    memo = LastInputMemo()
+    x = torch.arange(12, dtype=F64).reshape(4, 3)
+    with evaluation_scope():
+        memo.put((x,), "four")
+        assert memo.get((x,)) == "four" and memo.get((x.clone(),)) == "four"
+        assert memo.get((x + 1,)) is None
+        index, got = memo.rows((x[[2, 0]].clone(),))
+        assert got == "four" and index.tolist() == [2, 0]
+        assert memo.rows((x,)) is None  # as many rows: not a subset (get answers that)
+        x[1:][0, 0] += 1.0  # written in place through a view: the stored result is stale
+        assert memo.get((x,)) is None and memo.get((x.clone(),)) is None
+        with torch.inference_mode():
+            z = torch.ones(2, 3, dtype=F64)  # no version counter: a private copy is kept
+            memo.put((z,), "copied")
+        assert memo.get((torch.ones(2, 3, dtype=F64),)) == "copied"
+    with evaluation_scope():  # a new scope starts empty
+        assert memo.get((torch.ones(2, 3, dtype=F64),)) is None
+
+
+def test_repeat_rows_matches_repeat_interleave():
+    from torchikkt.problem.windows import repeat_rows
+
+    y = torch.randn(3, 4, dtype=F64)
+    for r in (1, 2, 5):
+        assert torch.equal(repeat_rows(y, r), y.repeat_interleave(r, dim=0))
+    assert repeat_rows(y[:0], 3).shape == (0, 4)

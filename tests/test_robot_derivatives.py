@@ -374,3 +374,20 @@ def test_link_kinematics_twists_match_the_pose_derivatives():
         for i in range(toy.n_joints):
             want = torch.linalg.cross(om[:, :, i, None].expand_as(rot), rot, dim=1)
             torch.testing.assert_close(want, dpose[:, :3, :3, i], rtol=1e-10, atol=1e-11)
+
+
+def test_torch_func_fallback_twice_with_other_window_counts():
+    """The torch.func window Hessian (a moving reference frame) caches the robot's FK
+    constants on first use inside the transform; they must stay usable by the next call."""
+    term = next(t for t in TERMS if t.name == "plane_box")
+    toy = term.frames[0].robot
+    toy._tensors.clear()
+    for count in (6, 3):
+        xw, y, t = _windows(seed=14, count=count)
+        w = torch.ones(count, 1, dtype=DT)
+
+        def scalar(a, yy, tt, ww):
+            return (term.window(a, yy, tt).reshape(-1) * ww).sum()
+
+        want = vmap(hessian(scalar))(xw, y, t, w).reshape(count, N_STATE, N_STATE)
+        torch.testing.assert_close(term.window_hessian(xw, y, t, w), want, rtol=0, atol=0)

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import itertools
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 
 import torch
 
@@ -31,6 +31,15 @@ def evaluation_scope() -> Iterator[int]:
         _current.pop()
 
 
+def plain_tensors() -> AbstractContextManager:
+    """A context in which new tensors are plain, not wrapped by an enclosing ``torch.func``
+    transform: for constants that are cached and used again outside of it (a tensor created
+    inside ``vmap`` / ``jacfwd`` belongs to that transform's level, and using it after the
+    transform ended fails with a functorch internal assert)."""
+    disable = getattr(torch._C, "_DisableFuncTorch", None)
+    return nullcontext() if disable is None else disable()
+
+
 def scope_token() -> int | None:
     """The open scope's token, or None where no scope is open."""
     return _current[-1] if _current else None
@@ -40,6 +49,15 @@ def _tracked(keys: tuple[torch.Tensor, ...]) -> bool:
     return any(k.requires_grad for k in keys)
 
 
+def _version(t: torch.Tensor) -> int | None:
+    """``t``'s version counter (bumped by every in-place write to it or a view of it), or
+    None where it has none (inference tensors)."""
+    try:
+        return int(t._version)
+    except RuntimeError:
+        return None
+
+
 class LastInputMemo:
     """The result for the last inputs seen inside the current scope.
 
@@ -47,22 +65,39 @@ class LastInputMemo:
     that do not require grad (so a reused result carries no autograd graph).
     ``get(key_tensors)`` returns the stored result when the scope is the same and every key
     tensor equals (shape, dtype, device and values) the stored one; ``rows`` finds the rows
-    of 2-d key tensors among the stored rows; ``put`` stores a result with copies of its key
-    tensors.
+    of 2-d key tensors among the stored rows (fewer of them: a subset); ``put`` stores a
+    result with its key tensors. The keys are kept by reference with their version counters
+    (no copy): a key written in place since (its version moved) no longer matches. Tensors
+    without a version counter (inference tensors) are copied.
     """
 
     def __init__(self) -> None:
         self._token: int | None = None
         self._keys: tuple[torch.Tensor, ...] = ()
+        self._versions: tuple[int | None, ...] = ()  # None: a private copy
         self._value: object = None
 
-    def get(self, keys: tuple[torch.Tensor, ...]) -> object | None:
+    def _stored(self, keys: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, ...] | None:
+        """The stored keys if the scope is the same, ``keys`` fit them and no stored key was
+        written since; else None."""
         token = scope_token()
         if token is None or token != self._token or len(keys) != len(self._keys):
             return None
         if _tracked(keys):
             return None
-        for a, b in zip(keys, self._keys):
+        for k, v in zip(self._keys, self._versions):
+            if v is not None and _version(k) != v:
+                self._token = None  # written in place: the stored result no longer applies
+                return None
+        return self._keys
+
+    def get(self, keys: tuple[torch.Tensor, ...]) -> object | None:
+        stored = self._stored(keys)
+        if stored is None:
+            return None
+        for a, b in zip(keys, stored):
+            if a is b:
+                continue
             if a.shape != b.shape or a.dtype != b.dtype or a.device != b.device:
                 return None
             if not torch.equal(a, b):
@@ -71,16 +106,16 @@ class LastInputMemo:
 
     def rows(self, keys: tuple[torch.Tensor, ...]) -> tuple[torch.Tensor, object] | None:
         """``(index (M,), value)`` where every row of the key tensors ``(M, …)`` equals row
-        ``index[i]`` of the stored ones (a subset of the stored windows, e.g. the scenes
-        still iterating), else None."""
-        token = scope_token()
-        if token is None or token != self._token or len(keys) != len(self._keys):
-            return None
-        if _tracked(keys):
+        ``index[i]`` of the stored ones ``(N, …)``, ``M < N`` (a subset of the stored
+        windows, e.g. the scenes still iterating), else None."""
+        stored = self._stored(keys)
+        if stored is None:
             return None
         match: torch.Tensor | None = None
-        for a, b in zip(keys, self._keys):
+        for a, b in zip(keys, stored):
             if a.ndim != 2 or b.ndim != 2 or a.shape[1] != b.shape[1]:
+                return None
+            if a.shape[0] >= b.shape[0]:  # as many rows or more: not a subset (get's case)
                 return None
             if a.dtype != b.dtype or a.device != b.device:
                 return None
@@ -94,6 +129,11 @@ class LastInputMemo:
         token = scope_token()
         if token is None or _tracked(keys):
             return
+        versions = tuple(_version(k) for k in keys)
+        if any(v is None for v in versions):  # no version counter: keep private copies
+            keys = tuple(k.clone() for k in keys)
+            versions = tuple(None for _ in keys)
         self._token = token
-        self._keys = tuple(k.detach().clone() for k in keys)
+        self._keys = keys
+        self._versions = versions
         self._value = value

@@ -20,6 +20,7 @@ from torch.func import hessian, vmap
 
 from .._checks import as_int
 from ..errors import ConfigError, ShapeError
+from .reuse import plain_tensors
 from .windows import WindowJacobian, evaluate_windows, window_index
 
 Times = str | int | Sequence[int] | range | slice
@@ -171,7 +172,8 @@ class Term:
             return resolve_times(self.times, horizon)
         got = cache.get(key)
         if got is None:
-            got = cache[key] = resolve_times(self.times, horizon)
+            with plain_tensors():  # cached: must not belong to a torch.func transform
+                got = cache[key] = resolve_times(self.times, horizon)
             if len(cache) > 8:
                 cache.pop(next(iter(cache)))
         return got.clone()
@@ -202,8 +204,9 @@ class Term:
         full = (key, self.order, device, dtype)
         got = None if cache is None else cache.get(full)
         if got is None:
-            steps = self.steps(horizon).to(device)
-            got = (steps, window_index(steps, self.order), steps.to(dtype))
+            with plain_tensors():  # cached: must not belong to a torch.func transform
+                steps = self.steps(horizon).to(device)
+                got = (steps, window_index(steps, self.order), steps.to(dtype))
             if cache is not None:
                 cache[full] = got
                 if len(cache) > 8:

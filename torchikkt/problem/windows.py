@@ -25,6 +25,7 @@ import torch
 from torch.func import jacfwd, vmap
 
 from ..errors import ShapeError
+from .reuse import plain_tensors
 
 WindowFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 ValuesFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], "torch.Tensor | None"]
@@ -45,6 +46,23 @@ def window_index(steps: torch.Tensor, order: int) -> torch.Tensor:
     """
     offsets = torch.arange(-order, 1, device=steps.device)
     return (steps[:, None] + offsets[None, :]).clamp(min=0)
+
+
+_ROWS: dict[tuple[int, int, torch.device], torch.Tensor] = {}
+
+
+def repeat_rows(y: torch.Tensor, r: int) -> torch.Tensor:
+    """Each row of ``y (B, p)`` ``r`` times in a row: ``(B r, p)``, the scene of each of the
+    ``B r`` windows (one gather with a cached index)."""
+    key = (y.shape[0], r, y.device)
+    index = _ROWS.get(key)
+    if index is None:
+        if len(_ROWS) > 64:
+            _ROWS.clear()
+        with plain_tensors():  # cached: must not belong to a torch.func transform
+            index = torch.arange(y.shape[0], device=y.device).repeat_interleave(r)
+        _ROWS[key] = index
+    return y.index_select(0, index)
 
 
 @dataclass(frozen=True)
@@ -85,13 +103,15 @@ class WindowJacobian:
             ``(B, T, n)`` gradient with respect to ``x_{1:T}``.
         """
         vals = self.values
-        if vals.shape[0] > 1 and vals.stride(0) == 0:
+        b, r, m, k, n = vals.shape
+        # the contractions as batched products over the windows (what einsum does, with
+        # fewer reshapes around it)
+        if b > 1 and vals.stride(0) == 0:
             # one Jacobian shared by the batch (an expanded constant, e.g. an affine term):
             # contract with it once instead of over B copies
-            contrib = torch.einsum("brm,rmkn->brkn", v, vals[0])
+            contrib = torch.bmm(v.transpose(0, 1), vals[0].reshape(r, m, k * n)).transpose(0, 1)
         else:
-            contrib = torch.einsum("brm,brmkn->brkn", v, vals)
-        b, r, k, n = contrib.shape
+            contrib = torch.bmm(v.reshape(b * r, 1, m), vals.reshape(b * r, m, k * n))
         out = contrib.new_zeros(b, self.horizon + 1, n)
         out = out.index_add(1, self.index.reshape(-1), contrib.reshape(b, r * k, n))
         return out[:, 1:]
@@ -108,9 +128,12 @@ class WindowJacobian:
         padded = torch.cat([u.new_zeros(u.shape[0], 1, u.shape[2]), u], dim=1)
         gathered = padded[:, self.index]  # (B, R, k+1, n)
         vals = self.values
-        if vals.shape[0] > 1 and vals.stride(0) == 0:  # shared by the batch, see rmatvec
-            return torch.einsum("rmkn,brkn->brm", vals[0], gathered)
-        return torch.einsum("brmkn,brkn->brm", vals, gathered)
+        b, r, m, k, n = vals.shape
+        if b > 1 and vals.stride(0) == 0:  # shared by the batch, see rmatvec
+            flat = gathered.reshape(b, r, k * n).transpose(0, 1)  # (R, B, K n)
+            return torch.bmm(flat, vals[0].reshape(r, m, k * n).transpose(1, 2)).transpose(0, 1)
+        out = torch.bmm(vals.reshape(b * r, m, k * n), gathered.reshape(b * r, k * n, 1))
+        return out.view(b, r, m)
 
     def to_dense(self) -> torch.Tensor:
         """Dense ``(B, R*m, T*n)`` matrix (for tests and small problems only)."""
@@ -189,7 +212,7 @@ def evaluate_windows(
     # the analytic forms take all B R windows flat: (N, k+1, n), (N, p), (N,)
     flat = (
         windows.reshape(b * r, k1, n),
-        y[:, None, :].expand(b, r, y.shape[1]).reshape(b * r, y.shape[1]),
+        repeat_rows(y, r),
         t.repeat(b),
     )
     if not jacobian and analytic_values is not None:

@@ -177,7 +177,7 @@ class PointOnPlane(_FrameTerm):
         dp = kins[0].point_jac(p)
         if kins[1].moving:
             dp = dp - kins[1].point_jac(p)
-        jac = self.sign * (nw[:, None, :] @ dp)
+        jac = self.sign * torch.bmm(nw[:, None, :], dp)
         return val, jac[:, :, None, :]
 
     def window_hessian(self, xw, y, t, weights):

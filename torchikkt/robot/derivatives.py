@@ -42,7 +42,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from ..problem.reuse import LastInputMemo
+from ..problem.reuse import LastInputMemo, plain_tensors
 from .objects import (
     FixedFrame,
     Frame,
@@ -60,7 +60,6 @@ class Unsupported(Exception):
 
 def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Cross product along dim 1 with broadcasting: ``(N, 3, …) × (N, 3, …)``."""
-    a, b = torch.broadcast_tensors(a, b)
     return torch.linalg.cross(a, b, dim=1)
 
 
@@ -106,7 +105,7 @@ class FrameKin:
         if local.ndim == 1:  # R p + o in one batched product (the same sums as R @ p + o)
             column = local[:, None].expand(self.rot.shape[0], 3, 1)
             return torch.baddbmm(self.origin[:, :, None], self.rot, column)[:, :, 0]
-        return (self.rot @ local[..., None])[..., 0] + self.origin
+        return torch.baddbmm(self.origin[:, :, None], self.rot, local[..., None])[:, :, 0]
 
     def dpoint(self, p: torch.Tensor) -> torch.Tensor:
         """``∂p/∂θ (N, 3, S)`` of a world point ``p (N, 3)`` attached to the frame."""
@@ -132,7 +131,7 @@ class FrameKin:
             g: ``(N, 3)`` weights.
         """
         # A[a, b] = (g × ω_a) · ∂u/∂θ_b, the Hessian on a ≤ b (slots are in chain order)
-        a = cross(g[:, :, None], self.w).transpose(1, 2) @ d  # (N, S, S)
+        a = torch.bmm(cross(g[:, :, None], self.w).transpose(1, 2), d)  # (N, S, S)
         upper = torch.triu(a)
         h = upper + torch.triu(a, 1).transpose(1, 2)
         return h if self.identity else self.emap.T @ h @ self.emap
@@ -208,21 +207,22 @@ def _link_plan(robot: Robot, links: tuple[str, ...], dtype, device) -> _LinkPlan
         return torch.as_tensor(np.ascontiguousarray(a), dtype=dtype, device=device)
 
     any_pri = bool(pri.any())
-    plan = _LinkPlan(
-        torch.as_tensor(src.reshape(-1), device=device),
-        None if plain else t(mult[..., None]),
-        None if plain else t(offset[..., None]),
-        t(static[:, :, None]),
-        t(basis[:, :, None, 0]),
-        t(basis[:, :, None, 1]),
-        t(basis[:, :, None, 2]) if any_pri else None,
-        slots,
-        t(axis[:slots, :, None, None]),
-        unit,
-        None if bool(rev[:slots].all()) else t(rev[:slots, :, None, None]),
-        t(pri[:slots, :, None, None]) if any_pri else None,
-        t(emap[:, :slots]),
-    )
+    with plain_tensors():  # cached: must not belong to a torch.func transform
+        plan = _LinkPlan(
+            torch.as_tensor(src.reshape(-1), device=device),
+            None if plain else t(mult[..., None]),
+            None if plain else t(offset[..., None]),
+            t(static[:, :, None]),
+            t(basis[:, :, None, 0]),
+            t(basis[:, :, None, 1]),
+            t(basis[:, :, None, 2]) if any_pri else None,
+            slots,
+            t(axis[:slots, :, None, None]),
+            unit,
+            None if bool(rev[:slots].all()) else t(rev[:slots, :, None, None]),
+            t(pri[:slots, :, None, None]) if any_pri else None,
+            t(emap[:, :slots]),
+        )
     cache[key] = plan
     return plan
 
@@ -306,11 +306,12 @@ def _state_map(plan: _LinkPlan, indices: tuple[int, ...], n: int, like: torch.Te
     key = (indices, n)
     got = plan.to_state.get(key)
     if got is None:
-        to_state = like.new_zeros(plan.emap.shape[2], n)
-        to_state[torch.arange(len(indices)), list(indices)] = 1.0
-        emap = plan.emap @ to_state
-        eye = torch.eye(n, dtype=emap.dtype, device=emap.device)
-        ident = [emap.shape[1] == n and bool(torch.equal(e, eye)) for e in emap]
+        with plain_tensors():  # cached: must not belong to a torch.func transform
+            to_state = torch.zeros(plan.emap.shape[2], n, dtype=like.dtype, device=like.device)
+            to_state[torch.arange(len(indices)), list(indices)] = 1.0
+            emap = plan.emap @ to_state
+            eye = torch.eye(n, dtype=emap.dtype, device=emap.device)
+            ident = [emap.shape[1] == n and bool(torch.equal(e, eye)) for e in emap]
         got = plan.to_state[key] = (emap, ident)
     return got
 

@@ -196,7 +196,7 @@ class Position(_FrameTerm):
         ``relative_to``, the chosen coordinates, minus the target."""
         if self.relative_to is not None:
             kr = kins[1]
-            p = (kr.rot.transpose(1, 2) @ (p - kr.origin)[..., None])[..., 0]
+            p = torch.bmm(kr.rot.transpose(1, 2), (p - kr.origin)[..., None])[..., 0]
         if self.coords is not None:
             p = p[:, self.coords]
         if self.target is not None:
@@ -213,7 +213,7 @@ class Position(_FrameTerm):
         if self.relative_to is not None:
             # d(R_rᵀ (p - o_r)) = R_rᵀ (dp - (v_r + ω_r × p)): p seen from a moving frame
             kr = kins[1]
-            jac = kr.rot.transpose(1, 2) @ (jac - kr.point_jac(p))
+            jac = torch.bmm(kr.rot.transpose(1, 2), jac - kr.point_jac(p))
         if self.coords is not None:
             jac = jac[:, self.coords]
         return self._from_world(p, kins, y), jac[:, :, None, :]
@@ -225,7 +225,7 @@ class Position(_FrameTerm):
         kb = kins[0]
         g = _spread(weights, self.coords)
         if self.relative_to is not None:  # Σ w · R_rᵀ p = (R_r w) · p
-            g = (kins[1].rot @ g[..., None])[..., 0]
+            g = torch.bmm(kins[1].rot, g[..., None])[..., 0]
         return kb.hess(kb.dpoint(kb.point(self.point)), g)
 
 
@@ -283,7 +283,7 @@ class AxisAlignment(_FrameTerm):
         a = kins[0].rot @ self.axis.to(kins[0].rot)
         d = _resolve(self.direction, y, a).expand_as(a)
         if self.reference is not None:
-            d = (kins[1].rot @ d[..., None])[..., 0]
+            d = torch.bmm(kins[1].rot, d[..., None])[..., 0]
         return a, d
 
     def _of(self, a, d):
@@ -375,7 +375,7 @@ class RelativeOrientation(_FrameTerm):
     def _value(self, kins, y):
         rot = kins[0].rot
         if self.reference is not None:
-            rot = kins[1].rot.transpose(1, 2) @ rot
+            rot = torch.bmm(kins[1].rot.transpose(1, 2), rot)
         return self._of(rot)
 
     def _of(self, rot):
@@ -398,7 +398,7 @@ class RelativeOrientation(_FrameTerm):
         rot = kb.rot
         if ref is not None:
             drot = torch.einsum("nji,njcx->nicx", ref, drot)
-            rot = ref.transpose(1, 2) @ rot
+            rot = torch.bmm(ref.transpose(1, 2), rot)
         return self._of(rot), drot.reshape(drot.shape[0], 9, 1, -1)
 
     def window_hessian(self, xw, y, t, weights):

@@ -40,6 +40,7 @@ import numpy as np
 import torch
 
 from ..errors import RobotModelError
+from ..problem.reuse import plain_tensors
 
 _MODELS = Path(__file__).resolve().parent / "models"
 
@@ -709,14 +710,15 @@ class Robot:
             def tensor(a):
                 return None if a is None else torch.as_tensor(a, dtype=dtype, device=device)
 
-            got = (
-                torch.as_tensor(p.src, device=device),
-                tensor(p.mult),
-                tensor(p.offset),
-                tensor(p.static),
-                tensor(p.basis),
-                p.width,
-            )
+            with plain_tensors():  # cached: must not belong to a torch.func transform
+                got = (
+                    torch.as_tensor(p.src, device=device),
+                    tensor(p.mult),
+                    tensor(p.offset),
+                    tensor(p.static),
+                    tensor(p.basis),
+                    p.width,
+                )
             self._tensors[key] = got
         return got
 
