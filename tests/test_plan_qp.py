@@ -251,3 +251,40 @@ def test_unconstrained_qp_is_one_step():
     ref = plan(cost, problem, torch.zeros(1, n, dtype=DT), y, OFF)
     assert used_qp(res) and res.iterations.tolist() == [1] and res.multipliers == {}
     assert np.allclose(res.x.numpy(), ref.x.numpy(), atol=1e-10)
+
+
+def test_scenes_the_qp_path_cannot_solve_go_to_the_augmented_lagrangian_alone():
+    cost, problem, x0, y = arm_problem(20, 4, batch=3, seed=1)
+    full = plan(cost, problem, x0, y)
+    assert used_qp(full) and (full.iterations == 2).all()
+    # scene 1 warm-started at its multipliers needs one step; one is all that is allowed,
+    # so scenes 0 and 2 fall back to the AL
+    warm = {
+        k: torch.where(torch.arange(3)[:, None, None] == 1, v, 0.0)
+        for k, v in full.multipliers.items()
+    }
+    mixed = plan(cost, problem, x0, y, {"qp_iterations": 1}, multipliers=warm)
+    assert mixed.converged.all() and mixed.status == ("converged",) * 3
+    assert torch.allclose(mixed.x, full.x, atol=1e-9)
+    assert torch.allclose(mixed.x[1], full.x[1], atol=1e-12)
+    assert int(mixed.iterations[1]) == 1 and (mixed.iterations[[0, 2]] > 1).all()
+    qp_steps = [h for h in mixed.history if "active_set" in h]
+    al_steps = [h for h in mixed.history if "active_set" not in h]
+    assert len(qp_steps) == 1 and qp_steps[0]["polished"] == [1] and al_steps
+    assert [h["outer"] for h in mixed.history] == list(range(len(mixed.history)))
+    assert all(len(h["objective"]) == 3 for h in mixed.history)
+    last = mixed.history[-1]
+    assert last["stationarity"] == mixed.stationarity.tolist()
+    assert set().union(*(h["polished"] for h in al_steps)) == {0, 2}
+    stat, viol = dense_kkt(cost, problem, mixed.x, y, mixed.multipliers)
+    assert stat.max() <= 1e-9 and viol.max() <= 1e-10
+
+
+def test_initial_trajectories_only_fix_the_start():
+    cost, problem, x0, y = random_qp(batch=2)
+    ref = plan(cost, problem, x0, y)
+    init = x0[:, None, :] + torch.randn(2, problem.horizon + 1, 2, dtype=DT)
+    init[:, 0] = x0
+    res = plan(cost, problem, init, y)
+    assert used_qp(res) and torch.allclose(res.x, ref.x, atol=1e-12)
+    assert torch.equal(res.x[:, 0], x0)

@@ -112,6 +112,8 @@ class QPOutcome:
         objective: ``(B,)``.
         stationarity: ``(B,)``.
         violation: ``(B,)``.
+        solved: ``(B,)`` bool: the scenes whose plan passed the KKT check (the others'
+            entries are meaningless; the planner gives them to the augmented Lagrangian).
     """
 
     x: torch.Tensor
@@ -122,6 +124,7 @@ class QPOutcome:
     objective: torch.Tensor
     stationarity: torch.Tensor
     violation: torch.Tensor
+    solved: torch.Tensor
 
 
 class QPStructure:
@@ -147,7 +150,8 @@ class QPStructure:
         self.w = prep.feature_row_weights.detach().cpu().numpy().astype(np.float64)
         self.f_zt = self.f_z.T.tocsr()
         self.a_zt = self.a_z.T.tocsr()
-        self.g_zt = self.g_z.T.tocsr()
+        self.c_z = sp.vstack([self.a_z, self.g_z], format="csr")
+        self.c_zt = self.c_z.T.tocsr()
         self.g_zt_csc = self.g_z.T.tocsc()
         self.m_e, self.m_i = self.a_z.shape[0], self.g_z.shape[0]
         band = prep.const_hess.to_lapack()[0].detach().cpu().numpy().astype(np.float64)
@@ -221,8 +225,8 @@ class QPStructure:
         x: torch.Tensor,
         lam_g: list[torch.Tensor],
         opts: PlanOptions,
-    ) -> QPOutcome | None:
-        """Solve the QPs of all scenes of ``model``; ``None`` where some scene fails.
+    ) -> QPOutcome:
+        """Solve the QPs of all scenes of ``model`` (``QPOutcome.solved`` says where it did).
 
         Args:
             model: the evaluation model (its scenes are the batch).
@@ -257,6 +261,7 @@ class QPStructure:
         nu_e_all = np.zeros((b, self.m_e))
         nu_i_all = np.zeros((b, self.m_i))
         steps = np.zeros(b, dtype=np.int64)
+        found = np.zeros(b, dtype=bool)
         # per step: (scene, objective, violation, stationarity, working-set size)
         trace: list[list[tuple[int, float, float, float, int]]] = []
         for bi in range(b):
@@ -272,10 +277,10 @@ class QPStructure:
                 tol_v,
                 limit,
             )
-            if res is None:
-                return None
-            z, nu_e, nu_i, scene_trace = res
-            z_all[bi], nu_e_all[bi], nu_i_all[bi] = z, nu_e, nu_i
+            sol, scene_trace = res
+            if sol is not None:
+                z_all[bi], nu_e_all[bi], nu_i_all[bi] = sol
+                found[bi] = True
             steps[bi] = len(scene_trace)
             for k, (fv, v, sv, size) in enumerate(scene_trace):
                 while len(trace) <= k:
@@ -305,8 +310,8 @@ class QPStructure:
         stat = _lagrangian_gradient(full, lam_h_out, lam_g_out).abs().flatten(1).amax(1)
         viol = _violation(ev)
         ok = (stat <= opts.tol_stationarity) & (viol <= opts.tol_violation)
-        if not bool(ok.all()):
-            return None
+        solved = ok & torch.as_tensor(found, device=dev)
+        solved_l = solved.tolist()
         objective = ev.f
         # history: one entry per active-set step; a scene's values stay once it has finished
         obj_l, viol_l, stat_l = [math.nan] * b, [math.inf] * b, [math.inf] * b
@@ -317,7 +322,7 @@ class QPStructure:
             finished = []
             for bi, fv, v, sv, size in entries:
                 obj_l[bi], viol_l[bi], stat_l[bi], size_l[bi] = fv, v, sv, size
-                if k == last[bi]:  # the model's values of the accepted plan
+                if k == last[bi] and solved_l[bi]:  # the model's values of the accepted plan
                     finished.append(bi)
                     obj_l[bi] = float(objective[bi])
                     viol_l[bi] = float(viol[bi])
@@ -342,6 +347,7 @@ class QPStructure:
             objective=objective,
             stationarity=stat,
             violation=viol,
+            solved=solved,
         )
 
     def _solve_scene(
@@ -356,12 +362,16 @@ class QPStructure:
         warm: np.ndarray,
         tol_v: float,
         limit: int,
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, list[tuple[float, float, float, int]]] | None:
-        """Constraint generation for one scene; ``None`` if it does not settle in ``limit``.
+    ) -> tuple[
+        tuple[np.ndarray, np.ndarray, np.ndarray] | None, list[tuple[float, float, float, int]]
+    ]:
+        """Constraint generation for one scene.
 
         Returns:
-            ``(z, ν_h, ν_g, trace)`` with one ``(objective, violation, stationarity, rows)``
-            per step (host values; ``rows``: working-set rows with ``ν > 0``).
+            ``((z, ν_h, ν_g) or None, trace)``: ``None`` where it did not settle in ``limit``
+            steps (or a dual solve failed); ``trace`` one ``(objective, violation,
+            stationarity, rows)`` per step taken (host values; ``rows``: working-set rows with
+            ``ν > 0``).
         """
         m_e = self.m_e
         work = np.nonzero(warm)[0]
@@ -385,21 +395,18 @@ class QPStructure:
                 if nu is None:  # the polish's dual QP (bounded least squares)
                     nu = _dual_qp(schur, r, nu_old, bounded)
                 if nu is None or not np.all(np.isfinite(nu)):
-                    return None
+                    return None, trace
             else:
                 nu = np.zeros(0)
             z = -u - self.y_e @ nu[:m_e] - y_k @ nu[m_e:]
-            g = self.g_z @ z + c_i if self.m_i else np.zeros(0)
-            h = self.a_z @ z + c_e if m_e else np.zeros(0)
+            values = self.c_z @ z  # the equality rows, then the inequality rows
+            h, g = values[:m_e] + c_e, values[m_e:] + c_i
             viol = max(float(np.abs(h).max(initial=0.0)), float(g.max(initial=0.0)))
             hz = self.h_csr @ z
-            grad_l = hz + q
-            if m_e:
-                grad_l += self.a_zt @ nu[:m_e]
-            if work.size:
-                nu_full = np.zeros(self.m_i)
-                nu_full[work] = nu[m_e:]
-                grad_l += self.g_zt @ nu_full
+            nu_all = np.zeros(m_e + self.m_i)
+            nu_all[:m_e] = nu[:m_e]
+            nu_all[m_e + work] = nu[m_e:]
+            grad_l = hz + q + self.c_zt @ nu_all
             obj = f0 + float(q @ z) + 0.5 * float(z @ hz)
             stat = float(np.abs(grad_l).max(initial=0.0))
             trace.append((obj, viol, stat, int((nu[m_e:] > 0).sum())))
@@ -425,12 +432,12 @@ class QPStructure:
             if float(tight.max(initial=0.0)) <= 0.5 * tol_v and float(g.max(initial=0.0)) <= tol_v:
                 nu_i = np.zeros(self.m_i)
                 nu_i[work] = nu[m_e:]
-                return z, nu[:m_e], nu_i, trace
+                return (z, nu[:m_e], nu_i), trace
             refinements += 1
             if refinements > _REFINEMENTS:
-                return None
+                return None, trace
             nu_old = nu
-        return None
+        return None, trace
 
 
 def _bounded_dual(

@@ -218,7 +218,6 @@ class Planner:
         problem.check_finite(x, y, what="plan start x0 / scenes")
         _check_cost_finite(self.cost)
         problem.check_cost(self.cost)
-        model = _Model(self.cost, problem, opts, x, y, self._prepare(x, y))
         horizon, n = problem.horizon, problem.state_dim
 
         def zeros(term: Term) -> torch.Tensor:
@@ -241,24 +240,60 @@ class Planner:
                                 f"{tuple(lst[i].shape)}, got {tuple(lam.shape)}"
                             )
                         lst[i] = lam.clone() if lst is lam_h else lam.clamp(min=0)
-        opts = _precision_options(opts, model, x, y)
+        result = self._solve(x, y, lam_h, lam_g, qp=opts.qp == "auto")
+        if opts.warn and not bool(result.converged.all()):
+            bad = [i for i, c in enumerate(result.converged.tolist()) if not c]
+            first = bad[0]
+            warnings.warn(
+                f"plan did not converge for {len(bad)} of {b} scenes (first: scene {first}, "
+                f"status {result.status[first]!r}, stationarity "
+                f"{float(result.stationarity[first]):.3g}, violation "
+                f"{float(result.violation[first]):.3g}); raise max_outer / max_iterations, "
+                "loosen the tolerances or check that the constraints are feasible",
+                PlanNotConvergedWarning,
+                stacklevel=2,
+            )
+        return result
+
+    def _solve(
+        self,
+        x: torch.Tensor,
+        y: torch.Tensor,
+        lam_h: list[torch.Tensor],
+        lam_g: list[torch.Tensor],
+        *,
+        qp: bool,
+    ) -> PlanResult:
+        """Plan checked inputs: the QP path where it applies (``qp``), the AL for the rest."""
+        problem = self.problem
+        model = _Model(self.cost, problem, self.options, x, y, self._prepare(x, y))
+        opts = _precision_options(self.options, model, x, y)
         names = [t.name for t in problem.equalities + problem.inequalities]
         tolerances = (opts.tol_stationarity, opts.tol_violation)
-        qp = self._qp_structure(model) if opts.qp == "auto" else None
-        outcome = qp.solve(model, x, lam_g, opts) if qp is not None else None
-        if outcome is not None:  # a convex QP, solved by active-set steps (plan/qp.py)
-            return PlanResult(
-                x=outcome.x,
-                multipliers=dict(zip(names, outcome.lam_h + outcome.lam_g)),
+        structure = self._qp_structure(model) if qp else None
+        if structure is not None:  # a convex QP, solved by active-set steps (plan/qp.py)
+            out = structure.solve(model, x, lam_g, opts)
+            b = x.shape[0]
+            result = PlanResult(
+                x=out.x,
+                multipliers=dict(zip(names, out.lam_h + out.lam_g)),
                 status=("converged",) * b,
-                converged=torch.ones(b, dtype=torch.bool, device=x.device),
-                iterations=outcome.iterations,
-                history=outcome.history,
-                objective=outcome.objective,
-                stationarity=outcome.stationarity,
-                violation=outcome.violation,
+                converged=out.solved.clone(),
+                iterations=out.iterations,
+                history=out.history,
+                objective=out.objective,
+                stationarity=out.stationarity,
+                violation=out.violation,
                 tolerances=tolerances,
             )
+            if bool(out.solved.all()):
+                return result
+            # the scenes it did not solve go to the augmented Lagrangian
+            bad = torch.nonzero(~out.solved).flatten()
+            rest = self._solve(
+                x[bad], y[bad], [v[bad] for v in lam_h], [v[bad] for v in lam_g], qp=False
+            )
+            return _merge(result, rest, bad)
         st = _State(x, lam_h, lam_g, opts)
         if opts.mu_relative and problem.has_constraints:
             scale = model.penalty_scale(x)
@@ -274,7 +309,7 @@ class Planner:
             "converged" if c else ("stalled" if s else "max_iterations")
             for c, s in zip(converged.tolist(), st.stalled.tolist())
         )
-        result = PlanResult(
+        return PlanResult(
             x=st.x,
             multipliers=dict(zip(names, st.lam_h + st.lam_g)),
             status=status,
@@ -286,17 +321,6 @@ class Planner:
             violation=st.violation,
             tolerances=tolerances,
         )
-        if opts.warn and not bool(converged.all()):
-            bad = [i for i, c in enumerate(converged.tolist()) if not c]
-            warnings.warn(
-                f"plan did not converge for {len(bad)} of {b} scenes (first: scene {bad[0]}, "
-                f"status {status[bad[0]]!r}, stationarity {float(st.stationarity[bad[0]]):.3g}, "
-                f"violation {float(st.violation[bad[0]]):.3g}); raise max_outer / max_iterations, "
-                "loosen the tolerances or check that the constraints are feasible",
-                PlanNotConvergedWarning,
-                stacklevel=2,
-            )
-        return result
 
     def _qp_structure(self, model: _Model) -> QPStructure | None:
         """The QP path's prepared structure for ``model``'s preparation, ``None`` where the
@@ -311,6 +335,65 @@ class Planner:
             cached = (prep, structure)
             self._qp = {id(prep): cached}
         return cached[1]
+
+
+def _merge(qp: PlanResult, rest: PlanResult, bad: torch.Tensor) -> PlanResult:
+    """The QP path's plans with those of the scenes ``bad`` replaced by ``rest`` (the AL's).
+
+    ``iterations`` counts both paths' steps; the history is the QP path's entries, then the
+    AL's, each over all scenes (the QP scenes keep their final values, with ``mu`` 0).
+    """
+    x = qp.x.clone()
+    x[bad] = rest.x
+    multipliers = {}
+    for name, lam in qp.multipliers.items():
+        lam = lam.clone()
+        lam[bad] = rest.multipliers[name]
+        multipliers[name] = lam
+    status = list(qp.status)
+    for i, s in zip(bad.tolist(), rest.status):
+        status[i] = s
+
+    def put(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        a = a.clone()
+        a[bad] = b.to(a.dtype)
+        return a
+
+    converged = put(qp.converged, rest.converged)
+    iterations = qp.iterations.clone()
+    iterations[bad] += rest.iterations.to(iterations)
+    objective = put(qp.objective, rest.objective)
+    stationarity = put(qp.stationarity, rest.stationarity)
+    violation = put(qp.violation, rest.violation)
+    history = list(qp.history)
+    idx = bad.tolist()
+    base = {
+        "objective": objective.tolist(),
+        "violation": violation.tolist(),
+        "stationarity": stationarity.tolist(),
+        "mu": [0.0] * x.shape[0],
+    }
+    for h in rest.history:
+        entry: dict[str, Any] = {"outer": len(history)}
+        for key, full in base.items():
+            values = list(full)
+            for i, v in zip(idx, h[key]):
+                values[i] = v
+            entry[key] = values
+        entry["polished"] = [idx[i] for i in h["polished"]]
+        history.append(entry)
+    return PlanResult(
+        x=x,
+        multipliers=multipliers,
+        status=tuple(status),
+        converged=converged,
+        iterations=iterations,
+        history=history,
+        objective=objective,
+        stationarity=stationarity,
+        violation=violation,
+        tolerances=qp.tolerances,
+    )
 
 
 _STATIONARITY_FLOOR = 1e2
