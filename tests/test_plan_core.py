@@ -382,3 +382,74 @@ def test_larger_shift_keeps_the_banded_path_and_the_step():
     ref_dx, ref_nu = _sparse_kkt_solve(ab, [(jac, None)], 0, grad_aug, c, np.zeros(3))
     np.testing.assert_allclose(dx, ref_dx, atol=1e-9, rtol=0)
     np.testing.assert_allclose(nu, ref_nu, atol=1e-8, rtol=0)
+
+
+def test_indefinite_reduced_hessian_gives_the_damped_descent_step():
+    """``Ĥ`` indefinite at every shift: the step is that of ``Ĥ + δ s I`` (``δ`` the margin
+    times the first tried damping that factorizes), which keeps ``A dx = -c`` and, for
+    ``c = 0``, descends the Lagrangian: ``∇ᵀdx < 0``."""
+    from torchikkt.plan.backends import kkt_host
+    from torchikkt.plan.banded import BlockBandedMatrix
+
+    jac, amat, hmat, grad, _ = _kkt_case(2, 0.0)
+    hmat = hmat - 1.5 * float(torch.linalg.eigvalsh(hmat)[-1]) * torch.eye(12, dtype=torch.float64)
+    shifted = hmat + torch.as_tensor(amat.T @ amat)  # ρ = 1; c = 0, so ∇ carries no shift
+    c = np.zeros(3)
+    ab = BlockBandedMatrix.from_dense(shifted[None], 2, 1).to_lapack()[0].numpy()
+    dx, nu = kkt_host._schur_solve(
+        ab, amat, grad.copy(), c, np.zeros(3), np.zeros(3, bool), 1.0, damp=True
+    )
+    # the reference: the same search for δ, by eigenvalues, and a dense KKT solve
+    scale = float(np.abs(ab[0]).mean())
+    boosted = hmat + 1e4 * torch.as_tensor(amat.T @ amat)  # the shift after the ρ boosts
+    assert float(torch.linalg.eigvalsh(boosted)[0]) < 0  # so the damping is needed
+    delta = kkt_host._DAMPING_FIRST
+    eye = torch.eye(12, dtype=torch.float64)
+    while float(torch.linalg.eigvalsh(boosted + delta * scale * eye)[0]) <= 0:
+        delta *= kkt_host._DAMPING_GROWTH
+    damped = (boosted + kkt_host._DAMPING_MARGIN * delta * scale * eye).numpy()
+    kkt = np.block([[damped, amat.T], [amat, np.zeros((3, 3))]])
+    ref = np.linalg.solve(kkt, np.concatenate([-grad, c]))
+    np.testing.assert_allclose(dx, ref[:12], atol=1e-10, rtol=1e-8)
+    np.testing.assert_allclose(nu, ref[12:], atol=1e-10, rtol=1e-8)
+    np.testing.assert_allclose(amat @ dx, 0.0, atol=1e-10)
+    assert float(grad @ dx) < 0
+    # without ``damp`` the step is plain Newton's (the banded LU of the undamped matrix)
+    newton, _ = kkt_host._indefinite_solve(ab.copy(), grad.copy(), amat, c)
+    plain, _ = kkt_host._schur_solve(ab, amat, grad.copy(), c, np.zeros(3), np.zeros(3, bool), 1.0)
+    np.testing.assert_allclose(plain, newton, atol=1e-12, rtol=0)
+    assert np.abs(newton - dx).max() > 1e-3 * np.abs(dx).max()
+
+
+def test_fk_task_polish_converges_from_the_first_outer_iteration():
+    """The iiwa7 FK task (T = 20, B = 4) enters the polish where the reduced Hessian is
+    indefinite on every scene; plain Newton diverges on two of the four (which then needed
+    24 and 33 more augmented-Lagrangian steps and a second polish), and their second attempt
+    with damped steps converges, so every scene's first polish does."""
+    from torchikkt.plan.bench_ipopt import iiwa_task
+
+    cost, problem, x0, y = iiwa_task(20, 4)
+    res = Planner(cost, problem).solve(x0, y)
+    assert res.all_converged
+    assert res.history[0]["polished"] == [0, 1, 2, 3]
+    assert float(res.stationarity.max()) <= 1e-9 and float(res.violation.max()) <= 1e-10
+    plain = Planner(cost, problem, {"polish_damped": False}).solve(x0, y)
+    assert plain.history[0]["polished"] == [0, 1]
+    assert plain.all_converged
+    torch.testing.assert_close(plain.x, res.x, atol=1e-6, rtol=0)  # the same minima
+    assert int(res.iterations.sum()) < int(plain.iterations.sum())
+
+
+@pytest.mark.parametrize("backend", ["scipy", "torch"])
+def test_fk_task_batched_equals_one_at_a_time(backend):
+    """The damped polish steps are per scene: a batch plans what each scene plans alone."""
+    from torchikkt.plan.bench_ipopt import iiwa_task
+
+    cost, problem, x0, y = iiwa_task(12, 2)
+    planner = Planner(cost, problem, {"backend": backend})
+    together = planner.solve(x0, y)
+    assert together.all_converged
+    for i in range(2):
+        alone = planner.solve(x0[i : i + 1], y[i : i + 1])
+        torch.testing.assert_close(alone.x[0], together.x[i], atol=1e-9, rtol=0)
+        assert int(alone.iterations[0]) == int(together.iterations[i])

@@ -77,6 +77,9 @@ class PlanOptions:
             with ``g > -polish_active_tol``, start the polish in the working set.
         polish_active_set_changes: most working-set corrections (rows joining because they
             became violated, or leaving with a negative multiplier) per polish.
+        polish_damped: a scene whose plain Newton polish fails starts the polish once more
+            with damped steps where the reduced Hessian is indefinite (an inertia
+            correction), before the augmented Lagrangian continues.
         second_order: add the second derivatives of nonlinear terms to the inner
             Gauss-Newton matrix: ``Σ (λ + μ c) ∇²c`` of nonlinear constraints and
             ``2 w φ ∇²φ`` of nonlinear features of a
@@ -131,6 +134,7 @@ class PlanOptions:
     polish_iterations: int = 30
     polish_active_tol: float = 0.0
     polish_active_set_changes: int = 20
+    polish_damped: bool = True
     second_order: bool = True
     exact_polish_hessian: bool = True
     general_hessian: str = "auto"

@@ -5,9 +5,10 @@ the equalities plus a working set of inequality rows (those with ``λ_g > 0``) g
 machine-precision ``x`` and multipliers. Each step solves the KKT system through the backend's
 :meth:`~torchikkt.plan.backends.LinearSolver.kkt_step` (by default the banded Cholesky factor of
 ``H + ρ A_Wᵀ A_W`` and the small dense Schur complement, keeping ``λ_g ≥ 0`` by a
-bound-constrained dual QP, so rows that should leave the working set leave in one step);
-inactive rows that become violated join it. The polish is accepted only if all KKT conditions
-hold.
+bound-constrained dual QP, so rows that should leave the working set leave in one step;
+where the reduced Hessian is indefinite, the step of a damped ``Ĥ + δ s I`` instead of Newton's
+step toward a saddle); inactive rows that become violated join it. The polish is accepted only
+if all KKT conditions hold.
 """
 
 from __future__ import annotations
@@ -38,7 +39,10 @@ Newton on the KKT conditions may raise the residual by a factor of ~100 on its w
 solution, but beyond 1e3 it has left the region where it converges (measured on the iiwa7
 FK task, 5 seeds x 8 scenes at T = 30 and 50: 1e8 took 3017 steps in all, 1e3 2657; on the
 bench's 8 scenes at T = 30, 1e2 took 191 steps against 1e3's 170: it gives up a scene that
-would have converged) and the augmented Lagrangian continues instead."""
+would have converged); the scene then starts once more with damped steps (see
+:func:`polish`), and where those fail too the augmented Lagrangian continues instead. The same
+limit serves the damped attempt (on the FK task 1e1 and 1e2 there took 1830 and 1304 batched
+evaluations over 4 seeds at T = 30, B = 8 and T = 20, B = 4, against 1e3's 1139)."""
 
 
 def polish(
@@ -60,9 +64,19 @@ def polish(
     succeeds when all KKT conditions hold; the best such iterate is returned (Newton keeps
     iterating while it still gains a factor ten, for machine-precision multipliers).
 
+    With ``opts.polish_damped``, a scene whose plain Newton steps fail without any such
+    iterate (the residual grew
+    :data:`_DIVERGED`-fold, or ``polish_iterations`` steps passed) starts once more from its
+    first iterate with the damped steps of the KKT system (``KKTSystem.damped``): where the
+    reduced Hessian is indefinite, the step of ``Ĥ + δ s I`` (an inertia correction) instead
+    of Newton's. Plain Newton first because it also converges to the KKT points that are not
+    minima (a learned cost may make its demonstrations saddles: stationary is all an inverse
+    KKT fit asks), where damped steps leave them; the damped attempt is for the scenes where
+    Newton wandered off instead (the iiwa7 FK task: 2 of 8 scenes at T = 30).
+
     Returns:
         ``ok (B,)``, ``x``, ``λ_h``, ``λ_g`` (inactive rows exactly 0), stationarity
-        ``(B,)``, violation ``(B,)`` and the Newton steps taken ``(B,)``.
+        ``(B,)``, violation ``(B,)`` and the steps taken ``(B,)`` (both attempts).
 
     Args:
         model: the evaluation model.
@@ -95,7 +109,12 @@ def polish(
     best_viol = x.new_full((b,), math.inf)
     first_res = x.new_full((b,), math.inf)
     prev_res = x.new_full((b,), math.inf)
-    for it in range(opts.polish_iterations + 1):
+    # a scene whose plain Newton steps fail (no iterate passed the checks) starts once more
+    # from its first iterate, now with damped steps where the reduced Hessian is indefinite
+    # (``damped``, see the backend's kkt_step); ``attempt``: its steps since it (re)started
+    damped = torch.zeros_like(failed)
+    attempt = torch.zeros_like(nsteps)
+    for _ in range(2 * opts.polish_iterations + 2):
         # only the scenes still iterating are evaluated and stepped (``cur``: their indices)
         cur = torch.nonzero(~finished & ~failed).flatten()
         if cur.numel() == 0:
@@ -118,8 +137,7 @@ def polish(
             ev.f,
         )
         res = torch.maximum(stat / tol_s, c_act / tol_v)  # in units of the tolerances
-        if it == 0:
-            first_res[cur] = res
+        first_res[cur] = torch.where(torch.isinf(first_res[cur]), res, first_res[cur])
         fail_c = ~torch.isfinite(res) | (res > _DIVERGED * (1.0 + first_res[cur]))
         solved_a = (stat <= 0.5 * tol_s) & (c_act <= 0.5 * tol_v) & ~fail_c
         # primal-dual active-set check where the equality-constrained problem is solved
@@ -165,11 +183,25 @@ def polish(
             grad_l = _lagrangian_gradient(ev, nh, ng)
             prev_c = torch.where(wrong, math.inf, prev_c)
         prev_res[cur] = torch.where(fin_c | fail_c | wrong, prev_c, res)
+        # an attempt ends after ``polish_iterations`` steps: with its best iterate if any
+        out_c = (attempt[cur] >= opts.polish_iterations) & ~fin_c & ~fail_c
+        has_best = torch.isfinite(best_res[cur])
+        fin_c |= out_c & has_best
+        fail_c |= out_c & ~has_best
         finished[cur] |= fin_c
         failed[cur] |= fail_c
+        again = cur[fail_c & ~has_best & ~damped[cur]] if opts.polish_damped else cur[:0]
+        if again.numel() > 0:
+            _restart(again, x, xp, lam_h, nu_h, lam_g, nu_g, active_g, active)
+            failed[again] = False
+            damped[again] = True
+            changes[again] = 0
+            attempt[again] = 0
+            prev_res[again] = math.inf
+            first_res[again] = math.inf
         todo = torch.nonzero(~fin_c & ~fail_c).flatten()  # into cur
-        if todo.numel() == 0 or it == opts.polish_iterations:
-            break
+        if todo.numel() == 0:
+            continue
         if todo.numel() < nc:
             ev = _sub_eval(ev, todo)
             xs, grad_l = xs[todo], grad_l[todo]
@@ -223,6 +255,7 @@ def polish(
             nu_g=ng,
             active=act,
             rho=rho,
+            damped=damped[cur[todo]],
         )
         step = backend.kkt_step(system)
         failed[cur[todo[~step.ok]]] = True
@@ -239,6 +272,17 @@ def polish(
                     # rows the dual step released (ν = 0 exactly) leave the active set
                     a[done_t] &= new[good_t] != 0
             nsteps[done_t] += 1
+            attempt[done_t] += 1
     final_g = [nu.clamp(min=0) for nu in best_g]
     ok = torch.isfinite(best_res) & (best_stat <= tol_s) & (best_viol <= tol_v)
     return ok, best_x, best_h, final_g, best_stat, best_viol, nsteps
+
+
+def _restart(idx, x, xp, lam_h, nu_h, lam_g, nu_g, active_g, active) -> None:
+    """Scenes ``idx`` back to the polish's first iterate (in place on ``xp``, ``ν``, ``W``)."""
+    xp[idx] = x[idx]
+    for dst, src in zip(nu_h, lam_h):
+        dst[idx] = src[idx]
+    for dst, src, a_dst, a_src in zip(nu_g, lam_g, active, active_g):
+        a_dst[idx] = a_src[idx]
+        dst[idx] = torch.where(a_src[idx], src[idx], torch.zeros_like(src[idx]))

@@ -26,8 +26,9 @@ set stopped changing): Newton's method on the KKT conditions of the equalities p
 set of inequality rows (those with ``λ_g > 0``). Each step solves the KKT system through the
 banded Cholesky factor of ``H + ρ A_Wᵀ A_W`` and the small dense Schur complement, keeping
 ``λ_g ≥ 0`` by a bound-constrained dual QP, so rows that should leave the working set leave in
-one step (a larger ``ρ`` or, where ``H`` stays indefinite, a banded LU; a sparse LU of the
-whole KKT matrix is the fallback for many rows); inactive rows that become violated join it
+one step (a larger ``ρ`` or, where ``H`` stays indefinite on the rows' null space, the step
+of ``Ĥ + δ s I``, an inertia correction; a sparse LU of the whole KKT matrix is the fallback
+for many rows); inactive rows that become violated join it
 (primal-dual active set). The polish is accepted only if all KKT conditions hold: stationarity
 and violation within tolerance, ``λ_g ≥ 0`` on the working set and ``g ≤ tol`` elsewhere (whose
 multipliers are then exactly 0). It gives machine-precision ``x`` and multipliers; otherwise

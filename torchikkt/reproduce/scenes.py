@@ -165,9 +165,13 @@ class RobotTask:
         return plan(cost, self.problem, x0, y, PLAN_OPTIONS)
 
 
-PLAN_OPTIONS = PlanOptions(warn=False, mu_init=0.1, max_iterations=400)
+PLAN_OPTIONS = PlanOptions(warn=False, mu_init=0.1, max_iterations=400, polish_damped=False)
 """Planner options of all robot experiments: a small initial penalty, at most 400
-Gauss-Newton steps per scene, and no warning (the status is reported). ``mu_init=0.1`` was
+Gauss-Newton steps per scene, no damped second polish and no warning (the status is
+reported). The damped polish ends in the same minima on the door and drawer but is slower on
+the door, whose polish steps cost about 3.5 inner steps each (the learned cost's window
+Hessians): 8 scenes in 83 s against 60 s without it, one run each at load average 6 (the
+failed damped attempts took up to 18 steps). ``mu_init=0.1`` was
 chosen on these tasks before the library's default became 10, and the measured runs keep
 it: with ``mu_init=1e3`` the first inner loops crawl along the constraints (door: 80-290
 steps per scene instead of 27-60; ``mu_init=1`` stalls on one door scene); 0.1 and 10 are

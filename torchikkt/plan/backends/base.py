@@ -37,7 +37,7 @@ class LinearSolver:
     """Base class of the planner's linear-algebra backends.
 
     Subclasses implement :meth:`solve`; :meth:`kkt_step` defaults to a per-scene host
-    implementation (banded Cholesky with a dense Schur complement, banded LU where the
+    implementation (banded Cholesky with a dense Schur complement, damped where the
     Hessian stays indefinite, sparse LU as fallback; see
     :mod:`torchikkt.plan.backends.kkt_host`) that every backend may override.
 

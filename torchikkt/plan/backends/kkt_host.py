@@ -5,9 +5,13 @@ inequality rows through the banded Cholesky factor of ``Ĥ = H + ρ A_Wᵀ A_W``
 Schur complement ``A Ĥ⁻¹ Aᵀ``, keeping ``ν ≥ 0`` on inequality rows by a bound-constrained dual
 QP (rows it releases leave the working set by a rank-one downdate of the band). Where ``Ĥ`` is
 not positive definite the shift ``ρ`` grows (the KKT solution does not depend on it); where it
-stays indefinite (the reduced Hessian is, far from a minimum) a banded LU of ``Ĥ`` and the
-Schur complement give the same step as an LU of the whole KKT matrix. A sparse LU of the whole
-KKT matrix is the fallback for many rows or a singular ``Ĥ``. This is the default
+stays indefinite (the reduced Hessian is, far from a minimum or at a saddle) a banded LU of
+``Ĥ`` and the Schur complement give the plain Newton step (that of an LU of the whole KKT
+matrix), or, for the scenes the system marks ``damped``, the step of ``Ĥ + δ s I`` with the
+smallest tried ``δ`` that makes it definite, times a margin (an inertia correction: a descent
+direction of the Lagrangian on the rows' null space instead of Newton's step toward a
+saddle). A sparse LU of
+the whole KKT matrix is the fallback for many rows or a singular ``Ĥ``. This is the default
 :meth:`~torchikkt.plan.backends.LinearSolver.kkt_step` of every backend.
 """
 
@@ -184,6 +188,51 @@ def _factor_shifted(ab, grad_f, aw, cw, rho):
     return None, rho
 
 
+_DAMPING_FIRST = 1e-7
+"""The first inertia-correction damping ``δ`` tried where ``Ĥ`` stays indefinite, relative to
+the mean absolute diagonal of ``Ĥ``; each failed factorization multiplies it by
+:data:`_DAMPING_GROWTH`."""
+
+_DAMPING_GROWTH = 10.0
+_DAMPING_LAST = 1e6
+"""Largest relative ``δ`` tried; beyond it the banded LU gives the plain Newton step."""
+
+_DAMPING_MARGIN = 10.0
+"""The step uses this multiple of the first ``δ`` at which ``Ĥ + δ s I`` factorized. With the
+smallest such ``δ`` the damped matrix is nearly singular and the step still runs far along
+its flattest direction; on the iiwa7 FK task (T = 30, B = 8 and T = 20, B = 4, seeds 0-3)
+margins 1, 3, 10 and 30 took 1323, 1101, 981 and 1199 batched evaluations in all (plain
+Newton: 1597), with the same minima."""
+
+
+def _factor_damped(ab: np.ndarray, scale: float) -> np.ndarray | None:
+    """Banded Cholesky factor of ``Ĥ + δ s I`` for the smallest tried ``δ`` that makes it
+    positive definite, times :data:`_DAMPING_MARGIN` (``s``: ``scale``).
+
+    An inertia correction: with ``Ĥ`` indefinite on the null space of the working set's rows
+    (far from a strict local minimum) the Newton step of the KKT system heads for a saddle
+    or runs far along a direction of negative curvature; the damped step is a descent
+    direction of the Lagrangian on that null space and still satisfies ``A dx = -c``. Where
+    ``Ĥ`` is positive definite (near a strict minimum) no damping enters, so the polish keeps
+    Newton's quadratic convergence. ``ab`` holds the damping on return (the caller's
+    downdates of released rows then act on the damped matrix).
+
+    Returns:
+        The factor, or ``None`` (``ab`` unchanged) when no ``δ`` up to
+        :data:`_DAMPING_LAST` helps.
+    """
+    delta = _DAMPING_FIRST
+    while delta <= _DAMPING_LAST:
+        ab[0] += delta * scale
+        chol = _cholesky_banded(ab)
+        ab[0] -= delta * scale
+        if chol is not None:
+            ab[0] += _DAMPING_MARGIN * delta * scale
+            return _cholesky_banded(ab)
+        delta *= _DAMPING_GROWTH
+    return None
+
+
 def _band_lu_solve(ab: np.ndarray, rhs: np.ndarray) -> np.ndarray:
     """``Ĥ⁻¹ rhs`` for a symmetric (possibly indefinite) band given in LAPACK lower storage.
 
@@ -244,7 +293,7 @@ def _indefinite_solve(ab, grad_f, amat, c):
     return dx, nu
 
 
-def _schur_solve(ab, amat, grad_f, c, nu_old, bounded, rho, rounds=10):
+def _schur_solve(ab, amat, grad_f, c, nu_old, bounded, rho, rounds=10, damp=False):
     """KKT step by the banded Cholesky of ``Ĥ`` and the dense Schur complement ``A Ĥ⁻¹ Aᵀ``.
 
     ``ab`` and ``grad_f`` carry ``ρ A_Wᵀ A_W`` and ``ρ A_Wᵀ c_W`` of the working set ``W``
@@ -253,18 +302,24 @@ def _schur_solve(ab, amat, grad_f, c, nu_old, bounded, rho, rounds=10):
     the band by their Gram) and the step is recomputed, so the returned step is the exact
     equality-constrained step of the final working set. ``amat`` is the dense ``(m, T n)``
     matrix of the rows (equality rows first, then the working set's inequality rows).
+    Where ``Ĥ`` stays indefinite at every tried ``ρ`` the step is, with ``damp``, that of
+    ``Ĥ + δ s I`` (:func:`_factor_damped`, an inertia correction; ``s`` the mean absolute
+    diagonal of ``Ĥ``), otherwise (or where no ``δ`` helps) the plain Newton step of a
+    banded LU.
 
     Returns:
-        ``(dx, ν_new)`` (released rows have ``ν = 0``) or ``None`` (``Ĥ`` not positive
-        definite, or a failed solve).
+        ``(dx, ν_new)`` (released rows have ``ν = 0``) or ``None`` (a failed solve).
     """
     ab = ab.astype(np.float64, copy=True)
+    scale = max(float(np.abs(ab[0]).mean()), 1e-300)
     grad_f = grad_f.copy()
     m = c.shape[0]
     work = np.ones(m, dtype=bool)
     nu_full = np.zeros(m)
     for _ in range(rounds):
         chol, rho = _factor_shifted(ab, grad_f, amat[work], c[work], rho)
+        if chol is None and damp:
+            chol = _factor_damped(ab, scale)
         if chol is None:
             if not work.all():
                 return None
@@ -370,6 +425,7 @@ def host_kkt_step(system: KKTSystem, schur_max_rows: int = 400) -> KKTStep:
     new_nu = [blk[3].copy() for blk in blocks]
     ok = np.zeros(b, dtype=bool)
     rho_all = system.rho.detach().cpu().numpy()
+    damp_all = np.zeros(b, dtype=bool) if system.damped is None else system.damped.cpu().numpy()
     for bi in range(b):
         amat_parts, cs, nus, bnds, scene_blocks = [], [], [], [], []
         for (jac, sel, c_np, nu_np, bounded), dense, st in zip(blocks, rows, starts):
@@ -390,7 +446,16 @@ def host_kkt_step(system: KKTSystem, schur_max_rows: int = 400) -> KKTStep:
         sol = None
         if c.shape[0] <= schur_max_rows:
             amat = np.concatenate(amat_parts) if amat_parts else np.zeros((0, n_x))
-            sol = _schur_solve(ab_all[bi], amat, grad_f_all[bi], c, nu_old, bnd, float(rho_all[bi]))
+            sol = _schur_solve(
+                ab_all[bi],
+                amat,
+                grad_f_all[bi],
+                c,
+                nu_old,
+                bnd,
+                float(rho_all[bi]),
+                damp=bool(damp_all[bi]),
+            )
         if sol is None:
             if grad_l_all is None:
                 grad_l_all = _host(system.grad_l.reshape(b, -1))

@@ -37,6 +37,9 @@ class KKTSystem:
         nu_g: per inequality term, the current multipliers (0 off the working set).
         active: per inequality term, ``(B, R, m)`` bool: the working set.
         rho: ``(B,)`` the ``ρ`` of the shift.
+        damped: ``(B,)`` bool, where ``Ĥ`` stays indefinite at every tried ``ρ``, take the step
+            of ``Ĥ + δ s I`` (an inertia correction) instead of the plain Newton step;
+            ``None``: nowhere.
     """
 
     hessian: BlockBandedMatrix
@@ -50,6 +53,7 @@ class KKTSystem:
     nu_g: list[torch.Tensor]
     active: list[torch.Tensor]
     rho: torch.Tensor
+    damped: torch.Tensor | None = None
 
     @property
     def batch(self) -> int:

@@ -263,6 +263,7 @@ def _merge_host(system: KKTSystem, step: KKTStep, rest: torch.Tensor, schur_max_
         nu_g=[v[rest] for v in system.nu_g],
         active=[a[rest] for a in system.active],
         rho=system.rho[rest],
+        damped=None if system.damped is None else system.damped[rest],
     )
     host = host_kkt_step(sub, schur_max_rows)
     step.dx[rest] = host.dx
