@@ -565,10 +565,13 @@ def test_last_input_memo_keeps_keys_by_reference_and_sees_writes():
         assert memo.get((torch.ones(2, 3, dtype=F64),)) is None
 
 
-def test_repeat_rows_matches_repeat_interleave():
-    from torchikkt.problem.windows import repeat_rows
+def test_repeat_and_tile_rows_match_torch():
+    from torchikkt.problem.windows import repeat_rows, tile_rows
 
     y = torch.randn(3, 4, dtype=F64)
+    t = torch.arange(1.0, 4.0, dtype=F64)
     for r in (1, 2, 5):
         assert torch.equal(repeat_rows(y, r), y.repeat_interleave(r, dim=0))
-    assert repeat_rows(y[:0], 3).shape == (0, 4)
+        assert torch.equal(tile_rows(t, r), t.repeat(r))
+        assert torch.equal(tile_rows(y, r), y.repeat(r, 1))
+    assert repeat_rows(y[:0], 3).shape == (0, 4) and tile_rows(t, 0).shape == (0,)

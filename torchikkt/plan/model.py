@@ -23,7 +23,7 @@ from ..costs.squared import SquaredFeatureCost
 from ..errors import ShapeError
 from ..problem.problem import Problem
 from ..problem.terms import Term, TermValue
-from ..problem.windows import WindowJacobian, repeat_rows
+from ..problem.windows import WindowJacobian, repeat_rows, tile_rows
 from .banded import BlockBandedMatrix
 from .options import PlanOptions
 
@@ -66,7 +66,7 @@ def _window_hessian(
         index, tt, weights = index[keep], tt[keep], weights[:, keep]
     b, r, k1, n = x.shape[0], index.shape[0], index.shape[1], x.shape[2]
     windows = x[:, index].reshape(b * r, k1, n)
-    t = tt.repeat(b)
+    t = tile_rows(tt, b)
     yy = repeat_rows(y, r)
     flat = term.window_hessian(windows, yy, t, weights.reshape(b * r, -1))
     hess = flat.reshape(b, r, k1, n, k1, n)

@@ -48,21 +48,32 @@ def window_index(steps: torch.Tensor, order: int) -> torch.Tensor:
     return (steps[:, None] + offsets[None, :]).clamp(min=0)
 
 
-_ROWS: dict[tuple[int, int, torch.device], torch.Tensor] = {}
+_ROWS: dict[tuple[bool, int, int, torch.device], torch.Tensor] = {}
 
 
-def repeat_rows(y: torch.Tensor, r: int) -> torch.Tensor:
-    """Each row of ``y (B, p)`` ``r`` times in a row: ``(B r, p)``, the scene of each of the
-    ``B r`` windows (one gather with a cached index)."""
-    key = (y.shape[0], r, y.device)
+def _gather_index(tile: bool, n: int, r: int, device: torch.device) -> torch.Tensor:
+    key = (tile, n, r, device)
     index = _ROWS.get(key)
     if index is None:
         if len(_ROWS) > 64:
             _ROWS.clear()
         with plain_tensors():  # cached: must not belong to a torch.func transform
-            index = torch.arange(y.shape[0], device=y.device).repeat_interleave(r)
+            base = torch.arange(n, device=device)
+            index = base.repeat(r) if tile else base.repeat_interleave(r)
         _ROWS[key] = index
-    return y.index_select(0, index)
+    return index
+
+
+def repeat_rows(y: torch.Tensor, r: int) -> torch.Tensor:
+    """Each row of ``y (B, p)`` ``r`` times in a row: ``(B r, p)``, the scene of each of the
+    ``B r`` windows (one gather with a cached index)."""
+    return y.index_select(0, _gather_index(False, y.shape[0], r, y.device))
+
+
+def tile_rows(t: torch.Tensor, b: int) -> torch.Tensor:
+    """``t (R, …)`` ``b`` times over: ``(b R, …)`` (``t.repeat(b)`` for a vector, by one
+    gather with a cached index), the step of each of the ``b R`` windows."""
+    return t.index_select(0, _gather_index(True, t.shape[0], b, t.device))
 
 
 @dataclass(frozen=True)
@@ -213,7 +224,7 @@ def evaluate_windows(
     flat = (
         windows.reshape(b * r, k1, n),
         repeat_rows(y, r),
-        t.repeat(b),
+        tile_rows(t, b),
     )
     if not jacobian and analytic_values is not None:
         got_values = analytic_values(*flat)
