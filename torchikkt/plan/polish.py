@@ -39,10 +39,18 @@ Newton on the KKT conditions may raise the residual by a factor of ~100 on its w
 solution, but beyond 1e3 it has left the region where it converges (measured on the iiwa7
 FK task, 5 seeds x 8 scenes at T = 30 and 50: 1e8 took 3017 steps in all, 1e3 2657; on the
 bench's 8 scenes at T = 30, 1e2 took 191 steps against 1e3's 170: it gives up a scene that
-would have converged); the scene then starts once more with damped steps (see
-:func:`polish`), and where those fail too the augmented Lagrangian continues instead. The same
-limit serves the damped attempt (on the FK task 1e1 and 1e2 there took 1830 and 1304 batched
-evaluations over 4 seeds at T = 30, B = 8 and T = 20, B = 4, against 1e3's 1139)."""
+would have converged); where those fail too the augmented Lagrangian continues instead. This
+limit serves the damped attempt of ``PlanOptions.polish_damped`` too (on the FK task, with
+1e3 for the Newton attempt, 1e1 and 1e2 there took 1830 and 1304 batched evaluations over 4
+seeds at T = 30, B = 8 and T = 20, B = 4, against 1e3's 1139)."""
+
+_DIVERGED_FIRST = 1e1
+"""The same limit for the plain Newton attempt where a damped one follows
+(``PlanOptions.polish_damped``): a 10-fold rise already marks the zig-zag of Newton steps
+through an indefinite region, and the damped attempt is the better bet from there (FK task,
+the 80 scenes of ``bench plan --seeds 5``: 2153 steps with 1e3 here, 1876 with 1e1, 0 worse
+than IPOPT either way; 4 seeds at T = 30, B = 8 and T = 20, B = 4: 1139 and 1018 batched
+evaluations)."""
 
 
 def polish(
@@ -65,14 +73,14 @@ def polish(
     iterating while it still gains a factor ten, for machine-precision multipliers).
 
     With ``opts.polish_damped``, a scene whose plain Newton steps fail without any such
-    iterate (the residual grew
-    :data:`_DIVERGED`-fold, or ``polish_iterations`` steps passed) starts once more from its
-    first iterate with the damped steps of the KKT system (``KKTSystem.damped``): where the
-    reduced Hessian is indefinite, the step of ``Ĥ + δ s I`` (an inertia correction) instead
-    of Newton's. Plain Newton first because it also converges to the KKT points that are not
-    minima (a learned cost may make its demonstrations saddles: stationary is all an inverse
-    KKT fit asks), where damped steps leave them; the damped attempt is for the scenes where
-    Newton wandered off instead (the iiwa7 FK task: 2 of 8 scenes at T = 30).
+    iterate (the residual grew :data:`_DIVERGED_FIRST`-fold, or ``polish_iterations`` steps
+    passed) starts once more from its first iterate with the damped steps of the KKT system
+    (``KKTSystem.damped``): where the reduced Hessian is indefinite, the step of
+    ``Ĥ + δ s I`` (an inertia correction) instead of Newton's. Plain Newton first because it
+    also converges to the KKT points that are not minima (a learned cost may make its
+    demonstrations saddles: stationary is all an inverse KKT fit asks), where damped steps
+    leave them; the damped attempt is for the scenes where Newton wandered off instead (the
+    iiwa7 FK task: 2 of 8 scenes at T = 30 diverge even 1e3-fold).
 
     Returns:
         ``ok (B,)``, ``x``, ``λ_h``, ``λ_g`` (inactive rows exactly 0), stationarity
@@ -138,7 +146,8 @@ def polish(
         )
         res = torch.maximum(stat / tol_s, c_act / tol_v)  # in units of the tolerances
         first_res[cur] = torch.where(torch.isinf(first_res[cur]), res, first_res[cur])
-        fail_c = ~torch.isfinite(res) | (res > _DIVERGED * (1.0 + first_res[cur]))
+        limit = torch.where(damped[cur] | (not opts.polish_damped), _DIVERGED, _DIVERGED_FIRST)
+        fail_c = ~torch.isfinite(res) | (res > limit * (1.0 + first_res[cur]))
         solved_a = (stat <= 0.5 * tol_s) & (c_act <= 0.5 * tol_v) & ~fail_c
         # primal-dual active-set check where the equality-constrained problem is solved
         wrong = torch.zeros_like(solved_a)
