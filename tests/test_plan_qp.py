@@ -288,3 +288,32 @@ def test_initial_trajectories_only_fix_the_start():
     res = plan(cost, problem, init, y)
     assert used_qp(res) and torch.allclose(res.x, ref.x, atol=1e-12)
     assert torch.equal(res.x[:, 0], x0)
+
+
+def test_row_limit_of_the_dense_schur_complement(monkeypatch):
+    from torchikkt.plan import qp as qp_module
+
+    cost, problem, x0, y = arm_problem(20, 4, batch=2)
+    ref = plan(cost, problem, x0, y)
+    # more equality rows than the limit: the problem does not take the QP path
+    monkeypatch.setattr(qp_module, "_MAX_ROWS", 3)
+    few = plan(cost, problem, x0, y)
+    assert not any("active_set" in h for h in few.history) and few.converged.all()
+    assert torch.allclose(few.x, ref.x, atol=1e-9)
+    # room for the equalities, not for a working set: each scene falls back after one step
+    m_e = sum(v[0].numel() for k, v in ref.multipliers.items() if k != "limits")
+    monkeypatch.setattr(qp_module, "_MAX_ROWS", m_e)
+    tight = plan(cost, problem, x0, y)
+    assert "active_set" in tight.history[0] and not used_qp(tight)
+    assert tight.converged.all() and torch.allclose(tight.x, ref.x, atol=1e-9)
+
+
+def test_float32_and_float64_plans_share_a_planner():
+    cost, problem, x0, y = random_qp(batch=2)
+    planner = Planner(cost, problem)
+    a = planner.solve(x0, y)
+    b = planner.solve(x0.float(), y.float())
+    c = planner.solve(x0, y)
+    assert used_qp(a) and used_qp(b) and used_qp(c)
+    assert torch.equal(a.x, c.x) and b.x.dtype == torch.float32
+    assert len(planner._qp) == 2

@@ -54,6 +54,12 @@ _CACHE_ENTRIES = 8_000_000
 """Most numbers (``T n`` per inequality row) kept in the cache of the columns ``Ĥ⁻¹ g_r``
 (64 MB); beyond it new columns are computed per step and not kept."""
 
+_MAX_ROWS = 600
+"""Most rows of the dense Schur complement (equality rows plus the working set): beyond it
+the dense ``O(rows³)`` dual solves cost more than the augmented Lagrangian's banded steps, so a
+problem with more equality rows does not take the QP path, and a scene whose working set
+would grow beyond it goes to the augmented Lagrangian."""
+
 _REFINEMENTS = 3
 """Most consecutive steps that only refine the multipliers of an unchanged working set (the
 dual QP's proximal term ``ε‖ν - ν_old‖²/2`` biases a step by ``ε Δν``; a repeat removes it)."""
@@ -165,7 +171,7 @@ class QPStructure:
                 self.rho = diag / row_sq
             band = band + self.rho * prep.eq_gram.to_lapack()[0].detach().cpu().numpy()
         chol, info = _PBTRF(band, lower=1)
-        self.ok = bool(info == 0 and np.all(np.isfinite(chol)))
+        self.ok = bool(info == 0 and np.all(np.isfinite(chol)) and self.m_e <= _MAX_ROWS)
         self.chol = chol
         if not self.ok:
             return
@@ -380,6 +386,8 @@ class QPStructure:
         trace: list[tuple[float, float, float, int]] = []
         refinements = 0
         while len(trace) < limit:
+            if m_e + work.size > _MAX_ROWS:
+                return None, trace
             y_k, s_ek, gy_k = self._columns(work)
             if work.size:
                 s_kk = gy_k[work]

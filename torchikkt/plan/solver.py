@@ -158,7 +158,7 @@ class Planner:
         self.options = PlanOptions.coerce(options)
         self.backend = get_backend(self.options.backend if backend is None else backend)
         self._prepared: dict[tuple[torch.dtype, str], _Prepared] = {}
-        self._qp: dict[int, tuple[_Prepared, QPStructure | None]] = {}
+        self._qp: dict[tuple[torch.dtype, str], tuple[_Prepared, QPStructure | None]] = {}
 
     def _prepare(self, x: torch.Tensor, y: torch.Tensor) -> _Prepared:
         key = (x.dtype, str(x.device))
@@ -327,14 +327,15 @@ class Planner:
         """The QP path's prepared structure for ``model``'s preparation, ``None`` where the
         problem is no convex QP with scene-independent matrices (built once per preparation)."""
         prep = model.prepared
-        cached = self._qp.get(id(prep))
+        key = (prep.dtype, str(prep.device))
+        cached = self._qp.get(key)
         if cached is None or cached[0] is not prep:
             structure = None
             if qp_applies(model):
                 structure = QPStructure(model)
                 structure = structure if structure.ok else None
             cached = (prep, structure)
-            self._qp = {id(prep): cached}
+            self._qp[key] = cached
         return cached[1]
 
 
