@@ -60,6 +60,10 @@ the dense ``O(rows³)`` dual solves cost more than the augmented Lagrangian's ba
 problem with more equality rows does not take the QP path, and a scene whose working set
 would grow beyond it goes to the augmented Lagrangian."""
 
+_PIVOT_RTOL = 1e-6
+"""The dual solve adds its proximal term only where a Cholesky pivot of ``S`` is below this
+fraction of the largest (dependent or nearly dependent rows; condition number above 1e12)."""
+
 _REFINEMENTS = 3
 """Most consecutive steps that only refine the multipliers of an unchanged working set (the
 dual QP's proximal term ``ε‖ν - ν_old‖²/2`` biases a step by ``ε Δν``; a repeat removes it)."""
@@ -281,6 +285,7 @@ class QPStructure:
                 gu[bi],
                 warm[bi],
                 tol_v,
+                opts.tol_stationarity,
                 limit,
             )
             sol, scene_trace = res
@@ -367,6 +372,7 @@ class QPStructure:
         gu: np.ndarray,
         warm: np.ndarray,
         tol_v: float,
+        tol_s: float,
         limit: int,
     ) -> tuple[
         tuple[np.ndarray, np.ndarray, np.ndarray] | None, list[tuple[float, float, float, int]]
@@ -423,7 +429,7 @@ class QPStructure:
             # violated rows join where their violation is largest among their step neighbours
             # (a violated stretch of steps is usually held by one or two active rows)
             pad = np.append(g, -np.inf)
-            peak = (g >= pad[self.prev]) & (g >= pad[self.next])
+            peak = (g > pad[self.prev]) & (g >= pad[self.next])  # a plateau: its first row
             join = np.nonzero(outside & (g > add_tol) & peak)[0]
             if join.size == 0:
                 join = np.nonzero(outside & (g > add_tol))[0]
@@ -437,7 +443,13 @@ class QPStructure:
                 continue
             # the working set is complete: its rows (equalities, ν > 0) must hold as equalities
             tight = np.concatenate([np.abs(h), np.where(nu[m_e:] > 0, np.abs(g[work]), 0.0)])
-            if float(tight.max(initial=0.0)) <= 0.5 * tol_v and float(g.max(initial=0.0)) <= tol_v:
+            # (the shift ρ AᵀA turns an equality residual h into ρ Aᵀh of stationarity)
+            leak = self.rho * float(np.abs(self.a_zt @ h).max(initial=0.0)) if m_e else 0.0
+            if (
+                float(tight.max(initial=0.0)) <= 0.5 * tol_v
+                and float(g.max(initial=0.0)) <= tol_v
+                and leak <= 0.5 * tol_s
+            ):
                 nu_i = np.zeros(self.m_i)
                 nu_i[work] = nu[m_e:]
                 return (z, nu[:m_e], nu_i), trace
@@ -453,14 +465,20 @@ def _bounded_dual(
 ) -> np.ndarray | None:
     """``min ½νᵀ(S + εI)ν - (r + εν_old)ᵀν`` s.t. ``ν ≥ 0`` on ``bounded`` rows, by active sets.
 
-    The dual of the QP restricted to a working set (the proximal term, relative ``1e-12``,
-    makes dependent rows harmless, as in the polish's dual QP). Rows whose multiplier turns
+    The dual of the QP restricted to a working set (the proximal term, relative ``1e-12`` and
+    only where ``S`` is near singular, makes dependent rows harmless, as in the polish's dual
+    QP). Rows whose multiplier turns
     negative are fixed at 0; a fixed row whose gradient ``(S ν - r)_j = -g_j`` is below
     ``-tol`` (its constraint violated by more than ``tol``) is released again. ``None`` where
     this does not settle (the caller then uses bounded least squares).
     """
     m = schur.shape[0]
-    eps = 1e-12 * max(float(np.trace(schur)) / m, 1e-300)
+    chol, info = _POTRF(schur, lower=1, clean=1)
+    pivots = np.abs(np.diag(chol))
+    # rows independent (well-conditioned S): no proximal term, so no bias to refine away
+    eps = 0.0
+    if info != 0 or not pivots.min() > _PIVOT_RTOL * pivots.max():
+        eps = 1e-12 * max(float(np.trace(schur)) / m, 1e-300)
     mat = schur.copy()
     mat[np.diag_indices(m)] += eps
     q = r + eps * nu_old
