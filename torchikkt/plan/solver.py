@@ -36,6 +36,12 @@ the AL iterations continue.
 
 All scenes of a batch are solved together; each keeps its own ``μ``, damping and multipliers
 and is frozen once it has converged (or stalled).
+
+Where the problem is a convex QP with scene-independent matrices (every term affine, a
+squared-feature cost with scene-independent weights; ``PlanOptions.qp = "auto"``), the
+augmented Lagrangian is skipped: :mod:`torchikkt.plan.qp` solves each scene by active-set
+steps on one banded Cholesky factor prepared per planner, and only the scenes it cannot solve
+(checked by the same KKT conditions) go to the augmented Lagrangian.
 """
 
 from __future__ import annotations
