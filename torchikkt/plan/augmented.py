@@ -16,6 +16,7 @@ import torch
 
 from ..problem.terms import TermValue
 from .backends import LinearSolver
+from .banded import BlockBandedMatrix
 from .model import (
     _al_merit,
     _al_multipliers,
@@ -32,6 +33,16 @@ from .model import (
 from .options import PlanOptions
 from .polish import polish
 
+_GN_STEP_GROWTH = 10.0
+"""With ``second_order="auto"``, a Gauss-Newton step (taken where the Newton matrix is
+indefinite) is at most this many times as long as the scene's last accepted step. Where the
+Newton matrix is indefinite, the Gauss-Newton model ignores the negative curvature and its
+step can be very long: on a 1-D reach of ``sin(x) = 0.3`` from starts near ``π/2`` it jumps a
+period away into a worse local minimum (3 of 9 starts uncapped, 0 with 4 or 10, 1 with 30,
+where Newton finds the near one on all 9). A factor of 4 kept the door's minima too but took
+683 steps on its 8 scenes (10: 354, uncapped: 363, Newton: 414); FK bench rows at T = 20 / 30,
+B = 4 / 8: 70 / 116 steps with 10 and without a cap (Newton: 145 / 170)."""
+
 
 class _State:
     """Per-scene state of the AL iterations (all tensors over the batch ``B``)."""
@@ -45,6 +56,7 @@ class _State:
         self.mu = like + opts.mu_init
         self.mu_max = like + opts.mu_max
         self.damping = like + opts.damping_init
+        self.radius = like + math.inf
         self.omega = like + max(opts.inner_tol_init, opts.tol_stationarity)
         self.iterations = torch.zeros(b, dtype=torch.long, device=x.device)
         self.done = torch.zeros(b, dtype=torch.bool, device=x.device)
@@ -154,10 +166,13 @@ class ALSolver:
         lam_h, lam_g = _select(st.lam_h, scenes), _select(st.lam_g, scenes)
         mu, damping, omega = st.mu[scenes], st.damping[scenes].clone(), st.omega[scenes]
         iters = st.iterations[scenes].clone()
+        radius = st.radius[scenes].clone()
         b = x.shape[0]
         running = torch.ones(b, dtype=torch.bool, device=x.device)
         stuck = torch.zeros(b, dtype=torch.bool, device=x.device)
-        ev_all = model.evaluate(x, scenes, derivatives=True, curvature=opts.second_order)
+        ekw = self._eval_options()
+        split = ekw["split_curvature"]
+        ev_all = model.evaluate(x, scenes, derivatives=True, **ekw)
         merit = _al_merit(ev_all, lam_h, lam_g, mu)
         g0: torch.Tensor | None = None
         # derivatives cost no more than values (every term affine, constant Hessian): the line
@@ -201,13 +216,27 @@ class ALSolver:
             for i, (v, nu) in enumerate(zip(ev.ineq, nu_g)):
                 if i not in fused.ineq_pos:
                     hess.add_gram(_jac(v), mrow * (nu > 0).to(nu))
-            if opts.second_order:
+            # the second derivatives: into ``hess`` (Newton), or kept apart in ``curv`` for the
+            # per-scene choice of second_order="auto"
+            curv = ev.curv_f.clone() if split and ev.curv_f is not None else None
+            if ekw["curvature"]:
                 xc = cur.take(x)
                 for v, nu in zip(ev.eq + ev.ineq, nu_h + nu_g):
                     if v.values.shape[1] > 0 and not _is_linear_term(v.term):
                         h, index = _window_hessian(v.term, xc, self.y[cur.take(scenes)], nu)
-                        hess.add_window_blocks(h, index)
-            step, solved, dmp = self._damped_step(hess, grad, cur.take(damping).clone())
+                        if not split:
+                            hess.add_window_blocks(h, index)
+                        else:
+                            if curv is None:
+                                curv = BlockBandedMatrix(torch.zeros_like(hess.data))
+                            curv.add_window_blocks(h, index)
+            if curv is None:
+                step, solved, dmp = self._damped_step(hess, grad, cur.take(damping).clone())
+            else:
+                first = cur.take(iters) == 0
+                step, solved, dmp = self._chosen_step(
+                    hess, curv, grad, cur.take(damping).clone(), first, cur.take(radius)
+                )
             # line search on the AL merit
             dd = (grad * step).flatten(1).sum(1)
             m0 = cur.take(merit)
@@ -228,7 +257,7 @@ class ALSolver:
                     xt,
                     cur.take(scenes) if ls.all else cur.take(scenes)[ls.index_all()],
                     derivatives=cheap,
-                    curvature=opts.second_order,
+                    **ekw,
                 )
                 mt = _al_merit(evt, ls.take_all(lh), ls.take_all(lg), ls.take(m_c))
                 m0l, al = ls.take(m0), ls.take(alpha)
@@ -246,6 +275,7 @@ class ALSolver:
             # apply
             if trial_ev is not None:  # every scene took its full step
                 x[:, 1:] += step  # the same arithmetic as the trial point
+                cur.put(radius, _GN_STEP_GROWTH * step.flatten(1).norm(dim=1))
                 merit = new_merit.clone()
                 dmp = (dmp * opts.damping_decrease).clamp(min=opts.damping_min)
                 cur.put(damping, dmp.clamp(max=opts.damping_max))
@@ -258,6 +288,7 @@ class ALSolver:
                 xa = x[ca].clone()
                 xa[:, 1:] += alpha[acc, None, None] * step[acc]
                 x[ca] = xa
+                radius[ca] = _GN_STEP_GROWTH * alpha[acc] * step[acc].flatten(1).norm(dim=1)
                 merit[ca] = new_merit[acc]
                 full = alpha[acc] == 1.0
                 short = alpha[acc] < 0.1
@@ -281,9 +312,72 @@ class ALSolver:
                 ev_all = self._refresh(ev_all, x, scenes, cur.index(accepted))
         st.x[scenes] = x
         st.damping[scenes] = damping
+        st.radius[scenes] = radius
         st.iterations[scenes] = iters
         st.inner_stuck[scenes] = stuck
         return ev_all
+
+    def _eval_options(self) -> dict[str, bool]:
+        """The inner loop's evaluation: with second derivatives (``second_order`` True or
+        ``"auto"``), and those of the cost apart from its Gauss-Newton matrix (``"auto"``)."""
+        mode = self.opts.second_order
+        return {"curvature": mode is not False, "split_curvature": mode == "auto"}
+
+    def _chosen_step(self, gn, curv, grad, damping, first, radius):
+        """The step of ``second_order="auto"``: the matrix is chosen per scene.
+
+        With ``G`` the Gauss-Newton matrix and ``C`` the second derivatives, a scene steps
+        with the Newton matrix ``G + C + δ s I`` where that is positive definite at its current
+        damping ``δ``; elsewhere with ``G + δ s_G I`` (``G`` is positive semidefinite by
+        construction; damped further only where even that factorization fails), except on
+        its first step (``first``), where ``δ`` is raised until ``G + C + δ s I`` is
+        definite, as for ``second_order=True``, but not carried on to later steps. A
+        Gauss-Newton step longer than ``radius`` (``_GN_STEP_GROWTH`` times the scene's
+        last accepted step) is shortened to it.
+
+        Raising ``δ`` until the Newton matrix is definite and carrying it on (``True``)
+        shrinks a scene's steps for many iterations, since ``δ`` falls by
+        ``damping_decrease`` per full step only. The damped Newton first step keeps a start
+        far from any minimizer from jumping by a long Gauss-Newton step into another
+        basin (measured on the learned door cost, see the README).
+
+        Args:
+            gn: the Gauss-Newton matrices ``G``.
+            curv: the second derivatives ``C`` (same band).
+            grad: ``(B, T, n)`` the gradients.
+            damping: ``(B,)`` the current relative dampings.
+            first: ``(B,)`` bool, the scenes taking their first step.
+            radius: ``(B,)`` the longest Gauss-Newton step (Euclidean norm over ``x``).
+
+        Returns:
+            ``step``, ``solved (B,)`` and the new dampings, as :meth:`_damped_step`.
+        """
+        newton = BlockBandedMatrix(gn.data + curv.data)
+        trial = newton.clone()
+        trial.add_diagonal(damping * newton.diagonal().abs().mean(1).clamp(min=1e-300))
+        step, solved = self.backend.solve(trial, -grad)
+        if bool(solved.all()):
+            return step, solved, damping
+        step, solved, damping = step.clone(), solved.clone(), damping.clone()
+        # the first step: the damped Newton step; its raised damping is not kept
+        search = torch.nonzero(~solved & first).flatten()
+        if search.numel() > 0:
+            z, ok, _ = self._damped_step(newton.select(search), grad[search], damping[search])
+            step[search] = z
+            solved[search] = ok
+        # later steps: the Gauss-Newton matrix
+        fall = torch.nonzero(~solved & ~first).flatten()
+        if fall.numel() > 0:
+            z, ok, dmp = self._damped_step(gn.select(fall), grad[fall], damping[fall])
+            # a Gauss-Newton step at most _GN_STEP_GROWTH times the last accepted step
+            zn = z.flatten(1).norm(dim=1)
+            rf = radius[fall]
+            cap = (zn > rf) & (rf > 0)
+            z = z * torch.where(cap, rf / zn, torch.ones_like(zn))[:, None, None]
+            step[fall] = z
+            solved[fall] = ok
+            damping[fall] = dmp
+        return step, solved, damping
 
     def _damped_step(self, hess, grad, damping):
         """Solve ``(H + δ s I) z = -∇`` per scene, raising ``δ`` where ``H + δ s I`` is not
@@ -315,13 +409,10 @@ class ALSolver:
         return step, solved, damping
 
     def _refresh(self, ev_all: _Eval, x, scenes, changed) -> _Eval:
+        ekw = self._eval_options()
         if changed.numel() == x.shape[0]:
-            return self.model.evaluate(
-                x, scenes, derivatives=True, curvature=self.opts.second_order
-            )
-        new = self.model.evaluate(
-            x[changed], scenes[changed], derivatives=True, curvature=self.opts.second_order
-        )
+            return self.model.evaluate(x, scenes, derivatives=True, **ekw)
+        new = self.model.evaluate(x[changed], scenes[changed], derivatives=True, **ekw)
         # both evaluations have derivatives
         assert ev_all.grad_f is not None and new.grad_f is not None
         assert ev_all.hess_f is not None and new.hess_f is not None
@@ -331,6 +422,13 @@ class ALSolver:
         grad[changed] = new.grad_f
         hess = ev_all.hess_f.clone()
         hess.data[changed] = new.hess_f.data
+        curv = None  # the split second-order part (second_order="auto"), where there is one
+        if ev_all.curv_f is not None or new.curv_f is not None:
+            if ev_all.curv_f is not None:
+                curv = ev_all.curv_f.clone()
+            else:
+                curv = BlockBandedMatrix(torch.zeros_like(hess.data))
+            curv.data[changed] = 0.0 if new.curv_f is None else new.curv_f.data
 
         def merge(old: TermValue, upd: TermValue) -> TermValue:
             vals = old.values.clone()
@@ -348,6 +446,7 @@ class ALSolver:
             grad,
             hess,
             ev_all.fused,
+            curv,
         )
 
     # --- outer loop -------------------------------------------------------------------

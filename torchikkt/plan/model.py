@@ -36,6 +36,9 @@ class _Eval:
     grad_f: torch.Tensor | None = None  # (B, T, n)
     hess_f: BlockBandedMatrix | None = None
     fused: _Fused | None = None  # the stacked affine constraints (same for every evaluation)
+    # the cost's second-order part ``Σ 2 w φ ∇²φ`` when asked for apart from ``hess_f``
+    # (``evaluate(split_curvature=True)``; then ``hess_f`` is the Gauss-Newton matrix)
+    curv_f: BlockBandedMatrix | None = None
 
 
 def _jac(tv: TermValue) -> WindowJacobian:
@@ -543,9 +546,19 @@ class _Model:
             return self.cost(x, self.y[scenes]).detach().to(x.dtype)
 
     def evaluate(
-        self, x: torch.Tensor, scenes: torch.Tensor, *, derivatives: bool, curvature: bool = False
+        self,
+        x: torch.Tensor,
+        scenes: torch.Tensor,
+        *,
+        derivatives: bool,
+        curvature: bool = False,
+        split_curvature: bool = False,
     ) -> _Eval:
-        """Cost, constraints and (optionally) cost gradient, GN/exact Hessian and Jacobians."""
+        """Cost, constraints and (optionally) cost gradient, GN/exact Hessian and Jacobians.
+
+        With ``curvature`` and ``split_curvature`` (residual costs), ``hess_f`` is the
+        Gauss-Newton matrix and ``curv_f`` the second-order part (``None`` when it is zero).
+        """
         fused = self.prepared.fused
         with torch.no_grad():
             eq = self._constraints(
@@ -556,11 +569,12 @@ class _Model:
             )
         if not derivatives:
             return _Eval(self.objective(x, scenes), eq, ineq, fused=fused)
+        curv = None
         if self.residual:
-            f, grad, hess = self._residual_parts(x, scenes, curvature)
+            f, grad, hess, curv = self._residual_parts(x, scenes, curvature, split_curvature)
         else:
             f, grad, hess = self._general_parts(x, self.y[scenes])
-        return _Eval(f, eq, ineq, grad, hess, fused)
+        return _Eval(f, eq, ineq, grad, hess, fused, curv)
 
     @staticmethod
     def _constraints(x, scenes, jacobian, caches, block, pos, offset) -> list[TermValue]:
@@ -609,7 +623,7 @@ class _Model:
             x.shape[0], self.horizon, self.n, self.order, dtype=x.dtype, device=x.device
         )
 
-    def _residual_parts(self, x, scenes, curvature):
+    def _residual_parts(self, x, scenes, curvature, split=False):
         with torch.no_grad():
             blocks = self._residual_blocks(x, scenes)
             b = x.shape[0]
@@ -625,6 +639,7 @@ class _Model:
                 hess = self._zeros_band(x)
             else:
                 hess = BlockBandedMatrix(const.data.expand(b, *const.data.shape[1:]).clone())
+            curv: BlockBandedMatrix | None = None
             for i, blk in blocks:  # the stacked affine features are in the constant matrix
                 w = blk.weights.to(x)
                 w = w.expand(b, -1) if w.ndim == 1 else w
@@ -642,8 +657,13 @@ class _Model:
                             2.0 * w[..., None] * blk.values,
                             None if bool(keep.all()) else keep,
                         )
-                        hess.add_window_blocks(h, index)
-        return f, grad, hess
+                        if not split:
+                            hess.add_window_blocks(h, index)
+                        else:
+                            if curv is None:
+                                curv = self._zeros_band(x)
+                            curv.add_window_blocks(h, index)
+        return f, grad, hess, curv
 
     def _general_parts(self, x, y):
         b, horizon, n = x.shape[0], self.horizon, self.n
@@ -766,4 +786,5 @@ def _sub_eval(ev: _Eval, idx) -> _Eval:
         None if ev.grad_f is None else ev.grad_f[idx],
         None if ev.hess_f is None else ev.hess_f.select(idx),
         ev.fused,
+        None if ev.curv_f is None else ev.curv_f.select(idx),
     )

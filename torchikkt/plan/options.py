@@ -80,13 +80,22 @@ class PlanOptions:
         polish_damped: a scene whose plain Newton polish fails starts the polish once more
             with damped steps where the reduced Hessian is indefinite (an inertia
             correction), before the augmented Lagrangian continues.
-        second_order: add the second derivatives of nonlinear terms to the inner
-            Gauss-Newton matrix: ``Σ (λ + μ c) ∇²c`` of nonlinear constraints and
-            ``2 w φ ∇²φ`` of nonlinear features of a
+        second_order: the inner loop's matrix. ``True`` (the default): the Gauss-Newton
+            matrix plus the second derivatives of nonlinear terms, ``Σ (λ + μ c) ∇²c`` of
+            nonlinear constraints and ``2 w φ ∇²φ`` of nonlinear features of a
             :class:`~torchikkt.costs.SquaredFeatureCost` (Newton on the AL function, with
-            Levenberg-Marquardt damping where that is indefinite). Affine terms have none, so
-            for them this is plain Gauss-Newton; off: pure Gauss-Newton everywhere, which
-            converges slowly on large-residual or strongly curved problems.
+            Levenberg-Marquardt damping raised where that is indefinite). ``False``: pure
+            Gauss-Newton everywhere (converges slowly on large-residual or strongly curved
+            problems, and its long first steps may end in other local minima). ``"auto"``:
+            per scene and step, the Newton matrix where it is positive definite at the
+            current damping, else the Gauss-Newton matrix (positive semidefinite by
+            construction) instead of raising the damping, its step at most 10 times the
+            scene's last accepted one; only a scene's first step raises the damping until
+            the Newton matrix is definite, and that raise is not carried on (fewer steps
+            than ``True`` on the FK and door tasks, the same minima; faster where ``True``
+            needs many inner steps, see the README). Affine terms have no second
+            derivatives, so for them all three are plain Gauss-Newton. For costs without
+            residuals the Newton matrix's second derivatives are the constraints' only.
         exact_polish_hessian: use second derivatives of nonlinear features (of a
             :class:`~torchikkt.costs.SquaredFeatureCost`) and constraints in the polish.
         general_hessian: for costs without residuals: ``"dense"`` (exact Hessian from
@@ -135,7 +144,7 @@ class PlanOptions:
     polish_active_tol: float = 0.0
     polish_active_set_changes: int = 20
     polish_damped: bool = True
-    second_order: bool = True
+    second_order: bool | str = True
     exact_polish_hessian: bool = True
     general_hessian: str = "auto"
     cost_order: int | None = None
@@ -190,6 +199,10 @@ class PlanOptions:
                 raise ConfigError(f"plan option {name} must lie in ({lo}, {hi}), got {v!r}")
         if not (self.mu_factor > 1 and self.damping_increase > 1):
             raise ConfigError("plan options mu_factor and damping_increase must be > 1")
+        if not (isinstance(self.second_order, bool) or self.second_order == "auto"):
+            raise ConfigError(
+                f"plan option second_order must be True, False or 'auto', got {self.second_order!r}"
+            )
         if self.polish_active_tol < 0:
             raise ConfigError("plan option polish_active_tol must be ≥ 0")
         if self.general_hessian not in ("auto", "dense", "banded"):
