@@ -391,3 +391,19 @@ def test_torch_func_fallback_twice_with_other_window_counts():
 
         want = vmap(hessian(scalar))(xw, y, t, w).reshape(count, N_STATE, N_STATE)
         torch.testing.assert_close(term.window_hessian(xw, y, t, w), want, rtol=0, atol=0)
+
+
+def test_point_on_plane_follows_a_changed_plane():
+    """n · c is kept between calls; a new normal or a plane point written in place is seen."""
+    term = PointOnPlane("p", _ARM_EE, _TABLE, point=(0.0, 0.0, 0.1), plane_point=(0.0, 0.0, 0.2))
+    gen = torch.Generator().manual_seed(15)
+    xw = 0.7 * torch.randn(4, 1, 7, generator=gen, dtype=DT)
+    y = torch.rand(4, 4, generator=gen, dtype=DT)
+    t = torch.ones(4, dtype=DT)
+    for change in (None, "normal", "point"):
+        if change == "normal":
+            term.normal = torch.tensor([0.0, 0.6, 0.8], dtype=DT)
+        elif change == "point":
+            term.plane_point[2] = -0.3
+        got = term.value_and_jacobian(xw, y, t)[0]
+        torch.testing.assert_close(got, vmap(term.window)(xw, y, t), rtol=1e-12, atol=1e-12)

@@ -350,6 +350,9 @@ class _Prepared:
             self._constant_matrices()
             self._fuse()
         self.penalty_ratio: torch.Tensor | None = None  # see _Model.penalty_scale
+        # per feature: (some, every, mask) of its steps above the curvature floor, where its
+        # weights do not depend on the scene (see _Model._curvature_steps)
+        self.curvature_steps: dict[int, tuple[bool, bool, torch.Tensor]] = {}
 
     def _zeros(self) -> BlockBandedMatrix:
         return BlockBandedMatrix.zeros(
@@ -644,18 +647,17 @@ class _Model:
                 w = blk.weights.to(x)
                 w = w.expand(b, -1) if w.ndim == 1 else w
                 f = f + (blk.values.pow(2).sum(-1) * w).sum(-1)
-                grad = grad + blk.jacobian.rmatvec(2.0 * w[..., None] * blk.values)
+                wv = 2.0 * w[..., None] * blk.values  # the gradient's and curvature's weights
+                grad = grad + blk.jacobian.rmatvec(wv)
                 hess.add_gram(blk.jacobian, 2.0 * w)
                 if curvature and self.curvature_features:
                     term = self.feature_terms[i]
-                    keep = (w.abs() > self.curvature_floor).any(0)  # (R,)
-                    if not _is_linear_term(term) and bool(keep.any()):
+                    if _is_linear_term(term):
+                        continue
+                    some, every, keep = self._curvature_steps(i, blk.weights, w)
+                    if some:
                         h, index = _window_hessian(
-                            term,
-                            x,
-                            self.y[scenes],
-                            2.0 * w[..., None] * blk.values,
-                            None if bool(keep.all()) else keep,
+                            term, x, self.y[scenes], wv, None if every else keep
                         )
                         if not split:
                             hess.add_window_blocks(h, index)
@@ -664,6 +666,21 @@ class _Model:
                                 curv = self._zeros_band(x)
                             curv.add_window_blocks(h, index)
         return f, grad, hess, curv
+
+    def _curvature_steps(
+        self, i: int, given: torch.Tensor, w: torch.Tensor
+    ) -> tuple[bool, bool, torch.Tensor]:
+        """Whether some / every step of feature ``i`` has a weight above the curvature floor
+        in some scene, and the mask ``(R,)``; computed once per preparation where the
+        weights ``given`` do not depend on the scene (``(R,)``)."""
+        cache = self.prepared.curvature_steps if given.ndim == 1 else None
+        got = None if cache is None else cache.get(i)
+        if got is None:
+            keep = (w.abs() > self.curvature_floor).any(0)  # (R,)
+            got = (bool(keep.any()), bool(keep.all()), keep)
+            if cache is not None:
+                cache[i] = got
+        return got
 
     def _general_parts(self, x, y):
         b, horizon, n = x.shape[0], self.horizon, self.n

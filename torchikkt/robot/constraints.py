@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ..problem.reuse import plain_tensors
 from ..problem.terms import Term, Times, Velocity
 from .derivatives import Unsupported, frame_kinematics
 from .features import _coords, _FrameTerm, _spread, _vec3, express_in, point_in_world
@@ -150,9 +151,27 @@ class PointOnPlane(_FrameTerm):
         p = kb.point(self.point)
         nw = self._world_normal(kp)
         # h = s (n_w · (p - o_plane) - n · c - offset)
-        val = (nw * (p - kp.origin)).sum(1) - self.normal.to(p) @ self.plane_point.to(p)
+        val = (nw * (p - kp.origin)).sum(1) - self._normal_dot(p)
         off = self.offset.take(y)[..., 0] if isinstance(self.offset, SceneSlice) else self.offset
-        return (self.sign * (val - off))[:, None], p, nw
+        return self._signed(val - off)[:, None], p, nw
+
+    def _signed(self, v: torch.Tensor) -> torch.Tensor:
+        """``s v`` (``v`` itself for ``s = 1``: the same numbers, one operation fewer)."""
+        return v if self.sign == 1.0 else self.sign * v
+
+    def _normal_dot(self, like: torch.Tensor) -> torch.Tensor:
+        """``n · c`` in ``like``'s dtype and device, kept while ``normal`` and
+        ``plane_point`` stay the same tensors, unwritten."""
+        n, c = self.normal, self.plane_point
+        key = (like.dtype, like.device, id(n), n._version, id(c), c._version)
+        last = self.__dict__.get("_normal_dot_memo")
+        if last is not None and last[0] == key and last[1] is n and last[2] is c:
+            return last[3]
+        with plain_tensors():  # kept: must not belong to a torch.func transform
+            got = n.to(like) @ c.to(like)
+        if not got.requires_grad:
+            self._normal_dot_memo = (key, n, c, got)
+        return got
 
     def _world_normal(self, kp) -> torch.Tensor:
         """``n_w (N, 3)``; kept for the last plane kinematics seen (a scene frame's is one
@@ -177,7 +196,7 @@ class PointOnPlane(_FrameTerm):
         dp = kins[0].point_jac(p)
         if kins[1].moving:
             dp = dp - kins[1].point_jac(p)
-        jac = self.sign * torch.bmm(nw[:, None, :], dp)
+        jac = self._signed(torch.bmm(nw[:, None, :], dp))
         return val, jac[:, :, None, :]
 
     def window_hessian(self, xw, y, t, weights):
@@ -185,7 +204,7 @@ class PointOnPlane(_FrameTerm):
         if kins is None or kins[1].moving:
             return self._fallback_hessian(xw, y, t, weights)
         kb, kp = kins
-        g = self.sign * weights[:, :1] * self._world_normal(kp)
+        g = self._signed(weights[:, :1]) * self._world_normal(kp)
         return kb.hess(kb.dpoint(kb.point(self.point)), g)
 
 
