@@ -133,13 +133,17 @@ def polish(
         ng = [v[cur] for v in nu_g]
         act = [a[cur] for a in active]
         ev = model.evaluate(xs, scenes[cur], derivatives=True, curvature=opts.exact_polish_hessian)
+        # which inequality terms have a working-set row in some scene: the others add exact
+        # zeros to the residual, the band and the gradient, so they are skipped there
+        live = [v.values.shape[1] > 0 and bool(a.any()) for v, a in zip(ev.ineq, act)]
         grad_l = _lagrangian_gradient(ev, nh, ng)
         stat = grad_l.abs().flatten(1).amax(1)
         c_act = _bmax(
             [v.values.abs() for v in ev.eq]
             + [
                 torch.where(a, v.values.abs(), torch.zeros_like(v.values))
-                for v, a in zip(ev.ineq, act)
+                for v, a, on in zip(ev.ineq, act, live)
+                if on
             ],
             nc,
             ev.f,
@@ -149,10 +153,12 @@ def polish(
         limit = torch.where(damped[cur] | (not opts.polish_damped), _DIVERGED, _DIVERGED_FIRST)
         fail_c = ~torch.isfinite(res) | (res > limit * (1.0 + first_res[cur]))
         solved_a = (stat <= 0.5 * tol_s) & (c_act <= 0.5 * tol_v) & ~fail_c
+        # no scene solved (most sweeps): no active-set change, no new best iterate
+        any_solved = bool(solved_a.any())
         # primal-dual active-set check where the equality-constrained problem is solved
         wrong = torch.zeros_like(solved_a)
         drops, adds = [], []
-        for nu, a, v in zip(ng, act, ev.ineq):
+        for nu, a, v in zip(ng, act, ev.ineq) if any_solved else ():
             if nu.shape[1] == 0:
                 drops.append(a)
                 adds.append(a)
@@ -166,7 +172,7 @@ def polish(
             wrong |= (drop | add).flatten(1).any(1)
         good = solved_a & ~wrong
         better = good & (res < best_res[cur])
-        if bool(better.any()):
+        if any_solved and bool(better.any()):
             bi_ = cur[better]
             best_res[bi_] = res[better]
             best_x[bi_] = xs[better]
@@ -181,7 +187,7 @@ def polish(
         fin_c = good & ((res <= 1e-3) | (res > 0.1 * prev_res[cur]))
         fin_c |= ~good & torch.isfinite(best_res[cur]) & ~fail_c  # got worse again
         prev_c = prev_res[cur]
-        if bool(wrong.any()):
+        if any_solved and bool(wrong.any()):
             changes[cur] += wrong.long()
             fail_c |= changes[cur] > opts.polish_active_set_changes
             for j, (drop, add) in enumerate(zip(drops, adds)):
@@ -189,6 +195,7 @@ def polish(
                 ng[j] = torch.where(act[j], ng[j], torch.zeros_like(ng[j]))
                 active[j][cur] = act[j]
                 nu_g[j][cur] = ng[j]
+            live = [v.values.shape[1] > 0 and bool(a.any()) for v, a in zip(ev.ineq, act)]
             grad_l = _lagrangian_gradient(ev, nh, ng)
             prev_c = torch.where(wrong, math.inf, prev_c)
         prev_res[cur] = torch.where(fin_c | fail_c | wrong, prev_c, res)
@@ -225,12 +232,13 @@ def polish(
                     hess.add_window_blocks(h, index)
         # H + ρ A_Wᵀ A_W and ∇ + ρ A_Wᵀ c_W: the same KKT solution (A_W dx = -c_W), but
         # well conditioned where only the constraints pin the trajectory
+        # (terms without a working-set row add exact zeros to both sums: skipped)
         rows_sq = [_jac(v).values.pow(2).sum((3, 4)) for v in ev.eq] + [
-            _jac(v).values.pow(2).sum((3, 4)) * a for v, a in zip(ev.ineq, act)
+            _jac(v).values.pow(2).sum((3, 4)) * a for v, a, on in zip(ev.ineq, act, live) if on
         ]
         counts = sum(
-            [torch.ones_like(r).flatten(1).sum(1) for r in rows_sq[: len(ev.eq)]]
-            + [a.flatten(1).sum(1).to(xs) for a in act],
+            [xs.new_full((nt,), float(v.values[0].numel())) for v in ev.eq]
+            + [a.flatten(1).sum(1).to(xs) for a, on in zip(act, live) if on],
             xs.new_zeros(nt),
         )
         total = sum([r.flatten(1).sum(1) for r in rows_sq], xs.new_zeros(nt))
@@ -244,8 +252,8 @@ def polish(
                 shift = _jac(v).rmatvec(rho3 * v.values)
                 grad_f += shift
                 grad_aug += shift
-        for v, a in zip(ev.ineq, act):
-            if v.values.shape[1] > 0:
+        for v, a, on in zip(ev.ineq, act, live):
+            if on:
                 w = rho3 * a.to(v.values)
                 hess.add_gram(_jac(v), w)
                 shift = _jac(v).rmatvec(w * v.values)
@@ -275,8 +283,8 @@ def polish(
             for v, nu, new in zip(ev.eq, nu_h, step.nu_h):
                 if v.values.shape[1] > 0:
                     nu[done_t] = new[good_t]
-            for v, nu, a, new in zip(ev.ineq, nu_g, active, step.nu_g):
-                if v.values.shape[1] > 0:
+            for nu, a, new, on in zip(nu_g, active, step.nu_g, live):
+                if on:  # (a term without working-set rows keeps ν = 0 and no rows)
                     nu[done_t] = new[good_t]
                     # rows the dual step released (ν = 0 exactly) leave the active set
                     a[done_t] &= new[good_t] != 0

@@ -18,6 +18,7 @@ the whole KKT matrix is the fallback for many rows or a singular ``Ĥ``. This is
 from __future__ import annotations
 
 import warnings
+from functools import lru_cache
 
 import numpy as np
 import scipy.linalg
@@ -27,7 +28,7 @@ import scipy.sparse.linalg as spla
 import torch
 
 from ...problem.windows import WindowJacobian
-from ..banded import lapack_band_to_scipy
+from ..banded import BlockBandedMatrix, _lapack_gather, lapack_band_to_scipy
 from .kkt_system import KKTStep, KKTSystem
 
 __all__ = ["host_kkt_step"]
@@ -45,22 +46,25 @@ def _batched_rows(jac: WindowJacobian, mask: torch.Tensor | None) -> tuple[np.nd
         order), and ``counts (B,)`` how many rows each scene has.
     """
     b, r, m, k, n = jac.values.shape
-    vals = jac.values.detach().reshape(b, r * m, k, n)
-    ridx = jac.index.repeat_interleave(m, dim=0)  # (R m, K)
-    if mask is None:
-        sel_b = torch.arange(b, device=vals.device).repeat_interleave(r * m)
-        sel_r = torch.arange(r * m, device=vals.device).repeat(b)
+    # on the host in numpy: a handful of small array operations, cheaper there than in torch
+    vals = jac.values.detach().cpu().numpy().reshape(b, r * m, k, n)
+    ridx = jac.index.cpu().numpy().repeat(m, axis=0)  # (R m, K)
+    if mask is None:  # all rows of all scenes, in order: no gather
+        p = b * r * m
+        src = vals.reshape(p, k, n)
+        cols = np.tile(ridx, (b, 1))
         counts = np.full(b, r * m, dtype=np.int64)
     else:
-        nz = torch.nonzero(mask)
-        sel_b, sel_r = nz[:, 0], nz[:, 1]
-        counts = mask.sum(1).cpu().numpy().astype(np.int64)
-    p = sel_b.shape[0]
-    out = vals.new_zeros(p, jac.horizon + 1, n)
-    if p:
-        rows = torch.arange(p, device=vals.device)[:, None].expand(p, k)
-        out.index_put_((rows, ridx[sel_r]), vals[sel_b, sel_r], accumulate=True)
-    return out[:, 1:].reshape(p, -1).cpu().numpy().astype(np.float64, copy=False), counts
+        mask_np = mask.cpu().numpy()
+        sel_b, sel_r = np.nonzero(mask_np)
+        p = sel_b.shape[0]
+        src, cols = vals[sel_b, sel_r], ridx[sel_r]
+        counts = mask_np.sum(1).astype(np.int64)
+    out = np.zeros((p, jac.horizon + 1, n), dtype=src.dtype)
+    every = np.arange(p)
+    for j in range(k):  # window slots in order (a repeated state sums its slots)
+        out[every, cols[:, j]] += src[:, j]
+    return out[:, 1:].reshape(p, -1).astype(np.float64, copy=False), counts
 
 
 def _dense_rows(jac: WindowJacobian, b: int, mask: np.ndarray | None) -> np.ndarray:
@@ -127,9 +131,33 @@ def _band_add_gram(ab: np.ndarray, rows: np.ndarray, scale: float) -> None:
         return
     sub = rows[:, cols]
     gram = scale * (sub.T @ sub)
-    p, q = np.meshgrid(cols, cols, indexing="ij")
-    keep = (p >= q) & (p - q < ab.shape[0])
-    ab[(p - q)[keep], q[keep]] += gram[keep]
+    diag, col, flat = _band_layout(cols, ab.shape[0])
+    ab[diag, col] += gram.ravel()[flat]
+
+
+_BAND_LAYOUTS: dict[tuple[int, bytes], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+_BAND_LAYOUTS_MAX = 256
+
+
+def _band_layout(cols: np.ndarray, nb: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where the lower band entries of a Gram over columns ``cols`` go in band storage.
+
+    Returns ``(diag, col, flat)``: entry ``flat`` of the raveled ``|S| × |S|`` Gram is
+    ``ab[diag, col]`` (pairs ``p ≥ q`` at most ``nb - 1`` apart, in row-major order of the
+    Gram). Cached by ``(nb, cols)``: the polish meets the same few supports (all columns, or
+    those of the same released rows) sweep after sweep.
+    """
+    key = (nb, cols.tobytes())
+    got = _BAND_LAYOUTS.get(key)
+    if got is None:
+        p, q = np.meshgrid(cols, cols, indexing="ij")
+        dist = p - q
+        keep = (dist >= 0) & (dist < nb)
+        got = (dist[keep], q[keep], np.flatnonzero(keep))
+        if len(_BAND_LAYOUTS) >= _BAND_LAYOUTS_MAX:
+            _BAND_LAYOUTS.pop(next(iter(_BAND_LAYOUTS)))
+        _BAND_LAYOUTS[key] = got
+    return got
 
 
 _PBTRF, _PBTRS, _GBSV, _POTRF, _POTRS = scipy.linalg.lapack.get_lapack_funcs(
@@ -324,11 +352,12 @@ def _schur_solve(ab, amat, grad_f, c, nu_old, bounded, rho, rounds=10, damp=Fals
             if not work.all():
                 return None
             return _indefinite_solve(ab, grad_f, amat, c)
-        u = _cho_solve_banded(chol, grad_f)
         if not work.any():
-            return -u, np.zeros(m)
+            return -_cho_solve_banded(chol, grad_f), np.zeros(m)
         aw = amat[work]
-        y = _cho_solve_banded(chol, np.ascontiguousarray(aw.T))
+        # ``Ĥ⁻¹ ∇f`` and ``Ĥ⁻¹ A_Wᵀ`` in one call (LAPACK solves column by column)
+        sol = _cho_solve_banded(chol, np.column_stack([grad_f, aw.T]))
+        u, y = sol[:, 0], sol[:, 1:]
         schur = aw @ y
         schur = 0.5 * (schur + schur.T)
         nu = _dual_qp(schur, c[work] - aw @ u, nu_old[work], bounded[work])
@@ -396,7 +425,7 @@ def host_kkt_step(system: KKTSystem, schur_max_rows: int = 400) -> KKTStep:
         The :class:`KKTStep`.
     """
     b = system.batch
-    ab_all = system.hessian.to_lapack().detach().cpu().numpy()
+    ab_all = _host_band(system.hessian)
     grad_f_all = _host(system.grad_f.reshape(b, -1))
     grad_l_all: np.ndarray | None = None  # only the sparse-LU fallback needs it
     # per block of rows (equality terms, then inequality terms with their working set):
@@ -490,6 +519,23 @@ def host_kkt_step(system: KKTSystem, schur_max_rows: int = 400) -> KKTStep:
     return KKTStep(
         back(dx, system.grad_f), nu_h, nu_g, torch.as_tensor(ok, device=system.grad_f.device)
     )
+
+
+def _host_band(hess: BlockBandedMatrix) -> np.ndarray:
+    """:meth:`BlockBandedMatrix.to_lapack` of ``hess`` on the host, ``(B, L + 1, T n)``: the
+    same gather by numpy's ``take`` (several times faster than torch's on the polish's
+    small bands)."""
+    gather = _host_gather(hess.horizon, hess.order, hess.n, hess.bandwidth)
+    b = hess.batch
+    flat = hess.data.detach().cpu().numpy().reshape(b, -1)
+    padded = np.concatenate([flat, np.zeros((b, 1), dtype=flat.dtype)], axis=1)
+    return np.take(padded, gather, axis=1).reshape(b, hess.bandwidth + 1, -1)
+
+
+@lru_cache(maxsize=64)
+def _host_gather(horizon: int, order: int, n: int, bandwidth: int) -> np.ndarray:
+    """The gather index of :meth:`BlockBandedMatrix.to_lapack` as a numpy array."""
+    return _lapack_gather(horizon, order, n, bandwidth, "cpu").numpy()
 
 
 def _host(t: torch.Tensor) -> np.ndarray:
