@@ -87,7 +87,7 @@ def _dual_qp(schur: np.ndarray, r: np.ndarray, nu_old: np.ndarray, bounded: np.n
     factor, then the free rows are re-solved for full precision.
     """
     m = schur.shape[0]
-    eps = 1e-12 * max(float(np.trace(schur)) / m, 1e-300)
+    eps = 1e-12 * max(float(schur.trace()) / m, 1e-300)
     mat = schur + eps * np.eye(m)
     q = r + eps * nu_old
     chol, info = _POTRF(mat, lower=0, clean=1)
@@ -321,7 +321,7 @@ def _indefinite_solve(ab, grad_f, amat, c):
     return dx, nu
 
 
-def _schur_solve(ab, amat, grad_f, c, nu_old, bounded, rho, rounds=10, damp=False):
+def _schur_solve(ab, amat, grad_f, c, nu_old, bounded, rho, rounds=10, damp=False, scale=None):
     """KKT step by the banded Cholesky of ``Ĥ`` and the dense Schur complement ``A Ĥ⁻¹ Aᵀ``.
 
     ``ab`` and ``grad_f`` carry ``ρ A_Wᵀ A_W`` and ``ρ A_Wᵀ c_W`` of the working set ``W``
@@ -335,11 +335,14 @@ def _schur_solve(ab, amat, grad_f, c, nu_old, bounded, rho, rounds=10, damp=Fals
     diagonal of ``Ĥ``), otherwise (or where no ``δ`` helps) the plain Newton step of a
     banded LU.
 
+    ``scale``: that mean, if the caller has it (:func:`host_kkt_step` takes it for all scenes
+    at once).
+
     Returns:
         ``(dx, ν_new)`` (released rows have ``ν = 0``) or ``None`` (a failed solve).
     """
     ab = ab.astype(np.float64, copy=True)
-    scale = max(float(np.abs(ab[0]).mean()), 1e-300)
+    scale = max(float(np.abs(ab[0]).mean() if scale is None else scale), 1e-300)
     grad_f = grad_f.copy()
     m = c.shape[0]
     work = np.ones(m, dtype=bool)
@@ -368,7 +371,7 @@ def _schur_solve(ab, amat, grad_f, c, nu_old, bounded, rho, rounds=10, damp=Fals
             dx = -(u + y @ nu)
             nu_full[:] = 0.0
             nu_full[work] = nu
-            if not (np.all(np.isfinite(dx)) and np.all(np.isfinite(nu_full))):
+            if not (np.isfinite(dx).all() and np.isfinite(nu_full).all()):
                 return None
             return dx, nu_full
         out = np.nonzero(work)[0][released]
@@ -454,6 +457,8 @@ def host_kkt_step(system: KKTSystem, schur_max_rows: int = 400) -> KKTStep:
     new_nu = [blk[3].copy() for blk in blocks]
     ok = np.zeros(b, dtype=bool)
     rho_all = system.rho.detach().cpu().numpy()
+    # the mean absolute diagonal of each band (as _schur_solve takes it, in float64)
+    scale_all = np.abs(ab_all[:, 0].astype(np.float64, copy=False)).mean(1)
     damp_all = np.zeros(b, dtype=bool) if system.damped is None else system.damped.cpu().numpy()
     for bi in range(b):
         amat_parts, cs, nus, bnds, scene_blocks = [], [], [], [], []
@@ -469,12 +474,12 @@ def host_kkt_step(system: KKTSystem, schur_max_rows: int = 400) -> KKTStep:
             amat_parts.append(dense[st[bi] : st[bi + 1]])
             bnds.append(np.full(cs[-1].shape[0], bounded))
             scene_blocks.append((jac, None if sel is None else sel[bi]))
-        c = np.concatenate(cs) if cs else np.zeros(0)
-        nu_old = np.concatenate(nus) if nus else np.zeros(0)
-        bnd = np.concatenate(bnds) if bnds else np.zeros(0, dtype=bool)
+        c = _join(cs, np.zeros(0))
+        nu_old = _join(nus, np.zeros(0))
+        bnd = _join(bnds, np.zeros(0, dtype=bool))
         sol = None
         if c.shape[0] <= schur_max_rows:
-            amat = np.concatenate(amat_parts) if amat_parts else np.zeros((0, n_x))
+            amat = _join(amat_parts, np.zeros((0, n_x)))
             sol = _schur_solve(
                 ab_all[bi],
                 amat,
@@ -484,6 +489,7 @@ def host_kkt_step(system: KKTSystem, schur_max_rows: int = 400) -> KKTStep:
                 bnd,
                 float(rho_all[bi]),
                 damp=bool(damp_all[bi]),
+                scale=float(scale_all[bi]),
             )
         if sol is None:
             if grad_l_all is None:
@@ -519,6 +525,14 @@ def host_kkt_step(system: KKTSystem, schur_max_rows: int = 400) -> KKTStep:
     return KKTStep(
         back(dx, system.grad_f), nu_h, nu_g, torch.as_tensor(ok, device=system.grad_f.device)
     )
+
+
+def _join(parts: list[np.ndarray], empty: np.ndarray) -> np.ndarray:
+    """``np.concatenate(parts)`` (``empty`` for none), without the copy of a single part (the
+    step reads these arrays, never writes them)."""
+    if len(parts) == 1:
+        return parts[0]
+    return np.concatenate(parts) if parts else empty
 
 
 def _host_band(hess: BlockBandedMatrix) -> np.ndarray:
