@@ -1,6 +1,7 @@
 """Tests of the inner loop's matrix choice, ``PlanOptions(second_order="auto")``: the Newton
 matrix where it is positive definite, else the Gauss-Newton one (a damped Newton first step,
-Gauss-Newton steps no longer than a multiple of the last accepted one)."""
+Gauss-Newton steps no longer than a multiple of the last accepted one, the Newton matrix at a
+remembered damping where Gauss-Newton progress is slow)."""
 
 from __future__ import annotations
 
@@ -89,20 +90,26 @@ def _spd(g: torch.Generator, b: int, t: int, n: int) -> BlockBandedMatrix:
 
 def test_chosen_step_takes_newton_where_definite_else_gauss_newton():
     g = torch.Generator().manual_seed(0)
-    b, t, n = 4, 5, 2
+    b, t, n = 7, 5, 2
     gn = _spd(g, b, t, n)
     curv_dense = torch.zeros(b, t * n, t * n, dtype=DT)
     curv_dense[0] = 0.05 * torch.eye(t * n, dtype=DT)  # scene 0: Newton definite
     big = _dense(gn).diagonal(dim1=1, dim2=2).abs().max() * 10
-    for i in (1, 2, 3):  # scenes 1-3: a strongly negative direction
+    for i in range(1, b):  # scenes 1-6: a strongly negative direction
         curv_dense[i, 3, 3] = -big
     curv = BlockBandedMatrix.from_dense(curv_dense, n, 1)
     grad = torch.randn(b, t, n, generator=g, dtype=DT)
     damping = torch.full((b,), 1e-9, dtype=DT)
-    first = torch.tensor([False, False, True, False])
-    radius = torch.tensor([math.inf, math.inf, math.inf, 0.01], dtype=DT)
+    first = torch.tensor([False, False, True, False, False, False, False])
+    radius = torch.tensor([math.inf] * 3 + [0.01] + [math.inf] * 3, dtype=DT)
+    # scenes 4 and 6: slow Gauss-Newton progress, remembered Newton damping definite (4) or not
+    ndamp = torch.tensor([0.0, 0.0, 0.0, 0.0, 1e3, 0.0, 1e-6], dtype=DT)
+    slow = torch.tensor([False, False, False, False, True, False, True])
+    try_newton = torch.tensor([True, True, True, True, True, False, False])
     solver = ALSolver(None, None, PlanOptions(), get_backend("scipy"))  # type: ignore[arg-type]
-    step, solved, new_damping = solver._chosen_step(gn, curv, grad, damping, first, radius)
+    step, solved, new_damping, new_ndamp, used_gn, failed_n = solver._chosen_step(
+        gn, curv, grad, damping, first, radius, ndamp.clone(), slow, try_newton
+    )
     assert bool(solved.all())
     newton = _dense(gn) + curv_dense
     rhs = -grad.reshape(b, -1, 1)
@@ -114,8 +121,9 @@ def test_chosen_step_takes_newton_where_definite_else_gauss_newton():
     flat = step.reshape(b, -1, 1)
     # scene 0: the Newton step at the current damping
     torch.testing.assert_close(flat[0], solve(newton, 0, 1e-9), rtol=1e-9, atol=1e-12)
-    # scene 1: indefinite Newton matrix, a later step: the Gauss-Newton step
-    torch.testing.assert_close(flat[1], solve(_dense(gn), 1, 1e-9), rtol=1e-9, atol=1e-12)
+    # scenes 1 and 5: indefinite Newton matrix (tried or not), a later step: Gauss-Newton
+    for i in (1, 5):
+        torch.testing.assert_close(flat[i], solve(_dense(gn), i, 1e-9), rtol=1e-9, atol=1e-12)
     # scene 2: its first step: the Newton matrix damped until it is definite ...
     scale = newton[2].diagonal().abs().mean()
     delta = 1e-9
@@ -124,10 +132,22 @@ def test_chosen_step_takes_newton_where_definite_else_gauss_newton():
     ):
         delta *= PlanOptions().damping_increase
     torch.testing.assert_close(flat[2], solve(newton, 2, delta), rtol=1e-8, atol=1e-12)
+    # ... and that damping is remembered
+    assert float(new_ndamp[2]) == pytest.approx(delta, rel=1e-12)
     # scene 3: the Gauss-Newton step shortened to the radius, same direction
     full = solve(_dense(gn), 3, 1e-9)
     assert float(flat[3].norm()) == pytest.approx(0.01, rel=1e-12)
     torch.testing.assert_close(flat[3] / flat[3].norm(), full / full.norm(), rtol=0, atol=1e-12)
+    # scene 4: slow, the Newton matrix at its remembered damping
+    torch.testing.assert_close(flat[4], solve(newton, 4, 1e3), rtol=1e-9, atol=1e-12)
+    # scene 6: slow, but indefinite at its remembered damping too: Gauss-Newton, the
+    # remembered damping raised
+    torch.testing.assert_close(flat[6], solve(_dense(gn), 6, 1e-9), rtol=1e-9, atol=1e-12)
+    assert float(new_ndamp[6]) == pytest.approx(1e-6 * PlanOptions().damping_increase)
+    assert float(new_ndamp[4]) == 1e3
+    assert used_gn.tolist() == [False, True, False, True, False, True, True]
+    # failed attempts at the current damping: only the scenes that tried
+    assert failed_n.tolist() == [False, True, True, True, True, False, False]
     # every step is a descent direction; the raised damping of scene 2 is not carried on
     assert bool(((grad * step).flatten(1).sum(1) < 0).all())
     torch.testing.assert_close(new_damping, damping, rtol=0, atol=0)

@@ -44,6 +44,25 @@ where Newton finds the near one on all 9). A factor of 4 kept the door's minima 
 B = 4 / 8: 70 / 116 steps with 10 and without a cap (Newton: 145 / 170)."""
 
 
+_GN_SLOW = 0.7
+"""With ``second_order="auto"``, a scene whose Gauss-Newton step left more than this fraction
+of its gradient (``‖∇ L_A‖∞``) falls back on the Newton matrix at its remembered damping (the
+one its first step needed, decreasing by ``damping_decrease`` per step, raised by
+``damping_increase`` where that is indefinite) for the rest of the inner loop, instead of
+Gauss-Newton: Gauss-Newton converges linearly where the constraints' and the cost's second
+derivatives matter. FK bench rows T = 30 / 20 / 50, B = 8 / 4 / 8: 113 / 75 / 97 steps with
+0.7, 117 / 75 / 105 with 0.5, 180 / 75 / 153 with 0.3, 110 / 78 / 98 with 0.9 and 112 / 71 /
+109 without the fall-back (Newton: 147 / 82 / 177)."""
+
+_NEWTON_SKIP = 1
+"""With ``second_order="auto"``, after a failed attempt at the Newton matrix at a scene's
+current damping (indefinite), the scene skips that attempt on this many steps, saving a
+factorization, and the second derivatives where no scene of the step needs them. FK bench
+rows (T = 30 / 20 / 50, with ``_GN_SLOW`` 0.5): 117 / 75 / 105 steps with 1, 128 / 87 / 106
+with 2, 127 / 91 / 105 with no retry, 126 / 80 / 108 with 0 (an attempt on every step); CPU
+time lowest with 1."""
+
+
 class _State:
     """Per-scene state of the AL iterations (all tensors over the batch ``B``)."""
 
@@ -57,6 +76,7 @@ class _State:
         self.mu_max = like + opts.mu_max
         self.damping = like + opts.damping_init
         self.radius = like + math.inf
+        self.newton_damping = like.clone()
         self.omega = like + max(opts.inner_tol_init, opts.tol_stationarity)
         self.iterations = torch.zeros(b, dtype=torch.long, device=x.device)
         self.done = torch.zeros(b, dtype=torch.bool, device=x.device)
@@ -167,7 +187,11 @@ class ALSolver:
         mu, damping, omega = st.mu[scenes], st.damping[scenes].clone(), st.omega[scenes]
         iters = st.iterations[scenes].clone()
         radius = st.radius[scenes].clone()
+        ndamp = st.newton_damping[scenes].clone()
         b = x.shape[0]
+        slow = torch.zeros(b, dtype=torch.bool, device=x.device)
+        gn_gnorm = x.new_full((b,), math.inf)
+        since_fail = torch.full((b,), _NEWTON_SKIP, dtype=torch.long, device=x.device)
         running = torch.ones(b, dtype=torch.bool, device=x.device)
         stuck = torch.zeros(b, dtype=torch.bool, device=x.device)
         ekw = self._eval_options()
@@ -198,7 +222,7 @@ class ALSolver:
                     break
                 keep = torch.nonzero(go).flatten()
                 cur = cur.sub(keep)
-                grad, ev = grad[keep], _sub_eval(ev, keep)
+                grad, ev, gnorm = grad[keep], _sub_eval(ev, keep), gnorm[keep]
                 lh, lg, m_c = _select(lh, keep), _select(lg, keep), m_c[keep]
                 nu_h, nu_g = _select(nu_h, keep), _select(nu_g, keep)
             assert ev.hess_f is not None  # an evaluation with derivatives
@@ -216,10 +240,23 @@ class ALSolver:
             for i, (v, nu) in enumerate(zip(ev.ineq, nu_g)):
                 if i not in fused.ineq_pos:
                     hess.add_gram(_jac(v), mrow * (nu > 0).to(nu))
+            # second_order="auto": which scenes try the Newton matrix at their damping (the
+            # first step; after a failed attempt, once _NEWTON_SKIP steps went without) and
+            # which fall back on it at their remembered damping (slow Gauss-Newton progress)
+            try_newton: torch.Tensor | None = None
+            sl: torch.Tensor | None = None
+            first: torch.Tensor | None = None
+            with_curv = True
+            if split:
+                first = cur.take(iters) == 0
+                sl = cur.take(slow) | (gnorm > _GN_SLOW * cur.take(gn_gnorm))
+                cur.put(slow, sl)
+                try_newton = first | (cur.take(since_fail) >= _NEWTON_SKIP)
+                with_curv = bool((try_newton | sl).any())
             # the second derivatives: into ``hess`` (Newton), or kept apart in ``curv`` for the
             # per-scene choice of second_order="auto"
             curv = ev.curv_f.clone() if split and ev.curv_f is not None else None
-            if ekw["curvature"]:
+            if ekw["curvature"] and with_curv:
                 xc = cur.take(x)
                 for v, nu in zip(ev.eq + ev.ineq, nu_h + nu_g):
                     if v.values.shape[1] > 0 and not _is_linear_term(v.term):
@@ -230,13 +267,30 @@ class ALSolver:
                             if curv is None:
                                 curv = BlockBandedMatrix(torch.zeros_like(hess.data))
                             curv.add_window_blocks(h, index)
-            if curv is None:
+            if not split or curv is None:
                 step, solved, dmp = self._damped_step(hess, grad, cur.take(damping).clone())
-            else:
-                first = cur.take(iters) == 0
-                step, solved, dmp = self._chosen_step(
-                    hess, curv, grad, cur.take(damping).clone(), first, cur.take(radius)
+            elif not with_curv:  # every scene takes a Gauss-Newton step
+                step, solved, dmp = self._gn_step(
+                    hess, grad, cur.take(damping).clone(), cur.take(radius)
                 )
+                cur.put(gn_gnorm, gnorm)
+                cur.add(since_fail, 1)
+            else:
+                assert first is not None and sl is not None and try_newton is not None
+                step, solved, dmp, nd, used_gn, failed_n = self._chosen_step(
+                    hess,
+                    curv,
+                    grad,
+                    cur.take(damping).clone(),
+                    first,
+                    cur.take(radius),
+                    cur.take(ndamp).clone(),
+                    sl,
+                    try_newton,
+                )
+                cur.put(ndamp, (nd * opts.damping_decrease).clamp(min=opts.damping_min))
+                cur.put(gn_gnorm, torch.where(used_gn, gnorm, math.inf))
+                cur.put(since_fail, torch.where(failed_n, 0, cur.take(since_fail) + 1))
             # line search on the AL merit
             dd = (grad * step).flatten(1).sum(1)
             m0 = cur.take(merit)
@@ -313,6 +367,7 @@ class ALSolver:
         st.x[scenes] = x
         st.damping[scenes] = damping
         st.radius[scenes] = radius
+        st.newton_damping[scenes] = ndamp
         st.iterations[scenes] = iters
         st.inner_stuck[scenes] = stuck
         return ev_all
@@ -323,17 +378,19 @@ class ALSolver:
         mode = self.opts.second_order
         return {"curvature": mode is not False, "split_curvature": mode == "auto"}
 
-    def _chosen_step(self, gn, curv, grad, damping, first, radius):
+    def _chosen_step(self, gn, curv, grad, damping, first, radius, ndamp, slow, try_newton):
         """The step of ``second_order="auto"``: the matrix is chosen per scene.
 
-        With ``G`` the Gauss-Newton matrix and ``C`` the second derivatives, a scene steps
-        with the Newton matrix ``G + C + δ s I`` where that is positive definite at its current
-        damping ``δ``; elsewhere with ``G + δ s_G I`` (``G`` is positive semidefinite by
-        construction; damped further only where even that factorization fails), except on
-        its first step (``first``), where ``δ`` is raised until ``G + C + δ s I`` is
-        definite, as for ``second_order=True``, but not carried on to later steps. A
-        Gauss-Newton step longer than ``radius`` (``_GN_STEP_GROWTH`` times the scene's
-        last accepted step) is shortened to it.
+        With ``G`` the Gauss-Newton matrix and ``C`` the second derivatives, a scene that
+        tries it (``try_newton``) steps with the Newton matrix ``G + C + δ s I`` where that is
+        positive definite at its current damping ``δ``. On its first step (``first``) ``δ``
+        is raised until ``G + C + δ s I`` is definite, as for ``second_order=True``, but not
+        carried on to later steps; that raised damping is remembered (``ndamp``). A scene
+        whose Gauss-Newton progress was slow (``slow``, see ``_GN_SLOW``) tries the Newton
+        matrix at ``ndamp`` next (raising ``ndamp`` where it is indefinite). Elsewhere the
+        step is with ``G + δ s_G I`` (``G`` is positive semidefinite by construction; damped
+        further only where even that factorization fails), at most ``radius`` long
+        (``_GN_STEP_GROWTH`` times the scene's last accepted step).
 
         Raising ``δ`` until the Newton matrix is definite and carrying it on (``True``)
         shrinks a scene's steps for many iterations, since ``δ`` falls by
@@ -348,36 +405,74 @@ class ALSolver:
             damping: ``(B,)`` the current relative dampings.
             first: ``(B,)`` bool, the scenes taking their first step.
             radius: ``(B,)`` the longest Gauss-Newton step (Euclidean norm over ``x``).
+            ndamp: ``(B,)`` the remembered Newton dampings.
+            slow: ``(B,)`` bool, the scenes with slow Gauss-Newton progress.
+            try_newton: ``(B,)`` bool, the scenes that try the Newton matrix at ``δ``.
 
         Returns:
-            ``step``, ``solved (B,)`` and the new dampings, as :meth:`_damped_step`.
+            ``step``, ``solved (B,)`` and the new dampings, as :meth:`_damped_step`, then
+            the remembered Newton dampings, the scenes that took a Gauss-Newton step and
+            those whose attempt at the Newton matrix at ``δ`` failed.
         """
+        opts = self.opts
         newton = BlockBandedMatrix(gn.data + curv.data)
-        trial = newton.clone()
-        trial.add_diagonal(damping * newton.diagonal().abs().mean(1).clamp(min=1e-300))
-        step, solved = self.backend.solve(trial, -grad)
-        if bool(solved.all()):
-            return step, solved, damping
-        step, solved, damping = step.clone(), solved.clone(), damping.clone()
+        scale = newton.diagonal().abs().mean(1).clamp(min=1e-300)
+        ndamp = torch.where(first, damping, ndamp)
+        b = grad.shape[0]
+        step = torch.zeros_like(grad)
+        solved = torch.zeros(b, dtype=torch.bool, device=grad.device)
+        att = torch.nonzero(try_newton).flatten()
+        if att.numel() == b:
+            trial = newton.clone()
+            trial.add_diagonal(damping * scale)
+            z, ok = self.backend.solve(trial, -grad)
+            if bool(ok.all()):
+                none = torch.zeros_like(ok)
+                return z, ok, damping, ndamp, none, none
+            step[ok] = z[ok]
+            solved |= ok
+        elif att.numel() > 0:
+            trial = newton.select(att)
+            trial.add_diagonal(damping[att] * scale[att])
+            z, ok = self.backend.solve(trial, -grad[att])
+            step[att[ok]] = z[ok]
+            solved[att[ok]] = True
+        failed_n = try_newton & ~solved
+        damping = damping.clone()
         # the first step: the damped Newton step; its raised damping is not kept
         search = torch.nonzero(~solved & first).flatten()
         if search.numel() > 0:
-            z, ok, _ = self._damped_step(newton.select(search), grad[search], damping[search])
+            z, ok, d = self._damped_step(newton.select(search), grad[search], damping[search])
             step[search] = z
             solved[search] = ok
-        # later steps: the Gauss-Newton matrix
-        fall = torch.nonzero(~solved & ~first).flatten()
+            ndamp[search] = d
+        # slow Gauss-Newton progress: the Newton matrix at the scene's remembered damping
+        retry = torch.nonzero(~solved & ~first & slow & (ndamp > damping)).flatten()
+        if retry.numel() > 0:
+            trial = newton.select(retry)
+            trial.add_diagonal(ndamp[retry] * scale[retry])
+            z, ok = self.backend.solve(trial, -grad[retry])
+            step[retry[ok]] = z[ok]
+            solved[retry[ok]] = True
+            bad = retry[~ok]
+            ndamp[bad] = (ndamp[bad] * opts.damping_increase).clamp(max=opts.damping_max)
+        # the others: the Gauss-Newton matrix
+        used_gn = ~solved & ~first
+        fall = torch.nonzero(used_gn).flatten()
         if fall.numel() > 0:
-            z, ok, dmp = self._damped_step(gn.select(fall), grad[fall], damping[fall])
-            # a Gauss-Newton step at most _GN_STEP_GROWTH times the last accepted step
-            zn = z.flatten(1).norm(dim=1)
-            rf = radius[fall]
-            cap = (zn > rf) & (rf > 0)
-            z = z * torch.where(cap, rf / zn, torch.ones_like(zn))[:, None, None]
+            z, ok, dmp = self._gn_step(gn.select(fall), grad[fall], damping[fall], radius[fall])
             step[fall] = z
             solved[fall] = ok
             damping[fall] = dmp
-        return step, solved, damping
+        return step, solved, damping, ndamp, used_gn, failed_n
+
+    def _gn_step(self, gn, grad, damping, radius):
+        """The damped Gauss-Newton step, at most ``radius (B,)`` long (where that is > 0)."""
+        z, ok, dmp = self._damped_step(gn, grad, damping)
+        zn = z.flatten(1).norm(dim=1)
+        cap = (zn > radius) & (radius > 0)
+        z = z * torch.where(cap, radius / zn, torch.ones_like(zn))[:, None, None]
+        return z, ok, dmp
 
     def _damped_step(self, hess, grad, damping):
         """Solve ``(H + δ s I) z = -∇`` per scene, raising ``δ`` where ``H + δ s I`` is not
