@@ -91,7 +91,11 @@ class PlanOptions:
             current damping, else the Gauss-Newton matrix (positive semidefinite by
             construction) instead of raising the damping, its step at most 10 times the
             scene's last accepted one; only a scene's first step raises the damping until
-            the Newton matrix is definite, and that raise is not carried on (fewer steps
+            the Newton matrix is definite, and that raise is not carried on but remembered:
+            a scene whose Gauss-Newton step left more than 0.7 of its gradient steps with the
+            Newton matrix at that damping (decreasing per step) for the rest of the inner
+            loop; after a failed attempt at the current damping a scene skips it for one
+            step (fewer steps
             than ``True`` on the FK and door tasks, the same minima; faster where ``True``
             needs many inner steps, see the README). Affine terms have no second
             derivatives, so for them all three are plain Gauss-Newton. For costs without
