@@ -399,15 +399,16 @@ def test_indefinite_reduced_hessian_gives_the_damped_descent_step():
     dx, nu = kkt_host._schur_solve(
         ab, amat, grad.copy(), c, np.zeros(3), np.zeros(3, bool), 1.0, damp=True
     )
-    # the reference: the same search for δ, by eigenvalues, and a dense KKT solve
+    # the reference: the same search for δ, by eigenvalues, and a dense KKT solve (damped
+    # scenes try no larger ρ: the damping acts on Ĥ at the given shift)
     scale = float(np.abs(ab[0]).mean())
-    boosted = hmat + 1e4 * torch.as_tensor(amat.T @ amat)  # the shift after the ρ boosts
-    assert float(torch.linalg.eigvalsh(boosted)[0]) < 0  # so the damping is needed
+    assert float(torch.linalg.eigvalsh(shifted)[0]) < 0  # so the damping is needed
     delta = kkt_host._DAMPING_FIRST
     eye = torch.eye(12, dtype=torch.float64)
-    while float(torch.linalg.eigvalsh(boosted + delta * scale * eye)[0]) <= 0:
+    while float(torch.linalg.eigvalsh(shifted + delta * scale * eye)[0]) <= 0:
         delta *= kkt_host._DAMPING_GROWTH
-    damped = (boosted + kkt_host._DAMPING_MARGIN * delta * scale * eye).numpy()
+    assert delta > 10 * kkt_host._DAMPING_FIRST  # the search passes several values
+    damped = (shifted + kkt_host._DAMPING_MARGIN * delta * scale * eye).numpy()
     kkt = np.block([[damped, amat.T], [amat, np.zeros((3, 3))]])
     ref = np.linalg.solve(kkt, np.concatenate([-grad, c]))
     np.testing.assert_allclose(dx, ref[:12], atol=1e-10, rtol=1e-8)
@@ -419,6 +420,42 @@ def test_indefinite_reduced_hessian_gives_the_damped_descent_step():
     plain, _ = kkt_host._schur_solve(ab, amat, grad.copy(), c, np.zeros(3), np.zeros(3, bool), 1.0)
     np.testing.assert_allclose(plain, newton, atol=1e-12, rtol=0)
     assert np.abs(newton - dx).max() > 1e-3 * np.abs(dx).max()
+
+
+def test_damping_search_from_any_start_finds_the_same_shift(monkeypatch):
+    """The search for the inertia correction's ``δ`` ends at the smallest tried value that
+    factorizes whether it starts below, at or above it (definiteness is monotone in ``δ``),
+    returns the same factor, and from the last ``δ`` it needs fewer factorizations."""
+    from torchikkt.plan.backends import kkt_host
+    from torchikkt.plan.banded import BlockBandedMatrix
+
+    _, _, hmat, _, _ = _kkt_case(2, 0.0)
+    hmat = hmat - 1.5 * float(torch.linalg.eigvalsh(hmat)[-1]) * torch.eye(12, dtype=torch.float64)
+    ab = BlockBandedMatrix.from_dense(hmat[None], 2, 1).to_lapack()[0].numpy()
+    scale = float(np.abs(ab[0]).mean())
+    calls = []
+    real = kkt_host._cholesky_banded
+    monkeypatch.setattr(kkt_host, "_cholesky_banded", lambda m: calls.append(1) or real(m))
+    levels = kkt_host._DAMPING_LEVELS
+    results = {}
+    for start in (0.0, 1e-5, None, 1e3, 1e6):
+        memory = kkt_host._Damping(start=results[0.0][1] if start is None else start)
+        work = ab.copy()
+        calls.clear()
+        chol = kkt_host._factor_damped(work, scale, memory)
+        assert chol is not None
+        results[start] = (chol, memory.found, len(calls), work)
+    chol0, found, count0, work0 = results[0.0]
+    assert found in levels and found > levels[1]  # not the first level: a real search
+    eye = torch.eye(12, dtype=torch.float64)
+    assert float(torch.linalg.eigvalsh(hmat + found * scale * eye)[0]) > 0
+    below = levels[levels.index(found) - 1]
+    assert float(torch.linalg.eigvalsh(hmat + below * scale * eye)[0]) <= 0
+    for chol, f, _, work in results.values():
+        assert f == found
+        np.testing.assert_array_equal(chol, chol0)
+        np.testing.assert_array_equal(work, work0)  # the damped matrix is left in ab
+    assert results[None][2] < count0
 
 
 def test_fk_task_polish_converges_from_the_first_outer_iteration():

@@ -122,6 +122,8 @@ def polish(
     # (``damped``, see the backend's kkt_step); ``attempt``: its steps since it (re)started
     damped = torch.zeros_like(failed)
     attempt = torch.zeros_like(nsteps)
+    # per scene the relative δ of its last damped step: the next search for δ starts there
+    damping = x.new_zeros(b)
     for _ in range(2 * opts.polish_iterations + 2):
         # only the scenes still iterating are evaluated and stepped (``cur``: their indices)
         cur = torch.nonzero(~finished & ~failed).flatten()
@@ -215,6 +217,7 @@ def polish(
             attempt[again] = 0
             prev_res[again] = math.inf
             first_res[again] = math.inf
+            damping[again] = 0.0
         todo = torch.nonzero(~fin_c & ~fail_c).flatten()  # into cur
         if todo.numel() == 0:
             continue
@@ -273,8 +276,12 @@ def polish(
             active=act,
             rho=rho,
             damped=damped[cur[todo]],
+            damping=damping[cur[todo]],
         )
         step = backend.kkt_step(system)
+        if step.damping is not None:
+            entered = step.ok & (step.damping > 0)
+            damping[cur[todo[entered]]] = step.damping[entered].to(damping)
         failed[cur[todo[~step.ok]]] = True
         good_t = torch.nonzero(step.ok).flatten()
         done_t = cur[todo[good_t]]

@@ -18,6 +18,7 @@ the whole KKT matrix is the fallback for many rows or a singular ``Ĥ``. This is
 from __future__ import annotations
 
 import warnings
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -185,15 +186,19 @@ _RHO_BOOSTS = (1e2, 1e4)
 """Factors by which the polish's shift ``ρ`` grows when ``H + ρ A_Wᵀ A_W`` is not positive
 definite. Where the reduced Hessian ``Zᵀ H Z`` is positive definite (near a strict local
 minimum) a large enough ``ρ`` makes ``Ĥ`` positive definite, and the KKT solution does not
-depend on ``ρ``: a larger shift keeps the cheap banded path instead of the sparse LU."""
+depend on ``ρ``: a larger shift keeps the cheap banded path instead of the sparse LU. Scenes
+with damped steps skip them (the damping follows at once): on the iiwa7 FK task a boost made
+``Ĥ`` definite once in 212 tries, and without them ``bench plan --seeds 5``'s 80 scenes take
+the same steps less one with 28 % fewer factorizations."""
 
 
-def _factor_shifted(ab, grad_f, aw, cw, rho):
+def _factor_shifted(ab, grad_f, aw, cw, rho, boost=True):
     """Banded Cholesky factor of ``ab`` (``Ĥ``), raising the shift ``ρ`` where it fails.
 
     ``ab`` and ``grad_f`` are updated in place to the shift that was factorized
     (``+ Δρ A_Wᵀ A_W`` and ``+ Δρ A_Wᵀ c_W``); the caller's later rank-one downdates of
-    released rows use the returned ``ρ``, so the step solves the same KKT system.
+    released rows use the returned ``ρ``, so the step solves the same KKT system. Without
+    ``boost`` only the given shift is tried.
 
     Returns:
         ``(factor, ρ)`` with the shift now in ``ab``, or ``(None, ρ)`` if ``Ĥ`` is not
@@ -202,14 +207,14 @@ def _factor_shifted(ab, grad_f, aw, cw, rho):
     chol = _cholesky_banded(ab)
     if chol is not None:
         return chol, rho
-    if aw.shape[0] == 0 or not rho > 0:
+    if not boost or aw.shape[0] == 0 or not rho > 0:
         return None, rho
     base = rho
-    for boost in _RHO_BOOSTS:
-        extra = boost * base - rho
+    for factor in _RHO_BOOSTS:
+        extra = factor * base - rho
         _band_add_gram(ab, aw, extra)
         grad_f += extra * (cw @ aw)
-        rho = boost * base
+        rho = factor * base
         chol = _cholesky_banded(ab)
         if chol is not None:
             return chol, rho
@@ -233,7 +238,32 @@ margins 1, 3, 10 and 30 took 1323, 1101, 981 and 1199 batched evaluations in all
 Newton: 1597), with the same minima."""
 
 
-def _factor_damped(ab: np.ndarray, scale: float) -> np.ndarray | None:
+_DAMPING_LEVELS: tuple[float, ...] = tuple(
+    _DAMPING_FIRST * _DAMPING_GROWTH**k
+    for k in range(int(round(np.log(_DAMPING_LAST / _DAMPING_FIRST) / np.log(_DAMPING_GROWTH))) + 1)
+)
+"""The tried relative dampings ``δ``: :data:`_DAMPING_FIRST` times powers of
+:data:`_DAMPING_GROWTH` up to :data:`_DAMPING_LAST`."""
+
+
+@dataclass
+class _Damping:
+    """A scene's inertia-correction memory between polish steps.
+
+    Attributes:
+        start: the relative ``δ`` the search begins at (the scene's last one; 0: the first
+            tried value).
+        found: the smallest tried ``δ`` at which ``Ĥ + δ s I`` factorized in this step (0: no
+            damping entered).
+    """
+
+    start: float = 0.0
+    found: float = 0.0
+
+
+def _factor_damped(
+    ab: np.ndarray, scale: float, memory: _Damping | None = None
+) -> np.ndarray | None:
     """Banded Cholesky factor of ``Ĥ + δ s I`` for the smallest tried ``δ`` that makes it
     positive definite, times :data:`_DAMPING_MARGIN` (``s``: ``scale``).
 
@@ -245,20 +275,45 @@ def _factor_damped(ab: np.ndarray, scale: float) -> np.ndarray | None:
     Newton's quadratic convergence. ``ab`` holds the damping on return (the caller's
     downdates of released rows then act on the damped matrix).
 
+    The search over :data:`_DAMPING_LEVELS` starts at ``memory.start`` (the scene's last
+    ``δ``: it changes little from step to step) and goes down while the factorization
+    succeeds, up while it fails: definiteness is monotone in ``δ``, so it ends at the same
+    ``δ`` as a search from the first level, with fewer failed factorizations (an inertia
+    correction's memory, as in IPOPT, but without its bias toward the last, larger value).
+    The found ``δ`` goes to ``memory.found``.
+
     Returns:
         The factor, or ``None`` (``ab`` unchanged) when no ``δ`` up to
         :data:`_DAMPING_LAST` helps.
     """
-    delta = _DAMPING_FIRST
-    while delta <= _DAMPING_LAST:
-        ab[0] += delta * scale
-        chol = _cholesky_banded(ab)
-        ab[0] -= delta * scale
-        if chol is not None:
-            ab[0] += _DAMPING_MARGIN * delta * scale
-            return _cholesky_banded(ab)
-        delta *= _DAMPING_GROWTH
-    return None
+    levels = _DAMPING_LEVELS
+    factors: dict[int, np.ndarray | None] = {}
+
+    def factor(k: int) -> np.ndarray | None:
+        if k not in factors:
+            work = ab.copy()
+            work[0] += levels[k] * scale
+            factors[k] = _cholesky_banded(work)
+        return factors[k]
+
+    start = 0.0 if memory is None else memory.start
+    k = max([i for i, d in enumerate(levels) if d <= start * (1 + 1e-9)], default=0)
+    if factor(k) is not None:
+        while k > 0 and factor(k - 1) is not None:
+            k -= 1
+    else:
+        k += 1
+        while k < len(levels) and factor(k) is None:
+            k += 1
+        if k == len(levels):
+            return None
+    if memory is not None:
+        memory.found = levels[k]
+    final = _DAMPING_MARGIN * levels[k]
+    ab[0] += final * scale
+    above = k + 1 if k + 1 < len(levels) and levels[k + 1] == final else None
+    chol = factors.get(above) if above is not None else None
+    return chol if chol is not None else _cholesky_banded(ab)
 
 
 def _band_lu_solve(ab: np.ndarray, rhs: np.ndarray) -> np.ndarray:
@@ -321,7 +376,9 @@ def _indefinite_solve(ab, grad_f, amat, c):
     return dx, nu
 
 
-def _schur_solve(ab, amat, grad_f, c, nu_old, bounded, rho, rounds=10, damp=False, scale=None):
+def _schur_solve(
+    ab, amat, grad_f, c, nu_old, bounded, rho, rounds=10, damp=False, scale=None, memory=None
+):
     """KKT step by the banded Cholesky of ``Ĥ`` and the dense Schur complement ``A Ĥ⁻¹ Aᵀ``.
 
     ``ab`` and ``grad_f`` carry ``ρ A_Wᵀ A_W`` and ``ρ A_Wᵀ c_W`` of the working set ``W``
@@ -332,8 +389,9 @@ def _schur_solve(ab, amat, grad_f, c, nu_old, bounded, rho, rounds=10, damp=Fals
     matrix of the rows (equality rows first, then the working set's inequality rows).
     Where ``Ĥ`` stays indefinite at every tried ``ρ`` the step is, with ``damp``, that of
     ``Ĥ + δ s I`` (:func:`_factor_damped`, an inertia correction; ``s`` the mean absolute
-    diagonal of ``Ĥ``), otherwise (or where no ``δ`` helps) the plain Newton step of a
-    banded LU.
+    diagonal of ``Ĥ``; the search for ``δ`` starts at ``memory``, a :class:`_Damping`, and
+    no larger ``ρ`` is tried first: they rarely make ``Ĥ`` definite where the damping
+    follows), otherwise (or where no ``δ`` helps) the plain Newton step of a banded LU.
 
     ``scale``: that mean, if the caller has it (:func:`host_kkt_step` takes it for all scenes
     at once).
@@ -348,9 +406,9 @@ def _schur_solve(ab, amat, grad_f, c, nu_old, bounded, rho, rounds=10, damp=Fals
     work = np.ones(m, dtype=bool)
     nu_full = np.zeros(m)
     for _ in range(rounds):
-        chol, rho = _factor_shifted(ab, grad_f, amat[work], c[work], rho)
+        chol, rho = _factor_shifted(ab, grad_f, amat[work], c[work], rho, boost=not damp)
         if chol is None and damp:
-            chol = _factor_damped(ab, scale)
+            chol = _factor_damped(ab, scale, memory)
         if chol is None:
             if not work.all():
                 return None
@@ -460,6 +518,8 @@ def host_kkt_step(system: KKTSystem, schur_max_rows: int = 400) -> KKTStep:
     # the mean absolute diagonal of each band (as _schur_solve takes it, in float64)
     scale_all = np.abs(ab_all[:, 0].astype(np.float64, copy=False)).mean(1)
     damp_all = np.zeros(b, dtype=bool) if system.damped is None else system.damped.cpu().numpy()
+    start_all = np.zeros(b) if system.damping is None else _host(system.damping)
+    found_all = np.zeros(b)
     for bi in range(b):
         amat_parts, cs, nus, bnds, scene_blocks = [], [], [], [], []
         for (jac, sel, c_np, nu_np, bounded), dense, st in zip(blocks, rows, starts):
@@ -478,6 +538,7 @@ def host_kkt_step(system: KKTSystem, schur_max_rows: int = 400) -> KKTStep:
         nu_old = _join(nus, np.zeros(0))
         bnd = _join(bnds, np.zeros(0, dtype=bool))
         sol = None
+        memory = _Damping(start=float(start_all[bi]))
         if c.shape[0] <= schur_max_rows:
             amat = _join(amat_parts, np.zeros((0, n_x)))
             sol = _schur_solve(
@@ -490,7 +551,9 @@ def host_kkt_step(system: KKTSystem, schur_max_rows: int = 400) -> KKTStep:
                 float(rho_all[bi]),
                 damp=bool(damp_all[bi]),
                 scale=float(scale_all[bi]),
+                memory=memory,
             )
+            found_all[bi] = memory.found
         if sol is None:
             if grad_l_all is None:
                 grad_l_all = _host(system.grad_l.reshape(b, -1))
@@ -523,7 +586,11 @@ def host_kkt_step(system: KKTSystem, schur_max_rows: int = 400) -> KKTStep:
         if vals.shape[1] > 0 and bool(a.any()):
             nu_g[i] = back(next(it), nu_g[i])
     return KKTStep(
-        back(dx, system.grad_f), nu_h, nu_g, torch.as_tensor(ok, device=system.grad_f.device)
+        back(dx, system.grad_f),
+        nu_h,
+        nu_g,
+        torch.as_tensor(ok, device=system.grad_f.device),
+        torch.as_tensor(found_all, dtype=dt, device=dev),
     )
 
 

@@ -40,6 +40,10 @@ class KKTSystem:
         damped: ``(B,)`` bool, where ``Ĥ`` stays indefinite at every tried ``ρ``, take the step
             of ``Ĥ + δ s I`` (an inertia correction) instead of the plain Newton step;
             ``None``: nowhere.
+        damping: ``(B,)`` where the search for ``δ`` starts (the relative ``δ`` of the scene's
+            last damped step, :attr:`KKTStep.damping`; 0 or ``None``: at the first tried
+            value). The search ends at the same ``δ`` from any start; a start near it saves
+            the factorizations of the values below.
     """
 
     hessian: BlockBandedMatrix
@@ -54,6 +58,7 @@ class KKTSystem:
     active: list[torch.Tensor]
     rho: torch.Tensor
     damped: torch.Tensor | None = None
+    damping: torch.Tensor | None = None
 
     @property
     def batch(self) -> int:
@@ -71,9 +76,13 @@ class KKTStep:
         nu_g: per inequality term, the new multipliers, ``≥ 0``, exactly 0 off the working
             set and on rows the step released from it.
         ok: ``(B,)`` bool, ``False`` where the system could not be solved.
+        damping: ``(B,)`` the smallest tried relative ``δ`` at which ``Ĥ + δ s I`` factorized
+            (the step used the margin times it), 0 where no damping entered; ``None``: not
+            reported.
     """
 
     dx: torch.Tensor
     nu_h: list[torch.Tensor]
     nu_g: list[torch.Tensor]
     ok: torch.Tensor
+    damping: torch.Tensor | None = None

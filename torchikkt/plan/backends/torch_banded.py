@@ -241,7 +241,7 @@ def batched_kkt_step(system: KKTSystem, schur_max_rows: int = 400) -> KKTStep:
         p, sl = pos[keep], slot[keep]
         target[p[:, 0], p[:, 1], p[:, 2]] = nu[p[:, 0], sl].to(target.dtype)
     n_eq = len(system.nu_h)
-    step = KKTStep(dx, out_nu[:n_eq], out_nu[n_eq:], ok)
+    step = KKTStep(dx, out_nu[:n_eq], out_nu[n_eq:], ok, torch.zeros_like(system.rho))
     rest = torch.nonzero(~ok).flatten()
     if rest.numel() > 0:
         step = _merge_host(system, step, rest, schur_max_rows)
@@ -264,12 +264,15 @@ def _merge_host(system: KKTSystem, step: KKTStep, rest: torch.Tensor, schur_max_
         active=[a[rest] for a in system.active],
         rho=system.rho[rest],
         damped=None if system.damped is None else system.damped[rest],
+        damping=None if system.damping is None else system.damping[rest],
     )
     host = host_kkt_step(sub, schur_max_rows)
     step.dx[rest] = host.dx
     for dst, src in zip(step.nu_h + step.nu_g, host.nu_h + host.nu_g):
         dst[rest] = src
     step.ok[rest] = host.ok
+    if step.damping is not None and host.damping is not None:
+        step.damping[rest] = host.damping.to(step.damping)
     return step
 
 
