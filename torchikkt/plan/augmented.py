@@ -432,11 +432,7 @@ class ALSolver:
             step[ok] = z[ok]
             solved |= ok
         elif att.numel() > 0:
-            trial = newton.select(att)
-            trial.add_diagonal(damping[att] * scale[att])
-            z, ok = self.backend.solve(trial, -grad[att])
-            step[att[ok]] = z[ok]
-            solved[att[ok]] = True
+            self._solve_rows(newton, att, damping[att] * scale[att], grad, step, solved)
         failed_n = try_newton & ~solved
         damping = damping.clone()
         # the first step: the damped Newton step; its raised damping is not kept
@@ -449,11 +445,7 @@ class ALSolver:
         # slow Gauss-Newton progress: the Newton matrix at the scene's remembered damping
         retry = torch.nonzero(~solved & ~first & slow & (ndamp > damping)).flatten()
         if retry.numel() > 0:
-            trial = newton.select(retry)
-            trial.add_diagonal(ndamp[retry] * scale[retry])
-            z, ok = self.backend.solve(trial, -grad[retry])
-            step[retry[ok]] = z[ok]
-            solved[retry[ok]] = True
+            ok = self._solve_rows(newton, retry, ndamp[retry] * scale[retry], grad, step, solved)
             bad = retry[~ok]
             ndamp[bad] = (ndamp[bad] * opts.damping_increase).clamp(max=opts.damping_max)
         # the others: the Gauss-Newton matrix
@@ -465,6 +457,20 @@ class ALSolver:
             solved[fall] = ok
             damping[fall] = dmp
         return step, solved, damping, ndamp, used_gn, failed_n
+
+    def _solve_rows(self, matrix, rows, shift, grad, step, solved) -> torch.Tensor:
+        """Solve ``(M + shift I) z = -∇`` for the scenes ``rows`` of ``matrix``; write ``z``
+        into ``step`` and mark ``solved`` where the factorization succeeded.
+
+        Returns:
+            ``ok``: bool over ``rows``.
+        """
+        trial = matrix.select(rows)  # advanced indexing: already a copy
+        trial.add_diagonal(shift)
+        z, ok = self.backend.solve(trial, -grad[rows])
+        step[rows[ok]] = z[ok]
+        solved[rows[ok]] = True
+        return ok
 
     def _gn_step(self, gn, grad, damping, radius):
         """The damped Gauss-Newton step, at most ``radius (B,)`` long (where that is > 0)."""
@@ -494,11 +500,7 @@ class ALSolver:
             if bool(((damping > opts.damping_max) & ~solved).any()):
                 break
             pending = torch.nonzero(~solved).flatten()
-            trial = hess.select(pending)  # advanced indexing: already a copy
-            trial.add_diagonal(damping[pending] * scale[pending])
-            z, ok = self.backend.solve(trial, -grad[pending])
-            step[pending[ok]] = z[ok]
-            solved[pending[ok]] = True
+            self._solve_rows(hess, pending, damping[pending] * scale[pending], grad, step, solved)
             if bool(solved.all()):
                 break
         return step, solved, damping
