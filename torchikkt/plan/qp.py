@@ -36,19 +36,15 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 import scipy.sparse as sp
 import torch
 
-from .backends.kkt_host import _dual_qp
+from .backends.kkt_host import _POTRF, _POTRS, _cho_solve_banded, _cholesky_banded, _dual_qp
 from .model import _AffineRows, _Eval, _lagrangian_gradient, _Model, _violation
 from .options import PlanOptions
 
 __all__ = ["QPOutcome", "QPStructure", "qp_applies"]
 
-_PBTRF, _PBTRS, _POTRF, _POTRS = scipy.linalg.lapack.get_lapack_funcs(
-    ("pbtrf", "pbtrs", "potrf", "potrs"), dtype=np.float64
-)
 
 _CACHE_ENTRIES = 8_000_000
 """Most numbers (``T n`` per inequality row) kept in the cache of the columns ``Ĥ⁻¹ g_r``
@@ -174,11 +170,11 @@ class QPStructure:
             if row_sq > 0 and diag > 0:
                 self.rho = diag / row_sq
             band = band + self.rho * prep.eq_gram.to_lapack()[0].detach().cpu().numpy()
-        chol, info = _PBTRF(band, lower=1)
-        self.ok = bool(info == 0 and np.all(np.isfinite(chol)) and self.m_e <= _MAX_ROWS)
-        self.chol = chol
-        if not self.ok:
+        chol = _cholesky_banded(band)
+        self.ok = bool(chol is not None and np.all(np.isfinite(chol)) and self.m_e <= _MAX_ROWS)
+        if chol is None or not self.ok:
             return
+        self.chol = chol
         if self.m_e > 0:
             self.y_e = self._hsolve(self.a_z.T.toarray())  # (N, m_e)
             s_ee = self.a_z @ self.y_e
@@ -200,10 +196,7 @@ class QPStructure:
         self.prev, self.next = prev, nxt
 
     def _hsolve(self, rhs: np.ndarray) -> np.ndarray:
-        sol, info = _PBTRS(self.chol, rhs, lower=1)
-        if info != 0:
-            raise np.linalg.LinAlgError(f"pbtrs failed (info {info})")
-        return sol
+        return _cho_solve_banded(self.chol, rhs)
 
     def _columns(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``Y_K = Ĥ⁻¹ G_Kᵀ``, ``A Y_K`` and ``G Y_K`` for the inequality rows ``K``.
