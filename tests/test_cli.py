@@ -192,7 +192,7 @@ def test_missing_recipe_file(capsys):
 
 
 def test_bench_fit_rows_have_the_contract_keys(tmp_path):
-    from torchikkt.kkt.bench import bench_fit
+    from torchikkt.bench.fit import bench_fit
 
     rows = bench_fit([{"features": 3, "T": 10, "n": 3, "extra": 0}])
     assert set(rows[0]) >= {"params", "demos", "T", "n", "seconds", "peak_mb"}

@@ -4,6 +4,7 @@ The public API; everything else is internal. Shapes are batch first:
 trajectories ``(B, T+1, n)`` including the fixed ``x_0``, scenes ``(B, p)``.
 """
 
+from . import deprecation
 from .costs import (
     Cost,
     Direct,
@@ -66,7 +67,9 @@ from .problem import (
     Velocity,
 )
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
+
+deprecation.install()
 
 __all__ = [
     "Acceleration",

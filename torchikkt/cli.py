@@ -17,21 +17,6 @@ from pathlib import Path
 from .errors import ConfigError, IKKTError, one_line_error
 
 
-def _print_row(row: dict, keys: list[str]) -> None:
-    cells = []
-    for k in keys:
-        v = row.get(k)
-        s = "-" if v is None else (f"{v:.4g}" if isinstance(v, float) else str(v))
-        cells.append(f"{s:>{max(len(k), 12)}}")
-    print("  ".join(cells), flush=True)
-
-
-def _print_rows(rows: list[dict], keys: list[str]) -> None:
-    print("  ".join(f"{k:>{max(len(k), 12)}}" for k in keys))
-    for r in rows:
-        _print_row(r, keys)
-
-
 def _check_json(path: str | None) -> None:
     """Check a ``--json`` destination before the work (a bench or reproduction can be long)."""
     if path:
@@ -112,7 +97,9 @@ def cmd_plan(args) -> None:
         Path(args.cost) if args.cost else None,
         Path(args.output) if args.output else None,
     )
-    _print_rows(
+    from .tables import print_rows
+
+    print_rows(
         report["scenes"],
         ["scene", "status", "iterations", "objective", "violation", "stationarity"],
     )
@@ -120,66 +107,40 @@ def cmd_plan(args) -> None:
         print(f"{k:>12}: {v}")
 
 
+def _options(args, registry: dict, what: str, name: str) -> dict:
+    """The registered entry's command-line options that were given (others are refused)."""
+    options = {}
+    for key in ("shapes", "seeds", "tasks", "compile"):
+        value = getattr(args, key, None)
+        if value is None or value is False:
+            continue
+        if key not in registry[name].options:
+            takers = ", ".join(n for n, e in registry.items() if key in e.options)
+            raise ConfigError(
+                f"--{key} applies to {what}s that take {key} ({takers}), not {name!r}"
+            )
+        options[key] = tuple(value) if key == "tasks" else value
+    return options
+
+
 def cmd_bench(args) -> None:
+    # each bench module registers its benchmark (torchikkt.bench.registry)
+    from .bench.registry import benchmarks, get_benchmark
+
+    if args.what == "list":
+        for name, bench in benchmarks().items():
+            print(f"{name:<14} {bench.summary}")
+        return
+    bench = get_benchmark(args.what)
+    options = _options(args, benchmarks(), "benchmark", args.what)
     _check_json(args.json)
-    if args.what == "fit":
-        from .kkt.bench import bench_fit
-
-        keys = ["params", "demos", "T", "n", "seconds", "cold_seconds", "peak_mb"]
-        print("exact fit (a fresh process per row; seconds = best of 3 after a cold run)")
-        _print_rows([], keys)
-        rows = bench_fit(progress=lambda r: _print_row(r, keys))
-    elif args.what == "plan" and args.seeds is not None:
-        from .errors import ConfigError
-        from .plan.bench_ipopt import MINIMA_KEYS, compare_minima
-        from .plan.ipopt import require_casadi
-
-        if args.seeds < 1:
-            raise ConfigError(f"--seeds must be at least 1, got {args.seeds}")
-        require_casadi()  # fail before printing a header
-        keys = list(MINIMA_KEYS)
-        print(
-            "local minima of the FK task, ours vs CasADi + IPOPT from the same start "
-            f"({args.seeds} seeds x 8 scenes per T; worse: ours higher by > 1e-6 relative)"
-        )
-        _print_rows([], keys)
-        rows = compare_minima(seeds=range(args.seeds), progress=lambda r: _print_row(r, keys))
-        total = {k: sum(r[k] for r in rows) for k in ("worse", "better", "same")}
-        compared = sum(total.values())
-        print(
-            f"scenes where ours is worse: {total['worse']} of {compared} compared "
-            f"(better: {total['better']}, same: {total['same']})"
-        )
-    elif args.what == "plan":
-        from .plan.bench_ipopt import BENCH_KEYS, bench_plan_ipopt
-        from .plan.ipopt import require_casadi
-
-        require_casadi()  # fail before printing a header
-        keys = [*BENCH_KEYS, "ipopt_build_s"]
-        print("planner vs CasADi + IPOPT (seconds per scene; ratio = IPOPT / ours)")
-        _print_rows([], keys)
-        rows = bench_plan_ipopt(progress=lambda r: _print_row(r, keys))
-    elif args.what == "fk":
-        from .robot.bench import bench_fk_terms
-
-        keys = ["term", "what", "N", "torch_func_s", "analytic_s", "speedup", "max_abs_diff"]
-        if args.compile:
-            keys += ["compiled_s", "compile_warmup_s"]
-        print("robot terms on the iiwa7, 8 scenes x T = 30 windows: analytic vs torch.func")
-        _print_rows([], keys)
-        rows = bench_fk_terms(compile=args.compile, progress=lambda r: _print_row(r, keys))
-    else:
-        from .robot.bench import bench_kinematics
-
-        rows = bench_kinematics()
-        _print_rows(rows, ["case", "seconds", "max_error_vs_yourdfpy"])
+    rows = bench.run(**options)
     _write_json(args.json, rows)
 
 
 def cmd_reproduce(args) -> None:
-    # each reproduce module registers its experiment (torchikkt.reproduce.registry)
-    from .errors import ConfigError
-    from .reproduce.registry import experiments, get_experiment
+    # each experiment module registers its experiment (torchikkt.experiments.registry)
+    from .experiments.registry import experiments, get_experiment
 
     if args.name == "list":
         for name, exp in experiments().items():
@@ -188,26 +149,8 @@ def cmd_reproduce(args) -> None:
     from .io import check_output_dir
 
     exp = get_experiment(args.name)
+    options = _options(args, experiments(), "experiment", args.name)
     _check_json(args.json)
-    options = {}
-    if args.shapes is not None:
-        if "shapes" not in exp.options:
-            raise ConfigError(
-                f"--shapes applies to experiments that take shapes (lasa), not {args.name!r}"
-            )
-        options["shapes"] = args.shapes
-    if args.seeds is not None:
-        if "seeds" not in exp.options:
-            raise ConfigError(
-                f"--seeds applies to experiments with seeded splits (lasa), not {args.name!r}"
-            )
-        options["seeds"] = args.seeds
-    if args.tasks is not None:
-        if "tasks" not in exp.options:
-            raise ConfigError(
-                f"--tasks applies to experiments that take tasks (noise), not {args.name!r}"
-            )
-        options["tasks"] = tuple(args.tasks)
     out = args.output or f"runs/reproduce/{args.name}"
     check_output_dir(out)
     exp.run(json_path=args.json, out_dir=out, quick=args.quick, **options)
@@ -302,10 +245,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("bench", help="benchmarks that print measured figures")
     p.add_argument(
         "what",
-        choices=["fit", "plan", "kinematics", "fk"],
-        help="fit: exact-fit time and memory; plan: planner vs CasADi + IPOPT; "
-        "kinematics: FK and feature Jacobians of the shipped arm; fk: robot terms, analytic "
-        "derivatives vs torch.func",
+        help="the benchmark: fit (exact-fit time and memory), plan (planner vs CasADi + "
+        "IPOPT), kinematics (FK and feature Jacobians of the shipped arm), fk (robot terms, "
+        "analytic derivatives vs torch.func), or `list` to describe the registered ones",
     )
     p.add_argument("--json", help="write the rows to this JSON file")
     p.add_argument(

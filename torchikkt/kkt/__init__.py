@@ -1,6 +1,6 @@
 """The inverse KKT side: active sets and multipliers, the KKT loss, the exact and nonlinear fits.
 
-Besides the fits of squared-feature costs (:mod:`~torchikkt.kkt.qp`,
+Besides the fits of squared-feature costs (:mod:`~torchikkt.kkt.exact`,
 :mod:`~torchikkt.kkt.nonlinear`): the exact fit and width cross-validation of the kernel cost
 (:mod:`~torchikkt.kkt.kernel`), the trajectory-space (GLS) estimator for noisy demos, with or
 without constraints (:mod:`~torchikkt.kkt.gls`), and the fit that corrects noisy demos to exact
@@ -12,6 +12,7 @@ a protocol on training demos (:mod:`~torchikkt.kkt.select`).
 
 from .corrected import CorrectedFit, fit_corrected, plan_sensitivity
 from .design import Design, design_cost, slot_weights, weight_errors
+from .exact import FitResult, PoorFitWarning, fit_linear
 from .gls import ConstraintCurvature, GLSResult, fit_gls, gls_objective
 from .identifiability import Identifiability, identifiability
 from .joint import (
@@ -40,7 +41,6 @@ from .multipliers import (
     multipliers_by_constraint,
 )
 from .nonlinear import fit, fit_nonlinear
-from .qp import FitResult, PoorFitWarning, fit_linear
 from .select import Selection, leave_one_demo_out
 from .tracking import TrackingFit, acceleration_operator, fit_tracking, plan_tracking
 

@@ -52,10 +52,10 @@ from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError, FitError, ShapeError
 from ..plan import PlanNotConvergedWarning, PlanOptions, PlanResult, plan
 from ..problem.problem import Problem
+from .exact import PoorFitWarning
 from .gls import ConstraintCurvature, fit_gls, nonneg_lsq
 from .minima import FlatCostWarning
 from .multipliers import RankDeficientWarning, active_sets
-from .qp import PoorFitWarning
 
 __all__ = ["CorrectedFit", "fit_corrected", "plan_sensitivity"]
 
@@ -296,7 +296,7 @@ def fit_corrected(
                 fit_gls(cost, problem, x, y, active_tol=active_tol)
             candidates[name] = normalized(cost.parameter_vector().numpy())
         elif name == "ikkt":
-            from .qp import fit_linear
+            from .exact import fit_linear
 
             with warnings.catch_warnings():  # about a starting candidate, not the result
                 for kind in _CANDIDATE_WARNINGS:

@@ -41,7 +41,7 @@ constraints ``Z = I`` and ``Δx_n = 0``: the unconstrained estimator ``‖H⁻¹
 No noise scale enters the estimate (the weights are scale free and the residual's
 covariance is isotropic); it is estimated from the data and reported:
 ``noise_scale = (J / dof)^½`` from the residual and, where there are active constraints,
-``constraint_noise_scale``, the RMS of ``S⁻¹Uᵀc = Vᵀε``. :mod:`torchikkt.reproduce.noise`
+``constraint_noise_scale``, the RMS of ``S⁻¹Uᵀc = Vᵀε``. :mod:`torchikkt.experiments.noise`
 (paper Sec. 6.3) compares it with the plain inverse KKT fit.
 """
 
@@ -62,8 +62,8 @@ from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError
 from ..problem.problem import Problem
 from ..problem.windows import window_index
+from .exact import fit_linear
 from .multipliers import ActiveSet, active_sets
-from .qp import fit_linear
 
 __all__ = ["GLSResult", "fit_gls", "gls_objective"]
 

@@ -12,7 +12,7 @@ conditions of the demos are the stationarity of the Lagrangian *and* primal feas
 
 (Without the feasibility rows any ``θ`` that lets the constraints absorb the cost gradient
 would look optimal, however badly the demos then violate them.) For fixed ``θ`` the
-weights and multipliers are the exact fit's convex QP (:mod:`torchikkt.kkt.qp`): the
+weights and multipliers are the exact fit's convex QP (:mod:`torchikkt.kkt.exact`): the
 problem is *separable*, and :func:`fit_joint` minimizes the reduced residual
 ``‖r(θ, w*(θ), λ*(θ))‖²`` over ``θ`` alone (variable projection), with the QP solved inside.
 
@@ -57,8 +57,8 @@ import torch
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError, UnidentifiableParametersError
 from ..problem.problem import Problem
+from .exact import FitResult, fit_linear
 from .identifiability import Identifiability, identifiability
-from .qp import FitResult, fit_linear
 
 __all__ = [
     "JointFitResult",

@@ -13,9 +13,9 @@ from ..costs.squared import SquaredFeatureCost
 from ..costs.weights import Gaussian
 from ..errors import ConfigError
 from ..problem.problem import Problem
+from .exact import FitResult, _finish, fit_linear
 from .loss import KKTLoss
 from .multipliers import Projector, active_sets
-from .qp import FitResult, _finish, fit_linear
 
 
 class _SlotResiduals:

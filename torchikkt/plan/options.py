@@ -112,7 +112,7 @@ class PlanOptions:
         qp: ``"auto"``: where every term is affine (:attr:`~torchikkt.problem.Term.affine`)
             and the cost is a :class:`~torchikkt.costs.SquaredFeatureCost` with
             scene-independent weights (a convex QP), solve it by the active-set QP path of
-            :mod:`torchikkt.plan.qp` (one banded Cholesky factor per planner, one small dual QP
+            :mod:`torchikkt.plan.convex` (one banded Cholesky factor per planner, one small dual QP
             per active-set step) instead of the augmented Lagrangian, which stays the fallback
             where that path fails; ``"off"``: always the augmented Lagrangian.
         qp_iterations: most active-set steps per scene of the QP path before it falls back.

@@ -39,7 +39,7 @@ and is frozen once it has converged (or stalled).
 
 Where the problem is a convex QP with scene-independent matrices (every term affine, a
 squared-feature cost with scene-independent weights; ``PlanOptions.qp = "auto"``), the
-augmented Lagrangian is skipped: :mod:`torchikkt.plan.qp` solves each scene by active-set
+augmented Lagrangian is skipped: :mod:`torchikkt.plan.convex` solves each scene by active-set
 steps on one banded Cholesky factor prepared per planner, and only the scenes it cannot solve
 (checked by the same KKT conditions) go to the augmented Lagrangian.
 """
@@ -61,6 +61,7 @@ from ..problem.reuse import evaluation_scope
 from ..problem.terms import Term
 from .augmented import ALSolver, _State
 from .backends import LinearSolver, get_backend
+from .convex import QPStructure, qp_applies
 from .model import _jac, _Model, _Prepared
 from .options import (
     STATUSES,
@@ -69,7 +70,6 @@ from .options import (
     PlanOptions,
     PlanResult,
 )
-from .qp import QPStructure, qp_applies
 
 __all__ = [
     "PlanNotConvergedError",

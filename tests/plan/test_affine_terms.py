@@ -1,0 +1,98 @@
+"""Tests of the planner's stacked affine terms and the analytic form of the built-in affine
+terms: both must give exactly what the per-term ``torch.func`` path gives."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from torchikkt.plan import Planner, PlanOptions
+from torchikkt.plan.banded import BlockBandedMatrix
+from torchikkt.plan.model import _AffineJacobian, _AffineRows
+from torchikkt.problem import Acceleration, FinalState, Linear, StateTarget, Velocity
+from torchikkt.problem.terms import Scaled
+from torchikkt.problem.windows import evaluate_windows
+from torchikkt.tasks import arm_problem
+
+
+def _affine_terms():
+    gen = torch.Generator().manual_seed(3)
+    return [
+        Velocity(),
+        Velocity("v_sel", indices=[1, -1], times=[2, 5, 9]),
+        Acceleration(from_rest=True),
+        Acceleration("a_sel", indices=[0, 2], times=[1, 3, 7], from_rest=True),
+        StateTarget("s_y", indices=[0, 1], target=(2, 4), times="all", scale=-2.0),
+        FinalState("s_fixed", target=[1.0, 2.0, 3.0, 4.0]),
+        Linear(
+            "lin",
+            C=torch.randn(5, 8, generator=gen, dtype=torch.float64),
+            c=torch.randn(5, generator=gen, dtype=torch.float64),
+            order=1,
+        ),
+        Scaled(Velocity("scaled"), 3.0),
+    ]
+
+
+@pytest.mark.parametrize("term", _affine_terms(), ids=lambda t: t.name)
+def test_builtin_affine_terms_analytic_equals_torch_func(term):
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(3, 11, 4, generator=gen, dtype=torch.float64)
+    y = torch.randn(3, 6, generator=gen, dtype=torch.float64)
+    got = term.evaluate(x, y)
+    steps = term.steps(10)
+    values, jac = evaluate_windows(term.window, x, y, steps, term.order, term.output_dim(4))
+    assert jac is not None and got.jacobian is not None
+    torch.testing.assert_close(got.values, values, atol=1e-14, rtol=0)
+    torch.testing.assert_close(got.jacobian.values, jac.values, atol=0, rtol=0)
+
+
+def test_overriding_window_drops_the_analytic_form():
+    class Doubled(Velocity):
+        def window(self, xw, y, t):
+            return 2.0 * (xw[1] - xw[0])
+
+    xw = torch.randn(4, 2, 3, dtype=torch.float64)
+    assert Velocity().value_and_jacobian(xw, None, None) is not None
+    assert Doubled().value_and_jacobian(xw, None, None) is None
+    assert Scaled(Doubled(), 2.0).value_and_jacobian(xw, None, None) is None
+    x = torch.randn(2, 6, 3, dtype=torch.float64)
+    got = Doubled().evaluate(x, torch.zeros(2, 0, dtype=torch.float64))
+    torch.testing.assert_close(got.values, 2.0 * (x[:, 1:] - x[:, :-1]))
+
+
+def test_stacked_rows_equal_the_terms():
+    """Values, Jᵀ v and the weighted Gram of the stacked rows against each term's own."""
+    horizon, n, order = 10, 4, 2
+    terms = _affine_terms()
+    gen = torch.Generator().manual_seed(1)
+    x = torch.randn(3, horizon + 1, n, generator=gen, dtype=torch.float64)
+    y = torch.randn(3, 6, generator=gen, dtype=torch.float64)
+    zero = torch.zeros_like(x[:1])
+    parts = [_AffineJacobian(t, zero, y[:1]) for t in terms]
+    rows = _AffineRows(parts, horizon, n, order)
+    tvs = [t.evaluate(x, y) for t in terms]
+    offset = torch.cat([t.evaluate(torch.zeros_like(x), y).values.reshape(3, -1) for t in terms], 1)
+    flat = rows.values(x, offset)
+    for view, tv in zip(rows.split(flat), tvs):
+        torch.testing.assert_close(view, tv.values, atol=1e-13, rtol=0)
+    v = torch.randn(3, rows.rows, generator=gen, dtype=torch.float64)
+    want = sum(tv.jacobian.rmatvec(part) for tv, part in zip(tvs, rows.split(v)))
+    torch.testing.assert_close(rows.rmatvec(v), want, atol=1e-12, rtol=0)
+    d = torch.rand(3, rows.rows, generator=gen, dtype=torch.float64)
+    ref = BlockBandedMatrix.zeros(3, horizon, n, order, dtype=torch.float64)
+    for tv, part in zip(tvs, rows.split(d)):
+        ref.add_gram(tv.jacobian, part)
+    got = rows.gram(d).reshape(ref.data.shape)
+    torch.testing.assert_close(got, ref.data, atol=1e-12, rtol=0)
+
+
+def test_fused_planner_equals_the_per_term_reference():
+    """The planner on the arm (stacked affine terms) against the dense optimality check."""
+    cost, problem, x0, y = arm_problem(12, 3, batch=3, seed=2)
+    res = Planner(cost, problem, PlanOptions()).solve(x0, y)
+    assert res.all_converged
+    from torchikkt.plan import kkt_residuals
+
+    stat, viol = kkt_residuals(cost, problem, res.x, y, res.multipliers)
+    assert float(stat.max()) <= 1e-9 and float(viol.max()) <= 1e-10

@@ -1,0 +1,320 @@
+"""``torchikkt bench plan``: the planner against CasADi + IPOPT on the same problems.
+
+:func:`bench_plan_ipopt` solves each problem with a :class:`~torchikkt.plan.Planner` (built
+once, solved after a warm-up solve that prepares it) and with
+:class:`~torchikkt.plan.ipopt.IpoptReference` (the same objective and constraints built
+symbolically in CasADi; exact Hessian, MUMPS, tol 1e-10, one thread), from the same start
+(the start state repeated over the horizon). Problems:
+
+- ``arm7`` at ``T = 50, 200, 1000``: :func:`~torchikkt.plan.arm_problem` (joint space,
+  acceleration cost, goal, via point and rest equalities, joint limits partly active);
+- ``arm7`` at ``T = 50`` with ``B = 64`` scenes: ours batched in one call; IPOPT one solver
+  built once, the scenes solved one after another (its build time is ``ipopt_build_s``);
+- ``iiwa7_reach_plane`` (:func:`iiwa_task`): the shipped iiwa7 with forward kinematics,
+  ``T = 30``, 8 scenes, and ``T = 20``, 4 scenes (ours batched; the second is the issue's
+  "4 scenes of a 7-DoF FK task at T = 20": its total time is ``ours_total_s``).
+
+Timing: the fastest of ``repeats`` runs after one warm-up run, for both solvers.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import torch
+
+from .._threads import torch_threads
+from ..errors import ConfigError
+from ..plan.solver import Planner, PlanOptions
+from ..tables import print_header, print_row
+from ..tasks.arm import arm_problem
+from ..tasks.iiwa import iiwa_task
+from .ipopt import IpoptReference, require_casadi
+from .registry import register_benchmark
+from .scipy_reference import scipy_plan
+
+__all__ = [
+    "BENCH_KEYS",
+    "MINIMA_KEYS",
+    "PROBLEMS",
+    "bench_plan_ipopt",
+    "compare_minima",
+]
+
+BENCH_KEYS = (
+    "problem",
+    "T",
+    "B",
+    "ours_s",
+    "ipopt_s",
+    "ratio",
+    "objective_rel_diff",
+    "ours_steps",
+    "ipopt_iterations",
+)
+"""The keys every row of :func:`bench_plan_ipopt` has (a contract; rows add more)."""
+
+PROBLEMS: tuple[tuple[str, int, int], ...] = (
+    ("arm7", 50, 1),
+    ("arm7", 200, 1),
+    ("arm7", 1000, 1),
+    ("arm7", 50, 64),
+    ("iiwa7_reach_plane", 30, 8),
+    ("iiwa7_reach_plane", 20, 4),
+)
+"""Default ``(problem, T, B)`` rows of :func:`bench_plan_ipopt`."""
+
+
+def _make(name: str, horizon: int, batch: int):
+    if name == "arm7":
+        return arm_problem(horizon, 7, batch=batch)
+    if name == "iiwa7_reach_plane":
+        return iiwa_task(horizon, batch)
+    raise ConfigError(f"unknown bench problem {name!r}; known: arm7, iiwa7_reach_plane")
+
+
+def _best(fn: Callable[[], Any], repeats: int) -> tuple[float, Any]:
+    best, out = math.inf, None
+    for _ in range(repeats):
+        start = time.perf_counter()
+        got = fn()
+        wall = time.perf_counter() - start
+        if wall < best:
+            best, out = wall, got
+    return best, out
+
+
+def _row(name, horizon, batch, repeats, options, slsqp_max_vars) -> dict[str, Any]:
+    cost, problem, x0, y = _make(name, horizon, batch)
+    n = problem.state_dim
+    opts = PlanOptions.coerce(options)
+    planner = Planner(cost, problem, opts)  # built once, like the IPOPT solver
+    planner.solve(x0, y)  # warm-up: lazy imports, the scene-independent preparation
+    ours_s, result = _best(lambda: planner.solve(x0, y), repeats)
+    ref = IpoptReference(cost, problem, scene_dim=y.shape[1])
+    ref.solve(x0[0], y[0])  # warm-up: plugin load
+
+    def ipopt_all():
+        return [ref.solve(x0[b], y[b]) for b in range(batch)]
+
+    ipopt_s, sols = _best(ipopt_all, repeats)
+    with torch.no_grad():
+        x_ipopt = torch.stack([s["x"] for s in sols])
+        f_ipopt = cost(x_ipopt, y).detach()
+        f_ours = cost(result.x, y).detach()
+        viol_ipopt = problem.evaluate_constraints(x_ipopt, y, jacobian=False).max_violation()
+    rel = (f_ours - f_ipopt) / f_ipopt.abs().clamp(min=1e-12)
+    row: dict[str, Any] = {
+        "problem": name,
+        "T": horizon,
+        "B": batch,
+        "ours_s": ours_s / batch,
+        "ipopt_s": ipopt_s / batch,
+        "ratio": ipopt_s / ours_s,
+        "objective_rel_diff": float(rel.max()),
+        "ours_steps": int(result.iterations.sum()),
+        "ipopt_iterations": sum(s["iterations"] for s in sols),
+        "n": n,
+        "ours_total_s": ours_s,
+        "ipopt_total_s": ipopt_s,
+        "ipopt_build_s": ref.build_seconds,
+        "ours_converged": int(result.converged.sum()),
+        "ipopt_succeeded": sum(int(s["success"]) for s in sols),
+        "ours_violation": float(result.violation.max()),
+        "ipopt_violation": float(viol_ipopt.max()),
+        "ours_objective": float(f_ours.sum()),
+        "ipopt_objective": float(f_ipopt.sum()),
+        "slsqp_s": None,
+    }
+    if batch == 1 and horizon * n <= slsqp_max_vars:
+        row["slsqp_s"] = scipy_plan(cost, problem, x0[0], y[0], method="SLSQP")["seconds"]
+    return row
+
+
+def bench_plan_ipopt(
+    problems: Sequence[tuple[str, int, int]] = PROBLEMS,
+    *,
+    repeats: int = 3,
+    options: PlanOptions | dict | None = None,
+    threads: int | None = 1,
+    slsqp_max_vars: int = 0,
+    progress: Callable[[dict[str, Any]], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Time :class:`~torchikkt.plan.Planner` against CasADi + IPOPT on the same problems.
+
+    Args:
+        problems: ``(name, T, B)`` rows; names ``"arm7"`` (:func:`arm_problem`) and
+            ``"iiwa7_reach_plane"`` (:func:`iiwa_task`).
+        repeats: timed runs of each solver (the fastest counts) after one warm-up.
+        options: planner options.
+        threads: torch intra-op threads during the run (restored afterwards); IPOPT and
+            MUMPS run on one thread.
+        slsqp_max_vars: single-scene rows with ``T n`` up to this also time SLSQP
+            (``slsqp_s``; None elsewhere; 0, the default, skips SLSQP: it takes seconds to
+            minutes at T = 50).
+        progress: called with each row as soon as it is measured.
+
+    Returns:
+        One row per problem with the keys of :data:`BENCH_KEYS`: ``ours_s`` and ``ipopt_s``
+        are seconds per scene (total over the scenes divided by ``B``), ``ratio`` = IPOPT
+        seconds / ours, ``objective_rel_diff`` the worst scene's ``(f_ours - f_ipopt) /
+        |f_ipopt|`` (negative: ours lower; both objectives are our cost evaluated at each
+        solution), ``ours_steps`` the Gauss-Newton and polish steps summed over scenes,
+        ``ipopt_iterations`` IPOPT's iterations summed over scenes. Further keys:
+        ``ours_total_s``, ``ipopt_total_s``, ``ipopt_build_s`` (building the CasADi
+        expressions and the solver, once per row, not in ``ipopt_s``), ``ours_converged``,
+        ``ipopt_succeeded`` (scene counts), ``ours_violation``, ``ipopt_violation`` (worst
+        scene; IPOPT relaxes bounds by 1e-8 by default), ``ours_objective``,
+        ``ipopt_objective`` (sums over scenes), ``slsqp_s``, ``n``.
+
+    Raises:
+        MissingDependencyError: CasADi is not installed (``pip install 'torchikkt[bench]'``).
+    """
+    require_casadi()
+    rows = []
+    with torch_threads(threads):
+        for name, horizon, batch in problems:
+            row = _row(name, horizon, batch, repeats, options, slsqp_max_vars)
+            rows.append(row)
+            if progress is not None:
+                progress(row)
+    return rows
+
+
+MINIMA_KEYS = (
+    "problem",
+    "T",
+    "B",
+    "seed",
+    "worse",
+    "better",
+    "same",
+    "worst_rel_diff",
+    "ours_converged",
+    "ipopt_succeeded",
+)
+"""The keys every row of :func:`compare_minima` has."""
+
+
+def compare_minima(
+    horizons: Sequence[int] = (30, 50),
+    seeds: Sequence[int] = range(5),
+    *,
+    batch: int = 8,
+    rtol: float = 1e-6,
+    options: PlanOptions | dict | None = None,
+    threads: int | None = 1,
+    progress: Callable[[dict[str, Any]], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Which local minimum each solver ends in: ours against IPOPT, scene by scene.
+
+    Both start from the same start (the start state repeated); on a nonconvex problem they
+    may converge to different local minima. For each horizon and seed of
+    :func:`iiwa_task` (``batch`` scenes, ours batched, IPOPT one scene after another), a scene
+    counts as ``worse`` where ``(f_ours - f_ipopt) / |f_ipopt| > rtol``, ``better`` where it
+    is below ``-rtol`` and ``same`` otherwise (both objectives are our cost at each solution;
+    a scene where one solver did not converge is counted as not converged, not compared).
+
+    Args:
+        horizons: ``T`` values.
+        seeds: seeds of the scene draws.
+        batch: scenes per seed.
+        rtol: relative objective difference counted as a different minimum.
+        options: planner options.
+        threads: torch intra-op threads during the run (restored afterwards).
+        progress: called with each row as soon as it is measured.
+
+    Returns:
+        One row per ``(T, seed)`` with the keys of :data:`MINIMA_KEYS` (``worst_rel_diff``:
+        the largest ``(f_ours - f_ipopt) / |f_ipopt|`` over the compared scenes) and
+        ``ours_s``, ``ipopt_s`` (total wall seconds of one run each), ``ours_steps``,
+        ``ipopt_iterations`` (sums over scenes), ``rel_diff`` (per scene; None where not
+        compared).
+
+    Raises:
+        MissingDependencyError: CasADi is not installed (``pip install 'torchikkt[bench]'``).
+    """
+    require_casadi()
+    rows: list[dict[str, Any]] = []
+    with torch_threads(threads):
+        for horizon in horizons:
+            ref = None
+            for seed in seeds:
+                cost, problem, x0, y = iiwa_task(horizon, batch, seed=seed)
+                if ref is None:  # the same structure for every seed: one solver per T
+                    ref = IpoptReference(cost, problem, scene_dim=y.shape[1])
+                start = time.perf_counter()
+                result = Planner(cost, problem, options).solve(x0, y)
+                ours_s = time.perf_counter() - start
+                start = time.perf_counter()
+                sols = [ref.solve(x0[b], y[b]) for b in range(batch)]
+                ipopt_s = time.perf_counter() - start
+                with torch.no_grad():
+                    x_ipopt = torch.stack([s["x"] for s in sols])
+                    f_ipopt = cost(x_ipopt, y).detach()
+                    f_ours = cost(result.x, y).detach()
+                rel = ((f_ours - f_ipopt) / f_ipopt.abs().clamp(min=1e-12)).tolist()
+                both = [
+                    bool(c) and bool(s["success"]) for c, s in zip(result.converged.tolist(), sols)
+                ]
+                compared = [r for r, ok in zip(rel, both) if ok]
+                row: dict[str, Any] = {
+                    "problem": "iiwa7_reach_plane",
+                    "T": horizon,
+                    "B": batch,
+                    "seed": seed,
+                    "worse": sum(r > rtol for r in compared),
+                    "better": sum(r < -rtol for r in compared),
+                    "same": sum(abs(r) <= rtol for r in compared),
+                    "worst_rel_diff": max(compared) if compared else math.nan,
+                    "ours_converged": int(result.converged.sum()),
+                    "ipopt_succeeded": sum(int(s["success"]) for s in sols),
+                    "ours_s": ours_s,
+                    "ipopt_s": ipopt_s,
+                    "ours_steps": int(result.iterations.sum()),
+                    "ipopt_iterations": sum(s["iterations"] for s in sols),
+                    "rel_diff": [r if ok else None for r, ok in zip(rel, both)],
+                }
+                rows.append(row)
+                if progress is not None:
+                    progress(row)
+    return rows
+
+
+@register_benchmark(
+    "plan",
+    "planner vs CasADi + IPOPT; --seeds N: the local minima each ends in on the FK task",
+    options=("seeds",),
+)
+def run_cli(seeds: int | None = None) -> list[dict[str, Any]]:
+    """``torchikkt bench plan [--seeds N]``: :func:`bench_plan_ipopt` or :func:`compare_minima`.
+
+    Raises:
+        ConfigError: ``seeds`` below 1.
+        MissingDependencyError: CasADi is not installed (before any work).
+    """
+    if seeds is not None and seeds < 1:
+        raise ConfigError(f"--seeds must be at least 1, got {seeds}")
+    require_casadi()  # fail before printing a header
+    if seeds is None:
+        keys = [*BENCH_KEYS, "ipopt_build_s"]
+        print("planner vs CasADi + IPOPT (seconds per scene; ratio = IPOPT / ours)")
+        print_header(keys)
+        return bench_plan_ipopt(progress=lambda r: print_row(r, keys))
+    keys = list(MINIMA_KEYS)
+    print(
+        "local minima of the FK task, ours vs CasADi + IPOPT from the same start "
+        f"({seeds} seeds x 8 scenes per T; worse: ours higher by > 1e-6 relative)"
+    )
+    print_header(keys)
+    rows = compare_minima(seeds=range(seeds), progress=lambda r: print_row(r, keys))
+    total = {k: sum(r[k] for r in rows) for k in ("worse", "better", "same")}
+    compared = sum(total.values())
+    print(
+        f"scenes where ours is worse: {total['worse']} of {compared} compared "
+        f"(better: {total['better']}, same: {total['same']})"
+    )
+    return rows
