@@ -415,8 +415,12 @@ def cross_validate_width(
         widths: candidate widths (scalars, applied to every state coordinate).
         criterion: ``"kkt"`` (held-out relative KKT residual) or ``"trajectory"`` (RMS
             distance of the held-out plan to the demo).
-        order, scene_width, tol, alpha_nonneg, reg, orient: as for :class:`KernelCost`
-            and :func:`fit_kernel`.
+        order: as for :class:`KernelCost`.
+        scene_width: as for :class:`KernelCost`.
+        tol: as for :func:`fit_kernel`.
+        alpha_nonneg: as for :func:`fit_kernel`.
+        reg: as for :func:`fit_kernel`.
+        orient: as for :func:`fit_kernel`.
         plan_options: planner options for ``"trajectory"``.
 
     Returns:
