@@ -369,7 +369,7 @@ def test_recipe_term_type_discrete_dynamics():
 
     spec = {
         "type": "discrete_dynamics",
-        "f": "tests.test_learnable_constraints:pendulum",
+        "f": "tests.kkt.test_joint_fit:pendulum",
         "state_dim": 2,
         "control_dim": 1,
         "dt": 0.1,
@@ -394,7 +394,7 @@ def test_recipe_term_type_discrete_dynamics():
     with pytest.raises(ConfigError, match="has no function 'nope'"):
         build_term({**spec, "f": "tests.test_learnable_constraints:nope"})
     with pytest.raises(ConfigError, match="exactly one of 'f'"):
-        build_term({**spec, "step": "tests.test_learnable_constraints:pendulum"})
+        build_term({**spec, "step": "tests.kkt.test_joint_fit:pendulum"})
     with pytest.raises(ConfigError, match="unknown keys"):
         build_term({**spec, "gain": 2})
 
