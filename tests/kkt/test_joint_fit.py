@@ -392,7 +392,7 @@ def test_recipe_term_type_discrete_dynamics():
     with pytest.raises(ConfigError, match="cannot import module"):
         build_term({**spec, "f": "no_such_module_xyz:f"})
     with pytest.raises(ConfigError, match="has no function 'nope'"):
-        build_term({**spec, "f": "tests.test_learnable_constraints:nope"})
+        build_term({**spec, "f": "tests.kkt.test_joint_fit:nope"})
     with pytest.raises(ConfigError, match="exactly one of 'f'"):
         build_term({**spec, "step": "tests.kkt.test_joint_fit:pendulum"})
     with pytest.raises(ConfigError, match="unknown keys"):
