@@ -127,3 +127,139 @@ def test_an_unknown_name_is_still_an_attribute_error():
 
     with pytest.raises(AttributeError, match="no_such_name"):
         plan.no_such_name  # noqa: B018
+
+
+# --- seams: what crosses a module line is public ------------------------------------------
+
+PRIVATE_IMPORTS_ALLOWED = {
+    # The planner's kernel (plan/model.py) and the host backend still share private names;
+    # the plan engineer is giving them a public internal interface (issue 20, item 5) and
+    # shrinks this list to empty. Only torchikkt/plan/ may appear here.
+    "torchikkt.plan.augmented",
+    "torchikkt.plan.backends.kkt_host",
+    "torchikkt.plan.convex",
+    "torchikkt.plan.polish",
+    "torchikkt.plan.solver",
+}
+
+
+def private_imports(path: Path) -> list[str]:
+    """``module:name`` of every name with one leading underscore that ``path`` imports
+    (``from m import _x``, ``from m import _x as y``, ``import m._x``; dunders are fine)."""
+
+    def private(part: str) -> bool:
+        return part.startswith("_") and not part.startswith("__")
+
+    out = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom):
+            mod = "." * node.level + (node.module or "")
+            out.extend(f"{mod}:{a.name}" for a in node.names if private(a.name))
+        elif isinstance(node, ast.Import):
+            out.extend(a.name for a in node.names if any(map(private, a.name.split("."))))
+    return out
+
+
+def test_no_private_name_is_imported_across_modules():
+    found = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        got = private_imports(path)
+        if got:
+            found[module_name(path)] = got
+    assert all(k.startswith("torchikkt.plan.") for k in PRIVATE_IMPORTS_ALLOWED)
+    assert {k: v for k, v in found.items() if k not in PRIVATE_IMPORTS_ALLOWED} == {}
+    # the list only shrinks: an entry that no longer imports a private name must go
+    assert sorted(PRIVATE_IMPORTS_ALLOWED - set(found)) == []
+
+
+def test_the_private_import_scan_sees_every_form(tmp_path):
+    src = tmp_path / "m.py"
+    src.write_text(
+        "from .a import (\n    public,\n    _one,\n)\nfrom ..b import _two as two\n"
+        "import torch._C\nfrom c import __version__\n"
+    )
+    assert private_imports(src) == [".a:_one", "..b:_two", "torch._C"]
+
+
+METHOD_IDENTITY_ALLOWED = {
+    # plan/model.py asks whether a cost keeps SquaredFeatureCost's residuals; the plan
+    # engineer replaces it with a capability of the cost. Only torchikkt/plan/ may appear.
+    "torchikkt.plan.model",
+}
+
+
+def method_identity_checks(path: Path) -> list[int]:
+    """Lines of ``type(x).attr is ...`` / ``is not`` comparisons (either side)."""
+
+    def on_type(node: ast.AST) -> bool:
+        return (
+            isinstance(node, ast.Attribute)
+            and isinstance(node.value, ast.Call)
+            and isinstance(node.value.func, ast.Name)
+            and node.value.func.id == "type"
+        )
+
+    return [
+        node.lineno
+        for node in ast.walk(ast.parse(path.read_text()))
+        if isinstance(node, ast.Compare)
+        and any(isinstance(op, (ast.Is, ast.IsNot)) for op in node.ops)
+        and any(on_type(n) for n in [node.left, *node.comparators])
+    ]
+
+
+def test_capabilities_not_method_identity_checks(tmp_path):
+    found = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        got = method_identity_checks(path)
+        if got:
+            found[module_name(path)] = got
+    assert {k: v for k, v in found.items() if k not in METHOD_IDENTITY_ALLOWED} == {}
+    assert all(k.startswith("torchikkt.plan.") for k in METHOD_IDENTITY_ALLOWED)
+    src = tmp_path / "m.py"
+    src.write_text("if type(a).f is not B.f and x:\n    pass\nok = type(a) is B\n")
+    assert method_identity_checks(src) == [1]  # the scan can fail; type(a) is B is fine
+
+
+def test_every_warning_and_exception_class_is_defined_in_errors():
+    from torchikkt import errors
+
+    found = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        if path == PACKAGE / "errors.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ClassDef) and any(
+                isinstance(b, ast.Name) and b.id.endswith(("Error", "Warning", "Exception"))
+                for b in node.bases
+            ):
+                found.append(f"{module_name(path)}:{node.name}")
+    assert found == []
+    for name in dir(errors):
+        obj = getattr(errors, name)
+        if isinstance(obj, type) and issubclass(obj, Warning) and obj is not errors.IKKTWarning:
+            assert issubclass(obj, errors.IKKTWarning) and issubclass(obj, UserWarning)
+
+
+@pytest.mark.parametrize(
+    ("old", "name"),
+    [
+        ("torchikkt.kkt", "FlatCostWarning"),
+        ("torchikkt.kkt.minima", "FlatCostWarning"),
+        ("torchikkt.kkt", "PoorFitWarning"),
+        ("torchikkt.kkt.exact", "PoorFitWarning"),
+        ("torchikkt.kkt", "RankDeficientWarning"),
+        ("torchikkt.kkt.multipliers", "RankDeficientWarning"),
+        ("torchikkt.kkt.joint", "UnidentifiableParametersWarning"),
+        ("torchikkt.problem.terms", "StartFromRestWarning"),
+        ("torchikkt.plan", "PlanNotConvergedWarning"),
+        ("torchikkt.plan.options", "PlanNotConvergedWarning"),
+        ("torchikkt.plan", "PlanNotConvergedError"),
+    ],
+)
+def test_the_old_import_paths_of_the_warnings_are_the_same_class(old, name):
+    from torchikkt import errors
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DeprecationWarning)  # the same object: no alias
+        assert getattr(importlib.import_module(old), name) is getattr(errors, name)

@@ -1,6 +1,12 @@
-"""The exceptions torchikkt raises. All derive from :class:`IKKTError`.
+"""The exceptions and warnings torchikkt raises.
 
-Messages say what was expected, what came, and how to fix it.
+Every exception derives from :class:`IKKTError`, every warning from :class:`IKKTWarning`
+(a :class:`UserWarning`). Messages say what was expected, what came, and how to fix it.
+
+The warnings were defined beside the code that issues them before 0.2.0; their old import
+paths (``torchikkt.kkt.minima.FlatCostWarning``, ``torchikkt.plan.PlanNotConvergedWarning``,
+...) re-import these classes, so both names are the same class object and catching or
+filtering either works without a deprecation.
 """
 
 from __future__ import annotations
@@ -81,6 +87,55 @@ class UnidentifiableParametersError(IKKTError, ValueError):
     def __init__(self, message: str, result: Any = None) -> None:
         super().__init__(message)
         self.result = result
+
+
+class UnsupportedAnalyticForm(Exception):
+    """Internal signal: a frame (or term configuration) has no analytic derivative form.
+
+    Raised and caught inside :mod:`torchikkt.robot.derivatives` and its callers, which then
+    fall back to the generic ``torch.func`` path; it never reaches a user. Not an
+    :class:`IKKTError` because it reports no fault. ``torchikkt.robot.derivatives.Unsupported``
+    is this class.
+    """
+
+
+# --- warnings ---------------------------------------------------------------------------
+
+
+class IKKTWarning(UserWarning):
+    """Base class of every warning issued by torchikkt."""
+
+
+class PlanNotConvergedWarning(IKKTWarning):
+    """:func:`~torchikkt.plan.plan` stopped before reaching its tolerances on some scene."""
+
+
+class FlatCostWarning(IKKTWarning):
+    """A demo is stationary for the learned cost but not an isolated minimum
+    (:mod:`torchikkt.kkt.minima`)."""
+
+
+class PoorFitWarning(IKKTWarning):
+    """The QP is solved ("optimal"), but no weights of these features make the demos
+    (near-)stationary: the weighted feature gradients do not cancel on the demos.
+
+    The ratio is ``‖Σ_i w_i g_i + J̃ᵀλ‖ / Σ_i w_i ‖g_i‖`` over all demos (0 for exact
+    demos, about 0.5 for pure noise). Typical causes: noisy demos (try
+    :func:`~torchikkt.kkt.fit_gls`), a missing feature, or wrong constraints.
+    """
+
+
+class UnidentifiableParametersWarning(IKKTWarning):
+    """``fit_joint(..., unidentifiable="warn")``: some parameter combination is free."""
+
+
+class RankDeficientWarning(IKKTWarning):
+    """The active constraints of a demo are linearly dependent."""
+
+
+class StartFromRestWarning(IKKTWarning):
+    """An :class:`~torchikkt.problem.Acceleration` active at step 1 without ``from_rest``
+    said explicitly."""
 
 
 def one_line_error(prog: str, err: BaseException) -> str:

@@ -328,7 +328,7 @@ def _translator(term: Term) -> Callable[[Any, _Ctx], Any]:
     for cls in type(term).__mro__:
         fn = TRANSLATORS.get(cls)
         if fn is not None:
-            if type(term).window is not getattr(cls, "window", None):
+            if term.window_owner is not getattr(cls, "window_owner", None):
                 break  # a subclass with its own window function: its math is unknown here
             return fn
     raise ConfigError(

@@ -55,7 +55,7 @@ import scipy.sparse as sp
 import torch
 
 from ..costs.squared import SquaredFeatureCost
-from ..errors import ConfigError, UnidentifiableParametersError
+from ..errors import ConfigError, UnidentifiableParametersError, UnidentifiableParametersWarning
 from ..problem.problem import Problem
 from .exact import FitResult, fit_linear
 from .identifiability import Identifiability, identifiability
@@ -68,10 +68,6 @@ __all__ = [
     "fit_joint",
     "reduced_residual",
 ]
-
-
-class UnidentifiableParametersWarning(UserWarning):
-    """``fit_joint(..., unidentifiable="warn")``: some parameter combination is free."""
 
 
 @dataclass

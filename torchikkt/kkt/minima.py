@@ -23,6 +23,8 @@ import warnings
 import numpy as np
 import scipy.sparse as sp
 
+from ..errors import FlatCostWarning  # re-exported (old place)
+
 FLAT_RTOL = 1e-10
 """Relative curvature below which a demo counts as not an isolated minimum."""
 
@@ -33,10 +35,6 @@ __all__ = [
     "check_isolated_minima",
     "tangent_curvature_ratio",
 ]
-
-
-class FlatCostWarning(UserWarning):
-    """A demo is stationary for the learned cost but not an isolated minimum."""
 
 
 def tangent_curvature_ratio(hessian: sp.spmatrix, constraints: np.ndarray | None) -> float:

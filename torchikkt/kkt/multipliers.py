@@ -24,11 +24,8 @@ import numpy as np
 import torch
 from scipy.optimize import lsq_linear
 
+from ..errors import RankDeficientWarning  # re-exported (old place)
 from ..problem.problem import Problem
-
-
-class RankDeficientWarning(UserWarning):
-    """The active constraints of a demo are linearly dependent."""
 
 
 @dataclass(frozen=True)

@@ -13,9 +13,10 @@ from ..costs.squared import SquaredFeatureCost
 from ..costs.weights import Gaussian
 from ..errors import ConfigError
 from ..problem.problem import Problem
-from .exact import FitResult, _finish, fit_linear
+from .exact import fit_linear
 from .loss import KKTLoss
 from .multipliers import Projector, active_sets
+from .result import FitResult, fit_result
 
 
 class _SlotResiduals:
@@ -177,7 +178,7 @@ def fit_nonlinear(
                 m.rho.div_(total)
         out = loss_fn(cost)
     flat = torch.cat([p.detach().reshape(-1) for p in cost.parameters()])
-    return _finish(
+    return fit_result(
         cost,
         problem,
         flat,

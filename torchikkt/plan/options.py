@@ -10,7 +10,7 @@ from typing import Any
 
 import torch
 
-from ..errors import ConfigError, PlanNotConvergedError  # re-exported here (old place)
+from ..errors import ConfigError, PlanNotConvergedError, PlanNotConvergedWarning  # old place
 from .backends import backend_names
 
 __all__ = [
@@ -23,10 +23,6 @@ __all__ = [
 
 STATUSES = ("converged", "max_iterations", "stalled")
 """Possible values of :attr:`PlanResult.status` entries."""
-
-
-class PlanNotConvergedWarning(UserWarning):
-    """:func:`plan` stopped before reaching its tolerances on some scene."""
 
 
 @dataclass(frozen=True)

@@ -13,13 +13,13 @@ from __future__ import annotations
 import inspect
 import warnings
 from collections.abc import Callable, Sequence
-from typing import cast
+from typing import ClassVar, cast
 
 import torch
 from torch.func import hessian, vmap
 
 from .._checks import as_int
-from ..errors import ConfigError, ShapeError
+from ..errors import ConfigError, ShapeError, StartFromRestWarning
 from .reuse import plain_tensors
 from .windows import WindowJacobian, evaluate_windows, window_index
 
@@ -84,14 +84,29 @@ class Term:
             derivatives. A subclass that overrides :meth:`window` without setting
             ``affine`` in its own body gets ``False`` again (so a nonlinear window never
             inherits the flag of an affine parent).
+        window_owner: the class whose :meth:`window` this class evaluates: the nearest class
+            of its MRO that defines ``window`` (set for every subclass, read-only by
+            convention). An analytic form written for one class's window (its
+            :meth:`value_and_jacobian`, a translation into another modelling language) holds
+            for a subclass only while the subclass's ``window_owner`` is that class.
+        steps_from_times: whether :meth:`steps` is the base rule (``times`` resolved by
+            :func:`resolve_times`), so :meth:`window_data` may cache per time specification
+            (a capability, default ``True``). A subclass that overrides :meth:`steps` without
+            setting it in its own body gets ``False`` (its steps are then asked every time).
     """
 
     affine: bool = False
+    window_owner: ClassVar[type[Term]]
+    steps_from_times: ClassVar[bool] = True
 
     def __init_subclass__(cls, **kwargs) -> None:
         super().__init_subclass__(**kwargs)
-        if "window" in cls.__dict__ and "affine" not in cls.__dict__:
-            cls.affine = False
+        if "window" in cls.__dict__:
+            cls.window_owner = cls
+            if "affine" not in cls.__dict__:
+                cls.affine = False
+        if "steps" in cls.__dict__ and "steps_from_times" not in cls.__dict__:
+            cls.steps_from_times = False
 
     def __init__(self, name: str, *, order: int, dim: int | None, times: Times = "all") -> None:
         if not isinstance(name, str) or not name:
@@ -199,7 +214,7 @@ class Term:
         :meth:`steps` is the base one (a subclass that overrides it is asked every time):
         the tensors are shared, callers must not write into them.
         """
-        key = self._times_key(horizon) if type(self).steps is Term.steps else None
+        key = self._times_key(horizon) if self.steps_from_times else None
         cache = None if key is None else self.__dict__.setdefault("_window_cache", {})
         full = (key, self.order, device, dtype)
         got = None if cache is None else cache.get(full)
@@ -312,6 +327,9 @@ class Term:
         )
 
 
+Term.window_owner = Term
+
+
 class TermValue:
     """A term evaluated on a batch: ``values (B, R, m)``, ``steps (R,)``, Jacobian."""
 
@@ -352,7 +370,7 @@ def _affine_windows(
     Returns:
         ``values (N, m)`` and ``jacobian (N, m, k+1, n)``.
     """
-    if type(term).window is not owner.window:
+    if term.window_owner is not owner:
         return None
     return values, coef.to(xw).expand(xw.shape[0], *coef.shape).clone()
 
@@ -409,10 +427,6 @@ class Velocity(_Selecting):
 
     def value_and_jacobian(self, xw, y, t):
         return self._difference(xw, Velocity, (-1.0, 1.0))
-
-
-class StartFromRestWarning(UserWarning):
-    """An :class:`Acceleration` active at step 1 without ``from_rest`` said explicitly."""
 
 
 class Acceleration(_Selecting):
@@ -700,7 +714,7 @@ class Scaled(Term):
         # the torch.func path for the scaled window, whose Hessian is torch.func's too (mixing
         # the robot terms' analytic values with torch.func Hessians of the same window trips
         # a functorch level assertion in torch 2.13).
-        if type(self).window is not Scaled.window or not self.term.affine:
+        if self.window_owner is not Scaled or not self.term.affine:
             return None
         got = self.term.value_and_jacobian(xw, y, t)
         return None if got is None else (self.factor * got[0], self.factor * got[1])

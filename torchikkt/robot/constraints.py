@@ -16,12 +16,12 @@ import torch
 from ..problem.reuse import plain_tensors
 from ..problem.terms import Term, Times, Velocity
 from .derivatives import Unsupported, frame_kinematics
-from .features import _coords, _FrameTerm, _spread, _vec3, express_in, point_in_world
+from .features import FrameTerm, as_vec3, coord_subset, express_in, point_in_world, spread_coords
 from .objects import Frame, LinkFrame, SceneSlice, frame_poses
 from .urdf import Robot, RobotModelError
 
 
-class PointContact(_FrameTerm):
+class PointContact(FrameTerm):
     """Point-to-point contact (equality): ``T_a p_a - T_b p_b`` (three entries).
 
     Args:
@@ -34,6 +34,8 @@ class PointContact(_FrameTerm):
         times: steps in contact.
     """
 
+    batched_values = True
+
     def __init__(
         self,
         name: str,
@@ -45,12 +47,12 @@ class PointContact(_FrameTerm):
         coords: Sequence[int] | None = None,
         times: Times = "all",
     ) -> None:
-        self.coords = _coords(coords, name)
+        self.coords = coord_subset(coords, name)
         super().__init__(
             name, [body_a, body_b], 3 if self.coords is None else len(self.coords), times
         )
-        self.point_a = _vec3(point_a, f"{name}: point_a")
-        self.point_b = _vec3(point_b, f"{name}: point_b")
+        self.point_a = as_vec3(point_a, f"{name}: point_a")
+        self.point_b = as_vec3(point_b, f"{name}: point_b")
 
     def window(self, xw, y, t):
         x = xw[0]
@@ -83,11 +85,11 @@ class PointContact(_FrameTerm):
         if kins is None:
             return self._fallback_hessian(xw, y, t, weights)
         (ka, kb), (pa, pb) = kins, self._points(kins)
-        g = _spread(weights, self.coords)
+        g = spread_coords(weights, self.coords)
         return ka.hess(ka.dpoint(pa), g) - kb.hess(kb.dpoint(pb), g)
 
 
-class PointOnPlane(_FrameTerm):
+class PointOnPlane(FrameTerm):
     """Signed distance of a point on a body to a plane fixed in another frame (one entry).
 
     .. math::
@@ -114,6 +116,8 @@ class PointOnPlane(_FrameTerm):
         times: active steps.
     """
 
+    batched_values = True
+
     def __init__(
         self,
         name: str,
@@ -130,10 +134,10 @@ class PointOnPlane(_FrameTerm):
         super().__init__(name, [body, plane], 1, times)
         if isinstance(offset, SceneSlice) and offset.size != 1:
             raise RobotModelError(f"{name}: offset read from y must be one entry, got {offset}")
-        self.point = _vec3(point, f"{name}: point")
-        n = _vec3(normal, f"{name}: normal")
+        self.point = as_vec3(point, f"{name}: point")
+        n = as_vec3(normal, f"{name}: normal")
         self.normal = n / n.norm()
-        self.plane_point = _vec3(plane_point, f"{name}: plane_point")
+        self.plane_point = as_vec3(plane_point, f"{name}: plane_point")
         self.offset = offset if isinstance(offset, SceneSlice) else float(offset)
         self.sign = float(sign)
 
@@ -266,7 +270,7 @@ class MovementDirection(Term):
         if lateral is not None and len(self.indices) != 2:
             raise RobotModelError(f"{name}: lateral applies to planar (2-index) motion only")
         super().__init__(name, order=1, dim=1 if lateral is None else 3, times=times)
-        self.normal = _vec3(normal, f"{name}: normal")
+        self.normal = as_vec3(normal, f"{name}: normal")
         self.frame = frame
         self.lateral = None if lateral is None else float(lateral)
 
@@ -378,7 +382,7 @@ class Sphere:
     _c: torch.Tensor = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
-        self._c = _vec3(self.center, "sphere center")
+        self._c = as_vec3(self.center, "sphere center")
         if self.scene is not None and self.frame is not None:
             raise RobotModelError("a sphere read from y (scene=...) cannot also move with a frame")
 

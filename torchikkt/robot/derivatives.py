@@ -42,6 +42,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ..errors import UnsupportedAnalyticForm as Unsupported
 from ..problem.reuse import LastInputMemo, plain_tensors
 from .objects import (
     FixedFrame,
@@ -52,10 +53,6 @@ from .objects import (
     SceneFrame,
 )
 from .urdf import Robot
-
-
-class Unsupported(Exception):
-    """A frame (or term configuration) without an analytic form; callers fall back."""
 
 
 def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

@@ -14,6 +14,7 @@ angle) are :class:`torchikkt.problem.StateTarget` on the object's slice.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import ClassVar
 
 import torch
 
@@ -24,14 +25,24 @@ from .objects import Frame, SceneSlice, frame_poses
 from .urdf import RobotModelError
 
 
-def _vec3(v, what: str) -> torch.Tensor:
+def as_vec3(v, what: str) -> torch.Tensor:
+    """``v`` as a float64 tensor ``(3,)``.
+
+    Raises:
+        RobotModelError: ``v`` does not have 3 entries (the message names ``what``).
+    """
     t = torch.as_tensor(v, dtype=torch.float64)
     if t.shape != (3,):
         raise RobotModelError(f"{what} must have 3 entries, got shape {tuple(t.shape)}")
     return t
 
 
-def _coords(coords: Sequence[int] | None, name: str) -> list[int] | None:
+def coord_subset(coords: Sequence[int] | None, name: str) -> list[int] | None:
+    """The world coordinates a term keeps: a non-empty subset of ``0, 1, 2`` (None: all).
+
+    Raises:
+        RobotModelError: an entry outside ``0, 1, 2`` or an empty list (names the term).
+    """
     if coords is None:
         return None
     out = [int(c) for c in coords]
@@ -73,8 +84,18 @@ def express_in(pose: torch.Tensor, p_world: torch.Tensor) -> torch.Tensor:
     return pose[:3, :3].transpose(-1, -2) @ (p_world - pose[:3, 3])
 
 
-class _FrameTerm(Term):
-    """A term reading the poses of some frames on one state (order 0)."""
+class FrameTerm(Term):
+    """Base class of the robot terms: a term reading the poses of some frames on one state
+    (order 0), with the frames' analytic kinematics shared within an evaluation.
+
+    Attributes:
+        batched_values: whether the class implements :meth:`_value` (its values from the
+            frames' poses, batched over windows), a capability stated in the subclass's body
+            (default ``False``: :meth:`values` then returns None and the values come from the
+            analytic Jacobian path or ``torch.func``).
+    """
+
+    batched_values: ClassVar[bool] = False
 
     def __init__(self, name, frames: Sequence[Frame | None], dim: int, times: Times):
         super().__init__(name, order=0, dim=dim, times=times)
@@ -121,7 +142,7 @@ class _FrameTerm(Term):
         return None
 
     def values(self, xw, y, t):
-        if type(self)._value is _FrameTerm._value:
+        if not self.batched_values:
             return None
         kins = self._kin(xw, y, twists=False)
         return None if kins is None else self._value(kins, y)
@@ -131,15 +152,16 @@ class _FrameTerm(Term):
         return super().window_hessian(xw, y, t, weights)
 
 
-def _spread(weights: torch.Tensor, coords: list[int] | None) -> torch.Tensor:
-    """Weights ``(N, m)`` on selected coordinates → ``(N, 3)``."""
+def spread_coords(weights: torch.Tensor, coords: list[int] | None) -> torch.Tensor:
+    """Weights ``(N, m)`` on the coordinates ``coords`` (:func:`coord_subset`) → ``(N, 3)``
+    (zero on the others; ``weights`` itself when ``coords`` is None)."""
     if coords is None:
         return weights
     g = weights.new_zeros(weights.shape[0], 3)
     return g.index_add(1, torch.tensor(coords, device=weights.device), weights)
 
 
-class Position(_FrameTerm):
+class Position(FrameTerm):
     """Position of a point on a body, in the world or a reference frame, minus a target.
 
     .. math::
@@ -158,6 +180,8 @@ class Position(_FrameTerm):
         times: active steps.
     """
 
+    batched_values = True
+
     def __init__(
         self,
         name: str,
@@ -169,11 +193,11 @@ class Position(_FrameTerm):
         coords: Sequence[int] | None = None,
         times: Times = "all",
     ) -> None:
-        self.coords = _coords(coords, name)
+        self.coords = coord_subset(coords, name)
         dim = 3 if self.coords is None else len(self.coords)
         super().__init__(name, [body, relative_to], dim, times)
         self.body, self.relative_to = body, relative_to
-        self.point = _vec3(point, f"{name}: point")
+        self.point = as_vec3(point, f"{name}: point")
         self.target = _target(target, dim, name)
 
     def window(self, xw, y, t):
@@ -223,13 +247,13 @@ class Position(_FrameTerm):
         if kins is None or (self.relative_to is not None and kins[1].moving):
             return self._fallback_hessian(xw, y, t, weights)
         kb = kins[0]
-        g = _spread(weights, self.coords)
+        g = spread_coords(weights, self.coords)
         if self.relative_to is not None:  # Σ w · R_rᵀ p = (R_r w) · p
             g = torch.bmm(kins[1].rot, g[..., None])[..., 0]
         return kb.hess(kb.dpoint(kb.point(self.point)), g)
 
 
-class AxisAlignment(_FrameTerm):
+class AxisAlignment(FrameTerm):
     """Alignment of a body axis with a direction.
 
     With ``a`` the body axis and ``d`` the direction, both in the world:
@@ -249,6 +273,8 @@ class AxisAlignment(_FrameTerm):
         times: active steps.
     """
 
+    batched_values = True
+
     def __init__(
         self,
         name: str,
@@ -264,7 +290,7 @@ class AxisAlignment(_FrameTerm):
             raise RobotModelError(f"{name}: mode must be 'dot' or 'cross', got {mode!r}")
         super().__init__(name, [body, reference], 1 if mode == "dot" else 3, times)
         self.body, self.reference, self.mode = body, reference, mode
-        self.axis = _vec3(axis, f"{name}: axis")
+        self.axis = as_vec3(axis, f"{name}: axis")
         self.direction = _target(direction, 3, name)
 
     def window(self, xw, y, t):
@@ -330,7 +356,7 @@ class AxisAlignment(_FrameTerm):
         return kb.hess(kb.dvec(a), g)
 
 
-class RelativeOrientation(_FrameTerm):
+class RelativeOrientation(FrameTerm):
     """Orientation of a body relative to a reference, compared to a goal rotation.
 
     .. math::
@@ -347,6 +373,8 @@ class RelativeOrientation(_FrameTerm):
         goal: ``(3, 3)`` goal rotation (identity when None).
         times: active steps.
     """
+
+    batched_values = True
 
     def __init__(
         self,

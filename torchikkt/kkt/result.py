@@ -1,0 +1,172 @@
+"""The result of an inverse KKT fit, and how a fit builds it from its solution."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from ..costs.squared import SquaredFeatureCost
+from ..problem.problem import Problem
+from .multipliers import multipliers_by_constraint
+
+__all__ = ["FitResult", "fit_result"]
+
+
+@dataclass
+class FitResult:
+    """Result of an inverse KKT fit.
+
+    Attributes:
+        weights: ``(E,)`` slot weights ``w`` (``Σ w = 1``).
+        rho: ``(Q,)`` map parameters (for nonlinear maps: their flat values).
+        feature_weights: feature name -> ``(R_i,)`` weights over its active steps.
+        steps: feature name -> ``(R_i,)`` active steps.
+        residuals: ``(D,)`` per-demo ``‖∇ₓL⁽ᵈ⁾‖²`` at the solution.
+        loss: ``Σ_d residuals``.
+        multipliers: constraint name -> ``(D, R, m)`` Lagrange multipliers over the
+            constraint's active steps, the layout of
+            :attr:`~torchikkt.plan.PlanResult.multipliers` (``λ_h``; ``λ_g ≥ 0`` with
+            ``nonneg``, exactly 0 on inactive rows). They belong to the returned weights,
+            normalized to ``Σ w = 1``: planning the demo scenes with the fitted cost gives
+            these multipliers back (demos made with weights ``c·w`` have ``c`` times them).
+        active_multipliers: per demo, ``λ (C_d,)`` of its active rows only, in the order
+            of ``labels`` (the same numbers).
+        labels: per demo, ``(term, step, component)`` of each active row.
+        relevant_features: features with a weight above ``relevance * max w``.
+        status: solver status (``"optimal"`` when checks passed).
+        primal_residual, dual_residual, duality_gap: the QP solution's checks.
+        seconds: wall time of the fit.
+        method: ``"joint"``, ``"projected"`` or ``"lbfgs"``.
+        polished: the active-set polish refined PIQP's solution.
+        curvature: per demo, the learned cost's smallest relative Gauss-Newton curvature on
+            the tangent space of the active constraints (:mod:`torchikkt.kkt.minima`); about
+            0 where a demo is stationary but not an isolated minimum (then a
+            :class:`~torchikkt.kkt.minima.FlatCostWarning` was issued). Empty when not
+            checked.
+    """
+
+    weights: torch.Tensor
+    rho: torch.Tensor
+    feature_weights: dict[str, torch.Tensor]
+    steps: dict[str, torch.Tensor]
+    residuals: torch.Tensor
+    loss: float
+    multipliers: dict[str, torch.Tensor]
+    active_multipliers: list[torch.Tensor]
+    labels: list[list[tuple[str, int, int]]]
+    relevant_features: list[str]
+    status: str
+    primal_residual: float = float("nan")
+    dual_residual: float = float("nan")
+    duality_gap: float = float("nan")
+    seconds: float = 0.0
+    method: str = "joint"
+    polished: bool = False
+    curvature: list[float] = field(default_factory=list)
+    extras: dict = field(default_factory=dict)
+
+    def table(self) -> str:
+        """A text table: feature, steps, total / max weight, relevant."""
+        lines = [f"{'feature':<24} {'steps':>6} {'sum w':>12} {'max w':>12}  relevant"]
+        for name, w in self.feature_weights.items():
+            lines.append(
+                f"{name:<24} {len(w):>6} {float(w.sum()):>12.6g} {float(w.max()):>12.6g}  "
+                f"{'yes' if name in self.relevant_features else 'no'}"
+            )
+        lines.append(
+            f"status {self.status}{' (polished)' if self.polished else ''}, loss {self.loss:.3e}, "
+            f"{self.seconds:.3f} s ({self.method})"
+        )
+        return "\n".join(lines)
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary."""
+        return {
+            "status": self.status,
+            "method": self.method,
+            "loss": self.loss,
+            "seconds": self.seconds,
+            "residuals": self.residuals.tolist(),
+            "relevant_features": self.relevant_features,
+            "primal_residual": self.primal_residual,
+            "dual_residual": self.dual_residual,
+            "duality_gap": self.duality_gap,
+            "polished": self.polished,
+            "curvature": list(self.curvature),
+            "rho": self.rho.tolist(),
+            "feature_weights": {k: v.tolist() for k, v in self.feature_weights.items()},
+            "steps": {k: v.tolist() for k, v in self.steps.items()},
+        }
+
+
+def fit_result(
+    cost: SquaredFeatureCost,
+    problem: Problem,
+    rho: np.ndarray | torch.Tensor,
+    residuals: torch.Tensor,
+    lams: list[torch.Tensor],
+    labels,
+    status: str,
+    relevance: float,
+    start: float,
+    method: str,
+    checks: tuple[float, float, float] = (float("nan"),) * 3,
+    polished: bool = False,
+    set_params: bool = True,
+    curvature: list[float] | None = None,
+) -> FitResult:
+    """The :class:`FitResult` of a solution ``rho`` (written into ``cost`` when ``set_params``).
+
+    Shared by the fits that end with slot weights of a :class:`SquaredFeatureCost`
+    (:func:`~torchikkt.kkt.fit_linear`, :func:`~torchikkt.kkt.fit_nonlinear`).
+
+    Args:
+        cost: the fitted cost; its feature weights are read after ``rho`` is set.
+        problem: the problem of the demos (names the multipliers' constraints).
+        rho: ``(Q,)`` map parameters.
+        residuals: ``(D,)`` per-demo residuals.
+        lams: per demo, ``(C_d,)`` multipliers of its active rows.
+        labels: per demo, ``(term, step, component)`` of each active row.
+        status: the solver's status.
+        relevance: features with a weight above ``relevance * max w`` are relevant.
+        start: ``time.perf_counter()`` at the start of the fit.
+        method: the fit's method name.
+        checks: primal residual, dual residual and duality gap of the QP solution.
+        polished: whether the active-set polish refined the solution.
+        set_params: write ``rho`` into ``cost``.
+        curvature: per demo, the tangent curvature ratio (empty: not checked).
+
+    Returns:
+        The :class:`FitResult`.
+    """
+    rho = torch.as_tensor(rho, dtype=torch.float64).detach().clone()
+    if set_params:
+        cost.set_parameter_vector(rho)
+    with torch.no_grad():
+        fw = {f.name: w.detach().clone() for f, w in zip(cost.features, cost.feature_weights())}
+    weights = torch.cat(list(fw.values()))
+    top = float(weights.max())
+    relevant = [k for k, v in fw.items() if float(v.max()) > relevance * top]
+    return FitResult(
+        weights=weights,
+        rho=rho,
+        feature_weights=fw,
+        steps={f.name: cost.weight_map(f.name).steps.long() for f in cost.features},
+        residuals=residuals,
+        loss=float(residuals.sum()),
+        multipliers=multipliers_by_constraint(problem, labels, lams),
+        active_multipliers=lams,
+        labels=labels,
+        relevant_features=relevant,
+        status=status,
+        primal_residual=checks[0],
+        dual_residual=checks[1],
+        duality_gap=checks[2],
+        seconds=time.perf_counter() - start,
+        method=method,
+        polished=polished,
+        curvature=list(curvature or []),
+    )
