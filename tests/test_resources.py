@@ -83,7 +83,7 @@ def test_package_readme_has_no_relative_images():
     assert "](data/figures/" in text
     out = package_readme(text)
     assert "](data/figures/" not in out
-    assert "*[figure: parameter and trajectory error against noise (Fig. 7)" in out
+    assert "*[figure: end-effector paths of plans with a learned cost" in out
     kept = "![logo](https://example.org/logo.png)"
     assert package_readme(kept) == kept
 
