@@ -58,7 +58,17 @@ from ..robot.objects import (
     Slide,
 )
 
-__all__ = ["INSTALL_HINT", "IPOPT_OPTIONS", "IpoptReference", "TRANSLATORS", "require_casadi"]
+__all__ = [
+    "INSTALL_HINT",
+    "IPOPT_OPTIONS",
+    "IpoptReference",
+    "TRANSLATORS",
+    "bound_rows",
+    "require_casadi",
+    "split_bounds",
+    "squared_objective",
+    "term_rows",
+]
 
 INSTALL_HINT = "pip install 'torchikkt[bench]'"
 
@@ -67,11 +77,14 @@ IPOPT_OPTIONS: dict[str, Any] = {
     "ipopt.linear_solver": "mumps",
     "ipopt.hessian_approximation": "exact",
     "ipopt.max_iter": 3000,
+    "ipopt.bound_relax_factor": 0.0,
     "ipopt.print_level": 0,
     "ipopt.sb": "yes",
     "print_time": False,
 }
-"""IPOPT settings of the reference: exact Hessian, MUMPS, tol 1e-10, quiet."""
+"""IPOPT settings of the reference: exact Hessian, MUMPS, tol 1e-10, quiet, and
+``bound_relax_factor = 0`` (IPOPT's default 1e-8 returns points up to 1e-8 beyond the bounds
+and inequalities, outside the library's violation tolerance)."""
 
 
 def require_casadi():
@@ -342,8 +355,110 @@ def _translator(term: Term) -> Callable[[Any, _Ctx], Any]:
 # ------------------------------------------------------------------------------------------
 
 
+def term_rows(ca, term: Term, horizon: int, state: Callable[[int, int], Any], y) -> dict:
+    """Step ``t`` -> the CasADi rows of ``term`` at ``t``.
+
+    ``state(i, t)`` is the symbol of ``x_i`` as seen from step ``t`` (the window is
+    ``(x_{t-k}, …, x_t)``, clamped at ``x_0`` as in torch).
+    """
+    fn = _translator(term)
+    out = {}
+    for t in resolve_times(term.times, horizon).tolist():
+        idx = [max(t - term.order + j, 0) for j in range(term.order + 1)]
+        out[t] = fn(term, _Ctx(ca, [state(i, t) for i in idx], y, t))
+    return out
+
+
+def bound_rows(term: Term, n: int) -> list[tuple[int, float, float] | None] | None:
+    """Which rows of an inequality term are a bound on one coordinate of ``x_t``.
+
+    ``None`` where the term is no box (its rows stay general inequalities); else one entry
+    per row: ``(coordinate, lower, upper)`` (one of them infinite) or ``None`` for a row
+    that stays an inequality. :class:`~torchikkt.robot.JointLimits` rows are all bounds;
+    a :class:`~torchikkt.problem.Linear` term of order 0 contributes each row with one
+    nonzero entry (``a x_j + c ≤ 0``).
+    """
+    try:
+        fn = _translator(term)
+    except ConfigError:
+        return None
+    if fn is _joint_limits:
+        jl: Any = term
+        upper = [(j, -np.inf, float(u)) for j, u in zip(jl.indices, jl.upper.tolist())]
+        lower = [(j, float(lo), np.inf) for j, lo in zip(jl.indices, jl.lower.tolist())]
+        return [*upper, *lower]
+    if fn is _linear and term.order == 0:
+        lin: Any = term
+        c_mat, c_vec = lin.C.detach().cpu().numpy(), lin.c.detach().cpu().numpy()
+        out: list[tuple[int, float, float] | None] = []
+        for row, c in zip(c_mat, c_vec):
+            nz = np.flatnonzero(row)
+            if nz.size != 1:
+                out.append(None)
+                continue
+            j, a = int(nz[0]), float(row[nz[0]])
+            out.append((j, -np.inf, -c / a) if a > 0 else (j, -c / a, np.inf))
+        return out
+    return None
+
+
+def split_bounds(
+    ca, problem: Problem, rows_of: Callable[[Term], dict]
+) -> tuple[np.ndarray, np.ndarray, dict[int, list]]:
+    """Box rows of the inequalities as bounds on ``x_{1:T}``, the other rows by step.
+
+    Returns:
+        ``lower (T, n)``, ``upper (T, n)`` and step -> list of the remaining inequality
+        rows at that step (CasADi columns, in term order).
+    """
+    horizon, n = problem.horizon, problem.state_dim
+    lower, upper = np.full((horizon, n), -np.inf), np.full((horizon, n), np.inf)
+    kept: dict[int, list] = {t: [] for t in range(1, horizon + 1)}
+    for term in problem.inequalities:
+        boxes = bound_rows(term, n)
+        for t, val in rows_of(term).items():
+            if boxes is None:
+                kept[t].append(val)
+                continue
+            rest = [r for r, box in enumerate(boxes) if box is None]
+            for box in boxes:
+                if box is not None:
+                    j, lo, hi = box
+                    lower[t - 1, j] = max(lower[t - 1, j], lo)
+                    upper[t - 1, j] = min(upper[t - 1, j], hi)
+            if rest:
+                kept[t].append(ca.vertcat(*[val[r] for r in rest]))
+    return lower, upper, kept
+
+
+def squared_objective(ca, cost: SquaredFeatureCost, rows_of: Callable[[Term], dict]) -> Any:
+    """``Σ_i Σ_t w_{i,t} ‖φ_i(x̃_t)‖²`` as CasADi (the cost's current weights)."""
+    if not isinstance(cost, SquaredFeatureCost):
+        raise ConfigError(
+            f"the CasADi references need a SquaredFeatureCost, got {type(cost).__name__}"
+        )
+    with torch.no_grad():
+        weights = [w.detach().cpu().numpy() for w in cost.feature_weights()]
+    f = ca.SX(0.0)
+    for term, w in zip(cost.features, weights):
+        if w.ndim != 1:
+            raise ConfigError(
+                f"{term.name}: the CasADi references need one weight per step, got shape {w.shape}"
+            )
+        for val, wr in zip(rows_of(term).values(), w):
+            f = f + float(wr) * ca.sumsqr(val)
+    return f
+
+
 class IpoptReference:
     """One IPOPT solver for a planning problem, built once, solved per scene.
+
+    The natural formulation of a CasADi user: box rows of the inequalities (every
+    :class:`~torchikkt.robot.JointLimits` row, and each one-entry row of an order-0
+    :class:`~torchikkt.problem.Linear` term, as :func:`~torchikkt.tasks.arm_problem`'s
+    limits) are variable bounds ``lbx``/``ubx`` (IPOPT treats them natively: no slacks, no
+    Jacobian rows); the other rows are ``g(x) ≤ 0``. ``bounds=False`` keeps every row in
+    ``g`` (the older formulation, to compare).
 
     Args:
         cost: a :class:`~torchikkt.costs.SquaredFeatureCost` (its current weights are
@@ -351,11 +466,15 @@ class IpoptReference:
         problem: the problem (horizon, state size, constraints).
         scene_dim: size ``p`` of ``y`` (default ``problem.scene_dim``, else 0).
         options: CasADi ``nlpsol`` options, merged over :data:`IPOPT_OPTIONS`.
+        bounds: box rows as variable bounds (default) or as general inequalities.
 
     Attributes:
         build_seconds: wall time of building the expressions and the solver.
         objective_fn: CasADi function ``(z, p) -> f`` (``p = (x_0, y)``).
-        constraints_fn: CasADi function ``(z, p) -> (h, g)``.
+        constraints_fn: CasADi function ``(z, p) -> (h, g)`` (every row, as ours, whatever
+            ``bounds`` is).
+        lbx, ubx: the variable bounds ``(T n,)`` (infinite where none).
+        n_bounds: the number of finite bounds.
 
     Raises:
         MissingDependencyError: CasADi is not installed.
@@ -370,6 +489,7 @@ class IpoptReference:
         *,
         scene_dim: int | None = None,
         options: Mapping[str, Any] | None = None,
+        bounds: bool = True,
     ) -> None:
         ca = require_casadi()
         if not isinstance(cost, SquaredFeatureCost):
@@ -385,35 +505,30 @@ class IpoptReference:
         x0 = ca.SX.sym("x0", n)
         y = ca.SX.sym("y", p)
         states = [x0] + [z[s * n : (s + 1) * n] for s in range(horizon)]
+        cache: dict[int, dict] = {}
 
-        def rows(term: Term) -> list:
-            fn = _translator(term)
-            out = []
-            for t in resolve_times(term.times, horizon).tolist():
-                # the window (x_{t-k}, …, x_t), clamped at x_0 as in torch
-                idx = [max(t - term.order + j, 0) for j in range(term.order + 1)]
-                ctx = _Ctx(ca, [states[i] for i in idx], y, t)
-                out.append(fn(term, ctx))
-            return out
+        def rows_of(term: Term) -> dict:
+            if id(term) not in cache:
+                cache[id(term)] = term_rows(ca, term, horizon, lambda i, t: states[i], y)
+            return cache[id(term)]
 
-        with torch.no_grad():
-            weights = [w.detach().cpu().numpy() for w in cost.feature_weights()]
-        f = ca.SX(0.0)
-        for term, w in zip(cost.features, weights):
-            if w.ndim != 1:
-                raise ConfigError(
-                    f"{term.name}: the IPOPT reference needs one weight per step, got shape "
-                    f"{w.shape}"
-                )
-            for val, wr in zip(rows(term), w):
-                f = f + float(wr) * ca.sumsqr(val)
-        eqs = [v for term in problem.equalities for v in rows(term)]
-        ineqs = [v for term in problem.inequalities for v in rows(term)]
+        f = squared_objective(ca, cost, rows_of)
+        eqs = [v for term in problem.equalities for v in rows_of(term).values()]
+        ineqs = [v for term in problem.inequalities for v in rows_of(term).values()]
         h = ca.vertcat(*eqs) if eqs else ca.SX(0, 1)
         g = ca.vertcat(*ineqs) if ineqs else ca.SX(0, 1)
         par = ca.vertcat(x0, y)
         self.objective_fn = ca.Function("objective", [z, par], [f])
         self.constraints_fn = ca.Function("constraints", [z, par], [h, g])
+        if bounds:
+            lower, upper, kept = split_bounds(ca, problem, rows_of)
+            # the remaining rows in term order, as ours
+            g_rows = [v for t in sorted(kept) for v in kept[t]]
+            g = ca.vertcat(*g_rows) if g_rows else ca.SX(0, 1)
+            self.lbx, self.ubx = lower.reshape(-1), upper.reshape(-1)
+        else:
+            self.lbx, self.ubx = np.full(horizon * n, -np.inf), np.full(horizon * n, np.inf)
+        self.n_bounds = int(np.isfinite(self.lbx).sum() + np.isfinite(self.ubx).sum())
         opts = dict(IPOPT_OPTIONS)
         opts.update(options or {})
         self.solver = ca.nlpsol(
@@ -471,7 +586,7 @@ class IpoptReference:
         else:
             z0 = torch.as_tensor(init, dtype=torch.float64)[1:].reshape(-1).cpu().numpy()
         start = time.perf_counter()
-        sol = self.solver(x0=z0, p=par, lbg=self.lbg, ubg=self.ubg)
+        sol = self.solver(x0=z0, p=par, lbg=self.lbg, ubg=self.ubg, lbx=self.lbx, ubx=self.ubx)
         seconds = time.perf_counter() - start
         stats = self.solver.stats()
         z = np.asarray(sol["x"]).reshape(self.horizon, self.n)
