@@ -110,7 +110,7 @@ def cmd_plan(args) -> None:
 def _options(args, registry: dict, what: str, name: str) -> dict:
     """The registered entry's command-line options that were given (others are refused)."""
     options = {}
-    for key in ("shapes", "seeds", "tasks", "compile"):
+    for key in ("shapes", "seeds", "tasks", "compile", "suite", "device", "batch"):
         value = getattr(args, key, None)
         if value is None or value is False:
             continue
@@ -260,6 +260,22 @@ def build_parser() -> argparse.ArgumentParser:
         help="plan: instead of the timing table, compare the local minima of ours and IPOPT "
         "on the FK task (T = 30 and 50, this many seeds x 8 scenes) and count the scenes "
         "where ours is worse",
+    )
+    p.add_argument(
+        "--suite",
+        default=None,
+        help="plan: default (the IPOPT table), fk (drawn FK scenes on iiwa7/Panda/UR5e vs "
+        "IPOPT and FATROP), convex (the arm QP vs PIQP, OSQP, ProxSuite, Clarabel, HPIPM) "
+        "or all",
+    )
+    p.add_argument(
+        "--device",
+        default=None,
+        help="plan: one row of --batch drawn FK scenes planned in one call on this torch "
+        "device (cuda, cpu), checked against IPOPT",
+    )
+    p.add_argument(
+        "--batch", type=int, default=None, help="plan --device: the number of scenes (1024)"
     )
     p.set_defaults(func=cmd_bench)
     p = sub.add_parser("reproduce", help="reproduce an experiment of the paper (or LASA)")

@@ -144,7 +144,10 @@ def export_qp(
         for m in mats[1:]:
             if (m - mats[0]).count_nonzero() and abs(m - mats[0]).max() > 1e-14:
                 raise ConfigError(f"export_qp: {name} changes with the scene")
+    for m in (hs[0], As[0], Cs[0]):
+        m.eliminate_zeros()  # the window Jacobians store their zero entries
     C = Cs[0].tocsr()
+    C.eliminate_zeros()
     lb, ub = np.full((nb, big_n), -np.inf), np.full((nb, big_n), np.inf)
     one = np.diff(C.indptr) == 1
     rest = np.flatnonzero(~one)
@@ -188,7 +191,10 @@ def check_export(
 
     Objective, ``A z - b`` against the equality values and ``C z - d`` against the
     inequality values, each relative to ``max(1, |ours|)``, at ``points`` random
-    trajectories per scene (the bounds are checked to reproduce the one-entry rows).
+    trajectories per scene. The bounds are checked against our inequalities directly:
+    a point strictly inside them (and feasible for ``C_rest``) must satisfy ours, and
+    moving one bounded coordinate 1e-3 beyond its bound must violate ours (``inf`` where
+    either fails).
     """
     gen = torch.Generator().manual_seed(seed)
     worst = 0.0
@@ -209,12 +215,37 @@ def check_export(
                 if ours.size:
                     diff = np.abs(mat @ zn - vec - ours).max()
                     worst = max(worst, float(diff / max(1.0, np.abs(ours).max())))
-            inside = (zn >= qp.lb[b]) & (zn <= qp.ub[b])
-            box_ok = np.all(qp.C_rest @ zn <= qp.d_rest[b] + 1e-12) if qp.d_rest.size else True
-            rows_ok = np.all(qp.C @ zn <= qp.d[b] + 1e-12)
-            if bool(inside.all() and box_ok) != bool(rows_ok):
-                worst = math.inf
+        worst = max(worst, _check_bounds(qp, problem, x0, y, b, gen))
     return worst
+
+
+def _check_bounds(qp: ExportedQP, problem: Problem, x0, y, b: int, gen) -> float:
+    """``inf`` where the bounds are not our inequalities at (up to 64 per side) bounded
+    coordinates: moved to 1e-3 inside its bound (the rest strictly inside) a point must
+    satisfy ours, moved 1e-3 beyond it must violate ours."""
+    lb, ub = qp.lb[b], qp.ub[b]
+    both = np.isfinite(lb) & np.isfinite(ub)
+    u = torch.rand(lb.size, generator=gen, dtype=torch.float64).numpy()
+    z = np.where(both, lb + (ub - lb) * (0.1 + 0.8 * u), 0.0)
+    z = np.where(np.isfinite(lb) & ~both, lb + u, z)
+    z = np.where(np.isfinite(ub) & ~both, ub - u, z)
+    if qp.d_rest.size and np.any(qp.C_rest @ z > qp.d_rest[b]):
+        return 0.0  # this point is no test of the bounds
+    points, want = [z], [False]
+    for bound, sign in ((ub, 1.0), (lb, -1.0)):
+        idx = np.flatnonzero(np.isfinite(bound))
+        for j in idx[:: max(1, idx.size // 64)]:
+            for step, violated in ((-1e-3, False), (1e-3, True)):
+                zz = z.copy()
+                zz[j] = bound[j] + sign * step
+                points.append(zz)
+                want.append(violated)
+    x = torch.stack([qp.trajectory(p, x0[b]) for p in points])
+    with torch.no_grad():
+        cons = problem.evaluate_constraints(x, y[b : b + 1].expand(len(points), -1), jacobian=False)
+    vals = [v.values.flatten(1) for v in cons.inequalities]
+    got = (torch.cat(vals, dim=1).amax(dim=1) > 0).tolist() if vals else [False] * len(points)
+    return 0.0 if got == want else math.inf
 
 
 # ------------------------------------------------------------------------------------------
@@ -282,7 +313,7 @@ class _Osqp(_Peer):
             sp.triu(qp.H, format="csc"), qp.g[scene], mat, lo, hi,
             eps_abs=1e-8, eps_rel=1e-8, polish=True, verbose=False,
         )  # fmt: skip
-        res = s.solve()
+        res = s.solve(raise_error=False)
         s._me = me  # type: ignore[attr-defined]
         return s, np.array(res.x), self._info(res)
 
@@ -290,7 +321,7 @@ class _Osqp(_Peer):
         lo = np.concatenate([qp.b[scene], np.full(qp.C.shape[0], -np.inf)])
         hi = np.concatenate([qp.b[scene], qp.d[scene]])
         s.update(q=qp.g[scene], l=lo, u=hi)
-        res = s.solve()
+        res = s.solve(raise_error=False)
         return np.array(res.x), self._info(res)
 
     @staticmethod

@@ -33,6 +33,7 @@ from ..tables import print_header, print_row
 from ..tasks.arm import arm_problem
 from ..tasks.iiwa import iiwa_task
 from .ipopt import IpoptReference, require_casadi
+from .ocp import FatropReference
 from .registry import register_benchmark
 from .scipy_reference import scipy_plan
 
@@ -40,6 +41,7 @@ __all__ = [
     "BENCH_KEYS",
     "MINIMA_KEYS",
     "PROBLEMS",
+    "SUITES",
     "bench_plan_ipopt",
     "compare_minima",
 ]
@@ -131,6 +133,24 @@ def _row(name, horizon, batch, repeats, options, slsqp_max_vars) -> dict[str, An
     }
     if batch == 1 and horizon * n <= slsqp_max_vars:
         row["slsqp_s"] = scipy_plan(cost, problem, x0[0], y[0], method="SLSQP")["seconds"]
+    if name != "arm7":  # the FK rows: FATROP too (its stage-wise layout, bench/ocp.py)
+        fat = FatropReference(cost, problem, scene_dim=y.shape[1])
+        fat.solve(x0[0], y[0])  # warm-up
+        fatrop_s, fsols = _best(lambda: [fat.solve(x0[b], y[b]) for b in range(batch)], repeats)
+        with torch.no_grad():
+            x_f = torch.stack([s["x"] for s in fsols])
+            f_f = cost(x_f, y).detach()
+            viol_f = problem.evaluate_constraints(x_f, y, jacobian=False).max_violation()
+        row.update(
+            fatrop_s=fatrop_s / batch,
+            fatrop_total_s=fatrop_s,
+            fatrop_build_s=fat.build_seconds,
+            fatrop_iterations=sum(s["iterations"] for s in fsols),
+            fatrop_succeeded=sum(int(s["success"]) for s in fsols),
+            fatrop_violation=float(viol_f.max()),
+            fatrop_objective=float(f_f.sum()),
+            fatrop_rel_diff=float(((f_ours - f_f) / f_f.abs().clamp(min=1e-12)).max()),
+        )
     return row
 
 
@@ -167,8 +187,12 @@ def bench_plan_ipopt(
         ``ours_total_s``, ``ipopt_total_s``, ``ipopt_build_s`` (building the CasADi
         expressions and the solver, once per row, not in ``ipopt_s``), ``ours_converged``,
         ``ipopt_succeeded`` (scene counts), ``ours_violation``, ``ipopt_violation`` (worst
-        scene; IPOPT relaxes bounds by 1e-8 by default), ``ours_objective``,
-        ``ipopt_objective`` (sums over scenes), ``slsqp_s``, ``n``.
+        scene), ``ours_objective``,
+        ``ipopt_objective`` (sums over scenes), ``slsqp_s``, ``n``; the FK rows also time
+        FATROP (:class:`~torchikkt.bench.ocp.FatropReference`, one solver built once):
+        ``fatrop_s``, ``fatrop_total_s``, ``fatrop_build_s``, ``fatrop_iterations``,
+        ``fatrop_succeeded``, ``fatrop_violation``, ``fatrop_objective`` and
+        ``fatrop_rel_diff`` (the worst scene's ``(f_ours - f_fatrop) / |f_fatrop|``).
 
     Raises:
         MissingDependencyError: CasADi is not installed (``pip install 'torchikkt[bench]'``).
@@ -284,37 +308,105 @@ def compare_minima(
     return rows
 
 
+SUITES = ("default", "fk", "convex", "all")
+"""``bench plan --suite``: ``default`` (:data:`PROBLEMS`, FATROP on its FK rows), ``fk``
+(:func:`~torchikkt.bench.fk_peers.bench_fk`: drawn scenes on three arms against IPOPT and
+FATROP), ``convex`` (:func:`~torchikkt.bench.convex.bench_convex`: the arm QP against the QP
+solvers) or ``all`` (the three in that order)."""
+
+
+def _print_rows(title: str, keys: list[str], run: Callable[..., list], **kw) -> list:
+    print(title)
+    print_header(keys)
+    return run(progress=lambda r: print_row(r, keys), **kw)
+
+
 @register_benchmark(
     "plan",
-    "planner vs CasADi + IPOPT; --seeds N: the local minima each ends in on the FK task",
-    options=("seeds",),
+    "planner vs CasADi + IPOPT and FATROP, --suite fk|convex|all (drawn FK scenes on three "
+    "arms; the arm QP vs PIQP/OSQP/ProxSuite/Clarabel/HPIPM), --device D [--batch B]; --seeds "
+    "N: the local minima each ends in on the FK task",
+    options=("seeds", "suite", "device", "batch"),
 )
-def run_cli(seeds: int | None = None) -> list[dict[str, Any]]:
-    """``torchikkt bench plan [--seeds N]``: :func:`bench_plan_ipopt` or :func:`compare_minima`.
+def run_cli(
+    seeds: int | None = None,
+    suite: str | None = None,
+    device: str | None = None,
+    batch: int | None = None,
+) -> list[dict[str, Any]]:
+    """``torchikkt bench plan [--seeds N | --suite S | --device D [--batch B]]``.
+
+    The default suite is :func:`bench_plan_ipopt` (rows of :data:`BENCH_KEYS`); ``--seeds``
+    runs :func:`compare_minima`; ``--suite`` picks :data:`SUITES`; ``--device`` runs the
+    one batched row of :func:`~torchikkt.bench.fk_peers.bench_device` (``B`` = ``--batch``,
+    default 1024) instead.
 
     Raises:
-        ConfigError: ``seeds`` below 1.
-        MissingDependencyError: CasADi is not installed (before any work).
+        ConfigError: ``seeds`` below 1, an unknown suite, ``--batch`` without ``--device``
+            or options that exclude each other.
+        MissingDependencyError: CasADi (or a QP peer) is not installed (before any work).
     """
     if seeds is not None and seeds < 1:
         raise ConfigError(f"--seeds must be at least 1, got {seeds}")
+    if suite is not None and suite not in SUITES:
+        raise ConfigError(f"unknown --suite {suite!r}; known: {', '.join(SUITES)}")
+    given = [k for k, v in (("--seeds", seeds), ("--suite", suite), ("--device", device)) if v]
+    if len(given) > 1:
+        raise ConfigError(f"give one of --seeds, --suite and --device, got {' and '.join(given)}")
+    if batch is not None and device is None:
+        raise ConfigError("--batch applies to the --device row: add --device cuda (or cpu)")
     require_casadi()  # fail before printing a header
-    if seeds is None:
-        keys = [*BENCH_KEYS, "ipopt_build_s"]
-        print("planner vs CasADi + IPOPT (seconds per scene; ratio = IPOPT / ours)")
+    if device is not None:
+        from .fk_peers import DEVICE_KEYS, bench_device
+
+        row = bench_device(device, batch=1024 if batch is None else batch)
+        print_header(list(DEVICE_KEYS))
+        print_row(row, list(DEVICE_KEYS))
+        return [row]
+    if seeds is not None:
+        keys = list(MINIMA_KEYS)
+        print(
+            "local minima of the FK task, ours vs CasADi + IPOPT from the same start "
+            f"({seeds} seeds x 8 scenes per T; worse: ours higher by > 1e-6 relative)"
+        )
         print_header(keys)
-        return bench_plan_ipopt(progress=lambda r: print_row(r, keys))
-    keys = list(MINIMA_KEYS)
-    print(
-        "local minima of the FK task, ours vs CasADi + IPOPT from the same start "
-        f"({seeds} seeds x 8 scenes per T; worse: ours higher by > 1e-6 relative)"
-    )
-    print_header(keys)
-    rows = compare_minima(seeds=range(seeds), progress=lambda r: print_row(r, keys))
-    total = {k: sum(r[k] for r in rows) for k in ("worse", "better", "same")}
-    compared = sum(total.values())
-    print(
-        f"scenes where ours is worse: {total['worse']} of {compared} compared "
-        f"(better: {total['better']}, same: {total['same']})"
-    )
+        rows = compare_minima(seeds=range(seeds), progress=lambda r: print_row(r, keys))
+        total = {k: sum(r[k] for r in rows) for k in ("worse", "better", "same")}
+        compared = sum(total.values())
+        print(
+            f"scenes where ours is worse: {total['worse']} of {compared} compared "
+            f"(better: {total['better']}, same: {total['same']})"
+        )
+        return rows
+    suite = suite or "default"
+    rows: list[dict[str, Any]] = []
+    if suite in ("default", "all"):
+        rows += _print_rows(
+            "planner vs CasADi + IPOPT (seconds per scene; ratio = IPOPT / ours)",
+            [*BENCH_KEYS, "ipopt_build_s", "fatrop_s"],
+            bench_plan_ipopt,
+        )
+    if suite in ("fk", "all"):
+        from .fk_peers import FK_KEYS, bench_fk
+
+        rows += _print_rows(
+            "drawn FK scenes, ours vs IPOPT and FATROP (seconds per scene; ratio = peer / "
+            "ours; rel: (f_ours - f_best_peer) / |f_best_peer|; worse: > 1e-6)",
+            list(FK_KEYS),
+            bench_fk,
+        )
+        worse = [(r["problem"], r["T"], r["B"], w) for r in rows if "worse_scenes" in r
+                 for w in r["worse_scenes"]]  # fmt: skip
+        print(f"scenes where ours is worse by > 1e-6: {len(worse)}")
+        for problem, t, b, w in worse:
+            print(f"  {problem} T={t} B={b} scene {w['scene']}: {w['rel_diff']:.3e}")
+    if suite in ("convex", "all"):
+        from .convex import CONVEX_KEYS, bench_convex
+
+        rows += _print_rows(
+            "the arm QP, ours vs QP solvers (fresh: setup + solve / plan(); reuse: setup "
+            "reused on a new scene / a prepared Planner; seconds)",
+            [k for k in CONVEX_KEYS if k != "settings"],
+            bench_convex,
+        )
     return rows
