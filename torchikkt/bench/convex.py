@@ -27,6 +27,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -490,7 +491,7 @@ def _convex_rows(
         if name == "hpipm":
             peer = _Hpipm(cost, problem, y.shape[1])
             peer.solve(x0[0], y[0])
-            fresh_s, sol = _best(lambda p=peer: p.solve(x0[1], y[1]), repeats)
+            fresh_s, sol = _best(partial(peer.solve, x0[1], y[1]), repeats)
             rel, viol = measure(sol["x"])
             row.update(
                 settings=peer.settings,
@@ -502,8 +503,8 @@ def _convex_rows(
             )
         else:
             solver = _SOLVERS[name]()
-            fresh_s, (handle, _, _) = _best(lambda s=solver: s.setup_solve(qp, 0), repeats)
-            reuse_s, (z, info) = _best(lambda s=solver, h=handle: s.resolve(h, qp, 1), repeats)
+            fresh_s, (handle, _, _) = _best(partial(solver.setup_solve, qp, 0), repeats)
+            reuse_s, (z, info) = _best(partial(solver.resolve, handle, qp, 1), repeats)
             rel, viol = measure(qp.trajectory(z, x0[1]))
             row.update(settings=solver.settings, fresh_s=fresh_s, reuse_s=reuse_s, **info)
         row.update(objective_rel_diff=rel, violation=viol)

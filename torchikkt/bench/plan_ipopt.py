@@ -370,14 +370,14 @@ def run_cli(
             f"({seeds} seeds x 8 scenes per T; worse: ours higher by > 1e-6 relative)"
         )
         print_header(keys)
-        rows = compare_minima(seeds=range(seeds), progress=lambda r: print_row(r, keys))
-        total = {k: sum(r[k] for r in rows) for k in ("worse", "better", "same")}
+        minima = compare_minima(seeds=range(seeds), progress=lambda r: print_row(r, keys))
+        total = {k: sum(r[k] for r in minima) for k in ("worse", "better", "same")}
         compared = sum(total.values())
         print(
             f"scenes where ours is worse: {total['worse']} of {compared} compared "
             f"(better: {total['better']}, same: {total['same']})"
         )
-        return rows
+        return minima
     suite = suite or "default"
     rows: list[dict[str, Any]] = []
     if suite in ("default", "all"):

@@ -6,6 +6,8 @@ Each builder returns what :func:`torchikkt.plan.plan` and the fits take:
   rest, joint limits partly active), convex, so the planner's convex-QP path solves it.
 * :func:`iiwa_task`: the shipped iiwa7 reaching a task-space target with a plane contact
   on middle steps and the URDF joint limits (forward kinematics, nonlinear).
+* :func:`reach_touch_task`: a reach with a plane contact on the iiwa7, Panda or UR5e, the
+  scenes drawn from wide or narrow seeded distributions (:mod:`torchikkt.tasks.scenes`).
 * :mod:`torchikkt.tasks.robot`: the paper's robot skills as :class:`RobotTask` (box slide,
   door, drawer), with hidden weights to plan demos with and the learned cost's weight maps.
 
@@ -25,6 +27,7 @@ from .robot import (
     drawer_scenes,
     drawer_task,
 )
+from .scenes import reach_touch_task
 
 __all__ = [
     "PLAN_OPTIONS",
@@ -37,4 +40,5 @@ __all__ = [
     "drawer_scenes",
     "drawer_task",
     "iiwa_task",
+    "reach_touch_task",
 ]
