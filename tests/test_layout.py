@@ -263,3 +263,26 @@ def test_the_old_import_paths_of_the_warnings_are_the_same_class(old, name):
     with warnings.catch_warnings():
         warnings.simplefilter("error", DeprecationWarning)  # the same object: no alias
         assert getattr(importlib.import_module(old), name) is getattr(errors, name)
+
+
+def test_no_library_code_silences_warnings_or_calls_private_torch():
+    """Outside plan/ (its engineer's) and the measurement packages, a caller that does not
+    want a warning passes a flag down (``warn=False``); no ``torch._C``."""
+    measured = tuple(m.replace(".", "/") for m in MEASURED)
+    silencing, private_torch = [], []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = path.relative_to(PACKAGE.parent).as_posix()
+        text = path.read_text()
+        if "torch._C" in text:
+            private_torch.append(rel)
+        if rel.startswith(("torchikkt/plan/", *measured)):
+            continue
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, ast.Attribute) and node.attr in (
+                "simplefilter",
+                "filterwarnings",
+                "catch_warnings",
+            ):
+                silencing.append(f"{rel}:{node.lineno}")
+    assert silencing == []
+    assert private_torch == []

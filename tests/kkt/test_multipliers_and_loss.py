@@ -8,6 +8,8 @@ residual ``‖∇f + J̃cᵀλ‖²``.
 
 from __future__ import annotations
 
+import warnings
+
 import pytest
 import torch
 from helpers import (
@@ -229,6 +231,19 @@ def test_user_cost_optimal_demos_have_zero_loss():
 # --------------------------------------------------------------------------------------------
 # rank-deficient active sets
 # --------------------------------------------------------------------------------------------
+
+
+def test_projector_warn_false_is_quiet_and_gives_the_same_basis():
+    from torchikkt.kkt.multipliers import Projector
+
+    jac = torch.tensor([[1.0, 0.0, 0.0], [2.0, 0.0, 0.0]], dtype=torch.float64)
+    with pytest.warns(RankDeficientWarning):
+        loud = Projector(jac)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        quiet = Projector(jac, warn=False)
+    assert quiet.rank == loud.rank == 1
+    assert_close(quiet.basis, loud.basis)
 
 
 def test_rank_deficient_active_set_warns_and_keeps_the_residual():

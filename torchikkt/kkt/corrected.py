@@ -39,7 +39,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import time
-import warnings
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -50,12 +49,10 @@ import torch
 from ..costs.curvature import DemoDerivatives
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError, FitError, ShapeError
-from ..plan import PlanNotConvergedWarning, PlanOptions, PlanResult, plan
+from ..plan import PlanOptions, PlanResult, plan
 from ..problem.problem import Problem
-from .exact import PoorFitWarning
 from .gls import ConstraintCurvature, fit_gls, nonneg_lsq
-from .minima import FlatCostWarning
-from .multipliers import RankDeficientWarning, active_sets
+from .multipliers import active_sets
 
 __all__ = ["CorrectedFit", "fit_corrected", "plan_sensitivity"]
 
@@ -91,9 +88,6 @@ class CorrectedFit:
 
 
 # Warnings about a starting candidate's own fit, not about the result fit_corrected returns.
-_CANDIDATE_WARNINGS = (FlatCostWarning, RankDeficientWarning, PoorFitWarning)
-
-
 def _misfit(xs: torch.Tensor, x: torch.Tensor) -> float:
     val = float((xs[:, 1:] - x[:, 1:]).pow(2).sum())
     return val if math.isfinite(val) else math.inf
@@ -282,29 +276,31 @@ def fit_corrected(
 
     def solve(rho: np.ndarray, init: torch.Tensor, lam=None):
         cost.set_parameter_vector(torch.as_tensor(rho))
-        with warnings.catch_warnings():  # a candidate that fails to plan scores inf
-            warnings.simplefilter("ignore", PlanNotConvergedWarning)
-            res = plan(cost, problem, init, y, opts, multipliers=lam)
+        # a candidate that fails to plan scores inf (opts.warn is False: no warning)
+        res = plan(cost, problem, init, y, opts, multipliers=lam)
         return res, (_misfit(res.x, x) if res.all_converged else math.inf)
 
     candidates: dict[str, np.ndarray] = {}
     for name in starts:
         if name == "gls":
-            with warnings.catch_warnings():  # about a starting candidate, not the result
-                for kind in _CANDIDATE_WARNINGS:
-                    warnings.simplefilter("ignore", kind)
-                fit_gls(cost, problem, x, y, active_tol=active_tol)
+            # a starting candidate: its warnings would not be about the result
+            fit_gls(cost, problem, x, y, active_tol=active_tol, warn=False)
             candidates[name] = normalized(cost.parameter_vector().numpy())
         elif name == "ikkt":
             from .exact import fit_linear
 
-            with warnings.catch_warnings():  # about a starting candidate, not the result
-                for kind in _CANDIDATE_WARNINGS:
-                    warnings.simplefilter("ignore", kind)
-                # the demos are noisy here by design: no feasibility check
-                fit_linear(
-                    cost, problem, x, y, tol=active_tol, check_minima=False, check_feasibility=False
-                )
+            # a starting candidate (no warnings); the demos are noisy here by design: no
+            # feasibility check
+            fit_linear(
+                cost,
+                problem,
+                x,
+                y,
+                tol=active_tol,
+                check_minima=False,
+                check_feasibility=False,
+                warn=False,
+            )
             candidates[name] = normalized(cost.parameter_vector().numpy())
         else:
             candidates[name] = normalized(np.ones(A_np.shape[1]))

@@ -8,7 +8,6 @@ parametrization, dropping the weights the demos cannot inform; :func:`slot_weigh
 from __future__ import annotations
 
 import time
-import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -17,7 +16,7 @@ import torch
 from ..costs import LinearMap, SquaredFeatureCost
 from ..problem import Problem, Term
 from ..robot.design import design_table
-from .multipliers import Projector, RankDeficientWarning, active_sets
+from .multipliers import Projector, active_sets
 
 DT = torch.float64
 
@@ -106,9 +105,7 @@ def design_cost(
     for g, active in zip(columns, sets):
         dense = torch.as_tensor(g.toarray())
         jac = active.jacobian[~active.inequality]
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", RankDeficientWarning)
-            basis = Projector(jac).basis.to(dense)
+        basis = Projector(jac, warn=False).basis.to(dense)  # dependent rows are expected here
         rest = dense - basis @ (basis.T @ dense)
         norm = dense.norm(dim=0)
         inert &= rest.norm(dim=0) <= 1e-8 * norm.clamp(min=1e-300)

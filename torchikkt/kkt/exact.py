@@ -57,6 +57,7 @@ def fit_linear(
     check_minima: bool = True,
     check_feasibility: bool = True,
     feasibility_tol: float = 1e-6,
+    warn: bool = True,
 ) -> FitResult:
     """Fit the linear weight maps of ``cost`` to demos exactly (the cost is updated in place).
 
@@ -82,6 +83,11 @@ def fit_linear(
             ``feasibility_tol`` (a KKT fit of infeasible demos is meaningless); False is the
             explicit opt-out, e.g. for noisy demos fitted on purpose.
         feasibility_tol: largest accepted ``|h|`` and ``max(g, 0)`` on the demos.
+        warn: issue the fit's warnings (:class:`~torchikkt.errors.RankDeficientWarning`,
+            :class:`~torchikkt.errors.PoorFitWarning`,
+            :class:`~torchikkt.errors.FlatCostWarning`); False for a fit whose result is
+            only a starting point (:func:`~torchikkt.kkt.fit_gls`,
+            :func:`~torchikkt.kkt.fit_corrected`).
 
     Returns:
         :class:`FitResult`.
@@ -128,7 +134,7 @@ def fit_linear(
             dense_m = m.toarray()
             s = sets[d]
             if s is not None and sizes[d]:
-                b = Projector(s.jacobian, context=f"demo {d}: ").basis.numpy()
+                b = Projector(s.jacobian, context=f"demo {d}: ", warn=warn).basis.numpy()
                 dense_m = dense_m - b @ (b.T @ dense_m)
             blocks.append(sp.csc_matrix(dense_m))
         n_var = q_count
@@ -246,14 +252,15 @@ def fit_linear(
         r = grad + s.jacobian.T @ lam
         residuals.append(r.pow(2).sum())
         lams.append(lam)
-    _warn_if_poor(gs, w, residuals)
+    if warn:
+        _warn_if_poor(gs, w, residuals)
     curvature: list[float] = []
     if check_minima:
         sizes_e = [j.index.shape[0] for j in jacobians]
         w_t = torch.as_tensor(np.asarray(w, dtype=float))
         hessians = gauss_newton_hessians(jacobians, list(torch.split(w_t, sizes_e)))
         cons = [s.jacobian.numpy() if s is not None and s.size else None for s in sets]
-        curvature = check_isolated_minima(hessians, cons)
+        curvature = check_isolated_minima(hessians, cons, warn=warn)
     return fit_result(
         cost,
         problem,

@@ -359,6 +359,7 @@ def fit_gls(
     hessian: str = "exact",
     tol: float = 1e-10,
     active_tol: float = 1e-6,
+    warn: bool = True,
 ) -> GLSResult:
     """Inverse KKT with the KKT residual measured as a Newton step (feasible GLS); in place.
 
@@ -386,6 +387,8 @@ def fit_gls(
         tol: stop when no parameter moves by more than ``tol`` times the largest one.
         active_tol: activity tolerance of inequalities (for noisy demos a few times the
             noise's effect on ``g``; equalities are always active).
+        warn: let the inner exact fit (the first start) issue its warnings (False where
+            the result is only a starting point, as in :func:`~torchikkt.kkt.fit_corrected`).
 
     Returns:
         :class:`GLSResult`.
@@ -427,7 +430,16 @@ def fit_gls(
         return rho, value(rho), done
 
     # noisy demos are the input: no feasibility check
-    fit_linear(cost, problem, x, y, tol=active_tol, check_minima=False, check_feasibility=False)
+    fit_linear(
+        cost,
+        problem,
+        x,
+        y,
+        tol=active_tol,
+        check_minima=False,
+        check_feasibility=False,
+        warn=warn,
+    )
     ikkt = np.maximum(cost.parameter_vector().numpy(), 0.0)
     # the inverse KKT fit itself is the fallback when both fixed points are degenerate
     rho_k = ikkt / max(float((A_np @ ikkt).sum()), 1e-300)

@@ -95,9 +95,13 @@ class Projector:
         jacobian: ``(C, T n)`` active constraint Jacobian.
         rtol: singular values below ``rtol * s_max`` count as zero.
         context: text for the rank warning (which demo).
+        warn: issue :class:`~torchikkt.errors.RankDeficientWarning` for a rank-deficient
+            active set (False where the caller expects dependent rows, e.g. feature design).
     """
 
-    def __init__(self, jacobian: torch.Tensor, rtol: float = 1e-10, context: str = "") -> None:
+    def __init__(
+        self, jacobian: torch.Tensor, rtol: float = 1e-10, context: str = "", *, warn: bool = True
+    ) -> None:
         self.size = jacobian.shape[0]
         if self.size == 0:
             self.basis = jacobian.new_zeros(jacobian.shape[1], 0)
@@ -106,7 +110,7 @@ class Projector:
         # Jcᵀ = V S Uᵀ  (V: Tn×C, U: C×C)
         v, s, uh = torch.linalg.svd(jacobian.T, full_matrices=False)
         rank = int((s > rtol * s.max()).sum()) if s.numel() else 0
-        if rank < self.size:
+        if warn and rank < self.size:
             warnings.warn(
                 f"{context}active constraints are rank-deficient ({rank} of {self.size} "
                 f"independent); their multipliers are the minimum-norm least-squares solution",

@@ -7,15 +7,24 @@ it for equal inputs, but only inside an :func:`evaluation_scope` and for inputs 
 results outside autograd (no tensor that requires grad): the scope promises that nothing
 the term reads besides its inputs (a robot's or an object's geometry) changes while it
 is open. Each scope opened anew starts empty.
+
+It also holds the package's module-level caches of constant tensors (gather indices, the
+kinematic plans of robot links): each is a :class:`BoundedCache` (least recently used,
+at most ``maxsize`` entries) or a :class:`PerObjectCache` (one bounded cache per live
+object, dropped with it), and :func:`clear_caches` empties them all (e.g. to free memory
+on a device, or after changing a robot's geometry in place).
 """
 
 from __future__ import annotations
 
 import itertools
-from collections.abc import Iterator
-from contextlib import AbstractContextManager, contextmanager, nullcontext
+import weakref
+from collections import OrderedDict
+from collections.abc import Hashable, Iterator
+from contextlib import contextmanager
 
 import torch
+from torch.func import debug_unwrap
 
 _tokens = itertools.count(1)
 _current: list[int] = []
@@ -31,13 +40,19 @@ def evaluation_scope() -> Iterator[int]:
         _current.pop()
 
 
-def plain_tensors() -> AbstractContextManager:
-    """A context in which new tensors are plain, not wrapped by an enclosing ``torch.func``
-    transform: for constants that are cached and used again outside of it (a tensor created
-    inside ``vmap`` / ``jacfwd`` belongs to that transform's level, and using it after the
-    transform ended fails with a functorch internal assert)."""
-    disable = getattr(torch._C, "_DisableFuncTorch", None)
-    return nullcontext() if disable is None else disable()
+def made_in_transform(*tensors: torch.Tensor | None) -> bool:
+    """Whether any of ``tensors`` was made inside a ``torch.func`` transform.
+
+    A tensor created inside ``vmap`` / ``jacfwd`` / ``hessian`` (even a constant such as
+    ``torch.arange``) belongs to that transform's level; kept in a cache and used again
+    after the transform ended, it fails with a functorch internal assert. So every cache of
+    tensors in torchikkt stores only what this says was made outside any transform; inside
+    one the constants are made anew per call (and cached by the next call outside).
+
+    Uses the public :func:`torch.func.debug_unwrap` only to ask (it returns a plain tensor
+    itself); the unwrapped tensor is never used.
+    """
+    return any(t is not None and debug_unwrap(t, recurse=False) is not t for t in tensors)
 
 
 def scope_token() -> int | None:
@@ -137,3 +152,84 @@ class LastInputMemo:
         self._keys = keys
         self._versions = versions
         self._value = value
+
+
+class BoundedCache:
+    """A least-recently-used map with at most ``maxsize`` entries.
+
+    Args:
+        maxsize: the most entries kept; adding one more drops the least recently used.
+    """
+
+    def __init__(self, maxsize: int) -> None:
+        if maxsize < 1:
+            raise ValueError(f"maxsize must be at least 1, got {maxsize}")
+        self.maxsize = maxsize
+        self._data: OrderedDict[Hashable, object] = OrderedDict()
+
+    def get(self, key: Hashable) -> object | None:
+        """The value stored under ``key`` (now the most recently used), or None."""
+        got = self._data.get(key)
+        if got is not None:
+            self._data.move_to_end(key)
+        return got
+
+    def put(self, key: Hashable, value: object) -> None:
+        """Store ``value`` under ``key``, dropping the least recently used beyond ``maxsize``."""
+        self._data[key] = value
+        self._data.move_to_end(key)
+        while len(self._data) > self.maxsize:
+            self._data.popitem(last=False)
+
+    def clear(self) -> None:
+        """Drop every entry."""
+        self._data.clear()
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+
+class PerObjectCache:
+    """One :class:`BoundedCache` per live object (weakly keyed: an object's entries go
+    with it), e.g. per :class:`~torchikkt.robot.Robot`.
+
+    Args:
+        maxsize: the most entries kept per object.
+    """
+
+    def __init__(self, maxsize: int) -> None:
+        self.maxsize = maxsize
+        self._per: weakref.WeakKeyDictionary[object, BoundedCache] = weakref.WeakKeyDictionary()
+
+    def of(self, owner: object) -> BoundedCache:
+        """The cache of ``owner`` (made empty on first use)."""
+        got = self._per.get(owner)
+        if got is None:
+            got = self._per[owner] = BoundedCache(self.maxsize)
+        return got
+
+    def clear(self) -> None:
+        """Drop the entries of every object."""
+        self._per.clear()
+
+    def __len__(self) -> int:
+        return sum(len(c) for c in self._per.values())
+
+
+_CACHES: list[BoundedCache | PerObjectCache] = []
+
+
+def module_cache(cache: BoundedCache | PerObjectCache) -> BoundedCache | PerObjectCache:
+    """Register ``cache`` as a module-level cache (so :func:`clear_caches` empties it)."""
+    _CACHES.append(cache)
+    return cache
+
+
+def clear_caches() -> None:
+    """Empty every module-level cache of torchikkt (their contents are rebuilt on demand).
+
+    Caches held by objects (a term's resolved steps, a robot's link constants, a
+    :class:`~torchikkt.kkt.KKTLoss`'s active sets) go with their objects.
+    """
+    for cache in _CACHES:
+        cache.clear()

@@ -20,7 +20,7 @@ from torch.func import hessian, vmap
 
 from .._checks import as_int
 from ..errors import ConfigError, ShapeError, StartFromRestWarning
-from .reuse import plain_tensors
+from .reuse import made_in_transform
 from .windows import WindowJacobian, evaluate_windows, window_index
 
 Times = str | int | Sequence[int] | range | slice
@@ -187,8 +187,10 @@ class Term:
             return resolve_times(self.times, horizon)
         got = cache.get(key)
         if got is None:
-            with plain_tensors():  # cached: must not belong to a torch.func transform
-                got = cache[key] = resolve_times(self.times, horizon)
+            got = resolve_times(self.times, horizon)
+            if made_in_transform(got):  # not cached: it belongs to a torch.func transform
+                return got
+            cache[key] = got
             if len(cache) > 8:
                 cache.pop(next(iter(cache)))
         return got.clone()
@@ -219,10 +221,9 @@ class Term:
         full = (key, self.order, device, dtype)
         got = None if cache is None else cache.get(full)
         if got is None:
-            with plain_tensors():  # cached: must not belong to a torch.func transform
-                steps = self.steps(horizon).to(device)
-                got = (steps, window_index(steps, self.order), steps.to(dtype))
-            if cache is not None:
+            steps = self.steps(horizon).to(device)
+            got = (steps, window_index(steps, self.order), steps.to(dtype))
+            if cache is not None and not made_in_transform(*got):
                 cache[full] = got
                 if len(cache) > 8:
                     cache.pop(next(iter(cache)))

@@ -25,7 +25,7 @@ import torch
 from torch.func import jacfwd, vmap
 
 from ..errors import ShapeError
-from .reuse import plain_tensors
+from .reuse import BoundedCache, made_in_transform, module_cache
 
 WindowFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], torch.Tensor]
 ValuesFn = Callable[[torch.Tensor, torch.Tensor, torch.Tensor], "torch.Tensor | None"]
@@ -48,20 +48,21 @@ def window_index(steps: torch.Tensor, order: int) -> torch.Tensor:
     return (steps[:, None] + offsets[None, :]).clamp(min=0)
 
 
-_ROWS: dict[tuple[bool, int, int, torch.device], torch.Tensor] = {}
+ROW_INDICES = BoundedCache(64)
+"""Gather indices of :func:`repeat_rows` per ``(tile, rows, repeats, device)``
+(module-level, bounded; :func:`~torchikkt.problem.reuse.clear_caches` empties it)."""
+module_cache(ROW_INDICES)
 
 
 def _gather_index(tile: bool, n: int, r: int, device: torch.device) -> torch.Tensor:
     key = (tile, n, r, device)
-    index = _ROWS.get(key)
+    index = ROW_INDICES.get(key)
     if index is None:
-        if len(_ROWS) > 64:
-            _ROWS.clear()
-        with plain_tensors():  # cached: must not belong to a torch.func transform
-            base = torch.arange(n, device=device)
-            index = base.repeat(r) if tile else base.repeat_interleave(r)
-        _ROWS[key] = index
-    return index
+        base = torch.arange(n, device=device)
+        index = base.repeat(r) if tile else base.repeat_interleave(r)
+        if not made_in_transform(index):  # one made inside a torch.func transform is not kept
+            ROW_INDICES.put(key, index)
+    return index  # type: ignore[return-value]
 
 
 def repeat_rows(y: torch.Tensor, r: int) -> torch.Tensor:

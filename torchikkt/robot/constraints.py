@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from ..problem.reuse import plain_tensors
+from ..problem.reuse import made_in_transform
 from ..problem.terms import Term, Times, Velocity
 from .derivatives import Unsupported, frame_kinematics
 from .features import FrameTerm, as_vec3, coord_subset, express_in, point_in_world, spread_coords
@@ -171,9 +171,8 @@ class PointOnPlane(FrameTerm):
         last = self.__dict__.get("_normal_dot_memo")
         if last is not None and last[0] == key and last[1] is n and last[2] is c:
             return last[3]
-        with plain_tensors():  # kept: must not belong to a torch.func transform
-            got = n.to(like) @ c.to(like)
-        if not got.requires_grad:
+        got = n.to(like) @ c.to(like)
+        if not got.requires_grad and not made_in_transform(got):
             self._normal_dot_memo = (key, n, c, got)
         return got
 

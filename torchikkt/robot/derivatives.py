@@ -35,7 +35,6 @@ and derivative of the term.
 
 from __future__ import annotations
 
-import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -43,7 +42,7 @@ import numpy as np
 import torch
 
 from ..errors import UnsupportedAnalyticForm as Unsupported
-from ..problem.reuse import LastInputMemo, plain_tensors
+from ..problem.reuse import LastInputMemo, PerObjectCache, made_in_transform, module_cache
 from .objects import (
     FixedFrame,
     Frame,
@@ -164,15 +163,18 @@ class _LinkPlan:
     to_state: dict = field(default_factory=dict, compare=False)  # see _state_map
 
 
-_PLANS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+LINK_PLANS = PerObjectCache(64)
+"""The :class:`_LinkPlan` of a robot per ``(links, dtype, device)`` (module-level, at most 64
+per robot, dropped with the robot; :func:`~torchikkt.problem.reuse.clear_caches` empties it)."""
+module_cache(LINK_PLANS)
 
 
 def _link_plan(robot: Robot, links: tuple[str, ...], dtype, device) -> _LinkPlan:
-    cache = _PLANS.setdefault(robot, {})
+    cache = LINK_PLANS.of(robot)
     key = (links, dtype, device)
     got = cache.get(key)
     if got is not None:
-        return got
+        return got  # type: ignore[return-value]
     paths = [robot.path_factors(link) for link in links]
     width = max(len(p) for p in paths)
     slots = max(sum(f.kind != "fixed" for f in p) for p in paths)  # the moving ones lead
@@ -204,23 +206,23 @@ def _link_plan(robot: Robot, links: tuple[str, ...], dtype, device) -> _LinkPlan
         return torch.as_tensor(np.ascontiguousarray(a), dtype=dtype, device=device)
 
     any_pri = bool(pri.any())
-    with plain_tensors():  # cached: must not belong to a torch.func transform
-        plan = _LinkPlan(
-            torch.as_tensor(src.reshape(-1), device=device),
-            None if plain else t(mult[..., None]),
-            None if plain else t(offset[..., None]),
-            t(static[:, :, None]),
-            t(basis[:, :, None, 0]),
-            t(basis[:, :, None, 1]),
-            t(basis[:, :, None, 2]) if any_pri else None,
-            slots,
-            t(axis[:slots, :, None, None]),
-            unit,
-            None if bool(rev[:slots].all()) else t(rev[:slots, :, None, None]),
-            t(pri[:slots, :, None, None]) if any_pri else None,
-            t(emap[:, :slots]),
-        )
-    cache[key] = plan
+    plan = _LinkPlan(
+        torch.as_tensor(src.reshape(-1), device=device),
+        None if plain else t(mult[..., None]),
+        None if plain else t(offset[..., None]),
+        t(static[:, :, None]),
+        t(basis[:, :, None, 0]),
+        t(basis[:, :, None, 1]),
+        t(basis[:, :, None, 2]) if any_pri else None,
+        slots,
+        t(axis[:slots, :, None, None]),
+        unit,
+        None if bool(rev[:slots].all()) else t(rev[:slots, :, None, None]),
+        t(pri[:slots, :, None, None]) if any_pri else None,
+        t(emap[:, :slots]),
+    )
+    if not made_in_transform(plan.src, plan.static):  # one made in a torch.func transform
+        cache.put(key, plan)  # is not kept
     return plan
 
 
@@ -303,13 +305,14 @@ def _state_map(plan: _LinkPlan, indices: tuple[int, ...], n: int, like: torch.Te
     key = (indices, n)
     got = plan.to_state.get(key)
     if got is None:
-        with plain_tensors():  # cached: must not belong to a torch.func transform
-            to_state = torch.zeros(plan.emap.shape[2], n, dtype=like.dtype, device=like.device)
-            to_state[torch.arange(len(indices)), list(indices)] = 1.0
-            emap = plan.emap @ to_state
-            eye = torch.eye(n, dtype=emap.dtype, device=emap.device)
-            ident = [emap.shape[1] == n and bool(torch.equal(e, eye)) for e in emap]
-        got = plan.to_state[key] = (emap, ident)
+        to_state = torch.zeros(plan.emap.shape[2], n, dtype=like.dtype, device=like.device)
+        to_state[torch.arange(len(indices)), list(indices)] = 1.0
+        emap = plan.emap @ to_state
+        eye = torch.eye(n, dtype=emap.dtype, device=emap.device)
+        ident = [emap.shape[1] == n and bool(torch.equal(e, eye)) for e in emap]
+        got = (emap, ident)
+        if not made_in_transform(emap):  # one made inside a torch.func transform is not kept
+            plan.to_state[key] = got
     return got
 
 

@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from ..errors import RobotModelError
-from ..problem.reuse import plain_tensors
+from ..problem.reuse import made_in_transform
 
 _MODELS = Path(__file__).resolve().parent / "models"
 
@@ -710,16 +710,16 @@ class Robot:
             def tensor(a):
                 return None if a is None else torch.as_tensor(a, dtype=dtype, device=device)
 
-            with plain_tensors():  # cached: must not belong to a torch.func transform
-                got = (
-                    torch.as_tensor(p.src, device=device),
-                    tensor(p.mult),
-                    tensor(p.offset),
-                    tensor(p.static),
-                    tensor(p.basis),
-                    p.width,
-                )
-            self._tensors[key] = got
+            got = (
+                torch.as_tensor(p.src, device=device),
+                tensor(p.mult),
+                tensor(p.offset),
+                tensor(p.static),
+                tensor(p.basis),
+                p.width,
+            )
+            if not made_in_transform(*got[:5]):  # made inside a torch.func transform: not kept
+                self._tensors[key] = got
         return got
 
     def _as_q(self, q) -> torch.Tensor:
