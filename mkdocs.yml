@@ -4,6 +4,8 @@ repo_name: torchikkt
 docs_dir: docs
 site_dir: site
 strict: true
+exclude_docs: |
+  *.py
 
 theme:
   name: material
