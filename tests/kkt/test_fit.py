@@ -353,6 +353,7 @@ def test_float32_demos_are_converted(map_name):
     assert all(lab[-1] == ("wall", 4, 0) for lab in res.labels)  # still active in float32
 
 
+@pytest.mark.numerics
 def test_relevant_features_excludes_a_zero_weight_feature():
     true_cost, w_true, problem, demos = hidden("shared", "eq", zero=("vel",))
     assert true_cost.maps["vel"].rho.item() == 0.0

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
+import pytest
+import torch
 from helpers import HORIZON, point_demos, point_features, set_hidden_weights, two_target_demos
 from helpers import identifiability as autograd_singular_values
 
@@ -56,3 +60,66 @@ def test_closed_form_null_space_of_per_step_targets():
     # every free direction keeps the per-step ratio 3 : 7 of the weights
     d = ident.directions.reshape(2, 3, 2)  # (feature, step, direction)
     np.testing.assert_allclose(d[0] * 0.7, d[1] * 0.3, atol=1e-12)
+
+
+@pytest.mark.numerics
+def test_fit_of_free_directions_is_the_minimum_norm_optimum(jitter):
+    # closed form: each step fixes w_a,t : w_b,t = 3 : 7 and leaves its scale s_t free up to
+    # Σ s_t = 1; the minimum-norm weights spread the scale evenly, s_t = 1/3
+    feats, problem, x, y = two_target_demos()
+    fit = fit_linear(
+        SquaredFeatureCost(feats, HORIZON), problem, jitter(x), jitter(y), check_minima=False
+    )
+    assert fit.free_directions == 2 and fit.to_dict()["free_directions"] == 2
+    np.testing.assert_allclose(fit.feature_weights["a"].numpy(), [0.1] * 3, atol=1e-12)
+    np.testing.assert_allclose(fit.feature_weights["b"].numpy(), [0.7 / 3] * 3, atol=1e-12)
+    assert fit.loss <= 1e-20
+
+
+@pytest.mark.numerics
+def test_a_duplicated_feature_gets_half_the_weight_each(jitter):
+    feats = point_features() + [Velocity("vel2")]
+    maps = {"vel": "shared", "vel2": "shared"}
+    cost = SquaredFeatureCost(feats, HORIZON, maps)
+    set_hidden_weights(cost, seed=1)
+    problem, demos = point_demos("eq", cost)
+    fit = fit_linear(SquaredFeatureCost(feats, HORIZON, maps), problem, jitter(demos.x), demos.y)
+    assert fit.free_directions == 1
+    v1, v2 = float(fit.feature_weights["vel"][0]), float(fit.feature_weights["vel2"][0])
+    assert v1 > 0 and abs(v1 - v2) <= 1e-12 * v1
+    # an identifiable design counts none and is not moved
+    plain = SquaredFeatureCost(point_features(), HORIZON)
+    set_hidden_weights(plain, seed=4)
+    problem, demos = point_demos("ineq", plain)
+    assert (
+        fit_linear(
+            SquaredFeatureCost(point_features(), HORIZON), problem, demos.x, demos.y
+        ).free_directions
+        == 0
+    )
+
+
+@pytest.mark.numerics
+def test_point2d_rich_features_give_the_same_weights_for_any_demo_order(jitter):
+    # 182 weights from 4 demos: 153 directions free; the fit's answer must not depend on the
+    # QP's path (demo order, last-bit jitter, BLAS kernel)
+    from torchikkt.experiments import point2d
+
+    x0, y = point2d.make_scenes(4, seed=0)
+    ref = point2d.reference_motions(x0, y, "in-span")
+
+    def fit(x, yy):
+        cost = SquaredFeatureCost(
+            point2d.rich_features(1.0), point2d.HORIZON, point2d._LEARNER_MAPS
+        )
+        prob = point2d.problem(features=cost.features)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            return fit_linear(cost, prob, x, yy, check_minima=False), cost, prob
+
+    a, cost, prob = fit(ref, y)
+    perm = [2, 0, 3, 1]
+    b, _, _ = fit(jitter(ref[perm]), y[perm])
+    assert a.free_directions == identifiability(cost, prob, ref, y).nullity > 100
+    torch.testing.assert_close(a.weights, b.weights, rtol=0, atol=1e-10)
+    assert float(a.weights.min()) >= 0.0  # projected: exactly non-negative

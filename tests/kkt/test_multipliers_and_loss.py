@@ -292,6 +292,7 @@ def test_nonneg_equals_plain_when_multipliers_are_already_nonneg():
         assert_close(a, b, atol=1e-9)
 
 
+@pytest.mark.numerics
 def test_nonneg_drops_an_inequality_that_pulls_the_wrong_way():
     cost = squared_cost(seed=1)
     _, demos = point_demos("ineq", cost)
@@ -309,6 +310,7 @@ def test_nonneg_drops_an_inequality_that_pulls_the_wrong_way():
     assert nonneg.residuals.min().item() > 1e-6
 
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_nonneg_residual_is_never_below_the_unconstrained_one(seed):
     problem = point_problem("ineq")
@@ -406,6 +408,7 @@ def brute_force_nonneg(grad, j_eq, j_in):
     return best
 
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("seed", range(6))
 def test_nonneg_matches_brute_force_bounded_least_squares(seed):
     """Three coupled active inequalities: ``λ ≥ 0`` is a real bounded least-squares problem."""

@@ -161,8 +161,9 @@ def test_corrected_fit_rejects_bad_options(contact):
         fit_corrected(gauss, problem, x, y)
 
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("rows", [200, 40, 10])
-def test_nonneg_lsq_matches_bvls_on_the_full_system(rows):
+def test_nonneg_lsq_matches_bvls_on_the_full_system(rows, jitter):
     # the QR-compressed BVLS of fit_gls / fit_corrected against scipy's BVLS on the full
     # (tall, ill-conditioned) system; with fewer rows than columns nothing is compressed
     import numpy as np
@@ -171,10 +172,11 @@ def test_nonneg_lsq_matches_bvls_on_the_full_system(rows):
     from torchikkt.kkt.gls import nonneg_lsq
 
     rng = np.random.default_rng(rows)
-    a = rng.standard_normal((rows, 20)) @ np.diag(np.logspace(0, -6, 20))
-    b = rng.standard_normal(rows)
+    a = jitter(rng.standard_normal((rows, 20)) @ np.diag(np.logspace(0, -6, 20)))
+    b = jitter(rng.standard_normal(rows))
     ref = lsq_linear(a, b, bounds=(0.0, np.inf), method="bvls", tol=1e-14, lsmr_tol=None).x
     got = nonneg_lsq(a, b).x
+    # projected onto x >= 0 by nonneg_lsq (BVLS alone leaves -1e-14 on some CPUs), so exact
     assert got.min() >= 0.0 and (got == 0).any()  # some bounds are active
     obj = lambda v: float(np.sum((a @ v - b) ** 2))  # noqa: E731
     assert obj(got) <= obj(ref) * (1 + 1e-10) + 1e-14

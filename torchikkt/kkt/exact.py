@@ -34,6 +34,7 @@ from ..costs.curvature import gauss_newton_hessians
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError, DegenerateFeaturesError, PoorFitWarning, QPSolveError
 from ..problem.problem import Problem
+from .identifiability import minimum_norm_optimum
 from .minima import check_isolated_minima
 from .multipliers import ActiveSet, Projector, active_sets
 from .result import FitResult, fit_result  # FitResult: re-exported (old place)
@@ -227,12 +228,21 @@ def fit_linear(
             f"dual residual {dual:.2e} (tolerance {1e3 * eps:.1e}); the problem may be badly "
             f"scaled: rescale the features"
         )
+    # Weights the demos do not identify: the minimum-norm ones among the optimal (canonical,
+    # so the same demos give the same weights on every machine; not for the DCA variants,
+    # whose objective is not the QP's).
+    canon = minimum_norm_optimum(M, A_s, Aeq, z, lb, q_count) if sparsity is None else None
+    if canon is not None:
+        z = canon.z
+    if lb is not None:
+        # multipliers bounded below by 0 (scaled lb is 0 there): exactly >= 0 on any machine
+        z = np.where(lb > -1e30, np.maximum(z, lb), z)
     z = z / col
     rho = z[:q_count].copy()
     if A.nnz == 0 or A.data.min() >= 0:
         # Weights the polish pinned at their bound come out as ±1e-31: with a non-negative
         # A, round-off below the bound is snapped to it so that every reported w is ≥ 0.
-        rho[(rho < 0) & (rho >= -1e-12 * max(float(np.abs(rho).max()), 1e-300))] = 0.0
+        rho[(rho < 0) & (rho >= -1e-9 * max(float(np.abs(rho).max()), 1e-300))] = 0.0
     # Per-demo residual and multipliers from the least-squares elimination (or the QP's λ).
     w = A @ rho
     residuals, lams = [], []
@@ -275,6 +285,7 @@ def fit_linear(
         (primal, dual, gap),
         polished,
         curvature=curvature,
+        free_directions=None if canon is None else canon.weight_directions,
     )
 
 

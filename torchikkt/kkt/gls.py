@@ -130,13 +130,23 @@ def nonneg_lsq(a: np.ndarray, b: np.ndarray, tol: float = 1e-14):
     ``N × q``. ``R`` has the singular values of ``a``, so nothing is squared (unlike the
     normal equations ``aᵀa``).
 
+    BVLS's last step is an unconstrained least squares on the free variables, so a
+    component it leaves at its bound can come out as ``-1e-14`` on one CPU and ``0`` on
+    another (the order of the sums in the BLAS differs). ``x`` is projected onto ``x ≥ 0``
+    at the end, so it is non-negative exactly on every machine; the projection moves it
+    by that round-off only (``fun`` and ``cost`` are recomputed at the projected ``x``).
+
     Returns:
-        scipy's ``OptimizeResult`` (``x`` the minimizer).
+        scipy's ``OptimizeResult`` (``x`` the minimizer, ``≥ 0`` exactly).
     """
     if a.shape[0] > a.shape[1]:
         q, r = np.linalg.qr(a, mode="reduced")
         a, b = r, q.T @ b
-    return lsq_linear(a, b, bounds=(0.0, np.inf), method="bvls", tol=tol, lsmr_tol=None)
+    sol = lsq_linear(a, b, bounds=(0.0, np.inf), method="bvls", tol=tol, lsmr_tol=None)
+    sol.x = np.maximum(sol.x, 0.0)
+    sol.fun = a @ sol.x - b
+    sol.cost = 0.5 * float(sol.fun @ sol.fun)
+    return sol
 
 
 def _nonneg_homogeneous_lsq(m: np.ndarray, pivot: int) -> np.ndarray:

@@ -126,3 +126,155 @@ def identifiability(
         free_features=counts,
         directions=directions,
     )
+
+
+NULL_RTOL = 10.0
+"""Singular values of the (column-equilibrated) exact-fit matrix at most ``NULL_RTOL ·
+max(rows, columns) · ε`` (``ε`` the float64 epsilon) times the largest count as zero, the
+round-off level of the SVD (numpy's ``matrix_rank`` uses the factor 1): their directions
+are not identifiable from the demos. Directions only ill-determined (a singular value of
+1e-10, say) are left to the QP."""
+
+NULL_MAX_COLUMNS = 2500
+"""Above this many QP variables :func:`minimum_norm_optimum` does not run (a dense SVD)."""
+
+
+@dataclass
+class CanonicalOptimum:
+    """Result of :func:`minimum_norm_optimum`.
+
+    Attributes:
+        z: the canonical optimal point (the same layout and scaling as the input).
+        weight_directions: number of weight directions the demos leave free (the rank of
+            the null space's image in ``w``); 0 when the weights are identifiable.
+        multiplier_directions: directions that move only multipliers (redundant
+            constraint rows); left where the QP put them.
+        moved: largest change of a weight, relative to the largest weight.
+    """
+
+    z: np.ndarray
+    weight_directions: int
+    multiplier_directions: int
+    moved: float
+
+
+def minimum_norm_optimum(
+    M,
+    A,
+    Aeq,
+    z: np.ndarray,
+    lb: np.ndarray | None,
+    q_count: int,
+    *,
+    rtol: float | None = None,
+) -> CanonicalOptimum | None:
+    """The minimum-norm weights among the optimal ones of the exact fit's QP.
+
+    The exact fit minimizes ``‖M z‖²`` over ``z = (ρ, λ)`` with ``w = A ρ ≥ 0``,
+    ``Aeq z = 1`` and bounds ``z ≥ lb``. Where the demos do not identify the weights, the
+    optimal set is the polytope ``{z* + N t}`` (``N`` an orthonormal basis of the null space
+    of ``[M; Aeq]``) cut by the bounds, and which point of it an interior-point solver ends
+    on depends on its path and on the last bits of the BLAS. This returns the point of that
+    set with the smallest ``‖w‖²``: unique (strictly convex in ``w``), so the same demos
+    give the same weights on every machine. With ``B = A N_ρ = U Σ Vᵀ`` (rank ``r``) and
+    ``w = w* + U_r v`` it is the least-distance problem
+
+    .. math::
+
+        \\min_v \\|v + U_r^\\top w^*\\|^2 \\quad\\text{s.t.}\\quad U_r v \\ge -w^*,\\;
+        \\lambda^*_b + N_{\\lambda_b} V_r \\Sigma_r^{-1} v \\ge lb_b
+
+    solved by PIQP and then exactly on the active set it identifies
+    (:func:`_least_distance`).
+
+    Args:
+        M: ``(rows, n)`` sparse fit matrix (column-equilibrated).
+        A: ``(E, Q)`` sparse weight map in the same scaling (``w = A z[:Q]``).
+        Aeq: ``(1, n)`` normalization row.
+        z: ``(n,)`` an optimal point.
+        lb: ``(n,)`` lower bounds (``-1e30`` where none) or ``None``.
+        q_count: ``Q``.
+        rtol: relative singular-value threshold of the null space (default: see
+            :data:`NULL_RTOL`).
+
+    Returns:
+        :class:`CanonicalOptimum`, or ``None`` when the problem has more than
+        :data:`NULL_MAX_COLUMNS` variables (then nothing is changed or counted).
+    """
+    n = z.shape[0]
+    if n > NULL_MAX_COLUMNS:
+        return None
+    stacked = np.vstack([M.toarray(), Aeq.toarray()])
+    if stacked.shape[0] < n:  # zero rows: the thin SVD then has all n right vectors
+        stacked = np.vstack([stacked, np.zeros((n - stacked.shape[0], n))])
+    _, sv, vt = np.linalg.svd(stacked, full_matrices=False)
+    if rtol is None:
+        rtol = NULL_RTOL * max(stacked.shape) * float(np.finfo(np.float64).eps)
+    sv_full = np.zeros(n)
+    sv_full[: sv.size] = sv
+    top = float(sv_full.max()) if n else 0.0
+    null = vt[sv_full <= rtol * top].T if top > 0 else vt.T  # (n, k)
+    if null.shape[1] == 0:
+        return CanonicalOptimum(z, 0, 0, 0.0)
+    a = A.toarray()
+    w = a @ z[:q_count]
+    b = a @ null[:q_count]  # (E, k)
+    u, s, v_t = np.linalg.svd(b, full_matrices=False)
+    rank = int((s > rtol * max(float(s.max()) if s.size else 0.0, 1e-300)).sum()) if s.size else 0
+    other = null.shape[1] - rank
+    if rank == 0:
+        return CanonicalOptimum(z, 0, other, 0.0)
+    u_r, s_r, v_r = u[:, :rank], s[:rank], v_t[:rank].T
+    to_z = null @ (v_r / s_r)  # z change per unit of v
+    # constraints G v >= h: the weights, then the bounded multipliers
+    g_rows, h_rows = [u_r], [-w]
+    if lb is not None:
+        bounded = np.nonzero(lb > -1e30)[0]
+        if bounded.size:
+            g_rows.append(to_z[bounded])
+            h_rows.append(lb[bounded] - z[bounded])
+    g, h = np.vstack(g_rows), np.concatenate(h_rows)
+    # the point itself is feasible up to round-off: relax by that round-off only
+    h = np.minimum(h, 0.0)
+    c = u_r.T @ w  # objective ‖v + c‖²; with v' = v + c: G v' >= h + G c
+    vp = _least_distance(g, h + g @ c)
+    if vp is None:
+        return CanonicalOptimum(z, rank, other, 0.0)
+    v = vp - c
+    z_new = z + to_z @ v
+    w_new = a @ z_new[:q_count]
+    moved = float(np.abs(w_new - w).max() / max(float(np.abs(w).max()), 1e-300))
+    return CanonicalOptimum(z_new, rank, other, moved)
+
+
+def _least_distance(g: np.ndarray, h: np.ndarray) -> np.ndarray | None:
+    """``argmin ‖v‖²`` subject to ``g v ≥ h`` (a least-distance problem; ``v = 0`` need not
+    be feasible).
+
+    PIQP's interior-point solution names the active rows; the minimum-norm solution of
+    ``g_act v = h_act`` (an SVD least squares) is then the exact minimizer when it is
+    feasible and its multipliers are non-negative, and is returned; else PIQP's point.
+    ``None`` when PIQP fails.
+    """
+    from qpsolvers import solve_qp
+
+    k = g.shape[1]
+    scale = max(float(np.abs(h).max()) if h.size else 0.0, 1e-300)
+    sol = solve_qp(
+        np.eye(k), np.zeros(k), -g, -h, solver="piqp", eps_abs=1e-12, eps_rel=1e-12
+    )
+    if sol is None or not np.all(np.isfinite(sol)):
+        return None
+    slack = g @ sol - h
+    for tol in (1e-9, 1e-7, 1e-11):
+        act = np.nonzero(slack <= tol * scale)[0]
+        if act.size == 0:
+            return np.zeros(k) if (h <= 0).all() else sol
+        ga = g[act]
+        v, *_ = np.linalg.lstsq(ga, h[act], rcond=None)
+        mult, *_ = np.linalg.lstsq(ga.T, v, rcond=None)
+        if (g @ v - h).min() >= -1e-12 * scale and mult.min() >= -1e-9 * max(
+            float(np.abs(mult).max()), 1e-300
+        ):
+            return v
+    return sol

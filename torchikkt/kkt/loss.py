@@ -286,6 +286,10 @@ class KKTLoss(nn.Module):
                 r, lam_k = proj_d.project(g, None if live is None else live[d][keep])
                 lam = g.new_zeros(sets[d].size)
                 lam = lam.index_put((keep.nonzero().flatten(),), lam_k)
+                # the kept rows' λ ≥ 0 up to round-off: projected so λ_g ≥ 0 holds exactly
+                # (the residual is that of the unprojected λ, equal to round-off)
+                ineq_d = sets[d].inequality.to(lam.device)
+                lam = torch.where(ineq_d, lam.clamp(min=0), lam)
             else:
                 r, lam = proj.project(g, None if live is None else live[d])
             res.append(r.pow(2).sum())

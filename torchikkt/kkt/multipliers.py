@@ -167,7 +167,7 @@ def nonneg_multipliers(active: ActiveSet, grad: torch.Tensor) -> torch.Tensor:
         grad: ``(T n,)`` cost gradient.
 
     Returns:
-        ``(C,)`` multipliers.
+        ``(C,)`` multipliers (``≥ 0`` exactly on inequality rows: projected at the end).
     """
     if active.size == 0:
         return grad.new_zeros(0)
@@ -175,7 +175,9 @@ def nonneg_multipliers(active: ActiveSet, grad: torch.Tensor) -> torch.Tensor:
     b = -grad.detach().cpu().numpy()
     lb = np.where(active.inequality.cpu().numpy(), 0.0, -np.inf)
     sol = lsq_linear(a, b, bounds=(lb, np.full_like(lb, np.inf)), method="bvls", tol=1e-14)
-    return torch.as_tensor(sol.x, dtype=grad.dtype, device=grad.device)
+    # BVLS's last unconstrained solve can leave a bound row at -1e-16 (the BLAS's order of
+    # sums): projected, so the inequality multipliers are >= 0 exactly on every machine
+    return torch.as_tensor(np.maximum(sol.x, lb), dtype=grad.dtype, device=grad.device)
 
 
 def live_active_sets(

@@ -46,6 +46,12 @@ class FitResult:
             0 where a demo is stationary but not an isolated minimum (then a
             :class:`~torchikkt.kkt.minima.FlatCostWarning` was issued). Empty when not
             checked.
+        free_directions: number of weight directions the demos do not identify (0: the
+            weights are determined). Where there are some, :func:`~torchikkt.kkt.fit_linear`
+            returns the minimum-norm weights among the optimal ones
+            (:func:`~torchikkt.kkt.identifiability.minimum_norm_optimum`), so the same demos
+            give the same weights on every machine. ``None``: not computed (the sparsity
+            variants, other fits, or more than ``NULL_MAX_COLUMNS`` QP variables).
     """
 
     weights: torch.Tensor
@@ -66,6 +72,7 @@ class FitResult:
     method: str = "joint"
     polished: bool = False
     curvature: list[float] = field(default_factory=list)
+    free_directions: int | None = None
     extras: dict = field(default_factory=dict)
 
     def table(self) -> str:
@@ -80,6 +87,11 @@ class FitResult:
             f"status {self.status}{' (polished)' if self.polished else ''}, loss {self.loss:.3e}, "
             f"{self.seconds:.3f} s ({self.method})"
         )
+        if self.free_directions:
+            lines.append(
+                f"{self.free_directions} weight direction(s) not identifiable from the demos: "
+                f"the minimum-norm weights among the optimal ones are reported"
+            )
         return "\n".join(lines)
 
     def to_dict(self) -> dict:
@@ -96,6 +108,7 @@ class FitResult:
             "duality_gap": self.duality_gap,
             "polished": self.polished,
             "curvature": list(self.curvature),
+            "free_directions": self.free_directions,
             "rho": self.rho.tolist(),
             "feature_weights": {k: v.tolist() for k, v in self.feature_weights.items()},
             "steps": {k: v.tolist() for k, v in self.steps.items()},
@@ -117,6 +130,7 @@ def fit_result(
     polished: bool = False,
     set_params: bool = True,
     curvature: list[float] | None = None,
+    free_directions: int | None = None,
 ) -> FitResult:
     """The :class:`FitResult` of a solution ``rho`` (written into ``cost`` when ``set_params``).
 
@@ -138,6 +152,7 @@ def fit_result(
         polished: whether the active-set polish refined the solution.
         set_params: write ``rho`` into ``cost``.
         curvature: per demo, the tangent curvature ratio (empty: not checked).
+        free_directions: weight directions the demos leave free (``None``: not counted).
 
     Returns:
         The :class:`FitResult`.
@@ -169,4 +184,5 @@ def fit_result(
         method=method,
         polished=polished,
         curvature=list(curvature or []),
+        free_directions=free_directions,
     )
