@@ -260,9 +260,7 @@ def _least_distance(g: np.ndarray, h: np.ndarray) -> np.ndarray | None:
 
     k = g.shape[1]
     scale = max(float(np.abs(h).max()) if h.size else 0.0, 1e-300)
-    sol = solve_qp(
-        np.eye(k), np.zeros(k), -g, -h, solver="piqp", eps_abs=1e-12, eps_rel=1e-12
-    )
+    sol = solve_qp(np.eye(k), np.zeros(k), -g, -h, solver="piqp", eps_abs=1e-12, eps_rel=1e-12)
     if sol is None or not np.all(np.isfinite(sol)):
         return None
     slack = g @ sol - h
