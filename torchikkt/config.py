@@ -285,7 +285,7 @@ def load_problem_section(path: str | Path) -> ProblemSection:
     return problem_section(sec, f"{path}: problem")
 
 
-def build_problem(
+def problem_from_section(
     section: ProblemSection,
     horizon: int,
     state_dim: int,
@@ -418,3 +418,12 @@ def truth_rel_error(weights, truth: dict | None, problem, where: str = "truth") 
     t = t / t.sum()
     w = weights.detach().to(t) / weights.detach().to(t).sum()
     return float((w - t).norm() / t.norm())
+
+
+def __getattr__(name: str) -> Any:
+    """Moved names (:mod:`torchikkt.deprecation`): ``build_problem`` is
+    :func:`problem_from_section` (the recipe-level one is
+    :func:`torchikkt.pipeline.build_problem`)."""
+    from .deprecation import moved_attribute
+
+    return moved_attribute(__name__, name)

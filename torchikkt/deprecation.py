@@ -54,6 +54,8 @@ MOVED_NAMES: dict[tuple[str, str], str] = {
     ("torchikkt.plan", "bench_plan"): "torchikkt.bench.plan:bench_plan",
     ("torchikkt.plan", "bench_banded_solve"): "torchikkt.bench.plan:bench_banded_solve",
     ("torchikkt.plan", "scipy_plan"): "torchikkt.bench.scipy_reference:scipy_plan",
+    # two functions were named build_problem: the section-level one got its own name
+    ("torchikkt.config", "build_problem"): "torchikkt.config:problem_from_section",
 }
 
 COMPOSITE_MODULES: dict[str, dict[str, str]] = {

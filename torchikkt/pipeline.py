@@ -62,7 +62,7 @@ def build_problem(
     context: RobotScene | None = None,
 ) -> Problem:
     """The :class:`Problem` of a recipe for the given sizes (see
-    :func:`torchikkt.config.build_problem`).
+    :func:`torchikkt.config.problem_from_section`).
 
     Args:
         recipe: the recipe.
@@ -78,7 +78,7 @@ def build_problem(
             f"choose the joints with robot.tip / robot.joints (others held by robot.fixed) "
             f"and list the objects of the state under robot.objects"
         )
-    return config.build_problem(
+    return config.problem_from_section(
         recipe.problem, horizon, state_dim, scene_dim, f"{recipe.name}: problem", context
     )
 

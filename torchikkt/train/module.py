@@ -41,10 +41,10 @@ import torch
 from ..config import (
     FitSection,
     ProblemSection,
-    build_problem,
     build_weighted_cost,
     fit_options,
     load_problem_section,
+    problem_from_section,
     problem_section,
     truth_rel_error,
     truth_weights,
@@ -176,8 +176,8 @@ class KKTModule(pl.LightningModule):
     def build_problem(self, demos: DemoSet) -> Problem:
         """The :class:`Problem` for the demos' sizes (fresh term objects), built from the
         problem section as the exact-fit recipes build theirs
-        (:func:`torchikkt.config.build_problem`); it may have no features."""
-        return build_problem(self.spec, demos.T, demos.n, demos.p, "model.problem")
+        (:func:`torchikkt.config.problem_from_section`); it may have no features."""
+        return problem_from_section(self.spec, demos.T, demos.n, demos.p, "model.problem")
 
     def build_cost(self, problem: Problem, demos: DemoSet) -> Cost:  # pragma: no cover
         """The cost for the training demos (subclasses)."""
