@@ -165,8 +165,32 @@ def test_guide_lightning(monkeypatch):
     sorted(
         str(p.relative_to(DOCS))
         for p in DOCS.rglob("*.md")
-        if p.parent.name != "guides" and "```python" in p.read_text()
+        if p.parent.name != "guides"
+        and p.name != "architecture.md"  # test_architecture_worked_examples
+        and "```python" in p.read_text()
     ),
 )
 def test_other_pages_examples_run(page, monkeypatch):
     run_blocks(DOCS / page, monkeypatch)
+
+
+def test_architecture_worked_examples(monkeypatch):
+    from torchikkt.problem.registry import TERM_TYPES
+
+    try:
+        scope = run_blocks(DOCS / "architecture.md", monkeypatch)
+    finally:  # the example registers a recipe term type: leave the registry as it was
+        registered = TERM_TYPES.pop("height_above", None)
+    assert registered is scope["height_term"]
+    # the ramp map: weights linear over the via steps, fitted exactly
+    via = scope["by_ramp"].feature_weights["via"]
+    torch.testing.assert_close(via[1], (via[0] + via[2]) / 2)
+    assert scope["by_ramp"].status.startswith("optimal")
+    # the robot feature equals Position's z coordinate minus y[0], value and Jacobian
+    ours, ref = scope["ours"], scope["ref"]
+    torch.testing.assert_close(ours.values, ref.values, rtol=0, atol=1e-12)
+    torch.testing.assert_close(ours.jacobian.values, ref.jacobian.values, rtol=0, atol=1e-10)
+    # the backend plans what the LAPACK one plans
+    dense, lapack = scope["dense"], scope["lapack"]
+    assert dense.all_converged and lapack.all_converged
+    torch.testing.assert_close(dense.x, lapack.x, rtol=0, atol=1e-8)
