@@ -156,6 +156,13 @@ def cmd_reproduce(args) -> None:
     exp.run(json_path=args.json, out_dir=out, quick=args.quick, **options)
 
 
+def _episodes_arg(text: str | None) -> str | list[int] | None:
+    """``--episodes``: ``0,3,5`` (a list), or ``START:STOP`` / a split name as given."""
+    if text is None or not all(part.strip().isdigit() for part in text.split(",")):
+        return text
+    return [int(v) for v in text.split(",")]
+
+
 def cmd_data_inspect(args) -> None:
     from .data import inspect_file
 
@@ -165,6 +172,8 @@ def cmd_data_inspect(args) -> None:
         y_key=args.y_key,
         time_key=args.time_key,
         filter_key=args.filter_key,
+        scene_keys=args.scene_key,
+        episodes=_episodes_arg(args.episodes),
     )
     print(report.format())
     if not report.ok:
@@ -328,11 +337,25 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("data", help="demonstration files")
     dsub = p.add_subparsers(dest="data_command", required=True)
     q = dsub.add_parser("inspect", help="print what a demo file holds and what is wrong")
-    q.add_argument("file", help="demo file: .npz, .csv (or a folder of them), .h5/.hdf5")
-    q.add_argument("--state-key", help="HDF5: dataset(s) of the state under data/demo_N/")
+    q.add_argument(
+        "file", help="demo file: .npz, .csv (or a folder of them), .h5/.hdf5, a LeRobot folder"
+    )
+    q.add_argument(
+        "--state-key",
+        help="HDF5: dataset(s) of the state under data/demo_N/; LeRobot: the state feature "
+        "(default observation.state)",
+    )
     q.add_argument("--y-key", help="HDF5: dataset of the scene parameters")
     q.add_argument("--time-key", help="HDF5: dataset of the time stamps")
     q.add_argument("--filter-key", help="HDF5: mask/<key> listing the demos to read")
+    q.add_argument(
+        "--scene-key",
+        action="append",
+        help="LeRobot: a feature of the scene vector (KEY, KEY@last, KEY@const); repeatable",
+    )
+    q.add_argument(
+        "--episodes", help="LeRobot: episodes to read: 0,3,5 or START:STOP or a split name"
+    )
     q.set_defaults(func=cmd_data_inspect)
     return parser
 

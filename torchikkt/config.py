@@ -5,7 +5,7 @@ maps, the fit options and where results go. The same file drives
 ``torchikkt fit``, ``torchikkt plan`` and ``torchikkt make-demos``::
 
     name: reach2d
-    demos: data/reach2d/demos.npz
+    demos: data/reach2d/demos.npz               # or {path: FOLDER, T: 50, ...}: loader options
     output: runs/reach2d
     problem:
       features:
@@ -189,7 +189,7 @@ class Recipe:
 
     name: str
     problem: ProblemSection
-    demos: str | None = None
+    demos: str | dict[str, Any] | None = None
     output: str | None = None
     weights: str | dict[str, Any] = "direct"
     fit: FitSection = field(default_factory=FitSection)
@@ -215,6 +215,19 @@ class Recipe:
             return p
         alt = Path(self.path).parent / p
         return alt if alt.exists() else p
+
+    @property
+    def demos_path(self) -> str | None:
+        """The demos' path: ``demos`` itself, or the ``path`` of a ``demos`` mapping."""
+        return self.demos.get("path") if isinstance(self.demos, dict) else self.demos
+
+    @property
+    def demos_options(self) -> dict[str, Any]:
+        """Loader options of a ``demos`` mapping (``format``, ``T``, ``state_key``, ...:
+        :func:`torchikkt.data.load_demos`); ``{}`` for a plain path."""
+        if not isinstance(self.demos, dict):
+            return {}
+        return {k: v for k, v in self.demos.items() if k != "path"}
 
     @property
     def output_dir(self) -> Path:
@@ -251,6 +264,13 @@ def recipe_from_dict(data: Any, path: str | None = None) -> Recipe:
     if "problem" not in data:
         raise ConfigError(f"{where}: missing required keys ['problem'] (the features)")
     data["problem"] = problem_section(data["problem"], f"{where}: problem")
+    demos = data.get("demos")
+    if isinstance(demos, dict) and not (isinstance(demos.get("path"), str) and demos["path"]):
+        raise ConfigError(
+            f"{where}: demos: a mapping needs 'path' (the file or folder) beside the loader "
+            f"options, e.g. {{path: data/pusht, state_key: observation.state, T: 50}}; got "
+            f"{demos!r}"
+        )
     data["path"] = path
     return _from_dict(Recipe, data, where, top=True)
 

@@ -104,8 +104,9 @@ def truth_cost(recipe: Recipe, problem: Problem) -> SquaredFeatureCost:
 
 
 def load_demos(recipe: Recipe) -> DemoSet:
-    """The recipe's demos in float64: an npz file, an HDF5 file, or CSV files (a directory
-    of them), read by :func:`torchikkt.data.load_demos`.
+    """The recipe's demos in float64: an npz file, an HDF5 file, CSV files (a directory of
+    them) or a LeRobot dataset folder, read by :func:`torchikkt.data.load_demos` (with the
+    loader options of a ``demos: {path: ..., ...}`` mapping).
 
     Raises:
         ConfigError: the recipe names no demos file.
@@ -115,7 +116,7 @@ def load_demos(recipe: Recipe) -> DemoSet:
 
     if recipe.demos is None:
         raise ConfigError(f"{recipe.name}: the recipe names no demos file ('demos: PATH')")
-    path = recipe.resolve(recipe.demos)
+    path = recipe.resolve(str(recipe.demos_path))
     if not Path(path).exists():  # a folder is a folder of CSV files
         config_path = recipe.path or f"{recipe.name}.yaml"
         raise InputFileError(
@@ -124,7 +125,7 @@ def load_demos(recipe: Recipe) -> DemoSet:
             f"the recipe's 'truth' and 'demo_scenes'), or for a shipped recipe get its demos with "
             f"`torchikkt recipes copy {recipe.name}`"
         )
-    return read_demos(path).to(torch.float64)
+    return read_demos(path, **recipe.demos_options).to(torch.float64)
 
 
 @dataclass
@@ -419,7 +420,7 @@ def run_make_demos(recipe: Recipe, output: Path | None = None, force: bool = Fal
     """
     from .plan import make_demos
 
-    path = Path(output or recipe.resolve(recipe.demos or f"data/{recipe.name}/demos.npz"))
+    path = Path(output or recipe.resolve(recipe.demos_path or f"data/{recipe.name}/demos.npz"))
     check_output_file(path)
     check_overwrite(path, force)
     context = robot_context(recipe)

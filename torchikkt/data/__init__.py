@@ -1,4 +1,5 @@
-"""Demo data: loaders and writers (npz, CSV, robomimic HDF5), resampling, inspection, LASA.
+"""Demo data: loaders and writers (npz, CSV, robomimic HDF5, LeRobot), resampling, inspection,
+LASA.
 
 Every loader returns a validated :class:`~torchikkt.DemoSet`; every problem raises a
 :class:`~torchikkt.IKKTError` subclass (:class:`~torchikkt.SchemaError` for a file that does
@@ -8,7 +9,7 @@ missing optional package).
 
 * :func:`load_demos` / :func:`save_demos`: any format by suffix;
   :func:`read_csv` / :func:`write_csv`, :func:`read_hdf5` / :func:`write_hdf5`,
-  :func:`read_npz`.
+  :func:`read_lerobot` / :func:`write_lerobot`, :func:`read_npz`.
 * :func:`assemble`, :func:`resample_demos`: common horizon ``T``, units, ``dt``.
 * :func:`inspect_file` -> :class:`InspectReport`: what a file holds and what is wrong.
 * :func:`load_lasa`, :data:`LASA_SHAPES`: the LASA handwriting dataset.
@@ -19,6 +20,7 @@ from .csv_format import CsvColumns, parse_csv, read_csv, write_csv
 from .hdf5_format import read_hdf5, write_hdf5
 from .inspection import InspectReport, inspect_file
 from .lasa import LASA_DEMOS, LASA_SHAPES, load_lasa
+from .lerobot_format import read_lerobot, write_lerobot
 from .loaders import FORMATS, detect_format, load_demos, read_npz, save_demos
 from .metrics import dtw_distance, resample_curve, rmse, score, swept_error_area
 from .resample import (
@@ -49,6 +51,7 @@ __all__ = [
     "parse_csv",
     "read_csv",
     "read_hdf5",
+    "read_lerobot",
     "read_npz",
     "resample_curve",
     "resample_demos",
@@ -58,4 +61,5 @@ __all__ = [
     "swept_error_area",
     "write_csv",
     "write_hdf5",
+    "write_lerobot",
 ]

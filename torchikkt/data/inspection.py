@@ -27,7 +27,7 @@ class InspectReport:
 
     Attributes:
         path: The inspected path.
-        file_format: ``"npz"``, ``"csv"`` or ``"hdf5"``.
+        file_format: ``"npz"``, ``"csv"``, ``"hdf5"`` or ``"lerobot"``.
         names: Names of the demos that could be read, in load order.
         lengths: Samples per demo (``T_d + 1``), aligned with ``names``.
         n: State dimension (of the first readable demo), or ``None``.
@@ -39,7 +39,7 @@ class InspectReport:
         problems: What stops the file from loading (each message names the demo / column).
         notes: What a load needs to be told, and other remarks.
         details: Format specific ``(label, text)`` lines (HDF5 keys and datasets, CSV
-            columns).
+            columns, LeRobot version and features).
     """
 
     path: str
@@ -281,6 +281,67 @@ def _inspect_hdf5(path: str, state_key, y_key, time_key, filter_key) -> InspectR
     )
 
 
+def _inspect_lerobot(path: str, state_key, scene_keys, episodes) -> InspectReport:
+    from .lerobot_format import scan_lerobot
+
+    try:
+        scan = scan_lerobot(path, state_key=state_key, scene_keys=scene_keys, episodes=episodes)
+    except IKKTError as exc:  # pyarrow missing, a bad option
+        return InspectReport(path, "lerobot", problems=(str(exc),))
+    problems = [m for _, m in scan.problems]
+    details = []
+    if scan.version:
+        robot = f", robot_type {scan.robot_type}" if scan.robot_type else ""
+        origin = " (written by torchikkt)" if scan.torchikkt else ""
+        details.append(("version", f"{scan.version}{robot}{origin}"))
+    if scan.fps is not None:
+        details.append(("fps", f"{scan.fps:g}"))
+    if scan.episodes:
+        details.append(
+            (
+                "episodes",
+                f"{len(scan.episodes)} selected, {sum(scan.lengths)} frames, {scan.tasks} task(s)",
+            )
+        )
+    if scan.features:
+        shown = ", ".join(
+            f"{k} {list(s)} {d}"
+            for k, (d, s) in scan.features.items()
+            if k not in ("timestamp", "frame_index", "episode_index", "index", "task_index")
+        )
+        details.append(("features", shown))
+    if scan.state_keys:
+        details.append(("state key", ", ".join(scan.state_keys)))
+    if scan.scene_keys:
+        details.append(("scene keys", ", ".join(scan.scene_keys)))
+    raws = scan.raws
+    if not raws:
+        return InspectReport(
+            path,
+            "lerobot",
+            problems=tuple(problems) or ("no episodes read",),
+            notes=tuple(scan.notes),
+            details=tuple(details),
+        )
+    problems += [m for _, m in consistency_problems(raws)]
+    summary = _raw_summary(raws)
+    notes, dt = _common_notes(raws, summary["dts"])
+    if all(r.t is None for r in raws):
+        summary["dts"] = (scan.dt,) * len(raws)
+        dt = scan.dt
+    return InspectReport(
+        path,
+        "lerobot",
+        dt=dt,
+        y_fields=scan.y_fields,
+        x_names=scan.x_names,
+        problems=tuple(problems),
+        notes=tuple(notes + scan.notes),
+        details=tuple(details),
+        **summary,
+    )
+
+
 def inspect_file(
     path: str | os.PathLike[str],
     *,
@@ -290,6 +351,8 @@ def inspect_file(
     filter_key: str | None = None,
     time_column: str = "t",
     scene_prefix: str = "y_",
+    scene_keys: str | list[str] | None = None,
+    episodes: str | list[int] | None = None,
 ) -> InspectReport:
     """Report what a demo file (or CSV directory) holds and what is wrong with it.
 
@@ -297,13 +360,16 @@ def inspect_file(
     :attr:`InspectReport.problems`.
 
     Args:
-        path: An ``.npz``, a CSV file or directory, or an HDF5 file.
-        state_key: HDF5 only: state dataset path(s) (see :func:`~.hdf5_format.read_hdf5`).
+        path: An ``.npz``, a CSV file or directory, an HDF5 file, or a LeRobot dataset folder.
+        state_key: HDF5: state dataset path(s) (see :func:`~.hdf5_format.read_hdf5`);
+            LeRobot: state feature(s) (see :func:`~.lerobot_format.read_lerobot`).
         y_key: HDF5 only: scene dataset path.
         time_key: HDF5 only: time dataset path.
         filter_key: HDF5 only: ``mask/<filter_key>`` demo list.
         time_column: CSV only: name of the time column.
         scene_prefix: CSV only: prefix of the scene columns.
+        scene_keys: LeRobot only: the scene features.
+        episodes: LeRobot only: the episodes to read.
 
     Returns:
         The :class:`InspectReport`.
@@ -317,4 +383,6 @@ def inspect_file(
         return _inspect_npz(source)
     if fmt == "hdf5":
         return _inspect_hdf5(source, state_key, y_key, time_key, filter_key)
+    if fmt == "lerobot":
+        return _inspect_lerobot(source, state_key, scene_keys, episodes)
     return _inspect_csv(source, time_column, scene_prefix)

@@ -1,17 +1,20 @@
 """One entry point for every demo file format: :func:`load_demos` and :func:`save_demos`.
 
-========  ===========================================  =====================================
-format    path                                         reader / writer
-========  ===========================================  =====================================
-``npz``   ``*.npz`` (the native ``DemoSet.save``)      :func:`read_npz` / ``DemoSet.save``
-``csv``   ``*.csv``, a directory of them, or a list    :func:`~.csv_format.read_csv` /
-                                                       :func:`~.csv_format.write_csv`
-``hdf5``  ``*.h5``, ``*.hdf5``, ``*.he5``              :func:`~.hdf5_format.read_hdf5` /
-                                                       :func:`~.hdf5_format.write_hdf5`
-========  ===========================================  =====================================
+===========  =========================================  =======================================
+format       path                                       reader / writer
+===========  =========================================  =======================================
+``npz``      ``*.npz`` (the native ``DemoSet.save``)    :func:`read_npz` / ``DemoSet.save``
+``csv``      ``*.csv``, a directory of them, or a list  :func:`~.csv_format.read_csv` /
+                                                        :func:`~.csv_format.write_csv`
+``hdf5``     ``*.h5``, ``*.hdf5``, ``*.he5``            :func:`~.hdf5_format.read_hdf5` /
+                                                        :func:`~.hdf5_format.write_hdf5`
+``lerobot``  a folder with ``meta/info.json``           :func:`~.lerobot_format.read_lerobot` /
+                                                        :func:`~.lerobot_format.write_lerobot`
+===========  =========================================  =======================================
 
-A file with another suffix is recognized by its first bytes (zip archive: npz, HDF5
-signature: hdf5, else csv).
+A folder with ``meta/info.json`` is a LeRobot dataset, any other folder a set of CSV files. A
+file with another suffix is recognized by its first bytes (zip archive: npz, HDF5 signature:
+hdf5, else csv).
 """
 
 from __future__ import annotations
@@ -28,27 +31,29 @@ from ..demos import DemoSet
 from ..errors import ConfigError
 from .csv_format import read_csv, write_csv
 from .hdf5_format import HDF5_SIGNATURE, read_hdf5, write_hdf5
+from .lerobot_format import is_lerobot_folder, read_lerobot, write_lerobot
 from .resample import resample_demos
 
 __all__ = ["FORMATS", "detect_format", "load_demos", "read_npz", "save_demos"]
 
-FORMATS = ("npz", "csv", "hdf5")
+FORMATS = ("npz", "csv", "hdf5", "lerobot")
 """The demo file formats."""
 
 _SUFFIX = {".npz": "npz", ".csv": "csv", ".h5": "hdf5", ".hdf5": "hdf5", ".he5": "hdf5"}
 
 
 def detect_format(path: str | os.PathLike[str]) -> str:
-    """The format of a demo file or directory: ``"npz"``, ``"csv"`` or ``"hdf5"``.
+    """The format of a demo file or directory: ``"npz"``, ``"csv"``, ``"hdf5"`` or ``"lerobot"``.
 
-    A directory is a set of CSV files; a known suffix decides; otherwise the first bytes.
+    A directory with ``meta/info.json`` is a LeRobot dataset, another directory a set of CSV
+    files; for a file a known suffix decides, otherwise the first bytes.
 
     Raises:
         FileNotFoundError: ``path`` does not exist.
     """
     source = os.fspath(path)
     if os.path.isdir(source):
-        return "csv"
+        return "lerobot" if is_lerobot_folder(source) else "csv"
     if not os.path.exists(source):
         raise FileNotFoundError(f"no demo file at {source!r}")
     suffix = Path(source).suffix.lower()
@@ -108,10 +113,13 @@ def load_demos(
     """Load demonstrations from any supported format.
 
     Args:
-        path: A file, a directory of CSV files, or a list of CSV files.
-        format: ``"npz"``, ``"csv"`` or ``"hdf5"``; ``None``: :func:`detect_format`.
+        path: A file, a directory of CSV files, a LeRobot dataset folder, or a list of CSV
+            files.
+        format: ``"npz"``, ``"csv"``, ``"hdf5"`` or ``"lerobot"``; ``None``:
+            :func:`detect_format`.
         **options: Passed to the reader (``T``, ``resample``, ``dt``, ``scale``, ... and the
-            format's own options such as ``state_key``).
+            format's own options such as ``state_key`` or LeRobot's ``scene_keys`` and
+            ``episodes``).
 
     Returns:
         The :class:`~torchikkt.DemoSet`.
@@ -128,6 +136,7 @@ def load_demos(
         "npz": read_npz,
         "csv": read_csv,
         "hdf5": read_hdf5,
+        "lerobot": read_lerobot,
     }
     if fmt not in readers:
         raise ConfigError(f"unknown demo format {fmt!r}; choose one of {list(FORMATS)}")
@@ -149,9 +158,9 @@ def save_demos(
 
     Args:
         demos: The set.
-        path: ``*.npz`` or ``*.h5`` / ``*.hdf5`` file, or (for CSV) a directory.
-        format: ``"npz"``, ``"csv"`` or ``"hdf5"``; ``None``: from the suffix (no known
-            suffix: a CSV directory).
+        path: ``*.npz`` or ``*.h5`` / ``*.hdf5`` file, or (for CSV and LeRobot) a directory.
+        format: ``"npz"``, ``"csv"``, ``"hdf5"`` or ``"lerobot"``; ``None``: from the suffix
+            (no known suffix: a CSV directory).
         **options: Passed to the writer.
 
     Returns:
@@ -167,6 +176,8 @@ def save_demos(
         return [Path(source)]
     if fmt == "hdf5":
         return [write_hdf5(demos, source, **options)]
+    if fmt == "lerobot":
+        return [write_lerobot(demos, source, **options)]
     if fmt == "csv":
         if Path(source).suffix.lower() == ".csv":
             raise ConfigError(
