@@ -76,6 +76,7 @@ nav:
       - Your own robot: guides/robot.md
       - Learning dynamics and constraint parameters: guides/dynamics.md
       - Lightning: guides/lightning.md
+      - LeRobot datasets: guides/lerobot.md
   - Reference:
       - Command line: reference/cli.md
       - Recipes: reference/recipes.md

@@ -37,7 +37,10 @@ MARKER = re.compile(r"(<!-- generated: ([\w-]+) -->\n)(.*?)(<!-- /generated -->)
 RECIPE_KEYS = {
     "name": "the run's name (also the default output folder `runs/NAME`)",
     "problem": "the features and constraints: the `problem` section below",
-    "demos": "the demo file: `.npz`, `.h5`/`.hdf5`, or a folder of `.csv` files",
+    "demos": "the demo file: `.npz`, `.h5`/`.hdf5`, a folder of `.csv` files, or a LeRobot "
+    "dataset folder; or a mapping `{path: ..., OPTION: ...}` with the loader's options "
+    "(`T`, `state_key`, `scene_keys`, `episodes`, ...: "
+    "[LeRobot datasets](../guides/lerobot.md))",
     "output": "the output folder (default `runs/NAME`)",
     "weights": "a weight map name for every feature (`direct`, `shared`, `rbf`, `gaussian`, "
     "`linear`), or a mapping feature → map with an optional `default`; a map with options "

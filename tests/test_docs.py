@@ -148,6 +148,21 @@ def test_guide_robot(monkeypatch):
     torch.testing.assert_close(tip, y[:, :3], rtol=0, atol=1e-9)
 
 
+def test_guide_lerobot(monkeypatch, capsys):
+    pytest.importorskip("pyarrow")
+    scope = run_blocks(guide("lerobot"), monkeypatch)
+    try:
+        printed = capsys.readouterr().out
+        text = (DOCS / "guides" / "lerobot.md").read_text()
+        shown = "".join(re.findall(r"```text\n(.*?)```", text, flags=re.S))
+        assert printed == shown  # the page shows what the examples print
+        assert scope["demos"].x.shape == (3, 21, 3) and scope["back"].y_fields == (("goal", 2),)
+    finally:
+        import shutil
+
+        shutil.rmtree(scope["out"].parent, ignore_errors=True)
+
+
 def test_guide_lightning(monkeypatch):
     pytest.importorskip("lightning")
     scope = run_blocks(guide("lightning"), monkeypatch)
