@@ -155,3 +155,15 @@ def test_record_writes_a_result_that_renders(tmp_path, monkeypatch, bench_render
     assert rec["columns"] == ["problem", "T", "ours_s"] and rec["rows"][0]["ours_s"] == 0.002
     assert rec["versions"]["torch"] != "not recorded"
     assert "| arm7 | 50 | 0.002 |" in bench_render.render(rec)
+
+
+def test_errors_page_names_every_error_and_warning():
+    import inspect
+
+    import torchikkt.errors as errors
+
+    text = (DOCS / "reference" / "errors.md").read_text()
+    for name, cls in vars(errors).items():
+        if inspect.isclass(cls) and cls.__module__ == errors.__name__:
+            if issubclass(cls, (errors.IKKTError, errors.IKKTWarning)):
+                assert f"`{name}`" in text, name
