@@ -54,6 +54,11 @@ class SchemaError(IKKTError, ValueError):
     """A saved file does not follow the documented schema."""
 
 
+class UnsafeFileError(SchemaError):
+    """A file holds pickled objects outside the library's allow-list (code a pickle would
+    run, or classes torchikkt never writes): it is refused unread."""
+
+
 class PlanNotConvergedError(IKKTError, RuntimeError):
     """Planning did not converge where a converged plan was required."""
 

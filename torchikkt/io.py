@@ -8,6 +8,12 @@
   that fills it starts.
 * :func:`output_lock` keeps two runs from writing into one output folder at once.
 * :func:`mark_made` / :func:`check_overwrite` let ``make-demos`` replace only files it made.
+* :func:`load_torch_file` reads a checkpoint or tensor file with ``weights_only=True``
+  (tensors, numbers, strings, containers and the few safe types of :data:`SAFE_GLOBALS`):
+  a pickle that carries code or other classes is refused with
+  :class:`~torchikkt.errors.UnsafeFileError` before any of it runs. (``np.load`` is always
+  called with ``allow_pickle=False``; URDF goes through :mod:`xml.etree` with entity
+  declarations refused, YAML through ``yaml.safe_load``.)
 """
 
 from __future__ import annotations
@@ -16,6 +22,7 @@ import contextlib
 import hashlib
 import json
 import os
+import pathlib
 import re
 import secrets
 import signal
@@ -25,7 +32,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import IO
 
-from .errors import OutputPathError
+from .errors import InputFileError, OutputPathError, SchemaError, UnsafeFileError
 
 # Temporary files being written now; the SIGTERM handler removes them.
 _ACTIVE: set[str] = set()
@@ -340,3 +347,58 @@ def check_overwrite(path: str | os.PathLike[str], force: bool = False) -> None:
             f"since): refusing to overwrite it; pass --force to replace it, or give another "
             f"--output"
         )
+
+
+SAFE_GLOBALS = (
+    pathlib.PosixPath,
+    pathlib.WindowsPath,
+    pathlib.PurePosixPath,
+    pathlib.PureWindowsPath,
+)
+"""Types allow-listed for :func:`load_torch_file` besides torch's own (tensors, dtypes,
+numbers, strings, ``list``/``dict``/``tuple``/``OrderedDict``): paths in the saved
+hyperparameters. None of them runs code when unpickled."""
+
+
+def load_torch_file(path: str | os.PathLike[str], what: str = "checkpoint") -> dict:
+    """``torch.load(path, weights_only=True)`` with :data:`SAFE_GLOBALS` allowed, on the CPU.
+
+    Args:
+        path: the file.
+        what: what the file is, for the messages.
+
+    Returns:
+        The loaded object.
+
+    Raises:
+        InputFileError: no such file.
+        UnsafeFileError: it pickles objects outside the allow-list (nothing of it ran).
+        SchemaError: not a torch file (truncated, text, another format).
+    """
+    import pickle
+
+    import torch
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputFileError(
+            f"{path}: the {what} {'is a folder' if p.is_dir() else 'does not exist'}"
+        )
+    try:
+        with torch.serialization.safe_globals(list(SAFE_GLOBALS)):
+            return torch.load(p, map_location="cpu", weights_only=True)
+    except pickle.UnpicklingError as err:
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        if "weights_only" in str(err) or "global" in str(err).lower():
+            raise UnsafeFileError(
+                f"{path}: the {what} holds pickled objects outside torchikkt's allow-list "
+                f"({first}); it was not loaded, and none of its code ran. torchikkt reads "
+                f"only tensors, numbers, strings, containers and paths from {what}s: a file "
+                f"from an untrusted source may carry code; re-save it from a trusted run"
+            ) from None
+        raise SchemaError(f"{path}: not a readable {what} ({first})") from None
+    except (RuntimeError, EOFError, OSError, ValueError) as err:
+        raise SchemaError(
+            f"{path}: not a readable {what} ({type(err).__name__}: {err}); it is truncated or "
+            f"of another kind"
+        ) from None

@@ -166,7 +166,7 @@ def metrics(run_dir: Path) -> dict[int, float]:
 
 
 def state(ckpt: Path) -> dict[str, torch.Tensor]:
-    return torch.load(ckpt, map_location="cpu", weights_only=False)["state_dict"]
+    return torch.load(ckpt, map_location="cpu", weights_only=True)["state_dict"]
 
 
 def test_resume_from_checkpoint_continues_the_same_run(tmp_path, capsys):
@@ -191,7 +191,7 @@ def test_resume_from_checkpoint_continues_the_same_run(tmp_path, capsys):
     )  # version_0: 4 epochs in one go
     main(["fit", "--config", str(cfg), "--trainer.max_epochs", "2"])  # version_1: 2 epochs
     ckpt = runs / "version_1" / "checkpoints" / "last.ckpt"
-    mid = torch.load(ckpt, map_location="cpu", weights_only=False)
+    mid = torch.load(ckpt, map_location="cpu", weights_only=True)
     assert mid["global_step"] == 4 and mid["epoch"] == 1
     main(["fit", "--config", str(cfg), "--ckpt_path", str(ckpt)])  # version_2: resumed
     full, first, resumed = (metrics(runs / f"version_{v}") for v in range(3))
@@ -199,8 +199,8 @@ def test_resume_from_checkpoint_continues_the_same_run(tmp_path, capsys):
     assert sorted(first) == list(range(4)) and sorted(resumed) == list(range(4, 8))
     for step, value in {**first, **resumed}.items():
         assert value == pytest.approx(full[step], rel=1e-12, abs=0.0), step
-    end_full = torch.load(runs / "version_0" / "checkpoints" / "last.ckpt", weights_only=False)
-    end_resumed = torch.load(runs / "version_2" / "checkpoints" / "last.ckpt", weights_only=False)
+    end_full = torch.load(runs / "version_0" / "checkpoints" / "last.ckpt", weights_only=True)
+    end_resumed = torch.load(runs / "version_2" / "checkpoints" / "last.ckpt", weights_only=True)
     assert end_full["global_step"] == end_resumed["global_step"] == 8
     for k, v in end_full["state_dict"].items():
         torch.testing.assert_close(end_resumed["state_dict"][k], v, rtol=1e-12, atol=0.0)

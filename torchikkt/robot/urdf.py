@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import xml.etree.ElementTree as ET
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -325,6 +326,15 @@ class Robot:
             return resolve_filename(fname, base_dir, self.packages)
 
         where = str(path) if path is not None else "<string>"
+        # A URDF needs no document type: entity declarations are refused before any parser
+        # sees them (an entity-expansion bomb, "billion laughs", or external entities that
+        # read local files; yourdfpy's lxml would resolve them)
+        if re.search(r"<!\s*(DOCTYPE|ENTITY)", text, flags=re.IGNORECASE):
+            raise RobotModelError(
+                f"cannot load URDF {where}: it declares a document type or entities "
+                f"(<!DOCTYPE / <!ENTITY); a URDF needs none, and they are refused for safety "
+                f"(entity-expansion bombs, external entities): remove the declarations"
+            )
         try:  # yourdfpy silently "recovers" broken XML; reject it here instead
             root = ET.fromstring(text)
         except ET.ParseError as e:

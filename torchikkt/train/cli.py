@@ -162,6 +162,7 @@ def check_checkpoint(path: str) -> None:
     Raises:
         InputFileError: no such file (or a folder).
         SchemaError: not a zip archive, or a damaged one.
+        UnsafeFileError: it pickles objects outside the allow-list (none of them run).
     """
     import zipfile
 
@@ -186,6 +187,11 @@ def check_checkpoint(path: str) -> None:
         ) from None
     if bad is not None:
         raise SchemaError(f"--ckpt_path {path}: a damaged checkpoint (member {bad!r})")
+    from ..io import load_torch_file
+
+    # Lightning reads it with torch's default (weights_only=True from torch 2.6); checking
+    # here names the file and the cause in one line, before any set-up
+    load_torch_file(p)
 
 
 def _ikkt_cause(err: BaseException | None, kind: type) -> BaseException | None:

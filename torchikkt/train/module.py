@@ -211,10 +211,16 @@ class KKTModule(pl.LightningModule):
         Returns:
             The module (``module.cost``, ``module.problem``); call :meth:`plan_scenes` or
             :func:`torchikkt.plan.plan` with them.
+
+        Raises:
+            UnsafeFileError: the checkpoint pickles objects outside the allow-list (it is
+                read with ``weights_only=True``: :func:`torchikkt.io.load_torch_file`).
+            SchemaError: not a checkpoint.
         """
+        from ..io import load_torch_file
         from .data import DemoDataModule
 
-        ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
+        ckpt = load_torch_file(checkpoint)  # weights_only: a foreign pickle never runs
         hparams = dict(ckpt.get("hyper_parameters", {}))
         for key in ("_instantiator", "_class_path"):
             hparams.pop(key, None)
