@@ -710,15 +710,31 @@ class Scaled(Term):
     def window(self, xw, y, t):
         return self.factor * self.term.window(xw, y, t)
 
+    def _forwards(self) -> bool:
+        # a subclass with its own window: its math is not s · (the wrapped term's)
+        return self.window_owner is Scaled
+
+    def values(self, xw, y, t):
+        if not self._forwards():
+            return None
+        got = self.term.values(xw, y, t)
+        return None if got is None else self.factor * got
+
     def value_and_jacobian(self, xw, y, t):
-        # affine wrapped terms only: s · (their analytic form). A nonlinear wrapped term keeps
-        # the torch.func path for the scaled window, whose Hessian is torch.func's too (mixing
-        # the robot terms' analytic values with torch.func Hessians of the same window trips
-        # a functorch level assertion in torch 2.13).
-        if self.window_owner is not Scaled or not self.term.affine:
+        # s · (the wrapped term's analytic form), affine or not: a recipe's `scale:` keeps
+        # the robot terms' analytic derivatives (through torch.func the scaled window was
+        # ~10x slower to plan; the functorch assertion that once made this affine-only was
+        # fixed at its source, problem.reuse.plain_tensors)
+        if not self._forwards():
             return None
         got = self.term.value_and_jacobian(xw, y, t)
         return None if got is None else (self.factor * got[0], self.factor * got[1])
+
+    def window_hessian(self, xw, y, t, weights):
+        if not self._forwards():
+            return super().window_hessian(xw, y, t, weights)
+        # Σ w ∇²(s φ) = Σ (s w) ∇²φ: the wrapped term's own (possibly analytic) Hessian
+        return self.term.window_hessian(xw, y, t, self.factor * weights)
 
     def learnable_parameters(self) -> list[torch.Tensor]:
         return self.term.learnable_parameters()
