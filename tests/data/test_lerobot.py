@@ -1,15 +1,17 @@
 """LeRobot dataset folders: read_lerobot / write_lerobot, inspection, the CLI and recipes.
 
 ``fixtures/lerobot_v30`` was written by lerobot 0.4.4's own writer (``LeRobotDataset.create``,
-``add_frame``, ``save_episode``, ``finalize``; see ``fixtures/make_lerobot_fixture.py``):
-three episodes of 5, 7 and 6 frames at 10 fps, state ``s_k = k / (L - 1) * (g0, g1, 0.25)``
-with the goal ``g = (1 + e, -0.5 e)`` in ``observation.environment_state``, an image feature,
-and tasks alternating between two texts. The v2.1 folders are made from it here, as lerobot
-0.3 laid them out (one parquet per episode, ``meta/episodes.jsonl``).
+``add_frame``, ``save_episode``, ``finalize``), ``fixtures/lerobot_v21`` by lerobot 0.3.3's
+(format v2.1: one parquet file per episode, ``meta/episodes.jsonl``), both by
+``fixtures/make_lerobot_fixture.py``: three episodes of 5, 7 and 6 frames at 10 fps, state
+``s_k = k / (L - 1) * (g0, g1, 0.25)`` with the goal ``g = (1 + e, -0.5 e)`` in
+``observation.environment_state``, an image feature, and tasks alternating between two texts.
+``fixtures/lerobot_v30_converted`` is the v2.1 one converted by lerobot 0.4.4's script.
 """
 
 from __future__ import annotations
 
+import inspect
 import json
 import shutil
 from pathlib import Path
@@ -41,6 +43,8 @@ pa = pytest.importorskip("pyarrow")
 pq = pytest.importorskip("pyarrow.parquet")
 
 FIXTURE = Path(__file__).parent / "fixtures" / "lerobot_v30"
+FIXTURE_V21 = Path(__file__).parent / "fixtures" / "lerobot_v21"
+FIXTURE_CONVERTED = Path(__file__).parent / "fixtures" / "lerobot_v30_converted"
 LENGTHS = (5, 7, 6)
 ENV = "observation.environment_state"
 
@@ -55,28 +59,6 @@ def expected_state(e: int) -> np.ndarray:
 def v30(tmp_path) -> Path:
     """A writable copy of the lerobot-written fixture."""
     return Path(shutil.copytree(FIXTURE, tmp_path / "v30"))
-
-
-def make_v21(src: Path, dst: Path) -> Path:
-    """The v2.1 layout of a v3.0 folder: one parquet file per episode, jsonl metadata."""
-    (dst / "meta").mkdir(parents=True)
-    info = json.loads((src / "meta" / "info.json").read_text())
-    info["codebase_version"] = "v2.1"
-    info["data_path"] = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
-    info["total_chunks"] = 1
-    (dst / "meta" / "info.json").write_text(json.dumps(info))
-    frames = pq.read_table(next((src / "data").glob("*/*.parquet")))
-    episodes = pq.read_table(next((src / "meta" / "episodes").glob("*/*.parquet")))
-    lines = []
-    for row in episodes.select(["episode_index", "tasks", "length"]).to_pylist():
-        e = row["episode_index"]
-        mask = pa.compute.equal(frames.column("episode_index"), e)
-        out = dst / "data" / "chunk-000" / f"episode_{e:06d}.parquet"
-        out.parent.mkdir(parents=True, exist_ok=True)
-        pq.write_table(frames.filter(mask), out)
-        lines.append(json.dumps(row))
-    (dst / "meta" / "episodes.jsonl").write_text("\n".join(lines) + "\n")
-    return dst
 
 
 def demo_set(dtype=torch.float64, D=4, T=9, n=3, p=5, **kw) -> DemoSet:
@@ -180,8 +162,18 @@ def test_const_scene_feature_must_not_vary():
         read_lerobot(FIXTURE, scene_keys=f"{ENV}@middle", T=4)
 
 
-def test_v21_layout_reads_the_same_demos(tmp_path):
-    v21 = make_v21(FIXTURE, tmp_path / "v21")
+@pytest.mark.parametrize("other", [FIXTURE_V21, FIXTURE_CONVERTED], ids=["v2.1", "converted"])
+def test_every_lerobot_written_fixture_gives_the_same_demos(other):
+    a = read_lerobot(other, scene_keys=ENV, T=5)
+    same(a, read_lerobot(FIXTURE, scene_keys=ENV, T=5))
+    assert a.x_names == ("x", "y", "z")
+    b = read_lerobot(other, episodes=[2])
+    np.testing.assert_array_equal(b.x[0].numpy(), expected_state(2))
+    assert b.dt == pytest.approx(0.1)
+
+
+def test_v21_written_by_lerobot_03_reads_the_same_demos(tmp_path):
+    v21 = Path(shutil.copytree(FIXTURE_V21, tmp_path / "v21"))
     a = read_lerobot(v21, scene_keys=ENV, T=5)
     b = read_lerobot(FIXTURE, scene_keys=ENV, T=5)
     same(a, b)
@@ -507,6 +499,8 @@ def test_recipe_demos_mapping_reads_a_lerobot_folder(tmp_path):
 
 def test_lerobot_reads_what_torchikkt_writes(tmp_path):
     lerobot_dataset = pytest.importorskip("lerobot.datasets.lerobot_dataset")
+    if lerobot_dataset.CODEBASE_VERSION != "v3.0":
+        pytest.skip(f"this lerobot reads {lerobot_dataset.CODEBASE_VERSION}; torchikkt writes v3.0")
     demos = demo_set(torch.float32, p=1, dt=0.05, x_names=["a", "b", "c"])
     write_lerobot(demos, tmp_path / "ds")  # a one-wide scene: a plain column, as lerobot's
     ds = lerobot_dataset.LeRobotDataset("torchikkt/test", root=tmp_path / "ds")
@@ -526,17 +520,20 @@ def test_torchikkt_reads_what_lerobot_writes(tmp_path):
     ds = lerobot_dataset.LeRobotDataset.create(
         "torchikkt/test", fps=25, features=features, root=tmp_path / "ds", use_videos=False
     )
+    task_apart = "task" in inspect.signature(ds.add_frame).parameters  # lerobot < 0.4
     for e, L in enumerate((4, 6)):
         for k in range(L):
-            ds.add_frame(
-                {
-                    "observation.state": np.array([k, e], dtype=np.float32),
-                    ENV: np.array([e + 0.5, -e], dtype=np.float32),
-                    "task": "push",
-                }
-            )
+            frame = {
+                "observation.state": np.array([k, e], dtype=np.float32),
+                ENV: np.array([e + 0.5, -e], dtype=np.float32),
+            }
+            if task_apart:
+                ds.add_frame(frame, task="push")
+            else:
+                ds.add_frame({**frame, "task": "push"})
         ds.save_episode()
-    ds.finalize()
+    if hasattr(ds, "finalize"):
+        ds.finalize()
     demos = read_lerobot(tmp_path / "ds", scene_keys=ENV, episodes=[1])
     assert demos.dt == pytest.approx(0.04) and demos.x_names == ("u", "v")
     np.testing.assert_array_equal(demos.x[0, :, 0].numpy(), np.arange(6))

@@ -306,7 +306,6 @@ class _Episode:
     length: int
     tasks: tuple[str, ...]
     file: str  # data file, relative to the root
-    start: int | None = None  # dataset_from_index (v3), to check the rows
 
 
 def _episodes_v3(root: Path, info: dict[str, Any], pq) -> list[_Episode]:
@@ -331,7 +330,7 @@ def _episodes_v3(root: Path, info: dict[str, Any], pq) -> list[_Episode]:
                 f"{f}: the episode table lacks columns {missing} (it has "
                 f"{[c for c in names if not c.startswith('stats/')]})"
             )
-        cols = [*need, *(c for c in ("tasks", "dataset_from_index") if c in names)]
+        cols = [*need, *(["tasks"] if "tasks" in names else [])]
         table = pq.read_table(f, columns=cols).to_pydict()
         for i in range(len(table["episode_index"])):
             try:
@@ -348,13 +347,8 @@ def _episodes_v3(root: Path, info: dict[str, Any], pq) -> list[_Episode]:
                 _Episode(
                     index=int(table["episode_index"][i]),
                     length=int(table["length"][i]),
-                    tasks=tuple(table.get("tasks", [()] * (i + 1))[i] or ()),
+                    tasks=tuple(table["tasks"][i] or ()) if "tasks" in table else (),
                     file=rel,
-                    start=(
-                        int(table["dataset_from_index"][i])
-                        if "dataset_from_index" in table
-                        else None
-                    ),
                 )
             )
     return out
@@ -536,7 +530,24 @@ def _own_meta(root: Path, files: list[str], pq) -> dict[str, Any] | None:
         return None
     if not isinstance(own, dict) or own.get("schema") != SCHEMA_NAME:
         return None
+    if not isinstance(own.get("state_key"), str) or not isinstance(own.get("scene_keys"), list):
+        return None
     return own
+
+
+def _x_names(info, states: list[str], widths: list[int], own) -> tuple[str, ...] | None:
+    """The features' ``names`` (prefixed by the key when several keys are read)."""
+    if own and states == [own["state_key"]] and _feature_names(info, states[0], widths[0]) is None:
+        return None  # written from a set without state names
+    out: list[str] = []
+    for key, width in zip(states, widths):
+        names = _feature_names(info, key, width)
+        if names is None:
+            names = [f"{key}[{j}]" for j in range(width)]
+        elif len(states) > 1:
+            names = [f"{key}.{nm}" for nm in names]
+        out += names
+    return tuple(out)
 
 
 def scan_lerobot(
@@ -604,118 +615,134 @@ def scan_lerobot(
         return scan
     scan.state_keys = list(states)
     scan.scene_keys = list(scenes)
-    x_names: list[str] = []
-    for key, width in zip(states, widths):
-        names = _feature_names(info, key, width)
-        if names is None:
-            names = [f"{key}[{j}]" for j in range(width)]
-        elif len(states) > 1:
-            names = [f"{key}.{nm}" for nm in names]
-        x_names += names
-    scan.x_names = tuple(x_names)
-    if own and states == [own["state_key"]] and _feature_names(info, states[0], widths[0]) is None:
-        scan.x_names = None  # written from a set without state names
+    scan.x_names = _x_names(info, states, widths, own)
     y_fields = [
         (f"{key}@last" if mode == "last" else key, w) for (key, mode), w in zip(parsed, y_widths)
     ]
     if own and default_scene and own.get("y_fields") is not None:
         fields = [(str(n), int(s)) for n, s in own["y_fields"]]
         if sum(s for _, s in fields) == sum(y_widths):
-            y_fields = fields
+            y_fields = fields  # the scene's own field names, as written
     scan.y_fields = tuple(y_fields)
     if own and own.get("dt") is not None and scan.fps is not None:
         exact = float(own["dt"])
         if exact > 0 and abs(1.0 / exact - scan.fps) <= 1e-9 * scan.fps:
             scan.dt = exact
     names = own.get("names") if own else None
-    _read_frames(root, scan, chosen, states, widths, parsed, y_widths, names, pq)
+    width_of = dict(zip(states, widths)) | {k: w for (k, _), w in zip(parsed, y_widths)}
+    _read_frames(root, scan, chosen, _Keys(list(states), parsed, width_of), names, pq)
     return scan
 
 
-def _read_frames(root, scan, chosen, states, widths, parsed, y_widths, names, pq) -> None:
+@dataclass(frozen=True)
+class _Keys:
+    """The features a scan reads: state keys, ``(scene key, mode)`` pairs, their widths."""
+
+    states: list[str]
+    scenes: list[tuple[str, str]]
+    width: dict[str, int]
+
+    @property
+    def columns(self) -> list[str]:
+        return list(dict.fromkeys([*self.states, *(k for k, _ in self.scenes)]))
+
+
+def _read_table(path: Path, keys: _Keys, pq):
+    """The columns of a data file that a scan needs (a SchemaError names what is missing)."""
+    try:
+        have = pq.read_schema(path).names
+    except Exception as exc:  # pyarrow raises several types for a broken file
+        raise SchemaError(f"{path}: not a readable parquet file ({exc})") from None
+    missing = [k for k in ("episode_index", "frame_index", *keys.columns) if k not in have]
+    if missing:
+        raise SchemaError(
+            f"{path}: no column(s) {missing} (meta/info.json declares them; the file has {have})"
+        )
+    cols = ["episode_index", "frame_index", *keys.columns]
+    cols += ["timestamp"] if "timestamp" in have else []
+    try:
+        return pq.read_table(path, columns=cols)
+    except Exception as exc:
+        raise SchemaError(f"{path}: not a readable parquet file ({exc})") from None
+
+
+def _episode_raw(sub, e: _Episode, where: str, keys: _Keys, fps: float, name: str):
+    """One episode's rows as a :class:`RawDemo`, and whether its timestamps are irregular."""
+    frames = np.asarray(sub.column("frame_index").to_numpy(zero_copy_only=False))
+    order = np.argsort(frames, kind="stable")
+    frames = frames[order]
+    if np.any(np.diff(frames) <= 0):
+        raise DemoValidationError(f"{where}: frame_index repeats a frame")
+    sub = sub.take(order)
+    data = {k: _column(sub, k, keys.width[k], where) for k in keys.columns}
+    for k, arr in data.items():
+        _check_finite(arr, k, where, frames, e.index)
+    parts = [data[k] for k in keys.states]
+    x = np.concatenate(parts, axis=1) if len(parts) > 1 else parts[0]
+    if len({p.dtype for p in parts}) > 1:
+        x = x.astype(np.float64)
+    y = np.zeros(0)
+    if keys.scenes:
+        y = np.concatenate([_scene_value(data[k], mode, k, where) for k, mode in keys.scenes])
+    t = None
+    if "timestamp" in sub.column_names and frames.size:
+        ts = np.asarray(sub.column("timestamp").to_numpy(zero_copy_only=False), np.float64)
+        if np.any(np.diff(ts) <= 0):
+            raise DemoValidationError(f"{where}: timestamps must increase strictly")
+        expect = ts[0] + (frames - frames[0]) / fps
+        # lerobot's tolerance, widened by what float32 timestamps of long episodes can resolve
+        tol = _TIME_TOL + 2.5e-7 * np.abs(ts)
+        if np.any(np.abs(ts - expect) > tol) or np.any(np.diff(frames) != 1):
+            t = ts
+    return RawDemo(name=name, x=x, t=t, y=y, source=where), t is not None
+
+
+def _read_frames(root: Path, scan: LeRobotScan, chosen, keys: _Keys, names, pq) -> None:
     by_file: dict[str, list[_Episode]] = {}
     for e in chosen:
         by_file.setdefault(e.file, []).append(e)
-    keys = list(dict.fromkeys([*states, *(k for k, _ in parsed)]))
-    width_of = dict(zip(states, widths)) | {k: w for (k, _), w in zip(parsed, y_widths)}
     read: dict[int, RawDemo] = {}
     irregular = []
     for rel, eps in by_file.items():
         path = root / rel
         if not path.is_file():
-            for e in eps:
-                scan.problems.append(
-                    (
-                        SchemaError,
-                        f"{root}: episode {e.index}: no data file {rel} (data_path of "
-                        "meta/info.json); the dataset folder is incomplete",
-                    )
+            scan.problems += [
+                (
+                    SchemaError,
+                    f"{root}: episode {e.index}: no data file {rel} (data_path of "
+                    "meta/info.json); the dataset folder is incomplete",
                 )
+                for e in eps
+            ]
             continue
         try:
-            have = pq.read_schema(path).names
-            missing = [k for k in ("episode_index", "frame_index", *keys) if k not in have]
-            if missing:
-                raise SchemaError(
-                    f"{path}: no column(s) {missing} (meta/info.json declares them; the file "
-                    f"has {have})"
-                )
-            cols = ["episode_index", "frame_index", *keys]
-            if "timestamp" in have:
-                cols.append("timestamp")
-            table = pq.read_table(path, columns=cols)
+            table = _read_table(path, keys, pq)
         except SchemaError as exc:
             scan.problems.append((SchemaError, str(exc)))
             continue
-        except Exception as exc:  # pyarrow raises several types for a broken file
-            scan.problems.append((SchemaError, f"{path}: not a readable parquet file ({exc})"))
-            continue
         ep_col = np.asarray(table.column("episode_index").to_numpy(zero_copy_only=False))
+        by_episode = np.argsort(ep_col, kind="stable")
+        sorted_eps = ep_col[by_episode]
         for e in eps:
             where = f"{path}: episode {e.index}"
+            lo, hi = np.searchsorted(sorted_eps, [e.index, e.index + 1])
             try:
-                rows = np.flatnonzero(ep_col == e.index)
-                if rows.size != e.length:
+                if hi - lo != e.length:
                     raise DemoValidationError(
-                        f"{where}: has {rows.size} frames, but the episode metadata says "
+                        f"{where}: has {hi - lo} frames, but the episode metadata says "
                         f"{e.length}; the dataset is inconsistent (re-export it)"
                     )
-                sub = table.take(rows)
-                frames = np.asarray(sub.column("frame_index").to_numpy(zero_copy_only=False))
-                order = np.argsort(frames, kind="stable")
-                frames = frames[order]
-                if rows.size and np.any(np.diff(frames) <= 0):
-                    raise DemoValidationError(f"{where}: frame_index repeats a frame")
-                sub = sub.take(order)
-                data = {k: _column(sub, k, width_of[k], where) for k in keys}
-                for k in keys:
-                    _check_finite(data[k], k, where, frames, e.index)
-                parts = [data[k] for k in states]
-                x = np.concatenate(parts, axis=1) if len(parts) > 1 else parts[0]
-                if len({p.dtype for p in parts}) > 1:
-                    x = x.astype(np.float64)
-                y = (
-                    np.concatenate([_scene_value(data[k], mode, k, where) for k, mode in parsed])
-                    if parsed
-                    else np.zeros(0)
-                )
-                t = None
-                if "timestamp" in sub.column_names and scan.fps is not None and rows.size:
-                    ts = np.asarray(sub.column("timestamp").to_numpy(zero_copy_only=False))
-                    ts = ts.astype(np.float64)
-                    if np.any(np.diff(ts) <= 0):
-                        raise DemoValidationError(f"{where}: timestamps must increase strictly")
-                    expect = ts[0] + (frames - frames[0]) / scan.fps
-                    if np.any(np.abs(ts - expect) > _TIME_TOL) or np.any(np.diff(frames) != 1):
-                        t = ts
-                        irregular.append(e.index)
                 name = f"episode_{e.index:06d}"
                 if isinstance(names, dict) and str(e.index) in names:
                     name = str(names[str(e.index)])
-                read[e.index] = RawDemo(name=name, x=x, t=t, y=y, source=where)
+                sub = table.take(by_episode[lo:hi])
+                raw, odd = _episode_raw(sub, e, where, keys, float(scan.fps or 1.0), name)
+                read[e.index] = raw
+                if odd:
+                    irregular.append(e.index)
             except (SchemaError, DemoValidationError, NonFiniteError) as exc:
                 scan.problems.append((type(exc), str(exc)))
-    if irregular:
+    if irregular and scan.fps is not None:
         scan.notes.append(
             f"{len(irregular)} episode(s) have timestamps off frame_index / fps (first: "
             f"{irregular[0]}): their timestamps are used; load with T=... to resample"
