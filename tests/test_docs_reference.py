@@ -167,3 +167,36 @@ def test_errors_page_names_every_error_and_warning():
         if inspect.isclass(cls) and cls.__module__ == errors.__name__:
             if issubclass(cls, (errors.IKKTError, errors.IKKTWarning)):
                 assert f"`{name}`" in text, name
+
+
+def _dotted_names() -> set[str]:
+    pages = [ROOT / "README.md", *DOCS.rglob("*.md")]  # not CHANGELOG.md: it names old homes
+    found = set()
+    for page in pages:
+        for name in re.findall(r"`(torchikkt(?:\.\w+)+)", page.read_text()):
+            found.add(name)
+    return found
+
+
+def test_every_dotted_name_in_the_docs_resolves_without_a_deprecation():
+    import importlib
+    import warnings
+
+    assert len(_dotted_names()) > 50
+    missing = []
+    for name in sorted(_dotted_names()):
+        parts = name.split(".")
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", DeprecationWarning)
+            try:
+                for i in range(len(parts), 0, -1):
+                    try:
+                        obj = importlib.import_module(".".join(parts[:i]))
+                        break
+                    except ModuleNotFoundError:
+                        continue
+                for attr in parts[i:]:
+                    obj = getattr(obj, attr)
+            except (AttributeError, DeprecationWarning, ImportError) as err:
+                missing.append(f"{name}: {err}")
+    assert not missing, missing

@@ -544,14 +544,15 @@ class EvaluationCallback(pl.Callback):
 class LinearCostModule(KKTModule):
     """Squared features with weight maps; exact QP (``solve_exact``) or Adam.
 
+    ``problem``, ``problem_file``, ``tol``, ``nonneg``, ``lr``, ``weight_decay``,
+    ``evaluate_plans``, ``plan_options`` and ``plots`` are :class:`KKTModule`'s; ``method``,
+    ``sparsity``, ``gamma``, ``p`` and ``relevance`` are options of :func:`fit_linear`.
+
     Args:
-        problem, problem_file, tol, nonneg, lr, weight_decay, evaluate_plans, plan_options,
-            plots: see :class:`KKTModule`.
         weights: a weight map name / dict for every feature, or a mapping feature name ->
             map with an optional ``default`` (the recipe ``weights`` section).
         solve_exact: run :func:`~torchikkt.kkt.fit_linear` in ``on_fit_start``; the
             training steps then only log the loss.
-        method, sparsity, gamma, p, relevance: options of :func:`fit_linear`.
         truth: hidden weights per feature (one value or one per active step) to report the
             relative error of the learned weights (``Σw = 1`` both).
     """
@@ -662,9 +663,11 @@ class LinearCostModule(KKTModule):
 class KernelCostModule(KKTModule):
     """Nonparametric RBF-kernel cost (paper Sec. 4) centered on the training demos.
 
+    ``problem``, ``problem_file``, ``tol``, ``nonneg``, ``evaluate_plans``,
+    ``plan_options`` and ``plots`` are :class:`KKTModule`'s (``problem.features`` are not
+    used).
+
     Args:
-        problem, problem_file, tol, nonneg, evaluate_plans, plan_options, plots: see
-            :class:`KKTModule` (``problem.features`` are not used).
         width: the kernel width (state units) when ``widths`` is empty.
         widths: candidate widths for leave-one-demo-out cross-validation (empty: use
             ``width``).
@@ -782,11 +785,12 @@ class NeuralCostModule(KKTModule):
     term when the list is empty), with weights ``fixed_weights``; they set the cost's scale
     and keep the trivial zero cost out (see :mod:`torchikkt.costs.neural`).
 
+    ``problem``, ``problem_file``, ``tol``, ``nonneg``, ``lr``, ``weight_decay``,
+    ``evaluate_plans``, ``plan_options`` and ``plots`` are :class:`KKTModule`'s; ``hidden``,
+    ``features``, ``order``, ``activation``, ``structure``, ``scene_inputs``, ``init_scale``
+    and ``seed`` are :class:`~torchikkt.costs.neural.NeuralCost`'s.
+
     Args:
-        problem, problem_file, tol, nonneg, lr, weight_decay, evaluate_plans, plan_options,
-            plots: see :class:`KKTModule`.
-        hidden, features, order, activation, structure, scene_inputs, init_scale, seed:
-            see :class:`~torchikkt.costs.neural.NeuralCost`.
         fixed_weights: weights of the fixed terms (one value or one per term).
         standardize: standardize the MLP inputs with the training demos' statistics.
     """
