@@ -286,3 +286,16 @@ def test_no_library_code_silences_warnings_or_calls_private_torch():
                 silencing.append(f"{rel}:{node.lineno}")
     assert silencing == []
     assert private_torch == []
+
+
+def test_no_assert_outside_plan():
+    """User-reachable conditions raise the library's errors (asserts vanish under -O); the
+    plan engineer converts plan/'s."""
+    found = [
+        f"{module_name(path)}:{node.lineno}"
+        for path in sorted(PACKAGE.rglob("*.py"))
+        if not module_name(path).startswith("torchikkt.plan")
+        for node in ast.walk(ast.parse(path.read_text()))
+        if isinstance(node, ast.Assert)
+    ]
+    assert found == []

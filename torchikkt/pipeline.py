@@ -429,7 +429,8 @@ def run_make_demos(recipe: Recipe, output: Path | None = None, force: bool = Fal
     problem = build_problem(recipe, horizon, n, y.shape[1], context)
     cost = truth_cost(recipe, problem)
     sc = recipe.demo_scenes
-    assert sc is not None  # scene_tensors raised otherwise
+    if sc is None:  # scene_tensors raised already
+        raise ConfigError(f"{recipe.name}: make-demos needs a demo_scenes section")
     demos = make_demos(
         cost,
         problem,
@@ -444,7 +445,7 @@ def run_make_demos(recipe: Recipe, output: Path | None = None, force: bool = Fal
         options=plan_options(recipe),
         return_result=False,
     )
-    assert isinstance(demos, DemoSet)
+    demos = cast(DemoSet, demos)  # return_result=False: the demos alone
     path.parent.mkdir(parents=True, exist_ok=True)
     demos.save(path)
     mark_made(path, f"torchikkt make-demos (recipe {recipe.name})")
@@ -537,7 +538,10 @@ def _run_plan(recipe: Recipe, cost_path: Path | None, out: Path, opts) -> dict:
 
 def ee_paths(context: RobotScene, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """World positions ``(B, T+1, 3)`` of the robot section's end-effector point."""
-    assert context.ee is not None
+    if context.ee is None:
+        raise ConfigError(
+            "the robot section names no end-effector point; give robot.ee (a link and a point)"
+        )
     frame, point = context.ee
     with torch.no_grad():
         flat_x = x.reshape(-1, x.shape[-1])

@@ -61,3 +61,15 @@ def test_clear_caches_empties_the_module_caches():
     clear_caches()
     assert len(ROW_INDICES) == 0 and len(LINK_PLANS) == 0
     assert repeat_rows(y, 2).shape == (6, 2)  # rebuilt on demand
+
+
+def test_a_term_value_without_its_jacobian_says_which_term():
+    import pytest
+
+    from torchikkt.errors import ShapeError
+    from torchikkt.problem import TermValue
+
+    term = Velocity("v")
+    value = TermValue(term, torch.arange(1, 3), torch.zeros(1, 2, 2), None)
+    with pytest.raises(ShapeError, match=r"term 'v' \(Velocity\) gave no Jacobian"):
+        value.required_jacobian()

@@ -425,3 +425,16 @@ def test_output_flag_becomes_logger_overrides():
     ]  # fmt: skip
     assert output_overrides(["fit", "--output=e"])[-5] == "e"
     assert output_overrides(["fit", "--config", "x.yaml"]) == ["fit", "--config", "x.yaml"]
+
+
+def test_a_module_used_before_setup_says_to_call_setup_from():
+    from torchikkt.errors import ConfigError
+    from torchikkt.train import DemoDataModule, LinearCostModule
+
+    module = LinearCostModule(problem_file="recipes/point2d.yaml")
+    with pytest.raises(ConfigError, match=r"not set up: call setup_from"):
+        module.scale()
+    with pytest.raises(ConfigError, match=r"not set up: call setup_from"):
+        module.initial_guess(torch.zeros(1, 2), torch.zeros(1, 0))
+    with pytest.raises(ConfigError, match=r"setup\('fit'\) first"):
+        DemoDataModule("data/reach2d/demos.npz").train_dataloader()

@@ -240,7 +240,8 @@ def _run_terms(scenes, horizon, repeats, warmup, compile, seed, progress) -> lis
         a_s = _median_seconds(analytic, repeats, warmup)
         g_s = _median_seconds(generic, max(3, repeats // 4), 1)
         (va, ja), (vg, jg) = analytic(), generic()
-        assert ja is not None and jg is not None
+        if ja is None or jg is None:
+            raise RuntimeError(f"{term.name}: an evaluation with jacobian=True gave no Jacobian")
         diff = max(float((va - vg).abs().max()), float((ja.values - jg.values).abs().max()))
         row = {
             "term": term.name,

@@ -119,8 +119,7 @@ class DemoDerivatives:
         with torch.no_grad():
             for f in cost.features:
                 tv = f.evaluate(x, y)
-                jac = tv.jacobian
-                assert jac is not None  # evaluate(jacobian=True) always returns one
+                jac = tv.required_jacobian()
                 # gradient columns 2 J_rᵀ φ_r, one per active step r: (D, T n, R)
                 contrib = 2.0 * torch.einsum("brm,brmkn->brkn", tv.values, jac.values)
                 r, k = jac.index.shape

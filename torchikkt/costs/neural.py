@@ -23,6 +23,7 @@ MLP's last layer starts small (``init_scale``), so training starts from that res
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import cast
 
 import torch
 from torch import nn
@@ -140,8 +141,7 @@ class NeuralCost(Cost):
                     bound = 1.0 / mod.in_features**0.5
                     mod.weight.copy_(_uniform(mod.weight.shape, bound, gen, dtype))
                     mod.bias.copy_(_uniform(mod.bias.shape, bound, gen, dtype))
-            last = self.mlp[-1]
-            assert isinstance(last, nn.Linear)
+            last = cast(nn.Linear, self.mlp[-1])  # the MLP ends with its output layer
             last.weight.mul_(init_scale)
             last.bias.mul_(init_scale)
         self.register_buffer("input_shift", torch.zeros(in_dim, dtype=dtype))
@@ -221,13 +221,13 @@ class NeuralCost(Cost):
     def residuals(self, x: torch.Tensor, y: torch.Tensor | None = None) -> list[Residual]:
         """Gauss-Newton blocks: the learned features (weight 1) and the fixed terms."""
         values, jac = self.learned_features(x, y)
-        assert jac is not None  # jacobian=True
+        jac = cast(WindowJacobian, jac)  # jacobian=True gives one
         y = self._scenes(x, y)
         out = [Residual(values, jac, values.new_ones(values.shape[1]))]
         for term, w in zip(self.fixed, self.fixed_weights):
             tv = term.evaluate(x, y)
-            assert tv.jacobian is not None  # evaluate(jacobian=True) always returns one
-            out.append(Residual(tv.values, tv.jacobian, w.to(x).expand(tv.values.shape[1])))
+            jac_t = tv.required_jacobian()
+            out.append(Residual(tv.values, jac_t, w.to(x).expand(tv.values.shape[1])))
         return out
 
     def forward(self, x: torch.Tensor, y: torch.Tensor | None = None) -> torch.Tensor:

@@ -122,8 +122,7 @@ class SquaredFeatureCost(Cost):
         out = []
         for f, w in zip(self.features, self.feature_weights()):
             tv = f.evaluate(x, y)
-            assert tv.jacobian is not None  # evaluate(jacobian=True) always returns one
-            out.append(Residual(tv.values, tv.jacobian, w.to(x)))
+            out.append(Residual(tv.values, tv.required_jacobian(), w.to(x)))
         return out
 
     def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -193,8 +192,7 @@ class SquaredFeatureCost(Cost):
         with torch.no_grad():
             for f in self.features:
                 tv = f.evaluate(x, y)
-                jac = tv.jacobian
-                assert jac is not None  # evaluate(jacobian=True) always returns one
+                jac = tv.required_jacobian()
                 if jacobians is not None:
                     jacobians.append(jac)
                 contrib = 2.0 * torch.einsum("brm,brmkn->brkn", tv.values, jac.values)

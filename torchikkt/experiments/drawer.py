@@ -18,6 +18,7 @@ from typing import Any
 
 import torch
 
+from ..errors import ConfigError
 from ..tasks.robot import DRAWER_HEIGHTS, TOOL, RobotTask, drawer_scenes, drawer_task
 from .common import ensure_dir, new_figure, one_thread, print_table, save_figure, write_rows
 from .registry import register_experiment
@@ -46,7 +47,8 @@ def _figure(out: Path, task: RobotTask, learned, names) -> str:
     for name, x in zip(names, learned.plans.x[learned.test]):
         line = axes[0].plot(t, x[:, di], label=name)[0]
         robot = task.layout.robot
-        assert robot is not None  # the drawer task's layout has the arm
+        if robot is None:
+            raise ConfigError("the drawer task's state layout has no robot arm")
         pose = robot.link_pose(x[:, arm], "ee")
         tool = pose[:, :3, :3] @ tool_point + pose[:, :3, 3]
         axes[1].plot(tool[:, 0], tool[:, 2], color=line.get_color())

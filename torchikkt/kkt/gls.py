@@ -312,12 +312,11 @@ def _systems(
     tangent = 0
     for d, s in enumerate(sets):
         g = objective.gradient_columns[d]
-        if bases[d] is None:  # no active row
+        basis = bases[d]
+        if basis is None:  # no active row
             systems.append(_DemoSystem(None, ga[d], ga.new_zeros(0, A.shape[1]), []))
             tangent += size
             continue
-        basis = bases[d]
-        assert basis is not None
         z, v, u, sv = basis
         lam = -(u @ ((v.T @ g) / sv[:, None]))  # (C, E): λ = L w
         b = g + hcols[d] + curvature.apply(d, s.labels, dx_n[d]) @ lam

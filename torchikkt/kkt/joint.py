@@ -259,14 +259,12 @@ class _Model:
             parts = [(k, v) for k, v in parts if v.values.shape[1] * v.values.shape[2] > 0]
             outs = []
             for _, v in parts:
-                assert v.jacobian is not None
-                outs += [v.values, v.jacobian.values]
+                outs += [v.values, v.required_jacobian().values]
             tangents = _forward_derivatives(outs, self.params, self.p) if derivatives else None
         d_count = x.shape[0]
         jac_rows, feas_rows, ineq_rows, dj_rows, df_rows = [], [], [], [], []
         for i, (is_ineq, v) in enumerate(parts):
-            jac = v.jacobian
-            assert jac is not None
+            jac = v.required_jacobian()
             dense = jac.to_dense().detach()  # (D, R m, Tn)
             vals = v.values.detach().reshape(d_count, -1)
             jac_rows.append(dense)
@@ -322,9 +320,8 @@ class _Model:
             "stationarity": float(sum(v @ v for v in r_stat)),
             "feasibility": float((F**2).sum()),
         }
-        if not jacobian:
+        if not jacobian or dJ is None or dF is None:  # constraints(True) gives both
             return out
-        assert dJ is not None and dF is not None
         # K = P^⊥ G A N_ρ stacked over demos, and its thin SVD
         K = np.vstack([m @ n_rho for m in M])
         GAN = np.vstack([ga @ n_rho for ga in self.GA])
@@ -812,7 +809,8 @@ def fit_joint(
         tried.append((theta0.tolist(), out[2], out[3]))
         if best is None or out[2] < best[2]:
             best = out
-    assert best is not None
+    if best is None:  # start_list is never empty (starts ≥ 1, or S ≥ 1 rows)
+        raise ConfigError("fit_joint needs at least one start")
     theta, ev, f, iters, status, history = best
     model.active_w = np.zeros(0, dtype=int)
     ev = model.evaluate(theta, True)  # sets θ in the terms, and the kept start's weights

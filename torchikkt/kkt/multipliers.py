@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from scipy.optimize import lsq_linear
 
-from ..errors import RankDeficientWarning  # re-exported (old place)
+from ..errors import RankDeficientWarning, ShapeError  # the warning: re-exported (old place)
 from ..problem.problem import Problem
 
 
@@ -67,8 +67,7 @@ def active_sets(
             r, m = v.values.shape[1], v.values.shape[2]
             if r * m == 0:
                 continue
-            assert v.jacobian is not None  # evaluate_constraints(jacobian=True) gives one
-            jacs.append(v.jacobian.to_dense())  # (D, R*m, Tn)
+            jacs.append(v.required_jacobian().to_dense())  # (D, R*m, Tn)
             flat = v.values.reshape(d_count, r * m)
             masks.append(flat.abs() <= tol if kind else torch.ones_like(flat, dtype=torch.bool))
             labels += [(v.term.name, int(v.steps[i // m]), i % m) for i in range(r * m)]
@@ -205,8 +204,7 @@ def live_active_sets(
             r, m = v.values.shape[1], v.values.shape[2]
             if r * m == 0:
                 continue
-            assert v.jacobian is not None
-            jacs.append(v.jacobian.to_dense())
+            jacs.append(v.required_jacobian().to_dense())
             flat = v.values.reshape(d_count, r * m)
             feas.append((flat.clamp(min=0) if kind else flat).pow(2).sum(dim=1))
             masks.append(
@@ -227,7 +225,10 @@ def live_active_sets(
         sets.append(
             ActiveSet(jac[d, keep].detach(), [labels[i] for i in keep.tolist()], ineq_t[keep])
         )
-    assert live[0].shape[1] == tn
+    if live[0].shape[1] != tn:
+        raise ShapeError(
+            f"constraint Jacobians have {live[0].shape[1]} columns, expected T n = {tn}"
+        )
     return sets, live, torch.stack(feas).sum(dim=0)
 
 

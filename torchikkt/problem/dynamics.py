@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import inspect
 from collections.abc import Callable, Sequence
+from typing import cast
 
 import torch
 from torch import nn
@@ -78,9 +79,9 @@ class DiscreteDynamics(Term, nn.Module):
             )
         self.state_dim, self.control_dim = int(state_dim), int(control_dim)
         self.dt = None if dt is None else float(dt)
-        fn = f if f is not None else step
-        assert fn is not None  # exactly one of f / step, checked above
-        self.fn: Callable[..., torch.Tensor] = fn
+        self.fn: Callable[..., torch.Tensor] = cast(
+            Callable[..., torch.Tensor], f if f is not None else step
+        )  # exactly one of f / step, checked above
         self.euler = f is not None
         if params is None:
             self.theta: nn.Parameter | None = None
@@ -129,8 +130,7 @@ class DiscreteDynamics(Term, nn.Module):
         """``F(x, u; θ)`` for one state ``x (n_x,)`` and control ``u (n_u,)``."""
         args = (x, u) if self.theta is None else (x, u, self.theta.to(x))
         out = self.fn(*args).reshape(-1)
-        if self.euler:
-            assert self.dt is not None  # checked in __init__
+        if self.euler and self.dt is not None:  # euler: dt > 0 was checked in __init__
             return x + self.dt * out
         return out
 

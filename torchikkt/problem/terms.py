@@ -348,6 +348,21 @@ class TermValue:
         self.values = values
         self.jacobian = jacobian
 
+    def required_jacobian(self) -> WindowJacobian:
+        """The Jacobian of an evaluation with ``jacobian=True``.
+
+        Raises:
+            ShapeError: the term returned none (a subclass whose ``evaluate`` ignores
+                ``jacobian=True``; it must return a :class:`WindowJacobian` then).
+        """
+        if self.jacobian is None:
+            raise ShapeError(
+                f"term {self.term.name!r} ({type(self.term).__name__}) gave no Jacobian "
+                f"from evaluate(x, y, jacobian=True); a Term subclass that overrides evaluate "
+                f"must return one then"
+            )
+        return self.jacobian
+
 
 def _as_index(indices: Sequence[int] | None) -> list[int] | None:
     return None if indices is None else [int(i) for i in indices]
@@ -545,12 +560,16 @@ class StateTarget(_Selecting):
             goal = self.target.to(xw)
         return self.scale * (self._select(xw[0]) - goal)
 
+    def _fixed_target(self) -> torch.Tensor:
+        if self.target is None:  # __init__ sets exactly one of y_slice / target
+            raise ConfigError(f"{self.name}: give target= or y_slice= (neither is set)")
+        return self.target
+
     def value_and_jacobian(self, xw, y, t):
         if self.y_slice is not None:
             goal = y[:, self.y_slice[0] : self.y_slice[1]]
         else:
-            assert self.target is not None  # __init__ sets exactly one of y_slice / target
-            goal = self.target.to(xw).expand(xw.shape[0], -1)
+            goal = self._fixed_target().to(xw).expand(xw.shape[0], -1)
         coef = self.scale * self._selection(xw.shape[2], xw)[:, None, :]  # (m, 1, n)
         values = self.scale * (self._select(xw[:, 0]) - goal)
         return _affine_windows(self, StateTarget, xw, values, coef)
@@ -560,8 +579,7 @@ class StateTarget(_Selecting):
         if self.y_slice is not None:
             size = self.y_slice[1] - self.y_slice[0]
         else:
-            assert self.target is not None  # __init__ sets exactly one of y_slice / target
-            size = self.target.numel()
+            size = self._fixed_target().numel()
         if size != m:
             raise ShapeError(
                 f"term {self.name!r}: the target has {size} entries but the term selects {m} state "

@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ..errors import RobotModelError
 from ..errors import UnsupportedAnalyticForm as Unsupported
 from ..problem.reuse import LastInputMemo, PerObjectCache, made_in_transform, module_cache
 from .objects import (
@@ -197,7 +198,8 @@ def _link_plan(robot: Robot, links: tuple[str, ...], dtype, device) -> _LinkPlan
             pri[k, i] = f.kind == "prismatic"
     moving = np.any(basis != 0, axis=(2, 3, 4))  # (P, L)
     # the slots past S are constant for every link: their twists are zero
-    assert not moving[slots:].any() and not emap[:, slots:].any()
+    if moving[slots:].any() or emap[:, slots:].any():  # never: the moving factors lead
+        raise RobotModelError(f"{robot.name}: a moving joint factor after the fixed ones")
     plain = bool(np.all(mult[moving] == 1.0) and np.all(offset[moving] == 0.0))
     axes = np.abs(axis[:slots][moving[:slots]])
     unit = bool(np.all(np.sort(axes, -1) == np.array([0.0, 0.0, 1.0])))
@@ -231,8 +233,7 @@ def _link_factors(plan: _LinkPlan, q: torch.Tensor) -> torch.Tensor:
     width, count = plan.static.shape[:2]
     n = q.shape[0]
     theta = q.T.index_select(0, plan.src).view(width, count, n)  # (P, L, N)
-    if plan.mult is not None:
-        assert plan.offset is not None
+    if plan.mult is not None and plan.offset is not None:  # both or neither (_link_plan)
         theta = theta * plan.mult + plan.offset
     coef = theta[..., None, None]
     g = plan.static + torch.sin(coef) * plan.sin + torch.cos(coef) * plan.cos

@@ -156,7 +156,11 @@ def package_dir(package: str) -> Path:
         return Path(value() if callable(value) else value)
     if spec.submodule_search_locations:
         return Path(list(spec.submodule_search_locations)[0])
-    assert spec.origin is not None
+    if spec.origin is None:
+        raise RobotModelError(
+            f"robot.package {package!r} has no folder on disk to read a model from; point "
+            f"robot.urdf at a URDF file instead"
+        )
     return Path(spec.origin).parent
 
 

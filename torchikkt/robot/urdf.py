@@ -550,8 +550,7 @@ class Robot:
             )
         path = self.chain_joints(tip) if tip is not None else None
         if joints is None:
-            assert path is not None
-            keep = list(path)
+            keep = list(path or ())  # tip is given here (checked above)
         else:
             keep = [str(j) for j in joints]
             for j in keep:

@@ -98,9 +98,21 @@ class DemoDataModule(pl.LightningDataModule):
             num_workers=self.num_workers,
         )
 
+    def train_data(self) -> DemoSet:
+        """The training split.
+
+        Raises:
+            ConfigError: :meth:`setup` has not run yet.
+        """
+        if self.train_set is None:
+            raise ConfigError(
+                "DemoDataModule has no training split yet: call setup('fit') first (a "
+                "Lightning Trainer does it)"
+            )
+        return self.train_set
+
     def train_dataloader(self) -> DataLoader:
-        assert self.train_set is not None  # set by setup()
-        return self._loader(self.train_set, self.shuffle, self.batch_size)
+        return self._loader(self.train_data(), self.shuffle, self.batch_size)
 
     def val_dataloader(self) -> DataLoader | list:
         if self.val_set is None:

@@ -33,7 +33,7 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import Any, cast
+from typing import Any, TypeVar, cast
 
 import lightning.pytorch as pl
 import torch
@@ -58,6 +58,8 @@ from ..errors import ConfigError
 from ..kkt import KKTLoss, cross_validate_width, fit_kernel, fit_linear
 from ..problem import Problem, build_term
 from ..report import new_report
+
+_C = TypeVar("_C", bound=Cost)
 
 __all__ = [
     "EvaluationCallback",
@@ -135,7 +137,8 @@ class KKTModule(pl.LightningModule):
         if (problem is None) == (problem_file is None):
             raise ConfigError("give exactly one of model.problem and model.problem_file")
         spec = load_problem_section(problem_file) if problem_file is not None else problem
-        assert spec is not None  # one of problem / problem_file was given
+        if spec is None:  # not reached: exactly one of the two was checked above
+            raise ConfigError("give exactly one of model.problem and model.problem_file")
         raw = dataclasses.asdict(spec) if isinstance(spec, ProblemSection) else spec
         self.spec: ProblemSection = problem_section(raw, "model.problem")  # recipes' schema
         for key, value, ok, expected in (
@@ -182,6 +185,38 @@ class KKTModule(pl.LightningModule):
     def build_cost(self, problem: Problem, demos: DemoSet) -> Cost:  # pragma: no cover
         """The cost for the training demos (subclasses)."""
         raise NotImplementedError
+
+    def _not_set_up(self) -> ConfigError:
+        return ConfigError(
+            f"{type(self).__name__} is not set up: call setup_from(train_demos) first (a "
+            f"Lightning Trainer does it in setup())"
+        )
+
+    def _prepared(self) -> tuple[Problem, DemoSet, Cost]:
+        """The problem, training demos and cost that :meth:`setup_from` built.
+
+        Raises:
+            ConfigError: :meth:`setup_from` has not run yet.
+        """
+        if self.problem is None or self.train_demos is None or self.cost is None:
+            raise self._not_set_up()
+        return self.problem, self.train_demos, self.cost
+
+    def _cost_as(self, kind: type[_C]) -> _C:
+        """The cost, checked to be a ``kind`` (the class this module builds).
+
+        Raises:
+            ConfigError: not set up yet, or the cost was replaced by another kind.
+        """
+        cost = self.cost
+        if cost is None:
+            raise self._not_set_up()
+        if not isinstance(cost, kind):
+            raise ConfigError(
+                f"{type(self).__name__} works on a {kind.__name__}, but its cost is a "
+                f"{type(cost).__name__}; leave module.cost as build_cost() made it"
+            )
+        return cost
 
     def setup_from(self, train: DemoSet, val: DemoSet | None = None) -> None:
         """Build problem and cost from the training demos (``setup`` calls it)."""
@@ -234,8 +269,7 @@ class KKTModule(pl.LightningModule):
             raise ConfigError(f"{checkpoint}: no demo file recorded; pass demos=PATH")
         dm = DemoDataModule(**dm_args)
         dm.setup("fit")
-        assert dm.train_set is not None  # set by setup()
-        module.setup_from(dm.train_set, dm.val_set)
+        module.setup_from(dm.train_data(), dm.val_set)
         module.load_state_dict(ckpt["state_dict"])
         return module
 
@@ -247,7 +281,7 @@ class KKTModule(pl.LightningModule):
                 "the KKT modules need torchikkt.train.DemoDataModule as their data module"
             )
         dm.setup(stage)
-        self.setup_from(dm.train_set, dm.val_set)
+        self.setup_from(dm.train_data(), dm.val_set)
 
     # --- the loss ------------------------------------------------------------------------
 
@@ -258,9 +292,8 @@ class KKTModule(pl.LightningModule):
         if fn is None:
             if len(self._loss_cache) > 256:
                 self._loss_cache.clear()
-            assert self.problem is not None  # built by setup_from()
             fn = KKTLoss(
-                self.problem,
+                self._prepared()[0],
                 x.detach(),
                 y.detach(),
                 tol=self.tol,
@@ -333,8 +366,7 @@ class KKTModule(pl.LightningModule):
     def full_kkt(self, demos: DemoSet, cost: Cost | None = None) -> torch.Tensor:
         """Per-demo ``‖∇ₓL‖²`` (scale-free for the linear cost) of ``demos``, ``(D,)``."""
         cost = self.cost if cost is None else cost
-        assert self.problem is not None  # built by setup_from()
-        fn = KKTLoss(self.problem, demos.x, demos.y, tol=self.tol, nonneg=self.nonneg)
+        fn = KKTLoss(self._prepared()[0], demos.x, demos.y, tol=self.tol, nonneg=self.nonneg)
         with torch.enable_grad():
             res = fn(cost).residuals.detach()
         if cost is not self.cost:
@@ -344,19 +376,18 @@ class KKTModule(pl.LightningModule):
 
     def initial_guess(self, x0: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """Planner start for new scenes (the mean training demo moved to ``x0``)."""
-        assert self.train_demos is not None  # set by setup_from()
-        return demo_mean_guess(self.train_demos.x, x0)
+        return demo_mean_guess(self._prepared()[1].x, x0)
 
     def plan_scenes(self, demos: DemoSet, cost: Cost | None = None):
         """Plan ``demos``' scenes from their starts; returns the :class:`PlanResult`."""
         from ..plan import plan
 
-        cost = self.cost if cost is None else cost
-        assert cost is not None and self.problem is not None  # built by setup_from()
+        problem, _, own = self._prepared()
+        cost = own if cost is None else cost
         init = self.initial_guess(demos.x[:, 0], demos.y)
         # plan_options has warn: False unless the recipe asks for the warnings
         with torch.no_grad():
-            return plan(cost, self.problem, init, demos.y, self.plan_options)
+            return plan(cost, problem, init, demos.y, self.plan_options)
 
     def baseline_cost(self) -> Cost | None:
         """The cost to compare plans with (the initial cost), or ``None``."""
@@ -365,8 +396,7 @@ class KKTModule(pl.LightningModule):
     def report(self) -> dict[str, Any]:
         """The run's ``report.json`` (:mod:`torchikkt.report` layout): losses, plan errors
         and facts of the fit (rank 0, end of ``fit``)."""
-        assert self.train_demos is not None and self.cost is not None  # set by setup_from()
-        demos = self.train_demos
+        _, demos, cost = self._prepared()
         logger = getattr(self.trainer, "logger", None) if self._trainer is not None else None
         exact = self.info.get("exact")
         rep = new_report(
@@ -376,9 +406,9 @@ class KKTModule(pl.LightningModule):
                 getattr(logger, "name", "")
                 or Path(getattr(logger, "log_dir", "") or type(self).__name__).name
             ),
-            type(self.cost).__name__,
+            type(cost).__name__,
             {"D": demos.D, "T": demos.T, "n": demos.n, "p": demos.p},
-            params=sum(p.numel() for p in self.cost.parameters() if p.requires_grad),
+            params=sum(p.numel() for p in cost.parameters() if p.requires_grad),
             fit=exact if isinstance(exact, dict) else ({"note": exact} if exact else None),
         )
         rep["kkt_loss"]["train"] = float(self.full_kkt(demos).mean())
@@ -386,7 +416,7 @@ class KKTModule(pl.LightningModule):
             rep["kkt_loss"]["val"] = float(self.full_kkt(self.val_demos).mean())
         rep["kkt_loss"]["initial_train"] = self.info.get("initial_train_kkt_loss")
         if self.evaluate_plans:
-            target = self.val_demos if self.val_demos is not None else self.train_demos
+            target = self.val_demos if self.val_demos is not None else demos
             res = self.plan_scenes(target)
             self._plans = (res.x.detach(), target)
             guess = self.initial_guess(target.x[:, 0], target.y)
@@ -406,11 +436,10 @@ class KKTModule(pl.LightningModule):
         from .plots import plot_cost_landscape, plot_plans
 
         files = {}
-        demos = self.train_demos
-        assert demos is not None and self.cost is not None  # built by setup_from()
+        _, demos, cost = self._prepared()
         if demos.n >= 2:
             files["cost"] = str(
-                plot_cost_landscape(self.cost, demos, out / "cost.png", title=type(self).__name__)
+                plot_cost_landscape(cost, demos, out / "cost.png", title=type(self).__name__)
             )
         if getattr(self, "_plans", None) is not None:
             x, target = self._plans
@@ -606,8 +635,7 @@ class LinearCostModule(KKTModule):
         return cost
 
     def scale(self):
-        assert isinstance(self.cost, SquaredFeatureCost)  # built by build_cost()
-        return self.cost.slot_weights().sum().pow(2)
+        return self._cost_as(SquaredFeatureCost).slot_weights().sum().pow(2)
 
     def exact_fit(self):
         if not self.solve_exact:
@@ -624,22 +652,20 @@ class LinearCostModule(KKTModule):
     def truth_error(self) -> float | None:
         """Relative error of the learned slot weights to ``truth`` (both ``Σw = 1``), as
         :func:`torchikkt.config.truth_rel_error` computes it for exact-fit recipes."""
-        assert isinstance(self.cost, SquaredFeatureCost) and self.problem is not None
+        cost, problem = self._cost_as(SquaredFeatureCost), self._prepared()[0]
         with torch.no_grad():
-            return truth_rel_error(
-                self.cost.slot_weights(), self.truth, self.problem, "model.truth"
-            )
+            return truth_rel_error(cost.slot_weights(), self.truth, problem, "model.truth")
 
     def report(self):
         rep = super().report()
         err = self.truth_error()
         if err is not None:
             rep["truth_rel_error"] = err
-        assert isinstance(self.cost, SquaredFeatureCost)  # built by build_cost()
+        cost = self._cost_as(SquaredFeatureCost)
         with torch.no_grad():
             rep["feature_weights"] = {
-                f.name: (w / self.cost.slot_weights().sum()).tolist()
-                for f, w in zip(self.cost.features, self.cost.feature_weights())
+                f.name: (w / cost.slot_weights().sum()).tolist()
+                for f, w in zip(cost.features, cost.feature_weights())
             }
         return rep
 
@@ -647,13 +673,11 @@ class LinearCostModule(KKTModule):
         from ..plots import plot_weight_profiles
 
         files = super().write_plots(out)
-        assert isinstance(self.cost, SquaredFeatureCost)  # built by build_cost()
+        cost = self._cost_as(SquaredFeatureCost)
         with torch.no_grad():
-            total = self.cost.slot_weights().sum()
-            fw = {
-                f.name: w / total for f, w in zip(self.cost.features, self.cost.feature_weights())
-            }
-        steps = {f.name: self.cost.weight_map(f.name).steps.long() for f in self.cost.features}
+            total = cost.slot_weights().sum()
+            fw = {f.name: w / total for f, w in zip(cost.features, cost.feature_weights())}
+        steps = {f.name: cost.weight_map(f.name).steps.long() for f in cost.features}
         files["weights"] = str(
             plot_weight_profiles(fw, steps, out / "weights.png", title="learned weights (Σw = 1)")
         )
@@ -725,13 +749,12 @@ class KernelCostModule(KKTModule):
         )
 
     def exact_fit(self) -> dict[str, Any]:
-        d = self.train_demos
-        assert d is not None and self.problem is not None  # set by setup_from()
-        assert isinstance(self.cost, KernelCost)  # built by build_cost()
+        problem, d, _ = self._prepared()
+        cost = self._cost_as(KernelCost)
         facts: dict[str, Any] = {}
         if self.widths:
             search = cross_validate_width(
-                self.problem,
+                problem,
                 d.x,
                 d.y,
                 self.widths,
@@ -744,25 +767,25 @@ class KernelCostModule(KKTModule):
                 orient=self.orient,
                 plan_options=self.plan_options,
             )
-            self.cost.set_width(search.best)
+            cost.set_width(search.best)
             facts["width_table"] = search.table()
             facts["cv"] = search.to_dict()
         res = fit_kernel(
-            self.cost,
-            self.problem,
+            cost,
+            problem,
             tol=self.tol,
             alpha_nonneg=self.alpha_nonneg,
             reg=self.reg,
             orient=self.orient,
         )
         self.fit_result = res
-        width = cast(torch.Tensor, self.cost.width)  # a buffer of KernelCost
+        width = cast(torch.Tensor, cost.width)  # a buffer of KernelCost
         facts.update(
             width=float(width[0]),
             method=res.method,
             omega_loss=res.loss,
             sign=res.sign,
-            centers=self.cost.num_centers,
+            centers=cost.num_centers,
         )
         return facts
 
@@ -773,8 +796,9 @@ class KernelCostModule(KKTModule):
         from .plots import plot_alpha
 
         files = super().write_plots(out)
-        assert isinstance(self.cost, KernelCost)  # built by build_cost()
-        files["alpha"] = str(plot_alpha(self.cost.alpha.detach(), out / "alpha.png"))
+        files["alpha"] = str(
+            plot_alpha(self._cost_as(KernelCost).alpha.detach(), out / "alpha.png")
+        )
         return files
 
 
@@ -858,14 +882,13 @@ class NeuralCostModule(KKTModule):
     def on_fit_start(self) -> None:
         super().on_fit_start()
         if "initial_train_kkt_loss" not in self.info and self.global_step == 0:
-            assert self.train_demos is not None  # set by setup_from()
             self.info["initial_train_kkt_loss"] = float(
-                self.full_kkt(self.train_demos, self._initial_cost()).mean()
+                self.full_kkt(self._prepared()[1], self._initial_cost()).mean()
             )
 
     def _initial_cost(self) -> NeuralCost:
-        assert self.problem is not None and self.train_demos is not None  # set by setup_from()
-        cost = self.build_cost(self.problem, self.train_demos)
+        problem, demos, _ = self._prepared()
+        cost = self.build_cost(problem, demos)
         cost.load_state_dict(self._initial_cost_state)
         return cost
 
@@ -876,9 +899,9 @@ class NeuralCostModule(KKTModule):
         from .plots import plot_step_costs
 
         files = super().write_plots(out)
-        assert isinstance(self.cost, NeuralCost) and self.train_demos is not None
+        cost, demos = self._cost_as(NeuralCost), self._prepared()[1]
         with torch.no_grad():
-            sc = self.cost.step_costs(self.train_demos.x, self.train_demos.y)
-        steps = cast(torch.Tensor, self.cost.steps)  # a buffer of NeuralCost
+            sc = cost.step_costs(demos.x, demos.y)
+        steps = cast(torch.Tensor, cost.steps)  # a buffer of NeuralCost
         files["step_costs"] = str(plot_step_costs(sc, steps, out / "step_costs.png"))
         return files
