@@ -60,7 +60,7 @@ import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import torch
@@ -1023,8 +1023,8 @@ def write_lerobot(
             }
             arrays = [_arrow_column(pa, values[k]) for k in keys]
             arrays += [pa.array(values[k]) for k in _FRAME_KEYS]
-            assert writer is not None
-            writer.write_table(pa.Table.from_arrays(arrays, schema=schema))
+            # d = 0 opened the first file (d % per_file == 0), so writer is set here
+            cast(Any, writer).write_table(pa.Table.from_arrays(arrays, schema=schema))
             row: dict[str, Any] = {
                 "episode_index": d,
                 "tasks": [task],
