@@ -44,7 +44,7 @@ def test_fit_recovers_hidden_weights_of_shipped_demos(fitted):
     assert report["demos"] == {"D": 3, "T": 20, "n": 2, "p": 5}
     assert report["fit"]["status"] == run.result.status and report["training"] is None
     assert report["kkt_loss"]["train"] == pytest.approx(run.result.loss / 3)
-    assert set(report["files"]) == {"cost", "report", "plot"}
+    assert set(report["files"]) == {"cost", "report", "plot", "viewer"}  # the 2-D plot page
     assert sum(sum(w) for w in report["feature_weights"].values()) == pytest.approx(1.0)
 
 

@@ -120,6 +120,7 @@ def test_built_wheel_fits_and_plans_a_copied_recipe_outside_the_repo(tmp_path):
         meta = zf.read(next(n for n in names if n.endswith("/METADATA"))).decode()
     assert "torchikkt/resources/recipes/point2d.yaml" in names
     assert "torchikkt/resources/data/point2d/demos.npz" in names
+    assert {"torchikkt/viz/viewer.js", "torchikkt/viz/plot2d.js"} <= set(names)
     assert any(n.endswith("/licenses/LICENSE") for n in names)
     assert not any("figures" in n for n in names)
     assert "](data/figures/" not in meta and "License" in meta
@@ -155,5 +156,6 @@ def test_built_wheel_fits_and_plans_a_copied_recipe_outside_the_repo(tmp_path):
     assert (work / "data/point2d/demos.npz").is_file()
     report = json.loads((work / "runs/point2d/report.json").read_text())
     assert report["truth_rel_error"] < 1e-8
+    assert "torchikkt-plane" in (work / "runs/point2d/plan_viewer.html").read_text()
     scenes = json.loads((work / "runs/point2d/plan.json").read_text())["scenes"]
     assert len(scenes) == 4 and all(s["status"] == "converged" for s in scenes)

@@ -209,6 +209,9 @@ def _run_fit(recipe: Recipe, out: Path) -> FitRun:
         "plot": out / "weights.png",
     }
     save_cost(files["cost"], cost, recipe.name, problem)
+    viewer = _write_viewer(recipe, out / VIEWER_NAME, problem, demos, None, result.multipliers)
+    if viewer is not None:
+        files["viewer"] = viewer
     report["files"] = {k: str(v) for k, v in files.items()}
     atomic_write_text(files["report"], json.dumps(report, indent=2) + "\n")
     plot_weight_profiles(
@@ -532,8 +535,41 @@ def _run_plan(recipe: Recipe, cost_path: Path | None, out: Path, opts) -> dict:
     )
     if context is not None:
         files.update(robot_plots(context, res.x, y, demos, out, recipe.name))
+    plans = (res.x.detach(), y, {k: v.detach() for k, v in res.multipliers.items()})
+    viewer = _write_viewer(recipe, out / PLAN_VIEWER_NAME, problem, demos, plans, None, context)
+    if viewer is not None:
+        files["viewer"] = viewer
     report["files"] = {k: str(v) for k, v in files.items()}
     return report
+
+
+VIEWER_NAME = "viewer.html"
+"""The page ``torchikkt fit`` writes beside ``report.json``: the demos and the fitted
+multipliers (the 3-D viewer of a robot recipe, the 2-D plot of a 2-D state)."""
+
+PLAN_VIEWER_NAME = "plan_viewer.html"
+"""The page ``torchikkt plan`` writes beside ``plan.json``: the plans, the demos ghosted."""
+
+
+def _write_viewer(
+    recipe: Recipe,
+    path: Path,
+    problem: Problem,
+    demos: DemoSet | None,
+    plans: tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]] | None,
+    demo_multipliers: dict[str, torch.Tensor] | None,
+    context: RobotScene | None = None,
+) -> Path | None:
+    """The run's viewer page (:mod:`torchikkt.viz`) when the recipe has a robot or a 2-D
+    state; None otherwise (or when the 3-D page's meshcat is not installed)."""
+    if context is None:
+        context = robot_context(recipe)
+    if context is None and problem.state_dim != 2:
+        return None
+    from .viz.runs import recipe_view, write_run_view
+
+    view = recipe_view(recipe, demos, plans, demo_multipliers, context=context, problem=problem)
+    return write_run_view(view, path)
 
 
 def ee_paths(context: RobotScene, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:

@@ -483,6 +483,10 @@ def test_recorded_csv_joint_trajectories_to_a_plan(tmp_path, capsys):
     assert (x[0] - demos.x[0]).abs().max() < 1e-5
     for name in ("ee_paths.png", "joints.png"):
         assert (tmp_path / "run" / name).stat().st_size > 5000
+    # the 3-D viewer pages (torchikkt.viz): the fit's demos, the plan's plans beside them
+    assert report["files"]["viewer"] == str(tmp_path / "run" / "viewer.html")
+    page = (tmp_path / "run" / "plan_viewer.html").read_text()
+    assert '"kind":"plan"' in page and '"kind":"demo"' in page and '"lambda' not in page
     out = capsys.readouterr().out
     assert "relative error to the hidden weights" in out and "ee_paths" in out
 

@@ -36,7 +36,7 @@ from .common import (
     write_rows,
 )
 from .registry import register_experiment
-from .robot_common import trajectory_error
+from .robot_common import trajectory_error, write_viewer
 
 DT = torch.float64
 NAME = "box-slide"
@@ -324,6 +324,8 @@ def _run(json_path, out: Path, quick: bool, budget_seconds) -> list[dict]:
     speedup = black["seconds"] / max(ikkt["seconds"], 1e-12)
     out = ensure_dir(out)
     figures = _figures(out, task, demos.x, truth_x, results, torch.cat([y, yt]), n, fit, bb)
+    # the inverse KKT plans of the new scenes beside the demos
+    viewer = write_viewer(out, task, demos, res, both_y, n, None, fit.multipliers)
     details = {
         "experiment": NAME,
         "quick": quick,
@@ -344,6 +346,7 @@ def _run(json_path, out: Path, quick: bool, budget_seconds) -> list[dict]:
         "seconds": {**sw.seconds, "design": design.seconds},
         "paper": PAPER,
         "figures": figures,
+        "viewer": viewer,
         "rows": rows,
     }
     path = write_rows(json_path or out / f"{NAME}.json", rows)

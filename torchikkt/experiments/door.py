@@ -22,7 +22,7 @@ import torch
 from ..tasks.robot import RobotTask, arm_start_states, door_task
 from .common import ensure_dir, new_figure, one_thread, print_table, save_figure, write_rows
 from .registry import register_experiment
-from .robot_common import learn_and_plan
+from .robot_common import learn_and_plan, write_viewer
 
 DT = torch.float64
 NAME = "door"
@@ -128,6 +128,17 @@ def _run(json_path, out: Path, quick: bool) -> list[dict]:
         demo_err = (learned.plans.x[learned.train] - learned.demos.x).pow(2).sum((1, 2)).tolist()
     out = ensure_dir(out)
     figure = _figure(out, task, learned, [r["scene"] for r in rows], yt)
+    y_all = torch.cat([y, yt]) if learned.replanned else yt
+    viewer = write_viewer(
+        out,
+        task,
+        learned.demos,
+        learned.plans,
+        y_all,
+        learned.replanned,
+        [r["scene"] for r in rows],
+        learned.fit.multipliers,
+    )
     details = {
         "experiment": NAME,
         "quick": quick,
@@ -143,6 +154,7 @@ def _run(json_path, out: Path, quick: bool) -> list[dict]:
         "demo_scene_traj_error": demo_err,
         "seconds": learned.seconds,
         "figures": [figure],
+        "viewer": viewer,
         "rows": rows,
     }
     path = write_rows(json_path or out / f"{NAME}.json", rows)

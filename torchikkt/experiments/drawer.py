@@ -22,7 +22,7 @@ from ..errors import ConfigError
 from ..tasks.robot import DRAWER_HEIGHTS, TOOL, RobotTask, drawer_scenes, drawer_task
 from .common import ensure_dir, new_figure, one_thread, print_table, save_figure, write_rows
 from .registry import register_experiment
-from .robot_common import learn_and_plan
+from .robot_common import learn_and_plan, write_viewer
 
 DT = torch.float64
 NAME = "drawer"
@@ -119,6 +119,16 @@ def _run(json_path, out: Path, quick: bool) -> list[dict]:
     demo_err = (x[list(TRAIN)] - learned.demos.x).pow(2).sum((1, 2))
     out = ensure_dir(out)
     figure = _figure(out, task, learned, [f"{r['scene']} (z={r['height']} m)" for r in rows])
+    viewer = write_viewer(
+        out,
+        task,
+        learned.demos,
+        learned.plans,
+        yt,
+        0,
+        [r["scene"] for r in rows],
+        learned.fit.multipliers,
+    )
     details = {
         "experiment": NAME,
         "quick": quick,
@@ -136,6 +146,7 @@ def _run(json_path, out: Path, quick: bool) -> list[dict]:
         "demo_scene_traj_error": demo_err.tolist(),
         "seconds": learned.seconds,
         "figures": [figure],
+        "viewer": viewer,
         "rows": rows,
     }
     path = write_rows(json_path or out / f"{NAME}.json", rows)

@@ -8,7 +8,9 @@ learned cost, plan new scenes, and compare trajectories.
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 
@@ -18,7 +20,7 @@ from ..kkt.design import Design
 from ..plan import PlanResult
 from ..tasks.robot import RobotTask
 
-__all__ = ["Learned", "learn_and_plan", "trajectory_error"]
+__all__ = ["Learned", "learn_and_plan", "trajectory_error", "write_viewer"]
 
 
 def trajectory_error(x: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
@@ -101,3 +103,62 @@ def learn_and_plan(
     plans = task.plan(design.cost, x_test, y_test)
     seconds["plans"] = time.perf_counter() - start
     return Learned(demos, design, fit, plans, len(y) if replan_demos else 0, seconds)
+
+
+def write_viewer(
+    out: Path,
+    task: RobotTask,
+    demos: DemoSet,
+    plans: PlanResult,
+    y: torch.Tensor,
+    first: int = 0,
+    names: Sequence[str] | None = None,
+    demo_multipliers: Mapping[str, torch.Tensor] | None = None,
+) -> str | None:
+    """``out/viewer.html``: the demos ghosted, the plans ``plans[first:]`` on the time slider
+    (:mod:`torchikkt.viz`); None when meshcat (the ``viz`` extra) is not installed.
+
+    Args:
+        out: the experiment's folder.
+        task: the task (its robot, layout and problem).
+        demos: the demonstrations.
+        plans: the learned cost's plans; scenes ``first:`` are drawn.
+        y: ``(B, p)`` the scenes of all plans.
+        first: the first plan to draw (the new scenes after replanned demo scenes).
+        names: one name per drawn plan (default ``0, 1, ...``).
+        demo_multipliers: name -> ``(D, R, m)``: the fit's multipliers of the demos.
+    """
+    from ..robot import LinkFrame, RobotScene
+    from ..viz import Track, build_view
+    from ..viz.runs import write_run_view
+
+    robot = task.layout.robot
+    assert robot is not None
+    link = "ee" if "ee" in robot.link_names else robot.link_names[-1]
+    frame = LinkFrame(robot, link, task.layout.indices(task.layout.robot_name))
+    context = RobotScene(robot, task.layout, {}, (frame, torch.zeros(3, dtype=torch.float64)))
+    dnames = demos.names or [str(i) for i in range(demos.D)]
+    tracks = [
+        Track(
+            dnames[d],
+            "demo",
+            demos.x[d],
+            demos.y[d],
+            {k: v[d] for k, v in (demo_multipliers or {}).items()},
+        )
+        for d in range(demos.D)
+    ]
+    pnames = list(names) if names is not None else [str(i) for i in range(len(plans.x) - first)]
+    tracks += [
+        Track(
+            pnames[b - first],
+            "plan",
+            plans.x[b],
+            y[b],
+            {k: v[b] for k, v in plans.multipliers.items()},
+        )
+        for b in range(first, len(plans.x))
+    ]
+    view = build_view(tracks, context=context, problem=task.problem, title=task.name, dt=demos.dt)
+    path = write_run_view(view, out / "viewer.html")
+    return None if path is None else str(path)
