@@ -1,4 +1,4 @@
-"""The ``torchikkt`` command line: fit, plan, make-demos, bench.
+"""The ``torchikkt`` command line: fit, plan, make-demos, view, bench.
 
 Only this module prints and exits. Library errors (:class:`IKKTError`) and OS errors on the
 user's paths become one line on stderr, ``torchikkt CMD: error: ...``, and exit status 2
@@ -204,6 +204,36 @@ def cmd_recipes_copy(args) -> None:
         print(f"then plan:   {where}torchikkt plan --config {written[0].name}")
 
 
+def cmd_view(args) -> None:
+    from .viz.runs import view_path, write_view
+
+    source = view_path(args.path, config=args.config, robot=args.robot, urdf=args.urdf)
+    if args.serve:
+        import time
+
+        from .viz.live import serve
+
+        vis = serve(source.view, open_browser=args.open)
+        print(f"live at {vis.url()} (Ctrl-C stops)", flush=True)
+        while True:
+            time.sleep(3600)
+    from .io import check_output_file
+
+    out = Path(args.output) if args.output else source.default_output
+    check_output_file(out)
+    written = write_view(source.view, out)
+    if written is None:
+        n = source.view.tracks[0].x.shape[1]
+        raise ConfigError(
+            f"{args.path}: nothing to draw: the state (n={n}) has no robot and is not 2-D"
+        )
+    print(f"wrote {written}")
+    if args.open:
+        import webbrowser
+
+        webbrowser.open(written.resolve().as_uri())
+
+
 def _version() -> str:
     from . import __version__
 
@@ -334,6 +364,30 @@ def build_parser() -> argparse.ArgumentParser:
     )
     q.add_argument("--force", action="store_true", help="overwrite files that exist")
     q.set_defaults(func=cmd_recipes_copy)
+    p = sub.add_parser(
+        "view",
+        help="draw a run's robot, demos, plans, scene and multipliers (3-D page or 2-D plot)",
+        description="Write one self-contained HTML page (opens offline) of a run folder of "
+        "`torchikkt fit` / `plan` (the recipe's demos ghosted, the plans of plan.npz on a time "
+        "slider, the scene's targets and planes, active constraints, multipliers) or of a demo "
+        "file; robots get the 3-D viewer, 2-D states an interactive plot.",
+    )
+    p.add_argument("path", help="a run folder (runs/NAME) or a demo file (.npz, .csv, .h5)")
+    p.add_argument(
+        "--config",
+        help="the recipe (default for a run folder: NAME.yaml or recipes/NAME.yaml here, "
+        "else the shipped recipe NAME that its report names)",
+    )
+    p.add_argument("--robot", help="a demo file without a recipe: a shipped robot model")
+    p.add_argument("--urdf", help="a demo file without a recipe: a URDF file")
+    p.add_argument(
+        "--output", help="the page (default RUN/view.html, or ./STEM.html for a demo file)"
+    )
+    p.add_argument("--open", action="store_true", help="open the page in the web browser")
+    p.add_argument(
+        "--serve", action="store_true", help="show it live in MeshCat's server instead (Ctrl-C)"
+    )
+    p.set_defaults(func=cmd_view)
     p = sub.add_parser("data", help="demonstration files")
     dsub = p.add_subparsers(dest="data_command", required=True)
     q = dsub.add_parser("inspect", help="print what a demo file holds and what is wrong")
