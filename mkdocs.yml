@@ -74,6 +74,7 @@ nav:
       - Plan with it: guides/plan.md
       - The KKT loss in your training loop: guides/kkt-loss.md
       - Your own robot: guides/robot.md
+      - See what was learned (viewer): guides/viewer.md
       - Learning dynamics and constraint parameters: guides/dynamics.md
       - Lightning: guides/lightning.md
       - LeRobot datasets: guides/lerobot.md
@@ -108,5 +109,6 @@ nav:
       - torchikkt.data: api/data.md
       - torchikkt.baselines: api/baselines.md
       - torchikkt.train: api/train.md
+      - torchikkt.viz: api/viz.md
       - config, report, errors: api/config.md
   - Changelog: changelog.md

@@ -163,6 +163,15 @@ def test_guide_lerobot(monkeypatch, capsys):
         shutil.rmtree(scope["out"].parent, ignore_errors=True)
 
 
+def test_guide_viewer(monkeypatch):
+    scope = run_blocks(guide("viewer"), monkeypatch)
+    view, mine = scope["view"], scope["mine"]
+    assert view.links == [f"link_{i}" for i in range(8)]
+    assert view.active[0] == {"touch": [16], "joint_limits": []}
+    assert "MeshCat.Viewer" in scope["page"] and len(mine.tracks) == 1
+    assert (ROOT / "docs" / "assets" / "viewer.png").stat().st_size > 20000
+
+
 def test_guide_lightning(monkeypatch):
     pytest.importorskip("lightning")
     scope = run_blocks(guide("lightning"), monkeypatch)

@@ -143,6 +143,11 @@ class StartFromRestWarning(IKKTWarning):
     said explicitly."""
 
 
+class ViewerWarning(IKKTWarning):
+    """Something of the scene could not be drawn by :mod:`torchikkt.viz` (a mesh file
+    missing or unreadable; the 3-D page of a run skipped without meshcat)."""
+
+
 def one_line_error(prog: str, err: BaseException) -> str:
     """``PROG: error: MESSAGE`` on one line (OS errors name the path and the reason)."""
     if isinstance(err, OSError) and not isinstance(err, IKKTError) and err.strerror:

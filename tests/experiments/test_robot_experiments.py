@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import importlib.util
+import json
+import re
+from pathlib import Path
 
 import pytest
 import torch
@@ -47,6 +50,16 @@ def test_box_slide_quick(tmp_path):
     assert details["design"]["parameters"] < details["design"]["candidates"]
     for name in ("box_paths.png", "box_weights.png", "box_fitness.png"):
         assert (tmp_path / name).stat().st_size > 0
+    assert_viewer(details, ["demo"] * 3 + ["plan"] * 2)
+
+
+def assert_viewer(details: dict, kinds: list[str]) -> None:
+    """The experiment's viewer page (torchikkt.viz) holds its demos and new plans."""
+    pytest.importorskip("meshcat")
+    page = Path(details["viewer"]).read_text()
+    data = re.search(r'id="torchikkt-data">(.*?)</script>', page, re.S)
+    assert data is not None
+    assert [t["kind"] for t in json.loads(data.group(1))["tracks"]] == kinds
 
 
 def test_door_quick(tmp_path):
@@ -64,6 +77,7 @@ def test_door_quick(tmp_path):
     locked = list(range(1, details["steps"]["unlock"] + 1))
     assert details["design"]["inert"]["doorTarget"] == locked
     assert (tmp_path / "door_angles.png").stat().st_size > 0
+    assert_viewer(details, ["demo"] * len(door.TRAIN) + ["plan"] * 2)
 
 
 def test_drawer_quick(tmp_path):
@@ -80,6 +94,7 @@ def test_drawer_quick(tmp_path):
     # on the demonstrated drawers the learned cost gives back the demos
     assert max(details["demo_scene_traj_error"]) < 1e-8
     assert (tmp_path / "drawer_paths.png").stat().st_size > 0
+    assert_viewer(details, ["demo"] * 2 + ["plan"] * 4)
 
 
 def test_scaled_term_scales_values_and_jacobian():

@@ -15,16 +15,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..errors import ViewerWarning
 from ..robot.urdf import Robot, resolve_filename
 
 __all__ = ["DEFAULT_COLOR", "Shape", "ViewerWarning", "robot_shapes"]
 
 DEFAULT_COLOR = (0.7, 0.7, 0.72, 1.0)
 """RGBA of a visual without a material colour."""
-
-
-class ViewerWarning(UserWarning):
-    """Something of the scene could not be drawn (a mesh file missing or unreadable)."""
 
 
 @dataclass(frozen=True)

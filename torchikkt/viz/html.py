@@ -20,7 +20,7 @@ from ..errors import MissingDependencyError
 from ..io import atomic_write_text
 from .view import View
 
-__all__ = ["HTML_NAME", "meshcat_js", "render_html", "write_html"]
+__all__ = ["HTML_NAME", "inline_script", "meshcat_js", "render_html", "write_html"]
 
 HTML_NAME = "viewer.html"
 """File name of the viewer a robot run writes beside its report."""
@@ -87,7 +87,7 @@ def meshcat_js() -> str:
     )
 
 
-def _script(text: str) -> str:
+def inline_script(text: str) -> str:
     """Text safe inside ``<script>``: no ``</script`` or ``<!--`` can end it early."""
     text = re.sub(r"</(script)", r"<\\/\1", text, flags=re.IGNORECASE)
     return text.replace("<!--", "<\\!--")
@@ -98,10 +98,10 @@ def render_html(view: View | dict[str, Any]) -> str:
     data = view.to_dict() if isinstance(view, View) else view
     return _PAGE.format(
         title=html.escape(str(data["title"])),
-        meshcat=_script(meshcat_js()),
-        data=_script(json.dumps(data, separators=(",", ":"), allow_nan=False)),
-        controls=_script(_CONTROLS.read_text(encoding="utf-8")),
-        app=_script(_JS.read_text(encoding="utf-8")),
+        meshcat=inline_script(meshcat_js()),
+        data=inline_script(json.dumps(data, separators=(",", ":"), allow_nan=False)),
+        controls=inline_script(_CONTROLS.read_text(encoding="utf-8")),
+        app=inline_script(_JS.read_text(encoding="utf-8")),
     )
 
 

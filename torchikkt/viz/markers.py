@@ -220,7 +220,8 @@ def _frame_markers(name: str, frame: Frame, x, y, all_steps) -> list[Marker]:
             )
         )
     elif isinstance(frame, SceneFrame):
-        out = [_marker(name, "point", poses, 0.025, _COLORS["scene"], None, "scene", all_steps)]
+        # smaller than a term's point: a target read from the same slice of y stays seen
+        out = [_marker(name, "point", poses, 0.012, _COLORS["scene"], None, "scene", all_steps)]
     return out
 
 

@@ -57,7 +57,13 @@ window.torchikktMultiplierPlot = function (svg, data) {
       const color = palette[i % palette.length];
       el("polyline", { points: s.pts.map((p) => `${sx(p[0])},${sy(p[1])}`).join(" "),
         fill: "none", stroke: color, "stroke-width": 1.5, class: "multiplier" }, svg);
-      s.pts.forEach((p) => el("circle", { cx: sx(p[0]), cy: sy(p[1]), r: 2, fill: color }, svg));
+      // a stem per step (side by side across series): a force at one step stays visible
+      const dx = (i - (series.length - 1) / 2) * Math.min(4, (sx(1) - sx(0)) / (series.length + 1));
+      s.pts.forEach((p) => {
+        el("line", { x1: sx(p[0]) + dx, x2: sx(p[0]) + dx, y1: sy(0), y2: sy(p[1]), stroke: color,
+          "stroke-width": 3, "stroke-opacity": 0.75 }, svg);
+        el("circle", { cx: sx(p[0]) + dx, cy: sy(p[1]), r: 2, fill: color }, svg);
+      });
       text({ x: PAD.l + 6 + 100 * (i % 4), y: PAD.t + 10 + 11 * Math.floor(i / 4), fill: color }, s.name);
     });
     if (!series.length) {

@@ -16,7 +16,7 @@ from typing import Any
 
 from ..errors import ShapeError
 from ..io import atomic_write_text
-from .html import _script
+from .html import inline_script
 from .view import View
 
 __all__ = ["render_plot2d", "write_plot2d"]
@@ -68,9 +68,9 @@ def render_plot2d(view: View | dict[str, Any]) -> str:
         raise ShapeError(f"the 2-D plot needs a state of n=2 coordinates, got n={n}")
     return _PAGE.format(
         title=html.escape(str(data["title"])),
-        data=_script(json.dumps(data, separators=(",", ":"), allow_nan=False)),
-        controls=_script((_HERE / "multipliers.js").read_text(encoding="utf-8")),
-        app=_script((_HERE / "plot2d.js").read_text(encoding="utf-8")),
+        data=inline_script(json.dumps(data, separators=(",", ":"), allow_nan=False)),
+        controls=inline_script((_HERE / "multipliers.js").read_text(encoding="utf-8")),
+        app=inline_script((_HERE / "plot2d.js").read_text(encoding="utf-8")),
     )
 
 

@@ -133,6 +133,9 @@
   viewer.set_property(["Background"], "top_color", [1, 1, 1]);
   viewer.set_property(["Background"], "bottom_color", [0.86, 0.88, 0.92]);
   viewer.scene_tree.find(["Background"]).on_update();
+  // MeshCat's 20 m grid reads as a horizon line from an arm's height: off (the scene tree
+  // turns it back on)
+  viewer.set_property(["Grid"], "visible", false);
 
   // --- the time step: link poses, end-effector points, markers (faded off their steps)
   const dim = [0.55, 0.55, 0.6];
