@@ -200,3 +200,16 @@ def test_every_dotted_name_in_the_docs_resolves_without_a_deprecation():
             except (AttributeError, DeprecationWarning, ImportError) as err:
                 missing.append(f"{name}: {err}")
     assert not missing, missing
+
+
+def test_data_formats_page_lists_the_npz_keys(tmp_path):
+    import numpy as np
+
+    from torchikkt import DemoSet
+
+    text = (DOCS / "reference" / "data-formats.md").read_text()
+    table = text.split("| key ", 1)[1].split("\n\n", 1)[0]
+    documented = re.findall(r"^\| `(\w+)` +\|", table, flags=re.M)
+    DemoSet.load(ROOT / "data" / "point2d" / "demos.npz").save(tmp_path / "d.npz")
+    with np.load(tmp_path / "d.npz", allow_pickle=False) as f:
+        assert sorted(documented) == sorted(f.files)
