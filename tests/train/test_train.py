@@ -364,6 +364,12 @@ def test_kernel_module_cross_validates_and_beats_the_mean_demo(tmp_path, capsys)
     for name in ("cost.png", "alpha.png", "plans.png"):
         assert (run / name).is_file()
     assert "held-out" in capsys.readouterr().out
+    # the 2-D page of torchikkt.viz: the training demos ghosted, the held-out plans
+    assert rep["files"]["viewer"] == str(run / "viewer.html")
+    page = (run / "viewer.html").read_text()
+    data = json.loads(page.split('id="torchikkt-data">', 1)[1].split("</script>", 1)[0])
+    assert [t["kind"] for t in data["tracks"]] == ["demo"] * 10 + ["plan"] * 2
+    assert "goal" in data["tracks"][-1]["multipliers"]
 
 
 def test_linear_module_runs_the_exact_fit(tmp_path):

@@ -107,3 +107,8 @@ def test_a_run_whose_recipe_is_nowhere(tmp_path, capsys, monkeypatch):
     assert main(["view", "run"]) == 2
     err = capsys.readouterr().err
     assert "my_own.yaml" in err and "recipes/my_own.yaml" in err and "--config" in err
+    (tmp_path / "run" / "report.json").write_text(
+        json.dumps({"recipe": "k", "front_end": "lightning"})
+    )
+    assert main(["view", "run"]) == 2
+    assert "a Lightning run" in capsys.readouterr().err

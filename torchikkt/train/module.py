@@ -419,6 +419,7 @@ class KKTModule(pl.LightningModule):
             target = self.val_demos if self.val_demos is not None else demos
             res = self.plan_scenes(target)
             self._plans = (res.x.detach(), target)
+            self._plan_multipliers = {k: v.detach() for k, v in res.multipliers.items()}
             guess = self.initial_guess(target.x[:, 0], target.y)
             base = self.baseline_cost()
             rb = self.plan_scenes(target, base) if base is not None else None
@@ -444,7 +445,30 @@ class KKTModule(pl.LightningModule):
         if getattr(self, "_plans", None) is not None:
             x, target = self._plans
             files["plans"] = str(plot_plans(x, target.x, demos.x, out / "plans.png"))
+            if demos.n == 2:  # the 2-D page of torchikkt.viz: demos ghosted, plans, multipliers
+                files["viewer"] = str(self._write_viewer(out / "viewer.html", x, target))
         return files
+
+    def _write_viewer(self, path: Path, x: torch.Tensor, target: DemoSet) -> Path:
+        from ..viz import Track, build_view, write_plot2d
+
+        problem, demos, _ = self._prepared()
+        lam = getattr(self, "_plan_multipliers", {})
+        names = demos.names or [str(i) for i in range(demos.D)]
+        tracks = [Track(n, "demo", xd, yd) for n, xd, yd in zip(names, demos.x, demos.y)]
+        plan_names = target.names or [str(i) for i in range(target.D)]
+        tracks += [
+            Track(n, "plan", x[b], target.y[b], {k: v[b] for k, v in lam.items()})
+            for b, n in enumerate(plan_names)
+        ]
+        view = build_view(
+            tracks,
+            problem=problem,
+            title=type(self).__name__,
+            dt=demos.dt,
+            state_names=demos.x_names,
+        )
+        return write_plot2d(view, path)
 
     def on_fit_end(self) -> None:
         callbacks = getattr(self.trainer, "callbacks", None) or []

@@ -214,6 +214,11 @@ def _run_recipe_name(run: Path) -> str:
                 data = json.loads(path.read_text())
             except (OSError, ValueError) as err:
                 raise SchemaError(f"{path}: not a readable report ({err})") from None
+            if isinstance(data, dict) and data.get("front_end") == "lightning":
+                raise ConfigError(
+                    f"{run}: a Lightning run: its fit wrote {run / 'viewer.html'} (2-D states); "
+                    f"draw its demos with `torchikkt view DEMOS.npz`"
+                )
             if isinstance(data, dict) and isinstance(data.get("recipe"), str):
                 return data["recipe"]
     raise InputFileError(
