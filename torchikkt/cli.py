@@ -50,7 +50,7 @@ def cmd_fit(args) -> None:
             )
         )
     recipe = load_recipe(args.config)
-    run = run_fit(recipe, Path(args.output) if args.output else None)
+    run = run_fit(recipe, Path(args.output) if args.output else None, force=args.force)
     print(run.result.table())
     if run.report["truth_rel_error"] is not None:
         print(f"relative error to the hidden weights: {run.report['truth_rel_error']:.3e}")
@@ -96,6 +96,7 @@ def cmd_plan(args) -> None:
         recipe,
         Path(args.cost) if args.cost else None,
         Path(args.output) if args.output else None,
+        force=args.force,
     )
     from .tables import print_rows
 
@@ -260,6 +261,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="output directory (default: the recipe's output, runs/NAME; for a Lightning "
         "recipe the run folder itself instead of runs/NAME/version_k)",
     )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace the results of an earlier fit in the output folder (and files there "
+        "that torchikkt did not make); without it such a rerun is refused",
+    )
     p.set_defaults(func=cmd_fit)
     p = sub.add_parser("plan", help="plan the recipe's scenes with the fitted cost")
     p.add_argument("--config", required=True, help="exact-fit recipe YAML with a scenes section")
@@ -268,6 +275,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--output",
         help="directory of plan.npz, plan.json, plan.png and of the default cost.npz "
         "(default: the recipe's output, runs/NAME)",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace an earlier plan in the output folder (and plan files torchikkt did not "
+        "make); without it such a rerun is refused",
     )
     p.set_defaults(func=cmd_plan)
     p = sub.add_parser("make-demos", help="plan demos with the recipe's hidden 'truth' weights")

@@ -300,6 +300,193 @@ def output_lock(directory: str | os.PathLike[str]) -> Iterator[Path]:
 
 
 # ------------------------------------------------------------------------------------------
+# the output-folder contract of every front end (fit, plan, Lightning)
+# ------------------------------------------------------------------------------------------
+
+MANIFEST_NAME = ".torchikkt-run.json"
+"""The manifest of an output folder: per file a run made, its SHA-256 and the kind of run
+(``fit``, ``plan``, ...). Written atomically by the run when it ends."""
+
+_STASH = re.compile(r"^\.torchikkt-previous\.(?P<pid>\d+)$")
+
+
+def _hidden(rel: str) -> bool:
+    first = rel.split("/", 1)[0]
+    return (
+        first in (LOCK_NAME, MANIFEST_NAME)
+        or bool(_STASH.match(first))
+        or bool(_TMP.match(rel.rsplit("/", 1)[-1]))
+    )
+
+
+def _files(d: Path) -> dict[str, float]:
+    """Relative path -> mtime of every file under ``d`` but the contract's own."""
+    out: dict[str, float] = {}
+    for p in d.rglob("*"):
+        rel = p.relative_to(d).as_posix()
+        if p.is_file() and not _hidden(rel):
+            out[rel] = p.stat().st_mtime_ns
+    return out
+
+
+def read_manifest(directory: str | os.PathLike[str]) -> dict[str, dict]:
+    """The files recorded in ``DIRECTORY/.torchikkt-run.json`` (``{}`` when none)."""
+    try:
+        data = json.loads((Path(directory) / MANIFEST_NAME).read_text())
+        files = data.get("files", {}) if isinstance(data, dict) else {}
+        return {k: v for k, v in files.items() if isinstance(v, dict)}
+    except (OSError, ValueError):
+        return {}
+
+
+def _write_manifest(d: Path, files: dict[str, dict]) -> None:
+    text = json.dumps({"schema": "torchikkt.run-manifest", "version": 1, "files": files}, indent=1)
+    atomic_write_text(d / MANIFEST_NAME, text + "\n")
+
+
+def _prune_empty(d: Path, rels) -> None:
+    for rel in sorted({str(Path(r).parent) for r in rels}, key=len, reverse=True):
+        cur = d / rel
+        while cur != d and cur.is_dir():
+            try:
+                cur.rmdir()
+            except OSError:
+                break
+            cur = cur.parent
+
+
+def _move(src_root: Path, dst_root: Path, rels) -> None:
+    for rel in rels:
+        dst = dst_root / rel
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(src_root / rel, dst)
+    _prune_empty(src_root, rels)
+
+
+def _restore_stashes(d: Path) -> None:
+    """Put back the previous results a killed ``--force`` run had set aside."""
+    for entry in d.iterdir() if d.is_dir() else []:
+        m = _STASH.match(entry.name)
+        if m is None or _pid_alive(int(m["pid"])):
+            continue
+        rels = [p.relative_to(entry).as_posix() for p in entry.rglob("*") if p.is_file()]
+        _move(entry, d, rels)
+        with contextlib.suppress(OSError):
+            entry.rmdir()
+
+
+class _Terminated(BaseException):
+    """SIGTERM during a run (raised so that the run's folder is restored)."""
+
+
+@contextlib.contextmanager
+def run_folder(
+    directory: str | os.PathLike[str],
+    kind: str,
+    *,
+    force: bool = False,
+    writes: tuple[str, ...] = (),
+) -> Iterator[Path]:
+    """Hold an output folder for one run under the output-folder contract.
+
+    * The folder is locked (:func:`output_lock`): a second run into it fails at once with
+      :class:`~torchikkt.errors.OutputPathError` naming the holder's pid (exit 2 on the CLI).
+    * A rerun (the manifest lists files of an earlier run of the same ``kind``) and a run
+      that would replace a file no torchikkt run made (one of ``writes`` that exists and is
+      not in the manifest, or was changed since) are refused without ``force``.
+    * With ``force`` the earlier results are moved aside into a hidden
+      ``.torchikkt-previous.PID`` folder first and deleted only when the run succeeds; a run
+      that fails, is interrupted (Ctrl-C, SIGTERM) or is killed outright gets them back
+      (the next run into the folder restores a killed run's set-aside files).
+    * A run that fails removes the files it had made; one that succeeds records them
+      (SHA-256) in :data:`MANIFEST_NAME`, written atomically.
+
+    Args:
+        directory: the output folder (created when missing).
+        kind: the kind of run (``"fit"``, ``"plan"``): runs of other kinds may share the
+            folder (``plan`` reads ``fit``'s ``cost.npz``) without being reruns.
+        force: replace earlier results and files not made by torchikkt.
+        writes: the file names the run will write (relative), checked before any work.
+
+    Raises:
+        OutputPathError: the folder cannot be written, another run holds it, or it holds
+            results or user files this run would replace and ``force`` is False.
+    """
+    with output_lock(directory) as d:
+        _restore_stashes(d)
+        manifest = read_manifest(d)
+        ours = {k for k, v in manifest.items() if v.get("kind") == kind and (d / k).is_file()}
+        foreign = []
+        for rel in writes:
+            p = d / rel
+            if p.exists() and rel not in manifest:
+                foreign.append(rel)
+            elif p.is_file() and rel in manifest and manifest[rel].get("sha256") != _sha256(p):
+                foreign.append(rel)
+        if not force:
+            if foreign:
+                raise OutputPathError(
+                    f"{str(d)!r} holds {', '.join(sorted(foreign))}, not made by a torchikkt "
+                    f"run (or changed since): refusing to overwrite; pass --force to replace "
+                    f"it, or give another --output"
+                )
+            if ours:
+                raise OutputPathError(
+                    f"{str(d)!r} holds the results of an earlier {kind} run "
+                    f"({', '.join(sorted(ours)[:4])}{', ...' if len(ours) > 4 else ''}): "
+                    f"refusing to replace them; pass --force to replace them, or give "
+                    f"another --output"
+                )
+        stash = d / f".torchikkt-previous.{os.getpid()}"
+        aside = sorted(ours | {r for r in foreign if (d / r).is_file()})
+        if aside:
+            _move(d, stash, aside)
+        before = _files(d)
+        previous_handler = None
+        main = threading.current_thread() is threading.main_thread()
+        if main:
+            with contextlib.suppress(ValueError, AttributeError):
+                previous_handler = signal.getsignal(signal.SIGTERM)
+                if previous_handler in (signal.SIG_DFL, None):
+
+                    def _raise(signum, frame):
+                        raise _Terminated()
+
+                    signal.signal(signal.SIGTERM, _raise)
+                else:
+                    previous_handler = None
+        try:
+            yield d
+        except BaseException as err:
+            made = [r for r, t in _files(d).items() if before.get(r) != t]
+            for rel in made:
+                with contextlib.suppress(OSError):
+                    (d / rel).unlink()
+            _prune_empty(d, made)
+            if aside:
+                _move(stash, d, aside)
+                with contextlib.suppress(OSError):
+                    stash.rmdir()
+            if isinstance(err, _Terminated):
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)
+                os.kill(os.getpid(), signal.SIGTERM)
+            raise
+        finally:
+            if previous_handler is not None:
+                with contextlib.suppress(ValueError):
+                    signal.signal(signal.SIGTERM, previous_handler)
+        made = [r for r, t in _files(d).items() if before.get(r) != t]
+        files = {k: v for k, v in manifest.items() if v.get("kind") != kind and (d / k).is_file()}
+        for rel in made:
+            files[rel] = {"kind": kind, "sha256": _sha256(d / rel)}
+        _write_manifest(d, files)
+        if aside:
+            import shutil
+
+            shutil.rmtree(stash, ignore_errors=True)
+
+
+# ------------------------------------------------------------------------------------------
 # files torchikkt made (make-demos overwrites only those)
 # ------------------------------------------------------------------------------------------
 

@@ -29,7 +29,7 @@ from .io import (
     check_output_file,
     check_overwrite,
     mark_made,
-    output_lock,
+    run_folder,
 )
 from .kkt import FitResult, fit, fit_joint, identifiability
 from .plots import (
@@ -137,17 +137,27 @@ class FitRun:
     files: dict[str, Path]
 
 
-def run_fit(recipe: Recipe, output: Path | None = None) -> FitRun:
+FIT_FILES = ("cost.npz", "report.json", "weights.png")
+"""The files ``torchikkt fit`` writes into its output folder (exact-fit recipes)."""
+
+PLAN_FILES = ("plan.npz", "plan.json", "plan.png")
+"""The files ``torchikkt plan`` writes into its output folder."""
+
+
+def run_fit(recipe: Recipe, output: Path | None = None, force: bool = False) -> FitRun:
     """Load demos, build problem and cost, fit, write ``cost.npz``, ``report.json`` and a PNG.
 
-    The output folder is checked and locked (``.torchikkt.lock``) before the work starts, so
-    a bad path fails at once and two runs into one folder cannot mix their files.
+    The output folder is held under the output-folder contract
+    (:func:`~torchikkt.io.run_folder`) before the work starts: locked against a second run,
+    a rerun or a file the user made refused without ``force``, the earlier results back
+    where they were when the run fails.
 
     Raises:
-        OutputPathError: the output folder cannot be written or another run holds it.
+        OutputPathError: the output folder cannot be written, another run holds it, or it
+            holds earlier results or user files and ``force`` is False.
     """
     out = check_output_dir(output or recipe.output_dir)
-    with output_lock(out):
+    with run_folder(out, "fit", force=force, writes=FIT_FILES):
         return _run_fit(recipe, out)
 
 
@@ -471,15 +481,24 @@ def plan_options(recipe: Recipe):
     return PlanOptions.from_dict(values)
 
 
-def run_plan(recipe: Recipe, cost_path: Path | None = None, output: Path | None = None) -> dict:
+def run_plan(
+    recipe: Recipe,
+    cost_path: Path | None = None,
+    output: Path | None = None,
+    force: bool = False,
+) -> dict:
     """Plan the recipe's scenes with the fitted cost; write trajectories, report, plot.
 
+    The output folder is held as by :func:`run_fit` (kind ``plan``: the fit's files in it
+    are read, not replaced).
+
     Raises:
-        OutputPathError: the output folder cannot be written or another run holds it.
+        OutputPathError: the output folder cannot be written, another run holds it, or it
+            holds an earlier plan or user files and ``force`` is False.
     """
     out = check_output_dir(output or recipe.output_dir)
     opts = plan_options(recipe)
-    with output_lock(out):
+    with run_folder(out, "plan", force=force, writes=PLAN_FILES):
         return _run_plan(recipe, cost_path, out, opts)
 
 

@@ -420,6 +420,23 @@ def test_linear_module_runs_the_exact_fit(tmp_path):
     )
     # the exact fit ran once: the second epoch did not change the weights
     assert bool(module.fitted)
+    # the output-folder contract (issue 23): a rerun into the folder is refused (exit 2, one
+    # line) and replaces nothing; a run into a folder another run holds names the holder
+    from torchikkt.cli import main as cli_main
+    from torchikkt.io import read_manifest, run_folder
+
+    made = read_manifest(run)
+    assert {"metrics.csv", "report.json", "checkpoints/last.ckpt"} <= set(made)
+    metrics = (run / "metrics.csv").read_bytes()
+    ckpts = sorted(p.name for p in (run / "checkpoints").iterdir())
+    argv = ["fit", "--config", str(cfg), "--output", str(run)]
+    assert cli_main(argv) == 2
+    assert (run / "metrics.csv").read_bytes() == metrics
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ckpts
+    other = tmp_path / "held"
+    with run_folder(other, "fit"):
+        assert cli_main(["fit", "--config", str(cfg), "--output", str(other)]) == 2
+    assert not (other / "metrics.csv").exists()
 
 
 def test_output_flag_becomes_logger_overrides():

@@ -18,6 +18,7 @@ loss differentiates the cost with respect to ``x``), seed 0.
 
 from __future__ import annotations
 
+import contextlib
 import sys
 from pathlib import Path
 
@@ -204,6 +205,19 @@ def _ikkt_cause(err: BaseException | None, kind: type) -> BaseException | None:
     return None
 
 
+LIGHTNING_FILES = ("metrics.csv", "report.json", "config.yaml", "hparams.yaml")
+"""Files a Lightning run writes into its ``--output`` folder (besides ``checkpoints/``)."""
+
+
+def _output_target(argv: list[str]) -> str | None:
+    for i, arg in enumerate(argv):
+        if arg == "--output" and i + 1 < len(argv):
+            return argv[i + 1]
+        if arg.startswith("--output="):
+            return arg.split("=", 1)[1]
+    return None
+
+
 def output_overrides(argv: list[str]) -> list[str]:
     """``argv`` with ``--output DIR`` (or ``--output=DIR``) turned into the logger overrides
     that make ``DIR`` the run folder itself (``save_dir DIR``, empty ``name`` and
@@ -252,21 +266,32 @@ def main(argv: list[str] | None = None) -> None:
     args = list(sys.argv[1:] if argv is None else argv)
     if not args or args[0] not in SUBCOMMANDS and args[0] not in ("-h", "--help"):
         args = ["fit", *args]
+    force = "--force" in args
+    args = [a for a in args if a != "--force"]
+    target = _output_target(args)
     args = output_overrides(args)
     try:
         ckpt = _ckpt_path(args)
         if ckpt is not None:
             check_checkpoint(ckpt)
-        _cli_class()(
-            KKTModule,
-            DemoDataModule,
-            subclass_mode_model=True,
-            # the evaluation at the end of training is a callback (report.json, plots)
-            trainer_defaults={**TRAINER_DEFAULTS, "callbacks": [EvaluationCallback()]},
-            seed_everything_default=0,
-            save_config_kwargs={"overwrite": True},
-            args=args,
-        )
+        with contextlib.ExitStack() as stack:
+            if target is not None and args[0] == "fit":
+                from ..io import run_folder
+
+                # the output-folder contract: locked, a rerun refused without --force, the
+                # earlier run's files (metrics.csv, checkpoints, report) set aside and back
+                # in place if this one fails
+                stack.enter_context(run_folder(target, "fit", force=force, writes=LIGHTNING_FILES))
+            _cli_class()(
+                KKTModule,
+                DemoDataModule,
+                subclass_mode_model=True,
+                # the evaluation at the end of training is a callback (report.json, plots)
+                trainer_defaults={**TRAINER_DEFAULTS, "callbacks": [EvaluationCallback()]},
+                seed_everything_default=0,
+                save_config_kwargs={"overwrite": True},
+                args=args,
+            )
     except (IKKTError, OSError) as err:
         import os
 
