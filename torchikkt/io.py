@@ -375,10 +375,6 @@ def _restore_stashes(d: Path) -> None:
             entry.rmdir()
 
 
-class _Terminated(BaseException):
-    """SIGTERM during a run (raised so that the run's folder is restored)."""
-
-
 @contextlib.contextmanager
 def run_folder(
     directory: str | os.PathLike[str],
@@ -442,6 +438,7 @@ def run_folder(
         if aside:
             _move(d, stash, aside)
         before = _files(d)
+        terminated: list[int] = []
         previous_handler = None
         main = threading.current_thread() is threading.main_thread()
         if main:
@@ -450,14 +447,16 @@ def run_folder(
                 if previous_handler in (signal.SIG_DFL, None):
 
                     def _raise(signum, frame):
-                        raise _Terminated()
+                        # unwind (so the folder is restored), then die of the signal below
+                        terminated.append(signum)
+                        raise KeyboardInterrupt
 
                     signal.signal(signal.SIGTERM, _raise)
                 else:
                     previous_handler = None
         try:
             yield d
-        except BaseException as err:
+        except BaseException as err:  # noqa: B036 - restore on any exit, then re-raise
             made = [r for r, t in _files(d).items() if before.get(r) != t]
             for rel in made:
                 with contextlib.suppress(OSError):
@@ -467,7 +466,7 @@ def run_folder(
                 _move(stash, d, aside)
                 with contextlib.suppress(OSError):
                     stash.rmdir()
-            if isinstance(err, _Terminated):
+            if terminated and isinstance(err, KeyboardInterrupt):
                 signal.signal(signal.SIGTERM, signal.SIG_DFL)
                 os.kill(os.getpid(), signal.SIGTERM)
             raise
