@@ -78,6 +78,7 @@ nav:
       - Learning dynamics and constraint parameters: guides/dynamics.md
       - Lightning: guides/lightning.md
       - LeRobot datasets: guides/lerobot.md
+      - Reliability: guides/reliability.md
   - Reference:
       - Command line: reference/cli.md
       - Recipes: reference/recipes.md

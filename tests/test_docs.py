@@ -92,6 +92,13 @@ def test_every_guide_has_examples_that_this_file_runs():
         assert python_blocks(guide(name)), f"docs/guides/{name}.md has no python block"
 
 
+def test_guide_reliability(monkeypatch, capsys):
+    scope = run_blocks(guide("reliability"), monkeypatch)
+    assert "earlier fit run" in scope["refused"]
+    assert sorted(scope["read_manifest"](scope["out"])) == ["table.txt"]
+    assert "pickled objects outside" in capsys.readouterr().out
+
+
 def test_guide_fit(monkeypatch):
     scope = run_blocks(guide("fit"), monkeypatch)
     _check_point2d_fit(scope)
