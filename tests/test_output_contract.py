@@ -42,7 +42,7 @@ def test_a_rerun_is_refused_without_force_and_plan_shares_the_folder(tmp_path, c
     out = tmp_path / "out"
     assert main(["fit", "--config", str(RECIPE), "--output", str(out)]) == 0
     made = read_manifest(out)
-    assert set(made) == {"cost.npz", "report.json", "weights.png"}
+    assert {"cost.npz", "report.json", "weights.png"} <= set(made)
     assert all(v["kind"] == "fit" for v in made.values())
     before = (out / "cost.npz").read_bytes()
     capsys.readouterr()

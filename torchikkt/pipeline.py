@@ -137,10 +137,10 @@ class FitRun:
     files: dict[str, Path]
 
 
-FIT_FILES = ("cost.npz", "report.json", "weights.png")
+FIT_FILES = ("cost.npz", "report.json", "weights.png", "viewer.html")
 """The files ``torchikkt fit`` writes into its output folder (exact-fit recipes)."""
 
-PLAN_FILES = ("plan.npz", "plan.json", "plan.png")
+PLAN_FILES = ("plan.npz", "plan.json", "plan.png", "plan_viewer.html")
 """The files ``torchikkt plan`` writes into its output folder."""
 
 
