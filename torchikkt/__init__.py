@@ -31,6 +31,7 @@ from .errors import (
     SchemaError,
     ShapeError,
 )
+from .fit_options import FitOptions
 from .kkt import (
     FitResult,
     FlatCostWarning,
@@ -83,6 +84,7 @@ __all__ = [
     "Direct",
     "DiscreteDynamics",
     "FinalState",
+    "FitOptions",
     "FitResult",
     "FlatCostWarning",
     "Function",

@@ -40,6 +40,7 @@ import yaml
 
 from ._checks import check_value
 from .errors import ConfigError, InputFileError
+from .fit_options import METHODS, SPARSITY, FitOptions
 
 
 def _from_dict(cls, data: Any, where: str, top: bool = False):
@@ -128,13 +129,15 @@ def problem_section(data: Any, where: str = "problem") -> ProblemSection:
     return sec
 
 
-_METHODS = ("joint", "projected")
-_SPARSITY = (None, "l2", "lp")
+_METHODS = METHODS
+_SPARSITY = SPARSITY
 
 
 @dataclass(frozen=True)
 class FitSection:
-    """Options of the fit (see :func:`torchikkt.kkt.fit_linear` / :func:`fit_nonlinear`).
+    """The recipe's ``fit`` section: the recipe keys of :class:`torchikkt.kkt.FitOptions`
+    (same names, defaults and meaning; :meth:`to_options` gives them as one) and
+    ``identifiability`` (a front-end action, not a fit option).
 
     ``check_feasibility: false`` is the explicit opt-out of the check that the demos satisfy
     the constraints within ``feasibility_tol`` (for noisy demos fitted on purpose).
@@ -163,6 +166,12 @@ class FitSection:
         "restarts": (_positive, "an integer ≥ 1"),
         "relevance": (_nonneg, "a number ≥ 0"),
     }
+
+    def to_options(self, **changes: Any) -> FitOptions:
+        """The section's fit options as :class:`torchikkt.kkt.FitOptions` (with ``changes``)."""
+        keys = {f.name for f in dataclasses.fields(FitOptions)}
+        given = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name in keys}
+        return FitOptions(**{**given, **changes})
 
 
 @dataclass(frozen=True)
@@ -371,24 +380,15 @@ def fit_options(section: FitSection, linear: bool) -> dict[str, Any]:
     linear maps only (the exact QP) or with a nonlinear map (L-BFGS).
 
     ``identifiability`` and ``feasibility_tol`` are not fit keywords (the front ends act on
-    them).
+    them). Prefer ``fit(..., options=section.to_options())``: one object, every option.
     """
-    out: dict[str, Any] = {
-        "tol": section.tol,
-        "nonneg": section.nonneg,
-        "relevance": section.relevance,
-    }
+    opts = section.to_options()
+    names: tuple[str, ...] = ("tol", "nonneg", "relevance")
     if linear:
-        out.update(
-            method=section.method,
-            sparsity=section.sparsity,
-            gamma=section.gamma,
-            p=section.p,
-            check_minima=section.check_minima,
-        )
+        names += ("method", "sparsity", "gamma", "p", "check_minima")
     else:
-        out.update(restarts=section.restarts)
-    return out
+        names += ("restarts",)
+    return opts.keywords(names)
 
 
 def truth_weights(truth: dict | None, problem, where: str = "truth"):

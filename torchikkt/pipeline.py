@@ -181,9 +181,9 @@ def _run_fit(recipe: Recipe, out: Path) -> FitRun:
         joint = fit_joint(cost, problem, demos.x, demos.y, tol=opts.tol, unidentifiable="warn")
         result = joint.weights
     else:
-        kwargs = config.fit_options(opts, cost.linear)
-        kwargs.update(check_feasibility=False)  # checked above, with the demo names
-        result = fit(cost, problem, demos.x, demos.y, **kwargs)
+        # the demos' feasibility was checked above, with their names
+        options = opts.to_options(check_feasibility=False)
+        result = fit(cost, problem, demos.x, demos.y, options=options)
     report = new_report(
         "exact",
         recipe.name,

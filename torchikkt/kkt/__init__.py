@@ -10,6 +10,7 @@ a reference-tracking cost (:mod:`~torchikkt.kkt.tracking`) and leave-one-demo-ou
 a protocol on training demos (:mod:`~torchikkt.kkt.select`).
 """
 
+from ..fit_options import FitOptions
 from .corrected import CorrectedFit, fit_corrected, plan_sensitivity
 from .design import Design, design_cost, slot_weights, weight_errors
 from .exact import FitResult, PoorFitWarning, fit_linear
@@ -49,6 +50,7 @@ __all__ = [
     "ConstraintCurvature",
     "CorrectedFit",
     "Design",
+    "FitOptions",
     "FitResult",
     "FlatCostWarning",
     "GLSResult",

@@ -23,6 +23,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -33,8 +36,8 @@ from qpsolvers import solve_problem
 from ..costs.curvature import gauss_newton_hessians
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError, DegenerateFeaturesError, PoorFitWarning, QPSolveError
+from ..fit_options import FitOptions
 from ..problem.problem import Problem
-from .identifiability import minimum_norm_optimum
 from .minima import check_isolated_minima
 from .multipliers import ActiveSet, Projector, active_sets
 from .result import FitResult, fit_result  # FitResult: re-exported (old place)
@@ -46,49 +49,41 @@ def fit_linear(
     x: torch.Tensor,
     y: torch.Tensor | None = None,
     *,
-    tol: float = 1e-6,
-    nonneg: bool = False,
-    method: str = "joint",
+    options: FitOptions | Mapping[str, Any] | None = None,
+    tol: float | None = None,
+    nonneg: bool | None = None,
+    method: str | None = None,
     sparsity: str | None = None,
-    gamma: float = 0.0,
-    p: float = 3.0,
-    dca_iterations: int = 50,
-    relevance: float = 1e-6,
-    eps: float = 1e-10,
-    check_minima: bool = True,
-    check_feasibility: bool = True,
-    feasibility_tol: float = 1e-6,
-    warn: bool = True,
+    gamma: float | None = None,
+    p: float | None = None,
+    dca_iterations: int | None = None,
+    relevance: float | None = None,
+    eps: float | None = None,
+    check_minima: bool | None = None,
+    check_feasibility: bool | None = None,
+    feasibility_tol: float | None = None,
+    warn: bool | None = None,
 ) -> FitResult:
     """Fit the linear weight maps of ``cost`` to demos exactly (the cost is updated in place).
+
+    Every option is a field of :class:`~torchikkt.kkt.FitOptions` (its defaults are the
+    defaults here); a keyword given (not None) overrides the same field of ``options``.
 
     Args:
         cost: a :class:`SquaredFeatureCost` with linear maps only.
         problem: the constraints (its features are not used: the cost's are).
         x: ``(D, T+1, n)`` demos.
         y: ``(D, p)`` scenes.
-        tol: activity tolerance of inequalities.
-        nonneg: bound the multipliers of active inequalities below by 0.
-        method: ``"joint"`` (sparse, λ as variables) or ``"projected"`` (dense Λ).
-        sparsity: ``None``, ``"l2"`` (subtract ``gamma wᵀw``) or ``"lp"``
-            (``Σ w^p = 1``, with ``gamma`` unused).
-        gamma: strength of the ``l2`` sparsity term.
-        p: exponent of the ``lp`` variant (``p > 1``).
-        dca_iterations: iterations of the sparsity variants.
-        relevance: threshold (relative to the largest weight) of relevant features.
-        eps: PIQP absolute / relative tolerance.
-        check_minima: check that every demo is an isolated minimum of the learned cost
-            (:mod:`torchikkt.kkt.minima`; fills ``FitResult.curvature`` and warns with
-            :class:`~torchikkt.kkt.minima.FlatCostWarning` where it is not).
-        check_feasibility: check first that every demo satisfies the constraints within
-            ``feasibility_tol`` (a KKT fit of infeasible demos is meaningless); False is the
-            explicit opt-out, e.g. for noisy demos fitted on purpose.
-        feasibility_tol: largest accepted ``|h|`` and ``max(g, 0)`` on the demos.
-        warn: issue the fit's warnings (:class:`~torchikkt.errors.RankDeficientWarning`,
-            :class:`~torchikkt.errors.PoorFitWarning`,
-            :class:`~torchikkt.errors.FlatCostWarning`); False for a fit whose result is
-            only a starting point (:func:`~torchikkt.kkt.fit_gls`,
-            :func:`~torchikkt.kkt.fit_corrected`).
+        options: :class:`~torchikkt.kkt.FitOptions` (or a mapping of its keys).
+        tol, nonneg, method, sparsity, gamma, p, dca_iterations, relevance, eps,
+            check_minima, check_feasibility, feasibility_tol, warn: the fields of
+            :class:`~torchikkt.kkt.FitOptions` (documented there): the activity tolerance,
+            ``λ ≥ 0`` on active inequalities, ``"joint"`` (sparse, λ as variables) or
+            ``"projected"`` (dense Λ), the sparsity variant (``"l2"``: subtract
+            ``gamma wᵀw``; ``"lp"``: ``Σ w^p = 1``) and its iterations, the relevance
+            threshold, PIQP's tolerance, the isolated-minimum check (``FitResult.curvature``,
+            :class:`~torchikkt.errors.FlatCostWarning`), the demos' feasibility check (False
+            is the explicit opt-out for noisy demos) and the fit's warnings.
 
     Returns:
         :class:`FitResult`.
@@ -103,16 +98,46 @@ def fit_linear(
     start = time.perf_counter()
     if not cost.linear:
         raise ConfigError("fit_linear needs linear weight maps; use fit() for Gaussian maps")
-    if method not in ("joint", "projected"):
-        raise ConfigError(f"method must be 'joint' or 'projected', got {method!r}")
-    if sparsity not in (None, "l2", "lp"):
-        raise ConfigError(f"sparsity must be None, 'l2' or 'lp', got {sparsity!r}")
+    opts = FitOptions.coerce(options).with_keywords(
+        tol=tol,
+        nonneg=nonneg,
+        method=method,
+        sparsity=sparsity,
+        gamma=gamma,
+        p=p,
+        dca_iterations=dca_iterations,
+        relevance=relevance,
+        eps=eps,
+        check_minima=check_minima,
+        check_feasibility=check_feasibility,
+        feasibility_tol=feasibility_tol,
+        warn=warn,
+    )
+    return fit_linear_with(cost, problem, x, y, opts, start)
+
+
+def fit_linear_with(
+    cost: SquaredFeatureCost,
+    problem: Problem,
+    x: torch.Tensor,
+    y: torch.Tensor | None,
+    opts: FitOptions,
+    start: float | None = None,
+) -> FitResult:
+    """:func:`fit_linear` with its options as one :class:`~torchikkt.kkt.FitOptions`
+    (``start``: the ``time.perf_counter()`` the fit's time counts from; None: now)."""
+    start = time.perf_counter() if start is None else start
+    if not cost.linear:
+        raise ConfigError("fit_linear needs linear weight maps; use fit() for Gaussian maps")
+    if opts.method == "projected" and opts.nonneg:
+        raise ConfigError("nonneg=True needs method='joint' (multipliers are variables there)")
     y = x.new_zeros(x.shape[0], 0) if y is None else y
     x, y = x.to(torch.float64), y.to(torch.float64)
     problem.check_cost(cost)
-    problem.check_demos(x, y, check_feasibility=check_feasibility, feasibility_tol=feasibility_tol)
+    problem.check_demos(
+        x, y, check_feasibility=opts.check_feasibility, feasibility_tol=opts.feasibility_tol
+    )
     A = cost.weight_matrix().tocsc()
-    q_count = A.shape[1]
     jacobians: list = []
     gs = cost.gradient_matrices(x, y, jacobians=jacobians)
     if all(abs(g).max() == 0 for g in gs if g.nnz) or all(g.nnz == 0 for g in gs):
@@ -121,66 +146,120 @@ def fit_linear(
             "weight; check the features (e.g. targets equal to the demos everywhere)"
         )
     sets: list[ActiveSet | None] = (
-        list(active_sets(problem, x, y, tol)) if problem.has_constraints else [None] * x.shape[0]
+        list(active_sets(problem, x, y, opts.tol))
+        if problem.has_constraints
+        else [None] * x.shape[0]
     )
-    ga = [sp.csc_matrix(g @ A) for g in gs]
-    labels = [s.labels if s is not None else [] for s in sets]
+    qp = _InverseQP.build(gs, A, sets, opts)
+    sol, z, polished = qp.solve(np.zeros(qp.n_var), opts.eps)
+    if opts.sparsity is not None:
+        sol, z, polished = qp.sparsity_iterations(sol, z, polished, opts)
+    checks = qp.check(sol, opts.eps)
+    z = z / qp.col
+    rho = z[: qp.q_count].copy()
+    if A.nnz == 0 or A.data.min() >= 0:
+        # Weights the polish pinned at their bound come out as ±1e-31: with a non-negative
+        # A, round-off below the bound is snapped to it so that every reported w is ≥ 0.
+        rho[(rho < 0) & (rho >= -1e-12 * max(float(np.abs(rho).max()), 1e-300))] = 0.0
+    w = A @ rho
+    residuals, lams = _demo_residuals(gs, w, z, sets, qp.q_count, opts.method)
+    if opts.warn:
+        _warn_if_poor(gs, w, residuals)
+    curvature: list[float] = []
+    if opts.check_minima:
+        sizes_e = [j.index.shape[0] for j in jacobians]
+        w_t = torch.as_tensor(np.asarray(w, dtype=float))
+        hessians = gauss_newton_hessians(jacobians, list(torch.split(w_t, sizes_e)))
+        cons = [s.jacobian.numpy() if s is not None and s.size else None for s in sets]
+        curvature = check_isolated_minima(hessians, cons, warn=opts.warn)
+    return fit_result(
+        cost,
+        problem,
+        rho,
+        torch.stack(residuals),
+        lams,
+        [s.labels if s is not None else [] for s in sets],
+        "optimal",
+        opts.relevance,
+        start,
+        opts.method,
+        checks,
+        polished,
+        curvature=curvature,
+    )
 
-    if method == "projected" and nonneg:
-        raise ConfigError("nonneg=True needs method='joint' (multipliers are variables there)")
-    sizes = [s.size if s is not None else 0 for s in sets]
-    if method == "projected":
+
+@dataclass
+class _InverseQP:
+    """The inverse KKT QP of :func:`fit_linear` in scaled variables ``z_s = z * col``:
+    ``min ½ zᵀ P z + q_linᵀ z`` s.t. ``-A_s ρ ≤ 0``, ``1ᵀ A_s ρ = 1``, ``z ≥ lb``."""
+
+    M: sp.csc_matrix  # stacked per-demo blocks (the residual is M z)
+    A_s: sp.csc_matrix  # the weight matrix in scaled variables
+    col: np.ndarray  # column scale of M
+    P: sp.csc_matrix
+    lb: np.ndarray | None
+    G: sp.csc_matrix
+    Aeq: sp.csc_matrix
+    q_count: int
+    n_var: int
+
+    @classmethod
+    def build(cls, gs, A, sets: list[ActiveSet | None], opts: FitOptions) -> _InverseQP:
+        q_count = A.shape[1]
+        ga = [sp.csc_matrix(g @ A) for g in gs]
+        sizes = [s.size if s is not None else 0 for s in sets]
         blocks = []
-        for d, m in enumerate(ga):
-            dense_m = m.toarray()
-            s = sets[d]
-            if s is not None and sizes[d]:
-                b = Projector(s.jacobian, context=f"demo {d}: ", warn=warn).basis.numpy()
-                dense_m = dense_m - b @ (b.T @ dense_m)
-            blocks.append(sp.csc_matrix(dense_m))
-        n_var = q_count
-    else:
-        blocks = []
-        n_var = q_count + sum(sizes)
-        offset = q_count
-        for d, m in enumerate(ga):
-            parts = [m, sp.csc_matrix((m.shape[0], offset - q_count))]
-            s = sets[d]
-            if s is not None and sizes[d]:
-                parts.append(sp.csc_matrix(s.jacobian.T.numpy()))
-            parts.append(sp.csc_matrix((m.shape[0], n_var - offset - sizes[d])))
-            blocks.append(sp.hstack(parts, format="csc"))
-            offset += sizes[d]
-    M = sp.vstack(blocks, format="csc")
-    # Column equilibration: solve for z_s = z * col, so every variable's curvature is O(1).
-    # Gradient magnitudes differ by orders between features (and from the multipliers'
-    # columns), and PIQP's tolerances are absolute: unscaled, the weights of weakly curved
-    # features are found only to the tolerance's square root. w = A ρ = A_s ρ_s is unchanged.
-    col = _column_scale(M)
-    M = (M @ sp.diags(1.0 / col)).tocsc()
-    A_s = (A @ sp.diags(1.0 / col[:q_count])).tocsc()
-    P = 2.0 * (M.T @ M).tocsc()
-    lb = None
-    if nonneg:
-        lb = np.full(n_var, -1e30)
-        k = q_count
-        for s in sets:
-            if s is not None and s.size:
-                lb[k : k + s.size] = np.where(s.inequality.numpy(), 0.0, -1e30)
-                k += s.size
-        if not (lb > -1e30).any():
-            lb = None
+        if opts.method == "projected":
+            for d, m in enumerate(ga):
+                dense_m = m.toarray()
+                s = sets[d]
+                if s is not None and sizes[d]:
+                    proj = Projector(s.jacobian, context=f"demo {d}: ", warn=opts.warn)
+                    b = proj.basis.numpy()
+                    dense_m = dense_m - b @ (b.T @ dense_m)
+                blocks.append(sp.csc_matrix(dense_m))
+            n_var = q_count
         else:
-            lb = np.where(lb > -1e30, lb * col, lb)
-    pad = sp.csc_matrix((A.shape[0], n_var - q_count))
-    G = sp.hstack([-A_s, pad], format="csc")
-    h = np.zeros(A.shape[0])
-    ones_a = np.asarray(A_s.sum(axis=0)).ravel()
-    Aeq = sp.csc_matrix(np.concatenate([ones_a, np.zeros(n_var - q_count)])[None, :])
-    beq = np.ones(1)
+            n_var = q_count + sum(sizes)
+            offset = q_count
+            for d, m in enumerate(ga):
+                parts = [m, sp.csc_matrix((m.shape[0], offset - q_count))]
+                s = sets[d]
+                if s is not None and sizes[d]:
+                    parts.append(sp.csc_matrix(s.jacobian.T.numpy()))
+                parts.append(sp.csc_matrix((m.shape[0], n_var - offset - sizes[d])))
+                blocks.append(sp.hstack(parts, format="csc"))
+                offset += sizes[d]
+        M = sp.vstack(blocks, format="csc")
+        # Column equilibration: solve for z_s = z * col, so every variable's curvature is
+        # O(1). Gradient magnitudes differ by orders between features (and from the
+        # multipliers' columns), and PIQP's tolerances are absolute: unscaled, the weights of
+        # weakly curved features are found only to the tolerance's square root.
+        # w = A ρ = A_s ρ_s is unchanged.
+        col = _column_scale(M)
+        M = (M @ sp.diags(1.0 / col)).tocsc()
+        A_s = (A @ sp.diags(1.0 / col[:q_count])).tocsc()
+        lb = _multiplier_bounds(sets, q_count, n_var, col) if opts.nonneg else None
+        pad = sp.csc_matrix((A.shape[0], n_var - q_count))
+        ones_a = np.asarray(A_s.sum(axis=0)).ravel()
+        return cls(
+            M=M,
+            A_s=A_s,
+            col=col,
+            P=2.0 * (M.T @ M).tocsc(),
+            lb=lb,
+            G=sp.hstack([-A_s, pad], format="csc"),
+            Aeq=sp.csc_matrix(np.concatenate([ones_a, np.zeros(n_var - q_count)])[None, :]),
+            q_count=q_count,
+            n_var=n_var,
+        )
 
-    def solve(q_lin: np.ndarray):
-        qp = QPProblem(P, q_lin, G, h, Aeq, beq, lb, None)
+    def solve(self, q_lin: np.ndarray, eps: float):
+        """PIQP's solution and the polished ``z`` (and whether the polish refined it)."""
+        qp = QPProblem(
+            self.P, q_lin, self.G, np.zeros(self.G.shape[0]), self.Aeq, np.ones(1), self.lb, None
+        )
         sol = solve_problem(
             qp,
             solver="piqp",
@@ -195,56 +274,61 @@ def fit_linear(
         if not sol.found or sol.x is None:
             status = sol.extras["info"].status if sol.extras.get("info") is not None else "?"
             raise QPSolveError(
-                f"PIQP did not solve the inverse KKT QP ({n_var} variables): {status}; check "
-                f"for features that are zero on every demo or contradictory constraints"
+                f"PIQP did not solve the inverse KKT QP ({self.n_var} variables): {status}; "
+                f"check for features that are zero on every demo or contradictory constraints"
             )
-        z_pol = _polish(M, A_s, Aeq, q_lin, sol, lb, q_count)
+        z_pol = _polish(self.M, self.A_s, self.Aeq, q_lin, sol, self.lb, self.q_count)
         return sol, (z_pol if z_pol is not None else sol.x), z_pol is not None
 
-    q_lin = np.zeros(n_var)
-    sol, z, polished = solve(q_lin)
-    if sparsity is not None:
-        for _ in range(dca_iterations):
-            w = np.maximum(A_s @ z[:q_count], 0.0)
-            if sparsity == "l2":
-                grad_r = 2.0 * gamma * w
+    def sparsity_iterations(self, sol, z: np.ndarray, polished: bool, opts: FitOptions):
+        """The sparsity variants by DCA: convex QPs that linearize the concave part."""
+        q_count, n_var, p = self.q_count, self.n_var, opts.p
+        for _ in range(opts.dca_iterations):
+            w = np.maximum(self.A_s @ z[:q_count], 0.0)
+            if opts.sparsity == "l2":
+                grad_r = 2.0 * opts.gamma * w
             else:
                 norm = np.sum(w**p) ** (1.0 / p)
-                ratio = float(z @ (P @ z)) / 2.0 / max(norm**2, 1e-300)
+                ratio = float(z @ (self.P @ z)) / 2.0 / max(norm**2, 1e-300)
                 grad_r = ratio * 2.0 * norm ** (2.0 - p) * w ** (p - 1.0)
-            q_lin = np.concatenate([-(A_s.T @ grad_r), np.zeros(n_var - q_count)])
-            sol, new, polished = solve(q_lin)
+            q_lin = np.concatenate([-(self.A_s.T @ grad_r), np.zeros(n_var - q_count)])
+            sol, new, polished = self.solve(q_lin, opts.eps)
             moved = np.abs(new - z).max()
             z = new
             if moved < 1e-12:
                 break
-    primal = float(sol.primal_residual())
-    dual = float(sol.dual_residual())
-    gap = float(sol.duality_gap())
-    scale = max(1.0, float(np.abs(P).max()))
-    if primal > 1e3 * eps or dual > 1e3 * eps * scale:
-        raise QPSolveError(
-            f"the inverse KKT QP solution fails its checks: primal residual {primal:.2e}, "
-            f"dual residual {dual:.2e} (tolerance {1e3 * eps:.1e}); the problem may be badly "
-            f"scaled: rescale the features"
-        )
-    # Weights the demos do not identify: the minimum-norm ones among the optimal (canonical,
-    # so the same demos give the same weights on every machine; not for the DCA variants,
-    # whose objective is not the QP's).
-    canon = minimum_norm_optimum(M, A_s, Aeq, z, lb, q_count) if sparsity is None else None
-    if canon is not None:
-        z = canon.z
-    if lb is not None:
-        # multipliers bounded below by 0 (scaled lb is 0 there): exactly >= 0 on any machine
-        z = np.where(lb > -1e30, np.maximum(z, lb), z)
-    z = z / col
-    rho = z[:q_count].copy()
-    if A.nnz == 0 or A.data.min() >= 0:
-        # Weights the polish pinned at their bound come out as ±1e-31: with a non-negative
-        # A, round-off below the bound is snapped to it so that every reported w is ≥ 0.
-        rho[(rho < 0) & (rho >= -1e-9 * max(float(np.abs(rho).max()), 1e-300))] = 0.0
-    # Per-demo residual and multipliers from the least-squares elimination (or the QP's λ).
-    w = A @ rho
+        return sol, z, polished
+
+    def check(self, sol, eps: float) -> tuple[float, float, float]:
+        """Primal and dual residual and duality gap of ``sol`` (raises if they fail)."""
+        primal = float(sol.primal_residual())
+        dual = float(sol.dual_residual())
+        gap = float(sol.duality_gap())
+        scale = max(1.0, float(np.abs(self.P).max()))
+        if primal > 1e3 * eps or dual > 1e3 * eps * scale:
+            raise QPSolveError(
+                f"the inverse KKT QP solution fails its checks: primal residual {primal:.2e}, "
+                f"dual residual {dual:.2e} (tolerance {1e3 * eps:.1e}); the problem may be "
+                f"badly scaled: rescale the features"
+            )
+        return primal, dual, gap
+
+
+def _multiplier_bounds(sets, q_count: int, n_var: int, col: np.ndarray) -> np.ndarray | None:
+    """Lower bounds 0 on the (scaled) multipliers of active inequalities (None: none)."""
+    lb = np.full(n_var, -1e30)
+    k = q_count
+    for s in sets:
+        if s is not None and s.size:
+            lb[k : k + s.size] = np.where(s.inequality.numpy(), 0.0, -1e30)
+            k += s.size
+    if not (lb > -1e30).any():
+        return None
+    return np.where(lb > -1e30, lb * col, lb)
+
+
+def _demo_residuals(gs, w, z, sets, q_count: int, method: str):
+    """Per-demo residual and multipliers from the least-squares elimination (or the QP's λ)."""
     residuals, lams = [], []
     k = q_count
     for d, g in enumerate(gs):
@@ -262,31 +346,7 @@ def fit_linear(
         r = grad + s.jacobian.T @ lam
         residuals.append(r.pow(2).sum())
         lams.append(lam)
-    if warn:
-        _warn_if_poor(gs, w, residuals)
-    curvature: list[float] = []
-    if check_minima:
-        sizes_e = [j.index.shape[0] for j in jacobians]
-        w_t = torch.as_tensor(np.asarray(w, dtype=float))
-        hessians = gauss_newton_hessians(jacobians, list(torch.split(w_t, sizes_e)))
-        cons = [s.jacobian.numpy() if s is not None and s.size else None for s in sets]
-        curvature = check_isolated_minima(hessians, cons, warn=warn)
-    return fit_result(
-        cost,
-        problem,
-        rho,
-        torch.stack(residuals),
-        lams,
-        labels,
-        "optimal",
-        relevance,
-        start,
-        method,
-        (primal, dual, gap),
-        polished,
-        curvature=curvature,
-        free_directions=None if canon is None else canon.weight_directions,
-    )
+    return residuals, lams
 
 
 POOR_FIT_RATIO = 0.1

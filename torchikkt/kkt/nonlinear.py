@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -12,6 +13,7 @@ import torch
 from ..costs.squared import SquaredFeatureCost
 from ..costs.weights import Gaussian
 from ..errors import ConfigError
+from ..fit_options import FitOptions
 from ..problem.problem import Problem
 from .exact import fit_linear
 from .loss import KKTLoss
@@ -87,14 +89,15 @@ def fit_nonlinear(
     x: torch.Tensor,
     y: torch.Tensor | None = None,
     *,
-    tol: float = 1e-6,
-    nonneg: bool = False,
-    restarts: int = 8,
-    max_iter: int = 200,
-    seed: int = 0,
-    relevance: float = 1e-6,
-    check_feasibility: bool = True,
-    feasibility_tol: float = 1e-6,
+    options: FitOptions | Mapping[str, Any] | None = None,
+    tol: float | None = None,
+    nonneg: bool | None = None,
+    restarts: int | None = None,
+    max_iter: int | None = None,
+    seed: int | None = None,
+    relevance: float | None = None,
+    check_feasibility: bool | None = None,
+    feasibility_tol: float | None = None,
 ) -> FitResult:
     """Minimize the normalized KKT loss over all map parameters with L-BFGS and restarts.
 
@@ -107,6 +110,9 @@ def fit_nonlinear(
         problem: constraints.
         x: ``(D, T+1, n)`` demos.
         y: ``(D, p)`` scenes.
+        options: :class:`~torchikkt.kkt.FitOptions` (or a mapping of its keys); the
+            keywords below, where given (not None), override its fields of the same name
+            (their defaults are its defaults).
         tol: activity tolerance of inequalities.
         nonneg: ``λ ≥ 0`` on active inequalities.
         restarts: random initializations (the first one is the cost's own).
@@ -123,19 +129,32 @@ def fit_nonlinear(
         QPSolveError: every restart failed.
     """
     start = time.perf_counter()
+    opts = FitOptions.coerce(options).with_keywords(
+        tol=tol,
+        nonneg=nonneg,
+        restarts=restarts,
+        max_iter=max_iter,
+        seed=seed,
+        relevance=relevance,
+        check_feasibility=check_feasibility,
+        feasibility_tol=feasibility_tol,
+    )
+    tol, nonneg, max_iter = opts.tol, opts.nonneg, opts.max_iter
     y = x.new_zeros(x.shape[0], 0) if y is None else y
     x, y = x.to(torch.float64), y.to(torch.float64)
     problem.check_cost(cost)
-    problem.check_demos(x, y, check_feasibility=check_feasibility, feasibility_tol=feasibility_tol)
+    problem.check_demos(
+        x, y, check_feasibility=opts.check_feasibility, feasibility_tol=opts.feasibility_tol
+    )
     loss_fn = KKTLoss(problem, x, y, tol=tol, nonneg=nonneg)
     # With free multipliers the residual is linear in the slot weights: evaluate the
     # features once instead of on every L-BFGS evaluation. λ ≥ 0 needs the KKT loss itself.
     objective: KKTLoss | _SlotResiduals = (
         loss_fn if nonneg else _SlotResiduals(cost, problem, x, y, tol)
     )
-    gen = torch.Generator().manual_seed(seed)
+    gen = torch.Generator().manual_seed(opts.seed)
     best_state, best = None, math.inf
-    for k in range(restarts):
+    for k in range(opts.restarts):
         if k > 0:
             _randomize(cost, gen)
         params = list(cost.parameters())
@@ -186,7 +205,7 @@ def fit_nonlinear(
         [m.detach() for m in out.multipliers],
         out.labels,
         "optimal",
-        relevance,
+        opts.relevance,
         start,
         "lbfgs",
         set_params=False,
@@ -199,11 +218,12 @@ def fit(
     x: torch.Tensor,
     y: torch.Tensor | None = None,
     *,
-    tol: float = 1e-6,
-    nonneg: bool = False,
-    relevance: float = 1e-6,
-    check_feasibility: bool = True,
-    feasibility_tol: float = 1e-6,
+    options: FitOptions | Mapping[str, Any] | None = None,
+    tol: float | None = None,
+    nonneg: bool | None = None,
+    relevance: float | None = None,
+    check_feasibility: bool | None = None,
+    feasibility_tol: float | None = None,
     method: str | None = None,
     sparsity: str | None = None,
     gamma: float | None = None,
@@ -226,6 +246,10 @@ def fit(
         problem: the constraints (its features are not used: the cost's are).
         x: ``(D, T+1, n)`` demos.
         y: ``(D, p)`` scenes (``None``: ``p = 0``).
+        options: :class:`~torchikkt.kkt.FitOptions` (or a mapping of its keys): the fit
+            uses its shared fields and those of its kind (the others are ignored); the
+            keywords below, where given (not None), override the same fields (their
+            defaults are its defaults).
         tol: activity tolerance ``|g| ≤ tol`` of inequalities.
         nonneg: bound the multipliers of active inequalities below by 0.
         relevance: threshold (relative to the largest weight) of relevant features.
@@ -272,15 +296,17 @@ def fit(
             else "the linear (exact QP) fit only; this cost has a nonlinear weight map (L-BFGS)"
         )
         raise ConfigError(f"fit options {wrong} apply to {why}")
-    options = {k: v for k, v in chosen.items() if v is not None}
-    options.update(check_feasibility=check_feasibility, feasibility_tol=feasibility_tol)
-    if cost.linear:
-        return fit_linear(
-            cost, problem, x, y, tol=tol, nonneg=nonneg, relevance=relevance, **options
-        )
-    return fit_nonlinear(
-        cost, problem, x, y, tol=tol, nonneg=nonneg, relevance=relevance, **options
+    opts = FitOptions.coerce(options).with_keywords(
+        tol=tol,
+        nonneg=nonneg,
+        relevance=relevance,
+        check_feasibility=check_feasibility,
+        feasibility_tol=feasibility_tol,
+        **chosen,
     )
+    if cost.linear:
+        return fit_linear(cost, problem, x, y, options=opts)
+    return fit_nonlinear(cost, problem, x, y, options=opts)
 
 
 __all__ = ["fit", "fit_nonlinear"]

@@ -42,7 +42,6 @@ from ..config import (
     FitSection,
     ProblemSection,
     build_weighted_cost,
-    fit_options,
     load_problem_section,
     problem_from_section,
     problem_section,
@@ -55,6 +54,7 @@ from ..costs.neural import NeuralCost
 from ..costs.squared import SquaredFeatureCost
 from ..demos import DemoSet
 from ..errors import ConfigError
+from ..fit_options import FitOptions
 from ..kkt import KKTLoss, cross_validate_width, fit_kernel, fit_linear
 from ..problem import Problem, build_term
 from ..report import new_report
@@ -644,11 +644,13 @@ class LinearCostModule(KKTModule):
         self.weights_spec = weights
         self.solve_exact = bool(solve_exact)
         self.trainable = not self.solve_exact
-        # the recipe's fit section, read as the exact-fit front end reads it
+        # the recipe's fit section, read as the exact-fit front end reads it (its checks and
+        # messages), kept as the fit's options
         self.fit_section = FitSection(
             tol=tol, nonneg=nonneg, method=method, sparsity=sparsity, gamma=gamma, p=p,
             relevance=relevance,
         )  # fmt: skip
+        self.fit_options: FitOptions = self.fit_section.to_options()
         self.truth = truth
         if not self._terms[0]:
             raise ConfigError("LinearCostModule needs model.problem.features")
@@ -665,7 +667,7 @@ class LinearCostModule(KKTModule):
         if not self.solve_exact:
             return None
         d = self.train_demos
-        res = fit_linear(self.cost, self.problem, d.x, d.y, **fit_options(self.fit_section, True))
+        res = fit_linear(self.cost, self.problem, d.x, d.y, options=self.fit_options)
         self.fit_result = res
         facts = {"status": res.status, "qp_loss": res.loss, "table": res.table()}
         err = self.truth_error()

@@ -1,0 +1,169 @@
+"""The options of the fits of squared-feature costs, in one place: :class:`FitOptions`.
+
+(A light module, importable without torch: the recipe schema in :mod:`torchikkt.config`
+uses it. ``torchikkt.FitOptions`` and ``torchikkt.kkt.FitOptions`` are this class.)
+
+:func:`~torchikkt.kkt.fit`, :func:`~torchikkt.kkt.fit_linear` and
+:func:`~torchikkt.kkt.fit_nonlinear` take ``options=FitOptions(...)`` (or a mapping with its
+keys); their keyword arguments stay and override the options they name. A recipe's ``fit:``
+section (:class:`torchikkt.config.FitSection`) is a :class:`FitOptions` with one more key,
+and the Lightning :class:`~torchikkt.train.LinearCostModule` keeps its options as one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+from .errors import ConfigError
+
+__all__ = ["FitOptions"]
+
+METHODS = ("joint", "projected")
+"""Values of :attr:`FitOptions.method`."""
+SPARSITY = (None, "l2", "lp")
+"""Values of :attr:`FitOptions.sparsity`."""
+
+
+@dataclass(frozen=True)
+class FitOptions:
+    """Options of the fits of squared-feature costs (frozen; unknown keys are errors).
+
+    Shared by both fits:
+
+    Attributes:
+        tol: activity tolerance ``|g| ≤ tol`` of inequalities.
+        nonneg: bound the multipliers of active inequalities below by 0.
+        relevance: threshold (relative to the largest weight) of relevant features.
+        check_feasibility: first check that every demo satisfies the constraints within
+            ``feasibility_tol`` (raises :class:`~torchikkt.errors.ConstraintViolationError`);
+            False is the explicit opt-out for noisy demos fitted on purpose.
+        feasibility_tol: largest accepted ``|h|`` and ``max(g, 0)`` on the demos.
+        warn: issue the fit's warnings (False for a fit that is only a starting point).
+        method: exact fit (linear maps): ``"joint"`` (sparse, λ as variables) or
+            ``"projected"`` (dense Λ).
+        sparsity: exact fit: ``None``, ``"l2"`` (subtract ``gamma wᵀw``) or ``"lp"``
+            (``Σ w^p = 1``).
+        gamma: exact fit: strength of the ``l2`` sparsity term.
+        p: exact fit: exponent of the ``lp`` variant (``p > 1``).
+        dca_iterations: exact fit: iterations of the sparsity variants.
+        eps: exact fit: PIQP absolute / relative tolerance.
+        check_minima: exact fit: check that every demo is an isolated minimum of the learned
+            cost (:mod:`torchikkt.kkt.minima`).
+        restarts: L-BFGS fit (a nonlinear map): random initializations (the first one is
+            the cost's own).
+        max_iter: L-BFGS fit: iterations per restart.
+        seed: L-BFGS fit: seed of the restarts.
+
+    Raises:
+        ConfigError: a value out of its range (names the option and what it accepts).
+    """
+
+    tol: float = 1e-6
+    nonneg: bool = False
+    relevance: float = 1e-6
+    check_feasibility: bool = True
+    feasibility_tol: float = 1e-6
+    warn: bool = True
+    method: str = "joint"
+    sparsity: str | None = None
+    gamma: float = 0.0
+    p: float = 3.0
+    dca_iterations: int = 50
+    eps: float = 1e-10
+    check_minima: bool = True
+    restarts: int = 8
+    max_iter: int = 200
+    seed: int = 0
+
+    SHARED: ClassVar[tuple[str, ...]] = (
+        "tol",
+        "nonneg",
+        "relevance",
+        "check_feasibility",
+        "feasibility_tol",
+        "warn",
+    )
+    """Options of both fits."""
+    LINEAR: ClassVar[tuple[str, ...]] = (
+        "method",
+        "sparsity",
+        "gamma",
+        "p",
+        "dca_iterations",
+        "eps",
+        "check_minima",
+    )
+    """Options of the exact fit (:func:`~torchikkt.kkt.fit_linear`) only."""
+    NONLINEAR: ClassVar[tuple[str, ...]] = ("restarts", "max_iter", "seed")
+    """Options of the L-BFGS fit (:func:`~torchikkt.kkt.fit_nonlinear`) only."""
+
+    def __post_init__(self) -> None:
+        checks: dict[str, tuple[Any, str]] = {
+            "tol": (lambda v: v > 0, "a number > 0"),
+            "relevance": (lambda v: v >= 0, "a number ≥ 0"),
+            "feasibility_tol": (lambda v: v > 0, "a number > 0"),
+            "method": (lambda v: v in METHODS, f"one of {list(METHODS)}"),
+            "sparsity": (lambda v: v in SPARSITY, "None, 'l2' or 'lp'"),
+            "gamma": (lambda v: v >= 0, "a number ≥ 0"),
+            "p": (lambda v: v > 1, "a number > 1"),
+            "dca_iterations": (lambda v: v >= 0, "an integer ≥ 0"),
+            "eps": (lambda v: v > 0, "a number > 0"),
+            "restarts": (lambda v: v >= 1, "an integer ≥ 1"),
+            "max_iter": (lambda v: v >= 1, "an integer ≥ 1"),
+        }
+        for key, (ok, expected) in checks.items():
+            value = getattr(self, key)
+            try:
+                good = bool(ok(value))
+            except TypeError:
+                good = False
+            if not good:
+                raise ConfigError(f"fit option {key}: expected {expected}, got {value!r}")
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], where: str = "fit") -> FitOptions:
+        """Options from a mapping (a recipe's ``fit`` section, JSON).
+
+        Raises:
+            ConfigError: an unknown key (the message lists the known ones) or a bad value.
+        """
+        if not isinstance(data, Mapping):
+            raise ConfigError(f"{where}: expected a mapping of fit options, got {data!r}")
+        known = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(str(k) for k in data if k not in known)
+        if unknown:
+            raise ConfigError(f"{where}: unknown fit options {unknown}; known: {known}")
+        return cls(**{k: data[k] for k in known if k in data})
+
+    @classmethod
+    def coerce(cls, options: FitOptions | Mapping[str, Any] | None) -> FitOptions:
+        """``options`` as :class:`FitOptions` (None: the defaults)."""
+        if options is None:
+            return cls()
+        if isinstance(options, FitOptions):
+            return options
+        return cls.from_dict(options)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Every option by name (JSON-ready)."""
+        return {f.name: getattr(self, f.name) for f in dataclasses.fields(FitOptions)}
+
+    def replace(self, **changes: Any) -> FitOptions:
+        """A copy with ``changes`` (unknown names are a :class:`ConfigError`)."""
+        known = {f.name for f in dataclasses.fields(self)}
+        unknown = sorted(k for k in changes if k not in known)
+        if unknown:
+            raise ConfigError(f"unknown fit options {unknown}; known: {sorted(known)}")
+        return dataclasses.replace(self, **changes)
+
+    def with_keywords(self, **keywords: Any) -> FitOptions:
+        """A copy with the keyword arguments a fit was called with: those not None
+        override (the fits' keywords default to None, "from the options")."""
+        return self.replace(**{k: v for k, v in keywords.items() if v is not None})
+
+    def keywords(self, names: tuple[str, ...]) -> dict[str, Any]:
+        """The options ``names`` as keyword arguments."""
+        return {k: getattr(self, k) for k in names}
