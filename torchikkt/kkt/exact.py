@@ -370,7 +370,7 @@ def _warn_if_poor(gs, w: np.ndarray, residuals: list[torch.Tensor]) -> None:
             f"feature gradients (exact demos give ~0%, pure noise ~50%); check for noisy demos "
             f"(fit_gls), a missing feature or wrong constraints",
             PoorFitWarning,
-            stacklevel=3,
+            stacklevel=4,  # _warn_if_poor, fit_linear_with, fit_linear, the caller
         )
 
 

@@ -192,6 +192,12 @@ class KKTModule(pl.LightningModule):
             f"Lightning Trainer does it in setup())"
         )
 
+    def _need_problem(self) -> Problem:
+        """The problem :meth:`setup_from` built (raises :class:`ConfigError` before)."""
+        if self.problem is None:
+            raise self._not_set_up()
+        return self.problem
+
     def _prepared(self) -> tuple[Problem, DemoSet, Cost]:
         """The problem, training demos and cost that :meth:`setup_from` built.
 
@@ -293,7 +299,7 @@ class KKTModule(pl.LightningModule):
             if len(self._loss_cache) > 256:
                 self._loss_cache.clear()
             fn = KKTLoss(
-                self._prepared()[0],
+                self._need_problem(),
                 x.detach(),
                 y.detach(),
                 tol=self.tol,
@@ -366,7 +372,7 @@ class KKTModule(pl.LightningModule):
     def full_kkt(self, demos: DemoSet, cost: Cost | None = None) -> torch.Tensor:
         """Per-demo ``‖∇ₓL‖²`` (scale-free for the linear cost) of ``demos``, ``(D,)``."""
         cost = self.cost if cost is None else cost
-        fn = KKTLoss(self._prepared()[0], demos.x, demos.y, tol=self.tol, nonneg=self.nonneg)
+        fn = KKTLoss(self._need_problem(), demos.x, demos.y, tol=self.tol, nonneg=self.nonneg)
         with torch.enable_grad():
             res = fn(cost).residuals.detach()
         if cost is not self.cost:
@@ -678,7 +684,7 @@ class LinearCostModule(KKTModule):
     def truth_error(self) -> float | None:
         """Relative error of the learned slot weights to ``truth`` (both ``Σw = 1``), as
         :func:`torchikkt.config.truth_rel_error` computes it for exact-fit recipes."""
-        cost, problem = self._cost_as(SquaredFeatureCost), self._prepared()[0]
+        cost, problem = self._cost_as(SquaredFeatureCost), self._need_problem()
         with torch.no_grad():
             return truth_rel_error(cost.slot_weights(), self.truth, problem, "model.truth")
 
