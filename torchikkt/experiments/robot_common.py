@@ -15,6 +15,7 @@ from pathlib import Path
 import torch
 
 from ..demos import DemoSet
+from ..errors import ConfigError
 from ..kkt import FitResult, fit_linear
 from ..kkt.design import Design
 from ..plan import PlanResult
@@ -133,7 +134,8 @@ def write_viewer(
     from ..viz.runs import write_run_view
 
     robot = task.layout.robot
-    assert robot is not None
+    if robot is None:
+        raise ConfigError(f"{type(task).__name__}: the task's state layout has no robot to view")
     link = "ee" if "ee" in robot.link_names else robot.link_names[-1]
     frame = LinkFrame(robot, link, task.layout.indices(task.layout.robot_name))
     context = RobotScene(robot, task.layout, {}, (frame, torch.zeros(3, dtype=torch.float64)))

@@ -117,7 +117,8 @@ def _planar_markers(term: Term, role: str, x, y, steps) -> list[Marker]:
     if not isinstance(inner, StateTarget):
         return []
     goal = inner.target if inner.y_slice is None else y[inner.y_slice[0] : inner.y_slice[1]]
-    assert goal is not None  # StateTarget sets a target or a slice
+    if goal is None:  # never: StateTarget sets a target or a slice
+        return []
     idx = [0, 1] if inner.indices is None else [int(i) % 2 for i in inner.indices]
     pose = torch.eye(4, dtype=x.dtype)
     if sorted(idx) == [0, 1] and len(idx) == 2:

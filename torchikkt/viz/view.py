@@ -108,7 +108,8 @@ class View:
                 "color": list(s.color),
             }
             if s.kind == "mesh":
-                assert s.vertices is not None and s.faces is not None
+                if s.vertices is None or s.faces is None:
+                    raise ShapeError(f"link {s.link!r}: a mesh shape without vertices and faces")
                 d["vertices"] = encode_f32(s.vertices)
                 d["faces"] = base64.b64encode(
                     np.ascontiguousarray(s.faces, dtype="<u4").tobytes()
@@ -249,12 +250,10 @@ def build_view(
     frames = dict(context.frames) if context is not None else {}
     with torch.no_grad():
         for t in tracks:
-            if robot is not None and links:
-                assert layout is not None
+            if robot is not None and links and layout is not None:  # robot: from the layout
                 q = layout.take(t.x, layout.robot_name)
                 link_poses.append(robot.link_poses(q, links).numpy())
-            if ee is not None:
-                assert context is not None and context.ee is not None
+            if ee is not None and context is not None and context.ee is not None:
                 frame, point = context.ee
                 poses = torch.stack([frame.pose(xt, t.y) for xt in t.x])
                 ee.append((poses[:, :3, :3] @ point.to(poses) + poses[:, :3, 3]).numpy())
