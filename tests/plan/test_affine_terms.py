@@ -7,8 +7,8 @@ import pytest
 import torch
 
 from torchikkt.plan import Planner, PlanOptions
+from torchikkt.plan.affine import AffineJacobian, AffineRows
 from torchikkt.plan.banded import BlockBandedMatrix
-from torchikkt.plan.model import _AffineJacobian, _AffineRows
 from torchikkt.problem import Acceleration, FinalState, Linear, StateTarget, Velocity
 from torchikkt.problem.terms import Scaled
 from torchikkt.problem.windows import evaluate_windows
@@ -69,8 +69,8 @@ def test_stacked_rows_equal_the_terms():
     x = torch.randn(3, horizon + 1, n, generator=gen, dtype=torch.float64)
     y = torch.randn(3, 6, generator=gen, dtype=torch.float64)
     zero = torch.zeros_like(x[:1])
-    parts = [_AffineJacobian(t, zero, y[:1]) for t in terms]
-    rows = _AffineRows(parts, horizon, n, order)
+    parts = [AffineJacobian(t, zero, y[:1]) for t in terms]
+    rows = AffineRows(parts, horizon, n, order)
     tvs = [t.evaluate(x, y) for t in terms]
     offset = torch.cat([t.evaluate(torch.zeros_like(x), y).values.reshape(3, -1) for t in terms], 1)
     flat = rows.values(x, offset)

@@ -435,8 +435,8 @@ def test_damping_search_from_any_start_finds_the_same_shift(monkeypatch):
     ab = BlockBandedMatrix.from_dense(hmat[None], 2, 1).to_lapack()[0].numpy()
     scale = float(np.abs(ab[0]).mean())
     calls = []
-    real = kkt_host._cholesky_banded
-    monkeypatch.setattr(kkt_host, "_cholesky_banded", lambda m: calls.append(1) or real(m))
+    real = kkt_host.cholesky_banded
+    monkeypatch.setattr(kkt_host, "cholesky_banded", lambda m: calls.append(1) or real(m))
     levels = kkt_host._DAMPING_LEVELS
     results = {}
     for start in (0.0, 1e-5, None, 1e3, 1e6):

@@ -9,9 +9,9 @@ import torch
 from test_solver import convex_problem, dense_kkt
 
 from torchikkt.plan import Planner, PlanOptions, plan
-from torchikkt.plan.backends import get_backend, kkt_host
+from torchikkt.plan.backends import get_backend, host_band, kkt_host
 from torchikkt.plan.banded import BlockBandedMatrix
-from torchikkt.plan.model import _Model
+from torchikkt.plan.model import Model
 from torchikkt.plan.polish import polish
 from torchikkt.problem.windows import WindowJacobian
 
@@ -40,7 +40,7 @@ def test_band_add_gram_matches_the_dense_gram_for_changing_supports():
             rows = np.zeros((2, size))
             rows[:, list(cols)] = rng.standard_normal((2, len(cols)))
             scale = 0.5 + i
-            kkt_host._band_add_gram(ab, rows, scale)
+            host_band.band_add_gram(ab, rows, scale)
             expect += scale * rows.T @ rows
         band = np.abs(np.subtract.outer(np.arange(size), np.arange(size))) < nb
         np.testing.assert_allclose(_dense_band(ab), np.where(band, expect, 0.0), rtol=0, atol=1e-12)
@@ -53,7 +53,7 @@ def test_host_band_equals_to_lapack(horizon, order, n):
     gen = torch.Generator().manual_seed(horizon)
     dense = torch.randn(2, horizon * n, horizon * n, generator=gen, dtype=torch.float64)
     mat = BlockBandedMatrix.from_dense(dense + dense.transpose(1, 2), n, order)
-    np.testing.assert_array_equal(kkt_host._host_band(mat), mat.to_lapack().numpy())
+    np.testing.assert_array_equal(host_band.host_band(mat), mat.to_lapack().numpy())
 
 
 def test_batched_rows_match_the_dense_jacobian_for_any_mask():
@@ -113,7 +113,7 @@ def test_polish_adds_rows_to_an_empty_working_set():
     names_g = [t.name for t in problem.inequalities]
     assert all(bool((ref.multipliers[k] > 0).any()) for k in names_g[:2])
     planner = Planner(cost, problem, opts)
-    model = _Model(cost, problem, opts, ref.x, y, planner._prepare(ref.x, y))
+    model = Model(cost, problem, opts, ref.x, y, planner._prepare(ref.x, y))
     lam_h = [ref.multipliers[t.name].clone() for t in problem.equalities]
     lam_g = [torch.zeros_like(ref.multipliers[k]) for k in names_g]
     empty = [torch.zeros_like(v, dtype=torch.bool) for v in lam_g]

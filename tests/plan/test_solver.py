@@ -551,7 +551,7 @@ def test_exact_hessian_skips_zero_weights_without_changing_it():
     rho[-3:] = torch.tensor([0.5, 0.0, 0.7], dtype=DT)  # "quartic": step 5 off
     cost.set_parameter_vector(rho)
     x = torch.cat([x0[:, None], 0.3 * torch.randn(3, 8, 2, dtype=DT)], dim=1)
-    model = solver._Model(cost, problem, solver.PlanOptions(), x, y)
+    model = solver.Model(cost, problem, solver.PlanOptions(), x, y)
     assert [t.name for t in model.feature_terms] == ["acceleration", "goal", "quartic"]
     ev = model.evaluate(x, model.all_scenes(), derivatives=True, curvature=True)
     for b in range(3):

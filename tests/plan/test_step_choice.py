@@ -16,7 +16,7 @@ from torchikkt.plan import Planner, PlanOptions, plan
 from torchikkt.plan.augmented import ALSolver
 from torchikkt.plan.backends import get_backend
 from torchikkt.plan.banded import BlockBandedMatrix
-from torchikkt.plan.model import _Model
+from torchikkt.plan.model import Model
 from torchikkt.problem import Function, Problem, Velocity
 from torchikkt.tasks import iiwa_task
 
@@ -157,7 +157,7 @@ def test_split_curvature_sums_to_the_newton_matrix():
     cost, problem, x0, y = iiwa_task(10, 2)
     opts = PlanOptions()
     x = x0[:, None, :].repeat(1, 11, 1) + 0.05 * torch.arange(11, dtype=DT)[None, :, None]
-    model = _Model(cost, problem, opts, x, y)
+    model = Model(cost, problem, opts, x, y)
     scenes = model.all_scenes()
     joint = model.evaluate(x, scenes, derivatives=True, curvature=True)
     split = model.evaluate(x, scenes, derivatives=True, curvature=True, split_curvature=True)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import torch
 from torch import nn
@@ -31,7 +32,17 @@ class Cost(nn.Module):
     Subclasses implement :meth:`forward`. Costs that are weighted sums of
     squared features also implement :meth:`residuals`, which lets the planner
     use Gauss-Newton and the exact fit use the linear structure.
+
+    Attributes:
+        sums_squared_features: a capability the cost states: ``True`` where its value is
+            exactly ``Σ_i Σ_r w_{i,r} ‖φ_i(x, y)_r‖²`` over its ``features`` with the weights
+            ``feature_weights()`` (as :class:`~torchikkt.costs.SquaredFeatureCost` computes
+            it), so that the planner may evaluate the features itself (skipping zero
+            weights, stacking affine features) instead of calling :meth:`forward` and
+            :meth:`residuals`. ``False`` for other costs.
     """
+
+    sums_squared_features: ClassVar[bool] = False
 
     def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:  # pragma: no cover
         """Cost per trajectory.

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import copy
 from collections.abc import Mapping, Sequence
-from typing import cast
+from typing import Any, ClassVar, cast
 
 import numpy as np
 import scipy.sparse as sp
@@ -33,6 +33,17 @@ class SquaredFeatureCost(Cost):
     The weight vector over all slots, ``w ∈ R^E`` with ``E = Σ_i R_i``, is
     ``w = A ρ`` for linear maps, ``A`` block-diagonal (:meth:`weight_matrix`).
     """
+
+    sums_squared_features: ClassVar[bool] = True
+    """The cost states it is the plain weighted sum of squares of its features
+    (:attr:`Cost.sums_squared_features`); a subclass that defines its own :meth:`forward` or
+    :meth:`residuals` no longer does, unless it sets this itself."""
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        own = vars(cls)
+        if ("forward" in own or "residuals" in own) and "sums_squared_features" not in own:
+            cls.sums_squared_features = False
 
     def __init__(
         self,

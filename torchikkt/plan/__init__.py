@@ -5,16 +5,22 @@ Lagrangian with a Gauss-Newton inner loop on block-banded matrices
 (:class:`BlockBandedMatrix`) and a final KKT polish; :func:`make_demos` turns plans into a
 :class:`~torchikkt.demos.DemoSet`. Its benchmarks live in :mod:`torchikkt.bench`.
 
-Modules: ``options`` (:class:`PlanOptions`, :class:`PlanResult`), ``model`` (evaluation of
-cost and constraints), ``augmented`` (the augmented-Lagrangian outer and inner loops),
-``polish`` (the KKT polish), ``convex`` (the convex-QP path), ``backends`` (linear-algebra
-backends behind :class:`~torchikkt.plan.backends.LinearSolver`, with a registry), ``banded``
-(the block-banded matrix), ``solver`` (:func:`plan`, :func:`kkt_residuals`).
+Modules: ``options`` (:class:`PlanOptions`, :class:`PlanResult`); the evaluation kernel,
+``model`` (:class:`~torchikkt.plan.model.Model`: cost and constraints of a planning call),
+``evaluation`` (an evaluation and its functions: violation, merit, Lagrangian gradient) and
+``affine`` (affine terms stacked into constant sparse matrices); ``augmented`` (the
+augmented-Lagrangian outer and inner loops), ``polish`` (the KKT polish), ``convex`` (the
+convex-QP path); ``backends`` (linear-algebra backends behind
+:class:`~torchikkt.plan.backends.LinearSolver`, with a registry: every factorization and
+solve), ``banded`` (the block-banded matrix), ``band_layout`` (its LAPACK storage maps),
+``caches`` (the bounded module caches, :func:`clear_caches`), ``solver`` (:func:`plan`,
+:func:`kkt_residuals`).
 """
 
 from . import backends
 from .backends import LinearSolver, backend_names, get_backend, register_backend
 from .banded import BlockBandedMatrix, scalar_bandwidth, window_gram
+from .caches import clear_caches
 from .demos import make_demos
 from .solver import (
     STATUSES,
@@ -38,6 +44,7 @@ __all__ = [
     "PlanResult",
     "backend_names",
     "backends",
+    "clear_caches",
     "get_backend",
     "kkt_residuals",
     "make_demos",

@@ -17,19 +17,19 @@ import torch
 from ..problem.terms import TermValue
 from .backends import LinearSolver
 from .banded import BlockBandedMatrix
-from .model import (
-    _al_merit,
-    _al_multipliers,
-    _Eval,
-    _is_linear_term,
-    _jac,
-    _lagrangian_gradient,
-    _Model,
-    _select,
-    _sub_eval,
-    _violation,
-    _window_hessian,
+from .evaluation import (
+    Evaluation,
+    al_merit,
+    al_multipliers,
+    is_affine,
+    lagrangian_gradient,
+    select,
+    sub_evaluation,
+    term_jacobian,
+    violation,
+    window_hessian,
 )
+from .model import Model
 from .options import PlanOptions
 from .polish import polish
 
@@ -63,7 +63,7 @@ with 2, 127 / 91 / 105 with no retry, 126 / 80 / 108 with 0 (an attempt on every
 time lowest with 1."""
 
 
-class _State:
+class ALState:
     """Per-scene state of the AL iterations (all tensors over the batch ``B``)."""
 
     def __init__(self, x, lam_h, lam_g, opts: PlanOptions):
@@ -117,18 +117,18 @@ class _Subset:
         return self.size == 0
 
     def index_all(self) -> torch.Tensor:
-        assert self.idx is not None
-        return self.idx
+        """The indices of these scenes (also where they are all of them)."""
+        return torch.arange(self.size) if self.idx is None else self.idx
 
     def take(self, t: torch.Tensor) -> torch.Tensor:
         """``t`` of these scenes (``t`` itself, not a copy, when they are all)."""
         return t if self.idx is None else t[self.idx]
 
     def take_all(self, items: list[torch.Tensor]) -> list[torch.Tensor]:
-        return items if self.idx is None else _select(items, self.idx)
+        return items if self.idx is None else select(items, self.idx)
 
-    def eval(self, ev: _Eval) -> _Eval:
-        return ev if self.idx is None else _sub_eval(ev, self.idx)
+    def eval(self, ev: Evaluation) -> Evaluation:
+        return ev if self.idx is None else sub_evaluation(ev, self.idx)
 
     def index(self, mask: torch.Tensor) -> torch.Tensor:
         """Outer indices of the scenes of this subset where ``mask`` (over the subset) holds."""
@@ -163,7 +163,7 @@ class ALSolver:
     """
 
     def __init__(
-        self, model: _Model, y: torch.Tensor, opts: PlanOptions, backend: LinearSolver
+        self, model: Model, y: torch.Tensor, opts: PlanOptions, backend: LinearSolver
     ) -> None:
         self.model = model
         self.y = y
@@ -172,7 +172,7 @@ class ALSolver:
 
     # --- inner loop -------------------------------------------------------------------
 
-    def inner(self, st: _State, scenes: torch.Tensor) -> _Eval:
+    def inner(self, st: ALState, scenes: torch.Tensor) -> Evaluation:
         """Minimize the AL function for the given scenes (indices), in place on ``st``.
 
         Per-scene quantities are indexed only where some scenes stopped (:class:`_Subset`): in
@@ -183,7 +183,7 @@ class ALSolver:
         """
         opts, model = self.opts, self.model
         x = st.x[scenes]
-        lam_h, lam_g = _select(st.lam_h, scenes), _select(st.lam_g, scenes)
+        lam_h, lam_g = select(st.lam_h, scenes), select(st.lam_g, scenes)
         mu, damping, omega = st.mu[scenes], st.damping[scenes].clone(), st.omega[scenes]
         iters = st.iterations[scenes].clone()
         radius = st.radius[scenes].clone()
@@ -197,7 +197,7 @@ class ALSolver:
         ekw = self._eval_options()
         split = ekw["split_curvature"]
         ev_all = model.evaluate(x, scenes, derivatives=True, **ekw)
-        merit = _al_merit(ev_all, lam_h, lam_g, mu)
+        merit = al_merit(ev_all, lam_h, lam_g, mu)
         g0: torch.Tensor | None = None
         # derivatives cost no more than values (every term affine, constant Hessian): the line
         # search evaluates them at its trial points, and an accepted one needs no re-evaluation
@@ -209,8 +209,8 @@ class ALSolver:
                 break
             ev = cur.eval(ev_all)
             lh, lg, m_c = cur.take_all(lam_h), cur.take_all(lam_g), cur.take(mu)
-            nu_h, nu_g = _al_multipliers(ev, lh, lg, m_c)
-            grad = _lagrangian_gradient(ev, nu_h, nu_g)
+            nu_h, nu_g = al_multipliers(ev, lh, lg, m_c)
+            grad = lagrangian_gradient(ev, nu_h, nu_g)
             gnorm = grad.abs().flatten(1).amax(1)
             if g0 is None:  # the first step: every scene runs
                 g0 = gnorm.clone()
@@ -222,24 +222,23 @@ class ALSolver:
                     break
                 keep = torch.nonzero(go).flatten()
                 cur = cur.sub(keep)
-                grad, ev, gnorm = grad[keep], _sub_eval(ev, keep), gnorm[keep]
-                lh, lg, m_c = _select(lh, keep), _select(lg, keep), m_c[keep]
-                nu_h, nu_g = _select(nu_h, keep), _select(nu_g, keep)
-            assert ev.hess_f is not None  # an evaluation with derivatives
-            hess = ev.hess_f.clone()
+                grad, ev, gnorm = grad[keep], sub_evaluation(ev, keep), gnorm[keep]
+                lh, lg, m_c = select(lh, keep), select(lg, keep), m_c[keep]
+                nu_h, nu_g = select(nu_h, keep), select(nu_g, keep)
+            hess = ev.derivatives()[1].clone()
             mrow = m_c[:, None, None]
             if prep.eq_gram is not None:  # μ Σ J_hᵀ J_h of the affine equalities, constant
                 hess.data += m_c[:, None, None, None, None] * prep.eq_gram.data
             for i, v in enumerate(ev.eq):
                 if i not in prep.const_eq:
-                    hess.add_gram(_jac(v), mrow.expand_as(v.values))
+                    hess.add_gram(term_jacobian(v), mrow.expand_as(v.values))
             fused = prep.fused
             if fused.ineq is not None:  # the stacked affine inequalities: one product
                 act = fused.flat(nu_g, fused.ineq_pos) > 0
                 hess.data.view(act.shape[0], -1).add_(fused.ineq.gram(m_c[:, None] * act.to(m_c)))
             for i, (v, nu) in enumerate(zip(ev.ineq, nu_g)):
                 if i not in fused.ineq_pos:
-                    hess.add_gram(_jac(v), mrow * (nu > 0).to(nu))
+                    hess.add_gram(term_jacobian(v), mrow * (nu > 0).to(nu))
             # second_order="auto": which scenes try the Newton matrix at their damping (the
             # first step; after a failed attempt, once _NEWTON_SKIP steps went without) and
             # which fall back on it at their remembered damping (slow Gauss-Newton progress)
@@ -259,8 +258,8 @@ class ALSolver:
             if ekw["curvature"] and with_curv:
                 xc = cur.take(x)
                 for v, nu in zip(ev.eq + ev.ineq, nu_h + nu_g):
-                    if v.values.shape[1] > 0 and not _is_linear_term(v.term):
-                        h, index = _window_hessian(v.term, xc, self.y[cur.take(scenes)], nu)
+                    if v.values.shape[1] > 0 and not is_affine(v.term):
+                        h, index = window_hessian(v.term, xc, self.y[cur.take(scenes)], nu)
                         if not split:
                             hess.add_window_blocks(h, index)
                         else:
@@ -300,7 +299,7 @@ class ALSolver:
             new_merit = m0.clone()
             search = solved & (dd < 0) & ~tiny
             xs = cur.take(x)
-            trial_ev: _Eval | None = None  # an evaluation at the accepted points of all scenes
+            trial_ev: Evaluation | None = None  # an evaluation at the accepted points of all scenes
             for ls_round in range(opts.max_backtracks):
                 ls = _Subset.of(search & ~accepted)
                 if ls.empty:
@@ -313,7 +312,7 @@ class ALSolver:
                     derivatives=cheap,
                     **ekw,
                 )
-                mt = _al_merit(evt, ls.take_all(lh), ls.take_all(lg), ls.take(m_c))
+                mt = al_merit(evt, ls.take_all(lh), ls.take_all(lg), ls.take(m_c))
                 m0l, al = ls.take(m0), ls.take(alpha)
                 slack = 1e-13 * (1.0 + m0l.abs())
                 good = torch.isfinite(mt) & (mt <= m0l + opts.armijo * al * ls.take(dd) + slack)
@@ -505,20 +504,18 @@ class ALSolver:
                 break
         return step, solved, damping
 
-    def _refresh(self, ev_all: _Eval, x, scenes, changed) -> _Eval:
+    def _refresh(self, ev_all: Evaluation, x, scenes, changed) -> Evaluation:
         ekw = self._eval_options()
         if changed.numel() == x.shape[0]:
             return self.model.evaluate(x, scenes, derivatives=True, **ekw)
         new = self.model.evaluate(x[changed], scenes[changed], derivatives=True, **ekw)
-        # both evaluations have derivatives
-        assert ev_all.grad_f is not None and new.grad_f is not None
-        assert ev_all.hess_f is not None and new.hess_f is not None
+        (old_grad, old_hess), (new_grad, new_hess) = ev_all.derivatives(), new.derivatives()
         f = ev_all.f.clone()
         f[changed] = new.f
-        grad = ev_all.grad_f.clone()
-        grad[changed] = new.grad_f
-        hess = ev_all.hess_f.clone()
-        hess.data[changed] = new.hess_f.data
+        grad = old_grad.clone()
+        grad[changed] = new_grad
+        hess = old_hess.clone()
+        hess.data[changed] = new_hess.data
         curv = None  # the split second-order part (second_order="auto"), where there is one
         if ev_all.curv_f is not None or new.curv_f is not None:
             if ev_all.curv_f is not None:
@@ -530,13 +527,15 @@ class ALSolver:
         def merge(old: TermValue, upd: TermValue) -> TermValue:
             vals = old.values.clone()
             vals[changed] = upd.values
-            if _is_linear_term(old.term):  # the same constant Jacobian
+            if is_affine(old.term):  # the same constant Jacobian
                 return TermValue(old.term, old.steps, vals, old.jacobian)
-            jv = _jac(old).values.clone()
-            jv[changed] = _jac(upd).values
-            return TermValue(old.term, old.steps, vals, dataclasses.replace(_jac(old), values=jv))
+            jv = term_jacobian(old).values.clone()
+            jv[changed] = term_jacobian(upd).values
+            return TermValue(
+                old.term, old.steps, vals, dataclasses.replace(term_jacobian(old), values=jv)
+            )
 
-        return _Eval(
+        return Evaluation(
             f,
             [merge(o, u) for o, u in zip(ev_all.eq, new.eq)],
             [merge(o, u) for o, u in zip(ev_all.ineq, new.ineq)],
@@ -548,7 +547,7 @@ class ALSolver:
 
     # --- outer loop -------------------------------------------------------------------
 
-    def run(self, st: _State) -> list[dict[str, Any]]:
+    def run(self, st: ALState) -> list[dict[str, Any]]:
         opts, model = self.opts, self.model
         history: list[dict[str, Any]] = []
         for outer in range(opts.max_outer):
@@ -561,9 +560,9 @@ class ALSolver:
             x = sub.take(st.x)
             lh, lg = sub.take_all(st.lam_h), sub.take_all(st.lam_g)
             mu = sub.take(st.mu).clone()  # the penalty of this iteration (st.mu is updated)
-            new_h, new_g = _al_multipliers(ev, lh, lg, mu)
-            viol = _violation(ev)
-            stat = _lagrangian_gradient(ev, new_h, new_g).abs().flatten(1).amax(1)
+            new_h, new_g = al_multipliers(ev, lh, lg, mu)
+            viol = violation(ev)
+            stat = lagrangian_gradient(ev, new_h, new_g).abs().flatten(1).amax(1)
             for tgt, src in zip(st.lam_h + st.lam_g, new_h + new_g):
                 sub.put(tgt, src)
             sub.put(st.objective, ev.f)
@@ -592,8 +591,8 @@ class ALSolver:
                         self.backend,
                         x[idx],
                         scenes[idx],
-                        _select(new_h, idx),
-                        _select(new_g, idx),
+                        select(new_h, idx),
+                        select(new_g, idx),
                         act,
                     )
                     pok, px, ph, pg, pstat, pviol, psteps = res

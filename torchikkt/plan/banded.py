@@ -25,25 +25,17 @@ reference paths for tests only.
 
 from __future__ import annotations
 
-from functools import lru_cache
-from typing import TYPE_CHECKING
-
-import numpy as np
 import scipy.sparse as sp
 import torch
 
 from ..errors import ShapeError
 from ..problem.windows import WindowJacobian
-
-if TYPE_CHECKING:
-    from .backends.base import LinearSolver
+from .backends.base import LinearSolver, get_backend
+from .backends.torch_banded import block_cholesky
+from .band_layout import lapack_band_to_scipy, lapack_gather, scalar_bandwidth
+from .caches import BoundedCache
 
 __all__ = ["BlockBandedMatrix", "scalar_bandwidth", "window_gram"]
-
-
-def scalar_bandwidth(order: int, n: int) -> int:
-    """Scalar lower bandwidth ``(k + 1) n - 1`` of a block band of order ``k``."""
-    return (order + 1) * n - 1
 
 
 def window_gram(jac: WindowJacobian, diag: torch.Tensor) -> torch.Tensor:
@@ -73,43 +65,9 @@ def window_gram(jac: WindowJacobian, diag: torch.Tensor) -> torch.Tensor:
     return out.reshape(b, r, k1, n, k1, n)
 
 
-_SCATTER_PLANS: dict[tuple, tuple[torch.Tensor, torch.Tensor]] = {}
-_SCATTER_PLANS_MAX = 256
-
-
-@lru_cache(maxsize=64)
-def _lapack_map(horizon: int, order: int, n: int, device: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """Where the lower block band goes in LAPACK lower band storage ``ab[i - j, j]``.
-
-    Returns:
-        ``keep`` flat positions into ``data`` (``T (k+1) n n`` entries) and ``target`` flat
-        positions into ``ab`` of shape ``(L + 1, T n)``.
-    """
-    big_n = horizon * n
-    s = torch.arange(horizon)[:, None, None, None]
-    d = torch.arange(order + 1)[None, :, None, None]
-    p = torch.arange(n)[None, None, :, None]
-    q = torch.arange(n)[None, None, None, :]
-    row = s * n + p
-    col = (s - d) * n + q
-    offset = row - col
-    valid = (s - d >= 0) & (offset >= 0)
-    valid = valid.expand(horizon, order + 1, n, n).reshape(-1)
-    keep = torch.nonzero(valid).flatten()
-    target = (offset * big_n + col).expand(horizon, order + 1, n, n).reshape(-1)[keep]
-    return keep.to(device), target.to(device)
-
-
-@lru_cache(maxsize=64)
-def _lapack_gather(horizon: int, order: int, n: int, bandwidth: int, device: str) -> torch.Tensor:
-    """For each entry of LAPACK band storage ``(bandwidth + 1, T n)``, its flat position in
-    ``data`` (``T (k+1) n n`` entries), or ``T (k+1) n n`` (a zero appended) where empty."""
-    keep, target = _lapack_map(horizon, order, n, "cpu")
-    size = horizon * (order + 1) * n * n
-    full = scalar_bandwidth(order, n)
-    idx = torch.full(((full + 1) * horizon * n,), size, dtype=torch.long)
-    idx[target] = keep
-    return idx[: (bandwidth + 1) * horizon * n].to(device)
+_SCATTER_PLANS: BoundedCache[tuple[torch.Tensor, torch.Tensor]] = BoundedCache(256)
+"""Where the window blocks of an index go in the flat band (:meth:`BlockBandedMatrix._scatter_plan`;
+cleared by :func:`torchikkt.plan.clear_caches`)."""
 
 
 class BlockBandedMatrix:
@@ -227,9 +185,7 @@ class BlockBandedMatrix:
         pos = (ia - 1) * (self.order + 1) + dist  # (R, K, K)
         sel = torch.nonzero(keep.reshape(-1)).flatten()
         got = (sel, pos.reshape(-1)[sel])
-        if len(_SCATTER_PLANS) >= _SCATTER_PLANS_MAX:
-            _SCATTER_PLANS.pop(next(iter(_SCATTER_PLANS)))
-        _SCATTER_PLANS[key] = got
+        _SCATTER_PLANS.put(key, got)
         return got
 
     def add_window_blocks(self, blocks: torch.Tensor, index: torch.Tensor) -> BlockBandedMatrix:
@@ -275,7 +231,7 @@ class BlockBandedMatrix:
 
     def to_lapack(self) -> torch.Tensor:
         """LAPACK lower band storage ``ab[b, i - j, j] = H_b[i, j]``, ``(B, L + 1, T n)``."""
-        gather = _lapack_gather(
+        gather = lapack_gather(
             self.horizon, self.order, self.n, self.bandwidth, str(self.data.device)
         )
         flat = self.data.reshape(self.batch, -1)
@@ -330,8 +286,6 @@ class BlockBandedMatrix:
             ConfigError: for an unknown backend name.
             ShapeError: for a right-hand side of the wrong shape.
         """
-        from .backends import get_backend  # the backends build on this module
-
         solver = get_backend(backend)
         if rhs.shape != (self.batch, self.horizon, self.n):
             raise ShapeError(
@@ -344,18 +298,4 @@ class BlockBandedMatrix:
 
         See :func:`torchikkt.plan.backends.torch_banded.block_cholesky`.
         """
-        from .backends.torch_banded import block_cholesky
-
         return block_cholesky(self)
-
-
-def lapack_band_to_scipy(ab: np.ndarray) -> sp.csr_matrix:
-    """The symmetric matrix of LAPACK lower band storage ``ab (bandwidth+1, N)`` as scipy CSR."""
-    big_n = ab.shape[1]
-    lower = sp.diags(
-        [ab[d, : big_n - d] for d in range(ab.shape[0])],
-        [-d for d in range(ab.shape[0])],
-        shape=(big_n, big_n),
-        format="csr",
-    )
-    return (lower + sp.tril(lower, k=-1).T).tocsr()

@@ -39,8 +39,13 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from .backends.kkt_host import _POTRF, _POTRS, _cho_solve_banded, _cholesky_banded, _dual_qp
-from .model import _AffineRows, _Eval, _lagrangian_gradient, _Model, _violation
+from .affine import AffineRows
+from .backends import BandFactor, LinearSolver
+from .backends.dual_qp import active_set_dual, dual_qp
+from .band_layout import lapack_band_to_scipy
+from .banded import BlockBandedMatrix
+from .evaluation import Evaluation, lagrangian_gradient, violation
+from .model import Model
 from .options import PlanOptions
 
 __all__ = ["QPOutcome", "QPStructure", "qp_applies"]
@@ -56,16 +61,12 @@ the dense ``O(rows³)`` dual solves cost more than the augmented Lagrangian's ba
 problem with more equality rows does not take the QP path, and a scene whose working set
 would grow beyond it goes to the augmented Lagrangian."""
 
-_PIVOT_RTOL = 1e-6
-"""The dual solve adds its proximal term only where a Cholesky pivot of ``S`` is below this
-fraction of the largest (dependent or nearly dependent rows; condition number above 1e12)."""
-
 _REFINEMENTS = 3
 """Most consecutive steps that only refine the multipliers of an unchanged working set (the
 dual QP's proximal term ``ε‖ν - ν_old‖²/2`` biases a step by ``ε Δν``; a repeat removes it)."""
 
 
-def qp_applies(model: _Model) -> bool:
+def qp_applies(model: Model) -> bool:
     """Whether the planning problem of ``model`` is a QP with scene-independent matrices.
 
     Every feature, equality and inequality affine, the cost a squared-feature cost whose
@@ -82,7 +83,7 @@ def qp_applies(model: _Model) -> bool:
     )
 
 
-def _host_csr(rows: _AffineRows | None, n: int, n_z: int) -> tuple[sp.csr_matrix, sp.csr_matrix]:
+def _host_csr(rows: AffineRows | None, n: int, n_z: int) -> tuple[sp.csr_matrix, sp.csr_matrix]:
     """``(M_z, M_0)``: the columns of ``x_{1:T}`` and of ``x_0`` of stacked rows, on the host."""
     if rows is None:
         return sp.csr_matrix((0, n_z)), sp.csr_matrix((0, n))
@@ -138,18 +139,23 @@ class QPStructure:
 
     Args:
         model: a model for which :func:`qp_applies` holds.
+        backend: the linear-algebra backend: it factorizes ``Ĥ`` once
+            (:meth:`~torchikkt.plan.backends.LinearSolver.factorize`) and solves with the
+            factor; the small dense dual QPs are :mod:`~torchikkt.plan.backends.dual_qp`'s.
 
     Attributes:
         ok: whether ``Ĥ`` is positive definite (else the QP path is not used).
     """
 
-    def __init__(self, model: _Model) -> None:
+    def __init__(self, model: Model, backend: LinearSolver) -> None:
         prep = model.prepared
         horizon, n = prep.horizon, prep.n
         self.n_z = n_z = horizon * n
         self.n = n
         fused = prep.fused
-        assert prep.const_hess is not None and prep.feature_row_weights is not None
+        if prep.const_hess is None or prep.feature_row_weights is None:
+            raise ValueError("QPStructure needs a model for which qp_applies holds")
+        const_hess = prep.const_hess
         self.a_z, self.a_0 = _host_csr(fused.eq, n, n_z)
         self.g_z, self.g_0 = _host_csr(fused.ineq, n, n_z)
         self.f_z, self.f_0 = _host_csr(prep.feature_rows, n, n_z)
@@ -160,21 +166,24 @@ class QPStructure:
         self.c_zt = self.c_z.T.tocsr()
         self.g_zt_csc = self.g_z.T.tocsc()
         self.m_e, self.m_i = self.a_z.shape[0], self.g_z.shape[0]
-        band = prep.const_hess.to_lapack()[0].detach().cpu().numpy().astype(np.float64)
-        self.h_csr = _band_to_csr(band)
+        band = const_hess.to_lapack()[0].detach().cpu().numpy().astype(np.float64)
+        self.h_csr = lapack_band_to_scipy(band)
         # ρ: the mean Hessian diagonal over the mean squared equality row norm (the polish's)
         self.rho = 0.0
+        # Ĥ in float64 on the host (the shift's product in the plan's dtype, then promoted)
+        shifted = const_hess.data.detach().cpu().to(torch.float64)
         if self.m_e > 0 and prep.eq_gram is not None:
             row_sq = float(self.a_z.multiply(self.a_z).sum()) / self.m_e
             diag = float(np.abs(band[0]).mean())
             if row_sq > 0 and diag > 0:
                 self.rho = diag / row_sq
-            band = band + self.rho * prep.eq_gram.to_lapack()[0].detach().cpu().numpy()
-        chol = _cholesky_banded(band)
-        self.ok = bool(chol is not None and np.all(np.isfinite(chol)) and self.m_e <= _MAX_ROWS)
-        if chol is None or not self.ok:
+            shift = self.rho * prep.eq_gram.data.detach().cpu()
+            shifted = shifted + shift.to(torch.float64)
+        factor = backend.factorize(BlockBandedMatrix(shifted))
+        self.ok = bool(factor is not None and self.m_e <= _MAX_ROWS)
+        if factor is None or not self.ok:
             return
-        self.chol = chol
+        self.factor: BandFactor = factor
         if self.m_e > 0:
             self.y_e = self._hsolve(self.a_z.T.toarray())  # (N, m_e)
             s_ee = self.a_z @ self.y_e
@@ -196,7 +205,8 @@ class QPStructure:
         self.prev, self.next = prev, nxt
 
     def _hsolve(self, rhs: np.ndarray) -> np.ndarray:
-        return _cho_solve_banded(self.chol, rhs)
+        """``Ĥ⁻¹ rhs`` for ``rhs (N, k)`` by the backend's factor."""
+        return self.factor.solve(torch.from_numpy(rhs)).numpy()
 
     def _columns(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``Y_K = Ĥ⁻¹ G_Kᵀ``, ``A Y_K`` and ``G Y_K`` for the inequality rows ``K``.
@@ -224,7 +234,7 @@ class QPStructure:
 
     def solve(
         self,
-        model: _Model,
+        model: Model,
         x: torch.Tensor,
         lam_g: list[torch.Tensor],
         opts: PlanOptions,
@@ -294,7 +304,7 @@ class QPStructure:
         xs = x.detach().clone()
         xs[:, 1:] = torch.as_tensor(z_all, dtype=dt, device=dev).reshape(b, -1, n)
 
-        def per_term(flat: np.ndarray, rows: _AffineRows | None, pos: list[int], like):
+        def per_term(flat: np.ndarray, rows: AffineRows | None, pos: list[int], like):
             out = [t.new_zeros(t.shape) for t in like]
             if rows is not None and flat.shape[1]:
                 views = rows.split(torch.as_tensor(flat, dtype=dt, device=dev))
@@ -309,10 +319,10 @@ class QPStructure:
         # the planner's own KKT check, in the plan's dtype
         scenes = model.all_scenes()
         ev = model.evaluate(xs, scenes, derivatives=False)
-        f, grad = model._fused_features(xs, scenes, gradient=True)
-        full = _Eval(f, ev.eq, ev.ineq, grad_f=grad, fused=ev.fused)
-        stat = _lagrangian_gradient(full, lam_h_out, lam_g_out).abs().flatten(1).amax(1)
-        viol = _violation(ev)
+        f, grad = model.stacked_features(xs, scenes)
+        full = Evaluation(f, ev.eq, ev.ineq, grad_f=grad, fused=ev.fused)
+        stat = lagrangian_gradient(full, lam_h_out, lam_g_out).abs().flatten(1).amax(1)
+        viol = violation(ev)
         ok = (stat <= opts.tol_stationarity) & (viol <= opts.tol_violation)
         solved = ok & torch.as_tensor(found, device=dev)
         solved_l = solved.tolist()
@@ -398,9 +408,9 @@ class QPStructure:
             bounded = np.zeros(m_e + work.size, dtype=bool)
             bounded[m_e:] = True
             if r.size:
-                nu = _bounded_dual(schur, r, nu_old, bounded, 0.25 * tol_v)
+                nu = active_set_dual(schur, r, nu_old, bounded, 0.25 * tol_v)
                 if nu is None:  # the polish's dual QP (bounded least squares)
-                    nu = _dual_qp(schur, r, nu_old, bounded)
+                    nu = dual_qp(schur, r, nu_old, bounded)
                 if nu is None or not np.all(np.isfinite(nu)):
                     return None, trace
             else:
@@ -451,58 +461,3 @@ class QPStructure:
                 return None, trace
             nu_old = nu
         return None, trace
-
-
-def _bounded_dual(
-    schur: np.ndarray, r: np.ndarray, nu_old: np.ndarray, bounded: np.ndarray, tol: float
-) -> np.ndarray | None:
-    """``min ½νᵀ(S + εI)ν - (r + εν_old)ᵀν`` s.t. ``ν ≥ 0`` on ``bounded`` rows, by active sets.
-
-    The dual of the QP restricted to a working set (the proximal term, relative ``1e-12`` and
-    only where ``S`` is near singular, makes dependent rows harmless, as in the polish's dual
-    QP). Rows whose multiplier turns
-    negative are fixed at 0; a fixed row whose gradient ``(S ν - r)_j = -g_j`` is below
-    ``-tol`` (its constraint violated by more than ``tol``) is released again. ``None`` where
-    this does not settle (the caller then uses bounded least squares).
-    """
-    m = schur.shape[0]
-    chol, info = _POTRF(schur, lower=1, clean=1)
-    pivots = np.abs(np.diag(chol))
-    # rows independent (well-conditioned S): no proximal term, so no bias to refine away
-    eps = 0.0
-    if info != 0 or not pivots.min() > _PIVOT_RTOL * pivots.max():
-        eps = 1e-12 * max(float(np.trace(schur)) / m, 1e-300)
-    mat = schur.copy()
-    mat[np.diag_indices(m)] += eps
-    q = r + eps * nu_old
-    fixed = np.zeros(m, dtype=bool)
-    for _ in range(2 * m + 4):
-        free = ~fixed
-        nu = np.zeros(m)
-        if free.any():
-            sub = mat if not fixed.any() else mat[np.ix_(free, free)]
-            chol, info = _POTRF(sub, lower=1, clean=1)
-            if info != 0:
-                return None
-            sol, info = _POTRS(chol, q[free], lower=1)
-            if info != 0:
-                return None
-            nu[free] = sol
-        neg = bounded & free & (nu < 0)
-        if neg.any():
-            fixed |= neg
-            continue
-        grad = mat @ nu - q
-        wrong = fixed & (grad < -tol)
-        if wrong.any():
-            fixed[np.argmin(np.where(wrong, grad, np.inf))] = False
-            continue
-        return nu if np.all(np.isfinite(nu)) else None
-    return None
-
-
-def _band_to_csr(ab: np.ndarray) -> sp.csr_matrix:
-    """The symmetric matrix of LAPACK lower band storage ``ab`` as CSR (both triangles)."""
-    from .banded import lapack_band_to_scipy
-
-    return lapack_band_to_scipy(ab).tocsr()

@@ -18,17 +18,17 @@ import math
 import torch
 
 from .backends import KKTSystem, LinearSolver
-from .model import (
-    _bmax,
-    _is_linear_term,
-    _jac,
-    _lagrangian_gradient,
-    _Model,
-    _select,
-    _sub_eval,
-    _violation,
-    _window_hessian,
+from .evaluation import (
+    batch_max,
+    is_affine,
+    lagrangian_gradient,
+    select,
+    sub_evaluation,
+    term_jacobian,
+    violation,
+    window_hessian,
 )
+from .model import Model
 from .options import PlanOptions
 
 __all__ = ["polish"]
@@ -54,7 +54,7 @@ evaluations)."""
 
 
 def polish(
-    model: _Model,
+    model: Model,
     opts: PlanOptions,
     backend: LinearSolver,
     x: torch.Tensor,
@@ -138,9 +138,9 @@ def polish(
         # which inequality terms have a working-set row in some scene: the others add exact
         # zeros to the residual, the band and the gradient, so they are skipped there
         live = [v.values.shape[1] > 0 and bool(a.any()) for v, a in zip(ev.ineq, act)]
-        grad_l = _lagrangian_gradient(ev, nh, ng)
+        grad_l = lagrangian_gradient(ev, nh, ng)
         stat = grad_l.abs().flatten(1).amax(1)
-        c_act = _bmax(
+        c_act = batch_max(
             [v.values.abs() for v in ev.eq]
             + [
                 torch.where(a, v.values.abs(), torch.zeros_like(v.values))
@@ -183,9 +183,9 @@ def polish(
             stat_r = stat
             if any(bool((v < 0).any()) for v in ng):
                 clamped = [v.clamp(min=0) for v in ng]
-                stat_r = _lagrangian_gradient(ev, nh, clamped).abs().flatten(1).amax(1)
+                stat_r = lagrangian_gradient(ev, nh, clamped).abs().flatten(1).amax(1)
             best_stat[bi_] = stat_r[better]
-            best_viol[bi_] = _violation(ev)[better]
+            best_viol[bi_] = violation(ev)[better]
         fin_c = good & ((res <= 1e-3) | (res > 0.1 * prev_res[cur]))
         fin_c |= ~good & torch.isfinite(best_res[cur]) & ~fail_c  # got worse again
         prev_c = prev_res[cur]
@@ -198,7 +198,7 @@ def polish(
                 active[j][cur] = act[j]
                 nu_g[j][cur] = ng[j]
             live = [v.values.shape[1] > 0 and bool(a.any()) for v, a in zip(ev.ineq, act)]
-            grad_l = _lagrangian_gradient(ev, nh, ng)
+            grad_l = lagrangian_gradient(ev, nh, ng)
             prev_c = torch.where(wrong, math.inf, prev_c)
         prev_res[cur] = torch.where(fin_c | fail_c | wrong, prev_c, res)
         # an attempt ends after ``polish_iterations`` steps: with its best iterate if any
@@ -222,22 +222,24 @@ def polish(
         if todo.numel() == 0:
             continue
         if todo.numel() < nc:
-            ev = _sub_eval(ev, todo)
+            ev = sub_evaluation(ev, todo)
             xs, grad_l = xs[todo], grad_l[todo]
-            nh, ng, act = _select(nh, todo), _select(ng, todo), _select(act, todo)
+            nh, ng, act = select(nh, todo), select(ng, todo), select(act, todo)
         nt = todo.numel()
-        assert ev.hess_f is not None and ev.grad_f is not None  # derivatives=True
-        hess = ev.hess_f.clone()
+        ev_grad, ev_hess = ev.derivatives()
+        hess = ev_hess.clone()
         if opts.exact_polish_hessian:
             for v, nu in zip(ev.eq + ev.ineq, nh + ng):
-                if v.values.shape[1] > 0 and not _is_linear_term(v.term):
-                    h, index = _window_hessian(v.term, xs, model.y[scenes[cur[todo]]], nu)
+                if v.values.shape[1] > 0 and not is_affine(v.term):
+                    h, index = window_hessian(v.term, xs, model.y[scenes[cur[todo]]], nu)
                     hess.add_window_blocks(h, index)
         # H + ρ A_Wᵀ A_W and ∇ + ρ A_Wᵀ c_W: the same KKT solution (A_W dx = -c_W), but
         # well conditioned where only the constraints pin the trajectory
         # (terms without a working-set row add exact zeros to both sums: skipped)
-        rows_sq = [_jac(v).values.pow(2).sum((3, 4)) for v in ev.eq] + [
-            _jac(v).values.pow(2).sum((3, 4)) * a for v, a, on in zip(ev.ineq, act, live) if on
+        rows_sq = [term_jacobian(v).values.pow(2).sum((3, 4)) for v in ev.eq] + [
+            term_jacobian(v).values.pow(2).sum((3, 4)) * a
+            for v, a, on in zip(ev.ineq, act, live)
+            if on
         ]
         counts = sum(
             [xs.new_full((nt,), float(v.values[0].numel())) for v in ev.eq]
@@ -247,19 +249,19 @@ def polish(
         total = sum([r.flatten(1).sum(1) for r in rows_sq], xs.new_zeros(nt))
         rho = hess.diagonal().abs().mean(1) * counts.clamp(min=1) / total.clamp(min=1e-300)
         rho3 = rho[:, None, None]
-        grad_f = ev.grad_f.clone()
+        grad_f = ev_grad.clone()
         grad_aug = grad_l.clone()
         for v in ev.eq:
             if v.values.shape[1] > 0:
-                hess.add_gram(_jac(v), rho3.expand_as(v.values))
-                shift = _jac(v).rmatvec(rho3 * v.values)
+                hess.add_gram(term_jacobian(v), rho3.expand_as(v.values))
+                shift = term_jacobian(v).rmatvec(rho3 * v.values)
                 grad_f += shift
                 grad_aug += shift
         for v, a, on in zip(ev.ineq, act, live):
             if on:
                 w = rho3 * a.to(v.values)
-                hess.add_gram(_jac(v), w)
-                shift = _jac(v).rmatvec(w * v.values)
+                hess.add_gram(term_jacobian(v), w)
+                shift = term_jacobian(v).rmatvec(w * v.values)
                 grad_f += shift
                 grad_aug += shift
 
@@ -267,10 +269,10 @@ def polish(
             hessian=hess,
             grad_f=grad_f,
             grad_l=grad_aug,
-            eq_jac=[_jac(v) for v in ev.eq],
+            eq_jac=[term_jacobian(v) for v in ev.eq],
             eq_values=[v.values for v in ev.eq],
             nu_h=nh,
-            ineq_jac=[_jac(v) for v in ev.ineq],
+            ineq_jac=[term_jacobian(v) for v in ev.ineq],
             ineq_values=[v.values for v in ev.ineq],
             nu_g=ng,
             active=act,

@@ -59,10 +59,11 @@ from ..errors import ConfigError, ShapeError
 from ..problem.problem import Problem
 from ..problem.reuse import evaluation_scope
 from ..problem.terms import Term
-from .augmented import ALSolver, _State
+from .augmented import ALSolver, ALState
 from .backends import LinearSolver, get_backend
 from .convex import QPStructure, qp_applies
-from .model import _jac, _Model, _Prepared
+from .evaluation import term_jacobian
+from .model import Model, Preparation
 from .options import (
     STATUSES,
     PlanNotConvergedError,
@@ -163,14 +164,14 @@ class Planner:
         self.problem = problem
         self.options = PlanOptions.coerce(options)
         self.backend = get_backend(self.options.backend if backend is None else backend)
-        self._prepared: dict[tuple[torch.dtype, str], _Prepared] = {}
-        self._qp: dict[tuple[torch.dtype, str], tuple[_Prepared, QPStructure | None]] = {}
+        self._prepared: dict[tuple[torch.dtype, str], Preparation] = {}
+        self._qp: dict[tuple[torch.dtype, str], tuple[Preparation, QPStructure | None]] = {}
 
-    def _prepare(self, x: torch.Tensor, y: torch.Tensor) -> _Prepared:
+    def _prepare(self, x: torch.Tensor, y: torch.Tensor) -> Preparation:
         key = (x.dtype, str(x.device))
         prep = self._prepared.get(key)
         if prep is None or not prep.matches(x):
-            prep = _Prepared(self.cost, self.problem, self.options, x[:1], y[:1])
+            prep = Preparation(self.cost, self.problem, self.options, x[:1], y[:1])
             self._prepared[key] = prep
         return prep
 
@@ -273,7 +274,7 @@ class Planner:
     ) -> PlanResult:
         """Plan checked inputs: the QP path where it applies (``qp``), the AL for the rest."""
         problem = self.problem
-        model = _Model(self.cost, problem, self.options, x, y, self._prepare(x, y))
+        model = Model(self.cost, problem, self.options, x, y, self._prepare(x, y))
         opts = _precision_options(self.options, model, x, y)
         names = [t.name for t in problem.equalities + problem.inequalities]
         tolerances = (opts.tol_stationarity, opts.tol_violation)
@@ -301,7 +302,7 @@ class Planner:
                 x[bad], y[bad], [v[bad] for v in lam_h], [v[bad] for v in lam_g], qp=False
             )
             return _merge(result, rest, bad)
-        st = _State(x, lam_h, lam_g, opts)
+        st = ALState(x, lam_h, lam_g, opts)
         if opts.mu_relative and problem.has_constraints:
             scale = model.penalty_scale(x)
             st.mu = st.mu * scale
@@ -329,7 +330,7 @@ class Planner:
             tolerances=tolerances,
         )
 
-    def _qp_structure(self, model: _Model) -> QPStructure | None:
+    def _qp_structure(self, model: Model) -> QPStructure | None:
         """The QP path's prepared structure for ``model``'s preparation, ``None`` where the
         problem is no convex QP with scene-independent matrices (built once per preparation)."""
         prep = model.prepared
@@ -338,7 +339,7 @@ class Planner:
         if cached is None or cached[0] is not prep:
             structure = None
             if qp_applies(model):
-                structure = QPStructure(model)
+                structure = QPStructure(model, self.backend)
                 structure = structure if structure.ok else None
             cached = (prep, structure)
             self._qp[key] = cached
@@ -414,7 +415,7 @@ gradient scale ``G`` at about ``ε G`` per term summed, so tighter tolerances ar
 
 
 def _precision_options(
-    opts: PlanOptions, model: _Model, x: torch.Tensor, y: torch.Tensor
+    opts: PlanOptions, model: Model, x: torch.Tensor, y: torch.Tensor
 ) -> PlanOptions:
     """``opts`` with the tolerances raised to what the dtype of ``x`` can reach.
 
@@ -427,10 +428,10 @@ def _precision_options(
     if eps <= torch.finfo(torch.float64).eps:
         return opts
     ev = model.evaluate(x, model.all_scenes(), derivatives=True)
-    assert ev.grad_f is not None and ev.hess_f is not None  # derivatives=True
+    grad_f, hess_f = ev.derivatives()
     size = max(1.0, float(x.abs().max()), float(y.abs().max()) if y.numel() else 0.0)
-    curvature = float(ev.hess_f.diagonal().abs().mean()) * size
-    grad = max(1.0, float(ev.grad_f.abs().max()), curvature)
+    curvature = float(hess_f.diagonal().abs().mean()) * size
+    grad = max(1.0, float(grad_f.abs().max()), curvature)
     return dataclasses.replace(
         opts,
         tol_stationarity=max(opts.tol_stationarity, _STATIONARITY_FLOOR * eps * grad),
@@ -502,6 +503,6 @@ def kkt_residuals(
         cons = problem.evaluate_constraints(x, y)
         for v in cons.equalities + cons.inequalities:
             if v.values.shape[1] > 0:
-                grad = grad + _jac(v).rmatvec(multipliers[v.term.name].to(v.values))
+                grad = grad + term_jacobian(v).rmatvec(multipliers[v.term.name].to(v.values))
         viol = cons.max_violation().to(x)
     return grad.abs().flatten(1).amax(1), viol

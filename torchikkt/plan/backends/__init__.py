@@ -8,12 +8,21 @@ Cholesky in torch, any device) and ``"dense"`` (dense Cholesky; tests). A backen
 """
 
 from . import dense, lapack, torch_banded
-from .base import KKTStep, KKTSystem, LinearSolver, backend_names, get_backend, register_backend
+from .base import (
+    BandFactor,
+    KKTStep,
+    KKTSystem,
+    LinearSolver,
+    backend_names,
+    get_backend,
+    register_backend,
+)
 from .dense import DenseBackend
 from .lapack import ScipyBackend
 from .torch_banded import TorchBackend
 
 __all__ = [
+    "BandFactor",
     "DenseBackend",
     "KKTStep",
     "KKTSystem",

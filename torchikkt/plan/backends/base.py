@@ -1,11 +1,14 @@
 """The interface of the planner's linear-algebra backends, and their registry.
 
-A backend solves the two kinds of linear systems of :func:`~torchikkt.plan.plan`:
+A backend owns the factorizations and solves of :func:`~torchikkt.plan.plan`:
 
 * :meth:`LinearSolver.solve`: batched symmetric positive definite block-banded systems
   ``H z = r`` (the damped Gauss-Newton / Newton steps of the augmented-Lagrangian inner loop),
 * :meth:`LinearSolver.kkt_step`: the equality-constrained KKT systems of the polish,
-  ``[H Aᵀ; A 0] (dx, ν) = -(∇f, c)``, with ``ν ≥ 0`` kept on inequality rows.
+  ``[H Aᵀ; A 0] (dx, ν) = -(∇f, c)``, with ``ν ≥ 0`` kept on inequality rows,
+* :meth:`LinearSolver.factorize`: one Cholesky factor of a block-banded matrix, reused for
+  many right-hand sides (:class:`BandFactor`; the convex-QP path, :mod:`torchikkt.plan.convex`,
+  factorizes its ``Ĥ`` once per planner).
 
 A new backend (a GPU or a sparse one) is one subclass in one file, registered with
 :func:`register_backend`; :func:`get_backend` turns a name (``PlanOptions.backend``) or an
@@ -15,15 +18,20 @@ instance into a backend, so a test passes an instance instead of patching module
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import ClassVar
+from typing import TYPE_CHECKING, ClassVar, Protocol
 
 import torch
 
 from ...errors import ConfigError
-from ..banded import BlockBandedMatrix
+from .host_band import HostBandFactor
+from .kkt_host import host_kkt_step
 from .kkt_system import KKTStep, KKTSystem
 
+if TYPE_CHECKING:  # the matrix type builds on the backends, not the reverse
+    from ..banded import BlockBandedMatrix
+
 __all__ = [
+    "BandFactor",
     "KKTStep",
     "KKTSystem",
     "LinearSolver",
@@ -33,13 +41,22 @@ __all__ = [
 ]
 
 
+class BandFactor(Protocol):
+    """A Cholesky factorization of one symmetric positive definite block-banded matrix."""
+
+    def solve(self, rhs: torch.Tensor) -> torch.Tensor:
+        """``H⁻¹ rhs`` for ``rhs (T n, k)`` (float64 on the host; the result likewise)."""
+        ...
+
+
 class LinearSolver:
     """Base class of the planner's linear-algebra backends.
 
     Subclasses implement :meth:`solve`; :meth:`kkt_step` defaults to a per-scene host
     implementation (banded Cholesky with a dense Schur complement, damped where the
     Hessian stays indefinite, sparse LU as fallback; see
-    :mod:`torchikkt.plan.backends.kkt_host`) that every backend may override.
+    :mod:`torchikkt.plan.backends.kkt_host`) and :meth:`factorize` to LAPACK's banded
+    Cholesky on the host, which every backend may override.
 
     Attributes:
         name: the registry name.
@@ -75,9 +92,18 @@ class LinearSolver:
         the inequality rows (rows whose multiplier would turn negative are released from the
         working set with ``ν = 0``).
         """
-        from .kkt_host import host_kkt_step  # the default; imported lazily (numpy/scipy)
-
         return host_kkt_step(system, self.schur_max_rows)
+
+    def factorize(self, matrix: BlockBandedMatrix) -> BandFactor | None:
+        """A Cholesky factor of ``matrix`` (batch 1, float64 on the host) for many solves.
+
+        The default is LAPACK's banded Cholesky (``?pbtrf``, solved by ``?pbtrs``; see
+        :class:`~torchikkt.plan.backends.host_band.HostBandFactor`).
+
+        Returns:
+            The factor, or ``None`` where the matrix is not (numerically) positive definite.
+        """
+        return HostBandFactor.create(matrix)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"

@@ -17,19 +17,18 @@ the whole KKT matrix is the fallback for many rows or a singular ``Ĥ``. This is
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 import scipy.linalg
-import scipy.optimize
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import torch
 
 from ...problem.windows import WindowJacobian
-from ..banded import BlockBandedMatrix, _lapack_gather, lapack_band_to_scipy
+from ..band_layout import lapack_band_to_scipy
+from .dual_qp import dual_qp
+from .host_band import band_add_gram, band_lu_solve, cho_solve_banded, cholesky_banded, host_band
 from .kkt_system import KKTStep, KKTSystem
 
 __all__ = ["host_kkt_step"]
@@ -80,108 +79,6 @@ def _sparse_rows(jac: WindowJacobian, b: int, mask: np.ndarray | None) -> sp.csr
     return rows if mask is None else rows[np.nonzero(mask)[0]]
 
 
-def _dual_qp(schur: np.ndarray, r: np.ndarray, nu_old: np.ndarray, bounded: np.ndarray):
-    """``min ½ νᵀ(S + εI)ν - (r + ε ν_old)ᵀν`` s.t. ``ν ≥ 0`` on ``bounded`` rows.
-
-    The proximal term ``ε‖ν - ν_old‖²/2`` makes dependent constraint rows harmless without
-    moving the fixed point. Bound-constrained rows are solved exactly by BVLS on the Cholesky
-    factor, then the free rows are re-solved for full precision.
-    """
-    m = schur.shape[0]
-    eps = 1e-12 * max(float(schur.trace()) / m, 1e-300)
-    mat = schur + eps * np.eye(m)
-    q = r + eps * nu_old
-    chol, info = _POTRF(mat, lower=0, clean=1)
-    if info != 0:
-        return None
-    nu, info = _POTRS(chol, q, lower=0)
-    if info != 0:
-        return None
-    if not bounded.any() or bool((nu[bounded] >= 0).all()):
-        return nu
-    upper = chol
-    b = scipy.linalg.solve_triangular(upper, q, trans="T", lower=False, check_finite=False)
-    lb = np.where(bounded, 0.0, -np.inf)
-    res = scipy.optimize.lsq_linear(upper, b, bounds=(lb, np.inf), method="bvls", tol=1e-15)
-    nu = np.where(bounded, np.maximum(res.x, 0.0), res.x)
-    free = ~bounded | (nu > 0)
-    if free.any():
-        sub = mat[np.ix_(free, free)]
-        try:
-            refined = scipy.linalg.solve(sub, q[free], assume_a="pos", check_finite=False)
-        except (np.linalg.LinAlgError, ValueError):
-            refined = None
-        if refined is not None and bool((refined[bounded[free]] >= 0).all()):
-            nu = np.zeros(m)
-            nu[free] = refined
-    nu[bounded & ~free] = 0.0
-    return nu
-
-
-def _band_add_gram(ab: np.ndarray, rows: np.ndarray, scale: float) -> None:
-    """``ab += scale · rowsᵀ rows`` in LAPACK lower band storage, in place.
-
-    Only the columns some row touches enter (the rows are sparse in fact: one window each), so
-    the product is ``|S| × |S|`` for the union ``S`` of their supports; pairs of columns farther
-    apart than the band are exactly zero there (no row, being one window, spans them).
-    """
-    if rows.shape[0] == 0:
-        return
-    cols = np.nonzero(np.any(rows != 0, axis=0))[0]
-    if cols.size == 0:
-        return
-    sub = rows[:, cols]
-    gram = scale * (sub.T @ sub)
-    diag, col, flat = _band_layout(cols, ab.shape[0])
-    ab[diag, col] += gram.ravel()[flat]
-
-
-_BAND_LAYOUTS: dict[tuple[int, bytes], tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-_BAND_LAYOUTS_MAX = 256
-
-
-def _band_layout(cols: np.ndarray, nb: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Where the lower band entries of a Gram over columns ``cols`` go in band storage.
-
-    Returns ``(diag, col, flat)``: entry ``flat`` of the raveled ``|S| × |S|`` Gram is
-    ``ab[diag, col]`` (pairs ``p ≥ q`` at most ``nb - 1`` apart, in row-major order of the
-    Gram). Cached by ``(nb, cols)``: the polish meets the same few supports (all columns, or
-    those of the same released rows) sweep after sweep.
-    """
-    key = (nb, cols.tobytes())
-    got = _BAND_LAYOUTS.get(key)
-    if got is None:
-        p, q = np.meshgrid(cols, cols, indexing="ij")
-        dist = p - q
-        keep = (dist >= 0) & (dist < nb)
-        got = (dist[keep], q[keep], np.flatnonzero(keep))
-        if len(_BAND_LAYOUTS) >= _BAND_LAYOUTS_MAX:
-            _BAND_LAYOUTS.pop(next(iter(_BAND_LAYOUTS)))
-        _BAND_LAYOUTS[key] = got
-    return got
-
-
-_PBTRF, _PBTRS, _GBSV, _POTRF, _POTRS = scipy.linalg.lapack.get_lapack_funcs(
-    ("pbtrf", "pbtrs", "gbsv", "potrf", "potrs"), dtype=np.float64
-)
-"""LAPACK routines called directly (the scipy wrappers' checks cost more than these small
-factorizations on the polish's systems)."""
-
-
-def _cholesky_banded(ab: np.ndarray) -> np.ndarray | None:
-    """Lower banded Cholesky factor of ``ab`` (LAPACK ``?pbtrf``), ``None`` if not definite."""
-    chol, info = _PBTRF(ab, lower=1)
-    return chol if info == 0 else None
-
-
-def _cho_solve_banded(chol: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """``Ĥ⁻¹ rhs`` from the lower banded Cholesky factor (LAPACK ``?pbtrs``)."""
-    sol, info = _PBTRS(chol, rhs, lower=1)
-    if info != 0:
-        raise np.linalg.LinAlgError(f"pbtrs failed (info {info})")
-    return sol
-
-
 _RHO_BOOSTS = (1e2, 1e4)
 """Factors by which the polish's shift ``ρ`` grows when ``H + ρ A_Wᵀ A_W`` is not positive
 definite. Where the reduced Hessian ``Zᵀ H Z`` is positive definite (near a strict local
@@ -204,7 +101,7 @@ def _factor_shifted(ab, grad_f, aw, cw, rho, boost=True):
         ``(factor, ρ)`` with the shift now in ``ab``, or ``(None, ρ)`` if ``Ĥ`` is not
         positive definite at any tried shift.
     """
-    chol = _cholesky_banded(ab)
+    chol = cholesky_banded(ab)
     if chol is not None:
         return chol, rho
     if not boost or aw.shape[0] == 0 or not rho > 0:
@@ -212,10 +109,10 @@ def _factor_shifted(ab, grad_f, aw, cw, rho, boost=True):
     base = rho
     for factor in _RHO_BOOSTS:
         extra = factor * base - rho
-        _band_add_gram(ab, aw, extra)
+        band_add_gram(ab, aw, extra)
         grad_f += extra * (cw @ aw)
         rho = factor * base
-        chol = _cholesky_banded(ab)
+        chol = cholesky_banded(ab)
         if chol is not None:
             return chol, rho
     return None, rho
@@ -293,7 +190,7 @@ def _factor_damped(
         if k not in factors:
             work = ab.copy()
             work[0] += levels[k] * scale
-            factors[k] = _cholesky_banded(work)
+            factors[k] = cholesky_banded(work)
         return factors[k]
 
     start = 0.0 if memory is None else memory.start
@@ -313,29 +210,7 @@ def _factor_damped(
     ab[0] += final * scale
     above = k + 1 if k + 1 < len(levels) and levels[k + 1] == final else None
     chol = factors.get(above) if above is not None else None
-    return chol if chol is not None else _cholesky_banded(ab)
-
-
-def _band_lu_solve(ab: np.ndarray, rhs: np.ndarray) -> np.ndarray:
-    """``Ĥ⁻¹ rhs`` for a symmetric (possibly indefinite) band given in LAPACK lower storage.
-
-    A banded LU with partial pivoting (LAPACK ``?gbsv``) of the full band, which is built from
-    the lower one (``ab[d, j] = Ĥ[j + d, j]``) in ``?gbsv``'s storage (``low`` extra rows on top
-    for the fill-in of the pivoting).
-
-    Raises:
-        numpy.linalg.LinAlgError: ``Ĥ`` is singular.
-    """
-    nb, big_n = ab.shape
-    low = nb - 1
-    full = np.zeros((3 * low + 1, big_n))
-    full[2 * low :] = ab
-    for d in range(1, nb):
-        full[2 * low - d, d:] = ab[d, : big_n - d]
-    _, _, sol, info = _GBSV(low, low, full, rhs, overwrite_ab=1)
-    if info != 0:
-        raise np.linalg.LinAlgError(f"gbsv failed (info {info})")
-    return sol
+    return chol if chol is not None else cholesky_banded(ab)
 
 
 def _indefinite_solve(ab, grad_f, amat, c):
@@ -351,10 +226,10 @@ def _indefinite_solve(ab, grad_f, amat, c):
     """
     m = c.shape[0]
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("error")
-            sol = _band_lu_solve(ab, np.concatenate([grad_f[:, None], amat.T], axis=1))
-    except (np.linalg.LinAlgError, ValueError, Warning):
+        sol = band_lu_solve(ab, np.concatenate([grad_f[:, None], amat.T], axis=1))
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    if not np.all(np.isfinite(sol)):  # a nearly singular Ĥ: no usable step
         return None
     u, ymat = sol[:, 0], sol[:, 1:]
     if m == 0:
@@ -414,14 +289,14 @@ def _schur_solve(
                 return None
             return _indefinite_solve(ab, grad_f, amat, c)
         if not work.any():
-            return -_cho_solve_banded(chol, grad_f), np.zeros(m)
+            return -cho_solve_banded(chol, grad_f), np.zeros(m)
         aw = amat[work]
         # ``Ĥ⁻¹ ∇f`` and ``Ĥ⁻¹ A_Wᵀ`` in one call (LAPACK solves column by column)
-        sol = _cho_solve_banded(chol, np.column_stack([grad_f, aw.T]))
+        sol = cho_solve_banded(chol, np.column_stack([grad_f, aw.T]))
         u, y = sol[:, 0], sol[:, 1:]
         schur = aw @ y
         schur = 0.5 * (schur + schur.T)
-        nu = _dual_qp(schur, c[work] - aw @ u, nu_old[work], bounded[work])
+        nu = dual_qp(schur, c[work] - aw @ u, nu_old[work], bounded[work])
         if nu is None:
             return None
         released = bounded[work] & (nu == 0)
@@ -433,7 +308,7 @@ def _schur_solve(
                 return None
             return dx, nu_full
         out = np.nonzero(work)[0][released]
-        _band_add_gram(ab, amat[out], -rho)
+        band_add_gram(ab, amat[out], -rho)
         grad_f -= rho * (c[out] @ amat[out])
         work[out] = False
     return None
@@ -456,11 +331,9 @@ def _sparse_kkt_solve(ab, blocks, b, grad_l, c, nu_old):
     row_sq = float(amat.multiply(amat).sum()) / max(m, 1)
     for eps in (1e-12 * row_sq / scale, 1e-8 * row_sq / scale):
         kkt = sp.bmat([[hmat, amat.T], [amat, -eps * sp.identity(m)]], format="csc")
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("error")
-                sol = spla.splu(kkt).solve(np.concatenate([-grad_l, -c]))
-        except (RuntimeError, Warning):
+        try:  # an exactly singular matrix raises; a nearly singular one gives non-finite values
+            sol = spla.splu(kkt).solve(np.concatenate([-grad_l, -c]))
+        except RuntimeError:
             continue
         if np.all(np.isfinite(sol)):
             return sol[:n_x], nu_old + sol[n_x:]
@@ -486,7 +359,7 @@ def host_kkt_step(system: KKTSystem, schur_max_rows: int = 400) -> KKTStep:
         The :class:`KKTStep`.
     """
     b = system.batch
-    ab_all = _host_band(system.hessian)
+    ab_all = host_band(system.hessian)
     grad_f_all = _host(system.grad_f.reshape(b, -1))
     grad_l_all: np.ndarray | None = None  # only the sparse-LU fallback needs it
     # per block of rows (equality terms, then inequality terms with their working set):
@@ -600,23 +473,6 @@ def _join(parts: list[np.ndarray], empty: np.ndarray) -> np.ndarray:
     if len(parts) == 1:
         return parts[0]
     return np.concatenate(parts) if parts else empty
-
-
-def _host_band(hess: BlockBandedMatrix) -> np.ndarray:
-    """:meth:`BlockBandedMatrix.to_lapack` of ``hess`` on the host, ``(B, L + 1, T n)``: the
-    same gather by numpy's ``take`` (several times faster than torch's on the polish's
-    small bands)."""
-    gather = _host_gather(hess.horizon, hess.order, hess.n, hess.bandwidth)
-    b = hess.batch
-    flat = hess.data.detach().cpu().numpy().reshape(b, -1)
-    padded = np.concatenate([flat, np.zeros((b, 1), dtype=flat.dtype)], axis=1)
-    return np.take(padded, gather, axis=1).reshape(b, hess.bandwidth + 1, -1)
-
-
-@lru_cache(maxsize=64)
-def _host_gather(horizon: int, order: int, n: int, bandwidth: int) -> np.ndarray:
-    """The gather index of :meth:`BlockBandedMatrix.to_lapack` as a numpy array."""
-    return _lapack_gather(horizon, order, n, bandwidth, "cpu").numpy()
 
 
 def _host(t: torch.Tensor) -> np.ndarray:

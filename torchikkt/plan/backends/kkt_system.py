@@ -8,11 +8,14 @@ data types only, not on the registry.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import torch
 
 from ...problem.windows import WindowJacobian
-from ..banded import BlockBandedMatrix
+
+if TYPE_CHECKING:  # the matrix type builds on the backends, not the reverse
+    from ..banded import BlockBandedMatrix
 
 __all__ = ["KKTStep", "KKTSystem"]
 

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import scipy.linalg
 import torch
 
-from ..banded import BlockBandedMatrix
 from .base import LinearSolver, register_backend
+
+if TYPE_CHECKING:  # the matrix type builds on the backends, not the reverse
+    from ..banded import BlockBandedMatrix
 
 __all__ = ["ScipyBackend"]
 

@@ -9,16 +9,20 @@ rows of every scene, padded to the largest count, go through one batched Schur c
 from __future__ import annotations
 
 import dataclasses
+from typing import TYPE_CHECKING
 
 import torch
 
-from ..banded import BlockBandedMatrix
 from .base import LinearSolver, register_backend
 from .kkt_host import host_kkt_step
 from .kkt_system import KKTStep, KKTSystem
 
+if TYPE_CHECKING:  # the matrix type builds on the backends, not the reverse
+    from ..banded import BlockBandedMatrix
+
 __all__ = [
     "TorchBackend",
+    "TorchBandFactor",
     "batched_kkt_step",
     "block_cholesky",
     "block_cholesky_solve",
@@ -40,6 +44,27 @@ class TorchBackend(LinearSolver):
     def kkt_step(self, system: KKTSystem) -> KKTStep:
         """The polish's KKT step for all scenes at once (see :func:`batched_kkt_step`)."""
         return batched_kkt_step(system, self.schur_max_rows)
+
+    def factorize(self, matrix: BlockBandedMatrix) -> TorchBandFactor | None:
+        """The block Cholesky factor of :func:`block_cholesky` (``None`` where it fails)."""
+        lfac, ok = block_cholesky(matrix)
+        if not bool(ok.all()) or not bool(torch.isfinite(lfac).all()):
+            return None
+        return TorchBandFactor(lfac)
+
+
+class TorchBandFactor:
+    """The factor of :func:`block_cholesky` of one matrix, solved by
+    :func:`block_cholesky_solve_many` (a :class:`~torchikkt.plan.backends.BandFactor`)."""
+
+    def __init__(self, lfac: torch.Tensor) -> None:
+        self.lfac = lfac
+
+    def solve(self, rhs: torch.Tensor) -> torch.Tensor:
+        """``H⁻¹ rhs`` for ``rhs (T n, k)``."""
+        _, horizon, _, n, _ = self.lfac.shape
+        z = block_cholesky_solve_many(self.lfac, rhs.to(self.lfac).reshape(1, horizon, n, -1))
+        return z.reshape(rhs.shape).to(rhs)
 
 
 def block_cholesky(matrix: BlockBandedMatrix) -> tuple[torch.Tensor, torch.Tensor]:
