@@ -11,10 +11,12 @@ import json
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+import numpy as np
 import pytest
 import torch
+from torch import nn
 
-from torchikkt.costs import SquaredFeatureCost
+from torchikkt.costs import Cost, SquaredFeatureCost
 from torchikkt.problem import (
     Acceleration,
     Function,
@@ -463,3 +465,129 @@ def restore_threads():
 def load_json(path):
     with open(path) as fh:
         return json.load(fh)
+
+
+# ------------------------------------------------------------------------------ planner
+# small planning problems and an independent KKT check (tests/plan and the planner's users)
+
+
+def convex_problem():
+    """n=2, T=8: convex cost and constraints, some inequality rows active, some not."""
+    horizon, n = 8, 2
+    features = [
+        Acceleration(from_rest=True),
+        StateTarget("goal", target=(0, 2), times="final"),
+        Linear("speed0", C=[[-1.0, 0.0, 1.0, 0.0]], order=1, times="all"),
+        Function("quartic", lambda xw, y: xw[0] ** 2, dim=2, times=[2, 5, 8]),
+    ]
+    equalities = [
+        StateTarget("via", indices=[0], target=(2, 3), times=[3]),
+        Linear("plane", C=[[-0.5, 1.0]], times=[6]),
+    ]
+    centre = torch.tensor([0.5, 0.0], dtype=F64)
+    inequalities = [
+        Linear("ceiling", C=[[0.0, 1.0]], c=[-0.4], times="all"),
+        Function("disc", lambda xw, y: (((xw[0] - centre) ** 2).sum() - 0.6**2).reshape(1), dim=1),
+        Linear("floor", C=[[0.0, -1.0]], c=[-1.0], times="all"),  # never active
+    ]
+    problem = Problem(horizon, n, features, equalities, inequalities, scene_dim=3)
+    cost = SquaredFeatureCost(
+        features,
+        horizon,
+        weights={
+            "goal": {"type": "shared", "init": 50.0},
+            "speed0": {"type": "shared", "init": 0.3},
+            "quartic": {"type": "shared", "init": 0.5},
+        },
+    )
+    x0 = torch.tensor([[0.0, 0.0], [0.1, -0.1], [0.0, 0.2]], dtype=F64)
+    y = torch.tensor([[1.0, 0.8, 0.3], [1.1, 0.7, 0.5], [0.9, 1.0, 0.2]], dtype=F64)
+    return cost, problem, x0, y
+
+
+def problem_3d():
+    """n=3, T=6: equalities at two steps, a plane inequality, a velocity feature."""
+    horizon, n = 6, 3
+    features = [
+        Acceleration(from_rest=True),
+        Velocity(indices=[2]),
+        StateTarget("goal", target=(0, 3), times="final"),
+    ]
+    equalities = [StateTarget("height", indices=[2], target=[0.2], times=[2, 4])]
+    inequalities = [Linear("plane", C=[[1.0, 1.0, 1.0]], c=[-1.0], times="all")]
+    problem = Problem(horizon, n, features, equalities, inequalities)
+    cost = SquaredFeatureCost(features, horizon, weights={"goal": {"type": "shared", "init": 20.0}})
+    x0 = torch.zeros(2, n, dtype=F64)
+    y = torch.tensor([[0.8, 0.6, 0.1], [0.2, 0.3, 0.1]], dtype=F64)
+    return cost, problem, x0, y
+
+
+def obstacle_problem():
+    """Nonconvex: keep out of a circle (active on some steps), a via point, goal."""
+    horizon, n = 10, 2
+    features = [Acceleration(from_rest=True), StateTarget("goal", target=(0, 2), times="final")]
+    equalities = [StateTarget("via", indices=[1], target=[0.05], times=[5])]
+    centre = torch.tensor([0.5, 0.0], dtype=F64)
+    inequalities = [
+        Function(
+            "circle",
+            lambda xw, y: (0.3**2 - ((xw[0] - centre) ** 2).sum()).reshape(1),
+            dim=1,
+        )
+    ]
+    problem = Problem(horizon, n, features, equalities, inequalities)
+    cost = SquaredFeatureCost(features, horizon, weights={"goal": {"type": "shared", "init": 30.0}})
+    x0 = torch.zeros(2, n, dtype=F64)
+    y = torch.tensor([[1.0, 0.1], [1.0, -0.05]], dtype=F64)
+    return cost, problem, x0, y
+
+
+class QuarticNet(Cost):
+    """A general (non-residual) cost: accelerations, a quartic goal term and a small MLP."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        torch.manual_seed(0)
+        self.net = nn.Sequential(nn.Linear(2, 8), nn.Tanh(), nn.Linear(8, 1)).to(F64)
+
+    def forward(self, x, y):
+        acc = x[:, 2:] - 2 * x[:, 1:-1] + x[:, :-2]
+        d = x[:, -1] - y
+        return (
+            (acc**2).sum((1, 2))
+            + (d**4).sum(-1)
+            + 5.0 * (d**2).sum(-1)
+            + 0.1 * self.net(x[:, 1:]).sum((1, 2))
+        )
+
+
+def dense_kkt(cost, problem, x, y, multipliers):
+    """(stationarity, violation) per scene, computed without the planner's machinery."""
+    stats, viols = [], []
+    horizon, n = problem.horizon, problem.state_dim
+    terms = problem.equalities + problem.inequalities
+    for b in range(x.shape[0]):
+        x0 = x[b : b + 1, :1].detach()
+        yb = y[b : b + 1]
+        free = x[b : b + 1, 1:].detach().clone().requires_grad_(True)
+        f = cost(torch.cat([x0, free], 1), yb).sum()
+        (grad,) = torch.autograd.grad(f, free)
+        grad = grad.reshape(-1)
+
+        def cons(z, term, x0=x0, yb=yb):
+            full = torch.cat([x0, z.reshape(1, horizon, n)], 1)
+            return term.evaluate(full, yb, jacobian=False).values.reshape(-1)
+
+        z = free.detach().reshape(-1)
+        viol = 0.0
+        for term in terms:
+            jac = torch.func.jacrev(lambda zz, t=term: cons(zz, t))(z)
+            lam = multipliers[term.name][b].reshape(-1)
+            grad = grad + jac.T @ lam
+            val = cons(z, term)
+            amount = val.abs() if term in problem.equalities else val.clamp(min=0)
+            if amount.numel():
+                viol = max(viol, float(amount.max()))
+        stats.append(float(grad.abs().max()))
+        viols.append(viol)
+    return np.array(stats), np.array(viols)

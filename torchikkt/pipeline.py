@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import io
 import json
-import typing
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, cast
@@ -468,14 +467,11 @@ def run_make_demos(recipe: Recipe, output: Path | None = None, force: bool = Fal
 def plan_options(recipe: Recipe):
     """The recipe's ``plan`` section as :class:`~torchikkt.plan.PlanOptions`, each value
     checked against the option's type first (a string tolerance names the key)."""
-    import dataclasses as dc
-
     from .plan import PlanOptions
 
-    hints = typing.get_type_hints(PlanOptions)
-    known = {f.name for f in dc.fields(PlanOptions)}
+    hints = PlanOptions.key_types()  # the flat keys (a group's mapping checks itself)
     values = {
-        k: check_value(v, hints[k], f"{recipe.name}: plan.{k}") if k in known else v
+        k: check_value(v, hints[k], f"{recipe.name}: plan.{k}") if k in hints else v
         for k, v in recipe.plan.items()
     }
     return PlanOptions.from_dict(values)

@@ -7,7 +7,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
-from test_solver import dense_kkt
+from helpers import dense_kkt
 
 from torchikkt.costs import SquaredFeatureCost
 from torchikkt.errors import ConfigError
@@ -291,20 +291,16 @@ def test_initial_trajectories_only_fix_the_start():
     assert torch.equal(res.x[:, 0], x0)
 
 
-def test_row_limit_of_the_dense_schur_complement(monkeypatch):
-    from torchikkt.plan import qp as qp_module
-
+def test_row_limit_of_the_dense_schur_complement():
     cost, problem, x0, y = arm_problem(20, 4, batch=2)
     ref = plan(cost, problem, x0, y)
     # more equality rows than the limit: the problem does not take the QP path
-    monkeypatch.setattr(qp_module, "_MAX_ROWS", 3)
-    few = plan(cost, problem, x0, y)
+    few = plan(cost, problem, x0, y, PlanOptions(convex={"max_rows": 3}))
     assert not any("active_set" in h for h in few.history) and few.converged.all()
     assert torch.allclose(few.x, ref.x, atol=1e-9)
     # room for the equalities, not for a working set: each scene falls back after one step
     m_e = sum(v[0].numel() for k, v in ref.multipliers.items() if k != "limits")
-    monkeypatch.setattr(qp_module, "_MAX_ROWS", m_e)
-    tight = plan(cost, problem, x0, y)
+    tight = plan(cost, problem, x0, y, PlanOptions(convex={"max_rows": m_e}))
     assert "active_set" in tight.history[0] and not used_qp(tight)
     assert tight.converged.all() and torch.allclose(tight.x, ref.x, atol=1e-9)
 

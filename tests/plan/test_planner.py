@@ -8,7 +8,7 @@ import warnings
 import numpy as np
 import pytest
 import torch
-from test_solver import convex_problem
+from helpers import convex_problem
 
 from torchikkt.costs import SquaredFeatureCost
 from torchikkt.errors import ConfigError, ShapeError

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from test_solver import convex_problem, dense_kkt
+from helpers import convex_problem, dense_kkt
 
 from torchikkt.plan import Planner, PlanOptions, plan
 from torchikkt.plan.backends import get_backend, host_band, kkt_host

@@ -164,6 +164,25 @@ def _nodes(kind):
                 yield path.relative_to(PLAN), node
 
 
+def test_no_assert_in_plan_code():
+    # user-reachable conditions raise the library's errors; invariants are raised as such too
+    assert [f"{p}:{n.lineno}" for p, n in _nodes(ast.Assert)] == []
+
+
+def test_files_and_functions_are_short():
+    long_files = [
+        str(p.relative_to(PLAN))
+        for p in sorted(PLAN.rglob("*.py"))
+        if p.read_text().count("\n") > 600
+    ]
+    long_functions = [
+        f"{p}:{n.name}"
+        for p, n in _nodes((ast.FunctionDef, ast.AsyncFunctionDef))
+        if n.end_lineno - n.lineno + 1 > 100
+    ]
+    assert long_files == [] and long_functions == []
+
+
 def test_no_method_identity_checks():
     def method_of_type(e: ast.expr) -> bool:
         return isinstance(e, ast.Attribute) and "type(" in ast.unparse(e.value)

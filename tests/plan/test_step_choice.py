@@ -13,10 +13,10 @@ import torch
 from torchikkt.costs import SquaredFeatureCost
 from torchikkt.errors import ConfigError
 from torchikkt.plan import Planner, PlanOptions, plan
-from torchikkt.plan.augmented import ALSolver
 from torchikkt.plan.backends import get_backend
 from torchikkt.plan.banded import BlockBandedMatrix
 from torchikkt.plan.model import Model
+from torchikkt.plan.steps import StepSolver
 from torchikkt.problem import Function, Problem, Velocity
 from torchikkt.tasks import iiwa_task
 
@@ -106,8 +106,8 @@ def test_chosen_step_takes_newton_where_definite_else_gauss_newton():
     ndamp = torch.tensor([0.0, 0.0, 0.0, 0.0, 1e3, 0.0, 1e-6], dtype=DT)
     slow = torch.tensor([False, False, False, False, True, False, True])
     try_newton = torch.tensor([True, True, True, True, True, False, False])
-    solver = ALSolver(None, None, PlanOptions(), get_backend("scipy"))  # type: ignore[arg-type]
-    step, solved, new_damping, new_ndamp, used_gn, failed_n = solver._chosen_step(
+    solver = StepSolver(PlanOptions(), get_backend("scipy"))
+    step, solved, new_damping, new_ndamp, used_gn, failed_n = solver.chosen_step(
         gn, curv, grad, damping, first, radius, ndamp.clone(), slow, try_newton
     )
     assert bool(solved.all())

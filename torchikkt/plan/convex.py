@@ -51,21 +51,6 @@ from .options import PlanOptions
 __all__ = ["QPOutcome", "QPStructure", "qp_applies"]
 
 
-_CACHE_ENTRIES = 8_000_000
-"""Most numbers (``T n`` per inequality row) kept in the cache of the columns ``Ĥ⁻¹ g_r``
-(64 MB); beyond it new columns are computed per step and not kept."""
-
-_MAX_ROWS = 600
-"""Most rows of the dense Schur complement (equality rows plus the working set): beyond it
-the dense ``O(rows³)`` dual solves cost more than the augmented Lagrangian's banded steps, so a
-problem with more equality rows does not take the QP path, and a scene whose working set
-would grow beyond it goes to the augmented Lagrangian."""
-
-_REFINEMENTS = 3
-"""Most consecutive steps that only refine the multipliers of an unchanged working set (the
-dual QP's proximal term ``ε‖ν - ν_old‖²/2`` biases a step by ``ε Δν``; a repeat removes it)."""
-
-
 def qp_applies(model: Model) -> bool:
     """Whether the planning problem of ``model`` is a QP with scene-independent matrices.
 
@@ -180,7 +165,10 @@ class QPStructure:
             shift = self.rho * prep.eq_gram.data.detach().cpu()
             shifted = shifted + shift.to(torch.float64)
         factor = backend.factorize(BlockBandedMatrix(shifted))
-        self.ok = bool(factor is not None and self.m_e <= _MAX_ROWS)
+        limits = model.opts.convex
+        self.max_rows, self.refinements = limits.max_rows, limits.refinements
+        self.cache_entries = limits.cache_entries
+        self.ok = bool(factor is not None and self.m_e <= self.max_rows)
         if factor is None or not self.ok:
             return
         self.factor: BandFactor = factor
@@ -212,7 +200,7 @@ class QPStructure:
         """``Y_K = Ĥ⁻¹ G_Kᵀ``, ``A Y_K`` and ``G Y_K`` for the inequality rows ``K``.
 
         Each row's three columns are computed once and cached (while the cache holds at most
-        :data:`_CACHE_ENTRIES` numbers; beyond it they are computed per call).
+        ``convex.cache_entries`` numbers; beyond it they are computed per call).
         """
         if rows.size == 0:
             return np.zeros((self.n_z, 0)), np.zeros((self.m_e, 0)), np.zeros((self.m_i, 0))
@@ -225,7 +213,7 @@ class QPStructure:
             gy = self.g_z @ y
             fresh = {r: (y[:, j], ay[:, j], gy[:, j]) for j, r in enumerate(missing)}
             size = self.n_z + self.m_e + self.m_i
-            if (len(cache) + len(missing)) * size <= _CACHE_ENTRIES:
+            if (len(cache) + len(missing)) * size <= self.cache_entries:
                 cache.update(fresh)
         cols = [fresh[int(r)] if int(r) in fresh else cache[int(r)] for r in rows]
         return tuple(np.stack(part, 1) for part in zip(*cols))  # type: ignore[return-value]
@@ -250,27 +238,10 @@ class QPStructure:
             opts: the options (tolerances, ``qp_iterations``, ``max_iterations``).
         """
         b = x.shape[0]
-        n, n_z = self.n, self.n_z
-        prep = model.prepared
-        fused = prep.fused
-        x0 = x[:, 0].detach().cpu().numpy().astype(np.float64).reshape(b, n)
-        # values at z = 0 (x_0 fixed): feature residuals, constraint values
-        r0 = (self.f_0 @ x0.T).T + _host(model.feature_offset, b)
-        c_e = (self.a_0 @ x0.T).T + _host(model.eq_offset, b) if self.m_e else np.zeros((b, 0))
-        c_i = (self.g_0 @ x0.T).T + _host(model.ineq_offset, b) if self.m_i else np.zeros((b, 0))
-        q = 2.0 * (self.f_zt @ (self.w * r0).T).T  # (B, N) ∇f at z = 0
-        f0 = (self.w * r0 * r0).sum(1)
-        q_hat = q + self.rho * (self.a_zt @ c_e.T).T if self.m_e else q
-        u = self._hsolve(np.ascontiguousarray(q_hat.T)).T  # (B, N)
-        au = (self.a_z @ u.T).T if self.m_e else np.zeros((b, 0))
-        gu = (self.g_z @ u.T).T if self.m_i else np.zeros((b, 0))
-        warm = np.zeros((b, self.m_i), dtype=bool)
-        if self.m_i and fused.ineq is not None:
-            flat = fused.flat(list(lam_g), fused.ineq_pos)
-            warm = flat.detach().cpu().numpy() > 0
+        u, q, f0, c_e, c_i, au, gu, warm = self._scene_data(model, x, lam_g)
         tol_v = opts.tol_violation
         limit = min(opts.qp_iterations, opts.max_iterations)
-        z_all = np.zeros((b, n_z))
+        z_all = np.zeros((b, self.n_z))
         nu_e_all = np.zeros((b, self.m_e))
         nu_i_all = np.zeros((b, self.m_i))
         steps = np.zeros(b, dtype=np.int64)
@@ -300,6 +271,55 @@ class QPStructure:
                 while len(trace) <= k:
                     trace.append([])
                 trace[k].append((bi, fv, v, sv, size))
+        xs, lam_h_out, lam_g_out = self._plans(model, x, z_all, nu_e_all, nu_i_all)
+        # the planner's own KKT check, in the plan's dtype
+        scenes = model.all_scenes()
+        ev = model.evaluate(xs, scenes, derivatives=False)
+        f, grad = model.stacked_features(xs, scenes)
+        full = Evaluation(f, ev.eq, ev.ineq, grad_f=grad, fused=ev.fused)
+        stat = lagrangian_gradient(full, lam_h_out, lam_g_out).abs().flatten(1).amax(1)
+        viol = violation(ev)
+        ok = (stat <= opts.tol_stationarity) & (viol <= opts.tol_violation)
+        solved = ok & torch.as_tensor(found, device=x.device)
+        history = _history(trace, steps, solved.tolist(), ev.f, viol, stat)
+        return QPOutcome(
+            x=xs,
+            lam_h=lam_h_out,
+            lam_g=lam_g_out,
+            iterations=torch.as_tensor(steps, device=x.device),
+            history=history,
+            objective=ev.f,
+            stationarity=stat,
+            violation=viol,
+            solved=solved,
+        )
+
+    def _scene_data(self, model: Model, x: torch.Tensor, lam_g: list[torch.Tensor]):
+        """Per scene on the host: ``u = Ĥ⁻¹ q̂``, ``∇f`` and ``f`` at ``z = 0``, the constraint
+        values there, ``A u``, ``G u`` and the warm-started working set."""
+        b, n = x.shape[0], self.n
+        fused = model.prepared.fused
+        x0 = x[:, 0].detach().cpu().numpy().astype(np.float64).reshape(b, n)
+        # values at z = 0 (x_0 fixed): feature residuals, constraint values
+        r0 = (self.f_0 @ x0.T).T + _host(model.feature_offset, b)
+        c_e = (self.a_0 @ x0.T).T + _host(model.eq_offset, b) if self.m_e else np.zeros((b, 0))
+        c_i = (self.g_0 @ x0.T).T + _host(model.ineq_offset, b) if self.m_i else np.zeros((b, 0))
+        q = 2.0 * (self.f_zt @ (self.w * r0).T).T  # (B, N) ∇f at z = 0
+        f0 = (self.w * r0 * r0).sum(1)
+        q_hat = q + self.rho * (self.a_zt @ c_e.T).T if self.m_e else q
+        u = self._hsolve(np.ascontiguousarray(q_hat.T)).T  # (B, N)
+        au = (self.a_z @ u.T).T if self.m_e else np.zeros((b, 0))
+        gu = (self.g_z @ u.T).T if self.m_i else np.zeros((b, 0))
+        warm = np.zeros((b, self.m_i), dtype=bool)
+        if self.m_i and fused.ineq is not None:
+            flat = fused.flat(list(lam_g), fused.ineq_pos)
+            warm = flat.detach().cpu().numpy() > 0
+        return u, q, f0, c_e, c_i, au, gu, warm
+
+    def _plans(self, model: Model, x: torch.Tensor, z_all, nu_e_all, nu_i_all):
+        """The trajectories and per-term multipliers of the host solutions, in ``x``'s dtype."""
+        b, n = x.shape[0], self.n
+        fused = model.prepared.fused
         dt, dev = x.dtype, x.device
         xs = x.detach().clone()
         xs[:, 1:] = torch.as_tensor(z_all, dtype=dt, device=dev).reshape(b, -1, n)
@@ -316,53 +336,7 @@ class QPStructure:
         zeros_g = [model.ineq[i].offset[:1].expand(b, -1, -1) for i in range(len(model.ineq))]
         lam_h_out = per_term(nu_e_all, fused.eq, fused.eq_pos, zeros_h)
         lam_g_out = per_term(nu_i_all, fused.ineq, fused.ineq_pos, zeros_g)
-        # the planner's own KKT check, in the plan's dtype
-        scenes = model.all_scenes()
-        ev = model.evaluate(xs, scenes, derivatives=False)
-        f, grad = model.stacked_features(xs, scenes)
-        full = Evaluation(f, ev.eq, ev.ineq, grad_f=grad, fused=ev.fused)
-        stat = lagrangian_gradient(full, lam_h_out, lam_g_out).abs().flatten(1).amax(1)
-        viol = violation(ev)
-        ok = (stat <= opts.tol_stationarity) & (viol <= opts.tol_violation)
-        solved = ok & torch.as_tensor(found, device=dev)
-        solved_l = solved.tolist()
-        objective = ev.f
-        # history: one entry per active-set step; a scene's values stay once it has finished
-        obj_l, viol_l, stat_l = [math.nan] * b, [math.inf] * b, [math.inf] * b
-        size_l = [0] * b
-        history: list[dict[str, Any]] = []
-        last = steps - 1
-        for k, entries in enumerate(trace):
-            finished = []
-            for bi, fv, v, sv, size in entries:
-                obj_l[bi], viol_l[bi], stat_l[bi], size_l[bi] = fv, v, sv, size
-                if k == last[bi] and solved_l[bi]:  # the model's values of the accepted plan
-                    finished.append(bi)
-                    obj_l[bi] = float(objective[bi])
-                    viol_l[bi] = float(viol[bi])
-                    stat_l[bi] = float(stat[bi])
-            history.append(
-                {
-                    "outer": k,
-                    "objective": list(obj_l),
-                    "violation": list(viol_l),
-                    "stationarity": list(stat_l),
-                    "mu": [0.0] * b,
-                    "polished": finished,
-                    "active_set": list(size_l),
-                }
-            )
-        return QPOutcome(
-            x=xs,
-            lam_h=lam_h_out,
-            lam_g=lam_g_out,
-            iterations=torch.as_tensor(steps, device=dev),
-            history=history,
-            objective=objective,
-            stationarity=stat,
-            violation=viol,
-            solved=solved,
-        )
+        return xs, lam_h_out, lam_g_out
 
     def _solve_scene(
         self,
@@ -395,7 +369,7 @@ class QPStructure:
         trace: list[tuple[float, float, float, int]] = []
         refinements = 0
         while len(trace) < limit:
-            if m_e + work.size > _MAX_ROWS:
+            if m_e + work.size > self.max_rows:
                 return None, trace
             y_k, s_ek, gy_k = self._columns(work)
             if work.size:
@@ -457,7 +431,39 @@ class QPStructure:
                 nu_i[work] = nu[m_e:]
                 return (z, nu[:m_e], nu_i), trace
             refinements += 1
-            if refinements > _REFINEMENTS:
+            if refinements > self.refinements:
                 return None, trace
             nu_old = nu
         return None, trace
+
+
+def _history(trace, steps, solved_l, objective, viol, stat) -> list[dict[str, Any]]:
+    """One history entry per active-set step; a scene's values stay once it has finished
+    (those of the accepted plans: the model's)."""
+    b = len(solved_l)
+    # history: one entry per active-set step; a scene's values stay once it has finished
+    obj_l, viol_l, stat_l = [math.nan] * b, [math.inf] * b, [math.inf] * b
+    size_l = [0] * b
+    history: list[dict[str, Any]] = []
+    last = steps - 1
+    for k, entries in enumerate(trace):
+        finished = []
+        for bi, fv, v, sv, size in entries:
+            obj_l[bi], viol_l[bi], stat_l[bi], size_l[bi] = fv, v, sv, size
+            if k == last[bi] and solved_l[bi]:  # the model's values of the accepted plan
+                finished.append(bi)
+                obj_l[bi] = float(objective[bi])
+                viol_l[bi] = float(viol[bi])
+                stat_l[bi] = float(stat[bi])
+        history.append(
+            {
+                "outer": k,
+                "objective": list(obj_l),
+                "violation": list(viol_l),
+                "stationarity": list(stat_l),
+                "mu": [0.0] * b,
+                "polished": finished,
+                "active_set": list(size_l),
+            }
+        )
+    return history

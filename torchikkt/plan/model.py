@@ -30,12 +30,6 @@ from .options import PlanOptions
 __all__ = ["Model", "Preparation", "TermCache"]
 
 
-_CURVATURE_RTOL = 1e-12
-"""Windows whose weight is below this fraction of the cost's largest weight skip their
-second-order Hessian terms (``Σ w φ ∇²φ``; a Hessian approximation of relative size below
-1e-12, while the objective and its gradient stay exact, so the solution does not move)."""
-
-
 class TermCache:
     """Evaluates one term; affine terms reuse their constant Jacobian and per-scene offset."""
 
@@ -131,7 +125,7 @@ class Preparation:
                 self.feature_terms = [t for t, _ in pairs]
                 self.weights = [w for _, w in pairs]
                 top = max((float(w.abs().max()) for w in self.weights), default=0.0)
-                self.curvature_floor = _CURVATURE_RTOL * top
+                self.curvature_floor = opts.inner.curvature_rtol * top
                 for t in self.feature_terms:
                     if is_affine(t):
                         self.affine[id(t)] = AffineJacobian(t, zero, y1)
@@ -149,7 +143,8 @@ class Preparation:
         else:
             mode = opts.general_hessian
             if mode == "auto":
-                mode = "dense" if self.horizon * self.n <= 1500 else "banded"
+                size = opts.inner.dense_hessian_size
+                mode = "dense" if self.horizon * self.n <= size else "banded"
             if mode == "dense":
                 self.cost_order = self.horizon - 1
             else:

@@ -4,17 +4,35 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch
 
 from ..errors import ConfigError, PlanNotConvergedError, PlanNotConvergedWarning  # old place
 from .backends import backend_names
+from .option_groups import (
+    FLAT_NAMES,
+    GROUPS,
+    ConvexOptions,
+    InnerSolver,
+    LineSearch,
+    PenaltySchedule,
+    PolishOptions,
+    Tolerances,
+    coerce_number,
+)
 
 __all__ = [
     "STATUSES",
+    "ConvexOptions",
+    "InnerSolver",
+    "LineSearch",
+    "PenaltySchedule",
+    "PolishOptions",
+    "Tolerances",
     "PlanNotConvergedError",
     "PlanNotConvergedWarning",
     "PlanOptions",
@@ -25,134 +43,131 @@ STATUSES = ("converged", "max_iterations", "stalled")
 """Possible values of :attr:`PlanResult.status` entries."""
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class PlanOptions:
-    """Options of :func:`plan`.
+    """Options of :func:`plan`, in groups (:mod:`torchikkt.plan.option_groups`).
+
+    Every option lives in one frozen group: ``tolerances`` (:class:`Tolerances`), ``penalty``
+    (the augmented-Lagrangian schedule, :class:`PenaltySchedule`), ``inner`` (the inner
+    solver, :class:`InnerSolver`), ``line_search`` (:class:`LineSearch`), ``kkt_polish``
+    (:class:`PolishOptions`) and ``convex`` (the convex-QP path, :class:`ConvexOptions`);
+    ``max_iterations``, ``backend`` and ``warn`` stand alone. The flat names of earlier
+    versions stay: ``PlanOptions(mu_init=0.1, max_iterations=400)``, ``opts.mu_init`` and a
+    recipe's ``plan: {mu_init: 0.1}`` set and read ``opts.penalty.mu_init`` (the map is
+    :data:`~torchikkt.plan.option_groups.FLAT_NAMES`; the flat names are documented on their
+    group's field). A group is given as an instance or a mapping
+    (``PlanOptions(line_search={"armijo": 1e-3})``); flat names given beside it win.
 
     Attributes:
-        tol_stationarity: stop when ``‖∇ₓ L(x, λ)‖∞`` is at most this ...
-        tol_violation: ... and ``max(|h|, max(g, 0))`` is at most this. For float32 (and
-            lower) plans both are raised to what the dtype can reach, ``1e2 ε G`` and
-            ``1e2 ε X`` (``ε`` its machine epsilon, ``G`` the cost's gradient scale, ``X`` the
-            size of states and scenes; see ``PlanResult.tolerances``); float64 plans use them
-            as given.
-        max_outer: most augmented-Lagrangian (multiplier update) iterations.
-        max_inner: most Gauss-Newton steps per outer iteration.
+        tolerances: when a plan has converged (``tol_stationarity``, ``tol_violation``, the
+            float32 floors).
+        penalty: the outer loop (``max_outer``, ``mu_*``, ``inner_tol_*``, ``inner_rtol``,
+            ``violation_decrease``, ``stall_outer``).
+        inner: the inner loop (``max_inner``, ``damping_*``, ``second_order``,
+            ``general_hessian``, ``cost_order`` and the ``"auto"`` step controls).
+        line_search: ``armijo``, ``backtrack``, ``max_backtracks``.
+        kkt_polish: the KKT polish (``polish``, ``polish_*``, ``exact_polish_hessian``).
+        convex: the convex-QP path (``qp``, ``qp_iterations``, its row and cache limits).
         max_iterations: most Gauss-Newton (and polish Newton) steps per scene in all.
-        mu_init: initial penalty ``μ`` (with ``mu_relative``, in units of the ratio of the
-            mean diagonal of the cost's Gauss-Newton matrix to the mean squared norm of the
-            constraint gradients at the initial guess, which makes it scale-free). The
-            default 10 is within 1.7x of the best value on smooth problems (``bench plan``:
-            1e3 is best there) and on contact-rich robot tasks (0.1-10 are best; 1e3 takes
-            4.6x longer on the door task).
-        mu_relative: scale ``mu_init`` as described there.
-        mu_factor: factor by which ``μ`` grows.
-        mu_max: largest ``μ`` (relative like ``mu_init``).
-        violation_decrease: ``μ`` grows unless the violation dropped below this fraction of
-            its previous value.
-        inner_tol_init: initial inner tolerance on ``‖∇ L_A‖∞`` (tightened by
-            ``inner_tol_factor`` per outer iteration, down to ``tol_stationarity``).
-        inner_tol_factor: see ``inner_tol_init``.
-        inner_rtol: the inner loop also stops once ``‖∇ L_A‖∞`` dropped by this factor from
-            its value at the start of the outer iteration.
-        damping_init: initial Levenberg-Marquardt damping, relative to the mean diagonal of
-            the Gauss-Newton matrix.
-        damping_min: smallest relative damping.
-        damping_max: largest relative damping (beyond it the inner loop of a scene stops).
-        damping_increase: factor on a failed step (indefinite matrix, failed line search or
-            a step size below 0.1).
-        damping_decrease: factor on a full step.
-        armijo: sufficient-decrease constant of the backtracking line search.
-        backtrack: step-size factor of the line search.
-        max_backtracks: most step halvings per line search.
-        polish: run the KKT polish (needed for machine-precision multipliers).
-        polish_start: try the polish once the violation is at most this (or the active set
-            did not change in an outer iteration).
-        polish_iterations: most Newton steps per polish.
-        polish_active_tol: inequality rows with ``λ > 0`` after the multiplier update, or
-            with ``g > -polish_active_tol``, start the polish in the working set.
-        polish_active_set_changes: most working-set corrections (rows joining because they
-            became violated, or leaving with a negative multiplier) per polish.
-        polish_damped: a scene whose plain Newton polish fails starts the polish once more
-            with damped steps where the reduced Hessian is indefinite (an inertia
-            correction), before the augmented Lagrangian continues.
-        second_order: the inner loop's matrix. ``True`` (the default): the Gauss-Newton
-            matrix plus the second derivatives of nonlinear terms, ``Σ (λ + μ c) ∇²c`` of
-            nonlinear constraints and ``2 w φ ∇²φ`` of nonlinear features of a
-            :class:`~torchikkt.costs.SquaredFeatureCost` (Newton on the AL function, with
-            Levenberg-Marquardt damping raised where that is indefinite). ``False``: pure
-            Gauss-Newton everywhere (converges slowly on large-residual or strongly curved
-            problems, and its long first steps may end in other local minima). ``"auto"``:
-            per scene and step, the Newton matrix where it is positive definite at the
-            current damping, else the Gauss-Newton matrix (positive semidefinite by
-            construction) instead of raising the damping, its step at most 10 times the
-            scene's last accepted one; only a scene's first step raises the damping until
-            the Newton matrix is definite, and that raise is not carried on but remembered:
-            a scene whose Gauss-Newton step left more than 0.7 of its gradient steps with the
-            Newton matrix at that damping (decreasing per step) for the rest of the inner
-            loop; after a failed attempt at the current damping a scene skips it for one
-            step (fewer steps
-            than ``True`` on the FK and door tasks, the same minima; faster where ``True``
-            needs many inner steps, see the README). Affine terms have no second
-            derivatives, so for them all three are plain Gauss-Newton. For costs without
-            residuals the Newton matrix's second derivatives are the constraints' only.
-        exact_polish_hessian: use second derivatives of nonlinear features (of a
-            :class:`~torchikkt.costs.SquaredFeatureCost`) and constraints in the polish.
-        general_hessian: for costs without residuals: ``"dense"`` (exact Hessian from
-            ``T n`` Hessian-vector products), ``"banded"`` (exact if the cost couples states
-            at most ``cost_order`` steps apart; ``(2 k + 1) n`` products) or ``"auto"``
-            (dense up to ``T n = 1500``).
-        cost_order: block bandwidth of a general cost's Hessian for ``"banded"`` (``None``:
-            the largest window order of the problem).
         backend: banded solver (``"auto"``, ``"scipy"``, ``"torch"`` or ``"dense"``).
-        qp: ``"auto"``: where every term is affine (:attr:`~torchikkt.problem.Term.affine`)
-            and the cost is a :class:`~torchikkt.costs.SquaredFeatureCost` with
-            scene-independent weights (a convex QP), solve it by the active-set QP path of
-            :mod:`torchikkt.plan.convex` (one banded Cholesky factor per planner, one small dual QP
-            per active-set step) instead of the augmented Lagrangian, which stays the fallback
-            where that path fails; ``"off"``: always the augmented Lagrangian.
-        qp_iterations: most active-set steps per scene of the QP path before it falls back.
-        stall_outer: a scene is "stalled" after this many outer iterations without progress
-            at the largest ``μ`` or largest damping.
         warn: emit :class:`PlanNotConvergedWarning` when a scene did not converge.
+
+    Raises:
+        ConfigError: for bad values; ``TypeError`` for unknown keywords (as any dataclass).
     """
 
-    tol_stationarity: float = 1e-9
-    tol_violation: float = 1e-10
-    max_outer: int = 60
-    max_inner: int = 50
+    tolerances: Tolerances = field(default_factory=Tolerances)
+    penalty: PenaltySchedule = field(default_factory=PenaltySchedule)
+    inner: InnerSolver = field(default_factory=InnerSolver)
+    line_search: LineSearch = field(default_factory=LineSearch)
+    kkt_polish: PolishOptions = field(default_factory=PolishOptions)
+    convex: ConvexOptions = field(default_factory=ConvexOptions)
     max_iterations: int = 1000
-    mu_init: float = 10.0
-    mu_relative: bool = True
-    mu_factor: float = 10.0
-    mu_max: float = 1e9
-    violation_decrease: float = 0.25
-    inner_tol_init: float = 1e-3
-    inner_tol_factor: float = 0.1
-    inner_rtol: float = 1e-3
-    damping_init: float = 1e-9
-    damping_min: float = 1e-12
-    damping_max: float = 1e8
-    damping_increase: float = 10.0
-    damping_decrease: float = 0.3
-    armijo: float = 1e-4
-    backtrack: float = 0.5
-    max_backtracks: int = 30
-    polish: bool = True
-    polish_start: float = 1e-2
-    polish_iterations: int = 30
-    polish_active_tol: float = 0.0
-    polish_active_set_changes: int = 20
-    polish_damped: bool = True
-    second_order: bool | str = True
-    exact_polish_hessian: bool = True
-    general_hessian: str = "auto"
-    cost_order: int | None = None
     backend: str = "auto"
-    qp: str = "auto"
-    qp_iterations: int = 30
-    stall_outer: int = 6
     warn: bool = True
+
+    if TYPE_CHECKING:  # the flat names: read-only properties made below from FLAT_NAMES
+        tol_stationarity: ClassVar[float]
+        tol_violation: ClassVar[float]
+        max_outer: ClassVar[int]
+        mu_init: ClassVar[float]
+        mu_relative: ClassVar[bool]
+        mu_factor: ClassVar[float]
+        mu_max: ClassVar[float]
+        violation_decrease: ClassVar[float]
+        inner_tol_init: ClassVar[float]
+        inner_tol_factor: ClassVar[float]
+        inner_rtol: ClassVar[float]
+        stall_outer: ClassVar[int]
+        max_inner: ClassVar[int]
+        damping_init: ClassVar[float]
+        damping_min: ClassVar[float]
+        damping_max: ClassVar[float]
+        damping_increase: ClassVar[float]
+        damping_decrease: ClassVar[float]
+        second_order: ClassVar[bool | str]
+        general_hessian: ClassVar[str]
+        cost_order: ClassVar[int | None]
+        armijo: ClassVar[float]
+        backtrack: ClassVar[float]
+        max_backtracks: ClassVar[int]
+        polish: ClassVar[bool]
+        polish_start: ClassVar[float]
+        polish_iterations: ClassVar[int]
+        polish_active_tol: ClassVar[float]
+        polish_active_set_changes: ClassVar[int]
+        polish_damped: ClassVar[bool]
+        exact_polish_hessian: ClassVar[bool]
+        qp: ClassVar[str]
+        qp_iterations: ClassVar[int]
+
+    def __init__(
+        self,
+        *,
+        tolerances: Tolerances | Mapping[str, Any] | None = None,
+        penalty: PenaltySchedule | Mapping[str, Any] | None = None,
+        inner: InnerSolver | Mapping[str, Any] | None = None,
+        line_search: LineSearch | Mapping[str, Any] | None = None,
+        kkt_polish: PolishOptions | Mapping[str, Any] | None = None,
+        convex: ConvexOptions | Mapping[str, Any] | None = None,
+        max_iterations: int = 1000,
+        backend: str = "auto",
+        warn: bool = True,
+        **flat: Any,
+    ) -> None:
+        unknown = sorted(set(flat) - set(FLAT_NAMES))
+        if unknown:
+            raise TypeError(f"PlanOptions got unexpected keyword arguments {unknown}")
+        given = {
+            "tolerances": tolerances,
+            "penalty": penalty,
+            "inner": inner,
+            "line_search": line_search,
+            "kkt_polish": kkt_polish,
+            "convex": convex,
+        }
+        changes: dict[str, dict[str, Any]] = {}
+        for name, value in flat.items():
+            group, key = FLAT_NAMES[name]
+            changes.setdefault(group, {})[key] = value
+        for kind in GROUPS:
+            value = given[kind.key]
+            if value is None:
+                value = kind()
+            elif isinstance(value, Mapping):
+                value = kind.from_dict(value)
+            elif not isinstance(value, kind):
+                raise ConfigError(
+                    f"plan option {kind.key} must be a {kind.__name__} or a mapping, got "
+                    f"{type(value).__name__}"
+                )
+            if kind.key in changes:
+                value = dataclasses.replace(value, **changes[kind.key])
+            object.__setattr__(self, kind.key, value)
+        object.__setattr__(self, "max_iterations", max_iterations)
+        object.__setattr__(self, "backend", backend)
+        object.__setattr__(self, "warn", warn)
+        self.__post_init__()
 
     def __post_init__(self) -> None:
         positive = (
@@ -218,14 +233,47 @@ class PlanOptions:
             )
         if self.qp not in ("auto", "off"):
             raise ConfigError(f"plan option qp must be 'auto' or 'off', got {self.qp!r}")
+        self._check_tuning()
         if self.backend not in backend_names():
             raise ConfigError(
                 f"plan option backend must be one of {backend_names()}, got {self.backend!r}"
             )
 
+    def _check_tuning(self) -> None:
+        """The checks of the group fields without a flat name."""
+        inner, conv, tol = self.inner, self.convex, self.tolerances
+        pol = self.kkt_polish
+        checks = (
+            ("inner.gn_step_growth", inner.gn_step_growth, "positive"),
+            ("inner.gn_slow", inner.gn_slow, "positive"),
+            ("inner.curvature_rtol", inner.curvature_rtol, "non-negative"),
+            ("line_search.tiny_decrease", self.line_search.tiny_decrease, "non-negative"),
+            ("line_search.merit_slack", self.line_search.merit_slack, "non-negative"),
+            ("tolerances.stationarity_floor", tol.stationarity_floor, "non-negative"),
+            ("tolerances.violation_floor", tol.violation_floor, "non-negative"),
+            ("kkt_polish.diverged", pol.diverged, "positive"),
+            ("kkt_polish.diverged_first", pol.diverged_first, "positive"),
+        )
+        for name, v, kind in checks:
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+            if not (ok and (v > 0 if kind == "positive" else v >= 0)):
+                raise ConfigError(f"plan option {name} must be a {kind} number, got {v!r}")
+        for name, v, lo in (
+            ("inner.newton_skip", inner.newton_skip, 0),
+            ("inner.damping_tries", inner.damping_tries, 1),
+            ("inner.dense_hessian_size", inner.dense_hessian_size, 0),
+            ("convex.max_rows", conv.max_rows, 0),
+            ("convex.cache_entries", conv.cache_entries, 0),
+            ("convex.refinements", conv.refinements, 0),
+        ):
+            if not (isinstance(v, int) and not isinstance(v, bool) and v >= lo):
+                raise ConfigError(f"plan option {name} must be an int ≥ {lo}, got {v!r}")
+
     @classmethod
     def from_dict(cls, options: Mapping[str, Any] | None) -> PlanOptions:
-        """Options from a mapping (e.g. a config file section).
+        """Options from a mapping (e.g. a config file section): flat names, group names with a
+        mapping of their fields (``{"line_search": {"armijo": 1e-3}}``), or both (flat names
+        win over their group's entry).
 
         Raises:
             ConfigError: for unknown keys (the message lists the known ones) or bad values.
@@ -234,20 +282,28 @@ class PlanOptions:
             return cls()
         if not isinstance(options, Mapping):
             raise ConfigError(f"plan options must be a mapping, got {type(options).__name__}")
-        known = {f.name for f in dataclasses.fields(cls)}
+        known = set(FLAT_NAMES) | {g.key for g in GROUPS} | set(_STANDALONE)
         unknown = sorted(set(options) - known)
         if unknown:
             raise ConfigError(f"unknown plan options {unknown}; known options: {sorted(known)}")
-        values = dict(options)
-        for f in dataclasses.fields(cls):
-            if (
-                f.name in values
-                and isinstance(f.default, float)
-                and isinstance(values[f.name], int)
-                and not isinstance(values[f.name], bool)
-            ):
-                values[f.name] = float(values[f.name])
+        values = {}
+        for k, v in options.items():
+            if k in FLAT_NAMES:
+                group, key = FLAT_NAMES[k]
+                kind = next(g for g in GROUPS if g.key == group)
+                v = coerce_number(getattr(kind, key), v)
+            values[k] = v
         return cls(**values)
+
+    @classmethod
+    def key_types(cls) -> dict[str, Any]:
+        """The type of each flat and standalone key (a recipe's ``plan`` section checks its
+        values against them; a group's mapping is checked by its ``from_dict``)."""
+        out: dict[str, Any] = {k: v for k, v in _STANDALONE.items()}
+        for name, (group, key) in FLAT_NAMES.items():
+            kind = next(g for g in GROUPS if g.key == group)
+            out[name] = typing.get_type_hints(kind)[key]
+        return out
 
     @classmethod
     def coerce(cls, options: PlanOptions | Mapping[str, Any] | None) -> PlanOptions:
@@ -255,8 +311,26 @@ class PlanOptions:
         return options if isinstance(options, PlanOptions) else cls.from_dict(options)
 
     def to_dict(self) -> dict[str, Any]:
-        """The options as a plain dict (``from_dict`` reads it back)."""
-        return dataclasses.asdict(self)
+        """The options as a plain dict of the groups' dicts and the standalone options
+        (``from_dict`` reads it back)."""
+        out: dict[str, Any] = {g.key: getattr(self, g.key).to_dict() for g in GROUPS}
+        out.update({k: getattr(self, k) for k in _STANDALONE})
+        return out
+
+
+_STANDALONE: dict[str, Any] = {"max_iterations": int, "backend": str, "warn": bool}
+"""The options outside the groups, with their types."""
+
+
+def _flat_property(group: str, key: str) -> property:
+    def get(self: PlanOptions) -> Any:
+        return getattr(getattr(self, group), key)
+
+    return property(get, doc=f"``{group}.{key}`` (the flat name of earlier versions).")
+
+
+for _name, (_group, _key) in FLAT_NAMES.items():
+    setattr(PlanOptions, _name, _flat_property(_group, _key))
 
 
 @dataclass(frozen=True)

@@ -33,25 +33,6 @@ from .options import PlanOptions
 
 __all__ = ["polish"]
 
-_DIVERGED = 1e3
-"""A scene's polish fails once its KKT residual exceeds this multiple of its first one: plain
-Newton on the KKT conditions may raise the residual by a factor of ~100 on its way to a
-solution, but beyond 1e3 it has left the region where it converges (measured on the iiwa7
-FK task, 5 seeds x 8 scenes at T = 30 and 50: 1e8 took 3017 steps in all, 1e3 2657; on the
-bench's 8 scenes at T = 30, 1e2 took 191 steps against 1e3's 170: it gives up a scene that
-would have converged); where those fail too the augmented Lagrangian continues instead. This
-limit serves the damped attempt of ``PlanOptions.polish_damped`` too (on the FK task, with
-1e3 for the Newton attempt, 1e1 and 1e2 there took 1830 and 1304 batched evaluations over 4
-seeds at T = 30, B = 8 and T = 20, B = 4, against 1e3's 1139)."""
-
-_DIVERGED_FIRST = 1e1
-"""The same limit for the plain Newton attempt where a damped one follows
-(``PlanOptions.polish_damped``): a 10-fold rise already marks the zig-zag of Newton steps
-through an indefinite region, and the damped attempt is the better bet from there (FK task,
-the 80 scenes of ``bench plan --seeds 5``: 2153 steps with 1e3 here, 1876 with 1e1, 0 worse
-than IPOPT either way; 4 seeds at T = 30, B = 8 and T = 20, B = 4: 1139 and 1018 batched
-evaluations)."""
-
 
 def polish(
     model: Model,
@@ -73,7 +54,7 @@ def polish(
     iterating while it still gains a factor ten, for machine-precision multipliers).
 
     With ``opts.polish_damped``, a scene whose plain Newton steps fail without any such
-    iterate (the residual grew :data:`_DIVERGED_FIRST`-fold, or ``polish_iterations`` steps
+    iterate (the residual grew ``kkt_polish.diverged_first``-fold, or ``polish_iterations`` steps
     passed) starts once more from its first iterate with the damped steps of the KKT system
     (``KKTSystem.damped``): where the reduced Hessian is indefinite, the step of
     ``Ĥ + δ s I`` (an inertia correction) instead of Newton's. Plain Newton first because it
@@ -96,45 +77,69 @@ def polish(
         lam_g: per inequality term, the same.
         active_g: per inequality term, ``(B, R, m)`` bool: the initial working set.
     """
-    b = x.shape[0]
-    dev = x.device
-    tol_s, tol_v = opts.tol_stationarity, opts.tol_violation
-    xp = x.clone()
-    active = [a.clone() for a in active_g]
-    nu_h = [v.clone() for v in lam_h]
-    nu_g = [torch.where(a, v, torch.zeros_like(v)) for v, a in zip(lam_g, active)]
-    failed = torch.zeros(b, dtype=torch.bool, device=dev)
-    finished = torch.zeros_like(failed)
-    changes = torch.zeros(b, dtype=torch.long, device=dev)
-    nsteps = torch.zeros(b, dtype=torch.long, device=dev)
-    best_res = x.new_full((b,), math.inf)
-    best_x = xp.clone()
-    best_h = [v.clone() for v in nu_h]
-    best_g = [v.clone() for v in nu_g]
-    # stationarity (at the multipliers returned: λ_g clamped at 0) and violation of the best
-    # iterates, taken from the evaluation of the step that found them (no evaluation at the end)
-    best_stat = x.new_full((b,), math.inf)
-    best_viol = x.new_full((b,), math.inf)
-    first_res = x.new_full((b,), math.inf)
-    prev_res = x.new_full((b,), math.inf)
-    # a scene whose plain Newton steps fail (no iterate passed the checks) starts once more
-    # from its first iterate, now with damped steps where the reduced Hessian is indefinite
-    # (``damped``, see the backend's kkt_step); ``attempt``: its steps since it (re)started
-    damped = torch.zeros_like(failed)
-    attempt = torch.zeros_like(nsteps)
-    # per scene the relative δ of its last damped step: the next search for δ starts there
-    damping = x.new_zeros(b)
-    for _ in range(2 * opts.polish_iterations + 2):
-        # only the scenes still iterating are evaluated and stepped (``cur``: their indices)
-        cur = torch.nonzero(~finished & ~failed).flatten()
-        if cur.numel() == 0:
-            break
+    return _Polish(model, opts, scenes, x, lam_h, lam_g, active_g).run(backend)
+
+
+class _Polish:
+    """The state of one polish over ``B`` scenes (see :func:`polish`), per scene."""
+
+    def __init__(self, model: Model, opts: PlanOptions, scenes, x, lam_h, lam_g, active_g) -> None:
+        self.model, self.opts, self.scenes = model, opts, scenes
+        self.x, self.lam_h, self.lam_g, self.active_g = x, lam_h, lam_g, active_g
+        b = x.shape[0]
+        dev = x.device
+        self.xp = x.clone()
+        self.active = [a.clone() for a in active_g]
+        self.nu_h = [v.clone() for v in lam_h]
+        self.nu_g = [torch.where(a, v, torch.zeros_like(v)) for v, a in zip(lam_g, self.active)]
+        self.failed = torch.zeros(b, dtype=torch.bool, device=dev)
+        self.finished = torch.zeros_like(self.failed)
+        self.changes = torch.zeros(b, dtype=torch.long, device=dev)
+        self.nsteps = torch.zeros(b, dtype=torch.long, device=dev)
+        self.best_res = x.new_full((b,), math.inf)
+        self.best_x = self.xp.clone()
+        self.best_h = [v.clone() for v in self.nu_h]
+        self.best_g = [v.clone() for v in self.nu_g]
+        # stationarity (at the multipliers returned: λ_g clamped at 0) and violation of the
+        # best iterates, taken from the evaluation of the step that found them (no evaluation
+        # at the end)
+        self.best_stat = x.new_full((b,), math.inf)
+        self.best_viol = x.new_full((b,), math.inf)
+        self.first_res = x.new_full((b,), math.inf)
+        self.prev_res = x.new_full((b,), math.inf)
+        # a scene whose plain Newton steps fail (no iterate passed the checks) starts once more
+        # from its first iterate, now with damped steps where the reduced Hessian is indefinite
+        # (``damped``, see the backend's kkt_step); ``attempt``: its steps since it (re)started
+        self.damped = torch.zeros_like(self.failed)
+        self.attempt = torch.zeros_like(self.nsteps)
+        # per scene the relative δ of its last damped step: the next search for δ starts there
+        self.damping = x.new_zeros(b)
+
+    def run(self, backend: LinearSolver):
+        opts = self.opts
+        tol_s, tol_v = opts.tol_stationarity, opts.tol_violation
+        for _ in range(2 * opts.polish_iterations + 2):
+            # only the scenes still iterating are evaluated and stepped (``cur``: their indices)
+            cur = torch.nonzero(~self.finished & ~self.failed).flatten()
+            if cur.numel() == 0:
+                break
+            self._sweep(cur, backend)
+        final_g = [nu.clamp(min=0) for nu in self.best_g]
+        ok = torch.isfinite(self.best_res) & (self.best_stat <= tol_s) & (self.best_viol <= tol_v)
+        return ok, self.best_x, self.best_h, final_g, self.best_stat, self.best_viol, self.nsteps
+
+    def _sweep(self, cur: torch.Tensor, backend: LinearSolver) -> None:
+        """Check the scenes ``cur`` (KKT conditions, working set), then step those going on."""
+        opts = self.opts
+        tol_s, tol_v = opts.tol_stationarity, opts.tol_violation
         nc = cur.numel()
-        xs = xp[cur]
-        nh = [v[cur] for v in nu_h]
-        ng = [v[cur] for v in nu_g]
-        act = [a[cur] for a in active]
-        ev = model.evaluate(xs, scenes[cur], derivatives=True, curvature=opts.exact_polish_hessian)
+        xs = self.xp[cur]
+        nh = [v[cur] for v in self.nu_h]
+        ng = [v[cur] for v in self.nu_g]
+        act = [a[cur] for a in self.active]
+        ev = self.model.evaluate(
+            xs, self.scenes[cur], derivatives=True, curvature=opts.exact_polish_hessian
+        )
         # which inequality terms have a working-set row in some scene: the others add exact
         # zeros to the residual, the band and the gradient, so they are skipped there
         live = [v.values.shape[1] > 0 and bool(a.any()) for v, a in zip(ev.ineq, act)]
@@ -151,13 +156,52 @@ def polish(
             ev.f,
         )
         res = torch.maximum(stat / tol_s, c_act / tol_v)  # in units of the tolerances
+        first_res = self.first_res
         first_res[cur] = torch.where(torch.isinf(first_res[cur]), res, first_res[cur])
-        limit = torch.where(damped[cur] | (not opts.polish_damped), _DIVERGED, _DIVERGED_FIRST)
+        lim = opts.kkt_polish
+        limit = torch.where(
+            self.damped[cur] | (not opts.polish_damped), lim.diverged, lim.diverged_first
+        )
         fail_c = ~torch.isfinite(res) | (res > limit * (1.0 + first_res[cur]))
         solved_a = (stat <= 0.5 * tol_s) & (c_act <= 0.5 * tol_v) & ~fail_c
         # no scene solved (most sweeps): no active-set change, no new best iterate
         any_solved = bool(solved_a.any())
-        # primal-dual active-set check where the equality-constrained problem is solved
+        wrong, drops, adds = self._active_set_check(ng, act, ev, solved_a, any_solved)
+        good = solved_a & ~wrong
+        better = good & (res < self.best_res[cur])
+        if any_solved and bool(better.any()):
+            self._keep_best(cur[better], better, res, xs, nh, ng, ev, stat)
+        fin_c = good & ((res <= 1e-3) | (res > 0.1 * self.prev_res[cur]))
+        fin_c |= ~good & torch.isfinite(self.best_res[cur]) & ~fail_c  # got worse again
+        prev_c = self.prev_res[cur]
+        if any_solved and bool(wrong.any()):
+            self.changes[cur] += wrong.long()
+            fail_c |= self.changes[cur] > opts.polish_active_set_changes
+            for j, (drop, add) in enumerate(zip(drops, adds)):
+                act[j] = (act[j] & ~drop) | add
+                ng[j] = torch.where(act[j], ng[j], torch.zeros_like(ng[j]))
+                self.active[j][cur] = act[j]
+                self.nu_g[j][cur] = ng[j]
+            live = [v.values.shape[1] > 0 and bool(a.any()) for v, a in zip(ev.ineq, act)]
+            grad_l = lagrangian_gradient(ev, nh, ng)
+            prev_c = torch.where(wrong, math.inf, prev_c)
+        self.prev_res[cur] = torch.where(fin_c | fail_c | wrong, prev_c, res)
+        self._end_attempts(cur, fin_c, fail_c)
+        todo = torch.nonzero(~fin_c & ~fail_c).flatten()  # into cur
+        if todo.numel() == 0:
+            return
+        if todo.numel() < nc:
+            ev = sub_evaluation(ev, todo)
+            xs, grad_l = xs[todo], grad_l[todo]
+            nh, ng, act = select(nh, todo), select(ng, todo), select(act, todo)
+        system = self._kkt_system(cur[todo], ev, xs, grad_l, nh, ng, act, live)
+        self._take_step(cur[todo], backend.kkt_step(system), ev, live)
+
+    def _active_set_check(self, ng, act, ev, solved_a, any_solved):
+        """The primal-dual active-set check where the equality-constrained problem is solved:
+        ``(wrong, drops, adds)``, the scenes whose working set changes and, per term, the rows
+        leaving (negative multiplier) and joining (violated)."""
+        tol_s, tol_v = self.opts.tol_stationarity, self.opts.tol_violation
         wrong = torch.zeros_like(solved_a)
         drops, adds = [], []
         for nu, a, v in zip(ng, act, ev.ineq) if any_solved else ():
@@ -172,66 +216,62 @@ def polish(
             drops.append(drop)
             adds.append(add)
             wrong |= (drop | add).flatten(1).any(1)
-        good = solved_a & ~wrong
-        better = good & (res < best_res[cur])
-        if any_solved and bool(better.any()):
-            bi_ = cur[better]
-            best_res[bi_] = res[better]
-            best_x[bi_] = xs[better]
-            for dst, src in zip(best_h + best_g, nh + ng):
-                dst[bi_] = src[better]
-            stat_r = stat
-            if any(bool((v < 0).any()) for v in ng):
-                clamped = [v.clamp(min=0) for v in ng]
-                stat_r = lagrangian_gradient(ev, nh, clamped).abs().flatten(1).amax(1)
-            best_stat[bi_] = stat_r[better]
-            best_viol[bi_] = violation(ev)[better]
-        fin_c = good & ((res <= 1e-3) | (res > 0.1 * prev_res[cur]))
-        fin_c |= ~good & torch.isfinite(best_res[cur]) & ~fail_c  # got worse again
-        prev_c = prev_res[cur]
-        if any_solved and bool(wrong.any()):
-            changes[cur] += wrong.long()
-            fail_c |= changes[cur] > opts.polish_active_set_changes
-            for j, (drop, add) in enumerate(zip(drops, adds)):
-                act[j] = (act[j] & ~drop) | add
-                ng[j] = torch.where(act[j], ng[j], torch.zeros_like(ng[j]))
-                active[j][cur] = act[j]
-                nu_g[j][cur] = ng[j]
-            live = [v.values.shape[1] > 0 and bool(a.any()) for v, a in zip(ev.ineq, act)]
-            grad_l = lagrangian_gradient(ev, nh, ng)
-            prev_c = torch.where(wrong, math.inf, prev_c)
-        prev_res[cur] = torch.where(fin_c | fail_c | wrong, prev_c, res)
+        return wrong, drops, adds
+
+    def _keep_best(self, bi_, better, res, xs, nh, ng, ev, stat) -> None:
+        """Keep the iterates of the scenes ``bi_`` (``better`` over the sweep's scenes)."""
+        self.best_res[bi_] = res[better]
+        self.best_x[bi_] = xs[better]
+        for dst, src in zip(self.best_h + self.best_g, nh + ng):
+            dst[bi_] = src[better]
+        stat_r = stat
+        if any(bool((v < 0).any()) for v in ng):
+            clamped = [v.clamp(min=0) for v in ng]
+            stat_r = lagrangian_gradient(ev, nh, clamped).abs().flatten(1).amax(1)
+        self.best_stat[bi_] = stat_r[better]
+        self.best_viol[bi_] = violation(ev)[better]
+
+    def _end_attempts(self, cur, fin_c, fail_c) -> None:
+        """Mark finished and failed scenes; failed plain attempts restart damped (in place on
+        ``fin_c`` and ``fail_c``)."""
+        opts = self.opts
         # an attempt ends after ``polish_iterations`` steps: with its best iterate if any
-        out_c = (attempt[cur] >= opts.polish_iterations) & ~fin_c & ~fail_c
-        has_best = torch.isfinite(best_res[cur])
+        out_c = (self.attempt[cur] >= opts.polish_iterations) & ~fin_c & ~fail_c
+        has_best = torch.isfinite(self.best_res[cur])
         fin_c |= out_c & has_best
         fail_c |= out_c & ~has_best
-        finished[cur] |= fin_c
-        failed[cur] |= fail_c
-        again = cur[fail_c & ~has_best & ~damped[cur]] if opts.polish_damped else cur[:0]
+        self.finished[cur] |= fin_c
+        self.failed[cur] |= fail_c
+        again = cur[fail_c & ~has_best & ~self.damped[cur]] if opts.polish_damped else cur[:0]
         if again.numel() > 0:
-            _restart(again, x, xp, lam_h, nu_h, lam_g, nu_g, active_g, active)
-            failed[again] = False
-            damped[again] = True
-            changes[again] = 0
-            attempt[again] = 0
-            prev_res[again] = math.inf
-            first_res[again] = math.inf
-            damping[again] = 0.0
-        todo = torch.nonzero(~fin_c & ~fail_c).flatten()  # into cur
-        if todo.numel() == 0:
-            continue
-        if todo.numel() < nc:
-            ev = sub_evaluation(ev, todo)
-            xs, grad_l = xs[todo], grad_l[todo]
-            nh, ng, act = select(nh, todo), select(ng, todo), select(act, todo)
-        nt = todo.numel()
+            _restart(
+                again,
+                self.x,
+                self.xp,
+                self.lam_h,
+                self.nu_h,
+                self.lam_g,
+                self.nu_g,
+                self.active_g,
+                self.active,
+            )
+            self.failed[again] = False
+            self.damped[again] = True
+            self.changes[again] = 0
+            self.attempt[again] = 0
+            self.prev_res[again] = math.inf
+            self.first_res[again] = math.inf
+            self.damping[again] = 0.0
+
+    def _kkt_system(self, idx, ev, xs, grad_l, nh, ng, act, live) -> KKTSystem:
+        """The KKT systems of the scenes ``idx``, shifted by ``ρ A_Wᵀ A_W``."""
+        nt = idx.numel()
         ev_grad, ev_hess = ev.derivatives()
         hess = ev_hess.clone()
-        if opts.exact_polish_hessian:
+        if self.opts.exact_polish_hessian:
             for v, nu in zip(ev.eq + ev.ineq, nh + ng):
                 if v.values.shape[1] > 0 and not is_affine(v.term):
-                    h, index = window_hessian(v.term, xs, model.y[scenes[cur[todo]]], nu)
+                    h, index = window_hessian(v.term, xs, self.model.y[self.scenes[idx]], nu)
                     hess.add_window_blocks(h, index)
         # H + ρ A_Wᵀ A_W and ∇ + ρ A_Wᵀ c_W: the same KKT solution (A_W dx = -c_W), but
         # well conditioned where only the constraints pin the trajectory
@@ -264,8 +304,7 @@ def polish(
                 shift = term_jacobian(v).rmatvec(w * v.values)
                 grad_f += shift
                 grad_aug += shift
-
-        system = KKTSystem(
+        return KKTSystem(
             hessian=hess,
             grad_f=grad_f,
             grad_l=grad_aug,
@@ -277,31 +316,30 @@ def polish(
             nu_g=ng,
             active=act,
             rho=rho,
-            damped=damped[cur[todo]],
-            damping=damping[cur[todo]],
+            damped=self.damped[idx],
+            damping=self.damping[idx],
         )
-        step = backend.kkt_step(system)
+
+    def _take_step(self, idx, step, ev, live) -> None:
+        """Apply the KKT step of the scenes ``idx`` where it succeeded; fail the others."""
         if step.damping is not None:
             entered = step.ok & (step.damping > 0)
-            damping[cur[todo[entered]]] = step.damping[entered].to(damping)
-        failed[cur[todo[~step.ok]]] = True
+            self.damping[idx[entered]] = step.damping[entered].to(self.damping)
+        self.failed[idx[~step.ok]] = True
         good_t = torch.nonzero(step.ok).flatten()
-        done_t = cur[todo[good_t]]
+        done_t = idx[good_t]
         if done_t.numel() > 0:
-            xp[done_t, 1:] += step.dx[good_t]
-            for v, nu, new in zip(ev.eq, nu_h, step.nu_h):
+            self.xp[done_t, 1:] += step.dx[good_t]
+            for v, nu, new in zip(ev.eq, self.nu_h, step.nu_h):
                 if v.values.shape[1] > 0:
                     nu[done_t] = new[good_t]
-            for nu, a, new, on in zip(nu_g, active, step.nu_g, live):
+            for nu, a, new, on in zip(self.nu_g, self.active, step.nu_g, live):
                 if on:  # (a term without working-set rows keeps ν = 0 and no rows)
                     nu[done_t] = new[good_t]
                     # rows the dual step released (ν = 0 exactly) leave the active set
                     a[done_t] &= new[good_t] != 0
-            nsteps[done_t] += 1
-            attempt[done_t] += 1
-    final_g = [nu.clamp(min=0) for nu in best_g]
-    ok = torch.isfinite(best_res) & (best_stat <= tol_s) & (best_viol <= tol_v)
-    return ok, best_x, best_h, final_g, best_stat, best_viol, nsteps
+            self.nsteps[done_t] += 1
+            self.attempt[done_t] += 1
 
 
 def _restart(idx, x, xp, lam_h, nu_h, lam_g, nu_g, active_g, active) -> None:

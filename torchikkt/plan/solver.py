@@ -405,22 +405,14 @@ def _merge(qp: PlanResult, rest: PlanResult, bad: torch.Tensor) -> PlanResult:
     )
 
 
-_STATIONARITY_FLOOR = 1e2
-_VIOLATION_FLOOR = 1e2
-"""Low-precision plans stop at tolerances of at least ``1e2 ε G`` (stationarity) and
-``1e2 ε X`` (violation), with ``ε`` the dtype's machine epsilon, ``G`` the cost's gradient
-scale and ``X`` the size of the states and scenes: float32 rounds the gradient of a cost of
-gradient scale ``G`` at about ``ε G`` per term summed, so tighter tolerances are noise
-(measured: float32 stationarity settles at 50-300 ``ε G`` on the arm and convex problems)."""
-
-
 def _precision_options(
     opts: PlanOptions, model: Model, x: torch.Tensor, y: torch.Tensor
 ) -> PlanOptions:
     """``opts`` with the tolerances raised to what the dtype of ``x`` can reach.
 
     float64 plans keep the options as given; for lower precision the tolerances are at least
-    :data:`_STATIONARITY_FLOOR` ``ε G`` and :data:`_VIOLATION_FLOOR` ``ε X`` (see there), with
+    ``tolerances.stationarity_floor`` ``ε G`` and ``tolerances.violation_floor`` ``ε X`` (see
+    :class:`~torchikkt.plan.option_groups.Tolerances`), with
     ``G = max(1, ‖∇f‖∞, mean |diag ∇²f| · X)`` at the initial trajectories of the batch and
     ``X = max(1, ‖x‖∞, ‖y‖∞)``.
     """
@@ -432,11 +424,13 @@ def _precision_options(
     size = max(1.0, float(x.abs().max()), float(y.abs().max()) if y.numel() else 0.0)
     curvature = float(hess_f.diagonal().abs().mean()) * size
     grad = max(1.0, float(grad_f.abs().max()), curvature)
-    return dataclasses.replace(
-        opts,
-        tol_stationarity=max(opts.tol_stationarity, _STATIONARITY_FLOOR * eps * grad),
-        tol_violation=max(opts.tol_violation, _VIOLATION_FLOOR * eps * size),
+    floors = opts.tolerances
+    raised = dataclasses.replace(
+        floors,
+        stationarity=max(opts.tol_stationarity, floors.stationarity_floor * eps * grad),
+        violation=max(opts.tol_violation, floors.violation_floor * eps * size),
     )
+    return dataclasses.replace(opts, tolerances=raised)
 
 
 def plan(

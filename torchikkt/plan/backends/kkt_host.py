@@ -362,27 +362,7 @@ def host_kkt_step(system: KKTSystem, schur_max_rows: int = 400) -> KKTStep:
     ab_all = host_band(system.hessian)
     grad_f_all = _host(system.grad_f.reshape(b, -1))
     grad_l_all: np.ndarray | None = None  # only the sparse-LU fallback needs it
-    # per block of rows (equality terms, then inequality terms with their working set):
-    # (Jacobian, mask (B, R m) or None, values (B, R m), multipliers (B, R m), bounded)
-    blocks: list[tuple[WindowJacobian, np.ndarray | None, np.ndarray, np.ndarray, bool]] = []
-    rows: list[np.ndarray] = []  # per block, the dense rows of all scenes
-    starts: list[np.ndarray] = []  # per block, (B + 1,) where each scene's rows begin
-    for jac, vals, nu in zip(system.eq_jac, system.eq_values, system.nu_h):
-        if vals.shape[1] > 0:
-            blocks.append((jac, None, _host(vals.reshape(b, -1)), _host(nu.reshape(b, -1)), False))
-            dense, counts = _batched_rows(jac, None)
-            rows.append(dense)
-            starts.append(np.concatenate([[0], np.cumsum(counts)]))
-    for jac, vals, a, nu in zip(system.ineq_jac, system.ineq_values, system.active, system.nu_g):
-        if vals.shape[1] > 0:
-            mask_t = a.reshape(b, -1)
-            if not bool(mask_t.any()):
-                continue
-            mask = mask_t.cpu().numpy()
-            blocks.append((jac, mask, _host(vals.reshape(b, -1)), _host(nu.reshape(b, -1)), True))
-            dense, counts = _batched_rows(jac, mask_t)
-            rows.append(dense)
-            starts.append(np.concatenate([[0], np.cumsum(counts)]))
+    blocks, rows, starts = _host_blocks(system)
     n_x = grad_f_all.shape[1]
     dx = np.zeros((b, n_x))
     new_nu = [blk[3].copy() for blk in blocks]
@@ -394,22 +374,7 @@ def host_kkt_step(system: KKTSystem, schur_max_rows: int = 400) -> KKTStep:
     start_all = np.zeros(b) if system.damping is None else _host(system.damping)
     found_all = np.zeros(b)
     for bi in range(b):
-        amat_parts, cs, nus, bnds, scene_blocks = [], [], [], [], []
-        for (jac, sel, c_np, nu_np, bounded), dense, st in zip(blocks, rows, starts):
-            if sel is None:
-                cs.append(c_np[bi])
-                nus.append(nu_np[bi])
-            else:
-                if st[bi + 1] == st[bi]:
-                    continue
-                cs.append(c_np[bi][sel[bi]])
-                nus.append(nu_np[bi][sel[bi]])
-            amat_parts.append(dense[st[bi] : st[bi + 1]])
-            bnds.append(np.full(cs[-1].shape[0], bounded))
-            scene_blocks.append((jac, None if sel is None else sel[bi]))
-        c = _join(cs, np.zeros(0))
-        nu_old = _join(nus, np.zeros(0))
-        bnd = _join(bnds, np.zeros(0, dtype=bool))
+        amat_parts, c, nu_old, bnd, scene_blocks = _scene_rows(bi, blocks, rows, starts)
         sol = None
         memory = _Damping(start=float(start_all[bi]))
         if c.shape[0] <= schur_max_rows:
@@ -444,6 +409,64 @@ def host_kkt_step(system: KKTSystem, schur_max_rows: int = 400) -> KKTStep:
                 out[bi][sel[bi]] = nu_scene[k : k + size]
             k += size
         ok[bi] = True
+    return _host_step(system, dx, new_nu, ok, found_all)
+
+
+_Block = tuple[WindowJacobian, "np.ndarray | None", np.ndarray, np.ndarray, bool]
+
+
+def _host_blocks(system: KKTSystem) -> tuple[list[_Block], list[np.ndarray], list[np.ndarray]]:
+    """The rows of all scenes on the host, per block of rows (equality terms, then inequality
+    terms with their working set): ``(blocks, rows, starts)`` with per block ``(Jacobian, mask
+    (B, R m) or None, values (B, R m), multipliers (B, R m), bounded)``, its dense rows of all
+    scenes and ``(B + 1,)`` where each scene's rows begin."""
+    b = system.batch
+    blocks: list[_Block] = []
+    rows: list[np.ndarray] = []
+    starts: list[np.ndarray] = []
+    for jac, vals, nu in zip(system.eq_jac, system.eq_values, system.nu_h):
+        if vals.shape[1] > 0:
+            blocks.append((jac, None, _host(vals.reshape(b, -1)), _host(nu.reshape(b, -1)), False))
+            dense, counts = _batched_rows(jac, None)
+            rows.append(dense)
+            starts.append(np.concatenate([[0], np.cumsum(counts)]))
+    for jac, vals, a, nu in zip(system.ineq_jac, system.ineq_values, system.active, system.nu_g):
+        if vals.shape[1] > 0:
+            mask_t = a.reshape(b, -1)
+            if not bool(mask_t.any()):
+                continue
+            mask = mask_t.cpu().numpy()
+            blocks.append((jac, mask, _host(vals.reshape(b, -1)), _host(nu.reshape(b, -1)), True))
+            dense, counts = _batched_rows(jac, mask_t)
+            rows.append(dense)
+            starts.append(np.concatenate([[0], np.cumsum(counts)]))
+    return blocks, rows, starts
+
+
+def _scene_rows(bi: int, blocks: list[_Block], rows: list[np.ndarray], starts: list[np.ndarray]):
+    """Scene ``bi``'s dense rows (per block), values ``c``, multipliers, bounded-row mask and
+    ``(Jacobian, mask)`` per block with rows."""
+    amat_parts, cs, nus, bnds, scene_blocks = [], [], [], [], []
+    for (jac, sel, c_np, nu_np, bounded), dense, st in zip(blocks, rows, starts):
+        if sel is None:
+            cs.append(c_np[bi])
+            nus.append(nu_np[bi])
+        else:
+            if st[bi + 1] == st[bi]:
+                continue
+            cs.append(c_np[bi][sel[bi]])
+            nus.append(nu_np[bi][sel[bi]])
+        amat_parts.append(dense[st[bi] : st[bi + 1]])
+        bnds.append(np.full(cs[-1].shape[0], bounded))
+        scene_blocks.append((jac, None if sel is None else sel[bi]))
+    c = _join(cs, np.zeros(0))
+    nu_old = _join(nus, np.zeros(0))
+    bnd = _join(bnds, np.zeros(0, dtype=bool))
+    return amat_parts, c, nu_old, bnd, scene_blocks
+
+
+def _host_step(system: KKTSystem, dx, new_nu, ok, found_all) -> KKTStep:
+    """The host solutions as a :class:`KKTStep` in the system's dtype and device."""
     dev, dt = system.grad_l.device, system.grad_l.dtype
 
     def back(arr: np.ndarray, like: torch.Tensor) -> torch.Tensor:
