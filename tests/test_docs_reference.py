@@ -87,8 +87,21 @@ def test_recipe_reference_names_every_key():
     for cls in (Recipe, ProblemSection, FitSection, ScenesSection):
         for f in dataclasses.fields(cls):
             assert f"| `{f.name}` |" in text, (cls.__name__, f.name)
-    for f in dataclasses.fields(PlanOptions):
-        assert f"`{f.name}` |" in text or f".{f.name}` |" in text, f.name
+
+    def option_keys(cls, prefix=""):  # a group of PlanOptions: its fields as group.field
+        for f in dataclasses.fields(cls):
+            default = f.default
+            if default is dataclasses.MISSING and f.default_factory is not dataclasses.MISSING:
+                default = f.default_factory()
+            if dataclasses.is_dataclass(default):
+                yield from option_keys(type(default), f"{prefix}{f.name}.")
+            else:
+                yield prefix + f.name
+
+    for key in option_keys(PlanOptions):
+        assert f"| `{key}` |" in text, key
+    for key in PlanOptions.key_types():  # the flat keys of earlier versions, named in the text
+        assert f"`{key}`" in text or f".{key}` |" in text, key
     for key in ROBOT_KEYS:
         assert f"| `{key}` |" in text, key
     for kind in TERM_TYPES:

@@ -131,16 +131,9 @@ def test_an_unknown_name_is_still_an_attribute_error():
 
 # --- seams: what crosses a module line is public ------------------------------------------
 
-PRIVATE_IMPORTS_ALLOWED = {
-    # The planner's kernel (plan/model.py) and the host backend still share private names;
-    # the plan engineer is giving them a public internal interface (issue 20, item 5) and
-    # shrinks this list to empty. Only torchikkt/plan/ may appear here.
-    "torchikkt.plan.augmented",
-    "torchikkt.plan.backends.kkt_host",
-    "torchikkt.plan.convex",
-    "torchikkt.plan.polish",
-    "torchikkt.plan.solver",
-}
+PRIVATE_IMPORTS_ALLOWED: set[str] = set()
+"""Empty: the planner's kernel has its public internal interface (plan/evaluation.py,
+plan/affine.py, plan/model.py, plan/backends/host_band.py; issue 20, item 5)."""
 
 
 def private_imports(path: Path) -> list[str]:
@@ -181,11 +174,8 @@ def test_the_private_import_scan_sees_every_form(tmp_path):
     assert private_imports(src) == [".a:_one", "..b:_two", "torch._C"]
 
 
-METHOD_IDENTITY_ALLOWED = {
-    # plan/model.py asks whether a cost keeps SquaredFeatureCost's residuals; the plan
-    # engineer replaces it with a capability of the cost. Only torchikkt/plan/ may appear.
-    "torchikkt.plan.model",
-}
+METHOD_IDENTITY_ALLOWED: set[str] = set()
+"""Empty: the planner asks the cost's capability (``Cost.sums_squared_features``)."""
 
 
 def method_identity_checks(path: Path) -> list[int]:
@@ -266,8 +256,8 @@ def test_the_old_import_paths_of_the_warnings_are_the_same_class(old, name):
 
 
 def test_no_library_code_silences_warnings_or_calls_private_torch():
-    """Outside plan/ (its engineer's) and the measurement packages, a caller that does not
-    want a warning passes a flag down (``warn=False``); no ``torch._C``."""
+    """Outside the measurement packages, a caller that does not want a warning passes a flag
+    down (``warn=False``); no ``torch._C``."""
     measured = tuple(m.replace(".", "/") for m in MEASURED)
     silencing, private_torch = [], []
     for path in sorted(PACKAGE.rglob("*.py")):
@@ -275,7 +265,7 @@ def test_no_library_code_silences_warnings_or_calls_private_torch():
         text = path.read_text()
         if "torch._C" in text:
             private_torch.append(rel)
-        if rel.startswith(("torchikkt/plan/", *measured)):
+        if rel.startswith(measured):
             continue
         for node in ast.walk(ast.parse(text)):
             if isinstance(node, ast.Attribute) and node.attr in (

@@ -1,9 +1,10 @@
-"""The planner's seams: public internal interfaces, no import cycle, no silenced warnings.
+"""The planner's seams: no import cycle, no assert, short files and functions.
 
-Static checks of torchikkt/plan read from the AST (they must be able to fail: each has a
-counter-example below), and the behaviour behind them: the convex path runs on every
-registered backend, the module caches are bounded and clearable, a cost states whether the
-planner may evaluate its features itself.
+Static checks of torchikkt/plan read from the AST (the package-wide ones, no private import,
+no method-identity check, no silenced warning, are in tests/test_layout.py), and the
+behaviour behind the seams: the convex path runs on every registered backend, the module
+caches are bounded and clearable, a cost states whether the planner may evaluate its
+features itself.
 """
 
 from __future__ import annotations
@@ -73,32 +74,6 @@ def imports(name: str, path: Path, source: str | None = None):
             else:
                 mod = node.module or ""
             yield mod, [a.name for a in node.names], node
-
-
-def private_imports(name: str, path: Path, source: str | None = None) -> list[str]:
-    """``from X import _name`` of modules X inside torchikkt.plan (other than the module)."""
-    modules = plan_modules()
-    out = []
-    for mod, names, _ in imports(name, path, source):
-        if not mod.startswith("torchikkt.plan") or mod == name:
-            continue
-        for n in names:
-            if n.startswith("_") and not n.startswith("__") and f"{mod}.{n}" not in modules:
-                out.append(f"{name}: from {mod} import {n}")
-    return out
-
-
-def test_no_private_name_is_imported_across_plan_modules():
-    found = [x for name, path in plan_modules().items() for x in private_imports(name, path)]
-    assert found == []
-
-
-def test_the_private_import_check_can_fail():
-    path = PLAN / "convex.py"
-    src = "from .model import _Hidden\nfrom .backends.kkt_host import host_kkt_step\n"
-    assert private_imports("torchikkt.plan.convex", path, src) == [
-        "torchikkt.plan.convex: from torchikkt.plan.model import _Hidden"
-    ]
 
 
 def import_graph(extra: dict[str, str] | None = None) -> dict[str, set[str]]:
@@ -181,28 +156,6 @@ def test_files_and_functions_are_short():
         if n.end_lineno - n.lineno + 1 > 100
     ]
     assert long_files == [] and long_functions == []
-
-
-def test_no_method_identity_checks():
-    def method_of_type(e: ast.expr) -> bool:
-        return isinstance(e, ast.Attribute) and "type(" in ast.unparse(e.value)
-
-    found = [
-        f"{p}:{n.lineno}"
-        for p, n in _nodes(ast.Compare)
-        if any(isinstance(op, (ast.Is, ast.IsNot)) for op in n.ops)
-        and any(method_of_type(e) for e in [n.left, *n.comparators])
-    ]
-    assert found == []
-
-
-def test_plan_code_never_silences_warnings():
-    found = [
-        f"{p}:{n.lineno}"
-        for p, n in _nodes(ast.Attribute)
-        if n.attr in ("simplefilter", "filterwarnings", "catch_warnings")
-    ]
-    assert found == []
 
 
 # ------------------------------------------------------------------------------------------
