@@ -13,6 +13,7 @@ a protocol on training demos (:mod:`~torchikkt.kkt.select`).
 from ..fit_options import FitOptions
 from .corrected import CorrectedFit, fit_corrected, plan_sensitivity
 from .design import Design, design_cost, slot_weights, weight_errors
+from .discovery import FeatureSelection, SelectionStep, select_features
 from .exact import FitResult, PoorFitWarning, fit_linear
 from .gls import ConstraintCurvature, GLSResult, fit_gls, gls_objective
 from .identifiability import Identifiability, identifiability
@@ -46,6 +47,9 @@ from .select import Selection, leave_one_demo_out
 from .tracking import TrackingFit, acceleration_operator, fit_tracking, plan_tracking
 
 __all__ = [
+    "FeatureSelection",
+    "SelectionStep",
+    "select_features",
     "ActiveSet",
     "ConstraintCurvature",
     "CorrectedFit",

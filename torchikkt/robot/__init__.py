@@ -19,6 +19,7 @@ from .constraints import (
 )
 from .design import DesignRow, DesignTable, design_table
 from .features import AxisAlignment, AxisDots, Position, RelativeOrientation
+from .library import Candidate, feature_library
 from .objects import (
     AttachedHinge,
     FixedFrame,
@@ -39,6 +40,8 @@ from .recipe import RobotScene, robot_scene  # importing it registers the robot 
 from .urdf import Robot, RobotModelError, shipped_models, shipped_urdf
 
 __all__ = [
+    "Candidate",
+    "feature_library",
     "AttachedHinge",
     "AxisAlignment",
     "AxisDots",

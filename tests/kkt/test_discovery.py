@@ -1,0 +1,86 @@
+"""Feature discovery: forward selection over a candidate library on the training demos."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from torchikkt.costs import SquaredFeatureCost
+from torchikkt.errors import ConfigError
+from torchikkt.kkt import select_features
+from torchikkt.plan import PlanOptions, make_demos
+from torchikkt.problem import Acceleration, Linear, Problem, StateTarget, Velocity
+from torchikkt.robot.library import Candidate
+
+DT = torch.float64
+T, N = 12, 2
+
+
+def candidates():
+    """A point mass: velocity, acceleration, a goal, and two decoys."""
+    return [
+        Candidate(Velocity("velocity"), "shared", "smoothness"),
+        Candidate(Acceleration("acceleration", from_rest=True), "shared", "smoothness"),
+        Candidate(StateTarget("goal", target=(0, 2), times="final"), "shared", "reach"),
+        Candidate(Linear("x0_only", torch.tensor([[1.0, 0.0]], dtype=DT)), "shared", "decoy"),
+        Candidate(StateTarget("middle", target=(2, 4), times=[T // 2]), "shared", "reach"),
+    ]
+
+
+def demos(teacher: list[str], weights: dict[str, float], count: int = 4):
+    cands = {c.name: c.term for c in candidates()}
+    feats = [cands[n] for n in teacher]
+    problem = Problem(T, N, feats, scene_dim=4)
+    cost = SquaredFeatureCost(
+        feats, T, weights={n: {"type": "shared", "init": weights[n]} for n in teacher}
+    )
+    gen = torch.Generator().manual_seed(1)
+    y = torch.randn(count, 4, generator=gen, dtype=DT)
+    x0 = 0.3 * torch.randn(count, N, generator=gen, dtype=DT)
+    out = make_demos(cost, problem, x0, y, options=PlanOptions(warn=False))
+    return out.x, y, Problem(T, N, [], scene_dim=4)
+
+
+def test_selection_finds_the_teachers_features_and_fits_exactly():
+    x, y, problem = demos(
+        ["acceleration", "goal", "middle"], {"acceleration": 1.0, "goal": 50.0, "middle": 10.0}
+    )
+    got = select_features(candidates(), problem, x, y, base=("goal",))
+    assert set(got.chosen) == {"goal", "acceleration", "middle"}
+    assert got.fit.loss < 1e-20
+    # the base alone leaves a residual; the library's loss is the floor
+    assert got.path[0].loss > 1e-7 and got.library.loss <= 1e-20
+    # greedy picked velocity first (a stand-in for acceleration); the backward pass drops it
+    assert "velocity" in got.path[1].features
+    # the weights come back: acceleration : goal : middle = 1 : 50 : 10
+    w = {k: float(v.mean()) for k, v in got.fit.feature_weights.items()}  # shared: one per step
+    torch.testing.assert_close(
+        torch.tensor([w["goal"] / w["acceleration"], w["middle"] / w["acceleration"]], dtype=DT),
+        torch.tensor([50.0, 10.0], dtype=DT),
+        rtol=1e-6,
+        atol=0,
+    )
+    assert "loss" in got.table() and got.to_dict()["chosen"] == list(got.chosen)
+
+
+def test_a_teacher_outside_the_base_leaves_a_residual_the_selection_removes():
+    x, y, problem = demos(["velocity", "goal"], {"velocity": 1.0, "goal": 20.0})
+    base_only = select_features(candidates(), problem, x, y, base=("goal",), max_features=1)
+    assert base_only.chosen == ("goal",) and base_only.fit.loss > 1e-6
+    full = select_features(candidates(), problem, x, y, base=("goal",))
+    assert "velocity" in full.chosen and full.fit.loss < 1e-20
+    assert "x0_only" not in full.chosen  # a decoy that explains nothing is not taken
+
+
+def test_bad_calls_are_library_errors():
+    x, y, problem = demos(["acceleration", "goal"], {"acceleration": 1.0, "goal": 5.0}, count=2)
+    with pytest.raises(ConfigError, match="at least one candidate"):
+        select_features([], problem, x, y)
+    with pytest.raises(ConfigError, match="not candidates"):
+        select_features(candidates(), problem, x, y, base=("nope",))
+    twice = candidates() + [candidates()[0]]
+    with pytest.raises(ConfigError, match="unique"):
+        select_features(twice, problem, x, y)
+    odd = [Candidate(Velocity("v"), "rbf", "smoothness")]
+    with pytest.raises(ConfigError, match="'shared' or 'direct'"):
+        select_features(odd, problem, x, y)
