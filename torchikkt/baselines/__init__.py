@@ -7,17 +7,20 @@
 * :mod:`~torchikkt.baselines.dmp`: a discrete dynamic movement primitive.
 * :mod:`~torchikkt.baselines.demo_blend`: the mean training demo (or a start-weighted blend of
   the demos) moved to a new start and goal.
+* :mod:`~torchikkt.baselines.regressor`: an MLP from the start and scene to the motion.
 """
 
 from .blackbox import BlackBoxResult, fit_blackbox
 from .cioc import CIOCObjective, CIOCResult, fit_cioc
 from .demo_blend import DemoBlend, MeanDemo, blend_weights, shift_demos
 from .dmp import DMP
+from .regressor import SceneRegressor
 
 __all__ = [
     "DMP",
     "DemoBlend",
     "MeanDemo",
+    "SceneRegressor",
     "BlackBoxResult",
     "CIOCObjective",
     "CIOCResult",
