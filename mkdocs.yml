@@ -95,6 +95,7 @@ nav:
       - drawer: experiments/drawer.md
       - pdp-arm: experiments/pdp-arm.md
       - LASA: experiments/lasa.md
+      - transfer: experiments/transfer.md
   - Benchmarks: benchmarks.md
   - Architecture: architecture.md
   - Dependencies: dependencies.md

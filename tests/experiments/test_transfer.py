@@ -1,0 +1,63 @@
+"""``torchikkt reproduce transfer --quick``: a teacher outside the learner's features, scenes
+outside the demos. The library learner recovers the teacher; the copying baselines miss the
+moved constraints."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+
+import pytest
+import torch
+from helpers import restore_threads  # noqa: F401  (fixture)
+
+from torchikkt.experiments import transfer
+
+pytestmark = [
+    pytest.mark.usefixtures("restore_threads"),
+    pytest.mark.skipif(
+        importlib.util.find_spec("casadi") is None,
+        reason="the teacher is planned by CasADi + IPOPT (torchikkt[bench])",
+    ),
+]
+
+
+def test_transfer_quick(tmp_path):
+    rows = transfer.run(json_path=str(tmp_path / "rows.json"), out_dir=str(tmp_path), quick=True)
+    assert json.loads((tmp_path / "rows.json").read_text()) == json.loads(json.dumps(rows))
+    assert (tmp_path / "transfer_heights.png").stat().st_size > 10_000
+    by = {(r["split"], r["method"]): r for r in rows}
+    for split in transfer.SPLITS:
+        library, fixed = by[split, "ikkt-library"], by[split, "ikkt-fixed"]
+        # every IKKT learner keeps the moved constraints, the copying baselines do not
+        for r in (library, fixed):
+            assert r["feasible"] == 1.0 and r["violation_max"] <= 1e-8
+        for name in ("mean-demo", "demo-blend", "dmp", "regressor"):
+            assert by[split, name]["violation_max"] > 1e-3
+        # the library's selected features express the teacher: its motions are the teacher's
+        assert library["fit_loss"] < 1e-18 and library["rmse_median"] < 1e-6
+        assert library["teacher_cost_max"] == pytest.approx(1.0, abs=1e-6)
+        assert {"jerk", "axis_down"} <= set(library["selected"].split(", "))
+        # the fixed features cannot: a residual, and plans away from the teacher's
+        assert fixed["fit_loss"] > 1e-8 and fixed["rmse_median"] > 1e-3
+        best_copy = min(by[split, m]["dtw_mean"] for m in ("mean-demo", "demo-blend", "dmp"))
+        assert library["dtw_mean"] < 0.9 * best_copy
+
+
+def test_scenes_are_seeded_and_split_by_the_table_drop():
+    setup = transfer.make_setup("iiwa7", 16, "span")
+    x0, y = transfer.draw_scenes(setup, 5, transfer.SPLITS["extrapolation"], seed=3)
+    again = transfer.draw_scenes(setup, 5, transfer.SPLITS["extrapolation"], seed=3)
+    torch.testing.assert_close(y, again[1], rtol=0, atol=0)
+    tool = transfer.tool_points(setup, torch.stack([x0, x0], dim=1))[:, 0]
+    target_z = y[:, 2]
+    drop = torch.minimum(tool[:, 2], target_z) - y[:, 3]
+    inside = [(lo <= d <= hi) for d in drop.tolist() for lo, hi in transfer.SPLITS["extrapolation"]]
+    assert sum(inside) == 5  # every drop lies in one of the two outside ranges
+
+
+def test_an_unknown_arm_is_a_config_error():
+    from torchikkt.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="unknown arm"):
+        transfer.make_setup("atlas", 16, "span")

@@ -1,0 +1,415 @@
+"""Transfer: learned costs where copying the demos cannot follow — moved constraints.
+
+What IKKT is for: the demonstrator solved a constrained problem, the learner recovers a
+cost, and a planner with the *new* scene's constraints turns that cost into a motion there.
+Here the demonstrator (the teacher) is a cost built from terms the learner's hand-picked
+features lack, planned by an independent solver (CasADi + IPOPT,
+:mod:`torchikkt.bench.ipopt`):
+
+* task: the tool of an arm (iiwa7, Panda) reaches a target ``y[0:3]`` on the last 5 steps
+  and touches a table at height ``y[3]`` on 3 middle steps (a plane-contact equality); it
+  stays above the table on all other steps (an inequality); URDF joint limits;
+* teacher ``"span"``: joint acceleration and jerk, the tool pointing down, a soft hover
+  8 cm above the table on the 4 steps before and after the contact, and the reach;
+* teacher ``"outside"``: the same plus a term no candidate of the library has: the elbow
+  kept 30 cm above the table on every step.
+
+Training scenes put the table 10–20 cm below the lower of the start's and the target's tool
+heights; test scenes inside that range (``interpolation``) and outside it, 2–6 cm and
+26–32 cm below (``extrapolation``). Learners:
+
+* ``ikkt-fixed``: the exact fit of acceleration, velocity and reach (the features a user
+  writes first: the teacher is outside them);
+* ``ikkt-library``: forward selection over the generic feature library
+  (:func:`torchikkt.robot.feature_library`, :func:`torchikkt.kkt.select_features`) on the
+  training demos only, then the exact fit of the selected set.
+
+Copying baselines, each given the teacher's own final joint state of the test scene as its
+goal (an oracle goal, in their favour): the mean demo and ``DemoBlend`` (its width chosen by
+leave-one-demo-out on the training demos), a DMP of the mean demo, and an MLP regressor from
+``(x_0, y)`` to the motion (:class:`torchikkt.baselines.SceneRegressor`). Metrics per
+method and split (rows): the largest constraint violation of the test scene and the share of
+scenes within ``1e-6``; joint RMSE and DTW (rad) to the teacher's test motion; the teacher's
+own cost of the motion relative to the teacher's optimum (median and worst); and the tool
+path's RMSE (m) to the teacher's, which does not count how a redundant arm's null space
+(its elbow) moves.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ..baselines import DMP, DemoBlend, MeanDemo, SceneRegressor
+from ..costs import SquaredFeatureCost
+from ..data.metrics import dtw_distance
+from ..errors import ConfigError
+from ..kkt import fit_linear, leave_one_demo_out, select_features
+from ..plan import PlanOptions, plan
+from ..problem import Acceleration, Problem, Term, Velocity
+from ..robot import (
+    AxisAlignment,
+    JointLimits,
+    PointOnPlane,
+    Position,
+    Robot,
+    SceneFrame,
+    SceneSlice,
+    Slide,
+    StateLayout,
+    feature_library,
+    shipped_urdf,
+)
+from ..robot.library import jerk
+from ..tasks.scenes import ARMS, ArmSpec
+from .common import ensure_dir, new_figure, one_thread, print_table, save_figure, write_rows
+from .registry import register_experiment
+
+DT = torch.float64
+NAME = "transfer"
+
+
+ELBOW = {"iiwa7": "link_4", "panda": "link_4", "ur5e": "link_3"}
+"""The link whose height the ``"outside"`` teacher keeps (one the library has no feature of)."""
+SPREAD = 0.5
+"""Half-width (rad) of the target configurations around the arm's bent pose."""
+
+TRAIN_TABLE = (0.10, 0.20)
+"""How far the table lies below the lower of the start's and the target's tool heights in
+the training scenes (m)."""
+SPLITS: dict[str, tuple[tuple[float, float], ...]] = {
+    "interpolation": ((0.10, 0.20),),
+    "extrapolation": ((0.02, 0.06), (0.26, 0.32)),
+}
+"""The table's drop below the tool per split (m): inside and outside the training range."""
+TEACHER_WEIGHTS = {"acceleration": 1.0, "jerk": 3.0, "down": 0.5, "hover": 20.0, "reach": 100.0}
+"""The teacher's weights (shared over each term's steps); ``elbow`` adds 5.0."""
+FEASIBLE = 1e-6
+"""A motion satisfies the test scene's constraints when its largest violation is below."""
+PLAN_OPTIONS = PlanOptions(warn=False, max_iterations=400)
+
+
+@dataclass
+class Setup:
+    """One arm's problem: frames, the constraints, the teacher and the learners' features."""
+
+    arm: str
+    horizon: int
+    layout: StateLayout
+    constraints: Problem
+    teacher: SquaredFeatureCost
+    teacher_problem: Problem
+    fixed: list[Term]
+    library: list
+    spec: ArmSpec
+    robot: Robot
+
+
+def make_setup(arm: str, horizon: int, teacher: str) -> Setup:
+    """The task of the module docstring on ``arm``, with the teacher ``"span"``/``"outside"``."""
+    if arm not in ARMS or arm not in ELBOW:
+        raise ConfigError(f"unknown arm {arm!r}; known: {', '.join(ELBOW)}")
+    spec = ARMS[arm]
+    robot = Robot(shipped_urdf(spec.urdf))
+    layout = StateLayout(robot)
+    n, T = layout.dim, horizon
+    tool, elbow = layout.frame("ee"), layout.frame(ELBOW[arm])
+    table = SceneFrame(Slide("table", axis=(0.0, 0.0, 1.0)), SceneSlice(3, 4))
+    mid = T // 2
+    contact = [mid - 1, mid, mid + 1]
+    free = [t for t in range(1, T + 1) if t not in contact]
+    hover = [t for t in range(mid - 5, mid + 6) if t not in contact and 1 <= t <= T]
+    reach_steps = range(T - 4, T + 1)
+    eqs: list[Term] = [PointOnPlane("contact", tool, table, point=spec.tool, times=contact)]
+    ineqs: list[Term] = [
+        PointOnPlane("above", tool, table, point=spec.tool, sign=-1.0, times=free),
+        JointLimits("limits", robot),
+    ]
+
+    def reach() -> Position:
+        return Position("reach", tool, point=spec.tool, target=SceneSlice(0, 3), times=reach_steps)
+
+    terms: list[Term] = [
+        Acceleration("acceleration", from_rest=True),
+        jerk(n),
+        AxisAlignment("down", tool, axis=(0.0, 0.0, 1.0), direction=(0.0, 0.0, -1.0)),
+        PointOnPlane("hover", tool, table, point=spec.tool, plane_point=(0, 0, 0.08), times=hover),
+        reach(),
+    ]
+    weights = dict(TEACHER_WEIGHTS)
+    if teacher == "outside":
+        terms.append(PointOnPlane("elbow", elbow, table, plane_point=(0.0, 0.0, 0.3)))
+        weights["elbow"] = 5.0
+    cost = SquaredFeatureCost(
+        terms, T, weights={t.name: {"type": "shared", "init": weights[t.name]} for t in terms}
+    )
+    constraints = Problem(T, n, [], eqs, ineqs, scene_dim=4)
+    fixed = [Acceleration("acceleration", from_rest=True), Velocity("velocity"), reach()]
+    library = feature_library(
+        n,
+        tool,
+        point=spec.tool,
+        target=SceneSlice(0, 3),
+        target_times=reach_steps,
+        planes={"table": table},
+    )
+    teacher_problem = Problem(T, n, terms, eqs, ineqs, scene_dim=4)
+    return Setup(arm, T, layout, constraints, cost, teacher_problem, fixed, library, spec, robot)
+
+
+def tool_points(setup: Setup, x: torch.Tensor) -> torch.Tensor:
+    """The tool point in the world along motions ``x (B, T+1, n)``: ``(B, T+1, 3)``."""
+    point = torch.tensor(setup.spec.tool, dtype=DT)
+    with torch.no_grad():
+        pose = setup.robot.fk(x.reshape(-1, x.shape[-1]), ["ee"])["ee"]
+    return (pose[:, :3, :3] @ point + pose[:, :3, 3]).reshape(*x.shape[:2], 3)
+
+
+def draw_scenes(
+    setup: Setup, count: int, drops: Sequence[tuple[float, float]], seed: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``count`` scenes, seeded: starts within ±0.1 rad of the arm's bent pose, targets the
+    tool points of configurations within ±:data:`SPREAD` rad of it (inside the joint
+    limits), and the table a drop drawn from the union of ``drops`` below the lower of the
+    start's and the target's tool heights."""
+    gen = torch.Generator().manual_seed(seed)
+    lower, upper = setup.robot.joint_limits()
+    lo, hi = lower + 0.05, upper - 0.05
+    bent = torch.tensor(setup.spec.bent, dtype=DT)
+    n = bent.numel()
+    q_goal = bent + SPREAD * (2 * torch.rand(count, n, generator=gen, dtype=DT) - 1)
+    x0 = bent + 0.1 * (2 * torch.rand(count, n, generator=gen, dtype=DT) - 1)
+    q_goal = torch.minimum(torch.maximum(q_goal, lo), hi)
+    x0 = torch.minimum(torch.maximum(x0, lo), hi)
+    which = torch.randint(len(drops), (count,), generator=gen)
+    u = torch.rand(count, generator=gen, dtype=DT)
+    ranges = torch.tensor(drops, dtype=DT)[which]
+    drop = ranges[:, 0] + (ranges[:, 1] - ranges[:, 0]) * u
+    target = tool_points(setup, q_goal[:, None])[:, 0]
+    start = tool_points(setup, x0[:, None])[:, 0]
+    low = torch.minimum(target[:, 2], start[:, 2])
+    return x0, torch.cat([target, (low - drop)[:, None]], dim=1)
+
+
+def violation(setup: Setup, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Largest constraint violation per motion, ``(B,)``: ``|h|`` and ``max(g, 0)``."""
+    with torch.no_grad():
+        cons = setup.constraints.evaluate_constraints(x, y, jacobian=False)
+    parts = [v.values.abs().flatten(1) for v in cons.equalities]
+    parts += [v.values.clamp(min=0).flatten(1) for v in cons.inequalities]
+    return torch.cat(parts, dim=1).amax(dim=1)
+
+
+def _teach(reference, x0: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    xs, fs = [], []
+    for b in range(len(y)):
+        out = reference.solve(x0[b], y[b])
+        if not out["success"]:
+            raise RuntimeError(f"the teacher (IPOPT) failed on scene {b}: {out['status']}")
+        xs.append(out["x"])
+        fs.append(out["objective"])
+    return torch.stack(xs), torch.tensor(fs, dtype=DT)
+
+
+def _blend_width(demos: torch.Tensor) -> float | None:
+    """DemoBlend's width by leave-one-demo-out on the training demos (joint RMSE)."""
+    widths: list[float | None] = [None, 1.0, 0.3, 0.1]
+
+    def score(width, fit, k) -> float:
+        model = DemoBlend(width=width).fit(demos[fit])
+        got = model.rollout(demos[k, 0], demos[k, -1])
+        return float((got - demos[k]).pow(2).mean().sqrt())
+
+    return leave_one_demo_out(widths, len(demos), score).best
+
+
+def _metrics(setup, reference, x, x_teacher, f_teacher, y, converged=None) -> dict[str, Any]:
+    viol = violation(setup, x, y)
+    rmse = (x - x_teacher).pow(2).mean(dim=(1, 2)).sqrt()
+    tool = (tool_points(setup, x) - tool_points(setup, x_teacher)).norm(dim=2)
+    tool_rmse = tool.pow(2).mean(dim=1).sqrt()
+    dtw = torch.tensor(
+        [dtw_distance(x[b].numpy(), x_teacher[b].numpy()) for b in range(len(y))], dtype=DT
+    )
+    cost = torch.tensor([reference.objective(x[b], y[b]) for b in range(len(y))], dtype=DT)
+    ratio = cost / f_teacher
+    ok = viol <= FEASIBLE
+    if converged is not None:
+        ok = ok & torch.as_tensor(converged)
+    return {
+        "feasible": float(ok.to(DT).mean()),
+        "violation_max": float(viol.max()),
+        "rmse_median": float(rmse.median()),
+        "rmse_max": float(rmse.max()),
+        "dtw_mean": float(dtw.mean()),
+        "tool_rmse_median": float(tool_rmse.median()),
+        "teacher_cost_median": float(ratio.median()),
+        "teacher_cost_max": float(ratio.max()),
+    }
+
+
+def _learners(setup: Setup, x: torch.Tensor, y: torch.Tensor) -> dict[str, Any]:
+    """The fitted IKKT costs and their problems, with what the fit reports."""
+    out: dict[str, Any] = {}
+    cons = setup.constraints
+    problem = Problem(
+        setup.horizon,
+        cons.state_dim,
+        setup.fixed,
+        cons.equalities,
+        cons.inequalities,
+        scene_dim=4,
+    )
+    cost = SquaredFeatureCost(setup.fixed, setup.horizon, weights="shared")
+    fit = fit_linear(cost, problem, x, y, nonneg=True, check_minima=False)
+    out["ikkt-fixed"] = (cost, problem, {"fit_loss": float(fit.loss), "features": 3})
+    chosen = select_features(setup.library, cons, x, y, base=("acceleration", "reach"))
+    info = {
+        "fit_loss": float(chosen.fit.loss),
+        "features": len(chosen.chosen),
+        "selected": ", ".join(chosen.chosen),
+        "library_loss": chosen.library.loss,
+    }
+    out["ikkt-library"] = (chosen.design.cost, chosen.problem, info)
+    print(chosen.table(), flush=True)
+    return out
+
+
+def _copying(x: torch.Tensor, y: torch.Tensor) -> dict[str, Callable]:
+    """The copying baselines, fitted: ``rollout(x0, y, goal) -> (B, T+1, n)``."""
+    mean = MeanDemo().fit(x)
+    blend = DemoBlend(width=_blend_width(x)).fit(x)
+    dmp = DMP(n_basis=20).fit(x)
+    regressor = SceneRegressor().fit(x, y)
+    return {
+        "mean-demo": lambda x0, yy, goal: mean.rollout(x0, goal),
+        "demo-blend": lambda x0, yy, goal: blend.rollout(x0, goal),
+        "dmp": lambda x0, yy, goal: dmp.rollout(x0, goal, horizon=x.shape[1] - 1),
+        "regressor": lambda x0, yy, goal: regressor.rollout(x0, yy),
+    }
+
+
+def run_arm(arm: str, teacher: str, horizon: int, train: int, test: int, seed: int):
+    """Rows (one per method and split) of one arm and teacher, and the motions for figures."""
+    from ..bench.ipopt import IpoptReference
+
+    setup = make_setup(arm, horizon, teacher)
+    reference = IpoptReference(setup.teacher, setup.teacher_problem)
+    x0, y = draw_scenes(setup, train, (TRAIN_TABLE,), seed)
+    start = time.perf_counter()
+    x, _ = _teach(reference, x0, y)
+    print(f"{arm}/{teacher}: {train} teacher demos in {time.perf_counter() - start:.1f} s")
+    learners = _learners(setup, x, y)
+    copying = _copying(x, y)
+    rows, motions = [], {}
+    for k, (split, tables) in enumerate(SPLITS.items()):
+        xt0, yt = draw_scenes(setup, test, tables, seed + 1000 * (k + 1))
+        xt, ft = _teach(reference, xt0, yt)
+        motions[split] = {"teacher": xt, "y": yt}
+        for name, (cost, problem, info) in learners.items():
+            res = plan(cost, problem, xt0, yt, PLAN_OPTIONS)
+            metrics = _metrics(setup, reference, res.x, xt, ft, yt, res.converged)
+            motions[split][name] = res.x
+            rows.append(
+                {
+                    "arm": arm,
+                    "teacher": teacher,
+                    "split": split,
+                    "method": name,
+                    **metrics,
+                    **info,
+                    "iterations": int(res.iterations.max()),
+                }
+            )
+        for name, rollout in copying.items():
+            xb = rollout(xt0, yt, xt[:, -1])
+            motions[split][name] = xb
+            rows.append(
+                {
+                    "arm": arm,
+                    "teacher": teacher,
+                    "split": split,
+                    "method": name,
+                    **_metrics(setup, reference, xb, xt, ft, yt),
+                }
+            )
+    return rows, motions, setup
+
+
+def _figure(out: Path, motions: dict, setup: Setup) -> Path:
+    """Tool height over time on the first test scene of each split, per method, and the
+    table."""
+    fig, axes = new_figure(1, 2, figsize=(11, 4))
+    for ax, split in zip(axes, motions):
+        data = motions[split]
+        for name, xs in data.items():
+            if name == "y":
+                continue
+            z = tool_points(setup, xs[:1])[0, :, 2]
+            style = {"color": "k", "linewidth": 3} if name == "teacher" else {}
+            ax.plot(z.numpy(), label=name, **style)
+        ax.axhline(float(data["y"][0, 3]), color="0.5", linestyle="--", label="table")
+        ax.set_title(f"{setup.arm}, {split}: tool height, test scene 0")
+        ax.set_xlabel("step")
+        ax.set_ylabel("z (m)")
+    axes[-1].legend(fontsize=7)
+    return save_figure(fig, out / "transfer_heights.png")
+
+
+@register_experiment(NAME, "teachers outside the features, scenes outside the demos (24)")
+def run(
+    json_path: str | None = None, out_dir: str = "runs/reproduce/transfer", quick: bool = False
+) -> list[dict]:
+    """Run the transfer experiment; print its table, write JSON rows and a figure.
+
+    Args:
+        json_path: where to write the rows (default ``out_dir/transfer.json``).
+        out_dir: folder of the figure.
+        quick: a small version for the test suite (iiwa7, the in-span teacher, ``T = 16``,
+            4 training and 2 test scenes per split).
+
+    Returns:
+        One row per arm, teacher, split and method: ``feasible`` (share of test scenes
+        within ``1e-6`` of every constraint, and converged for the planners),
+        ``violation_max``, ``rmse_median``, ``rmse_max``, ``dtw_mean`` (rad),
+        ``teacher_cost_median``, ``teacher_cost_max`` (the teacher's cost of the motion over
+        its optimum); the IKKT rows add ``fit_loss``, ``features`` (and ``selected``,
+        ``library_loss`` for the library learner), ``iterations``.
+    """
+    out = ensure_dir(out_dir)
+    with one_thread():
+        arms = ["iiwa7"] if quick else ["iiwa7", "panda"]
+        teachers = ["span"] if quick else ["span", "outside"]
+        horizon, train, test = (16, 4, 2) if quick else (24, 6, 8)
+        rows: list[dict] = []
+        figure = None
+        for arm in arms:
+            for teacher in teachers:
+                got, motions, setup = run_arm(arm, teacher, horizon, train, test, seed=0)
+                rows += got
+                if figure is None:
+                    figure = _figure(out, motions, setup)
+    keys = [
+        "arm",
+        "teacher",
+        "split",
+        "method",
+        "feasible",
+        "violation_max",
+        "rmse_median",
+        "tool_rmse_median",
+        "dtw_mean",
+        "teacher_cost_median",
+        "teacher_cost_max",
+    ]
+    print_table(rows, keys)
+    write_rows(json_path or out / f"{NAME}.json", rows)
+    return rows
+
+
+__all__ = ["ELBOW", "SPLITS", "TEACHER_WEIGHTS", "draw_scenes", "make_setup", "run", "violation"]
