@@ -22,7 +22,6 @@ floating-point noise in the last bits of two equal losses (``tie_rtol``).
 from __future__ import annotations
 
 import time
-import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -46,14 +45,12 @@ class SelectionStep:
         loss: the exact fit's KKT loss at ``Σ w = 1``.
         parameters: learned parameters after the feature design.
         status: the fit's status.
-        warnings: the warnings its fit raised (class name and message).
     """
 
     features: tuple[str, ...]
     loss: float
     parameters: int
     status: str
-    warnings: tuple[str, ...] = ()
 
 
 @dataclass
@@ -120,18 +117,11 @@ def _fit(
         template.inequalities,
         scene_dim=template.scene_dim,
     )
-    caught: list[warnings.WarningMessage] = []
-    if final:  # the chosen fit warns the caller as any fit does
-        design = design_cost(problem, x, y, {t.name: maps[t.name] for t in terms})
-        result = fit_linear(design.cost, problem, x, y, nonneg=nonneg)
-    else:  # a tried set's warnings are part of its row, not the caller's
-        with warnings.catch_warnings(record=True) as caught:
-            warnings.simplefilter("always")
-            design = design_cost(problem, x, y, {t.name: maps[t.name] for t in terms})
-            result = fit_linear(design.cost, problem, x, y, nonneg=nonneg, check_minima=False)
+    # a tried set's fit is expected to be poor: only the chosen set's fit warns
+    design = design_cost(problem, x, y, {t.name: maps[t.name] for t in terms})
+    result = fit_linear(design.cost, problem, x, y, nonneg=nonneg, check_minima=final, warn=final)
     names = tuple(t.name for t in terms)
-    notes = tuple(f"{w.category.__name__}: {w.message}" for w in caught)
-    step = SelectionStep(names, float(result.loss), design.parameters, result.status, notes)
+    step = SelectionStep(names, float(result.loss), design.parameters, result.status)
     return step, design, result, problem
 
 
