@@ -334,7 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "name",
         help="the experiment: point2d, time-profile, noise, box-slide, door, drawer, lasa, "
-        "pdp-arm, or `list` to describe the registered ones",
+        "pdp-arm, transfer, or `list` to describe the registered ones",
     )
     p.add_argument("--json", help="write the table rows to this JSON file")
     p.add_argument("--output", help="directory of figures (default runs/reproduce/NAME)")

@@ -23,6 +23,7 @@ def test_every_reproduce_module_registers_its_experiment():
         "drawer",
         "lasa",
         "pdp-arm",
+        "transfer",
     }
     assert known["door"].module == "torchikkt.experiments.door"
     assert known["lasa"].options == ("shapes", "seeds")
@@ -108,3 +109,13 @@ def test_design_cost_drops_the_weights_the_demos_cannot_inform():
     assert weight_errors(feats, T, truth, cost) == {"slot": 0.0, "feature": 0.0}
     half = design.cost  # all kept parameters 1: pass at t=2 weighs 1, not 2
     assert weight_errors(feats, T, truth, half)["slot"] > 0.1
+
+
+def test_the_reproduce_help_names_every_registered_experiment():
+    from torchikkt.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    reproduce = sub.choices["reproduce"]
+    text = next(a.help for a in reproduce._actions if a.dest == "name")
+    assert [name for name in registry.experiments() if name not in text] == []
