@@ -3,7 +3,7 @@ and on a LightningCLI recipe), with a schema version.
 
 Every key is always present; a key that does not apply to a run is ``null``. Readers should
 check ``schema`` and refuse a ``schema_version`` newer than they know. The keys
-(:data:`REPORT_KEYS`, documented in the README):
+(:data:`REPORT_KEYS`, documented in the docs' report.json reference):
 
 ``schema``
     always ``"torchikkt.report"``.
