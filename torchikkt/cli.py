@@ -181,6 +181,39 @@ def cmd_data_inspect(args) -> None:
         raise SystemExit(2)
 
 
+def cmd_data_convert(args) -> None:
+    from .data import is_plan_file, load_demos, read_plan, save_demos
+    from .errors import OutputPathError
+
+    dest = Path(args.dest)
+    if dest.exists() and not args.force and (dest.is_file() or any(dest.iterdir())):
+        raise OutputPathError(f"{dest} exists; pass --force to replace it")
+    dt = None if args.fps is None else 1.0 / args.fps
+    if is_plan_file(args.source):
+        demos = read_plan(args.source, dt=dt)
+    else:
+        read = {
+            "T": args.T,
+            "state_key": args.state_key,
+            "scene_keys": args.scene_key,
+            "episodes": _episodes_arg(args.episodes),
+        }
+        demos = load_demos(args.source, **{k: v for k, v in read.items() if v is not None})
+        if dt is not None:
+            demos = demos._replace(dt=dt)
+    options: dict = {}
+    if args.to == "lerobot" and demos.dt is None:
+        raise ConfigError(
+            f"{args.source} records no time step (plans never do): pass --fps, the frames per "
+            "second of the motions (1 / the recipe's dt)"
+        )
+    if args.to == "lerobot":
+        options = {"overwrite": args.force, "task": args.task, "robot_type": args.robot_type}
+    files = save_demos(demos, dest, format=args.to, **options)
+    where = dest if args.to in ("lerobot", "csv") or len(files) != 1 else files[0]
+    print(f"wrote {demos.D} demos (T = {demos.T}, n = {demos.n}, p = {demos.p}) to {where}")
+
+
 def cmd_recipes_list(args) -> None:
     from .resources import recipe_dir, shipped_recipes
 
@@ -424,6 +457,31 @@ def build_parser() -> argparse.ArgumentParser:
         "--episodes", help="LeRobot: episodes to read: 0,3,5 or START:STOP or a split name"
     )
     q.set_defaults(func=cmd_data_inspect)
+    q = dsub.add_parser(
+        "convert",
+        help="write demos (any format) or the plans of `torchikkt plan` (plan.npz) in another "
+        "format, e.g. as a LeRobot dataset",
+    )
+    q.add_argument("source", help="demo file or folder, or a plan.npz of `torchikkt plan`")
+    q.add_argument("dest", help="file (.npz, .h5) or folder (CSV files, a LeRobot dataset)")
+    q.add_argument(
+        "--to",
+        choices=["npz", "csv", "hdf5", "lerobot"],
+        help="format written (default: from the suffix of DEST; no suffix: CSV files)",
+    )
+    q.add_argument(
+        "--fps",
+        type=float,
+        help="frames per second of the motions (dt = 1/fps); plans do not record it",
+    )
+    q.add_argument("--T", type=int, help="resample the source's demos to this horizon")
+    q.add_argument("--state-key", help="HDF5 / LeRobot source: the state key")
+    q.add_argument("--scene-key", action="append", help="LeRobot source: a scene feature")
+    q.add_argument("--episodes", help="LeRobot source: episodes to read")
+    q.add_argument("--task", default="torchikkt motion", help="LeRobot: the episodes' task text")
+    q.add_argument("--robot-type", help="LeRobot: robot_type of meta/info.json")
+    q.add_argument("--force", action="store_true", help="replace DEST if it exists")
+    q.set_defaults(func=cmd_data_convert)
     return parser
 
 

@@ -538,3 +538,45 @@ def test_torchikkt_reads_what_lerobot_writes(tmp_path):
     assert demos.dt == pytest.approx(0.04) and demos.x_names == ("u", "v")
     np.testing.assert_array_equal(demos.x[0, :, 0].numpy(), np.arange(6))
     assert demos.y.tolist() == [[1.5, -1.0]]
+
+
+# --------------------------------------------------------------------------------------------
+# torchikkt data convert: plans and demos to a LeRobot dataset (and back)
+# --------------------------------------------------------------------------------------------
+
+
+def test_cli_convert_plans_to_a_lerobot_dataset(tmp_path, capsys):
+    from torchikkt.data import is_plan_file, read_plan
+
+    g = np.random.default_rng(0)
+    x, y = g.normal(size=(3, 11, 2)), g.normal(size=(3, 4))
+    np.savez(tmp_path / "plan.npz", x=x, y=y, **{"lambda/contact": g.normal(size=(3, 11, 1))})
+    assert is_plan_file(tmp_path / "plan.npz")
+    out = tmp_path / "shared"
+    args = ["data", "convert", str(tmp_path / "plan.npz"), str(out), "--to", "lerobot"]
+    assert main([*args, "--fps", "20", "--task", "reach", "--robot-type", "point2d"]) in (0, None)
+    assert "wrote 3 demos (T = 10, n = 2, p = 4)" in capsys.readouterr().out
+    back = read_lerobot(out)
+    np.testing.assert_array_equal(back.x.numpy(), x)
+    np.testing.assert_array_equal(back.y.numpy(), y)
+    assert back.names == ("plan_0", "plan_1", "plan_2") and back.dt == 0.05
+    info = json.loads((out / "meta" / "info.json").read_text())
+    assert info["robot_type"] == "point2d" and info["fps"] == 20
+    assert pq.read_table(out / "meta" / "tasks.parquet").column("task").to_pylist() == ["reach"]
+    assert main(args) == 2  # an existing dataset needs --force
+    assert "pass --force" in capsys.readouterr().err
+    assert main([*args, "--force"]) == 2  # plans record no time step
+    assert "pass --fps" in capsys.readouterr().err
+    assert main([*args, "--force", "--fps", "10"]) in (0, None)
+    assert read_lerobot(out).dt == 0.1
+    # a LeRobot dataset to the native npz, resampled on the way
+    npz = tmp_path / "demos.npz"
+    assert main(["data", "convert", str(FIXTURE), str(npz), "--T", "8", "--scene-key", ENV]) in (
+        0,
+        None,
+    )
+    demos = DemoSet.load(npz)
+    assert demos.T == 8 and demos.y_fields == ((ENV, 2),) and not is_plan_file(npz)
+    with pytest.raises(SchemaError, match="not plans"):
+        np.savez(tmp_path / "bad.npz", x=x[0], y=y)
+        read_plan(tmp_path / "bad.npz")

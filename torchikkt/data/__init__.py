@@ -9,7 +9,8 @@ missing optional package).
 
 * :func:`load_demos` / :func:`save_demos`: any format by suffix;
   :func:`read_csv` / :func:`write_csv`, :func:`read_hdf5` / :func:`write_hdf5`,
-  :func:`read_lerobot` / :func:`write_lerobot`, :func:`read_npz`.
+  :func:`read_lerobot` / :func:`write_lerobot`, :func:`read_npz`, :func:`read_plan` (the
+  ``plan.npz`` of ``torchikkt plan``).
 * :func:`assemble`, :func:`resample_demos`: common horizon ``T``, units, ``dt``.
 * :func:`inspect_file` -> :class:`InspectReport`: what a file holds and what is wrong.
 * :func:`load_lasa`, :data:`LASA_SHAPES`: the LASA handwriting dataset.
@@ -21,7 +22,15 @@ from .hdf5_format import read_hdf5, write_hdf5
 from .inspection import InspectReport, inspect_file
 from .lasa import LASA_DEMOS, LASA_SHAPES, load_lasa
 from .lerobot_format import read_lerobot, write_lerobot
-from .loaders import FORMATS, detect_format, load_demos, read_npz, save_demos
+from .loaders import (
+    FORMATS,
+    detect_format,
+    is_plan_file,
+    load_demos,
+    read_npz,
+    read_plan,
+    save_demos,
+)
 from .metrics import dtw_distance, resample_curve, rmse, score, swept_error_area
 from .resample import (
     RESAMPLE_MODES,
@@ -46,6 +55,7 @@ __all__ = [
     "dtw_distance",
     "inspect_file",
     "interpolate",
+    "is_plan_file",
     "load_demos",
     "load_lasa",
     "parse_csv",
@@ -53,6 +63,7 @@ __all__ = [
     "read_hdf5",
     "read_lerobot",
     "read_npz",
+    "read_plan",
     "resample_curve",
     "resample_demos",
     "rmse",

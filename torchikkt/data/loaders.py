@@ -28,13 +28,13 @@ import numpy as np
 import torch
 
 from ..demos import DemoSet
-from ..errors import ConfigError
+from ..errors import ConfigError, SchemaError
 from .csv_format import read_csv, write_csv
 from .hdf5_format import HDF5_SIGNATURE, read_hdf5, write_hdf5
 from .lerobot_format import is_lerobot_folder, read_lerobot, write_lerobot
 from .resample import resample_demos
 
-__all__ = ["FORMATS", "detect_format", "load_demos", "read_npz", "save_demos"]
+__all__ = ["FORMATS", "detect_format", "load_demos", "read_npz", "read_plan", "save_demos"]
 
 FORMATS = ("npz", "csv", "hdf5", "lerobot")
 """The demo file formats."""
@@ -103,6 +103,56 @@ def read_npz(
     if dtype is not None:
         demos = demos.to(dtype=dtype)
     return demos
+
+
+def read_plan(path: str | os.PathLike[str], *, dt: float | None = None) -> DemoSet:
+    """The planned motions in a ``plan.npz`` of ``torchikkt plan`` (``x``, ``y``) as demos.
+
+    Args:
+        path: The plan file.
+        dt: Their time step (the file does not record it), or ``None``: unknown.
+
+    Returns:
+        The :class:`~torchikkt.DemoSet` of the plans, named ``plan_0``, ``plan_1``, ...
+
+    Raises:
+        FileNotFoundError: no file at ``path``.
+        SchemaError: not an npz with ``x (B, T+1, n)`` and ``y (B, p)``.
+    """
+    source = os.fspath(path)
+    if not os.path.isfile(source):
+        raise FileNotFoundError(f"no plan file at {source!r}")
+    try:
+        with np.load(source, allow_pickle=False) as data:
+            x, y = np.asarray(data["x"]), np.asarray(data["y"])
+    except (KeyError, ValueError, OSError) as exc:
+        raise SchemaError(
+            f"{source}: not a plan file of `torchikkt plan` (an npz with x and y): {exc}"
+        ) from None
+    if x.ndim != 3 or y.ndim != 2 or y.shape[0] != x.shape[0]:
+        raise SchemaError(
+            f"{source}: x {list(x.shape)} and y {list(y.shape)} are not plans "
+            "(x (B, T+1, n), y (B, p))"
+        )
+    return DemoSet(
+        torch.as_tensor(x),
+        torch.as_tensor(y) if y.shape[1] else None,  # type: ignore[arg-type]
+        dt=dt,
+        names=tuple(f"plan_{b}" for b in range(x.shape[0])),
+    )
+
+
+def is_plan_file(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` is an npz with ``x`` and ``y`` and no demo ``schema`` (a plan file)."""
+    source = os.fspath(path)
+    if not (os.path.isfile(source) and detect_format(source) == "npz"):
+        return False
+    try:
+        with np.load(source, allow_pickle=False) as data:
+            keys = set(data.files)
+    except (ValueError, OSError):
+        return False
+    return {"x", "y"} <= keys and "schema" not in keys
 
 
 def load_demos(
