@@ -69,21 +69,23 @@ def fit_linear(
     Every option is a field of :class:`~torchikkt.kkt.FitOptions` (its defaults are the
     defaults here); a keyword given (not None) overrides the same field of ``options``.
 
+    The keywords ``tol``, ``nonneg``, ``method``, ``sparsity``, ``gamma``, ``p``,
+    ``dca_iterations``, ``relevance``, ``eps``, ``check_minima``, ``check_feasibility``,
+    ``feasibility_tol`` and ``warn`` are the fields of :class:`~torchikkt.kkt.FitOptions`
+    (documented there): the activity tolerance, ``λ ≥ 0`` on active inequalities,
+    ``"joint"`` (sparse, λ as variables) or ``"projected"`` (dense Λ), the sparsity variant
+    (``"l2"``: subtract ``gamma wᵀw``; ``"lp"``: ``Σ w^p = 1``) and its iterations, the
+    relevance threshold, PIQP's tolerance, the isolated-minimum check
+    (``FitResult.curvature``, :class:`~torchikkt.errors.FlatCostWarning`), the demos'
+    feasibility check (False is the explicit opt-out for noisy demos) and the fit's
+    warnings.
+
     Args:
         cost: a :class:`SquaredFeatureCost` with linear maps only.
         problem: the constraints (its features are not used: the cost's are).
         x: ``(D, T+1, n)`` demos.
         y: ``(D, p)`` scenes.
         options: :class:`~torchikkt.kkt.FitOptions` (or a mapping of its keys).
-        tol, nonneg, method, sparsity, gamma, p, dca_iterations, relevance, eps,
-            check_minima, check_feasibility, feasibility_tol, warn: the fields of
-            :class:`~torchikkt.kkt.FitOptions` (documented there): the activity tolerance,
-            ``λ ≥ 0`` on active inequalities, ``"joint"`` (sparse, λ as variables) or
-            ``"projected"`` (dense Λ), the sparsity variant (``"l2"``: subtract
-            ``gamma wᵀw``; ``"lp"``: ``Σ w^p = 1``) and its iterations, the relevance
-            threshold, PIQP's tolerance, the isolated-minimum check (``FitResult.curvature``,
-            :class:`~torchikkt.errors.FlatCostWarning`), the demos' feasibility check (False
-            is the explicit opt-out for noisy demos) and the fit's warnings.
 
     Returns:
         :class:`FitResult`.
