@@ -430,6 +430,11 @@ CONVEX_KEYS = (
 """The keys of every row of :func:`bench_convex`."""
 
 
+SLOW_S = 5.0
+"""A run longer than this is not repeated (ProxSuite and OSQP take seconds to minutes at
+T = 1000, where repeating changes nothing but the bench's length)."""
+
+
 def _best(fn: Callable[[], Any], repeats: int) -> tuple[float, Any]:
     best, out = math.inf, None
     for _ in range(repeats):
@@ -438,6 +443,8 @@ def _best(fn: Callable[[], Any], repeats: int) -> tuple[float, Any]:
         wall = time.perf_counter() - start
         if wall < best:
             best, out = wall, got
+        if wall > SLOW_S:
+            break
     return best, out
 
 
@@ -531,7 +538,8 @@ def bench_convex(
     prepared on scene 0 solving scene 1 (``ours_prepared_s``); each peer's setup + solve of
     scene 0 (``fresh_s``) and its solve of scene 1 with the setup reused, the vectors
     updated (``reuse_s``). HPIPM is built once through CasADi (``build_s``) and its solve
-    call is both ``fresh_s`` and ``reuse_s``. The fastest of ``repeats`` runs.
+    call is both ``fresh_s`` and ``reuse_s``. The fastest of ``repeats`` runs (one where a
+    run takes over :data:`SLOW_S` seconds).
 
     Returns:
         One row per ``(T, peer)`` with :data:`CONVEX_KEYS`, plus a first row per ``T`` with
