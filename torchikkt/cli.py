@@ -52,6 +52,13 @@ def cmd_fit(args) -> None:
     recipe = load_recipe(args.config)
     run = run_fit(recipe, Path(args.output) if args.output else None, force=args.force)
     print(run.result.table())
+    from ._clock import startup_seconds
+
+    if startup_seconds() > 0:
+        print(
+            f"one-time start-up (torch.func's first use): {startup_seconds():.2f} s, "
+            f"not in the fit's time"
+        )
     if run.report["truth_rel_error"] is not None:
         print(f"relative error to the hidden weights: {run.report['truth_rel_error']:.3e}")
     if run.report["identifiability"] is not None:

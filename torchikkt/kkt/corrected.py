@@ -46,6 +46,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from .._clock import own_seconds
 from ..costs.curvature import DemoDerivatives
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError, FitError, ShapeError
@@ -401,5 +402,5 @@ def fit_corrected(
         iterations=its,
         converged=converged,
         history=history,
-        seconds=time.perf_counter() - t0,
+        seconds=own_seconds(t0),
     )

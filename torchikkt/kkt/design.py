@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import torch
 
+from .._clock import own_seconds
 from ..costs import LinearMap, SquaredFeatureCost
 from ..problem import Problem, Term
 from ..robot.design import design_table
@@ -131,7 +132,7 @@ def design_cost(
         maps[f.name] = a
         used.append(f)
     cost = SquaredFeatureCost(used, horizon, {k: LinearMap(a.numpy()) for k, a in maps.items()})
-    seconds = time.perf_counter() - start
+    seconds = own_seconds(start)
     return Design(cost, maps, kept, equal, dead, full.num_slots, seconds)
 
 

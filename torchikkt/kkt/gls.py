@@ -57,6 +57,7 @@ from scipy.optimize import lsq_linear
 from torch.func import hessian as func_hessian
 from torch.func import vmap
 
+from .._clock import load_transforms, own_seconds
 from ..costs.curvature import DemoDerivatives
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError
@@ -199,6 +200,7 @@ class ConstraintCurvature:
             def fn(xw, yy, tt, term=term):
                 return term.window(xw, yy, tt).reshape(-1)
 
+            load_transforms()
             per_window = vmap(func_hessian(fn), in_dims=(0, None, 0))
             with torch.no_grad():
                 hess = vmap(per_window, in_dims=(0, 0, None))(x[:, index], y, steps.to(x))
@@ -468,7 +470,7 @@ def fit_gls(
         objective=j_val,
         iterations=its,
         start=name,
-        seconds=time.perf_counter() - start_time,
+        seconds=own_seconds(start_time),
         noise_scale=math.sqrt(j_val / dof) if math.isfinite(j_val) else math.nan,
         constraint_noise_scale=normal_rms,
         tangent_dim=tangent,

@@ -54,6 +54,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
+from .._clock import own_seconds
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError, UnidentifiableParametersError, UnidentifiableParametersWarning
 from ..problem.problem import Problem
@@ -832,7 +833,7 @@ def fit_joint(
         iterations=iters,
         starts=tried,
         status=status,
-        seconds=time.perf_counter() - start_time,
+        seconds=own_seconds(start_time),
         history=history,
     )
     if not ident.identifiable and unidentifiable != "ignore":

@@ -50,6 +50,7 @@ from qpsolvers import Problem as QPProblem
 from qpsolvers import solve_problem
 from scipy.optimize import nnls
 
+from .._clock import own_seconds
 from ..costs.base import Cost
 from ..costs.kernel import KernelCost
 from ..errors import ConfigError, DegenerateFeaturesError, QPSolveError
@@ -289,7 +290,7 @@ def fit_kernel(
         omega=omega,
         status="optimal",
         method=method,
-        seconds=time.perf_counter() - start,
+        seconds=own_seconds(start),
         sign=sign,
         curvature=curv,
     )

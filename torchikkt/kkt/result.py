@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
+from .._clock import own_seconds
 from ..costs.squared import SquaredFeatureCost
 from ..problem.problem import Problem
 from .multipliers import multipliers_by_constraint
@@ -180,7 +180,7 @@ def fit_result(
         primal_residual=checks[0],
         dual_residual=checks[1],
         duality_gap=checks[2],
-        seconds=time.perf_counter() - start,
+        seconds=own_seconds(start),
         method=method,
         polished=polished,
         curvature=list(curvature or []),

@@ -23,6 +23,7 @@ from typing import cast
 import torch
 from torch import nn
 
+from .._clock import load_transforms
 from ..errors import ConfigError, ShapeError
 from .terms import Term, Times
 
@@ -154,6 +155,7 @@ class DiscreteDynamics(Term, nn.Module):
                 f"{self.name}: u must be (B, T, {self.control_dim}) with B={x0.shape[0]}, "
                 f"got {tuple(u.shape)}"
             )
+        load_transforms()
         step = torch.func.vmap(self.next_state)
         xs, x = [x0], x0
         for t in range(u.shape[1]):

@@ -19,6 +19,7 @@ import torch
 from torch.func import hessian, vmap
 
 from .._checks import as_int
+from .._clock import load_transforms
 from ..errors import ConfigError, ShapeError, StartFromRestWarning
 from .reuse import made_in_transform
 from .windows import WindowJacobian, evaluate_windows, window_index
@@ -319,6 +320,7 @@ class Term:
         def scalar(z: torch.Tensor, yy: torch.Tensor, tt: torch.Tensor, ww: torch.Tensor):
             return (window(z.reshape(k1, n), yy, tt).reshape(-1) * ww).sum()
 
+        load_transforms()
         out: torch.Tensor = vmap(hessian(scalar))(xw.reshape(n_win, k1 * n), y, t, weights)
         return out
 

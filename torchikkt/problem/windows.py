@@ -24,6 +24,7 @@ import scipy.sparse as sp
 import torch
 from torch.func import jacfwd, vmap
 
+from .._clock import load_transforms
 from ..errors import ShapeError
 from .reuse import BoundedCache, made_in_transform, module_cache
 
@@ -242,6 +243,7 @@ def evaluate_windows(
                 return values, None
             jvals = got[1].reshape(b, r, dim, k1, n)
             return values, WindowJacobian(jvals, index, horizon)
+    load_transforms()  # torch.func's one-time start-up, kept out of the callers' timings
     if not jacobian:
         values = vmap(vmap(fn, in_dims=(0, None, 0)), in_dims=(0, 0, None))(windows, y, t)
         _check_dim(values, dim)
