@@ -12,10 +12,14 @@ minus the start-up recorded inside it, which the fit results report as ``seconds
 
 from __future__ import annotations
 
+import importlib
 import sys
 import time
 
 __all__ = ["load_transforms", "own_seconds", "startup_seconds"]
+
+_TRANSFORM_MODULES = ("torch._decomp.decompositions_for_jvp", "torch._dynamo")
+"""What the first ``torch.func`` transform imports (PyTorch 2.x)."""
 
 _INTERVALS: list[tuple[float, float]] = []
 """``(start, end)`` of each one-time start-up step taken in this process."""
@@ -23,11 +27,12 @@ _INTERVALS: list[tuple[float, float]] = []
 
 def load_transforms() -> None:
     """Import what ``torch.func`` transforms load on first use (once; cheap afterwards)."""
-    if "torch._dynamo" in sys.modules and "torch._decomp.decompositions_for_jvp" in sys.modules:
+    if all(name in sys.modules for name in _TRANSFORM_MODULES):
         return
     start = time.perf_counter()
-    import torch._decomp.decompositions_for_jvp  # noqa: F401 (the imports are the point)
-    import torch._dynamo  # noqa: F401
+    # torch's own modules, named as strings: the imports are the point (nothing is used)
+    for name in _TRANSFORM_MODULES:
+        importlib.import_module(name)
 
     _INTERVALS.append((start, time.perf_counter()))
 

@@ -14,7 +14,7 @@ import os
 import sys
 from pathlib import Path
 
-from .errors import ConfigError, IKKTError, one_line_error
+from .errors import ConfigError, IKKTError, InputFileError, one_line_error
 
 
 def _check_json(path: str | None) -> None:
@@ -85,13 +85,29 @@ def cmd_fit(args) -> None:
         print(f"{k:>7}: {v}")
 
 
+def cmd_train(args) -> None:
+    # main() hands Lightning recipes to Lightning before this; what is left is not one
+    from .train.cli import is_lightning_config
+
+    if not Path(args.config).is_file():
+        raise InputFileError(f"{args.config}: no recipe file; recipes live in recipes/*.yaml")
+    assert not is_lightning_config(args.config)
+    raise ConfigError(
+        f"{args.config} is an exact-fit recipe (no model/data/trainer sections): "
+        f"`torchikkt train` runs Lightning recipes; fit this one with "
+        f"`torchikkt fit --config {args.config}`"
+    )
+
+
 def cmd_make_demos(args) -> None:
     from .config import load_recipe
-    from .pipeline import run_make_demos
+    from .pipeline import demos_path, run_make_demos
 
     recipe = load_recipe(args.config)
-    demos = run_make_demos(recipe, Path(args.output) if args.output else None, force=args.force)
+    output = Path(args.output) if args.output else None
+    demos = run_make_demos(recipe, output, force=args.force)
     print(f"planned {demos.D} demos (T={demos.T}, n={demos.n}, p={demos.p})")
+    print(f"wrote {demos_path(recipe, output)}")
 
 
 def cmd_plan(args) -> None:
@@ -287,6 +303,12 @@ def build_parser() -> argparse.ArgumentParser:
         description="Inverse KKT: learn trajectory costs from demonstrations, plan with them.",
     )
     parser.add_argument("--version", action="version", version=f"torchikkt {_version()}")
+    parser.add_argument(
+        "--quiet",
+        action="store_true",
+        help="no progress bars (they show only on a terminal anyway); anywhere on the line, "
+        "and TORCHIKKT_QUIET=1 does the same",
+    )
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser(
         "fit",
@@ -308,6 +330,16 @@ def build_parser() -> argparse.ArgumentParser:
         "that torchikkt did not make); without it such a rerun is refused",
     )
     p.set_defaults(func=cmd_fit)
+    p = sub.add_parser(
+        "train",
+        help="train a Lightning recipe (the same as fit with a model/data/trainer recipe)",
+        description="Train a LightningCLI recipe (top-level model/data/trainer): the same run "
+        "as `torchikkt fit --config RECIPE`, with any Lightning flag (--trainer.max_epochs 5, "
+        "--ckpt_path FILE). Exact-fit recipes are fitted by `torchikkt fit`.",
+    )
+    p.add_argument("--config", required=True, help="LightningCLI recipe YAML")
+    p.add_argument("--output", help="the run folder (default runs/NAME/version_k)")
+    p.set_defaults(func=cmd_train)
     p = sub.add_parser("plan", help="plan the recipe's scenes with the fitted cost")
     p.add_argument("--config", required=True, help="exact-fit recipe YAML with a scenes section")
     p.add_argument("--cost", help="fitted cost.npz (default: OUTPUT/cost.npz)")
@@ -494,10 +526,19 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    # --quiet is global and may stand anywhere (also among a Lightning run's flags)
+    if "--quiet" in argv[: argv.index("--") if "--" in argv else len(argv)]:
+        from .progress import set_quiet
+
+        set_quiet(True)
+        argv = [a for a in argv if a != "--quiet"]
     # `torchikkt fit --config X.yaml ...` with a LightningCLI config trains through Lightning
-    # (kernel, neural and linear costs; checkpoints, --ckpt_path resume, DDP).
+    # (kernel, neural and linear costs; checkpoints, --ckpt_path resume, DDP); `torchikkt
+    # train` is the same run by its own name.
     from .train.cli import wants_lightning  # imports no Lightning
 
+    if argv[:1] == ["train"] and wants_lightning(["fit", *argv[1:]]):
+        argv = ["fit", *argv[1:]]
     if wants_lightning(argv):
         from .train.cli import main as lightning_main
 

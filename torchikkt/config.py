@@ -24,14 +24,22 @@ maps, the fit options and where results go. The same file drives
 The ``robot:`` section and the robot term types (``position``, ``point_contact``,
 ``joint_limits``, ...) are described in :mod:`torchikkt.robot.recipe`.
 
-Relative paths are taken from the current directory when they exist there,
-else from the recipe's directory.
+**The path rule** (every front end: exact-fit and Lightning recipes, ``torchikkt fit``,
+``train``, ``plan``, ``make-demos``): a relative path in a recipe — demos, a problem file,
+a URDF, the output folder — is taken from the current folder when it exists there, else
+from the recipe's folder when it exists there (:func:`resolve_input`,
+:func:`resolve_output`). A missing input is an :class:`~torchikkt.errors.InputFileError`
+that names both places tried; a new file or folder (``make-demos``' demos, a first fit's
+output) goes to the current folder, the first place the next run looks.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import os
 import typing
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
@@ -41,6 +49,88 @@ import yaml
 from ._checks import check_value
 from .errors import ConfigError, InputFileError
 from .fit_options import METHODS, SPARSITY, FitOptions
+
+# ------------------------------------------------------------------------------------------
+# The path rule: the current folder, else beside the recipe.
+# ------------------------------------------------------------------------------------------
+
+_RECIPE_ENV = "TORCHIKKT_RECIPE"
+"""The recipe file of the run in progress, for code that gets paths without the recipe (the
+Lightning DataModule and modules; an environment variable, so DDP's child processes that
+Lightning starts see it too). Set by :func:`recipe_context`."""
+
+
+@contextmanager
+def recipe_context(path: str | Path | None) -> Iterator[None]:
+    """Inside the block, relative paths resolved without a recipe are taken beside ``path``
+    when not in the current folder (:func:`current_recipe`)."""
+    old = os.environ.get(_RECIPE_ENV)
+    if path is not None:
+        os.environ[_RECIPE_ENV] = str(Path(path).resolve())
+    try:
+        yield
+    finally:
+        if old is None:
+            os.environ.pop(_RECIPE_ENV, None)
+        else:
+            os.environ[_RECIPE_ENV] = old
+
+
+def current_recipe() -> str | None:
+    """The recipe file of the run in progress (see :func:`recipe_context`), or ``None``."""
+    return os.environ.get(_RECIPE_ENV) or None
+
+
+def path_candidates(rel: str | Path, recipe: str | Path | None = None) -> list[Path]:
+    """Where a recipe's relative path is looked for, in order: the current folder, then the
+    recipe's folder (``recipe`` defaults to :func:`current_recipe`). An absolute path is
+    its own only candidate."""
+    p = Path(rel).expanduser()
+    if p.is_absolute():
+        return [p]
+    recipe = recipe if recipe is not None else current_recipe()
+    out = [p]
+    if recipe is not None:
+        beside = Path(recipe).parent / p
+        if beside.resolve() != p.resolve():
+            out.append(beside)
+    return out
+
+
+def resolve_input(
+    rel: str | Path, recipe: str | Path | None = None, what: str = "file", hint: str = ""
+) -> Path:
+    """An existing file or folder named by a recipe (the path rule).
+
+    Args:
+        rel: the path as written in the recipe.
+        recipe: the recipe file (default :func:`current_recipe`).
+        what: what the path is, for the error (``"demos"``, ``"robot.urdf"``).
+        hint: how to make the missing file (appended to the error).
+
+    Raises:
+        InputFileError: it is in neither place; the message names both.
+    """
+    tried = path_candidates(rel, recipe)
+    for p in tried:
+        if p.exists():
+            return p
+    if len(tried) > 1:
+        looked = f"looked in the current folder and the recipe's: neither {tried[0]} nor {tried[1]}"
+    else:
+        looked = f"{tried[0]} does not"
+    raise InputFileError(f"no {what} at {rel} ({looked} exists)" + (f"; {hint}" if hint else ""))
+
+
+def resolve_output(rel: str | Path, recipe: str | Path | None = None) -> Path:
+    """Where a recipe's output path (a folder, or a file such as the demos ``make-demos``
+    writes) is: the first candidate of :func:`path_candidates` that exists, else the
+    current folder's (where the next run looks first)."""
+    tried = path_candidates(rel, recipe)
+    for p in tried:
+        if p.exists():
+            return p
+    return tried[0]
 
 
 def _from_dict(cls, data: Any, where: str, top: bool = False):
@@ -218,12 +308,20 @@ class Recipe:
     }
 
     def resolve(self, rel: str) -> Path:
-        """A path of the recipe: from the current directory, else the recipe's."""
-        p = Path(rel)
-        if p.is_absolute() or p.exists() or self.path is None:
-            return p
-        alt = Path(self.path).parent / p
-        return alt if alt.exists() else p
+        """A path of the recipe by the path rule (the current folder, else the recipe's;
+        neither: the current folder's): :func:`resolve_output`."""
+        return resolve_output(rel, self.path or "")
+
+    def find(self, rel: str, what: str, hint: str = "") -> Path:
+        """An input of the recipe by the path rule (:func:`resolve_input`).
+
+        Raises:
+            InputFileError: in neither place (the message names both).
+        """
+        try:
+            return resolve_input(rel, self.path or "", what, hint)
+        except InputFileError as err:
+            raise InputFileError(f"{self.name}: {err}") from None
 
     @property
     def demos_path(self) -> str | None:
@@ -240,7 +338,8 @@ class Recipe:
 
     @property
     def output_dir(self) -> Path:
-        return Path(self.output) if self.output else Path("runs") / self.name
+        """The ``output`` folder (default ``runs/NAME``) by the path rule."""
+        return self.resolve(self.output or str(Path("runs") / self.name))
 
 
 def load_recipe(path: str | Path) -> Recipe:
@@ -314,6 +413,26 @@ def load_problem_section(path: str | Path) -> ProblemSection:
     return problem_section(sec, f"{path}: problem")
 
 
+def robot_context(section: Any, recipe: str | Path | None = None, where: str = "robot"):
+    """The :class:`~torchikkt.robot.RobotScene` of a ``robot:`` section (both front ends:
+    a recipe's top-level ``robot``, a Lightning recipe's ``model.init_args.robot``), or
+    ``None`` for no section. A relative ``urdf`` (without ``package``) follows the path rule
+    (the current folder, else beside ``recipe``, default :func:`current_recipe`).
+
+    Raises:
+        ConfigError, RobotModelError: a bad section, an unknown package or model.
+        InputFileError: no URDF file in either place.
+    """
+    if section is None:
+        return None
+    from .robot import robot_scene  # importing torchikkt.robot registers its term types
+
+    if isinstance(section, dict) and section.get("urdf") is not None and not section.get("package"):
+        urdf = resolve_input(str(section["urdf"]), recipe, f"{where}.urdf (a URDF file)")
+        section = {**section, "urdf": str(urdf)}
+    return robot_scene(section, None, where)
+
+
 def problem_from_section(
     section: ProblemSection,
     horizon: int,
@@ -343,6 +462,13 @@ def problem_from_section(
 
     if section.horizon is not None and section.horizon != horizon:
         raise ConfigError(f"{where}.horizon is {section.horizon} but the demos have T={horizon}")
+    if context is not None and context.state_dim != state_dim:
+        raise ConfigError(
+            f"{where}: the robot section gives a state of n={context.state_dim} "
+            f"({', '.join(context.layout.coordinate_names)}) but the demos have n={state_dim}; "
+            f"choose the joints with robot.tip / robot.joints (others held by robot.fixed) "
+            f"and list the objects of the state under robot.objects"
+        )
 
     def terms(kind: str) -> list:
         out = []

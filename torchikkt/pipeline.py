@@ -39,7 +39,7 @@ from .plots import (
 )
 from .problem import Problem
 from .report import new_report
-from .robot import RobotScene, robot_scene  # importing torchikkt.robot registers its terms
+from .robot import RobotScene  # importing torchikkt.robot registers its terms
 
 WEIGHTS_SCHEMA = "torchikkt.cost"
 WEIGHTS_VERSION = 1
@@ -49,8 +49,7 @@ def robot_context(recipe: Recipe) -> RobotScene | None:
     """The robot, state layout and named frames of the recipe's ``robot:`` section."""
     if recipe.robot is None:
         return None
-    base = Path(recipe.path).parent if recipe.path else None
-    return robot_scene(recipe.robot, base, f"{recipe.name}: robot")
+    return config.robot_context(recipe.robot, recipe.path or "", f"{recipe.name}: robot")
 
 
 def build_problem(
@@ -115,15 +114,15 @@ def load_demos(recipe: Recipe) -> DemoSet:
 
     if recipe.demos is None:
         raise ConfigError(f"{recipe.name}: the recipe names no demos file ('demos: PATH')")
-    path = recipe.resolve(str(recipe.demos_path))
-    if not Path(path).exists():  # a folder is a folder of CSV files
-        config_path = recipe.path or f"{recipe.name}.yaml"
-        raise InputFileError(
-            f"{recipe.name}: no demos at {path} (looked in the current directory and the "
-            f"recipe's); make them with `torchikkt make-demos --config {config_path}` (needs "
-            f"the recipe's 'truth' and 'demo_scenes'), or for a shipped recipe get its demos with "
-            f"`torchikkt recipes copy {recipe.name}`"
-        )
+    config_path = recipe.path or f"{recipe.name}.yaml"
+    # a folder is a folder of CSV files; make-demos writes where this looks first
+    path = recipe.find(
+        str(recipe.demos_path),
+        "demos",
+        hint=f"make them with `torchikkt make-demos --config {config_path}` (needs the "
+        f"recipe's 'truth' and 'demo_scenes'; it writes {demos_path(recipe)}), or "
+        f"for a shipped recipe get its demos with `torchikkt recipes copy {recipe.name}`",
+    )
     return read_demos(path, **recipe.demos_options).to(torch.float64)
 
 
@@ -420,6 +419,13 @@ def recipe_sizes(recipe: Recipe, context: RobotScene | None = None) -> tuple[int
     return recipe.horizon, n
 
 
+def demos_path(recipe: Recipe, output: Path | None = None) -> Path:
+    """Where ``make-demos`` writes: ``output``, else the recipe's ``demos`` (default
+    ``data/NAME/demos.npz``) by the path rule — an existing file where it is (current
+    folder first, else beside the recipe), a new one in the current folder."""
+    return Path(output or recipe.resolve(recipe.demos_path or f"data/{recipe.name}/demos.npz"))
+
+
 def run_make_demos(recipe: Recipe, output: Path | None = None, force: bool = False) -> DemoSet:
     """Plan the recipe's scenes with its hidden ``truth`` weights and save them as demos.
 
@@ -432,7 +438,7 @@ def run_make_demos(recipe: Recipe, output: Path | None = None, force: bool = Fal
     """
     from .plan import make_demos
 
-    path = Path(output or recipe.resolve(recipe.demos_path or f"data/{recipe.name}/demos.npz"))
+    path = demos_path(recipe, output)
     check_output_file(path)
     check_overwrite(path, force)
     context = robot_context(recipe)

@@ -58,6 +58,7 @@ from .._clock import own_seconds
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError, UnidentifiableParametersError, UnidentifiableParametersWarning
 from ..problem.problem import Problem
+from ..progress import bar
 from .exact import FitResult, fit_linear
 from .identifiability import Identifiability, identifiability
 
@@ -671,7 +672,9 @@ def _parameter_names(problem: Problem, params) -> list[str]:
     return out
 
 
-def _levenberg_marquardt(model: _Model, theta0: np.ndarray, max_iterations, xtol, ftol, rank_rtol):
+def _levenberg_marquardt(
+    model: _Model, theta0: np.ndarray, max_iterations, xtol, ftol, rank_rtol, on_step=None
+):
     theta = theta0.copy()
     ev = model.evaluate(theta, True)
     f = float(ev["r"] @ ev["r"])
@@ -714,6 +717,8 @@ def _levenberg_marquardt(model: _Model, theta0: np.ndarray, max_iterations, xtol
         small_step = np.abs(step).max() <= xtol * (np.abs(theta).max() + xtol)
         theta, ev, f_prev, f = trial, ev_t, f, f_t
         history.append(f)
+        if on_step is not None:
+            on_step(iterations, f)
         if small_step or f <= ftol * max(f0, 1e-300) or f_prev - f <= 1e-15 * f_prev:
             status = "converged"
             break
@@ -804,12 +809,23 @@ def fit_joint(
         start_list = list(arr)
     best = None
     tried = []
-    for theta0 in start_list:
-        model.active_w = np.zeros(0, dtype=int)
-        out = _levenberg_marquardt(model, theta0, max_iterations, xtol, ftol, rank_rtol)
-        tried.append((theta0.tolist(), out[2], out[3]))
-        if best is None or out[2] < best[2]:
-            best = out
+    # a bar on a terminal (torchikkt.progress): starts done, the residual of the current one
+    with bar(total=len(start_list), desc="fit_joint", unit="start") as progress:
+        for theta0 in start_list:
+            model.active_w = np.zeros(0, dtype=int)
+            out = _levenberg_marquardt(
+                model,
+                theta0,
+                max_iterations,
+                xtol,
+                ftol,
+                rank_rtol,
+                on_step=lambda k, f: progress.update(0, iteration=k, residual=f),
+            )
+            tried.append((theta0.tolist(), out[2], out[3]))
+            if best is None or out[2] < best[2]:
+                best = out
+            progress.update(1, best=best[2])
     if best is None:  # start_list is never empty (starts ≥ 1, or S ≥ 1 rows)
         raise ConfigError("fit_joint needs at least one start")
     theta, ev, f, iters, status, history = best

@@ -15,6 +15,7 @@ from typing import Any
 import torch
 
 from ..problem.terms import TermValue
+from ..progress import report, watched
 from .backends import LinearSolver
 from .banded import BlockBandedMatrix
 from .evaluation import (
@@ -540,4 +541,13 @@ class ALSolver:
                     "polished": scenes[polished].tolist(),
                 }
             )
+            if watched("plan.outer"):  # a progress bar (torchikkt.progress); else no syncs
+                report(
+                    "plan.outer",
+                    outer=outer,
+                    done=int(st.done.sum()),
+                    total=int(st.done.numel()),
+                    violation=float(viol.max()),
+                    stationarity=float(stat.max()),
+                )
         return history

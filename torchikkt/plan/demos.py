@@ -11,6 +11,7 @@ from ..costs.base import Cost
 from ..demos import DemoSet
 from ..errors import ConfigError
 from ..problem.problem import Problem
+from ..progress import planning
 from .solver import PlanNotConvergedError, PlanOptions, PlanResult, plan
 
 __all__ = ["make_demos"]
@@ -67,7 +68,8 @@ def make_demos(
     if not allow_unconverged:
         # the error below replaces the warning
         opts = PlanOptions.from_dict({**opts.to_dict(), "warn": False})
-    result = plan(cost, problem, x0, y, opts)
+    with planning("make_demos"):  # a bar on a terminal (torchikkt.progress)
+        result = plan(cost, problem, x0, y, opts)
     if not allow_unconverged and not result.all_converged:
         bad = [i for i, c in enumerate(result.converged.tolist()) if not c]
         who = bad[0] if names is None else f"{bad[0]} ({list(names)[bad[0]]!r})"

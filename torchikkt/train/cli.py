@@ -20,6 +20,8 @@ from __future__ import annotations
 
 import contextlib
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 __all__ = ["SUBCOMMANDS", "is_lightning_config", "main", "output_overrides", "wants_lightning"]
@@ -65,7 +67,7 @@ TRAINER_DEFAULTS = {
     "accelerator": "cpu",
     "devices": 1,
     "log_every_n_steps": 1,
-    "enable_progress_bar": True,
+    "enable_progress_bar": True,  # main(): only on a terminal and without --quiet
     "inference_mode": False,  # validation differentiates costs (KKT loss of autograd costs)
     "logger": {
         "class_path": "lightning.pytorch.loggers.CSVLogger",
@@ -247,6 +249,42 @@ def output_overrides(argv: list[str]) -> list[str]:
     return [*out, f"{base}save_dir", target, f"{base}name", "", f"{base}version", ""]
 
 
+# Lightning's one-line notices ("GPU available", "Seed set to", the litlogger / litmodels
+# tips) are INFO records of these loggers; Lightning's documented switch for console
+# output is the loggers' level (warnings and errors still show).
+_NOTICE_LOGGERS = (
+    "lightning.pytorch.utilities.rank_zero",
+    "lightning.fabric.utilities.rank_zero",
+    "lightning.fabric.utilities.seed",
+)
+
+
+@contextmanager
+def _lightning_console(args: list[str]) -> Iterator[None]:
+    """The block run with ``args`` as the command line (``sys.argv[1:]``) and Lightning's
+    INFO notices off; both restored afterwards.
+
+    LightningCLI reads its arguments from ``sys.argv`` unless given ``args=`` (meant for
+    calls from Python, and it warns when the process has command-line arguments too), and
+    Lightning's DDP launcher restarts the script with ``sys.argv``: so the arguments go
+    where both read them, rewritten (``--output`` resolved into logger overrides), and the
+    children start with the same run.
+    """
+    import logging
+
+    argv = sys.argv
+    levels = {name: logging.getLogger(name).level for name in _NOTICE_LOGGERS}
+    sys.argv = [(argv[:1] or ["torchikkt"])[0], *args]
+    for name in _NOTICE_LOGGERS:
+        logging.getLogger(name).setLevel(logging.WARNING)
+    try:
+        yield
+    finally:
+        sys.argv = argv
+        for name, level in levels.items():
+            logging.getLogger(name).setLevel(level)
+
+
 def main(argv: list[str] | None = None) -> None:
     """Run LightningCLI with the torchikkt modules.
 
@@ -259,7 +297,9 @@ def main(argv: list[str] | None = None) -> None:
         SystemExit: 2 for a bad config (jsonargparse's message, or one line for a torchikkt
             error such as a bad term dict or a missing demo file).
     """
+    from ..config import recipe_context
     from ..errors import IKKTError
+    from ..progress import enabled
     from .data import DemoDataModule
     from .module import EvaluationCallback, KKTModule
 
@@ -274,6 +314,13 @@ def main(argv: list[str] | None = None) -> None:
         ckpt = _ckpt_path(args)
         if ckpt is not None:
             check_checkpoint(ckpt)
+        defaults = {
+            **TRAINER_DEFAULTS,
+            # Lightning's bar writes to stdout: drawn on a terminal, not into pipes and logs
+            "enable_progress_bar": enabled(sys.stdout),
+            # the evaluation at the end of training is a callback (report.json, plots)
+            "callbacks": [EvaluationCallback()],
+        }
         with contextlib.ExitStack() as stack:
             if target is not None and args[0] == "fit":
                 from ..io import run_folder
@@ -282,15 +329,18 @@ def main(argv: list[str] | None = None) -> None:
                 # earlier run's files (metrics.csv, checkpoints, report) set aside and back
                 # in place if this one fails
                 stack.enter_context(run_folder(target, "fit", force=force, writes=LIGHTNING_FILES))
+            # the arguments where LightningCLI and its DDP launcher read them, no notices
+            stack.enter_context(_lightning_console(args))
+            # relative paths of the recipe: the current folder, else beside it (torchikkt.config)
+            stack.enter_context(recipe_context(_config_path(args)))
             _cli_class()(
                 KKTModule,
                 DemoDataModule,
                 subclass_mode_model=True,
-                # the evaluation at the end of training is a callback (report.json, plots)
-                trainer_defaults={**TRAINER_DEFAULTS, "callbacks": [EvaluationCallback()]},
+                trainer_defaults=defaults,
                 seed_everything_default=0,
                 save_config_kwargs={"overwrite": True},
-                args=args,
+                args=None,  # sys.argv[1:], set by _lightning_console
             )
     except (IKKTError, OSError) as err:
         import os

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import lightning.pytorch as pl
 import torch
 from torch.utils.data import DataLoader
 
+from ..config import resolve_input, resolve_output
 from ..demos import DemoDataset, DemoSet, collate_demos
 from ..errors import ConfigError
 
@@ -65,12 +64,14 @@ class DemoDataModule(pl.LightningDataModule):
         """Load the demo file and split it (idempotent)."""
         if self.demos is not None:
             return
-        if not Path(self.path).is_file():
-            raise FileNotFoundError(
-                f"no demo file at {self.path}; write it first (e.g. "
-                f"`python -m torchikkt.train.datasets reach2d`)"
-            )
-        demos = DemoSet.load(self.path).to(self.dtype)
+        # the path rule: the current folder, else beside the recipe (torchikkt.config)
+        path = resolve_input(
+            self.path,
+            what="demo file (data.demos)",
+            hint=f"write it first, e.g. `python -m torchikkt.train.datasets reach2d --out "
+            f"{resolve_output(self.path)}` for the reach2d recipes",
+        )
+        demos = DemoSet.load(path).to(self.dtype)
         d_count = demos.D
         if isinstance(self.val_spec, int):
             if not 0 <= self.val_spec < d_count:

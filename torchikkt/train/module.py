@@ -45,6 +45,8 @@ from ..config import (
     load_problem_section,
     problem_from_section,
     problem_section,
+    resolve_input,
+    robot_context,
     truth_rel_error,
     truth_weights,
 )
@@ -112,6 +114,12 @@ class KKTModule(pl.LightningModule):
         evaluate_plans: plan the held-out scenes at the end of ``fit``.
         plan_options: options of :func:`torchikkt.plan.plan` for that.
         plots: write PNG plots at the end of ``fit``.
+        robot: a robot and the objects of the state: the ``robot:`` section of a torchikkt
+            recipe (:mod:`torchikkt.robot.recipe`; read by
+            :func:`torchikkt.config.robot_context`), so the problem may use the robot term
+            types (``position``, ``joint_limits``, ...). A relative ``urdf`` and
+            ``problem_file`` follow the path rule (the current folder, else beside the
+            recipe).
     """
 
     trainable = True
@@ -131,11 +139,16 @@ class KKTModule(pl.LightningModule):
         evaluate_plans: bool = True,
         plan_options: dict[str, Any] | None = None,
         plots: bool = True,
+        robot: dict[str, Any] | None = None,
     ) -> None:
         super().__init__()
         self.save_hyperparameters()
         if (problem is None) == (problem_file is None):
             raise ConfigError("give exactly one of model.problem and model.problem_file")
+        if problem_file is not None:
+            problem_file = str(resolve_input(problem_file, what="model.problem_file"))
+        # the recipe's robot section, read as the exact-fit front end reads it
+        self.context = robot_context(robot, None, "model.robot")
         spec = load_problem_section(problem_file) if problem_file is not None else problem
         if spec is None:  # not reached: exactly one of the two was checked above
             raise ConfigError("give exactly one of model.problem and model.problem_file")
@@ -168,11 +181,14 @@ class KKTModule(pl.LightningModule):
     # --- problem and cost ----------------------------------------------------------------
 
     def _build_terms(self):
+        ctx = self.context
+
         def build(kind):
-            return [
-                build_term(dict(s), f"model.problem.{kind}[{i}]")
-                for i, s in enumerate(getattr(self.spec, kind))
-            ]
+            out = []
+            for i, s in enumerate(getattr(self.spec, kind)):
+                at = f"model.problem.{kind}[{i}]"
+                out.append(build_term(ctx.expand(s, at) if ctx else dict(s), at, ctx))
+            return out
 
         return build("features"), build("equalities"), build("inequalities")
 
@@ -180,7 +196,9 @@ class KKTModule(pl.LightningModule):
         """The :class:`Problem` for the demos' sizes (fresh term objects), built from the
         problem section as the exact-fit recipes build theirs
         (:func:`torchikkt.config.problem_from_section`); it may have no features."""
-        return problem_from_section(self.spec, demos.T, demos.n, demos.p, "model.problem")
+        return problem_from_section(
+            self.spec, demos.T, demos.n, demos.p, "model.problem", self.context
+        )
 
     def build_cost(self, problem: Problem, demos: DemoSet) -> Cost:  # pragma: no cover
         """The cost for the training demos (subclasses)."""
@@ -604,8 +622,9 @@ class LinearCostModule(KKTModule):
     """Squared features with weight maps; exact QP (``solve_exact``) or Adam.
 
     ``problem``, ``problem_file``, ``tol``, ``nonneg``, ``lr``, ``weight_decay``,
-    ``evaluate_plans``, ``plan_options`` and ``plots`` are :class:`KKTModule`'s; ``method``,
-    ``sparsity``, ``gamma``, ``p`` and ``relevance`` are options of :func:`fit_linear`.
+    ``evaluate_plans``, ``plan_options``, ``plots`` and ``robot`` are :class:`KKTModule`'s;
+    ``method``, ``sparsity``, ``gamma``, ``p`` and ``relevance`` are options of
+    :func:`fit_linear`.
 
     Args:
         weights: a weight map name / dict for every feature, or a mapping feature name ->
@@ -635,6 +654,7 @@ class LinearCostModule(KKTModule):
         evaluate_plans: bool = True,
         plan_options: dict[str, Any] | None = None,
         plots: bool = True,
+        robot: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(
             problem,
@@ -646,6 +666,7 @@ class LinearCostModule(KKTModule):
             evaluate_plans,
             plan_options,
             plots,
+            robot=robot,
         )
         self.weights_spec = weights
         self.solve_exact = bool(solve_exact)
@@ -720,8 +741,8 @@ class KernelCostModule(KKTModule):
     """Nonparametric RBF-kernel cost (paper Sec. 4) centered on the training demos.
 
     ``problem``, ``problem_file``, ``tol``, ``nonneg``, ``evaluate_plans``,
-    ``plan_options`` and ``plots`` are :class:`KKTModule`'s (``problem.features`` are not
-    used).
+    ``plan_options``, ``plots`` and ``robot`` are :class:`KKTModule`'s (``problem.features``
+    are not used).
 
     Args:
         width: the kernel width (state units) when ``widths`` is empty.
@@ -755,6 +776,7 @@ class KernelCostModule(KKTModule):
         evaluate_plans: bool = True,
         plan_options: dict[str, Any] | None = None,
         plots: bool = True,
+        robot: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(
             # lr is unused (the kernel fit is exact); the default passes the lr > 0 check
@@ -767,6 +789,7 @@ class KernelCostModule(KKTModule):
             evaluate_plans,
             plan_options,
             plots,
+            robot=robot,
         )
         if criterion not in ("trajectory", "kkt"):
             raise ConfigError(f"criterion must be 'trajectory' or 'kkt', got {criterion!r}")
@@ -842,9 +865,9 @@ class NeuralCostModule(KKTModule):
     and keep the trivial zero cost out (see :mod:`torchikkt.costs.neural`).
 
     ``problem``, ``problem_file``, ``tol``, ``nonneg``, ``lr``, ``weight_decay``,
-    ``evaluate_plans``, ``plan_options`` and ``plots`` are :class:`KKTModule`'s; ``hidden``,
-    ``features``, ``order``, ``activation``, ``structure``, ``scene_inputs``, ``init_scale``
-    and ``seed`` are :class:`~torchikkt.costs.neural.NeuralCost`'s.
+    ``evaluate_plans``, ``plan_options``, ``plots`` and ``robot`` are :class:`KKTModule`'s;
+    ``hidden``, ``features``, ``order``, ``activation``, ``structure``, ``scene_inputs``,
+    ``init_scale`` and ``seed`` are :class:`~torchikkt.costs.neural.NeuralCost`'s.
 
     Args:
         fixed_weights: weights of the fixed terms (one value or one per term).
@@ -872,6 +895,7 @@ class NeuralCostModule(KKTModule):
         evaluate_plans: bool = True,
         plan_options: dict[str, Any] | None = None,
         plots: bool = True,
+        robot: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(
             problem,
@@ -883,6 +907,7 @@ class NeuralCostModule(KKTModule):
             evaluate_plans,
             plan_options,
             plots,
+            robot=robot,
         )
         self.cost_options: dict[str, Any] = {
             "hidden": tuple(hidden) if hidden is not None else (64, 64),
