@@ -79,6 +79,7 @@ nav:
       - Lightning: guides/lightning.md
       - LeRobot datasets: guides/lerobot.md
       - Reliability: guides/reliability.md
+      - The command line in practice: guides/cli.md
   - Reference:
       - Command line: reference/cli.md
       - Recipes: reference/recipes.md

@@ -107,6 +107,12 @@ def test_guide_fit(monkeypatch):
     assert os.path.exists(ROOT / "data" / "point2d" / "demos.npz")
 
 
+def test_guide_cli(monkeypatch):
+    scope = run_blocks(guide("cli"), monkeypatch)
+    assert scope["err"] < 1e-6  # FitResult.compare against the point2d truth
+    assert scope["demos"].y_field("goal").shape == (2, 2)
+
+
 def test_guide_plan(monkeypatch):
     scope = run_blocks(guide("plan"), monkeypatch)
     plans, again, demos = scope["plans"], scope["again"], scope["demos"]

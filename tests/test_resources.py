@@ -94,10 +94,12 @@ def _run(cmd, cwd, env):
     return proc.stdout
 
 
-def test_built_wheel_fits_and_plans_a_copied_recipe_outside_the_repo(tmp_path):
+@pytest.fixture(scope="module")
+def installed_wheel(tmp_path_factory):
     """Build the wheel from a copy of the sources, install it (no dependencies: the test
-    interpreter's site-packages provide torch and the rest) into a fresh venv, and run the
-    copied point2d recipe there, with no path into the repository."""
+    interpreter's site-packages provide torch and the rest) into a fresh venv outside the
+    repository; ``(venv, its site-packages, the environment to run it in)``."""
+    tmp_path = tmp_path_factory.mktemp("wheel")
     src = tmp_path / "src"
     skip = shutil.ignore_patterns("__pycache__", "*.pyc", "figures", "resources/recipes")
     for name in ("torchikkt", "recipes", "data"):
@@ -135,7 +137,13 @@ def test_built_wheel_fits_and_plans_a_copied_recipe_outside_the_repo(tmp_path):
     # the dependencies come from the test interpreter's site-packages, after the venv's own
     site = next((env_dir / "lib").glob("python*/site-packages"))
     (site / "deps.pth").write_text(sysconfig.get_paths()["purelib"] + "\n")
+    return env_dir, site, env
 
+
+def test_built_wheel_fits_and_plans_a_copied_recipe_outside_the_repo(tmp_path, installed_wheel):
+    """The copied point2d recipe fits and plans from the installed wheel, with no path into
+    the repository."""
+    env_dir, site, env = installed_wheel
     work = tmp_path / "work"
     work.mkdir()
     # the console script once, then the rest in one process of the venv's interpreter
@@ -159,3 +167,36 @@ def test_built_wheel_fits_and_plans_a_copied_recipe_outside_the_repo(tmp_path):
     assert "torchikkt-plane" in (work / "runs/point2d/plan_viewer.html").read_text()
     scenes = json.loads((work / "runs/point2d/plan.json").read_text())["scenes"]
     assert len(scenes) == 4 and all(s["status"] == "converged" for s in scenes)
+
+
+def test_wheel_bar_copied_robot_and_lightning_recipes_run_from_another_folder(
+    tmp_path, installed_wheel
+):
+    """The wheel bar: a robot recipe and a Lightning recipe copied with `recipes copy` into
+    one folder run from another folder, each finding its data beside the recipe."""
+    env_dir, _, env = installed_wheel
+    shared, other = tmp_path / "shared", tmp_path / "other"
+    other.mkdir()
+    script = (
+        "import os, sys\n"
+        "from torchikkt.cli import main\n"
+        "runs = [\n"
+        f"    ({str(tmp_path)!r}, ['recipes', 'copy', 'reach_touch', 'shared']),\n"
+        f"    ({str(tmp_path)!r}, ['recipes', 'copy', 'linear_lightning_reach2d', 'shared']),\n"
+        f"    ({str(other)!r}, ['fit', '--config', '../shared/reach_touch.yaml', '--quiet']),\n"
+        f"    ({str(other)!r}, ['train', '--config', '../shared/linear_lightning_reach2d.yaml',\n"
+        "                      '--output', 'lightning', '--quiet']),\n"
+        "]\n"
+        "for cwd, argv in runs:\n"
+        "    os.chdir(cwd)\n"
+        "    code = main(argv)\n"
+        "    if code:\n"
+        "        sys.exit(f'torchikkt {argv} exited with {code}')\n"
+    )
+    _run([str(env_dir / "bin/python"), "-c", script], tmp_path, env)
+    assert (shared / "data/reach_touch/demos.npz").is_file()
+    assert not (other / "data").exists()  # read beside the recipes, nothing made here
+    robot = json.loads((other / "runs/reach_touch/report.json").read_text())
+    assert robot["truth_rel_error"] < 1e-8
+    lightning = json.loads((other / "lightning/report.json").read_text())
+    assert lightning["front_end"] == "lightning" and lightning["truth_rel_error"] < 1e-8

@@ -177,7 +177,11 @@ def cmd_reproduce(args) -> None:
     _check_json(args.json)
     out = args.output or f"runs/reproduce/{args.name}"
     check_output_dir(out)
-    exp.run(json_path=args.json, out_dir=out, quick=args.quick, **options)
+    from .progress import planning
+
+    # a bar on a terminal: the plan in progress (scenes done, violation, stationarity)
+    with planning(f"reproduce {args.name}"):
+        exp.run(json_path=args.json, out_dir=out, quick=args.quick, **options)
 
 
 def _episodes_arg(text: str | None) -> str | list[int] | None:

@@ -38,7 +38,7 @@ from .plots import (
     plot_weight_profiles,
 )
 from .problem import Problem
-from .report import new_report
+from .report import new_report, read_report
 from .robot import RobotScene  # importing torchikkt.robot registers its terms
 
 WEIGHTS_SCHEMA = "torchikkt.cost"
@@ -561,7 +561,34 @@ def _run_plan(recipe: Recipe, cost_path: Path | None, out: Path, opts) -> dict:
     if viewer is not None:
         files["viewer"] = viewer
     report["files"] = {k: str(v) for k, v in files.items()}
+    if cost_path is None:
+        _record_plans(out / "report.json", recipe, report)
     return report
+
+
+def _record_plans(path: Path, recipe: Recipe, plan_report: dict) -> None:
+    """Fill the ``plans`` key of the fit's ``report.json`` beside the cost that was planned
+    with (``null`` until then; see :mod:`torchikkt.report`), and list the plan's files."""
+    if not path.is_file():
+        return
+    try:
+        rep = read_report(path)
+    except (SchemaError, ValueError, OSError):
+        return  # not a fit's report: leave it alone
+    if rep.get("recipe") != recipe.name or rep.get("front_end") != "exact":
+        return
+    rep["plans"] = {
+        "on": "scenes",  # the recipe's scenes section (plan.json has every figure)
+        "rmse": None,  # new scenes: no demos to compare with
+        "status": [s["status"] for s in plan_report["scenes"]],
+        "initial_guess_rmse": None,
+        "baseline_rmse": None,
+    }
+    rep["files"] = {
+        **(rep.get("files") or {}),
+        **{f"plan_{k}": v for k, v in plan_report["files"].items()},
+    }
+    atomic_write_text(path, json.dumps(rep, indent=2) + "\n")
 
 
 VIEWER_NAME = "viewer.html"

@@ -18,8 +18,10 @@ per update.
 
 Code deep inside a run (the planner's outer loop) reports figures with :func:`report` to
 whoever :func:`watching` that event; nothing is computed for an event nobody watches
-(:func:`watched`). The planner reports ``"plan.outer"`` with ``done``, ``total`` (scenes),
-``violation`` and ``stationarity`` (the largest over the unfinished scenes).
+(:func:`watched`). The planner reports ``"plan.progress"`` with ``done``, ``total``
+(scenes), ``violation`` and ``stationarity`` (the largest over the unfinished scenes) and
+``outer`` (the iteration) after each outer iteration of its augmented Lagrangian, and once
+more when a call ends (every path: the convex QP path has no outer loop).
 """
 
 from __future__ import annotations
@@ -46,6 +48,8 @@ __all__ = [
 T = TypeVar("T")
 
 _ENV = "TORCHIKKT_QUIET"
+MIN_INTERVAL = 0.1
+"""Seconds between redraws of a bar (tqdm's ``mininterval``)."""
 _WATCHERS: dict[str, list[Callable[..., None]]] = {}
 
 
@@ -89,7 +93,7 @@ class Bar:
         leave: bool,
     ) -> None:
         self.total = total
-        self.n = 0.0
+        self.n: float = 0
         self.fields: dict[str, str] = {}
         self._tqdm: Any = None
         if enable if enable is not None else enabled(file):
@@ -102,6 +106,7 @@ class Bar:
                 file=sys.stderr if file is None else file,
                 leave=leave,
                 dynamic_ncols=True,
+                mininterval=MIN_INTERVAL,
             )
 
     @property
@@ -187,17 +192,20 @@ def track(
 def planning(desc: str = "plan", **kwargs) -> Iterator[Bar]:
     """A bar of the planner calls inside the block: scenes finished out of all, the outer
     iteration and the largest violation and stationarity of the unfinished scenes (the
-    planner's ``"plan.outer"`` reports). Keywords as for :func:`bar`."""
+    planner's ``"plan.progress"`` reports). Keywords as for :func:`bar`. Inside another
+    :func:`planning` block it draws nothing (the outer bar shows the plans)."""
+    if watched("plan.progress"):
+        kwargs["enable"] = False
     with bar(desc=desc, unit="scene", **kwargs) as b:
 
-        def on_outer(outer, done, total, violation, stationarity) -> None:
+        def on_outer(done, total, violation, stationarity, **more) -> None:
             b.set_total(total)
-            b.set(done, outer=outer, violation=violation, stationarity=stationarity)
+            b.set(done, **more, violation=violation, stationarity=stationarity)
 
         if not b.active:
             yield b
             return
-        with watching("plan.outer", on_outer):
+        with watching("plan.progress", on_outer):
             yield b
 
 

@@ -42,7 +42,12 @@ check ``schema`` and refuse a ``schema_version`` newer than they know. The keys
     ``{"on", "rmse", "status", "initial_guess_rmse", "baseline_rmse"}``: plans of the
     held-out (else the training) demos' scenes with the learned cost, their RMSE to the
     demos, the planner's status per scene, the RMSE of the planner's start and of the
-    initial cost's plans (``null`` where there is none); ``null`` when not evaluated.
+    initial cost's plans (``null`` where there is none); ``null`` when not evaluated. An
+    exact fit's report gets it from ``torchikkt plan`` (with the default cost, the fit's
+    ``cost.npz``): ``on: "scenes"`` (the recipe's ``scenes``), ``status`` per scene, the
+    RMSEs ``null`` (new scenes have no demos), and the plan's files join ``files`` as
+    ``plan_trajectories``, ``plan_report``, ``plan_plot``; before a plan it is ``null``.
+    Keys are never dropped: a value that does not apply is ``null``.
 ``training``
     ``{"global_step", "checkpoint", "plot_error"}`` of a Lightning run (``plot_error``:
     ``null`` unless writing the plots failed), else ``null``.

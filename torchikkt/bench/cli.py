@@ -16,6 +16,7 @@ import subprocess
 import sys
 import time
 
+from ..progress import bar
 from ..tables import print_header, print_row
 from .registry import register_benchmark
 
@@ -52,20 +53,31 @@ def bench_cli(
 ) -> list[dict]:
     """Rows ``{"command", "cold_s", "best_s", "median_s", "runs"}``, one per command."""
     rows = []
-    for name, args in commands or COMMANDS:
-        cold = _time_once(args)
-        warm = [_time_once(args) for _ in range(repeats)]
-        row = {
-            "command": name,
-            "cold_s": cold,
-            "best_s": min(warm),
-            "median_s": statistics.median(warm),
-            "runs": repeats,
-        }
-        rows.append(row)
-        if progress is not None:
-            progress(row)
+    todo = commands or COMMANDS
+    with bar(total=len(todo) * (repeats + 1), desc="bench cli", unit="run") as b:
+        for name, args in todo:
+            b.update(0, command=name)
+            times = []
+            for _ in range(repeats + 1):  # the first is the cold run
+                times.append(_time_once(args))
+                b.update(1)
+            rows.append(_row(name, times, progress))
     return rows
+
+
+def _row(name: str, times: list[float], progress) -> dict:
+    """The row of one command from its cold run and its warm runs (``times``)."""
+    warm = times[1:]
+    row = {
+        "command": name,
+        "cold_s": times[0],
+        "best_s": min(warm),
+        "median_s": statistics.median(warm),
+        "runs": len(warm),
+    }
+    if progress is not None:
+        progress(row)
+    return row
 
 
 @register_benchmark("cli", "command-line start-up: --version, --help, recipes list (processes)")

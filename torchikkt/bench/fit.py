@@ -15,6 +15,7 @@ import multiprocessing as mp
 import resource
 import time
 
+from ..progress import bar
 from ..tables import print_header, print_row
 from .registry import register_benchmark
 
@@ -104,15 +105,18 @@ def bench_fit(cases: list[dict] | None = None, progress=None) -> list[dict]:
     """Rows ``{"params", "demos", "T", "n", "seconds", "peak_mb"}`` (plus cold time, status)."""
     ctx = mp.get_context("spawn")
     rows = []
-    for case in cases or CASES:
-        queue = ctx.Queue()
-        proc = ctx.Process(target=_run_case, args=(case, queue))
-        proc.start()
-        row = queue.get()
-        proc.join()
-        rows.append(row)
-        if progress is not None:
-            progress(row)
+    todo = cases or CASES
+    with bar(total=len(todo), desc="bench fit", unit="case") as b:  # a bar on a terminal
+        for case in todo:
+            queue = ctx.Queue()
+            proc = ctx.Process(target=_run_case, args=(case, queue))
+            proc.start()
+            row = queue.get()
+            proc.join()
+            rows.append(row)
+            if progress is not None:
+                progress(row)
+            b.update(1, params=row["params"], seconds=row["seconds"])
     return rows
 
 

@@ -61,6 +61,7 @@ from ..demos import DemoSet
 from ..errors import ConfigError
 from ..kkt.select import Selection, leave_one_demo_out
 from ..kkt.tracking import TrackingFit, fit_tracking, plan_tracking
+from ..progress import bar
 from .common import format_table, new_figure, one_thread, save_figure, write_rows
 from .registry import register_experiment
 
@@ -396,6 +397,12 @@ def run_lasa(
 
 
 def _run(shapes, T, train, seeds, out_dir, figures) -> list[dict]:
+    # a bar on a terminal (torchikkt.progress): splits done, the last one's IKKT DTW
+    with bar(total=len(shapes) * len(seeds), desc="lasa", unit="split") as progress:
+        return _run_splits(shapes, T, train, seeds, out_dir, figures, progress)
+
+
+def _run_splits(shapes, T, train, seeds, out_dir, figures, progress) -> list[dict]:
     rows: list[dict] = []
     for shape in shapes:
         demos = load_lasa(shape, T=T)
@@ -426,6 +433,8 @@ def _run(shapes, T, train, seeds, out_dir, figures) -> list[dict]:
             if out_dir is not None and (figures == "all" or si == 0):
                 name = f"lasa_{shape}.png" if figures == "first" else f"lasa_{shape}_seed{seed}.png"
                 _figure(shape, seed, demos, tr, te, plans, protocol, Path(out_dir) / name)
+            ikkt = next(r for r in rows[::-1] if r["method"] == "ikkt")
+            progress.update(1, shape=shape, seed=seed, ikkt_dtw=ikkt["dtw"])
     return rows
 
 

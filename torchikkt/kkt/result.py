@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
 
 from .._clock import own_seconds
 from ..costs.squared import SquaredFeatureCost
+from ..errors import ConfigError
 from ..problem.problem import Problem
 from .multipliers import multipliers_by_constraint
 
@@ -93,6 +96,56 @@ class FitResult:
                 f"the minimum-norm weights among the optimal ones are reported"
             )
         return "\n".join(lines)
+
+    def compare(self, weights: Mapping[str, Any] | torch.Tensor) -> float:
+        """The relative error ``‖w − w*‖ / ‖w*‖`` of the learned slot weights to known ones
+        ``w*``, both normalized to ``Σ w = 1`` (the ``truth_rel_error`` of a recipe's
+        ``truth`` section in ``report.json``)::
+
+            result = torchikkt.fit(cost, problem, demos.x, demos.y)
+            result.compare({"acceleration": 1.0, "goal": 100.0})   # 0 for an exact recovery
+
+        Args:
+            weights: feature name -> one weight (every active step) or one per active step
+                (features not named weigh 0), as a recipe's ``truth``; or the slot weights
+                ``(E,)`` in the order of :attr:`weights`.
+
+        Raises:
+            ConfigError: unknown feature names, a wrong number of values, weights that sum
+                to 0 or are not finite.
+        """
+        if isinstance(weights, Mapping):
+            unknown = sorted(set(weights) - set(self.feature_weights))
+            if unknown:
+                raise ConfigError(
+                    f"compare: unknown features {unknown}; the fit has {list(self.feature_weights)}"
+                )
+            parts = []
+            for name, learned in self.feature_weights.items():
+                v = torch.as_tensor(weights.get(name, 0.0), dtype=torch.float64).reshape(-1)
+                if v.numel() == 1:
+                    v = v.expand(len(learned))
+                if v.numel() != len(learned):
+                    raise ConfigError(
+                        f"compare: {name!r} has {v.numel()} values, the feature is active on "
+                        f"{len(learned)} steps (give one value or one per step)"
+                    )
+                parts.append(v)
+            true = torch.cat(parts) if parts else torch.zeros(0, dtype=torch.float64)
+        else:
+            true = torch.as_tensor(weights, dtype=torch.float64).reshape(-1)
+            if true.numel() != self.weights.numel():
+                raise ConfigError(
+                    f"compare: {true.numel()} slot weights given, the fit has "
+                    f"{self.weights.numel()} (give a mapping feature -> weights instead)"
+                )
+        total = float(true.sum())
+        if not torch.isfinite(true).all() or total == 0:
+            raise ConfigError("compare: the known weights must be finite with a nonzero sum")
+        t = true / total
+        w = self.weights.detach().to(t)
+        w = w / w.sum()
+        return float((w - t).norm() / t.norm())
 
     def to_dict(self) -> dict:
         """JSON-ready summary."""

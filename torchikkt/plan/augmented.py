@@ -541,9 +541,9 @@ class ALSolver:
                     "polished": scenes[polished].tolist(),
                 }
             )
-            if watched("plan.outer"):  # a progress bar (torchikkt.progress); else no syncs
+            if watched("plan.progress"):  # a progress bar (torchikkt.progress); else no syncs
                 report(
-                    "plan.outer",
+                    "plan.progress",
                     outer=outer,
                     done=int(st.done.sum()),
                     total=int(st.done.numel()),

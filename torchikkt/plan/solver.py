@@ -59,6 +59,7 @@ from ..errors import ConfigError, ShapeError
 from ..problem.problem import Problem
 from ..problem.reuse import evaluation_scope
 from ..problem.terms import Term
+from ..progress import report, watched
 from .augmented import ALSolver, ALState
 from .backends import LinearSolver, get_backend
 from .convex import QPStructure, qp_applies
@@ -249,6 +250,14 @@ class Planner:
                             )
                         lst[i] = lam.clone() if lst is lam_h else lam.clamp(min=0)
         result = self._solve(x, y, lam_h, lam_g, qp=opts.qp == "auto")
+        if watched("plan.progress"):  # a progress bar (torchikkt.progress): the final figures
+            report(
+                "plan.progress",
+                done=b,
+                total=b,
+                violation=float(result.violation.max()) if b else 0.0,
+                stationarity=float(result.stationarity.max()) if b else 0.0,
+            )
         if opts.warn and not bool(result.converged.all()):
             bad = [i for i, c in enumerate(result.converged.tolist()) if not c]
             first = bad[0]

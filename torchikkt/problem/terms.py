@@ -12,8 +12,8 @@ from __future__ import annotations
 
 import inspect
 import warnings
-from collections.abc import Callable, Sequence
-from typing import ClassVar, cast
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any, ClassVar, cast
 
 import torch
 from torch.func import hessian, vmap
@@ -24,7 +24,22 @@ from ..errors import ConfigError, ShapeError, StartFromRestWarning
 from .reuse import made_in_transform
 from .windows import WindowJacobian, evaluate_windows, window_index
 
-Times = str | int | Sequence[int] | range | slice
+Times = str | int | Sequence[int] | range | slice | Mapping[str, int]
+
+
+def _step_range(start: Any, stop: Any, every: Any, given: Any, horizon: int) -> list[int]:
+    """The steps ``start..stop`` (both included) every ``every`` steps (negative ends count
+    from the end, as single steps do)."""
+    what = f"times {given!r}"
+    a, b = as_int(start, f"{what}: from"), as_int(stop, f"{what}: to")
+    k = as_int(every, f"{what}: step")
+    a, b = (horizon + 1 + a if a < 0 else a), (horizon + 1 + b if b < 0 else b)
+    if k < 1 or a > b:
+        raise ConfigError(
+            f"{what} is an empty range (from {a} to {b}, step {k}); ranges include both "
+            f'ends and go up: e.g. {{from: 1, to: {horizon}}} or "1:{horizon}"'
+        )
+    return list(range(a, b + 1, k))
 
 
 def resolve_times(times: Times, horizon: int) -> torch.Tensor:
@@ -33,7 +48,9 @@ def resolve_times(times: Times, horizon: int) -> torch.Tensor:
     Args:
         times: ``"all"`` (1..T), ``"final"`` (T), an int (negative counts from
             the end: -1 is T), a sequence of ints, a ``range`` or a ``slice``
-            over ``1..T``.
+            over ``1..T``, or an inclusive range of steps as recipes write it:
+            ``"1:15"`` or ``{from: 1, to: 15}`` (steps 1 to 15, both included;
+            ``"1:15:2"`` / ``{from: 1, to: 15, step: 2}`` every other step).
         horizon: ``T``.
 
     Returns:
@@ -42,12 +59,28 @@ def resolve_times(times: Times, horizon: int) -> torch.Tensor:
     Raises:
         ConfigError: for an unknown string or a step outside ``1..T``.
     """
-    if isinstance(times, str):
+    if isinstance(times, Mapping):
+        unknown = sorted(set(times) - {"from", "to", "step"})
+        if unknown or "from" not in times or "to" not in times:
+            raise ConfigError(
+                f"times {dict(times)!r}: a range has keys from and to (both included) and an "
+                f"optional step, e.g. {{from: 1, to: {horizon}}}"
+            )
+        times = _step_range(times["from"], times["to"], times.get("step", 1), times, horizon)
+    elif isinstance(times, str):
         if times == "all":
             return torch.arange(1, horizon + 1)
         if times == "final":
             return torch.tensor([horizon])
-        raise ConfigError(f"times must be 'all', 'final', an int or a list of ints, got {times!r}")
+        parts = times.split(":")
+        if len(parts) in (2, 3) and all(p.strip().lstrip("-").isdigit() for p in parts):
+            nums = [int(p) for p in parts] + ([] if len(parts) == 3 else [1])
+            times = _step_range(nums[0], nums[1], nums[2], times, horizon)
+        else:
+            raise ConfigError(
+                f"times must be 'all', 'final', an int, a list of ints or an inclusive range "
+                f"('1:{horizon}' or {{from: 1, to: {horizon}}}), got {times!r}"
+            )
     if isinstance(times, slice):
         return torch.arange(1, horizon + 1)[times]
     if hasattr(times, "tolist"):  # numpy / torch arrays and scalars

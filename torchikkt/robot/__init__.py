@@ -36,7 +36,12 @@ from .objects import (
     Translation,
     frame_poses,
 )
-from .recipe import RobotScene, robot_scene  # importing it registers the robot term types
+from .recipe import (  # importing it registers the robot term types
+    RobotScene,
+    find_urdf,
+    package_dir,
+    robot_scene,
+)
 from .urdf import Robot, RobotModelError, shipped_models, shipped_urdf
 
 __all__ = [
@@ -72,8 +77,10 @@ __all__ = [
     "StateLayout",
     "Translation",
     "design_table",
+    "find_urdf",
     "frame_poses",
     "link_spheres",
+    "package_dir",
     "robot_scene",
     "shipped_models",
     "shipped_urdf",

@@ -164,6 +164,46 @@ def package_dir(package: str) -> Path:
     return Path(spec.origin).parent
 
 
+def find_urdf(path: str | Path, package: str | None = None) -> Path:
+    """A URDF file, inside an installed Python package or on disk — what a recipe's
+    ``robot: {package: ..., urdf: ...}`` reads, for Python code::
+
+        from torchikkt.robot import Robot, find_urdf
+
+        urdf = find_urdf(package="example_robot_data", path="ur_description/urdf/ur5_robot.urdf")
+        robot = Robot(urdf).reduced(tip="tool0")
+
+    Args:
+        path: the URDF's path inside ``package``'s model folder (:func:`package_dir`: for
+            ``example_robot_data`` the folder of its ``robots``), or without ``package`` a
+            file path (relative to the current folder).
+        package: the importable module name of an installed package with URDF files
+            (``example_robot_data``, ``pybullet_data``, any package that ships them).
+
+    Returns:
+        The file's path.
+
+    Raises:
+        RobotModelError: the package is not installed (the message names the pip package),
+            or no file at ``path`` (the message names where it looked).
+    """
+    if package is None:
+        file = Path(path).expanduser()
+        if not file.is_file():
+            raise RobotModelError(
+                f"no URDF file at {file}"
+                + (f" (from {Path.cwd()})" if not file.is_absolute() else "")
+                + "; give a path to a .urdf file, or package=... for one inside a package"
+            )
+        return file
+    file = package_dir(str(package)) / str(path)
+    if not file.is_file():
+        raise RobotModelError(
+            f"robot.urdf {str(path)!r} is not in package {package!r} (looked for {file})"
+        )
+    return file
+
+
 def load_robot(section: Mapping[str, Any], base_dir: Path | None = None) -> Robot:
     """The (reduced) :class:`Robot` of a ``robot:`` section.
 
@@ -187,11 +227,7 @@ def load_robot(section: Mapping[str, Any], base_dir: Path | None = None) -> Robo
             raise ConfigError("robot: 'package' goes with 'urdf' (a path inside the package)")
         path = shipped_urdf(str(model))
     elif package is not None:
-        path = package_dir(str(package)) / str(urdf)
-        if not path.is_file():
-            raise RobotModelError(
-                f"robot.urdf {urdf!r} is not in package {package!r} (looked for {path})"
-            )
+        path = find_urdf(str(urdf), package=str(package))
     else:
         path = Path(str(urdf))
         if not path.is_absolute() and not path.is_file() and base_dir is not None:
