@@ -110,7 +110,7 @@ def test_guide_fit(monkeypatch):
 def test_guide_cli(monkeypatch):
     scope = run_blocks(guide("cli"), monkeypatch)
     assert scope["err"] < 1e-6  # FitResult.compare against the point2d truth
-    assert scope["demos"].y_field("goal").shape == (2, 2)
+    assert scope["tagged"].y_field("goal").shape == (2, 2)
 
 
 def test_guide_plan(monkeypatch):
