@@ -14,7 +14,7 @@ import os
 import sys
 from pathlib import Path
 
-from .errors import ConfigError, IKKTError, InputFileError, one_line_error
+from .errors import ConfigError, IKKTError, one_line_error
 
 
 def _check_json(path: str | None) -> None:
@@ -87,11 +87,9 @@ def cmd_fit(args) -> None:
 
 def cmd_train(args) -> None:
     # main() hands Lightning recipes to Lightning before this; what is left is not one
-    from .train.cli import is_lightning_config
+    from .config import load_recipe
 
-    if not Path(args.config).is_file():
-        raise InputFileError(f"{args.config}: no recipe file; recipes live in recipes/*.yaml")
-    assert not is_lightning_config(args.config)
+    load_recipe(args.config)  # a missing file, bad YAML or a bad recipe says so first
     raise ConfigError(
         f"{args.config} is an exact-fit recipe (no model/data/trainer sections): "
         f"`torchikkt train` runs Lightning recipes; fit this one with "
