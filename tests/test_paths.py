@@ -84,7 +84,7 @@ def test_exact_recipe_run_from_another_folder(tmp_path, monkeypatch, capsys):
     assert "wrote ../copied/data/point2d/demos.npz" in out
     # without the data: the error names both places, the hint writes where fit looks first
     shutil.rmtree(tmp_path / "copied" / "data")
-    assert main(["fit", "--config", "../copied/point2d.yaml"]) == 2
+    assert main(["fit", "--config", "../copied/point2d.yaml", "--output", "second"]) == 2
     err = capsys.readouterr().err
     assert "neither data/point2d/demos.npz nor ../copied/data/point2d/demos.npz" in err
     assert "it writes data/point2d/demos.npz" in err
