@@ -87,7 +87,26 @@ def _strings(node: Any) -> list[str]:
     return []
 
 
-def _describe(path: Path) -> ShippedRecipe:
+def _safe_yaml(text: str) -> Any:
+    """``yaml.safe_load`` with libyaml's safe loader where PyYAML has it (10x faster: the
+    listing parses every shipped recipe, and ``torchikkt recipes list`` should answer at
+    once); the same safe subset of YAML either way (no Python tags)."""
+    loader_class = getattr(yaml, "CSafeLoader", None)
+    if loader_class is None:
+        return yaml.safe_load(text)
+    loader = loader_class(text)
+    try:
+        return loader.get_single_data()
+    finally:
+        loader.dispose()
+
+
+def _shipped_data() -> set[str]:
+    """``data/…`` paths of every shipped data file (what a recipe may read)."""
+    return {f"data/{f.as_posix()}" for f in data_files(data_dir())}
+
+
+def _describe(path: Path, shipped: set[str]) -> ShippedRecipe:
     text = path.read_text()
     comments = []
     for line in text.splitlines():
@@ -99,17 +118,17 @@ def _describe(path: Path) -> ShippedRecipe:
     summary = re.split(r"(?<=\.)\s+(?=[A-Z])|:\s", para, maxsplit=1)[0]
     if len(summary) > _SUMMARY_WIDTH:
         summary = summary[: _SUMMARY_WIDTH - 1].rstrip() + "…"
-    data = yaml.safe_load(text)
+    data = _safe_yaml(text)
     data = data if isinstance(data, dict) else {}
     kind = "lightning" if {"model", "data", "trainer"} & set(data) else "exact"
-    shipped = {f"data/{f.as_posix()}" for f in data_files(data_dir())}
     reads = tuple(dict.fromkeys(s for s in _strings(data) if s in shipped))
     return ShippedRecipe(path.stem, path, kind, summary, reads)
 
 
 def shipped_recipes() -> list[ShippedRecipe]:
     """Every shipped recipe, sorted by name."""
-    return [_describe(p) for p in sorted(recipe_dir().glob("*.yaml"))]
+    shipped = _shipped_data()
+    return [_describe(p, shipped) for p in sorted(recipe_dir().glob("*.yaml"))]
 
 
 def find_recipe(name: str) -> ShippedRecipe:
@@ -123,7 +142,7 @@ def find_recipe(name: str) -> ShippedRecipe:
     if not path.is_file():
         names = [r.name for r in shipped_recipes()]
         raise ConfigError(f"no shipped recipe {name!r}; shipped recipes: {names}")
-    return _describe(path)
+    return _describe(path, _shipped_data())
 
 
 def copy_recipe(name: str, dest: str | Path = ".", *, overwrite: bool = False) -> list[Path]:
