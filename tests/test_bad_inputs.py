@@ -538,6 +538,157 @@ def _locked(c: Ctx):
         pass
 
 
+# issue 23: validation where data enter, safe loading, the output-folder contract
+def _truth(value, key="goal"):
+    data = copy.deepcopy(BASE)
+    data["truth"][key] = value
+    recipe = recipe_from_dict(data, "truth.yaml")
+    return truth_cost(recipe, build_problem(recipe, 20, 2, 5))
+
+
+def _all_zero_truth():
+    data = copy.deepcopy(BASE)
+    data["truth"] = {k: 0.0 for k in data["truth"]}
+    recipe = recipe_from_dict(data, "zero.yaml")
+    return truth_cost(recipe, build_problem(recipe, 20, 2, 5))
+
+
+api("truth-negative-weight", E.ConfigError, "'goal'", "finite and >= 0", "-30")(
+    lambda c: _truth(-30.0)
+)
+api("truth-nan-weight", E.ConfigError, "truth.goal", "nan")(lambda c: _truth(float("nan")))
+api("truth-inf-weight", E.ConfigError, "truth.goal", "inf")(lambda c: _truth(float("inf")))
+api("truth-one-step-negative", E.ConfigError, "'via'", "step")(
+    lambda c: _truth([5.0, -1.0, 5.0], "via")
+)
+api("truth-all-zero", E.ConfigError, "every weight is 0")(lambda c: _all_zero_truth())
+
+
+def _recipe_demos(key, value):
+    from torchikkt.pipeline import load_demos
+
+    data = copy.deepcopy(BASE)
+    data[key] = value
+    return load_demos(recipe_from_dict(data, str(RECIPE)))
+
+
+api("recipe-horizon-disagrees-with-demos", E.ConfigError, "horizon is 30", "T = 20")(
+    lambda c: _recipe_demos("horizon", 30)
+)
+api("recipe-state-dim-disagrees-with-demos", E.ConfigError, "state_dim is 3", "n = 2")(
+    lambda c: _recipe_demos("state_dim", 3)
+)
+api("kktloss-zero-demos", E.ShapeError, "empty batch")(
+    lambda c: KKTLoss(small_problem(), *(t[:0] for t in feasible_demos()))
+)
+api("kktloss-int64-demos", E.ShapeError, "torch.int64", "float64")(
+    lambda c: KKTLoss(small_problem(), *(t.long() for t in feasible_demos()))
+)
+api("kktloss-float16-demos", E.ShapeError, "torch.float16", ".double()")(
+    lambda c: KKTLoss(small_problem(), *(t.half() for t in feasible_demos()))
+)
+api("kktloss-call-zero-demos", E.ShapeError, "empty batch")(
+    lambda c: KKTLoss(small_problem())(
+        small_cost(small_problem()), *(t[:0] for t in feasible_demos())
+    )
+)
+api("kktloss-nan-cost", E.NonFiniteError, "NaN", "demo 0", "step")(
+    lambda c: KKTLoss(small_problem(), *feasible_demos())(
+        lambda x, y: (x * float("nan")).pow(2).sum((1, 2))
+    )
+)
+api("kktloss-inf-gradient-one-demo", E.NonFiniteError, "demo 1")(
+    lambda c: KKTLoss(small_problem(), *feasible_demos())(
+        lambda x, y: x.pow(2).sum((1, 2)) * torch.tensor([1.0, float("inf"), 1.0], dtype=F64)
+    )
+)
+api("plan-float16-starts", E.ShapeError, "torch.float16")(
+    lambda c: plan(small_cost(small_problem()), small_problem(), *(t.half() for t in _starts()))
+)
+api("plan-bfloat16-starts", E.ShapeError, "torch.bfloat16")(
+    lambda c: plan(small_cost(small_problem()), small_problem(), *(t.bfloat16() for t in _starts()))
+)
+api("plan-empty-batch", E.ShapeError, "empty batch")(
+    lambda c: plan(small_cost(small_problem()), small_problem(), *(t[:0] for t in _starts()))
+)
+
+
+class _Payload:
+    def __reduce__(self):
+        return (exec, ("raise SystemExit('the payload ran')",))
+
+
+def _evil_ckpt(c: Ctx) -> Path:
+    path = c.tmp / "evil.ckpt"
+    torch.save({"state_dict": {}, "hyper_parameters": _Payload()}, path)
+    return path
+
+
+def _unsafe_load(c: Ctx):
+    from torchikkt.io import load_torch_file
+
+    return load_torch_file(_evil_ckpt(c))
+
+
+api("checkpoint-with-code", E.UnsafeFileError, "evil.ckpt", "allow-list")(_unsafe_load)
+api("checkpoint-text", E.SchemaError, "notes.txt", "not a readable")(
+    lambda c: __import__("torchikkt.io", fromlist=["x"]).load_torch_file(c.text_file)
+)
+api("urdf-entity-bomb", E.RobotModelError, "ENTITY")(
+    lambda c: Robot.from_string(
+        '<!DOCTYPE r [<!ENTITY a "aaaa"><!ENTITY b "&a;&a;&a;">]>'
+        '<robot name="&b;"><link name="base"/></robot>'
+    )
+)
+api("urdf-external-entity", E.RobotModelError, "DOCTYPE")(
+    lambda c: Robot.from_string(
+        '<!DOCTYPE r [<!ENTITY s SYSTEM "file:///etc/hostname">]>'
+        '<robot name="r"><link name="&s;"/></robot>'
+    )
+)
+
+
+def _rerun(c: Ctx, kind: str = "fit"):
+    from torchikkt.io import run_folder
+
+    d = c.tmp / f"used_{kind}"
+    if not d.exists():
+        with run_folder(d, kind):
+            (d / "report.json").write_text("{}")
+    with run_folder(d, kind):
+        pass
+
+
+def _foreign(c: Ctx):
+    from torchikkt.io import run_folder
+
+    d = c.tmp / "foreign"
+    d.mkdir(exist_ok=True)
+    (d / "report.json").write_text("my notes")
+    with run_folder(d, "fit", writes=("report.json",)):
+        pass
+
+
+def _edited(c: Ctx):
+    from torchikkt.io import run_folder
+
+    d = c.tmp / "edited"
+    with run_folder(d, "plan", writes=("plan.json",)):
+        (d / "plan.json").write_text("{}")
+    (d / "plan.json").write_text("edited by hand")
+    with run_folder(d, "fit", writes=("plan.json",)):
+        pass
+
+
+api("run-folder-rerun", E.OutputPathError, "earlier fit run", "--force")(lambda c: _rerun(c))
+api("run-folder-plan-rerun", E.OutputPathError, "earlier plan run")(lambda c: _rerun(c, "plan"))
+api("run-folder-foreign-report", E.OutputPathError, "report.json", "not made by")(_foreign)
+api("run-folder-edited-file", E.OutputPathError, "plan.json", "changed since")(_edited)
+api("run-folder-is-a-file", E.OutputPathError, "is a file")(
+    lambda c: __import__("torchikkt.io", fromlist=["x"]).run_folder(c.plain_file, "fit").__enter__()
+)
+
+
 @pytest.mark.parametrize("name,call,kind,needles", API, ids=[a[0] for a in API])
 def test_api_bad_input(ctx, name, call, kind, needles):
     with pytest.raises(kind) as info:
@@ -876,6 +1027,85 @@ CLI: list[tuple[str, Callable[[Ctx], list[str]], tuple[str, ...]]] = [
         ("none.ckpt", "does not exist"),
     ),
     (
+        "fit-top-level-horizon-disagrees",
+        lambda c: ["fit", "--config", c.recipe("hz", set_key("horizon", 30))],
+        ("horizon is 30", "T = 20"),
+    ),
+    (
+        "make-demos-negative-truth",
+        lambda c: [
+            "make-demos",
+            "--config",
+            c.recipe("negtruth", set_key("truth.goal", -30.0)),
+            "--output",
+            str(c.tmp / "neg_demos.npz"),
+        ],
+        ("'goal'", ">= 0"),
+    ),
+    (
+        "fit-into-a-folder-with-a-users-report",
+        lambda c: ["fit", "--config", str(RECIPE), "--output", _users_folder(c)],
+        ("report.json", "--force"),
+    ),
+    (
+        "plan-rerun-refused",
+        lambda c: ["plan", "--config", str(RECIPE), "--output", _used_plan_folder(c)],
+        ("earlier plan run", "--force"),
+    ),
+    (
+        "lightning-max-epochs-negative",
+        lambda c: [
+            "fit",
+            "--config",
+            str(ROOT / "recipes" / "neural_reach2d.yaml"),
+            "--trainer.max_epochs",
+            "-5",
+        ],
+        ("max_epochs", "-5"),
+    ),
+    (
+        "lightning-accelerator-missing",
+        lambda c: [
+            "fit",
+            "--config",
+            str(ROOT / "recipes" / "neural_reach2d.yaml"),
+            "--trainer.accelerator",
+            "mps" if torch.cuda.is_available() else "cuda",
+        ],
+        ("Accelerator", "not available"),
+    ),
+    (
+        "lightning-ckpt-with-code",
+        lambda c: [
+            "fit",
+            "--config",
+            str(ROOT / "recipes" / "neural_reach2d.yaml"),
+            "--ckpt_path",
+            str(_evil_ckpt(c)),
+        ],
+        ("evil.ckpt", "allow-list"),
+    ),
+    (
+        "lightning-output-rerun",
+        lambda c: [
+            "fit",
+            "--config",
+            str(ROOT / "recipes" / "neural_reach2d.yaml"),
+            "--output",
+            _used_lightning_folder(c),
+        ],
+        ("earlier fit run", "--force"),
+    ),
+    (
+        "fit-yaml-python-tag",
+        lambda c: [
+            "fit",
+            "--config",
+            c.file("tag.yaml", b"name: x\nhorizon: !!python/object/apply:os.getcwd []\n"),
+        ],
+        ("tag.yaml", "python/object"),
+    ),
+    (
         "lightning-lr-negative",
         lambda c: [
             "fit",
@@ -887,6 +1117,33 @@ CLI: list[tuple[str, Callable[[Ctx], list[str]], tuple[str, ...]]] = [
         ("lr", "> 0"),
     ),
 ]
+
+
+def _users_folder(c: Ctx) -> str:
+    d = c.tmp / "users"
+    d.mkdir(exist_ok=True)
+    (d / "report.json").write_text("my own notes")
+    return str(d)
+
+
+def _used_plan_folder(c: Ctx) -> str:
+    from torchikkt.io import run_folder
+
+    d = c.tmp / "planned"
+    if not d.exists():
+        with run_folder(d, "plan"):
+            (d / "plan.json").write_text("{}")
+    return str(d)
+
+
+def _used_lightning_folder(c: Ctx) -> str:
+    from torchikkt.io import run_folder
+
+    d = c.tmp / "lightning_used"
+    if not d.exists():
+        with run_folder(d, "fit"):
+            (d / "metrics.csv").write_text("epoch\n")
+    return str(d)
 
 
 def _lightning_logs_to_current_stderr() -> None:
@@ -924,7 +1181,7 @@ def test_cli_bad_input(ctx, capsys, name, argv, needles):
 
 
 def test_the_table_is_large_enough():
-    assert len(API) + len(CLI) >= 80
+    assert len(API) + len(CLI) >= 150
 
 
 # --------------------------------------------------------------------------------------------

@@ -36,6 +36,7 @@ output) goes to the current folder, the first place the next run looks.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import typing
 from collections.abc import Iterator
@@ -527,7 +528,8 @@ def truth_weights(truth: dict | None, problem, where: str = "truth"):
         where: the section's name, for error messages.
 
     Raises:
-        ConfigError: an unknown feature, or a wrong number of values.
+        ConfigError: an unknown feature, a wrong number of values, a negative or non-finite
+            weight, or all weights 0.
     """
     import torch
 
@@ -548,7 +550,17 @@ def truth_weights(truth: dict | None, problem, where: str = "truth"):
                 f"{where} for {f.name!r} has {v.numel()} values, the feature is active on "
                 f"{len(steps)} steps (give one value or one per step)"
             )
+        # checked here, before a planner runs for minutes on a cost that is not one
+        bad = [i for i, x in enumerate(v.tolist()) if not math.isfinite(x) or x < 0]
+        if bad:
+            raise ConfigError(
+                f"{where} for {f.name!r}: weights must be finite and >= 0, got "
+                f"{v[bad[0]].item()} at step {int(steps[bad[0]])}; a squared feature with a "
+                f"negative weight makes the cost unbounded below"
+            )
         out[f.name] = v
+    if out and float(sum(float(v.sum()) for v in out.values())) <= 0.0:
+        raise ConfigError(f"{where}: every weight is 0; give at least one positive weight")
     return out
 
 

@@ -583,7 +583,7 @@ def load_torch_file(path: str | os.PathLike[str], what: str = "checkpoint") -> d
                 f"from an untrusted source may carry code; re-save it from a trusted run"
             ) from None
         raise SchemaError(f"{path}: not a readable {what} ({first})") from None
-    except (RuntimeError, EOFError, OSError, ValueError) as err:
+    except Exception as err:  # torch.load's many ways to fail on a file of another kind
         raise SchemaError(
             f"{path}: not a readable {what} ({type(err).__name__}: {err}); it is truncated or "
             f"of another kind"

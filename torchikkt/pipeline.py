@@ -107,7 +107,8 @@ def load_demos(recipe: Recipe) -> DemoSet:
     loader options of a ``demos: {path: ..., ...}`` mapping).
 
     Raises:
-        ConfigError: the recipe names no demos file.
+        ConfigError: the recipe names no demos file, or its top-level ``horizon`` /
+            ``state_dim`` disagree with the demos.
         FileNotFoundError: there is no file at the path; the message says how to make one.
     """
     from .data import load_demos as read_demos
@@ -123,7 +124,18 @@ def load_demos(recipe: Recipe) -> DemoSet:
         f"recipe's 'truth' and 'demo_scenes'; it writes {demos_path(recipe)}), or "
         f"for a shipped recipe get its demos with `torchikkt recipes copy {recipe.name}`",
     )
-    return read_demos(path, **recipe.demos_options).to(torch.float64)
+    demos = read_demos(path, **recipe.demos_options).to(torch.float64)
+    # the top-level sizes (used to make demos) must describe the demos when both are given:
+    # a value that would be silently ignored is an error
+    for key, have in (("horizon", demos.T), ("state_dim", demos.n)):
+        want = getattr(recipe, key)
+        if want is not None and int(want) != have:
+            raise ConfigError(
+                f"{recipe.name}: {key} is {want} but the demos at {path} have "
+                f"{'T' if key == 'horizon' else 'n'} = {have}; fix {key} (or drop it: the "
+                f"demos give it)"
+            )
+    return demos
 
 
 @dataclass

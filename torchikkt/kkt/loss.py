@@ -28,7 +28,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from ..errors import ConfigError, ShapeError
+from ..errors import ConfigError, NonFiniteError, ShapeError
 from ..problem.problem import Problem
 from .multipliers import (
     ActiveSet,
@@ -274,6 +274,15 @@ class KKTLoss(nn.Module):
             sets, live, feas = live_active_sets(self.problem, x, y, self.tol)
             projs = [Projector(a.jacobian, self.rtol, f"demo {d}: ") for d, a in enumerate(sets)]
         grad = _cost_gradient(cost, x, y)  # (D, T, n), differentiable in θ
+        finite = torch.isfinite(grad.detach())
+        if not bool(finite.all()):
+            d, t, i = (int(v) for v in (~finite).nonzero()[0])
+            raise NonFiniteError(
+                f"the cost's gradient ∇ₓf is {float(grad.detach()[d, t, i])} at demo {d}, step "
+                f"{t + 1}, coordinate {i} (and {int((~finite).sum()) - 1} more entries): the "
+                f"cost returns NaN/inf there; check its parameters and operations (a log or "
+                f"sqrt of a negative, a division by zero)"
+            )
         d_count, shape = grad.shape[0], grad.shape[1:]
         res, lams, stat = [], [], []
         for d in range(d_count):

@@ -117,7 +117,26 @@ class Problem:
         return out
 
     def check_inputs(self, x: torch.Tensor, y: torch.Tensor) -> None:
-        """Raise :class:`ShapeError` unless ``x (B, T+1, n)`` and ``y (B, p)`` fit."""
+        """Raise :class:`ShapeError` unless ``x (B, T+1, n)`` and ``y (B, p)`` fit.
+
+        Trajectories and scenes must be float32 or float64 tensors: integers would truncate
+        every step, and float16 / bfloat16 have too few bits for the projections, Cholesky
+        factorizations and tolerances of the fits and the planner (cast with
+        ``x.double()``; nothing is cast silently).
+        """
+        for name, t in (("trajectories x", x), ("scenes y", y)):
+            if not isinstance(t, torch.Tensor):
+                raise ShapeError(f"expected {name} as a torch.Tensor, got {type(t).__name__}")
+            if t.dtype not in (torch.float32, torch.float64):
+                hint = (
+                    "too few bits for the fits and the planner"
+                    if t.is_floating_point()
+                    else "integers truncate"
+                )
+                raise ShapeError(
+                    f"expected {name} of dtype float32 or float64, got {t.dtype} ({hint}); "
+                    f"cast with .double() (float64, the inverse problems' default) or .float()"
+                )
         want = (self.horizon + 1, self.state_dim)
         if x.ndim != 3 or tuple(x.shape[1:]) != want:
             raise ShapeError(
@@ -126,6 +145,11 @@ class Problem:
             )
         if y.ndim != 2 or y.shape[0] != x.shape[0]:
             raise ShapeError(f"expected scenes y of shape ({x.shape[0]}, p), got {tuple(y.shape)}")
+        if x.shape[0] == 0:
+            raise ShapeError(
+                f"got an empty batch (D=0 trajectories, shape {tuple(x.shape)}); pass at least "
+                f"one demo or scene"
+            )
         if self.scene_dim is not None and y.shape[1] != self.scene_dim:
             raise ShapeError(f"expected scenes with p={self.scene_dim} entries, got {y.shape[1]}")
         if self.scene_dim is None:

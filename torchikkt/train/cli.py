@@ -297,6 +297,8 @@ def main(argv: list[str] | None = None) -> None:
         SystemExit: 2 for a bad config (jsonargparse's message, or one line for a torchikkt
             error such as a bad term dict or a missing demo file).
     """
+    from lightning.fabric.utilities.exceptions import MisconfigurationException
+
     from ..config import recipe_context
     from ..errors import IKKTError
     from ..progress import enabled
@@ -342,7 +344,9 @@ def main(argv: list[str] | None = None) -> None:
                 save_config_kwargs={"overwrite": True},
                 args=None,  # sys.argv[1:], set by _lightning_console
             )
-    except (IKKTError, OSError) as err:
+    except (IKKTError, OSError, MisconfigurationException) as err:
+        # Lightning's MisconfigurationException (--trainer.max_epochs -5, an accelerator
+        # this machine lacks) is a bad input like any other: one line, exit 2
         import os
 
         if os.environ.get("TORCHIKKT_TRACEBACK"):
