@@ -1189,6 +1189,24 @@ def test_the_table_is_large_enough():
 # --------------------------------------------------------------------------------------------
 
 
+def test_feasibility_tolerance_is_relative_to_the_data_magnitude():
+    # demos scaled by 1e30: round-off of 1e13 in the pin is 1e-17 of the data (accepted; it
+    # was "violates by 1e13" with an absolute tolerance); a 25 % miss still fails, named
+    problem = small_problem()
+    x, y = feasible_demos()
+    x, y = x * 1e30, y * 1e30
+    y[1, 2] += 1e13
+    problem.check_demos(x, y)
+    y[1, 2] += 0.25e30
+    with pytest.raises(E.ConstraintViolationError, match="demo 1 .* of its magnitude"):
+        problem.check_demos(x, y)
+    # small data keep the absolute tolerance
+    x, y = feasible_demos()
+    y[0, 2] += 1e-5
+    with pytest.raises(E.ConstraintViolationError, match="demo 0"):
+        problem.check_demos(x, y)
+
+
 def test_numpy_and_integral_steps_are_accepted():
     steps = resolve_times(np.array([1, 3], dtype=np.int64), 5)
     assert steps.tolist() == [1, 3]

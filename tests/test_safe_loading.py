@@ -172,3 +172,105 @@ def test_every_loader_in_the_library_is_safe():
             if "pickle.load" in code:
                 bad.append(f"{path.name}:{n}: {line.strip()}")
     assert bad == []
+
+
+# property-based: whatever bytes arrive, a loader gives a result or a library error
+hypothesis = pytest.importorskip("hypothesis")
+st = hypothesis.strategies
+
+
+def _ckpt_bytes() -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    torch.save({"state_dict": {"w": torch.arange(4.0)}, "epoch": 3}, buf)
+    return buf.getvalue()
+
+
+@hypothesis.settings(max_examples=60, deadline=None, derandomize=True)
+@hypothesis.given(
+    cut=st.integers(0, len(_ckpt_bytes())),
+    flips=st.lists(
+        st.tuples(st.integers(0, len(_ckpt_bytes()) - 1), st.integers(0, 255)), max_size=4
+    ),
+)
+def test_fuzzed_checkpoints_load_or_raise_library_errors(tmp_path_factory, cut, flips):
+    raw = bytearray(_ckpt_bytes()[:cut])
+    for pos, byte in flips:
+        if pos < len(raw):
+            raw[pos] = byte
+    path = tmp_path_factory.mktemp("ckpt") / "x.ckpt"
+    path.write_bytes(bytes(raw))
+    try:
+        out = load_torch_file(path)
+    except IKKTError:
+        return
+    assert isinstance(out, dict)
+
+
+_XML = st.sampled_from(
+    [
+        "<robot",
+        "</robot>",
+        "<link name='a'/>",
+        "<!DOCTYPE",
+        "<!ENTITY x 'y'>",
+        "&x;",
+        "<joint",
+        " name='j' type='revolute'>",
+        "<parent link='a'/>",
+        "<child link='b'/>",
+        "</joint>",
+        ">",
+        "<link name='b'/>",
+        "\x00",
+        "é",
+        "<?xml version='1.0'?>",
+    ]
+)
+
+
+@hypothesis.settings(max_examples=60, deadline=None, derandomize=True)
+@hypothesis.given(parts=st.lists(_XML, max_size=12))
+def test_fuzzed_urdf_text_loads_or_raises_library_errors(parts):
+    from torchikkt.robot import Robot
+
+    try:
+        Robot.from_string("".join(parts))
+    except IKKTError:
+        pass
+
+
+@hypothesis.settings(max_examples=40, deadline=None, derandomize=True)
+@hypothesis.given(
+    dtype=st.sampled_from(
+        [
+            torch.float64,
+            torch.float32,
+            torch.float16,
+            torch.bfloat16,
+            torch.int64,
+            torch.int32,
+            torch.bool,
+        ]
+    ),
+    batch=st.integers(0, 3),
+    extra=st.integers(-1, 1),
+)
+def test_public_entry_points_take_any_dtype_and_batch_or_raise_library_errors(dtype, batch, extra):
+    from helpers import HORIZON, STATE_DIM, point_features
+
+    from torchikkt.costs import SquaredFeatureCost
+    from torchikkt.kkt import KKTLoss
+    from torchikkt.plan import plan
+    from torchikkt.problem import Problem
+
+    problem = Problem(HORIZON, STATE_DIM, point_features(), scene_dim=None)
+    x = torch.ones(batch, HORIZON + 1 + extra, STATE_DIM).to(dtype)
+    y = torch.zeros(batch, 4).to(dtype)
+    cost = SquaredFeatureCost(point_features(), HORIZON)
+    for call in (lambda: KKTLoss(problem, x, y)(cost), lambda: plan(cost, problem, x, y)):
+        try:
+            call()
+        except IKKTError:
+            pass

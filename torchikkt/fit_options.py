@@ -40,7 +40,8 @@ class FitOptions:
         check_feasibility: first check that every demo satisfies the constraints within
             ``feasibility_tol`` (raises :class:`~torchikkt.errors.ConstraintViolationError`);
             False is the explicit opt-out for noisy demos fitted on purpose.
-        feasibility_tol: largest accepted ``|h|`` and ``max(g, 0)`` on the demos.
+        feasibility_tol: largest accepted ``|h|`` and ``max(g, 0)`` on the demos, relative
+            to each demo's magnitude ``max(1, max|x|, max|y|)`` (:meth:`Problem.check_feasible`).
         warn: issue the fit's warnings (False for a fit that is only a starting point).
         method: exact fit (linear maps): ``"joint"`` (sparse, λ as variables) or
             ``"projected"`` (dense Λ).

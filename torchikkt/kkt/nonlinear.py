@@ -256,7 +256,8 @@ def fit(
         check_feasibility: first check that every demo satisfies the constraints within
             ``feasibility_tol`` (raises :class:`~torchikkt.errors.ConstraintViolationError`
             with the worst violation); False is the explicit opt-out for noisy demos.
-        feasibility_tol: largest accepted ``|h|`` and ``max(g, 0)`` on the demos.
+        feasibility_tol: largest accepted ``|h|`` and ``max(g, 0)`` on the demos, relative
+            to each demo's magnitude ``max(1, max|x|, max|y|)`` (:meth:`Problem.check_feasible`).
         method: linear maps only: ``"joint"`` (default) or ``"projected"``.
         sparsity: linear maps only: ``None``, ``"l2"`` or ``"lp"``.
         gamma: linear maps only: strength of the ``l2`` sparsity term (default 0).

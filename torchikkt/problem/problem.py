@@ -240,27 +240,37 @@ class Problem:
     ) -> None:
         """Raise :class:`ConstraintViolationError` when a demo violates a constraint.
 
-        The message names the worst violation: the demo, the constraint, the step and
-        the amount.
+        The tolerance is relative to the data's magnitude: demo ``b`` may violate a
+        constraint by ``tol · max(1, max|x_b|, max|y_b|)``, so data in metres and the same
+        data in micrometres (or scaled by 1e30) pass or fail alike, while data of magnitude
+        up to 1 keep the absolute ``tol``. The message names the worst violation (relative
+        to its demo's scale): the demo, the constraint, the step and the amount.
         """
         cons = self.evaluate_constraints(x, y, jacobian=False)
-        worst = None  # (amount, kind, term value, demo, slot)
+        with torch.no_grad():
+            scale = torch.ones(x.shape[0], dtype=x.dtype, device=x.device)
+            scale = torch.maximum(scale, x.detach().abs().flatten(1).amax(dim=1))
+            if y.numel():
+                scale = torch.maximum(scale, y.detach().abs().flatten(1).amax(dim=1).to(scale))
+        worst = None  # (relative amount, kind, term value, demo, slot, amount)
         for kind, vals in (("equality", cons.equalities), ("inequality", cons.inequalities)):
             for v in vals:
                 amount = v.values.abs() if kind == "equality" else v.values.clamp(min=0)
                 if amount.numel() == 0:
                     continue
-                per = amount.amax(dim=2)  # (B, R)
+                per = amount.amax(dim=2) / scale.to(amount)[:, None]  # (B, R)
                 top = float(per.max())
                 if top > tol and (worst is None or top > worst[0]):
                     b, r = divmod(int(per.argmax()), per.shape[1])
-                    worst = (top, kind, v, b, r)
+                    worst = (top, kind, v, b, r, float(amount.amax(dim=2)[b, r]))
         if worst is not None:
-            top, kind, v, b, r = worst
+            top, kind, v, b, r, absolute = worst
             who = f"demo {b}" + (f" ({names[b]})" if names else "")
+            rel = f", {top:.3g} of its magnitude {float(scale[b]):.3g}" if scale[b] > 1 else ""
             raise ConstraintViolationError(
                 f"{who} violates {kind} constraint {v.term.name!r} at step "
-                f"{int(v.steps[r])} by {top:.3g} (the worst violation; tolerance {tol:g}); "
+                f"{int(v.steps[r])} by {absolute:.3g}{rel} (the worst violation; tolerance "
+                f"{tol:g} relative to max(1, |data|)); "
                 f"demos must satisfy the constraints: fix the demo or the constraint, raise "
                 f"the tolerance (feasibility_tol), or pass check_feasibility=False to fit "
                 f"(fit.check_feasibility: false in a recipe) to fit anyway"

@@ -36,6 +36,11 @@ def _state_target(cls):
             kwargs["times"] = times
         if cls is StateTarget and "name" not in kwargs:
             kwargs["name"] = "state_target"
+        if not isinstance(scale, (int, float)) or isinstance(scale, bool):
+            raise ConfigError(
+                f"{cls.__name__} {name!r}: scale must be a number, got {scale!r} "
+                f"({type(scale).__name__})"
+            )
         return cls(**kwargs)
 
     return build
