@@ -38,6 +38,7 @@ from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError, DegenerateFeaturesError, PoorFitWarning, QPSolveError
 from ..fit_options import FitOptions
 from ..problem.problem import Problem
+from .identifiability import minimum_norm_optimum
 from .minima import check_isolated_minima
 from .multipliers import ActiveSet, Projector, active_sets
 from .result import FitResult, fit_result  # FitResult: re-exported (old place)
@@ -157,12 +158,25 @@ def fit_linear_with(
     if opts.sparsity is not None:
         sol, z, polished = qp.sparsity_iterations(sol, z, polished, opts)
     checks = qp.check(sol, opts.eps)
+    # Weights the demos do not identify: the minimum-norm ones among the optimal (canonical,
+    # so the same demos give the same weights on every machine; not for the DCA variants,
+    # whose objective is not the QP's).
+    canon = (
+        minimum_norm_optimum(qp.M, qp.A_s, qp.Aeq, z, qp.lb, qp.q_count)
+        if opts.sparsity is None
+        else None
+    )
+    if canon is not None:
+        z = canon.z
+    if qp.lb is not None:
+        # multipliers bounded below by 0 (scaled lb is 0 there): exactly >= 0 on any machine
+        z = np.where(qp.lb > -1e30, np.maximum(z, qp.lb), z)
     z = z / qp.col
     rho = z[: qp.q_count].copy()
     if A.nnz == 0 or A.data.min() >= 0:
         # Weights the polish pinned at their bound come out as ±1e-31: with a non-negative
         # A, round-off below the bound is snapped to it so that every reported w is ≥ 0.
-        rho[(rho < 0) & (rho >= -1e-12 * max(float(np.abs(rho).max()), 1e-300))] = 0.0
+        rho[(rho < 0) & (rho >= -1e-9 * max(float(np.abs(rho).max()), 1e-300))] = 0.0
     w = A @ rho
     residuals, lams = _demo_residuals(gs, w, z, sets, qp.q_count, opts.method)
     if opts.warn:
@@ -188,6 +202,7 @@ def fit_linear_with(
         checks,
         polished,
         curvature=curvature,
+        free_directions=None if canon is None else canon.weight_directions,
     )
 
 
