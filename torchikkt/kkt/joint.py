@@ -48,7 +48,6 @@ from __future__ import annotations
 import time
 import warnings
 from dataclasses import dataclass, field
-from fractions import Fraction
 
 import numpy as np
 import scipy.sparse as sp
@@ -61,6 +60,11 @@ from ..problem.problem import Problem
 from ..progress import bar
 from .exact import FitResult, fit_linear
 from .identifiability import Identifiability, identifiability
+from .joint_linalg import constrained_lsq, forward_derivatives, null_space, svd_projector
+from .parameter_identifiability import (  # ParameterIdentifiability: re-exported (old place)
+    ParameterIdentifiability,
+    parameter_identifiability,
+)
 
 __all__ = [
     "JointFitResult",
@@ -70,102 +74,6 @@ __all__ = [
     "fit_joint",
     "reduced_residual",
 ]
-
-
-@dataclass
-class ParameterIdentifiability:
-    """Which constraint parameters the demos determine (SVD of the reduced Jacobian).
-
-    Attributes:
-        names: one name per scalar parameter.
-        singular_values: ``(p,)`` of ``∂r/∂ log θ`` (columns of zero parameters: ``∂r/∂θ``),
-            descending, divided by the largest.
-        null_directions: ``(p, k)`` orthonormal directions (in those units) along which the
-            reduced residual does not change to first order.
-        rtol: the relative singular-value cutoff used.
-    """
-
-    names: list[str]
-    singular_values: np.ndarray
-    null_directions: np.ndarray
-    rtol: float
-
-    @property
-    def nullity(self) -> int:
-        return int(self.null_directions.shape[1])
-
-    @property
-    def identifiable(self) -> bool:
-        """Whether the demos determine every parameter."""
-        return self.nullity == 0
-
-    def determines(self, exponents) -> bool:
-        """Whether the monomial ``∏ θ_i^{e_i}`` is determined (``e`` ⟂ every null direction).
-
-        Args:
-            exponents: ``(p,)`` exponents ``e`` (a linear combination of ``log θ``).
-        """
-        e = np.asarray(exponents, dtype=float)
-        if not self.nullity:
-            return True
-        scale = max(float(np.abs(e).max()), 1e-300)
-        return bool(np.abs(self.null_directions.T @ e).max() <= 1e3 * self.rtol * scale + 1e-9)
-
-    def rational_null_directions(self, max_denominator: int = 12) -> list[list[Fraction]] | None:
-        """The null directions as rational vectors (largest entry 1), or ``None`` if they
-        are not (within 1e-6) rational with small denominators."""
-        out = []
-        for v in _echelon_basis(self.null_directions):
-            approx = [Fraction(float(c)).limit_denominator(max_denominator) for c in v]
-            if np.abs(np.array([float(a) for a in approx]) - v).max() > 1e-6:
-                return None
-            out.append(approx)
-        return out
-
-    def monomial_basis(self, max_denominator: int = 12) -> list[list[int]] | None:
-        """An integer basis of the exponent vectors ``e`` with ``∏ θ_i^{e_i}`` determined.
-
-        ``None`` when the null directions are not rational (then only :meth:`determines`
-        answers). With no null direction every parameter is determined: the unit vectors.
-        """
-        rational = self.rational_null_directions(max_denominator)
-        if rational is None:
-            return None
-        return _integer_complement(rational, len(self.names))
-
-    def describe(self) -> str:
-        """Text: the free combinations and the determined monomials."""
-        if self.identifiable:
-            return "the demos determine every constraint parameter"
-        lines = [f"{self.nullity} parameter combination(s) are not determined by the demos:"]
-        rational = self.rational_null_directions()
-        if rational is not None:
-            for v in rational:
-                lines.append("  free: scaling " + _scaling_text(v, self.names))
-            basis = _integer_complement(rational, len(self.names))
-            determined = ", ".join(_monomial_text(e, self.names) for e in basis)
-            lines.append(f"  determined: {determined} (and their products)")
-        else:
-            for v in self.null_directions.T:
-                terms = " ".join(
-                    f"{c:+.3g}·Δlog {n}" for c, n in zip(v, self.names) if abs(c) > 1e-9
-                )
-                lines.append(f"  free: {terms}")
-        return "\n".join(lines)
-
-    def to_dict(self) -> dict:
-        """JSON-ready summary."""
-        basis = self.monomial_basis()
-        return {
-            "names": list(self.names),
-            "identifiable": self.identifiable,
-            "nullity": self.nullity,
-            "singular_values": self.singular_values.tolist(),
-            "null_directions": self.null_directions.T.tolist(),
-            "determined_monomials": None
-            if basis is None
-            else [_monomial_text(e, self.names) for e in basis],
-        }
 
 
 @dataclass
@@ -262,7 +170,7 @@ class _Model:
             outs = []
             for _, v in parts:
                 outs += [v.values, v.required_jacobian().values]
-            tangents = _forward_derivatives(outs, self.params, self.p) if derivatives else None
+            tangents = forward_derivatives(outs, self.params, self.p) if derivatives else None
         d_count = x.shape[0]
         jac_rows, feas_rows, ineq_rows, dj_rows, df_rows = [], [], [], [], []
         for i, (is_ineq, v) in enumerate(parts):
@@ -304,7 +212,7 @@ class _Model:
         projs = []
         for d in range(d_count):
             jd = J[d][active[d]]
-            projs.append(_svd_projector(jd, self.rtol))
+            projs.append(svd_projector(jd, self.rtol))
         M = [ga - b @ (b.T @ ga) for ga, (b, _, _) in zip(self.GA, projs)]
         rho, n_rho = self._weights(M, theta)
         w = self.A @ rho
@@ -362,7 +270,7 @@ class _Model:
             C = np.vstack([ones[None, :], self.A[self.active_w]])
             e = np.zeros(C.shape[0])
             e[0] = 1.0
-            rho, n_rho, nu = _constrained_lsq(M, C, e)
+            rho, n_rho, nu = constrained_lsq(M, C, e)
             w = self.A @ rho
             scale = max(float(np.abs(w).max()), 1e-300)
             free = np.setdiff1d(np.arange(self.A.shape[0]), self.active_w)
@@ -391,210 +299,7 @@ class _Model:
         # fall back on the QP's own solution (its active set did not certify exactly)
         rho = fit.rho.numpy().astype(float)
         C = np.vstack([ones[None, :], self.A[self.active_w]])
-        return rho, _null_space(C, Q)
-
-
-def _forward_derivatives(outs, params, p):
-    """``∂ out / ∂θ_k`` for every output and scalar parameter ``k``: ``(p, *out.shape)``.
-
-    Forward derivatives through reverse mode (the double-vjp trick): ``g(a) = (∂out/∂θ)ᵀ a``
-    is linear in a dummy cotangent ``a``, so ``∂g/∂a · e_k`` is the column ``k``.
-    """
-    needs = [o.requires_grad for o in outs]
-    zero = [torch.zeros((p, *o.shape), dtype=o.dtype) for o in outs]
-    if not any(needs):
-        return zero
-    dummies = [torch.zeros_like(o, requires_grad=True) for o in outs]
-    used = [(o, a) for o, a, n in zip(outs, dummies, needs) if n]
-    grads = torch.autograd.grad(
-        [o for o, _ in used],
-        params,
-        grad_outputs=[a for _, a in used],
-        create_graph=True,
-        allow_unused=True,
-    )
-    flat = torch.cat(
-        [
-            (g if g is not None else torch.zeros_like(prm)).reshape(-1)
-            for g, prm in zip(grads, params)
-        ]
-    )
-    if not flat.requires_grad:
-        return zero
-    result = [torch.empty((p, *o.shape), dtype=o.dtype) for o in outs]
-    for k in range(p):
-        e = torch.zeros_like(flat)
-        e[k] = 1.0
-        cols = torch.autograd.grad(
-            flat, dummies, grad_outputs=e, retain_graph=True, allow_unused=True
-        )
-        for i, c in enumerate(cols):
-            result[i][k] = 0.0 if c is None else c.detach()
-    return result
-
-
-def _svd_projector(jd: np.ndarray, rtol: float):
-    """``(V, s, U)`` of ``J_dᵀ = V S Uᵀ`` truncated at ``rtol``: the multiplier elimination."""
-    if jd.shape[0] == 0:
-        return np.zeros((jd.shape[1], 0)), np.zeros(0), np.zeros((0, 0))
-    # torch's LAPACK follows torch's thread setting (numpy's BLAS pool may oversubscribe)
-    vt, st, uht = torch.linalg.svd(torch.from_numpy(jd.T), full_matrices=False)
-    v, s, uh = vt.numpy(), st.numpy(), uht.numpy()
-    rank = int((s > rtol * s.max()).sum()) if s.size else 0
-    return v[:, :rank], s[:rank], uh[:rank].T
-
-
-def _null_space(C: np.ndarray, q: int) -> np.ndarray:
-    _, s, vt = np.linalg.svd(C, full_matrices=True)
-    rank = int((s > 1e-12 * max(float(s.max()) if s.size else 0.0, 1e-300)).sum())
-    return vt[rank:].T if rank < q else np.zeros((q, 0))
-
-
-def _constrained_lsq(M, C, e):
-    """``min Σ_d ‖M_d ρ‖²`` s.t. ``C ρ = e``: ``ρ``, ``N`` (a basis of null(C)), ``ν``."""
-    q = C.shape[1]
-    rho0 = np.linalg.lstsq(C, e, rcond=None)[0]
-    N = _null_space(C, q)
-    Ms = np.vstack(M)
-    if N.shape[1]:
-        s = np.linalg.lstsq(Ms @ N, -(Ms @ rho0), rcond=None)[0]
-        rho = rho0 + N @ s
-    else:
-        rho = rho0
-    grad = 2.0 * Ms.T @ (Ms @ rho)
-    nu = np.linalg.lstsq(C.T, -grad, rcond=None)[0]
-    return rho, N, nu
-
-
-# --- identifiability ------------------------------------------------------------------------
-
-
-def _echelon_basis(null: np.ndarray) -> list[np.ndarray]:
-    """The columns of ``null`` turned into a reduced-echelon basis of the same span (each
-    scaled so its pivot entry is 1), which is rational when the span is."""
-    if null.shape[1] == 0:
-        return []
-    a = null.T.copy()  # (k, p)
-    rows, col = [], 0
-    k, p = a.shape
-    r = 0
-    while r < k and col < p:
-        piv = r + int(np.argmax(np.abs(a[r:, col])))
-        if abs(a[piv, col]) < 1e-9:
-            col += 1
-            continue
-        a[[r, piv]] = a[[piv, r]]
-        a[r] = a[r] / a[r, col]
-        for i in range(k):
-            if i != r:
-                a[i] = a[i] - a[i, col] * a[r]
-        rows.append(a[r].copy())
-        r += 1
-        col += 1
-    out = []
-    for v in rows:
-        top = v[np.argmax(np.abs(v))]
-        out.append(v / top)
-    return out
-
-
-def _integer_complement(rational: list[list[Fraction]], p: int) -> list[list[int]]:
-    """An integer basis of ``{e : e · v = 0 for every v}`` (exact, over the rationals)."""
-    rows = [list(v) for v in rational]
-    # reduced row echelon form over Fractions
-    pivots: list[int] = []
-    r = 0
-    for c in range(p):
-        piv = next((i for i in range(r, len(rows)) if rows[i][c] != 0), None)
-        if piv is None:
-            continue
-        rows[r], rows[piv] = rows[piv], rows[r]
-        lead = rows[r][c]
-        rows[r] = [v / lead for v in rows[r]]
-        for i in range(len(rows)):
-            if i != r and rows[i][c] != 0:
-                f = rows[i][c]
-                rows[i] = [a - f * b for a, b in zip(rows[i], rows[r])]
-        pivots.append(c)
-        r += 1
-        if r == len(rows):
-            break
-    basis = []
-    for fcol in (c for c in range(p) if c not in pivots):
-        vec = [Fraction(0)] * p
-        vec[fcol] = Fraction(1)
-        for i, pc in enumerate(pivots):
-            vec[pc] = -rows[i][fcol]
-        den = 1
-        for v in vec:
-            den = den * v.denominator // _gcd(den, v.denominator)
-        ints = [int(v * den) for v in vec]
-        g = 0
-        for k in ints:
-            g = _gcd(g, abs(k))
-        ints = [k // g for k in ints] if g > 1 else ints
-        if next(k for k in ints if k != 0) < 0:
-            ints = [-k for k in ints]
-        basis.append(ints)
-    return basis
-
-
-def _gcd(a: int, b: int) -> int:
-    while b:
-        a, b = b, a % b
-    return abs(a)
-
-
-def _monomial_text(e, names) -> str:
-    parts = []
-    for c, n in zip(e, names):
-        if c == 0:
-            continue
-        parts.append(n if c == 1 else f"{n}^{c}")
-    return "·".join(parts) if parts else "1"
-
-
-def _scaling_text(v, names) -> str:
-    den = 1
-    for c in v:
-        den = den * c.denominator // _gcd(den, c.denominator)
-    ints = [int(c * den) for c in v]
-    if next(k for k in ints if k) < 0:
-        ints = [-k for k in ints]  # the first parameter named grows with s
-    parts = []
-    for k, n in zip(ints, names):
-        if k:
-            parts.append(f"{n} ∝ s^{k}" if k != 1 else f"{n} ∝ s")
-    return ", ".join(parts)
-
-
-def parameter_identifiability(
-    jacobian: np.ndarray, theta: np.ndarray, names: list[str], rtol: float = 1e-8
-) -> ParameterIdentifiability:
-    """SVD of the reduced Jacobian in relative units (``∂r/∂ log θ`` where ``θ ≠ 0``).
-
-    Args:
-        jacobian: ``(rows, p)`` reduced residual Jacobian.
-        theta: ``(p,)`` parameters.
-        names: a name per parameter.
-        rtol: singular values at most ``rtol`` times the largest count as zero.
-    """
-    scale = np.where(np.abs(theta) > 0, np.abs(theta), 1.0)
-    scaled = jacobian * scale[None, :]
-    p = scaled.shape[1]
-    _, s, vt = np.linalg.svd(scaled, full_matrices=True)
-    sv = np.zeros(p)
-    sv[: s.size] = s
-    top = float(sv.max()) if p else 0.0
-    null = vt[sv <= rtol * top].T if top > 0 else np.eye(p)
-    # signs: a direction's entries relative to log θ (theta's sign folded in)
-    null = null * np.sign(np.where(theta != 0, theta, 1.0))[:, None]
-    return ParameterIdentifiability(
-        names=list(names),
-        singular_values=sv / top if top > 0 else sv,
-        null_directions=null,
-        rtol=rtol,
-    )
+        return rho, null_space(C, Q)
 
 
 # --- the outer loop -------------------------------------------------------------------------
