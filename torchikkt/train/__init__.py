@@ -12,11 +12,11 @@ from typing import Any
 
 _EXPORTS = {
     "DemoDataModule": ".data",
-    "EvaluationCallback": ".module",
+    "EvaluationCallback": ".evaluation",
     "KKTModule": ".module",
-    "KernelCostModule": ".module",
-    "LinearCostModule": ".module",
-    "NeuralCostModule": ".module",
+    "KernelCostModule": ".cost_modules",
+    "LinearCostModule": ".cost_modules",
+    "NeuralCostModule": ".cost_modules",
     "ProblemSpec": ".module",
     "demo_mean_guess": ".module",
 }

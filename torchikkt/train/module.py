@@ -20,6 +20,9 @@ Three cost kinds:
 * :class:`NeuralCostModule` — :class:`~torchikkt.costs.neural.NeuralCost` trained by Adam
   on the KKT loss.
 
+The three kinds live in :mod:`torchikkt.train.cost_modules`, the end-of-training
+evaluation in :mod:`torchikkt.train.evaluation` (both names also import from here).
+
 At the end of ``fit`` (rank 0) the module plans the scenes of the held-out demos (the
 training demos when none are held out) from their start states, compares the plans with the
 demos, writes ``report.json`` and PNG plots into the logger's directory and prints a
@@ -29,49 +32,43 @@ summary.
 from __future__ import annotations
 
 import dataclasses
-import json
+import importlib
 import math
 import time
 from pathlib import Path
-from typing import Any, TypeVar, cast
+from typing import Any, TypeVar
 
 import lightning.pytorch as pl
 import torch
 
 from ..config import (
-    FitSection,
     ProblemSection,
-    build_weighted_cost,
     load_problem_section,
     problem_from_section,
     problem_section,
     resolve_input,
     robot_context,
-    truth_rel_error,
-    truth_weights,
 )
 from ..costs.base import Cost
-from ..costs.kernel import KernelCost
-from ..costs.neural import NeuralCost
-from ..costs.squared import SquaredFeatureCost
 from ..demos import DemoSet
 from ..errors import ConfigError
-from ..fit_options import FitOptions
-from ..kkt import KKTLoss, cross_validate_width, fit_kernel, fit_linear
+from ..kkt import KKTLoss
 from ..problem import Problem, build_term
 from ..report import new_report
 
 _C = TypeVar("_C", bound=Cost)
 
-__all__ = [
-    "EvaluationCallback",
-    "KKTModule",
-    "KernelCostModule",
-    "LinearCostModule",
-    "NeuralCostModule",
-    "ProblemSpec",
-    "demo_mean_guess",
-]
+__all__ = ["KKTModule", "ProblemSpec", "demo_mean_guess"]
+
+_MOVED = {
+    "EvaluationCallback": ".evaluation",
+    "format_report": ".evaluation",
+    "LinearCostModule": ".cost_modules",
+    "KernelCostModule": ".cost_modules",
+    "NeuralCostModule": ".cost_modules",
+}
+"""Names that lived here before 0.2.0 (the same objects, no deprecation): the evaluation
+callback and the three cost kinds have their own modules."""
 
 
 ProblemSpec = ProblemSection
@@ -495,6 +492,8 @@ class KKTModule(pl.LightningModule):
         return write_plot2d(view, path)
 
     def on_fit_end(self) -> None:
+        from .evaluation import EvaluationCallback
+
         callbacks = getattr(self.trainer, "callbacks", None) or []
         if self.trainer is None or any(isinstance(cb, EvaluationCallback) for cb in callbacks):
             return
@@ -502,463 +501,12 @@ class KKTModule(pl.LightningModule):
         EvaluationCallback().on_fit_end(self.trainer, self)
 
 
-def _jsonable(v):
-    if isinstance(v, torch.Tensor):
-        return v.tolist()
-    if isinstance(v, Path):
-        return str(v)
-    return str(v)
-
-
-def _fmt(values) -> str:
-    return "[" + ", ".join(f"{v:.3g}" for v in values) + "]"
-
-
 def _rmse(x: torch.Tensor, ref: torch.Tensor) -> list[float]:
     """Per-trajectory RMSE over steps of the state distance, ``(B,)`` as a list."""
     return (x - ref).pow(2).sum(-1).mean(1).sqrt().tolist()
 
 
-def format_report(rep: dict[str, Any]) -> str:
-    """The summary ``torchikkt fit`` prints for a Lightning run."""
-    training = rep.get("training") or {}
-    steps = training.get("global_step", 0)
-    lines = [f"{rep['recipe']} ({rep['cost']}): {steps} training step{'' if steps == 1 else 's'}"]
-    ex = rep.get("fit")
-    if isinstance(ex, dict) and "table" in ex:
-        lines.append(ex["table"])
-    if isinstance(ex, dict) and "width_table" in ex:
-        lines.append(ex["width_table"])
-    if isinstance(ex, dict):
-        keep = {k: v for k, v in ex.items() if k not in ("table", "width_table", "cv")}
-        lines.append("exact fit: " + ", ".join(f"{k}={_short(v)}" for k, v in keep.items()))
-    if rep.get("truth_rel_error") is not None:
-        lines.append(f"relative error to the hidden weights {rep['truth_rel_error']:.3e}")
-    loss = rep["kkt_loss"]
-    if loss.get("initial_train") is not None:
-        lines.append(f"initial train KKT loss {loss['initial_train']:.3e}")
-    lines.append(f"train KKT loss (mean per demo) {loss['train']:.3e}")
-    if loss.get("val") is not None:
-        lines.append(f"held-out KKT loss (mean per demo) {loss['val']:.3e}")
-    plans = rep.get("plans")
-    if plans:
-        lines.append(
-            f"plans of the {plans['on']}: RMSE to the demos {_fmt(plans['rmse'])} "
-            f"(status {', '.join(sorted(set(plans['status'])))})"
-        )
-        lines.append(f"  initial guess (mean demo) RMSE {_fmt(plans['initial_guess_rmse'])}")
-        if plans.get("baseline_rmse") is not None:
-            lines.append(f"  initial cost's plans RMSE {_fmt(plans['baseline_rmse'])}")
-    if training.get("checkpoint"):
-        lines.append(f"checkpoint: {training['checkpoint']}")
-    if training.get("plot_error"):
-        lines.append(f"plots failed: {training['plot_error']}")
-    for k, v in rep.get("files", {}).items():
-        lines.append(f"{k:>8}: {v}")
-    return "\n".join(lines)
-
-
-def _short(v):
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    return v
-
-
-class EvaluationCallback(pl.Callback):
-    """Evaluation at the end of training, as a Lightning callback: on rank 0 it writes the
-    run's ``report.json`` (:mod:`torchikkt.report` layout: the module's :meth:`~KKTModule.report`
-    plus the training facts), the module's PNG plots (when its ``plots`` is true) into the
-    logger's directory, and prints the summary.
-
-    ``torchikkt fit`` adds it to every Lightning run; a :class:`KKTModule` trained by a
-    ``Trainer`` without it evaluates itself the same way in its ``on_fit_end``.
-
-    Args:
-        echo: print the summary (:func:`format_report`).
-    """
-
-    def __init__(self, echo: bool = True) -> None:
-        super().__init__()
-        self.echo = bool(echo)
-
-    def on_fit_end(self, trainer: pl.Trainer, pl_module: pl.LightningModule) -> None:
-        if not isinstance(pl_module, KKTModule) or pl_module.cost is None:
-            return
-        log_dir = trainer.log_dir  # a collective under DDP: every rank asks
-        if not trainer.is_global_zero:
-            return
-        rep = pl_module.report()
-        out = Path(log_dir or ".")
-        out.mkdir(parents=True, exist_ok=True)
-        plot_error = None
-        if pl_module.plots:
-            try:
-                rep["files"] = pl_module.write_plots(out)
-            except Exception as err:  # plotting must not lose a finished training
-                plot_error = f"{type(err).__name__}: {err}"
-        checkpoint = trainer.checkpoint_callback
-        ckpt = getattr(checkpoint, "last_model_path", "") or getattr(
-            checkpoint, "best_model_path", ""
-        )
-        rep["training"] = {
-            "global_step": int(trainer.global_step),
-            "checkpoint": ckpt or None,
-            "plot_error": plot_error,
-        }
-        path = out / "report.json"
-        rep["files"]["report"] = str(path)
-        path.write_text(json.dumps(rep, indent=2, default=_jsonable) + "\n")
-        pl_module.last_report = rep
-        if self.echo:
-            print(format_report(rep), flush=True)
-
-
-# ------------------------------------------------------------------------------------------
-# the three cost kinds
-# ------------------------------------------------------------------------------------------
-
-
-class LinearCostModule(KKTModule):
-    """Squared features with weight maps; exact QP (``solve_exact``) or Adam.
-
-    ``problem``, ``problem_file``, ``tol``, ``nonneg``, ``lr``, ``weight_decay``,
-    ``evaluate_plans``, ``plan_options``, ``plots`` and ``robot`` are :class:`KKTModule`'s;
-    ``method``, ``sparsity``, ``gamma``, ``p`` and ``relevance`` are options of
-    :func:`fit_linear`.
-
-    Args:
-        weights: a weight map name / dict for every feature, or a mapping feature name ->
-            map with an optional ``default`` (the recipe ``weights`` section).
-        solve_exact: run :func:`~torchikkt.kkt.fit_linear` in ``on_fit_start``; the
-            training steps then only log the loss.
-        truth: hidden weights per feature (one value or one per active step) to report the
-            relative error of the learned weights (``Σw = 1`` both).
-    """
-
-    def __init__(
-        self,
-        problem: ProblemSpec | None = None,
-        problem_file: str | None = None,
-        weights: str | dict[str, Any] = "direct",
-        solve_exact: bool = True,
-        method: str = "joint",
-        sparsity: str | None = None,
-        gamma: float = 0.0,
-        p: float = 3.0,
-        relevance: float = 1e-6,
-        truth: dict[str, float | list[float]] | None = None,
-        tol: float = 1e-6,
-        nonneg: bool = False,
-        lr: float = 1e-2,
-        weight_decay: float = 0.0,
-        evaluate_plans: bool = True,
-        plan_options: dict[str, Any] | None = None,
-        plots: bool = True,
-        robot: dict[str, Any] | None = None,
-    ) -> None:
-        super().__init__(
-            problem,
-            problem_file,
-            tol,
-            nonneg,
-            lr,
-            weight_decay,
-            evaluate_plans,
-            plan_options,
-            plots,
-            robot=robot,
-        )
-        self.weights_spec = weights
-        self.solve_exact = bool(solve_exact)
-        self.trainable = not self.solve_exact
-        # the recipe's fit section, read as the exact-fit front end reads it (its checks and
-        # messages), kept as the fit's options
-        self.fit_section = FitSection(
-            tol=tol, nonneg=nonneg, method=method, sparsity=sparsity, gamma=gamma, p=p,
-            relevance=relevance,
-        )  # fmt: skip
-        self.fit_options: FitOptions = self.fit_section.to_options()
-        self.truth = truth
-        if not self._terms[0]:
-            raise ConfigError("LinearCostModule needs model.problem.features")
-
-    def build_cost(self, problem: Problem, demos: DemoSet) -> SquaredFeatureCost:
-        cost = build_weighted_cost(self.weights_spec, problem)
-        truth_weights(self.truth, problem, "model.truth")  # checked before any training
-        return cost
-
-    def scale(self):
-        return self._cost_as(SquaredFeatureCost).slot_weights().sum().pow(2)
-
-    def exact_fit(self):
-        if not self.solve_exact:
-            return None
-        d = self.train_demos
-        res = fit_linear(self.cost, self.problem, d.x, d.y, options=self.fit_options)
-        self.fit_result = res
-        facts = {"status": res.status, "qp_loss": res.loss, "table": res.table()}
-        err = self.truth_error()
-        if err is not None:
-            facts["truth_rel_error"] = err
-        return facts
-
-    def truth_error(self) -> float | None:
-        """Relative error of the learned slot weights to ``truth`` (both ``Σw = 1``), as
-        :func:`torchikkt.config.truth_rel_error` computes it for exact-fit recipes."""
-        cost, problem = self._cost_as(SquaredFeatureCost), self._need_problem()
-        with torch.no_grad():
-            return truth_rel_error(cost.slot_weights(), self.truth, problem, "model.truth")
-
-    def report(self):
-        rep = super().report()
-        err = self.truth_error()
-        if err is not None:
-            rep["truth_rel_error"] = err
-        cost = self._cost_as(SquaredFeatureCost)
-        with torch.no_grad():
-            rep["feature_weights"] = {
-                f.name: (w / cost.slot_weights().sum()).tolist()
-                for f, w in zip(cost.features, cost.feature_weights())
-            }
-        return rep
-
-    def write_plots(self, out: Path):
-        from ..plots import plot_weight_profiles
-
-        files = super().write_plots(out)
-        cost = self._cost_as(SquaredFeatureCost)
-        with torch.no_grad():
-            total = cost.slot_weights().sum()
-            fw = {f.name: w / total for f, w in zip(cost.features, cost.feature_weights())}
-        steps = {f.name: cost.weight_map(f.name).steps.long() for f in cost.features}
-        files["weights"] = str(
-            plot_weight_profiles(fw, steps, out / "weights.png", title="learned weights (Σw = 1)")
-        )
-        return files
-
-
-class KernelCostModule(KKTModule):
-    """Nonparametric RBF-kernel cost (paper Sec. 4) centered on the training demos.
-
-    ``problem``, ``problem_file``, ``tol``, ``nonneg``, ``evaluate_plans``,
-    ``plan_options``, ``plots`` and ``robot`` are :class:`KKTModule`'s (``problem.features``
-    are not used).
-
-    Args:
-        width: the kernel width (state units) when ``widths`` is empty.
-        widths: candidate widths for leave-one-demo-out cross-validation (empty: use
-            ``width``).
-        criterion: ``"trajectory"`` (held-out plan RMSE) or ``"kkt"`` (held-out relative
-            KKT residual), see :func:`~torchikkt.kkt.cross_validate_width`.
-        order: window order of the kernel input.
-        scene_width: augment the kernel with the scene ``y`` at this width (``None``: no).
-        alpha_nonneg: solve with ``α ≥ 0`` (PIQP) instead of the closed form.
-        reg: relative ridge on ``Ω``.
-        orient: ``"curvature"`` or ``"none"`` (see :func:`~torchikkt.kkt.fit_kernel`).
-    """
-
-    trainable = False
-
-    def __init__(
-        self,
-        problem: ProblemSpec | None = None,
-        problem_file: str | None = None,
-        width: float = 1.0,
-        widths: list[float] | None = None,
-        criterion: str = "trajectory",
-        order: int = 0,
-        scene_width: float | None = None,
-        alpha_nonneg: bool = False,
-        reg: float = 1e-10,
-        orient: str = "curvature",
-        tol: float = 1e-6,
-        nonneg: bool = False,
-        evaluate_plans: bool = True,
-        plan_options: dict[str, Any] | None = None,
-        plots: bool = True,
-        robot: dict[str, Any] | None = None,
-    ) -> None:
-        super().__init__(
-            # lr is unused (the kernel fit is exact); the default passes the lr > 0 check
-            problem,
-            problem_file,
-            tol,
-            nonneg,
-            1e-2,
-            0.0,
-            evaluate_plans,
-            plan_options,
-            plots,
-            robot=robot,
-        )
-        if criterion not in ("trajectory", "kkt"):
-            raise ConfigError(f"criterion must be 'trajectory' or 'kkt', got {criterion!r}")
-        self.width, self.widths = float(width), [float(w) for w in (widths or [])]
-        self.criterion, self.order = criterion, int(order)
-        self.scene_width = scene_width
-        self.alpha_nonneg, self.reg, self.orient = bool(alpha_nonneg), float(reg), orient
-
-    def build_cost(self, problem: Problem, demos: DemoSet) -> KernelCost:
-        return KernelCost(
-            demos.x, demos.y, self.width, order=self.order, scene_width=self.scene_width
-        )
-
-    def exact_fit(self) -> dict[str, Any]:
-        problem, d, _ = self._prepared()
-        cost = self._cost_as(KernelCost)
-        facts: dict[str, Any] = {}
-        if self.widths:
-            search = cross_validate_width(
-                problem,
-                d.x,
-                d.y,
-                self.widths,
-                criterion=self.criterion,
-                order=self.order,
-                scene_width=self.scene_width,
-                tol=self.tol,
-                alpha_nonneg=self.alpha_nonneg,
-                reg=self.reg,
-                orient=self.orient,
-                plan_options=self.plan_options,
-            )
-            cost.set_width(search.best)
-            facts["width_table"] = search.table()
-            facts["cv"] = search.to_dict()
-        res = fit_kernel(
-            cost,
-            problem,
-            tol=self.tol,
-            alpha_nonneg=self.alpha_nonneg,
-            reg=self.reg,
-            orient=self.orient,
-        )
-        self.fit_result = res
-        width = cast(torch.Tensor, cost.width)  # a buffer of KernelCost
-        facts.update(
-            width=float(width[0]),
-            method=res.method,
-            omega_loss=res.loss,
-            sign=res.sign,
-            centers=cost.num_centers,
-        )
-        return facts
-
-    def initial_guess(self, x0, y):
-        return self.cost.initial_guess(x0, y)
-
-    def write_plots(self, out: Path):
-        from .plots import plot_alpha
-
-        files = super().write_plots(out)
-        files["alpha"] = str(
-            plot_alpha(self._cost_as(KernelCost).alpha.detach(), out / "alpha.png")
-        )
-        return files
-
-
-class NeuralCostModule(KKTModule):
-    """An MLP squared-feature cost plus fixed known terms, trained by Adam on the KKT loss.
-
-    The problem's ``features`` are the fixed known terms (default: a unit acceleration
-    term when the list is empty), with weights ``fixed_weights``; they set the cost's scale
-    and keep the trivial zero cost out (see :mod:`torchikkt.costs.neural`).
-
-    ``problem``, ``problem_file``, ``tol``, ``nonneg``, ``lr``, ``weight_decay``,
-    ``evaluate_plans``, ``plan_options``, ``plots`` and ``robot`` are :class:`KKTModule`'s;
-    ``hidden``, ``features``, ``order``, ``activation``, ``structure``, ``scene_inputs``,
-    ``init_scale`` and ``seed`` are :class:`~torchikkt.costs.neural.NeuralCost`'s.
-
-    Args:
-        fixed_weights: weights of the fixed terms (one value or one per term).
-        standardize: standardize the MLP inputs with the training demos' statistics.
-    """
-
-    def __init__(
-        self,
-        problem: ProblemSpec | None = None,
-        problem_file: str | None = None,
-        hidden: list[int] | None = None,
-        features: int = 4,
-        order: int = 1,
-        activation: str = "tanh",
-        structure: str = "mlp",
-        scene_inputs: bool = True,
-        init_scale: float = 0.1,
-        seed: int = 0,
-        fixed_weights: float | list[float] = 1.0,
-        standardize: bool = True,
-        tol: float = 1e-6,
-        nonneg: bool = False,
-        lr: float = 1e-2,
-        weight_decay: float = 0.0,
-        evaluate_plans: bool = True,
-        plan_options: dict[str, Any] | None = None,
-        plots: bool = True,
-        robot: dict[str, Any] | None = None,
-    ) -> None:
-        super().__init__(
-            problem,
-            problem_file,
-            tol,
-            nonneg,
-            lr,
-            weight_decay,
-            evaluate_plans,
-            plan_options,
-            plots,
-            robot=robot,
-        )
-        self.cost_options: dict[str, Any] = {
-            "hidden": tuple(hidden) if hidden is not None else (64, 64),
-            "features": features,
-            "order": order,
-            "activation": activation,
-            "structure": structure,
-            "scene_inputs": scene_inputs,
-            "init_scale": init_scale,
-            "seed": seed,
-            "fixed_weights": fixed_weights,
-        }
-        self.standardize = bool(standardize)
-
-    def build_problem(self, demos: DemoSet) -> Problem:
-        feats, eqs, ineqs = self._build_terms()
-        if not feats:
-            from ..problem import Acceleration
-
-            feats = [Acceleration(from_rest=True)]
-        return Problem(demos.T, demos.n, feats, eqs, ineqs, scene_dim=demos.p)
-
-    def build_cost(self, problem: Problem, demos: DemoSet) -> NeuralCost:
-        cost = NeuralCost(demos.T, demos.n, demos.p, fixed=problem.features, **self.cost_options)
-        if self.standardize:
-            cost.standardize(demos.x, demos.y)
-        return cost
-
-    def on_fit_start(self) -> None:
-        super().on_fit_start()
-        if "initial_train_kkt_loss" not in self.info and self.global_step == 0:
-            self.info["initial_train_kkt_loss"] = float(
-                self.full_kkt(self._prepared()[1], self._initial_cost()).mean()
-            )
-
-    def _initial_cost(self) -> NeuralCost:
-        problem, demos, _ = self._prepared()
-        cost = self.build_cost(problem, demos)
-        cost.load_state_dict(self._initial_cost_state)
-        return cost
-
-    def baseline_cost(self):
-        return self._initial_cost()
-
-    def write_plots(self, out: Path):
-        from .plots import plot_step_costs
-
-        files = super().write_plots(out)
-        cost, demos = self._cost_as(NeuralCost), self._prepared()[1]
-        with torch.no_grad():
-            sc = cost.step_costs(demos.x, demos.y)
-        steps = cast(torch.Tensor, cost.steps)  # a buffer of NeuralCost
-        files["step_costs"] = str(plot_step_costs(sc, steps, out / "step_costs.png"))
-        return files
+def __getattr__(name: str) -> Any:
+    if name in _MOVED:
+        return getattr(importlib.import_module(_MOVED[name], __package__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
