@@ -531,23 +531,28 @@ class ALSolver:
             )
             out_budget = sub.take(st.iterations) >= opts.max_iterations
             st.done[scenes[out_budget & ~conv]] = True
-            history.append(
-                {
-                    "outer": outer,
-                    "objective": st.objective.tolist(),
-                    "violation": st.violation.tolist(),
-                    "stationarity": st.stationarity.tolist(),
-                    "mu": st.mu.tolist(),
-                    "polished": scenes[polished].tolist(),
-                }
-            )
-            if watched("plan.progress"):  # a progress bar (torchikkt.progress); else no syncs
-                report(
-                    "plan.progress",
-                    outer=outer,
-                    done=int(st.done.sum()),
-                    total=int(st.done.numel()),
-                    violation=float(viol.max()),
-                    stationarity=float(stat.max()),
-                )
+            history.append(self.record(st, outer, scenes[polished], viol, stat))
         return history
+
+    @staticmethod
+    def record(
+        st: ALState, outer: int, polished: torch.Tensor, viol: torch.Tensor, stat: torch.Tensor
+    ) -> dict[str, Any]:
+        """The history entry of one outer iteration, and its progress report (if watched)."""
+        if watched("plan.progress"):  # a progress bar (torchikkt.progress); else no syncs
+            report(
+                "plan.progress",
+                outer=outer,
+                done=int(st.done.sum()),
+                total=int(st.done.numel()),
+                violation=float(viol.max()),
+                stationarity=float(stat.max()),
+            )
+        return {
+            "outer": outer,
+            "objective": st.objective.tolist(),
+            "violation": st.violation.tolist(),
+            "stationarity": st.stationarity.tolist(),
+            "mu": st.mu.tolist(),
+            "polished": polished.tolist(),
+        }
