@@ -30,9 +30,9 @@ def test_transfer_quick(tmp_path):
     for split in transfer.SPLITS:
         library, fixed = by[split, "ikkt-library"], by[split, "ikkt-fixed"]
         # every IKKT learner keeps the moved constraints, the copying baselines do not
-        for r in (library, fixed):
+        for r in (library, fixed, by[split, "cioc-fixed"], by[split, "cioc-library"]):
             assert r["feasible"] == 1.0 and r["violation_max"] <= 1e-8
-        for name in ("mean-demo", "demo-blend", "dmp", "regressor"):
+        for name in ("mean-demo", "demo-blend", "dmp", "promp", "regressor"):
             assert by[split, name]["violation_max"] > 1e-3
         # the library's selected features express the teacher: its motions are the teacher's
         assert library["fit_loss"] < 1e-18 and library["rmse_median"] < 1e-6
@@ -40,7 +40,8 @@ def test_transfer_quick(tmp_path):
         assert {"jerk", "axis_down"} <= set(library["selected"].split(", "))
         # the fixed features cannot: a residual, and plans away from the teacher's
         assert fixed["fit_loss"] > 1e-8 and fixed["rmse_median"] > 1e-3
-        best_copy = min(by[split, m]["dtw_mean"] for m in ("mean-demo", "demo-blend", "dmp"))
+        copies = ("mean-demo", "demo-blend", "dmp", "promp")
+        best_copy = min(by[split, m]["dtw_mean"] for m in copies)
         assert library["dtw_mean"] < 0.9 * best_copy
 
 

@@ -56,7 +56,12 @@ def _tensor(value, name: str) -> torch.Tensor:
     return out
 
 
-def _demos(demos) -> torch.Tensor:
+def as_demos(demos) -> torch.Tensor:
+    """Demos as a float ``(D, T+1, n)`` tensor (one ``(T+1, n)`` gets ``D = 1``).
+
+    Raises:
+        ShapeError: another shape. NonFiniteError: NaN or inf.
+    """
     x = _tensor(demos, "demos")
     if x.ndim == 2:
         x = x[None]
@@ -67,7 +72,12 @@ def _demos(demos) -> torch.Tensor:
     return x
 
 
-def _points(value, n: int, name: str, like: torch.Tensor) -> torch.Tensor:
+def as_points(value, n: int, name: str, like: torch.Tensor) -> torch.Tensor:
+    """States ``(n,)`` or ``(B, n)`` as a ``(B, n)`` tensor of ``like``'s dtype and device.
+
+    Raises:
+        ShapeError: another shape. NonFiniteError: NaN or inf.
+    """
     p = _tensor(value, name).to(like)
     if p.ndim == 1:
         p = p[None]
@@ -196,7 +206,7 @@ class DemoBlend:
         Raises:
             ShapeError: a wrong shape. NonFiniteError: NaN or inf.
         """
-        self.demos = _demos(demos).detach().to(DT).clone()
+        self.demos = as_demos(demos).detach().to(DT).clone()
         if self.align == "arc":
             x = self.demos
             T = x.shape[1] - 1
@@ -214,7 +224,7 @@ class DemoBlend:
     def weights(self, start) -> torch.Tensor:
         """``(B, D)`` blend weights of the training demos for new starts ``(B, n)``."""
         x = self._fitted()
-        start = _points(start, x.shape[2], "start", x)
+        start = as_points(start, x.shape[2], "start", x)
         return blend_weights(x[:, 0], start, self.width)
 
     def rollout(self, start, goal=None) -> torch.Tensor:
@@ -232,9 +242,9 @@ class DemoBlend:
         """
         x = self._fitted()
         n = x.shape[2]
-        start = _points(start, n, "start", x)
+        start = as_points(start, n, "start", x)
         goal = x[:, -1].mean(dim=0) if goal is None else goal
-        goal = _points(goal, n, "goal", x)
+        goal = as_points(goal, n, "goal", x)
         if goal.shape[0] == 1 and start.shape[0] > 1:
             goal = goal.expand(start.shape[0], n)
         if goal.shape[0] != start.shape[0]:

@@ -24,9 +24,14 @@ heights; test scenes inside that range (``interpolation``) and outside it, 2–6
   (:func:`torchikkt.robot.feature_library`, :func:`torchikkt.kkt.select_features`) on the
   training demos only, then the exact fit of the selected set.
 
+* ``cioc-fixed``, ``cioc-library``: CIOC (:func:`torchikkt.baselines.fit_cioc`, the Laplace
+  likelihood with the Gauss-Newton Hessian; it has no constraints) on the same two feature
+  sets, planned like the IKKT costs with the test scene's constraints.
+
 Copying baselines, each given the teacher's own final joint state of the test scene as its
 goal (an oracle goal, in their favour): the mean demo and ``DemoBlend`` (its width chosen by
-leave-one-demo-out on the training demos), a DMP of the mean demo, and an MLP regressor from
+leave-one-demo-out on the training demos), a DMP of the mean demo, a ProMP conditioned on
+the start and the goal (:class:`torchikkt.baselines.ProMP`), and an MLP regressor from
 ``(x_0, y)`` to the motion (:class:`torchikkt.baselines.SceneRegressor`). Metrics per
 method and split (rows): the largest constraint violation of the test scene and the share of
 scenes within ``1e-6``; joint RMSE and DTW (rad) to the teacher's test motion; the teacher's
@@ -45,7 +50,7 @@ from typing import Any
 
 import torch
 
-from ..baselines import DMP, DemoBlend, MeanDemo, SceneRegressor
+from ..baselines import DMP, DemoBlend, MeanDemo, ProMP, SceneRegressor, fit_cioc
 from ..costs import SquaredFeatureCost
 from ..data.metrics import dtw_distance
 from ..errors import ConfigError
@@ -277,6 +282,15 @@ def _learners(setup: Setup, x: torch.Tensor, y: torch.Tensor) -> dict[str, Any]:
     }
     out["ikkt-library"] = (chosen.design.cost, chosen.problem, info)
     print(chosen.table(), flush=True)
+    # CIOC (no constraints in its likelihood) on the same two feature sets, planned with the
+    # test scene's constraints like the IKKT costs
+    for name, fresh, prob in (
+        ("cioc-fixed", SquaredFeatureCost(setup.fixed, setup.horizon, weights="shared"), problem),
+        ("cioc-library", chosen.design.new_cost(), chosen.problem),
+    ):
+        res = fit_cioc(fresh, x, y, hessian="gauss_newton")
+        cioc_info = {"features": len(fresh.features), "cioc_converged": res.converged}
+        out[name] = (fresh, prob, cioc_info)
     return out
 
 
@@ -285,11 +299,13 @@ def _copying(x: torch.Tensor, y: torch.Tensor) -> dict[str, Callable]:
     mean = MeanDemo().fit(x)
     blend = DemoBlend(width=_blend_width(x)).fit(x)
     dmp = DMP(n_basis=20).fit(x)
+    promp = ProMP().fit(x)
     regressor = SceneRegressor().fit(x, y)
     return {
         "mean-demo": lambda x0, yy, goal: mean.rollout(x0, goal),
         "demo-blend": lambda x0, yy, goal: blend.rollout(x0, goal),
         "dmp": lambda x0, yy, goal: dmp.rollout(x0, goal, horizon=x.shape[1] - 1),
+        "promp": lambda x0, yy, goal: promp.rollout(x0, goal),
         "regressor": lambda x0, yy, goal: regressor.rollout(x0, yy),
     }
 
