@@ -6,6 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from torchikkt.errors import ShapeError
 from torchikkt.plan import Planner, PlanOptions
 from torchikkt.plan.affine import AffineJacobian, AffineRows
 from torchikkt.plan.banded import BlockBandedMatrix
@@ -85,6 +86,25 @@ def test_stacked_rows_equal_the_terms():
         ref.add_gram(tv.jacobian, part)
     got = rows.gram(d).reshape(ref.data.shape)
     torch.testing.assert_close(got, ref.data, atol=1e-12, rtol=0)
+
+
+def test_gram_map_equals_dense_outer_products_of_the_rows():
+    """The Gram map (built from the pairs of nonzeros per row) against the dense rows' outer
+    products, lower band of ``x_{1:T}``; a term wider than the band order is refused."""
+    horizon, n, order = 10, 4, 2
+    terms = _affine_terms()
+    gen = torch.Generator().manual_seed(2)
+    zero = torch.zeros(1, horizon + 1, n, dtype=torch.float64)
+    y1 = torch.randn(1, 6, generator=gen, dtype=torch.float64)
+    rows = AffineRows([AffineJacobian(t, zero, y1) for t in terms], horizon, n, order)
+    dense = rows.mat.to_dense()[:, n:]  # (rows, T n)
+    d = torch.rand(2, rows.rows, generator=gen, dtype=torch.float64)
+    full = torch.einsum("bi,ip,iq->bpq", d, dense, dense)
+    want = BlockBandedMatrix.from_dense(full, n, order).data
+    got = rows.gram(d).reshape(want.shape)
+    torch.testing.assert_close(got, want, atol=1e-13, rtol=0)
+    with pytest.raises(ShapeError, match="band order 0"):
+        AffineRows([AffineJacobian(Velocity(), zero, y1)], horizon, n, 0)
 
 
 def test_fused_planner_equals_the_per_term_reference():

@@ -78,24 +78,30 @@ class AffineRows:
     (:class:`~torchikkt.plan.banded.BlockBandedMatrix` layout). This replaces a handful of
     small tensor operations per term and evaluation by one product for all terms.
 
+    The map of the Gram (row weights to band entries) is built from the pairs of nonzero
+    entries within each row (a row of a window term touches one window: ``O(T)`` pairs in
+    all, no dense per-row products), on the first :meth:`gram` (the convex path never needs
+    it).
+
     Args:
         parts: the constant Jacobians of the terms (each with at least one active step).
         horizon: ``T``.
         n: state size.
         order: block order of the band.
-    """
 
-    _CHUNK = 4096  # rows per chunk when building the Gram map (bounds the dense outer products)
+    Raises:
+        ShapeError: a row whose nonzero entries span more than ``order`` steps of
+            ``x_{1:T}``.
+    """
 
     def __init__(self, parts: list[AffineJacobian], horizon: int, n: int, order: int) -> None:
         like = parts[0].jac
-        dev, dt = like.device, like.dtype
+        dev = like.device
+        self.dtype = like.dtype
         self.horizon, self.n, self.order = horizon, n, order
         self.slices: list[tuple[int, int, int]] = []  # (start, R, m) per term
         rows_l, cols_l, vals_l = [], [], []
-        g_pos, g_row, g_val = [], [], []
         start = 0
-        k1 = order + 1
         for aff in parts:
             jac = aff.jac[0]  # (R, m, K, n)
             r, m, kw = jac.shape[:3]
@@ -103,48 +109,73 @@ class AffineRows:
             row = (torch.arange(r * m, device=dev) + start).reshape(r, m)
             col = index[:, None, :, None] * n + torch.arange(n, device=dev)  # (R, 1, K, n)
             shape = (r, m, kw, n)
-            rr = row[:, :, None, None].expand(shape).reshape(-1)
-            cc = col.expand(shape).reshape(-1)
             vv = jac.reshape(-1)
-            nz = vv != 0
-            rows_l.append(rr[nz])
-            cols_l.append(cc[nz])
+            nz = torch.nonzero(vv).flatten()  # in row order, then window slot, then state
+            rows_l.append(row[:, :, None, None].expand(shape).reshape(-1)[nz])
+            cols_l.append(col.expand(shape).reshape(-1)[nz])
             vals_l.append(vv[nz])
-            # Gram map: entry (a, p) x (c, q) of row ρ goes to block (s_a, s_c), s_a ≥ s_c ≥ 1
-            flat = jac.reshape(r * m, kw * n)
-            state = index[:, None, :].expand(r, m, kw).reshape(r * m, kw)
-            state = state[:, :, None].expand(r * m, kw, n).reshape(r * m, kw * n)
-            p_idx = torch.arange(n, device=dev).repeat(kw)  # (K n,)
-            for lo in range(0, r * m, self._CHUNK):
-                hi = min(lo + self._CHUNK, r * m)
-                a = flat[lo:hi]
-                outer = a[:, :, None] * a[:, None, :]  # (C, K n, K n)
-                sa = state[lo:hi, :, None]
-                sc = state[lo:hi, None, :]
-                valid = (sc >= 1) & (sa >= sc) & (outer != 0)
-                if bool((valid & (sa - sc > order)).any()):
-                    raise ShapeError(
-                        f"an affine term spans more than the band order {order}; build the "
-                        "band with order ≥ the largest window order"
-                    )
-                pos = ((sa - 1) * k1 + (sa - sc)) * (n * n) + p_idx[:, None] * n + p_idx
-                rho = torch.arange(lo, hi, device=dev)[:, None, None] + start
-                g_pos.append(pos[valid])
-                g_row.append(rho.expand_as(outer)[valid])
-                g_val.append(outer[valid])
             self.slices.append((start, r, m))
             start += r * m
         self.rows = start
         rows_t, cols_t, vals_t = torch.cat(rows_l), torch.cat(cols_l), torch.cat(vals_l)
+        self._entries = (rows_t, cols_t, vals_t)
+        self._check_span(rows_t, cols_t)
         self.mat = sparse_csr(rows_t, cols_t, vals_t, (start, (horizon + 1) * n))
         inner = cols_t >= n  # the columns of x_{1:T}: Jᵀ v leaves x_0 out
         self.mat_t = sparse_csr(
             cols_t[inner] - n, rows_t[inner], vals_t[inner], (horizon * n, start)
         )
-        self.band_size = horizon * k1 * n * n
-        self.gram_t = sparse_csr(
-            torch.cat(g_pos), torch.cat(g_row), torch.cat(g_val).to(dt), (self.band_size, start)
-        )
+        self.band_size = horizon * (order + 1) * n * n
+        self._gram_t: torch.Tensor | None = None
+
+    def _check_span(self, rows: torch.Tensor, cols: torch.Tensor) -> None:
+        """Raise where a row's entries on ``x_{1:T}`` span more steps than the band order."""
+        state = torch.div(cols, self.n, rounding_mode="floor")
+        inner = state >= 1
+        if not bool(inner.any()):
+            return
+        rr, ss = rows[inner], state[inner]
+        hi = torch.full((self.rows,), -1, dtype=ss.dtype, device=ss.device)
+        lo = torch.full((self.rows,), self.horizon + 1, dtype=ss.dtype, device=ss.device)
+        hi.scatter_reduce_(0, rr, ss, "amax")
+        lo.scatter_reduce_(0, rr, ss, "amin")
+        if bool(((hi - lo) > self.order).any()):
+            raise ShapeError(
+                f"an affine term spans more than the band order {self.order}; build the "
+                "band with order ≥ the largest window order"
+            )
+
+    @property
+    def gram_t(self) -> torch.Tensor:
+        """The sparse ``(T (k+1) n n, rows)`` map of row weights to lower band entries."""
+        if self._gram_t is None:
+            self._gram_t = self._gram_map()
+        return self._gram_t
+
+    def _gram_map(self) -> torch.Tensor:
+        """Entry ``(a, p) × (c, q)`` of row ρ goes to block ``(s_a, s_c)``, ``s_a ≥ s_c ≥ 1``.
+
+        The pairs of nonzero entries of each row, generated in the row's entry order (so the
+        stored map is the same, bit for bit, as the dense per-row outer products masked).
+        """
+        rows, cols, vals = self._entries
+        n, k1 = self.n, self.order + 1
+        dev = rows.device
+        counts = torch.bincount(rows, minlength=self.rows)  # nonzeros per row
+        first_of_row = torch.cumsum(counts, 0) - counts
+        per_entry = counts[rows]  # each entry pairs with every entry of its row
+        a = torch.repeat_interleave(torch.arange(rows.numel(), device=dev), per_entry)
+        group = torch.cumsum(per_entry, 0) - per_entry
+        within = torch.arange(a.numel(), device=dev) - torch.repeat_interleave(group, per_entry)
+        c = first_of_row[rows[a]] + within
+        state = torch.div(cols, n, rounding_mode="floor")
+        p = cols - state * n
+        sa, sc = state[a], state[c]
+        outer = vals[a] * vals[c]
+        valid = (sc >= 1) & (sa >= sc) & (outer != 0)
+        a, c, sa, sc = a[valid], c[valid], sa[valid], sc[valid]
+        pos = ((sa - 1) * k1 + (sa - sc)) * (n * n) + p[a] * n + p[c]
+        return sparse_csr(pos, rows[a], outer[valid].to(self.dtype), (self.band_size, self.rows))
 
     def values(self, x: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
         """``A vec(x) + a``: ``(B, rows)`` for ``x (B, T+1, n)`` and offsets ``(B, rows)``."""
