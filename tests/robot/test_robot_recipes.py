@@ -166,7 +166,7 @@ def test_robot_section_sources(tmp_path, gripper_arm, monkeypatch):
     # PyPI's example-robot-data installs no module: its URDFs are found in the distribution
     import importlib.metadata
 
-    from torchikkt.robot import recipe as recipe_mod
+    from torchikkt.robot import model_files
 
     share = tmp_path / "dist" / "cmeel.prefix/share/example-robot-data/robots"
     (share / "arms").mkdir(parents=True)
@@ -184,7 +184,7 @@ def test_robot_section_sources(tmp_path, gripper_arm, monkeypatch):
     monkeypatch.setattr(importlib.metadata, "distribution", fake_distribution)
     scene = robot_scene({"package": "example_robot_data", "urdf": "arms/arm.urdf", "tip": "ee"})
     assert scene.state_dim == 7
-    monkeypatch.setattr(recipe_mod, "_distribution_data_dir", lambda package, pip: None)
+    monkeypatch.setattr(model_files, "_distribution_data_dir", lambda package, pip: None)
     with pytest.raises(RobotModelError, match="pip install example-robot-data"):
         robot_scene({"package": "example_robot_data", "urdf": "panda.urdf"})
     with pytest.raises(RobotModelError, match="not in package"):

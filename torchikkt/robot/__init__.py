@@ -19,6 +19,7 @@ from .constraints import (
 )
 from .design import DesignRow, DesignTable, design_table
 from .features import AxisAlignment, AxisDots, Position, RelativeOrientation
+from .forward_kinematics import KinematicTree
 from .library import Candidate, feature_library
 from .objects import (
     AttachedHinge,
@@ -57,6 +58,7 @@ __all__ = [
     "Frame",
     "Hinge",
     "JointLimits",
+    "KinematicTree",
     "LinkFrame",
     "MovementDirection",
     "ObjectFrame",
