@@ -1,11 +1,14 @@
 """What the CLI runs: recipe → demos → problem → cost → fit / plan, with files written.
 
 Kept apart from :mod:`torchikkt.cli` so the same steps can be called from Python.
+
+The stages are here; what they read from a recipe (its problem, cost, demos, scenes, planner
+options) is :mod:`torchikkt.recipe_inputs`, the cost file between fit and plan
+:mod:`torchikkt.cost_file`; this module names all of them.
 """
 
 from __future__ import annotations
 
-import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -15,12 +18,10 @@ import numpy as np
 import torch
 
 from . import config
-from ._checks import check_value
 from .config import Recipe
-from .costs.squared import SquaredFeatureCost
-from .costs.weights import WeightMap
+from .cost_file import WEIGHTS_SCHEMA, WEIGHTS_VERSION, load_cost, save_cost
 from .demos import DemoSet
-from .errors import ConfigError, InputFileError, SchemaError
+from .errors import ConfigError, SchemaError
 from .io import (
     atomic_write,
     atomic_write_text,
@@ -38,104 +39,49 @@ from .plots import (
     plot_weight_profiles,
 )
 from .problem import Problem
+from .recipe_inputs import (
+    build_cost,
+    build_problem,
+    check_scene_width,
+    demos_path,
+    load_demos,
+    plan_options,
+    recipe_sizes,
+    robot_context,
+    scene_tensors,
+    truth_cost,
+    truth_weights,
+)
 from .report import new_report, read_report
 from .robot import RobotScene  # importing torchikkt.robot registers its terms
 
-WEIGHTS_SCHEMA = "torchikkt.cost"
-WEIGHTS_VERSION = 1
-
-
-def robot_context(recipe: Recipe) -> RobotScene | None:
-    """The robot, state layout and named frames of the recipe's ``robot:`` section."""
-    if recipe.robot is None:
-        return None
-    return config.robot_context(recipe.robot, recipe.path or "", f"{recipe.name}: robot")
-
-
-def build_problem(
-    recipe: Recipe,
-    horizon: int,
-    state_dim: int,
-    scene_dim: int | None,
-    context: RobotScene | None = None,
-) -> Problem:
-    """The :class:`Problem` of a recipe for the given sizes (see
-    :func:`torchikkt.config.problem_from_section`).
-
-    Args:
-        recipe: the recipe.
-        horizon, state_dim, scene_dim: ``T``, ``n``, ``p``.
-        context: the recipe's robot scene (built from ``recipe.robot`` when None).
-    """
-    if context is None:
-        context = robot_context(recipe)
-    if context is not None and context.state_dim != state_dim:
-        raise ConfigError(
-            f"{recipe.name}: the robot section gives a state of n={context.state_dim} "
-            f"({', '.join(context.layout.coordinate_names)}) but the demos have n={state_dim}; "
-            f"choose the joints with robot.tip / robot.joints (others held by robot.fixed) "
-            f"and list the objects of the state under robot.objects"
-        )
-    return config.problem_from_section(
-        recipe.problem, horizon, state_dim, scene_dim, f"{recipe.name}: problem", context
-    )
-
-
-def build_cost(recipe: Recipe, problem: Problem) -> SquaredFeatureCost:
-    """The squared-feature cost with the recipe's weight maps."""
-    return config.build_weighted_cost(recipe.weights, problem)
-
-
-def truth_weights(recipe: Recipe, problem: Problem) -> dict[str, torch.Tensor] | None:
-    """The recipe's hidden weights per feature and active step (not normalized)."""
-    return config.truth_weights(recipe.truth, problem, f"{recipe.name}: truth")
-
-
-def truth_cost(recipe: Recipe, problem: Problem) -> SquaredFeatureCost:
-    """A cost with the recipe's hidden weights (direct maps), for making demos."""
-    truth = truth_weights(recipe, problem)
-    if truth is None:
-        raise ConfigError(f"{recipe.name}: making demos needs a 'truth' section of weights")
-    cost = SquaredFeatureCost(problem.features, problem.horizon, "direct")
-    cost.set_parameter_vector(torch.cat([truth[f.name] for f in problem.features]))
-    return cost
-
-
-def load_demos(recipe: Recipe) -> DemoSet:
-    """The recipe's demos in float64: an npz file, an HDF5 file, CSV files (a directory of
-    them) or a LeRobot dataset folder, read by :func:`torchikkt.data.load_demos` (with the
-    loader options of a ``demos: {path: ..., ...}`` mapping).
-
-    Raises:
-        ConfigError: the recipe names no demos file, or its top-level ``horizon`` /
-            ``state_dim`` disagree with the demos.
-        FileNotFoundError: there is no file at the path; the message says how to make one.
-    """
-    from .data import load_demos as read_demos
-
-    if recipe.demos is None:
-        raise ConfigError(f"{recipe.name}: the recipe names no demos file ('demos: PATH')")
-    config_path = recipe.path or f"{recipe.name}.yaml"
-    # a folder is a folder of CSV files; make-demos writes where this looks first
-    path = recipe.find(
-        str(recipe.demos_path),
-        "demos",
-        hint=f"make them with `torchikkt make-demos --config {config_path}` (needs the "
-        f"recipe's 'truth' and 'demo_scenes'; it writes {demos_path(recipe)}), or "
-        f"for a shipped recipe get its demos with `torchikkt recipes copy {recipe.name}`",
-    )
-    demos = read_demos(path, **recipe.demos_options).to(torch.float64)
-    # the top-level sizes (used to make demos) must describe the demos when both are given:
-    # a value that would be silently ignored is an error
-    for key, have in (("horizon", demos.T), ("state_dim", demos.n)):
-        want = getattr(recipe, key)
-        if want is not None and int(want) != have:
-            raise ConfigError(
-                f"{recipe.name}: {key} is {want} but the demos at {path} have "
-                f"{'T' if key == 'horizon' else 'n'} = {have}; fix {key} (or drop it: the "
-                f"demos give it)"
-            )
-    return demos
+__all__ = [
+    "FIT_FILES",
+    "PLAN_FILES",
+    "PLAN_VIEWER_NAME",
+    "VIEWER_NAME",
+    "WEIGHTS_SCHEMA",
+    "WEIGHTS_VERSION",
+    "FitRun",
+    "build_cost",
+    "build_problem",
+    "check_scene_width",
+    "demos_path",
+    "ee_paths",
+    "load_cost",
+    "load_demos",
+    "plan_options",
+    "recipe_sizes",
+    "robot_context",
+    "robot_plots",
+    "run_fit",
+    "run_make_demos",
+    "run_plan",
+    "save_cost",
+    "scene_tensors",
+    "truth_cost",
+    "truth_weights",
+]
 
 
 @dataclass
@@ -244,200 +190,6 @@ def _run_fit(recipe: Recipe, out: Path) -> FitRun:
     return FitRun(result, report, files)
 
 
-def save_cost(
-    path: Path, cost: SquaredFeatureCost, recipe: str, problem: Problem | None = None
-) -> None:
-    """Write the cost's parameters (state dict) as a versioned ``.npz``; with ``problem``,
-    also its learned constraint parameters (``constraint/<i>``, in
-    :meth:`~torchikkt.problem.Problem.constraint_parameters` order)."""
-    arrays = {
-        "schema": np.array(WEIGHTS_SCHEMA),
-        "version": np.array(WEIGHTS_VERSION),
-        "recipe": np.array(recipe),
-    }
-    for i, prm in enumerate(problem.constraint_parameters() if problem is not None else []):
-        arrays[f"constraint/{i}"] = prm.detach().cpu().numpy()
-    for k, v in cost.state_dict().items():
-        arrays["param/" + k] = v.detach().cpu().numpy()
-    for f, w in zip(cost.features, cost.feature_weights()):
-        arrays["weights/" + f.name] = w.detach().cpu().numpy()
-        arrays["steps/" + f.name] = cast(WeightMap, cost.maps[f.name]).steps.cpu().numpy()
-
-    def write(fh):
-        buf = io.BytesIO()
-        np.savez(buf, **arrays)
-        fh.write(buf.getvalue())
-
-    atomic_write(path, write)
-
-
-def load_cost(
-    path: Path, cost: SquaredFeatureCost, problem: Problem | None = None
-) -> SquaredFeatureCost:
-    """Load parameters written by :func:`save_cost` into a cost built from the same recipe
-    (and, with ``problem``, the learned constraint parameters into its terms).
-
-    Raises:
-        InputFileError: no file at ``path`` (or a folder).
-        SchemaError: not a cost file (truncated, text, pickled, another schema or version),
-            or parameters that do not match the recipe's cost (names, shapes, active steps),
-            or that are not finite, or negative weights.
-    """
-    import zipfile
-
-    p = Path(path)
-    if not p.is_file():
-        what = "is a folder" if p.is_dir() else "does not exist"
-        raise InputFileError(f"{p}: {what}; run `torchikkt fit` first, or pass --cost FILE")
-    try:
-        data = np.load(p, allow_pickle=False)
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
-        raise SchemaError(
-            f"{p}: not a readable torchikkt cost file ({type(err).__name__}: {err}); it is "
-            f"truncated or of another kind: fit again to rewrite it (`torchikkt fit`)"
-        ) from None
-    if not isinstance(data, np.lib.npyio.NpzFile):
-        raise SchemaError(f"{p}: holds a single array, not a torchikkt cost file (.npz)")
-    try:
-        with data:
-            if "schema" not in data.files or str(data["schema"]) != WEIGHTS_SCHEMA:
-                raise SchemaError(f"{p}: not a torchikkt cost file (schema {WEIGHTS_SCHEMA!r})")
-            if int(data["version"]) > WEIGHTS_VERSION:
-                raise SchemaError(
-                    f"{p}: cost file version {int(data['version'])} is newer than "
-                    f"this torchikkt ({WEIGHTS_VERSION}); upgrade torchikkt"
-                )
-            made_for = str(data["recipe"]) if "recipe" in data.files else "?"
-            state = {k[6:]: torch.as_tensor(data[k]) for k in data.files if k.startswith("param/")}
-            steps = {k[6:]: data[k] for k in data.files if k.startswith("steps/")}
-            learned = [
-                torch.as_tensor(data[k]) for k in sorted(data.files) if k.startswith("constraint/")
-            ]
-    except (ValueError, OSError, EOFError, zipfile.BadZipFile, KeyError) as err:
-        raise SchemaError(
-            f"{p}: a damaged cost file ({type(err).__name__}: {err}); fit again to rewrite it"
-        ) from None
-    if problem is not None and learned:
-        params = problem.constraint_parameters()
-        if [tuple(q.shape) for q in params] != [tuple(v.shape) for v in learned]:
-            raise SchemaError(
-                f"{p}: its learned constraint parameters do not match the recipe's "
-                f"constraints; fit again with this recipe"
-            )
-        with torch.no_grad():
-            for prm, value in zip(params, learned):
-                prm.copy_(value.to(prm))
-    want = cost.state_dict()
-    if set(state) != set(want):
-        raise SchemaError(
-            f"{p}: its parameters {sorted(state)} (fitted for recipe {made_for!r}) do not match "
-            f"the recipe's cost {sorted(want)}; fit again with this recipe"
-        )
-    for k, v in state.items():
-        if tuple(v.shape) != tuple(want[k].shape):
-            raise SchemaError(
-                f"{p}: parameter {k!r} has shape {tuple(v.shape)}, the recipe's cost needs "
-                f"{tuple(want[k].shape)} (fitted for recipe {made_for!r} with another horizon "
-                f"or other active steps?); fit again with this recipe"
-            )
-        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
-            raise SchemaError(f"{p}: parameter {k!r} holds NaN/inf; the file is damaged: fit again")
-    for f in cost.features:
-        have = steps.get(f.name)
-        need = cast(WeightMap, cost.maps[f.name]).steps.cpu().numpy()
-        if have is not None and (have.shape != need.shape or not np.array_equal(have, need)):
-            raise SchemaError(
-                f"{p}: feature {f.name!r} was fitted on steps {have.tolist()}, the recipe's "
-                f"problem has it on steps {need.tolist()} (another horizon or times); fit "
-                f"again with this recipe"
-            )
-    cost.load_state_dict(state)
-    with torch.no_grad():
-        for f, w in zip(cost.features, cost.feature_weights()):
-            if bool((w < 0).any()):
-                raise SchemaError(
-                    f"{p}: feature {f.name!r} has negative weights (min {float(w.min()):.3g}); "
-                    f"a squared-feature cost with a negative weight is unbounded below, so "
-                    f"planning would diverge; the fit gives weights >= 0: fit again"
-                )
-    return cost
-
-
-def scene_tensors(recipe: Recipe, n: int, key: str = "scenes") -> tuple[torch.Tensor, torch.Tensor]:
-    """Start states ``(B, n)`` and scenes ``(B, p)`` from the recipe's ``scenes``
-    (or ``demo_scenes``).
-
-    Raises:
-        ConfigError: no such section, ragged rows, rows of the wrong length, or NaN / inf.
-    """
-    sec = getattr(recipe, key)
-    if sec is None:
-        raise ConfigError(f"{recipe.name}: no '{key}' section (x0 and y of the scenes to plan)")
-
-    def table(rows, what, width):
-        lengths = sorted({len(r) for r in rows})
-        if len(lengths) > 1:
-            raise ConfigError(
-                f"{recipe.name}: {key}.{what} has rows of different lengths {lengths}; every "
-                f"row needs {width if width is not None else 'the same number of'} entries"
-            )
-        out = torch.tensor(rows, dtype=torch.float64) if rows else torch.zeros(0, 0)
-        if not bool(torch.isfinite(out).all()):
-            raise ConfigError(f"{recipe.name}: {key}.{what} holds NaN/inf; give finite numbers")
-        return out
-
-    x0 = table(sec.x0, "x0", n)
-    if x0.ndim != 2 or x0.shape[0] == 0 or x0.shape[1] != n:
-        raise ConfigError(
-            f"{recipe.name}: {key}.x0 must be a list of start states of length n={n}, got "
-            f"rows of length {x0.shape[1] if x0.ndim == 2 else '?'}"
-        )
-    y = table(sec.y, "y", None)
-    if y.numel() == 0:
-        y = torch.zeros(x0.shape[0], 0, dtype=torch.float64)
-    if y.ndim != 2 or y.shape[0] != x0.shape[0]:
-        raise ConfigError(
-            f"{recipe.name}: {key}.y must have one row per scene ({x0.shape[0]} rows, like "
-            f"x0), got {y.shape[0]}"
-        )
-    if sec.names is not None and len(sec.names) != x0.shape[0]:
-        raise ConfigError(
-            f"{recipe.name}: {key}.names has {len(sec.names)} names for {x0.shape[0]} scenes"
-        )
-    return x0, y
-
-
-def _check_scene_width(recipe: Recipe, y: torch.Tensor, p: int, key: str) -> None:
-    if y.shape[1] != p:
-        raise ConfigError(
-            f"{recipe.name}: {key}.y rows have {y.shape[1]} entries but the demos' scene "
-            f"vectors have p={p}; give rows of {p} entries"
-        )
-
-
-def recipe_sizes(recipe: Recipe, context: RobotScene | None = None) -> tuple[int, int]:
-    """``(T, n)`` of a recipe that makes its own demos (``n`` from the robot section when
-    there is one)."""
-    n = recipe.state_dim
-    if context is not None:
-        if n is not None and n != context.state_dim:
-            raise ConfigError(
-                f"{recipe.name}: state_dim is {n} but the robot section gives "
-                f"n={context.state_dim}; drop state_dim"
-            )
-        n = context.state_dim
-    if recipe.horizon is None or n is None:
-        raise ConfigError(f"{recipe.name}: making demos needs 'horizon' and 'state_dim'")
-    return recipe.horizon, n
-
-
-def demos_path(recipe: Recipe, output: Path | None = None) -> Path:
-    """Where ``make-demos`` writes: ``output``, else the recipe's ``demos`` (default
-    ``data/NAME/demos.npz``) by the path rule — an existing file where it is (current
-    folder first, else beside the recipe), a new one in the current folder."""
-    return Path(output or recipe.resolve(recipe.demos_path or f"data/{recipe.name}/demos.npz"))
-
-
 def run_make_demos(recipe: Recipe, output: Path | None = None, force: bool = False) -> DemoSet:
     """Plan the recipe's scenes with its hidden ``truth`` weights and save them as demos.
 
@@ -482,19 +234,6 @@ def run_make_demos(recipe: Recipe, output: Path | None = None, force: bool = Fal
     return demos
 
 
-def plan_options(recipe: Recipe):
-    """The recipe's ``plan`` section as :class:`~torchikkt.plan.PlanOptions`, each value
-    checked against the option's type first (a string tolerance names the key)."""
-    from .plan import PlanOptions
-
-    hints = PlanOptions.key_types()  # the flat keys (a group's mapping checks itself)
-    values = {
-        k: check_value(v, hints[k], f"{recipe.name}: plan.{k}") if k in hints else v
-        for k, v in recipe.plan.items()
-    }
-    return PlanOptions.from_dict(values)
-
-
 def run_plan(
     recipe: Recipe,
     cost_path: Path | None = None,
@@ -524,7 +263,7 @@ def _run_plan(recipe: Recipe, cost_path: Path | None, out: Path, opts) -> dict:
     horizon, n = (demos.T, demos.n) if demos is not None else recipe_sizes(recipe, context)
     x0, y = scene_tensors(recipe, n)
     if demos is not None:
-        _check_scene_width(recipe, y, demos.p, "scenes")
+        check_scene_width(recipe, y, demos.p, "scenes")
     problem = build_problem(recipe, horizon, n, y.shape[1], context)
     cost = load_cost(cost_path or out / "cost.npz", build_cost(recipe, problem), problem)
     init = x0[:, None, :].expand(-1, horizon + 1, -1).clone()
