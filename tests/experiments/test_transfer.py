@@ -32,7 +32,8 @@ def test_transfer_quick(tmp_path):
         # every IKKT learner keeps the moved constraints, the copying baselines do not
         for r in (library, fixed, by[split, "cioc-fixed"], by[split, "cioc-library"]):
             assert r["feasible"] == 1.0 and r["violation_max"] <= 1e-8
-        for name in ("mean-demo", "demo-blend", "dmp", "promp", "regressor"):
+        copying = ("mean-demo", "demo-blend", "dmp", "promp", "regressor")
+        for name in copying + ("demo-blend-ik", "promp-ik"):
             assert by[split, name]["violation_max"] > 1e-3
         # the library's selected features express the teacher: its motions are the teacher's
         assert library["fit_loss"] < 1e-18 and library["rmse_median"] < 1e-6

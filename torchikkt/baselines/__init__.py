@@ -10,6 +10,8 @@
 * :mod:`~torchikkt.baselines.demo_blend`: the mean training demo (or a start-weighted blend of
   the demos) moved to a new start and goal.
 * :mod:`~torchikkt.baselines.regressor`: an MLP from the start and scene to the motion.
+* :mod:`~torchikkt.baselines.task_goal`: inverse kinematics of a task-space target, the
+  joint-space goal of the copying baselines on scenes that give a point.
 """
 
 from .blackbox import BlackBoxResult, fit_blackbox
@@ -18,6 +20,7 @@ from .demo_blend import DemoBlend, MeanDemo, blend_weights, shift_demos
 from .dmp import DMP
 from .promp import ProMP
 from .regressor import SceneRegressor
+from .task_goal import TaskGoal
 
 __all__ = [
     "DMP",
@@ -25,6 +28,7 @@ __all__ = [
     "MeanDemo",
     "ProMP",
     "SceneRegressor",
+    "TaskGoal",
     "BlackBoxResult",
     "CIOCObjective",
     "CIOCResult",

@@ -31,6 +31,12 @@ at equal times, which cuts fewer corners.
 Both take tensors or array-likes; the trajectories they return are ``torch.float64`` (the
 computations are differentiable in the start and goal, so the blend can serve as the
 reference of a cost term: :class:`~torchikkt.problem.ReferenceTracking`).
+
+A scene may give the goal in task space (a point the tool must reach): built with
+``ik=TaskGoal(robot, link, point)`` (:class:`~torchikkt.baselines.TaskGoal`), both take
+``rollout(start, target=p)`` and move the demos to the joint state that inverse kinematics
+finds for ``p``, seeded with the blend's own goal (the demos' weighted final state), so the
+goal posture is the demos' moved only as far as the target asks.
 """
 
 from __future__ import annotations
@@ -41,6 +47,7 @@ from dataclasses import dataclass, field
 import torch
 
 from ..errors import ConfigError, NonFiniteError, ShapeError
+from .task_goal import TaskGoal
 
 __all__ = ["DemoBlend", "MeanDemo", "arc_fractions", "blend_weights", "shift_demos"]
 
@@ -169,6 +176,8 @@ class DemoBlend:
         align: ``"time"`` (blend the demos at equal normalized times) or ``"arc"`` (at
             equal fractions of their path length, re-timed by the blended timing profile;
             module docstring).
+        ik: a :class:`~torchikkt.baselines.TaskGoal`, so that :meth:`rollout` takes a
+            task-space ``target`` in place of a joint-space goal.
 
     Attributes:
         demos: ``(D, T+1, n)`` float64 training demos after :meth:`fit`.
@@ -180,6 +189,7 @@ class DemoBlend:
     width: float | None = None
     align: str = "time"
     demos: torch.Tensor | None = field(default=None, repr=False)
+    ik: TaskGoal | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         if self.align not in ("time", "arc"):
@@ -227,22 +237,29 @@ class DemoBlend:
         start = as_points(start, x.shape[2], "start", x)
         return blend_weights(x[:, 0], start, self.width)
 
-    def rollout(self, start, goal=None) -> torch.Tensor:
+    def rollout(self, start, goal=None, *, target=None) -> torch.Tensor:
         """The blend moved to new starts and goals.
 
         Args:
             start: ``(n,)`` or ``(B, n)`` starts (differentiable).
             goal: ``(n,)`` or ``(B, n)`` goals; ``None``: the mean of the demos' goals.
+            target: ``(3,)`` or ``(B, 3)`` task-space targets in place of ``goal`` (needs
+                ``ik``): the goal is the joint state that :attr:`ik` solves for the target,
+                seeded with the blend's own goal ``Σ_i κ_i x^i_T``.
 
         Returns:
             ``(B, T+1, n)``; ``[:, 0]`` is ``start`` and ``[:, -1]`` is ``goal``.
 
         Raises:
-            ConfigError: not fitted. ShapeError: a start or goal without ``n`` columns.
+            ConfigError: not fitted; a target without ``ik`` or with a goal; a target IK
+                does not reach. ShapeError: a start or goal without ``n`` columns.
         """
         x = self._fitted()
         n = x.shape[2]
         start = as_points(start, n, "start", x)
+        if target is not None:
+            seed = blend_weights(x[:, 0], start, self.width) @ x[:, -1]
+            goal = ik_goal(type(self).__name__, self.ik, goal, target, seed)
         goal = x[:, -1].mean(dim=0) if goal is None else goal
         goal = as_points(goal, n, "goal", x)
         if goal.shape[0] == 1 and start.shape[0] > 1:
@@ -263,6 +280,23 @@ class DemoBlend:
         out = _interp(q, path, timing)
         # the ends are exact whatever the rounding of the interpolation
         return torch.cat([start[:, None], out[:, 1:-1], goal[:, None]], dim=1)
+
+
+def ik_goal(owner: str, ik: TaskGoal | None, goal, target, seed: torch.Tensor) -> torch.Tensor:
+    """The joint-space goal of a task-space ``target`` for the baseline ``owner``: ``ik``'s
+    solution seeded with ``seed (B, n)``.
+
+    Raises:
+        ConfigError: no ``ik``, or both a goal and a target.
+    """
+    if ik is None:
+        raise ConfigError(
+            f"{owner}: a task-space target needs inverse kinematics; build it with "
+            f"{owner}(..., ik=TaskGoal(robot, link, point))"
+        )
+    if goal is not None:
+        raise ConfigError(f"{owner}: give a joint-space goal or a task-space target, not both")
+    return ik.solve(target, seed.detach())
 
 
 @dataclass

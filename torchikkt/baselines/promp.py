@@ -40,7 +40,8 @@ from dataclasses import dataclass, field
 import torch
 
 from ..errors import ConfigError, ShapeError
-from .demo_blend import as_demos, as_points
+from .demo_blend import as_demos, as_points, ik_goal
+from .task_goal import TaskGoal
 
 __all__ = ["ProMP"]
 
@@ -65,6 +66,8 @@ class ProMP:
         prior: ``σ_w^2`` added to the diagonal of the weights' covariance (``> 0``).
         noise: ``σ_o^2`` of the conditioning observations (``> 0``; small: the rollout
             passes through the start and goal).
+        ik: a :class:`~torchikkt.baselines.TaskGoal`, so that :meth:`rollout` takes a
+            task-space ``target``.
 
     Attributes:
         mean: ``(K n,)`` ``μ_w`` after :meth:`fit` (coordinate-major: ``w_1`` first).
@@ -82,6 +85,7 @@ class ProMP:
     mean: torch.Tensor | None = field(default=None, repr=False)
     cov: torch.Tensor | None = field(default=None, repr=False)
     horizon: int = 0
+    ik: TaskGoal | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
         k = self.n_basis
@@ -172,7 +176,22 @@ class ProMP:
         w = weights.reshape(weights.shape[0], self._n, self.n_basis)
         return torch.einsum("tk,bjk->btj", self.basis(self.horizon), w)
 
-    def rollout(self, start, goal=None) -> torch.Tensor:
-        """The conditioned mean motion ``Φ μ_w'`` (module docstring), ``(B, T+1, n)``."""
+    def rollout(self, start, goal=None, *, target=None) -> torch.Tensor:
+        """The conditioned mean motion ``Φ μ_w'`` (module docstring), ``(B, T+1, n)``.
+
+        Args:
+            start: ``(n,)`` or ``(B, n)``.
+            goal: ``(n,)`` or ``(B, n)``; ``None``: conditioned on the start only.
+            target: ``(3,)`` or ``(B, 3)`` task-space targets in place of ``goal`` (needs
+                ``ik``): the goal is :attr:`ik`'s joint state for the target, seeded with
+                the final state of the motion conditioned on the start alone.
+
+        Raises:
+            ConfigError: not fitted; a target without ``ik`` or with a goal.
+            ShapeError: as :meth:`condition`.
+        """
+        if target is not None:
+            free = self.trajectory(self.condition(start)[0])[:, -1]
+            goal = ik_goal("ProMP", self.ik, goal, target, free)
         mean, _ = self.condition(start, goal)
         return self.trajectory(mean)

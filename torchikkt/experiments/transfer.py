@@ -32,7 +32,10 @@ Copying baselines, each given the teacher's own final joint state of the test sc
 goal (an oracle goal, in their favour): the mean demo and ``DemoBlend`` (its width chosen by
 leave-one-demo-out on the training demos), a DMP of the mean demo, a ProMP conditioned on
 the start and the goal (:class:`torchikkt.baselines.ProMP`), and an MLP regressor from
-``(x_0, y)`` to the motion (:class:`torchikkt.baselines.SceneRegressor`). Metrics per
+``(x_0, y)`` to the motion (:class:`torchikkt.baselines.SceneRegressor`). ``demo-blend-ik``
+and ``promp-ik`` are ``DemoBlend`` and the ProMP given the scene's own goal instead: the joint
+state that inverse kinematics finds for the reach target ``y[0:3]``
+(:class:`torchikkt.baselines.TaskGoal`, seeded with the baseline's own goal). Metrics per
 method and split (rows): the largest constraint violation of the test scene and the share of
 scenes within ``1e-6``; joint RMSE and DTW (rad) to the teacher's test motion; the teacher's
 own cost of the motion relative to the teacher's optimum (median and worst); and the tool
@@ -50,7 +53,7 @@ from typing import Any
 
 import torch
 
-from ..baselines import DMP, DemoBlend, MeanDemo, ProMP, SceneRegressor, fit_cioc
+from ..baselines import DMP, DemoBlend, MeanDemo, ProMP, SceneRegressor, TaskGoal, fit_cioc
 from ..costs import SquaredFeatureCost
 from ..data.metrics import dtw_distance
 from ..errors import ConfigError
@@ -294,12 +297,13 @@ def _learners(setup: Setup, x: torch.Tensor, y: torch.Tensor) -> dict[str, Any]:
     return out
 
 
-def _copying(x: torch.Tensor, y: torch.Tensor) -> dict[str, Callable]:
+def _copying(setup: Setup, x: torch.Tensor, y: torch.Tensor) -> dict[str, Callable]:
     """The copying baselines, fitted: ``rollout(x0, y, goal) -> (B, T+1, n)``."""
+    ik = TaskGoal(setup.robot, "ee", point=setup.spec.tool)
     mean = MeanDemo().fit(x)
-    blend = DemoBlend(width=_blend_width(x)).fit(x)
+    blend = DemoBlend(width=_blend_width(x), ik=ik).fit(x)
     dmp = DMP(n_basis=20).fit(x)
-    promp = ProMP().fit(x)
+    promp = ProMP(ik=ik).fit(x)
     regressor = SceneRegressor().fit(x, y)
     return {
         "mean-demo": lambda x0, yy, goal: mean.rollout(x0, goal),
@@ -307,6 +311,9 @@ def _copying(x: torch.Tensor, y: torch.Tensor) -> dict[str, Callable]:
         "dmp": lambda x0, yy, goal: dmp.rollout(x0, goal, horizon=x.shape[1] - 1),
         "promp": lambda x0, yy, goal: promp.rollout(x0, goal),
         "regressor": lambda x0, yy, goal: regressor.rollout(x0, yy),
+        # the scene's own goal: the IK goal of the reach target (no oracle)
+        "demo-blend-ik": lambda x0, yy, goal: blend.rollout(x0, target=yy[:, :3]),
+        "promp-ik": lambda x0, yy, goal: promp.rollout(x0, target=yy[:, :3]),
     }
 
 
@@ -321,7 +328,7 @@ def run_arm(arm: str, teacher: str, horizon: int, train: int, test: int, seed: i
     x, _ = _teach(reference, x0, y)
     print(f"{arm}/{teacher}: {train} teacher demos in {time.perf_counter() - start:.1f} s")
     learners = _learners(setup, x, y)
-    copying = _copying(x, y)
+    copying = _copying(setup, x, y)
     rows, motions = [], {}
     for k, (split, tables) in enumerate(SPLITS.items()):
         xt0, yt = draw_scenes(setup, test, tables, seed + 1000 * (k + 1))
