@@ -5,26 +5,8 @@ A :class:`DemoSet` holds ``D`` demonstrated trajectories ``x`` of shape ``(D, T+
 ``(D, p)`` that each demonstration was recorded under (``p`` may be 0). It is checked once,
 when it is built; everything downstream may trust its shapes, dtype and finiteness.
 
-File format
------------
-:meth:`DemoSet.save` writes an uncompressed ``.npz`` archive (exactly at the path given; no
-suffix is appended) and :meth:`DemoSet.load` reads it back with ``allow_pickle=False``.
-Schema ``torchikkt.demos``, version 1:
-
-| key             | dtype      | shape        | meaning                                 |
-|-----------------|------------|--------------|-----------------------------------------|
-| `schema`        | str        | ()           | always `"torchikkt.demos"`              |
-| `version`       | int64      | ()           | schema version, `1`                     |
-| `x`             | float32/64 | (D, T+1, n)  | trajectories; `x[:, 0]` is `x_0`        |
-| `y`             | as `x`     | (D, p)       | scene parameters; `p` may be 0          |
-| `dt`            | float64    | ()           | time step (s); NaN means unknown        |
-| `names`         | str        | (D,) or (0,) | unique demo names; empty: none          |
-| `y_field_names` | str        | (F,)         | names of column slices of `y`, in order |
-| `y_field_sizes` | int64      | (F,)         | their widths; sum to `p` if `F > 0`     |
-| `x_names`       | str        | (n,) or (0,) | state dimension names; empty: none      |
-
-Readers reject a file whose ``schema`` differs or whose ``version`` is newer than they know,
-and ignore keys they do not know. The dtype of ``x`` and ``y`` survives a round trip.
+The file format (an ``.npz`` archive of schema ``torchikkt.demos``) is described in
+:mod:`torchikkt.demo_file`; the checks run at construction live in :mod:`torchikkt.demo_checks`.
 
 :class:`DemoDataset` and :func:`collate_demos` feed a :class:`DemoSet` to a
 :class:`torch.utils.data.DataLoader`.
@@ -32,11 +14,8 @@ and ignore keys they do not know. The dtype of ``x`` and ``y`` survives a round 
 
 from __future__ import annotations
 
-import math
-import numbers
 import operator
 import os
-from collections import Counter
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -45,14 +24,17 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from .errors import (
-    DemoValidationError,
-    InputFileError,
-    NonFiniteError,
-    SchemaError,
-    ShapeError,
+from .demo_checks import (
+    FLOAT_DTYPES,
+    as_float_tensor,
+    check_dt,
+    check_finite_x,
+    check_finite_y,
+    check_str_tuple,
+    check_y_fields,
 )
-from .io import atomic_write
+from .demo_file import SCHEMA_NAME, SCHEMA_VERSION, read_demo_file, write_demo_file
+from .errors import DemoValidationError, NonFiniteError, ShapeError
 
 __all__ = [
     "SCHEMA_NAME",
@@ -61,206 +43,6 @@ __all__ = [
     "DemoSet",
     "collate_demos",
 ]
-
-SCHEMA_NAME = "torchikkt.demos"
-"""Value of the ``schema`` key in a saved demo file."""
-
-SCHEMA_VERSION = 1
-"""The newest ``version`` of the demo file schema this module reads and the one it writes."""
-
-_FLOAT_DTYPES = (torch.float32, torch.float64)
-
-
-# --------------------------------------------------------------------------------------------
-# validation helpers
-# --------------------------------------------------------------------------------------------
-
-
-def _as_float_tensor(value: Any, field: str) -> torch.Tensor:
-    """Convert ``value`` to a float32/float64 tensor, rejecting every other dtype.
-
-    Tensors keep their dtype and device; numpy arrays keep float32/float64 and share memory;
-    nested lists become float64 arrays.
-
-    Raises:
-        ShapeError: if the dtype is not float32/float64 or ``value`` is not array-like.
-    """
-    if isinstance(value, torch.Tensor):
-        if value.dtype not in _FLOAT_DTYPES:
-            raise ShapeError(
-                f"{field} must hold float32 or float64 values, got a tensor of dtype "
-                f"{value.dtype}. Fix: pass {field}.double() (or .to(torch.float32))."
-            )
-        return value
-    try:
-        arr = np.asarray(value)
-    except (ValueError, TypeError) as exc:
-        raise ShapeError(
-            f"{field} must be a float tensor or array, got {type(value).__name__} that numpy "
-            f"cannot turn into a rectangular array ({exc}). Fix: pass a float array whose "
-            "demos all have the same length."
-        ) from exc
-    if arr.dtype not in (np.float32, np.float64):
-        raise ShapeError(
-            f"{field} must hold float32 or float64 values, got dtype {arr.dtype}. "
-            f"Fix: convert it first, e.g. {field}.astype(float) or "
-            f"np.asarray({field}, dtype=float)."
-        )
-    if not isinstance(value, np.ndarray):
-        # Non-array input (lists, scalars) carries no dtype intent: default to float64.
-        arr = arr.astype(np.float64, copy=False)
-    return torch.as_tensor(arr)
-
-
-def _demo_label(d: int, names: tuple[str, ...] | None) -> str:
-    return f"demo {d} ({names[d]!r})" if names is not None else f"demo {d}"
-
-
-def _check_finite_x(x: torch.Tensor, names: tuple[str, ...] | None) -> None:
-    finite = torch.isfinite(x.detach())
-    if bool(finite.all()):
-        return
-    bad = ~finite  # (D, T+1, n)
-    bad_dt = bad.any(dim=2)  # (D, T+1)
-    bad_demos = bad_dt.any(dim=1).nonzero().flatten().tolist()
-    d = bad_demos[0]
-    t = int(bad_dt[d].nonzero()[0, 0])
-    dims = bad[d, t].nonzero().flatten().tolist()
-    value = x[d, t, dims[0]].item()
-    raise NonFiniteError(
-        f"x must be finite, but {_demo_label(d, names)} holds {value} at time step {t} "
-        f"(state dims {dims}); {len(bad_demos)} demo(s) affected in all: {bad_demos[:10]}"
-        f"{' ...' if len(bad_demos) > 10 else ''}. Fix: repair or drop those demos "
-        "before building the DemoSet."
-    )
-
-
-def _check_finite_y(
-    y: torch.Tensor, names: tuple[str, ...] | None, y_fields: tuple[tuple[str, int], ...]
-) -> None:
-    finite = torch.isfinite(y.detach())
-    if bool(finite.all()):
-        return
-    bad = ~finite  # (D, p)
-    bad_demos = bad.any(dim=1).nonzero().flatten().tolist()
-    d = bad_demos[0]
-    cols = bad[d].nonzero().flatten().tolist()
-    where = f"column {cols[0]}"
-    start = 0
-    for fname, size in y_fields:
-        if start <= cols[0] < start + size:
-            where += f" (field {fname!r})"
-            break
-        start += size
-    raise NonFiniteError(
-        f"y must be finite, but {_demo_label(d, names)} holds {y[d, cols[0]].item()} at "
-        f"{where}; {len(bad_demos)} demo(s) affected in all: {bad_demos[:10]}"
-        f"{' ...' if len(bad_demos) > 10 else ''}. Fix: repair or drop those demos "
-        "before building the DemoSet."
-    )
-
-
-def _check_dt(dt: Any) -> float | None:
-    if dt is None:
-        return None
-    if isinstance(dt, bool) or not isinstance(dt, numbers.Real):
-        raise DemoValidationError(
-            f"dt must be a positive float (seconds) or None, got {type(dt).__name__} {dt!r}. "
-            "Fix: pass e.g. dt=0.01, or dt=None when the time step is unknown."
-        )
-    value = float(dt)
-    if not (math.isfinite(value) and value > 0.0):
-        raise DemoValidationError(
-            f"dt must be a positive finite float, got {value}. Fix: pass the time step "
-            "between consecutive states in seconds, or dt=None when it is unknown."
-        )
-    return value
-
-
-def _check_str_tuple(value: Any, field: str, length: int, what: str) -> tuple[str, ...] | None:
-    if value is None:
-        return None
-    if isinstance(value, (str, bytes)) or not isinstance(value, Iterable):
-        raise DemoValidationError(
-            f"{field} must be a sequence of {length} str (one per {what}), got "
-            f"{type(value).__name__} {value!r}. Fix: pass e.g. a list or tuple of str."
-        )
-    items = tuple(value)
-    if len(items) != length:
-        raise DemoValidationError(
-            f"{field} must hold one name per {what}: expected {length}, got {len(items)}. "
-            f"Fix: pass exactly {length} names, or {field}=None."
-        )
-    out = []
-    for i, item in enumerate(items):
-        if not isinstance(item, str) or not item or "\x00" in item:
-            raise DemoValidationError(
-                f"{field}[{i}] must be a non-empty str without NUL characters, got "
-                f"{type(item).__name__} {item!r}. Fix: give every {what} a readable name."
-            )
-        out.append(str(item))
-    dups = sorted(k for k, c in Counter(out).items() if c > 1)
-    if dups:
-        raise DemoValidationError(
-            f"{field} must be unique, got duplicates {dups}. Fix: rename them, e.g. by "
-            "appending an index."
-        )
-    return tuple(out)
-
-
-def _check_y_fields(value: Any, p: int) -> tuple[tuple[str, int], ...]:
-    if value is None:
-        return ()
-    if isinstance(value, Mapping):
-        value = list(value.items())
-    if isinstance(value, (str, bytes)) or not isinstance(value, Iterable):
-        raise DemoValidationError(
-            f"y_fields must be a sequence of (name, size) pairs, got {type(value).__name__} "
-            f"{value!r}. Fix: pass e.g. (('goal', 2), ('obstacle', 3))."
-        )
-    fields: list[tuple[str, int]] = []
-    for i, pair in enumerate(value):
-        try:
-            name, size = pair
-        except (TypeError, ValueError):
-            raise DemoValidationError(
-                f"y_fields[{i}] must be a (name, size) pair, got {pair!r}. "
-                "Fix: pass e.g. ('goal', 2)."
-            ) from None
-        if not isinstance(name, str) or not name or "\x00" in name:
-            raise DemoValidationError(
-                f"y_fields[{i}] name must be a non-empty str without NUL characters, got "
-                f"{name!r}. Fix: give the field a readable name."
-            )
-        try:
-            if isinstance(size, bool):
-                raise TypeError
-            size_int = operator.index(size)
-        except TypeError:
-            raise DemoValidationError(
-                f"y_fields[{i}] ({name!r}) size must be a positive int, got "
-                f"{type(size).__name__} {size!r}. Fix: pass the number of columns of y it spans."
-            ) from None
-        if size_int <= 0:
-            raise DemoValidationError(
-                f"y_fields[{i}] ({name!r}) size must be a positive int, got {size_int}. "
-                "Fix: drop empty fields."
-            )
-        fields.append((str(name), size_int))
-    names = [f for f, _ in fields]
-    dups = sorted(k for k, c in Counter(names).items() if c > 1)
-    if dups:
-        raise DemoValidationError(
-            f"y_fields names must be unique, got duplicates {dups}. Fix: rename them."
-        )
-    total = sum(s for _, s in fields)
-    if fields and total != p:
-        raise DemoValidationError(
-            f"y_fields sizes must sum to p = y.shape[1] = {p}, got {total} from {fields}. "
-            "Fix: make the fields cover the columns of y exactly, in order."
-        )
-    return tuple(fields)
-
 
 # --------------------------------------------------------------------------------------------
 # DemoSet
@@ -303,7 +85,7 @@ class DemoSet:
     x_names: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
-        x = _as_float_tensor(self.x, "x")
+        x = as_float_tensor(self.x, "x")
         if x.ndim != 3:
             raise ShapeError(
                 f"x must have shape (D, T+1, n) (3-D), got shape {tuple(x.shape)} "
@@ -329,7 +111,7 @@ class DemoSet:
         if self.y is None:
             y = x.new_zeros((D, 0))
         else:
-            y = _as_float_tensor(self.y, "y")
+            y = as_float_tensor(self.y, "y")
             if y.ndim != 2:
                 hint = (
                     " Fix: for one parameter per demo use y[:, None]."
@@ -347,17 +129,17 @@ class DemoSet:
                     "in the same order."
                 )
             y = y.to(dtype=x.dtype, device=x.device)
-        names = _check_str_tuple(self.names, "names", D, "demo")
-        y_fields = _check_y_fields(self.y_fields, y.shape[1])
-        _check_finite_x(x, names)
-        _check_finite_y(y, names, y_fields)
+        names = check_str_tuple(self.names, "names", D, "demo")
+        y_fields = check_y_fields(self.y_fields, y.shape[1])
+        check_finite_x(x, names)
+        check_finite_y(y, names, y_fields)
         object.__setattr__(self, "x", x)
         object.__setattr__(self, "y", y)
-        object.__setattr__(self, "dt", _check_dt(self.dt))
+        object.__setattr__(self, "dt", check_dt(self.dt))
         object.__setattr__(self, "names", names)
         object.__setattr__(self, "y_fields", y_fields)
         object.__setattr__(
-            self, "x_names", _check_str_tuple(self.x_names, "x_names", n, "state dimension")
+            self, "x_names", check_str_tuple(self.x_names, "x_names", n, "state dimension")
         )
 
     # ---------------------------------------------------------------- shape properties
@@ -537,7 +319,7 @@ class DemoSet:
         Raises:
             ShapeError: ``dtype`` is not float32/float64.
         """
-        if dtype is not None and dtype not in _FLOAT_DTYPES:
+        if dtype is not None and dtype not in FLOAT_DTYPES:
             raise ShapeError(
                 f"DemoSet.to() accepts dtype torch.float32 or torch.float64, got {dtype}."
             )
@@ -650,7 +432,7 @@ class DemoSet:
     # ---------------------------------------------------------------- persistence
 
     def save(self, path: str | os.PathLike[str]) -> None:
-        """Write the set to ``path`` as an ``.npz`` file (schema in the module docstring).
+        """Write the set to ``path`` as an ``.npz`` file (schema in :mod:`torchikkt.demo_file`).
 
         The file is written to a temporary file in the same directory and then moved into
         place with :func:`os.replace`, so a failed save never corrupts an existing file.
@@ -662,18 +444,7 @@ class DemoSet:
         Raises:
             FileNotFoundError: the directory of ``path`` does not exist.
         """
-        arrays: dict[str, Any] = {
-            "schema": np.array(SCHEMA_NAME),
-            "version": np.array(SCHEMA_VERSION, dtype=np.int64),
-            "x": self.x.detach().cpu().numpy(),
-            "y": self.y.detach().cpu().numpy(),
-            "dt": np.array(math.nan if self.dt is None else self.dt, dtype=np.float64),
-            "names": np.array(list(self.names or ()), dtype=np.str_),
-            "y_field_names": np.array([f for f, _ in self.y_fields], dtype=np.str_),
-            "y_field_sizes": np.array([s for _, s in self.y_fields], dtype=np.int64),
-            "x_names": np.array(list(self.x_names or ()), dtype=np.str_),
-        }
-        atomic_write(path, lambda f: np.savez(f, **arrays))
+        write_demo_file(path, self)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> DemoSet:
@@ -693,117 +464,11 @@ class DemoSet:
                 (the message starts with the path).
         """
         source = os.fspath(path)
-        if not os.path.exists(source):
-            raise InputFileError(f"no DemoSet file at {source!r}.")
-        if os.path.isdir(source):
-            raise InputFileError(
-                f"{source!r} is a folder, not a DemoSet file; give the .npz file inside it"
-            )
-        try:
-            data = np.load(source, allow_pickle=False)
-        except (ValueError, OSError, EOFError) as exc:
-            if isinstance(exc, (IsADirectoryError, PermissionError)):
-                raise
-            raise SchemaError(
-                f"{source!r} is not an npz archive of schema {SCHEMA_NAME!r} ({exc}). "
-                "Fix: pass a file written by DemoSet.save."
-            ) from exc
-        except Exception as exc:  # e.g. zipfile.BadZipFile for a truncated archive
-            raise SchemaError(
-                f"{source!r} is not a readable npz archive ({type(exc).__name__}: {exc}). "
-                "Fix: pass a file written by DemoSet.save."
-            ) from exc
-        if not isinstance(data, np.lib.npyio.NpzFile):
-            raise SchemaError(
-                f"{source!r} holds a single array, not an npz archive of schema "
-                f"{SCHEMA_NAME!r}. Fix: pass a file written by DemoSet.save."
-            )
-        with data:
-            arrays = _read_npz(data, source)
+        arrays = read_demo_file(source)
         try:
             return cls(**arrays)
         except (ShapeError, NonFiniteError, DemoValidationError) as exc:
             raise type(exc)(f"{source!r}: {exc}") from exc
-
-
-def _read_key(data: Any, key: str, source: str, expected: str) -> np.ndarray:
-    if key not in data.files:
-        raise SchemaError(
-            f"{source!r} lacks key {key!r} (expected {expected}). It is not a valid "
-            f"{SCHEMA_NAME!r} file; re-save it with DemoSet.save."
-        )
-    try:
-        return np.asarray(data[key])
-    except Exception as exc:
-        raise SchemaError(
-            f"{source!r}: key {key!r} cannot be read without pickle ({exc}); expected {expected}."
-        ) from exc
-
-
-def _read_str_array(data: Any, key: str, source: str, expected: str) -> list[str]:
-    arr = _read_key(data, key, source, expected)
-    if arr.ndim != 1 or (arr.size > 0 and arr.dtype.kind != "U"):
-        raise SchemaError(
-            f"{source!r}: key {key!r} must be {expected}, got dtype {arr.dtype} shape {arr.shape}."
-        )
-    return [str(s) for s in arr.tolist()]
-
-
-def _read_npz(data: Any, source: str) -> dict[str, Any]:
-    """Check the schema of an open npz archive and return the DemoSet constructor kwargs."""
-    schema = _read_key(data, "schema", source, f"the string {SCHEMA_NAME!r}")
-    if schema.shape != () or schema.dtype.kind != "U" or str(schema) != SCHEMA_NAME:
-        raise SchemaError(
-            f"{source!r}: key 'schema' must be the string {SCHEMA_NAME!r}, got "
-            f"{schema.tolist()!r}. It is not a torchikkt demo file."
-        )
-    version = _read_key(data, "version", source, f"the integer {SCHEMA_VERSION}")
-    if version.shape != () or version.dtype.kind not in "iu":
-        raise SchemaError(
-            f"{source!r}: key 'version' must be an integer scalar (expected "
-            f"{SCHEMA_VERSION}), got {version.tolist()!r} of dtype {version.dtype}."
-        )
-    v = int(version)
-    if v > SCHEMA_VERSION:
-        raise SchemaError(
-            f"{source!r}: key 'version' is {v}, newer than this torchikkt reads (expected "
-            f"<= {SCHEMA_VERSION}). Fix: upgrade torchikkt."
-        )
-    if v < 1:
-        raise SchemaError(
-            f"{source!r}: key 'version' is {v}; expected {SCHEMA_VERSION}. The file is corrupt."
-        )
-    x = _read_key(data, "x", source, "a float array (D, T+1, n)")
-    y = _read_key(data, "y", source, "a float array (D, p)")
-    dt_arr = _read_key(data, "dt", source, "a float scalar (NaN for unknown)")
-    if dt_arr.shape != () or dt_arr.dtype.kind != "f":
-        raise SchemaError(
-            f"{source!r}: key 'dt' must be a float scalar (NaN for unknown), got dtype "
-            f"{dt_arr.dtype} shape {dt_arr.shape}."
-        )
-    dt = float(dt_arr)
-    names = _read_str_array(data, "names", source, "a str array (D,) or empty")
-    field_names = _read_str_array(data, "y_field_names", source, "a str array (F,)")
-    sizes = _read_key(data, "y_field_sizes", source, "an int64 array (F,)")
-    if sizes.ndim != 1 or (sizes.size > 0 and sizes.dtype.kind not in "iu"):
-        raise SchemaError(
-            f"{source!r}: key 'y_field_sizes' must be an int64 array (F,), got dtype "
-            f"{sizes.dtype} shape {sizes.shape}."
-        )
-    if sizes.shape[0] != len(field_names):
-        raise SchemaError(
-            f"{source!r}: keys 'y_field_names' ({len(field_names)}) and 'y_field_sizes' "
-            f"({sizes.shape[0]}) must have the same length."
-        )
-    x_names = _read_str_array(data, "x_names", source, "a str array (n,) or empty")
-    return {
-        "x": x,
-        "y": y,
-        "dt": None if math.isnan(dt) else dt,
-        "names": tuple(names) if names else None,
-        "y_fields": tuple(zip(field_names, (int(s) for s in sizes.tolist()))),
-        "x_names": tuple(x_names) if x_names else None,
-    }
 
 
 # --------------------------------------------------------------------------------------------

@@ -46,7 +46,6 @@ import io
 import os
 import re
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -55,142 +54,10 @@ import torch
 from ..demos import DemoSet
 from ..errors import DemoValidationError, NonFiniteError, SchemaError
 from ..io import atomic_write
+from .csv_columns import CsvColumns, classify_columns
 from .resample import RawDemo, assemble, natural_key
 
 __all__ = ["CsvColumns", "parse_csv", "read_csv", "read_csv_file", "write_csv", "csv_paths"]
-
-_INDEXED = re.compile(r"^(?P<field>.*)\[(?P<index>[0-9]{1,9})\]$")
-
-
-@dataclass(frozen=True)
-class CsvColumns:
-    """How the columns of a CSV demo file were read.
-
-    Attributes:
-        state: State column names, in state order.
-        time: The time column name, or ``None`` when the file has none.
-        y_fields: ``(name, size)`` scene fields in ``y`` order (``()`` for an unnamed ``y``).
-        p: Number of scene parameters.
-        ignored: Columns not used (only with an explicit ``state_columns``).
-    """
-
-    state: tuple[str, ...]
-    time: str | None
-    y_fields: tuple[tuple[str, int], ...]
-    p: int
-    ignored: tuple[str, ...] = ()
-
-    @property
-    def x_names(self) -> tuple[str, ...] | None:
-        """``state``, or ``None`` when they are the default ``x0 .. x{n-1}``."""
-        default = tuple(f"x{i}" for i in range(len(self.state)))
-        return None if self.state == default else self.state
-
-
-def _classify(
-    header: list[str],
-    source: str,
-    time_column: str,
-    scene_prefix: str,
-    state_columns: Sequence[str] | None,
-) -> tuple[CsvColumns, list[int], int | None, list[int]]:
-    """Column roles; returns the columns and the indices of state, time and y columns."""
-    if not header or all(h == "" for h in header):
-        raise SchemaError(f"{source}: the first row must be a header of column names, got none")
-    for j, h in enumerate(header):
-        if h == "":
-            raise SchemaError(
-                f"{source}: header column {j + 1} has an empty name; every column needs one"
-            )
-    seen: dict[str, int] = {}
-    for j, h in enumerate(header):
-        if h in seen:
-            raise SchemaError(
-                f"{source}: column name {h!r} appears twice (columns {seen[h] + 1} and {j + 1})"
-            )
-        seen[h] = j
-    time_idx = seen.get(time_column)
-    # scene columns
-    fields: dict[str, dict[int | None, int]] = {}
-    for j, h in enumerate(header):
-        if not h.startswith(scene_prefix) or j == time_idx:
-            continue
-        rest = h[len(scene_prefix) :]
-        m = _INDEXED.match(rest)
-        name, index = (m.group("field"), int(m.group("index"))) if m else (rest, None)
-        if name == "" and index is None:
-            raise SchemaError(
-                f"{source}: column {h!r} has no field name; name scene columns "
-                f"{scene_prefix}NAME, {scene_prefix}NAME[k] or {scene_prefix}[k]"
-            )
-        slot = fields.setdefault(name, {})
-        if index in slot:
-            raise SchemaError(f"{source}: scene column {h!r} is given twice")
-        slot[index] = j
-    y_cols: list[int] = []
-    y_fields: list[tuple[str, int]] = []
-    for name, slot in fields.items():
-        label = f"{scene_prefix}{name}"
-        if None in slot and len(slot) > 1:
-            raise SchemaError(
-                f"{source}: scene field {name!r} has both a plain column {label!r} and indexed "
-                f"columns {label}[k]; use one form"
-            )
-        if None in slot:
-            y_cols.append(slot[None])
-            y_fields.append((name, 1))
-            continue
-        idx = sorted(slot)  # type: ignore[type-var]
-        if idx[-1] != len(idx) - 1:
-            missing = next(k for k in range(len(idx)) if k not in slot)
-            raise SchemaError(
-                f"{source}: scene field {name!r} lacks column {label}[{missing}]; indices "
-                f"must run 0 .. size-1 (found {idx[:10]})"
-            )
-        y_cols.extend(slot[k] for k in idx)
-        y_fields.append((name, len(idx)))
-    if "" in fields and len(fields) > 1:
-        raise SchemaError(
-            f"{source}: unnamed scene columns {scene_prefix}[k] cannot be mixed with named "
-            "fields; name them all or none"
-        )
-    p = len(y_cols)
-    if "" in fields:
-        y_fields = []
-    used = set(y_cols) | ({time_idx} if time_idx is not None else set())
-    if state_columns is None:
-        state_idx = [j for j in range(len(header)) if j not in used]
-        ignored: list[str] = []
-    else:
-        wanted = list(state_columns)
-        missing_cols = [c for c in wanted if c not in seen]
-        if missing_cols:
-            available = [h for j, h in enumerate(header) if j not in used]
-            raise SchemaError(
-                f"{source}: missing state column(s) {missing_cols}; the file has state "
-                f"candidates {available}"
-            )
-        clash = [c for c in wanted if seen[c] in used]
-        if clash:
-            raise SchemaError(
-                f"{source}: state_columns {clash} are the time or scene columns of the file"
-            )
-        if len(set(wanted)) != len(wanted):
-            raise SchemaError(f"{source}: state_columns lists a column twice: {wanted}")
-        state_idx = [seen[c] for c in wanted]
-        ignored = [h for j, h in enumerate(header) if j not in used and j not in state_idx]
-    if not state_idx:
-        raise SchemaError(
-            f"{source}: no state columns: the header {header[:10]} has only time and scene columns"
-        )
-    cols = CsvColumns(
-        state=tuple(header[j] for j in state_idx),
-        time=time_column if time_idx is not None else None,
-        y_fields=tuple(y_fields),
-        p=p,
-        ignored=tuple(ignored),
-    )
-    return cols, state_idx, time_idx, y_cols
 
 
 def parse_csv(
@@ -223,6 +90,31 @@ def parse_csv(
         DemoValidationError: fewer than 2 rows, times not strictly increasing, a scene
             value that changes between rows.
     """
+    rows = _rows(text, source)
+    header = [h.strip() for h in rows[0]]
+    cols, state_idx, time_idx, y_idx = classify_columns(
+        header, source, time_column, scene_prefix, state_columns
+    )
+    values = _cell_values(rows[1:], header, source)
+    if values.shape[0] < 2:
+        raise DemoValidationError(
+            f"{source}: has {values.shape[0]} data row(s); a demo needs at least 2 (x_0 and x_1)"
+        )
+    t = None if time_idx is None else _time_values(values, time_idx, header, source)
+    y = _scene_values(values, y_idx, header, source) if y_idx else np.zeros(0)
+    stem = Path(source).stem if name is None else name
+    raw = RawDemo(
+        name=stem,
+        x=np.ascontiguousarray(values[:, state_idx]),
+        t=t,
+        y=y,
+        source=source,
+    )
+    return raw, cols
+
+
+def _rows(text: str, source: str) -> list[list[str]]:
+    """The non-blank rows of a CSV text (a byte order mark dropped), header first."""
     if not isinstance(text, str):
         raise SchemaError(f"{source}: expected text, got {type(text).__name__}")
     if text.startswith("\ufeff"):
@@ -233,13 +125,14 @@ def parse_csv(
         raise SchemaError(f"{source}: not a readable CSV table ({exc})") from None
     if not rows:
         raise SchemaError(f"{source}: the file is empty; expected a header row and data rows")
-    header = [h.strip() for h in rows[0]]
-    cols, state_idx, time_idx, y_idx = _classify(
-        header, source, time_column, scene_prefix, state_columns
-    )
+    return rows
+
+
+def _cell_values(rows: list[list[str]], header: list[str], source: str) -> np.ndarray:
+    """The data rows as a finite float64 array ``(rows, columns)``."""
     width = len(header)
-    values = np.empty((len(rows) - 1, width), dtype=np.float64)
-    for r, row in enumerate(rows[1:]):
+    values = np.empty((len(rows), width), dtype=np.float64)
+    for r, row in enumerate(rows):
         line = r + 2  # 1-based, counting the header (blank lines not counted)
         if len(row) != width:
             raise SchemaError(
@@ -268,39 +161,33 @@ def parse_csv(
             f"{source}: data row {r + 2}, column {header[j]!r} holds {values[r, j]}; values "
             "must be finite. Fix: repair or drop the sample"
         )
-    if values.shape[0] < 2:
+    return values
+
+
+def _time_values(values: np.ndarray, time_idx: int, header: list[str], source: str):
+    """The time column, checked to increase strictly."""
+    t = values[:, time_idx].copy()
+    steps = np.diff(t)
+    if np.any(steps <= 0):
+        r = int(np.argmax(steps <= 0))
         raise DemoValidationError(
-            f"{source}: has {values.shape[0]} data row(s); a demo needs at least 2 (x_0 and x_1)"
+            f"{source}: the time column {header[time_idx]!r} must increase strictly, but "
+            f"row {r + 3} ({t[r + 1]}) does not come after row {r + 2} ({t[r]})"
         )
-    t = None
-    if time_idx is not None:
-        t = values[:, time_idx].copy()
-        steps = np.diff(t)
-        if np.any(steps <= 0):
-            r = int(np.argmax(steps <= 0))
-            raise DemoValidationError(
-                f"{source}: the time column {header[time_idx]!r} must increase strictly, but "
-                f"row {r + 3} ({t[r + 1]}) does not come after row {r + 2} ({t[r]})"
-            )
-    y = values[0, y_idx].copy() if y_idx else np.zeros(0)
-    if y_idx:
-        block = values[:, y_idx]
-        changed = np.argwhere(block != block[0])
-        if changed.size:
-            r, k = (int(v) for v in changed[0])
-            raise DemoValidationError(
-                f"{source}: scene column {header[y_idx[k]]!r} must hold the same value on "
-                f"every row, but row {r + 2} has {block[r, k]} (first row: {block[0, k]})"
-            )
-    stem = Path(source).stem if name is None else name
-    raw = RawDemo(
-        name=stem,
-        x=np.ascontiguousarray(values[:, state_idx]),
-        t=t,
-        y=y,
-        source=source,
-    )
-    return raw, cols
+    return t
+
+
+def _scene_values(values: np.ndarray, y_idx: list[int], header: list[str], source: str):
+    """The scene vector ``(p,)``: the scene columns, the same on every row."""
+    block = values[:, y_idx]
+    changed = np.argwhere(block != block[0])
+    if changed.size:
+        r, k = (int(v) for v in changed[0])
+        raise DemoValidationError(
+            f"{source}: scene column {header[y_idx[k]]!r} must hold the same value on "
+            f"every row, but row {r + 2} has {block[r, k]} (first row: {block[0, k]})"
+        )
+    return values[0, y_idx].copy()
 
 
 def read_csv_file(

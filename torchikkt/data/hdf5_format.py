@@ -237,6 +237,36 @@ def _scan_open(f, source, scan: Hdf5Scan, h5py, state_key, y_key, time_key, filt
                 )
             )
             return
+    groups = _demo_groups(f, data, source, scan, h5py, filter_key)
+    if groups is None:
+        return
+    scan.datasets = _list_datasets(data[groups[0]], h5py)
+    chosen = _state_keys(attrs, source, scan, groups[0], state_key)
+    if chosen is None:
+        return
+    keys, own_key = chosen
+    scan.state_keys = keys
+    if y_key is None and "torchikkt_y_key" in attrs:
+        y_key = _str(attrs["torchikkt_y_key"])
+    _read_metadata(attrs, source, scan, own_key)
+    for g in groups:
+        where = f"{source}:data/{g}"
+        grp = data[g]
+        try:
+            x, names = _group_state(grp, keys, where, h5py)
+            if not own_key and not scan.raws:
+                scan.x_names = tuple(names)
+            y = np.zeros(0) if y_key is None else _group_scene(grp, y_key, x.shape[0], where, h5py)
+            t = None if time_key is None else _group_time(grp, time_key, x.shape[0], where, h5py)
+            name = _str(grp.attrs["name"]) if "name" in grp.attrs else g
+            scan.raws.append(RawDemo(name=name, x=x, t=t, y=y, source=where))
+        except (SchemaError, DemoValidationError) as exc:
+            scan.problems.append((type(exc), str(exc)))
+
+
+def _demo_groups(f, data, source, scan: Hdf5Scan, h5py, filter_key) -> list[str] | None:
+    """The ``demo_N`` groups to read, in ``N`` order (those of ``mask/filter_key`` when
+    given); ``None`` (with a problem noted) when there are none."""
     numbered = {}
     for k in data.keys():
         m = _DEMO.match(k)
@@ -250,7 +280,7 @@ def _scan_open(f, source, scan: Hdf5Scan, h5py, state_key, y_key, time_key, filt
             scan.problems.append(
                 (SchemaError, f"{source}: no filter key {mask_path!r}; the file has {masks}")
             )
-            return
+            return None
         keep = _str_list(f[mask_path][()])
         unknown = [k for k in keep if k not in groups]
         if unknown:
@@ -263,8 +293,13 @@ def _scan_open(f, source, scan: Hdf5Scan, h5py, state_key, y_key, time_key, filt
         scan.problems.append(
             (SchemaError, f"{source}: 'data' holds no demo_N groups (robomimic layout)")
         )
-        return
-    scan.datasets = _list_datasets(data[groups[0]], h5py)
+        return None
+    return groups
+
+
+def _state_keys(attrs, source, scan: Hdf5Scan, first: str, state_key):
+    """``(state keys, whether they are the ones a torchikkt-written file names)``, or
+    ``None`` (with a problem noted) when there are none."""
     if state_key is None:
         key = attrs.get("torchikkt_state_key")
         if key is None:
@@ -273,24 +308,23 @@ def _scan_open(f, source, scan: Hdf5Scan, h5py, state_key, y_key, time_key, filt
                 (
                     SchemaError,
                     f"{source}: no state key given and the file does not name one; pass "
-                    f"state_key= one (or a list) of the datasets of {groups[0]}: {shown}",
+                    f"state_key= one (or a list) of the datasets of {first}: {shown}",
                 )
             )
-            return
-        keys = [_str(key)]
-        own_key = True
-    else:
-        own_key = scan.torchikkt and [_str(attrs.get("torchikkt_state_key", ""))] == (
-            [state_key] if isinstance(state_key, str) else list(state_key)
-        )
-        keys = [state_key] if isinstance(state_key, str) else list(state_key)
-        if not keys:
-            scan.problems.append((SchemaError, "state_key is an empty list"))
-            return
-    scan.state_keys = keys
-    if y_key is None and "torchikkt_y_key" in attrs:
-        y_key = _str(attrs["torchikkt_y_key"])
-    # metadata
+            return None
+        return [_str(key)], True
+    own_key = scan.torchikkt and [_str(attrs.get("torchikkt_state_key", ""))] == (
+        [state_key] if isinstance(state_key, str) else list(state_key)
+    )
+    keys = [state_key] if isinstance(state_key, str) else list(state_key)
+    if not keys:
+        scan.problems.append((SchemaError, "state_key is an empty list"))
+        return None
+    return keys, own_key
+
+
+def _read_metadata(attrs, source, scan: Hdf5Scan, own_key: bool) -> None:
+    """``dt`` (robomimic's ``env_args`` too) and a torchikkt-written file's names."""
     if "dt" in attrs:
         v = float(np.asarray(attrs["dt"]))
         scan.dt = v if math.isfinite(v) and v > 0 else None
@@ -308,69 +342,64 @@ def _scan_open(f, source, scan: Hdf5Scan, h5py, state_key, y_key, time_key, filt
             scan.y_fields = tuple(zip(fnames, fsizes))
         xn = _str_list(attrs.get("x_names", np.zeros(0, dtype=object)))
         scan.x_names = tuple(xn) if xn and own_key else None
-    for g in groups:
-        where = f"{source}:data/{g}"
-        grp = data[g]
-        try:
-            parts: list[np.ndarray] = []
-            names: list[str] = []
-            for key in keys:
-                arr = _read_float(grp, key, where, h5py)
-                if arr.ndim == 1:
-                    arr = arr[:, None]
-                    names.append(key)
-                elif arr.ndim == 2:
-                    names += [f"{key}[{j}]" for j in range(arr.shape[1])]
-                else:
-                    raise SchemaError(
-                        f"{where}/{key} has shape {arr.shape}; a state dataset must be (L,) or "
-                        "(L, k)"
-                    )
-                if parts and arr.shape[0] != parts[0].shape[0]:
-                    raise SchemaError(
-                        f"{where}: state datasets have different lengths ({parts[0].shape[0]} "
-                        f"in {keys[0]!r}, {arr.shape[0]} in {key!r})"
-                    )
-                parts.append(arr)
-            dtypes = {p.dtype for p in parts}
-            x = np.concatenate(parts, axis=1) if len(parts) > 1 else parts[0]
-            if len(dtypes) > 1:
-                x = x.astype(np.float64)
-            if not own_key and not scan.raws:
-                scan.x_names = tuple(names)
-            y = np.zeros(0)
-            if y_key is not None:
-                ya = _read_float(grp, y_key, where, h5py)
-                if ya.ndim == 2 and ya.shape[0] == x.shape[0]:
-                    changed = np.argwhere(ya != ya[0])
-                    if changed.size:
-                        r = int(changed[0][0])
-                        raise DemoValidationError(
-                            f"{where}/{y_key} must be constant over time, but row {r} differs "
-                            "from row 0"
-                        )
-                    ya = ya[0]
-                if ya.ndim != 1:
-                    raise SchemaError(
-                        f"{where}/{y_key} has shape {ya.shape}; scene parameters must be (p,) "
-                        "or (L, p)"
-                    )
-                y = ya
-            t = None
-            if time_key is not None:
-                t = _read_float(grp, time_key, where, h5py).astype(np.float64)
-                if t.ndim == 2 and t.shape[1] == 1:
-                    t = t[:, 0]
-                if t.ndim != 1 or t.shape[0] != x.shape[0]:
-                    raise SchemaError(
-                        f"{where}/{time_key} has shape {t.shape}; expected ({x.shape[0]},)"
-                    )
-                if t.shape[0] > 1 and np.any(np.diff(t) <= 0):
-                    raise DemoValidationError(f"{where}/{time_key} must increase strictly")
-            name = _str(grp.attrs["name"]) if "name" in grp.attrs else g
-            scan.raws.append(RawDemo(name=name, x=x, t=t, y=y, source=where))
-        except (SchemaError, DemoValidationError) as exc:
-            scan.problems.append((type(exc), str(exc)))
+
+
+def _group_state(grp, keys: list[str], where: str, h5py) -> tuple[np.ndarray, list[str]]:
+    """A demo group's states ``(L, n)`` (the ``keys`` side by side) and their names."""
+    parts: list[np.ndarray] = []
+    names: list[str] = []
+    for key in keys:
+        arr = _read_float(grp, key, where, h5py)
+        if arr.ndim == 1:
+            arr = arr[:, None]
+            names.append(key)
+        elif arr.ndim == 2:
+            names += [f"{key}[{j}]" for j in range(arr.shape[1])]
+        else:
+            raise SchemaError(
+                f"{where}/{key} has shape {arr.shape}; a state dataset must be (L,) or (L, k)"
+            )
+        if parts and arr.shape[0] != parts[0].shape[0]:
+            raise SchemaError(
+                f"{where}: state datasets have different lengths ({parts[0].shape[0]} "
+                f"in {keys[0]!r}, {arr.shape[0]} in {key!r})"
+            )
+        parts.append(arr)
+    dtypes = {p.dtype for p in parts}
+    x = np.concatenate(parts, axis=1) if len(parts) > 1 else parts[0]
+    if len(dtypes) > 1:
+        x = x.astype(np.float64)
+    return x, names
+
+
+def _group_scene(grp, y_key: str, length: int, where: str, h5py) -> np.ndarray:
+    """A demo group's scene vector ``(p,)`` (an ``(L, p)`` dataset must be constant)."""
+    ya = _read_float(grp, y_key, where, h5py)
+    if ya.ndim == 2 and ya.shape[0] == length:
+        changed = np.argwhere(ya != ya[0])
+        if changed.size:
+            r = int(changed[0][0])
+            raise DemoValidationError(
+                f"{where}/{y_key} must be constant over time, but row {r} differs from row 0"
+            )
+        ya = ya[0]
+    if ya.ndim != 1:
+        raise SchemaError(
+            f"{where}/{y_key} has shape {ya.shape}; scene parameters must be (p,) or (L, p)"
+        )
+    return ya
+
+
+def _group_time(grp, time_key: str, length: int, where: str, h5py) -> np.ndarray:
+    """A demo group's sample times ``(L,)``, strictly increasing."""
+    t = _read_float(grp, time_key, where, h5py).astype(np.float64)
+    if t.ndim == 2 and t.shape[1] == 1:
+        t = t[:, 0]
+    if t.ndim != 1 or t.shape[0] != length:
+        raise SchemaError(f"{where}/{time_key} has shape {t.shape}; expected ({length},)")
+    if t.shape[0] > 1 and np.any(np.diff(t) <= 0):
+        raise DemoValidationError(f"{where}/{time_key} must increase strictly")
+    return t
 
 
 def read_hdf5(

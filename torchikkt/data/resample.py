@@ -38,6 +38,7 @@ import numbers
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -266,18 +267,7 @@ def assemble(
         cls, msg = problems[0]
         more = f" ({len(problems) - 1} more problem(s))" if len(problems) > 1 else ""
         raise cls(msg + more)
-    if resample not in RESAMPLE_MODES:
-        raise ConfigError(f"resample must be one of {RESAMPLE_MODES}, got {resample!r}")
-    if T is not None and (isinstance(T, bool) or not isinstance(T, numbers.Integral) or T < 1):
-        raise ConfigError(f"T must be an int >= 1 or None, got {T!r}")
-    if dt is not None:
-        if (
-            isinstance(dt, bool)
-            or not isinstance(dt, numbers.Real)
-            or not (math.isfinite(dt) and dt > 0)
-        ):
-            raise ConfigError(f"dt must be a positive number or None, got {dt!r}")
-        dt = float(dt)
+    dt = _check_options(T, resample, dt)
     n = raws[0].x.shape[1]
     p = raws[0].y.shape[0]
     sx = _check_scale(scale, "scale", n)
@@ -285,84 +275,14 @@ def assemble(
     st = float(_check_scale(time_scale, "time_scale", None))
     times = [_times(r, dt, st) for r in raws]
     label = [r.source or r.name for r in raws]
-
+    base = None
     if T is None:
-        lengths = sorted({r.length for r in raws})
-        if len(lengths) > 1:
-            short = min(raws, key=lambda r: r.length)
-            long = max(raws, key=lambda r: r.length)
-            raise DemoValidationError(
-                f"demos have different lengths ({short.length} samples in "
-                f"{short.source or short.name}, {long.length} in {long.source or long.name}); "
-                "pass T=... to resample them to a common horizon"
-            )
-        set_dt: float | None = None
-        if any(tt is not None for tt in times):
-            steps = []
-            for tt, lab in zip(times, label):
-                if tt is None:
-                    raise DemoValidationError(
-                        f"{lab}: has no times while other demos do; give every demo a time "
-                        "column, or pass T=... to resample"
-                    )
-                step = uniform_step(tt)
-                if step is None:
-                    raise DemoValidationError(
-                        f"{lab}: the times are not uniformly spaced; pass T=... to resample "
-                        "them onto a uniform grid"
-                    )
-                steps.append(step)
-            set_dt = steps[0]
-            if any(abs(s - set_dt) > _UNIFORM_RTOL * set_dt for s in steps):
-                i = int(np.argmax([abs(s - set_dt) for s in steps]))
-                raise DemoValidationError(
-                    f"demos have different time steps ({set_dt:.6g} in {label[0]}, "
-                    f"{steps[i]:.6g} in {label[i]}); pass T=... to resample them "
-                    "(normalized time)"
-                )
-        same = all(r.x.dtype == raws[0].x.dtype for r in raws)
-        base = raws[0].x.dtype if same and raws[0].x.dtype in (np.float32, np.float64) else None
-        if np.all(sx == 1.0) and base is not None:
-            x = np.stack([r.x for r in raws])
-        else:
-            x = np.stack([np.asarray(r.x, dtype=np.float64) * sx for r in raws])
+        x, set_dt, base = _stack_as_recorded(raws, times, label, sx)
+    elif resample == "normalized":
+        x, set_dt = _resample_normalized(raws, times, int(T), sx)
     else:
-        T = int(T)
-        if resample == "normalized":
-            out = []
-            durations = []
-            for r, tt in zip(raws, times):
-                axis = tt if tt is not None else np.arange(r.length, dtype=np.float64)
-                span = float(axis[-1] - axis[0])
-                if r.length == T + 1 and (tt is None or uniform_step(tt) is not None):
-                    # already on the target grid: keep the samples bit for bit
-                    out.append(np.asarray(r.x, dtype=np.float64) * sx)
-                else:
-                    s = (axis - axis[0]) / span
-                    out.append(interpolate(r.x, s, np.linspace(0.0, 1.0, T + 1)) * sx)
-                durations.append(span if tt is not None else None)
-            set_dt = None
-            if all(d is not None for d in durations):
-                set_dt = float(np.mean(durations)) / T
-            x = np.stack(out)
-        else:
-            missing = [lab for tt, lab in zip(times, label) if tt is None]
-            if missing:
-                raise DemoValidationError(
-                    f"resample='time' needs times, but {missing[0]} has none; give a time "
-                    "column or pass dt=..., or use resample='normalized'"
-                )
-            span = max(float(tt[-1] - tt[0]) for tt in times)
-            h = span / T
-            grid = np.arange(T + 1, dtype=np.float64) * h
-            x = np.stack([interpolate(r.x, tt - tt[0], grid) * sx for r, tt in zip(raws, times)])
-            set_dt = h
-        base = None
-    y = np.stack([np.asarray(r.y, dtype=np.float64) * sy for r in raws]) if p else None
-    if y is not None and np.all(sy == 1.0):
-        same_y = all(r.y.dtype == raws[0].y.dtype for r in raws)
-        if same_y and raws[0].y.dtype in (np.float32, np.float64):
-            y = np.stack([r.y for r in raws])
+        x, set_dt = _resample_time(raws, times, label, int(T), sx)
+    y = _stack_scene(raws, sy) if p else None
     if dtype is None:
         dtype = torch.float32 if base == np.float32 else torch.float64
     xt = torch.as_tensor(np.ascontiguousarray(x)).to(dtype)
@@ -375,6 +295,118 @@ def assemble(
         y_fields=tuple(y_fields),
         x_names=None if x_names is None else tuple(x_names),
     )
+
+
+def _check_options(T: Any, resample: Any, dt: Any) -> float | None:
+    """Check ``resample``, ``T`` and ``dt``; return ``dt`` as a float (or ``None``)."""
+    if resample not in RESAMPLE_MODES:
+        raise ConfigError(f"resample must be one of {RESAMPLE_MODES}, got {resample!r}")
+    if T is not None and (isinstance(T, bool) or not isinstance(T, numbers.Integral) or T < 1):
+        raise ConfigError(f"T must be an int >= 1 or None, got {T!r}")
+    if dt is None:
+        return None
+    if (
+        isinstance(dt, bool)
+        or not isinstance(dt, numbers.Real)
+        or not (math.isfinite(dt) and dt > 0)
+    ):
+        raise ConfigError(f"dt must be a positive number or None, got {dt!r}")
+    return float(dt)
+
+
+def _common_step(times: list[np.ndarray | None], label: list[str]) -> float | None:
+    """The one uniform time step of demos kept as recorded (``None``: no demo has times)."""
+    if not any(tt is not None for tt in times):
+        return None
+    steps = []
+    for tt, lab in zip(times, label):
+        if tt is None:
+            raise DemoValidationError(
+                f"{lab}: has no times while other demos do; give every demo a time "
+                "column, or pass T=... to resample"
+            )
+        step = uniform_step(tt)
+        if step is None:
+            raise DemoValidationError(
+                f"{lab}: the times are not uniformly spaced; pass T=... to resample "
+                "them onto a uniform grid"
+            )
+        steps.append(step)
+    set_dt = steps[0]
+    if any(abs(s - set_dt) > _UNIFORM_RTOL * set_dt for s in steps):
+        i = int(np.argmax([abs(s - set_dt) for s in steps]))
+        raise DemoValidationError(
+            f"demos have different time steps ({set_dt:.6g} in {label[0]}, "
+            f"{steps[i]:.6g} in {label[i]}); pass T=... to resample them "
+            "(normalized time)"
+        )
+    return set_dt
+
+
+def _stack_as_recorded(raws: Sequence[RawDemo], times, label, sx: np.ndarray):
+    """``T=None``: the demos side by side as they are, ``(x, dt, the kept numpy dtype)``."""
+    lengths = sorted({r.length for r in raws})
+    if len(lengths) > 1:
+        short = min(raws, key=lambda r: r.length)
+        long = max(raws, key=lambda r: r.length)
+        raise DemoValidationError(
+            f"demos have different lengths ({short.length} samples in "
+            f"{short.source or short.name}, {long.length} in {long.source or long.name}); "
+            "pass T=... to resample them to a common horizon"
+        )
+    set_dt = _common_step(times, label)
+    same = all(r.x.dtype == raws[0].x.dtype for r in raws)
+    base = raws[0].x.dtype if same and raws[0].x.dtype in (np.float32, np.float64) else None
+    if np.all(sx == 1.0) and base is not None:
+        x = np.stack([r.x for r in raws])
+    else:
+        x = np.stack([np.asarray(r.x, dtype=np.float64) * sx for r in raws])
+    return x, set_dt, base
+
+
+def _resample_normalized(raws: Sequence[RawDemo], times, T: int, sx: np.ndarray):
+    """Each demo at ``T + 1`` evenly spaced points of its own duration: ``(x, dt)``."""
+    out = []
+    durations = []
+    for r, tt in zip(raws, times):
+        axis = tt if tt is not None else np.arange(r.length, dtype=np.float64)
+        span = float(axis[-1] - axis[0])
+        if r.length == T + 1 and (tt is None or uniform_step(tt) is not None):
+            # already on the target grid: keep the samples bit for bit
+            out.append(np.asarray(r.x, dtype=np.float64) * sx)
+        else:
+            s = (axis - axis[0]) / span
+            out.append(interpolate(r.x, s, np.linspace(0.0, 1.0, T + 1)) * sx)
+        durations.append(span if tt is not None else None)
+    set_dt = None
+    if all(d is not None for d in durations):
+        set_dt = float(np.mean(durations)) / T
+    return np.stack(out), set_dt
+
+
+def _resample_time(raws: Sequence[RawDemo], times, label, T: int, sx: np.ndarray):
+    """Every demo on one grid of ``T`` steps over the longest duration: ``(x, dt)``."""
+    missing = [lab for tt, lab in zip(times, label) if tt is None]
+    if missing:
+        raise DemoValidationError(
+            f"resample='time' needs times, but {missing[0]} has none; give a time "
+            "column or pass dt=..., or use resample='normalized'"
+        )
+    span = max(float(tt[-1] - tt[0]) for tt in times)
+    h = span / T
+    grid = np.arange(T + 1, dtype=np.float64) * h
+    x = np.stack([interpolate(r.x, tt - tt[0], grid) * sx for r, tt in zip(raws, times)])
+    return x, h
+
+
+def _stack_scene(raws: Sequence[RawDemo], sy: np.ndarray) -> np.ndarray:
+    """The scene vectors ``(D, p)``, scaled (their dtype kept when not scaled)."""
+    y = np.stack([np.asarray(r.y, dtype=np.float64) * sy for r in raws])
+    if np.all(sy == 1.0):
+        same_y = all(r.y.dtype == raws[0].y.dtype for r in raws)
+        if same_y and raws[0].y.dtype in (np.float32, np.float64):
+            y = np.stack([r.y for r in raws])
+    return y
 
 
 def resample_demos(demos: DemoSet, T: int) -> DemoSet:
