@@ -38,7 +38,7 @@ import numbers
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import cast
 
 import numpy as np
 import torch
@@ -297,7 +297,7 @@ def assemble(
     )
 
 
-def _check_options(T: Any, resample: Any, dt: Any) -> float | None:
+def _check_options(T: int | None, resample: str, dt: float | None) -> float | None:
     """Check ``resample``, ``T`` and ``dt``; return ``dt`` as a float (or ``None``)."""
     if resample not in RESAMPLE_MODES:
         raise ConfigError(f"resample must be one of {RESAMPLE_MODES}, got {resample!r}")
@@ -380,7 +380,7 @@ def _resample_normalized(raws: Sequence[RawDemo], times, T: int, sx: np.ndarray)
         durations.append(span if tt is not None else None)
     set_dt = None
     if all(d is not None for d in durations):
-        set_dt = float(np.mean(durations)) / T
+        set_dt = float(np.mean(cast(list[float], durations))) / T
     return np.stack(out), set_dt
 
 
