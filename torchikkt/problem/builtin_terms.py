@@ -356,11 +356,22 @@ def _unique(tensors: Sequence[torch.Tensor]) -> list[torch.Tensor]:
 class Scaled(Term):
     """A term multiplied by a constant: ``s · φ`` (same name, window and steps).
 
-    A factor common to all features multiplies the cost by ``s²`` and changes neither the
-    normalized weights nor any plan, but it keeps the inverse KKT QP well scaled (its
-    solver tolerances are absolute; with ``Σ w = 1`` spread over hundreds of weights the
-    unscaled gradients are ~1e-5 and the QP stops before it is exact). The robot
-    experiments scale every feature by 100 (lengths in cm); recipes write ``scale: 100``.
+    A factor common to all features multiplies the cost by ``s²`` and the KKT residual by
+    ``s²`` (the multipliers absorb it), so the exact fit's normalized weights are the same
+    whether or not the features fit the demos exactly, and the plans' optimal set is the
+    same; a planner's path does depend on the scale, so where the learned cost leaves a plan
+    undetermined (a flat cost: e.g. a last state that only a 3-D reach term fixes for a
+    7-joint arm) it may return another of the equally good plans. The factor keeps the
+    inverse KKT QP well scaled (its solver tolerances are absolute; with ``Σ w = 1`` spread
+    over hundreds of weights the unscaled gradients are ~1e-5 and the QP stops before it is
+    exact). The robot experiments scale every feature by 100 (lengths in cm); recipes write
+    ``scale: 100``.
+
+    A factor on *some* features is another parametrization: it divides their normalized
+    weights by ``s²`` where the features fit the demos exactly (the products ``s² w``, and
+    the plans, stay), and where they do not, it changes which trade-off of the residual
+    ``Σ w = 1`` selects, and so the weights and the plans
+    (``tests/problem/test_scaled_invariance.py``).
 
     Args:
         term: the term to scale.
