@@ -57,15 +57,32 @@ class AffineJacobian:
 def sparse_csr(rows: torch.Tensor, cols: torch.Tensor, vals: torch.Tensor, shape) -> torch.Tensor:
     """A sparse CSR matrix from COO triplets (duplicates summed).
 
+    Where the positions are distinct (the planner's rows, always) the triplets are sorted by
+    row and column and the CSR arrays are built directly; otherwise they are coalesced. Both
+    give the same matrix (its entries in the same order).
+
     torch warns once per process that its sparse CSR support is in beta (a ``UserWarning``
     from the first CSR tensor); the library lets that notice through rather than silence it.
     CSR is kept (not COO) because its products are what the planner's results are pinned to:
     a COO product sums in another order and moves the plans in the last bits.
     """
-    coo = torch.sparse_coo_tensor(
-        torch.stack([rows, cols]), vals, shape, check_invariants=True
-    ).coalesce()
-    return coo.to_sparse_csr()
+    n_rows, n_cols = int(shape[0]), int(shape[1])
+    key = rows * n_cols + cols
+    if key.numel() > 1 and not bool((key[1:] > key[:-1]).all()):
+        key, order = torch.sort(key, stable=True)
+        rows, cols, vals = rows[order], cols[order], vals[order]
+        if bool((key[1:] == key[:-1]).any()):  # repeated positions: summed by coalesce
+            coo = torch.sparse_coo_tensor(
+                torch.stack([rows, cols]), vals, shape, check_invariants=True
+            ).coalesce()
+            return coo.to_sparse_csr()
+    if key.numel() and (
+        int(rows.min()) < 0 or int(cols.min()) < 0 or int(key[-1]) >= n_rows * n_cols
+    ):
+        raise ShapeError(f"sparse entries outside the shape {tuple(shape)}")
+    crow = torch.zeros(n_rows + 1, dtype=torch.int64, device=rows.device)
+    crow[1:] = torch.cumsum(torch.bincount(rows, minlength=n_rows), 0)
+    return torch.sparse_csr_tensor(crow, cols, vals, (n_rows, n_cols))
 
 
 class AffineRows:
@@ -102,18 +119,19 @@ class AffineRows:
         self.slices: list[tuple[int, int, int]] = []  # (start, R, m) per term
         rows_l, cols_l, vals_l = [], [], []
         start = 0
+        take = torch.index_select  # (much faster than advanced indexing on the CPU)
         for aff in parts:
             jac = aff.jac[0]  # (R, m, K, n)
             r, m, kw = jac.shape[:3]
-            index = aff.index.to(dev)  # (R, K)
-            row = (torch.arange(r * m, device=dev) + start).reshape(r, m)
-            col = index[:, None, :, None] * n + torch.arange(n, device=dev)  # (R, 1, K, n)
-            shape = (r, m, kw, n)
             vv = jac.reshape(-1)
             nz = torch.nonzero(vv).flatten()  # in row order, then window slot, then state
-            rows_l.append(row[:, :, None, None].expand(shape).reshape(-1)[nz])
-            cols_l.append(col.expand(shape).reshape(-1)[nz])
-            vals_l.append(vv[nz])
+            row = torch.div(nz, kw * n, rounding_mode="floor")  # (the term's row r m + i)
+            slot = torch.div(nz, n, rounding_mode="floor") - row * kw
+            window = torch.div(row, m, rounding_mode="floor")
+            state = take(aff.index.to(dev).reshape(-1), 0, window * kw + slot)
+            rows_l.append(row + start)
+            cols_l.append(state * n + (nz - torch.div(nz, n, rounding_mode="floor") * n))
+            vals_l.append(take(vv, 0, nz))
             self.slices.append((start, r, m))
             start += r * m
         self.rows = start
@@ -132,13 +150,10 @@ class AffineRows:
         """Raise where a row's entries on ``x_{1:T}`` span more steps than the band order."""
         state = torch.div(cols, self.n, rounding_mode="floor")
         inner = state >= 1
-        if not bool(inner.any()):
-            return
-        rr, ss = rows[inner], state[inner]
-        hi = torch.full((self.rows,), -1, dtype=ss.dtype, device=ss.device)
-        lo = torch.full((self.rows,), self.horizon + 1, dtype=ss.dtype, device=ss.device)
-        hi.scatter_reduce_(0, rr, ss, "amax")
-        lo.scatter_reduce_(0, rr, ss, "amin")
+        hi = torch.full((self.rows,), -1, dtype=state.dtype, device=state.device)
+        lo = torch.full((self.rows,), self.horizon + 1, dtype=state.dtype, device=state.device)
+        hi.scatter_reduce_(0, rows, torch.where(inner, state, -1), "amax")
+        lo.scatter_reduce_(0, rows, torch.where(inner, state, self.horizon + 1), "amin")
         if bool(((hi - lo) > self.order).any()):
             raise ShapeError(
                 f"an affine term spans more than the band order {self.order}; build the "
@@ -149,33 +164,45 @@ class AffineRows:
     def gram_t(self) -> torch.Tensor:
         """The sparse ``(T (k+1) n n, rows)`` map of row weights to lower band entries."""
         if self._gram_t is None:
-            self._gram_t = self._gram_map()
+            pos, row, outer = self._pairs()
+            self._gram_t = sparse_csr(pos, row, outer, (self.band_size, self.rows))
         return self._gram_t
 
-    def _gram_map(self) -> torch.Tensor:
-        """Entry ``(a, p) × (c, q)`` of row ρ goes to block ``(s_a, s_c)``, ``s_a ≥ s_c ≥ 1``.
+    def _pairs(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(pos, ρ, a_ρi a_ρj)`` for the pairs of nonzero entries of each row ρ that land in
+        the lower band of ``x_{1:T}``: entry ``(a, p) × (c, q)`` of row ρ goes to block
+        ``(s_a, s_c)``, ``s_a ≥ s_c ≥ 1`` (flat position ``pos`` of the band data).
 
-        The pairs of nonzero entries of each row, generated in the row's entry order (so the
-        stored map is the same, bit for bit, as the dense per-row outer products masked).
+        Generated row by row in the row's entry order, so that a sum over them, in their order,
+        is the sum of the dense per-row outer products (masked) in theirs.
         """
         rows, cols, vals = self._entries
         n, k1 = self.n, self.order + 1
-        dev = rows.device
+        take = torch.index_select  # (much faster than advanced indexing on the CPU)
         counts = torch.bincount(rows, minlength=self.rows)  # nonzeros per row
         first_of_row = torch.cumsum(counts, 0) - counts
-        per_entry = counts[rows]  # each entry pairs with every entry of its row
-        a = torch.repeat_interleave(torch.arange(rows.numel(), device=dev), per_entry)
+        per_entry = take(counts, 0, rows)  # each entry pairs with every entry of its row
+        a = torch.repeat_interleave(per_entry)  # entry a, repeated per_entry[a] times
         group = torch.cumsum(per_entry, 0) - per_entry
-        within = torch.arange(a.numel(), device=dev) - torch.repeat_interleave(group, per_entry)
-        c = first_of_row[rows[a]] + within
+        within = torch.arange(a.numel(), device=rows.device) - take(group, 0, a)
+        c = take(first_of_row, 0, take(rows, 0, a)) + within
         state = torch.div(cols, n, rounding_mode="floor")
+        sa, sc = take(state, 0, a), take(state, 0, c)
+        keep = torch.nonzero((sc >= 1) & (sa >= sc)).flatten()
+        a, c, sa, sc = take(a, 0, keep), take(c, 0, keep), take(sa, 0, keep), take(sc, 0, keep)
+        outer = take(vals, 0, a) * take(vals, 0, c)
         p = cols - state * n
-        sa, sc = state[a], state[c]
-        outer = vals[a] * vals[c]
-        valid = (sc >= 1) & (sa >= sc) & (outer != 0)
-        a, c, sa, sc = a[valid], c[valid], sa[valid], sc[valid]
-        pos = ((sa - 1) * k1 + (sa - sc)) * (n * n) + p[a] * n + p[c]
-        return sparse_csr(pos, rows[a], outer[valid].to(self.dtype), (self.band_size, self.rows))
+        pos = ((sa - 1) * k1 + (sa - sc)) * (n * n) + take(p, 0, a) * n + take(p, 0, c)
+        return pos, take(rows, 0, a), outer.to(self.dtype)
+
+    def band_gram(self, d: torch.Tensor) -> torch.Tensor:
+        """``Σ_ρ d_ρ a_ρ a_ρᵀ`` for row weights ``d (rows,)`` by one scatter-add over the
+        rows' entry pairs, as ``(T, k+1, n, n)`` band data (for a matrix built once: no map
+        is stored; :meth:`gram` is the repeated form)."""
+        pos, row, outer = self._pairs()
+        flat = outer.new_zeros(self.band_size)
+        flat.index_add_(0, pos, torch.index_select(d.to(outer), 0, row) * outer)
+        return flat.reshape(self.horizon, self.order + 1, self.n, self.n)
 
     def values(self, x: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
         """``A vec(x) + a``: ``(B, rows)`` for ``x (B, T+1, n)`` and offsets ``(B, rows)``."""

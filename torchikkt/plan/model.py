@@ -160,39 +160,20 @@ class Preparation:
         # weights do not depend on the scene (see Model._curvature_steps)
         self.curvature_steps: dict[int, tuple[bool, bool, torch.Tensor]] = {}
 
-    def _zeros(self) -> BlockBandedMatrix:
-        return BlockBandedMatrix.zeros(
-            1, self.horizon, self.n, self.order, dtype=self.dtype, device=self.device
-        )
-
     def _constant_matrices(self) -> None:
-        # 2 Σ Jᵀ diag(w) J of the affine features with scene-independent weights
+        """The sets of affine features with scene-independent weights (``const_features``) and
+        of affine equalities (``const_eq``) whose constant matrices :meth:`_fuse` builds."""
         self.const_features: set[int] = set()
-        self.const_hess: BlockBandedMatrix | None = None
         if self.squared:
             for i, (t, w) in enumerate(zip(self.feature_terms, self.weights)):
                 aff = self.affine.get(id(t))
-                if aff is None or w.ndim != 1 or aff.jac.shape[1] == 0:
-                    continue
-                if self.const_hess is None:
-                    self.const_hess = self._zeros()
-                jac = WindowJacobian(aff.jac, aff.index, aff.horizon)
-                self.const_hess.add_gram(jac, 2.0 * w[None])
-                self.const_features.add(i)
-        # Σ J_hᵀ J_h of the affine equalities (the penalty μ multiplies it)
-        self.eq_gram: BlockBandedMatrix | None = None
-        self.const_eq: set[int] = set()
-        for i, t in enumerate(self.problem.equalities):
-            aff = self.affine.get(id(t))
-            if aff is None or aff.jac.shape[1] == 0:
-                continue
-            if self.eq_gram is None:
-                self.eq_gram = self._zeros()
-            self.eq_gram.add_gram(
-                WindowJacobian(aff.jac, aff.index, aff.horizon),
-                aff.jac.new_ones(aff.jac.shape[:3]),
-            )
-            self.const_eq.add(i)
+                if aff is not None and w.ndim == 1 and aff.jac.shape[1] > 0:
+                    self.const_features.add(i)
+        self.const_eq: set[int] = {
+            i
+            for i, t in enumerate(self.problem.equalities)
+            if id(t) in self.affine and self.affine[id(t)].jac.shape[1] > 0
+        }
 
     def _stack(self, terms: list[Term], pos: list[int]) -> AffineRows | None:
         if not pos:
@@ -225,6 +206,16 @@ class Preparation:
             self.feature_row_weights = torch.cat(
                 [self.weights[i].repeat_interleave(m) for i, m in zip(self.feature_pos, m_of)]
             )
+        # the constant matrices, by one scatter-add each over the rows' entry pairs:
+        # 2 Σ Jᵀ diag(w) J of those features, Σ J_hᵀ J_h of the affine equalities (μ scales it)
+        self.const_hess: BlockBandedMatrix | None = None
+        if self.feature_rows is not None and self.feature_row_weights is not None:
+            gram = self.feature_rows.band_gram(2.0 * self.feature_row_weights)
+            self.const_hess = BlockBandedMatrix(gram[None])
+        self.eq_gram: BlockBandedMatrix | None = None
+        if self.fused.eq is not None:
+            ones = torch.ones(self.fused.eq.rows, dtype=self.dtype, device=self.device)
+            self.eq_gram = BlockBandedMatrix(self.fused.eq.band_gram(ones)[None])
 
     def _affine_terms(self) -> list[Term]:
         terms = self.problem.equalities + self.problem.inequalities
