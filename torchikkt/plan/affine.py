@@ -76,13 +76,15 @@ def sparse_csr(rows: torch.Tensor, cols: torch.Tensor, vals: torch.Tensor, shape
                 torch.stack([rows, cols]), vals, shape, check_invariants=True
             ).coalesce()
             return coo.to_sparse_csr()
-    if key.numel() and (
-        int(rows.min()) < 0 or int(cols.min()) < 0 or int(key[-1]) >= n_rows * n_cols
-    ):
-        raise ShapeError(f"sparse entries outside the shape {tuple(shape)}")
+    if key.numel():
+        lo = torch.stack([rows.min(), cols.min()]).tolist()
+        hi = torch.stack([rows.max(), cols.max()]).tolist()
+        if min(lo) < 0 or hi[0] >= n_rows or hi[1] >= n_cols:
+            raise ShapeError(f"sparse entries outside the shape {tuple(shape)}")
     crow = torch.zeros(n_rows + 1, dtype=torch.int64, device=rows.device)
     crow[1:] = torch.cumsum(torch.bincount(rows, minlength=n_rows), 0)
-    return torch.sparse_csr_tensor(crow, cols, vals, (n_rows, n_cols))
+    # (the invariants hold by construction: sorted distinct positions inside the shape)
+    return torch.sparse_csr_tensor(crow, cols, vals, (n_rows, n_cols), check_invariants=False)
 
 
 class AffineRows:

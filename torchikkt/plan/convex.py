@@ -38,17 +38,21 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 import torch
+from scipy.linalg.blas import get_blas_funcs
 
 from .affine import AffineRows
 from .backends import BandFactor, LinearSolver
 from .backends.dual_qp import active_set_dual, dual_qp
-from .band_layout import lapack_band_to_scipy
+from .backends.host_band import host_band
 from .banded import BlockBandedMatrix
 from .evaluation import Evaluation, lagrangian_gradient, violation
 from .model import Model
 from .options import PlanOptions
 
 __all__ = ["QPOutcome", "QPStructure", "qp_applies"]
+
+SBMV = get_blas_funcs("sbmv", dtype=np.float64)
+"""BLAS ``?sbmv``: a symmetric band matrix in LAPACK lower storage times a vector."""
 
 
 def qp_applies(model: Model) -> bool:
@@ -69,19 +73,24 @@ def qp_applies(model: Model) -> bool:
 
 
 def _host_csr(rows: AffineRows | None, n: int, n_z: int) -> tuple[sp.csr_matrix, sp.csr_matrix]:
-    """``(M_z, M_0)``: the columns of ``x_{1:T}`` and of ``x_0`` of stacked rows, on the host."""
+    """``(M_z, M_0)``: the columns of ``x_{1:T}`` and of ``x_0`` of stacked rows, on the host
+    (split from the rows' CSR arrays: the same entries in the same order)."""
     if rows is None:
         return sp.csr_matrix((0, n_z)), sp.csr_matrix((0, n))
     mat = rows.mat
-    full = sp.csr_matrix(
-        (
-            mat.values().detach().cpu().numpy().astype(np.float64),
-            mat.col_indices().cpu().numpy(),
-            mat.crow_indices().cpu().numpy(),
-        ),
-        shape=tuple(mat.shape),
-    )
-    return full[:, n:].tocsr(), full[:, :n].tocsr()
+    indptr = mat.crow_indices().cpu().numpy()
+    cols = mat.col_indices().cpu().numpy()
+    vals = mat.values().detach().cpu().numpy().astype(np.float64)
+    m = indptr.size - 1
+    row_of = np.repeat(np.arange(m), np.diff(indptr))
+    inner = cols >= n
+
+    def part(keep: np.ndarray, shift: int, width: int) -> sp.csr_matrix:
+        ptr = np.zeros(m + 1, dtype=np.int64)
+        np.cumsum(np.bincount(row_of[keep], minlength=m), out=ptr[1:])
+        return sp.csr_matrix((vals[keep], cols[keep] - shift, ptr), shape=(m, width))
+
+    return part(inner, n, n_z), part(~inner, 0, n)
 
 
 def _host(t: torch.Tensor | None, b: int) -> np.ndarray:
@@ -145,14 +154,16 @@ class QPStructure:
         self.g_z, self.g_0 = _host_csr(fused.ineq, n, n_z)
         self.f_z, self.f_0 = _host_csr(prep.feature_rows, n, n_z)
         self.w = prep.feature_row_weights.detach().cpu().numpy().astype(np.float64)
-        self.f_zt = self.f_z.T.tocsr()
-        self.a_zt = self.a_z.T.tocsr()
+        # the transposes as CSC views of the same arrays (their products sum in the same order)
+        self.f_zt = self.f_z.T
+        self.a_zt = self.a_z.T
         self.c_z = sp.vstack([self.a_z, self.g_z], format="csr")
-        self.c_zt = self.c_z.T.tocsr()
-        self.g_zt_csc = self.g_z.T.tocsc()
+        self.c_zt = self.c_z.T
+        self.g_zt_csc = self.g_z.T
         self.m_e, self.m_i = self.a_z.shape[0], self.g_z.shape[0]
-        band = const_hess.to_lapack()[0].detach().cpu().numpy().astype(np.float64)
-        self.h_csr = lapack_band_to_scipy(band)
+        # H in LAPACK lower band storage: H z by BLAS ?sbmv
+        band = host_band(const_hess)[0].astype(np.float64)
+        self.h_band = band
         # ρ: the mean Hessian diagonal over the mean squared equality row norm (the polish's)
         self.rho = 0.0
         # Ĥ in float64 on the host (the shift's product in the plan's dtype, then promoted)
@@ -393,7 +404,7 @@ class QPStructure:
             values = self.c_z @ z  # the equality rows, then the inequality rows
             h, g = values[:m_e] + c_e, values[m_e:] + c_i
             viol = max(float(np.abs(h).max(initial=0.0)), float(g.max(initial=0.0)))
-            hz = self.h_csr @ z
+            hz = SBMV(self.h_band.shape[0] - 1, 1.0, self.h_band, z, lower=1)
             nu_all = np.zeros(m_e + self.m_i)
             nu_all[:m_e] = nu[:m_e]
             nu_all[m_e + work] = nu[m_e:]

@@ -147,7 +147,7 @@ class HostBandFactor:
     @classmethod
     def create(cls, matrix: BlockBandedMatrix) -> HostBandFactor | None:
         """The factor of ``matrix`` (batch 1), or ``None`` where it is not positive definite."""
-        band = matrix.to_lapack()[0].detach().cpu().numpy().astype(np.float64)
+        band = host_band(matrix)[0].astype(np.float64)
         chol = cholesky_banded(band)
         if chol is None or not np.all(np.isfinite(chol)):
             return None
