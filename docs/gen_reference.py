@@ -40,7 +40,8 @@ RECIPE_KEYS = {
     "demos": "the demo file: `.npz`, `.h5`/`.hdf5`, a folder of `.csv` files, or a LeRobot "
     "dataset folder; or a mapping `{path: ..., OPTION: ...}` with the loader's options "
     "(`T`, `state_key`, `scene_keys`, `episodes`, ...: "
-    "[LeRobot datasets](../guides/lerobot.md))",
+    "[LeRobot datasets](../guides/lerobot.md); `check_outliers: false` keeps a sample that "
+    "the [outlier check](data-formats.md#outliers) refuses)",
     "output": "the output folder (default `runs/NAME`)",
     "weights": "a weight map name for every feature (`direct`, `shared`, `rbf`, `gaussian`, "
     "`linear`), or a mapping feature → map with an optional `default`; a map with options "

@@ -578,6 +578,74 @@ api("recipe-horizon-disagrees-with-demos", E.ConfigError, "horizon is 30", "T = 
 api("recipe-state-dim-disagrees-with-demos", E.ConfigError, "state_dim is 3", "n = 2")(
     lambda c: _recipe_demos("state_dim", 3)
 )
+
+
+def _glitch_npz(c: Ctx, name: str, demo: int, step: int, dim: int, value: float) -> str:
+    """The point2d demos with one sample replaced (a NaN is written past DemoSet's check)."""
+    with np.load(DEMOS) as data:
+        arrays = {k: data[k] for k in data.files}
+    arrays["x"][demo, step, dim] = value
+    path = c.tmp / f"{name}.npz"
+    np.savez(path, **arrays)
+    return str(path)
+
+
+def _glitch_saved(c: Ctx, fmt: str, value: float = 1e30) -> str:
+    """The point2d demos with x[1, 9, 1] = value, written as ``fmt`` (csv, hdf5, lerobot)."""
+    from torchikkt.data import save_demos
+
+    pytest.importorskip({"csv": "csv", "hdf5": "h5py", "lerobot": "pyarrow"}[fmt])
+    d = DemoSet.load(DEMOS)
+    x = d.x.clone()
+    x[1, 9, 1] = value
+    target = c.tmp / f"glitch_{fmt}{'.h5' if fmt == 'hdf5' else ''}"
+    if not target.exists():
+        save_demos(DemoSet(x, d.y, d.dt, d.names, d.y_fields), target, format=fmt)
+    return str(target)
+
+
+def _load(path: str, **options):
+    from torchikkt.data import load_demos
+
+    return load_demos(path, **options)
+
+
+api("demos-npz-sample-1e30", E.DemoOutlierError, "demo 1 ('mid')", "step 7", "1e+30")(
+    lambda c: _load(_glitch_npz(c, "g30", 1, 7, 0, 1e30))
+)
+api("demos-npz-sample-1e3", E.DemoOutlierError, "demo 2 ('high')", "step 12", "state dim 1")(
+    lambda c: _load(_glitch_npz(c, "g3", 2, 12, 1, 1e3))
+)
+api("demos-npz-first-sample-1e3", E.DemoOutlierError, "demo 0 ('low')", "step 0")(
+    lambda c: _load(_glitch_npz(c, "g0", 0, 0, 0, -1e3))
+)
+api("demos-npz-last-sample-1e3", E.DemoOutlierError, "demo 0 ('low')", "step 20")(
+    lambda c: _load(_glitch_npz(c, "g20", 0, 20, 1, 1e3))
+)
+api("demos-npz-nan-sample", E.NonFiniteError, "demo 2 ('high')", "nan at time step 5")(
+    lambda c: _load(_glitch_npz(c, "gnan", 2, 5, 1, float("nan")))
+)
+api("demos-npz-inf-sample", E.NonFiniteError, "demo 1 ('mid')", "inf at time step 3")(
+    lambda c: _load(_glitch_npz(c, "ginf", 1, 3, 0, float("inf")))
+)
+api("demos-csv-sample-1e30", E.DemoOutlierError, "mid.csv", "step 9", "check_outliers=False")(
+    lambda c: _load(_glitch_saved(c, "csv"))
+)
+api("demos-hdf5-sample-1e30", E.DemoOutlierError, "glitch_hdf5.h5:data/demo_1", "step 9")(
+    lambda c: _load(_glitch_saved(c, "hdf5"))
+)
+api("demos-lerobot-sample-1e30", E.DemoOutlierError, "episode 1", "step 9")(
+    lambda c: _load(_glitch_saved(c, "lerobot"))
+)
+api("demos-check-outliers-string", E.ConfigError, "check_outliers", "true or false")(
+    lambda c: _load(str(DEMOS), check_outliers="no")
+)
+api("recipe-demos-outlier", E.DemoOutlierError, "step 7", "check_outliers: false")(
+    lambda c: _recipe_demos("demos", {"path": _glitch_npz(c, "gr", 1, 7, 0, 1e30)})
+)
+api("recipe-demos-check-outliers-string", E.ConfigError, "check_outliers", "'off'")(
+    lambda c: _recipe_demos("demos", {"path": str(DEMOS), "check_outliers": "off"})
+)
 api("kktloss-zero-demos", E.ShapeError, "empty batch")(
     lambda c: KKTLoss(small_problem(), *(t[:0] for t in feasible_demos()))
 )
@@ -730,6 +798,24 @@ CLI: list[tuple[str, Callable[[Ctx], list[str]], tuple[str, ...]]] = [
         "fit-horizon-string",
         lambda c: ["fit", "--config", c.recipe("hor", set_key("problem.horizon", "20"))],
         ("problem.horizon",),
+    ),
+    (
+        "fit-demos-sample-1e30",
+        lambda c: [
+            "fit",
+            "--config",
+            c.recipe("glitch", set_key("demos", _glitch_npz(c, "gcli", 1, 7, 0, 1e30))),
+        ],
+        ("gcli.npz", "demo 1 ('mid')", "step 7", "outlier", "check_outliers: false"),
+    ),
+    (
+        "fit-demos-check-outliers-string",
+        lambda c: [
+            "fit",
+            "--config",
+            c.recipe("glitchopt", set_key("demos", {"path": str(DEMOS), "check_outliers": 1})),
+        ],
+        ("check_outliers", "true or false"),
     ),
     (
         "fit-demos-folder",

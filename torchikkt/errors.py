@@ -30,6 +30,11 @@ class DemoValidationError(IKKTError, ValueError):
     """A demonstration set is malformed (names the field and the demo)."""
 
 
+class DemoOutlierError(DemoValidationError):
+    """A demo sample is far from its neighbours in value or velocity (a glitch): names the
+    demo, the step, the dimension and the value (:mod:`torchikkt.data.outliers`)."""
+
+
 class ConstraintViolationError(IKKTError, ValueError):
     """Demonstrations violate the equality constraints beyond tolerance."""
 

@@ -36,6 +36,9 @@ h5py = pytest.importorskip("h5py")
 
 from torchikkt.data import read_hdf5, write_hdf5  # noqa: E402
 
+# float extremes beside each other: outliers by design, so the round trips below read them
+# with check_outliers=False (the opt-out), as a user keeps real extreme values
+RAW = {"check_outliers": False}
 AWKWARD = {
     torch.float64: [0.1, -0.0, 1e-300, 5e-324, 1.7976931348623157e308, math.pi, -2.5e-7, 1e22],
     torch.float32: [0.1, -0.0, 1e-40, 1.4e-45, 3.4e38, math.pi, -2.5e-7, 16777217.0],
@@ -83,14 +86,14 @@ def assert_same(a: DemoSet, b: DemoSet, *, names=True):
 def test_round_trip_npz_csv_hdf5(tmp_path, dtype):
     demos = make_set(dtype)
     demos.save(tmp_path / "a.npz")
-    a = read_npz(tmp_path / "a.npz")
+    a = read_npz(tmp_path / "a.npz", **RAW)
     assert_same(a, demos)
     paths = write_csv(a, tmp_path / "csv")
     assert [p.name for p in paths] == ["pick_a.csv", "pick b.csv", "pick-10.csv"]
-    b = read_csv(paths, dtype=dtype)
+    b = read_csv(paths, dtype=dtype, **RAW)
     assert_same(b, demos)
     write_hdf5(b, tmp_path / "a.h5")
-    c = read_hdf5(tmp_path / "a.h5")
+    c = read_hdf5(tmp_path / "a.h5", **RAW)
     assert_same(c, demos)
     c.save(tmp_path / "b.npz")
     assert_same(DemoSet.load(tmp_path / "b.npz"), demos)
@@ -99,9 +102,9 @@ def test_round_trip_npz_csv_hdf5(tmp_path, dtype):
 def test_round_trip_without_metadata(tmp_path):
     demos = make_set(dt=None, names=False, fields=False, x_names=False, p=0)
     write_hdf5(demos, tmp_path / "a.h5")
-    assert_same(read_hdf5(tmp_path / "a.h5"), demos)  # names=None survives in HDF5
+    assert_same(read_hdf5(tmp_path / "a.h5", **RAW), demos)  # names=None survives in HDF5
     paths = write_csv(demos, tmp_path / "csv")
-    back = read_csv(tmp_path / "csv")  # directory: natural order of demo_000, demo_001, ...
+    back = read_csv(tmp_path / "csv", **RAW)  # directory: natural order of demo_000, demo_001, ...
     assert_same(back, demos, names=False)
     assert back.names == tuple(p.stem for p in paths)
     header = paths[0].read_text().splitlines()[0]
@@ -112,14 +115,14 @@ def test_round_trip_unnamed_scene_columns(tmp_path):
     demos = make_set(fields=False)
     paths = write_csv(demos, tmp_path)
     assert paths[0].read_text().splitlines()[0] == "t,px,py,angle,y_[0],y_[1],y_[2]"
-    assert_same(read_csv(paths), demos)
+    assert_same(read_csv(paths, **RAW), demos)
 
 
 def test_save_and_load_demos_dispatch(tmp_path):
     demos = make_set()
     for target in ("s.npz", "s.h5", "csvdir"):
         save_demos(demos, tmp_path / target)
-        back = load_demos(tmp_path / target)
+        back = load_demos(tmp_path / target, **RAW)
         if target == "csvdir":
             back = back[[1, 2, 0]]  # natural order: 'pick b', 'pick-10', 'pick_a'
             back = DemoSet(
@@ -155,7 +158,7 @@ def test_csv_round_trip_is_bit_exact_for_any_float(values, dt):
     x = np.asarray(values[: L * n], dtype=np.float64).reshape(1, L, n)
     demos = DemoSet(x, dt=dt, names=["d"])
     with tempfile.TemporaryDirectory() as tmp:
-        back = read_csv(write_csv(demos, tmp))
+        back = read_csv(write_csv(demos, tmp), **RAW)
     assert np.array_equal(back.x.numpy().view(np.int64), x.view(np.int64))
     assert back.dt == demos.dt
 

@@ -284,6 +284,7 @@ def read_csv(
     time_column: str = "t",
     scene_prefix: str = "y_",
     dtype: torch.dtype | None = None,
+    check_outliers: bool = True,
 ) -> DemoSet:
     """Read CSV demo files (one per demo, layout in the module docstring) into a DemoSet.
 
@@ -302,6 +303,9 @@ def read_csv(
         time_column: Name of the time column.
         scene_prefix: Prefix of scene parameter columns.
         dtype: Result dtype; ``None``: float64.
+        check_outliers: Refuse a sample far from its neighbours in value or velocity
+            (:mod:`torchikkt.data.outliers`); ``False``: the opt-out (recipe:
+            ``demos: {path: ..., check_outliers: false}``).
 
     Returns:
         A :class:`~torchikkt.DemoSet` named by the file stems.
@@ -339,6 +343,7 @@ def read_csv(
         y_fields=cols.y_fields,
         x_names=cols.x_names,
         dtype=dtype,
+        check_outliers=check_outliers,
     )
 
 

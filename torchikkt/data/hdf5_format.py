@@ -416,6 +416,7 @@ def read_hdf5(
     y_scale: float | Sequence[float] = 1.0,
     time_scale: float = 1.0,
     dtype: torch.dtype | None = None,
+    check_outliers: bool = True,
 ) -> DemoSet:
     """Read a robomimic-layout HDF5 file (see the module docstring) into a DemoSet.
 
@@ -433,6 +434,9 @@ def read_hdf5(
         y_scale: See ``scale``.
         time_scale: See ``scale``.
         dtype: Result dtype; ``None`` keeps the file's (float32 / float64) when not resampled.
+        check_outliers: Refuse a sample far from its neighbours in value or velocity
+            (:mod:`torchikkt.data.outliers`); ``False``: the opt-out (recipe:
+            ``demos: {path: ..., check_outliers: false}``).
 
     Returns:
         The :class:`~torchikkt.DemoSet`.
@@ -466,6 +470,7 @@ def read_hdf5(
         x_names=scan.x_names,
         dtype=dtype,
         names=scan.named,
+        check_outliers=check_outliers,
     )
 
 

@@ -375,6 +375,7 @@ def read_lerobot(
     scale: float | Sequence[float] = 1.0,
     y_scale: float | Sequence[float] = 1.0,
     dtype: torch.dtype | None = None,
+    check_outliers: bool = True,
 ) -> DemoSet:
     """Read a LeRobot dataset folder (v3.0, v2.1 or v2.0; see the module docstring).
 
@@ -394,6 +395,9 @@ def read_lerobot(
         y_scale: See ``scale``.
         dtype: Result dtype; ``None`` keeps the dataset's (float32 / float64) when not
             resampled.
+        check_outliers: Refuse a sample far from its neighbours in value or velocity
+            (:mod:`torchikkt.data.outliers`); ``False``: the opt-out (recipe:
+            ``demos: {path: ..., check_outliers: false}``).
 
     Returns:
         The :class:`~torchikkt.DemoSet`, one demo per episode, ``dt = 1 / fps`` (without
@@ -433,4 +437,5 @@ def read_lerobot(
         y_fields=scan.y_fields,
         x_names=scan.x_names,
         dtype=dtype,
+        check_outliers=check_outliers,
     )

@@ -32,6 +32,7 @@ from ..errors import ConfigError, SchemaError
 from .csv_format import read_csv, write_csv
 from .hdf5_format import HDF5_SIGNATURE, read_hdf5, write_hdf5
 from .lerobot_format import is_lerobot_folder, read_lerobot, write_lerobot
+from .outliers import check_outliers_flag, reject_outliers
 from .resample import resample_demos
 
 __all__ = ["FORMATS", "detect_format", "load_demos", "read_npz", "read_plan", "save_demos"]
@@ -74,6 +75,7 @@ def read_npz(
     T: int | None = None,
     scale: float | Sequence[float] = 1.0,
     dtype: torch.dtype | None = None,
+    check_outliers: bool = True,
 ) -> DemoSet:
     """Read a native ``.npz`` demo file (:meth:`~torchikkt.DemoSet.load`), optionally resampled.
 
@@ -82,6 +84,9 @@ def read_npz(
         T: New horizon (:func:`~.resample.resample_demos`), or ``None`` to keep it.
         scale: Factor on the states (a number or ``(n,)``).
         dtype: Convert to this dtype, or ``None`` to keep the stored one.
+        check_outliers: Refuse a sample far from its neighbours in value or velocity
+            (:mod:`torchikkt.data.outliers`); ``False``: the opt-out (recipe:
+            ``demos: {path: ..., check_outliers: false}``).
 
     Returns:
         The :class:`~torchikkt.DemoSet`.
@@ -89,9 +94,12 @@ def read_npz(
     Raises:
         FileNotFoundError, SchemaError, ShapeError, NonFiniteError, DemoValidationError: see
             :meth:`~torchikkt.DemoSet.load`.
+        DemoOutlierError: a demo holds an outlier (names the demo, step and value).
         ConfigError: a bad ``T`` or ``scale``.
     """
     demos = DemoSet.load(path)
+    if check_outliers_flag(check_outliers):
+        reject_outliers(demos, source=os.fspath(path))
     if T is not None:
         demos = resample_demos(demos, T)
     s = np.asarray(scale, dtype=np.float64)

@@ -51,6 +51,7 @@ from ..errors import (
     MissingDependencyError,
     NonFiniteError,
 )
+from .outliers import check_outliers_flag, reject_outliers
 
 __all__ = [
     "RESAMPLE_MODES",
@@ -235,6 +236,7 @@ def assemble(
     x_names: Sequence[str] | None = None,
     dtype: torch.dtype | None = None,
     names: bool = True,
+    check_outliers: bool = True,
 ) -> DemoSet:
     """Check, scale and resample raw demos into a :class:`DemoSet` (see the module docstring).
 
@@ -251,6 +253,9 @@ def assemble(
         dtype: ``torch.float32`` / ``torch.float64``; ``None`` keeps the common dtype of the
             raw states when they are not resampled, else float64.
         names: Keep the demo names (``False``: the set gets ``names=None``).
+        check_outliers: Refuse a sample far from its neighbours in value or velocity (a
+            glitch; :mod:`torchikkt.data.outliers`), checked on the samples as read;
+            ``False``: the opt-out for motions that really jump.
 
     Returns:
         The :class:`DemoSet`.
@@ -260,6 +265,7 @@ def assemble(
             with ``T=None``, non-uniform or different time steps with ``T=None``, or
             ``"time"`` resampling lacks times.
         NonFiniteError: a demo holds NaN or inf.
+        DemoOutlierError: a demo holds an outlier (names the demo, step and value).
         ConfigError: a bad option (``T``, ``resample``, a scale, ``dt``).
     """
     problems = consistency_problems(raws)
@@ -268,6 +274,8 @@ def assemble(
         more = f" ({len(problems) - 1} more problem(s))" if len(problems) > 1 else ""
         raise cls(msg + more)
     dt = _check_options(T, resample, dt)
+    if check_outliers_flag(check_outliers):
+        reject_outliers([r.x for r in raws], labels=[_label(d, r) for d, r in enumerate(raws)])
     n = raws[0].x.shape[1]
     p = raws[0].y.shape[0]
     sx = _check_scale(scale, "scale", n)
@@ -295,6 +303,12 @@ def assemble(
         y_fields=tuple(y_fields),
         x_names=None if x_names is None else tuple(x_names),
     )
+
+
+def _label(d: int, r: RawDemo) -> str:
+    """``demo d ('name', source)`` for messages."""
+    where = f", {r.source}" if r.source and r.source != r.name else ""
+    return f"demo {d} ({r.name!r}{where})"
 
 
 def _check_options(T: int | None, resample: str, dt: float | None) -> float | None:
