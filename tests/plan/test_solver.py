@@ -289,7 +289,7 @@ def test_not_converged_warns_and_reports_status():
         result = plan(cost, problem, x0, y, {"max_outer": 1, "max_inner": 1, "polish": False})
     assert result.status == ("max_iterations",) * 3
     assert not result.converged.any()
-    # infeasible constraints: the AL stalls
+    # infeasible constraints: certified infeasible (or, without the check, the AL stalls)
     horizon, n = 5, 1
     features = [Acceleration(from_rest=True)]
     bad = Problem(
@@ -298,8 +298,17 @@ def test_not_converged_warns_and_reports_status():
         features,
         [StateTarget("a", target=[0.0], times="final"), StateTarget("b", target=[1.0], times=[5])],
     )
-    with pytest.warns(PlanNotConvergedWarning, match="stalled"):
+    with pytest.warns(PlanNotConvergedWarning, match="infeasible"):
         res = plan(SquaredFeatureCost(features, horizon), bad, torch.zeros(1, 1, dtype=DT))
+    assert res.status == ("infeasible",) and not res.converged.any()
+    with pytest.warns(PlanNotConvergedWarning, match="stalled"):  # without the certificate
+        res = plan(
+            SquaredFeatureCost(features, horizon),
+            bad,
+            torch.zeros(1, 1, dtype=DT),
+            None,
+            {"tolerances": {"infeasible_steps": 0}},
+        )
     assert res.status == ("stalled",) and not res.converged.any()
     quiet = PlanOptions(max_outer=1, max_inner=1, polish=False, warn=False)
     with warnings.catch_warnings():

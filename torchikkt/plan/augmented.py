@@ -30,6 +30,7 @@ from .evaluation import (
     violation,
     window_hessian,
 )
+from .feasibility import certify
 from .model import Model
 from .options import PlanOptions
 from .polish import polish
@@ -56,12 +57,26 @@ class ALState:
         self.stalled = torch.zeros(b, dtype=torch.bool, device=x.device)
         self.stall_count = torch.zeros(b, dtype=torch.long, device=x.device)
         self.inner_stuck = torch.zeros(b, dtype=torch.bool, device=x.device)
+        self.infeasible = torch.zeros(b, dtype=torch.bool, device=x.device)
+        self.grow_count = torch.zeros(b, dtype=torch.long, device=x.device)
+        self.feasibility_tries = torch.zeros(b, dtype=torch.long, device=x.device)
+        self.messages: dict[int, str] = {}  # scene -> why it stopped (infeasible ones)
         self.prev_violation = like + math.inf
         self.prev_stationarity = like + math.inf
         self.prev_active: list[torch.Tensor] | None = None
         self.objective = like.clone()
         self.violation = like + math.inf
         self.stationarity = like + math.inf
+
+    def statuses(self, converged: torch.Tensor) -> tuple[tuple[str, ...], tuple[str, ...]]:
+        """Per scene its status (:data:`~torchikkt.plan.options.STATUSES`) and message."""
+        out = []
+        for c, inf, s in zip(converged.tolist(), self.infeasible.tolist(), self.stalled.tolist()):
+            out.append(
+                "converged" if c else "infeasible" if inf else "stalled" if s else "max_iterations"
+            )
+        messages = tuple(self.messages.get(i, "") for i in range(len(out)))
+        return tuple(out), messages
 
 
 class _Subset:
@@ -445,7 +460,7 @@ class ALSolver:
     # --- outer loop -------------------------------------------------------------------
 
     def run(self, st: ALState) -> list[dict[str, Any]]:
-        opts, model = self.opts, self.model
+        opts = self.opts
         history: list[dict[str, Any]] = []
         for outer in range(opts.max_outer):
             scenes = torch.nonzero(~st.done).flatten()
@@ -454,7 +469,6 @@ class ALSolver:
             sub = _Subset(None if scenes.numel() == st.done.numel() else scenes, scenes.numel())
             # the inner loop's evaluation is at the final iterates already
             ev = self.inner(st, scenes)
-            x = sub.take(st.x)
             lh, lg = sub.take_all(st.lam_h), sub.take_all(st.lam_g)
             mu = sub.take(st.mu).clone()  # the penalty of this iteration (st.mu is updated)
             new_h, new_g = al_multipliers(ev, lh, lg, mu)
@@ -466,46 +480,9 @@ class ALSolver:
             sub.put(st.violation, viol)
             sub.put(st.stationarity, stat)
             conv = (viol <= opts.tol_violation) & (stat <= opts.tol_stationarity)
-            polished = torch.zeros_like(conv)
+            polished = self._polish(st, sub, scenes, ev, (new_h, new_g), viol, conv)
+            conv = conv | polished
             active_now = [(g > 0) for g in new_g]
-            if opts.polish and not bool(conv.all()):
-                same = torch.ones_like(conv)
-                if st.prev_active is not None:
-                    for a_now, a_prev in zip(active_now, st.prev_active):
-                        same &= (a_now == sub.take(a_prev)).flatten(1).all(1)
-                else:
-                    same &= False
-                tryit = ~conv & ((viol <= opts.polish_start) | same)
-                idx = torch.nonzero(tryit).flatten()
-                if idx.numel() > 0:
-                    act = [
-                        (g[idx] > 0) | (v.values[idx] > -opts.polish_active_tol)
-                        for g, v in zip(new_g, ev.ineq)
-                    ]
-                    res = polish(
-                        model,
-                        opts,
-                        self.backend,
-                        x[idx],
-                        scenes[idx],
-                        select(new_h, idx),
-                        select(new_g, idx),
-                        act,
-                    )
-                    pok, px, ph, pg, pstat, pviol, psteps = res
-                    tgt = scenes[idx]
-                    st.iterations[tgt] += psteps
-                    good = torch.nonzero(pok).flatten()
-                    tg = tgt[good]
-                    st.x[tg] = px[good]
-                    for dst, src in zip(st.lam_h + st.lam_g, ph + pg):
-                        dst[tg] = src[good]
-                    st.stationarity[tg] = pstat[good]
-                    st.violation[tg] = pviol[good]
-                    if tg.numel() > 0:
-                        st.objective[tg] = model.objective(px[good], tg)
-                    polished[idx[good]] = True
-                    conv = conv | polished
             # bookkeeping, penalty update, stall detection
             st.done[scenes[conv]] = True
             if st.prev_active is None:
@@ -523,6 +500,10 @@ class ALSolver:
             stall = (count >= opts.stall_outer) & ~conv
             st.stalled[scenes[stall]] = True
             st.done[scenes[stall]] = True
+            count = torch.where(grow, sub.take(st.grow_count) + 1, 0)
+            sub.put(st.grow_count, count)
+            ask = ~conv & ~stall & (count >= 1)
+            certify(self.model, opts, self.backend, st, scenes[ask], self.y, viol[ask])
             sub.put(st.prev_violation, torch.minimum(viol, prev_v))
             sub.put(st.prev_stationarity, torch.minimum(stat, prev_s))
             sub.put(
@@ -533,6 +514,43 @@ class ALSolver:
             st.done[scenes[out_budget & ~conv]] = True
             history.append(self.record(st, outer, scenes[polished], viol, stat))
         return history
+
+    def _polish(self, st, sub, scenes, ev, new, viol, conv) -> torch.Tensor:
+        """The KKT polish of the scenes ``sub`` that did not converge, where their violation is
+        small or their active set did not change; ``(k,)`` bool: the scenes it solved."""
+        opts, model = self.opts, self.model
+        new_h, new_g = new
+        polished = torch.zeros_like(conv)
+        if not opts.polish or bool(conv.all()):
+            return polished
+        same = torch.zeros_like(conv) if st.prev_active is None else torch.ones_like(conv)
+        if st.prev_active is not None:
+            for g, a_prev in zip(new_g, st.prev_active):
+                same &= ((g > 0) == sub.take(a_prev)).flatten(1).all(1)
+        idx = torch.nonzero(~conv & ((viol <= opts.polish_start) | same)).flatten()
+        if idx.numel() == 0:
+            return polished
+        act = [
+            (g[idx] > 0) | (v.values[idx] > -opts.polish_active_tol) for g, v in zip(new_g, ev.ineq)
+        ]
+        x = sub.take(st.x)[idx]
+        res = polish(
+            model, opts, self.backend, x, scenes[idx], select(new_h, idx), select(new_g, idx), act
+        )
+        pok, px, ph, pg, pstat, pviol, psteps = res
+        tgt = scenes[idx]
+        st.iterations[tgt] += psteps
+        good = torch.nonzero(pok).flatten()
+        tg = tgt[good]
+        st.x[tg] = px[good]
+        for dst, src in zip(st.lam_h + st.lam_g, ph + pg):
+            dst[tg] = src[good]
+        st.stationarity[tg] = pstat[good]
+        st.violation[tg] = pviol[good]
+        if tg.numel() > 0:
+            st.objective[tg] = model.objective(px[good], tg)
+        polished[idx[good]] = True
+        return polished
 
     @staticmethod
     def record(

@@ -87,6 +87,21 @@ class Tolerances(OptionGroup):
             noise (measured: float32 stationarity settles at 50-300 ``ε G`` on the arm and
             convex problems).
         violation_floor: see ``violation``.
+        infeasible_radius: a scene is ``"infeasible"`` where the minimum-violation problem
+            (:mod:`torchikkt.plan.feasibility`) ends at a violation above 10 times
+            ``violation`` with ``φ / ‖∇φ‖₁`` at least this times ``X = max(1, ‖x‖∞, ‖y‖∞)``
+            (``φ`` the squared violation): for affine constraints no trajectory within that
+            distance satisfies them. Measured: 5e9-3e11 on the infeasible arm scenes of
+            ``arm_problem(50, 7, batch=1024, seed=1)``, below 1e-1 wherever a scene was feasible.
+        infeasible_steps: most Gauss-Newton steps of one minimum-violation solve (0: no
+            infeasibility check; such scenes end ``"stalled"`` or ``"max_iterations"``).
+        infeasible_tries: most minimum-violation solves per scene (one starts where the
+            augmented Lagrangian's violation fell by less than ``penalty.violation_decrease``,
+            at the first such outer iteration where every constraint is affine, at the second
+            in a row otherwise).
+        infeasible_damping: the relative Levenberg-Marquardt damping of those steps (the
+            Gauss-Newton matrix of the violation is singular wherever the constraints leave
+            directions free).
     """
 
     key: ClassVar[str] = "tolerances"
@@ -94,6 +109,10 @@ class Tolerances(OptionGroup):
     violation: float = 1e-10
     stationarity_floor: float = 1e2
     violation_floor: float = 1e2
+    infeasible_radius: float = 1e2
+    infeasible_steps: int = 30
+    infeasible_tries: int = 3
+    infeasible_damping: float = 1e-8
 
 
 @dataclass(frozen=True)

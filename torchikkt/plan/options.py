@@ -39,8 +39,12 @@ __all__ = [
     "PlanResult",
 ]
 
-STATUSES = ("converged", "max_iterations", "stalled")
-"""Possible values of :attr:`PlanResult.status` entries."""
+STATUSES = ("converged", "max_iterations", "stalled", "infeasible")
+"""Possible values of :attr:`PlanResult.status` entries (see the planner guide's statuses):
+``"converged"`` the tolerances hold; ``"infeasible"`` the constraints cannot hold together
+(a certificate, :mod:`torchikkt.plan.feasibility`; :attr:`PlanResult.messages` names the
+conflicting constraints); ``"stalled"`` no progress at the largest penalty or damping;
+``"max_iterations"`` the step or outer-iteration budget ran out."""
 
 
 @dataclass(frozen=True, init=False)
@@ -251,6 +255,8 @@ class PlanOptions:
             ("line_search.merit_slack", self.line_search.merit_slack, "non-negative"),
             ("tolerances.stationarity_floor", tol.stationarity_floor, "non-negative"),
             ("tolerances.violation_floor", tol.violation_floor, "non-negative"),
+            ("tolerances.infeasible_radius", tol.infeasible_radius, "positive"),
+            ("tolerances.infeasible_damping", tol.infeasible_damping, "positive"),
             ("kkt_polish.diverged", pol.diverged, "positive"),
             ("kkt_polish.diverged_first", pol.diverged_first, "positive"),
         )
@@ -260,6 +266,8 @@ class PlanOptions:
                 raise ConfigError(f"plan option {name} must be a {kind} number, got {v!r}")
         for name, v, lo in (
             ("inner.newton_skip", inner.newton_skip, 0),
+            ("tolerances.infeasible_steps", tol.infeasible_steps, 0),
+            ("tolerances.infeasible_tries", tol.infeasible_tries, 0),
             ("inner.damping_tries", inner.damping_tries, 1),
             ("inner.dense_hessian_size", inner.dense_hessian_size, 0),
             ("convex.max_rows", conv.max_rows, 0),
@@ -357,6 +365,9 @@ class PlanResult:
         violation: ``(B,)`` ``max(|h|, max(g, 0))``.
         tolerances: ``(tol_stationarity, tol_violation)`` the plan was held to: those of the
             options, raised for low-precision dtypes (float32) to what they can reach.
+        messages: per scene, why it stopped where the status alone does not say (for
+            ``"infeasible"``: the conflicting constraints, term names and steps, and the
+            least violation found); ``""`` elsewhere.
     """
 
     x: torch.Tensor
@@ -369,6 +380,11 @@ class PlanResult:
     stationarity: torch.Tensor
     violation: torch.Tensor
     tolerances: tuple[float, float] = (math.nan, math.nan)
+    messages: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not self.messages:  # one (empty) message per scene
+            object.__setattr__(self, "messages", ("",) * len(self.status))
 
     @property
     def all_converged(self) -> bool:

@@ -265,8 +265,12 @@ class Planner:
                 f"plan did not converge for {len(bad)} of {b} scenes (first: scene {first}, "
                 f"status {result.status[first]!r}, stationarity "
                 f"{float(result.stationarity[first]):.3g}, violation "
-                f"{float(result.violation[first]):.3g}); raise max_outer / max_iterations, "
-                "loosen the tolerances or check that the constraints are feasible",
+                f"{float(result.violation[first]):.3g}); "
+                + (
+                    result.messages[first]
+                    or "raise max_outer / max_iterations, loosen the "
+                    "tolerances or check that the constraints are feasible"
+                ),
                 PlanNotConvergedWarning,
                 stacklevel=2,
             )
@@ -322,10 +326,7 @@ class Planner:
         converged = (st.violation <= opts.tol_violation) & (
             st.stationarity <= opts.tol_stationarity
         )
-        status = tuple(
-            "converged" if c else ("stalled" if s else "max_iterations")
-            for c, s in zip(converged.tolist(), st.stalled.tolist())
-        )
+        status, messages = st.statuses(converged)
         return PlanResult(
             x=st.x,
             multipliers=dict(zip(names, st.lam_h + st.lam_g)),
@@ -337,6 +338,7 @@ class Planner:
             stationarity=st.stationarity,
             violation=st.violation,
             tolerances=tolerances,
+            messages=messages,
         )
 
     def _qp_structure(self, model: Model) -> QPStructure | None:
@@ -368,9 +370,9 @@ def _merge(qp: PlanResult, rest: PlanResult, bad: torch.Tensor) -> PlanResult:
         lam = lam.clone()
         lam[bad] = rest.multipliers[name]
         multipliers[name] = lam
-    status = list(qp.status)
-    for i, s in zip(bad.tolist(), rest.status):
-        status[i] = s
+    status, messages = list(qp.status), list(qp.messages)
+    for i, s, m in zip(bad.tolist(), rest.status, rest.messages):
+        status[i], messages[i] = s, m
 
     def put(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         a = a.clone()
@@ -411,6 +413,7 @@ def _merge(qp: PlanResult, rest: PlanResult, bad: torch.Tensor) -> PlanResult:
         stationarity=stationarity,
         violation=violation,
         tolerances=qp.tolerances,
+        messages=tuple(messages),
     )
 
 
