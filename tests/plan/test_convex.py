@@ -226,9 +226,10 @@ def test_changed_weights_rebuild_the_qp():
 
 def test_float32_plans_keep_their_dtype():
     cost, problem, x0, y = arm_problem(20, 4, batch=2)
-    res = plan(cost, problem, x0.float(), y.float())
+    with pytest.warns(PlanNotConvergedWarning, match="plan in float64"):
+        res = plan(cost, problem, x0.float(), y.float())
     ref = plan(cost, problem, x0, y)
-    assert used_qp(res) and res.converged.all()
+    assert used_qp(res) and res.status == ("precision_limited",) * 2
     assert res.x.dtype == torch.float32 and res.multipliers["limits"].dtype == torch.float32
     assert torch.allclose(res.x.double(), ref.x, atol=1e-5)
     assert res.stationarity.max() <= res.tolerances[0]

@@ -11,8 +11,8 @@ import torch
 from torchikkt.costs import SquaredFeatureCost
 from torchikkt.errors import PlanNotConvergedWarning
 from torchikkt.plan import Planner, PlanOptions, plan
-from torchikkt.plan.feasibility import minimum_violation
 from torchikkt.plan.backends import get_backend
+from torchikkt.plan.feasibility import minimum_violation
 from torchikkt.plan.model import Model, Preparation
 from torchikkt.plan.options import STATUSES
 from torchikkt.problem import Acceleration, Problem, StateTarget

@@ -275,12 +275,28 @@ def test_batched_equals_one_at_a_time(backend):
 # ------------------------------------------------------------------------------------------
 
 
-def test_float32_plans_converge_with_default_options(convex):
+def test_float32_plans_with_default_options_are_precision_limited(convex):
+    """float32 cannot hold the default tolerances: the plans stop at the float32 floors and
+    say so (``precision_limited``, advice: float64); asked for tolerances float32 can reach,
+    the same plans are ``converged``."""
     cost, problem, x0, y, ref = convex
+    with pytest.warns(PlanNotConvergedWarning, match="plan in float64"):
+        got = plan(cost, problem, x0.float(), y.float())
+    assert got.status == ("precision_limited",) * len(got.status) and not got.converged.any()
+    assert all("float32" in m for m in got.messages)
+    tol_s, tol_v = got.tolerances
     with warnings.catch_warnings():
         warnings.simplefilter("error", PlanNotConvergedWarning)
-        got = plan(cost, problem, x0.float(), y.float())
-    assert got.x.dtype == torch.float32 and got.all_converged
+        held = plan(
+            cost,
+            problem,
+            x0.float(),
+            y.float(),
+            {"tol_stationarity": tol_s, "tol_violation": tol_v},
+        )
+    assert held.all_converged and held.messages == ("",) * len(held.status)
+    torch.testing.assert_close(held.x, got.x, atol=0, rtol=0)
+    assert got.x.dtype == torch.float32
     assert int(got.iterations.max()) <= 2 * int(ref.iterations.max())
     tol_s, tol_v = got.tolerances
     eps = torch.finfo(torch.float32).eps

@@ -308,11 +308,14 @@ def compare_minima(
     return rows
 
 
-SUITES = ("default", "fk", "convex", "all")
+SUITES = ("default", "fk", "convex", "precision", "infeasible", "all")
 """``bench plan --suite``: ``default`` (:data:`PROBLEMS`, FATROP on its FK rows), ``fk``
 (:func:`~torchikkt.bench.fk_peers.bench_fk`: drawn scenes on three arms against IPOPT and
 FATROP), ``convex`` (:func:`~torchikkt.bench.convex.bench_convex`: the arm QP against the QP
-solvers) or ``all`` (the three in that order)."""
+solvers), ``precision`` (:func:`~torchikkt.bench.plan_status.bench_precision`: float32
+against float64 plans), ``infeasible`` (:func:`~torchikkt.bench.plan_status.bench_infeasible`:
+the time to report an infeasible T = 20 plan, against IPOPT) or ``all`` (all of them in that
+order)."""
 
 
 def _print_rows(title: str, keys: list[str], run: Callable[..., list], **kw) -> list:
@@ -323,9 +326,10 @@ def _print_rows(title: str, keys: list[str], run: Callable[..., list], **kw) -> 
 
 @register_benchmark(
     "plan",
-    "planner vs CasADi + IPOPT and FATROP, --suite fk|convex|all (drawn FK scenes on three "
-    "arms; the arm QP vs PIQP/OSQP/ProxSuite/Clarabel/HPIPM), --device D [--batch B]; --seeds "
-    "N: the local minima each ends in on the FK task",
+    "planner vs CasADi + IPOPT and FATROP, --suite fk|convex|precision|infeasible|all (drawn "
+    "FK scenes on three arms; the arm QP vs PIQP/OSQP/ProxSuite/Clarabel/HPIPM; float32 vs "
+    "float64; the time to report infeasible T=20 plans), --device D [--batch B]; --seeds N: "
+    "the local minima each ends in on the FK task",
     options=("seeds", "suite", "device", "batch"),
 )
 def run_cli(
@@ -409,4 +413,25 @@ def run_cli(
             [k for k in CONVEX_KEYS if k != "settings"],
             bench_convex,
         )
+    if suite in ("precision", "all"):
+        from .plan_status import PRECISION_KEYS, bench_precision
+
+        rows += _print_rows(
+            "float32 vs float64 plans (seconds per batch; rel_objective: (f(x32) - f(x64)) / "
+            "|f(x64)|, worst scene, both in float64)",
+            list(PRECISION_KEYS),
+            bench_precision,
+        )
+    if suite in ("infeasible", "all"):
+        from .plan_status import INFEASIBLE_KEYS, bench_infeasible
+
+        rows += _print_rows(
+            "infeasible T=20: seconds to report it for the batch (ours; IPOPT scene after "
+            "scene; unchecked: ours without the infeasibility check)",
+            list(INFEASIBLE_KEYS),
+            bench_infeasible,
+        )
+        for r in rows:
+            if r.get("message"):
+                print(f"  {r['problem']}: {r['message']}")
     return rows

@@ -37,14 +37,19 @@ __all__ = [
     "PlanNotConvergedWarning",
     "PlanOptions",
     "PlanResult",
+    "precision_statuses",
 ]
 
-STATUSES = ("converged", "max_iterations", "stalled", "infeasible")
+STATUSES = ("converged", "max_iterations", "stalled", "infeasible", "precision_limited")
 """Possible values of :attr:`PlanResult.status` entries (see the planner guide's statuses):
 ``"converged"`` the tolerances hold; ``"infeasible"`` the constraints cannot hold together
 (a certificate, :mod:`torchikkt.plan.feasibility`; :attr:`PlanResult.messages` names the
 conflicting constraints); ``"stalled"`` no progress at the largest penalty or damping;
-``"max_iterations"`` the step or outer-iteration budget ran out."""
+``"max_iterations"`` the step or outer-iteration budget ran out; ``"precision_limited"`` a
+low-precision (float32) plan that holds only the tolerances its dtype can reach
+(:attr:`PlanResult.tolerances`), not the requested ones: it stopped early and may lie far
+from the float64 optimum on an ill-conditioned problem (plan in float64, or ask for
+tolerances it can reach)."""
 
 
 @dataclass(frozen=True, init=False)
@@ -390,3 +395,32 @@ class PlanResult:
     def all_converged(self) -> bool:
         """Whether every scene converged."""
         return bool(self.converged.all())
+
+
+def precision_statuses(result: PlanResult, requested: tuple[float, float]) -> PlanResult:
+    """``result`` with ``"precision_limited"`` where a converged scene holds only the raised
+    tolerances of its dtype (``result.tolerances``), not the ``requested`` ``(stationarity,
+    violation)`` ones; ``converged`` is False there and the message says why."""
+    tol_s, tol_v = requested
+    if result.tolerances[0] <= tol_s and result.tolerances[1] <= tol_v:
+        return result  # float64, or tolerances the dtype can reach: nothing was raised
+    short = result.converged & ((result.stationarity > tol_s) | (result.violation > tol_v))
+    if not bool(short.any()):
+        return result
+    status, messages = list(result.status), list(result.messages)
+    dtype = str(result.x.dtype).replace("torch.", "")
+    for i in torch.nonzero(short).flatten().tolist():
+        status[i] = "precision_limited"
+        messages[i] = (
+            f"precision-limited: a {dtype} plan holds only the tolerances {dtype} can reach "
+            f"(stationarity {result.tolerances[0]:.3g}, violation {result.tolerances[1]:.3g}), "
+            f"not the requested ({tol_s:.3g}, {tol_v:.3g}): it stopped early and may be far "
+            "from the float64 optimum; plan in float64 (x0.double(), y.double()) for the "
+            "requested accuracy, or pass tolerances at least those to accept it"
+        )
+    return dataclasses.replace(
+        result,
+        status=tuple(status),
+        converged=result.converged & ~short,
+        messages=tuple(messages),
+    )

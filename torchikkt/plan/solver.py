@@ -71,6 +71,7 @@ from .options import (
     PlanNotConvergedWarning,
     PlanOptions,
     PlanResult,
+    precision_statuses,
 )
 
 __all__ = [
@@ -250,6 +251,7 @@ class Planner:
                             )
                         lst[i] = lam.clone() if lst is lam_h else lam.clamp(min=0)
         result = self._solve(x, y, lam_h, lam_g, qp=opts.qp == "auto")
+        result = precision_statuses(result, (opts.tol_stationarity, opts.tol_violation))
         if watched("plan.progress"):  # a progress bar (torchikkt.progress): the final figures
             report(
                 "plan.progress",
