@@ -130,6 +130,9 @@ def test_guide_plan(monkeypatch):
     want = torch.tensor([1.0, 50.0, 5.0], dtype=back.dtype)
     torch.testing.assert_close(back / back[0], want, rtol=1e-6, atol=0)
     assert scope["CountingBackend"].calls > 0 and scope["counted"].all_converged
+    bad = scope["bad"]  # the Statuses section: two targets on one step
+    assert bad.status == ("infeasible",)
+    assert "here (step 5)" in bad.messages[0] and "there (step 5)" in bad.messages[0]
 
 
 def test_guide_kkt_loss(monkeypatch):
