@@ -89,16 +89,21 @@ class Tolerances(OptionGroup):
         violation_floor: see ``violation``.
         infeasible_radius: a scene is ``"infeasible"`` where the minimum-violation problem
             (:mod:`torchikkt.plan.feasibility`) ends at a violation above 10 times
-            ``violation`` with ``φ / ‖∇φ‖₁`` at least this times ``X = max(1, ‖x‖∞, ‖y‖∞)``
-            (``φ`` the squared violation): for affine constraints no trajectory within that
-            distance satisfies them. Measured: 5e9-3e11 on the infeasible arm scenes of
-            ``arm_problem(50, 7, batch=1024, seed=1)``, below 1e-1 wherever a scene was feasible.
-        infeasible_steps: most Gauss-Newton steps of one minimum-violation solve (0: no
+            ``violation`` with ``R = φ / ‖∇φ‖₁`` at least this times ``X = max(1, ‖x‖∞,
+            ‖y‖∞)`` (``φ`` the squared violation; the solve stops as soon as it holds): for
+            affine constraints no trajectory within ``R`` of its end satisfies them, for
+            nonlinear ones it is a stationary point of the violation. Measured at the
+            verdict: ``R`` = 2.5e4-6e6 on the infeasible arm scenes (a via point beyond a
+            joint limit), 1.1e3-2.1e3 on the iiwa7 with its contact plane out of reach; no
+            feasible scene of the ``bench plan`` problems, the FK task's 80 scenes or the
+            1022 feasible ones of ``arm_problem(50, 7, batch=1024, seed=1)`` was called
+            infeasible.
+        infeasible_steps: most damped Newton steps of one minimum-violation solve (0: no
             infeasibility check; such scenes end ``"stalled"`` or ``"max_iterations"``).
-        infeasible_tries: most minimum-violation solves per scene (one starts where the
-            augmented Lagrangian's violation fell by less than ``penalty.violation_decrease``,
-            at the first such outer iteration where every constraint is affine, at the second
-            in a row otherwise).
+        infeasible_tries: most minimum-violation solves per scene (one starts from the
+            augmented Lagrangian's iterate after each outer iteration whose violation fell
+            by less than ``penalty.violation_decrease``, while it stays above 10 times
+            ``violation``).
         infeasible_damping: the relative Levenberg-Marquardt damping of those steps (the
             Gauss-Newton matrix of the violation is singular wherever the constraints leave
             directions free).
