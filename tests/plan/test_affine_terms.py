@@ -8,7 +8,7 @@ import torch
 
 from torchikkt.errors import ShapeError
 from torchikkt.plan import Planner, PlanOptions
-from torchikkt.plan.affine import AffineJacobian, AffineRows
+from torchikkt.plan.affine import AffineJacobian, AffineRows, sparse_csr
 from torchikkt.plan.banded import BlockBandedMatrix
 from torchikkt.problem import Acceleration, FinalState, Linear, StateTarget, Velocity
 from torchikkt.problem.terms import Scaled
@@ -105,6 +105,33 @@ def test_gram_map_equals_dense_outer_products_of_the_rows():
     torch.testing.assert_close(got, want, atol=1e-13, rtol=0)
     with pytest.raises(ShapeError, match="band order 0"):
         AffineRows([AffineJacobian(Velocity(), zero, y1)], horizon, n, 0)
+
+
+def test_band_gram_equals_the_gram_map():
+    """The one-off scatter-add and the stored map give the same band, bit for bit."""
+    horizon, n, order = 10, 4, 2
+    gen = torch.Generator().manual_seed(4)
+    zero = torch.zeros(1, horizon + 1, n, dtype=torch.float64)
+    y1 = torch.randn(1, 6, generator=gen, dtype=torch.float64)
+    rows = AffineRows([AffineJacobian(t, zero, y1) for t in _affine_terms()], horizon, n, order)
+    d = torch.rand(rows.rows, generator=gen, dtype=torch.float64)
+    once = rows.band_gram(d)
+    assert once.shape == (horizon, order + 1, n, n)
+    assert torch.equal(once.reshape(-1), rows.gram(d[None])[0])
+
+
+def test_sparse_csr_sorts_sums_and_checks_its_entries():
+    rows = torch.tensor([2, 0, 1, 0, 2])
+    cols = torch.tensor([1, 3, 0, 0, 1])
+    vals = torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0], dtype=torch.float64)
+    want = torch.zeros(3, 4, dtype=torch.float64)
+    want.index_put_((rows, cols), vals, accumulate=True)
+    assert torch.equal(sparse_csr(rows, cols, vals, (3, 4)).to_dense(), want)  # repeated
+    distinct = sparse_csr(rows[:4], cols[:4], vals[:4], (3, 4))  # unsorted, distinct
+    assert torch.equal(distinct.to_dense()[2, 1], vals[0]) and distinct.values().numel() == 4
+    assert torch.equal(distinct.crow_indices(), torch.tensor([0, 2, 3, 4]))
+    with pytest.raises(ShapeError, match="outside the shape"):
+        sparse_csr(torch.tensor([0, 1]), torch.tensor([0, 4]), vals[:2], (3, 4))
 
 
 def test_fused_planner_equals_the_per_term_reference():

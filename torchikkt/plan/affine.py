@@ -57,9 +57,9 @@ class AffineJacobian:
 def sparse_csr(rows: torch.Tensor, cols: torch.Tensor, vals: torch.Tensor, shape) -> torch.Tensor:
     """A sparse CSR matrix from COO triplets (duplicates summed).
 
-    Where the positions are distinct (the planner's rows, always) the triplets are sorted by
-    row and column and the CSR arrays are built directly; otherwise they are coalesced. Both
-    give the same matrix (its entries in the same order).
+    The triplets are sorted by row and column (stably: not at all where they already are),
+    the values at a repeated position summed in their order, and the CSR arrays built
+    directly: the matrix that coalescing gives, without its work.
 
     torch warns once per process that its sparse CSR support is in beta (a ``UserWarning``
     from the first CSR tensor); the library lets that notice through rather than silence it.
@@ -67,20 +67,21 @@ def sparse_csr(rows: torch.Tensor, cols: torch.Tensor, vals: torch.Tensor, shape
     a COO product sums in another order and moves the plans in the last bits.
     """
     n_rows, n_cols = int(shape[0]), int(shape[1])
-    key = rows * n_cols + cols
-    if key.numel() > 1 and not bool((key[1:] > key[:-1]).all()):
-        key, order = torch.sort(key, stable=True)
-        rows, cols, vals = rows[order], cols[order], vals[order]
-        if bool((key[1:] == key[:-1]).any()):  # repeated positions: summed by coalesce
-            coo = torch.sparse_coo_tensor(
-                torch.stack([rows, cols]), vals, shape, check_invariants=True
-            ).coalesce()
-            return coo.to_sparse_csr()
-    if key.numel():
+    if rows.numel():
         lo = torch.stack([rows.min(), cols.min()]).tolist()
         hi = torch.stack([rows.max(), cols.max()]).tolist()
         if min(lo) < 0 or hi[0] >= n_rows or hi[1] >= n_cols:
             raise ShapeError(f"sparse entries outside the shape {tuple(shape)}")
+    key = rows * n_cols + cols
+    if key.numel() > 1:
+        if not bool((key[1:] >= key[:-1]).all()):
+            key, order = torch.sort(key, stable=True)
+            rows, cols, vals = rows[order], cols[order], vals[order]
+        if bool((key[1:] == key[:-1]).any()):  # repeated positions: summed in their order
+            key, inverse = torch.unique_consecutive(key, return_inverse=True)
+            vals = vals.new_zeros(key.numel()).index_add_(0, inverse, vals)
+            rows = torch.div(key, n_cols, rounding_mode="floor")
+            cols = key - rows * n_cols
     crow = torch.zeros(n_rows + 1, dtype=torch.int64, device=rows.device)
     crow[1:] = torch.cumsum(torch.bincount(rows, minlength=n_rows), 0)
     # (the invariants hold by construction: sorted distinct positions inside the shape)
