@@ -56,7 +56,7 @@ RECIPE_KEYS = {
     "horizon": "`T`, for `make-demos` (fit and plan read it from the demos)",
     "state_dim": "`n`, for `make-demos` without a robot",
     "path": "set by the loader to the recipe file's path (relative paths resolve beside it); "
-    "not a key to write",
+    "not a key to write (an error in a file)",
 }
 PROBLEM_KEYS = {
     "features": "cost features: a list of term dicts `{type: ..., name: ..., ...}`",
@@ -84,10 +84,11 @@ SCENES_KEYS = {
     "x0": "start states, one list of `n` numbers per scene",
     "y": "scene vectors, one list of `p` numbers per scene (empty when `p = 0`)",
     "names": "scene names (default `scene_0`, …)",
-    "noise_std": "`make-demos`: standard deviation of Gaussian noise added to the demos",
-    "seed": "`make-demos`: the noise's seed",
-    "dt": "seconds per step, stored in the demo file",
-    "y_fields": "names of consecutive slices of `y` and their widths, stored in the demo file",
+    "noise_std": "`demo_scenes` only: standard deviation of Gaussian noise added to the demos",
+    "seed": "`demo_scenes` only: the noise's seed (an error without `noise_std`)",
+    "dt": "`demo_scenes` only: seconds per step, stored in the demo file",
+    "y_fields": "`demo_scenes` only: names of consecutive slices of `y` and their widths, "
+    "stored in the demo file",
 }
 ROBOT_KEYS_TEXT = {
     "model": "a shipped robot: `iiwa7` or `hand2f`",

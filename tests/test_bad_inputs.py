@@ -518,6 +518,90 @@ api("recipe-plan-option-string", E.ConfigError, "plan.tol_stationarity", "number
     lambda c: plan_options(_recipe(set_key("plan", {"tol_stationarity": "tight"})))
 )
 
+# every recipe value takes effect or is an error (issue 23: no silently ignored key)
+for name, edit, needles in [
+    ("recipe-path-key", set_key("path", "other.yaml"), ("path", "not a key to write")),
+    ("recipe-scenes-noise", set_key("scenes.noise_std", 0.1), ("scenes.noise_std", "demo_scenes")),
+    ("recipe-scenes-seed", set_key("scenes.seed", 2), ("scenes.seed", "make-demos")),
+    ("recipe-scenes-dt", set_key("scenes.dt", 0.1), ("scenes.dt", "demo_scenes")),
+    ("recipe-scenes-y-fields", set_key("scenes.y_fields", {"g": 5}), ("scenes.y_fields",)),
+    ("recipe-demo-seed-no-noise", set_key("demo_scenes.seed", 4), ("demo_scenes.seed", "noise")),
+    (
+        "recipe-plan-nothing-to-plan",
+        lambda d: (d.pop("scenes"), d.pop("demo_scenes"), d.update(plan={"max_iterations": 5})),
+        ("plan:", "add scenes"),
+    ),
+]:
+    api(name, E.ConfigError, *needles)(lambda c, edit=edit: _recipe(edit))
+
+
+def _recipe_fit(c: Ctx, edit):
+    """``torchikkt fit`` of an edited point2d recipe (the checks run before the fit)."""
+    from torchikkt.pipeline import run_fit
+
+    data = copy.deepcopy(BASE)
+    edit(data)
+    return run_fit(recipe_from_dict(data, "r.yaml"), c.tmp / "fit_checked", force=True)
+
+
+for name, edit, needles in [
+    ("recipe-fit-restarts-exact-fit", set_key("fit.restarts", 3), ("fit.restarts", "L-BFGS")),
+    ("recipe-fit-gamma-no-sparsity", set_key("fit.gamma", 0.5), ("fit.gamma", "sparsity: l2")),
+    ("recipe-fit-p-no-lp", set_key("fit.p", 2.0), ("fit.p", "sparsity: lp")),
+    (
+        "recipe-fit-tol-no-inequalities",
+        set_key("problem.inequalities", []),
+        ("fit.tol", "no inequalities"),
+    ),
+    (
+        "recipe-fit-feasibility-no-constraints",
+        lambda d: (
+            d["problem"].update(equalities=[], inequalities=[]),
+            d["fit"].update(tol=1e-6, nonneg=False, check_feasibility=False),
+        ),
+        ("fit.check_feasibility", "no constraints"),
+    ),
+    (
+        "recipe-fit-method-nonlinear-map",
+        lambda d: d.update(
+            weights={"default": "direct", "goal": "gaussian"}, fit={"method": "projected"}
+        ),
+        ("fit.method", "nonlinear"),
+    ),
+]:
+    api(name, E.ConfigError, *needles)(lambda c, edit=edit: _recipe_fit(c, edit))
+
+api("recipe-weights-default-unused", E.ConfigError, "weights.default", "every feature")(
+    lambda c: build_cost(
+        _recipe(set_key("weights.via", "direct")), build_problem(_recipe(lambda d: None), 20, 2, 5)
+    )
+)
+api("robot-tip-without-model", E.ConfigError, "robot.tip", "robot.model")(
+    lambda c: _robot({"objects": [{"type": "slide", "name": "drawer"}], "tip": "ee"})
+)
+api("robot-ee-without-model", E.ConfigError, "robot.ee", "robot.urdf")(
+    lambda c: _robot({"objects": [{"type": "slide", "name": "drawer"}], "ee": {"link": "ee"}})
+)
+api("robot-demos-in-another-joint-order", E.ConfigError, "coordinate 0", "robot.joints")(
+    lambda c: _swapped_joint_demos()
+)
+
+
+def _robot(section):
+    from torchikkt.robot import robot_scene
+
+    return robot_scene(section)
+
+
+def _swapped_joint_demos():
+    from torchikkt.pipeline import check_demos_match, robot_context
+
+    recipe = recipe_from_dict({"problem": {}, "robot": {"model": "iiwa7"}}, "arm.yaml")
+    names = ["robot.joint_2", "robot.joint_1", *(f"robot.joint_{i}" for i in range(3, 8))]
+    demos = DemoSet(torch.zeros(1, 3, 7, dtype=F64), x_names=tuple(names))
+    check_demos_match(recipe, demos, robot_context(recipe))
+
+
 # output folders, locks, overwrites
 api("lock-held-by-live-process", E.OutputPathError, "another torchikkt run", "pid 1")(
     lambda c: _locked(c)

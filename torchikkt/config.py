@@ -50,6 +50,7 @@ import yaml
 from ._checks import check_value
 from .errors import ConfigError, InputFileError
 from .fit_options import METHODS, SPARSITY, FitOptions
+from .recipe_usage import check_recipe, check_weights
 
 # ------------------------------------------------------------------------------------------
 # The path rule: the current folder, else beside the recipe.
@@ -380,8 +381,15 @@ def recipe_from_dict(data: Any, path: str | None = None) -> Recipe:
             f"options, e.g. {{path: data/pusht, state_key: observation.state, T: 50}}; got "
             f"{demos!r}"
         )
+    if "path" in data:  # a value here would be replaced: an error, not ignored
+        raise ConfigError(
+            f"{where}: path is not a key to write (the loader sets it to the recipe file's "
+            f"path); remove it"
+        )
     data["path"] = path
-    return _from_dict(Recipe, data, where, top=True)
+    recipe = _from_dict(Recipe, data, where, top=True)
+    check_recipe(recipe, where)  # no value that nothing reads
+    return recipe
 
 
 # ------------------------------------------------------------------------------------------
@@ -495,6 +503,7 @@ def build_weighted_cost(weights: Any, problem):
     -> map with an optional ``default`` (``"direct"`` when missing)."""
     from .costs.squared import SquaredFeatureCost
 
+    check_weights(weights, [f.name for f in problem.features])
     if isinstance(weights, dict) and "type" not in weights:
         spec = dict(weights)
         default = spec.pop("default", "direct")

@@ -42,6 +42,7 @@ from .problem import Problem
 from .recipe_inputs import (
     build_cost,
     build_problem,
+    check_demos_match,
     check_scene_width,
     demos_path,
     load_demos,
@@ -52,6 +53,7 @@ from .recipe_inputs import (
     truth_cost,
     truth_weights,
 )
+from .recipe_usage import check_fit
 from .report import new_report, read_report
 from .robot import RobotScene  # importing torchikkt.robot registers its terms
 
@@ -65,6 +67,7 @@ __all__ = [
     "FitRun",
     "build_cost",
     "build_problem",
+    "check_demos_match",
     "check_scene_width",
     "demos_path",
     "ee_paths",
@@ -119,9 +122,20 @@ def run_fit(recipe: Recipe, output: Path | None = None, force: bool = False) -> 
 
 def _run_fit(recipe: Recipe, out: Path) -> FitRun:
     demos = load_demos(recipe)
-    problem = build_problem(recipe, demos.T, demos.n, demos.p)
+    context = robot_context(recipe)
+    check_demos_match(recipe, demos, context)
+    problem = build_problem(recipe, demos.T, demos.n, demos.p, context)
     opts = recipe.fit
     learnable = bool(problem.constraint_parameters())
+    cost = build_cost(recipe, problem)
+    check_fit(  # every fit option set takes effect, or it is an error
+        opts,
+        linear=cost.linear,
+        learned=learnable,
+        inequalities=bool(problem.inequalities),
+        constraints=problem.has_constraints,
+        where=recipe.name,
+    )
     problem.check_demos(
         demos.x,
         demos.y,
@@ -130,7 +144,6 @@ def _run_fit(recipe: Recipe, out: Path) -> FitRun:
         feasibility_tol=opts.feasibility_tol,
         names=demos.names,
     )
-    cost = build_cost(recipe, problem)
     joint = None
     if learnable:
         # constraint parameters with learn: true: weights and parameters together
@@ -260,6 +273,8 @@ def _run_plan(recipe: Recipe, cost_path: Path | None, out: Path, opts) -> dict:
 
     demos = load_demos(recipe) if recipe.demos else None
     context = robot_context(recipe)
+    if demos is not None:
+        check_demos_match(recipe, demos, context)
     horizon, n = (demos.T, demos.n) if demos is not None else recipe_sizes(recipe, context)
     x0, y = scene_tensors(recipe, n)
     if demos is not None:

@@ -18,6 +18,7 @@ from .costs.squared import SquaredFeatureCost
 from .demos import DemoSet
 from .errors import ConfigError
 from .problem import Problem
+from .recipe_usage import check_demo_coordinates
 from .robot import RobotScene  # importing torchikkt.robot registers its terms
 
 
@@ -55,6 +56,16 @@ def build_problem(
     return config.problem_from_section(
         recipe.problem, horizon, state_dim, scene_dim, f"{recipe.name}: problem", context
     )
+
+
+def check_demos_match(recipe: Recipe, demos: DemoSet, context: RobotScene | None) -> None:
+    """Raise :class:`ConfigError` where the demos name their coordinates in another order
+    than the recipe's ``robot`` section lays out the state
+    (:func:`torchikkt.recipe_usage.check_demo_coordinates`)."""
+    if context is not None:
+        check_demo_coordinates(
+            demos.x_names, context.layout.coordinate_names, f"{recipe.name}: robot"
+        )
 
 
 def build_cost(recipe: Recipe, problem: Problem) -> SquaredFeatureCost:
@@ -178,9 +189,11 @@ def recipe_sizes(recipe: Recipe, context: RobotScene | None = None) -> tuple[int
                 f"n={context.state_dim}; drop state_dim"
             )
         n = context.state_dim
-    if recipe.horizon is None or n is None:
+    # the problem section's horizon serves when the top level gives none (never ignored)
+    horizon = recipe.horizon if recipe.horizon is not None else recipe.problem.horizon
+    if horizon is None or n is None:
         raise ConfigError(f"{recipe.name}: making demos needs 'horizon' and 'state_dim'")
-    return recipe.horizon, n
+    return horizon, n
 
 
 def demos_path(recipe: Recipe, output: Path | None = None) -> Path:

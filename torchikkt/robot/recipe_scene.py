@@ -299,6 +299,13 @@ def robot_scene(
     check_keys(section, ROBOT_KEYS, where)
     has_model = section.get("model") is not None or section.get("urdf") is not None
     robot = load_robot(section, base_dir) if has_model or section.get("package") else None
+    if robot is None:  # the keys about the robot's joints and end effector need one
+        loose = [k for k in ("tip", "joints", "fixed", "ee") if section.get(k) not in (None, {})]
+        if loose:
+            raise ConfigError(
+                f"{where}.{loose[0]} is about a robot, and the section has none (a state of "
+                f"objects only): add robot.model or robot.urdf, or remove {loose[0]}"
+            )
     objects = [
         build_object(o, f"{where}.objects[{i}]") for i, o in enumerate(section.get("objects") or [])
     ]
