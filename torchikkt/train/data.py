@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import lightning.pytorch as pl
 import torch
 from torch.utils.data import DataLoader
@@ -14,7 +16,14 @@ __all__ = ["DemoDataModule"]
 
 
 class DemoDataModule(pl.LightningDataModule):
-    """Demos from a ``.npz`` file, split into training and held-out demos.
+    """Demos from any demo file, split into training and held-out demos.
+
+    The file is read by :func:`torchikkt.data.load_demos`, the loader of the exact fit's
+    recipes: an ``.npz`` of :meth:`DemoSet.save`, an ``.h5`` / ``.hdf5`` file (robomimic
+    layout; ``torchikkt[hdf5]``), a folder of ``.csv`` files, or a LeRobot dataset folder
+    (``torchikkt[lerobot]``), with the same checks (the outlier check included) and the same
+    loader options, given as a mapping ``{path: ..., OPTION: ...}`` as in a recipe's
+    ``demos``.
 
     Nothing is read in ``__init__``; :meth:`setup` loads and splits the file (on every
     process under DDP; Lightning's distributed sampler then gives each process its shard of
@@ -22,7 +31,9 @@ class DemoDataModule(pl.LightningDataModule):
     sampler repeats demos to even the shards out).
 
     Args:
-        demos: path of a demo file written by :meth:`DemoSet.save`.
+        demos: path of a demo file or folder, or a mapping ``{path: ..., OPTION: ...}`` with
+            the loader's options (``T``, ``format``, ``state_key``, ``scene_keys``,
+            ``episodes``, ``check_outliers``, ...; not ``dtype``, which is this module's).
         val_demos: held-out demos: a count (the last ``k`` demos) or a list of indices.
         batch_size: demos per training step (``None``: all training demos, one step per
             epoch).
@@ -37,7 +48,7 @@ class DemoDataModule(pl.LightningDataModule):
 
     def __init__(
         self,
-        demos: str,
+        demos: str | dict[str, Any],
         val_demos: int | list[int] = 0,
         batch_size: int | None = None,
         shuffle: bool = False,
@@ -49,8 +60,8 @@ class DemoDataModule(pl.LightningDataModule):
             raise ConfigError(f"data.dtype must be 'float64' or 'float32', got {dtype!r}")
         if batch_size is not None and batch_size < 1:
             raise ConfigError(f"data.batch_size must be ≥ 1 or null, got {batch_size}")
+        self.path, self.options = _demos_spec(demos)
         self.save_hyperparameters()
-        self.path = demos
         self.val_spec = val_demos
         self.batch_size = batch_size
         self.shuffle = shuffle
@@ -67,11 +78,13 @@ class DemoDataModule(pl.LightningDataModule):
         # the path rule: the current folder, else beside the recipe (torchikkt.config)
         path = resolve_input(
             self.path,
-            what="demo file (data.demos)",
+            what="demos (data.demos)",
             hint=f"write it first, e.g. `python -m torchikkt.train.datasets reach2d --out "
             f"{resolve_output(self.path)}` for the reach2d recipes",
         )
-        demos = DemoSet.load(path).to(self.dtype)
+        from ..data import load_demos  # the exact fit's loader: every format
+
+        demos = load_demos(path, **self.options).to(self.dtype)
         d_count = demos.D
         if isinstance(self.val_spec, int):
             if not 0 <= self.val_spec < d_count:
@@ -119,3 +132,22 @@ class DemoDataModule(pl.LightningDataModule):
         if self.val_set is None:
             return []
         return self._loader(self.val_set, False, None)
+
+
+def _demos_spec(demos: Any) -> tuple[str, dict[str, Any]]:
+    """``(path, loader options)`` of ``data.demos``: a path or ``{path: ..., OPTION: ...}``."""
+    if isinstance(demos, str) and demos:
+        return demos, {}
+    if isinstance(demos, dict) and isinstance(demos.get("path"), str) and demos["path"]:
+        options = {k: v for k, v in demos.items() if k != "path"}
+        if "dtype" in options:
+            raise ConfigError(
+                "data.demos: dtype is not a loader option here; set data.dtype ('float64' or "
+                "'float32')"
+            )
+        return demos["path"], options
+    raise ConfigError(
+        f"data.demos must be a path or a mapping {{path: ..., OPTION: ...}} with the loader's "
+        f"options (e.g. {{path: data/pusht, state_key: observation.state, T: 50}}), got "
+        f"{demos!r}"
+    )

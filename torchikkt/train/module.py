@@ -284,8 +284,9 @@ class KKTModule(pl.LightningModule):
         dm_args = dict(ckpt.get("datamodule_hyper_parameters", {}))
         for key in ("_instantiator", "_class_path"):
             dm_args.pop(key, None)
-        if demos is not None:
-            dm_args["demos"] = demos
+        if demos is not None:  # a moved file: keep the recorded loader options
+            saved = dm_args.get("demos")
+            dm_args["demos"] = {**saved, "path": demos} if isinstance(saved, dict) else demos
         if "demos" not in dm_args:
             raise ConfigError(f"{checkpoint}: no demo file recorded; pass demos=PATH")
         dm = DemoDataModule(**dm_args)
