@@ -97,7 +97,7 @@ def test_a_lightning_fit_reads_a_csv_folder_and_load_trained_keeps_the_options(t
                     "features": [{"type": "acceleration", "from_rest": True}],
                     "equalities": [{"type": "final_state", "name": "goal", "y_slice": [0, 2]}],
                 },
-                "weights": {"default": "direct", "acceleration": "shared"},
+                "weights": {"acceleration": "shared"},
                 "evaluate_plans": False,
                 "plots": False,
             },
