@@ -434,4 +434,12 @@ def run_cli(
         for r in rows:
             if r.get("message"):
                 print(f"  {r['problem']}: {r['message']}")
+        from .plan_status import BATCH_KEYS, bench_batch_with_infeasible
+
+        rows += _print_rows(
+            "a batch with infeasible scenes: arm_problem(50, 7, batch=1024, seed=1), the first "
+            "B scenes in one call (B = 1024 holds the infeasible 839 and 967; ms per scene)",
+            list(BATCH_KEYS),
+            bench_batch_with_infeasible,
+        )
     return rows

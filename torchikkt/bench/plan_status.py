@@ -30,10 +30,12 @@ from ..tasks.iiwa import iiwa_task
 from .ipopt import IpoptReference
 
 __all__ = [
+    "BATCH_KEYS",
     "INFEASIBLE_KEYS",
     "INFEASIBLE_PROBLEMS",
     "PRECISION_KEYS",
     "PRECISION_PROBLEMS",
+    "bench_batch_with_infeasible",
     "bench_infeasible",
     "bench_precision",
     "infeasible_problem",
@@ -77,6 +79,21 @@ INFEASIBLE_PROBLEMS: tuple[tuple[str, int, int], ...] = (
     ("iiwa7_plane_out_of_reach", 20, 3),
 )
 """``(problem, T, B)`` rows of :func:`bench_infeasible`: the "infeasible T=20" rows."""
+
+
+BATCH_KEYS = (
+    "problem",
+    "T",
+    "B",
+    "infeasible",
+    "ours_ms_per_scene",
+    "ours_cpu_ms_per_scene",
+    "unchecked_ms_per_scene",
+    "unchecked_cpu_ms_per_scene",
+    "ours_steps",
+    "unchecked_steps",
+)
+"""The keys of :func:`bench_batch_with_infeasible`'s rows."""
 
 
 def infeasible_problem(name: str, horizon: int, batch: int):
@@ -246,4 +263,40 @@ def bench_infeasible(
             rows.append(row)
             if progress is not None:
                 progress(row)
+    return rows
+
+
+def bench_batch_with_infeasible(
+    batches: Sequence[int] = (64, 1024),
+    *,
+    threads: int | None = 1,
+    progress: Callable[[dict[str, Any]], None] | None = None,
+) -> list[dict[str, Any]]:
+    """What infeasible scenes cost a batch: the first ``B`` scenes of
+    ``arm_problem(50, 7, batch=1024, seed=1)`` in one call (scenes 839 and 967 are
+    infeasible, so ``B = 1024`` holds two), with the check and without it
+    (``tolerances.infeasible_steps = 0``: they stall and keep the batch iterating).
+
+    Returns:
+        One row per ``B`` with the keys of :data:`BATCH_KEYS` (milliseconds per scene, wall
+        and CPU, of one solve after a warm-up; steps summed over scenes).
+    """
+    cost, problem, x0, y = arm_problem(50, 7, batch=max(batches), seed=1)
+    rows = []
+    with torch_threads(threads):
+        for batch in batches:
+            row: dict[str, Any] = {"problem": "arm7", "T": 50, "B": batch}
+            for key, opts in (
+                ("ours", PlanOptions()),
+                ("unchecked", PlanOptions(tolerances={"infeasible_steps": 0})),
+            ):
+                wall, cpu, res = _timed(Planner(cost, problem, opts), x0[:batch], y[:batch], 1)
+                row[f"{key}_ms_per_scene"] = 1e3 * wall / batch
+                row[f"{key}_cpu_ms_per_scene"] = 1e3 * cpu / batch
+                row[f"{key}_steps"] = int(res.iterations.sum())
+                if key == "ours":
+                    row["infeasible"] = sum(s == "infeasible" for s in res.status)
+            rows.append({k: row[k] for k in BATCH_KEYS})
+            if progress is not None:
+                progress(rows[-1])
     return rows

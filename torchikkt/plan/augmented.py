@@ -460,8 +460,11 @@ class ALSolver:
     # --- outer loop -------------------------------------------------------------------
 
     def run(self, st: ALState) -> list[dict[str, Any]]:
-        opts = self.opts
+        opts, problem = self.opts, self.model.problem
         history: list[dict[str, Any]] = []
+        # affine constraints: the infeasibility check is exact and cheap, so it runs after the
+        # first outer iteration already (elsewhere where the violation stops falling)
+        affine = all(is_affine(t) for t in problem.equalities + problem.inequalities)
         for outer in range(opts.max_outer):
             scenes = torch.nonzero(~st.done).flatten()
             if scenes.numel() == 0:
@@ -502,7 +505,7 @@ class ALSolver:
             st.done[scenes[stall]] = True
             count = torch.where(grow, sub.take(st.grow_count) + 1, 0)
             sub.put(st.grow_count, count)
-            ask = ~conv & ~stall & (count >= 1)
+            ask = ~conv & ~stall & ((count >= 1) | (outer == 0 and affine))
             certify(self.model, opts, self.backend, st, scenes[ask], self.y, viol[ask])
             sub.put(st.prev_violation, torch.minimum(viol, prev_v))
             sub.put(st.prev_stationarity, torch.minimum(stat, prev_s))

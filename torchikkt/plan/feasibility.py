@@ -279,7 +279,8 @@ def certify(
     (its :class:`~torchikkt.plan.augmented.ALState`).
 
     ``scenes``: those whose violation ``viol`` fell by less than
-    ``penalty.violation_decrease`` in this outer iteration (their penalty grows); each where
+    ``penalty.violation_decrease`` in this outer iteration (their penalty grows), and where
+    every constraint is affine those of the first outer iteration; each where
     the violation stays above 10 times the tolerance, at most ``tolerances.infeasible_tries``
     times per scene, gets a :func:`minimum_violation` solve from its iterate (its steps count
     in ``st.iterations``). Certified scenes stop: ``st.infeasible``, ``st.done`` and the

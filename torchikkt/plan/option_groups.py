@@ -102,7 +102,8 @@ class Tolerances(OptionGroup):
             infeasibility check; such scenes end ``"stalled"`` or ``"max_iterations"``).
         infeasible_tries: most minimum-violation solves per scene (one starts from the
             augmented Lagrangian's iterate after each outer iteration whose violation fell
-            by less than ``penalty.violation_decrease``, while it stays above 10 times
+            by less than ``penalty.violation_decrease``, and where every constraint is
+            affine after the first, while the violation stays above 10 times
             ``violation``).
         infeasible_damping: the relative Levenberg-Marquardt damping of those steps (the
             Gauss-Newton matrix of the violation is singular wherever the constraints leave
