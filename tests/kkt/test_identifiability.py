@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib
 import warnings
 
 import numpy as np
@@ -123,3 +124,68 @@ def test_point2d_rich_features_give_the_same_weights_for_any_demo_order(jitter):
     assert a.free_directions == identifiability(cost, prob, ref, y).nullity > 100
     torch.testing.assert_close(a.weights, b.weights, rtol=0, atol=1e-10)
     assert float(a.weights.min()) >= 0.0  # projected: exactly non-negative
+
+
+def _planted(m: int, n: int, k: int, seed: int):
+    """A sparse banded ``(m, n)`` matrix whose null space is the span of ``k`` known
+    orthonormal directions (a banded matrix times the projector that removes them)."""
+    import scipy.sparse as sp
+
+    rng = np.random.default_rng(seed)
+    band = sp.random(m, n, density=0.02, random_state=seed, format="csr")
+    band = band + sp.eye(m, n, format="csr")
+    basis, _ = np.linalg.qr(rng.standard_normal((n, k)))
+    dense = band.toarray()
+    return sp.csr_matrix(dense - (dense @ basis) @ basis.T), basis
+
+
+@pytest.mark.parametrize("k", [0, 1, 5, 12])
+def test_null_space_sparse_path_finds_planted_directions(monkeypatch, k):
+    ident_mod = importlib.import_module("torchikkt.kkt.identifiability")
+
+    S, basis = _planted(700, 500, k, seed=k)
+    for columns in (10**9, 0):  # the dense SVD, then the sparse shift-invert path
+        monkeypatch.setattr(ident_mod, "DENSE_NULL_COLUMNS", columns)
+        found = ident_mod.null_space(S)
+        assert found is not None
+        null, top = found
+        assert null.shape == (500, k)
+        assert top == pytest.approx(np.linalg.norm(S.toarray(), 2), rel=1e-8)
+        if k:
+            # the same span as the planted one: orthonormal, and its projector equal
+            np.testing.assert_allclose(null.T @ null, np.eye(k), atol=1e-12)
+            np.testing.assert_allclose(null @ null.T, basis @ basis.T, atol=1e-10)
+
+
+def test_null_space_constraints_cut_the_span_exactly():
+    ident_mod = importlib.import_module("torchikkt.kkt.identifiability")
+
+    S, basis = _planted(600, 450, 3, seed=7)
+    # a constraint row that one planted direction violates and two do not
+    row = basis[:, 0][None, :] * 4.0
+    found = ident_mod.null_space(S, constraints=row)
+    assert found is not None
+    null = found[0]
+    assert null.shape == (450, 2)
+    np.testing.assert_allclose(row @ null, 0.0, atol=1e-12)
+    np.testing.assert_allclose(null @ null.T, basis[:, 1:] @ basis[:, 1:].T, atol=1e-10)
+
+
+@pytest.mark.numerics
+def test_canonical_fit_is_the_same_on_the_dense_and_the_sparse_null_space(monkeypatch):
+    # an exact fit of 537 weights with 3 free directions (the bench's third case): the
+    # sparse path (the default above DENSE_NULL_COLUMNS columns) must give the dense one's
+    # minimum-norm weights
+    from torchikkt.bench.fit import build_case
+
+    ident_mod = importlib.import_module("torchikkt.kkt.identifiability")
+
+    problem, cost, x, y = build_case(features=5, T=100, n=13, extra=37)
+    fits = []
+    for columns in (10**9, 0):
+        monkeypatch.setattr(ident_mod, "DENSE_NULL_COLUMNS", columns)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            fits.append(fit_linear(cost, problem, x, y, check_minima=False))
+    assert fits[0].free_directions == fits[1].free_directions == 3
+    torch.testing.assert_close(fits[0].weights, fits[1].weights, rtol=0, atol=1e-12)

@@ -10,7 +10,9 @@ of the stacked matrix ``[P_1 G_1 A; …; P_D G_D A; 1ᵀA]`` and names the weigh
 move, so a user can drop, merge or constrain those slots before reading weights off a fit.
 
 It is a dense SVD over the ``Q`` map parameters (``Q`` up to a few thousand), meant for
-designing features, not for every fit.
+designing features, not for every fit. The exact fit's own canonical point
+(:func:`minimum_norm_optimum`) finds the null space of its sparse matrix with
+:func:`null_space` (dense SVD when small, sparse shift-invert Lanczos when large).
 """
 
 from __future__ import annotations
@@ -18,7 +20,10 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 import torch
+from scipy.sparse.linalg import eigsh
+from scipy.sparse.linalg import norm as sparse_norm
 
 from ..costs.squared import SquaredFeatureCost
 from ..problem.problem import Problem
@@ -135,8 +140,109 @@ round-off level of the SVD (numpy's ``matrix_rank`` uses the factor 1): their di
 are not identifiable from the demos. Directions only ill-determined (a singular value of
 1e-10, say) are left to the QP."""
 
-NULL_MAX_COLUMNS = 2500
-"""Above this many QP variables :func:`minimum_norm_optimum` does not run (a dense SVD)."""
+NULL_MAX_COLUMNS = 50_000
+"""Above this many QP variables :func:`minimum_norm_optimum` does not run (nor where the
+demos leave more than a quarter of over :data:`NULL_MAX_DENSE` variables free: a dense
+SVD would be needed)."""
+
+NULL_MAX_DENSE = 4000
+"""The largest number of columns :func:`null_space` hands to a dense SVD."""
+
+DENSE_NULL_COLUMNS = 400
+"""Up to this many columns :func:`null_space` takes a dense SVD; above, the sparse path."""
+
+NULL_SCREEN = 1e-5
+"""The sparse path of :func:`null_space` takes the eigenvectors of ``SᵀS`` whose singular
+values are below ``NULL_SCREEN · σ_max`` as candidates (far above the null threshold, so
+that every null direction is among them on any machine) and decides on their singular
+values from ``S`` itself (a Rayleigh-Ritz step), not from ``SᵀS``."""
+
+
+def null_space(S, rtol: float | None = None, constraints=None) -> tuple[np.ndarray, float] | None:
+    """An orthonormal basis of the directions that a (sparse) matrix maps to ~0.
+
+    The right singular vectors of ``S`` with singular values at most ``rtol · σ_max``
+    (default ``NULL_RTOL · max(rows, columns) · ε``, see :data:`NULL_RTOL`); with
+    ``constraints`` (a few rows ``C``, e.g. the fit's normalization ``Σ w = 1``), the
+    directions of that space with ``C v = 0`` exactly (the null space of ``C N``, an SVD
+    of a ``(rows of C, k)`` matrix: ``C``'s dense rows never enter ``SᵀS``).
+
+    Up to :data:`DENSE_NULL_COLUMNS` columns this is a dense SVD. Above, a dense SVD costs
+    ``O(rows · columns²)`` (seconds for the exact fit's matrices of a few thousand rows),
+    while the fit's matrices are sparse and banded: the candidates are then the
+    eigenvectors of ``SᵀS`` nearest 0 (shift-invert Lanczos on a sparse LU, starting from
+    a fixed vector, more of them until one lies above :data:`NULL_SCREEN`), and the null
+    directions are those of the candidates' span that ``S`` maps below the threshold (an
+    SVD of ``S V``: singular values measured on ``S``, to round-off, not squared). Both
+    paths span the same space; the basis within it is not unique, and the users of this
+    function (:func:`minimum_norm_optimum`) depend on the span only.
+
+    Returns:
+        ``(N, σ_max)``: ``N`` of shape ``(columns, k)``, orthonormal; ``σ_max`` of ``S``.
+
+        ``None`` when more than a quarter of over :data:`NULL_MAX_DENSE` columns are
+        near-null (a dense SVD of that size is not attempted).
+    """
+    found = _null_space(sp.csr_matrix(S), rtol)
+    if found is None:
+        return None
+    null, top = found
+    if constraints is None or null.shape[1] == 0:
+        return null, top
+    C = sp.csr_matrix(constraints)
+    c = np.asarray(C @ null)
+    # C's rows count as zero on a direction where they are at round-off of C's own size
+    scale = max(float(sparse_norm(C)), 1e-300)
+    if rtol is None:
+        rtol = NULL_RTOL * max(S.shape) * float(np.finfo(np.float64).eps)
+    _, cs, ct = np.linalg.svd(c, full_matrices=True)
+    rank = int((cs > rtol * scale).sum())
+    return null @ ct[rank:].T, top
+
+
+def _null_space(S: sp.csr_matrix, rtol: float | None) -> tuple[np.ndarray, float] | None:
+    """:func:`null_space` of ``S`` alone."""
+    m, n = S.shape
+    if rtol is None:
+        rtol = NULL_RTOL * max(m, n) * float(np.finfo(np.float64).eps)
+    if n == 0:
+        return np.zeros((0, 0)), 0.0
+    if n <= DENSE_NULL_COLUMNS:
+        return _dense_null_space(S.toarray(), rtol)
+    P = (S.T @ S).tocsc()
+    v0 = np.linspace(1.0, 2.0, n)  # a fixed start: the same iterates on every machine
+    lam_max = float(eigsh(P, k=1, which="LA", v0=v0, return_eigenvectors=False)[0])
+    top = float(np.sqrt(max(lam_max, 0.0)))
+    if top == 0.0:
+        return np.eye(n), 0.0
+    screen = (NULL_SCREEN * top) ** 2
+    k = min(8, n - 2)
+    while True:
+        vals, vecs = eigsh(P, k=k, sigma=-screen, which="LM", v0=v0, tol=0.0)
+        small = vals <= screen
+        if not small.all():
+            break
+        if k >= n // 4:  # very many candidates: the dense SVD is the cheaper way
+            if n > NULL_MAX_DENSE:
+                return None
+            return _dense_null_space(S.toarray(), rtol)
+        k = min(2 * k, n // 4)
+    if not small.any():
+        return np.zeros((n, 0)), top
+    basis, _ = np.linalg.qr(vecs[:, small])
+    _, sv, wt = np.linalg.svd(np.asarray(S @ basis), full_matrices=False)
+    return basis @ wt[sv <= rtol * top].T, top
+
+
+def _dense_null_space(stacked: np.ndarray, rtol: float) -> tuple[np.ndarray, float]:
+    """:func:`null_space` by a dense SVD."""
+    n = stacked.shape[1]
+    if stacked.shape[0] < n:  # zero rows: the thin SVD then has all n right vectors
+        stacked = np.vstack([stacked, np.zeros((n - stacked.shape[0], n))])
+    _, sv, vt = np.linalg.svd(stacked, full_matrices=False)
+    top = float(sv.max()) if sv.size else 0.0
+    null = vt[sv <= rtol * top].T if top > 0 else vt.T
+    return null, top
 
 
 @dataclass
@@ -204,21 +310,17 @@ def minimum_norm_optimum(
     n = z.shape[0]
     if n > NULL_MAX_COLUMNS:
         return None
-    stacked = np.vstack([M.toarray(), Aeq.toarray()])
-    if stacked.shape[0] < n:  # zero rows: the thin SVD then has all n right vectors
-        stacked = np.vstack([stacked, np.zeros((n - stacked.shape[0], n))])
-    _, sv, vt = np.linalg.svd(stacked, full_matrices=False)
     if rtol is None:
-        rtol = NULL_RTOL * max(stacked.shape) * float(np.finfo(np.float64).eps)
-    sv_full = np.zeros(n)
-    sv_full[: sv.size] = sv
-    top = float(sv_full.max()) if n else 0.0
-    null = vt[sv_full <= rtol * top].T if top > 0 else vt.T  # (n, k)
+        rtol = NULL_RTOL * max(M.shape[0] + 1, n) * float(np.finfo(np.float64).eps)
+    found = null_space(M, rtol, constraints=Aeq)
+    if found is None:
+        return None
+    null, _ = found
     if null.shape[1] == 0:
         return CanonicalOptimum(z, 0, 0, 0.0)
-    a = A.toarray()
+    a = sp.csr_matrix(A)
     w = a @ z[:q_count]
-    b = a @ null[:q_count]  # (E, k)
+    b = np.asarray(a @ null[:q_count])  # (E, k)
     u, s, v_t = np.linalg.svd(b, full_matrices=False)
     rank = int((s > rtol * max(float(s.max()) if s.size else 0.0, 1e-300)).sum()) if s.size else 0
     other = null.shape[1] - rank

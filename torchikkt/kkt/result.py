@@ -55,6 +55,8 @@ class FitResult:
             (:func:`~torchikkt.kkt.identifiability.minimum_norm_optimum`), so the same demos
             give the same weights on every machine. ``None``: not computed (the sparsity
             variants, other fits, or more than ``NULL_MAX_COLUMNS`` QP variables).
+            Large fits find the free directions on the fit's sparse matrix
+            (:func:`~torchikkt.kkt.identifiability.null_space`).
     """
 
     weights: torch.Tensor
