@@ -157,7 +157,8 @@ def test_affine_terms_are_not_differentiated_per_iteration():
     torch.testing.assert_close(got.x, ref.x, atol=1e-10, rtol=0)
     # affine: one evaluation per term when the planner is built, none in the iterations
     assert affine_calls <= 2 * 2
-    assert opaque_calls >= 5 * affine_calls  # the opaque terms: once per evaluation
+    # the opaque terms: once per evaluation (18 here: a full step is evaluated once)
+    assert opaque_calls >= 4 * affine_calls
 
 
 def test_affine_flag_is_not_inherited_by_an_overriding_window():

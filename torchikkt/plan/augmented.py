@@ -8,13 +8,11 @@ line search; every scene keeps its own ``μ``, damping and multipliers.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from typing import Any
 
 import torch
 
-from ..problem.terms import TermValue
 from ..progress import report, watched
 from .backends import LinearSolver
 from .banded import BlockBandedMatrix
@@ -24,6 +22,7 @@ from .evaluation import (
     al_multipliers,
     is_affine,
     lagrangian_gradient,
+    merge_evaluations,
     select,
     sub_evaluation,
     term_jacobian,
@@ -238,8 +237,7 @@ class ALSolver:
         hess = self._al_hessian(ev, m_c, nu_g)
         step, solved, dmp = self._direction(s, cur, scenes, ev, hess, grad, gnorm, nu_h + nu_g, ekw)
         search = self._line_search(s, cur, scenes, grad, step, solved, (lh, lg, m_c), ekw)
-        tiny, alpha, accepted, new_merit, trial_ev = search
-        self._apply(s, cur, scenes, step, dmp, tiny, alpha, accepted, new_merit, trial_ev)
+        self._apply(s, cur, scenes, step, dmp, *search)
         return True
 
     def _al_hessian(self, ev: Evaluation, m_c: torch.Tensor, nu_g: list[torch.Tensor]):
@@ -325,61 +323,103 @@ class ALSolver:
 
         ``al``: their ``(λ_h, λ_g, μ)``.
 
+        The full steps are tried first, with derivatives where those cost little more than
+        values (residual costs: the Gauss-Newton / Newton parts come with the Jacobians the
+        constraints need anyway), so a scene that takes its full step needs no
+        re-evaluation. The scenes that backtrack then try ``line_search.trials`` step sizes
+        ``α, α β, α β², …`` per round in one evaluation (values only) and take the largest
+        that passes: the step sizes and the steps sequential backtracking would take, at a
+        fraction of its evaluation calls (each call's cost hardly depends on its size here).
+
         Returns:
             ``tiny`` (the step's decrease is below rounding), ``alpha``, ``accepted``, the new
-            merits and, where every scene took its full step and derivatives are as cheap as
-            values, the evaluation at the new points (else ``None``).
+            merits, the evaluation of the full steps (``None`` where it has no derivatives)
+            and ``first (C,)``: per running scene its row there where it took its full step,
+            else ``-1``.
         """
         opts, model = self.opts, self.model
         lh, lg, m_c = al
-        # derivatives cost no more than values (every term affine, constant Hessian): the line
-        # search evaluates them at its trial points, and an accepted one needs no re-evaluation
-        cheap = model.affine
+        # derivatives at the full steps: free where every term is affine (constant Hessian),
+        # cheap for residual costs; general costs take them only where a step was accepted
+        with_derivatives = model.affine or model.residual
         dd = (grad * step).flatten(1).sum(1)
         m0 = cur.take(s.merit)
         tiny = (-dd <= opts.line_search.tiny_decrease * (1.0 + m0.abs())) & solved
         alpha = torch.ones_like(m0)
         accepted = torch.zeros_like(solved)
         new_merit = m0.clone()
+        first = torch.full_like(dd, -1, dtype=torch.long)
         search = solved & (dd < 0) & ~tiny
         xs = cur.take(s.x)
-        for ls_round in range(opts.max_backtracks):
+        ls = _Subset.of(search)
+        if ls.empty:
+            return tiny, alpha, accepted, new_merit, None, first
+        xt = ls.take(xs).clone()
+        xt[:, 1:] += ls.take(step)  # α = 1 (the same arithmetic as the accepted point)
+        sc = cur.take(scenes)
+        sc = sc if ls.all else sc[ls.index_all()]
+        evt = model.evaluate(xt, sc, derivatives=with_derivatives, **ekw)
+        full_ev = evt if with_derivatives else None
+        mt = al_merit(evt, ls.take_all(lh), ls.take_all(lg), ls.take(m_c))
+        good = self._armijo(mt, ls.take(m0), ls.take(alpha), ls.take(dd))
+        gi = ls.index(good)
+        accepted[gi] = True
+        new_merit[gi] = mt[good]
+        first[gi] = torch.nonzero(good).flatten()
+        alpha[ls.index(~good)] *= opts.backtrack
+        tried = 1
+        width = opts.line_search.trials
+        while tried < opts.max_backtracks:
             ls = _Subset.of(search & ~accepted)
             if ls.empty:
                 break
-            xt = ls.take(xs).clone()
-            xt[:, 1:] += ls.take(alpha)[:, None, None] * ls.take(step)
-            evt = model.evaluate(
-                xt,
-                cur.take(scenes) if ls.all else cur.take(scenes)[ls.index_all()],
-                derivatives=cheap,
-                **ekw,
-            )
-            mt = al_merit(evt, ls.take_all(lh), ls.take_all(lg), ls.take(m_c))
-            m0l, al_ = ls.take(m0), ls.take(alpha)
-            slack = opts.line_search.merit_slack * (1.0 + m0l.abs())
-            good = torch.isfinite(mt) & (mt <= m0l + opts.armijo * al_ * ls.take(dd) + slack)
-            if ls_round == 0 and ls.all and cur.all and cheap and bool(good.all()):
-                accepted[:] = True
-                return tiny, alpha, accepted, mt, evt
-            gi = ls.index(good)
+            k = min(width, opts.max_backtracks - tried)
+            tried += k
+            a0 = ls.take(alpha)
+            sizes = a0[None, :] * opts.backtrack ** torch.arange(k, dtype=a0.dtype)[:, None]
+            xb, stb = ls.take(xs), ls.take(step)
+            xt = xb.repeat(k, 1, 1)
+            xt[:, 1:] += sizes.reshape(-1)[:, None, None] * stb.repeat(k, 1, 1)
+            sc = cur.take(scenes)[ls.index_all()]
+            evt = model.evaluate(xt, sc.repeat(k), derivatives=False, **ekw)
+            lam_h = [v.repeat(k, 1, 1) for v in ls.take_all(lh)]
+            lam_g = [v.repeat(k, 1, 1) for v in ls.take_all(lg)]
+            mt = al_merit(evt, lam_h, lam_g, ls.take(m_c).repeat(k)).reshape(k, -1)
+            ok = self._armijo(mt, ls.take(m0)[None], sizes, ls.take(dd)[None])
+            # the largest passing step size per scene (sequential backtracking's choice)
+            hit = ok.any(0)
+            j = torch.where(hit, ok.to(torch.int8).argmax(0), k - 1)
+            cols = torch.arange(j.numel())
+            pick = torch.where(hit, sizes[j, cols], sizes[k - 1] * opts.backtrack)
+            alpha[ls.index_all()] = pick
+            gi = ls.index(hit)
             accepted[gi] = True
-            new_merit[gi] = mt[good]
-            alpha[ls.index(~good)] *= opts.backtrack
-        return tiny, alpha, accepted, new_merit, None
+            new_merit[gi] = mt[j, cols][hit]
+        return tiny, alpha, accepted, new_merit, full_ev, first
 
-    def _apply(self, s, cur, scenes, step, dmp, tiny, alpha, accepted, new_merit, trial_ev):
-        """Take the accepted steps, update the dampings, stop the scenes that cannot go on."""
+    def _armijo(self, mt, m0, alpha, dd) -> torch.Tensor:
+        """Where trial merits ``mt`` pass the Armijo test from ``m0`` at step sizes ``alpha``
+        (slope ``dd``; up to ``line_search.merit_slack`` of rounding)."""
+        slack = self.opts.line_search.merit_slack * (1.0 + m0.abs())
+        return torch.isfinite(mt) & (mt <= m0 + self.opts.armijo * alpha * dd + slack)
+
+    def _apply(self, s, cur, scenes, step, dmp, tiny, alpha, accepted, new_merit, full_ev, first):
+        """Take the accepted steps, update the dampings, stop the scenes that cannot go on.
+
+        ``full_ev``, ``first``: the line search's evaluation of the full steps and each running
+        scene's row there (``-1``: it did not take its full step), see :meth:`_line_search`.
+        """
         opts = self.opts
         x = s.x
-        if trial_ev is not None:  # every scene took its full step
+        if full_ev is not None and cur.all and bool((first >= 0).all()):
+            # every scene took its full step: the evaluation there is the new one
             x[:, 1:] += step  # the same arithmetic as the trial point
             cur.put(s.radius, opts.inner.gn_step_growth * step.flatten(1).norm(dim=1))
             s.merit = new_merit.clone()
             dmp = (dmp * opts.damping_decrease).clamp(min=opts.damping_min)
             cur.put(s.damping, dmp.clamp(max=opts.damping_max))
             cur.add(s.iters, 1)
-            s.ev_all = trial_ev
+            s.ev_all = full_ev
             return
         acc = torch.nonzero(accepted).flatten()
         if acc.numel() > 0:
@@ -407,8 +447,17 @@ class ALSolver:
         s.running[di] = False
         cur.put(s.damping, dmp.clamp(max=opts.damping_max))
         if acc.numel() > 0:
-            # re-evaluate only where x changed; other scenes keep their evaluation
-            s.ev_all = self._refresh(s.ev_all, x, scenes, cur.index(accepted))
+            # re-evaluate only where x changed (other scenes keep their evaluation), and
+            # there only where the line search has no evaluation with derivatives
+            ev = s.ev_all
+            known = accepted & (first >= 0) if full_ev is not None else accepted & False
+            if bool(known.any()):
+                rows = first[known]
+                ev = merge_evaluations(ev, sub_evaluation(full_ev, rows), cur.index(known))
+            rest = accepted & ~known
+            if bool(rest.any()):
+                ev = self._refresh(ev, x, scenes, cur.index(rest))
+            s.ev_all = ev
 
     def _eval_options(self) -> dict[str, bool]:
         """The inner loop's evaluation: with second derivatives (``second_order`` True or
@@ -417,45 +466,12 @@ class ALSolver:
         return {"curvature": mode is not False, "split_curvature": mode == "auto"}
 
     def _refresh(self, ev_all: Evaluation, x, scenes, changed) -> Evaluation:
+        """``ev_all`` with the scenes ``changed`` evaluated anew at ``x``."""
         ekw = self._eval_options()
         if changed.numel() == x.shape[0]:
             return self.model.evaluate(x, scenes, derivatives=True, **ekw)
         new = self.model.evaluate(x[changed], scenes[changed], derivatives=True, **ekw)
-        (old_grad, old_hess), (new_grad, new_hess) = ev_all.derivatives(), new.derivatives()
-        f = ev_all.f.clone()
-        f[changed] = new.f
-        grad = old_grad.clone()
-        grad[changed] = new_grad
-        hess = old_hess.clone()
-        hess.data[changed] = new_hess.data
-        curv = None  # the split second-order part (second_order="auto"), where there is one
-        if ev_all.curv_f is not None or new.curv_f is not None:
-            if ev_all.curv_f is not None:
-                curv = ev_all.curv_f.clone()
-            else:
-                curv = BlockBandedMatrix(torch.zeros_like(hess.data))
-            curv.data[changed] = 0.0 if new.curv_f is None else new.curv_f.data
-
-        def merge(old: TermValue, upd: TermValue) -> TermValue:
-            vals = old.values.clone()
-            vals[changed] = upd.values
-            if is_affine(old.term):  # the same constant Jacobian
-                return TermValue(old.term, old.steps, vals, old.jacobian)
-            jv = term_jacobian(old).values.clone()
-            jv[changed] = term_jacobian(upd).values
-            return TermValue(
-                old.term, old.steps, vals, dataclasses.replace(term_jacobian(old), values=jv)
-            )
-
-        return Evaluation(
-            f,
-            [merge(o, u) for o, u in zip(ev_all.eq, new.eq)],
-            [merge(o, u) for o, u in zip(ev_all.ineq, new.ineq)],
-            grad,
-            hess,
-            ev_all.fused,
-            curv,
-        )
+        return merge_evaluations(ev_all, new, changed)
 
     # --- outer loop -------------------------------------------------------------------
 

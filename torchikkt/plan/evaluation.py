@@ -30,6 +30,7 @@ __all__ = [
     "batch_max",
     "is_affine",
     "lagrangian_gradient",
+    "merge_evaluations",
     "select",
     "sub_evaluation",
     "term_jacobian",
@@ -196,4 +197,46 @@ def sub_evaluation(ev: Evaluation, idx) -> Evaluation:
         None if ev.hess_f is None else ev.hess_f.select(idx),
         ev.fused,
         None if ev.curv_f is None else ev.curv_f.select(idx),
+    )
+
+
+def merge_evaluations(ev_all: Evaluation, new: Evaluation, changed: torch.Tensor) -> Evaluation:
+    """``ev_all`` with its scenes ``changed`` (an index tensor) replaced by ``new``, their
+    evaluation (with derivatives, as ``ev_all``); constant Jacobians stay shared."""
+    if changed.numel() == ev_all.f.numel():
+        return new
+    (old_grad, old_hess), (new_grad, new_hess) = ev_all.derivatives(), new.derivatives()
+    f = ev_all.f.clone()
+    f[changed] = new.f
+    grad = old_grad.clone()
+    grad[changed] = new_grad
+    hess = old_hess.clone()
+    hess.data[changed] = new_hess.data
+    curv = None  # the split second-order part (second_order="auto"), where there is one
+    if ev_all.curv_f is not None or new.curv_f is not None:
+        if ev_all.curv_f is not None:
+            curv = ev_all.curv_f.clone()
+        else:
+            curv = BlockBandedMatrix(torch.zeros_like(hess.data))
+        curv.data[changed] = 0.0 if new.curv_f is None else new.curv_f.data
+
+    def merge(old: TermValue, upd: TermValue) -> TermValue:
+        vals = old.values.clone()
+        vals[changed] = upd.values
+        if is_affine(old.term):  # the same constant Jacobian
+            return TermValue(old.term, old.steps, vals, old.jacobian)
+        jv = term_jacobian(old).values.clone()
+        jv[changed] = term_jacobian(upd).values
+        return TermValue(
+            old.term, old.steps, vals, dataclasses.replace(term_jacobian(old), values=jv)
+        )
+
+    return Evaluation(
+        f,
+        [merge(o, u) for o, u in zip(ev_all.eq, new.eq)],
+        [merge(o, u) for o, u in zip(ev_all.ineq, new.ineq)],
+        grad,
+        hess,
+        ev_all.fused,
+        curv,
     )

@@ -262,6 +262,11 @@ class LineSearch(OptionGroup):
             ``1 + |L_A|`` is below rounding: the scene's inner loop stops.
         merit_slack: a trial point is accepted with a merit up to this times ``1 + |L_A|``
             above the Armijo line (the rounding of the merit's evaluation).
+        trials: step sizes tried per evaluation once a full step failed (``α, α β, …`` in
+            one batched evaluation; the largest that passes is taken, as by one-at-a-time
+            backtracking, which is ``1``). An evaluation's cost hardly depends on how many
+            trajectories it holds at these sizes, so 4 saves most of the backtracking's
+            evaluation calls.
     """
 
     key: ClassVar[str] = "line_search"
@@ -270,6 +275,7 @@ class LineSearch(OptionGroup):
     max_backtracks: int = 30
     tiny_decrease: float = 1e-15
     merit_slack: float = 1e-13
+    trials: int = 4
 
 
 @dataclass(frozen=True)

@@ -274,6 +274,7 @@ class PlanOptions:
             ("tolerances.infeasible_steps", tol.infeasible_steps, 0),
             ("tolerances.infeasible_tries", tol.infeasible_tries, 0),
             ("inner.damping_tries", inner.damping_tries, 1),
+            ("line_search.trials", self.line_search.trials, 1),
             ("inner.dense_hessian_size", inner.dense_hessian_size, 0),
             ("convex.max_rows", conv.max_rows, 0),
             ("convex.cache_entries", conv.cache_entries, 0),
