@@ -12,11 +12,11 @@ constraints in stage order. A window cost of order ≤ 2 fits with the stage sta
   equality and the remaining inequality rows of step ``t = k + 1``;
 * the terms of step ``t`` live on stage ``t - 1``: its window ``(x_{t-2}, x_{t-1}, x_t)``
   is ``(s_{t-1}[n:], s_{t-1}[:n], u_{t-1})``;
-* box rows of the inequalities (:func:`~torchikkt.bench.ipopt.bound_rows`) are bounds on
+* box rows of the inequalities (:func:`~torchikkt.bench.casadi_terms.bound_rows`) are bounds on
   ``u_{t-1} = x_t``.
 
 Each term is translated by the same translators as :class:`~torchikkt.bench.ipopt.IpoptReference`
-(:data:`~torchikkt.bench.ipopt.TRANSLATORS`); scene data are parameters ``p = (x_0, y)``.
+(:data:`~torchikkt.bench.casadi_terms.TRANSLATORS`); scene data are parameters ``p = (x_0, y)``.
 """
 
 from __future__ import annotations
@@ -32,7 +32,14 @@ from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError
 from ..problem.problem import Problem
 from ..problem.terms import Term
-from .ipopt import require_casadi, split_bounds, squared_objective, term_rows
+from .casadi_terms import (
+    scene_parameters,
+    split_bounds,
+    squared_objective,
+    term_rows,
+    timed_solve,
+)
+from .ipopt import require_casadi
 
 __all__ = ["FATROP_OPTIONS", "FatropReference", "HPIPM_OPTIONS", "HpipmReference", "OcpLayout"]
 
@@ -150,14 +157,8 @@ class OcpLayout:
         self._ca = ca
 
     def params(self, x0: torch.Tensor, y: torch.Tensor | None) -> np.ndarray:
-        x0 = torch.as_tensor(x0, dtype=torch.float64).reshape(-1)
-        yv = torch.zeros(0) if y is None else torch.as_tensor(y, dtype=torch.float64).reshape(-1)
-        if x0.numel() != self.n or yv.numel() != self.scene_dim:
-            raise ConfigError(
-                f"expected x0 with {self.n} and y with {self.scene_dim} entries, got "
-                f"{x0.numel()} and {yv.numel()}"
-            )
-        return np.concatenate([x0.cpu().numpy(), yv.cpu().numpy()])
+        """The parameter vector ``p = (x_0, y)`` of a scene."""
+        return scene_parameters(self.n, self.scene_dim, x0, y)
 
     def initial(self, x0: torch.Tensor, init: torch.Tensor | None = None) -> np.ndarray:
         """The stage variables of a trajectory ``(T+1, n)`` (default ``x_0`` repeated)."""
@@ -184,7 +185,50 @@ class OcpLayout:
         return torch.cat([x0t, torch.as_tensor(np.stack(xs))], dim=0)
 
 
-class FatropReference:
+class _StageSolver:
+    """A CasADi solver on :class:`OcpLayout`, built once, solved per scene (the base of
+    :class:`FatropReference` and :class:`HpipmReference`, which say how to build it)."""
+
+    def __init__(
+        self,
+        cost: SquaredFeatureCost,
+        problem: Problem,
+        *,
+        scene_dim: int | None = None,
+        options: Mapping[str, Any] | None = None,
+    ) -> None:
+        ca = require_casadi()
+        self._check_plugin(ca)
+        start = time.perf_counter()
+        self.layout = lay = OcpLayout(cost, problem, scene_dim=scene_dim)
+        form = {"x": lay.w, "p": lay.p, "f": lay.f, "g": lay.g}
+        self.solver = self._make(ca, lay, form, dict(options or {}))
+        self.build_seconds = time.perf_counter() - start
+
+    def _check_plugin(self, ca) -> None:
+        raise NotImplementedError
+
+    def _make(self, ca, lay: OcpLayout, form: dict, options: dict) -> Any:
+        raise NotImplementedError
+
+    def solve(
+        self, x0: torch.Tensor, y: torch.Tensor | None = None, init: torch.Tensor | None = None
+    ) -> dict[str, Any]:
+        """Solve one scene; the dict of :meth:`~torchikkt.bench.ipopt.IpoptReference.solve`."""
+        lay = self.layout
+        sol, record = timed_solve(
+            self.solver,
+            x0=lay.initial(x0, init),
+            p=lay.params(x0, y),
+            lbg=lay.lbg,
+            ubg=lay.ubg,
+            lbx=lay.lbx,
+            ubx=lay.ubx,
+        )
+        return {"x": lay.trajectory(np.asarray(sol["x"]), x0), **record}
+
+
+class FatropReference(_StageSolver):
     """One FATROP solver (CasADi's ``nlpsol(..., "fatrop", ...)``), built once, per scene.
 
     The problem in :class:`OcpLayout` (exact Hessian, box rows as bounds, scene data as
@@ -203,51 +247,21 @@ class FatropReference:
         ConfigError: as :class:`OcpLayout`, or a CasADi without the FATROP plugin.
     """
 
-    def __init__(
-        self,
-        cost: SquaredFeatureCost,
-        problem: Problem,
-        *,
-        scene_dim: int | None = None,
-        options: Mapping[str, Any] | None = None,
-    ) -> None:
-        ca = require_casadi()
+    def _check_plugin(self, ca) -> None:
         if not ca.has_nlpsol("fatrop"):
             raise ConfigError(
                 f"this CasADi ({ca.__version__}) has no FATROP plugin; the PyPI wheels since "
                 "3.6 ship it: pip install -U casadi"
             )
-        start = time.perf_counter()
-        self.layout = lay = OcpLayout(cost, problem, scene_dim=scene_dim)
+
+    def _make(self, ca, lay: OcpLayout, form: dict, options: dict) -> Any:
         opts = dict(FATROP_OPTIONS)
         opts["equality"] = [bool(v) for v in lay.lbg == lay.ubg]  # for structure detection
-        opts.update(options or {})
-        self.solver = ca.nlpsol(
-            "torchikkt_fatrop", "fatrop", {"x": lay.w, "p": lay.p, "f": lay.f, "g": lay.g}, opts
-        )
-        self.build_seconds = time.perf_counter() - start
-
-    def solve(
-        self, x0: torch.Tensor, y: torch.Tensor | None = None, init: torch.Tensor | None = None
-    ) -> dict[str, Any]:
-        """Solve one scene; the dict of :meth:`~torchikkt.bench.ipopt.IpoptReference.solve`."""
-        lay = self.layout
-        par, w0 = lay.params(x0, y), lay.initial(x0, init)
-        start = time.perf_counter()
-        sol = self.solver(x0=w0, p=par, lbg=lay.lbg, ubg=lay.ubg, lbx=lay.lbx, ubx=lay.ubx)
-        seconds = time.perf_counter() - start
-        stats = self.solver.stats()
-        return {
-            "x": lay.trajectory(np.asarray(sol["x"]), x0),
-            "objective": float(sol["f"]),
-            "seconds": seconds,
-            "iterations": int(stats.get("iter_count", -1)),
-            "success": bool(stats.get("success", False)),
-            "status": str(stats.get("return_status", "")),
-        }
+        opts.update(options)
+        return ca.nlpsol("torchikkt_fatrop", "fatrop", form, opts)
 
 
-class HpipmReference:
+class HpipmReference(_StageSolver):
     """HPIPM through CasADi (``qpsol(..., "hpipm", ...)``) on :class:`OcpLayout`.
 
     HPIPM has no binding on the package index; CasADi's plugin takes the QP in OCP form
@@ -259,25 +273,12 @@ class HpipmReference:
         options: ``qpsol`` options merged over :data:`HPIPM_OPTIONS`.
     """
 
-    def __init__(
-        self,
-        cost: SquaredFeatureCost,
-        problem: Problem,
-        *,
-        scene_dim: int | None = None,
-        options: Mapping[str, Any] | None = None,
-    ) -> None:
-        ca = require_casadi()
+    def _check_plugin(self, ca) -> None:
         if not ca.has_conic("hpipm"):
             raise ConfigError(f"this CasADi ({ca.__version__}) has no HPIPM plugin")
-        start = time.perf_counter()
-        self.layout = lay = OcpLayout(cost, problem, scene_dim=scene_dim)
+
+    def _make(self, ca, lay: OcpLayout, form: dict, options: dict) -> Any:
         opts = dict(HPIPM_OPTIONS)
         opts.update({"N": lay.horizon, "nx": lay.nx, "nu": lay.nu, "ng": lay.ng})
-        opts.update(options or {})
-        self.solver = ca.qpsol(
-            "torchikkt_hpipm", "hpipm", {"x": lay.w, "p": lay.p, "f": lay.f, "g": lay.g}, opts
-        )
-        self.build_seconds = time.perf_counter() - start
-
-    solve = FatropReference.solve
+        opts.update(options)
+        return ca.qpsol("torchikkt_hpipm", "hpipm", form, opts)
