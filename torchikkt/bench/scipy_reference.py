@@ -57,6 +57,63 @@ def _quadratic_model(cost: SquaredFeatureCost, problem: Problem, x0: torch.Tenso
     return q_mat, q_vec, c0, h, jh, g, jg
 
 
+def _quadratic_callbacks(cost, problem: Problem, x0: torch.Tensor, y: torch.Tensor, full):
+    """``minimize``'s objective and constraints from the exact quadratic model."""
+    q_mat, q_vec, c0, h, jh, g, jg = _quadratic_model(cost, problem, x0, y)
+
+    def fun(z):
+        qz = q_mat @ z
+        return 0.5 * z @ qz + q_vec @ z + c0, qz + q_vec
+
+    constraints = []
+    if h is not None:
+        constraints.append({"type": "eq", "fun": lambda z: jh @ z + h, "jac": lambda z: jh})
+    if g is not None:
+        constraints.append({"type": "ineq", "fun": lambda z: -(jg @ z + g), "jac": lambda z: -jg})
+    return fun, constraints
+
+
+def _torch_callbacks(cost, problem: Problem, x0: torch.Tensor, y: torch.Tensor, full):
+    """``minimize``'s objective and constraints evaluated by torch (one evaluation per z)."""
+    cache: dict[str, Any] = {}
+
+    def evaluate(z):
+        key = z.tobytes()
+        if cache.get("key") != key:
+            x = full(z)
+            with torch.no_grad():
+                f = float(cost(x, y)[0])
+                grad = cost.gradient(x, y)[0].reshape(-1).numpy()
+                cache.update(key=key, f=f, grad=grad, cons=_dense_constraints(problem, x, y))
+        return cache
+
+    def fun(z):
+        c = evaluate(z)
+        return c["f"], c["grad"]
+
+    constraints = []
+    if problem.equalities:
+        constraints.append(
+            {
+                "type": "eq",
+                "fun": lambda z: evaluate(z)["cons"][0],
+                "jac": lambda z: evaluate(z)["cons"][1],
+            }
+        )
+    if problem.inequalities:
+        constraints.append(
+            {
+                "type": "ineq",
+                "fun": lambda z: -evaluate(z)["cons"][2],
+                "jac": lambda z: -evaluate(z)["cons"][3],
+            }
+        )
+    return fun, constraints
+
+
+_CALLBACKS = {"quadratic": _quadratic_callbacks, "torch": _torch_callbacks}
+
+
 def scipy_plan(
     cost,
     problem: Problem,
@@ -107,55 +164,9 @@ def scipy_plan(
         x[0, 1:] = torch.as_tensor(z).reshape(horizon, n)
         return x
 
-    constraints = []
-    if callbacks == "quadratic":
-        q_mat, q_vec, c0, h, jh, g, jg = _quadratic_model(cost, problem, x0, y)
-
-        def fun(z):
-            qz = q_mat @ z
-            return 0.5 * z @ qz + q_vec @ z + c0, qz + q_vec
-
-        if h is not None:
-            constraints.append({"type": "eq", "fun": lambda z: jh @ z + h, "jac": lambda z: jh})
-        if g is not None:
-            constraints.append(
-                {"type": "ineq", "fun": lambda z: -(jg @ z + g), "jac": lambda z: -jg}
-            )
-    elif callbacks == "torch":
-        cache: dict[str, Any] = {}
-
-        def evaluate(z):
-            key = z.tobytes()
-            if cache.get("key") != key:
-                x = full(z)
-                with torch.no_grad():
-                    f = float(cost(x, y)[0])
-                    grad = cost.gradient(x, y)[0].reshape(-1).numpy()
-                    cache.update(key=key, f=f, grad=grad, cons=_dense_constraints(problem, x, y))
-            return cache
-
-        def fun(z):
-            c = evaluate(z)
-            return c["f"], c["grad"]
-
-        if problem.equalities:
-            constraints.append(
-                {
-                    "type": "eq",
-                    "fun": lambda z: evaluate(z)["cons"][0],
-                    "jac": lambda z: evaluate(z)["cons"][1],
-                }
-            )
-        if problem.inequalities:
-            constraints.append(
-                {
-                    "type": "ineq",
-                    "fun": lambda z: -evaluate(z)["cons"][2],
-                    "jac": lambda z: -evaluate(z)["cons"][3],
-                }
-            )
-    else:
+    if callbacks not in _CALLBACKS:
         raise ConfigError(f"callbacks must be 'auto', 'quadratic' or 'torch', got {callbacks!r}")
+    fun, constraints = _CALLBACKS[callbacks](cost, problem, x0, y, full)
     if options is None:
         options = (
             {"maxiter": 3000, "ftol": 1e-12}
