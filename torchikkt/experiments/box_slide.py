@@ -262,35 +262,14 @@ def _run(json_path, out: Path, quick: bool, budget_seconds) -> list[dict]:
             truth_x = task.plan(task.truth_cost(), xt, yt).x
     design = task.design(demos.x, demos.y)
     cost = design.cost
-    with sw("ikkt_fit"):
-        fit = fit_linear(cost, task.problem, demos.x, demos.y, nonneg=True)
-    # The learning time is the best of IKKT_REPEATS fits (each from a fresh cost; they give
-    # the same weights): one 0.2 s fit timed once is at the mercy of the machine's load.
-    fit_times = [sw.seconds["ikkt_fit"]]
-    for _ in range(IKKT_REPEATS - 1):
-        with sw("ikkt_fit_repeat"):
-            fit_linear(design.new_cost(), task.problem, demos.x, demos.y, nonneg=True)
-        fit_times.append(sw.seconds["ikkt_fit_repeat"])
+    fit, fit_times = _fit_ikkt(task, design, demos, sw)
     _say(
         f"inverse KKT: {design.parameters} weights by one exact QP in {min(fit_times):.3f} s "
         f"(best of {IKKT_REPEATS}); the black-box now runs for up to {budget:g} s"
     )
     ident = identifiability(design.new_cost(), task.problem, demos.x, demos.y)
     bb_cost = design.new_cost()
-    bb = fit_blackbox(
-        bb_cost,
-        task.problem,
-        demos.x,
-        demos.y,
-        budget_seconds=budget,
-        seed=0,
-        popsize=BLACKBOX_POPSIZE,
-        plan_options=BLACKBOX_OPTIONS,
-        progress=lambda e: _say(
-            f"  black-box evaluation {int(e['evaluation'])}: {e['seconds']:.0f} s of "
-            f"{budget:g} s, best fitness (summed over the demos) {e['best']:.4g}"
-        ),
-    )
+    bb = _fit_blackbox(task, bb_cost, demos, budget)
     both_x0, both_y = torch.cat([x0, xt]), torch.cat([y, yt])
     with sw("ikkt_plans"):  # demo scenes and new scenes in one batch, the demos' planner
         res = task.plan(cost, both_x0, both_y)
@@ -351,6 +330,47 @@ def _run(json_path, out: Path, quick: bool, budget_seconds) -> list[dict]:
     }
     path = write_rows(json_path or out / f"{NAME}.json", rows)
     write_rows(out / f"{NAME}-details.json", [details])
+    _print_report(horizon, n, design, rows, details, budget, fit, ident)
+    print(NOTE)
+    print(f"wrote {path}", flush=True)
+    return rows
+
+
+def _fit_ikkt(task, design, demos, sw: Stopwatch):
+    """The exact fit of the designed cost; the fit and the times of :data:`IKKT_REPEATS` fits."""
+    with sw("ikkt_fit"):
+        fit = fit_linear(design.cost, task.problem, demos.x, demos.y, nonneg=True)
+    # The learning time is the best of IKKT_REPEATS fits (each from a fresh cost; they give
+    # the same weights): one 0.2 s fit timed once is at the mercy of the machine's load.
+    fit_times = [sw.seconds["ikkt_fit"]]
+    for _ in range(IKKT_REPEATS - 1):
+        with sw("ikkt_fit_repeat"):
+            fit_linear(design.new_cost(), task.problem, demos.x, demos.y, nonneg=True)
+        fit_times.append(sw.seconds["ikkt_fit_repeat"])
+    return fit, fit_times
+
+
+def _fit_blackbox(task, bb_cost, demos, budget: float):
+    """CMA-ES on the same weights within ``budget`` seconds (its progress printed)."""
+    return fit_blackbox(
+        bb_cost,
+        task.problem,
+        demos.x,
+        demos.y,
+        budget_seconds=budget,
+        seed=0,
+        popsize=BLACKBOX_POPSIZE,
+        plan_options=BLACKBOX_OPTIONS,
+        progress=lambda e: _say(
+            f"  black-box evaluation {int(e['evaluation'])}: {e['seconds']:.0f} s of "
+            f"{budget:g} s, best fitness (summed over the demos) {e['best']:.4g}"
+        ),
+    )
+
+
+def _print_report(horizon, n, design, rows, details, budget, fit, ident) -> None:
+    black = rows[1]
+    speedup = details["speedup"]
     print(
         f"box-slide (Sec. 6.4): hand2f (10 DoF) + box (3 DoF), T={horizon}, {n} demos, "
         f"{design.candidates} candidate weights -> {design.parameters} after feature design"
@@ -370,9 +390,6 @@ def _run(json_path, out: Path, quick: bool, budget_seconds) -> list[dict]:
         f"{free}; along them every weighting makes the demos exact KKT points, so the demos "
         "do not determine the fitted weights there"
     )
-    print(NOTE)
-    print(f"wrote {path}", flush=True)
-    return rows
 
 
 __all__ = ["run"]

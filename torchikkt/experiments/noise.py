@@ -410,73 +410,87 @@ def _run(json_path, out_dir, quick, tasks) -> list[dict]:
     setup = make_setup() if set(tasks) - {"box-slide"} else None
     rows = []
     for name in tasks:
-        task: ReachTask | BoxSlideTask
-        if name == "box-slide":
-            task = BoxSlideTask(BOX_HORIZON)
-        else:
-            task = ReachTask(name, setup)
-        print(f"task {name}: {len(task.x)} demos planned", flush=True)
-        base = [
-            torch.randn(
-                task.x[:, 1:].shape,
-                generator=torch.Generator().manual_seed(s),
-                dtype=torch.float64,
-            )
-            for s in range(8)
-        ]
-        bounds: dict[float, float] = {}
-        # a task that can say what its demos determine offers ml_param_error
-        ml_param_error = getattr(task, "ml_param_error", None)
-        if ml_param_error is not None:
-            for sigma in sorted({s for _, s, _ in _schedule(name, quick)}):
-                bounds[sigma] = ml_param_error(sigma)
-                print(
-                    f"  {name} sigma={sigma:g}: the linearized maximum-likelihood estimate's "
-                    f"param error is {bounds[sigma]:.3g} (median; the demos' information)",
-                    flush=True,
-                )
-        for variant, sigma, seeds in _schedule(name, quick):
-            t0 = time.perf_counter()
-            errs, oks, rms, scales, viols = [], [], [], [], []
-            for s in range(seeds):
-                xn = task.x.clone()
-                xn[:, 1:] = xn[:, 1:] + sigma * base[s]
-                try:
-                    cost, scale = _fit(task, variant, xn)
-                except Exception:  # a failed fit counts as a failed run
-                    errs.append(math.inf)
-                    oks += [False] * task.x.shape[0]
-                    rms.append(math.inf)
-                    continue
-                errs.append(task.param_error(cost))
-                ok, r, viol = _evaluate(task, cost, xn)
-                oks += ok
-                rms.append(r)
-                scales.append(scale)
-                viols.append(viol)
-            rows.append(
-                {
-                    "task": name,
-                    "variant": variant,
-                    "sigma": sigma,
-                    "param_error": float(np.median(errs)),
-                    "param_error_max": float(np.max(errs)),
-                    "success_rate": sum(oks) / len(oks),
-                    "trajectory_error": float(np.median(rms)),
-                    "noise_scale": float(np.median(scales)) if scales else math.nan,
-                    "violation": max(viols) if viols else math.nan,
-                    "seeds": len(errs),
-                    "seconds": time.perf_counter() - t0,
-                    "ml_param_error": bounds.get(sigma, math.nan),
-                }
-            )
-            r = rows[-1]
+        rows += _task_rows(name, setup, quick)
+    _print_report(rows)
+    write_rows(json_path, rows)
+    _figure(rows, f"{out_dir}/noise.png")
+    return rows
+
+
+def _task_rows(name: str, setup, quick: bool) -> list[dict]:
+    """One task's rows: each estimator at each noise level of :func:`_schedule`."""
+    rows: list[dict] = []
+    task: ReachTask | BoxSlideTask
+    if name == "box-slide":
+        task = BoxSlideTask(BOX_HORIZON)
+    else:
+        task = ReachTask(name, setup)
+    print(f"task {name}: {len(task.x)} demos planned", flush=True)
+    base = [
+        torch.randn(
+            task.x[:, 1:].shape,
+            generator=torch.Generator().manual_seed(s),
+            dtype=torch.float64,
+        )
+        for s in range(8)
+    ]
+    bounds: dict[float, float] = {}
+    # a task that can say what its demos determine offers ml_param_error
+    ml_param_error = getattr(task, "ml_param_error", None)
+    if ml_param_error is not None:
+        for sigma in sorted({s for _, s, _ in _schedule(name, quick)}):
+            bounds[sigma] = ml_param_error(sigma)
             print(
-                f"  {name} {variant} sigma={sigma:g}: param error {r['param_error']:.3g}, "
-                f"success {r['success_rate']:.2f}, sigma estimate {r['noise_scale']:.3g} "
-                f"({r['seconds']:.1f} s)",
+                f"  {name} sigma={sigma:g}: the linearized maximum-likelihood estimate's "
+                f"param error is {bounds[sigma]:.3g} (median; the demos' information)",
                 flush=True,
             )
+    for variant, sigma, seeds in _schedule(name, quick):
+        t0 = time.perf_counter()
+        errs, oks, rms, scales, viols = [], [], [], [], []
+        for s in range(seeds):
+            xn = task.x.clone()
+            xn[:, 1:] = xn[:, 1:] + sigma * base[s]
+            try:
+                cost, scale = _fit(task, variant, xn)
+            except Exception:  # a failed fit counts as a failed run
+                errs.append(math.inf)
+                oks += [False] * task.x.shape[0]
+                rms.append(math.inf)
+                continue
+            errs.append(task.param_error(cost))
+            ok, r, viol = _evaluate(task, cost, xn)
+            oks += ok
+            rms.append(r)
+            scales.append(scale)
+            viols.append(viol)
+        rows.append(
+            {
+                "task": name,
+                "variant": variant,
+                "sigma": sigma,
+                "param_error": float(np.median(errs)),
+                "param_error_max": float(np.max(errs)),
+                "success_rate": sum(oks) / len(oks),
+                "trajectory_error": float(np.median(rms)),
+                "noise_scale": float(np.median(scales)) if scales else math.nan,
+                "violation": max(viols) if viols else math.nan,
+                "seeds": len(errs),
+                "seconds": time.perf_counter() - t0,
+                "ml_param_error": bounds.get(sigma, math.nan),
+            }
+        )
+        r = rows[-1]
+        print(
+            f"  {name} {variant} sigma={sigma:g}: param error {r['param_error']:.3g}, "
+            f"success {r['success_rate']:.2f}, sigma estimate {r['noise_scale']:.3g} "
+            f"({r['seconds']:.1f} s)",
+            flush=True,
+        )
+    return rows
+
+
+def _print_report(rows: list[dict]) -> None:
     print_table(
         rows,
         [
@@ -507,9 +521,6 @@ def _run(json_path, out_dir, quick, tasks) -> list[dict]:
         "reports failures above sigma = 2e-5.",
         flush=True,
     )
-    write_rows(json_path, rows)
-    _figure(rows, f"{out_dir}/noise.png")
-    return rows
 
 
 def _figure(rows: list[dict], path: str) -> None:

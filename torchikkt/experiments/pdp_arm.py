@@ -274,26 +274,8 @@ def _run(json_path, out: Path, quick: bool) -> list[dict]:
     replan_err = float((replans - x).abs().max())
     monomials = determined_monomials(joint.theta)
     # 3. noisy demos: σ on every coordinate of z_1:T (angles, velocities, torques)
-    noise = []
-    for sigma in sigmas:
-        w_err, d_err, secs = [], [], []
-        for seed in range(seeds):
-            gen = torch.Generator().manual_seed(seed)
-            noisy = x.clone()
-            noisy[:, 1:] += sigma * torch.randn(noisy[:, 1:].shape, generator=gen, dtype=DT)
-            t0 = time.perf_counter()
-            fit = learn_joint(noisy)
-            secs.append(time.perf_counter() - t0)
-            w_err.append(weight_error(fit.weights.rho))
-            d_err.append(dynamics_error(fit.theta))
-        row = {
-            "method": f"inverse KKT, weights + dynamics, noise sigma={sigma:g}",
-            "weight_rel_error": float(np.median(w_err)),
-            "dynamics_rel_error": float(np.median(d_err)),
-            "seconds": float(np.median(secs)),
-        }
-        rows.append(row)
-        noise.append({"sigma": sigma, "weight": w_err, "dynamics": d_err, "seconds": secs})
+    noise_rows, noise = _noise_rows(x, sigmas, seeds)
+    rows += noise_rows
     for reported in PDP_REPORTED:
         row = {"dynamics_rel_error": None, **reported}
         rows.append({k: row[k] for k in KEYS})
@@ -321,6 +303,44 @@ def _run(json_path, out: Path, quick: bool) -> list[dict]:
     }
     path = write_rows(json_path or out / f"{NAME}.json", rows)
     write_rows(out / f"{NAME}-details.json", [details])
+    _print_report(
+        rows, horizon, count, plan_seconds, joint, joint_seconds, joint_cpu, monomials, replan_err
+    )
+    print(NOTE)
+    print(f"wrote {path}", flush=True)
+    return rows
+
+
+def _noise_rows(x: torch.Tensor, sigmas, seeds: int) -> tuple[list[dict], list[dict]]:
+    """The joint fit on demos with noise ``σ`` (each of ``seeds`` draws): median rows, and
+    every draw's errors and times."""
+    rows: list[dict[str, Any]] = []
+    noise = []
+    for sigma in sigmas:
+        w_err, d_err, secs = [], [], []
+        for seed in range(seeds):
+            gen = torch.Generator().manual_seed(seed)
+            noisy = x.clone()
+            noisy[:, 1:] += sigma * torch.randn(noisy[:, 1:].shape, generator=gen, dtype=DT)
+            t0 = time.perf_counter()
+            fit = learn_joint(noisy)
+            secs.append(time.perf_counter() - t0)
+            w_err.append(weight_error(fit.weights.rho))
+            d_err.append(dynamics_error(fit.theta))
+        row = {
+            "method": f"inverse KKT, weights + dynamics, noise sigma={sigma:g}",
+            "weight_rel_error": float(np.median(w_err)),
+            "dynamics_rel_error": float(np.median(d_err)),
+            "seconds": float(np.median(secs)),
+        }
+        rows.append(row)
+        noise.append({"sigma": sigma, "weight": w_err, "dynamics": d_err, "seconds": secs})
+    return rows, noise
+
+
+def _print_report(
+    rows, horizon, count, plan_seconds, joint, joint_seconds, joint_cpu, monomials, replan_err
+) -> None:
     print(
         f"pdp-arm: two-link arm (g = 0, uniform rods), explicit Euler dt={STEP}, T={horizon}, "
         f"{count} demos planned in {plan_seconds:.1f} s; parameters learned from "
@@ -340,6 +360,3 @@ def _run(json_path, out: Path, quick: bool) -> list[dict]:
     print(
         f"plans with the learned cost and dynamics match the demos to {replan_err:.2e} (max |Δz|)"
     )
-    print(NOTE)
-    print(f"wrote {path}", flush=True)
-    return rows

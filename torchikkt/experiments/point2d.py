@@ -398,76 +398,84 @@ def run(
 def _run(json_path, out_dir, quick) -> list[dict]:
     x0, y = make_scenes(12, seed=0)
     train, test = list(range(4)), list(range(4, 12))
-    rows = []
+    rows: list[dict] = []
     widths = [0.3, 1.0, 3.0] if quick else [0.2, 0.3, 0.5, 0.7, 1.0, 1.5, 2.0, 3.0, 5.0]
     for setting in SETTINGS:
-        ref = reference_motions(x0, y, setting)
-        xt, yt = ref[train], y[train]
-        planned: dict[str, torch.Tensor] = {}
+        rows += _setting_rows(setting, x0, y, train, test, widths, quick, out_dir)
+    _print_report(rows)
+    write_rows(json_path, rows)
+    return rows
 
-        def record(
-            name, cost, prob, init_fn, fit_seconds, hyper, ref=ref, planned=planned, setting=setting
-        ):
-            t0 = time.perf_counter()
-            xs = _plan_quiet(cost, prob, init_fn(x0, y), y)
-            e_tr, v_tr = evaluate(xs[train], ref[train], y[train])
-            e_te, v_te = evaluate(xs[test], ref[test], y[test])
-            planned[name] = xs
-            paper = PAPER.get(name, PAPER["IKKT (feature)"])
-            rows.append(
-                {
-                    "setting": setting,
-                    "method": name,
-                    "error_train": e_tr,
-                    "error_test": e_te,
-                    "violation_train": v_tr,
-                    "violation_test": v_te,
-                    "seconds": fit_seconds + time.perf_counter() - t0,
-                    "hyper": hyper,
-                    "paper_error_train": paper[0],
-                    "paper_error_test": paper[1],
-                    "paper_violation_train": paper[2],
-                    "paper_violation_test": paper[3],
-                }
-            )
 
+def _setting_rows(setting, x0, y, train, test, widths, quick, out_dir) -> list[dict]:
+    """The four methods fitted to one teacher setting's training motions, and its figure."""
+    rows = []
+    ref = reference_motions(x0, y, setting)
+    xt, yt = ref[train], y[train]
+    planned: dict[str, torch.Tensor] = {}
+
+    def record(name, cost, prob, init_fn, fit_seconds, hyper):
         t0 = time.perf_counter()
-        cost_f = fit_feature_cost(xt, yt)
-        record("IKKT (feature)", cost_f, problem(), lambda a, b: a, time.perf_counter() - t0, None)
-
-        t0 = time.perf_counter()
-        cost_r, spacing, _ = fit_rich_cost(xt, yt)
-        record(
-            "IKKT (rich features)",
-            cost_r,
-            problem(features=cost_r.features),
-            lambda a, b: a,
-            time.perf_counter() - t0,
-            spacing,
+        xs = _plan_quiet(cost, prob, init_fn(x0, y), y)
+        e_tr, v_tr = evaluate(xs[train], ref[train], y[train])
+        e_te, v_te = evaluate(xs[test], ref[test], y[test])
+        planned[name] = xs
+        paper = PAPER.get(name, PAPER["IKKT (feature)"])
+        rows.append(
+            {
+                "setting": setting,
+                "method": name,
+                "error_train": e_tr,
+                "error_test": e_te,
+                "violation_train": v_tr,
+                "violation_test": v_te,
+                "seconds": fit_seconds + time.perf_counter() - t0,
+                "hyper": hyper,
+                "paper_error_train": paper[0],
+                "paper_error_test": paper[1],
+                "paper_violation_train": paper[2],
+                "paper_violation_test": paper[3],
+            }
         )
 
-        t0 = time.perf_counter()
-        cost_k, width = fit_kernel_cost(
-            xt, yt, widths, scene_width=1.0, criterion="kkt" if quick else "trajectory"
-        )
-        record(
-            "IKKT (kernel)",
-            cost_k,
-            problem(),
-            cost_k.initial_guess,
-            time.perf_counter() - t0,
-            width,
-        )
+    t0 = time.perf_counter()
+    cost_f = fit_feature_cost(xt, yt)
+    record("IKKT (feature)", cost_f, problem(), lambda a, b: a, time.perf_counter() - t0, None)
 
-        t0 = time.perf_counter()
-        gamma = CIOC_WEIGHT_DECAY
-        cost_c = fit_cioc_cost(xt, yt, gamma)
-        feats_c = learner_features() + contact_terms()
-        record(
-            "CIOC", cost_c, problem(False, feats_c), lambda a, b: a, time.perf_counter() - t0, gamma
-        )
-        _figure(ref, planned, y, train[0], test[0], f"{out_dir}/point2d_{setting}.png", setting)
+    t0 = time.perf_counter()
+    cost_r, spacing, _ = fit_rich_cost(xt, yt)
+    record(
+        "IKKT (rich features)",
+        cost_r,
+        problem(features=cost_r.features),
+        lambda a, b: a,
+        time.perf_counter() - t0,
+        spacing,
+    )
 
+    t0 = time.perf_counter()
+    cost_k, width = fit_kernel_cost(
+        xt, yt, widths, scene_width=1.0, criterion="kkt" if quick else "trajectory"
+    )
+    record(
+        "IKKT (kernel)",
+        cost_k,
+        problem(),
+        cost_k.initial_guess,
+        time.perf_counter() - t0,
+        width,
+    )
+
+    t0 = time.perf_counter()
+    gamma = CIOC_WEIGHT_DECAY
+    cost_c = fit_cioc_cost(xt, yt, gamma)
+    feats_c = learner_features() + contact_terms()
+    record("CIOC", cost_c, problem(False, feats_c), lambda a, b: a, time.perf_counter() - t0, gamma)
+    _figure(ref, planned, y, train[0], test[0], f"{out_dir}/point2d_{setting}.png", setting)
+    return rows
+
+
+def _print_report(rows: list[dict]) -> None:
     print_table(
         rows,
         [
@@ -515,8 +523,6 @@ def _run(json_path, out_dir, quick) -> list[dict]:
                 f"{row['method']}, {row['setting']} teacher: test error {row['error_test']:.3g} "
                 f"is {verdict} the paper's {paper} (violation {row['violation_test']:.1e})"
             )
-    write_rows(json_path, rows)
-    return rows
 
 
 def _figure(ref, planned, y, i_train, i_test, path, setting) -> None:
