@@ -1,12 +1,10 @@
-"""Safe file writing: results and user data are replaced atomically, never half-written.
+"""The output contract of every front end, and safe loading.
 
-* :func:`atomic_write` writes through a hidden temporary sibling and ``os.replace``. The
-  temporary file is removed on an exception, on Ctrl-C (SIGINT) and on SIGTERM; one left by
-  a process that was killed outright (SIGKILL, power loss) is swept by the next save of the
-  same file.
-* :func:`check_output_dir` / :func:`check_output_file` check a destination *before* the work
-  that fills it starts.
-* :func:`output_lock` keeps two runs from writing into one output folder at once.
+* :func:`run_folder` holds an output folder for one run (exact fit, plan, Lightning,
+  ``reproduce``): locked against a second run, a rerun or a file the run did not make
+  refused without ``force``, the earlier results set aside and put back when the run fails,
+  is interrupted or is killed.
+* :func:`output_file` does the same for one file (``bench --json``, ``reproduce --json``).
 * :func:`mark_made` / :func:`check_overwrite` let ``make-demos`` replace only files it made.
 * :func:`load_torch_file` reads a checkpoint or tensor file with ``weights_only=True``
   (tensors, numbers, strings, containers and the few safe types of :data:`SAFE_GLOBALS`):
@@ -14,293 +12,62 @@
   :class:`~torchikkt.errors.UnsafeFileError` before any of it runs. (``np.load`` is always
   called with ``allow_pickle=False``; URDF goes through :mod:`xml.etree` with entity
   declarations refused, YAML through ``yaml.safe_load``.)
+
+The atomic writes, destination checks and locks underneath are :mod:`torchikkt.files`
+(named here too: ``torchikkt.io.atomic_write`` and the others keep working).
 """
 
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
 import pathlib
 import re
-import secrets
+import shutil
 import signal
 import threading
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
-from typing import IO
 
 from .errors import InputFileError, OutputPathError, SchemaError, UnsafeFileError
+from .files import (
+    LOCK_NAME,
+    LOCK_SUFFIX,
+    TEMPORARY_NAME,
+    atomic_write,
+    atomic_write_text,
+    check_output_dir,
+    check_output_file,
+    hold_lock,
+    output_lock,
+    pid_alive,
+    sha256_of,
+    sweep_stale_temporaries,
+)
 
-# Temporary files being written now; the SIGTERM handler removes them.
-_ACTIVE: set[str] = set()
-# Name of a temporary sibling: .NAME.PID.HEX.tmp (older versions wrote .NAME.HEX.tmp).
-_TMP = re.compile(r"^\.(?P<name>.+?)\.(?:(?P<pid>\d+)\.)?[0-9a-f]{12}\.tmp$")
-# A temporary file without a pid older than this is taken to be stale.
-_STALE_SECONDS = 3600.0
-
-
-def _pid_alive(pid: int) -> bool:
-    if pid == os.getpid():
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except (PermissionError, OSError):
-        return True  # exists (another user's) or cannot tell: keep its file
-    return True
-
-
-def sweep_stale_temporaries(path: str | os.PathLike[str]) -> list[str]:
-    """Remove the temporary siblings of ``path`` left by dead processes.
-
-    Returns:
-        The removed paths.
-    """
-    target = os.path.abspath(os.fspath(path))
-    directory, base = os.path.split(target)
-    removed: list[str] = []
-    try:
-        entries = os.listdir(directory)
-    except OSError:
-        return removed
-    for entry in entries:
-        m = _TMP.match(entry)
-        if m is None or m.group("name") != base:
-            continue
-        full = os.path.join(directory, entry)
-        if full in _ACTIVE:
-            continue
-        pid = m.group("pid")
-        if pid is not None:
-            stale = not _pid_alive(int(pid))
-        else:
-            try:
-                stale = time.time() - os.path.getmtime(full) > _STALE_SECONDS
-            except OSError:
-                continue
-        if stale:
-            with contextlib.suppress(OSError):
-                os.unlink(full)
-                removed.append(full)
-    return removed
-
-
-def _on_sigterm(signum, frame) -> None:
-    for tmp in list(_ACTIVE):
-        with contextlib.suppress(OSError):
-            os.unlink(tmp)
-    _ACTIVE.clear()
-    # Die of the signal as the default action would (exit status 128 + 15).
-    signal.signal(signum, signal.SIG_DFL)
-    os.kill(os.getpid(), signum)
-
-
-@contextlib.contextmanager
-def _sigterm_cleanup() -> Iterator[None]:
-    """Install the SIGTERM handler for the duration of a write, unless the program (or a
-    framework) has its own, or this is not the main thread (where Python cannot)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    try:
-        previous = signal.getsignal(signal.SIGTERM)
-    except (ValueError, AttributeError):  # pragma: no cover - platforms without SIGTERM
-        yield
-        return
-    if previous not in (signal.SIG_DFL, None):
-        yield
-        return
-    signal.signal(signal.SIGTERM, _on_sigterm)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
-
-
-def atomic_write(path: str | os.PathLike[str], write: Callable[[IO[bytes]], object]) -> None:
-    """Write ``path`` through a temporary file in the same directory, then ``os.replace``.
-
-    A failure, Ctrl-C or SIGTERM while ``write`` runs leaves any existing file untouched and
-    removes the temporary file; stale temporary files of ``path`` from killed processes are
-    removed first.
-
-    Args:
-        path: destination; used exactly as given.
-        write: called with a binary file object; its return value is ignored.
-
-    Raises:
-        FileNotFoundError: the directory of ``path`` does not exist.
-        OutputPathError: ``path`` is a directory.
-    """
-    target = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(target))
-    if not os.path.isdir(directory):
-        raise FileNotFoundError(
-            f"cannot write {target!r}: directory {directory!r} does not exist; create it first"
-        )
-    if os.path.isdir(target):
-        raise OutputPathError(
-            f"cannot write {target!r}: it is a directory; give a file path instead"
-        )
-    sweep_stale_temporaries(target)
-    name = f".{os.path.basename(target)}.{os.getpid()}.{secrets.token_hex(6)}.tmp"
-    tmp = os.path.join(directory, name)
-    with _sigterm_cleanup():
-        # 0o666 filtered by the umask: the permissions a plain open() would give.
-        flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_BINARY", 0)
-        fd = os.open(tmp, flags, 0o666)
-        _ACTIVE.add(tmp)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                write(f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, target)
-        except BaseException:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(tmp)
-            raise
-        finally:
-            _ACTIVE.discard(tmp)
-
-
-def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
-    """:func:`atomic_write` for a UTF-8 text."""
-    atomic_write(path, lambda f: f.write(text.encode("utf-8")))
-
+__all__ = [
+    "LOCK_NAME",
+    "MANIFEST_NAME",
+    "SAFE_GLOBALS",
+    "atomic_write",
+    "atomic_write_text",
+    "check_output_dir",
+    "check_output_file",
+    "check_overwrite",
+    "load_torch_file",
+    "mark_made",
+    "output_file",
+    "output_lock",
+    "read_manifest",
+    "recover_output_file",
+    "run_folder",
+    "sweep_stale_temporaries",
+    "unwind_on_sigterm",
+]
 
 # ------------------------------------------------------------------------------------------
-# destinations checked before the work
-# ------------------------------------------------------------------------------------------
-
-
-def _can_create_in(folder: Path) -> bool:
-    """Whether a file can be created in ``folder`` (tried: ``os.access`` says yes for root
-    on read-only or virtual file systems such as /proc)."""
-    if not os.access(folder, os.W_OK | os.X_OK):
-        return False
-    probe = folder / f".torchikkt-probe-{os.getpid()}-{secrets.token_hex(4)}"
-    try:
-        fd = os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
-    except OSError:
-        return False
-    os.close(fd)
-    with contextlib.suppress(OSError):
-        os.unlink(probe)
-    return True
-
-
-def _check_creatable(path: Path, what: str) -> None:
-    """``path`` does not exist: its nearest existing ancestor must be a writable folder."""
-    for parent in path.parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise OutputPathError(
-                    f"cannot create {what} {str(path)!r}: {str(parent)!r} is a file, not a "
-                    f"folder; choose another path"
-                )
-            if not _can_create_in(parent):
-                raise OutputPathError(
-                    f"cannot create {what} {str(path)!r}: folder {str(parent)!r} is not "
-                    f"writable; choose another path or fix its permissions"
-                )
-            return
-
-
-def check_output_dir(path: str | os.PathLike[str]) -> Path:
-    """Check that ``path`` is (or can be created as) a writable folder, before any work.
-
-    Raises:
-        OutputPathError: ``path`` or an ancestor is a file, or it is not writable.
-    """
-    p = Path(path)
-    if p.exists():
-        if not p.is_dir():
-            raise OutputPathError(
-                f"output folder {str(p)!r} is a file; give a folder (--output DIR)"
-            )
-        if not _can_create_in(p):
-            raise OutputPathError(
-                f"output folder {str(p)!r} is not writable; choose another --output"
-            )
-        return p
-    _check_creatable(p, "output folder")
-    return p
-
-
-def check_output_file(path: str | os.PathLike[str]) -> Path:
-    """Check that a file can be written at ``path`` (creating its folders), before any work.
-
-    Raises:
-        OutputPathError: ``path`` is a folder, an ancestor is a file, or it is not writable.
-    """
-    p = Path(path)
-    if p.is_dir():
-        raise OutputPathError(f"output {str(p)!r} is a folder; give a file path")
-    if p.exists():
-        if not _can_create_in(p.parent.resolve()):
-            raise OutputPathError(f"cannot replace {str(p)!r}: its folder is not writable")
-        return p
-    _check_creatable(p, "file")
-    return p
-
-
-LOCK_NAME = ".torchikkt.lock"
-
-
-@contextlib.contextmanager
-def output_lock(directory: str | os.PathLike[str]) -> Iterator[Path]:
-    """Hold ``DIRECTORY/.torchikkt.lock`` while a run writes into ``directory``.
-
-    A lock left by a process that no longer runs is taken over. A folder created here is
-    removed again when the run wrote nothing into it.
-
-    Raises:
-        OutputPathError: another live process holds the folder.
-    """
-    d = check_output_dir(directory)
-    created = not d.exists()
-    d.mkdir(parents=True, exist_ok=True)
-    lock = d / LOCK_NAME
-    info = json.dumps({"pid": os.getpid(), "started": time.time()})
-    for _ in range(2):
-        try:
-            fd = os.open(lock, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
-        except FileExistsError:
-            try:
-                pid = int(json.loads(lock.read_text()).get("pid", -1))
-            except (OSError, ValueError, AttributeError):
-                pid = -1
-            if pid > 0 and _pid_alive(pid):
-                raise OutputPathError(
-                    f"another torchikkt run (pid {pid}) is writing into {str(d)!r}; wait for "
-                    f"it to finish or give another --output folder (remove {str(lock)!r} if "
-                    f"that process is not torchikkt)"
-                ) from None
-            with contextlib.suppress(FileNotFoundError):
-                lock.unlink()  # stale: its process is gone
-            continue
-        with os.fdopen(fd, "w") as f:
-            f.write(info)
-        break
-    else:  # pragma: no cover - lost two races in a row
-        raise OutputPathError(f"could not lock {str(d)!r}; try again")
-    try:
-        yield d
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            lock.unlink()
-        if created:  # a failed run leaves no empty folder behind
-            with contextlib.suppress(OSError):
-                d.rmdir()  # only succeeds when empty
-
-
-# ------------------------------------------------------------------------------------------
-# the output-folder contract of every front end (fit, plan, Lightning)
+# the output-folder contract of every front end (fit, plan, Lightning, reproduce)
 # ------------------------------------------------------------------------------------------
 
 MANIFEST_NAME = ".torchikkt-run.json"
@@ -308,20 +75,31 @@ MANIFEST_NAME = ".torchikkt-run.json"
 (``fit``, ``plan``, ...). Written atomically by the run when it ends."""
 
 _STASH = re.compile(r"^\.torchikkt-previous\.(?P<pid>\d+)$")
+# A run's journal: what the folder held when it started, so the next run can undo a run
+# that was killed outright (SIGKILL, power loss).
+_JOURNAL = re.compile(r"^\.torchikkt-journal\.(?P<pid>\d+)\.json$")
+
+# Beside one output file NAME: .NAME.torchikkt.lock, .NAME.torchikkt-previous.PID (the
+# earlier file, set aside) and .NAME.torchikkt-run.PID.json (whether NAME existed before).
+_BESIDE = re.compile(
+    r"^\.(?P<name>.+)\.torchikkt"
+    r"(?:\.lock|-previous\.(?P<pid>\d+)|-run\.(?P<rpid>\d+)\.json)$"
+)
 
 
 def _hidden(rel: str) -> bool:
-    first = rel.split("/", 1)[0]
+    first, name = rel.split("/", 1)[0], rel.rsplit("/", 1)[-1]
     return (
         first in (LOCK_NAME, MANIFEST_NAME)
-        or bool(_STASH.match(first))
-        or bool(_TMP.match(rel.rsplit("/", 1)[-1]))
+        or bool(_STASH.match(first) or _JOURNAL.match(first))
+        or bool(TEMPORARY_NAME.match(name))
+        or bool(_BESIDE.match(name))
     )
 
 
-def _files(d: Path) -> dict[str, float]:
+def _files(d: Path) -> dict[str, int]:
     """Relative path -> mtime of every file under ``d`` but the contract's own."""
-    out: dict[str, float] = {}
+    out: dict[str, int] = {}
     for p in d.rglob("*"):
         rel = p.relative_to(d).as_posix()
         if p.is_file() and not _hidden(rel):
@@ -363,16 +141,106 @@ def _move(src_root: Path, dst_root: Path, rels) -> None:
     _prune_empty(src_root, rels)
 
 
-def _restore_stashes(d: Path) -> None:
-    """Put back the previous results a killed ``--force`` run had set aside."""
-    for entry in d.iterdir() if d.is_dir() else []:
-        m = _STASH.match(entry.name)
-        if m is None or _pid_alive(int(m["pid"])):
-            continue
-        rels = [p.relative_to(entry).as_posix() for p in entry.rglob("*") if p.is_file()]
-        _move(entry, d, rels)
+def _remove_made(d: Path, before: dict[str, int]) -> None:
+    """Remove the files under ``d`` that are new or changed since ``before``."""
+    made = [r for r, t in _files(d).items() if before.get(r) != t]
+    for rel in made:
         with contextlib.suppress(OSError):
-            entry.rmdir()
+            (d / rel).unlink()
+    _prune_empty(d, made)
+
+
+def _put_back(d: Path, stash: Path) -> None:
+    rels = [p.relative_to(stash).as_posix() for p in stash.rglob("*") if p.is_file()]
+    _move(stash, d, rels)
+    shutil.rmtree(stash, ignore_errors=True)
+
+
+def _recover_killed(d: Path) -> None:
+    """Undo the runs into ``d`` that were killed outright: remove what such a run had made
+    (its journal says what the folder held before) and put back what it had set aside."""
+    for entry in list(d.iterdir()) if d.is_dir() else []:
+        m = _JOURNAL.match(entry.name)
+        if m is None or pid_alive(int(m["pid"])):
+            continue
+        with contextlib.suppress(OSError, ValueError, AttributeError):
+            _remove_made(d, json.loads(entry.read_text()).get("before", {}))
+        with contextlib.suppress(OSError):
+            entry.unlink()
+    for entry in list(d.iterdir()) if d.is_dir() else []:
+        m = _STASH.match(entry.name)
+        if m is not None and not pid_alive(int(m["pid"])):
+            _put_back(d, entry)
+
+
+@contextlib.contextmanager
+def unwind_on_sigterm() -> Iterator[None]:
+    """In the block, SIGTERM raises :class:`KeyboardInterrupt` (so every cleanup runs); a
+    block ended by it then dies of SIGTERM (exit status 128 + 15), as the signal would.
+
+    Nothing changes where the program (or a framework) has its own SIGTERM handler, or off
+    the main thread (where Python cannot set one).
+    """
+    terminated: list[int] = []
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        with contextlib.suppress(ValueError, AttributeError):
+            previous = signal.getsignal(signal.SIGTERM)
+            if previous in (signal.SIG_DFL, None):
+
+                def _raise(signum, frame):
+                    terminated.append(signum)
+                    raise KeyboardInterrupt
+
+                signal.signal(signal.SIGTERM, _raise)
+            else:
+                previous = None
+    try:
+        yield
+    except KeyboardInterrupt:
+        if terminated:
+            signal.signal(signal.SIGTERM, signal.SIG_DFL)
+            os.kill(os.getpid(), signal.SIGTERM)
+        raise
+    finally:
+        if previous is not None:
+            with contextlib.suppress(ValueError):
+                signal.signal(signal.SIGTERM, previous)
+
+
+def _replaced(d: Path, kind: str, manifest: dict, writes, exclusive: bool) -> tuple[set, set]:
+    """The files of an earlier run of ``kind`` (``ours``), and those the run may replace
+    that no run of ``kind`` made or that were changed since (``foreign``)."""
+    ours = {k for k, v in manifest.items() if v.get("kind") == kind and (d / k).is_file()}
+    candidates = set(_files(d)) - ours if exclusive else set(writes)
+    foreign = set()
+    for rel in candidates:
+        p = d / rel
+        if not p.exists():
+            continue
+        if exclusive or rel not in manifest:
+            foreign.add(rel)  # exclusive: the run may write any file, another run's too
+        elif p.is_file() and manifest[rel].get("sha256") != sha256_of(p):
+            foreign.add(rel)
+    return ours, foreign
+
+
+def _refuse(d: Path, kind: str, ours: set, foreign: set) -> None:
+    if foreign:
+        names = sorted(foreign)
+        listed = ", ".join(names[:4]) + (", ..." if len(names) > 4 else "")
+        raise OutputPathError(
+            f"{str(d)!r} holds {listed}, not made by a torchikkt {kind} run (or changed "
+            f"since): refusing to overwrite; pass --force to replace it, or give another "
+            f"--output"
+        )
+    if ours:
+        raise OutputPathError(
+            f"{str(d)!r} holds the results of an earlier {kind} run "
+            f"({', '.join(sorted(ours)[:4])}{', ...' if len(ours) > 4 else ''}): "
+            f"refusing to replace them; pass --force to replace them, or give "
+            f"another --output"
+        )
 
 
 @contextlib.contextmanager
@@ -382,6 +250,7 @@ def run_folder(
     *,
     force: bool = False,
     writes: tuple[str, ...] = (),
+    exclusive: bool = False,
 ) -> Iterator[Path]:
     """Hold an output folder for one run under the output-folder contract.
 
@@ -389,13 +258,15 @@ def run_folder(
       :class:`~torchikkt.errors.OutputPathError` naming the holder's pid (exit 2 on the CLI).
     * A rerun (the manifest lists files of an earlier run of the same ``kind``) and a run
       that would replace a file no torchikkt run made (one of ``writes`` that exists and is
-      not in the manifest, or was changed since) are refused without ``force``.
-    * With ``force`` the earlier results are moved aside into a hidden
-      ``.torchikkt-previous.PID`` folder first and deleted only when the run succeeds; a run
-      that fails, is interrupted (Ctrl-C, SIGTERM) or is killed outright gets them back
-      (the next run into the folder restores a killed run's set-aside files).
-    * A run that fails removes the files it had made; one that succeeds records them
-      (SHA-256) in :data:`MANIFEST_NAME`, written atomically.
+      not in the manifest, or was changed since) are refused without ``force``. An
+      ``exclusive`` run may write any file: every file in the folder but an earlier
+      same-kind run's counts as one it would replace.
+    * With ``force`` those files are moved aside into a hidden ``.torchikkt-previous.PID``
+      folder first. When the run succeeds, the earlier same-kind run's are deleted and the
+      others come back unless the run wrote the same path; a run that fails, is interrupted
+      (Ctrl-C, SIGTERM) or is killed outright gets them all back and loses what it had made
+      (the next run into the folder undoes a killed run, from its journal).
+    * A run that succeeds records its files (SHA-256) in :data:`MANIFEST_NAME`, atomically.
 
     Args:
         directory: the output folder (created when missing).
@@ -403,86 +274,161 @@ def run_folder(
             folder (``plan`` reads ``fit``'s ``cost.npz``) without being reruns.
         force: replace earlier results and files not made by torchikkt.
         writes: the file names the run will write (relative), checked before any work.
+        exclusive: the run's files are not known before it ends (``reproduce``).
 
     Raises:
         OutputPathError: the folder cannot be written, another run holds it, or it holds
             results or user files this run would replace and ``force`` is False.
     """
-    with output_lock(directory) as d:
-        _restore_stashes(d)
+    # outermost: a SIGTERM unwinds through every cleanup below (the lock's too) first
+    with unwind_on_sigterm(), output_lock(directory) as d:
+        _recover_killed(d)
         manifest = read_manifest(d)
-        ours = {k for k, v in manifest.items() if v.get("kind") == kind and (d / k).is_file()}
-        foreign = []
-        for rel in writes:
-            p = d / rel
-            if p.exists() and rel not in manifest:
-                foreign.append(rel)
-            elif p.is_file() and rel in manifest and manifest[rel].get("sha256") != _sha256(p):
-                foreign.append(rel)
+        ours, foreign = _replaced(d, kind, manifest, writes, exclusive)
         if not force:
-            if foreign:
-                raise OutputPathError(
-                    f"{str(d)!r} holds {', '.join(sorted(foreign))}, not made by a torchikkt "
-                    f"run (or changed since): refusing to overwrite; pass --force to replace "
-                    f"it, or give another --output"
-                )
-            if ours:
-                raise OutputPathError(
-                    f"{str(d)!r} holds the results of an earlier {kind} run "
-                    f"({', '.join(sorted(ours)[:4])}{', ...' if len(ours) > 4 else ''}): "
-                    f"refusing to replace them; pass --force to replace them, or give "
-                    f"another --output"
-                )
+            _refuse(d, kind, ours, foreign)
         stash = d / f".torchikkt-previous.{os.getpid()}"
+        journal = d / f".torchikkt-journal.{os.getpid()}.json"
         aside = sorted(ours | {r for r in foreign if (d / r).is_file()})
-        if aside:
-            _move(d, stash, aside)
+        _move(d, stash, aside)
         before = _files(d)
-        terminated: list[int] = []
-        previous_handler = None
-        main = threading.current_thread() is threading.main_thread()
-        if main:
-            with contextlib.suppress(ValueError, AttributeError):
-                previous_handler = signal.getsignal(signal.SIGTERM)
-                if previous_handler in (signal.SIG_DFL, None):
-
-                    def _raise(signum, frame):
-                        # unwind (so the folder is restored), then die of the signal below
-                        terminated.append(signum)
-                        raise KeyboardInterrupt
-
-                    signal.signal(signal.SIGTERM, _raise)
-                else:
-                    previous_handler = None
+        atomic_write_text(journal, json.dumps({"kind": kind, "before": before}) + "\n")
         try:
-            yield d
-        except BaseException as err:  # noqa: B036 - restore on any exit, then re-raise
+            try:
+                yield d
+            except BaseException:
+                _remove_made(d, before)
+                if stash.is_dir():
+                    _put_back(d, stash)
+                raise
             made = [r for r, t in _files(d).items() if before.get(r) != t]
-            for rel in made:
-                with contextlib.suppress(OSError):
-                    (d / rel).unlink()
-            _prune_empty(d, made)
-            if aside:
-                _move(stash, d, aside)
-                with contextlib.suppress(OSError):
-                    stash.rmdir()
-            if terminated and isinstance(err, KeyboardInterrupt):
-                signal.signal(signal.SIGTERM, signal.SIG_DFL)
-                os.kill(os.getpid(), signal.SIGTERM)
-            raise
-        finally:
-            if previous_handler is not None:
-                with contextlib.suppress(ValueError):
-                    signal.signal(signal.SIGTERM, previous_handler)
-        made = [r for r, t in _files(d).items() if before.get(r) != t]
-        files = {k: v for k, v in manifest.items() if v.get("kind") != kind and (d / k).is_file()}
-        for rel in made:
-            files[rel] = {"kind": kind, "sha256": _sha256(d / rel)}
-        _write_manifest(d, files)
-        if aside:
-            import shutil
-
+            _move(stash, d, [r for r in aside if r not in ours and r not in made])
+            files = {
+                k: v for k, v in manifest.items() if v.get("kind") != kind and (d / k).is_file()
+            }
+            files.update({rel: {"kind": kind, "sha256": sha256_of(d / rel)} for rel in made})
+            _write_manifest(d, files)
             shutil.rmtree(stash, ignore_errors=True)
+        finally:
+            with contextlib.suppress(OSError):
+                journal.unlink()
+
+
+# ------------------------------------------------------------------------------------------
+# one output file (bench --json, reproduce --json)
+# ------------------------------------------------------------------------------------------
+
+
+def _restore(previous: Path, p: Path) -> None:
+    """Put the earlier file ``previous`` back at ``p`` (a second name of it: dropped)."""
+    if p.exists() and os.path.samefile(previous, p):
+        previous.unlink()  # rename() of two names of one file does nothing
+    else:
+        os.replace(previous, p)
+
+
+def _recover_file(p: Path) -> None:
+    """Undo a run into the file ``p`` that was killed outright."""
+    for entry in list(p.parent.iterdir()):
+        m = _BESIDE.match(entry.name)
+        if m is None or m["name"] != p.name or m["rpid"] is None or pid_alive(int(m["rpid"])):
+            continue
+        previous = p.parent / f".{p.name}.torchikkt-previous.{m['rpid']}"
+        with contextlib.suppress(OSError):
+            if previous.is_file():
+                _restore(previous, p)
+            elif not json.loads(entry.read_text()).get("existed", True):
+                p.unlink()  # the killed run's file: there was none before
+        with contextlib.suppress(OSError):
+            entry.unlink()
+
+
+def recover_output_file(path: str | os.PathLike[str]) -> None:
+    """Undo now a run into the file ``path`` that was killed outright (the earlier file
+    back in place), as :func:`output_file` does first; for a front end that checks another
+    destination before it enters :func:`output_file`.
+
+    Raises:
+        OutputPathError: another live run holds the file.
+    """
+    p = Path(path)
+    if p.parent.is_dir() and not p.is_dir():
+        with hold_lock(p.parent / f".{p.name}{LOCK_SUFFIX}", f"{str(p)!r}", "--json"):
+            _recover_file(p)
+
+
+@contextlib.contextmanager
+def _removed_on_failure(folders: list[Path]) -> Iterator[None]:
+    """A block that fails leaves none of ``folders`` (created for it) behind, if empty."""
+    try:
+        yield
+    except BaseException:
+        for q in folders:
+            with contextlib.suppress(OSError):
+                q.rmdir()
+        raise
+
+
+@contextlib.contextmanager
+def output_file(
+    path: str | os.PathLike[str], *, force: bool = False, flag: str = "--json"
+) -> Iterator[Path]:
+    """Hold one output file for a run (``bench --json``, ``reproduce --json``).
+
+    The file is locked (``.NAME.torchikkt.lock`` beside it: a second run into it fails at
+    once naming the holder) and an existing file is refused without ``force``. With
+    ``force`` the earlier file stays in place and keeps a second name
+    (``.NAME.torchikkt-previous.PID``) until the block ends without an exception; a run
+    that fails or is interrupted (Ctrl-C, SIGTERM) gets it back, and one killed outright
+    after it wrote the file is undone by the next run into the same file. Write the file
+    atomically (:func:`atomic_write`) in the block.
+
+    Args:
+        path: the destination (its missing folders are created, and removed again when
+            the run fails).
+        force: replace an existing file.
+        flag: the option that names the file, for the messages.
+
+    Raises:
+        OutputPathError: ``path`` exists and ``force`` is False, is a folder, is not
+            writable, or another run holds it.
+    """
+    p = check_output_file(path)
+    missing = [q for q in p.parents if not q.exists()]
+    p.parent.mkdir(parents=True, exist_ok=True)
+    # outermost: a SIGTERM unwinds through every cleanup below (the lock's too) first
+    with unwind_on_sigterm(), _removed_on_failure(missing):
+        with hold_lock(p.parent / f".{p.name}{LOCK_SUFFIX}", f"{str(p)!r}", flag):
+            _recover_file(p)
+            sweep_stale_temporaries(p)
+            existed = p.exists()
+            if existed and not force:
+                raise OutputPathError(
+                    f"{str(p)!r} exists (an earlier run's or yours): refusing to overwrite "
+                    f"it; pass --force to replace it, or give another {flag}"
+                )
+            previous = p.parent / f".{p.name}.torchikkt-previous.{os.getpid()}"
+            journal = p.parent / f".{p.name}.torchikkt-run.{os.getpid()}.json"
+            atomic_write_text(journal, json.dumps({"existed": existed}) + "\n")
+            try:
+                if existed:  # a second name of the earlier file: it stays in place meanwhile
+                    try:
+                        os.link(p, previous)
+                    except OSError:  # a file system without hard links
+                        shutil.copy2(p, previous)
+                try:
+                    yield p
+                except BaseException:
+                    with contextlib.suppress(FileNotFoundError):
+                        p.unlink()
+                    if existed:
+                        _restore(previous, p)
+                    raise
+                with contextlib.suppress(FileNotFoundError):
+                    previous.unlink()
+            finally:
+                with contextlib.suppress(FileNotFoundError):
+                    journal.unlink()
 
 
 # ------------------------------------------------------------------------------------------
@@ -494,19 +440,11 @@ def _marker(path: Path) -> Path:
     return path.with_name(f".{path.name}.torchikkt.json")
 
 
-def _sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def mark_made(path: str | os.PathLike[str], by: str) -> None:
     """Record next to ``path`` (a hidden ``.NAME.torchikkt.json``) that torchikkt made it,
     with its SHA-256, so a later run may replace it while it is unchanged."""
     p = Path(path)
-    atomic_write_text(_marker(p), json.dumps({"made_by": by, "sha256": _sha256(p)}) + "\n")
+    atomic_write_text(_marker(p), json.dumps({"made_by": by, "sha256": sha256_of(p)}) + "\n")
 
 
 def check_overwrite(path: str | os.PathLike[str], force: bool = False) -> None:
@@ -524,7 +462,7 @@ def check_overwrite(path: str | os.PathLike[str], force: bool = False) -> None:
     marker = _marker(p)
     try:
         made = json.loads(marker.read_text())
-        ok = isinstance(made, dict) and made.get("sha256") == _sha256(p)
+        ok = isinstance(made, dict) and made.get("sha256") == sha256_of(p)
     except (OSError, ValueError):
         ok = False
     if not ok:
