@@ -836,6 +836,38 @@ api("run-folder-rerun", E.OutputPathError, "earlier fit run", "--force")(lambda 
 api("run-folder-plan-rerun", E.OutputPathError, "earlier plan run")(lambda c: _rerun(c, "plan"))
 api("run-folder-foreign-report", E.OutputPathError, "report.json", "not made by")(_foreign)
 api("run-folder-edited-file", E.OutputPathError, "plan.json", "changed since")(_edited)
+
+
+def _exclusive_foreign(c: Ctx):
+    from torchikkt.io import run_folder
+
+    d = c.tmp / "exclusive"
+    d.mkdir(exist_ok=True)
+    (d / "fig.png").write_text("a user's figure")
+    with run_folder(d, "reproduce point2d", exclusive=True):
+        pass
+
+
+def _file_held(c: Ctx):
+    from torchikkt.io import output_file
+
+    (c.tmp / ".held.json.torchikkt.lock").write_text(json.dumps({"pid": 1}))
+    with output_file(c.tmp / "held.json"):
+        pass
+
+
+def _file_exists(c: Ctx):
+    from torchikkt.io import output_file
+
+    with output_file(c.text_file):
+        pass
+
+
+api("run-folder-exclusive-foreign", E.OutputPathError, "fig.png", "not made by", "--force")(
+    _exclusive_foreign
+)
+api("output-file-exists", E.OutputPathError, "notes.txt", "exists", "--force")(_file_exists)
+api("output-file-held", E.OutputPathError, "held.json", "pid 1")(_file_held)
 api("run-folder-is-a-file", E.OutputPathError, "is a file")(
     lambda c: __import__("torchikkt.io", fromlist=["x"]).run_folder(c.plain_file, "fit").__enter__()
 )
@@ -1267,6 +1299,59 @@ CLI: list[tuple[str, Callable[[Ctx], list[str]], tuple[str, ...]]] = [
         ("earlier fit run", "--force"),
     ),
     (
+        "bench-json-exists",
+        lambda c: ["bench", "plan", "--json", str(c.text_file)],
+        ("notes.txt", "exists", "--force"),
+    ),
+    (
+        "bench-json-held",
+        lambda c: ["bench", "plan", "--json", _held_file(c, "bench.json")],
+        ("bench.json", "another torchikkt run", "pid 1"),
+    ),
+    (
+        "reproduce-json-exists",
+        lambda c: [
+            "reproduce",
+            "point2d",
+            "--quick",
+            "--json",
+            str(c.text_file),
+            "--output",
+            str(c.tmp / "repro_new"),
+        ],
+        ("notes.txt", "exists", "--force"),
+    ),
+    (
+        "reproduce-output-users-file",
+        lambda c: ["reproduce", "point2d", "--quick", "--output", _users_folder(c)],
+        ("report.json", "not made by", "--force"),
+    ),
+    (
+        "reproduce-output-rerun",
+        lambda c: ["reproduce", "point2d", "--quick", "--output", _used_reproduce_folder(c)],
+        ("earlier reproduce point2d run", "--force"),
+    ),
+    (
+        "reproduce-output-held",
+        lambda c: ["reproduce", "point2d", "--quick", "--output", _held_folder(c)],
+        ("held_folder", "another torchikkt run", "pid 1"),
+    ),
+    (
+        "lightning-fixed-version-rerun",
+        lambda c: [
+            "fit",
+            "--config",
+            str(ROOT / "recipes" / "neural_reach2d.yaml"),
+            "--trainer.logger.init_args.save_dir",
+            str(_used_lightning_folder(c, "lightning_versions/neural_reach2d/version_0")),
+            "--trainer.logger.init_args.name",
+            "",
+            "--trainer.logger.init_args.version",
+            "",
+        ],
+        ("earlier fit run", "--force"),
+    ),
+    (
         "fit-yaml-python-tag",
         lambda c: [
             "fit",
@@ -1306,14 +1391,36 @@ def _used_plan_folder(c: Ctx) -> str:
     return str(d)
 
 
-def _used_lightning_folder(c: Ctx) -> str:
+def _used_lightning_folder(c: Ctx, name: str = "lightning_used") -> str:
     from torchikkt.io import run_folder
 
-    d = c.tmp / "lightning_used"
+    d = c.tmp / name
     if not d.exists():
         with run_folder(d, "fit"):
             (d / "metrics.csv").write_text("epoch\n")
     return str(d)
+
+
+def _used_reproduce_folder(c: Ctx) -> str:
+    from torchikkt.io import run_folder
+
+    d = c.tmp / "reproduced"
+    if not d.exists():
+        with run_folder(d, "reproduce point2d", exclusive=True):
+            (d / "point2d_in-span.png").write_text("png")
+    return str(d)
+
+
+def _held_folder(c: Ctx) -> str:
+    d = c.tmp / "held_folder"
+    d.mkdir(exist_ok=True)
+    (d / ".torchikkt.lock").write_text(json.dumps({"pid": 1}))  # pid 1 always runs
+    return str(d)
+
+
+def _held_file(c: Ctx, name: str) -> str:
+    (c.tmp / f".{name}.torchikkt.lock").write_text(json.dumps({"pid": 1}))
+    return str(c.tmp / name)
 
 
 def _lightning_logs_to_current_stderr() -> None:

@@ -9,6 +9,7 @@ see the traceback instead. Other exceptions are bugs and keep their traceback (s
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -17,21 +18,15 @@ from pathlib import Path
 from .errors import ConfigError, IKKTError, one_line_error
 
 
-def _check_json(path: str | None) -> None:
-    """Check a ``--json`` destination before the work (a bench or reproduction can be long)."""
-    if path:
-        from .io import check_output_file
+def _json_file(stack: contextlib.ExitStack, args) -> str | None:
+    """Hold the ``--json`` destination for the run (:func:`torchikkt.io.output_file`):
+    checked before the work (a bench or reproduction can be long), locked, an existing file
+    refused without ``--force``, the earlier file back if the run fails."""
+    if not args.json:
+        return None
+    from .io import output_file
 
-        check_output_file(path)
-
-
-def _write_json(path: str | None, payload) -> None:
-    if path:
-        from .io import atomic_write_text
-
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        atomic_write_text(path, json.dumps(payload, indent=2) + "\n")
-        print(f"wrote {path}")
+    return str(stack.enter_context(output_file(args.json, force=args.force)))
 
 
 def cmd_fit(args) -> None:
@@ -164,9 +159,14 @@ def cmd_bench(args) -> None:
     if found is None:
         return
     bench, options = found
-    _check_json(args.json)
-    rows = bench.run(**options)
-    _write_json(args.json, rows)
+    with contextlib.ExitStack() as stack:
+        path = _json_file(stack, args)
+        rows = bench.run(**options)
+        if path is not None:
+            from .io import atomic_write_text
+
+            atomic_write_text(path, json.dumps(rows, indent=2) + "\n")
+            print(f"wrote {path}")
 
 
 def cmd_reproduce(args) -> None:
@@ -176,17 +176,22 @@ def cmd_reproduce(args) -> None:
     found = _registered(args, args.name, experiments, get_experiment, "experiment")
     if found is None:
         return
-    from .io import check_output_dir
-
-    exp, options = found
-    _check_json(args.json)
-    out = args.output or f"runs/reproduce/{args.name}"
-    check_output_dir(out)
+    from .io import recover_output_file, run_folder
     from .progress import planning
 
-    # a bar on a terminal: the plan in progress (scenes done, violation, stationarity)
-    with planning(f"reproduce {args.name}"):
-        exp.run(json_path=args.json, out_dir=out, quick=args.quick, **options)
+    exp, options = found
+    if args.json:  # a killed run's --json back in place, whichever check refuses first
+        recover_output_file(args.json)
+    out = args.output or f"runs/reproduce/{args.name}"
+    with contextlib.ExitStack() as stack:
+        # the output-folder contract: the experiment's files are known when it ends, so
+        # any file in the folder but an earlier run's of this experiment counts
+        kind = f"reproduce {args.name}"
+        stack.enter_context(run_folder(out, kind, force=args.force, exclusive=True))
+        path = _json_file(stack, args)
+        # a bar on a terminal: the plan in progress (scenes done, violation, stationarity)
+        with planning(f"reproduce {args.name}"):
+            exp.run(json_path=path, out_dir=out, quick=args.quick, **options)
 
 
 def _episodes_arg(text: str | None) -> str | list[int] | None:

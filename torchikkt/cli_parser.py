@@ -107,6 +107,7 @@ def _bench(sub, handlers: Handlers) -> None:
         "analytic derivatives vs torch.func), or `list` to describe the registered ones",
     )
     p.add_argument("--json", help="write the rows to this JSON file")
+    _force(p, "replace an existing --json file; without it the run is refused before it starts")
     p.add_argument(
         "--compile", action="store_true", help="fk: also time torch.compile of the analytic terms"
     )
@@ -147,6 +148,12 @@ def _reproduce(sub, handlers: Handlers) -> None:
     p.add_argument("--json", help="write the table rows to this JSON file")
     p.add_argument("--output", help="directory of figures (default runs/reproduce/NAME)")
     p.add_argument("--quick", action="store_true", help="a small fast version")
+    _force(
+        p,
+        "replace the results of an earlier run of the experiment in the output folder (and "
+        "files there it did not make) and an existing --json file; without it such a rerun "
+        "is refused",
+    )
     p.add_argument(
         "--shapes",
         nargs="*",

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 from .._threads import torch_threads
+from ..files import atomic_write_text
 
 __all__ = [
     "Stopwatch",
@@ -134,10 +135,7 @@ def write_rows(path: str | os.PathLike | None, rows: Iterable[Mapping[str, Any]]
     p = Path(path)
     if p.parent != Path(""):
         ensure_dir(p.parent)
-    text = json.dumps(jsonable(list(rows)), indent=2) + "\n"
-    tmp = p.with_name(p.name + f".tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, p)
+    atomic_write_text(p, json.dumps(jsonable(list(rows)), indent=2) + "\n")
     return p
 
 

@@ -19,6 +19,7 @@ loss differentiates the cost with respect to ``x``), seed 0.
 from __future__ import annotations
 
 import contextlib
+import os
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -76,7 +77,10 @@ TRAINER_DEFAULTS = {
 }
 
 
-def _cli_class():
+def _cli_class(force: bool = False, contract: bool = False):
+    """The LightningCLI class; ``contract``: hold the logger's run folder (the default
+    ``runs/NAME/version_k``, or a recipe's fixed version) under the output-folder contract
+    (:func:`torchikkt.io.run_folder`, ``force`` as ``--force``) while the run writes."""
     from lightning.pytorch.callbacks import ModelCheckpoint
     from lightning.pytorch.cli import LightningCLI
 
@@ -105,7 +109,21 @@ def _cli_class():
             log_dir = _log_dir(self.trainer)
             existed = log_dir is not None and log_dir.exists()
             try:
-                super()._run_subcommand(subcommand)
+                with contextlib.ExitStack() as stack:
+                    if contract and subcommand == "fit" and log_dir is not None:
+                        from ..io import run_folder
+
+                        if not existed:  # the logger makes its folder: it sees it empty
+                            with contextlib.suppress(Exception):
+                                _ = self.trainer.logger.experiment
+
+                        # one run per folder (a concurrent run that drew the same version
+                        # exits 2 naming this one), a rerun into a fixed version refused
+                        # without --force, the earlier run's files back if this one fails
+                        stack.enter_context(
+                            run_folder(log_dir, "fit", force=force, writes=LIGHTNING_FILES)
+                        )
+                    super()._run_subcommand(subcommand)
             except BaseException:
                 if log_dir is not None and not existed:
                     _remove_if_empty_run(log_dir)
@@ -323,8 +341,10 @@ def main(argv: list[str] | None = None) -> None:
             # the evaluation at the end of training is a callback (report.json, plots)
             "callbacks": [EvaluationCallback()],
         }
+        # DDP's launcher restarts this program per rank: rank 0 holds the folder
+        main_rank = int(os.environ.get("LOCAL_RANK", "0") or 0) == 0
         with contextlib.ExitStack() as stack:
-            if target is not None and args[0] == "fit":
+            if target is not None and args[0] == "fit" and main_rank:
                 from ..io import run_folder
 
                 # the output-folder contract: locked, a rerun refused without --force, the
@@ -335,7 +355,7 @@ def main(argv: list[str] | None = None) -> None:
             stack.enter_context(_lightning_console(args))
             # relative paths of the recipe: the current folder, else beside it (torchikkt.config)
             stack.enter_context(recipe_context(_config_path(args)))
-            _cli_class()(
+            _cli_class(force=force, contract=target is None and main_rank)(
                 KKTModule,
                 DemoDataModule,
                 subclass_mode_model=True,
@@ -347,8 +367,6 @@ def main(argv: list[str] | None = None) -> None:
     except (IKKTError, OSError, MisconfigurationException) as err:
         # Lightning's MisconfigurationException (--trainer.max_epochs -5, an accelerator
         # this machine lacks) is a bad input like any other: one line, exit 2
-        import os
-
         if os.environ.get("TORCHIKKT_TRACEBACK"):
             raise
         from ..errors import one_line_error
