@@ -115,7 +115,7 @@ def _cli_class(force: bool = False, contract: bool = False):
 
                         if not existed:  # the logger makes its folder: it sees it empty
                             with contextlib.suppress(Exception):
-                                _ = self.trainer.logger.experiment
+                                _ = getattr(self.trainer.logger, "experiment", None)
 
                         # one run per folder (a concurrent run that drew the same version
                         # exits 2 naming this one), a rerun into a fixed version refused
