@@ -38,7 +38,6 @@ from typing import Any
 import numpy as np
 import scipy.sparse as sp
 import torch
-from scipy.linalg.blas import get_blas_funcs
 
 from .affine import AffineRows
 from .backends import BandFactor, LinearSolver
@@ -50,9 +49,6 @@ from .model import Model
 from .options import PlanOptions
 
 __all__ = ["QPOutcome", "QPStructure", "qp_applies"]
-
-SBMV = get_blas_funcs("sbmv", dtype=np.float64)
-"""BLAS ``?sbmv``: a symmetric band matrix in LAPACK lower storage times a vector."""
 
 
 def qp_applies(model: Model) -> bool:
@@ -91,6 +87,18 @@ def _host_csr(rows: AffineRows | None, n: int, n_z: int) -> tuple[sp.csr_matrix,
         return sp.csr_matrix((vals[keep], cols[keep] - shift, ptr), shape=(m, width))
 
     return part(inner, n, n_z), part(~inner, 0, n)
+
+
+def _band_csr(ab: np.ndarray) -> sp.csr_matrix:
+    """The symmetric matrix of LAPACK lower band storage ``ab (L+1, N)`` as scipy CSR, from
+    the band's nonzero entries (both triangles; rows' entries in column order)."""
+    d, j = np.nonzero(ab)
+    vals = ab[d, j]
+    off = d > 0
+    rows = np.concatenate([j + d, j[off]])
+    cols = np.concatenate([j, (j + d)[off]])
+    big_n = ab.shape[1]
+    return sp.csr_matrix((np.concatenate([vals, vals[off]]), (rows, cols)), shape=(big_n, big_n))
 
 
 def _host(t: torch.Tensor | None, b: int) -> np.ndarray:
@@ -154,16 +162,15 @@ class QPStructure:
         self.g_z, self.g_0 = _host_csr(fused.ineq, n, n_z)
         self.f_z, self.f_0 = _host_csr(prep.feature_rows, n, n_z)
         self.w = prep.feature_row_weights.detach().cpu().numpy().astype(np.float64)
-        # the transposes as CSC views of the same arrays (their products sum in the same order)
+        # Fᵀ and Aᵀ as CSC views of the same arrays (their products sum in the same order)
         self.f_zt = self.f_z.T
         self.a_zt = self.a_z.T
         self.c_z = sp.vstack([self.a_z, self.g_z], format="csr")
-        self.c_zt = self.c_z.T
+        self.c_zt = self.c_z.T.tocsr()  # (faster than the view for its many columns)
         self.g_zt_csc = self.g_z.T
         self.m_e, self.m_i = self.a_z.shape[0], self.g_z.shape[0]
-        # H in LAPACK lower band storage: H z by BLAS ?sbmv
         band = host_band(const_hess)[0].astype(np.float64)
-        self.h_band = band
+        self.h_csr = _band_csr(band)
         # ρ: the mean Hessian diagonal over the mean squared equality row norm (the polish's)
         self.rho = 0.0
         # Ĥ in float64 on the host (the shift's product in the plan's dtype, then promoted)
@@ -404,7 +411,7 @@ class QPStructure:
             values = self.c_z @ z  # the equality rows, then the inequality rows
             h, g = values[:m_e] + c_e, values[m_e:] + c_i
             viol = max(float(np.abs(h).max(initial=0.0)), float(g.max(initial=0.0)))
-            hz = SBMV(self.h_band.shape[0] - 1, 1.0, self.h_band, z, lower=1)
+            hz = self.h_csr @ z
             nu_all = np.zeros(m_e + self.m_i)
             nu_all[:m_e] = nu[:m_e]
             nu_all[m_e + work] = nu[m_e:]
