@@ -203,6 +203,7 @@ def fit_linear_with(
         polished,
         curvature=curvature,
         free_directions=None if canon is None else canon.weight_directions,
+        implied=[s.implied if s is not None else [] for s in sets],
     )
 
 

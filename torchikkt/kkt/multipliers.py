@@ -18,7 +18,7 @@ puts a demo just inside the active tolerance.
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -27,20 +27,35 @@ from scipy.optimize import lsq_linear
 from ..errors import RankDeficientWarning, ShapeError  # the warning: re-exported (old place)
 from ..problem.problem import Problem
 
+IMPLIED_RTOL = 1e-9
+"""An active inequality row is implied by the equalities when the part of its gradient
+outside their span is at most this times its norm."""
+
 
 @dataclass(frozen=True)
 class ActiveSet:
     """Active constraint rows of one demo.
 
+    An active inequality whose gradient lies in the span of the equalities' gradients (the
+    same constraint written twice, e.g. "above the table" on the steps of "on the table") is
+    not a row here: at a point where the equalities hold it adds no direction to the KKT
+    conditions (the equalities' free multipliers take its part), and kept it would make the
+    active set rank-deficient and its multipliers not unique. Such rows are listed in
+    ``implied``; which rows go is decided per row against the equalities only, so the choice
+    does not depend on the order of the inequalities.
+
     Attributes:
         jacobian: ``(C, T n)`` dense Jacobian of the active rows (no grad).
         labels: ``(term name, step, component)`` per row.
         inequality: ``(C,)`` bool, True for inequality rows (on the Jacobian's device).
+        implied: labels of the active inequality rows left out because the equalities imply
+            them (see above).
     """
 
     jacobian: torch.Tensor
     labels: list[tuple[str, int, int]]
     inequality: torch.Tensor
+    implied: list[tuple[str, int, int]] = field(default_factory=list)
 
     @property
     def size(self) -> int:
@@ -82,9 +97,58 @@ def active_sets(
     ineq_t = torch.tensor(ineq, dtype=torch.bool, device=mask.device)
     out = []
     for d in range(d_count):
-        keep = mask[d].nonzero().flatten()
-        out.append(ActiveSet(jac[d, keep], [labels[i] for i in keep.tolist()], ineq_t[keep]))
+        keep, implied = kept_rows(jac[d], mask[d], ineq_t)
+        out.append(
+            ActiveSet(
+                jac[d, keep],
+                [labels[i] for i in keep.tolist()],
+                ineq_t[keep],
+                implied_labels(labels, implied),
+            )
+        )
     return out
+
+
+def implied_labels(labels, rows: torch.Tensor) -> list[tuple[str, int, int]]:
+    """The labels of ``rows`` (indices)."""
+    return [labels[i] for i in rows.tolist()]
+
+
+def kept_rows(
+    jac: torch.Tensor, mask: torch.Tensor, inequality: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The active rows of one demo without the inequalities its equalities imply.
+
+    Args:
+        jac: ``(R, T n)`` Jacobian of all constraint rows.
+        mask: ``(R,)`` bool, the active rows (every equality row is).
+        inequality: ``(R,)`` bool, the inequality rows.
+
+    Returns:
+        Indices of the kept rows and of the active inequality rows left out (those whose
+        gradient ``a`` has ``‖a − P a‖ ≤`` :data:`IMPLIED_RTOL` ``‖a‖``, ``P`` the projector
+        onto the span of the equality rows' gradients; see :class:`ActiveSet`).
+    """
+    active = mask.nonzero().flatten()
+    ineq = active[inequality[active]]
+    eq = active[~inequality[active]]
+    none = active.new_zeros(0)
+    if ineq.numel() == 0 or eq.numel() == 0:
+        return active, none
+    rows = jac[eq].detach()
+    u, s, _ = torch.linalg.svd(rows.T, full_matrices=False)
+    rank = int((s > 1e-10 * s.max()).sum()) if s.numel() else 0
+    if rank == 0:
+        return active, none
+    basis = u[:, :rank]  # (T n, r), the equality gradients' span
+    a = jac[ineq].detach()
+    outside = (a - (a @ basis) @ basis.T).norm(dim=1)
+    implied = outside <= IMPLIED_RTOL * a.norm(dim=1)
+    drop = ineq[implied]
+    if drop.numel() == 0:
+        return active, none
+    keep = active[~torch.isin(active, drop)]
+    return keep, drop
 
 
 class Projector:
@@ -220,10 +284,15 @@ def live_active_sets(
     ineq_t = torch.tensor(ineq, dtype=torch.bool, device=mask.device)
     sets, live = [], []
     for d in range(d_count):
-        keep = mask[d].nonzero().flatten()
+        keep, implied = kept_rows(jac[d], mask[d], ineq_t)
         live.append(jac[d, keep])
         sets.append(
-            ActiveSet(jac[d, keep].detach(), [labels[i] for i in keep.tolist()], ineq_t[keep])
+            ActiveSet(
+                jac[d, keep].detach(),
+                [labels[i] for i in keep.tolist()],
+                ineq_t[keep],
+                implied_labels(labels, implied),
+            )
         )
     if live[0].shape[1] != tn:
         raise ShapeError(

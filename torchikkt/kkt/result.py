@@ -57,6 +57,11 @@ class FitResult:
             variants, other fits, or more than ``NULL_MAX_COLUMNS`` QP variables).
             Large fits find the free directions on the fit's sparse matrix
             (:func:`~torchikkt.kkt.identifiability.null_space`).
+        implied: per demo, ``(term, step, component)`` of the active inequality rows left
+            out of its active set because its equalities imply them (an inequality on the
+            same steps as an equality; :class:`~torchikkt.kkt.multipliers.ActiveSet`); their
+            multipliers are 0 (the equalities' multipliers take their part). Empty lists
+            where none.
     """
 
     weights: torch.Tensor
@@ -79,6 +84,7 @@ class FitResult:
     curvature: list[float] = field(default_factory=list)
     free_directions: int | None = None
     extras: dict = field(default_factory=dict)
+    implied: list[list[tuple[str, int, int]]] = field(default_factory=list)
 
     def table(self) -> str:
         """A text table: feature, steps, total / max weight, relevant."""
@@ -96,6 +102,13 @@ class FitResult:
             lines.append(
                 f"{self.free_directions} weight direction(s) not identifiable from the demos: "
                 f"the minimum-norm weights among the optimal ones are reported"
+            )
+        dropped = sorted({(t, step) for rows in self.implied for t, step, _ in rows})
+        if dropped:
+            names = sorted({t for t, _ in dropped})
+            lines.append(
+                f"{len(dropped)} active inequality step(s) of {', '.join(names)} left out: "
+                "the equalities on those steps imply them (their multipliers are 0)"
             )
         return "\n".join(lines)
 
@@ -164,6 +177,7 @@ class FitResult:
             "polished": self.polished,
             "curvature": list(self.curvature),
             "free_directions": self.free_directions,
+            "implied": [[list(r) for r in rows] for rows in self.implied],
             "rho": self.rho.tolist(),
             "feature_weights": {k: v.tolist() for k, v in self.feature_weights.items()},
             "steps": {k: v.tolist() for k, v in self.steps.items()},
@@ -186,6 +200,7 @@ def fit_result(
     set_params: bool = True,
     curvature: list[float] | None = None,
     free_directions: int | None = None,
+    implied: list[list[tuple[str, int, int]]] | None = None,
 ) -> FitResult:
     """The :class:`FitResult` of a solution ``rho`` (written into ``cost`` when ``set_params``).
 
@@ -208,6 +223,7 @@ def fit_result(
         set_params: write ``rho`` into ``cost``.
         curvature: per demo, the tangent curvature ratio (empty: not checked).
         free_directions: weight directions the demos leave free (``None``: not counted).
+        implied: per demo, the active inequality rows its equalities imply (left out).
 
     Returns:
         The :class:`FitResult`.
@@ -240,4 +256,5 @@ def fit_result(
         polished=polished,
         curvature=list(curvature or []),
         free_directions=free_directions,
+        implied=list(implied or []),
     )
