@@ -30,15 +30,18 @@ def test_the_library_lists_every_family_with_its_weight_map():
     layout, table = iiwa()
     lib = feature_library(
         layout.dim, layout.frame("ee"), point=(0, 0, 0.1), target=SceneSlice(0, 3),
-        planes={"table": table}, clearances=(0.05, 0.3),
+        planes={"table": table}, clearances=(0.05, 0.3), links={"link_4": layout.frame("link_4")},
     )  # fmt: skip
     names = [c.name for c in lib]
     assert names == [
         "velocity", "acceleration", "jerk", "axis_down", "axis_up", "axis_forward",
-        "axis_side", "clear_table_5cm", "clear_table_30cm", "reach",
+        "axis_side", "clear_table_5cm", "clear_table_30cm", "clear_table_link_4_5cm",
+        "clear_table_link_4_30cm", "reach",
     ]  # fmt: skip
     assert {c.family for c in lib} == set(FAMILIES)
-    assert {c.name for c in lib if c.weights == "direct"} == {"clear_table_5cm", "clear_table_30cm"}
+    assert {c.name for c in lib if c.weights == "direct"} == {
+        "clear_table_5cm", "clear_table_30cm", "clear_table_link_4_5cm", "clear_table_link_4_30cm"
+    }  # fmt: skip
     no_reach = feature_library(layout.dim, layout.frame("ee"), families=("smoothness",))
     assert [c.name for c in no_reach] == ["velocity", "acceleration", "jerk"]
 
@@ -55,6 +58,22 @@ def test_clearance_is_the_tool_height_above_the_plane_minus_the_offset():
     got = clear.window(q, y[0], torch.tensor(1.0, dtype=DT))
     want = ee - 0.25 - 0.3
     torch.testing.assert_close(got.reshape(()), want, rtol=0, atol=1e-12)
+
+
+def test_link_clearance_is_the_link_origin_height_above_the_plane_minus_the_offset():
+    layout, table = iiwa()
+    links = {"link_4": layout.frame("link_4")}
+    lib = feature_library(
+        layout.dim, layout.frame("ee"), planes={"table": table}, links=links, clearances=(0.3,)
+    )
+    clear = next(c.term for c in lib if c.family == "link_clearance")
+    q = torch.zeros(1, 7, dtype=DT) + 0.2
+    y = torch.tensor([[0.0, 0.0, 0.0, 0.25]], dtype=DT)
+    elbow = layout.robot.fk(q, ["link_4"])["link_4"][0, 2, 3]
+    got = clear.window(q, y[0], torch.tensor(1.0, dtype=DT))
+    torch.testing.assert_close(got.reshape(()), elbow - 0.25 - 0.3, rtol=0, atol=1e-12)
+    no_plane = feature_library(layout.dim, layout.frame("ee"), links=links)
+    assert not [c for c in no_plane if c.family == "link_clearance"]  # a clearance needs a plane
 
 
 def test_jerk_is_the_third_difference():

@@ -24,6 +24,9 @@ heights; test scenes inside that range (``interpolation``) and outside it, 2–6
   (:func:`torchikkt.robot.feature_library`, :func:`torchikkt.kkt.select_features`) on the
   training demos only, then the exact fit of the selected set.
 
+* ``ikkt-links`` (not in ``quick``): the same selection over the library with the
+  ``"link_clearance"`` family added, the clearance of every moving link's origin above the
+  table (the generic family that a term on a part of the arm, the elbow, needs);
 * ``cioc-fixed``, ``cioc-library``: CIOC (:func:`torchikkt.baselines.fit_cioc`, the Laplace
   likelihood with the Gauss-Newton Hessian; it has no constraints) on the same two feature
   sets, planned like the IKKT costs with the test scene's constraints.
@@ -114,6 +117,7 @@ class Setup:
     teacher_problem: Problem
     fixed: list[Term]
     library: list
+    links: list
     spec: ArmSpec
     robot: Robot
 
@@ -166,8 +170,22 @@ def make_setup(arm: str, horizon: int, teacher: str) -> Setup:
         target_times=reach_steps,
         planes={"table": table},
     )
+    # the library with the clearances of every moving link's origin as well (not the base,
+    # not the tool, which the library has): the generic family a part-of-the-arm term needs
+    moving = [k for k in robot.link_names if k not in (robot.link_names[0], "ee")]
+    links = feature_library(
+        n,
+        tool,
+        point=spec.tool,
+        target=SceneSlice(0, 3),
+        target_times=reach_steps,
+        planes={"table": table},
+        links={k: layout.frame(k) for k in moving},
+    )
     teacher_problem = Problem(T, n, terms, eqs, ineqs, scene_dim=4)
-    return Setup(arm, T, layout, constraints, cost, teacher_problem, fixed, library, spec, robot)
+    return Setup(
+        arm, T, layout, constraints, cost, teacher_problem, fixed, library, links, spec, robot
+    )
 
 
 def tool_points(setup: Setup, x: torch.Tensor) -> torch.Tensor:
@@ -261,8 +279,24 @@ def _metrics(setup, reference, x, x_teacher, f_teacher, y, converged=None) -> di
     }
 
 
-def _learners(setup: Setup, x: torch.Tensor, y: torch.Tensor) -> dict[str, Any]:
-    """The fitted IKKT costs and their problems, with what the fit reports."""
+def _select(setup: Setup, library: list, x: torch.Tensor, y: torch.Tensor):
+    """Forward selection over ``library`` on the training demos, and what it reports."""
+    chosen = select_features(library, setup.constraints, x, y, base=("acceleration", "reach"))
+    info = {
+        "fit_loss": float(chosen.fit.loss),
+        "features": len(chosen.chosen),
+        "selected": ", ".join(chosen.chosen),
+        "library_loss": chosen.library.loss,
+    }
+    print(chosen.table(), flush=True)
+    return chosen, info
+
+
+def _learners(
+    setup: Setup, x: torch.Tensor, y: torch.Tensor, links: bool = False
+) -> dict[str, Any]:
+    """The fitted IKKT costs and their problems, with what the fit reports (``links``: also
+    ``ikkt-links``, the selection over the library with every link's clearances)."""
     out: dict[str, Any] = {}
     cons = setup.constraints
     problem = Problem(
@@ -276,15 +310,11 @@ def _learners(setup: Setup, x: torch.Tensor, y: torch.Tensor) -> dict[str, Any]:
     cost = SquaredFeatureCost(setup.fixed, setup.horizon, weights="shared")
     fit = fit_linear(cost, problem, x, y, nonneg=True, check_minima=False)
     out["ikkt-fixed"] = (cost, problem, {"fit_loss": float(fit.loss), "features": 3})
-    chosen = select_features(setup.library, cons, x, y, base=("acceleration", "reach"))
-    info = {
-        "fit_loss": float(chosen.fit.loss),
-        "features": len(chosen.chosen),
-        "selected": ", ".join(chosen.chosen),
-        "library_loss": chosen.library.loss,
-    }
+    chosen, info = _select(setup, setup.library, x, y)
     out["ikkt-library"] = (chosen.design.cost, chosen.problem, info)
-    print(chosen.table(), flush=True)
+    if links:
+        with_links, links_info = _select(setup, setup.links, x, y)
+        out["ikkt-links"] = (with_links.design.cost, with_links.problem, links_info)
     # CIOC (no constraints in its likelihood) on the same two feature sets, planned with the
     # test scene's constraints like the IKKT costs
     for name, fresh, prob in (
@@ -317,8 +347,11 @@ def _copying(setup: Setup, x: torch.Tensor, y: torch.Tensor) -> dict[str, Callab
     }
 
 
-def run_arm(arm: str, teacher: str, horizon: int, train: int, test: int, seed: int):
-    """Rows (one per method and split) of one arm and teacher, and the motions for figures."""
+def run_arm(
+    arm: str, teacher: str, horizon: int, train: int, test: int, seed: int, links: bool = False
+):
+    """Rows (one per method and split) of one arm and teacher, and the motions for figures
+    (``links``: with the ``ikkt-links`` learner)."""
     from ..bench.ipopt import IpoptReference
 
     setup = make_setup(arm, horizon, teacher)
@@ -327,7 +360,7 @@ def run_arm(arm: str, teacher: str, horizon: int, train: int, test: int, seed: i
     start = time.perf_counter()
     x, _ = _teach(reference, x0, y)
     print(f"{arm}/{teacher}: {train} teacher demos in {time.perf_counter() - start:.1f} s")
-    learners = _learners(setup, x, y)
+    learners = _learners(setup, x, y, links)
     copying = _copying(setup, x, y)
     rows, motions = [], {}
     for k, (split, tables) in enumerate(SPLITS.items()):
@@ -394,7 +427,7 @@ def run(
         json_path: where to write the rows (default ``out_dir/transfer.json``).
         out_dir: folder of the figure.
         quick: a small version for the test suite (iiwa7, the in-span teacher, ``T = 16``,
-            4 training and 2 test scenes per split).
+            4 training and 2 test scenes per split, no ``ikkt-links``).
 
     Returns:
         One row per arm, teacher, split and method: ``feasible`` (share of test scenes
@@ -413,7 +446,9 @@ def run(
         figure = None
         for arm in arms:
             for teacher in teachers:
-                got, motions, setup = run_arm(arm, teacher, horizon, train, test, seed=0)
+                got, motions, setup = run_arm(
+                    arm, teacher, horizon, train, test, seed=0, links=not quick
+                )
                 rows += got
                 if figure is None:
                     figure = _figure(out, motions, setup)

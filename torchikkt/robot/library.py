@@ -17,6 +17,9 @@ The families (:attr:`Candidate.family`):
   of them with offsets ``c_1 < c < c_2`` equals a clearance of ``c`` up to a constant, so a
   few offsets span every hover height between them; per-step weights let the selection
   put a clearance on the steps where the demos keep it.
+* ``"link_clearance"``: the same clearances for the origin of every other link frame given
+  in ``links`` (e.g. the elbow's), named ``clear_<plane>_<link>_<cm>cm``: a demonstrator
+  who keeps a part of the arm, not only the tool, away from a plane.
 * ``"reach"``: the tool point at the scene's target on the target steps (shared).
 
 Shapes follow the library: a candidate reads the state ``x_t (n,)`` of its window and the
@@ -39,7 +42,7 @@ from .objects import Frame, SceneSlice
 
 __all__ = ["FAMILIES", "Candidate", "feature_library", "jerk"]
 
-FAMILIES = ("smoothness", "orientation", "clearance", "reach")
+FAMILIES = ("smoothness", "orientation", "clearance", "link_clearance", "reach")
 """The candidate families of :func:`feature_library`, in the order it lists them."""
 
 DIRECTIONS: dict[str, tuple[float, float, float]] = {
@@ -86,6 +89,7 @@ def feature_library(
     target: SceneSlice | None = None,
     target_times: Times = "final",
     planes: Mapping[str, Frame] | None = None,
+    links: Mapping[str, Frame] | None = None,
     clearances: Sequence[float] = (0.05, 0.15, 0.3),
     directions: Mapping[str, Sequence[float]] | None = None,
     families: Sequence[str] = FAMILIES,
@@ -101,6 +105,9 @@ def feature_library(
         target_times: steps of the reach candidate.
         planes: name -> frame of a scene plane (its z axis is the normal, e.g. a
             :class:`~torchikkt.robot.SceneFrame` sliding with the table height).
+        links: name -> frame of the links whose origins get clearance candidates (the
+            ``"link_clearance"`` family; e.g. ``{k: layout.frame(k) for k in ("link_3",
+            "link_4")}``). None: no such candidates.
         clearances: offsets of the clearance candidates (m).
         directions: name -> world direction of the orientation candidates (default
             :data:`DIRECTIONS`).
@@ -108,7 +115,7 @@ def feature_library(
 
     Returns:
         the candidates, named ``velocity``, ``acceleration``, ``jerk``, ``axis_<dir>``,
-        ``clear_<plane>_<cm>cm`` and ``reach``.
+        ``clear_<plane>_<cm>cm``, ``clear_<plane>_<link>_<cm>cm`` and ``reach``.
 
     Raises:
         ConfigError: an unknown family, a negative ``state_dim``, or an empty family list.
@@ -143,6 +150,17 @@ def feature_library(
                     plane_point=(0.0, 0.0, float(c)),
                 )
                 out.append(Candidate(clear, "direct", "clearance"))
+    if "link_clearance" in families:
+        for plane_name, plane in (planes or {}).items():
+            for link, frame in (links or {}).items():
+                for c in clearances:
+                    clear = PointOnPlane(
+                        f"clear_{plane_name}_{link}_{round(100 * c):g}cm",
+                        frame,
+                        plane,
+                        plane_point=(0.0, 0.0, float(c)),
+                    )
+                    out.append(Candidate(clear, "direct", "link_clearance"))
     if "reach" in families and target is not None:
         reach = Position("reach", tool, point=point, target=target, times=target_times)
         out.append(Candidate(reach, "shared", "reach"))
