@@ -127,7 +127,7 @@ def cmd_plan(args) -> None:
 def _options(args, registry: dict, what: str, name: str) -> dict:
     """The registered entry's command-line options that were given (others are refused)."""
     options = {}
-    for key in ("shapes", "seeds", "tasks", "compile", "suite", "device", "batch"):
+    for key in ("shapes", "seeds", "cost", "tasks", "compile", "suite", "device", "batch"):
         value = getattr(args, key, None)
         if value is None or value is False:
             continue

@@ -169,6 +169,12 @@ def _reproduce(sub, handlers: Handlers) -> None:
         help="lasa only: seeds of the train/test splits (default: 0 1 2)",
     )
     p.add_argument(
+        "--cost",
+        choices=("position", "velocity"),
+        help="lasa only: the learned cost, position tracking (default) or position and "
+        "velocity tracking (issue 24's idea)",
+    )
+    p.add_argument(
         "--tasks",
         nargs="*",
         metavar="TASK",

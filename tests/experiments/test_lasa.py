@@ -258,3 +258,20 @@ def test_weight_scale_moves_the_plan_from_the_cost_to_the_blend():
     assert protocol.scale in lasa.BETA_SCALES
     sel = protocol.selection
     assert sel.best[3] == protocol.scale and sel.scores[sel.index] == min(sel.scores)
+
+
+@needs_lasa
+def test_the_velocity_cost_option(tmp_path):
+    """``--cost velocity`` (issue 24's idea) fits and plans the velocity-tracking cost; its
+    blend row is the same kind of baseline, and an unknown cost is refused."""
+    import torchikkt.experiments.lasa as lasa
+
+    rows = lasa.run_lasa(["Sine"], T=30, seeds=[1], out_dir=None, cost="velocity")
+    ikkt = rows[0]
+    assert ikkt["method"] == "ikkt" and ikkt["cost"] == "velocity"
+    assert np.isfinite(ikkt["dtw"]) and ikkt["rmse"] < 10.0
+    demos = lasa.load_lasa("Sine", T=30)
+    fit = lasa.fit_lasa_cost(demos.x[:4], None, "time", cost="velocity")
+    assert fit.gamma >= 0 and bool((fit.beta >= 0).all())
+    with pytest.raises(ConfigError, match="cost must be one of"):
+        lasa.run_lasa(["Sine"], seeds=[1], out_dir=None, cost="jerk")

@@ -63,6 +63,7 @@ from ..kkt.select import Selection, leave_one_demo_out
 from ..kkt.tracking import TrackingFit, fit_tracking, plan_tracking
 from ..progress import bar
 from .common import format_table, new_figure, one_thread, save_figure, write_rows
+from .lasa_velocity import VelocityTrackingFit, fit_velocity_tracking, plan_velocity_tracking
 from .registry import register_experiment
 
 __all__ = [
@@ -72,6 +73,7 @@ __all__ = [
     "METRICS",
     "ALIGNMENTS",
     "BETA_SCALES",
+    "COSTS",
     "WIDTH_FACTORS",
     "LasaProtocol",
     "choose_protocol",
@@ -198,13 +200,23 @@ def leave_one_out_references(
     return torch.stack(rows)
 
 
-def fit_lasa_cost(x: torch.Tensor, width: float | None, align: str = "time") -> TrackingFit:
-    """Fit the tracking cost (module docstring) on training demos ``x (D, T+1, n)``."""
-    return fit_tracking(x, leave_one_out_references(x, width, align))
+COSTS = ("position", "velocity")
+"""The learned costs of the ``ikkt`` rows: ``"position"``, the tracking cost of
+:mod:`torchikkt.kkt.tracking`; ``"velocity"``, the idea of issue 24 that also tracks the
+reference's velocities (:mod:`torchikkt.experiments.lasa_velocity`)."""
+
+
+def fit_lasa_cost(
+    x: torch.Tensor, width: float | None, align: str = "time", cost: str = "position"
+) -> TrackingFit | VelocityTrackingFit:
+    """Fit the tracking cost (module docstring; ``cost``: one of :data:`COSTS`) on training
+    demos ``x (D, T+1, n)``."""
+    refs = leave_one_out_references(x, width, align)
+    return fit_velocity_tracking(x, refs) if cost == "velocity" else fit_tracking(x, refs)
 
 
 def plan_lasa(
-    cost: TrackingFit,
+    cost: TrackingFit | VelocityTrackingFit,
     x: torch.Tensor,
     width: float | None,
     start,
@@ -221,11 +233,13 @@ def plan_lasa(
     return _plan_scaled(cost, reference, start, goal, scale)
 
 
-def _plan_scaled(cost: TrackingFit, reference, start, goal, scale: float | None):
+def _plan_scaled(cost, reference, start, goal, scale: float | None):
     if scale is None:
         return reference
     if not scale > 0:
         raise ConfigError(f"the weight scale must be > 0 or None (infinite), got {scale!r}")
+    if isinstance(cost, VelocityTrackingFit):
+        return plan_velocity_tracking(scale * cost.beta, scale * cost.gamma, reference, start, goal)
     return plan_tracking(scale * cost.beta, reference, start, goal)
 
 
@@ -238,11 +252,12 @@ def _width(x: torch.Tensor, factor: float | None) -> float | None:
     return factor * median if median > 0 else None
 
 
-def choose_protocol(train: DemoSet) -> LasaProtocol:
+def choose_protocol(train: DemoSet, cost: str = "position") -> LasaProtocol:
     """Choose the width, alignment and weight scale by leave-one-demo-out on training demos.
 
     Args:
         train: the training demos of one shape (``D >= 3``).
+        cost: the learned cost, one of :data:`COSTS`.
 
     Returns:
         The :class:`LasaProtocol`.
@@ -275,8 +290,8 @@ def choose_protocol(train: DemoSet) -> LasaProtocol:
             xf = x[fit_idx]
             start, goal = x[k : k + 1, 0], x[k : k + 1, -1]
             ref = DemoBlend(width, align=align).fit(xf).rollout(start, goal)
-            cost = fit_lasa_cost(xf, width, align)
-            plans = torch.cat([_plan_scaled(cost, ref, start, goal, s) for s in BETA_SCALES])
+            fitted = fit_lasa_cost(xf, width, align, cost)
+            plans = torch.cat([_plan_scaled(fitted, ref, start, goal, s) for s in BETA_SCALES])
             dtw = dtw_distances(plans.numpy(), x[k].numpy())
             cache[key] = {s: float(v) for s, v in zip(BETA_SCALES, dtw)}
         return cache[key][scale]
@@ -361,6 +376,7 @@ def run_lasa(
     seeds: Sequence[int] | None = None,
     out_dir: str | Path | None = "runs/lasa",
     figures: str = "first",
+    cost: str = "position",
 ) -> list[dict]:
     """Run the LASA benchmark (module docstring) per shape and seed.
 
@@ -373,12 +389,14 @@ def run_lasa(
         out_dir: Folder for the figures ``lasa_<shape>.png`` (``None``: no figures).
         figures: ``"first"`` (one figure per shape, for the first seed) or ``"all"``
             (``lasa_<shape>_seed<k>.png`` for every seed).
+        cost: the learned cost of the ``ikkt`` rows, one of :data:`COSTS`.
 
     Returns:
         Rows ``{"shape", "seed", "method", "dtw", "sea", "rmse"}``, one per shape, seed
         and method (:data:`METHODS`), each the mean over the held-out demos; the ``ikkt``
         and ``blend`` rows also hold the chosen ``align``, ``width_factor``, ``width``
-        (mm) and ``beta_scale`` (the factor on ``β`` of the ``ikkt`` plan; ``None``: ``∞``).
+        (mm) and ``beta_scale`` (the factor on ``β`` of the ``ikkt`` plan; ``None``: ``∞``),
+        the ``ikkt`` rows ``cost``.
 
     Raises:
         ConfigError: an unknown shape (the message lists the valid ones), a bad split, seed
@@ -390,32 +408,30 @@ def run_lasa(
         raise ConfigError(f"T must be an int >= 3, got {T!r}")
     if figures not in ("first", "all"):
         raise ConfigError(f"figures must be 'first' or 'all', got {figures!r}")
+    if cost not in COSTS:
+        raise ConfigError(f"cost must be one of {', '.join(COSTS)}, got {cost!r}")
     # the ops are tiny (T = 100): more torch threads only add contention (40x slower when
     # the cores are busy)
     with one_thread():
-        return _run(shapes, T, train, seeds, out_dir, figures)
+        # a bar on a terminal (torchikkt.progress): splits done, the last one's IKKT DTW
+        with bar(total=len(shapes) * len(seeds), desc="lasa", unit="split") as progress:
+            return _run_splits(shapes, T, train, seeds, out_dir, figures, progress, cost)
 
 
-def _run(shapes, T, train, seeds, out_dir, figures) -> list[dict]:
-    # a bar on a terminal (torchikkt.progress): splits done, the last one's IKKT DTW
-    with bar(total=len(shapes) * len(seeds), desc="lasa", unit="split") as progress:
-        return _run_splits(shapes, T, train, seeds, out_dir, figures, progress)
-
-
-def _run_splits(shapes, T, train, seeds, out_dir, figures, progress) -> list[dict]:
+def _run_splits(shapes, T, train, seeds, out_dir, figures, progress, cost) -> list[dict]:
     rows: list[dict] = []
     for shape in shapes:
         demos = load_lasa(shape, T=T)
         for si, seed in enumerate(seeds):
             tr, te = split_demos(train, seed)
             train_set, test_set = demos[tr], demos[te]
-            protocol = choose_protocol(train_set)
+            protocol = choose_protocol(train_set, cost)
             x = train_set.x
             start, goal = test_set.x[:, 0], test_set.y_field("goal")
-            cost = fit_lasa_cost(x, protocol.width, protocol.align)
+            fitted = fit_lasa_cost(x, protocol.width, protocol.align, cost)
             plans = {
                 "ikkt": plan_lasa(
-                    cost, x, protocol.width, start, goal, protocol.align, protocol.scale
+                    fitted, x, protocol.width, start, goal, protocol.align, protocol.scale
                 ),
                 "blend": protocol.blend().fit(x).rollout(start, goal),
                 "mean-demo": MeanDemo().fit(x).rollout(start, goal),
@@ -429,6 +445,8 @@ def _run_splits(shapes, T, train, seeds, out_dir, figures, progress) -> list[dic
                     row["width_factor"] = protocol.factor
                     row["width"] = protocol.width
                     row["beta_scale"] = protocol.scale
+                if method == "ikkt":
+                    row["cost"] = cost
                 rows.append(row)
             if out_dir is not None and (figures == "all" or si == 0):
                 name = f"lasa_{shape}.png" if figures == "first" else f"lasa_{shape}_seed{seed}.png"
@@ -488,6 +506,7 @@ def main_lasa(
     out_dir: str,
     seeds: Sequence[int] | None = None,
     T: int = 100,
+    cost: str = "position",
 ) -> list[dict]:
     """Run :func:`run_lasa`, print the per-shape table (means over the seeds) and write JSON.
 
@@ -498,12 +517,13 @@ def main_lasa(
         out_dir: Folder of the figures.
         seeds: Split seeds (``None``: :data:`DEFAULT_SEEDS`).
         T: Horizon.
+        cost: the learned cost of the ``ikkt`` rows (:data:`COSTS`).
 
     Returns:
         The rows of :func:`run_lasa`.
     """
     start = time.perf_counter()
-    rows = run_lasa(shapes, T=T, seeds=seeds, out_dir=out_dir)
+    rows = run_lasa(shapes, T=T, seeds=seeds, out_dir=out_dir, cost=cost)
     seconds = time.perf_counter() - start
     table = summary_rows(rows)
     nseeds = len({r["seed"] for r in rows})
@@ -538,7 +558,7 @@ def run(json_path: str | None = None, out_dir: str = "runs/lasa", quick: bool = 
 @register_experiment(
     "lasa",
     "LASA handwriting: a learned tracking cost against the mean demo and a DMP, held-out demos",
-    options=("shapes", "seeds"),
+    options=("shapes", "seeds", "cost"),
 )
 def reproduce(
     json_path: str | None = None,
@@ -546,12 +566,19 @@ def reproduce(
     quick: bool = False,
     shapes: list[str] | None = None,
     seeds: list[int] | None = None,
+    cost: str | None = None,
 ) -> list:
-    """``torchikkt reproduce lasa [--shapes ...|all] [--seeds ...] [--quick]``: :func:`main_lasa`
-    on the shapes and seeds given (all 30 and 0 1 2 by default); ``--quick`` alone runs
-    :data:`QUICK_SHAPES` with one seed at ``T = 40``."""
-    if quick and not shapes and not seeds:
+    """``torchikkt reproduce lasa [--shapes ...|all] [--seeds ...] [--cost velocity]
+    [--quick]``: :func:`main_lasa` on the shapes and seeds given (all 30 and 0 1 2 by
+    default) with the learned cost ``cost`` (:data:`COSTS`; default ``"position"``);
+    ``--quick`` alone runs :data:`QUICK_SHAPES` with one seed at ``T = 40``."""
+    if quick and not shapes and not seeds and not cost:
         return run(json_path, out_dir, quick=True)
     return main_lasa(
-        shapes or None, json_path, out_dir, seeds=seeds or None, T=40 if quick else 100
+        shapes or None,
+        json_path,
+        out_dir,
+        seeds=seeds or None,
+        T=40 if quick else 100,
+        cost=cost or "position",
     )
