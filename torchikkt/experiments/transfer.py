@@ -24,9 +24,10 @@ heights; test scenes inside that range (``interpolation``) and outside it, 2–6
   (:func:`torchikkt.robot.feature_library`, :func:`torchikkt.kkt.select_features`) on the
   training demos only, then the exact fit of the selected set.
 
-* ``ikkt-links`` (not in ``quick``): the same selection over the library with the
-  ``"link_clearance"`` family added, the clearance of every moving link's origin above the
-  table (the generic family that a term on a part of the arm, the elbow, needs);
+* ``ikkt-links`` (teacher ``"outside"``, not in ``quick``): the same selection over the
+  library with the ``"link_clearance"`` family added, the clearance of every moving link's
+  origin above the table (the generic family that a term on a part of the arm, the elbow,
+  needs);
 * ``cioc-fixed``, ``cioc-library``: CIOC (:func:`torchikkt.baselines.fit_cioc`, the Laplace
   likelihood with the Gauss-Newton Hessian; it has no constraints) on the same two feature
   sets, planned like the IKKT costs with the test scene's constraints.
@@ -446,9 +447,10 @@ def run(
         figure = None
         for arm in arms:
             for teacher in teachers:
-                got, motions, setup = run_arm(
-                    arm, teacher, horizon, train, test, seed=0, links=not quick
-                )
+                # the span teacher lies in the tool's library already: the link clearances
+                # are for the teacher with the elbow term
+                links = not quick and teacher == "outside"
+                got, motions, setup = run_arm(arm, teacher, horizon, train, test, 0, links)
                 rows += got
                 if figure is None:
                     figure = _figure(out, motions, setup)
