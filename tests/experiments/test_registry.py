@@ -26,7 +26,7 @@ def test_every_reproduce_module_registers_its_experiment():
         "transfer",
     }
     assert known["door"].module == "torchikkt.experiments.door"
-    assert known["lasa"].options == ("shapes", "seeds")
+    assert known["lasa"].options == ("shapes", "seeds", "cost")
     with pytest.raises(ConfigError, match="unknown experiment 'nope'; known: box-slide"):
         registry.get_experiment("nope")
 
