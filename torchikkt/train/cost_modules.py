@@ -9,7 +9,6 @@ from typing import Any, cast
 import torch
 
 from ..config import (
-    FitSection,
     build_weighted_cost,
     truth_rel_error,
     truth_weights,
@@ -35,16 +34,28 @@ __all__ = ["KernelCostModule", "LinearCostModule", "NeuralCostModule"]
 class LinearCostModule(KKTModule):
     """Squared features with weight maps; exact QP (``solve_exact``) or Adam.
 
-    ``problem``, ``problem_file``, ``tol``, ``nonneg``, ``lr``, ``weight_decay``,
-    ``evaluate_plans``, ``plan_options``, ``plots`` and ``robot`` are :class:`KKTModule`'s;
-    ``method``, ``sparsity``, ``gamma``, ``p`` and ``relevance`` are options of
-    :func:`fit_linear`.
+    The other keyword arguments (``tol``, ``nonneg``, ``lr``, ``weight_decay``,
+    ``evaluate_plans``, ``plan_options``, ``plots``, ``robot``) are :class:`KKTModule`'s
+    (``**kwargs``: LightningCLI reads them from its signature); ``tol`` and ``nonneg`` are
+    the exact fit's too.
 
     Args:
+        problem: as for :class:`KKTModule`.
+        problem_file: as for :class:`KKTModule`.
         weights: a weight map name / dict for every feature, or a mapping feature name ->
             map with an optional ``default`` (the recipe ``weights`` section).
         solve_exact: run :func:`~torchikkt.kkt.fit_linear` in ``on_fit_start``; the
             training steps then only log the loss.
+        fit_options: the exact fit's :class:`~torchikkt.kkt.FitOptions` (the keys of a
+            recipe's ``fit:`` section: ``min_weight``, ``fixed_weights``, ``eps``, ...);
+            ``method``, ``sparsity``, ``gamma``, ``p``, ``relevance``, ``tol`` and
+            ``nonneg``, where given, override it.
+        method: ``FitOptions.method`` (None: from
+            ``fit_options``, default ``"joint"``).
+        sparsity: ``FitOptions.sparsity`` (None: from ``fit_options``, default none).
+        gamma: ``FitOptions.gamma`` (None: from ``fit_options``, default 0).
+        p: ``FitOptions.p`` (None: from ``fit_options``, default 3).
+        relevance: ``FitOptions.relevance`` (None: from ``fit_options``, default 1e-6).
         truth: hidden weights per feature (one value or one per active step) to report the
             relative error of the learned weights (``Σw = 1`` both).
     """
@@ -55,43 +66,29 @@ class LinearCostModule(KKTModule):
         problem_file: str | None = None,
         weights: str | dict[str, Any] = "direct",
         solve_exact: bool = True,
-        method: str = "joint",
+        fit_options: FitOptions | None = None,
+        method: str | None = None,
         sparsity: str | None = None,
-        gamma: float = 0.0,
-        p: float = 3.0,
-        relevance: float = 1e-6,
+        gamma: float | None = None,
+        p: float | None = None,
+        relevance: float | None = None,
         truth: dict[str, float | list[float]] | None = None,
-        tol: float = 1e-6,
-        nonneg: bool = False,
-        lr: float = 1e-2,
-        weight_decay: float = 0.0,
-        evaluate_plans: bool = True,
-        plan_options: dict[str, Any] | None = None,
-        plots: bool = True,
-        robot: dict[str, Any] | None = None,
+        **kwargs: Any,
     ) -> None:
-        super().__init__(
-            problem,
-            problem_file,
-            tol,
-            nonneg,
-            lr,
-            weight_decay,
-            evaluate_plans,
-            plan_options,
-            plots,
-            robot=robot,
-        )
+        super().__init__(problem, problem_file, **kwargs)
         self.weights_spec = weights
         self.solve_exact = bool(solve_exact)
         self.trainable = not self.solve_exact
-        # the recipe's fit section, read as the exact-fit front end reads it (its checks and
-        # messages), kept as the fit's options
-        self.fit_section = FitSection(
-            tol=tol, nonneg=nonneg, method=method, sparsity=sparsity, gamma=gamma, p=p,
-            relevance=relevance,
-        )  # fmt: skip
-        self.fit_options: FitOptions = self.fit_section.to_options()
+        # one FitOptions: the given options, the flat keys over them, the module's tol and
+        # nonneg (those of its KKT loss) over both
+        given = {"method": method, "sparsity": sparsity, "gamma": gamma, "p": p}
+        given.update(relevance=relevance, tol=self.tol, nonneg=self.nonneg)
+        self.fit_options: FitOptions = FitOptions.resolve(
+            fit_options, given, where="LinearCostModule"
+        )
+        if fit_options is not None:
+            # plain data in the checkpoint: it loads with weights_only=True
+            self.hparams["fit_options"] = FitOptions.coerce(fit_options).to_dict()
         self.truth = truth
         if not self._terms[0]:
             raise ConfigError("LinearCostModule needs model.problem.features")
@@ -278,12 +275,15 @@ class NeuralCostModule(KKTModule):
     term when the list is empty), with weights ``fixed_weights``; they set the cost's scale
     and keep the trivial zero cost out (see :mod:`torchikkt.costs.neural`).
 
-    ``problem``, ``problem_file``, ``tol``, ``nonneg``, ``lr``, ``weight_decay``,
-    ``evaluate_plans``, ``plan_options``, ``plots`` and ``robot`` are :class:`KKTModule`'s;
     ``hidden``, ``features``, ``order``, ``activation``, ``structure``, ``scene_inputs``,
-    ``init_scale`` and ``seed`` are :class:`~torchikkt.costs.neural.NeuralCost`'s.
+    ``init_scale`` and ``seed`` are :class:`~torchikkt.costs.neural.NeuralCost`'s; the
+    other keyword arguments (``tol``, ``nonneg``, ``lr``, ``weight_decay``,
+    ``evaluate_plans``, ``plan_options``, ``plots``, ``robot``) are :class:`KKTModule`'s
+    (``**kwargs``: LightningCLI reads them from its signature).
 
     Args:
+        problem: as for :class:`KKTModule`.
+        problem_file: as for :class:`KKTModule`.
         fixed_weights: weights of the fixed terms (one value or one per term).
         standardize: standardize the MLP inputs with the training demos' statistics.
     """
@@ -302,27 +302,9 @@ class NeuralCostModule(KKTModule):
         seed: int = 0,
         fixed_weights: float | list[float] = 1.0,
         standardize: bool = True,
-        tol: float = 1e-6,
-        nonneg: bool = False,
-        lr: float = 1e-2,
-        weight_decay: float = 0.0,
-        evaluate_plans: bool = True,
-        plan_options: dict[str, Any] | None = None,
-        plots: bool = True,
-        robot: dict[str, Any] | None = None,
+        **kwargs: Any,
     ) -> None:
-        super().__init__(
-            problem,
-            problem_file,
-            tol,
-            nonneg,
-            lr,
-            weight_decay,
-            evaluate_plans,
-            plan_options,
-            plots,
-            robot=robot,
-        )
+        super().__init__(problem, problem_file, **kwargs)
         self.cost_options: dict[str, Any] = {
             "hidden": tuple(hidden) if hidden is not None else (64, 64),
             "features": features,
