@@ -15,11 +15,11 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypedDict
 
 from .errors import ConfigError
 
-__all__ = ["FitOptions"]
+__all__ = ["FitKeywords", "FitOptions", "LinearKeywords", "NonlinearKeywords", "SharedKeywords"]
 
 METHODS = ("joint", "projected")
 """Values of :attr:`FitOptions.method`."""
@@ -168,3 +168,84 @@ class FitOptions:
     def keywords(self, names: tuple[str, ...]) -> dict[str, Any]:
         """The options ``names`` as keyword arguments."""
         return {k: getattr(self, k) for k in names}
+
+    @classmethod
+    def resolve(
+        cls,
+        options: FitOptions | Mapping[str, Any] | None,
+        keywords: Mapping[str, Any],
+        allowed: tuple[str, ...] | None = None,
+        where: str = "fit",
+    ) -> FitOptions:
+        """The options a fit runs with: ``options`` (None: the defaults) overridden by the
+        keyword arguments it was called with that are not None.
+
+        Args:
+            options: :class:`FitOptions` or a mapping of its keys.
+            keywords: the fit's keyword arguments named as the fields they override.
+            allowed: the fields the fit takes as keywords (None: every field).
+            where: the fit's name, for the message.
+
+        Raises:
+            TypeError: a keyword that is no field (as Python raises for an unexpected
+                keyword argument; the message lists the fields).
+            ConfigError: a keyword not one of ``allowed`` (the message says which fit it
+                belongs to), or a bad value.
+        """
+        known = [f.name for f in dataclasses.fields(cls)]
+        unknown = sorted(k for k in keywords if k not in known)
+        if unknown:
+            raise TypeError(
+                f"{where}() got an unexpected keyword argument {unknown[0]!r} (the fit options "
+                f"are {known})"
+            )
+        if allowed is not None:
+            wrong = sorted(k for k, v in keywords.items() if k not in allowed and v is not None)
+            if wrong:
+                kinds = {k: "the exact (QP) fit" for k in cls.LINEAR}
+                kinds.update({k: "the nonlinear (L-BFGS) fit" for k in cls.NONLINEAR})
+                said = ", ".join(f"{k} ({kinds.get(k, 'another fit')})" for k in wrong)
+                raise ConfigError(
+                    f"{where} takes no keyword {said}; give it in options=FitOptions(...) "
+                    f"to a fit that uses it"
+                )
+        return cls.coerce(options).with_keywords(**keywords)
+
+
+class SharedKeywords(TypedDict, total=False):
+    """The keyword arguments of every fit of squared-feature costs: the fields
+    :attr:`FitOptions.SHARED` (None: from ``options``)."""
+
+    tol: float | None
+    nonneg: bool | None
+    relevance: float | None
+    check_feasibility: bool | None
+    feasibility_tol: float | None
+    warn: bool | None
+
+
+class LinearKeywords(SharedKeywords, total=False):
+    """The keyword arguments of the exact fit (:func:`~torchikkt.kkt.fit_linear`): the
+    shared ones and the fields :attr:`FitOptions.LINEAR`."""
+
+    method: str | None
+    sparsity: str | None
+    gamma: float | None
+    p: float | None
+    dca_iterations: int | None
+    eps: float | None
+    check_minima: bool | None
+
+
+class NonlinearKeywords(SharedKeywords, total=False):
+    """The keyword arguments of the L-BFGS fit (:func:`~torchikkt.kkt.fit_nonlinear`): the
+    shared ones and the fields :attr:`FitOptions.NONLINEAR`."""
+
+    restarts: int | None
+    max_iter: int | None
+    seed: int | None
+
+
+class FitKeywords(LinearKeywords, NonlinearKeywords, total=False):
+    """The keyword arguments of :func:`~torchikkt.kkt.fit`: every field of
+    :class:`FitOptions`."""

@@ -11,6 +11,7 @@ from test_fit import hidden, new_cost
 import torchikkt
 from torchikkt.config import FitSection, fit_options
 from torchikkt.errors import ConfigError
+from torchikkt.fit_options import FitKeywords, LinearKeywords, NonlinearKeywords, SharedKeywords
 from torchikkt.kkt import FitOptions, fit, fit_linear
 
 
@@ -62,3 +63,62 @@ def test_the_recipe_section_is_fit_options_with_the_same_defaults():
         if f.name != "identifiability":
             assert getattr(FitSection(), f.name) == getattr(default, f.name), f.name
     assert fit_options(section, True)["method"] == "projected"
+
+
+def test_keywords_are_checked_per_fit():
+    _, _, problem, demos = hidden("direct", "ineq")
+    with pytest.raises(ConfigError, match=r"fit_linear takes no keyword restarts \(the nonlinear"):
+        fit_linear(new_cost("direct"), problem, demos.x, demos.y, restarts=2)
+    with pytest.raises(TypeError, match="unexpected keyword argument 'tolerance'"):
+        fit_linear(new_cost("direct"), problem, demos.x, demos.y, tolerance=1e-7)
+    # the keyword lists are FitOptions' fields, grouped as FitOptions groups them
+    fields = {f.name for f in dataclasses.fields(FitOptions)}
+    assert set(FitKeywords.__annotations__) == fields
+    assert set(SharedKeywords.__annotations__) == set(FitOptions.SHARED)
+    assert set(LinearKeywords.__annotations__) == set(FitOptions.SHARED + FitOptions.LINEAR)
+    assert set(NonlinearKeywords.__annotations__) == set(FitOptions.SHARED + FitOptions.NONLINEAR)
+
+
+def test_every_fit_entry_point_takes_fit_options():
+    """``options`` (``fit_options`` beside fit_corrected's planner options) gives the same
+    fit as the keyword it replaces; the keyword, where given, wins."""
+    from test_noisy_fits import _cost as contact_cost
+
+    from torchikkt.experiments import point2d
+    from torchikkt.kkt import fit_gls, select_features
+
+    teacher = point2d.teacher("in-span")
+    x0, y = point2d.make_scenes(3)
+    x = point2d.reference_motions(x0, y, "in-span")
+    problem = point2d.problem(features=teacher.features)
+    by_kw = fit_gls(contact_cost(teacher), problem, x, y, active_tol=1e-5, iterations=2)
+    by_opt = fit_gls(
+        contact_cost(teacher), problem, x, y, options=FitOptions(tol=1e-5), iterations=2
+    )
+    assert_close(by_opt.rho, by_kw.rho, rtol=0, atol=0)
+    with pytest.raises(ConfigError, match="fit option tol"):
+        fit_gls(contact_cost(teacher), problem, x, y, options={"tol": -1.0})
+    # select_features: nonneg from the options where no keyword is given
+    from torchikkt.kkt.discovery import _Fits
+
+    fits = _Fits({}, {}, problem, x, y, FitOptions(nonneg=False))
+    assert fits.options.nonneg is False
+    candidates = [dataclasses.make_dataclass("C", ["term", "weights"])(t, "shared")
+                  for t in teacher.features]  # fmt: skip
+    a = select_features(candidates, problem, x, y, options={"nonneg": True})
+    b = select_features(candidates, problem, x, y)
+    assert a.chosen == b.chosen and [s.loss for s in a.tried] == [s.loss for s in b.tried]
+    assert_close(a.fit.weights, b.fit.weights, rtol=1e-7, atol=1e-9)
+    assert len(a.tried) == len(b.tried) > 1
+
+
+def test_kernel_and_joint_fits_read_tol_from_the_options():
+    import inspect
+
+    from torchikkt.kkt import cross_validate_width, fit_corrected, fit_joint, fit_kernel
+
+    for entry in (fit_joint, fit_kernel, cross_validate_width):
+        params = inspect.signature(entry).parameters
+        assert "options" in params and params["tol"].default is None, entry.__name__
+    params = inspect.signature(fit_corrected).parameters
+    assert "fit_options" in params and params["active_tol"].default is None

@@ -104,6 +104,95 @@ def _check(cost: SquaredFeatureCost, problem: Problem, x: torch.Tensor, y: torch
     return a
 
 
+def _settings(
+    q_count: int,
+    budget_seconds: float,
+    max_evaluations: int | None,
+    initial: torch.Tensor | None,
+    plan_options: PlanOptions | Mapping[str, Any] | None,
+) -> tuple[torch.Tensor, PlanOptions]:
+    """The checked initial ``ρ`` and the inner planner's options (without warnings)."""
+    if not budget_seconds > 0:
+        raise ConfigError(f"budget_seconds must be > 0, got {budget_seconds}")
+    if max_evaluations is not None and max_evaluations < 1:
+        raise ConfigError(f"max_evaluations must be ≥ 1 or None, got {max_evaluations}")
+    rho0 = torch.ones(q_count, dtype=torch.float64) if initial is None else torch.as_tensor(initial)
+    rho0 = rho0.to(torch.float64).reshape(-1)
+    if rho0.numel() != q_count or not bool((rho0 > 0).all()):
+        raise ShapeError(f"initial must be {q_count} positive parameters, got {tuple(rho0.shape)}")
+    if plan_options is None:
+        return rho0, PlanOptions(warn=False)
+    return rho0, PlanOptions.from_dict(
+        {**PlanOptions.coerce(plan_options).to_dict(), "warn": False}
+    )
+
+
+@dataclass
+class _Search:
+    """The CMA-ES loop of :func:`fit_blackbox` under its budget: the best candidate, the
+    trace of every evaluation, and why it stopped."""
+
+    fitness: Callable[[np.ndarray], tuple[float, torch.Tensor | None]]
+    start: float
+    budget_seconds: float
+    max_evaluations: int | None
+    progress: Callable[[dict[str, float]], None] | None
+    best_z: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    best_f: float = math.inf
+    best_x: torch.Tensor | None = None
+    history: list[float] = field(default_factory=list)
+    trace: list[dict[str, float]] = field(default_factory=list)
+    evaluations: int = 0
+    generations: int = 0
+    stop: str = ""
+
+    def _out_of_budget(self) -> bool:
+        elapsed = time.perf_counter() - self.start
+        if self.evaluations and elapsed * (1.0 + 1.0 / self.evaluations) > self.budget_seconds:
+            self.stop = "budget_seconds"  # the next evaluation (of mean length) would overrun
+            return True
+        if self.max_evaluations is not None and self.evaluations >= self.max_evaluations:
+            self.stop = "max_evaluations"
+            return True
+        return False
+
+    def _evaluate(self, z: np.ndarray) -> float:
+        f, planned = self.fitness(z)
+        self.evaluations += 1
+        if f < self.best_f:
+            self.best_f, self.best_z, self.best_x = f, np.array(z), planned
+        self.trace.append(
+            {
+                "evaluation": self.evaluations,
+                "seconds": time.perf_counter() - self.start,
+                "fitness": f if math.isfinite(f) else float("nan"),
+                "best": self.best_f,
+            }
+        )
+        if self.progress is not None:
+            self.progress(self.trace[-1])
+        return f
+
+    def run(self, es) -> None:
+        while not self.stop:
+            if es.stop():
+                self.stop = ",".join(sorted(es.stop()))
+                break
+            candidates = es.ask()
+            values = []
+            for z in candidates:
+                if self._out_of_budget():
+                    break
+                values.append(self._evaluate(z))
+            if self.stop:
+                break
+            finite = [v for v in values if math.isfinite(v)]
+            worst = 10.0 * max(finite) if finite else 1e300
+            es.tell(candidates, [v if math.isfinite(v) else worst for v in values])
+            self.generations += 1
+            self.history.append(self.best_f)
+
+
 def fit_blackbox(
     cost: SquaredFeatureCost,
     problem: Problem,
@@ -158,19 +247,7 @@ def fit_blackbox(
     x = torch.as_tensor(demos_x).to(torch.float64)
     y = x.new_zeros(x.shape[0], 0) if demos_y is None else torch.as_tensor(demos_y).to(x)
     a = _check(cost, problem, x, y)
-    if not budget_seconds > 0:
-        raise ConfigError(f"budget_seconds must be > 0, got {budget_seconds}")
-    if max_evaluations is not None and max_evaluations < 1:
-        raise ConfigError(f"max_evaluations must be ≥ 1 or None, got {max_evaluations}")
-    q_count = a.shape[1]
-    rho0 = torch.ones(q_count, dtype=torch.float64) if initial is None else torch.as_tensor(initial)
-    rho0 = rho0.to(torch.float64).reshape(-1)
-    if rho0.numel() != q_count or not bool((rho0 > 0).all()):
-        raise ShapeError(f"initial must be {q_count} positive parameters, got {tuple(rho0.shape)}")
-    if plan_options is None:
-        opts = PlanOptions(warn=False)
-    else:
-        opts = PlanOptions.from_dict({**PlanOptions.coerce(plan_options).to_dict(), "warn": False})
+    rho0, opts = _settings(a.shape[1], budget_seconds, max_evaluations, initial, plan_options)
     col_sums = np.asarray(a.sum(axis=0)).ravel()
 
     def normalized(z: np.ndarray) -> np.ndarray:
@@ -186,56 +263,17 @@ def fit_blackbox(
         value = float((res.x - x).pow(2).sum())
         return (value, res.x) if math.isfinite(value) else (math.inf, None)
 
-    options = {
-        "seed": int(seed) + 1,  # cma takes 0 as "seed from the clock"
-        "verbose": -9,
-        "verb_log": 0,
-        "verb_disp": 0,
-        "maxfevals": math.inf if max_evaluations is None else int(max_evaluations),
-    }
+    # seed + 1: cma takes 0 as "seed from the clock"
+    options: dict[str, Any] = {"seed": int(seed) + 1, "verbose": -9, "verb_log": 0, "verb_disp": 0}
+    options["maxfevals"] = math.inf if max_evaluations is None else int(max_evaluations)
     if popsize is not None:
         options["popsize"] = int(popsize)
     es = cma.CMAEvolutionStrategy(np.log(rho0.numpy()), float(sigma0), options)
-    best_z, best_f, best_x = np.log(rho0.numpy()), math.inf, None
-    history: list[float] = []
-    trace: list[dict[str, float]] = []
-    evaluations, generations, stop = 0, 0, ""
-    while not stop:
-        if es.stop():
-            stop = ",".join(sorted(es.stop()))
-            break
-        candidates = es.ask()
-        values = []
-        for z in candidates:
-            elapsed = time.perf_counter() - start
-            if evaluations and elapsed * (1.0 + 1.0 / evaluations) > budget_seconds:
-                stop = "budget_seconds"  # the next evaluation (of mean length) would overrun
-                break
-            if max_evaluations is not None and evaluations >= max_evaluations:
-                stop = "max_evaluations"
-                break
-            f, planned = fitness(z)
-            evaluations += 1
-            if f < best_f:
-                best_f, best_z, best_x = f, np.array(z), planned
-            values.append(f)
-            trace.append(
-                {
-                    "evaluation": evaluations,
-                    "seconds": time.perf_counter() - start,
-                    "fitness": f if math.isfinite(f) else float("nan"),
-                    "best": best_f,
-                }
-            )
-            if progress is not None:
-                progress(trace[-1])
-        if stop:
-            break
-        finite = [v for v in values if math.isfinite(v)]
-        worst = 10.0 * max(finite) if finite else 1e300
-        es.tell(candidates, [v if math.isfinite(v) else worst for v in values])
-        generations += 1
-        history.append(best_f)
+    search = _Search(
+        fitness, start, budget_seconds, max_evaluations, progress, best_z=np.log(rho0.numpy())
+    )
+    search.run(es)
+    best_z, best_f, best_x = search.best_z, search.best_f, search.best_x
     rho = torch.as_tensor(normalized(best_z))
     cost.set_parameter_vector(rho)
     with torch.no_grad():
@@ -244,11 +282,11 @@ def fit_blackbox(
         weights=weights,
         rho=rho,
         fitness=best_f,
-        fitness_history=history,
-        evaluations=evaluations,
-        iterations=generations,
+        fitness_history=search.history,
+        evaluations=search.evaluations,
+        iterations=search.generations,
         seconds=time.perf_counter() - start,
-        stop_reason=stop,
+        stop_reason=search.stop,
         x=best_x,
-        trace=trace,
+        trace=search.trace,
     )

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TypedDict
 
@@ -268,6 +269,70 @@ class _Best(TypedDict):
     theta: torch.Tensor
 
 
+def _rescaled(
+    objective: CIOCObjective, params: _Params, theta0: torch.Tensor, n_total: int
+) -> torch.Tensor:
+    """``θ₀`` at the best overall scale (closed form ``s = N / (2 (Σ_d ½ gᵀH⁻¹g + γ Σ w))``;
+    ``θ₀`` itself where that scale does not exist)."""
+    w0 = params.weights(theta0)
+    g = objective.gradients(w0)
+    h = objective.hessians(w0)
+    quad = 0.5 * float((g * torch.linalg.solve(h, g[:, :, None])[:, :, 0]).sum())
+    denom = 2.0 * (quad + objective.weight_decay * float(w0.sum()))
+    if denom > 0:
+        log_s = math.log(n_total / denom)
+        scaled = params.scaled(theta0, max(min(log_s, 200.0), -200.0))
+        if scaled is not None:
+            return scaled
+    return theta0
+
+
+def _minimize(
+    value: Callable[[torch.Tensor], torch.Tensor], theta0: torch.Tensor, max_iter: int, tol: float
+) -> tuple[torch.Tensor, int, bool]:
+    """L-BFGS on ``value`` from ``θ₀``, restarted from the best finite point after a step
+    left the finite region: ``(θ, iterations, whether the last run hit max_iter)``."""
+    best: _Best = {"value": math.inf, "theta": theta0.clone()}
+    iterations, hit_max = 0, False
+    for _ in range(4):  # restart from the best point after a step left the finite region
+        theta = best["theta"].clone().requires_grad_(True)
+        opt = torch.optim.LBFGS(
+            [theta],
+            lr=1.0,
+            max_iter=max_iter,
+            max_eval=2 * max_iter,
+            history_size=30,
+            line_search_fn="strong_wolfe",
+            tolerance_grad=tol,
+            tolerance_change=1e-16,
+        )
+
+        def closure(theta=theta, opt=opt) -> torch.Tensor:
+            opt.zero_grad()
+            val = value(theta)
+            if not torch.isfinite(val):  # H not positive definite (or overflow): reject
+                val = (theta * 0.0).sum() + _REJECT
+            elif float(val.detach()) < best["value"]:
+                best["value"], best["theta"] = float(val.detach()), theta.detach().clone()
+            val.backward()
+            return val
+
+        opt.step(closure)
+        n_iter = int(opt.state[theta].get("n_iter", 0))
+        iterations += n_iter
+        hit_max = n_iter >= max_iter
+        with torch.no_grad():
+            end = theta.detach()
+            ok = bool(torch.isfinite(end).all()) and math.isfinite(float(value(end)))
+        if ok:
+            break
+    theta = theta.detach()
+    with torch.no_grad():
+        if not (bool(torch.isfinite(theta).all()) and float(value(theta)) <= best["value"]):
+            theta = best["theta"]
+    return theta, iterations, hit_max
+
+
 def fit_cioc(
     cost: SquaredFeatureCost,
     x: torch.Tensor,
@@ -315,61 +380,14 @@ def fit_cioc(
         return objective(params.weights(theta))
 
     with torch.no_grad():
-        w0 = params.weights(theta0)
         if not math.isfinite(float(value(theta0))):
             raise ConfigError(
                 "CIOC: the Hessian of the cost is not positive definite at some demo for the "
                 "initial weights; use hessian='gauss_newton' or start from other weights"
             )
         if rescale_init:
-            g = objective.gradients(w0)
-            h = objective.hessians(w0)
-            quad = 0.5 * float((g * torch.linalg.solve(h, g[:, :, None])[:, :, 0]).sum())
-            denom = 2.0 * (quad + objective.weight_decay * float(w0.sum()))
-            if denom > 0:
-                log_s = math.log(n_total / denom)
-                scaled = params.scaled(theta0, max(min(log_s, 200.0), -200.0))
-                if scaled is not None:
-                    theta0 = scaled
-
-    best: _Best = {"value": math.inf, "theta": theta0.clone()}
-    iterations, hit_max = 0, False
-    for _ in range(4):  # restart from the best point after a step left the finite region
-        theta = best["theta"].clone().requires_grad_(True)
-        opt = torch.optim.LBFGS(
-            [theta],
-            lr=1.0,
-            max_iter=max_iter,
-            max_eval=2 * max_iter,
-            history_size=30,
-            line_search_fn="strong_wolfe",
-            tolerance_grad=tol,
-            tolerance_change=1e-16,
-        )
-
-        def closure(theta=theta, opt=opt) -> torch.Tensor:
-            opt.zero_grad()
-            val = value(theta)
-            if not torch.isfinite(val):  # H not positive definite (or overflow): reject
-                val = (theta * 0.0).sum() + _REJECT
-            elif float(val.detach()) < best["value"]:
-                best["value"], best["theta"] = float(val.detach()), theta.detach().clone()
-            val.backward()
-            return val
-
-        opt.step(closure)
-        n_iter = int(opt.state[theta].get("n_iter", 0))
-        iterations += n_iter
-        hit_max = n_iter >= max_iter
-        with torch.no_grad():
-            end = theta.detach()
-            ok = bool(torch.isfinite(end).all()) and math.isfinite(float(value(end)))
-        if ok:
-            break
-    theta = theta.detach()
-    with torch.no_grad():
-        if not (bool(torch.isfinite(theta).all()) and float(value(theta)) <= best["value"]):
-            theta = best["theta"]
+            theta0 = _rescaled(objective, params, theta0, n_total)
+    theta, iterations, hit_max = _minimize(value, theta0, max_iter, tol)
     t_eval = theta.clone().requires_grad_(True)
     final = value(t_eval)
     (final_grad,) = torch.autograd.grad(final, t_eval)

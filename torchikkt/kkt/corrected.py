@@ -50,6 +50,7 @@ from .._clock import own_seconds
 from ..costs.curvature import DemoDerivatives
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError, FitError, ShapeError
+from ..fit_options import FitOptions
 from ..plan import PlanOptions, PlanResult, plan
 from ..problem.problem import Problem
 from .gls import ConstraintCurvature, fit_gls, nonneg_lsq
@@ -203,6 +204,192 @@ def _damped_step(
     return new
 
 
+@dataclass
+class _Corrector:
+    """The demos, the cost and the planner of :func:`fit_corrected`, and its three phases:
+    the starting candidates, the choice of a curved start, the Gauss-Newton steps."""
+
+    cost: SquaredFeatureCost
+    problem: Problem
+    x: torch.Tensor
+    y: torch.Tensor
+    opts: PlanOptions
+    A_np: np.ndarray
+    active_tol: float
+    say: Callable[[str], None]
+
+    def __post_init__(self) -> None:
+        self.A = torch.as_tensor(self.A_np)
+
+    def normalized(self, rho: np.ndarray) -> np.ndarray:
+        return np.maximum(rho, 0.0) / max(float((self.A_np @ np.maximum(rho, 0.0)).sum()), 1e-300)
+
+    def solve(self, rho: np.ndarray, init: torch.Tensor, lam=None):
+        self.cost.set_parameter_vector(torch.as_tensor(rho))
+        # a candidate that fails to plan scores inf (opts.warn is False: no warning)
+        res = plan(self.cost, self.problem, init, self.y, self.opts, multipliers=lam)
+        return res, (_misfit(res.x, self.x) if res.all_converged else math.inf)
+
+    def sensitivity(self, res: PlanResult, rho: np.ndarray):
+        return _sensitivity(
+            self.cost, self.problem, res.x, self.y, self.A, torch.as_tensor(rho), self.active_tol
+        )
+
+    def candidates(self, starts: tuple[str, ...], fit_opts: FitOptions) -> list:
+        """Each start's weights and plan: ``(misfit, name, ρ, plan)``, and the fallback
+        ``uniform`` (not planned yet) when it is not among them."""
+        cost, problem, x, y = self.cost, self.problem, self.x, self.y
+        candidates: dict[str, np.ndarray] = {}
+        for name in starts:
+            if name == "gls":
+                # a starting candidate: its warnings would not be about the result
+                fit_gls(cost, problem, x, y, options=fit_opts.replace(warn=False))
+                candidates[name] = self.normalized(cost.parameter_vector().numpy())
+            elif name == "ikkt":
+                from .exact import fit_linear
+
+                # a starting candidate (no warnings); the demos are noisy here by design: no
+                # feasibility check
+                start_opts = fit_opts.replace(
+                    check_minima=False, check_feasibility=False, warn=False
+                )
+                fit_linear(cost, problem, x, y, options=start_opts)
+                candidates[name] = self.normalized(cost.parameter_vector().numpy())
+            else:
+                candidates[name] = self.normalized(np.ones(self.A_np.shape[1]))
+        tried = []
+        for name, rho in candidates.items():
+            res, m = self.solve(rho, x)
+            self.say(f"start {name}: misfit {m:.4g}")
+            tried.append((m, name, rho, res))
+        if "uniform" not in candidates:
+            # the fallback start: all parameters equal (never flat where the features are not)
+            tried.append((math.nan, "uniform", self.normalized(np.ones(self.A_np.shape[1])), None))
+        return tried
+
+    def curved_start(self, tried: list, flat_tol: float, blend: float):
+        """The lowest misfit among the starts whose cost is not flat at its plan: a flat
+        cost (all transition weights at zero, say) has no unique x*, and its sensitivities
+        are meaningless, so Gauss-Newton cannot leave it. ``(misfit, name, ρ, plan,
+        sensitivities)``.
+
+        Raises:
+            FitError: no start gives a converged plan.
+        """
+        tried.sort(key=lambda c: (math.isnan(c[0]), c[0]))
+        sens = None
+        uniform = self.normalized(np.ones(self.A_np.shape[1]))
+        flat_best: tuple | None = None  # the lowest-misfit flat start, the last resort
+        while tried:
+            m, start, rho, res = tried.pop(0)
+            if not isinstance(res, PlanResult):
+                res, m = self.solve(rho, self.x if res is None else res)
+                self.say(f"start {start}: misfit {m:.4g}")
+                if tried and math.isfinite(m) and tried[0][0] < m:
+                    # a start planned late (curved, or the fallback) competes with the planned
+                    # ones on its misfit rather than replacing a better one
+                    tried.append((m, start, rho, res))
+                    tried.sort(key=lambda c: (math.isnan(c[0]), c[0]))
+                    continue
+            if not math.isfinite(m):
+                continue
+            sens, flat = self.sensitivity(res, rho)
+            if flat > flat_tol:
+                return m, start, rho, res, sens
+            if flat_best is None or m < flat_best[0]:
+                flat_best = (m, start, rho, res, sens)
+            sens = None
+            if start.endswith("+uniform"):
+                self.say(
+                    f"start {start}: the cost is flat at its plan (curvature {flat:.1e}); skipped"
+                )
+                continue
+            # a flat start (the noise drove the transition weights to zero) is kept but
+            # curved: a share of the uniform weights makes x* unique near the start's own
+            # plan (which warm-starts the new plan)
+            self.say(
+                f"start {start}: the cost is flat at its plan (curvature {flat:.1e}); "
+                f"adding uniform"
+            )
+            tried.insert(
+                0, (math.nan, start + "+uniform", self.normalized(rho + blend * uniform), res.x)
+            )
+        if flat_best is not None:
+            # every start is flat: Gauss-Newton from the best of them (the ridge of _solve_psd
+            # keeps its steps finite; they are accepted only where they lower the misfit)
+            self.say(
+                f"every start is flat; continuing from {flat_best[1]} (misfit {flat_best[0]:.4g})"
+            )
+            return flat_best
+        raise FitError(
+            "fit_corrected: no start gives a converged plan; check the planner options "
+            "(PlanResult.status, max_iterations) and that the features make the demos minima"
+        )
+
+    def gauss_newton(self, misfit, rho, res, sens, iterations: int, tol: float):
+        """Damped Gauss-Newton steps from a start: ``(ρ, plan, misfit, steps, converged,
+        history)``."""
+        x = self.x
+        history = [misfit]
+        mu, its, converged = 1e-3, 0, False
+        for its in range(1, iterations + 1):
+            if sens is None:
+                try:
+                    sens, _ = self.sensitivity(res, rho)
+                except RuntimeError:
+                    break
+            r = (res.x[:, 1:] - x[:, 1:]).reshape(-1).numpy()
+            s = sens.numpy()
+            pivot = int(rho.argmax())
+            accepted = False
+            for _ in range(6):
+                trial = self.normalized(_damped_step(s, r, rho, pivot, mu))
+                trial_res, m = self.solve(trial, res.x, res.multipliers)
+                if m < misfit:
+                    accepted = True
+                    break
+                mu *= 10.0
+            if not accepted:
+                converged = True  # no damped step decreases M: a (local) minimum to the step
+                break
+            decrease = (misfit - m) / max(misfit, 1e-300)
+            rho, res, misfit, sens = trial, trial_res, m, None
+            mu = max(mu / 10.0, 1e-8)
+            history.append(misfit)
+            self.say(f"step {its}: misfit {misfit:.6g} (decrease {decrease:.2e}, damping {mu:.0e})")
+            if decrease < tol:
+                converged = True
+                break
+        return rho, res, misfit, its, converged, history
+
+
+def _checked_inputs(
+    cost: SquaredFeatureCost,
+    problem: Problem,
+    x: torch.Tensor,
+    y: torch.Tensor | None,
+    starts: tuple[str, ...],
+) -> tuple[np.ndarray, torch.Tensor, torch.Tensor]:
+    """The cost's (non-negative) weight matrix and the demos and scenes in float64, checked
+    against the problem and ``starts``."""
+    if not cost.linear:
+        raise ConfigError("fit_corrected needs linear weight maps")
+    A_np = cost.weight_matrix().toarray()
+    if not np.all(A_np >= 0):
+        raise ConfigError("fit_corrected needs weight maps with non-negative matrices A")
+    unknown = [s for s in starts if s not in ("gls", "ikkt", "uniform")]
+    if unknown or not starts:
+        raise ConfigError(
+            f"starts must be a non-empty subset of ('gls', 'ikkt', 'uniform'), got {starts!r}"
+        )
+    y = x.new_zeros(x.shape[0], 0) if y is None else y
+    x, y = x.detach().to(torch.float64), y.detach().to(torch.float64)
+    problem.check_inputs(x, y)
+    if x.shape[1] - 1 != cost.horizon:
+        raise ShapeError(f"the cost has horizon {cost.horizon}, the demos {x.shape[1] - 1}")
+    return A_np, x, y
+
+
 def fit_corrected(
     cost: SquaredFeatureCost,
     problem: Problem,
@@ -210,9 +397,10 @@ def fit_corrected(
     y: torch.Tensor | None = None,
     *,
     options: PlanOptions | Mapping[str, Any] | None = None,
+    fit_options: FitOptions | Mapping[str, Any] | None = None,
     iterations: int = 15,
     tol: float = 1e-3,
-    active_tol: float = 1e-6,
+    active_tol: float | None = None,
     starts: tuple[str, ...] = ("gls", "ikkt"),
     flat_tol: float = 1e-9,
     blend: float = 0.01,
@@ -230,10 +418,15 @@ def fit_corrected(
         x: ``(D, T+1, n)`` noisy demos (``x[:, 0]`` is the start of each plan).
         y: ``(D, p)`` scenes.
         options: planner options (:class:`~torchikkt.plan.PlanOptions` or a mapping).
+        fit_options: :class:`~torchikkt.kkt.FitOptions` (or a mapping of its keys) of the
+            exact fits that give the ``"gls"`` and ``"ikkt"`` starts (without their
+            warnings, feasibility and minimum checks: noisy demos, starting points); its
+            ``tol`` is ``active_tol``.
         iterations: most Gauss-Newton steps.
         tol: stop when a step lowers the misfit by less than ``tol`` relative (the misfit's
             own noise is about ``(2 / dof)^½`` relative, far above the default).
-        active_tol: activity tolerance of inequalities at the (exact) corrected trajectories.
+        active_tol: activity tolerance of inequalities at the (exact) corrected trajectories
+            (None: ``fit_options.tol``, default 1e-6).
         starts: candidate starting weights, each planned once; the lowest misfit wins:
             ``"gls"`` (:func:`~torchikkt.kkt.fit_gls`), ``"ikkt"`` (the exact fit of the
             noisy demos) and ``"uniform"`` (all parameters equal; also tried when no other
@@ -253,141 +446,23 @@ def fit_corrected(
         ShapeError: for demos that do not fit the problem.
     """
     t0 = time.perf_counter()
-    if not cost.linear:
-        raise ConfigError("fit_corrected needs linear weight maps")
-    A_np = cost.weight_matrix().toarray()
-    if not np.all(A_np >= 0):
-        raise ConfigError("fit_corrected needs weight maps with non-negative matrices A")
-    unknown = [s for s in starts if s not in ("gls", "ikkt", "uniform")]
-    if unknown or not starts:
-        raise ConfigError(
-            f"starts must be a non-empty subset of ('gls', 'ikkt', 'uniform'), got {starts!r}"
-        )
-    y = x.new_zeros(x.shape[0], 0) if y is None else y
-    x, y = x.detach().to(torch.float64), y.detach().to(torch.float64)
-    problem.check_inputs(x, y)
-    if x.shape[1] - 1 != cost.horizon:
-        raise ShapeError(f"the cost has horizon {cost.horizon}, the demos {x.shape[1] - 1}")
-    opts = dataclasses.replace(PlanOptions.coerce(options), warn=False)
-    A = torch.as_tensor(A_np)
-    say = progress or (lambda _line: None)
-
-    def normalized(rho: np.ndarray) -> np.ndarray:
-        return np.maximum(rho, 0.0) / max(float((A_np @ np.maximum(rho, 0.0)).sum()), 1e-300)
-
-    def solve(rho: np.ndarray, init: torch.Tensor, lam=None):
-        cost.set_parameter_vector(torch.as_tensor(rho))
-        # a candidate that fails to plan scores inf (opts.warn is False: no warning)
-        res = plan(cost, problem, init, y, opts, multipliers=lam)
-        return res, (_misfit(res.x, x) if res.all_converged else math.inf)
-
-    candidates: dict[str, np.ndarray] = {}
-    for name in starts:
-        if name == "gls":
-            # a starting candidate: its warnings would not be about the result
-            fit_gls(cost, problem, x, y, active_tol=active_tol, warn=False)
-            candidates[name] = normalized(cost.parameter_vector().numpy())
-        elif name == "ikkt":
-            from .exact import fit_linear
-
-            # a starting candidate (no warnings); the demos are noisy here by design: no
-            # feasibility check
-            fit_linear(
-                cost,
-                problem,
-                x,
-                y,
-                tol=active_tol,
-                check_minima=False,
-                check_feasibility=False,
-                warn=False,
-            )
-            candidates[name] = normalized(cost.parameter_vector().numpy())
-        else:
-            candidates[name] = normalized(np.ones(A_np.shape[1]))
-    tried = []
-    for name, rho in candidates.items():
-        res, m = solve(rho, x)
-        say(f"start {name}: misfit {m:.4g}")
-        tried.append((m, name, rho, res))
-    if "uniform" not in candidates:
-        # the fallback start: all parameters equal (never flat where the features are not)
-        tried.append((math.nan, "uniform", normalized(np.ones(A_np.shape[1])), None))
-    # the lowest misfit among the starts whose cost is not flat at its plan: a flat cost
-    # (all transition weights at zero, say) has no unique x*, and its sensitivities are
-    # meaningless, so Gauss-Newton cannot leave it
-    tried.sort(key=lambda c: (math.isnan(c[0]), c[0]))
-    sens = None
-    uniform = normalized(np.ones(A_np.shape[1]))
-    flat_best: tuple | None = None  # the lowest-misfit flat start, the last resort
-    while tried:
-        m, start, rho, res = tried.pop(0)
-        if not isinstance(res, PlanResult):
-            res, m = solve(rho, x if res is None else res)
-            say(f"start {start}: misfit {m:.4g}")
-            if tried and math.isfinite(m) and tried[0][0] < m:
-                # a start planned late (curved, or the fallback) competes with the planned
-                # ones on its misfit rather than replacing a better one
-                tried.append((m, start, rho, res))
-                tried.sort(key=lambda c: (math.isnan(c[0]), c[0]))
-                continue
-        if not math.isfinite(m):
-            continue
-        sens, flat = _sensitivity(cost, problem, res.x, y, A, torch.as_tensor(rho), active_tol)
-        if flat > flat_tol:
-            break
-        if flat_best is None or m < flat_best[0]:
-            flat_best = (m, start, rho, res, sens)
-        sens = None
-        if start.endswith("+uniform"):
-            say(f"start {start}: the cost is flat at its plan (curvature {flat:.1e}); skipped")
-            continue
-        # a flat start (the noise drove the transition weights to zero) is kept but curved:
-        # a share of the uniform weights makes x* unique near the start's own plan (which
-        # warm-starts the new plan)
-        say(f"start {start}: the cost is flat at its plan (curvature {flat:.1e}); adding uniform")
-        tried.insert(0, (math.nan, start + "+uniform", normalized(rho + blend * uniform), res.x))
-    if sens is None and flat_best is not None:
-        # every start is flat: Gauss-Newton from the best of them (the ridge of _solve_psd
-        # keeps its steps finite; they are accepted only where they lower the misfit)
-        m, start, rho, res, sens = flat_best
-        say(f"every start is flat; continuing from {start} (misfit {m:.4g})")
-    if sens is None:
-        raise FitError(
-            "fit_corrected: no start gives a converged plan; check the planner options "
-            "(PlanResult.status, max_iterations) and that the features make the demos minima"
-        )
-    misfit = m
-    history = [misfit]
-    mu, its, converged = 1e-3, 0, False
-    for its in range(1, iterations + 1):
-        if sens is None:
-            try:
-                sens, _ = _sensitivity(cost, problem, res.x, y, A, torch.as_tensor(rho), active_tol)
-            except RuntimeError:
-                break
-        r = (res.x[:, 1:] - x[:, 1:]).reshape(-1).numpy()
-        s = sens.numpy()
-        pivot = int(rho.argmax())
-        accepted = False
-        for _ in range(6):
-            trial = normalized(_damped_step(s, r, rho, pivot, mu))
-            trial_res, m = solve(trial, res.x, res.multipliers)
-            if m < misfit:
-                accepted = True
-                break
-            mu *= 10.0
-        if not accepted:
-            converged = True  # no damped step decreases M: a (local) minimum to the step size
-            break
-        decrease = (misfit - m) / max(misfit, 1e-300)
-        rho, res, misfit, sens = trial, trial_res, m, None
-        mu = max(mu / 10.0, 1e-8)
-        history.append(misfit)
-        say(f"step {its}: misfit {misfit:.6g} (decrease {decrease:.2e}, damping {mu:.0e})")
-        if decrease < tol:
-            converged = True
-            break
+    fit_opts = FitOptions.resolve(fit_options, {"tol": active_tol}, where="fit_corrected")
+    A_np, x, y = _checked_inputs(cost, problem, x, y, starts)
+    corrector = _Corrector(
+        cost,
+        problem,
+        x,
+        y,
+        dataclasses.replace(PlanOptions.coerce(options), warn=False),
+        A_np,
+        fit_opts.tol,
+        progress or (lambda _line: None),
+    )
+    candidates = corrector.candidates(starts, fit_opts)
+    m, start, rho, res, sens = corrector.curved_start(candidates, flat_tol, blend)
+    rho, res, misfit, its, converged, history = corrector.gauss_newton(
+        m, rho, res, sens, iterations, tol
+    )
     cost.set_parameter_vector(torch.as_tensor(rho))
     with torch.no_grad():
         weights = cost.slot_weights().detach().clone()

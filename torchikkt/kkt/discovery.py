@@ -22,12 +22,14 @@ floating-point noise in the last bits of two equal losses (``tie_rtol``).
 from __future__ import annotations
 
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 
 from ..errors import ConfigError
+from ..fit_options import FitOptions
 from ..problem import Problem, Term
 from .design import Design, design_cost
 from .exact import fit_linear
@@ -100,29 +102,118 @@ class FeatureSelection:
         }
 
 
-def _fit(
-    terms: Sequence[Term],
-    maps: dict[str, str],
-    template: Problem,
-    x: torch.Tensor,
-    y: torch.Tensor,
-    nonneg: bool,
-    final: bool = False,
-) -> tuple[SelectionStep, Design, FitResult, Problem]:
-    problem = Problem(
-        template.horizon,
-        template.state_dim,
-        list(terms),
-        template.equalities,
-        template.inequalities,
-        scene_dim=template.scene_dim,
-    )
-    # a tried set's fit is expected to be poor: only the chosen set's fit warns
-    design = design_cost(problem, x, y, {t.name: maps[t.name] for t in terms})
-    result = fit_linear(design.cost, problem, x, y, nonneg=nonneg, check_minima=final, warn=final)
-    names = tuple(t.name for t in terms)
-    step = SelectionStep(names, float(result.loss), design.parameters, result.status)
-    return step, design, result, problem
+@dataclass
+class _Fits:
+    """The exact fits of candidate sets on the training demos (one per set tried)."""
+
+    terms: dict[str, Term]
+    maps: dict[str, str]
+    template: Problem
+    x: torch.Tensor
+    y: torch.Tensor
+    options: FitOptions
+    tried: list[SelectionStep] = field(default_factory=list)
+
+    def step(self, names: Sequence[str]) -> SelectionStep:
+        """The fit of the set ``names`` (recorded in :attr:`tried`)."""
+        step = self.fit(names)[0]
+        self.tried.append(step)
+        return step
+
+    def fit(
+        self, names: Sequence[str], final: bool = False
+    ) -> tuple[SelectionStep, Design, FitResult, Problem]:
+        terms = [self.terms[n] for n in names]
+        t = self.template
+        problem = Problem(
+            t.horizon, t.state_dim, terms, t.equalities, t.inequalities, scene_dim=t.scene_dim
+        )
+        # a tried set's fit is expected to be poor: only the chosen set's fit warns
+        design = design_cost(problem, self.x, self.y, {n: self.maps[n] for n in names})
+        opts = self.options
+        if not final:
+            opts = opts.replace(check_minima=False, warn=False)
+        result = fit_linear(design.cost, problem, self.x, self.y, options=opts)
+        step = SelectionStep(tuple(names), float(result.loss), design.parameters, result.status)
+        return step, design, result, problem
+
+
+def _library(candidates: Sequence, base: Sequence[str]) -> tuple[dict[str, Term], dict[str, str]]:
+    """The candidates' terms and weight maps by name (checked)."""
+    if not candidates:
+        raise ConfigError("select_features needs at least one candidate feature")
+    terms = {c.term.name: c.term for c in candidates}
+    if len(terms) != len(candidates):
+        raise ConfigError("select_features: candidate names must be unique")
+    maps = {c.term.name: c.weights for c in candidates}
+    bad = {k: v for k, v in maps.items() if v not in ("shared", "direct")}
+    if bad:
+        raise ConfigError(f"select_features: weight maps must be 'shared' or 'direct', got {bad}")
+    missing = [b for b in base if b not in terms]
+    if missing:
+        raise ConfigError(f"select_features: base features {missing} are not candidates")
+    return terms, maps
+
+
+def _forward(
+    fits: _Fits,
+    chosen: list[str],
+    path: list[SelectionStep],
+    library: SelectionStep,
+    limit: int,
+    rtol: float,
+    min_gain: float,
+    tie_rtol: float,
+    exact_rtol: float,
+) -> tuple[list[str], float]:
+    """Add the best candidate while it helps; the chosen names and the exact-fit floor."""
+    floor = 0.0
+    while len(chosen) < limit:
+        current = path[-1].loss if path else float("inf")
+        if path and current <= max(rtol * library.loss, floor):
+            break
+        best: SelectionStep | None = None
+        for name in fits.terms:
+            if name in chosen:
+                continue
+            step = fits.step([*chosen, name])
+            if best is None or step.loss < best.loss * (1.0 - tie_rtol):
+                best = step
+        if best is None or (path and best.loss > (1.0 - min_gain) * current):
+            break
+        chosen = list(best.features)
+        path.append(best)
+        if len(path) == 1 or floor == 0.0:
+            floor = exact_rtol * path[0].loss
+    return chosen, floor
+
+
+def _backward(
+    fits: _Fits,
+    chosen: list[str],
+    path: list[SelectionStep],
+    base: Sequence[str],
+    bound: float,
+    tie_rtol: float,
+) -> list[str]:
+    """Drop what a later addition made redundant (a greedy first pick, e.g. velocity
+    standing in for acceleration before the feature that needs it was added), while the
+    loss stays within ``bound``."""
+    while True:
+        best: SelectionStep | None = None
+        for name in chosen:
+            if name in base:
+                continue
+            rest = [n for n in chosen if n != name]
+            if not rest:
+                continue
+            step = fits.step(rest)
+            if step.loss <= bound and (best is None or step.loss < best.loss * (1 - tie_rtol)):
+                best = step
+        if best is None:
+            return chosen
+        chosen = list(best.features)
+        path.append(best)
 
 
 def select_features(
@@ -131,11 +222,12 @@ def select_features(
     x: torch.Tensor,
     y: torch.Tensor,
     *,
+    options: FitOptions | Mapping[str, Any] | None = None,
     base: Sequence[str] = (),
     rtol: float = 10.0,
     min_gain: float = 0.05,
     max_features: int | None = None,
-    nonneg: bool = True,
+    nonneg: bool | None = None,
     tie_rtol: float = 1e-9,
     exact_rtol: float = 1e-12,
 ) -> FeatureSelection:
@@ -149,11 +241,15 @@ def select_features(
             not used).
         x: ``(D, T+1, n)`` training demos.
         y: ``(D, p)`` their scenes.
+        options: :class:`~torchikkt.kkt.FitOptions` (or a mapping of its keys) of the exact
+            fits (the sets tried fit without warnings and minimum checks; the chosen set's
+            fit with them).
         base: names of candidates every set keeps (e.g. the reach term).
         rtol: stop once the loss is at most ``rtol`` times the whole library's.
         min_gain: stop when the best addition lowers the loss by less than this fraction.
         max_features: at most this many features (default: all candidates).
-        nonneg: the exact fit's ``nonneg`` (multipliers of active inequalities ≥ 0).
+        nonneg: the exact fit's ``nonneg`` (multipliers of active inequalities ≥ 0); None:
+            True without ``options``, else ``options.nonneg``.
         tie_rtol: losses within this relative distance count as equal (the earlier
             candidate wins), so the choice is the same on every machine.
         exact_rtol: a loss below ``exact_rtol`` times the first set's loss counts as an
@@ -168,70 +264,24 @@ def select_features(
             map other than ``"shared"``/``"direct"``.
     """
     start = time.perf_counter()
-    if not candidates:
-        raise ConfigError("select_features needs at least one candidate feature")
-    terms = {c.term.name: c.term for c in candidates}
-    if len(terms) != len(candidates):
-        raise ConfigError("select_features: candidate names must be unique")
-    maps = {c.term.name: c.weights for c in candidates}
-    bad = {k: v for k, v in maps.items() if v not in ("shared", "direct")}
-    if bad:
-        raise ConfigError(f"select_features: weight maps must be 'shared' or 'direct', got {bad}")
-    missing = [b for b in base if b not in terms]
-    if missing:
-        raise ConfigError(f"select_features: base features {missing} are not candidates")
+    terms, maps = _library(candidates, base)
+    if nonneg is None and options is None:
+        nonneg = True
+    opts = FitOptions.resolve(options, {"nonneg": nonneg}, where="select_features")
+    fits = _Fits(terms, maps, problem, x, y, opts)
     limit = len(terms) if max_features is None else int(max_features)
-    tried: list[SelectionStep] = []
-    library, *_ = _fit(list(terms.values()), maps, problem, x, y, nonneg)
-    tried.append(library)
+    library = fits.step(list(terms))
     chosen = list(base)
     path: list[SelectionStep] = []
     if chosen:
-        step, *_ = _fit([terms[n] for n in chosen], maps, problem, x, y, nonneg)
-        tried.append(step)
-        path.append(step)
-    floor = 0.0
-    while len(chosen) < limit:
-        current = path[-1].loss if path else float("inf")
-        if path and current <= max(rtol * library.loss, floor):
-            break
-        best: SelectionStep | None = None
-        for name in terms:
-            if name in chosen:
-                continue
-            step, *_ = _fit([terms[n] for n in [*chosen, name]], maps, problem, x, y, nonneg)
-            tried.append(step)
-            if best is None or step.loss < best.loss * (1.0 - tie_rtol):
-                best = step
-        if best is None or (path and best.loss > (1.0 - min_gain) * current):
-            break
-        chosen = list(best.features)
-        path.append(best)
-        if len(path) == 1 or floor == 0.0:
-            floor = exact_rtol * path[0].loss
-    # backward pass: drop what a later addition made redundant (a greedy first pick, e.g.
-    # velocity standing in for acceleration before the feature that needs it was added)
+        path.append(fits.step(chosen))
+    chosen, floor = _forward(
+        fits, chosen, path, library, limit, rtol, min_gain, tie_rtol, exact_rtol
+    )
     if path:
         bound = max(rtol * library.loss, floor, (1.0 + min_gain) * path[-1].loss)
-        while True:
-            best = None
-            for name in chosen:
-                if name in base:
-                    continue
-                rest = [n for n in chosen if n != name]
-                if not rest:
-                    continue
-                step, *_ = _fit([terms[n] for n in rest], maps, problem, x, y, nonneg)
-                tried.append(step)
-                if step.loss <= bound and (best is None or step.loss < best.loss * (1 - tie_rtol)):
-                    best = step
-            if best is None:
-                break
-            chosen = list(best.features)
-            path.append(best)
-    _, design, result, selected = _fit(
-        [terms[n] for n in chosen], maps, problem, x, y, nonneg, final=True
-    )
+        chosen = _backward(fits, chosen, path, base, bound, tie_rtol)
+    _, design, result, selected = fits.fit(chosen, final=True)
     return FeatureSelection(
         tuple(chosen),
         design,
@@ -239,6 +289,6 @@ def select_features(
         selected,
         library,
         path,
-        tried,
+        fits.tried,
         time.perf_counter() - start,
     )

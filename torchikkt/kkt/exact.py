@@ -32,11 +32,12 @@ import scipy.sparse as sp
 import torch
 from qpsolvers import Problem as QPProblem
 from qpsolvers import solve_problem
+from typing_extensions import Unpack
 
 from ..costs.curvature import gauss_newton_hessians
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError, DegenerateFeaturesError, PoorFitWarning, QPSolveError
-from ..fit_options import FitOptions
+from ..fit_options import FitOptions, LinearKeywords
 from ..problem.problem import Problem
 from .identifiability import minimum_norm_optimum
 from .minima import check_isolated_minima
@@ -51,35 +52,23 @@ def fit_linear(
     y: torch.Tensor | None = None,
     *,
     options: FitOptions | Mapping[str, Any] | None = None,
-    tol: float | None = None,
-    nonneg: bool | None = None,
-    method: str | None = None,
-    sparsity: str | None = None,
-    gamma: float | None = None,
-    p: float | None = None,
-    dca_iterations: int | None = None,
-    relevance: float | None = None,
-    eps: float | None = None,
-    check_minima: bool | None = None,
-    check_feasibility: bool | None = None,
-    feasibility_tol: float | None = None,
-    warn: bool | None = None,
+    **keywords: Unpack[LinearKeywords],
 ) -> FitResult:
     """Fit the linear weight maps of ``cost`` to demos exactly (the cost is updated in place).
 
     Every option is a field of :class:`~torchikkt.kkt.FitOptions` (its defaults are the
     defaults here); a keyword given (not None) overrides the same field of ``options``.
 
-    The keywords ``tol``, ``nonneg``, ``method``, ``sparsity``, ``gamma``, ``p``,
-    ``dca_iterations``, ``relevance``, ``eps``, ``check_minima``, ``check_feasibility``,
-    ``feasibility_tol`` and ``warn`` are the fields of :class:`~torchikkt.kkt.FitOptions`
-    (documented there): the activity tolerance, ``λ ≥ 0`` on active inequalities,
-    ``"joint"`` (sparse, λ as variables) or ``"projected"`` (dense Λ), the sparsity variant
-    (``"l2"``: subtract ``gamma wᵀw``; ``"lp"``: ``Σ w^p = 1``) and its iterations, the
-    relevance threshold, PIQP's tolerance, the isolated-minimum check
-    (``FitResult.curvature``, :class:`~torchikkt.errors.FlatCostWarning`), the demos'
-    feasibility check (False is the explicit opt-out for noisy demos) and the fit's
-    warnings.
+    The keywords (:class:`~torchikkt.fit_options.LinearKeywords`) are ``tol``, ``nonneg``,
+    ``method``, ``sparsity``, ``gamma``, ``p``, ``dca_iterations``, ``relevance``, ``eps``,
+    ``check_minima``, ``check_feasibility``, ``feasibility_tol`` and ``warn``, the fields of
+    :class:`~torchikkt.kkt.FitOptions` (documented there): the activity tolerance,
+    ``λ ≥ 0`` on active inequalities, ``"joint"`` (sparse, λ as variables) or
+    ``"projected"`` (dense Λ), the sparsity variant (``"l2"``: subtract ``gamma wᵀw``;
+    ``"lp"``: ``Σ w^p = 1``) and its iterations, the relevance threshold, PIQP's tolerance,
+    the isolated-minimum check (``FitResult.curvature``,
+    :class:`~torchikkt.errors.FlatCostWarning`), the demos' feasibility check (False is the
+    explicit opt-out for noisy demos) and the fit's warnings.
 
     Args:
         cost: a :class:`SquaredFeatureCost` with linear maps only.
@@ -87,6 +76,7 @@ def fit_linear(
         x: ``(D, T+1, n)`` demos.
         y: ``(D, p)`` scenes.
         options: :class:`~torchikkt.kkt.FitOptions` (or a mapping of its keys).
+        **keywords: fields of :class:`~torchikkt.kkt.FitOptions` (see above).
 
     Returns:
         :class:`FitResult`.
@@ -96,26 +86,13 @@ def fit_linear(
         NonFiniteError: NaN / inf in the demos.
         ConstraintViolationError: a demo violates a constraint (see ``check_feasibility``).
         DegenerateFeaturesError: when all feature gradients vanish on all demos.
-        ConfigError: for a nonlinear map or a bad option.
+        ConfigError: for a nonlinear map, a bad option or a keyword of the L-BFGS fit.
     """
     start = time.perf_counter()
     if not cost.linear:
         raise ConfigError("fit_linear needs linear weight maps; use fit() for Gaussian maps")
-    opts = FitOptions.coerce(options).with_keywords(
-        tol=tol,
-        nonneg=nonneg,
-        method=method,
-        sparsity=sparsity,
-        gamma=gamma,
-        p=p,
-        dca_iterations=dca_iterations,
-        relevance=relevance,
-        eps=eps,
-        check_minima=check_minima,
-        check_feasibility=check_feasibility,
-        feasibility_tol=feasibility_tol,
-        warn=warn,
-    )
+    allowed = FitOptions.SHARED + FitOptions.LINEAR
+    opts = FitOptions.resolve(options, keywords, allowed, "fit_linear")
     return fit_linear_with(cost, problem, x, y, opts, start)
 
 

@@ -49,7 +49,9 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -61,6 +63,7 @@ from .._clock import load_transforms, own_seconds
 from ..costs.curvature import DemoDerivatives
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError
+from ..fit_options import FitOptions
 from ..problem.problem import Problem
 from ..problem.windows import window_index
 from .exact import fit_linear
@@ -360,17 +363,67 @@ def _objective(objective, systems, curvature, A, rho) -> float:
     return val if math.isfinite(val) else math.inf
 
 
+@dataclass
+class _Reweighting:
+    """The feasible-GLS objective ``J(ρ)`` of fixed demos and its fixed-point iteration."""
+
+    objective: DemoDerivatives
+    systems: list[_DemoSystem]
+    curvature: ConstraintCurvature | None
+    A_np: np.ndarray
+    A: torch.Tensor
+
+    def value(self, rho: np.ndarray) -> float:
+        return _objective(
+            self.objective, self.systems, self.curvature, self.A, torch.as_tensor(rho)
+        )
+
+    def fixed_point(self, rho: np.ndarray, iterations: int, tol: float):
+        """Reweight from ``rho`` to the fixed point: ``(ρ, J(ρ), steps)``."""
+        A_np = self.A_np
+        rho = np.array(rho / max(float((A_np @ rho).sum()), 1e-300))  # a writable copy
+        done = 0
+        for _ in range(iterations):
+            try:
+                mats = _residual_matrices(
+                    self.objective, self.systems, self.curvature, self.A, torch.as_tensor(rho)
+                )
+            except RuntimeError:
+                break
+            m = torch.cat(mats, dim=0).numpy()
+            new = _nonneg_homogeneous_lsq(m, int(rho.argmax()))
+            new = new / max(float((A_np @ new).sum()), 1e-300)
+            moved = float(np.abs(new - rho).max()) / max(float(np.abs(new).max()), 1e-300)
+            rho, done = new, done + 1
+            if moved <= tol:
+                break
+        return rho, self.value(rho), done
+
+    def best_start(self, ikkt: np.ndarray, iterations: int, tol: float):
+        """The lowest ``J`` of the fixed points from the inverse KKT fit ``ikkt`` and from
+        uniform parameters, and of ``ikkt`` itself: ``(ρ, J, steps, start name)``."""
+        # the inverse KKT fit itself is the fallback when both fixed points are degenerate
+        rho_k = ikkt / max(float((self.A_np @ ikkt).sum()), 1e-300)
+        best = (rho_k, self.value(rho_k), 0, "ikkt-only")
+        for name, rho0 in (("ikkt", ikkt), ("uniform", np.ones_like(ikkt))):
+            rho, j_val, its = self.fixed_point(rho0, iterations, tol)
+            if j_val < best[1] or not math.isfinite(best[1]):
+                best = (rho, j_val, its, name)
+        return best
+
+
 def fit_gls(
     cost: SquaredFeatureCost,
     problem: Problem,
     x: torch.Tensor,
     y: torch.Tensor | None = None,
     *,
+    options: FitOptions | Mapping[str, Any] | None = None,
     iterations: int = 30,
     hessian: str = "exact",
     tol: float = 1e-10,
-    active_tol: float = 1e-6,
-    warn: bool = True,
+    active_tol: float | None = None,
+    warn: bool | None = None,
 ) -> GLSResult:
     """Inverse KKT with the KKT residual measured as a Newton step (feasible GLS); in place.
 
@@ -393,13 +446,19 @@ def fit_gls(
             at a demo are its active constraints.
         x: ``(D, T+1, n)`` demos.
         y: ``(D, p)`` scenes.
+        options: :class:`~torchikkt.kkt.FitOptions` (or a mapping of its keys) of the exact
+            fit that gives the first start; its ``tol`` is the activity tolerance here too
+            (``active_tol``), and the demos' feasibility and minimum checks are off (noisy
+            demos are the input).
         iterations: most reweighting steps per start.
         hessian: ``"exact"`` or ``"gauss_newton"`` Hessians of the cost.
         tol: stop when no parameter moves by more than ``tol`` times the largest one.
         active_tol: activity tolerance of inequalities (for noisy demos a few times the
-            noise's effect on ``g``; equalities are always active).
+            noise's effect on ``g``; equalities are always active); None: ``options.tol``
+            (default 1e-6).
         warn: let the inner exact fit (the first start) issue its warnings (False where
-            the result is only a starting point, as in :func:`~torchikkt.kkt.fit_corrected`).
+            the result is only a starting point, as in :func:`~torchikkt.kkt.fit_corrected`);
+            None: ``options.warn`` (default True).
 
     Returns:
         :class:`GLSResult`.
@@ -408,6 +467,8 @@ def fit_gls(
         ConfigError: for a nonlinear map or a map with negative entries.
     """
     start_time = time.perf_counter()
+    opts = FitOptions.resolve(options, {"tol": active_tol, "warn": warn}, where="fit_gls")
+    active_tol = opts.tol
     if not cost.linear:
         raise ConfigError("fit_gls needs linear weight maps")
     if not np.all(cost.weight_matrix().toarray() >= 0):
@@ -419,47 +480,13 @@ def fit_gls(
     A_np = cost.weight_matrix().toarray()
     A = torch.as_tensor(A_np)
     systems, curvature, normal_rms, tangent = _systems(objective, problem, x, y, A, active_tol)
-
-    def value(rho: np.ndarray) -> float:
-        return _objective(objective, systems, curvature, A, torch.as_tensor(rho))
-
-    def fixed_point(rho: np.ndarray) -> tuple[np.ndarray, float, int]:
-        rho = np.array(rho / max(float((A_np @ rho).sum()), 1e-300))  # a writable copy
-        done = 0
-        for _ in range(iterations):
-            try:
-                mats = _residual_matrices(objective, systems, curvature, A, torch.as_tensor(rho))
-            except RuntimeError:
-                break
-            m = torch.cat(mats, dim=0).numpy()
-            new = _nonneg_homogeneous_lsq(m, int(rho.argmax()))
-            new = new / max(float((A_np @ new).sum()), 1e-300)
-            moved = float(np.abs(new - rho).max()) / max(float(np.abs(new).max()), 1e-300)
-            rho, done = new, done + 1
-            if moved <= tol:
-                break
-        return rho, value(rho), done
-
+    gls = _Reweighting(objective, systems, curvature, A_np, A)
     # noisy demos are the input: no feasibility check
     fit_linear(
-        cost,
-        problem,
-        x,
-        y,
-        tol=active_tol,
-        check_minima=False,
-        check_feasibility=False,
-        warn=warn,
+        cost, problem, x, y, options=opts.replace(check_minima=False, check_feasibility=False)
     )
     ikkt = np.maximum(cost.parameter_vector().numpy(), 0.0)
-    # the inverse KKT fit itself is the fallback when both fixed points are degenerate
-    rho_k = ikkt / max(float((A_np @ ikkt).sum()), 1e-300)
-    best = (rho_k, value(rho_k), 0, "ikkt-only")
-    for name, rho0 in (("ikkt", ikkt), ("uniform", np.ones_like(ikkt))):
-        rho, j_val, its = fixed_point(rho0)
-        if j_val < best[1] or not math.isfinite(best[1]):
-            best = (rho, j_val, its, name)
-    rho, j_val, its, name = best
+    rho, j_val, its, name = gls.best_start(ikkt, iterations, tol)
     cost.set_parameter_vector(torch.as_tensor(rho))
     with torch.no_grad():
         weights = cost.slot_weights().detach().clone()

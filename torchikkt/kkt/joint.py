@@ -47,7 +47,9 @@ from __future__ import annotations
 
 import time
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -56,11 +58,12 @@ import torch
 from .._clock import own_seconds
 from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError, UnidentifiableParametersError, UnidentifiableParametersWarning
+from ..fit_options import FitOptions
 from ..problem.problem import Problem
-from ..progress import bar
 from .exact import FitResult, fit_linear
 from .identifiability import Identifiability, identifiability
 from .joint_linalg import constrained_lsq, forward_derivatives, null_space, svd_projector
+from .joint_search import run_starts, start_points
 from .parameter_identifiability import (  # ParameterIdentifiability: re-exported (old place)
     ParameterIdentifiability,
     parameter_identifiability,
@@ -377,57 +380,17 @@ def _parameter_names(problem: Problem, params) -> list[str]:
     return out
 
 
-def _levenberg_marquardt(
-    model: _Model, theta0: np.ndarray, max_iterations, xtol, ftol, rank_rtol, on_step=None
-):
-    theta = theta0.copy()
-    ev = model.evaluate(theta, True)
-    f = float(ev["r"] @ ev["r"])
-    history = [f]
-    mu = None
-    status = "max_iterations"
-    iterations = 0
-    f0 = f
-    for iterations in range(1, max_iterations + 1):  # noqa: B007 (reported after the loop)
-        jac, r = ev["jacobian"], ev["r"]
-        scale = np.where(np.abs(theta) > 0, np.abs(theta), 1.0)
-        js = jac * scale[None, :]
-        u, s, vt = np.linalg.svd(js, full_matrices=False)
-        keep = s > rank_rtol * max(float(s.max()) if s.size else 0.0, 1e-300)
-        u, s, vt = u[:, keep], s[keep], vt[keep]
-        ur = u.T @ r
-        if mu is None:
-            mu = 1e-6 * float(s.max()) ** 2 if s.size else 1.0
-        accepted = False
-        for _ in range(12):
-            coef = s / (s**2 + mu) * ur
-            # decrease predicted by the Gauss-Newton model: ‖r‖² − ‖r + J δ‖²
-            predicted = float(2.0 * (s * coef) @ ur - ((s * coef) ** 2).sum())
-            if predicted <= 1e-13 * f:
-                break  # a stationary point: no step can gain more than round-off
-            step = -(vt.T @ coef) * scale
-            trial = theta + step
-            ev_t = model.evaluate(trial, True)
-            f_t = float(ev_t["r"] @ ev_t["r"])
-            if np.isfinite(f_t) and f_t < f:
-                # predicted decrease of the Gauss-Newton model, for the damping update
-                accepted = True
-                shrink = (f - f_t) / max(f, 1e-300)
-                mu = mu * (0.2 if shrink > 0.5 else 0.7)
-                break
-            mu *= 8.0
-        if not accepted:
-            status = "converged"  # no step decreases the residual: a (local) minimum
-            break
-        small_step = np.abs(step).max() <= xtol * (np.abs(theta).max() + xtol)
-        theta, ev, f_prev, f = trial, ev_t, f, f_t
-        history.append(f)
-        if on_step is not None:
-            on_step(iterations, f)
-        if small_step or f <= ftol * max(f0, 1e-300) or f_prev - f <= 1e-15 * f_prev:
-            status = "converged"
-            break
-    return theta, ev, f, iterations, status, history
+def _unidentified(ident, result: JointFitResult, unidentifiable: str) -> None:
+    """Raise or warn that the demos leave a parameter combination free."""
+    message = (
+        f"fit_joint: {ident.describe()}\nThe fit returned one point of the solution set; "
+        f"fix a parameter (learn=False, or fewer learnable tensors), reparametrize in the "
+        f"determined combinations, add demos that excite the free ones, or pass "
+        f"unidentifiable='warn'/'ignore' and read result.identifiability"
+    )
+    if unidentifiable == "raise":
+        raise UnidentifiableParametersError(message, result)
+    warnings.warn(message, UnidentifiableParametersWarning, stacklevel=3)
 
 
 def fit_joint(
@@ -436,11 +399,12 @@ def fit_joint(
     x: torch.Tensor,
     y: torch.Tensor | None = None,
     *,
+    options: FitOptions | Mapping[str, Any] | None = None,
     starts: int | torch.Tensor | np.ndarray | None = None,
     spread: float = 0.5,
     seed: int = 0,
     feasibility_weight: float = 1.0,
-    tol: float = 1e-6,
+    tol: float | None = None,
     max_iterations: int = 100,
     xtol: float = 1e-14,
     ftol: float = 1e-30,
@@ -461,13 +425,17 @@ def fit_joint(
             (:meth:`~torchikkt.problem.Term.learnable_parameters`) are fitted.
         x: ``(D, T+1, n)`` demos.
         y: ``(D, p)`` scenes.
+        options: :class:`~torchikkt.kkt.FitOptions` (or a mapping of its keys) of the exact
+            fit of the weights at the solution (without its feasibility and minimum checks:
+            the fitted constraints leave a residual violation); its ``tol`` is the activity
+            tolerance of the whole fit.
         starts: ``None`` (one start at the current parameters), an int ``S`` (the current
             parameters and ``S − 1`` random starts ``θ·exp(spread·ε)``, ``ε ~ N(0, 1)``), or
             explicit starts ``(S, p)``. The start with the smallest final residual is kept.
         spread: relative spread of the random starts.
         seed: seed of the random starts.
         feasibility_weight: ``β`` of the feasibility rows relative to the stationarity rows.
-        tol: activity tolerance of inequalities.
+        tol: activity tolerance of inequalities (None: ``options.tol``, default 1e-6).
         max_iterations: Levenberg-Marquardt iterations per start.
         xtol: stop when a step changes no parameter by more than ``xtol`` (relative).
         ftol: stop when the objective falls below ``ftol`` times its start value.
@@ -488,59 +456,21 @@ def fit_joint(
         QPSolveError: the inner QP failed.
     """
     start_time = time.perf_counter()
+    tol = (opts := FitOptions.resolve(options, {"tol": tol}, where="fit_joint")).tol
     if unidentifiable not in ("raise", "warn", "ignore"):
-        raise ConfigError(
-            f"unidentifiable must be 'raise', 'warn' or 'ignore', got {unidentifiable!r}"
-        )
+        raise ConfigError(f"unidentifiable must be 'raise', 'warn' or 'ignore': {unidentifiable!r}")
     model = _make_model(cost, problem, x, y, tol, feasibility_weight, 1e-10)
     names = _parameter_names(problem, model.params)
-    theta_init = model.get()
-    if starts is None:
-        start_list = [theta_init]
-    elif isinstance(starts, int):
-        if starts < 1:
-            raise ConfigError(f"starts must be ≥ 1, got {starts}")
-        rng = np.random.default_rng(seed)
-        start_list = [theta_init] + [
-            theta_init * np.exp(spread * rng.standard_normal(model.p)) for _ in range(starts - 1)
-        ]
-    else:
-        arr = np.asarray(starts, dtype=float)
-        if arr.ndim != 2 or arr.shape[1] != model.p:
-            raise ConfigError(
-                f"starts must be an int or an array (S, {model.p}) of parameter vectors "
-                f"({', '.join(names)}), got shape {arr.shape}"
-            )
-        start_list = list(arr)
-    best = None
-    tried = []
-    # a bar on a terminal (torchikkt.progress): starts done, the residual of the current one
-    with bar(total=len(start_list), desc="fit_joint", unit="start") as progress:
-        for theta0 in start_list:
-            model.active_w = np.zeros(0, dtype=int)
-            out = _levenberg_marquardt(
-                model,
-                theta0,
-                max_iterations,
-                xtol,
-                ftol,
-                rank_rtol,
-                on_step=lambda k, f: progress.update(0, iteration=k, residual=f),
-            )
-            tried.append((theta0.tolist(), out[2], out[3]))
-            if best is None or out[2] < best[2]:
-                best = out
-            progress.update(1, best=best[2])
-    if best is None:  # start_list is never empty (starts ≥ 1, or S ≥ 1 rows)
-        raise ConfigError("fit_joint needs at least one start")
+    start_list = start_points(starts, model.get(), spread, seed, names)
+    best, tried = run_starts(model, start_list, max_iterations, xtol, ftol, rank_rtol)
     theta, ev, f, iters, status, history = best
     model.active_w = np.zeros(0, dtype=int)
     ev = model.evaluate(theta, True)  # sets θ in the terms, and the kept start's weights
     ident = parameter_identifiability(ev["jacobian"], theta, names, rank_rtol)
-    # the exact weights at θ, as the exact fit reports them
-    weights = fit_linear(
-        cost, problem, model.x, model.y, tol=tol, check_minima=False, check_feasibility=False
-    )  # the fitted θ leaves a residual violation, weighed in the objective
+    # the exact weights at θ, as the exact fit reports them; the fitted θ leaves a residual
+    # violation, weighed in the objective
+    no_checks = opts.replace(check_minima=False, check_feasibility=False)
+    weights = fit_linear(cost, problem, model.x, model.y, options=no_checks)
     w_ident = identifiability(cost, problem, model.x, model.y, tol=tol) if check_weights else None
     result = JointFitResult(
         theta=torch.as_tensor(theta),
@@ -558,13 +488,5 @@ def fit_joint(
         history=history,
     )
     if not ident.identifiable and unidentifiable != "ignore":
-        message = (
-            f"fit_joint: {ident.describe()}\nThe fit returned one point of the solution set; "
-            f"fix a parameter (learn=False, or fewer learnable tensors), reparametrize in the "
-            f"determined combinations, add demos that excite the free ones, or pass "
-            f"unidentifiable='warn'/'ignore' and read result.identifiability"
-        )
-        if unidentifiable == "raise":
-            raise UnidentifiableParametersError(message, result)
-        warnings.warn(message, UnidentifiableParametersWarning, stacklevel=2)
+        _unidentified(ident, result, unidentifiable)
     return result

@@ -54,6 +54,7 @@ from .._clock import own_seconds
 from ..costs.base import Cost
 from ..costs.kernel import KernelCost
 from ..errors import ConfigError, DegenerateFeaturesError, QPSolveError
+from ..fit_options import FitOptions
 from ..plan import plan
 from ..problem.problem import Problem
 from .multipliers import Projector, active_sets
@@ -189,13 +190,47 @@ def _solve_nonneg(omega: np.ndarray, gt: np.ndarray, reg: float, eps: float):
     return min(found, key=lambda c: (float(c[0] @ omega @ c[0]), c[1] != "piqp"))
 
 
+def _solve_alpha(
+    omega_r: torch.Tensor,
+    gt: torch.Tensor,
+    scale: float,
+    alpha_nonneg: bool,
+    reg: float,
+    eps: float,
+) -> tuple[torch.Tensor, str]:
+    """``min αᵀ Ω_r α`` s.t. ``Σα = 1`` (and ``α ≥ 0``) for the scaled ``Ω_r``: ``α`` and
+    the method (``"closed_form"`` or that of :func:`_solve_nonneg`)."""
+    n_var = omega_r.shape[0]
+    ones = torch.ones(n_var, dtype=omega_r.dtype)
+    if alpha_nonneg:
+        gt_s = (gt.reshape(-1, n_var) / math.sqrt(scale)).numpy()
+        sol, method = _solve_nonneg(omega_r.numpy().copy(), gt_s, reg, eps)
+        alpha = torch.as_tensor(sol, dtype=omega_r.dtype).clamp(min=0.0)
+        return alpha / alpha.sum(), method
+    # dense LAPACK through scipy: torch's CPU solve is orders of magnitude slower here
+    om = omega_r.numpy()
+    if reg > 0:
+        sol = scipy.linalg.solve(om, ones.numpy(), assume_a="sym")
+        return torch.as_tensor(sol / sol.sum(), dtype=omega_r.dtype), "closed_form"
+    # KKT system [[2Ω, 1], [1ᵀ, 0]], minimum-norm least squares
+    kkt = np.zeros((n_var + 1, n_var + 1))
+    kkt[:n_var, :n_var] = 2.0 * om
+    kkt[:n_var, n_var] = 1.0
+    kkt[n_var, :n_var] = 1.0
+    rhs = np.zeros(n_var + 1)
+    rhs[-1] = 1.0
+    sol = scipy.linalg.lstsq(kkt, rhs, lapack_driver="gelsd")[0]
+    return torch.as_tensor(sol[:n_var], dtype=omega_r.dtype), "closed_form"
+
+
 def fit_kernel(
     cost: KernelCost,
     problem: Problem,
     x: torch.Tensor | None = None,
     y: torch.Tensor | None = None,
     *,
-    tol: float = 1e-6,
+    options: FitOptions | Mapping[str, Any] | None = None,
+    tol: float | None = None,
     alpha_nonneg: bool = False,
     reg: float = 1e-10,
     eps: float = 1e-12,
@@ -215,7 +250,10 @@ def fit_kernel(
         problem: the constraints (its features are not used).
         x: ``(E, T+1, n)`` demos (default: the cost's centers).
         y: ``(E, p)`` scenes (default: the centers' scenes).
-        tol: activity tolerance of inequalities.
+        options: :class:`~torchikkt.kkt.FitOptions` (or a mapping of its keys): this fit
+            uses its ``tol`` (the other fields belong to the fits of squared-feature costs;
+            the kernel's QP has its own ``eps``).
+        tol: activity tolerance of inequalities (None: ``options.tol``, default 1e-6).
         alpha_nonneg: add ``α ≥ 0`` (PIQP, checked against an active-set NNLS solve, see
             :func:`_solve_nonneg`); else the closed form.
         reg: relative ridge ``r = reg · tr(Ω) / N`` (``0``: none; then a singular ``Ω``
@@ -232,6 +270,7 @@ def fit_kernel(
             is far below the spacing of the demos).
     """
     start = time.perf_counter()
+    tol = FitOptions.resolve(options, {"tol": tol}, where="fit_kernel").tol
     if x is None:
         x, y = cost.center_trajectories, cost.center_scenes
     y = x.new_zeros(x.shape[0], 0) if y is None else y
@@ -246,28 +285,7 @@ def fit_kernel(
         )
     # scaled to unit mean diagonal: the solution is invariant, PIQP's tolerances are not
     omega_r = omega / scale + reg * torch.eye(n_var, dtype=omega.dtype)
-    ones = torch.ones(n_var, dtype=omega.dtype)
-    if alpha_nonneg:
-        gt_s = (gt.reshape(-1, n_var) / math.sqrt(scale)).numpy()
-        sol, method = _solve_nonneg(omega_r.numpy().copy(), gt_s, reg, eps)
-        alpha = torch.as_tensor(sol, dtype=omega.dtype).clamp(min=0.0)
-        alpha = alpha / alpha.sum()
-    else:
-        # dense LAPACK through scipy: torch's CPU solve is orders of magnitude slower here
-        method = "closed_form"
-        om = omega_r.numpy()
-        if reg > 0:
-            sol = scipy.linalg.solve(om, ones.numpy(), assume_a="sym")
-            alpha = torch.as_tensor(sol / sol.sum(), dtype=omega.dtype)
-        else:  # KKT system [[2Ω, 1], [1ᵀ, 0]], minimum-norm least squares
-            kkt = np.zeros((n_var + 1, n_var + 1))
-            kkt[:n_var, :n_var] = 2.0 * om
-            kkt[:n_var, n_var] = 1.0
-            kkt[n_var, :n_var] = 1.0
-            rhs = np.zeros(n_var + 1)
-            rhs[-1] = 1.0
-            sol = scipy.linalg.lstsq(kkt, rhs, lapack_driver="gelsd")[0]
-            alpha = torch.as_tensor(sol[:n_var], dtype=omega.dtype)
+    alpha, method = _solve_alpha(omega_r, gt, scale, alpha_nonneg, reg, eps)
     with torch.no_grad():
         cost.alpha.copy_(alpha.reshape(cost.alpha.shape))
     curv = float("nan")
@@ -401,7 +419,8 @@ def cross_validate_width(
     criterion: str = "kkt",
     order: int = 0,
     scene_width: float | Sequence[float] | None = None,
-    tol: float = 1e-6,
+    options: FitOptions | Mapping[str, Any] | None = None,
+    tol: float | None = None,
     alpha_nonneg: bool = False,
     reg: float = 1e-10,
     orient: str = "curvature",
@@ -418,6 +437,7 @@ def cross_validate_width(
             distance of the held-out plan to the demo).
         order: as for :class:`KernelCost`.
         scene_width: as for :class:`KernelCost`.
+        options: as for :func:`fit_kernel`.
         tol: as for :func:`fit_kernel`.
         alpha_nonneg: as for :func:`fit_kernel`.
         reg: as for :func:`fit_kernel`.
@@ -429,6 +449,7 @@ def cross_validate_width(
     """
     if criterion not in ("kkt", "trajectory"):
         raise ConfigError(f"criterion must be 'kkt' or 'trajectory', got {criterion!r}")
+    tol = FitOptions.resolve(options, {"tol": tol}, where="cross_validate_width").tol
     widths = [float(w) for w in widths]
     if not widths:
         raise ConfigError("cross_validate_width needs at least one candidate width")

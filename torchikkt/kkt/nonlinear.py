@@ -9,11 +9,12 @@ from typing import Any
 
 import numpy as np
 import torch
+from typing_extensions import Unpack
 
 from ..costs.squared import SquaredFeatureCost
 from ..costs.weights import Gaussian
-from ..errors import ConfigError
-from ..fit_options import FitOptions
+from ..errors import ConfigError, QPSolveError
+from ..fit_options import FitKeywords, FitOptions, NonlinearKeywords
 from ..problem.problem import Problem
 from .exact import fit_linear
 from .loss import KKTLoss
@@ -83,75 +84,15 @@ def _randomize(cost: SquaredFeatureCost, gen: torch.Generator) -> None:
                 m.rho.copy_(0.1 + torch.rand(m.rho.shape, generator=gen, dtype=m.rho.dtype))
 
 
-def fit_nonlinear(
-    cost: SquaredFeatureCost,
-    problem: Problem,
-    x: torch.Tensor,
-    y: torch.Tensor | None = None,
-    *,
-    options: FitOptions | Mapping[str, Any] | None = None,
-    tol: float | None = None,
-    nonneg: bool | None = None,
-    restarts: int | None = None,
-    max_iter: int | None = None,
-    seed: int | None = None,
-    relevance: float | None = None,
-    check_feasibility: bool | None = None,
-    feasibility_tol: float | None = None,
-) -> FitResult:
-    """Minimize the normalized KKT loss over all map parameters with L-BFGS and restarts.
-
-    Linear maps stay non-negative through the normalization only when their
-    parameters do; use this for costs with at least one nonlinear map. The best
-    restart is kept and written into ``cost``.
-
-    Args:
-        cost: the cost (updated in place).
-        problem: constraints.
-        x: ``(D, T+1, n)`` demos.
-        y: ``(D, p)`` scenes.
-        options: :class:`~torchikkt.kkt.FitOptions` (or a mapping of its keys); the
-            keywords below, where given (not None), override its fields of the same name
-            (their defaults are its defaults).
-        tol: activity tolerance of inequalities.
-        nonneg: ``λ ≥ 0`` on active inequalities.
-        restarts: random initializations (the first one is the cost's own).
-        max_iter: L-BFGS iterations per restart.
-        seed: seed of the restarts.
-        relevance: threshold of relevant features.
-        check_feasibility: check that the demos satisfy the constraints first (False: the
-            explicit opt-out); see :func:`~torchikkt.kkt.fit_linear`.
-        feasibility_tol: largest accepted constraint violation of the demos.
+def _best_restart(
+    cost: SquaredFeatureCost, objective: KKTLoss | _SlotResiduals, opts: FitOptions
+) -> dict[str, torch.Tensor]:
+    """L-BFGS from the cost's own parameters and ``opts.restarts - 1`` random ones; the
+    state of the lowest normalized loss.
 
     Raises:
-        NonFiniteError: NaN / inf in the demos.
-        ConstraintViolationError: a demo violates a constraint (see ``check_feasibility``).
         QPSolveError: every restart failed.
     """
-    start = time.perf_counter()
-    opts = FitOptions.coerce(options).with_keywords(
-        tol=tol,
-        nonneg=nonneg,
-        restarts=restarts,
-        max_iter=max_iter,
-        seed=seed,
-        relevance=relevance,
-        check_feasibility=check_feasibility,
-        feasibility_tol=feasibility_tol,
-    )
-    tol, nonneg, max_iter = opts.tol, opts.nonneg, opts.max_iter
-    y = x.new_zeros(x.shape[0], 0) if y is None else y
-    x, y = x.to(torch.float64), y.to(torch.float64)
-    problem.check_cost(cost)
-    problem.check_demos(
-        x, y, check_feasibility=opts.check_feasibility, feasibility_tol=opts.feasibility_tol
-    )
-    loss_fn = KKTLoss(problem, x, y, tol=tol, nonneg=nonneg)
-    # With free multipliers the residual is linear in the slot weights: evaluate the
-    # features once instead of on every L-BFGS evaluation. λ ≥ 0 needs the KKT loss itself.
-    objective: KKTLoss | _SlotResiduals = (
-        loss_fn if nonneg else _SlotResiduals(cost, problem, x, y, tol)
-    )
     gen = torch.Generator().manual_seed(opts.seed)
     best_state, best = None, math.inf
     for k in range(opts.restarts):
@@ -161,7 +102,7 @@ def fit_nonlinear(
         opt = torch.optim.LBFGS(
             params,
             lr=1.0,
-            max_iter=max_iter,
+            max_iter=opts.max_iter,
             line_search_fn="strong_wolfe",
             tolerance_grad=1e-14,
             tolerance_change=1e-16,
@@ -183,11 +124,12 @@ def fit_nonlinear(
             best = val
             best_state = {k2: v.detach().clone() for k2, v in cost.state_dict().items()}
     if best_state is None:
-        from ..errors import QPSolveError
-
         raise QPSolveError("every restart of the nonlinear fit failed (non-finite loss)")
-    cost.load_state_dict(best_state)
-    # Rescale so that Σ w = 1: Gaussian amplitudes and linear ρ scale together.
+    return best_state
+
+
+def _normalize_scale(cost: SquaredFeatureCost) -> None:
+    """Rescale so that ``Σ w = 1``: Gaussian amplitudes and linear ``ρ`` scale together."""
     with torch.no_grad():
         total = float(cost.slot_weights().sum())
         for m in cost.weight_maps():
@@ -195,6 +137,62 @@ def fit_nonlinear(
                 m.log_amplitude.sub_(math.log(total))
             else:
                 m.rho.div_(total)
+
+
+def fit_nonlinear(
+    cost: SquaredFeatureCost,
+    problem: Problem,
+    x: torch.Tensor,
+    y: torch.Tensor | None = None,
+    *,
+    options: FitOptions | Mapping[str, Any] | None = None,
+    **keywords: Unpack[NonlinearKeywords],
+) -> FitResult:
+    """Minimize the normalized KKT loss over all map parameters with L-BFGS and restarts.
+
+    Linear maps stay non-negative through the normalization only when their
+    parameters do; use this for costs with at least one nonlinear map. The best
+    restart is kept and written into ``cost``.
+
+    Args:
+        cost: the cost (updated in place).
+        problem: constraints.
+        x: ``(D, T+1, n)`` demos.
+        y: ``(D, p)`` scenes.
+        options: :class:`~torchikkt.kkt.FitOptions` (or a mapping of its keys): this fit
+            uses ``tol`` (activity tolerance of inequalities), ``nonneg`` (``λ ≥ 0`` on
+            active inequalities), ``restarts`` (random initializations, the first one is
+            the cost's own), ``max_iter`` (L-BFGS iterations per restart), ``seed`` (of the
+            restarts), ``relevance``, ``check_feasibility`` and ``feasibility_tol`` (see
+            :func:`~torchikkt.kkt.fit_linear`).
+        **keywords: those fields (:class:`~torchikkt.fit_options.NonlinearKeywords`);
+            where given (not None) they override ``options``.
+
+    Raises:
+        NonFiniteError: NaN / inf in the demos.
+        ConstraintViolationError: a demo violates a constraint (see ``check_feasibility``).
+        QPSolveError: every restart failed.
+        ConfigError: a bad option or a keyword of the exact fit.
+    """
+    start = time.perf_counter()
+    allowed = FitOptions.SHARED + FitOptions.NONLINEAR
+    opts = FitOptions.resolve(options, keywords, allowed, "fit_nonlinear")
+    tol, nonneg = opts.tol, opts.nonneg
+    y = x.new_zeros(x.shape[0], 0) if y is None else y
+    x, y = x.to(torch.float64), y.to(torch.float64)
+    problem.check_cost(cost)
+    problem.check_demos(
+        x, y, check_feasibility=opts.check_feasibility, feasibility_tol=opts.feasibility_tol
+    )
+    loss_fn = KKTLoss(problem, x, y, tol=tol, nonneg=nonneg)
+    # With free multipliers the residual is linear in the slot weights: evaluate the
+    # features once instead of on every L-BFGS evaluation. λ ≥ 0 needs the KKT loss itself.
+    objective: KKTLoss | _SlotResiduals = (
+        loss_fn if nonneg else _SlotResiduals(cost, problem, x, y, tol)
+    )
+    cost.load_state_dict(_best_restart(cost, objective, opts))
+    _normalize_scale(cost)
+    with torch.no_grad():
         out = loss_fn(cost)
     flat = torch.cat([p.detach().reshape(-1) for p in cost.parameters()])
     return fit_result(
@@ -219,21 +217,7 @@ def fit(
     y: torch.Tensor | None = None,
     *,
     options: FitOptions | Mapping[str, Any] | None = None,
-    tol: float | None = None,
-    nonneg: bool | None = None,
-    relevance: float | None = None,
-    check_feasibility: bool | None = None,
-    feasibility_tol: float | None = None,
-    method: str | None = None,
-    sparsity: str | None = None,
-    gamma: float | None = None,
-    p: float | None = None,
-    dca_iterations: int | None = None,
-    eps: float | None = None,
-    check_minima: bool | None = None,
-    restarts: int | None = None,
-    max_iter: int | None = None,
-    seed: int | None = None,
+    **keywords: Unpack[FitKeywords],
 ) -> FitResult:
     """Fit the weights of a squared-feature cost to demos (the cost is updated in place).
 
@@ -247,28 +231,14 @@ def fit(
         x: ``(D, T+1, n)`` demos.
         y: ``(D, p)`` scenes (``None``: ``p = 0``).
         options: :class:`~torchikkt.kkt.FitOptions` (or a mapping of its keys): the fit
-            uses its shared fields and those of its kind (the others are ignored); the
-            keywords below, where given (not None), override the same fields (their
-            defaults are its defaults).
-        tol: activity tolerance ``|g| ≤ tol`` of inequalities.
-        nonneg: bound the multipliers of active inequalities below by 0.
-        relevance: threshold (relative to the largest weight) of relevant features.
-        check_feasibility: first check that every demo satisfies the constraints within
-            ``feasibility_tol`` (raises :class:`~torchikkt.errors.ConstraintViolationError`
-            with the worst violation); False is the explicit opt-out for noisy demos.
-        feasibility_tol: largest accepted ``|h|`` and ``max(g, 0)`` on the demos, relative
-            to each demo's magnitude ``max(1, max|x|, max|y|)`` (:meth:`Problem.check_feasible`).
-        method: linear maps only: ``"joint"`` (default) or ``"projected"``.
-        sparsity: linear maps only: ``None``, ``"l2"`` or ``"lp"``.
-        gamma: linear maps only: strength of the ``l2`` sparsity term (default 0).
-        p: linear maps only: exponent of the ``lp`` variant (default 3).
-        dca_iterations: linear maps only: iterations of the sparsity variants (default 50).
-        eps: linear maps only: PIQP tolerance (default 1e-10).
-        check_minima: linear maps only: check that the demos are isolated minima (default
-            True).
-        restarts: nonlinear maps only: random initializations (default 8).
-        max_iter: nonlinear maps only: L-BFGS iterations per restart (default 200).
-        seed: nonlinear maps only: seed of the restarts (default 0).
+            uses its shared fields and those of its kind (the others are ignored).
+        **keywords: fields of :class:`~torchikkt.kkt.FitOptions`
+            (:class:`~torchikkt.fit_options.FitKeywords`, documented there); where given
+            (not None) they override ``options``. The shared ones (``tol``, ``nonneg``,
+            ``relevance``, ``check_feasibility``, ``feasibility_tol``, ``warn``) apply to
+            both fits; ``method``, ``sparsity``, ``gamma``, ``p``, ``dca_iterations``,
+            ``eps``, ``check_minima`` to linear maps only; ``restarts``, ``max_iter``,
+            ``seed`` to nonlinear maps only.
 
     Returns:
         :class:`~torchikkt.kkt.FitResult`.
@@ -278,18 +248,8 @@ def fit(
         QPSolveError, DegenerateFeaturesError: as :func:`~torchikkt.kkt.fit_linear`.
         NonFiniteError, ConstraintViolationError: NaN / inf or infeasible demos.
     """
-    linear: dict[str, Any] = {
-        "method": method,
-        "sparsity": sparsity,
-        "gamma": gamma,
-        "p": p,
-        "dca_iterations": dca_iterations,
-        "eps": eps,
-        "check_minima": check_minima,
-    }
-    nonlinear: dict[str, Any] = {"restarts": restarts, "max_iter": max_iter, "seed": seed}
-    chosen, other = (linear, nonlinear) if cost.linear else (nonlinear, linear)
-    wrong = sorted(k for k, v in other.items() if v is not None)
+    other = FitOptions.NONLINEAR if cost.linear else FitOptions.LINEAR
+    wrong = sorted(k for k in other if keywords.get(k) is not None)
     if wrong:
         why = (
             "the nonlinear (L-BFGS) fit only; this cost's weight maps are all linear (exact QP)"
@@ -297,14 +257,7 @@ def fit(
             else "the linear (exact QP) fit only; this cost has a nonlinear weight map (L-BFGS)"
         )
         raise ConfigError(f"fit options {wrong} apply to {why}")
-    opts = FitOptions.coerce(options).with_keywords(
-        tol=tol,
-        nonneg=nonneg,
-        relevance=relevance,
-        check_feasibility=check_feasibility,
-        feasibility_tol=feasibility_tol,
-        **chosen,
-    )
+    opts = FitOptions.resolve(options, keywords, None, "fit")
     if cost.linear:
         return fit_linear(cost, problem, x, y, options=opts)
     return fit_nonlinear(cost, problem, x, y, options=opts)
