@@ -155,6 +155,29 @@ def _read_float(group, key: str, where: str, h5py) -> np.ndarray:
         ) from None
 
 
+def _attr_number(attrs, key: str, default, kind, source: str):
+    """The ``data`` group's attribute ``key`` as one number (``kind``: int, float, bool);
+    anything else is a SchemaError naming it."""
+    value = attrs.get(key, default)
+    try:
+        arr = np.asarray(value)
+        if arr.size != 1 or arr.dtype.kind not in "biuf":
+            raise TypeError
+        return kind(arr.reshape(()))
+    except (TypeError, ValueError, OverflowError):
+        raise SchemaError(
+            f"{source}: attribute data.{key} is {value!r}; expected one number"
+        ) from None
+
+
+def _attr_ints(attrs, key: str, source: str) -> list[int]:
+    """The ``data`` group's attribute ``key`` as a list of integers (a SchemaError else)."""
+    arr = np.asarray(attrs.get(key, np.zeros(0, dtype=np.int64)))
+    if arr.ndim > 1 or (arr.size and arr.dtype.kind not in "iu"):
+        raise SchemaError(f"{source}: attribute data.{key} is {arr!r}; expected integers")
+    return [int(v) for v in arr.reshape(-1).tolist()]
+
+
 def _env_dt(attrs) -> float | None:
     if "env_args" not in attrs:
         return None
@@ -227,12 +250,16 @@ def _scan_open(f, source, scan: Hdf5Scan, h5py, state_key, y_key, time_key, filt
     attrs = data.attrs
     scan.torchikkt = _str(attrs.get("torchikkt_schema", "")) == SCHEMA_NAME
     if scan.torchikkt:
-        version = attrs.get("torchikkt_version", _VERSION)
-        if int(np.asarray(version)) > _VERSION:
+        try:
+            version = _attr_number(attrs, "torchikkt_version", _VERSION, int, source)
+        except SchemaError as exc:
+            scan.problems.append((SchemaError, str(exc)))
+            return
+        if version > _VERSION:
             scan.problems.append(
                 (
                     SchemaError,
-                    f"{source}: torchikkt_version {int(np.asarray(version))} is newer than this "
+                    f"{source}: torchikkt_version {version} is newer than this "
                     f"torchikkt reads ({_VERSION}); upgrade torchikkt",
                 )
             )
@@ -248,7 +275,11 @@ def _scan_open(f, source, scan: Hdf5Scan, h5py, state_key, y_key, time_key, filt
     scan.state_keys = keys
     if y_key is None and "torchikkt_y_key" in attrs:
         y_key = _str(attrs["torchikkt_y_key"])
-    _read_metadata(attrs, source, scan, own_key)
+    try:
+        _read_metadata(attrs, source, scan, own_key)
+    except SchemaError as exc:
+        scan.problems.append((SchemaError, str(exc)))
+        return
     for g in groups:
         where = f"{source}:data/{g}"
         grp = data[g]
@@ -326,14 +357,14 @@ def _state_keys(attrs, source, scan: Hdf5Scan, first: str, state_key):
 def _read_metadata(attrs, source, scan: Hdf5Scan, own_key: bool) -> None:
     """``dt`` (robomimic's ``env_args`` too) and a torchikkt-written file's names."""
     if "dt" in attrs:
-        v = float(np.asarray(attrs["dt"]))
+        v = _attr_number(attrs, "dt", None, float, source)
         scan.dt = v if math.isfinite(v) and v > 0 else None
     else:
         scan.dt = _env_dt(attrs)
     if scan.torchikkt:
-        scan.named = bool(np.asarray(attrs.get("named", True)))
+        scan.named = _attr_number(attrs, "named", True, bool, source)
         fnames = _str_list(attrs.get("y_field_names", np.zeros(0, dtype=object)))
-        fsizes = [int(s) for s in np.asarray(attrs.get("y_field_sizes", np.zeros(0))).tolist()]
+        fsizes = _attr_ints(attrs, "y_field_sizes", source)
         if len(fnames) != len(fsizes):
             scan.problems.append(
                 (SchemaError, f"{source}: attributes y_field_names and y_field_sizes differ")

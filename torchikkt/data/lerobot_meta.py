@@ -275,7 +275,7 @@ def episodes_v3(root: Path, info: dict[str, Any], pq) -> list[Episode]:
             f"{root}: no meta/episodes/chunk-*/file-*.parquet; a {info['codebase_version']} "
             "dataset lists its episodes there (copy the whole dataset folder, meta/ included)"
         )
-    template = info.get("data_path") or V3_DATA_PATH
+    template = _data_path(root, info, V3_DATA_PATH)
     need = ("episode_index", "length", "data/chunk_index", "data/file_index")
     out = []
     for f in files:
@@ -290,27 +290,38 @@ def episodes_v3(root: Path, info: dict[str, Any], pq) -> list[Episode]:
                 f"{[c for c in names if not c.startswith('stats/')]})"
             )
         cols = [*need, *(["tasks"] if "tasks" in names else [])]
-        table = pq.read_table(f, columns=cols).to_pydict()
+        try:
+            table = pq.read_table(f, columns=cols).to_pydict()
+        except Exception as exc:  # pyarrow raises several types for a broken file
+            raise SchemaError(f"{f}: not a readable parquet file ({exc})") from None
         for i in range(len(table["episode_index"])):
             try:
-                rel = template.format(
-                    chunk_index=int(table["data/chunk_index"][i]),
-                    file_index=int(table["data/file_index"][i]),
-                    episode_index=int(table["episode_index"][i]),
-                )
-            except (KeyError, IndexError, ValueError) as exc:
+                index, length = int(table["episode_index"][i]), int(table["length"][i])
+                chunk, file = int(table["data/chunk_index"][i]), int(table["data/file_index"][i])
+                tasks = tuple(table["tasks"][i] or ()) if "tasks" in table else ()
+            except (TypeError, ValueError) as exc:
+                raise SchemaError(
+                    f"{f}: row {i} of the episode table is malformed ({exc})"
+                ) from None
+            try:
+                rel = template.format(chunk_index=chunk, file_index=file, episode_index=index)
+            except (KeyError, IndexError, ValueError, AttributeError) as exc:
                 raise SchemaError(
                     f"{root / INFO_PATH}: data_path {template!r} cannot be filled in ({exc})"
                 ) from None
-            out.append(
-                Episode(
-                    index=int(table["episode_index"][i]),
-                    length=int(table["length"][i]),
-                    tasks=tuple(table["tasks"][i] or ()) if "tasks" in table else (),
-                    file=rel,
-                )
-            )
+            out.append(Episode(index=index, length=length, tasks=tasks, file=rel))
     return out
+
+
+def _data_path(root: Path, info: dict[str, Any], default: str) -> str:
+    """``data_path`` of ``meta/info.json`` (a template text), or the version's default."""
+    template = info.get("data_path") or default
+    if not isinstance(template, str):
+        raise SchemaError(
+            f"{root / INFO_PATH}: data_path is {template!r}; expected a path template such as "
+            f"{default!r}"
+        )
+    return template
 
 
 def episodes_v2(root: Path, info: dict[str, Any]) -> list[Episode]:
@@ -320,10 +331,12 @@ def episodes_v2(root: Path, info: dict[str, Any]) -> list[Episode]:
             f"{root}: no {_V2_EPISODES}; a {info['codebase_version']} dataset lists its episodes "
             "there (copy the whole dataset folder, meta/ included)"
         )
-    template = info.get("data_path") or (
-        "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
+    template = _data_path(
+        root, info, "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
     )
     chunks = info.get("chunks_size") or CHUNKS_SIZE
+    if isinstance(chunks, bool) or not isinstance(chunks, int) or chunks < 1:
+        raise SchemaError(f"{root / INFO_PATH}: chunks_size is {chunks!r}; expected an int >= 1")
     out = []
     for line_no, line in enumerate(where.read_text(encoding="utf-8").splitlines(), 1):
         if not line.strip():
@@ -336,8 +349,8 @@ def episodes_v2(root: Path, info: dict[str, Any]) -> list[Episode]:
                 f"{where}:{line_no}: expected a JSON object with episode_index and length ({exc})"
             ) from None
         try:
-            rel = template.format(episode_chunk=ep // int(chunks), episode_index=ep)
-        except (KeyError, IndexError, ValueError) as exc:
+            rel = template.format(episode_chunk=ep // chunks, episode_index=ep)
+        except (KeyError, IndexError, ValueError, AttributeError) as exc:
             raise SchemaError(
                 f"{root / INFO_PATH}: data_path {template!r} cannot be filled in ({exc})"
             ) from None
@@ -352,7 +365,8 @@ def select_episodes(episodes: list[Episode], wanted: Any, info: dict[str, Any]) 
     have = f"{min(by_index)}..{max(by_index)}" if by_index else "none"
     if isinstance(wanted, str):
         text = wanted.strip()
-        splits = info.get("splits") or {}
+        splits = info.get("splits")
+        splits = splits if isinstance(splits, dict) else {}  # a malformed one names none
         if text in splits:
             text = str(splits[text])
         m = re.fullmatch(r"(\d*):(\d*)", text)

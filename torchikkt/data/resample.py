@@ -166,7 +166,7 @@ def consistency_problems(raws: Sequence[RawDemo]) -> list[tuple[type[IKKTError],
 
     Returns:
         ``(error class, message)`` pairs, empty when the demos agree on the state size ``n``
-        and the scene size ``p``, have at least two samples each, unique names, and are
+        (at least 1) and the scene size ``p``, have at least two samples each, unique names, and are
         finite.
     """
     out: list[tuple[type[IKKTError], str]] = []
@@ -174,6 +174,15 @@ def consistency_problems(raws: Sequence[RawDemo]) -> list[tuple[type[IKKTError],
         return [(DemoValidationError, "no demonstrations found")]
     first = raws[0]
     for r in raws:
+        if r.x.ndim != 2 or r.x.shape[1] < 1:
+            out.append(
+                (
+                    DemoValidationError,
+                    f"{r.source or r.name}: holds no state dimensions (shape "
+                    f"{list(r.x.shape)}); a demo needs at least one state column",
+                )
+            )
+            continue
         if r.length < 2:
             out.append(
                 (
