@@ -311,7 +311,6 @@ def _run_plan(recipe: Recipe, cost_path: Path | None, out: Path, opts) -> dict:
             for i in range(len(y))
         ],
     }
-    atomic_write_text(files["report"], json.dumps(report, indent=2) + "\n")
     dims = (0, 1) if n >= 2 else None
     plot_trajectories(
         res.x,
@@ -327,6 +326,8 @@ def _run_plan(recipe: Recipe, cost_path: Path | None, out: Path, opts) -> dict:
     if viewer is not None:
         files["viewer"] = viewer
     report["files"] = {k: str(v) for k, v in files.items()}
+    # last: plan.json lists every file of the plan (itself included), as report.json does
+    atomic_write_text(files["report"], json.dumps(report, indent=2) + "\n")
     if cost_path is None:
         _record_plans(out / "report.json", recipe, report)
     return report
@@ -396,7 +397,8 @@ def ee_paths(context: RobotScene, x: torch.Tensor, y: torch.Tensor) -> torch.Ten
     with torch.no_grad():
         flat_x = x.reshape(-1, x.shape[-1])
         flat_y = y[:, None, :].expand(-1, x.shape[1], -1).reshape(-1, y.shape[-1])
-        poses = torch.stack([frame.pose(xi, yi) for xi, yi in zip(flat_x, flat_y)])
+        # one batched FK over every step of every scene (frames are torch.func-compatible)
+        poses = torch.func.vmap(frame.pose)(flat_x, flat_y)
         p = poses[:, :3, :3] @ point.to(x) + poses[:, :3, 3]
     return p.reshape(x.shape[0], x.shape[1], 3)
 

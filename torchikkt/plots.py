@@ -1,15 +1,34 @@
-"""Figures people look at: weight profiles over time and planned trajectories (PNG)."""
+"""Figures people look at: weight profiles over time and planned trajectories (PNG).
+
+matplotlib is imported on the first figure (importing this module costs nothing), and the
+figures are drawn on their own Agg canvas (no pyplot state, no display needed).
+"""
 
 from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
 
-import matplotlib
+import torch
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import torch  # noqa: E402
+DPI = 110
+"""Resolution of every figure here."""
+
+
+def _figure(**kwargs):
+    """A matplotlib ``Figure`` on an Agg canvas (``kwargs``: ``Figure``'s, e.g. figsize)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(**kwargs)
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig, path: str | Path) -> Path:
+    path = Path(path)
+    fig.savefig(path, dpi=DPI)
+    return path
 
 
 def plot_weight_profiles(
@@ -20,7 +39,8 @@ def plot_weight_profiles(
     title: str = "learned weights",
 ) -> Path:
     """One line per feature: weight against time step (truth dashed when given)."""
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig = _figure(figsize=(7, 4))
+    ax = fig.subplots()
     for name, w in weights.items():
         s = steps[name].cpu().numpy()
         w_np = w.detach().cpu().numpy()
@@ -36,10 +56,7 @@ def plot_weight_profiles(
     ax.set_title(title + (" (dashed: ground truth)" if truth else ""))
     ax.legend(fontsize=7, ncol=2)
     fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def plot_trajectories(
@@ -51,7 +68,8 @@ def plot_trajectories(
 ) -> Path:
     """Planned trajectories ``(B, T+1, n)``: a 2-D path plot when ``dims`` is given,
     else every coordinate against time. ``reference`` (e.g. demos) in grey."""
-    fig, ax = plt.subplots(figsize=(7, 4))
+    fig = _figure(figsize=(7, 4))
+    ax = fig.subplots()
     x = x.detach().cpu()
     if dims is not None:
         i, j = dims
@@ -74,11 +92,8 @@ def plot_trajectories(
     ax.set_title(title)
     if dims is not None and len(x) <= 10:
         ax.legend(fontsize=7)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    fig.subplots_adjust(left=0.11, right=0.97, bottom=0.13, top=0.9)
+    return _save(fig, path)
 
 
 def plot_ee_paths(
@@ -89,7 +104,8 @@ def plot_ee_paths(
 ) -> Path:
     """End-effector paths ``(B, T+1, 3)`` seen from above (x-y) and from the side (x-z);
     ``reference`` paths (e.g. the demos') in grey. Starts are circles, ends crosses."""
-    fig, axes = plt.subplots(1, 2, figsize=(9, 4))
+    fig = _figure(figsize=(9, 4))
+    axes = fig.subplots(1, 2)
     p = paths.detach().cpu()
     for ax, (i, j) in zip(axes, ((0, 1), (0, 2))):
         if reference is not None:
@@ -107,11 +123,8 @@ def plot_ee_paths(
     if len(p) <= 10:
         axes[1].legend(fontsize=7)
     fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    fig.subplots_adjust(left=0.09, right=0.98, bottom=0.13, top=0.84, wspace=0.3)  # fixed
+    return _save(fig, path)
 
 
 def plot_joint_trajectories(
@@ -127,7 +140,8 @@ def plot_joint_trajectories(
     n = x.shape[-1]
     cols = min(n, 4)
     rows = (n + cols - 1) // cols
-    fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, 2.2 * rows), squeeze=False)
+    fig = _figure(figsize=(3 * cols, 2.2 * rows))
+    axes = fig.subplots(rows, cols, squeeze=False)
     for k in range(rows * cols):
         ax = axes[k // cols][k % cols]
         if k >= n:
@@ -140,9 +154,10 @@ def plot_joint_trajectories(
             ax.plot(traj[:, k], lw=1.2)
         ax.set_title(names[k] if names else f"x[{k}]", fontsize=8)
         ax.tick_params(labelsize=7)
+        ax.locator_params(nbins=4)
     fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    # a fixed layout: tight_layout drew the figure twice and cost half of `torchikkt plan`'s
+    # plotting time (issue 22)
+    top = 1.0 - 0.45 / (2.2 * rows)
+    fig.subplots_adjust(left=0.06, right=0.98, bottom=0.1 / rows, top=top, wspace=0.3, hspace=0.45)
+    return _save(fig, path)

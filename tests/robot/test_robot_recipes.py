@@ -483,6 +483,11 @@ def test_recorded_csv_joint_trajectories_to_a_plan(tmp_path, capsys):
     assert (x[0] - demos.x[0]).abs().max() < 1e-5
     for name in ("ee_paths.png", "joints.png"):
         assert (tmp_path / "run" / name).stat().st_size > 5000
+    # plan.json lists the plan's files, itself included, as report.json does
+    listed = {k: Path(v) for k, v in plan["files"].items()}
+    assert listed["report"] == tmp_path / "run" / "plan.json"
+    assert {"trajectories", "plot", "ee_paths", "joints", "viewer"} <= set(listed)
+    assert all(p.is_file() for p in listed.values())
     # the 3-D viewer pages (torchikkt.viz): the fit's demos, the plan's plans beside them
     assert report["files"]["viewer"] == str(tmp_path / "run" / "viewer.html")
     page = (tmp_path / "run" / "plan_viewer.html").read_text()
@@ -541,3 +546,28 @@ def test_shipped_recipe_is_short():
     setup = body[: next(i for i, line in enumerate(body) if line.startswith("demo_scenes"))]
     assert len(setup) <= 32  # the robot, problem, weights and fit: a ~30-line recipe
     assert sys.modules["torchikkt.robot.recipe"] is not None
+
+
+def test_ee_paths_batched_fk_equals_one_pose_per_step():
+    """ee_paths (one batched FK over every step and scene) against the frame's pose of each
+    state in turn, on the shipped recipe's robot and on a frame that reads the scene."""
+    import dataclasses
+
+    from torchikkt.config import load_recipe
+    from torchikkt.pipeline import ee_paths, robot_context
+    from torchikkt.robot.objects import SceneFrame, SceneSlice, Slide
+
+    context = robot_context(load_recipe(RECIPE))
+    gen = torch.Generator().manual_seed(0)
+    x = 0.3 * torch.randn(3, 5, 7, generator=gen, dtype=torch.float64)
+    y = torch.randn(3, 3, generator=gen, dtype=torch.float64)
+    frame, point = context.ee
+    poses = [[frame.pose(xt, y[b]) for xt in x[b]] for b in range(3)]
+    loop = torch.stack([torch.stack([m[:3, :3] @ point + m[:3, 3] for m in row]) for row in poses])
+    assert ee_paths(context, x, y).shape == (3, 5, 3)
+    torch.testing.assert_close(ee_paths(context, x, y), loop, rtol=0, atol=1e-14)
+    # a frame whose pose is read from y (a slide along x by y[0]): each scene's own
+    rail = SceneFrame(Slide("rail", axis=(1.0, 0.0, 0.0)), SceneSlice(0, 1))
+    scene = dataclasses.replace(context, ee=(rail, torch.zeros(3, dtype=torch.float64)))
+    paths = ee_paths(scene, x, y)
+    torch.testing.assert_close(paths[..., 0], y[:, None, 0].expand(3, 5), rtol=0, atol=1e-14)
