@@ -65,3 +65,22 @@ def test_the_infeasible_rows_report_infeasible():
         infeasible_problem("nope", 20, 1)
     assert bool((infeasible_problem("iiwa7_plane_out_of_reach", 20, 1)[3][:, 3] == 1.5).all())
     assert torch.is_floating_point(infeasible_problem("arm7_via_beyond_limit", 20, 1)[3])
+
+
+def test_plans_of_a_flat_cost_stop_early_and_say_why():
+    """Issue 24: a learned cost with its weight piled on the reach term (acceleration 1e-9 of
+    it) leaves the trajectory nearly free; its plans ran to max_iterations (1031 steps on
+    this scene). Now they stop once 300 steps brought no progress, with the advice."""
+    from torchikkt.costs import SquaredFeatureCost
+
+    _, problem, x0, y = iiwa_task(20, 4)
+    x0, y = x0[:1], y[:1]  # the first scene: the one that ran 1031 steps
+    weights = {
+        "acc": {"type": "shared", "init": 1e-7},
+        "reach": {"type": "shared", "init": 100.0},
+    }
+    flat = SquaredFeatureCost(problem.features, 20, weights=weights)
+    with pytest.warns(PlanNotConvergedWarning, match="nearly flat"):
+        res = plan(flat, problem, x0, y)
+    assert res.status == ("stalled",) and int(res.iterations[0]) < 1000
+    assert "give the transition features" in res.messages[0]

@@ -33,6 +33,7 @@ from .feasibility import certify
 from .model import Model
 from .options import PlanOptions
 from .polish import polish
+from .stalls import slow_scenes, stop_slow
 from .steps import StepSolver
 
 
@@ -55,6 +56,8 @@ class ALState:
         self.done = torch.zeros(b, dtype=torch.bool, device=x.device)
         self.stalled = torch.zeros(b, dtype=torch.bool, device=x.device)
         self.stall_count = torch.zeros(b, dtype=torch.long, device=x.device)
+        self.mark_step = torch.zeros(b, dtype=torch.long, device=x.device)  # plan/stalls.py
+        self.mark_stationarity, self.mark_violation = like + math.inf, like + math.inf
         self.inner_stuck = torch.zeros(b, dtype=torch.bool, device=x.device)
         self.infeasible = torch.zeros(b, dtype=torch.bool, device=x.device)
         self.grow_count = torch.zeros(b, dtype=torch.long, device=x.device)
@@ -519,6 +522,9 @@ class ALSolver:
             stall = (count >= opts.stall_outer) & ~conv
             st.stalled[scenes[stall]] = True
             st.done[scenes[stall]] = True
+            slow = slow_scenes(self.model, opts, st, sub, viol, stat) & ~conv & ~stall
+            stop_slow(self.model, opts, st, scenes[slow])
+            stall |= slow
             count = torch.where(grow, sub.take(st.grow_count) + 1, 0)
             sub.put(st.grow_count, count)
             ask = ~conv & ~stall & ((count >= 1) | (outer == 0 and affine))
