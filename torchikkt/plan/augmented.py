@@ -70,16 +70,6 @@ class ALState:
         self.violation = like + math.inf
         self.stationarity = like + math.inf
 
-    def statuses(self, converged: torch.Tensor) -> tuple[tuple[str, ...], tuple[str, ...]]:
-        """Per scene its status (:data:`~torchikkt.plan.options.STATUSES`) and message."""
-        out = []
-        for c, inf, s in zip(converged.tolist(), self.infeasible.tolist(), self.stalled.tolist()):
-            out.append(
-                "converged" if c else "infeasible" if inf else "stalled" if s else "max_iterations"
-            )
-        messages = tuple(self.messages.get(i, "") for i in range(len(out)))
-        return tuple(out), messages
-
 
 class _Subset:
     """Some of the scenes of a batch: their indices, or all of them (then nothing is indexed).

@@ -73,6 +73,7 @@ from .options import (
     PlanResult,
     precision_statuses,
 )
+from .stalls import statuses
 
 __all__ = [
     "PlanNotConvergedError",
@@ -328,7 +329,7 @@ class Planner:
         converged = (st.violation <= opts.tol_violation) & (
             st.stationarity <= opts.tol_stationarity
         )
-        status, messages = st.statuses(converged)
+        status, messages = statuses(st, converged)
         return PlanResult(
             x=st.x,
             multipliers=dict(zip(names, st.lam_h + st.lam_g)),

@@ -24,6 +24,7 @@ __all__ = [
     "curvature_spread",
     "slow_scenes",
     "stall_message",
+    "statuses",
     "stop_slow",
 ]
 
@@ -106,3 +107,15 @@ def stop_slow(model: Model, opts: PlanOptions, st: Any, scenes: torch.Tensor) ->
     st.done[scenes] = True
     for i, msg in zip(scenes.tolist(), stall_message(model, st.x[scenes], scenes, opts)):
         st.messages[i] = msg
+
+
+def statuses(st: Any, converged: torch.Tensor) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """Per scene of the :class:`~torchikkt.plan.augmented.ALState` ``st`` its status
+    (:data:`~torchikkt.plan.options.STATUSES`) and message, ``converged`` ``(B,)`` given."""
+    out = []
+    for c, inf, s in zip(converged.tolist(), st.infeasible.tolist(), st.stalled.tolist()):
+        out.append(
+            "converged" if c else "infeasible" if inf else "stalled" if s else "max_iterations"
+        )
+    messages = tuple(st.messages.get(i, "") for i in range(len(out)))
+    return tuple(out), messages
