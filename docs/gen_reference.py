@@ -77,6 +77,11 @@ FIT_KEYS = {
     "restarts": "random restarts of the nonlinear (L-BFGS) fit",
     "relevance": "a feature is relevant when its weight is above `relevance × max w`",
     "check_minima": "warn when a demo is not an isolated minimum of the learned cost",
+    "min_weight": "a floor under the weights (`Σ w = 1` units): one number for every weight, "
+    "or feature name → floor (e.g. `{velocity: 0.01}`); exact in the QP "
+    "([Fit a cost](../guides/fit.md#degenerate-fits-floors-and-fixed-weights))",
+    "fixed_weights": "feature name → the value every weight of that feature takes "
+    "(`Σ w = 1` units); the other weights are fit",
     "identifiability": "add the weight directions the demos leave free to `report.json` and "
     "the printout",
 }

@@ -49,7 +49,7 @@ import yaml
 
 from ._checks import check_value
 from .errors import ConfigError, InputFileError
-from .fit_options import METHODS, SPARSITY, FitOptions
+from .fit_options import METHODS, SPARSITY, FitOptions, fixed_weights_ok, min_weight_ok
 from .recipe_usage import check_recipe, check_weights
 
 # ------------------------------------------------------------------------------------------
@@ -246,6 +246,8 @@ class FitSection:
     restarts: int = 8
     relevance: float = 1e-6
     check_minima: bool = True
+    min_weight: float | dict[str, float] | None = None
+    fixed_weights: dict[str, float] | None = None
     identifiability: bool = False
 
     _RANGES: ClassVar[dict] = {
@@ -257,6 +259,8 @@ class FitSection:
         "p": (lambda v: v > 1, "a number > 1"),
         "restarts": (_positive, "an integer ≥ 1"),
         "relevance": (_nonneg, "a number ≥ 0"),
+        "min_weight": (min_weight_ok, "a number in [0, 1] or a mapping feature → number"),
+        "fixed_weights": (fixed_weights_ok, "a mapping feature → number in [0, 1]"),
     }
 
     def to_options(self, **changes: Any) -> FitOptions:

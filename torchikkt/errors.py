@@ -122,7 +122,9 @@ class PlanNotConvergedWarning(IKKTWarning):
 
 class FlatCostWarning(IKKTWarning):
     """A demo is stationary for the learned cost but not an isolated minimum
-    (:mod:`torchikkt.kkt.minima`)."""
+    (:mod:`torchikkt.kkt.minima`). The exact fit's message names the fix as options: a
+    floor (``min_weight``) or a fixed weight (``fixed_weights``) of a transition feature
+    (:mod:`torchikkt.kkt.weight_bounds`)."""
 
 
 class PoorFitWarning(IKKTWarning):

@@ -27,6 +27,32 @@ SPARSITY = (None, "l2", "lp")
 """Values of :attr:`FitOptions.sparsity`."""
 
 
+def _weight(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and 0 <= v <= 1
+
+
+def min_weight_ok(value: Any) -> bool:
+    """Whether ``value`` is a :attr:`FitOptions.min_weight`: None, a number in ``[0, 1]``
+    or a mapping feature name → such a number."""
+    if value is None or _weight(value):
+        return True
+    return isinstance(value, Mapping) and all(
+        isinstance(k, str) and _weight(v) for k, v in value.items()
+    )
+
+
+def fixed_weights_ok(value: Any) -> bool:
+    """Whether ``value`` is a :attr:`FitOptions.fixed_weights`: None or a non-empty mapping
+    feature name → number in ``[0, 1]``."""
+    if value is None:
+        return True
+    return (
+        isinstance(value, Mapping)
+        and bool(value)
+        and all(isinstance(k, str) and _weight(v) for k, v in value.items())
+    )
+
+
 @dataclass(frozen=True)
 class FitOptions:
     """Options of the fits of squared-feature costs (frozen; unknown keys are errors).
@@ -53,6 +79,17 @@ class FitOptions:
         eps: exact fit: PIQP absolute / relative tolerance.
         check_minima: exact fit: check that every demo is an isolated minimum of the learned
             cost (:mod:`torchikkt.kkt.minima`).
+        min_weight: exact fit: a floor under the weights, in the units of ``Σ w = 1``: one
+            number for every weight of every feature, or a mapping feature name → floor
+            for those features (e.g. ``{"velocity": 0.05}``); every slot weight of such a
+            feature is ``≥`` its floor, exactly (bounds on ``w = A ρ`` in the QP). The way
+            to keep a transition feature in a fit that would put all weight on a term
+            whose gradient vanishes at the demos (a flat cost,
+            :class:`~torchikkt.errors.FlatCostWarning`).
+        fixed_weights: exact fit: a mapping feature name → value: every slot weight of
+            those features is that value (``Σ w = 1`` units), exactly (equalities in the QP);
+            the other weights are fit. A weight map that cannot hold all of its feature's
+            weights at one value is a :class:`~torchikkt.errors.ConfigError`.
         restarts: L-BFGS fit (a nonlinear map): random initializations (the first one is
             the cost's own).
         max_iter: L-BFGS fit: iterations per restart.
@@ -75,6 +112,8 @@ class FitOptions:
     dca_iterations: int = 50
     eps: float = 1e-10
     check_minima: bool = True
+    min_weight: float | dict[str, float] | None = None
+    fixed_weights: dict[str, float] | None = None
     restarts: int = 8
     max_iter: int = 200
     seed: int = 0
@@ -96,6 +135,8 @@ class FitOptions:
         "dca_iterations",
         "eps",
         "check_minima",
+        "min_weight",
+        "fixed_weights",
     )
     """Options of the exact fit (:func:`~torchikkt.kkt.fit_linear`) only."""
     NONLINEAR: ClassVar[tuple[str, ...]] = ("restarts", "max_iter", "seed")
@@ -114,6 +155,14 @@ class FitOptions:
             "eps": (lambda v: v > 0, "a number > 0"),
             "restarts": (lambda v: v >= 1, "an integer ≥ 1"),
             "max_iter": (lambda v: v >= 1, "an integer ≥ 1"),
+            "min_weight": (
+                min_weight_ok,
+                "None, a number in [0, 1] or a mapping feature name → number in [0, 1]",
+            ),
+            "fixed_weights": (
+                fixed_weights_ok,
+                "None or a non-empty mapping feature name → number in [0, 1]",
+            ),
         }
         for key, (ok, expected) in checks.items():
             value = getattr(self, key)
@@ -150,7 +199,29 @@ class FitOptions:
 
     def to_dict(self) -> dict[str, Any]:
         """Every option by name (JSON-ready)."""
-        return {f.name: getattr(self, f.name) for f in dataclasses.fields(FitOptions)}
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(FitOptions)}
+        for key in ("min_weight", "fixed_weights"):
+            if isinstance(out[key], Mapping):
+                out[key] = dict(out[key])
+        return out
+
+    @property
+    def bounds_weights(self) -> bool:
+        """Whether ``min_weight`` or ``fixed_weights`` is given."""
+        return self.min_weight is not None or self.fixed_weights is not None
+
+    def check_unbounded(self, where: str) -> None:
+        """Raise where a fit cannot follow ``min_weight`` / ``fixed_weights``.
+
+        Raises:
+            ConfigError: either is given (names the fit and the one that can).
+        """
+        if self.bounds_weights:
+            raise ConfigError(
+                f"{where} cannot bound or fix weights (min_weight={self.min_weight!r}, "
+                f"fixed_weights={self.fixed_weights!r}): they are options of the exact fit of "
+                f"linear weight maps (fit / fit_linear); drop them here"
+            )
 
     def replace(self, **changes: Any) -> FitOptions:
         """A copy with ``changes`` (unknown names are a :class:`ConfigError`)."""
@@ -235,6 +306,8 @@ class LinearKeywords(SharedKeywords, total=False):
     dca_iterations: int | None
     eps: float | None
     check_minima: bool | None
+    min_weight: float | dict[str, float] | None
+    fixed_weights: dict[str, float] | None
 
 
 class NonlinearKeywords(SharedKeywords, total=False):

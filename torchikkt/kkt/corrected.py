@@ -447,6 +447,7 @@ def fit_corrected(
     """
     t0 = time.perf_counter()
     fit_opts = FitOptions.resolve(fit_options, {"tol": active_tol}, where="fit_corrected")
+    fit_opts.check_unbounded("fit_corrected")
     A_np, x, y = _checked_inputs(cost, problem, x, y, starts)
     corrector = _Corrector(
         cost,

@@ -43,6 +43,7 @@ from .identifiability import minimum_norm_optimum
 from .minima import check_isolated_minima
 from .multipliers import ActiveSet, Projector, active_sets
 from .result import FitResult, fit_result  # FitResult: re-exported (old place)
+from .weight_bounds import WeightBounds, flat_cost_advice, weight_bounds
 
 
 def fit_linear(
@@ -130,7 +131,8 @@ def fit_linear_with(
         if problem.has_constraints
         else [None] * x.shape[0]
     )
-    qp = _InverseQP.build(gs, A, sets, opts)
+    bounds = weight_bounds(cost, opts)
+    qp = _InverseQP.build(gs, A, sets, opts, bounds)
     sol, z, polished = qp.solve(np.zeros(qp.n_var), opts.eps)
     if opts.sparsity is not None:
         sol, z, polished = qp.sparsity_iterations(sol, z, polished, opts)
@@ -139,7 +141,7 @@ def fit_linear_with(
     # so the same demos give the same weights on every machine; not for the DCA variants,
     # whose objective is not the QP's).
     canon = (
-        minimum_norm_optimum(qp.M, qp.A_s, qp.Aeq, z, qp.lb, qp.q_count)
+        minimum_norm_optimum(qp.M, qp.A_s, qp.Aeq, z, qp.lb, qp.q_count, w_floor=qp.w_floor)
         if opts.sparsity is None
         else None
     )
@@ -154,6 +156,8 @@ def fit_linear_with(
         # Weights the polish pinned at their bound come out as ±1e-31: with a non-negative
         # A, round-off below the bound is snapped to it so that every reported w is ≥ 0.
         rho[(rho < 0) & (rho >= -1e-9 * max(float(np.abs(rho).max()), 1e-300))] = 0.0
+    if bounds is not None:
+        rho = bounds.snap(A, rho)  # floors and fixed weights exact, not to round-off
     w = A @ rho
     residuals, lams = _demo_residuals(gs, w, z, sets, qp.q_count, opts.method)
     if opts.warn:
@@ -164,7 +168,9 @@ def fit_linear_with(
         w_t = torch.as_tensor(np.asarray(w, dtype=float))
         hessians = gauss_newton_hessians(jacobians, list(torch.split(w_t, sizes_e)))
         cons = [s.jacobian.numpy() if s is not None and s.size else None for s in sets]
-        curvature = check_isolated_minima(hessians, cons, warn=opts.warn)
+        curvature = check_isolated_minima(
+            hessians, cons, warn=opts.warn, advice=flat_cost_advice(cost, w, opts.relevance)
+        )
     return fit_result(
         cost,
         problem,
@@ -187,7 +193,8 @@ def fit_linear_with(
 @dataclass
 class _InverseQP:
     """The inverse KKT QP of :func:`fit_linear` in scaled variables ``z_s = z * col``:
-    ``min ½ zᵀ P z + q_linᵀ z`` s.t. ``-A_s ρ ≤ 0``, ``1ᵀ A_s ρ = 1``, ``z ≥ lb``."""
+    ``min ½ zᵀ P z + q_linᵀ z`` s.t. ``-A_s ρ ≤ -w_floor``, ``Aeq z = beq`` (``1ᵀ A_s ρ = 1``
+    and the fixed weights' rows), ``z ≥ lb``."""
 
     M: sp.csc_matrix  # stacked per-demo blocks (the residual is M z)
     A_s: sp.csc_matrix  # the weight matrix in scaled variables
@@ -198,9 +205,18 @@ class _InverseQP:
     Aeq: sp.csc_matrix
     q_count: int
     n_var: int
+    beq: np.ndarray  # the right-hand sides of Aeq
+    w_floor: np.ndarray | None  # floors of w (None: 0)
 
     @classmethod
-    def build(cls, gs, A, sets: list[ActiveSet | None], opts: FitOptions) -> _InverseQP:
+    def build(
+        cls,
+        gs,
+        A,
+        sets: list[ActiveSet | None],
+        opts: FitOptions,
+        bounds: WeightBounds | None = None,
+    ) -> _InverseQP:
         q_count = A.shape[1]
         ga = [sp.csc_matrix(g @ A) for g in gs]
         sizes = [s.size if s is not None else 0 for s in sets]
@@ -238,6 +254,12 @@ class _InverseQP:
         lb = _multiplier_bounds(sets, q_count, n_var, col) if opts.nonneg else None
         pad = sp.csc_matrix((A.shape[0], n_var - q_count))
         ones_a = np.asarray(A_s.sum(axis=0)).ravel()
+        Aeq = sp.csc_matrix(np.concatenate([ones_a, np.zeros(n_var - q_count)])[None, :])
+        beq = np.ones(1)
+        if bounds is not None:
+            a_f, b_f = bounds.equalities(A_s)
+            a_f = sp.hstack([a_f, sp.csc_matrix((a_f.shape[0], n_var - q_count))])
+            Aeq, beq = sp.vstack([Aeq, a_f], format="csc"), np.concatenate([beq, b_f])
         return cls(
             M=M,
             A_s=A_s,
@@ -245,16 +267,17 @@ class _InverseQP:
             P=2.0 * (M.T @ M).tocsc(),
             lb=lb,
             G=sp.hstack([-A_s, pad], format="csc"),
-            Aeq=sp.csc_matrix(np.concatenate([ones_a, np.zeros(n_var - q_count)])[None, :]),
+            Aeq=Aeq,
             q_count=q_count,
             n_var=n_var,
+            beq=beq,
+            w_floor=None if bounds is None else bounds.floor,
         )
 
     def solve(self, q_lin: np.ndarray, eps: float):
         """PIQP's solution and the polished ``z`` (and whether the polish refined it)."""
-        qp = QPProblem(
-            self.P, q_lin, self.G, np.zeros(self.G.shape[0]), self.Aeq, np.ones(1), self.lb, None
-        )
+        h = np.zeros(self.G.shape[0]) if self.w_floor is None else -self.w_floor
+        qp = QPProblem(self.P, q_lin, self.G, h, self.Aeq, self.beq, self.lb, None)
         sol = solve_problem(
             qp,
             solver="piqp",
@@ -272,7 +295,7 @@ class _InverseQP:
                 f"PIQP did not solve the inverse KKT QP ({self.n_var} variables): {status}; "
                 f"check for features that are zero on every demo or contradictory constraints"
             )
-        z_pol = _polish(self.M, self.A_s, self.Aeq, q_lin, sol, self.lb, self.q_count)
+        z_pol = _polish(self, q_lin, sol)
         return sol, (z_pol if z_pol is not None else sol.x), z_pol is not None
 
     def sparsity_iterations(self, sol, z: np.ndarray, polished: bool, opts: FitOptions):
@@ -376,10 +399,11 @@ def _column_scale(M: sp.csc_matrix) -> np.ndarray:
     return np.where(col > 1e-12 * top, col, 1.0) if top > 0 else np.ones_like(col)
 
 
-def _polish(M, A, Aeq, q_lin, sol, lb, q_count: int, iterations: int = 6):
+def _polish(qp: _InverseQP, q_lin, sol, iterations: int = 6):
     r"""Refine an interior-point solution on its active set to machine precision.
 
-    Candidate sets of weights with ``w_i = 0`` (and multipliers at their bound)
+    Candidate sets of weights at their floor ``w_i = f_i`` (0 without ``min_weight``), and
+    of multipliers at their bound,
     are read off the PIQP solution (by complementarity, by size, and the empty
     set); for each, the equality-constrained least
     squares that remains is solved through the sparse augmented system
@@ -396,16 +420,19 @@ def _polish(M, A, Aeq, q_lin, sol, lb, q_count: int, iterations: int = 6):
     The best feasible refined point is returned, or ``None`` when none is
     feasible and at least as good as PIQP's.
     """
+    M, A, Aeq, lb, q_count = qp.M, qp.A_s, qp.Aeq, qp.lb, qp.q_count
     z0 = sol.x
     w = A @ z0[:q_count]
+    # the weights above their floors (the floors are 0 without min_weight: w itself)
+    above = w if qp.w_floor is None else w - qp.w_floor
     dual = np.maximum(np.asarray(sol.z, dtype=float), 0.0)
     w_scale = max(float(np.abs(w).max()), 1e-300)
     d_scale = max(float(dual.max()) if dual.size else 0.0, 1e-300)
     candidates = [
         # complementarity: the larger of (scaled) weight and dual decides
-        (np.maximum(w, 0.0) / w_scale < dual / d_scale, "comp"),
+        (np.maximum(above, 0.0) / w_scale < dual / d_scale, "comp"),
         # small weights only
-        (w < 1e-7 * w_scale, "small"),
+        (above < 1e-7 * w_scale, "small"),
         # nothing at its bound
         (np.zeros(len(w), dtype=bool), "none"),
     ]
@@ -438,14 +465,13 @@ def _polish(M, A, Aeq, q_lin, sol, lb, q_count: int, iterations: int = 6):
         # their bound join the active set and the system is solved again. Without it a
         # non-unique optimum is often left a hair (1e-11) outside the feasible set.
         for _ in range(4):
-            solved = _solve_on_active(
-                M, A, Aeq, q_lin, z0, lb, q_count, active_w, fixed, iterations
-            )
+            solved = _solve_on_active(qp, q_lin, z0, active_w, fixed, iterations)
             if solved is None:
                 break
             z, nu = solved
             w_new = A @ z[:q_count]
-            low_w = np.nonzero(w_new < -1e-12 * max(float(np.abs(w_new).max()), 1.0))[0]
+            above_new = w_new if qp.w_floor is None else w_new - qp.w_floor
+            low_w = np.nonzero(above_new < -1e-12 * max(float(np.abs(w_new).max()), 1.0))[0]
             low_b = (
                 np.nonzero((lb > -1e30) & (z < lb - 1e-12))[0]
                 if lb is not None
@@ -454,9 +480,11 @@ def _polish(M, A, Aeq, q_lin, sol, lb, q_count: int, iterations: int = 6):
             if not len(low_w) and not len(low_b):
                 if objective(z) <= best_obj:
                     best, best_obj = z, objective(z)
-                    # KKT certificate: ∇f = -Cᵀν, so the bounds' multipliers are -ν[1:]; all
-                    # of them >= 0 make this feasible point the QP's optimum: stop here.
-                    if nu.size <= 1 or nu[1:].max() <= 1e-9 * max(1.0, float(np.abs(nu).max())):
+                    # KKT certificate: ∇f = -Cᵀν, so the bounds' multipliers are -ν[k:] (k
+                    # the equality rows); all of them >= 0 make this feasible point the QP's
+                    # optimum: stop here.
+                    k = Aeq.shape[0]
+                    if nu.size <= k or nu[k:].max() <= 1e-9 * max(1.0, float(np.abs(nu).max())):
                         return best
                 break
             active_w = np.union1d(active_w, low_w)
@@ -464,28 +492,31 @@ def _polish(M, A, Aeq, q_lin, sol, lb, q_count: int, iterations: int = 6):
     return best
 
 
-def _solve_on_active(M, A, Aeq, q_lin, z0, lb, q_count, active_w, fixed, iterations):
+def _solve_on_active(qp: _InverseQP, q_lin, z0, active_w, fixed, iterations):
     """The equality-constrained least squares of one active set (see :func:`_polish`).
 
     Returns:
-        ``(z, ν)``, the refined point and the multipliers of the rows ``[Σw = 1, w_i = 0 for
-        active_w, z_j = lb_j for fixed]``, or ``None`` when the system cannot be solved.
+        ``(z, ν)``, the refined point and the multipliers of the rows ``[Aeq z = beq (Σw = 1,
+        the fixed weights), w_i = f_i for active_w, z_j = lb_j for fixed]``, or ``None`` when
+        the system cannot be solved.
     """
     from scipy.sparse.linalg import splu
 
+    M, A, lb, q_count = qp.M, qp.A_s, qp.lb, qp.q_count
     n_var = len(z0)
-    C_parts = [Aeq]
-    e_parts = [np.ones(1)]
+    C_parts = [qp.Aeq]
+    e_parts = [qp.beq]
     if len(active_w):
         C_parts.append(sp.hstack([A[active_w], sp.csc_matrix((len(active_w), n_var - q_count))]))
-        e_parts.append(np.zeros(len(active_w)))
+        floor = np.zeros(len(active_w)) if qp.w_floor is None else qp.w_floor[active_w]
+        e_parts.append(floor)
     if len(fixed):
         C_parts.append(
             sp.csc_matrix(
                 (np.ones(len(fixed)), (np.arange(len(fixed)), fixed)), shape=(len(fixed), n_var)
             )
         )
-        e_parts.append(lb[fixed])
+        e_parts.append(lb[fixed] if lb is not None else np.zeros(len(fixed)))
     C = sp.vstack(C_parts, format="csc")
     e = np.concatenate(e_parts)
     # Dependent rows (a shared weight is zero on all its steps at once, say) are fine: the

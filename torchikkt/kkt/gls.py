@@ -468,6 +468,7 @@ def fit_gls(
     """
     start_time = time.perf_counter()
     opts = FitOptions.resolve(options, {"tol": active_tol, "warn": warn}, where="fit_gls")
+    opts.check_unbounded("fit_gls")
     active_tol = opts.tol
     if not cost.linear:
         raise ConfigError("fit_gls needs linear weight maps")

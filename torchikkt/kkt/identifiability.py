@@ -273,17 +273,18 @@ def minimum_norm_optimum(
     q_count: int,
     *,
     rtol: float | None = None,
+    w_floor: np.ndarray | None = None,
 ) -> CanonicalOptimum | None:
     """The minimum-norm weights among the optimal ones of the exact fit's QP.
 
-    The exact fit minimizes ``‖M z‖²`` over ``z = (ρ, λ)`` with ``w = A ρ ≥ 0``,
-    ``Aeq z = 1`` and bounds ``z ≥ lb``. Where the demos do not identify the weights, the
-    optimal set is the polytope ``{z* + N t}`` (``N`` an orthonormal basis of the null space
-    of ``[M; Aeq]``) cut by the bounds, and which point of it an interior-point solver ends
-    on depends on its path and on the last bits of the BLAS. This returns the point of that
-    set with the smallest ``‖w‖²``: unique (strictly convex in ``w``), so the same demos
-    give the same weights on every machine. With ``B = A N_ρ = U Σ Vᵀ`` (rank ``r``) and
-    ``w = w* + U_r v`` it is the least-distance problem
+    The exact fit minimizes ``‖M z‖²`` over ``z = (ρ, λ)`` with ``w = A ρ ≥ 0`` (``≥
+    w_floor`` with weight floors), ``Aeq z = beq`` and bounds ``z ≥ lb``. Where the demos do
+    not identify the weights, the optimal set is the polytope ``{z* + N t}`` (``N`` an
+    orthonormal basis of the null space of ``[M; Aeq]``) cut by the bounds, and which point
+    of it an interior-point solver ends on depends on its path and on the last bits of the
+    BLAS. This returns the point of that set with the smallest ``‖w‖²``: unique (strictly
+    convex in ``w``), so the same demos give the same weights on every machine. With ``B = A
+    N_ρ = U Σ Vᵀ`` (rank ``r``) and ``w = w* + U_r v`` it is the least-distance problem
 
     .. math::
 
@@ -296,12 +297,13 @@ def minimum_norm_optimum(
     Args:
         M: ``(rows, n)`` sparse fit matrix (column-equilibrated).
         A: ``(E, Q)`` sparse weight map in the same scaling (``w = A z[:Q]``).
-        Aeq: ``(1, n)`` normalization row.
+        Aeq: ``(k, n)`` normalization row (and the rows of fixed weights).
         z: ``(n,)`` an optimal point.
         lb: ``(n,)`` lower bounds (``-1e30`` where none) or ``None``.
         q_count: ``Q``.
         rtol: relative singular-value threshold of the null space (default: see
             :data:`NULL_RTOL`).
+        w_floor: ``(E,)`` lower bounds of ``w`` (None: 0).
 
     Returns:
         :class:`CanonicalOptimum`, or ``None`` when the problem has more than
@@ -329,7 +331,7 @@ def minimum_norm_optimum(
     u_r, s_r, v_r = u[:, :rank], s[:rank], v_t[:rank].T
     to_z = null @ (v_r / s_r)  # z change per unit of v
     # constraints G v >= h: the weights, then the bounded multipliers
-    g_rows, h_rows = [u_r], [-w]
+    g_rows, h_rows = [u_r], [-w if w_floor is None else w_floor - w]
     if lb is not None:
         bounded = np.nonzero(lb > -1e30)[0]
         if bounded.size:

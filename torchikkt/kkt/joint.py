@@ -457,6 +457,7 @@ def fit_joint(
     """
     start_time = time.perf_counter()
     tol = (opts := FitOptions.resolve(options, {"tol": tol}, where="fit_joint")).tol
+    opts.check_unbounded("fit_joint (its inner QP bounds the weights at 0)")
     if unidentifiable not in ("raise", "warn", "ignore"):
         raise ConfigError(f"unidentifiable must be 'raise', 'warn' or 'ignore': {unidentifiable!r}")
     model = _make_model(cost, problem, x, y, tol, feasibility_weight, 1e-10)

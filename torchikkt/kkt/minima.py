@@ -89,12 +89,20 @@ def _smallest_eigenvalue(h: sp.csc_matrix, top: float, iterations: int = 12) -> 
     return max(float(v @ (h @ v)), 0.0)
 
 
+GENERIC_ADVICE = (
+    "give a transition feature (velocity / acceleration) a positive weight, or add demos or "
+    "features"
+)
+"""The last clause of :class:`FlatCostWarning` where the fit names no options."""
+
+
 def check_isolated_minima(
     hessians: list[sp.spmatrix],
     constraints: list[np.ndarray | None],
     *,
     rtol: float = FLAT_RTOL,
     warn: bool = True,
+    advice: str | None = None,
 ) -> list[float]:
     """The curvature ratio of every demo; warn (:class:`FlatCostWarning`) about flat ones.
 
@@ -103,6 +111,8 @@ def check_isolated_minima(
         constraints: per demo, the active constraints' Jacobian (or ``None``).
         rtol: ratios at or below this are flat.
         warn: emit the warning.
+        advice: how to fix it, the warning's last clause (None: the generic advice; the
+            exact fit names its options, see :func:`torchikkt.kkt.weight_bounds.flat_cost_advice`).
 
     Returns:
         Per demo, :func:`tangent_curvature_ratio`.
@@ -114,8 +124,7 @@ def check_isolated_minima(
             f"demo(s) {flat} are stationary for the learned cost but not isolated minima: its "
             f"curvature vanishes along a direction the active constraints leave free "
             f"(relative curvature {min(ratios[d] for d in flat):.1e}), so plans with it may "
-            f"drift from the demos; give a transition feature (velocity / acceleration) a "
-            f"positive weight, or add demos or features",
+            f"drift from the demos; {advice or GENERIC_ADVICE}",
             FlatCostWarning,
             stacklevel=3,
         )

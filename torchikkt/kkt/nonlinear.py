@@ -177,6 +177,7 @@ def fit_nonlinear(
     start = time.perf_counter()
     allowed = FitOptions.SHARED + FitOptions.NONLINEAR
     opts = FitOptions.resolve(options, keywords, allowed, "fit_nonlinear")
+    opts.check_unbounded("fit_nonlinear (L-BFGS over the maps' parameters)")
     tol, nonneg = opts.tol, opts.nonneg
     y = x.new_zeros(x.shape[0], 0) if y is None else y
     x, y = x.to(torch.float64), y.to(torch.float64)
