@@ -55,7 +55,6 @@ class WeightBounds:
         w = a @ rho
         target = np.where(self.fixed, self.values, self.floor)
         near = np.abs(w - target) <= 1e-9 * np.maximum(np.abs(target), 1e-300)
-        near |= (w < self.floor) & ~self.fixed
         out = rho.copy()
         for i in np.nonzero(near & ((self.floor > 0) | self.fixed))[0]:
             lo, hi = a.indptr[i], a.indptr[i + 1]

@@ -189,6 +189,8 @@ class KernelCostModule(KKTModule):
         plots: bool = True,
         robot: dict[str, Any] | None = None,
     ) -> None:
+        # KKTModule's keywords listed, not **kwargs: the kernel fit is exact and takes no lr
+        # or weight_decay, which **kwargs would make recipe keys that do nothing
         super().__init__(
             # lr is unused (the kernel fit is exact); the default passes the lr > 0 check
             problem,
