@@ -274,6 +274,15 @@ PROBES = [
     Probe("fit.relevance", setter("fit.relevance", 0.9), fit_report),
     Probe("fit.check_minima", setter("fit.check_minima", False), fit_report),
     Probe("fit.identifiability", setter("fit.identifiability", False), fit_report),
+    Probe("fit.min_weight", setter("fit.min_weight", {"velocity": 0.01}), fit_report),
+    Probe(
+        "fit.min_weight",
+        setter("fit.min_weight", {"speed": 0.01}),
+        fit_report,
+        E.ConfigError,
+        "min_weight",
+    ),
+    Probe("fit.fixed_weights", setter("fit.fixed_weights", {"velocity": 0.01}), fit_report),
     # scenes (planned by `plan`)
     Probe("scenes.x0", setter("scenes.x0", [[0.5, 0.5]]), scenes_seen("scenes")),
     Probe("scenes.y", setter("scenes.y", [[1.0, 1.0, 1.0, 1.0, 0.0]]), scenes_seen("scenes")),
