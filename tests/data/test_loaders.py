@@ -502,7 +502,7 @@ def test_missing_h5py_gives_install_hint(tmp_path, monkeypatch):
 
 
 def test_inspect_reports_what_it_finds(tmp_path):
-    demos = make_set()
+    demos = make_set(awkward=False)  # the float extremes are outliers a load refuses
     write_csv(demos, tmp_path / "good")
     report = inspect_file(tmp_path / "good")
     assert report.ok and report.file_format == "csv"

@@ -167,3 +167,15 @@ def test_a_set_too_small_to_judge_is_accepted():
     # 3 samples per dimension: the full range, so even 0 -> 1 -> 2 (or a glitch) passes
     assert find_outliers([np.array([[0.0], [1.0], [2.0]])]) == []
     assert find_outliers([np.array([[0.0], [1e30], [2.0]])]) == []
+
+
+def test_inspect_reports_the_outlier_a_load_refuses(tmp_path):
+    from torchikkt.data import inspect_file
+
+    demos = glitched(point2d(), 1, 7, 0, 1e30)
+    demos.save(tmp_path / "d.npz")
+    write_csv(demos, tmp_path / "csv")
+    for path in (tmp_path / "d.npz", tmp_path / "csv"):
+        report = inspect_file(path)
+        assert not report.ok and "step 7" in report.problems[0], path
+    assert inspect_file(POINT2D).ok

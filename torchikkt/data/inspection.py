@@ -13,12 +13,26 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 from ..demos import DemoSet
-from ..errors import IKKTError
+from ..errors import DemoOutlierError, IKKTError
 from .csv_format import check_columns_agree, csv_paths, read_csv_file
 from .loaders import detect_format
+from .outliers import reject_outliers
 from .resample import MissingDependencyError, RawDemo, consistency_problems, uniform_step
 
 __all__ = ["InspectReport", "inspect_file"]
+
+
+def _checked(raws: list[RawDemo]) -> list[str]:
+    """The consistency problems of the raw demos, else their outlier (what a load refuses)."""
+    problems = [m for _, m in consistency_problems(raws)]
+    if problems:
+        return problems
+    labels = [f"demo {d} ({r.name!r}, {r.source})" for d, r in enumerate(raws)]
+    try:
+        reject_outliers([r.x for r in raws], labels=labels)
+    except DemoOutlierError as exc:
+        return [str(exc)]
+    return []
 
 
 @dataclass(frozen=True)
@@ -183,7 +197,7 @@ def _inspect_csv(path: str, time_column: str, scene_prefix: str) -> InspectRepor
         return InspectReport(path, "csv", problems=tuple(problems))
     problems += check_columns_agree(items)
     raws = [r for r, _ in items]
-    problems += [m for _, m in consistency_problems(raws)]
+    problems += _checked(raws)
     summary = _raw_summary(raws)
     notes, dt = _common_notes(raws, summary["dts"])
     cols = items[0][1]
@@ -217,6 +231,11 @@ def _inspect_npz(path: str) -> InspectReport:
         return InspectReport(path, "npz", problems=(str(exc),))
     names = demos.names or tuple(f"demo {d}" for d in range(demos.D))
     notes = [] if demos.names else ["the demos have no names (shown by index)"]
+    try:
+        reject_outliers(demos)
+        problems: tuple[str, ...] = ()
+    except DemoOutlierError as exc:
+        problems = (str(exc),)
     if demos.dt is None:
         notes.append("dt is unknown (stored as NaN)")
     return InspectReport(
@@ -230,6 +249,7 @@ def _inspect_npz(path: str) -> InspectReport:
         y_fields=demos.y_fields,
         p=demos.p,
         x_names=demos.x_names,
+        problems=problems,
         notes=tuple(notes),
         details=(("dtype", str(demos.dtype).replace("torch.", "")),),
     )
@@ -258,7 +278,7 @@ def _inspect_hdf5(path: str, state_key, y_key, time_key, filter_key) -> InspectR
         details.append((f"datasets ({scan.demo_groups[0]})", shown + more))
     if not raws:
         return InspectReport(path, "hdf5", problems=tuple(problems), details=tuple(details))
-    problems += [m for _, m in consistency_problems(raws)]
+    problems += _checked(raws)
     summary = _raw_summary(raws)
     notes, dt = _common_notes(raws, summary["dts"])
     if time_key is None:
@@ -323,7 +343,7 @@ def _inspect_lerobot(path: str, state_key, scene_keys, episodes) -> InspectRepor
             notes=tuple(scan.notes),
             details=tuple(details),
         )
-    problems += [m for _, m in consistency_problems(raws)]
+    problems += _checked(raws)
     summary = _raw_summary(raws)
     notes, dt = _common_notes(raws, summary["dts"])
     if all(r.t is None for r in raws):
