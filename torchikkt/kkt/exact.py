@@ -62,14 +62,17 @@ def fit_linear(
 
     The keywords (:class:`~torchikkt.fit_options.LinearKeywords`) are ``tol``, ``nonneg``,
     ``method``, ``sparsity``, ``gamma``, ``p``, ``dca_iterations``, ``relevance``, ``eps``,
-    ``check_minima``, ``check_feasibility``, ``feasibility_tol`` and ``warn``, the fields of
+    ``check_minima``, ``min_weight``, ``fixed_weights``, ``check_feasibility``,
+    ``feasibility_tol`` and ``warn``, the fields of
     :class:`~torchikkt.kkt.FitOptions` (documented there): the activity tolerance,
     ``λ ≥ 0`` on active inequalities, ``"joint"`` (sparse, λ as variables) or
     ``"projected"`` (dense Λ), the sparsity variant (``"l2"``: subtract ``gamma wᵀw``;
     ``"lp"``: ``Σ w^p = 1``) and its iterations, the relevance threshold, PIQP's tolerance,
     the isolated-minimum check (``FitResult.curvature``,
-    :class:`~torchikkt.errors.FlatCostWarning`), the demos' feasibility check (False is the
-    explicit opt-out for noisy demos) and the fit's warnings.
+    :class:`~torchikkt.errors.FlatCostWarning`), weight floors and fixed weights (exact
+    bounds and equalities in the QP, :mod:`torchikkt.kkt.weight_bounds`), the demos'
+    feasibility check (False is the explicit opt-out for noisy demos) and the fit's
+    warnings.
 
     Args:
         cost: a :class:`SquaredFeatureCost` with linear maps only.

@@ -238,8 +238,8 @@ def fit(
             (not None) they override ``options``. The shared ones (``tol``, ``nonneg``,
             ``relevance``, ``check_feasibility``, ``feasibility_tol``, ``warn``) apply to
             both fits; ``method``, ``sparsity``, ``gamma``, ``p``, ``dca_iterations``,
-            ``eps``, ``check_minima`` to linear maps only; ``restarts``, ``max_iter``,
-            ``seed`` to nonlinear maps only.
+            ``eps``, ``check_minima``, ``min_weight``, ``fixed_weights`` to linear maps
+            only; ``restarts``, ``max_iter``, ``seed`` to nonlinear maps only.
 
     Returns:
         :class:`~torchikkt.kkt.FitResult`.
