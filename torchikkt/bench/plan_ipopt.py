@@ -368,21 +368,30 @@ def run_cli(
         print_row(row, list(DEVICE_KEYS))
         return [row]
     if seeds is not None:
-        keys = list(MINIMA_KEYS)
-        print(
-            "local minima of the FK task, ours vs CasADi + IPOPT from the same start "
-            f"({seeds} seeds x 8 scenes per T; worse: ours higher by > 1e-6 relative)"
-        )
-        print_header(keys)
-        minima = compare_minima(seeds=range(seeds), progress=lambda r: print_row(r, keys))
-        total = {k: sum(r[k] for r in minima) for k in ("worse", "better", "same")}
-        compared = sum(total.values())
-        print(
-            f"scenes where ours is worse: {total['worse']} of {compared} compared "
-            f"(better: {total['better']}, same: {total['same']})"
-        )
-        return minima
-    suite = suite or "default"
+        return _minima_rows(seeds)
+    return _suite_rows(suite or "default")
+
+
+def _minima_rows(seeds: int) -> list[dict[str, Any]]:
+    """``--seeds N``: :func:`compare_minima`'s rows, printed, and the count of worse scenes."""
+    keys = list(MINIMA_KEYS)
+    print(
+        "local minima of the FK task, ours vs CasADi + IPOPT from the same start "
+        f"({seeds} seeds x 8 scenes per T; worse: ours higher by > 1e-6 relative)"
+    )
+    print_header(keys)
+    minima = compare_minima(seeds=range(seeds), progress=lambda r: print_row(r, keys))
+    total = {k: sum(r[k] for r in minima) for k in ("worse", "better", "same")}
+    compared = sum(total.values())
+    print(
+        f"scenes where ours is worse: {total['worse']} of {compared} compared "
+        f"(better: {total['better']}, same: {total['same']})"
+    )
+    return minima
+
+
+def _suite_rows(suite: str) -> list[dict[str, Any]]:
+    """The rows of ``--suite`` (``default``: the IPOPT table), printed as they come."""
     rows: list[dict[str, Any]] = []
     if suite in ("default", "all"):
         rows += _print_rows(
