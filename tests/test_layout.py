@@ -289,3 +289,39 @@ def test_no_assert_outside_plan():
         if isinstance(node, ast.Assert)
     ]
     assert found == []
+
+
+FILE_LINES = 600
+FUNCTION_LINES = 100
+
+
+def long_code(root: Path) -> tuple[list[str], list[str]]:
+    """Files of ``root`` over :data:`FILE_LINES` lines and functions over
+    :data:`FUNCTION_LINES` (docstring included)."""
+    files, functions = [], []
+    for path in sorted(root.rglob("*.py")):
+        text = path.read_text()
+        name = str(path.relative_to(root))
+        if text.count("\n") > FILE_LINES:
+            files.append(name)
+        for node in ast.walk(ast.parse(text)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                if (
+                    node.end_lineno is not None
+                    and node.end_lineno - node.lineno + 1 > FUNCTION_LINES
+                ):
+                    functions.append(f"{name}:{node.name}")
+    return files, functions
+
+
+def test_no_long_file_or_function_in_the_package():
+    # issue 20: split along concepts before a module or a function outgrows one screenful
+    # of ideas; a new exception needs a reason in the architecture page, not a raised limit
+    assert long_code(PACKAGE) == ([], [])
+
+
+def test_the_length_check_can_fail(tmp_path):
+    body = "\n".join(f"    x{i} = {i}" for i in range(FUNCTION_LINES + 1))
+    (tmp_path / "big.py").write_text("def f():\n" + body + "\n" + "\n" * FILE_LINES)
+    (tmp_path / "small.py").write_text("def g():\n    return 1\n")
+    assert long_code(tmp_path) == (["big.py"], ["big.py:f"])
