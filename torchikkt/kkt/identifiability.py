@@ -148,8 +148,9 @@ SVD would be needed)."""
 NULL_MAX_DENSE = 4000
 """The largest number of columns :func:`null_space` hands to a dense SVD."""
 
-DENSE_NULL_COLUMNS = 400
-"""Up to this many columns :func:`null_space` takes a dense SVD; above, the sparse path."""
+DENSE_NULL_COLUMNS = 100
+"""Up to this many columns :func:`null_space` takes a dense SVD; above, the sparse path
+(`bench fit`: 1.6x faster at 180 columns, 5x at 597, as fast at 36)."""
 
 NULL_SCREEN = 1e-5
 """The sparse path of :func:`null_space` takes the eigenvectors of ``SᵀS`` whose singular
