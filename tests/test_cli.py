@@ -94,6 +94,7 @@ def test_plan_command_writes_trajectories_and_report(fitted, tmp_path, capsys):
     assert rc == 0
     report = json.loads((tmp_path / "plan.json").read_text())
     assert [s["status"] for s in report["scenes"]] == ["converged"] * 4
+    assert [s["message"] for s in report["scenes"]] == [""] * 4  # said only when needed
     assert max(s["violation"] for s in report["scenes"]) <= 1e-10
     with np.load(tmp_path / "plan.npz") as data:
         assert data["x"].shape == (4, 21, 2)

@@ -120,6 +120,9 @@ def cmd_plan(args) -> None:
         report["scenes"],
         ["scene", "status", "iterations", "objective", "violation", "stationarity"],
     )
+    for scene in report["scenes"]:
+        if scene.get("message"):
+            print(f"scene {scene['scene']}: {scene['message']}")
     for k, v in report["files"].items():
         print(f"{k:>12}: {v}")
 

@@ -307,6 +307,9 @@ def _run_plan(recipe: Recipe, cost_path: Path | None, out: Path, opts) -> dict:
                 "objective": float(res.objective[i]),
                 "violation": float(viol[i]),
                 "stationarity": float(res.stationarity[i]),
+                # why it stopped, where the status alone does not say (e.g. the
+                # constraints of an infeasible scene); "" otherwise
+                "message": res.messages[i] if i < len(res.messages) else "",
             }
             for i in range(len(y))
         ],
