@@ -291,16 +291,18 @@ def cmd_view(args) -> None:
         print(f"live at {vis.url()} (Ctrl-C stops)", flush=True)
         while True:
             time.sleep(3600)
-    from .io import check_output_file
+    from .io import output_file
 
     out = Path(args.output) if args.output else source.default_output
-    check_output_file(out)
-    written = write_view(source.view, out)
-    if written is None:
-        n = source.view.tracks[0].x.shape[1]
-        raise ConfigError(
-            f"{args.path}: nothing to draw: the state (n={n}) has no robot and is not 2-D"
-        )
+    # the output contract of one file: an existing page is refused without --force, one
+    # run at a time, and a failed or interrupted run leaves the earlier page in place
+    with output_file(out, force=args.force, flag="--output") as page:
+        written = write_view(source.view, page)
+        if written is None:
+            n = source.view.tracks[0].x.shape[1]
+            raise ConfigError(
+                f"{args.path}: nothing to draw: the state (n={n}) has no robot and is not 2-D"
+            )
     print(f"wrote {written}")
     if args.open:
         import webbrowser

@@ -227,6 +227,7 @@ def _view(sub, handlers: Handlers) -> None:
     p.add_argument(
         "--serve", action="store_true", help="show it live in MeshCat's server instead (Ctrl-C)"
     )
+    _force(p, "replace an existing page; without it the run is refused before it draws")
     p.set_defaults(func=handlers["view"])
 
 

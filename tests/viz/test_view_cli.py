@@ -112,3 +112,24 @@ def test_a_run_whose_recipe_is_nowhere(tmp_path, capsys, monkeypatch):
     )
     assert main(["view", "run"]) == 2
     assert "a Lightning run" in capsys.readouterr().err
+
+
+def test_view_keeps_an_existing_page_without_force(tmp_path, capsys, monkeypatch):
+    # the output contract of one file: a rerun is refused (exit 2, the page unchanged),
+    # --force replaces it, and a run that fails leaves the earlier page in place
+    monkeypatch.chdir(tmp_path)
+    demos = str(ROOT / "data" / "point2d" / "demos.npz")
+    page = tmp_path / "mine.html"
+    page.write_text("my own page")
+    assert main(["view", demos, "--output", str(page)]) == 2
+    err = capsys.readouterr().err
+    assert "exists" in err and "--force" in err and page.read_text() == "my own page"
+    assert main(["view", demos, "--output", str(page), "--force"]) == 0
+    drawn = page.read_text()
+    assert 'id="torchikkt-plane"' in drawn
+    pdp = str(ROOT / "data" / "pdp_arm" / "demos.npz")
+    config = str(ROOT / "recipes" / "pdp_arm.yaml")
+    assert main(["view", pdp, "--config", config, "--output", str(page), "--force"]) == 2
+    assert "nothing to draw" in capsys.readouterr().err
+    assert page.read_text() == drawn
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mine.html"]  # no temporaries
