@@ -83,10 +83,9 @@ def test_a_failed_forced_run_leaves_the_earlier_results(tmp_path):
     assert _results(d) == first
 
 
-def test_a_killed_forced_run_gets_its_results_back_on_the_next_run(tmp_path):
-    d = tmp_path / "out"
-    with run_folder(d, "fit"):
-        (d / "a.txt").write_text("first")
+def _forced_run_killed_by(d: Path, signal_name: str) -> int:
+    """A forced rerun into ``d`` that writes half its results and is then sent
+    ``signal_name`` (in a child process); its return code."""
     script = textwrap.dedent(
         f"""
         import os, signal, sys
@@ -94,11 +93,17 @@ def test_a_killed_forced_run_gets_its_results_back_on_the_next_run(tmp_path):
         from torchikkt.io import run_folder
         with run_folder({str(d)!r}, "fit", force=True):
             open({str(d / "a.txt")!r}, "w").write("half")
-            os.kill(os.getpid(), signal.SIGKILL)
+            os.kill(os.getpid(), signal.{signal_name})
         """
     )
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True)
-    assert proc.returncode == -9
+    return subprocess.run([sys.executable, "-c", script], capture_output=True).returncode
+
+
+def test_a_killed_forced_run_gets_its_results_back_on_the_next_run(tmp_path):
+    d = tmp_path / "out"
+    with run_folder(d, "fit"):
+        (d / "a.txt").write_text("first")
+    assert _forced_run_killed_by(d, "SIGKILL") == -9
     # the next run into the folder (any kind) puts the set-aside results back first
     with pytest.raises(OutputPathError, match="earlier fit run"):
         with run_folder(d, "fit"):
@@ -110,18 +115,7 @@ def test_sigterm_restores_the_earlier_results(tmp_path):
     d = tmp_path / "out"
     with run_folder(d, "fit"):
         (d / "a.txt").write_text("first")
-    script = textwrap.dedent(
-        f"""
-        import os, signal, sys
-        sys.path.insert(0, {str(ROOT)!r})
-        from torchikkt.io import run_folder
-        with run_folder({str(d)!r}, "fit", force=True):
-            open({str(d / "a.txt")!r}, "w").write("half")
-            os.kill(os.getpid(), signal.SIGTERM)
-        """
-    )
-    proc = subprocess.run([sys.executable, "-c", script], capture_output=True)
-    assert proc.returncode == -15
+    assert _forced_run_killed_by(d, "SIGTERM") == -15
     assert (d / "a.txt").read_text() == "first" and _stray(d) == []
 
 
