@@ -55,6 +55,9 @@ RECIPE_KEYS = {
     "robot": "a robot, its objects and named frames: the `robot` section below",
     "horizon": "`T`, for `make-demos` (fit and plan read it from the demos)",
     "state_dim": "`n`, for `make-demos` without a robot",
+    "plots": "draw the PNG figures (`fit`: `weights.png`; `plan`: `plan.png`, a robot "
+    "recipe's `ee_paths.png` and `joints.png`); `false` skips matplotlib, most of what "
+    "`plan` costs beyond the plan itself (the command line's `--no-plots` does the same)",
     "path": "set by the loader to the recipe file's path (relative paths resolve beside it); "
     "not a key to write (an error in a file)",
 }

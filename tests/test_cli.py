@@ -102,6 +102,40 @@ def test_plan_command_writes_trajectories_and_report(fitted, tmp_path, capsys):
     assert "converged" in capsys.readouterr().out
 
 
+def test_no_plots_draws_no_figures_and_plans_the_same(fitted, tmp_path):
+    """``--no-plots`` (and the recipe key ``plots: false``) leaves the PNG figures out of the
+    folder and out of the reports' ``files``; the plans are those of a run with figures."""
+    _, out = fitted
+    plan = ["plan", "--config", str(RECIPE), "--cost", str(out / "cost.npz")]
+    assert main([*plan, "--output", str(tmp_path / "with")]) == 0
+    assert main([*plan, "--output", str(tmp_path / "without"), "--no-plots"]) == 0
+    assert (tmp_path / "with" / "plan.png").is_file()
+    assert not list((tmp_path / "without").glob("*.png"))
+    files = json.loads((tmp_path / "without" / "plan.json").read_text())["files"]
+    assert set(files) == {"trajectories", "report", "viewer"}
+    with (
+        np.load(tmp_path / "with" / "plan.npz") as a,
+        np.load(tmp_path / "without" / "plan.npz") as b,
+    ):
+        np.testing.assert_array_equal(a["x"], b["x"])
+    # the recipe key does the same, for the fit too
+    text = RECIPE.read_text().replace(
+        "data/point2d/demos.npz", str(ROOT / "data/point2d/demos.npz")
+    )
+    recipe = tmp_path / "r.yaml"
+    recipe.write_text(text + "plots: false\n")
+    assert main(["fit", "--config", str(recipe), "--output", str(tmp_path / "fit")]) == 0
+    report = read_report(tmp_path / "fit" / "report.json")
+    assert "plot" not in report["files"] and not list((tmp_path / "fit").glob("*.png"))
+    assert main(["plan", "--config", str(recipe), "--output", str(tmp_path / "fit")]) == 0
+    assert not list((tmp_path / "fit").glob("*.png"))
+    # and --no-plots on the fit
+    assert (
+        main(["fit", "--config", str(RECIPE), "--output", str(tmp_path / "f2"), "--no-plots"]) == 0
+    )
+    assert not (tmp_path / "f2" / "weights.png").exists()
+
+
 def test_plan_with_learned_cost_matches_plan_with_truth(fitted):
     """The learned weights are the hidden ones up to scale, so they plan the same motions."""
     from torchikkt.pipeline import scene_tensors, truth_cost

@@ -121,6 +121,12 @@ def fit_report(recipe: Recipe, tmp: Path):
     return fit, sorted(k for k, v in run.report.items() if v is not None)
 
 
+def fit_files(recipe: Recipe, tmp: Path):
+    """The files the fit lists in its report (``plots: false`` leaves weights.png out)."""
+    run = run_fit(recipe, tmp / f"fit_{len(list(tmp.iterdir()))}")
+    return sorted(run.report["files"]), sorted(p.name for p in run.files["cost"].parent.iterdir())
+
+
 def fit_or_error(recipe: Recipe, tmp: Path):
     """The fit's report, or the name of the library error it ended with."""
     try:
@@ -217,6 +223,7 @@ PROBES = [
     Probe("horizon", setter("horizon", 21), sizes),
     Probe("state_dim", setter("state_dim", 3), demos_seen, E.ConfigError, "state_dim"),
     Probe("path", setter("path", "x.yaml"), output_place, E.ConfigError, "path"),
+    Probe("plots", setter("plots", False), fit_files),
     # problem
     Probe("problem.features", setter("problem.features", [{"type": "velocity"}]), problem_terms),
     Probe("problem.equalities", setter("problem.equalities", []), problem_terms),
@@ -422,7 +429,7 @@ def _observe(probe: Probe, tmp: Path, edit) -> Any:
 
 
 _BASES: dict[tuple, Any] = {}
-SLOW = (fit_report, fit_or_error, made_demos)
+SLOW = (fit_report, fit_or_error, fit_files, made_demos)
 """Observables that run a fit or make demos, and name no path: one base run per start."""
 
 

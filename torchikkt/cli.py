@@ -45,7 +45,8 @@ def cmd_fit(args) -> None:
             )
         )
     recipe = load_recipe(args.config)
-    run = run_fit(recipe, Path(args.output) if args.output else None, force=args.force)
+    output = Path(args.output) if args.output else None
+    run = run_fit(recipe, output, force=args.force, plots=args.plots)
     print(run.result.table())
     from ._clock import startup_seconds
 
@@ -113,6 +114,7 @@ def cmd_plan(args) -> None:
         Path(args.cost) if args.cost else None,
         Path(args.output) if args.output else None,
         force=args.force,
+        plots=args.plots,
     )
     from .tables import print_rows
 

@@ -36,6 +36,18 @@ def _force(parser: argparse.ArgumentParser, text: str) -> None:
     parser.add_argument("--force", action="store_true", help=text)
 
 
+def _no_plots(parser: argparse.ArgumentParser, text: str) -> None:
+    """The ``--no-plots`` switch of a command that draws PNG figures (which: ``text``)."""
+    parser.add_argument(
+        "--no-plots",
+        dest="plots",
+        action="store_false",
+        default=None,
+        help=f"draw no figures ({text}; the recipe key `plots: false` does the same): "
+        "matplotlib's import and drawing take most of the time beyond the work itself",
+    )
+
+
 def _fit(sub, handlers: Handlers) -> None:
     p = sub.add_parser(
         "fit",
@@ -55,6 +67,7 @@ def _fit(sub, handlers: Handlers) -> None:
         "replace the results of an earlier fit in the output folder (and files there "
         "that torchikkt did not make); without it such a rerun is refused",
     )
+    _no_plots(p, "an exact-fit recipe's weights.png")
     p.set_defaults(func=handlers["fit"])
 
 
@@ -85,6 +98,7 @@ def _plan(sub, handlers: Handlers) -> None:
         "replace an earlier plan in the output folder (and plan files torchikkt did not "
         "make); without it such a rerun is refused",
     )
+    _no_plots(p, "plan.png, and a robot recipe's ee_paths.png and joints.png")
     p.set_defaults(func=handlers["plan"])
 
 

@@ -305,6 +305,7 @@ class Recipe:
     robot: dict[str, Any] | None = None
     horizon: int | None = None
     state_dim: int | None = None
+    plots: bool = True
     path: str | None = None
 
     _RANGES: ClassVar[dict] = {

@@ -103,7 +103,9 @@ PLAN_FILES = ("plan.npz", "plan.json", "plan.png", "plan_viewer.html")
 """The files ``torchikkt plan`` writes into its output folder."""
 
 
-def run_fit(recipe: Recipe, output: Path | None = None, force: bool = False) -> FitRun:
+def run_fit(
+    recipe: Recipe, output: Path | None = None, force: bool = False, plots: bool | None = None
+) -> FitRun:
     """Load demos, build problem and cost, fit, write ``cost.npz``, ``report.json`` and a PNG.
 
     The output folder is held under the output-folder contract
@@ -111,16 +113,19 @@ def run_fit(recipe: Recipe, output: Path | None = None, force: bool = False) -> 
     a rerun or a file the user made refused without ``force``, the earlier results back
     where they were when the run fails.
 
+    ``plots`` (default: the recipe's ``plots`` key, true unless set) draws ``weights.png``;
+    False leaves it out (and out of the report's ``files``).
+
     Raises:
         OutputPathError: the output folder cannot be written, another run holds it, or it
             holds earlier results or user files and ``force`` is False.
     """
     out = check_output_dir(output or recipe.output_dir)
     with run_folder(out, "fit", force=force, writes=FIT_FILES):
-        return _run_fit(recipe, out)
+        return _run_fit(recipe, out, recipe.plots if plots is None else plots)
 
 
-def _run_fit(recipe: Recipe, out: Path) -> FitRun:
+def _run_fit(recipe: Recipe, out: Path, plots: bool = True) -> FitRun:
     demos = load_demos(recipe)
     context = robot_context(recipe)
     check_demos_match(recipe, demos, context)
@@ -182,24 +187,23 @@ def _run_fit(recipe: Recipe, out: Path) -> FitRun:
     truth = truth_weights(recipe, problem)
     if truth is not None:
         truth = {k: v / float(torch.cat(list(truth.values())).sum()) for k, v in truth.items()}
-    files = {
-        "cost": out / "cost.npz",
-        "report": out / "report.json",
-        "plot": out / "weights.png",
-    }
+    files = {"cost": out / "cost.npz", "report": out / "report.json"}
+    if plots:
+        files["plot"] = out / "weights.png"
     save_cost(files["cost"], cost, recipe.name, problem)
     viewer = _write_viewer(recipe, out / VIEWER_NAME, problem, demos, None, result.multipliers)
     if viewer is not None:
         files["viewer"] = viewer
     report["files"] = {k: str(v) for k, v in files.items()}
     atomic_write_text(files["report"], json.dumps(report, indent=2) + "\n")
-    plot_weight_profiles(
-        result.feature_weights,
-        result.steps,
-        files["plot"],
-        truth=truth,
-        title=f"{recipe.name}: learned weights",
-    )
+    if plots:  # after the report: the results are on disk before the slowest part
+        plot_weight_profiles(
+            result.feature_weights,
+            result.steps,
+            files["plot"],
+            truth=truth,
+            title=f"{recipe.name}: learned weights",
+        )
     return FitRun(result, report, files)
 
 
@@ -252,11 +256,15 @@ def run_plan(
     cost_path: Path | None = None,
     output: Path | None = None,
     force: bool = False,
+    plots: bool | None = None,
 ) -> dict:
-    """Plan the recipe's scenes with the fitted cost; write trajectories, report, plot.
+    """Plan the recipe's scenes with the fitted cost; write trajectories, report, plots.
 
     The output folder is held as by :func:`run_fit` (kind ``plan``: the fit's files in it
-    are read, not replaced).
+    are read, not replaced). ``plots`` (default: the recipe's ``plots`` key, true unless
+    set) draws ``plan.png`` (and a robot recipe's ``ee_paths.png`` and ``joints.png``);
+    False leaves them out (and out of ``plan.json``'s ``files``): matplotlib's import and
+    drawing are most of what the command costs beyond the plan itself (issue 22).
 
     Raises:
         OutputPathError: the output folder cannot be written, another run holds it, or it
@@ -265,10 +273,10 @@ def run_plan(
     out = check_output_dir(output or recipe.output_dir)
     opts = plan_options(recipe)
     with run_folder(out, "plan", force=force, writes=PLAN_FILES):
-        return _run_plan(recipe, cost_path, out, opts)
+        return _run_plan(recipe, cost_path, out, opts, recipe.plots if plots is None else plots)
 
 
-def _run_plan(recipe: Recipe, cost_path: Path | None, out: Path, opts) -> dict:
+def _run_plan(recipe: Recipe, cost_path: Path | None, out: Path, opts, plots: bool = True) -> dict:
     from .plan import plan
 
     demos = load_demos(recipe) if recipe.demos else None
@@ -283,11 +291,7 @@ def _run_plan(recipe: Recipe, cost_path: Path | None, out: Path, opts) -> dict:
     cost = load_cost(cost_path or out / "cost.npz", build_cost(recipe, problem), problem)
     init = x0[:, None, :].expand(-1, horizon + 1, -1).clone()
     res = plan(cost, problem, init, y, opts)
-    files = {
-        "trajectories": out / "plan.npz",
-        "report": out / "plan.json",
-        "plot": out / "plan.png",
-    }
+    files = {"trajectories": out / "plan.npz", "report": out / "plan.json"}
     arrays: dict[str, Any] = {"x": res.x.detach().numpy(), "y": y.numpy()}
     arrays.update({f"lambda/{k}": v.detach().numpy() for k, v in res.multipliers.items()})
     atomic_write(files["trajectories"], lambda f: np.savez(f, **arrays))
@@ -314,16 +318,16 @@ def _run_plan(recipe: Recipe, cost_path: Path | None, out: Path, opts) -> dict:
             for i in range(len(y))
         ],
     }
-    dims = (0, 1) if n >= 2 else None
-    plot_trajectories(
-        res.x,
-        files["plot"],
-        reference=demos.x if demos is not None else None,
-        dims=dims,
-        title=f"{recipe.name}: planned (demos grey)",
-    )
-    if context is not None:
-        files.update(robot_plots(context, res.x, y, demos, out, recipe.name))
+    if plots:
+        files["plot"] = plot_trajectories(
+            res.x,
+            out / "plan.png",
+            reference=demos.x if demos is not None else None,
+            dims=(0, 1) if n >= 2 else None,
+            title=f"{recipe.name}: planned (demos grey)",
+        )
+        if context is not None:
+            files.update(robot_plots(context, res.x, y, demos, out, recipe.name))
     plans = (res.x.detach(), y, {k: v.detach() for k, v in res.multipliers.items()})
     viewer = _write_viewer(recipe, out / PLAN_VIEWER_NAME, problem, demos, plans, None, context)
     if viewer is not None:
