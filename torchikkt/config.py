@@ -221,10 +221,6 @@ def problem_section(data: Any, where: str = "problem") -> ProblemSection:
     return sec
 
 
-_METHODS = METHODS
-_SPARSITY = SPARSITY
-
-
 @dataclass(frozen=True)
 class FitSection:
     """The recipe's ``fit`` section: the recipe keys of :class:`torchikkt.kkt.FitOptions`
@@ -253,8 +249,8 @@ class FitSection:
     _RANGES: ClassVar[dict] = {
         "tol": (_positive, "a number > 0"),
         "feasibility_tol": (_positive, "a number > 0"),
-        "method": (lambda v: v in _METHODS, f"one of {list(_METHODS)}"),
-        "sparsity": (lambda v: v in _SPARSITY, "null, 'l2' or 'lp'"),
+        "method": (lambda v: v in METHODS, f"one of {list(METHODS)}"),
+        "sparsity": (lambda v: v in SPARSITY, "null, 'l2' or 'lp'"),
         "gamma": (_nonneg, "a number ≥ 0"),
         "p": (lambda v: v > 1, "a number > 1"),
         "restarts": (_positive, "an integer ≥ 1"),
