@@ -132,7 +132,8 @@ def cmd_plan(args) -> None:
 def _options(args, registry: dict, what: str, name: str) -> dict:
     """The registered entry's command-line options that were given (others are refused)."""
     options = {}
-    for key in ("shapes", "seeds", "cost", "tasks", "compile", "suite", "device", "batch"):
+    keys = ("shapes", "seeds", "cost", "tasks", "compile", "suite", "device", "batch", "rows")
+    for key in keys:
         value = getattr(args, key, None)
         if value is None or value is False:
             continue

@@ -149,6 +149,15 @@ def _bench(sub, handlers: Handlers) -> None:
     p.add_argument(
         "--batch", type=int, default=None, help="plan --device: the number of scenes (1024)"
     )
+    p.add_argument(
+        "--rows",
+        default=None,
+        metavar="PATTERN",
+        help="plan: run only the rows of the suite whose label matches this regular "
+        "expression (re.search); labels are 'PROBLEM T=.. B=..' as the tables print them "
+        "('arm7 T=50 B=1', 'fk_panda_wide T=30 B=64'; the convex table: 'arm7 T=50'), e.g. "
+        "--suite fk --rows 'iiwa7.*B=1$'",
+    )
     p.set_defaults(func=handlers["bench"])
 
 

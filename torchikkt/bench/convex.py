@@ -522,8 +522,12 @@ def _convex_rows(
     return rows
 
 
+HORIZONS = (50, 200, 1000)
+"""Default ``T`` of :func:`bench_convex` (one table row per peer at each)."""
+
+
 def bench_convex(
-    horizons: Sequence[int] = (50, 200, 1000),
+    horizons: Sequence[int] = HORIZONS,
     *,
     n: int = 7,
     peers: Sequence[str] = PEERS,

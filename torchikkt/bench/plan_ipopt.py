@@ -20,6 +20,7 @@ Timing: the fastest of ``repeats`` runs after one warm-up run, for both solvers.
 from __future__ import annotations
 
 import math
+import re
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -329,25 +330,29 @@ def _print_rows(title: str, keys: list[str], run: Callable[..., list], **kw) -> 
     "planner vs CasADi + IPOPT and FATROP, --suite fk|convex|precision|infeasible|all (drawn "
     "FK scenes on three arms; the arm QP vs PIQP/OSQP/ProxSuite/Clarabel/HPIPM; float32 vs "
     "float64; the time to report infeasible T=20 plans), --device D [--batch B]; --seeds N: "
-    "the local minima each ends in on the FK task",
-    options=("seeds", "suite", "device", "batch"),
+    "the local minima each ends in on the FK task; --rows PATTERN: only the rows it matches",
+    options=("seeds", "suite", "device", "batch", "rows"),
 )
 def run_cli(
     seeds: int | None = None,
     suite: str | None = None,
     device: str | None = None,
     batch: int | None = None,
+    rows: str | None = None,
 ) -> list[dict[str, Any]]:
-    """``torchikkt bench plan [--seeds N | --suite S | --device D [--batch B]]``.
+    """``torchikkt bench plan [--seeds N | --suite S [--rows P] | --device D [--batch B]]``.
 
     The default suite is :func:`bench_plan_ipopt` (rows of :data:`BENCH_KEYS`); ``--seeds``
     runs :func:`compare_minima`; ``--suite`` picks :data:`SUITES`; ``--device`` runs the
     one batched row of :func:`~torchikkt.bench.fk_peers.bench_device` (``B`` = ``--batch``,
-    default 1024) instead.
+    default 1024) instead. ``--rows`` runs only the rows of the suite whose label (see
+    :func:`row_labels`, e.g. ``arm7 T=50 B=1``, ``fk_panda_wide T=30 B=64``) the regular
+    expression matches (:func:`re.search`).
 
     Raises:
-        ConfigError: ``seeds`` below 1, an unknown suite, ``--batch`` without ``--device``
-            or options that exclude each other.
+        ConfigError: ``seeds`` below 1, an unknown suite, ``--batch`` without ``--device``,
+            ``--rows`` with ``--seeds`` or ``--device``, a ``--rows`` that is no regular
+            expression or matches no row, or options that exclude each other.
         MissingDependencyError: CasADi (or a QP peer) is not installed (before any work).
     """
     if seeds is not None and seeds < 1:
@@ -359,6 +364,13 @@ def run_cli(
         raise ConfigError(f"give one of --seeds, --suite and --device, got {' and '.join(given)}")
     if batch is not None and device is None:
         raise ConfigError("--batch applies to the --device row: add --device cuda (or cpu)")
+    if rows is not None and (seeds is not None or device is not None):
+        raise ConfigError(
+            f"--rows picks rows of a --suite; {'--seeds' if seeds else '--device'} runs its "
+            f"own rows: drop one of them"
+        )
+    if rows is not None:
+        _picked(suite or "default", rows)  # a pattern that matches nothing: before any work
     require_casadi()  # fail before printing a header
     if device is not None:
         from .fk_peers import DEVICE_KEYS, bench_device
@@ -369,7 +381,7 @@ def run_cli(
         return [row]
     if seeds is not None:
         return _minima_rows(seeds)
-    return _suite_rows(suite or "default")
+    return _suite_rows(suite or "default", rows)
 
 
 def _minima_rows(seeds: int) -> list[dict[str, Any]]:
@@ -390,65 +402,130 @@ def _minima_rows(seeds: int) -> list[dict[str, Any]]:
     return minima
 
 
-def _suite_rows(suite: str) -> list[dict[str, Any]]:
-    """The rows of ``--suite`` (``default``: the IPOPT table), printed as they come."""
-    rows: list[dict[str, Any]] = []
-    if suite in ("default", "all"):
-        rows += _print_rows(
+def row_labels(suite: str) -> dict[str, list[str]]:
+    """The labels ``--rows`` matches, per table of ``suite`` (``SUITES``), in run order:
+    ``PROBLEM T=T B=B`` (``problem`` as the table prints it: ``arm7``,
+    ``fk_iiwa7_wide``, ...), and ``arm7 T=T`` for the convex table (one label per ``T``:
+    ours and every QP solver)."""
+    from .convex import HORIZONS
+    from .fk_peers import FK_ROWS
+    from .plan_status import BATCHES, INFEASIBLE_PROBLEMS, PRECISION_PROBLEMS
+
+    tables = {
+        "default": [f"{p} T={t} B={b}" for p, t, b in PROBLEMS],
+        "fk": [f"fk_{arm}_{spread} T={t} B={b}" for arm, spread, t, b in FK_ROWS],
+        "convex": [f"arm7 T={t}" for t in HORIZONS],
+        "precision": [f"{p} T={t} B={b}" for p, t, b in PRECISION_PROBLEMS],
+        "infeasible": [f"{p} T={t} B={b}" for p, t, b in INFEASIBLE_PROBLEMS],
+        "batch": [f"arm7 T=50 B={b}" for b in BATCHES],
+    }
+    chosen = {
+        "all": list(tables),
+        "infeasible": ["infeasible", "batch"],
+    }.get(suite, [suite])
+    return {k: tables[k] for k in chosen}
+
+
+def _picked(suite: str, rows: str | None) -> dict[str, list[int]]:
+    """Per table of ``suite``, the indices of its rows whose label matches the regular
+    expression ``rows`` (:func:`re.search`; all rows when None); tables with none are left
+    out.
+
+    Raises:
+        ConfigError: ``rows`` is not a regular expression, or matches no row (the message
+            lists the labels).
+    """
+    labels = row_labels(suite)
+    if rows is None:
+        return {k: list(range(len(v))) for k, v in labels.items()}
+    try:
+        rx = re.compile(rows)
+    except re.error as err:
+        raise ConfigError(
+            f"--rows {rows!r} is not a regular expression ({err}); e.g. --rows 'arm7 T=50 '"
+        ) from None
+    picked = {k: [i for i, lab in enumerate(v) if rx.search(lab)] for k, v in labels.items()}
+    picked = {k: v for k, v in picked.items() if v}
+    if not picked:
+        known = "; ".join(lab for v in labels.values() for lab in v)
+        raise ConfigError(f"--rows {rows!r} matches no row of --suite {suite}; its rows: {known}")
+    return picked
+
+
+def _suite_rows(suite: str, rows: str | None = None) -> list[dict[str, Any]]:
+    """The rows of ``--suite`` (``default``: the IPOPT table), printed as they come; with
+    ``rows``, only those whose label matches it (:func:`row_labels`), checked before any
+    work."""
+    picked = _picked(suite, rows)
+
+    def some(table: str, specs: Sequence) -> list:
+        return [specs[i] for i in picked[table]]
+
+    out: list[dict[str, Any]] = []
+    if "default" in picked:
+        out += _print_rows(
             "planner vs CasADi + IPOPT (seconds per scene; ratio = IPOPT / ours)",
             [*BENCH_KEYS, "ipopt_build_s", "fatrop_s"],
             bench_plan_ipopt,
+            problems=some("default", PROBLEMS),
         )
-    if suite in ("fk", "all"):
-        from .fk_peers import FK_KEYS, bench_fk
+    if "fk" in picked:
+        from .fk_peers import FK_KEYS, FK_ROWS, bench_fk
 
-        rows += _print_rows(
+        fk = _print_rows(
             "drawn FK scenes, ours vs IPOPT and FATROP (seconds per scene; ratio = peer / "
             "ours; rel: (f_ours - f_best_peer) / |f_best_peer|; worse: > 1e-6)",
             list(FK_KEYS),
             bench_fk,
+            rows=some("fk", FK_ROWS),
         )
-        worse = [(r["problem"], r["T"], r["B"], w) for r in rows if "worse_scenes" in r
-                 for w in r["worse_scenes"]]  # fmt: skip
+        worse = [(r["problem"], r["T"], r["B"], w) for r in fk for w in r["worse_scenes"]]
         print(f"scenes where ours is worse by > 1e-6: {len(worse)}")
         for problem, t, b, w in worse:
             print(f"  {problem} T={t} B={b} scene {w['scene']}: {w['rel_diff']:.3e}")
-    if suite in ("convex", "all"):
-        from .convex import CONVEX_KEYS, bench_convex
+        out += fk
+    if "convex" in picked:
+        from .convex import CONVEX_KEYS, HORIZONS, bench_convex
 
-        rows += _print_rows(
+        out += _print_rows(
             "the arm QP, ours vs QP solvers (fresh: setup + solve / plan(); reuse: setup "
             "reused on a new scene / a prepared Planner; seconds)",
             [k for k in CONVEX_KEYS if k != "settings"],
             bench_convex,
+            horizons=some("convex", HORIZONS),
         )
-    if suite in ("precision", "all"):
-        from .plan_status import PRECISION_KEYS, bench_precision
+    if "precision" in picked:
+        from .plan_status import PRECISION_KEYS, PRECISION_PROBLEMS, bench_precision
 
-        rows += _print_rows(
+        out += _print_rows(
             "float32 vs float64 plans (seconds per batch; rel_objective: (f(x32) - f(x64)) / "
             "|f(x64)|, worst scene, both in float64)",
             list(PRECISION_KEYS),
             bench_precision,
+            problems=some("precision", PRECISION_PROBLEMS),
         )
-    if suite in ("infeasible", "all"):
-        from .plan_status import INFEASIBLE_KEYS, bench_infeasible
+    if "infeasible" in picked:
+        from .plan_status import INFEASIBLE_KEYS, INFEASIBLE_PROBLEMS, bench_infeasible
 
-        rows += _print_rows(
+        infeasible = _print_rows(
             "infeasible T=20: seconds to report it for the batch (ours; IPOPT scene after "
             "scene; unchecked: ours without the infeasibility check)",
             list(INFEASIBLE_KEYS),
             bench_infeasible,
+            problems=some("infeasible", INFEASIBLE_PROBLEMS),
         )
-        for r in rows:
+        for r in infeasible:
             if r.get("message"):
                 print(f"  {r['problem']}: {r['message']}")
-        from .plan_status import BATCH_KEYS, bench_batch_with_infeasible
+        out += infeasible
+    if "batch" in picked:
+        from .plan_status import BATCH_KEYS, BATCHES, bench_batch_with_infeasible
 
-        rows += _print_rows(
+        out += _print_rows(
             "a batch with infeasible scenes: arm_problem(50, 7, batch=1024, seed=1), the first "
             "B scenes in one call (B = 1024 holds the infeasible 839 and 967; ms per scene)",
             list(BATCH_KEYS),
             bench_batch_with_infeasible,
+            batches=some("batch", BATCHES),
         )
-    return rows
+    return out

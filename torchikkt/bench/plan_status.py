@@ -266,9 +266,14 @@ def bench_infeasible(
     return rows
 
 
+BATCHES = (64, 1024)
+"""Default ``B`` of :func:`bench_batch_with_infeasible`."""
+
+
 def bench_batch_with_infeasible(
-    batches: Sequence[int] = (64, 1024),
+    batches: Sequence[int] = BATCHES,
     *,
+    draw: int = 1024,
     threads: int | None = 1,
     progress: Callable[[dict[str, Any]], None] | None = None,
 ) -> list[dict[str, Any]]:
@@ -281,7 +286,9 @@ def bench_batch_with_infeasible(
         One row per ``B`` with the keys of :data:`BATCH_KEYS` (milliseconds per scene, wall
         and CPU, of one solve after a warm-up; steps summed over scenes).
     """
-    cost, problem, x0, y = arm_problem(50, 7, batch=max(batches), seed=1)
+    # the same 1024 scenes whichever rows run (``draw``: how many are drawn; a batch of B
+    # plans the first B of them)
+    cost, problem, x0, y = arm_problem(50, 7, batch=max(draw, *batches), seed=1)
     rows = []
     with torch_threads(threads):
         for batch in batches:
