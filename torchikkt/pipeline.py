@@ -357,6 +357,8 @@ def _record_plans(path: Path, recipe: Recipe, plan_report: dict) -> None:
         "status": [s["status"] for s in plan_report["scenes"]],
         "initial_guess_rmse": None,
         "baseline_rmse": None,
+        # per scene, why it stopped where the status alone does not say ("" elsewhere)
+        "messages": [s.get("message", "") for s in plan_report["scenes"]],
     }
     rep["files"] = {
         **(rep.get("files") or {}),

@@ -39,12 +39,16 @@ check ``schema`` and refuse a ``schema_version`` newer than they know. The keys
     on the held-out demos (``null`` without), and before training (``null`` where there is
     no training loop).
 ``plans``
-    ``{"on", "rmse", "status", "initial_guess_rmse", "baseline_rmse"}``: plans of the
-    held-out (else the training) demos' scenes with the learned cost, their RMSE to the
-    demos, the planner's status per scene, the RMSE of the planner's start and of the
-    initial cost's plans (``null`` where there is none); ``null`` when not evaluated. An
+    ``{"on", "rmse", "status", "initial_guess_rmse", "baseline_rmse", "messages"}``: plans
+    of the held-out (else the training) demos' scenes with the learned cost, their RMSE to
+    the demos, the planner's status per scene, the RMSE of the planner's start and of the
+    initial cost's plans (``null`` where there is none), and per scene the planner's
+    message (:attr:`~torchikkt.plan.PlanResult.messages`: why it stopped where the status
+    alone does not say, e.g. the conflicting constraints of an ``infeasible`` scene; ``""``
+    elsewhere); ``null`` when not evaluated. An
     exact fit's report gets it from ``torchikkt plan`` (with the default cost, the fit's
-    ``cost.npz``): ``on: "scenes"`` (the recipe's ``scenes``), ``status`` per scene, the
+    ``cost.npz``): ``on: "scenes"`` (the recipe's ``scenes``), ``status`` and ``messages``
+    per scene (as ``plan.json``'s ``message``), the
     RMSEs ``null`` (new scenes have no demos), and the plan's files join ``files`` as
     ``plan_trajectories``, ``plan_report``, ``plan_plot``; before a plan it is ``null``.
     Keys are never dropped: a value that does not apply is ``null``.

@@ -209,6 +209,9 @@ def test_resume_from_checkpoint_continues_the_same_run(tmp_path, capsys):
     assert "resume (NeuralCost): 8 training steps" in out
     rep = json.loads((runs / "version_0" / "report.json").read_text())
     assert rep["training"]["global_step"] == 8 and len(rep["plans"]["rmse"]) == 4
+    # the planner's message per scene (why a scene stopped; "" where the status says it)
+    assert len(rep["plans"]["messages"]) == 4 == len(rep["plans"]["status"])
+    assert all(isinstance(m, str) for m in rep["plans"]["messages"])
     for name in ("cost.png", "plans.png", "step_costs.png", "metrics.csv", "config.yaml"):
         assert (runs / "version_0" / name).is_file(), name
     # a checkpoint loads without a Trainer and plans

@@ -451,6 +451,7 @@ class KKTModule(pl.LightningModule):
                 "status": list(res.status),
                 "initial_guess_rmse": _rmse(guess, target.x),
                 "baseline_rmse": None if rb is None else _rmse(rb.x, target.x),
+                "messages": list(res.messages),
             }
         return rep
 
