@@ -132,7 +132,18 @@ def cmd_plan(args) -> None:
 def _options(args, registry: dict, what: str, name: str) -> dict:
     """The registered entry's command-line options that were given (others are refused)."""
     options = {}
-    keys = ("shapes", "seeds", "cost", "tasks", "compile", "suite", "device", "batch", "rows")
+    keys = (
+        "shapes",
+        "seeds",
+        "cost",
+        "tasks",
+        "task",
+        "compile",
+        "suite",
+        "device",
+        "batch",
+        "rows",
+    )
     for key in keys:
         value = getattr(args, key, None)
         if value is None or value is False:

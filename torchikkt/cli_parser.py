@@ -203,6 +203,12 @@ def _reproduce(sub, handlers: Handlers) -> None:
         metavar="TASK",
         help="noise only: tasks to run, of time-profile, contact-reach, box-slide (default all)",
     )
+    p.add_argument(
+        "--task",
+        choices=("plane", "via", "hinge", "all"),
+        help="transfer only: the robot task, a plane contact (default), a via region, a door "
+        "hinge, or all three",
+    )
     p.set_defaults(func=handlers["reproduce"])
 
 

@@ -53,6 +53,7 @@ from ..robot.objects import (
     SceneFrame,
     SceneSlice,
     Slide,
+    Translation,
 )
 
 __all__ = [
@@ -128,10 +129,13 @@ class _Ctx:
         elif isinstance(obj, Slide):
             pos = (dofs[0] + obj.offset) * self.dm(obj.axis)
             local = ca.vertcat(ca.horzcat(ca.DM.eye(3), pos), ca.DM([[0, 0, 0, 1]]))
+        elif isinstance(obj, Translation):
+            pos = ca.vertcat(dofs[0], dofs[1], dofs[2])
+            local = ca.vertcat(ca.horzcat(ca.DM.eye(3), pos), ca.DM([[0, 0, 0, 1]]))
         else:
             raise ConfigError(
                 f"the IPOPT reference has no CasADi form of object model "
-                f"{type(obj).__name__!r}; supported: PlanarBody, Hinge, Slide"
+                f"{type(obj).__name__!r}; supported: PlanarBody, Hinge, Slide, Translation"
             )
         return ca.mtimes(base, local)
 

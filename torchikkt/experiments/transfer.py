@@ -56,9 +56,10 @@ from typing import Any
 
 import torch
 
-from ..baselines import DMP, DemoBlend, MeanDemo, ProMP, SceneRegressor, TaskGoal, fit_cioc
+from ..baselines import DMP, DemoBlend, MeanDemo, ProMP, SceneRegressor, fit_cioc
 from ..costs import SquaredFeatureCost
 from ..data.metrics import dtw_distance
+from ..errors import ConfigError
 from ..kkt import fit_linear, leave_one_demo_out, select_features
 from ..plan import PlanOptions, plan
 from ..problem import Problem
@@ -68,12 +69,16 @@ from .transfer_tasks import (
     DT,
     ELBOW,
     SPLITS,
+    TASKS,
     TEACHER_WEIGHTS,
-    TRAIN_TABLE,
+    TEACHERS,
     Setup,
     draw_scenes,
+    goal_target,
     make_setup,
+    task_goal,
     tool_points,
+    trace,
     violation,
 )
 
@@ -133,7 +138,7 @@ def _metrics(setup, reference, x, x_teacher, f_teacher, y, converged=None) -> di
 
 def _select(setup: Setup, library: list, x: torch.Tensor, y: torch.Tensor):
     """Forward selection over ``library`` on the training demos, and what it reports."""
-    chosen = select_features(library, setup.constraints, x, y, base=("acceleration", "reach"))
+    chosen = select_features(library, setup.constraints, x, y, base=setup.base)
     info = {
         "fit_loss": float(chosen.fit.loss),
         "features": len(chosen.chosen),
@@ -157,11 +162,12 @@ def _learners(
         setup.fixed,
         cons.equalities,
         cons.inequalities,
-        scene_dim=4,
+        scene_dim=cons.scene_dim,
     )
     cost = SquaredFeatureCost(setup.fixed, setup.horizon, weights="shared")
     fit = fit_linear(cost, problem, x, y, nonneg=True, check_minima=False)
-    out["ikkt-fixed"] = (cost, problem, {"fit_loss": float(fit.loss), "features": 3})
+    info = {"fit_loss": float(fit.loss), "features": len(setup.fixed)}
+    out["ikkt-fixed"] = (cost, problem, info)
     chosen, info = _select(setup, setup.library, x, y)
     out["ikkt-library"] = (chosen.design.cost, chosen.problem, info)
     if links:
@@ -181,7 +187,7 @@ def _learners(
 
 def _copying(setup: Setup, x: torch.Tensor, y: torch.Tensor) -> dict[str, Callable]:
     """The copying baselines, fitted: ``rollout(x0, y, goal) -> (B, T+1, n)``."""
-    ik = TaskGoal(setup.robot, "ee", point=setup.spec.tool)
+    ik = task_goal(setup)
     mean = MeanDemo().fit(x)
     blend = DemoBlend(width=_blend_width(x), ik=ik).fit(x)
     dmp = DMP(n_basis=20).fit(x)
@@ -194,28 +200,36 @@ def _copying(setup: Setup, x: torch.Tensor, y: torch.Tensor) -> dict[str, Callab
         "promp": lambda x0, yy, goal: promp.rollout(x0, goal),
         "regressor": lambda x0, yy, goal: regressor.rollout(x0, yy),
         # the scene's own goal: the IK goal of the reach target (no oracle)
-        "demo-blend-ik": lambda x0, yy, goal: blend.rollout(x0, target=yy[:, :3]),
-        "promp-ik": lambda x0, yy, goal: promp.rollout(x0, target=yy[:, :3]),
+        "demo-blend-ik": lambda x0, yy, goal: blend.rollout(x0, target=goal_target(setup, yy)),
+        "promp-ik": lambda x0, yy, goal: promp.rollout(x0, target=goal_target(setup, yy)),
     }
 
 
 def run_arm(
-    arm: str, teacher: str, horizon: int, train: int, test: int, seed: int, links: bool = False
+    arm: str,
+    teacher: str,
+    horizon: int,
+    train: int,
+    test: int,
+    seed: int,
+    links: bool = False,
+    task: str = "plane",
 ):
-    """Rows (one per method and split) of one arm and teacher, and the motions for figures
-    (``links``: with the ``ikkt-links`` learner)."""
+    """Rows (one per method and split) of one task, arm and teacher, and the motions for
+    figures (``links``: with the ``ikkt-links`` learner)."""
     from ..bench.ipopt import IpoptReference
 
-    setup = make_setup(arm, horizon, teacher)
+    setup = make_setup(arm, horizon, teacher, task)
     reference = IpoptReference(setup.teacher, setup.teacher_problem)
-    x0, y = draw_scenes(setup, train, (TRAIN_TABLE,), seed)
+    x0, y = draw_scenes(setup, train, setup.train, seed)
     start = time.perf_counter()
     x, _ = _teach(reference, x0, y)
-    print(f"{arm}/{teacher}: {train} teacher demos in {time.perf_counter() - start:.1f} s")
+    where = arm if task == "plane" else f"{task}/{arm}"
+    print(f"{where}/{teacher}: {train} teacher demos in {time.perf_counter() - start:.1f} s")
     learners = _learners(setup, x, y, links)
     copying = _copying(setup, x, y)
     rows, motions = [], {}
-    for k, (split, tables) in enumerate(SPLITS.items()):
+    for k, (split, tables) in enumerate(setup.splits.items()):
         xt0, yt = draw_scenes(setup, test, tables, seed + 1000 * (k + 1))
         xt, ft = _teach(reference, xt0, yt)
         motions[split] = {"teacher": xt, "y": yt}
@@ -225,6 +239,7 @@ def run_arm(
             motions[split][name] = res.x
             rows.append(
                 {
+                    "task": task,
                     "arm": arm,
                     "teacher": teacher,
                     "split": split,
@@ -239,6 +254,7 @@ def run_arm(
             motions[split][name] = xb
             rows.append(
                 {
+                    "task": task,
                     "arm": arm,
                     "teacher": teacher,
                     "split": split,
@@ -249,62 +265,102 @@ def run_arm(
     return rows, motions, setup
 
 
+FIGURES = {
+    "plane": "transfer_heights.png",
+    "via": "transfer_via.png",
+    "hinge": "transfer_hinge.png",
+}
+"""The figure of each task (:func:`~torchikkt.experiments.transfer_tasks.trace`)."""
+
+
 def _figure(out: Path, motions: dict, setup: Setup) -> Path:
-    """Tool height over time on the first test scene of each split, per method, and the
-    table."""
+    """What the task constrains (the tool's height, its distance to the via centre or to
+    the handle) over time on the first test scene of each split, per method, and the
+    constraint's level."""
     fig, axes = new_figure(1, 2, figsize=(11, 4))
     for ax, split in zip(axes, motions):
         data = motions[split]
         for name, xs in data.items():
             if name == "y":
                 continue
-            z = tool_points(setup, xs[:1])[0, :, 2]
+            values, level, label, what, unit = trace(setup, xs[:1], data["y"][:1])
             style = {"color": "k", "linewidth": 3} if name == "teacher" else {}
-            ax.plot(z.numpy(), label=name, **style)
-        ax.axhline(float(data["y"][0, 3]), color="0.5", linestyle="--", label="table")
-        ax.set_title(f"{setup.arm}, {split}: tool height, test scene 0")
+            ax.plot(values[0].numpy(), label=name, **style)
+        ax.axhline(float(level[0]), color="0.5", linestyle="--", label=label)
+        ax.set_title(f"{setup.arm}, {split}: {what}, test scene 0")
         ax.set_xlabel("step")
-        ax.set_ylabel("z (m)")
+        ax.set_ylabel(unit)
     axes[-1].legend(fontsize=7)
-    return save_figure(fig, out / "transfer_heights.png")
+    return save_figure(fig, out / FIGURES[setup.task])
 
 
-@register_experiment(NAME, "teachers outside the features, scenes outside the demos (24)")
+def tasks_of(task: str | None) -> list[str]:
+    """The tasks a ``--task`` value runs: one of :data:`TASKS`, ``"all"`` (every task), or
+    ``None`` (the plane task, the experiment's first).
+
+    Raises:
+        ConfigError: any other value (the message lists the valid ones).
+    """
+    if task is None:
+        return ["plane"]
+    if task == "all":
+        return list(TASKS)
+    if task not in TASKS:
+        raise ConfigError(f"--task must be one of {', '.join([*TASKS, 'all'])}; got {task!r}")
+    return [task]
+
+
+@register_experiment(
+    NAME, "teachers outside the features, scenes outside the demos (24)", options=("task",)
+)
 def run(
-    json_path: str | None = None, out_dir: str = "runs/reproduce/transfer", quick: bool = False
+    json_path: str | None = None,
+    out_dir: str = "runs/reproduce/transfer",
+    quick: bool = False,
+    task: str | None = None,
 ) -> list[dict]:
-    """Run the transfer experiment; print its table, write JSON rows and a figure.
+    """Run the transfer experiment; print its table, write JSON rows and a figure per task.
 
     Args:
         json_path: where to write the rows (default ``out_dir/transfer.json``).
-        out_dir: folder of the figure.
-        quick: a small version for the test suite (iiwa7, the in-span teacher, ``T = 16``,
-            4 training and 2 test scenes per split, no ``ikkt-links``).
+        out_dir: folder of the figures (:data:`FIGURES`).
+        quick: a small version for the test suite (iiwa7, the task's first teacher,
+            ``T = 16``, 4 training and 2 test scenes per split, no ``ikkt-links``).
+        task: ``"plane"`` (the default), ``"via"``, ``"hinge"`` or ``"all"``
+            (:data:`~torchikkt.experiments.transfer_tasks.TASKS`).
 
     Returns:
-        One row per arm, teacher, split and method: ``feasible`` (share of test scenes
-        within ``1e-6`` of every constraint, and converged for the planners),
+        One row per task, arm, teacher, split and method: ``task``, ``feasible`` (share of
+        test scenes within ``1e-6`` of every constraint, and converged for the planners),
         ``violation_max``, ``rmse_median``, ``rmse_max``, ``dtw_mean`` (rad),
-        ``teacher_cost_median``, ``teacher_cost_max`` (the teacher's cost of the motion over
-        its optimum); the IKKT rows add ``fit_loss``, ``features`` (and ``selected``,
-        ``library_loss`` for the library learner), ``iterations``.
+        ``tool_rmse_median`` (m), ``teacher_cost_median``, ``teacher_cost_max`` (the
+        teacher's cost of the motion over its optimum); the IKKT rows add ``fit_loss``,
+        ``features`` (and ``selected``, ``library_loss`` for the library learner),
+        ``iterations``.
+
+    Raises:
+        ConfigError: an unknown ``task``.
     """
+    tasks = tasks_of(task)
     out = ensure_dir(out_dir)
     with one_thread():
         arms = ["iiwa7"] if quick else ["iiwa7", "panda"]
-        teachers = ["span"] if quick else ["span", "outside"]
         horizon, train, test = (16, 4, 2) if quick else (24, 6, 8)
         rows: list[dict] = []
-        figure = None
-        for arm in arms:
-            for teacher in teachers:
-                # the span teacher lies in the tool's library already: the link clearances
-                # are for the teacher with the elbow term
-                links = not quick and teacher == "outside"
-                got, motions, setup = run_arm(arm, teacher, horizon, train, test, 0, links)
-                rows += got
-                if figure is None:
-                    figure = _figure(out, motions, setup)
+        for name in tasks:
+            teachers = TEACHERS[name][:1] if quick else TEACHERS[name]
+            figure = None
+            for arm in arms:
+                for teacher in teachers:
+                    # the span teacher lies in the tool's library already: the link
+                    # clearances are for the teacher with the elbow term
+                    links = not quick and teacher == "outside" and name == "plane"
+                    got, motions, setup = run_arm(
+                        arm, teacher, horizon, train, test, 0, links, name
+                    )
+                    rows += got
+                    if figure is None:
+                        figure = _figure(out, motions, setup)
     keys = [
         "arm",
         "teacher",
@@ -318,9 +374,19 @@ def run(
         "teacher_cost_median",
         "teacher_cost_max",
     ]
-    print_table(rows, keys)
+    print_table(rows, keys if tasks == ["plane"] else ["task", *keys])
     write_rows(json_path or out / f"{NAME}.json", rows)
     return rows
 
 
-__all__ = ["ELBOW", "SPLITS", "TEACHER_WEIGHTS", "draw_scenes", "make_setup", "run", "violation"]
+__all__ = [
+    "ELBOW",
+    "FIGURES",
+    "SPLITS",
+    "TEACHER_WEIGHTS",
+    "draw_scenes",
+    "make_setup",
+    "run",
+    "tasks_of",
+    "violation",
+]

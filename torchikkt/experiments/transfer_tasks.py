@@ -11,17 +11,23 @@ seeded scenes (:func:`draw_scenes`) and its measures (:func:`violation`,
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
+from ..baselines import TaskGoal
 from ..costs import SquaredFeatureCost
 from ..errors import ConfigError
-from ..problem import Acceleration, Problem, Term, Velocity
+from ..problem import Acceleration, Problem, StateTarget, Term, Velocity
 from ..robot import (
     AxisAlignment,
+    FixedDoF,
+    FixedFrame,
+    Hinge,
     JointLimits,
+    PointContact,
     PointOnPlane,
     Position,
     Robot,
@@ -29,6 +35,7 @@ from ..robot import (
     SceneSlice,
     Slide,
     StateLayout,
+    Translation,
     feature_library,
     shipped_urdf,
 )
@@ -56,7 +63,15 @@ TEACHER_WEIGHTS = {"acceleration": 1.0, "jerk": 3.0, "down": 0.5, "hover": 20.0,
 
 @dataclass
 class Setup:
-    """One arm's problem: frames, the constraints, the teacher and the learners' features."""
+    """One arm's problem: frames, the constraints, the teacher and the learners' features.
+
+    Attributes:
+        task: ``"plane"``, ``"via"`` or ``"hinge"`` (:data:`TASKS`).
+        base: the features every selection starts from (:func:`~torchikkt.kkt.select_features`).
+        train: the training range(s) of the moved quantity (see :func:`draw_scenes`).
+        splits: split name -> the ranges of its test scenes.
+        objects: object DoFs after the arm's joints in the state (the hinge task's door).
+    """
 
     arm: str
     horizon: int
@@ -69,14 +84,33 @@ class Setup:
     links: list
     spec: ArmSpec
     robot: Robot
+    task: str = "plane"
+    base: tuple[str, ...] = ("acceleration", "reach")
+    train: tuple[tuple[float, float], ...] = (TRAIN_TABLE,)
+    splits: dict[str, tuple[tuple[float, float], ...]] = field(default_factory=lambda: SPLITS)
+    objects: int = 0
 
 
-def make_setup(arm: str, horizon: int, teacher: str) -> Setup:
-    """The task of the module docstring on ``arm``, with the teacher ``"span"``/``"outside"``."""
+def make_setup(arm: str, horizon: int, teacher: str, task: str = "plane") -> Setup:
+    """The ``task`` (:data:`TASKS`) on ``arm`` with one of its teachers (:data:`TEACHERS`).
+
+    Raises:
+        ConfigError: an unknown arm, task or teacher (the message lists the known ones).
+    """
     if arm not in ARMS or arm not in ELBOW:
         raise ConfigError(f"unknown arm {arm!r}; known: {', '.join(ELBOW)}")
+    if task not in TASKS:
+        raise ConfigError(f"unknown transfer task {task!r}; known: {', '.join(TASKS)}")
+    if teacher not in TEACHERS[task]:
+        raise ConfigError(
+            f"unknown teacher {teacher!r} of the {task} task; known: {', '.join(TEACHERS[task])}"
+        )
     spec = ARMS[arm]
-    robot = Robot(shipped_urdf(spec.urdf))
+    return TASKS[task](arm, spec, Robot(shipped_urdf(spec.urdf)), horizon, teacher)
+
+
+def _plane(arm: str, spec: ArmSpec, robot: Robot, horizon: int, teacher: str) -> Setup:
+    """The plane task (module docstring)."""
     layout = StateLayout(robot)
     n, T = layout.dim, horizon
     tool, elbow = layout.frame("ee"), layout.frame(ELBOW[arm])
@@ -141,18 +175,14 @@ def tool_points(setup: Setup, x: torch.Tensor) -> torch.Tensor:
     """The tool point in the world along motions ``x (B, T+1, n)``: ``(B, T+1, 3)``."""
     point = torch.tensor(setup.spec.tool, dtype=DT)
     with torch.no_grad():
-        pose = setup.robot.fk(x.reshape(-1, x.shape[-1]), ["ee"])["ee"]
+        q = x[..., : setup.robot.n_joints]
+        pose = setup.robot.fk(q.reshape(-1, q.shape[-1]), ["ee"])["ee"]
     return (pose[:, :3, :3] @ point + pose[:, :3, 3]).reshape(*x.shape[:2], 3)
 
 
-def draw_scenes(
-    setup: Setup, count: int, drops: Sequence[tuple[float, float]], seed: int
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """``count`` scenes, seeded: starts within ±0.1 rad of the arm's bent pose, targets the
-    tool points of configurations within ±:data:`SPREAD` rad of it (inside the joint
-    limits), and the table a drop drawn from the union of ``drops`` below the lower of the
-    start's and the target's tool heights."""
-    gen = torch.Generator().manual_seed(seed)
+def starts_and_targets(setup: Setup, count: int, gen: torch.Generator):
+    """Starts ``(count, n)`` within ±0.1 rad of the bent pose, and the tool points of the
+    start and of a target configuration within ±:data:`SPREAD` rad of it (in the limits)."""
     lower, upper = setup.robot.joint_limits()
     lo, hi = lower + 0.05, upper - 0.05
     bent = torch.tensor(setup.spec.bent, dtype=DT)
@@ -161,14 +191,45 @@ def draw_scenes(
     x0 = bent + 0.1 * (2 * torch.rand(count, n, generator=gen, dtype=DT) - 1)
     q_goal = torch.minimum(torch.maximum(q_goal, lo), hi)
     x0 = torch.minimum(torch.maximum(x0, lo), hi)
-    which = torch.randint(len(drops), (count,), generator=gen)
-    u = torch.rand(count, generator=gen, dtype=DT)
-    ranges = torch.tensor(drops, dtype=DT)[which]
-    drop = ranges[:, 0] + (ranges[:, 1] - ranges[:, 0]) * u
     target = tool_points(setup, q_goal[:, None])[:, 0]
     start = tool_points(setup, x0[:, None])[:, 0]
+    return x0, start, target
+
+
+def draw_from(
+    ranges: Sequence[tuple[float, float]], count: int, gen: torch.Generator
+) -> torch.Tensor:
+    """``count`` values, seeded, uniform on the union of ``ranges`` (one range drawn first,
+    uniformly), ``(count,)``."""
+    which = torch.randint(len(ranges), (count,), generator=gen)
+    u = torch.rand(count, generator=gen, dtype=DT)
+    r = torch.tensor(ranges, dtype=DT)[which]
+    return r[:, 0] + (r[:, 1] - r[:, 0]) * u
+
+
+def _plane_scenes(setup: Setup, count: int, drops, gen: torch.Generator):
+    x0, start, target = starts_and_targets(setup, count, gen)
+    drop = draw_from(drops, count, gen)
     low = torch.minimum(target[:, 2], start[:, 2])
     return x0, torch.cat([target, (low - drop)[:, None]], dim=1)
+
+
+def draw_scenes(
+    setup: Setup, count: int, drops: Sequence[tuple[float, float]], seed: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``count`` scenes of ``setup``'s task, seeded: starts ``(count, n)`` and scenes
+    ``(count, p)``, the moved quantity drawn from the union of the ranges ``drops``.
+
+    Plane task: starts within ±0.1 rad of the arm's bent pose, targets the tool points of
+    configurations within ±:data:`SPREAD` rad of it (inside the joint limits), and the table
+    a drop drawn from ``drops`` below the lower of the start's and the target's tool heights.
+    Via task: the same starts and targets, the via region's centre ``drops`` above the
+    midpoint of the start's and the target's tool points. Hinge task: the handle (closed)
+    ``drops`` from the bent pose's tool point in a random horizontal direction, the door's
+    opening angle uniform in :data:`OPENING`.
+    """
+    gen = torch.Generator().manual_seed(seed)
+    return SCENES[setup.task](setup, count, drops, gen)
 
 
 def violation(setup: Setup, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -180,15 +241,301 @@ def violation(setup: Setup, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     return torch.cat(parts, dim=1).amax(dim=1)
 
 
+# ------------------------------------------------------------------------------------------
+# the via task: the tool passes through a box around a scene point on the way to the target
+# ------------------------------------------------------------------------------------------
+
+VIA_HALF = 0.03
+"""Half-width of the via box (m) around the scene's centre ``y[3:6]``."""
+VIA_TRAIN = ((0.06, 0.12),)
+"""How far the via centre lies above the midpoint of the start's and the target's tool
+points in the training scenes (m)."""
+VIA_SPLITS: dict[str, tuple[tuple[float, float], ...]] = {
+    "interpolation": VIA_TRAIN,
+    "extrapolation": ((0.0, 0.02), (0.18, 0.22)),
+}
+"""The via centre's lift per split (m): inside and outside the training range."""
+VIA_WEIGHTS = {"acceleration": 1.0, "jerk": 3.0, "down": 0.5, "reach": 100.0, "elbow": 5.0}
+"""The via teachers' weights (shared over each term's steps; ``elbow``: ``"outside"`` only)."""
+ELBOW_LIFT = 0.1
+"""How far above its height in the bent pose the via task's ``"outside"`` teacher keeps the
+elbow (m)."""
+
+
+def via_box(tool, point, times) -> list[Term]:
+    """The tool point inside the axis-aligned box of half-width :data:`VIA_HALF` around
+    ``y[3:6]`` on ``times``: six one-row inequalities ``±(p - c)_i - h ≤ 0``, the faces of
+    the box as :class:`~torchikkt.robot.PointOnPlane` terms of a scene-placed frame."""
+    centre = SceneFrame(Translation("via"), SceneSlice(3, 6))
+    out: list[Term] = []
+    for i, axis in enumerate("xyz"):
+        for sign, side in ((1.0, "+"), (-1.0, "-")):
+            normal = [0.0, 0.0, 0.0]
+            normal[i] = sign
+            face = [VIA_HALF * v for v in normal]
+            out.append(
+                PointOnPlane(f"via{side}{axis}", tool, centre, point, normal, face, times=times)
+            )
+    return out
+
+
+def _via(arm: str, spec: ArmSpec, robot: Robot, horizon: int, teacher: str) -> Setup:
+    """The via task: reach ``y[0:3]`` on the last 5 steps, inside the via box around
+    ``y[3:6]`` on the 3 middle steps, within the joint limits. Teacher ``"span"``: joint
+    acceleration and jerk, the tool pointing down, the reach (all in the library);
+    ``"outside"`` adds the elbow kept :data:`ELBOW_LIFT` above its height in the bent pose,
+    a term no candidate of the library has."""
+    layout = StateLayout(robot)
+    n, T = layout.dim, horizon
+    tool = layout.frame("ee")
+    mid = T // 2
+    reach_steps = range(T - 4, T + 1)
+    ineqs = via_box(tool, spec.tool, [mid - 1, mid, mid + 1]) + [JointLimits("limits", robot)]
+
+    def reach() -> Position:
+        return Position("reach", tool, point=spec.tool, target=SceneSlice(0, 3), times=reach_steps)
+
+    terms: list[Term] = [
+        Acceleration("acceleration", from_rest=True),
+        jerk(n),
+        AxisAlignment("down", tool, axis=(0.0, 0.0, 1.0), direction=(0.0, 0.0, -1.0)),
+        reach(),
+    ]
+    if teacher == "outside":
+        elbow = layout.frame(ELBOW[arm])
+        bent = torch.tensor(spec.bent, dtype=DT)
+        height = float(robot.fk(bent[None], [ELBOW[arm]])[ELBOW[arm]][0, 2, 3]) + ELBOW_LIFT
+        terms.append(PointOnPlane("elbow", elbow, FixedFrame(), plane_point=(0, 0, height)))
+    weights = {t.name: {"type": "shared", "init": VIA_WEIGHTS[t.name]} for t in terms}
+    cost = SquaredFeatureCost(terms, T, weights=weights)
+    fixed = [Acceleration("acceleration", from_rest=True), Velocity("velocity"), reach()]
+    library = feature_library(
+        n, tool, point=spec.tool, target=SceneSlice(0, 3), target_times=reach_steps
+    )
+    return Setup(
+        arm,
+        T,
+        layout,
+        Problem(T, n, [], [], ineqs, scene_dim=6),
+        cost,
+        Problem(T, n, terms, [], ineqs, scene_dim=6),
+        fixed,
+        library,
+        [],
+        spec,
+        robot,
+        task="via",
+        train=VIA_TRAIN,
+        splits=VIA_SPLITS,
+    )
+
+
+def _via_scenes(setup: Setup, count: int, lifts, gen: torch.Generator):
+    x0, start, target = starts_and_targets(setup, count, gen)
+    centre = 0.5 * (start + target)
+    centre[:, 2] += draw_from(lifts, count, gen)
+    return x0, torch.cat([target, centre], dim=1)
+
+
+# ------------------------------------------------------------------------------------------
+# the hinge task: the tool holds a door's handle and opens the door about its hinge
+# ------------------------------------------------------------------------------------------
+
+RADIUS = 0.2
+"""Distance of the handle from the door's hinge axis (m)."""
+OPENING = (0.3, 0.7)
+"""The door's opening angle ``y[3]`` (rad), drawn uniformly in every split."""
+HINGE_TRAIN = ((0.0, 0.04),)
+"""How far the closed handle lies from the bent pose's tool point in the training scenes (m,
+in a random horizontal direction)."""
+HINGE_SPLITS: dict[str, tuple[tuple[float, float], ...]] = {
+    "interpolation": HINGE_TRAIN,
+    "extrapolation": ((0.08, 0.12),),
+}
+"""The handle's shift per split (m): inside and outside the training range."""
+HINGE_WEIGHTS = {"acceleration": 1.0, "jerk": 3.0, "down": 0.5, "turn": 2.0}
+"""The hinge teachers' weights (shared over each term's steps; ``turn``: ``"outside"``
+only)."""
+
+
+def _hinge(arm: str, spec: ArmSpec, robot: Robot, horizon: int, teacher: str) -> Setup:
+    """The hinge task: the door's angle is the last state entry; its vertical hinge axis
+    stands at ``y[0:3]``, the handle :data:`RADIUS` along the door's x axis. The door stays
+    closed until the grasp (step ``T // 3``, a :class:`~torchikkt.robot.FixedDoF`); from the
+    grasp on the tool point is on the handle (a :class:`~torchikkt.robot.PointContact`, which
+    keeps it on the arc about the hinge); the door ends at the angle ``y[3]``. Teacher
+    ``"span"``: acceleration and jerk of every state entry, the tool pointing down;
+    ``"outside"`` adds orientation keeping relative to the door: the tool's x axis along the
+    door-fixed direction it has in the bent pose (so the tool turns with the door), which
+    the library's world-fixed directions cannot express."""
+    door = Hinge("door", axis=(0.0, 0.0, 1.0), base_offset=SceneSlice(0, 3))
+    layout = StateLayout(robot, [door])
+    n, T = layout.dim, horizon
+    tool, doorf, d = layout.frame("ee"), layout.frame("door"), layout.slice("door").start
+    grasp = T // 3
+    eqs: list[Term] = [
+        FixedDoF("closed", [d], times=range(1, grasp + 1)),
+        PointContact(
+            "grasp",
+            tool,
+            doorf,
+            spec.tool,
+            (RADIUS, 0, 0),
+            times=range(grasp, T + 1),
+        ),
+        StateTarget("open", indices=[d], target=(3, 4), times="final"),
+    ]
+    ineqs: list[Term] = [JointLimits("limits", robot)]
+    terms: list[Term] = [
+        Acceleration("acceleration", from_rest=True),
+        jerk(n),
+        AxisAlignment("down", tool, axis=(0.0, 0.0, 1.0), direction=(0.0, 0.0, -1.0)),
+    ]
+    if teacher == "outside":
+        bent = torch.tensor(spec.bent, dtype=DT)
+        side = robot.fk(bent[None], ["ee"])["ee"][0, :3, 0].clone()
+        side[2] = 0.0
+        turn = AxisAlignment(
+            "turn", tool, (1, 0, 0), tuple((side / side.norm()).tolist()), reference=doorf
+        )
+        terms.append(turn)
+    weights = {t.name: {"type": "shared", "init": HINGE_WEIGHTS[t.name]} for t in terms}
+    library = feature_library(n, tool, point=spec.tool, families=("smoothness", "orientation"))
+    return Setup(
+        arm,
+        T,
+        layout,
+        Problem(T, n, [], eqs, ineqs, scene_dim=4),
+        SquaredFeatureCost(terms, T, weights=weights),
+        Problem(T, n, terms, eqs, ineqs, scene_dim=4),
+        [Acceleration("acceleration", from_rest=True), Velocity("velocity")],
+        library,
+        [],
+        spec,
+        robot,
+        task="hinge",
+        base=("acceleration",),
+        train=HINGE_TRAIN,
+        splits=HINGE_SPLITS,
+        objects=1,
+    )
+
+
+def _hinge_scenes(setup: Setup, count: int, shifts, gen: torch.Generator):
+    shift = draw_from(shifts, count, gen)
+    phi = 2 * math.pi * torch.rand(count, generator=gen, dtype=DT)
+    lower, upper = setup.robot.joint_limits()
+    bent = torch.tensor(setup.spec.bent, dtype=DT)
+    x0 = bent + 0.1 * (2 * torch.rand(count, bent.numel(), generator=gen, dtype=DT) - 1)
+    x0 = torch.minimum(torch.maximum(x0, lower + 0.05), upper - 0.05)
+    angle = OPENING[0] + (OPENING[1] - OPENING[0]) * torch.rand(count, generator=gen, dtype=DT)
+    handle = tool_points(setup, bent[None, None])[0, 0].expand(count, 3).clone()
+    handle[:, 0] += shift * torch.cos(phi) - RADIUS
+    handle[:, 1] += shift * torch.sin(phi)
+    x0 = torch.cat([x0, torch.zeros(count, 1, dtype=DT)], dim=1)
+    return x0, torch.cat([handle, angle[:, None]], dim=1)
+
+
+def handle_points(y: torch.Tensor, angle: torch.Tensor) -> torch.Tensor:
+    """The hinge task's handle at door angles ``angle (B, K)`` in scenes ``y (B, 4)``:
+    ``(B, K, 3)``."""
+    ring = torch.stack([torch.cos(angle), torch.sin(angle), torch.zeros_like(angle)], dim=-1)
+    return y[:, None, :3] + RADIUS * ring
+
+
+# ------------------------------------------------------------------------------------------
+# what the experiment asks of every task
+# ------------------------------------------------------------------------------------------
+
+
+@dataclass
+class ArmObjectGoal(TaskGoal):
+    """:class:`~torchikkt.baselines.TaskGoal` of a state that holds object DoFs after the
+    arm's joints: inverse kinematics of the arm for ``target[:, :3]``, the objects' DoFs
+    ``target[:, 3:]`` as given (the hinge task's door angle)."""
+
+    def solve(self, target, seed) -> torch.Tensor:
+        target = torch.as_tensor(target, dtype=DT)
+        target = target[None] if target.ndim == 1 else target
+        seed = torch.as_tensor(seed, dtype=DT)
+        seed = seed[None] if seed.ndim == 1 else seed
+        q = super().solve(target[:, :3], seed[:, : self.robot.n_joints])
+        return torch.cat([q, target[:, 3:].expand(q.shape[0], -1)], dim=1)
+
+
+def task_goal(setup: Setup) -> TaskGoal:
+    """The inverse kinematics that gives the copying baselines the scene's own goal from
+    :func:`goal_target`."""
+    kind = ArmObjectGoal if setup.objects else TaskGoal
+    return kind(setup.robot, "ee", point=setup.spec.tool)
+
+
+def goal_target(setup: Setup, y: torch.Tensor) -> torch.Tensor:
+    """What the scenes ``y (B, p)`` ask of the last state, for :func:`task_goal`: the reach
+    target ``y[:, 0:3]``, or (hinge) the opened handle and the door angle, ``(B, 4)``."""
+    if setup.task != "hinge":
+        return y[:, :3]
+    return torch.cat([handle_points(y, y[:, 3:4])[:, 0], y[:, 3:4]], dim=1)
+
+
+def trace(setup: Setup, x: torch.Tensor, y: torch.Tensor):
+    """What the figure draws of motions ``x (B, T+1, n)`` in scenes ``y``: values
+    ``(B, T+1)``, the level the constraint puts them at ``(B,)``, its label, what the
+    values are and their axis label.
+
+    Plane: the tool's height and the table's. Via: the tool's largest coordinate distance
+    to the via centre and the box's half-width. Hinge: the tool's distance to the handle
+    (at the motion's own door angle), zero from the grasp on.
+    """
+    tool = tool_points(setup, x)
+    if setup.task == "plane":
+        return tool[..., 2], y[:, 3], "table", "tool height", "z (m)"
+    if setup.task == "via":
+        gap = (tool - y[:, None, 3:6]).abs().amax(dim=-1)
+        half = torch.full_like(y[:, 0], VIA_HALF)
+        return gap, half, "via box", "tool to via centre (max-norm)", "m"
+    gap = (tool - handle_points(y, x[..., -1])).norm(dim=-1)
+    return gap, torch.zeros_like(y[:, 0]), "on the handle", "tool to handle", "m"
+
+
+TASKS = {"plane": _plane, "via": _via, "hinge": _hinge}
+"""Task name -> its builder ``(arm, spec, robot, horizon, teacher) -> Setup``."""
+TEACHERS: dict[str, tuple[str, ...]] = {
+    "plane": ("span", "outside"),
+    "via": ("span", "outside"),
+    "hinge": ("span", "outside"),
+}
+"""The teachers of each task (the first is the ``quick`` run's)."""
+SCENES = {"plane": _plane_scenes, "via": _via_scenes, "hinge": _hinge_scenes}
+"""Task name -> its scene draw ``(setup, count, ranges, generator) -> (x0, y)``."""
+
 __all__ = [
+    "ArmObjectGoal",
     "ELBOW",
+    "HINGE_SPLITS",
+    "HINGE_TRAIN",
+    "OPENING",
+    "RADIUS",
+    "SCENES",
+    "TASKS",
+    "TEACHERS",
+    "VIA_HALF",
+    "VIA_SPLITS",
+    "VIA_TRAIN",
     "SPLITS",
     "SPREAD",
     "TEACHER_WEIGHTS",
     "TRAIN_TABLE",
     "Setup",
+    "draw_from",
     "draw_scenes",
+    "goal_target",
+    "handle_points",
     "make_setup",
+    "starts_and_targets",
+    "task_goal",
     "tool_points",
+    "trace",
+    "via_box",
     "violation",
 ]
