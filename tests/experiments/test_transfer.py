@@ -26,6 +26,7 @@ def test_transfer_quick(tmp_path):
     rows = transfer.run(json_path=str(tmp_path / "rows.json"), out_dir=str(tmp_path), quick=True)
     assert json.loads((tmp_path / "rows.json").read_text()) == json.loads(json.dumps(rows))
     assert (tmp_path / "transfer_heights.png").stat().st_size > 10_000
+    assert {r["task"] for r in rows} == {"plane"}  # the default task
     by = {(r["split"], r["method"]): r for r in rows}
     for split in transfer.SPLITS:
         library, fixed = by[split, "ikkt-library"], by[split, "ikkt-fixed"]

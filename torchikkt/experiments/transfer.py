@@ -14,6 +14,17 @@ features lack, planned by an independent solver (CasADi + IPOPT,
 * teacher ``"outside"``: the same plus a term no candidate of the library has: the elbow
   kept 30 cm above the table on every step.
 
+Two more tasks (``--task via``, ``--task hinge``, ``--task all``; the plane task is the
+default), built in :mod:`torchikkt.experiments.transfer_tasks`: ``via``, the tool inside a
+6 cm box around a scene point on the 3 middle steps on its way to the reach target (the box
+6–12 cm above the midpoint of the start's and the target's tool points in training, 0–2 or
+18–22 cm in the extrapolation split); ``hinge``, the tool holds a door's handle from a third
+of the way on while the door (its angle a state entry) opens to the scene's angle about a
+hinge placed by the scene (the closed handle 0–4 cm from the arm's bent tool point in
+training, 8–12 cm in the extrapolation split). Their teachers: ``"span"`` (acceleration,
+jerk, the tool pointing down, and the via task's reach) and ``"outside"`` (plus the elbow
+kept 10 cm above its bent height, or the tool turning with the door).
+
 Training scenes put the table 10–20 cm below the lower of the start's and the target's tool
 heights; test scenes inside that range (``interpolation``) and outside it, 2–6 cm and
 26–32 cm below (``extrapolation``). Learners:
