@@ -465,9 +465,13 @@ class ArmObjectGoal(TaskGoal):
 
 def task_goal(setup: Setup) -> TaskGoal:
     """The inverse kinematics that gives the copying baselines the scene's own goal from
-    :func:`goal_target`."""
+    :func:`goal_target` (the via and hinge tasks' within 1e-8 m in up to 1000 steps: a
+    target near a joint limit may need more than TaskGoal's default 200 steps to 1e-9 m;
+    the plane task keeps the defaults its published rows were made with)."""
     kind = ArmObjectGoal if setup.objects else TaskGoal
-    return kind(setup.robot, "ee", point=setup.spec.tool)
+    if setup.task == "plane":
+        return kind(setup.robot, "ee", point=setup.spec.tool)
+    return kind(setup.robot, "ee", point=setup.spec.tool, tol=1e-8, max_iterations=1000)
 
 
 def goal_target(setup: Setup, y: torch.Tensor) -> torch.Tensor:
