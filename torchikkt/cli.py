@@ -236,36 +236,101 @@ def cmd_data_inspect(args) -> None:
 
 
 def cmd_data_convert(args) -> None:
-    from .data import is_plan_file, load_demos, read_plan, save_demos
-    from .errors import OutputPathError
+    from .data import is_plan_file, load_demos, read_plan
 
     dest = Path(args.dest)
-    if dest.exists() and not args.force and (dest.is_file() or any(dest.iterdir())):
-        raise OutputPathError(f"{dest} exists; pass --force to replace it")
     dt = None if args.fps is None else 1.0 / args.fps
-    if is_plan_file(args.source):
-        demos = read_plan(args.source, dt=dt)
-    else:
-        read = {
-            "T": args.T,
-            "state_key": args.state_key,
-            "scene_keys": args.scene_key,
-            "episodes": _episodes_arg(args.episodes),
-        }
-        demos = load_demos(args.source, **{k: v for k, v in read.items() if v is not None})
-        if dt is not None:
-            demos = demos._replace(dt=dt)
-    options: dict = {}
-    if args.to == "lerobot" and demos.dt is None:
-        raise ConfigError(
-            f"{args.source} records no time step (plans never do): pass --fps, the frames per "
-            "second of the motions (1 / the recipe's dt)"
+    fmt = args.to or _DEST_FORMATS.get(dest.suffix.lower(), "csv")
+    # the output contract, held before the source is read: one run at a time, an existing
+    # destination refused without --force, the earlier one back and no temporaries left
+    # when the run fails
+    with _converted_output(dest, fmt, args.force) as target:
+        if is_plan_file(args.source):
+            demos = read_plan(args.source, dt=dt)
+        else:
+            read = {
+                "T": args.T,
+                "state_key": args.state_key,
+                "scene_keys": args.scene_key,
+                "episodes": _episodes_arg(args.episodes),
+            }
+            demos = load_demos(args.source, **{k: v for k, v in read.items() if v is not None})
+            if dt is not None:
+                demos = demos._replace(dt=dt)
+        if fmt == "lerobot" and demos.dt is None:
+            raise ConfigError(
+                f"{args.source} records no time step (plans never do): pass --fps, the frames "
+                "per second of the motions (1 / the recipe's dt)"
+            )
+        _write_converted(demos, dest, target, fmt, args)
+    print(f"wrote {demos.D} demos (T = {demos.T}, n = {demos.n}, p = {demos.p}) to {dest}")
+
+
+_DEST_FORMATS = {".npz": "npz", ".h5": "hdf5", ".hdf5": "hdf5", ".he5": "hdf5"}
+"""``data convert``'s format from DEST's suffix (no known suffix: a folder of CSV files)."""
+
+
+@contextlib.contextmanager
+def _converted_output(dest: Path, fmt: str, force: bool):
+    """Hold ``data convert``'s destination by the output contract: a file (npz, HDF5) by
+    :func:`torchikkt.io.output_file`, a folder (CSV files, a LeRobot dataset) by
+    :func:`torchikkt.io.run_folder`: every file in it counts as one the run replaces, and
+    ``force`` replaces the folder as a whole, only where it holds a dataset of that format
+    (never another folder)."""
+    from .io import output_file, run_folder
+
+    if fmt in ("npz", "hdf5"):
+        with output_file(dest, force=force, flag="DEST") as path:
+            yield path
+        return
+    if force:
+        _check_replaceable(dest, fmt)
+    kind = f"data convert --to {fmt}"
+    with run_folder(dest, kind, force=force, exclusive=True, replace=True, flag="DEST") as d:
+        yield d
+
+
+def _check_replaceable(dest: Path, fmt: str) -> None:
+    """Refuse a ``--force`` into a folder that holds something other than a dataset of
+    ``fmt`` (a LeRobot dataset; CSV files only), which it would replace as a whole."""
+    from .data.lerobot_format import is_lerobot_folder
+    from .errors import OutputPathError
+
+    visible = [p for p in dest.iterdir() if not p.name.startswith(".")] if dest.is_dir() else []
+    if not visible:
+        return
+    ok = (
+        is_lerobot_folder(dest)
+        if fmt == "lerobot"
+        else all(p.is_file() and p.suffix.lower() == ".csv" for p in visible)
+    )
+    if not ok:
+        what = "no LeRobot dataset (no meta/info.json)" if fmt == "lerobot" else "other files"
+        raise OutputPathError(
+            f"{dest} holds {what}: --force replaces a {fmt} dataset folder as a whole, "
+            f"never another folder; give a new or empty folder"
         )
-    if args.to == "lerobot":
-        options = {"overwrite": args.force, "task": args.task, "robot_type": args.robot_type}
-    files = save_demos(demos, dest, format=args.to, **options)
-    where = dest if args.to in ("lerobot", "csv") or len(files) != 1 else files[0]
-    print(f"wrote {demos.D} demos (T = {demos.T}, n = {demos.n}, p = {demos.p}) to {where}")
+
+
+def _write_converted(demos, dest: Path, target: Path, fmt: str, args) -> None:
+    """Write ``demos`` into the held ``target`` (``dest``) in ``fmt``."""
+    import os
+    import shutil
+
+    from .data import save_demos
+
+    if fmt != "lerobot":
+        save_demos(demos, target, format=fmt)
+        return
+    # the writer builds a dataset folder and moves it into place; the held folder stays
+    # (its lock and the earlier dataset set aside), so build it inside and move it up
+    staging = target / f".torchikkt-new.{os.getpid()}"
+    try:
+        save_demos(demos, staging, format="lerobot", task=args.task, robot_type=args.robot_type)
+        for entry in sorted(staging.iterdir()):
+            os.replace(entry, target / entry.name)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
 
 
 def cmd_recipes_list(args) -> None:

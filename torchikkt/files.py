@@ -317,11 +317,12 @@ def hold_lock(lock: str | os.PathLike[str], what: str, flag: str = "--output") -
 
 
 @contextlib.contextmanager
-def output_lock(directory: str | os.PathLike[str]) -> Iterator[Path]:
+def output_lock(directory: str | os.PathLike[str], flag: str = "--output folder") -> Iterator[Path]:
     """Hold ``DIRECTORY/.torchikkt.lock`` while a run writes into ``directory``.
 
     A lock left by a process that no longer runs is taken over. A folder created here is
-    removed again when the run wrote nothing into it.
+    removed again when the run wrote nothing into it. ``flag``: what names the folder on
+    the command line, for the message.
 
     Raises:
         OutputPathError: another live process holds the folder.
@@ -330,7 +331,7 @@ def output_lock(directory: str | os.PathLike[str]) -> Iterator[Path]:
     created = not d.exists()
     d.mkdir(parents=True, exist_ok=True)
     try:
-        with hold_lock(d / LOCK_NAME, f"{str(d)!r}", "--output folder"):
+        with hold_lock(d / LOCK_NAME, f"{str(d)!r}", flag):
             yield d
     finally:
         if created:  # a failed run leaves no empty folder behind

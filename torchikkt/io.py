@@ -225,21 +225,21 @@ def _replaced(d: Path, kind: str, manifest: dict, writes, exclusive: bool) -> tu
     return ours, foreign
 
 
-def _refuse(d: Path, kind: str, ours: set, foreign: set) -> None:
+def _refuse(d: Path, kind: str, ours: set, foreign: set, flag: str = "--output") -> None:
     if foreign:
         names = sorted(foreign)
         listed = ", ".join(names[:4]) + (", ..." if len(names) > 4 else "")
         raise OutputPathError(
             f"{str(d)!r} holds {listed}, not made by a torchikkt {kind} run (or changed "
             f"since): refusing to overwrite; pass --force to replace it, or give another "
-            f"--output"
+            f"{flag}"
         )
     if ours:
         raise OutputPathError(
             f"{str(d)!r} holds the results of an earlier {kind} run "
             f"({', '.join(sorted(ours)[:4])}{', ...' if len(ours) > 4 else ''}): "
             f"refusing to replace them; pass --force to replace them, or give "
-            f"another --output"
+            f"another {flag}"
         )
 
 
@@ -251,6 +251,8 @@ def run_folder(
     force: bool = False,
     writes: tuple[str, ...] = (),
     exclusive: bool = False,
+    replace: bool = False,
+    flag: str = "--output",
 ) -> Iterator[Path]:
     """Hold an output folder for one run under the output-folder contract.
 
@@ -275,18 +277,23 @@ def run_folder(
         force: replace earlier results and files not made by torchikkt.
         writes: the file names the run will write (relative), checked before any work.
         exclusive: the run's files are not known before it ends (``reproduce``).
+        replace: with ``force``, the folder's earlier files are not put back when the run
+            succeeds: the run replaces the folder as a whole (``data convert``'s dataset
+            folders, where an earlier file left beside the new ones would be read as part
+            of them). A run that fails still gets them all back.
+        flag: what names the folder on the command line, for the messages.
 
     Raises:
         OutputPathError: the folder cannot be written, another run holds it, or it holds
             results or user files this run would replace and ``force`` is False.
     """
     # outermost: a SIGTERM unwinds through every cleanup below (the lock's too) first
-    with unwind_on_sigterm(), output_lock(directory) as d:
+    with unwind_on_sigterm(), output_lock(directory, f"{flag} folder") as d:
         _recover_killed(d)
         manifest = read_manifest(d)
         ours, foreign = _replaced(d, kind, manifest, writes, exclusive)
         if not force:
-            _refuse(d, kind, ours, foreign)
+            _refuse(d, kind, ours, foreign, flag)
         stash = d / f".torchikkt-previous.{os.getpid()}"
         journal = d / f".torchikkt-journal.{os.getpid()}.json"
         aside = sorted(ours | {r for r in foreign if (d / r).is_file()})
@@ -302,7 +309,8 @@ def run_folder(
                     _put_back(d, stash)
                 raise
             made = [r for r, t in _files(d).items() if before.get(r) != t]
-            _move(stash, d, [r for r in aside if r not in ours and r not in made])
+            if not replace:
+                _move(stash, d, [r for r in aside if r not in ours and r not in made])
             files = {
                 k: v for k, v in manifest.items() if v.get("kind") != kind and (d / k).is_file()
             }
