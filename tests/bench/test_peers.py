@@ -159,6 +159,8 @@ def test_fk_bench_row_and_device_row():
     assert row["fatrop_succeeded"] == 2
     assert row["worse"] == len(row["worse_scenes"])
     assert row["ours_median_s"] <= row["ours_worst_s"]
+    assert row["ipm_converged"] == 2 and row["ipm_worse"] == 0  # the interior-point column
+    assert row["ipm_median_s"] <= row["ipm_worst_s"]
     dev = bench_device("cpu", batch=3, horizon=10, check=2)
     assert set(DEVICE_KEYS) <= set(dev)
     assert dev["B"] == 3 and dev["checked"] == 2 and dev["ours_converged"] == 3

@@ -105,7 +105,8 @@ def test_groups_are_frozen_and_reject_unknown_keys():
 def test_flat_names_win_over_their_group_and_dicts_round_trip():
     opts = PlanOptions(warn=False, mu_init=0.1, max_iterations=400, polish_damped=False)
     assert PlanOptions.from_dict(opts.to_dict()) == opts
-    assert set(opts.to_dict()) == {g.key for g in GROUPS} | {"max_iterations", "backend", "warn"}
+    standalone = {"method", "max_iterations", "backend", "warn"}
+    assert set(opts.to_dict()) == {g.key for g in GROUPS} | standalone
     # the recipe pattern {**opts.to_dict(), key: value}
     more = PlanOptions.from_dict({**opts.to_dict(), "mu_init": 1.0, "max_iterations": 50})
     assert (more.mu_init, more.max_iterations, more.polish_damped) == (1.0, 50, False)
@@ -119,5 +120,6 @@ def test_flat_names_win_over_their_group_and_dicts_round_trip():
 
 def test_key_types_name_every_flat_key():
     types = PlanOptions.key_types()
-    assert set(types) == set(OLD_DEFAULTS)
+    assert set(types) == set(OLD_DEFAULTS) | {"method"}  # method: a new standalone key
+    assert types["method"] is str
     assert types["tol_stationarity"] is float and types["max_outer"] is int

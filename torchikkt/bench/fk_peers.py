@@ -9,6 +9,10 @@ distributions, never chosen) for each ``(arm, spread, T, B)`` row of :data:`FK_R
 * ``B > 1``: ours solves the ``B`` scenes in one batched call; IPOPT and FATROP solve them
   one after another (one solver object each, scene data as parameters).
 
+Ours runs twice: with the given options (``ours_*``, the augmented Lagrangian by default) and
+with ``method="interior"`` (``ipm_*``, the primal-dual interior-point method), so one run
+compares both with IPOPT.
+
 Every solver starts from the same start (``x_0`` repeated) with its tolerance at 1e-10
 (ours: ``tol_stationarity`` 1e-9, ``tol_violation`` 1e-10, the defaults); the objectives
 compared are our cost at each solution. A scene where ours ends above the better peer by
@@ -63,6 +67,10 @@ FK_KEYS = (
     "ours_iterations",
     "ipopt_iterations",
     "fatrop_iterations",
+    "ipm_s",
+    "ipm_ratio",
+    "ipm_iterations",
+    "ipm_worse",
 )
 """The keys printed by ``bench plan --suite fk`` (every row has more, see :func:`bench_fk`)."""
 
@@ -90,6 +98,32 @@ def _peer_run(ref, x0: torch.Tensor, y: torch.Tensor) -> list[dict[str, Any]]:
     return [ref.solve(x0[b], y[b]) for b in range(x0.shape[0])]
 
 
+def _ours_run(planner: Planner, x0: torch.Tensor, y: torch.Tensor, batch: int):
+    """A planner's plans of the row's scenes: one at a time (``B = 1``) or in one call.
+
+    Returns:
+        ``x``, iterations (sum), converged scenes, worst violation, total seconds and the
+        per-scene seconds (``B = 1``; else empty).
+    """
+    times: list[float] = []
+    if batch == 1:
+        parts = []
+        for b in range(x0.shape[0]):
+            start = time.perf_counter()
+            parts.append(planner.solve(x0[b : b + 1], y[b : b + 1]))
+            times.append(time.perf_counter() - start)
+        x = torch.cat([r.x for r in parts])
+        iters = sum(int(r.iterations.sum()) for r in parts)
+        conv = sum(int(r.converged.sum()) for r in parts)
+        viol = max(float(r.violation.max()) for r in parts)
+        return x, iters, conv, viol, sum(times), times
+    start = time.perf_counter()
+    res = planner.solve(x0, y)
+    total = time.perf_counter() - start
+    x, iters = res.x, int(res.iterations.sum())
+    return x, iters, int(res.converged.sum()), float(res.violation.max()), total, times
+
+
 def _fk_row(
     arm: str, spread: str, horizon: int, batch: int, scenes: int, seed: int, rtol: float,
     options: PlanOptions | dict | None,
@@ -103,27 +137,14 @@ def _fk_row(
     ipopt.solve(wx0[0], wy[0])
     fatrop = FatropReference(cost, problem, scene_dim=4)
     fatrop.solve(wx0[0], wy[0])
-    ours_times: list[float] = []
-    if batch == 1:
-        parts = []
-        for b in range(count):
-            start = time.perf_counter()
-            parts.append(planner.solve(x0[b : b + 1], y[b : b + 1]))
-            ours_times.append(time.perf_counter() - start)
-        x_ours = torch.cat([r.x for r in parts])
-        iters = sum(int(r.iterations.sum()) for r in parts)
-        conv = sum(int(r.converged.sum()) for r in parts)
-        viol = max(float(r.violation.max()) for r in parts)
-        ours_total = sum(ours_times)
-    else:
-        start = time.perf_counter()
-        res = planner.solve(x0, y)
-        ours_total = time.perf_counter() - start
-        x_ours, iters = res.x, int(res.iterations.sum())
-        conv, viol = int(res.converged.sum()), float(res.violation.max())
+    x_ours, iters, conv, viol, ours_total, ours_times = _ours_run(planner, x0, y, batch)
+    ipm = Planner(cost, problem, dataclasses.replace(planner.options, method="interior"))
+    ipm.solve(wx0, wy)
+    x_ipm, ipm_iters, ipm_conv, ipm_viol, ipm_total, ipm_times = _ours_run(ipm, x0, y, batch)
     sols = {"ipopt": _peer_run(ipopt, x0, y), "fatrop": _peer_run(fatrop, x0, y)}
     with torch.no_grad():
         f_ours = cost(x_ours, y).detach()
+        f_ipm = cost(x_ipm, y).detach()
         f_peer = {k: cost(torch.stack([s["x"] for s in v]), y).detach() for k, v in sols.items()}
         v_peer = {
             k: float(
@@ -177,6 +198,23 @@ def _fk_row(
                 f"rel_vs_{name}_worst": max(rel),
             }
         )
+    rel_ipm = _rel(f_ipm, best)
+    row.update(
+        {
+            "ipm_s": ipm_total / count,
+            "ipm_total_s": ipm_total,
+            "ipm_median_s": statistics.median(ipm_times) if ipm_times else None,
+            "ipm_worst_s": max(ipm_times) if ipm_times else None,
+            "ipm_iterations": ipm_iters,
+            "ipm_converged": ipm_conv,
+            "ipm_violation": ipm_viol,
+            "ipm_objective": float(f_ipm.sum()),
+            "ipm_rel_median": statistics.median(rel_ipm),
+            "ipm_rel_worst": max(rel_ipm),
+            "ipm_worse": sum(r > rtol for r in rel_ipm),
+            "ipm_ratio": row["ipopt_total_s"] / ipm_total,
+        }
+    )
     row["ratio"] = row["ipopt_total_s"] / ours_total
     row["fatrop_ratio"] = row["fatrop_total_s"] / ours_total
     return row
@@ -214,7 +252,11 @@ def bench_fk(
         ``rel_vs_ipopt_worst`` (and FATROP's): ``(f_ours - f_peer) / |f_peer|`` over the
         scenes; ``rel_median``, ``rel_worst`` against the better peer per scene;
         ``worse`` and ``worse_scenes`` (ours above the better peer by > ``rtol``);
-        ``ipopt_build_s``, ``fatrop_build_s``.
+        ``ipopt_build_s``, ``fatrop_build_s``; ``ipm_*``: the same planner with
+        ``method="interior"`` (:mod:`torchikkt.plan.interior`; ``ipm_s``, ``ipm_total_s``,
+        ``ipm_median_s``, ``ipm_worst_s``, ``ipm_iterations``, ``ipm_converged``,
+        ``ipm_violation``, ``ipm_objective``, ``ipm_rel_median``, ``ipm_rel_worst`` and
+        ``ipm_worse`` against the better peer, ``ipm_ratio`` = IPOPT total / its total).
 
     Raises:
         MissingDependencyError: CasADi is not installed.

@@ -9,8 +9,10 @@ Modules: ``options`` (:class:`PlanOptions`, :class:`PlanResult`); the evaluation
 ``model`` (:class:`~torchikkt.plan.model.Model`: cost and constraints of a planning call),
 ``evaluation`` (an evaluation and its functions: violation, merit, Lagrangian gradient) and
 ``affine`` (affine terms stacked into constant sparse matrices); ``augmented`` (the
-augmented-Lagrangian outer and inner loops), ``polish`` (the KKT polish), ``convex`` (the
-convex-QP path); ``backends`` (linear-algebra backends behind
+augmented-Lagrangian outer and inner loops), ``polish`` (the KKT polish), ``interior``,
+``interior_kkt`` and ``interior_search`` (the primal-dual interior-point method of
+``PlanOptions(method="interior")``: its iterations, its condensed banded step, its filter
+line search), ``convex`` (the convex-QP path); ``backends`` (linear-algebra backends behind
 :class:`~torchikkt.plan.backends.LinearSolver`, with a registry: every factorization and
 solve), ``banded`` (the block-banded matrix), ``band_layout`` (its LAPACK storage maps),
 ``caches`` (the bounded module caches, :func:`clear_caches`), ``solver`` (:func:`plan`,

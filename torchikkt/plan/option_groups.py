@@ -22,6 +22,7 @@ __all__ = [
     "FLAT_NAMES",
     "ConvexOptions",
     "InnerSolver",
+    "InteriorOptions",
     "LineSearch",
     "OptionGroup",
     "PenaltySchedule",
@@ -363,6 +364,43 @@ class ConvexOptions(OptionGroup):
     refinements: int = 3
 
 
+@dataclass(frozen=True)
+class InteriorOptions(OptionGroup):
+    """The primal-dual interior-point method (``PlanOptions(method="interior")``,
+    :mod:`torchikkt.plan.interior`).
+
+    Its constants are IPOPT's defaults (Wächter & Biegler 2006), which the FK rows of
+    ``bench plan --suite fk`` were measured with.
+
+    Attributes:
+        mu_init: the first barrier parameter ``μ``.
+        mu_linear: ``μ`` falls to ``max(μ_min, min(mu_linear μ, μ^mu_power))`` once the
+            barrier problem is solved to ``barrier_tol μ`` ...
+        mu_power: ... (``μ_min``: a tenth of the smaller tolerance).
+        barrier_tol: see ``mu_linear``.
+        tau_min: the fraction to the boundary is ``max(tau_min, 1 - μ)``.
+        bound_push: initial slacks are at least this times ``max(1, |g|)`` (rows violated or
+            nearly active at the start begin inside).
+        max_backtracks: most step halvings of the filter line search; a scene whose search
+            fails goes on with the augmented Lagrangian (from its start).
+        polish: try the KKT polish (:mod:`torchikkt.plan.polish`) from the iterate once
+            ``μ`` is at most ``polish_mu``, on the rows with ``z > s`` (exact multipliers,
+            inactive rows at 0, in a few Newton steps instead of the last barrier problems).
+        polish_mu: see ``polish``.
+    """
+
+    key: ClassVar[str] = "interior"
+    mu_init: float = 0.1
+    mu_linear: float = 0.2
+    mu_power: float = 1.5
+    barrier_tol: float = 10.0
+    tau_min: float = 0.99
+    bound_push: float = 1e-2
+    max_backtracks: int = 30
+    polish: bool = True
+    polish_mu: float = 1e-6
+
+
 GROUPS: tuple[type[OptionGroup], ...] = (
     Tolerances,
     PenaltySchedule,
@@ -370,6 +408,7 @@ GROUPS: tuple[type[OptionGroup], ...] = (
     LineSearch,
     PolishOptions,
     ConvexOptions,
+    InteriorOptions,
 )
 """The option groups in the order :class:`~torchikkt.plan.PlanOptions` holds them."""
 

@@ -18,6 +18,7 @@ from .option_groups import (
     GROUPS,
     ConvexOptions,
     InnerSolver,
+    InteriorOptions,
     LineSearch,
     PenaltySchedule,
     PolishOptions,
@@ -26,9 +27,11 @@ from .option_groups import (
 )
 
 __all__ = [
+    "METHODS",
     "STATUSES",
     "ConvexOptions",
     "InnerSolver",
+    "InteriorOptions",
     "LineSearch",
     "PenaltySchedule",
     "PolishOptions",
@@ -39,6 +42,9 @@ __all__ = [
     "PlanResult",
     "precision_statuses",
 ]
+
+METHODS = ("augmented", "interior")
+"""Values of :attr:`PlanOptions.method`."""
 
 STATUSES = ("converged", "max_iterations", "stalled", "infeasible", "precision_limited")
 """Possible values of :attr:`PlanResult.status` entries (see the planner guide's statuses):
@@ -59,7 +65,8 @@ class PlanOptions:
     Every option lives in one frozen group: ``tolerances`` (:class:`Tolerances`), ``penalty``
     (the augmented-Lagrangian schedule, :class:`PenaltySchedule`), ``inner`` (the inner
     solver, :class:`InnerSolver`), ``line_search`` (:class:`LineSearch`), ``kkt_polish``
-    (:class:`PolishOptions`) and ``convex`` (the convex-QP path, :class:`ConvexOptions`);
+    (:class:`PolishOptions`), ``convex`` (the convex-QP path, :class:`ConvexOptions`) and
+    ``interior`` (the interior-point method, :class:`InteriorOptions`); ``method``,
     ``max_iterations``, ``backend`` and ``warn`` stand alone. The flat names of earlier
     versions stay: ``PlanOptions(mu_init=0.1, max_iterations=400)``, ``opts.mu_init`` and a
     recipe's ``plan: {mu_init: 0.1}`` set and read ``opts.penalty.mu_init`` (the map is
@@ -77,7 +84,14 @@ class PlanOptions:
         line_search: ``armijo``, ``backtrack``, ``max_backtracks``.
         kkt_polish: the KKT polish (``polish``, ``polish_*``, ``exact_polish_hessian``).
         convex: the convex-QP path (``qp``, ``qp_iterations``, its row and cache limits).
-        max_iterations: most Gauss-Newton (and polish Newton) steps per scene in all.
+        interior: the interior-point method (its barrier schedule and line search).
+        method: the solver of problems off the convex-QP path: ``"augmented"`` (the
+            augmented Lagrangian with its KKT polish, :mod:`torchikkt.plan.augmented`) or
+            ``"interior"`` (a primal-dual interior-point method with a filter line search,
+            :mod:`torchikkt.plan.interior`; scenes it cannot finish go on with the
+            augmented Lagrangian).
+        max_iterations: most Gauss-Newton (and polish Newton) steps per scene in all (with
+            ``method="interior"``: its primal-dual steps).
         backend: banded solver (``"auto"``, ``"scipy"``, ``"torch"`` or ``"dense"``).
         warn: emit :class:`PlanNotConvergedWarning` when a scene did not converge.
 
@@ -91,6 +105,8 @@ class PlanOptions:
     line_search: LineSearch = field(default_factory=LineSearch)
     kkt_polish: PolishOptions = field(default_factory=PolishOptions)
     convex: ConvexOptions = field(default_factory=ConvexOptions)
+    interior: InteriorOptions = field(default_factory=InteriorOptions)
+    method: str = "augmented"
     max_iterations: int = 1000
     backend: str = "auto"
     warn: bool = True
@@ -139,6 +155,8 @@ class PlanOptions:
         line_search: LineSearch | Mapping[str, Any] | None = None,
         kkt_polish: PolishOptions | Mapping[str, Any] | None = None,
         convex: ConvexOptions | Mapping[str, Any] | None = None,
+        interior: InteriorOptions | Mapping[str, Any] | None = None,
+        method: str = "augmented",
         max_iterations: int = 1000,
         backend: str = "auto",
         warn: bool = True,
@@ -154,6 +172,7 @@ class PlanOptions:
             "line_search": line_search,
             "kkt_polish": kkt_polish,
             "convex": convex,
+            "interior": interior,
         }
         changes: dict[str, dict[str, Any]] = {}
         for name, value in flat.items():
@@ -173,6 +192,7 @@ class PlanOptions:
             if kind.key in changes:
                 value = dataclasses.replace(value, **changes[kind.key])
             object.__setattr__(self, kind.key, value)
+        object.__setattr__(self, "method", method)
         object.__setattr__(self, "max_iterations", max_iterations)
         object.__setattr__(self, "backend", backend)
         object.__setattr__(self, "warn", warn)
@@ -240,6 +260,8 @@ class PlanOptions:
             raise ConfigError(
                 f"plan option cost_order must be an int ≥ 0 or None, got {self.cost_order!r}"
             )
+        if self.method not in METHODS:
+            raise ConfigError(f"plan option method must be one of {METHODS}, got {self.method!r}")
         if self.qp not in ("auto", "off"):
             raise ConfigError(f"plan option qp must be 'auto' or 'off', got {self.qp!r}")
         self._check_tuning()
@@ -282,6 +304,26 @@ class PlanOptions:
         ):
             if not (isinstance(v, int) and not isinstance(v, bool) and v >= lo):
                 raise ConfigError(f"plan option {name} must be an int ≥ {lo}, got {v!r}")
+        self._check_interior()
+
+    def _check_interior(self) -> None:
+        """The checks of the ``interior`` group."""
+        ip = self.interior
+        for name, v, lo, hi in (
+            ("interior.mu_init", ip.mu_init, 0.0, float("inf")),
+            ("interior.mu_linear", ip.mu_linear, 0.0, 1.0),
+            ("interior.mu_power", ip.mu_power, 1.0, 2.0),
+            ("interior.barrier_tol", ip.barrier_tol, 0.0, float("inf")),
+            ("interior.tau_min", ip.tau_min, 0.0, 1.0),
+            ("interior.bound_push", ip.bound_push, 0.0, float("inf")),
+            ("interior.polish_mu", ip.polish_mu, 0.0, float("inf")),
+        ):
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool)
+            if not (ok and lo < v < hi):
+                raise ConfigError(f"plan option {name} must lie in ({lo}, {hi}), got {v!r}")
+        v = ip.max_backtracks
+        if not (isinstance(v, int) and not isinstance(v, bool) and v >= 1):
+            raise ConfigError(f"plan option interior.max_backtracks must be an int ≥ 1, got {v!r}")
 
     @classmethod
     def from_dict(cls, options: Mapping[str, Any] | None) -> PlanOptions:
@@ -332,7 +374,12 @@ class PlanOptions:
         return out
 
 
-_STANDALONE: dict[str, Any] = {"max_iterations": int, "backend": str, "warn": bool}
+_STANDALONE: dict[str, Any] = {
+    "method": str,
+    "max_iterations": int,
+    "backend": str,
+    "warn": bool,
+}
 """The options outside the groups, with their types."""
 
 

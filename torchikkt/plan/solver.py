@@ -64,6 +64,7 @@ from .augmented import ALSolver, ALState
 from .backends import LinearSolver, get_backend
 from .convex import QPStructure, qp_applies
 from .evaluation import term_jacobian
+from .interior import InteriorSolver, InteriorState
 from .model import Model, Preparation
 from .options import (
     STATUSES,
@@ -287,8 +288,11 @@ class Planner:
         lam_g: list[torch.Tensor],
         *,
         qp: bool,
+        method: str | None = None,
     ) -> PlanResult:
-        """Plan checked inputs: the QP path where it applies (``qp``), the AL for the rest."""
+        """Plan checked inputs: the QP path where it applies (``qp``), then ``method`` (``None``:
+        the options') for the rest: the interior-point method, whose failed scenes go to the
+        augmented Lagrangian, or the augmented Lagrangian."""
         problem = self.problem
         model = Model(self.cost, problem, self.options, x, y, self._prepare(x, y))
         opts = _precision_options(self.options, model, x, y)
@@ -318,6 +322,8 @@ class Planner:
                 x[bad], y[bad], [v[bad] for v in lam_h], [v[bad] for v in lam_g], qp=False
             )
             return _merge(result, rest, bad)
+        if (opts.method if method is None else method) == "interior":
+            return self._interior(model, x, y, lam_h, lam_g, opts)
         st = ALState(x, lam_h, lam_g, opts)
         if opts.mu_relative and problem.has_constraints:
             scale = model.penalty_scale(x)
@@ -343,6 +349,39 @@ class Planner:
             tolerances=tolerances,
             messages=messages,
         )
+
+    def _interior(self, model: Model, x, y, lam_h, lam_g, opts: PlanOptions) -> PlanResult:
+        """The interior-point method (:mod:`torchikkt.plan.interior`); its failed scenes are
+        planned again from their starts by the augmented Lagrangian."""
+        problem = self.problem
+        names = [t.name for t in problem.equalities + problem.inequalities]
+        st = InteriorState(model, x, lam_h, lam_g, opts)
+        with evaluation_scope():  # terms may reuse work on equal inputs (problem/reuse.py)
+            history = InteriorSolver(model, opts, self.backend).run(st)
+        result = PlanResult(
+            x=st.x,
+            multipliers=dict(zip(names, st.lam_h + st.lam_g)),
+            status=tuple("converged" if c else "max_iterations" for c in st.converged.tolist()),
+            converged=st.converged.clone(),
+            iterations=st.iterations,
+            history=history,
+            objective=st.objective,
+            stationarity=st.stationarity,
+            violation=st.violation,
+            tolerances=(opts.tol_stationarity, opts.tol_violation),
+        )
+        bad = torch.nonzero(st.failed).flatten()
+        if bad.numel() == 0:
+            return result
+        rest = self._solve(
+            x[bad],
+            y[bad],
+            [v[bad] for v in lam_h],
+            [v[bad] for v in lam_g],
+            qp=False,
+            method="augmented",
+        )
+        return _merge(result, rest, bad)
 
     def _qp_structure(self, model: Model) -> QPStructure | None:
         """The QP path's prepared structure for ``model``'s preparation, ``None`` where the
