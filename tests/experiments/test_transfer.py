@@ -64,3 +64,24 @@ def test_an_unknown_arm_is_a_config_error():
 
     with pytest.raises(ConfigError, match="unknown arm"):
         transfer.make_setup("atlas", 16, "span")
+
+
+def test_the_elbow_of_the_outside_teacher_is_found_where_the_greedy_search_takes_proxies():
+    """The planted case: the teacher's elbow term is the library member
+    clear_table_link_4_30cm (and its hover a sum of the tool's 5 and 15 cm clearances). The
+    greedy forward search takes link_7's clearance (a proxy of the tool with per-step
+    weights, 1.8e-10) and cannot leave it; the search ranked by the whole library's fit
+    finds the teacher's terms and fits them to rounding level."""
+    from torchikkt.bench.ipopt import IpoptReference
+    from torchikkt.kkt import select_features
+
+    setup = transfer.make_setup("iiwa7", 24, "outside")
+    reference = IpoptReference(setup.teacher, setup.teacher_problem)
+    x0, y = transfer.draw_scenes(setup, 6, setup.train, 0)
+    x = torch.stack([reference.solve(x0[b], y[b])["x"] for b in range(len(y))])
+    got = select_features(setup.links, setup.constraints, x, y, base=("acceleration", "reach"))
+    assert got.strategy == "ranked" and got.fit.loss < 1e-18
+    assert {"clear_table_link_4_30cm", "jerk", "axis_down"} <= set(got.chosen)
+    assert not any("link_7" in name for name in got.chosen)
+    forward = got.finalists["forward"]
+    assert any("link_7" in name for name in forward.features) and forward.loss > 1e-12

@@ -7,7 +7,8 @@ import torch
 
 from torchikkt.costs import SquaredFeatureCost
 from torchikkt.errors import ConfigError
-from torchikkt.kkt import select_features
+from torchikkt.kkt import PlannedValidation, fit_linear, planned_error, select_features
+from torchikkt.kkt.planned import fold_indices
 from torchikkt.plan import PlanOptions, make_demos
 from torchikkt.problem import Acceleration, Linear, Problem, StateTarget, Velocity
 from torchikkt.robot.library import Candidate
@@ -84,3 +85,55 @@ def test_bad_calls_are_library_errors():
     odd = [Candidate(Velocity("v"), "rbf", "smoothness")]
     with pytest.raises(ConfigError, match="'shared' or 'direct'"):
         select_features(odd, problem, x, y)
+
+
+def test_the_ranked_search_follows_the_library_fit_to_the_teachers_features():
+    x, y, problem = demos(
+        ["acceleration", "goal", "middle"], {"acceleration": 1.0, "goal": 50.0, "middle": 10.0}
+    )
+    got = select_features(candidates(), problem, x, y, base=("goal",), strategy="ranked")
+    assert got.strategy == "ranked" and set(got.chosen) == {"goal", "acceleration", "middle"}
+    assert got.fit.loss < 1e-20
+    # no detour through velocity: the library's fit gives it no weight
+    assert all("velocity" not in step.features for step in got.path)
+    assert list(got.finalists) == ["ranked"]
+    both = select_features(candidates(), problem, x, y, base=("goal",))
+    assert set(both.finalists) == {"forward", "ranked"}
+    # both searches fit exactly with the same set: the tie goes to the forward search
+    assert both.strategy == "forward" and set(both.chosen) == set(got.chosen)
+    assert "ranked search" in both.table() and both.to_dict()["strategy"] == "forward"
+
+
+def test_planned_error_is_zero_for_the_teachers_set_and_not_for_a_wrong_one():
+    x, y, problem = demos(["velocity", "goal"], {"velocity": 1.0, "goal": 20.0})
+    spec = PlannedValidation(folds=2)
+    got = select_features(candidates(), problem, x, y, base=("goal",), validation=spec)
+    assert set(got.chosen) == {"goal", "velocity"}
+    for step in got.finalists.values():  # held-out demos planned with the fitted set
+        assert step.planned is not None and step.planned < 1e-6
+        assert len(step.planned_errors) == len(x)
+
+    def fit_on(names, rest):
+        cost = SquaredFeatureCost(
+            [c.term for c in candidates() if c.name in names], T, weights="shared"
+        )
+        sub = Problem(T, N, [], scene_dim=4)
+        fit_linear(cost, sub, x[rest], y[rest], nonneg=True, check_minima=False, warn=False)
+        return cost, sub
+
+    wrong = planned_error(["goal", "acceleration"], fit_on, x, y, spec)
+    assert wrong.median > 1e-3 and wrong.mean >= wrong.median * 0.5
+    assert fold_indices(5, 2) == [[0, 2, 4], [1, 3]] and fold_indices(3, 9) == [[0], [1], [2]]
+
+
+def test_bad_strategies_and_validations_are_config_errors():
+    x, y, problem = demos(["acceleration", "goal"], {"acceleration": 1.0, "goal": 5.0}, count=2)
+    with pytest.raises(ConfigError, match="strategy must be one of"):
+        select_features(candidates(), problem, x, y, strategy="beam")
+    with pytest.raises(ConfigError, match="at least 2 training demos"):
+        select_features(candidates(), problem, x[:1], y[:1], validation=PlannedValidation())
+    for bad in ({"folds": 1}, {"folds": True}, {"atol": -1.0}, {"options": {"tol": 1}}):
+        with pytest.raises(ConfigError, match="PlannedValidation"):
+            PlannedValidation(**bad)
+    with pytest.raises(ConfigError, match="at least 2 training demos"):
+        fold_indices(1, 3)

@@ -31,14 +31,16 @@ heights; test scenes inside that range (``interpolation``) and outside it, 2–6
 
 * ``ikkt-fixed``: the exact fit of acceleration, velocity and reach (the features a user
   writes first: the teacher is outside them);
-* ``ikkt-library``: forward selection over the generic feature library
-  (:func:`torchikkt.robot.feature_library`, :func:`torchikkt.kkt.select_features`) on the
-  training demos only, then the exact fit of the selected set.
+* ``ikkt-library``: feature selection over the generic feature library
+  (:func:`torchikkt.robot.feature_library`, :func:`torchikkt.kkt.select_features`: the
+  greedy forward search and the search ranked by the whole library's fit) on the training
+  demos only, then the exact fit of the selected set.
 
 * ``ikkt-links`` (teacher ``"outside"``, not in ``quick``): the same selection over the
   library with the ``"link_clearance"`` family added, the clearance of every moving link's
   origin above the table (the generic family that a term on a part of the arm, the elbow,
-  needs);
+  needs), the two searches' sets compared by their held-out planned error
+  (:class:`torchikkt.kkt.PlannedValidation`);
 * ``cioc-fixed``, ``cioc-library``: CIOC (:func:`torchikkt.baselines.fit_cioc`, the Laplace
   likelihood with the Gauss-Newton Hessian; it has no constraints) on the same two feature
   sets, planned like the IKKT costs with the test scene's constraints.
@@ -71,7 +73,7 @@ from ..baselines import DMP, DemoBlend, MeanDemo, ProMP, SceneRegressor, fit_cio
 from ..costs import SquaredFeatureCost
 from ..data.metrics import dtw_distance
 from ..errors import ConfigError
-from ..kkt import fit_linear, leave_one_demo_out, select_features
+from ..kkt import PlannedValidation, fit_linear, leave_one_demo_out, select_features
 from ..plan import PlanOptions, plan
 from ..problem import Problem
 from .common import ensure_dir, new_figure, one_thread, print_table, save_figure, write_rows
@@ -147,14 +149,20 @@ def _metrics(setup, reference, x, x_teacher, f_teacher, y, converged=None) -> di
     }
 
 
-def _select(setup: Setup, library: list, x: torch.Tensor, y: torch.Tensor):
-    """Forward selection over ``library`` on the training demos, and what it reports."""
-    chosen = select_features(library, setup.constraints, x, y, base=setup.base)
+def _select(setup: Setup, library: list, x: torch.Tensor, y: torch.Tensor, planned: bool = False):
+    """Feature selection over ``library`` on the training demos, and what it reports
+    (``planned``: the searches' sets compared by their held-out planned error)."""
+    validation = PlannedValidation(options=PLAN_OPTIONS) if planned else None
+    chosen = select_features(
+        library, setup.constraints, x, y, base=setup.base, validation=validation
+    )
     info = {
         "fit_loss": float(chosen.fit.loss),
         "features": len(chosen.chosen),
         "selected": ", ".join(chosen.chosen),
         "library_loss": chosen.library.loss,
+        "search": chosen.strategy,
+        "finalists": chosen.to_dict()["finalists"],
     }
     print(chosen.table(), flush=True)
     return chosen, info
@@ -182,7 +190,7 @@ def _learners(
     chosen, info = _select(setup, setup.library, x, y)
     out["ikkt-library"] = (chosen.design.cost, chosen.problem, info)
     if links:
-        with_links, links_info = _select(setup, setup.links, x, y)
+        with_links, links_info = _select(setup, setup.links, x, y, planned=True)
         out["ikkt-links"] = (with_links.design.cost, with_links.problem, links_info)
     # CIOC (no constraints in its likelihood) on the same two feature sets, planned with the
     # test scene's constraints like the IKKT costs

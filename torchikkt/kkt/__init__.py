@@ -43,12 +43,16 @@ from .multipliers import (
     multipliers_by_constraint,
 )
 from .nonlinear import fit, fit_nonlinear
+from .planned import PlannedScore, PlannedValidation, planned_error
 from .select import Selection, leave_one_demo_out
 from .tracking import TrackingFit, acceleration_operator, fit_tracking, plan_tracking
 
 __all__ = [
     "FeatureSelection",
+    "PlannedScore",
+    "PlannedValidation",
     "SelectionStep",
+    "planned_error",
     "select_features",
     "ActiveSet",
     "ConstraintCurvature",
