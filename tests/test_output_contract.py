@@ -357,6 +357,35 @@ def test_lightning_default_folder_is_a_run_folder(tmp_path, capsys):
     assert (run.parent / "version_1" / "report.json").exists()
 
 
+def _not_empty_warnings(record) -> list[str]:
+    return [str(w.message) for w in record if "not empty" in str(w.message)]
+
+
+def test_a_held_lightning_folder_is_not_called_a_folder_of_old_logs(tmp_path, recwarn):
+    """Lightning's "exists and is not empty" (the logger's, the checkpoint folder's) does
+    not show for a run the contract holds: the folder lists only the contract's files (the
+    lock, the journal, the earlier run set aside by --force)."""
+    out = tmp_path / "out"
+    first = ["fit", "--config", str(LIGHTNING), "--output", str(out)]
+    assert main(first) == 0
+    assert _not_empty_warnings(recwarn) == []
+    earlier = (out / "metrics.csv").read_text()
+    assert main([*first, "--force"]) == 0  # the earlier run is replaced on purpose
+    assert _not_empty_warnings(recwarn) == []
+    assert (out / "metrics.csv").read_text().splitlines()[0] == earlier.splitlines()[0]
+    ckpts = sorted(p.name for p in (out / "checkpoints").iterdir())
+    assert len(ckpts) == 2 and "last.ckpt" in ckpts  # the new run's only, no last-v1.ckpt
+    # the default run folder, a fixed version rerun with --force
+    fixed = _lightning(tmp_path, "--trainer.logger.init_args.version", "0")
+    assert main(fixed) == 0 and main([*fixed, "--force"]) == 0
+    assert _not_empty_warnings(recwarn) == []
+    # a file the contract did not set aside is still worth Lightning's warning
+    (out / "notes.txt").write_text("mine")
+    assert main([*first, "--force"]) == 0
+    assert _not_empty_warnings(recwarn) != []
+    assert (out / "notes.txt").read_text() == "mine"
+
+
 def test_lightning_default_folder_held_by_another_run_exits_2(tmp_path, capsys):
     run = tmp_path / "logs" / "linear_lightning_reach2d" / "version_0"
     with run_folder(run, "plan"):

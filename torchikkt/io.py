@@ -55,6 +55,7 @@ __all__ = [
     "check_output_dir",
     "check_output_file",
     "check_overwrite",
+    "contract_file",
     "load_torch_file",
     "mark_made",
     "output_file",
@@ -95,6 +96,12 @@ def _hidden(rel: str) -> bool:
         or bool(TEMPORARY_NAME.match(name))
         or bool(_BESIDE.match(name))
     )
+
+
+def contract_file(rel: str) -> bool:
+    """Whether ``rel`` (a path relative to a run folder) is one of the contract's own files:
+    the lock, the manifest, a journal, the earlier results set aside, a temporary."""
+    return _hidden(rel)
 
 
 def _files(d: Path) -> dict[str, int]:

@@ -77,10 +77,12 @@ TRAINER_DEFAULTS = {
 }
 
 
-def _cli_class(force: bool = False, contract: bool = False):
+def _cli_class(force: bool = False, contract: bool = False, held: bool = False):
     """The LightningCLI class; ``contract``: hold the logger's run folder (the default
     ``runs/NAME/version_k``, or a recipe's fixed version) under the output-folder contract
-    (:func:`torchikkt.io.run_folder`, ``force`` as ``--force``) while the run writes."""
+    (:func:`torchikkt.io.run_folder`, ``force`` as ``--force``) while the run writes;
+    ``held`` (or ``contract``): the run folder is held so (by ``main`` for ``--output``),
+    and the CSV logger is told so (:func:`_tell_logger_the_folder_is_held`)."""
     from lightning.pytorch.callbacks import ModelCheckpoint
     from lightning.pytorch.cli import LightningCLI
 
@@ -123,6 +125,8 @@ def _cli_class(force: bool = False, contract: bool = False):
                         stack.enter_context(
                             run_folder(log_dir, "fit", force=force, writes=LIGHTNING_FILES)
                         )
+                    if (held or contract) and subcommand == "fit":
+                        _tell_logger_the_folder_is_held(self.trainer.logger)
                     super()._run_subcommand(subcommand)
             except BaseException:
                 if log_dir is not None and not existed:
@@ -130,6 +134,36 @@ def _cli_class(force: bool = False, contract: bool = False):
                 raise
 
     return IKKTLightningCLI
+
+
+def _tell_logger_the_folder_is_held(logger) -> None:
+    """Give a :class:`~lightning.pytorch.loggers.CSVLogger` an experiment writer that knows
+    its folder is held by the output contract.
+
+    Lightning's writer warns "Experiment logs directory ... exists and is not empty" (and
+    deletes a ``metrics.csv`` there) whenever the folder lists anything, so it warned on
+    every ``--output`` run and every ``--force`` rerun: the contract's own hidden files (the
+    lock, the journal, the earlier run's files set aside) are in it. Those are no earlier
+    logs; the earlier run's ``metrics.csv`` was already set aside (and comes back if this
+    run fails), so only files the contract did not set aside still count. Other loggers
+    are left as they are.
+    """
+    from lightning.pytorch.loggers import CSVLogger
+    from lightning.pytorch.loggers.csv_logs import ExperimentWriter
+
+    from ..io import contract_file
+
+    if not isinstance(logger, CSVLogger) or getattr(logger, "_experiment", None) is not None:
+        return
+
+    class HeldFolderWriter(ExperimentWriter):
+        def _check_log_dir_exists(self) -> None:
+            entries = os.listdir(self.log_dir) if os.path.isdir(self.log_dir) else []
+            if any(not contract_file(name) for name in entries):
+                super()._check_log_dir_exists()
+
+    os.makedirs(logger.root_dir, exist_ok=True)
+    logger._experiment = HeldFolderWriter(log_dir=logger.log_dir)
 
 
 def _log_dir(trainer) -> Path | None:
@@ -355,7 +389,11 @@ def main(argv: list[str] | None = None) -> None:
             stack.enter_context(_lightning_console(args))
             # relative paths of the recipe: the current folder, else beside it (torchikkt.config)
             stack.enter_context(recipe_context(_config_path(args)))
-            _cli_class(force=force, contract=target is None and main_rank)(
+            _cli_class(
+                force=force,
+                contract=target is None and main_rank,
+                held=target is not None and main_rank,
+            )(
                 KKTModule,
                 DemoDataModule,
                 subclass_mode_model=True,
