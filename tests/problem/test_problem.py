@@ -537,10 +537,21 @@ def test_window_data_is_cached_and_follows_edits():
     assert term.window_data(6, cpu, F64)[0].tolist() == [2, 4, 5]
     term.order = 2  # so is the order
     assert term.window_data(6, cpu, F64)[1].tolist() == [[0, 1, 2], [2, 3, 4], [3, 4, 5]]
+
     # a subclass that overrides steps() is asked every time
+    class EveryOther(Velocity):
+        def steps(self, horizon):
+            return super().steps(horizon)[::2]
+
+    other = EveryOther("o", times="all")
+    assert other.window_data(4, cpu, F64)[0].tolist() == [1, 3]
+    assert other.window_data(4, cpu, F64)[1] is not other.window_data(4, cpu, F64)[1]
+    # the acceleration's steps are cached by its times and from_rest
     acc = Acceleration("a", from_rest=False)
     assert acc.window_data(4, cpu, F64)[0].tolist() == [2, 3, 4]
-    assert acc.window_data(4, cpu, F64)[1] is not acc.window_data(4, cpu, F64)[1]
+    assert acc.window_data(4, cpu, F64)[1] is acc.window_data(4, cpu, F64)[1]
+    acc.from_rest = True
+    assert acc.window_data(4, cpu, F64)[0].tolist() == [1, 2, 3, 4]
 
 
 def test_last_input_memo_keeps_keys_by_reference_and_sees_writes():

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import scipy.sparse as sp
 import torch
 
 from ..errors import ShapeError
@@ -88,6 +89,14 @@ def sparse_csr(rows: torch.Tensor, cols: torch.Tensor, vals: torch.Tensor, shape
     return torch.sparse_csr_tensor(crow, cols, vals, (n_rows, n_cols), check_invariants=False)
 
 
+def _scipy_csr(mat: torch.Tensor) -> sp.csr_matrix:
+    """A torch CSR matrix (on the CPU) as scipy's, on the same arrays."""
+    return sp.csr_matrix(
+        (mat.values().numpy(), mat.col_indices().numpy(), mat.crow_indices().numpy()),
+        shape=tuple(mat.shape),
+    )
+
+
 class AffineRows:
     """Affine terms stacked row by row into constant sparse matrices.
 
@@ -148,6 +157,10 @@ class AffineRows:
         )
         self.band_size = horizon * (order + 1) * n * n
         self._gram_t: torch.Tensor | None = None
+        # float64 on the CPU: the same CSR arrays as scipy matrices (see values)
+        self._host: tuple[sp.csr_matrix, sp.csr_matrix] | None = None
+        if self.dtype == torch.float64 and dev.type == "cpu":
+            self._host = (_scipy_csr(self.mat), _scipy_csr(self.mat_t))
 
     def _check_span(self, rows: torch.Tensor, cols: torch.Tensor) -> None:
         """Raise where a row's entries on ``x_{1:T}`` span more steps than the band order."""
@@ -207,13 +220,27 @@ class AffineRows:
         flat.index_add_(0, pos, torch.index_select(d.to(outer), 0, row) * outer)
         return flat.reshape(self.horizon, self.order + 1, self.n, self.n)
 
+    def _product(self, which: int, dense: torch.Tensor) -> torch.Tensor:
+        """``M dense`` for ``M`` the matrix (0) or its transpose over ``x_{1:T}`` (1), and
+        ``dense (cols, B)``.
+
+        On the CPU in float64 by scipy's CSR product on the same arrays: each entry is its
+        row's sum in the row's order, as torch's product gives it (the same bits; tested), at
+        a tenth of torch's fixed cost per product on small matrices.
+        """
+        host = self._host
+        if host is not None and dense.device.type == "cpu" and dense.dtype == torch.float64:
+            if not dense.requires_grad:
+                return torch.from_numpy(host[which] @ dense.numpy())
+        return torch.sparse.mm(self.mat_t if which else self.mat, dense)
+
     def values(self, x: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
         """``A vec(x) + a``: ``(B, rows)`` for ``x (B, T+1, n)`` and offsets ``(B, rows)``."""
-        return torch.sparse.mm(self.mat, x.reshape(x.shape[0], -1).T).T + offset
+        return self._product(0, x.reshape(x.shape[0], -1).T).T + offset
 
     def rmatvec(self, v: torch.Tensor) -> torch.Tensor:
         """``Aᵀ v`` over ``x_{1:T}``: ``(B, T, n)`` for ``v (B, rows)``."""
-        out = torch.sparse.mm(self.mat_t, v.T).T
+        out = self._product(1, v.T).T
         return out.reshape(v.shape[0], self.horizon, self.n)
 
     def gram(self, d: torch.Tensor) -> torch.Tensor:

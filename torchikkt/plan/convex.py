@@ -44,7 +44,6 @@ from .backends import BandFactor, LinearSolver
 from .backends.dual_qp import active_set_dual, dual_qp
 from .backends.host_band import host_band
 from .banded import BlockBandedMatrix
-from .evaluation import Evaluation, lagrangian_gradient, violation
 from .model import Model
 from .options import PlanOptions
 
@@ -166,11 +165,17 @@ class QPStructure:
         self.f_zt = self.f_z.T
         self.a_zt = self.a_z.T
         self.c_z = sp.vstack([self.a_z, self.g_z], format="csr")
+        # the x_0 columns of the features, equalities and inequalities: one product per call
+        self.m_f = self.f_0.shape[0]
+        self.c_0 = sp.vstack([self.f_0, self.a_0, self.g_0], format="csr")
         self.c_zt = self.c_z.T.tocsr()  # (faster than the view for its many columns)
         self.g_zt_csc = self.g_z.T
         self.m_e, self.m_i = self.a_z.shape[0], self.g_z.shape[0]
         band = host_band(const_hess)[0].astype(np.float64)
         self.h_csr = _band_csr(band)
+        # C z and H z by one product (each row's sum as in its own matrix)
+        self.m_c = self.m_e + self.m_i
+        self.c_zh = sp.vstack([self.c_z, self.h_csr], format="csr")
         # ρ: the mean Hessian diagonal over the mean squared equality row norm (the polish's)
         self.rho = 0.0
         # Ĥ in float64 on the host (the shift's product in the plan's dtype, then promoted)
@@ -213,6 +218,19 @@ class QPStructure:
     def _hsolve(self, rhs: np.ndarray) -> np.ndarray:
         """``Ĥ⁻¹ rhs`` for ``rhs (N, k)`` by the backend's factor."""
         return self.factor.solve(torch.from_numpy(rhs)).numpy()
+
+    def _schur(self, work: np.ndarray, s_ek: np.ndarray, gy_k: np.ndarray) -> np.ndarray:
+        """The Schur complement ``C Ĥ⁻¹ Cᵀ`` of the equalities and the rows ``work``."""
+        if not work.size:
+            return self.s_ee
+        m_e, k = self.m_e, work.size
+        s_kk = gy_k[work]
+        schur = np.empty((m_e + k, m_e + k))
+        schur[:m_e, :m_e] = self.s_ee
+        schur[:m_e, m_e:] = s_ek
+        schur[m_e:, :m_e] = s_ek.T
+        schur[m_e:, m_e:] = 0.5 * (s_kk + s_kk.T)
+        return schur
 
     def _columns(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``Y_K = Ĥ⁻¹ G_Kᵀ``, ``A Y_K`` and ``G Y_K`` for the inequality rows ``K``.
@@ -289,72 +307,81 @@ class QPStructure:
                 while len(trace) <= k:
                     trace.append([])
                 trace[k].append((bi, fv, v, sv, size))
-        xs, lam_h_out, lam_g_out = self._plans(model, x, z_all, nu_e_all, nu_i_all)
+        xs, nu_e, nu_i = self._tensors(x, z_all, nu_e_all, nu_i_all)
         # the planner's own KKT check, in the plan's dtype
-        scenes = model.all_scenes()
-        ev = model.evaluate(xs, scenes, derivatives=False)
-        f, grad = model.stacked_features(xs, scenes)
-        full = Evaluation(f, ev.eq, ev.ineq, grad_f=grad, fused=ev.fused)
-        stat = lagrangian_gradient(full, lam_h_out, lam_g_out).abs().flatten(1).amax(1)
-        viol = violation(ev)
+        objective, stat, viol = self._kkt_check(model, xs, nu_e, nu_i)
         ok = (stat <= opts.tol_stationarity) & (viol <= opts.tol_violation)
         solved = ok & torch.as_tensor(found, device=x.device)
-        history = _history(trace, steps, solved.tolist(), ev.f, viol, stat)
+        history = _history(trace, steps, solved.tolist(), objective, viol, stat)
         return QPOutcome(
             x=xs,
-            lam_h=lam_h_out,
-            lam_g=lam_g_out,
+            lam_h=_per_term(nu_e, model.prepared.fused.eq, model.prepared.fused.eq_pos, model.eq),
+            lam_g=_per_term(
+                nu_i, model.prepared.fused.ineq, model.prepared.fused.ineq_pos, model.ineq
+            ),
             iterations=torch.as_tensor(steps, device=x.device),
             history=history,
-            objective=ev.f,
+            objective=objective,
             stationarity=stat,
             violation=viol,
             solved=solved,
         )
+
+    def _tensors(self, x: torch.Tensor, z_all, nu_e_all, nu_i_all):
+        """The trajectories and the stacked multipliers of the host solutions, in ``x``'s
+        dtype."""
+        b, n = x.shape[0], self.n
+        dt, dev = x.dtype, x.device
+        xs = x.detach().clone()
+        xs[:, 1:] = torch.as_tensor(z_all, dtype=dt, device=dev).reshape(b, -1, n)
+        nu_e = torch.as_tensor(nu_e_all, dtype=dt, device=dev)
+        nu_i = torch.as_tensor(nu_i_all, dtype=dt, device=dev)
+        return xs, nu_e, nu_i
+
+    @staticmethod
+    def _kkt_check(model: Model, xs: torch.Tensor, nu_e: torch.Tensor, nu_i: torch.Tensor):
+        """Objective, stationarity and violation ``(B,)`` of plans ``xs`` with the stacked
+        multipliers, evaluated by the model's stacked rows in the plan's dtype (on the QP path
+        every feature and constraint with active steps is in them)."""
+        prep = model.prepared
+        fused = prep.fused
+        f, grad = model.stacked_features(xs, model.all_scenes())
+        parts = []
+        if fused.eq is not None and model.eq_offset is not None:
+            parts.append(fused.eq.values(xs, model.eq_offset).abs())
+            grad = grad + fused.eq.rmatvec(nu_e)
+        if fused.ineq is not None and model.ineq_offset is not None:
+            parts.append(fused.ineq.values(xs, model.ineq_offset).clamp(min=0))
+            grad = grad + fused.ineq.rmatvec(nu_i)
+        stat = grad.abs().flatten(1).amax(1)
+        parts = [v for v in parts if v.numel() > 0]
+        viol = torch.cat(parts, dim=1).amax(dim=1) if parts else f.new_zeros(f.shape[0])
+        return f, stat, viol
 
     def _scene_data(self, model: Model, x: torch.Tensor, lam_g: list[torch.Tensor]):
         """Per scene on the host: ``u = Ĥ⁻¹ q̂``, ``∇f`` and ``f`` at ``z = 0``, the constraint
         values there, ``A u``, ``G u`` and the warm-started working set."""
         b, n = x.shape[0], self.n
         fused = model.prepared.fused
+        m_f, m_e = self.m_f, self.m_e
         x0 = x[:, 0].detach().cpu().numpy().astype(np.float64).reshape(b, n)
-        # values at z = 0 (x_0 fixed): feature residuals, constraint values
-        r0 = (self.f_0 @ x0.T).T + _host(model.feature_offset, b)
-        c_e = (self.a_0 @ x0.T).T + _host(model.eq_offset, b) if self.m_e else np.zeros((b, 0))
-        c_i = (self.g_0 @ x0.T).T + _host(model.ineq_offset, b) if self.m_i else np.zeros((b, 0))
+        # values at z = 0 (x_0 fixed): feature residuals, constraint values (rows of C_0 x_0
+        # as the split products gave them: a row's sum does not depend on the others)
+        at0 = (self.c_0 @ x0.T).T
+        r0 = at0[:, :m_f] + _host(model.feature_offset, b)
+        c_e = at0[:, m_f : m_f + m_e] + _host(model.eq_offset, b) if m_e else np.zeros((b, 0))
+        c_i = at0[:, m_f + m_e :] + _host(model.ineq_offset, b) if self.m_i else np.zeros((b, 0))
         q = 2.0 * (self.f_zt @ (self.w * r0).T).T  # (B, N) ∇f at z = 0
         f0 = (self.w * r0 * r0).sum(1)
-        q_hat = q + self.rho * (self.a_zt @ c_e.T).T if self.m_e else q
+        q_hat = q + self.rho * (self.a_zt @ c_e.T).T if m_e else q
         u = self._hsolve(np.ascontiguousarray(q_hat.T)).T  # (B, N)
-        au = (self.a_z @ u.T).T if self.m_e else np.zeros((b, 0))
-        gu = (self.g_z @ u.T).T if self.m_i else np.zeros((b, 0))
+        cu = (self.c_z @ u.T).T
+        au, gu = cu[:, :m_e], cu[:, m_e:]
         warm = np.zeros((b, self.m_i), dtype=bool)
         if self.m_i and fused.ineq is not None:
             flat = fused.flat(list(lam_g), fused.ineq_pos)
             warm = flat.detach().cpu().numpy() > 0
         return u, q, f0, c_e, c_i, au, gu, warm
-
-    def _plans(self, model: Model, x: torch.Tensor, z_all, nu_e_all, nu_i_all):
-        """The trajectories and per-term multipliers of the host solutions, in ``x``'s dtype."""
-        b, n = x.shape[0], self.n
-        fused = model.prepared.fused
-        dt, dev = x.dtype, x.device
-        xs = x.detach().clone()
-        xs[:, 1:] = torch.as_tensor(z_all, dtype=dt, device=dev).reshape(b, -1, n)
-
-        def per_term(flat: np.ndarray, rows: AffineRows | None, pos: list[int], like):
-            out = [t.new_zeros(t.shape) for t in like]
-            if rows is not None and flat.shape[1]:
-                views = rows.split(torch.as_tensor(flat, dtype=dt, device=dev))
-                for i, v in zip(pos, views):
-                    out[i] = v.clone()
-            return out
-
-        zeros_h = [model.eq[i].offset[:1].expand(b, -1, -1) for i in range(len(model.eq))]
-        zeros_g = [model.ineq[i].offset[:1].expand(b, -1, -1) for i in range(len(model.ineq))]
-        lam_h_out = per_term(nu_e_all, fused.eq, fused.eq_pos, zeros_h)
-        lam_g_out = per_term(nu_i_all, fused.ineq, fused.ineq_pos, zeros_g)
-        return xs, lam_h_out, lam_g_out
 
     def _solve_scene(
         self,
@@ -390,12 +417,7 @@ class QPStructure:
             if m_e + work.size > self.max_rows:
                 return None, trace
             y_k, s_ek, gy_k = self._columns(work)
-            if work.size:
-                s_kk = gy_k[work]
-                s_kk = 0.5 * (s_kk + s_kk.T)
-                schur = np.block([[self.s_ee, s_ek], [s_ek.T, s_kk]])
-            else:
-                schur = self.s_ee
+            schur = self._schur(work, s_ek, gy_k)
             r = np.concatenate([c_e - au, c_i[work] - gu[work]])
             bounded = np.zeros(m_e + work.size, dtype=bool)
             bounded[m_e:] = True
@@ -408,10 +430,9 @@ class QPStructure:
             else:
                 nu = np.zeros(0)
             z = -u - self.y_e @ nu[:m_e] - y_k @ nu[m_e:]
-            values = self.c_z @ z  # the equality rows, then the inequality rows
-            h, g = values[:m_e] + c_e, values[m_e:] + c_i
+            values = self.c_zh @ z  # the equality rows, the inequality rows, then H z
+            h, g, hz = values[:m_e] + c_e, values[m_e : self.m_c] + c_i, values[self.m_c :]
             viol = max(float(np.abs(h).max(initial=0.0)), float(g.max(initial=0.0)))
-            hz = self.h_csr @ z
             nu_all = np.zeros(m_e + self.m_i)
             nu_all[:m_e] = nu[:m_e]
             nu_all[m_e + work] = nu[m_e:]
@@ -453,6 +474,17 @@ class QPStructure:
                 return None, trace
             nu_old = nu
         return None, trace
+
+
+def _per_term(flat: torch.Tensor, rows: AffineRows | None, pos: list[int], caches):
+    """Per term ``(B, R, m)`` multipliers from the stacked ``flat (B, rows)``: the stacked
+    terms' parts, zeros for the others (terms without active steps)."""
+    b = flat.shape[0]
+    out: list[torch.Tensor | None] = [None] * len(caches)
+    if rows is not None and flat.shape[1]:
+        for i, v in zip(pos, rows.split(flat)):
+            out[i] = v.clone()
+    return [flat.new_zeros(b, *c.offset.shape[1:]) if v is None else v for v, c in zip(out, caches)]
 
 
 def _history(trace, steps, solved_l, objective, viol, stat) -> list[dict[str, Any]]:

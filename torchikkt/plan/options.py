@@ -363,8 +363,16 @@ class PlanOptions:
 
     @classmethod
     def coerce(cls, options: PlanOptions | Mapping[str, Any] | None) -> PlanOptions:
-        """``options`` itself, :meth:`from_dict` of a mapping, or the defaults for ``None``."""
-        return options if isinstance(options, PlanOptions) else cls.from_dict(options)
+        """``options`` itself, :meth:`from_dict` of a mapping, or the defaults for ``None``
+        (one shared instance: the options are frozen, and building them costs more than a
+        small plan)."""
+        if isinstance(options, PlanOptions):
+            return options
+        if options is None and cls is PlanOptions:
+            if not _DEFAULTS:
+                _DEFAULTS.append(cls())
+            return _DEFAULTS[0]
+        return cls.from_dict(options)
 
     def to_dict(self) -> dict[str, Any]:
         """The options as a plain dict of the groups' dicts and the standalone options
@@ -373,6 +381,9 @@ class PlanOptions:
         out.update({k: getattr(self, k) for k in _STANDALONE})
         return out
 
+
+_DEFAULTS: list[PlanOptions] = []
+"""The default options of :meth:`PlanOptions.coerce` (built on first use)."""
 
 _STANDALONE: dict[str, Any] = {
     "method": str,

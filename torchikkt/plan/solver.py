@@ -47,8 +47,9 @@ steps on one banded Cholesky factor prepared per planner, and only the scenes it
 from __future__ import annotations
 
 import dataclasses
+import threading
 import warnings
-from collections.abc import Mapping
+from collections.abc import Hashable, Mapping
 from typing import Any
 
 import torch
@@ -62,6 +63,7 @@ from ..problem.terms import Term
 from ..progress import report, watched
 from .augmented import ALSolver, ALState
 from .backends import LinearSolver, get_backend
+from .caches import BoundedCache
 from .convex import QPStructure, qp_applies
 from .evaluation import term_jacobian
 from .interior import InteriorSolver, InteriorState
@@ -75,6 +77,7 @@ from .options import (
     precision_statuses,
 )
 from .stalls import statuses
+from .structure_key import StructureKey, structure_key
 
 __all__ = [
     "PlanNotConvergedError",
@@ -117,10 +120,50 @@ def _initial_trajectory(problem: Problem, x0: torch.Tensor) -> torch.Tensor:
     )
 
 
+def _start_multipliers(
+    problem: Problem, x: torch.Tensor, given: Mapping[str, torch.Tensor] | None
+) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """Per equality and inequality term, the start multipliers ``(B, R, m)``: ``given`` ones
+    (inequalities' clamped at 0), zeros for the others."""
+    b, horizon, n = x.shape[0], problem.horizon, problem.state_dim
+
+    def zeros(term: Term) -> torch.Tensor:  # (the steps of its cached window data)
+        steps = term.window_data(horizon, x.device, x.dtype)[0]
+        return x.new_zeros(b, steps.numel(), term.output_dim(n))
+
+    lam_h = [zeros(t) for t in problem.equalities]
+    lam_g = [zeros(t) for t in problem.inequalities]
+    if given is None:
+        return lam_h, lam_g
+    terms = problem.equalities + problem.inequalities
+    unknown = sorted(set(given) - {t.name for t in terms})
+    if unknown:
+        raise ConfigError(f"multipliers given for unknown constraints {unknown}")
+    for lst, group in ((lam_h, problem.equalities), (lam_g, problem.inequalities)):
+        for i, term in enumerate(group):
+            if term.name in given:
+                lam = torch.as_tensor(given[term.name]).to(x)
+                if lam.shape != lst[i].shape:
+                    raise ShapeError(
+                        f"multipliers[{term.name!r}] must have shape "
+                        f"{tuple(lst[i].shape)}, got {tuple(lam.shape)}"
+                    )
+                lst[i] = lam.clone() if lst is lam_h else lam.clamp(min=0)
+    return lam_h, lam_g
+
+
 def _check_cost_finite(cost) -> None:
     """NaN / inf parameters would give NaN plans after a full run: refuse them up front."""
     if not isinstance(cost, torch.nn.Module):
         return
+    tensors = [t.detach().reshape(-1) for t in cost.parameters()] + [
+        t.detach().reshape(-1) for t in cost.buffers() if t.is_floating_point()
+    ]
+    try:  # one check for all of them; the loop below names the first bad one
+        if not tensors or bool(torch.isfinite(torch.cat(tensors)).all()):
+            return
+    except RuntimeError:  # tensors on several devices
+        pass
     for name, t in list(cost.named_parameters()) + list(cost.named_buffers()):
         require_finite(
             t,
@@ -230,28 +273,7 @@ class Planner:
         problem.check_finite(x, y, what="plan start x0 / scenes")
         _check_cost_finite(self.cost)
         problem.check_cost(self.cost)
-        horizon, n = problem.horizon, problem.state_dim
-
-        def zeros(term: Term) -> torch.Tensor:
-            return x.new_zeros(b, term.steps(horizon).numel(), term.output_dim(n))
-
-        lam_h = [zeros(t) for t in problem.equalities]
-        lam_g = [zeros(t) for t in problem.inequalities]
-        if multipliers is not None:
-            terms = problem.equalities + problem.inequalities
-            unknown = sorted(set(multipliers) - {t.name for t in terms})
-            if unknown:
-                raise ConfigError(f"multipliers given for unknown constraints {unknown}")
-            for lst, group in ((lam_h, problem.equalities), (lam_g, problem.inequalities)):
-                for i, term in enumerate(group):
-                    if term.name in multipliers:
-                        lam = torch.as_tensor(multipliers[term.name]).to(x)
-                        if lam.shape != lst[i].shape:
-                            raise ShapeError(
-                                f"multipliers[{term.name!r}] must have shape "
-                                f"{tuple(lst[i].shape)}, got {tuple(lam.shape)}"
-                            )
-                        lst[i] = lam.clone() if lst is lam_h else lam.clamp(min=0)
+        lam_h, lam_g = _start_multipliers(problem, x, multipliers)
         result = self._solve(x, y, lam_h, lam_g, qp=opts.qp == "auto")
         result = precision_statuses(result, (opts.tol_stationarity, opts.tol_violation))
         if watched("plan.progress"):  # a progress bar (torchikkt.progress): the final figures
@@ -523,8 +545,47 @@ def plan(
         ShapeError: for inputs that do not fit the problem.
         ConfigError: for bad options.
     """
-    planner = Planner(cost, problem, options, backend=backend)
-    return planner.solve(x0, y, multipliers=multipliers)
+    opts = PlanOptions.coerce(options)
+    key, found = _cached_planner(cost, problem, opts, backend)
+    if found is not None:
+        planner, lock = found
+        try:
+            return planner.solve(x0, y, multipliers=multipliers)
+        finally:
+            lock.release()
+    planner = Planner(cost, problem, opts, backend=backend)
+    result = planner.solve(x0, y, multipliers=multipliers)
+    if key is not None:  # (its structure after the call: a term may note that it warned)
+        PLANNERS.put(key, (structure_key(cost, problem).keep(), planner, threading.Lock()))
+    return result
+
+
+PLANNERS: BoundedCache[tuple[StructureKey, Planner, threading.Lock]] = BoundedCache(4)
+"""The planners of the last :func:`plan` calls, per (cost, problem, options, backend) with
+the :class:`~torchikkt.plan.structure_key.StructureKey` they were prepared for (they hold
+their cost and problem; :func:`~torchikkt.plan.clear_caches` drops them)."""
+
+
+def _cached_planner(
+    cost: Cost, problem: Problem, opts: PlanOptions, backend: str | LinearSolver | None
+) -> tuple[Hashable | None, tuple[Planner, threading.Lock] | None]:
+    """The cache key of a :func:`plan` call (``None``: options that cannot be a key) and the
+    planner of an earlier call on the same structure, locked for this call (``None`` where
+    there is none, or it is in use by another thread)."""
+    spec = opts.backend if backend is None else backend
+    try:
+        key = (id(cost), id(problem), opts, spec if isinstance(spec, str) else id(spec))
+        hash(key)
+    except TypeError:  # options holding unhashable values: no reuse
+        return None, None
+    got = PLANNERS.get(key)
+    if got is None or got[1].cost is not cost or got[1].problem is not problem:
+        return key, None
+    if not got[0].same(structure_key(cost, problem)):
+        return key, None  # changed since: a new planner takes its place
+    if not got[2].acquire(blocking=False):
+        return None, None  # in use by another thread: plan with a new one, keep that one
+    return key, (got[1], got[2])
 
 
 def kkt_residuals(

@@ -79,6 +79,12 @@ class _Selecting(Term):
         values = owner.window(self, xw.transpose(0, 1), xw, xw)  # y, t: unused here
         return _affine_windows(self, owner, xw, values, coef)
 
+    def _difference_values(self, xw: torch.Tensor, owner: type[Term]) -> torch.Tensor | None:
+        """The values of :meth:`_difference` alone (its Jacobian is not built)."""
+        if self.window_owner is not owner:
+            return None
+        return owner.window(self, xw.transpose(0, 1), xw, xw)
+
 
 class Velocity(_Selecting):
     """Configuration-space velocity ``x_t - x_{t-1}`` (order 1)."""
@@ -93,6 +99,9 @@ class Velocity(_Selecting):
 
     def value_and_jacobian(self, xw, y, t):
         return self._difference(xw, Velocity, (-1.0, 1.0))
+
+    def values(self, xw, y, t):
+        return self._difference_values(xw, Velocity)
 
 
 class Acceleration(_Selecting):
@@ -120,6 +129,8 @@ class Acceleration(_Selecting):
     """
 
     affine = True
+    # its steps are a function of the times and from_rest: window_data caches them by both
+    steps_from_times = True
 
     def __init__(
         self,
@@ -131,6 +142,10 @@ class Acceleration(_Selecting):
         super().__init__(name, order=2, indices=indices, times=times)
         self.from_rest = None if from_rest is None else bool(from_rest)
         self._warned = False
+
+    def _times_key(self, horizon: int) -> object | None:
+        key = super()._times_key(horizon)
+        return None if key is None else (key, self.from_rest)
 
     def steps(self, horizon: int) -> torch.Tensor:
         steps = super().steps(horizon)
@@ -161,6 +176,9 @@ class Acceleration(_Selecting):
 
     def value_and_jacobian(self, xw, y, t):
         return self._difference(xw, Acceleration, (1.0, -2.0, 1.0))
+
+    def values(self, xw, y, t):
+        return self._difference_values(xw, Acceleration)
 
 
 class StateTarget(_Selecting):
@@ -223,6 +241,15 @@ class StateTarget(_Selecting):
         coef = self.scale * self._selection(xw.shape[2], xw)[:, None, :]  # (m, 1, n)
         values = self.scale * (self._select(xw[:, 0]) - goal)
         return _affine_windows(self, StateTarget, xw, values, coef)
+
+    def values(self, xw, y, t):
+        if self.window_owner is not StateTarget:
+            return None
+        if self.y_slice is not None:
+            goal = y[:, self.y_slice[0] : self.y_slice[1]]
+        else:
+            goal = self._fixed_target().to(xw).expand(xw.shape[0], -1)
+        return self.scale * (self._select(xw[:, 0]) - goal)
 
     def output_dim(self, n: int) -> int:
         m = super().output_dim(n)
@@ -290,6 +317,12 @@ class Linear(Term):
         coef = self.C.to(xw)
         values = xw.reshape(xw.shape[0], k1 * n) @ coef.T + self.c.to(xw)
         return _affine_windows(self, Linear, xw, values, coef.reshape(-1, k1, n))
+
+    def values(self, xw, y, t):
+        if self.window_owner is not Linear:
+            return None
+        k1, n = xw.shape[1], xw.shape[2]
+        return xw.reshape(xw.shape[0], k1 * n) @ self.C.to(xw).T + self.c.to(xw)
 
 
 class Function(Term):

@@ -122,9 +122,10 @@ class Term:
             :meth:`value_and_jacobian`, a translation into another modelling language) holds
             for a subclass only while the subclass's ``window_owner`` is that class.
         steps_from_times: whether :meth:`steps` is the base rule (``times`` resolved by
-            :func:`resolve_times`), so :meth:`window_data` may cache per time specification
-            (a capability, default ``True``). A subclass that overrides :meth:`steps` without
-            setting it in its own body gets ``False`` (its steps are then asked every time).
+            :func:`resolve_times`), or a function of what ``_times_key`` holds, so
+            :meth:`window_data` may cache per time specification (a capability, default
+            ``True``). A subclass that overrides :meth:`steps` without setting it in its own
+            body gets ``False`` (its steps are then asked every time).
     """
 
     affine: bool = False

@@ -80,24 +80,30 @@ def active_set_dual(
     this does not settle (the caller then uses bounded least squares).
     """
     m = schur.shape[0]
-    chol, info = POTRF(schur, lower=1, clean=1)
-    pivots = np.abs(np.diag(chol))
+    first, info = POTRF(schur, lower=1, clean=1)
+    pivots = np.abs(np.diag(first))
     # rows independent (well-conditioned S): no proximal term, so no bias to refine away
-    eps = 0.0
-    if info != 0 or not pivots.min() > PIVOT_RTOL * pivots.max():
+    # (and the first solve is on this factor: S itself)
+    if info == 0 and pivots.min() > PIVOT_RTOL * pivots.max():
+        mat, q = schur, r
+    else:
         eps = 1e-12 * max(float(np.trace(schur)) / m, 1e-300)
-    mat = schur.copy()
-    mat[np.diag_indices(m)] += eps
-    q = r + eps * nu_old
+        mat = schur.copy()
+        mat[np.diag_indices(m)] += eps
+        q = r + eps * nu_old
+        first = None
     fixed = np.zeros(m, dtype=bool)
     for _ in range(2 * m + 4):
         free = ~fixed
         nu = np.zeros(m)
         if free.any():
-            sub = mat if not fixed.any() else mat[np.ix_(free, free)]
-            chol, info = POTRF(sub, lower=1, clean=1)
-            if info != 0:
-                return None
+            if first is not None and not fixed.any():
+                chol = first
+            else:
+                sub = mat if not fixed.any() else mat[np.ix_(free, free)]
+                chol, info = POTRF(sub, lower=1, clean=1)
+                if info != 0:
+                    return None
             sol, info = POTRS(chol, q[free], lower=1)
             if info != 0:
                 return None
