@@ -16,7 +16,8 @@ line search), ``convex`` (the convex-QP path); ``backends`` (linear-algebra back
 :class:`~torchikkt.plan.backends.LinearSolver`, with a registry: every factorization and
 solve), ``banded`` (the block-banded matrix), ``band_layout`` (its LAPACK storage maps),
 ``caches`` (the bounded module caches, :func:`clear_caches`), ``solver`` (:func:`plan`,
-:func:`kkt_residuals`).
+:func:`kkt_residuals`; a solve's inputs in ``inputs``; when :func:`plan` reuses a planner,
+``structure_key``).
 """
 
 from . import backends
