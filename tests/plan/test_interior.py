@@ -17,12 +17,14 @@ from tests.helpers import QuarticNet, convex_problem, dense_kkt, obstacle_proble
 from torchikkt.bench.scipy_reference import scipy_plan
 from torchikkt.errors import ConfigError
 from torchikkt.plan import Planner, PlanOptions, kkt_residuals, plan
+from torchikkt.plan.backends import get_backend
 from torchikkt.plan.evaluation import lagrangian_gradient, term_jacobian
 from torchikkt.plan.interior import InteriorState
 from torchikkt.plan.interior_kkt import (
     barrier_step,
     barrier_system,
     boundary_step,
+    factorize_system,
     lagrangian_hessian,
 )
 from torchikkt.plan.model import Model
@@ -178,10 +180,10 @@ def test_condensed_step_matches_dense_newton_system():
     mu = torch.tensor([1e-2], dtype=F64)
     system = barrier_system(model, ev, x, scenes, st.lam_h, st.s, st.z, mu)
     system.hessian.add_diagonal(100.0)  # a shift makes it definite (the dense one gets it too)
-    from torchikkt.plan.backends import get_backend
-
-    step = barrier_step(get_backend("auto"), system, torch.zeros(1, dtype=F64))
-    assert bool(step.ok.all()) and float(step.damping[0]) == 0.0
+    delta, ok = factorize_system(get_backend("auto"), system, torch.zeros(1, dtype=F64))
+    assert bool(ok.all()) and float(delta[0]) == 0.0  # definite: no inertia correction
+    step = barrier_step(system)
+    assert bool(step.ok.all())
     w = lagrangian_hessian(model, ev, x, scenes, st.lam_h, st.z).to_dense()[0].numpy()
     w = w + 100.0 * np.eye(w.shape[0])
     jh = term_jacobian(ev.eq[0]).to_dense()[0].numpy()
@@ -244,3 +246,14 @@ def test_infeasible_scene_goes_to_the_augmented_lagrangian():
     res = plan(cost, problem, torch.zeros(1, n, dtype=F64), None, {**IPM, "qp": "off"})
     assert res.status[0] == "infeasible"
     assert not bool(res.converged[0])
+
+
+def test_polish_option_ends_with_the_kkt_polish():
+    """``interior.polish``: the KKT polish from the barrier iterate (exact multipliers)."""
+    cost, problem, x0, y = convex_problem()
+    opts = {**IPM, "qp": "off", "interior": {"polish": True, "polish_mu": 1e-3}}
+    res = plan(cost, problem, x0, y, opts)
+    assert res.all_converged
+    assert any(h["polished"] for h in res.history)  # some scene ended in the polish
+    stat, viol = dense_kkt(cost, problem, res.x, y, res.multipliers)
+    assert stat.max() <= 1e-9 and viol.max() <= 1e-10

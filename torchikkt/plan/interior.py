@@ -10,9 +10,9 @@ boundary ``τ = max(τ_min, 1 - μ)``; a filter line search (on the constraint v
 ``θ = ‖h‖₁ + ‖g + s‖₁`` and the barrier function ``φ = f - μ Σ log s``, with IPOPT's switching
 condition and Armijo test) globalizes them. ``μ`` falls monotonically (IPOPT's
 Fiacco-McCormick schedule, :class:`~torchikkt.plan.option_groups.InteriorOptions`) once the
-barrier problem is solved to ``barrier_tol μ``; below ``polish_mu`` the KKT polish of
-:mod:`~torchikkt.plan.polish` is tried on the rows with ``z > s`` (exact multipliers, inactive
-rows at exactly 0).
+barrier problem is solved to ``barrier_tol μ``; with ``interior.polish``, below
+``polish_mu`` the KKT polish of :mod:`~torchikkt.plan.polish` is tried on the rows with
+``z > s``.
 
 A scene converges where the planner's tolerances hold (stationarity of the Lagrangian and
 violation, with ``max s z`` at most the stationarity tolerance); its inequality multipliers
@@ -40,7 +40,7 @@ from .evaluation import (
     sub_evaluation,
     violation,
 )
-from .interior_kkt import barrier_step, barrier_system, boundary_step, inertia_correction
+from .interior_kkt import barrier_step, barrier_system, boundary_step, factorize_system
 from .interior_search import (
     FILTER_RESET_TRIGGER,
     FILTER_RESETS,
@@ -310,14 +310,13 @@ class InteriorSolver:
         z = [v[cur] for v in st.z]
         mu = st.mu[cur]
         system = barrier_system(self.model, ev, x, cur, lam_h, s, z, mu)
-        delta, factored = inertia_correction(self.backend, system.hessian, st.damping[cur])
+        delta, factored = factorize_system(self.backend, system, st.damping[cur])
         st.damping[cur] = torch.where(factored & (delta > 0), delta, st.damping[cur])
-        step = barrier_step(self.backend, system, torch.zeros_like(delta))
-        step.ok &= factored
+        step = barrier_step(system)
         tau = torch.clamp(1.0 - mu, min=self.opts.interior.tau_min)
         alpha_z = boundary_step(z, step.dz, tau)
         search = FilterSearch(
-            self.model, self.backend, st, cur, system, step, tau, self.opts.interior.max_backtracks
+            self.model, st, cur, system, step, tau, self.opts.interior.max_backtracks
         )
         search.run()
         bad = ~search.accepted | ~step.ok

@@ -19,22 +19,24 @@ block-banded system of the equalities alone
 with ``W = ∇²f + Σ λ ∇²h + Σ z ∇²g`` the exact Hessian of the Lagrangian (the analytic FK
 Hessians of the nonlinear terms), and ``ds = -(g + s) - J_g dx``,
 ``dz = μ S⁻¹ e - z - Σ ds``. ``J_gᵀ Σ J_g`` is a sum of window Gram blocks, so the matrix keeps
-the band of the problem and the step costs ``O(T)``: the backend's KKT step
-(:meth:`~torchikkt.plan.backends.LinearSolver.kkt_step`, the banded Cholesky factor of
-``W + J_gᵀ Σ J_g + ρ J_hᵀ J_h`` and the small Schur complement of the equality rows) solves
-it. Where that matrix is not positive definite the backend adds ``δ s I`` (an inertia
-correction: the reduced Hessian on the equalities' null space is then positive definite, so
-the step is a descent direction of the barrier problem), with ``δ`` searched from the
-scene's last value (:attr:`InteriorStep.damping`).
+the band of the problem and the step costs ``O(T)``: one banded Cholesky factor of
+``Ĥ = W + J_gᵀ Σ J_g + ρ J_hᵀ J_h`` per scene (the backend's
+:meth:`~torchikkt.plan.backends.LinearSolver.factorize`), its solves for ``∇`` and the
+equality rows, and their small dense Schur complement ``J_h Ĥ⁻¹ J_hᵀ`` (the ``ρ`` shift leaves
+the solution as it is). Where ``Ĥ`` is not positive definite, IPOPT's inertia correction
+adds ``δ I`` (:func:`factorize_system`): the reduced Hessian on the equalities' null space is
+then positive definite, so the step is a descent direction of the barrier problem. The
+factors are kept with the system: a second-order correction of the line search is one more
+solve with them, no factorization.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
-from .backends import KKTSystem, LinearSolver
+from .backends import BandFactor, LinearSolver
 from .banded import BlockBandedMatrix
 from .evaluation import Evaluation, is_affine, sub_evaluation, term_jacobian, window_hessian
 from .model import Model
@@ -45,7 +47,7 @@ __all__ = [
     "barrier_step",
     "barrier_system",
     "boundary_step",
-    "inertia_correction",
+    "factorize_system",
     "lagrangian_hessian",
 ]
 
@@ -120,6 +122,8 @@ class BarrierSystem:
         sigma: per inequality term, ``Σ = z / s``.
         mu: ``(B,)``.
         rho: ``(B,)`` the shift.
+        factors: per scene the Cholesky factor of ``hessian + δ I`` (:func:`factorize_system`;
+            ``None`` where none was found).
     """
 
     hessian: BlockBandedMatrix
@@ -131,14 +135,15 @@ class BarrierSystem:
     sigma: list[torch.Tensor]
     mu: torch.Tensor
     rho: torch.Tensor
+    factors: list[BandFactor | None] = field(default_factory=list)
 
     def select(self, rows: torch.Tensor) -> BarrierSystem:
-        """The systems of the scenes ``rows``."""
+        """The systems of the scenes ``rows`` (their factors too)."""
         return BarrierSystem(
             self.hessian.select(rows), self.grad_f[rows], sub_evaluation(self.ev, rows),
             [v[rows] for v in self.lam_h], [v[rows] for v in self.s],
             [v[rows] for v in self.z], [v[rows] for v in self.sigma], self.mu[rows],
-            self.rho[rows],
+            self.rho[rows], [self.factors[i] for i in rows.tolist()] if self.factors else [],
         )  # fmt: skip
 
 
@@ -188,67 +193,110 @@ GROW_FIRST, GROW, SHRINK = 100.0, 8.0, 1.0 / 3.0
 factorizes; a scene's search starts at ``SHRINK`` times its last ``δ``."""
 
 
-def inertia_correction(
-    backend: LinearSolver, hess: BlockBandedMatrix, last: torch.Tensor
+def factorize_system(
+    backend: LinearSolver, system: BarrierSystem, last: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The smallest ``δ`` of IPOPT's search with ``hess + δ I`` positive definite, added.
+    """Per scene the Cholesky factor of ``Ĥ + δ I`` with IPOPT's smallest tried ``δ``.
 
-    ``hess`` is ``W + J_gᵀ Σ J_g + ρ J_hᵀ J_h``: where it is positive definite, so is the
-    reduced Hessian on the equalities' null space (the inertia the step needs); ``ρ`` is large
+    ``Ĥ`` is ``W + J_gᵀ Σ J_g + ρ J_hᵀ J_h``: where it is positive definite, so is the reduced
+    Hessian on the equalities' null space (the inertia the step needs); ``ρ`` is large
     enough (:data:`RHO_BOOST`) that the converse nearly holds. ``δ = 0`` is tried first, then
     ``last / 3`` (or :data:`DELTA_FIRST`) growing by 8 (or 100): an absolute ``δ`` as IPOPT's,
     not the polish's relative one with its margin, so a step near a minimum of an
     ill-conditioned problem is damped no more than it must be. Each try is one factorization
-    (the backend's :meth:`~torchikkt.plan.backends.LinearSolver.solve` of a zero right-hand
-    side).
+    (the backend's :meth:`~torchikkt.plan.backends.LinearSolver.factorize`); the factors go to
+    ``system.factors``.
 
     Args:
         backend: factorizes.
-        hess: ``B`` matrices, changed in place (``+ δ I`` where ``δ > 0``).
+        system: the scenes' systems.
         last: ``(B,)`` each scene's last ``δ`` (0: none).
 
     Returns:
         ``δ (B,)`` and ``ok (B,)`` (``False`` where no ``δ`` up to :data:`DELTA_MAX` helps).
     """
-    b = hess.batch
-    zero = hess.data.new_zeros(b, hess.horizon, hess.n)
-    _, ok = backend.solve(hess, zero)
-    delta = torch.where(last > 0, (SHRINK * last).clamp(min=DELTA_MIN), DELTA_FIRST + 0 * last)
-    delta = torch.where(ok, torch.zeros_like(delta), delta)
-    grow = torch.where(last > 0, GROW, GROW_FIRST)
-    pending = ~ok
-    while bool(pending.any()):
-        idx = torch.nonzero(pending).flatten()
-        trial = hess.select(idx)
-        trial.add_diagonal(delta[idx])
-        _, good = backend.solve(trial, zero[idx])
-        pending[idx[good]] = False
-        up = idx[~good]
-        delta[up] *= grow[up]
-        over = up[delta[up] > DELTA_MAX]
-        pending[over] = False
-    bad = delta > DELTA_MAX
-    hess.add_diagonal(torch.where(bad, torch.zeros_like(delta), delta))
-    return delta, ~bad
+    hess = system.hessian
+    deltas, factors = [], []
+    for i, prev in enumerate(last.tolist()):
+        one = hess.select(torch.tensor([i], device=hess.data.device))
+        factor = backend.factorize(one)
+        delta = 0.0
+        if factor is None:
+            delta = max(DELTA_MIN, SHRINK * prev) if prev > 0 else DELTA_FIRST
+            grow = GROW if prev > 0 else GROW_FIRST
+            while factor is None and delta <= DELTA_MAX:
+                trial = one.clone()
+                trial.add_diagonal(delta)
+                factor = backend.factorize(trial)
+                if factor is None:
+                    delta *= grow
+        factors.append(factor)
+        deltas.append(delta)
+    system.factors = factors
+    ok = torch.tensor([f is not None for f in factors], device=last.device)
+    return torch.tensor(deltas, dtype=last.dtype, device=last.device), ok
+
+
+def _equality_rows(ev: Evaluation, res_h: list[torch.Tensor]):
+    """The equality rows as dense ``(B, m, T n)`` and their residuals ``(B, m)``."""
+    b = ev.f.shape[0]
+    parts = [(term_jacobian(v), r) for v, r in zip(ev.eq, res_h) if v.values.shape[1] > 0]
+    if not parts:
+        return None, None
+    amat = torch.cat([jac.to_dense() for jac, _ in parts], 1)
+    return amat, torch.cat([r.reshape(b, -1) for _, r in parts], 1)
+
+
+def _schur_solve(system: BarrierSystem, grad: torch.Tensor, amat, c):
+    """``dx`` and the new ``λ`` of ``Ĥ dx + Aᵀ λ = -∇``, ``A dx = -c`` per scene, by the
+    factors' solves for ``[∇, Aᵀ]`` and the dense Schur complement ``A Ĥ⁻¹ Aᵀ`` (with the
+    proximal ``ε = 1e-12 tr/m`` of the polish's, toward the current ``λ``)."""
+    b = grad.shape[0]
+    flat = grad.reshape(b, -1)
+    cols = flat[:, :, None] if amat is None else torch.cat([flat[:, :, None], amat.mT], 2)
+    sol = torch.zeros_like(cols)
+    ok = torch.zeros(b, dtype=torch.bool, device=grad.device)
+    for i, factor in enumerate(system.factors):
+        if factor is not None:
+            sol[i] = factor.solve(cols[i].detach().cpu().double()).to(sol)
+            ok[i] = True
+    u = sol[:, :, 0]
+    if amat is None:
+        return -u.reshape(grad.shape), [], ok
+    ymat = sol[:, :, 1:]
+    schur = amat @ ymat
+    schur = 0.5 * (schur + schur.mT)
+    m = schur.shape[1]
+    eps = 1e-12 * (torch.diagonal(schur, dim1=1, dim2=2).sum(1) / m).clamp(min=1e-300)
+    eye = torch.eye(m, dtype=schur.dtype, device=schur.device)
+    old = torch.cat([v.reshape(b, -1) for v in system.lam_h if v.shape[1] > 0], 1)
+    rhs = c - (amat @ u[:, :, None])[:, :, 0] + eps[:, None] * old
+    lam = torch.zeros_like(rhs)
+    if bool(ok.any()):
+        lam[ok] = torch.linalg.solve(schur[ok] + eps[ok, None, None] * eye, rhs[ok])
+    dx = -(u + (ymat @ lam[:, :, None])[:, :, 0])
+    out, k = [], 0
+    for v in system.lam_h:
+        size = v[0].numel()
+        out.append(lam[:, k : k + size].reshape(v.shape) if v.shape[1] > 0 else v.clone())
+        k += size if v.shape[1] > 0 else 0
+    return dx.reshape(grad.shape), out, ok
 
 
 def barrier_step(
-    backend: LinearSolver,
     system: BarrierSystem,
-    damping: torch.Tensor,
     residuals: tuple[list[torch.Tensor], list[torch.Tensor]] | None = None,
 ) -> InteriorStep:
-    """The Newton step of ``system``: the constraint residuals ``h`` and ``g + s`` of the
-    iterates, or ``residuals`` in their place (a second-order correction).
+    """The Newton step of ``system`` (factorized by :func:`factorize_system`): the constraint
+    residuals ``h`` and ``g + s`` of the iterates, or ``residuals`` in their place (a
+    second-order correction).
 
     Args:
-        backend: solves the banded KKT system.
-        system: the condensed matrix (:func:`barrier_system`).
-        damping: ``(B,)`` where each scene's search for the inertia correction starts.
+        system: the condensed systems with their factors.
         residuals: per equality term and per inequality term, the residuals to remove.
 
     Returns:
-        The :class:`InteriorStep`.
+        The :class:`InteriorStep` (``damping`` zero: see :func:`factorize_system`).
     """
     ev = system.ev
     if residuals is None:
@@ -262,29 +310,11 @@ def barrier_step(
         if v.values.shape[1] > 0:
             grad = grad + term_jacobian(v).rmatvec(m3 / si + sig * r)
     rho3 = system.rho[:, None, None]
-    grad_l = grad.clone()
-    for v, lam, r in zip(ev.eq, system.lam_h, res_h):
+    for v, r in zip(ev.eq, res_h):
         if v.values.shape[1] > 0:
-            jac = term_jacobian(v)
-            grad = grad + jac.rmatvec(rho3 * r)
-            grad_l = grad_l + jac.rmatvec(rho3 * r + lam)
-    kkt = KKTSystem(
-        hessian=system.hessian,
-        grad_f=grad,
-        grad_l=grad_l,
-        eq_jac=[term_jacobian(v) for v in ev.eq],
-        eq_values=res_h,
-        nu_h=system.lam_h,
-        ineq_jac=[],
-        ineq_values=[],
-        nu_g=[],
-        active=[],
-        rho=system.rho,
-        damped=torch.ones(grad.shape[0], dtype=torch.bool, device=grad.device),
-        damping=damping,
-    )
-    step = backend.kkt_step(kkt)
-    dx = step.dx
+            grad = grad + term_jacobian(v).rmatvec(rho3 * r)
+    amat, c = _equality_rows(ev, res_h)
+    dx, lam_h, ok = _schur_solve(system, grad, amat, c)
     ds, dz = [], []
     for v, si, zi, sig, r in zip(ev.ineq, system.s, system.z, system.sigma, res_g):
         if v.values.shape[1] == 0:
@@ -295,10 +325,9 @@ def barrier_step(
         ds.append(dsi)
         dz.append(m3 / si - zi - sig * dsi)
     finite = torch.isfinite(dx).flatten(1).all(1)
-    for t in ds + dz + step.nu_h:
+    for t in ds + dz + lam_h:
         finite &= torch.isfinite(t).flatten(1).all(1)
-    found = step.damping if step.damping is not None else torch.zeros_like(system.mu)
-    return InteriorStep(dx, step.nu_h, ds, dz, step.ok & finite, found.to(system.mu))
+    return InteriorStep(dx, lam_h, ds, dz, ok & finite, torch.zeros_like(system.mu))
 
 
 def boundary_step(values: list[torch.Tensor], steps: list[torch.Tensor], tau: torch.Tensor):

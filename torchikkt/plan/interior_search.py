@@ -6,7 +6,7 @@ be worse than in both); where the switching condition ``α (-∇φᵀd)^{s_φ} >
 at a nearly feasible iterate (``θ ≤ θ_min``) it must pass the Armijo test on ``φ`` (a
 ``φ``-type step, which leaves the filter as it is), elsewhere reduce ``θ`` or ``φ`` by the
 filter's margins. Where the full step is rejected with a larger violation, up to
-:data:`SOC_MAX` second-order corrections (the same matrix, the constraint residuals of the
+:data:`SOC_MAX` second-order corrections (the same factors, the constraint residuals of the
 trial point added) are tried before backtracking: on the FK tasks the contact equality's
 curvature rejects full Newton steps near the solution otherwise (the Maratos effect), and
 the plan zig-zags for dozens of iterations at one ``μ``. Steps below rounding are taken as
@@ -86,7 +86,6 @@ class FilterSearch:
 
     Args:
         model: the evaluation model.
-        backend: the linear-algebra backend (second-order corrections).
         st: the :class:`~torchikkt.plan.interior.InteriorState`.
         cur: ``(C,)`` the scenes.
         system: their condensed systems (:func:`~torchikkt.plan.interior_kkt.barrier_system`).
@@ -95,9 +94,9 @@ class FilterSearch:
         max_backtracks: most step halvings.
     """
 
-    def __init__(self, model, backend, st: Any, cur, system: BarrierSystem, step: InteriorStep,
+    def __init__(self, model, st: Any, cur, system: BarrierSystem, step: InteriorStep,
                  tau: torch.Tensor, max_backtracks: int) -> None:  # fmt: skip
-        self.model, self.backend, self.st, self.cur = model, backend, st, cur
+        self.model, self.st, self.cur = model, st, cur
         self.system, self.step, self.tau = system, step, tau
         self.max_backtracks = max_backtracks
         ev, s, mu = system.ev, system.s, system.mu
@@ -208,10 +207,7 @@ class FilterSearch:
         live = torch.arange(idx.numel(), device=idx.device)
         for _ in range(SOC_MAX):
             sub = sys_c.select(live)
-            soc = barrier_step(
-                self.backend, sub, self.st.damping[self.cur[idx[live]]],
-                ([c[live] for c in c_h], [c[live] for c in c_g]),
-            )  # fmt: skip
+            soc = barrier_step(sub, ([c[live] for c in c_h], [c[live] for c in c_g]))
             a_soc = boundary_step(sub.s, soc.ds, self.tau[idx[live]])
             xs = self.x[idx[live]].clone()
             xs[:, 1:] += a_soc[:, None, None] * soc.dx

@@ -384,8 +384,11 @@ class InteriorOptions(OptionGroup):
         max_backtracks: most step halvings of the filter line search; a scene whose search
             fails goes on with the augmented Lagrangian (from its start).
         polish: try the KKT polish (:mod:`torchikkt.plan.polish`) from the iterate once
-            ``μ`` is at most ``polish_mu``, on the rows with ``z > s`` (exact multipliers,
-            inactive rows at 0, in a few Newton steps instead of the last barrier problems).
+            ``μ`` is at most ``polish_mu``, on the rows with ``z > s``. Off by default: the
+            barrier iterations reach the tolerances themselves (their multipliers on rows with
+            ``z < s`` set to 0 where the stationarity holds without them), and on the iiwa7
+            FK task (T = 20, 8 scenes) the polish's Newton steps cost more than the barrier
+            problems they save: 404 steps with it, 363 without (IPOPT: 369).
         polish_mu: see ``polish``.
     """
 
@@ -397,7 +400,7 @@ class InteriorOptions(OptionGroup):
     tau_min: float = 0.99
     bound_push: float = 1e-2
     max_backtracks: int = 30
-    polish: bool = True
+    polish: bool = False
     polish_mu: float = 1e-6
 
 
