@@ -58,8 +58,6 @@ RECIPE_KEYS = {
     "plots": "draw the PNG figures (`fit`: `weights.png`; `plan`: `plan.png`, a robot "
     "recipe's `ee_paths.png` and `joints.png`); `false` skips matplotlib, most of what "
     "`plan` costs beyond the plan itself (the command line's `--no-plots` does the same)",
-    "path": "set by the loader to the recipe file's path (relative paths resolve beside it); "
-    "not a key to write (an error in a file)",
 }
 PROBLEM_KEYS = {
     "features": "cost features: a list of term dicts `{type: ..., name: ..., ...}`",
@@ -234,7 +232,11 @@ def _type_name(hint) -> str:
 def _section(cls, texts: dict[str, str]) -> str:
     hints = typing.get_type_hints(cls)
     rows = []
+    # the loader's own fields (Recipe.path: the file's path) are no keys to write
+    loader = set(getattr(cls, "_SET_BY_LOADER", ()))
     for f in dataclasses.fields(cls):
+        if f.name in loader:
+            continue
         default = f.default
         if default is dataclasses.MISSING and f.default_factory is not dataclasses.MISSING:
             value = f.default_factory()
@@ -247,7 +249,7 @@ def _section(cls, texts: dict[str, str]) -> str:
                 f"{cls.__name__}.{f.name} has no description in docs/gen_reference.py; add one"
             )
         rows.append([f"`{f.name}`", _type_name(hints[f.name]), shown, texts[f.name]])
-    extra = sorted(set(texts) - {f.name for f in dataclasses.fields(cls)})
+    extra = sorted(set(texts) - {f.name for f in dataclasses.fields(cls)} - loader)
     if extra:
         raise KeyError(f"docs/gen_reference.py describes keys {cls.__name__} has not: {extra}")
     return _table(["key", "type", "default", "meaning"], rows)

@@ -39,7 +39,7 @@ from torchikkt.pipeline import (
     scene_tensors,
     truth_weights,
 )
-from torchikkt.recipe_usage import check_demo_coordinates, check_fit
+from torchikkt.recipe_usage import check_demo_coordinates, check_fit, check_plan
 from torchikkt.robot import shipped_urdf
 from torchikkt.robot.recipe import ROBOT_KEYS
 
@@ -492,3 +492,79 @@ def test_shipped_recipes_pass_the_checks():
         data = yaml.safe_load(path.read_text())
         if "problem" in data:  # exact-fit recipes (Lightning ones have model/data/trainer)
             recipe_from_dict(copy.deepcopy(data), str(path))
+
+
+# ------------------------------------------------------------------------------ plan options
+# and named frames that nothing reads (what needs the problem)
+REACH_TOUCH = ROOT / "recipes" / "reach_touch.yaml"
+
+
+def _reach_touch(**changes) -> Recipe:
+    data = yaml.safe_load(REACH_TOUCH.read_text())
+    data["demos"] = str(ROOT / "data" / "reach_touch" / "demos.npz")
+    for path, value in changes.items():
+        setter(path.replace("__", "."), value)(data, ROOT)
+    return recipe_from_dict(data, str(REACH_TOUCH))
+
+
+def _problem(recipe: Recipe):
+    context = robot_context(recipe)
+    return build_problem(recipe, 16, context.state_dim, 3, context)
+
+
+def test_interior_options_need_the_interior_method(tmp_path):
+    problem = build_problem(recipe_from_dict(base_recipe(tmp_path), "r.yaml"), 20, 2, 5)
+    for section in ({"interior": {"mu_init": 0.5}}, {"interior": {}}):
+        with pytest.raises(E.ConfigError, match=r"plan\.interior has no effect.*method: interior"):
+            check_plan(section, problem, "r")
+    check_plan({"interior": {"mu_init": 0.5}, "method": "interior"}, problem, "r")
+    check_plan({"mu_init": 0.5, "max_iterations": 9}, problem, "r")  # the augmented options
+
+
+def test_convex_options_need_a_problem_that_can_take_the_qp_path(tmp_path):
+    affine = build_problem(recipe_from_dict(base_recipe(tmp_path), "r.yaml"), 20, 2, 5)
+    for section in ({"qp": "off"}, {"qp_iterations": 5}, {"convex": {"max_rows": 10}}):
+        check_plan(section, affine, "r")  # point2d: every term affine, the QP path
+        key = next(iter(section))
+        with pytest.raises(E.ConfigError, match=rf"plan\.{key} has no effect.*'hover' is not"):
+            check_plan(section, _problem(_reach_touch()), "reach_touch")
+
+
+def test_plan_refuses_a_plan_option_of_a_path_it_never_takes(tmp_path, capsys):
+    from torchikkt.cli import main
+
+    data = yaml.safe_load(REACH_TOUCH.read_text())
+    data["demos"] = str(ROOT / "data" / "reach_touch" / "demos.npz")
+    data["plan"] = {"qp_iterations": 5}
+    recipe = tmp_path / "reach_touch.yaml"
+    recipe.write_text(yaml.safe_dump(data))
+    for command in ("plan", "make-demos"):
+        out = tmp_path / command
+        argv = [command, "--config", str(recipe), "--output", str(out / "x.npz")]
+        assert main(argv if command == "make-demos" else [*argv[:-1], str(out)]) == 2
+        err = capsys.readouterr().err
+        assert "plan.qp_iterations has no effect" in err and "remove it" in err
+
+
+def test_a_named_frame_no_term_refers_to_is_refused():
+    frames = {
+        "touch": {"scene": "translation", "y_slice": [0, 3]},
+        "spare": {"position": [1, 0, 0]},
+    }
+    with pytest.raises(E.ConfigError, match=r"reach_touch: robot\.frames\.spare .*no term"):
+        _problem(_reach_touch(robot__frames=frames))
+    # a frame that only another named frame reads counts as read
+    chained = {
+        "table": {"position": [0.5, 0.0, 0.0]},
+        "touch": {"hinge_on": "table", "index": 6},
+    }
+    problem = _problem(_reach_touch(robot__frames=chained))  # touch -> table: both read
+    assert [t.name for t in problem.features][2] == "hover"
+    _problem(_reach_touch())  # the shipped recipe reads its one frame
+
+
+def test_the_loaders_own_path_is_not_listed_as_a_key():
+    with pytest.raises(E.ConfigError, match="unknown keys") as info:
+        recipe_from_dict({"problem": {}, "pathh": 1}, "r.yaml")
+    allowed = str(info.value).split("allowed keys:")[1]
+    assert "'path'" not in allowed and "'plots'" in allowed and "'output'" in allowed

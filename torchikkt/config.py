@@ -146,8 +146,9 @@ def _from_dict(cls, data: Any, where: str, top: bool = False):
         )
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names, key=str)
-    if unknown:
-        raise ConfigError(f"{where}: unknown keys {unknown}; allowed keys: {sorted(names)}")
+    if unknown:  # the loader's own fields (Recipe.path) are no keys to write
+        allowed = sorted(names - set(getattr(cls, "_SET_BY_LOADER", ())))
+        raise ConfigError(f"{where}: unknown keys {unknown}; allowed keys: {allowed}")
     missing = [
         f.name
         for f in dataclasses.fields(cls)
@@ -304,6 +305,7 @@ class Recipe:
     plots: bool = True
     path: str | None = None
 
+    _SET_BY_LOADER: ClassVar[tuple[str, ...]] = ("path",)
     _RANGES: ClassVar[dict] = {
         "horizon": (_positive, "an integer ≥ 1"),
         "state_dim": (_positive, "an integer ≥ 1"),

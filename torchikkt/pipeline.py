@@ -53,7 +53,7 @@ from .recipe_inputs import (
     truth_cost,
     truth_weights,
 )
-from .recipe_usage import check_fit
+from .recipe_usage import check_fit, check_plan
 from .report import new_report, read_report
 from .robot import RobotScene  # importing torchikkt.robot registers its terms
 
@@ -226,6 +226,7 @@ def run_make_demos(recipe: Recipe, output: Path | None = None, force: bool = Fal
     horizon, n = recipe_sizes(recipe, context)
     x0, y = scene_tensors(recipe, n, "demo_scenes")
     problem = build_problem(recipe, horizon, n, y.shape[1], context)
+    check_plan(recipe.plan, problem, recipe.name)  # options of a path it never takes
     cost = truth_cost(recipe, problem)
     sc = recipe.demo_scenes
     if sc is None:  # scene_tensors raised already
@@ -288,6 +289,7 @@ def _run_plan(recipe: Recipe, cost_path: Path | None, out: Path, opts, plots: bo
     if demos is not None:
         check_scene_width(recipe, y, demos.p, "scenes")
     problem = build_problem(recipe, horizon, n, y.shape[1], context)
+    check_plan(recipe.plan, problem, recipe.name)  # options of a path it never takes
     cost = load_cost(cost_path or out / "cost.npz", build_cost(recipe, problem), problem)
     init = x0[:, None, :].expand(-1, horizon + 1, -1).clone()
     res = plan(cost, problem, init, y, opts)

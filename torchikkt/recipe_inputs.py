@@ -18,7 +18,7 @@ from .costs.squared import SquaredFeatureCost
 from .demos import DemoSet
 from .errors import ConfigError
 from .problem import Problem
-from .recipe_usage import check_demo_coordinates
+from .recipe_usage import check_demo_coordinates, check_frames
 from .robot import RobotScene  # importing torchikkt.robot registers its terms
 
 
@@ -53,9 +53,12 @@ def build_problem(
             f"choose the joints with robot.tip / robot.joints (others held by robot.fixed) "
             f"and list the objects of the state under robot.objects"
         )
-    return config.problem_from_section(
+    problem = config.problem_from_section(
         recipe.problem, horizon, state_dim, scene_dim, f"{recipe.name}: problem", context
     )
+    if context is not None:  # a named frame no term reads is an error, not ignored
+        check_frames(context, f"{recipe.name}: robot")
+    return problem
 
 
 def check_demos_match(recipe: Recipe, demos: DemoSet, context: RobotScene | None) -> None:

@@ -9,7 +9,10 @@ has no effect and the fix:
   set under ``scenes``, ``demo_scenes.seed`` without noise, a ``plan`` section in a recipe that
   plans nothing;
 - what needs the problem: a ``weights.default`` no feature takes (:func:`check_weights`), a
-  fit option the chosen fit does not read (:func:`check_fit`, run by ``torchikkt fit``);
+  fit option the chosen fit does not read (:func:`check_fit`, run by ``torchikkt fit``), a
+  plan option of a path the planner never takes on the problem (:func:`check_plan`, run by
+  ``plan`` and ``make-demos``), a named frame of ``robot.frames`` that no term refers to
+  (:func:`check_frames`, run wherever a problem is built from a recipe);
 - what needs the demos: the joint order of the ``robot`` section against the names the demos
   give their coordinates (:func:`check_demo_coordinates`).
 
@@ -29,6 +32,8 @@ __all__ = [
     "DEMO_SCENE_KEYS",
     "check_demo_coordinates",
     "check_fit",
+    "check_frames",
+    "check_plan",
     "check_recipe",
     "check_weights",
 ]
@@ -150,6 +155,70 @@ def check_fit(
                 f"{where}: fit.{key} has no effect: {why}; "
                 + (f"{fix} or remove it" if fix else "remove it")
             )
+
+
+def _plan_groups(section: Mapping[str, Any]) -> dict[str, str]:
+    """Each key of a ``plan`` section -> the option group it sets (a group's own name, a
+    flat name's group, or the key itself for the options outside the groups)."""
+    from .plan.option_groups import FLAT_NAMES
+
+    return {str(k): FLAT_NAMES[k][0] if k in FLAT_NAMES else str(k) for k in section}
+
+
+def check_plan(section: Mapping[str, Any], problem: Any, where: str = "plan") -> None:
+    """Raise :class:`ConfigError` for a ``plan`` option of a path the planner never takes on
+    ``problem``.
+
+    * The interior-point method's options (``interior``) where ``method`` is not
+      ``"interior"``: only that method reads them.
+    * The convex-QP path's options (``convex``, ``qp``, ``qp_iterations``) where a term of
+      the problem is not affine: that path is taken only where every term is
+      (:attr:`~torchikkt.problem.Term.affine`).
+
+    The augmented Lagrangian's options are never rejected: it is the fallback of both other
+    paths, for the scenes they do not finish.
+
+    Args:
+        section: the recipe's ``plan`` mapping (checked by the schema already).
+        problem: the :class:`~torchikkt.problem.Problem` the options plan.
+        where: the recipe's name in messages.
+    """
+    groups = _plan_groups(section)
+    method = section.get("method", "augmented")
+    for key, group in groups.items():
+        if group == "interior" and method != "interior":
+            raise ConfigError(
+                f"{where}: plan.{key} has no effect: it tunes the interior-point method, and "
+                f"plan.method is {method!r}; set plan.method: interior or remove it"
+            )
+    terms = [*problem.features, *problem.equalities, *problem.inequalities]
+    curved = [t.name for t in terms if not getattr(t, "affine", False)]
+    for key, group in groups.items():
+        if group == "convex" and curved:
+            raise ConfigError(
+                f"{where}: plan.{key} has no effect: it tunes the convex-QP path, which the "
+                f"planner takes only where every term is affine, and {curved[0]!r} is not; "
+                f"remove it"
+            )
+
+
+def check_frames(context: Any, where: str = "robot") -> None:
+    """Raise :class:`ConfigError` for a named frame of ``robot.frames`` that no term (and no
+    other named frame) refers to: a frame there is for the terms, and one nothing reads is a
+    typo or a leftover.
+
+    Args:
+        context: the :class:`~torchikkt.robot.RobotScene`, after the problem's terms were
+            built from it (its ``frames_used`` records the names they looked up).
+        where: the robot section's place in the file, for messages.
+    """
+    unused = [name for name in context.frames if name not in context.frames_used]
+    if unused:
+        name = unused[0]
+        raise ConfigError(
+            f"{where}.frames.{name} is a named frame that no term refers to; refer to it where "
+            f"a term takes a frame (e.g. relative_to: {name}, reference: {name}) or remove it"
+        )
 
 
 def check_demo_coordinates(

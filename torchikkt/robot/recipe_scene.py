@@ -9,7 +9,7 @@ frames and state blocks from. The small parsers of recipe values (:func:`check_k
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -197,12 +197,14 @@ class RobotScene:
         frames: the named frames of the section's ``frames:``.
         ee: the frame and point ``(3,)`` that plots draw (the ``ee`` key; by default the
             tip link, else the robot's last link; None without a robot).
+        frames_used: the names of ``frames`` looked up so far (by terms or other frames).
     """
 
     robot: Robot | None
     layout: StateLayout
     frames: dict[str, Frame]
     ee: tuple[Frame, torch.Tensor] | None = None
+    frames_used: set[str] = field(default_factory=set, repr=False, compare=False)
 
     @property
     def state_dim(self) -> int:
@@ -225,6 +227,7 @@ class RobotScene:
         """A :class:`~torchikkt.robot.Frame` from its recipe form (see the module docstring)."""
         if isinstance(spec, str):
             if spec in self.frames:
+                self.frames_used.add(spec)
                 return self.frames[spec]
             if spec == "world":
                 return FixedFrame()

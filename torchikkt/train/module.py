@@ -54,6 +54,7 @@ from ..demos import DemoSet
 from ..errors import ConfigError
 from ..kkt import KKTLoss
 from ..problem import Problem, build_term
+from ..recipe_usage import check_frames
 from ..report import new_report
 
 _C = TypeVar("_C", bound=Cost)
@@ -193,9 +194,12 @@ class KKTModule(pl.LightningModule):
         """The :class:`Problem` for the demos' sizes (fresh term objects), built from the
         problem section as the exact-fit recipes build theirs
         (:func:`torchikkt.config.problem_from_section`); it may have no features."""
-        return problem_from_section(
+        problem = problem_from_section(
             self.spec, demos.T, demos.n, demos.p, "model.problem", self.context
         )
+        if self.context is not None:  # a named frame no term reads is an error
+            check_frames(self.context, "model.robot")
+        return problem
 
     def build_cost(self, problem: Problem, demos: DemoSet) -> Cost:  # pragma: no cover
         """The cost for the training demos (subclasses)."""
