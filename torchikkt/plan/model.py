@@ -26,6 +26,7 @@ from .affine import AffineJacobian, AffineRows, StackedConstraints
 from .banded import BlockBandedMatrix
 from .evaluation import Evaluation, is_affine, term_jacobian, window_hessian
 from .options import PlanOptions
+from .shared_terms import SharedValues, evaluate_groups, shared_groups
 
 __all__ = ["Model", "Preparation", "TermCache"]
 
@@ -155,6 +156,11 @@ class Preparation:
         with torch.no_grad():
             self._constant_matrices()
             self._fuse()
+            # the nonlinear robot terms: one kinematics pass per evaluation (shared_terms.py)
+            feats = list(zip(self.feature_terms, self.weights)) if self.squared else []
+            floor = self.curvature_floor if self.squared else 0.0
+            self.shared = shared_groups(feats, problem, x1, y1, floor)
+        self.grouped = {(m.kind, m.pos) for g in self.shared for m in g.members}
         self.penalty_ratio: torch.Tensor | None = None  # see Model.penalty_scale
         # per feature: (some, every, mask) of its steps above the curvature floor, where its
         # weights do not depend on the scene (see Model._curvature_steps)
@@ -270,6 +276,7 @@ class Model:
         self.residual = prepared.residual
         self.cost_order = prepared.cost_order
         self.order = prepared.order
+        self.grouped = prepared.grouped
         aff = prepared.affine
         with torch.no_grad():
             self.eq = [TermCache(t, x, y, aff.get(id(t))) for t in problem.equalities]
@@ -330,14 +337,36 @@ class Model:
 
     # --- values ---------------------------------------------------------------------------
 
-    def objective(self, x: torch.Tensor, scenes: torch.Tensor) -> torch.Tensor:
-        """``f(x, y)`` of the given scenes ``(B,)``."""
+    def shared_values(
+        self, x: torch.Tensor, scenes: torch.Tensor, *, derivatives: bool, curvature: bool = False
+    ) -> SharedValues:
+        """The terms that share a kinematics pass (:mod:`~torchikkt.plan.shared_terms`), all
+        groups of them: the constraints' values and the features' part of the cost."""
+        with torch.no_grad():
+            return evaluate_groups(
+                self.prepared.shared,
+                x,
+                self.y[scenes],
+                derivatives=derivatives,
+                curvature=curvature and self.curvature_features,
+            )
+
+    def objective(
+        self, x: torch.Tensor, scenes: torch.Tensor, shared: SharedValues | None = None
+    ) -> torch.Tensor:
+        """``f(x, y)`` of the given scenes ``(B,)`` (``shared``: the shared pass's values at
+        ``x``, when the caller has them)."""
         with torch.no_grad():
             if self.squared:
                 f = self.stacked_feature_value(x, scenes)
+                if self.prepared.shared:
+                    if shared is None:
+                        shared = self.shared_values(x, scenes, derivatives=False)
+                    if shared.f is not None:
+                        f = f + shared.f
                 skip = self.prepared.const_features
                 for i, (fc, w) in enumerate(zip(self.features, self.weights)):
-                    if i not in skip:
+                    if i not in skip and ("feature", i) not in self.grouped:
                         vals = fc.evaluate(x, scenes, jacobian=False).values
                         f = f + (vals.pow(2).sum(-1) * w).sum(-1)
                 return f
@@ -358,26 +387,39 @@ class Model:
         Gauss-Newton matrix and ``curv_f`` the second-order part (``None`` when it is zero).
         """
         fused = self.prepared.fused
+        shared = self.shared_values(x, scenes, derivatives=derivatives, curvature=curvature)
         with torch.no_grad():
             eq = self._constraints(
-                x, scenes, derivatives, self.eq, fused.eq, fused.eq_pos, self.eq_offset
+                x, scenes, derivatives, self.eq, fused.eq, fused.eq_pos, self.eq_offset, shared
             )
             ineq = self._constraints(
-                x, scenes, derivatives, self.ineq, fused.ineq, fused.ineq_pos, self.ineq_offset
+                x,
+                scenes,
+                derivatives,
+                self.ineq,
+                fused.ineq,
+                fused.ineq_pos,
+                self.ineq_offset,
+                shared,
             )
         if not derivatives:
-            return Evaluation(self.objective(x, scenes), eq, ineq, fused=fused)
+            return Evaluation(self.objective(x, scenes, shared), eq, ineq, fused=fused)
         curv = None
         if self.residual:
-            f, grad, hess, curv = self._residual_parts(x, scenes, curvature, split_curvature)
+            f, grad, hess, curv = self._residual_parts(
+                x, scenes, curvature, split_curvature, shared
+            )
         else:
             f, grad, hess = self._general_parts(x, self.y[scenes])
         return Evaluation(f, eq, ineq, grad, hess, fused, curv)
 
-    @staticmethod
-    def _constraints(x, scenes, jacobian, caches, block, pos, offset) -> list[TermValue]:
-        """The terms' values: the stacked affine ones in one product, the others one by one."""
-        out: list[TermValue | None] = [None] * len(caches)
+    def _constraints(
+        self, x, scenes, jacobian, caches, block, pos, offset, shared: SharedValues
+    ) -> list[TermValue]:
+        """The terms' values: the stacked affine ones in one product, those of a shared pass
+        from ``shared``, the others one by one."""
+        kind = "eq" if caches is self.eq else "ineq"
+        out: list[TermValue | None] = [shared.terms.get((kind, i)) for i in range(len(caches))]
         if block is not None:
             b = x.shape[0]
             views = block.split(block.values(x, offset[scenes]))
@@ -432,7 +474,7 @@ class Model:
         out = []
         skip = self.prepared.const_features
         for i, (fc, w) in enumerate(zip(self.features, self.weights)):
-            if i not in skip:
+            if i not in skip and ("feature", i) not in self.grouped:
                 tv = fc.evaluate(x, scenes, jacobian=True)
                 out.append((i, Residual(tv.values, term_jacobian(tv), w)))
         return out
@@ -442,7 +484,7 @@ class Model:
             x.shape[0], self.horizon, self.n, self.order, dtype=x.dtype, device=x.device
         )
 
-    def _residual_parts(self, x, scenes, curvature, split=False):
+    def _residual_parts(self, x, scenes, curvature, split=False, shared=None):
         with torch.no_grad():
             blocks = self._residual_blocks(x, scenes)
             b = x.shape[0]
@@ -457,6 +499,14 @@ class Model:
             else:
                 hess = BlockBandedMatrix(const.data.expand(b, *const.data.shape[1:]).clone())
             curv: BlockBandedMatrix | None = None
+            if shared is not None and shared.f is not None:  # the features of a shared pass
+                f = f + shared.f
+                shared.add_gradient(grad)
+                shared.add_blocks(hess, shared.gauss_newton)
+                if shared.second is not None:
+                    if split:
+                        curv = self._zeros_band(x)
+                    shared.add_blocks(curv if split else hess, shared.second)
             for i, blk in blocks:  # the stacked affine features are in the constant matrix
                 w = blk.weights.to(x)
                 w = w.expand(b, -1) if w.ndim == 1 else w

@@ -4,6 +4,7 @@ from .dynamics import DiscreteDynamics
 from .problem import ConstraintValues, Problem
 from .references import ReferenceTracking
 from .registry import TERM_TYPES, build_term, register_term
+from .shared import SharedSource
 from .terms import (
     Acceleration,
     FinalState,
@@ -30,6 +31,7 @@ __all__ = [
     "Problem",
     "ReferenceTracking",
     "Scaled",
+    "SharedSource",
     "StartFromRestWarning",
     "StateTarget",
     "Term",

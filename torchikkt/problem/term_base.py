@@ -10,7 +10,7 @@ without in-place writes to its inputs or Python control flow on tensor values.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Hashable, Mapping, Sequence
 from typing import Any, ClassVar
 
 import torch
@@ -20,6 +20,7 @@ from .._checks import as_int
 from .._clock import load_transforms
 from ..errors import ConfigError, ShapeError
 from .reuse import made_in_transform
+from .shared import SharedSource
 from .windows import WindowJacobian, evaluate_windows, window_index
 
 Times = str | int | Sequence[int] | range | slice | Mapping[str, int]
@@ -199,6 +200,44 @@ class Term:
         Returns:
             ``values (N, m)`` and ``jacobian (N, m, k+1, n)``, or None.
         """
+        return None
+
+    def shared_pass(self) -> tuple[SharedSource, tuple[Hashable, ...]] | None:
+        """The pass this term shares with others, ``(source, items)``, or None (the default).
+
+        A capability of order-0 terms (:mod:`torchikkt.problem.shared`): a term that computes
+        its values and derivatives from the results of ``source`` for ``items`` (the robot
+        terms: the kinematics of their frames) returns them here, and implements
+        :meth:`from_shared` and :meth:`hessian_from_shared` with the same numbers as
+        :meth:`value_and_jacobian` and :meth:`window_hessian`.
+        """
+        return None
+
+    def from_shared(
+        self,
+        parts: list[object],
+        x: torch.Tensor,
+        y: torch.Tensor,
+        *,
+        jacobian: bool,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """Values ``(N, m)`` and (with ``jacobian``) Jacobian ``(N, m, n)`` on ``N`` states.
+
+        Only for a term whose :meth:`shared_pass` is not None.
+
+        Args:
+            parts: the results of the shared source for this term's items, on these rows.
+            x: ``(N, n)`` the states of the rows (order 0: one state per window).
+            y: ``(N, p)`` their scenes.
+            jacobian: also the Jacobian (the parts then hold what derivatives need).
+        """
+        raise NotImplementedError(f"{type(self).__name__} shares no pass")
+
+    def hessian_from_shared(
+        self, parts: list[object], y: torch.Tensor, weights: torch.Tensor
+    ) -> torch.Tensor | None:
+        """``Σ_i w_i ∇² term_i`` per row ``(N, n, n)`` from shared parts computed with
+        derivatives, or None where the term has no such form (then :meth:`window_hessian`)."""
         return None
 
     def output_dim(self, n: int) -> int:

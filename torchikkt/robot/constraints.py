@@ -72,18 +72,12 @@ class PointContact(FrameTerm):
         ka, kb = kins
         return ka.point(self.point_a), kb.point(self.point_b)
 
-    def value_and_jacobian(self, xw, y, t):
-        kins = self._kin(xw, y)
-        if kins is None:
-            return None
+    def _kin_jacobian(self, kins, y):
         pa, pb = self._points(kins)
         jac = kins[0].point_jac(pa) - kins[1].point_jac(pb)
-        return self._pick(pa - pb), self._pick(jac)[:, :, None, :]
+        return self._pick(pa - pb), self._pick(jac)
 
-    def window_hessian(self, xw, y, t, weights):
-        kins = self._kin(xw, y)
-        if kins is None:
-            return self._fallback_hessian(xw, y, t, weights)
+    def _kin_hessian(self, kins, y, weights):
         (ka, kb), (pa, pb) = kins, self._points(kins)
         g = spread_coords(weights, self.coords)
         return ka.hess(ka.dpoint(pa), g) - kb.hess(kb.dpoint(pb), g)
@@ -190,22 +184,17 @@ class PointOnPlane(FrameTerm):
     def _value(self, kins, y):
         return self._parts(kins, y)[0]
 
-    def value_and_jacobian(self, xw, y, t):
-        kins = self._kin(xw, y)
-        if kins is None:
-            return None
+    def _kin_jacobian(self, kins, y):
         val, p, nw = self._parts(kins, y)
         # a moving plane frame sees p move by -(v + ω × p), as in Position(relative_to=...)
         dp = kins[0].point_jac(p)
         if kins[1].moving:
             dp = dp - kins[1].point_jac(p)
-        jac = self._signed(torch.bmm(nw[:, None, :], dp))
-        return val, jac[:, :, None, :]
+        return val, self._signed(torch.bmm(nw[:, None, :], dp))
 
-    def window_hessian(self, xw, y, t, weights):
-        kins = self._kin(xw, y)
-        if kins is None or kins[1].moving:
-            return self._fallback_hessian(xw, y, t, weights)
+    def _kin_hessian(self, kins, y, weights):
+        if kins[1].moving:
+            return None
         kb, kp = kins
         g = self._signed(weights[:, :1]) * self._world_normal(kp)
         return kb.hess(kb.dpoint(kb.point(self.point)), g)

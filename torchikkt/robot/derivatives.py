@@ -44,6 +44,7 @@ import torch
 from ..errors import RobotModelError
 from ..errors import UnsupportedAnalyticForm as Unsupported
 from ..problem.reuse import LastInputMemo, PerObjectCache, made_in_transform, module_cache
+from ..problem.shared import SharedSource
 from .objects import (
     FixedFrame,
     Frame,
@@ -455,3 +456,20 @@ def skew(u: torch.Tensor) -> torch.Tensor:
         ),
         dim=1,
     )
+
+
+class FrameSource(SharedSource):
+    """The kinematics of frames as a pass shared by the robot terms
+    (:mod:`torchikkt.problem.shared`): :func:`frame_kinematics` of the united frames of all
+    terms on the union of their steps (one FK pass per robot), rows by :meth:`FrameKin.take`.
+    """
+
+    def compute(self, items, x, y, *, derivatives):
+        return frame_kinematics(list(items), x, y, twists=derivatives)  # type: ignore[arg-type]
+
+    def take(self, result, index):
+        return result.take(index)  # type: ignore[attr-defined]
+
+
+FRAME_SOURCE = FrameSource()
+"""The one :class:`FrameSource`: terms share a pass when their sources are one object."""

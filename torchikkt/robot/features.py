@@ -20,7 +20,7 @@ import torch
 
 from ..problem.reuse import LastInputMemo
 from ..problem.terms import Term, Times
-from .derivatives import FrameKin, Unsupported, cross, frame_kinematics
+from .derivatives import FRAME_SOURCE, FrameKin, Unsupported, cross, frame_kinematics
 from .objects import Frame, SceneSlice, frame_poses
 from .urdf import RobotModelError
 
@@ -141,15 +141,88 @@ class FrameTerm(Term):
         """Values ``(N, m)`` from the frames' poses (None: no batched form)."""
         return None
 
+    def _kin_jacobian(
+        self, kins: list[FrameKin], y: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Values ``(N, m)`` and Jacobian ``(N, m, n)`` from the frames' kinematics."""
+        raise NotImplementedError
+
+    def _kin_hessian(
+        self, kins: list[FrameKin], y: torch.Tensor, weights: torch.Tensor
+    ) -> torch.Tensor | None:
+        """``Σ_i w_i ∇² φ_i (N, n, n)`` from the frames' kinematics (None: no analytic form,
+        e.g. a moving reference frame)."""
+        return None
+
     def values(self, xw, y, t):
         if not self.batched_values:
             return None
         kins = self._kin(xw, y, twists=False)
         return None if kins is None else self._value(kins, y)
 
+    def value_and_jacobian(self, xw, y, t):
+        kins = self._kin(xw, y)
+        if kins is None:
+            return None
+        values, jac = self._kin_jacobian(kins, y)
+        return values, jac[:, :, None, :]
+
+    def window_hessian(self, xw, y, t, weights):
+        kins = self._kin(xw, y)
+        hess = None if kins is None else self._kin_hessian(kins, y, weights)
+        return self._fallback_hessian(xw, y, t, weights) if hess is None else hess
+
     def _fallback_hessian(self, xw, y, t, weights) -> torch.Tensor:
         """The generic ``torch.func`` window Hessian (frames without an analytic form)."""
         return super().window_hessian(xw, y, t, weights)
+
+    # --- the pass shared with other robot terms (torchikkt.problem.shared) ----------------
+
+    def shared_pass(self):
+        """``(FRAME_SOURCE, frames)`` where the class's analytic forms are its own: its
+        ``window`` is the one they were written for and none of them is overridden (a
+        subclass that changes any of them evaluates on its own)."""
+        cls = type(self)
+        owner = next((c for c in cls.__mro__ if "_kin_jacobian" in c.__dict__), FrameTerm)
+        if owner is FrameTerm or cls.window_owner is not owner or not self.batched_values:
+            return None
+        for name in _SHARED_METHODS:
+            if getattr(cls, name) is not getattr(owner, name):
+                return None
+        return FRAME_SOURCE, tuple(self.frames)
+
+    def from_shared(self, parts, x, y, *, jacobian):
+        kins: list[FrameKin] = parts  # type: ignore[assignment]
+        if jacobian:
+            values, jac = self._kin_jacobian(kins, y)
+        else:
+            values, jac = self._value(kins, y), None
+        if values is None:  # never: shared_pass asks for batched_values
+            raise Unsupported(type(self).__name__)
+        # the window Hessian asked next at these states (a constraint's, by the solver) reuses
+        # them, as after value_and_jacobian
+        if not any(k.rot.requires_grad or k.w.requires_grad for k in kins):
+            memo = self.__dict__.get("_kin_memo")
+            if memo is None:
+                memo = self._kin_memo = LastInputMemo()
+            memo.put((x, y), (jacobian, kins))
+        return values, jac
+
+    def hessian_from_shared(self, parts, y, weights):
+        return self._kin_hessian(parts, y, weights)  # type: ignore[arg-type]
+
+
+_SHARED_METHODS = (
+    "_kin",
+    "_value",
+    "_kin_hessian",
+    "values",
+    "value_and_jacobian",
+    "window_hessian",
+    "from_shared",
+    "hessian_from_shared",
+)
+"""What :meth:`FrameTerm.shared_pass` checks a subclass leaves as its analytic owner has it."""
 
 
 def spread_coords(weights: torch.Tensor, coords: list[int] | None) -> torch.Tensor:
@@ -227,10 +300,7 @@ class Position(FrameTerm):
             p = p - _resolve(self.target, y, p)
         return p
 
-    def value_and_jacobian(self, xw, y, t):
-        kins = self._kin(xw, y)
-        if kins is None:
-            return None
+    def _kin_jacobian(self, kins, y):
         kb = kins[0]
         p = kb.point(self.point)
         jac = kb.point_jac(p)  # (N, 3, n)
@@ -240,12 +310,11 @@ class Position(FrameTerm):
             jac = torch.bmm(kr.rot.transpose(1, 2), jac - kr.point_jac(p))
         if self.coords is not None:
             jac = jac[:, self.coords]
-        return self._from_world(p, kins, y), jac[:, :, None, :]
+        return self._from_world(p, kins, y), jac
 
-    def window_hessian(self, xw, y, t, weights):
-        kins = self._kin(xw, y)
-        if kins is None or (self.relative_to is not None and kins[1].moving):
-            return self._fallback_hessian(xw, y, t, weights)
+    def _kin_hessian(self, kins, y, weights):
+        if self.relative_to is not None and kins[1].moving:
+            return None
         kb = kins[0]
         g = spread_coords(weights, self.coords)
         if self.relative_to is not None:  # Σ w · R_rᵀ p = (R_r w) · p
@@ -332,10 +401,7 @@ class AxisAlignment(FrameTerm):
             dd = torch.zeros_like(da)
         return a, da, d, dd
 
-    def value_and_jacobian(self, xw, y, t):
-        kins = self._kin(xw, y)
-        if kins is None:
-            return None
+    def _kin_jacobian(self, kins, y):
         a, da, d, dd = self._parts(kins, y)
         if self.mode == "dot":
             jac = (d[:, :, None] * da).sum(1, keepdim=True) + (a[:, :, None] * dd).sum(
@@ -343,12 +409,11 @@ class AxisAlignment(FrameTerm):
             )
         else:
             jac = cross(da, d[:, :, None]) + cross(a[:, :, None], dd)
-        return self._of(a, d), jac[:, :, None, :]
+        return self._of(a, d), jac
 
-    def window_hessian(self, xw, y, t, weights):
-        kins = self._kin(xw, y)
-        if kins is None or (self.reference is not None and kins[1].moving):
-            return self._fallback_hessian(xw, y, t, weights)
+    def _kin_hessian(self, kins, y, weights):
+        if self.reference is not None and kins[1].moving:
+            return None
         kb = kins[0]
         a, d = self._axes(kins, y)
         # dot: Σ w (a·d) = a · (w d); cross: w · (a × d) = a · (d × w)
@@ -410,10 +475,7 @@ class RelativeOrientation(FrameTerm):
         """The value ``(N, 9)`` from the (relative) rotation ``(N, 3, 3)``."""
         return (rot - self.goal.to(rot)).reshape(rot.shape[0], 9)
 
-    def value_and_jacobian(self, xw, y, t):
-        kins = self._kin(xw, y)
-        if kins is None:
-            return None
+    def _kin_jacobian(self, kins, y):
         kb = kins[0]
         omega = kb.to_x(kb.w)  # (N, 3, n): ∂R_b/∂x_i = [ω_i]× R_b
         ref = None
@@ -427,12 +489,11 @@ class RelativeOrientation(FrameTerm):
         if ref is not None:
             drot = torch.einsum("nji,njcx->nicx", ref, drot)
             rot = torch.bmm(ref.transpose(1, 2), rot)
-        return self._of(rot), drot.reshape(drot.shape[0], 9, 1, -1)
+        return self._of(rot), drot.reshape(drot.shape[0], 9, -1)
 
-    def window_hessian(self, xw, y, t, weights):
-        kins = self._kin(xw, y)
-        if kins is None or (self.reference is not None and kins[1].moving):
-            return self._fallback_hessian(xw, y, t, weights)
+    def _kin_hessian(self, kins, y, weights):
+        if self.reference is not None and kins[1].moving:
+            return None
         kb = kins[0]
         w = weights.reshape(-1, 3, 3)  # [row, col]
         # Σ_{i,c} w_ic (R_rᵀ R_b)_ic = Σ_c (R_r w[:, c]) · R_b[:, c]: column c is attached
