@@ -200,9 +200,38 @@ def test_a_subclass_that_changes_a_form_evaluates_on_its_own():
         def _kin_hessian(self, kins, y, weights):
             return None
 
+    class Plain(FrameTerm):  # a robot term of one's own with no analytic form
+        batched_values = True
+
+        def __init__(self, name, body):
+            super().__init__(name, [body], 1, "all")
+
+        def window(self, xw, y, t):
+            return self._poses(xw[0], y)[0][2:3, 3]
+
     assert Position("p", ee).shared_pass() is not None
     assert Lifted("p", ee).shared_pass() is None
     assert Faster("p", ee).shared_pass() is None
+    # a new window: its parent's analytic forms (values, Jacobian) no longer serve
+    assert not Lifted.analytic and not Lifted.batched_values and Position.analytic
+    xw = 0.3 * torch.ones(2, 1, 7, dtype=DT)
+    yy, tt = torch.zeros(2, 0, dtype=DT), torch.ones(2, dtype=DT)
+    lifted = Lifted("p", ee)
+    assert lifted.value_and_jacobian(xw, yy, tt) is None and lifted.values(xw, yy, tt) is None
+    got = lifted.evaluate(xw.expand(2, 3, 7), yy)
+    base = Position("p", ee).evaluate(xw.expand(2, 3, 7), yy)
+    assert got.jacobian is not None and base.jacobian is not None
+    torch.testing.assert_close(got.values, base.values + 1.0)
+    torch.testing.assert_close(got.jacobian.values, base.jacobian.values)
+    plain = Plain("z", ee)
+    assert plain.shared_pass() is None
+    x = torch.zeros(2, 4, 7, dtype=DT)
+    assert plain.value_and_jacobian(x[:, :1], torch.zeros(2, 0, dtype=DT), x[:, 0, 0]) is None
+    tv = plain.evaluate(x, torch.zeros(2, 0, dtype=DT))  # by torch.func
+    want = Position("z", ee, coords=[2]).evaluate(x, torch.zeros(2, 0, dtype=DT))
+    assert tv.jacobian is not None and want.jacobian is not None
+    torch.testing.assert_close(tv.values, want.values)
+    torch.testing.assert_close(tv.jacobian.values, want.jacobian.values)
 
 
 def test_plans_with_the_shared_pass_are_the_term_by_term_plans(monkeypatch):

@@ -35,6 +35,7 @@ class PointContact(FrameTerm):
     """
 
     batched_values = True
+    analytic = True
 
     def __init__(
         self,
@@ -111,6 +112,7 @@ class PointOnPlane(FrameTerm):
     """
 
     batched_values = True
+    analytic = True
 
     def __init__(
         self,

@@ -93,9 +93,28 @@ class FrameTerm(Term):
             frames' poses, batched over windows), a capability stated in the subclass's body
             (default ``False``: :meth:`values` then returns None and the values come from the
             analytic Jacobian path or ``torch.func``).
+        analytic: whether the class implements :meth:`_kin_jacobian` and
+            :meth:`_kin_hessian` (its Jacobian and weighted Hessian from the frames'
+            kinematics: :meth:`value_and_jacobian`, :meth:`window_hessian` and the planner's
+            shared pass, :meth:`shared_pass`), a capability stated in the subclass's body
+            (default ``False``: ``torch.func`` over :meth:`window`).
+
+    A subclass that overrides :meth:`window` or one of the analytic forms without stating
+    both capabilities in its own body gets ``False`` for both (an analytic form written for
+    its parent's window never serves another window).
     """
 
     batched_values: ClassVar[bool] = False
+    analytic: ClassVar[bool] = False
+
+    def __init_subclass__(cls, **kwargs) -> None:
+        super().__init_subclass__(**kwargs)
+        own = cls.__dict__
+        if any(name in own for name in _FORMS):
+            if "batched_values" not in own:
+                cls.batched_values = False
+            if "analytic" not in own:
+                cls.analytic = False
 
     def __init__(self, name, frames: Sequence[Frame | None], dim: int, times: Times):
         super().__init__(name, order=0, dim=dim, times=times)
@@ -161,6 +180,8 @@ class FrameTerm(Term):
         return None if kins is None else self._value(kins, y)
 
     def value_and_jacobian(self, xw, y, t):
+        if not self.analytic:
+            return None
         kins = self._kin(xw, y)
         if kins is None:
             return None
@@ -168,6 +189,8 @@ class FrameTerm(Term):
         return values, jac[:, :, None, :]
 
     def window_hessian(self, xw, y, t, weights):
+        if not self.analytic:
+            return self._fallback_hessian(xw, y, t, weights)
         kins = self._kin(xw, y)
         hess = None if kins is None else self._kin_hessian(kins, y, weights)
         return self._fallback_hessian(xw, y, t, weights) if hess is None else hess
@@ -179,16 +202,10 @@ class FrameTerm(Term):
     # --- the pass shared with other robot terms (torchikkt.problem.shared) ----------------
 
     def shared_pass(self):
-        """``(FRAME_SOURCE, frames)`` where the class's analytic forms are its own: its
-        ``window`` is the one they were written for and none of them is overridden (a
-        subclass that changes any of them evaluates on its own)."""
-        cls = type(self)
-        owner = next((c for c in cls.__mro__ if "_kin_jacobian" in c.__dict__), FrameTerm)
-        if owner is FrameTerm or cls.window_owner is not owner or not self.batched_values:
+        """``(FRAME_SOURCE, frames)`` for a class with both capabilities (``analytic`` and
+        ``batched_values``), else None (the term evaluates on its own)."""
+        if not (self.analytic and self.batched_values):
             return None
-        for name in _SHARED_METHODS:
-            if getattr(cls, name) is not getattr(owner, name):
-                return None
         return FRAME_SOURCE, tuple(self.frames)
 
     def from_shared(self, parts, x, y, *, jacobian):
@@ -212,9 +229,11 @@ class FrameTerm(Term):
         return self._kin_hessian(parts, y, weights)  # type: ignore[arg-type]
 
 
-_SHARED_METHODS = (
+_FORMS = (
+    "window",
     "_kin",
     "_value",
+    "_kin_jacobian",
     "_kin_hessian",
     "values",
     "value_and_jacobian",
@@ -222,7 +241,7 @@ _SHARED_METHODS = (
     "from_shared",
     "hessian_from_shared",
 )
-"""What :meth:`FrameTerm.shared_pass` checks a subclass leaves as its analytic owner has it."""
+"""The methods whose override in a subclass's body resets its capabilities (unless stated)."""
 
 
 def spread_coords(weights: torch.Tensor, coords: list[int] | None) -> torch.Tensor:
@@ -254,6 +273,7 @@ class Position(FrameTerm):
     """
 
     batched_values = True
+    analytic = True
 
     def __init__(
         self,
@@ -343,6 +363,7 @@ class AxisAlignment(FrameTerm):
     """
 
     batched_values = True
+    analytic = True
 
     def __init__(
         self,
@@ -440,6 +461,7 @@ class RelativeOrientation(FrameTerm):
     """
 
     batched_values = True
+    analytic = True
 
     def __init__(
         self,
