@@ -9,6 +9,7 @@ exclude_docs: |
 
 theme:
   name: material
+  font: false  # the system's fonts: the site loads nothing from the network (no Google Fonts)
   features:
     - navigation.sections
     - navigation.indexes
@@ -22,7 +23,7 @@ markdown_extensions:
   - tables
   - toc:
       permalink: true
-  - pymdownx.arithmatex:
+  - pymdownx.arithmatex:  # the formulas become MathML when the site is built (docs/hooks.py)
       generic: true
   - pymdownx.details
   - pymdownx.highlight
@@ -30,13 +31,6 @@ markdown_extensions:
   - pymdownx.snippets:
       base_path: ["."]
       check_paths: true
-
-extra_javascript:
-  - https://unpkg.com/katex@0/dist/katex.min.js
-  - https://unpkg.com/katex@0/dist/contrib/auto-render.min.js
-  - javascripts/katex.js
-extra_css:
-  - https://unpkg.com/katex@0/dist/katex.min.css
 
 hooks:
   - docs/hooks.py
