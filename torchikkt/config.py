@@ -49,7 +49,15 @@ import yaml
 
 from ._checks import check_value
 from .errors import ConfigError, InputFileError
-from .fit_options import METHODS, SPARSITY, FitOptions, fixed_weights_ok, min_weight_ok
+from .fit_options import (
+    FIT_KEYS,
+    METHODS,
+    SPARSITY,
+    FitOptions,
+    fit_option_fields,
+    fixed_weights_ok,
+    min_weight_ok,
+)
 from .recipe_usage import check_recipe, check_weights
 
 # ------------------------------------------------------------------------------------------
@@ -222,29 +230,14 @@ def problem_section(data: Any, where: str = "problem") -> ProblemSection:
     return sec
 
 
-@dataclass(frozen=True)
+@fit_option_fields
 class FitSection:
-    """The recipe's ``fit`` section: the recipe keys of :class:`torchikkt.kkt.FitOptions`
-    (same names, defaults and meaning; :meth:`to_options` gives them as one) and
-    ``identifiability`` (a front-end action, not a fit option).
-
-    ``check_feasibility: false`` is the explicit opt-out of the check that the demos satisfy
-    the constraints within ``feasibility_tol`` (for noisy demos fitted on purpose).
+    """The recipe's ``fit`` section: the :class:`torchikkt.kkt.FitOptions` fields of
+    :data:`~torchikkt.fit_options.FIT_KEYS` (their types and defaults taken from it;
+    :meth:`to_options` gives them as one) and ``identifiability`` (a front-end action).
+    ``check_feasibility: false`` opts out of the demos' feasibility check (noisy demos).
     """
 
-    tol: float = 1e-6
-    feasibility_tol: float = 1e-6
-    check_feasibility: bool = True
-    nonneg: bool = False
-    method: str = "joint"
-    sparsity: str | None = None
-    gamma: float = 0.0
-    p: float = 3.0
-    restarts: int = 8
-    relevance: float = 1e-6
-    check_minima: bool = True
-    min_weight: float | dict[str, float] | None = None
-    fixed_weights: dict[str, float] | None = None
     identifiability: bool = False
 
     _RANGES: ClassVar[dict] = {
@@ -260,10 +253,15 @@ class FitSection:
         "fixed_weights": (fixed_weights_ok, "a mapping feature → number in [0, 1]"),
     }
 
+    if typing.TYPE_CHECKING:  # the fields of FIT_KEYS, made by fit_option_fields
+
+        def __init__(self, **values: Any) -> None: ...
+
+        def __getattr__(self, name: str) -> Any: ...
+
     def to_options(self, **changes: Any) -> FitOptions:
         """The section's fit options as :class:`torchikkt.kkt.FitOptions` (with ``changes``)."""
-        keys = {f.name for f in dataclasses.fields(FitOptions)}
-        given = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name in keys}
+        given = {k: getattr(self, k) for k in FIT_KEYS}
         return FitOptions(**{**given, **changes})
 
 

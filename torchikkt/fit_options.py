@@ -14,12 +14,20 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypedDict
 
 from .errors import ConfigError
 
-__all__ = ["FitKeywords", "FitOptions", "LinearKeywords", "NonlinearKeywords", "SharedKeywords"]
+__all__ = [
+    "FIT_KEYS",
+    "FitKeywords",
+    "FitOptions",
+    "LinearKeywords",
+    "NonlinearKeywords",
+    "SharedKeywords",
+    "fit_option_fields",
+]
 
 METHODS = ("joint", "projected")
 """Values of :attr:`FitOptions.method`."""
@@ -322,3 +330,42 @@ class NonlinearKeywords(SharedKeywords, total=False):
 class FitKeywords(LinearKeywords, NonlinearKeywords, total=False):
     """The keyword arguments of :func:`~torchikkt.kkt.fit`: every field of
     :class:`FitOptions`."""
+
+
+FIT_KEYS = (
+    "tol",
+    "feasibility_tol",
+    "check_feasibility",
+    "nonneg",
+    "method",
+    "sparsity",
+    "gamma",
+    "p",
+    "restarts",
+    "relevance",
+    "check_minima",
+    "min_weight",
+    "fixed_weights",
+)
+"""The :class:`FitOptions` fields that are keys of a recipe's ``fit:``
+section, in the section's order (``warn``, ``dca_iterations``, ``eps``, ``max_iter`` and
+``seed`` are not recipe keys)."""
+
+
+def fit_option_fields(cls: type) -> type:
+    """Class decorator: make ``cls`` a frozen dataclass whose first fields are
+    :data:`FIT_KEYS`, each with the type and default of its :class:`FitOptions` field
+    (declared there, once), then ``cls``'s own (the recipe's
+    :class:`~torchikkt.config.FitSection`)."""
+    options = {f.name: f for f in dataclasses.fields(FitOptions)}
+    own = dict(cls.__dict__.get("__annotations__", {}))
+    cls.__annotations__ = {**{k: options[k].type for k in FIT_KEYS}, **own}
+    for k in FIT_KEYS:
+        f = options[k]
+        copied = (
+            field(default=f.default)
+            if f.default is not dataclasses.MISSING
+            else field(default_factory=f.default_factory)
+        )
+        setattr(cls, k, copied)
+    return dataclass(frozen=True)(cls)

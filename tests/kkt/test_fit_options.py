@@ -65,6 +65,35 @@ def test_the_recipe_section_is_fit_options_with_the_same_defaults():
     assert fit_options(section, True)["method"] == "projected"
 
 
+def test_the_recipe_section_takes_its_fields_from_fit_options():
+    """``FitSection`` declares no fit option itself (duplicates D7): its fields are
+    ``FIT_KEYS`` with FitOptions' types and defaults, then its own ``identifiability``."""
+    import typing
+
+    from torchikkt.fit_options import FIT_KEYS, fit_option_fields
+
+    names = [f.name for f in dataclasses.fields(FitSection)]
+    assert names == [*FIT_KEYS, "identifiability"]
+    section_types = typing.get_type_hints(FitSection)
+    option_types = typing.get_type_hints(FitOptions)
+    defaults = {f.name: f.default for f in dataclasses.fields(FitOptions)}
+    for k in FIT_KEYS:
+        assert section_types[k] == option_types[k], k
+        assert getattr(FitSection(), k) == defaults[k], k
+    assert set(FIT_KEYS) < set(defaults)  # the rest (eps, seed, ...) are no recipe keys
+    # the decorator copies whatever FitOptions declares, before the class's own fields
+
+    @fit_option_fields
+    class Section:
+        extra: int = 1
+
+    made = Section()
+    assert [f.name for f in dataclasses.fields(made)][-1] == "extra"
+    assert made.tol == FitOptions().tol and made.extra == 1
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        made.tol = 1.0  # type: ignore[misc]
+
+
 def test_keywords_are_checked_per_fit():
     _, _, problem, demos = hidden("direct", "ineq")
     with pytest.raises(ConfigError, match=r"fit_linear takes no keyword restarts \(the nonlinear"):
