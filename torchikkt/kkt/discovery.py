@@ -13,16 +13,21 @@ greedy early pick that a later one made redundant). Every step of the search is 
 (:attr:`FeatureSelection.path`), so the report says how well each candidate set can fit the
 demos.
 
-With ``validation`` (a :class:`~torchikkt.kkt.PlannedValidation`) the search is scored by
-what the cost is for: at each step the ``screen`` additions of smallest KKT loss are fitted
-on all but one fold of the training demos and the held-out fold's scenes are planned with
-them (:func:`~torchikkt.kkt.planned.planned_error`); the addition whose plans are nearest to
-their demos is taken, the search goes on ``patience`` steps past its best score, and the
-set of the path with the smallest planned error is kept, then pruned backward while that
-error stays within ``min_gain``. The KKT loss alone cannot tell a teacher's term from a
-proxy with per-step weights that fits the demos it saw (see the transfer experiment's
-``ikkt-links``: the clearance of the link next to the tool fits to 1e-10 and plans 0.7 rad
-off, where the elbow's clearance that the teacher has is found by the planned score).
+The greedy search can be trapped by a proxy: in the transfer experiment's ``ikkt-links``
+(a teacher keeping the iiwa7's elbow above the table) its first pick is the clearance of
+``link_7``, next to the tool, which with per-step weights stands in for the tool's hover and
+orientation and fits the demos to 1e-10; after it no single addition lowers the loss by
+``min_gain``, and its plans of new scenes are 0.7 rad off. So a second search runs beside it
+(``strategy="both"``, the default): the **ranked** search fits the whole library once and adds
+the candidates in the order of their weight there. With ``w ≥ 0`` and ``Σ w = 1`` that fit
+is sparse like a lasso's -- the terms the demos need carry the weight, proxies little (there:
+the elbow's clearance, the tool's clearances, jerk and the orientation carry 99.8 %) -- and
+the same stopping rule and backward pass follow. An arbiter keeps one of the two searches'
+sets: the smaller KKT loss, where losses within ``rtol`` of the library's or at rounding
+level tie and the fewer parameters win. With ``validation`` (a
+:class:`~torchikkt.kkt.PlannedValidation`) it compares them first by what the cost is for,
+the held-out planned error (:func:`~torchikkt.kkt.planned.planned_error`: each fold of the
+training demos planned with the set fitted on the other folds, against its demos).
 
 The loss compared is the exact fit's ``Σ_d ‖∇ₓL⁽ᵈ⁾‖²`` at weights normalized to ``Σ w = 1``
 (:attr:`~torchikkt.kkt.FitResult.loss`): sets of different sizes are compared on the same
@@ -424,7 +429,8 @@ def select_features(
     strategy: str = "both",
     validation: PlannedValidation | None = None,
 ) -> FeatureSelection:
-    """Select features from a candidate library on the training demos (module docstring).
+    """Select features from a candidate library on the training demos: the forward and the
+    ranked searches and the arbiter between them (see the module docstring).
 
     Args:
         candidates: the library, objects with ``term`` (a :class:`~torchikkt.problem.Term`)
