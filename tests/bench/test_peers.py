@@ -124,6 +124,7 @@ def test_qp_peers_reach_our_objective():
     by = {r["peer"]: r for r in rows}
     assert set(by) == {"ours", "piqp", "osqp", "proxsuite", "clarabel", "hpipm"}
     assert by["ours"]["export_error"] <= 1e-12
+    assert all(r["ours_cold_s"] > 0 for r in rows)  # a new Planner's first solve
     for name in ("piqp", "clarabel", "hpipm", "proxsuite"):
         assert abs(by[name]["objective_rel_diff"]) < 1e-7, (name, by[name])
         assert by[name]["violation"] < 1e-7

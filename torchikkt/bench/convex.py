@@ -422,6 +422,7 @@ CONVEX_KEYS = (
     "reuse_s",
     "ours_plan_s",
     "ours_prepared_s",
+    "ours_cold_s",
     "objective_rel_diff",
     "violation",
     "iterations",
@@ -463,6 +464,7 @@ def _convex_rows(
         raise ConfigError(f"the exported QP differs from ours by {err:.3g} at T={horizon}")
     plan(cost, problem, x0[:1], y[:1])  # warm-up (lazy imports)
     plan_s, _ = _best(lambda: plan(cost, problem, x0[:1], y[:1]), repeats)
+    cold_s, _ = _best(lambda: Planner(cost, problem).solve(x0[:1], y[:1]), repeats)
     planner = Planner(cost, problem)
     planner.solve(x0[:1], y[:1])
     prep_s, res = _best(lambda: planner.solve(x0[1:], y[1:]), repeats)
@@ -484,6 +486,7 @@ def _convex_rows(
         "reuse_s": prep_s,
         "ours_plan_s": plan_s,
         "ours_prepared_s": prep_s,
+        "ours_cold_s": cold_s,
         "objective_rel_diff": 0.0,
         "violation": float(res.violation[0]),
         "iterations": int(res.iterations[0]),
@@ -495,6 +498,7 @@ def _convex_rows(
         progress(ours)
     for name in peers:
         row = {**base, "peer": name, "ours_plan_s": plan_s, "ours_prepared_s": prep_s}
+        row["ours_cold_s"] = cold_s
         if name == "hpipm":
             peer = _Hpipm(cost, problem, y.shape[1])
             peer.solve(x0[0], y[0])
@@ -519,7 +523,6 @@ def _convex_rows(
         if progress is not None:
             progress(row)
     return rows
-    return rows
 
 
 HORIZONS = (50, 200, 1000)
@@ -537,8 +540,11 @@ def bench_convex(
 ) -> list[dict[str, Any]]:
     """Time the convex arm problem: ours against the QP solvers.
 
-    For each ``T``, :func:`~torchikkt.tasks.arm_problem` with 2 scenes: a fresh
-    :func:`~torchikkt.plan.plan` of scene 0 (``ours_plan_s``) and a :class:`Planner`
+    For each ``T``, :func:`~torchikkt.tasks.arm_problem` with 2 scenes: a
+    :func:`~torchikkt.plan.plan` of scene 0 called again (``ours_plan_s``: it reuses the
+    planner of the call before, as every repeated ``plan()`` on the same objects does), a
+    new :class:`Planner`'s first solve of scene 0 (``ours_cold_s``: everything prepared in
+    the call, what ``plan()`` cost before it reused planners) and a :class:`Planner`
     prepared on scene 0 solving scene 1 (``ours_prepared_s``); each peer's setup + solve of
     scene 0 (``fresh_s``) and its solve of scene 1 with the setup reused, the vectors
     updated (``reuse_s``). HPIPM is built once through CasADi (``build_s``) and its solve

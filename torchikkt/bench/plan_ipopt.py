@@ -488,8 +488,9 @@ def _suite_rows(suite: str, rows: str | None = None) -> list[dict[str, Any]]:
         from .convex import CONVEX_KEYS, HORIZONS, bench_convex
 
         out += _print_rows(
-            "the arm QP, ours vs QP solvers (fresh: setup + solve / plan(); reuse: setup "
-            "reused on a new scene / a prepared Planner; seconds)",
+            "the arm QP, ours vs QP solvers (fresh: setup + solve / plan() again; reuse: "
+            "setup reused on a new scene / a prepared Planner; ours_cold: a new Planner's "
+            "first solve; seconds)",
             [k for k in CONVEX_KEYS if k != "settings"],
             bench_convex,
             horizons=some("convex", HORIZONS),

@@ -220,6 +220,12 @@ class AffineRows:
         flat.index_add_(0, pos, torch.index_select(d.to(outer), 0, row) * outer)
         return flat.reshape(self.horizon, self.order + 1, self.n, self.n)
 
+    @property
+    def host(self) -> tuple[sp.csr_matrix, sp.csr_matrix] | None:
+        """The matrix and its transpose over ``x_{1:T}`` as scipy CSR on the same arrays
+        (float64 on the CPU; ``None`` otherwise)."""
+        return self._host
+
     def _product(self, which: int, dense: torch.Tensor) -> torch.Tensor:
         """``M dense`` for ``M`` the matrix (0) or its transpose over ``x_{1:T}`` (1), and
         ``dense (cols, B)``.

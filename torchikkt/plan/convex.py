@@ -168,6 +168,10 @@ class QPStructure:
         # the x_0 columns of the features, equalities and inequalities: one product per call
         self.m_f = self.f_0.shape[0]
         self.c_0 = sp.vstack([self.f_0, self.a_0, self.g_0], format="csr")
+        # the check's products of the stacked rows, one host product (see _stacked_values)
+        hosts = [rows.host for rows in (prep.feature_rows, fused.eq, fused.ineq) if rows]
+        mats = [host[0] for host in hosts if host is not None]
+        self.stacked_rows = sp.vstack(mats, format="csr") if len(mats) == len(hosts) else None
         self.c_zt = self.c_z.T.tocsr()  # (faster than the view for its many columns)
         self.g_zt_csc = self.g_z.T
         self.m_e, self.m_i = self.a_z.shape[0], self.g_z.shape[0]
@@ -338,25 +342,48 @@ class QPStructure:
         nu_i = torch.as_tensor(nu_i_all, dtype=dt, device=dev)
         return xs, nu_e, nu_i
 
-    @staticmethod
-    def _kkt_check(model: Model, xs: torch.Tensor, nu_e: torch.Tensor, nu_i: torch.Tensor):
+    def _kkt_check(self, model: Model, xs: torch.Tensor, nu_e: torch.Tensor, nu_i: torch.Tensor):
         """Objective, stationarity and violation ``(B,)`` of plans ``xs`` with the stacked
         multipliers, evaluated by the model's stacked rows in the plan's dtype (on the QP path
         every feature and constraint with active steps is in them)."""
         prep = model.prepared
         fused = prep.fused
-        f, grad = model.stacked_features(xs, model.all_scenes())
+        rows, w, offsets = prep.feature_rows, prep.feature_row_weights, model.feature_offset
+        if rows is None or w is None or offsets is None:  # (qp_applies holds: never)
+            raise ValueError("the QP path's check needs the stacked features")
+        blocks = [(rows, offsets), (fused.eq, model.eq_offset), (fused.ineq, model.ineq_offset)]
+        r, h, g = self._stacked_values(blocks, xs)
+        if r is None:  # (the features are present: never)
+            raise ValueError("the QP path's check needs the stacked features")
+        wr = w * r
+        f, grad = (wr * r).sum(1), rows.rmatvec(2.0 * wr)
         parts = []
-        if fused.eq is not None and model.eq_offset is not None:
-            parts.append(fused.eq.values(xs, model.eq_offset).abs())
+        if fused.eq is not None and h is not None:
+            parts.append(h.abs())
             grad = grad + fused.eq.rmatvec(nu_e)
-        if fused.ineq is not None and model.ineq_offset is not None:
-            parts.append(fused.ineq.values(xs, model.ineq_offset).clamp(min=0))
+        if fused.ineq is not None and g is not None:
+            parts.append(g.clamp(min=0))
             grad = grad + fused.ineq.rmatvec(nu_i)
         stat = grad.abs().flatten(1).amax(1)
         parts = [v for v in parts if v.numel() > 0]
         viol = torch.cat(parts, dim=1).amax(dim=1) if parts else f.new_zeros(f.shape[0])
         return f, stat, viol
+
+    def _stacked_values(self, blocks, xs: torch.Tensor) -> list[torch.Tensor | None]:
+        """``A vec(x) + a`` of each ``(rows, offsets)`` block (``None`` where it has none):
+        one host product of the blocks stacked where their products are scipy's (the same
+        rows' sums), else :meth:`~torchikkt.plan.affine.AffineRows.values` each."""
+        present = [(rows, off) for rows, off in blocks if rows is not None and off is not None]
+        if self.stacked_rows is None or xs.dtype != torch.float64 or xs.device.type != "cpu":
+            got = iter([rows.values(xs, off) for rows, off in present])
+        else:
+            prod = torch.from_numpy(self.stacked_rows @ xs.reshape(xs.shape[0], -1).numpy().T)
+            parts, start = [], 0
+            for rows, off in present:
+                parts.append(prod[start : start + rows.rows].T + off)
+                start += rows.rows
+            got = iter(parts)
+        return [next(got) if rows is not None and off is not None else None for rows, off in blocks]
 
     def _scene_data(self, model: Model, x: torch.Tensor, lam_g: list[torch.Tensor]):
         """Per scene on the host: ``u = Ĥ⁻¹ q̂``, ``∇f`` and ``f`` at ``z = 0``, the constraint

@@ -86,6 +86,9 @@ def active_set_dual(
     # (and the first solve is on this factor: S itself)
     if info == 0 and pivots.min() > PIVOT_RTOL * pivots.max():
         mat, q = schur, r
+        nu, info = POTRS(first, r, lower=1)  # the first pass of the loop below, on S itself
+        if info == 0 and not (nu[bounded] < 0).any():  # no row to fix: its answer
+            return nu if np.all(np.isfinite(nu)) else None
     else:
         eps = 1e-12 * max(float(np.trace(schur)) / m, 1e-300)
         mat = schur.copy()
