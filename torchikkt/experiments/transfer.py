@@ -294,22 +294,26 @@ FIGURES = {
 
 def _figure(out: Path, motions: dict, setup: Setup) -> Path:
     """What the task constrains (the tool's height, its distance to the via centre or to
-    the handle) over time on the first test scene of each split, per method, and the
-    constraint's level."""
-    fig, axes = new_figure(1, 2, figsize=(11, 4))
+    the handle) over time on the first test scene of each split, per method (planners
+    solid, copies dashed), the constraint's level and its steps (shaded)."""
+    fig, axes = new_figure(1, 2, figsize=(12, 4))
     for ax, split in zip(axes, motions):
         data = motions[split]
         for name, xs in data.items():
             if name == "y":
                 continue
             values, level, label, what, unit = trace(setup, xs[:1], data["y"][:1])
-            style = {"color": "k", "linewidth": 3} if name == "teacher" else {}
+            style: dict[str, Any] = {"color": "k", "linewidth": 3} if name == "teacher" else {}
+            if name != "teacher" and not name.startswith(("ikkt", "cioc")):
+                style["linestyle"] = "--"
             ax.plot(values[0].numpy(), label=name, **style)
-        ax.axhline(float(level[0]), color="0.5", linestyle="--", label=label)
-        ax.set_title(f"{setup.arm}, {split}: {what}, test scene 0")
-        ax.set_xlabel("step")
-        ax.set_ylabel(unit)
-    axes[-1].legend(fontsize=7)
+        ax.axhline(float(level[0]), color="0.5", linestyle=":", label=label)
+        if setup.steps:
+            ax.axvspan(min(setup.steps), max(setup.steps), color="0.9", zorder=0)
+        ax.set_title(f"{setup.task}, {setup.arm}, {split}: test scene 0", fontsize=9)
+        ax.set_xlabel("step (shaded: the moved constraint's steps)")
+        ax.set_ylabel(f"{what} [{unit}]")
+    axes[-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     return save_figure(fig, out / FIGURES[setup.task])
 
 

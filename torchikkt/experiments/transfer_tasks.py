@@ -71,6 +71,8 @@ class Setup:
         train: the training range(s) of the moved quantity (see :func:`draw_scenes`).
         splits: split name -> the ranges of its test scenes.
         objects: object DoFs after the arm's joints in the state (the hinge task's door).
+        steps: the steps of the moved constraint (the contact, the via box, the grasp), for
+            the figures.
     """
 
     arm: str
@@ -89,6 +91,7 @@ class Setup:
     train: tuple[tuple[float, float], ...] = (TRAIN_TABLE,)
     splits: dict[str, tuple[tuple[float, float], ...]] = field(default_factory=lambda: SPLITS)
     objects: int = 0
+    steps: tuple[int, ...] = ()
 
 
 def make_setup(arm: str, horizon: int, teacher: str, task: str = "plane") -> Setup:
@@ -167,7 +170,18 @@ def _plane(arm: str, spec: ArmSpec, robot: Robot, horizon: int, teacher: str) ->
     )
     teacher_problem = Problem(T, n, terms, eqs, ineqs, scene_dim=4)
     return Setup(
-        arm, T, layout, constraints, cost, teacher_problem, fixed, library, links, spec, robot
+        arm,
+        T,
+        layout,
+        constraints,
+        cost,
+        teacher_problem,
+        fixed,
+        library,
+        links,
+        spec,
+        robot,
+        steps=tuple(contact),
     )
 
 
@@ -327,6 +341,7 @@ def _via(arm: str, spec: ArmSpec, robot: Robot, horizon: int, teacher: str) -> S
         task="via",
         train=VIA_TRAIN,
         splits=VIA_SPLITS,
+        steps=(mid - 1, mid, mid + 1),
     )
 
 
@@ -418,6 +433,7 @@ def _hinge(arm: str, spec: ArmSpec, robot: Robot, horizon: int, teacher: str) ->
         train=HINGE_TRAIN,
         splits=HINGE_SPLITS,
         objects=1,
+        steps=tuple(range(grasp, T + 1)),
     )
 
 
@@ -493,7 +509,7 @@ def trace(setup: Setup, x: torch.Tensor, y: torch.Tensor):
     """
     tool = tool_points(setup, x)
     if setup.task == "plane":
-        return tool[..., 2], y[:, 3], "table", "tool height", "z (m)"
+        return tool[..., 2], y[:, 3], "table", "tool height z", "m"
     if setup.task == "via":
         gap = (tool - y[:, None, 3:6]).abs().amax(dim=-1)
         half = torch.full_like(y[:, 0], VIA_HALF)
