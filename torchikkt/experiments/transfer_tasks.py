@@ -4,9 +4,15 @@ The plane task: the tool of an arm (iiwa7, Panda) reaches a target ``y[0:3]`` on
 steps and touches a table at height ``y[3]`` on 3 middle steps (a plane-contact equality);
 it stays above the table on all other steps (an inequality); URDF joint limits. Its teachers
 (``"span"``, ``"outside"``), training range and splits are described in
-:mod:`torchikkt.experiments.transfer`. A task is a :class:`Setup` (:func:`make_setup`), its
-seeded scenes (:func:`draw_scenes`) and its measures (:func:`violation`,
-:func:`tool_points`).
+:mod:`torchikkt.experiments.transfer`. The via task: the same reach, the tool inside a box
+around a scene point on 3 middle steps (:func:`via_box`). The hinge task: the tool holds a
+door's handle from a third of the way on while the door, its angle a state entry, opens
+about a hinge the scene places (see ``_hinge``). A task is a :class:`Setup`
+(:func:`make_setup`, :data:`TASKS`, :data:`TEACHERS`), its seeded scenes
+(:func:`draw_scenes`), its measures (:func:`violation`, :func:`tool_points`, :func:`trace`)
+and the goal the copying baselines get from a scene (:func:`goal_target`,
+:func:`task_goal`). Every constraint and teacher term is a public library term, so the
+CasADi reference (:mod:`torchikkt.bench.casadi_terms`) translates them all.
 """
 
 from __future__ import annotations
