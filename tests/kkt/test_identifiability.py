@@ -157,6 +157,27 @@ def test_null_space_sparse_path_finds_planted_directions(monkeypatch, k):
             np.testing.assert_allclose(null @ null.T, basis @ basis.T, atol=1e-10)
 
 
+def test_null_space_falls_back_to_the_dense_svd_where_lanczos_does_not_converge(monkeypatch):
+    """ARPACK's shift-invert Lanczos may stop without converging (the transfer experiment's
+    Panda link-clearance fits did); the dense SVD then gives the same span."""
+    from scipy.sparse.linalg import ArpackNoConvergence
+
+    ident_mod = importlib.import_module("torchikkt.kkt.identifiability")
+    S, basis = _planted(300, 200, 3, seed=7)
+    monkeypatch.setattr(ident_mod, "DENSE_NULL_COLUMNS", 0)
+
+    def no_convergence(*args, **kwargs):
+        raise ArpackNoConvergence("ARPACK error -1: No convergence", np.zeros(0), np.zeros((0, 0)))
+
+    monkeypatch.setattr(ident_mod, "eigsh", no_convergence)
+    found = ident_mod.null_space(S)
+    assert found is not None
+    null, _ = found
+    np.testing.assert_allclose(null @ null.T, basis @ basis.T, atol=1e-10)
+    monkeypatch.setattr(ident_mod, "NULL_MAX_DENSE", 100)  # too large for the dense SVD
+    assert ident_mod.null_space(S) is None
+
+
 def test_null_space_constraints_cut_the_span_exactly():
     ident_mod = importlib.import_module("torchikkt.kkt.identifiability")
 

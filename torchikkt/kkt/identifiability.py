@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 import torch
-from scipy.sparse.linalg import eigsh
+from scipy.sparse.linalg import ArpackNoConvergence, eigsh
 from scipy.sparse.linalg import norm as sparse_norm
 
 from ..costs.squared import SquaredFeatureCost
@@ -210,6 +210,17 @@ def _null_space(S: sp.csr_matrix, rtol: float | None) -> tuple[np.ndarray, float
         return np.zeros((0, 0)), 0.0
     if n <= DENSE_NULL_COLUMNS:
         return _dense_null_space(S.toarray(), rtol)
+    try:
+        return _sparse_null_space(S, rtol)
+    except ArpackNoConvergence:
+        # Lanczos did not converge (seen on the transfer experiment's Panda link-clearance
+        # fits): the dense SVD spans the same space
+        return None if n > NULL_MAX_DENSE else _dense_null_space(S.toarray(), rtol)
+
+
+def _sparse_null_space(S: sp.csr_matrix, rtol: float) -> tuple[np.ndarray, float] | None:
+    """:func:`_null_space` by shift-invert Lanczos on ``SᵀS`` (see :func:`null_space`)."""
+    n = S.shape[1]
     P = (S.T @ S).tocsc()
     v0 = np.linspace(1.0, 2.0, n)  # a fixed start: the same iterates on every machine
     lam_max = float(eigsh(P, k=1, which="LA", v0=v0, return_eigenvectors=False)[0])
