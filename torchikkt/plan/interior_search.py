@@ -30,6 +30,7 @@ __all__ = [
     "GAMMA_PHI",
     "GAMMA_THETA",
     "SOC_MAX",
+    "TRIALS",
     "barrier_phi",
     "barrier_theta",
 ]
@@ -52,6 +53,9 @@ gets an empty filter, at most ``FILTER_RESETS`` times per plan (IPOPT's
 ``filter_reset_trigger`` and ``max_filter_resets``): after a zig-zag through a nonconvex
 region the filter's entries can block the steps that descend, leaving only tiny ones (on
 the iiwa7 FK task, dozens of iterations at step sizes below 1e-4)."""
+
+TRIALS = 4
+"""Step sizes tried per evaluation once the full step (and its corrections) failed."""
 
 SOC_MAX, SOC_KAPPA = 4, 0.99
 """Most second-order corrections per line search; they stop once one does not reduce the
@@ -131,32 +135,68 @@ class FilterSearch:
             self._take(tiny, xt, s_t, torch.zeros_like(self.tiny[tiny]))
         searching = step.ok & ~self.tiny
         alpha_min = self._alpha_min()
-        for k in range(self.max_backtracks):
+        idx = torch.nonzero(searching).flatten()
+        if idx.numel() > 0:
+            self._full_steps(idx, searching)
+            self.alpha[searching] *= 0.5
+            searching &= self.alpha >= alpha_min
+        tried = 1
+        while tried < self.max_backtracks:
             idx = torch.nonzero(searching).flatten()
             if idx.numel() == 0:
                 break
-            a = self.alpha[idx]
-            xt, s_t = self._trial(idx, a, step.dx, step.ds)
-            # the full steps with derivatives: most are taken, and their evaluation is then
-            # the next iteration's (the values cost nearly as much as the derivatives here)
-            evt = self.model.evaluate(xt, self.cur[idx], derivatives=k == 0, curvature=k == 0)
-            th = barrier_theta(evt, s_t)
-            good, f_type = self._acceptable(idx, evt, s_t, a)
-            if k == 0:
-                self.full_ev = evt
-                self.full_rows = idx[good]
-                self.full_pos = torch.nonzero(good).flatten()
-            self._take(idx[good], xt[good], [v[good] for v in s_t], f_type[good])
-            searching[idx[good]] = False
-            if k == 0:
-                soc = torch.nonzero(~good & (th >= self.theta0[idx])).flatten()
-                if soc.numel() > 0:
-                    done = self._correct(idx[soc], evt, soc, s_t, th[soc])
-                    searching[done] = False
-            bad = torch.nonzero(searching[idx]).flatten()
-            bad = idx[bad]
-            self.alpha[bad] *= 0.5
-            searching[bad[self.alpha[bad] < alpha_min[bad]]] = False
+            width = min(TRIALS, self.max_backtracks - tried)
+            tried += width
+            self._backtrack(idx, width, alpha_min, searching)
+
+    def _full_steps(self, idx, searching) -> None:
+        """The full steps of the scenes ``idx`` (with derivatives: most are taken, and their
+        evaluation is then the next iteration's; the values cost nearly as much as the
+        derivatives here), and the second-order corrections of those rejected with a larger
+        violation; ``searching`` is cleared where one was taken."""
+        step = self.step
+        a = self.alpha[idx]
+        xt, s_t = self._trial(idx, a, step.dx, step.ds)
+        evt = self.model.evaluate(xt, self.cur[idx], derivatives=True, curvature=True)
+        th = barrier_theta(evt, s_t)
+        good, f_type, blocked = self._acceptable(idx, evt, s_t, a)
+        self.blocked[idx[blocked]] = True
+        self.full_ev = evt
+        self.full_rows = idx[good]
+        self.full_pos = torch.nonzero(good).flatten()
+        self._take(idx[good], xt[good], [v[good] for v in s_t], f_type[good])
+        searching[idx[good]] = False
+        soc = torch.nonzero(~good & (th >= self.theta0[idx])).flatten()
+        if soc.numel() > 0:
+            done = self._correct(idx[soc], evt, soc, s_t, th[soc])
+            searching[done] = False
+
+    def _backtrack(self, idx, width: int, alpha_min, searching) -> None:
+        """One round of backtracking for the scenes ``idx``: the step sizes ``α, α/2, …``
+        (``width`` of them) in one evaluation, the largest acceptable one taken (the choice of
+        one-at-a-time backtracking: an evaluation's cost hardly depends on how many
+        trajectories it holds at these sizes)."""
+        step = self.step
+        c = idx.numel()
+        halves = 0.5 ** torch.arange(width, dtype=self.alpha.dtype, device=idx.device)
+        sizes = self.alpha[idx][None, :] * halves[:, None]  # (W, C)
+        rep = idx.repeat(width)
+        a = sizes.reshape(-1)
+        xt, s_t = self._trial(rep, a, step.dx, step.ds)
+        evt = self.model.evaluate(xt, self.cur[rep], derivatives=False)
+        good, f_type, blocked = self._acceptable(rep, evt, s_t, a)
+        good = (good & (a >= alpha_min[rep])).reshape(width, c)
+        hit = good.any(0)
+        cols = torch.arange(c, device=idx.device)
+        j = torch.where(hit, good.to(torch.int8).argmax(0), width - 1)
+        upto = torch.arange(width, device=idx.device)[:, None] <= j[None, :]
+        self.blocked[idx[(blocked.reshape(width, c) & upto).any(0)]] = True
+        pos = (j * c + cols)[hit]
+        self._take(idx[hit], xt[pos], [v[pos] for v in s_t], f_type[pos])
+        self.alpha[idx] = torch.where(hit, sizes[j, cols], sizes[width - 1] * 0.5)
+        searching[idx[hit]] = False
+        miss = idx[~hit]
+        searching[miss[self.alpha[miss] < alpha_min[miss]]] = False
 
     def _trial(self, idx, a, dx, ds):
         """The trial points ``x + α dx``, ``s + α ds`` of the scenes ``idx``."""
@@ -175,7 +215,8 @@ class FilterSearch:
             dst[idx] = src
 
     def _acceptable(self, idx, evt: Evaluation, s_t, a):
-        """``(good, φ-type)`` of the trial points of the scenes ``idx`` (step size ``a``)."""
+        """``(good, φ-type, blocked)`` of the trial points of the scenes ``idx`` (step sizes
+        ``a``); ``blocked``: the filter alone rejected it."""
         st, rows = self.st, self.cur[idx]
         th, ph = barrier_theta(evt, s_t), barrier_phi(evt, s_t, self.system.mu[idx])
         t0, p0, d0 = self.theta0[idx], self.phi0[idx], self.dphi[idx]
@@ -189,8 +230,7 @@ class FilterSearch:
         armijo = ph <= p0 + ETA_PHI * a * d0 + slack
         decrease = (th <= (1.0 - GAMMA_THETA) * t0) | (ph <= p0 - GAMMA_PHI * t0 + slack)
         passes = admissible & torch.where(f_type, armijo, decrease)
-        self.blocked[idx[passes & ~in_filter]] = True
-        return passes & in_filter, f_type
+        return passes & in_filter, f_type, passes & ~in_filter
 
     def _correct(self, idx, evt: Evaluation, pos, s_t, theta_t) -> torch.Tensor:
         """Second-order corrections of the full steps of the scenes ``idx`` (their first
@@ -213,7 +253,8 @@ class FilterSearch:
             xs[:, 1:] += a_soc[:, None, None] * soc.dx
             ss = [si + a_soc[:, None, None] * dsi for si, dsi in zip(sub.s, soc.ds)]
             evs = self.model.evaluate(xs, self.cur[idx[live]], derivatives=False)
-            good, f_type = self._acceptable(idx[live], evs, ss, self.alpha[idx[live]])
+            good, f_type, blocked = self._acceptable(idx[live], evs, ss, self.alpha[idx[live]])
+            self.blocked[idx[live[blocked]]] = True
             good &= soc.ok
             self._take(idx[live[good]], xs[good], [v[good] for v in ss], f_type[good])
             done = torch.cat([done, idx[live[good]]])
