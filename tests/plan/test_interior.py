@@ -158,12 +158,15 @@ def test_general_cost_and_batch_equals_single():
 
 
 def test_float32_plans():
-    cost, problem, x0, y = obstacle_problem()
-    res = plan(cost.to(torch.float32), problem, x0.float(), y.float(), IPM)
+    """A float32 plan (convex: one minimum) near the float64 one, in float32 throughout."""
+    cost, problem, x0, y = convex_problem()
+    opts = {**IPM, "qp": "off"}
+    res = plan(cost.to(torch.float32), problem, x0.float(), y.float(), opts)
     assert res.x.dtype == torch.float32
-    ref = plan(cost, problem, x0, y, IPM)
-    assert torch.allclose(res.x.double(), ref.x, atol=1e-3)
     assert all(s in ("converged", "precision_limited") for s in res.status)
+    ref = plan(cost, problem, x0, y, opts)
+    # the polish ends float32 plans on their active set (the barrier iterates alone: 2.5e-3)
+    assert torch.allclose(res.x.double(), ref.x, atol=1e-5)
 
 
 def test_condensed_step_matches_dense_newton_system():

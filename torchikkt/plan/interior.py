@@ -74,7 +74,7 @@ class InteriorState:
         x: ``(B, T+1, n)`` the starts.
         lam_h: per equality term, the starting multipliers ``(B, R, m)``.
         lam_g: per inequality term, the starting multipliers (a warm start; ``z`` is at least
-            ``μ / s``).
+            ``interior.z_init``).
         opts: the options.
     """
 
@@ -89,8 +89,7 @@ class InteriorState:
             torch.maximum(-v.values, ip.bound_push * v.values.abs().clamp(min=1.0)) for v in ev.ineq
         ]
         self.mu = like + ip.mu_init
-        m3 = self.mu[:, None, None]
-        self.z = [torch.maximum(m3 / s, lam.to(s)) for s, lam in zip(self.s, lam_g)]
+        self.z = [torch.clamp(lam.to(s), min=ip.z_init) for s, lam in zip(self.s, lam_g)]
         theta0 = barrier_theta(ev, self.s)
         self.theta_max = 1e4 * theta0.clamp(min=1.0)
         self.theta_min = 1e-4 * theta0.clamp(min=1.0)
@@ -230,9 +229,19 @@ class InteriorSolver:
         st.stationarity[cur] = stat
         tol_s, tol_v = opts.tol_stationarity, opts.tol_violation
         conv = (stat <= tol_s) & (viol <= tol_v) & (prim <= tol_v) & (comp0 <= tol_s)
+        polished = cur[:0]
+        # below float64 the barrier iterates stop at the raised tolerances, O(μ) inside the
+        # active rows: the polish's active-set Newton steps end them on their active set
+        low = torch.finfo(ev.f.dtype).eps > torch.finfo(torch.float64).eps
+        if low and opts.polish and bool(conv.any()):
+            pos = torch.nonzero(conv).flatten()
+            done = self._polish(st, cur[pos], sub_evaluation(ev, pos))
+            polished = cur[pos[done]]
+            conv[pos[done]] = False
+            st.done[polished] = True
         if bool(conv.any()):
             self._finish(st, cur[conv], sub_evaluation(ev, torch.nonzero(conv).flatten()))
-        running = ~conv
+        running = ~conv & ~st.done[cur]
         # the barrier parameter: lowered while the barrier problem is solved (IPOPT's
         # monotone rule, several times in one iteration where it holds at once)
         ip = opts.interior
@@ -249,13 +258,13 @@ class InteriorSolver:
             )
             st.mu[cur[lower]] = new[lower]
             st.reset_filter(cur[lower])
-        polished = cur[:0]
         if ip.polish and opts.polish:
             ask = running & (st.mu[cur] <= ip.polish_mu) & (st.mu[cur] < st.polished_mu[cur])
             if bool(ask.any()):
-                done = self._polish(st, cur[ask], sub_evaluation(ev, torch.nonzero(ask).flatten()))
-                polished = cur[ask][done]
-                running[torch.nonzero(ask).flatten()[done]] = False
+                pos = torch.nonzero(ask).flatten()
+                done = self._polish(st, cur[pos], sub_evaluation(ev, pos))
+                polished = torch.cat([polished, cur[pos[done]]])
+                running[pos[done]] = False
         return torch.nonzero(running).flatten(), polished
 
     def _finish(self, st: InteriorState, rows: torch.Tensor, ev: Evaluation) -> None:

@@ -381,6 +381,11 @@ class InteriorOptions(OptionGroup):
         tau_min: the fraction to the boundary is ``max(tau_min, 1 - μ)``.
         bound_push: initial slacks are at least this times ``max(1, |g|)`` (rows violated or
             nearly active at the start begin inside).
+        z_init: the initial multipliers of the inequality rows (at least; given multipliers
+            above it are kept). IPOPT's 1 rather than the centred ``μ / s``: with it the plans
+            follow IPOPT's iterates (the same step counts on most FK scenes) and end in its
+            local minima; with ``μ / s`` one UR5e scene of 8 (T = 20, wide) ended in a minimum
+            2.6 times IPOPT's.
         max_backtracks: most step halvings of the filter line search; a scene whose search
             fails goes on with the augmented Lagrangian (from its start).
         polish: try the KKT polish (:mod:`torchikkt.plan.polish`) from the iterate once
@@ -388,7 +393,10 @@ class InteriorOptions(OptionGroup):
             barrier iterations reach the tolerances themselves (their multipliers on rows with
             ``z < s`` set to 0 where the stationarity holds without them), and on the iiwa7
             FK task (T = 20, 8 scenes) the polish's Newton steps cost more than the barrier
-            problems they save: 404 steps with it, 363 without (IPOPT: 369).
+            problems they save: 404 steps with it, 363 without (IPOPT: 369). Plans below
+            float64 (float32) always try it where the barrier iterates meet the (raised)
+            tolerances: those lie ``O(μ)`` inside the active rows (on the convex test problem
+            2.5e-3 from the float64 plan without it; the augmented Lagrangian's: 3e-8).
         polish_mu: see ``polish``.
     """
 
@@ -399,6 +407,7 @@ class InteriorOptions(OptionGroup):
     barrier_tol: float = 10.0
     tau_min: float = 0.99
     bound_push: float = 1e-2
+    z_init: float = 1.0
     max_backtracks: int = 30
     polish: bool = False
     polish_mu: float = 1e-6

@@ -316,6 +316,7 @@ class PlanOptions:
             ("interior.barrier_tol", ip.barrier_tol, 0.0, float("inf")),
             ("interior.tau_min", ip.tau_min, 0.0, 1.0),
             ("interior.bound_push", ip.bound_push, 0.0, float("inf")),
+            ("interior.z_init", ip.z_init, 0.0, float("inf")),
             ("interior.polish_mu", ip.polish_mu, 0.0, float("inf")),
         ):
             ok = isinstance(v, (int, float)) and not isinstance(v, bool)
