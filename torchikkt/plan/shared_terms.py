@@ -59,6 +59,16 @@ class _Weights:
 
 
 @dataclass
+class _Rows:
+    """A group's constants for ``B`` scenes of ``U`` union steps each (``B U`` rows)."""
+
+    scene: torch.Tensor  # (B U,) the scene of each row
+    sub: dict[int, torch.Tensor]  # per member not on every row: its rows among them
+    twice: list[torch.Tensor]  # per feature (B U, 1): 2 w
+    curvature: list[torch.Tensor | None]  # per feature (B U, 1): 2 w above the floor
+
+
+@dataclass
 class SharedValues:
     """What the groups of one evaluation give the model.
 
@@ -162,25 +172,28 @@ class SharedGroup:
                 )
             self.members.append(mem)
         self.features = [m for m in self.members if m.kind == "feature"]
-        self._rows: dict[int, tuple[torch.Tensor, dict[int, torch.Tensor]]] = {}
+        self._rows: dict[int, _Rows] = {}
 
-    def _indices(self, b: int) -> tuple[torch.Tensor, dict[int, torch.Tensor]]:
-        """The scene of each of the ``B U`` rows and, per member not on every row, its rows
-        among them (cached per ``B``)."""
+    def _indices(self, b: int) -> _Rows:
+        """The per-row constants of ``B`` scenes (cached per ``B``)."""
         got = self._rows.get(b)
         if got is None:
             u = self.steps.numel()
             dev = self.steps.device
-            scene = torch.arange(b, device=dev).repeat_interleave(u)
             base = torch.arange(b, device=dev)[:, None] * u
-            sub = {
-                i: (base + m.rows[None, :]).reshape(-1)
-                for i, m in enumerate(self.members)
-                if not m.full
-            }
+            got = _Rows(
+                torch.arange(b, device=dev).repeat_interleave(u),
+                {
+                    i: (base + m.rows[None, :]).reshape(-1)
+                    for i, m in enumerate(self.members)
+                    if not m.full
+                },
+                [w.twice.repeat(b, 1) for w in self.weights],
+                [None if w.curvature is None else w.curvature.repeat(b, 1) for w in self.weights],
+            )
             if len(self._rows) >= 16:  # a planner meets a few batch sizes (scenes still running)
                 self._rows.pop(next(iter(self._rows)))
-            got = self._rows[b] = (scene, sub)
+            self._rows[b] = got
         return got
 
     def evaluate(
@@ -188,50 +201,59 @@ class SharedGroup:
     ) -> SharedValues:
         """The group's terms on trajectories ``x (B, T+1, n)`` of the scenes ``y (B, p)``."""
         b, n, u = x.shape[0], x.shape[2], self.steps.numel()
-        scene, sub = self._indices(b)
+        rows = self._indices(b)
         xs = x.index_select(1, self.steps).reshape(b * u, n)
-        ys = y.index_select(0, scene)
+        ys = y.index_select(0, rows.scene)
         parts = self.source.compute(self.items, xs, ys, derivatives=derivatives)
         out = SharedValues({})
         for i, m in enumerate(self.members):
             got = [parts[j] for j in m.items]
             if m.kind == "feature":
                 continue
+            r = m.rows.numel()
+            if not derivatives:  # values on every row of the union, then the term's
+                values = m.term.from_shared(got, xs, ys, jacobian=False)[0]
+                if not m.full:
+                    values = values.view(b, u, -1).index_select(1, m.rows)
+                out.terms[(m.kind, m.pos)] = TermValue(
+                    m.term, m.steps, values.reshape(b, r, -1), None
+                )
+                continue
             xm, ym = xs, ys
-            if not m.full:
-                idx = sub[i]
+            if not m.full:  # the term's rows (its Hessian, asked next, reuses them)
+                idx = rows.sub[i]
                 got = [self.source.take(p, idx) for p in got]
                 xm, ym = xs.index_select(0, idx), ys.index_select(0, idx)
-            values, jac = m.term.from_shared(got, xm, ym, jacobian=derivatives)
-            r = m.rows.numel()
+            values, jac = m.term.from_shared(got, xm, ym, jacobian=True)
             values = values.reshape(b, r, -1)
             wj = None
             if jac is not None:
                 wj = WindowJacobian(jac.reshape(b, r, values.shape[2], 1, n), m.index, self.horizon)
             out.terms[(m.kind, m.pos)] = TermValue(m.term, m.steps, values, wj)
         if self.features:
-            self._features(out, parts, xs, ys, b, derivatives, curvature)
+            self._features(out, parts, xs, ys, rows, derivatives, curvature)
         return out
 
-    def _features(self, out, parts, xs, ys, b, derivatives, curvature) -> None:
+    def _features(self, out, parts, xs, ys, rows, derivatives, curvature) -> None:
         """The grouped features' ``f`` (and derivatives) on the union rows, into ``out``."""
         u, n = self.steps.numel(), xs.shape[1]
-        f = xs.new_zeros(b)
-        grad = gn = second = None
-        for m, w in zip(self.features, self.weights):
+        b = xs.shape[0] // u
+        f = grad = gn = second = None
+        for k, (m, w) in enumerate(zip(self.features, self.weights)):
             got = [parts[j] for j in m.items]
             values, jac = m.term.from_shared(got, xs, ys, jacobian=derivatives)
-            v3 = values.view(b, u, -1)
-            f = f + (v3.pow(2).sum(-1) * w.weight).sum(-1)  # (zero weight off its steps)
+            fk = (values.view(b, u, -1).pow(2).sum(-1) * w.weight).sum(-1)  # (0 off its steps)
+            f = fk if f is None else f + fk
             if jac is None:
                 continue
-            wv = (v3 * w.twice).view(b * u, 1, -1)  # the gradient's weights
-            g = torch.bmm(wv, jac)
-            h = torch.bmm((jac.view(b, u, -1, n) * w.twice[:, :, None]).view_as(jac).mT, jac)
+            twice = rows.twice[k]  # (B U, 1): 2 w, the gradient's and Gauss-Newton's weights
+            g = torch.bmm((values * twice)[:, None, :], jac)
+            h = torch.bmm((jac * twice[:, :, None]).mT, jac)
             grad = g if grad is None else grad + g
             gn = h if gn is None else gn + h
-            if curvature and w.curvature is not None:
-                hc = m.term.hessian_from_shared(got, ys, (v3 * w.curvature).view(b * u, -1))
+            curv = rows.curvature[k]
+            if curvature and curv is not None:
+                hc = m.term.hessian_from_shared(got, ys, values * curv)
                 if hc is not None:  # (None never: the probe asked for it)
                     second = hc if second is None else second + hc
         out.f = f

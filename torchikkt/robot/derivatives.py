@@ -43,7 +43,13 @@ import torch
 
 from ..errors import RobotModelError
 from ..errors import UnsupportedAnalyticForm as Unsupported
-from ..problem.reuse import LastInputMemo, PerObjectCache, made_in_transform, module_cache
+from ..problem.reuse import (
+    BoundedCache,
+    LastInputMemo,
+    PerObjectCache,
+    made_in_transform,
+    module_cache,
+)
 from ..problem.shared import SharedSource
 from .objects import (
     FixedFrame,
@@ -73,6 +79,10 @@ class FrameKin:
         emap: ``(S, n)`` slots → state coordinates (``∂θ_s/∂x_i``).
         identity: ``emap`` is the identity (the slots are the state coordinates in order):
             slot derivatives are state derivatives as they are.
+
+    The world points of local points (:meth:`point`) and their derivatives (:meth:`dpoint`)
+    are kept on the object: the terms that read one point of a frame (a reach and a
+    contact of the same tool point, a term's Jacobian and Hessian) compute it once.
     """
 
     rot: torch.Tensor
@@ -81,6 +91,7 @@ class FrameKin:
     v: torch.Tensor
     emap: torch.Tensor
     identity: bool = False
+    derived: dict = field(default_factory=dict, repr=False, compare=False)
 
     def take(self, index: torch.Tensor) -> FrameKin:
         """The windows ``index (M,)`` of this one."""
@@ -99,15 +110,30 @@ class FrameKin:
 
     def point(self, local: torch.Tensor) -> torch.Tensor:
         """World position ``(N, 3)`` of a local point ``(3,)`` or ``(N, 3)``."""
+        key = None
+        if local.ndim == 1 and not made_in_transform(local):  # kept by the point's values
+            key = ("point", *local.tolist())
+            got = self.derived.get(key)
+            if got is not None:
+                return got
         local = local.to(self.rot)
         if local.ndim == 1:  # R p + o in one batched product (the same sums as R @ p + o)
             column = local[:, None].expand(self.rot.shape[0], 3, 1)
-            return torch.baddbmm(self.origin[:, :, None], self.rot, column)[:, :, 0]
-        return torch.baddbmm(self.origin[:, :, None], self.rot, local[..., None])[:, :, 0]
+            out = torch.baddbmm(self.origin[:, :, None], self.rot, column)[:, :, 0]
+        else:
+            out = torch.baddbmm(self.origin[:, :, None], self.rot, local[..., None])[:, :, 0]
+        if key is not None:
+            self.derived[key] = out
+        return out
 
     def dpoint(self, p: torch.Tensor) -> torch.Tensor:
         """``∂p/∂θ (N, 3, S)`` of a world point ``p (N, 3)`` attached to the frame."""
-        return self.v + cross(self.w, p[:, :, None])
+        got = self.derived.get(("dpoint", id(p)))
+        if got is not None and got[0] is p:  # (the same tensor object)
+            return got[1]
+        out = self.v + cross(self.w, p[:, :, None])
+        self.derived[("dpoint", id(p))] = (p, out)
+        return out
 
     def dvec(self, u: torch.Tensor) -> torch.Tensor:
         """``∂u/∂θ (N, 3, S)`` of a world vector ``u (N, 3)`` attached to the frame."""
@@ -130,9 +156,29 @@ class FrameKin:
         """
         # A[a, b] = (g × ω_a) · ∂u/∂θ_b, the Hessian on a ≤ b (slots are in chain order)
         a = torch.bmm(cross(g[:, :, None], self.w).transpose(1, 2), d)  # (N, S, S)
-        upper = torch.triu(a)
-        h = upper + torch.triu(a, 1).transpose(1, 2)
+        # its upper triangle mirrored: A ∘ M + (A ∘ M)ᵀ with M 1 above the diagonal, ½ on it
+        # and 0 below (exact: ½ a + ½ a = a, a + 0 = a)
+        upper = a * _half_upper(a.shape[-1], a)
+        h = upper + upper.transpose(1, 2)
         return h if self.identity else self.emap.T @ h @ self.emap
+
+
+_HALF_UPPER = module_cache(BoundedCache(16))
+"""The masks of :func:`_half_upper` per ``(S, dtype, device)`` (module-level, bounded;
+:func:`~torchikkt.problem.reuse.clear_caches` empties it)."""
+
+
+def _half_upper(s: int, like: torch.Tensor) -> torch.Tensor:
+    """``(S, S)``: 1 above the diagonal, ½ on it, 0 below (kept per size, dtype, device)."""
+    key = (s, like.dtype, like.device)
+    got = _HALF_UPPER.get(key)
+    if isinstance(got, torch.Tensor):
+        return got
+    mask = torch.triu(torch.ones(s, s, dtype=like.dtype, device=like.device), 1)
+    mask = mask + 0.5 * torch.eye(s, dtype=like.dtype, device=like.device)
+    if not made_in_transform(mask):
+        _HALF_UPPER.put(key, mask)
+    return mask
 
 
 # ------------------------------------------------------------------------------------------
