@@ -163,9 +163,10 @@ class FrameKin:
         return h if self.identity else self.emap.T @ h @ self.emap
 
 
-_HALF_UPPER = module_cache(BoundedCache(16))
+_HALF_UPPER = BoundedCache(16)
 """The masks of :func:`_half_upper` per ``(S, dtype, device)`` (module-level, bounded;
 :func:`~torchikkt.problem.reuse.clear_caches` empties it)."""
+module_cache(_HALF_UPPER)
 
 
 def _half_upper(s: int, like: torch.Tensor) -> torch.Tensor:
