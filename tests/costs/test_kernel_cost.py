@@ -329,3 +329,21 @@ def test_nonneg_falls_back_to_nnls_when_piqp_fails(reach, monkeypatch):
     assert fit.method == "nnls"
     assert float(fit.alpha.min()) >= 0 and abs(float(fit.alpha.sum()) - 1) < 1e-12
     assert fit.loss <= ref.loss * (1 + 1e-6) + 1e-20
+
+
+def test_trajectory_cross_validation_takes_plan_options_as_an_object(reach):
+    """``plan_options`` may be a :class:`PlanOptions` (it was read as a mapping: TypeError),
+    with the same folds as the mapping of the same keys."""
+    from torchikkt.plan import PlanOptions
+
+    problem = reach2d_problem(features=False)
+    x, y = reach.x[:3], reach.y[:3]
+    kw = {"criterion": "trajectory", "order": 1}
+    got = cross_validate_width(
+        problem, x, y, [4.0], plan_options=PlanOptions(warn=False, max_iterations=30), **kw
+    )
+    want = cross_validate_width(
+        problem, x, y, [4.0], plan_options={"warn": False, "max_iterations": 30}, **kw
+    )
+    torch.testing.assert_close(got.folds, want.folds, rtol=0, atol=0)
+    assert bool(torch.isfinite(got.folds).all())

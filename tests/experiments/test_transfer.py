@@ -31,11 +31,16 @@ def test_transfer_quick(tmp_path):
     for split in transfer.SPLITS:
         library, fixed = by[split, "ikkt-library"], by[split, "ikkt-fixed"]
         # every IKKT learner keeps the moved constraints, the copying baselines do not
-        for r in (library, fixed, by[split, "cioc-fixed"], by[split, "cioc-library"]):
+        rich = by[split, "ikkt-rich"]
+        for r in (library, fixed, rich, by[split, "cioc-fixed"], by[split, "cioc-library"]):
             assert r["feasible"] == 1.0 and r["violation_max"] <= 1e-8
         copying = ("mean-demo", "demo-blend", "dmp", "promp", "regressor")
         for name in copying + ("demo-blend-ik", "promp-ik"):
             assert by[split, name]["violation_max"] > 1e-3
+        # quick has only the cheapest of the rich, kernel and neural learners
+        assert (split, "ikkt-kernel") not in by and (split, "ikkt-neural") not in by
+        # the whole library with per-step weights spans the teacher as well
+        assert rich["fit_loss"] < 1e-18 and rich["teacher_cost_max"] < 1.01
         # the library's selected features express the teacher: its motions are the teacher's
         assert library["fit_loss"] < 1e-18 and library["rmse_median"] < 1e-6
         assert library["teacher_cost_max"] == pytest.approx(1.0, abs=1e-6)

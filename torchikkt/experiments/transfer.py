@@ -43,7 +43,12 @@ heights; test scenes inside that range (``interpolation``) and outside it, 2–6
   (:class:`torchikkt.kkt.PlannedValidation`);
 * ``cioc-fixed``, ``cioc-library``: CIOC (:func:`torchikkt.baselines.fit_cioc`, the Laplace
   likelihood with the Gauss-Newton Hessian; it has no constraints) on the same two feature
-  sets, planned like the IKKT costs with the test scene's constraints.
+  sets, planned like the IKKT costs with the test scene's constraints;
+* ``ikkt-rich``, ``ikkt-kernel``, ``ikkt-neural`` (only ``ikkt-rich`` in ``quick``): the
+  whole library at once with per-step weights fit exactly, the RBF-kernel cost of Sec. 4
+  with its width chosen by leave-one-demo-out, and a neural cost trained on the KKT loss
+  over the hand-picked features, all on the training demos only
+  (:mod:`torchikkt.experiments.transfer_learners`).
 
 Copying baselines, each given the teacher's own final joint state of the test scene as its
 goal (an oracle goal, in their favour): the mean demo and ``DemoBlend`` (its width chosen by
@@ -78,6 +83,7 @@ from ..plan import PlanOptions, plan
 from ..problem import Problem
 from .common import ensure_dir, new_figure, one_thread, print_table, save_figure, write_rows
 from .registry import register_experiment
+from .transfer_learners import new_learners, plan_start
 from .transfer_tasks import (
     DT,
     ELBOW,
@@ -169,10 +175,12 @@ def _select(setup: Setup, library: list, x: torch.Tensor, y: torch.Tensor, plann
 
 
 def _learners(
-    setup: Setup, x: torch.Tensor, y: torch.Tensor, links: bool = False
+    setup: Setup, x: torch.Tensor, y: torch.Tensor, links: bool = False, quick: bool = False
 ) -> dict[str, Any]:
     """The fitted IKKT costs and their problems, with what the fit reports (``links``: also
-    ``ikkt-links``, the selection over the library with every link's clearances)."""
+    ``ikkt-links``, the selection over the library with every link's clearances; the rich,
+    kernel and neural learners of :mod:`~torchikkt.experiments.transfer_learners`, in
+    ``quick`` only its :data:`~torchikkt.experiments.transfer_learners.QUICK`)."""
     out: dict[str, Any] = {}
     cons = setup.constraints
     problem = Problem(
@@ -201,6 +209,7 @@ def _learners(
         res = fit_cioc(fresh, x, y, hessian="gauss_newton")
         cioc_info = {"features": len(fresh.features), "cioc_converged": res.converged}
         out[name] = (fresh, prob, cioc_info)
+    out.update(new_learners(setup, x, y, cost, quick))
     return out
 
 
@@ -233,9 +242,11 @@ def run_arm(
     seed: int,
     links: bool = False,
     task: str = "plane",
+    quick: bool = False,
 ):
     """Rows (one per method and split) of one task, arm and teacher, and the motions for
-    figures (``links``: with the ``ikkt-links`` learner)."""
+    figures (``links``: with the ``ikkt-links`` learner; ``quick``: of the rich, kernel and
+    neural learners only the cheapest)."""
     from ..bench.ipopt import IpoptReference
 
     setup = make_setup(arm, horizon, teacher, task)
@@ -245,7 +256,7 @@ def run_arm(
     x, _ = _teach(reference, x0, y)
     where = arm if task == "plane" else f"{task}/{arm}"
     print(f"{where}/{teacher}: {train} teacher demos in {time.perf_counter() - start:.1f} s")
-    learners = _learners(setup, x, y, links)
+    learners = _learners(setup, x, y, links, quick)
     copying = _copying(setup, x, y)
     rows, motions = [], {}
     for k, (split, tables) in enumerate(setup.splits.items()):
@@ -253,7 +264,7 @@ def run_arm(
         xt, ft = _teach(reference, xt0, yt)
         motions[split] = {"teacher": xt, "y": yt}
         for name, (cost, problem, info) in learners.items():
-            res = plan(cost, problem, xt0, yt, PLAN_OPTIONS)
+            res = plan(cost, problem, plan_start(cost, xt0, yt), yt, PLAN_OPTIONS)
             metrics = _metrics(setup, reference, res.x, xt, ft, yt, res.converged)
             motions[split][name] = res.x
             rows.append(
@@ -348,7 +359,8 @@ def run(
         json_path: where to write the rows (default ``out_dir/transfer.json``).
         out_dir: folder of the figures (:data:`FIGURES`).
         quick: a small version for the test suite (iiwa7, the task's first teacher,
-            ``T = 16``, 4 training and 2 test scenes per split, no ``ikkt-links``).
+            ``T = 16``, 4 training and 2 test scenes per split, no ``ikkt-links``, of the rich, kernel
+            and neural learners only ``ikkt-rich``).
         task: ``"plane"`` (the default), ``"via"``, ``"hinge"`` or ``"all"``
             (:data:`~torchikkt.experiments.transfer_tasks.TASKS`).
 
@@ -379,7 +391,7 @@ def run(
                     # clearances are for the teacher with the elbow term
                     links = not quick and teacher == "outside" and name == "plane"
                     got, motions, setup = run_arm(
-                        arm, teacher, horizon, train, test, 0, links, name
+                        arm, teacher, horizon, train, test, 0, links, name, quick
                     )
                     rows += got
                     if figure is None:

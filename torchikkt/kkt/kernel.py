@@ -55,7 +55,7 @@ from ..costs.base import Cost
 from ..costs.kernel import KernelCost
 from ..errors import ConfigError, DegenerateFeaturesError, QPSolveError
 from ..fit_options import FitOptions
-from ..plan import plan
+from ..plan import PlanOptions, plan
 from ..problem.problem import Problem
 from .multipliers import Projector, active_sets
 
@@ -424,7 +424,7 @@ def cross_validate_width(
     alpha_nonneg: bool = False,
     reg: float = 1e-10,
     orient: str = "curvature",
-    plan_options: Mapping[str, Any] | None = None,
+    plan_options: PlanOptions | Mapping[str, Any] | None = None,
 ) -> WidthSearch:
     """Leave-one-demo-out choice of the kernel width (see the module docstring).
 
@@ -442,7 +442,9 @@ def cross_validate_width(
         alpha_nonneg: as for :func:`fit_kernel`.
         reg: as for :func:`fit_kernel`.
         orient: as for :func:`fit_kernel`.
-        plan_options: planner options for ``"trajectory"``.
+        plan_options: planner options for ``"trajectory"``: a
+            :class:`~torchikkt.plan.PlanOptions` (used as given) or a mapping of its keys
+            (``warn`` defaults to False there: a failed width just scores badly).
 
     Returns:
         :class:`WidthSearch`.
@@ -481,7 +483,7 @@ def cross_validate_width(
 
 
 def _plan_error(cost: KernelCost, problem: Problem, x, y, options) -> float:
-    opts = {"warn": False, **dict(options or {})}
+    opts = options if isinstance(options, PlanOptions) else {"warn": False, **(options or {})}
     init = cost.initial_guess(x[:, 0], y)
     res = plan(cost, problem, init, y, opts)  # warn=False: a failed width just scores badly
     err = (res.x - x).pow(2).sum(-1).mean().sqrt()

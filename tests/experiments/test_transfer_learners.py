@@ -1,0 +1,102 @@
+"""The rich, kernel and neural learners of ``torchikkt reproduce transfer`` on a tiny setup.
+
+The demos here are planned by the library's own planner with the in-span teacher (no
+IPOPT needed): the iiwa7 task at ``T = 16``, 3 training scenes, test scenes with the table
+outside the training range."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from torchikkt.costs import KernelCost, NeuralCost, SquaredFeatureCost
+from torchikkt.experiments import transfer_learners as tl
+from torchikkt.experiments.transfer import PLAN_OPTIONS
+from torchikkt.experiments.transfer_tasks import (
+    SPLITS,
+    TRAIN_TABLE,
+    draw_scenes,
+    make_setup,
+    violation,
+)
+from torchikkt.kkt import KKTLoss, cross_validate_width, fit_linear
+from torchikkt.plan import plan
+from torchikkt.problem import Problem
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    setup = make_setup("iiwa7", 16, "span")
+    x0, y = draw_scenes(setup, 3, (TRAIN_TABLE,), seed=0)
+    xt0, yt = draw_scenes(setup, 2, SPLITS["extrapolation"], seed=5)
+    teach = plan(setup.teacher, setup.teacher_problem, torch.cat([x0, xt0]), torch.cat([y, yt]))
+    assert bool(teach.converged.all())
+    return setup, teach.x[:3], y, xt0, yt, teach.x[3:]
+
+
+def _fixed(setup, x, y) -> SquaredFeatureCost:
+    """``ikkt-fixed``'s cost: the hand-picked features fit exactly (as transfer does)."""
+    cons = setup.constraints
+    problem = Problem(16, 7, setup.fixed, cons.equalities, cons.inequalities, scene_dim=4)
+    cost = SquaredFeatureCost(setup.fixed, 16, weights="shared")
+    fit_linear(cost, problem, x, y, nonneg=True, check_minima=False)
+    return cost
+
+
+def test_rich_learner_recovers_an_in_span_teacher_and_keeps_moved_constraints(tiny):
+    setup, x, y, xt0, yt, xt = tiny
+    cost, problem, info = tl.fit_rich_learner(setup, x, y)
+    # every library candidate with a weight per step: more weights than the library's maps
+    assert info["features"] >= 8 and info["parameters"] > 5 * info["features"]
+    assert info["fit_loss"] < 1e-16  # the teacher's terms are in the library
+    res = plan(cost, problem, xt0, yt, PLAN_OPTIONS)
+    assert bool(res.converged.all())
+    assert float(violation(setup, res.x, yt).max()) <= 1e-8
+    assert float((res.x - xt).abs().max()) < 1e-4  # the teacher's plan, outside the range
+
+
+def test_kernel_learner_picks_its_width_on_the_training_demos(tiny):
+    setup, x, y, xt0, yt, _ = tiny
+    widths = (0.5, 3.0)
+    cost, problem, info = tl.fit_kernel_learner(setup, x, y, widths)
+    assert isinstance(cost, KernelCost) and cost.num_centers == 3
+    # the width is the leave-one-demo-out choice on the training demos, recomputed here
+    search = cross_validate_width(
+        setup.constraints,
+        x,
+        y,
+        list(widths),
+        criterion=tl.KERNEL_CRITERION,
+        order=1,
+        scene_width=tl.kernel_scene_widths(4),
+        alpha_nonneg=True,
+        plan_options={"warn": False, "max_iterations": 400},
+    )
+    assert info["width"] == search.best and float(cost.width[0]) == search.best
+    assert float(cost.alpha.detach().sum()) == pytest.approx(-1.0)  # wells: oriented by curvature
+    start = tl.plan_start(cost, xt0, yt)
+    torch.testing.assert_close(start, cost.initial_guess(xt0, yt))
+    res = plan(cost, problem, start, yt, PLAN_OPTIONS)
+    assert float(violation(setup, res.x, yt).max()) <= 1e-8
+
+
+def test_neural_learner_is_seeded_and_lowers_the_kkt_loss(tiny):
+    setup, x, y, xt0, yt, _ = tiny
+    fixed = _fixed(setup, x, y)
+    hyper = {"max_iter": 15, "hidden": (8,)}
+    cost, problem, info = tl.fit_neural_learner(setup, x, y, fixed, hyper)
+    again, _, _ = tl.fit_neural_learner(setup, x, y, fixed, hyper)
+    other, _, _ = tl.fit_neural_learner(setup, x, y, fixed, {**hyper, "seed": 1})
+    assert isinstance(cost, NeuralCost) and problem.features == []
+    for a, b in zip(cost.parameters(), again.parameters()):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert any(not torch.equal(a, b) for a, b in zip(cost.parameters(), other.parameters()))
+    # the fixed terms are the hand-picked features at their exactly fitted shared weights
+    want = [float(w[0]) for w in fixed.feature_weights()]
+    assert cost.fixed_weights.tolist() == pytest.approx(want, rel=1e-12)
+    assert info["fit_loss"] < 0.9 * info["initial_loss"]
+    recomputed = float(KKTLoss(setup.constraints, x, y)(cost).loss)
+    assert info["fit_loss"] == pytest.approx(recomputed, rel=1e-10)
+    assert tl.plan_start(cost, xt0, yt) is xt0
+    res = plan(cost, problem, xt0, yt, PLAN_OPTIONS)
+    assert float(violation(setup, res.x, yt).max()) <= 1e-8
