@@ -92,7 +92,7 @@ def test_neural_learner_is_seeded_and_lowers_the_kkt_loss(tiny):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
     assert any(not torch.equal(a, b) for a, b in zip(cost.parameters(), other.parameters()))
     # the fixed terms are the hand-picked features at their exactly fitted shared weights
-    want = [float(w[0]) for w in fixed.feature_weights()]
+    want = [float(w.detach()[0]) for w in fixed.feature_weights()]
     assert cost.fixed_weights.tolist() == pytest.approx(want, rel=1e-12)
     assert info["fit_loss"] < 0.9 * info["initial_loss"]
     recomputed = float(KKTLoss(setup.constraints, x, y)(cost).loss)
