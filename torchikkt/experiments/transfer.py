@@ -359,8 +359,8 @@ def run(
         json_path: where to write the rows (default ``out_dir/transfer.json``).
         out_dir: folder of the figures (:data:`FIGURES`).
         quick: a small version for the test suite (iiwa7, the task's first teacher,
-            ``T = 16``, 4 training and 2 test scenes per split, no ``ikkt-links``, of the rich, kernel
-            and neural learners only ``ikkt-rich``).
+            ``T = 16``, 4 training and 2 test scenes per split, no ``ikkt-links``, of the
+            rich, kernel and neural learners only ``ikkt-rich``).
         task: ``"plane"`` (the default), ``"via"``, ``"hinge"`` or ``"all"``
             (:data:`~torchikkt.experiments.transfer_tasks.TASKS`).
 
