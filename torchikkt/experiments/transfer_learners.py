@@ -115,7 +115,7 @@ def fit_kernel_learner(
     """``ikkt-kernel``: the width by leave-one-demo-out on ``x`` (the training demos), then
     the exact ``α`` on all of them."""
     problem = setup.constraints
-    widths_y = kernel_scene_widths(problem.scene_dim)
+    widths_y = kernel_scene_widths(problem.scene_dim or 0)
     search = cross_validate_width(
         problem,
         x,
@@ -149,7 +149,7 @@ def fit_neural_learner(
     cost = NeuralCost(
         setup.horizon,
         setup.constraints.state_dim,
-        setup.constraints.scene_dim,
+        setup.constraints.scene_dim or 0,
         hidden=opts["hidden"],
         features=opts["features"],
         order=opts["order"],
