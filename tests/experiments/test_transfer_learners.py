@@ -95,7 +95,7 @@ def test_neural_learner_is_seeded_and_lowers_the_kkt_loss(tiny):
     want = [float(w.detach()[0]) for w in fixed.feature_weights()]
     assert cost.fixed_weights.tolist() == pytest.approx(want, rel=1e-12)
     assert info["fit_loss"] < 0.9 * info["initial_loss"]
-    recomputed = float(KKTLoss(setup.constraints, x, y)(cost).loss)
+    recomputed = float(KKTLoss(setup.constraints, x, y)(cost).loss.detach())
     assert info["fit_loss"] == pytest.approx(recomputed, rel=1e-10)
     assert tl.plan_start(cost, xt0, yt) is xt0
     res = plan(cost, problem, xt0, yt, PLAN_OPTIONS)

@@ -21,7 +21,7 @@ HAS_CASADI = importlib.util.find_spec("casadi") is not None
 needs_casadi = pytest.mark.skipif(
     not HAS_CASADI, reason="the teacher is planned by CasADi + IPOPT (torchikkt[bench])"
 )
-IKKT = ("ikkt-fixed", "ikkt-library", "cioc-fixed", "cioc-library")
+IKKT = ("ikkt-fixed", "ikkt-library", "cioc-fixed", "cioc-library", "ikkt-rich")
 COPYING = ("mean-demo", "demo-blend", "dmp", "promp", "regressor", "demo-blend-ik", "promp-ik")
 
 
