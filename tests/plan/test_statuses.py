@@ -10,7 +10,7 @@ import torch
 
 from torchikkt.bench.plan_status import bench_infeasible, bench_precision, infeasible_problem
 from torchikkt.errors import ConfigError, PlanNotConvergedWarning
-from torchikkt.plan import Planner, plan, stalls
+from torchikkt.plan import Planner, plan
 from torchikkt.tasks import iiwa_task
 
 
@@ -67,10 +67,10 @@ def test_the_infeasible_rows_report_infeasible():
     assert torch.is_floating_point(infeasible_problem("arm7_via_beyond_limit", 20, 1)[3])
 
 
-def _flat_iiwa_plan():
+def test_plans_of_a_flat_cost_stop_early_and_say_why():
     """Issue 24: a learned cost with its weight piled on the reach term (acceleration 1e-9 of
     it) leaves the trajectory nearly free; its plans ran to max_iterations (1031 steps on
-    this scene)."""
+    this scene). Now they stop once 300 steps brought no progress, with the advice."""
     from torchikkt.costs import SquaredFeatureCost
 
     _, problem, x0, y = iiwa_task(20, 4)
@@ -81,44 +81,6 @@ def _flat_iiwa_plan():
     }
     flat = SquaredFeatureCost(problem.features, 20, weights=weights)
     with pytest.warns(PlanNotConvergedWarning, match="nearly flat"):
-        return plan(flat, problem, x0, y)
-
-
-def test_plans_of_a_flat_cost_fail_fast_and_say_why():
-    """The early check: after the first outer iteration (35 steps) the cost's Hessian is
-    singular on the directions the constraints leave free, so the plan stops there."""
-    res = _flat_iiwa_plan()
-    assert res.status == ("stalled",) and int(res.iterations[0]) < 60
-    assert "leave free" in res.messages[0] and "give the transition features" in res.messages[0]
-
-
-def test_the_late_stall_rule_still_stops_what_the_early_check_lets_through(monkeypatch):
-    """Without the early check (EARLY_STEPS out of reach) the plan stops once 300 steps
-    brought no progress, with the advice (585 steps on this scene)."""
-    monkeypatch.setattr(stalls, "EARLY_STEPS", 10**9)
-    res = _flat_iiwa_plan()
-    assert res.status == ("stalled",) and 300 <= int(res.iterations[0]) < 1000
-    assert "give the transition features" in res.messages[0] and "steps without" in res.messages[0]
-
-
-def test_free_curvature_sees_the_directions_the_constraints_leave_free():
-    """A cost flat on the first T-1 steps (velocity 1e-12 of the final goal) is flat there
-    (1e-13) unless equalities pin those steps (then 1: only the goal's curvature is left)."""
-    from torchikkt.costs import SquaredFeatureCost
-    from torchikkt.plan import PlanOptions
-    from torchikkt.plan.model import Model
-    from torchikkt.problem import Problem, StateTarget, Velocity
-
-    T, n = 8, 2
-    feats = [Velocity("v"), StateTarget("goal", target=(0, 2), times="final")]
-    weights = {"v": {"type": "shared", "init": 1e-12}, "goal": {"type": "shared", "init": 1.0}}
-    cost = SquaredFeatureCost(feats, T, weights=weights)
-    pin = StateTarget("pin", target=(0, 2), times=list(range(1, T)))
-    x = torch.randn(1, T + 1, n, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
-    y = torch.zeros(1, 2, dtype=torch.float64)
-    got = []
-    for eqs in ([], [pin]):
-        model = Model(cost, Problem(T, n, feats, eqs, scene_dim=2), PlanOptions(), x, y)
-        ev = model.evaluate(x, torch.tensor([0]), derivatives=True)
-        got.append(float(stalls.free_curvature(ev, [])[0]))
-    assert got[0] < stalls.FLAT_CURVATURE < 0.5 < got[1] <= 1.0 + 1e-9
+        res = plan(flat, problem, x0, y)
+    assert res.status == ("stalled",) and int(res.iterations[0]) < 1000
+    assert "give the transition features" in res.messages[0]

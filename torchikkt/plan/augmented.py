@@ -33,7 +33,7 @@ from .feasibility import certify
 from .model import Model
 from .options import PlanOptions
 from .polish import polish
-from .stalls import slow_scenes, stop_flat, stop_slow
+from .stalls import slow_scenes, stop_slow
 from .steps import StepSolver
 
 
@@ -58,7 +58,6 @@ class ALState:
         self.stall_count = torch.zeros(b, dtype=torch.long, device=x.device)
         self.mark_step = torch.zeros(b, dtype=torch.long, device=x.device)  # plan/stalls.py
         self.mark_stationarity, self.mark_violation = like + math.inf, like + math.inf
-        self.flat_checked = torch.zeros(b, dtype=torch.bool, device=x.device)  # stop_flat
         self.inner_stuck = torch.zeros(b, dtype=torch.bool, device=x.device)
         self.infeasible = torch.zeros(b, dtype=torch.bool, device=x.device)
         self.grow_count = torch.zeros(b, dtype=torch.long, device=x.device)
@@ -515,7 +514,7 @@ class ALSolver:
             st.done[scenes[stall]] = True
             slow = slow_scenes(self.model, opts, st, sub, viol, stat) & ~conv & ~stall
             stop_slow(self.model, opts, st, scenes[slow])
-            stall |= slow | stop_flat(self.model, opts, st, sub, ~conv & ~stall & ~slow)
+            stall |= slow
             count = torch.where(grow, sub.take(st.grow_count) + 1, 0)
             sub.put(st.grow_count, count)
             ask = ~conv & ~stall & ((count >= 1) | (outer == 0 and affine))
