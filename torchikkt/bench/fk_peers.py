@@ -124,6 +124,25 @@ def _ours_run(planner: Planner, x0: torch.Tensor, y: torch.Tensor, batch: int):
     return x, iters, int(res.converged.sum()), float(res.violation.max()), total, times
 
 
+def _run_columns(
+    prefix: str, total: float, times: list[float], iters: int, conv: int, viol: float,
+    f: torch.Tensor, count: int,
+) -> dict[str, Any]:  # fmt: skip
+    """The columns of one of our methods' runs (``ours_*`` the default, ``ipm_*`` the interior
+    point): time per scene, total, median and worst scene, iterations, converged, the largest
+    violation and the summed objective."""
+    return {
+        f"{prefix}_s": total / count,
+        f"{prefix}_total_s": total,
+        f"{prefix}_median_s": statistics.median(times) if times else None,
+        f"{prefix}_worst_s": max(times) if times else None,
+        f"{prefix}_iterations": iters,
+        f"{prefix}_converged": conv,
+        f"{prefix}_violation": viol,
+        f"{prefix}_objective": float(f.sum()),
+    }
+
+
 def _fk_row(
     arm: str, spread: str, horizon: int, batch: int, scenes: int, seed: int, rtol: float,
     options: PlanOptions | dict | None,
@@ -140,7 +159,7 @@ def _fk_row(
     x_ours, iters, conv, viol, ours_total, ours_times = _ours_run(planner, x0, y, batch)
     ipm = Planner(cost, problem, dataclasses.replace(planner.options, method="interior"))
     ipm.solve(wx0, wy)
-    x_ipm, ipm_iters, ipm_conv, ipm_viol, ipm_total, ipm_times = _ours_run(ipm, x0, y, batch)
+    x_ipm, ipm_it, ipm_conv, ipm_viol, ipm_total, ipm_times = _ours_run(ipm, x0, y, batch)
     sols = {"ipopt": _peer_run(ipopt, x0, y), "fatrop": _peer_run(fatrop, x0, y)}
     with torch.no_grad():
         f_ours = cost(x_ours, y).detach()
@@ -166,14 +185,7 @@ def _fk_row(
         "B": batch,
         "scenes": count,
         "n": problem.state_dim,
-        "ours_s": ours_total / count,
-        "ours_total_s": ours_total,
-        "ours_median_s": statistics.median(ours_times) if ours_times else None,
-        "ours_worst_s": max(ours_times) if ours_times else None,
-        "ours_iterations": iters,
-        "ours_converged": conv,
-        "ours_violation": viol,
-        "ours_objective": float(f_ours.sum()),
+        **_run_columns("ours", ours_total, ours_times, iters, conv, viol, f_ours, count),
         "rel_median": statistics.median(rel_best),
         "rel_worst": max(rel_best),
         "worse": len(worse),
@@ -201,14 +213,7 @@ def _fk_row(
     rel_ipm = _rel(f_ipm, best)
     row.update(
         {
-            "ipm_s": ipm_total / count,
-            "ipm_total_s": ipm_total,
-            "ipm_median_s": statistics.median(ipm_times) if ipm_times else None,
-            "ipm_worst_s": max(ipm_times) if ipm_times else None,
-            "ipm_iterations": ipm_iters,
-            "ipm_converged": ipm_conv,
-            "ipm_violation": ipm_viol,
-            "ipm_objective": float(f_ipm.sum()),
+            **_run_columns("ipm", ipm_total, ipm_times, ipm_it, ipm_conv, ipm_viol, f_ipm, count),
             "ipm_rel_median": statistics.median(rel_ipm),
             "ipm_rel_worst": max(rel_ipm),
             "ipm_worse": sum(r > rtol for r in rel_ipm),
