@@ -66,6 +66,34 @@ SCALE_MAX = 100.0
 by the mean multiplier size over this (where it is larger)."""
 
 
+def _pick(t: torch.Tensor, idx: torch.Tensor, whole: bool) -> torch.Tensor:
+    """``t[idx]``, or ``t`` itself where ``idx`` is all of its rows in order (``whole``)."""
+    return t if whole else t[idx]
+
+
+def _put(dst: torch.Tensor, idx: torch.Tensor, src: torch.Tensor, whole: bool) -> torch.Tensor:
+    """``dst`` with its rows ``idx`` set to ``src`` (in place), or ``src`` itself where ``idx``
+    is all of them (``whole``: the caller rebinds, nothing is copied)."""
+    if whole:
+        return src
+    dst[idx] = src
+    return dst
+
+
+def _flat(parts: list[torch.Tensor], like: torch.Tensor) -> torch.Tensor:
+    """The non-empty ``parts`` (each ``(B, ...)``) flattened and joined: ``(B, Σ size)``."""
+    b = like.shape[0]
+    flat = [v.reshape(b, -1) for v in parts if v.numel() > 0]
+    if not flat:
+        return like.new_zeros(b, 0)
+    return flat[0] if len(flat) == 1 else torch.cat(flat, 1)
+
+
+def _row_max(parts: list[torch.Tensor], like: torch.Tensor) -> torch.Tensor:
+    """Per scene the largest entry of ``parts`` (0 where there is none)."""
+    return batch_max(parts, like.shape[0], like)
+
+
 class InteriorState:
     """The interior-point iterates of ``B`` scenes (all tensors over the batch).
 
@@ -137,9 +165,11 @@ class InteriorSolver:
             ``violation``, ``stationarity``, ``mu``; ``polished``: the scenes the polish
             finished in it).
         """
-        opts, history = self.opts, []
+        opts = self.opts
+        rows: list[torch.Tensor] = []  # per iteration (4, B): what the history reports
+        polished_at: list[list[int]] = []
         self.known: tuple[torch.Tensor, Evaluation] | None = None
-        for it in range(opts.max_iterations + 1):
+        for _ in range(opts.max_iterations + 1):
             cur = torch.nonzero(~st.done).flatten()
             if cur.numel() == 0:
                 break
@@ -147,15 +177,21 @@ class InteriorSolver:
             keep, polished = self._check(st, cur, ev)
             if keep.numel() < cur.numel():
                 cur, ev = cur[keep], sub_evaluation(ev, keep)
-            out = st.iterations[cur] >= opts.max_iterations
-            st.done[cur[out]] = True
-            if bool(out.any()):
+            if cur.numel() > 0 and int(st.iterations.max()) >= opts.max_iterations:
+                out = st.iterations[cur] >= opts.max_iterations
+                st.done[cur[out]] = True
                 keep = torch.nonzero(~out).flatten()
                 cur, ev = cur[keep], sub_evaluation(ev, keep)
             if cur.numel() > 0:
                 self._iterate(st, cur, ev)
-            history.append(self._record(st, it, polished))
-        return history
+            rows.append(torch.stack([st.objective, st.violation, st.stationarity, st.mu]))
+            polished_at.append(polished.tolist() if polished.numel() > 0 else [])
+        table = torch.stack(rows).tolist() if rows else []
+        keys = ("objective", "violation", "stationarity", "mu")
+        return [
+            {"outer": it, **dict(zip(keys, entry)), "polished": done}
+            for it, (entry, done) in enumerate(zip(table, polished_at))
+        ]
 
     def _evaluation(self, st: InteriorState, cur: torch.Tensor) -> Evaluation:
         """The evaluation (derivatives, exact Hessian) of the scenes ``cur`` at their iterates:
@@ -164,17 +200,16 @@ class InteriorSolver:
         if known is None:
             return self.model.evaluate(st.x[cur], cur, derivatives=True, curvature=True)
         rows, ev_known = known
+        if rows.numel() == cur.numel() and (
+            cur.numel() == st.done.numel() or bool(torch.equal(rows, cur))
+        ):
+            return ev_known  # (both are sorted: the same scenes)
         where = torch.full((st.done.numel(),), -1, dtype=torch.long, device=cur.device)
         where[rows] = torch.arange(rows.numel(), device=cur.device)
         pos = where[cur]
         have = pos >= 0
         if bool(have.all()):
-            return (
-                ev_known
-                if pos.numel() == rows.numel()
-                and bool((pos == torch.arange(pos.numel(), device=pos.device)).all())
-                else sub_evaluation(ev_known, pos)
-            )
+            return sub_evaluation(ev_known, pos)
         missing = torch.nonzero(~have).flatten()
         new = self.model.evaluate(
             st.x[cur[missing]], cur[missing], derivatives=True, curvature=True
@@ -187,53 +222,95 @@ class InteriorSolver:
     # --- errors, convergence, barrier parameter ------------------------------------------
 
     def _errors(self, st: InteriorState, cur: torch.Tensor, ev: Evaluation):
-        """``(stationarity, primal, scales)`` of the scenes ``cur``: ``‖∇L‖∞``,
-        ``max(|h|, |g + s|)`` and IPOPT's ``(s_d, s_c)`` divisors of the barrier error."""
-        lam_h = [v[cur] for v in st.lam_h]
-        z = [v[cur] for v in st.z]
-        stat = lagrangian_gradient(ev, lam_h, z).abs().flatten(1).amax(1)
+        """``(stationarity, primal, violation, sz, scales)`` of the scenes ``cur``: ``‖∇L‖∞``,
+        ``max(|h|, |g + s|)``, ``max(|h|, g⁺)``, ``s z (C, rows)`` (flat) and IPOPT's
+        ``(s_d, s_c)`` divisors of the barrier error."""
         nc = cur.numel()
-        prim = batch_max(
-            [v.values.abs() for v in ev.eq]
-            + [(v.values + si[cur]).abs() for v, si in zip(ev.ineq, st.s)],
-            nc,
-            ev.f,
-        )
-        size_h = sum([v.abs().flatten(1).sum(1) for v in lam_h], ev.f.new_zeros(nc))
-        size_z = sum([v.abs().flatten(1).sum(1) for v in z], ev.f.new_zeros(nc))
-        count_h = float(sum(v[0].numel() for v in lam_h))
-        count_z = float(sum(v[0].numel() for v in z))
+        whole = nc == st.done.numel()
+        lam_h = [_pick(v, cur, whole) for v in st.lam_h]
+        s = [_pick(v, cur, whole) for v in st.s]
+        z = [_pick(v, cur, whole) for v in st.z]
+        stat = lagrangian_gradient(ev, lam_h, z).abs().reshape(nc, -1).amax(1)
+        like = ev.f
+        h = _flat([v.values for v in ev.eq], like)
+        g = _flat([v.values for v in ev.ineq], like)
+        sf, zf = _flat(s, like), _flat(z, like)
+        abs_h = h.abs()
+        prim = _row_max([abs_h, (g + sf).abs()], ev.f)
+        viol = _row_max([abs_h, g.clamp(min=0)], ev.f)
+        sz = sf * zf
+        count_h, count_z = float(h.shape[1]), float(sf.shape[1])
+        size_h = _flat(lam_h, like).abs().sum(1)
+        size_z = zf.abs().sum(1)
         s_d = ((size_h + size_z) / max(count_h + count_z, 1.0)).clamp(min=SCALE_MAX) / SCALE_MAX
         s_c = (size_z / max(count_z, 1.0)).clamp(min=SCALE_MAX) / SCALE_MAX
-        return stat, prim, (s_d, s_c)
-
-    @staticmethod
-    def _complementarity(st: InteriorState, cur: torch.Tensor, mu: torch.Tensor | float):
-        """``max |s z - μ|`` of the scenes ``cur``."""
-        m = mu[:, None, None] if isinstance(mu, torch.Tensor) else mu
-        like = st.mu[cur]
-        return batch_max(
-            [(s[cur] * z[cur] - m).abs() for s, z in zip(st.s, st.z)], cur.numel(), like
-        )
+        return stat, prim, viol, sz, (s_d, s_c)
 
     def _check(self, st: InteriorState, cur: torch.Tensor, ev: Evaluation):
         """Mark the scenes ``cur`` that converged (or that the polish finished) done, lower
         ``μ`` where the barrier problem is solved; ``(keep, polished)``: positions into
         ``cur`` of the scenes that go on, and the scenes the polish finished."""
         opts = self.opts
-        stat, prim, (s_d, s_c) = self._errors(st, cur, ev)
-        viol = violation(ev)
-        comp0 = self._complementarity(st, cur, 0.0)
-        st.objective[cur] = ev.f
-        st.violation[cur] = viol
-        st.stationarity[cur] = stat
+        whole = cur.numel() == st.done.numel()
+        stat, prim, viol, sz, (s_d, s_c) = self._errors(st, cur, ev)
+        comp0 = _row_max([sz], ev.f)
+        if whole:
+            st.objective, st.violation, st.stationarity = ev.f.clone(), viol, stat
+        else:
+            st.objective[cur] = ev.f
+            st.violation[cur] = viol
+            st.stationarity[cur] = stat
         tol_s, tol_v = opts.tol_stationarity, opts.tol_violation
         conv = (stat <= tol_s) & (viol <= tol_v) & (prim <= tol_v) & (comp0 <= tol_s)
+        polished = cur[:0]
+        ip = opts.interior
+        # the barrier parameter: lowered while the barrier problem is solved (IPOPT's
+        # monotone rule, several times in one iteration where it holds at once)
+        mu = _pick(st.mu, cur, whole)
+        e_fixed = torch.maximum(stat / s_d, prim)
+        lower = self._lower(e_fixed, sz, s_c, mu)
+        flags = torch.stack([conv.any(), lower.any()]).tolist()
+        if flags[0]:
+            polished = self._converged(st, cur, ev, conv)
+        running = ~conv & ~st.done[cur] if flags[0] or not whole else ~conv
+        lower &= running
+        for _ in range(20):
+            if not flags[1]:
+                break
+            new = torch.clamp(
+                torch.minimum(ip.mu_linear * mu, mu.pow(ip.mu_power)), min=self.mu_min
+            )
+            mu = torch.where(lower, new, mu)
+            st.mu[cur[lower]] = new[lower]
+            st.reset_filter(cur[lower])
+            lower = running & self._lower(e_fixed, sz, s_c, mu)
+            flags[1] = bool(lower.any())
+        if ip.polish and opts.polish:
+            ask = running & (mu <= ip.polish_mu) & (mu < st.polished_mu[cur])
+            if bool(ask.any()):
+                pos = torch.nonzero(ask).flatten()
+                done = self._polish(st, cur[pos], sub_evaluation(ev, pos))
+                polished = torch.cat([polished, cur[pos[done]]])
+                running[pos[done]] = False
+        if whole and flags == [False, False] and not (ip.polish and opts.polish):
+            return torch.arange(cur.numel(), device=cur.device), polished
+        return torch.nonzero(running).flatten(), polished
+
+    def _lower(self, e_fixed, sz, s_c, mu) -> torch.Tensor:
+        """Where the barrier problem of ``μ`` is solved (its error at most ``barrier_tol μ``)
+        and ``μ`` is above its floor."""
+        comp = _row_max([(sz - mu[:, None]).abs()], mu)
+        e_mu = torch.maximum(e_fixed, comp / s_c)
+        return (e_mu <= self.opts.interior.barrier_tol * mu) & (mu > self.mu_min)
+
+    def _converged(self, st: InteriorState, cur, ev: Evaluation, conv) -> torch.Tensor:
+        """Finish the scenes ``cur[conv]`` (below float64 by the polish first, where it
+        applies); returns the scenes the polish finished (``conv`` is cleared there)."""
         polished = cur[:0]
         # below float64 the barrier iterates stop at the raised tolerances, O(μ) inside the
         # active rows: the polish's active-set Newton steps end them on their active set
         low = torch.finfo(ev.f.dtype).eps > torch.finfo(torch.float64).eps
-        if low and opts.polish and bool(conv.any()):
+        if low and self.opts.polish:
             pos = torch.nonzero(conv).flatten()
             done = self._polish(st, cur[pos], sub_evaluation(ev, pos))
             polished = cur[pos[done]]
@@ -241,31 +318,7 @@ class InteriorSolver:
             st.done[polished] = True
         if bool(conv.any()):
             self._finish(st, cur[conv], sub_evaluation(ev, torch.nonzero(conv).flatten()))
-        running = ~conv & ~st.done[cur]
-        # the barrier parameter: lowered while the barrier problem is solved (IPOPT's
-        # monotone rule, several times in one iteration where it holds at once)
-        ip = opts.interior
-        for _ in range(20):
-            mu = st.mu[cur]
-            e_mu = torch.maximum(
-                torch.maximum(stat / s_d, prim), self._complementarity(st, cur, mu) / s_c
-            )
-            lower = running & (e_mu <= ip.barrier_tol * mu) & (mu > self.mu_min)
-            if not bool(lower.any()):
-                break
-            new = torch.clamp(
-                torch.minimum(ip.mu_linear * mu, mu.pow(ip.mu_power)), min=self.mu_min
-            )
-            st.mu[cur[lower]] = new[lower]
-            st.reset_filter(cur[lower])
-        if ip.polish and opts.polish:
-            ask = running & (st.mu[cur] <= ip.polish_mu) & (st.mu[cur] < st.polished_mu[cur])
-            if bool(ask.any()):
-                pos = torch.nonzero(ask).flatten()
-                done = self._polish(st, cur[pos], sub_evaluation(ev, pos))
-                polished = torch.cat([polished, cur[pos[done]]])
-                running[pos[done]] = False
-        return torch.nonzero(running).flatten(), polished
+        return polished
 
     def _finish(self, st: InteriorState, rows: torch.Tensor, ev: Evaluation) -> None:
         """The converged scenes ``rows``: ``λ_g = z``, 0 on the rows with ``z < s`` where the
@@ -313,73 +366,97 @@ class InteriorSolver:
 
     def _iterate(self, st: InteriorState, cur: torch.Tensor, ev: Evaluation) -> None:
         """One primal-dual step of the scenes ``cur`` (evaluated in ``ev``)."""
-        x = st.x[cur]
-        lam_h = [v[cur] for v in st.lam_h]
-        s = [v[cur] for v in st.s]
-        z = [v[cur] for v in st.z]
-        mu = st.mu[cur]
+        whole = cur.numel() == st.done.numel()
+        x = _pick(st.x, cur, whole)
+        lam_h = [_pick(v, cur, whole) for v in st.lam_h]
+        s = [_pick(v, cur, whole) for v in st.s]
+        z = [_pick(v, cur, whole) for v in st.z]
+        mu = _pick(st.mu, cur, whole)
         system = barrier_system(self.model, ev, x, cur, lam_h, s, z, mu)
-        delta, factored = factorize_system(self.backend, system, st.damping[cur])
-        st.damping[cur] = torch.where(factored & (delta > 0), delta, st.damping[cur])
+        damping = _pick(st.damping, cur, whole)
+        delta, factored = factorize_system(self.backend, system, damping)
+        damping = torch.where(factored & (delta > 0), delta, damping)
+        st.damping = _put(st.damping, cur, damping, whole)
         step = barrier_step(system)
         tau = torch.clamp(1.0 - mu, min=self.opts.interior.tau_min)
         alpha_z = boundary_step(z, step.dz, tau)
         search = FilterSearch(
-            self.model, st, cur, system, step, tau, self.opts.interior.max_backtracks
+            self.model, st, cur, system, step, tau, self.opts.interior.max_backtracks, x
         )
         search.run()
-        bad = ~search.accepted | ~step.ok
-        st.failed[cur[bad]] = True
-        st.done[cur[bad]] = True
-        good = torch.nonzero(~bad).flatten()
-        if good.numel() == 0:
-            return
-        rows = cur[good]
-        a3 = search.alpha[good][:, None, None]
-        az = alpha_z[good][:, None, None]
-        st.x[rows] = search.x_new[good]
-        for dst, old, new in zip(st.lam_h, lam_h, step.lam_h):
-            dst[rows] = old[good] + a3 * (new[good] - old[good])
-        m3 = mu[good][:, None, None]
-        for dst_s, dst_z, s_new, zi, dzi in zip(st.s, st.z, search.s_new, z, step.dz):
-            sg = s_new[good]
-            dst_s[rows] = sg
-            z_new = zi[good] + az * dzi[good]
-            dst_z[rows] = torch.minimum(
+        ok = search.accepted & step.ok
+        if not bool(ok.all()):
+            bad = ~ok
+            st.failed[cur[bad]] = True
+            st.done[cur[bad]] = True
+            good = torch.nonzero(ok).flatten()
+            if good.numel() == 0:
+                return
+            whole = False
+        else:
+            good = torch.arange(cur.numel(), device=cur.device)
+        self._update(st, cur[good] if not whole else cur, good, whole, search, step, alpha_z)
+
+    def _update(self, st: InteriorState, rows, good, whole: bool, search: FilterSearch,
+                step, alpha_z) -> None:  # fmt: skip
+        """The new iterates of the scenes ``rows`` (positions ``good`` in the search; ``whole``:
+        all scenes), the filter's augmentation and resets, and the evaluation to reuse."""
+        a3 = _pick(search.alpha, good, whole)[:, None, None]
+        az = _pick(alpha_z, good, whole)[:, None, None]
+        m3 = _pick(search.system.mu, good, whole)[:, None, None]
+        x_new, s_new = search.x_new, search.s_new
+        if x_new is None or s_new is None:  # (not reachable: every scene kept took a point)
+            raise RuntimeError("interior point: an accepted scene without a trial point")
+        st.x = _put(st.x, rows, _pick(x_new, good, whole), whole)
+        system = search.system
+        st.lam_h = [
+            _put(
+                dst,
+                rows,
+                _pick(old, good, whole) + a3 * (_pick(new, good, whole) - _pick(old, good, whole)),
+                whole,
+            )
+            for dst, old, new in zip(st.lam_h, system.lam_h, step.lam_h)
+        ]
+        new_s, new_z = [], []
+        for dst_s, dst_z, sn, zi, dzi in zip(st.s, st.z, s_new, system.z, step.dz):
+            sg = _pick(sn, good, whole)
+            z_new = _pick(zi, good, whole) + az * _pick(dzi, good, whole)
+            z_new = torch.minimum(
                 torch.maximum(z_new, m3 / (KAPPA_SIGMA * sg)), KAPPA_SIGMA * m3 / sg
             )
-        st.iterations[rows] += 1
+            new_s.append(_put(dst_s, rows, sg, whole))
+            new_z.append(_put(dst_z, rows, z_new, whole))
+        st.s, st.z = new_s, new_z
+        if whole:
+            st.iterations = st.iterations + 1
+        else:
+            st.iterations[rows] += 1
+        cur = search.cur
         self._filter_resets(st, cur, search.blocked)
         if search.full_ev is not None and search.full_rows.numel() > 0:
-            self.known = (cur[search.full_rows], sub_evaluation(search.full_ev, search.full_pos))
-        grow = ~search.ftype[good]
+            ev = search.full_ev
+            if search.full_pos.numel() < ev.f.shape[0]:
+                ev = sub_evaluation(ev, search.full_pos)
+            self.known = (cur[search.full_rows], ev)
+        grow = ~_pick(search.ftype, good, whole)
         if bool(grow.any()):
             pos = good[grow]
-            slot = st.filled[rows[grow]] % FILTER_SIZE
-            st.theta_f[rows[grow], slot] = (1.0 - GAMMA_THETA) * search.theta0[pos]
-            st.phi_f[rows[grow], slot] = search.phi0[pos] - GAMMA_PHI * search.theta0[pos]
-            st.filled[rows[grow]] += 1
+            at = rows[grow]
+            slot = st.filled[at] % FILTER_SIZE
+            st.theta_f[at, slot] = (1.0 - GAMMA_THETA) * search.theta0[pos]
+            st.phi_f[at, slot] = search.phi0[pos] - GAMMA_PHI * search.theta0[pos]
+            st.filled[at] += 1
 
     @staticmethod
     def _filter_resets(st: InteriorState, cur: torch.Tensor, blocked: torch.Tensor) -> None:
         """Count the successive iterations the filter blocked a step; reset the filters of the
         scenes where that reached :data:`~torchikkt.plan.interior_search.FILTER_RESET_TRIGGER`
         (at most :data:`~torchikkt.plan.interior_search.FILTER_RESETS` times)."""
-        count = torch.where(blocked, st.blocked[cur] + 1, 0)
-        reset = (count >= FILTER_RESET_TRIGGER) & (st.resets[cur] < FILTER_RESETS)
-        st.blocked[cur] = torch.where(reset, 0, count)
+        whole = cur.numel() == st.done.numel()
+        count = torch.where(blocked, _pick(st.blocked, cur, whole) + 1, 0)
+        reset = (count >= FILTER_RESET_TRIGGER) & (_pick(st.resets, cur, whole) < FILTER_RESETS)
+        st.blocked = _put(st.blocked, cur, torch.where(reset, 0, count), whole)
         if bool(reset.any()):
             st.resets[cur[reset]] += 1
             st.reset_filter(cur[reset])
-
-    @staticmethod
-    def _record(st: InteriorState, it: int, polished: torch.Tensor) -> dict[str, Any]:
-        """The history entry of one iteration."""
-        return {
-            "outer": it,
-            "objective": st.objective.tolist(),
-            "violation": st.violation.tolist(),
-            "stationarity": st.stationarity.tolist(),
-            "mu": st.mu.tolist(),
-            "polished": polished.tolist(),
-        }

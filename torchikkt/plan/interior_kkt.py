@@ -34,16 +34,25 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import numpy as np
 import torch
 
 from .backends import BandFactor, LinearSolver
 from .banded import BlockBandedMatrix
-from .evaluation import Evaluation, is_affine, sub_evaluation, term_jacobian, window_hessian
+from .evaluation import (
+    Evaluation,
+    is_affine,
+    lagrangian_gradient,
+    sub_evaluation,
+    term_jacobian,
+    window_hessian,
+)
 from .model import Model
 
 __all__ = [
     "BarrierSystem",
     "InteriorStep",
+    "SceneSchur",
     "barrier_step",
     "barrier_system",
     "boundary_step",
@@ -109,6 +118,18 @@ def _equality_shift(hess: BlockBandedMatrix, ev: Evaluation) -> torch.Tensor:
 
 
 @dataclass
+class SceneSchur:
+    """One scene's equality rows with its factor (host float64, numpy): ``A (m, T n)``,
+    ``Y = Ĥ⁻¹ Aᵀ``, the damped Schur complement ``A Y + ε I`` and ``ε λ`` (the proximal
+    term toward the current ``λ``; :func:`factorize_system`)."""
+
+    amat: np.ndarray
+    ymat: np.ndarray
+    schur: np.ndarray
+    prox: np.ndarray
+
+
+@dataclass
 class BarrierSystem:
     """The condensed matrix of one iteration and what its right-hand sides need.
 
@@ -124,6 +145,7 @@ class BarrierSystem:
         rho: ``(B,)`` the shift.
         factors: per scene the Cholesky factor of ``hessian + δ I`` (:func:`factorize_system`;
             ``None`` where none was found).
+        schur: per scene its :class:`SceneSchur` (``None`` without equality rows or factor).
     """
 
     hessian: BlockBandedMatrix
@@ -136,14 +158,17 @@ class BarrierSystem:
     mu: torch.Tensor
     rho: torch.Tensor
     factors: list[BandFactor | None] = field(default_factory=list)
+    schur: list[SceneSchur | None] = field(default_factory=list)
 
     def select(self, rows: torch.Tensor) -> BarrierSystem:
         """The systems of the scenes ``rows`` (their factors too)."""
+        pick = rows.tolist()
         return BarrierSystem(
             self.hessian.select(rows), self.grad_f[rows], sub_evaluation(self.ev, rows),
             [v[rows] for v in self.lam_h], [v[rows] for v in self.s],
             [v[rows] for v in self.z], [v[rows] for v in self.sigma], self.mu[rows],
-            self.rho[rows], [self.factors[i] for i in rows.tolist()] if self.factors else [],
+            self.rho[rows], [self.factors[i] for i in pick] if self.factors else [],
+            [self.schur[i] for i in pick] if self.schur else [],
         )  # fmt: skip
 
 
@@ -177,10 +202,9 @@ def barrier_system(
         if v.values.shape[1] > 0:
             hess.add_gram(term_jacobian(v), sig)
     rho = _equality_shift(hess, ev)
-    rho3 = rho[:, None, None]
     for v in ev.eq:
         if v.values.shape[1] > 0:
-            hess.add_gram(term_jacobian(v), rho3.expand_as(v.values))
+            hess.add_gram(term_jacobian(v), rho[:, None, None].expand_as(v.values))
     return BarrierSystem(hess, ev.gradient(), ev, list(lam_h), list(s), list(z), sigma, mu, rho)
 
 
@@ -205,7 +229,9 @@ def factorize_system(
     not the polish's relative one with its margin, so a step near a minimum of an
     ill-conditioned problem is damped no more than it must be. Each try is one factorization
     (the backend's :meth:`~torchikkt.plan.backends.LinearSolver.factorize`); the factors go to
-    ``system.factors``.
+    ``system.factors``, and with them the equality rows' Schur complement
+    (:class:`SceneSchur`, ``system.schur``): every step of the iteration (its second-order
+    corrections too) is then one banded solve and a small dense one per scene.
 
     Args:
         backend: factorizes.
@@ -217,8 +243,9 @@ def factorize_system(
     """
     hess = system.hessian
     deltas, factors = [], []
+    whole = hess.batch == 1
     for i, prev in enumerate(last.tolist()):
-        one = hess.select(torch.tensor([i], device=hess.data.device))
+        one = hess if whole else hess.select(torch.tensor([i], device=hess.data.device))
         factor = backend.factorize(one)
         delta = 0.0
         if factor is None:
@@ -233,54 +260,79 @@ def factorize_system(
         factors.append(factor)
         deltas.append(delta)
     system.factors = factors
-    ok = torch.tensor([f is not None for f in factors], device=last.device)
-    return torch.tensor(deltas, dtype=last.dtype, device=last.device), ok
+    system.schur = _schur_parts(system)
+    ok = [f is not None for f in factors]
+    return torch.tensor(deltas, dtype=last.dtype, device=last.device), torch.tensor(ok).to(
+        last.device
+    )
 
 
-def _equality_rows(ev: Evaluation, res_h: list[torch.Tensor]):
-    """The equality rows as dense ``(B, m, T n)`` and their residuals ``(B, m)``."""
-    b = ev.f.shape[0]
-    parts = [(term_jacobian(v), r) for v, r in zip(ev.eq, res_h) if v.values.shape[1] > 0]
+def _host(t: torch.Tensor) -> np.ndarray:
+    """``t`` as a float64 numpy array on the host."""
+    return t.detach().to(device="cpu", dtype=torch.float64).numpy()
+
+
+def _schur_parts(system: BarrierSystem) -> list[SceneSchur | None]:
+    """Per scene the :class:`SceneSchur` of its equality rows (``[]`` without any): ``Y``
+    by the factor's solves, ``ε = 1e-12 tr(A Y) / m`` as the polish's."""
+    ev = system.ev
+    parts = [term_jacobian(v).to_dense() for v in ev.eq if v.values.shape[1] > 0]
     if not parts:
-        return None, None
-    amat = torch.cat([jac.to_dense() for jac, _ in parts], 1)
-    return amat, torch.cat([r.reshape(b, -1) for _, r in parts], 1)
-
-
-def _schur_solve(system: BarrierSystem, grad: torch.Tensor, amat, c):
-    """``dx`` and the new ``λ`` of ``Ĥ dx + Aᵀ λ = -∇``, ``A dx = -c`` per scene, by the
-    factors' solves for ``[∇, Aᵀ]`` and the dense Schur complement ``A Ĥ⁻¹ Aᵀ`` (with the
-    proximal ``ε = 1e-12 tr/m`` of the polish's, toward the current ``λ``)."""
-    b = grad.shape[0]
-    flat = grad.reshape(b, -1)
-    cols = flat[:, :, None] if amat is None else torch.cat([flat[:, :, None], amat.mT], 2)
-    sol = torch.zeros_like(cols)
-    ok = torch.zeros(b, dtype=torch.bool, device=grad.device)
+        return []
+    amat = _host(torch.cat(parts, 1))
+    old = _host(_flat([v for v in system.lam_h if v.shape[1] > 0], amat.shape[0]))
+    out: list[SceneSchur | None] = []
     for i, factor in enumerate(system.factors):
-        if factor is not None:
-            sol[i] = factor.solve(cols[i].detach().cpu().double()).to(sol)
-            ok[i] = True
-    u = sol[:, :, 0]
-    if amat is None:
-        return -u.reshape(grad.shape), [], ok
-    ymat = sol[:, :, 1:]
-    schur = amat @ ymat
-    schur = 0.5 * (schur + schur.mT)
-    m = schur.shape[1]
-    eps = 1e-12 * (torch.diagonal(schur, dim1=1, dim2=2).sum(1) / m).clamp(min=1e-300)
-    eye = torch.eye(m, dtype=schur.dtype, device=schur.device)
-    old = torch.cat([v.reshape(b, -1) for v in system.lam_h if v.shape[1] > 0], 1)
-    rhs = c - (amat @ u[:, :, None])[:, :, 0] + eps[:, None] * old
-    lam = torch.zeros_like(rhs)
-    if bool(ok.any()):
-        lam[ok] = torch.linalg.solve(schur[ok] + eps[ok, None, None] * eye, rhs[ok])
-    dx = -(u + (ymat @ lam[:, :, None])[:, :, 0])
-    out, k = [], 0
-    for v in system.lam_h:
-        size = v[0].numel()
-        out.append(lam[:, k : k + size].reshape(v.shape) if v.shape[1] > 0 else v.clone())
-        k += size if v.shape[1] > 0 else 0
-    return dx.reshape(grad.shape), out, ok
+        if factor is None:
+            out.append(None)
+            continue
+        a = amat[i]
+        y = factor.solve(torch.from_numpy(np.ascontiguousarray(a.T))).numpy()
+        schur = a @ y
+        schur = 0.5 * (schur + schur.T)
+        m = schur.shape[0]
+        eps = 1e-12 * max(float(np.trace(schur)) / m, 1e-300)
+        schur[np.diag_indices(m)] += eps
+        out.append(SceneSchur(a, y, schur, eps * old[i]))
+    return out
+
+
+def _flat(parts: list[torch.Tensor], b: int) -> torch.Tensor:
+    """``parts`` (each ``(B, ...)``) flattened and joined: ``(B, Σ size)``."""
+    flat = [v.reshape(b, -1) for v in parts]
+    return flat[0] if len(flat) == 1 else torch.cat(flat, 1)
+
+
+def _schur_solve(system: BarrierSystem, grad: torch.Tensor, c: torch.Tensor | None):
+    """``dx`` and the new ``λ`` (flat) of ``Ĥ dx + Aᵀ λ = -∇``, ``A dx = -c`` per scene: the
+    factor's solve for ``∇`` and the stored Schur complement (:class:`SceneSchur`), on the
+    host; ``ok (B,)`` where it was solved to finite values."""
+    b = grad.shape[0]
+    g = _host(grad.reshape(b, -1))
+    cc = None if c is None else _host(c)
+    dx = np.zeros_like(g)
+    lam = np.zeros((b, 0 if cc is None else cc.shape[1]))
+    ok = np.zeros(b, dtype=bool)
+    for i, factor in enumerate(system.factors):
+        if factor is None:
+            continue
+        u = factor.solve(torch.from_numpy(g[i][:, None])).numpy()[:, 0]
+        if cc is not None:
+            part = system.schur[i]
+            if part is None:
+                continue
+            try:
+                lam[i] = np.linalg.solve(part.schur, cc[i] - part.amat @ u + part.prox)
+            except np.linalg.LinAlgError:
+                continue
+            u = u + part.ymat @ lam[i]
+        dx[i] = -u
+        ok[i] = bool(np.isfinite(u).all() and np.isfinite(lam[i]).all())
+    return (
+        torch.from_numpy(dx).to(grad).reshape(grad.shape),
+        torch.from_numpy(lam).to(grad),
+        torch.from_numpy(ok).to(grad.device),
+    )
 
 
 def barrier_step(
@@ -305,16 +357,18 @@ def barrier_step(
     else:
         res_h, res_g = residuals
     m3 = system.mu[:, None, None]
-    grad = system.grad_f.clone()
-    for v, si, sig, r in zip(ev.ineq, system.s, system.sigma, res_g):
-        if v.values.shape[1] > 0:
-            grad = grad + term_jacobian(v).rmatvec(m3 / si + sig * r)
     rho3 = system.rho[:, None, None]
-    for v, r in zip(ev.eq, res_h):
-        if v.values.shape[1] > 0:
-            grad = grad + term_jacobian(v).rmatvec(rho3 * r)
-    amat, c = _equality_rows(ev, res_h)
-    dx, lam_h, ok = _schur_solve(system, grad, amat, c)
+    # ∇f + J_gᵀ (μ S⁻¹ e + Σ r_g) + J_hᵀ ρ r_h: the Lagrangian gradient's products
+    nu_g = [m3 / si + sig * r for si, sig, r in zip(system.s, system.sigma, res_g)]
+    grad = lagrangian_gradient(ev, [rho3 * r for r in res_h], nu_g)
+    live = [r for v, r in zip(ev.eq, res_h) if v.values.shape[1] > 0]
+    c = _flat(live, grad.shape[0]) if live else None
+    dx, lam, ok = _schur_solve(system, grad, c)
+    lam_h, k = [], 0
+    for v in system.lam_h:
+        size = v[0].numel()
+        lam_h.append(lam[:, k : k + size].reshape(v.shape) if v.shape[1] > 0 else v.clone())
+        k += size if v.shape[1] > 0 else 0
     ds, dz = [], []
     for v, si, zi, sig, r in zip(ev.ineq, system.s, system.z, system.sigma, res_g):
         if v.values.shape[1] == 0:
@@ -324,20 +378,16 @@ def barrier_step(
         dsi = -r - term_jacobian(v).matvec(dx)
         ds.append(dsi)
         dz.append(m3 / si - zi - sig * dsi)
-    finite = torch.isfinite(dx).flatten(1).all(1)
-    for t in ds + dz + lam_h:
-        finite &= torch.isfinite(t).flatten(1).all(1)
-    return InteriorStep(dx, lam_h, ds, dz, ok & finite, torch.zeros_like(system.mu))
+    return InteriorStep(dx, lam_h, ds, dz, ok, torch.zeros_like(system.mu))
 
 
 def boundary_step(values: list[torch.Tensor], steps: list[torch.Tensor], tau: torch.Tensor):
     """The fraction-to-the-boundary step size ``(B,)``: the largest ``α ≤ 1`` with
-    ``v + α dv ≥ (1 - τ) v`` for every positive ``v`` of ``values`` (per scene ``τ (B,)``)."""
-    alpha = tau.new_ones(tau.shape)
-    t3 = tau[:, None, None]
-    for v, dv in zip(values, steps):
-        if v.numel() == 0:
-            continue
-        ratio = torch.where(dv < 0, -t3 * v / dv.clamp(max=-1e-300), torch.ones_like(v))
-        alpha = torch.minimum(alpha, ratio.flatten(1).amin(1).clamp(max=1.0))
-    return alpha
+    ``v + α dv ≥ (1 - τ) v`` for every positive ``v`` of ``values`` (per scene ``τ (B,)``):
+    ``τ / max(-dv / v)`` where that is above ``τ``."""
+    b = tau.shape[0]
+    parts = [(dv / v).reshape(b, -1) for v, dv in zip(values, steps) if v.numel() > 0]
+    if not parts:
+        return tau.new_ones(b)
+    worst = (parts[0] if len(parts) == 1 else torch.cat(parts, 1)).amin(1)
+    return torch.where(worst < 0, tau / -worst, 1.0).clamp(max=1.0)

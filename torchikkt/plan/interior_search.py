@@ -64,18 +64,30 @@ violation below ``SOC_KAPPA`` times the last (IPOPT's ``p_max``, ``κ_soc``)."""
 
 def barrier_theta(ev: Evaluation, s: list[torch.Tensor]) -> torch.Tensor:
     """``θ = ‖h‖₁ + ‖g + s‖₁`` per scene ``(B,)``."""
-    out = ev.f.new_zeros(ev.f.shape[0])
-    for v in ev.eq:
-        out = out + v.values.abs().flatten(1).sum(1)
-    for v, si in zip(ev.ineq, s):
-        out = out + (v.values + si).abs().flatten(1).sum(1)
-    return out
+    b = ev.f.shape[0]
+    parts = [v.values.abs().reshape(b, -1).sum(1) for v in ev.eq if v.values.numel() > 0]
+    parts += [
+        (v.values + si).abs().reshape(b, -1).sum(1)
+        for v, si in zip(ev.ineq, s)
+        if v.values.numel() > 0
+    ]
+    if not parts:
+        return ev.f.new_zeros(b)
+    return parts[0] if len(parts) == 1 else torch.stack(parts).sum(0)
 
 
 def barrier_phi(ev: Evaluation, s: list[torch.Tensor], mu: torch.Tensor) -> torch.Tensor:
     """The barrier function ``φ = f - μ Σ log s`` per scene ``(B,)``."""
-    logs = [si.log().flatten(1).sum(1) for si in s if si.numel() > 0]
-    return ev.f - mu * sum(logs, torch.zeros_like(ev.f))
+    b = ev.f.shape[0]
+    logs = [si.log().reshape(b, -1).sum(1) for si in s if si.numel() > 0]
+    if not logs:
+        return ev.f.clone()
+    return ev.f - mu * (logs[0] if len(logs) == 1 else torch.stack(logs).sum(0))
+
+
+def _pick(t: torch.Tensor, idx: torch.Tensor, whole: bool) -> torch.Tensor:
+    """``t[idx]``, or ``t`` itself where ``idx`` is all of its rows in order (``whole``)."""
+    return t if whole else t[idx]
 
 
 class FilterSearch:
@@ -88,6 +100,9 @@ class FilterSearch:
     the scenes that took their full step), ``full_pos`` (their rows in ``full_ev``) and
     ``blocked`` (a trial point was rejected by the filter alone).
 
+    The tests of a trial point are those of IPOPT with everything that does not depend on
+    the trial point computed once per search (``_limits``): a trial is a few comparisons.
+
     Args:
         model: the evaluation model.
         st: the :class:`~torchikkt.plan.interior.InteriorState`.
@@ -96,35 +111,60 @@ class FilterSearch:
         step: their steps.
         tau: ``(C,)`` the fractions to the boundary.
         max_backtracks: most step halvings.
+        x: ``(C, T+1, n)`` their iterates.
     """
 
     def __init__(self, model, st: Any, cur, system: BarrierSystem, step: InteriorStep,
-                 tau: torch.Tensor, max_backtracks: int) -> None:  # fmt: skip
+                 tau: torch.Tensor, max_backtracks: int, x: torch.Tensor) -> None:  # fmt: skip
         self.model, self.st, self.cur = model, st, cur
         self.system, self.step, self.tau = system, step, tau
         self.max_backtracks = max_backtracks
+        self.count = cur.numel()
+        whole = self.count == st.done.numel()
         ev, s, mu = system.ev, system.s, system.mu
-        self.x = st.x[cur]
+        self.x = x
         self.theta0 = barrier_theta(ev, s)
         self.phi0 = barrier_phi(ev, s, mu)
-        dphi = (ev.gradient() * step.dx).flatten(1).sum(1)
+        c = self.count
+        dphi = (ev.gradient() * step.dx).reshape(c, -1).sum(1)
         for si, dsi in zip(s, step.ds):
             if si.numel() > 0:
-                dphi = dphi - mu * (dsi / si).flatten(1).sum(1)
+                dphi = dphi - mu * (dsi / si).reshape(c, -1).sum(1)
         self.dphi = dphi
         self.alpha = boundary_step(s, step.ds, tau)
         self.accepted = torch.zeros_like(step.ok)
         self.blocked = torch.zeros_like(step.ok)  # a trial passed all but the filter
         self.ftype = torch.zeros_like(step.ok)
-        self.x_new = self.x.clone()
-        self.s_new = [v.clone() for v in s]
-        eps = torch.finfo(self.x.dtype).eps
-        self.slack = 10.0 * eps * self.phi0.abs()
-        size = (step.dx.abs() / (1.0 + self.x[:, 1:].abs())).flatten(1).amax(1)
+        self.x_new: torch.Tensor | None = None  # (made on the first partial take)
+        self.s_new: list[torch.Tensor] | None = None
+        eps = torch.finfo(x.dtype).eps
+        size = (step.dx.abs() / (1.0 + x[:, 1:].abs())).reshape(c, -1).amax(1)
         self.tiny = step.ok & (size <= 10.0 * eps)
+        self.filt = (_pick(st.theta_f, cur, whole), _pick(st.phi_f, cur, whole))
+        self.limits = self._limits(
+            _pick(st.theta_max, cur, whole), _pick(st.theta_min, cur, whole), eps
+        )
         self.full_ev: Evaluation | None = None  # the evaluation of the full steps, with
         self.full_rows = cur[:0]  # derivatives; the scenes (positions into cur) that took them
         self.full_pos = cur[:0]  # and their rows in it
+
+    def _limits(self, theta_max, theta_min, eps: float) -> torch.Tensor:
+        """``(C, 8)``: per scene what the tests of a trial point compare with (``θ_max``,
+        the switching condition's factor and bound, the Armijo bound and slope, the filter
+        margins' bounds on ``θ`` and ``φ``, and whether the iterate is nearly feasible)."""
+        t0, p0, d0 = self.theta0, self.phi0, self.dphi
+        slack = 10.0 * eps * p0.abs()  # rounding in φ
+        down = d0 < 0
+        return torch.stack([
+            theta_max,
+            torch.where(down, (-d0).clamp(min=0).pow(SWITCH_S_PHI), 0.0),
+            SWITCH_DELTA * t0.pow(SWITCH_S_THETA),
+            p0 + slack,
+            ETA_PHI * d0,
+            (1.0 - GAMMA_THETA) * t0,
+            p0 - GAMMA_PHI * t0 + slack,
+            (down & (t0 <= theta_min)).to(t0.dtype),
+        ], 1)  # fmt: skip
 
     def run(self) -> None:
         """Search (results in the attributes)."""
@@ -137,7 +177,9 @@ class FilterSearch:
         alpha_min = self._alpha_min()
         idx = torch.nonzero(searching).flatten()
         if idx.numel() > 0:
-            self._full_steps(idx, searching)
+            left = self._full_steps(idx, searching)
+            if not left:
+                return
             self.alpha[searching] *= 0.5
             searching &= self.alpha >= alpha_min
         tried = 1
@@ -149,19 +191,27 @@ class FilterSearch:
             tried += width
             self._backtrack(idx, width, alpha_min, searching)
 
-    def _full_steps(self, idx, searching) -> None:
+    def _full_steps(self, idx, searching) -> bool:
         """The full steps of the scenes ``idx`` (with derivatives: most are taken, and their
         evaluation is then the next iteration's; the values cost nearly as much as the
         derivatives here), and the second-order corrections of those rejected with a larger
-        violation; ``searching`` is cleared where one was taken."""
+        violation; ``searching`` is cleared where one was taken. Returns whether any scene
+        still searches."""
         step = self.step
-        a = self.alpha[idx]
-        xt, s_t = self._trial(idx, a, step.dx, step.ds)
-        evt = self.model.evaluate(xt, self.cur[idx], derivatives=True, curvature=True)
-        th = barrier_theta(evt, s_t)
-        good, f_type, blocked = self._acceptable(idx, evt, s_t, a)
-        self.blocked[idx[blocked]] = True
+        whole = idx.numel() == self.count
+        a = _pick(self.alpha, idx, whole)
+        xt, s_t = self._trial(idx, a, step.dx, step.ds, whole)
+        scenes = _pick(self.cur, idx, whole)
+        evt = self.model.evaluate(xt, scenes, derivatives=True, curvature=True)
+        good, f_type, blocked, th = self._acceptable(idx, evt, s_t, a, whole)
+        flags = torch.stack([good.all(), blocked.any()]).tolist()
+        if flags[1]:
+            self.blocked[idx[blocked]] = True
         self.full_ev = evt
+        if flags[0]:  # every full step taken (the usual case)
+            self.full_rows, self.full_pos = idx, torch.arange(idx.numel(), device=idx.device)
+            self._take(idx, xt, s_t, f_type)
+            return False  # (the scenes not searched: tiny steps or no step)
         self.full_rows = idx[good]
         self.full_pos = torch.nonzero(good).flatten()
         self._take(idx[good], xt[good], [v[good] for v in s_t], f_type[good])
@@ -170,6 +220,7 @@ class FilterSearch:
         if soc.numel() > 0:
             done = self._correct(idx[soc], evt, soc, s_t, th[soc])
             searching[done] = False
+        return True
 
     def _backtrack(self, idx, width: int, alpha_min, searching) -> None:
         """One round of backtracking for the scenes ``idx``: the step sizes ``α, α/2, …``
@@ -184,7 +235,7 @@ class FilterSearch:
         a = sizes.reshape(-1)
         xt, s_t = self._trial(rep, a, step.dx, step.ds)
         evt = self.model.evaluate(xt, self.cur[rep], derivatives=False)
-        good, f_type, blocked = self._acceptable(rep, evt, s_t, a)
+        good, f_type, blocked, _ = self._acceptable(rep, evt, s_t, a)
         good = (good & (a >= alpha_min[rep])).reshape(width, c)
         hit = good.any(0)
         cols = torch.arange(c, device=idx.device)
@@ -198,44 +249,56 @@ class FilterSearch:
         miss = idx[~hit]
         searching[miss[self.alpha[miss] < alpha_min[miss]]] = False
 
-    def _trial(self, idx, a, dx, ds):
-        """The trial points ``x + α dx``, ``s + α ds`` of the scenes ``idx``."""
+    def _trial(self, idx, a, dx, ds, whole: bool = False):
+        """The trial points ``x + α dx``, ``s + α ds`` of the scenes ``idx`` (``whole``: they
+        are all the scenes, in order)."""
         a3 = a[:, None, None]
-        xt = self.x[idx].clone()
-        xt[:, 1:] += a3 * dx[idx]
-        s_t = [si[idx] + a3 * dsi[idx] for si, dsi in zip(self.system.s, ds)]
+        x = _pick(self.x, idx, whole)
+        xt = torch.cat([x[:, :1], x[:, 1:] + a3 * _pick(dx, idx, whole)], 1)
+        s_t = [
+            _pick(si, idx, whole) + a3 * _pick(dsi, idx, whole)
+            for si, dsi in zip(self.system.s, ds)
+        ]
         return xt, s_t
 
     def _take(self, idx, xt, s_t, f_type) -> None:
         """Accept the trial points of the scenes ``idx``."""
+        if idx.numel() == self.count:  # all of them: the trial points are the new points
+            self.accepted = torch.ones_like(self.accepted)
+            self.ftype = f_type
+            self.x_new, self.s_new = xt, list(s_t)
+            return
+        if self.x_new is None or self.s_new is None:
+            self.x_new = self.x.clone()
+            self.s_new = [v.clone() for v in self.system.s]
         self.accepted[idx] = True
         self.ftype[idx] = f_type
         self.x_new[idx] = xt
         for dst, src in zip(self.s_new, s_t):
             dst[idx] = src
 
-    def _acceptable(self, idx, evt: Evaluation, s_t, a):
-        """``(good, φ-type, blocked)`` of the trial points of the scenes ``idx`` (step sizes
-        ``a``); ``blocked``: the filter alone rejected it."""
-        st, rows = self.st, self.cur[idx]
-        th, ph = barrier_theta(evt, s_t), barrier_phi(evt, s_t, self.system.mu[idx])
-        t0, p0, d0 = self.theta0[idx], self.phi0[idx], self.dphi[idx]
-        slack = self.slack[idx]
-        in_filter = ((th[:, None] < st.theta_f[rows]) | (ph[:, None] < st.phi_f[rows])).all(1)
-        admissible = torch.isfinite(th) & torch.isfinite(ph) & (th <= st.theta_max[rows])
-        switching = (d0 < 0) & (
-            a * (-d0).clamp(min=0).pow(SWITCH_S_PHI) > SWITCH_DELTA * t0.pow(SWITCH_S_THETA)
-        )
-        f_type = switching & (t0 <= st.theta_min[rows])
-        armijo = ph <= p0 + ETA_PHI * a * d0 + slack
-        decrease = (th <= (1.0 - GAMMA_THETA) * t0) | (ph <= p0 - GAMMA_PHI * t0 + slack)
+    def _acceptable(self, idx, evt: Evaluation, s_t, a, whole: bool = False):
+        """``(good, φ-type, blocked, θ)`` of the trial points of the scenes ``idx`` (step sizes
+        ``a``; ``whole``: all the scenes, in order); ``blocked``: the filter alone rejected it."""
+        th, ph = barrier_theta(evt, s_t), barrier_phi(evt, s_t, _pick(self.system.mu, idx, whole))
+        lim = _pick(self.limits, idx, whole).unbind(1)
+        theta_f, phi_f = (_pick(f, idx, whole) for f in self.filt)
+        in_filter = ((th[:, None] < theta_f) | (ph[:, None] < phi_f)).all(1)
+        admissible = torch.isfinite(th + ph) & (th <= lim[0])
+        f_type = (lim[7] > 0) & (a * lim[1] > lim[2])
+        armijo = ph <= lim[3] + lim[4] * a
+        decrease = (th <= lim[5]) | (ph <= lim[6])
         passes = admissible & torch.where(f_type, armijo, decrease)
-        return passes & in_filter, f_type, passes & ~in_filter
+        return passes & in_filter, f_type, passes & ~in_filter, th
 
     def _correct(self, idx, evt: Evaluation, pos, s_t, theta_t) -> torch.Tensor:
         """Second-order corrections of the full steps of the scenes ``idx`` (their first
-        trials are rows ``pos`` of ``evt`` and ``s_t``); returns the scenes they finished."""
-        sys_c = self.system.select(idx)
+        trials are rows ``pos`` of ``evt`` and ``s_t``); returns the scenes they finished.
+
+        Each correction is a solve with the iteration's factors and Schur complements (no
+        factorization) and an evaluation of values only."""
+        whole = idx.numel() == self.count
+        sys_c = self.system if whole else self.system.select(idx)
         a3 = self.alpha[idx][:, None, None]
         ev = sys_c.ev
         c_h = [a3 * v.values + vt.values[pos] for v, vt in zip(ev.eq, evt.eq)]
@@ -245,29 +308,40 @@ class FilterSearch:
         ]
         done = idx[:0]
         live = torch.arange(idx.numel(), device=idx.device)
+        tau = self.tau[idx]
+        x = self.x[idx]
+        alpha = self.alpha[idx]
         for _ in range(SOC_MAX):
-            sub = sys_c.select(live)
-            soc = barrier_step(sub, ([c[live] for c in c_h], [c[live] for c in c_g]))
-            a_soc = boundary_step(sub.s, soc.ds, self.tau[idx[live]])
-            xs = self.x[idx[live]].clone()
-            xs[:, 1:] += a_soc[:, None, None] * soc.dx
-            ss = [si + a_soc[:, None, None] * dsi for si, dsi in zip(sub.s, soc.ds)]
-            evs = self.model.evaluate(xs, self.cur[idx[live]], derivatives=False)
-            good, f_type, blocked = self._acceptable(idx[live], evs, ss, self.alpha[idx[live]])
-            self.blocked[idx[live[blocked]]] = True
-            good &= soc.ok
-            self._take(idx[live[good]], xs[good], [v[good] for v in ss], f_type[good])
-            done = torch.cat([done, idx[live[good]]])
-            th = barrier_theta(evs, ss)
-            going = ~good & soc.ok & (th <= SOC_KAPPA * theta_t[live])
-            if not bool(going.any()):
-                break
+            all_live = live.numel() == idx.numel()
+            sub = sys_c if all_live else sys_c.select(live)
+            res = (c_h, c_g) if all_live else ([c[live] for c in c_h], [c[live] for c in c_g])
+            soc = barrier_step(sub, res)
+            a_soc = boundary_step(sub.s, soc.ds, _pick(tau, live, all_live))
             a_s3 = a_soc[:, None, None]
+            xl = _pick(x, live, all_live)
+            xs = torch.cat([xl[:, :1], xl[:, 1:] + a_s3 * soc.dx], 1)
+            ss = [si + a_s3 * dsi for si, dsi in zip(sub.s, soc.ds)]
+            rows = idx[live]
+            whole_rows = rows.numel() == self.count
+            evs = self.model.evaluate(xs, _pick(self.cur, rows, whole_rows), derivatives=False)
+            good, f_type, blocked, th = self._acceptable(
+                rows, evs, ss, _pick(alpha, live, all_live), whole_rows
+            )
+            good &= soc.ok
+            going = ~good & soc.ok & (th <= SOC_KAPPA * _pick(theta_t, live, all_live))
+            flags = torch.stack([blocked.any(), good.any(), going.any()]).tolist()
+            if flags[0]:
+                self.blocked[rows[blocked]] = True
+            if flags[1]:
+                self._take(rows[good], xs[good], [v[good] for v in ss], f_type[good])
+                done = torch.cat([done, rows[good]])
+            if not flags[2]:
+                break
             keep = torch.nonzero(going).flatten()
             for j, vs in enumerate(evs.eq):
-                c_h[j][live] = a_s3 * c_h[j][live] + vs.values
+                c_h[j][live] = a_s3 * _pick(c_h[j], live, all_live) + vs.values
             for j, (vs, sj) in enumerate(zip(evs.ineq, ss)):
-                c_g[j][live] = a_s3 * c_g[j][live] + vs.values + sj
+                c_g[j][live] = a_s3 * _pick(c_g[j], live, all_live) + vs.values + sj
             theta_t = theta_t.clone()
             theta_t[live] = th
             live = live[keep]
@@ -278,7 +352,7 @@ class FilterSearch:
         theta0, dphi = self.theta0, self.dphi
         down = (-dphi).clamp(min=1e-300)
         est = torch.minimum(torch.full_like(theta0, GAMMA_THETA), GAMMA_PHI * theta0 / down)
-        near = theta0 <= self.st.theta_min[self.cur]
+        near = self.limits[:, 7] > 0  # (descent and θ ≤ θ_min; est is replaced elsewhere)
         est = torch.where(
             near,
             torch.minimum(est, SWITCH_DELTA * theta0.pow(SWITCH_S_THETA) / down.pow(SWITCH_S_PHI)),
