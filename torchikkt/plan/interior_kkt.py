@@ -37,6 +37,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from ..problem.windows import WindowJacobian
 from .backends import BandFactor, LinearSolver
 from .banded import BlockBandedMatrix
 from .evaluation import (
@@ -195,15 +196,24 @@ def barrier_system(
         mu: ``(B,)`` the barrier parameters.
     """
     hess = lagrangian_hessian(model, ev, x, scenes, lam_h, z)
-    sigma: list[torch.Tensor] = []
-    for v, si, zi in zip(ev.ineq, s, z):
-        sig = zi / si
-        sigma.append(sig)
-        if v.values.shape[1] > 0:
+    sigma = [zi / si for si, zi in zip(s, z)]
+    fused, prep = ev.fused, model.prepared
+    stacked: set[int] = set()  # the affine inequalities: one product for their Gram
+    if fused is not None and fused.ineq is not None:
+        if hess.data[0].numel() == fused.ineq.band_size:
+            gram = fused.ineq.gram(fused.flat(sigma, fused.ineq_pos))
+            hess.data += gram.reshape(hess.data.shape)
+            stacked.update(fused.ineq_pos)
+    for j, (v, sig) in enumerate(zip(ev.ineq, sigma)):
+        if j not in stacked and v.values.shape[1] > 0:
             hess.add_gram(term_jacobian(v), sig)
     rho = _equality_shift(hess, ev)
-    for v in ev.eq:
-        if v.values.shape[1] > 0:
+    stacked = set()
+    if fused is not None and fused.eq is not None and prep.eq_gram is not None:
+        hess.data += rho[:, None, None, None, None] * prep.eq_gram.data  # constant Σ J_hᵀ J_h
+        stacked.update(fused.eq_pos)
+    for j, v in enumerate(ev.eq):
+        if j not in stacked and v.values.shape[1] > 0:
             hess.add_gram(term_jacobian(v), rho[:, None, None].expand_as(v.values))
     return BarrierSystem(hess, ev.gradient(), ev, list(lam_h), list(s), list(z), sigma, mu, rho)
 
@@ -276,10 +286,10 @@ def _schur_parts(system: BarrierSystem) -> list[SceneSchur | None]:
     """Per scene the :class:`SceneSchur` of its equality rows (``[]`` without any): ``Y``
     by the factor's solves, ``ε = 1e-12 tr(A Y) / m`` as the polish's."""
     ev = system.ev
-    parts = [term_jacobian(v).to_dense() for v in ev.eq if v.values.shape[1] > 0]
+    parts = [_dense_rows(term_jacobian(v)) for v in ev.eq if v.values.shape[1] > 0]
     if not parts:
         return []
-    amat = _host(torch.cat(parts, 1))
+    amat = parts[0] if len(parts) == 1 else np.concatenate(parts, 1)
     old = _host(_flat([v for v in system.lam_h if v.shape[1] > 0], amat.shape[0]))
     out: list[SceneSchur | None] = []
     for i, factor in enumerate(system.factors):
@@ -295,6 +305,19 @@ def _schur_parts(system: BarrierSystem) -> list[SceneSchur | None]:
         schur[np.diag_indices(m)] += eps
         out.append(SceneSchur(a, y, schur, eps * old[i]))
     return out
+
+
+def _dense_rows(jac: WindowJacobian) -> np.ndarray:
+    """The rows of ``jac`` as a dense host array ``(B, R m, T n)`` (float64): per window slot
+    one scatter of the ``R`` windows' blocks (a window's slots are distinct steps)."""
+    vals = _host(jac.values)  # (B, R, m, K, n)
+    b, r, m, k1, n = vals.shape
+    index = jac.index.cpu().numpy()
+    dense = np.zeros((r, jac.horizon + 1, b, m, n))
+    rows = np.arange(r)
+    for k in range(k1):
+        dense[rows, index[:, k]] += vals[:, :, :, k].transpose(1, 0, 2, 3)
+    return dense[:, 1:].transpose(2, 0, 3, 1, 4).reshape(b, r * m, jac.horizon * n)
 
 
 def _flat(parts: list[torch.Tensor], b: int) -> torch.Tensor:
@@ -369,16 +392,29 @@ def barrier_step(
         size = v[0].numel()
         lam_h.append(lam[:, k : k + size].reshape(v.shape) if v.shape[1] > 0 else v.clone())
         k += size if v.shape[1] > 0 else 0
-    ds, dz = [], []
-    for v, si, zi, sig, r in zip(ev.ineq, system.s, system.z, system.sigma, res_g):
-        if v.values.shape[1] == 0:
-            ds.append(torch.zeros_like(si))
-            dz.append(torch.zeros_like(zi))
-            continue
-        dsi = -r - term_jacobian(v).matvec(dx)
-        ds.append(dsi)
-        dz.append(m3 / si - zi - sig * dsi)
+    ds = _slack_steps(ev, dx, res_g)
+    dz = [
+        m3 / si - zi - sig * dsi for si, zi, sig, dsi in zip(system.s, system.z, system.sigma, ds)
+    ]
     return InteriorStep(dx, lam_h, ds, dz, ok, torch.zeros_like(system.mu))
+
+
+def _slack_steps(ev: Evaluation, dx: torch.Tensor, res_g: list[torch.Tensor]) -> list[torch.Tensor]:
+    """``ds = -r - J_g dx`` per inequality term (the stacked affine ones in one product)."""
+    ds: list[torch.Tensor | None] = [None] * len(ev.ineq)
+    fused = ev.fused
+    if fused is not None and fused.ineq is not None:
+        b = dx.shape[0]
+        padded = torch.cat([dx.new_zeros(b, 1, dx.shape[2]), dx], 1)  # x_0 is fixed
+        prod = fused.ineq.values(padded, fused.flat(res_g, fused.ineq_pos))  # J dx + r
+        for j, part in zip(fused.ineq_pos, fused.ineq.split(prod)):
+            ds[j] = -part
+    out = []
+    for v, r, d in zip(ev.ineq, res_g, ds):
+        if d is None:
+            d = torch.zeros_like(r) if v.values.shape[1] == 0 else -r - term_jacobian(v).matvec(dx)
+        out.append(d)
+    return out
 
 
 def boundary_step(values: list[torch.Tensor], steps: list[torch.Tensor], tau: torch.Tensor):
