@@ -157,6 +157,8 @@ class Anchor(Term):
     their convex hull (in both frames at once) expressible.
     """
 
+    affine = True  # the offset depends on the scene only, the Jacobian is the identity
+
     def __init__(self, name: str, point: tuple[int, int], offset, frame: str = "world") -> None:
         super().__init__(name, order=0, dim=2, times="all")
         if frame not in ("world", "line"):
