@@ -22,7 +22,7 @@ from torchikkt.plan import (
     make_demos,
     plan,
 )
-from torchikkt.plan.backends import ScipyBackend
+from torchikkt.plan.backends import ScipyBackend, ShiftedBands, get_backend
 from torchikkt.problem import Acceleration, Function, Problem, StateTarget
 from torchikkt.tasks import arm_problem
 
@@ -89,6 +89,33 @@ def test_banded_solve_flags_indefinite_matrix_per_scene(backend):
     mat.data[1, 2, 0] -= 1e3 * torch.eye(2, dtype=DT)  # scene 1 indefinite
     _, ok = mat.solve(torch.ones(2, 5, 2, dtype=DT), backend)
     assert ok.tolist() == [True, False]
+
+
+@pytest.mark.parametrize("backend", ["scipy", "torch", "dense"])
+def test_shifted_solves_match_dense_shifted_systems(backend):
+    # the damping searches' solves (H_b + δ_b I) z = r on some scenes: the host form of the
+    # scipy backend must give the generic form's results (the same sums: bit for bit)
+    mat, dense = _random_band(batch=4, horizon=6, n=2, order=2, seed=3)
+    mat.data[2, 1, 0] -= 60.0 * torch.eye(2, dtype=DT)  # scene 2 indefinite at small shifts
+    dense = mat.to_dense()
+    before = mat.data.clone()
+    solver = get_backend(backend)
+    systems = solver.shifted(mat)
+    rows = torch.tensor([3, 2, 0])
+    shift = torch.tensor([0.25, 1e-3, 2.0], dtype=DT)
+    rhs = torch.randn(3, 6, 2, dtype=DT)
+    z, ok = systems.solve(rows, shift, rhs)
+    assert ok.tolist() == [True, False, True]
+    assert torch.equal(z[1], torch.zeros_like(z[1]))
+    eye = torch.eye(12, dtype=DT)
+    for i in (0, 2):
+        want = torch.linalg.solve(dense[rows[i]] + shift[i] * eye, rhs[i].reshape(-1))
+        assert torch.allclose(z[i].reshape(-1), want, atol=1e-10, rtol=1e-10)
+    generic = ShiftedBands(solver, mat).solve(rows, shift, rhs)
+    assert torch.equal(generic[1], ok) and torch.equal(generic[0], z)
+    z_all, ok_all = systems.solve(None, None, torch.ones(4, 6, 2, dtype=DT))
+    assert ok_all.tolist() == [True, True, False, True]
+    assert torch.equal(mat.data, before)  # the matrix is left as it was
 
 
 def test_gauss_newton_band_of_problem_terms_matches_dense_jacobians():

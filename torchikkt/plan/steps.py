@@ -74,31 +74,30 @@ class StepSolver:
         b = grad.shape[0]
         step = torch.zeros_like(grad)
         solved = torch.zeros(b, dtype=torch.bool, device=grad.device)
+        systems = self.backend.shifted(newton)  # every try with the Newton matrix
         att = torch.nonzero(try_newton).flatten()
         if att.numel() == b:
-            trial = newton.clone()
-            trial.add_diagonal(damping * scale)
-            z, ok = self.backend.solve(trial, -grad)
+            z, ok = systems.solve(None, damping * scale, -grad)
             if bool(ok.all()):
                 none = torch.zeros_like(ok)
                 return z, ok, damping, ndamp, none, none
             step[ok] = z[ok]
             solved |= ok
         elif att.numel() > 0:
-            self.solve_rows(newton, att, damping[att] * scale[att], grad, step, solved)
+            self._solve_into(systems, att, damping[att] * scale[att], grad, step, solved)
         failed_n = try_newton & ~solved
         damping = damping.clone()
         # the first step: the damped Newton step; its raised damping is not kept
         search = torch.nonzero(~solved & first).flatten()
         if search.numel() > 0:
-            z, ok, d = self.damped_step(newton.select(search), grad[search], damping[search])
+            z, ok, d = self._damped(systems, search, scale[search], grad[search], damping[search])
             step[search] = z
             solved[search] = ok
             ndamp[search] = d
         # slow Gauss-Newton progress: the Newton matrix at the scene's remembered damping
         retry = torch.nonzero(~solved & ~first & slow & (ndamp > damping)).flatten()
         if retry.numel() > 0:
-            ok = self.solve_rows(newton, retry, ndamp[retry] * scale[retry], grad, step, solved)
+            ok = self._solve_into(systems, retry, ndamp[retry] * scale[retry], grad, step, solved)
             bad = retry[~ok]
             ndamp[bad] = (ndamp[bad] * opts.damping_increase).clamp(max=opts.damping_max)
         # the others: the Gauss-Newton matrix
@@ -118,9 +117,12 @@ class StepSolver:
         Returns:
             ``ok``: bool over ``rows``.
         """
-        trial = matrix.select(rows)  # advanced indexing: already a copy
-        trial.add_diagonal(shift)
-        z, ok = self.backend.solve(trial, -grad[rows])
+        return self._solve_into(self.backend.shifted(matrix), rows, shift, grad, step, solved)
+
+    @staticmethod
+    def _solve_into(systems, rows, shift, grad, step, solved) -> torch.Tensor:
+        """:meth:`solve_rows` on prepared :class:`~torchikkt.plan.backends.ShiftedBands`."""
+        z, ok = systems.solve(rows, shift, -grad[rows])
         step[rows[ok]] = z[ok]
         solved[rows[ok]] = True
         return ok
@@ -140,11 +142,15 @@ class StepSolver:
         Returns:
             ``step``, ``solved (B,)`` and the (raised) dampings.
         """
-        opts = self.opts
         scale = hess.diagonal().abs().mean(1).clamp(min=1e-300)
-        trial = hess.clone()
-        trial.add_diagonal(damping * scale)
-        step, solved = self.backend.solve(trial, -grad)
+        return self._damped(self.backend.shifted(hess), None, scale, grad, damping)
+
+    def _damped(self, systems, rows, scale, grad, damping):
+        """:meth:`damped_step` of the scenes ``rows`` (``None``: all) of prepared
+        :class:`~torchikkt.plan.backends.ShiftedBands`, with their ``scale``, ``grad`` and
+        ``damping``; every try a solve of the tried scenes only (the band prepared once)."""
+        opts = self.opts
+        step, solved = systems.solve(rows, damping * scale, -grad)
         if bool(solved.all()):
             return step, solved, damping
         step = torch.where(solved[:, None, None], step, torch.zeros_like(step))
@@ -153,7 +159,10 @@ class StepSolver:
             if bool(((damping > opts.damping_max) & ~solved).any()):
                 break
             pending = torch.nonzero(~solved).flatten()
-            self.solve_rows(hess, pending, damping[pending] * scale[pending], grad, step, solved)
+            outer = pending if rows is None else rows[pending]
+            z, ok = systems.solve(outer, damping[pending] * scale[pending], -grad[pending])
+            step[pending[ok]] = z[ok]
+            solved[pending[ok]] = True
             if bool(solved.all()):
                 break
         return step, solved, damping

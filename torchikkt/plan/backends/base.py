@@ -8,7 +8,10 @@ A backend owns the factorizations and solves of :func:`~torchikkt.plan.plan`:
   ``[H Aᵀ; A 0] (dx, ν) = -(∇f, c)``, with ``ν ≥ 0`` kept on inequality rows,
 * :meth:`LinearSolver.factorize`: one Cholesky factor of a block-banded matrix, reused for
   many right-hand sides (:class:`BandFactor`; the convex-QP path, :mod:`torchikkt.plan.convex`,
-  factorizes its ``Ĥ`` once per planner).
+  factorizes its ``Ĥ`` once per planner),
+* :meth:`LinearSolver.shifted`: the matrices of a batch made ready for several solves of
+  ``(H_b + δ_b I) z = r`` on any subset of the scenes (:class:`ShiftedBands`; the damping
+  searches of the inner loop, :mod:`torchikkt.plan.steps`, try several ``δ`` on one matrix).
 
 A new backend (a GPU or a sparse one) is one subclass in one file, registered with
 :func:`register_backend`; :func:`get_backend` turns a name (``PlanOptions.backend``) or an
@@ -35,6 +38,7 @@ __all__ = [
     "KKTStep",
     "KKTSystem",
     "LinearSolver",
+    "ShiftedBands",
     "backend_names",
     "get_backend",
     "register_backend",
@@ -47,6 +51,43 @@ class BandFactor(Protocol):
     def solve(self, rhs: torch.Tensor) -> torch.Tensor:
         """``H⁻¹ rhs`` for ``rhs (T n, k)`` (float64 on the host; the result likewise)."""
         ...
+
+
+class ShiftedBands:
+    """Solves of ``(H_b + δ_b I) z = r`` for some of the matrices ``H_b`` of one batch.
+
+    The generic form (:meth:`LinearSolver.shifted`'s default): each :meth:`solve` copies the
+    rows' bands, adds the shifts and calls the backend's :meth:`LinearSolver.solve`. A backend
+    may return its own (the ``"scipy"`` one moves the band to the host once, see
+    :class:`~torchikkt.plan.backends.host_band.HostShiftedBands`); the results must be those
+    of this one.
+
+    Args:
+        backend: solves the shifted matrices.
+        matrix: the ``B`` matrices (not modified).
+    """
+
+    def __init__(self, backend: LinearSolver, matrix: BlockBandedMatrix) -> None:
+        self.backend = backend
+        self.matrix = matrix
+
+    def solve(
+        self, rows: torch.Tensor | None, shift: torch.Tensor | None, rhs: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Solve ``(H_b + δ_b I) z = r`` for the scenes ``rows``.
+
+        Args:
+            rows: ``(C,)`` indices into the batch (``None``: all ``B``).
+            shift: ``(C,)`` the ``δ_b`` (``None``: no shift).
+            rhs: ``(C, T, n)``.
+
+        Returns:
+            ``z (C, T, n)`` and ``ok (C,)``, as :meth:`LinearSolver.solve`.
+        """
+        trial = self.matrix.clone() if rows is None else self.matrix.select(rows)
+        if shift is not None:
+            trial.add_diagonal(shift)
+        return self.backend.solve(trial, rhs)
 
 
 class LinearSolver:
@@ -93,6 +134,15 @@ class LinearSolver:
         working set with ``ν = 0``).
         """
         return host_kkt_step(system, self.schur_max_rows)
+
+    def shifted(self, matrix: BlockBandedMatrix) -> ShiftedBands:
+        """``matrix`` made ready for solves with diagonal shifts on any of its scenes.
+
+        The default copies the scenes' bands per solve and calls :meth:`solve`
+        (:class:`ShiftedBands`); a backend overrides it where the matrix can be prepared once
+        (moved to the host, say) for the several tries of a damping search.
+        """
+        return ShiftedBands(self, matrix)
 
     def factorize(self, matrix: BlockBandedMatrix) -> BandFactor | None:
         """A Cholesky factor of ``matrix`` (batch 1, float64 on the host) for many solves.

@@ -8,12 +8,13 @@ import numpy as np
 import scipy.linalg
 import torch
 
-from .base import LinearSolver, register_backend
+from .base import LinearSolver, ShiftedBands, register_backend
+from .host_band import host_band
 
 if TYPE_CHECKING:  # the matrix type builds on the backends, not the reverse
     from ..banded import BlockBandedMatrix
 
-__all__ = ["ScipyBackend"]
+__all__ = ["HostShiftedBands", "ScipyBackend"]
 
 
 class ScipyBackend(LinearSolver):
@@ -30,21 +31,50 @@ class ScipyBackend(LinearSolver):
     def solve(
         self, matrix: BlockBandedMatrix, rhs: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        ab = matrix.to_lapack().detach().cpu().numpy()
-        rr = rhs.detach().cpu().numpy().reshape(matrix.batch, -1)
-        out = np.zeros_like(rr)
-        ok = np.zeros(matrix.batch, dtype=bool)
+        return HostShiftedBands(self, matrix).solve(None, None, rhs)
+
+    def shifted(self, matrix: BlockBandedMatrix) -> HostShiftedBands:
+        """The band on the host once (:class:`HostShiftedBands`), for several shifted solves."""
+        return HostShiftedBands(self, matrix)
+
+
+class HostShiftedBands(ShiftedBands):
+    """:class:`~torchikkt.plan.backends.ShiftedBands` on the host: the band in LAPACK storage
+    once (numpy), each solve a ``?pbsv`` per scene of a copy with the shift on its diagonal.
+
+    The shifted entries are those of :meth:`~torchikkt.plan.banded.BlockBandedMatrix.
+    add_diagonal` (the same sums), so the solves are those of the generic form, without a
+    copy and a gather of the band per try of a damping search.
+    """
+
+    def __init__(self, backend: LinearSolver, matrix: BlockBandedMatrix) -> None:
+        super().__init__(backend, matrix)
+        self.ab = host_band(matrix)  # (B, L + 1, T n), the band's dtype
         # LAPACK's ?pbsv directly (factor and solve in one call; what cholesky_banded and
         # cho_solve_banded do in two, without their Python-side checks: a tenth of a small
         # solve's time)
-        (pbsv,) = scipy.linalg.get_lapack_funcs(("pbsv",), (ab,))
-        for b in range(matrix.batch):
-            _, z, info = pbsv(ab[b], rr[b][:, None], lower=1)
+        (self.pbsv,) = scipy.linalg.get_lapack_funcs(("pbsv",), (self.ab,))
+
+    def solve(
+        self, rows: torch.Tensor | None, shift: torch.Tensor | None, rhs: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        count = rhs.shape[0]
+        which = range(count) if rows is None else rows.detach().cpu().tolist()
+        shifts = None if shift is None else shift.detach().cpu().numpy().astype(self.ab.dtype)
+        rr = rhs.detach().cpu().numpy().reshape(count, -1)
+        out = np.zeros_like(rr)
+        ok = np.zeros(count, dtype=bool)
+        for i, b in enumerate(which):
+            ab = self.ab[b]
+            if shifts is not None:
+                ab = ab.copy()
+                ab[0] += shifts[i]
+            _, z, info = self.pbsv(ab, rr[i][:, None], lower=1)
             if info == 0 and np.all(np.isfinite(z)):
-                out[b] = z[:, 0]
-                ok[b] = True
-        z = torch.as_tensor(out, dtype=rhs.dtype, device=rhs.device).reshape(rhs.shape)
-        return z, torch.as_tensor(ok, device=rhs.device)
+                out[i] = z[:, 0]
+                ok[i] = True
+        z_out = torch.as_tensor(out, dtype=rhs.dtype, device=rhs.device).reshape(rhs.shape)
+        return z_out, torch.as_tensor(ok, device=rhs.device)
 
 
 register_backend(ScipyBackend.name, ScipyBackend)
