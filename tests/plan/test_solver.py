@@ -118,6 +118,20 @@ def test_shifted_solves_match_dense_shifted_systems(backend):
     assert torch.equal(mat.data, before)  # the matrix is left as it was
 
 
+def test_shifted_factors_match_the_backends_factorize():
+    mat, _ = _random_band(batch=3, horizon=6, n=2, order=2, seed=4)
+    mat.data[1, 1, 0] -= 60.0 * torch.eye(2, dtype=DT)  # scene 1 indefinite below δ ≈ 60
+    solver = get_backend("scipy")
+    host, generic = solver.shifted(mat), ShiftedBands(solver, mat)
+    assert type(host) is not ShiftedBands
+    rhs = torch.randn(12, 2, dtype=DT)
+    for row, shift in ((0, 0.0), (2, 0.3), (1, 1e3)):
+        got, want = host.factor(row, shift), generic.factor(row, shift)
+        assert got is not None and want is not None
+        assert torch.equal(got.solve(rhs), want.solve(rhs))
+    assert host.factor(1, 0.0) is None and generic.factor(1, 0.0) is None
+
+
 def test_gauss_newton_band_of_problem_terms_matches_dense_jacobians():
     cost, problem, x0, y = convex_problem()
     gen = torch.Generator().manual_seed(3)

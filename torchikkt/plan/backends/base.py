@@ -89,6 +89,20 @@ class ShiftedBands:
             trial.add_diagonal(shift)
         return self.backend.solve(trial, rhs)
 
+    def factor(self, row: int, shift: float = 0.0) -> BandFactor | None:
+        """The backend's :meth:`LinearSolver.factorize` of ``H_row + shift I``.
+
+        For the inertia searches that factorize one scene at several shifts (the interior
+        method's), the matrix prepared once.
+
+        Returns:
+            The factor, or ``None`` where the shifted matrix is not positive definite.
+        """
+        one = self.matrix.select(torch.tensor([row], device=self.matrix.data.device))
+        if shift != 0.0:
+            one.add_diagonal(shift)
+        return self.backend.factorize(one)
+
 
 class LinearSolver:
     """Base class of the planner's linear-algebra backends.

@@ -9,7 +9,7 @@ import scipy.linalg
 import torch
 
 from .base import LinearSolver, ShiftedBands, register_backend
-from .host_band import host_band
+from .host_band import HostBandFactor, cholesky_banded, host_band
 
 if TYPE_CHECKING:  # the matrix type builds on the backends, not the reverse
     from ..banded import BlockBandedMatrix
@@ -33,14 +33,21 @@ class ScipyBackend(LinearSolver):
     ) -> tuple[torch.Tensor, torch.Tensor]:
         return HostShiftedBands(self, matrix).solve(None, None, rhs)
 
-    def shifted(self, matrix: BlockBandedMatrix) -> HostShiftedBands:
-        """The band on the host once (:class:`HostShiftedBands`), for several shifted solves."""
-        return HostShiftedBands(self, matrix)
+    def shifted(self, matrix: BlockBandedMatrix) -> ShiftedBands:
+        """The band on the host once (:class:`HostShiftedBands`), for several shifted solves
+        and factorizations (the generic form for a subclass with its own ``solve`` or
+        ``factorize``)."""
+        own = type(self).solve is ScipyBackend.solve and type(self).factorize is (
+            LinearSolver.factorize
+        )
+        return HostShiftedBands(self, matrix) if own else ShiftedBands(self, matrix)
 
 
 class HostShiftedBands(ShiftedBands):
     """:class:`~torchikkt.plan.backends.ShiftedBands` on the host: the band in LAPACK storage
-    once (numpy), each solve a ``?pbsv`` per scene of a copy with the shift on its diagonal.
+    once (numpy), each solve a ``?pbsv`` per scene of a copy with the shift on its diagonal,
+    each :meth:`factor` a ``?pbtrf`` of one
+    (:class:`~torchikkt.plan.backends.host_band.HostBandFactor`).
 
     The shifted entries are those of :meth:`~torchikkt.plan.banded.BlockBandedMatrix.
     add_diagonal` (the same sums), so the solves are those of the generic form, without a
@@ -75,6 +82,16 @@ class HostShiftedBands(ShiftedBands):
                 ok[i] = True
         z_out = torch.as_tensor(out, dtype=rhs.dtype, device=rhs.device).reshape(rhs.shape)
         return z_out, torch.as_tensor(ok, device=rhs.device)
+
+    def factor(self, row: int, shift: float = 0.0) -> HostBandFactor | None:
+        ab = self.ab[row]
+        if shift != 0.0:  # in the band's dtype, as add_diagonal adds it
+            ab = ab.copy()
+            ab[0] += np.asarray(shift, dtype=ab.dtype)
+        chol = cholesky_banded(ab.astype(np.float64))
+        if chol is None or not np.all(np.isfinite(chol)):
+            return None
+        return HostBandFactor(chol)
 
 
 register_backend(ScipyBackend.name, ScipyBackend)
