@@ -35,12 +35,10 @@ class ScipyBackend(LinearSolver):
 
     def shifted(self, matrix: BlockBandedMatrix) -> ShiftedBands:
         """The band on the host once (:class:`HostShiftedBands`), for several shifted solves
-        and factorizations (the generic form for a subclass with its own ``solve`` or
-        ``factorize``)."""
-        own = type(self).solve is ScipyBackend.solve and type(self).factorize is (
-            LinearSolver.factorize
-        )
-        return HostShiftedBands(self, matrix) if own else ShiftedBands(self, matrix)
+        and factorizations (by ``?pbsv`` / ``?pbtrf``: a subclass with its own ``solve`` or
+        ``factorize`` overrides this too, or returns the generic
+        :class:`~torchikkt.plan.backends.ShiftedBands`)."""
+        return HostShiftedBands(self, matrix)
 
 
 class HostShiftedBands(ShiftedBands):
