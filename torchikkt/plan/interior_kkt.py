@@ -142,6 +142,7 @@ class BarrierSystem:
         s: per inequality term, the slacks.
         z: per inequality term, their multipliers.
         sigma: per inequality term, ``Σ = z / s``.
+        mu_s: per inequality term, ``μ / s``.
         mu: ``(B,)``.
         rho: ``(B,)`` the shift.
         factors: per scene the Cholesky factor of ``hessian + δ I`` (:func:`factorize_system`;
@@ -156,6 +157,7 @@ class BarrierSystem:
     s: list[torch.Tensor]
     z: list[torch.Tensor]
     sigma: list[torch.Tensor]
+    mu_s: list[torch.Tensor]
     mu: torch.Tensor
     rho: torch.Tensor
     factors: list[BandFactor | None] = field(default_factory=list)
@@ -167,7 +169,8 @@ class BarrierSystem:
         return BarrierSystem(
             self.hessian.select(rows), self.grad_f[rows], sub_evaluation(self.ev, rows),
             [v[rows] for v in self.lam_h], [v[rows] for v in self.s],
-            [v[rows] for v in self.z], [v[rows] for v in self.sigma], self.mu[rows],
+            [v[rows] for v in self.z], [v[rows] for v in self.sigma],
+            [v[rows] for v in self.mu_s], self.mu[rows],
             self.rho[rows], [self.factors[i] for i in pick] if self.factors else [],
             [self.schur[i] for i in pick] if self.schur else [],
         )  # fmt: skip
@@ -215,7 +218,10 @@ def barrier_system(
     for j, v in enumerate(ev.eq):
         if j not in stacked and v.values.shape[1] > 0:
             hess.add_gram(term_jacobian(v), rho[:, None, None].expand_as(v.values))
-    return BarrierSystem(hess, ev.gradient(), ev, list(lam_h), list(s), list(z), sigma, mu, rho)
+    mu_s = [mu[:, None, None] / si for si in s]
+    return BarrierSystem(
+        hess, ev.gradient(), ev, list(lam_h), list(s), list(z), sigma, mu_s, mu, rho
+    )
 
 
 DELTA_FIRST, DELTA_MIN, DELTA_MAX = 1e-4, 1e-20, 1e40
@@ -364,7 +370,7 @@ def barrier_step(
 ) -> InteriorStep:
     """The Newton step of ``system`` (factorized by :func:`factorize_system`): the constraint
     residuals ``h`` and ``g + s`` of the iterates, or ``residuals`` in their place (a
-    second-order correction).
+    second-order correction: its step of ``x`` and ``s`` only, ``lam_h`` and ``dz`` empty).
 
     Args:
         system: the condensed systems with their factors.
@@ -379,23 +385,22 @@ def barrier_step(
         res_g = [v.values + si for v, si in zip(ev.ineq, system.s)]
     else:
         res_h, res_g = residuals
-    m3 = system.mu[:, None, None]
     rho3 = system.rho[:, None, None]
     # ∇f + J_gᵀ (μ S⁻¹ e + Σ r_g) + J_hᵀ ρ r_h: the Lagrangian gradient's products
-    nu_g = [m3 / si + sig * r for si, sig, r in zip(system.s, system.sigma, res_g)]
+    nu_g = [ms + sig * r for ms, sig, r in zip(system.mu_s, system.sigma, res_g)]
     grad = lagrangian_gradient(ev, [rho3 * r for r in res_h], nu_g)
     live = [r for v, r in zip(ev.eq, res_h) if v.values.shape[1] > 0]
     c = _flat(live, grad.shape[0]) if live else None
     dx, lam, ok = _schur_solve(system, grad, c)
+    ds = _slack_steps(ev, dx, res_g)
+    if residuals is not None:  # a correction: x and s only
+        return InteriorStep(dx, [], ds, [], ok, torch.zeros_like(system.mu))
     lam_h, k = [], 0
     for v in system.lam_h:
         size = v[0].numel()
         lam_h.append(lam[:, k : k + size].reshape(v.shape) if v.shape[1] > 0 else v.clone())
         k += size if v.shape[1] > 0 else 0
-    ds = _slack_steps(ev, dx, res_g)
-    dz = [
-        m3 / si - zi - sig * dsi for si, zi, sig, dsi in zip(system.s, system.z, system.sigma, ds)
-    ]
+    dz = [ms - zi - sig * dsi for ms, zi, sig, dsi in zip(system.mu_s, system.z, system.sigma, ds)]
     return InteriorStep(dx, lam_h, ds, dz, ok, torch.zeros_like(system.mu))
 
 
@@ -426,4 +431,4 @@ def boundary_step(values: list[torch.Tensor], steps: list[torch.Tensor], tau: to
     if not parts:
         return tau.new_ones(b)
     worst = (parts[0] if len(parts) == 1 else torch.cat(parts, 1)).amin(1)
-    return torch.where(worst < 0, tau / -worst, 1.0).clamp(max=1.0)
+    return tau / (-worst).clamp(min=tau)  # (1 where -worst ≤ τ: τ / τ is 1 exactly)
