@@ -32,12 +32,15 @@ solve with them, no factorization.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.sparse as sp
 import torch
 
 from ..problem.windows import WindowJacobian
+from .affine import AffineRows
 from .backends import BandFactor, LinearSolver
 from .banded import BlockBandedMatrix
 from .evaluation import (
@@ -204,7 +207,7 @@ def barrier_system(
     stacked: set[int] = set()  # the affine inequalities: one product for their Gram
     if fused is not None and fused.ineq is not None:
         if hess.data[0].numel() == fused.ineq.band_size:
-            gram = fused.ineq.gram(fused.flat(sigma, fused.ineq_pos))
+            gram = _stacked_gram(fused.ineq, fused.flat(sigma, fused.ineq_pos))
             hess.data += gram.reshape(hess.data.shape)
             stacked.update(fused.ineq_pos)
     for j, (v, sig) in enumerate(zip(ev.ineq, sigma)):
@@ -222,6 +225,27 @@ def barrier_system(
     return BarrierSystem(
         hess, ev.gradient(), ev, list(lam_h), list(s), list(z), sigma, mu_s, mu, rho
     )
+
+
+_HOST_GRAMS: weakref.WeakKeyDictionary[AffineRows, sp.csr_matrix] = weakref.WeakKeyDictionary()
+"""The maps of :meth:`~torchikkt.plan.affine.AffineRows.gram` as scipy matrices (float64 on
+the CPU), per stacked rows (they live as long as the planner's preparation)."""
+
+
+def _stacked_gram(rows: AffineRows, d: torch.Tensor) -> torch.Tensor:
+    """``rows.gram(d)``: on the CPU in float64 by scipy's product on the same map (torch's
+    sparse product costs ~0.3 ms a call inside the iteration, scipy's ~15 µs)."""
+    if d.device.type != "cpu" or d.dtype != torch.float64 or d.requires_grad:
+        return rows.gram(d)
+    host = _HOST_GRAMS.get(rows)
+    if host is None:
+        gt = rows.gram_t
+        host = sp.csr_matrix(
+            (gt.values().numpy(), gt.col_indices().numpy(), gt.crow_indices().numpy()),
+            shape=tuple(gt.shape),
+        )
+        _HOST_GRAMS[rows] = host
+    return torch.from_numpy(np.ascontiguousarray((host @ d.numpy().T).T))
 
 
 DELTA_FIRST, DELTA_MIN, DELTA_MAX = 1e-4, 1e-20, 1e40
