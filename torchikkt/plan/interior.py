@@ -34,7 +34,6 @@ import torch
 from .backends import LinearSolver
 from .evaluation import (
     Evaluation,
-    batch_max,
     lagrangian_gradient,
     merge_evaluations,
     sub_evaluation,
@@ -89,9 +88,9 @@ def _flat(parts: list[torch.Tensor], like: torch.Tensor) -> torch.Tensor:
     return flat[0] if len(flat) == 1 else torch.cat(flat, 1)
 
 
-def _row_max(parts: list[torch.Tensor], like: torch.Tensor) -> torch.Tensor:
-    """Per scene the largest entry of ``parts`` (0 where there is none)."""
-    return batch_max(parts, like.shape[0], like)
+def _amax(t: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """Per scene the largest entry of ``t (B, k)`` (0 where ``k`` is 0)."""
+    return t.amax(1) if t.shape[1] > 0 else like.new_zeros(like.shape[0])
 
 
 class InteriorState:
@@ -235,9 +234,9 @@ class InteriorSolver:
         h = _flat([v.values for v in ev.eq], like)
         g = _flat([v.values for v in ev.ineq], like)
         sf, zf = _flat(s, like), _flat(z, like)
-        abs_h = h.abs()
-        prim = _row_max([abs_h, (g + sf).abs()], ev.f)
-        viol = _row_max([abs_h, g.clamp(min=0)], ev.f)
+        max_h = _amax(h.abs(), like)
+        prim = torch.maximum(max_h, _amax((g + sf).abs(), like))
+        viol = torch.maximum(max_h, _amax(g, like).clamp(min=0))
         sz = sf * zf
         count_h, count_z = float(h.shape[1]), float(sf.shape[1])
         size_h = _flat(lam_h, like).abs().sum(1)
@@ -253,7 +252,7 @@ class InteriorSolver:
         opts = self.opts
         whole = cur.numel() == st.done.numel()
         stat, prim, viol, sz, (s_d, s_c) = self._errors(st, cur, ev)
-        comp0 = _row_max([sz], ev.f)
+        comp0 = _amax(sz, ev.f)
         if whole:
             st.objective, st.violation, st.stationarity = ev.f.clone(), viol, stat
         else:
@@ -299,7 +298,7 @@ class InteriorSolver:
     def _lower(self, e_fixed, sz, s_c, mu) -> torch.Tensor:
         """Where the barrier problem of ``μ`` is solved (its error at most ``barrier_tol μ``)
         and ``μ`` is above its floor."""
-        comp = _row_max([(sz - mu[:, None]).abs()], mu)
+        comp = _amax((sz - mu[:, None]).abs(), mu)
         e_mu = torch.maximum(e_fixed, comp / s_c)
         return (e_mu <= self.opts.interior.barrier_tol * mu) & (mu > self.mu_min)
 
@@ -422,9 +421,8 @@ class InteriorSolver:
         for dst_s, dst_z, sn, zi, dzi in zip(st.s, st.z, s_new, system.z, step.dz):
             sg = _pick(sn, good, whole)
             z_new = _pick(zi, good, whole) + az * _pick(dzi, good, whole)
-            z_new = torch.minimum(
-                torch.maximum(z_new, m3 / (KAPPA_SIGMA * sg)), KAPPA_SIGMA * m3 / sg
-            )
+            q = m3 / sg
+            z_new = torch.clamp(z_new, min=q / KAPPA_SIGMA, max=q * KAPPA_SIGMA)
             new_s.append(_put(dst_s, rows, sg, whole))
             new_z.append(_put(dst_z, rows, z_new, whole))
         st.s, st.z = new_s, new_z

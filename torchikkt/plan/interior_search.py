@@ -349,14 +349,9 @@ class FilterSearch:
 
     def _alpha_min(self) -> torch.Tensor:
         """IPOPT's smallest step size before the filter must reject (times ``γ_α``)."""
-        theta0, dphi = self.theta0, self.dphi
+        lim, dphi = self.limits, self.dphi
         down = (-dphi).clamp(min=1e-300)
-        est = torch.minimum(torch.full_like(theta0, GAMMA_THETA), GAMMA_PHI * theta0 / down)
-        near = self.limits[:, 7] > 0  # (descent and θ ≤ θ_min; est is replaced elsewhere)
-        est = torch.where(
-            near,
-            torch.minimum(est, SWITCH_DELTA * theta0.pow(SWITCH_S_THETA) / down.pow(SWITCH_S_PHI)),
-            est,
-        )
-        est = torch.where(dphi < 0, est, torch.full_like(theta0, GAMMA_THETA))
-        return GAMMA_ALPHA * est
+        est = (GAMMA_PHI * self.theta0 / down).clamp(max=GAMMA_THETA)
+        # nearly feasible with descent (limits 7): also the switching condition's bound
+        est = torch.where(lim[:, 7] > 0, torch.minimum(est, lim[:, 2] / lim[:, 1]), est)
+        return GAMMA_ALPHA * torch.where(dphi < 0, est, GAMMA_THETA)
