@@ -42,6 +42,7 @@ import torch
 from ..problem.windows import WindowJacobian
 from .affine import AffineRows
 from .backends import BandFactor, LinearSolver
+from .backends.host_band import POTRF, POTRS
 from .banded import BlockBandedMatrix
 from .evaluation import (
     Evaluation,
@@ -131,6 +132,19 @@ class SceneSchur:
     ymat: np.ndarray
     schur: np.ndarray
     prox: np.ndarray
+    chol: np.ndarray | None = None  # the Schur complement's Cholesky factor (LAPACK potrf)
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        """``(A Y + ε I)⁻¹ rhs`` (by the Cholesky factor; an LU where it has none).
+
+        Raises:
+            numpy.linalg.LinAlgError: the matrix is singular.
+        """
+        if self.chol is not None:
+            sol, info = POTRS(self.chol, rhs, lower=1)
+            if info == 0:
+                return sol
+        return np.linalg.solve(self.schur, rhs)
 
 
 @dataclass
@@ -333,7 +347,8 @@ def _schur_parts(system: BarrierSystem) -> list[SceneSchur | None]:
         m = schur.shape[0]
         eps = 1e-12 * max(float(np.trace(schur)) / m, 1e-300)
         schur[np.diag_indices(m)] += eps
-        out.append(SceneSchur(a, y, schur, eps * old[i]))
+        chol, info = POTRF(schur, lower=1, clean=1)
+        out.append(SceneSchur(a, y, schur, eps * old[i], chol if info == 0 else None))
     return out
 
 
@@ -375,7 +390,7 @@ def _schur_solve(system: BarrierSystem, grad: torch.Tensor, c: torch.Tensor | No
             if part is None:
                 continue
             try:
-                lam[i] = np.linalg.solve(part.schur, cc[i] - part.amat @ u + part.prox)
+                lam[i] = part.solve(cc[i] - part.amat @ u + part.prox)
             except np.linalg.LinAlgError:
                 continue
             u = u + part.ymat @ lam[i]

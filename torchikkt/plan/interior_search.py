@@ -64,25 +64,27 @@ violation below ``SOC_KAPPA`` times the last (IPOPT's ``p_max``, ``κ_soc``)."""
 
 def barrier_theta(ev: Evaluation, s: list[torch.Tensor]) -> torch.Tensor:
     """``θ = ‖h‖₁ + ‖g + s‖₁`` per scene ``(B,)``."""
-    b = ev.f.shape[0]
-    parts = [v.values.abs().reshape(b, -1).sum(1) for v in ev.eq if v.values.numel() > 0]
+    parts = [v.values.abs().sum((1, 2)) for v in ev.eq if v.values.numel() > 0]
     parts += [
-        (v.values + si).abs().reshape(b, -1).sum(1)
-        for v, si in zip(ev.ineq, s)
-        if v.values.numel() > 0
+        (v.values + si).abs().sum((1, 2)) for v, si in zip(ev.ineq, s) if v.values.numel() > 0
     ]
     if not parts:
-        return ev.f.new_zeros(b)
-    return parts[0] if len(parts) == 1 else torch.stack(parts).sum(0)
+        return ev.f.new_zeros(ev.f.shape[0])
+    out = parts[0]
+    for p in parts[1:]:
+        out = out + p
+    return out
 
 
 def barrier_phi(ev: Evaluation, s: list[torch.Tensor], mu: torch.Tensor) -> torch.Tensor:
     """The barrier function ``φ = f - μ Σ log s`` per scene ``(B,)``."""
-    b = ev.f.shape[0]
-    logs = [si.log().reshape(b, -1).sum(1) for si in s if si.numel() > 0]
+    logs = [si.log().sum((1, 2)) for si in s if si.numel() > 0]
     if not logs:
         return ev.f.clone()
-    return ev.f - mu * (logs[0] if len(logs) == 1 else torch.stack(logs).sum(0))
+    total = logs[0]
+    for p in logs[1:]:
+        total = total + p
+    return ev.f - mu * total
 
 
 def _pick(t: torch.Tensor, idx: torch.Tensor, whole: bool) -> torch.Tensor:
