@@ -322,7 +322,9 @@ def factorize_system(
 
 
 def _host(t: torch.Tensor) -> np.ndarray:
-    """``t`` as a float64 numpy array on the host."""
+    """``t`` as a float64 numpy array on the host (its own memory where it is one)."""
+    if t.device.type == "cpu" and t.dtype == torch.float64 and not t.requires_grad:
+        return t.numpy()
     return t.detach().to(device="cpu", dtype=torch.float64).numpy()
 
 
