@@ -118,6 +118,23 @@ def test_shifted_solves_match_dense_shifted_systems(backend):
     assert torch.equal(mat.data, before)  # the matrix is left as it was
 
 
+def test_a_scipy_subclass_with_its_own_solve_gets_every_shifted_solve():
+    calls = []
+
+    class Counting(ScipyBackend):
+        def solve(self, matrix, rhs):
+            calls.append(matrix.batch)
+            return super().solve(matrix, rhs)
+
+    mat, dense = _random_band(batch=2, horizon=5, n=2, order=1, seed=5)
+    rhs = torch.randn(2, 5, 2, dtype=DT)
+    z, ok = Counting().shifted(mat).solve(torch.tensor([1]), torch.tensor([0.5], dtype=DT), rhs[1:])
+    assert calls == [1] and ok.all()
+    want = torch.linalg.solve(dense[1] + 0.5 * torch.eye(10, dtype=DT), rhs[1].reshape(-1))
+    assert torch.allclose(z[0].reshape(-1), want, atol=1e-10)
+    assert ScipyBackend.host_shifts and not Counting.host_shifts
+
+
 def test_shifted_factors_match_the_backends_factorize():
     mat, _ = _random_band(batch=3, horizon=6, n=2, order=2, seed=4)
     mat.data[1, 1, 0] -= 60.0 * torch.eye(2, dtype=DT)  # scene 1 indefinite below δ ≈ 60

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, ClassVar
 
 import numpy as np
 import scipy.linalg
@@ -28,6 +28,17 @@ class ScipyBackend(LinearSolver):
 
     name = "scipy"
 
+    host_shifts: ClassVar[bool] = True
+    """Whether :meth:`shifted` solves and factorizes on the host itself
+    (:class:`HostShiftedBands`). A subclass that defines its own ``solve`` or ``factorize``
+    gets ``False`` (:meth:`__init_subclass__`): its shifted systems go through its methods
+    (the generic :class:`~torchikkt.plan.backends.ShiftedBands`), every try one call."""
+
+    def __init_subclass__(cls, **kwargs) -> None:
+        super().__init_subclass__(**kwargs)
+        if "solve" in vars(cls) or "factorize" in vars(cls):
+            cls.host_shifts = False
+
     def solve(
         self, matrix: BlockBandedMatrix, rhs: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -35,10 +46,10 @@ class ScipyBackend(LinearSolver):
 
     def shifted(self, matrix: BlockBandedMatrix) -> ShiftedBands:
         """The band on the host once (:class:`HostShiftedBands`), for several shifted solves
-        and factorizations (by ``?pbsv`` / ``?pbtrf``: a subclass with its own ``solve`` or
-        ``factorize`` overrides this too, or returns the generic
-        :class:`~torchikkt.plan.backends.ShiftedBands`)."""
-        return HostShiftedBands(self, matrix)
+        and factorizations by ``?pbsv`` / ``?pbtrf`` (see :attr:`host_shifts`)."""
+        if self.host_shifts:
+            return HostShiftedBands(self, matrix)
+        return ShiftedBands(self, matrix)
 
 
 class HostShiftedBands(ShiftedBands):
