@@ -7,6 +7,8 @@ OpenBLAS kernel (``OPENBLAS_CORETYPE``) and with ``--jitter 1e-15`` (or the envi
 variable ``TORCHIKKT_TEST_JITTER``): the ``jitter`` fixture then multiplies the inputs a test
 passes through it by ``1 + ε N(0, 1)`` (seeded), so an answer that flips under a relative
 1e-15 change of the data fails in CI, not on a user's machine.
+
+Under pytest-xdist (``-n N``, the README's test command) each worker runs one thread.
 """
 
 import os
@@ -16,6 +18,13 @@ from pathlib import Path
 import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # One thread per worker under ``pytest -n N`` (pytest-xdist): N workers with the default
+    # thread count each would oversubscribe the cores. Set before torch and the BLAS load;
+    # a count the caller set stays.
+    for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ.setdefault(_var, "1")
 
 
 def pytest_addoption(parser):

@@ -74,8 +74,11 @@ def test_readme_links_to_files_that_exist():
 def test_readme_stays_the_front_door():
     text = (ROOT / "README.md").read_text()
     assert len(text.splitlines()) <= 250
-    assert "python -m pytest -q" in text  # .ci/run runs it verbatim
-    assert "python -m pytest -q" in (ROOT / ".ci" / "run").read_text()
+    # .ci/run runs the README's test command verbatim
+    command = re.search(r"## Tests\n\n```bash\n(python -m pytest[^\n]*)\n```", text)
+    assert command is not None, "the README's Tests section shows one pytest command"
+    ci_lines = (ROOT / ".ci" / "run").read_text().splitlines()
+    assert command.group(1) in ci_lines
     assert "mkdocs serve" in text
 
 
