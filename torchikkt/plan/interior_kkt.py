@@ -282,7 +282,7 @@ def factorize_system(
     ``last / 3`` (or :data:`DELTA_FIRST`) growing by 8 (or 100): an absolute ``δ`` as IPOPT's,
     not the polish's relative one with its margin, so a step near a minimum of an
     ill-conditioned problem is damped no more than it must be. Each try is one factorization
-    (the backend's :meth:`~torchikkt.plan.backends.LinearSolver.factorize`); the factors go to
+    (the backend's :meth:`~torchikkt.plan.backends.ShiftedBands.factor`); the factors go to
     ``system.factors``, and with them the equality rows' Schur complement
     (:class:`SceneSchur`, ``system.schur``): every step of the iteration (its second-order
     corrections too) is then one banded solve and a small dense one per scene.
@@ -295,20 +295,16 @@ def factorize_system(
     Returns:
         ``δ (B,)`` and ``ok (B,)`` (``False`` where no ``δ`` up to :data:`DELTA_MAX` helps).
     """
-    hess = system.hessian
+    bands = backend.shifted(system.hessian)  # (the band moved to the host once per matrix)
     deltas, factors = [], []
-    whole = hess.batch == 1
     for i, prev in enumerate(last.tolist()):
-        one = hess if whole else hess.select(torch.tensor([i], device=hess.data.device))
-        factor = backend.factorize(one)
+        factor = bands.factor(i)
         delta = 0.0
         if factor is None:
             delta = max(DELTA_MIN, SHRINK * prev) if prev > 0 else DELTA_FIRST
             grow = GROW if prev > 0 else GROW_FIRST
             while factor is None and delta <= DELTA_MAX:
-                trial = one.clone()
-                trial.add_diagonal(delta)
-                factor = backend.factorize(trial)
+                factor = bands.factor(i, delta)
                 if factor is None:
                     delta *= grow
         factors.append(factor)
