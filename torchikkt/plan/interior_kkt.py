@@ -36,13 +36,13 @@ import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.linalg
 import scipy.sparse as sp
 import torch
 
 from ..problem.windows import WindowJacobian
 from .affine import AffineRows
 from .backends import BandFactor, LinearSolver
-from .backends.host_band import POTRF, POTRS
 from .banded import BlockBandedMatrix
 from .evaluation import (
     Evaluation,
@@ -132,19 +132,21 @@ class SceneSchur:
     ymat: np.ndarray
     schur: np.ndarray
     prox: np.ndarray
-    chol: np.ndarray | None = None  # the Schur complement's Cholesky factor (LAPACK potrf)
+    lu: tuple[np.ndarray, np.ndarray] | None = None  # its LU factors (LAPACK getrf)
 
     def solve(self, rhs: np.ndarray) -> np.ndarray:
-        """``(A Y + ε I)⁻¹ rhs`` (by the Cholesky factor; an LU where it has none).
+        """``(A Y + ε I)⁻¹ rhs`` by the LU factors (those of ``numpy.linalg.solve``, whose
+        results these are bit for bit).
 
         Raises:
             numpy.linalg.LinAlgError: the matrix is singular.
         """
-        if self.chol is not None:
-            sol, info = POTRS(self.chol, rhs, lower=1)
-            if info == 0:
-                return sol
-        return np.linalg.solve(self.schur, rhs)
+        if self.lu is None:
+            raise np.linalg.LinAlgError("singular Schur complement")
+        sol, info = GETRS(self.lu[0], self.lu[1], rhs)
+        if info != 0:
+            raise np.linalg.LinAlgError(f"getrs failed (info {info})")
+        return sol
 
 
 @dataclass
@@ -241,6 +243,10 @@ def barrier_system(
     )
 
 
+GETRF, GETRS = scipy.linalg.lapack.get_lapack_funcs(("getrf", "getrs"), dtype=np.float64)
+"""LAPACK's LU of the small Schur complements, called directly (once per factorization, then
+one solve per step)."""
+
 _HOST_GRAMS: weakref.WeakKeyDictionary[AffineRows, sp.csr_matrix] = weakref.WeakKeyDictionary()
 """The maps of :meth:`~torchikkt.plan.affine.AffineRows.gram` as scipy matrices (float64 on
 the CPU), per stacked rows (they live as long as the planner's preparation)."""
@@ -283,7 +289,7 @@ def factorize_system(
     not the polish's relative one with its margin, so a step near a minimum of an
     ill-conditioned problem is damped no more than it must be. Each try is one factorization
     (the backend's :meth:`~torchikkt.plan.backends.ShiftedBands.factor`); the factors go to
-    ``system.factors``, and with them the equality rows' Schur complement
+    ``system.factors``, and with them the equality rows' Schur complement and its LU factors
     (:class:`SceneSchur`, ``system.schur``): every step of the iteration (its second-order
     corrections too) is then one banded solve and a small dense one per scene.
 
@@ -345,8 +351,8 @@ def _schur_parts(system: BarrierSystem) -> list[SceneSchur | None]:
         m = schur.shape[0]
         eps = 1e-12 * max(float(np.trace(schur)) / m, 1e-300)
         schur[np.diag_indices(m)] += eps
-        chol, info = POTRF(schur, lower=1, clean=1)
-        out.append(SceneSchur(a, y, schur, eps * old[i], chol if info == 0 else None))
+        lu, piv, info = GETRF(schur)
+        out.append(SceneSchur(a, y, schur, eps * old[i], (lu, piv) if info == 0 else None))
     return out
 
 
