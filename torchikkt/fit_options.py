@@ -61,6 +61,16 @@ def fixed_weights_ok(value: Any) -> bool:
     )
 
 
+def normalize_ok(value: Any) -> bool:
+    """Whether ``value`` is a :attr:`FitOptions.normalize`: None or a non-empty list or tuple
+    of feature names."""
+    if value is None:
+        return True
+    return (
+        isinstance(value, (list, tuple)) and bool(value) and all(isinstance(k, str) for k in value)
+    )
+
+
 @dataclass(frozen=True)
 class FitOptions:
     """Options of the fits of squared-feature costs (frozen; unknown keys are errors).
@@ -98,6 +108,15 @@ class FitOptions:
             those features is that value (``Σ w = 1`` units), exactly (equalities in the QP);
             the other weights are fit. A weight map that cannot hold all of its feature's
             weights at one value is a :class:`~torchikkt.errors.ConfigError`.
+        normalize: exact fit: the features whose weights sum to one (None: every feature,
+            ``Σ w = 1``). A candidate family some of whose nonnegative combinations are a
+            flat cost (constant on every state: the alignments of a tool axis with the 12
+            icosahedral directions of ``"object_orientation"``,
+            :func:`torchikkt.robot.feature_library`) can take any share of ``Σ w = 1``
+            without changing the gradient, so a fit over it can scale the other weights
+            down to a KKT residual of ~0; normalizing by features outside such a family
+            (e.g. ``("acceleration",)``) keeps the scale, and the flat combinations are the
+            fit's unidentified directions (its canonical minimum-norm solution drops them).
         restarts: L-BFGS fit (a nonlinear map): random initializations (the first one is
             the cost's own).
         max_iter: L-BFGS fit: iterations per restart.
@@ -122,6 +141,7 @@ class FitOptions:
     check_minima: bool = True
     min_weight: float | dict[str, float] | None = None
     fixed_weights: dict[str, float] | None = None
+    normalize: tuple[str, ...] | list[str] | None = None
     restarts: int = 8
     max_iter: int = 200
     seed: int = 0
@@ -145,6 +165,7 @@ class FitOptions:
         "check_minima",
         "min_weight",
         "fixed_weights",
+        "normalize",
     )
     """Options of the exact fit (:func:`~torchikkt.kkt.fit_linear`) only."""
     NONLINEAR: ClassVar[tuple[str, ...]] = ("restarts", "max_iter", "seed")
@@ -171,6 +192,7 @@ class FitOptions:
                 fixed_weights_ok,
                 "None or a non-empty mapping feature name → number in [0, 1]",
             ),
+            "normalize": (normalize_ok, "None or a non-empty list of feature names"),
         }
         for key, (ok, expected) in checks.items():
             value = getattr(self, key)
@@ -211,6 +233,8 @@ class FitOptions:
         for key in ("min_weight", "fixed_weights"):
             if isinstance(out[key], Mapping):
                 out[key] = dict(out[key])
+        if out["normalize"] is not None:
+            out["normalize"] = list(out["normalize"])
         return out
 
     @property
@@ -224,6 +248,12 @@ class FitOptions:
         Raises:
             ConfigError: either is given (names the fit and the one that can).
         """
+        if self.normalize is not None:
+            raise ConfigError(
+                f"{where} cannot normalize by some features (normalize={self.normalize!r}): "
+                f"it is an option of the exact fit of linear weight maps (fit / fit_linear); "
+                f"drop it here"
+            )
         if self.bounds_weights:
             raise ConfigError(
                 f"{where} cannot bound or fix weights (min_weight={self.min_weight!r}, "
@@ -316,6 +346,7 @@ class LinearKeywords(SharedKeywords, total=False):
     check_minima: bool | None
     min_weight: float | dict[str, float] | None
     fixed_weights: dict[str, float] | None
+    normalize: tuple[str, ...] | list[str] | None
 
 
 class NonlinearKeywords(SharedKeywords, total=False):

@@ -137,3 +137,53 @@ def test_bad_strategies_and_validations_are_config_errors():
             PlannedValidation(**bad)
     with pytest.raises(ConfigError, match="at least 2 training demos"):
         fold_indices(1, 3)
+
+
+def test_a_tried_set_whose_qp_fails_scores_inf_and_the_search_goes_on(monkeypatch):
+    """PIQP may not solve a badly conditioned tried set (e.g. members of a family with flat
+    combinations): that set scores inf with status "qp_failed"; the search keeps going."""
+    from torchikkt.errors import QPSolveError
+    from torchikkt.kkt import discovery
+
+    x, y, problem = demos(["velocity", "goal"], {"velocity": 1.0, "goal": 20.0})
+    real = discovery.fit_linear
+
+    def flaky(cost, *args, **kwargs):
+        names = {f.name for f in cost.features}
+        if names == {"goal", "x0_only"}:
+            raise QPSolveError("PIQP did not solve the inverse KKT QP (a test)")
+        return real(cost, *args, **kwargs)
+
+    monkeypatch.setattr(discovery, "fit_linear", flaky)
+    got = select_features(candidates(), problem, x, y, base=("goal",), strategy="forward")
+    failed = [s for s in got.tried if s.status == "qp_failed"]
+    assert [set(s.features) for s in failed] == [{"goal", "x0_only"}]
+    assert failed[0].loss == float("inf")
+    assert "velocity" in got.chosen and got.fit.loss < 1e-20
+
+
+def test_normalized_by_the_base_a_flat_pair_does_not_soak_up_the_weight():
+    """sin²(x₁) + cos²(x₁) = 1: with equal weights the two candidates are a flat cost. With
+    Σ w = 1 a set of the goal and the pair (no velocity) then fits "exactly" by scaling the
+    goal's weight away; normalized by the base (the goal's weight is 1) it cannot, and the
+    selection takes the teacher's velocity."""
+    from torchikkt.problem import Function
+
+    x, y, problem = demos(["velocity", "goal"], {"velocity": 1.0, "goal": 20.0})
+    pair = [
+        Candidate(Function("sin", lambda xw, yy: torch.sin(xw[-1, :1]), 1, 0), "shared", "pair"),
+        Candidate(Function("cos", lambda xw, yy: torch.cos(xw[-1, :1]), 1, 0), "shared", "pair"),
+    ]
+    goal = candidates()[2].term
+    feats = [goal, *(c.term for c in pair)]
+    opts = {"nonneg": True, "check_minima": False, "warn": False}
+    plain = fit_linear(SquaredFeatureCost(feats, T, "shared"), problem, x, y, **opts)
+    cost = SquaredFeatureCost(feats, T, "shared")
+    kept = fit_linear(cost, problem, x, y, normalize=["goal"], **opts)
+    assert float(kept.feature_weights["goal"].sum()) == pytest.approx(1.0, abs=1e-9)
+    assert plain.loss < 1e-6 * kept.loss  # the flat pair took the weight
+    got = select_features(
+        [*candidates(), *pair], problem, x, y, base=("goal",),
+        options={"nonneg": True, "normalize": ["goal"]},
+    )  # fmt: skip
+    assert "velocity" in got.chosen and got.fit.loss < 1e-20

@@ -231,3 +231,65 @@ def test_torchikkt_fit_follows_the_recipe_floor(tmp_path, monkeypatch):
     report = json.loads((tmp_path / "out" / "report.json").read_text())
     assert set(report["feature_weights"]["velocity"]) == {0.004}
     assert set(report["feature_weights"]["acceleration"]) == {0.002}
+
+
+def test_normalize_by_some_features_keeps_the_scale_against_scipy():
+    """``normalize``: the weights of the named features sum to one instead of all of them.
+    The reach term's gradient vanishes at the demos, so under ``Σ w = 1`` the fit puts the
+    weight there (a residual ~0); normalized by velocity and acceleration it is the smallest
+    residual with ``w_v + w_a = 1``, checked against SLSQP on the small QP."""
+    problem, x, y = reach_demos()
+    plain = fit_linear(
+        SquaredFeatureCost.from_problem(problem, "shared"), problem, x, y,
+        check_minima=False, warn=False,
+    )  # fmt: skip
+    cost = SquaredFeatureCost.from_problem(problem, "shared")
+    res = fit_linear(
+        cost, problem, x, y, normalize=["velocity", "acceleration"], check_minima=False,
+        warn=False,
+    )  # fmt: skip
+    w = {k: float(v.sum()) for k, v in res.feature_weights.items()}
+    assert w["velocity"] + w["acceleration"] == pytest.approx(1.0, abs=1e-9)
+    assert plain.loss < 1e-3 * res.loss  # Σ w = 1 scaled the transition weights away
+    a = cost.weight_matrix().toarray()
+    ga = np.vstack([g.toarray() @ a for g in cost.gradient_matrices(x, y)])
+    h = ga.T @ ga
+    slots = [len(cost.weight_map(f.name).steps) for f in cost.features]
+    mask = np.concatenate(
+        [np.full(k, float(f.name != "reach")) for k, f in zip(slots, cost.features)]
+    )
+    row = mask @ a  # the slots of acceleration and velocity
+    sol = scipy.optimize.minimize(
+        lambda r: r @ h @ r,
+        np.full(a.shape[1], 0.5),
+        jac=lambda r: 2 * h @ r,
+        constraints=[
+            {"type": "eq", "fun": lambda r: row @ r - 1.0, "jac": lambda r: row},
+            {"type": "ineq", "fun": lambda r: a @ r, "jac": lambda r: a},
+        ],
+        method="SLSQP",
+        options={"ftol": 1e-16, "maxiter": 1000},
+    )
+    assert sol.success
+    assert res.loss == pytest.approx(float(sol.fun), rel=1e-6)
+    per = np.split(a @ sol.x, np.cumsum(slots)[:-1])
+    got = {f.name: float(p.sum()) for f, p in zip(cost.features, per)}
+    assert [w["acceleration"], w["velocity"]] == pytest.approx(
+        [got["acceleration"], got["velocity"]], abs=1e-6
+    )
+
+
+def test_normalize_names_features_of_the_cost_and_only_the_exact_fit_takes_it():
+    problem, x, y = reach_demos()
+    cost = SquaredFeatureCost.from_problem(problem, "shared")
+    with pytest.raises(ConfigError, match=r"normalize: \['jerk'\] are not features"):
+        fit_linear(cost, problem, x, y, normalize=["jerk"])
+    with pytest.raises(ConfigError, match="use it without them"):
+        fit_linear(cost, problem, x, y, normalize=["velocity"], min_weight=0.1)
+    with pytest.raises(ConfigError, match="fit option normalize: expected None or a non-empty"):
+        FitOptions(normalize=[])
+    assert FitOptions.from_dict(FitOptions(normalize=("velocity",)).to_dict()).normalize == [
+        "velocity"
+    ]
+    with pytest.raises(ConfigError, match="fit_gls cannot normalize"):
+        fit_gls(cost, problem, x, y, options=FitOptions(normalize=["velocity"]))

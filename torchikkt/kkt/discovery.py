@@ -37,6 +37,7 @@ floating-point noise in the last bits of two equal losses (``tie_rtol``).
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
@@ -45,7 +46,7 @@ from typing import Any
 import torch
 
 from ..costs import SquaredFeatureCost
-from ..errors import ConfigError
+from ..errors import ConfigError, QPSolveError
 from ..fit_options import FitOptions
 from ..problem import Problem, Term
 from .design import Design, design_cost
@@ -169,8 +170,14 @@ class _Fits:
     scored: dict[tuple[str, ...], SelectionStep] = field(default_factory=dict)
 
     def step(self, names: Sequence[str]) -> SelectionStep:
-        """The fit of the set ``names`` (recorded in :attr:`tried`)."""
-        step = self.fit(names)[0]
+        """The fit of the set ``names`` (recorded in :attr:`tried`); a set whose QP PIQP
+        does not solve (a tried set may be badly conditioned: e.g. several members of a
+        family whose nonnegative combinations include a flat cost) scores ``inf`` with
+        status ``"qp_failed"``, so the search goes on without it."""
+        try:
+            step = self.fit(names)[0]
+        except QPSolveError:
+            step = SelectionStep(tuple(names), math.inf, 0, "qp_failed")
         self.tried.append(step)
         return step
 

@@ -43,7 +43,7 @@ from .identifiability import minimum_norm_optimum
 from .minima import check_isolated_minima
 from .multipliers import ActiveSet, Projector, active_sets
 from .result import FitResult, fit_result  # FitResult: re-exported (old place)
-from .weight_bounds import WeightBounds, flat_cost_advice, weight_bounds
+from .weight_bounds import WeightBounds, flat_cost_advice, normalization_rows, weight_bounds
 
 
 def fit_linear(
@@ -62,15 +62,16 @@ def fit_linear(
 
     The keywords (:class:`~torchikkt.fit_options.LinearKeywords`) are ``tol``, ``nonneg``,
     ``method``, ``sparsity``, ``gamma``, ``p``, ``dca_iterations``, ``relevance``, ``eps``,
-    ``check_minima``, ``min_weight``, ``fixed_weights``, ``check_feasibility``,
-    ``feasibility_tol`` and ``warn``, the fields of
+    ``check_minima``, ``min_weight``, ``fixed_weights``, ``normalize``,
+    ``check_feasibility``, ``feasibility_tol`` and ``warn``, the fields of
     :class:`~torchikkt.kkt.FitOptions` (documented there): the activity tolerance,
     ``λ ≥ 0`` on active inequalities, ``"joint"`` (sparse, λ as variables) or
     ``"projected"`` (dense Λ), the sparsity variant (``"l2"``: subtract ``gamma wᵀw``;
     ``"lp"``: ``Σ w^p = 1``) and its iterations, the relevance threshold, PIQP's tolerance,
     the isolated-minimum check (``FitResult.curvature``,
     :class:`~torchikkt.errors.FlatCostWarning`), weight floors and fixed weights (exact
-    bounds and equalities in the QP, :mod:`torchikkt.kkt.weight_bounds`), the demos'
+    bounds and equalities in the QP, :mod:`torchikkt.kkt.weight_bounds`), the features
+    whose weights sum to one (default all: ``Σ w = 1``), the demos'
     feasibility check (False is the explicit opt-out for noisy demos) and the fit's
     warnings.
 
@@ -134,8 +135,9 @@ def fit_linear_with(
         if problem.has_constraints
         else [None] * x.shape[0]
     )
+    norm = normalization_rows(cost, opts)  # before the bounds: they are in Σ w = 1 units
     bounds = weight_bounds(cost, opts)
-    qp = _InverseQP.build(gs, A, sets, opts, bounds)
+    qp = _InverseQP.build(gs, A, sets, opts, bounds, norm)
     sol, z, polished = qp.solve(np.zeros(qp.n_var), opts.eps)
     if opts.sparsity is not None:
         sol, z, polished = qp.sparsity_iterations(sol, z, polished, opts)
@@ -219,6 +221,7 @@ class _InverseQP:
         sets: list[ActiveSet | None],
         opts: FitOptions,
         bounds: WeightBounds | None = None,
+        norm: np.ndarray | None = None,
     ) -> _InverseQP:
         q_count = A.shape[1]
         ga = [sp.csc_matrix(g @ A) for g in gs]
@@ -256,7 +259,8 @@ class _InverseQP:
         A_s = (A @ sp.diags(1.0 / col[:q_count])).tocsc()
         lb = _multiplier_bounds(sets, q_count, n_var, col) if opts.nonneg else None
         pad = sp.csc_matrix((A.shape[0], n_var - q_count))
-        ones_a = np.asarray(A_s.sum(axis=0)).ravel()
+        # the normalization row: Σ w = 1, or the sum over the features opts.normalize names
+        ones_a = np.asarray(A_s.sum(axis=0) if norm is None else norm @ A_s).ravel()
         Aeq = sp.csc_matrix(np.concatenate([ones_a, np.zeros(n_var - q_count)])[None, :])
         beq = np.ones(1)
         if bounds is not None:

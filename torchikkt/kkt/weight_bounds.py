@@ -24,7 +24,7 @@ from ..costs.squared import SquaredFeatureCost
 from ..errors import ConfigError
 from ..fit_options import FitOptions
 
-__all__ = ["WeightBounds", "flat_cost_advice", "weight_bounds"]
+__all__ = ["WeightBounds", "flat_cost_advice", "normalization_rows", "weight_bounds"]
 
 
 @dataclass(frozen=True)
@@ -106,6 +106,33 @@ def _per_feature(value, names: list[str], what: str) -> dict[str, float]:
             )
         return {k: float(v) for k, v in value.items()}
     return dict.fromkeys(names, float(value))
+
+
+def normalization_rows(cost: SquaredFeatureCost, opts: FitOptions) -> np.ndarray | None:
+    """``(E,)`` 1 on the slots of the features ``opts.normalize`` names, 0 elsewhere: the
+    row whose product with ``w`` is 1 in the exact fit (None: every slot, ``Σ w = 1``).
+
+    Raises:
+        ConfigError: a name that is no feature of ``cost`` (the message lists them), the
+            sparsity variant ``"lp"`` (normalized by ``Σ w^p = 1``), or weight floors or
+            fixed weights with it (in the units of ``Σ w = 1``).
+    """
+    if opts.normalize is None:
+        return None
+    names = [f.name for f in cost.features]
+    unknown = [k for k in opts.normalize if k not in names]
+    if unknown:
+        raise ConfigError(f"normalize: {unknown} are not features of the cost; its are {names}")
+    if opts.sparsity == "lp" or opts.bounds_weights:
+        raise ConfigError(
+            "normalize replaces Σ w = 1, the units of sparsity='lp', min_weight and "
+            "fixed_weights; use it without them"
+        )
+    parts = [
+        np.full(len(cost.weight_map(f.name).steps), float(f.name in opts.normalize))
+        for f in cost.features
+    ]
+    return np.concatenate(parts)
 
 
 def weight_bounds(cost: SquaredFeatureCost, opts: FitOptions) -> WeightBounds | None:

@@ -20,7 +20,7 @@ from .constraints import (
 from .design import DesignRow, DesignTable, design_table
 from .features import AxisAlignment, AxisDots, Position, RelativeOrientation
 from .forward_kinematics import KinematicTree
-from .library import Candidate, feature_library
+from .library import Candidate, feature_library, frame_weights
 from .objects import (
     AttachedHinge,
     FixedFrame,
@@ -48,6 +48,7 @@ from .urdf import Robot, RobotModelError, shipped_models, shipped_urdf
 __all__ = [
     "Candidate",
     "feature_library",
+    "frame_weights",
     "AttachedHinge",
     "AxisAlignment",
     "AxisDots",
