@@ -19,14 +19,16 @@ from torchikkt.experiments.transfer_tasks import (
     make_setup,
     violation,
 )
-from torchikkt.kkt import KKTLoss, cross_validate_width, fit_linear
+from torchikkt.kkt import KKTLoss, fit_linear
 from torchikkt.plan import plan
 from torchikkt.problem import Problem
+
+T = 16
 
 
 @pytest.fixture(scope="module")
 def tiny():
-    setup = make_setup("iiwa7", 16, "span")
+    setup = make_setup("iiwa7", T, "span")
     x0, y = draw_scenes(setup, 3, (TRAIN_TABLE,), seed=0)
     xt0, yt = draw_scenes(setup, 2, SPLITS["extrapolation"], seed=5)
     teach = plan(setup.teacher, setup.teacher_problem, torch.cat([x0, xt0]), torch.cat([y, yt]))
@@ -37,8 +39,8 @@ def tiny():
 def _fixed(setup, x, y) -> SquaredFeatureCost:
     """``ikkt-fixed``'s cost: the hand-picked features fit exactly (as transfer does)."""
     cons = setup.constraints
-    problem = Problem(16, 7, setup.fixed, cons.equalities, cons.inequalities, scene_dim=4)
-    cost = SquaredFeatureCost(setup.fixed, 16, weights="shared")
+    problem = Problem(T, 7, setup.fixed, cons.equalities, cons.inequalities, scene_dim=4)
+    cost = SquaredFeatureCost(setup.fixed, T, weights="shared")
     fit_linear(cost, problem, x, y, nonneg=True, check_minima=False)
     return cost
 
@@ -55,23 +57,26 @@ def test_rich_learner_recovers_an_in_span_teacher_and_keeps_moved_constraints(ti
     assert float((res.x - xt).abs().max()) < 1e-4  # the teacher's plan, outside the range
 
 
-def test_kernel_learner_picks_its_width_on_the_training_demos(tiny):
+def test_kernel_learner_picks_its_width_on_the_training_demos(tiny, monkeypatch):
     setup, x, y, xt0, yt, _ = tiny
     widths = (0.5, 3.0)
+    seen = {}
+    real = tl.cross_validate_width
+
+    def spy(problem, xs, ys, candidates, **kwargs):
+        seen.update(x=xs, widths=list(candidates), **kwargs)
+        seen["search"] = real(problem, xs, ys, candidates, **kwargs)
+        return seen["search"]
+
+    monkeypatch.setattr(tl, "cross_validate_width", spy)
     cost, problem, info = tl.fit_kernel_learner(setup, x, y, widths)
     assert isinstance(cost, KernelCost) and cost.num_centers == 3
-    # the width is the leave-one-demo-out choice on the training demos, recomputed here
-    search = cross_validate_width(
-        setup.constraints,
-        x,
-        y,
-        list(widths),
-        criterion=tl.KERNEL_CRITERION,
-        order=1,
-        scene_width=tl.kernel_scene_widths(4),
-        alpha_nonneg=True,
-        plan_options={"warn": False, "max_iterations": 400},
-    )
+    # the width is the leave-one-demo-out choice on the training demos only
+    assert seen["x"] is x and seen["widths"] == list(widths)
+    assert seen["criterion"] == tl.KERNEL_CRITERION and seen["alpha_nonneg"]
+    assert seen["scene_width"] == tl.kernel_scene_widths(4)
+    search = seen["search"]
+    assert search.best == widths[min(range(2), key=lambda i: (float(search.scores[i]), -widths[i]))]
     assert info["width"] == search.best and float(cost.width[0]) == search.best
     assert float(cost.alpha.detach().sum()) == pytest.approx(-1.0)  # wells: oriented by curvature
     start = tl.plan_start(cost, xt0, yt)
@@ -83,7 +88,7 @@ def test_kernel_learner_picks_its_width_on_the_training_demos(tiny):
 def test_neural_learner_is_seeded_and_lowers_the_kkt_loss(tiny):
     setup, x, y, xt0, yt, _ = tiny
     fixed = _fixed(setup, x, y)
-    hyper = {"max_iter": 15, "hidden": (8,)}
+    hyper = {"max_iter": 8, "hidden": (8,)}
     cost, problem, info = tl.fit_neural_learner(setup, x, y, fixed, hyper)
     again, _, _ = tl.fit_neural_learner(setup, x, y, fixed, hyper)
     other, _, _ = tl.fit_neural_learner(setup, x, y, fixed, {**hyper, "seed": 1})

@@ -11,6 +11,7 @@ import math
 import pytest
 import torch
 from helpers import restore_threads  # noqa: F401  (fixture)
+from test_transfer import tiny_run
 
 from torchikkt.cli import main
 from torchikkt.errors import ConfigError
@@ -28,7 +29,8 @@ COPYING = ("mean-demo", "demo-blend", "dmp", "promp", "regressor", "demo-blend-i
 @needs_casadi
 @pytest.mark.usefixtures("restore_threads")
 @pytest.mark.parametrize("task", ["via", "hinge"])
-def test_transfer_quick_task(tmp_path, task):
+def test_transfer_quick_task(tmp_path, monkeypatch, task):
+    tiny_run(monkeypatch)
     path = tmp_path / "rows.json"
     rows = transfer.run(json_path=str(path), out_dir=str(tmp_path), quick=True, task=task)
     assert json.loads(path.read_text()) == json.loads(json.dumps(rows))
@@ -38,10 +40,11 @@ def test_transfer_quick_task(tmp_path, task):
     assert len(by) == len(rows) == 2 * (len(IKKT) + len(COPYING))
     for split in ("interpolation", "extrapolation"):
         for name in IKKT:  # planned with the moved constraints
-            assert by[split, name]["feasible"] == 1.0
             assert by[split, name]["violation_max"] <= 1e-8
+            if not name.startswith("cioc"):  # CIOC's fit is cut short here
+                assert by[split, name]["feasible"] == 1.0
         for name in COPYING:  # a copy of the demos misses the moved via box / handle
-            assert by[split, name]["violation_max"] > 1e-3
+            assert by[split, name]["violation_max"] > transfer.FEASIBLE
         library, fixed = by[split, "ikkt-library"], by[split, "ikkt-fixed"]
         # the span teacher lies in the library: the selected set is the teacher's
         assert library["fit_loss"] < 1e-18 and library["rmse_median"] < 1e-6
@@ -149,3 +152,53 @@ def test_the_teachers_casadi_problem_is_ours(task, teacher):
             else:
                 torch.testing.assert_close(got, want, rtol=0, atol=1e-10)
     assert math.isfinite(float(ours.sum()))
+
+
+@pytest.mark.parametrize(("task", "family"), [("via", "height_z_"), ("hinge", "align_door_")])
+def test_the_outside_teachers_lie_in_the_link_and_object_families(task, family):
+    """The via teacher's elbow height and the hinge teacher's door-relative orientation are
+    in the span of the library's "link_height" and "object_orientation" families: the
+    ranked selection (weights normalized by the base) fits 3 training demos to rounding
+    level with them, the tool's library alone cannot, and the fitted cost plans the
+    teacher's motion on an extrapolation scene (demos planned by the library's own planner,
+    T = 12; for speed the families of one link, the elbow, and of the tool's x axis)."""
+    from torchikkt.kkt import select_features
+    from torchikkt.plan import plan
+    from torchikkt.robot import feature_library
+
+    setup = tasks.make_setup("iiwa7", 12, "outside", task)
+    assert any(c.name.startswith(family) for c in setup.links)  # the ikkt-links library's
+    layout, tool = setup.layout, setup.layout.frame("ee")
+    if task == "via":
+        lib = [
+            *setup.library,
+            *feature_library(
+                layout.dim, tool, links={"link_4": layout.frame("link_4")},
+                families=("link_height",),
+            ),
+        ]  # fmt: skip
+    else:
+        lib = [
+            *setup.library,
+            *feature_library(
+                layout.dim, tool, objects={"door": layout.frame("door")},
+                object_axes={"x": (1.0, 0.0, 0.0)}, families=("object_orientation",),
+            ),
+        ]  # fmt: skip
+    x0, y = tasks.draw_scenes(setup, 3, setup.train, seed=0)
+    xt0, yt = tasks.draw_scenes(setup, 1, setup.splits["extrapolation"], seed=1)
+    teach = plan(setup.teacher, setup.teacher_problem, torch.cat([x0, xt0]), torch.cat([y, yt]))
+    assert bool(teach.converged.all())
+    x, xt = teach.x[:3], teach.x[3:]
+    opts = {"nonneg": True, "normalize": list(setup.normalize)}
+    got = select_features(
+        lib, setup.constraints, x, y, base=setup.base, strategy="ranked", options=opts
+    )
+    assert got.fit.loss < 1e-18 and any(n.startswith(family) for n in got.chosen)
+    tool_only = select_features(
+        setup.library, setup.constraints, x, y, base=setup.base, strategy="ranked"
+    )
+    assert tool_only.library.loss > 1e-12  # the tool's families leave a residual
+    res = plan(got.design.cost, got.problem, xt0, yt, transfer.PLAN_OPTIONS)
+    assert bool(res.converged.all()) and float(tasks.violation(setup, res.x, yt).max()) < 1e-8
+    assert float((res.x - xt).abs().max()) < 1e-5

@@ -170,6 +170,17 @@ def test_window_hessian_matches_torch_func(term):
     torch.testing.assert_close(got, want, rtol=1e-10, atol=1e-10)
 
 
+def test_an_axis_against_a_moving_reference_has_an_analytic_hessian():
+    """The ``dot`` alignment against a frame that moves with the state (a door) takes the
+    product rule, not the torch.func fallback (the window Hessian test checks its values)."""
+    term = next(t for t in TERMS if t.name == "dot_ref")
+    xw, y, _ = _windows(seed=2, count=4)
+    kins = term._kin(xw, y)
+    assert kins is not None and kins[1].moving
+    weights = torch.ones(4, 1, dtype=DT)
+    assert term._kin_hessian(kins, y, weights) is not None
+
+
 def test_link_kinematics_matches_fk_and_shares_one_pass():
     toy = Robot.from_string(TOY_URDF)
     q = torch.randn(6, toy.n_joints, dtype=DT)

@@ -105,6 +105,10 @@ NAME = "transfer"
 FEASIBLE = 1e-6
 """A motion satisfies the test scene's constraints when its largest violation is below."""
 PLAN_OPTIONS = PlanOptions(warn=False, max_iterations=400)
+FULL_SIZES = (24, 6, 8)
+"""The horizon, training scenes and test scenes per split of a full run."""
+QUICK_SIZES = (16, 4, 2)
+"""The same of ``--quick``."""
 
 
 def _teach(reference, x0: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -159,8 +163,11 @@ def _select(setup: Setup, library: list, x: torch.Tensor, y: torch.Tensor, plann
     """Feature selection over ``library`` on the training demos, and what it reports
     (``planned``: the searches' sets compared by their held-out planned error)."""
     validation = PlannedValidation(options=PLAN_OPTIONS) if planned else None
+    options = None
+    if planned and setup.normalize is not None:
+        options = {"nonneg": True, "normalize": list(setup.normalize)}
     chosen = select_features(
-        library, setup.constraints, x, y, base=setup.base, validation=validation
+        library, setup.constraints, x, y, base=setup.base, validation=validation, options=options
     )
     info = {
         "fit_loss": float(chosen.fit.loss),
@@ -359,8 +366,8 @@ def run(
         json_path: where to write the rows (default ``out_dir/transfer.json``).
         out_dir: folder of the figures (:data:`FIGURES`).
         quick: a small version for the test suite (iiwa7, the task's first teacher,
-            ``T = 16``, 4 training and 2 test scenes per split, no ``ikkt-links``, of the
-            rich, kernel and neural learners only ``ikkt-rich``).
+            :data:`QUICK_SIZES`: ``T = 16``, 4 training and 2 test scenes per split, no
+            ``ikkt-links``, of the rich, kernel and neural learners only ``ikkt-rich``).
         task: ``"plane"`` (the default), ``"via"``, ``"hinge"`` or ``"all"``
             (:data:`~torchikkt.experiments.transfer_tasks.TASKS`).
 
@@ -380,16 +387,16 @@ def run(
     out = ensure_dir(out_dir)
     with one_thread():
         arms = ["iiwa7"] if quick else ["iiwa7", "panda"]
-        horizon, train, test = (16, 4, 2) if quick else (24, 6, 8)
+        horizon, train, test = QUICK_SIZES if quick else FULL_SIZES
         rows: list[dict] = []
         for name in tasks:
             teachers = TEACHERS[name][:1] if quick else TEACHERS[name]
             figure = None
             for arm in arms:
                 for teacher in teachers:
-                    # the span teacher lies in the tool's library already: the link
-                    # clearances are for the teacher with the elbow term
-                    links = not quick and teacher == "outside" and name == "plane"
+                    # the span teacher lies in the tool's library already: the link and
+                    # object families are for the teachers with the elbow / door terms
+                    links = not quick and teacher == "outside"
                     got, motions, setup = run_arm(
                         arm, teacher, horizon, train, test, 0, links, name, quick
                     )

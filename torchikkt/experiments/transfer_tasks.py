@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 
@@ -65,6 +66,10 @@ SPLITS: dict[str, tuple[tuple[float, float], ...]] = {
 """The table's drop below the tool per split (m): inside and outside the training range."""
 TEACHER_WEIGHTS = {"acceleration": 1.0, "jerk": 3.0, "down": 0.5, "hover": 20.0, "reach": 100.0}
 """The teacher's weights (shared over each term's steps); ``elbow`` adds 5.0."""
+PLANE_LINK_FAMILIES = ("smoothness", "orientation", "clearance", "link_clearance", "reach")
+"""The families of the plane task's ``ikkt-links`` library (its rows were made before the
+``"link_height"`` and ``"object_orientation"`` families; the via and hinge tasks' libraries
+take every family of :func:`~torchikkt.robot.feature_library`)."""
 
 
 @dataclass
@@ -79,6 +84,10 @@ class Setup:
         objects: object DoFs after the arm's joints in the state (the hinge task's door).
         steps: the steps of the moved constraint (the contact, the via box, the grasp), for
             the figures.
+        normalize: the ``ikkt-links`` selection's fits normalize the weights of these
+            features to one (:attr:`~torchikkt.kkt.FitOptions.normalize`; None: ``Σ w = 1``
+            as everywhere else): the via and hinge tasks' base, since the
+            ``"object_orientation"`` family holds flat combinations.
     """
 
     arm: str
@@ -98,6 +107,7 @@ class Setup:
     splits: dict[str, tuple[tuple[float, float], ...]] = field(default_factory=lambda: SPLITS)
     objects: int = 0
     steps: tuple[int, ...] = ()
+    normalize: tuple[str, ...] | None = None
 
 
 def make_setup(arm: str, horizon: int, teacher: str, task: str = "plane") -> Setup:
@@ -118,6 +128,62 @@ def make_setup(arm: str, horizon: int, teacher: str, task: str = "plane") -> Set
     return TASKS[task](arm, spec, Robot(shipped_urdf(spec.urdf)), horizon, teacher)
 
 
+def _reach(tool, spec: ArmSpec, steps) -> Position:
+    """The reach term: the tool point at the scene's target ``y[0:3]`` on ``steps``."""
+    return Position("reach", tool, point=spec.tool, target=SceneSlice(0, 3), times=steps)
+
+
+def _moving_links(robot: Robot, layout: StateLayout) -> dict:
+    """The frames of every moving link but the tool (the base and ``ee`` excluded): the
+    links of the library's link families."""
+    names = [k for k in robot.link_names if k not in (robot.link_names[0], "ee")]
+    return {k: layout.frame(k) for k in names}
+
+
+def _tool_library(layout: StateLayout, spec: ArmSpec, horizon: int, **extra: Any) -> list:
+    """The generic feature library of the arm's tool point with the reach on the last 5
+    steps (:func:`~torchikkt.robot.feature_library`; ``extra``: its other keywords)."""
+    T = horizon
+    return feature_library(
+        layout.dim, layout.frame("ee"), point=spec.tool, target=SceneSlice(0, 3),
+        target_times=range(T - 4, T + 1), **extra,
+    )  # fmt: skip
+
+
+def _reach_teacher(
+    layout: StateLayout,
+    spec: ArmSpec,
+    horizon: int,
+    weights: dict[str, float],
+    middle: Sequence[Term] = (),
+    outside: Term | None = None,
+) -> tuple[list[Term], SquaredFeatureCost, list[Term]]:
+    """The plane and via tasks' teacher terms (joint acceleration and jerk, the tool
+    pointing down, the task's ``middle`` terms, the reach on the last 5 steps, then the
+    ``"outside"`` teacher's own term), its cost (``weights``, shared over each term's steps)
+    and the hand-picked features (acceleration, velocity, the reach)."""
+    T, tool = horizon, layout.frame("ee")
+    reach_steps = range(T - 4, T + 1)
+    terms: list[Term] = [
+        Acceleration("acceleration", from_rest=True),
+        jerk(layout.dim),
+        AxisAlignment("down", tool, axis=(0.0, 0.0, 1.0), direction=(0.0, 0.0, -1.0)),
+        *middle,
+        _reach(tool, spec, reach_steps),
+    ]
+    if outside is not None:
+        terms.append(outside)
+    cost = SquaredFeatureCost(
+        terms, T, weights={t.name: {"type": "shared", "init": weights[t.name]} for t in terms}
+    )
+    fixed = [
+        Acceleration("acceleration", from_rest=True),
+        Velocity("velocity"),
+        _reach(tool, spec, reach_steps),
+    ]
+    return terms, cost, fixed
+
+
 def _plane(arm: str, spec: ArmSpec, robot: Robot, horizon: int, teacher: str) -> Setup:
     """The plane task (module docstring)."""
     layout = StateLayout(robot)
@@ -128,52 +194,28 @@ def _plane(arm: str, spec: ArmSpec, robot: Robot, horizon: int, teacher: str) ->
     contact = [mid - 1, mid, mid + 1]
     free = [t for t in range(1, T + 1) if t not in contact]
     hover = [t for t in range(mid - 5, mid + 6) if t not in contact and 1 <= t <= T]
-    reach_steps = range(T - 4, T + 1)
     eqs: list[Term] = [PointOnPlane("contact", tool, table, point=spec.tool, times=contact)]
     ineqs: list[Term] = [
         PointOnPlane("above", tool, table, point=spec.tool, sign=-1.0, times=free),
         JointLimits("limits", robot),
     ]
-
-    def reach() -> Position:
-        return Position("reach", tool, point=spec.tool, target=SceneSlice(0, 3), times=reach_steps)
-
-    terms: list[Term] = [
-        Acceleration("acceleration", from_rest=True),
-        jerk(n),
-        AxisAlignment("down", tool, axis=(0.0, 0.0, 1.0), direction=(0.0, 0.0, -1.0)),
-        PointOnPlane("hover", tool, table, point=spec.tool, plane_point=(0, 0, 0.08), times=hover),
-        reach(),
-    ]
-    weights = dict(TEACHER_WEIGHTS)
-    if teacher == "outside":
-        terms.append(PointOnPlane("elbow", elbow, table, plane_point=(0.0, 0.0, 0.3)))
-        weights["elbow"] = 5.0
-    cost = SquaredFeatureCost(
-        terms, T, weights={t.name: {"type": "shared", "init": weights[t.name]} for t in terms}
+    hovering = PointOnPlane(
+        "hover", tool, table, point=spec.tool, plane_point=(0, 0, 0.08), times=hover
+    )
+    weights = {**TEACHER_WEIGHTS, "elbow": 5.0}
+    elbow_term = PointOnPlane("elbow", elbow, table, plane_point=(0.0, 0.0, 0.3))
+    terms, cost, fixed = _reach_teacher(
+        layout, spec, T, weights, [hovering], elbow_term if teacher == "outside" else None
     )
     constraints = Problem(T, n, [], eqs, ineqs, scene_dim=4)
-    fixed = [Acceleration("acceleration", from_rest=True), Velocity("velocity"), reach()]
-    library = feature_library(
-        n,
-        tool,
-        point=spec.tool,
-        target=SceneSlice(0, 3),
-        target_times=reach_steps,
-        planes={"table": table},
-    )
+    library = _tool_library(layout, spec, T, planes={"table": table})
     # the library with the clearances of every moving link's origin as well (not the base,
-    # not the tool, which the library has): the generic family a part-of-the-arm term needs
-    moving = [k for k in robot.link_names if k not in (robot.link_names[0], "ee")]
-    links = feature_library(
-        n,
-        tool,
-        point=spec.tool,
-        target=SceneSlice(0, 3),
-        target_times=reach_steps,
-        planes={"table": table},
-        links={k: layout.frame(k) for k in moving},
-    )
+    # not the tool, which the library has): the generic family a part-of-the-arm term needs;
+    # the plane's published rows predate the link height and object orientation families
+    links = _tool_library(
+        layout, spec, T, planes={"table": table}, links=_moving_links(robot, layout),
+        families=PLANE_LINK_FAMILIES,
+    )  # fmt: skip
     teacher_problem = Problem(T, n, terms, eqs, ineqs, scene_dim=4)
     return Setup(
         arm,
@@ -275,8 +317,9 @@ VIA_SPLITS: dict[str, tuple[tuple[float, float], ...]] = {
     "extrapolation": ((0.0, 0.02), (0.18, 0.22)),
 }
 """The via centre's lift per split (m): inside and outside the training range."""
-VIA_WEIGHTS = {"acceleration": 1.0, "jerk": 3.0, "down": 0.5, "reach": 100.0, "elbow": 5.0}
-"""The via teachers' weights (shared over each term's steps; ``elbow``: ``"outside"`` only)."""
+VIA_WEIGHTS = {k: v for k, v in TEACHER_WEIGHTS.items() if k != "hover"} | {"elbow": 5.0}
+"""The via teachers' weights: the plane's without the hover (shared over each term's steps;
+``elbow``: ``"outside"`` only)."""
 ELBOW_LIFT = 0.1
 """How far above its height in the bent pose the via task's ``"outside"`` teacher keeps the
 elbow (m)."""
@@ -304,34 +347,21 @@ def _via(arm: str, spec: ArmSpec, robot: Robot, horizon: int, teacher: str) -> S
     ``y[3:6]`` on the 3 middle steps, within the joint limits. Teacher ``"span"``: joint
     acceleration and jerk, the tool pointing down, the reach (all in the library);
     ``"outside"`` adds the elbow kept :data:`ELBOW_LIFT` above its height in the bent pose,
-    a term no candidate of the library has."""
+    a term that only the ``"link_height"`` family of the ``ikkt-links`` library has."""
     layout = StateLayout(robot)
     n, T = layout.dim, horizon
     tool = layout.frame("ee")
     mid = T // 2
-    reach_steps = range(T - 4, T + 1)
     ineqs = via_box(tool, spec.tool, [mid - 1, mid, mid + 1]) + [JointLimits("limits", robot)]
-
-    def reach() -> Position:
-        return Position("reach", tool, point=spec.tool, target=SceneSlice(0, 3), times=reach_steps)
-
-    terms: list[Term] = [
-        Acceleration("acceleration", from_rest=True),
-        jerk(n),
-        AxisAlignment("down", tool, axis=(0.0, 0.0, 1.0), direction=(0.0, 0.0, -1.0)),
-        reach(),
-    ]
+    elbow = None
     if teacher == "outside":
-        elbow = layout.frame(ELBOW[arm])
         bent = torch.tensor(spec.bent, dtype=DT)
         height = float(robot.fk(bent[None], [ELBOW[arm]])[ELBOW[arm]][0, 2, 3]) + ELBOW_LIFT
-        terms.append(PointOnPlane("elbow", elbow, FixedFrame(), plane_point=(0, 0, height)))
-    weights = {t.name: {"type": "shared", "init": VIA_WEIGHTS[t.name]} for t in terms}
-    cost = SquaredFeatureCost(terms, T, weights=weights)
-    fixed = [Acceleration("acceleration", from_rest=True), Velocity("velocity"), reach()]
-    library = feature_library(
-        n, tool, point=spec.tool, target=SceneSlice(0, 3), target_times=reach_steps
-    )
+        frame = layout.frame(ELBOW[arm])
+        elbow = PointOnPlane("elbow", frame, FixedFrame(), plane_point=(0, 0, height))
+    terms, cost, fixed = _reach_teacher(layout, spec, T, VIA_WEIGHTS, outside=elbow)
+    library = _tool_library(layout, spec, T)
+    links = _tool_library(layout, spec, T, links=_moving_links(robot, layout))
     return Setup(
         arm,
         T,
@@ -341,13 +371,14 @@ def _via(arm: str, spec: ArmSpec, robot: Robot, horizon: int, teacher: str) -> S
         Problem(T, n, terms, [], ineqs, scene_dim=6),
         fixed,
         library,
-        [],
+        links,
         spec,
         robot,
         task="via",
         train=VIA_TRAIN,
         splits=VIA_SPLITS,
         steps=(mid - 1, mid, mid + 1),
+        normalize=("acceleration", "reach"),
     )
 
 
@@ -396,14 +427,7 @@ def _hinge(arm: str, spec: ArmSpec, robot: Robot, horizon: int, teacher: str) ->
     grasp = T // 3
     eqs: list[Term] = [
         FixedDoF("closed", [d], times=range(1, grasp + 1)),
-        PointContact(
-            "grasp",
-            tool,
-            doorf,
-            spec.tool,
-            (RADIUS, 0, 0),
-            times=range(grasp, T + 1),
-        ),
+        PointContact("grasp", tool, doorf, spec.tool, (RADIUS, 0, 0), times=range(grasp, T + 1)),
         StateTarget("open", indices=[d], target=(3, 4), times="final"),
     ]
     ineqs: list[Term] = [JointLimits("limits", robot)]
@@ -422,6 +446,11 @@ def _hinge(arm: str, spec: ArmSpec, robot: Robot, horizon: int, teacher: str) ->
         terms.append(turn)
     weights = {t.name: {"type": "shared", "init": HINGE_WEIGHTS[t.name]} for t in terms}
     library = feature_library(n, tool, point=spec.tool, families=("smoothness", "orientation"))
+    # every family with the arm's links and the door: the door-relative orientation of the
+    # "outside" teacher lies in the "object_orientation" family's span
+    links = feature_library(
+        n, tool, point=spec.tool, links=_moving_links(robot, layout), objects={"door": doorf}
+    )
     return Setup(
         arm,
         T,
@@ -431,7 +460,7 @@ def _hinge(arm: str, spec: ArmSpec, robot: Robot, horizon: int, teacher: str) ->
         Problem(T, n, terms, eqs, ineqs, scene_dim=4),
         [Acceleration("acceleration", from_rest=True), Velocity("velocity")],
         library,
-        [],
+        links,
         spec,
         robot,
         task="hinge",
@@ -440,6 +469,7 @@ def _hinge(arm: str, spec: ArmSpec, robot: Robot, horizon: int, teacher: str) ->
         splits=HINGE_SPLITS,
         objects=1,
         steps=tuple(range(grasp, T + 1)),
+        normalize=("acceleration",),
     )
 
 

@@ -434,12 +434,26 @@ class AxisAlignment(FrameTerm):
 
     def _kin_hessian(self, kins, y, weights):
         if self.reference is not None and kins[1].moving:
-            return None
+            return self._moving_reference_hessian(kins, y, weights)
         kb = kins[0]
         a, d = self._axes(kins, y)
         # dot: Σ w (a·d) = a · (w d); cross: w · (a × d) = a · (d × w)
         g = weights[:, :1] * d if self.mode == "dot" else torch.linalg.cross(d, weights, dim=1)
         return kb.hess(kb.dvec(a), g)
+
+    def _moving_reference_hessian(self, kins, y, weights):
+        """``w ∇²(a·d)`` with both vectors moving (``mode="dot"``; None for ``"cross"``): the
+        product rule, ``(∇²a)·(w d) + (∇²d)·(w a) + w (∇aᵀ ∇d + ∇dᵀ ∇a)`` (a tool axis
+        against a door whose angle is in the state)."""
+        if self.mode != "dot":
+            return None
+        kb, kr = kins[0], kins[1]
+        a, d = self._axes(kins, y)
+        w = weights[:, :1]
+        da, dd = kb.dvec(a), kr.dvec(d)
+        h = kb.hess(da, w * d) + kr.hess(dd, w * a)
+        mixed = kb.to_x(da).transpose(1, 2) @ kr.to_x(dd)
+        return h + w[:, :, None] * (mixed + mixed.transpose(1, 2))
 
 
 class RelativeOrientation(FrameTerm):
