@@ -71,3 +71,37 @@ def test_bad_targets_are_library_errors(ik):
         ik.solve(torch.zeros(2, 3, dtype=DT), torch.zeros(3, 7, dtype=DT))
     with pytest.raises(ConfigError, match="point"):
         TaskGoal(ik.robot, "ee", point=(0.0, 0.0))
+
+
+def test_a_joint_at_its_limit_is_held_and_the_others_converge():
+    """Next to a joint limit the clipped steps alone crawl (a Panda target left 8.8e-9 m
+    after the default 200 steps); holding the joints the step pushes out keeps
+    Gauss-Newton's rate: the default tolerance within a few steps."""
+    spec = ARMS["panda"]
+    ik = TaskGoal(Robot(shipped_urdf(spec.urdf)), "ee", point=spec.tool, max_iterations=60)
+    lower, upper = ik.robot.joint_limits()
+    gen = torch.Generator().manual_seed(0)
+    bent = torch.tensor(spec.bent, dtype=DT)
+    q_goal = bent + 1.2 * (2 * torch.rand(64, 7, generator=gen, dtype=DT) - 1)
+    q_goal = torch.minimum(torch.maximum(q_goal, lower), upper)
+    seed = q_goal + 0.3 * (2 * torch.rand(64, 7, generator=gen, dtype=DT) - 1)
+    seed = torch.minimum(torch.maximum(seed, lower), upper)
+    target = ik.position(q_goal[43:44])  # clipped steps alone: 8.8e-9 m after 200 steps
+    q = ik.solve(target, seed[43:44])
+    assert float((ik.position(q) - target).norm()) <= 1e-9
+    assert bool(((q >= lower) & (q <= upper)).all())
+    assert bool(((q == lower) | (q == upper)).any())  # a joint ends held at its limit
+
+
+def test_the_tolerance_is_scale_aware_and_the_message_says_what_to_change(ik):
+    assert ik.tolerance(torch.zeros(3, dtype=DT)) == 1e-9
+    assert ik.tolerance(torch.tensor([5e4, 0.0, 0.0], dtype=DT)) == pytest.approx(5e-8)
+    gen = torch.Generator().manual_seed(2)
+    bent = torch.tensor(SPEC.bent, dtype=DT)
+    target = tool(ik, bent + 0.4 * (2 * torch.rand(1, 7, generator=gen, dtype=DT) - 1))
+    short = TaskGoal(ik.robot, "ee", point=SPEC.tool, max_iterations=12, damping=10.0)
+    with pytest.raises(ConfigError, match="still shrinking: raise max_iterations"):
+        short.solve(target, bent)  # heavy damping: slow, but on its way
+    few = TaskGoal(ik.robot, "ee", point=SPEC.tool, max_iterations=20)
+    with pytest.raises(ConfigError, match="give a reachable target"):
+        few.solve(torch.tensor([5.0, 0.0, 0.0], dtype=DT), bent)

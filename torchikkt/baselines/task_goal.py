@@ -12,7 +12,10 @@ target for the tool) needs a joint state there first:
 
 (``a`` a point in the frame of ``link``, ``(R, o)`` its forward kinematics) by damped
 Gauss-Newton steps ``Δq = J^\\top (J J^\\top + λ I)^{-1} (p^\\star - p(q))`` from a seed,
-each step clipped to the URDF joint limits. The steps are minimum-norm, so on a redundant
+each step clipped to the URDF joint limits; a joint at a limit that the step would push
+further out is held there and the step of the others recomputed without it (so the steps
+keep Gauss-Newton's rate next to a limit, where clipping alone crawls). The steps are
+minimum-norm, so on a redundant
 arm the solution is the one reached from the seed (close to it; not the globally nearest):
 the baselines seed it with their own goal (the blended demos' final state), so the goal
 posture stays that of the demos and only moves as far as the target asks.
@@ -42,7 +45,8 @@ class TaskGoal:
         robot: the arm; states are its joint vectors ``(n,)``.
         link: the link whose point must reach the target.
         point: ``a``, the point in the link's frame (m).
-        tol: stop when ``‖p(q) - p*‖ ≤ tol`` (m) for every target.
+        tol: stop when ``‖p(q) - p*‖ ≤ tol`` (m) for every target (or at rounding level,
+            ``1e-12 max(1, max |p*|)``, where that is larger: :meth:`tolerance`).
         max_iterations: most Gauss-Newton steps.
         damping: ``λ`` of the steps (m²).
 
@@ -107,22 +111,49 @@ class TaskGoal:
         q = torch.minimum(torch.maximum(q, lower), upper)
         jac = vmap(jacrev(self.position))
         eye = torch.eye(3, dtype=DT)
+        tol = self.tolerance(p_star)
+        history = []
         for _ in range(self.max_iterations):
             err = p_star - self.position(q)
-            if float(err.norm(dim=1).max()) <= self.tol:
+            history.append(float(err.norm(dim=1).max()))
+            if history[-1] <= tol:
                 return q
             J = jac(q)  # (B, 3, n)
-            step = J.transpose(1, 2) @ torch.linalg.solve(
-                J @ J.transpose(1, 2) + self.damping * eye, err[:, :, None]
-            )
-            q = torch.minimum(torch.maximum(q + step[:, :, 0], lower), upper)
+            step = self._step(J, err, eye)
+            # joints at a limit that the step pushes further out are held there: the step
+            # of the others, recomputed without them, keeps Gauss-Newton's rate (clipping
+            # alone slows it to a crawl next to a limit)
+            held = ((q <= lower) & (step < 0)) | ((q >= upper) & (step > 0))
+            if bool(held.any()):
+                step = self._step(J * (~held)[:, None, :].to(DT), err, eye)
+            q = torch.minimum(torch.maximum(q + step, lower), upper)
         miss = (p_star - self.position(q)).norm(dim=1)
-        if float(miss.max()) <= self.tol:
+        if float(miss.max()) <= tol:
             return q
         worst = int(miss.argmax())
+        # still shrinking over the last steps (by more than a tenth): more steps would do
+        moving = len(history) >= 10 and float(miss.max()) < 0.9 * history[-10]
+        why = (
+            "it was still shrinking: raise max_iterations"
+            if moving
+            else "give a reachable target, another seed, or a joint-space goal"
+        )
         raise ConfigError(
             f"TaskGoal: the {self.link} point does not reach target {worst} "
-            f"({p_star[worst].tolist()}) from its seed: {float(miss[worst]):.3g} m left after "
-            f"{self.max_iterations} steps; give a reachable target, another seed, or a "
-            "joint-space goal"
+            f"({p_star[worst].tolist()}) within {tol:.3g} m from its seed: "
+            f"{float(miss[worst]):.3g} m left after {self.max_iterations} steps; {why}"
         )
+
+    def tolerance(self, target: torch.Tensor) -> float:
+        """The distance (m) a solution may leave: ``tol``, or rounding level where that is
+        larger: ``1e-12 × max(1, max |p*|)`` (a target far from the origin, or a model in
+        other units, cannot be met to an absolute 1e-9 in float64)."""
+        scale = max(1.0, float(torch.as_tensor(target, dtype=DT).abs().max()))
+        return max(self.tol, 1e-12 * scale)
+
+    def _step(self, J: torch.Tensor, err: torch.Tensor, eye: torch.Tensor) -> torch.Tensor:
+        """The damped minimum-norm Gauss-Newton step ``(B, n)``."""
+        step = J.transpose(1, 2) @ torch.linalg.solve(
+            J @ J.transpose(1, 2) + self.damping * eye, err[:, :, None]
+        )
+        return step[:, :, 0]

@@ -39,8 +39,9 @@ heights; test scenes inside that range (``interpolation``) and outside it, 2–6
 * ``ikkt-links`` (teacher ``"outside"``, not in ``quick``): the same selection over the
   library with the ``"link_clearance"`` family added, the clearance of every moving link's
   origin above the table (the generic family that a term on a part of the arm, the elbow,
-  needs), the two searches' sets compared by their held-out planned error
-  (:class:`torchikkt.kkt.PlannedValidation`);
+  needs; the via and hinge tasks: every family, with the ``"link_height"`` and
+  ``"object_orientation"`` ones, the weights normalized by the base), the two searches'
+  sets compared by their held-out planned error (:class:`torchikkt.kkt.PlannedValidation`);
 * ``cioc-fixed``, ``cioc-library``: CIOC (:func:`torchikkt.baselines.fit_cioc`, the Laplace
   likelihood with the Gauss-Newton Hessian; it has no constraints) on the same two feature
   sets, planned like the IKKT costs with the test scene's constraints;
