@@ -73,24 +73,26 @@ def test_bad_targets_are_library_errors(ik):
         TaskGoal(ik.robot, "ee", point=(0.0, 0.0))
 
 
-def test_a_joint_at_its_limit_is_held_and_the_others_converge():
-    """Next to a joint limit the clipped steps alone crawl (a Panda target left 8.8e-9 m
-    after the default 200 steps); holding the joints the step pushes out keeps
-    Gauss-Newton's rate: the default tolerance within a few steps."""
+def test_next_to_a_limit_the_message_asks_for_more_steps():
+    """Next to a joint limit the clipped steps crawl: a Panda target is left 8.8e-9 m away
+    after the default 200 steps; the error says more steps would do, and they do."""
     spec = ARMS["panda"]
-    ik = TaskGoal(Robot(shipped_urdf(spec.urdf)), "ee", point=spec.tool, max_iterations=60)
-    lower, upper = ik.robot.joint_limits()
+    robot = Robot(shipped_urdf(spec.urdf))
+    ik = TaskGoal(robot, "ee", point=spec.tool)
+    lower, upper = robot.joint_limits()
     gen = torch.Generator().manual_seed(0)
     bent = torch.tensor(spec.bent, dtype=DT)
     q_goal = bent + 1.2 * (2 * torch.rand(64, 7, generator=gen, dtype=DT) - 1)
     q_goal = torch.minimum(torch.maximum(q_goal, lower), upper)
     seed = q_goal + 0.3 * (2 * torch.rand(64, 7, generator=gen, dtype=DT) - 1)
     seed = torch.minimum(torch.maximum(seed, lower), upper)
-    target = ik.position(q_goal[43:44])  # clipped steps alone: 8.8e-9 m after 200 steps
-    q = ik.solve(target, seed[43:44])
+    target = ik.position(q_goal[43:44])
+    with pytest.raises(ConfigError, match="still shrinking: raise max_iterations"):
+        ik.solve(target, seed[43:44])
+    more = TaskGoal(robot, "ee", point=spec.tool, max_iterations=1000)
+    q = more.solve(target, seed[43:44])
     assert float((ik.position(q) - target).norm()) <= 1e-9
     assert bool(((q >= lower) & (q <= upper)).all())
-    assert bool(((q == lower) | (q == upper)).any())  # a joint ends held at its limit
 
 
 def test_the_tolerance_is_scale_aware_and_the_message_says_what_to_change(ik):

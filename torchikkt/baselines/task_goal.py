@@ -12,10 +12,12 @@ target for the tool) needs a joint state there first:
 
 (``a`` a point in the frame of ``link``, ``(R, o)`` its forward kinematics) by damped
 Gauss-Newton steps ``Δq = J^\\top (J J^\\top + λ I)^{-1} (p^\\star - p(q))`` from a seed,
-each step clipped to the URDF joint limits; a joint at a limit that the step would push
-further out is held there and the step of the others recomputed without it (so the steps
-keep Gauss-Newton's rate next to a limit, where clipping alone crawls). The steps are
-minimum-norm, so on a redundant
+each step clipped to the URDF joint limits. Next to a limit the clipped steps converge
+slowly (linearly): a target there may need more than the default 200 steps to 1e-9 m, and
+the error then says so ("still shrinking: raise max_iterations"); holding the joints at
+their limits instead (an active set) was tried and reverted: it converges to the bounded
+problem's nearest stationary point, which can be far from the target where the clipped
+path gets there. The steps are minimum-norm, so on a redundant
 arm the solution is the one reached from the seed (close to it; not the globally nearest):
 the baselines seed it with their own goal (the blended demos' final state), so the goal
 posture stays that of the demos and only moves as far as the target asks.
@@ -120,12 +122,6 @@ class TaskGoal:
                 return q
             J = jac(q)  # (B, 3, n)
             step = self._step(J, err, eye)
-            # joints at a limit that the step pushes further out are held there: the step
-            # of the others, recomputed without them, keeps Gauss-Newton's rate (clipping
-            # alone slows it to a crawl next to a limit)
-            held = ((q <= lower) & (step < 0)) | ((q >= upper) & (step > 0))
-            if bool(held.any()):
-                step = self._step(J * (~held)[:, None, :].to(DT), err, eye)
             q = torch.minimum(torch.maximum(q + step, lower), upper)
         miss = (p_star - self.position(q)).norm(dim=1)
         if float(miss.max()) <= tol:
