@@ -70,7 +70,7 @@ def test_the_infeasible_rows_report_infeasible():
 def test_plans_of_a_flat_cost_stop_early_and_say_why():
     """Issue 24: a learned cost with its weight piled on the reach term (acceleration 1e-9 of
     it) leaves the trajectory nearly free; its plans ran to max_iterations (1031 steps on
-    this scene). Now they stop once 300 steps brought no progress, with the advice."""
+    this scene). Now they stop once 100 steps (max_inner) brought no progress, with the advice."""
     from torchikkt.costs import SquaredFeatureCost
 
     _, problem, x0, y = iiwa_task(20, 4)

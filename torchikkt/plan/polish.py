@@ -31,7 +31,23 @@ from .evaluation import (
 from .model import Model
 from .options import PlanOptions
 
-__all__ = ["polish"]
+__all__ = ["STAGNATION_FLOOR", "STAGNATION_STEPS", "polish"]
+
+STAGNATION_STEPS = 4
+"""An attempt of the polish ends once this many steps in a row did not halve its smallest KKT
+residual so far, that residual within :data:`STAGNATION_FLOOR` of the tolerances (issue 22):
+Newton at its rounding floor just above a tight tolerance (the point2d kernel plans at
+``tol_stationarity=1e-12``: the residual 2.8e-12 for 27 more steps, then 30 steps of the
+damped attempt from the start, in each of 8 outer iterations; 480 of the scene's 588 steps)
+or on a plateau of a flat cost makes no progress there, and the AL iterations take the scene
+closer for the next polish at a fraction of the steps. Quadratically convergent Newton
+halves the residual in every step."""
+
+STAGNATION_FLOOR = 1e3
+"""The stagnation test of :data:`STAGNATION_STEPS` applies once the attempt's KKT residual came
+within this factor of the tolerances: farther out, undamped Newton on the FK tasks zig-zags
+for up to ~40 steps before it converges (iiwa7 wide, T = 30, B = 64: ending those attempts
+after 4 flat steps raised the median scene from 108 to 157 steps)."""
 
 
 def polish(
@@ -107,6 +123,9 @@ class _Polish:
         self.best_viol = x.new_full((b,), math.inf)
         self.first_res = x.new_full((b,), math.inf)
         self.prev_res = x.new_full((b,), math.inf)
+        # per scene the smallest residual of its attempt and its steps since it last halved
+        self.low_res = x.new_full((b,), math.inf)
+        self.flat_steps = torch.zeros_like(self.nsteps)
         # a scene whose plain Newton steps fail (no iterate passed the checks) starts once more
         # from its first iterate, now with damped steps where the reduced Hessian is indefinite
         # (``damped``, see the backend's kkt_step); ``attempt``: its steps since it (re)started
@@ -174,6 +193,7 @@ class _Polish:
         fin_c = good & ((res <= 1e-3) | (res > 0.1 * self.prev_res[cur]))
         fin_c |= ~good & torch.isfinite(self.best_res[cur]) & ~fail_c  # got worse again
         prev_c = self.prev_res[cur]
+        stuck_c = self._stagnated(cur, res) & ~good & ~fin_c & ~fail_c
         if any_solved and bool(wrong.any()):
             self.changes[cur] += wrong.long()
             fail_c |= self.changes[cur] > opts.polish_active_set_changes
@@ -185,8 +205,12 @@ class _Polish:
             live = [v.values.shape[1] > 0 and bool(a.any()) for v, a in zip(ev.ineq, act)]
             grad_l = lagrangian_gradient(ev, nh, ng)
             prev_c = torch.where(wrong, math.inf, prev_c)
+            # a new working set: a new equality-constrained problem, its own progress
+            changed = cur[wrong]
+            self.low_res[changed] = math.inf
+            self.flat_steps[changed] = 0
         self.prev_res[cur] = torch.where(fin_c | fail_c | wrong, prev_c, res)
-        self._end_attempts(cur, fin_c, fail_c)
+        self._end_attempts(cur, fin_c, fail_c, stuck_c & ~wrong)
         todo = torch.nonzero(~fin_c & ~fail_c).flatten()  # into cur
         if todo.numel() == 0:
             return
@@ -231,18 +255,36 @@ class _Polish:
         self.best_stat[bi_] = stat_r[better]
         self.best_viol[bi_] = violation(ev)[better]
 
-    def _end_attempts(self, cur, fin_c, fail_c) -> None:
+    def _stagnated(self, cur, res) -> torch.Tensor:
+        """Update the scenes' smallest residuals; ``(k,)`` bool: those whose last
+        :data:`STAGNATION_STEPS` steps did not halve it."""
+        low = self.low_res[cur]
+        halved = res <= 0.5 * low
+        self.low_res[cur] = torch.minimum(low, res)
+        flat = torch.where(halved, 0, self.flat_steps[cur] + 1)
+        self.flat_steps[cur] = flat
+        return (flat >= STAGNATION_STEPS) & (self.low_res[cur] <= STAGNATION_FLOOR)
+
+    def _end_attempts(self, cur, fin_c, fail_c, stuck_c) -> None:
         """Mark finished and failed scenes; failed plain attempts restart damped (in place on
-        ``fin_c`` and ``fail_c``)."""
+        ``fin_c`` and ``fail_c``).
+
+        ``stuck_c``: the scenes whose attempt stagnated (:data:`STAGNATION_STEPS`). It ends
+        there; a plain attempt that stagnated 100-fold below its first residual (Newton
+        converged, to a floor above the tolerance) does not restart damped: the damped steps
+        go from the same start to the same floor."""
         opts = self.opts
         # an attempt ends after ``polish_iterations`` steps: with its best iterate if any
         out_c = (self.attempt[cur] >= opts.polish_iterations) & ~fin_c & ~fail_c
+        out_c |= stuck_c
         has_best = torch.isfinite(self.best_res[cur])
         fin_c |= out_c & has_best
         fail_c |= out_c & ~has_best
         self.finished[cur] |= fin_c
         self.failed[cur] |= fail_c
-        again = cur[fail_c & ~has_best & ~self.damped[cur]] if opts.polish_damped else cur[:0]
+        converged_c = stuck_c & (self.low_res[cur] <= 1e-2 * self.first_res[cur])
+        again_c = fail_c & ~has_best & ~self.damped[cur] & ~converged_c
+        again = cur[again_c] if opts.polish_damped else cur[:0]
         if again.numel() > 0:
             _restart(
                 again,
@@ -261,6 +303,8 @@ class _Polish:
             self.attempt[again] = 0
             self.prev_res[again] = math.inf
             self.first_res[again] = math.inf
+            self.low_res[again] = math.inf
+            self.flat_steps[again] = 0
             self.damping[again] = 0.0
 
     def _kkt_system(self, idx, ev, xs, grad_l, nh, ng, act, live) -> KKTSystem:

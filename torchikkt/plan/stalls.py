@@ -3,11 +3,15 @@
 A plan of a degenerate (nearly flat) cost wanders along directions the cost barely curves:
 its stationarity jumps up and down and may never reach the tolerance (issue 24: 12 of 16
 plans of such a learned cost ran ~1030 steps to ``max_iterations``). :func:`slow_scenes`
-marks the scenes that went ``stall_outer * max_inner`` steps (300 by default) without
-halving their stationarity or their violation; of those, the ones whose cost is flat at
+marks the scenes that went ``max_inner`` steps (100 by default) without halving their
+stationarity or their violation; of those, the ones whose cost is flat at
 their iterate -- its smallest diagonal curvature below :data:`FLAT_CURVATURE` of its
 largest -- stop ``"stalled"`` with :func:`stall_message`'s advice. Scenes of costs that are not
-flat go on as before (a hard but well-posed plan may need more steps).
+flat go on as before (a hard but well-posed plan may need more steps). The window was
+``stall_outer * max_inner`` (300) steps up to issue 22; the flatness test is what decides, and
+the scene of ``test_plans_of_a_flat_cost_stop_early_and_say_why`` stopped after 585 steps
+with it; with the 100-step window and the polish's stagnation end
+(:data:`~torchikkt.plan.polish.STAGNATION_STEPS`) after 222.
 """
 
 from __future__ import annotations
@@ -54,8 +58,8 @@ def slow_scenes(
         stat: ``(k,)`` their stationarity after it.
 
     Returns:
-        ``(k,)`` bool: the scenes without progress in the last ``stall_outer * max_inner``
-        steps whose cost is flat at their iterate.
+        ``(k,)`` bool: the scenes without progress in the last ``max_inner`` steps whose
+        cost is flat at their iterate.
     """
     steps = sub.take(st.iterations)
     mark_s, mark_v = sub.take(st.mark_stationarity), sub.take(st.mark_violation)
@@ -63,7 +67,7 @@ def slow_scenes(
     sub.put(st.mark_step, torch.where(better, steps, sub.take(st.mark_step)))
     sub.put(st.mark_stationarity, torch.where(better, stat, mark_s))
     sub.put(st.mark_violation, torch.where(better, viol, mark_v))
-    slow = (steps - sub.take(st.mark_step)) >= opts.stall_outer * opts.max_inner
+    slow = (steps - sub.take(st.mark_step)) >= opts.max_inner
     if not bool(slow.any()):
         return slow
     idx = sub.index(slow)
@@ -89,7 +93,7 @@ def stall_message(
     out = []
     for r in curvature_spread(model, x, scenes).tolist():
         out.append(
-            f"no progress: {opts.stall_outer * opts.max_inner} steps without halving the "
+            f"no progress: {opts.max_inner} steps without halving the "
             f"stationarity or the violation, and the cost is nearly flat (its smallest "
             f"curvature is {r:.1e} of its largest), so the plan wanders where the cost does "
             "not decide it: a degenerate fit (weight piled on a term whose gradient vanishes "
