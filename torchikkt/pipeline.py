@@ -33,6 +33,7 @@ from .io import (
 )
 from .kkt import FitResult, fit, fit_joint, identifiability
 from .plots import (
+    drawing,
     plot_ee_paths,
     plot_joint_trajectories,
     plot_trajectories,
@@ -321,15 +322,16 @@ def _run_plan(recipe: Recipe, cost_path: Path | None, out: Path, opts, plots: bo
         ],
     }
     if plots:
-        files["plot"] = plot_trajectories(
-            res.x,
-            out / "plan.png",
-            reference=demos.x if demos is not None else None,
-            dims=(0, 1) if n >= 2 else None,
-            title=f"{recipe.name}: planned (demos grey)",
-        )
-        if context is not None:
-            files.update(robot_plots(context, res.x, y, demos, out, recipe.name))
+        with drawing():  # matplotlib's import included (plots.drawing: no GC over the heap)
+            files["plot"] = plot_trajectories(
+                res.x,
+                out / "plan.png",
+                reference=demos.x if demos is not None else None,
+                dims=(0, 1) if n >= 2 else None,
+                title=f"{recipe.name}: planned (demos grey)",
+            )
+            if context is not None:
+                files.update(robot_plots(context, res.x, y, demos, out, recipe.name))
     plans = (res.x.detach(), y, {k: v.detach() for k, v in res.multipliers.items()})
     viewer = _write_viewer(recipe, out / PLAN_VIEWER_NAME, problem, demos, plans, None, context)
     if viewer is not None:
