@@ -375,7 +375,7 @@ def test_kernel_module_cross_validates_and_beats_the_mean_demo(tmp_path, capsys)
     assert "goal" in data["tracks"][-1]["multipliers"]
 
 
-def test_linear_module_runs_the_exact_fit(tmp_path):
+def test_linear_module_runs_the_exact_fit(tmp_path, recwarn):
     model = {
         "class_path": "torchikkt.train.LinearCostModule",
         "init_args": {
@@ -411,6 +411,9 @@ def test_linear_module_runs_the_exact_fit(tmp_path):
     assert rep["recipe"] == "linear_run" and rep["cost"] == "SquaredFeatureCost"
     assert rep["files"]["report"] == str(run / "report.json")
     assert rep["training"]["global_step"] == 2 and rep["plans"] is None
+    # the exact fit trains nothing by Lightning's manual optimization: its training steps
+    # return no loss without Lightning's "`training_step` returned `None`" warning
+    assert not [w for w in recwarn if "returned `None`" in str(w.message)]
     assert rep["kkt_loss"]["val"] is not None and rep["demos"]["D"] == 10
     assert rep["truth_rel_error"] < 1e-8
     assert rep["kkt_loss"]["train"] < 1e-20

@@ -350,7 +350,30 @@ class KKTModule(pl.LightningModule):
             sync_dist=True,
             batch_size=batch["x"].shape[0],
         )
-        return loss if self.trainable else None
+        if self.trainable:
+            return loss
+        # an exactly solved cost trains nothing: Lightning's manual optimization (see
+        # automatic_optimization), where returning no loss is the contract; one optimizer
+        # step without gradients moves no parameter and counts the step (max_steps,
+        # checkpoints and logs every n steps count as for a trained cost)
+        optimizers = self.optimizers()
+        for opt in optimizers if isinstance(optimizers, list) else [optimizers]:
+            opt.step()
+        return None
+
+    @property
+    def automatic_optimization(self) -> bool:
+        """Lightning's optimization mode: automatic (the loss is back-propagated and the
+        optimizer stepped) for a cost trained by gradient steps; manual for one solved
+        exactly (:attr:`trainable` false), whose training steps only log the loss.
+
+        Lightning's manual mode refuses ``Trainer(gradient_clip_val=...)`` and
+        ``accumulate_grad_batches``, which do nothing for an exact fit."""
+        return bool(self.trainable)
+
+    @automatic_optimization.setter
+    def automatic_optimization(self, value: bool) -> None:
+        self.trainable = bool(value)
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         with torch.enable_grad():
