@@ -97,7 +97,7 @@ def test_gram_map_equals_dense_outer_products_of_the_rows():
     zero = torch.zeros(1, horizon + 1, n, dtype=torch.float64)
     y1 = torch.randn(1, 6, generator=gen, dtype=torch.float64)
     rows = AffineRows([AffineJacobian(t, zero, y1) for t in terms], horizon, n, order)
-    dense = rows.mat.to_dense()[:, n:]  # (rows, T n)
+    dense = torch.from_numpy(rows.host[0].toarray())[:, n:]  # (rows, T n)
     d = torch.rand(2, rows.rows, generator=gen, dtype=torch.float64)
     full = torch.einsum("bi,ip,iq->bpq", d, dense, dense)
     want = BlockBandedMatrix.from_dense(full, n, order).data
@@ -143,3 +143,17 @@ def test_fused_planner_equals_the_per_term_reference():
 
     stat, viol = kkt_residuals(cost, problem, res.x, y, res.multipliers)
     assert float(stat.max()) <= 1e-9 and float(viol.max()) <= 1e-10
+
+
+def test_a_plan_on_the_cpu_in_float64_makes_no_torch_sparse_tensor():
+    """Its stacked rows' products are scipy's on the CSR arrays: torch's CSR tensors (and
+    torch's "sparse CSR support is in beta" notice) are made only where torch multiplies."""
+    cost, problem, x0, y = arm_problem(8, 3, batch=2, seed=1)
+    planner = Planner(cost, problem, PlanOptions(qp="off"))  # the AL path: gram too
+    assert planner.solve(x0, y).all_converged
+    (prep,) = planner._prepared.values()
+    stacks = [prep.fused.eq, prep.fused.ineq, prep.feature_rows]
+    assert all(rows is not None and not rows._torch for rows in stacks)
+    # on demand (another device or dtype, gradients): the same matrix as scipy's
+    rows = prep.fused.ineq
+    assert torch.equal(rows.mat.to_dense(), torch.from_numpy(rows.host[0].toarray()))

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
 import scipy.sparse as sp
 import torch
 
@@ -21,7 +22,14 @@ from ..errors import ShapeError
 from ..problem.terms import Term, TermValue
 from ..problem.windows import WindowJacobian
 
-__all__ = ["AffineJacobian", "AffineRows", "StackedConstraints", "sparse_csr", "term_jacobian"]
+__all__ = [
+    "AffineJacobian",
+    "AffineRows",
+    "StackedConstraints",
+    "csr_arrays",
+    "sparse_csr",
+    "term_jacobian",
+]
 
 
 def term_jacobian(tv: TermValue) -> WindowJacobian:
@@ -55,46 +63,72 @@ class AffineJacobian:
         self.horizon = jac.horizon
 
 
-def sparse_csr(rows: torch.Tensor, cols: torch.Tensor, vals: torch.Tensor, shape) -> torch.Tensor:
-    """A sparse CSR matrix from COO triplets (duplicates summed).
+def csr_arrays(
+    rows: np.ndarray, cols: np.ndarray, vals: np.ndarray, shape
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(indptr, indices, data)`` of the CSR matrix of COO triplets (duplicates summed).
 
-    The triplets are sorted by row and column (stably: not at all where they already are),
-    the values at a repeated position summed in their order, and the CSR arrays built
-    directly: the matrix that coalescing gives, without its work.
+    The triplets are sorted by row and column (stably: not at all where they already are)
+    and the values at a repeated position summed in their order (one pass from 0 in
+    their order, as torch's ``index_add_`` on the CPU sums them): the matrix that coalescing gives,
+    without its work. On the host, in numpy: the planner builds these once per preparation,
+    where a few dozen small torch operations cost more than the arrays' sizes.
 
-    torch warns once per process that its sparse CSR support is in beta (a ``UserWarning``
-    from the first CSR tensor); the library lets that notice through rather than silence it.
-    CSR is kept (not COO) because its products are what the planner's results are pinned to:
-    a COO product sums in another order and moves the plans in the last bits.
+    Raises:
+        ShapeError: an entry outside ``shape``.
     """
     n_rows, n_cols = int(shape[0]), int(shape[1])
-    if rows.numel():
-        lo = torch.stack([rows.min(), cols.min()]).tolist()
-        hi = torch.stack([rows.max(), cols.max()]).tolist()
-        if min(lo) < 0 or hi[0] >= n_rows or hi[1] >= n_cols:
-            raise ShapeError(f"sparse entries outside the shape {tuple(shape)}")
+    rows, cols = np.asarray(rows, dtype=np.int64), np.asarray(cols, dtype=np.int64)
+    vals = np.asarray(vals)
+    if rows.size and (
+        min(rows.min(), cols.min()) < 0 or rows.max() >= n_rows or cols.max() >= n_cols
+    ):
+        raise ShapeError(f"sparse entries outside the shape {tuple(shape)}")
     key = rows * n_cols + cols
-    if key.numel() > 1:
+    if key.size > 1:
         if not bool((key[1:] >= key[:-1]).all()):
-            key, order = torch.sort(key, stable=True)
-            rows, cols, vals = rows[order], cols[order], vals[order]
-        if bool((key[1:] == key[:-1]).any()):  # repeated positions: summed in their order
-            key, inverse = torch.unique_consecutive(key, return_inverse=True)
-            vals = vals.new_zeros(key.numel()).index_add_(0, inverse, vals)
-            rows = torch.div(key, n_cols, rounding_mode="floor")
-            cols = key - rows * n_cols
-    crow = torch.zeros(n_rows + 1, dtype=torch.int64, device=rows.device)
-    crow[1:] = torch.cumsum(torch.bincount(rows, minlength=n_rows), 0)
-    # (the invariants hold by construction: sorted distinct positions inside the shape)
-    return torch.sparse_csr_tensor(crow, cols, vals, (n_rows, n_cols), check_invariants=False)
+            order = np.argsort(key, kind="stable")
+            key, rows, cols, vals = key[order], rows[order], cols[order], vals[order]
+        repeated = key[1:] == key[:-1]
+        if bool(repeated.any()):  # repeated positions: summed in their order
+            inverse = np.concatenate([[0], np.cumsum(~repeated)])
+            key = key[np.concatenate([[True], ~repeated])]
+            summed = np.zeros(key.size, dtype=vals.dtype)
+            np.add.at(summed, inverse, vals)  # (unbuffered: one pass in index order)
+            vals = summed
+            rows, cols = key // n_cols, key % n_cols
+    indptr = np.zeros(n_rows + 1, dtype=np.int64)
+    np.cumsum(np.bincount(rows, minlength=n_rows), out=indptr[1:])
+    return indptr, cols, vals
 
 
-def _scipy_csr(mat: torch.Tensor) -> sp.csr_matrix:
-    """A torch CSR matrix (on the CPU) as scipy's, on the same arrays."""
-    return sp.csr_matrix(
-        (mat.values().numpy(), mat.col_indices().numpy(), mat.crow_indices().numpy()),
-        shape=tuple(mat.shape),
+def sparse_csr(rows: torch.Tensor, cols: torch.Tensor, vals: torch.Tensor, shape) -> torch.Tensor:
+    """A torch sparse CSR matrix from COO triplets (duplicates summed, see
+    :func:`csr_arrays`), on the device of ``vals``.
+
+    torch warns once per process that its sparse CSR support is in beta (a ``UserWarning``
+    from the first CSR tensor). The planner makes one only where it multiplies by torch
+    (:meth:`AffineRows.mat`: off the CPU, outside float64 or with gradients); on the CPU in
+    float64 its products are scipy's on the same arrays (:attr:`AffineRows.host`).
+    """
+    indptr, idx, data = csr_arrays(
+        rows.detach().cpu().numpy(), cols.detach().cpu().numpy(), vals.detach().cpu().numpy(), shape
     )
+    return _torch_csr((indptr, idx, data), shape, vals.device)
+
+
+def _torch_csr(arrays, shape, device) -> torch.Tensor:
+    indptr, idx, data = (torch.from_numpy(np.ascontiguousarray(a)).to(device) for a in arrays)
+    # (the invariants hold by construction: sorted distinct positions inside the shape)
+    return torch.sparse_csr_tensor(
+        indptr, idx, data, (int(shape[0]), int(shape[1])), check_invariants=False
+    )
+
+
+def _scipy_csr(arrays, shape) -> sp.csr_matrix:
+    """scipy's CSR matrix on the CSR arrays (float64)."""
+    indptr, idx, data = arrays
+    return sp.csr_matrix((data, idx, indptr), shape=(int(shape[0]), int(shape[1])))
 
 
 class AffineRows:
@@ -106,6 +140,11 @@ class AffineRows:
     ``Σ_ρ d_ρ a_ρ a_ρᵀ`` of the rows, straight into the lower block band of order ``order``
     (:class:`~torchikkt.plan.banded.BlockBandedMatrix` layout). This replaces a handful of
     small tensor operations per term and evaluation by one product for all terms.
+
+    The matrices are built once, as CSR arrays on the host (:func:`csr_arrays`). On the CPU
+    in float64 every product is scipy's on those arrays (:attr:`host`: each entry its row's
+    sum in the row's order, as torch's CSR product gives it, at a tenth of its fixed cost);
+    torch's CSR tensors (:attr:`mat`, :attr:`mat_t`) are made on first use elsewhere.
 
     The map of the Gram (row weights to band entries) is built from the pairs of nonzero
     entries within each row (a row of a window term touches one window: ``O(T)`` pairs in
@@ -125,66 +164,93 @@ class AffineRows:
 
     def __init__(self, parts: list[AffineJacobian], horizon: int, n: int, order: int) -> None:
         like = parts[0].jac
-        dev = like.device
+        self.device = like.device
         self.dtype = like.dtype
         self.horizon, self.n, self.order = horizon, n, order
         self.slices: list[tuple[int, int, int]] = []  # (start, R, m) per term
         rows_l, cols_l, vals_l = [], [], []
         start = 0
-        take = torch.index_select  # (much faster than advanced indexing on the CPU)
         for aff in parts:
-            jac = aff.jac[0]  # (R, m, K, n)
+            jac = aff.jac[0].detach().cpu().numpy()  # (R, m, K, n)
             r, m, kw = jac.shape[:3]
             vv = jac.reshape(-1)
-            nz = torch.nonzero(vv).flatten()  # in row order, then window slot, then state
-            row = torch.div(nz, kw * n, rounding_mode="floor")  # (the term's row r m + i)
-            slot = torch.div(nz, n, rounding_mode="floor") - row * kw
-            window = torch.div(row, m, rounding_mode="floor")
-            state = take(aff.index.to(dev).reshape(-1), 0, window * kw + slot)
+            nz = np.flatnonzero(vv)  # in row order, then window slot, then state
+            row = nz // (kw * n)  # (the term's row r m + i)
+            slot = nz // n - row * kw
+            state = aff.index.cpu().numpy().reshape(-1)[(row // m) * kw + slot]
             rows_l.append(row + start)
-            cols_l.append(state * n + (nz - torch.div(nz, n, rounding_mode="floor") * n))
-            vals_l.append(take(vv, 0, nz))
+            cols_l.append(state * n + nz % n)
+            vals_l.append(vv[nz])
             self.slices.append((start, r, m))
             start += r * m
         self.rows = start
-        rows_t, cols_t, vals_t = torch.cat(rows_l), torch.cat(cols_l), torch.cat(vals_l)
-        self._entries = (rows_t, cols_t, vals_t)
-        self._check_span(rows_t, cols_t)
-        self.mat = sparse_csr(rows_t, cols_t, vals_t, (start, (horizon + 1) * n))
-        inner = cols_t >= n  # the columns of x_{1:T}: Jᵀ v leaves x_0 out
-        self.mat_t = sparse_csr(
-            cols_t[inner] - n, rows_t[inner], vals_t[inner], (horizon * n, start)
+        rows_a, cols_a, vals_a = (
+            np.concatenate(rows_l),
+            np.concatenate(cols_l),
+            np.concatenate(vals_l),
         )
+        self._entries = (rows_a, cols_a, vals_a)
+        self._check_span(rows_a, cols_a)
+        self.shape = (start, (horizon + 1) * n)
+        self.shape_t = (horizon * n, start)
+        self.csr = csr_arrays(rows_a, cols_a, vals_a, self.shape)
+        inner = cols_a >= n  # the columns of x_{1:T}: Jᵀ v leaves x_0 out
+        self.csr_t = csr_arrays(cols_a[inner] - n, rows_a[inner], vals_a[inner], self.shape_t)
         self.band_size = horizon * (order + 1) * n * n
-        self._gram_t: torch.Tensor | None = None
+        self._torch: dict[str, torch.Tensor] = {}  # mat, mat_t, gram_t: made on first use
+        self._gram_host: sp.csr_matrix | None = None
         # float64 on the CPU: the same CSR arrays as scipy matrices (see values)
         self._host: tuple[sp.csr_matrix, sp.csr_matrix] | None = None
-        if self.dtype == torch.float64 and dev.type == "cpu":
-            self._host = (_scipy_csr(self.mat), _scipy_csr(self.mat_t))
+        if self.dtype == torch.float64 and self.device.type == "cpu":
+            self._host = (_scipy_csr(self.csr, self.shape), _scipy_csr(self.csr_t, self.shape_t))
 
-    def _check_span(self, rows: torch.Tensor, cols: torch.Tensor) -> None:
+    def _check_span(self, rows: np.ndarray, cols: np.ndarray) -> None:
         """Raise where a row's entries on ``x_{1:T}`` span more steps than the band order."""
-        state = torch.div(cols, self.n, rounding_mode="floor")
+        state = cols // self.n
         inner = state >= 1
-        hi = torch.full((self.rows,), -1, dtype=state.dtype, device=state.device)
-        lo = torch.full((self.rows,), self.horizon + 1, dtype=state.dtype, device=state.device)
-        hi.scatter_reduce_(0, rows, torch.where(inner, state, -1), "amax")
-        lo.scatter_reduce_(0, rows, torch.where(inner, state, self.horizon + 1), "amin")
+        hi = np.full(self.rows, -1, dtype=np.int64)
+        lo = np.full(self.rows, self.horizon + 1, dtype=np.int64)
+        np.maximum.at(hi, rows[inner], state[inner])
+        np.minimum.at(lo, rows[inner], state[inner])
         if bool(((hi - lo) > self.order).any()):
             raise ShapeError(
                 f"an affine term spans more than the band order {self.order}; build the "
                 "band with order ≥ the largest window order"
             )
 
+    def _tensor(self, name: str) -> torch.Tensor:
+        got = self._torch.get(name)
+        if got is None:
+            if name == "gram_t":
+                pos, row, outer = self._pairs()
+                arrays, shape = csr_arrays(pos, row, outer, self._gram_shape), self._gram_shape
+            else:
+                arrays, shape = (
+                    (self.csr, self.shape) if name == "mat" else (self.csr_t, self.shape_t)
+                )
+            got = self._torch[name] = _torch_csr(arrays, shape, self.device)
+        return got
+
+    @property
+    def mat(self) -> torch.Tensor:
+        """``A`` as a torch sparse CSR ``(rows, (T+1) n)`` (made on first use)."""
+        return self._tensor("mat")
+
+    @property
+    def mat_t(self) -> torch.Tensor:
+        """``Aᵀ`` over ``x_{1:T}`` as a torch sparse CSR ``(T n, rows)`` (made on first use)."""
+        return self._tensor("mat_t")
+
+    @property
+    def _gram_shape(self) -> tuple[int, int]:
+        return (self.band_size, self.rows)
+
     @property
     def gram_t(self) -> torch.Tensor:
         """The sparse ``(T (k+1) n n, rows)`` map of row weights to lower band entries."""
-        if self._gram_t is None:
-            pos, row, outer = self._pairs()
-            self._gram_t = sparse_csr(pos, row, outer, (self.band_size, self.rows))
-        return self._gram_t
+        return self._tensor("gram_t")
 
-    def _pairs(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def _pairs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``(pos, ρ, a_ρi a_ρj)`` for the pairs of nonzero entries of each row ρ that land in
         the lower band of ``x_{1:T}``: entry ``(a, p) × (c, q)`` of row ρ goes to block
         ``(s_a, s_c)``, ``s_a ≥ s_c ≥ 1`` (flat position ``pos`` of the band data).
@@ -194,31 +260,31 @@ class AffineRows:
         """
         rows, cols, vals = self._entries
         n, k1 = self.n, self.order + 1
-        take = torch.index_select  # (much faster than advanced indexing on the CPU)
-        counts = torch.bincount(rows, minlength=self.rows)  # nonzeros per row
-        first_of_row = torch.cumsum(counts, 0) - counts
-        per_entry = take(counts, 0, rows)  # each entry pairs with every entry of its row
-        a = torch.repeat_interleave(per_entry)  # entry a, repeated per_entry[a] times
-        group = torch.cumsum(per_entry, 0) - per_entry
-        within = torch.arange(a.numel(), device=rows.device) - take(group, 0, a)
-        c = take(first_of_row, 0, take(rows, 0, a)) + within
-        state = torch.div(cols, n, rounding_mode="floor")
-        sa, sc = take(state, 0, a), take(state, 0, c)
-        keep = torch.nonzero((sc >= 1) & (sa >= sc)).flatten()
-        a, c, sa, sc = take(a, 0, keep), take(c, 0, keep), take(sa, 0, keep), take(sc, 0, keep)
-        outer = take(vals, 0, a) * take(vals, 0, c)
+        counts = np.bincount(rows, minlength=self.rows)  # nonzeros per row
+        first_of_row = np.cumsum(counts) - counts
+        per_entry = counts[rows]  # each entry pairs with every entry of its row
+        a = np.repeat(np.arange(rows.size), per_entry)  # entry a, per_entry[a] times
+        group = np.cumsum(per_entry) - per_entry
+        c = first_of_row[rows[a]] + (np.arange(a.size) - group[a])
+        state = cols // n
+        sa, sc = state[a], state[c]
+        keep = np.flatnonzero((sc >= 1) & (sa >= sc))
+        a, c, sa, sc = a[keep], c[keep], sa[keep], sc[keep]
+        outer = vals[a] * vals[c]
         p = cols - state * n
-        pos = ((sa - 1) * k1 + (sa - sc)) * (n * n) + take(p, 0, a) * n + take(p, 0, c)
-        return pos, take(rows, 0, a), outer.to(self.dtype)
+        pos = ((sa - 1) * k1 + (sa - sc)) * (n * n) + p[a] * n + p[c]
+        return pos, rows[a], outer
 
     def band_gram(self, d: torch.Tensor) -> torch.Tensor:
-        """``Σ_ρ d_ρ a_ρ a_ρᵀ`` for row weights ``d (rows,)`` by one scatter-add over the
+        """``Σ_ρ d_ρ a_ρ a_ρᵀ`` for row weights ``d (rows,)`` by one sequential sum over the
         rows' entry pairs, as ``(T, k+1, n, n)`` band data (for a matrix built once: no map
         is stored; :meth:`gram` is the repeated form)."""
         pos, row, outer = self._pairs()
-        flat = outer.new_zeros(self.band_size)
-        flat.index_add_(0, pos, torch.index_select(d.to(outer), 0, row) * outer)
-        return flat.reshape(self.horizon, self.order + 1, self.n, self.n)
+        weights = d.detach().cpu().numpy().astype(outer.dtype, copy=False)[row] * outer
+        flat = np.zeros(self.band_size, dtype=outer.dtype)
+        np.add.at(flat, pos, weights)  # (unbuffered: one pass in the pairs' order)
+        band = torch.from_numpy(flat).to(self.device)
+        return band.reshape(self.horizon, self.order + 1, self.n, self.n)
 
     @property
     def host(self) -> tuple[sp.csr_matrix, sp.csr_matrix] | None:
@@ -226,18 +292,21 @@ class AffineRows:
         (float64 on the CPU; ``None`` otherwise)."""
         return self._host
 
+    def _on_host(self, dense: torch.Tensor) -> bool:
+        return (
+            self._host is not None
+            and dense.device.type == "cpu"
+            and dense.dtype == torch.float64
+            and not dense.requires_grad
+        )
+
     def _product(self, which: int, dense: torch.Tensor) -> torch.Tensor:
         """``M dense`` for ``M`` the matrix (0) or its transpose over ``x_{1:T}`` (1), and
-        ``dense (cols, B)``.
-
-        On the CPU in float64 by scipy's CSR product on the same arrays: each entry is its
-        row's sum in the row's order, as torch's product gives it (the same bits; tested), at
-        a tenth of torch's fixed cost per product on small matrices.
-        """
+        ``dense (cols, B)``: scipy's product on the CPU in float64 (see the class), else
+        torch's."""
         host = self._host
-        if host is not None and dense.device.type == "cpu" and dense.dtype == torch.float64:
-            if not dense.requires_grad:
-                return torch.from_numpy(host[which] @ dense.numpy())
+        if host is not None and self._on_host(dense):
+            return torch.from_numpy(host[which] @ dense.numpy())
         return torch.sparse.mm(self.mat_t if which else self.mat, dense)
 
     def values(self, x: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:
@@ -251,7 +320,14 @@ class AffineRows:
 
     def gram(self, d: torch.Tensor) -> torch.Tensor:
         """``Σ_ρ d_ρ a_ρ a_ρᵀ`` as flat lower block band data ``(B, T (k+1) n n)``."""
-        return torch.sparse.mm(self.gram_t, d.T).T
+        dt = d.T
+        if self._on_host(dt):
+            if self._gram_host is None:
+                pos, row, outer = self._pairs()
+                arrays = csr_arrays(pos, row, outer, self._gram_shape)
+                self._gram_host = _scipy_csr(arrays, self._gram_shape)
+            return torch.from_numpy(self._gram_host @ dt.numpy()).T
+        return torch.sparse.mm(self.gram_t, dt).T
 
     def split(self, flat: torch.Tensor) -> list[torch.Tensor]:
         """The per-term ``(B, R, m)`` views of ``flat (B, rows)``."""

@@ -72,10 +72,8 @@ def _host_csr(rows: AffineRows | None, n: int, n_z: int) -> tuple[sp.csr_matrix,
     (split from the rows' CSR arrays: the same entries in the same order)."""
     if rows is None:
         return sp.csr_matrix((0, n_z)), sp.csr_matrix((0, n))
-    mat = rows.mat
-    indptr = mat.crow_indices().cpu().numpy()
-    cols = mat.col_indices().cpu().numpy()
-    vals = mat.values().detach().cpu().numpy().astype(np.float64)
+    indptr, cols, vals = rows.csr
+    vals = vals.astype(np.float64, copy=False)
     m = indptr.size - 1
     row_of = np.repeat(np.arange(m), np.diff(indptr))
     inner = cols >= n
