@@ -67,23 +67,38 @@ def qp_applies(model: Model) -> bool:
     )
 
 
-def _host_csr(rows: AffineRows | None, n: int, n_z: int) -> tuple[sp.csr_matrix, sp.csr_matrix]:
-    """``(M_z, M_0)``: the columns of ``x_{1:T}`` and of ``x_0`` of stacked rows, on the host
-    (split from the rows' CSR arrays: the same entries in the same order)."""
+Csr = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""CSR arrays ``(indptr, indices, data)`` (scipy's order)."""
+
+
+def _host_split(rows: AffineRows | None, n: int) -> tuple[Csr, Csr]:
+    """The CSR arrays of the columns of ``x_{1:T}`` and of ``x_0`` of stacked rows (split
+    from the rows' CSR arrays: the same entries in the same order; none for no rows)."""
     if rows is None:
-        return sp.csr_matrix((0, n_z)), sp.csr_matrix((0, n))
+        empty = (np.zeros(1, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0))
+        return empty, empty
     indptr, cols, vals = rows.csr
     vals = vals.astype(np.float64, copy=False)
     m = indptr.size - 1
     row_of = np.repeat(np.arange(m), np.diff(indptr))
     inner = cols >= n
 
-    def part(keep: np.ndarray, shift: int, width: int) -> sp.csr_matrix:
+    def part(keep: np.ndarray, shift: int) -> Csr:
         ptr = np.zeros(m + 1, dtype=np.int64)
         np.cumsum(np.bincount(row_of[keep], minlength=m), out=ptr[1:])
-        return sp.csr_matrix((vals[keep], cols[keep] - shift, ptr), shape=(m, width))
+        return ptr, cols[keep] - shift, vals[keep]
 
-    return part(inner, n, n_z), part(~inner, 0, n)
+    return part(inner, n), part(~inner, 0)
+
+
+def _stacked(parts: list[Csr], width: int) -> sp.csr_matrix:
+    """One scipy CSR matrix of the rows of ``parts`` in turn: the arrays ``sp.vstack``
+    gives, concatenated directly (one matrix built instead of one per part and the stack)."""
+    offsets = np.cumsum([0] + [p[0][-1] for p in parts])
+    indptr = np.concatenate([parts[0][0][:1]] + [p[0][1:] + o for p, o in zip(parts, offsets)])
+    indices = np.concatenate([p[1] for p in parts])
+    data = np.concatenate([p[2] for p in parts])
+    return sp.csr_matrix((data, indices, indptr), shape=(indptr.size - 1, width))
 
 
 def _band_csr(ab: np.ndarray) -> sp.csr_matrix:
@@ -155,17 +170,20 @@ class QPStructure:
         if prep.const_hess is None or prep.feature_row_weights is None:
             raise ValueError("QPStructure needs a model for which qp_applies holds")
         const_hess = prep.const_hess
-        self.a_z, self.a_0 = _host_csr(fused.eq, n, n_z)
-        self.g_z, self.g_0 = _host_csr(fused.ineq, n, n_z)
-        self.f_z, self.f_0 = _host_csr(prep.feature_rows, n, n_z)
+        # each matrix built once from the rows' CSR arrays (scipy's constructor is most of
+        # the cost of this preparation at small T)
+        (a_z, a_0), (g_z, g_0) = _host_split(fused.eq, n), _host_split(fused.ineq, n)
+        f_z, f_0 = _host_split(prep.feature_rows, n)
+        self.a_z, self.g_z = _stacked([a_z], n_z), _stacked([g_z], n_z)
+        self.f_z = _stacked([f_z], n_z)
         self.w = prep.feature_row_weights.detach().cpu().numpy().astype(np.float64)
         # Fᵀ and Aᵀ as CSC views of the same arrays (their products sum in the same order)
         self.f_zt = self.f_z.T
         self.a_zt = self.a_z.T
-        self.c_z = sp.vstack([self.a_z, self.g_z], format="csr")
+        self.c_z = _stacked([a_z, g_z], n_z)
         # the x_0 columns of the features, equalities and inequalities: one product per call
-        self.m_f = self.f_0.shape[0]
-        self.c_0 = sp.vstack([self.f_0, self.a_0, self.g_0], format="csr")
+        self.m_f = f_0[0].size - 1
+        self.c_0 = _stacked([f_0, a_0, g_0], n)
         # the check's products of the stacked rows, one host product (see _stacked_values)
         hosts = [rows.host for rows in (prep.feature_rows, fused.eq, fused.ineq) if rows]
         mats = [host[0] for host in hosts if host is not None]
@@ -177,13 +195,14 @@ class QPStructure:
         self.h_csr = _band_csr(band)
         # C z and H z by one product (each row's sum as in its own matrix)
         self.m_c = self.m_e + self.m_i
-        self.c_zh = sp.vstack([self.c_z, self.h_csr], format="csr")
+        h = (self.h_csr.indptr, self.h_csr.indices, self.h_csr.data)
+        self.c_zh = _stacked([(self.c_z.indptr, self.c_z.indices, self.c_z.data), h], n_z)
         # ρ: the mean Hessian diagonal over the mean squared equality row norm (the polish's)
         self.rho = 0.0
         # Ĥ in float64 on the host (the shift's product in the plan's dtype, then promoted)
         shifted = const_hess.data.detach().cpu().to(torch.float64)
         if self.m_e > 0 and prep.eq_gram is not None:
-            row_sq = float(self.a_z.multiply(self.a_z).sum()) / self.m_e
+            row_sq = float(np.sum(self.a_z.data * self.a_z.data)) / self.m_e  # (Σ a_ij²)
             diag = float(np.abs(band[0]).mean())
             if row_sq > 0 and diag > 0:
                 self.rho = diag / row_sq
