@@ -315,3 +315,27 @@ def test_float32_and_float64_plans_share_a_planner():
     assert used_qp(a) and used_qp(b) and used_qp(c)
     assert torch.equal(a.x, c.x) and b.x.dtype == torch.float32
     assert len(planner._qp) == 2
+
+
+def test_the_host_matrices_are_the_stacks_of_the_rows_csr_arrays():
+    """QPStructure's stacked matrices, built straight from the rows' CSR arrays, are the
+    arrays scipy's vstack of the rows' own matrices gives (so their products' bits too)."""
+    import scipy.sparse as sp
+
+    cost, problem, x0, y = arm_problem(9, 3, batch=1, seed=4)
+    planner = Planner(cost, problem)
+    planner.solve(x0, y)
+    ((prep, qp),) = planner._qp.values()
+    stacks = [prep.feature_rows, prep.fused.eq, prep.fused.ineq]
+    n = 3
+    want = {
+        "stacked_rows": sp.vstack([rows.host[0] for rows in stacks], format="csr"),
+        "c_z": sp.vstack([rows.host[0][:, n:] for rows in stacks[1:]], format="csr"),
+        "c_0": sp.vstack([rows.host[0][:, :n] for rows in stacks], format="csr"),
+    }
+    want["c_zh"] = sp.vstack([want["c_z"], qp.h_csr], format="csr")
+    for name, mat in want.items():
+        got = getattr(qp, name)
+        for part in ("indptr", "indices", "data"):
+            assert np.array_equal(getattr(got, part), getattr(mat, part)), (name, part)
+    assert qp.rho > 0

@@ -199,10 +199,10 @@ class AffineRows:
         self.band_size = horizon * (order + 1) * n * n
         self._torch: dict[str, torch.Tensor] = {}  # mat, mat_t, gram_t: made on first use
         self._gram_host: sp.csr_matrix | None = None
-        # float64 on the CPU: the same CSR arrays as scipy matrices (see values)
-        self._host: tuple[sp.csr_matrix, sp.csr_matrix] | None = None
-        if self.dtype == torch.float64 and self.device.type == "cpu":
-            self._host = (_scipy_csr(self.csr, self.shape), _scipy_csr(self.csr_t, self.shape_t))
+        # float64 on the CPU: the same CSR arrays as scipy matrices (see values), each made
+        # on its first product (scipy's constructor costs more than the product here)
+        self.on_host = self.dtype == torch.float64 and self.device.type == "cpu"
+        self._host: list[sp.csr_matrix | None] = [None, None]
 
     def _check_span(self, rows: np.ndarray, cols: np.ndarray) -> None:
         """Raise where a row's entries on ``x_{1:T}`` span more steps than the band order."""
@@ -290,11 +290,20 @@ class AffineRows:
     def host(self) -> tuple[sp.csr_matrix, sp.csr_matrix] | None:
         """The matrix and its transpose over ``x_{1:T}`` as scipy CSR on the same arrays
         (float64 on the CPU; ``None`` otherwise)."""
-        return self._host
+        if not self.on_host:
+            return None
+        return self._host_mat(0), self._host_mat(1)
+
+    def _host_mat(self, which: int) -> sp.csr_matrix:
+        got = self._host[which]
+        if got is None:
+            arrays, shape = (self.csr_t, self.shape_t) if which else (self.csr, self.shape)
+            got = self._host[which] = _scipy_csr(arrays, shape)
+        return got
 
     def _on_host(self, dense: torch.Tensor) -> bool:
         return (
-            self._host is not None
+            self.on_host
             and dense.device.type == "cpu"
             and dense.dtype == torch.float64
             and not dense.requires_grad
@@ -304,9 +313,8 @@ class AffineRows:
         """``M dense`` for ``M`` the matrix (0) or its transpose over ``x_{1:T}`` (1), and
         ``dense (cols, B)``: scipy's product on the CPU in float64 (see the class), else
         torch's."""
-        host = self._host
-        if host is not None and self._on_host(dense):
-            return torch.from_numpy(host[which] @ dense.numpy())
+        if self._on_host(dense):
+            return torch.from_numpy(self._host_mat(which) @ dense.numpy())
         return torch.sparse.mm(self.mat_t if which else self.mat, dense)
 
     def values(self, x: torch.Tensor, offset: torch.Tensor) -> torch.Tensor:

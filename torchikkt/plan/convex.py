@@ -185,9 +185,11 @@ class QPStructure:
         self.m_f = f_0[0].size - 1
         self.c_0 = _stacked([f_0, a_0, g_0], n)
         # the check's products of the stacked rows, one host product (see _stacked_values)
-        hosts = [rows.host for rows in (prep.feature_rows, fused.eq, fused.ineq) if rows]
-        mats = [host[0] for host in hosts if host is not None]
-        self.stacked_rows = sp.vstack(mats, format="csr") if len(mats) == len(hosts) else None
+        # (the arrays of sp.vstack of the rows' host matrices, without making those)
+        stacks = [rows for rows in (prep.feature_rows, fused.eq, fused.ineq) if rows]
+        self.stacked_rows = None
+        if all(rows.on_host for rows in stacks):
+            self.stacked_rows = _stacked([rows.csr for rows in stacks], (horizon + 1) * n)
         self.c_zt = self.c_z.T.tocsr()  # (faster than the view for its many columns)
         self.g_zt_csc = self.g_z.T
         self.m_e, self.m_i = self.a_z.shape[0], self.g_z.shape[0]
