@@ -39,7 +39,7 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from .affine import AffineRows
+from .affine import AffineRows, csr_arrays
 from .backends import BandFactor, LinearSolver
 from .backends.dual_qp import active_set_dual, dual_qp
 from .backends.host_band import host_band
@@ -101,16 +101,17 @@ def _stacked(parts: list[Csr], width: int) -> sp.csr_matrix:
     return sp.csr_matrix((data, indices, indptr), shape=(indptr.size - 1, width))
 
 
-def _band_csr(ab: np.ndarray) -> sp.csr_matrix:
-    """The symmetric matrix of LAPACK lower band storage ``ab (L+1, N)`` as scipy CSR, from
-    the band's nonzero entries (both triangles; rows' entries in column order)."""
+def _band_csr(ab: np.ndarray) -> Csr:
+    """The CSR arrays of the symmetric matrix of LAPACK lower band storage ``ab (L+1, N)``,
+    from the band's nonzero entries (both triangles; rows' entries in column order, as
+    scipy's COO to CSR conversion orders them)."""
     d, j = np.nonzero(ab)
     vals = ab[d, j]
     off = d > 0
     rows = np.concatenate([j + d, j[off]])
     cols = np.concatenate([j, (j + d)[off]])
     big_n = ab.shape[1]
-    return sp.csr_matrix((np.concatenate([vals, vals[off]]), (rows, cols)), shape=(big_n, big_n))
+    return csr_arrays(rows, cols, np.concatenate([vals, vals[off]]), (big_n, big_n))
 
 
 def _host(t: torch.Tensor | None, b: int) -> np.ndarray:
@@ -194,10 +195,10 @@ class QPStructure:
         self.g_zt_csc = self.g_z.T
         self.m_e, self.m_i = self.a_z.shape[0], self.g_z.shape[0]
         band = host_band(const_hess)[0].astype(np.float64)
-        self.h_csr = _band_csr(band)
+        h = _band_csr(band)
+        self.h_csr = _stacked([h], n_z)
         # C z and H z by one product (each row's sum as in its own matrix)
         self.m_c = self.m_e + self.m_i
-        h = (self.h_csr.indptr, self.h_csr.indices, self.h_csr.data)
         self.c_zh = _stacked([(self.c_z.indptr, self.c_z.indices, self.c_z.data), h], n_z)
         # ρ: the mean Hessian diagonal over the mean squared equality row norm (the polish's)
         self.rho = 0.0
@@ -219,7 +220,8 @@ class QPStructure:
             return
         self.factor: BandFactor = factor
         if self.m_e > 0:
-            self.y_e = self._hsolve(self.a_z.T.toarray())  # (N, m_e)
+            # (N, m_e): Aᵀ densified without a transposed sparse matrix (the same array)
+            self.y_e = self._hsolve(np.ascontiguousarray(self.a_z.toarray().T))
             s_ee = self.a_z @ self.y_e
             self.s_ee = 0.5 * (s_ee + s_ee.T)
         else:
