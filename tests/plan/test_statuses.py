@@ -10,7 +10,7 @@ import torch
 
 from torchikkt.bench.plan_status import bench_infeasible, bench_precision, infeasible_problem
 from torchikkt.errors import ConfigError, PlanNotConvergedWarning
-from torchikkt.plan import Planner, plan
+from torchikkt.plan import Planner, PlanOptions, plan
 from torchikkt.tasks import iiwa_task
 
 
@@ -82,5 +82,20 @@ def test_plans_of_a_flat_cost_stop_early_and_say_why():
     flat = SquaredFeatureCost(problem.features, 20, weights=weights)
     with pytest.warns(PlanNotConvergedWarning, match="nearly flat"):
         res = plan(flat, problem, x0, y)
-    assert res.status == ("stalled",) and int(res.iterations[0]) < 1000
+    # issue 22: 585 steps with a 300-step window and polishes run to their step budget
+    assert res.status == ("stalled",) and int(res.iterations[0]) < 300
     assert "give the transition features" in res.messages[0]
+
+
+def test_a_penalty_that_ran_away_no_longer_stops_a_plan():
+    """Issue 22: scene 30 of the wide iiwa7 reach-touch scenes (T = 30) ran to max_iterations
+    (1034 steps) while its penalty grew 1.8e2 -> 1.8e10 after inner loops that stopped far from
+    stationary; the interior method converges there. Now μ grows only after solved subproblems
+    (or three outer iterations without progress) and the plan converges (~650 steps: the one
+    scene of the issue, ~2 s)."""
+    from torchikkt.tasks.scenes import reach_touch_task
+
+    cost, problem, x0, y = reach_touch_task("iiwa7", 30, 64, spread="wide", seed=0)[:4]
+    res = Planner(cost, problem, PlanOptions(warn=False)).solve(x0[30:31], y[30:31])
+    assert res.status == ("converged",) and int(res.iterations[0]) < 900
+    assert max(h["mu"][0] for h in res.history) < 1e8  # 1.8e10 before

@@ -36,6 +36,12 @@ from .polish import polish
 from .stalls import slow_scenes, stop_slow
 from .steps import StepSolver
 
+GROW_STATIONARITY = 1e3
+"""μ grows only where the stationarity is within this factor of the inner tolerance ω, or after
+three outer iterations in a row without the violation falling (issue 22): μ raised after inner
+loops that stopped far from their minimizers only worsens their conditioning (iiwa7 wide, T = 30,
+B = 64: scene 30's μ went 1.8e2 → 1.8e10, its stationarity 1e-2..1e1, to max_iterations)."""
+
 
 class ALState:
     """Per-scene state of the AL iterations (all tensors over the batch ``B``)."""
@@ -502,7 +508,10 @@ class ALSolver:
             for dst, a in zip(st.prev_active, active_now):
                 sub.put(dst, a)
             prev_v, prev_s = sub.take(st.prev_violation), sub.take(st.prev_stationarity)
-            grow = (viol > opts.violation_decrease * prev_v) & (viol > opts.tol_violation)
+            # μ grows where the violation stays although the subproblem was solved (near ω)
+            stays = (viol > opts.violation_decrease * prev_v) & (viol > opts.tol_violation)
+            solved = stat <= GROW_STATIONARITY * sub.take(st.omega)
+            grow = stays & (solved | (sub.take(st.grow_count) >= 2))
             mu_max = sub.take(st.mu_max)
             sub.put(st.mu, torch.where(grow, torch.minimum(mu * opts.mu_factor, mu_max), mu))
             no_progress = (viol >= 0.99 * prev_v) & (stat >= 0.99 * prev_s)
@@ -515,7 +524,7 @@ class ALSolver:
             slow = slow_scenes(self.model, opts, st, sub, viol, stat) & ~conv & ~stall
             stop_slow(self.model, opts, st, scenes[slow])
             stall |= slow
-            count = torch.where(grow, sub.take(st.grow_count) + 1, 0)
+            count = torch.where(stays, sub.take(st.grow_count) + 1, 0)
             sub.put(st.grow_count, count)
             ask = ~conv & ~stall & ((count >= 1) | (outer == 0 and affine))
             certify(self.model, opts, self.backend, st, scenes[ask], self.y, viol[ask])
