@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from torchikkt.bench import cli as bench_cli_module
 from torchikkt.bench.registry import benchmarks
 
@@ -31,10 +33,16 @@ def test_plan_front_ends_rows_time_the_api_and_the_cli_on_one_problem():
     assert seen == rows
     assert [r["command"] for r in rows] == [
         "python API (load, build, plan, write)",
+        "python API + figures (load, build, plan, write, draw)",
         "torchikkt plan",
         "torchikkt plan --no-plots",
     ]
     assert rows[0]["cpu_ratio"] == 1.0 and rows[0]["wall_ratio"] == 1.0
+    # each against the script with the same outputs: the figures' own against itself
+    assert rows[0]["cpu_ratio_same_outputs"] == 1.0 == rows[1]["cpu_ratio_same_outputs"]
+    api, fig, cli, bare = (r["cpu_median_s"] for r in rows)
+    assert rows[2]["cpu_ratio_same_outputs"] == pytest.approx(cli / fig, rel=1e-12)
+    assert rows[3]["cpu_ratio_same_outputs"] == pytest.approx(bare / api, rel=1e-12)
     for row in rows:
         assert row["runs"] == 1 and row["recipe"] == "point2d"
         assert row["cpu_median_s"] > 0 and row["cpu_ratio"] > 0 and row["median_s"] > 0
@@ -64,3 +72,16 @@ def test_the_api_script_plans_what_the_cli_plans(tmp_path):
     )
     with np.load(out / "plan.npz") as a, np.load(api / "plan.npz") as b:
         np.testing.assert_allclose(a["x"], b["x"], rtol=0, atol=1e-12)
+    # the script with figures draws what plan draws: a trajectory figure, not blank
+    (tmp_path / "fig").mkdir()
+    script.write_text(bench_cli_module.API_FIGURES_SCRIPT)
+    subprocess.run(
+        [sys.executable, str(script), str(config), str(out / "cost.npz"), str(tmp_path / "fig")],
+        check=True,
+        cwd=tmp_path,
+    )
+    from PIL import Image
+
+    with Image.open(tmp_path / "fig" / "plan.png") as img:
+        lo, hi = img.convert("L").getextrema()
+        assert img.size[0] > 100 and img.size[1] > 100 and lo < hi

@@ -12,10 +12,13 @@ The second table (:func:`bench_plan_front_ends`) plans one shipped recipe's scen
 (:data:`PLAN_RECIPE`, fitted once first) three ways, each a fresh process, in turn round
 after round so that a change in the machine's load meets all three alike: the script a
 user writes with the Python API (:data:`API_SCRIPT`: load the recipe, build the problem
-and cost, plan, write the plans), ``torchikkt plan`` and ``torchikkt plan --no-plots``. Its
-rows add the median CPU time (user + system of the process) and the CPU and wall-clock
-ratios to the API script (medians over the rounds of each round's ratio); the target of
-issue 22 is a CLI within 1.2x of the API.
+and cost, plan, write the plans), the same script drawing the figures ``torchikkt plan``
+draws (:data:`API_FIGURES_SCRIPT`), ``torchikkt plan`` and ``torchikkt plan --no-plots``.
+Its rows add the median CPU time (user + system of the process), the CPU and wall-clock
+ratios to the API script (medians over the rounds of each round's ratio) and the CPU ratio
+to the API script that writes the same figures (``cpu_ratio_same_outputs``: ``torchikkt
+plan`` against the script with figures, ``--no-plots`` against the one without); the target
+of issue 22 is a CLI within 1.2x of the API.
 """
 
 from __future__ import annotations
@@ -78,6 +81,24 @@ np.savez(out / "plan.npz", x=res.x.detach().numpy(), y=y.numpy())
 """What a user of the Python API writes to plan a fitted recipe's scenes and keep the plans
 (``python api_plan.py RECIPE COST_NPZ OUT_DIR``)."""
 
+API_FIGURES_SCRIPT = (
+    API_SCRIPT
+    + """\
+from torchikkt.pipeline import robot_plots
+from torchikkt.plots import drawing, plot_trajectories
+
+with drawing():
+    plot_trajectories(
+        res.x, out / "plan.png", reference=demos.x, dims=(0, 1) if demos.n >= 2 else None,
+        title=f"{recipe.name}: planned (demos grey)",
+    )
+    if context is not None:
+        robot_plots(context, res.x, y, demos, out, recipe.name)
+"""
+)
+""":data:`API_SCRIPT` drawing the figures ``torchikkt plan`` draws (the trajectories, and for
+a robot recipe the end-effector paths and the joints)."""
+
 
 def _time_once(args: list[str], cwd: str | Path | None = None) -> float:
     return _run_once(args, cwd)[0]
@@ -135,7 +156,16 @@ def _row(name: str, times: list[float], progress) -> dict:
     return row
 
 
-PLAN_KEYS = ["command", "cold_s", "best_s", "median_s", "cpu_median_s", "cpu_ratio", "wall_ratio"]
+PLAN_KEYS = [
+    "command",
+    "cold_s",
+    "best_s",
+    "median_s",
+    "cpu_median_s",
+    "cpu_ratio",
+    "wall_ratio",
+    "cpu_ratio_same_outputs",
+]
 """The columns of the second table (its rows also carry ``runs`` and ``recipe``)."""
 
 
@@ -145,21 +175,25 @@ def bench_plan_front_ends(
     """The Python API against ``torchikkt plan`` on one shipped recipe (module docstring).
 
     The recipe and its demos are copied to a temporary folder and fitted once (not timed);
-    then each round runs the API script, ``torchikkt plan --force`` and ``torchikkt plan
-    --force --no-plots`` once each, ``repeats + 1`` rounds (the first is the cold one).
+    then each round runs the API script, the API script with figures, ``torchikkt plan
+    --force`` and ``torchikkt plan --force --no-plots`` once each, ``repeats + 1`` rounds (the
+    first is the cold one).
 
     Returns:
         Rows ``{"command", "cold_s", "best_s", "median_s", "cpu_median_s", "cpu_ratio",
-        "wall_ratio", "runs", "recipe"}``, the API script's first (its ratios are 1).
+        "wall_ratio", "cpu_ratio_same_outputs", "runs", "recipe"}``, the API script's first
+        (its ratios are 1).
     """
     from ..resources import copy_recipe
 
     with tempfile.TemporaryDirectory(prefix="torchikkt-bench-cli-") as tmp:
         config = str(copy_recipe(recipe, tmp)[0])
-        out, api_out = Path(tmp) / "run", Path(tmp) / "api"
+        out, api_out, fig_out = Path(tmp) / "run", Path(tmp) / "api", Path(tmp) / "api_fig"
         api_out.mkdir()
-        script = Path(tmp) / "api_plan.py"
+        fig_out.mkdir()
+        script, fig_script = Path(tmp) / "api_plan.py", Path(tmp) / "api_plan_figures.py"
         script.write_text(API_SCRIPT)
+        fig_script.write_text(API_FIGURES_SCRIPT)
         fit = ["fit", "--config", config, "--output", str(out), "--no-plots"]
         _run_once(["-c", CONSOLE, *fit], cwd=tmp)
         plan = ["-c", CONSOLE, "plan", "--config", config, "--output", str(out), "--force"]
@@ -167,6 +201,10 @@ def bench_plan_front_ends(
             (
                 "python API (load, build, plan, write)",
                 [str(script), config, str(out / "cost.npz"), str(api_out)],
+            ),
+            (
+                "python API + figures (load, build, plan, write, draw)",
+                [str(fig_script), config, str(out / "cost.npz"), str(fig_out)],
             ),
             ("torchikkt plan", plan),
             ("torchikkt plan --no-plots", [*plan, "--no-plots"]),
@@ -178,15 +216,20 @@ def bench_plan_front_ends(
                     b.update(0, command=name)
                     runs[name].append(_run_once(args, cwd=tmp))
                     b.update(1)
-    api = runs[commands[0][0]][1:]
+    api, api_fig = runs[commands[0][0]][1:], runs[commands[1][0]][1:]
+    same_outputs = {commands[1][0]: api_fig, commands[2][0]: api_fig}
     rows = []
     for name, _ in commands:
         warm = runs[name][1:]
+        like = same_outputs.get(name, api)
         row = {
             **_row(name, [wall for wall, _ in runs[name]], None),
             "cpu_median_s": statistics.median(cpu for _, cpu in warm),
             "cpu_ratio": statistics.median(c / a for (_, c), (_, a) in zip(warm, api)),
             "wall_ratio": statistics.median(w / a for (w, _), (a, _) in zip(warm, api)),
+            "cpu_ratio_same_outputs": statistics.median(
+                c / a for (_, c), (_, a) in zip(warm, like)
+            ),
             "recipe": recipe,
         }
         rows.append(row)
