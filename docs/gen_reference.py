@@ -83,6 +83,9 @@ FIT_KEYS = {
     "([Fit a cost](../guides/fit.md#degenerate-fits-floors-and-fixed-weights))",
     "fixed_weights": "feature name → the value every weight of that feature takes "
     "(`Σ w = 1` units); the other weights are fit",
+    "normalize": "feature names whose weights sum to one (`null`: every feature's); "
+    "for a library whose features can sum to a flat cost "
+    "([Fit a cost](../guides/fit.md#choosing-features-from-a-library))",
     "identifiability": "add the weight directions the demos leave free to `report.json` and "
     "the printout",
 }

@@ -290,6 +290,8 @@ PROBES = [
         "min_weight",
     ),
     Probe("fit.fixed_weights", setter("fit.fixed_weights", {"velocity": 0.01}), fit_report),
+    Probe("fit.normalize", setter("fit.normalize", ["velocity"]), fit_report),
+    Probe("fit.normalize", setter("fit.normalize", ["speed"]), fit_report, E.ConfigError, "speed"),
     # scenes (planned by `plan`)
     Probe("scenes.x0", setter("scenes.x0", [[0.5, 0.5]]), scenes_seen("scenes")),
     Probe("scenes.y", setter("scenes.y", [[1.0, 1.0, 1.0, 1.0, 0.0]]), scenes_seen("scenes")),

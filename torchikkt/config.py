@@ -57,6 +57,7 @@ from .fit_options import (
     fit_option_fields,
     fixed_weights_ok,
     min_weight_ok,
+    normalize_ok,
 )
 from .recipe_usage import check_recipe, check_weights
 
@@ -251,6 +252,7 @@ class FitSection:
         "relevance": (_nonneg, "a number ≥ 0"),
         "min_weight": (min_weight_ok, "a number in [0, 1] or a mapping feature → number"),
         "fixed_weights": (fixed_weights_ok, "a mapping feature → number in [0, 1]"),
+        "normalize": (normalize_ok, "null or a non-empty list of feature names"),
     }
 
     if typing.TYPE_CHECKING:  # the fields of FIT_KEYS, made by fit_option_fields

@@ -377,6 +377,7 @@ FIT_KEYS = (
     "check_minima",
     "min_weight",
     "fixed_weights",
+    "normalize",
 )
 """The :class:`FitOptions` fields that are keys of a recipe's ``fit:``
 section, in the section's order (``warn``, ``dca_iterations``, ``eps``, ``max_iter`` and

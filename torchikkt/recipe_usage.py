@@ -41,7 +41,16 @@ __all__ = [
 DEMO_SCENE_KEYS = ("noise_std", "seed", "dt", "y_fields")
 """Keys of a scenes section that only ``make-demos`` reads (``demo_scenes``)."""
 
-EXACT_ONLY = ("method", "sparsity", "gamma", "p", "check_minima", "min_weight", "fixed_weights")
+EXACT_ONLY = (
+    "method",
+    "sparsity",
+    "gamma",
+    "p",
+    "check_minima",
+    "min_weight",
+    "fixed_weights",
+    "normalize",
+)
 """Fit options of the exact fit (linear weight maps) only."""
 LBFGS_ONLY = ("restarts",)
 """Fit options of the L-BFGS fit (a nonlinear weight map) only."""
