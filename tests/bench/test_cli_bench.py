@@ -1,4 +1,4 @@
-"""``torchikkt bench cli``: registered, and its rows time real processes (no figures checked)."""
+"""``torchikkt bench cli``: registered, its rows' arithmetic, and the processes it times."""
 
 from __future__ import annotations
 
@@ -25,11 +25,29 @@ def test_cli_benchmark_rows():
     assert row["cold_s"] > 0
 
 
-def test_plan_front_ends_rows_time_the_api_and_the_cli_on_one_problem():
-    """The second table: the API script, ``torchikkt plan`` and ``--no-plots`` on the same
-    fitted recipe, ratios to the API script (which is 1 by construction)."""
-    seen = []
-    rows = bench_cli_module.bench_plan_front_ends("point2d", repeats=1, progress=seen.append)
+def test_plan_front_ends_rows_time_the_api_and_the_cli_on_one_problem(monkeypatch):
+    """The second table: the API script (with and without figures), ``torchikkt plan`` and
+    ``--no-plots`` on the same fitted recipe, in turn round after round, the cold round left
+    out; ratios to the API script (1 by construction) and to the script with the same
+    outputs. The processes' times are given here (the scripts themselves run in the next
+    test, the commands in tests/test_cli.py), so the arithmetic is checked exactly."""
+    calls: list[list[str]] = []
+    cpu = {"api_plan.py": 2.0, "api_plan_figures.py": 3.0, "--force": 4.0, "--no-plots": 2.5}
+
+    def kind(args):
+        return args[-1] if args[0] == "-c" else args[0].rsplit("/", 1)[-1]
+
+    def fake_run_once(args, cwd=None):
+        calls.append(args)
+        if "fit" in args:
+            return 9.0, 9.0
+        rnd = sum(1 for a in calls if kind(a) == kind(args) and "fit" not in a)
+        slow = 10.0 if rnd == 1 else 1.0 + 0.1 * rnd  # the cold round is slow for all
+        return slow * cpu[kind(args)] * 1.5, slow * cpu[kind(args)]
+
+    monkeypatch.setattr(bench_cli_module, "_run_once", fake_run_once)
+    seen: list[dict] = []
+    rows = bench_cli_module.bench_plan_front_ends("point2d", repeats=3, progress=seen.append)
     assert seen == rows
     assert [r["command"] for r in rows] == [
         "python API (load, build, plan, write)",
@@ -37,15 +55,20 @@ def test_plan_front_ends_rows_time_the_api_and_the_cli_on_one_problem():
         "torchikkt plan",
         "torchikkt plan --no-plots",
     ]
-    assert rows[0]["cpu_ratio"] == 1.0 and rows[0]["wall_ratio"] == 1.0
-    # each against the script with the same outputs: the figures' own against itself
-    assert rows[0]["cpu_ratio_same_outputs"] == 1.0 == rows[1]["cpu_ratio_same_outputs"]
-    api, fig, cli, bare = (r["cpu_median_s"] for r in rows)
-    assert rows[2]["cpu_ratio_same_outputs"] == pytest.approx(cli / fig, rel=1e-12)
-    assert rows[3]["cpu_ratio_same_outputs"] == pytest.approx(bare / api, rel=1e-12)
-    for row in rows:
-        assert row["runs"] == 1 and row["recipe"] == "point2d"
-        assert row["cpu_median_s"] > 0 and row["cpu_ratio"] > 0 and row["median_s"] > 0
+    assert "fit" in calls[0] and len(calls) == 1 + 4 * 4  # the fit, then 4 rounds of 4
+    assert [kind(c) for c in calls[1:5]] == list(cpu)  # in turn
+    api, fig, cli, bare = rows
+    for row, base in zip(rows, cpu.values()):
+        assert row["runs"] == 3 and row["recipe"] == "point2d"
+        # warm rounds 2-4 are 1.2, 1.3, 1.4 times the base: the cold one is left out
+        assert row["cpu_median_s"] == pytest.approx(1.3 * base, rel=1e-12)
+        assert row["cold_s"] == pytest.approx(15 * base, rel=1e-12)
+        assert row["cpu_ratio"] == pytest.approx(base / 2.0, rel=1e-12)
+        assert row["wall_ratio"] == pytest.approx(base / 2.0, rel=1e-12)
+    assert api["cpu_ratio"] == 1.0 and api["wall_ratio"] == 1.0
+    assert api["cpu_ratio_same_outputs"] == 1.0 == fig["cpu_ratio_same_outputs"]
+    assert cli["cpu_ratio_same_outputs"] == pytest.approx(4.0 / 3.0, rel=1e-12)
+    assert bare["cpu_ratio_same_outputs"] == pytest.approx(2.5 / 2.0, rel=1e-12)
 
 
 def test_the_api_script_plans_what_the_cli_plans(tmp_path):
