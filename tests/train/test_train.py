@@ -467,3 +467,30 @@ def test_a_module_used_before_setup_says_to_call_setup_from():
         module.initial_guess(torch.zeros(1, 2), torch.zeros(1, 0))
     with pytest.raises(ConfigError, match=r"setup\('fit'\) first"):
         DemoDataModule("data/reach2d/demos.npz").train_dataloader()
+
+
+def test_gradient_options_for_an_exact_fit_are_refused_naming_the_fix(tmp_path, capsys):
+    """A cost solved exactly runs Lightning's manual optimization: clipping or accumulating
+    gradients would act on nothing, so the run is refused before it writes anything."""
+    from types import SimpleNamespace
+
+    from torchikkt.errors import ConfigError
+    from torchikkt.train.cli import check_exact_fit_trainer
+
+    recipe = Path(__file__).resolve().parents[2] / "recipes" / "linear_lightning_reach2d.yaml"
+    out = tmp_path / "out"
+    with pytest.raises(SystemExit) as exc:
+        main(["fit", "--config", str(recipe), "--output", str(out)]
+             + ["--trainer.gradient_clip_val", "1.0"])  # fmt: skip
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "Traceback" not in err
+    assert "gradient_clip_val=1.0" in err and "solve_exact: false" in err
+    assert not out.exists()
+    exact, trained = SimpleNamespace(automatic_optimization=False), SimpleNamespace()
+    both = SimpleNamespace(gradient_clip_val=0.5, accumulate_grad_batches=4)
+    with pytest.raises(ConfigError, match="gradient_clip_val=0.5 and .*accumulate_grad_batches=4"):
+        check_exact_fit_trainer(exact, both)
+    check_exact_fit_trainer(trained, both)  # a cost trained by gradient steps takes them
+    check_exact_fit_trainer(
+        exact, SimpleNamespace(gradient_clip_val=None, accumulate_grad_batches=1)
+    )

@@ -127,6 +127,8 @@ def _cli_class(force: bool = False, contract: bool = False, held: bool = False):
                         )
                     if (held or contract) and subcommand == "fit":
                         _tell_logger_the_folder_is_held(self.trainer.logger)
+                    if subcommand == "fit":
+                        check_exact_fit_trainer(self.model, self.trainer)
                     super()._run_subcommand(subcommand)
             except BaseException:
                 if log_dir is not None and not existed:
@@ -134,6 +136,34 @@ def _cli_class(force: bool = False, contract: bool = False, held: bool = False):
                 raise
 
     return IKKTLightningCLI
+
+
+def check_exact_fit_trainer(model, trainer) -> None:
+    """Refuse Trainer options that act on gradients for a cost solved exactly.
+
+    A module whose cost is solved, not trained (``automatic_optimization`` false: the
+    linear cost with ``solve_exact``, the kernel cost) runs Lightning's manual optimization,
+    where ``gradient_clip_val`` and ``accumulate_grad_batches`` have nothing to act on.
+
+    Raises:
+        ConfigError: either is set, naming it and the two fixes.
+    """
+    from ..errors import ConfigError
+
+    if getattr(model, "automatic_optimization", True):
+        return
+    given = []
+    if getattr(trainer, "gradient_clip_val", None) not in (None, 0, 0.0):
+        given.append(f"trainer.gradient_clip_val={trainer.gradient_clip_val}")
+    if getattr(trainer, "accumulate_grad_batches", 1) != 1:
+        given.append(f"trainer.accumulate_grad_batches={trainer.accumulate_grad_batches}")
+    if given:
+        raise ConfigError(
+            f"{type(model).__name__} solves its cost exactly (no gradient steps), so "
+            f"{' and '.join(given)} would act on nothing: drop "
+            f"{'them' if len(given) > 1 else 'it'}, or train the cost by gradient steps "
+            f"(model.init_args.solve_exact: false, where the module has it)"
+        )
 
 
 def _tell_logger_the_folder_is_held(logger) -> None:
