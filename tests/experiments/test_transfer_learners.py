@@ -20,7 +20,7 @@ from torchikkt.experiments.transfer_tasks import (
     violation,
 )
 from torchikkt.kkt import KKTLoss, fit_linear
-from torchikkt.plan import plan
+from torchikkt.plan import PlanOptions, plan
 from torchikkt.problem import Problem
 
 T = 16
@@ -105,3 +105,40 @@ def test_neural_learner_is_seeded_and_lowers_the_kkt_loss(tiny):
     assert tl.plan_start(cost, xt0, yt) is xt0
     res = plan(cost, problem, xt0, yt, PLAN_OPTIONS)
     assert float(violation(setup, res.x, yt).max()) <= 1e-8
+
+
+def test_neural_learner_plans_with_its_exact_hessian(tiny):
+    setup, x, y, xt0, yt, _ = tiny
+    cost, problem, _ = tl.fit_neural_learner(setup, x, y, _fixed(setup, x, y), {"max_iter": 8})
+    planned = tl.planned_cost(cost)
+    other = _fixed(setup, x, y)
+    assert tl.planned_cost(other) is other  # a squared-feature cost plans as it is
+    res = plan(planned, problem, xt0, yt, PLAN_OPTIONS)
+    assert res.status == ("converged", "converged"), res.status
+    assert float(violation(setup, res.x, yt).max()) <= 1e-8
+    assert isinstance(planned, tl.ExactHessian) and planned.residuals(res.x, yt) is None
+    assert cost.residuals(res.x, yt) is not None  # the Gauss-Newton blocks it hides
+    torch.testing.assert_close(planned(res.x, yt), cost(res.x, yt), rtol=0, atol=0)
+
+
+def test_plan_learner_retries_the_new_learners_unconverged_scenes_by_the_interior_method(tiny):
+    setup, x, y, xt0, yt, _ = tiny
+    cost, problem, _ = tl.fit_rich_learner(setup, x, y)
+    short = PlanOptions(warn=False, max_iterations=1)  # stops the scenes at the limit
+    first = plan(cost, problem, xt0, yt, short)
+    stopped = ~first.converged
+    assert bool(stopped.any())
+    got = tl.plan_learner(tl.RICH, cost, problem, xt0, yt, short)
+    assert torch.equal(got.retried, stopped) and bool(got.converged.all())
+    assert got.status == ("converged", "converged")
+    again = plan(cost, problem, xt0[stopped], yt[stopped], tl.RETRY)
+    torch.testing.assert_close(got.x[stopped], again.x, rtol=0, atol=0)  # from the start
+    torch.testing.assert_close(got.x[~stopped], first.x[~stopped], rtol=0, atol=0)
+    want = first.iterations.clone()
+    want[stopped] += again.iterations
+    torch.testing.assert_close(got.iterations, want)
+    assert float(violation(setup, got.x, yt).max()) <= 1e-8
+    # the other learners keep the first plan as it is
+    kept = tl.plan_learner("ikkt-fixed", cost, problem, xt0, yt, short)
+    assert not bool(kept.retried.any()) and torch.equal(kept.converged, first.converged)
+    torch.testing.assert_close(kept.x, first.x, rtol=0, atol=0)

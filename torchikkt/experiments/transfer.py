@@ -49,7 +49,10 @@ heights; test scenes inside that range (``interpolation``) and outside it, 2–6
   whole library at once with per-step weights fit exactly, the RBF-kernel cost of Sec. 4
   with its width chosen by leave-one-demo-out, and a neural cost trained on the KKT loss
   over the hand-picked features, all on the training demos only
-  (:mod:`torchikkt.experiments.transfer_learners`).
+  (:mod:`torchikkt.experiments.transfer_learners`); a test scene whose plan by one of
+  these three stops unconverged is planned again by the interior-point method, and the
+  neural cost is planned with its exact Hessian
+  (:func:`~torchikkt.experiments.transfer_learners.plan_learner`).
 
 Copying baselines, each given the teacher's own final joint state of the test scene as its
 goal (an oracle goal, in their favour): the mean demo and ``DemoBlend`` (its width chosen by
@@ -80,11 +83,11 @@ from ..costs import SquaredFeatureCost
 from ..data.metrics import dtw_distance
 from ..errors import ConfigError
 from ..kkt import PlannedValidation, fit_linear, leave_one_demo_out, select_features
-from ..plan import PlanOptions, plan
+from ..plan import PlanOptions
 from ..problem import Problem
 from .common import ensure_dir, new_figure, one_thread, print_table, save_figure, write_rows
 from .registry import register_experiment
-from .transfer_learners import new_learners, plan_start
+from .transfer_learners import new_learners, plan_learner
 from .transfer_tasks import (
     DT,
     ELBOW,
@@ -272,7 +275,7 @@ def run_arm(
         xt, ft = _teach(reference, xt0, yt)
         motions[split] = {"teacher": xt, "y": yt}
         for name, (cost, problem, info) in learners.items():
-            res = plan(cost, problem, plan_start(cost, xt0, yt), yt, PLAN_OPTIONS)
+            res = plan_learner(name, cost, problem, xt0, yt, PLAN_OPTIONS)
             metrics = _metrics(setup, reference, res.x, xt, ft, yt, res.converged)
             motions[split][name] = res.x
             rows.append(
@@ -285,6 +288,7 @@ def run_arm(
                     **metrics,
                     **info,
                     "iterations": int(res.iterations.max()),
+                    "retried": int(res.retried.sum()),
                 }
             )
         for name, rollout in copying.items():
@@ -379,7 +383,9 @@ def run(
         ``tool_rmse_median`` (m), ``teacher_cost_median``, ``teacher_cost_max`` (the
         teacher's cost of the motion over its optimum); the IKKT rows add ``fit_loss``,
         ``features`` (and ``selected``, ``library_loss`` for the library learner),
-        ``iterations``.
+        ``iterations``, ``retried`` (the scenes planned again by the interior-point
+        method,
+        :func:`~torchikkt.experiments.transfer_learners.plan_learner`).
 
     Raises:
         ConfigError: an unknown ``task``.

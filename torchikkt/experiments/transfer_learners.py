@@ -20,17 +20,27 @@ the test scenes with the test scene's constraints, like the other IKKT rows:
   known terms (they set the scale and keep the trivial zero cost out) plus the squares of
   an MLP's features of ``(x_{t-1}, x_t, y, t)``, trained by L-BFGS on the KKT residual loss
   (:class:`torchikkt.kkt.KKTLoss`) of the training demos; the hyper-parameters
-  (:data:`NEURAL`) are fixed a priori, the initialization seeded.
+  (:data:`NEURAL`) are fixed a priori, the initialization seeded. It is planned with its
+  exact Hessian (:func:`planned_cost`): its residuals give the planner only the
+  Gauss-Newton matrix of the MLP's features, which converges linearly at a minimum where
+  they are not zero.
+
+The three plan each test scene with the augmented Lagrangian (``transfer.PLAN_OPTIONS``,
+400 iterations, as every learner); a scene it leaves unconverged is planned once more from
+the same start by the interior-point method (:data:`RETRY`, 400 steps): a rule fixed
+before any test scene, which uses the planner's own status only (:func:`plan_learner`).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import torch
 
-from ..costs import KernelCost, NeuralCost, SquaredFeatureCost
+from ..costs import Cost, KernelCost, NeuralCost, SquaredFeatureCost
 from ..kkt import KKTLoss, cross_validate_width, design_cost, fit_kernel, fit_linear
+from ..plan import PlanOptions, plan
 from ..problem import Problem, Term
 from .transfer_tasks import Setup
 
@@ -38,17 +48,27 @@ __all__ = [
     "KERNEL_CRITERION",
     "KERNEL_WIDTHS",
     "NEURAL",
+    "NEW",
     "QUICK",
+    "RETRY",
     "RICH",
+    "ExactHessian",
+    "LearnerPlan",
     "fit_kernel_learner",
     "fit_neural_learner",
     "fit_rich_learner",
     "kernel_scene_widths",
     "new_learners",
+    "plan_learner",
     "plan_start",
+    "planned_cost",
 ]
 
 RICH, KERNEL, NEURAL_NAME = "ikkt-rich", "ikkt-kernel", "ikkt-neural"
+NEW = (RICH, KERNEL, NEURAL_NAME)
+"""The learners of this module (the ones :func:`plan_learner` retries)."""
+RETRY = PlanOptions(warn=False, max_iterations=400, method="interior")
+"""How :func:`plan_learner` plans a scene again that the first plan left unconverged."""
 QUICK = (RICH,)
 """The new learners in ``--quick`` (the cheapest: one exact fit)."""
 KERNEL_WIDTHS = (0.3, 1.0, 3.0, 10.0)
@@ -201,3 +221,76 @@ def plan_start(cost: Any, x0: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     if isinstance(cost, KernelCost):
         return cost.initial_guess(x0, y)
     return x0
+
+
+class ExactHessian(Cost):
+    """``cost`` as a general cost (no :meth:`~torchikkt.costs.Cost.residuals`), so that the
+    planner takes its exact Hessian from Hessian-vector products
+    (``PlanOptions.inner.general_hessian``) instead of the Gauss-Newton matrix of its
+    residuals.
+
+    A :class:`~torchikkt.costs.NeuralCost`'s residuals carry the MLP's Jacobians but not its
+    second derivatives (``2 φ ∇²φ``, which the planner adds only for the features of a
+    :class:`~torchikkt.costs.SquaredFeatureCost`); where the learned features are not zero
+    at the minimum, Gauss-Newton converges linearly and the plan stops at the iteration
+    limit, feasible but not stationary (issue 24: every ``ikkt-neural`` plan of the via and
+    hinge tasks' quick run did, violation ≤ 7e-10, stationarity ≈ 5e-9; with the exact
+    Hessian each converged in 49–65 steps).
+    """
+
+    def __init__(self, cost: Cost) -> None:
+        super().__init__()
+        self.cost = cost
+
+    def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """The wrapped cost's value."""
+        return self.cost(x, y)
+
+
+def planned_cost(cost: Any) -> Any:
+    """The cost a learner plans with: a :class:`~torchikkt.costs.NeuralCost` as
+    :class:`ExactHessian` (chosen before any plan: its Gauss-Newton matrix is not its
+    Hessian), every other cost as it is."""
+    if isinstance(cost, NeuralCost):
+        return ExactHessian(cost)
+    return cost
+
+
+@dataclass(frozen=True)
+class LearnerPlan:
+    """A learner's plans of the test scenes.
+
+    Attributes:
+        x: ``(B, T+1, n)`` the plans.
+        converged: ``(B,)`` bool, the plan's status ``"converged"``.
+        iterations: ``(B,)`` steps, both attempts' together for a retried scene.
+        retried: ``(B,)`` bool, planned again by :data:`RETRY`.
+        status: each scene's final status.
+    """
+
+    x: torch.Tensor
+    converged: torch.Tensor
+    iterations: torch.Tensor
+    retried: torch.Tensor
+    status: tuple[str, ...]
+
+
+def plan_learner(
+    name: str, cost: Any, problem: Problem, x0: torch.Tensor, y: torch.Tensor, options: Any
+) -> LearnerPlan:
+    """Plan the scenes ``y`` from ``x0`` with ``cost`` (:func:`planned_cost`, from
+    :func:`plan_start`) by ``options``; for the learners in :data:`NEW`, the scenes left
+    unconverged are planned once more from the same start by :data:`RETRY`."""
+    res = plan(planned_cost(cost), problem, plan_start(cost, x0, y), y, options)
+    x, status = res.x.clone(), list(res.status)
+    iterations = res.iterations.clone()
+    retried = ~res.converged if name in NEW else torch.zeros_like(res.converged)
+    if bool(retried.any()):
+        again = retried.nonzero().flatten()
+        res2 = plan(planned_cost(cost), problem, plan_start(cost, x0, y)[again], y[again], RETRY)
+        x[again] = res2.x
+        iterations[again] += res2.iterations
+        for k, b in enumerate(again.tolist()):
+            status[b] = res2.status[k]
+    converged = torch.tensor([s == "converged" for s in status])
+    return LearnerPlan(x, converged, iterations, retried, tuple(status))
