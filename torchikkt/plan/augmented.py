@@ -30,6 +30,7 @@ from .evaluation import (
     window_hessian,
 )
 from .feasibility import certify
+from .line_search import LineSearch, SceneSubset
 from .model import Model
 from .options import PlanOptions
 from .polish import polish
@@ -77,67 +78,6 @@ class ALState:
         self.stationarity = like + math.inf
 
 
-class _Subset:
-    """Some of the scenes of a batch: their indices, or all of them (then nothing is indexed).
-
-    Nested subsets (:meth:`sub`) keep the indices into the outermost batch.
-    """
-
-    __slots__ = ("all", "idx", "size")
-
-    def __init__(self, idx: torch.Tensor | None, size: int) -> None:
-        self.idx = idx
-        self.all = idx is None
-        self.size = size
-
-    @classmethod
-    def of(cls, mask: torch.Tensor) -> _Subset:
-        """The scenes where ``mask (B,)`` holds."""
-        if bool(mask.all()):
-            return cls(None, mask.numel())
-        idx = torch.nonzero(mask).flatten()
-        return cls(idx, idx.numel())
-
-    @property
-    def empty(self) -> bool:
-        return self.size == 0
-
-    def index_all(self) -> torch.Tensor:
-        """The indices of these scenes (also where they are all of them)."""
-        return torch.arange(self.size) if self.idx is None else self.idx
-
-    def take(self, t: torch.Tensor) -> torch.Tensor:
-        """``t`` of these scenes (``t`` itself, not a copy, when they are all)."""
-        return t if self.idx is None else t[self.idx]
-
-    def take_all(self, items: list[torch.Tensor]) -> list[torch.Tensor]:
-        return items if self.idx is None else select(items, self.idx)
-
-    def eval(self, ev: Evaluation) -> Evaluation:
-        return ev if self.idx is None else sub_evaluation(ev, self.idx)
-
-    def index(self, mask: torch.Tensor) -> torch.Tensor:
-        """Outer indices of the scenes of this subset where ``mask`` (over the subset) holds."""
-        inner = torch.nonzero(mask).flatten()
-        return inner if self.idx is None else self.idx[inner]
-
-    def sub(self, keep: torch.Tensor) -> _Subset:
-        """The subset of these scenes at positions ``keep``."""
-        return _Subset(keep if self.idx is None else self.idx[keep], keep.numel())
-
-    def put(self, dst: torch.Tensor, src: torch.Tensor) -> None:
-        if self.idx is None:
-            dst.copy_(src)
-        else:
-            dst[self.idx] = src
-
-    def add(self, dst: torch.Tensor, value) -> None:
-        if self.idx is None:
-            dst += value
-        else:
-            dst[self.idx] += value
-
-
 class _InnerLoop:
     """The state of one inner loop over some scenes (copies of :class:`ALState`'s entries)."""
 
@@ -182,13 +122,14 @@ class ALSolver:
         self.opts = opts
         self.backend = backend
         self.steps = StepSolver(opts, backend)
+        self.line_search = LineSearch(model, opts)
 
     # --- inner loop -------------------------------------------------------------------
 
     def inner(self, st: ALState, scenes: torch.Tensor) -> Evaluation:
         """Minimize the AL function for the given scenes (indices), in place on ``st``.
 
-        Per-scene quantities are indexed only where some scenes stopped (:class:`_Subset`): in
+        Per-scene quantities are indexed only where some scenes stopped (:class:`SceneSubset`): in
         the common case that all of them go on, a step is a few dozen tensor operations.
 
         Returns:
@@ -212,7 +153,7 @@ class ALSolver:
     def _inner_step(self, s: _InnerLoop, scenes: torch.Tensor, ekw: dict[str, bool]) -> bool:
         """One step of the inner loop for its running scenes; ``False`` once none runs."""
         opts = self.opts
-        cur = _Subset.of(s.running)
+        cur = SceneSubset.of(s.running)
         if cur.empty:
             return False
         ev = cur.eval(s.ev_all)
@@ -235,8 +176,17 @@ class ALSolver:
             nu_h, nu_g = select(nu_h, keep), select(nu_g, keep)
         hess = self._al_hessian(ev, m_c, nu_g)
         step, solved, dmp = self._direction(s, cur, scenes, ev, hess, grad, gnorm, nu_h + nu_g, ekw)
-        search = self._line_search(s, cur, scenes, grad, step, solved, (lh, lg, m_c), ekw)
-        self._apply(s, cur, scenes, step, dmp, *search)
+        found = self.line_search.search(
+            cur.take(s.x),
+            cur.take(scenes),
+            cur.take(s.merit),
+            grad,
+            step,
+            solved,
+            (lh, lg, m_c),
+            ekw,
+        )
+        self._apply(s, cur, scenes, step, dmp, *found)
         return True
 
     def _al_hessian(self, ev: Evaluation, m_c: torch.Tensor, nu_g: list[torch.Tensor]):
@@ -317,96 +267,12 @@ class ALSolver:
         cur.put(s.since_fail, torch.where(failed_n, 0, cur.take(s.since_fail) + 1))
         return step, solved, dmp
 
-    def _line_search(self, s, cur, scenes, grad, step, solved, al, ekw):
-        """Backtracking on the AL merit from the running scenes' iterates along ``step``.
-
-        ``al``: their ``(λ_h, λ_g, μ)``.
-
-        The full steps are tried first, with derivatives where those cost little more than
-        values (residual costs: the Gauss-Newton / Newton parts come with the Jacobians the
-        constraints need anyway), so a scene that takes its full step needs no
-        re-evaluation. The scenes that backtrack then try ``line_search.trials`` step sizes
-        ``α, α β, α β², …`` per round in one evaluation (values only) and take the largest
-        that passes: the step sizes and the steps sequential backtracking would take, at a
-        fraction of its evaluation calls (each call's cost hardly depends on its size here).
-
-        Returns:
-            ``tiny`` (the step's decrease is below rounding), ``alpha``, ``accepted``, the new
-            merits, the evaluation of the full steps (``None`` where it has no derivatives)
-            and ``first (C,)``: per running scene its row there where it took its full step,
-            else ``-1``.
-        """
-        opts, model = self.opts, self.model
-        lh, lg, m_c = al
-        # derivatives at the full steps: free where every term is affine (constant Hessian),
-        # cheap for residual costs; general costs take them only where a step was accepted
-        with_derivatives = model.affine or model.residual
-        dd = (grad * step).flatten(1).sum(1)
-        m0 = cur.take(s.merit)
-        tiny = (-dd <= opts.line_search.tiny_decrease * (1.0 + m0.abs())) & solved
-        alpha = torch.ones_like(m0)
-        accepted = torch.zeros_like(solved)
-        new_merit = m0.clone()
-        first = torch.full_like(dd, -1, dtype=torch.long)
-        search = solved & (dd < 0) & ~tiny
-        xs = cur.take(s.x)
-        ls = _Subset.of(search)
-        if ls.empty:
-            return tiny, alpha, accepted, new_merit, None, first
-        xt = ls.take(xs).clone()
-        xt[:, 1:] += ls.take(step)  # α = 1 (the same arithmetic as the accepted point)
-        sc = cur.take(scenes)
-        sc = sc if ls.all else sc[ls.index_all()]
-        evt = model.evaluate(xt, sc, derivatives=with_derivatives, **ekw)
-        full_ev = evt if with_derivatives else None
-        mt = al_merit(evt, ls.take_all(lh), ls.take_all(lg), ls.take(m_c))
-        good = self._armijo(mt, ls.take(m0), ls.take(alpha), ls.take(dd))
-        gi = ls.index(good)
-        accepted[gi] = True
-        new_merit[gi] = mt[good]
-        first[gi] = torch.nonzero(good).flatten()
-        alpha[ls.index(~good)] *= opts.backtrack
-        tried = 1
-        width = opts.line_search.trials
-        while tried < opts.max_backtracks:
-            ls = _Subset.of(search & ~accepted)
-            if ls.empty:
-                break
-            k = min(width, opts.max_backtracks - tried)
-            tried += k
-            a0 = ls.take(alpha)
-            sizes = a0[None, :] * opts.backtrack ** torch.arange(k, dtype=a0.dtype)[:, None]
-            xb, stb = ls.take(xs), ls.take(step)
-            xt = xb.repeat(k, 1, 1)
-            xt[:, 1:] += sizes.reshape(-1)[:, None, None] * stb.repeat(k, 1, 1)
-            sc = cur.take(scenes)[ls.index_all()]
-            evt = model.evaluate(xt, sc.repeat(k), derivatives=False, **ekw)
-            lam_h = [v.repeat(k, 1, 1) for v in ls.take_all(lh)]
-            lam_g = [v.repeat(k, 1, 1) for v in ls.take_all(lg)]
-            mt = al_merit(evt, lam_h, lam_g, ls.take(m_c).repeat(k)).reshape(k, -1)
-            ok = self._armijo(mt, ls.take(m0)[None], sizes, ls.take(dd)[None])
-            # the largest passing step size per scene (sequential backtracking's choice)
-            hit = ok.any(0)
-            j = torch.where(hit, ok.to(torch.int8).argmax(0), k - 1)
-            cols = torch.arange(j.numel())
-            pick = torch.where(hit, sizes[j, cols], sizes[k - 1] * opts.backtrack)
-            alpha[ls.index_all()] = pick
-            gi = ls.index(hit)
-            accepted[gi] = True
-            new_merit[gi] = mt[j, cols][hit]
-        return tiny, alpha, accepted, new_merit, full_ev, first
-
-    def _armijo(self, mt, m0, alpha, dd) -> torch.Tensor:
-        """Where trial merits ``mt`` pass the Armijo test from ``m0`` at step sizes ``alpha``
-        (slope ``dd``; up to ``line_search.merit_slack`` of rounding)."""
-        slack = self.opts.line_search.merit_slack * (1.0 + m0.abs())
-        return torch.isfinite(mt) & (mt <= m0 + self.opts.armijo * alpha * dd + slack)
-
     def _apply(self, s, cur, scenes, step, dmp, tiny, alpha, accepted, new_merit, full_ev, first):
         """Take the accepted steps, update the dampings, stop the scenes that cannot go on.
 
-        ``full_ev``, ``first``: the line search's evaluation of the full steps and each running
-        scene's row there (``-1``: it did not take its full step), see :meth:`_line_search`.
+        ``full_ev``, ``first``: the line search's evaluation with derivatives of some full
+        steps and each running scene's row there (``-1``: it did not take a full step
+        evaluated so), see :meth:`~torchikkt.plan.line_search.LineSearch.search`.
         """
         opts = self.opts
         x = s.x
@@ -484,7 +350,7 @@ class ALSolver:
             scenes = torch.nonzero(~st.done).flatten()
             if scenes.numel() == 0:
                 break
-            sub = _Subset(None if scenes.numel() == st.done.numel() else scenes, scenes.numel())
+            sub = SceneSubset(None if scenes.numel() == st.done.numel() else scenes, scenes.numel())
             # the inner loop's evaluation is at the final iterates already
             ev = self.inner(st, scenes)
             lh, lg = sub.take_all(st.lam_h), sub.take_all(st.lam_g)

@@ -53,7 +53,8 @@ def slow_scenes(
         opts: the options (``max_inner``, ``stall_outer``, ``tol_violation``).
         st: the :class:`~torchikkt.plan.augmented.ALState` (its ``mark_*`` entries are
             updated: the step count, stationarity and violation at the scene's last halving).
-        sub: the scenes of this outer iteration (a ``_Subset`` of ``st``).
+        sub: the scenes of this outer iteration (a
+            :class:`~torchikkt.plan.line_search.SceneSubset` of ``st``).
         viol: ``(k,)`` their violation after it.
         stat: ``(k,)`` their stationarity after it.
 
