@@ -46,3 +46,27 @@ def test_line_search_trials_must_be_a_positive_int():
         PlanOptions(line_search={"trials": 0})
     with pytest.raises(ConfigError, match="line_search.trials"):
         PlanOptions.from_dict({"line_search": {"trials": 2.5}})
+
+
+def test_values_do_not_depend_on_whether_derivatives_come_with_them(monkeypatch):
+    # the line search evaluates full steps with derivatives and shorter ones values only;
+    # the merits, and so the steps taken, are the same either way only if the values agree
+    # to the last bit (plan/line_search.py; docs/concepts/planner.md)
+    cost, problem, x0, y = reach_touch_task("ur5e", 12, 2, spread="wide", seed=0)
+    evaluate = Model.evaluate
+    checked = []
+
+    def both(self, x, scenes, *, derivatives, **kwargs):
+        ev = evaluate(self, x, scenes, derivatives=derivatives, **kwargs)
+        if derivatives:
+            values = evaluate(self, x, scenes, derivatives=False, **kwargs)
+            assert torch.equal(ev.f, values.f)
+            for a, b in zip(ev.eq + ev.ineq, values.eq + values.ineq):
+                assert torch.equal(a.values, b.values)
+            checked.append(x.shape[0])
+        return ev
+
+    monkeypatch.setattr(Model, "evaluate", both)
+    opts = PlanOptions(warn=False, max_iterations=30)
+    Planner(cost, problem, opts).solve(x0, y)
+    assert len(checked) > 5
