@@ -110,6 +110,20 @@ def fd_jacobian(
     return torch.stack(cols, dim=-1)
 
 
+def fd_window_jacobian(term: Term, xw: torch.Tensor, y: torch.Tensor, t, eps: float = 1e-6):
+    """Central differences of ``term.value_and_jacobian``'s values in the last state of the
+    windows ``xw (W, k+1, n)``: ``(W, m, n)``, column ``i`` is ``∂/∂x_t[i]`` (compare with
+    ``jac[:, :, -1]`` of the analytic Jacobian)."""
+    cols = []
+    for i in range(xw.shape[-1]):
+        step = torch.zeros_like(xw)
+        step[:, -1, i] = eps
+        plus = term.value_and_jacobian(xw + step, y, t)[0]
+        minus = term.value_and_jacobian(xw - step, y, t)[0]
+        cols.append((plus - minus) / (2 * eps))
+    return torch.stack(cols, dim=-1)
+
+
 def check_term_jacobian(term: Term, x: torch.Tensor, y: torch.Tensor, atol: float | None = None):
     """Assert that a term's ``WindowJacobian.to_dense()`` equals central finite differences.
 

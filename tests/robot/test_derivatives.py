@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from helpers import fd_window_jacobian
 from torch.func import hessian, jacfwd, vmap
 
 from torchikkt.problem import Problem
@@ -144,15 +145,8 @@ def test_value_and_jacobian_match_torch_func(term):
 def test_jacobian_matches_finite_differences(term):
     xw, y, t = _windows(seed=1, count=2)
     _, jac = term.value_and_jacobian(xw, y, t)
-    eps = 1e-6
-    for i in range(N_STATE):
-        step = torch.zeros_like(xw)
-        step[:, 0, i] = eps
-        plus = term.value_and_jacobian(xw + step, y, t)[0]
-        minus = term.value_and_jacobian(xw - step, y, t)[0]
-        torch.testing.assert_close(
-            (plus - minus) / (2 * eps), jac[:, :, 0, i], rtol=1e-6, atol=1e-7
-        )
+    fd = fd_window_jacobian(term, xw, y, t)  # (order-0 windows: the last state is x_t)
+    torch.testing.assert_close(fd, jac[:, :, 0], rtol=1e-6, atol=1e-7)
 
 
 @pytest.mark.parametrize("term", TERMS, ids=IDS)

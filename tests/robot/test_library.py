@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from helpers import fd_window_jacobian
 
 from torchikkt.errors import ConfigError
 from torchikkt.robot import (
@@ -123,14 +124,8 @@ def _check_derivatives(term, n):
     torch.testing.assert_close(vals, vmap(term.window)(xw, y, t), rtol=1e-12, atol=1e-12)
     want = vmap(jacfwd(term.window))(xw, y, t)
     torch.testing.assert_close(jac, want, rtol=1e-10, atol=1e-11)
-    eps = 1e-6
-    for i in range(n):
-        step = torch.zeros_like(xw)
-        step[:, 0, i] = eps
-        plus = term.value_and_jacobian(xw + step, y, t)[0]
-        minus = term.value_and_jacobian(xw - step, y, t)[0]
-        fd = (plus - minus) / (2 * eps)
-        torch.testing.assert_close(fd, jac[:, :, 0, i], rtol=1e-6, atol=1e-8)
+    fd = fd_window_jacobian(term, xw, y, t)  # (order-0 windows: the last state is x_t)
+    torch.testing.assert_close(fd, jac[:, :, 0], rtol=1e-6, atol=1e-8)
 
 
 def test_link_height_is_the_link_origin_along_a_world_axis_minus_the_offset():
