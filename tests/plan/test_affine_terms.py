@@ -145,11 +145,13 @@ def test_fused_planner_equals_the_per_term_reference():
     assert float(stat.max()) <= 1e-9 and float(viol.max()) <= 1e-10
 
 
-def test_a_plan_on_the_cpu_in_float64_makes_no_torch_sparse_tensor():
+@pytest.mark.parametrize("method", ["augmented", "interior"])
+def test_a_plan_on_the_cpu_in_float64_makes_no_torch_sparse_tensor(method):
     """Its stacked rows' products are scipy's on the CSR arrays: torch's CSR tensors (and
-    torch's "sparse CSR support is in beta" notice) are made only where torch multiplies."""
+    torch's "sparse CSR support is in beta" notice) are made only where torch multiplies;
+    both methods off the QP path (their Grams too)."""
     cost, problem, x0, y = arm_problem(8, 3, batch=2, seed=1)
-    planner = Planner(cost, problem, PlanOptions(qp="off"))  # the AL path: gram too
+    planner = Planner(cost, problem, PlanOptions(qp="off", method=method))
     assert planner.solve(x0, y).all_converged
     (prep,) = planner._prepared.values()
     stacks = [prep.fused.eq, prep.fused.ineq, prep.feature_rows]

@@ -32,12 +32,10 @@ solve with them, no factorization.
 
 from __future__ import annotations
 
-import weakref
 from dataclasses import dataclass, field
 
 import numpy as np
 import scipy.linalg
-import scipy.sparse as sp
 import torch
 
 from ..problem.windows import WindowJacobian
@@ -247,25 +245,12 @@ GETRF, GETRS = scipy.linalg.lapack.get_lapack_funcs(("getrf", "getrs"), dtype=np
 """LAPACK's LU of the small Schur complements, called directly (once per factorization, then
 one solve per step)."""
 
-_HOST_GRAMS: weakref.WeakKeyDictionary[AffineRows, sp.csr_matrix] = weakref.WeakKeyDictionary()
-"""The maps of :meth:`~torchikkt.plan.affine.AffineRows.gram` as scipy matrices (float64 on
-the CPU), per stacked rows (they live as long as the planner's preparation)."""
-
 
 def _stacked_gram(rows: AffineRows, d: torch.Tensor) -> torch.Tensor:
-    """``rows.gram(d)``: on the CPU in float64 by scipy's product on the same map (torch's
-    sparse product costs ~0.3 ms a call inside the iteration, scipy's ~15 µs)."""
-    if d.device.type != "cpu" or d.dtype != torch.float64 or d.requires_grad:
-        return rows.gram(d)
-    host = _HOST_GRAMS.get(rows)
-    if host is None:
-        gt = rows.gram_t
-        host = sp.csr_matrix(
-            (gt.values().numpy(), gt.col_indices().numpy(), gt.crow_indices().numpy()),
-            shape=tuple(gt.shape),
-        )
-        _HOST_GRAMS[rows] = host
-    return torch.from_numpy(np.ascontiguousarray((host @ d.numpy().T).T))
+    """``rows.gram(d)``, contiguous (on the CPU in float64 scipy's product on the rows' own
+    host map: torch's sparse product costs ~0.3 ms a call inside the iteration, scipy's
+    ~15 µs, and no torch CSR tensor is made)."""
+    return rows.gram(d).contiguous()
 
 
 DELTA_FIRST, DELTA_MIN, DELTA_MAX = 1e-4, 1e-20, 1e40
