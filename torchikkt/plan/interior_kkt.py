@@ -39,7 +39,6 @@ import scipy.linalg
 import torch
 
 from ..problem.windows import WindowJacobian
-from .affine import AffineRows
 from .backends import BandFactor, LinearSolver
 from .banded import BlockBandedMatrix
 from .evaluation import (
@@ -221,7 +220,8 @@ def barrier_system(
     stacked: set[int] = set()  # the affine inequalities: one product for their Gram
     if fused is not None and fused.ineq is not None:
         if hess.data[0].numel() == fused.ineq.band_size:
-            gram = _stacked_gram(fused.ineq, fused.flat(sigma, fused.ineq_pos))
+            # (on the CPU in float64 scipy's product on the rows' host map, ~15 µs a call)
+            gram = fused.ineq.gram(fused.flat(sigma, fused.ineq_pos))
             hess.data += gram.reshape(hess.data.shape)
             stacked.update(fused.ineq_pos)
     for j, (v, sig) in enumerate(zip(ev.ineq, sigma)):
@@ -244,13 +244,6 @@ def barrier_system(
 GETRF, GETRS = scipy.linalg.lapack.get_lapack_funcs(("getrf", "getrs"), dtype=np.float64)
 """LAPACK's LU of the small Schur complements, called directly (once per factorization, then
 one solve per step)."""
-
-
-def _stacked_gram(rows: AffineRows, d: torch.Tensor) -> torch.Tensor:
-    """``rows.gram(d)``, contiguous (on the CPU in float64 scipy's product on the rows' own
-    host map: torch's sparse product costs ~0.3 ms a call inside the iteration, scipy's
-    ~15 µs, and no torch CSR tensor is made)."""
-    return rows.gram(d).contiguous()
 
 
 DELTA_FIRST, DELTA_MIN, DELTA_MAX = 1e-4, 1e-20, 1e40
