@@ -110,9 +110,9 @@ def test_neural_learner_is_seeded_and_lowers_the_kkt_loss(tiny):
 def test_neural_learner_plans_with_its_exact_hessian(tiny):
     setup, x, y, xt0, yt, _ = tiny
     cost, problem, _ = tl.fit_neural_learner(setup, x, y, _fixed(setup, x, y), {"max_iter": 8})
-    planned = tl.planned_cost(cost)
+    planned = tl.planned_cost(tl.NEURAL_NAME, cost)
     other = _fixed(setup, x, y)
-    assert tl.planned_cost(other) is other  # a squared-feature cost plans as it is
+    assert tl.planned_cost(tl.RICH, other) is other  # the other learners plan as they are
     res = plan(planned, problem, xt0, yt, PLAN_OPTIONS)
     assert res.status == ("converged", "converged"), res.status
     assert float(violation(setup, res.x, yt).max()) <= 1e-8

@@ -216,11 +216,11 @@ def new_learners(
 
 
 def plan_start(cost: Any, x0: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """Where the planner starts: the kernel cost's own guess (the weighted mean of its
-    centers: far from all centers an RBF cost is flat), else the start states."""
-    if isinstance(cost, KernelCost):
-        return cost.initial_guess(x0, y)
-    return x0
+    """Where the planner starts: the cost's own guess where it has one (a capability: the
+    kernel cost's weighted mean of its centers, far from which an RBF cost is flat), else
+    the start states."""
+    guess = getattr(cost, "initial_guess", None)
+    return x0 if guess is None else guess(x0, y)
 
 
 class ExactHessian(Cost):
@@ -247,11 +247,11 @@ class ExactHessian(Cost):
         return self.cost(x, y)
 
 
-def planned_cost(cost: Any) -> Any:
-    """The cost a learner plans with: a :class:`~torchikkt.costs.NeuralCost` as
-    :class:`ExactHessian` (chosen before any plan: its Gauss-Newton matrix is not its
-    Hessian), every other cost as it is."""
-    if isinstance(cost, NeuralCost):
+def planned_cost(name: str, cost: Any) -> Any:
+    """The cost learner ``name`` plans with: ``ikkt-neural``'s as :class:`ExactHessian` (a
+    protocol of the learner, chosen before any plan: its cost's Gauss-Newton matrix is not
+    its Hessian), every other learner's as it is."""
+    if name == NEURAL_NAME:
         return ExactHessian(cost)
     return cost
 
@@ -281,13 +281,14 @@ def plan_learner(
     """Plan the scenes ``y`` from ``x0`` with ``cost`` (:func:`planned_cost`, from
     :func:`plan_start`) by ``options``; for the learners in :data:`NEW`, the scenes left
     unconverged are planned once more from the same start by :data:`RETRY`."""
-    res = plan(planned_cost(cost), problem, plan_start(cost, x0, y), y, options)
+    planned, start = planned_cost(name, cost), plan_start(cost, x0, y)
+    res = plan(planned, problem, start, y, options)
     x, status = res.x.clone(), list(res.status)
     iterations = res.iterations.clone()
     retried = ~res.converged if name in NEW else torch.zeros_like(res.converged)
     if bool(retried.any()):
         again = retried.nonzero().flatten()
-        res2 = plan(planned_cost(cost), problem, plan_start(cost, x0, y)[again], y[again], RETRY)
+        res2 = plan(planned, problem, start[again], y[again], RETRY)
         x[again] = res2.x
         iterations[again] += res2.iterations
         for k, b in enumerate(again.tolist()):
