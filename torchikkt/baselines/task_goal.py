@@ -15,9 +15,9 @@ Gauss-Newton steps ``Δq = J^\\top (J J^\\top + λ I)^{-1} (p^\\star - p(q))`` f
 each step clipped to the URDF joint limits. Next to a limit the clipped steps converge
 slowly (linearly): a target there may need more than the default 200 steps to 1e-9 m, and
 the error then says so ("still shrinking: raise max_iterations"); holding the joints at
-their limits instead (an active set) was tried and reverted: it converges to the bounded
-problem's nearest stationary point, which can be far from the target where the clipped
-path gets there. The steps are minimum-norm, so on a redundant
+their limits instead (an active set) is not used: it converges to the bounded problem's
+nearest stationary point, which can be far from the target where the clipped path gets
+there. The steps are minimum-norm, so on a redundant
 arm the solution is the one reached from the seed (close to it; not the globally nearest):
 the baselines seed it with their own goal (the blended demos' final state), so the goal
 posture stays that of the demos and only moves as far as the target asks.
