@@ -121,7 +121,7 @@ def test_neural_learner_plans_with_its_exact_hessian(tiny):
     torch.testing.assert_close(planned(res.x, yt), cost(res.x, yt), rtol=0, atol=0)
 
 
-def test_plan_learner_retries_the_new_learners_unconverged_scenes_by_the_interior_method(tiny):
+def test_plan_learner_retries_every_learners_unconverged_scenes_by_the_interior_method(tiny):
     setup, x, y, xt0, yt, _ = tiny
     cost, problem, _ = tl.fit_rich_learner(setup, x, y)
     short = PlanOptions(warn=False, max_iterations=1)  # stops the scenes at the limit
@@ -138,7 +138,7 @@ def test_plan_learner_retries_the_new_learners_unconverged_scenes_by_the_interio
     want[stopped] += again.iterations
     torch.testing.assert_close(got.iterations, want)
     assert float(violation(setup, got.x, yt).max()) <= 1e-8
-    # the other learners keep the first plan as it is
-    kept = tl.plan_learner("ikkt-fixed", cost, problem, xt0, yt, short)
-    assert not bool(kept.retried.any()) and torch.equal(kept.converged, first.converged)
-    torch.testing.assert_close(kept.x, first.x, rtol=0, atol=0)
+    # the rule reads the planner's status only: every learner's scenes are retried alike
+    other = tl.plan_learner("ikkt-fixed", cost, problem, xt0, yt, short)
+    assert torch.equal(other.retried, stopped)
+    torch.testing.assert_close(other.x, got.x, rtol=0, atol=0)

@@ -49,10 +49,13 @@ heights; test scenes inside that range (``interpolation``) and outside it, 2–6
   whole library at once with per-step weights fit exactly, the RBF-kernel cost of Sec. 4
   with its width chosen by leave-one-demo-out, and a neural cost trained on the KKT loss
   over the hand-picked features, all on the training demos only
-  (:mod:`torchikkt.experiments.transfer_learners`); a test scene whose plan by one of
-  these three stops unconverged is planned again by the interior-point method, and the
-  neural cost is planned with its exact Hessian
-  (:func:`~torchikkt.experiments.transfer_learners.plan_learner`).
+  (:mod:`torchikkt.experiments.transfer_learners`); the neural cost is planned with its
+  exact Hessian.
+
+Every learner above plans a test scene with the augmented Lagrangian; a scene it leaves
+unconverged is planned once more from the same start by the interior-point method, the
+same rule for every learner
+(:func:`~torchikkt.experiments.transfer_learners.plan_learner`).
 
 Copying baselines, each given the teacher's own final joint state of the test scene as its
 goal (an oracle goal, in their favour): the mean demo and ``DemoBlend`` (its width chosen by

@@ -25,10 +25,11 @@ the test scenes with the test scene's constraints, like the other IKKT rows:
   Gauss-Newton matrix of the MLP's features, which converges linearly at a minimum where
   they are not zero.
 
-The three plan each test scene with the augmented Lagrangian (``transfer.PLAN_OPTIONS``,
-400 iterations, as every learner); a scene it leaves unconverged is planned once more from
-the same start by the interior-point method (:data:`RETRY`, 400 steps): a rule fixed
-before any test scene, which uses the planner's own status only (:func:`plan_learner`).
+Every learner of the experiment that plans (these three, the other IKKT learners and CIOC)
+plans each test scene with the augmented Lagrangian (``transfer.PLAN_OPTIONS``, 400
+iterations); a scene it leaves unconverged is planned once more from the same start by the
+interior-point method (:data:`RETRY`, 400 steps): a rule fixed before any test scene, the
+same for every learner, which uses the planner's own status only (:func:`plan_learner`).
 """
 
 from __future__ import annotations
@@ -66,7 +67,7 @@ __all__ = [
 
 RICH, KERNEL, NEURAL_NAME = "ikkt-rich", "ikkt-kernel", "ikkt-neural"
 NEW = (RICH, KERNEL, NEURAL_NAME)
-"""The learners of this module (the ones :func:`plan_learner` retries)."""
+"""The learners of this module."""
 RETRY = PlanOptions(warn=False, max_iterations=400, method="interior")
 """How :func:`plan_learner` plans a scene again that the first plan left unconverged."""
 QUICK = (RICH,)
@@ -279,13 +280,14 @@ def plan_learner(
     name: str, cost: Any, problem: Problem, x0: torch.Tensor, y: torch.Tensor, options: Any
 ) -> LearnerPlan:
     """Plan the scenes ``y`` from ``x0`` with ``cost`` (:func:`planned_cost`, from
-    :func:`plan_start`) by ``options``; for the learners in :data:`NEW`, the scenes left
-    unconverged are planned once more from the same start by :data:`RETRY`."""
+    :func:`plan_start`) by ``options``; the scenes left unconverged are planned once more
+    from the same start by :data:`RETRY` (every learner: the rule reads only the planner's
+    status, not the learner's name)."""
     planned, start = planned_cost(name, cost), plan_start(cost, x0, y)
     res = plan(planned, problem, start, y, options)
     x, status = res.x.clone(), list(res.status)
     iterations = res.iterations.clone()
-    retried = ~res.converged if name in NEW else torch.zeros_like(res.converged)
+    retried = ~res.converged
     if bool(retried.any()):
         again = retried.nonzero().flatten()
         res2 = plan(planned, problem, start[again], y[again], RETRY)
