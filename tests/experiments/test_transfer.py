@@ -11,7 +11,7 @@ import pytest
 import torch
 from helpers import restore_threads  # noqa: F401  (fixture)
 
-from torchikkt.experiments import transfer
+from torchikkt.experiments import transfer, transfer_targets
 
 pytestmark = [
     pytest.mark.usefixtures("restore_threads"),
@@ -66,6 +66,10 @@ def test_transfer_quick(tmp_path, monkeypatch):
         copies = ("mean-demo", "demo-blend", "dmp", "promp")
         best_copy = min(by[split, m]["dtw_mean"] for m in copies)
         assert library["dtw_mean"] < 0.9 * best_copy
+    # the targets table reads these rows: on the quick span run every target holds
+    (met,) = transfer_targets.targets(rows)
+    assert (met["task"], met["arm"], met["teacher"]) == ("plane", "iiwa7", "span")
+    assert met["constraints"] and met["dtw"] and met["interpolation"] and met["cost"], met
 
 
 def test_scenes_are_seeded_and_split_by_the_table_drop():

@@ -91,6 +91,7 @@ from ..problem import Problem
 from .common import ensure_dir, new_figure, one_thread, print_table, save_figure, write_rows
 from .registry import register_experiment
 from .transfer_learners import new_learners, plan_learner
+from .transfer_targets import targets
 from .transfer_tasks import (
     DT,
     ELBOW,
@@ -359,6 +360,26 @@ def tasks_of(task: str | None) -> list[str]:
     return [task]
 
 
+TARGET_KEYS = (
+    "task",
+    "arm",
+    "teacher",
+    "constraints",
+    "ikkt_short",
+    "copies_feasible",
+    "dtw",
+    "best",
+    "best_dtw",
+    "baseline",
+    "baseline_dtw",
+    "interpolation",
+    "cost",
+    "teacher_cost_worst",
+)
+"""The columns of the targets table :func:`run` prints after the rows
+(:func:`~torchikkt.experiments.transfer_targets.targets`)."""
+
+
 @register_experiment(
     NAME, "teachers outside the features, scenes outside the demos (24)", options=("task",)
 )
@@ -368,7 +389,9 @@ def run(
     quick: bool = False,
     task: str | None = None,
 ) -> list[dict]:
-    """Run the transfer experiment; print its table, write JSON rows and a figure per task.
+    """Run the transfer experiment; print its rows and which of issue 24's targets they meet
+    (:func:`~torchikkt.experiments.transfer_targets.targets`), write JSON rows and a figure
+    per task.
 
     Args:
         json_path: where to write the rows (default ``out_dir/transfer.json``).
@@ -427,6 +450,7 @@ def run(
         "teacher_cost_max",
     ]
     print_table(rows, keys if tasks == ["plane"] else ["task", *keys])
+    print_table(targets(rows), TARGET_KEYS, title="issue 24's targets")
     write_rows(json_path or out / f"{NAME}.json", rows)
     return rows
 
