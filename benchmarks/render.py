@@ -1,14 +1,15 @@
-"""Render the tables of docs/benchmarks.md from the dated results in benchmarks/results/.
+"""Render the measured tables of the docs from the dated results in benchmarks/results/.
 
-Each result file is one run of a benchmark (``benchmark``, ``table``, ``date``,
-``command``, ``machine``, ``load``, ``idle``, ``versions``, ``rows``; see
-benchmarks/README.md). The docs page holds one table per benchmark, between the markers
+Each result file is one run of a benchmark or experiment (``benchmark``, ``table``,
+``date``, ``command``, ``machine``, ``load``, ``idle``, ``versions``, ``rows``; see
+benchmarks/README.md). A docs page (docs/benchmarks.md, and any other page of docs/ with a
+marker, such as an experiment's) holds a table between the markers
 ``<!-- render: BENCHMARK/TABLE -->`` and ``<!-- /render -->``; each is rendered from the
 latest idle run of that benchmark and table (the latest run if none was idle).
 
     python benchmarks/render.py           # print the rendered tables
-    python benchmarks/render.py --write   # rewrite them in docs/benchmarks.md
-    python benchmarks/render.py --check   # exit 1 if the page differs (what the test checks)
+    python benchmarks/render.py --write   # rewrite them in the pages
+    python benchmarks/render.py --check   # exit 1 if a page differs (what the test checks)
 """
 
 from __future__ import annotations
@@ -107,26 +108,38 @@ def render_page(text: str, results: list[dict]) -> str:
     return MARKER.sub(sub, text)
 
 
+def pages(docs: Path = ROOT / "docs") -> list[Path]:
+    """Every page of ``docs`` with a table marker (docs/benchmarks.md first)."""
+    marked = [p for p in sorted(docs.rglob("*.md")) if MARKER.search(p.read_text())]
+    return sorted(marked, key=lambda p: p != PAGE)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     group = parser.add_mutually_exclusive_group()
-    group.add_argument("--write", action="store_true", help="rewrite docs/benchmarks.md")
-    group.add_argument("--check", action="store_true", help="exit 1 if the page is stale")
+    group.add_argument("--write", action="store_true", help="rewrite the marked pages")
+    group.add_argument("--check", action="store_true", help="exit 1 if a page is stale")
     args = parser.parse_args(argv)
     results = load_results()
-    text = PAGE.read_text()
-    new = render_page(text, results)
-    if args.write:
-        PAGE.write_text(new)
-    elif args.check:
-        if new != text:
-            print("docs/benchmarks.md is stale: run python benchmarks/render.py --write")
-            return 1
-    else:
-        for m in MARKER.finditer(text):
-            print(
-                f"## {m.group(2)}/{m.group(3)}\n\n{render(latest(results, m.group(2), m.group(3)))}"
-            )
+    stale = []
+    for page in pages():
+        text = page.read_text()
+        new = render_page(text, results)
+        name = page.relative_to(ROOT)
+        if args.write:
+            if new != text:
+                page.write_text(new)
+        elif args.check:
+            if new != text:
+                stale.append(name)
+        else:
+            for m in MARKER.finditer(text):
+                table = render(latest(results, m.group(2), m.group(3)))
+                print(f"## {name}: {m.group(2)}/{m.group(3)}\n\n{table}")
+    for name in stale:
+        print(f"{name} is stale: run python benchmarks/render.py --write")
+    if stale:
+        return 1
     return 0
 
 
