@@ -494,3 +494,15 @@ def test_gradient_options_for_an_exact_fit_are_refused_naming_the_fix(tmp_path, 
     check_exact_fit_trainer(
         exact, SimpleNamespace(gradient_clip_val=None, accumulate_grad_batches=1)
     )
+
+
+def test_automatic_optimization_is_lightnings_switch_and_leaves_trainable_alone():
+    exact = LinearCostModule(problem_file="recipes/point2d.yaml", solve_exact=True)
+    trained = LinearCostModule(problem_file="recipes/point2d.yaml", solve_exact=False)
+    assert not exact.automatic_optimization and trained.automatic_optimization
+    trained.automatic_optimization = False  # manual optimization of a trained cost
+    assert not trained.automatic_optimization and trained.trainable
+    exact.automatic_optimization = True  # an exact fit stays manual
+    assert not exact.automatic_optimization and not exact.trainable
+    trained.automatic_optimization = True
+    assert trained.automatic_optimization and trained.trainable

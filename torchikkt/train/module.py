@@ -368,12 +368,17 @@ class KKTModule(pl.LightningModule):
         exactly (:attr:`trainable` false), whose training steps only log the loss.
 
         Lightning's manual mode refuses ``Trainer(gradient_clip_val=...)`` and
-        ``accumulate_grad_batches``, which do nothing for an exact fit."""
-        return bool(self.trainable)
+        ``accumulate_grad_batches``, which do nothing for an exact fit.
+
+        Setting it is Lightning's switch, as on any module: ``False`` puts a trained cost
+        into manual optimization (your ``training_step`` then steps the optimizers);
+        whether the cost is trained (:attr:`trainable`) does not change, and an exactly
+        solved cost stays manual whatever is set."""
+        return bool(self._automatic_optimization) and bool(self.trainable)
 
     @automatic_optimization.setter
     def automatic_optimization(self, value: bool) -> None:
-        self.trainable = bool(value)
+        self._automatic_optimization = bool(value)
 
     def validation_step(self, batch: dict, batch_idx: int) -> None:
         with torch.enable_grad():
