@@ -339,3 +339,51 @@ def test_the_host_matrices_are_the_stacks_of_the_rows_csr_arrays():
         for part in ("indptr", "indices", "data"):
             assert np.array_equal(getattr(got, part), getattr(mat, part)), (name, part)
     assert qp.rho > 0
+
+
+def test_the_host_plans_are_the_torch_paths():
+    """On the CPU in float64 the QP path stays on the host to the end (the check by the
+    stacked rows); the torch path (where the rows have no host matrices) gives the same plans,
+    multipliers, objectives and working sets."""
+    cost, problem, x0, y = arm_problem(12, 4, batch=3, seed=2)
+    planner = Planner(cost, problem)
+    host = planner.solve(x0, y)
+    ((_, qp),) = planner._qp.values()
+    qp.rows_zt = None  # (the torch path's switch: no host transpose of the stacked rows)
+    ref = planner.solve(x0, y)
+    assert used_qp(host) and used_qp(ref) and host.converged.all()
+    assert torch.equal(host.x, ref.x) and torch.equal(host.iterations, ref.iterations)
+    torch.testing.assert_close(host.objective, ref.objective, rtol=1e-13, atol=0)
+    torch.testing.assert_close(host.stationarity, ref.stationarity, rtol=0, atol=1e-12)
+    torch.testing.assert_close(host.violation, ref.violation, rtol=0, atol=1e-14)
+    for name, lam in host.multipliers.items():
+        assert torch.equal(lam, ref.multipliers[name]), name
+    assert [h["active_set"] for h in host.history] == [h["active_set"] for h in ref.history]
+    assert host.history[-1]["objective"] == host.objective.tolist()
+
+
+def test_the_qp_path_reaches_piqps_optimum():
+    """The QP path against an independent QP solver on the exported problem (small T)."""
+    piqp = pytest.importorskip("piqp")
+    from torchikkt.bench.convex import export_qp
+
+    for cost, problem, x0, y in (arm_problem(12, 3, batch=3, seed=5), random_qp(batch=3)):
+        ours = plan(cost, problem, x0, y)
+        assert used_qp(ours) and ours.converged.all()
+        qp = export_qp(cost, problem, x0, y)
+        for b in range(x0.shape[0]):
+            s = piqp.SparseSolver()
+            s.settings.eps_abs = s.settings.eps_rel = 1e-11
+            s.setup(qp.H, qp.g[b], qp.A, qp.b[b], qp.C, None, qp.d[b])
+            s.solve()
+            z = np.array(s.result.x)
+            f = qp.objective(z, b)
+            assert float(ours.objective[b]) == pytest.approx(f, rel=1e-9, abs=1e-12)
+            mine = ours.x[b, 1:].reshape(-1).numpy()
+            assert np.abs(mine - z).max() <= 1e-6
+            # the same tight inequality rows, and ours' multipliers only on them (the arm's
+            # rest equality and last limits are dependent: its multipliers are not unique)
+            tight = qp.C @ mine - qp.d[b] > -1e-7
+            assert np.array_equal(tight, qp.C @ z - qp.d[b] > -1e-7) and tight.any()
+            lam = torch.cat([ours.multipliers[t.name][b].reshape(-1) for t in problem.inequalities])
+            assert (lam.numpy() > 0).any() and not (lam.numpy() > 0)[~tight].any()

@@ -31,7 +31,6 @@ Lagrangian (:class:`~torchikkt.plan.augmented.ALSolver`).
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -44,6 +43,7 @@ from .backends import BandFactor, LinearSolver
 from .backends.dual_qp import active_set_dual, dual_qp
 from .backends.host_band import host_band
 from .banded import BlockBandedMatrix
+from .convex_result import host_kkt_check, host_per_term, per_term, qp_history
 from .model import Model
 from .options import PlanOptions
 
@@ -191,6 +191,10 @@ class QPStructure:
         self.stacked_rows = None
         if all(rows.on_host for rows in stacks):
             self.stacked_rows = _stacked([rows.csr for rows in stacks], (horizon + 1) * n)
+        # the check's gradient: the stacked rows' transpose over x_{1:T}, one product
+        self.rows_zt = None
+        if self.stacked_rows is not None:
+            self.rows_zt = _stacked([f_z, a_z, g_z], n_z).T.tocsr()
         self.c_zt = self.c_z.T.tocsr()  # (faster than the view for its many columns)
         self.g_zt_csc = self.g_z.T
         self.m_e, self.m_i = self.a_z.shape[0], self.g_z.shape[0]
@@ -298,59 +302,77 @@ class QPStructure:
                 ``λ > 0`` start in the working set.
             opts: the options (tolerances, ``qp_iterations``, ``max_iterations``).
         """
-        b = x.shape[0]
-        u, q, f0, c_e, c_i, au, gu, warm = self._scene_data(model, x, lam_g)
-        tol_v = opts.tol_violation
+        data = self._scene_data(model, x, lam_g)
+        z_all, nu_all, steps, found, trace = self._solve_scenes(data, opts)
+        fused = model.prepared.fused
+        m_e = self.m_e
+        if self.rows_zt is not None and x.dtype == torch.float64 and x.device.type == "cpu":
+            # on the host to the end: the check by the stacked rows, tensors made once
+            b = x.shape[0]
+            xs_np = np.empty((b, self.n_z // self.n + 1, self.n))
+            xs_np[:, 0] = data[0]
+            xs_np[:, 1:] = z_all.reshape(b, -1, self.n)
+            checked = host_kkt_check(
+                self.stacked_rows, self.rows_zt, self.w, data[1], xs_np, nu_all, self.m_f, m_e
+            )
+            objective, stat, viol = checked
+            ok = (stat <= opts.tol_stationarity) & (viol <= opts.tol_violation) & found
+            history = qp_history(trace, steps, ok.tolist(), objective, viol, stat)
+            return QPOutcome(
+                x=torch.from_numpy(xs_np),
+                lam_h=host_per_term(nu_all[:, :m_e], fused.eq, fused.eq_pos, model.eq),
+                lam_g=host_per_term(nu_all[:, m_e:], fused.ineq, fused.ineq_pos, model.ineq),
+                iterations=torch.from_numpy(steps),
+                history=history,
+                objective=torch.from_numpy(objective),
+                stationarity=torch.from_numpy(stat),
+                violation=torch.from_numpy(viol),
+                solved=torch.from_numpy(ok),
+            )
+        xs, nu_e, nu_i = self._tensors(x, z_all, nu_all[:, :m_e], nu_all[:, m_e:])
+        # the planner's own KKT check, in the plan's dtype
+        objective_t, stat_t, viol_t = self._kkt_check(model, xs, nu_e, nu_i)
+        ok_t = (stat_t <= opts.tol_stationarity) & (viol_t <= opts.tol_violation)
+        solved = ok_t & torch.from_numpy(found).to(ok_t.device)
+        return QPOutcome(
+            x=xs,
+            lam_h=per_term(nu_e, fused.eq, fused.eq_pos, model.eq),
+            lam_g=per_term(nu_i, fused.ineq, fused.ineq_pos, model.ineq),
+            iterations=torch.from_numpy(steps).to(x.device),
+            history=qp_history(trace, steps, solved.tolist(), objective_t, viol_t, stat_t),
+            objective=objective_t,
+            stationarity=stat_t,
+            violation=viol_t,
+            solved=solved,
+        )
+
+    def _solve_scenes(self, data, opts: PlanOptions):
+        """:meth:`_solve_scene` for each scene of the host data of :meth:`_scene_data`:
+        ``z (B, N)``, the stacked multipliers ``(B, m_e + m_i)``, the steps and whether
+        it settled ``(B,)``, and per step the trace entries ``(scene, objective, violation,
+        stationarity, working-set size)``."""
+        u, q, f0, c_e, c_i, au, gu, warm = data[2:]
+        b = u.shape[0]
         limit = min(opts.qp_iterations, opts.max_iterations)
         z_all = np.zeros((b, self.n_z))
-        nu_e_all = np.zeros((b, self.m_e))
-        nu_i_all = np.zeros((b, self.m_i))
+        nu_all = np.zeros((b, self.m_e + self.m_i))
         steps = np.zeros(b, dtype=np.int64)
         found = np.zeros(b, dtype=bool)
-        # per step: (scene, objective, violation, stationarity, working-set size)
         trace: list[list[tuple[int, float, float, float, int]]] = []
         for bi in range(b):
-            res = self._solve_scene(
-                u[bi],
-                q[bi],
-                float(f0[bi]),
-                c_e[bi],
-                c_i[bi],
-                au[bi],
-                gu[bi],
-                warm[bi],
-                tol_v,
-                opts.tol_stationarity,
-                limit,
-            )
-            sol, scene_trace = res
+            sol, scene_trace = self._solve_scene(
+                u[bi], q[bi], float(f0[bi]), c_e[bi], c_i[bi], au[bi], gu[bi], warm[bi],
+                opts.tol_violation, opts.tol_stationarity, limit,
+            )  # fmt: skip
             if sol is not None:
-                z_all[bi], nu_e_all[bi], nu_i_all[bi] = sol
+                z_all[bi], nu_all[bi, : self.m_e], nu_all[bi, self.m_e :] = sol
                 found[bi] = True
             steps[bi] = len(scene_trace)
             for k, (fv, v, sv, size) in enumerate(scene_trace):
                 while len(trace) <= k:
                     trace.append([])
                 trace[k].append((bi, fv, v, sv, size))
-        xs, nu_e, nu_i = self._tensors(x, z_all, nu_e_all, nu_i_all)
-        # the planner's own KKT check, in the plan's dtype
-        objective, stat, viol = self._kkt_check(model, xs, nu_e, nu_i)
-        ok = (stat <= opts.tol_stationarity) & (viol <= opts.tol_violation)
-        solved = ok & torch.as_tensor(found, device=x.device)
-        history = _history(trace, steps, solved.tolist(), objective, viol, stat)
-        return QPOutcome(
-            x=xs,
-            lam_h=_per_term(nu_e, model.prepared.fused.eq, model.prepared.fused.eq_pos, model.eq),
-            lam_g=_per_term(
-                nu_i, model.prepared.fused.ineq, model.prepared.fused.ineq_pos, model.ineq
-            ),
-            iterations=torch.as_tensor(steps, device=x.device),
-            history=history,
-            objective=objective,
-            stationarity=stat,
-            violation=viol,
-            solved=solved,
-        )
+        return z_all, nu_all, steps, found, trace
 
     def _tensors(self, x: torch.Tensor, z_all, nu_e_all, nu_i_all):
         """The trajectories and the stacked multipliers of the host solutions, in ``x``'s
@@ -407,18 +429,19 @@ class QPStructure:
         return [next(got) if rows is not None and off is not None else None for rows, off in blocks]
 
     def _scene_data(self, model: Model, x: torch.Tensor, lam_g: list[torch.Tensor]):
-        """Per scene on the host: ``u = Ĥ⁻¹ q̂``, ``∇f`` and ``f`` at ``z = 0``, the constraint
-        values there, ``A u``, ``G u`` and the warm-started working set."""
+        """Per scene on the host: ``x_0``, the stacked rows' offsets (features, equalities,
+        inequalities), ``u = Ĥ⁻¹ q̂``, ``∇f`` and ``f`` at ``z = 0``, the constraint values
+        there, ``A u``, ``G u`` and the warm-started working set."""
         b, n = x.shape[0], self.n
         fused = model.prepared.fused
         m_f, m_e = self.m_f, self.m_e
         x0 = x[:, 0].detach().cpu().numpy().astype(np.float64).reshape(b, n)
+        offsets = [model.feature_offset, model.eq_offset, model.ineq_offset]
+        offset = np.concatenate([_host(v, b) for v in offsets], 1)
         # values at z = 0 (x_0 fixed): feature residuals, constraint values (rows of C_0 x_0
         # as the split products gave them: a row's sum does not depend on the others)
-        at0 = (self.c_0 @ x0.T).T
-        r0 = at0[:, :m_f] + _host(model.feature_offset, b)
-        c_e = at0[:, m_f : m_f + m_e] + _host(model.eq_offset, b) if m_e else np.zeros((b, 0))
-        c_i = at0[:, m_f + m_e :] + _host(model.ineq_offset, b) if self.m_i else np.zeros((b, 0))
+        at0 = (self.c_0 @ x0.T).T + offset
+        r0, c_e, c_i = at0[:, :m_f], at0[:, m_f : m_f + m_e], at0[:, m_f + m_e :]
         q = 2.0 * (self.f_zt @ (self.w * r0).T).T  # (B, N) ∇f at z = 0
         f0 = (self.w * r0 * r0).sum(1)
         q_hat = q + self.rho * (self.a_zt @ c_e.T).T if m_e else q
@@ -429,7 +452,7 @@ class QPStructure:
         if self.m_i and fused.ineq is not None:
             flat = fused.flat(list(lam_g), fused.ineq_pos)
             warm = flat.detach().cpu().numpy() > 0
-        return u, q, f0, c_e, c_i, au, gu, warm
+        return x0, offset, u, q, f0, c_e, c_i, au, gu, warm
 
     def _solve_scene(
         self,
@@ -522,46 +545,3 @@ class QPStructure:
                 return None, trace
             nu_old = nu
         return None, trace
-
-
-def _per_term(flat: torch.Tensor, rows: AffineRows | None, pos: list[int], caches):
-    """Per term ``(B, R, m)`` multipliers from the stacked ``flat (B, rows)``: the stacked
-    terms' parts, zeros for the others (terms without active steps)."""
-    b = flat.shape[0]
-    out: list[torch.Tensor | None] = [None] * len(caches)
-    if rows is not None and flat.shape[1]:
-        for i, v in zip(pos, rows.split(flat)):
-            out[i] = v.clone()
-    return [flat.new_zeros(b, *c.offset.shape[1:]) if v is None else v for v, c in zip(out, caches)]
-
-
-def _history(trace, steps, solved_l, objective, viol, stat) -> list[dict[str, Any]]:
-    """One history entry per active-set step; a scene's values stay once it has finished
-    (those of the accepted plans: the model's)."""
-    b = len(solved_l)
-    # history: one entry per active-set step; a scene's values stay once it has finished
-    obj_l, viol_l, stat_l = [math.nan] * b, [math.inf] * b, [math.inf] * b
-    size_l = [0] * b
-    history: list[dict[str, Any]] = []
-    last = steps - 1
-    for k, entries in enumerate(trace):
-        finished = []
-        for bi, fv, v, sv, size in entries:
-            obj_l[bi], viol_l[bi], stat_l[bi], size_l[bi] = fv, v, sv, size
-            if k == last[bi] and solved_l[bi]:  # the model's values of the accepted plan
-                finished.append(bi)
-                obj_l[bi] = float(objective[bi])
-                viol_l[bi] = float(viol[bi])
-                stat_l[bi] = float(stat[bi])
-        history.append(
-            {
-                "outer": k,
-                "objective": list(obj_l),
-                "violation": list(viol_l),
-                "stationarity": list(stat_l),
-                "mu": [0.0] * b,
-                "polished": finished,
-                "active_set": list(size_l),
-            }
-        )
-    return history
