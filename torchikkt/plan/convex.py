@@ -413,20 +413,13 @@ class QPStructure:
         return f, stat, viol
 
     def _stacked_values(self, blocks, xs: torch.Tensor) -> list[torch.Tensor | None]:
-        """``A vec(x) + a`` of each ``(rows, offsets)`` block (``None`` where it has none):
-        one host product of the blocks stacked where their products are scipy's (the same
-        rows' sums), else :meth:`~torchikkt.plan.affine.AffineRows.values` each."""
-        present = [(rows, off) for rows, off in blocks if rows is not None and off is not None]
-        if self.stacked_rows is None or xs.dtype != torch.float64 or xs.device.type != "cpu":
-            got = iter([rows.values(xs, off) for rows, off in present])
-        else:
-            prod = torch.from_numpy(self.stacked_rows @ xs.reshape(xs.shape[0], -1).numpy().T)
-            parts, start = [], 0
-            for rows, off in present:
-                parts.append(prod[start : start + rows.rows].T + off)
-                start += rows.rows
-            got = iter(parts)
-        return [next(got) if rows is not None and off is not None else None for rows, off in blocks]
+        """``A vec(x) + a`` of each ``(rows, offsets)`` block (``None`` where it has none), by
+        :meth:`~torchikkt.plan.affine.AffineRows.values` (the host path's check is
+        :func:`~torchikkt.plan.convex_result.host_kkt_check`)."""
+        return [
+            rows.values(xs, off) if rows is not None and off is not None else None
+            for rows, off in blocks
+        ]
 
     def _scene_data(self, model: Model, x: torch.Tensor, lam_g: list[torch.Tensor]):
         """Per scene on the host: ``x_0``, the stacked rows' offsets (features, equalities,
@@ -478,20 +471,23 @@ class QPStructure:
             stationarity, rows)`` per step taken (host values; ``rows``: working-set rows with
             ``ν > 0``).
         """
-        m_e = self.m_e
+        m_e, m_i = self.m_e, self.m_i
         work = np.nonzero(warm)[0]
         nu_old = np.zeros(m_e + work.size)
         add_tol = 0.5 * tol_v
         trace: list[tuple[float, float, float, int]] = []
         refinements = 0
+        # the dual's right-hand side: the equality rows', then the working set's of these
+        r_e, r_i = c_e - au, c_i - gu
+        pad = np.full(m_i + 1, -np.inf)  # g with a -inf for the rows without a neighbour
+        nu_all = np.zeros(m_e + m_i)
         while len(trace) < limit:
             if m_e + work.size > self.max_rows:
                 return None, trace
             y_k, s_ek, gy_k = self._columns(work)
             schur = self._schur(work, s_ek, gy_k)
-            r = np.concatenate([c_e - au, c_i[work] - gu[work]])
-            bounded = np.zeros(m_e + work.size, dtype=bool)
-            bounded[m_e:] = True
+            r = np.concatenate([r_e, r_i[work]])
+            bounded = np.arange(m_e + work.size) >= m_e
             if r.size:
                 nu = active_set_dual(schur, r, nu_old, bounded, 0.25 * tol_v)
                 if nu is None:  # the polish's dual QP (bounded least squares)
@@ -504,22 +500,21 @@ class QPStructure:
             values = self.c_zh @ z  # the equality rows, the inequality rows, then H z
             h, g, hz = values[:m_e] + c_e, values[m_e : self.m_c] + c_i, values[self.m_c :]
             viol = max(float(np.abs(h).max(initial=0.0)), float(g.max(initial=0.0)))
-            nu_all = np.zeros(m_e + self.m_i)
             nu_all[:m_e] = nu[:m_e]
             nu_all[m_e + work] = nu[m_e:]
             grad_l = hz + q + self.c_zt @ nu_all
             obj = f0 + float(q @ z) + 0.5 * float(z @ hz)
             stat = float(np.abs(grad_l).max(initial=0.0))
             trace.append((obj, viol, stat, int((nu[m_e:] > 0).sum())))
-            outside = np.ones(self.m_i, dtype=bool)
-            outside[work] = False
             # violated rows join where their violation is largest among their step neighbours
             # (a violated stretch of steps is usually held by one or two active rows)
-            pad = np.append(g, -np.inf)
+            pad[:m_i] = g
             peak = (g > pad[self.prev]) & (g >= pad[self.next])  # a plateau: its first row
-            join = np.nonzero(outside & (g > add_tol) & peak)[0]
+            violated = g > add_tol
+            violated[work] = False  # (the rows outside the working set)
+            join = np.flatnonzero(violated & peak)
             if join.size == 0:
-                join = np.nonzero(outside & (g > add_tol))[0]
+                join = np.flatnonzero(violated)
             if join.size:
                 work = np.concatenate([work, join])
                 order = np.argsort(work)

@@ -35,7 +35,12 @@ class TermCache:
     """Evaluates one term; affine terms reuse their constant Jacobian and per-scene offset."""
 
     def __init__(
-        self, term: Term, x: torch.Tensor, y: torch.Tensor, affine: AffineJacobian | None = None
+        self,
+        term: Term,
+        x: torch.Tensor,
+        y: torch.Tensor,
+        affine: AffineJacobian | None = None,
+        zero: torch.Tensor | None = None,
     ) -> None:
         self.term = term
         self.linear = is_affine(term)
@@ -47,8 +52,9 @@ class TermCache:
             self.jac = affine.jac
             self.index = affine.index
             self.horizon = affine.horizon
-            # the value at x = 0, (B_all, R, m)
-            self.offset = term.evaluate(torch.zeros_like(x), y, jacobian=False).values.to(x)
+            # the value at x = 0, (B_all, R, m) (``zero``: zeros like ``x``, shared by terms)
+            zero = torch.zeros_like(x) if zero is None else zero
+            self.offset = term.evaluate(zero, y, jacobian=False).values.to(x)
 
     def evaluate(self, x: torch.Tensor, scenes: torch.Tensor, jacobian: bool) -> TermValue:
         if not self.linear:
@@ -279,13 +285,16 @@ class Model:
         self.grouped = prepared.grouped
         aff = prepared.affine
         with torch.no_grad():
-            self.eq = [TermCache(t, x, y, aff.get(id(t))) for t in problem.equalities]
-            self.ineq = [TermCache(t, x, y, aff.get(id(t))) for t in problem.inequalities]
+            zero = torch.zeros_like(x)  # (every affine term's offset is its value here)
+            self.eq = [TermCache(t, x, y, aff.get(id(t)), zero) for t in problem.equalities]
+            self.ineq = [TermCache(t, x, y, aff.get(id(t)), zero) for t in problem.inequalities]
             if self.squared:
                 self.feature_terms = prepared.feature_terms
                 self.weights = prepared.weights
                 self.curvature_floor = prepared.curvature_floor
-                self.features = [TermCache(t, x, y, aff.get(id(t))) for t in self.feature_terms]
+                self.features = [
+                    TermCache(t, x, y, aff.get(id(t)), zero) for t in self.feature_terms
+                ]
             fused = prepared.fused
             b_all = y.shape[0]
 

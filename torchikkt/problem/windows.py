@@ -66,6 +66,16 @@ def _gather_index(tile: bool, n: int, r: int, device: torch.device) -> torch.Ten
     return index  # type: ignore[return-value]
 
 
+def gather_windows(x: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """``x[:, index]``: the windows ``(B, R, k+1, n)`` of ``x (B, T+1, n)`` for a window
+    index ``(R, k+1)``, by one ``index_select`` (the same entries; a third of advanced
+    indexing's fixed cost) where no gradient flows through ``x`` (there advanced indexing,
+    whose backward sums the repeated states as before)."""
+    if x.requires_grad and torch.is_grad_enabled():
+        return x[:, index]
+    return x.index_select(1, index.reshape(-1)).reshape(x.shape[0], *index.shape, x.shape[2])
+
+
 def repeat_rows(y: torch.Tensor, r: int) -> torch.Tensor:
     """Each row of ``y (B, p)`` ``r`` times in a row: ``(B r, p)``, the scene of each of the
     ``B r`` windows (one gather with a cached index)."""
@@ -213,7 +223,7 @@ def evaluate_windows(
     horizon = x.shape[1] - 1
     if index is None:
         index = window_index(steps.to(x.device), order)
-    windows = x[:, index]  # (B, R, k+1, n)
+    windows = gather_windows(x, index)  # (B, R, k+1, n)
     if t is None:
         t = steps.to(device=x.device, dtype=x.dtype)
     if windows.shape[1] == 0 or x.shape[0] == 0:  # no active step, or an empty batch
