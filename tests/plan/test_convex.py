@@ -333,7 +333,9 @@ def test_the_host_matrices_are_the_stacks_of_the_rows_csr_arrays():
         "c_z": sp.vstack([rows.host[0][:, n:] for rows in stacks[1:]], format="csr"),
         "c_0": sp.vstack([rows.host[0][:, :n] for rows in stacks], format="csr"),
     }
-    want["c_zh"] = sp.vstack([want["c_z"], qp.h_csr], format="csr")
+    indptr, indices, data = qp.h
+    h = sp.csr_matrix((data, indices, indptr), shape=(9 * n, 9 * n))
+    want["c_zh"] = sp.vstack([want["c_z"], h], format="csr")
     for name, mat in want.items():
         got = getattr(qp, name)
         for part in ("indptr", "indices", "data"):

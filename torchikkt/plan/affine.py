@@ -194,8 +194,7 @@ class AffineRows:
         self.shape = (start, (horizon + 1) * n)
         self.shape_t = (horizon * n, start)
         self.csr = csr_arrays(rows_a, cols_a, vals_a, self.shape)
-        inner = cols_a >= n  # the columns of x_{1:T}: Jᵀ v leaves x_0 out
-        self.csr_t = csr_arrays(cols_a[inner] - n, rows_a[inner], vals_a[inner], self.shape_t)
+        self._csr_t: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # (see csr_t)
         self.band_size = horizon * (order + 1) * n * n
         self._torch: dict[str, torch.Tensor] = {}  # mat, mat_t, gram_t: made on first use
         self._gram_host: sp.csr_matrix | None = None
@@ -203,6 +202,16 @@ class AffineRows:
         # on its first product (scipy's constructor costs more than the product here)
         self.on_host = self.dtype == torch.float64 and self.device.type == "cpu"
         self._host: list[sp.csr_matrix | None] = [None, None]
+
+    @property
+    def csr_t(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The CSR arrays of ``Aᵀ`` over ``x_{1:T}`` (``Jᵀ v`` leaves ``x_0`` out), made on
+        first use (the convex path's host products never need them)."""
+        if self._csr_t is None:
+            rows, cols, vals = self._entries
+            inner = cols >= self.n
+            self._csr_t = csr_arrays(cols[inner] - self.n, rows[inner], vals[inner], self.shape_t)
+        return self._csr_t
 
     def _check_span(self, rows: np.ndarray, cols: np.ndarray) -> None:
         """Raise where a row's entries on ``x_{1:T}`` span more steps than the band order."""

@@ -176,10 +176,9 @@ class QPStructure:
         (a_z, a_0), (g_z, g_0) = _host_split(fused.eq, n), _host_split(fused.ineq, n)
         f_z, f_0 = _host_split(prep.feature_rows, n)
         self.a_z, self.g_z = _stacked([a_z], n_z), _stacked([g_z], n_z)
-        self.f_z = _stacked([f_z], n_z)
         self.w = prep.feature_row_weights.detach().cpu().numpy().astype(np.float64)
-        # Fᵀ and Aᵀ as CSC views of the same arrays (their products sum in the same order)
-        self.f_zt = self.f_z.T
+        # Fᵀ and Aᵀ as CSC matrices of the same arrays (their products sum in the same order)
+        self.f_zt = _stacked([f_z], n_z).T
         self.a_zt = self.a_z.T
         self.c_z = _stacked([a_z, g_z], n_z)
         # the x_0 columns of the features, equalities and inequalities: one product per call
@@ -196,11 +195,9 @@ class QPStructure:
         if self.stacked_rows is not None:
             self.rows_zt = _stacked([f_z, a_z, g_z], n_z).T.tocsr()
         self.c_zt = self.c_z.T.tocsr()  # (faster than the view for its many columns)
-        self.g_zt_csc = self.g_z.T
         self.m_e, self.m_i = self.a_z.shape[0], self.g_z.shape[0]
         band = host_band(const_hess)[0].astype(np.float64)
-        h = _band_csr(band)
-        self.h_csr = _stacked([h], n_z)
+        self.h = h = _band_csr(band)  # (CSR arrays of H)
         # C z and H z by one product (each row's sum as in its own matrix)
         self.m_c = self.m_e + self.m_i
         self.c_zh = _stacked([(self.c_z.indptr, self.c_z.indices, self.c_z.data), h], n_z)
@@ -273,7 +270,7 @@ class QPStructure:
         missing = [int(r) for r in rows if int(r) not in cache]
         fresh: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         if missing:
-            y = self._hsolve(self.g_zt_csc[:, missing].toarray())
+            y = self._hsolve(self.g_z[missing].toarray().T)  # (the columns of Gᵀ)
             ay = self.a_z @ y
             gy = self.g_z @ y
             fresh = {r: (y[:, j], ay[:, j], gy[:, j]) for j, r in enumerate(missing)}
