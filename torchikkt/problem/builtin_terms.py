@@ -62,7 +62,12 @@ class _Selecting(Term):
         return n
 
     def _select(self, v: torch.Tensor) -> torch.Tensor:
-        return v if self.indices is None else v[..., self.indices]
+        idx = self.indices
+        if idx is None:
+            return v
+        if idx and 0 <= idx[0] and idx == list(range(idx[0], idx[0] + len(idx))):
+            return v[..., idx[0] : idx[0] + len(idx)]  # a run of coordinates: a slice (a view)
+        return v[..., idx]
 
     def _selection(self, n: int, like: torch.Tensor) -> torch.Tensor:
         """``(m, n)`` the rows of the identity that :meth:`_select` picks."""
