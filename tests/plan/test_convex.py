@@ -389,3 +389,24 @@ def test_the_qp_path_reaches_piqps_optimum():
             assert np.array_equal(tight, qp.C @ z - qp.d[b] > -1e-7) and tight.any()
             lam = torch.cat([ours.multipliers[t.name][b].reshape(-1) for t in problem.inequalities])
             assert (lam.numpy() > 0).any() and not (lam.numpy() > 0)[~tight].any()
+
+
+def test_kept_working_sets_give_the_same_plans():
+    """The structure keeps the last working sets (their Y_K, Schur complement and factor):
+    a scene solved again, its working sets all kept, gets the same bits; the store is
+    bounded."""
+    from torchikkt.plan.convex import WORKING_SETS
+
+    cost, problem, x0, y = arm_problem(12, 3, batch=3, seed=1)
+    planner = Planner(cost, problem)
+    first = planner.solve(x0, y)
+    ((_, qp),) = planner._qp.values()
+    assert 1 <= len(qp._sets) <= WORKING_SETS and b"" in qp._sets  # (the equalities alone)
+    again = planner.solve(x0, y)
+    assert used_qp(again) and torch.equal(first.x, again.x)
+    for name, lam in first.multipliers.items():
+        assert torch.equal(lam, again.multipliers[name]), name
+    qp._sets.clear()
+    for b in range(3):  # one scene at a time, from an empty store
+        one = planner.solve(x0[b : b + 1], y[b : b + 1])
+        assert torch.equal(one.x[0], again.x[b])

@@ -40,7 +40,7 @@ import torch
 
 from .affine import AffineRows, csr_arrays
 from .backends import BandFactor, LinearSolver
-from .backends.dual_qp import active_set_dual, dual_qp
+from .backends.dual_qp import active_set_dual, dual_qp, schur_factor
 from .backends.host_band import host_band
 from .banded import BlockBandedMatrix
 from .convex_result import host_kkt_check, host_per_term, per_term, qp_history
@@ -66,6 +66,9 @@ def qp_applies(model: Model) -> bool:
         and len(prep.const_features) == len(prep.feature_terms)
     )
 
+
+WORKING_SETS = 8
+"""How many working sets' ``Y_K`` and Schur complements a :class:`QPStructure` keeps."""
 
 Csr = tuple[np.ndarray, np.ndarray, np.ndarray]
 """CSR arrays ``(indptr, indices, data)`` (scipy's order)."""
@@ -228,6 +231,8 @@ class QPStructure:
         else:
             self.y_e = np.zeros((n_z, 0))
             self.s_ee = np.zeros((0, 0))
+        # per working set: Y_K, the Schur complement and its factor (see _working_set)
+        self._sets: dict[bytes, tuple[np.ndarray, np.ndarray, tuple[np.ndarray, int] | None]] = {}
         # per inequality row r: Ĥ⁻¹ g_r (filled as rows are first used)
         self._y_cols: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         # per inequality row, the rows of the same term and component one step before / after
@@ -257,6 +262,23 @@ class QPStructure:
         schur[m_e:, :m_e] = s_ek.T
         schur[m_e:, m_e:] = 0.5 * (s_kk + s_kk.T)
         return schur
+
+    def _working_set(self, work: np.ndarray):
+        """``Y_K``, the Schur complement of the equalities and the rows ``work`` and its
+        :func:`~torchikkt.plan.backends.dual_qp.schur_factor` (``None`` where empty), kept
+        for the last :data:`WORKING_SETS` working sets (scenes of one problem meet the same
+        few: the first step's is the equalities alone) while their ``Y_K`` fit the cache."""
+        key = work.tobytes()
+        got = self._sets.get(key)
+        if got is None:
+            y_k, s_ek, gy_k = self._columns(work)
+            schur = self._schur(work, s_ek, gy_k)
+            got = (y_k, schur, schur_factor(schur) if schur.size else None)
+            if y_k.size * WORKING_SETS <= self.cache_entries:
+                if len(self._sets) >= WORKING_SETS:
+                    self._sets.pop(next(iter(self._sets)))
+                self._sets[key] = got
+        return got
 
     def _columns(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``Y_K = Ĥ⁻¹ G_Kᵀ``, ``A Y_K`` and ``G Y_K`` for the inequality rows ``K``.
@@ -481,12 +503,11 @@ class QPStructure:
         while len(trace) < limit:
             if m_e + work.size > self.max_rows:
                 return None, trace
-            y_k, s_ek, gy_k = self._columns(work)
-            schur = self._schur(work, s_ek, gy_k)
+            y_k, schur, factor = self._working_set(work)
             r = np.concatenate([r_e, r_i[work]])
             bounded = np.arange(m_e + work.size) >= m_e
             if r.size:
-                nu = active_set_dual(schur, r, nu_old, bounded, 0.25 * tol_v)
+                nu = active_set_dual(schur, r, nu_old, bounded, 0.25 * tol_v, factor)
                 if nu is None:  # the polish's dual QP (bounded least squares)
                     nu = dual_qp(schur, r, nu_old, bounded)
                 if nu is None or not np.all(np.isfinite(nu)):

@@ -21,7 +21,7 @@ import scipy.optimize
 
 from .host_band import POTRF, POTRS
 
-__all__ = ["PIVOT_RTOL", "active_set_dual", "dual_qp"]
+__all__ = ["PIVOT_RTOL", "active_set_dual", "dual_qp", "schur_factor"]
 
 
 PIVOT_RTOL = 1e-6
@@ -67,8 +67,21 @@ def dual_qp(schur: np.ndarray, r: np.ndarray, nu_old: np.ndarray, bounded: np.nd
     return nu
 
 
+def schur_factor(schur: np.ndarray) -> tuple[np.ndarray, int]:
+    """``?potrf``'s lower Cholesky factor of ``S`` and its ``info``: where
+    :func:`active_set_dual` starts (a caller that solves with the same ``S`` again passes
+    it as ``factor``; LAPACK's ``?potrs`` only reads it)."""
+    first, info = POTRF(schur, lower=1, clean=1)
+    return first, int(info)
+
+
 def active_set_dual(
-    schur: np.ndarray, r: np.ndarray, nu_old: np.ndarray, bounded: np.ndarray, tol: float
+    schur: np.ndarray,
+    r: np.ndarray,
+    nu_old: np.ndarray,
+    bounded: np.ndarray,
+    tol: float,
+    factor: tuple[np.ndarray, int] | None = None,
 ) -> np.ndarray | None:
     """``min ½νᵀ(S + εI)ν - (r + εν_old)ᵀν`` s.t. ``ν ≥ 0`` on ``bounded`` rows, by active sets.
 
@@ -77,16 +90,18 @@ def active_set_dual(
     QP). Rows whose multiplier turns
     negative are fixed at 0; a fixed row whose gradient ``(S ν - r)_j = -g_j`` is below
     ``-tol`` (its constraint violated by more than ``tol``) is released again. ``None`` where
-    this does not settle (the caller then uses bounded least squares).
+    this does not settle (the caller then uses bounded least squares). ``factor``:
+    :func:`schur_factor` of ``schur``, where the caller has it.
     """
     m = schur.shape[0]
-    first, info = POTRF(schur, lower=1, clean=1)
-    pivots = np.abs(np.diag(first))
+    chol0, info = schur_factor(schur) if factor is None else factor
+    first: np.ndarray | None = chol0
+    pivots = np.abs(np.diag(chol0))
     # rows independent (well-conditioned S): no proximal term, so no bias to refine away
     # (and the first solve is on this factor: S itself)
     if info == 0 and pivots.min() > PIVOT_RTOL * pivots.max():
         mat, q = schur, r
-        nu, info = POTRS(first, r, lower=1)  # the first pass of the loop below, on S itself
+        nu, info = POTRS(chol0, r, lower=1)  # the first pass of the loop below, on S itself
         if info == 0 and not (nu[bounded] < 0).any():  # no row to fix: its answer
             return nu if np.all(np.isfinite(nu)) else None
     else:
