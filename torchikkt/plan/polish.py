@@ -28,6 +28,7 @@ from .evaluation import (
     violation,
     window_hessian,
 )
+from .line_search import SceneSubset
 from .model import Model
 from .options import PlanOptions
 
@@ -101,6 +102,7 @@ class _Polish:
 
     def __init__(self, model: Model, opts: PlanOptions, scenes, x, lam_h, lam_g, active_g) -> None:
         self.model, self.opts, self.scenes = model, opts, scenes
+        self.y = model.y[scenes]  # the scenes' rows (window Hessians), indexed once
         self.x, self.lam_h, self.lam_g, self.active_g = x, lam_h, lam_g, active_g
         b = x.shape[0]
         dev = x.device
@@ -138,26 +140,30 @@ class _Polish:
         opts = self.opts
         tol_s, tol_v = opts.tol_stationarity, opts.tol_violation
         for _ in range(2 * opts.polish_iterations + 2):
-            # only the scenes still iterating are evaluated and stepped (``cur``: their indices)
-            cur = torch.nonzero(~self.finished & ~self.failed).flatten()
-            if cur.numel() == 0:
+            # only the scenes still iterating are evaluated and stepped (``cur``: a subset
+            # that indexes nothing where they all go on, as at B = 1)
+            cur = SceneSubset.of(~self.finished & ~self.failed)
+            if cur.empty:
                 break
             self._sweep(cur, backend)
         final_g = [nu.clamp(min=0) for nu in self.best_g]
         ok = torch.isfinite(self.best_res) & (self.best_stat <= tol_s) & (self.best_viol <= tol_v)
         return ok, self.best_x, self.best_h, final_g, self.best_stat, self.best_viol, self.nsteps
 
-    def _sweep(self, cur: torch.Tensor, backend: LinearSolver) -> None:
-        """Check the scenes ``cur`` (KKT conditions, working set), then step those going on."""
+    def _sweep(self, cur: SceneSubset, backend: LinearSolver) -> None:
+        """Check the scenes ``cur`` (KKT conditions, working set), then step those going on.
+
+        ``xs``, ``nh``, ``ng`` and ``act`` are the state's own tensors where ``cur`` is every
+        scene (:meth:`SceneSubset.take`): they are read until the step, which is applied
+        last (:meth:`_take_step`)."""
         opts = self.opts
         tol_s, tol_v = opts.tol_stationarity, opts.tol_violation
-        nc = cur.numel()
-        xs = self.xp[cur]
-        nh = [v[cur] for v in self.nu_h]
-        ng = [v[cur] for v in self.nu_g]
-        act = [a[cur] for a in self.active]
+        nc = cur.size
+        xs = cur.take(self.xp)
+        nh, ng = list(cur.take_all(self.nu_h)), list(cur.take_all(self.nu_g))
+        act = list(cur.take_all(self.active))
         ev = self.model.evaluate(
-            xs, self.scenes[cur], derivatives=True, curvature=opts.exact_polish_hessian
+            xs, cur.take(self.scenes), derivatives=True, curvature=opts.exact_polish_hessian
         )
         # which inequality terms have a working-set row in some scene: the others add exact
         # zeros to the residual, the band and the gradient, so they are skipped there
@@ -175,51 +181,57 @@ class _Polish:
             ev.f,
         )
         res = torch.maximum(stat / tol_s, c_act / tol_v)  # in units of the tolerances
-        first_res = self.first_res
-        first_res[cur] = torch.where(torch.isinf(first_res[cur]), res, first_res[cur])
+        first_res = cur.take(self.first_res)
+        first_res = torch.where(torch.isinf(first_res), res, first_res)
+        cur.put(self.first_res, first_res)
         lim = opts.kkt_polish
         limit = torch.where(
-            self.damped[cur] | (not opts.polish_damped), lim.diverged, lim.diverged_first
+            cur.take(self.damped) | (not opts.polish_damped), lim.diverged, lim.diverged_first
         )
-        fail_c = ~torch.isfinite(res) | (res > limit * (1.0 + first_res[cur]))
+        fail_c = ~torch.isfinite(res) | (res > limit * (1.0 + first_res))
         solved_a = (stat <= 0.5 * tol_s) & (c_act <= 0.5 * tol_v) & ~fail_c
         # no scene solved (most sweeps): no active-set change, no new best iterate
         any_solved = bool(solved_a.any())
         wrong, drops, adds = self._active_set_check(ng, act, ev, solved_a, any_solved)
         good = solved_a & ~wrong
-        better = good & (res < self.best_res[cur])
+        best_res = cur.take(self.best_res)
+        better = good & (res < best_res)
         if any_solved and bool(better.any()):
-            self._keep_best(cur[better], better, res, xs, nh, ng, ev, stat)
-        fin_c = good & ((res <= 1e-3) | (res > 0.1 * self.prev_res[cur]))
-        fin_c |= ~good & torch.isfinite(self.best_res[cur]) & ~fail_c  # got worse again
-        prev_c = self.prev_res[cur]
+            self._keep_best(cur.index(better), better, res, xs, nh, ng, ev, stat)
+            best_res = cur.take(self.best_res)
+        prev_c = cur.take(self.prev_res)
+        fin_c = good & ((res <= 1e-3) | (res > 0.1 * prev_c))
+        fin_c |= ~good & torch.isfinite(best_res) & ~fail_c  # got worse again
         stuck_c = self._stagnated(cur, res) & ~good & ~fin_c & ~fail_c
         if any_solved and bool(wrong.any()):
-            self.changes[cur] += wrong.long()
-            fail_c |= self.changes[cur] > opts.polish_active_set_changes
+            cur.add(self.changes, wrong.long())
+            fail_c |= cur.take(self.changes) > opts.polish_active_set_changes
             for j, (drop, add) in enumerate(zip(drops, adds)):
                 act[j] = (act[j] & ~drop) | add
                 ng[j] = torch.where(act[j], ng[j], torch.zeros_like(ng[j]))
-                self.active[j][cur] = act[j]
-                self.nu_g[j][cur] = ng[j]
+                self.active[j] = _put(self.active[j], cur, act[j])
+                self.nu_g[j] = _put(self.nu_g[j], cur, ng[j])
             live = [v.values.shape[1] > 0 and bool(a.any()) for v, a in zip(ev.ineq, act)]
             grad_l = lagrangian_gradient(ev, nh, ng)
             prev_c = torch.where(wrong, math.inf, prev_c)
             # a new working set: a new equality-constrained problem, its own progress
-            changed = cur[wrong]
+            changed = cur.index(wrong)
             self.low_res[changed] = math.inf
             self.flat_steps[changed] = 0
-        self.prev_res[cur] = torch.where(fin_c | fail_c | wrong, prev_c, res)
+        cur.put(self.prev_res, torch.where(fin_c | fail_c | wrong, prev_c, res))
         self._end_attempts(cur, fin_c, fail_c, stuck_c & ~wrong)
-        todo = torch.nonzero(~fin_c & ~fail_c).flatten()  # into cur
-        if todo.numel() == 0:
-            return
-        if todo.numel() < nc:
+        go = ~fin_c & ~fail_c
+        step_sub = cur
+        if not bool(go.all()):
+            todo = torch.nonzero(go).flatten()  # into cur
+            if todo.numel() == 0:
+                return
+            step_sub = cur.sub(todo)
             ev = sub_evaluation(ev, todo)
             xs, grad_l = xs[todo], grad_l[todo]
             nh, ng, act = select(nh, todo), select(ng, todo), select(act, todo)
-        system = self._kkt_system(cur[todo], ev, xs, grad_l, nh, ng, act, live)
-        self._take_step(cur[todo], backend.kkt_step(system), ev, live)
+        system = self._kkt_system(step_sub, ev, xs, grad_l, nh, ng, act, live)
+        self._take_step(step_sub, backend.kkt_step(system), ev, live)
 
     def _active_set_check(self, ng, act, ev, solved_a, any_solved):
         """The primal-dual active-set check where the equality-constrained problem is solved:
@@ -255,17 +267,18 @@ class _Polish:
         self.best_stat[bi_] = stat_r[better]
         self.best_viol[bi_] = violation(ev)[better]
 
-    def _stagnated(self, cur, res) -> torch.Tensor:
+    def _stagnated(self, cur: SceneSubset, res) -> torch.Tensor:
         """Update the scenes' smallest residuals; ``(k,)`` bool: those whose last
         :data:`STAGNATION_STEPS` steps did not halve it."""
-        low = self.low_res[cur]
+        low = cur.take(self.low_res)
         halved = res <= 0.5 * low
-        self.low_res[cur] = torch.minimum(low, res)
-        flat = torch.where(halved, 0, self.flat_steps[cur] + 1)
-        self.flat_steps[cur] = flat
-        return (flat >= STAGNATION_STEPS) & (self.low_res[cur] <= STAGNATION_FLOOR)
+        low = torch.minimum(low, res)
+        cur.put(self.low_res, low)
+        flat = torch.where(halved, 0, cur.take(self.flat_steps) + 1)
+        cur.put(self.flat_steps, flat)
+        return (flat >= STAGNATION_STEPS) & (low <= STAGNATION_FLOOR)
 
-    def _end_attempts(self, cur, fin_c, fail_c, stuck_c) -> None:
+    def _end_attempts(self, cur: SceneSubset, fin_c, fail_c, stuck_c) -> None:
         """Mark finished and failed scenes; failed plain attempts restart damped (in place on
         ``fin_c`` and ``fail_c``).
 
@@ -275,47 +288,49 @@ class _Polish:
         go from the same start to the same floor."""
         opts = self.opts
         # an attempt ends after ``polish_iterations`` steps: with its best iterate if any
-        out_c = (self.attempt[cur] >= opts.polish_iterations) & ~fin_c & ~fail_c
+        out_c = (cur.take(self.attempt) >= opts.polish_iterations) & ~fin_c & ~fail_c
         out_c |= stuck_c
-        has_best = torch.isfinite(self.best_res[cur])
+        has_best = torch.isfinite(cur.take(self.best_res))
         fin_c |= out_c & has_best
         fail_c |= out_c & ~has_best
-        self.finished[cur] |= fin_c
-        self.failed[cur] |= fail_c
-        converged_c = stuck_c & (self.low_res[cur] <= 1e-2 * self.first_res[cur])
-        again_c = fail_c & ~has_best & ~self.damped[cur] & ~converged_c
-        again = cur[again_c] if opts.polish_damped else cur[:0]
+        cur.put(self.finished, cur.take(self.finished) | fin_c)
+        cur.put(self.failed, cur.take(self.failed) | fail_c)
+        if not opts.polish_damped or not bool(fail_c.any()):
+            return  # (no attempt restarts)
+        converged_c = stuck_c & (cur.take(self.low_res) <= 1e-2 * cur.take(self.first_res))
+        again = cur.index(fail_c & ~has_best & ~cur.take(self.damped) & ~converged_c)
         if again.numel() > 0:
-            _restart(
-                again,
-                self.x,
-                self.xp,
-                self.lam_h,
-                self.nu_h,
-                self.lam_g,
-                self.nu_g,
-                self.active_g,
-                self.active,
-            )
+            self._restart(again)
             self.failed[again] = False
-            self.damped[again] = True
+            self.damped = self.damped.index_fill(0, again, True)
             self.changes[again] = 0
             self.attempt[again] = 0
             self.prev_res[again] = math.inf
             self.first_res[again] = math.inf
             self.low_res[again] = math.inf
             self.flat_steps[again] = 0
-            self.damping[again] = 0.0
+            self.damping = self.damping.index_fill(0, again, 0.0)
 
-    def _kkt_system(self, idx, ev, xs, grad_l, nh, ng, act, live) -> KKTSystem:
+    def _restart(self, idx: torch.Tensor) -> None:
+        """Scenes ``idx`` back to the polish's first iterate (new tensors for ``ν`` and ``W``,
+        see :func:`_put`)."""
+        self.xp[idx] = self.x[idx]
+        self.nu_h = [dst.index_put((idx,), src[idx]) for dst, src in zip(self.nu_h, self.lam_h)]
+        self.active = [a.index_put((idx,), a0[idx]) for a, a0 in zip(self.active, self.active_g)]
+        self.nu_g = [
+            dst.index_put((idx,), torch.where(a0[idx], src[idx], torch.zeros_like(src[idx])))
+            for dst, src, a0 in zip(self.nu_g, self.lam_g, self.active_g)
+        ]
+
+    def _kkt_system(self, idx: SceneSubset, ev, xs, grad_l, nh, ng, act, live) -> KKTSystem:
         """The KKT systems of the scenes ``idx``, shifted by ``ρ A_Wᵀ A_W``."""
-        nt = idx.numel()
+        nt = idx.size
         ev_grad, ev_hess = ev.derivatives()
         hess = ev_hess.clone()
         if self.opts.exact_polish_hessian:
             for v, nu in zip(ev.eq + ev.ineq, nh + ng):
                 if v.values.shape[1] > 0 and not is_affine(v.term):
-                    h, index = window_hessian(v.term, xs, self.model.y[self.scenes[idx]], nu)
+                    h, index = window_hessian(v.term, xs, idx.take(self.y), nu)
                     hess.add_window_blocks(h, index)
         # H + ρ A_Wᵀ A_W and ∇ + ρ A_Wᵀ c_W: the same KKT solution (A_W dx = -c_W), but
         # well conditioned where only the constraints pin the trajectory
@@ -360,37 +375,56 @@ class _Polish:
             nu_g=ng,
             active=act,
             rho=rho,
-            damped=self.damped[idx],
-            damping=self.damping[idx],
+            damped=idx.take(self.damped),
+            damping=idx.take(self.damping),
         )
 
-    def _take_step(self, idx, step, ev, live) -> None:
+    def _take_step(self, idx: SceneSubset, step, ev, live) -> None:
         """Apply the KKT step of the scenes ``idx`` where it succeeded; fail the others."""
         if step.damping is not None:
             entered = step.ok & (step.damping > 0)
-            self.damping[idx[entered]] = step.damping[entered].to(self.damping)
-        self.failed[idx[~step.ok]] = True
+            damping = idx.take(self.damping)
+            new = torch.where(entered, step.damping.to(damping), damping)
+            self.damping = _put(self.damping, idx, new)
+        all_ok = bool(step.ok.all())
+        if all_ok and idx.all:  # every scene steps (as at B = 1): nothing to index
+            self._step_all(step, ev, live)
+            return
+        if not all_ok:
+            self.failed[idx.index(~step.ok)] = True
         good_t = torch.nonzero(step.ok).flatten()
-        done_t = idx[good_t]
+        done_t = idx.index(step.ok)
         if done_t.numel() > 0:
             self.xp[done_t, 1:] += step.dx[good_t]
-            for v, nu, new in zip(ev.eq, self.nu_h, step.nu_h):
+            for j, (v, new) in enumerate(zip(ev.eq, step.nu_h)):
                 if v.values.shape[1] > 0:
-                    nu[done_t] = new[good_t]
-            for nu, a, new, on in zip(self.nu_g, self.active, step.nu_g, live):
+                    self.nu_h[j] = self.nu_h[j].index_put((done_t,), new[good_t])
+            for j, (new, on) in enumerate(zip(step.nu_g, live)):
                 if on:  # (a term without working-set rows keeps ν = 0 and no rows)
-                    nu[done_t] = new[good_t]
+                    self.nu_g[j] = self.nu_g[j].index_put((done_t,), new[good_t])
                     # rows the dual step released (ν = 0 exactly) leave the active set
-                    a[done_t] &= new[good_t] != 0
+                    a = self.active[j]
+                    self.active[j] = a.index_put((done_t,), a[done_t] & (new[good_t] != 0))
             self.nsteps[done_t] += 1
             self.attempt[done_t] += 1
 
+    def _step_all(self, step, ev, live) -> None:
+        """:meth:`_take_step` where every scene of the polish steps (the same sums)."""
+        self.xp[:, 1:] += step.dx
+        for j, (v, new) in enumerate(zip(ev.eq, step.nu_h)):
+            if v.values.shape[1] > 0:
+                self.nu_h[j] = new
+        for j, (new, on) in enumerate(zip(step.nu_g, live)):
+            if on:
+                self.nu_g[j] = new
+                self.active[j] = self.active[j] & (new != 0)
+        self.nsteps += 1
+        self.attempt += 1
 
-def _restart(idx, x, xp, lam_h, nu_h, lam_g, nu_g, active_g, active) -> None:
-    """Scenes ``idx`` back to the polish's first iterate (in place on ``xp``, ``ν``, ``W``)."""
-    xp[idx] = x[idx]
-    for dst, src in zip(nu_h, lam_h):
-        dst[idx] = src[idx]
-    for dst, src, a_dst, a_src in zip(nu_g, lam_g, active, active_g):
-        a_dst[idx] = a_src[idx]
-        dst[idx] = torch.where(a_src[idx], src[idx], torch.zeros_like(src[idx]))
+
+def _put(dst: torch.Tensor, sub: SceneSubset, src: torch.Tensor) -> torch.Tensor:
+    """``dst`` with the rows of the scenes ``sub`` replaced by ``src``: a new tensor (``src``
+    itself where ``sub`` is every scene). The polish's multipliers, working sets and
+    dampings are never written in place: the KKT systems of earlier steps hold them (and,
+    where every scene steps, hold the state's own tensors, see :meth:`_Polish._sweep`)."""
+    return src if sub.all else dst.index_put((sub.index_all(),), src)
