@@ -69,6 +69,15 @@ _SCATTER_PLANS: BoundedCache[tuple[torch.Tensor, torch.Tensor]] = BoundedCache(2
 """Where the window blocks of an index go in the flat band (:meth:`BlockBandedMatrix._scatter_plan`;
 cleared by :func:`torchikkt.plan.clear_caches`)."""
 
+_SCATTER_BY_TENSOR: BoundedCache[tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]] = (
+    BoundedCache(256)
+)
+""":data:`_SCATTER_PLANS`' entries by the index tensor itself (the terms keep their window
+indices, so a planner meets the same few objects on every step): the entry holds the tensor,
+so its ``id`` is not reused while it is kept, and the key has its version (an index written
+in place is looked up by its contents again). Spares each step's copy of the index to the
+host for the content key."""
+
 
 class BlockBandedMatrix:
     """A batch of symmetric block-banded matrices over ``x_{1:T}``.
@@ -159,8 +168,23 @@ class BlockBandedMatrix:
     def _scatter_plan(self, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Where the window blocks of ``index`` go in the flat band: ``(sel, pos)``.
 
-        Cached by the index's contents (small integer tensors, and the same few per problem).
+        Cached by the index's contents (small integer tensors, and the same few per problem),
+        and by the tensor (:data:`_SCATTER_BY_TENSOR`).
         """
+        try:
+            version = index._version
+        except RuntimeError:  # an inference tensor: no version counter, no identity entry
+            version = None
+        fast = (id(index), version, self.horizon, self.order, self.data.device)
+        seen = _SCATTER_BY_TENSOR.get(fast) if version is not None else None
+        if seen is not None and seen[0] is index:
+            return seen[1]
+        got = self._scatter_plan_by_contents(index)
+        if version is not None:
+            _SCATTER_BY_TENSOR.put(fast, (index, got))
+        return got
+
+    def _scatter_plan_by_contents(self, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         key = (
             index.shape,
             index.cpu().numpy().tobytes(),
