@@ -409,16 +409,25 @@ def _object_kin(frame: ObjectFrame, x: torch.Tensor, y: torch.Tensor) -> FrameKi
     return FrameKin(pose[:, :3, :3], o, w, v, emap)
 
 
+_SCENE_MEMOS = 4
+"""The most row counts :func:`_scene_kin` keeps a scene frame's kinematics for."""
+
+
 def _scene_kin(frame: SceneFrame, y: torch.Tensor, n: int) -> FrameKin:
     """The constant :class:`FrameKin` of a pose read from the scenes ``y (N, p)``.
 
     It depends on ``y`` alone, which a planner keeps for a whole call: inside an evaluation
     scope (:mod:`torchikkt.problem.reuse`) the last one is reused for equal ``y`` (the same
-    object, so terms may key what they derive from it on its identity).
+    object, so terms may key what they derive from it on its identity). One is kept per
+    number of rows (at most :data:`_SCENE_MEMOS`): a planner's line search evaluates several
+    step sizes at once between evaluations of one.
     """
-    memo = frame.__dict__.get("_kin_memo")
+    memos = frame.__dict__.setdefault("_kin_memos", {})
+    memo = memos.get(y.shape[0])
     if memo is None:
-        memo = frame.__dict__["_kin_memo"] = LastInputMemo()
+        if len(memos) >= _SCENE_MEMOS:
+            memos.pop(next(iter(memos)))
+        memo = memos[y.shape[0]] = LastInputMemo()
     got = memo.get((y,))
     if isinstance(got, FrameKin) and got.origin.shape[1] == 3 and got.emap.shape[1] == n:
         return got

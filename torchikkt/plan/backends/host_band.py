@@ -79,6 +79,24 @@ def band_gram_layout(cols: np.ndarray, nb: int) -> tuple[np.ndarray, np.ndarray,
     return got
 
 
+def to_host(t: torch.Tensor) -> np.ndarray:
+    """``t`` as a numpy array (a view where ``t`` is on the CPU outside autograd, as the
+    planner's tensors are: no detach and no device copy dispatched per call)."""
+    if t.device.type == "cpu" and not t.requires_grad:
+        return t.numpy()
+    return t.detach().cpu().numpy()
+
+
+def from_host(a: np.ndarray, like: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """The array ``a`` as a tensor on ``like``'s device in ``dtype`` (default ``like``'s), sharing
+    ``a``'s memory where that is the CPU and the dtypes agree (as ``torch.as_tensor`` does)."""
+    out = torch.from_numpy(a)
+    dtype = like.dtype if dtype is None else dtype
+    if out.dtype == dtype and like.device.type == "cpu":
+        return out
+    return out.to(device=like.device, dtype=dtype)
+
+
 PBTRF, PBTRS, GBSV, POTRF, POTRS = scipy.linalg.lapack.get_lapack_funcs(
     ("pbtrf", "pbtrs", "gbsv", "potrf", "potrs"), dtype=np.float64
 )
@@ -128,7 +146,7 @@ def host_band(hess: BlockBandedMatrix) -> np.ndarray:
     small bands)."""
     gather = host_lapack_gather(hess.horizon, hess.order, hess.n, hess.bandwidth)
     b = hess.batch
-    flat = hess.data.detach().cpu().numpy().reshape(b, -1)
+    flat = to_host(hess.data).reshape(b, -1)
     padded = np.concatenate([flat, np.zeros((b, 1), dtype=flat.dtype)], axis=1)
     return np.take(padded, gather, axis=1).reshape(b, hess.bandwidth + 1, -1)
 

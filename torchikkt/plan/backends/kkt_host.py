@@ -28,7 +28,15 @@ import torch
 from ...problem.windows import WindowJacobian
 from ..band_layout import lapack_band_to_scipy
 from .dual_qp import dual_qp
-from .host_band import band_add_gram, band_lu_solve, cho_solve_banded, cholesky_banded, host_band
+from .host_band import (
+    band_add_gram,
+    band_lu_solve,
+    cho_solve_banded,
+    cholesky_banded,
+    from_host,
+    host_band,
+    to_host,
+)
 from .kkt_system import KKTStep, KKTSystem
 
 __all__ = ["host_kkt_step"]
@@ -47,7 +55,7 @@ def _batched_rows(jac: WindowJacobian, mask: torch.Tensor | None) -> tuple[np.nd
     """
     b, r, m, k, n = jac.values.shape
     # on the host in numpy: a handful of small array operations, cheaper there than in torch
-    vals = jac.values.detach().cpu().numpy().reshape(b, r * m, k, n)
+    vals = to_host(jac.values).reshape(b, r * m, k, n)
     ridx = jac.index.cpu().numpy().repeat(m, axis=0)  # (R m, K)
     if mask is None:  # all rows of all scenes, in order: no gather
         p = b * r * m
@@ -367,7 +375,7 @@ def host_kkt_step(system: KKTSystem, schur_max_rows: int = 400) -> KKTStep:
     dx = np.zeros((b, n_x))
     new_nu = [blk[3].copy() for blk in blocks]
     ok = np.zeros(b, dtype=bool)
-    rho_all = system.rho.detach().cpu().numpy()
+    rho_all = to_host(system.rho)
     # the mean absolute diagonal of each band (as _schur_solve takes it, in float64)
     scale_all = np.abs(ab_all[:, 0].astype(np.float64, copy=False)).mean(1)
     damp_all = np.zeros(b, dtype=bool) if system.damped is None else system.damped.cpu().numpy()
@@ -467,26 +475,27 @@ def _scene_rows(bi: int, blocks: list[_Block], rows: list[np.ndarray], starts: l
 
 def _host_step(system: KKTSystem, dx, new_nu, ok, found_all) -> KKTStep:
     """The host solutions as a :class:`KKTStep` in the system's dtype and device."""
-    dev, dt = system.grad_l.device, system.grad_l.dtype
 
     def back(arr: np.ndarray, like: torch.Tensor) -> torch.Tensor:
-        return torch.as_tensor(arr, dtype=dt, device=dev).reshape(like.shape)
+        return from_host(arr, system.grad_l).reshape(like.shape)
 
-    nu_h = [v.clone() for v in system.nu_h]
-    nu_g = [v.clone() for v in system.nu_g]
+    # the multipliers of the terms with rows from the host (in order: equalities, then
+    # inequalities with a working set), the others copies of the system's
     it = iter(new_nu)
-    for vals, i in zip(system.eq_values, range(len(nu_h))):
-        if vals.shape[1] > 0:
-            nu_h[i] = back(next(it), nu_h[i])
-    for vals, a, i in zip(system.ineq_values, system.active, range(len(nu_g))):
-        if vals.shape[1] > 0 and bool(a.any()):
-            nu_g[i] = back(next(it), nu_g[i])
+    nu_h = [
+        back(next(it), v) if vals.shape[1] > 0 else v.clone()
+        for vals, v in zip(system.eq_values, system.nu_h)
+    ]
+    nu_g = [
+        back(next(it), v) if vals.shape[1] > 0 and bool(a.any()) else v.clone()
+        for vals, a, v in zip(system.ineq_values, system.active, system.nu_g)
+    ]
     return KKTStep(
         back(dx, system.grad_f),
         nu_h,
         nu_g,
-        torch.as_tensor(ok, device=system.grad_f.device),
-        torch.as_tensor(found_all, dtype=dt, device=dev),
+        from_host(ok, system.grad_f, torch.bool),
+        from_host(found_all, system.grad_l),
     )
 
 
@@ -500,4 +509,4 @@ def _join(parts: list[np.ndarray], empty: np.ndarray) -> np.ndarray:
 
 def _host(t: torch.Tensor) -> np.ndarray:
     """A float64 numpy copy-or-view of a tensor (detached, on the host)."""
-    return t.detach().cpu().numpy().astype(np.float64, copy=False)
+    return to_host(t).astype(np.float64, copy=False)

@@ -9,7 +9,7 @@ import scipy.linalg
 import torch
 
 from .base import LinearSolver, ShiftedBands, register_backend
-from .host_band import HostBandFactor, cholesky_banded, host_band
+from .host_band import HostBandFactor, cholesky_banded, from_host, host_band, to_host
 
 if TYPE_CHECKING:  # the matrix type builds on the backends, not the reverse
     from ..banded import BlockBandedMatrix
@@ -75,9 +75,9 @@ class HostShiftedBands(ShiftedBands):
         self, rows: torch.Tensor | None, shift: torch.Tensor | None, rhs: torch.Tensor
     ) -> tuple[torch.Tensor, torch.Tensor]:
         count = rhs.shape[0]
-        which = range(count) if rows is None else rows.detach().cpu().tolist()
-        shifts = None if shift is None else shift.detach().cpu().numpy().astype(self.ab.dtype)
-        rr = rhs.detach().cpu().numpy().reshape(count, -1)
+        which = range(count) if rows is None else rows.tolist()
+        shifts = None if shift is None else to_host(shift).astype(self.ab.dtype)
+        rr = to_host(rhs).reshape(count, -1)
         out = np.zeros_like(rr)
         ok = np.zeros(count, dtype=bool)
         for i, b in enumerate(which):
@@ -89,8 +89,8 @@ class HostShiftedBands(ShiftedBands):
             if info == 0 and np.all(np.isfinite(z)):
                 out[i] = z[:, 0]
                 ok[i] = True
-        z_out = torch.as_tensor(out, dtype=rhs.dtype, device=rhs.device).reshape(rhs.shape)
-        return z_out, torch.as_tensor(ok, device=rhs.device)
+        z_out = from_host(out, rhs).reshape(rhs.shape)
+        return z_out, from_host(ok, rhs, torch.bool)
 
     def factor(self, row: int, shift: float = 0.0) -> HostBandFactor | None:
         ab = self.ab[row]
