@@ -118,9 +118,12 @@ def _band_csr(ab: np.ndarray) -> Csr:
 
 
 def _host(t: torch.Tensor | None, b: int) -> np.ndarray:
+    """``t`` as a float64 ``(b, -1)`` host array (a view of a CPU tensor without grad)."""
     if t is None:
         return np.zeros((b, 0))
-    return t.detach().cpu().numpy().astype(np.float64, copy=False).reshape(b, -1)
+    if t.requires_grad or t.device.type != "cpu":
+        t = t.detach().cpu()
+    return t.numpy().astype(np.float64, copy=False).reshape(b, -1)
 
 
 @dataclass
@@ -447,7 +450,7 @@ class QPStructure:
         b, n = x.shape[0], self.n
         fused = model.prepared.fused
         m_f, m_e = self.m_f, self.m_e
-        x0 = x[:, 0].detach().cpu().numpy().astype(np.float64).reshape(b, n)
+        x0 = _host(x, b)[:, :n].copy()
         offsets = [model.feature_offset, model.eq_offset, model.ineq_offset]
         offset = np.concatenate([_host(v, b) for v in offsets], 1)
         # values at z = 0 (x_0 fixed): feature residuals, constraint values (rows of C_0 x_0
@@ -462,8 +465,7 @@ class QPStructure:
         au, gu = cu[:, :m_e], cu[:, m_e:]
         warm = np.zeros((b, self.m_i), dtype=bool)
         if self.m_i and fused.ineq is not None:
-            flat = fused.flat(list(lam_g), fused.ineq_pos)
-            warm = flat.detach().cpu().numpy() > 0
+            warm = _host(fused.flat(list(lam_g), fused.ineq_pos), b) > 0
         return x0, offset, u, q, f0, c_e, c_i, au, gu, warm
 
     def _solve_scene(

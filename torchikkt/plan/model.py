@@ -301,7 +301,8 @@ class Model:
             def offsets(caches: list[TermCache], pos: list[int]) -> torch.Tensor | None:
                 if not pos:
                     return None
-                return torch.cat([caches[i].offset.reshape(b_all, -1) for i in pos], 1)
+                parts = [caches[i].offset.reshape(b_all, -1) for i in pos]
+                return parts[0] if len(parts) == 1 else torch.cat(parts, 1)
 
             self.eq_offset = offsets(self.eq, fused.eq_pos)
             self.ineq_offset = offsets(self.ineq, fused.ineq_pos)
