@@ -41,7 +41,7 @@ import torch
 from .affine import AffineRows, csr_arrays
 from .backends import BandFactor, LinearSolver
 from .backends.dual_qp import active_set_dual, dual_qp, schur_factor
-from .backends.host_band import host_band
+from .backends.host_band import host_band, to_host
 from .banded import BlockBandedMatrix
 from .convex_result import host_kkt_check, host_per_term, per_term, qp_history
 from .model import Model
@@ -121,9 +121,7 @@ def _host(t: torch.Tensor | None, b: int) -> np.ndarray:
     """``t`` as a float64 ``(b, -1)`` host array (a view of a CPU tensor without grad)."""
     if t is None:
         return np.zeros((b, 0))
-    if t.requires_grad or t.device.type != "cpu":
-        t = t.detach().cpu()
-    return t.numpy().astype(np.float64, copy=False).reshape(b, -1)
+    return to_host(t).astype(np.float64, copy=False).reshape(b, -1)
 
 
 @dataclass
