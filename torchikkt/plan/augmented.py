@@ -232,7 +232,8 @@ class ALSolver:
             with_curv = bool((try_newton | sl).any())
         # the second derivatives: into ``hess`` (Newton), or kept apart in ``curv`` for the
         # per-scene choice of second_order="auto"
-        curv = ev.curv_f.clone() if split and ev.curv_f is not None else None
+        # (``curv`` is the evaluation's own until window blocks are added: copied then)
+        curv = ev.curv_f if split else None
         if ekw["curvature"] and with_curv:
             xc = cur.take(s.x)
             for v, nu in zip(ev.eq + ev.ineq, nus):
@@ -243,6 +244,8 @@ class ALSolver:
                     else:
                         if curv is None:
                             curv = BlockBandedMatrix(torch.zeros_like(hess.data))
+                        elif curv is ev.curv_f:
+                            curv = curv.clone()
                         curv.add_window_blocks(h, index)
         if first is None or sl is None or try_newton is None or curv is None:
             return self.steps.damped_step(hess, grad, cur.take(s.damping).clone())

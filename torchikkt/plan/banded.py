@@ -55,7 +55,9 @@ def window_gram(jac: WindowJacobian, diag: torch.Tensor) -> torch.Tensor:
         diag = diag[None, :, None]
     elif diag.ndim == 2:
         diag = diag[:, :, None]
-    diag = diag.to(vals).expand(b, r, m)
+    if diag.dtype != vals.dtype or diag.device != vals.device:
+        diag = diag.to(vals)
+    diag = diag.expand(b, r, m)
     if b > 1 and vals.stride(0) == 0:  # one Jacobian shared by the batch (affine terms)
         rows = vals[0].reshape(r, m, k1 * n)  # broadcast over the batch below
     else:
@@ -65,11 +67,11 @@ def window_gram(jac: WindowJacobian, diag: torch.Tensor) -> torch.Tensor:
     return out.reshape(b, r, k1, n, k1, n)
 
 
-_SCATTER_PLANS: BoundedCache[tuple[torch.Tensor, torch.Tensor]] = BoundedCache(256)
+_SCATTER_PLANS: BoundedCache[tuple[torch.Tensor | None, torch.Tensor]] = BoundedCache(256)
 """Where the window blocks of an index go in the flat band (:meth:`BlockBandedMatrix._scatter_plan`;
 cleared by :func:`torchikkt.plan.clear_caches`)."""
 
-_SCATTER_BY_TENSOR: BoundedCache[tuple[torch.Tensor, tuple[torch.Tensor, torch.Tensor]]] = (
+_SCATTER_BY_TENSOR: BoundedCache[tuple[torch.Tensor, tuple[torch.Tensor | None, torch.Tensor]]] = (
     BoundedCache(256)
 )
 """:data:`_SCATTER_PLANS`' entries by the index tensor itself (the terms keep their window
@@ -165,8 +167,9 @@ class BlockBandedMatrix:
 
     # --- accumulation -------------------------------------------------------------------
 
-    def _scatter_plan(self, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Where the window blocks of ``index`` go in the flat band: ``(sel, pos)``.
+    def _scatter_plan(self, index: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor]:
+        """Where the window blocks of ``index`` go in the flat band: ``(sel, pos)`` (``sel``
+        None: every block, as for the windows of one step off ``x_0``).
 
         Cached by the index's contents (small integer tensors, and the same few per problem),
         and by the tensor (:data:`_SCATTER_BY_TENSOR`).
@@ -184,7 +187,9 @@ class BlockBandedMatrix:
             _SCATTER_BY_TENSOR.put(fast, (index, got))
         return got
 
-    def _scatter_plan_by_contents(self, index: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _scatter_plan_by_contents(
+        self, index: torch.Tensor
+    ) -> tuple[torch.Tensor | None, torch.Tensor]:
         key = (
             index.shape,
             index.cpu().numpy().tobytes(),
@@ -208,7 +213,7 @@ class BlockBandedMatrix:
             )
         pos = (ia - 1) * (self.order + 1) + dist  # (R, K, K)
         sel = torch.nonzero(keep.reshape(-1)).flatten()
-        got = (sel, pos.reshape(-1)[sel])
+        got = (None if sel.numel() == keep.numel() else sel, pos.reshape(-1)[sel])
         _SCATTER_PLANS.put(key, got)
         return got
 
@@ -229,9 +234,11 @@ class BlockBandedMatrix:
         if n != self.n:
             raise ShapeError(f"window blocks have n={n}, the matrix has n={self.n}")
         sel, pos = self._scatter_plan(index)
-        vals = blocks.permute(0, 1, 2, 4, 3, 5).reshape(b, r * k1 * k1, n, n)[:, sel]
+        vals = blocks.permute(0, 1, 2, 4, 3, 5).reshape(b, r * k1 * k1, n, n)
+        if sel is not None:
+            vals = vals[:, sel]
         flat = self.data.view(b, self.horizon * (self.order + 1), n, n)
-        flat.index_add_(1, pos, vals.to(self.data.dtype))
+        flat.index_add_(1, pos, vals if vals.dtype == flat.dtype else vals.to(flat.dtype))
         return self
 
     def add_gram(self, jac: WindowJacobian, diag: torch.Tensor) -> BlockBandedMatrix:

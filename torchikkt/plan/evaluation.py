@@ -134,13 +134,13 @@ def al_merit(ev: Evaluation, lam_h, lam_g, mu) -> torch.Tensor:
     """The augmented Lagrangian ``L_A`` per scene ``(B,)`` at multipliers ``λ`` and penalty
     ``μ (B,)`` (see :mod:`torchikkt.plan.solver`)."""
     m = mu[:, None, None]
-    out = ev.f.clone()
+    out = ev.f
     for v, lam in zip(ev.eq, lam_h):
         out = out + (lam * v.values + 0.5 * m * v.values.pow(2)).flatten(1).sum(1)
     for v, lam in zip(ev.ineq, lam_g):
         shifted = (lam + m * v.values).clamp(min=0)
         out = out + ((shifted.pow(2) - lam.pow(2)) / (2.0 * m)).flatten(1).sum(1)
-    return out
+    return out.clone() if out is ev.f else out
 
 
 def al_multipliers(ev: Evaluation, lam_h, lam_g, mu):
