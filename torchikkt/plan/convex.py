@@ -233,7 +233,7 @@ class QPStructure:
             self.y_e = np.zeros((n_z, 0))
             self.s_ee = np.zeros((0, 0))
         # per working set: Y_K, the Schur complement and its factor (see _working_set)
-        self._sets: dict[bytes, tuple[np.ndarray, np.ndarray, tuple[np.ndarray, int] | None]] = {}
+        self._sets: dict[bytes, tuple[np.ndarray, np.ndarray, tuple[np.ndarray, bool] | None]] = {}
         # per inequality row r: Ĥ⁻¹ g_r (filled as rows are first used)
         self._y_cols: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
         # per inequality row, the rows of the same term and component one step before / after
@@ -514,7 +514,9 @@ class QPStructure:
                     return None, trace
             else:
                 nu = np.zeros(0)
-            z = -u - self.y_e @ nu[:m_e] - y_k @ nu[m_e:]
+            z = -u - self.y_e @ nu[:m_e]
+            if work.size:  # (without rows their term is exactly 0)
+                z = z - y_k @ nu[m_e:]
             values = self.c_zh @ z  # the equality rows, the inequality rows, then H z
             h, g, hz = values[:m_e] + c_e, values[m_e : self.m_c] + c_i, values[self.m_c :]
             viol = max(float(np.abs(h).max(initial=0.0)), float(g.max(initial=0.0)))

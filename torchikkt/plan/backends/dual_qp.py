@@ -67,12 +67,14 @@ def dual_qp(schur: np.ndarray, r: np.ndarray, nu_old: np.ndarray, bounded: np.nd
     return nu
 
 
-def schur_factor(schur: np.ndarray) -> tuple[np.ndarray, int]:
-    """``?potrf``'s lower Cholesky factor of ``S`` and its ``info``: where
+def schur_factor(schur: np.ndarray) -> tuple[np.ndarray, bool]:
+    """``?potrf``'s lower Cholesky factor of ``S`` and whether it is usable as it is (``S``
+    positive definite, its pivots within :data:`PIVOT_RTOL` of the largest): where
     :func:`active_set_dual` starts (a caller that solves with the same ``S`` again passes
     it as ``factor``; LAPACK's ``?potrs`` only reads it)."""
     first, info = POTRF(schur, lower=1, clean=1)
-    return first, int(info)
+    pivots = np.abs(np.diag(first))
+    return first, bool(info == 0 and pivots.min() > PIVOT_RTOL * pivots.max())
 
 
 def active_set_dual(
@@ -81,7 +83,7 @@ def active_set_dual(
     nu_old: np.ndarray,
     bounded: np.ndarray,
     tol: float,
-    factor: tuple[np.ndarray, int] | None = None,
+    factor: tuple[np.ndarray, bool] | None = None,
 ) -> np.ndarray | None:
     """``min ½νᵀ(S + εI)ν - (r + εν_old)ᵀν`` s.t. ``ν ≥ 0`` on ``bounded`` rows, by active sets.
 
@@ -94,12 +96,11 @@ def active_set_dual(
     :func:`schur_factor` of ``schur``, where the caller has it.
     """
     m = schur.shape[0]
-    chol0, info = schur_factor(schur) if factor is None else factor
+    chol0, well = schur_factor(schur) if factor is None else factor
     first: np.ndarray | None = chol0
-    pivots = np.abs(np.diag(chol0))
     # rows independent (well-conditioned S): no proximal term, so no bias to refine away
     # (and the first solve is on this factor: S itself)
-    if info == 0 and pivots.min() > PIVOT_RTOL * pivots.max():
+    if well:
         mat, q = schur, r
         nu, info = POTRS(chol0, r, lower=1)  # the first pass of the loop below, on S itself
         if info == 0 and not (nu[bounded] < 0).any():  # no row to fix: its answer
