@@ -132,12 +132,10 @@ class LineSearch:
         dd = (grad * step).flatten(1).sum(1)
         tiny = (-dd <= opts.line_search.tiny_decrease * (1.0 + m0.abs())) & solved
         alpha = torch.ones_like(m0)
-        accepted = torch.zeros_like(solved)
-        new_merit = m0.clone()
-        first = torch.full_like(dd, -1, dtype=torch.long)
         search = solved & (dd < 0) & ~tiny
         if not bool(search.any()):
-            return SearchResult(tiny, alpha, accepted, new_merit, None, first)
+            none = torch.full_like(dd, -1, dtype=torch.long)
+            return SearchResult(tiny, alpha, torch.zeros_like(solved), m0.clone(), None, none)
         # derivatives at the full steps: free where every term is affine (constant Hessian),
         # cheap for residual costs; general costs take them only where a step was accepted
         with_derivatives = model.affine or model.residual
@@ -148,6 +146,12 @@ class LineSearch:
         full_ev = evt if with_derivatives else None
         mt = al_merit(evt, ls.take_all(lh), ls.take_all(lg), ls.take(m_c))
         good = self.armijo(mt, ls.take(m0), ls.take(alpha), ls.take(dd))
+        if ls.all and bool(good.all()):  # every scene takes its full step: no backtracking
+            first = torch.arange(good.numel(), device=good.device)
+            return SearchResult(tiny, alpha, good, mt, full_ev, first)
+        accepted = torch.zeros_like(solved)
+        new_merit = m0.clone()
+        first = torch.full_like(dd, -1, dtype=torch.long)
         gi = ls.index(good)
         accepted[gi] = True
         new_merit[gi] = mt[good]

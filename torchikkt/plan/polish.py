@@ -340,16 +340,16 @@ class _Polish:
             for v, a, on in zip(ev.ineq, act, live)
             if on
         ]
-        counts = sum(
+        counts = _summed(
             [xs.new_full((nt,), float(v.values[0].numel())) for v in ev.eq]
             + [a.flatten(1).sum(1).to(xs) for a, on in zip(act, live) if on],
-            xs.new_zeros(nt),
+            xs,
         )
-        total = sum([r.flatten(1).sum(1) for r in rows_sq], xs.new_zeros(nt))
+        total = _summed([r.flatten(1).sum(1) for r in rows_sq], xs)
         rho = hess.diagonal().abs().mean(1) * counts.clamp(min=1) / total.clamp(min=1e-300)
         rho3 = rho[:, None, None]
         grad_f = ev_grad.clone()
-        grad_aug = grad_l.clone()
+        grad_aug = grad_l  # (the sweep's own: _sweep computes it for this system)
         for v in ev.eq:
             if v.values.shape[1] > 0:
                 hess.add_gram(term_jacobian(v), rho3.expand_as(v.values))
@@ -428,3 +428,11 @@ def _put(dst: torch.Tensor, sub: SceneSubset, src: torch.Tensor) -> torch.Tensor
     dampings are never written in place: the KKT systems of earlier steps hold them (and,
     where every scene steps, hold the state's own tensors, see :meth:`_Polish._sweep`)."""
     return src if sub.all else dst.index_put((sub.index_all(),), src)
+
+
+def _summed(parts: list[torch.Tensor], like: torch.Tensor) -> torch.Tensor:
+    """``Σ parts`` in order, ``(B,)`` zeros for none (``0 + p = p``: the first part is not
+    added to a zero)."""
+    if not parts:
+        return like.new_zeros(like.shape[0])
+    return sum(parts[1:], parts[0])
