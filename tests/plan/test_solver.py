@@ -55,6 +55,26 @@ def _random_band(batch=2, horizon=7, n=3, order=2, seed=0):
     return mat, dense
 
 
+def test_window_blocks_follow_an_index_written_in_place():
+    """The scatter plan found by the index tensor itself is not reused once that tensor is
+    written in place: the blocks go where the index says now (against the dense sum)."""
+    gen = torch.Generator().manual_seed(3)
+    horizon, n = 5, 2
+    index = torch.tensor([[1, 2], [3, 4]])
+    blocks = torch.randn(1, 2, 2, n, 2, n, generator=gen, dtype=DT)
+    blocks = blocks + blocks.permute(0, 1, 4, 5, 2, 3)  # symmetric window blocks
+    BlockBandedMatrix.zeros(1, horizon, n, 1).add_window_blocks(blocks, index)
+    index[1] = torch.tensor([4, 5])  # the same tensor object, new windows
+    mat = BlockBandedMatrix.zeros(1, horizon, n, 1).add_window_blocks(blocks, index)
+    dense = torch.zeros(horizon + 1, n, horizon + 1, n, dtype=DT)
+    for r in range(2):
+        for a in range(2):
+            for c in range(2):
+                dense[index[r, a], :, index[r, c], :] += blocks[0, r, a, :, c, :]
+    ref = dense[1:, :, 1:, :].reshape(horizon * n, horizon * n)
+    torch.testing.assert_close(mat.to_dense()[0], ref, atol=0, rtol=0)
+
+
 def test_banded_assembly_and_views_match_dense():
     mat, dense = _random_band()
     assert torch.allclose(mat.to_dense(), dense, atol=1e-12)

@@ -313,7 +313,7 @@ class AffineRows:
     def _on_host(self, dense: torch.Tensor) -> bool:
         return (
             self.on_host
-            and dense.device.type == "cpu"
+            and dense.is_cpu
             and dense.dtype == torch.float64
             and not dense.requires_grad
         )

@@ -82,7 +82,7 @@ def band_gram_layout(cols: np.ndarray, nb: int) -> tuple[np.ndarray, np.ndarray,
 def to_host(t: torch.Tensor) -> np.ndarray:
     """``t`` as a numpy array (a view where ``t`` is on the CPU outside autograd, as the
     planner's tensors are: no detach and no device copy dispatched per call)."""
-    if t.device.type == "cpu" and not t.requires_grad:
+    if t.is_cpu and not t.requires_grad:
         return t.numpy()
     return t.detach().cpu().numpy()
 
@@ -92,7 +92,7 @@ def from_host(a: np.ndarray, like: torch.Tensor, dtype: torch.dtype | None = Non
     ``a``'s memory where that is the CPU and the dtypes agree (as ``torch.as_tensor`` does)."""
     out = torch.from_numpy(a)
     dtype = like.dtype if dtype is None else dtype
-    if out.dtype == dtype and like.device.type == "cpu":
+    if out.dtype == dtype and like.is_cpu:
         return out
     return out.to(device=like.device, dtype=dtype)
 
