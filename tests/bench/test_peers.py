@@ -9,7 +9,7 @@ import pytest
 import scipy.sparse as sp
 import torch
 
-from torchikkt.bench.convex import bench_convex, check_export, export_qp
+from torchikkt.bench.convex import CONVEX_KEYS, bench_convex, check_export, export_qp
 from torchikkt.bench.fk_peers import DEVICE_KEYS, FK_KEYS, bench_device, bench_fk
 from torchikkt.bench.ipopt import IpoptReference, require_casadi
 from torchikkt.bench.ocp import FatropReference, HpipmReference, OcpLayout
@@ -120,8 +120,12 @@ def test_export_refuses_nonlinear_terms():
 
 
 def test_qp_peers_reach_our_objective():
-    rows = bench_convex((10,), repeats=1)
+    rows = bench_convex((10,), repeats=2, min_seconds=0.0)
     by = {r["peer"]: r for r in rows}
+    for r in rows:  # the table's columns first, the fastest at most the median
+        assert list(r)[: len(CONVEX_KEYS)] == list(CONVEX_KEYS), r["peer"]
+        assert r["fresh_calls"] == r["reuse_calls"] == 2
+        assert 0 < r["fresh_s"] <= r["fresh_median_s"] and r["reuse_s"] <= r["reuse_median_s"]
     assert set(by) == {"ours", "piqp", "osqp", "proxsuite", "clarabel", "hpipm"}
     assert by["ours"]["export_error"] <= 1e-12
     assert all(r["ours_cold_s"] > 0 for r in rows)  # a new Planner's first solve

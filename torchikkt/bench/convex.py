@@ -24,7 +24,6 @@ scene (the vectors updated): :data:`PEERS`.
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import partial
@@ -40,6 +39,7 @@ from ..errors import ConfigError, MissingDependencyError
 from ..plan.solver import Planner, plan
 from ..problem.problem import Problem
 from ..tasks.arm import arm_problem
+from .timing import MIN_SECONDS, Timing, timed
 
 __all__ = [
     "CONVEX_KEYS",
@@ -427,33 +427,36 @@ CONVEX_KEYS = (
     "violation",
     "iterations",
     "status",
+    "fresh_median_s",
+    "reuse_median_s",
+    "ours_plan_median_s",
+    "ours_prepared_median_s",
+    "ours_cold_median_s",
+    "fresh_calls",
+    "reuse_calls",
 )
-"""The keys of every row of :func:`bench_convex`."""
+"""The keys of every row of :func:`bench_convex`: ``*_s`` the fastest timed call,
+``*_median_s`` the median, ``fresh_calls`` / ``reuse_calls`` how many calls were timed
+(:func:`~torchikkt.bench.timing.timed`)."""
 
 
-SLOW_S = 5.0
-"""A run longer than this is not repeated (ProxSuite and OSQP take seconds to minutes at
-T = 1000, where repeating changes nothing but the bench's length)."""
+def _figure(row: dict[str, Any], key: str, t: Timing, calls: bool = True) -> None:
+    """``key_s`` the fastest, ``key_median_s`` the median (and ``key_calls``) of ``t``."""
+    row[f"{key}_s"], row[f"{key}_median_s"] = t.fastest, t.median
+    if calls:
+        row[f"{key}_calls"] = t.calls
 
 
-def _best(fn: Callable[[], Any], repeats: int) -> tuple[float, Any]:
-    best, out = math.inf, None
-    for _ in range(repeats):
-        start = time.perf_counter()
-        got = fn()
-        wall = time.perf_counter() - start
-        if wall < best:
-            best, out = wall, got
-        if wall > SLOW_S:
-            break
-    return best, out
+def _ordered(row: dict[str, Any]) -> dict[str, Any]:
+    """``row`` with :data:`CONVEX_KEYS` first, in their order."""
+    return {k: row[k] for k in CONVEX_KEYS if k in row} | row
 
 
 def _convex_rows(
     horizon: int,
     n: int,
     peers: Sequence[str],
-    repeats: int,
+    time_it: Callable[[Callable[[], Any]], Timing],
     progress: Callable[[dict[str, Any]], None] | None,
 ) -> list[dict[str, Any]]:
     rows: list[dict[str, Any]] = []
@@ -463,11 +466,12 @@ def _convex_rows(
     if not err <= 1e-12:
         raise ConfigError(f"the exported QP differs from ours by {err:.3g} at T={horizon}")
     plan(cost, problem, x0[:1], y[:1])  # warm-up (lazy imports)
-    plan_s, _ = _best(lambda: plan(cost, problem, x0[:1], y[:1]), repeats)
-    cold_s, _ = _best(lambda: Planner(cost, problem).solve(x0[:1], y[:1]), repeats)
+    fresh = time_it(lambda: plan(cost, problem, x0[:1], y[:1]))
+    cold = time_it(lambda: Planner(cost, problem).solve(x0[:1], y[:1]))
     planner = Planner(cost, problem)
     planner.solve(x0[:1], y[:1])
-    prep_s, res = _best(lambda: planner.solve(x0[1:], y[1:]), repeats)
+    prepared = time_it(lambda: planner.solve(x0[1:], y[1:]))
+    res = prepared.result
     with torch.no_grad():
         f_ours = float(cost(res.x, y[1:]).detach())
 
@@ -477,51 +481,51 @@ def _convex_rows(
             v = problem.evaluate_constraints(x[None], y[1:], jacobian=False)
         return (f - f_ours) / max(abs(f_ours), 1e-300), float(v.max_violation()[0])
 
-    base = {"problem": "arm7", "T": horizon, "n": horizon * n}
-    ours = {
-        **base,
-        "peer": "ours",
-        "settings": "plan() fresh / Planner prepared",
-        "fresh_s": plan_s,
-        "reuse_s": prep_s,
-        "ours_plan_s": plan_s,
-        "ours_prepared_s": prep_s,
-        "ours_cold_s": cold_s,
-        "objective_rel_diff": 0.0,
-        "violation": float(res.violation[0]),
-        "iterations": int(res.iterations[0]),
-        "status": res.status[0],
-        "export_error": err,
-    }
-    rows.append(ours)
+    base: dict[str, Any] = {"problem": "arm7", "T": horizon, "n": horizon * n}
+    for key, t in (("ours_plan", fresh), ("ours_prepared", prepared), ("ours_cold", cold)):
+        _figure(base, key, t, calls=False)
+    ours = {**base, "peer": "ours", "settings": "plan() fresh / Planner prepared"}
+    _figure(ours, "fresh", fresh)
+    _figure(ours, "reuse", prepared)
+    ours.update(
+        objective_rel_diff=0.0,
+        violation=float(res.violation[0]),
+        iterations=int(res.iterations[0]),
+        status=res.status[0],
+        export_error=err,
+    )
+    rows.append(_ordered(ours))
     if progress is not None:
-        progress(ours)
+        progress(rows[-1])
     for name in peers:
-        row = {**base, "peer": name, "ours_plan_s": plan_s, "ours_prepared_s": prep_s}
-        row["ours_cold_s"] = cold_s
+        row = {**base, "peer": name}
         if name == "hpipm":
             peer = _Hpipm(cost, problem, y.shape[1])
             peer.solve(x0[0], y[0])
-            fresh_s, sol = _best(partial(peer.solve, x0[1], y[1]), repeats)
+            t = time_it(partial(peer.solve, x0[1], y[1]))
+            sol = t.result
             rel, viol = measure(sol["x"])
+            _figure(row, "fresh", t)
+            _figure(row, "reuse", t)
             row.update(
                 settings=peer.settings,
-                fresh_s=fresh_s,
-                reuse_s=fresh_s,
                 build_s=peer.build_seconds,
                 iterations=sol["iterations"],
                 status=sol["status"],
             )
         else:
             solver = _SOLVERS[name]()
-            fresh_s, (handle, _, _) = _best(partial(solver.setup_solve, qp, 0), repeats)
-            reuse_s, (z, info) = _best(partial(solver.resolve, handle, qp, 1), repeats)
+            setup = time_it(partial(solver.setup_solve, qp, 0))
+            reuse = time_it(partial(solver.resolve, setup.result[0], qp, 1))
+            z, info = reuse.result
             rel, viol = measure(qp.trajectory(z, x0[1]))
-            row.update(settings=solver.settings, fresh_s=fresh_s, reuse_s=reuse_s, **info)
+            _figure(row, "fresh", setup)
+            _figure(row, "reuse", reuse)
+            row.update(settings=solver.settings, **info)
         row.update(objective_rel_diff=rel, violation=viol)
-        rows.append(row)
+        rows.append(_ordered(row))
         if progress is not None:
-            progress(row)
+            progress(rows[-1])
     return rows
 
 
@@ -535,6 +539,7 @@ def bench_convex(
     n: int = 7,
     peers: Sequence[str] = PEERS,
     repeats: int = 3,
+    min_seconds: float = MIN_SECONDS,
     threads: int | None = 1,
     progress: Callable[[dict[str, Any]], None] | None = None,
 ) -> list[dict[str, Any]]:
@@ -548,8 +553,11 @@ def bench_convex(
     prepared on scene 0 solving scene 1 (``ours_prepared_s``); each peer's setup + solve of
     scene 0 (``fresh_s``) and its solve of scene 1 with the setup reused, the vectors
     updated (``reuse_s``). HPIPM is built once through CasADi (``build_s``) and its solve
-    call is both ``fresh_s`` and ``reuse_s``. The fastest of ``repeats`` runs (one where a
-    run takes over :data:`SLOW_S` seconds).
+    call is both ``fresh_s`` and ``reuse_s``. Each figure is timed over at least
+    ``repeats`` calls and ``min_seconds`` of timed total
+    (:func:`~torchikkt.bench.timing.timed`; one call where it takes over
+    :data:`~torchikkt.bench.timing.SLOW_S` seconds): ``*_s`` is the fastest call,
+    ``*_median_s`` the median, the same for ours and the peers.
 
     Returns:
         One row per ``(T, peer)`` with :data:`CONVEX_KEYS`, plus a first row per ``T`` with
@@ -565,8 +573,9 @@ def bench_convex(
     unknown = sorted(set(peers) - set(PEERS))
     if unknown:
         raise ConfigError(f"unknown QP peers {unknown}; known: {', '.join(PEERS)}")
+    time_it = partial(timed, min_calls=repeats, min_seconds=min_seconds)
     rows: list[dict[str, Any]] = []
     with torch_threads(threads):
         for horizon in horizons:
-            rows += _convex_rows(horizon, n, peers, repeats, progress)
+            rows += _convex_rows(horizon, n, peers, time_it, progress)
     return rows
