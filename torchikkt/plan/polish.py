@@ -185,10 +185,11 @@ class _Polish:
         first_res = torch.where(torch.isinf(first_res), res, first_res)
         cur.put(self.first_res, first_res)
         lim = opts.kkt_polish
-        limit = torch.where(
-            cur.take(self.damped) | (not opts.polish_damped), lim.diverged, lim.diverged_first
-        )
-        fail_c = ~torch.isfinite(res) | (res > limit * (1.0 + first_res))
+        if opts.polish_damped:
+            limit = torch.where(cur.take(self.damped), lim.diverged, lim.diverged_first)
+            fail_c = ~torch.isfinite(res) | (res > limit * (1.0 + first_res))
+        else:
+            fail_c = ~torch.isfinite(res) | (res > lim.diverged * (1.0 + first_res))
         solved_a = (stat <= 0.5 * tol_s) & (c_act <= 0.5 * tol_v) & ~fail_c
         # no scene solved (most sweeps): no active-set change, no new best iterate
         any_solved = bool(solved_a.any())
