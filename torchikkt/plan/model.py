@@ -12,8 +12,6 @@ autograd.
 
 from __future__ import annotations
 
-import dataclasses
-
 import torch
 
 from ..costs.base import Cost, Residual
@@ -27,55 +25,9 @@ from .banded import BlockBandedMatrix
 from .evaluation import Evaluation, is_affine, term_jacobian, window_hessian
 from .options import PlanOptions
 from .shared_terms import SharedValues, evaluate_groups, shared_groups
+from .term_cache import SceneFreeOffsets, TermCache
 
 __all__ = ["Model", "Preparation", "TermCache"]
-
-
-class TermCache:
-    """Evaluates one term; affine terms reuse their constant Jacobian and per-scene offset."""
-
-    def __init__(
-        self,
-        term: Term,
-        x: torch.Tensor,
-        y: torch.Tensor,
-        affine: AffineJacobian | None = None,
-        zero: torch.Tensor | None = None,
-    ) -> None:
-        self.term = term
-        self.linear = is_affine(term)
-        self.y = y
-        if self.linear:
-            if affine is None:
-                affine = AffineJacobian(term, torch.zeros_like(x[:1]), y[:1])
-            self.steps = affine.steps
-            self.jac = affine.jac
-            self.index = affine.index
-            self.horizon = affine.horizon
-            # the value at x = 0, (B_all, R, m) (``zero``: zeros like ``x``, shared by terms)
-            zero = torch.zeros_like(x) if zero is None else zero
-            self.offset = term.evaluate(zero, y, jacobian=False).values.to(x)
-
-    def evaluate(self, x: torch.Tensor, scenes: torch.Tensor, jacobian: bool) -> TermValue:
-        if not self.linear:
-            tv = self.term.evaluate(x, self.y[scenes], jacobian=jacobian)
-            jac = tv.jacobian
-            if tv.values.dtype != x.dtype or (jac is not None and jac.values.dtype != x.dtype):
-                # a user function (or an analytic Jacobian) promoted the dtype
-                if jac is not None:
-                    jac = dataclasses.replace(jac, values=jac.values.to(x.dtype))
-                tv = TermValue(tv.term, tv.steps, tv.values.to(x.dtype), jac)
-            return tv
-        b = x.shape[0]
-        if self.jac.shape[1] == 0:
-            values = self.offset[scenes]
-        else:
-            values = torch.einsum("rmkn,brkn->brm", self.jac[0], x[:, self.index])
-            values = values + self.offset[scenes]
-        jac = None
-        if jacobian:
-            jac = WindowJacobian(self.jac.expand(b, *self.jac.shape[1:]), self.index, self.horizon)
-        return TermValue(self.term, self.steps, values, jac)
 
 
 class Preparation:
@@ -101,6 +53,7 @@ class Preparation:
         self.problem = problem
         self.opts = opts
         self.dtype, self.device = x1.dtype, x1.device
+        self.offsets = SceneFreeOffsets()  # the offsets of scene-free affine terms
         self.horizon = x1.shape[1] - 1
         self.n = x1.shape[2]
         zero = torch.zeros_like(x1)
@@ -283,17 +236,19 @@ class Model:
         self.cost_order = prepared.cost_order
         self.order = prepared.order
         self.grouped = prepared.grouped
-        aff = prepared.affine
+        aff, kept = prepared.affine, prepared.offsets
         with torch.no_grad():
             zero = torch.zeros_like(x)  # (every affine term's offset is its value here)
-            self.eq = [TermCache(t, x, y, aff.get(id(t)), zero) for t in problem.equalities]
-            self.ineq = [TermCache(t, x, y, aff.get(id(t)), zero) for t in problem.inequalities]
+            self.eq = [TermCache(t, x, y, aff.get(id(t)), zero, kept) for t in problem.equalities]
+            self.ineq = [
+                TermCache(t, x, y, aff.get(id(t)), zero, kept) for t in problem.inequalities
+            ]
             if self.squared:
                 self.feature_terms = prepared.feature_terms
                 self.weights = prepared.weights
                 self.curvature_floor = prepared.curvature_floor
                 self.features = [
-                    TermCache(t, x, y, aff.get(id(t)), zero) for t in self.feature_terms
+                    TermCache(t, x, y, aff.get(id(t)), zero, kept) for t in self.feature_terms
                 ]
             fused = prepared.fused
             b_all = y.shape[0]

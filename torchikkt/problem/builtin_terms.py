@@ -95,6 +95,7 @@ class Velocity(_Selecting):
     """Configuration-space velocity ``x_t - x_{t-1}`` (order 1)."""
 
     affine = True
+    scene_free = True
 
     def __init__(self, name: str = "velocity", indices=None, times: Times = "all") -> None:
         super().__init__(name, order=1, indices=indices, times=times)
@@ -134,6 +135,7 @@ class Acceleration(_Selecting):
     """
 
     affine = True
+    scene_free = True
     # its steps are a function of the times and from_rest: window_data caches them by both
     steps_from_times = True
 
@@ -199,6 +201,7 @@ class StateTarget(_Selecting):
     """
 
     affine = True
+    scene_free = True  # (where the target is fixed: see __init__)
 
     def __init__(
         self,
@@ -225,6 +228,8 @@ class StateTarget(_Selecting):
         else:
             self.y_slice = None
             self.target = torch.as_tensor(target, dtype=torch.float64)
+        # a fixed target reads no scene (a subclass's own window: the class says)
+        self.scene_free = self.y_slice is None and type(self).scene_free
 
     def window(self, xw, y, t):
         if self.y_slice is not None:
@@ -291,6 +296,7 @@ class Linear(Term):
     """
 
     affine = True
+    scene_free = True
 
     def __init__(self, name: str, C, c=None, order: int = 0, times: Times = "all") -> None:
         self.C = torch.as_tensor(C, dtype=torch.float64)
@@ -416,10 +422,13 @@ class Scaled(Term):
         factor: ``s``.
     """
 
+    scene_free = True  # (where the wrapped term's is: see __init__)
+
     def __init__(self, term: Term, factor: float) -> None:
         super().__init__(term.name, order=term.order, dim=term.dim, times=term.times)
         self.term, self.factor = term, float(factor)
         self.affine = term.affine
+        self.scene_free = type(self).scene_free and bool(getattr(term, "scene_free", False))
 
     def output_dim(self, n: int) -> int:
         return self.term.output_dim(n)

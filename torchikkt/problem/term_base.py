@@ -117,6 +117,15 @@ class Term:
             derivatives. A subclass that overrides :meth:`window` without setting
             ``affine`` in its own body gets ``False`` again (so a nonlinear window never
             inherits the flag of an affine parent).
+        scene_free: whether the term's value does not read the scene ``y`` (a
+            capability, default ``False``). The planner then evaluates an affine term's
+            offset once per preparation instead of per call, and evaluates it again when
+            a tensor among the term's attributes (at any depth: lists, dicts, nested terms,
+            modules) is replaced or changed in place (its ``_version``) or a plain
+            attribute (a number, a string, a list of them) changes; a change through
+            ``tensor.data``, which bumps no version, is not seen. A subclass that
+            overrides :meth:`window`, :meth:`values` or :meth:`value_and_jacobian`
+            without setting ``scene_free`` in its own body gets ``False`` again.
         window_owner: the class whose :meth:`window` this class evaluates: the nearest class
             of its MRO that defines ``window`` (set for every subclass, read-only by
             convention). An analytic form written for one class's window (its
@@ -130,6 +139,7 @@ class Term:
     """
 
     affine: bool = False
+    scene_free: bool = False
     window_owner: ClassVar[type[Term]]
     steps_from_times: ClassVar[bool] = True
 
@@ -139,6 +149,9 @@ class Term:
             cls.window_owner = cls
             if "affine" not in cls.__dict__:
                 cls.affine = False
+        evaluates = ("window", "values", "value_and_jacobian")
+        if any(k in cls.__dict__ for k in evaluates) and "scene_free" not in cls.__dict__:
+            cls.scene_free = False
         if "steps" in cls.__dict__ and "steps_from_times" not in cls.__dict__:
             cls.steps_from_times = False
 

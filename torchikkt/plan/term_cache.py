@@ -1,0 +1,158 @@
+"""How the evaluation model evaluates one term (:class:`TermCache`), and the offsets of
+affine terms that do not read the scene, kept per preparation (:class:`SceneFreeOffsets`).
+
+An affine term's per-scene offset is its value at ``x = 0`` (the model evaluates it on
+every planning call). A term that declares :attr:`~torchikkt.problem.Term.scene_free`
+gives the same offset for every scene, so :class:`SceneFreeOffsets` evaluates it once and
+keeps it while the term's state is unchanged: the tensors among its attributes (the same
+objects at the same ``_version``) and its plain attributes (equal values). A term whose
+tensors change between plans (a non-learnable ``Linear.c`` written in place or assigned,
+a parameter an optimizer step updated) is evaluated again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import torch
+
+from ..problem.terms import Term, TermValue
+from ..problem.windows import WindowJacobian
+from .affine import AffineJacobian
+from .evaluation import is_affine
+
+__all__ = ["SceneFreeOffsets", "TermCache", "term_state"]
+
+_PLAIN = frozenset({bool, int, float, str, type(None)})
+DEPTH = 4
+"""How deep :func:`term_state` follows attributes (nested terms, containers)."""
+
+
+def term_state(term: Term) -> tuple[list[torch.Tensor], list[Any]]:
+    """The tensors among ``term``'s attributes and its plain attribute values, in order.
+
+    Follows lists, tuples, dicts and objects with attributes (a wrapped term) up to
+    :data:`DEPTH` levels, and takes a module's parameters and buffers; the plain values
+    are numbers, strings and ``None`` (with the attributes' names, so a value moved
+    between attributes differs). Attributes named ``*_cache`` (the memos of
+    :meth:`~torchikkt.problem.Term.steps` and :meth:`~torchikkt.problem.Term.window_data`)
+    are not state.
+    """
+    tensors: list[torch.Tensor] = []
+    plain: list[Any] = []
+    seen: set[int] = set()
+
+    def visit(v: Any, depth: int) -> None:
+        kind = type(v)
+        if kind in _PLAIN:
+            plain.append(v)
+        elif kind is torch.Tensor or isinstance(v, torch.Tensor):
+            tensors.append(v)
+        elif depth >= DEPTH or id(v) in seen:
+            plain.append(type(v))
+        elif isinstance(v, torch.nn.Module):
+            seen.add(id(v))
+            tensors.extend(v.parameters())
+            tensors.extend(v.buffers())
+        elif isinstance(v, (list, tuple)):
+            plain.append(len(v))
+            for item in v:
+                visit(item, depth + 1)
+        elif isinstance(v, dict):
+            for key, item in v.items():
+                plain.append(key)
+                visit(item, depth + 1)
+        elif hasattr(v, "__dict__"):
+            seen.add(id(v))
+            plain.append(kind)
+            for key, item in vars(v).items():
+                if not key.endswith("_cache"):  # (Term's memos of its steps and windows)
+                    plain.append(key)
+                    visit(item, depth + 1)
+        else:
+            plain.append(type(v))
+
+    visit(term, 0)
+    return tensors, plain
+
+
+class SceneFreeOffsets:
+    """Per scene-free affine term, its offset ``(1, R, m)`` and the state it was made from."""
+
+    def __init__(self) -> None:
+        self._kept: dict[int, tuple[Term, list[torch.Tensor], list[int], list[Any], torch.Tensor]]
+        self._kept = {}
+
+    def offset(self, term: Term, zero: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """``term``'s values at ``zero (B, T+1, n)`` for the scenes ``y (B, p)``, in
+        ``zero``'s dtype: of a scene-free term the kept ``(1, R, m)`` offset expanded over
+        the scenes (made again where the term's state changed), of any other term
+        evaluated."""
+        if not getattr(term, "scene_free", False):
+            return term.evaluate(zero, y, jacobian=False).values.to(zero)
+        tensors, plain = term_state(term)
+        got = self._kept.get(id(term))
+        if (
+            got is None
+            or got[0] is not term
+            or len(got[1]) != len(tensors)
+            or got[3] != plain
+            or not all(a is b and a._version == v for a, b, v in zip(got[1], tensors, got[2]))
+        ):
+            one = term.evaluate(zero[:1], y[:1], jacobian=False).values.to(zero)
+            got = (term, tensors, [t._version for t in tensors], plain, one)
+            self._kept[id(term)] = got
+        out = got[4]
+        return out.expand(y.shape[0], *out.shape[1:])
+
+
+class TermCache:
+    """Evaluates one term; affine terms reuse their constant Jacobian and per-scene offset
+    (that of a scene-free term kept by the preparation: :mod:`~torchikkt.plan.offsets`)."""
+
+    def __init__(
+        self,
+        term: Term,
+        x: torch.Tensor,
+        y: torch.Tensor,
+        affine: AffineJacobian | None = None,
+        zero: torch.Tensor | None = None,
+        kept: SceneFreeOffsets | None = None,
+    ) -> None:
+        self.term = term
+        self.linear = is_affine(term)
+        self.y = y
+        if self.linear:
+            if affine is None:
+                affine = AffineJacobian(term, torch.zeros_like(x[:1]), y[:1])
+            self.steps = affine.steps
+            self.jac = affine.jac
+            self.index = affine.index
+            self.horizon = affine.horizon
+            # the value at x = 0, (B_all, R, m) (``zero``: zeros like ``x``, shared by terms;
+            # ``kept``: the preparation's offsets of scene-free terms)
+            zero = torch.zeros_like(x) if zero is None else zero
+            kept = SceneFreeOffsets() if kept is None else kept
+            self.offset = kept.offset(term, zero, y)
+
+    def evaluate(self, x: torch.Tensor, scenes: torch.Tensor, jacobian: bool) -> TermValue:
+        if not self.linear:
+            tv = self.term.evaluate(x, self.y[scenes], jacobian=jacobian)
+            jac = tv.jacobian
+            if tv.values.dtype != x.dtype or (jac is not None and jac.values.dtype != x.dtype):
+                # a user function (or an analytic Jacobian) promoted the dtype
+                if jac is not None:
+                    jac = dataclasses.replace(jac, values=jac.values.to(x.dtype))
+                tv = TermValue(tv.term, tv.steps, tv.values.to(x.dtype), jac)
+            return tv
+        b = x.shape[0]
+        if self.jac.shape[1] == 0:
+            values = self.offset[scenes]
+        else:
+            values = torch.einsum("rmkn,brkn->brm", self.jac[0], x[:, self.index])
+            values = values + self.offset[scenes]
+        jac = None
+        if jacobian:
+            jac = WindowJacobian(self.jac.expand(b, *self.jac.shape[1:]), self.index, self.horizon)
+        return TermValue(self.term, self.steps, values, jac)
