@@ -4,6 +4,7 @@ tensors changed between plans, in place, by assignment and by an optimizer step)
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 import torch
 
@@ -69,7 +70,12 @@ def test_a_kept_offset_is_made_once_while_nothing_changes(monkeypatch):
     assert float(kept.offset(term, zero, y)[1, 3, 1]) == 7.0
     term.name = "renamed"  # a plain attribute
     kept.offset(term, zero, y)
-    assert calls == ["lin", "lin", "lin", "renamed"]
+    term.extra = np.zeros(2)  # a numpy array, compared by its values
+    kept.offset(term, zero, y)
+    kept.offset(term, zero, y)
+    term.extra[1] = 1.0
+    kept.offset(term, zero, y)
+    assert calls == ["lin", "lin", "lin", "renamed", "renamed", "renamed"]
 
 
 def arm():

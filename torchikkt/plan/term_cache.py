@@ -15,6 +15,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
+import numpy as np
 import torch
 
 from ..problem.terms import Term, TermValue
@@ -34,8 +35,8 @@ def term_state(term: Term) -> tuple[list[torch.Tensor], list[Any]]:
 
     Follows lists, tuples, dicts and objects with attributes (a wrapped term) up to
     :data:`DEPTH` levels, and takes a module's parameters and buffers; the plain values
-    are numbers, strings and ``None`` (with the attributes' names, so a value moved
-    between attributes differs). Attributes named ``*_cache`` (the memos of
+    are numbers, strings, ``None`` and numpy arrays' bytes (with the attributes' names,
+    so a value moved between attributes differs). Attributes named ``*_cache`` (the memos of
     :meth:`~torchikkt.problem.Term.steps` and :meth:`~torchikkt.problem.Term.window_data`)
     are not state.
     """
@@ -49,6 +50,8 @@ def term_state(term: Term) -> tuple[list[torch.Tensor], list[Any]]:
             plain.append(v)
         elif kind is torch.Tensor or isinstance(v, torch.Tensor):
             tensors.append(v)
+        elif isinstance(v, np.ndarray):  # (no version: its values)
+            plain.append((v.shape, v.dtype.str, v.tobytes()))
         elif depth >= DEPTH or id(v) in seen:
             plain.append(type(v))
         elif isinstance(v, torch.nn.Module):

@@ -122,7 +122,7 @@ class Term:
             offset once per preparation instead of per call, and evaluates it again when
             a tensor among the term's attributes (at any depth: lists, dicts, nested terms,
             modules) is replaced or changed in place (its ``_version``) or a plain
-            attribute (a number, a string, a list of them) changes; a change through
+            attribute (a number, a string, a numpy array, a list of them) changes; a change through
             ``tensor.data``, which bumps no version, is not seen. A subclass that
             overrides :meth:`window`, :meth:`values` or :meth:`value_and_jacobian`
             without setting ``scene_free`` in its own body gets ``False`` again.
