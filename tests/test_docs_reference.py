@@ -140,6 +140,18 @@ def test_benchmarks_page_tables_are_the_rendered_ones(bench_render):
     }  # fmt: skip
 
 
+def test_every_marked_page_shows_the_rendered_tables(bench_render):
+    results = bench_render.load_results()
+    pages = bench_render.pages()
+    assert pages[0] == bench_render.PAGE
+    assert ROOT / "docs" / "experiments" / "transfer.md" in pages
+    for page in pages:
+        text = page.read_text()
+        assert bench_render.render_page(text, results) == text, (
+            f"{page.name} is stale: run python benchmarks/render.py --write"
+        )
+
+
 def test_benchmarks_page_shows_the_latest_idle_run(bench_render):
     results = bench_render.load_results()
     rec = bench_render.latest(results, "plan", "timing")
