@@ -10,7 +10,16 @@ import torch
 
 from torchikkt.plan import Planner
 from torchikkt.plan.term_cache import SceneFreeOffsets
-from torchikkt.problem import Acceleration, Function, Linear, Scaled, StateTarget, Velocity
+from torchikkt.problem import (
+    Acceleration,
+    Function,
+    Linear,
+    Problem,
+    Scaled,
+    StateTarget,
+    TermValue,
+    Velocity,
+)
 from torchikkt.tasks import arm_problem
 
 HORIZON = 12
@@ -43,8 +52,13 @@ def test_which_terms_read_no_scene():
         def window(self, xw, y, t):
             return 2.0 * super().window(xw, y, t)
 
+    class Evaluated(Linear):  # its own evaluate: may read the scene
+        def evaluate(self, x, y, *, jacobian=True):
+            return super().evaluate(x, y, jacobian=jacobian)
+
     c = torch.eye(2)
     assert not scene_free(Shifted("s", C=c)) and not scene_free(Fast("f", C=c))
+    assert not scene_free(Evaluated("e", C=c))
     assert scene_free(Said("said", C=c))
 
 
@@ -132,3 +146,67 @@ def test_the_arm_plans_are_those_without_kept_offsets():
         lam_a, lam_b = a.multipliers["limits"], b.multipliers["limits"]
         assert torch.equal(lam_a > 0, lam_b > 0) and bool((lam_a > 0).any())  # active sets
         assert torch.equal(a.x, b.x)
+
+
+def test_a_term_nested_deeper_than_followed_is_evaluated_every_time():
+    inner = Linear("lin", C=torch.eye(2, dtype=torch.float64), c=torch.ones(2))
+    term = inner
+    for _ in range(4):  # Scaled(Scaled(Scaled(Scaled(Linear)))): the Linear's c not followed
+        term = Scaled(term, 1.0)
+    kept = SceneFreeOffsets()
+    zero, y = torch.zeros(2, HORIZON + 1, 2, dtype=torch.float64), torch.zeros(2, 1)
+    kept.offset(term, zero, y)
+    inner.c.mul_(3.0)
+    assert bool((kept.offset(term, zero, y) == 3.0).all())
+
+
+class SceneLimits(Linear):
+    """The arm's joint limits moved by the scene's first entry (in its own evaluate)."""
+
+    def evaluate(self, x, y, *, jacobian=True):
+        tv = super().evaluate(x, y, jacobian=jacobian)
+        return TermValue(tv.term, tv.steps, tv.values + 0.3 * y[:, :1, None], tv.jacobian)
+
+
+def test_a_term_with_its_own_evaluate_gives_each_scene_its_offset():
+    cost, problem, x0, y, limits = arm()
+    y[:, 0] = torch.tensor([0.0, -1.0, 1.0], dtype=y.dtype)
+
+    def with_limits(free: bool) -> Problem:
+        term = SceneLimits("limits", C=limits.C, c=limits.c, times="all")
+        if not free:
+            term.scene_free = False  # (the reference: its offset evaluated per call)
+        return Problem(
+            HORIZON,
+            problem.state_dim,
+            problem.features,
+            problem.equalities,
+            [term],
+            scene_dim=problem.scene_dim,
+        )
+
+    got = Planner(cost, with_limits(True)).solve(x0, y)
+    check = Planner(cost, with_limits(False)).solve(x0, y)
+    assert torch.equal(got.x, check.x)
+
+
+@pytest.mark.parametrize("write", ["data", "fused_adam"])
+def test_a_write_that_bumps_no_version_gives_the_new_plan(write):
+    cost, problem, x0, y, limits = arm()
+    planner = Planner(cost, problem)
+    limits.c = torch.nn.Parameter(limits.c.clone())
+    before = planner.solve(x0[1:], y[1:])
+    version = limits.c._version
+    if write == "data":
+        limits.c.data.sub_(0.05)  # tighter limits
+    else:
+        try:
+            step = torch.optim.Adam([limits.c], lr=0.05, fused=True)
+        except (RuntimeError, TypeError):  # (a torch without the fused CPU kernel)
+            pytest.skip("no fused Adam on the CPU")
+        limits.c.grad = torch.ones_like(limits.c)  # c ← c - 0.05: tighter limits
+        step.step()
+    assert limits.c._version == version  # (what the kept offset must not rely on)
+    got, fresh = solve_both(cost, problem, planner, x0, y)
+    check_same_plan(got, fresh)
+    assert not torch.equal(got.x, before.x)  # the limits moved the plan

@@ -4,10 +4,12 @@ affine terms that do not read the scene, kept per preparation (:class:`SceneFree
 An affine term's per-scene offset is its value at ``x = 0`` (the model evaluates it on
 every planning call). A term that declares :attr:`~torchikkt.problem.Term.scene_free`
 gives the same offset for every scene, so :class:`SceneFreeOffsets` evaluates it once and
-keeps it while the term's state is unchanged: the tensors among its attributes (the same
-objects at the same ``_version``) and its plain attributes (equal values). A term whose
-tensors change between plans (a non-learnable ``Linear.c`` written in place or assigned,
-a parameter an optimizer step updated) is evaluated again.
+keeps it while the term's state is unchanged: the tensors among its attributes (equal
+entries: compared with copies, since not every in-place write bumps a tensor's
+``_version``: a fused optimizer step, a write through ``.data``) and its plain attributes
+(equal values). A term whose tensors change between plans (a non-learnable ``Linear.c``
+written in place or assigned, a parameter an optimizer step updated) is evaluated again,
+and so is, on every call, a term whose attributes nest deeper than :data:`DEPTH`.
 """
 
 from __future__ import annotations
@@ -30,8 +32,10 @@ DEPTH = 4
 """How deep :func:`term_state` follows attributes (nested terms, containers)."""
 
 
-def term_state(term: Term) -> tuple[list[torch.Tensor], list[Any]]:
-    """The tensors among ``term``'s attributes and its plain attribute values, in order.
+def term_state(term: Term) -> tuple[list[torch.Tensor], list[Any]] | None:
+    """The tensors among ``term``'s attributes and its plain attribute values, in order
+    (``None`` where an object or a container lies deeper than :data:`DEPTH`: a state not
+    followed to its end).
 
     Follows lists, tuples, dicts and objects with attributes (a wrapped term) up to
     :data:`DEPTH` levels, and takes a module's parameters and buffers; the plain values
@@ -43,8 +47,10 @@ def term_state(term: Term) -> tuple[list[torch.Tensor], list[Any]]:
     tensors: list[torch.Tensor] = []
     plain: list[Any] = []
     seen: set[int] = set()
+    deep = False
 
     def visit(v: Any, depth: int) -> None:
+        nonlocal deep
         kind = type(v)
         if kind in _PLAIN:
             plain.append(v)
@@ -52,8 +58,12 @@ def term_state(term: Term) -> tuple[list[torch.Tensor], list[Any]]:
             tensors.append(v)
         elif isinstance(v, np.ndarray):  # (no version: its values)
             plain.append((v.shape, v.dtype.str, v.tobytes()))
-        elif depth >= DEPTH or id(v) in seen:
+        elif id(v) in seen:
             plain.append(type(v))
+        elif depth >= DEPTH and isinstance(v, (torch.nn.Module, list, tuple, dict)):
+            deep = True  # (not followed: its state unknown)
+        elif depth >= DEPTH and hasattr(v, "__dict__"):
+            deep = True
         elif isinstance(v, torch.nn.Module):
             seen.add(id(v))
             tensors.extend(v.parameters())
@@ -77,37 +87,42 @@ def term_state(term: Term) -> tuple[list[torch.Tensor], list[Any]]:
             plain.append(type(v))
 
     visit(term, 0)
-    return tensors, plain
+    return None if deep else (tensors, plain)
 
 
 class SceneFreeOffsets:
-    """Per scene-free affine term, its offset ``(1, R, m)`` and the state it was made from."""
+    """Per scene-free affine term, its offset ``(1, R, m)`` and the state it was made from
+    (copies of its tensors, its plain values)."""
 
     def __init__(self) -> None:
-        self._kept: dict[int, tuple[Term, list[torch.Tensor], list[int], list[Any], torch.Tensor]]
-        self._kept = {}
+        self._kept: dict[int, tuple[Term, list[torch.Tensor], list[Any], torch.Tensor]] = {}
 
     def offset(self, term: Term, zero: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """``term``'s values at ``zero (B, T+1, n)`` for the scenes ``y (B, p)``, in
         ``zero``'s dtype: of a scene-free term the kept ``(1, R, m)`` offset expanded over
         the scenes (made again where the term's state changed), of any other term
         evaluated."""
-        if not getattr(term, "scene_free", False):
+        state = term_state(term) if getattr(term, "scene_free", False) else None
+        if state is None or zero.shape[0] == 0:
             return term.evaluate(zero, y, jacobian=False).values.to(zero)
-        tensors, plain = term_state(term)
+        tensors, plain = state
         got = self._kept.get(id(term))
-        if (
-            got is None
-            or got[0] is not term
-            or len(got[1]) != len(tensors)
-            or got[3] != plain
-            or not all(a is b and a._version == v for a, b, v in zip(got[1], tensors, got[2]))
-        ):
+        if got is None or got[0] is not term or got[2] != plain or not _same(got[1], tensors):
             one = term.evaluate(zero[:1], y[:1], jacobian=False).values.to(zero)
-            got = (term, tensors, [t._version for t in tensors], plain, one)
+            got = (term, [t.detach().clone() for t in tensors], plain, one)
             self._kept[id(term)] = got
-        out = got[4]
+        out = got[3]
         return out.expand(y.shape[0], *out.shape[1:])
+
+
+def _same(kept: list[torch.Tensor], now: list[torch.Tensor]) -> bool:
+    """Whether the tensors ``now`` have the entries of the copies ``kept`` (and their
+    shapes, dtypes and devices)."""
+    return len(kept) == len(now) and all(
+        a.shape == b.shape and a.dtype == b.dtype and a.device == b.device
+        and torch.equal(a, b.detach())
+        for a, b in zip(kept, now)
+    )  # fmt: skip
 
 
 class TermCache:

@@ -120,12 +120,13 @@ class Term:
         scene_free: whether the term's value does not read the scene ``y`` (a
             capability, default ``False``). The planner then evaluates an affine term's
             offset once per preparation instead of per call, and evaluates it again when
-            a tensor among the term's attributes (at any depth: lists, dicts, nested terms,
-            modules) is replaced or changed in place (its ``_version``) or a plain
-            attribute (a number, a string, a numpy array, a list of them) changes; a change through
-            ``tensor.data``, which bumps no version, is not seen. A subclass that
-            overrides :meth:`window`, :meth:`values` or :meth:`value_and_jacobian`
-            without setting ``scene_free`` in its own body gets ``False`` again.
+            the entries of a tensor among the term's attributes (lists, dicts, nested
+            terms, modules: four levels deep; a deeper term is evaluated on every call)
+            change (replaced, written in place, through ``.data`` or by a fused
+            optimizer step alike) or a plain attribute (a number, a string, a numpy
+            array, a list of them) changes. A subclass that overrides :meth:`window`,
+            :meth:`values`, :meth:`value_and_jacobian` or :meth:`evaluate` without
+            setting ``scene_free`` in its own body gets ``False`` again.
         window_owner: the class whose :meth:`window` this class evaluates: the nearest class
             of its MRO that defines ``window`` (set for every subclass, read-only by
             convention). An analytic form written for one class's window (its
@@ -149,7 +150,7 @@ class Term:
             cls.window_owner = cls
             if "affine" not in cls.__dict__:
                 cls.affine = False
-        evaluates = ("window", "values", "value_and_jacobian")
+        evaluates = ("window", "values", "value_and_jacobian", "evaluate")
         if any(k in cls.__dict__ for k in evaluates) and "scene_free" not in cls.__dict__:
             cls.scene_free = False
         if "steps" in cls.__dict__ and "steps_from_times" not in cls.__dict__:
