@@ -10,7 +10,7 @@ import torch
 from torchikkt.plan import Planner, clear_caches, plan
 from torchikkt.plan.solver import PLANNERS
 from torchikkt.plan.structure_key import structure_key
-from torchikkt.problem import Linear, Problem
+from torchikkt.problem import Linear, Problem, Scaled
 from torchikkt.tasks import arm_problem
 
 
@@ -67,6 +67,25 @@ def test_a_term_changed_in_place_or_replaced_is_prepared_again(arm):
     assert_same(plan(cost, problem, x0, y), fresh(cost, problem, x0, y))
     limits.times = list(range(1, problem.horizon + 1, 2))  # a plain attribute
     assert_same(plan(cost, problem, x0, y), fresh(cost, problem, x0, y))
+
+
+def test_a_wrapped_term_changed_in_place_is_prepared_again(arm):
+    cost, problem, x0, y = arm
+    limits = problem.inequalities[0]
+    scaled = Problem(
+        problem.horizon,
+        problem.state_dim,
+        problem.features,
+        problem.equalities,
+        [Scaled(limits, 1.0)],
+        scene_dim=problem.scene_dim,
+    )
+    before = plan(cost, scaled, x0, y)
+    with torch.no_grad():
+        limits.C.mul_(2.0)  # limits on 2 q (the wrapped term's Jacobian): tighter
+    got = plan(cost, scaled, x0, y)
+    assert_same(got, fresh(cost, scaled, x0, y))
+    assert not torch.equal(got.x, before.x)
 
 
 def test_a_term_added_to_the_problem_is_seen(arm):

@@ -4,9 +4,10 @@ reuse an earlier one.
 :func:`~torchikkt.plan.plan` keeps the planners of its last calls in a bounded cache
 (:data:`~torchikkt.plan.solver.PLANNERS`) and reuses one only for the same cost and problem
 objects whose :class:`StructureKey` is unchanged: the same terms in the same lists, each
-with the same type and the same attributes (plain values by value, other objects by
-identity), and the tensors of the affine terms equal to what they were (compared entry by
-entry: an affine term's Jacobian, which the planner prepares once, is a function of them).
+with the same type and the same attributes (plain values by value, a wrapped term as a
+term, other objects by identity), and the tensors of the affine terms equal to what they
+were (compared entry by entry: an affine term's Jacobian, which the planner prepares once,
+is a function of them).
 Everything a :class:`~torchikkt.plan.Planner` prepares (the affine Jacobians, the band
 structure, the constant matrices and the convex path's factor) is a function of those, so a
 reused planner plans exactly as a fresh one; the cost's weights and the affine terms'
@@ -21,6 +22,7 @@ from typing import Any
 import torch
 
 from ..problem.problem import Problem
+from ..problem.terms import Term
 from .evaluation import is_affine
 
 __all__ = ["StructureKey", "structure_key"]
@@ -75,6 +77,8 @@ class StructureKey:
                 items = value if kind in (list, tuple) else sorted(value, key=repr)
                 for item in items:
                     self.add(item, affine, depth + 1)
+        elif isinstance(value, Term):  # a term (the problem's, one Scaled wraps): its own
+            self.add_object(value, affine or is_affine(value))
         else:
             self.objects.append(value)
             self.values.append(kind)
