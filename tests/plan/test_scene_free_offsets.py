@@ -148,6 +148,23 @@ def test_the_arm_plans_are_those_without_kept_offsets():
         assert torch.equal(a.x, b.x)
 
 
+class ModuleLinear(Linear, torch.nn.Module):
+    """A Linear that is also a module (its C and c plain tensor attributes)."""
+
+    def __init__(self, *args, **kwargs) -> None:
+        torch.nn.Module.__init__(self)
+        Linear.__init__(self, *args, **kwargs)
+
+
+def test_a_term_module_s_plain_tensors_are_its_state():
+    term = ModuleLinear("lin", C=torch.eye(2, dtype=torch.float64), c=torch.ones(2))
+    kept = SceneFreeOffsets()
+    zero, y = torch.zeros(2, HORIZON + 1, 2, dtype=torch.float64), torch.zeros(2, 1)
+    kept.offset(term, zero, y)
+    term.c.mul_(3.0)
+    assert bool((kept.offset(term, zero, y) == 3.0).all())
+
+
 def test_a_term_nested_deeper_than_followed_is_evaluated_every_time():
     inner = Linear("lin", C=torch.eye(2, dtype=torch.float64), c=torch.ones(2))
     term = inner

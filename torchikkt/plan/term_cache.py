@@ -38,7 +38,8 @@ def term_state(term: Term) -> tuple[list[torch.Tensor], list[Any]] | None:
     followed to its end).
 
     Follows lists, tuples, dicts and objects with attributes (a wrapped term) up to
-    :data:`DEPTH` levels, and takes a module's parameters and buffers; the plain values
+    :data:`DEPTH` levels, and takes a module's parameters and buffers (and its attributes
+    not named ``_*``); the plain values
     are numbers, strings, ``None`` and numpy arrays' bytes (with the attributes' names,
     so a value moved between attributes differs). Attributes named ``*_cache`` (the memos of
     :meth:`~torchikkt.problem.Term.steps` and :meth:`~torchikkt.problem.Term.window_data`)
@@ -66,8 +67,13 @@ def term_state(term: Term) -> tuple[list[torch.Tensor], list[Any]] | None:
             deep = True
         elif isinstance(v, torch.nn.Module):
             seen.add(id(v))
+            plain.append(kind)
             tensors.extend(v.parameters())
             tensors.extend(v.buffers())
+            for key, item in vars(v).items():  # (a term module's own attributes, a plain c)
+                if not key.startswith("_"):  # (the module's internals: its tensors above)
+                    plain.append(key)
+                    visit(item, depth + 1)
         elif isinstance(v, (list, tuple)):
             plain.append(len(v))
             for item in v:
