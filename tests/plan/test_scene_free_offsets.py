@@ -227,3 +227,18 @@ def test_a_write_that_bumps_no_version_gives_the_new_plan(write):
     got, fresh = solve_both(cost, problem, planner, x0, y)
     check_same_plan(got, fresh)
     assert not torch.equal(got.x, before.x)  # the limits moved the plan
+
+
+def test_a_target_turned_into_a_scene_slice_reads_each_scene():
+    cost, problem, x0, y, _ = arm()
+    via = problem.equalities[0]  # StateTarget("via", target=(n, n + 3)): reads the scene
+    fixed = StateTarget("via", indices=via.indices, target=[0.1, 0.2, 0.3], times=via.times)
+    equalities = [fixed, *problem.equalities[1:]]
+    edited = Problem(
+        HORIZON, problem.state_dim, problem.features, equalities, problem.inequalities,
+        scene_dim=problem.scene_dim,
+    )  # fmt: skip
+    planner = Planner(cost, edited)
+    planner.solve(x0, y)
+    fixed.y_slice, fixed.target = via.y_slice, None  # now the scene's via point
+    assert torch.equal(planner.solve(x0, y).x, Planner(cost, problem).solve(x0, y).x)

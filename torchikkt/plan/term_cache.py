@@ -108,7 +108,8 @@ class SceneFreeOffsets:
         ``zero``'s dtype: of a scene-free term the kept ``(1, R, m)`` offset expanded over
         the scenes (made again where the term's state changed), of any other term
         evaluated."""
-        state = term_state(term) if getattr(term, "scene_free", False) else None
+        free = getattr(term, "scene_free", False) and not term.scene_slices()
+        state = term_state(term) if free else None  # (a y_slice set since: it reads y)
         if state is None or zero.shape[0] == 0:
             return term.evaluate(zero, y, jacobian=False).values.to(zero)
         tensors, plain = state
