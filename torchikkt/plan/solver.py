@@ -106,7 +106,9 @@ class Planner:
 
     The cost's weights are read when a solve prepares; a later solve checks them and prepares
     again if they changed (e.g. after a fit step), so the planner never plans with stale
-    weights.
+    weights; so are the affine terms' learnable parameters. A term's other tensors (a
+    non-learnable ``C``, ``times`` or ``indices``) are read once: after changing one, build a
+    new planner (:func:`plan` compares them and does so itself).
 
     Args:
         cost: the cost ``f(x, y)``; squared-feature costs (with
