@@ -586,3 +586,20 @@ def test_repeat_and_tile_rows_match_torch():
         assert torch.equal(tile_rows(t, r), t.repeat(r))
         assert torch.equal(tile_rows(y, r), y.repeat(r, 1))
     assert repeat_rows(y[:0], 3).shape == (0, 4) and tile_rows(t, 0).shape == (0,)
+
+
+def test_a_scaled_term_reads_the_scene_slices_of_the_term_it_wraps():
+    from torchikkt.errors import ShapeError
+    from torchikkt.problem import Problem, Scaled, StateTarget
+
+    inner = StateTarget("via", indices=[0, 1], target=(2, 4), times=[3])  # y[2:4]
+    scaled = Scaled(inner, 100.0)
+    assert scaled.scene_slices() == [(2, 4)]
+    with pytest.raises(ShapeError, match=r"reads y\[2:4\] but the scenes have p=3"):
+        Problem(5, 2, [], [scaled], [], scene_dim=3)
+    Problem(5, 2, [], [scaled], [], scene_dim=4)
+    fixed = StateTarget("via", indices=[0, 1], target=[0.1, 0.2], times=[3])
+    wrapped = Scaled(fixed, 100.0)
+    assert wrapped.scene_slices() == [] and wrapped.scene_free
+    fixed.y_slice, fixed.target = (0, 2), None  # set after it was made: the scene's now
+    assert wrapped.scene_slices() == [(0, 2)]

@@ -464,3 +464,8 @@ class Scaled(Term):
 
     def learnable_parameters(self) -> list[torch.Tensor]:
         return self.term.learnable_parameters()
+
+    def scene_slices(self) -> list[tuple[int, int]]:
+        # the wrapped term's: Problem checks them against y, the planner reads them (a
+        # scene slice set on the wrapped term after it was made, too)
+        return self.term.scene_slices()
