@@ -138,3 +138,18 @@ def test_the_cache_is_bounded(arm):
         for qp in ("auto", "off"):
             plan(cost, problem, x0, y, {"qp": qp}, backend=backend)
     assert len(PLANNERS) == PLANNERS.maxsize
+
+
+def test_a_numpy_array_of_a_term_is_keyed_by_its_entries(arm):
+    import numpy as np
+
+    cost, problem, x0, y = arm
+    limits = problem.inequalities[0]
+    limits.note = np.zeros(2)  # no version to go by
+    plan(cost, problem, x0, y)
+    before = cached_planner(cost, problem)
+    plan(cost, problem, x0, y)
+    assert cached_planner(cost, problem) is before  # unchanged: reused
+    limits.note[1] = 1.0  # written in place
+    plan(cost, problem, x0, y)
+    assert cached_planner(cost, problem) is not before

@@ -4,10 +4,10 @@ reuse an earlier one.
 :func:`~torchikkt.plan.plan` keeps the planners of its last calls in a bounded cache
 (:data:`~torchikkt.plan.solver.PLANNERS`) and reuses one only for the same cost and problem
 objects whose :class:`StructureKey` is unchanged: the same terms in the same lists, each
-with the same type and the same attributes (plain values by value, a wrapped term as a
-term, other objects by identity), and the tensors of the affine terms equal to what they
-were (compared entry by entry: an affine term's Jacobian, which the planner prepares once,
-is a function of them).
+with the same type and the same attributes (plain values and numpy arrays by value, a
+wrapped term as a term, other objects by identity), and the tensors of the affine terms
+equal to what they were (compared entry by entry: an affine term's Jacobian, which the
+planner prepares once, is a function of them).
 Everything a :class:`~torchikkt.plan.Planner` prepares (the affine Jacobians, the band
 structure, the constant matrices and the convex path's factor) is a function of those, so a
 reused planner plans exactly as a fresh one; the cost's weights and the affine terms'
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch
 
 from ..problem.problem import Problem
@@ -67,6 +68,8 @@ class StructureKey:
         kind = type(value)
         if kind in _SIMPLE:
             self.values.append(value)
+        elif isinstance(value, np.ndarray):  # (no version to go by: its entries)
+            self.values.append((kind, value.shape, value.dtype.str, value.tobytes()))
         elif kind in _CONTAINERS and depth < _DEPTH:
             self.values.append((kind, len(value)))
             if kind is dict:

@@ -4,104 +4,37 @@ affine terms that do not read the scene, kept per preparation (:class:`SceneFree
 An affine term's per-scene offset is its value at ``x = 0`` (the model evaluates it on
 every planning call). A term that declares :attr:`~torchikkt.problem.Term.scene_free`
 gives the same offset for every scene, so :class:`SceneFreeOffsets` evaluates it once and
-keeps it while the term's state is unchanged: the tensors among its attributes (equal
-entries: compared with copies, since not every in-place write bumps a tensor's
-``_version``: a fused optimizer step, a write through ``.data``) and its plain attributes
-(equal values). A term whose tensors change between plans (a non-learnable ``Linear.c``
-written in place or assigned, a parameter an optimizer step updated) is evaluated again,
-and so is, on every call, a term whose attributes nest deeper than :data:`DEPTH`.
+keeps it while the term's state is unchanged, by the rule :func:`~torchikkt.plan.plan` reuses
+a planner by (:class:`~torchikkt.plan.structure_key.StructureKey` of the term as an affine
+one): its plain attributes by value, the terms it wraps as terms, and its tensors by their
+entries (compared with copies, since not every in-place write bumps a tensor's
+``_version``: a fused optimizer step, a write through ``.data``). A term whose tensors
+change between plans (a non-learnable ``Linear.c`` written in place or assigned, a
+parameter an optimizer step updated) is evaluated again.
 """
 
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
 
-import numpy as np
 import torch
 
 from ..problem.terms import Term, TermValue
 from ..problem.windows import WindowJacobian
 from .affine import AffineJacobian
 from .evaluation import is_affine
+from .structure_key import StructureKey
 
-__all__ = ["SceneFreeOffsets", "TermCache", "term_state"]
-
-_PLAIN = frozenset({bool, int, float, str, type(None)})
-DEPTH = 4
-"""How deep :func:`term_state` follows attributes (nested terms, containers)."""
-
-
-def term_state(term: Term) -> tuple[list[torch.Tensor], list[Any]] | None:
-    """The tensors among ``term``'s attributes and its plain attribute values, in order
-    (``None`` where an object or a container lies deeper than :data:`DEPTH`: a state not
-    followed to its end).
-
-    Follows lists, tuples, dicts and objects with attributes (a wrapped term) up to
-    :data:`DEPTH` levels, and takes a module's parameters and buffers (and its attributes
-    not named ``_*``); the plain values
-    are numbers, strings, ``None`` and numpy arrays' bytes (with the attributes' names,
-    so a value moved between attributes differs). Attributes named ``*_cache`` (the memos of
-    :meth:`~torchikkt.problem.Term.steps` and :meth:`~torchikkt.problem.Term.window_data`)
-    are not state.
-    """
-    tensors: list[torch.Tensor] = []
-    plain: list[Any] = []
-    seen: set[int] = set()
-    deep = False
-
-    def visit(v: Any, depth: int) -> None:
-        nonlocal deep
-        kind = type(v)
-        if kind in _PLAIN:
-            plain.append(v)
-        elif kind is torch.Tensor or isinstance(v, torch.Tensor):
-            tensors.append(v)
-        elif isinstance(v, np.ndarray):  # (no version: its values)
-            plain.append((v.shape, v.dtype.str, v.tobytes()))
-        elif id(v) in seen:
-            plain.append(type(v))
-        elif depth >= DEPTH and isinstance(v, (torch.nn.Module, list, tuple, dict)):
-            deep = True  # (not followed: its state unknown)
-        elif depth >= DEPTH and hasattr(v, "__dict__"):
-            deep = True
-        elif isinstance(v, torch.nn.Module):
-            seen.add(id(v))
-            plain.append(kind)
-            tensors.extend(v.parameters())
-            tensors.extend(v.buffers())
-            for key, item in vars(v).items():  # (a term module's own attributes, a plain c)
-                if not key.startswith("_"):  # (the module's internals: its tensors above)
-                    plain.append(key)
-                    visit(item, depth + 1)
-        elif isinstance(v, (list, tuple)):
-            plain.append(len(v))
-            for item in v:
-                visit(item, depth + 1)
-        elif isinstance(v, dict):
-            for key, item in v.items():
-                plain.append(key)
-                visit(item, depth + 1)
-        elif hasattr(v, "__dict__"):
-            seen.add(id(v))
-            plain.append(kind)
-            for key, item in vars(v).items():
-                if not key.endswith("_cache"):  # (Term's memos of its steps and windows)
-                    plain.append(key)
-                    visit(item, depth + 1)
-        else:
-            plain.append(type(v))
-
-    visit(term, 0)
-    return None if deep else (tensors, plain)
+__all__ = ["SceneFreeOffsets", "TermCache"]
 
 
 class SceneFreeOffsets:
-    """Per scene-free affine term, its offset ``(1, R, m)`` and the state it was made from
-    (copies of its tensors, its plain values)."""
+    """Per scene-free affine term, its offset ``(1, R, m)`` and the term's
+    :class:`~torchikkt.plan.structure_key.StructureKey` it was made from (with copies of
+    its tensors)."""
 
     def __init__(self) -> None:
-        self._kept: dict[int, tuple[Term, list[torch.Tensor], list[Any], torch.Tensor]] = {}
+        self._kept: dict[int, tuple[StructureKey, torch.Tensor]] = {}
 
     def offset(self, term: Term, zero: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         """``term``'s values at ``zero (B, T+1, n)`` for the scenes ``y (B, p)``, in
@@ -109,32 +42,22 @@ class SceneFreeOffsets:
         the scenes (made again where the term's state changed), of any other term
         evaluated."""
         free = getattr(term, "scene_free", False) and not term.scene_slices()
-        state = term_state(term) if free else None  # (a y_slice set since: it reads y)
-        if state is None or zero.shape[0] == 0:
+        if not free or zero.shape[0] == 0:  # (a y_slice set since it was made: it reads y)
             return term.evaluate(zero, y, jacobian=False).values.to(zero)
-        tensors, plain = state
+        now = StructureKey()
+        now.add_object(term, affine=True)  # (its tensors by their entries)
         got = self._kept.get(id(term))
-        if got is None or got[0] is not term or got[2] != plain or not _same(got[1], tensors):
+        if got is None or not got[0].same(now):
             one = term.evaluate(zero[:1], y[:1], jacobian=False).values.to(zero)
-            got = (term, [t.detach().clone() for t in tensors], plain, one)
+            got = (now.keep(), one)
             self._kept[id(term)] = got
-        out = got[3]
+        out = got[1]
         return out.expand(y.shape[0], *out.shape[1:])
-
-
-def _same(kept: list[torch.Tensor], now: list[torch.Tensor]) -> bool:
-    """Whether the tensors ``now`` have the entries of the copies ``kept`` (and their
-    shapes, dtypes and devices)."""
-    return len(kept) == len(now) and all(
-        a.shape == b.shape and a.dtype == b.dtype and a.device == b.device
-        and torch.equal(a, b.detach())
-        for a, b in zip(kept, now)
-    )  # fmt: skip
 
 
 class TermCache:
     """Evaluates one term; affine terms reuse their constant Jacobian and per-scene offset
-    (that of a scene-free term kept by the preparation: :mod:`~torchikkt.plan.offsets`)."""
+    (that of a scene-free term kept by the preparation: :class:`SceneFreeOffsets`)."""
 
     def __init__(
         self,
